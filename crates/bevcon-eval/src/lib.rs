@@ -1,0 +1,1 @@
+//! bevcon-eval

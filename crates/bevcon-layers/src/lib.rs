@@ -1,0 +1,12 @@
+//! Differentiable building blocks shared by the BEVCon core and the detector families.
+//!
+//! Every op is composed from candle ops whose backward is correct (see `shared/spec/candle.md`
+//! for the traps this crate avoids), so it runs on any candle device and any float dtype.
+
+pub mod error;
+pub mod ops;
+pub mod sampling;
+pub mod deform_attn;
+pub mod roi_align;
+
+pub use error::{LayerError, Result};
