@@ -1,1 +1,65 @@
-fn main() {}
+//! `bevcon`: the command line of the bevcon toolkit.
+//!
+//! Flags are parsed by clap into raw argument structs, then each subcommand validates them into
+//! typed values before any work starts.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+/// Camera-only BEV 3D detection on nuScenes, with BEVCon contrastive learning.
+#[derive(Parser, Debug)]
+#[command(name = "bevcon", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Dataset tools: synthesise, check, inspect, render.
+    #[command(subcommand)]
+    Data(DataCommand),
+    /// Evaluate a nuScenes detection results file (detection_cvpr_2019), like the devkit.
+    Eval(cmd::eval::EvalArgs),
+    /// Benchmarks of bevcon's own pipeline pieces.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum DataCommand {
+    /// Write a synthetic dataset in the real nuScenes format.
+    Synth(cmd::synth::SynthArgs),
+    /// Walk a dataset and report every problem (exit status 1 if any).
+    Check(cmd::data::CheckArgs),
+    /// Counts per split, class and attribute histograms, distance/visibility statistics.
+    Info(cmd::data::InfoArgs),
+    /// Render one sample: six cameras with projected boxes and a BEV panel, as one PNG.
+    Render(cmd::render::RenderArgs),
+    /// Dump every annotation's velocity and per-camera projection as JSON (for devkit checks).
+    DumpAnnotations(cmd::data::DumpArgs),
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Index build and cache load time and peak memory.
+    Index(cmd::data::BenchIndexArgs),
+    /// Loader throughput: JPEG decode + augmentation + contrastive pair, samples per second.
+    Loader(cmd::render::BenchLoaderArgs),
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Data(DataCommand::Synth(a)) => cmd::synth::run(a),
+        Command::Data(DataCommand::Check(a)) => cmd::data::check(a),
+        Command::Data(DataCommand::Info(a)) => cmd::data::info(a),
+        Command::Data(DataCommand::Render(a)) => cmd::render::render(a),
+        Command::Data(DataCommand::DumpAnnotations(a)) => cmd::data::dump_annotations(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Bench(BenchCommand::Index(a)) => cmd::data::bench_index(a),
+        Command::Bench(BenchCommand::Loader(a)) => cmd::render::bench_loader(a),
+    }
+}
