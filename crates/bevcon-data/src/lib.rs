@@ -15,14 +15,16 @@
 //! nothing of models or tensors.
 
 pub mod boxes;
+pub mod cache;
 pub mod error;
 pub mod geometry;
 pub mod index;
 pub mod splits;
 mod splits_table;
 pub mod tables;
+pub mod testkit;
 pub mod token;
 
 pub use error::{DataError, Problem, Result};
-// pub use index::NuScenes;
+pub use index::{NuScenes, OpenOptions, CAMERAS, LIDAR};
 pub use token::Token;
