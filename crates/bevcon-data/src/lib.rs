@@ -19,6 +19,7 @@ pub mod cache;
 pub mod error;
 pub mod geometry;
 pub mod index;
+pub mod pipeline;
 pub mod splits;
 mod splits_table;
 pub mod tables;
