@@ -10,3 +10,5 @@ pub mod deform_attn;
 pub mod roi_align;
 
 pub use error::{LayerError, Result};
+pub mod losses;
+pub mod contrastive;

@@ -155,10 +155,13 @@ fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiA
         rh.iter().zip(rw.iter()).map(|(&a, &b)| (cl(a, ph), cl(b, pw))).collect()
     };
     let bidx: Vec<f64> = geo.batch.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+    let mut bint = Vec::with_capacity(r);
     for &b in &bidx {
-        if b < 0.0 || b as usize >= n || b.fract() != 0.0 {
-            return Err(shape_err(op, "rois", format!("batch index in 0..{n}"), &[b as usize]));
+        let bi = b.round();
+        if !(0.0..n as f64).contains(&bi) || (b - bi).abs() > 1e-3 {
+            return Err(shape_err(op, "rois", format!("integral batch index in 0..{n} in column 0"), &[b.max(0.0) as usize]));
         }
+        bint.push(bi as usize);
     }
     let table = input.permute((0, 2, 3, 1))?.contiguous()?.reshape((n * h * w, c))?;
     let mut groups: Vec<((usize, usize), Vec<u32>)> = Vec::new();
@@ -178,7 +181,7 @@ fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiA
             continue;
         }
         let sel = Tensor::from_slice(ids, m, dev)?;
-        let pick = |t: &Tensor| -> Result<Tensor> { Ok(if m == r { t.clone() } else { t.index_select(&sel, 0)? }) };
+        let pick = |t: &Tensor| -> Result<Tensor> { Ok(if m == r { t.clone() } else { t.contiguous()?.index_select(&sel, 0)? }) };
         // Unit offsets of the samples inside the box, in bins: (p + (i + 0.5) / g).
         let ux: Vec<f64> = (0..pw).flat_map(|p| (0..*gw).map(move |i| p as f64 + (i as f64 + 0.5) / *gw as f64)).collect();
         let uy: Vec<f64> = (0..ph).flat_map(|p| (0..*gh).map(move |i| p as f64 + (i as f64 + 0.5) / *gh as f64)).collect();
@@ -200,8 +203,9 @@ fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiA
                 (x.broadcast_as(shape)?.contiguous()?, y.broadcast_as(shape)?.contiguous()?)
             }
         };
-        let base = (pick(&geo.batch)?.detach() * (h * w) as f64)?.unsqueeze(2)?.broadcast_as(shape)?.flatten_all()?;
-        let base = if n * h * w >= (1 << 24) { base.to_dtype(DType::F64)? } else { base };
+        let base: Vec<f64> = ids.iter().map(|&i| (bint[i as usize] * h * w) as f64).collect();
+        let bdt = if n * h * w >= (1 << 24) { DType::F64 } else { dt };
+        let base = Tensor::from_vec(base, (m, 1, 1), dev)?.to_dtype(bdt)?.broadcast_as(shape)?.flatten_all()?;
         let v = gather_bilinear(&table, &x.flatten_all()?, &y.flatten_all()?, &base, MapGeom { h, w, row_stride: 1 }, OutOfBounds::RoiClamp, None, DEFAULT_CHUNK)?;
         // (m, ph, gh, pw, gw, C) -> mean over the samples of each bin.
         let v = v.reshape((m, ph, *gh, pw, *gw, c))?.sum(4)?.sum(2)?;

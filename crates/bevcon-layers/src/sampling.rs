@@ -56,6 +56,7 @@ pub fn gather_bilinear(table: &Tensor, x: &Tensor, y: &Tensor, base: &Tensor, ge
             }
         }
     }
+    let table = &table.contiguous()?;
     let chunk = chunk.max(1);
     if p <= chunk {
         return gather_chunk(table, td[0], x, y, base, geom, mode, point_weight);

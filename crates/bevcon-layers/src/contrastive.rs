@@ -1,0 +1,144 @@
+//! The BEVCon contrastive loss (paper Eq. 1) and its InfoNCE variant.
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{config_err, shape_err, Result};
+
+/// Which formula.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ContrastForm {
+    /// Paper Eq. 1: `l_i = -log(exp(s_ii) / sum_{j != i} exp(s_ij))` (positive NOT in the
+    /// denominator), rows online, columns target. The default.
+    #[default]
+    Paper,
+    /// InfoNCE / NT-Xent: positive in the denominator, averaged over both directions
+    /// (online -> target and target -> online).
+    Infonce,
+}
+
+/// Where negatives come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Negatives {
+    /// Only instances of the same frame (block-diagonal mask). The default.
+    #[default]
+    Frame,
+    /// Every other instance of the batch.
+    Batch,
+}
+
+/// Contrastive-loss configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContrastiveConfig {
+    /// Temperature tau. Default 0.2 (the paper's ResNet-50 value; 0.05 for ResNet-101).
+    #[serde(default = "default_tau")]
+    pub tau: f64,
+    /// Formula. Default `paper`.
+    #[serde(default)]
+    pub form: ContrastForm,
+    /// Negatives. Default `frame`.
+    #[serde(default)]
+    pub negatives: Negatives,
+}
+
+fn default_tau() -> f64 {
+    0.2
+}
+
+impl Default for ContrastiveConfig {
+    fn default() -> Self {
+        Self { tau: 0.2, form: ContrastForm::Paper, negatives: Negatives::Frame }
+    }
+}
+
+/// Row-wise L2 normalisation `x / max(||x||, eps)` (as `F.normalize`), (n, d) -> (n, d).
+pub fn l2_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let n = x.sqr()?.sum_keepdim(candle_core::D::Minus1)?.sqrt()?.clamp(eps, f64::INFINITY)?;
+    Ok(x.broadcast_div(&n)?)
+}
+
+/// Stable log-sum-exp over dim 1 of an (n, m) tensor (the max shift is detached).
+fn lse_rows(x: &Tensor) -> Result<Tensor> {
+    let m = x.max_keepdim(1)?.detach();
+    Ok((x.broadcast_sub(&m)?.exp()?.sum_keepdim(1)?.log()? + m)?.squeeze(1)?)
+}
+
+/// The contrastive loss between online features `f` and target features `f_t`.
+///
+/// - `f`, `f_t`: (n, d), already L2-normalised (see [`l2_normalize`]); row i of both is the same
+///   instance.
+/// - `frame_ids`: n frame ids (rows of one frame need not be contiguous).
+///
+/// Returns a scalar: the mean of `l_i` over the rows that have at least one negative (with
+/// `frame` negatives: rows of frames with >= 2 instances). With no such row it returns a zero
+/// that still belongs to the graph of `f` (never NaN).
+pub fn contrastive_loss(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], cfg: &ContrastiveConfig) -> Result<Tensor> {
+    const OP: &str = "contrastive_loss";
+    if f.rank() != 2 || f_t.dims() != f.dims() {
+        return Err(shape_err(OP, "f / f_t", "(n, d) both", f_t.dims()));
+    }
+    let n = f.dim(0)?;
+    if frame_ids.len() != n {
+        return Err(shape_err(OP, "frame_ids", format!("{n} ids"), &[frame_ids.len()]));
+    }
+    if !(cfg.tau > 0.0) {
+        return Err(config_err("ContrastiveConfig", format!("tau must be > 0, got {}", cfg.tau)));
+    }
+    // A zero that keeps the graph: `x * 0.0` (an affine with mul 0) is pruned from candle's
+    // backward walk, so multiply by a zero tensor instead.
+    let zero = || -> Result<Tensor> {
+        let z = Tensor::zeros((), f.dtype(), f.device())?;
+        Ok((f.sum_all()? + f_t.sum_all()?)?.mul(&z)?)
+    };
+    if n < 2 {
+        return zero();
+    }
+    // Negatives mask (j != i, same frame when asked) and the rows that have a negative.
+    let mut neg = vec![0u8; n * n];
+    let mut rows = Vec::new();
+    for i in 0..n {
+        let mut any = false;
+        for j in 0..n {
+            if j != i && (cfg.negatives == Negatives::Batch || frame_ids[i] == frame_ids[j]) {
+                neg[i * n + j] = 1;
+                any = true;
+            }
+        }
+        if any {
+            rows.push(i as u32);
+        }
+    }
+    if rows.is_empty() {
+        return zero();
+    }
+    let dev = f.device();
+    let s = (f.matmul(&f_t.t()?)? / cfg.tau)?; // (n, n)
+    let negm = Tensor::from_vec(neg, (n, n), dev)?;
+    let eye: Vec<u8> = (0..n * n).map(|k| u8::from(k / n == k % n)).collect();
+    let eye = Tensor::from_vec(eye, (n, n), dev)?;
+    let ninf = Tensor::full(f64::NEG_INFINITY, (n, n), dev)?.to_dtype(f.dtype())?;
+    let diag = s.mul(&eye.to_dtype(f.dtype())?)?.sum(1)?; // s_ii
+    let sel = Tensor::from_slice(&rows, rows.len(), dev)?;
+    let dir = |s: &Tensor, diag: &Tensor| -> Result<Tensor> {
+        let denom_mask = match cfg.form {
+            ContrastForm::Paper => negm.clone(),
+            ContrastForm::Infonce => negm.maximum(&eye)?,
+        };
+        let masked = denom_mask.where_cond(s, &ninf)?.index_select(&sel, 0)?;
+        let l = (lse_rows(&masked)? - diag.index_select(&sel, 0)?)?;
+        Ok(l.mean_all()?)
+    };
+    match cfg.form {
+        ContrastForm::Paper => dir(&s, &diag),
+        ContrastForm::Infonce => {
+            // The negatives mask is symmetric, so the transposed direction uses it as is.
+            let a = dir(&s, &diag)?;
+            let b = dir(&s.t()?.contiguous()?, &diag)?;
+            Ok(((a + b)? * 0.5)?)
+        }
+    }
+}
+

@@ -1,0 +1,81 @@
+//! grid_sample and multi-scale deformable attention: parity with PyTorch and finite differences.
+
+use bevcon_layers::deform_attn::{ms_deform_attn, ms_deform_attn_chunked};
+use bevcon_layers::sampling::grid_sample;
+use candle_core::{Device, Tensor};
+
+use crate::common::*;
+
+#[test]
+fn grid_sample_matches_torch_values_and_gradients_both_align_modes() {
+    let fx = Fx::load("sampling.safetensors");
+    for t in ["t", "f"] {
+        let ac = t == "t";
+        let ins = [fx.t(&format!("gs{t}_x")), fx.t(&format!("gs{t}_grid"))];
+        let (out, g) = grads_of(&ins, &fx.t(&format!("gs{t}_gout")), |v| grid_sample(&v[0], &v[1], ac).unwrap());
+        assert_close(&out, &fx.t(&format!("gs{t}_y")), 1e-5, 1e-5, "grid_sample y");
+        assert_close(g[0].as_ref().unwrap(), &fx.t(&format!("gs{t}_gx")), 1e-5, 1e-5, "grid_sample d input");
+        assert_close(g[1].as_ref().unwrap(), &fx.t(&format!("gs{t}_ggrid")), 1e-4, 1e-5, "grid_sample d grid");
+    }
+}
+
+/// Sampling points at / near cell borders, near the map border and far outside.
+fn border_grid() -> Tensor {
+    // pixel coords for a 4x5 map (align_corners=true: x_pix = (g+1)/2 * (W-1))
+    let px: [(f64, f64); 12] = [
+        (0.3, 0.2), (1.001, 2.5), (0.999, 1.2), (3.7, 2.999), (3.999, 0.5), (4.2, 1.5),
+        (-0.3, 1.0001), (-0.9, -0.4), (-1.5, 2.0), (2.5, 3.3), (9.0, -9.0), (2.0001, 1.9999),
+    ];
+    let mut v = Vec::new();
+    for (x, y) in px {
+        v.push(x / 4.0 * 2.0 - 1.0);
+        v.push(y / 3.0 * 2.0 - 1.0);
+    }
+    Tensor::from_vec(v, (1, 3, 4, 2), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn grid_sample_gradients_equal_finite_differences_near_borders_and_outside() {
+    let x = prand(&[1, 2, 4, 5], 21, -1.0, 1.0);
+    let grid = border_grid();
+    for ac in [true, false] {
+        let go = prand(&[1, 2, 3, 4], 22, -1.0, 1.0);
+        fd_check(&[x.clone(), grid.clone()], &[true, true], |t| grid_sample(&t[0], &t[1], ac).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
+    }
+}
+
+#[test]
+fn deformable_attention_matches_formula_transcription() {
+    let fx = Fx::load("sampling.safetensors");
+    let shapes = [(3usize, 4usize), (2, 3)];
+    let ins = [fx.t("msda_value"), fx.t("msda_loc"), fx.t("msda_attn")];
+    let (out, g) = grads_of(&ins, &fx.t("msda_gout"), |v| ms_deform_attn(&v[0], &shapes, &v[1], &v[2]).unwrap());
+    assert_close(&out, &fx.t("msda_y"), 1e-5, 1e-5, "msda y");
+    assert_close(g[0].as_ref().unwrap(), &fx.t("msda_gvalue"), 1e-5, 1e-5, "msda d value");
+    assert_close(g[1].as_ref().unwrap(), &fx.t("msda_gloc"), 1e-4, 1e-5, "msda d loc");
+    assert_close(g[2].as_ref().unwrap(), &fx.t("msda_gattn"), 1e-5, 1e-5, "msda d attn");
+    // chunking changes nothing
+    let a = ms_deform_attn_chunked(&ins[0], &shapes, &ins[1], &ins[2], 7).unwrap();
+    assert_close(&a, &out, 1e-6, 0.0, "chunked");
+}
+
+#[test]
+fn deformable_attention_gradients_equal_finite_differences() {
+    let shapes = [(2usize, 3usize), (3, 2)];
+    let value = prand(&[1, 12, 2, 3], 31, -1.0, 1.0);
+    let loc = prand(&[1, 3, 2, 2, 2, 2], 32, -0.2, 1.2);
+    let attn = prand(&[1, 3, 2, 2, 2], 33, 0.0, 1.0);
+    let go = prand(&[1, 3, 6], 34, -1.0, 1.0);
+    fd_check(&[value, loc, attn], &[true, true, true], |t| ms_deform_attn(&t[0], &shapes, &t[1], &t[2]).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
+}
+
+#[test]
+fn deformable_attention_rejects_wrong_shapes_with_expected_shape() {
+    let value = Tensor::zeros((1, 12, 2, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let loc = Tensor::zeros((1, 3, 2, 1, 2, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let attn = Tensor::zeros((1, 3, 2, 1, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let e = ms_deform_attn(&value, &[(3, 3)], &loc, &attn).unwrap_err().to_string();
+    assert!(e.contains("sum h*w"), "{e}");
+    let e = ms_deform_attn(&value, &[(2, 3), (3, 2)], &loc, &attn).unwrap_err().to_string();
+    assert!(e.contains("sampling_locations"), "{e}");
+}
