@@ -361,9 +361,10 @@ impl NuScenes {
 
     fn build_strict(dataroot: &Path, version: &str) -> Result<NuScenes> {
         let (index, problems) = build(dataroot, version, false)?;
-        match index {
-            Some(n) if problems.is_empty() => Ok(n),
-            _ => Err(DataError::Invalid { version: version.to_string(), problems }),
+        if problems.is_empty() {
+            Ok(index)
+        } else {
+            Err(DataError::Invalid { version: version.to_string(), problems })
         }
     }
 
@@ -595,9 +596,10 @@ struct PendingFrame {
 }
 
 /// Builds the index. `exhaustive` also validates records the index does not keep (sweeps,
-/// radar), as `bevcon data check` does. Returns the index (when it could be assembled) and
-/// every problem found. Errors only for unreadable or malformed table files.
-pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<(Option<NuScenes>, Vec<Problem>)> {
+/// radar), as `bevcon data check` does. Returns the index — with whatever could be assembled
+/// when there are problems (samples without a LIDAR_TOP key frame are left out) — and every
+/// problem found. Errors only for unreadable or malformed table files.
+pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<(NuScenes, Vec<Problem>)> {
     let dir = dataroot.join(version);
     let table = |name: &'static str| -> Result<PathBuf> {
         let p = dir.join(format!("{name}.json"));
@@ -801,17 +803,22 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
     // sample_annotation
     let mut annotations: Vec<Annotation> = Vec::new();
     let mut anns_of: Vec<Vec<usize>> = vec![Vec::new(); raw_samples.len()];
+    // Records left out for a problem already reported: links to them are not reported again.
+    let mut dropped: HashSet<Token> = HashSet::new();
     stream_table(&table("sample_annotation")?, |r: RAnnotation| {
         let Some(&si) = sample_by.get(&r.sample_token) else {
             pr.add("sample_annotation", r.token, format!("sample_token {} does not exist", r.sample_token));
+            dropped.insert(r.token);
             return;
         };
         let Some(&ii) = instance_by.get(&r.instance_token) else {
             pr.add("sample_annotation", r.token, format!("instance_token {} does not exist", r.instance_token));
+            dropped.insert(r.token);
             return;
         };
         let category = instances[ii].category;
         if category == usize::MAX {
+            dropped.insert(r.token);
             return;
         }
         let mut attrs = Vec::with_capacity(r.attribute_tokens.len());
@@ -857,7 +864,7 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
         let link = |t: Option<Token>, what: &str, pr: &mut Problems| -> Option<usize> {
             let t = t?;
             let j = ann_by.get(&t).copied();
-            if j.is_none() {
+            if j.is_none() && !dropped.contains(&t) {
                 pr.add("sample_annotation", a.token, format!("{what} {t} does not exist"));
             }
             j
@@ -871,7 +878,7 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
     }
     for inst in &instances {
         for (what, t) in [("first_annotation_token", inst.first_annotation), ("last_annotation_token", inst.last_annotation)] {
-            if !ann_by.contains_key(&t) {
+            if !ann_by.contains_key(&t) && !dropped.contains(&t) {
                 pr.add("instance", inst.token, format!("{what} {t} does not exist"));
             }
         }
@@ -928,14 +935,9 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
 
     // Samples.
     let mut samples = Vec::with_capacity(raw_samples.len());
-    let mut complete = true;
-    for (si, ((s, lidar), (mut cams, anns))) in
-        raw_samples.iter().zip(lidar_of).zip(cams_of.into_iter().zip(anns_of)).enumerate()
-    {
-        let _ = si;
+    for ((s, lidar), (mut cams, anns)) in raw_samples.iter().zip(lidar_of).zip(cams_of.into_iter().zip(anns_of)) {
         let Some(lidar) = lidar else {
             pr.add("sample", s.token, "has no LIDAR_TOP key frame (every sample needs one: it defines the ego pose for evaluation and the BEV frame)");
-            complete = false;
             continue;
         };
         if exhaustive && cams.len() < CAMERAS.len() {
@@ -944,7 +946,6 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
         }
         cams.sort_by_key(|c| c.camera);
         let Some(&scene) = scene_by.get(&s.scene_token) else {
-            complete = false;
             continue;
         };
         samples.push(Sample {
@@ -962,7 +963,29 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
         pr.add("sample", "", "the dataset has no samples");
     }
 
-    let index = if complete && pr.list.is_empty() {
+    // Samples skipped above (no lidar, unknown scene) shift indices: remap annotations and
+    // scene chains through the sample tokens, dropping what refers to a skipped sample.
+    if samples.len() != raw_samples.len() {
+        let kept: HashMap<Token, usize> = samples.iter().enumerate().map(|(i, s)| (s.token, i)).collect();
+        let old_to_new: Vec<Option<usize>> = raw_samples.iter().map(|s| kept.get(&s.token).copied()).collect();
+        let mut remap = vec![None; annotations.len()];
+        let mut kept_anns = Vec::with_capacity(annotations.len());
+        for (i, mut a) in annotations.into_iter().enumerate() {
+            if let Some(ns) = old_to_new[a.sample] {
+                a.sample = ns;
+                remap[i] = Some(kept_anns.len());
+                kept_anns.push(a);
+            }
+        }
+        annotations = kept_anns;
+        for s in samples.iter_mut() {
+            s.annotations = s.annotations.iter().filter_map(|&a| remap[a]).collect();
+        }
+        for sc in scenes.iter_mut() {
+            sc.samples = sc.samples.iter().filter_map(|&i| old_to_new[i]).collect();
+        }
+    }
+    let index = {
         let mut n = NuScenes {
             dataroot: dataroot.to_path_buf(),
             version: version.to_string(),
@@ -978,9 +1001,7 @@ pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<
             annotation_by_token: HashMap::new(),
         };
         n.rebuild_lookups();
-        Some(n)
-    } else {
-        None
+        n
     };
     Ok((index, pr.list))
 }

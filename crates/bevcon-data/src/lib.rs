@@ -16,11 +16,13 @@
 
 pub mod boxes;
 pub mod cache;
+pub mod check;
 pub mod error;
 pub mod geometry;
 pub mod index;
 pub mod pipeline;
 pub mod splits;
+pub mod stats;
 mod splits_table;
 pub mod tables;
 pub mod testkit;
