@@ -1,0 +1,217 @@
+//! From a dataset to the algorithm's inputs, as the devkit's `loaders.py` does: ground-truth
+//! boxes of a split ([`gt_box`], [`load_gt`]), ego distances ([`add_center_dist`]) and the
+//! class-range / zero-point / bike-rack filter ([`filter_eval_boxes`]).
+
+use crate::boxes::{intern_attribute, DetectionBox, EvalBoxes};
+use crate::config::DetectionConfig;
+use crate::error::{EvalError, Result};
+use bevcon_data::boxes::{DetectionClass, BICYCLE_RACK};
+use bevcon_data::geometry::{quat_from_wxyz, NuBox};
+use glam::DVec3;
+use indexmap::IndexMap;
+
+/// What the filters need to know about one sample: the ego position of its LIDAR_TOP key
+/// frame (global, raw values) and its bicycle-rack boxes (global).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleInfo {
+    /// `ego_pose.translation` of the sample's LIDAR_TOP key frame.
+    pub ego_translation: [f64; 3],
+    /// Every `static_object.bicycle_rack` annotation of the sample, as a box.
+    pub bike_racks: Vec<NuBox>,
+}
+
+/// The split's samples in split order (sample-table order), with their [`SampleInfo`].
+pub type SplitSamples = IndexMap<String, SampleInfo>;
+
+/// One annotation as the ground-truth loader reads it (names resolved).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GtAnnotation<'a> {
+    /// The sample_annotation token (for errors).
+    pub token: String,
+    /// The category name, e.g. `vehicle.car`.
+    pub category: &'a str,
+    /// The attribute names.
+    pub attributes: Vec<&'a str>,
+    /// Centre, global.
+    pub translation: [f64; 3],
+    /// `[w, l, h]`.
+    pub size: [f64; 3],
+    /// `[w, x, y, z]`.
+    pub rotation: [f64; 4],
+    /// The devkit's `box_velocity` (NaN when undefined); only x and y are used.
+    pub velocity: [f64; 3],
+    /// Lidar points in the box.
+    pub num_lidar_pts: i64,
+    /// Radar points in the box.
+    pub num_radar_pts: i64,
+}
+
+/// The devkit's ground-truth box of an annotation: `None` for categories outside the
+/// detection classes; `num_pts` = lidar + radar points; attribute `""` when there is none; an
+/// error for more than one attribute (or an unknown one).
+pub fn gt_box(a: &GtAnnotation<'_>) -> Result<Option<DetectionBox>> {
+    let Some(class) = DetectionClass::from_category(a.category) else {
+        return Ok(None);
+    };
+    let attribute_name = match a.attributes.as_slice() {
+        [] => "",
+        [one] => intern_attribute(one).ok_or_else(|| EvalError::GroundTruth {
+            annotation: a.token.clone(),
+            message: format!("unknown attribute {one}"),
+        })?,
+        _ => {
+            return Err(EvalError::GroundTruth {
+                annotation: a.token.clone(),
+                message: format!("{} attributes; a GT annotation must have at most one", a.attributes.len()),
+            })
+        }
+    };
+    Ok(Some(DetectionBox {
+        translation: a.translation,
+        size: a.size,
+        rotation: a.rotation,
+        velocity: [a.velocity[0], a.velocity[1]],
+        ego_translation: [0.0; 3],
+        num_pts: a.num_lidar_pts + a.num_radar_pts,
+        detection_name: class,
+        detection_score: -1.0,
+        attribute_name,
+    }))
+}
+
+/// A bicycle-rack annotation as the box the bike-rack filter tests against.
+pub fn rack_box(translation: [f64; 3], size: [f64; 3], rotation: [f64; 4]) -> NuBox {
+    NuBox {
+        center: DVec3::from_array(translation),
+        wlh: DVec3::from_array(size),
+        rotation: quat_from_wxyz(rotation),
+        velocity: DVec3::ZERO,
+    }
+}
+
+/// Whether a category is the bicycle rack category.
+pub fn is_bike_rack(category: &str) -> bool {
+    category == BICYCLE_RACK
+}
+
+/// The devkit's `add_center_dist`: `ego_translation = translation - ego position` of the
+/// box's sample (samples unknown to `samples` are left unchanged).
+pub fn add_center_dist(boxes: &mut EvalBoxes, samples: &SplitSamples) {
+    for (token, list) in boxes.samples.iter_mut() {
+        let Some(info) = samples.get(token.as_str()) else { continue };
+        let e = info.ego_translation;
+        for b in list.iter_mut() {
+            b.ego_translation =
+                [b.translation[0] - e[0], b.translation[1] - e[1], b.translation[2] - e[2]];
+        }
+    }
+}
+
+/// Box counts after each filter stage (the devkit prints them when verbose).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FilterCounts {
+    /// Before filtering.
+    pub total: usize,
+    /// After the class-range filter.
+    pub after_distance: usize,
+    /// After dropping boxes with zero points.
+    pub after_points: usize,
+    /// After the bike-rack filter.
+    pub after_bike_racks: usize,
+}
+
+/// The devkit's `filter_eval_boxes`, per sample in this order: keep `ego_dist < class range`
+/// (strict; a NaN distance is dropped); drop `num_pts == 0`; drop bicycles and motorcycles
+/// whose centre lies inside (bounds inclusive) one of the sample's bicycle racks. Call
+/// [`add_center_dist`] first.
+pub fn filter_eval_boxes(boxes: &mut EvalBoxes, samples: &SplitSamples, cfg: &DetectionConfig) -> FilterCounts {
+    let mut ranges = [f64::NAN; 10];
+    for (c, r) in &cfg.class_range {
+        ranges[c.index()] = r.get();
+    }
+    let mut n = FilterCounts::default();
+    for (token, list) in boxes.samples.iter_mut() {
+        n.total += list.len();
+        list.retain(|b| b.ego_dist() < ranges[b.detection_name.index()]);
+        n.after_distance += list.len();
+        list.retain(|b| b.num_pts != 0);
+        n.after_points += list.len();
+        if let Some(info) = samples.get(token.as_str()) {
+            if !info.bike_racks.is_empty() {
+                list.retain(|b| {
+                    !matches!(b.detection_name, DetectionClass::Bicycle | DetectionClass::Motorcycle)
+                        || !info.bike_racks.iter().any(|r| r.contains(DVec3::from_array(b.translation)))
+                });
+            }
+        }
+        n.after_bike_racks += list.len();
+    }
+    n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ann<'a>(category: &'a str, attributes: Vec<&'a str>) -> GtAnnotation<'a> {
+        GtAnnotation {
+            token: "a".repeat(32),
+            category,
+            attributes,
+            translation: [10.0, 0.0, 1.0],
+            size: [1.0, 2.0, 1.5],
+            rotation: [1.0, 0.0, 0.0, 0.0],
+            velocity: [1.0, f64::NAN, 0.0],
+            num_lidar_pts: 2,
+            num_radar_pts: 3,
+        }
+    }
+
+    #[test]
+    fn gt_box_maps_category_attribute_and_points() {
+        let b = gt_box(&ann("vehicle.bus.rigid", vec!["vehicle.moving"])).unwrap().unwrap();
+        assert_eq!(b.detection_name, DetectionClass::Bus);
+        assert_eq!(b.attribute_name, "vehicle.moving");
+        assert_eq!(b.num_pts, 5);
+        assert!(b.velocity[1].is_nan());
+        assert_eq!(gt_box(&ann("static_object.bicycle_rack", vec![])).unwrap(), None);
+        assert_eq!(gt_box(&ann("movable_object.barrier", vec![])).unwrap().unwrap().attribute_name, "");
+        let err = gt_box(&ann("vehicle.car", vec!["vehicle.moving", "vehicle.parked"])).unwrap_err();
+        assert!(err.to_string().contains(&"a".repeat(32)));
+    }
+
+    fn sample(bike_racks: Vec<NuBox>) -> SplitSamples {
+        let mut s = SplitSamples::new();
+        s.insert("s".into(), SampleInfo { ego_translation: [100.0, 200.0, 0.5], bike_racks });
+        s
+    }
+
+    #[test]
+    fn filter_drops_out_of_range_zero_points_and_racked_bikes() {
+        let cfg = DetectionConfig::cvpr_2019();
+        let at = |c: DetectionClass, x: f64, y: f64, pts: i64| DetectionBox {
+            num_pts: pts,
+            ..DetectionBox::new(c, [100.0 + x, 200.0 + y, 0.0], [1.0; 3], [1.0, 0.0, 0.0, 0.0])
+        };
+        let mut boxes = EvalBoxes::new();
+        boxes.add_boxes(
+            "s",
+            [
+                at(DetectionClass::Car, 49.999, 0.0, -1),      // kept
+                at(DetectionClass::Car, 50.0, 0.0, -1),        // exactly at range: dropped
+                at(DetectionClass::Barrier, 0.0, 30.0, 5),     // dropped (30 m)
+                at(DetectionClass::Pedestrian, 30.0, 0.0, 0),  // zero points: dropped
+                at(DetectionClass::Bicycle, 5.0, 5.0, -1),     // in the rack: dropped
+                at(DetectionClass::Car, 5.0, 5.0, -1),         // in the rack but a car: kept
+                at(DetectionClass::Motorcycle, 9.0, 5.0, -1),  // outside the rack: kept
+            ],
+        );
+        let samples = sample(vec![rack_box([105.0, 205.0, 0.0], [2.0, 2.0, 2.0], [1.0, 0.0, 0.0, 0.0])]);
+        add_center_dist(&mut boxes, &samples);
+        assert_eq!(boxes.get("s")[0].ego_translation, [49.999 + 100.0 - 100.0, 0.0, -0.5]);
+        let n = filter_eval_boxes(&mut boxes, &samples, &cfg);
+        assert_eq!(n, FilterCounts { total: 7, after_distance: 5, after_points: 4, after_bike_racks: 3 });
+        let kept: Vec<DetectionClass> = boxes.get("s").iter().map(|b| b.detection_name).collect();
+        assert_eq!(kept, vec![DetectionClass::Car, DetectionClass::Car, DetectionClass::Motorcycle]);
+    }
+}
