@@ -50,6 +50,9 @@ pub struct TinyWorld {
     pub objects: Vec<TinyObject>,
     /// Also write sensor files (JPEG images, lidar `.pcd.bin`).
     pub sensor_files: bool,
+    /// Non-key-frame readings (sweeps) per channel between two key frames, with their own ego
+    /// poses (real nuScenes has ~5 per camera and ~9 for the lidar); tables only.
+    pub sweeps: usize,
 }
 
 impl Default for TinyWorld {
@@ -78,7 +81,25 @@ impl Default for TinyWorld {
                 obj("animal", "", [30.0, 8.0, 0.3], [0.0, 0.0], [0.4, 0.8, 0.5], 0.0, 3),
             ],
             sensor_files: false,
+            sweeps: 0,
         }
+    }
+}
+
+impl TinyWorld {
+    /// A world with the table sizes of real v1.0-trainval (850 scenes x 40 samples, 34
+    /// objects per sample ~ 1.16 M annotations, 9 sweeps per channel ~ 2.4 M sample_data and
+    /// ego poses), for scale tests of the reader. Tables only.
+    pub fn trainval_scale() -> TinyWorld {
+        let base = TinyWorld::default().objects;
+        let mut objects = Vec::new();
+        for i in 0..34 {
+            let mut o = base[i % base.len()].clone();
+            o.start[0] += 3.0 * (i / base.len()) as f64;
+            o.start[1] += 1.5 * (i / base.len()) as f64;
+            objects.push(o);
+        }
+        TinyWorld { scenes: 850, samples_per_scene: 40, objects, sweeps: 9, ..TinyWorld::default() }
     }
 }
 
@@ -124,9 +145,11 @@ fn tok(kind: &str, i: impl std::fmt::Display) -> Token {
 
 fn write_json<T: serde::Serialize>(dir: &Path, name: &str, rows: &T) -> Result<()> {
     let path = dir.join(format!("{name}.json"));
-    let s = serde_json::to_string_pretty(rows)
-        .map_err(|e| DataError::Argument(format!("serialising {name}: {e}")))?;
-    std::fs::write(&path, s).map_err(|e| DataError::io(&path, e))
+    let f = std::fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+    serde_json::to_writer_pretty(&mut w, rows)
+        .map_err(|e| DataError::Argument(format!("writing {}: {e}", path.display())))?;
+    std::io::Write::flush(&mut w).map_err(|e| DataError::io(&path, e))
 }
 
 impl TinyWorld {
@@ -223,6 +246,32 @@ impl TinyWorld {
                         format!("samples/{ch}/tiny__{ch}__{ts}.pcd.bin")
                     };
                     let sd = |jj: usize| tok("sd", format!("{sc}/{jj}/{ch}"));
+                    // Sweeps after this key frame belong to the next sample, as in nuScenes.
+                    let sweep = |jj: usize, q: usize| tok("sweep", format!("{sc}/{jj}/{ch}/{q}"));
+                    if j + 1 < k {
+                        for q in 0..self.sweeps {
+                            let sts = ts + (q as i64 + 1) * 500_000 / (self.sweeps as i64 + 1);
+                            let stok2 = tok("ego-sweep", format!("{sc}/{j}/{ch}/{q}"));
+                            let sx = ego_x + self.ego_speed * (sts - t) as f64 * 1e-6;
+                            ego_poses.push(EgoPoseRecord { token: stok2, timestamp: sts, rotation: [1.0, 0.0, 0.0, 0.0], translation: [sx, origin[1], 0.0] });
+                            sample_data.push(SampleDataRecord {
+                                token: sweep(j, q),
+                                sample_token: stok(j + 1),
+                                ego_pose_token: stok2,
+                                calibrated_sensor_token: tok("calib", ch),
+                                timestamp: sts,
+                                fileformat: if is_cam { "jpg".into() } else { "pcd".into() },
+                                is_key_frame: false,
+                                height: if is_cam { h } else { 0 },
+                                width: if is_cam { w } else { 0 },
+                                filename: format!("sweeps/{ch}/tiny__{ch}__{sts}.bin"),
+                                prev: Some(if q == 0 { sd(j) } else { sweep(j, q - 1) }),
+                                next: Some(if q + 1 == self.sweeps { sd(j + 1) } else { sweep(j, q + 1) }),
+                            });
+                        }
+                    }
+                    let key_prev = if j == 0 { None } else if self.sweeps > 0 { Some(sweep(j - 1, self.sweeps - 1)) } else { Some(sd(j - 1)) };
+                    let key_next = if j + 1 >= k { None } else if self.sweeps > 0 { Some(sweep(j, 0)) } else { Some(sd(j + 1)) };
                     sample_data.push(SampleDataRecord {
                         token: sd(j),
                         sample_token: stok(j),
@@ -234,8 +283,8 @@ impl TinyWorld {
                         height: if is_cam { h } else { 0 },
                         width: if is_cam { w } else { 0 },
                         filename,
-                        prev: (j > 0).then(|| sd(j - 1)),
-                        next: (j + 1 < k).then(|| sd(j + 1)),
+                        prev: key_prev,
+                        next: key_next,
                     });
                 }
             }
@@ -310,7 +359,8 @@ impl TinyWorld {
         let map_path = maps_dir.join("tiny-map.png");
         std::fs::write(&map_path, b"").map_err(|e| DataError::io(&map_path, e))?;
         if self.sensor_files {
-            self.write_sensor_files(dataroot, &sample_data)?;
+            let keys: Vec<SampleDataRecord> = sample_data.into_iter().filter(|s| s.is_key_frame).collect();
+            self.write_sensor_files(dataroot, &keys)?;
         }
         Ok(written)
     }

@@ -232,3 +232,26 @@ fn a_sample_without_lidar_key_frame_is_an_error() {
     let DataError::Invalid { problems, .. } = &e else { panic!("{e}") };
     assert!(problems.iter().any(|p| p.token == sample && p.message.contains("LIDAR_TOP")), "{problems:?}");
 }
+
+#[test]
+fn sweeps_are_read_past_and_validated_by_check() {
+    let dir = tempfile::tempdir().unwrap();
+    TinyWorld { sweeps: 3, ..TinyWorld::default() }.write(dir.path(), "v1.0-tiny").unwrap();
+    let n = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap();
+    assert_eq!(n.samples.len(), 6);
+    assert!(n.samples.iter().all(|s| s.cameras.len() == 6));
+    let opts = bevcon_data::check::CheckOptions { sensor_files: false, decode_images: false };
+    let r = bevcon_data::check::check(dir.path(), "v1.0-tiny", opts).unwrap();
+    assert!(r.problems.is_empty(), "{:?}", r.problems);
+    // A sweep pointing at a missing ego pose is found by check (not needed by the index).
+    let p = dir.path().join("v1.0-tiny/sample_data.json");
+    let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let i = rows.iter().position(|r| r["is_key_frame"] == false).unwrap();
+    rows[i]["ego_pose_token"] = serde_json::json!("abababababababababababababababab");
+    let sweep = rows[i]["token"].as_str().unwrap().to_string();
+    std::fs::write(&p, serde_json::to_string(&rows).unwrap()).unwrap();
+    assert!(NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).is_ok());
+    let r = bevcon_data::check::check(dir.path(), "v1.0-tiny", opts).unwrap();
+    assert_eq!(r.problems.len(), 1, "{:?}", r.problems);
+    assert_eq!(r.problems[0].token, sweep);
+}

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The test command of README.md: the Rust test suite, then the devkit parity checks.
+# Installs what it needs itself: a Python venv with the official nuScenes devkit (the oracle)
+# at .venv-devkit (about 0.6 GB, ~35 s the first time). Set BEVCON_SKIP_DEVKIT=1 to run the
+# Rust tests only.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+echo "== cargo test (workspace)"
+cargo test --workspace --no-fail-fast
+
+if [ "${BEVCON_SKIP_DEVKIT:-0}" = "1" ]; then
+  echo "== devkit checks skipped (BEVCON_SKIP_DEVKIT=1)"
+  exit 0
+fi
+
+PY=.venv-devkit/bin/python
+if ! "$PY" -c "import nuscenes" 2>/dev/null; then
+  echo "== installing nuscenes-devkit into .venv-devkit"
+  python3 -m venv .venv-devkit
+  .venv-devkit/bin/pip install -q --disable-pip-version-check nuscenes-devkit "opencv-python-headless<4.12"
+fi
+
+echo "== building bevcon (release) for the devkit checks"
+cargo build --release -p bevcon-cli
+BEVCON=target/release/bevcon
+
+status=0
+run() {
+  echo "== $*"
+  if ! "$@"; then status=1; echo "FAILED: $*"; fi
+}
+run "$PY" scripts/reader_devkit_check.py --python "$PY" --bevcon "$BEVCON"
+for s in scripts/eval_parity.py scripts/synth_devkit_check.py; do
+  if [ -f "$s" ]; then run "$PY" "$s" --python-devkit "$PY" --bevcon "$BEVCON"; fi
+done
+exit $status
