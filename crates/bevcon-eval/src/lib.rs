@@ -20,7 +20,9 @@ pub mod error;
 pub mod loaders;
 pub mod metrics;
 pub mod npy;
+pub mod plots;
 pub mod pyjson;
+pub mod report;
 pub mod results;
 
 pub use algo::{accumulate, calc_ap, calc_tp, evaluate};
