@@ -1,0 +1,1 @@
+//! The bevcon training engine.
