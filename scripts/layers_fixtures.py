@@ -5,7 +5,7 @@ Run:  /work/venvs/torch/bin/python scripts/layers_fixtures.py
 Every fixture holds inputs, the reference outputs and the gradients of sum(out * gout) w.r.t. the
 inputs (gout is stored too). All tensors are float32 unless named *_f64.
 ResNet weights are NOT stored: both sides generate them from a counter-based hash (see
-`det_uniform`, mirrored by `bevcon_layers::weights::det_uniform`), so the ResNet-18/50 fixtures hold
+`det_uniform`, mirrored by `det_uniform` in crates/bevcon-layers/tests/layers/common.rs), so the ResNet-18/50 fixtures hold
 only the input and the features.
 """
 import math
@@ -359,9 +359,245 @@ def fx_losses():
     save("losses.safetensors", d)
 
 
+
+
+# ---------------------------------------------------------------- backbones and necks
+def resnet_features(m, x):
+    y = m.maxpool(m.relu(m.bn1(m.conv1(x))))
+    outs = []
+    for layer in (m.layer1, m.layer2, m.layer3, m.layer4):
+        y = layer(y)
+        outs.append(y)
+    return outs
+
+
+def fx_resnet():
+    d = {}
+    m = torchvision.models.resnet18(weights=None)
+    m.load_state_dict(det_state_dict(m))
+    m.eval()
+    x = rnd(2, 3, 70, 90).requires_grad_()
+    c = resnet_features(m, x)
+    g2, g5 = rnd(*c[0].shape), rnd(*c[3].shape)
+    (gx,) = torch.autograd.grad((c[0] * g2).sum() + (c[3] * g5).sum(), x)
+    d.update(r18_x=x, r18_g2=g2, r18_g5=g5, r18_gx=gx, **{f"r18_c{i + 2}": t for i, t in enumerate(c)})
+    # training mode: batch statistics, and the running statistics after one step
+    m.train()
+    with torch.no_grad():
+        c = resnet_features(m, x)
+    d.update(**{f"r18t_c{i + 2}": t for i, t in enumerate(c)})
+    sd = m.state_dict()
+    for k in ("bn1", "layer1.0.bn1", "layer2.0.downsample.1", "layer4.1.bn2"):
+        d[f"r18t_{k}.running_mean"] = sd[k + ".running_mean"]
+        d[f"r18t_{k}.running_var"] = sd[k + ".running_var"]
+    save("resnet18.safetensors", d)
+    d = {}
+    m = torchvision.models.resnet50(weights=None)
+    m.load_state_dict(det_state_dict(m))
+    m.eval()
+    x = rnd(1, 3, 70, 90)
+    with torch.no_grad():
+        c = resnet_features(m, x)
+    d.update(r50_x=x, **{f"r50_c{i + 2}": t for i, t in enumerate(c)})
+    save("resnet50.safetensors", d)
+
+
+class ConvModule(nn.Module):
+    def __init__(self, cin, cout, k, s=1, p=0):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, s, p)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+class FPNRef(nn.Module):
+    """mmdet FPN semantics, transcribed (lateral 1x1, top-down nearest by size, 3x3 outputs,
+    extra levels); out_ids mimics BEVDet's CustomFPN."""
+
+    def __init__(self, in_channels, out_channels, num_outs, start_level=0, add_extra_convs=False,
+                 relu_before_extra_convs=False, out_ids=None):
+        super().__init__()
+        self.num_outs, self.start, self.extra, self.relu_extra = num_outs, start_level, add_extra_convs, relu_before_extra_convs
+        self.end = len(in_channels)
+        self.out_ids = out_ids
+        self.lateral_convs = nn.ModuleList()
+        self.fpn_convs = nn.ModuleList()
+        for i in range(start_level, self.end):
+            self.lateral_convs.append(ConvModule(in_channels[i], out_channels, 1))
+            if out_ids is None or (i - start_level) in out_ids:
+                self.fpn_convs.append(ConvModule(out_channels, out_channels, 3, 1, 1))
+        used = self.end - start_level
+        if add_extra_convs:
+            for j in range(num_outs - used):
+                cin = in_channels[self.end - 1] if (j == 0 and add_extra_convs == "on_input") else out_channels
+                self.fpn_convs.append(ConvModule(cin, out_channels, 3, 2, 1))
+
+    def forward(self, inputs):
+        lat = [c(inputs[i + self.start]) for i, c in enumerate(self.lateral_convs)]
+        for i in range(len(lat) - 1, 0, -1):
+            lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[2:], mode="nearest")
+        used = len(lat)
+        if self.out_ids is not None:
+            return [self.fpn_convs[k](lat[i]) for k, i in enumerate(self.out_ids)]
+        outs = [self.fpn_convs[i](lat[i]) for i in range(used)]
+        if self.num_outs > used:
+            if not self.extra:
+                for _ in range(self.num_outs - used):
+                    outs.append(F.max_pool2d(outs[-1], 1, stride=2))
+            else:
+                src = {"on_input": inputs[self.end - 1], "on_lateral": lat[-1], "on_output": outs[-1]}[self.extra]
+                outs.append(self.fpn_convs[used](src))
+                for i in range(used + 1, self.num_outs):
+                    outs.append(self.fpn_convs[i](F.relu(outs[-1]) if self.relu_extra else outs[-1]))
+        return outs
+
+
+class BasicBlockRef(nn.Module):
+    def __init__(self, cin, cout, stride=1, downsample=None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.downsample = downsample
+
+    def forward(self, x):
+        y = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
+        return F.relu(y + (self.downsample(x) if self.downsample is not None else x))
+
+
+class BevResNetRef(nn.Module):
+    """BEVDet CustomResNet semantics, transcribed."""
+
+    def __init__(self, cin, num_layer=(2, 2, 2), stride=(2, 2, 2)):
+        super().__init__()
+        chans = [cin * 2 ** (i + 1) for i in range(len(num_layer))]
+        layers = []
+        cur = cin
+        for i, n in enumerate(num_layer):
+            blocks = [BasicBlockRef(cur, chans[i], stride[i], nn.Conv2d(cur, chans[i], 3, stride[i], 1))]
+            cur = chans[i]
+            blocks += [BasicBlockRef(cur, cur) for _ in range(n - 1)]
+            layers.append(nn.Sequential(*blocks))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x):
+        feats = []
+        for layer in self.layers:
+            x = layer(x)
+            feats.append(x)
+        return feats
+
+
+class FPNLSSRef(nn.Module):
+    """BEVDet FPN_LSS semantics, transcribed."""
+
+    def __init__(self, cin, cout, scale_factor=4, extra_upsample=2):
+        super().__init__()
+        self.up = nn.Upsample(scale_factor=scale_factor, mode="bilinear", align_corners=True)
+        f = 2
+        self.conv = nn.Sequential(nn.Conv2d(cin, cout * f, 3, padding=1, bias=False), nn.BatchNorm2d(cout * f), nn.ReLU(),
+                                  nn.Conv2d(cout * f, cout * f, 3, padding=1, bias=False), nn.BatchNorm2d(cout * f), nn.ReLU())
+        self.up2 = nn.Sequential(nn.Upsample(scale_factor=extra_upsample, mode="bilinear", align_corners=True),
+                                 nn.Conv2d(cout * f, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(),
+                                 nn.Conv2d(cout, cout, 1, padding=0))
+
+    def forward(self, feats):
+        x2, x1 = feats[0], feats[2]
+        x = torch.cat([x2, self.up(x1)], 1)
+        return self.up2(self.conv(x))
+
+
+def randomize_bn(m):
+    for mod in m.modules():
+        if isinstance(mod, nn.BatchNorm2d):
+            with torch.no_grad():
+                mod.weight.copy_(rnd(*mod.weight.shape, lo=0.5, hi=1.5))
+                mod.bias.copy_(rnd(*mod.bias.shape, lo=-0.2, hi=0.2))
+                mod.running_mean.copy_(rnd(*mod.running_mean.shape, lo=-0.2, hi=0.2))
+                mod.running_var.copy_(rnd(*mod.running_var.shape, lo=0.5, hi=1.5))
+
+
+def fx_necks():
+    d = {}
+    weights = {}
+    ins = [rnd(2, 8, 15, 21).requires_grad_(), rnd(2, 16, 8, 11).requires_grad_(), rnd(2, 32, 4, 6).requires_grad_()]
+    cases = {
+        "a": dict(in_channels=[8, 16, 32], out_channels=8, num_outs=5, add_extra_convs="on_input", relu_before_extra_convs=True),
+        "b": dict(in_channels=[8, 16, 32], out_channels=8, num_outs=4, start_level=1, add_extra_convs="on_output"),
+        "c": dict(in_channels=[8, 16, 32], out_channels=8, num_outs=4),
+        "d": dict(in_channels=[8, 16, 32], out_channels=8, num_outs=4, add_extra_convs="on_lateral", relu_before_extra_convs=True),
+    }
+    for k, kw in cases.items():
+        m = FPNRef(**kw)
+        outs = m(ins)
+        gos = [rnd(*o.shape) for o in outs]
+        gs = torch.autograd.grad(sum((o * g).sum() for o, g in zip(outs, gos)), ins, allow_unused=True)
+        for i, (o, g) in enumerate(zip(outs, gos)):
+            d[f"fpn{k}_out{i}"] = o
+            d[f"fpn{k}_gout{i}"] = g
+        for i, gi in enumerate(gs):
+            d[f"fpn{k}_gin{i}"] = gi if gi is not None else torch.zeros_like(ins[i])
+        if k == "a":
+            torch.save(m.state_dict(), os.path.join(OUT, "fpn_a.pth"))
+        else:
+            weights.update({f"fpn{k}.{n}": v for n, v in m.state_dict().items()})
+    for i, t in enumerate(ins):
+        d[f"fpn_in{i}"] = t
+    # BEVDet image neck (CustomFPN, out_ids [0])
+    cin = [rnd(2, 16, 8, 11), rnd(2, 32, 4, 6)]
+    m = FPNRef([16, 32], 12, 1, out_ids=[0])
+    d.update(cfpn_in0=cin[0], cfpn_in1=cin[1], cfpn_out0=m(cin)[0])
+    weights.update({f"cfpn.{n}": v for n, v in m.state_dict().items()})
+    # BEV encoder + FPN_LSS (eval mode, random BN statistics)
+    enc = BevResNetRef(4)
+    neck = FPNLSSRef(8 + 32, 6)
+    randomize_bn(enc)
+    randomize_bn(neck)
+    enc.eval()
+    neck.eval()
+    xb = rnd(2, 4, 16, 24).requires_grad_()
+    feats = enc(xb)
+    y = neck(feats)
+    go = rnd(*y.shape)
+    (gxb,) = torch.autograd.grad((y * go).sum(), xb)
+    d.update(bev_x=xb, bev_f0=feats[0], bev_f1=feats[1], bev_f2=feats[2], lss_y=y, lss_gout=go, lss_gx=gxb)
+    weights.update({f"enc.{n}": v for n, v in enc.state_dict().items()})
+    weights.update({f"lss.{n}": v for n, v in neck.state_dict().items()})
+    save("necks.safetensors", d)
+    save("necks_weights.safetensors", {k: v for k, v in weights.items() if not k.endswith("num_batches_tracked")})
+
+
+def fx_dcn():
+    from torchvision.ops import deform_conv2d
+    d = {}
+    for k, (stride, dg) in enumerate(((1, 1), (2, 2))):
+        x = rnd(2, 4, 9, 11).requires_grad_()
+        w = rnd(6, 4, 3, 3, lo=-0.3, hi=0.3).requires_grad_()
+        ow = rnd(dg * 27, 4, 3, 3, lo=-0.3, hi=0.3).requires_grad_()
+        ob = rnd(dg * 27, lo=-0.5, hi=0.5).requires_grad_()
+        out = F.conv2d(x, ow, ob, stride=stride, padding=1)
+        o1, o2, mask = torch.chunk(out, 3, dim=1)
+        offset = torch.cat((o1, o2), dim=1) * 2.0  # larger offsets reach outside the map
+        # (the factor 2 is folded into the stored conv_offset weights below)
+        mask = mask.sigmoid()
+        y = deform_conv2d(x, offset, w, None, stride=stride, padding=1, mask=mask)
+        go, (gx, gw, gow) = grads(y, (x, w, ow))
+        scale = torch.ones(dg * 27, 1, 1, 1)
+        scale[: dg * 18] = 2.0
+        d.update({f"dcn{k}_x": x, f"dcn{k}_weight": w, f"dcn{k}_conv_offset.weight": ow * scale,
+                  f"dcn{k}_conv_offset.bias": ob * scale[:, 0, 0, 0], f"dcn{k}_y": y, f"dcn{k}_gout": go, f"dcn{k}_gx": gx,
+                  f"dcn{k}_gw": gw, f"dcn{k}_gow": gow / scale, f"dcn{k}_cfg": torch.tensor([stride, dg])})
+    save("dcn.safetensors", d)
+
+
 if __name__ == "__main__":
     torch.set_num_threads(2)
     fx_ops()
     fx_sampling()
     fx_roi()
     fx_losses()
+    fx_resnet()
+    fx_necks()
+    fx_dcn()

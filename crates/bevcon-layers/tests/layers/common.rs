@@ -111,3 +111,39 @@ where
     let g = l.backward().unwrap();
     (out, vars.iter().map(|v| g.get(v.as_tensor()).cloned()).collect())
 }
+
+/// Deterministic weights shared with scripts/layers_fixtures.py (`det_uniform` / `det_tensor`):
+/// splitmix64(fnv1a(key) + (i + 1) * golden) -> [0, 1) with 53 bits.
+pub fn det_uniform(key: &str, n: usize) -> Vec<f64> {
+    let mut h: u64 = 0xCBF29CE484222325;
+    for b in key.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001B3);
+    }
+    (1..=n as u64)
+        .map(|i| {
+            let mut z = h.wrapping_add(i.wrapping_mul(0x9E3779B97F4A7C15));
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        })
+        .collect()
+}
+
+pub fn det_tensor(key: &str, shape: &[usize]) -> Tensor {
+    let n: usize = shape.iter().product();
+    let u = det_uniform(key, n);
+    let v: Vec<f32> = if key.ends_with("running_mean") || key.ends_with("bias") {
+        u.iter().map(|x| (0.2 * (x - 0.5)) as f32).collect()
+    } else if key.ends_with("running_var") {
+        u.iter().map(|x| (0.5 + x) as f32).collect()
+    } else if shape.len() == 1 {
+        u.iter().map(|x| (0.8 + 0.4 * x) as f32).collect()
+    } else {
+        let fan_in: usize = shape[1..].iter().product();
+        let a = (6.0 / fan_in as f64).sqrt();
+        u.iter().map(|x| ((2.0 * x - 1.0) * a) as f32).collect()
+    };
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}

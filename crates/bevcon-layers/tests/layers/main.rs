@@ -5,3 +5,4 @@ mod ops;
 mod sampling;
 mod roi;
 mod losses;
+mod resnet;
