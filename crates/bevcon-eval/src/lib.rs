@@ -11,6 +11,7 @@
 //! - [`metrics`]: curves and summary, serialised as the devkit's JSON files;
 //! - [`report`]: `metrics_summary.json`, `metrics_details.json`, the console table and the
 //!   box-convention warning; [`plots`]: PNG curves;
+//! - [`pipeline`]: the whole results-file evaluation ([`evaluate_results_file`]);
 //! - [`npy`]: bit-exact ports of the numpy operations the numbers depend on.
 
 pub mod algo;
@@ -20,6 +21,7 @@ pub mod error;
 pub mod loaders;
 pub mod metrics;
 pub mod npy;
+pub mod pipeline;
 pub mod plots;
 pub mod pyjson;
 pub mod report;
@@ -29,4 +31,5 @@ pub use algo::{accumulate, calc_ap, calc_tp, evaluate};
 pub use boxes::{DetectionBox, EvalBoxes};
 pub use config::DetectionConfig;
 pub use error::{EvalError, Result};
+pub use pipeline::{evaluate_results_file, evaluate_submission, EvalOutcome, ResultsFileEval};
 pub use metrics::{DetectionMetrics, MetricData, MetricDataList, TpMetric};

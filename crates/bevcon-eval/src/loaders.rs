@@ -149,6 +149,72 @@ pub fn filter_eval_boxes(boxes: &mut EvalBoxes, samples: &SplitSamples, cfg: &De
     n
 }
 
+/// The ground truth of a split: its boxes (unfiltered, `ego_translation` unset) and its
+/// samples, both in split order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundTruth {
+    /// Ground-truth boxes per sample (every split sample present, possibly empty).
+    pub boxes: EvalBoxes,
+    /// The split's samples with their ego positions and bicycle racks.
+    pub samples: SplitSamples,
+    /// Whether the split name is a predefined one (decides how results are selected, see
+    /// [`crate::results::select_split`]).
+    pub predefined: bool,
+}
+
+impl GroundTruth {
+    /// The split's sample tokens, in order.
+    pub fn sample_tokens(&self) -> Vec<String> {
+        self.samples.keys().cloned().collect()
+    }
+}
+
+/// The devkit's `load_gt` / `load_gt_of_sample_tokens` on a bevcon dataset index: for each
+/// sample of `split` (sample-table order) its annotations (table order) of the detection
+/// classes become [`DetectionBox`]es ([`gt_box`]), and its bicycle racks and LIDAR_TOP ego
+/// position go into [`SampleInfo`].
+pub fn load_gt(nusc: &bevcon_data::NuScenes, split: &str) -> Result<GroundTruth> {
+    let idx = nusc.split_samples(split)?;
+    let mut boxes = EvalBoxes::new();
+    let mut samples = SplitSamples::with_capacity(idx.len());
+    for i in idx {
+        let s = &nusc.samples[i];
+        let token = s.token.to_string();
+        let mut list = Vec::with_capacity(s.annotations.len());
+        let mut bike_racks = Vec::new();
+        for &j in &s.annotations {
+            let a = &nusc.annotations[j];
+            let category = nusc.categories.get(a.category).map_or("", |c| c.name.as_str());
+            if is_bike_rack(category) {
+                bike_racks.push(rack_box(a.translation, a.size, a.rotation));
+                continue;
+            }
+            let attributes: Vec<&str> = a
+                .attributes
+                .iter()
+                .map(|&k| nusc.attributes.get(k).map_or("", |x| x.name.as_str()))
+                .collect();
+            let ann = GtAnnotation {
+                token: a.token.to_string(),
+                category,
+                attributes,
+                translation: a.translation,
+                size: a.size,
+                rotation: a.rotation,
+                velocity: a.velocity,
+                num_lidar_pts: a.num_lidar_pts,
+                num_radar_pts: a.num_radar_pts,
+            };
+            if let Some(b) = gt_box(&ann)? {
+                list.push(b);
+            }
+        }
+        boxes.samples.insert(token.clone(), list);
+        samples.insert(token, SampleInfo { ego_translation: s.lidar.ego_pose.translation.to_array(), bike_racks });
+    }
+    Ok(GroundTruth { boxes, samples, predefined: bevcon_data::splits::is_predefined(split) })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

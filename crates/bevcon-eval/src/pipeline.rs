@@ -1,0 +1,83 @@
+//! The whole results-file evaluation, as the devkit's `DetectionEval.main` runs it: read and
+//! validate the results, select the split's samples, load the ground truth, add ego
+//! distances, filter, evaluate, and write the outputs.
+
+use crate::algo::evaluate;
+use crate::config::DetectionConfig;
+use crate::error::Result;
+use crate::loaders::{add_center_dist, filter_eval_boxes, load_gt, FilterCounts, GroundTruth};
+use crate::metrics::{DetectionMetrics, MetricDataList};
+use crate::pyjson::PyJson;
+use crate::report::{convention_warning, write_metrics};
+use crate::results::{read_results, select_split, Submission};
+use std::path::{Path, PathBuf};
+
+/// The result of one evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalOutcome {
+    /// The summary metrics.
+    pub metrics: DetectionMetrics,
+    /// The curves.
+    pub details: MetricDataList,
+    /// The submission's `meta`.
+    pub meta: PyJson,
+    /// Prediction counts through the filters.
+    pub pred_counts: FilterCounts,
+    /// Ground-truth counts through the filters.
+    pub gt_counts: FilterCounts,
+    /// The box-convention warning, if it applies ([`convention_warning`]).
+    pub warning: Option<String>,
+}
+
+/// Evaluates an in-memory submission against a split's ground truth (results selection,
+/// ego distances, filters, [`evaluate`]). Nothing is written.
+pub fn evaluate_submission(sub: Submission, gt: GroundTruth, cfg: &DetectionConfig) -> Result<EvalOutcome> {
+    cfg.validate()?;
+    let tokens = gt.sample_tokens();
+    let mut pred = select_split(sub.results, &tokens, gt.predefined)?;
+    let mut gt_boxes = gt.boxes;
+    add_center_dist(&mut pred, &gt.samples);
+    add_center_dist(&mut gt_boxes, &gt.samples);
+    let pred_counts = filter_eval_boxes(&mut pred, &gt.samples, cfg);
+    let gt_counts = filter_eval_boxes(&mut gt_boxes, &gt.samples, cfg);
+    let (metrics, details) = evaluate(&gt_boxes, &pred, cfg);
+    let warning = convention_warning(&metrics);
+    Ok(EvalOutcome { metrics, details, meta: sub.meta, pred_counts, gt_counts, warning })
+}
+
+/// What [`evaluate_results_file`] reads and writes.
+#[derive(Debug, Clone)]
+pub struct ResultsFileEval {
+    /// The results JSON.
+    pub results: PathBuf,
+    /// The evaluated split (predefined name or a `splits.json` entry).
+    pub split: String,
+    /// The config.
+    pub cfg: DetectionConfig,
+    /// Output folder for `metrics_summary.json`, `metrics_details.json` and `plots/`.
+    pub out_dir: PathBuf,
+    /// Whether to draw the PNG plots.
+    pub plots: bool,
+}
+
+/// Evaluates a results file on an opened dataset and writes `metrics_summary.json`,
+/// `metrics_details.json` and (if asked) `plots/*.png` into `out_dir`.
+pub fn evaluate_results_file(nusc: &bevcon_data::NuScenes, job: &ResultsFileEval) -> Result<EvalOutcome> {
+    job.cfg.validate()?;
+    let max_boxes = job.cfg.max_boxes_per_sample.get();
+    let max_boxes = if max_boxes >= 0.0 { max_boxes as usize } else { 0 };
+    let sub = read_results(&job.results, max_boxes)?;
+    let gt = load_gt(nusc, &job.split)?;
+    let outcome = evaluate_submission(sub, gt, &job.cfg)?;
+    write_outputs(&job.out_dir, &outcome, &job.cfg, job.plots)?;
+    Ok(outcome)
+}
+
+/// Writes an outcome's JSON files and (if `plots`) its PNG plots into `out_dir`.
+pub fn write_outputs(out_dir: &Path, o: &EvalOutcome, cfg: &DetectionConfig, plots: bool) -> Result<()> {
+    write_metrics(out_dir, &o.metrics, &o.details, &o.meta)?;
+    if plots {
+        crate::plots::write_plots(&out_dir.join("plots"), &o.metrics, &o.details, cfg)?;
+    }
+    Ok(())
+}
