@@ -53,7 +53,7 @@ impl RgbImage8 {
 
 /// Decodes JPEG bytes to RGB (zune-jpeg). The error is the decoder's message.
 pub fn decode_jpeg(bytes: &[u8]) -> Result<RgbImage8, String> {
-    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB).set_strict_mode(true);
     let mut d = JpegDecoder::new_with_options(ZCursor::new(bytes), opts);
     let data = d.decode().map_err(|e| e.to_string())?;
     let info = d.info().ok_or_else(|| "no image header".to_string())?;
