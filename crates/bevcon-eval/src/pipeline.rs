@@ -81,3 +81,18 @@ pub fn write_outputs(out_dir: &Path, o: &EvalOutcome, cfg: &DetectionConfig, plo
     }
     Ok(())
 }
+
+/// The text `bevcon eval` prints: the filter counts of predictions and ground truth (the
+/// devkit's verbose numbers: total -> class range -> points -> bike racks), then the devkit's
+/// console table ([`crate::report::format_table`]).
+pub fn outcome_text(o: &EvalOutcome) -> String {
+    let mut s = String::new();
+    for (what, n) in [("predictions", &o.pred_counts), ("ground truth", &o.gt_counts)] {
+        s.push_str(&format!(
+            "Filter {what} (total -> class range -> points -> bike racks): {} -> {} -> {} -> {}\n",
+            n.total, n.after_distance, n.after_points, n.after_bike_racks
+        ));
+    }
+    s.push_str(&crate::report::format_table(&o.metrics));
+    s
+}

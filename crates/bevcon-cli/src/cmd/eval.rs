@@ -6,7 +6,7 @@
 
 use anyhow::{bail, Context, Result};
 use bevcon_data::NuScenes;
-use bevcon_eval::report::format_table;
+use bevcon_eval::pipeline::outcome_text;
 use bevcon_eval::{DetectionConfig, EvalOutcome, ResultsFileEval};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -43,7 +43,7 @@ pub struct EvalArgs {
 pub fn run(a: EvalArgs) -> Result<()> {
     let start = Instant::now();
     let outcome = evaluate_results(&a.results, &a.dataroot, &a.version, &a.split, &a.out, a.config.as_deref(), !a.no_plots)?;
-    print!("{}", format_table(&outcome.metrics));
+    print!("{}", outcome_text(&outcome));
     println!("Total time (load + evaluate + write): {:.2}s", start.elapsed().as_secs_f64());
     println!("Saved metrics to {}", a.out.display());
     if let Some(w) = &outcome.warning {
