@@ -262,3 +262,28 @@ fn view_2d_boxes_contain_the_projected_centre_in_augmented_pixels() {
     }
     assert!(n > 50, "only {n} boxes checked");
 }
+
+#[test]
+fn pair_views_draw_image_augmentation_independently_per_view_and_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let nusc = open(dir.path());
+    let cfg = pair_config(true);
+    let plan = plan_sample(&nusc, 0, &cfg, AugKey { seed: 3, epoch: 0, sample: 0 }).unwrap();
+    let params = |v: usize| -> Vec<ImageAugParams> { plan.views[v].rig.cameras.iter().map(|c| c.img_aug_params).collect() };
+    let (p0, p1) = (params(0), params(1));
+    for c in 0..6 {
+        assert_ne!(p0[c], p1[c], "camera {c}: both views drew the same image augmentation");
+        for d in 0..c {
+            assert_ne!(p0[c].resize, p0[d].resize, "cameras {c} and {d} share a draw");
+        }
+    }
+    assert_ne!(plan.views[0].colors, plan.views[1].colors);
+    // The same key gives the same plan; another sample index gives another one.
+    assert_eq!(plan, plan_sample(&nusc, 0, &cfg, AugKey { seed: 3, epoch: 0, sample: 0 }).unwrap());
+    let other = plan_sample(&nusc, 0, &cfg, AugKey { seed: 3, epoch: 1, sample: 0 }).unwrap();
+    assert_ne!(plan.views[0].rig, other.views[0].rig);
+    // A single view (no pair) is the pair's first view.
+    let single = plan_sample(&nusc, 0, &PipelineConfig { pair: false, ..cfg.clone() }, AugKey { seed: 3, epoch: 0, sample: 0 }).unwrap();
+    assert_eq!(single.views.len(), 1);
+    assert_eq!(single.views[0], plan.views[0]);
+}

@@ -17,6 +17,7 @@
 //! BEV frame `bev_aug * p`.
 
 pub mod augment;
+pub mod bench;
 pub mod config;
 pub mod error;
 pub mod image;
