@@ -18,16 +18,24 @@ use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 /// - `attention_weights`: (bs, num_queries, num_heads, num_levels, num_points).
 ///
 /// Output: (bs, num_queries, num_heads * head_dim). Differentiable in `value`, the locations and
-/// the weights.
+/// the weights. On the CPU (f32 / f64) this runs the fused kernel of [`crate::cpu_kernels`]; on
+/// other devices the composed [`ms_deform_attn_composed`] (the tests check both agree).
 pub fn ms_deform_attn(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor) -> Result<Tensor> {
-    ms_deform_attn_chunked(value, spatial_shapes, sampling_locations, attention_weights, DEFAULT_CHUNK)
+    check(value, spatial_shapes, sampling_locations, attention_weights)?;
+    if value.device().is_cpu() && matches!(value.dtype(), DType::F32 | DType::F64) {
+        return crate::cpu_kernels::msda_cpu(value, spatial_shapes, sampling_locations, attention_weights);
+    }
+    ms_deform_attn_composed(value, spatial_shapes, sampling_locations, attention_weights, DEFAULT_CHUNK)
 }
 
-/// [`ms_deform_attn`] with an explicit chunk size (points gathered per step).
-pub fn ms_deform_attn_chunked(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor, chunk: usize) -> Result<Tensor> {
+/// Checks the shapes of a deformable-attention call; returns (bs, nk, nh, hd, nq, np).
+fn check(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor) -> Result<(usize, usize, usize, usize, usize, usize)> {
     const OP: &str = "ms_deform_attn";
     let vd = check_rank(OP, "value", value, 4, "(bs, num_keys, num_heads, head_dim)")?;
     let (bs, nk, nh, hd) = (vd[0], vd[1], vd[2], vd[3]);
+    if spatial_shapes.is_empty() {
+        return Err(shape_err(OP, "spatial_shapes", "at least one level", &[]));
+    }
     let keys: usize = spatial_shapes.iter().map(|(h, w)| h * w).sum();
     if keys != nk {
         return Err(shape_err(OP, "value", format!("({bs}, {keys} = sum h*w of spatial_shapes, heads, dim)"), vd));
@@ -42,6 +50,13 @@ pub fn ms_deform_attn_chunked(value: &Tensor, spatial_shapes: &[(usize, usize)],
     if ad != [bs, nq, nh, nl, np] {
         return Err(shape_err(OP, "attention_weights", format!("({bs}, {nq}, {nh}, {nl}, {np})"), ad));
     }
+    Ok((bs, nk, nh, hd, nq, np))
+}
+
+/// [`ms_deform_attn`] composed from candle ops (any device), gathering `chunk` points per step.
+pub fn ms_deform_attn_composed(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor, chunk: usize) -> Result<Tensor> {
+    const OP: &str = "ms_deform_attn";
+    let (bs, nk, nh, hd, nq, np) = check(value, spatial_shapes, sampling_locations, attention_weights)?;
     let dev = value.device();
     let table = value.reshape((bs * nk * nh, hd))?;
     let rows = bs * nk * nh;

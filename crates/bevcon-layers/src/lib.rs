@@ -18,3 +18,4 @@ pub mod dcn;
 pub mod weights;
 pub mod resnet;
 pub mod fpn;
+pub mod cpu_kernels;

@@ -1,6 +1,6 @@
 //! grid_sample and multi-scale deformable attention: parity with PyTorch and finite differences.
 
-use bevcon_layers::deform_attn::{ms_deform_attn, ms_deform_attn_chunked};
+use bevcon_layers::deform_attn::{ms_deform_attn, ms_deform_attn_composed};
 use bevcon_layers::sampling::grid_sample;
 use candle_core::{Device, Tensor};
 
@@ -44,19 +44,43 @@ fn grid_sample_gradients_equal_finite_differences_near_borders_and_outside() {
     }
 }
 
+fn msda_fused(v: &[Tensor], shapes: &[(usize, usize)]) -> Tensor {
+    ms_deform_attn(&v[0], shapes, &v[1], &v[2]).unwrap()
+}
+fn msda_composed(v: &[Tensor], shapes: &[(usize, usize)], chunk: usize) -> Tensor {
+    ms_deform_attn_composed(&v[0], shapes, &v[1], &v[2], chunk).unwrap()
+}
+
 #[test]
-fn deformable_attention_matches_formula_transcription() {
+fn deformable_attention_matches_formula_transcription_fused_and_composed() {
     let fx = Fx::load("sampling.safetensors");
     let shapes = [(3usize, 4usize), (2, 3)];
     let ins = [fx.t("msda_value"), fx.t("msda_loc"), fx.t("msda_attn")];
-    let (out, g) = grads_of(&ins, &fx.t("msda_gout"), |v| ms_deform_attn(&v[0], &shapes, &v[1], &v[2]).unwrap());
-    assert_close(&out, &fx.t("msda_y"), 1e-5, 1e-5, "msda y");
-    assert_close(g[0].as_ref().unwrap(), &fx.t("msda_gvalue"), 1e-5, 1e-5, "msda d value");
-    assert_close(g[1].as_ref().unwrap(), &fx.t("msda_gloc"), 1e-4, 1e-5, "msda d loc");
-    assert_close(g[2].as_ref().unwrap(), &fx.t("msda_gattn"), 1e-5, 1e-5, "msda d attn");
-    // chunking changes nothing
-    let a = ms_deform_attn_chunked(&ins[0], &shapes, &ins[1], &ins[2], 7).unwrap();
-    assert_close(&a, &out, 1e-6, 0.0, "chunked");
+    for (name, chunk) in [("fused", 0usize), ("composed", 1 << 16), ("composed chunk 7", 7)] {
+        let (out, g) = grads_of(&ins, &fx.t("msda_gout"), |v| if chunk == 0 { msda_fused(v, &shapes) } else { msda_composed(v, &shapes, chunk) });
+        assert_close(&out, &fx.t("msda_y"), 1e-5, 1e-5, &format!("{name} msda y"));
+        assert_close(g[0].as_ref().unwrap(), &fx.t("msda_gvalue"), 1e-5, 1e-5, &format!("{name} msda d value"));
+        assert_close(g[1].as_ref().unwrap(), &fx.t("msda_gloc"), 1e-4, 1e-5, &format!("{name} msda d loc"));
+        assert_close(g[2].as_ref().unwrap(), &fx.t("msda_gattn"), 1e-5, 1e-5, &format!("{name} msda d attn"));
+    }
+}
+
+#[test]
+fn deformable_attention_fused_cpu_kernel_agrees_with_composed_path() {
+    let shapes = [(5usize, 7usize), (3, 4), (1, 2)];
+    let nk = 35 + 12 + 2;
+    let ins = [
+        prand(&[2, nk, 3, 5], 35, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
+        prand(&[2, 11, 3, 3, 4, 2], 36, -0.3, 1.3).to_dtype(candle_core::DType::F32).unwrap(),
+        prand(&[2, 11, 3, 3, 4], 37, 0.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
+    ];
+    let go = prand(&[2, 11, 15], 38, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    let (a, ga) = grads_of(&ins, &go, |v| msda_fused(v, &shapes));
+    let (b, gb) = grads_of(&ins, &go, |v| msda_composed(v, &shapes, 100));
+    assert_close(&a, &b, 1e-6, 1e-6, "fused vs composed y");
+    for i in 0..3 {
+        assert_close(ga[i].as_ref().unwrap(), gb[i].as_ref().unwrap(), 1e-5, 1e-5, &format!("fused vs composed grad {i}"));
+    }
 }
 
 #[test]
@@ -66,7 +90,9 @@ fn deformable_attention_gradients_equal_finite_differences() {
     let loc = prand(&[1, 3, 2, 2, 2, 2], 32, -0.2, 1.2);
     let attn = prand(&[1, 3, 2, 2, 2], 33, 0.0, 1.0);
     let go = prand(&[1, 3, 6], 34, -1.0, 1.0);
-    fd_check(&[value, loc, attn], &[true, true, true], |t| ms_deform_attn(&t[0], &shapes, &t[1], &t[2]).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
+    let ins = [value, loc, attn];
+    fd_check(&ins, &[true, true, true], |t| msda_fused(t, &shapes).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
+    fd_check(&ins, &[true, true, true], |t| msda_composed(t, &shapes, 5).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
 }
 
 #[test]

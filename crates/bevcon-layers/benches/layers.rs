@@ -1,0 +1,111 @@
+//! Timing of the sampling ops at BEVFormer-tiny shapes (and a small synthetic shape), forward and
+//! forward + backward. Run: `RAYON_NUM_THREADS=2 cargo bench -p bevcon-layers --bench layers`.
+//! The PyTorch side is `scripts/bench_layers_torch.py` (same shapes, same seeds of nothing: the
+//! values are uniform random, the timings do not depend on them).
+//! Optional argument: a filter substring on the case name.
+
+use std::time::Instant;
+
+use bevcon_layers::deform_attn::ms_deform_attn;
+use bevcon_layers::roi_align::{roi_align, RoiAlignConfig};
+use candle_core::{DType, Device, Tensor, Var};
+
+fn uniform(shape: &[usize], lo: f64, hi: f64) -> Tensor {
+    Tensor::rand(lo as f32, hi as f32, shape, &Device::Cpu).and_then(|t| t.to_dtype(DType::F32)).unwrap_or_else(|e| panic!("rand: {e}"))
+}
+
+fn time<F: FnMut()>(mut f: F, iters: usize) -> f64 {
+    f(); // warm-up
+    let mut v = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let t = Instant::now();
+        f();
+        v.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+struct Msda {
+    name: &'static str,
+    bs: usize,
+    hw: (usize, usize),
+    nq: usize,
+    np: usize,
+}
+
+fn bench_msda(c: &Msda, iters: usize) {
+    let (nh, hd) = (8, 32);
+    let nk = c.hw.0 * c.hw.1;
+    let value = Var::from_tensor(&uniform(&[c.bs, nk, nh, hd], -1.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
+    let loc = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np, 2], -0.05, 1.05)).unwrap_or_else(|e| panic!("{e}"));
+    let attn = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np], 0.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
+    let shapes = [c.hw];
+    let g = uniform(&[c.bs, c.nq, nh * hd], -1.0, 1.0);
+    let fwd = time(|| {
+        let _ = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let both = time(|| {
+        let y = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
+        let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    println!("msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
+}
+
+struct Roi {
+    name: &'static str,
+    feat: [usize; 4],
+    rois: usize,
+    out: usize,
+}
+
+fn bench_roi(c: &Roi, iters: usize) {
+    let [n, ch, h, w] = c.feat;
+    let x = Var::from_tensor(&uniform(&c.feat, -1.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
+    let mut r = Vec::with_capacity(c.rois * 5);
+    let mut s = 12345u64;
+    let mut next = || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    for i in 0..c.rois {
+        let (bw, bh) = (1.0 + next() * w as f64 / 3.0, 1.0 + next() * h as f64 / 3.0);
+        let (x0, y0) = (next() * (w as f64 - bw), next() * (h as f64 - bh));
+        r.extend_from_slice(&[(i % n) as f32, x0 as f32, y0 as f32, (x0 + bw) as f32, (y0 + bh) as f32]);
+    }
+    let rois = Tensor::from_vec(r, (c.rois, 5), &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    let cfg = RoiAlignConfig { output_size: (c.out, c.out), spatial_scale: 1.0, sampling_ratio: 2, aligned: true, clockwise: false };
+    let g = uniform(&[c.rois, ch, c.out, c.out], -1.0, 1.0);
+    let fwd = time(|| {
+        let _ = roi_align(x.as_tensor(), &rois, &cfg).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let both = time(|| {
+        let y = roi_align(x.as_tensor(), &rois, &cfg).unwrap_or_else(|e| panic!("{e}"));
+        let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    println!("roi  {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
+}
+
+fn main() {
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--")).unwrap_or_default();
+    let iters: usize = std::env::var("BENCH_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+    let msda = [
+        Msda { name: "tsa_50x50_q2500_p4_bs2", bs: 2, hw: (50, 50), nq: 2500, np: 4 },
+        Msda { name: "sca_15x25_q1000_p8_cam6", bs: 6, hw: (15, 25), nq: 1000, np: 8 },
+        Msda { name: "dec_50x50_q900_p4", bs: 1, hw: (50, 50), nq: 900, np: 4 },
+        Msda { name: "synth_20x20_q400_p4", bs: 1, hw: (20, 20), nq: 400, np: 4 },
+    ];
+    for c in msda.iter().filter(|c| c.name.contains(&filter)) {
+        bench_msda(c, iters);
+    }
+    let rois = [
+        Roi { name: "bev_2x256x50x50_r60_2x2", feat: [2, 256, 50, 50], rois: 60, out: 2 },
+        Roi { name: "img_6x256x15x25_r200_7x7", feat: [6, 256, 15, 25], rois: 200, out: 7 },
+        Roi { name: "synth_1x64x32x32_r20_2x2", feat: [1, 64, 32, 32], rois: 20, out: 2 },
+    ];
+    for c in rois.iter().filter(|c| c.name.contains(&filter)) {
+        bench_roi(c, iters);
+    }
+}

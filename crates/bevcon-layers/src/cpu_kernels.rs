@@ -1,0 +1,221 @@
+//! Fused CPU kernels (candle `CustomOp`s) for the hot sampling ops. Each has a composed
+//! equivalent that runs on every device (`*_composed`); the tests check they agree, values and
+//! gradients. The backward of each op is itself a fused CPU kernel, called from `bwd`.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, WithDType};
+use num_traits::Float;
+use rayon::prelude::*;
+
+use crate::error::Result;
+
+/// Bilinear corner geometry of one sampling point (zero padding): for each of the 4 corners
+/// (x0,y0), (x0+1,y0), (x0,y0+1), (x0+1,y0+1): pixel index (or None when outside), weight, and
+/// d weight / d x, d weight / d y.
+#[inline]
+fn corners<T: Float>(x: T, y: T, h: usize, w: usize) -> [(Option<usize>, T, T, T); 4] {
+    let one = T::one();
+    let x0 = x.floor();
+    let y0 = y.floor();
+    let fx = x - x0;
+    let fy = y - y0;
+    let gx = one - fx;
+    let gy = one - fy;
+    let inb = |cx: T, cy: T| -> Option<usize> {
+        if cx >= T::zero() && cy >= T::zero() && cx <= T::from(w - 1).unwrap_or(cx) && cy <= T::from(h - 1).unwrap_or(cy) {
+            Some(cy.to_usize().unwrap_or(0) * w + cx.to_usize().unwrap_or(0))
+        } else {
+            None
+        }
+    };
+    let x1 = x0 + one;
+    let y1 = y0 + one;
+    [
+        (inb(x0, y0), gx * gy, -gy, -gx),
+        (inb(x1, y0), fx * gy, gy, -fx),
+        (inb(x0, y1), gx * fy, -fy, gx),
+        (inb(x1, y1), fx * fy, fy, fx),
+    ]
+}
+
+/// Shapes of one deformable-attention call.
+#[derive(Debug, Clone)]
+struct MsdaDims {
+    bs: usize,
+    nk: usize,
+    nh: usize,
+    hd: usize,
+    nq: usize,
+    np: usize,
+    shapes: Vec<(usize, usize)>,
+    starts: Vec<usize>,
+}
+
+impl MsdaDims {
+    fn nl(&self) -> usize {
+        self.shapes.len()
+    }
+}
+
+/// Forward: out[b, q, h, :] = sum_{l, p} a * bilinear(value[b, start_l + ., h, :], loc).
+fn msda_fwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
+    let (nh, hd, nl, np) = (d.nh, d.hd, d.nl(), d.np);
+    let mut out = vec![T::zero(); d.bs * d.nq * nh * hd];
+    let half = T::from_f64(0.5);
+    out.par_chunks_mut(nh * hd).enumerate().for_each(|(bq, o)| {
+        let b = bq / d.nq;
+        for h in 0..nh {
+            let oh = &mut o[h * hd..(h + 1) * hd];
+            for l in 0..nl {
+                let (hl, wl) = d.shapes[l];
+                for p in 0..np {
+                    let i = ((bq * nh + h) * nl + l) * np + p;
+                    let a = attn[i];
+                    let x = loc[2 * i] * T::from_f64(wl as f64) - half;
+                    let y = loc[2 * i + 1] * T::from_f64(hl as f64) - half;
+                    for (pix, wt, _, _) in corners(x, y, hl, wl) {
+                        if let Some(pix) = pix {
+                            let row = ((b * d.nk + d.starts[l] + pix) * nh + h) * hd;
+                            let c = a * wt;
+                            for (oo, vv) in oh.iter_mut().zip(&value[row..row + hd]) {
+                                *oo += c * *vv;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    });
+    out
+}
+
+/// Backward: gradients w.r.t. value, locations and weights, one task per (batch, head) (their
+/// value rows are disjoint, so no atomics).
+fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T], gout: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (nh, hd, nl, np, nq, nk) = (d.nh, d.hd, d.nl(), d.np, d.nq, d.nk);
+    let half = T::from_f64(0.5);
+    // per (b, h): (grad value (nk x hd), grad loc (nq x nl x np x 2), grad attn (nq x nl x np))
+    let parts: Vec<(Vec<T>, Vec<T>, Vec<T>)> = (0..d.bs * nh)
+        .into_par_iter()
+        .map(|bh| {
+            let (b, h) = (bh / nh, bh % nh);
+            let mut gv = vec![T::zero(); nk * hd];
+            let mut gl = vec![T::zero(); nq * nl * np * 2];
+            let mut ga = vec![T::zero(); nq * nl * np];
+            for q in 0..nq {
+                let go = &gout[((b * nq + q) * nh + h) * hd..][..hd];
+                for l in 0..nl {
+                    let (hl, wl) = d.shapes[l];
+                    let (wf, hf) = (T::from_f64(wl as f64), T::from_f64(hl as f64));
+                    for p in 0..np {
+                        let i = (((b * nq + q) * nh + h) * nl + l) * np + p;
+                        let j = (q * nl + l) * np + p;
+                        let a = attn[i];
+                        let x = loc[2 * i] * wf - half;
+                        let y = loc[2 * i + 1] * hf - half;
+                        let (mut s_dot, mut dx, mut dy) = (T::zero(), T::zero(), T::zero());
+                        for (pix, wt, dwx, dwy) in corners(x, y, hl, wl) {
+                            if let Some(pix) = pix {
+                                let key = d.starts[l] + pix;
+                                let row = ((b * nk + key) * nh + h) * hd;
+                                let v = &value[row..row + hd];
+                                let mut dot = T::zero();
+                                for (vv, gg) in v.iter().zip(go) {
+                                    dot += *vv * *gg;
+                                }
+                                s_dot += wt * dot;
+                                dx += dwx * dot;
+                                dy += dwy * dot;
+                                let c = a * wt;
+                                for (gvv, gg) in gv[key * hd..(key + 1) * hd].iter_mut().zip(go) {
+                                    *gvv += c * *gg;
+                                }
+                            }
+                        }
+                        ga[j] = s_dot;
+                        gl[2 * j] = a * dx * wf;
+                        gl[2 * j + 1] = a * dy * hf;
+                    }
+                }
+            }
+            (gv, gl, ga)
+        })
+        .collect();
+    let mut gvalue = vec![T::zero(); d.bs * nk * nh * hd];
+    let mut gloc = vec![T::zero(); d.bs * nq * nh * nl * np * 2];
+    let mut gattn = vec![T::zero(); d.bs * nq * nh * nl * np];
+    let lp = nl * np;
+    for (bh, (gv, gl, ga)) in parts.into_iter().enumerate() {
+        let (b, h) = (bh / nh, bh % nh);
+        for k in 0..nk {
+            let dst = ((b * nk + k) * nh + h) * hd;
+            gvalue[dst..dst + hd].copy_from_slice(&gv[k * hd..(k + 1) * hd]);
+        }
+        for q in 0..nq {
+            let dst = ((b * nq + q) * nh + h) * lp;
+            gattn[dst..dst + lp].copy_from_slice(&ga[q * lp..(q + 1) * lp]);
+            gloc[2 * dst..2 * (dst + lp)].copy_from_slice(&gl[2 * q * lp..2 * (q + 1) * lp]);
+        }
+    }
+    (gvalue, gloc, gattn)
+}
+
+fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
+    let v = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("msda cpu kernel: {what} must be contiguous"),
+    }
+}
+
+struct MsdaOp(MsdaDims);
+
+impl CustomOp3 for MsdaOp {
+    fn name(&self) -> &'static str {
+        "bevcon-msda"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = &self.0;
+        let shape = Shape::from((d.bs, d.nq, d.nh * d.hd));
+        match s1.dtype() {
+            DType::F32 => Ok((CpuStorage::F32(msda_fwd::<f32>(d, slice(s1, l1, "value")?, slice(s2, l2, "loc")?, slice(s3, l3, "attn")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(msda_fwd::<f64>(d, slice(s1, l1, "value")?, slice(s2, l2, "loc")?, slice(s3, l3, "attn")?)), shape)),
+            dt => candle_core::bail!("msda cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd(&self, value: &Tensor, loc: &Tensor, attn: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = &self.0;
+        fn run<T: WithDType + Float>(d: &MsdaDims, v: &Tensor, l: &Tensor, a: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+            let vv: Vec<T> = v.flatten_all()?.to_vec1()?;
+            let lv: Vec<T> = l.flatten_all()?.to_vec1()?;
+            let av: Vec<T> = a.flatten_all()?.to_vec1()?;
+            let gv: Vec<T> = g.flatten_all()?.to_vec1()?;
+            let (a1, a2, a3) = msda_bwd(d, &vv, &lv, &av, &gv);
+            let dev = v.device();
+            Ok((Some(Tensor::from_vec(a1, v.shape(), dev)?), Some(Tensor::from_vec(a2, l.shape(), dev)?), Some(Tensor::from_vec(a3, a.shape(), dev)?)))
+        }
+        match value.dtype() {
+            DType::F32 => run::<f32>(d, value, loc, attn, grad),
+            DType::F64 => run::<f64>(d, value, loc, attn, grad),
+            dt => candle_core::bail!("msda cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+}
+
+/// Fused CPU deformable attention (same contract as [`crate::deform_attn::ms_deform_attn`];
+/// shapes must already be checked). f32 / f64 on the CPU device only.
+pub(crate) fn msda_cpu(value: &Tensor, spatial_shapes: &[(usize, usize)], loc: &Tensor, attn: &Tensor) -> Result<Tensor> {
+    let (bs, nk, nh, hd) = value.dims4()?;
+    let ld = loc.dims();
+    let mut starts = Vec::with_capacity(spatial_shapes.len());
+    let mut s = 0;
+    for &(h, w) in spatial_shapes {
+        starts.push(s);
+        s += h * w;
+    }
+    let d = MsdaDims { bs, nk, nh, hd, nq: ld[1], np: ld[4], shapes: spatial_shapes.to_vec(), starts };
+    let dt = value.dtype();
+    Ok(value.contiguous()?.apply_op3(&loc.to_dtype(dt)?.contiguous()?, &attn.to_dtype(dt)?.contiguous()?, MsdaOp(d))?)
+}

@@ -1,0 +1,83 @@
+#!/usr/bin/env python3
+"""PyTorch CPU timings of the composed reference ops on the shapes of
+crates/bevcon-layers/benches/layers.rs (2 threads). Run:
+    /work/venvs/torch/bin/python scripts/bench_layers_torch.py
+Deformable attention = the formula of mmcv's multi_scale_deformable_attn_pytorch (grid_sample
+per level); RoI Align = torchvision.ops.roi_align."""
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+from torchvision.ops import roi_align
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from layers_fixtures import msda_reference  # noqa: E402
+
+torch.set_num_threads(2)
+ITERS = 10
+
+
+def timeit(f):
+    f()
+    v = []
+    for _ in range(ITERS):
+        t = time.perf_counter()
+        f()
+        v.append((time.perf_counter() - t) * 1e3)
+    v.sort()
+    return v[len(v) // 2]
+
+
+def bench_msda(name, bs, hw, nq, npnt):
+    nh, hd = 8, 32
+    nk = hw[0] * hw[1]
+    value = torch.rand(bs, nk, nh, hd).mul(2).sub(1).requires_grad_()
+    loc = torch.rand(bs, nq, nh, 1, npnt, 2).mul(1.1).sub(0.05).requires_grad_()
+    attn = torch.rand(bs, nq, nh, 1, npnt).requires_grad_()
+    g = torch.rand(bs, nq, nh * hd)
+
+    def fwd():
+        with torch.no_grad():
+            msda_reference(value, [hw], loc, attn)
+
+    def both():
+        y = msda_reference(value, [hw], loc, attn)
+        (y * g).sum().backward()
+
+    print(f"msda {name:<28} fwd {timeit(fwd):9.2f} ms   fwd+bwd {timeit(both):9.2f} ms")
+
+
+def bench_roi(name, feat, nrois, out):
+    n, c, h, w = feat
+    x = torch.rand(*feat).mul(2).sub(1).requires_grad_()
+    gen = torch.Generator().manual_seed(0)
+    r = []
+    for i in range(nrois):
+        bw = 1 + torch.rand(1, generator=gen).item() * w / 3
+        bh = 1 + torch.rand(1, generator=gen).item() * h / 3
+        x0 = torch.rand(1, generator=gen).item() * (w - bw)
+        y0 = torch.rand(1, generator=gen).item() * (h - bh)
+        r.append([i % n, x0, y0, x0 + bw, y0 + bh])
+    rois = torch.tensor(r)
+    g = torch.rand(nrois, c, out, out)
+
+    def fwd():
+        with torch.no_grad():
+            roi_align(x, rois, (out, out), 1.0, 2, True)
+
+    def both():
+        y = roi_align(x, rois, (out, out), 1.0, 2, True)
+        (y * g).sum().backward()
+
+    print(f"roi  {name:<28} fwd {timeit(fwd):9.2f} ms   fwd+bwd {timeit(both):9.2f} ms")
+
+
+if __name__ == "__main__":
+    bench_msda("tsa_50x50_q2500_p4_bs2", 2, (50, 50), 2500, 4)
+    bench_msda("sca_15x25_q1000_p8_cam6", 6, (15, 25), 1000, 8)
+    bench_msda("dec_50x50_q900_p4", 1, (50, 50), 900, 4)
+    bench_msda("synth_20x20_q400_p4", 1, (20, 20), 400, 4)
+    bench_roi("bev_2x256x50x50_r60_2x2", (2, 256, 50, 50), 60, 2)
+    bench_roi("img_6x256x15x25_r200_7x7", (6, 256, 15, 25), 200, 7)
+    bench_roi("synth_1x64x32x32_r20_2x2", (1, 64, 32, 32), 20, 2)
