@@ -1,0 +1,4 @@
+//! Integration tests of bevcon-kernels (one binary: conv, norms, activations).
+
+mod common;
+mod conv;
