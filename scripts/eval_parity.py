@@ -449,6 +449,9 @@ REQUIRED_FILTERING = {'parity/noisy_0': [0, 1, 2], 'boundary/exact_thresholds': 
                       'mini/mini_val_predefined': [0, 1, 2]}
 
 
+MAX_DIFF = [0.0]  # the largest |devkit - bevcon| seen over all compared numbers
+
+
 def compare(path, a, b, out):
     """Appends a line to `out` for every difference between devkit value `a` and ours `b`."""
     if isinstance(a, dict):
@@ -475,8 +478,10 @@ def compare(path, a, b, out):
         elif math.isnan(a) or math.isnan(b):
             if not (math.isnan(a) and math.isnan(b)):
                 out.append('%s: devkit %r, bevcon %r' % (path, a, b))
-        elif a != b and not abs(a - b) <= TOL:
-            out.append('%s: devkit %r, bevcon %r (diff %.3g)' % (path, a, b, abs(a - b)))
+        elif a != b:
+            MAX_DIFF[0] = max(MAX_DIFF[0], abs(a - b))
+            if not abs(a - b) <= TOL:
+                out.append('%s: devkit %r, bevcon %r (diff %.3g)' % (path, a, b, abs(a - b)))
     else:
         out.append('%s: unexpected type %r' % (path, type(a).__name__))
 
@@ -514,6 +519,7 @@ def main():
     args = ap.parse_args()
     bevcon = args.bevcon or default_bevcon()
     self_test()
+    MAX_DIFF[0] = 0.0
     t_start = time.time()
     root = args.keep or tempfile.mkdtemp(prefix='bevcon-eval-parity-')
     if args.keep:
@@ -580,6 +586,7 @@ def main():
             else:
                 print('ok   %-28s mAP %.4f  NDS %.4f  (%s; every value equal within %g)'
                       % (name, s['mean_ap'], s['nd_score'], split, TOL))
+    print('largest |devkit - bevcon| over all numbers: %.3g' % MAX_DIFF[0])
     print('devkit %.1fs, bevcon %.1fs, total %.1fs; data in %s' % (t_devkit, t_bevcon, time.time() - t_start, root))
     if not args.keep and failures == 0:
         shutil.rmtree(root, ignore_errors=True)
