@@ -1,0 +1,445 @@
+//! Checkpoints: a folder per checkpoint, tensors in safetensors, metadata in JSON, written
+//! atomically, with a `latest` pointer and keep-last-K pruning.
+//!
+//! Layout of a checkpoint root (the folder given to [`CheckpointManager::open`]):
+//!
+//! ```text
+//! <root>/
+//!   latest                      text: the folder name of the newest checkpoint ("step-0000000200")
+//!   step-0000000100/
+//!     meta.json                 step, epoch, position, optimizer step counts, RNG state, file list
+//!     model.safetensors         model variables by name
+//!     optimizer.safetensors     "m.<name>" / "v.<name>" AdamW moments
+//!     extra.<set>.safetensors   one file per extra set ("ema", "bn_stats", ...)
+//!     config.txt                the resolved config text
+//!   step-0000000200/ ...
+//! ```
+//!
+//! A checkpoint is written into `<root>/.tmp-step-XXXXXXXXXX-<pid>/`, every file is fsynced,
+//! the folder is fsynced and renamed to `step-XXXXXXXXXX` (the commit point), the root is
+//! fsynced, then `latest` is replaced the same way (temp file, fsync, rename). A write killed at
+//! any point leaves the previous checkpoint and pointer intact; leftover `.tmp-*` entries are
+//! ignored by readers and removed by [`CheckpointManager::open`].
+
+use crate::error::{Result, TrainError};
+use crate::optim::{OptimizerState, ParamMoments};
+use candle_core::{DType, Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Named tensors.
+pub type TensorMap = BTreeMap<String, Tensor>;
+
+/// Format tag in `meta.json`.
+pub const FORMAT: &str = "bevcon-train-checkpoint";
+/// Format version in `meta.json`.
+pub const VERSION: u32 = 1;
+const META: &str = "meta.json";
+const MODEL: &str = "model.safetensors";
+const OPTIM: &str = "optimizer.safetensors";
+const CONFIG: &str = "config.txt";
+const LATEST: &str = "latest";
+const TMP_PREFIX: &str = ".tmp-";
+const STEP_PREFIX: &str = "step-";
+
+/// When checkpoints are written and how many are kept (the config of the trainer's policy).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CheckpointConfig {
+    /// Write a checkpoint every this many optimizer steps; `0` disables periodic checkpoints.
+    /// Default `1000`.
+    pub every_n_steps: u64,
+    /// Keep only the newest this many checkpoints (`0` keeps all). Default `3`.
+    pub keep_last: usize,
+    /// Write a checkpoint when training ends. Default `true`.
+    pub at_end: bool,
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        Self { every_n_steps: 1000, keep_last: 3, at_end: true }
+    }
+}
+
+/// Everything a checkpoint holds.
+#[derive(Clone, Debug, Default)]
+pub struct Checkpoint {
+    /// Optimizer steps completed.
+    pub step: u64,
+    /// Epoch of the next batch (0-based).
+    pub epoch: u64,
+    /// Index of the next batch within `epoch`.
+    pub step_in_epoch: u64,
+    /// Model variables by name.
+    pub model: TensorMap,
+    /// Extra named variable sets (EMA twin, BatchNorm running statistics, ...). Set names are
+    /// `[A-Za-z0-9_-]+`.
+    pub extra: BTreeMap<String, TensorMap>,
+    /// Optimizer moments and step counts by variable name.
+    pub optimizer: OptimizerState,
+    /// Opaque RNG (or any other) state the caller provides, by name.
+    pub rng: BTreeMap<String, Vec<u8>>,
+    /// The resolved config text.
+    pub config_text: String,
+}
+
+/// `meta.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointMeta {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`].
+    pub version: u32,
+    /// Optimizer steps completed.
+    pub step: u64,
+    /// Epoch of the next batch.
+    pub epoch: u64,
+    /// Index of the next batch within `epoch`.
+    pub step_in_epoch: u64,
+    /// Per-variable optimizer step counts.
+    pub optimizer_steps: BTreeMap<String, u64>,
+    /// Extra set name -> file name.
+    pub extra_files: BTreeMap<String, String>,
+    /// RNG states, hex-encoded.
+    pub rng: BTreeMap<String, String>,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |e| TrainError::io(path, e)
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))?;
+    Ok(())
+}
+
+fn sync_dir(path: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        File::open(path).and_then(|f| f.sync_all()).map_err(io(path))?;
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = path;
+    }
+    Ok(())
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Option<Vec<u8>> {
+    if s.len() % 2 != 0 {
+        return None;
+    }
+    (0..s.len()).step_by(2).map(|i| s.get(i..i + 2).and_then(|h| u8::from_str_radix(h, 16).ok())).collect()
+}
+
+fn valid_set_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
+/// Whether every element of `t` is finite (integer tensors always are).
+pub fn tensor_is_finite(t: &Tensor) -> Result<bool> {
+    if !t.dtype().is_float() || t.elem_count() == 0 {
+        return Ok(true);
+    }
+    // A sum in f64 of finite f32/f16/bf16 values cannot overflow; NaN and inf propagate.
+    Ok(t.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>()?.is_finite())
+}
+
+fn serialize(map: &BTreeMap<String, Tensor>, set: &str, path: &Path) -> Result<Vec<u8>> {
+    let mut cpu = Vec::with_capacity(map.len());
+    for (name, t) in map {
+        if !tensor_is_finite(t)? {
+            return Err(TrainError::NonFiniteCheckpoint { set: set.to_string(), name: name.clone() });
+        }
+        cpu.push((name.clone(), t.to_device(&Device::Cpu)?.contiguous()?));
+    }
+    safetensors::serialize(cpu, None).map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })
+}
+
+fn load_st(path: &Path, device: &Device) -> Result<TensorMap> {
+    let bytes = fs::read(path).map_err(io(path))?;
+    let map: HashMap<String, Tensor> = candle_core::safetensors::load_buffer(&bytes, device)
+        .map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })?;
+    Ok(map.into_iter().collect())
+}
+
+/// The folder name of the checkpoint after `step` steps.
+pub fn checkpoint_name(step: u64) -> String {
+    format!("{STEP_PREFIX}{step:010}")
+}
+
+fn parse_step(name: &str) -> Option<u64> {
+    let digits = name.strip_prefix(STEP_PREFIX)?;
+    if digits.len() == 10 && digits.bytes().all(|b| b.is_ascii_digit()) {
+        digits.parse().ok()
+    } else {
+        None
+    }
+}
+
+impl Checkpoint {
+    /// Writes this checkpoint as the folder `dir` (which must not exist) through a temp folder
+    /// `tmp` in the same parent. Used by [`CheckpointManager::save`].
+    fn write_to(&self, tmp: &Path) -> Result<()> {
+        for set in self.extra.keys() {
+            if !valid_set_name(set) {
+                return Err(TrainError::config("checkpoint.extra", format!("set name `{set}` must be [A-Za-z0-9_-]+")));
+            }
+        }
+        // Serialise (and check finiteness) before touching the disk.
+        let model = serialize(&self.model, "model", &tmp.join(MODEL))?;
+        let mut moments = BTreeMap::new();
+        for (name, pm) in &self.optimizer.params {
+            moments.insert(format!("m.{name}"), pm.m.clone());
+            moments.insert(format!("v.{name}"), pm.v.clone());
+        }
+        let optim = serialize(&moments, "optimizer", &tmp.join(OPTIM))?;
+        let mut extras = Vec::new();
+        let mut extra_files = BTreeMap::new();
+        for (set, map) in &self.extra {
+            let file = format!("extra.{set}.safetensors");
+            extras.push((file.clone(), serialize(map, set, &tmp.join(&file))?));
+            extra_files.insert(set.clone(), file);
+        }
+        let meta = CheckpointMeta {
+            format: FORMAT.to_string(),
+            version: VERSION,
+            step: self.step,
+            epoch: self.epoch,
+            step_in_epoch: self.step_in_epoch,
+            optimizer_steps: self.optimizer.params.iter().map(|(k, v)| (k.clone(), v.step)).collect(),
+            extra_files,
+            rng: self.rng.iter().map(|(k, v)| (k.clone(), hex(v))).collect(),
+        };
+        let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| TrainError::Json { path: tmp.join(META), source: e })?;
+
+        fs::create_dir_all(tmp).map_err(io(tmp))?;
+        write_synced(&tmp.join(MODEL), &model)?;
+        write_synced(&tmp.join(OPTIM), &optim)?;
+        for (file, bytes) in &extras {
+            write_synced(&tmp.join(file), bytes)?;
+        }
+        write_synced(&tmp.join(CONFIG), self.config_text.as_bytes())?;
+        write_synced(&tmp.join(META), &meta_json)?;
+        sync_dir(tmp)?;
+        Ok(())
+    }
+
+    /// Reads a checkpoint folder (`step-XXXXXXXXXX`), or the latest checkpoint of a checkpoint
+    /// root, onto `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
+        let dir = if path.join(META).is_file() {
+            path.to_path_buf()
+        } else {
+            latest_in(path)?.ok_or_else(|| TrainError::NoCheckpoint(path.to_path_buf()))?
+        };
+        let meta_path = dir.join(META);
+        let meta_bytes = fs::read(&meta_path).map_err(io(&meta_path))?;
+        let meta: CheckpointMeta = serde_json::from_slice(&meta_bytes).map_err(|e| TrainError::Json { path: meta_path.clone(), source: e })?;
+        let mismatch = |m: String| TrainError::CheckpointMismatch { path: dir.clone(), message: m };
+        if meta.format != FORMAT || meta.version != VERSION {
+            return Err(mismatch(format!("format {} v{} (expected {FORMAT} v{VERSION})", meta.format, meta.version)));
+        }
+        let model = load_st(&dir.join(MODEL), device)?;
+        let mut moments = load_st(&dir.join(OPTIM), device)?;
+        let mut params = BTreeMap::new();
+        for (name, step) in &meta.optimizer_steps {
+            let m = moments.remove(&format!("m.{name}")).ok_or_else(|| mismatch(format!("no first moment for `{name}`")))?;
+            let v = moments.remove(&format!("v.{name}")).ok_or_else(|| mismatch(format!("no second moment for `{name}`")))?;
+            params.insert(name.clone(), ParamMoments { step: *step, m, v });
+        }
+        if let Some(k) = moments.keys().next() {
+            return Err(mismatch(format!("moment `{k}` has no step count")));
+        }
+        let mut extra = BTreeMap::new();
+        for (set, file) in &meta.extra_files {
+            if !valid_set_name(set) || *file != format!("extra.{set}.safetensors") {
+                return Err(mismatch(format!("bad extra set entry `{set}` -> `{file}`")));
+            }
+            extra.insert(set.clone(), load_st(&dir.join(file), device)?);
+        }
+        let mut rng = BTreeMap::new();
+        for (k, h) in &meta.rng {
+            rng.insert(k.clone(), unhex(h).ok_or_else(|| mismatch(format!("rng `{k}` is not hex")))?);
+        }
+        let cfg_path = dir.join(CONFIG);
+        let config_text = fs::read_to_string(&cfg_path).map_err(io(&cfg_path))?;
+        Ok(Checkpoint {
+            step: meta.step,
+            epoch: meta.epoch,
+            step_in_epoch: meta.step_in_epoch,
+            model,
+            extra,
+            optimizer: OptimizerState { params },
+            rng,
+            config_text,
+        })
+    }
+}
+
+/// Copies `tensors` into `vars`: the names must match exactly (no missing, no unexpected) and
+/// shapes and dtypes must agree. `what` names the set in errors.
+pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -> Result<()> {
+    let mine: BTreeSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
+    let theirs: BTreeSet<&str> = tensors.keys().map(|s| s.as_str()).collect();
+    let err = |m: String| TrainError::CheckpointMismatch { path: PathBuf::from(what), message: m };
+    if mine != theirs {
+        let missing: Vec<_> = mine.difference(&theirs).collect();
+        let unexpected: Vec<_> = theirs.difference(&mine).collect();
+        return Err(err(format!("variables missing from the checkpoint {missing:?}, unexpected {unexpected:?}")));
+    }
+    for (name, var) in vars {
+        let Some(t) = tensors.get(name) else { continue };
+        if t.dims() != var.dims() || t.dtype() != var.dtype() {
+            return Err(err(format!(
+                "`{name}`: variable {:?} {:?}, checkpoint {:?} {:?}",
+                var.dims(),
+                var.dtype(),
+                t.dims(),
+                t.dtype()
+            )));
+        }
+        var.set(&t.to_device(var.device())?)?;
+    }
+    Ok(())
+}
+
+/// The current values of named variables as a [`TensorMap`] (detached copies of the handles).
+pub fn vars_to_map(vars: &[(String, Var)]) -> TensorMap {
+    vars.iter().map(|(n, v)| (n.clone(), v.as_detached_tensor())).collect()
+}
+
+/// The completed checkpoints in `root`, sorted by step.
+pub fn list_checkpoints(root: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let mut out = Vec::new();
+    let rd = match fs::read_dir(root) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+        Err(e) => return Err(TrainError::io(root, e)),
+    };
+    for entry in rd {
+        let entry = entry.map_err(io(root))?;
+        let name = entry.file_name();
+        let Some(step) = name.to_str().and_then(parse_step) else { continue };
+        let p = entry.path();
+        if p.join(META).is_file() {
+            out.push((step, p));
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The checkpoint `root/latest` points to, or, when the pointer is missing or dangling, the
+/// completed checkpoint with the highest step; `None` when there is none.
+pub fn latest_in(root: &Path) -> Result<Option<PathBuf>> {
+    let pointer = root.join(LATEST);
+    if let Ok(text) = fs::read_to_string(&pointer) {
+        let name = text.trim();
+        if parse_step(name).is_some() {
+            let p = root.join(name);
+            if p.join(META).is_file() {
+                return Ok(Some(p));
+            }
+        }
+    }
+    Ok(list_checkpoints(root)?.pop().map(|(_, p)| p))
+}
+
+/// Writes checkpoints into one root folder, keeps the last K, maintains `latest`.
+#[derive(Debug, Clone)]
+pub struct CheckpointManager {
+    root: PathBuf,
+    keep_last: usize,
+}
+
+impl CheckpointManager {
+    /// Opens (creating it if needed) a checkpoint root and removes leftovers of interrupted
+    /// writes (`.tmp-*`).
+    pub fn open(root: impl Into<PathBuf>, keep_last: usize) -> Result<Self> {
+        let root = root.into();
+        fs::create_dir_all(&root).map_err(io(&root))?;
+        for entry in fs::read_dir(&root).map_err(io(&root))? {
+            let entry = entry.map_err(io(&root))?;
+            let is_tmp = entry.file_name().to_str().is_some_and(|n| n.starts_with(TMP_PREFIX));
+            if is_tmp {
+                let p = entry.path();
+                let r = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
+                r.map_err(io(&p))?;
+            }
+        }
+        Ok(Self { root, keep_last })
+    }
+
+    /// The root folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The latest completed checkpoint (see [`latest_in`]).
+    pub fn latest(&self) -> Result<Option<PathBuf>> {
+        latest_in(&self.root)
+    }
+
+    /// The completed checkpoints, sorted by step.
+    pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
+        list_checkpoints(&self.root)
+    }
+
+    /// Writes `ckpt` atomically as `step-XXXXXXXXXX`, points `latest` at it, prunes old ones,
+    /// and returns its folder. Refuses (writing nothing) when any tensor is non-finite.
+    pub fn save(&self, ckpt: &Checkpoint) -> Result<PathBuf> {
+        let name = checkpoint_name(ckpt.step);
+        let pid = std::process::id();
+        let tmp = self.root.join(format!("{TMP_PREFIX}{name}-{pid}"));
+        if tmp.exists() {
+            fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+        }
+        if let Err(e) = ckpt.write_to(&tmp) {
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        let dest = self.root.join(&name);
+        if dest.exists() {
+            // Re-saving a step (e.g. after a resume): move the old one aside first.
+            let old = self.root.join(format!("{TMP_PREFIX}old-{name}-{pid}"));
+            fs::rename(&dest, &old).map_err(io(&dest))?;
+            fs::rename(&tmp, &dest).map_err(io(&tmp))?;
+            fs::remove_dir_all(&old).map_err(io(&old))?;
+        } else {
+            fs::rename(&tmp, &dest).map_err(io(&tmp))?;
+        }
+        sync_dir(&self.root)?;
+        let ptr_tmp = self.root.join(format!("{TMP_PREFIX}{LATEST}-{pid}"));
+        write_synced(&ptr_tmp, name.as_bytes())?;
+        let ptr = self.root.join(LATEST);
+        fs::rename(&ptr_tmp, &ptr).map_err(io(&ptr))?;
+        sync_dir(&self.root)?;
+        self.prune(&dest)?;
+        Ok(dest)
+    }
+
+    fn prune(&self, keep: &Path) -> Result<()> {
+        if self.keep_last == 0 {
+            return Ok(());
+        }
+        let all = self.list()?;
+        let excess = all.len().saturating_sub(self.keep_last);
+        for (_, p) in all.into_iter().take(excess) {
+            if p != keep {
+                fs::remove_dir_all(&p).map_err(io(&p))?;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,169 @@
+//! Loss-curve PNGs from the JSONL log (plotters, bitmap backend, bundled DejaVu font).
+//!
+//! One line per loss term (`total` included) against the step; when the log has validation
+//! records a second panel below plots every validation metric. The y axis can be logarithmic
+//! (non-positive values are then left out).
+
+use crate::error::{Result, TrainError};
+use crate::log::read_jsonl;
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::path::Path;
+use std::sync::Once;
+
+static FONT: Once = Once::new();
+
+fn register_font() {
+    FONT.call_once(|| {
+        // A bundled font cannot fail to parse; if it did, text would be missing, not wrong.
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
+    });
+}
+
+const COLORS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+/// Plot options.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlotConfig {
+    /// Image width in pixels. Default `1000`.
+    pub width: u32,
+    /// Height of one panel in pixels. Default `500`.
+    pub panel_height: u32,
+    /// Logarithmic y axis for the loss panel. Default `false`.
+    pub log_scale: bool,
+}
+
+impl Default for PlotConfig {
+    fn default() -> Self {
+        Self { width: 1000, panel_height: 500, log_scale: false }
+    }
+}
+
+/// Named series of (step, value) points.
+pub type Series = Vec<(String, Vec<(f64, f64)>)>;
+
+fn push_point(series: &mut Series, name: &str, x: f64, y: f64) {
+    if !y.is_finite() {
+        return;
+    }
+    match series.iter_mut().find(|(n, _)| n == name) {
+        Some((_, pts)) => pts.push((x, y)),
+        None => series.push((name.to_string(), vec![(x, y)])),
+    }
+}
+
+/// The loss series (`loss` of `train` records) and the metric series (`metrics` of `val`
+/// records) of a parsed log.
+pub fn series_from_records(records: &[Value]) -> (Series, Series) {
+    let (mut losses, mut metrics) = (Series::new(), Series::new());
+    for r in records {
+        let Some(step) = r.get("step").and_then(Value::as_f64) else { continue };
+        let (key, out) = match r.get("kind").and_then(Value::as_str) {
+            Some("train") => ("loss", &mut losses),
+            Some("val") => ("metrics", &mut metrics),
+            _ => continue,
+        };
+        if let Some(m) = r.get(key).and_then(Value::as_object) {
+            for (k, v) in m {
+                if let Some(y) = v.as_f64() {
+                    push_point(out, k, step, y);
+                }
+            }
+        }
+    }
+    (losses, metrics)
+}
+
+fn bounds(series: &Series, positive_only: bool) -> Option<(f64, f64, f64, f64)> {
+    let pts = series.iter().flat_map(|(_, p)| p.iter()).filter(|(_, y)| !positive_only || *y > 0.0);
+    let mut b: Option<(f64, f64, f64, f64)> = None;
+    for &(x, y) in pts {
+        b = Some(match b {
+            None => (x, x, y, y),
+            Some((x0, x1, y0, y1)) => (x0.min(x), x1.max(x), y0.min(y), y1.max(y)),
+        });
+    }
+    b.map(|(x0, x1, y0, y1)| {
+        let (x1, y1) = (if x1 > x0 { x1 } else { x0 + 1.0 }, if y1 > y0 { y1 } else { y0 + y0.abs().max(1.0) * 0.1 });
+        (x0, x1, y0, y1)
+    })
+}
+
+type DynErr = Box<dyn std::error::Error>;
+
+macro_rules! draw_lines {
+    ($chart:expr, $series:expr, $filter:expr) => {{
+        for (i, (name, pts)) in $series.iter().enumerate() {
+            let color = COLORS[i % COLORS.len()];
+            let pts: Vec<(f64, f64)> = pts.iter().copied().filter($filter).collect();
+            $chart
+                .draw_series(LineSeries::new(pts, color.stroke_width(2)))?
+                .label(name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        $chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    }};
+}
+
+fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, plotters::coord::Shift>, title: &str, series: &Series, log_scale: bool) -> Result<(), DynErr>
+where
+    DB::ErrorType: 'static,
+{
+    let Some((x0, x1, y0, y1)) = bounds(series, log_scale) else {
+        area.titled(&format!("{title}: no data"), ("sans-serif", 20))?;
+        return Ok(());
+    };
+    let mut builder = ChartBuilder::on(area);
+    builder.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(40).y_label_area_size(70);
+    if log_scale {
+        let mut chart = builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?;
+        chart.configure_mesh().x_desc("step").y_desc("value (log)").draw()?;
+        draw_lines!(chart, series, |&(_, y): &(f64, f64)| y > 0.0);
+    } else {
+        let pad = (y1 - y0) * 0.05;
+        let mut chart = builder.build_cartesian_2d::<RangedCoordf64, RangedCoordf64>((x0..x1).into(), ((y0 - pad)..(y1 + pad)).into())?;
+        chart.configure_mesh().x_desc("step").y_desc("value").draw()?;
+        draw_lines!(chart, series, |_: &(f64, f64)| true);
+    }
+    Ok(())
+}
+
+/// Draws the loss curves (and the validation metrics, if any) of the JSONL log `log` into the
+/// PNG `out`.
+pub fn plot_log(log: &Path, out: &Path, cfg: &PlotConfig) -> Result<()> {
+    let records = read_jsonl(log)?;
+    let (losses, metrics) = series_from_records(&records);
+    plot_series(&losses, &metrics, out, cfg)
+}
+
+/// Draws given loss and metric series into the PNG `out` (the metric panel only when
+/// `metrics` is non-empty).
+pub fn plot_series(losses: &Series, metrics: &Series, out: &Path, cfg: &PlotConfig) -> Result<()> {
+    register_font();
+    let err = |e: DynErr| TrainError::Plot { path: out.to_path_buf(), message: e.to_string() };
+    let panels = if metrics.is_empty() { 1 } else { 2 };
+    let draw = || -> Result<(), DynErr> {
+        let root = BitMapBackend::new(out, (cfg.width, cfg.panel_height * panels)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let areas = root.split_evenly((panels as usize, 1));
+        draw_panel(&areas[0], "training losses", losses, cfg.log_scale)?;
+        if panels == 2 {
+            draw_panel(&areas[1], "validation", metrics, false)?;
+        }
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(err)
+}

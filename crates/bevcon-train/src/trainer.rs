@@ -1,0 +1,575 @@
+//! The generic training loop.
+//!
+//! The engine owns optimisation, schedules, clipping, checkpoints and logging; the model is
+//! behind [`TrainTask`] (loss terms for a batch, plus optional hooks) and the data behind
+//! [`DataSource`] (batches addressable by `(epoch, step_in_epoch)`).
+//!
+//! One step: `lr = schedule.lr(step)`; the batch; `task.losses` -> named terms; every term and
+//! the weighted total checked finite (else [`TrainError::NonFiniteLoss`], before anything
+//! changes); `backward`; global-norm clip (or just the norm) over the optimised variables,
+//! checked finite; `AdamW::step`; `task.after_step` (the EMA update); log; validation and
+//! checkpoint when due.
+
+use crate::checkpoint::{load_into_vars, vars_to_map, Checkpoint, CheckpointConfig, CheckpointManager, TensorMap};
+use crate::clip::{clip_grad_norm, grad_norm, GradClipConfig};
+use crate::error::{BoxError, Result, TrainError};
+use crate::log::{JsonlLogger, TrainRecord, ValRecord};
+use crate::optim::{AdamW, AdamWConfig};
+use crate::progress::{Progress, RunInfo};
+use crate::schedule::{LrSchedule, ScheduleConfig};
+use candle_core::{DType, Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// When validation runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValidationConfig {
+    /// Validate every this many optimizer steps; `0` disables. Default `0`.
+    pub every_n_steps: u64,
+    /// Validate at the end of every epoch. Default `true`.
+    pub every_epoch: bool,
+}
+
+impl Default for ValidationConfig {
+    fn default() -> Self {
+        Self { every_n_steps: 0, every_epoch: true }
+    }
+}
+
+/// The whole training config (the trainer is what it builds, together with the model, data and
+/// paths).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Number of epochs. Default `24`.
+    pub epochs: u64,
+    /// AdamW and its parameter groups.
+    pub optimizer: AdamWConfig,
+    /// Learning-rate schedule.
+    pub schedule: ScheduleConfig,
+    /// Gradient clipping; `null` disables (the norm is still computed and logged). Default
+    /// `{max_norm: 35}`.
+    pub grad_clip: Option<GradClipConfig>,
+    /// Checkpoint policy.
+    pub checkpoint: CheckpointConfig,
+    /// Log (JSONL and progress) every this many steps. Default `1`.
+    pub log_every: u64,
+    /// Validation policy.
+    pub validation: ValidationConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 24,
+            optimizer: AdamWConfig::default(),
+            schedule: ScheduleConfig::default(),
+            grad_clip: Some(GradClipConfig::default()),
+            checkpoint: CheckpointConfig::default(),
+            log_every: 1,
+            validation: ValidationConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<()> {
+        if self.epochs == 0 {
+            return Err(TrainError::config("epochs", "must be > 0"));
+        }
+        if self.log_every == 0 {
+            return Err(TrainError::config("log_every", "must be > 0"));
+        }
+        self.optimizer.validate()?;
+        if let Some(c) = &self.grad_clip {
+            c.validate()?;
+        }
+        Ok(())
+    }
+}
+
+/// Named scalar loss terms with weights; the total is `sum(weight * term)`.
+#[derive(Clone, Debug, Default)]
+pub struct LossTerms {
+    terms: Vec<(String, f64, Tensor)>,
+}
+
+impl LossTerms {
+    /// No terms yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a term with weight 1.
+    pub fn push(&mut self, name: impl Into<String>, loss: Tensor) -> &mut Self {
+        self.terms.push((name.into(), 1.0, loss));
+        self
+    }
+
+    /// Adds a weighted term (e.g. `lambda_in * L_in`); the log shows the unweighted value.
+    pub fn push_weighted(&mut self, name: impl Into<String>, weight: f64, loss: Tensor) -> &mut Self {
+        self.terms.push((name.into(), weight, loss));
+        self
+    }
+
+    /// Builder form of [`LossTerms::push`].
+    pub fn with(mut self, name: impl Into<String>, loss: Tensor) -> Self {
+        self.push(name, loss);
+        self
+    }
+
+    /// Builder form of [`LossTerms::push_weighted`].
+    pub fn with_weighted(mut self, name: impl Into<String>, weight: f64, loss: Tensor) -> Self {
+        self.push_weighted(name, weight, loss);
+        self
+    }
+
+    /// The terms: (name, weight, scalar tensor).
+    pub fn terms(&self) -> &[(String, f64, Tensor)] {
+        &self.terms
+    }
+
+    /// Number of terms.
+    pub fn len(&self) -> usize {
+        self.terms.len()
+    }
+
+    /// Whether there are no terms.
+    pub fn is_empty(&self) -> bool {
+        self.terms.is_empty()
+    }
+
+    /// `sum(weight * term)` (a graph that can be back-propagated).
+    pub fn total(&self) -> Result<Tensor> {
+        let mut it = self.terms.iter();
+        let Some((_, w, t)) = it.next() else {
+            return Err(TrainError::NoLossTerms { step: 0 });
+        };
+        let mut total = if *w == 1.0 { t.clone() } else { (t * *w)? };
+        for (_, w, t) in it {
+            total = if *w == 1.0 { (total + t)? } else { (total + (t * *w)?)? };
+        }
+        Ok(total)
+    }
+}
+
+impl From<Vec<(String, Tensor)>> for LossTerms {
+    fn from(v: Vec<(String, Tensor)>) -> Self {
+        Self { terms: v.into_iter().map(|(n, t)| (n, 1.0, t)).collect() }
+    }
+}
+
+/// Where a step is.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepContext {
+    /// 0-based global index of this step (= optimizer steps completed before it).
+    pub step: u64,
+    /// 0-based epoch of the batch.
+    pub epoch: u64,
+    /// 0-based batch index in the epoch.
+    pub step_in_epoch: u64,
+    /// Base learning rate of this step (groups multiply it).
+    pub lr: f64,
+}
+
+/// The model side of training: loss terms for a batch, and optional hooks. Everything but
+/// [`TrainTask::losses`] has a default.
+pub trait TrainTask {
+    /// The batch type.
+    type Batch;
+
+    /// Forward pass: the named loss terms of `batch` (their weighted sum is back-propagated).
+    fn losses(&mut self, batch: &Self::Batch, ctx: &StepContext) -> Result<LossTerms, BoxError>;
+
+    /// Called after every optimizer step (the EMA twin update goes here).
+    fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {
+        Ok(())
+    }
+
+    /// Validation: named metrics, or `None` when the task does not validate.
+    fn validate(&mut self, _ctx: &StepContext) -> Result<Option<Vec<(String, f64)>>, BoxError> {
+        Ok(None)
+    }
+
+    /// Extra tensor sets to checkpoint (EMA twin, BatchNorm running statistics, ...).
+    fn extra_state(&self) -> Result<BTreeMap<String, TensorMap>, BoxError> {
+        Ok(BTreeMap::new())
+    }
+
+    /// Restores the sets [`TrainTask::extra_state`] returned. The default accepts only none.
+    fn load_extra_state(&mut self, sets: &BTreeMap<String, TensorMap>) -> Result<(), BoxError> {
+        match sets.keys().next() {
+            None => Ok(()),
+            Some(k) => Err(format!("the task does not restore extra state, but the checkpoint has set `{k}`").into()),
+        }
+    }
+
+    /// Opaque RNG state (or any other small state) to checkpoint.
+    fn rng_state(&self) -> Result<BTreeMap<String, Vec<u8>>, BoxError> {
+        Ok(BTreeMap::new())
+    }
+
+    /// Restores what [`TrainTask::rng_state`] returned. The default accepts only none.
+    fn load_rng_state(&mut self, state: &BTreeMap<String, Vec<u8>>) -> Result<(), BoxError> {
+        match state.keys().next() {
+            None => Ok(()),
+            Some(k) => Err(format!("the task does not restore RNG state, but the checkpoint has `{k}`").into()),
+        }
+    }
+}
+
+/// A [`TrainTask`] made of a loss closure only.
+pub struct FnTask<B, F> {
+    f: F,
+    _batch: std::marker::PhantomData<fn(&B)>,
+}
+
+impl<B, F> FnTask<B, F>
+where
+    F: FnMut(&B, &StepContext) -> Result<LossTerms, BoxError>,
+{
+    /// Wraps `f(batch, ctx) -> LossTerms`.
+    pub fn new(f: F) -> Self {
+        Self { f, _batch: std::marker::PhantomData }
+    }
+}
+
+impl<B, F> TrainTask for FnTask<B, F>
+where
+    F: FnMut(&B, &StepContext) -> Result<LossTerms, BoxError>,
+{
+    type Batch = B;
+    fn losses(&mut self, batch: &B, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+        (self.f)(batch, ctx)
+    }
+}
+
+/// Batches addressable by position, so that a resumed run sees the same batches.
+pub trait DataSource {
+    /// The batch type.
+    type Batch;
+    /// Batches per epoch.
+    fn batches_per_epoch(&self) -> u64;
+    /// Positions the source: the next [`DataSource::next_batch`] returns batch `step_in_epoch`
+    /// of `epoch`. Called at the start of every epoch and when a run (or resume) starts.
+    fn seek(&mut self, epoch: u64, step_in_epoch: u64) -> Result<(), BoxError>;
+    /// The next batch.
+    fn next_batch(&mut self) -> Result<Self::Batch, BoxError>;
+    /// Number of samples in a batch (for samples/s). Default 1.
+    fn batch_samples(&self, _batch: &Self::Batch) -> usize {
+        1
+    }
+}
+
+/// What a run did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainSummary {
+    /// Optimizer steps completed in total (including before a resume).
+    pub steps: u64,
+    /// Steps run by this call.
+    pub steps_this_run: u64,
+    /// The last training record (or `None` if no step ran).
+    pub last: Option<TrainRecord>,
+    /// The last checkpoint written or resumed from.
+    pub last_checkpoint: Option<PathBuf>,
+    /// Wall time of this call, in seconds.
+    pub time_s: f64,
+}
+
+/// The training loop over a model's named variables, a task and a data source.
+pub struct Trainer<T: TrainTask, D: DataSource<Batch = T::Batch>> {
+    config: TrainConfig,
+    config_text: String,
+    vars: Vec<(String, Var)>,
+    optimizer: AdamW,
+    schedule: LrSchedule,
+    task: T,
+    data: D,
+    ckpt: Option<CheckpointManager>,
+    log: Option<JsonlLogger>,
+    step: u64,
+    epoch: u64,
+    step_in_epoch: u64,
+    last_checkpoint: Option<PathBuf>,
+    last_saved_step: Option<u64>,
+}
+
+impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
+    /// A trainer at step 0. `vars` are all the model's named variables (all are checkpointed;
+    /// the optimizer config decides which are trained). The engine touches the file system
+    /// only through [`Trainer::with_checkpoint_dir`] and [`Trainer::with_log_file`].
+    pub fn new(config: TrainConfig, vars: Vec<(String, Var)>, task: T, data: D) -> Result<Self> {
+        config.validate()?;
+        let bpe = data.batches_per_epoch();
+        if bpe == 0 {
+            return Err(TrainError::config("data", "the data source has no batches"));
+        }
+        let optimizer = config.optimizer.build(&vars)?;
+        let schedule = config.schedule.build(config.optimizer.lr, bpe, config.epochs)?;
+        Ok(Self {
+            config,
+            config_text: String::new(),
+            vars,
+            optimizer,
+            schedule,
+            task,
+            data,
+            ckpt: None,
+            log: None,
+            step: 0,
+            epoch: 0,
+            step_in_epoch: 0,
+            last_checkpoint: None,
+            last_saved_step: None,
+        })
+    }
+
+    /// Writes checkpoints into `dir` (see [`crate::checkpoint`]); cleans leftovers of killed
+    /// writes there.
+    pub fn with_checkpoint_dir(mut self, dir: impl Into<PathBuf>) -> Result<Self> {
+        self.ckpt = Some(CheckpointManager::open(dir, self.config.checkpoint.keep_last)?);
+        Ok(self)
+    }
+
+    /// Appends the JSONL log to `path`.
+    pub fn with_log_file(mut self, path: impl Into<PathBuf>) -> Result<Self> {
+        self.log = Some(JsonlLogger::append(path)?);
+        Ok(self)
+    }
+
+    /// The resolved config text stored in every checkpoint.
+    pub fn with_config_text(mut self, text: impl Into<String>) -> Self {
+        self.config_text = text.into();
+        self
+    }
+
+    /// Restores model variables, optimizer state, extra sets, RNG state and position from a
+    /// checkpoint folder or a checkpoint root (its latest).
+    pub fn resume_from(&mut self, path: &Path) -> Result<()> {
+        let device = self.vars.first().map_or(Device::Cpu, |(_, v)| v.device().clone());
+        let ck = Checkpoint::load(path, &device)?;
+        load_into_vars(&ck.model, &self.vars, "model")?;
+        self.optimizer.load_state(&ck.optimizer)?;
+        self.task.load_extra_state(&ck.extra).map_err(|e| TrainError::User { what: "load_extra_state", step: ck.step, source: e })?;
+        self.task.load_rng_state(&ck.rng).map_err(|e| TrainError::User { what: "load_rng_state", step: ck.step, source: e })?;
+        self.step = ck.step;
+        self.epoch = ck.epoch;
+        self.step_in_epoch = ck.step_in_epoch;
+        let dir = if path.join("meta.json").is_file() { Some(path.to_path_buf()) } else { crate::checkpoint::latest_in(path)? };
+        self.last_checkpoint = dir;
+        self.last_saved_step = Some(ck.step);
+        Ok(())
+    }
+
+    /// Resumes from the latest checkpoint of the checkpoint dir, if there is one; returns
+    /// whether it did.
+    pub fn resume_latest(&mut self) -> Result<bool> {
+        let Some(latest) = self.ckpt.as_ref().map(|c| c.latest()).transpose()?.flatten() else {
+            return Ok(false);
+        };
+        self.resume_from(&latest)?;
+        Ok(true)
+    }
+
+    /// Optimizer steps completed.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+    /// Position of the next batch: (epoch, step_in_epoch).
+    pub fn position(&self) -> (u64, u64) {
+        (self.epoch, self.step_in_epoch)
+    }
+    /// The optimizer.
+    pub fn optimizer(&self) -> &AdamW {
+        &self.optimizer
+    }
+    /// The schedule.
+    pub fn schedule(&self) -> &LrSchedule {
+        &self.schedule
+    }
+    /// The task.
+    pub fn task(&self) -> &T {
+        &self.task
+    }
+    /// The task, mutably.
+    pub fn task_mut(&mut self) -> &mut T {
+        &mut self.task
+    }
+    /// The model's named variables.
+    pub fn vars(&self) -> &[(String, Var)] {
+        &self.vars
+    }
+    /// The last checkpoint written or resumed from.
+    pub fn last_checkpoint(&self) -> Option<&Path> {
+        self.last_checkpoint.as_deref()
+    }
+
+    /// The checkpoint of the current state.
+    pub fn snapshot(&self) -> Result<Checkpoint> {
+        let user = |e| TrainError::User { what: "state", step: self.step, source: e };
+        Ok(Checkpoint {
+            step: self.step,
+            epoch: self.epoch,
+            step_in_epoch: self.step_in_epoch,
+            model: vars_to_map(&self.vars),
+            extra: self.task.extra_state().map_err(user)?,
+            optimizer: self.optimizer.state(),
+            rng: self.task.rng_state().map_err(|e| TrainError::User { what: "state", step: self.step, source: e })?,
+            config_text: self.config_text.clone(),
+        })
+    }
+
+    /// Writes a checkpoint now (requires a checkpoint dir; otherwise does nothing and returns
+    /// `None`).
+    pub fn save_checkpoint(&mut self) -> Result<Option<PathBuf>> {
+        let Some(mgr) = self.ckpt.clone() else { return Ok(None) };
+        let path = mgr.save(&self.snapshot()?)?;
+        self.last_checkpoint = Some(path.clone());
+        self.last_saved_step = Some(self.step);
+        Ok(Some(path))
+    }
+
+    /// Trains to the end (`epochs` x batches per epoch steps).
+    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
+        let end = self.schedule.max_iters();
+        self.run_until(end, progress)
+    }
+
+    /// Trains until `stop_step` optimizer steps are completed (capped at the end of training),
+    /// then writes the end checkpoint if the policy says so. The schedule is always that of
+    /// the full run, so stopping and resuming changes nothing.
+    pub fn run_until(&mut self, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
+        let start = Instant::now();
+        let stop = stop_step.min(self.schedule.max_iters());
+        let bpe = self.data.batches_per_epoch();
+        let first_step = self.step;
+        progress.start(&RunInfo { start_step: self.step, stop_step: stop, total_steps: self.schedule.max_iters(), batches_per_epoch: bpe });
+        let mut last = None;
+        let mut need_seek = true;
+        while self.step < stop {
+            let step_start = Instant::now();
+            let ctx = StepContext { step: self.step, epoch: self.epoch, step_in_epoch: self.step_in_epoch, lr: self.schedule.lr(self.step) };
+            let data_err = |e| TrainError::User { what: "data", step: ctx.step, source: e };
+            if need_seek || self.step_in_epoch == 0 {
+                self.data.seek(self.epoch, self.step_in_epoch).map_err(data_err)?;
+                need_seek = false;
+            }
+            let batch = self.data.next_batch().map_err(|e| TrainError::User { what: "data", step: ctx.step, source: e })?;
+            let samples = self.data.batch_samples(&batch);
+            let terms = self.task.losses(&batch, &ctx).map_err(|e| TrainError::User { what: "loss", step: ctx.step, source: e })?;
+            drop(batch);
+            let mut losses = self.check_terms(&terms, ctx.step)?;
+            let total = terms.total()?;
+            drop(terms);
+            let total_value = total.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
+            if !total_value.is_finite() {
+                return Err(TrainError::NonFiniteLoss {
+                    step: ctx.step,
+                    term: "total".into(),
+                    value: total_value,
+                    last_checkpoint: self.last_checkpoint.clone(),
+                });
+            }
+            losses.insert(0, ("total".to_string(), total_value));
+            let mut grads = total.backward()?;
+            drop(total);
+            let vars: Vec<&Var> = self.optimizer.vars().map(|(_, v)| v).collect();
+            let norm = match &self.config.grad_clip {
+                Some(c) => clip_grad_norm(&mut grads, vars.iter().copied(), c.max_norm)?,
+                None => grad_norm(&grads, vars.iter().copied())?,
+            };
+            if !norm.is_finite() {
+                return Err(TrainError::NonFiniteGradNorm { step: ctx.step, value: norm, last_checkpoint: self.last_checkpoint.clone() });
+            }
+            self.optimizer.step(&grads, ctx.lr)?;
+            drop(grads);
+            self.step += 1;
+            self.step_in_epoch += 1;
+            let epoch_done = self.step_in_epoch == bpe;
+            if epoch_done {
+                self.epoch += 1;
+                self.step_in_epoch = 0;
+            }
+            self.task.after_step(&ctx).map_err(|e| TrainError::User { what: "after_step", step: ctx.step, source: e })?;
+
+            let step_time_s = step_start.elapsed().as_secs_f64();
+            let record = TrainRecord {
+                step: self.step,
+                epoch: ctx.epoch,
+                step_in_epoch: ctx.step_in_epoch,
+                lr: self.optimizer.group_lrs(ctx.lr),
+                loss: losses,
+                grad_norm: norm,
+                samples,
+                samples_per_s: if step_time_s > 0.0 { samples as f64 / step_time_s } else { 0.0 },
+                step_time_s,
+                time_s: start.elapsed().as_secs_f64(),
+            };
+            if self.step % self.config.log_every == 0 || self.step == stop {
+                if let Some(log) = self.log.as_mut() {
+                    log.write(&record.to_json())?;
+                }
+                progress.step(&record);
+            }
+            last = Some(record);
+
+            let v = &self.config.validation;
+            let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
+            if val_due {
+                let vctx = StepContext { step: self.step, epoch: ctx.epoch, step_in_epoch: ctx.step_in_epoch, lr: ctx.lr };
+                let metrics =
+                    self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: ctx.step, source: e })?;
+                if let Some(metrics) = metrics {
+                    let rec = ValRecord { step: self.step, epoch: ctx.epoch, metrics, time_s: start.elapsed().as_secs_f64() };
+                    if let Some(log) = self.log.as_mut() {
+                        log.write(&rec.to_json())?;
+                    }
+                    progress.validation(&rec);
+                }
+            }
+            let c = &self.config.checkpoint;
+            if c.every_n_steps > 0 && self.step % c.every_n_steps == 0 {
+                if let Some(p) = self.save_checkpoint()? {
+                    progress.checkpoint(&p);
+                }
+            }
+        }
+        if self.config.checkpoint.at_end && self.last_saved_step != Some(self.step) {
+            if let Some(p) = self.save_checkpoint()? {
+                progress.checkpoint(&p);
+            }
+        }
+        let summary = TrainSummary {
+            steps: self.step,
+            steps_this_run: self.step - first_step,
+            last,
+            last_checkpoint: self.last_checkpoint.clone(),
+            time_s: start.elapsed().as_secs_f64(),
+        };
+        progress.finish(&summary);
+        Ok(summary)
+    }
+
+    /// Values of every term; errors on an empty set, a non-scalar or a non-finite value.
+    fn check_terms(&self, terms: &LossTerms, step: u64) -> Result<Vec<(String, f64)>> {
+        if terms.is_empty() {
+            return Err(TrainError::NoLossTerms { step });
+        }
+        let mut values = Vec::with_capacity(terms.len() + 1);
+        for (name, _, t) in terms.terms() {
+            if t.elem_count() != 1 {
+                return Err(TrainError::NonScalarLoss { step, term: name.clone(), shape: t.dims().to_vec() });
+            }
+            let value = t.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
+            if !value.is_finite() {
+                return Err(TrainError::NonFiniteLoss { step, term: name.clone(), value, last_checkpoint: self.last_checkpoint.clone() });
+            }
+            values.push((name.clone(), value));
+        }
+        Ok(values)
+    }
+}
