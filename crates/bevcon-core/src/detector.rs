@@ -1,0 +1,131 @@
+//! A detector = image encoder (backbone + neck) + view transform + detection head, behind one
+//! [`Detector`] trait: losses for training, boxes for inference.
+
+use crate::error::{CoreError, Result};
+use crate::rig::CameraRig;
+use crate::targets::BoxTargets;
+use crate::view::{History, ImageFeatures, ViewInput, ViewOutput, ViewTransform};
+use candle_core::Tensor;
+
+/// Backbone + neck: images -> multi-level features. BEVCon builds it twice (online and EMA
+/// twin) from two variable sets with identical names.
+pub trait ImageEncoder {
+    /// `images`: `[B, N, 3, H, W]` normalised network input. Returns features with levels
+    /// `[B, N, C, H_l, W_l]`.
+    fn forward(&self, images: &Tensor, train: bool) -> Result<ImageFeatures>;
+}
+
+/// Named scalar loss terms (e.g. `cls.0`, `bbox.0`, ..., `ins`, `pers`); the total is their
+/// sum. Every term is logged separately by the trainer.
+#[derive(Debug, Clone, Default)]
+pub struct LossTerms {
+    /// `(name, scalar tensor)` in a stable order.
+    pub terms: Vec<(String, Tensor)>,
+}
+
+impl LossTerms {
+    /// Adds a term.
+    pub fn push(&mut self, name: impl Into<String>, value: Tensor) {
+        self.terms.push((name.into(), value));
+    }
+
+    /// Appends all terms of `other`, prefixing their names.
+    pub fn extend_prefixed(&mut self, prefix: &str, other: LossTerms) {
+        for (n, t) in other.terms {
+            self.terms.push((format!("{prefix}{n}"), t));
+        }
+    }
+
+    /// The sum of all terms (a scalar). Errors when there is no term.
+    pub fn total(&self) -> Result<Tensor> {
+        let mut it = self.terms.iter();
+        let (_, first) = it.next().ok_or_else(|| CoreError::Contract("LossTerms::total of no terms".into()))?;
+        let mut acc = first.clone();
+        for (_, t) in it {
+            acc = (acc + t)?;
+        }
+        Ok(acc)
+    }
+}
+
+/// One detected box in the (augmented) BEV frame of its sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Detection {
+    /// `[cx, cy, cz, w, l, h, yaw, vx, vy]`: gravity centre, size, yaw, velocity.
+    pub bev_box: [f32; 9],
+    /// Class index (DetectionClass::ALL order).
+    pub label: u32,
+    /// Confidence in (0, 1].
+    pub score: f32,
+}
+
+/// A detection head: losses on a view output, and decoding.
+pub trait DetectionHead {
+    /// The head's named loss terms against the targets (one per sample).
+    fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> Result<LossTerms>;
+
+    /// Decoded boxes, per sample.
+    fn decode(&self, view: &ViewOutput) -> Result<Vec<Vec<Detection>>>;
+}
+
+/// One frame of input: images and their rig.
+#[derive(Debug, Clone)]
+pub struct FrameInput {
+    /// `[B, N, 3, H, W]`.
+    pub images: Tensor,
+    /// The rig of these images.
+    pub rig: CameraRig,
+}
+
+/// A detector's input: the current frame and, for temporal models, previous frames.
+#[derive(Debug, Clone)]
+pub struct DetectorInput {
+    /// The current frame.
+    pub current: FrameInput,
+    /// Previous frames, oldest first, each with its `[B, 4, 4]` transform from its BEV frame to
+    /// the current BEV frame. Empty for single-frame training (T = 1).
+    pub previous: Vec<(FrameInput, Tensor)>,
+}
+
+/// The detector interface the trainer and BEVCon use.
+pub trait Detector {
+    /// The online backbone + neck.
+    fn encoder(&self) -> &dyn ImageEncoder;
+    /// The view transform.
+    fn view_transform(&self) -> &dyn ViewTransform;
+    /// The head.
+    fn head(&self) -> &dyn DetectionHead;
+
+    /// The history for the current frame, computed from `input.previous` without gradient
+    /// (temporal families override this; the default has none).
+    fn history(&self, _input: &DetectorInput) -> Result<Option<History>> {
+        Ok(None)
+    }
+
+    /// Runs encoder and view transform on the current frame. Returns the features too (BEVCon's
+    /// perspective contrast pools them).
+    fn lift(&self, input: &DetectorInput, probes: Option<&[BoxTargets]>, train: bool) -> Result<(ImageFeatures, ViewOutput)> {
+        let features = self.encoder().forward(&input.current.images, train)?;
+        let history = self.history(input)?;
+        let view = self.view_transform().forward(&ViewInput {
+            features: &features,
+            rig: &input.current.rig,
+            history: history.as_ref(),
+            probes,
+            train,
+        })?;
+        Ok((features, view))
+    }
+
+    /// Detection losses of a batch.
+    fn losses(&self, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
+        let (_, view) = self.lift(input, None, true)?;
+        self.head().losses(&view, targets, true)
+    }
+
+    /// Inference: boxes per sample in the BEV frame.
+    fn predict(&self, input: &DetectorInput) -> Result<Vec<Vec<Detection>>> {
+        let (_, view) = self.lift(input, None, false)?;
+        self.head().decode(&view)
+    }
+}

@@ -1,0 +1,55 @@
+//! Ground truth handed to the heads and to BEVCon, in the augmented BEV frame.
+
+use crate::error::{expect_dims, Result};
+use candle_core::Tensor;
+
+/// The ground-truth boxes of one sample (one view), in the augmented BEV frame.
+#[derive(Debug, Clone)]
+pub struct BoxTargets {
+    /// `[n, 9]` f32 rows `[cx, cy, cz, w, l, h, yaw, vx, vy]`: gravity centre (m), size (m),
+    /// yaw about z (rad), velocity (m/s; 0 where unknown — see `velocity_valid`).
+    pub boxes: Tensor,
+    /// `n` class indices (into `bevcon_data::boxes::DetectionClass::ALL` order).
+    pub labels: Vec<u32>,
+    /// `n` flags: whether the velocity is known.
+    pub velocity_valid: Vec<bool>,
+    /// `n` ids that identify the same object across the two views of a contrastive pair.
+    pub instance_ids: Vec<u64>,
+}
+
+impl BoxTargets {
+    /// Number of boxes.
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+    /// Whether there are no boxes.
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+    /// Checks that the fields agree.
+    pub fn check(&self) -> Result<()> {
+        let n = self.labels.len();
+        expect_dims(&self.boxes, "BoxTargets::boxes", &[n, 9])?;
+        if self.velocity_valid.len() != n || self.instance_ids.len() != n {
+            return Err(crate::CoreError::Contract(format!(
+                "BoxTargets: {n} labels but {} velocity flags and {} instance ids",
+                self.velocity_valid.len(),
+                self.instance_ids.len()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One 2D box of an object in one camera of one view, in network-input pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Box2d {
+    /// Sample index in the batch.
+    pub sample: usize,
+    /// Camera index (CAMERAS order).
+    pub camera: usize,
+    /// The object's instance id (as in [`BoxTargets::instance_ids`]).
+    pub instance_id: u64,
+    /// `[x1, y1, x2, y2]`, pixels.
+    pub rect: [f32; 4],
+}

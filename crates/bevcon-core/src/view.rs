@@ -1,0 +1,146 @@
+//! The view-transform trait: multi-level multi-camera image features + the camera rig (+
+//! optional history) -> the family's scene representation, plus per-layer features of given
+//! boxes for BEVCon's instance contrast.
+//!
+//! Dense families (BEVDet, BEVFormer) return one BEV map per encoder layer and let the core
+//! pool box features from them (RoI Align on the BEV, [`crate::instance`]); sparse families
+//! (Sparse4D) return instance features per decoder layer and answer box probes themselves, by
+//! adding one query anchored at each probe box (excluded from matching and from the detection
+//! loss) and returning its feature after every layer.
+
+use crate::error::{expect_dims, CoreError, Result};
+use crate::rig::{BevGrid, CameraRig};
+use crate::targets::BoxTargets;
+use candle_core::Tensor;
+
+/// Multi-level multi-camera image features (the neck's outputs).
+#[derive(Debug, Clone)]
+pub struct ImageFeatures {
+    /// One tensor per level, each `[B, N, C, H_l, W_l]`, finest first.
+    pub levels: Vec<Tensor>,
+    /// Stride of each level relative to the network-input image, pixels.
+    pub strides: Vec<usize>,
+}
+
+impl ImageFeatures {
+    /// Checks levels and strides agree and every level is `[B, N, C, _, _]` with the same B, N.
+    /// Returns `(B, N)`.
+    pub fn check(&self) -> Result<(usize, usize)> {
+        if self.levels.is_empty() || self.levels.len() != self.strides.len() {
+            return Err(CoreError::Contract(format!(
+                "ImageFeatures: {} levels but {} strides",
+                self.levels.len(),
+                self.strides.len()
+            )));
+        }
+        let (b, n) = match self.levels[0].dims() {
+            [b, n, _, _, _] => (*b, *n),
+            d => {
+                return Err(CoreError::Shape {
+                    what: "ImageFeatures level 0".into(),
+                    expected: "[B, N, C, H, W]".into(),
+                    got: format!("{d:?}"),
+                })
+            }
+        };
+        for (i, l) in self.levels.iter().enumerate() {
+            expect_dims(l, &format!("ImageFeatures level {i}"), &[b, n, usize::MAX, usize::MAX, usize::MAX])?;
+        }
+        Ok((b, n))
+    }
+}
+
+/// The previous frames' scene for temporal models.
+#[derive(Debug, Clone)]
+pub struct History {
+    /// The previous frame's representation (for BEVFormer: its final BEV, `[B, C, H, W]`),
+    /// computed without gradient.
+    pub prev: Tensor,
+    /// `[B, 4, 4]` previous BEV frame -> current BEV frame (the ego motion, with both frames'
+    /// BEV augmentation folded in).
+    pub prev_to_cur: Tensor,
+}
+
+/// Everything a view transform reads.
+#[derive(Debug, Clone, Copy)]
+pub struct ViewInput<'a> {
+    /// The neck's features.
+    pub features: &'a ImageFeatures,
+    /// The camera rig of the same view.
+    pub rig: &'a CameraRig,
+    /// The previous frame's representation, for temporal models.
+    pub history: Option<&'a History>,
+    /// Boxes whose per-layer features are wanted (one entry per sample), for families that
+    /// answer probes by injecting queries (sparse families). Dense families ignore it.
+    pub probes: Option<&'a [BoxTargets]>,
+    /// Training mode (dropout, BatchNorm statistics).
+    pub train: bool,
+}
+
+/// A dense BEV representation: one map per encoder layer.
+#[derive(Debug, Clone)]
+pub struct DenseBev {
+    /// One map per layer, each `[B, C, H, W]` on [`DenseBev::grid`]; the last is the final BEV.
+    pub layers: Vec<Tensor>,
+    /// The grid the maps are laid on.
+    pub grid: BevGrid,
+}
+
+/// A sparse representation: instance features and anchors per decoder layer.
+#[derive(Debug, Clone)]
+pub struct SparseInstances {
+    /// `[B, Q, C]` per layer.
+    pub features: Vec<Tensor>,
+    /// `[B, Q, A]` anchors per layer (family-defined box code).
+    pub anchors: Vec<Tensor>,
+}
+
+/// The family's scene representation.
+#[derive(Debug, Clone)]
+pub enum SceneRepr {
+    /// BEVDet, BEVFormer.
+    Dense(DenseBev),
+    /// Sparse4D.
+    Sparse(SparseInstances),
+}
+
+/// What a view transform returns.
+#[derive(Debug, Clone)]
+pub struct ViewOutput {
+    /// The scene representation.
+    pub repr: SceneRepr,
+    /// Features of the probe boxes, for families that answer probes themselves: per layer, per
+    /// sample, `[n_i, C]` (n_i = number of probe boxes of sample i). `None` for dense families.
+    pub probe_features: Option<Vec<Vec<Tensor>>>,
+}
+
+impl ViewOutput {
+    /// Number of layers of the representation.
+    pub fn num_layers(&self) -> usize {
+        match &self.repr {
+            SceneRepr::Dense(d) => d.layers.len(),
+            SceneRepr::Sparse(s) => s.features.len(),
+        }
+    }
+}
+
+/// A view transform: image features -> scene representation. Implemented by every family;
+/// shared by BEVCon's two branches (the online and the EMA image features go through the same
+/// instance, so gradients from both reach it).
+pub trait ViewTransform {
+    /// Lifts the features of one view. Shapes: see [`ImageFeatures`], [`CameraRig`],
+    /// [`ViewOutput`].
+    fn forward(&self, input: &ViewInput<'_>) -> Result<ViewOutput>;
+
+    /// Channels of the representation (`C` of every layer).
+    fn channels(&self) -> usize;
+
+    /// Layers of the representation (BEV encoder layers or decoder layers).
+    fn num_layers(&self) -> usize;
+
+    /// Whether the family answers probes itself ([`ViewOutput::probe_features`]) rather than
+    /// letting the core pool them from dense maps.
+    fn answers_probes(&self) -> bool {
+        false
+    }
+}
