@@ -219,3 +219,157 @@ pub(crate) fn msda_cpu(value: &Tensor, spatial_shapes: &[(usize, usize)], loc: &
     let dt = value.dtype();
     Ok(value.contiguous()?.apply_op3(&loc.to_dtype(dt)?.contiguous()?, &attn.to_dtype(dt)?.contiguous()?, MsdaOp(d))?)
 }
+
+/// Host geometry of one RoI for the fused RoI Align kernel: sample (bin i, j; sample iy, ix) sits
+/// at `yy = sy + bin_h (i + (iy + 0.5) / gh)`, `xx = sx + bin_w (j + (ix + 0.5) / gw)` in the box
+/// frame; axis-aligned boxes use (xx, yy) directly, rotated ones
+/// `x = xx cos - yy sin + cx`, `y = yy cos + xx sin + cy`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RoiGeom {
+    pub batch: usize,
+    pub sx: f64,
+    pub sy: f64,
+    pub bin_w: f64,
+    pub bin_h: f64,
+    pub gh: usize,
+    pub gw: usize,
+    pub rot: Option<(f64, f64, f64, f64)>,
+}
+
+/// One bilinear tap list of a RoI: (bin, 4 pixel indices, 4 weights / count).
+type Taps = Vec<(usize, [usize; 4], [f64; 4])>;
+
+fn roi_taps(g: &RoiGeom, ph: usize, pw: usize, h: usize, w: usize) -> Taps {
+    let mut taps = Vec::with_capacity(ph * pw * g.gh * g.gw);
+    let count = (g.gh * g.gw).max(1) as f64;
+    let (hf, wf) = (h as f64, w as f64);
+    for i in 0..ph {
+        for j in 0..pw {
+            for iy in 0..g.gh {
+                let yy = g.sy + g.bin_h * (i as f64 + (iy as f64 + 0.5) / g.gh as f64);
+                for ix in 0..g.gw {
+                    let xx = g.sx + g.bin_w * (j as f64 + (ix as f64 + 0.5) / g.gw as f64);
+                    let (mut x, mut y) = match g.rot {
+                        None => (xx, yy),
+                        Some((cx, cy, c, s)) => (xx * c - yy * s + cx, yy * c + xx * s + cy),
+                    };
+                    if y < -1.0 || y > hf || x < -1.0 || x > wf {
+                        continue;
+                    }
+                    y = y.max(0.0);
+                    x = x.max(0.0);
+                    let (mut yl, mut xl) = (y.floor() as usize, x.floor() as usize);
+                    let (yh, xh);
+                    if yl >= h - 1 {
+                        yl = h - 1;
+                        yh = h - 1;
+                        y = yl as f64;
+                    } else {
+                        yh = yl + 1;
+                    }
+                    if xl >= w - 1 {
+                        xl = w - 1;
+                        xh = w - 1;
+                        x = xl as f64;
+                    } else {
+                        xh = xl + 1;
+                    }
+                    let (ly, lx) = (y - yl as f64, x - xl as f64);
+                    let (hy, hx) = (1.0 - ly, 1.0 - lx);
+                    taps.push((i * pw + j, [yl * w + xl, yl * w + xh, yh * w + xl, yh * w + xh], [hy * hx / count, hy * lx / count, ly * hx / count, ly * lx / count]));
+                }
+            }
+        }
+    }
+    taps
+}
+
+struct RoiOp {
+    taps: Vec<Taps>,
+    batch: Vec<usize>,
+    dims: (usize, usize, usize, usize),
+    out: (usize, usize),
+}
+
+impl RoiOp {
+    /// Output laid out (C, R, ph * pw).
+    fn fwd<T: WithDType + Float>(&self, x: &[T]) -> Vec<T> {
+        let (n, c, h, w) = self.dims;
+        let _ = n;
+        let bins = self.out.0 * self.out.1;
+        let r = self.taps.len();
+        let mut out = vec![T::zero(); c * r * bins];
+        out.par_chunks_mut(r * bins).enumerate().for_each(|(ch, o)| {
+            for (ri, taps) in self.taps.iter().enumerate() {
+                let plane = &x[(self.batch[ri] * c + ch) * h * w..][..h * w];
+                let ob = &mut o[ri * bins..(ri + 1) * bins];
+                for (bin, idx, wt) in taps {
+                    let mut acc = T::zero();
+                    for k in 0..4 {
+                        acc += T::from_f64(wt[k]) * plane[idx[k]];
+                    }
+                    ob[*bin] += acc;
+                }
+            }
+        });
+        out
+    }
+
+    /// Input gradient laid out (C, N, H, W) from the output gradient (R, C, ph, pw).
+    fn bwd<T: WithDType + Float>(&self, g: &[T]) -> Vec<T> {
+        let (n, c, h, w) = self.dims;
+        let bins = self.out.0 * self.out.1;
+        let mut gx = vec![T::zero(); c * n * h * w];
+        gx.par_chunks_mut(n * h * w).enumerate().for_each(|(ch, gc)| {
+            for (ri, taps) in self.taps.iter().enumerate() {
+                let plane = &mut gc[self.batch[ri] * h * w..][..h * w];
+                let gb = &g[(ri * c + ch) * bins..][..bins];
+                for (bin, idx, wt) in taps {
+                    let gv = gb[*bin];
+                    for k in 0..4 {
+                        plane[idx[k]] += T::from_f64(wt[k]) * gv;
+                    }
+                }
+            }
+        });
+        gx
+    }
+}
+
+impl candle_core::CustomOp1 for RoiOp {
+    fn name(&self) -> &'static str {
+        "bevcon-roi-align"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (_, c, _, _) = self.dims;
+        let shape = Shape::from((c, self.taps.len(), self.out.0, self.out.1));
+        match s.dtype() {
+            DType::F32 => Ok((CpuStorage::F32(self.fwd::<f32>(slice(s, l, "input")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(self.fwd::<f64>(slice(s, l, "input")?)), shape)),
+            dt => candle_core::bail!("roi align cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (n, c, h, w) = self.dims;
+        // grad is (C, R, ph, pw) like the op output; the kernel reads (R, C, ph, pw).
+        let g = grad.transpose(0, 1)?.flatten_all()?;
+        let gx = match arg.dtype() {
+            DType::F32 => Tensor::from_vec(self.bwd::<f32>(&g.to_vec1::<f32>()?), (c, n, h, w), arg.device())?,
+            DType::F64 => Tensor::from_vec(self.bwd::<f64>(&g.to_vec1::<f64>()?), (c, n, h, w), arg.device())?,
+            dt => candle_core::bail!("roi align cpu kernel: unsupported dtype {dt:?}"),
+        };
+        Ok(Some(gx.transpose(0, 1)?.contiguous()?))
+    }
+}
+
+/// Fused CPU RoI Align (axis-aligned or rotated, by `geoms`): `input` (N, C, H, W) ->
+/// (R, C, ph, pw), gradient to `input` only (as torchvision / mmcv).
+pub(crate) fn roi_align_cpu(input: &Tensor, geoms: &[RoiGeom], out: (usize, usize)) -> Result<Tensor> {
+    let dims = input.dims4()?;
+    let taps: Vec<Taps> = geoms.par_iter().map(|g| roi_taps(g, out.0, out.1, dims.2, dims.3)).collect();
+    let batch = geoms.iter().map(|g| g.batch).collect();
+    let op = RoiOp { taps, batch, dims, out };
+    Ok(input.contiguous()?.apply_op1(op)?.transpose(0, 1)?)
+}

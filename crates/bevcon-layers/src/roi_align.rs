@@ -56,8 +56,20 @@ impl Default for RoiAlignConfig {
 /// spatial_scale, sampling_ratio, aligned)`.
 ///
 /// `input`: (N, C, H, W); `rois`: (R, 5) rows `[batch_index, x1, y1, x2, y2]`.
-/// Output: (R, C, ph, pw).
+/// Output: (R, C, ph, pw). On the CPU with boxes that need no gradient this runs the fused
+/// kernel of [`crate::cpu_kernels`] (gradient to `input` only); otherwise
+/// [`roi_align_composed`].
 pub fn roi_align(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<Tensor> {
+    roi_align_impl(input, rois, cfg, use_fused(input, rois))
+}
+
+/// [`roi_align`] always through the composed candle ops (any device; also differentiable in the
+/// box coordinates).
+pub fn roi_align_composed(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<Tensor> {
+    roi_align_impl(input, rois, cfg, false)
+}
+
+fn roi_align_impl(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig, fused: bool) -> Result<Tensor> {
     const OP: &str = "roi_align";
     let d = check_rank(OP, "input", input, 4, "(N, C, H, W)")?;
     let rd = check_rank(OP, "rois", rois, 2, "(R, 5)")?;
@@ -77,7 +89,7 @@ pub fn roi_align(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<
         rh = rh.maximum(1.0)?;
     }
     let geo = BoxGeom { batch: rois.narrow(1, 0, 1)?, start_x: x1, start_y: y1, rw, rh, rot: None };
-    pool(OP, input, d, &geo, cfg)
+    pool(OP, input, d, &geo, cfg, fused)
 }
 
 /// Rotated RoI Align (mmcv `RoIAlignRotated` semantics).
@@ -87,6 +99,16 @@ pub fn roi_align(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<
 /// Output: (R, C, ph, pw); bin (i, j) covers the box frame's row i (along h) and column j (along
 /// w). At angle 0 it equals [`roi_align`] of the enclosing axis-aligned box (same `aligned`).
 pub fn roi_align_rotated(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<Tensor> {
+    roi_align_rotated_impl(input, rois, cfg, use_fused(input, rois))
+}
+
+/// [`roi_align_rotated`] always through the composed candle ops (any device; also
+/// differentiable in the box parameters).
+pub fn roi_align_rotated_composed(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<Tensor> {
+    roi_align_rotated_impl(input, rois, cfg, false)
+}
+
+fn roi_align_rotated_impl(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig, fused: bool) -> Result<Tensor> {
     const OP: &str = "roi_align_rotated";
     let d = check_rank(OP, "input", input, 4, "(N, C, H, W)")?;
     let rd = check_rank(OP, "rois", rois, 2, "(R, 6)")?;
@@ -110,7 +132,7 @@ pub fn roi_align_rotated(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) ->
     let start_x = rw.affine(-0.5, 0.0)?;
     let start_y = rh.affine(-0.5, 0.0)?;
     let geo = BoxGeom { batch: rois.narrow(1, 0, 1)?, start_x, start_y, rw, rh, rot: Some((cx, cy, th.cos()?, th.sin()?)) };
-    pool(OP, input, d, &geo, cfg)
+    pool(OP, input, d, &geo, cfg, fused)
 }
 
 /// Per-box sampling geometry, all (R, 1).
@@ -125,7 +147,17 @@ struct BoxGeom {
     rot: Option<(Tensor, Tensor, Tensor, Tensor)>,
 }
 
-fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiAlignConfig) -> Result<Tensor> {
+/// The fused CPU kernel runs when the input is an f32/f64 CPU tensor and the boxes need no
+/// gradient (it differentiates the features only, as torchvision); otherwise the composed path.
+fn use_fused(input: &Tensor, rois: &Tensor) -> bool {
+    input.device().is_cpu() && matches!(input.dtype(), DType::F32 | DType::F64) && !rois.track_op()
+}
+
+fn col(t: &Tensor) -> Result<Vec<f64>> {
+    Ok(t.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?)
+}
+
+fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiAlignConfig, fused: bool) -> Result<Tensor> {
     let (n, c, h, w) = (d[0], d[1], d[2], d[3]);
     let (ph, pw) = cfg.output_size;
     if ph == 0 || pw == 0 {
@@ -162,6 +194,26 @@ fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiA
             return Err(shape_err(op, "rois", format!("integral batch index in 0..{n} in column 0"), &[b.max(0.0) as usize]));
         }
         bint.push(bi as usize);
+    }
+    if fused {
+        let (sx, sy, rw, rh) = (col(&geo.start_x)?, col(&geo.start_y)?, col(&geo.rw)?, col(&geo.rh)?);
+        let rot = match &geo.rot {
+            Some((cx, cy, cs, sn)) => Some((col(cx)?, col(cy)?, col(cs)?, col(sn)?)),
+            None => None,
+        };
+        let geoms: Vec<crate::cpu_kernels::RoiGeom> = (0..r)
+            .map(|i| crate::cpu_kernels::RoiGeom {
+                batch: bint[i],
+                sx: sx[i],
+                sy: sy[i],
+                bin_w: rw[i] / pw as f64,
+                bin_h: rh[i] / ph as f64,
+                gh: grids[i].0,
+                gw: grids[i].1,
+                rot: rot.as_ref().map(|(a, b, c, s)| (a[i], b[i], c[i], s[i])),
+            })
+            .collect();
+        return crate::cpu_kernels::roi_align_cpu(input, &geoms, (ph, pw));
     }
     let table = input.permute((0, 2, 3, 1))?.contiguous()?.reshape((n * h * w, c))?;
     let mut groups: Vec<((usize, usize), Vec<u32>)> = Vec::new();

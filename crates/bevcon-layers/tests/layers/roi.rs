@@ -1,7 +1,7 @@
 //! RoI Align (torchvision parity) and rotated RoI Align (independent naive reference, angle 0 /
 //! 90 degree identities, finite differences).
 
-use bevcon_layers::roi_align::{roi_align, roi_align_rotated, RoiAlignConfig};
+use bevcon_layers::roi_align::{roi_align, roi_align_composed, roi_align_rotated, roi_align_rotated_composed, RoiAlignConfig};
 use candle_core::{DType, Device, Tensor};
 
 use crate::common::*;
@@ -17,9 +17,11 @@ fn roi_align_matches_torchvision_aligned_and_not_fixed_and_adaptive_grid() {
     for k in 0..8 {
         let cfg = cfg_of(&fx.t(&format!("ra{k}_cfg")), (3, 2));
         let rois = fx.t(&format!("ra{k}_rois"));
-        let (out, g) = grads_of(&[fx.t("ra_x")], &fx.t(&format!("ra{k}_gout")), |v| roi_align(&v[0], &rois, &cfg).unwrap());
-        assert_close(&out, &fx.t(&format!("ra{k}_y")), 1e-5, 1e-5, &format!("roi_align {k} {cfg:?}"));
-        assert_close(g[0].as_ref().unwrap(), &fx.t(&format!("ra{k}_gx")), 1e-5, 1e-5, &format!("roi_align grad {k}"));
+        for composed in [false, true] {
+            let (out, g) = grads_of(&[fx.t("ra_x")], &fx.t(&format!("ra{k}_gout")), |v| if composed { roi_align_composed(&v[0], &rois, &cfg).unwrap() } else { roi_align(&v[0], &rois, &cfg).unwrap() });
+            assert_close(&out, &fx.t(&format!("ra{k}_y")), 1e-5, 1e-5, &format!("roi_align {k} {cfg:?} composed={composed}"));
+            assert_close(g[0].as_ref().unwrap(), &fx.t(&format!("ra{k}_gx")), 1e-5, 1e-5, &format!("roi_align grad {k} composed={composed}"));
+        }
     }
 }
 
@@ -28,8 +30,29 @@ fn rotated_roi_align_matches_independent_naive_reference() {
     let fx = Fx::load("roi.safetensors");
     for k in 0..4 {
         let cfg = cfg_of(&fx.t(&format!("rr{k}_cfg")), (3, 3));
-        let out = roi_align_rotated(&fx.f64("rr_x"), &fx.f64(&format!("rr{k}_rois")), &cfg).unwrap();
-        assert_close(&out, &fx.t(&format!("rr{k}_y")), 1e-5, 1e-5, &format!("rotated {k} {cfg:?}"));
+        let a = roi_align_rotated(&fx.f64("rr_x"), &fx.f64(&format!("rr{k}_rois")), &cfg).unwrap();
+        let b = roi_align_rotated_composed(&fx.f64("rr_x"), &fx.f64(&format!("rr{k}_rois")), &cfg).unwrap();
+        assert_close(&a, &fx.t(&format!("rr{k}_y")), 1e-5, 1e-5, &format!("rotated fused {k} {cfg:?}"));
+        assert_close(&b, &fx.t(&format!("rr{k}_y")), 1e-5, 1e-5, &format!("rotated composed {k} {cfg:?}"));
+    }
+}
+
+#[test]
+fn fused_cpu_roi_align_agrees_with_composed_path_values_and_gradients() {
+    let x = prand(&[2, 5, 11, 13], 45, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    let aa = Tensor::from_vec(vec![0f32, 1.2, 0.4, 7.9, 6.3, 1.0, -1.5, 2.2, 4.1, 12.7, 1.0, 9.0, 8.0, 14.0, 12.5, 0.0, 3.3, 3.3, 3.4, 3.35], (4, 5), &Device::Cpu).unwrap();
+    let rr = Tensor::from_vec(vec![0f32, 5.0, 4.0, 6.0, 3.0, 0.3, 1.0, 2.0, 9.0, 7.5, 2.5, -2.0, 1.0, 12.0, 1.0, 4.0, 4.0, 3.1, 0.0, 6.0, 5.0, 0.2, 0.1, 1.0], (4, 6), &Device::Cpu).unwrap();
+    let go = prand(&[4, 5, 3, 4], 46, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    for (aligned, sr) in [(true, 2), (false, -1), (true, -1), (false, 3)] {
+        let cfg = RoiAlignConfig { output_size: (3, 4), spatial_scale: 0.8, sampling_ratio: sr, aligned, clockwise: !aligned };
+        let (a, ga) = grads_of(&[x.clone()], &go, |v| roi_align(&v[0], &aa, &cfg).unwrap());
+        let (b, gb) = grads_of(&[x.clone()], &go, |v| roi_align_composed(&v[0], &aa, &cfg).unwrap());
+        assert_close(&a, &b, 1e-5, 1e-5, "axis-aligned fused vs composed");
+        assert_close(ga[0].as_ref().unwrap(), gb[0].as_ref().unwrap(), 1e-5, 1e-5, "axis-aligned grads");
+        let (a, ga) = grads_of(&[x.clone()], &go, |v| roi_align_rotated(&v[0], &rr, &cfg).unwrap());
+        let (b, gb) = grads_of(&[x.clone()], &go, |v| roi_align_rotated_composed(&v[0], &rr, &cfg).unwrap());
+        assert_close(&a, &b, 1e-5, 1e-5, "rotated fused vs composed");
+        assert_close(ga[0].as_ref().unwrap(), gb[0].as_ref().unwrap(), 1e-5, 1e-5, "rotated grads");
     }
 }
 
@@ -70,7 +93,11 @@ fn roi_align_gradients_equal_finite_differences_in_features_and_boxes() {
         let cfg = RoiAlignConfig { output_size: (2, 2), spatial_scale: 1.0, sampling_ratio: 2, aligned, clockwise: false };
         fd_check(&[x.clone(), rois.clone()], &[true, true], |t| roi_align(&t[0], &t[1], &cfg).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
     }
+    // fused kernel (boxes constant): gradient w.r.t. the features
+    let cfg = RoiAlignConfig { output_size: (2, 2), spatial_scale: 1.0, sampling_ratio: -1, aligned: true, clockwise: false };
+    fd_check(&[x.clone()], &[true], |t| roi_align(&t[0], &rois, &cfg).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
     let rr = Tensor::from_vec(vec![0.0, 3.1, 2.7, 3.6, 2.2, 0.4, 0.0, 5.2, 4.1, 2.4, 3.0, -2.1], (2, 6), &Device::Cpu).unwrap();
+    fd_check(&[x.clone()], &[true], |t| roi_align_rotated(&t[0], &rr, &cfg).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
     for cw in [false, true] {
         let cfg = RoiAlignConfig { output_size: (2, 2), spatial_scale: 0.9, sampling_ratio: 2, aligned: true, clockwise: cw };
         fd_check(&[x.clone(), rr.clone()], &[true, true], |t| roi_align_rotated(&t[0], &t[1], &cfg).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
