@@ -106,3 +106,48 @@ impl SynthConfig {
         v
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_options_are_rejected_naming_the_option() {
+        let ok = SynthConfig::new("/tmp/x");
+        assert!(ok.validate().is_ok());
+        let cases: [(&str, SynthConfig); 5] = [
+            ("scenes", SynthConfig { scenes: 0, ..ok.clone() }),
+            ("samples per scene", SynthConfig { samples_per_scene: 0, ..ok.clone() }),
+            ("image size", SynthConfig { width: 8, ..ok.clone() }),
+            ("val fraction", SynthConfig { val_fraction: 1.0, ..ok.clone() }),
+            ("version", SynthConfig { version: "a/b".into(), ..ok.clone() }),
+        ];
+        for (what, c) in cases {
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(what), "{e} does not name {what}");
+        }
+    }
+
+    #[test]
+    fn image_size_parses_w_by_h() {
+        assert_eq!(SynthConfig::parse_size("400x225").unwrap(), (400, 225));
+        assert_eq!(SynthConfig::parse_size("1600X900").unwrap(), (1600, 900));
+        assert!(SynthConfig::parse_size("400").is_err());
+        assert!(SynthConfig::parse_size("ax2").is_err());
+    }
+
+    #[test]
+    fn val_split_is_held_out_nonempty_and_spread() {
+        let mut c = SynthConfig::new("/tmp/x");
+        c.scenes = 2;
+        c.val_fraction = 0.2;
+        assert_eq!(c.val_scene_indices(), vec![1]);
+        c.scenes = 850;
+        c.val_fraction = 150.0 / 850.0;
+        let v = c.val_scene_indices();
+        assert_eq!(v.len(), 150);
+        assert!(v.windows(2).all(|w| w[1] > w[0]));
+        c.scenes = 1;
+        assert!(c.val_scene_indices().is_empty(), "a single scene stays in train");
+    }
+}

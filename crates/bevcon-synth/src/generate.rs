@@ -83,6 +83,8 @@ struct AnnOut {
     attribute: Option<&'static str>,
     speed: f64,
     dist: f64,
+    /// Whether any sensor sees it (lidar points or visible pixels); unseen objects are dropped.
+    seen: bool,
 }
 
 /// One key frame's outputs.
@@ -308,6 +310,7 @@ fn process_sample(ctx: &Ctx, k: usize, want_ids: bool) -> Result<(SampleOut, Vec
             attribute: o.attribute(speed),
             speed,
             dist,
+            seen: false,
         });
         ann_id[oi] = anns.len() as u32;
     }
@@ -337,6 +340,7 @@ fn process_sample(ctx: &Ctx, k: usize, want_ids: bool) -> Result<(SampleOut, Vec
             let (n, vis) = lidar::estimate(lidar_origin, c, o.size, yaw, &blockers, self_idx[ai]);
             a.num_lidar_pts = n;
             a.visibility = visibility_token(vis);
+            a.seen = n > 0 || vis >= 0.25;
         }
     } else {
         let scenery = ctx.scenery.ok_or_else(|| SynthError::Config("internal: scenery missing".into()))?;
@@ -403,6 +407,23 @@ fn process_sample(ctx: &Ctx, k: usize, want_ids: bool) -> Result<(SampleOut, Vec
             let i = ai + 1;
             let frac = if sil[i] == 0 { 0.0 } else { vis[i] as f64 / sil[i] as f64 };
             a.visibility = visibility_token(frac);
+            a.seen = a.num_lidar_pts > 0 || frac >= 0.25;
+        }
+    }
+    // As in nuScenes, only objects seen by some sensor are annotated: lidar points, or at least
+    // 25% of the silhouette visible in the cameras.
+    let mut remap = vec![0u32; anns.len() + 1];
+    let mut kept = 0u32;
+    for (ai, a) in anns.iter().enumerate() {
+        if a.seen {
+            kept += 1;
+            remap[ai + 1] = kept;
+        }
+    }
+    anns.retain(|a| a.seen);
+    for b in &mut ids_out {
+        for id in &mut b.ids {
+            *id = remap.get(*id as usize).copied().unwrap_or(0);
         }
     }
     Ok((SampleOut { timestamp: ts, poses, anns }, ids_out))

@@ -146,13 +146,15 @@ impl Frame {
 
     #[allow(clippy::too_many_arguments)]
     fn raster(&mut self, view: &View, p: [Vec3; 3], uv: [[f32; 2]; 3], mat: u32, lam: f32, id: u32, mode: Mode) {
-        let [fx, fy, cx, cy] = view.k;
-        let s: [[f32; 2]; 3] = p.map(|v| [fx * v.x / v.z + cx, fy * v.y / v.z + cy]);
+        // Screen-space setup in f64: near-plane vertices project far outside the image, and
+        // the edge functions' constant terms would lose precision in f32.
+        let [fx, fy, cx, cy] = view.k.map(|v| v as f64);
+        let s: [[f64; 2]; 3] = p.map(|v| [fx * v.x as f64 / v.z as f64 + cx, fy * v.y as f64 / v.z as f64 + cy]);
         let area = (s[1][0] - s[0][0]) * (s[2][1] - s[0][1]) - (s[1][1] - s[0][1]) * (s[2][0] - s[0][0]);
         if area.abs() < 1e-9 {
             return;
         }
-        let (w, h) = (self.width as f32, self.height as f32);
+        let (w, h) = (self.width as f64, self.height as f64);
         let minx = s[0][0].min(s[1][0]).min(s[2][0]).floor().max(0.0);
         let maxx = s[0][0].max(s[1][0]).max(s[2][0]).ceil().min(w);
         let miny = s[0][1].min(s[1][1]).min(s[2][1]).floor().max(0.0);
@@ -165,7 +167,7 @@ impl Frame {
         let uz = [uv[0][0] * iz[0], uv[1][0] * iz[1], uv[2][0] * iz[2]];
         let vz = [uv[0][1] * iz[0], uv[1][1] * iz[1], uv[2][1] * iz[2]];
         // Edge functions e_i(x, y) = A_i x + B_i y + C_i, for the edge opposite vertex i.
-        let edge = |a: [f32; 2], b: [f32; 2]| -> (f32, f32, f32) {
+        let edge = |a: [f64; 2], b: [f64; 2]| -> (f64, f64, f64) {
             let aa = (a[1] - b[1]) * inv_area;
             let bb = (b[0] - a[0]) * inv_area;
             let cc = (a[0] * b[1] - a[1] * b[0]) * inv_area;
@@ -178,11 +180,12 @@ impl Frame {
         let width = self.width;
         let obj = id != 0 && mode == Mode::Solid;
         for y in y0..y1 {
-            let py = y as f32 + 0.5;
-            let px0 = x0 as f32 + 0.5;
-            let mut b0 = e0.0 * px0 + e0.1 * py + e0.2;
-            let mut b1 = e1.0 * px0 + e1.1 * py + e1.2;
-            let mut b2 = e2.0 * px0 + e2.1 * py + e2.2;
+            let py = y as f64 + 0.5;
+            let px0 = x0 as f64 + 0.5;
+            let mut b0 = (e0.0 * px0 + e0.1 * py + e0.2) as f32;
+            let mut b1 = (e1.0 * px0 + e1.1 * py + e1.2) as f32;
+            let mut b2 = (e2.0 * px0 + e2.1 * py + e2.2) as f32;
+            let (d0, d1, d2) = (e0.0 as f32, e1.0 as f32, e2.0 as f32);
             let row = y * width;
             for x in x0..x1 {
                 if b0 >= 0.0 && b1 >= 0.0 && b2 >= 0.0 {
@@ -219,9 +222,9 @@ impl Frame {
                         }
                     }
                 }
-                b0 += e0.0;
-                b1 += e1.0;
-                b2 += e2.0;
+                b0 += d0;
+                b1 += d1;
+                b2 += d2;
             }
         }
     }
@@ -229,6 +232,8 @@ impl Frame {
     /// Shades the G-buffer into 8-bit RGB with sky, haze and sensor noise.
     pub fn shade(&self, view: &View, light: &Lighting, noise_salt: u32) -> Vec<u8> {
         let mut out = vec![0u8; self.width * self.height * 3];
+        // Display gamma through a lookup table (linear 0..1 in 4096 steps).
+        let lut: Vec<u8> = (0..4096).map(|i| ((i as f32 / 4095.0).powf(1.0 / 1.25) * 255.0 + 0.5) as u8).collect();
         let [_, fy, _, cy] = view.k;
         // Camera up in the camera frame (for the sky gradient): the world z axis.
         let up = view.rot * Vec3::Z;
@@ -239,7 +244,7 @@ impl Frame {
                 let mut c = if m == u32::MAX || !self.depth[i].is_finite() {
                     let dir = Vec3::new((x as f32 + 0.5 - view.k[2]) / view.k[0], (y as f32 + 0.5 - cy) / fy, 1.0).normalize();
                     let el = dir.dot(up).clamp(-1.0, 1.0).max(0.0);
-                    let t = el.powf(0.6);
+                    let t = el.sqrt();
                     let cloud = value_noise(x as f32 * 0.02, y as f32 * 0.05, noise_salt ^ 0x55) * 0.08;
                     let mut c = [0.0f32; 3];
                     for k in 0..3 {
@@ -273,7 +278,7 @@ impl Frame {
                 let nz = (hash2(x as i32, y as i32, noise_salt) - 0.5) * 0.03;
                 for k in 0..3 {
                     c[k] = (c[k] + nz).clamp(0.0, 1.0);
-                    out[i * 3 + k] = (c[k].powf(1.0 / 1.25) * 255.0 + 0.5) as u8;
+                    out[i * 3 + k] = lut[(c[k] * 4095.0) as usize];
                 }
             }
         }
@@ -368,8 +373,9 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
             let ground_floor = v < storey;
             let win = if ground_floor { fu > 0.08 && fu < 0.92 && fv > 0.05 && fv < 0.75 } else { fu > 0.22 && fu < 0.78 && fv > 0.3 && fv < 0.8 };
             if win {
-                let lit = value_noise(u / bay, v / storey, salt) > 0.8;
-                let g = if lit { mix(m.c1, [0.8, 0.75, 0.55], 0.5) } else { scale(m.c1, 0.85 + 0.3 * value_noise(u / bay * 3.1, v / storey * 1.7, salt ^ 5)) };
+                // One random shade per window (some curtains / lit rooms).
+                let cell = hash2((u / bay).floor() as i32, (v / storey).floor() as i32, salt);
+                let g = if cell > 0.85 { mix(m.c1, [0.75, 0.7, 0.55], 0.45) } else { scale(m.c1, 0.8 + 0.35 * cell + 0.08 * fv) };
                 (g, false)
             } else {
                 (scale(m.c0, 0.92 + 0.1 * value_noise(u * 0.8, v * 0.8, salt)), false)

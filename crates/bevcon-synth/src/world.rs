@@ -700,7 +700,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         intersections.iter().any(|x| (s - x.s).abs() < x.half_width + 4.5 + margin)
     };
     // Works zones (side, start, length), chosen before the parked cars so these leave room.
-    let n_works = pick(rng, &[(0usize, 0.35), (1, 0.5), (2, 0.15)]);
+    let n_works = pick(rng, &[(0usize, 0.25), (1, 0.5), (2, 0.25)]);
     let mut works: Vec<(f64, f64, f64)> = Vec::new();
     for _ in 0..n_works {
         let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
@@ -748,7 +748,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                     continue;
                 }
                 let kind = pick(b.rng, &[
-                    (Kind::Car, 0.78), (Kind::Truck, 0.1), (Kind::BusRigid, 0.035), (Kind::BusBendy, 0.01),
+                    (Kind::Car, 0.74), (Kind::Truck, 0.14), (Kind::BusRigid, 0.035), (Kind::BusBendy, 0.01),
                     (Kind::Motorcycle, 0.03), (Kind::Construction, 0.01), (Kind::Trailer, 0.035),
                 ]);
                 let v_des = (lane_speed * b.rng.random_range(0.85..1.1)).max(0.0);
@@ -867,7 +867,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let mut s = s_lo + 10.0;
             let occupancy = b.rng.random_range(0.25..0.6);
             while s < s_hi - 10.0 {
-                let kind = pick(b.rng, &[(Kind::Car, 0.86), (Kind::Truck, 0.07), (Kind::Trailer, 0.02), (Kind::Motorcycle, 0.03), (Kind::Construction, 0.01), (Kind::BusRigid, 0.01)]);
+                let kind = pick(b.rng, &[(Kind::Car, 0.8), (Kind::Truck, 0.13), (Kind::Trailer, 0.02), (Kind::Motorcycle, 0.03), (Kind::Construction, 0.01), (Kind::BusRigid, 0.01)]);
                 let size = sample_size(b.rng, kind);
                 let size = if kind == Kind::Motorcycle { DVec3::new(size.x, size.y, b.rng.random_range(1.1..1.3)) } else { size };
                 let len = size.y;
@@ -887,7 +887,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
 
     // --- Sidewalk life.
     let walk_d = |side: f64, f: f64| side * (hw + 0.5 + f * (road.sidewalk_w - 1.0));
-    let n_walkers = (travel / 100.0 * b.rng.random_range(4.0..12.0) + 4.0) as usize;
+    let n_walkers = (travel / 100.0 * b.rng.random_range(8.0..22.0) + 8.0) as usize;
     for _ in 0..n_walkers {
         let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
         let kind = pick(b.rng, &[(Kind::Adult, 0.9), (Kind::Child, 0.05), (Kind::Police, 0.01), (Kind::Worker, 0.04)]);
@@ -973,7 +973,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         b.add(kind, size, Motion::Track(Track { t0: t_rec, states }), Role::Ridden);
     }
     // Bicycle racks with parked bicycles; parked motorcycles and bicycles on the sidewalk.
-    let n_racks = pick(b.rng, &[(0usize, 0.5), (1, 0.35), (2, 0.15)]);
+    let n_racks = pick(b.rng, &[(0usize, 0.6), (1, 0.32), (2, 0.08)]);
     for _ in 0..n_racks {
         let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
         let s: f64 = b.rng.random_range(-30.0..travel + 40.0);
@@ -1029,7 +1029,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let size = sample_size(b.rng, Kind::Cone);
             let jit: f64 = b.rng.random_range(-PI..PI);
             b.add_static(Kind::Cone, size, pos, jit, Role::Plain);
-            s += b.rng.random_range(1.8..3.5);
+            s += b.rng.random_range(2.5..4.5);
         }
         let mut s = s0 + 1.0;
         let variant_size = sample_size(b.rng, Kind::Barrier);
@@ -1061,7 +1061,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         }
     }
     // Median barriers on two-lane roads, and stray cones.
-    if lanes == 2 && b.rng.random_bool(0.3) {
+    if lanes == 2 && b.rng.random_bool(0.45) {
         let s0: f64 = b.rng.random_range(-60.0..travel);
         let len: f64 = b.rng.random_range(20.0..70.0);
         let mut size = sample_size(b.rng, Kind::Barrier);
