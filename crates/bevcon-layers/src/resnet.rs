@@ -175,11 +175,10 @@ impl ResBlock {
                 vec![BatchNorm2d::new(planes, norm, vb.pp("bn1"))?, BatchNorm2d::new(planes, norm, vb.pp("bn2"))?, BatchNorm2d::new(planes * 4, norm, vb.pp("bn3"))?],
             )
         } else {
-            let c1 = match dcn {
-                Some(_) => conv3(inplanes, planes, stride, "conv1")?,
-                None => Conv3::Plain(Conv2d::new(Conv2dConfig::new(inplanes, planes, 3, stride, 1).no_bias(), vb.pp("conv1"))?),
-            };
-            (vec![c1, conv3(planes, planes, 1, "conv2")?], vec![BatchNorm2d::new(planes, norm, vb.pp("bn1"))?, BatchNorm2d::new(planes, norm, vb.pp("bn2"))?])
+            (
+                vec![Conv3::Plain(Conv2d::new(Conv2dConfig::new(inplanes, planes, 3, stride, 1).no_bias(), vb.pp("conv1"))?), conv3(planes, planes, 1, "conv2")?],
+                vec![BatchNorm2d::new(planes, norm, vb.pp("bn1"))?, BatchNorm2d::new(planes, norm, vb.pp("bn2"))?],
+            )
         };
         let downsample = if stride != 1 || inplanes != planes * e {
             Some((Conv2d::new(Conv2dConfig::new(inplanes, planes * e, 1, stride, 0).no_bias(), vb.pp("downsample.0"))?, BatchNorm2d::new(planes * e, norm, vb.pp("downsample.1"))?))
@@ -250,6 +249,9 @@ impl ResNet {
         }
         if cfg.frozen_stages < -1 || cfg.frozen_stages > 4 {
             return Err(config_err("ResNetConfig.frozen_stages", format!("{} (want -1..=4)", cfg.frozen_stages)));
+        }
+        if !bott && cfg.stage_with_dcn.iter().any(|&d| d) {
+            return Err(config_err("ResNetConfig.stage_with_dcn", "DCN is only supported in bottleneck blocks (depth 50/101/152), as in mmdet"));
         }
         let b = cfg.base_channels;
         let mut conv1 = Conv2d::new(Conv2dConfig::new(cfg.in_channels, b, 7, 2, 3).no_bias(), vb.pp("conv1"))?;

@@ -264,3 +264,51 @@ fn batchnorm_training_step_updates_running_stats_with_unbiased_variance() {
     let x = prand(&[3, 2, 2, 2], 86, -1.0, 1.0);
     fd_check(&[x], &[true], |t| bn.forward_t(&t[0], false).unwrap().sqr().unwrap().sum_all().unwrap(), 1e-6, 1e-6, 50);
 }
+
+#[test]
+fn fresh_dcn_has_zero_offsets_and_half_mask_so_equals_half_plain_conv() {
+    let cfg = DeformConvConfig { in_channels: 3, out_channels: 4, kernel: 3, stride: 2, padding: 1, dilation: 1, deform_groups: 1, bias: false };
+    let vm = VarMap::new();
+    let m = ModulatedDeformConv2d::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let x = prand(&[1, 3, 7, 6], 87, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    let w = vm.data().lock().unwrap()["weight"].as_tensor().clone();
+    let plain = bevcon_layers::ops::conv2d(&x, &w, None, 2, 1, 1, 1).unwrap();
+    assert_close(&m.forward(&x).unwrap(), &(plain * 0.5).unwrap(), 1e-5, 1e-5, "fresh DCN = 0.5 conv (sigmoid(0) mask)");
+}
+
+#[test]
+fn resnet_with_dcn_stages_has_mmcv_offset_keys_and_runs() {
+    let cfg = ResNetConfig { depth: 50, base_channels: 8, stage_with_dcn: [false, false, true, true], out_indices: vec![3], ..Default::default() };
+    let names: Vec<String> = expected_shapes(&Device::Cpu, |vb| ResNet::new(&cfg, vb)).unwrap().into_iter().map(|(k, _)| k).collect();
+    assert!(names.contains(&"layer3.0.conv2.conv_offset.weight".to_string()));
+    assert!(names.contains(&"layer4.2.conv2.conv_offset.bias".to_string()));
+    assert!(!names.iter().any(|k| k.starts_with("layer2") && k.contains("conv_offset")));
+    let vm = VarMap::new();
+    let m = ResNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let out = m.forward_t(&prand(&[1, 3, 64, 64], 88, -1.0, 1.0).to_dtype(DType::F32).unwrap(), true).unwrap();
+    assert_eq!(out[0].dims(), &[1, 256, 2, 2]);
+    let basic = ResNetConfig { depth: 18, stage_with_dcn: [false, false, true, false], ..Default::default() };
+    assert!(matches!(ResNet::new(&basic, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu)), Err(LayerError::Config { .. })));
+}
+
+#[test]
+fn batchnorm_running_stats_live_in_the_varmap_and_survive_save_and_load() {
+    let cfg = ResNetConfig { depth: 18, base_channels: 8, ..Default::default() };
+    let vm = VarMap::new();
+    let m = ResNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let _ = m.forward_t(&prand(&[2, 3, 40, 40], 89, -1.0, 1.0).to_dtype(DType::F32).unwrap(), true).unwrap();
+    let rm = m.batch_norms()[0].running_mean().as_tensor().clone();
+    assert!(scalar(&rm.abs().unwrap()) > 0.0, "training step must move the running mean");
+    let path = std::env::temp_dir().join(format!("bevcon_layers_bn_{}.safetensors", std::process::id()));
+    vm.save(&path).unwrap();
+    let mut vm2 = VarMap::new();
+    let m2 = ResNet::new(&cfg, VarBuilder::from_varmap(&vm2, DType::F32, &Device::Cpu)).unwrap();
+    vm2.load(&path).unwrap();
+    let _ = std::fs::remove_file(&path);
+    assert_close(m2.batch_norms()[0].running_mean().as_tensor(), &rm, 0.0, 0.0, "loaded running mean");
+    // an EMA twin copies buffers like parameters: ema = m * ema + (1 - m) * online
+    let online = vm.data().lock().unwrap()["bn1.running_var"].as_tensor().clone();
+    let ema = &vm2.data().lock().unwrap()["bn1.running_var"];
+    ema.set(&((ema.as_tensor() * 0.999).unwrap() + (online.clone() * 0.001).unwrap()).unwrap()).unwrap();
+    assert_close(m2.batch_norms()[0].running_var().as_tensor(), &online, 1e-6, 0.0, "EMA update reaches the module's buffer");
+}
