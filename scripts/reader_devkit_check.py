@@ -93,7 +93,7 @@ def main():
         dataroot = args.dataroot
         if dataroot is None:
             dataroot = os.path.join(tmp, "tiny")
-            subprocess.run(["cargo", "run", "-q", "--release", "-p", "bevcon-data", "--example", "write_tiny",
+            subprocess.run(["cargo", "run", "-q", "-p", "bevcon-data", "--example", "write_tiny",
                             "--", dataroot, args.version], check=True)
         dump = os.path.join(tmp, "dump.json")
         subprocess.run([args.bevcon, "data", "dump-annotations", "--dataroot", dataroot,

@@ -21,9 +21,11 @@ if ! "$PY" -c "import nuscenes" 2>/dev/null; then
   .venv-devkit/bin/pip install -q --disable-pip-version-check nuscenes-devkit "opencv-python-headless<4.12"
 fi
 
-echo "== building bevcon (release) for the devkit checks"
-cargo build --release -p bevcon-cli
-BEVCON=target/release/bevcon
+# The test build already compiled the binary (dev profile: dependencies at opt-level 3); reuse
+# it rather than compiling everything again in release.
+echo "== building bevcon for the devkit checks"
+cargo build -p bevcon-cli
+BEVCON=target/debug/bevcon
 
 status=0
 run() {
