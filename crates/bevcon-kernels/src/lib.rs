@@ -1,7 +1,9 @@
 //! Fast CPU kernels for bevcon (placeholder docs, replaced below).
 mod conv;
 pub mod error;
+mod norm;
 mod util;
 
 pub use conv::{conv2d, conv2d_composed};
 pub use error::{KernelError, Result};
+pub use norm::{batch_norm, batch_norm_composed, group_norm, group_norm_composed, layer_norm, layer_norm_composed, RunningStats};
