@@ -1,0 +1,210 @@
+//! Checkpoints: round trip, atomic writes, latest pointer, keep-last-K, refusal of NaN.
+
+use bevcon_train::checkpoint::{checkpoint_name, latest_in, load_into_vars};
+use bevcon_train::{AdamWConfig, Checkpoint, CheckpointManager, TensorMap, TrainError};
+use candle_core::{DType, Device, Tensor, Var};
+use std::collections::BTreeMap;
+use std::fs;
+
+fn t(v: &[f32]) -> Tensor {
+    Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap()
+}
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()
+}
+
+fn sample(step: u64) -> Checkpoint {
+    let vars = vec![("backbone.w".to_string(), Var::from_tensor(&t(&[1.5, -0.25, 3.0e-7])).unwrap()), ("head.b".to_string(), Var::from_tensor(&t(&[0.1])).unwrap())];
+    let mut opt = AdamWConfig::default().build(&vars).unwrap();
+    let loss = (vars[0].1.as_tensor().sqr().unwrap().sum_all().unwrap() + vars[1].1.as_tensor().sum_all().unwrap()).unwrap();
+    opt.step(&loss.backward().unwrap(), 1e-3).unwrap();
+    let mut model = TensorMap::new();
+    for (n, v) in &vars {
+        model.insert(n.clone(), v.as_detached_tensor());
+    }
+    let ema: TensorMap = BTreeMap::from([("backbone.w".to_string(), t(&[1.0, 2.0, 3.0]))]);
+    let bn: TensorMap = BTreeMap::from([
+        ("bn1.running_mean".to_string(), t(&[0.5])),
+        ("bn1.running_var".to_string(), Tensor::new(&[2.0f64], &Device::Cpu).unwrap()),
+    ]);
+    Checkpoint {
+        step,
+        epoch: step / 10,
+        step_in_epoch: step % 10,
+        model,
+        extra: BTreeMap::from([("ema".to_string(), ema), ("bn_stats".to_string(), bn)]),
+        optimizer: opt.state(),
+        rng: BTreeMap::from([("data".to_string(), vec![0u8, 1, 255, 7]), ("empty".to_string(), vec![])]),
+        config_text: "epochs: 24\nlr: 2e-4\n".to_string(),
+    }
+}
+
+fn assert_same(a: &Checkpoint, b: &Checkpoint) {
+    assert_eq!((a.step, a.epoch, a.step_in_epoch), (b.step, b.epoch, b.step_in_epoch));
+    assert_eq!(a.model.keys().collect::<Vec<_>>(), b.model.keys().collect::<Vec<_>>());
+    for (k, v) in &a.model {
+        assert_eq!(bits(v), bits(&b.model[k]), "{k}");
+    }
+    assert_eq!(a.extra.keys().collect::<Vec<_>>(), b.extra.keys().collect::<Vec<_>>());
+    for (set, m) in &a.extra {
+        for (k, v) in m {
+            let w = &b.extra[set][k];
+            assert_eq!(v.dtype(), w.dtype());
+            assert_eq!(v.to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap(), w.to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap());
+        }
+    }
+    assert_eq!(a.optimizer.params.keys().collect::<Vec<_>>(), b.optimizer.params.keys().collect::<Vec<_>>());
+    for (k, p) in &a.optimizer.params {
+        let q = &b.optimizer.params[k];
+        assert_eq!(p.step, q.step);
+        assert_eq!(bits(&p.m), bits(&q.m));
+        assert_eq!(bits(&p.v), bits(&q.v));
+    }
+    assert_eq!(a.rng, b.rng);
+    assert_eq!(a.config_text, b.config_text);
+}
+
+#[test]
+fn checkpoint_round_trips_every_field_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 3).unwrap();
+    let ck = sample(17);
+    let path = mgr.save(&ck).unwrap();
+    assert_eq!(path, dir.path().join("step-0000000017"));
+    let mut files: Vec<String> = fs::read_dir(&path).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    files.sort();
+    assert_eq!(files, ["config.txt", "extra.bn_stats.safetensors", "extra.ema.safetensors", "meta.json", "model.safetensors", "optimizer.safetensors"]);
+    assert_eq!(fs::read_to_string(dir.path().join("latest")).unwrap(), "step-0000000017");
+    let back = Checkpoint::load(&path, &Device::Cpu).unwrap();
+    assert_same(&ck, &back);
+    // The root resolves to its latest.
+    assert_same(&ck, &Checkpoint::load(dir.path(), &Device::Cpu).unwrap());
+}
+
+#[test]
+fn meta_json_holds_position_step_counts_and_hex_rng() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = CheckpointManager::open(dir.path(), 0).unwrap().save(&sample(23)).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(path.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["format"], "bevcon-train-checkpoint");
+    assert_eq!(meta["version"], 1);
+    assert_eq!((meta["step"].as_u64(), meta["epoch"].as_u64(), meta["step_in_epoch"].as_u64()), (Some(23), Some(2), Some(3)));
+    assert_eq!(meta["optimizer_steps"]["backbone.w"], 1);
+    assert_eq!(meta["rng"]["data"], "0001ff07");
+    assert_eq!(meta["extra_files"]["ema"], "extra.ema.safetensors");
+}
+
+#[test]
+fn killed_write_leaves_previous_checkpoint_loadable_and_partial_temp_is_ignored_then_cleaned() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 3).unwrap();
+    let good = sample(10);
+    mgr.save(&good).unwrap();
+    // Simulate a process killed in the middle of writing step 20: a temp folder with a
+    // truncated tensor file and no meta, plus a half-written pointer temp file.
+    let full = sample(20);
+    let tmp = dir.path().join(format!(".tmp-{}-4242", checkpoint_name(20)));
+    fs::create_dir(&tmp).unwrap();
+    let bytes = safetensors::serialize(full.model.iter().map(|(k, v)| (k.clone(), v.clone())), None).unwrap();
+    fs::write(tmp.join("model.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+    fs::write(dir.path().join(".tmp-latest-4242"), "step-00000").unwrap();
+
+    // Readers ignore the leftovers.
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000010")));
+    assert_same(&good, &Checkpoint::load(dir.path(), &Device::Cpu).unwrap());
+    assert_eq!(mgr.list().unwrap().len(), 1);
+
+    // Re-opening (what a restarted run does) removes them, and training can save again.
+    let mgr = CheckpointManager::open(dir.path(), 3).unwrap();
+    assert!(!tmp.exists());
+    assert!(!dir.path().join(".tmp-latest-4242").exists());
+    mgr.save(&full).unwrap();
+    assert_same(&full, &Checkpoint::load(dir.path(), &Device::Cpu).unwrap());
+}
+
+#[test]
+fn dangling_or_missing_latest_pointer_falls_back_to_the_newest_complete_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    mgr.save(&sample(5)).unwrap();
+    mgr.save(&sample(9)).unwrap();
+    fs::write(dir.path().join("latest"), "step-0000000099").unwrap();
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000009")));
+    fs::remove_file(dir.path().join("latest")).unwrap();
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000009")));
+    // A step folder without meta.json (not a completed checkpoint) is not a candidate.
+    fs::create_dir(dir.path().join("step-0000000100")).unwrap();
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000009")));
+    let empty = tempfile::tempdir().unwrap();
+    assert_eq!(latest_in(empty.path()).unwrap(), None);
+    assert!(matches!(Checkpoint::load(empty.path(), &Device::Cpu), Err(TrainError::NoCheckpoint(_))));
+}
+
+#[test]
+fn keep_last_k_prunes_the_oldest_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 2).unwrap();
+    for s in [1, 2, 3, 4] {
+        mgr.save(&sample(s)).unwrap();
+    }
+    let steps: Vec<u64> = mgr.list().unwrap().into_iter().map(|(s, _)| s).collect();
+    assert_eq!(steps, vec![3, 4]);
+    assert_eq!(mgr.latest().unwrap(), Some(dir.path().join("step-0000000004")));
+}
+
+#[test]
+fn saving_the_same_step_again_replaces_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    mgr.save(&sample(4)).unwrap();
+    let mut ck = sample(4);
+    ck.config_text = "second".into();
+    mgr.save(&ck).unwrap();
+    assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().config_text, "second");
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2, "step folder and latest only");
+}
+
+#[test]
+fn non_finite_tensors_are_never_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    mgr.save(&sample(1)).unwrap();
+    let mut bad = sample(2);
+    bad.model.insert("head.b".into(), t(&[f32::NAN]));
+    let e = mgr.save(&bad).unwrap_err();
+    assert!(matches!(&e, TrainError::NonFiniteCheckpoint { set, name } if set == "model" && name == "head.b"), "{e}");
+    let mut bad = sample(2);
+    bad.extra.get_mut("ema").unwrap().insert("x".into(), t(&[f32::INFINITY]));
+    assert!(matches!(mgr.save(&bad), Err(TrainError::NonFiniteCheckpoint { .. })));
+    assert_eq!(mgr.list().unwrap().len(), 1);
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2, "no temp leftovers");
+    assert_eq!(mgr.latest().unwrap(), Some(dir.path().join("step-0000000001")));
+}
+
+#[test]
+fn bad_extra_set_names_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    let mut ck = sample(1);
+    ck.extra.insert("../evil".into(), TensorMap::new());
+    assert!(matches!(mgr.save(&ck), Err(TrainError::Config { .. })));
+}
+
+#[test]
+fn loading_into_vars_checks_names_and_shapes() {
+    let ck = sample(1);
+    let good = vec![
+        ("backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap()),
+        ("head.b".to_string(), Var::zeros(1, DType::F32, &Device::Cpu).unwrap()),
+    ];
+    load_into_vars(&ck.model, &good, "model").unwrap();
+    assert_eq!(bits(good[0].1.as_tensor()), bits(&ck.model["backbone.w"]));
+    let missing = vec![("backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap())];
+    assert!(matches!(load_into_vars(&ck.model, &missing, "model"), Err(TrainError::CheckpointMismatch { .. })));
+    let shape = vec![
+        ("backbone.w".to_string(), Var::zeros(4, DType::F32, &Device::Cpu).unwrap()),
+        ("head.b".to_string(), Var::zeros(1, DType::F32, &Device::Cpu).unwrap()),
+    ];
+    assert!(matches!(load_into_vars(&ck.model, &shape, "model"), Err(TrainError::CheckpointMismatch { .. })));
+}
