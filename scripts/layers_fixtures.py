@@ -592,6 +592,22 @@ def fx_dcn():
     save("dcn.safetensors", d)
 
 
+def fx_resnet_pth():
+    """A real torchvision state_dict saved with torch.save (fp16 floats, int64 counters, the fc
+    head): the stem and layer1 of ResNet-18, enough for a C2-only backbone."""
+    m = torchvision.models.resnet18(weights=None)
+    m.load_state_dict(det_state_dict(m))
+    keep = {k: v for k, v in m.state_dict().items() if k.split(".")[0] in ("conv1", "bn1", "layer1", "fc")}
+    half = {k: (v.half() if v.is_floating_point() else v) for k, v in keep.items()}
+    torch.save(half, os.path.join(OUT, "resnet18_c2_fp16.pth"))
+    m.load_state_dict({k: (half[k].float() if k in half and half[k].is_floating_point() else v) for k, v in m.state_dict().items()})
+    m.eval()
+    x = rnd(1, 3, 40, 52)
+    with torch.no_grad():
+        c2 = resnet_features(m, x)[0]
+    save("resnet18_pth.safetensors", {"x": x, "c2": c2})
+
+
 if __name__ == "__main__":
     torch.set_num_threads(2)
     fx_ops()
@@ -601,3 +617,4 @@ if __name__ == "__main__":
     fx_resnet()
     fx_necks()
     fx_dcn()
+    fx_resnet_pth()

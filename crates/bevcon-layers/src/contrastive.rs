@@ -84,7 +84,7 @@ pub fn contrastive_loss(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], cfg: &Contr
     if frame_ids.len() != n {
         return Err(shape_err(OP, "frame_ids", format!("{n} ids"), &[frame_ids.len()]));
     }
-    if !(cfg.tau > 0.0) {
+    if cfg.tau.is_nan() || cfg.tau <= 0.0 {
         return Err(config_err("ContrastiveConfig", format!("tau must be > 0, got {}", cfg.tau)));
     }
     // A zero that keeps the graph: `x * 0.0` (an affine with mul 0) is pruned from candle's

@@ -396,6 +396,7 @@ impl BevResNet {
         }
         let mut cur = cfg.in_channels;
         let mut stages = Vec::new();
+        #[allow(clippy::needless_range_loop)]
         for i in 0..ns {
             let mut blocks = Vec::new();
             for j in 0..cfg.num_layers[i] {

@@ -46,6 +46,7 @@ pub struct MapGeom {
 /// - `point_weight`: optional (P), multiplied into the corner weights (differentiable).
 ///
 /// Output: (P, C). Gradients flow to `table`, `x`, `y` and `point_weight`.
+#[allow(clippy::too_many_arguments)]
 pub fn gather_bilinear(table: &Tensor, x: &Tensor, y: &Tensor, base: &Tensor, geom: MapGeom, mode: OutOfBounds, point_weight: Option<&Tensor>, chunk: usize) -> Result<Tensor> {
     let td = check_rank("gather_bilinear", "table", table, 2, "(T, C)")?;
     let p = x.dim(0)?;

@@ -1,4 +1,5 @@
 //! Integration tests of bevcon-layers (one binary: fewer links on slow machines).
+#![allow(clippy::cloned_ref_to_slice_refs, clippy::needless_range_loop)]
 
 mod common;
 mod ops;

@@ -312,3 +312,38 @@ fn batchnorm_running_stats_live_in_the_varmap_and_survive_save_and_load() {
     ema.set(&((ema.as_tensor() * 0.999).unwrap() + (online.clone() * 0.001).unwrap()).unwrap()).unwrap();
     assert_close(m2.batch_norms()[0].running_var().as_tensor(), &online, 1e-6, 0.0, "EMA update reaches the module's buffer");
 }
+
+#[test]
+fn torchvision_pth_with_fp16_weights_loads_into_a_c2_only_backbone() {
+    let fx = Fx::load("resnet18_pth.safetensors");
+    // out_indices [0]: only the stem and layer1 are built, so exactly those keys are required;
+    // `fc.*` is ignored and `num_batches_tracked` never required.
+    let cfg = ResNetConfig { depth: 18, out_indices: vec![0], ..Default::default() };
+    let m = load_checked(fixture_path("resnet18_c2_fp16.pth"), ResNet::IGNORED_KEYS, DType::F32, &Device::Cpu, |vb| ResNet::new(&cfg, vb)).unwrap();
+    let c = m.forward_t(&fx.t("x"), false).unwrap();
+    assert_close(&c[0], &fx.t("c2"), 1e-4, 1e-4, "C2 from the .pth");
+    // the same file is rejected by a deeper backbone, naming what is missing
+    let deep = ResNetConfig { depth: 18, out_indices: vec![0, 1], ..Default::default() };
+    match load_checked(fixture_path("resnet18_c2_fp16.pth"), ResNet::IGNORED_KEYS, DType::F32, &Device::Cpu, |vb| ResNet::new(&deep, vb)) {
+        Err(LayerError::WeightKeys { missing, unexpected, .. }) => {
+            assert!(missing.contains(&"layer2.0.downsample.0.weight".to_string()), "{missing:?}");
+            assert!(unexpected.is_empty(), "{unexpected:?}");
+        }
+        other => panic!("expected a key error, got {:?}", other.map(|_| ())),
+    }
+    assert!(matches!(read_weights("weights.onnx", &Device::Cpu), Err(LayerError::WeightFile { .. })));
+}
+
+/// candle.md: scatter_add backward is wrong; our sampling gathers with index_select, whose
+/// backward (index_add) accumulates every point that reads the same pixel.
+#[test]
+fn points_sharing_a_pixel_accumulate_their_gradients() {
+    use bevcon_layers::sampling::grid_sample;
+    let x = Var::from_tensor(&Tensor::ones((1, 1, 2, 2), DType::F32, &Device::Cpu).unwrap()).unwrap();
+    // five points all exactly at pixel (0, 0) (align_corners=true: grid -1, -1)
+    let grid = Tensor::full(-1f32, (1, 1, 5, 2), &Device::Cpu).unwrap();
+    let y = grid_sample(x.as_tensor(), &grid, true).unwrap();
+    let g = y.sum_all().unwrap().backward().unwrap();
+    let v: Vec<f32> = g.get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(v, vec![5.0, 0.0, 0.0, 0.0]);
+}
