@@ -47,7 +47,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     };
     let dataroot = dataroot.ok_or("--dataroot is required")?;
     let out = out.ok_or("--out is required")?;
+    let t = std::time::Instant::now();
     let nusc = bevcon_data::NuScenes::open(&dataroot, &version)?;
+    println!("Dataset open: {:.3}s", t.elapsed().as_secs_f64());
     let job = ResultsFileEval { results: results.ok_or("--results is required")?, split, cfg, out_dir: out.clone(), plots };
     let o = evaluate_results_file(&nusc, &job)?;
     print!("{}", outcome_text(&o));

@@ -18,6 +18,7 @@ pub mod algo;
 pub mod boxes;
 pub mod config;
 pub mod error;
+mod fastparse;
 pub mod loaders;
 pub mod metrics;
 pub mod npy;

@@ -27,12 +27,16 @@ pub struct EvalOutcome {
     pub gt_counts: FilterCounts,
     /// The box-convention warning, if it applies ([`convention_warning`]).
     pub warning: Option<String>,
+    /// Wall time of each phase (seconds), in order: `results` (read + validate), `ground
+    /// truth`, `filter`, `evaluate`, `write` (the phases a caller ran).
+    pub timings: Vec<(&'static str, f64)>,
 }
 
 /// Evaluates an in-memory submission against a split's ground truth (results selection,
 /// ego distances, filters, [`evaluate`]). Nothing is written.
 pub fn evaluate_submission(sub: Submission, gt: GroundTruth, cfg: &DetectionConfig) -> Result<EvalOutcome> {
     cfg.validate()?;
+    let t = std::time::Instant::now();
     let tokens = gt.sample_tokens();
     let mut pred = select_split(sub.results, &tokens, gt.predefined)?;
     let mut gt_boxes = gt.boxes;
@@ -40,9 +44,12 @@ pub fn evaluate_submission(sub: Submission, gt: GroundTruth, cfg: &DetectionConf
     add_center_dist(&mut gt_boxes, &gt.samples);
     let pred_counts = filter_eval_boxes(&mut pred, &gt.samples, cfg);
     let gt_counts = filter_eval_boxes(&mut gt_boxes, &gt.samples, cfg);
+    let t_filter = t.elapsed().as_secs_f64();
+    let t = std::time::Instant::now();
     let (metrics, details) = evaluate(&gt_boxes, &pred, cfg);
     let warning = convention_warning(&metrics);
-    Ok(EvalOutcome { metrics, details, meta: sub.meta, pred_counts, gt_counts, warning })
+    let timings = vec![("filter", t_filter), ("evaluate", t.elapsed().as_secs_f64())];
+    Ok(EvalOutcome { metrics, details, meta: sub.meta, pred_counts, gt_counts, warning, timings })
 }
 
 /// What [`evaluate_results_file`] reads and writes.
@@ -66,10 +73,18 @@ pub fn evaluate_results_file(nusc: &bevcon_data::NuScenes, job: &ResultsFileEval
     job.cfg.validate()?;
     let max_boxes = job.cfg.max_boxes_per_sample.get();
     let max_boxes = if max_boxes >= 0.0 { max_boxes as usize } else { 0 };
+    let t = std::time::Instant::now();
     let sub = read_results(&job.results, max_boxes)?;
+    let t_results = t.elapsed().as_secs_f64();
+    let t = std::time::Instant::now();
     let gt = load_gt(nusc, &job.split)?;
-    let outcome = evaluate_submission(sub, gt, &job.cfg)?;
+    let t_gt = t.elapsed().as_secs_f64();
+    let mut outcome = evaluate_submission(sub, gt, &job.cfg)?;
+    let t = std::time::Instant::now();
     write_outputs(&job.out_dir, &outcome, &job.cfg, job.plots)?;
+    outcome.timings.insert(0, ("results", t_results));
+    outcome.timings.insert(1, ("ground truth", t_gt));
+    outcome.timings.push(("write", t.elapsed().as_secs_f64()));
     Ok(outcome)
 }
 
@@ -94,5 +109,9 @@ pub fn outcome_text(o: &EvalOutcome) -> String {
         ));
     }
     s.push_str(&crate::report::format_table(&o.metrics));
+    if !o.timings.is_empty() {
+        let parts: Vec<String> = o.timings.iter().map(|(k, v)| format!("{k} {v:.3}s")).collect();
+        s.push_str(&format!("Phases: {}\n", parts.join(", ")));
+    }
     s
 }

@@ -19,7 +19,8 @@
 //! its first position and its last value, like a Python dict.
 //!
 //! Speed: one pass over the bytes finds each sample's span, then the samples are parsed in
-//! parallel.
+//! parallel, each by a fast parser for well-formed boxes ([`crate::fastparse`]) that hands
+//! anything unusual (and every error) to the serde-based parser here.
 
 use crate::boxes::{intern_attribute, DetectionBox, EvalBoxes};
 use crate::error::{EvalError, Result};
@@ -89,7 +90,10 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
         .map(|(token, (span, special))| {
             let (span, special) = (*span, *special);
             let raw = &bytes[span.0..span.1];
-            let boxes = if special {
+            let fast = crate::fastparse::parse_sample(token, raw);
+            let boxes = if let Some(b) = fast {
+                b
+            } else if special {
                 let clean = sanitize_non_finite(raw).unwrap_or_else(|| raw.to_vec());
                 parse_sample(token, &clean)?
             } else {
@@ -281,56 +285,63 @@ impl Scanner<'_> {
         }
     }
 
-    /// Skips one value; returns its span and whether it holds a bare NaN / Infinity.
+    /// Skips one value; returns its span and whether it may hold a bare NaN / Infinity
+    /// (conservatively: whether an `N` or `I` occurs in it, strings included).
     fn skip_value(&mut self) -> Result<(Span, bool), String> {
         self.ws();
         let start = self.i;
-        let mut depth = 0usize;
-        let mut special = false;
-        loop {
-            let Some(c) = self.peek() else {
-                return Err(self.err("unexpected end of file"));
-            };
-            match c {
-                b'"' => {
-                    self.i += 1;
-                    loop {
-                        match self.peek() {
-                            None => return Err(self.err("unterminated string")),
-                            Some(b'\\') => self.i += 2,
-                            Some(b'"') => {
-                                self.i += 1;
-                                break;
-                            }
-                            Some(_) => self.i += 1,
+        let b = self.b;
+        match self.peek() {
+            None => return Err(self.err("unexpected end of file")),
+            Some(b'"') => {
+                self.string()?;
+            }
+            Some(open @ (b'[' | b'{')) => {
+                let close = if open == b'[' { b']' } else { b'}' };
+                let n = b.len();
+                let mut i = self.i + 1;
+                let mut depth = 1usize;
+                loop {
+                    // Only quotes and this container's brackets matter for its extent.
+                    while i < n && b[i] != b'"' && b[i] != open && b[i] != close {
+                        i += 1;
+                    }
+                    if i >= n {
+                        self.i = n;
+                        return Err(self.err("unexpected end of file"));
+                    }
+                    let c = b[i];
+                    i += 1;
+                    if c == b'"' {
+                        while i < n && b[i] != b'"' {
+                            i += if b[i] == b'\\' { 2 } else { 1 };
+                        }
+                        i += 1;
+                    } else if c == open {
+                        depth += 1;
+                    } else {
+                        depth -= 1;
+                        if depth == 0 {
+                            break;
                         }
                     }
-                    if depth == 0 {
-                        break;
-                    }
-                    continue;
                 }
-                b'{' | b'[' => depth += 1,
-                b'}' | b']' => {
-                    if depth == 0 {
-                        break; // end of a scalar inside the parent
-                    }
-                    depth -= 1;
-                    if depth == 0 {
-                        self.i += 1;
-                        break;
-                    }
-                }
-                b',' if depth == 0 => break,
-                b' ' | b'\n' | b'\r' | b'\t' if depth == 0 => break,
-                b'N' | b'I' => special = true,
-                _ => {}
+                self.i = i.min(n);
             }
-            self.i += 1;
+            Some(_) => {
+                while let Some(c) = self.peek() {
+                    if matches!(c, b',' | b'}' | b']' | b' ' | b'\n' | b'\r' | b'\t') {
+                        break;
+                    }
+                    self.i += 1;
+                }
+                if self.i == start {
+                    return Err(self.err("expected a value"));
+                }
+            }
         }
-        if self.i == start {
-            return Err(self.err("expected a value"));
-        }
+        let span = &b[start..self.i];
+        let special = span.contains(&b'N') || span.contains(&b'I');
         Ok(((start, self.i), special))
     }
 }
