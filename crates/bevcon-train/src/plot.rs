@@ -103,6 +103,18 @@ fn bounds(series: &Series, positive_only: bool) -> Option<(f64, f64, f64, f64)> 
 
 type DynErr = Box<dyn std::error::Error>;
 
+/// A compact axis label: up to 4 decimals without trailing zeros, or scientific notation for
+/// very small or large magnitudes.
+fn short_number(y: f64) -> String {
+    let a = y.abs();
+    if a != 0.0 && !(1e-3..1e4).contains(&a) {
+        return format!("{y:.1e}");
+    }
+    let s = format!("{y:.4}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    s.to_string()
+}
+
 macro_rules! draw_lines {
     ($chart:expr, $series:expr, $filter:expr) => {{
         for (i, (name, pts)) in $series.iter().enumerate() {
@@ -127,14 +139,18 @@ where
     };
     let mut builder = ChartBuilder::on(area);
     builder.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(40).y_label_area_size(70);
+    let xfmt = |x: &f64| format!("{x:.0}");
     if log_scale {
+        // Whole decades, so that the axis always has labelled ticks.
+        let (y0, y1) = (10f64.powf(y0.log10().floor()), 10f64.powf(y1.log10().ceil()));
+        let (y0, y1) = (y0 * 0.9, if y1 > y0 { y1 } else { y0 * 10.0 } * 1.1);
         let mut chart = builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?;
-        chart.configure_mesh().x_desc("step").y_desc("value (log)").draw()?;
+        chart.configure_mesh().x_desc("step").y_desc("value (log)").x_label_formatter(&xfmt).y_labels(6).y_label_formatter(&|y: &f64| short_number(*y)).draw()?;
         draw_lines!(chart, series, |&(_, y): &(f64, f64)| y > 0.0);
     } else {
         let pad = (y1 - y0) * 0.05;
         let mut chart = builder.build_cartesian_2d::<RangedCoordf64, RangedCoordf64>((x0..x1).into(), ((y0 - pad)..(y1 + pad)).into())?;
-        chart.configure_mesh().x_desc("step").y_desc("value").draw()?;
+        chart.configure_mesh().x_desc("step").y_desc("value").x_label_formatter(&xfmt).draw()?;
         draw_lines!(chart, series, |_: &(f64, f64)| true);
     }
     Ok(())
