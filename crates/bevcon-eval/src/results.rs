@@ -27,7 +27,6 @@ use crate::error::{EvalError, Result};
 use crate::pyjson::{sanitize_non_finite, PyFloat, PyJson};
 use bevcon_data::boxes::DetectionClass;
 use indexmap::IndexMap;
-use rayon::prelude::*;
 use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use std::cell::Cell;
 use std::fmt;
@@ -63,15 +62,47 @@ pub fn read_results(path: &Path, max_boxes_per_sample: usize) -> Result<Submissi
 /// Parses and validates a results file's bytes (`path` only names it in errors).
 pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> Result<Submission> {
     let json_err = |message: String| EvalError::Json { path: path.to_path_buf(), message };
-    let top = scan_top(bytes).map_err(json_err)?;
+    // The scan runs on one thread and hands batches of samples to the others as it goes.
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<DetectionBox>>)>();
+    let mut scanned: Option<Result<Top, String>> = None;
+    rayon::scope(|sc| {
+        let spawn = |batch: Vec<(usize, String, Span, bool)>| {
+            let tx = tx.clone();
+            sc.spawn(move |_| {
+                for (k, token, span, special) in batch {
+                    // A send fails only when the receiver is gone, i.e. never here.
+                    let _ = tx.send((k, parse_entry(&token, bytes, span, special, max_boxes_per_sample)));
+                }
+            });
+        };
+        let mut batch = Vec::new();
+        let mut on_entry = |k: usize, token: &str, span: Span, special: bool| {
+            batch.push((k, token.to_string(), span, special));
+            if batch.len() >= 16 {
+                spawn(std::mem::take(&mut batch));
+            }
+        };
+        scanned = Some(scan_top(bytes, &mut on_entry));
+        spawn(batch);
+    });
+    drop(tx);
+    let top = scanned.unwrap_or_else(|| Err("scan did not run".into())).map_err(json_err)?;
+    let mut parsed: Vec<Option<Result<Vec<DetectionBox>>>> = (0..top.entries.len()).map(|_| None).collect();
+    for (k, r) in rx {
+        if let Some(slot) = parsed.get_mut(k) {
+            *slot = Some(r);
+        }
+    }
     let (meta_span, meta_special) =
         top.meta.ok_or_else(|| EvalError::ResultsLayout("no field `meta`".into()))?;
-    let entries = top.results.ok_or_else(|| {
-        EvalError::ResultsLayout("no field `results` (the result format changed: see the nuScenes detection docs)".into())
-    })?;
+    let Some(generation) = top.results_generation else {
+        return Err(EvalError::ResultsLayout(
+            "no field `results` (the result format changed: see the nuScenes detection docs)".into(),
+        ));
+    };
     let meta_bytes = &bytes[meta_span.0..meta_span.1];
     let meta: serde_json::Value = if meta_special {
-        serde_json::from_slice(&sanitize_non_finite(meta_bytes).unwrap_or_default())
+        serde_json::from_slice(&sanitize_non_finite(meta_bytes).unwrap_or_else(|| meta_bytes.to_vec()))
     } else {
         serde_json::from_slice(meta_bytes)
     }
@@ -79,45 +110,39 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
     if !meta.is_object() {
         return Err(EvalError::ResultsLayout("`meta` must be an object".into()));
     }
-    // Python dict semantics for repeated keys: first position, last value.
-    let mut samples: IndexMap<String, ((usize, usize), bool)> = IndexMap::with_capacity(entries.len());
-    for (k, span, special) in entries {
-        samples.insert(k, (span, special));
+    // Python dict semantics: the last `results` object counts; a repeated sample key keeps its
+    // first position and its last value.
+    let mut order: IndexMap<&str, usize> = IndexMap::new();
+    for (k, (g, token)) in top.entries.iter().enumerate() {
+        if *g == generation {
+            order.insert(token.as_str(), k);
+        }
     }
-    let samples: Vec<(String, (Span, bool))> = samples.into_iter().collect();
-    let parsed: Vec<Result<Vec<DetectionBox>>> = samples
-        .par_iter()
-        .map(|(token, (span, special))| {
-            let (span, special) = (*span, *special);
-            let raw = &bytes[span.0..span.1];
-            let fast = crate::fastparse::parse_sample(token, raw);
-            let boxes = if let Some(b) = fast {
-                b
-            } else if special {
-                let clean = sanitize_non_finite(raw).unwrap_or_else(|| raw.to_vec());
-                parse_sample(token, &clean)?
-            } else {
-                parse_sample(token, raw)?
-            };
-            if boxes.len() > max_boxes_per_sample {
-                return Err(EvalError::ResultsBox {
-                    sample: token.clone(),
-                    box_index: None,
-                    message: format!(
-                        "{} boxes; at most {max_boxes_per_sample} per sample are allowed",
-                        boxes.len()
-                    ),
-                });
-            }
-            Ok(boxes)
-        })
-        .collect();
     let mut results = EvalBoxes::new();
-    results.samples.reserve(samples.len());
-    for ((token, _), boxes) in samples.into_iter().zip(parsed) {
-        results.samples.insert(token, boxes?);
+    results.samples.reserve(order.len());
+    for (token, k) in order {
+        let boxes = parsed[k].take().unwrap_or_else(|| Err(EvalError::ResultsLayout(format!("sample {token} was not parsed"))))?;
+        results.samples.insert(token.to_string(), boxes);
     }
     Ok(Submission { meta: PyJson::from_serde(&meta), results })
+}
+
+/// Parses one sample's list: the fast parser first, the validating one for anything else.
+fn parse_entry(token: &str, bytes: &[u8], span: Span, special: bool, max_boxes: usize) -> Result<Vec<DetectionBox>> {
+    let raw = &bytes[span.0..span.1];
+    let boxes = match crate::fastparse::parse_sample(token, raw) {
+        Some(b) => b,
+        None if special => parse_sample(token, &sanitize_non_finite(raw).unwrap_or_else(|| raw.to_vec()))?,
+        None => parse_sample(token, raw)?,
+    };
+    if boxes.len() > max_boxes {
+        return Err(EvalError::ResultsBox {
+            sample: token.to_string(),
+            box_index: None,
+            message: format!("{} boxes; at most {max_boxes} per sample are allowed", boxes.len()),
+        });
+    }
+    Ok(boxes)
 }
 
 /// Writes a submission compactly (bare `NaN` for unknown velocities, as Python's `json`
@@ -219,7 +244,10 @@ type Span = (usize, usize);
 #[derive(Default)]
 struct Top {
     meta: Option<(Span, bool)>,
-    results: Option<Vec<(String, Span, bool)>>,
+    /// Every `results` entry seen: (which `results` object, sample token).
+    entries: Vec<(usize, String)>,
+    /// The index of the last `results` object, if any.
+    results_generation: Option<usize>,
 }
 
 struct Scanner<'a> {
@@ -346,7 +374,9 @@ impl Scanner<'_> {
     }
 }
 
-fn scan_top(b: &[u8]) -> Result<Top, String> {
+/// Scans the top-level object; calls `on_entry(k, token, span, special)` for the `k`-th entry
+/// of any `results` object as soon as it is found.
+fn scan_top(b: &[u8], on_entry: &mut dyn FnMut(usize, &str, Span, bool)) -> Result<Top, String> {
     let mut s = Scanner { b, i: 0 };
     let mut top = Top::default();
     s.expect(b'{')?;
@@ -363,7 +393,8 @@ fn scan_top(b: &[u8]) -> Result<Top, String> {
                     return Err(s.err("`results` must be an object {sample_token: [boxes]}"));
                 }
                 s.i += 1;
-                let mut entries = Vec::new();
+                let generation = top.results_generation.map_or(0, |g| g + 1);
+                top.results_generation = Some(generation);
                 s.ws();
                 if s.peek() == Some(b'}') {
                     s.i += 1;
@@ -372,7 +403,8 @@ fn scan_top(b: &[u8]) -> Result<Top, String> {
                         let token = s.string()?;
                         s.expect(b':')?;
                         let (span, special) = s.skip_value()?;
-                        entries.push((token, span, special));
+                        on_entry(top.entries.len(), &token, span, special);
+                        top.entries.push((generation, token));
                         s.ws();
                         match s.peek() {
                             Some(b',') => s.i += 1,
@@ -384,7 +416,6 @@ fn scan_top(b: &[u8]) -> Result<Top, String> {
                         }
                     }
                 }
-                top.results = Some(entries);
             } else {
                 let v = s.skip_value()?;
                 if key == "meta" {
@@ -787,6 +818,19 @@ mod tests {
         let sub = parse(&text).unwrap();
         assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), vec![T1, T2]);
         assert_eq!(sub.results.get(T1).len(), 1);
+    }
+
+    #[test]
+    fn repeated_results_object_keeps_the_last_one() {
+        let text = format!(r#"{{"results": {{"{T2}": []}}, "meta": {{}}, "results": {{"{T1}": [{}]}}}}"#, box_json(T1, ""));
+        let sub = parse(&text).unwrap();
+        assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), vec![T1]);
+        // Many samples (several parse batches) come back in file order.
+        let many: Vec<String> = (0..100).map(|i| format!("{i:032x}")).collect();
+        let body: Vec<String> = many.iter().rev().map(|t| format!(r#""{t}": [{}]"#, box_json(t, ""))).collect();
+        let sub = parse(&file(&body.join(", "))).unwrap();
+        let want: Vec<&str> = many.iter().rev().map(|s| s.as_str()).collect();
+        assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), want);
     }
 
     #[test]
