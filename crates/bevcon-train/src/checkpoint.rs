@@ -443,3 +443,38 @@ impl CheckpointManager {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hex_round_trips_and_rejects_bad_input() {
+        let b = vec![0u8, 15, 16, 255];
+        assert_eq!(hex(&b), "000f10ff");
+        assert_eq!(unhex("000f10ff"), Some(b));
+        assert_eq!(unhex("abc"), None);
+        assert_eq!(unhex("zz"), None);
+        assert_eq!(unhex(""), Some(vec![]));
+    }
+
+    #[test]
+    fn step_folder_names_parse_only_in_the_exact_form() {
+        assert_eq!(checkpoint_name(42), "step-0000000042");
+        assert_eq!(parse_step("step-0000000042"), Some(42));
+        assert_eq!(parse_step("step-42"), None);
+        assert_eq!(parse_step(".tmp-step-0000000042-1"), None);
+        assert_eq!(parse_step("step-00000000x2"), None);
+    }
+
+    #[test]
+    fn finiteness_check_sees_nan_and_inf_and_ignores_integers() {
+        let d = Device::Cpu;
+        assert!(tensor_is_finite(&Tensor::new(&[1f32, 2.0], &d).unwrap()).unwrap());
+        assert!(!tensor_is_finite(&Tensor::new(&[1f32, f32::NAN], &d).unwrap()).unwrap());
+        assert!(!tensor_is_finite(&Tensor::new(&[f32::NEG_INFINITY, 0.0], &d).unwrap()).unwrap());
+        assert!(!tensor_is_finite(&Tensor::new(&[f32::INFINITY, f32::NEG_INFINITY], &d).unwrap()).unwrap());
+        assert!(tensor_is_finite(&Tensor::new(&[u32::MAX], &d).unwrap()).unwrap());
+        assert!(tensor_is_finite(&Tensor::new(&[f32::MAX, f32::MAX], &d).unwrap()).unwrap());
+    }
+}

@@ -8,6 +8,10 @@
 //! its named variables (`Vec<(String, candle_core::Var)>`, e.g. [`named_vars`] of a
 //! `candle_nn::VarMap`); data through [`DataSource`]. See `docs/training.md`.
 
+// `u64::is_multiple_of` needs Rust 1.87; the workspace supports 1.85.
+#![allow(clippy::manual_is_multiple_of)]
+#![warn(missing_docs)]
+
 pub mod checkpoint;
 pub mod clip;
 pub mod error;

@@ -183,3 +183,29 @@ pub fn plot_series(losses: &Series, metrics: &Series, out: &Path, cfg: &PlotConf
     };
     draw().map_err(err)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn axis_labels_are_short() {
+        assert_eq!(short_number(0.30000000000000004), "0.3");
+        assert_eq!(short_number(2.0), "2");
+        assert_eq!(short_number(0.0), "0");
+        assert_eq!(short_number(1.5e-5), "1.5e-5");
+        assert_eq!(short_number(12345.0), "1.2e4");
+    }
+
+    #[test]
+    fn non_finite_points_are_left_out_of_series() {
+        let recs: Vec<Value> = vec![
+            serde_json::json!({"kind": "train", "step": 1, "loss": {"total": 1.0}}),
+            serde_json::json!({"kind": "train", "step": 2, "loss": {"total": null}}),
+            serde_json::json!({"kind": "other", "step": 3}),
+        ];
+        let (l, m) = series_from_records(&recs);
+        assert_eq!(l, vec![("total".to_string(), vec![(1.0, 1.0)])]);
+        assert!(m.is_empty());
+    }
+}
