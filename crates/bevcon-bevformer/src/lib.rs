@@ -1,1 +1,37 @@
-//! The BEVFormer family.
+//! # bevcon-bevformer
+//!
+//! The BEVFormer family (`shared/spec/families.md`, "BEVFormer") on bevcon-core's traits:
+//!
+//! - [`image`]: ResNet + FPN image encoder ([`build_encoder`]);
+//! - [`view`]: learned BEV queries, positional/camera/level embeddings and the encoder of
+//!   [`encoder`] (TSA -> LN -> SCA -> LN -> FFN -> LN), every layer's BEV returned;
+//! - [`head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
+//!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding ([`box_code`]);
+//! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
+//! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
+//! - [`profile`]: opt-in per-module forward timers.
+//!
+//! Parameter names follow the reference checkpoint (`img_backbone.`, `img_neck.`,
+//! `pts_bbox_head.transformer.encoder.layers.0.attentions.0.sampling_offsets.weight`, ...).
+
+pub mod assign;
+pub mod attention;
+pub mod box_code;
+pub mod config;
+pub mod decoder;
+pub mod encoder;
+pub mod error;
+pub mod geometry;
+pub mod head;
+pub mod image;
+pub mod model;
+pub mod nn;
+pub mod profile;
+pub mod view;
+
+pub use config::BevFormerConfig;
+pub use error::{BevFormerError, Result};
+pub use head::BevFormerHead;
+pub use image::{build_encoder, BevFormerImageEncoder};
+pub use model::BevFormer;
+pub use view::BevFormerView;

@@ -1,0 +1,282 @@
+//! The detection head (`pts_bbox_head` minus the BEV encoder): learned object queries, the DETR
+//! decoder with iterative box refinement, per-layer classification and regression branches,
+//! Hungarian-matched focal + L1 losses on every decoder layer, and NMS-free top-k decoding.
+
+use bevcon_core::detector::{Detection, DetectionHead, LossTerms};
+use bevcon_core::targets::BoxTargets;
+use bevcon_core::view::{DenseBev, SceneRepr, ViewOutput};
+use bevcon_layers::losses::{l1_loss, one_hot, sigmoid_focal_loss, FocalConfig, Reduction};
+use bevcon_layers::norm::LayerNorm;
+use candle_core::{Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+use crate::assign::HungarianAssigner;
+use crate::attention::OffsetInit;
+use crate::box_code::{decode_box, encode_box};
+use crate::config::{BevFormerConfig, CODE_SIZE};
+use crate::decoder::DetrDecoderLayer;
+use crate::error::{check_dims, config_err, Result};
+use crate::nn::{inverse_sigmoid, Linear, LinearInit};
+use crate::profile::timed;
+
+/// `-log((1 - p) / p)` for p = 0.01: the classifier's initial bias.
+pub fn prior_bias(p: f64) -> f64 {
+    -((1.0 - p) / p).ln()
+}
+
+/// cls branch: (Linear, LN, ReLU) x 2 -> Linear(num_classes). Names `0`, `1`, `3`, `4`, `6`.
+#[derive(Debug, Clone)]
+struct ClsBranch {
+    fc0: Linear,
+    ln1: LayerNorm,
+    fc3: Linear,
+    ln4: LayerNorm,
+    fc6: Linear,
+}
+
+impl ClsBranch {
+    fn new(c: usize, ncls: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc0: Linear::new(c, c, LinearInit::Torch, vb.pp("0"))?,
+            ln1: LayerNorm::new(c, 1e-5, vb.pp("1"))?,
+            fc3: Linear::new(c, c, LinearInit::Torch, vb.pp("3"))?,
+            ln4: LayerNorm::new(c, 1e-5, vb.pp("4"))?,
+            fc6: Linear::new(c, ncls, LinearInit::TorchConstBias(prior_bias(0.01)), vb.pp("6"))?,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.ln1.forward(&self.fc0.forward(x)?)?.relu()?;
+        let x = self.ln4.forward(&self.fc3.forward(&x)?)?.relu()?;
+        self.fc6.forward(&x)
+    }
+}
+
+/// reg branch: (Linear, ReLU) x 2 -> Linear(10). Names `0`, `2`, `4`.
+#[derive(Debug, Clone)]
+struct RegBranch {
+    fc0: Linear,
+    fc2: Linear,
+    fc4: Linear,
+}
+
+impl RegBranch {
+    fn new(c: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc0: Linear::new(c, c, LinearInit::Torch, vb.pp("0"))?,
+            fc2: Linear::new(c, c, LinearInit::Torch, vb.pp("2"))?,
+            fc4: Linear::new(c, CODE_SIZE, LinearInit::Torch, vb.pp("4"))?,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.fc0.forward(x)?.relu()?;
+        let x = self.fc2.forward(&x)?.relu()?;
+        self.fc4.forward(&x)
+    }
+}
+
+/// Per-decoder-layer predictions.
+#[derive(Debug, Clone)]
+pub struct HeadOutputs {
+    /// `[B, Q, num_classes]` logits per decoder layer.
+    pub cls: Vec<Tensor>,
+    /// `[B, Q, 10]` box codes per decoder layer (metric centres, log sizes, sin/cos, velocity).
+    pub boxes: Vec<Tensor>,
+}
+
+/// The BEVFormer head. Names (under `pts_bbox_head.`): `query_embedding.weight` (Q, 2C: first
+/// half query_pos, second half query, as the reference's split), `transformer.reference_points`,
+/// `transformer.decoder.layers.{i}`, `cls_branches.{i}`, `reg_branches.{i}`.
+#[derive(Debug, Clone)]
+pub struct BevFormerHead {
+    cfg: BevFormerConfig,
+    query_embedding: Tensor,
+    reference_points: Linear,
+    layers: Vec<DetrDecoderLayer>,
+    cls_branches: Vec<ClsBranch>,
+    reg_branches: Vec<RegBranch>,
+    assigner: HungarianAssigner,
+}
+
+impl BevFormerHead {
+    /// Builds the head from `vb` = the `pts_bbox_head` node.
+    pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let c = cfg.embed_dims;
+        let nl = cfg.decoder.num_layers;
+        let tvb = vb.pp("transformer");
+        Ok(Self {
+            cfg: cfg.clone(),
+            query_embedding: vb.pp("query_embedding").get_with_hints((cfg.num_query, 2 * c), "weight", Init::Randn { mean: 0.0, stdev: 1.0 })?,
+            reference_points: Linear::new(c, 3, LinearInit::Xavier, tvb.pp("reference_points"))?,
+            layers: (0..nl).map(|i| DetrDecoderLayer::new(cfg, tvb.pp(format!("decoder.layers.{i}")))).collect::<Result<_>>()?,
+            cls_branches: (0..nl).map(|i| ClsBranch::new(c, cfg.num_classes, vb.pp(format!("cls_branches.{i}")))).collect::<Result<_>>()?,
+            reg_branches: (0..nl).map(|i| RegBranch::new(c, vb.pp(format!("reg_branches.{i}")))).collect::<Result<_>>()?,
+            assigner: HungarianAssigner::from_config(&cfg.loss),
+        })
+    }
+
+    /// The offset biases to grid-initialise.
+    pub fn offset_inits(&self) -> Vec<OffsetInit> {
+        self.layers.iter().flat_map(|l| l.offset_inits()).collect()
+    }
+
+    /// Runs the decoder on a BEV map. `bev`: `[B, C, H, W]` (the final encoder layer).
+    /// Returns per-layer logits `[B, Q, num_classes]` and box codes `[B, Q, 10]`.
+    pub fn forward(&self, bev: &Tensor, train: bool) -> Result<HeadOutputs> {
+        let c = self.cfg.embed_dims;
+        let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
+        let b = bev.dim(0)?;
+        check_dims(bev, "BevFormerHead bev", &[b, c, h, w])?;
+        let q = self.cfg.num_query;
+        let value = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
+        let query_pos = self.query_embedding.narrow(1, 0, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
+        let mut query = self.query_embedding.narrow(1, c, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
+        let mut reference = candle_nn::ops::sigmoid(&self.reference_points.forward(&query_pos)?)?; // [B, Q, 3]
+        let r = self.cfg.pc_range;
+        let mut out = HeadOutputs { cls: Vec::new(), boxes: Vec::new() };
+        for (l, layer) in self.layers.iter().enumerate() {
+            let ref_xy = reference.narrow(2, 0, 2)?.contiguous()?;
+            query = timed("decoder.layer", || layer.forward(&query, &query_pos, &value, &ref_xy, (h, w), train))?;
+            let (cls, tmp) = timed("decoder.branches", || Ok::<_, crate::BevFormerError>((self.cls_branches[l].forward(&query)?, self.reg_branches[l].forward(&query)?)))?;
+            let inv = inverse_sigmoid(&reference)?;
+            let xy = candle_nn::ops::sigmoid(&(tmp.narrow(2, 0, 2)? + inv.narrow(2, 0, 2)?)?)?;
+            let z = candle_nn::ops::sigmoid(&(tmp.narrow(2, 4, 1)? + inv.narrow(2, 2, 1)?)?)?;
+            let cx = xy.narrow(2, 0, 1)?.affine(r[3] - r[0], r[0])?;
+            let cy = xy.narrow(2, 1, 1)?.affine(r[4] - r[1], r[1])?;
+            let cz = z.affine(r[5] - r[2], r[2])?;
+            let code = Tensor::cat(&[&cx, &cy, &tmp.narrow(2, 2, 2)?, &cz, &tmp.narrow(2, 5, 5)?], D::Minus1)?;
+            reference = Tensor::cat(&[&xy, &z], D::Minus1)?.detach();
+            out.cls.push(cls);
+            out.boxes.push(code);
+        }
+        Ok(out)
+    }
+
+    /// Losses of given head outputs (see [`DetectionHead::losses`]): terms `d{l}.cls`,
+    /// `d{l}.bbox` for every decoder layer l.
+    pub fn losses_of(&self, out: &HeadOutputs, targets: &[BoxTargets]) -> Result<LossTerms> {
+        let ncls = self.cfg.num_classes;
+        let q = self.cfg.num_query;
+        let b = targets.len();
+        let mut gts = Vec::with_capacity(b);
+        for t in targets {
+            t.check()?;
+            let rows: Vec<Vec<f32>> = t.boxes.to_dtype(candle_core::DType::F32)?.to_vec2()?;
+            let mut codes = Vec::with_capacity(rows.len());
+            for r in &rows {
+                let a: [f32; 9] = [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]];
+                codes.push(encode_box(&a));
+            }
+            if let Some(&l) = t.labels.iter().find(|&&l| l as usize >= ncls) {
+                return Err(config_err("targets.labels", format!("label {l} >= num_classes {ncls}")));
+            }
+            gts.push((codes, t.labels.clone(), t.velocity_valid.clone()));
+        }
+        let num_pos: usize = gts.iter().map(|g| g.1.len()).sum();
+        let avg = (num_pos as f64).max(1.0);
+        let cw = &self.cfg.loss.code_weights;
+        let focal = FocalConfig { alpha: self.cfg.loss.focal_alpha, gamma: self.cfg.loss.focal_gamma, reduction: Reduction::Mean, loss_weight: self.cfg.loss.cls_weight };
+        let mut terms = LossTerms::default();
+        for (l, (cls, code)) in out.cls.iter().zip(&out.boxes).enumerate() {
+            check_dims(cls, "HeadOutputs cls", &[b, q, ncls])?;
+            check_dims(code, "HeadOutputs boxes", &[b, q, CODE_SIZE])?;
+            let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+            let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+            let mut labels = vec![ncls as u32; b * q];
+            let mut tgt = vec![0f32; b * q * CODE_SIZE];
+            let mut wts = vec![0f32; b * q * CODE_SIZE];
+            for (s, (codes, gl, vv)) in gts.iter().enumerate() {
+                let pairs = timed("loss.match", || {
+                    self.assigner.assign(&cls_h[s * q * ncls..(s + 1) * q * ncls], ncls, &code_h[s * q * CODE_SIZE..(s + 1) * q * CODE_SIZE], gl, codes)
+                })?;
+                for (qi, j) in pairs {
+                    let row = s * q + qi;
+                    labels[row] = gl[j];
+                    for k in 0..CODE_SIZE {
+                        tgt[row * CODE_SIZE + k] = codes[j][k];
+                        let known = k < 8 || vv[j];
+                        wts[row * CODE_SIZE + k] = if known { cw[k] as f32 } else { 0.0 };
+                    }
+                }
+            }
+            let dev = cls.device();
+            let dt = cls.dtype();
+            let onehot = one_hot(&labels, ncls, dt, dev)?;
+            let loss_cls = sigmoid_focal_loss(&cls.reshape((b * q, ncls))?, &onehot, None, &focal, Some(avg))?;
+            let tgt = Tensor::from_vec(tgt, (b * q, CODE_SIZE), dev)?.to_dtype(dt)?;
+            let wts = Tensor::from_vec(wts, (b * q, CODE_SIZE), dev)?.to_dtype(dt)?;
+            let loss_bbox = (l1_loss(&code.reshape((b * q, CODE_SIZE))?, &tgt, Some(&wts), Reduction::Mean, Some(avg))? * self.cfg.loss.bbox_weight)?;
+            terms.push(format!("d{l}.cls"), loss_cls);
+            terms.push(format!("d{l}.bbox"), loss_bbox);
+        }
+        Ok(terms)
+    }
+
+    /// Decodes given head outputs (last layer; see [`DetectionHead::decode`]).
+    pub fn decode_of(&self, out: &HeadOutputs) -> Result<Vec<Vec<Detection>>> {
+        let (cls, code) = match (out.cls.last(), out.boxes.last()) {
+            (Some(c), Some(b)) => (c, b),
+            _ => return Err(config_err("decoder.num_layers", "no decoder output to decode")),
+        };
+        let ncls = self.cfg.num_classes;
+        let q = self.cfg.num_query;
+        let b = cls.dim(0)?;
+        check_dims(cls, "decode cls", &[b, q, ncls])?;
+        check_dims(code, "decode boxes", &[b, q, CODE_SIZE])?;
+        let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let pr = self.cfg.decode.post_center_range;
+        let mut all = Vec::with_capacity(b);
+        for s in 0..b {
+            let logits = &cls_h[s * q * ncls..(s + 1) * q * ncls];
+            let mut idx: Vec<usize> = (0..q * ncls).collect();
+            idx.sort_by(|&i, &j| logits[j].partial_cmp(&logits[i]).unwrap_or(std::cmp::Ordering::Equal));
+            let mut dets = Vec::new();
+            for &i in idx.iter().take(self.cfg.decode.max_num) {
+                let score = 1.0 / (1.0 + (-logits[i]).exp());
+                if let Some(th) = self.cfg.decode.score_threshold {
+                    if (score as f64) < th {
+                        continue;
+                    }
+                }
+                let qi = i / ncls;
+                let mut c = [0f32; CODE_SIZE];
+                c.copy_from_slice(&code_h[(s * q + qi) * CODE_SIZE..(s * q + qi + 1) * CODE_SIZE]);
+                let bx = decode_box(&c);
+                let inside = (0..3).all(|k| (bx[k] as f64) >= pr[k] && (bx[k] as f64) <= pr[k + 3]);
+                if inside {
+                    dets.push(Detection { bev_box: bx, label: (i % ncls) as u32, score });
+                }
+            }
+            all.push(dets);
+        }
+        Ok(all)
+    }
+}
+
+/// The final BEV map of a view output.
+pub(crate) fn final_bev(view: &ViewOutput) -> Result<&DenseBev> {
+    match &view.repr {
+        SceneRepr::Dense(d) if !d.layers.is_empty() => Ok(d),
+        _ => Err(config_err("view", "BEVFormer's head needs a dense BEV with at least one layer")),
+    }
+}
+
+impl DetectionHead for BevFormerHead {
+    fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> bevcon_core::Result<LossTerms> {
+        let d = final_bev(view)?;
+        let bev = d.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
+        if targets.len() != bev.dim(0)? {
+            return Err(bevcon_core::CoreError::Contract(format!("{} targets for a batch of {}", targets.len(), bev.dim(0)?)));
+        }
+        let out = timed("decoder", || self.forward(bev, train))?;
+        Ok(timed("loss", || self.losses_of(&out, targets))?)
+    }
+
+    fn decode(&self, view: &ViewOutput) -> bevcon_core::Result<Vec<Vec<Detection>>> {
+        let d = final_bev(view)?;
+        let bev = d.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
+        let out = self.forward(bev, false)?;
+        Ok(self.decode_of(&out)?)
+    }
+}

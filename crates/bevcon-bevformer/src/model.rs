@@ -1,0 +1,188 @@
+//! The whole detector: image encoder + view transform + head, with the reference's temporal
+//! training (a queue of previous frames whose BEV is computed without gradient in eval mode).
+
+use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, ImageEncoder};
+use bevcon_core::view::{History, ViewInput, ViewTransform};
+use candle_core::{Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+
+use crate::attention::OffsetInit;
+use crate::config::BevFormerConfig;
+use crate::error::{check_dims, config_err, Result};
+use crate::head::{final_bev, BevFormerHead};
+use crate::image::{build_encoder, BevFormerImageEncoder};
+use crate::view::BevFormerView;
+
+/// BEVFormer. Names from the root: `img_backbone.`, `img_neck.`, `pts_bbox_head.`.
+#[derive(Debug, Clone)]
+pub struct BevFormer {
+    cfg: BevFormerConfig,
+    encoder: BevFormerImageEncoder,
+    view: BevFormerView,
+    head: BevFormerHead,
+}
+
+impl BevFormer {
+    /// Builds the model from the root `vb`. For a fresh (not loaded) model call
+    /// [`BevFormer::init_weights`] afterwards, as the reference's `init_weights`.
+    pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            encoder: build_encoder(cfg, vb.clone())?,
+            view: BevFormerView::new(cfg, vb.pp("pts_bbox_head"))?,
+            head: BevFormerHead::new(cfg, vb.pp("pts_bbox_head"))?,
+        })
+    }
+
+    /// Builds a fresh model in `varmap` (created on `dev`, f32) and initialises it.
+    pub fn fresh(cfg: &BevFormerConfig, varmap: &VarMap, dev: &Device) -> Result<Self> {
+        let m = Self::new(cfg, VarBuilder::from_varmap(varmap, candle_core::DType::F32, dev))?;
+        m.init_weights(varmap)?;
+        Ok(m)
+    }
+
+    /// The reference's `init_weights` for what an `Init` hint cannot express: grid-initialised
+    /// sampling-offset biases of every deformable attention (TSA, SCA, decoder).
+    pub fn init_weights(&self, varmap: &VarMap) -> Result<()> {
+        let data = varmap.data().lock().map_err(|_| config_err("varmap", "poisoned lock"))?;
+        for oi in self.offset_inits() {
+            let var = data.get(&oi.name).ok_or_else(|| config_err("init_weights", format!("variable {} not in the varmap", oi.name)))?;
+            let n = var.elem_count();
+            let v = Tensor::from_vec(oi.values(n), var.shape(), var.device())?.to_dtype(var.dtype())?;
+            var.set(&v)?;
+        }
+        Ok(())
+    }
+
+    /// Every sampling-offset bias and its grid parameters.
+    pub fn offset_inits(&self) -> Vec<OffsetInit> {
+        let mut v = self.view.offset_inits();
+        v.extend(self.head.offset_inits());
+        v
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &BevFormerConfig {
+        &self.cfg
+    }
+    /// The image encoder.
+    pub fn image_encoder(&self) -> &BevFormerImageEncoder {
+        &self.encoder
+    }
+    /// The view transform.
+    pub fn bev_view(&self) -> &BevFormerView {
+        &self.view
+    }
+    /// The head.
+    pub fn bev_head(&self) -> &BevFormerHead {
+        &self.head
+    }
+}
+
+/// Row-major 4x4 product `a * b`.
+fn mat4_mul(a: &[f64], b: &[f64]) -> [f64; 16] {
+    let mut r = [0f64; 16];
+    for i in 0..4 {
+        for j in 0..4 {
+            r[i * 4 + j] = (0..4).map(|k| a[i * 4 + k] * b[k * 4 + j]).sum();
+        }
+    }
+    r
+}
+
+/// Row-major 4x4 inverse (Gauss-Jordan with partial pivoting); `None` when singular.
+fn mat4_inv(m: &[f64]) -> Option<[f64; 16]> {
+    let mut a = [[0f64; 8]; 4];
+    for i in 0..4 {
+        for j in 0..4 {
+            a[i][j] = m[i * 4 + j];
+        }
+        a[i][4 + i] = 1.0;
+    }
+    for col in 0..4 {
+        let piv = (col..4).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
+        if a[piv][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, piv);
+        let p = a[col][col];
+        for v in a[col].iter_mut() {
+            *v /= p;
+        }
+        for r in 0..4 {
+            if r != col {
+                let f = a[r][col];
+                if f != 0.0 {
+                    let src = a[col];
+                    for (v, s) in a[r].iter_mut().zip(src.iter()) {
+                        *v -= f * s;
+                    }
+                }
+            }
+        }
+    }
+    let mut r = [0f64; 16];
+    for i in 0..4 {
+        for j in 0..4 {
+            r[i * 4 + j] = a[i][4 + j];
+        }
+    }
+    Some(r)
+}
+
+/// `[B, 4, 4]` transforms from frame a to frame b given both to the current frame:
+/// `inv(b_to_cur) * a_to_cur`.
+pub fn relative_transform(a_to_cur: &Tensor, b_to_cur: &Tensor) -> Result<Tensor> {
+    let bsz = a_to_cur.dim(0)?;
+    check_dims(a_to_cur, "prev_to_cur", &[bsz, 4, 4])?;
+    check_dims(b_to_cur, "prev_to_cur", &[bsz, 4, 4])?;
+    let a: Vec<f64> = a_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
+    let b: Vec<f64> = b_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
+    let mut out = Vec::with_capacity(bsz * 16);
+    for s in 0..bsz {
+        let inv = mat4_inv(&b[s * 16..(s + 1) * 16]).ok_or_else(|| config_err("prev_to_cur", "singular transform"))?;
+        out.extend(mat4_mul(&inv, &a[s * 16..(s + 1) * 16]).iter().map(|&x| x as f32));
+    }
+    Ok(Tensor::from_vec(out, (bsz, 4, 4), a_to_cur.device())?)
+}
+
+impl BevFormer {
+    /// The previous frames' BEV (see [`Detector::history`]): the last `queue_length - 1`
+    /// previous frames, oldest first, each lifted in eval mode with the previous one as its
+    /// history, detached. `None` when `queue_length == 1` or there are no previous frames.
+    pub fn compute_history(&self, input: &DetectorInput) -> Result<Option<History>> {
+        if self.cfg.queue_length <= 1 || input.previous.is_empty() {
+            return Ok(None);
+        }
+        let keep = (self.cfg.queue_length - 1).min(input.previous.len());
+        let frames = &input.previous[input.previous.len() - keep..];
+        let mut last: Option<(Tensor, Tensor)> = None;
+        for (frame, to_cur) in frames {
+            let feats = self.encoder.run(&frame.images, false)?;
+            let hist = match &last {
+                Some((bev, prev_to_cur)) => Some(History { prev: bev.clone(), prev_to_cur: relative_transform(prev_to_cur, to_cur)? }),
+                None => None,
+            };
+            let out = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: hist.as_ref(), probes: None, train: false })?;
+            let bev = final_bev(&out)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
+            last = Some((bev, to_cur.clone()));
+        }
+        Ok(last.map(|(prev, prev_to_cur)| History { prev, prev_to_cur }))
+    }
+}
+
+impl Detector for BevFormer {
+    fn encoder(&self) -> &dyn ImageEncoder {
+        &self.encoder
+    }
+    fn view_transform(&self) -> &dyn ViewTransform {
+        &self.view
+    }
+    fn head(&self) -> &dyn DetectionHead {
+        &self.head
+    }
+    fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
+        Ok(self.compute_history(input)?)
+    }
+}
