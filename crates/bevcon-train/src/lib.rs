@@ -7,6 +7,60 @@
 //! terms for a batch, plus optional post-step hook, validation and extra checkpoint state) and
 //! its named variables (`Vec<(String, candle_core::Var)>`, e.g. [`named_vars`] of a
 //! `candle_nn::VarMap`); data through [`DataSource`]. See `docs/training.md`.
+//!
+//! ```
+//! use bevcon_train::{BoxError, DataSource, LossTerms, NoProgress, StepContext, TrainConfig, TrainTask, Trainer};
+//! use candle_core::{DType, Device, Tensor};
+//! use candle_nn::{Init, VarBuilder, VarMap};
+//!
+//! /// Batches addressable by (epoch, step): here 4 fixed batches of 2 rows.
+//! struct Data { xs: Tensor, ys: Tensor, pos: usize }
+//! impl DataSource for Data {
+//!     type Batch = (Tensor, Tensor);
+//!     fn batches_per_epoch(&self) -> u64 { 4 }
+//!     fn seek(&mut self, _epoch: u64, step: u64) -> Result<(), BoxError> { self.pos = step as usize; Ok(()) }
+//!     fn next_batch(&mut self) -> Result<Self::Batch, BoxError> {
+//!         let b = (self.xs.narrow(0, 2 * self.pos, 2)?, self.ys.narrow(0, 2 * self.pos, 2)?);
+//!         self.pos += 1;
+//!         Ok(b)
+//!     }
+//! }
+//!
+//! /// The model side: named loss terms for a batch.
+//! struct Model { w: Tensor }
+//! impl TrainTask for Model {
+//!     type Batch = (Tensor, Tensor);
+//!     fn losses(&mut self, (x, y): &Self::Batch, _ctx: &StepContext) -> Result<LossTerms, BoxError> {
+//!         let det = (x.matmul(&self.w)? - y)?.sqr()?.mean_all()?;
+//!         let reg = self.w.sqr()?.sum_all()?;
+//!         Ok(LossTerms::new().with("det", det).with_weighted("reg", 1e-3, reg))
+//!     }
+//! }
+//!
+//! fn main() -> Result<(), Box<dyn std::error::Error>> {
+//!     let dev = Device::Cpu;
+//!     let varmap = VarMap::new();
+//!     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+//!     let w = vb.get_with_hints((3, 1), "head.w", Init::Const(0.0))?;
+//!     let xs = Tensor::arange(0f32, 24f32, &dev)?.reshape((8, 3))?.affine(0.1, 0.0)?;
+//!     let ys = xs.sum_keepdim(1)?;
+//!
+//!     let config: TrainConfig = serde_json::from_str(
+//!         r#"{"epochs": 3, "optimizer": {"lr": 0.05}, "schedule": {"warmup": {"iters": 2}},
+//!             "checkpoint": {"every_n_steps": 4, "keep_last": 2}}"#,
+//!     )?;
+//!     let run = tempfile::tempdir()?;
+//!     let mut trainer = Trainer::new(config, bevcon_train::named_vars(&varmap), Model { w }, Data { xs, ys, pos: 0 })?
+//!         .with_checkpoint_dir(run.path().join("checkpoints"))?
+//!         .with_log_file(run.path().join("train.jsonl"))?
+//!         .with_config_text("the resolved config");
+//!     trainer.resume_latest()?; // no-op on a fresh run
+//!     let summary = trainer.run(&mut NoProgress)?; // or IndicatifProgress::new()
+//!     assert_eq!(summary.steps, 12);
+//!     bevcon_train::plot_log(&run.path().join("train.jsonl"), &run.path().join("loss.png"), &Default::default())?;
+//!     Ok(())
+//! }
+//! ```
 
 // `u64::is_multiple_of` needs Rust 1.87; the workspace supports 1.85.
 #![allow(clippy::manual_is_multiple_of)]

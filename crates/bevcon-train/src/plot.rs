@@ -2,7 +2,8 @@
 //!
 //! One line per loss term (`total` included) against the step; when the log has validation
 //! records a second panel below plots every validation metric. The y axis can be logarithmic
-//! (non-positive values are then left out).
+//! (non-positive values are then left out). When a log holds a resumed run (steps going back),
+//! the later records replace the earlier ones from the step they restart at.
 
 use crate::error::{Result, TrainError};
 use crate::log::read_jsonl;
@@ -59,7 +60,14 @@ fn push_point(series: &mut Series, name: &str, x: f64, y: f64) {
         return;
     }
     match series.iter_mut().find(|(n, _)| n == name) {
-        Some((_, pts)) => pts.push((x, y)),
+        Some((_, pts)) => {
+            // A resumed run appends records from its resume point on: they replace the
+            // interrupted run's records from that step on.
+            if pts.last().is_some_and(|&(lx, _)| x <= lx) {
+                pts.retain(|&(px, _)| px < x);
+            }
+            pts.push((x, y))
+        }
         None => series.push((name.to_string(), vec![(x, y)])),
     }
 }
@@ -207,5 +215,15 @@ mod tests {
         let (l, m) = series_from_records(&recs);
         assert_eq!(l, vec![("total".to_string(), vec![(1.0, 1.0)])]);
         assert!(m.is_empty());
+    }
+
+    #[test]
+    fn records_of_a_resumed_run_replace_the_interrupted_tail() {
+        let recs: Vec<Value> = [(1, 1.0), (2, 2.0), (3, 3.0), (2, 20.0), (3, 30.0), (4, 40.0)]
+            .iter()
+            .map(|(s, v)| serde_json::json!({"kind": "train", "step": s, "loss": {"total": v}}))
+            .collect();
+        let (l, _) = series_from_records(&recs);
+        assert_eq!(l[0].1, vec![(1.0, 1.0), (2.0, 20.0), (3.0, 30.0), (4.0, 40.0)]);
     }
 }

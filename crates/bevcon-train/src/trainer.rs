@@ -174,6 +174,8 @@ pub struct StepContext {
     pub step_in_epoch: u64,
     /// Base learning rate of this step (groups multiply it).
     pub lr: f64,
+    /// Steps of the whole training (`epochs` x batches per epoch), e.g. for momentum ramps.
+    pub total_steps: u64,
 }
 
 /// The model side of training: loss terms for a batch, and optional hooks. Everything but
@@ -190,7 +192,8 @@ pub trait TrainTask {
         Ok(())
     }
 
-    /// Validation: named metrics, or `None` when the task does not validate.
+    /// Validation: named metrics, or `None` when the task does not validate. Here `ctx.step`
+    /// is the number of steps completed.
     fn validate(&mut self, _ctx: &StepContext) -> Result<Option<Vec<(String, f64)>>, BoxError> {
         Ok(None)
     }
@@ -452,7 +455,13 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         let mut need_seek = true;
         while self.step < stop {
             let step_start = Instant::now();
-            let ctx = StepContext { step: self.step, epoch: self.epoch, step_in_epoch: self.step_in_epoch, lr: self.schedule.lr(self.step) };
+            let ctx = StepContext {
+                step: self.step,
+                epoch: self.epoch,
+                step_in_epoch: self.step_in_epoch,
+                lr: self.schedule.lr(self.step),
+                total_steps: self.schedule.max_iters(),
+            };
             let data_err = |e| TrainError::User { what: "data", step: ctx.step, source: e };
             if need_seek || self.step_in_epoch == 0 {
                 self.data.seek(self.epoch, self.step_in_epoch).map_err(data_err)?;
@@ -520,7 +529,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             let v = &self.config.validation;
             let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
             if val_due {
-                let vctx = StepContext { step: self.step, epoch: ctx.epoch, step_in_epoch: ctx.step_in_epoch, lr: ctx.lr };
+                let vctx = StepContext { step: self.step, ..ctx.clone() };
                 let metrics =
                     self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: ctx.step, source: e })?;
                 if let Some(metrics) = metrics {
