@@ -49,7 +49,13 @@ fn bench_msda(c: &Msda, iters: usize) {
         let y = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
         let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
     }, iters);
-    println!("msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
+    let t = Instant::now();
+    let y = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
+    let l = y.mul(&g).and_then(|t| t.sum_all()).unwrap_or_else(|e| panic!("{e}"));
+    let t1 = t.elapsed().as_secs_f64() * 1e3;
+    let _ = l.backward().unwrap_or_else(|e| panic!("{e}"));
+    let t2 = t.elapsed().as_secs_f64() * 1e3 - t1;
+    println!("msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms   (one run: fwd+loss {t1:.2}, backward {t2:.2})", c.name);
 }
 
 struct Roi {

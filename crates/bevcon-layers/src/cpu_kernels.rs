@@ -373,3 +373,133 @@ pub(crate) fn roi_align_cpu(input: &Tensor, geoms: &[RoiGeom], out: (usize, usiz
     let op = RoiOp { taps, batch, dims, out };
     Ok(input.contiguous()?.apply_op1(op)?.transpose(0, 1)?)
 }
+
+/// Bilinear taps of one `grid_sample` point: 4 pixel indices (None outside), weights, and the
+/// weights' derivatives w.r.t. the pixel x and y.
+type GsTap<T> = [(Option<usize>, T, T, T); 4];
+
+struct GridSampleOp {
+    dims: (usize, usize, usize, usize),
+    points: usize,
+    align_corners: bool,
+}
+
+impl GridSampleOp {
+    fn scale(&self) -> (f64, f64) {
+        let (_, _, h, w) = self.dims;
+        if self.align_corners {
+            ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0)
+        } else {
+            (w as f64 / 2.0, h as f64 / 2.0)
+        }
+    }
+
+    fn taps<T: WithDType + Float>(&self, grid: &[T]) -> Vec<GsTap<T>> {
+        let (_, _, h, w) = self.dims;
+        let (sx, sy) = self.scale();
+        let (ox, oy) = if self.align_corners { (sx, sy) } else { ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0) };
+        let (sx, sy, ox, oy) = (T::from_f64(sx), T::from_f64(sy), T::from_f64(ox), T::from_f64(oy));
+        grid.par_chunks(2).map(|g| corners(g[0] * sx + ox, g[1] * sy + oy, h, w)).collect()
+    }
+
+    /// Output (N, C, P) from input (N, C, H, W) and grid (N, P, 2).
+    fn fwd<T: WithDType + Float>(&self, x: &[T], grid: &[T]) -> Vec<T> {
+        let (n, c, h, w) = self.dims;
+        let p = self.points;
+        let taps = self.taps(grid);
+        let mut out = vec![T::zero(); n * c * p];
+        out.par_chunks_mut(p).enumerate().for_each(|(nc, o)| {
+            let b = nc / c;
+            let plane = &x[nc * h * w..(nc + 1) * h * w];
+            for (oo, t) in o.iter_mut().zip(&taps[b * p..(b + 1) * p]) {
+                let mut acc = T::zero();
+                for (pix, wt, _, _) in t {
+                    if let Some(pix) = pix {
+                        acc += *wt * plane[*pix];
+                    }
+                }
+                *oo = acc;
+            }
+        });
+        out
+    }
+
+    /// (grad input (N, C, H, W), grad grid (N, P, 2)) from grad out (N, C, P).
+    fn bwd<T: WithDType + Float>(&self, x: &[T], grid: &[T], g: &[T]) -> (Vec<T>, Vec<T>) {
+        let (n, c, h, w) = self.dims;
+        let p = self.points;
+        let taps = self.taps(grid);
+        let mut gx = vec![T::zero(); n * c * h * w];
+        gx.par_chunks_mut(h * w).enumerate().for_each(|(nc, gp)| {
+            let b = nc / c;
+            let go = &g[nc * p..(nc + 1) * p];
+            for (gv, t) in go.iter().zip(&taps[b * p..(b + 1) * p]) {
+                for (pix, wt, _, _) in t {
+                    if let Some(pix) = pix {
+                        gp[*pix] += *wt * *gv;
+                    }
+                }
+            }
+        });
+        let (sx, sy) = self.scale();
+        let (sx, sy) = (T::from_f64(sx), T::from_f64(sy));
+        let mut gg = vec![T::zero(); n * p * 2];
+        gg.par_chunks_mut(2).enumerate().for_each(|(np_, o)| {
+            let (b, pi) = (np_ / p, np_ % p);
+            let t = &taps[np_];
+            let (mut dx, mut dy) = (T::zero(), T::zero());
+            for ch in 0..c {
+                let plane = &x[(b * c + ch) * h * w..][..h * w];
+                let gv = g[(b * c + ch) * p + pi];
+                for (pix, _, dwx, dwy) in t {
+                    if let Some(pix) = pix {
+                        let v = plane[*pix] * gv;
+                        dx += *dwx * v;
+                        dy += *dwy * v;
+                    }
+                }
+            }
+            o[0] = dx * sx;
+            o[1] = dy * sy;
+        });
+        (gx, gg)
+    }
+}
+
+impl candle_core::CustomOp2 for GridSampleOp {
+    fn name(&self) -> &'static str {
+        "bevcon-grid-sample"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (n, c, _, _) = self.dims;
+        let shape = Shape::from((n, c, self.points));
+        match s1.dtype() {
+            DType::F32 => Ok((CpuStorage::F32(self.fwd::<f32>(slice(s1, l1, "input")?, slice(s2, l2, "grid")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(self.fwd::<f64>(slice(s1, l1, "input")?, slice(s2, l2, "grid")?)), shape)),
+            dt => candle_core::bail!("grid_sample cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd(&self, x: &Tensor, grid: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        fn run<T: WithDType + Float>(op: &GridSampleOp, x: &Tensor, grid: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+            let (a, b) = op.bwd::<T>(&x.flatten_all()?.to_vec1()?, &grid.flatten_all()?.to_vec1()?, &g.flatten_all()?.to_vec1()?);
+            Ok((Some(Tensor::from_vec(a, x.shape(), x.device())?), Some(Tensor::from_vec(b, grid.shape(), grid.device())?)))
+        }
+        match x.dtype() {
+            DType::F32 => run::<f32>(self, x, grid, g),
+            DType::F64 => run::<f64>(self, x, grid, g),
+            dt => candle_core::bail!("grid_sample cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+}
+
+/// Fused CPU `grid_sample` (bilinear, zero padding): `input` (N, C, H, W), `grid` (N, Ho, Wo, 2)
+/// -> (N, C, Ho, Wo); shapes already checked by the caller.
+pub(crate) fn grid_sample_cpu(input: &Tensor, grid: &Tensor, align_corners: bool) -> Result<Tensor> {
+    let dims = input.dims4()?;
+    let (n, ho, wo, _) = grid.dims4()?;
+    let op = GridSampleOp { dims, points: ho * wo, align_corners };
+    let g = grid.to_dtype(input.dtype())?.reshape((n, ho * wo, 2))?.contiguous()?;
+    Ok(input.contiguous()?.apply_op2(&g, op)?.reshape((n, dims.1, ho, wo))?)
+}

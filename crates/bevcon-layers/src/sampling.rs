@@ -133,14 +133,30 @@ fn gather_chunk(table: &Tensor, rows: usize, x: &Tensor, y: &Tensor, base: &Tens
 /// align_corners=align_corners)`, differentiable in `input` and `grid`.
 ///
 /// `input`: (N, C, H, W); `grid`: (N, Ho, Wo, 2) with (x, y) in [-1, 1]. Output: (N, C, Ho, Wo).
+/// On the CPU (f32 / f64) this runs the fused kernel of [`crate::cpu_kernels`]; elsewhere
+/// [`grid_sample_composed`].
 pub fn grid_sample(input: &Tensor, grid: &Tensor, align_corners: bool) -> Result<Tensor> {
-    let d = check_rank("grid_sample", "input", input, 4, "(N, C, H, W)")?;
-    let (n, c, h, w) = (d[0], d[1], d[2], d[3]);
-    let g = check_rank("grid_sample", "grid", grid, 4, "(N, Ho, Wo, 2)")?;
-    if g[0] != n || g[3] != 2 {
-        return Err(shape_err("grid_sample", "grid", format!("({n}, Ho, Wo, 2)"), g));
+    check_grid_sample(input, grid)?;
+    if input.device().is_cpu() && matches!(input.dtype(), DType::F32 | DType::F64) {
+        return crate::cpu_kernels::grid_sample_cpu(input, grid, align_corners);
     }
-    let (ho, wo) = (g[1], g[2]);
+    grid_sample_composed(input, grid, align_corners)
+}
+
+fn check_grid_sample(input: &Tensor, grid: &Tensor) -> Result<()> {
+    let d = check_rank("grid_sample", "input", input, 4, "(N, C, H, W)")?;
+    let g = check_rank("grid_sample", "grid", grid, 4, "(N, Ho, Wo, 2)")?;
+    if g[0] != d[0] || g[3] != 2 {
+        return Err(shape_err("grid_sample", "grid", format!("({}, Ho, Wo, 2)", d[0]), g));
+    }
+    Ok(())
+}
+
+/// [`grid_sample`] composed from candle ops (any device), chunked over output points.
+pub fn grid_sample_composed(input: &Tensor, grid: &Tensor, align_corners: bool) -> Result<Tensor> {
+    check_grid_sample(input, grid)?;
+    let (n, c, h, w) = input.dims4()?;
+    let (_, ho, wo, _) = grid.dims4()?;
     let table = input.permute((0, 2, 3, 1))?.contiguous()?.reshape((n * h * w, c))?;
     let gx = grid.narrow(3, 0, 1)?.flatten_all()?;
     let gy = grid.narrow(3, 1, 1)?.flatten_all()?;

@@ -338,12 +338,14 @@ fn torchvision_pth_with_fp16_weights_loads_into_a_c2_only_backbone() {
 /// backward (index_add) accumulates every point that reads the same pixel.
 #[test]
 fn points_sharing_a_pixel_accumulate_their_gradients() {
-    use bevcon_layers::sampling::grid_sample;
+    use bevcon_layers::sampling::{grid_sample, grid_sample_composed};
     let x = Var::from_tensor(&Tensor::ones((1, 1, 2, 2), DType::F32, &Device::Cpu).unwrap()).unwrap();
     // five points all exactly at pixel (0, 0) (align_corners=true: grid -1, -1)
     let grid = Tensor::full(-1f32, (1, 1, 5, 2), &Device::Cpu).unwrap();
-    let y = grid_sample(x.as_tensor(), &grid, true).unwrap();
-    let g = y.sum_all().unwrap().backward().unwrap();
-    let v: Vec<f32> = g.get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    assert_eq!(v, vec![5.0, 0.0, 0.0, 0.0]);
+    for composed in [true, false] {
+        let y = if composed { grid_sample_composed(x.as_tensor(), &grid, true) } else { grid_sample(x.as_tensor(), &grid, true) }.unwrap();
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let v: Vec<f32> = g.get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(v, vec![5.0, 0.0, 0.0, 0.0], "composed={composed}");
+    }
 }

@@ -1,7 +1,7 @@
 //! grid_sample and multi-scale deformable attention: parity with PyTorch and finite differences.
 
 use bevcon_layers::deform_attn::{ms_deform_attn, ms_deform_attn_composed};
-use bevcon_layers::sampling::grid_sample;
+use bevcon_layers::sampling::{grid_sample, grid_sample_composed};
 use candle_core::{Device, Tensor};
 
 use crate::common::*;
@@ -12,10 +12,26 @@ fn grid_sample_matches_torch_values_and_gradients_both_align_modes() {
     for t in ["t", "f"] {
         let ac = t == "t";
         let ins = [fx.t(&format!("gs{t}_x")), fx.t(&format!("gs{t}_grid"))];
-        let (out, g) = grads_of(&ins, &fx.t(&format!("gs{t}_gout")), |v| grid_sample(&v[0], &v[1], ac).unwrap());
-        assert_close(&out, &fx.t(&format!("gs{t}_y")), 1e-5, 1e-5, "grid_sample y");
-        assert_close(g[0].as_ref().unwrap(), &fx.t(&format!("gs{t}_gx")), 1e-5, 1e-5, "grid_sample d input");
-        assert_close(g[1].as_ref().unwrap(), &fx.t(&format!("gs{t}_ggrid")), 1e-4, 1e-5, "grid_sample d grid");
+        for composed in [false, true] {
+            let (out, g) = grads_of(&ins, &fx.t(&format!("gs{t}_gout")), |v| if composed { grid_sample_composed(&v[0], &v[1], ac).unwrap() } else { grid_sample(&v[0], &v[1], ac).unwrap() });
+            assert_close(&out, &fx.t(&format!("gs{t}_y")), 1e-5, 1e-5, &format!("grid_sample y composed={composed}"));
+            assert_close(g[0].as_ref().unwrap(), &fx.t(&format!("gs{t}_gx")), 1e-5, 1e-5, &format!("grid_sample d input composed={composed}"));
+            assert_close(g[1].as_ref().unwrap(), &fx.t(&format!("gs{t}_ggrid")), 1e-4, 1e-5, &format!("grid_sample d grid composed={composed}"));
+        }
+    }
+}
+
+#[test]
+fn grid_sample_fused_cpu_kernel_agrees_with_composed_path() {
+    let x = prand(&[2, 3, 6, 9], 23, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    let grid = prand(&[2, 5, 7, 2], 24, -1.2, 1.2).to_dtype(candle_core::DType::F32).unwrap();
+    let go = prand(&[2, 3, 5, 7], 25, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    for ac in [true, false] {
+        let (a, ga) = grads_of(&[x.clone(), grid.clone()], &go, |v| grid_sample(&v[0], &v[1], ac).unwrap());
+        let (b, gb) = grads_of(&[x.clone(), grid.clone()], &go, |v| grid_sample_composed(&v[0], &v[1], ac).unwrap());
+        assert_close(&a, &b, 1e-6, 1e-6, "fused vs composed");
+        assert_close(ga[0].as_ref().unwrap(), gb[0].as_ref().unwrap(), 1e-5, 1e-5, "d input");
+        assert_close(ga[1].as_ref().unwrap(), gb[1].as_ref().unwrap(), 1e-4, 1e-5, "d grid");
     }
 }
 
@@ -41,6 +57,7 @@ fn grid_sample_gradients_equal_finite_differences_near_borders_and_outside() {
     for ac in [true, false] {
         let go = prand(&[1, 2, 3, 4], 22, -1.0, 1.0);
         fd_check(&[x.clone(), grid.clone()], &[true, true], |t| grid_sample(&t[0], &t[1], ac).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
+        fd_check(&[x.clone(), grid.clone()], &[true, true], |t| grid_sample_composed(&t[0], &t[1], ac).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
     }
 }
 
