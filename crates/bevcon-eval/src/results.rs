@@ -330,7 +330,17 @@ impl Scanner<'_> {
                 let mut i = self.i + 1;
                 let mut depth = 1usize;
                 loop {
-                    // Only quotes and this container's brackets matter for its extent.
+                    // Only quotes and this container's brackets matter for its extent; skip
+                    // 8 bytes at a time while none of them is one.
+                    while i + 8 <= n {
+                        let mut w = [0u8; 8];
+                        w.copy_from_slice(&b[i..i + 8]);
+                        let x = u64::from_le_bytes(w);
+                        if has_byte(x, b'"') | has_byte(x, open) | has_byte(x, close) != 0 {
+                            break;
+                        }
+                        i += 8;
+                    }
                     while i < n && b[i] != b'"' && b[i] != open && b[i] != close {
                         i += 1;
                     }
@@ -372,6 +382,15 @@ impl Scanner<'_> {
         let special = span.contains(&b'N') || span.contains(&b'I');
         Ok(((start, self.i), special))
     }
+}
+
+/// Non-zero iff some byte of `x` equals `c` (the classic SWAR zero-byte test).
+#[inline]
+fn has_byte(x: u64, c: u8) -> u64 {
+    const LO: u64 = 0x0101_0101_0101_0101;
+    const HI: u64 = 0x8080_8080_8080_8080;
+    let v = x ^ (LO * c as u64);
+    v.wrapping_sub(LO) & !v & HI
 }
 
 /// Scans the top-level object; calls `on_entry(k, token, span, special)` for the `k`-th entry
@@ -818,6 +837,21 @@ mod tests {
         let sub = parse(&text).unwrap();
         assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), vec![T1, T2]);
         assert_eq!(sub.results.get(T1).len(), 1);
+    }
+
+    #[test]
+    fn swar_byte_test_finds_every_position() {
+        for pos in 0..8 {
+            let mut w = [b'7'; 8];
+            w[pos] = b']';
+            assert_ne!(has_byte(u64::from_le_bytes(w), b']'), 0);
+            assert_eq!(has_byte(u64::from_le_bytes(w), b'['), 0);
+        }
+        // A file whose arrays span 8-byte words in every alignment.
+        for pad in 0..9 {
+            let text = file(&format!(r#""{T1}":{}[{}]"#, " ".repeat(pad), box_json(T1, "")));
+            assert_eq!(parse(&text).unwrap().results.get(T1).len(), 1);
+        }
     }
 
     #[test]
