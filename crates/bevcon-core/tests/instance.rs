@@ -347,3 +347,24 @@ fn layer_losses_are_weighted_and_summed_and_each_layer_is_pooled_from_its_own_ma
     let want = 4.0 * per[0] + 2.0 * per[1] + per[2];
     assert!((fixtures::scalar(&out.total) - want).abs() < 1e-5);
 }
+
+#[test]
+fn sparse_families_contrast_their_probe_features_matched_by_id() {
+    use bevcon_core::view::SparseInstances;
+    let (_, _, ta, tb) = three_instance_views();
+    // Probe features in each view's own box order: view b is (30, 99, 10, 20).
+    let pa = Tensor::new(&FA, &Device::Cpu).unwrap();
+    let pb = Tensor::new(&[FB[2], [5.0, 5.0, 5.0], FB[0], FB[1]], &Device::Cpu).unwrap();
+    let sparse = |p: &Tensor| ViewOutput {
+        repr: SceneRepr::Sparse(SparseInstances { features: vec![Tensor::zeros((1, 4, 3), DType::F32, &Device::Cpu).unwrap()], anchors: vec![Tensor::zeros((1, 4, 11), DType::F32, &Device::Cpu).unwrap()] }),
+        probe_features: Some(vec![vec![p.clone()]]),
+    };
+    let m = identity_module(InstanceConfig::default());
+    let out = m.forward(&sparse(&pa), &sparse(&pb), &ta, &tb).unwrap();
+    let want = hand_loss(&FA, &FB, &[0, 0, 0], 0.2, false);
+    assert!((fixtures::scalar(&out.total) - want).abs() < 1e-5);
+    // Without probe features the contract is broken.
+    let mut bare = sparse(&pa);
+    bare.probe_features = None;
+    assert!(matches!(m.forward(&bare, &sparse(&pb), &ta, &tb), Err(bevcon_core::CoreError::Contract(_))));
+}
