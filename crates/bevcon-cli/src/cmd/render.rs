@@ -1,21 +1,194 @@
 //! `bevcon data render` and `bevcon bench loader` (owned by the loader/render work).
 
-use anyhow::{bail, Result};
+use super::data::DatasetArgs;
+use anyhow::{bail, Context, Result};
+use bevcon_data::pipeline::bench::{time_loader, write_textured_world};
+use bevcon_data::pipeline::render::{render_sample, render_view_plan, save_png, RenderOptions};
+use bevcon_data::pipeline::{plan_sample, AugKey, LoaderConfig, PipelineConfig};
+use bevcon_data::{NuScenes, Token};
+use std::path::PathBuf;
+use std::sync::Arc;
 
 /// Arguments of `bevcon data render`.
 #[derive(clap::Args, Debug)]
-pub struct RenderArgs {}
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub dataset: DatasetArgs,
+    /// The sample token (32 hex digits).
+    #[arg(long)]
+    pub sample: String,
+    /// Output PNG file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Render an augmented training view instead of the raw sample (image and BEV
+    /// augmentation with the default config, or `--config`).
+    #[arg(long)]
+    pub augment: bool,
+    /// Pipeline config (JSON) for `--augment`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seed of the augmentation (`--augment`).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Which view of the contrastive pair to render with `--augment` (0 or 1).
+    #[arg(long, default_value_t = 0)]
+    pub view: usize,
+    /// Half-width of the BEV panel in metres.
+    #[arg(long, default_value_t = 50.0)]
+    pub bev_range: f64,
+    /// Leave out the lidar points.
+    #[arg(long)]
+    pub no_lidar: bool,
+}
 
 /// Arguments of `bevcon bench loader`.
 #[derive(clap::Args, Debug)]
-pub struct BenchLoaderArgs {}
+pub struct BenchLoaderArgs {
+    /// Dataset root; without it a TinyWorld with textured 400x225 JPEGs is written to a
+    /// temporary folder.
+    #[arg(long)]
+    pub dataroot: Option<PathBuf>,
+    /// Version folder name.
+    #[arg(long, default_value = "v1.0-mini")]
+    pub version: String,
+    /// Rayon pool size; default: measure 1 and 2.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Samples to load per measurement.
+    #[arg(long, default_value_t = 60)]
+    pub samples: usize,
+    /// Produce the contrastive pair (two augmented views per sample).
+    #[arg(long)]
+    pub pair: bool,
+    /// Samples per batch.
+    #[arg(long, default_value_t = 1)]
+    pub batch_size: usize,
+    /// Output image size WxH.
+    #[arg(long, default_value = "704x256")]
+    pub final_size: String,
+    /// Pipeline config (JSON); `--pair` and `--final-size` override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+fn read_pipeline_config(path: &Option<PathBuf>) -> Result<PipelineConfig> {
+    match path {
+        None => Ok(PipelineConfig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            PipelineConfig::from_json(&text).with_context(|| format!("pipeline config {}", p.display()))
+        }
+    }
+}
+
+fn parse_size(s: &str) -> Result<[u32; 2]> {
+    let parts: Vec<&str> = s.split(['x', 'X']).collect();
+    if parts.len() != 2 {
+        bail!("--final-size must be WxH, e.g. 704x256, got '{s}'");
+    }
+    let w: u32 = parts[0].trim().parse().with_context(|| format!("--final-size width '{}'", parts[0]))?;
+    let h: u32 = parts[1].trim().parse().with_context(|| format!("--final-size height '{}'", parts[1]))?;
+    if w == 0 || h == 0 {
+        bail!("--final-size must be positive, got {s}");
+    }
+    Ok([w, h])
+}
 
 /// Runs `bevcon data render`.
-pub fn render(_a: RenderArgs) -> Result<()> {
-    bail!("bevcon data render is not built yet")
+pub fn render(a: RenderArgs) -> Result<()> {
+    let token = Token::parse(&a.sample).with_context(|| format!("--sample '{}' is not a 32-hex-digit token", a.sample))?;
+    if a.view > 1 {
+        bail!("--view must be 0 or 1, got {}", a.view);
+    }
+    let nusc = a.dataset.open()?;
+    let index = nusc
+        .sample_index(token)
+        .with_context(|| format!("sample {token} is not in {}/{}", a.dataset.dataroot.display(), a.dataset.version))?;
+    let opts = RenderOptions { bev_range: a.bev_range, lidar: !a.no_lidar, ..Default::default() };
+    let img = if a.augment {
+        let mut cfg = read_pipeline_config(&a.config)?;
+        cfg.pair = a.view == 1 || cfg.pair;
+        let plan = plan_sample(&nusc, index, &cfg, AugKey { seed: a.seed, epoch: 0, sample: index as u64 })
+            .with_context(|| format!("augmenting sample {token}"))?;
+        render_view_plan(&nusc, index, &plan.views[a.view], &opts)
+    } else {
+        render_sample(&nusc, index, &opts)
+    }
+    .with_context(|| format!("rendering sample {token}"))?;
+    save_png(&img, &a.out)?;
+    println!("wrote {} ({}x{})", a.out.display(), img.width(), img.height());
+    Ok(())
 }
 
 /// Runs `bevcon bench loader`.
-pub fn bench_loader(_a: BenchLoaderArgs) -> Result<()> {
-    bail!("bevcon bench loader is not built yet")
+pub fn bench_loader(a: BenchLoaderArgs) -> Result<()> {
+    let mut cfg = read_pipeline_config(&a.config)?;
+    cfg.pair = cfg.pair || a.pair;
+    cfg.image.final_size = parse_size(&a.final_size)?;
+    if a.samples == 0 || a.batch_size == 0 {
+        bail!("--samples and --batch-size must be positive");
+    }
+    let tmp;
+    let (dataroot, version) = match &a.dataroot {
+        Some(d) => (d.clone(), a.version.clone()),
+        None => {
+            tmp = TempDir::new()?;
+            let version = "v1.0-benchtiny".to_string();
+            write_textured_world(&tmp.0, &version, 4, 10, (400, 225)).context("writing the benchmark TinyWorld")?;
+            (tmp.0.clone(), version)
+        }
+    };
+    let nusc = Arc::new(
+        NuScenes::open(&dataroot, &version).with_context(|| format!("opening {}/{}", dataroot.display(), version))?,
+    );
+    let indices: Vec<usize> = (0..nusc.samples.len()).collect();
+    let sizes: Vec<(u32, u32)> = nusc.samples.first().map(|s| s.cameras.iter().map(|c| (c.width, c.height)).collect()).unwrap_or_default();
+    println!(
+        "loader benchmark: {} samples of {}/{} ({} cameras, source {:?}), output {}x{}, pair: {}, batch {}",
+        indices.len(),
+        dataroot.display(),
+        version,
+        sizes.len(),
+        sizes.first().copied().unwrap_or((0, 0)),
+        cfg.image.final_size[0],
+        cfg.image.final_size[1],
+        cfg.pair,
+        a.batch_size
+    );
+    let threads: Vec<usize> = match a.threads {
+        Some(t) if t > 0 => vec![t],
+        Some(_) => bail!("--threads must be positive"),
+        None => vec![1, 2],
+    };
+    let lcfg = LoaderConfig { batch_size: a.batch_size, ..Default::default() };
+    for t in threads {
+        let r = time_loader(Arc::clone(&nusc), indices.clone(), cfg.clone(), lcfg.clone(), t, a.samples)
+            .with_context(|| format!("loading with {t} thread(s)"))?;
+        println!(
+            "threads {t}: {} samples in {:.2} s = {:.1} samples/s ({} view(s) x 6 cameras each)",
+            r.samples,
+            r.seconds,
+            r.samples_per_second(),
+            r.views
+        );
+    }
+    Ok(())
+}
+
+/// A temporary folder removed on drop.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new() -> Result<TempDir> {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let p = std::env::temp_dir().join(format!("bevcon-bench-loader-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
+        Ok(TempDir(p))
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }

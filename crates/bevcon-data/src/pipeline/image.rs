@@ -89,50 +89,65 @@ pub fn read_camera_image(path: &Path, token: &str, expect: Option<(u32, u32)>) -
 #[inline]
 fn warp_core(src: &RgbImage8, inv: &DMat3, out_w: usize, out_h: usize, mut put: impl FnMut(usize, [f32; 3])) {
     let (sw, sh) = (src.width as usize, src.height as usize);
+    if sw == 0 || sh == 0 {
+        for i in 0..out_w * out_h {
+            put(i, [0.0; 3]);
+        }
+        return;
+    }
     let (swf, shf) = (sw as f32, sh as f32);
+    // The source as RGBX f32: a tap is one 4-lane multiply-add.
+    let px4: Vec<[f32; 4]> =
+        src.data.chunks_exact(3).map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0]).collect();
+    let stride = sw;
     let m = inv.to_cols_array(); // column-major
     let (dxx, dxy) = (m[0] as f32, m[1] as f32); // d(src)/d(x)
-    let data = &src.data;
-    let stride = sw * 3;
+    const CHUNK: usize = 32;
+    let mut taps = [[0usize; 4]; CHUNK];
+    let mut weights = [[0f32; 4]; CHUNK];
+    let mut inside = [false; CHUNK];
     for y in 0..out_h {
         let yc = y as f64 + 0.5;
         // Source position of the row's pixel x = 0 centre (0.5, yc).
         let sx0 = (m[0] * 0.5 + m[3] * yc + m[6]) as f32;
         let sy0 = (m[1] * 0.5 + m[4] * yc + m[7]) as f32;
         let row = y * out_w;
-        for x in 0..out_w {
-            let xf = x as f32;
-            let sx = sx0 + xf * dxx;
-            let sy = sy0 + xf * dxy;
-            if !(sx >= 0.0 && sx < swf && sy >= 0.0 && sy < shf) {
-                put(row + x, [0.0; 3]);
-                continue;
+        let mut x0 = 0;
+        while x0 < out_w {
+            let n = CHUNK.min(out_w - x0);
+            // Pass 1: positions, taps and weights.
+            for k in 0..n {
+                let xf = (x0 + k) as f32;
+                let sx = sx0 + xf * dxx;
+                let sy = sy0 + xf * dxy;
+                inside[k] = sx >= 0.0 && sx < swf && sy >= 0.0 && sy < shf;
+                // ix = sx - 0.5 >= -0.5 inside: truncating ix + 1 is floor(ix) + 1.
+                let ix1 = (sx + 0.5).clamp(0.0, swf);
+                let iy1 = (sy + 0.5).clamp(0.0, shf);
+                let xt = ix1 as usize;
+                let yt = iy1 as usize;
+                let fx = ix1 - xt as f32;
+                let fy = iy1 - yt as f32;
+                let xa = xt.saturating_sub(1).min(sw - 1);
+                let xb = xt.min(sw - 1);
+                let ya = yt.saturating_sub(1).min(sh - 1) * stride;
+                let yb = yt.min(sh - 1) * stride;
+                taps[k] = [ya + xa, ya + xb, yb + xa, yb + xb];
+                weights[k] = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
             }
-            let ix = sx - 0.5;
-            let iy = sy - 0.5;
-            let x0f = ix.floor();
-            let y0f = iy.floor();
-            let fx = ix - x0f;
-            let fy = iy - y0f;
-            let x0 = x0f as isize;
-            let y0 = y0f as isize;
-            let xa = x0.clamp(0, sw as isize - 1) as usize;
-            let xb = (x0 + 1).clamp(0, sw as isize - 1) as usize;
-            let ya = y0.clamp(0, sh as isize - 1) as usize;
-            let yb = (y0 + 1).clamp(0, sh as isize - 1) as usize;
-            let (ra, rb) = (ya * stride, yb * stride);
-            let (ca, cb) = (xa * 3, xb * 3);
-            let w00 = (1.0 - fx) * (1.0 - fy);
-            let w01 = fx * (1.0 - fy);
-            let w10 = (1.0 - fx) * fy;
-            let w11 = fx * fy;
-            let px = |c: usize| {
-                data[ra + ca + c] as f32 * w00
-                    + data[ra + cb + c] as f32 * w01
-                    + data[rb + ca + c] as f32 * w10
-                    + data[rb + cb + c] as f32 * w11
-            };
-            put(row + x, [px(0), px(1), px(2)]);
+            // Pass 2: gather and blend.
+            for k in 0..n {
+                if !inside[k] {
+                    put(row + x0 + k, [0.0; 3]);
+                    continue;
+                }
+                let t = taps[k];
+                let w = weights[k];
+                let (a, b, c, d) = (px4[t[0]], px4[t[1]], px4[t[2]], px4[t[3]]);
+                let v: [f32; 4] = std::array::from_fn(|j| a[j] * w[0] + b[j] * w[1] + c[j] * w[2] + d[j] * w[3]);
+                put(row + x0 + k, [v[0], v[1], v[2]]);
+            }
+            x0 += n;
         }
     }
 }
