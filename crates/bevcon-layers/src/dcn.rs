@@ -153,6 +153,10 @@ impl ModulatedDeformConv2d {
         let conv_offset = Conv2d::new(oc, ovb)?;
         Ok(Self { weight, bias, conv_offset, cfg, frozen: false })
     }
+    /// The configuration.
+    pub fn config(&self) -> &DeformConvConfig {
+        &self.cfg
+    }
     /// Stops gradients to all parameters.
     pub fn set_frozen(&mut self, frozen: bool) {
         self.frozen = frozen;

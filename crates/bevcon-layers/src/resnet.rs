@@ -203,6 +203,14 @@ impl ResBlock {
 
     /// `x`: (N, inplanes, H, W) -> (N, planes * expansion, H / stride, W / stride) (ceil).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let cin = match &self.convs[0] {
+            Conv3::Plain(c) => c.config().in_channels,
+            Conv3::Deform(c) => c.config().in_channels,
+        };
+        let d = x.dims();
+        if d.len() != 4 || d[1] != cin {
+            return Err(shape_err("ResBlock", "x", format!("(N, {cin}, H, W)"), d));
+        }
         let mut y = x.clone();
         let last = self.convs.len() - 1;
         for (i, (c, b)) in self.convs.iter().zip(self.bns.iter()).enumerate() {

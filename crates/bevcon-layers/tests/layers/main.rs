@@ -2,6 +2,7 @@
 #![allow(clippy::cloned_ref_to_slice_refs, clippy::needless_range_loop)]
 
 mod common;
+mod configs;
 mod ops;
 mod sampling;
 mod roi;
