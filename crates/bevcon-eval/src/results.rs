@@ -66,18 +66,18 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
     let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<DetectionBox>>)>();
     let mut scanned: Option<Result<Top, String>> = None;
     rayon::scope(|sc| {
-        let spawn = |batch: Vec<(usize, String, Span, bool)>| {
+        let spawn = |batch: Vec<(usize, String, Span)>| {
             let tx = tx.clone();
             sc.spawn(move |_| {
-                for (k, token, span, special) in batch {
+                for (k, token, span) in batch {
                     // A send fails only when the receiver is gone, i.e. never here.
-                    let _ = tx.send((k, parse_entry(&token, bytes, span, special, max_boxes_per_sample)));
+                    let _ = tx.send((k, parse_entry(&token, bytes, span, max_boxes_per_sample)));
                 }
             });
         };
         let mut batch = Vec::new();
-        let mut on_entry = |k: usize, token: &str, span: Span, special: bool| {
-            batch.push((k, token.to_string(), span, special));
+        let mut on_entry = |k: usize, token: &str, span: Span| {
+            batch.push((k, token.to_string(), span));
             if batch.len() >= 16 {
                 spawn(std::mem::take(&mut batch));
             }
@@ -93,7 +93,7 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
             *slot = Some(r);
         }
     }
-    let (meta_span, meta_special) =
+    let meta_span =
         top.meta.ok_or_else(|| EvalError::ResultsLayout("no field `meta`".into()))?;
     let Some(generation) = top.results_generation else {
         return Err(EvalError::ResultsLayout(
@@ -101,10 +101,9 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
         ));
     };
     let meta_bytes = &bytes[meta_span.0..meta_span.1];
-    let meta: serde_json::Value = if meta_special {
-        serde_json::from_slice(&sanitize_non_finite(meta_bytes).unwrap_or_else(|| meta_bytes.to_vec()))
-    } else {
-        serde_json::from_slice(meta_bytes)
+    let meta: serde_json::Value = match sanitize_non_finite(meta_bytes) {
+        Some(clean) => serde_json::from_slice(&clean),
+        None => serde_json::from_slice(meta_bytes),
     }
     .map_err(|e| json_err(format!("meta: {e}")))?;
     if !meta.is_object() {
@@ -128,12 +127,14 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
 }
 
 /// Parses one sample's list: the fast parser first, the validating one for anything else.
-fn parse_entry(token: &str, bytes: &[u8], span: Span, special: bool, max_boxes: usize) -> Result<Vec<DetectionBox>> {
+fn parse_entry(token: &str, bytes: &[u8], span: Span, max_boxes: usize) -> Result<Vec<DetectionBox>> {
     let raw = &bytes[span.0..span.1];
     let boxes = match crate::fastparse::parse_sample(token, raw) {
         Some(b) => b,
-        None if special => parse_sample(token, &sanitize_non_finite(raw).unwrap_or_else(|| raw.to_vec()))?,
-        None => parse_sample(token, raw)?,
+        None => match sanitize_non_finite(raw) {
+            Some(clean) => parse_sample(token, &clean)?,
+            None => parse_sample(token, raw)?,
+        },
     };
     if boxes.len() > max_boxes {
         return Err(EvalError::ResultsBox {
@@ -243,7 +244,7 @@ type Span = (usize, usize);
 
 #[derive(Default)]
 struct Top {
-    meta: Option<(Span, bool)>,
+    meta: Option<Span>,
     /// Every `results` entry seen: (which `results` object, sample token).
     entries: Vec<(usize, String)>,
     /// The index of the last `results` object, if any.
@@ -313,9 +314,9 @@ impl Scanner<'_> {
         }
     }
 
-    /// Skips one value; returns its span and whether it may hold a bare NaN / Infinity
-    /// (conservatively: whether an `N` or `I` occurs in it, strings included).
-    fn skip_value(&mut self) -> Result<(Span, bool), String> {
+    /// Skips one value; returns its span (bare NaN / Infinity literals are dealt with later,
+    /// only where the fast parser defers).
+    fn skip_value(&mut self) -> Result<Span, String> {
         self.ws();
         let start = self.i;
         let b = self.b;
@@ -378,9 +379,7 @@ impl Scanner<'_> {
                 }
             }
         }
-        let span = &b[start..self.i];
-        let special = span.contains(&b'N') || span.contains(&b'I');
-        Ok(((start, self.i), special))
+        Ok((start, self.i))
     }
 }
 
@@ -393,9 +392,9 @@ fn has_byte(x: u64, c: u8) -> u64 {
     v.wrapping_sub(LO) & !v & HI
 }
 
-/// Scans the top-level object; calls `on_entry(k, token, span, special)` for the `k`-th entry
+/// Scans the top-level object; calls `on_entry(k, token, span)` for the `k`-th entry
 /// of any `results` object as soon as it is found.
-fn scan_top(b: &[u8], on_entry: &mut dyn FnMut(usize, &str, Span, bool)) -> Result<Top, String> {
+fn scan_top(b: &[u8], on_entry: &mut dyn FnMut(usize, &str, Span)) -> Result<Top, String> {
     let mut s = Scanner { b, i: 0 };
     let mut top = Top::default();
     s.expect(b'{')?;
@@ -421,8 +420,8 @@ fn scan_top(b: &[u8], on_entry: &mut dyn FnMut(usize, &str, Span, bool)) -> Resu
                     loop {
                         let token = s.string()?;
                         s.expect(b':')?;
-                        let (span, special) = s.skip_value()?;
-                        on_entry(top.entries.len(), &token, span, special);
+                        let span = s.skip_value()?;
+                        on_entry(top.entries.len(), &token, span);
                         top.entries.push((generation, token));
                         s.ws();
                         match s.peek() {
