@@ -9,6 +9,9 @@
 //! ```
 //!
 //! Validation records (`"kind": "val"`): `{"kind":"val","step":..,"epoch":..,"metrics":{..},"time_s":..}`.
+//! When training stops on an error, one last record says why:
+//! `{"kind":"error","step":..,"epoch":..,"message":"non-finite loss at step 9: term `mse` = NaN ...","time_s":..}`
+//! (`step` = steps completed).
 //! `step` counts completed optimizer steps (the first record has `step` 1), `epoch` is the
 //! 0-based epoch of the step's batch, `time_s` the wall time since the run (or resume) started.
 //! Key order inside `lr`, `loss` and `metrics` is the order the engine received them (`total`

@@ -41,6 +41,9 @@ pub struct ParamGroupsConfig {
     /// Variables whose name starts with one of these prefixes are frozen: excluded from the
     /// optimizer (and from gradient clipping). Default `[]`.
     pub frozen_prefixes: Vec<String>,
+    /// Variables whose whole name matches one of these globs (`*` = any run of characters,
+    /// e.g. `"backbone.*.bn*"` for frozen backbone BatchNorm) are frozen too. Default `[]`.
+    pub frozen_globs: Vec<String>,
 }
 
 impl Default for ParamGroupsConfig {
@@ -50,6 +53,7 @@ impl Default for ParamGroupsConfig {
             backbone_lr_mult: 0.1,
             no_decay_patterns: [".bias", "bn", "norm", "ln"].iter().map(|s| s.to_string()).collect(),
             frozen_prefixes: Vec::new(),
+            frozen_globs: Vec::new(),
         }
     }
 }
@@ -57,12 +61,18 @@ impl Default for ParamGroupsConfig {
 impl ParamGroupsConfig {
     /// A single group: no backbone multiplier, weight decay on everything, nothing frozen.
     pub fn single_group() -> Self {
-        Self { backbone_prefixes: Vec::new(), backbone_lr_mult: 1.0, no_decay_patterns: Vec::new(), frozen_prefixes: Vec::new() }
+        Self {
+            backbone_prefixes: Vec::new(),
+            backbone_lr_mult: 1.0,
+            no_decay_patterns: Vec::new(),
+            frozen_prefixes: Vec::new(),
+            frozen_globs: Vec::new(),
+        }
     }
 
     /// Whether `name` is frozen by these rules.
     pub fn is_frozen(&self, name: &str) -> bool {
-        self.frozen_prefixes.iter().any(|p| name.starts_with(p.as_str()))
+        self.frozen_prefixes.iter().any(|p| name.starts_with(p.as_str())) || self.frozen_globs.iter().any(|g| glob_match(g, name))
     }
 
     /// Whether `name` is a backbone variable by these rules.
@@ -74,6 +84,25 @@ impl ParamGroupsConfig {
     pub fn is_no_decay(&self, name: &str) -> bool {
         self.no_decay_patterns.iter().any(|p| name.contains(p.as_str()))
     }
+}
+
+/// Whether `name` matches `pattern` as a whole, `*` matching any (possibly empty) run of
+/// characters; every other character matches itself.
+pub fn glob_match(pattern: &str, name: &str) -> bool {
+    let mut parts = pattern.split('*');
+    let first = parts.next().unwrap_or("");
+    let Some(mut rest) = name.strip_prefix(first) else { return false };
+    let parts: Vec<&str> = parts.collect();
+    let Some((last, middle)) = parts.split_last() else {
+        return rest.is_empty();
+    };
+    for part in middle {
+        match rest.find(part) {
+            Some(i) => rest = &rest[i + part.len()..],
+            None => return false,
+        }
+    }
+    rest.len() >= last.len() && rest.ends_with(last)
 }
 
 /// AdamW hyper-parameters and grouping rules (the config; [`AdamW`] is what it builds).
@@ -333,5 +362,24 @@ impl AdamW {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::glob_match;
+
+    #[test]
+    fn glob_matches_whole_names_with_stars() {
+        assert!(glob_match("backbone.*.bn*", "backbone.layer1.0.bn1.weight"));
+        assert!(!glob_match("backbone.*.bn*", "neck.bn1.weight"));
+        assert!(glob_match("a", "a"));
+        assert!(!glob_match("a", "ab"));
+        assert!(glob_match("*", ""));
+        assert!(glob_match("a*b*c", "abc"));
+        assert!(glob_match("a*b*c", "aXbYbZc"));
+        assert!(!glob_match("a*b*c", "acb"));
+        assert!(!glob_match("ab*ba", "aba"), "prefix and suffix must not overlap");
+        assert!(glob_match("*.bias", "head.fc.bias"));
     }
 }

@@ -447,6 +447,21 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// the full run, so stopping and resuming changes nothing.
     pub fn run_until(&mut self, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let start = Instant::now();
+        let result = self.run_inner(start, stop_step, progress);
+        if let (Err(e), Some(log)) = (&result, self.log.as_mut()) {
+            // Best effort: the error itself is what the caller gets.
+            let _ = log.write(&serde_json::json!({
+                "kind": "error",
+                "step": self.step,
+                "epoch": self.epoch,
+                "message": e.to_string(),
+                "time_s": start.elapsed().as_secs_f64(),
+            }));
+        }
+        result
+    }
+
+    fn run_inner(&mut self, start: Instant, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let stop = stop_step.min(self.schedule.max_iters());
         let bpe = self.data.batches_per_epoch();
         let first_step = self.step;

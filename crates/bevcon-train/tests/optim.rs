@@ -95,6 +95,12 @@ fn groups_split_backbone_no_decay_and_frozen_by_name_rules() {
         ..Default::default()
     };
     let opt = cfg.build(&vars).unwrap();
+    let globbed = AdamWConfig {
+        groups: ParamGroupsConfig { frozen_globs: vec!["backbone.*.bn.*".into()], ..Default::default() },
+        ..Default::default()
+    };
+    let names: Vec<String> = globbed.build(&vars).unwrap().vars().map(|(n, _)| n.to_string()).collect();
+    assert!(!names.contains(&"backbone.layer1.bn.weight".to_string()) && names.len() == 7);
     let g: Vec<(String, f64, f64, Vec<String>)> =
         opt.groups().iter().map(|g| (g.name().to_string(), g.lr_mult(), g.weight_decay(), g.var_names().map(String::from).collect())).collect();
     assert_eq!(

@@ -109,7 +109,8 @@ fn seeded_runs_are_deterministic() {
 fn nan_loss_stops_with_typed_error_naming_step_and_term_and_keeps_last_good_checkpoint() {
     for term in ["mse", "l2"] {
         let dir = tempfile::tempdir().unwrap();
-        let mut t = trainer(1, 2, config()).with_checkpoint_dir(dir.path()).unwrap();
+        let log = dir.path().join("log.jsonl");
+        let mut t = trainer(1, 2, config()).with_checkpoint_dir(dir.path().join("ck")).unwrap().with_log_file(&log).unwrap();
         t.task_mut().nan_at = Some(9);
         t.task_mut().nan_term = term;
         let err = t.run(&mut NoProgress).unwrap_err();
@@ -118,23 +119,29 @@ fn nan_loss_stops_with_typed_error_naming_step_and_term_and_keeps_last_good_chec
                 assert_eq!(*step, 9);
                 assert_eq!(got, term);
                 assert!(value.is_nan());
-                assert_eq!(last_checkpoint.as_deref(), Some(dir.path().join("step-0000000008").as_path()));
+                assert_eq!(last_checkpoint.as_deref(), Some(dir.path().join("ck").join("step-0000000008").as_path()));
             }
             other => panic!("unexpected {other}"),
         }
         assert!(err.to_string().contains("step 9") && err.to_string().contains(term));
+        let recs = read_jsonl(&log).unwrap();
+        let last = recs.last().unwrap();
+        assert_eq!((last["kind"].as_str(), last["step"].as_u64()), (Some("error"), Some(9)));
+        assert!(last["message"].as_str().unwrap().contains(term));
+        assert_eq!(recs.iter().filter(|r| r["kind"] == "train").count(), 9);
+        let ck_dir = dir.path().join("ck");
         // Stopped before the optimizer step: 9 steps done, weights finite.
         assert_eq!(t.step(), 9);
         for (_, v) in t.vars() {
             assert!(v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|x| x.is_finite()));
         }
         // The latest checkpoint is the last good one, it loads, and nothing newer was written.
-        let steps: Vec<u64> = bevcon_train::checkpoint::list_checkpoints(dir.path()).unwrap().into_iter().map(|(s, _)| s).collect();
+        let steps: Vec<u64> = bevcon_train::checkpoint::list_checkpoints(&ck_dir).unwrap().into_iter().map(|(s, _)| s).collect();
         assert_eq!(steps, vec![4, 8]);
-        let ck = Checkpoint::load(dir.path(), &Device::Cpu).unwrap();
+        let ck = Checkpoint::load(&ck_dir, &Device::Cpu).unwrap();
         assert_eq!(ck.step, 8);
         // Resuming from it trains on.
-        let mut r = trainer(5, 6, config()).with_checkpoint_dir(dir.path()).unwrap();
+        let mut r = trainer(5, 6, config()).with_checkpoint_dir(&ck_dir).unwrap();
         assert!(r.resume_latest().unwrap());
         r.run_until(10, &mut NoProgress).unwrap();
     }
