@@ -1,1 +1,291 @@
-fn main() {}
+//! Training-step benchmark: the issue-6 reference net and ResNet-50, built with this crate's
+//! kernels ("ours") and with candle's stock ops ("stock": `Tensor::conv2d`, composed BatchNorm,
+//! candle `relu`, composed max pool), in one binary.
+//!
+//! `cargo bench -p bevcon-kernels --bench reference_net -- [--nets ref,resnet50] [--impls ours,stock]
+//! [--steps N] [--warmup N]`
+//!
+//! Every (net, impl) runs in its own child process (so each peak RSS is its own); the parent
+//! prints one table. Per step: forward (input to loss), backward (`loss.backward()`), optimizer
+//! (`AdamW::step`), total; mean over the timed steps.
+
+use std::collections::BTreeMap;
+use std::process::Command;
+use std::time::Instant;
+
+use bevcon_kernels as k;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+
+type R<T> = std::result::Result<T, Box<dyn std::error::Error>>;
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Imp {
+    Ours,
+    Stock,
+}
+
+struct Ctx {
+    imp: Imp,
+    vars: Vec<Var>,
+}
+
+impl Ctx {
+    fn param(&mut self, shape: &[usize], std: f64) -> R<Var> {
+        let v = Var::from_tensor(&Tensor::randn(0f32, std as f32, shape, &Device::Cpu)?)?;
+        self.vars.push(v.clone());
+        Ok(v)
+    }
+    fn conv(&mut self, cin: usize, cout: usize, ksz: usize, stride: usize) -> R<Conv> {
+        let std = (2.0 / (cin * ksz * ksz) as f64).sqrt();
+        Ok(Conv { w: self.param(&[cout, cin, ksz, ksz], std)?, stride, pad: ksz / 2 })
+    }
+    fn bn(&mut self, c: usize) -> R<Bn> {
+        let w = Var::from_tensor(&Tensor::ones(c, DType::F32, &Device::Cpu)?)?;
+        let b = Var::from_tensor(&Tensor::zeros(c, DType::F32, &Device::Cpu)?)?;
+        self.vars.push(w.clone());
+        self.vars.push(b.clone());
+        let rm = Var::from_tensor(&Tensor::zeros(c, DType::F32, &Device::Cpu)?)?;
+        let rv = Var::from_tensor(&Tensor::ones(c, DType::F32, &Device::Cpu)?)?;
+        Ok(Bn { w, b, rm, rv })
+    }
+}
+
+struct Conv {
+    w: Var,
+    stride: usize,
+    pad: usize,
+}
+
+impl Conv {
+    fn fwd(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
+        Ok(match imp {
+            Imp::Ours => k::conv2d(x, self.w.as_tensor(), None, self.stride, self.pad, 1, 1)?,
+            Imp::Stock => x.conv2d(self.w.as_tensor(), self.pad, self.stride, 1, 1)?,
+        })
+    }
+}
+
+struct Bn {
+    w: Var,
+    b: Var,
+    rm: Var,
+    rv: Var,
+}
+
+impl Bn {
+    fn fwd(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
+        let run = Some(k::RunningStats { mean: &self.rm, var: &self.rv });
+        let (w, b) = (Some(self.w.as_tensor()), Some(self.b.as_tensor()));
+        Ok(match imp {
+            Imp::Ours => k::batch_norm(x, w, b, run, true, 0.1, 1e-5)?,
+            Imp::Stock => k::batch_norm_composed(x, w, b, run, true, 0.1, 1e-5)?,
+        })
+    }
+}
+
+fn relu(imp: Imp, x: &Tensor) -> R<Tensor> {
+    Ok(match imp {
+        Imp::Ours => k::relu(x)?,
+        Imp::Stock => x.relu()?,
+    })
+}
+
+trait Net {
+    fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor>;
+}
+
+/// 4 stages of (conv3x3 s2 + BN + ReLU, residual block of two conv3x3 + BN), 32/64/128/256,
+/// 1x1 head (with bias) to 16 channels.
+struct RefNet {
+    stages: Vec<(Conv, Bn, Conv, Bn, Conv, Bn)>,
+    head: Var,
+    head_b: Var,
+}
+
+impl RefNet {
+    fn new(ctx: &mut Ctx) -> R<Self> {
+        let mut stages = Vec::new();
+        let mut cin = 3;
+        for c in [32, 64, 128, 256] {
+            stages.push((ctx.conv(cin, c, 3, 2)?, ctx.bn(c)?, ctx.conv(c, c, 3, 1)?, ctx.bn(c)?, ctx.conv(c, c, 3, 1)?, ctx.bn(c)?));
+            cin = c;
+        }
+        let head = ctx.param(&[16, 256, 1, 1], (1.0f64 / 256.0).sqrt())?;
+        let head_b = ctx.param(&[16], 0.01)?;
+        Ok(Self { stages, head, head_b })
+    }
+}
+
+impl Net for RefNet {
+    fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
+        let mut h = x.clone();
+        for (c0, b0, c1, b1, c2, b2) in &self.stages {
+            h = relu(imp, &b0.fwd(imp, &c0.fwd(imp, &h)?)?)?;
+            let r = relu(imp, &b1.fwd(imp, &c1.fwd(imp, &h)?)?)?;
+            let r = b2.fwd(imp, &c2.fwd(imp, &r)?)?;
+            h = relu(imp, &(r + &h)?)?;
+        }
+        Ok(match imp {
+            Imp::Ours => k::conv2d(&h, self.head.as_tensor(), Some(self.head_b.as_tensor()), 1, 0, 1, 1)?,
+            Imp::Stock => h.conv2d(self.head.as_tensor(), 0, 1, 1, 1)?.broadcast_add(&self.head_b.as_tensor().reshape((1, 16, 1, 1))?)?,
+        })
+    }
+}
+
+struct Bottleneck {
+    c1: Conv,
+    b1: Bn,
+    c2: Conv,
+    b2: Bn,
+    c3: Conv,
+    b3: Bn,
+    down: Option<(Conv, Bn)>,
+}
+
+/// torchvision's ResNet-50 (v1.5: stride on the 3x3), without the classifier: output layer4.
+struct ResNet50 {
+    stem: Conv,
+    bn: Bn,
+    blocks: Vec<Bottleneck>,
+}
+
+impl ResNet50 {
+    fn new(ctx: &mut Ctx) -> R<Self> {
+        let stem = ctx.conv(3, 64, 7, 2)?;
+        let bn = ctx.bn(64)?;
+        let mut blocks = Vec::new();
+        let mut cin = 64;
+        for (i, (n, width)) in [(3usize, 64usize), (4, 128), (6, 256), (3, 512)].into_iter().enumerate() {
+            for j in 0..n {
+                let stride = if i > 0 && j == 0 { 2 } else { 1 };
+                let cout = width * 4;
+                let down = if j == 0 { Some((ctx.conv(cin, cout, 1, stride)?, ctx.bn(cout)?)) } else { None };
+                blocks.push(Bottleneck { c1: ctx.conv(cin, width, 1, 1)?, b1: ctx.bn(width)?, c2: ctx.conv(width, width, 3, stride)?, b2: ctx.bn(width)?, c3: ctx.conv(width, cout, 1, 1)?, b3: ctx.bn(cout)?, down });
+                cin = cout;
+            }
+        }
+        Ok(Self { stem, bn, blocks })
+    }
+}
+
+impl Net for ResNet50 {
+    fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
+        let h = relu(imp, &self.bn.fwd(imp, &self.stem.fwd(imp, x)?)?)?;
+        let mut h = match imp {
+            Imp::Ours => k::max_pool2d(&h, 3, 2, 1)?,
+            Imp::Stock => k::max_pool2d_composed(&h, 3, 2, 1)?,
+        };
+        for b in &self.blocks {
+            let r = relu(imp, &b.b1.fwd(imp, &b.c1.fwd(imp, &h)?)?)?;
+            let r = relu(imp, &b.b2.fwd(imp, &b.c2.fwd(imp, &r)?)?)?;
+            let r = b.b3.fwd(imp, &b.c3.fwd(imp, &r)?)?;
+            let skip = match &b.down {
+                Some((c, bn)) => bn.fwd(imp, &c.fwd(imp, &h)?)?,
+                None => h.clone(),
+            };
+            h = relu(imp, &(r + skip)?)?;
+        }
+        Ok(h)
+    }
+}
+
+fn peak_rss_mb() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map(|kb| kb / 1024.0).unwrap_or(f64::NAN)
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
+    let mut ctx = Ctx { imp, vars: Vec::new() };
+    let (model, x, target): (Box<dyn Net>, Tensor, Option<Tensor>) = match net {
+        "ref" => {
+            let m = RefNet::new(&mut ctx)?;
+            let x = Tensor::randn(0f32, 1.0, (6, 3, 128, 352), &Device::Cpu)?;
+            let t = Tensor::randn(0f32, 1.0, (6, 16, 8, 22), &Device::Cpu)?;
+            (Box::new(m), x, Some(t))
+        }
+        "resnet50" => {
+            let m = ResNet50::new(&mut ctx)?;
+            (Box::new(m), Tensor::randn(0f32, 1.0, (6, 3, 256, 704), &Device::Cpu)?, None)
+        }
+        other => return Err(format!("unknown net {other}").into()),
+    };
+    let mut opt = AdamW::new(ctx.vars.clone(), ParamsAdamW { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
+    let mut acc = [0f64; 4];
+    for step in 0..warmup + steps {
+        if step == warmup {
+            let _ = k::profile_take();
+        }
+        let t0 = Instant::now();
+        let y = model.forward(ctx.imp, &x)?;
+        let loss = match &target {
+            Some(t) => (y - t)?.sqr()?.mean_all()?,
+            None => y.sqr()?.mean_all()?,
+        };
+        let _ = loss.to_scalar::<f32>()?;
+        let f = ms(t0);
+        let t1 = Instant::now();
+        let grads = loss.backward()?;
+        let b = ms(t1);
+        drop(loss);
+        let t2 = Instant::now();
+        opt.step(&grads)?;
+        drop(grads);
+        let o = ms(t2);
+        let tot = ms(t0);
+        eprintln!("  {net} {imp:?} step {step}: fwd {f:.1} bwd {b:.1} opt {o:.1} total {tot:.1} ms");
+        if step >= warmup {
+            for (a, v) in acc.iter_mut().zip([f, b, o, tot]) {
+                *a += v / steps as f64;
+            }
+        }
+    }
+    if k::profile_enabled() {
+        let prof = k::profile_take();
+        let ours: f64 = prof.iter().map(|p| p.1).sum::<f64>() / steps as f64;
+        eprintln!("  per-op time per step (this crate's CPU kernels):");
+        for (name, t, n) in &prof {
+            eprintln!("    {name:<32} {:>8.1} ms  ({} calls/step)", t / steps as f64, n / steps as u64);
+        }
+        eprintln!("    {:<32} {:>8.1} ms", "sum of kernels", ours);
+        eprintln!("    {:<32} {:>8.1} ms", "rest (candle ops, backprop, optimizer)", acc[3] - ours);
+    }
+    println!("RESULT {net} {imp:?} {:.1} {:.1} {:.1} {:.1} {:.0}", acc[0], acc[1], acc[2], acc[3], peak_rss_mb());
+    Ok(())
+}
+
+fn main() -> R<()> {
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let get = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let steps: usize = get("--steps").map(|s| s.parse()).transpose()?.unwrap_or(3);
+    let warmup: usize = get("--warmup").map(|s| s.parse()).transpose()?.unwrap_or(1);
+    if let Some(spec) = get("--child") {
+        let (net, imp) = spec.split_once(':').ok_or("--child net:impl")?;
+        let imp = if imp == "ours" { Imp::Ours } else { Imp::Stock };
+        return child(net, imp, steps, warmup);
+    }
+    let nets = get("--nets").unwrap_or_else(|| "ref,resnet50".into());
+    let imps = get("--impls").unwrap_or_else(|| "ours,stock".into());
+    let exe = std::env::current_exe()?;
+    println!("threads (RAYON_NUM_THREADS): {}", rayon::current_num_threads());
+    let mut rows: BTreeMap<(String, String), String> = BTreeMap::new();
+    for net in nets.split(',') {
+        for imp in imps.split(',') {
+            let out = Command::new(&exe).args(["--child", &format!("{net}:{imp}"), "--steps", &steps.to_string(), "--warmup", &warmup.to_string()]).stderr(std::process::Stdio::inherit()).output()?;
+            let text = String::from_utf8_lossy(&out.stdout);
+            let line = text.lines().find(|l| l.starts_with("RESULT")).map(str::to_string).unwrap_or_else(|| format!("RESULT {net} {imp} failed (status {})", out.status));
+            println!("{line}");
+            rows.insert((net.to_string(), imp.to_string()), line);
+        }
+    }
+    println!("\n| net | impl | fwd ms | bwd ms | opt ms | total ms/step | peak RSS MB |\n|---|---|---|---|---|---|---|");
+    for ((net, imp), line) in &rows {
+        let f: Vec<&str> = line.split_whitespace().skip(3).collect();
+        println!("| {net} | {imp} | {} |", f.join(" | "));
+    }
+    Ok(())
+}

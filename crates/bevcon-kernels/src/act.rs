@@ -46,6 +46,7 @@ impl CustomOp1 for ReluOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), s, relu_typed(s, l))?;
         Ok((out, l.shape().clone()))
     }
@@ -61,6 +62,7 @@ impl CustomOp2 for ReluBackward {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), s1, relu_bwd_typed(s1, l1, s2, l2))?;
         Ok((out, l1.shape().clone()))
     }
@@ -184,6 +186,7 @@ impl CustomOp1 for MaxPoolOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         Ok(dispatch_real!(self.name(), s, maxpool_typed(self, s, l))?)
     }
 
@@ -201,6 +204,7 @@ impl CustomOp1 for MaxPoolBackward {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), s, maxpool_bwd_typed(self, s, l))?;
         Ok((out, Shape::from((self.g.planes, self.g.h, self.g.w))))
     }

@@ -8,8 +8,12 @@ use rayon::prelude::*;
 use crate::error::{param_err, shape_err, KernelError, Result};
 use crate::util::{check_like, contiguous, dispatch_real, inner_par, kernel_dtype, matmul, threads, Real};
 
-/// Bytes of im2col buffer per tile (sized to stay in a core's L2 next to gemm's packing).
-const TILE_BYTES: usize = 1 << 20;
+/// Bytes of im2col buffer per tile (sized to stay in a core's L2 next to gemm's packing);
+/// `BEVCON_CONV_TILE_KB` overrides it (tuning knob, read once).
+fn tile_bytes() -> usize {
+    static B: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *B.get_or_init(|| std::env::var("BEVCON_CONV_TILE_KB").ok().and_then(|v| v.parse::<usize>().ok()).map_or(1 << 20, |kb| kb.max(16) * 1024))
+}
 /// Minimum number of output columns per tile (keeps the GEMMs wide enough to be efficient).
 const MIN_TILE_COLS: usize = 512;
 
@@ -95,7 +99,7 @@ impl Geom {
     /// Output rows per im2col tile.
     fn tile_rows(&self, elem: usize) -> usize {
         let k_total = self.c * self.kh * self.kw;
-        let cols = (TILE_BYTES / (k_total * elem).max(1)).max(MIN_TILE_COLS);
+        let cols = (tile_bytes() / (k_total * elem).max(1)).max(MIN_TILE_COLS);
         (cols / self.ow.max(1)).clamp(1, self.oh.max(1))
     }
     /// Length of the im2col buffer (0 for pointwise convs).
@@ -296,7 +300,39 @@ fn conv_fwd<T: Real>(g: &Geom, x: &[T], wt: &[T]) -> Result<Vec<T>> {
     Ok(y)
 }
 
+/// For a stride-1 conv whose padding is at most `dilation (k - 1)`, the input gradient is a
+/// forward conv of `dy` with the flipped, in/out-transposed kernel and padding
+/// `dilation (k - 1) - padding`: one im2col + GEMM of depth Cout kh kw (instead of a GEMM of
+/// depth Cout and a col2im). Returns that conv's geometry and weight, or `None`.
+fn grad_input_as_forward<T: Real>(g: &Geom, wt: &[T]) -> Option<(Geom, Vec<T>)> {
+    let (ph, pw) = (g.d * (g.kh - 1), g.d * (g.kw - 1));
+    if g.s != 1 || g.pointwise() || g.p > ph || g.p > pw || ph != pw {
+        return None;
+    }
+    let (og, cg, kk) = (g.og(), g.cg(), g.kh * g.kw);
+    // wf[grp][c][o][ki][kj] = wt[grp][o][c][kh-1-ki][kw-1-kj]
+    let mut wf = vec![T::zero(); wt.len()];
+    for grp in 0..g.g {
+        for o in 0..og {
+            for c in 0..cg {
+                for ki in 0..g.kh {
+                    for kj in 0..g.kw {
+                        let src = ((grp * og + o) * cg + c) * kk + ki * g.kw + kj;
+                        let dst = ((grp * cg + c) * og + o) * kk + (g.kh - 1 - ki) * g.kw + (g.kw - 1 - kj);
+                        wf[dst] = wt[src];
+                    }
+                }
+            }
+        }
+    }
+    let gf = Geom { n: g.n, c: g.o, h: g.oh, w: g.ow, o: g.c, kh: g.kh, kw: g.kw, oh: g.h, ow: g.w, s: 1, p: ph - g.p, d: g.d, g: g.g };
+    Some((gf, wf))
+}
+
 fn conv_grad_input<T: Real>(g: &Geom, dy: &[T], wt: &[T]) -> Result<Vec<T>> {
+    if let Some((gf, wf)) = grad_input_as_forward(g, wt) {
+        return conv_fwd(&gf, dy, &wf);
+    }
     let mut dx = vec![T::zero(); g.n * g.c * g.hw()];
     let (yi, cl) = (g.o * g.ohw(), g.cols_len(std::mem::size_of::<T>()));
     per_image(g.n, g.c * g.hw(), cl, &mut dx, |i, xo, cols, par| grad_input_image(g, &dy[i * yi..(i + 1) * yi], wt, xo, cols, par))?;
@@ -379,6 +415,7 @@ impl CustomOp2 for Conv2dOp {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let g = Geom::new(self.name(), l1.dims(), l2.dims(), self.0)?;
         let out = dispatch_real!(self.name(), s1, fwd_typed(&g, s1, l1, s2, l2))?;
         Ok((out, Shape::from((g.n, g.o, g.oh, g.ow))))
@@ -399,6 +436,7 @@ impl CustomOp2 for Conv2dGradInput {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let wd = l2.dims();
         if wd.len() != 4 {
             return Err(shape_err(self.name(), "weight", "(Cout, Cin / groups, kh, kw)", wd).into());
@@ -417,6 +455,7 @@ impl CustomOp2 for Conv2dGradWeight {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let xd = l1.dims();
         if xd.len() != 4 || xd[1] % self.p.groups.max(1) != 0 {
             return Err(shape_err(self.name(), "x", "(N, Cin, H, W) with groups dividing Cin", xd).into());

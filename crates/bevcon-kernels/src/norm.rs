@@ -252,6 +252,7 @@ impl CustomOp3 for BatchNormOp {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, bn_fwd_typed(self, xs, xl, ws, wl, bs, bl))?;
         Ok((out, xl.shape().clone()))
     }
@@ -335,6 +336,7 @@ impl CustomOp3 for BatchNormBackward {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, bn_bwd_typed(self, xs, xl, ws, wl, gs, gl))?;
         let len = xl.shape().elem_count() + 2 * wl.shape().elem_count();
         Ok((out, Shape::from(len)))
@@ -552,6 +554,7 @@ impl CustomOp3 for GroupNormOp {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, gn_fwd_typed(self, xs, xl, ws, wl, bs, bl))?;
         Ok((out, xl.shape().clone()))
     }
@@ -569,6 +572,7 @@ impl CustomOp3 for GroupNormBackward {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, gn_bwd_typed(self, xs, xl, ws, wl, gs, gl))?;
         let len = xl.shape().elem_count() + 2 * wl.shape().elem_count();
         Ok((out, Shape::from(len)))
@@ -711,6 +715,7 @@ impl CustomOp3 for LayerNormOp {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, ln_fwd_typed(self, xs, xl, ws, wl, bs, bl))?;
         Ok((out, xl.shape().clone()))
     }
@@ -728,6 +733,7 @@ impl CustomOp3 for LayerNormBackward {
     }
 
     fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, ln_bwd_typed(self, xs, xl, ws, wl, gs, gl))?;
         let len = xl.shape().elem_count() + 2 * wl.shape().elem_count();
         Ok((out, Shape::from(len)))

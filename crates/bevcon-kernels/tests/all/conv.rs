@@ -9,7 +9,8 @@ use crate::common::*;
 type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, usize, usize);
 
 /// Shapes the ResNets use plus odd ones: 1x1, 3x3, 7x7 stem, stride 1/2, dilation, groups,
-/// non-square kernels, H/W of different parity, a single image (GEMM-parallel path).
+/// non-square kernels, H/W of different parity, a single image (GEMM-parallel path), padding
+/// larger / smaller than the "same" padding (col2im vs flipped-kernel input gradient).
 const CASES: &[Case] = &[
     (2, 3, 5, 6, 4, 1, 1, 1, 0, 1, 1),
     (2, 3, 7, 9, 4, 3, 3, 1, 1, 1, 1),
@@ -22,6 +23,8 @@ const CASES: &[Case] = &[
     (1, 3, 6, 7, 5, 3, 2, 1, 1, 1, 1),
     (1, 5, 10, 13, 3, 3, 3, 2, 0, 1, 1),
     (4, 2, 5, 5, 3, 5, 5, 3, 2, 1, 1),
+    (2, 3, 5, 6, 4, 1, 1, 1, 1, 1, 1),
+    (3, 3, 7, 8, 5, 3, 3, 1, 0, 1, 1),
 ];
 
 fn inputs(c: &Case, dtype: DType, seed: u64) -> R<(Tensor, Tensor, Tensor)> {
