@@ -247,8 +247,8 @@ fn three_instance_views() -> (Var, Var, Vec<bevcon_core::targets::BoxTargets>, V
     let cells_a = vec![(0, 0), (1, 2), (3, 3)];
     let cells_b = vec![(2, 1), (0, 3), (1, 0), (3, 2)];
     let feats_b = vec![FB[2], [5.0, 5.0, 5.0], FB[0], FB[1]];
-    let ma = painted(&[cells_a.clone()], &[FA.to_vec()]);
-    let mb = painted(&[cells_b.clone()], &[feats_b]);
+    let ma = painted(std::slice::from_ref(&cells_a), &[FA.to_vec()]);
+    let mb = painted(std::slice::from_ref(&cells_b), &[feats_b]);
     let bx = |(r, c): (usize, usize), id: u64| {
         let (x, y) = centre(r, c);
         (id, x, y, 1.0, 1.0, 0.0)
