@@ -1,0 +1,61 @@
+//! The project's YAML files parse into `BevFormerConfig` and equal the reference values.
+
+use bevcon_bevformer::BevFormerConfig;
+use serde::Deserialize;
+
+#[derive(Deserialize)]
+struct ModelSection {
+    family: String,
+    bevformer: BevFormerConfig,
+}
+
+#[derive(Deserialize)]
+struct File {
+    model: ModelSection,
+}
+
+fn load(rel: &str) -> BevFormerConfig {
+    let path = format!("{}/../../configs/{rel}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let f: File = serde_norway::from_str(&text).unwrap_or_else(|e| panic!("{path}: {e}"));
+    assert_eq!(f.model.family, "bevformer");
+    f.model.bevformer.validate().unwrap();
+    f.model.bevformer
+}
+
+#[test]
+fn tiny_yaml_equals_the_reference_tiny_config() {
+    let c = load("bevformer_tiny.yaml");
+    assert_eq!(c, BevFormerConfig::tiny());
+    assert_eq!((c.bev_h, c.bev_w, c.encoder.num_layers, c.embed_dims, c.num_query), (50, 50, 3, 256, 900));
+    assert_eq!(c.input_hw, Some([480, 800]));
+    assert_eq!(c.img_backbone.depth, 50);
+}
+
+#[test]
+fn base_yaml_equals_the_reference_base_config() {
+    let c = load("bevformer_base.yaml");
+    assert_eq!(c, BevFormerConfig::base());
+    assert_eq!((c.bev_h, c.bev_w, c.encoder.num_layers, c.num_levels()), (200, 200, 6, 3));
+    assert_eq!(c.img_backbone.stage_with_dcn, [false, false, true, true]);
+    assert_eq!(c.feature_strides(), vec![8, 16, 32]);
+}
+
+#[test]
+fn synth_yaml_keeps_the_tiny_structure_with_smaller_sizes() {
+    let c = load("synth/bevformer_tiny.yaml");
+    let t = BevFormerConfig::tiny();
+    assert_eq!((c.encoder.num_layers, c.decoder.num_layers, c.num_levels(), c.img_backbone.depth), (t.encoder.num_layers, t.decoder.num_layers, t.num_levels(), 50));
+    assert!(c.embed_dims < t.embed_dims && c.bev_h < t.bev_h && c.num_query < t.num_query);
+}
+
+#[test]
+fn unknown_keys_are_rejected() {
+    let y = "embed_dims: 256\nbev_hh: 50\n";
+    assert!(serde_norway::from_str::<BevFormerConfig>(y).is_err());
+    let y = "encoder: {num_layer: 3}\n";
+    assert!(serde_norway::from_str::<BevFormerConfig>(y).is_err());
+    // an empty section is the tiny default
+    let c: BevFormerConfig = serde_norway::from_str("{}").unwrap();
+    assert_eq!(c, BevFormerConfig::tiny());
+}
