@@ -110,9 +110,13 @@ pub struct JsonlLogger {
 }
 
 impl JsonlLogger {
-    /// Opens `path` for appending (a resumed run continues the same log), creating it.
+    /// Opens `path` for appending (a resumed run continues the same log), creating it and its
+    /// parent folder.
     pub fn append(path: impl Into<PathBuf>) -> Result<Self> {
         let path = path.into();
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
+        }
         let f = OpenOptions::new().create(true).append(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
         Ok(Self { path, out: BufWriter::new(f) })
     }
