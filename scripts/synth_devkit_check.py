@@ -123,7 +123,9 @@ def main():
     dump = None
     if args.dump:
         with open(args.dump) as f:
-            dump = {d["token"]: d for d in json.load(f)}
+            raw = json.load(f)
+        rows = raw["annotations"] if isinstance(raw, dict) else raw
+        dump = {d["token"]: d for d in rows}
         if set(dump) != {a["token"] for a in nusc.sample_annotation}:
             problem("the dump's annotation tokens differ from sample_annotation.json")
         n_vel = 0

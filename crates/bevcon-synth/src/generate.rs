@@ -337,7 +337,8 @@ fn process_sample(ctx: &Ctx, k: usize, want_ids: bool) -> Result<(SampleOut, Vec
         for (ai, a) in anns.iter_mut().enumerate() {
             let o = &scene.objects[a.obj];
             let (c, yaw, _) = o.box_at(tau);
-            let (n, vis) = lidar::estimate(lidar_origin, c, o.size, yaw, &blockers, self_idx[ai]);
+            let u = crate::rng::unit(crate::rng::hash(cfg.seed, &[9, scene.index as u64, a.obj as u64, k as u64])) as f64;
+            let (n, vis) = lidar::estimate(lidar_origin, c, o.size, yaw, &blockers, self_idx[ai], u);
             a.num_lidar_pts = n;
             a.visibility = visibility_token(vis);
             a.seen = n > 0 || vis >= 0.25;
@@ -672,7 +673,7 @@ fn dump_entry(r: &SampleAnnotationRecord, outs: &[SampleOut], k: usize, rig: &Ri
         let b2 = devkit_box_2d(&corners, &cam.k, w, h, 0.0);
         cams.insert(cam.channel.to_string(), serde_json::json!({"in_image": in_image, "box_2d": b2}));
     }
-    serde_json::json!({"token": r.token.to_string(), "velocity": vj, "cameras": cams})
+    serde_json::json!({"token": r.token.to_string(), "sample_token": r.sample_token.to_string(), "velocity": vj, "cameras": cams})
 }
 
 fn write_table<T: Serialize>(dir: &Path, name: &str, rows: &[T]) -> Result<()> {
@@ -766,7 +767,7 @@ pub fn generate(cfg: &SynthConfig, progress: &(dyn Fn(Progress) + Sync)) -> Resu
     write_file(&sp, text.as_bytes())?;
     if let Some(path) = &cfg.dump_annotations {
         let all: Vec<&serde_json::Value> = scenes.iter().flat_map(|s| s.dump.iter()).collect();
-        let text = serde_json::to_string(&all).map_err(|e| SynthError::Json { path: path.clone(), source: e })?;
+        let text = serde_json::to_string(&serde_json::json!({ "annotations": all })).map_err(|e| SynthError::Json { path: path.clone(), source: e })?;
         write_file(path, text.as_bytes())?;
     }
     let stats = Stats::from_annotations(scenes.iter().flat_map(|s| s.stats.iter()), samples);

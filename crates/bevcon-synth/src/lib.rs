@@ -52,6 +52,8 @@
 //!   first/last/nbr_annotations agree; objects enter and leave the 62 m annotation range.
 //! * Splits: `splits.json` holds `synth_train` and `synth_val` (held-out scenes).
 
+#![warn(missing_docs)]
+
 pub mod catalog;
 pub mod config;
 pub mod error;

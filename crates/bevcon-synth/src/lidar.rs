@@ -170,8 +170,10 @@ fn slab(o: DVec3, d: DVec3, p: &Part) -> Option<(f64, usize)> {
 ///   another obstacle's bounding box (`blockers`: centre, half extents `[l/2, w/2, h]`, yaw);
 /// * points: beams whose elevation crosses the box's height range at its near distance, times
 ///   azimuth steps across its apparent width, times a fill factor of 0.7, times the visible
-///   fraction; 0 beyond the 70 m range.
-pub fn estimate(origin: DVec3, center: DVec3, wlh: DVec3, yaw: f64, blockers: &[(DVec3, DVec3, f64)], self_index: usize) -> (i64, f64) {
+///   fraction, rounded stochastically with `u` in [0, 1) (floor(x + u)), so that small far
+///   boxes sometimes get no point; 0 beyond the 70 m range.
+#[allow(clippy::too_many_arguments)]
+pub fn estimate(origin: DVec3, center: DVec3, wlh: DVec3, yaw: f64, blockers: &[(DVec3, DVec3, f64)], self_index: usize, u: f64) -> (i64, f64) {
     let (s, c) = yaw.sin_cos();
     let hl = wlh.y / 2.0;
     let hw = wlh.x / 2.0;
@@ -234,6 +236,52 @@ pub fn estimate(origin: DVec3, center: DVec3, wlh: DVec3, yaw: f64, blockers: &[
     let ay = DVec2::new(-s, c);
     let width = 2.0 * (hl * ax.dot(perp).abs() + hw * ay.dot(perp).abs());
     let steps = width / dist.max(0.5) / (std::f64::consts::TAU / AZIMUTH_STEPS as f64);
-    let n = (beams * steps * 0.7 * 0.97 * vis).round() as i64;
+    let n = (beams * steps * 0.7 * 0.97 * vis + u).floor() as i64;
     (n, vis)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{DMat3, Vec3};
+
+    #[test]
+    fn flat_ground_returns_lie_on_the_ground_at_beam_ranges() {
+        let pose = LidarPose { origin: DVec3::new(0.0, 0.0, 1.84), rot: DMat3::IDENTITY };
+        let pts = scan(&pose, &[], 1);
+        // 23 downward beams hit the ground within range (3 % dropout).
+        let down = (0..BEAMS).filter(|&b| beam_elevation(b) < 0.0 && 1.84 / (-beam_elevation(b)).tan() < MAX_RANGE).count();
+        let expect = down * AZIMUTH_STEPS;
+        assert!(pts.len() as f64 > 0.95 * expect as f64 && pts.len() <= expect, "{} points, {expect} rays", pts.len());
+        for p in &pts {
+            assert!((p[2] as f64 + 1.84).abs() < 0.03, "ground point at z {}", p[2]);
+            assert!(p[4] < down as f32);
+        }
+    }
+
+    #[test]
+    fn a_box_in_front_shadows_the_ground_behind_it() {
+        let parts = [Part { min: Vec3::new(-2.0, -1.0, 0.0), max: Vec3::new(2.0, 1.0, 1.5), reflect: 0.6 }];
+        let ob = Obstacle { pos: DVec2::new(10.0, 0.0), yaw: 0.0, parts: &parts, radius: 2.3 };
+        let pose = LidarPose { origin: DVec3::new(0.0, 0.0, 1.84), rot: DMat3::IDENTITY };
+        let pts = scan(&pose, &[ob], 2);
+        let on_box = pts.iter().filter(|p| (p[0] - 8.0).abs() < 0.05 && p[1].abs() <= 1.0).count();
+        assert!(on_box > 20, "{on_box} points on the box's near face");
+        let behind = pts.iter().filter(|p| p[0] > 12.5 && p[0] < 20.0 && p[1].abs() < 0.5).count();
+        assert_eq!(behind, 0, "ground behind the box is in its shadow");
+    }
+
+    #[test]
+    fn estimate_is_zero_out_of_range_and_falls_with_occlusion() {
+        let o = DVec3::new(0.0, 0.0, 1.84);
+        let car = DVec3::new(1.95, 4.6, 1.73);
+        let (n_near, v_near) = estimate(o, DVec3::new(10.0, 0.0, 0.84), car, 0.0, &[], usize::MAX, 0.0);
+        let (n_far, _) = estimate(o, DVec3::new(40.0, 0.0, 0.84), car, 0.0, &[], usize::MAX, 0.0);
+        let (n_out, _) = estimate(o, DVec3::new(80.0, 0.0, 0.84), car, 0.0, &[], usize::MAX, 0.0);
+        assert!(n_near > n_far && n_far > 0 && n_out == 0, "{n_near} {n_far} {n_out}");
+        assert_eq!(v_near, 1.0);
+        let wall = [(DVec3::new(5.0, 0.0, 0.0), DVec3::new(0.5, 5.0, 3.0), 0.0)];
+        let (n_hidden, v_hidden) = estimate(o, DVec3::new(10.0, 0.0, 0.84), car, 0.0, &wall, usize::MAX, 0.0);
+        assert_eq!((n_hidden, v_hidden), (0, 0.0));
+    }
 }

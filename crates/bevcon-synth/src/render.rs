@@ -427,3 +427,60 @@ fn asphalt(u: f32, v: f32, salt: u32) -> [f32; 3] {
     let g = 0.27 + 0.07 * n;
     [g, g, g * 1.03]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::Mesh;
+    use glam::DVec3;
+
+    fn light() -> Lighting {
+        Lighting { sun_dir: DVec3::Z, sun: [0.5; 3], ambient: [0.5; 3], sky_horizon: [0.8; 3], sky_zenith: [0.4; 3], haze: [0.7; 3], haze_dist: 300.0 }
+    }
+
+    fn view() -> View {
+        View { rot: Mat3::IDENTITY, trans: Vec3::ZERO, k: [50.0, 50.0, 50.0, 50.0], width: 100, height: 100 }
+    }
+
+    #[test]
+    fn a_square_covers_its_projection_and_the_nearer_one_wins() {
+        let mut m = Mesh::default();
+        let red = m.mat(Material::solid([1.0, 0.0, 0.0]));
+        // A 2 x 2 m square 10 m ahead covers 10 x 10 px at f = 50, centred.
+        m.cuboid(Vec3::new(-1.0, -1.0, 10.0), Vec3::new(1.0, 1.0, 10.2), [red; 6], 0.5);
+        let mut near = Mesh::default();
+        let blue = near.mat(Material::solid([0.0, 0.0, 1.0]));
+        near.cuboid(Vec3::new(0.01, -0.24, 5.0), Vec3::new(0.51, 0.26, 5.1), [blue; 6], 0.5);
+        let mut f = Frame::new(100, 100, 2);
+        let b = f.add_mats(&m.mats);
+        f.draw(&view(), &light(), &m.tris, Mat3::IDENTITY, Vec3::ZERO, b, 1, Mode::Solid);
+        let b2 = f.add_mats(&near.mats);
+        f.draw(&view(), &light(), &near.tris, Mat3::IDENTITY, Vec3::ZERO, b2, 2, Mode::Solid);
+        let vis = f.visible_counts();
+        assert_eq!(f.silhouette[1], 100, "10 x 10 px silhouette");
+        assert_eq!(f.silhouette[2], 25, "5 x 5 px silhouette");
+        assert_eq!(vis[2], 25);
+        assert_eq!(vis[1], 75, "the nearer square hides 25 px of the far one");
+        assert_eq!(f.ids[50 * 100 + 52], 2);
+        assert_eq!(f.ids[50 * 100 + 47], 1);
+        assert_eq!(f.ids[10 * 100 + 10], 0);
+        let rgb = f.shade(&view(), &light(), 0);
+        let p = 3 * (50 * 100 + 47);
+        assert!(rgb[p] > 100 && rgb[p] > 5 * rgb[p + 2] && rgb[p] > 5 * rgb[p + 1], "far square is red: {:?}", &rgb[p..p + 3]);
+    }
+
+    #[test]
+    fn triangles_crossing_the_near_plane_are_clipped_not_dropped() {
+        let mut m = Mesh::default();
+        let g = m.mat(Material::solid([0.2, 0.6, 0.2]));
+        // A ground plane 1.5 m below the camera (camera y is down), reaching behind it.
+        m.cuboid(Vec3::new(-50.0, 1.5, -20.0), Vec3::new(50.0, 1.5, 100.0), [g; 6], 0.3);
+        let mut f = Frame::new(100, 100, 0);
+        let b = f.add_mats(&m.mats);
+        f.draw(&view(), &light(), &m.tris, Mat3::IDENTITY, Vec3::ZERO, b, 0, Mode::Ground);
+        // Everything below the horizon row (cy = 50) is ground, nothing above.
+        assert!(f.depth[99 * 100 + 50].is_finite() && f.depth[99 * 100 + 50] < 3.0);
+        assert!(f.depth[60 * 100 + 3].is_finite());
+        assert!(!f.depth[40 * 100 + 50].is_finite());
+    }
+}

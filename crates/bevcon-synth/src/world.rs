@@ -748,7 +748,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                     continue;
                 }
                 let kind = pick(b.rng, &[
-                    (Kind::Car, 0.74), (Kind::Truck, 0.14), (Kind::BusRigid, 0.035), (Kind::BusBendy, 0.01),
+                    (Kind::Car, 0.755), (Kind::Truck, 0.14), (Kind::BusRigid, 0.022), (Kind::BusBendy, 0.008),
                     (Kind::Motorcycle, 0.03), (Kind::Construction, 0.01), (Kind::Trailer, 0.035),
                 ]);
                 let v_des = (lane_speed * b.rng.random_range(0.85..1.1)).max(0.0);
@@ -887,7 +887,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
 
     // --- Sidewalk life.
     let walk_d = |side: f64, f: f64| side * (hw + 0.5 + f * (road.sidewalk_w - 1.0));
-    let n_walkers = (travel / 100.0 * b.rng.random_range(8.0..22.0) + 8.0) as usize;
+    let n_walkers = (travel / 100.0 * b.rng.random_range(6.0..17.0) + 6.0) as usize;
     for _ in 0..n_walkers {
         let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
         let kind = pick(b.rng, &[(Kind::Adult, 0.9), (Kind::Child, 0.05), (Kind::Police, 0.01), (Kind::Worker, 0.04)]);
@@ -1061,9 +1061,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         }
     }
     // Median barriers on two-lane roads, and stray cones.
-    if lanes == 2 && b.rng.random_bool(0.45) {
+    if lanes == 2 && b.rng.random_bool(0.55) {
         let s0: f64 = b.rng.random_range(-60.0..travel);
-        let len: f64 = b.rng.random_range(20.0..70.0);
+        let len: f64 = b.rng.random_range(25.0..80.0);
         let mut size = sample_size(b.rng, Kind::Barrier);
         size.x = size.x.max(1.5);
         let mut s = s0;
@@ -1073,6 +1073,22 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 b.add_static(Kind::Barrier, size, route.point(s, 0.0), h + PI / 2.0, Role::Plain);
             }
             s += size.x + 0.1;
+        }
+    }
+    // Barrier rows along a curb (pedestrian protection, closed sidewalks).
+    if b.rng.random_bool(0.35) {
+        let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        let s0: f64 = b.rng.random_range(-60.0..travel);
+        let len: f64 = b.rng.random_range(15.0..60.0);
+        let mut size = sample_size(b.rng, Kind::Barrier);
+        size.x = size.x.max(1.2);
+        let mut s = s0;
+        while s < s0 + len {
+            if !in_junction(s, 2.0) {
+                let (_, h) = route.pose(s);
+                b.add_static(Kind::Barrier, size, route.point(s, side * (hw + 0.4)), h + PI / 2.0, Role::Plain);
+            }
+            s += size.x + 0.15;
         }
     }
     for _ in 0..b.rng.random_range(0..5) {
@@ -1259,4 +1275,75 @@ fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
         _ => ([0.7 * e, 0.45 * e, 0.25 * e], [0.3, 0.3, 0.38], [0.95, 0.62, 0.38], [0.25, 0.3, 0.55], [0.7, 0.55, 0.45], 200.0),
     };
     Lighting { sun_dir, sun, ambient, sky_horizon: hz, sky_zenith: zn, haze, haze_dist: hd }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn route_is_continuous_across_segments() {
+        for seed in 0..4 {
+            let sc = generate_scene(SceneParams { seed, index: 0, samples: 10 });
+            let (lo, hi) = sc.s_range;
+            let mut s = lo - 5.0;
+            let mut prev = sc.route.pose(s);
+            while s < hi + 5.0 {
+                s += 0.5;
+                let cur = sc.route.pose(s);
+                let step = (cur.0 - prev.0).length();
+                assert!((step - 0.5).abs() < 1e-4, "seed {seed}: jump of {step} m at s = {s}");
+                prev = cur;
+            }
+            assert!(sc.route.pose(0.0).0.length() < 1e-9, "the ego starts at the scene origin");
+        }
+    }
+
+    #[test]
+    fn vehicles_in_a_lane_keep_their_distance() {
+        for seed in 0..6 {
+            let sc = generate_scene(SceneParams { seed, index: 1, samples: 20 });
+            let traffic: Vec<&Object> = sc.objects.iter().filter(|o| o.role == Role::Traffic && o.kind.is_vehicle()).collect();
+            for &tau in &sc.sample_tau {
+                let st: Vec<(DVec2, f64, f64)> = traffic.iter().map(|o| { let (p, y, _) = o.motion.at(tau); (p, y, o.size.y) }).collect();
+                for i in 0..st.len() {
+                    for j in i + 1..st.len() {
+                        let (pi, yi, li) = st[i];
+                        let (pj, yj, lj) = st[j];
+                        let mut dy = (yi - yj).rem_euclid(2.0 * PI);
+                        if dy > PI {
+                            dy -= 2.0 * PI;
+                        }
+                        if dy.abs() > 0.05 {
+                            continue;
+                        }
+                        let dir = DVec2::new(yi.cos(), yi.sin());
+                        let d = pj - pi;
+                        let lat = (d - dir * d.dot(dir)).length();
+                        if lat > 1.0 {
+                            continue;
+                        }
+                        let lon = d.dot(dir).abs();
+                        assert!(lon >= (li + lj) / 2.0 - 0.05, "seed {seed} t {tau}: vehicles {lon:.2} m apart, lengths {li:.1} and {lj:.1}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn attributes_follow_speed_and_role() {
+        let o = |kind, role| Object { kind, size: DVec3::ONE, look: Look { c0: [0.0; 3], c1: [0.0; 3], c2: [0.0; 3], variant: 0, salt: 0 }, motion: Motion::Static { pos: DVec2::ZERO, yaw: 0.0 }, role };
+        assert_eq!(o(Kind::Car, Role::Traffic).attribute(5.0), Some("vehicle.moving"));
+        assert_eq!(o(Kind::Car, Role::Traffic).attribute(0.0), Some("vehicle.stopped"));
+        assert_eq!(o(Kind::Truck, Role::Parked).attribute(0.0), Some("vehicle.parked"));
+        assert_eq!(o(Kind::Bicycle, Role::Ridden).attribute(4.0), Some("cycle.with_rider"));
+        assert_eq!(o(Kind::Motorcycle, Role::Unridden).attribute(0.0), Some("cycle.without_rider"));
+        assert_eq!(o(Kind::Adult, Role::Walker).attribute(1.2), Some("pedestrian.moving"));
+        assert_eq!(o(Kind::Child, Role::Walker).attribute(0.0), Some("pedestrian.standing"));
+        assert_eq!(o(Kind::Adult, Role::Sitting).attribute(0.0), Some("pedestrian.sitting_lying_down"));
+        assert_eq!(o(Kind::Cone, Role::Plain).attribute(0.0), None);
+        assert_eq!(o(Kind::Barrier, Role::Plain).attribute(0.0), None);
+        assert_eq!(o(Kind::Animal, Role::Plain).attribute(1.0), None);
+    }
 }
