@@ -8,7 +8,7 @@
 
 use crate::error::{Result, TrainError};
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Var};
+use candle_core::{DType, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 /// Added to the norm in the clipping coefficient, as PyTorch does.
@@ -40,12 +40,17 @@ impl GradClipConfig {
 
 /// The global L2 norm of the gradients of `vars` (those present in `grads`).
 pub fn grad_norm<'a>(grads: &GradStore, vars: impl IntoIterator<Item = &'a Var>) -> Result<f64> {
-    let mut sq = 0f64;
+    // One sum of squares per gradient on its device, one transfer, summed in order on the host.
+    let mut sums = Vec::new();
     for var in vars {
         if let Some(g) = grads.get(var.as_tensor()) {
-            sq += g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+            sums.push(g.to_dtype(DType::F64)?.sqr()?.sum_all()?);
         }
     }
+    if sums.is_empty() {
+        return Ok(0.0);
+    }
+    let sq: f64 = Tensor::stack(&sums, 0)?.to_vec1::<f64>()?.iter().sum();
     Ok(sq.sqrt())
 }
 

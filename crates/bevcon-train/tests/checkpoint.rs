@@ -208,3 +208,76 @@ fn loading_into_vars_checks_names_and_shapes() {
     ];
     assert!(matches!(load_into_vars(&ck.model, &shape, "model"), Err(TrainError::CheckpointMismatch { .. })));
 }
+
+const CRASH_ROOT_ENV: &str = "BEVCON_TRAIN_CRASH_ROOT";
+
+fn filled(step: u64) -> Checkpoint {
+    let v = step as f32;
+    let d = Device::Cpu;
+    Checkpoint {
+        step,
+        epoch: step,
+        step_in_epoch: 0,
+        model: BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 20, &d).unwrap())]),
+        extra: BTreeMap::from([("ema".to_string(), BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 18, &d).unwrap())]))]),
+        optimizer: Default::default(),
+        rng: BTreeMap::from([("s".to_string(), step.to_le_bytes().to_vec())]),
+        config_text: format!("step {step}"),
+    }
+}
+
+/// Not a test by itself: the child process of
+/// `process_killed_while_writing_leaves_a_consistent_latest_checkpoint`, which runs this test
+/// binary with `--ignored --exact` and kills it at some point of its write loop.
+#[test]
+#[ignore = "helper process, run by process_killed_while_writing_leaves_a_consistent_latest_checkpoint"]
+fn crash_child_writer() {
+    let root = std::env::var(CRASH_ROOT_ENV).expect("run by the parent test");
+    let mgr = CheckpointManager::open(&root, 2).unwrap();
+    for step in 1..100_000 {
+        mgr.save(&filled(step)).unwrap();
+    }
+}
+
+#[test]
+fn process_killed_while_writing_leaves_a_consistent_latest_checkpoint() {
+    let exe = std::env::current_exe().unwrap();
+    let mut leftovers_seen = 0;
+    for delay_ms in [5u64, 23, 41, 67] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut child = std::process::Command::new(&exe)
+            .args(["--exact", "crash_child_writer", "--ignored", "--test-threads=1"])
+            .env(CRASH_ROOT_ENV, dir.path())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let t0 = std::time::Instant::now();
+        while !dir.path().join("latest").exists() {
+            assert!(t0.elapsed().as_secs() < 30, "child never wrote a checkpoint");
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        child.kill().unwrap(); // SIGKILL: no destructor, no cleanup
+        child.wait().unwrap();
+
+        leftovers_seen += fs::read_dir(dir.path()).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".tmp-")).count();
+        // The latest checkpoint loads and is internally consistent (every value from one step).
+        let ck = Checkpoint::load(dir.path(), &Device::Cpu).unwrap();
+        let s = ck.step as f32;
+        assert!(ck.model["w"].to_vec1::<f32>().unwrap().iter().all(|&x| x == s));
+        assert!(ck.extra["ema"]["w"].to_vec1::<f32>().unwrap().iter().all(|&x| x == s));
+        assert_eq!(ck.rng["s"], ck.step.to_le_bytes().to_vec());
+        assert_eq!(ck.config_text, format!("step {}", ck.step));
+        // Every completed checkpoint still there loads too.
+        for (step, p) in bevcon_train::checkpoint::list_checkpoints(dir.path()).unwrap() {
+            assert_eq!(Checkpoint::load(&p, &Device::Cpu).unwrap().step, step);
+        }
+        // Re-opening cleans the leftovers and saving continues.
+        let mgr = CheckpointManager::open(dir.path(), 2).unwrap();
+        assert_eq!(fs::read_dir(dir.path()).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".tmp-")).count(), 0);
+        mgr.save(&filled(ck.step + 1)).unwrap();
+        assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().step, ck.step + 1);
+    }
+    eprintln!("temp leftovers of killed writes seen: {leftovers_seen}");
+}
