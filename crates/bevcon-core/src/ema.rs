@@ -105,6 +105,7 @@ impl EmaTwin {
     /// Runs the twin on `images` (`[B, N, 3, H, W]`, detached first), returning detached
     /// features (levels `[B, N, C, H_l, W_l]`). Uses the configured train mode.
     pub fn forward(&self, images: &Tensor) -> Result<ImageFeatures> {
+        crate::error::expect_dims(images, "EmaTwin::forward images", &[usize::MAX, usize::MAX, 3, usize::MAX, usize::MAX])?;
         let mut f = self.encoder.forward(&images.detach(), self.train_mode)?;
         f.check()?;
         for l in f.levels.iter_mut() {

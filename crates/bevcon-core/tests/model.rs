@@ -272,3 +272,25 @@ fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
     // (Eq. 1 without the positive in the denominator can be negative: only non-zero, finite.)
     assert!(raw_in.is_finite() && raw_pers.is_finite() && raw_in != 0.0 && raw_pers != 0.0);
 }
+
+#[test]
+fn a_few_optimizer_steps_with_ema_updates_lower_the_contrast_losses() {
+    let (det, vm) = mock_detector().unwrap();
+    let bc = build(&det, &vm, BevconConfig { ema_momentum: 0.9, ..on() });
+    let v = Views::new();
+    let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 0.01, ..Default::default() }).unwrap();
+    let mut first = None;
+    let mut last = 0.0;
+    for _ in 0..30 {
+        let out = bc.losses(&det, &v.a(), &v.b()).unwrap();
+        let c = (part(&out, "ins.") + part(&out, "pers.")).unwrap();
+        last = scalar(&c);
+        assert!(last.is_finite());
+        first.get_or_insert(last);
+        opt.backward_step(&out.terms.total().unwrap()).unwrap();
+        bc.after_step().unwrap();
+    }
+    let first = first.unwrap();
+    eprintln!("contrast losses {first} -> {last}");
+    assert!(last < first - 0.1, "contrast losses {first} -> {last}");
+}
