@@ -3,7 +3,7 @@
 crates/bevcon-layers/benches/layers.rs (2 threads). Run:
     /work/venvs/torch/bin/python scripts/bench_layers_torch.py
 Deformable attention = the formula of mmcv's multi_scale_deformable_attn_pytorch (grid_sample
-per level); RoI Align = torchvision.ops.roi_align."""
+per level); RoI Align = torchvision.ops.roi_align; grid sampling = F.grid_sample."""
 import sys
 import time
 
@@ -73,6 +73,22 @@ def bench_roi(name, feat, nrois, out):
     print(f"roi  {name:<28} fwd {timeit(fwd):9.2f} ms   fwd+bwd {timeit(both):9.2f} ms")
 
 
+def bench_grid_sample(name, feat, nq, npnt):
+    x = torch.rand(*feat).mul(2).sub(1).requires_grad_()
+    grid = torch.rand(feat[0], nq, npnt, 2).mul(2.2).sub(1.1).requires_grad_()
+    g = torch.rand(feat[0], feat[1], nq, npnt)
+
+    def fwd():
+        with torch.no_grad():
+            F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+    def both():
+        y = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        (y * g).sum().backward()
+
+    print(f"gs   {name:<28} fwd {timeit(fwd):9.2f} ms   fwd+bwd {timeit(both):9.2f} ms")
+
+
 if __name__ == "__main__":
     bench_msda("tsa_50x50_q2500_p4_bs2", 2, (50, 50), 2500, 4)
     bench_msda("sca_15x25_q1000_p8_cam6", 6, (15, 25), 1000, 8)
@@ -81,3 +97,5 @@ if __name__ == "__main__":
     bench_roi("bev_2x256x50x50_r60_2x2", (2, 256, 50, 50), 60, 2)
     bench_roi("img_6x256x15x25_r200_7x7", (6, 256, 15, 25), 200, 7)
     bench_roi("synth_1x64x32x32_r20_2x2", (1, 64, 32, 32), 20, 2)
+    bench_grid_sample("s4d_6x256x40x100_a900_k13", (6, 256, 40, 100), 900, 13)
+    bench_grid_sample("synth_6x64x16x44_a100_k13", (6, 64, 16, 44), 100, 13)

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use bevcon_layers::deform_attn::ms_deform_attn;
 use bevcon_layers::roi_align::{roi_align, RoiAlignConfig};
+use bevcon_layers::sampling::grid_sample;
 use candle_core::{DType, Device, Tensor, Var};
 
 fn uniform(shape: &[usize], lo: f64, hi: f64) -> Tensor {
@@ -94,6 +95,20 @@ fn bench_roi(c: &Roi, iters: usize) {
     println!("roi  {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
 }
 
+fn bench_grid_sample(name: &str, feat: [usize; 4], nq: usize, npnt: usize, iters: usize) {
+    let x = Var::from_tensor(&uniform(&feat, -1.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
+    let grid = Var::from_tensor(&uniform(&[feat[0], nq, npnt, 2], -1.1, 1.1)).unwrap_or_else(|e| panic!("{e}"));
+    let g = uniform(&[feat[0], feat[1], nq, npnt], -1.0, 1.0);
+    let fwd = time(|| {
+        let _ = grid_sample(x.as_tensor(), grid.as_tensor(), false).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let both = time(|| {
+        let y = grid_sample(x.as_tensor(), grid.as_tensor(), false).unwrap_or_else(|e| panic!("{e}"));
+        let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    println!("gs   {name:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms");
+}
+
 fn main() {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with("--")).unwrap_or_default();
     let iters: usize = std::env::var("BENCH_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
@@ -113,5 +128,9 @@ fn main() {
     ];
     for c in rois.iter().filter(|c| c.name.contains(&filter)) {
         bench_roi(c, iters);
+    }
+    let gs: [(&str, [usize; 4], usize, usize); 2] = [("s4d_6x256x40x100_a900_k13", [6, 256, 40, 100], 900, 13), ("synth_6x64x16x44_a100_k13", [6, 64, 16, 44], 100, 13)];
+    for (name, feat, nq, np) in gs.iter().filter(|c| c.0.contains(&filter)) {
+        bench_grid_sample(name, *feat, *nq, *np, iters);
     }
 }

@@ -250,7 +250,7 @@ fn dcn_v2_gradients_equal_finite_differences() {
 }
 
 #[test]
-fn batchnorm_training_step_updates_running_stats_with_unbiased_variance() {
+fn batchnorm_training_step_updates_running_stats_with_unbiased_variance_and_has_exact_gradients() {
     use bevcon_layers::norm::BatchNorm2d;
     let vm = VarMap::new();
     let bn = BatchNorm2d::new(2, BatchNormConfig::default(), VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu)).unwrap();
@@ -262,7 +262,10 @@ fn batchnorm_training_step_updates_running_stats_with_unbiased_variance() {
     assert!((rm[0] - 0.05).abs() < 1e-12 && (rm[1] - 0.35).abs() < 1e-12, "{rm:?}");
     assert!((rv[0] - (0.9 + 0.1 * 5.0 / 3.0)).abs() < 1e-12 && (rv[1] - (0.9 + 0.1 * 13.0 / 3.0)).abs() < 1e-12, "{rv:?}");
     let x = prand(&[3, 2, 2, 2], 86, -1.0, 1.0);
-    fd_check(&[x], &[true], |t| bn.forward_t(&t[0], false).unwrap().sqr().unwrap().sum_all().unwrap(), 1e-6, 1e-6, 50);
+    let go = prand(&[3, 2, 2, 2], 87, -1.0, 1.0);
+    fd_check(&[x.clone()], &[true], |t| bn.forward_t(&t[0], false).unwrap().sqr().unwrap().sum_all().unwrap(), 1e-6, 1e-6, 50);
+    // training mode: the batch statistics are differentiated too
+    fd_check(&[x], &[true], |t| bn.forward_t(&t[0], true).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-6, 1e-6, 50);
 }
 
 #[test]
