@@ -155,15 +155,25 @@ pub fn tensor_is_finite(t: &Tensor) -> Result<bool> {
     Ok(t.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>()?.is_finite())
 }
 
-fn serialize(map: &BTreeMap<String, Tensor>, set: &str, path: &Path) -> Result<Vec<u8>> {
-    let mut cpu = Vec::with_capacity(map.len());
+fn check_finite(map: &TensorMap, set: &str) -> Result<()> {
     for (name, t) in map {
         if !tensor_is_finite(t)? {
             return Err(TrainError::NonFiniteCheckpoint { set: set.to_string(), name: name.clone() });
         }
+    }
+    Ok(())
+}
+
+/// Writes `map` as a safetensors file (streamed: one tensor in host memory at a time beyond
+/// the set's host copies) and fsyncs it.
+fn write_st(map: &TensorMap, path: &Path) -> Result<()> {
+    let mut cpu = Vec::with_capacity(map.len());
+    for (name, t) in map {
         cpu.push((name.clone(), t.to_device(&Device::Cpu)?.contiguous()?));
     }
-    safetensors::serialize(cpu, None).map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })
+    safetensors::serialize_to_file(cpu, None, path)
+        .map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })?;
+    File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
 fn load_st(path: &Path, device: &Device) -> Result<TensorMap> {
@@ -196,21 +206,18 @@ impl Checkpoint {
                 return Err(TrainError::config("checkpoint.extra", format!("set name `{set}` must be [A-Za-z0-9_-]+")));
             }
         }
-        // Serialise (and check finiteness) before touching the disk.
-        let model = serialize(&self.model, "model", &tmp.join(MODEL))?;
-        let mut moments = BTreeMap::new();
+        let mut moments = TensorMap::new();
         for (name, pm) in &self.optimizer.params {
             moments.insert(format!("m.{name}"), pm.m.clone());
             moments.insert(format!("v.{name}"), pm.v.clone());
         }
-        let optim = serialize(&moments, "optimizer", &tmp.join(OPTIM))?;
-        let mut extras = Vec::new();
-        let mut extra_files = BTreeMap::new();
+        // Check every tensor before touching the disk.
+        check_finite(&self.model, "model")?;
+        check_finite(&moments, "optimizer")?;
         for (set, map) in &self.extra {
-            let file = format!("extra.{set}.safetensors");
-            extras.push((file.clone(), serialize(map, set, &tmp.join(&file))?));
-            extra_files.insert(set.clone(), file);
+            check_finite(map, set)?;
         }
+        let extra_files: BTreeMap<String, String> = self.extra.keys().map(|set| (set.clone(), format!("extra.{set}.safetensors"))).collect();
         let meta = CheckpointMeta {
             format: FORMAT.to_string(),
             version: VERSION,
@@ -218,16 +225,16 @@ impl Checkpoint {
             epoch: self.epoch,
             step_in_epoch: self.step_in_epoch,
             optimizer_steps: self.optimizer.params.iter().map(|(k, v)| (k.clone(), v.step)).collect(),
-            extra_files,
+            extra_files: extra_files.clone(),
             rng: self.rng.iter().map(|(k, v)| (k.clone(), hex(v))).collect(),
         };
         let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| TrainError::Json { path: tmp.join(META), source: e })?;
 
         fs::create_dir_all(tmp).map_err(io(tmp))?;
-        write_synced(&tmp.join(MODEL), &model)?;
-        write_synced(&tmp.join(OPTIM), &optim)?;
-        for (file, bytes) in &extras {
-            write_synced(&tmp.join(file), bytes)?;
+        write_st(&self.model, &tmp.join(MODEL))?;
+        write_st(&moments, &tmp.join(OPTIM))?;
+        for (set, map) in &self.extra {
+            write_st(map, &tmp.join(&extra_files[set]))?;
         }
         write_synced(&tmp.join(CONFIG), self.config_text.as_bytes())?;
         write_synced(&tmp.join(META), &meta_json)?;
