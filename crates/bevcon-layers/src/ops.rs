@@ -84,8 +84,11 @@ pub fn upsample_nearest(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor
     if out_h == 0 || out_w == 0 || h == 0 || w == 0 {
         return Err(config_err("upsample_nearest", "sizes must be positive"));
     }
-    if out_h % h == 0 && out_w % w == 0 {
-        // Integer factors: broadcast, which is cheaper than a gather.
+    let ih = nearest_indices(h, out_h);
+    let iw = nearest_indices(w, out_w);
+    let repeats = |idx: &[u32], n: usize, out: usize| out % n == 0 && idx.iter().enumerate().all(|(d, &i)| i as usize == d / (out / n));
+    if repeats(&ih, h, out_h) && repeats(&iw, w, out_w) {
+        // Integer factors (and ATen's f32 index arithmetic agrees): broadcast, cheaper than a gather.
         let (sh, sw) = (out_h / h, out_w / w);
         return Ok(x
             .reshape((n, c, h, 1, w, 1))?
@@ -93,8 +96,8 @@ pub fn upsample_nearest(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor
             .reshape((n, c, out_h, out_w))?);
     }
     let dev = x.device();
-    let y = x.index_select(&index_tensor(&nearest_indices(h, out_h), dev)?, 2)?;
-    Ok(y.index_select(&index_tensor(&nearest_indices(w, out_w), dev)?, 3)?)
+    let y = x.contiguous()?.index_select(&index_tensor(&ih, dev)?, 2)?;
+    Ok(y.index_select(&index_tensor(&iw, dev)?, 3)?)
 }
 
 /// Linear interpolation taps of PyTorch's `bilinear` mode along one axis:
@@ -128,6 +131,7 @@ fn lerp_axis(x: &Tensor, axis: usize, out: usize, align_corners: bool) -> Result
     let input = x.dim(axis)?;
     let (lo, hi, wt) = linear_taps(input, out, align_corners);
     let dev = x.device();
+    let x = &x.contiguous()?;
     let a = x.index_select(&index_tensor(&lo, dev)?, axis)?;
     let b = x.index_select(&index_tensor(&hi, dev)?, axis)?;
     let mut shape = vec![1usize; x.rank()];

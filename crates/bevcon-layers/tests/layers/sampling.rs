@@ -122,3 +122,29 @@ fn deformable_attention_rejects_wrong_shapes_with_expected_shape() {
     let e = ms_deform_attn(&value, &[(2, 3), (3, 2)], &loc, &attn).unwrap_err().to_string();
     assert!(e.contains("sampling_locations"), "{e}");
 }
+
+/// candle's CPU index_select rejects non-contiguous sources: every op must accept strided views.
+#[test]
+fn ops_accept_non_contiguous_inputs_and_match_contiguous_results() {
+    use bevcon_layers::ops::{upsample_bilinear, upsample_nearest};
+    use bevcon_layers::roi_align::{roi_align, roi_align_composed, RoiAlignConfig};
+    let base = prand(&[1, 2, 7, 5], 91, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    let x = base.transpose(2, 3).unwrap(); // (1, 2, 5, 7), strided
+    let xc = x.contiguous().unwrap();
+    assert!(!x.is_contiguous());
+    assert_close(&upsample_nearest(&x, 9, 11).unwrap(), &upsample_nearest(&xc, 9, 11).unwrap(), 0.0, 0.0, "nearest");
+    assert_close(&upsample_bilinear(&x, 9, 11, false).unwrap(), &upsample_bilinear(&xc, 9, 11, false).unwrap(), 0.0, 0.0, "bilinear");
+    let grid = prand(&[1, 3, 4, 2], 92, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    assert_close(&grid_sample(&x, &grid, false).unwrap(), &grid_sample(&xc, &grid, false).unwrap(), 0.0, 0.0, "grid_sample");
+    assert_close(&grid_sample_composed(&x, &grid, false).unwrap(), &grid_sample(&xc, &grid, false).unwrap(), 1e-6, 0.0, "grid_sample composed");
+    let rois = Tensor::from_vec(vec![0f32, 0.5, 0.5, 4.0, 3.0], (1, 5), &Device::Cpu).unwrap();
+    let cfg = RoiAlignConfig { output_size: (2, 2), ..Default::default() };
+    assert_close(&roi_align(&x, &rois, &cfg).unwrap(), &roi_align(&xc, &rois, &cfg).unwrap(), 0.0, 0.0, "roi_align");
+    assert_close(&roi_align_composed(&x, &rois, &cfg).unwrap(), &roi_align(&xc, &rois, &cfg).unwrap(), 1e-6, 0.0, "roi_align composed");
+    let v = prand(&[1, 2, 12, 3], 93, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap().transpose(1, 2).unwrap(); // (1, 12, 2, 3)
+    let loc = prand(&[1, 4, 2, 1, 2, 2], 94, 0.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    let aw = prand(&[1, 4, 2, 1, 2], 95, 0.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    let a = ms_deform_attn(&v, &[(3, 4)], &loc, &aw).unwrap();
+    let b = ms_deform_attn_composed(&v, &[(3, 4)], &loc, &aw, 3).unwrap();
+    assert_close(&a, &b, 1e-6, 0.0, "msda strided value");
+}
