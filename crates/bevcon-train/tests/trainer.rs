@@ -282,3 +282,48 @@ fn empty_or_non_scalar_loss_terms_are_typed_errors() {
     let mut t = Trainer::new(config(), vars, task, SynthData::new(7)).unwrap();
     assert!(matches!(t.run(&mut NoProgress), Err(TrainError::NonScalarLoss { step: 0, .. })));
 }
+
+const RESUME_DIR_ENV: &str = "BEVCON_TRAIN_RESUME_DIR";
+
+/// Not a test by itself: the first half of
+/// `resume_in_a_new_process_reproduces_the_uninterrupted_losses_bit_for_bit`, run as a child
+/// process (this test binary with `--ignored --exact`).
+#[test]
+#[ignore = "helper process, run by resume_in_a_new_process_reproduces_the_uninterrupted_losses_bit_for_bit"]
+fn resume_child_first_half() {
+    let dir = std::path::PathBuf::from(std::env::var(RESUME_DIR_ENV).expect("run by the parent test"));
+    let mut t = trainer(1, 2, config()).with_checkpoint_dir(dir.join("ck")).unwrap().with_log_file(dir.join("log.jsonl")).unwrap();
+    t.run_until(13, &mut NoProgress).unwrap();
+}
+
+#[test]
+fn resume_in_a_new_process_reproduces_the_uninterrupted_losses_bit_for_bit() {
+    let mut straight = CollectProgress::default();
+    trainer(1, 2, config()).run(&mut straight).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let status = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "resume_child_first_half", "--ignored", "--test-threads=1"])
+        .env(RESUME_DIR_ENV, dir.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+
+    let mut t = trainer(42, 43, config()).with_checkpoint_dir(dir.path().join("ck")).unwrap().with_log_file(dir.path().join("log.jsonl")).unwrap();
+    assert!(t.resume_latest().unwrap());
+    assert_eq!(t.step(), 13);
+    t.run(&mut NoProgress).unwrap();
+
+    // The log now holds the child's 13 steps and this process's 11, exactly (float_roundtrip).
+    let recs: Vec<_> = read_jsonl(&dir.path().join("log.jsonl")).unwrap().into_iter().filter(|r| r["kind"] == "train").collect();
+    assert_eq!(recs.len(), 24);
+    for (r, s) in recs.iter().zip(&straight.steps) {
+        assert_eq!(r["step"].as_u64(), Some(s.step));
+        for (k, v) in &s.loss {
+            assert_eq!(r["loss"][k].as_f64().unwrap().to_bits(), v.to_bits(), "step {} term {k}", s.step);
+        }
+        assert_eq!(r["grad_norm"].as_f64().unwrap().to_bits(), s.grad_norm.to_bits());
+    }
+}
