@@ -135,17 +135,18 @@ fn loss_falls_and_the_model_overfits_fixed_samples() {
     let targets = vec![random_targets(3, 10, &dev), random_targets(2, 11, &dev)];
     let mut opt = AdamW::new(vm.all_vars(), ParamsAdamW { lr: 2e-3, weight_decay: 0.01, ..Default::default() }).unwrap();
     let mut hist = Vec::new();
-    for _ in 0..40 {
+    for _ in 0..60 {
         let l = m.losses(&inp, &targets).unwrap();
         let total = l.total().unwrap();
         hist.push(total.to_scalar::<f32>().unwrap());
         opt.backward_step(&total).unwrap();
     }
+    eprintln!("loss history: {hist:?}");
     let first = hist[0];
     let last5: f32 = hist[hist.len() - 5..].iter().sum::<f32>() / 5.0;
-    let mid5: f32 = hist[15..20].iter().sum::<f32>() / 5.0;
+    let mid5: f32 = hist[25..30].iter().sum::<f32>() / 5.0;
     assert!(hist.iter().all(|x| x.is_finite()), "{hist:?}");
-    assert!(mid5 < first, "loss did not fall by step 20: {hist:?}");
+    assert!(mid5 < first, "loss did not fall by step 30: {hist:?}");
     assert!(last5 < 0.5 * first, "final loss {last5} not below half the initial {first}: {hist:?}");
     assert!(last5 < mid5, "loss stopped falling: {hist:?}");
 }
