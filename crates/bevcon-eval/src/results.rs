@@ -271,7 +271,7 @@ impl Scanner<'_> {
         self.b.get(self.i).copied()
     }
 
-    fn expect(&mut self, c: u8) -> Result<(), String> {
+    fn eat_byte(&mut self, c: u8) -> Result<(), String> {
         self.ws();
         if self.peek() == Some(c) {
             self.i += 1;
@@ -397,14 +397,14 @@ fn has_byte(x: u64, c: u8) -> u64 {
 fn scan_top(b: &[u8], on_entry: &mut dyn FnMut(usize, &str, Span)) -> Result<Top, String> {
     let mut s = Scanner { b, i: 0 };
     let mut top = Top::default();
-    s.expect(b'{')?;
+    s.eat_byte(b'{')?;
     s.ws();
     if s.peek() == Some(b'}') {
         s.i += 1;
     } else {
         loop {
             let key = s.string()?;
-            s.expect(b':')?;
+            s.eat_byte(b':')?;
             s.ws();
             if key == "results" {
                 if s.peek() != Some(b'{') {
@@ -419,7 +419,7 @@ fn scan_top(b: &[u8], on_entry: &mut dyn FnMut(usize, &str, Span)) -> Result<Top
                 } else {
                     loop {
                         let token = s.string()?;
-                        s.expect(b':')?;
+                        s.eat_byte(b':')?;
                         let span = s.skip_value()?;
                         on_entry(top.entries.len(), &token, span);
                         top.entries.push((generation, token));
