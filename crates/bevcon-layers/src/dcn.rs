@@ -54,9 +54,23 @@ fn three() -> usize {
 /// - `mask`: (N, dg * k * k, Ho, Wo) (already sigmoid-ed).
 ///
 /// Output: (N, Cout, Ho, Wo). Differentiable in all inputs.
+/// On the CPU (f32 / f64, H and W > 1) the sampling runs through the fused `grid_sample` kernel;
+/// otherwise through the composed [`gather_bilinear`] ([`deform_conv2d_composed`]).
 #[allow(clippy::too_many_arguments)]
 pub fn deform_conv2d(x: &Tensor, offset: &Tensor, mask: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize) -> Result<Tensor> {
+    let fused = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) && x.rank() == 4 && x.dims()[2] > 1 && x.dims()[3] > 1;
+    deform_conv2d_impl(x, offset, mask, weight, bias, (stride, padding, dilation), fused)
+}
+
+/// [`deform_conv2d`] with the sampling composed from candle ops (any device).
+#[allow(clippy::too_many_arguments)]
+pub fn deform_conv2d_composed(x: &Tensor, offset: &Tensor, mask: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize) -> Result<Tensor> {
+    deform_conv2d_impl(x, offset, mask, weight, bias, (stride, padding, dilation), false)
+}
+
+fn deform_conv2d_impl(x: &Tensor, offset: &Tensor, mask: &Tensor, weight: &Tensor, bias: Option<&Tensor>, spd: (usize, usize, usize), fused: bool) -> Result<Tensor> {
     const OP: &str = "deform_conv2d";
+    let (stride, padding, dilation) = spd;
     let d = check_rank(OP, "x", x, 4, "(N, C, H, W)")?;
     let (n, c, h, w) = (d[0], d[1], d[2], d[3]);
     let wd = check_rank(OP, "weight", weight, 4, "(Cout, C, k, k)")?;
@@ -102,6 +116,24 @@ pub fn deform_conv2d(x: &Tensor, offset: &Tensor, mask: &Tensor, weight: &Tensor
     let idx_dt = if rows < (1 << 24) && dt == DType::F32 { dt } else { DType::F64 };
     let base: Vec<f64> = (0..n).map(|b| (b * h * w) as f64).collect();
     let base = Tensor::from_vec(base, (n, 1, 1, 1), dev)?.to_dtype(idx_dt)?.broadcast_as((n, kk, ho, wo))?.flatten_all()?;
+    if fused {
+        // grid_sample(align_corners=true) reads pixel p at normalised 2 p / (size - 1) - 1.
+        let (sx, sy) = (2.0 / (w as f64 - 1.0), 2.0 / (h as f64 - 1.0));
+        let mut cols = Vec::with_capacity(dg);
+        for g in 0..dg {
+            let dy = off.narrow(1, g, 1)?.narrow(3, 0, 1)?.reshape((n, kk, ho, wo))?;
+            let dx = off.narrow(1, g, 1)?.narrow(3, 1, 1)?.reshape((n, kk, ho, wo))?;
+            let gy = by.broadcast_add(&dy)?.affine(sy, -1.0)?;
+            let gx = bx.broadcast_add(&dx)?.affine(sx, -1.0)?;
+            let grid = Tensor::stack(&[gx, gy], 4)?.reshape((n, kk * ho, wo, 2))?;
+            let s = crate::sampling::grid_sample(&x.narrow(1, g * cg, cg)?, &grid, true)?; // (N, cg, kk Ho, Wo)
+            let m = mask.narrow(1, g * kk, kk)?.unsqueeze(1)?; // (N, 1, kk, Ho, Wo)
+            cols.push(s.reshape((n, cg, kk, ho, wo))?.broadcast_mul(&m)?);
+        }
+        let cols = if dg == 1 { cols.remove(0) } else { Tensor::cat(&cols, 1)? }; // (N, C, kk, Ho, Wo)
+        let cols = cols.permute((0, 3, 4, 1, 2))?.reshape((n * ho * wo, c * kk))?;
+        return finish(&cols, weight, bias, (n, ho, wo, cout, c * kk));
+    }
     let xt = x.permute((0, 2, 3, 1))?; // (N, H, W, C)
     let mut cols = Vec::with_capacity(dg);
     for g in 0..dg {
@@ -116,7 +148,13 @@ pub fn deform_conv2d(x: &Tensor, offset: &Tensor, mask: &Tensor, weight: &Tensor
     }
     let cols = if dg == 1 { cols.remove(0) } else { Tensor::cat(&cols, 4)? }; // (N, kk, Ho, Wo, C)
     let cols = cols.permute((0, 2, 3, 4, 1))?.reshape((n * ho * wo, c * kk))?;
-    let wm = weight.reshape((cout, c * kk))?;
+    finish(&cols, weight, bias, (n, ho, wo, cout, c * kk))
+}
+
+/// cols (N Ho Wo, C kk) x weight (Cout, C kk)^T + bias -> (N, Cout, Ho, Wo).
+fn finish(cols: &Tensor, weight: &Tensor, bias: Option<&Tensor>, d: (usize, usize, usize, usize, usize)) -> Result<Tensor> {
+    let (n, ho, wo, cout, ck) = d;
+    let wm = weight.reshape((cout, ck))?;
     let y = cols.matmul(&wm.t()?)?; // (N Ho Wo, Cout)
     let y = match bias {
         Some(b) => y.broadcast_add(b)?,

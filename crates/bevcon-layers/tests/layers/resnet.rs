@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use bevcon_layers::dcn::{deform_conv2d, DeformConvConfig, ModulatedDeformConv2d};
+use bevcon_layers::dcn::{deform_conv2d, deform_conv2d_composed, DeformConvConfig, ModulatedDeformConv2d};
 use bevcon_layers::fpn::{ExtraConvs, Fpn, FpnConfig, FpnLss, FpnLssConfig};
 use bevcon_layers::norm::BatchNormConfig;
 use bevcon_layers::resnet::{BevResNet, BevResNetConfig, ResNet, ResNetConfig};
@@ -246,7 +246,9 @@ fn dcn_v2_gradients_equal_finite_differences() {
     let mask = prand(&[1, 9, 3, 2], 83, 0.0, 1.0);
     let w = prand(&[3, 2, 3, 3], 84, -1.0, 1.0);
     let go = prand(&[1, 3, 3, 2], 85, -1.0, 1.0);
-    fd_check(&[x, off, mask, w], &[true, true, true, true], |t| deform_conv2d(&t[0], &t[1], &t[2], &t[3], None, 2, 1, 1).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 60);
+    let ins = [x, off, mask, w];
+    fd_check(&ins, &[true, true, true, true], |t| deform_conv2d(&t[0], &t[1], &t[2], &t[3], None, 2, 1, 1).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 60);
+    fd_check(&ins, &[true, true, true, true], |t| deform_conv2d_composed(&t[0], &t[1], &t[2], &t[3], None, 2, 1, 1).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 60);
 }
 
 #[test]
@@ -350,5 +352,22 @@ fn points_sharing_a_pixel_accumulate_their_gradients() {
         let g = y.sum_all().unwrap().backward().unwrap();
         let v: Vec<f32> = g.get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
         assert_eq!(v, vec![5.0, 0.0, 0.0, 0.0], "composed={composed}");
+    }
+}
+
+#[test]
+fn dcn_fused_sampling_agrees_with_composed_sampling() {
+    let x = prand(&[2, 4, 8, 9], 96, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    let off = prand(&[2, 36, 4, 5], 97, -2.5, 2.5).to_dtype(DType::F32).unwrap();
+    let mask = prand(&[2, 18, 4, 5], 98, 0.0, 1.0).to_dtype(DType::F32).unwrap();
+    let w = prand(&[3, 4, 3, 3], 99, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    let b = prand(&[3], 100, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    let go = prand(&[2, 3, 4, 5], 101, -1.0, 1.0).to_dtype(DType::F32).unwrap();
+    let ins = [x, off, mask, w, b];
+    let (ya, ga) = grads_of(&ins, &go, |t| deform_conv2d(&t[0], &t[1], &t[2], &t[3], Some(&t[4]), 2, 1, 1).unwrap());
+    let (yb, gb) = grads_of(&ins, &go, |t| deform_conv2d_composed(&t[0], &t[1], &t[2], &t[3], Some(&t[4]), 2, 1, 1).unwrap());
+    assert_close(&ya, &yb, 1e-5, 1e-5, "dcn fused vs composed");
+    for i in 0..5 {
+        assert_close(ga[i].as_ref().unwrap(), gb[i].as_ref().unwrap(), 1e-4, 1e-5, &format!("dcn grad {i}"));
     }
 }
