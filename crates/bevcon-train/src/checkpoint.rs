@@ -295,7 +295,8 @@ impl Checkpoint {
 }
 
 /// Copies `tensors` into `vars`: the names must match exactly (no missing, no unexpected) and
-/// shapes and dtypes must agree. `what` names the set in errors.
+/// shapes and dtypes must agree; on a mismatch nothing is changed. `what` names the set in
+/// errors.
 pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -> Result<()> {
     let mine: BTreeSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
     let theirs: BTreeSet<&str> = tensors.keys().map(|s| s.as_str()).collect();
@@ -305,6 +306,7 @@ pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -
         let unexpected: Vec<_> = theirs.difference(&mine).collect();
         return Err(err(format!("variables missing from the checkpoint {missing:?}, unexpected {unexpected:?}")));
     }
+    // Check everything before changing anything.
     for (name, var) in vars {
         let Some(t) = tensors.get(name) else { continue };
         if t.dims() != var.dims() || t.dtype() != var.dtype() {
@@ -316,7 +318,11 @@ pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -
                 t.dtype()
             )));
         }
-        var.set(&t.to_device(var.device())?)?;
+    }
+    for (name, var) in vars {
+        if let Some(t) = tensors.get(name) {
+            var.set(&t.to_device(var.device())?)?;
+        }
     }
     Ok(())
 }

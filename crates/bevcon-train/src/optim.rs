@@ -333,7 +333,7 @@ impl AdamW {
 
     /// Loads a state exported by [`AdamW::state`] (possibly from a checkpoint). The variable
     /// names must match exactly, and every moment must have its variable's shape; the moments
-    /// are moved to the variable's device and dtype.
+    /// are moved to the variable's device and dtype. On an error nothing is changed.
     pub fn load_state(&mut self, state: &OptimizerState) -> Result<()> {
         let mine: BTreeSet<&str> = self.vars().map(|(n, _)| n).collect();
         let theirs: BTreeSet<&str> = state.params.keys().map(|s| s.as_str()).collect();
@@ -342,8 +342,10 @@ impl AdamW {
             let unexpected: Vec<_> = theirs.difference(&mine).collect();
             return Err(TrainError::OptimizerState(format!("missing {missing:?}, unexpected {unexpected:?}")));
         }
-        for g in self.groups.iter_mut() {
-            for p in g.params.iter_mut() {
+        // Check and convert everything before changing anything.
+        let mut loaded = Vec::new();
+        for g in &self.groups {
+            for p in &g.params {
                 let Some(s) = state.params.get(&p.name) else { continue };
                 let shape = p.var.as_tensor().dims();
                 if s.m.dims() != shape || s.v.dims() != shape {
@@ -355,10 +357,18 @@ impl AdamW {
                         s.v.dims()
                     )));
                 }
-                let (dev, dt) = (p.var.device().clone(), p.var.dtype());
-                p.m = s.m.to_device(&dev)?.to_dtype(dt)?;
-                p.v = s.v.to_device(&dev)?.to_dtype(dt)?;
-                p.step = s.step;
+                let (dev, dt) = (p.var.device(), p.var.dtype());
+                loaded.push((s.m.to_device(dev)?.to_dtype(dt)?, s.v.to_device(dev)?.to_dtype(dt)?, s.step));
+            }
+        }
+        let mut it = loaded.into_iter();
+        for g in self.groups.iter_mut() {
+            for p in g.params.iter_mut() {
+                if let Some((m, v, step)) = it.next() {
+                    p.m = m;
+                    p.v = v;
+                    p.step = step;
+                }
             }
         }
         Ok(())

@@ -351,10 +351,14 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     }
 
     /// Restores model variables, optimizer state, extra sets, RNG state and position from a
-    /// checkpoint folder or a checkpoint root (its latest).
+    /// checkpoint folder or a checkpoint root (its latest). The model variables and the
+    /// optimizer state are checked against each other before either changes; if the task's
+    /// own restore then fails, build a new trainer.
     pub fn resume_from(&mut self, path: &Path) -> Result<()> {
         let device = self.vars.first().map_or(Device::Cpu, |(_, v)| v.device().clone());
         let ck = Checkpoint::load(path, &device)?;
+        // A scratch optimizer validates the state before the model variables are overwritten.
+        self.config.optimizer.build(&self.vars)?.load_state(&ck.optimizer)?;
         load_into_vars(&ck.model, &self.vars, "model")?;
         self.optimizer.load_state(&ck.optimizer)?;
         self.task.load_extra_state(&ck.extra).map_err(|e| TrainError::User { what: "load_extra_state", step: ck.step, source: e })?;
@@ -413,7 +417,8 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
 
     /// The checkpoint of the current state.
     pub fn snapshot(&self) -> Result<Checkpoint> {
-        let user = |e| TrainError::User { what: "state", step: self.step, source: e };
+        let step = self.step;
+        let user = move |e| TrainError::User { what: "state", step, source: e };
         Ok(Checkpoint {
             step: self.step,
             epoch: self.epoch,
@@ -421,7 +426,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             model: vars_to_map(&self.vars),
             extra: self.task.extra_state().map_err(user)?,
             optimizer: self.optimizer.state(),
-            rng: self.task.rng_state().map_err(|e| TrainError::User { what: "state", step: self.step, source: e })?,
+            rng: self.task.rng_state().map_err(user)?,
             config_text: self.config_text.clone(),
         })
     }

@@ -327,3 +327,17 @@ fn resume_in_a_new_process_reproduces_the_uninterrupted_losses_bit_for_bit() {
         assert_eq!(r["grad_norm"].as_f64().unwrap().to_bits(), s.grad_norm.to_bits());
     }
 }
+
+#[test]
+fn resume_from_a_mismatching_checkpoint_fails_without_changing_the_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    trainer(1, 2, config()).with_checkpoint_dir(dir.path()).unwrap().run_until(3, &mut NoProgress).unwrap();
+    let mut vars = mlp_vars(9);
+    vars.push(("head.extra".to_string(), candle_core::Var::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap()));
+    let before = var_bits(&vars);
+    let mut t = Trainer::new(config(), vars.clone(), MlpTask::new(vars.clone(), 1), SynthData::new(7)).unwrap();
+    let e = t.resume_from(dir.path()).unwrap_err();
+    assert!(matches!(e, TrainError::OptimizerState(_)), "{e}");
+    assert_eq!(var_bits(&vars), before);
+    assert_eq!(t.step(), 0);
+}
