@@ -143,6 +143,7 @@ pub fn bench_loader(a: BenchLoaderArgs) -> Result<()> {
     );
     let indices: Vec<usize> = (0..nusc.samples.len()).collect();
     let sizes: Vec<(u32, u32)> = nusc.samples.first().map(|s| s.cameras.iter().map(|c| (c.width, c.height)).collect()).unwrap_or_default();
+    println!("load average before: {}", std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim());
     println!(
         "loader benchmark: {} samples of {}/{} ({} cameras, source {:?}), output {}x{}, pair: {}, batch {}",
         indices.len(),
@@ -164,8 +165,12 @@ pub fn bench_loader(a: BenchLoaderArgs) -> Result<()> {
     for t in threads {
         let r = time_loader(Arc::clone(&nusc), indices.clone(), cfg.clone(), lcfg.clone(), t, a.samples)
             .with_context(|| format!("loading with {t} thread(s)"))?;
+        let cpu = match (r.cpu_seconds, r.samples_per_cpu_second()) {
+            (Some(c), Some(per)) => format!("; process CPU {c:.2} s = {per:.1} samples per CPU-second"),
+            _ => String::new(),
+        };
         println!(
-            "threads {t}: {} samples in {:.2} s = {:.1} samples/s ({} view(s) x 6 cameras each)",
+            "threads {t}: {} samples in {:.2} s = {:.1} samples/s ({} view(s) x 6 cameras each){cpu}",
             r.samples,
             r.seconds,
             r.samples_per_second(),

@@ -53,6 +53,10 @@ pub struct LoaderBench {
     pub seconds: f64,
     /// Views per sample (2 with the pair).
     pub views: usize,
+    /// CPU time of the whole process over the pass (all threads, user + system), seconds;
+    /// `None` where `/proc/self/stat` is not available. Less sensitive than wall time to
+    /// other processes on a shared machine.
+    pub cpu_seconds: Option<f64>,
 }
 
 impl LoaderBench {
@@ -60,6 +64,23 @@ impl LoaderBench {
     pub fn samples_per_second(&self) -> f64 {
         self.samples as f64 / self.seconds.max(1e-9)
     }
+
+    /// Samples per CPU-second (all threads), if measured.
+    pub fn samples_per_cpu_second(&self) -> Option<f64> {
+        self.cpu_seconds.map(|c| self.samples as f64 / c.max(1e-9))
+    }
+}
+
+/// User + system CPU time of this process (all threads), seconds, from `/proc/self/stat`
+/// (clock ticks assumed 100 Hz, Linux's USER_HZ).
+pub fn process_cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the ")" of the command name: state is field 3; utime 14, stime 15.
+    let rest = &s[s.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = f.get(11)?.parse().ok()?;
+    let stime: f64 = f.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
 }
 
 /// Loads at least `samples` samples (whole batches, as many epochs as needed) of `indices`
@@ -77,6 +98,7 @@ pub fn time_loader(
     let loader = Loader::new(nusc, indices, pipeline, cfg)?;
     loader.batch(0, 0)?; // warm-up: page cache, pool start
     let start = Instant::now();
+    let cpu0 = process_cpu_seconds();
     let mut done = 0;
     let mut epoch = 0;
     while done < samples {
@@ -88,5 +110,7 @@ pub fn time_loader(
         }
         epoch += 1;
     }
-    Ok(LoaderBench { threads, samples: done, seconds: start.elapsed().as_secs_f64(), views })
+    let seconds = start.elapsed().as_secs_f64();
+    let cpu_seconds = cpu0.and_then(|a| process_cpu_seconds().map(|b| b - a));
+    Ok(LoaderBench { threads, samples: done, seconds, views, cpu_seconds })
 }
