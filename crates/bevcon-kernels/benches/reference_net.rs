@@ -1,6 +1,7 @@
 //! Training-step benchmark: the issue-6 reference net and ResNet-50, built with this crate's
 //! kernels ("ours") and with candle's stock ops ("stock": `Tensor::conv2d`, composed BatchNorm,
-//! candle `relu`, composed max pool), in one binary.
+//! candle `relu`, composed max pool, `candle_nn::AdamW`), in one binary. Ours fuses
+//! BatchNorm + (residual add) + ReLU into one op and uses this crate's fused AdamW.
 //!
 //! `cargo bench -p bevcon-kernels --bench reference_net -- [--nets ref,resnet50] [--impls ours,stock]
 //! [--steps N] [--warmup N]`
@@ -84,6 +85,26 @@ impl Bn {
     }
 }
 
+impl Bn {
+    /// `relu(bn(x) [+ residual])`: one fused op for ours, three stock ops otherwise.
+    fn fwd_relu(&self, imp: Imp, x: &Tensor, residual: Option<&Tensor>) -> R<Tensor> {
+        match imp {
+            Imp::Ours => {
+                let run = Some(k::RunningStats { mean: &self.rm, var: &self.rv });
+                Ok(k::batch_norm_relu(x, Some(self.w.as_tensor()), Some(self.b.as_tensor()), run, k::BatchNormMode::TRAIN, residual)?)
+            }
+            Imp::Stock => {
+                let y = self.fwd(imp, x)?;
+                let y = match residual {
+                    Some(r) => (y + r)?,
+                    None => y,
+                };
+                relu(imp, &y)
+            }
+        }
+    }
+}
+
 fn relu(imp: Imp, x: &Tensor) -> R<Tensor> {
     Ok(match imp {
         Imp::Ours => k::relu(x)?,
@@ -121,10 +142,9 @@ impl Net for RefNet {
     fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
         let mut h = x.clone();
         for (c0, b0, c1, b1, c2, b2) in &self.stages {
-            h = relu(imp, &b0.fwd(imp, &c0.fwd(imp, &h)?)?)?;
-            let r = relu(imp, &b1.fwd(imp, &c1.fwd(imp, &h)?)?)?;
-            let r = b2.fwd(imp, &c2.fwd(imp, &r)?)?;
-            h = relu(imp, &(r + &h)?)?;
+            h = b0.fwd_relu(imp, &c0.fwd(imp, &h)?, None)?;
+            let r = b1.fwd_relu(imp, &c1.fwd(imp, &h)?, None)?;
+            h = b2.fwd_relu(imp, &c2.fwd(imp, &r)?, Some(&h))?;
         }
         Ok(match imp {
             Imp::Ours => k::conv2d(&h, self.head.as_tensor(), Some(self.head_b.as_tensor()), 1, 0, 1, 1)?,
@@ -171,20 +191,19 @@ impl ResNet50 {
 
 impl Net for ResNet50 {
     fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
-        let h = relu(imp, &self.bn.fwd(imp, &self.stem.fwd(imp, x)?)?)?;
+        let h = self.bn.fwd_relu(imp, &self.stem.fwd(imp, x)?, None)?;
         let mut h = match imp {
             Imp::Ours => k::max_pool2d(&h, 3, 2, 1)?,
             Imp::Stock => k::max_pool2d_composed(&h, 3, 2, 1)?,
         };
         for b in &self.blocks {
-            let r = relu(imp, &b.b1.fwd(imp, &b.c1.fwd(imp, &h)?)?)?;
-            let r = relu(imp, &b.b2.fwd(imp, &b.c2.fwd(imp, &r)?)?)?;
-            let r = b.b3.fwd(imp, &b.c3.fwd(imp, &r)?)?;
+            let r = b.b1.fwd_relu(imp, &b.c1.fwd(imp, &h)?, None)?;
+            let r = b.b2.fwd_relu(imp, &b.c2.fwd(imp, &r)?, None)?;
             let skip = match &b.down {
                 Some((c, bn)) => bn.fwd(imp, &c.fwd(imp, &h)?)?,
                 None => h.clone(),
             };
-            h = relu(imp, &(r + skip)?)?;
+            h = b.b3.fwd_relu(imp, &b.c3.fwd(imp, &r)?, Some(&skip))?;
         }
         Ok(h)
     }
@@ -214,7 +233,17 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         }
         other => return Err(format!("unknown net {other}").into()),
     };
-    let mut opt = AdamW::new(ctx.vars.clone(), ParamsAdamW { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
+    // Ours: this crate's fused AdamW; stock: candle_nn::AdamW (same update).
+    let mut opt: Box<dyn FnMut(&candle_core::backprop::GradStore) -> R<()>> = match imp {
+        Imp::Ours => {
+            let mut o = k::AdamW::new(ctx.vars.clone(), k::AdamWParams { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
+            Box::new(move |g| Ok(o.step(g)?))
+        }
+        Imp::Stock => {
+            let mut o = AdamW::new(ctx.vars.clone(), ParamsAdamW { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
+            Box::new(move |g| Ok(o.step(g)?))
+        }
+    };
     let mut acc = [0f64; 4];
     for step in 0..warmup + steps {
         if step == warmup {
@@ -233,7 +262,7 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         let b = ms(t1);
         drop(loss);
         let t2 = Instant::now();
-        opt.step(&grads)?;
+        opt(&grads)?;
         drop(grads);
         let o = ms(t2);
         let tot = ms(t0);

@@ -155,7 +155,7 @@ fn some_if(track: bool, t: Tensor) -> Option<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// BatchNorm
+// BatchNorm (optionally fused with a residual add and a ReLU)
 // ---------------------------------------------------------------------------------------------
 
 /// Running statistics of a BatchNorm, updated in place in training mode.
@@ -183,15 +183,22 @@ enum BnMode {
     Eval(BnStats),
 }
 
+/// `y = act(bn(x) + residual)`: inputs (x, [weight | bias] (2C), residual or any placeholder).
 struct BatchNormOp {
     eps: f64,
     mode: BnMode,
+    relu: bool,
+    residual: bool,
 }
 
+/// Inputs (x, y, grad); output `[dx | dresidual (when residual) | dweight | dbias]`.
 struct BatchNormBackward {
     eps: f64,
     stats: BnStats,
     train: bool,
+    relu: bool,
+    residual: bool,
+    weight: Vec<f64>,
 }
 
 fn bn_channel_stats<T: Real>(x: &[T], n: usize, c: usize, s: usize) -> BnStats {
@@ -214,29 +221,54 @@ fn bn_channel_stats<T: Real>(x: &[T], n: usize, c: usize, s: usize) -> BnStats {
     BnStats { mean: st.iter().map(|v| v.0).collect(), var: st.iter().map(|v| v.1).collect() }
 }
 
-fn bn_fwd_typed<T: Real>(op: &BatchNormOp, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<CpuStorage> {
+#[allow(clippy::too_many_arguments)]
+fn bn_fwd_typed<T: Real>(op: &BatchNormOp, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, rs: &CpuStorage, rl: &Layout) -> Result<CpuStorage> {
     let (n, c, s) = ncs("batch_norm", xl.dims())?;
     let x = contiguous::<T>(xs, xl)?;
-    let w = contiguous::<T>(ws, wl)?;
-    let b = contiguous::<T>(bs, bl)?;
-    if w.len() != c || b.len() != c {
+    let wb = contiguous::<T>(ws, wl)?;
+    if wb.len() != 2 * c {
         return Err(internal_err("batch_norm", "weight/bias length"));
     }
+    let res = if op.residual {
+        if rl.dims() != xl.dims() {
+            return Err(shape_err("batch_norm", "residual", format!("{:?}", xl.dims()), rl.dims()));
+        }
+        Some(contiguous::<T>(rs, rl)?)
+    } else {
+        None
+    };
     let stats = match &op.mode {
         BnMode::Train(_) => bn_channel_stats(&x, n, c, s),
         BnMode::Eval(st) => st.clone(),
     };
     let coef: Vec<(T, T)> = (0..c)
         .map(|ci| {
-            let scale = w[ci].to_f64() * inv_std(stats.var[ci], op.eps);
-            (T::from_f64(scale), T::from_f64(b[ci].to_f64() - stats.mean[ci] * scale))
+            let scale = wb[ci].to_f64() * inv_std(stats.var[ci], op.eps);
+            (T::from_f64(scale), T::from_f64(wb[c + ci].to_f64() - stats.mean[ci] * scale))
         })
         .collect();
     let mut y = vec![T::zero(); x.len()];
     if s > 0 {
+        let relu = op.relu;
+        let zero = T::zero();
         y.par_chunks_mut(s).zip(x.par_chunks(s)).with_min_len(MIN_TASK_ELEMS.div_ceil(s)).enumerate().for_each(|(i, (yo, xi))| {
             let (a, bb) = coef[i % c];
-            affine_into(yo, xi, a, bb);
+            match (&res, relu) {
+                (None, false) => affine_into(yo, xi, a, bb),
+                (None, true) => {
+                    for (o, v) in yo.iter_mut().zip(xi) {
+                        let t = *v * a + bb;
+                        *o = if t > zero { t } else { zero };
+                    }
+                }
+                (Some(r), _) => {
+                    let ri = &r[i * s..(i + 1) * s];
+                    for ((o, v), rv) in yo.iter_mut().zip(xi).zip(ri) {
+                        let t = *v * a + bb + *rv;
+                        *o = if relu && !(t > zero) { zero } else { t };
+                    }
+                }
+            }
         });
     }
     if let BnMode::Train(slot) = &op.mode {
@@ -251,43 +283,65 @@ impl CustomOp3 for BatchNormOp {
         "bevcon-batch-norm"
     }
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, rs: &CpuStorage, rl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
-        let out = dispatch_real!(self.name(), xs, bn_fwd_typed(self, xs, xl, ws, wl, bs, bl))?;
+        let out = dispatch_real!(self.name(), xs, bn_fwd_typed(self, xs, xl, ws, wl, rs, rl))?;
         Ok((out, xl.shape().clone()))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, x: &Tensor, wb: &Tensor, r: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (stats, train) = match &self.mode {
             BnMode::Train(slot) => (slot.get().cloned().ok_or_else(|| KernelError::from(internal_err("batch_norm", "backward before forward")))?, true),
             BnMode::Eval(st) => (st.clone(), false),
         };
-        let c = w.elem_count();
-        let packed = x.apply_op3_no_bwd(w, grad, &BatchNormBackward { eps: self.eps, stats, train })?;
-        let (dx, dw, db) = unpack(&packed, x, c)?;
-        Ok((some_if(x.track_op(), dx), some_if(w.track_op(), dw), some_if(b.track_op(), db)))
+        let c = wb.elem_count() / 2;
+        let weight = host_f64(&wb.narrow(0, 0, c)?)?;
+        let op = BatchNormBackward { eps: self.eps, stats, train, relu: self.relu, residual: self.residual, weight };
+        let packed = x.apply_op3_no_bwd(res, grad, &op)?;
+        let numel = x.elem_count();
+        let dx = packed.narrow(0, 0, numel)?.reshape(x.shape())?;
+        let off = if self.residual { 2 * numel } else { numel };
+        let dr = if self.residual && r.track_op() { Some(packed.narrow(0, numel, numel)?.reshape(x.shape())?) } else { None };
+        let dwb = packed.narrow(0, off, 2 * c)?;
+        Ok((some_if(x.track_op(), dx), some_if(wb.track_op(), dwb), dr))
     }
 }
 
-fn bn_bwd_typed<T: Real>(op: &BatchNormBackward, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<CpuStorage> {
+fn bn_bwd_typed<T: Real>(op: &BatchNormBackward, xs: &CpuStorage, xl: &Layout, ys: &CpuStorage, yl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<CpuStorage> {
     let (n, c, s) = ncs("batch_norm_backward", xl.dims())?;
-    if gl.dims() != xl.dims() {
+    if gl.dims() != xl.dims() || yl.dims() != xl.dims() {
         return Err(shape_err("batch_norm_backward", "grad", format!("{:?}", xl.dims()), gl.dims()));
     }
     let x = contiguous::<T>(xs, xl)?;
-    let w = contiguous::<T>(ws, wl)?;
     let dy = contiguous::<T>(gs, gl)?;
+    let y = if op.relu { Some(contiguous::<T>(ys, yl)?) } else { None };
     let numel = x.len();
     let st = &op.stats;
-    // Per channel: (sum dy, sum dy (x - mean)).
+    let zero = T::zero();
+    // Upstream gradient through the ReLU: g' = g where y > 0.
+    let masked = |d: &[T], yv: Option<&[T]>, buf: &mut Vec<T>| {
+        buf.clear();
+        match yv {
+            None => buf.extend_from_slice(d),
+            Some(yv) => buf.extend(d.iter().zip(yv).map(|(g, v)| if *v > zero { *g } else { zero })),
+        }
+    };
+    // Per channel: (sum g', sum g' (x - mean)).
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ci| {
             let m = T::from_f64(st.mean[ci]);
             let (mut a, mut b) = (0f64, 0f64);
+            let mut buf = Vec::with_capacity(s);
             for ni in 0..n {
                 let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
-                let (p, q) = sum_dy_dyxm(&dy[r.clone()], &x[r], m);
+                let (p, q) = match &y {
+                    None => sum_dy_dyxm(&dy[r.clone()], &x[r], m),
+                    Some(yv) => {
+                        masked(&dy[r.clone()], Some(&yv[r.clone()]), &mut buf);
+                        sum_dy_dyxm(&buf, &x[r], m)
+                    }
+                };
                 a += p;
                 b += q;
             }
@@ -295,11 +349,11 @@ fn bn_bwd_typed<T: Real>(op: &BatchNormBackward, xs: &CpuStorage, xl: &Layout, w
         })
         .collect();
     let cnt = (n * s).max(1) as f64;
-    // dx = A dy + B x + C per channel.
+    // dx = A g' + B x + C per channel.
     let coef: Vec<(T, T, T)> = (0..c)
         .map(|ci| {
             let inv = inv_std(st.var[ci], op.eps);
-            let alpha = w[ci].to_f64() * inv;
+            let alpha = op.weight[ci] * inv;
             if op.train {
                 let beta = sums[ci].0 / cnt;
                 let gamma = inv * inv * sums[ci].1 / cnt;
@@ -309,19 +363,41 @@ fn bn_bwd_typed<T: Real>(op: &BatchNormBackward, xs: &CpuStorage, xl: &Layout, w
             }
         })
         .collect();
-    let mut out = vec![T::zero(); numel + 2 * c];
+    let extra = if op.residual { numel } else { 0 };
+    let mut out = vec![T::zero(); numel + extra + 2 * c];
     let (dx, tail) = out.split_at_mut(numel);
+    let (dres, tail) = tail.split_at_mut(extra);
     if s > 0 {
-        dx.par_chunks_mut(s).zip(dy.par_chunks(s).zip(x.par_chunks(s))).with_min_len(MIN_TASK_ELEMS.div_ceil(s)).enumerate().for_each(|(i, (o, (d, xv)))| {
+        let train = op.train;
+        let work = |i: usize, o: &mut [T], dr: Option<&mut [T]>| {
             let (a, b, cc) = coef[i % c];
-            if op.train {
-                affine2_into(o, d, xv, a, b, cc);
+            let r = i * s..(i + 1) * s;
+            let (d, xv) = (&dy[r.clone()], &x[r.clone()]);
+            let mut buf = Vec::new();
+            let g: &[T] = match &y {
+                None => d,
+                Some(yv) => {
+                    masked(d, Some(&yv[r]), &mut buf);
+                    &buf
+                }
+            };
+            if train {
+                affine2_into(o, g, xv, a, b, cc);
             } else {
-                for (oo, dd) in o.iter_mut().zip(d) {
-                    *oo = *dd * a;
+                for (oo, gg) in o.iter_mut().zip(g) {
+                    *oo = *gg * a;
                 }
             }
-        });
+            if let Some(dr) = dr {
+                dr.copy_from_slice(g);
+            }
+        };
+        let min = MIN_TASK_ELEMS.div_ceil(s);
+        if op.residual {
+            dx.par_chunks_mut(s).zip(dres.par_chunks_mut(s)).with_min_len(min).enumerate().for_each(|(i, (o, dr))| work(i, o, Some(dr)));
+        } else {
+            dx.par_chunks_mut(s).with_min_len(min).enumerate().for_each(|(i, o)| work(i, o, None));
+        }
     }
     for ci in 0..c {
         tail[ci] = T::from_f64(inv_std(st.var[ci], op.eps) * sums[ci].1);
@@ -335,10 +411,11 @@ impl CustomOp3 for BatchNormBackward {
         "bevcon-batch-norm-backward"
     }
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ys: &CpuStorage, yl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
-        let out = dispatch_real!(self.name(), xs, bn_bwd_typed(self, xs, xl, ws, wl, gs, gl))?;
-        let len = xl.shape().elem_count() + 2 * wl.shape().elem_count();
+        let out = dispatch_real!(self.name(), xs, bn_bwd_typed(self, xs, xl, ys, yl, gs, gl))?;
+        let numel = xl.shape().elem_count();
+        let len = numel + if self.residual { numel } else { 0 } + 2 * self.weight.len();
         Ok((out, Shape::from(len)))
     }
 }
@@ -360,7 +437,7 @@ fn update_running(running: RunningStats<'_>, mean: &Tensor, var_biased: &Tensor,
     Ok(())
 }
 
-fn check_bn(x: &Tensor, running: Option<RunningStats<'_>>, training: bool) -> Result<(usize, usize, usize)> {
+fn check_bn(x: &Tensor, running: Option<RunningStats<'_>>, training: bool, residual: Option<&Tensor>) -> Result<(usize, usize, usize)> {
     const OP: &str = "batch_norm";
     let (n, c, s) = ncs(OP, x.dims())?;
     if let Some(r) = running {
@@ -378,46 +455,66 @@ fn check_bn(x: &Tensor, running: Option<RunningStats<'_>>, training: bool) -> Re
     if training && n * s <= 1 {
         return Err(param_err(OP, format!("training needs more than one value per channel, got input {:?}", x.dims())));
     }
+    if let Some(r) = residual {
+        check_like(OP, "residual", r, x)?;
+        if r.dims() != x.dims() {
+            return Err(shape_err(OP, "residual", format!("{:?}", x.dims()), r.dims()));
+        }
+    }
     Ok((n, c, s))
 }
 
-/// BatchNorm over channel dim 1 with PyTorch's semantics (`F.batch_norm`).
-///
-/// `x`: (N, C, *) -> (N, C, *); `weight`, `bias`: (C) or `None` (1 / 0); `running`: (C) buffers.
-/// With `training`, normalises with the batch statistics (biased variance) and, when `running`
-/// is given, updates it in place as PyTorch: `r = (1 - momentum) r + momentum batch`, with the
-/// unbiased variance for `running.var`. Without `training`, normalises with `running` (required).
-/// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
-pub fn batch_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, training: bool, momentum: f64, eps: f64) -> Result<Tensor> {
+/// How a BatchNorm normalises: batch statistics (training) or running statistics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchNormMode {
+    /// Batch statistics (and a running-statistics update) when true; running statistics else.
+    pub training: bool,
+    /// PyTorch's momentum of the running update (0.1 in PyTorch).
+    pub momentum: f64,
+    /// Added to the variance (1e-5 in PyTorch).
+    pub eps: f64,
+}
+
+impl BatchNormMode {
+    /// Training mode with PyTorch's defaults (momentum 0.1, eps 1e-5).
+    pub const TRAIN: Self = Self { training: true, momentum: 0.1, eps: 1e-5 };
+    /// Evaluation mode with PyTorch's default eps 1e-5.
+    pub const EVAL: Self = Self { training: false, momentum: 0.1, eps: 1e-5 };
+}
+
+fn bn_fused(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
     const OP: &str = "batch_norm";
-    let (n, c, s) = check_bn(x, running, training)?;
+    let (n, c, s) = check_bn(x, running, mode.training, residual)?;
     if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
-        return batch_norm_composed(x, weight, bias, running, training, momentum, eps);
+        return bn_composed(x, weight, bias, running, mode, residual, relu);
     }
     let (w, b) = affine_or_identity(OP, x, weight, bias, c)?;
+    let wb = Tensor::cat(&[&w, &b], 0)?;
+    let r = residual.unwrap_or(x);
+    let has_res = residual.is_some();
+    let BatchNormMode { training, momentum, eps } = mode;
     if training {
         let slot = Arc::new(OnceLock::new());
-        let y = x.apply_op3(&w, &b, BatchNormOp { eps, mode: BnMode::Train(slot.clone()) })?;
-        if let Some(r) = running {
+        let y = x.apply_op3(&wb, r, BatchNormOp { eps, mode: BnMode::Train(slot.clone()), relu, residual: has_res })?;
+        if let Some(run) = running {
             let st = slot.get().ok_or_else(|| internal_err(OP, "forward published no statistics"))?;
             let mean = Tensor::from_slice(&st.mean, c, x.device())?;
             let var = Tensor::from_slice(&st.var, c, x.device())?;
-            update_running(r, &mean, &var, n * s, momentum)?;
+            update_running(run, &mean, &var, n * s, momentum)?;
         }
         Ok(y)
     } else {
-        let r = running.ok_or_else(|| param_err(OP, "evaluation mode needs running statistics"))?;
-        let stats = BnStats { mean: host_f64(r.mean.as_tensor())?, var: host_f64(r.var.as_tensor())? };
-        Ok(x.apply_op3(&w, &b, BatchNormOp { eps, mode: BnMode::Eval(stats) })?)
+        let run = running.ok_or_else(|| param_err(OP, "evaluation mode needs running statistics"))?;
+        let stats = BnStats { mean: host_f64(run.mean.as_tensor())?, var: host_f64(run.var.as_tensor())? };
+        Ok(x.apply_op3(&wb, r, BatchNormOp { eps, mode: BnMode::Eval(stats), relu, residual: has_res })?)
     }
 }
 
-/// The composed-op path of [`batch_norm`] (same arguments, shapes and semantics), built from
-/// candle ops that run on every device.
-pub fn batch_norm_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, training: bool, momentum: f64, eps: f64) -> Result<Tensor> {
+fn bn_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
     const OP: &str = "batch_norm_composed";
-    let (n, c, s) = check_bn(x, running, training)?;
+    let (n, c, s) = check_bn(x, running, mode.training, residual)?;
     let (w, b) = affine_or_identity(OP, x, weight, bias, c)?;
+    let BatchNormMode { training, momentum, eps } = mode;
     let x3 = x.reshape((n, c, s))?;
     let w3 = w.reshape((1, c, 1))?;
     let b3 = b.reshape((1, c, 1))?;
@@ -439,7 +536,45 @@ pub fn batch_norm_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Te
         let shift = b3.broadcast_sub(&rm.broadcast_mul(&scale)?)?;
         x3.broadcast_mul(&scale)?.broadcast_add(&shift)?
     };
-    Ok(y.reshape(x.shape())?)
+    let y = y.reshape(x.shape())?;
+    let y = match residual {
+        Some(r) => (y + r)?,
+        None => y,
+    };
+    if relu {
+        crate::act::relu_composed(&y)
+    } else {
+        Ok(y)
+    }
+}
+
+/// BatchNorm over channel dim 1 with PyTorch's semantics (`F.batch_norm`).
+///
+/// `x`: (N, C, *) -> (N, C, *); `weight`, `bias`: (C) or `None` (1 / 0); `running`: (C) buffers.
+/// With `training`, normalises with the batch statistics (biased variance) and, when `running`
+/// is given, updates it in place as PyTorch: `r = (1 - momentum) r + momentum batch`, with the
+/// unbiased variance for `running.var`. Without `training`, normalises with `running` (required).
+/// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
+pub fn batch_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, training: bool, momentum: f64, eps: f64) -> Result<Tensor> {
+    bn_fused(x, weight, bias, running, BatchNormMode { training, momentum, eps }, None, false)
+}
+
+/// The composed-op path of [`batch_norm`] (same arguments, shapes and semantics), built from
+/// candle ops that run on every device.
+pub fn batch_norm_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, training: bool, momentum: f64, eps: f64) -> Result<Tensor> {
+    bn_composed(x, weight, bias, running, BatchNormMode { training, momentum, eps }, None, false)
+}
+
+/// `relu(batch_norm(x) [+ residual])` in one op (one pass forward, one op backward; keeps one
+/// activation alive instead of three). Arguments as [`batch_norm`]; `residual`: the shape of
+/// `x` or `None`. Differentiable w.r.t. `x`, `weight`, `bias` and `residual`.
+pub fn batch_norm_relu(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>) -> Result<Tensor> {
+    bn_fused(x, weight, bias, running, mode, residual, true)
+}
+
+/// The composed-op path of [`batch_norm_relu`] (same arguments, shapes and semantics).
+pub fn batch_norm_relu_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>) -> Result<Tensor> {
+    bn_composed(x, weight, bias, running, mode, residual, true)
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -8,11 +8,24 @@ use gemm::Parallelism;
 use crate::error::{internal_err, KernelError, Result};
 
 /// The float types the CPU kernels run on (`f32`, `f64`).
-pub(crate) trait Real: WithDType {}
+pub(crate) trait Real: WithDType {
+    /// Square root.
+    fn sqrt_(self) -> Self;
+}
 
-impl Real for f32 {}
+impl Real for f32 {
+    #[inline]
+    fn sqrt_(self) -> Self {
+        self.sqrt()
+    }
+}
 
-impl Real for f64 {}
+impl Real for f64 {
+    #[inline]
+    fn sqrt_(self) -> Self {
+        self.sqrt()
+    }
+}
 
 /// Whether the fused CPU kernels handle tensors of this dtype (others take the composed path).
 pub(crate) fn kernel_dtype(dt: DType) -> bool {

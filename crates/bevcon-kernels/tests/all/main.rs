@@ -4,3 +4,4 @@ mod common;
 mod conv;
 mod norm;
 mod act;
+mod optim;

@@ -1,7 +1,7 @@
 //! BatchNorm / GroupNorm / LayerNorm: finite differences, composed-path agreement, PyTorch's
 //! running-statistics update.
 
-use bevcon_kernels::{batch_norm, batch_norm_composed, group_norm, group_norm_composed, layer_norm, layer_norm_composed, KernelError, RunningStats};
+use bevcon_kernels::{batch_norm, batch_norm_composed, batch_norm_relu, batch_norm_relu_composed, BatchNormMode, group_norm, group_norm_composed, layer_norm, layer_norm_composed, KernelError, RunningStats};
 use candle_core::{DType, Device, Tensor, Var};
 
 use crate::common::*;
@@ -232,6 +232,67 @@ fn norms_on_large_inputs_agree_with_composed_paths() -> R<()> {
         let vars: Vec<&Var> = if k < 2 { vec![&xv, &wv, &bv] } else { vec![&xv] };
         for v in vars {
             assert_close(ga.get(v.as_tensor()).ok_or("no grad")?, gc.get(v.as_tensor()).ok_or("no grad")?, 2e-4, &format!("grad {k}"))?;
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn batch_norm_relu_with_residual_gradients_match_finite_differences_f64() -> R<()> {
+    for (i, sh) in [&[2usize, 3, 5, 7][..], &[3, 4, 6]].iter().enumerate() {
+        for training in [true, false] {
+            let mut r = rng(100 + i as u64);
+            let c = sh[1];
+            let x = (rand_t(&mut r, sh, DType::F64)? * 3.0)?;
+            let res = rand_t(&mut r, sh, DType::F64)?;
+            let w = rand_t(&mut r, &[c], DType::F64)?;
+            let b = rand_t(&mut r, &[c], DType::F64)?;
+            let (rm, rv) = stats_vars(c, 3)?;
+            let (rm, rv) = (Var::from_tensor(&rm.as_tensor().to_dtype(DType::F64)?)?, Var::from_tensor(&rv.as_tensor().to_dtype(DType::F64)?)?);
+            let mode = BatchNormMode { training, momentum: 0.0, eps: 1e-5 };
+            let f = |t: &[Tensor]| -> R<Tensor> {
+                let run = Some(RunningStats { mean: &rm, var: &rv });
+                weighted_sum(&batch_norm_relu(&t[0], Some(&t[1]), Some(&t[2]), run, mode, Some(&t[3]))?, 4)
+            };
+            fd_check(&f, &[x, w, b, res], 30, 1e-6, i as u64).map_err(|e| format!("{sh:?} training {training}: {e}"))?;
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn batch_norm_relu_agrees_with_composed_path() -> R<()> {
+    for (i, sh) in BN_SHAPES.iter().enumerate() {
+        for training in [true, false] {
+            for with_res in [true, false] {
+                let mut r = rng(120 + i as u64);
+                let c = sh[1];
+                let xv = Var::from_tensor(&rand_t(&mut r, sh, DType::F32)?)?;
+                let rsv = Var::from_tensor(&rand_t(&mut r, sh, DType::F32)?)?;
+                let wv = Var::from_tensor(&rand_t(&mut r, &[c], DType::F32)?)?;
+                let bv = Var::from_tensor(&rand_t(&mut r, &[c], DType::F32)?)?;
+                let (m1, v1) = stats_vars(c, 5)?;
+                let (m2, v2) = stats_vars(c, 5)?;
+                let mode = BatchNormMode { training, ..BatchNormMode::TRAIN };
+                let res = if with_res { Some(rsv.as_tensor()) } else { None };
+                let y1 = batch_norm_relu(xv.as_tensor(), Some(wv.as_tensor()), Some(bv.as_tensor()), Some(RunningStats { mean: &m1, var: &v1 }), mode, res)?;
+                let y2 = batch_norm_relu_composed(xv.as_tensor(), Some(wv.as_tensor()), Some(bv.as_tensor()), Some(RunningStats { mean: &m2, var: &v2 }), mode, res)?;
+                let what = format!("{sh:?} training {training} residual {with_res}");
+                assert_close(&y1, &y2, 1e-5, &format!("forward {what}"))?;
+                assert_close(m1.as_tensor(), m2.as_tensor(), 1e-6, &format!("running mean {what}"))?;
+                assert_close(v1.as_tensor(), v2.as_tensor(), 1e-6, &format!("running var {what}"))?;
+                let g1 = weighted_sum(&y1, 9)?.backward()?;
+                let g2 = weighted_sum(&y2, 9)?.backward()?;
+                let mut vars = vec![&xv, &wv, &bv];
+                if with_res {
+                    vars.push(&rsv);
+                }
+                for v in vars {
+                    let a = g1.get(v.as_tensor()).ok_or("no grad (fused)")?;
+                    let bb = g2.get(v.as_tensor()).ok_or("no grad (composed)")?;
+                    assert_close(a, bb, 1e-4, &format!("grad {what}"))?;
+                }
+            }
         }
     }
     Ok(())
