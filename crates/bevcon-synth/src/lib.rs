@@ -30,7 +30,7 @@
 //!   textured, shaded meshes ([`mesh`]: cars with cabins and wheels, buses with window bands,
 //!   people with legs, arms and heads, striped cones, ...), with contact shadows, haze, per-scene
 //!   lighting and weather, sensor noise and JPEG compression.
-//! * **Lidar** ([`lidar`]): 32 beams (-30.67..+10.67 deg), 1,084 azimuth steps, 70 m,
+//! * **Lidar** ([`lidar`]): 32 beams (-30.67..+10.67 deg), 1,084 azimuth steps, 70 m, ±1 cm noise,
 //!   ray-cast against the ground and the same objects' part boxes; points are written as
 //!   float32 x 5 (x, y, z, intensity, ring) in the `LIDAR_TOP` frame.
 //!
@@ -39,7 +39,7 @@
 //!   derived from the seed and indices; parallel results are assembled in a fixed order).
 //! * **Boxes**: translation = the box's geometric centre, size `[w, l, h]`, rotation
 //!   `[w, x, y, z]` with the length along the box's x axis; each object's mesh lies inside its
-//!   box (the box starts 3 cm below the ground, see [`world::BOX_SINK`]).
+//!   box with a 2.5 cm margin ([`mesh::FIT_MARGIN`]; the box starts 3 cm below the ground, [`world::BOX_SINK`]).
 //! * `num_lidar_pts` = the number of written points (as float32, transformed with the written
 //!   calibration and ego pose) inside the written box, bounds inclusive; `num_radar_pts` = 0
 //!   (no radar is simulated). With `tables_only`, both the point count and the visibility come

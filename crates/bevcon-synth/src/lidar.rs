@@ -1,10 +1,10 @@
 //! A simulated 32-beam spinning lidar (HDL-32E-like: 32 beams from -30.67 to +10.67 deg,
-//! 1,084 azimuth steps per turn, 70 m range, ~3% dropout, ~1.5 cm range noise) ray-cast
+//! 1,084 azimuth steps per turn, 70 m range, ~3% dropout, ±1 cm uniform range noise) ray-cast
 //! against the ground plane and the lidar part boxes of every object and piece of scenery,
 //! and the cheap analytic estimate that `--tables-only` uses instead.
 
 use crate::mesh::Part;
-use crate::rng::{hash, unit};
+use crate::rng::{hash, mix64, unit};
 use glam::{DVec2, DVec3};
 
 /// Number of beams.
@@ -118,11 +118,12 @@ pub fn scan(pose: &LidarPose, obstacles: &[Obstacle], seed: u64) -> Vec<[f32; 5]
             if refl < 0.0 {
                 continue;
             }
-            let noise = (unit(h >> 7 ^ 0x9e37) as f64 - 0.5) * 0.03;
+            // Independent uniforms from the ray's hash (unit() reads the top bits).
+            let noise = (unit(mix64(h ^ 0x9e37_79b9)) as f64 - 0.5) * 0.02;
             let r = best + noise;
             let p = dl * r;
             let inten = (refl * (0.35 + 0.65 * normal_cos) * 255.0 * (1.0 - 0.3 * (r / MAX_RANGE))
-                + (unit(h >> 3) as f64 - 0.5) * 6.0)
+                + (unit(mix64(h ^ 0x7f4a_7c15)) as f64 - 0.5) * 6.0)
                 .clamp(0.0, 255.0);
             pts.push([p.x as f32, p.y as f32, p.z as f32, inten.round() as f32, b as f32]);
         }

@@ -4,7 +4,7 @@
 //!
 //! Object frame: x forward along the length, y left, z up from the ground; the annotation box
 //! spans `[-l/2, l/2] x [-w/2, w/2] x [-BOX_SINK, h - BOX_SINK]`. Every mesh is fitted inside
-//! it (with a 1 cm margin), so lidar returns from an object always fall inside its box.
+//! it (with a [`FIT_MARGIN`] margin), so lidar returns from an object always fall inside its box.
 
 use crate::catalog::Kind;
 use crate::world::{Look, PropKind, BOX_SINK};
@@ -306,6 +306,9 @@ impl Mesh {
     }
 }
 
+/// How far inside its annotation box every object's mesh stays, metres.
+pub const FIT_MARGIN: f32 = 0.025;
+
 fn v3(x: f32, y: f32, z: f32) -> Vec3 {
     Vec3::new(x, y, z)
 }
@@ -407,7 +410,8 @@ pub fn object_mesh(kind: Kind, wlh: [f32; 3], look: &Look, ridden: bool, sitting
             }
         }
     }
-    m.fit(v3(-hl + 0.01, -hw + 0.01, 0.0), v3(hl - 0.01, hw - 0.01, h - BOX_SINK as f32 - 0.01));
+    // 2.5 cm inside the box on every side (the lidar's range noise is ±1 cm).
+    m.fit(v3(-hl + FIT_MARGIN, -hw + FIT_MARGIN, 0.0), v3(hl - FIT_MARGIN, hw - FIT_MARGIN, h - BOX_SINK as f32 - FIT_MARGIN));
     m
 }
 

@@ -1,6 +1,8 @@
 //! `bevcon data synth`: write a synthetic dataset in the real nuScenes format.
 
 use anyhow::{Context, Result};
+use bevcon_data::stats::Stats;
+use bevcon_data::{NuScenes, OpenOptions};
 use bevcon_synth::{generate, SynthConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -47,6 +49,9 @@ pub struct SynthArgs {
     /// Do not show a progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Do not reopen the written dataset to print its statistics.
+    #[arg(long)]
+    pub no_stats: bool,
 }
 
 /// Runs `bevcon data synth`.
@@ -89,6 +94,21 @@ pub fn run(a: SynthArgs) -> Result<()> {
     if cfg.tables_only {
         println!("tables only: num_lidar_pts and visibility are analytic estimates (bevcon_synth::lidar::estimate)");
     }
+    if !a.no_stats {
+        // The data crate's statistics, read back from the written tables (no index cache is
+        // written into the dataset), for the whole version and each split.
+        let t1 = Instant::now();
+        let opts = OpenOptions { use_cache: false, cache_path: None };
+        let nusc = NuScenes::open_with(&cfg.out, &cfg.version, &opts)
+            .with_context(|| format!("reading back {}", report.version_dir.display()))?;
+        println!("\n== {} (all samples), read back in {:.1} s", cfg.version, t1.elapsed().as_secs_f64());
+        println!("{}", Stats::of_split(&nusc, None)?);
+        for split in ["synth_train", "synth_val"] {
+            println!("== split {split}");
+            println!("{}", Stats::of_split(&nusc, Some(split))?);
+        }
+    }
+    println!("== generator summary (all categories)");
     println!("{}", report.stats);
     if let Some(path) = &a.mosaic {
         bevcon_synth::generate::write_mosaic(&cfg, 0, 0, path)
