@@ -4,7 +4,8 @@
 //!
 //! ```json
 //! {"kind":"train","step":12,"epoch":0,"step_in_epoch":11,"lr":{"backbone":2e-5,"default":2e-4},
-//!  "loss":{"total":1.5,"det":1.2,"ins":0.3},"grad_norm":3.2,"samples":8,"samples_per_s":4.1,
+//!  "loss":{"total":1.5,"det":1.2,"ins":0.3},"extra":{"ins.raw":0.3,"ins.pairs":14},
+//!  "grad_norm":3.2,"samples":8,"samples_per_s":4.1,
 //!  "step_time_s":1.95,"time_s":23.4}
 //! ```
 //!
@@ -16,7 +17,7 @@
 //! 0-based epoch of the step's batch, `time_s` the wall time since the run (or resume) started.
 //! Key order inside `lr`, `loss` and `metrics` is the order the engine received them (`total`
 //! first). Loss values are the unweighted terms; `total` is the weighted sum that was
-//! back-propagated.
+//! back-propagated; `extra` holds the log-only values (non-finite ones become `null`).
 
 use crate::error::{Result, TrainError};
 use serde_json::{json, Map, Value};
@@ -37,6 +38,8 @@ pub struct TrainRecord {
     pub lr: Vec<(String, f64)>,
     /// `total` then every loss term (unweighted).
     pub loss: Vec<(String, f64)>,
+    /// Log-only values of the step ([`crate::LossTerms::push_log`]); empty when none.
+    pub extra: Vec<(String, f64)>,
     /// Pre-clip global gradient norm.
     pub grad_norm: f64,
     /// Samples in the batch.
@@ -80,6 +83,7 @@ impl TrainRecord {
             "step_in_epoch": self.step_in_epoch,
             "lr": obj(&self.lr),
             "loss": obj(&self.loss),
+            "extra": obj(&self.extra),
             "grad_norm": self.grad_norm,
             "samples": self.samples,
             "samples_per_s": self.samples_per_s,

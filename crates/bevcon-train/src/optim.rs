@@ -42,7 +42,9 @@ pub struct ParamGroupsConfig {
     /// optimizer (and from gradient clipping). Default `[]`.
     pub frozen_prefixes: Vec<String>,
     /// Variables whose whole name matches one of these globs (`*` = any run of characters,
-    /// e.g. `"backbone.*.bn*"` for frozen backbone BatchNorm) are frozen too. Default `[]`.
+    /// e.g. `"backbone.*.bn*"` for frozen backbone BatchNorm) are frozen too. Default
+    /// `["*running_mean", "*running_var", "*num_batches_tracked"]`: BatchNorm buffers live in
+    /// the `VarMap` (so they are checkpointed with the model) but are not parameters.
     pub frozen_globs: Vec<String>,
 }
 
@@ -53,13 +55,14 @@ impl Default for ParamGroupsConfig {
             backbone_lr_mult: 0.1,
             no_decay_patterns: [".bias", "bn", "norm", "ln"].iter().map(|s| s.to_string()).collect(),
             frozen_prefixes: Vec::new(),
-            frozen_globs: Vec::new(),
+            frozen_globs: ["*running_mean", "*running_var", "*num_batches_tracked"].iter().map(|s| s.to_string()).collect(),
         }
     }
 }
 
 impl ParamGroupsConfig {
-    /// A single group: no backbone multiplier, weight decay on everything, nothing frozen.
+    /// A single group: no backbone multiplier, weight decay on everything, nothing frozen (not
+    /// even BatchNorm buffers).
     pub fn single_group() -> Self {
         Self {
             backbone_prefixes: Vec::new(),

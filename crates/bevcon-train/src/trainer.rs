@@ -92,10 +92,12 @@ impl TrainConfig {
     }
 }
 
-/// Named scalar loss terms with weights; the total is `sum(weight * term)`.
+/// Named scalar loss terms with weights; the total is `sum(weight * term)`. Log-only scalars
+/// (e.g. BEVCon's raw `L_in`, pair counts) ride along: logged under `extra`, never summed.
 #[derive(Clone, Debug, Default)]
 pub struct LossTerms {
     terms: Vec<(String, f64, Tensor)>,
+    logs: Vec<(String, f64)>,
 }
 
 impl LossTerms {
@@ -126,6 +128,23 @@ impl LossTerms {
     pub fn with_weighted(mut self, name: impl Into<String>, weight: f64, loss: Tensor) -> Self {
         self.push_weighted(name, weight, loss);
         self
+    }
+
+    /// Adds a log-only value (not summed, not checked for finiteness).
+    pub fn push_log(&mut self, name: impl Into<String>, value: f64) -> &mut Self {
+        self.logs.push((name.into(), value));
+        self
+    }
+
+    /// Builder form of [`LossTerms::push_log`]; also takes a whole list (`BevconLosses::logs`).
+    pub fn with_logs(mut self, logs: impl IntoIterator<Item = (String, f64)>) -> Self {
+        self.logs.extend(logs);
+        self
+    }
+
+    /// The log-only values.
+    pub fn logs(&self) -> &[(String, f64)] {
+        &self.logs
     }
 
     /// The terms: (name, weight, scalar tensor).
@@ -159,7 +178,7 @@ impl LossTerms {
 
 impl From<Vec<(String, Tensor)>> for LossTerms {
     fn from(v: Vec<(String, Tensor)>) -> Self {
-        Self { terms: v.into_iter().map(|(n, t)| (n, 1.0, t)).collect() }
+        Self { terms: v.into_iter().map(|(n, t)| (n, 1.0, t)).collect(), logs: Vec::new() }
     }
 }
 
@@ -493,6 +512,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             drop(batch);
             let mut losses = self.check_terms(&terms, ctx.step)?;
             let total = terms.total()?;
+            let extra = terms.logs().to_vec();
             drop(terms);
             let total_value = total.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
             if !total_value.is_finite() {
@@ -532,6 +552,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 step_in_epoch: ctx.step_in_epoch,
                 lr: self.optimizer.group_lrs(ctx.lr),
                 loss: losses,
+                extra,
                 grad_norm: norm,
                 samples,
                 samples_per_s: if step_time_s > 0.0 { samples as f64 / step_time_s } else { 0.0 },

@@ -89,6 +89,8 @@ fn groups_split_backbone_no_decay_and_frozen_by_name_rules() {
         "head.fc.bias",
         "head.norm1.weight",
         "encoder.ln2.weight",
+        "backbone.layer1.bn.running_mean",
+        "neck.bn.running_var",
     ]);
     let cfg = AdamWConfig {
         groups: ParamGroupsConfig { frozen_prefixes: vec!["backbone.stem.".into()], ..Default::default() },
@@ -96,7 +98,7 @@ fn groups_split_backbone_no_decay_and_frozen_by_name_rules() {
     };
     let opt = cfg.build(&vars).unwrap();
     let globbed = AdamWConfig {
-        groups: ParamGroupsConfig { frozen_globs: vec!["backbone.*.bn.*".into()], ..Default::default() },
+        groups: ParamGroupsConfig { frozen_globs: vec!["backbone.*.bn.*".into(), "*running_var".into()], ..Default::default() },
         ..Default::default()
     };
     let names: Vec<String> = globbed.build(&vars).unwrap().vars().map(|(n, _)| n.to_string()).collect();
@@ -112,7 +114,7 @@ fn groups_split_backbone_no_decay_and_frozen_by_name_rules() {
             ("default.no_decay".into(), 1.0, 0.0, vec!["head.fc.bias".into(), "head.norm1.weight".into(), "encoder.ln2.weight".into()]),
         ]
     );
-    assert_eq!(opt.vars().count(), 7, "the frozen variable is excluded");
+    assert_eq!(opt.vars().count(), 7, "the frozen variable and the BatchNorm buffers are excluded");
     let lrs = opt.group_lrs(2e-4);
     assert_eq!(lrs[0], ("backbone".to_string(), 2e-4 * 0.1));
     assert_eq!(lrs[2], ("default".to_string(), 2e-4));
@@ -201,6 +203,7 @@ fn optimizer_config_defaults_and_unknown_fields() {
     assert_eq!(cfg, AdamWConfig::default());
     assert_eq!((cfg.lr, cfg.weight_decay, cfg.eps, cfg.groups.backbone_lr_mult), (2e-4, 0.01, 1e-8, 0.1));
     assert_eq!(cfg.groups.no_decay_patterns, vec![".bias", "bn", "norm", "ln"]);
+    assert_eq!(cfg.groups.frozen_globs, vec!["*running_mean", "*running_var", "*num_batches_tracked"]);
     assert!(serde_json::from_str::<AdamWConfig>(r#"{"learning_rate": 1}"#).is_err());
     assert!(serde_json::from_str::<AdamWConfig>(r#"{"groups": {"frozen": []}}"#).is_err());
     let bad = AdamWConfig { beta2: 1.0, ..Default::default() };

@@ -73,6 +73,7 @@ fn indicatif_progress_message_shows_epoch_every_term_grad_norm_and_speed() {
         step_in_epoch: 0,
         lr: vec![("default".into(), 1e-4)],
         loss: vec![("total".into(), 1.5), ("det".into(), 1.25), ("ins".into(), 0.25)],
+        extra: vec![],
         grad_norm: 3.0,
         samples: 8,
         samples_per_s: 4.0,

@@ -189,6 +189,10 @@ fn jsonl_log_has_one_object_per_step_with_lr_per_group_terms_grad_norm_and_speed
         assert!(r[k].as_f64().unwrap() >= 0.0, "{k}");
     }
     assert_eq!(r["samples"], 8);
+    // Log-only values ride along under `extra`, not in the total.
+    let l2 = r["loss"]["l2"].as_f64().unwrap();
+    assert!((r["extra"]["l2.weighted"].as_f64().unwrap() - 0.01 * l2).abs() < 1e-9);
+    assert_eq!(r["extra"].as_object().unwrap().len(), 1);
     // The log's values are exactly what the progress callback saw, and total = mse + 0.01 l2.
     let rec = &p.steps[9];
     assert_eq!(r["loss"]["mse"].as_f64().unwrap().to_bits(), rec.loss[1].1.to_bits());

@@ -135,7 +135,8 @@ impl TrainTask for MlpTask {
                 l2 = (l2 + nan)?;
             }
         }
-        Ok(LossTerms::new().with("mse", mse).with_weighted("l2", 0.01, l2))
+        let l2_value = l2.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        Ok(LossTerms::new().with("mse", mse).with_weighted("l2", 0.01, l2).with_logs([("l2.weighted".to_string(), 0.01 * l2_value)]))
     }
     fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {
         self.after_steps += 1;
