@@ -85,3 +85,8 @@ pub use plot::{plot_log, PlotConfig};
 pub use progress::{CollectProgress, IndicatifProgress, NoProgress, Progress, RunInfo};
 pub use schedule::{LrSchedule, PolicyConfig, ScheduleConfig, WarmupConfig};
 pub use trainer::{DataSource, FnTask, LossTerms, StepContext, TrainConfig, TrainSummary, TrainTask, Trainer, ValidationConfig};
+
+/// The Rust examples of `docs/training.md`, compiled by `cargo test --doc`.
+#[cfg(doctest)]
+#[doc = include_str!("../../../docs/training.md")]
+pub struct TrainingMdDoctests;
