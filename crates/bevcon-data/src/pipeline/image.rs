@@ -81,11 +81,19 @@ pub fn read_camera_image(path: &Path, token: &str, expect: Option<(u32, u32)>) -
     Ok(img)
 }
 
+/// Fractional bits of the bilinear weights: positions are resolved to 1/64 pixel (OpenCV's
+/// `warpAffine` uses 1/32), so the four weights are integers summing to 64 * 64 and the three
+/// channels of a tap blend at once in 21-bit lanes of one `u64`.
+const FRAC_BITS: u32 = 6;
+const ONE: i64 = 1 << FRAC_BITS;
+const LANE: u32 = 21;
+const LANE_MASK: u64 = (1 << LANE) - 1;
+
 /// The core warp: for every output pixel `(x, y)` of a `out_w x out_h` image, maps its centre
 /// `(x + 0.5, y + 0.5)` through `inv` (augmented -> original pixel) and samples `src`
 /// bilinearly (pixel-centre convention; clamped at the border inside the image, black outside
-/// the image's extent `[0, w) x [0, h)`). `put(index, rgb)` gets the row-major pixel index and
-/// the 0..255 value.
+/// the image's extent `[0, w) x [0, h)`; weights at 1/64 pixel). `put(index, rgb)` gets the
+/// row-major pixel index and the 0..255 value.
 #[inline]
 fn warp_core(src: &RgbImage8, inv: &DMat3, out_w: usize, out_h: usize, mut put: impl FnMut(usize, [f32; 3])) {
     let (sw, sh) = (src.width as usize, src.height as usize);
@@ -96,58 +104,51 @@ fn warp_core(src: &RgbImage8, inv: &DMat3, out_w: usize, out_h: usize, mut put: 
         return;
     }
     let (swf, shf) = (sw as f32, sh as f32);
-    // The source as RGBX f32: a tap is one 4-lane multiply-add.
-    let px4: Vec<[f32; 4]> =
-        src.data.chunks_exact(3).map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.0]).collect();
-    let stride = sw;
+    // The source with R, G, B in three 21-bit lanes of a u64.
+    let packed: Vec<u64> =
+        src.data.chunks_exact(3).map(|p| p[0] as u64 | (p[1] as u64) << LANE | (p[2] as u64) << (2 * LANE)).collect();
+    let scale = 1.0 / (ONE * ONE) as f32;
     let m = inv.to_cols_array(); // column-major
     let (dxx, dxy) = (m[0] as f32, m[1] as f32); // d(src)/d(x)
-    const CHUNK: usize = 32;
-    let mut taps = [[0usize; 4]; CHUNK];
-    let mut weights = [[0f32; 4]; CHUNK];
-    let mut inside = [false; CHUNK];
+    let onef = ONE as f32;
+    let (max_x, max_y) = (sw as i64 - 1, sh as i64 - 1);
     for y in 0..out_h {
         let yc = y as f64 + 0.5;
         // Source position of the row's pixel x = 0 centre (0.5, yc).
         let sx0 = (m[0] * 0.5 + m[3] * yc + m[6]) as f32;
         let sy0 = (m[1] * 0.5 + m[4] * yc + m[7]) as f32;
         let row = y * out_w;
-        let mut x0 = 0;
-        while x0 < out_w {
-            let n = CHUNK.min(out_w - x0);
-            // Pass 1: positions, taps and weights.
-            for k in 0..n {
-                let xf = (x0 + k) as f32;
-                let sx = sx0 + xf * dxx;
-                let sy = sy0 + xf * dxy;
-                inside[k] = sx >= 0.0 && sx < swf && sy >= 0.0 && sy < shf;
-                // ix = sx - 0.5 >= -0.5 inside: truncating ix + 1 is floor(ix) + 1.
-                let ix1 = (sx + 0.5).clamp(0.0, swf);
-                let iy1 = (sy + 0.5).clamp(0.0, shf);
-                let xt = ix1 as usize;
-                let yt = iy1 as usize;
-                let fx = ix1 - xt as f32;
-                let fy = iy1 - yt as f32;
-                let xa = xt.saturating_sub(1).min(sw - 1);
-                let xb = xt.min(sw - 1);
-                let ya = yt.saturating_sub(1).min(sh - 1) * stride;
-                let yb = yt.min(sh - 1) * stride;
-                taps[k] = [ya + xa, ya + xb, yb + xa, yb + xb];
-                weights[k] = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+        for x in 0..out_w {
+            let xf = x as f32;
+            let sx = sx0 + xf * dxx;
+            let sy = sy0 + xf * dxy;
+            if !(sx >= 0.0 && sx < swf && sy >= 0.0 && sy < shf) {
+                put(row + x, [0.0; 3]);
+                continue;
             }
-            // Pass 2: gather and blend.
-            for k in 0..n {
-                if !inside[k] {
-                    put(row + x0 + k, [0.0; 3]);
-                    continue;
-                }
-                let t = taps[k];
-                let w = weights[k];
-                let (a, b, c, d) = (px4[t[0]], px4[t[1]], px4[t[2]], px4[t[3]]);
-                let v: [f32; 4] = std::array::from_fn(|j| a[j] * w[0] + b[j] * w[1] + c[j] * w[2] + d[j] * w[3]);
-                put(row + x0 + k, [v[0], v[1], v[2]]);
-            }
-            x0 += n;
+            // Index-space position (sx - 0.5) in 1/64 pixels; (sx + 0.5) * 64 > 0, so the
+            // truncation is a floor.
+            let fx = ((sx + 0.5) * onef + 0.5) as i64 - ONE;
+            let fy = ((sy + 0.5) * onef + 0.5) as i64 - ONE;
+            let (x0, y0) = (fx >> FRAC_BITS, fy >> FRAC_BITS);
+            let (wx, wy) = ((fx & (ONE - 1)) as u64, (fy & (ONE - 1)) as u64);
+            let xa = x0.clamp(0, max_x) as usize;
+            let xb = (x0 + 1).clamp(0, max_x) as usize;
+            let ya = y0.clamp(0, max_y) as usize * sw;
+            let yb = (y0 + 1).clamp(0, max_y) as usize * sw;
+            let (iwx, iwy) = (ONE as u64 - wx, ONE as u64 - wy);
+            let acc = packed[ya + xa] * (iwx * iwy)
+                + packed[ya + xb] * (wx * iwy)
+                + packed[yb + xa] * (iwx * wy)
+                + packed[yb + xb] * (wx * wy);
+            put(
+                row + x,
+                [
+                    (acc & LANE_MASK) as f32 * scale,
+                    ((acc >> LANE) & LANE_MASK) as f32 * scale,
+                    (acc >> (2 * LANE)) as f32 * scale,
+                ],
+            );
         }
     }
 }
@@ -181,6 +182,7 @@ pub fn warp_normalized(
             b[i] = v[2] * scale[2] + shift[2];
         });
     } else {
+        let color = *color;
         warp_core(src, &inv, w, h, |i, v| {
             let v = color.apply(v);
             r[i] = v[0] * scale[0] + shift[0];
