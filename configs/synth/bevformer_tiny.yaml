@@ -33,8 +33,9 @@ model:
     pc_range: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
     num_points_in_pillar: 4
     queue_length: 3          # as the reference; 1 switches the temporal queue off (about -40 % step time)
-    input_hw: [256, 416]     # REDUCTION: 400x225 images (no scaling), padded (divisor 32) to 416x256
-                             #   (reference 800x480); feature 8x13 per camera
+    input_hw: [128, 224]     # REDUCTION: 400x225 images scaled 0.5 (as tiny scales 1600x900) to 200x113,
+                             #   padded (divisor 32) to 224x128 (reference 800x480); feature 4x7 per
+                             #   camera. Unscaled 416x256 costs 2.8x the step time (10.9 s vs 3.9 s).
     encoder:
       num_layers: 3
       num_heads: 8
