@@ -8,9 +8,11 @@ batch 6x3x128x352 fp32) and torchvision's ResNet-50 trunk (to layer4, loss mean(
 steps) and the peak RSS, with the RSS right after `import torch` for reference.
 
     /work/venvs/torch/bin/python scripts/bench_kernels_torch.py [--nets ref,resnet50] [--steps 3] [--warmup 1] [--threads 2]
-Each net runs in its own subprocess so each peak RSS is its own.
+Each net runs in its own subprocess so each peak RSS is its own; the subprocesses get the same
+glibc malloc settings as the Rust bench's (MALLOC_MMAP_THRESHOLD_ etc.).
 """
 import argparse
+import os
 import resource
 import subprocess
 import sys
@@ -109,7 +111,8 @@ def main():
         return
     rows = []
     for net in a.nets.split(","):
-        out = subprocess.run([sys.executable, __file__, "--child", net, "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads)], stdout=subprocess.PIPE, text=True)
+        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="33554432", MALLOC_TRIM_THRESHOLD_="4294967296", MALLOC_TOP_PAD_="67108864")
+        out = subprocess.run([sys.executable, __file__, "--child", net, "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads)], stdout=subprocess.PIPE, text=True, env=env)
         line = next((l for l in out.stdout.splitlines() if l.startswith("RESULT")), f"RESULT {net} torch failed rc={out.returncode}")
         print(line, flush=True)
         rows.append(line.split())

@@ -19,6 +19,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
 type R<T> = std::result::Result<T, Box<dyn std::error::Error>>;
+type StepFn = Box<dyn FnMut(&candle_core::backprop::GradStore) -> R<()>>;
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
 enum Imp {
@@ -209,6 +210,11 @@ impl Net for ResNet50 {
     }
 }
 
+/// glibc malloc settings for the children (also used for the PyTorch side): keep freed blocks
+/// up to 32 MB in the heap instead of unmapping them, so each step's activations reuse pages
+/// rather than page-faulting fresh zeroed ones (measured: 129k -> 55k faults per 4 steps).
+const MALLOC_ENV: [(&str, &str); 3] = [("MALLOC_MMAP_THRESHOLD_", "33554432"), ("MALLOC_TRIM_THRESHOLD_", "4294967296"), ("MALLOC_TOP_PAD_", "67108864")];
+
 fn peak_rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map(|kb| kb / 1024.0).unwrap_or(f64::NAN)
@@ -234,7 +240,7 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         other => return Err(format!("unknown net {other}").into()),
     };
     // Ours: this crate's fused AdamW; stock: candle_nn::AdamW (same update).
-    let mut opt: Box<dyn FnMut(&candle_core::backprop::GradStore) -> R<()>> = match imp {
+    let mut opt: StepFn = match imp {
         Imp::Ours => {
             let mut o = k::AdamW::new(ctx.vars.clone(), k::AdamWParams { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
             Box::new(move |g| Ok(o.step(g)?))
@@ -304,7 +310,7 @@ fn main() -> R<()> {
     let mut rows: BTreeMap<(String, String), String> = BTreeMap::new();
     for net in nets.split(',') {
         for imp in imps.split(',') {
-            let out = Command::new(&exe).args(["--child", &format!("{net}:{imp}"), "--steps", &steps.to_string(), "--warmup", &warmup.to_string()]).stderr(std::process::Stdio::inherit()).output()?;
+            let out = Command::new(&exe).envs(MALLOC_ENV.iter().copied()).args(["--child", &format!("{net}:{imp}"), "--steps", &steps.to_string(), "--warmup", &warmup.to_string()]).stderr(std::process::Stdio::inherit()).output()?;
             let text = String::from_utf8_lossy(&out.stdout);
             let line = text.lines().find(|l| l.starts_with("RESULT")).map(str::to_string).unwrap_or_else(|| format!("RESULT {net} {imp} failed (status {})", out.status));
             println!("{line}");

@@ -6,10 +6,16 @@ use std::sync::{Arc, OnceLock};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::error::{internal_err, param_err, shape_err, KernelError, Result};
+use crate::error::{internal_err, param_err, shape_err, Result};
 use crate::util::{contiguous, dispatch_real, kernel_dtype, Real};
 
 const CHUNK: usize = 32 * 1024;
+
+/// NaN test for any partially ordered value.
+#[inline]
+fn is_nan<T: PartialOrd>(v: T) -> bool {
+    v.partial_cmp(&v).is_none()
+}
 
 struct ReluOp;
 struct ReluBackward;
@@ -145,7 +151,7 @@ fn maxpool_typed<T: Real>(op: &MaxPoolOp, s: &CpuStorage, l: &Layout) -> Result<
                             let i = ih as usize * g.w + iw as usize;
                             let v = xi[i];
                             // NaN propagates as in PyTorch: a NaN is taken and kept.
-                            if best.is_none_or(|b| v > b || v != v) && best.is_none_or(|b| b == b) {
+                            if best.is_none_or(|b| !is_nan(b) && (v > b || is_nan(v))) {
                                 best = Some(v);
                                 bi = i;
                             }
@@ -192,7 +198,7 @@ impl CustomOp1 for MaxPoolOp {
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let g = pool_geom("max_pool2d", arg.dims(), self.k, self.s, self.p)?;
-        let argmax = self.argmax.get().cloned().ok_or_else(|| KernelError::from(internal_err("max_pool2d", "backward before forward")))?;
+        let argmax = self.argmax.get().cloned().ok_or_else(|| internal_err("max_pool2d", "backward before forward"))?;
         let dx = grad.apply_op1_no_bwd(&MaxPoolBackward { g, argmax })?;
         Ok(Some(dx.reshape(arg.shape())?))
     }

@@ -457,7 +457,7 @@ impl CustomOp2 for Conv2dGradWeight {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let xd = l1.dims();
-        if xd.len() != 4 || xd[1] % self.p.groups.max(1) != 0 {
+        if xd.len() != 4 || !xd[1].is_multiple_of(self.p.groups.max(1)) {
             return Err(shape_err(self.name(), "x", "(N, Cin, H, W) with groups dividing Cin", xd).into());
         }
         let (o, kh, kw) = self.okk;

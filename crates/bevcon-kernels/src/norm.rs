@@ -265,7 +265,7 @@ fn bn_fwd_typed<T: Real>(op: &BatchNormOp, xs: &CpuStorage, xl: &Layout, ws: &Cp
                     let ri = &r[i * s..(i + 1) * s];
                     for ((o, v), rv) in yo.iter_mut().zip(xi).zip(ri) {
                         let t = *v * a + bb + *rv;
-                        *o = if relu && !(t > zero) { zero } else { t };
+                        *o = if relu && t.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater) { zero } else { t };
                     }
                 }
             }
@@ -291,7 +291,7 @@ impl CustomOp3 for BatchNormOp {
 
     fn bwd(&self, x: &Tensor, wb: &Tensor, r: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (stats, train) = match &self.mode {
-            BnMode::Train(slot) => (slot.get().cloned().ok_or_else(|| KernelError::from(internal_err("batch_norm", "backward before forward")))?, true),
+            BnMode::Train(slot) => (slot.get().cloned().ok_or_else(|| internal_err("batch_norm", "backward before forward"))?, true),
             BnMode::Eval(st) => (st.clone(), false),
         };
         let c = wb.elem_count() / 2;
@@ -798,8 +798,7 @@ fn ln_bwd_typed<T: Real>(op: &LayerNormBackward, xs: &CpuStorage, xl: &Layout, w
     let (dx, tail) = out.split_at_mut(numel);
     let mut dg = vec![0f64; d];
     let mut db = vec![0f64; d];
-    if d > 0 {
-        let rows = numel / d;
+    if let Some(rows) = numel.checked_div(d) {
         let chunk_rows = rows.div_ceil(4 * crate::util::threads()).max(rows_per_task(d)).max(1);
         let parts: Vec<(Vec<f64>, Vec<f64>)> = dx
             .par_chunks_mut(chunk_rows * d)
