@@ -7,6 +7,16 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod cmd;
+mod config;
+mod run;
+// The model commands live in src/cmd/ but are declared here (cmd/mod.rs belongs to the data
+// and evaluation commands' owners; the lead may move these lines there).
+#[path = "cmd/model_eval.rs"]
+mod cmd_model_eval;
+#[path = "cmd/predict.rs"]
+mod cmd_predict;
+#[path = "cmd/train.rs"]
+mod cmd_train;
 
 /// Camera-only BEV 3D detection on nuScenes, with BEVCon contrastive learning.
 #[derive(Parser, Debug)]
@@ -26,6 +36,12 @@ enum Command {
     /// Benchmarks of bevcon's own pipeline pieces.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Train a detector (with BEVCon when bevcon.enabled) from a run config, then evaluate it.
+    Train(cmd_train::TrainArgs),
+    /// Run a trained detector on a split and write a nuScenes results file.
+    Predict(cmd_predict::PredictArgs),
+    /// Evaluate a trained detector on a split (predict + evaluate); the model mode of eval.
+    EvalModel(cmd_model_eval::ModelEvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -61,5 +77,8 @@ fn main() -> Result<()> {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Bench(BenchCommand::Index(a)) => cmd::data::bench_index(a),
         Command::Bench(BenchCommand::Loader(a)) => cmd::render::bench_loader(a),
+        Command::Train(a) => cmd_train::run(a),
+        Command::Predict(a) => cmd_predict::run(a),
+        Command::EvalModel(a) => cmd_model_eval::run(a),
     }
 }

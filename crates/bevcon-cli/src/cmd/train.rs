@@ -1,0 +1,188 @@
+//! `bevcon train --config C [--set k=v ...] [--resume DIR] [--out DIR]`: trains a detector
+//! (with BEVCon when `bevcon.enabled`) through bevcon-train, then evaluates it.
+//!
+//! Output folder (`--out`, default `runs/<config file stem>`; with `--resume RUN` and no
+//! `--out`, the resumed run folder):
+//!
+//! ```text
+//! OUT/config.yaml              the resolved config (every default written out)
+//! OUT/train.jsonl              the engine's log (train / val / error records)
+//! OUT/checkpoints/step-*/      atomic checkpoints (model, optimizer, EMA twin set `ema`, ...)
+//! OUT/loss.png                 loss curves (+ validation NDS / mAP panel)
+//! OUT/val/step-*/              periodic validation: results_nusc.json + metrics
+//! OUT/results_nusc.json        final predictions on the evaluation split
+//! OUT/eval/                    metrics_summary.json, metrics_details.json, plots/
+//! OUT/metrics.json             {"step", "split", "nds", "map"} of the final evaluation
+//! OUT/initial_weights.safetensors   (train.save_initial_weights) the weights before step 1
+//! ```
+
+use anyhow::{anyhow, bail, Context, Result};
+use bevcon_train::{named_vars, plot_log, IndicatifProgress, JsonlLogger, NoProgress, PlotConfig, Progress, TrainError, Trainer};
+use std::path::{Path, PathBuf};
+
+use crate::config::{LoadedConfig, RunConfig};
+use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
+use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, save_vars};
+use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
+use crate::run::task::{DetectorTask, Validator};
+
+/// Arguments of `bevcon train`.
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// The run config (YAML: model, data, train, bevcon, eval).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config value: KEY.PATH=VALUE (VALUE is YAML), repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Continue a run: a run folder (its checkpoints/), a checkpoint root or a step-* folder.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Output folder (default: runs/<config stem>, or the resumed run folder).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// No progress bar (records still go to OUT/train.jsonl).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The output folder of a run.
+fn out_dir(a: &TrainArgs) -> PathBuf {
+    if let Some(o) = &a.out {
+        return o.clone();
+    }
+    if let Some(r) = &a.resume {
+        if r.join("checkpoints").is_dir() {
+            return r.clone();
+        }
+    }
+    let stem = a.config.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "run".into());
+    PathBuf::from("runs").join(stem)
+}
+
+/// Runs `bevcon train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let LoadedConfig { config: cfg, path } = RunConfig::load(&a.config, &a.set)?;
+    let out = out_dir(&a);
+    let ckpt_dir = out.join("checkpoints");
+    if a.resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
+        bail!("{} already holds checkpoints: continue it with --resume {}, or choose another --out", out.display(), out.display());
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let yaml = cfg.to_yaml()?;
+    if !a.quiet {
+        println!("# resolved config ({}{})\n{yaml}", path.display(), if a.set.is_empty() { String::new() } else { format!(" + {}", a.set.join(" ")) });
+    }
+    let cfg_path = out.join("config.yaml");
+    std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
+
+    let device = parse_device(&cfg.train.device)?;
+    let nusc = open_dataset(&cfg.data, a.quiet)?;
+    let model = build_train_model(&cfg, &device)?;
+    if model.queue_length > 1 && !a.quiet {
+        eprintln!("note: the loader yields single frames, so the temporal queue (queue_length {}) gets no previous frame", model.queue_length);
+    }
+    let vars = named_vars(&model.varmap);
+    if let Some(init) = &cfg.train.init_weights {
+        if a.resume.is_none() {
+            let t = read_model_tensors(init, &device)?;
+            load_vars(t, &vars, false, &format!("train.init_weights {}", init.display()))?;
+            if let Some(ema) = model.bevcon.ema() {
+                ema.copy_from_online().map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
+            }
+        }
+    }
+    if cfg.train.save_initial_weights && a.resume.is_none() {
+        save_vars(&model.varmap, &out.join("initial_weights.safetensors"))?;
+    }
+
+    let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
+    let train_loader = loader(&nusc, train_samples, cfg.train_pipeline(), cfg.train_loader())?;
+    let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, device.clone());
+    let eval_cfg = eval_config(&cfg.eval.config)?;
+    let validator = Validator {
+        nusc: nusc.clone(),
+        config: cfg.clone(),
+        split: cfg.eval_split().to_string(),
+        eval: eval_cfg.clone(),
+        dir: out.join("val"),
+        device: device.clone(),
+    };
+    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator) };
+    let log_path = out.join("train.jsonl");
+    let mut trainer = Trainer::new(cfg.train.engine(), vars, task, data)
+        .map_err(|e| anyhow!("train: {e}"))?
+        .with_checkpoint_dir(&ckpt_dir)
+        .map_err(|e| anyhow!("{}: {e}", ckpt_dir.display()))?
+        .with_log_file(&log_path)
+        .map_err(|e| anyhow!("{}: {e}", log_path.display()))?
+        .with_config_text(yaml);
+    if let Some(r) = &a.resume {
+        let dir = resolve_checkpoint(r)?;
+        trainer.resume_from(&dir).map_err(|e| anyhow!("resuming from {}: {e}", dir.display()))?;
+        if !a.quiet {
+            let (epoch, step_in_epoch) = trainer.position();
+            eprintln!("resumed from {} at step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
+        }
+    }
+    let stop = cfg.train.max_steps.unwrap_or(u64::MAX);
+    let mut bar;
+    let mut none = NoProgress;
+    let progress: &mut dyn Progress = if a.quiet {
+        &mut none
+    } else {
+        bar = IndicatifProgress::new();
+        &mut bar
+    };
+    let result = trainer.run_until(stop, progress);
+    let plot = out.join("loss.png");
+    let summary = match result {
+        Ok(s) => s,
+        Err(e) => {
+            // Keep what the run produced: the plot of the log up to the failure.
+            let _ = plot_log(&log_path, &plot, &PlotConfig::default());
+            return Err(stop_error(e, &ckpt_dir));
+        }
+    };
+    let step = summary.steps;
+    let last_ckpt = summary.last_checkpoint.clone();
+    let detector_task = trainer.task();
+    if cfg.train.final_eval {
+        let split = cfg.eval_split().to_string();
+        let sub = predict_split(detector_task.detector.as_ref(), &nusc, &cfg, &split, &device, !a.quiet)?;
+        let results = out.join("results_nusc.json");
+        let boxes = write_validated(&results, &sub)?;
+        let outcome = evaluate_file(&nusc, &results, &split, &eval_cfg, &out.join("eval"), cfg.eval.plots)?;
+        let (nds, map) = (outcome.metrics.nd_score(), outcome.metrics.mean_ap());
+        println!("final evaluation on `{split}` at step {step}: NDS {nds:.4}, mAP {map:.4} ({boxes} boxes in {})", results.display());
+        let metrics = serde_json::json!({"step": step, "split": split, "nds": nds, "map": map});
+        let mpath = out.join("metrics.json");
+        std::fs::write(&mpath, serde_json::to_string_pretty(&metrics)?).with_context(|| format!("writing {}", mpath.display()))?;
+        drop(trainer);
+        // The final evaluation as a validation record, so the plot shows it.
+        let mut log = JsonlLogger::append(&log_path).map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
+        log.write(&serde_json::json!({"kind": "val", "step": step, "metrics": {"nds": nds, "map": map}, "final": true}))
+            .map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
+    }
+    plot_log(&log_path, &plot, &PlotConfig::default()).map_err(|e| anyhow!("plotting {}: {e}", plot.display()))?;
+    println!("trained {step} steps; last checkpoint {}; log {}; plot {}", last_ckpt.map_or("none".into(), |p| p.display().to_string()), log_path.display(), plot.display());
+    Ok(())
+}
+
+/// The error a failed run ends with; a non-finite loss names the step, the term and the last
+/// good checkpoint (which is kept).
+fn stop_error(e: TrainError, ckpt_dir: &Path) -> anyhow::Error {
+    let kept = |c: &Option<PathBuf>| match c {
+        Some(p) => format!("the last good checkpoint {} is kept", p.display()),
+        None => format!("no checkpoint was written yet (in {})", ckpt_dir.display()),
+    };
+    match &e {
+        TrainError::NonFiniteLoss { step, term, value, last_checkpoint } => {
+            anyhow!("training stopped: non-finite loss at step {step} (0-based), term `{term}` = {value}; {}", kept(last_checkpoint))
+        }
+        TrainError::NonFiniteGradNorm { step, value, last_checkpoint } => {
+            anyhow!("training stopped: non-finite gradient norm at step {step} (0-based) = {value}; {}", kept(last_checkpoint))
+        }
+        _ => anyhow!("training failed: {e}"),
+    }
+}

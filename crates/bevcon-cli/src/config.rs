@@ -1,0 +1,406 @@
+//! The top-level run config of `bevcon train / predict / eval-model`: one YAML file with the
+//! sections `model`, `data`, `train`, `bevcon` and `eval` (see `docs/usage.md`).
+//!
+//! Every struct rejects unknown keys (`deny_unknown_fields`), so a misspelt key is an error
+//! that names the key path (serde_norway's error carries it, e.g. `train.optimizer: unknown
+//! field `lrr``) and the file. `--set a.b.c=VALUE` overrides are applied to the YAML tree
+//! before it is parsed (the value is YAML: `1e-3`, `true`, `[1, 2]`, `{a: 1}`), so they are
+//! validated the same way; an override whose path is not a key is an error naming the override.
+
+use anyhow::{anyhow, bail, Context, Result};
+use bevcon_core::bevcon::BevconConfig;
+use bevcon_data::pipeline::{LoaderConfig, PipelineConfig};
+use bevcon_train::{AdamWConfig, CheckpointConfig, GradClipConfig, ScheduleConfig, TrainConfig, ValidationConfig};
+use serde::{Deserialize, Serialize};
+use serde_norway::{Mapping, Value};
+use std::path::{Path, PathBuf};
+
+/// The whole run config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// The detector: its family and the family's own section.
+    pub model: ModelConfig,
+    /// The dataset, the splits and the input pipeline.
+    pub data: DataConfig,
+    /// The training engine's settings.
+    #[serde(default)]
+    pub train: TrainSection,
+    /// BEVCon (off by default: the baseline detector).
+    #[serde(default)]
+    pub bevcon: BevconConfig,
+    /// Evaluation.
+    #[serde(default)]
+    pub eval: EvalSection,
+}
+
+/// `model:`: `family` names the detector family; the family's section (e.g. `bevformer:`)
+/// holds its config. Sections of families that are not built into this binary are kept as raw
+/// YAML (so the error can say which Cargo feature to enable).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// The family: `bevformer`.
+    pub family: String,
+    /// The `model.bevformer` section (`bevcon_bevformer::BevFormerConfig`).
+    #[cfg(feature = "bevformer")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bevformer: Option<bevcon_bevformer::BevFormerConfig>,
+    /// The `model.bevformer` section, unparsed (the `bevformer` feature is off).
+    #[cfg(not(feature = "bevformer"))]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bevformer: Option<Value>,
+}
+
+/// `data:`: where the dataset is, which splits, and the loader.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The dataset root (holding `VERSION/`). A relative path is relative to the current
+    /// directory.
+    pub dataroot: PathBuf,
+    /// The version folder name, e.g. `v1.0-trainval`, `v1.0-synth`.
+    pub version: String,
+    /// The training split (a predefined name or a `splits.json` entry).
+    pub train_split: String,
+    /// The validation split (periodic validation, the final evaluation, `predict` default).
+    pub val_split: String,
+    /// The network input is zero-padded at the bottom and right to a multiple of this
+    /// (mmdet3d's `PadMultiViewImage(size_divisor=32)`); the projection matrices are unchanged.
+    /// `1` = no padding. Default 32.
+    #[serde(default = "default_pad")]
+    pub pad_divisor: usize,
+    /// The training pipeline (augmentation; `pair` is set from `bevcon`: two views when BEVCon
+    /// is active). Inference uses its test mode (`PipelineConfig::test_mode`).
+    #[serde(default)]
+    pub pipeline: PipelineConfig,
+    /// The training loader (batch size, shuffle, seed, threads, prefetch).
+    #[serde(default)]
+    pub loader: LoaderConfig,
+    /// Batch size of inference (validation, predict). Default 1.
+    #[serde(default = "one")]
+    pub test_batch_size: usize,
+    /// When set and `dataroot/version` does not exist, the dataset is synthesised first with
+    /// these parameters (bevcon-synth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub synth: Option<SynthSection>,
+}
+
+/// `data.synth:`: the parameters of `bevcon data synth` (the version is `data.version`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SynthSection {
+    /// Number of scenes. Default 10.
+    #[serde(default = "d10")]
+    pub scenes: usize,
+    /// Key frames per scene (2 Hz). Default 40.
+    #[serde(default = "d40")]
+    pub samples_per_scene: usize,
+    /// Camera image width. Default 400.
+    #[serde(default = "d400")]
+    pub width: u32,
+    /// Camera image height. Default 225.
+    #[serde(default = "d225")]
+    pub height: u32,
+    /// Seed (same seed and options, same bytes). Default 0.
+    #[serde(default)]
+    pub seed: u64,
+    /// Fraction of scenes held out as `synth_val`. Default 0.2.
+    #[serde(default = "p02")]
+    pub val_fraction: f64,
+    /// JPEG quality. Default 90.
+    #[serde(default = "d90")]
+    pub jpeg_quality: u8,
+}
+
+/// `train:`: the engine's [`TrainConfig`] plus the run's own settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// Epochs (the schedule's length). Default 24.
+    pub epochs: u64,
+    /// Stop after this many optimizer steps (the schedule stays that of `epochs`); `null` =
+    /// train all epochs. Default null.
+    pub max_steps: Option<u64>,
+    /// Log (JSONL and progress bar) every this many steps. Default 1.
+    pub log_every: u64,
+    /// AdamW and its parameter groups (BEVFormer: `groups.backbone_prefixes: [img_backbone.]`).
+    pub optimizer: AdamWConfig,
+    /// Learning-rate schedule (cosine with linear warm-up by default).
+    pub schedule: ScheduleConfig,
+    /// Global L2 gradient clipping; `null` disables. Default `{max_norm: 35}`.
+    pub grad_clip: Option<GradClipConfig>,
+    /// Checkpoint policy.
+    pub checkpoint: CheckpointConfig,
+    /// Validation policy (predict on `data.val_split` + evaluation, NDS/mAP logged).
+    pub validation: ValidationConfig,
+    /// Evaluate on the validation split when training ends. Default true.
+    pub final_eval: bool,
+    /// When set, overrides `data.loader.seed` (shuffle and augmentation streams). Model
+    /// initialisation and dropout use candle's own (unseeded) generator.
+    pub seed: Option<u64>,
+    /// `cpu` or `cuda:N` (needs the `cuda` feature). Default `cpu`.
+    pub device: String,
+    /// Start from these weights (a `model.safetensors`, a checkpoint folder or a `*.safetensors`
+    /// of model variables; names must match exactly) instead of the random initialisation.
+    pub init_weights: Option<PathBuf>,
+    /// Write the initial weights to `OUT/initial_weights.safetensors` (to repeat a run exactly
+    /// with `init_weights`). Default false.
+    pub save_initial_weights: bool,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        let t = TrainConfig::default();
+        TrainSection {
+            epochs: t.epochs,
+            max_steps: None,
+            log_every: t.log_every,
+            optimizer: t.optimizer,
+            schedule: t.schedule,
+            grad_clip: t.grad_clip,
+            checkpoint: t.checkpoint,
+            validation: t.validation,
+            final_eval: true,
+            seed: None,
+            device: "cpu".into(),
+            init_weights: None,
+            save_initial_weights: false,
+        }
+    }
+}
+
+impl TrainSection {
+    /// The engine's config.
+    pub fn engine(&self) -> TrainConfig {
+        TrainConfig {
+            epochs: self.epochs,
+            optimizer: self.optimizer.clone(),
+            schedule: self.schedule.clone(),
+            grad_clip: self.grad_clip.clone(),
+            checkpoint: self.checkpoint.clone(),
+            log_every: self.log_every,
+            validation: self.validation.clone(),
+        }
+    }
+}
+
+/// `eval:`: what the final evaluation, validation and `eval-model` use.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSection {
+    /// The evaluated split; default `data.val_split`.
+    pub split: Option<String>,
+    /// `detection_cvpr_2019` (built in) or the path of a devkit-format config JSON.
+    pub config: String,
+    /// Draw the evaluation's PNG plots. Default true.
+    pub plots: bool,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        EvalSection { split: None, config: "detection_cvpr_2019".into(), plots: true }
+    }
+}
+
+fn default_pad() -> usize {
+    32
+}
+fn one() -> usize {
+    1
+}
+fn d10() -> usize {
+    10
+}
+fn d40() -> usize {
+    40
+}
+fn d400() -> u32 {
+    400
+}
+fn d225() -> u32 {
+    225
+}
+fn d90() -> u8 {
+    90
+}
+fn p02() -> f64 {
+    0.2
+}
+
+/// One `--set key.path=value` override.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    /// The key path, e.g. `["train", "optimizer", "lr"]`.
+    pub path: Vec<String>,
+    /// The YAML value.
+    pub value: Value,
+    /// The override as written.
+    pub text: String,
+}
+
+impl Override {
+    /// Parses `a.b.c=VALUE` (VALUE is YAML).
+    pub fn parse(text: &str) -> Result<Override> {
+        let (key, val) = text.split_once('=').ok_or_else(|| anyhow!("--set {text}: expected KEY.PATH=VALUE"))?;
+        let path: Vec<String> = key.trim().split('.').map(|s| s.to_string()).collect();
+        if path.iter().any(|p| p.is_empty()) {
+            bail!("--set {text}: the key path `{key}` has an empty component");
+        }
+        let value: Value = if val.trim().is_empty() {
+            Value::Null
+        } else {
+            serde_norway::from_str(val).with_context(|| format!("--set {text}: the value `{val}` is not YAML"))?
+        };
+        Ok(Override { path, value, text: text.to_string() })
+    }
+
+    /// Sets the value in a YAML tree, creating the intermediate mappings that are missing.
+    pub fn apply(&self, root: &mut Value) -> Result<()> {
+        let mut node = root;
+        for (i, key) in self.path.iter().enumerate() {
+            let here = self.path[..i].join(".");
+            let map = match node {
+                Value::Mapping(m) => m,
+                Value::Null => {
+                    *node = Value::Mapping(Mapping::new());
+                    match node {
+                        Value::Mapping(m) => m,
+                        _ => bail!("--set {}: internal error", self.text),
+                    }
+                }
+                _ => bail!("--set {}: `{}` is not a section (it holds a value), so `{}` cannot be set", self.text, here, self.path.join(".")),
+            };
+            let k = Value::String(key.clone());
+            if i + 1 == self.path.len() {
+                map.insert(k, self.value.clone());
+                return Ok(());
+            }
+            if !map.contains_key(&k) {
+                map.insert(k.clone(), Value::Null);
+            }
+            node = map.get_mut(&k).ok_or_else(|| anyhow!("--set {}: internal error", self.text))?;
+        }
+        Ok(())
+    }
+}
+
+/// A loaded config: the typed value and where it came from.
+#[derive(Debug, Clone)]
+pub struct LoadedConfig {
+    /// The config, every default filled in.
+    pub config: RunConfig,
+    /// The file it was read from.
+    pub path: PathBuf,
+}
+
+fn parse_tree(tree: &Value) -> std::result::Result<RunConfig, serde_norway::Error> {
+    // Through text, so the error names the key path (and a line of the resolved text).
+    let text = serde_norway::to_string(tree)?;
+    serde_norway::from_str(&text)
+}
+
+impl RunConfig {
+    /// Reads `path`, applies the overrides (`--set` strings) and validates the result. Errors
+    /// name the file and the key path (and the override, when one is at fault).
+    pub fn load(path: &Path, overrides: &[String]) -> Result<LoadedConfig> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        let mut tree: Value = serde_norway::from_str(&text).with_context(|| format!("config {}: not valid YAML", path.display()))?;
+        // The file alone first: its own errors carry its line numbers.
+        if overrides.is_empty() {
+            let config: RunConfig = serde_norway::from_str(&text).map_err(|e| anyhow!("config {}: {e}", path.display()))?;
+            config.validate().with_context(|| format!("config {}", path.display()))?;
+            return Ok(LoadedConfig { config, path: path.to_path_buf() });
+        }
+        let base_ok = parse_tree(&tree).is_ok();
+        let parsed: Vec<Override> = overrides.iter().map(|o| Override::parse(o)).collect::<Result<_>>()?;
+        for o in &parsed {
+            if base_ok {
+                // Attribute an error to the override that causes it.
+                let mut alone = tree.clone();
+                o.apply(&mut alone)?;
+                if let Err(e) = parse_tree(&alone) {
+                    bail!("config {}: --set {}: {e}", path.display(), o.text);
+                }
+            }
+            o.apply(&mut tree)?;
+        }
+        let config = parse_tree(&tree).map_err(|e| anyhow!("config {} (with --set overrides): {e}", path.display()))?;
+        config.validate().with_context(|| format!("config {} (with --set overrides)", path.display()))?;
+        Ok(LoadedConfig { config, path: path.to_path_buf() })
+    }
+
+    /// Checks what serde cannot: sizes, the engine's and BEVCon's own validation, the splits.
+    pub fn validate(&self) -> Result<()> {
+        if self.data.pad_divisor == 0 {
+            bail!("data.pad_divisor must be >= 1");
+        }
+        if self.data.test_batch_size == 0 {
+            bail!("data.test_batch_size must be >= 1");
+        }
+        self.data.pipeline.validate().context("data.pipeline")?;
+        self.data.loader.validate().context("data.loader")?;
+        self.train.engine().validate().map_err(|e| anyhow!("train: {e}"))?;
+        if self.train.max_steps == Some(0) {
+            bail!("train.max_steps must be > 0 (or null)");
+        }
+        self.bevcon.validate().map_err(|e| anyhow!("bevcon: {e}"))?;
+        if self.data.train_split.is_empty() || self.data.val_split.is_empty() {
+            bail!("data.train_split and data.val_split must be non-empty");
+        }
+        Ok(())
+    }
+
+    /// The resolved config as YAML (every default written out).
+    pub fn to_yaml(&self) -> Result<String> {
+        serde_norway::to_string(self).context("serialising the resolved config")
+    }
+
+    /// The split evaluated by the final evaluation / `eval-model` default.
+    pub fn eval_split(&self) -> &str {
+        self.eval.split.as_deref().unwrap_or(&self.data.val_split)
+    }
+
+    /// The training pipeline: `pair` follows BEVCon.
+    pub fn train_pipeline(&self) -> PipelineConfig {
+        PipelineConfig { pair: self.bevcon.active(), ..self.data.pipeline.clone() }
+    }
+
+    /// The training loader: `train.seed` overrides the loader seed.
+    pub fn train_loader(&self) -> LoaderConfig {
+        let mut l = self.data.loader.clone();
+        if let Some(s) = self.train.seed {
+            l.seed = s;
+        }
+        l
+    }
+
+    /// The inference loader: no shuffle, `test_batch_size`.
+    pub fn test_loader(&self) -> LoaderConfig {
+        LoaderConfig { batch_size: self.data.test_batch_size, shuffle: false, drop_last: false, ..self.data.loader.clone() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn override_creates_missing_sections_and_replaces_values() {
+        let mut v: Value = serde_norway::from_str("a: {b: 1}\n").unwrap();
+        Override::parse("a.b=2").unwrap().apply(&mut v).unwrap();
+        Override::parse("a.c.d=[1, 2]").unwrap().apply(&mut v).unwrap();
+        let s = serde_norway::to_string(&v).unwrap();
+        assert!(s.contains("b: 2"), "{s}");
+        assert!(s.contains("d:\n    - 1"), "{s}");
+    }
+
+    #[test]
+    fn override_into_a_value_is_an_error_naming_it() {
+        let mut v: Value = serde_norway::from_str("a: {b: 1}\n").unwrap();
+        let e = Override::parse("a.b.c=2").unwrap().apply(&mut v).unwrap_err().to_string();
+        assert!(e.contains("a.b.c") && e.contains("`a.b`"), "{e}");
+        assert!(Override::parse("a.b").is_err());
+        assert!(Override::parse("a..b=1").is_err());
+    }
+}

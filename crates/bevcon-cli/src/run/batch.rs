@@ -1,0 +1,177 @@
+//! Batch glue: bevcon-data's [`Batch`] (flat f32 images, rigs in f64, boxes as structs) ->
+//! bevcon-core's tensors on the model's device (f32): [`DetectorInput`], [`BoxTargets`] per
+//! sample, [`Box2d`] per (sample, camera, object), one [`ViewTensors`] per view.
+
+use anyhow::{bail, Context, Result};
+use bevcon_core::detector::{DetectorInput, FrameInput};
+use bevcon_core::rig::CameraRig as RigTensors;
+use bevcon_core::targets::{Box2d, BoxTargets};
+use bevcon_data::pipeline::{Batch, BatchView, CameraRig, GtBox, ImageBatch, SampleMeta};
+use candle_core::{Device, Tensor};
+use glam::{DMat3, DMat4};
+
+/// One view of a batch as tensors.
+#[derive(Debug, Clone)]
+pub struct ViewTensors {
+    /// Images `[B, N, 3, Hp, Wp]` (zero-padded at the bottom/right to the pad divisor) and the
+    /// rig; no previous frames (the loader yields single frames).
+    pub input: DetectorInput,
+    /// One entry per sample, in the view's (augmented) BEV frame.
+    pub targets: Vec<BoxTargets>,
+    /// Every 2D box of every sample and camera of this view (network-input pixels).
+    pub boxes2d: Vec<Box2d>,
+}
+
+/// A batch on the device.
+#[derive(Debug, Clone)]
+pub struct DeviceBatch {
+    /// One view (plain training, inference) or two (BEVCon's pair: online, EMA).
+    pub views: Vec<ViewTensors>,
+    /// Sample metadata (tokens, `bev_to_global`), `[B]`.
+    pub samples: Vec<SampleMeta>,
+}
+
+/// Row-major 16 floats of a glam (column-major) 4x4.
+fn row_major4(m: &DMat4) -> [f32; 16] {
+    m.transpose().to_cols_array().map(|x| x as f32)
+}
+
+/// Row-major 9 floats of a glam (column-major) 3x3.
+fn row_major3(m: &DMat3) -> [f32; 9] {
+    m.transpose().to_cols_array().map(|x| x as f32)
+}
+
+/// Rounds `x` up to a multiple of `d` (`d >= 1`).
+pub fn pad_to(x: usize, d: usize) -> usize {
+    x.div_ceil(d.max(1)) * d.max(1)
+}
+
+/// `[B, N, 3, H, W]` data -> tensor `[B, N, 3, Hp, Wp]`, zeros added at the bottom and right
+/// (`Hp`, `Wp` = H, W rounded up to `pad`).
+pub fn images_to_tensor(images: &ImageBatch, pad: usize, dev: &Device) -> Result<Tensor> {
+    let [b, n, c, h, w] = images.shape;
+    if images.data.len() != b * n * c * h * w {
+        bail!("image batch: {} values for shape {:?}", images.data.len(), images.shape);
+    }
+    let t = Tensor::from_slice(&images.data, (b, n, c, h, w), dev)?;
+    let (hp, wp) = (pad_to(h, pad), pad_to(w, pad));
+    let t = if hp > h { t.pad_with_zeros(3, 0, hp - h)? } else { t };
+    let t = if wp > w { t.pad_with_zeros(4, 0, wp - w)? } else { t };
+    Ok(t)
+}
+
+/// Per-sample rigs (`[B]`, each with `N` cameras) -> tensors: intrinsics `[B, N, 3, 3]`,
+/// cam_to_bev `[B, N, 4, 4]`, img_aug `[B, N, 3, 3]`, bev_aug `[B, 4, 4]`, bev_to_img
+/// `[B, N, 4, 4]`; `image_hw` = the padded network input `(Hp, Wp)`. Padding at the bottom and
+/// right does not move any pixel, so the matrices are the pipeline's unchanged.
+pub fn rigs_to_tensors(rigs: &[CameraRig], image_hw: (usize, usize), dev: &Device) -> Result<RigTensors> {
+    let b = rigs.len();
+    let n = rigs.first().map_or(0, |r| r.cameras.len());
+    if b == 0 || n == 0 || rigs.iter().any(|r| r.cameras.len() != n) {
+        bail!("rigs: {b} samples with camera counts {:?}", rigs.iter().map(|r| r.cameras.len()).collect::<Vec<_>>());
+    }
+    let (mut k, mut c2b, mut aug, mut b2i, mut bev) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for r in rigs {
+        bev.extend(row_major4(&r.bev_aug_matrix));
+        for cam in &r.cameras {
+            k.extend(row_major3(&cam.intrinsic));
+            c2b.extend(row_major4(&cam.camera_to_bev));
+            aug.extend(row_major3(&cam.img_aug));
+            b2i.extend(row_major4(&cam.bev_to_image));
+        }
+    }
+    Ok(RigTensors {
+        intrinsics: Tensor::from_vec(k, (b, n, 3, 3), dev)?,
+        cam_to_bev: Tensor::from_vec(c2b, (b, n, 4, 4), dev)?,
+        img_aug: Tensor::from_vec(aug, (b, n, 3, 3), dev)?,
+        bev_aug: Tensor::from_vec(bev, (b, 4, 4), dev)?,
+        bev_to_img: Tensor::from_vec(b2i, (b, n, 4, 4), dev)?,
+        image_hw,
+    })
+}
+
+/// The instance id of a box: its nuScenes instance index, the same in both views of a pair.
+fn instance_id(b: &GtBox) -> u64 {
+    b.instance as u64
+}
+
+/// One sample's boxes -> `[k, 9]` rows `[cx, cy, cz, w, l, h, yaw, vx, vy]` (gravity centre,
+/// `[w, l, h]`, yaw, velocity with 0 where unknown and `velocity_valid` false), labels in
+/// `DetectionClass::ALL` order, instance ids.
+pub fn boxes_to_targets(boxes: &[GtBox], dev: &Device) -> Result<BoxTargets> {
+    let mut rows = Vec::with_capacity(boxes.len() * 9);
+    let mut valid = Vec::with_capacity(boxes.len());
+    for b in boxes {
+        let v = b.bev.velocity;
+        let known = v.x.is_finite() && v.y.is_finite();
+        let (vx, vy) = if known { (v.x, v.y) } else { (0.0, 0.0) };
+        let (c, s) = (b.bev.center, b.bev.wlh);
+        rows.extend([c.x, c.y, c.z, s.x, s.y, s.z, b.bev.yaw, vx, vy].map(|x| x as f32));
+        valid.push(known);
+    }
+    let t = BoxTargets {
+        boxes: Tensor::from_vec(rows, (boxes.len(), 9), dev)?,
+        labels: boxes.iter().map(|b| b.class.index() as u32).collect(),
+        velocity_valid: valid,
+        instance_ids: boxes.iter().map(instance_id).collect(),
+    };
+    t.check().context("ground-truth boxes")?;
+    Ok(t)
+}
+
+/// One view -> tensors (see [`ViewTensors`]).
+pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<ViewTensors> {
+    let images = images_to_tensor(&view.images, pad, dev)?;
+    let (_, _, _, hp, wp) = images.dims5()?;
+    let rig = rigs_to_tensors(&view.rigs, (hp, wp), dev)?;
+    let targets = view.boxes.iter().map(|b| boxes_to_targets(b, dev)).collect::<Result<Vec<_>>>()?;
+    let mut boxes2d = Vec::new();
+    for (sample, per_cam) in view.boxes_2d.iter().enumerate() {
+        for (camera, list) in per_cam.iter().enumerate() {
+            for t in list {
+                let obj = view.boxes.get(sample).and_then(|bs| bs.get(t.object));
+                let Some(obj) = obj else {
+                    bail!("2D box of sample {sample} camera {camera} names object {} of {}", t.object, view.boxes.get(sample).map_or(0, |b| b.len()));
+                };
+                boxes2d.push(Box2d { sample, camera, instance_id: instance_id(obj), rect: t.rect.map(|x| x as f32) });
+            }
+        }
+    }
+    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig }, previous: Vec::new() }, targets, boxes2d })
+}
+
+/// A whole batch -> tensors.
+pub fn batch_to_device(batch: &Batch, pad: usize, dev: &Device) -> Result<DeviceBatch> {
+    let views = batch.views.iter().map(|v| view_to_tensors(v, pad, dev)).collect::<Result<Vec<_>>>()?;
+    Ok(DeviceBatch { views, samples: batch.samples.clone() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn padding_adds_zeros_at_bottom_and_right_only() {
+        let data: Vec<f32> = (0..2 * 3 * 5 * 7).map(|i| i as f32 + 1.0).collect();
+        let ib = ImageBatch { data, shape: [1, 2, 3, 5, 7] };
+        let t = images_to_tensor(&ib, 4, &Device::Cpu).unwrap();
+        assert_eq!(t.dims(), &[1, 2, 3, 8, 8]);
+        let flat: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        // pixel (0, 0) of camera 0 channel 0 is the first value; row 5.. and column 7 are zero
+        assert_eq!(flat[0], 1.0);
+        assert_eq!(flat[6], 7.0);
+        assert_eq!(flat[7], 0.0);
+        assert!(flat[5 * 8..8 * 8].iter().all(|&x| x == 0.0));
+        assert_eq!(flat[8], 8.0);
+    }
+
+    #[test]
+    fn glam_matrices_become_row_major() {
+        let m = DMat4::from_cols_array_2d(&[[1., 2., 3., 4.], [5., 6., 7., 8.], [9., 10., 11., 12.], [13., 14., 15., 16.]]);
+        // column 0 is (1, 2, 3, 4): the first row is (1, 5, 9, 13)
+        assert_eq!(&row_major4(&m)[..4], &[1., 5., 9., 13.]);
+        let t = DMat4::from_translation(glam::DVec3::new(7.0, 8.0, 9.0));
+        let r = row_major4(&t);
+        assert_eq!((r[3], r[7], r[11]), (7.0, 8.0, 9.0));
+    }
+}

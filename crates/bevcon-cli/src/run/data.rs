@@ -1,0 +1,130 @@
+//! The dataset side of a run: opening (or synthesising) the dataset, the loaders of a split, and
+//! the engine's [`DataSource`] over the training loader.
+
+use anyhow::{bail, Context, Result};
+use bevcon_data::pipeline::{BatchIter, Loader, LoaderConfig, PipelineConfig};
+use bevcon_data::NuScenes;
+use bevcon_synth::SynthConfig;
+use bevcon_train::{BoxError, DataSource};
+use candle_core::Device;
+use std::path::Path;
+use std::sync::Arc;
+
+use super::batch::{batch_to_device, DeviceBatch};
+use crate::config::{DataConfig, SynthSection};
+
+/// Opens `data.dataroot/data.version`. When it does not exist and `data.synth` is set, the
+/// dataset is synthesised first: into a temporary folder beside `dataroot`, renamed into place
+/// when complete (so an interrupted synthesis leaves nothing half-written). `dataroot` must then
+/// not exist yet (the sensor files live at its top level, next to the version folder).
+pub fn open_dataset(data: &DataConfig, quiet: bool) -> Result<Arc<NuScenes>> {
+    let version_dir = data.dataroot.join(&data.version);
+    if !version_dir.is_dir() {
+        match &data.synth {
+            Some(s) => synthesise(&data.dataroot, &data.version, s, quiet)?,
+            None => bail!(
+                "dataset {} does not exist (data.dataroot / data.version); give data.synth to synthesise one",
+                version_dir.display()
+            ),
+        }
+    }
+    let nusc = NuScenes::open(&data.dataroot, &data.version)
+        .with_context(|| format!("opening dataset {} (data.dataroot / data.version)", version_dir.display()))?;
+    Ok(Arc::new(nusc))
+}
+
+fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> Result<()> {
+    if dataroot.exists() && std::fs::read_dir(dataroot).map(|mut d| d.next().is_some()).unwrap_or(true) {
+        bail!(
+            "data.dataroot {} exists but has no {version}/: not synthesising into a non-empty folder (remove it, or fix data.dataroot / data.version)",
+            dataroot.display()
+        );
+    }
+    let name = dataroot.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
+    let tmp = dataroot.with_file_name(format!(".{name}.synth-tmp-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
+    }
+    let mut cfg = SynthConfig::new(&tmp);
+    cfg.version = version.to_string();
+    cfg.scenes = s.scenes;
+    cfg.samples_per_scene = s.samples_per_scene;
+    cfg.width = s.width;
+    cfg.height = s.height;
+    cfg.seed = s.seed;
+    cfg.val_fraction = s.val_fraction;
+    cfg.jpeg_quality = s.jpeg_quality;
+    cfg.validate().context("data.synth")?;
+    if !quiet {
+        eprintln!("synthesising {} scenes x {} samples ({}x{}) into {} ...", s.scenes, s.samples_per_scene, s.width, s.height, dataroot.display());
+    }
+    let report = bevcon_synth::generate(&cfg, &|_| {}).with_context(|| format!("synthesising the dataset (data.synth) into {}", tmp.display()))?;
+    if dataroot.exists() {
+        std::fs::remove_dir(dataroot).with_context(|| format!("replacing the empty folder {}", dataroot.display()))?;
+    }
+    if let Some(parent) = dataroot.parent() {
+        if !parent.as_os_str().is_empty() {
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        }
+    }
+    std::fs::rename(&tmp, dataroot).with_context(|| format!("moving {} to {}", tmp.display(), dataroot.display()))?;
+    if !quiet {
+        eprintln!("synthesised {} samples, {} annotations", report.samples, report.annotations);
+    }
+    Ok(())
+}
+
+/// The sample indices of a split; an empty split is an error naming it.
+pub fn split_indices(nusc: &NuScenes, split: &str, what: &str) -> Result<Vec<usize>> {
+    let s = nusc.split_samples(split).with_context(|| format!("{what}: split `{split}`"))?;
+    if s.is_empty() {
+        bail!("{what}: split `{split}` has no samples in this dataset");
+    }
+    Ok(s)
+}
+
+/// A loader over a split.
+pub fn loader(nusc: &Arc<NuScenes>, samples: Vec<usize>, pipeline: PipelineConfig, cfg: LoaderConfig) -> Result<Loader> {
+    Loader::new(Arc::clone(nusc), samples, pipeline, cfg).context("building the loader (data.pipeline / data.loader)")
+}
+
+/// The engine's data source: the training loader's batches, addressable by (epoch, step), as
+/// tensors on the model's device.
+pub struct LoaderSource {
+    loader: Loader,
+    iter: Option<BatchIter>,
+    pad: usize,
+    device: Device,
+}
+
+impl LoaderSource {
+    /// Wraps a loader; `pad` = `data.pad_divisor`.
+    pub fn new(loader: Loader, pad: usize, device: Device) -> Self {
+        LoaderSource { loader, iter: None, pad, device }
+    }
+}
+
+impl DataSource for LoaderSource {
+    type Batch = DeviceBatch;
+
+    fn batches_per_epoch(&self) -> u64 {
+        self.loader.steps_per_epoch() as u64
+    }
+
+    fn seek(&mut self, epoch: u64, step_in_epoch: u64) -> Result<(), BoxError> {
+        // Drop the old prefetcher before starting the new one.
+        self.iter = None;
+        self.iter = Some(self.loader.iter_from(epoch as usize, step_in_epoch as usize));
+        Ok(())
+    }
+
+    fn next_batch(&mut self) -> Result<DeviceBatch, BoxError> {
+        let it = self.iter.as_mut().ok_or("next_batch before seek")?;
+        let batch = it.next().ok_or("the loader ran out of batches inside an epoch")??;
+        Ok(batch_to_device(&batch, self.pad, &self.device)?)
+    }
+
+    fn batch_samples(&self, batch: &DeviceBatch) -> usize {
+        batch.samples.len()
+    }
+}

@@ -1,0 +1,111 @@
+//! The family registry: `model.family` -> a built detector (on a fresh `VarMap`), its EMA twin
+//! when BEVCon is active, and the facts the glue needs (cameras, neck channels, input size).
+//!
+//! Each family crate is behind one Cargo feature of this crate (`bevformer`, ...; the default
+//! builds all). A config naming a family that is known but not built says which feature to
+//! enable; an unknown name lists the known ones.
+
+use anyhow::{anyhow, bail, Context, Result};
+use bevcon_core::bevcon::BevconConfig;
+use bevcon_core::detector::Detector;
+use bevcon_core::ema::EmaTwin;
+use candle_core::Device;
+use candle_nn::VarMap;
+
+use crate::config::ModelConfig;
+
+/// A known family: its `model.family` name, the Cargo feature that builds it, whether this
+/// binary has it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FamilyInfo {
+    /// The `model.family` value.
+    pub name: &'static str,
+    /// The Cargo feature of `bevcon-cli` that builds it.
+    pub feature: &'static str,
+    /// Whether it is built into this binary.
+    pub built: bool,
+}
+
+/// Every family the CLI knows.
+pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo { name: "bevformer", feature: "bevformer", built: cfg!(feature = "bevformer") }];
+
+/// A built model.
+pub struct FamilyModel {
+    /// The detector (online branch).
+    pub detector: Box<dyn Detector>,
+    /// Its variables (BatchNorm running statistics included).
+    pub varmap: VarMap,
+    /// The EMA twin of the image encoder (when built with `with_ema`).
+    pub ema: Option<EmaTwin>,
+    /// Channels of every neck level, finest first (for the perspective contrast).
+    pub image_channels: Vec<usize>,
+    /// Cameras the model expects.
+    pub num_cams: usize,
+    /// Frames of the temporal training queue (1 = single frame).
+    pub queue_length: usize,
+}
+
+/// Looks the family up; errors say which feature to enable or which names exist.
+pub fn family_info(name: &str) -> Result<FamilyInfo> {
+    match FAMILIES.iter().find(|f| f.name == name) {
+        Some(f) if f.built => Ok(*f),
+        Some(f) => bail!(
+            "model.family `{}`: this bevcon binary was built without that family; rebuild with `--features {}` (e.g. `cargo build -p bevcon-cli --features {}`)",
+            f.name,
+            f.feature,
+            f.feature
+        ),
+        None => {
+            let known: Vec<String> = FAMILIES.iter().map(|f| format!("{} (feature `{}`)", f.name, f.feature)).collect();
+            bail!("model.family `{name}` is not a known family; known: {}", known.join(", "))
+        }
+    }
+}
+
+/// Builds the detector fresh (random init + the family's own initialisation) on `dev`, and
+/// its EMA twin when `with_ema` and BEVCon is active.
+pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, dev: &Device) -> Result<FamilyModel> {
+    let info = family_info(&model.family)?;
+    let built = match info.name {
+        #[cfg(feature = "bevformer")]
+        "bevformer" => build_bevformer(model, bevcon, with_ema, dev)?,
+        other => bail!("model.family `{other}`: no builder (internal error)"),
+    };
+    let cams = bevcon_data::CAMERAS.len();
+    if built.num_cams != cams {
+        bail!("model.{}.num_cams is {}, but the data pipeline yields the {cams} nuScenes cameras", info.name, built.num_cams);
+    }
+    Ok(built)
+}
+
+#[cfg(feature = "bevformer")]
+fn build_bevformer(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, dev: &Device) -> Result<FamilyModel> {
+    use bevcon_bevformer::{build_encoder, BevFormer};
+    let cfg = model.bevformer.clone().ok_or_else(|| anyhow!("model.family is `bevformer` but the config has no `model.bevformer` section"))?;
+    let varmap = VarMap::new();
+    let detector = BevFormer::fresh(&cfg, &varmap, dev).context("building the BEVFormer detector (model.bevformer)")?;
+    let ema = if with_ema && bevcon.active() {
+        let c = cfg.clone();
+        Some(
+            EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
+            })
+            .context("building the EMA twin of the BEVFormer image encoder")?,
+        )
+    } else {
+        None
+    };
+    let image_channels = vec![cfg.img_neck.out_channels; cfg.num_levels()];
+    Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.queue_length })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_family_lists_the_known_ones() {
+        let e = family_info("fakefam").unwrap_err().to_string();
+        assert!(e.contains("fakefam") && e.contains("bevformer (feature `bevformer`)"), "{e}");
+    }
+}

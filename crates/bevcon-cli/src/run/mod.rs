@@ -1,0 +1,15 @@
+//! The model side of the CLI: batch glue, the family registry, the training task, inference.
+//!
+//! - [`batch`]: bevcon-data batches -> bevcon-core tensors on the model's device;
+//! - [`family`]: `model.family` -> a built detector (+ EMA twin), one Cargo feature per family;
+//! - [`data`]: opening or synthesising the dataset, loaders, the engine's data source;
+//! - [`task`]: the engine's training task (BEVCon, EMA, checkpoint sets, validation);
+//! - [`predict`]: inference -> nuScenes results file -> evaluation;
+//! - [`model`]: everything a command builds from a config (device, model, BEVCon, weights).
+
+pub mod batch;
+pub mod data;
+pub mod family;
+pub mod model;
+pub mod predict;
+pub mod task;

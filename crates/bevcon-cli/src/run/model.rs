@@ -1,0 +1,93 @@
+//! What every model command builds from a config: the device, the detector (+ BEVCon and its
+//! EMA twin for training), and weights from files.
+
+use anyhow::{anyhow, bail, Context, Result};
+use bevcon_core::bevcon::Bevcon;
+use bevcon_core::detector::Detector;
+use bevcon_train::checkpoint::{latest_in, load_into_vars};
+use bevcon_train::{named_vars, TensorMap};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use super::family::{self, FamilyModel};
+use crate::config::RunConfig;
+
+/// The name prefix of BEVCon's own variables (projection heads) in the model's map.
+pub const BEVCON_PREFIX: &str = "bevcon";
+
+/// `cpu` or `cuda:N` / `cuda`.
+pub fn parse_device(s: &str) -> Result<Device> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        _ if s == "cuda" || s.starts_with("cuda:") => {
+            let n: usize = s.strip_prefix("cuda:").map_or(Ok(0), |n| n.parse()).map_err(|_| anyhow!("train.device `{s}`: expected cuda:N"))?;
+            if !cfg!(feature = "cuda") {
+                bail!("train.device `{s}`: this binary was built without the `cuda` feature (cargo build -p bevcon-cli --features cuda)");
+            }
+            Device::new_cuda(n).with_context(|| format!("train.device `{s}`"))
+        }
+        _ => bail!("train.device `{s}`: expected cpu or cuda:N"),
+    }
+}
+
+/// A model for training: the detector, BEVCon (with the EMA twin when active) and the map of
+/// every optimised variable (detector + BEVCon heads; not the twin's).
+pub struct TrainModel {
+    /// The detector.
+    pub detector: Box<dyn Detector>,
+    /// BEVCon around it.
+    pub bevcon: Bevcon,
+    /// The online variables.
+    pub varmap: VarMap,
+    /// Frames of the family's temporal queue.
+    pub queue_length: usize,
+}
+
+/// Builds detector + EMA twin + BEVCon (heads under `bevcon.`) before any optimizer exists.
+pub fn build_train_model(cfg: &RunConfig, dev: &Device) -> Result<TrainModel> {
+    let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, dev)?;
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, dev).pp(BEVCON_PREFIX);
+    let bevcon = Bevcon::new(cfg.bevcon.clone(), detector.as_ref(), &image_channels, ema, vb).context("building BEVCon (bevcon section)")?;
+    Ok(TrainModel { detector, bevcon, varmap, queue_length })
+}
+
+/// Builds the detector alone (inference).
+pub fn build_inference_model(cfg: &RunConfig, dev: &Device) -> Result<FamilyModel> {
+    family::build(&cfg.model, &cfg.bevcon, false, dev)
+}
+
+/// The `step-*` folder a checkpoint argument names: a `step-*` folder itself, a checkpoint root
+/// (its latest), or a run folder (its `checkpoints/` latest).
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+    if path.join("meta.json").is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let root = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_path_buf() };
+    latest_in(&root)
+        .with_context(|| format!("reading checkpoints in {}", root.display()))?
+        .ok_or_else(|| anyhow!("no checkpoint in {} (expected a step-* folder, a checkpoint root or a run folder)", path.display()))
+}
+
+/// Model tensors from a `*.safetensors` file or a checkpoint (its `model.safetensors`).
+pub fn read_model_tensors(path: &Path, dev: &Device) -> Result<TensorMap> {
+    let file = if path.is_file() { path.to_path_buf() } else { resolve_checkpoint(path)?.join("model.safetensors") };
+    let t: HashMap<String, Tensor> = candle_core::safetensors::load(&file, dev).with_context(|| format!("reading weights {}", file.display()))?;
+    Ok(t.into_iter().collect())
+}
+
+/// Loads every variable of `vars` from `tensors` (names must match exactly, except that
+/// checkpoint entries under `bevcon.` are ignored when `ignore_bevcon`: inference needs no
+/// projection head).
+pub fn load_vars(tensors: TensorMap, vars: &[(String, Var)], ignore_bevcon: bool, what: &str) -> Result<()> {
+    let prefix = format!("{BEVCON_PREFIX}.");
+    let tensors: TensorMap = if ignore_bevcon { tensors.into_iter().filter(|(k, _)| !k.starts_with(&prefix)).collect() } else { tensors };
+    load_into_vars(&tensors, vars, what).map_err(|e| anyhow!("loading {what}: {e}"))
+}
+
+/// Saves the variables of a map as one safetensors file.
+pub fn save_vars(varmap: &VarMap, path: &Path) -> Result<()> {
+    let map: HashMap<String, Tensor> = named_vars(varmap).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+    candle_core::safetensors::save(&map, path).with_context(|| format!("writing {}", path.display()))
+}
