@@ -43,6 +43,7 @@ const OPTIM: &str = "optimizer.safetensors";
 const CONFIG: &str = "config.txt";
 const LATEST: &str = "latest";
 const TMP_PREFIX: &str = ".tmp-";
+const OLD_PREFIX: &str = ".tmp-old-";
 const STEP_PREFIX: &str = "step-";
 
 /// When checkpoints are written and how many are kept (the config of the trainer's policy).
@@ -378,19 +379,36 @@ pub struct CheckpointManager {
 
 impl CheckpointManager {
     /// Opens (creating it if needed) a checkpoint root and removes leftovers of interrupted
-    /// writes (`.tmp-*`).
+    /// writes (`.tmp-*`). A complete checkpoint that a killed re-save of the same step had
+    /// moved aside (`.tmp-old-step-X-<pid>`) is put back when `step-X` is missing. One writer
+    /// per checkpoint root.
     pub fn open(root: impl Into<PathBuf>, keep_last: usize) -> Result<Self> {
         let root = root.into();
         fs::create_dir_all(&root).map_err(io(&root))?;
+        let mut entries = Vec::new();
         for entry in fs::read_dir(&root).map_err(io(&root))? {
             let entry = entry.map_err(io(&root))?;
-            let is_tmp = entry.file_name().to_str().is_some_and(|n| n.starts_with(TMP_PREFIX));
-            if is_tmp {
-                let p = entry.path();
-                let r = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
-                r.map_err(io(&p))?;
+            if let Some(name) = entry.file_name().to_str().filter(|n| n.starts_with(TMP_PREFIX)) {
+                entries.push((name.to_string(), entry.path()));
             }
         }
+        for (name, p) in entries {
+            let moved_aside = name
+                .strip_prefix(OLD_PREFIX)
+                .and_then(|rest| rest.rsplit_once('-'))
+                .map(|(step_name, _pid)| step_name.to_string())
+                .filter(|step_name| parse_step(step_name).is_some());
+            if let Some(step_name) = moved_aside {
+                let dest = root.join(&step_name);
+                if !dest.exists() && p.join(META).is_file() {
+                    fs::rename(&p, &dest).map_err(io(&p))?;
+                    continue;
+                }
+            }
+            let r = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
+            r.map_err(io(&p))?;
+        }
+        sync_dir(&root)?;
         Ok(Self { root, keep_last })
     }
 
@@ -425,7 +443,7 @@ impl CheckpointManager {
         let dest = self.root.join(&name);
         if dest.exists() {
             // Re-saving a step (e.g. after a resume): move the old one aside first.
-            let old = self.root.join(format!("{TMP_PREFIX}old-{name}-{pid}"));
+            let old = self.root.join(format!("{OLD_PREFIX}{name}-{pid}"));
             fs::rename(&dest, &old).map_err(io(&dest))?;
             fs::rename(&tmp, &dest).map_err(io(&tmp))?;
             fs::remove_dir_all(&old).map_err(io(&old))?;

@@ -166,6 +166,22 @@ fn saving_the_same_step_again_replaces_it() {
 }
 
 #[test]
+fn a_checkpoint_moved_aside_by_a_killed_re_save_is_restored_on_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    mgr.save(&sample(3)).unwrap();
+    let ck = sample(4);
+    mgr.save(&ck).unwrap();
+    // Killed between "move the old step-4 aside" and "rename the new one in".
+    fs::rename(dir.path().join("step-0000000004"), dir.path().join(".tmp-old-step-0000000004-777")).unwrap();
+    fs::create_dir(dir.path().join(".tmp-step-0000000004-777")).unwrap();
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000003")), "dangling pointer falls back");
+    CheckpointManager::open(dir.path(), 0).unwrap();
+    assert_same(&ck, &Checkpoint::load(dir.path(), &Device::Cpu).unwrap());
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 3, "step-3, step-4, latest");
+}
+
+#[test]
 fn non_finite_tensors_are_never_written() {
     let dir = tempfile::tempdir().unwrap();
     let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
