@@ -4,6 +4,7 @@ crates/bevcon-layers/benches/layers.rs (2 threads). Run:
     /work/venvs/torch/bin/python scripts/bench_layers_torch.py
 Deformable attention = the formula of mmcv's multi_scale_deformable_attn_pytorch (grid_sample
 per level); RoI Align = torchvision.ops.roi_align; grid sampling = F.grid_sample."""
+import os
 import sys
 import time
 
@@ -15,18 +16,18 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from layers_fixtures import msda_reference  # noqa: E402
 
 torch.set_num_threads(2)
-ITERS = 10
+ITERS = int(os.environ.get("BENCH_ITERS", "10"))
 
 
 def timeit(f):
+    """Minimum over ITERS runs after one warm-up, in ms (as the Rust harness)."""
     f()
-    v = []
+    best = float("inf")
     for _ in range(ITERS):
         t = time.perf_counter()
         f()
-        v.append((time.perf_counter() - t) * 1e3)
-    v.sort()
-    return v[len(v) // 2]
+        best = min(best, (time.perf_counter() - t) * 1e3)
+    return best
 
 
 def bench_msda(name, bs, hw, nq, npnt):

@@ -1,7 +1,8 @@
 //! Timing of the sampling ops at BEVFormer-tiny shapes (and a small synthetic shape), forward and
 //! forward + backward. Run: `RAYON_NUM_THREADS=2 cargo bench -p bevcon-layers --bench layers`.
-//! The PyTorch side is `scripts/bench_layers_torch.py` (same shapes, same seeds of nothing: the
-//! values are uniform random, the timings do not depend on them).
+//! The PyTorch side is `scripts/bench_layers_torch.py` (same shapes; the values are uniform
+//! random, the timings do not depend on them). Each number is the minimum of `BENCH_ITERS`
+//! (default 10) runs after a warm-up.
 //! Optional argument: a filter substring on the case name.
 
 use std::time::Instant;
@@ -15,16 +16,17 @@ fn uniform(shape: &[usize], lo: f64, hi: f64) -> Tensor {
     Tensor::rand(lo as f32, hi as f32, shape, &Device::Cpu).and_then(|t| t.to_dtype(DType::F32)).unwrap_or_else(|e| panic!("rand: {e}"))
 }
 
+/// Minimum over `iters` runs after one warm-up, in ms (the machine is shared: the minimum is
+/// the least disturbed run).
 fn time<F: FnMut()>(mut f: F, iters: usize) -> f64 {
     f(); // warm-up
-    let mut v = Vec::with_capacity(iters);
+    let mut best = f64::INFINITY;
     for _ in 0..iters {
         let t = Instant::now();
         f();
-        v.push(t.elapsed().as_secs_f64() * 1e3);
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
+    best
 }
 
 struct Msda {
@@ -50,13 +52,7 @@ fn bench_msda(c: &Msda, iters: usize) {
         let y = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
         let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
     }, iters);
-    let t = Instant::now();
-    let y = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
-    let l = y.mul(&g).and_then(|t| t.sum_all()).unwrap_or_else(|e| panic!("{e}"));
-    let t1 = t.elapsed().as_secs_f64() * 1e3;
-    let _ = l.backward().unwrap_or_else(|e| panic!("{e}"));
-    let t2 = t.elapsed().as_secs_f64() * 1e3 - t1;
-    println!("msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms   (one run: fwd+loss {t1:.2}, backward {t2:.2})", c.name);
+    println!("msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
 }
 
 struct Roi {

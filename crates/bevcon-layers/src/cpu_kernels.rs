@@ -429,6 +429,36 @@ impl GridSampleOp {
         let (n, c, h, w) = self.dims;
         let p = self.points;
         let taps = self.taps(grid);
+        let (sx, sy) = self.scale();
+        let (sx, sy) = (T::from_f64(sx), T::from_f64(sy));
+        if n >= rayon::current_num_threads() {
+            // One pass per image: its input gradient and grid gradient are disjoint from the
+            // other images', and every tap is read once.
+            let mut gx = vec![T::zero(); n * c * h * w];
+            let mut gg = vec![T::zero(); n * p * 2];
+            gx.par_chunks_mut(c * h * w).zip(gg.par_chunks_mut(p * 2)).enumerate().for_each(|(b, (gxb, ggb))| {
+                let xb = &x[b * c * h * w..(b + 1) * c * h * w];
+                let gb = &g[b * c * p..(b + 1) * c * p];
+                for (pi, t) in taps[b * p..(b + 1) * p].iter().enumerate() {
+                    let (mut dx, mut dy) = (T::zero(), T::zero());
+                    for ch in 0..c {
+                        let gv = gb[ch * p + pi];
+                        let off = ch * h * w;
+                        for (pix, wt, dwx, dwy) in t {
+                            if let Some(pix) = pix {
+                                let v = xb[off + pix] * gv;
+                                dx += *dwx * v;
+                                dy += *dwy * v;
+                                gxb[off + pix] += *wt * gv;
+                            }
+                        }
+                    }
+                    ggb[2 * pi] = dx * sx;
+                    ggb[2 * pi + 1] = dy * sy;
+                }
+            });
+            return (gx, gg);
+        }
         let mut gx = vec![T::zero(); n * c * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(nc, gp)| {
             let b = nc / c;
@@ -441,8 +471,6 @@ impl GridSampleOp {
                 }
             }
         });
-        let (sx, sy) = self.scale();
-        let (sx, sy) = (T::from_f64(sx), T::from_f64(sy));
         let mut gg = vec![T::zero(); n * p * 2];
         gg.par_chunks_mut(2).enumerate().for_each(|(np_, o)| {
             let (b, pi) = (np_ / p, np_ % p);

@@ -23,10 +23,11 @@ fn grid_sample_matches_torch_values_and_gradients_both_align_modes() {
 
 #[test]
 fn grid_sample_fused_cpu_kernel_agrees_with_composed_path() {
-    let x = prand(&[2, 3, 6, 9], 23, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
-    let grid = prand(&[2, 5, 7, 2], 24, -1.2, 1.2).to_dtype(candle_core::DType::F32).unwrap();
-    let go = prand(&[2, 3, 5, 7], 25, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
-    for ac in [true, false] {
+    // N = 1 takes the per-channel backward, N = 64 (>= the rayon threads) the per-image one.
+    for (n, ac) in [(1usize, true), (2, false), (64, true), (64, false)] {
+        let x = prand(&[n, 3, 6, 9], 23, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+        let grid = prand(&[n, 5, 7, 2], 24, -1.2, 1.2).to_dtype(candle_core::DType::F32).unwrap();
+        let go = prand(&[n, 3, 5, 7], 25, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
         let (a, ga) = grads_of(&[x.clone(), grid.clone()], &go, |v| grid_sample(&v[0], &v[1], ac).unwrap());
         let (b, gb) = grads_of(&[x.clone(), grid.clone()], &go, |v| grid_sample_composed(&v[0], &v[1], ac).unwrap());
         assert_close(&a, &b, 1e-6, 1e-6, "fused vs composed");
