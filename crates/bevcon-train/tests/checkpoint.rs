@@ -248,7 +248,8 @@ fn filled(step: u64) -> Checkpoint {
 #[test]
 #[ignore = "helper process, run by process_killed_while_writing_leaves_a_consistent_latest_checkpoint"]
 fn crash_child_writer() {
-    let root = std::env::var(CRASH_ROOT_ENV).expect("run by the parent test");
+    // Without the parent's folder (e.g. `--include-ignored`) there is nothing to do.
+    let Ok(root) = std::env::var(CRASH_ROOT_ENV) else { return };
     let mgr = CheckpointManager::open(&root, 2).unwrap();
     for step in 1..100_000 {
         mgr.save(&filled(step)).unwrap();

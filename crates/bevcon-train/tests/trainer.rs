@@ -295,7 +295,9 @@ const RESUME_DIR_ENV: &str = "BEVCON_TRAIN_RESUME_DIR";
 #[test]
 #[ignore = "helper process, run by resume_in_a_new_process_reproduces_the_uninterrupted_losses_bit_for_bit"]
 fn resume_child_first_half() {
-    let dir = std::path::PathBuf::from(std::env::var(RESUME_DIR_ENV).expect("run by the parent test"));
+    // Without the parent's folder (e.g. `--include-ignored`) there is nothing to do.
+    let Ok(dir) = std::env::var(RESUME_DIR_ENV) else { return };
+    let dir = std::path::PathBuf::from(dir);
     let mut t = trainer(1, 2, config()).with_checkpoint_dir(dir.join("ck")).unwrap().with_log_file(dir.join("log.jsonl")).unwrap();
     t.run_until(13, &mut NoProgress).unwrap();
 }
