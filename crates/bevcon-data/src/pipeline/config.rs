@@ -269,7 +269,7 @@ impl PipelineConfig {
         }
         check_prob("bev.flip_x_prob", b.flip_x_prob)?;
         check_prob("bev.flip_y_prob", b.flip_y_prob)?;
-        if self.normalize.std.iter().any(|s| !(*s > 0.0)) {
+        if self.normalize.std.iter().any(|s| s.is_nan() || *s <= 0.0) {
             return Err(PipelineError::Config(format!("normalize.std must be positive, got {:?}", self.normalize.std)));
         }
         Ok(())

@@ -211,7 +211,7 @@ pub fn warp_rgb8(src: &RgbImage8, aug: &DMat3, out_size: [u32; 2]) -> Result<Rgb
 pub fn invert_pixel_matrix(aug: &DMat3) -> Result<DMat3, DataError> {
     let affine = aug.x_axis.z == 0.0 && aug.y_axis.z == 0.0 && aug.z_axis.z == 1.0;
     let det = aug.determinant();
-    if !affine || !(det.abs() > 1e-12) || !det.is_finite() {
+    if !affine || !det.is_finite() || det.abs() <= 1e-12 {
         return Err(DataError::Argument(format!("image-augmentation matrix is not an invertible affine map: {aug:?}")));
     }
     Ok(aug.inverse())
