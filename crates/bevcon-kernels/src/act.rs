@@ -143,21 +143,24 @@ fn maxpool_typed<T: Real>(op: &MaxPoolOp, s: &CpuStorage, l: &Layout) -> Result<
         y.par_chunks_mut(ohw).zip(idx.par_chunks_mut(ohw)).zip(x.par_chunks(hw)).for_each(|((yo, io), xi)| {
             for oh in 0..g.oh {
                 let h0 = (oh * g.s) as isize - g.p as isize;
+                let (hs, he) = (h0.max(0) as usize, ((h0 + g.k as isize).min(g.h as isize)) as usize);
                 for ow in 0..g.ow {
                     let w0 = (ow * g.s) as isize - g.p as isize;
-                    let (mut best, mut bi) = (None::<T>, 0usize);
-                    for ih in h0.max(0)..(h0 + g.k as isize).min(g.h as isize) {
-                        for iw in w0.max(0)..(w0 + g.k as isize).min(g.w as isize) {
-                            let i = ih as usize * g.w + iw as usize;
-                            let v = xi[i];
-                            // NaN propagates as in PyTorch: a NaN is taken and kept.
-                            if best.is_none_or(|b| !is_nan(b) && (v > b || is_nan(v))) {
-                                best = Some(v);
-                                bi = i;
+                    let (ws, we) = (w0.max(0) as usize, ((w0 + g.k as isize).min(g.w as isize)) as usize);
+                    // Padding <= kernel / 2 guarantees a non-empty window.
+                    let mut bi = hs * g.w + ws;
+                    let mut best = xi[bi];
+                    for ih in hs..he {
+                        let row = &xi[ih * g.w..ih * g.w + we];
+                        for (iw, v) in row.iter().enumerate().skip(ws) {
+                            // Larger, or NaN (a NaN is taken and then kept, as PyTorch).
+                            if (*v > best || is_nan(*v)) && !is_nan(best) {
+                                best = *v;
+                                bi = ih * g.w + iw;
                             }
                         }
                     }
-                    yo[oh * g.ow + ow] = best.unwrap_or_else(T::zero);
+                    yo[oh * g.ow + ow] = best;
                     io[oh * g.ow + ow] = bi as u32;
                 }
             }
