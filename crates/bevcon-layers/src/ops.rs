@@ -266,6 +266,9 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize,
     if h + 2 * padding < ext_h || w + 2 * padding < ext_w {
         return Err(shape_err("conv2d", "x", format!("H + 2p >= {ext_h}, W + 2p >= {ext_w}"), d));
     }
+    if kh != kw {
+        return Err(config_err("conv2d", format!("non-square kernel {kh}x{kw} is not supported")));
+    }
     let ho = (h + 2 * padding - ext_h) / stride + 1;
     let wo = (w + 2 * padding - ext_w) / stride + 1;
     let y = if kh == kw && (stride == 1 || ((h + 2 * padding - ext_h) % stride == 0 && (w + 2 * padding - ext_w) % stride == 0)) {

@@ -147,3 +147,19 @@ fn forward_shape_errors_name_the_expected_shape() {
     let e = ops::layer_norm(&Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap(), Some(&w), None, 1e-5).unwrap_err().to_string();
     assert!(e.contains("(3)"), "{e}");
 }
+
+/// Grouped convs (any parity) keep exact gradients.
+#[test]
+fn grouped_conv_gradients_equal_finite_differences() {
+    let x = prand(&[1, 4, 6, 5], 14, -1.0, 1.0);
+    let w = prand(&[6, 2, 3, 3], 15, -1.0, 1.0);
+    let b = prand(&[6], 16, -1.0, 1.0);
+    for stride in [1, 2] {
+        let go = if stride == 1 { prand(&[1, 6, 6, 5], 17, -1.0, 1.0) } else { prand(&[1, 6, 3, 3], 17, -1.0, 1.0) };
+        fd_check(&[x.clone(), w.clone(), b.clone()], &[true, true, true], |t| ops::conv2d(&t[0], &t[1], Some(&t[2]), stride, 1, 1, 2).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-6, 1e-7, 60);
+    }
+    // forward equals two separate convs
+    let y = ops::conv2d(&x, &w, None, 1, 1, 1, 2).unwrap();
+    let y0 = ops::conv2d(&x.narrow(1, 0, 2).unwrap(), &w.narrow(0, 0, 3).unwrap(), None, 1, 1, 1, 1).unwrap();
+    assert_close(&y.narrow(1, 0, 3).unwrap(), &y0, 1e-12, 0.0, "group 0");
+}
