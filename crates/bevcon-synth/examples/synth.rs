@@ -1,5 +1,5 @@
 //! Generates a dataset without the CLI (handy for quick runs and timing):
-//! `cargo run --release -p bevcon-synth --example synth -- OUT SCENES SAMPLES WxH SEED [tables-only] [mosaic.png]`
+//! `cargo run --release -p bevcon-synth --example synth -- OUT SCENES SAMPLES WxH SEED [tables-only] [mosaic.png] [scene=N] [dump.json]`
 
 use bevcon_synth::{generate, SynthConfig};
 use std::time::Instant;
@@ -24,7 +24,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("{} samples, {} images, {} annotations in {s:.2} s ({:.1} samples/s, {:.1} images/s)", r.samples, r.images, r.annotations, r.samples as f64 / s, r.images as f64 / s);
     println!("{}", r.stats);
     if let Some(p) = a.iter().find(|s| s.ends_with(".png")) {
-        bevcon_synth::generate::write_mosaic(&cfg, 0, 0, std::path::Path::new(p))?;
+        let scene = a.iter().find_map(|s| s.strip_prefix("scene=")).map(|s| s.parse()).transpose()?.unwrap_or(0);
+        bevcon_synth::generate::write_mosaic(&cfg, scene, 0, std::path::Path::new(p))?;
     }
     Ok(())
 }

@@ -245,7 +245,7 @@ impl Frame {
                     let dir = Vec3::new((x as f32 + 0.5 - view.k[2]) / view.k[0], (y as f32 + 0.5 - cy) / fy, 1.0).normalize();
                     let el = dir.dot(up).clamp(-1.0, 1.0).max(0.0);
                     let t = el.sqrt();
-                    let cloud = value_noise(x as f32 * 0.02, y as f32 * 0.05, noise_salt ^ 0x55) * 0.08;
+                    let cloud = value_noise(x as f32 * 0.02, y as f32 * 0.05, noise_salt ^ 0x55) * if light.night { 0.01 } else { 0.08 };
                     let mut c = [0.0f32; 3];
                     for k in 0..3 {
                         c[k] = light.sky_horizon[k] + (light.sky_zenith[k] - light.sky_horizon[k]) * t + cloud;
@@ -375,8 +375,11 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
             if win {
                 // One random shade per window (some curtains / lit rooms).
                 let cell = hash2((u / bay).floor() as i32, (v / storey).floor() as i32, salt);
-                let g = if cell > 0.85 { mix(m.c1, [0.75, 0.7, 0.55], 0.45) } else { scale(m.c1, 0.8 + 0.35 * cell + 0.08 * fv) };
-                (g, false)
+                if cell > 0.85 {
+                    // A lit room: emissive, so it glows at night.
+                    return (mix(m.c1, [0.8, 0.72, 0.5], 0.6), true);
+                }
+                (scale(m.c1, 0.8 + 0.35 * cell + 0.08 * fv), false)
             } else {
                 (scale(m.c0, 0.92 + 0.1 * value_noise(u * 0.8, v * 0.8, salt)), false)
             }
@@ -435,7 +438,7 @@ mod tests {
     use glam::DVec3;
 
     fn light() -> Lighting {
-        Lighting { sun_dir: DVec3::Z, sun: [0.5; 3], ambient: [0.5; 3], sky_horizon: [0.8; 3], sky_zenith: [0.4; 3], haze: [0.7; 3], haze_dist: 300.0 }
+        Lighting { sun_dir: DVec3::Z, sun: [0.5; 3], ambient: [0.5; 3], sky_horizon: [0.8; 3], sky_zenith: [0.4; 3], haze: [0.7; 3], haze_dist: 300.0, night: false }
     }
 
     fn view() -> View {

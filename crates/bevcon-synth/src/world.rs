@@ -307,6 +307,8 @@ pub struct Lighting {
     pub haze: [f32; 3],
     /// Haze distance scale.
     pub haze_dist: f32,
+    /// Night: only lamps, lit windows and vehicle lights are bright.
+    pub night: bool,
 }
 
 /// A generated scene.
@@ -1208,6 +1210,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     let origin = DVec2::new(brng.random_range(300.0..2400.0), brng.random_range(300.0..2400.0));
     let t0_us = 1_531_000_000_000_000 + params.index as i64 * 1_800_000_000 + brng.random_range(0..600_000_000);
     let mut desc = Vec::new();
+    if light.night {
+        desc.push("Night");
+    }
     match mode {
         0 => desc.push("Driving"),
         1 => desc.push("Stop at red light"),
@@ -1261,7 +1266,7 @@ fn look_building(rng: &mut ChaCha8Rng) -> Look {
 }
 
 fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
-    let weather = pick(rng, &[(0u32, 0.55), (1, 0.3), (2, 0.15)]); // sunny, overcast, dusk
+    let weather = pick(rng, &[(0u32, 0.5), (1, 0.28), (2, 0.12), (3, 0.1)]); // sunny, overcast, dusk, night
     let az: f64 = rng.random_range(-PI..PI);
     let el: f64 = match weather {
         2 => rng.random_range(0.08..0.25),
@@ -1272,9 +1277,10 @@ fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
     let (sun, ambient, hz, zn, haze, hd) = match weather {
         0 => ([0.75 * e, 0.72 * e, 0.66 * e], [0.42, 0.45, 0.5], [0.72, 0.8, 0.9], [0.3, 0.5, 0.85], [0.75, 0.8, 0.88], 260.0),
         1 => ([0.25 * e, 0.25 * e, 0.26 * e], [0.72, 0.73, 0.75], [0.78, 0.79, 0.8], [0.6, 0.62, 0.66], [0.75, 0.76, 0.78], 170.0),
+        3 => ([0.05 * e, 0.05 * e, 0.06 * e], [0.11 * e, 0.11 * e, 0.14 * e], [0.07, 0.07, 0.11], [0.01, 0.01, 0.03], [0.05, 0.05, 0.07], 140.0),
         _ => ([0.7 * e, 0.45 * e, 0.25 * e], [0.3, 0.3, 0.38], [0.95, 0.62, 0.38], [0.25, 0.3, 0.55], [0.7, 0.55, 0.45], 200.0),
     };
-    Lighting { sun_dir, sun, ambient, sky_horizon: hz, sky_zenith: zn, haze, haze_dist: hd }
+    Lighting { sun_dir, sun, ambient, sky_horizon: hz, sky_zenith: zn, haze, haze_dist: hd, night: weather == 3 }
 }
 
 #[cfg(test)]

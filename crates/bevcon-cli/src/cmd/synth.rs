@@ -42,10 +42,13 @@ pub struct SynthArgs {
     /// format of `bevcon data dump-annotations`) to this JSON file.
     #[arg(long)]
     pub dump_annotations: Option<PathBuf>,
-    /// Also write a PNG mosaic of the six cameras of the first sample (and its object-id
-    /// buffers) to this file.
+    /// Also write a PNG mosaic of the six cameras of the first sample of a scene (and their
+    /// object-id buffers) to this file.
     #[arg(long)]
     pub mosaic: Option<PathBuf>,
+    /// The scene (0-based) whose first sample the mosaic shows.
+    #[arg(long, default_value_t = 0)]
+    pub mosaic_scene: usize,
     /// Do not show a progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -111,7 +114,7 @@ pub fn run(a: SynthArgs) -> Result<()> {
     println!("== generator summary (all categories)");
     println!("{}", report.stats);
     if let Some(path) = &a.mosaic {
-        bevcon_synth::generate::write_mosaic(&cfg, 0, 0, path)
+        bevcon_synth::generate::write_mosaic(&cfg, a.mosaic_scene, 0, path)
             .with_context(|| format!("writing the mosaic {}", path.display()))?;
         println!("mosaic: {}", path.display());
     }
