@@ -136,6 +136,10 @@ fn contrastive_is_stable_at_small_temperature_and_equals_finite_differences() {
         for negatives in [Negatives::Frame, Negatives::Batch] {
             let cfg = ContrastiveConfig { tau: 0.3, form, negatives };
             fd_check(&[f.clone(), ft.clone()], &[true, true], |v| contrastive_loss(&v[0], &v[1], &fr, &cfg).unwrap(), 1e-6, 1e-6, 100);
+            // through the normalisation too (unnormalised inputs)
+            let (a, b) = (prand(&[5, 3], 65, -1.0, 1.0), prand(&[5, 3], 66, -1.0, 1.0));
+            let norm = |t: &Tensor| bevcon_layers::contrastive::l2_normalize(t, 1e-12).unwrap();
+            fd_check(&[a, b], &[true, true], |v| contrastive_loss(&norm(&v[0]), &norm(&v[1]), &fr, &cfg).unwrap(), 1e-6, 1e-6, 100);
         }
     }
 }

@@ -163,3 +163,12 @@ fn grouped_conv_gradients_equal_finite_differences() {
     let y0 = ops::conv2d(&x.narrow(1, 0, 2).unwrap(), &w.narrow(0, 0, 3).unwrap(), None, 1, 1, 1, 1).unwrap();
     assert_close(&y.narrow(1, 0, 3).unwrap(), &y0, 1e-12, 0.0, "group 0");
 }
+
+#[test]
+fn nearest_upsample_gradients_equal_finite_differences() {
+    let x = prand(&[1, 2, 3, 4], 18, -1.0, 1.0);
+    for (oh, ow) in [(6, 8), (5, 7)] {
+        let go = prand(&[1, 2, oh, ow], 19, -1.0, 1.0);
+        fd_check(&[x.clone()], &[true], |t| ops::upsample_nearest(&t[0], oh, ow).unwrap().mul(&go).unwrap().sum_all().unwrap(), 1e-6, 1e-7, 100);
+    }
+}

@@ -31,8 +31,13 @@ fn resnet_keys_equal_torchvision_state_dict_names() {
     for k in ["conv1.weight", "bn1.running_var", "layer1.0.conv1.weight", "layer1.0.downsample.0.weight", "layer1.0.downsample.1.bias", "layer3.5.bn3.weight", "layer4.2.conv3.weight"] {
         assert!(names.contains(&k.to_string()), "{k} missing");
     }
-    // torchvision resnet50: 320 tensors without fc and num_batches_tracked (53 BN x 4 + 53 conv... ) = 265 + 53*... check by count
-    assert_eq!(names.len(), 53 * 5 - 53 + 53, "conv weights (53) + 4 per BN (53)");
+    // torchvision state_dict sizes without `fc.*` and `num_batches_tracked` (counted with
+    // torchvision 0.29): (keys, parameters + buffers)
+    for (depth, keys, numel) in [(18, 100, 11_186_112usize), (34, 180, 21_301_696), (50, 265, 23_561_152), (101, 520, 42_605_504)] {
+        let s = expected_shapes(&Device::Cpu, |vb| ResNet::new(&ResNetConfig::with_depth(depth), vb)).unwrap();
+        let n: usize = s.iter().map(|(_, d)| d.iter().product::<usize>()).sum();
+        assert_eq!((s.len(), n), (keys, numel), "resnet{depth}");
+    }
 }
 
 #[test]
