@@ -294,10 +294,17 @@ pub struct LoadedConfig {
     pub path: PathBuf,
 }
 
-fn parse_tree(tree: &Value) -> std::result::Result<RunConfig, serde_norway::Error> {
-    // Through text, so the error names the key path (and a line of the resolved text).
-    let text = serde_norway::to_string(tree)?;
-    serde_norway::from_str(&text)
+/// Parses a YAML tree. Through text, so the error names the key path; the line and column
+/// (of the re-serialised tree, not of the file) are cut from the message.
+fn parse_tree(tree: &Value) -> std::result::Result<RunConfig, String> {
+    let text = serde_norway::to_string(tree).map_err(|e| e.to_string())?;
+    serde_norway::from_str(&text).map_err(|e| {
+        let m = e.to_string();
+        match m.rfind(" at line ") {
+            Some(i) => m[..i].to_string(),
+            None => m,
+        }
+    })
 }
 
 impl RunConfig {
@@ -332,6 +339,7 @@ impl RunConfig {
 
     /// Checks what serde cannot: sizes, the engine's and BEVCon's own validation, the splits.
     pub fn validate(&self) -> Result<()> {
+        crate::run::family::family_info(&self.model.family)?;
         if self.data.pad_divisor == 0 {
             bail!("data.pad_divisor must be >= 1");
         }

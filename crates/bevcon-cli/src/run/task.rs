@@ -57,7 +57,7 @@ impl TrainTask for DetectorTask {
         let va = PairView { input: &a.input, targets: &a.targets, boxes2d: &a.boxes2d };
         let vb = PairView { input: &b.input, targets: &b.targets, boxes2d: &b.boxes2d };
         let out = self.bevcon.losses(self.detector.as_ref(), &va, &vb)?;
-        Ok(LossTerms::from(out.terms.terms))
+        Ok(LossTerms::from(out.terms.terms).with_logs(out.logs))
     }
 
     fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {

@@ -1,0 +1,269 @@
+//! End-to-end tests of `bevcon train / predict / eval-model` through the binary, on a small
+//! synthetic dataset and the tiny BEVFormer of `configs/test/bevformer_e2e.yaml` (BEVCon on).
+
+use bevcon_eval::results::read_results;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+const BIN: &str = env!("CARGO_BIN_EXE_bevcon");
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn e2e_config() -> PathBuf {
+    repo_root().join("configs/test/bevformer_e2e.yaml")
+}
+
+/// One synthetic dataset for the tests that do not test synthesis itself (the config's
+/// `data.synth` parameters: 2 scenes x 6 samples, 128x64).
+fn shared_dataroot() -> &'static Path {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap().keep();
+        let mut cfg = bevcon_synth::SynthConfig::new(dir.join("data"));
+        cfg.scenes = 2;
+        cfg.samples_per_scene = 6;
+        cfg.width = 128;
+        cfg.height = 64;
+        cfg.seed = 3;
+        cfg.val_fraction = 0.5;
+        cfg.jpeg_quality = 85;
+        bevcon_synth::generate(&cfg, &|_| {}).unwrap();
+        dir.join("data")
+    })
+}
+
+fn bevcon(args: &[&str]) -> Output {
+    let out = Command::new(BIN).args(args).env("RUST_BACKTRACE", "0").output().unwrap();
+    eprintln!("$ bevcon {}\n--- stdout\n{}\n--- stderr\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = bevcon(args);
+    assert!(out.status.success(), "bevcon {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn failing(args: &[&str]) -> String {
+    let out = bevcon(args);
+    assert!(!out.status.success(), "bevcon {} should have failed", args.join(" "));
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+fn records(log: &Path, kind: &str) -> Vec<Value> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|v| v["kind"] == kind)
+        .collect()
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+#[test]
+fn train_with_bevcon_synthesises_data_trains_validates_and_writes_every_output() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, run) = (tmp.path().join("data"), tmp.path().join("run"));
+    let cfg = s(&e2e_config());
+    let stdout = ok(&["train", "--quiet", "--config", &cfg, "--set", &format!("data.dataroot={}", s(&data)), "--out", &s(&run)]).stdout;
+    let stdout = String::from_utf8_lossy(&stdout);
+    assert!(stdout.contains("final evaluation on `synth_val` at step 30: NDS"), "{stdout}");
+    assert!(data.join("v1.0-synth/sample.json").is_file(), "the dataset was not synthesised");
+
+    // the resolved config is saved and loads again
+    let resolved = std::fs::read_to_string(run.join("config.yaml")).unwrap();
+    assert!(resolved.contains("backbone_lr_mult: 0.1") && resolved.contains("enabled: true"), "{resolved}");
+
+    // log: 30 steps (5 epochs x 6 samples), every detection and contrast term finite
+    let log = run.join("train.jsonl");
+    let train = records(&log, "train");
+    assert_eq!(train.len(), 30);
+    assert_eq!(train.last().unwrap()["step"], 30);
+    for r in &train {
+        let loss = r["loss"].as_object().unwrap();
+        for key in ["total", "d0.cls", "d0.bbox", "d1.cls", "d1.bbox", "ins.l0", "ins.l1", "pers.p0"] {
+            assert!(loss[key].as_f64().unwrap().is_finite(), "{key} in {r}");
+        }
+        assert!(r["extra"]["ins.pairs"].as_f64().unwrap() >= 0.0);
+        assert_eq!(r["lr"].as_object().unwrap().len(), 4, "backbone / default groups with and without decay: {r}");
+    }
+    let lr = &train[10]["lr"];
+    let ratio = lr["backbone"].as_f64().unwrap() / lr["default"].as_f64().unwrap();
+    assert!((ratio - 0.1).abs() < 1e-9, "backbone lr multiplier: {lr}");
+    // periodic validation at steps 15 and 30, plus the final evaluation
+    let val = records(&log, "val");
+    let steps: Vec<u64> = val.iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, vec![15, 30, 30], "{val:?}");
+    for v in &val {
+        let nds = v["metrics"]["nds"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&nds));
+    }
+    assert!(run.join("val/step-0000000015/metrics_summary.json").is_file());
+
+    // checkpoints: model, optimizer, EMA twin set; keep_last 2
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step-0000000030");
+    let ck = run.join("checkpoints/step-0000000030");
+    for f in ["model.safetensors", "optimizer.safetensors", "extra.ema.safetensors", "meta.json", "config.txt"] {
+        assert!(ck.join(f).is_file(), "{f} missing");
+    }
+    assert!(run.join("checkpoints/step-0000000020").is_dir() && !run.join("checkpoints/step-0000000010").exists());
+
+    // outputs of the final evaluation
+    for f in ["loss.png", "metrics.json", "results_nusc.json", "eval/metrics_summary.json", "eval/metrics_details.json"] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    let sub = read_results(&run.join("results_nusc.json"), 500).unwrap();
+    assert_eq!(sub.results.samples.len(), 6, "every synth_val sample is in the results");
+    assert!(sub.results.num_boxes() > 0);
+    let metrics: Value = serde_json::from_str(&std::fs::read_to_string(run.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["step"], 30);
+    assert!(metrics["nds"].as_f64().is_some() && metrics["map"].as_f64().is_some());
+
+    // predict with the checkpoint: the same validated results as the final evaluation
+    let res = tmp.path().join("pred/results.json");
+    let resolved_cfg = s(&run.join("config.yaml"));
+    ok(&["predict", "--quiet", "--config", &resolved_cfg, "--checkpoint", &s(&run), "--out", &s(&res)]);
+    let pred = read_results(&res, 500).unwrap();
+    assert_eq!(pred.results, sub.results, "predict from the last checkpoint equals the final evaluation's predictions");
+    for b in pred.results.all() {
+        assert!(b.size.iter().all(|&x| x > 0.0));
+        let q = b.rotation;
+        assert!(((q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt() - 1.0).abs() < 1e-6);
+        assert!(b.attribute_name.is_empty() || b.detection_name.attributes().contains(&b.attribute_name));
+    }
+
+    // eval-model: predict + evaluate into a folder
+    let ev = tmp.path().join("eval_model");
+    let out = ok(&["eval-model", "--quiet", "--config", &resolved_cfg, "--checkpoint", &s(&ck), "--out", &s(&ev)]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("NDS"));
+    for f in ["results_nusc.json", "metrics_summary.json", "metrics_details.json", "metrics.json"] {
+        assert!(ev.join(f).is_file(), "{f} missing");
+    }
+    let a: Value = serde_json::from_str(&std::fs::read_to_string(ev.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(a["nds"], metrics["nds"], "eval-model reproduces the final evaluation");
+
+    // a second `train` into the same folder without --resume is refused
+    let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &format!("data.dataroot={}", s(&data)), "--out", &s(&run)]);
+    assert!(e.contains("--resume"), "{e}");
+}
+
+#[test]
+fn resumed_run_logs_exactly_the_losses_of_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let common = ["--set", "train.epochs=2", "--set", "train.validation.every_epoch=false", "--set", "train.validation.every_n_steps=0", "--set", "train.final_eval=false"];
+    let (full, part) = (tmp.path().join("full"), tmp.path().join("part"));
+
+    let mut a = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "train.save_initial_weights=true"];
+    let full_s = s(&full);
+    a.extend(common);
+    a.extend(["--out", &full_s]);
+    ok(&a);
+
+    let init = format!("train.init_weights={}", s(&full.join("initial_weights.safetensors")));
+    let part_s = s(&part);
+    let mut b = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &init, "--set", "train.max_steps=6"];
+    b.extend(common);
+    b.extend(["--out", &part_s]);
+    ok(&b);
+    assert_eq!(records(&part.join("train.jsonl"), "train").len(), 6);
+    assert_eq!(std::fs::read_to_string(part.join("checkpoints/latest")).unwrap().trim(), "step-0000000006");
+
+    let mut c = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &init];
+    c.extend(common);
+    c.extend(["--resume", &part_s]);
+    ok(&c);
+
+    let straight = records(&full.join("train.jsonl"), "train");
+    let resumed = records(&part.join("train.jsonl"), "train");
+    assert_eq!(straight.len(), 12);
+    assert_eq!(resumed.len(), 12);
+    for (x, y) in straight.iter().zip(&resumed) {
+        assert_eq!(x["step"], y["step"]);
+        assert_eq!(x["loss"], y["loss"], "step {}: losses differ", x["step"]);
+        assert_eq!(x["extra"], y["extra"], "step {}: BEVCon logs differ", x["step"]);
+        assert_eq!(x["grad_norm"], y["grad_norm"], "step {}", x["step"]);
+        assert_eq!(x["lr"], y["lr"], "step {}", x["step"]);
+    }
+}
+
+#[test]
+fn absurd_learning_rate_stops_naming_the_step_and_term_and_keeps_the_last_good_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("nan");
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    // normal for the first epoch (6 steps), then lr x 1e15
+    let e = failing(&[
+        "train",
+        "--quiet",
+        "--config",
+        &cfg,
+        "--set",
+        &data,
+        "--set",
+        "train.schedule={policy: {type: step, epochs: [1], gamma: 1.0e15}, warmup: {iters: 0}}",
+        "--set",
+        "train.grad_clip=null",
+        "--set",
+        "train.checkpoint.every_n_steps=2",
+        "--out",
+        &s(&run),
+    ]);
+    assert!(e.contains("non-finite loss at step 7 (0-based), term `"), "{e}");
+    assert!(e.contains("step-0000000006 is kept"), "{e}");
+    assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap().trim(), "step-0000000006");
+    assert!(run.join("checkpoints/step-0000000006/model.safetensors").is_file());
+    let errors = records(&run.join("train.jsonl"), "error");
+    assert_eq!(errors.len(), 1);
+    assert_eq!(errors[0]["step"], 7);
+    assert_eq!(records(&run.join("train.jsonl"), "train").len(), 7);
+    // the kept checkpoint resumes (and fails again at the same step with the same lr)
+    let e2 = failing(&["train", "--quiet", "--config", &s(&run.join("config.yaml")), "--resume", &s(&run)]);
+    assert!(e2.contains("non-finite loss at step 7"), "{e2}");
+}
+
+#[test]
+fn unknown_config_key_is_an_error_naming_the_key_and_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(e2e_config()).unwrap().replace("    lr: 1.0e-3", "    lrr: 1.0e-3");
+    let bad = tmp.path().join("bad.yaml");
+    std::fs::write(&bad, text).unwrap();
+    let e = failing(&["train", "--config", &s(&bad), "--out", &s(&tmp.path().join("run"))]);
+    assert!(e.contains("bad.yaml"), "{e}");
+    assert!(e.contains("train.optimizer") && e.contains("unknown field `lrr`"), "{e}");
+
+    // in the family's own section too
+    let text = std::fs::read_to_string(e2e_config()).unwrap().replace("    bev_h: 8", "    bev_hh: 8");
+    std::fs::write(&bad, text).unwrap();
+    let e = failing(&["predict", "--config", &s(&bad), "--checkpoint", "x", "--out", "y.json"]);
+    assert!(e.contains("bad.yaml") && e.contains("model.bevformer") && e.contains("`bev_hh`"), "{e}");
+}
+
+#[test]
+fn bad_set_path_is_an_error_naming_the_override() {
+    let cfg = s(&e2e_config());
+    let e = failing(&["train", "--config", &cfg, "--set", "train.optimizr.lr=1e-3"]);
+    assert!(e.contains("--set train.optimizr.lr=1e-3") && e.contains("`optimizr`"), "{e}");
+    let e = failing(&["train", "--config", &cfg, "--set", "train.epochs.x=3"]);
+    assert!(e.contains("`train.epochs` is not a section"), "{e}");
+    let e = failing(&["train", "--config", &cfg, "--set", "train.epochs"]);
+    assert!(e.contains("KEY.PATH=VALUE"), "{e}");
+    let e = failing(&["train", "--config", &cfg, "--set", "train.epochs=many"]);
+    assert!(e.contains("--set train.epochs=many") && e.contains("train.epochs"), "{e}");
+}
+
+#[test]
+fn unknown_family_is_an_error_listing_the_built_families() {
+    let e = failing(&["train", "--config", &s(&e2e_config()), "--set", "model.family=fakefam", "--set", &format!("data.dataroot={}", s(shared_dataroot()))]);
+    assert!(e.contains("model.family `fakefam`") && e.contains("bevformer (feature `bevformer`)"), "{e}");
+}
