@@ -47,8 +47,10 @@ fn batches_have_documented_shapes_and_metadata() {
         assert_eq!(v.rigs.len(), 2);
         assert_eq!(v.rigs[0].cameras.len(), 6);
         assert_eq!(v.boxes_2d[0].len(), 6);
-        // Five detection-class boxes per sample (the rack and the animal are not detection classes).
-        assert!(v.boxes.iter().all(|bs| bs.len() == 5));
+        // Four boxes per sample: five of detection classes (the rack and the animal are not),
+        // less the parked car with no lidar or radar point (dropped by default).
+        assert!(v.boxes.iter().all(|bs| bs.len() == 4));
+        assert!(v.boxes.iter().flatten().all(|b| b.num_lidar_pts + b.num_radar_pts > 0));
         assert!(v.images.data.iter().all(|x| x.is_finite()));
     }
     for (m, &i) in b.samples.iter().zip(&l.epoch_order(0)[..2]) {
@@ -67,6 +69,25 @@ fn batches_have_documented_shapes_and_metadata() {
                 assert_eq!(m.prev_timestamp, Some(s.timestamp - 500_000));
             }
         }
+    }
+}
+
+#[test]
+fn empty_boxes_are_kept_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let nusc = world(dir.path());
+    let mut cfg = small(false);
+    cfg.gt.drop_empty = false;
+    let b = loader(&nusc, cfg, 1, 0).batch(0, 0).unwrap();
+    assert!(b.views[0].boxes.iter().all(|bs| bs.len() == 5));
+    assert!(b.views[0].boxes.iter().flatten().any(|b| b.num_lidar_pts == 0));
+    // Classes, attributes and instances come through.
+    let first = &b.views[0].boxes[0];
+    assert!(first.iter().any(|g| g.class == bevcon_data::boxes::DetectionClass::Pedestrian
+        && g.attribute.map(|a| bevcon_data::boxes::ATTRIBUTE_NAMES[a]) == Some("pedestrian.moving")));
+    assert!(first.iter().any(|g| g.class == bevcon_data::boxes::DetectionClass::Barrier && g.attribute.is_none()));
+    for g in first {
+        assert_eq!(nusc.annotations[g.annotation].instance, g.instance);
     }
 }
 

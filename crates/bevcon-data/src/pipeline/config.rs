@@ -23,6 +23,8 @@ pub struct PipelineConfig {
     pub normalize: NormalizeConfig,
     /// 2D box targets of the perspective contrast.
     pub boxes_2d: Box2dConfig,
+    /// Which ground-truth boxes a sample carries.
+    pub gt: GtConfig,
 }
 
 impl Default for PipelineConfig {
@@ -34,6 +36,7 @@ impl Default for PipelineConfig {
             bev: BevAugConfig::default(),
             normalize: NormalizeConfig::default(),
             boxes_2d: Box2dConfig::default(),
+            gt: GtConfig::default(),
         }
     }
 }
@@ -189,6 +192,21 @@ pub struct Box2dConfig {
 impl Default for Box2dConfig {
     fn default() -> Self {
         Box2dConfig { min_depth: 0.1, min_area: 4.0 }
+    }
+}
+
+/// Ground-truth selection. Only detection-class annotations are ever kept (table order).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GtConfig {
+    /// Drop boxes with no lidar and no radar point (mmdet3d's `valid_flag`, which the
+    /// references train with). Default `true`.
+    pub drop_empty: bool,
+}
+
+impl Default for GtConfig {
+    fn default() -> Self {
+        GtConfig { drop_empty: true }
     }
 }
 

@@ -3,7 +3,7 @@
 //! normally; two independently image-augmented views for BEVCon's contrastive pair.
 
 use super::augment::{draw_bev_aug, draw_image_aug, AugKey, BevAug, Stream};
-use super::config::{Box2dConfig, PipelineConfig};
+use super::config::{Box2dConfig, GtConfig, PipelineConfig};
 use super::error::{PipelineError, PipelineResult};
 use super::photometric::{draw_photometric, ColorAffine};
 use super::rig::{CameraCalib, CameraRig};
@@ -164,7 +164,16 @@ pub fn sample_meta(nusc: &NuScenes, index: usize) -> PipelineResult<SampleMeta> 
 }
 
 /// The ground-truth boxes (detection classes only, table order) of sample `index` in its
-/// un-augmented BEV frame.
+/// un-augmented BEV frame, selected by `cfg` (see [`GtConfig`]).
+pub fn select_gt_boxes(nusc: &NuScenes, index: usize, cfg: &GtConfig) -> PipelineResult<Vec<GtBox>> {
+    Ok(gt_boxes(nusc, index)?
+        .into_iter()
+        .filter(|b| !cfg.drop_empty || b.num_lidar_pts + b.num_radar_pts > 0)
+        .collect())
+}
+
+/// Every ground-truth box of a detection class (table order) of sample `index` in its
+/// un-augmented BEV frame, empty ones included.
 pub fn gt_boxes(nusc: &NuScenes, index: usize) -> PipelineResult<Vec<GtBox>> {
     let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex { index, len: nusc.samples.len() })?;
     Ok(s.annotations
@@ -203,7 +212,7 @@ pub fn plan_sample(nusc: &NuScenes, index: usize, cfg: &PipelineConfig, key: Aug
             return Err(PipelineError::MissingCamera { sample: s.token.to_string(), camera: name });
         }
     }
-    let base = gt_boxes(nusc, index)?;
+    let base = select_gt_boxes(nusc, index, &cfg.gt)?;
     let n_views = if cfg.pair { 2 } else { 1 };
     let bev_to_global = s.bev_to_global();
     let mut views = Vec::with_capacity(n_views);
