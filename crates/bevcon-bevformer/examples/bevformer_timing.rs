@@ -84,6 +84,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("config {path}: input {w}x{h} x {n} cameras, BEV {}x{}, {} + {} layers, {} queries, {nparams} parameters, queue {}", cfg.bev_w, cfg.bev_h, cfg.encoder.num_layers, cfg.decoder.num_layers, cfg.num_query, if queue { cfg.queue_length } else { 1 });
     let mut fwd = Vec::new();
     let mut bwd = Vec::new();
+    let mut bwd_rest = Vec::new();
     for s in 0..steps + 1 {
         profile::reset();
         profile::enable(s > 0);
@@ -95,14 +96,36 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let g = loss.backward()?;
         drop(g);
         let t2 = Instant::now();
+        // the same step with the image features detached: the backward of view + head alone
+        let feats = model.image_encoder().run(&input.current.images, true)?;
+        let feats = bevcon_core::view::ImageFeatures { levels: feats.levels.iter().map(|l| l.detach()).collect(), strides: feats.strides };
+        let hist = model.history(&input)?;
+        let view = model.view_transform().forward(&bevcon_core::view::ViewInput { features: &feats, rig: &input.current.rig, history: hist.as_ref(), probes: None, train: true })?;
+        let loss2 = model.head().losses(&view, &targets, true)?.total()?;
+        let t3 = Instant::now();
+        drop(loss2.backward()?);
+        let t4 = Instant::now();
         if s > 0 {
             fwd.push((t1 - t0).as_secs_f64());
             bwd.push((t2 - t1).as_secs_f64());
+            bwd_rest.push((t4 - t3).as_secs_f64());
         }
-        println!("step {s}{}: forward {:.3} s, backward {:.3} s", if s == 0 { " (warm-up)" } else { "" }, (t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64());
+        println!(
+            "step {s}{}: forward {:.3} s, backward {:.3} s (of which view + head {:.3} s)",
+            if s == 0 { " (warm-up)" } else { "" },
+            (t1 - t0).as_secs_f64(),
+            (t2 - t1).as_secs_f64(),
+            (t4 - t3).as_secs_f64()
+        );
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    println!("mean over {steps} steps: forward {:.3} s + backward {:.3} s = {:.3} s per sample", mean(&fwd), mean(&bwd), mean(&fwd) + mean(&bwd));
+    println!(
+        "mean over {steps} steps: forward {:.3} s + backward {:.3} s = {:.3} s per sample; backward of view + head alone {:.3} s (the rest is the backbone + neck)",
+        mean(&fwd),
+        mean(&bwd),
+        mean(&fwd) + mean(&bwd),
+        mean(&bwd_rest)
+    );
     println!("forward timers of the last step (nested names are inside their parents):");
     for (name, secs, calls) in profile::report() {
         println!("  {name:<20} {:>9.1} ms  ({calls} calls)", secs * 1e3);

@@ -351,6 +351,8 @@ impl BevFormerConfig {
     }
 
     /// Checks the values against each other; names the offending key.
+    // `%` rather than `is_multiple_of` (Rust 1.87): the workspace's rust-version is 1.85.
+    #[allow(clippy::manual_is_multiple_of)]
     pub fn validate(&self) -> Result<()> {
         let c = self.embed_dims;
         if c == 0 || c % 2 != 0 {

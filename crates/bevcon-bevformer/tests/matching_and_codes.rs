@@ -85,7 +85,7 @@ fn box_code_round_trip_gives_back_the_target_box() {
             rng.random_range(0.3f32..4.0),
             rng.random_range(0.3f32..12.0),
             rng.random_range(0.5f32..4.0),
-            rng.random_range(-3.14f32..3.14),
+            rng.random_range(-3.1f32..3.1),
             rng.random_range(-10.0f32..10.0),
             rng.random_range(-10.0f32..10.0),
         ];
@@ -123,8 +123,8 @@ fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
     assert_eq!(d[0].len(), 2);
     assert_eq!(d[0][0].label, 3);
     assert!((d[0][0].score - 1.0 / (1.0 + (-4f32).exp())).abs() < 1e-6);
-    for k in 0..9 {
-        assert!((d[0][0].bev_box[k] - boxes[0][k]).abs() < 1e-4, "gravity-centre box expected");
+    for (got, want) in d[0][0].bev_box.iter().zip(&boxes[0]) {
+        assert!((got - want).abs() < 1e-4, "gravity-centre box expected");
     }
     assert_eq!(d[0][1].label, 7);
     assert!((d[0][1].bev_box[6] - -2.0).abs() < 1e-5);
