@@ -52,7 +52,7 @@ pub fn predict_to_file(cfg: &RunConfig, checkpoint: &std::path::Path, split: &st
     let vars = bevcon_train::named_vars(&model.varmap);
     let tensors = read_model_tensors(checkpoint, &device)?;
     load_vars(tensors, &vars, true, &format!("weights {}", checkpoint.display()))?;
-    let sub = predict_split(model.detector.as_ref(), &nusc, cfg, split, &device, !quiet)?;
+    let sub = predict_split(model.detector.as_ref(), model.queue_length, &nusc, cfg, split, &device, !quiet)?;
     let boxes = write_validated(out, &sub)?;
     Ok(PredictOutcome { split: split.to_string(), samples: sub.results.samples.len(), boxes })
 }

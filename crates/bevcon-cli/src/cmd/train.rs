@@ -25,6 +25,7 @@ use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
 use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
+use crate::run::temporal::PrevFrames;
 
 /// Arguments of `bevcon train`.
 #[derive(clap::Args, Debug)]
@@ -79,9 +80,6 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let device = parse_device(&cfg.train.device)?;
     let nusc = open_dataset(&cfg.data, a.quiet)?;
     let model = build_train_model(&cfg, &device)?;
-    if model.queue_length > 1 && !a.quiet {
-        eprintln!("note: the loader yields single frames, so the temporal queue (queue_length {}) gets no previous frame", model.queue_length);
-    }
     let vars = named_vars(&model.varmap);
     if let Some(init) = &cfg.train.init_weights {
         if a.resume.is_none() {
@@ -98,7 +96,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
 
     let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
     let train_loader = loader(&nusc, train_samples, cfg.train_pipeline(), cfg.train_loader())?;
-    let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, device.clone());
+    let prev = PrevFrames::new(nusc.clone(), &cfg.data.pipeline, model.queue_length, cfg.data.pad_divisor, device.clone());
+    let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, device.clone(), prev);
+    let queue_length = model.queue_length;
     let eval_cfg = eval_config(&cfg.eval.config)?;
     let validator = Validator {
         nusc: nusc.clone(),
@@ -107,6 +107,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         eval: eval_cfg.clone(),
         dir: out.join("val"),
         device: device.clone(),
+        queue_length,
     };
     let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator) };
     let log_path = out.join("train.jsonl");
@@ -149,7 +150,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let detector_task = trainer.task();
     if cfg.train.final_eval {
         let split = cfg.eval_split().to_string();
-        let sub = predict_split(detector_task.detector.as_ref(), &nusc, &cfg, &split, &device, !a.quiet)?;
+        let sub = predict_split(detector_task.detector.as_ref(), queue_length, &nusc, &cfg, &split, &device, !a.quiet)?;
         let results = out.join("results_nusc.json");
         let boxes = write_validated(&results, &sub)?;
         let outcome = evaluate_file(&nusc, &results, &split, &eval_cfg, &out.join("eval"), cfg.eval.plots)?;

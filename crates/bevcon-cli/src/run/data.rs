@@ -11,6 +11,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use super::batch::{batch_to_device, DeviceBatch};
+use super::temporal::PrevFrames;
 use crate::config::{DataConfig, SynthSection};
 
 /// Opens `data.dataroot/data.version`. When it does not exist and `data.synth` is set, the
@@ -95,12 +96,14 @@ pub struct LoaderSource {
     iter: Option<BatchIter>,
     pad: usize,
     device: Device,
+    prev: Option<PrevFrames>,
 }
 
 impl LoaderSource {
-    /// Wraps a loader; `pad` = `data.pad_divisor`.
-    pub fn new(loader: Loader, pad: usize, device: Device) -> Self {
-        LoaderSource { loader, iter: None, pad, device }
+    /// Wraps a loader; `pad` = `data.pad_divisor`; `prev` attaches previous frames (temporal
+    /// families).
+    pub fn new(loader: Loader, pad: usize, device: Device, prev: Option<PrevFrames>) -> Self {
+        LoaderSource { loader, iter: None, pad, device, prev }
     }
 }
 
@@ -121,7 +124,11 @@ impl DataSource for LoaderSource {
     fn next_batch(&mut self) -> Result<DeviceBatch, BoxError> {
         let it = self.iter.as_mut().ok_or("next_batch before seek")?;
         let batch = it.next().ok_or("the loader ran out of batches inside an epoch")??;
-        Ok(batch_to_device(&batch, self.pad, &self.device)?)
+        let mut db = batch_to_device(&batch, self.pad, &self.device)?;
+        if let Some(p) = &self.prev {
+            p.attach(&batch, &mut db)?;
+        }
+        Ok(db)
     }
 
     fn batch_samples(&self, batch: &DeviceBatch) -> usize {

@@ -4,6 +4,7 @@
 //! - [`family`]: `model.family` -> a built detector (+ EMA twin), one Cargo feature per family;
 //! - [`data`]: opening or synthesising the dataset, loaders, the engine's data source;
 //! - [`task`]: the engine's training task (BEVCon, EMA, checkpoint sets, validation);
+//! - [`temporal`]: previous frames for temporal families (BEVFormer's queue);
 //! - [`predict`]: inference -> nuScenes results file -> evaluation;
 //! - [`model`]: everything a command builds from a config (device, model, BEVCon, weights).
 
@@ -13,3 +14,4 @@ pub mod family;
 pub mod model;
 pub mod predict;
 pub mod task;
+pub mod temporal;

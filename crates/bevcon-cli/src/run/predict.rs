@@ -31,6 +31,7 @@ use std::sync::Arc;
 
 use super::batch::batch_to_device;
 use super::data::{loader, split_indices};
+use super::temporal::PrevFrames;
 use crate::config::RunConfig;
 
 /// Speed above which a box counts as moving (m/s), as mmdet3d's converter.
@@ -87,8 +88,18 @@ pub fn to_detection_box(det: &Detection, bev_aug: &DMat4, meta: &SampleMeta) -> 
 }
 
 /// Runs the detector (eval mode) on every sample of `split`, in split order, and returns the
-/// submission (every sample present, possibly with no box).
-pub fn predict_split(detector: &dyn Detector, nusc: &Arc<NuScenes>, cfg: &RunConfig, split: &str, device: &Device, show_progress: bool) -> Result<Submission> {
+/// submission (every sample present, possibly with no box). `queue_length` > 1 attaches the
+/// previous frames of each sample (temporal families).
+pub fn predict_split(
+    detector: &dyn Detector,
+    queue_length: usize,
+    nusc: &Arc<NuScenes>,
+    cfg: &RunConfig,
+    split: &str,
+    device: &Device,
+    show_progress: bool,
+) -> Result<Submission> {
+    let prev = PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, cfg.data.pad_divisor, device.clone());
     let samples = split_indices(nusc, split, "predict")?;
     let n = samples.len();
     let ld = loader(nusc, samples, cfg.data.pipeline.test_mode(), cfg.test_loader())?;
@@ -99,7 +110,10 @@ pub fn predict_split(detector: &dyn Detector, nusc: &Arc<NuScenes>, cfg: &RunCon
     let mut results = EvalBoxes::new();
     for batch in ld.epoch(0) {
         let batch = batch.with_context(|| format!("loading split `{split}`"))?;
-        let db = batch_to_device(&batch, cfg.data.pad_divisor, device)?;
+        let mut db = batch_to_device(&batch, cfg.data.pad_divisor, device)?;
+        if let Some(p) = &prev {
+            p.attach(&batch, &mut db)?;
+        }
         let view = db.views.first().ok_or_else(|| anyhow!("a batch without views"))?;
         let dets = detector.predict(&view.input).context("model inference")?;
         if dets.len() != db.samples.len() {

@@ -35,6 +35,8 @@ pub struct Validator {
     pub dir: PathBuf,
     /// The model's device.
     pub device: Device,
+    /// Frames of the family's temporal queue (1 = single frame).
+    pub queue_length: usize,
 }
 
 /// Detector + BEVCon as a training task.
@@ -67,7 +69,7 @@ impl TrainTask for DetectorTask {
     fn validate(&mut self, ctx: &StepContext) -> Result<Option<Vec<(String, f64)>>, BoxError> {
         let Some(v) = &self.validator else { return Ok(None) };
         let dir = v.dir.join(format!("step-{:010}", ctx.step));
-        let sub = predict_split(self.detector.as_ref(), &v.nusc, &v.config, &v.split, &v.device, false)
+        let sub = predict_split(self.detector.as_ref(), v.queue_length, &v.nusc, &v.config, &v.split, &v.device, false)
             .with_context(|| format!("validation at step {}: predicting split `{}`", ctx.step, v.split))?;
         let results = dir.join("results_nusc.json");
         write_validated(&results, &sub)?;

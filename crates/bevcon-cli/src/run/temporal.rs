@@ -1,0 +1,191 @@
+//! Previous frames for temporal families (BEVFormer's queue): the loader yields single frames,
+//! so the glue loads each sample's predecessors itself and attaches them to every view as
+//! `DetectorInput::previous` (oldest first), each with its `[B, 4, 4]` transform to the view's
+//! current (augmented) BEV frame.
+//!
+//! Choices (documented in docs/usage.md):
+//! - the `queue_length - 1` samples immediately preceding each sample in its scene (the
+//!   reference draws `queue_length - 1` of the last `queue_length` at random in training);
+//! - previous frames go through the test-mode pipeline (no augmentation; deterministic resize
+//!   and crop to the same size), so their BEV frame is the raw one;
+//! - a batch gets as many previous frames as its sample with the shortest history has (at the
+//!   start of a scene: none, like the reference's `prev_bev = None`);
+//! - `prev_to_cur = bev_aug(current view) * inverse(bev_to_global(current)) *
+//!   bev_to_global(previous)`.
+
+use anyhow::{bail, Context, Result};
+use bevcon_core::detector::FrameInput;
+use bevcon_data::pipeline::loader::build_batch;
+use bevcon_data::pipeline::{Batch, PipelineConfig};
+use bevcon_data::NuScenes;
+use candle_core::{Device, Tensor};
+use glam::DMat4;
+use std::sync::Arc;
+
+use super::batch::{images_to_tensor, rigs_to_tensors, DeviceBatch};
+
+/// Loads and attaches previous frames.
+pub struct PrevFrames {
+    nusc: Arc<NuScenes>,
+    pipeline: PipelineConfig,
+    count: usize,
+    pad: usize,
+    device: Device,
+}
+
+impl PrevFrames {
+    /// `queue_length` frames per sample (the current one + `queue_length - 1` previous);
+    /// `None` when `queue_length <= 1`. `pipeline` is the run's pipeline (its test mode is used).
+    pub fn new(nusc: Arc<NuScenes>, pipeline: &PipelineConfig, queue_length: usize, pad: usize, device: Device) -> Option<PrevFrames> {
+        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device })
+    }
+
+    /// Attaches the previous frames of `batch`'s samples to every view of `db`.
+    pub fn attach(&self, batch: &Batch, db: &mut DeviceBatch) -> Result<()> {
+        // levels[k] = the (k+1)-th predecessor of every sample, newest first.
+        let mut levels: Vec<Batch> = Vec::new();
+        let mut current: Vec<Option<usize>> = batch.samples.iter().map(|m| m.prev_sample).collect();
+        while levels.len() < self.count {
+            let Some(idx) = current.iter().copied().collect::<Option<Vec<usize>>>() else { break };
+            let b = build_batch(&self.nusc, &self.pipeline, &idx, 0, 0, 0).context("loading previous frames")?;
+            current = b.samples.iter().map(|m| m.prev_sample).collect();
+            levels.push(b);
+        }
+        if levels.is_empty() {
+            return Ok(());
+        }
+        let mut frames = Vec::with_capacity(levels.len());
+        for level in levels.iter().rev() {
+            let view = level.views.first().context("previous frame batch without a view")?;
+            let images = images_to_tensor(&view.images, self.pad, &self.device)?;
+            let (_, _, _, hp, wp) = images.dims5()?;
+            let rig = rigs_to_tensors(&view.rigs, (hp, wp), &self.device)?;
+            frames.push((FrameInput { images, rig }, level));
+        }
+        for (v, view) in db.views.iter_mut().enumerate() {
+            let cur_rigs = &batch.views.get(v).context("view index")?.rigs;
+            let mut previous = Vec::with_capacity(frames.len());
+            for (frame, level) in &frames {
+                let mut m = Vec::with_capacity(16 * batch.samples.len());
+                for (s, (cur, prev)) in batch.samples.iter().zip(&level.samples).enumerate() {
+                    let prev_rig = level.views[0].rigs.get(s).context("previous rig")?;
+                    let cur_rig = cur_rigs.get(s).context("current rig")?;
+                    let t: DMat4 = cur_rig.bev_aug_matrix * cur.bev_to_global.matrix().inverse() * prev.bev_to_global.matrix() * prev_rig.bev_aug_matrix.inverse();
+                    m.extend(t.transpose().to_cols_array().map(|x| x as f32));
+                }
+                let b = batch.samples.len();
+                previous.push((frame.clone(), Tensor::from_vec(m, (b, 4, 4), &self.device)?));
+            }
+            if view.input.current.images.dims()[3..] != previous[0].0.images.dims()[3..] {
+                bail!(
+                    "previous frames are {:?} but the current frames {:?} (data.pipeline.image.final_size)",
+                    previous[0].0.images.dims(),
+                    view.input.current.images.dims()
+                );
+            }
+            view.input.previous = previous;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run::batch::batch_to_device;
+    use bevcon_data::pipeline::{Loader, LoaderConfig};
+    use bevcon_data::testkit::TinyWorld;
+
+    /// A TinyWorld (2 scenes x 3 samples, ego at 5 m/s along +x, sensor files) and a pair
+    /// pipeline at the images' own size.
+    fn tiny() -> (tempfile::TempDir, Arc<NuScenes>, PipelineConfig) {
+        let dir = tempfile::tempdir().unwrap();
+        TinyWorld { sensor_files: true, ..TinyWorld::default() }.write(dir.path(), "v1.0-tiny").unwrap();
+        let nusc = Arc::new(NuScenes::open(dir.path(), "v1.0-tiny").unwrap());
+        let mut p = PipelineConfig { pair: true, ..PipelineConfig::default() };
+        p.image.final_size = [160, 90];
+        (dir, nusc, p)
+    }
+
+    #[test]
+    fn previous_frames_are_the_scene_predecessors_with_their_ego_motion() {
+        let (_dir, nusc, pipeline) = tiny();
+        // samples 0..3 are scene 0: sample 2 has two predecessors, sample 1 one
+        let loader = Loader::new(nusc.clone(), vec![2, 1], pipeline.clone(), LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
+        let batch = loader.batch(0, 0).unwrap();
+        let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
+        let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, 32, Device::Cpu).unwrap();
+        prev.attach(&batch, &mut db).unwrap();
+        for (v, view) in db.views.iter().enumerate() {
+            // the batch is limited by sample 1's single predecessor
+            assert_eq!(view.input.previous.len(), 1);
+            let (frame, to_cur) = &view.input.previous[0];
+            assert_eq!(frame.images.dims(), view.input.current.images.dims());
+            assert_eq!(frame.images.dims(), &[2, 6, 3, 96, 160]);
+            let m: Vec<f32> = to_cur.flatten_all().unwrap().to_vec1().unwrap();
+            for s in 0..2 {
+                let t = &m[s * 16..(s + 1) * 16];
+                // expected: current view's BEV augmentation applied to the raw ego motion
+                let cur = &batch.samples[s];
+                let p = &nusc.samples[cur.prev_sample.unwrap()];
+                let raw = cur.bev_to_global.matrix().inverse() * p.bev_to_global().matrix();
+                let exp = (batch.views[v].rigs[s].bev_aug_matrix * raw).transpose().to_cols_array();
+                for (a, b) in t.iter().zip(exp.iter()) {
+                    assert!((f64::from(*a) - b).abs() < 1e-4, "{t:?} vs {exp:?}");
+                }
+                // un-augmented, the previous origin lies behind the ego (driving along +x)
+                let back = batch.views[v].rigs[s].bev_aug_matrix.inverse().transform_point3(glam::DVec3::new(f64::from(t[3]), f64::from(t[7]), f64::from(t[11])));
+                assert!(back.x < -1.0 && back.y.abs() < 0.1, "{back:?}");
+            }
+        }
+        // a batch whose samples all start their scene gets no previous frame
+        let loader = Loader::new(nusc.clone(), vec![0], pipeline.clone(), LoaderConfig { batch_size: 1, shuffle: false, ..LoaderConfig::default() }).unwrap();
+        let batch = loader.batch(0, 0).unwrap();
+        let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
+        prev.attach(&batch, &mut db).unwrap();
+        assert!(db.views[0].input.previous.is_empty());
+    }
+
+    #[test]
+    fn pair_views_share_instance_ids_and_2d_boxes_name_their_objects() {
+        let (_dir, nusc, pipeline) = tiny();
+        let loader = Loader::new(nusc, vec![1, 4], pipeline, LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
+        let batch = loader.batch(0, 0).unwrap();
+        let db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
+        assert_eq!(db.views.len(), 2);
+        let (a, b) = (&db.views[0], &db.views[1]);
+        for (s, (ta, tb)) in a.targets.iter().zip(&b.targets).enumerate() {
+            assert!(!ta.is_empty());
+            assert_eq!(ta.instance_ids, tb.instance_ids, "sample {s}: same objects, same ids in both views");
+            assert_eq!(ta.labels, tb.labels);
+            // shared BEV augmentation: the same box rows in both views
+            let (ra, rb): (Vec<f32>, Vec<f32>) = (ta.boxes.flatten_all().unwrap().to_vec1().unwrap(), tb.boxes.flatten_all().unwrap().to_vec1().unwrap());
+            assert_eq!(ra, rb);
+            // rows are [cx, cy, cz, w, l, h, yaw, vx, vy] of the data crate's boxes
+            let gt = &batch.views[0].boxes[s];
+            for (k, g) in gt.iter().enumerate() {
+                let row = &ra[k * 9..(k + 1) * 9];
+                assert!((f64::from(row[0]) - g.bev.center.x).abs() < 1e-4 && (f64::from(row[4]) - g.bev.wlh.y).abs() < 1e-5);
+                assert_eq!(ta.velocity_valid[k], g.bev.velocity.x.is_finite());
+                assert_eq!(ta.instance_ids[k], g.instance as u64);
+            }
+        }
+        for (view, dv) in batch.views.iter().zip(&db.views) {
+            let n: usize = view.boxes_2d.iter().flatten().map(|l| l.len()).sum();
+            assert_eq!(dv.boxes2d.len(), n);
+            assert!(n > 0);
+            for b2 in &dv.boxes2d {
+                assert!(dv.targets[b2.sample].instance_ids.contains(&b2.instance_id));
+                assert!(b2.rect[0] < b2.rect[2] && b2.rect[1] < b2.rect[3] && b2.rect[2] <= 160.0 && b2.rect[3] <= 90.0);
+            }
+            // rig tensors: row-major bev_to_image of camera 0 of sample 0; image_hw padded
+            assert_eq!(dv.input.current.rig.image_hw, (96, 160));
+            let m: Vec<f32> = dv.input.current.rig.bev_to_img.flatten_all().unwrap().to_vec1().unwrap();
+            let exp = view.rigs[0].cameras[0].bev_to_image.transpose().to_cols_array();
+            for (x, y) in m[..16].iter().zip(exp.iter()) {
+                assert!((f64::from(*x) - y).abs() <= 1e-6 * y.abs().max(1.0), "{x} vs {y}");
+            }
+            dv.input.current.rig.check().unwrap();
+        }
+    }
+}
