@@ -551,6 +551,7 @@ fn construction(m: &mut Mesh, w: f32, l: f32, h: f32, look: &Look) {
 }
 
 /// A person at (x, y) of height `h` (walking phase NaN = still).
+#[allow(clippy::too_many_arguments)]
 fn person(m: &mut Mesh, x: f32, y: f32, h: f32, look: &Look, kind: Kind, sitting: bool, phase: f32) {
     let top = if matches!(kind, Kind::Worker) {
         m.mat(Material::new(Pattern::Vest, look.c0, [0.9, 0.9, 0.8], look.salt))
@@ -620,7 +621,7 @@ fn cycle(m: &mut Mesh, w: f32, l: f32, h: f32, look: &Look, motor: bool, ridden:
     m.prism(v3(xf, 0.0, r), 1, r, r, wd, 10, tyre, hub, 0.3);
     m.prism(v3(xr, 0.0, r), 1, r, r, wd, 10, tyre, hub, 0.3);
     let seat_z = if motor { 0.8 } else { 0.9 };
-    let bar_z = if motor { 1.0 } else { 1.0 };
+    let bar_z = 1.0;
     if motor {
         m.frustum(v3(xr + 0.2, -0.16, 0.32), v3(xf - 0.2, 0.16, 0.72), [0.1, 0.2, 0.03, 0.03], [frame; 6], 0.6);
         m.cuboid(v3(xr + 0.1, -0.14, 0.72), v3(0.05, 0.14, seat_z), [dark; 6], 0.3);

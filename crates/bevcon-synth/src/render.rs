@@ -246,11 +246,7 @@ impl Frame {
                     let el = dir.dot(up).clamp(-1.0, 1.0).max(0.0);
                     let t = el.sqrt();
                     let cloud = value_noise(x as f32 * 0.02, y as f32 * 0.05, noise_salt ^ 0x55) * if light.night { 0.01 } else { 0.08 };
-                    let mut c = [0.0f32; 3];
-                    for k in 0..3 {
-                        c[k] = light.sky_horizon[k] + (light.sky_zenith[k] - light.sky_horizon[k]) * t + cloud;
-                    }
-                    c
+                    std::array::from_fn(|k| light.sky_horizon[k] + (light.sky_zenith[k] - light.sky_horizon[k]) * t + cloud)
                 } else {
                     let mat = &self.mats[m as usize];
                     let uv = self.uv[i];
@@ -270,8 +266,8 @@ impl Frame {
                         c[k] = alb[k] * lit;
                     }
                     let f = 1.0 - (-self.depth[i] / light.haze_dist).exp();
-                    for k in 0..3 {
-                        c[k] = c[k] + (light.haze[k] - c[k]) * f;
+                    for (ck, hk) in c.iter_mut().zip(light.haze) {
+                        *ck += (hk - *ck) * f;
                     }
                     c
                 };

@@ -50,7 +50,7 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
 }
 
 #[test]
-fn same_seed_gives_identical_bytes_and_another_seed_does_not() {
+fn same_seed_gives_identical_bytes_on_any_thread_count_and_another_seed_does_not() {
     let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let mut ca = tiny(a.path(), 7);
     ca.scenes = 2;
@@ -61,7 +61,9 @@ fn same_seed_gives_identical_bytes_and_another_seed_does_not() {
     cc.out = c.path().to_path_buf();
     cc.seed = 8;
     generate(&ca, &|_| {}).unwrap();
-    generate(&cb, &|_| {}).unwrap();
+    // The second run on a single thread: the bytes must not depend on the scheduling.
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    one.install(|| generate(&cb, &|_| {})).unwrap();
     generate(&cc, &|_| {}).unwrap();
     let (fa, fb, fc) = (files(a.path()), files(b.path()), files(c.path()));
     assert!(fa.len() > 13 + 2 * 2 * 7, "too few files: {}", fa.len());
