@@ -157,6 +157,15 @@ impl SpatialCrossAttention {
     ///
     /// Returns `[B, Q, C]` (residual included).
     pub fn forward(&self, query: &Tensor, value: &Tensor, hits: &CameraHits, shapes: &[(usize, usize)], train: bool) -> Result<Tensor> {
+        let slots = self.slots(query, value, hits, shapes)?;
+        let out = self.output_proj.forward(&slots)?;
+        Ok((dropout(&out, self.dropout, train)? + query)?)
+    }
+
+    /// The aggregation before the output projection: for every BEV query the sum over the
+    /// cameras that see it of the deformable attention's output, divided by their count (0 for
+    /// queries no camera sees). Shapes as [`SpatialCrossAttention::forward`]; returns `[B, Q, C]`.
+    pub fn slots(&self, query: &Tensor, value: &Tensor, hits: &CameraHits, shapes: &[(usize, usize)]) -> Result<Tensor> {
         let (b, q, c) = query.dims3()?;
         check_dims(query, "SpatialCrossAttention query", &[hits.batch, hits.queries, self.dims])?;
         let k: usize = shapes.iter().map(|(h, w)| h * w).sum();
@@ -171,9 +180,12 @@ impl SpatialCrossAttention {
         let out = timed("sca.deform_attn", || self.deformable_attention.forward(&rebatch, value, &refs, shapes))?;
         let slots = Tensor::zeros((b * q + 1, c), query.dtype(), dev)?.index_add(&scatter, &out.reshape((bn * ml, c))?, 0)?;
         let count = Tensor::from_slice(&hits.count, (b * q, 1), dev)?.to_dtype(query.dtype())?;
-        let slots = slots.narrow(0, 0, b * q)?.broadcast_div(&count)?.reshape((b, q, c))?;
-        let out = self.output_proj.forward(&slots)?;
-        Ok((dropout(&out, self.dropout, train)? + query)?)
+        Ok(slots.narrow(0, 0, b * q)?.broadcast_div(&count)?.reshape((b, q, c))?)
+    }
+
+    /// The inner deformable attention.
+    pub fn deformable_attention(&self) -> &MsDeformableAttention3D {
+        &self.deformable_attention
     }
 }
 

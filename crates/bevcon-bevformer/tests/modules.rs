@@ -272,3 +272,59 @@ fn offset_biases_are_grid_initialised() {
     assert_eq!(&t[0..2], &[1.0, 0.0]);
     assert_eq!(&t[8..10], &[1.0, 0.0]);
 }
+
+#[test]
+fn spatial_cross_attention_rebatching_equals_masking_all_queries_and_dividing_by_the_hit_count() {
+    let vm = VarMap::new();
+    let sca = SpatialCrossAttention::new(32, 4, 1, 8, 0.0, vb(&vm).pp("sca")).unwrap();
+    let dev = Device::Cpu;
+    let (b, n, hw) = (2, 6, (32, 48));
+    let cfg = small_cfg();
+    let rig = ring_rig(b, n, hw, &dev);
+    let m: Vec<f32> = rig.bev_to_img.flatten_all().unwrap().to_vec1().unwrap();
+    let pillars = pillar_points(&cfg.grid(), (-5.0, 3.0), 4);
+    let hits = CameraHits::compute(&m, b, n, hw, &pillars);
+    let q = rand_tensor(&[b, 64, 32], 20, &dev);
+    let v = rand_tensor(&[b * n, 12, 32], 21, &dev);
+    let got = sca.slots(&q, &v, &hits, &[(3, 4)]).unwrap();
+    // brute force: every query attends in every camera; mask, sum, divide
+    let mut want = vec![0f32; b * 64 * 32];
+    let mut cnt = vec![0f32; b * 64];
+    for s in 0..b {
+        for cam in 0..n {
+            let mm = &m[(s * n + cam) * 16..(s * n + cam + 1) * 16];
+            let mut refs = Vec::new();
+            let mut valid = Vec::new();
+            for p in &pillars {
+                let mut any = false;
+                for pt in p {
+                    let x = mm[0] as f64 * pt[0] + mm[1] as f64 * pt[1] + mm[2] as f64 * pt[2] + mm[3] as f64;
+                    let y = mm[4] as f64 * pt[0] + mm[5] as f64 * pt[1] + mm[6] as f64 * pt[2] + mm[7] as f64;
+                    let z = mm[8] as f64 * pt[0] + mm[9] as f64 * pt[1] + mm[10] as f64 * pt[2] + mm[11] as f64;
+                    let (u, vv) = (x / z.max(1e-5) / 48.0, y / z.max(1e-5) / 32.0);
+                    any |= z > 1e-5 && u > 0.0 && u < 1.0 && vv > 0.0 && vv < 1.0;
+                    refs.extend([u.clamp(-1e4, 1e4) as f32, vv.clamp(-1e4, 1e4) as f32]);
+                }
+                valid.push(any);
+            }
+            let r = Tensor::from_vec(refs, (1, 64, 4, 2), &dev).unwrap();
+            let o = sca.deformable_attention().forward(&q.narrow(0, s, 1).unwrap(), &v.narrow(0, s * n + cam, 1).unwrap(), &r, &[(3, 4)]).unwrap();
+            let o: Vec<f32> = o.flatten_all().unwrap().to_vec1().unwrap();
+            for (qi, ok) in valid.iter().enumerate() {
+                if *ok {
+                    cnt[s * 64 + qi] += 1.0;
+                    for ch in 0..32 {
+                        want[(s * 64 + qi) * 32 + ch] += o[qi * 32 + ch];
+                    }
+                }
+            }
+        }
+    }
+    for (i, w) in want.iter_mut().enumerate() {
+        *w /= cnt[i / 32].max(1.0);
+    }
+    let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+    let max = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(max < 1e-5, "max difference {max}");
+    assert!(cnt.iter().any(|&c| c >= 2.0), "the test rig should have overlapping cameras");
+}
