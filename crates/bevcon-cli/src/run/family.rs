@@ -5,7 +5,9 @@
 //! builds all). A config naming a family that is known but not built says which feature to
 //! enable; an unknown name lists the known ones.
 
-use anyhow::{anyhow, bail, Context, Result};
+#[cfg(feature = "bevformer")]
+use anyhow::{anyhow, Context};
+use anyhow::{bail, Result};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_core::detector::Detector;
 use bevcon_core::ema::EmaTwin;
@@ -47,7 +49,12 @@ pub struct FamilyModel {
 
 /// Looks the family up; errors say which feature to enable or which names exist.
 pub fn family_info(name: &str) -> Result<FamilyInfo> {
-    match FAMILIES.iter().find(|f| f.name == name) {
+    lookup(FAMILIES, name)
+}
+
+/// [`family_info`] over a given table.
+fn lookup(table: &[FamilyInfo], name: &str) -> Result<FamilyInfo> {
+    match table.iter().find(|f| f.name == name) {
         Some(f) if f.built => Ok(*f),
         Some(f) => bail!(
             "model.family `{}`: this bevcon binary was built without that family; rebuild with `--features {}` (e.g. `cargo build -p bevcon-cli --features {}`)",
@@ -56,7 +63,7 @@ pub fn family_info(name: &str) -> Result<FamilyInfo> {
             f.feature
         ),
         None => {
-            let known: Vec<String> = FAMILIES.iter().map(|f| format!("{} (feature `{}`)", f.name, f.feature)).collect();
+            let known: Vec<String> = table.iter().map(|f| format!("{} (feature `{}`)", f.name, f.feature)).collect();
             bail!("model.family `{name}` is not a known family; known: {}", known.join(", "))
         }
     }
@@ -64,9 +71,10 @@ pub fn family_info(name: &str) -> Result<FamilyInfo> {
 
 /// Builds the detector fresh (random init + the family's own initialisation) on `dev`, and
 /// its EMA twin when `with_ema` and BEVCon is active.
+#[cfg_attr(not(feature = "bevformer"), allow(unreachable_code, unused_variables))]
 pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, dev: &Device) -> Result<FamilyModel> {
     let info = family_info(&model.family)?;
-    let built = match info.name {
+    let built: FamilyModel = match info.name {
         #[cfg(feature = "bevformer")]
         "bevformer" => build_bevformer(model, bevcon, with_ema, dev)?,
         other => bail!("model.family `{other}`: no builder (internal error)"),
@@ -107,5 +115,17 @@ mod tests {
     fn unknown_family_lists_the_known_ones() {
         let e = family_info("fakefam").unwrap_err().to_string();
         assert!(e.contains("fakefam") && e.contains("bevformer (feature `bevformer`)"), "{e}");
+    }
+
+    #[test]
+    fn family_built_without_its_feature_names_the_feature_to_enable() {
+        let table = [FamilyInfo { name: "fakefam", feature: "fake-feature", built: false }, FamilyInfo { name: "other", feature: "other", built: true }];
+        let e = lookup(&table, "fakefam").unwrap_err().to_string();
+        assert!(e.contains("model.family `fakefam`") && e.contains("--features fake-feature"), "{e}");
+        assert_eq!(lookup(&table, "other").unwrap().feature, "other");
+        #[cfg(feature = "bevformer")]
+        assert!(family_info("bevformer").is_ok());
+        #[cfg(not(feature = "bevformer"))]
+        assert!(family_info("bevformer").unwrap_err().to_string().contains("--features bevformer"));
     }
 }
