@@ -193,6 +193,8 @@ fn composed_matrix_equals_image_augmentation_of_the_raw_projection() {
                             continue;
                         }
                         let want = apply_pixel(&cam.img_aug, DVec2::new(q.x / q.z, q.y / q.z));
+                        let bevdet = cam.post_rot() * DVec2::new(q.x / q.z, q.y / q.z) + cam.post_tran();
+                        assert!((bevdet - want).length() < 1e-9);
                         let (got, d) = cam.project(p_aug);
                         assert!((got - want).length() < 1e-6, "{got} vs {want}");
                         assert!((d - q.z).abs() < 1e-9, "depth is unchanged by augmentation");

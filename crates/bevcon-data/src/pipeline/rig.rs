@@ -4,7 +4,7 @@
 use super::augment::{lift_pixel_matrix, BevAug, ImageAugParams};
 use crate::geometry::Pose;
 use crate::index::{CameraFrame, CAMERAS};
-use glam::{DMat3, DMat4, DVec2, DVec3, DVec4};
+use glam::{DMat2, DMat3, DMat4, DVec2, DVec3, DVec4};
 use serde::{Deserialize, Serialize};
 
 /// One camera of a rig, for one view of one sample.
@@ -54,6 +54,17 @@ impl CameraCalib {
             img_aug,
             bev_to_image,
         }
+    }
+
+    /// BEVDet's `post_rot`: the 2x2 linear part of `img_aug`.
+    pub fn post_rot(&self) -> DMat2 {
+        DMat2::from_cols(self.img_aug.x_axis.truncate(), self.img_aug.y_axis.truncate())
+    }
+
+    /// BEVDet's `post_tran`: the translation of `img_aug` (augmented = post_rot * original +
+    /// post_tran).
+    pub fn post_tran(&self) -> DVec2 {
+        self.img_aug.z_axis.truncate()
     }
 
     /// The channel name.
