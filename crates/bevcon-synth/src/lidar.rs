@@ -71,6 +71,15 @@ pub fn scan(pose: &LidarPose, obstacles: &[Obstacle], seed: u64) -> Vec<[f32; 5]
             bins[a.rem_euclid(NB as i64) as usize].push(i as u32);
         }
     }
+    // Per obstacle: the lidar origin in its frame and its yaw's sine / cosine.
+    let local: Vec<(DVec3, f64, f64)> = obstacles
+        .iter()
+        .map(|ob| {
+            let (s, c) = ob.yaw.sin_cos();
+            let rel = pose.origin - DVec3::new(ob.pos.x, ob.pos.y, 0.0);
+            (DVec3::new(c * rel.x + s * rel.y, -s * rel.x + c * rel.y, rel.z), s, c)
+        })
+        .collect();
     let mut pts = Vec::with_capacity(BEAMS * AZIMUTH_STEPS / 2);
     let elev: Vec<(f64, f64)> = (0..BEAMS).map(|b| {
         let e = beam_elevation(b);
@@ -101,9 +110,7 @@ pub fn scan(pose: &LidarPose, obstacles: &[Obstacle], seed: u64) -> Vec<[f32; 5]
             let bin = (ang.floor() as i64).rem_euclid(NB as i64) as usize;
             for &oi in &bins[bin] {
                 let ob = &obstacles[oi as usize];
-                let (s, c) = ob.yaw.sin_cos();
-                let rel = pose.origin - DVec3::new(ob.pos.x, ob.pos.y, 0.0);
-                let o = DVec3::new(c * rel.x + s * rel.y, -s * rel.x + c * rel.y, rel.z);
+                let (o, s, c) = local[oi as usize];
                 let dd = DVec3::new(c * d.x + s * d.y, -s * d.x + c * d.y, d.z);
                 for p in ob.parts {
                     if let Some((t, axis)) = slab(o, dd, p) {
