@@ -94,6 +94,10 @@ fn train_with_bevcon_synthesises_data_trains_validates_and_writes_every_output()
         assert!(r["extra"]["ins.pairs"].as_f64().unwrap() >= 0.0);
         assert_eq!(r["lr"].as_object().unwrap().len(), 4, "backbone / default groups with and without decay: {r}");
     }
+    // it learns: the total loss of the last 5 steps is below that of the first 5
+    let mean = |r: &[Value]| r.iter().map(|x| x["loss"]["total"].as_f64().unwrap()).sum::<f64>() / r.len() as f64;
+    let (first, last) = (mean(&train[..5]), mean(&train[25..]));
+    assert!(last < first, "total loss did not fall: first 5 steps {first}, last 5 {last}");
     let lr = &train[10]["lr"];
     let ratio = lr["backbone"].as_f64().unwrap() / lr["default"].as_f64().unwrap();
     assert!((ratio - 0.1).abs() < 1e-9, "backbone lr multiplier: {lr}");
