@@ -7,7 +7,7 @@
 use std::f64::consts::PI;
 
 use bevcon_layers::deform_attn::ms_deform_attn;
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
 use crate::error::{check_dims, Result};
@@ -58,9 +58,9 @@ impl OffsetInit {
 
 /// `[L, 2]` tensor of `(w, h)` per level (the offset normaliser), shaped for broadcasting
 /// against `[.., heads, levels, points, 2]` locations.
-fn normalizer(shapes: &[(usize, usize)], dev: &Device) -> Result<Tensor> {
+fn normalizer(shapes: &[(usize, usize)], like: &Tensor) -> Result<Tensor> {
     let v: Vec<f32> = shapes.iter().flat_map(|&(h, w)| [w as f32, h as f32]).collect();
-    Ok(Tensor::from_vec(v, (1, 1, 1, shapes.len(), 1, 2), dev)?)
+    Ok(Tensor::from_vec(v, (1, 1, 1, shapes.len(), 1, 2), like.device())?.to_dtype(like.dtype())?)
 }
 
 /// The deformable attention inside SCA (`MSDeformableAttention3D`): offsets and weights from
@@ -112,7 +112,7 @@ impl MsDeformableAttention3D {
         }
         let v = self.value_proj.forward(value)?.reshape((bn, k, nh, c / nh))?;
         let off = self.sampling_offsets.forward(query)?.reshape((bn, l, nh, nl, np, 2))?;
-        let off = off.broadcast_div(&normalizer(shapes, query.device())?)?;
+        let off = off.broadcast_div(&normalizer(shapes, query)?)?;
         let off = off.reshape((bn * l, nh * nl, np / d, d, 2))?;
         let r = refs.reshape((bn * l, 1, 1, d, 2))?;
         let loc = off.broadcast_add(&r)?.reshape((bn, l, nh, nl, np, 2))?;
@@ -272,7 +272,7 @@ impl TemporalSelfAttention {
         let v = self.value_proj.forward(&value)?.reshape((b * NUM_BEV_QUEUE, q, nh, c / nh))?;
         let off = self.sampling_offsets.forward(&qcat)?.reshape((b, q, nh, NUM_BEV_QUEUE, np * 2))?;
         let off = off.permute((0, 3, 1, 2, 4))?.reshape((b * NUM_BEV_QUEUE, q, nh, 1, np, 2))?;
-        let off = off.broadcast_div(&normalizer(&[hw], query.device())?)?;
+        let off = off.broadcast_div(&normalizer(&[hw], query)?)?;
         let loc = off.broadcast_add(&refs.reshape((b * NUM_BEV_QUEUE, q, 1, 1, 1, 2))?)?;
         let aw = self.attention_weights.forward(&qcat)?.reshape((b, q, nh, NUM_BEV_QUEUE, np))?;
         let aw = softmax_last(&aw)?.permute((0, 3, 1, 2, 4))?.reshape((b * NUM_BEV_QUEUE, q, nh, 1, np))?;
@@ -334,7 +334,7 @@ impl CustomMsDeformableAttention {
         let qp = (query + query_pos)?;
         let v = self.value_proj.forward(value)?.reshape((b, hw.0 * hw.1, nh, c / nh))?;
         let off = self.sampling_offsets.forward(&qp)?.reshape((b, q, nh, 1, np, 2))?;
-        let off = off.broadcast_div(&normalizer(&[hw], query.device())?)?;
+        let off = off.broadcast_div(&normalizer(&[hw], query)?)?;
         let loc = off.broadcast_add(&ref_xy.reshape((b, q, 1, 1, 1, 2))?)?;
         let aw = softmax_last(&self.attention_weights.forward(&qp)?.reshape((b, q, nh, np))?)?.reshape((b, q, nh, 1, np))?;
         let out = ms_deform_attn(&v.contiguous()?, &[hw], &loc.contiguous()?, &aw.contiguous()?)?;

@@ -328,3 +328,72 @@ fn spatial_cross_attention_rebatching_equals_masking_all_queries_and_dividing_by
     assert!(max < 1e-5, "max difference {max}");
     assert!(cnt.iter().any(|&c| c >= 2.0), "the test rig should have overlapping cameras");
 }
+
+#[test]
+fn parameter_names_and_shapes_follow_the_reference_checkpoint() {
+    let cfg = small_cfg();
+    let vm = VarMap::new();
+    let _m = BevFormer::fresh(&cfg, &vm, &Device::Cpu).unwrap();
+    let data = vm.data().lock().unwrap();
+    let c = cfg.embed_dims;
+    let e = "pts_bbox_head.transformer.encoder.layers.0.";
+    let d = "pts_bbox_head.transformer.decoder.layers.1.";
+    let want: Vec<(String, Vec<usize>)> = vec![
+        ("img_backbone.layer4.2.conv3.weight".into(), vec![256, 64, 1, 1]),
+        ("img_neck.lateral_convs.0.conv.weight".into(), vec![c, 256, 1, 1]),
+        ("img_neck.fpn_convs.0.conv.weight".into(), vec![c, c, 3, 3]),
+        ("pts_bbox_head.bev_embedding.weight".into(), vec![64, c]),
+        ("pts_bbox_head.positional_encoding.row_embed.weight".into(), vec![8, c / 2]),
+        ("pts_bbox_head.positional_encoding.col_embed.weight".into(), vec![8, c / 2]),
+        ("pts_bbox_head.query_embedding.weight".into(), vec![24, 2 * c]),
+        ("pts_bbox_head.transformer.level_embeds".into(), vec![4, c]),
+        ("pts_bbox_head.transformer.cams_embeds".into(), vec![2, c]),
+        ("pts_bbox_head.transformer.reference_points.weight".into(), vec![3, c]),
+        (format!("{e}attentions.0.sampling_offsets.weight"), vec![2 * 4 * 4 * 2, 2 * c]),
+        (format!("{e}attentions.0.attention_weights.weight"), vec![2 * 4 * 4, 2 * c]),
+        (format!("{e}attentions.0.value_proj.weight"), vec![c, c]),
+        (format!("{e}attentions.0.output_proj.weight"), vec![c, c]),
+        (format!("{e}attentions.1.deformable_attention.sampling_offsets.weight"), vec![4 * 8 * 2, c]),
+        (format!("{e}attentions.1.deformable_attention.attention_weights.weight"), vec![4 * 8, c]),
+        (format!("{e}attentions.1.deformable_attention.value_proj.weight"), vec![c, c]),
+        (format!("{e}attentions.1.output_proj.weight"), vec![c, c]),
+        (format!("{e}norms.2.weight"), vec![c]),
+        (format!("{e}ffns.0.layers.0.0.weight"), vec![64, c]),
+        (format!("{e}ffns.0.layers.1.weight"), vec![c, 64]),
+        (format!("{d}attentions.0.attn.in_proj_weight"), vec![3 * c, c]),
+        (format!("{d}attentions.0.attn.in_proj_bias"), vec![3 * c]),
+        (format!("{d}attentions.0.attn.out_proj.weight"), vec![c, c]),
+        (format!("{d}attentions.1.sampling_offsets.weight"), vec![4 * 4 * 2, c]),
+        (format!("{d}attentions.1.output_proj.bias"), vec![c]),
+        ("pts_bbox_head.cls_branches.1.0.weight".into(), vec![c, c]),
+        ("pts_bbox_head.cls_branches.1.1.weight".into(), vec![c]),
+        ("pts_bbox_head.cls_branches.1.4.bias".into(), vec![c]),
+        ("pts_bbox_head.cls_branches.1.6.bias".into(), vec![10]),
+        ("pts_bbox_head.reg_branches.1.4.weight".into(), vec![10, c]),
+    ];
+    for (k, shape) in &want {
+        let v = data.get(k).unwrap_or_else(|| panic!("missing {k}"));
+        assert_eq!(v.as_tensor().dims(), shape.as_slice(), "{k}");
+    }
+    // no stray top-level names
+    assert!(data.keys().all(|k| k.starts_with("img_backbone.") || k.starts_with("img_neck.") || k.starts_with("pts_bbox_head.")));
+    // the classifier's prior bias
+    let b: Vec<f32> = data["pts_bbox_head.cls_branches.0.6.bias"].as_tensor().to_vec1().unwrap();
+    assert!((b[0] - (-(99f32).ln())).abs() < 1e-5);
+}
+
+#[test]
+fn encoder_built_from_another_varmap_has_the_same_names_for_an_ema_twin() {
+    let cfg = small_cfg();
+    let online = VarMap::new();
+    let _m = BevFormer::fresh(&cfg, &online, &Device::Cpu).unwrap();
+    let ema = VarMap::new();
+    let enc = build_encoder(&cfg, vb(&ema)).unwrap();
+    let mut a: Vec<String> = online.data().lock().unwrap().keys().filter(|k| k.starts_with("img_")).cloned().collect();
+    let mut b: Vec<String> = ema.data().lock().unwrap().keys().cloned().collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b);
+    let f = enc.run(&rand_tensor(&[1, 2, 3, 64, 96], 1, &Device::Cpu), false).unwrap();
+    assert_eq!(f.levels[0].dims(), &[1, 2, 32, 2, 3]);
+}

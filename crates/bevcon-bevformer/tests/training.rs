@@ -81,7 +81,11 @@ fn full_tiny_config_runs_forward_and_backward_on_a_small_image() {
 }
 
 // Ignored: the full base config (200x200 BEV x 6 encoder layers, R101-DCN) needs about a
-// TFLOP per forward + backward, minutes on the 2-core test machine. Run with `--ignored`.
+// TFLOP per forward + backward and more memory than the 24 GB test machine has: run once, it
+// was OOM-killed at 22.7 GB RSS after ~60 s (the 40 000 BEV queries' activations of 6 layers
+// are kept for the backward). Run with `--ignored` on a machine with >= 48 GB.
+// `base_structure_at_test_size_runs_forward_and_backward` covers its code paths (R101-DCN,
+// caffe style, 3 FPN levels, multi-level SCA, 6 encoder layers) at small sizes.
 #[test]
 #[ignore]
 fn full_base_config_runs_forward_and_backward_on_a_small_image() {
@@ -91,6 +95,42 @@ fn full_base_config_runs_forward_and_backward_on_a_small_image() {
     let (loss, g) = step(&m, &cfg, (64, 96), 2);
     assert!(loss.is_finite() && loss > 0.0);
     check_groups(&vm, &g, GROUPS);
+}
+
+#[test]
+fn base_structure_at_test_size_runs_forward_and_backward() {
+    let base = BevFormerConfig::base();
+    let small = small_cfg();
+    let cfg = BevFormerConfig {
+        img_backbone: bevcon_layers::resnet::ResNetConfig { base_channels: 8, ..base.img_backbone.clone() },
+        img_neck: bevcon_layers::fpn::FpnConfig { in_channels: vec![64, 128, 256], out_channels: 32, ..base.img_neck.clone() },
+        encoder: bevcon_bevformer::config::EncoderConfig { num_layers: 6, ..small.encoder.clone() },
+        queue_length: base.queue_length,
+        ..small
+    };
+    let vm = VarMap::new();
+    let m = BevFormer::fresh(&cfg, &vm, &Device::Cpu).unwrap();
+    let inp = frame_input(&cfg, 1, (64, 96), 7, &Device::Cpu);
+    let feats = m.image_encoder().run(&inp.current.images, true).unwrap();
+    assert_eq!(feats.strides, vec![8, 16, 32]);
+    assert_eq!(feats.levels.iter().map(|l| l.dims()[3..].to_vec()).collect::<Vec<_>>(), vec![vec![8, 12], vec![4, 6], vec![2, 3]]);
+    let (loss, g) = step(&m, &cfg, (64, 96), 7);
+    assert!(loss.is_finite() && loss > 0.0);
+    check_groups(
+        &vm,
+        &g,
+        &[
+            "img_backbone.layer3.0.conv2.conv_offset", // DCNv2 offsets
+            "img_neck.lateral_convs.0.",
+            "pts_bbox_head.transformer.encoder.layers.5.attentions.1.",
+            "pts_bbox_head.transformer.level_embeds",
+        ],
+    );
+    // every level's embedding row is used
+    let data = vm.data().lock().unwrap();
+    let le = g.get(data["pts_bbox_head.transformer.level_embeds"].as_tensor()).unwrap();
+    let rows: Vec<f32> = le.abs().unwrap().sum(1).unwrap().to_vec1().unwrap();
+    assert!(rows[..3].iter().all(|&r| r > 0.0) && rows[3] == 0.0, "{rows:?}");
 }
 
 #[test]
