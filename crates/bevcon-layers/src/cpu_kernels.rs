@@ -294,8 +294,7 @@ struct RoiOp {
 impl RoiOp {
     /// Output laid out (C, R, ph * pw).
     fn fwd<T: WithDType + Float>(&self, x: &[T]) -> Vec<T> {
-        let (n, c, h, w) = self.dims;
-        let _ = n;
+        let (_, c, h, w) = self.dims;
         let bins = self.out.0 * self.out.1;
         let r = self.taps.len();
         let mut out = vec![T::zero(); c * r * bins];
@@ -374,9 +373,15 @@ pub(crate) fn roi_align_cpu(input: &Tensor, geoms: &[RoiGeom], out: (usize, usiz
     Ok(input.contiguous()?.apply_op1(op)?.transpose(0, 1)?)
 }
 
-/// Bilinear taps of one `grid_sample` point: 4 pixel indices (None outside), weights, and the
-/// weights' derivatives w.r.t. the pixel x and y.
-type GsTap<T> = [(Option<usize>, T, T, T); 4];
+/// Bilinear taps of one `grid_sample` point, branch-free: 4 pixel indices (0 for corners outside
+/// the map, whose weights are 0), weights, and their derivatives w.r.t. the pixel x and y.
+#[derive(Clone, Copy)]
+struct GsTap<T> {
+    idx: [usize; 4],
+    w: [T; 4],
+    dwx: [T; 4],
+    dwy: [T; 4],
+}
 
 struct GridSampleOp {
     dims: (usize, usize, usize, usize),
@@ -397,9 +402,23 @@ impl GridSampleOp {
     fn taps<T: WithDType + Float>(&self, grid: &[T]) -> Vec<GsTap<T>> {
         let (_, _, h, w) = self.dims;
         let (sx, sy) = self.scale();
-        let (ox, oy) = if self.align_corners { (sx, sy) } else { ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0) };
+        let (ox, oy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
         let (sx, sy, ox, oy) = (T::from_f64(sx), T::from_f64(sy), T::from_f64(ox), T::from_f64(oy));
-        grid.par_chunks(2).map(|g| corners(g[0] * sx + ox, g[1] * sy + oy, h, w)).collect()
+        grid.par_chunks(2)
+            .map(|g| {
+                let c = corners(g[0] * sx + ox, g[1] * sy + oy, h, w);
+                let mut t = GsTap { idx: [0; 4], w: [T::zero(); 4], dwx: [T::zero(); 4], dwy: [T::zero(); 4] };
+                for (k, (pix, wt, dx, dy)) in c.into_iter().enumerate() {
+                    if let Some(pix) = pix {
+                        t.idx[k] = pix;
+                        t.w[k] = wt;
+                        t.dwx[k] = dx;
+                        t.dwy[k] = dy;
+                    }
+                }
+                t
+            })
+            .collect()
     }
 
     /// Output (N, C, P) from input (N, C, H, W) and grid (N, P, 2).
@@ -412,13 +431,7 @@ impl GridSampleOp {
             let b = nc / c;
             let plane = &x[nc * h * w..(nc + 1) * h * w];
             for (oo, t) in o.iter_mut().zip(&taps[b * p..(b + 1) * p]) {
-                let mut acc = T::zero();
-                for (pix, wt, _, _) in t {
-                    if let Some(pix) = pix {
-                        acc += *wt * plane[*pix];
-                    }
-                }
-                *oo = acc;
+                *oo = t.w[0] * plane[t.idx[0]] + t.w[1] * plane[t.idx[1]] + t.w[2] * plane[t.idx[2]] + t.w[3] * plane[t.idx[3]];
             }
         });
         out
@@ -428,68 +441,60 @@ impl GridSampleOp {
     fn bwd<T: WithDType + Float>(&self, x: &[T], grid: &[T], g: &[T]) -> (Vec<T>, Vec<T>) {
         let (n, c, h, w) = self.dims;
         let p = self.points;
+        let hw = h * w;
         let taps = self.taps(grid);
         let (sx, sy) = self.scale();
         let (sx, sy) = (T::from_f64(sx), T::from_f64(sy));
-        if n >= rayon::current_num_threads() {
-            // One pass per image: its input gradient and grid gradient are disjoint from the
-            // other images', and every tap is read once.
-            let mut gx = vec![T::zero(); n * c * h * w];
-            let mut gg = vec![T::zero(); n * p * 2];
-            gx.par_chunks_mut(c * h * w).zip(gg.par_chunks_mut(p * 2)).enumerate().for_each(|(b, (gxb, ggb))| {
-                let xb = &x[b * c * h * w..(b + 1) * c * h * w];
-                let gb = &g[b * c * p..(b + 1) * c * p];
-                for (pi, t) in taps[b * p..(b + 1) * p].iter().enumerate() {
-                    let (mut dx, mut dy) = (T::zero(), T::zero());
-                    for ch in 0..c {
-                        let gv = gb[ch * p + pi];
-                        let off = ch * h * w;
-                        for (pix, wt, dwx, dwy) in t {
-                            if let Some(pix) = pix {
-                                let v = xb[off + pix] * gv;
-                                dx += *dwx * v;
-                                dy += *dwy * v;
-                                gxb[off + pix] += *wt * gv;
-                            }
+        let mut gx = vec![T::zero(); n * c * hw];
+        let mut gg = vec![T::zero(); n * p * 2];
+        // One image per task: channel-outer, point-inner (contiguous in the output gradient);
+        // the input gradient and the grid gradient of an image belong to that task alone.
+        // With fewer images than threads, tasks are (image, channel block) pairs whose grid
+        // gradients are summed afterwards.
+        let threads = rayon::current_num_threads().max(1);
+        let blocks = if n >= threads { 1 } else { threads.div_ceil(n).min(c) };
+        let cb = c.div_ceil(blocks);
+        let parts: Vec<(usize, Vec<T>)> = gx
+            .par_chunks_mut(cb * hw)
+            .enumerate()
+            .map(|(task, gxc)| {
+                // A chunk holds planes first .. first + planes of the (N * C) planes; it may
+                // straddle images, so its grid-gradient accumulator covers images b0 ..= b1.
+                let first = task * cb;
+                let planes = gxc.len() / hw;
+                let (b0, b1) = (first / c, (first + planes - 1) / c);
+                let mut acc = vec![T::zero(); (b1 - b0 + 1) * p * 2];
+                for k in 0..planes {
+                    let nc = first + k;
+                    let b = nc / c;
+                    let plane = &x[nc * hw..(nc + 1) * hw];
+                    let gp = &mut gxc[k * hw..(k + 1) * hw];
+                    let go = &g[nc * p..(nc + 1) * p];
+                    let ta = &taps[b * p..(b + 1) * p];
+                    let ac = &mut acc[(b - b0) * p * 2..(b - b0 + 1) * p * 2];
+                    for pi in 0..p {
+                        let t = &ta[pi];
+                        let gv = go[pi];
+                        let v = [plane[t.idx[0]], plane[t.idx[1]], plane[t.idx[2]], plane[t.idx[3]]];
+                        ac[2 * pi] += gv * (t.dwx[0] * v[0] + t.dwx[1] * v[1] + t.dwx[2] * v[2] + t.dwx[3] * v[3]);
+                        ac[2 * pi + 1] += gv * (t.dwy[0] * v[0] + t.dwy[1] * v[1] + t.dwy[2] * v[2] + t.dwy[3] * v[3]);
+                        for kk in 0..4 {
+                            gp[t.idx[kk]] += t.w[kk] * gv;
                         }
                     }
-                    ggb[2 * pi] = dx * sx;
-                    ggb[2 * pi + 1] = dy * sy;
                 }
-            });
-            return (gx, gg);
+                (b0, acc)
+            })
+            .collect();
+        for (b0, part) in parts {
+            for (o, a) in gg[b0 * p * 2..].iter_mut().zip(part) {
+                *o += a;
+            }
         }
-        let mut gx = vec![T::zero(); n * c * h * w];
-        gx.par_chunks_mut(h * w).enumerate().for_each(|(nc, gp)| {
-            let b = nc / c;
-            let go = &g[nc * p..(nc + 1) * p];
-            for (gv, t) in go.iter().zip(&taps[b * p..(b + 1) * p]) {
-                for (pix, wt, _, _) in t {
-                    if let Some(pix) = pix {
-                        gp[*pix] += *wt * *gv;
-                    }
-                }
-            }
-        });
-        let mut gg = vec![T::zero(); n * p * 2];
-        gg.par_chunks_mut(2).enumerate().for_each(|(np_, o)| {
-            let (b, pi) = (np_ / p, np_ % p);
-            let t = &taps[np_];
-            let (mut dx, mut dy) = (T::zero(), T::zero());
-            for ch in 0..c {
-                let plane = &x[(b * c + ch) * h * w..][..h * w];
-                let gv = g[(b * c + ch) * p + pi];
-                for (pix, _, dwx, dwy) in t {
-                    if let Some(pix) = pix {
-                        let v = plane[*pix] * gv;
-                        dx += *dwx * v;
-                        dy += *dwy * v;
-                    }
-                }
-            }
-            o[0] = dx * sx;
-            o[1] = dy * sy;
-        });
+        for pair in gg.chunks_mut(2) {
+            pair[0] = pair[0] * sx;
+            pair[1] = pair[1] * sy;
+        }
         (gx, gg)
     }
 }
