@@ -92,6 +92,7 @@ data:
       photometric: {enabled: true}
     bev: {enabled: true, rotate_deg: [-22.5, 22.5], scale: [0.95, 1.05], flip_x_prob: 0.5, flip_y_prob: 0.5, shared: true}
   loader: {batch_size: 1, shuffle: true, drop_last: false, seed: 0, threads: 2, prefetch: 2}
+  temporal_sampling: reference   # BEVFormer's queue: 2 of the last 3 previous samples (queue_length 3)
   test_batch_size: 1
 train:
   epochs: 1                  # REDUCTION: 24 epochs x 28k samples -> 1 epoch x 320 samples (time budget)

@@ -77,6 +77,12 @@ pub struct DataConfig {
     /// The training loader (batch size, shuffle, seed, threads, prefetch).
     #[serde(default)]
     pub loader: LoaderConfig,
+    /// Which previous frames a temporal family gets in training: `reference` (BEVFormer's
+    /// queue: `queue_length - 1` of the last `queue_length` samples, drawn per sample from the
+    /// seeded stream of (seed, epoch, sample)) or `latest` (the immediately preceding samples).
+    /// Inference always uses the latest. Default `reference`.
+    #[serde(default)]
+    pub temporal_sampling: TemporalSampling,
     /// Batch size of inference (validation, predict). Default 1.
     #[serde(default = "one")]
     pub test_batch_size: usize,
@@ -84,6 +90,17 @@ pub struct DataConfig {
     /// these parameters (bevcon-synth).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub synth: Option<SynthSection>,
+}
+
+/// `data.temporal_sampling`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TemporalSampling {
+    /// `queue_length - 1` of the last `queue_length` previous samples, at random (seeded).
+    #[default]
+    Reference,
+    /// The `queue_length - 1` immediately preceding samples.
+    Latest,
 }
 
 /// `data.synth:`: the parameters of `bevcon data synth` (the version is `data.version`).

@@ -164,7 +164,19 @@ fn resumed_run_logs_exactly_the_losses_of_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = s(&e2e_config());
     let data = format!("data.dataroot={}", s(shared_dataroot()));
-    let common = ["--set", "train.epochs=2", "--set", "train.validation.every_epoch=false", "--set", "train.validation.every_n_steps=0", "--set", "train.final_eval=false"];
+    // with BEVFormer's temporal queue (2 frames, the reference's random draw of the previous one)
+    let common = [
+        "--set",
+        "train.epochs=2",
+        "--set",
+        "train.validation.every_epoch=false",
+        "--set",
+        "train.validation.every_n_steps=0",
+        "--set",
+        "train.final_eval=false",
+        "--set",
+        "model.bevformer.queue_length=2",
+    ];
     let (full, part) = (tmp.path().join("full"), tmp.path().join("part"));
 
     let mut a = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "train.save_initial_weights=true"];

@@ -96,7 +96,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
 
     let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
     let train_loader = loader(&nusc, train_samples, cfg.train_pipeline(), cfg.train_loader())?;
-    let prev = PrevFrames::new(nusc.clone(), &cfg.data.pipeline, model.queue_length, cfg.data.pad_divisor, device.clone());
+    let prev = PrevFrames::new(nusc.clone(), &cfg.data.pipeline, model.queue_length, cfg.data.temporal_sampling, cfg.train_loader().seed, cfg.data.pad_divisor, device.clone());
     let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, device.clone(), prev);
     let queue_length = model.queue_length;
     let eval_cfg = eval_config(&cfg.eval.config)?;

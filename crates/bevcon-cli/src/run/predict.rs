@@ -32,7 +32,7 @@ use std::sync::Arc;
 use super::batch::batch_to_device;
 use super::data::{loader, split_indices};
 use super::temporal::PrevFrames;
-use crate::config::RunConfig;
+use crate::config::{RunConfig, TemporalSampling};
 
 /// Speed above which a box counts as moving (m/s), as mmdet3d's converter.
 pub const MOVING_SPEED: f64 = 0.2;
@@ -99,7 +99,7 @@ pub fn predict_split(
     device: &Device,
     show_progress: bool,
 ) -> Result<Submission> {
-    let prev = PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, cfg.data.pad_divisor, device.clone());
+    let prev = PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, TemporalSampling::Latest, 0, cfg.data.pad_divisor, device.clone());
     let samples = split_indices(nusc, split, "predict")?;
     let n = samples.len();
     let ld = loader(nusc, samples, cfg.data.pipeline.test_mode(), cfg.test_loader())?;

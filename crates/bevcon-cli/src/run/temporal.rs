@@ -4,8 +4,11 @@
 //! current (augmented) BEV frame.
 //!
 //! Choices (documented in docs/usage.md):
-//! - the `queue_length - 1` samples immediately preceding each sample in its scene (the
-//!   reference draws `queue_length - 1` of the last `queue_length` at random in training);
+//! - which predecessors (`data.temporal_sampling`): in training `reference` = BEVFormer's queue,
+//!   `queue_length - 1` of the last `queue_length` samples of the scene (one of them dropped at
+//!   random, drawn from a ChaCha8 stream keyed by (loader seed, epoch, sample), so resume stays
+//!   exact), or `latest` = the `queue_length - 1` immediately preceding samples; inference always
+//!   uses the latest;
 //! - previous frames go through the test-mode pipeline (no augmentation; deterministic resize
 //!   and crop to the same size), so their BEV frame is the raw one;
 //! - a batch gets as many previous frames as its sample with the shortest history has (at the
@@ -14,6 +17,8 @@
 //!   bev_to_global(previous)`.
 
 use anyhow::{bail, Context, Result};
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use bevcon_core::detector::FrameInput;
 use bevcon_data::pipeline::loader::build_batch;
 use bevcon_data::pipeline::{Batch, PipelineConfig};
@@ -23,6 +28,7 @@ use glam::DMat4;
 use std::sync::Arc;
 
 use super::batch::{images_to_tensor, rigs_to_tensors, DeviceBatch};
+use crate::config::TemporalSampling;
 
 /// Loads and attaches previous frames.
 pub struct PrevFrames {
@@ -31,25 +37,74 @@ pub struct PrevFrames {
     count: usize,
     pad: usize,
     device: Device,
+    /// `Some(seed)`: the reference's random queue (training); `None`: the latest frames.
+    random: Option<u64>,
 }
+
+/// The first 8 bytes of the ChaCha key of the queue draw (so it shares no stream with the
+/// pipeline's augmentation).
+const QUEUE_STREAM: u64 = 0x7175_6575_655f_6276; // "queue_bv"
 
 impl PrevFrames {
     /// `queue_length` frames per sample (the current one + `queue_length - 1` previous);
     /// `None` when `queue_length <= 1`. `pipeline` is the run's pipeline (its test mode is used).
-    pub fn new(nusc: Arc<NuScenes>, pipeline: &PipelineConfig, queue_length: usize, pad: usize, device: Device) -> Option<PrevFrames> {
-        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device })
+    /// `sampling` + `seed`: how training picks the frames; inference passes
+    /// [`TemporalSampling::Latest`].
+    pub fn new(
+        nusc: Arc<NuScenes>,
+        pipeline: &PipelineConfig,
+        queue_length: usize,
+        sampling: TemporalSampling,
+        seed: u64,
+        pad: usize,
+        device: Device,
+    ) -> Option<PrevFrames> {
+        let random = (sampling == TemporalSampling::Reference).then_some(seed);
+        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device, random })
+    }
+
+    /// Up to `n` predecessors of sample `i` in its scene, newest first.
+    fn predecessors(&self, i: usize, n: usize) -> Vec<usize> {
+        let mut out = Vec::with_capacity(n);
+        let mut cur = i;
+        while out.len() < n {
+            let Some(p) = self.nusc.samples.get(cur).and_then(|s| s.prev).and_then(|t| self.nusc.sample_index(t)) else { break };
+            out.push(p);
+            cur = p;
+        }
+        out
+    }
+
+    /// The chosen predecessors of sample `i` in `epoch`, newest first (at most `count`).
+    fn choose(&self, i: usize, epoch: usize) -> Vec<usize> {
+        match self.random {
+            None => self.predecessors(i, self.count),
+            Some(seed) => {
+                let mut c = self.predecessors(i, self.count + 1);
+                if c.len() == self.count + 1 {
+                    let mut key = [0u8; 32];
+                    key[0..8].copy_from_slice(&QUEUE_STREAM.to_le_bytes());
+                    key[8..16].copy_from_slice(&seed.to_le_bytes());
+                    key[16..24].copy_from_slice(&(epoch as u64).to_le_bytes());
+                    key[24..32].copy_from_slice(&(i as u64).to_le_bytes());
+                    let drop = (ChaCha8Rng::from_seed(key).next_u64() % c.len() as u64) as usize;
+                    c.remove(drop);
+                }
+                c.truncate(self.count);
+                c
+            }
+        }
     }
 
     /// Attaches the previous frames of `batch`'s samples to every view of `db`.
     pub fn attach(&self, batch: &Batch, db: &mut DeviceBatch) -> Result<()> {
-        // levels[k] = the (k+1)-th predecessor of every sample, newest first.
-        let mut levels: Vec<Batch> = Vec::new();
-        let mut current: Vec<Option<usize>> = batch.samples.iter().map(|m| m.prev_sample).collect();
-        while levels.len() < self.count {
-            let Some(idx) = current.iter().copied().collect::<Option<Vec<usize>>>() else { break };
-            let b = build_batch(&self.nusc, &self.pipeline, &idx, 0, 0, 0).context("loading previous frames")?;
-            current = b.samples.iter().map(|m| m.prev_sample).collect();
-            levels.push(b);
+        let chosen: Vec<Vec<usize>> = batch.samples.iter().map(|m| self.choose(m.index, batch.epoch)).collect();
+        let depth = chosen.iter().map(|c| c.len()).min().unwrap_or(0);
+        // levels[k] = the k-th chosen predecessor of every sample, newest first.
+        let mut levels: Vec<Batch> = Vec::with_capacity(depth);
+        for k in 0..depth {
+            let idx: Vec<usize> = chosen.iter().map(|c| c[k]).collect();
+            levels.push(build_batch(&self.nusc, &self.pipeline, &idx, 0, 0, 0).context("loading previous frames")?);
         }
         if levels.is_empty() {
             return Ok(());
@@ -114,7 +169,7 @@ mod tests {
         let loader = Loader::new(nusc.clone(), vec![2, 1], pipeline.clone(), LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
         let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
-        let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, 32, Device::Cpu).unwrap();
+        let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         for (v, view) in db.views.iter().enumerate() {
             // the batch is limited by sample 1's single predecessor
@@ -144,6 +199,31 @@ mod tests {
         let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         assert!(db.views[0].input.previous.is_empty());
+    }
+
+    #[test]
+    fn reference_queue_drops_one_of_the_last_frames_at_random_and_repeatably() {
+        let (_dir, nusc, pipeline) = tiny();
+        // scene 0 = samples 0, 1, 2: sample 2's predecessors are 1 then 0
+        let latest = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
+        let reference = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 7, 32, Device::Cpu).unwrap();
+        let other_seed = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 8, 32, Device::Cpu).unwrap();
+        assert_eq!(latest.predecessors(2, 5), vec![1, 0]);
+        let mut seen = std::collections::BTreeSet::new();
+        let mut differs = false;
+        for epoch in 0..32 {
+            assert_eq!(latest.choose(2, epoch), vec![1]);
+            let c = reference.choose(2, epoch);
+            assert_eq!(c, reference.choose(2, epoch), "the draw is a function of (seed, epoch, sample)");
+            assert_eq!(c.len(), 1);
+            differs |= c != other_seed.choose(2, epoch);
+            seen.insert(c[0]);
+            // sample 1 has one predecessor only: kept (fewer candidates than queue_length)
+            assert_eq!(reference.choose(1, epoch), vec![0]);
+        }
+        assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![0, 1]);
+        assert!(differs, "the seed changes the draws");
+        assert!(PrevFrames::new(nusc, &pipeline, 1, TemporalSampling::Latest, 0, 32, Device::Cpu).is_none());
     }
 
     #[test]
