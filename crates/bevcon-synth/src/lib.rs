@@ -18,7 +18,7 @@
 //!   (during the red phase), or sit; cyclists and motorcyclists ride with riders; bicycles and
 //!   motorcycles stand parked without riders, bicycles in `static_object.bicycle_rack`s; works
 //!   zones have cones, barriers, construction vehicles and workers; median barriers; stray
-//!   cones; distractor categories (`animal`, `movable_object.debris`,
+//!   cones; night and rain scenes; distractor categories (`animal`, `movable_object.debris`,
 //!   `movable_object.pushable_pullable`, bicycle racks) are annotated as nuScenes does;
 //!   buildings, trees, lamps and traffic lights are scenery (not annotated).
 //! * **Sizes** follow nuScenes-like per-class distributions ([`catalog::Kind::size_distribution`]).

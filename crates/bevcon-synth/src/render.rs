@@ -251,6 +251,12 @@ impl Frame {
                     let mat = &self.mats[m as usize];
                     let uv = self.uv[i];
                     let (alb, emissive) = albedo(mat, uv[0], uv[1]);
+                    let alb = if light.rain && is_ground(mat) {
+                        // Wet ground: darker, with a faint sky reflection.
+                        std::array::from_fn(|k| alb[k] * 0.62 + light.sky_horizon[k] * 0.12)
+                    } else {
+                        alb
+                    };
                     let l = self.light[i];
                     let shadowed = l < 0.0;
                     let lam = l.abs();
@@ -271,7 +277,10 @@ impl Frame {
                     }
                     c
                 };
-                let nz = (hash2(x as i32, y as i32, noise_salt) - 0.5) * 0.03;
+                let mut nz = (hash2(x as i32, y as i32, noise_salt) - 0.5) * 0.03;
+                if light.rain && hash2(x as i32, (y / 7) as i32, noise_salt ^ 0x7a1) > 0.996 {
+                    nz += 0.1; // a rain streak
+                }
                 for k in 0..3 {
                     c[k] = (c[k] + nz).clamp(0.0, 1.0);
                     out[i * 3 + k] = lut[(c[k] * 4095.0) as usize];
@@ -280,6 +289,11 @@ impl Frame {
         }
         out
     }
+}
+
+/// Whether a material is part of the ground (road, sidewalk, crossing, grass).
+fn is_ground(m: &Material) -> bool {
+    matches!(m.pattern, Pattern::Road { .. } | Pattern::Asphalt | Pattern::Sidewalk | Pattern::Crosswalk | Pattern::Grass)
 }
 
 fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
@@ -434,7 +448,7 @@ mod tests {
     use glam::DVec3;
 
     fn light() -> Lighting {
-        Lighting { sun_dir: DVec3::Z, sun: [0.5; 3], ambient: [0.5; 3], sky_horizon: [0.8; 3], sky_zenith: [0.4; 3], haze: [0.7; 3], haze_dist: 300.0, night: false }
+        Lighting { sun_dir: DVec3::Z, sun: [0.5; 3], ambient: [0.5; 3], sky_horizon: [0.8; 3], sky_zenith: [0.4; 3], haze: [0.7; 3], haze_dist: 300.0, night: false, rain: false }
     }
 
     fn view() -> View {

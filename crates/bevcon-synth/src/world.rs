@@ -309,6 +309,8 @@ pub struct Lighting {
     pub haze_dist: f32,
     /// Night: only lamps, lit windows and vehicle lights are bright.
     pub night: bool,
+    /// Rain: wet (darker, sky-reflecting) ground, rain streaks, short haze.
+    pub rain: bool,
 }
 
 /// A generated scene.
@@ -1213,6 +1215,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     if light.night {
         desc.push("Night");
     }
+    if light.rain {
+        desc.push("Rain");
+    }
     match mode {
         0 => desc.push("Driving"),
         1 => desc.push("Stop at red light"),
@@ -1266,7 +1271,7 @@ fn look_building(rng: &mut ChaCha8Rng) -> Look {
 }
 
 fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
-    let weather = pick(rng, &[(0u32, 0.5), (1, 0.28), (2, 0.12), (3, 0.1)]); // sunny, overcast, dusk, night
+    let weather = pick(rng, &[(0u32, 0.45), (1, 0.25), (2, 0.1), (3, 0.1), (4, 0.1)]); // sunny, overcast, dusk, night, rain
     let az: f64 = rng.random_range(-PI..PI);
     let el: f64 = match weather {
         2 => rng.random_range(0.08..0.25),
@@ -1278,9 +1283,10 @@ fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
         0 => ([0.75 * e, 0.72 * e, 0.66 * e], [0.42, 0.45, 0.5], [0.72, 0.8, 0.9], [0.3, 0.5, 0.85], [0.75, 0.8, 0.88], 260.0),
         1 => ([0.25 * e, 0.25 * e, 0.26 * e], [0.72, 0.73, 0.75], [0.78, 0.79, 0.8], [0.6, 0.62, 0.66], [0.75, 0.76, 0.78], 170.0),
         3 => ([0.05 * e, 0.05 * e, 0.06 * e], [0.11 * e, 0.11 * e, 0.14 * e], [0.07, 0.07, 0.11], [0.01, 0.01, 0.03], [0.05, 0.05, 0.07], 140.0),
+        4 => ([0.08 * e, 0.08 * e, 0.09 * e], [0.5 * e, 0.51 * e, 0.55 * e], [0.56, 0.58, 0.61], [0.42, 0.44, 0.48], [0.58, 0.6, 0.63], 95.0),
         _ => ([0.7 * e, 0.45 * e, 0.25 * e], [0.3, 0.3, 0.38], [0.95, 0.62, 0.38], [0.25, 0.3, 0.55], [0.7, 0.55, 0.45], 200.0),
     };
-    Lighting { sun_dir, sun, ambient, sky_horizon: hz, sky_zenith: zn, haze, haze_dist: hd, night: weather == 3 }
+    Lighting { sun_dir, sun, ambient, sky_horizon: hz, sky_zenith: zn, haze, haze_dist: hd, night: weather == 3, rain: weather == 4 }
 }
 
 #[cfg(test)]
