@@ -16,6 +16,8 @@ Checks (exit status 1 on any mismatch):
     box (export_2d_annotations_as_json.post_process_coords, with the image's real size) equals
     the dump's box_2d;
   * num_lidar_pts equals the devkit's points_in_box count on the written LIDAR_TOP cloud;
+  * with --eval, the devkit's DetectionEval runs on synth_val with the ground truth (boxes
+    with points) as predictions, and every class with ground truth must get AP 1;
   * with --render-dir, render_sample_data draws CAM_FRONT and LIDAR_TOP of the first sample with
     their boxes (synth_devkit_cam_front.png, synth_devkit_lidar_top.png).
 
@@ -63,6 +65,9 @@ def main():
     ap.add_argument("--venv", default=".venv-devkit", help="venv to use / create when nuscenes is missing")
     ap.add_argument("--render-dir", help="write devkit renders of the first sample here")
     ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--eval", action="store_true",
+                    help="also run the devkit's DetectionEval on synth_val with the ground truth as predictions "
+                         "(every class with boxes must get AP 1)")
     args = ap.parse_args()
     ensure_python(args)
 
@@ -209,6 +214,44 @@ def main():
     if n_ann:
         print(f"lidar: {n_pts} points in {len(nusc.sample)} clouds; {n_ann} boxes compared, "
               f"{100.0 * n_zero / n_ann:.1f}% with zero points", flush=True)
+
+    if args.eval and splits.get("synth_val"):
+        import tempfile
+        from nuscenes.eval.detection.config import config_factory
+        from nuscenes.eval.detection.evaluate import DetectionEval
+        from nuscenes.eval.detection.utils import category_to_detection_name
+        results = {}
+        for tok in get_samples_of_custom_split(split_name="synth_val", nusc=nusc):
+            boxes = []
+            for at in nusc.get("sample", tok)["anns"]:
+                a = nusc.get("sample_annotation", at)
+                name = category_to_detection_name(a["category_name"])
+                # The devkit drops GT boxes without points but keeps predictions: leave them out.
+                if name is None or a["num_lidar_pts"] + a["num_radar_pts"] == 0:
+                    continue
+                attr = nusc.get("attribute", a["attribute_tokens"][0])["name"] if a["attribute_tokens"] else ""
+                v = nusc.box_velocity(at)[:2]
+                boxes.append({"sample_token": tok, "translation": a["translation"], "size": a["size"],
+                              "rotation": a["rotation"], "velocity": [float(x) for x in v],
+                              "detection_name": name, "detection_score": 1.0, "attribute_name": attr})
+            results[tok] = boxes
+        with tempfile.TemporaryDirectory() as td:
+            rp = os.path.join(td, "results.json")
+            with open(rp, "w") as f:
+                json.dump({"meta": {"use_camera": True, "use_lidar": False, "use_radar": False,
+                                    "use_map": False, "use_external": False}, "results": results}, f)
+            ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), rp, "synth_val", td, verbose=False)
+            metrics, _ = ev.evaluate()
+        aps_by_class = metrics.serialize()["label_aps"]
+        npos = {c: 0 for c in aps_by_class}
+        for tok in ev.gt_boxes.sample_tokens:
+            for b in ev.gt_boxes[tok]:
+                npos[b.detection_name] += 1
+        for c, aps in aps_by_class.items():
+            if npos[c] > 0 and min(aps.values()) < 1.0 - 1e-9:
+                problem(f"eval: class {c} with {npos[c]} GT boxes has AP {aps} for perfect predictions")
+        print(f"eval (GT as predictions, synth_val): mAP {metrics.mean_ap:.4f}, NDS {metrics.nd_score:.4f}; "
+              f"classes with GT: {sorted(c for c in npos if npos[c])}", flush=True)
 
     if args.render_dir:
         import matplotlib
