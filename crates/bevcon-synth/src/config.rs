@@ -4,7 +4,7 @@ use crate::error::{Result, SynthError};
 use std::path::PathBuf;
 
 /// What to write and how big. Build one with [`SynthConfig::new`] and adjust the fields;
-/// [`SynthConfig::validate`] is called by [`crate::generate`].
+/// [`SynthConfig::validate`] is called by [`crate::generate()`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct SynthConfig {
     /// The dataset root (`DATAROOT`); created if missing.

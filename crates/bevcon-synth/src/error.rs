@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-/// Errors of [`crate::generate`] and its helpers.
+/// Errors of [`crate::generate()`] and its helpers.
 #[derive(Debug, thiserror::Error)]
 pub enum SynthError {
     /// A bad option (sizes, counts, fractions), with what is wrong.

@@ -25,7 +25,7 @@ pub const ANNOTATION_RANGE: f64 = 62.0;
 /// Objects within this distance are rendered / scanned, metres.
 const DRAW_RANGE: f64 = 160.0;
 
-/// Progress report of [`generate`].
+/// Progress report of [`generate()`].
 #[derive(Debug, Clone, Copy)]
 pub struct Progress {
     /// Samples done.
@@ -34,7 +34,7 @@ pub struct Progress {
     pub total: usize,
 }
 
-/// What [`generate`] wrote.
+/// What [`generate()`] wrote.
 #[derive(Debug, Clone)]
 pub struct Report {
     /// The version folder.

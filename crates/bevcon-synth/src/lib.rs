@@ -3,7 +3,7 @@
 //! Writes a complete dataset in the real nuScenes v1.0 format — the 13 tables with their full
 //! schema, `splits.json`, six JPEG cameras, a `LIDAR_TOP` point cloud per key frame and a map
 //! placeholder — so that the whole toolkit (and the official devkit) can be run anywhere,
-//! without nuScenes. Entry point: [`generate`] with a [`SynthConfig`].
+//! without nuScenes. Entry point: [`generate()`] with a [`SynthConfig`].
 //!
 //! ## The world model
 //! * **Road** ([`world`]): a centreline of straights and arcs with 1 or 2 lanes per direction,
@@ -51,6 +51,16 @@
 //! * Tracks: instances link their annotations with prev/next in sample order;
 //!   first/last/nbr_annotations agree; objects enter and leave the 62 m annotation range.
 //! * Splits: `splits.json` holds `synth_train` and `synth_val` (held-out scenes).
+//!
+//! ## API
+//! * [`generate()`] writes a dataset ([`SynthConfig`] in, [`Report`] with [`Stats`] out; a
+//!   [`Progress`] callback after every key frame);
+//! * [`render_sample_ids`] re-renders one key frame and returns each camera's object-id
+//!   buffer ([`IdBuffer`]) — what the projection test checks boxes against;
+//!   [`generate::write_mosaic`] writes the six cameras and their id buffers as one PNG;
+//! * [`count_in_box`] is the `num_lidar_pts` rule (the devkit's inclusive `points_in_box`);
+//! * the world, meshes, rasteriser and lidar are public modules for tests and tools
+//!   ([`world::generate_scene`], [`mesh::object_mesh`], [`render::Frame`], [`lidar::scan`]).
 
 #![warn(missing_docs)]
 
