@@ -1,4 +1,4 @@
-//! The model mode of `bevcon eval`: `--config C --checkpoint K [--split S] [--out DIR]` =
+//! The model mode of `bevcon eval`: `--config C --checkpoint K [--split S] --out DIR` =
 //! predict + evaluate, writing `DIR/results_nusc.json`, `DIR/metrics_summary.json`,
 //! `DIR/metrics_details.json`, `DIR/plots/` and `DIR/metrics.json` ({"split", "nds", "map"}).
 //!
@@ -30,9 +30,10 @@ pub struct ModelEvalArgs {
     /// The split (default: eval.split, else data.val_split).
     #[arg(long)]
     pub split: Option<String>,
-    /// Output folder (default: eval_<split> next to the checkpoint argument).
+    /// Output folder: results_nusc.json, metrics_summary.json, metrics_details.json, plots/,
+    /// metrics.json.
     #[arg(long)]
-    pub out: Option<PathBuf>,
+    pub out: PathBuf,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -55,9 +56,8 @@ pub fn evaluate_model(cfg: &RunConfig, checkpoint: &Path, split: &str, out: &Pat
 pub fn run(a: ModelEvalArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set)?.config;
     let split = a.split.clone().unwrap_or_else(|| cfg.eval_split().to_string());
-    let out = a.out.clone().unwrap_or_else(|| a.checkpoint.join(format!("eval_{split}")));
-    let o = evaluate_model(&cfg, &a.checkpoint, &split, &out, a.quiet)?;
+    let o = evaluate_model(&cfg, &a.checkpoint, &split, &a.out, a.quiet)?;
     print!("{}", outcome_text(&o));
-    println!("NDS {:.4}, mAP {:.4} on `{split}`; saved to {}", o.metrics.nd_score(), o.metrics.mean_ap(), out.display());
+    println!("NDS {:.4}, mAP {:.4} on `{split}`; saved to {}", o.metrics.nd_score(), o.metrics.mean_ap(), a.out.display());
     Ok(())
 }
