@@ -22,6 +22,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Objects within this xy distance of the ego (at the key frame) are annotated, metres.
 pub const ANNOTATION_RANGE: f64 = 62.0;
+/// Objects without lidar points are annotated when at least this fraction of their silhouette
+/// is visible in the cameras (camera-only boxes, as nuScenes annotators add them).
+pub const CAMERA_ONLY_MIN_VISIBLE: f64 = 0.1;
 /// Objects within this distance are rendered / scanned, metres.
 const DRAW_RANGE: f64 = 160.0;
 
@@ -341,7 +344,7 @@ fn process_sample(ctx: &Ctx, k: usize, want_ids: bool) -> Result<(SampleOut, Vec
             let (n, vis) = lidar::estimate(lidar_origin, c, o.size, yaw, &blockers, self_idx[ai], u);
             a.num_lidar_pts = n;
             a.visibility = visibility_token(vis);
-            a.seen = n > 0 || vis >= 0.25;
+            a.seen = n > 0 || vis >= CAMERA_ONLY_MIN_VISIBLE;
         }
     } else {
         let scenery = ctx.scenery.ok_or_else(|| SynthError::Config("internal: scenery missing".into()))?;
@@ -408,11 +411,11 @@ fn process_sample(ctx: &Ctx, k: usize, want_ids: bool) -> Result<(SampleOut, Vec
             let i = ai + 1;
             let frac = if sil[i] == 0 { 0.0 } else { vis[i] as f64 / sil[i] as f64 };
             a.visibility = visibility_token(frac);
-            a.seen = a.num_lidar_pts > 0 || frac >= 0.25;
+            a.seen = a.num_lidar_pts > 0 || frac >= CAMERA_ONLY_MIN_VISIBLE;
         }
     }
     // As in nuScenes, only objects seen by some sensor are annotated: lidar points, or at least
-    // 25% of the silhouette visible in the cameras.
+    // CAMERA_ONLY_MIN_VISIBLE of the silhouette visible in the cameras.
     let mut remap = vec![0u32; anns.len() + 1];
     let mut kept = 0u32;
     for (ai, a) in anns.iter().enumerate() {
