@@ -129,3 +129,72 @@ pub fn se2(b: usize, yaw: f64, tx: f64, ty: f64, dev: &Device) -> Tensor {
     let v: Vec<f32> = (0..b).flat_map(|_| m).collect();
     Tensor::from_vec(v, (b, 4, 4), dev).unwrap()
 }
+
+/// A `VarMap` backend whose fresh variables are drawn from a seeded RNG (candle's CPU RNG
+/// cannot be seeded), in the order the model requests them: the same model gets the same
+/// initial weights on every run.
+pub struct SeededBackend {
+    /// The variables, as a normal `VarMap` (for optimisers and `init_weights`).
+    pub map: candle_nn::VarMap,
+    rng: std::sync::Mutex<ChaCha8Rng>,
+}
+
+impl SeededBackend {
+    /// A backend filling `map` from `seed`.
+    pub fn new(map: candle_nn::VarMap, seed: u64) -> Self {
+        Self { map, rng: std::sync::Mutex::new(ChaCha8Rng::seed_from_u64(seed)) }
+    }
+}
+
+impl candle_nn::var_builder::SimpleBackend for SeededBackend {
+    fn get(&self, s: candle_core::Shape, name: &str, h: candle_nn::Init, dtype: candle_core::DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let mut data = self.map.data().lock().unwrap();
+        if let Some(v) = data.get(name) {
+            return Ok(v.as_tensor().clone());
+        }
+        let n = s.elem_count();
+        let mut rng = self.rng.lock().unwrap();
+        let mut normal = |rng: &mut ChaCha8Rng| -> f64 {
+            let u1: f64 = rng.random_range(1e-12..1.0);
+            let u2: f64 = rng.random_range(0.0..1.0);
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+        };
+        let v: Vec<f32> = match h {
+            candle_nn::Init::Const(c) => vec![c as f32; n],
+            candle_nn::Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * normal(&mut rng)) as f32).collect(),
+            candle_nn::Init::Uniform { lo, up } => (0..n).map(|_| rng.random_range(lo..up.max(lo + 1e-12)) as f32).collect(),
+            candle_nn::Init::Kaiming { dist, fan, non_linearity } => {
+                let std = non_linearity.gain() / (fan.for_shape(&s) as f64).sqrt();
+                match dist {
+                    candle_nn::init::NormalOrUniform::Normal => (0..n).map(|_| (std * normal(&mut rng)) as f32).collect(),
+                    candle_nn::init::NormalOrUniform::Uniform => {
+                        let b = 3f64.sqrt() * std;
+                        (0..n).map(|_| rng.random_range(-b..b) as f32).collect()
+                    }
+                }
+            }
+        };
+        let t = Tensor::from_vec(v, s, dev)?.to_dtype(dtype)?;
+        let var = candle_core::Var::from_tensor(&t)?;
+        let out = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(out)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: candle_core::DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("SeededBackend: no unchecked get of {name}")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.map.data().lock().unwrap().contains_key(name)
+    }
+}
+
+/// A fresh, initialised model whose initial weights depend only on `seed`.
+pub fn seeded_model(cfg: &BevFormerConfig, seed: u64) -> (bevcon_bevformer::BevFormer, candle_nn::VarMap) {
+    let map = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_backend(Box::new(SeededBackend::new(map.clone(), seed)), candle_core::DType::F32, Device::Cpu);
+    let m = bevcon_bevformer::BevFormer::new(cfg, vb).unwrap();
+    m.init_weights(&map).unwrap();
+    (m, map)
+}
