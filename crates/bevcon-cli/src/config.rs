@@ -164,6 +164,38 @@ pub struct TrainSection {
     /// Write the initial weights to `OUT/initial_weights.safetensors` (to repeat a run exactly
     /// with `init_weights`). Default false.
     pub save_initial_weights: bool,
+    /// Pretrained weights for parts of the model (e.g. an ImageNet ResNet for `img_backbone.`),
+    /// applied after `init_weights`, in order. Default none.
+    pub pretrained: Vec<PretrainedInit>,
+}
+
+/// `train.pretrained[]`: a weight file (`.safetensors` / PyTorch `.pth`, e.g. torchvision's
+/// `resnet50-*.pth`) loaded into the model variables under `model_prefix`. Strict: every such
+/// variable must be in the file (BatchNorm `num_batches_tracked` excepted) with its shape, and
+/// every file tensor must be used unless it starts with one of `ignore`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainedInit {
+    /// The weight file.
+    pub path: PathBuf,
+    /// Model variables `model_prefix + key` take the file's `file_prefix + key`. Default
+    /// `img_backbone.`.
+    #[serde(default = "default_model_prefix")]
+    pub model_prefix: String,
+    /// Only file tensors under this prefix are read (it is stripped). Default `""`.
+    #[serde(default)]
+    pub file_prefix: String,
+    /// File tensors (after `file_prefix`) to leave unused, by prefix. Default `["fc."]`
+    /// (torchvision's classifier).
+    #[serde(default = "default_ignore")]
+    pub ignore: Vec<String>,
+}
+
+fn default_model_prefix() -> String {
+    "img_backbone.".into()
+}
+fn default_ignore() -> Vec<String> {
+    vec!["fc.".into()]
 }
 
 impl Default for TrainSection {
@@ -183,6 +215,7 @@ impl Default for TrainSection {
             device: "cpu".into(),
             init_weights: None,
             save_initial_weights: false,
+            pretrained: Vec::new(),
         }
     }
 }

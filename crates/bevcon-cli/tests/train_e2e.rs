@@ -283,3 +283,42 @@ fn unknown_family_is_an_error_listing_the_built_families() {
     let e = failing(&["train", "--config", &s(&e2e_config()), "--set", "model.family=fakefam", "--set", &format!("data.dataroot={}", s(shared_dataroot()))]);
     assert!(e.contains("model.family `fakefam`") && e.contains("bevformer (feature `bevformer`)"), "{e}");
 }
+
+#[test]
+fn pretrained_backbone_weights_are_loaded_strictly_by_prefix() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let quick = ["--set", "train.max_steps=1", "--set", "train.final_eval=false", "--set", "train.validation.every_epoch=false", "--set", "train.save_initial_weights=true"];
+    let (a, b, c) = (s(&tmp.path().join("a")), s(&tmp.path().join("b")), s(&tmp.path().join("c")));
+    let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--out", &a];
+    args.extend(quick);
+    ok(&args);
+    let source = tmp.path().join("a/initial_weights.safetensors");
+
+    // the whole-model file, read under `img_backbone.`, initialises exactly the backbone
+    let pre = format!("train.pretrained=[{{path: {}, file_prefix: img_backbone.}}]", s(&source));
+    let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &pre, "--out", &b];
+    args.extend(quick);
+    ok(&args);
+    let load = |p: &Path| candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+    let (wa, wb) = (load(&source), load(&tmp.path().join("b/initial_weights.safetensors")));
+    let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1::<f64>().unwrap();
+    let mut backbone = 0;
+    for (k, t) in &wa {
+        if k.starts_with("img_backbone.") {
+            assert_eq!(values(t), values(&wb[k]), "{k} was not loaded");
+            backbone += 1;
+        }
+    }
+    assert!(backbone > 50, "{backbone} backbone tensors");
+    let neck = wa.keys().find(|k| k.starts_with("img_neck.") && k.ends_with("weight")).unwrap();
+    assert_ne!(values(&wa[neck]), values(&wb[neck]), "{neck} is outside the prefix and keeps its random init");
+
+    // without the file prefix, the other tensors (bevcon.*, img_neck.*, ...) are unused: refused, naming them
+    let pre = format!("train.pretrained=[{{path: {}}}]", s(&source));
+    let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &pre, "--out", &c];
+    args.extend(quick);
+    let e = failing(&args);
+    assert!(e.contains("train.pretrained") && e.contains("unused (not in `ignore`) [\"bevcon.ins.proj.fc1.bias\"") && e.contains("more"), "{e}");
+}

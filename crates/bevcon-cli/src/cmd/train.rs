@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::{LoadedConfig, RunConfig};
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
-use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, save_vars};
+use crate::run::model::{build_train_model, load_pretrained, load_vars, parse_device, read_model_tensors, resolve_checkpoint, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
 use crate::run::temporal::PrevFrames;
@@ -85,6 +85,19 @@ pub fn run(a: TrainArgs) -> Result<()> {
         if a.resume.is_none() {
             let t = read_model_tensors(init, &device)?;
             load_vars(t, &vars, false, &format!("train.init_weights {}", init.display()))?;
+            if let Some(ema) = model.bevcon.ema() {
+                ema.copy_from_online().map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
+            }
+        }
+    }
+    if a.resume.is_none() {
+        for p in &cfg.train.pretrained {
+            let n = load_pretrained(&vars, p, &device)?;
+            if !a.quiet {
+                eprintln!("loaded {n} pretrained tensors from {} into {}*", p.path.display(), p.model_prefix);
+            }
+        }
+        if !cfg.train.pretrained.is_empty() {
             if let Some(ema) = model.bevcon.ema() {
                 ema.copy_from_online().map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
             }

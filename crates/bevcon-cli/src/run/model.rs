@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::family::{self, FamilyModel};
-use crate::config::RunConfig;
+use crate::config::{PretrainedInit, RunConfig};
 
 /// The name prefix of BEVCon's own variables (projection heads) in the model's map.
 pub const BEVCON_PREFIX: &str = "bevcon";
@@ -90,4 +90,49 @@ pub fn load_vars(tensors: TensorMap, vars: &[(String, Var)], ignore_bevcon: bool
 pub fn save_vars(varmap: &VarMap, path: &Path) -> Result<()> {
     let map: HashMap<String, Tensor> = named_vars(varmap).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
     candle_core::safetensors::save(&map, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Loads a [`PretrainedInit`] into the model's variables; returns how many were set. Nothing is
+/// changed when a check fails; the error lists (up to 8 of) the missing, mismatched and unused
+/// names.
+pub fn load_pretrained(vars: &[(String, Var)], init: &PretrainedInit, dev: &Device) -> Result<usize> {
+    let what = format!("train.pretrained {}", init.path.display());
+    let all = bevcon_layers::weights::read_weights(&init.path, dev).map_err(|e| anyhow!("{what}: {e}"))?;
+    let file: HashMap<String, Tensor> = all.into_iter().filter_map(|(k, t)| k.strip_prefix(init.file_prefix.as_str()).map(|k| (k.to_string(), t))).collect();
+    let targets: Vec<(&str, &Var)> = vars.iter().filter_map(|(n, v)| n.strip_prefix(init.model_prefix.as_str()).map(|k| (k, v))).collect();
+    if targets.is_empty() {
+        bail!("{what}: the model has no variable under `{}` (model_prefix)", init.model_prefix);
+    }
+    let (mut missing, mut mismatched) = (Vec::new(), Vec::new());
+    for (k, v) in &targets {
+        match file.get(*k) {
+            Some(t) if t.dims() == v.dims() => {}
+            Some(t) => mismatched.push(format!("{k}: file {:?}, model {:?}", t.dims(), v.dims())),
+            None if k.ends_with("num_batches_tracked") => {}
+            None => missing.push(k.to_string()),
+        }
+    }
+    let used: std::collections::HashSet<&str> = targets.iter().map(|(k, _)| *k).collect();
+    let mut unused: Vec<&String> = file.keys().filter(|k| !used.contains(k.as_str()) && !init.ignore.iter().any(|p| k.starts_with(p.as_str()))).collect();
+    if !(missing.is_empty() && mismatched.is_empty() && unused.is_empty()) {
+        missing.sort();
+        mismatched.sort();
+        unused.sort();
+        let few = |v: Vec<String>| if v.len() > 8 { format!("{:?} and {} more", &v[..8], v.len() - 8) } else { format!("{v:?}") };
+        bail!(
+            "{what} into `{}*`: missing {}, wrong shape {}, unused (not in `ignore`) {}",
+            init.model_prefix,
+            few(missing),
+            few(mismatched),
+            few(unused.into_iter().cloned().collect())
+        );
+    }
+    let mut n = 0;
+    for (k, v) in &targets {
+        if let Some(t) = file.get(*k) {
+            v.set(&t.to_dtype(v.dtype())?.to_device(v.device())?).with_context(|| format!("{what}: setting `{k}`"))?;
+            n += 1;
+        }
+    }
+    Ok(n)
 }
