@@ -13,7 +13,7 @@ use crate::error::Result;
 /// (x0,y0), (x0+1,y0), (x0,y0+1), (x0+1,y0+1): pixel index (or None when outside), weight, and
 /// d weight / d x, d weight / d y.
 #[inline]
-fn corners<T: Float>(x: T, y: T, h: usize, w: usize) -> [(Option<usize>, T, T, T); 4] {
+fn corners<T: Float + WithDType>(x: T, y: T, h: usize, w: usize) -> [(Option<usize>, T, T, T); 4] {
     let one = T::one();
     let x0 = x.floor();
     let y0 = y.floor();
@@ -22,8 +22,8 @@ fn corners<T: Float>(x: T, y: T, h: usize, w: usize) -> [(Option<usize>, T, T, T
     let gx = one - fx;
     let gy = one - fy;
     let inb = |cx: T, cy: T| -> Option<usize> {
-        if cx >= T::zero() && cy >= T::zero() && cx <= T::from(w - 1).unwrap_or(cx) && cy <= T::from(h - 1).unwrap_or(cy) {
-            Some(cy.to_usize().unwrap_or(0) * w + cx.to_usize().unwrap_or(0))
+        if cx >= T::zero() && cy >= T::zero() && cx <= T::from_f64((w - 1) as f64) && cy <= T::from_f64((h - 1) as f64) {
+            Some(cy.to_f64() as usize * w + cx.to_f64() as usize)
         } else {
             None
         }
@@ -160,6 +160,16 @@ fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[
     (gvalue, gloc, gattn)
 }
 
+/// Runs `f` on the contiguous CPU data of `t` (copying only when `t` is strided).
+fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> candle_core::Result<R>) -> candle_core::Result<R> {
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    match &*st {
+        candle_core::Storage::Cpu(cpu) => f(slice::<T>(cpu, l, "tensor")?),
+        _ => candle_core::bail!("cpu kernel called on a non-cpu tensor"),
+    }
+}
+
 fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
     let v = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
@@ -188,11 +198,7 @@ impl CustomOp3 for MsdaOp {
     fn bwd(&self, value: &Tensor, loc: &Tensor, attn: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = &self.0;
         fn run<T: WithDType + Float>(d: &MsdaDims, v: &Tensor, l: &Tensor, a: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-            let vv: Vec<T> = v.flatten_all()?.to_vec1()?;
-            let lv: Vec<T> = l.flatten_all()?.to_vec1()?;
-            let av: Vec<T> = a.flatten_all()?.to_vec1()?;
-            let gv: Vec<T> = g.flatten_all()?.to_vec1()?;
-            let (a1, a2, a3) = msda_bwd(d, &vv, &lv, &av, &gv);
+            let (a1, a2, a3) = with_data::<T, _>(v, |vv| with_data::<T, _>(l, |lv| with_data::<T, _>(a, |av| with_data::<T, _>(g, |gv| Ok(msda_bwd(d, vv, lv, av, gv))))))?;
             let dev = v.device();
             Ok((Some(Tensor::from_vec(a1, v.shape(), dev)?), Some(Tensor::from_vec(a2, l.shape(), dev)?), Some(Tensor::from_vec(a3, a.shape(), dev)?)))
         }
@@ -492,8 +498,8 @@ impl GridSampleOp {
             }
         }
         for pair in gg.chunks_mut(2) {
-            pair[0] = pair[0] * sx;
-            pair[1] = pair[1] * sy;
+            pair[0] *= sx;
+            pair[1] *= sy;
         }
         (gx, gg)
     }
