@@ -18,11 +18,16 @@ fn e2e_config() -> PathBuf {
 }
 
 /// One synthetic dataset for the tests that do not test synthesis itself (the config's
-/// `data.synth` parameters: 2 scenes x 6 samples, 128x64).
+/// `data.synth` parameters: 2 scenes x 6 samples, 128x64), kept in the target's temp folder
+/// across runs (same seed, same bytes); written to a temporary folder and renamed into place.
 fn shared_dataroot() -> &'static Path {
     static ROOT: OnceLock<PathBuf> = OnceLock::new();
     ROOT.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap().keep();
+        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bevcon-cli-train-e2e-synth-2x6-128x64-seed3");
+        if root.join("v1.0-synth/sample.json").is_file() {
+            return root;
+        }
+        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap().keep();
         let mut cfg = bevcon_synth::SynthConfig::new(dir.join("data"));
         cfg.scenes = 2;
         cfg.samples_per_scene = 6;
@@ -32,7 +37,12 @@ fn shared_dataroot() -> &'static Path {
         cfg.val_fraction = 0.5;
         cfg.jpeg_quality = 85;
         bevcon_synth::generate(&cfg, &|_| {}).unwrap();
-        dir.join("data")
+        if std::fs::rename(dir.join("data"), &root).is_err() {
+            // another test process won the race: use its copy
+            assert!(root.join("v1.0-synth/sample.json").is_file());
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        root
     })
 }
 
