@@ -185,9 +185,11 @@ impl ModulatedDeformConv2d {
         let bias = if cfg.bias { Some(vb.get_with_hints(cfg.out_channels, "bias", Init::Const(0.0))?) } else { None };
         let oc = Conv2dConfig { in_channels: cfg.in_channels, out_channels: cfg.deform_groups * 3 * k * k, kernel: k, stride: cfg.stride, padding: cfg.padding, dilation: cfg.dilation, groups: 1, bias: true };
         let ovb = vb.pp("conv_offset");
-        let ow = ovb.get_with_hints((oc.out_channels, oc.in_channels, k, k), "weight", Init::Const(0.0))?;
-        let _ob = ovb.get_with_hints(oc.out_channels, "bias", Init::Const(0.0))?;
-        let _ = ow;
+        // Register the offset conv zero-initialised (mmcv `init_offset`) before `Conv2d::new`
+        // asks for the same names with its default initialiser (a VarMap returns the existing
+        // vars; a weight file supplies them either way).
+        ovb.get_with_hints((oc.out_channels, oc.in_channels, k, k), "weight", Init::Const(0.0))?;
+        ovb.get_with_hints(oc.out_channels, "bias", Init::Const(0.0))?;
         let conv_offset = Conv2d::new(oc, ovb)?;
         Ok(Self { weight, bias, conv_offset, cfg, frozen: false })
     }

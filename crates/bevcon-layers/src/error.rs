@@ -32,7 +32,7 @@ pub enum LayerError {
     /// file the module does not use, or tensors of the wrong shape.
     #[error("weights {path}: {} missing key(s) {missing:?}; {} unexpected key(s) {unexpected:?}; {} shape mismatch(es) {mismatched:?}", missing.len(), unexpected.len(), mismatched.len())]
     WeightKeys {
-        /// The weight file (or "<memory>").
+        /// The weight file (or a name such as `<memory>`).
         path: String,
         /// Keys the module needs that the file lacks (sorted).
         missing: Vec<String>,

@@ -108,7 +108,7 @@ impl Fpn {
         Ok(Self { laterals, fpn_convs, cfg: cfg.clone(), end })
     }
 
-    /// `inputs`: the backbone levels, `inputs[i]` (N, in_channels[i], H_i, W_i) with strides
+    /// `inputs`: the backbone levels, `inputs[i]` (N, `in_channels[i]`, H_i, W_i) with strides
     /// increasing. Returns `num_outs` levels of (N, out_channels, H, W) (or only `out_ids`).
     pub fn forward(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
         if inputs.len() != self.cfg.in_channels.len() {

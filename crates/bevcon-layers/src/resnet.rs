@@ -425,7 +425,7 @@ impl BevResNet {
     }
 
     /// `x`: (B, in_channels, H, W). Returns the stages of `out_indices`; stage i is
-    /// (B, channels[i], H / prod(strides[..=i]), ...) (ceil per stride).
+    /// (B, `channels[i]`, H / `prod(strides[..=i])`, ...) (ceil per stride).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let d = x.dims();
         if d.len() != 4 || d[1] != self.cfg.in_channels {
