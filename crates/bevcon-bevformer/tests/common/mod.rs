@@ -154,7 +154,7 @@ impl candle_nn::var_builder::SimpleBackend for SeededBackend {
         }
         let n = s.elem_count();
         let mut rng = self.rng.lock().unwrap();
-        let mut normal = |rng: &mut ChaCha8Rng| -> f64 {
+        let normal = |rng: &mut ChaCha8Rng| -> f64 {
             let u1: f64 = rng.random_range(1e-12..1.0);
             let u2: f64 = rng.random_range(0.0..1.0);
             (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()

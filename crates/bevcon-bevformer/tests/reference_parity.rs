@@ -1,0 +1,93 @@
+//! Parity with the PyTorch reference (a transcription of BEVFormer's TSA / SCA /
+//! point_sampling / decoder layer on mmcv's deformable attention and torch's
+//! nn.MultiheadAttention): `scripts/reference_layers.py` writes the fixture (random weights,
+//! batch 1, eval mode, 2 image levels, a previous BEV and shifted TSA references).
+
+mod common;
+
+use bevcon_bevformer::config::{DecoderConfig, EncoderConfig};
+use bevcon_bevformer::decoder::DetrDecoderLayer;
+use bevcon_bevformer::encoder::{BevFormerLayer, EncoderInputs};
+use bevcon_bevformer::geometry::{pillar_points, ref_2d, CameraHits};
+use bevcon_bevformer::BevFormerConfig;
+use bevcon_layers::fpn::FpnConfig;
+use bevcon_layers::resnet::ResNetConfig;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+fn cfg() -> BevFormerConfig {
+    let t = BevFormerConfig::tiny();
+    BevFormerConfig {
+        img_backbone: ResNetConfig { base_channels: 8, out_indices: vec![2, 3], ..t.img_backbone.clone() },
+        img_neck: FpnConfig { in_channels: vec![128, 256], out_channels: 32, num_outs: 2, ..t.img_neck.clone() },
+        embed_dims: 32,
+        num_cams: 2,
+        bev_h: 6,
+        bev_w: 7,
+        input_hw: None,
+        encoder: EncoderConfig { num_layers: 1, num_heads: 4, ffn_dims: 64, ..EncoderConfig::default() },
+        decoder: DecoderConfig { num_layers: 1, num_heads: 4, ffn_dims: 64, ..DecoderConfig::default() },
+        ..t
+    }
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+fn fixture() -> std::collections::HashMap<String, Tensor> {
+    let path = format!("{}/tests/fixtures/reference_layers.safetensors", env!("CARGO_MANIFEST_DIR"));
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn encoder_layer_matches_the_reference_with_and_without_history() {
+    let t = fixture();
+    let cfg = cfg();
+    let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
+    let layer = BevFormerLayer::new(&cfg, vb.pp("enc")).unwrap();
+    let m: Vec<f32> = t["in.lidar2img"].flatten_all().unwrap().to_vec1().unwrap();
+    let hits = CameraHits::compute(&m, 1, 2, (32, 48), &pillar_points(&cfg.grid(), (-5.0, 3.0), 4));
+    // point_sampling: the same queries are visible per camera
+    let any: Vec<Vec<Vec<f32>>> = t["in.bev_mask_any"].to_vec3().unwrap();
+    for cam in 0..2 {
+        let want: Vec<u32> = (0..42u32).filter(|&q| any[cam][0][q as usize] > 0.5).collect();
+        let ml = hits.max_len;
+        let got: Vec<u32> = hits.scatter[cam * ml..cam * ml + hits.hits[0][cam]].to_vec();
+        assert!(!want.is_empty() && want.len() < 42, "the fixture camera sees some of the queries");
+        assert_eq!(got, want, "camera {cam}");
+    }
+    let shapes = [(4, 6), (2, 3)];
+    let inp = EncoderInputs {
+        bev_query: &t["in.bev_query"],
+        bev_pos: &t["in.pos"],
+        value: &t["in.value"],
+        shapes: &shapes,
+        hits: &hits,
+        tsa_refs: &t["in.hybrid_ref"],
+        prev: Some(&t["in.prev"]),
+        bev_hw: (6, 7),
+        train: false,
+    };
+    let out = layer.forward(&t["in.query"], &inp).unwrap();
+    let d = max_diff(&out, &t["out.enc"]);
+    assert!(d < 1e-4, "with history: max difference {d}");
+    let r: Vec<f32> = ref_2d(6, 7).iter().flat_map(|r| [r[0], r[1]]).collect();
+    let refs = Tensor::from_vec([r.clone(), r].concat(), (2, 42, 2), &Device::Cpu).unwrap();
+    let inp = EncoderInputs { tsa_refs: &refs, prev: None, ..inp };
+    let out = layer.forward(&t["in.query"], &inp).unwrap();
+    let d = max_diff(&out, &t["out.enc_nohist"]);
+    assert!(d < 1e-4, "without history: max difference {d}");
+    assert!(max_diff(&t["out.enc"], &t["out.enc_nohist"]) > 1e-2, "the history must matter in the fixture");
+}
+
+#[test]
+fn decoder_layer_matches_the_reference() {
+    let t = fixture();
+    let cfg = cfg();
+    let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
+    let layer = DetrDecoderLayer::new(&cfg, vb.pp("dec")).unwrap();
+    let out = layer.forward(&t["in.dq"], &t["in.dpos"], &t["in.dbev"], &t["in.dref"], (6, 7), false).unwrap();
+    let d = max_diff(&out, &t["out.dec"]);
+    assert!(d < 1e-4, "max difference {d}");
+}
