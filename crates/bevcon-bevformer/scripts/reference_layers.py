@@ -260,6 +260,122 @@ with torch.no_grad():
     x = ffn(Dp + "ffns.0.", x)
     dec_out = ln(Dp + "norms.2", x)
 
+
+# ---- head: 2 decoder layers with iterative box refinement, cls / reg branches ----
+HP = "pts_bbox_head."
+NCLS = 10
+param(HP + "query_embedding.weight", Q, 2 * C, scale=1.0)
+lin_params(HP + "transformer.reference_points", C, 3)
+
+
+def dec_layer_params(pfx):
+    global P
+    P[pfx + "attentions.0.attn.in_proj_weight"] = torch.randn(3 * C, C) / math.sqrt(C)
+    P[pfx + "attentions.0.attn.in_proj_bias"] = torch.randn(3 * C) * 0.1
+    lin_params(pfx + "attentions.0.attn.out_proj", C, C)
+    a = pfx + "attentions.1."
+    lin_params(a + "sampling_offsets", C, NH * P_DEC * 2)
+    lin_params(a + "attention_weights", C, NH * P_DEC)
+    lin_params(a + "value_proj", C, C)
+    lin_params(a + "output_proj", C, C)
+    for k in range(3):
+        param(pfx + f"norms.{k}.weight", C, scale=0.1, center=1.0)
+        param(pfx + f"norms.{k}.bias", C, scale=0.1)
+    lin_params(pfx + "ffns.0.layers.0.0", C, 64)
+    lin_params(pfx + "ffns.0.layers.1", 64, C)
+
+
+def dec_layer(pfx, q, qpos, bev, ref_xy):
+    m = torch.nn.MultiheadAttention(C, NH, dropout=0.0)
+    with torch.no_grad():
+        m.in_proj_weight.copy_(P[pfx + "attentions.0.attn.in_proj_weight"])
+        m.in_proj_bias.copy_(P[pfx + "attentions.0.attn.in_proj_bias"])
+        m.out_proj.weight.copy_(P[pfx + "attentions.0.attn.out_proj.weight"])
+        m.out_proj.bias.copy_(P[pfx + "attentions.0.attn.out_proj.bias"])
+    qp = (q + qpos).transpose(0, 1)
+    x = m(qp, qp, q.transpose(0, 1))[0].transpose(0, 1) + q
+    x = ln(pfx + "norms.0", x)
+    a = pfx + "attentions.1."
+    identity = x
+    q2 = x + qpos
+    bs, nq, _ = q2.shape
+    v = lin(a + "value_proj", bev).view(bs, bev.shape[1], NH, -1)
+    so = lin(a + "sampling_offsets", q2).view(bs, nq, NH, 1, P_DEC, 2)
+    aw = lin(a + "attention_weights", q2).view(bs, nq, NH, P_DEC).softmax(-1).view(bs, nq, NH, 1, P_DEC)
+    norm = torch.tensor([[W, H]]).float()
+    loc = ref_xy[:, :, None, :, None, :] + so / norm[None, None, None, :, None, :]
+    o = msda(v, torch.tensor([[H, W]]), loc, aw)
+    x = lin(a + "output_proj", o) + identity
+    x = ln(pfx + "norms.1", x)
+    x = ffn(pfx + "ffns.0.", x)
+    return ln(pfx + "norms.2", x)
+
+
+def inverse_sigmoid(x, eps=1e-5):
+    x = x.clamp(min=0, max=1)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+for i in range(2):
+    dec_layer_params(HP + f"transformer.decoder.layers.{i}.")
+    for k in (0, 3):
+        lin_params(HP + f"cls_branches.{i}.{k}", C, C)
+    for k in (1, 4):
+        param(HP + f"cls_branches.{i}.{k}.weight", C, scale=0.1, center=1.0)
+        param(HP + f"cls_branches.{i}.{k}.bias", C, scale=0.1)
+    lin_params(HP + f"cls_branches.{i}.6", C, NCLS)
+    for k in (0, 2):
+        lin_params(HP + f"reg_branches.{i}.{k}", C, C)
+    lin_params(HP + f"reg_branches.{i}.4", C, 10)
+
+
+def cls_branch(i, x):
+    x = F.relu(F.layer_norm(lin(HP + f"cls_branches.{i}.0", x), (C,), P[HP + f"cls_branches.{i}.1.weight"], P[HP + f"cls_branches.{i}.1.bias"]))
+    x = F.relu(F.layer_norm(lin(HP + f"cls_branches.{i}.3", x), (C,), P[HP + f"cls_branches.{i}.4.weight"], P[HP + f"cls_branches.{i}.4.bias"]))
+    return lin(HP + f"cls_branches.{i}.6", x)
+
+
+def reg_branch(i, x):
+    x = F.relu(lin(HP + f"reg_branches.{i}.0", x))
+    x = F.relu(lin(HP + f"reg_branches.{i}.2", x))
+    return lin(HP + f"reg_branches.{i}.4", x)
+
+
+hbev = torch.randn(1, NQ, C)
+with torch.no_grad():
+    # PerceptionTransformer.forward (decoder part)
+    query_pos, query_h = torch.split(P[HP + "query_embedding.weight"], C, dim=1)
+    query_pos = query_pos.unsqueeze(0)
+    query_h = query_h.unsqueeze(0)
+    reference_points = lin(HP + "transformer.reference_points", query_pos).sigmoid()
+    init_reference = reference_points
+    output = query_h
+    inter_states, inter_refs = [], []
+    for lid in range(2):
+        output = dec_layer(HP + f"transformer.decoder.layers.{lid}.", output, query_pos, hbev, reference_points[..., :2].unsqueeze(2))
+        tmp = reg_branch(lid, output)
+        new_ref = torch.zeros_like(reference_points)
+        new_ref[..., :2] = tmp[..., :2] + inverse_sigmoid(reference_points[..., :2])
+        new_ref[..., 2:3] = tmp[..., 4:5] + inverse_sigmoid(reference_points[..., 2:3])
+        reference_points = new_ref.sigmoid().detach()
+        inter_states.append(output)
+        inter_refs.append(reference_points)
+    # BEVFormerHead.forward
+    head_out = {}
+    for lvl in range(2):
+        reference = inverse_sigmoid(init_reference if lvl == 0 else inter_refs[lvl - 1])
+        cls = cls_branch(lvl, inter_states[lvl])
+        tmp = reg_branch(lvl, inter_states[lvl])
+        tmp[..., 0:2] += reference[..., 0:2]
+        tmp[..., 0:2] = tmp[..., 0:2].sigmoid()
+        tmp[..., 4:5] += reference[..., 2:3]
+        tmp[..., 4:5] = tmp[..., 4:5].sigmoid()
+        tmp[..., 0:1] = tmp[..., 0:1] * (PC[3] - PC[0]) + PC[0]
+        tmp[..., 1:2] = tmp[..., 1:2] * (PC[4] - PC[1]) + PC[1]
+        tmp[..., 4:5] = tmp[..., 4:5] * (PC[5] - PC[2]) + PC[2]
+        head_out[f"out.head_cls.{lvl}"] = cls
+        head_out[f"out.head_box.{lvl}"] = tmp
+
 T = {k: v.contiguous() for k, v in P.items()}
 T.update({
     "in.query": query, "in.pos": pos, "in.prev": prev, "in.bev_query": bev_query,
@@ -267,7 +383,9 @@ T.update({
     "in.bev_mask_any": (bev_mask.sum(-1) > 0).float().contiguous(),
     "out.enc": enc_out, "out.enc_nohist": enc_out_nohist,
     "in.dq": dq, "in.dpos": dpos, "in.dref": dref, "in.dbev": dbev, "out.dec": dec_out,
+    "in.hbev": hbev.reshape(1, H, W, C).permute(0, 3, 1, 2).contiguous(),
 })
+T.update(head_out)
 out = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "reference_layers.safetensors")
 save_file({k: v.float().contiguous() for k, v in T.items()}, out)
 print("wrote", out, "hits per camera", [int(m.sum()) for m in (bev_mask.sum(-1) > 0)])

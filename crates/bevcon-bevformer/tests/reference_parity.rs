@@ -91,3 +91,17 @@ fn decoder_layer_matches_the_reference() {
     let d = max_diff(&out, &t["out.dec"]);
     assert!(d < 1e-4, "max difference {d}");
 }
+
+#[test]
+fn head_with_iterative_box_refinement_matches_the_reference() {
+    let t = fixture();
+    let cfg = BevFormerConfig { num_query: 10, decoder: DecoderConfig { num_layers: 2, ..cfg().decoder }, ..cfg() };
+    let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
+    let head = bevcon_bevformer::BevFormerHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    let out = head.forward(&t["in.hbev"], false).unwrap();
+    for l in 0..2 {
+        let dc = max_diff(&out.cls[l], &t[&format!("out.head_cls.{l}")]);
+        let db = max_diff(&out.boxes[l], &t[&format!("out.head_box.{l}")]);
+        assert!(dc < 1e-4 && db < 1e-3, "layer {l}: cls {dc}, boxes {db} (metres)");
+    }
+}
