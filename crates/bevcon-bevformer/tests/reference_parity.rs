@@ -50,8 +50,8 @@ fn encoder_layer_matches_the_reference_with_and_without_history() {
     let hits = CameraHits::compute(&m, 1, 2, (32, 48), &pillar_points(&cfg.grid(), (-5.0, 3.0), 4));
     // point_sampling: the same queries are visible per camera
     let any: Vec<Vec<Vec<f32>>> = t["in.bev_mask_any"].to_vec3().unwrap();
-    for cam in 0..2 {
-        let want: Vec<u32> = (0..42u32).filter(|&q| any[cam][0][q as usize] > 0.5).collect();
+    for (cam, mask) in any.iter().enumerate() {
+        let want: Vec<u32> = (0..42u32).filter(|&q| mask[0][q as usize] > 0.5).collect();
         let ml = hits.max_len;
         let got: Vec<u32> = hits.scatter[cam * ml..cam * ml + hits.hits[0][cam]].to_vec();
         assert!(!want.is_empty() && want.len() < 42, "the fixture camera sees some of the queries");
