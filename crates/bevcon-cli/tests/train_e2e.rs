@@ -253,9 +253,12 @@ fn absurd_learning_rate_stops_naming_the_step_and_term_and_keeps_the_last_good_c
     assert_eq!(errors.len(), 1);
     assert_eq!(errors[0]["step"], 7);
     assert_eq!(records(&run.join("train.jsonl"), "train").len(), 7);
-    // the kept checkpoint resumes (and fails again at the same step with the same lr)
-    let e2 = failing(&["train", "--quiet", "--config", &s(&run.join("config.yaml")), "--resume", &s(&run)]);
+    // the kept checkpoint resumes into the same run folder (and fails again at the same step
+    // with the same lr)
+    let kept = run.join("checkpoints/step-0000000006");
+    let e2 = failing(&["train", "--quiet", "--config", &s(&run.join("config.yaml")), "--resume", &s(&kept)]);
     assert!(e2.contains("non-finite loss at step 7"), "{e2}");
+    assert_eq!(records(&run.join("train.jsonl"), "error").len(), 2, "the resumed run logs into the same folder");
 }
 
 #[test]

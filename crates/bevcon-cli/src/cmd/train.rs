@@ -1,8 +1,8 @@
 //! `bevcon train --config C [--set k=v ...] [--resume DIR] [--out DIR]`: trains a detector
 //! (with BEVCon when `bevcon.enabled`) through bevcon-train, then evaluates it.
 //!
-//! Output folder (`--out`, default `runs/<config file stem>`; with `--resume RUN` and no
-//! `--out`, the resumed run folder):
+//! Output folder (`--out`, default `runs/<config file stem>`; with `--resume` and no `--out`,
+//! the resumed run folder: `RUN`, `RUN/checkpoints` and `RUN/checkpoints/step-*` all give `RUN`):
 //!
 //! ```text
 //! OUT/config.yaml              the resolved config (every default written out)
@@ -55,6 +55,11 @@ fn out_dir(a: &TrainArgs) -> PathBuf {
     if let Some(r) = &a.resume {
         if r.join("checkpoints").is_dir() {
             return r.clone();
+        }
+        // RUN/checkpoints/step-* or RUN/checkpoints -> RUN
+        let root = if r.join("meta.json").is_file() { r.parent() } else { Some(r.as_path()) };
+        if let Some(run) = root.filter(|p| p.file_name().is_some_and(|n| n == "checkpoints")).and_then(|p| p.parent()) {
+            return run.to_path_buf();
         }
     }
     let stem = a.config.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "run".into());
