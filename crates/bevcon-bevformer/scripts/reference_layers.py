@@ -376,6 +376,62 @@ with torch.no_grad():
         head_out[f"out.head_cls.{lvl}"] = cls
         head_out[f"out.head_box.{lvl}"] = tmp
 
+
+# ---- losses of the two head layers against 3 boxes (HungarianAssigner3D + loss_single) ----
+import itertools
+
+gt = torch.tensor([
+    [10.0, -5.0, -0.8, 1.9, 4.6, 1.6, 0.4, 2.0, -1.0],
+    [-20.0, 14.0, 0.2, 0.7, 0.8, 1.8, -2.5, 0.0, 0.3],
+    [3.0, 30.0, -1.2, 2.5, 9.0, 3.2, 1.2, -4.0, 0.5],
+])
+gt_labels = torch.tensor([0, 5, 1])
+code_weights = torch.tensor([1.0] * 8 + [0.2, 0.2])
+
+
+def normalize_bbox(b):
+    return torch.cat([b[:, 0:1], b[:, 1:2], b[:, 3:4].log(), b[:, 4:5].log(), b[:, 2:3], b[:, 5:6].log(), b[:, 6:7].sin(), b[:, 6:7].cos(), b[:, 7:8], b[:, 8:9]], -1)
+
+
+def focal_cost(cls_pred, labels, alpha=0.25, gamma=2.0, eps=1e-12):
+    p = cls_pred.sigmoid()
+    neg = -(1 - p + eps).log() * (1 - alpha) * p.pow(gamma)
+    pos = -(p + eps).log() * alpha * (1 - p).pow(gamma)
+    return (pos[:, labels] - neg[:, labels]) * 2.0
+
+
+def focal_loss(pred, target, alpha=0.25, gamma=2.0):
+    ps = pred.sigmoid()
+    pt = (1 - ps) * target + ps * (1 - target)
+    fw = (alpha * target + (1 - alpha) * (1 - target)) * pt.pow(gamma)
+    return F.binary_cross_entropy_with_logits(pred, target, reduction="none") * fw
+
+
+ngt = normalize_bbox(gt)
+losses = {}
+with torch.no_grad():
+    for lvl in range(2):
+        cls = head_out[f"out.head_cls.{lvl}"][0].double()
+        box = head_out[f"out.head_box.{lvl}"][0].double()
+        cost = focal_cost(cls, gt_labels) + 0.25 * torch.cdist(box[:, :8], ngt[:, :8].double(), p=1)
+        best, best_rows = None, None
+        for rows in itertools.permutations(range(Q), len(gt)):
+            c = sum(float(cost[r, j]) for j, r in enumerate(rows))
+            if best is None or c < best:
+                best, best_rows = c, rows
+        labels = torch.full((Q,), 10, dtype=torch.long)
+        tgt = torch.zeros(Q, 10, dtype=torch.float64)
+        w = torch.zeros(Q, 10, dtype=torch.float64)
+        for j, r in enumerate(best_rows):
+            labels[r] = gt_labels[j]
+            tgt[r] = ngt[j].double()
+            w[r] = code_weights.double()
+        onehot = F.one_hot(labels, 11)[:, :10].double()
+        avg = max(len(gt), 1)
+        losses[f"out.loss.d{lvl}.cls"] = (focal_loss(cls, onehot).sum() / avg * 2.0).reshape(1).float()
+        losses[f"out.loss.d{lvl}.bbox"] = ((box - tgt).abs() * w).sum().div(avg).mul(0.25).reshape(1).float()
+        losses[f"out.match.d{lvl}"] = torch.tensor(best_rows).float()
+
 T = {k: v.contiguous() for k, v in P.items()}
 T.update({
     "in.query": query, "in.pos": pos, "in.prev": prev, "in.bev_query": bev_query,
@@ -386,6 +442,8 @@ T.update({
     "in.hbev": hbev.reshape(1, H, W, C).permute(0, 3, 1, 2).contiguous(),
 })
 T.update(head_out)
+T.update(losses)
+T.update({"in.gt_boxes": gt, "in.gt_labels": gt_labels.float()})
 out = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "reference_layers.safetensors")
 save_file({k: v.float().contiguous() for k, v in T.items()}, out)
 print("wrote", out, "hits per camera", [int(m.sum()) for m in (bev_mask.sum(-1) > 0)])

@@ -105,3 +105,37 @@ fn head_with_iterative_box_refinement_matches_the_reference() {
         assert!(dc < 1e-4 && db < 1e-3, "layer {l}: cls {dc}, boxes {db} (metres)");
     }
 }
+
+#[test]
+fn matching_and_losses_match_the_reference() {
+    let t = fixture();
+    let cfg = BevFormerConfig { num_query: 10, decoder: DecoderConfig { num_layers: 2, ..cfg().decoder }, ..cfg() };
+    let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
+    let head = bevcon_bevformer::BevFormerHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    let out = bevcon_bevformer::head::HeadOutputs {
+        cls: (0..2).map(|l| t[&format!("out.head_cls.{l}")].clone()).collect(),
+        boxes: (0..2).map(|l| t[&format!("out.head_box.{l}")].clone()).collect(),
+    };
+    let labels: Vec<u32> = t["in.gt_labels"].to_vec1::<f32>().unwrap().iter().map(|&x| x as u32).collect();
+    let targets = bevcon_core::targets::BoxTargets { boxes: t["in.gt_boxes"].clone(), labels, velocity_valid: vec![true; 3], instance_ids: vec![0, 1, 2] };
+    // the matching itself
+    let a = bevcon_bevformer::assign::HungarianAssigner::from_config(&cfg.loss);
+    for l in 0..2 {
+        let cls: Vec<f32> = out.cls[l].flatten_all().unwrap().to_vec1().unwrap();
+        let code: Vec<f32> = out.boxes[l].flatten_all().unwrap().to_vec1().unwrap();
+        let gt: Vec<Vec<f32>> = targets.boxes.to_vec2().unwrap();
+        let gtc: Vec<[f32; 10]> = gt.iter().map(|r| bevcon_bevformer::box_code::encode_box(&[r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]])).collect();
+        let pairs = a.assign(&cls, 10, &code, &targets.labels, &gtc).unwrap();
+        let want: Vec<f32> = t[&format!("out.match.d{l}")].to_vec1().unwrap();
+        for (j, w) in want.iter().enumerate() {
+            assert!(pairs.contains(&(*w as usize, j)), "layer {l}: gt {j} should match query {w}, got {pairs:?}");
+        }
+    }
+    let terms = head.losses_of(&out, &[targets]).unwrap();
+    for (name, v) in &terms.terms {
+        let want = t[&format!("out.loss.{name}")].to_vec1::<f32>().unwrap()[0];
+        let got = v.to_scalar::<f32>().unwrap();
+        assert!((got - want).abs() < 1e-4 * (1.0 + want.abs()), "{name}: {got} vs reference {want}");
+    }
+    assert_eq!(terms.terms.len(), 4);
+}
