@@ -733,6 +733,5 @@ pub fn prop_mesh(kind: PropKind, wlh: [f32; 3], look: &Look) -> Mesh {
             m.prism(v3(0.0, 0.0, h * 0.87), 2, r, r * 0.45, h * 0.26, 8, leaves, leaves, 0.3);
         }
     }
-    let _ = hl;
     m
 }

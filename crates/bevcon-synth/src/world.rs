@@ -616,7 +616,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     let mut t = 0.0f64;
     for k in 0..params.samples {
         if k > 0 {
-            t += 0.5 + rng.random_range(-0.004..0.004);
+            t += KEYFRAME_US as f64 / 1e6 + rng.random_range(-0.004..0.004);
         }
         sample_tau.push((t * 1e6).round() / 1e6);
     }
@@ -924,16 +924,16 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 let s_p = s_cw + b.rng.random_range(-1.2..1.2);
                 let v: f64 = b.rng.random_range(1.1..1.6);
                 let d_start = side * (hw + 0.8 + 0.3 * j as f64);
-                let (go, stop_t) = match x.red {
-                    Some((a, bb)) => (a.max(-2.0) + 2.5 + b.rng.random_range(0.0..3.0), bb),
-                    None => (1e9, 1e9),
+                // They start across when the main road turns red (never without a red phase).
+                let go = match x.red {
+                    Some((a, _)) => a.max(-2.0) + 2.5 + b.rng.random_range(0.0..3.0),
+                    None => 1e9,
                 };
                 let states = (0..((t_end + 0.5 - t_rec) / TRACK_DT) as usize + 2)
                     .map(|i| {
                         let t = t_rec + i as f64 * TRACK_DT;
                         let walked = if t > go { (t - go) * v } else { 0.0 };
                         let total = 2.0 * d_start.abs();
-                        let _ = stop_t;
                         let w = walked.min(total);
                         let d = d_start - side * w;
                         let moving = t > go && walked < total;
