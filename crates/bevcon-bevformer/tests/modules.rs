@@ -397,3 +397,46 @@ fn encoder_built_from_another_varmap_has_the_same_names_for_an_ema_twin() {
     let f = enc.run(&rand_tensor(&[1, 2, 3, 64, 96], 1, &Device::Cpu), false).unwrap();
     assert_eq!(f.levels[0].dims(), &[1, 2, 32, 2, 3]);
 }
+
+#[test]
+fn a_batch_of_two_equals_each_sample_alone_with_history() {
+    let cfg = small_cfg();
+    let vm = VarMap::new();
+    let dev = Device::Cpu;
+    let m = BevFormer::fresh(&cfg, &vm, &dev).unwrap();
+    let hw = (64, 96);
+    let images = rand_tensor(&[2, 2, 3, hw.0, hw.1], 30, &dev);
+    let mut rig = ring_rig(2, 2, hw, &dev);
+    // sample 1 has other camera yaws (pi and 0.7 rad), so the samples' camera hits differ
+    let flat = |yaw: f64| -> Vec<f32> { bev_to_img(yaw, 70f64.to_radians(), hw).iter().flatten().map(|&x| x as f32).collect() };
+    let pi = std::f64::consts::PI;
+    rig.bev_to_img = Tensor::from_vec([flat(0.0), flat(pi), flat(pi), flat(0.7)].concat(), (2, 2, 4, 4), &dev).unwrap();
+    let prev = rand_tensor(&[2, cfg.embed_dims, 8, 8], 31, &dev);
+    let p2c = Tensor::cat(&[&se2(1, 0.1, -3.0, 1.0, &dev), &se2(1, -0.2, 5.0, 0.0, &dev)], 0).unwrap();
+    let feats = bevcon_core::detector::ImageEncoder::forward(m.image_encoder(), &images, false).unwrap();
+    let hist = History { prev: prev.clone(), prev_to_cur: p2c.clone() };
+    let both = m.bev_view().forward(&ViewInput { features: &feats, rig: &rig, history: Some(&hist), probes: None, train: false }).unwrap();
+    let SceneRepr::Dense(both) = both.repr else { panic!() };
+    let hb = m.bev_head().forward(both.layers.last().unwrap(), false).unwrap();
+    for s in 0..2 {
+        let f1 = bevcon_core::view::ImageFeatures { levels: feats.levels.iter().map(|l| l.narrow(0, s, 1).unwrap()).collect(), strides: feats.strides.clone() };
+        let rs = bevcon_core::rig::CameraRig {
+            intrinsics: rig.intrinsics.narrow(0, s, 1).unwrap(),
+            cam_to_bev: rig.cam_to_bev.narrow(0, s, 1).unwrap(),
+            img_aug: rig.img_aug.narrow(0, s, 1).unwrap(),
+            bev_aug: rig.bev_aug.narrow(0, s, 1).unwrap(),
+            bev_to_img: rig.bev_to_img.narrow(0, s, 1).unwrap(),
+            image_hw: hw,
+        };
+        let h1 = History { prev: prev.narrow(0, s, 1).unwrap(), prev_to_cur: p2c.narrow(0, s, 1).unwrap() };
+        let one = m.bev_view().forward(&ViewInput { features: &f1, rig: &rs, history: Some(&h1), probes: None, train: false }).unwrap();
+        let SceneRepr::Dense(one) = one.repr else { panic!() };
+        for (a, b) in one.layers.iter().zip(&both.layers) {
+            let d = (a - b.narrow(0, s, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-4, "sample {s}: BEV differs by {d}");
+        }
+        let ho = m.bev_head().forward(one.layers.last().unwrap(), false).unwrap();
+        let d = (&ho.boxes[1] - hb.boxes[1].narrow(0, s, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-3, "sample {s}: boxes differ by {d}");
+    }
+}
