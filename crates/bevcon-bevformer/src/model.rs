@@ -172,6 +172,20 @@ impl BevFormer {
     }
 }
 
+impl BevFormer {
+    /// Video-mode inference (the reference's `video_test_mode`): detects in one frame given the
+    /// previous frame's final BEV (`History`, e.g. from the previous call of the same scene, with
+    /// that frame's `prev_to_cur`), and returns the detections and this frame's final BEV
+    /// (`[B, C, H, W]`, detached) to carry to the next frame. Eval mode.
+    pub fn predict_sequential(&self, frame: &bevcon_core::detector::FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<bevcon_core::detector::Detection>>, Tensor)> {
+        let feats = self.encoder.run(&frame.images, false)?;
+        let view = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: prev, probes: None, train: false })?;
+        let bev = final_bev(&view)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
+        let out = self.head.forward(&bev, false)?;
+        Ok((self.head.decode_of(&out)?, bev))
+    }
+}
+
 impl Detector for BevFormer {
     fn encoder(&self) -> &dyn ImageEncoder {
         &self.encoder

@@ -62,3 +62,29 @@ fn relative_transform_chains_frames_through_the_current_one() {
     let d = (back - &a).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert!(d < 1e-5, "{d}");
 }
+
+#[test]
+fn sequential_prediction_carries_the_bev_like_the_queue() {
+    let dev = Device::Cpu;
+    let cfg = BevFormerConfig { queue_length: 2, ..small_cfg() };
+    let vm = VarMap::new();
+    let m = BevFormer::fresh(&cfg, &vm, &dev).unwrap();
+    let prev_frame = FrameInput { images: rand_tensor(&[1, cfg.num_cams, 3, 64, 96], 8, &dev), rig: ring_rig(1, cfg.num_cams, (64, 96), &dev) };
+    let cur = frame_input(&cfg, 1, (64, 96), 9, &dev);
+    let p2c = se2(1, 0.1, -1.5, 0.2, &dev);
+    // frame by frame: the previous frame without history, then the current one with its BEV
+    let (_, bev0) = m.predict_sequential(&prev_frame, None).unwrap();
+    assert_eq!(bev0.dims(), &[1, cfg.embed_dims, cfg.bev_h, cfg.bev_w]);
+    let h = bevcon_core::view::History { prev: bev0, prev_to_cur: p2c.clone() };
+    let (seq, _) = m.predict_sequential(&cur.current, Some(&h)).unwrap();
+    // the same through the queue (Detector::predict with one previous frame)
+    let mut q = cur.clone();
+    q.previous.push((prev_frame, p2c));
+    let batch = m.predict(&q).unwrap();
+    assert_eq!(seq[0].len(), batch[0].len());
+    for (a, b) in seq[0].iter().zip(&batch[0]) {
+        assert_eq!(a.label, b.label);
+        assert!((a.score - b.score).abs() < 1e-5);
+        assert!(a.bev_box.iter().zip(&b.bev_box).all(|(x, y)| (x - y).abs() < 1e-3));
+    }
+}
