@@ -208,3 +208,25 @@ fn loss_falls_and_the_model_overfits_fixed_samples() {
     eprintln!("found {found} of 5 (seed {seed}): {report:?}");
     assert!(found >= 4, "found {found} of 5 training boxes: {report:?}");
 }
+
+#[test]
+fn synth_config_file_runs_one_training_step_at_its_input_size() {
+    #[derive(serde::Deserialize)]
+    struct Model {
+        bevformer: BevFormerConfig,
+    }
+    #[derive(serde::Deserialize)]
+    struct File {
+        model: Model,
+    }
+    let path = format!("{}/../../configs/synth/bevformer_tiny.yaml", env!("CARGO_MANIFEST_DIR"));
+    let f: File = serde_norway::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let cfg = f.model.bevformer;
+    let [h, w] = cfg.input_hw.unwrap();
+    let vm = VarMap::new();
+    let m = BevFormer::fresh(&cfg, &vm, &Device::Cpu).unwrap();
+    let (loss, g) = step(&m, &cfg, (h, w), 8);
+    assert!(loss.is_finite() && loss > 0.0);
+    // trainable BN in the synth config: the backbone's BN weights learn too
+    check_groups(&vm, &g, &["img_backbone.bn1.weight", "img_backbone.layer1.0.conv1.weight", "pts_bbox_head.cls_branches.5."]);
+}
