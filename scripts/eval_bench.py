@@ -16,6 +16,7 @@ import json
 import math
 import os
 import random
+import resource
 import shutil
 import subprocess
 import sys
@@ -100,10 +101,16 @@ def build(work):
     return path, len(results), n_ann, os.path.getsize(path)
 
 
+CPU = []  # CPU seconds (user + sys) of each timed command, in order
+
+
 def timed(cmd):
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.time()
     r = subprocess.run(cmd, capture_output=True, text=True)
     dt = time.time() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    CPU.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
     if r.returncode != 0:
         sys.exit('failed: %s\n%s%s' % (' '.join(cmd), r.stdout[-3000:], r.stderr[-3000:]))
     return dt, r.stdout
@@ -130,21 +137,26 @@ def main():
     out_dev = os.path.join(args.work, 'out_devkit')
     t_dev, log = timed([args.python_devkit, '-c', DEVKIT, args.work, 'v1.0-bench', results, out_dev])
     print(log.strip().splitlines()[-1])
-    print('devkit: %.2fs' % t_dev)
+    cpu_dev = CPU[-1]
+    print('devkit: %.2fs wall, %.2fs CPU' % (t_dev, cpu_dev))
     cache = os.path.join(args.work, 'v1.0-bench', '.bevcon-index.bin')
     out_bev = os.path.join(args.work, 'out_bevcon')
     cmd = [bevcon, 'eval', '--results', results, '--dataroot', args.work, '--version', 'v1.0-bench',
            '--split', 'bench', '--out', out_bev, '--no-plots']
-    cold, warm = [], []
+    cold, warm, cpu_cold, cpu_warm = [], [], [], []
     for _ in range(args.runs):
         if os.path.exists(cache):
             os.remove(cache)
         cold.append(timed(cmd)[0])
+        cpu_cold.append(CPU[-1])
         warm.append(timed(cmd)[0])
+        cpu_warm.append(CPU[-1])
     t_plots, _ = timed(cmd[:-1])
     print('bevcon cold (no index cache): %.2fs   warm (index cached): %.2fs   warm with PNG plots: %.2fs'
           % (min(cold), min(warm), t_plots))
-    print('ratio devkit / bevcon: cold %.0fx, warm %.0fx' % (t_dev / min(cold), t_dev / min(warm)))
+    print('bevcon CPU (user + sys): cold %.2fs, warm %.2fs' % (min(cpu_cold), min(cpu_warm)))
+    print('ratio devkit / bevcon, wall: cold %.0fx, warm %.0fx; CPU: cold %.0fx, warm %.0fx'
+          % (t_dev / min(cold), t_dev / min(warm), cpu_dev / min(cpu_cold), cpu_dev / min(cpu_warm)))
     diffs = []
     for fname in ['metrics_summary.json', 'metrics_details.json']:
         with open(os.path.join(out_dev, fname)) as f:
