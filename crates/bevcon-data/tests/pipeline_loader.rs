@@ -115,6 +115,12 @@ fn resuming_at_epoch_and_step_equals_continuing() {
     assert_eq!(resumed.len(), 2);
     assert!(full[1..] == resumed[..]);
     assert_eq!(resumed[0].step, 1);
+    // Recycled buffers (fully overwritten) give the same batches.
+    for b in full.clone() {
+        l.recycle(b);
+    }
+    let again: Vec<Batch> = l.epoch(1).collect::<Result<_, _>>().unwrap();
+    assert!(again == full, "recycled buffers changed a batch");
     // A dropped iterator stops cleanly; a step past the epoch is an error.
     drop(l.epoch(0));
     assert!(l.batch(1, 3).is_err());

@@ -103,7 +103,9 @@ pub fn time_loader(
     let mut epoch = 0;
     while done < samples {
         for b in loader.epoch(epoch) {
-            done += b?.samples.len();
+            let b = b?;
+            done += b.samples.len();
+            loader.recycle(b);
             if done >= samples {
                 break;
             }

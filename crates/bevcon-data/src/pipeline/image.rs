@@ -51,6 +51,27 @@ impl RgbImage8 {
     }
 }
 
+/// An RGB image prepared for warping: R, G, B of each pixel in three 21-bit lanes of a
+/// `u64`, row-major `[height, width]`. Pack a decoded image once and warp it into any number
+/// of views.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PackedImage {
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Packed pixels, `[height, width]`.
+    pub data: Vec<u64>,
+}
+
+impl PackedImage {
+    /// Packs an 8-bit RGB image.
+    pub fn new(src: &RgbImage8) -> Self {
+        let data = src.data.chunks_exact(3).map(|p| p[0] as u64 | (p[1] as u64) << LANE | (p[2] as u64) << (2 * LANE)).collect();
+        PackedImage { width: src.width, height: src.height, data }
+    }
+}
+
 /// Decodes JPEG bytes to RGB (zune-jpeg). The error is the decoder's message.
 pub fn decode_jpeg(bytes: &[u8]) -> Result<RgbImage8, String> {
     let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB).set_strict_mode(true);
@@ -95,7 +116,7 @@ const LANE_MASK: u64 = (1 << LANE) - 1;
 /// the image's extent `[0, w) x [0, h)`; weights at 1/64 pixel). `put(index, rgb)` gets the
 /// row-major pixel index and the 0..255 value.
 #[inline]
-fn warp_core(src: &RgbImage8, inv: &DMat3, out_w: usize, out_h: usize, mut put: impl FnMut(usize, [f32; 3])) {
+fn warp_core(src: &PackedImage, inv: &DMat3, out_w: usize, out_h: usize, mut put: impl FnMut(usize, [f32; 3])) {
     let (sw, sh) = (src.width as usize, src.height as usize);
     if sw == 0 || sh == 0 {
         for i in 0..out_w * out_h {
@@ -104,9 +125,13 @@ fn warp_core(src: &RgbImage8, inv: &DMat3, out_w: usize, out_h: usize, mut put: 
         return;
     }
     let (swf, shf) = (sw as f32, sh as f32);
-    // The source with R, G, B in three 21-bit lanes of a u64.
-    let packed: Vec<u64> =
-        src.data.chunks_exact(3).map(|p| p[0] as u64 | (p[1] as u64) << LANE | (p[2] as u64) << (2 * LANE)).collect();
+    let packed = &src.data[..];
+    if packed.len() != sw * sh {
+        for i in 0..out_w * out_h {
+            put(i, [0.0; 3]);
+        }
+        return;
+    }
     let scale = 1.0 / (ONE * ONE) as f32;
     let m = inv.to_cols_array(); // column-major
     let (dxx, dxy) = (m[0] as f32, m[1] as f32); // d(src)/d(x)
@@ -164,6 +189,18 @@ pub fn warp_normalized(
     norm: &NormalizeConfig,
     out: &mut [f32],
 ) -> Result<(), DataError> {
+    warp_packed_normalized(&PackedImage::new(src), aug, out_size, color, norm, out)
+}
+
+/// [`warp_normalized`] of an already packed image. `out` has shape `[3, H, W]`.
+pub fn warp_packed_normalized(
+    src: &PackedImage,
+    aug: &DMat3,
+    out_size: [u32; 2],
+    color: &ColorAffine,
+    norm: &NormalizeConfig,
+    out: &mut [f32],
+) -> Result<(), DataError> {
     let (w, h) = (out_size[0] as usize, out_size[1] as usize);
     let plane = w * h;
     if out.len() != 3 * plane {
@@ -199,6 +236,7 @@ pub fn warp_rgb8(src: &RgbImage8, aug: &DMat3, out_size: [u32; 2]) -> Result<Rgb
     let inv = invert_pixel_matrix(aug)?;
     let mut out = RgbImage8::new(out_size[0], out_size[1]);
     let data = &mut out.data;
+    let src = &PackedImage::new(src);
     warp_core(src, &inv, out_size[0] as usize, out_size[1] as usize, |i, v| {
         for c in 0..3 {
             data[i * 3 + c] = v[c].round().clamp(0.0, 255.0) as u8;

@@ -11,14 +11,14 @@
 use super::augment::{AugKey, Stream};
 use super::config::{LoaderConfig, NormalizeConfig, PipelineConfig};
 use super::error::{PipelineError, PipelineResult};
-use super::image::{read_camera_image, warp_normalized, RgbImage8};
+use super::image::{read_camera_image, warp_packed_normalized, PackedImage, RgbImage8};
 use super::pair::{plan_sample, Box2dTarget, GtBox, SampleMeta, SamplePlan, ViewPlan};
 use super::rig::CameraRig;
 use crate::index::{NuScenes, CAMERAS};
 use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use std::sync::mpsc::{sync_channel, Receiver};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 /// A batch of images: `data` has shape `shape = [B, N_cam, 3, H, W]`, row-major, f32,
@@ -83,8 +83,9 @@ pub fn load_sample_images(nusc: &NuScenes, index: usize) -> PipelineResult<Vec<R
         .collect()
 }
 
-/// Warps a view's six images into `out`, shape `[N_cam, 3, H, W]` (in parallel over cameras).
-pub fn render_view(view: &ViewPlan, images: &[RgbImage8], norm: &NormalizeConfig, out: &mut [f32]) -> PipelineResult<()> {
+/// Warps a view's six (packed) images into `out`, shape `[N_cam, 3, H, W]` (in parallel over
+/// cameras).
+pub fn render_view(view: &ViewPlan, images: &[PackedImage], norm: &NormalizeConfig, out: &mut [f32]) -> PipelineResult<()> {
     let n = view.rig.cameras.len();
     if images.len() != n || n == 0 || out.len() % n != 0 {
         return Err(PipelineError::Config(format!("render_view: {} images for {n} cameras, output of {}", images.len(), out.len())));
@@ -93,7 +94,7 @@ pub fn render_view(view: &ViewPlan, images: &[RgbImage8], norm: &NormalizeConfig
     out.par_chunks_mut(per)
         .zip(view.rig.cameras.par_iter().zip(view.colors.par_iter()))
         .zip(images.par_iter())
-        .try_for_each(|((o, (cam, color)), img)| warp_normalized(img, &cam.img_aug, cam.image_size, color, norm, o))
+        .try_for_each(|((o, (cam, color)), img)| warp_packed_normalized(img, &cam.img_aug, cam.image_size, color, norm, o))
         .map_err(PipelineError::from)
 }
 
@@ -107,13 +108,27 @@ pub fn build_batch(
     epoch: usize,
     step: usize,
 ) -> PipelineResult<Batch> {
-    let plans: Vec<(SamplePlan, Vec<RgbImage8>)> = samples
+    build_batch_into(nusc, cfg, samples, seed, epoch, step, &|n| vec![0f32; n])
+}
+
+/// [`build_batch`] with the image buffers taken from `alloc(len)` (any initialised buffer of
+/// that length; every value is overwritten).
+pub fn build_batch_into(
+    nusc: &NuScenes,
+    cfg: &PipelineConfig,
+    samples: &[usize],
+    seed: u64,
+    epoch: usize,
+    step: usize,
+    alloc: &(dyn Fn(usize) -> Vec<f32> + Sync),
+) -> PipelineResult<Batch> {
+    let plans: Vec<(SamplePlan, Vec<PackedImage>)> = samples
         .par_iter()
         .map(|&i| {
             let key = AugKey { seed, epoch: epoch as u64, sample: i as u64 };
             let plan = plan_sample(nusc, i, cfg, key)?;
             let images = load_sample_images(nusc, i)?;
-            Ok((plan, images))
+            Ok((plan, images.par_iter().map(PackedImage::new).collect()))
         })
         .collect::<PipelineResult<_>>()?;
     let [w, h] = cfg.image.final_size;
@@ -122,7 +137,10 @@ pub fn build_batch(
     let n_views = if cfg.pair { 2 } else { 1 };
     let mut views = Vec::with_capacity(n_views);
     for v in 0..n_views {
-        let mut data = vec![0f32; b * per_sample];
+        let mut data = alloc(b * per_sample);
+        if data.len() != b * per_sample {
+            data = vec![0f32; b * per_sample];
+        }
         data.par_chunks_mut(per_sample.max(1))
             .zip(plans.par_iter())
             .try_for_each(|(out, (plan, images))| render_view(&plan.views[v], images, &cfg.normalize, out))?;
@@ -142,6 +160,8 @@ struct Inner {
     pipeline: PipelineConfig,
     cfg: LoaderConfig,
     pool: rayon::ThreadPool,
+    /// Image buffers handed back by [`Loader::recycle`], reused by later batches.
+    spare: Mutex<Vec<Vec<f32>>>,
 }
 
 impl Inner {
@@ -166,7 +186,11 @@ impl Inner {
         if step >= self.steps() || lo >= hi {
             return Err(PipelineError::Config(format!("step {step} is past the epoch's {} steps", self.steps())));
         }
-        self.pool.install(|| build_batch(&self.nusc, &self.pipeline, &order[lo..hi], self.cfg.seed, epoch, step))
+        let alloc = |n: usize| -> Vec<f32> {
+            let reused = self.spare.lock().ok().and_then(|mut s| s.iter().position(|v| v.len() == n).map(|i| s.swap_remove(i)));
+            reused.unwrap_or_else(|| vec![0f32; n])
+        };
+        self.pool.install(|| build_batch_into(&self.nusc, &self.pipeline, &order[lo..hi], self.cfg.seed, epoch, step, &alloc))
     }
 }
 
@@ -190,7 +214,21 @@ impl Loader {
             .thread_name(|i| format!("bevcon-loader-{i}"))
             .build()
             .map_err(|e| PipelineError::Worker(format!("cannot start {} threads: {e}", cfg.threads)))?;
-        Ok(Loader { inner: Arc::new(Inner { nusc, samples, pipeline, cfg, pool }) })
+        Ok(Loader { inner: Arc::new(Inner { nusc, samples, pipeline, cfg, pool, spare: Mutex::new(Vec::new()) }) })
+    }
+
+    /// Hands a consumed batch's image buffers back for reuse (saves allocating and
+    /// page-faulting ~13 MB per view and sample at 704x256). Optional; at most a few buffers
+    /// are kept.
+    pub fn recycle(&self, batch: Batch) {
+        if let Ok(mut spare) = self.inner.spare.lock() {
+            let keep = 2 * (self.inner.cfg.prefetch + 2);
+            for v in batch.views {
+                if spare.len() < keep {
+                    spare.push(v.images.data);
+                }
+            }
+        }
     }
 
     /// Steps (batches) per epoch.
