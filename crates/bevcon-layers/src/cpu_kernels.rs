@@ -38,6 +38,26 @@ fn corners<T: Float + WithDType>(x: T, y: T, h: usize, w: usize) -> [(Option<usi
     ]
 }
 
+/// Dot product with 8 independent accumulators (lets the compiler vectorise the reduction,
+/// which a single running sum serialises).
+#[inline]
+fn dot<T: WithDType + Float>(a: &[T], b: &[T]) -> T {
+    let mut acc = [T::zero(); 8];
+    let ca = a.chunks_exact(8);
+    let cb = b.chunks_exact(8);
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut s = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+    for (x, y) in ra.iter().zip(rb) {
+        s += *x * *y;
+    }
+    s
+}
+
 /// Shapes of one deformable-attention call.
 #[derive(Debug, Clone)]
 struct MsdaDims {
@@ -118,11 +138,7 @@ fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[
                             if let Some(pix) = pix {
                                 let key = d.starts[l] + pix;
                                 let row = ((b * nk + key) * nh + h) * hd;
-                                let v = &value[row..row + hd];
-                                let mut dot = T::zero();
-                                for (vv, gg) in v.iter().zip(go) {
-                                    dot += *vv * *gg;
-                                }
+                                let dot = dot(&value[row..row + hd], go);
                                 s_dot += wt * dot;
                                 dx += dwx * dot;
                                 dy += dwy * dot;
