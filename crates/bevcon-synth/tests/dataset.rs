@@ -8,7 +8,6 @@ use glam::{DMat3, DVec3};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 fn tiny(dir: &Path, seed: u64) -> SynthConfig {
     let mut c = SynthConfig::new(dir);
@@ -284,13 +283,11 @@ fn box_of(a: &Value) -> NuBox {
 }
 
 #[test]
-fn tiny_dataset_is_quick_and_num_lidar_pts_counts_the_written_points_in_each_box() {
+fn num_lidar_pts_counts_the_written_points_in_each_box() {
+    // Speed is measured by the benchmark in docs/benchmarks.md, never asserted in a test.
     let d = tempfile::tempdir().unwrap();
     let cfg = tiny(d.path(), 11);
-    let t0 = Instant::now();
     let report = generate(&cfg, &|_| {}).unwrap();
-    let secs = t0.elapsed().as_secs_f64();
-    assert!(secs < 10.0, "1 scene x 3 samples at 160x90 took {secs:.1} s");
     assert_eq!(report.images, 18);
     let v = "v1.0-synth";
     let sds = table(d.path(), v, "sample_data");
