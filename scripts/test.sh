@@ -32,8 +32,19 @@ run() {
   echo "== $*"
   if ! "$@"; then status=1; echo "FAILED: $*"; fi
 }
-run "$PY" scripts/reader_devkit_check.py --python "$PY" --bevcon "$BEVCON"
-for s in scripts/eval_parity.py scripts/synth_devkit_check.py; do
-  if [ -f "$s" ]; then run "$PY" "$s" --python-devkit "$PY" --bevcon "$BEVCON"; fi
-done
+TMP=$(mktemp -d)
+trap 'rm -rf "$TMP"' EXIT
+
+# The reader against the devkit on a hand-made dataset (velocities, projections, 2D boxes).
+run "$PY" scripts/reader_devkit_check.py --bevcon "$BEVCON"
+
+# The synthetic world: the devkit loads it, agrees on velocities, projections, 2D boxes and
+# lidar counts, and evaluates ground-truth predictions to AP 1 on every present class.
+run "$BEVCON" data synth --out "$TMP/synth" --scenes 2 --samples-per-scene 5 --image-size 320x180 --seed 7 --quiet --no-stats
+run "$BEVCON" data check --dataroot "$TMP/synth" --version v1.0-synth --decode
+run "$BEVCON" data dump-annotations --dataroot "$TMP/synth" --version v1.0-synth --out "$TMP/synth-dump.json"
+run "$PY" scripts/synth_devkit_check.py --python "$PY" --dataroot "$TMP/synth" --version v1.0-synth --dump "$TMP/synth-dump.json" --eval
+
+# The evaluation against the devkit on every edge case.
+run "$PY" scripts/eval_parity.py --python-devkit "$PY" --bevcon "$BEVCON"
 exit $status
