@@ -79,7 +79,9 @@ def child(net, steps, warmup, threads):
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.01)
     acc = [0.0] * 4
+    cpu = 0.0
     for step in range(warmup + steps):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         y = model(x)
         loss = loss_fn(y)
@@ -93,9 +95,10 @@ def child(net, steps, warmup, threads):
         f, b, o, tot = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t3 - t0) * 1e3
         print(f"  {net} torch step {step}: fwd {f:.1f} bwd {b:.1f} opt {o:.1f} total {tot:.1f} ms", file=sys.stderr)
         if step >= warmup:
+            cpu += (time.process_time() - c0) * 1e3 / steps
             for i, v in enumerate((f, b, o, tot)):
                 acc[i] += v / steps
-    print(f"RESULT {net} torch {acc[0]:.1f} {acc[1]:.1f} {acc[2]:.1f} {acc[3]:.1f} {peak_rss_mb():.0f} import_rss {import_rss:.0f}")
+    print(f"RESULT {net} torch {acc[0]:.1f} {acc[1]:.1f} {acc[2]:.1f} {acc[3]:.1f} {peak_rss_mb():.0f} import_rss {import_rss:.0f} cpu_ms {cpu:.1f}")
 
 
 def main():
@@ -116,10 +119,10 @@ def main():
         line = next((l for l in out.stdout.splitlines() if l.startswith("RESULT")), f"RESULT {net} torch failed rc={out.returncode}")
         print(line, flush=True)
         rows.append(line.split())
-    print("\n| net | impl | fwd ms | bwd ms | opt ms | total ms/step | peak RSS MB | RSS after import MB |\n|---|---|---|---|---|---|---|---|")
+    print("\n| net | impl | fwd ms | bwd ms | opt ms | total ms/step | peak RSS MB | RSS after import MB | CPU ms/step |\n|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        if len(r) >= 9:
-            print(f"| {r[1]} | torch | {r[3]} | {r[4]} | {r[5]} | {r[6]} | {r[7]} | {r[9]} |")
+        if len(r) >= 11:
+            print(f"| {r[1]} | torch | {r[3]} | {r[4]} | {r[5]} | {r[6]} | {r[7]} | {r[9]} | {r[11]} |")
 
 
 if __name__ == "__main__":

@@ -220,6 +220,28 @@ fn peak_rss_mb() -> f64 {
     s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map(|kb| kb / 1024.0).unwrap_or(f64::NAN)
 }
 
+#[repr(C)]
+struct Timespec {
+    tv_sec: i64,
+    tv_nsec: i64,
+}
+
+extern "C" {
+    fn clock_gettime(clock: i32, tp: *mut Timespec) -> i32;
+}
+
+/// CPU time of the whole process (all threads), ms: on a shared machine a load-robust measure of
+/// the work done (for one thread, what the wall time would be on an idle core).
+fn cpu_ms() -> f64 {
+    let mut t = Timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `t` is a valid, writable timespec; CLOCK_PROCESS_CPUTIME_ID (2) exists on Linux.
+    let rc = unsafe { clock_gettime(2, &mut t) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    t.tv_sec as f64 * 1e3 + t.tv_nsec as f64 / 1e6
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -251,7 +273,9 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         }
     };
     let mut acc = [0f64; 4];
+    let mut cpu = 0f64;
     for step in 0..warmup + steps {
+        let c0 = cpu_ms();
         if step == warmup {
             let _ = k::profile_take();
         }
@@ -274,6 +298,7 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         let tot = ms(t0);
         eprintln!("  {net} {imp:?} step {step}: fwd {f:.1} bwd {b:.1} opt {o:.1} total {tot:.1} ms");
         if step >= warmup {
+            cpu += (cpu_ms() - c0) / steps as f64;
             for (a, v) in acc.iter_mut().zip([f, b, o, tot]) {
                 *a += v / steps as f64;
             }
@@ -289,7 +314,7 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         eprintln!("    {:<32} {:>8.1} ms", "sum of kernels", ours);
         eprintln!("    {:<32} {:>8.1} ms", "rest (candle ops, backprop, optimizer)", acc[3] - ours);
     }
-    println!("RESULT {net} {imp:?} {:.1} {:.1} {:.1} {:.1} {:.0}", acc[0], acc[1], acc[2], acc[3], peak_rss_mb());
+    println!("RESULT {net} {imp:?} {:.1} {:.1} {:.1} {:.1} {:.0} cpu_ms {cpu:.1}", acc[0], acc[1], acc[2], acc[3], peak_rss_mb());
     Ok(())
 }
 
@@ -317,9 +342,9 @@ fn main() -> R<()> {
             rows.insert((net.to_string(), imp.to_string()), line);
         }
     }
-    println!("\n| net | impl | fwd ms | bwd ms | opt ms | total ms/step | peak RSS MB |\n|---|---|---|---|---|---|---|");
+    println!("\n| net | impl | fwd ms | bwd ms | opt ms | total ms/step | peak RSS MB | CPU ms/step |\n|---|---|---|---|---|---|---|---|");
     for ((net, imp), line) in &rows {
-        let f: Vec<&str> = line.split_whitespace().skip(3).collect();
+        let f: Vec<&str> = line.split_whitespace().skip(3).filter(|w| *w != "cpu_ms").collect();
         println!("| {net} | {imp} | {} |", f.join(" | "));
     }
     Ok(())
