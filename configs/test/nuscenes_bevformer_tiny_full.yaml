@@ -103,3 +103,4 @@ eval:
   split: val
   config: detection_cvpr_2019
   plots: true
+  temporal: video

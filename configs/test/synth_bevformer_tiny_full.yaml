@@ -128,3 +128,4 @@ eval:
   split: synth_val
   config: detection_cvpr_2019
   plots: true
+  temporal: video            # the reference's video test mode (prev_bev carried through the scene)

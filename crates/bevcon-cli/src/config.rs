@@ -235,6 +235,18 @@ impl TrainSection {
     }
 }
 
+/// `eval.temporal`: how temporal families run at inference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TemporalInference {
+    /// The reference's video test mode: samples in split order, each frame's final BEV carried
+    /// to the next sample of its scene (families without it use `queue`).
+    #[default]
+    Video,
+    /// Each sample with its `queue_length - 1` latest previous frames, recomputed.
+    Queue,
+}
+
 /// `eval:`: what the final evaluation, validation and `eval-model` use.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -245,11 +257,13 @@ pub struct EvalSection {
     pub config: String,
     /// Draw the evaluation's PNG plots. Default true.
     pub plots: bool,
+    /// Inference of temporal families: `video` (default) or `queue`.
+    pub temporal: TemporalInference,
 }
 
 impl Default for EvalSection {
     fn default() -> Self {
-        EvalSection { split: None, config: "detection_cvpr_2019".into(), plots: true }
+        EvalSection { split: None, config: "detection_cvpr_2019".into(), plots: true, temporal: TemporalInference::Video }
     }
 }
 

@@ -335,3 +335,29 @@ fn pretrained_backbone_weights_are_loaded_strictly_by_prefix() {
     let e = failing(&args);
     assert!(e.contains("train.pretrained") && e.contains("unused (not in `ignore`) [\"bevcon.ins.proj.fc1.bias\"") && e.contains("more"), "{e}");
 }
+
+#[test]
+fn video_inference_carries_the_bev_through_the_scene_and_equals_the_queue_for_two_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let run = s(&tmp.path().join("run"));
+    let temporal = ["--set", "model.bevformer.queue_length=2", "--set", "data.test_batch_size=1"];
+    let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "train.max_steps=3", "--set", "train.final_eval=false"];
+    args.extend(["--set", "train.validation.every_epoch=false", "--set", "bevcon.enabled=false", "--out", &run]);
+    args.extend(temporal);
+    ok(&args);
+    let resolved = s(&tmp.path().join("run/config.yaml"));
+    let (video, queue) = (tmp.path().join("video.json"), tmp.path().join("queue.json"));
+    ok(&["predict", "--quiet", "--config", &resolved, "--checkpoint", &run, "--out", &s(&video)]);
+    ok(&["predict", "--quiet", "--config", &resolved, "--set", "eval.temporal=queue", "--checkpoint", &run, "--out", &s(&queue)]);
+    let (v, q) = (read_results(&video, 500).unwrap().results, read_results(&queue, 500).unwrap().results);
+    let tokens: Vec<&str> = v.sample_tokens().collect();
+    assert_eq!(tokens, q.sample_tokens().collect::<Vec<_>>());
+    assert_eq!(tokens.len(), 6, "one validation scene of 6 samples");
+    // frame 0 has no history in either mode; frame 1 gets frame 0's BEV (computed without
+    // history) in both; from frame 2 on, video mode carries the whole chain
+    assert_eq!(v.get(tokens[0]), q.get(tokens[0]));
+    assert_eq!(v.get(tokens[1]), q.get(tokens[1]));
+    assert!(tokens[2..].iter().any(|t| v.get(t) != q.get(t)), "video mode carried nothing beyond one frame");
+}

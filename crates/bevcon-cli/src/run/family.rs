@@ -9,7 +9,9 @@
 use anyhow::{anyhow, Context};
 use anyhow::{bail, Result};
 use bevcon_core::bevcon::BevconConfig;
-use bevcon_core::detector::Detector;
+use bevcon_core::detector::{Detection, Detector, FrameInput};
+use bevcon_core::view::History;
+use candle_core::Tensor;
 use bevcon_core::ema::EmaTwin;
 use candle_core::Device;
 use candle_nn::VarMap;
@@ -31,10 +33,27 @@ pub struct FamilyInfo {
 /// Every family the CLI knows.
 pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo { name: "bevformer", feature: "bevformer", built: cfg!(feature = "bevformer") }];
 
+/// Video-mode inference (the reference BEVFormer's `video_test_mode`): one frame given the
+/// previous frame's representation, returning this frame's to carry on.
+pub trait VideoPredict {
+    /// Detections of `frame` (`[1, N, 3, H, W]` + rig) and its final representation.
+    fn predict_frame(&self, frame: &FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<Detection>>, Tensor)>;
+}
+
+/// A family's detector as the CLI drives it.
+pub trait FamilyDetector {
+    /// The core detector interface (training, BEVCon, batch inference).
+    fn detector(&self) -> &dyn Detector;
+    /// Video-mode inference, for temporal families that have it.
+    fn video(&self) -> Option<&dyn VideoPredict> {
+        None
+    }
+}
+
 /// A built model.
 pub struct FamilyModel {
     /// The detector (online branch).
-    pub detector: Box<dyn Detector>,
+    pub detector: Box<dyn FamilyDetector>,
     /// Its variables (BatchNorm running statistics included).
     pub varmap: VarMap,
     /// The EMA twin of the image encoder (when built with `with_ema`).
@@ -84,6 +103,23 @@ pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, dev: &D
         bail!("model.{}.num_cams is {}, but the data pipeline yields the {cams} nuScenes cameras", info.name, built.num_cams);
     }
     Ok(built)
+}
+
+#[cfg(feature = "bevformer")]
+impl VideoPredict for bevcon_bevformer::BevFormer {
+    fn predict_frame(&self, frame: &FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<Detection>>, Tensor)> {
+        self.predict_sequential(frame, prev).context("BEVFormer video-mode inference")
+    }
+}
+
+#[cfg(feature = "bevformer")]
+impl FamilyDetector for bevcon_bevformer::BevFormer {
+    fn detector(&self) -> &dyn Detector {
+        self
+    }
+    fn video(&self) -> Option<&dyn VideoPredict> {
+        (self.config().queue_length > 1).then_some(self as &dyn VideoPredict)
+    }
 }
 
 #[cfg(feature = "bevformer")]

@@ -3,7 +3,6 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_core::bevcon::Bevcon;
-use bevcon_core::detector::Detector;
 use bevcon_train::checkpoint::{latest_in, load_into_vars};
 use bevcon_train::{named_vars, TensorMap};
 use candle_core::{DType, Device, Tensor, Var};
@@ -11,7 +10,7 @@ use candle_nn::{VarBuilder, VarMap};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use super::family::{self, FamilyModel};
+use super::family::{self, FamilyDetector, FamilyModel};
 use crate::config::{PretrainedInit, RunConfig};
 
 /// The name prefix of BEVCon's own variables (projection heads) in the model's map.
@@ -36,7 +35,7 @@ pub fn parse_device(s: &str) -> Result<Device> {
 /// every optimised variable (detector + BEVCon heads; not the twin's).
 pub struct TrainModel {
     /// The detector.
-    pub detector: Box<dyn Detector>,
+    pub detector: Box<dyn FamilyDetector>,
     /// BEVCon around it.
     pub bevcon: Bevcon,
     /// The online variables.
@@ -49,7 +48,7 @@ pub struct TrainModel {
 pub fn build_train_model(cfg: &RunConfig, dev: &Device) -> Result<TrainModel> {
     let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, dev)?;
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, dev).pp(BEVCON_PREFIX);
-    let bevcon = Bevcon::new(cfg.bevcon.clone(), detector.as_ref(), &image_channels, ema, vb).context("building BEVCon (bevcon section)")?;
+    let bevcon = Bevcon::new(cfg.bevcon.clone(), detector.detector(), &image_channels, ema, vb).context("building BEVCon (bevcon section)")?;
     Ok(TrainModel { detector, bevcon, varmap, queue_length })
 }
 

@@ -17,13 +17,15 @@
 //!   `cycle.without_rider`; barrier, traffic_cone -> `""`.
 
 use anyhow::{anyhow, bail, Context, Result};
-use bevcon_core::detector::{Detection, Detector};
+use bevcon_core::detector::Detection;
+use bevcon_core::view::History;
 use bevcon_data::boxes::{BevBox, DetectionClass, GlobalBox};
+use bevcon_data::geometry::Pose;
 use bevcon_data::pipeline::SampleMeta;
 use bevcon_data::NuScenes;
 use bevcon_eval::results::{camera_meta, read_results, write_results, Submission};
 use bevcon_eval::{DetectionBox, DetectionConfig, EvalBoxes, EvalOutcome, ResultsFileEval};
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use glam::{DMat4, DVec2, DVec3};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
@@ -31,8 +33,9 @@ use std::sync::Arc;
 
 use super::batch::batch_to_device;
 use super::data::{loader, split_indices};
+use super::family::{FamilyDetector, VideoPredict};
 use super::temporal::PrevFrames;
-use crate::config::{RunConfig, TemporalSampling};
+use crate::config::{RunConfig, TemporalInference, TemporalSampling};
 
 /// Speed above which a box counts as moving (m/s), as mmdet3d's converter.
 pub const MOVING_SPEED: f64 = 0.2;
@@ -87,11 +90,22 @@ pub fn to_detection_box(det: &Detection, bev_aug: &DMat4, meta: &SampleMeta) -> 
     Ok(b)
 }
 
+/// The carried state of video-mode inference: the last frame's representation and where it is.
+struct VideoState {
+    repr: Tensor,
+    sample: usize,
+    bev_to_global: Pose,
+    bev_aug: DMat4,
+}
+
 /// Runs the detector (eval mode) on every sample of `split`, in split order, and returns the
-/// submission (every sample present, possibly with no box). `queue_length` > 1 attaches the
-/// previous frames of each sample (temporal families).
+/// submission (every sample present, possibly with no box). Temporal families
+/// (`queue_length > 1`): with `eval.temporal: video` and a family that has it, samples run one by one and each
+/// frame's representation is carried to the next sample when that sample's predecessor is the
+/// frame (the reference's video test mode); otherwise each sample gets its `queue_length - 1`
+/// latest previous frames.
 pub fn predict_split(
-    detector: &dyn Detector,
+    model: &dyn FamilyDetector,
     queue_length: usize,
     nusc: &Arc<NuScenes>,
     cfg: &RunConfig,
@@ -99,10 +113,20 @@ pub fn predict_split(
     device: &Device,
     show_progress: bool,
 ) -> Result<Submission> {
-    let prev = PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, TemporalSampling::Latest, 0, cfg.data.pad_divisor, device.clone());
+    let video = if queue_length > 1 && cfg.eval.temporal == TemporalInference::Video { model.video() } else { None };
+    let prev = if video.is_some() {
+        None
+    } else {
+        PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, TemporalSampling::Latest, 0, cfg.data.pad_divisor, device.clone())
+    };
     let samples = split_indices(nusc, split, "predict")?;
     let n = samples.len();
-    let ld = loader(nusc, samples, cfg.data.pipeline.test_mode(), cfg.test_loader())?;
+    let mut test_loader = cfg.test_loader();
+    if video.is_some() {
+        test_loader.batch_size = 1;
+    }
+    let ld = loader(nusc, samples, cfg.data.pipeline.test_mode(), test_loader)?;
+    let mut state: Option<VideoState> = None;
     let bar = if show_progress { ProgressBar::new(n as u64) } else { ProgressBar::hidden() };
     if let Ok(style) = ProgressStyle::with_template("predict {elapsed_precise} [{bar:30}] {pos}/{len} samples ({per_sec}, eta {eta})") {
         bar.set_style(style.progress_chars("=> "));
@@ -115,7 +139,10 @@ pub fn predict_split(
             p.attach(&batch, &mut db)?;
         }
         let view = db.views.first().ok_or_else(|| anyhow!("a batch without views"))?;
-        let dets = detector.predict(&view.input).context("model inference")?;
+        let dets = match video {
+            Some(v) => video_step(v, &view.input.current, &db.samples, &batch.views[0].rigs, &mut state, device)?,
+            None => model.detector().predict(&view.input).context("model inference")?,
+        };
         if dets.len() != db.samples.len() {
             bail!("the model returned {} samples' detections for a batch of {}", dets.len(), db.samples.len());
         }
@@ -127,6 +154,35 @@ pub fn predict_split(
     }
     bar.finish_and_clear();
     Ok(Submission { meta: camera_meta(), results })
+}
+
+/// One sample of video-mode inference: the history is the carried state when it is this
+/// sample's predecessor (`prev_to_cur = bev_aug(cur) * inverse(bev_to_global(cur)) *
+/// bev_to_global(prev) * inverse(bev_aug(prev))`), none otherwise (scene start, or a split
+/// whose order skips frames).
+fn video_step(
+    v: &dyn VideoPredict,
+    frame: &bevcon_core::detector::FrameInput,
+    samples: &[SampleMeta],
+    rigs: &[bevcon_data::pipeline::CameraRig],
+    state: &mut Option<VideoState>,
+    device: &Device,
+) -> Result<Vec<Vec<Detection>>> {
+    let (meta, rig) = match (samples, rigs) {
+        ([m], [r]) => (m, r),
+        _ => bail!("video-mode inference needs batches of one sample, got {}", samples.len()),
+    };
+    let history = match state.as_ref() {
+        Some(s) if meta.prev_sample == Some(s.sample) => {
+            let t = rig.bev_aug_matrix * meta.bev_to_global.matrix().inverse() * s.bev_to_global.matrix() * s.bev_aug.inverse();
+            let m = Tensor::from_vec(t.transpose().to_cols_array().map(|x| x as f32).to_vec(), (1, 4, 4), device)?;
+            Some(History { prev: s.repr.clone(), prev_to_cur: m })
+        }
+        _ => None,
+    };
+    let (dets, repr) = v.predict_frame(frame, history.as_ref())?;
+    *state = Some(VideoState { repr, sample: meta.index, bev_to_global: meta.bev_to_global, bev_aug: rig.bev_aug_matrix });
+    Ok(dets)
 }
 
 /// Writes the submission to `path` and reads it back through the eval crate's validating

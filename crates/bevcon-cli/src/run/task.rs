@@ -5,7 +5,6 @@
 
 use anyhow::Context;
 use bevcon_core::bevcon::{Bevcon, PairView};
-use bevcon_core::detector::Detector;
 use bevcon_data::NuScenes;
 use bevcon_eval::DetectionConfig;
 use bevcon_train::{BoxError, LossTerms, StepContext, TensorMap, TrainTask};
@@ -16,6 +15,7 @@ use std::sync::Arc;
 
 use super::batch::DeviceBatch;
 use super::predict::{evaluate_file, predict_split, write_validated};
+use super::family::FamilyDetector;
 use crate::config::RunConfig;
 
 /// The checkpoint set name of the EMA twin.
@@ -42,7 +42,7 @@ pub struct Validator {
 /// Detector + BEVCon as a training task.
 pub struct DetectorTask {
     /// The detector (online branch).
-    pub detector: Box<dyn Detector>,
+    pub detector: Box<dyn FamilyDetector>,
     /// BEVCon (its contrast modules and EMA twin; nothing when off).
     pub bevcon: Bevcon,
     /// Periodic validation, if configured.
@@ -58,7 +58,7 @@ impl TrainTask for DetectorTask {
         let b = batch.views.get(1).unwrap_or(a);
         let va = PairView { input: &a.input, targets: &a.targets, boxes2d: &a.boxes2d };
         let vb = PairView { input: &b.input, targets: &b.targets, boxes2d: &b.boxes2d };
-        let out = self.bevcon.losses(self.detector.as_ref(), &va, &vb)?;
+        let out = self.bevcon.losses(self.detector.detector(), &va, &vb)?;
         Ok(LossTerms::from(out.terms.terms).with_logs(out.logs))
     }
 
