@@ -1,11 +1,16 @@
-# BEVFormer-tiny sized for a 2-core CPU machine and the synthetic dataset (400x225 images).
+# BEVFormer-tiny + BEVCon on the synthetic nuScenes world, sized for a 2-core CPU machine:
+# the main job of README.md.
+#
+#   bevcon train --config configs/synth/bevformer_tiny.yaml --out runs/synth_bevformer_tiny
+#
+# The dataset (10 scenes x 40 samples, 400x225; synth_train 320 samples / synth_val 80) is
+# synthesised into data/synth on first use (~1 min). Schedule: 1 epoch of 320 steps (batch 1),
+# measured at 4-5 s per step on 2 busy cores with BEVCon and the 3-frame queue: ~25-28 min, then
+# the final evaluation on synth_val (~1.5 min). Raise train.epochs for longer runs.
+#
 # Same structure as configs/bevformer_tiny.yaml (R50 bottlenecks, C5 only, one FPN level,
 # 3 encoder layers TSA -> LN -> SCA -> LN -> FFN -> LN, 6 decoder layers, temporal queue);
 # only sizes shrink. Every reduction is stated next to its key.
-#
-# Only the `model:` section is written here. The `data:`, `train:` and `bevcon:` sections are
-# added by the engine's config (another engineer's work); the reference schedule is in
-# configs/bevformer_tiny.yaml.
 model:
   family: bevformer
   bevformer:
@@ -62,3 +67,64 @@ model:
     decode:
       max_num: 300
       post_center_range: [-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]
+data:
+  dataroot: data/synth
+  version: v1.0-synth
+  train_split: synth_train
+  val_split: synth_val
+  pad_divisor: 32            # mmdet3d PadMultiViewImage(size_divisor=32): 200x112 -> 224x128 = model.bevformer.input_hw
+  synth: {scenes: 10, samples_per_scene: 40, width: 400, height: 225, seed: 0, val_fraction: 0.2, jpeg_quality: 90}
+  pipeline:
+    train: true
+    # pair: set automatically from bevcon (two views when BEVCon is active)
+    image:
+      final_size: [200, 112] # 400x225 scaled 0.5 (as tiny scales 1600x900); padded to 224x128
+      # BEVCon's pair needs independent image augmentation per view (paper §IV-B: random
+      # resize, crop, flip, small rotation, photometric); BEVDet's ranges. The BEVFormer
+      # reference alone uses no geometric image augmentation (resize_range [0, 0],
+      # flip_prob 0, rotate_deg [0, 0] reproduce that).
+      resize_range: [-0.06, 0.11]
+      resize_test: 0.0
+      crop_y_range: [0.0, 0.0]
+      flip_prob: 0.5
+      rotate_deg: [-5.4, 5.4]
+      photometric: {enabled: true}
+    bev: {enabled: true, rotate_deg: [-22.5, 22.5], scale: [0.95, 1.05], flip_x_prob: 0.5, flip_y_prob: 0.5, shared: true}
+  loader: {batch_size: 1, shuffle: true, drop_last: false, seed: 0, threads: 2, prefetch: 2}
+  temporal_sampling: reference   # BEVFormer's queue: 2 of the last 3 previous samples (queue_length 3)
+  test_batch_size: 1
+train:
+  epochs: 1                  # REDUCTION: 24 epochs x 28k samples -> 1 epoch x 320 samples (time budget)
+  max_steps: null
+  log_every: 1
+  optimizer:                 # AdamW 2e-4, weight decay 0.01, backbone lr x 0.1 (reference)
+    lr: 2.0e-4
+    weight_decay: 0.01
+    groups:
+      backbone_prefixes: [img_backbone.]
+      backbone_lr_mult: 0.1
+      no_decay_patterns: [".bias", "bn", "norm", "ln"]   # no weight decay on norms and biases
+  schedule:                  # cosine, min lr ratio 1e-3, linear warm-up (ratio 1/3)
+    policy: {type: cosine, min_lr_ratio: 1.0e-3, by_epoch: false}
+    warmup: {iters: 50, ratio: 0.3333333333333333}   # REDUCTION: 500 -> 50 iterations (320-step run)
+  grad_clip: {max_norm: 35.0}
+  checkpoint: {every_n_steps: 100, keep_last: 3, at_end: true}
+  validation: {every_n_steps: 0, every_epoch: false}  # the final evaluation only; every_n_steps: 160 adds one
+                             #   mid-run (predict synth_val, 80 samples, ~1.5 min on 2 cores)
+  final_eval: true
+  seed: 0
+  device: cpu
+bevcon:
+  enabled: true
+  lambda_in: 1.0
+  lambda_pers: 1.0
+  ema_momentum: 0.999
+  ema_train_mode: true
+  proj_dim: 128
+  ins: {pool: roi_align, tau: 0.2, layer_weighting: paper, epsilon: 0.5, multi_layer: true}   # tau 0.2 for ResNet-50
+  pers: {gamma: 0.6, scale_aware: true, tau: 0.2}
+eval:
+  split: synth_val
+  config: detection_cvpr_2019
+  plots: true
+  temporal: video            # the reference's video test mode (prev_bev carried through the scene)

@@ -458,6 +458,24 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_shipped_run_config_loads_and_validates() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut files = vec![root.join("synth/bevformer_tiny.yaml")];
+        for e in std::fs::read_dir(root.join("test")).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "yaml") {
+                files.push(p);
+            }
+        }
+        for f in &files {
+            let loaded = RunConfig::load(f, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+            assert_eq!(loaded.config.model.family, "bevformer", "{}", f.display());
+        }
+        let main = RunConfig::load(&files[0], &[]).unwrap().config;
+        assert!(main.bevcon.enabled, "the main job trains with BEVCon");
+    }
+
+    #[test]
     fn override_creates_missing_sections_and_replaces_values() {
         let mut v: Value = serde_norway::from_str("a: {b: 1}\n").unwrap();
         Override::parse("a.b=2").unwrap().apply(&mut v).unwrap();
