@@ -2,6 +2,7 @@
 """Writes the parity fixtures of crates/bevcon-layers/tests/fixtures/ (torch + torchvision).
 
 Run:  /work/venvs/torch/bin/python scripts/layers_fixtures.py
+(written with torch 2.15.0 and torchvision 0.29.2, CPU; the output is deterministic.)
 Every fixture holds inputs, the reference outputs and the gradients of sum(out * gout) w.r.t. the
 inputs (gout is stored too). All tensors are float32 unless named *_f64.
 ResNet weights are NOT stored: both sides generate them from a counter-based hash (see
