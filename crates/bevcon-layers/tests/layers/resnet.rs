@@ -117,12 +117,20 @@ fn resnet_out_indices_select_stages_and_frozen_stages_get_no_gradient() {
 #[test]
 fn frozen_batchnorm_uses_running_stats_in_training_and_has_no_gradient() {
     let cfg = ResNetConfig { depth: 18, norm: BatchNormConfig::frozen(), ..Default::default() };
-    let w = det_weights(&cfg);
-    let m = build(&cfg, w.clone());
+    let vm = VarMap::new();
+    let m = ResNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    load_into_varmap(&vm, &det_weights(&cfg), "<det>", ResNet::IGNORED_KEYS).unwrap();
     let fx = Fx::load("resnet18.safetensors");
     let c = m.forward_t(&fx.t("r18_x"), true).unwrap();
     // equal to the eval-mode features
     assert_close(&c[3], &fx.t("r18_c5"), 1e-4, 1e-4, "frozen BN in train mode == eval");
+    let g = c[3].sum_all().unwrap().backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    assert!(g.get(data["layer4.1.bn2.weight"].as_tensor()).is_none(), "frozen BN weight got a gradient");
+    assert!(g.get(data["bn1.bias"].as_tensor()).is_none(), "frozen BN bias got a gradient");
+    assert!(g.get(data["layer4.1.conv2.weight"].as_tensor()).is_some(), "convs still train");
+    // and the running statistics did not move
+    assert_close(data["layer4.1.bn2.running_mean"].as_tensor(), &det_tensor("layer4.1.bn2.running_mean", &[512]), 0.0, 0.0, "running mean kept");
 }
 
 #[test]
