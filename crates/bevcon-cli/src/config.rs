@@ -1,4 +1,4 @@
-//! The top-level run config of `bevcon train / predict / eval-model`: one YAML file with the
+//! The top-level run config of `bevcon train / predict / eval`: one YAML file with the
 //! sections `model`, `data`, `train`, `bevcon` and `eval` (see `docs/usage.md`).
 //!
 //! Every struct rejects unknown keys (`deny_unknown_fields`), so a misspelt key is an error
@@ -247,7 +247,7 @@ pub enum TemporalInference {
     Queue,
 }
 
-/// `eval:`: what the final evaluation, validation and `eval-model` use.
+/// `eval:`: what the final evaluation, validation and `eval --checkpoint` use.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalSection {
@@ -428,7 +428,7 @@ impl RunConfig {
         serde_norway::to_string(self).context("serialising the resolved config")
     }
 
-    /// The split evaluated by the final evaluation / `eval-model` default.
+    /// The split evaluated by the final evaluation / `eval --checkpoint` default.
     pub fn eval_split(&self) -> &str {
         self.eval.split.as_deref().unwrap_or(&self.data.val_split)
     }

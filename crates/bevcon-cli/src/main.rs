@@ -40,8 +40,6 @@ enum Command {
     Train(cmd_train::TrainArgs),
     /// Run a trained detector on a split and write a nuScenes results file.
     Predict(cmd_predict::PredictArgs),
-    /// Evaluate a trained detector on a split (predict + evaluate); the model mode of eval.
-    EvalModel(cmd_model_eval::ModelEvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -79,6 +77,5 @@ fn main() -> Result<()> {
         Command::Bench(BenchCommand::Loader(a)) => cmd::render::bench_loader(a),
         Command::Train(a) => cmd_train::run(a),
         Command::Predict(a) => cmd_predict::run(a),
-        Command::EvalModel(a) => cmd_model_eval::run(a),
     }
 }

@@ -1,4 +1,4 @@
-//! End-to-end tests of `bevcon train / predict / eval-model` through the binary, on a small
+//! End-to-end tests of `bevcon train / predict / eval` through the binary, on a small
 //! synthetic dataset and the tiny BEVFormer of `configs/test/bevformer_e2e.yaml` (BEVCon on).
 
 use bevcon_eval::results::read_results;
@@ -154,15 +154,15 @@ fn train_with_bevcon_synthesises_data_trains_validates_and_writes_every_output()
         assert!(b.attribute_name.is_empty() || b.detection_name.attributes().contains(&b.attribute_name));
     }
 
-    // eval-model: predict + evaluate into a folder
+    // eval --config --checkpoint: predict + evaluate into a folder
     let ev = tmp.path().join("eval_model");
-    let out = ok(&["eval-model", "--quiet", "--config", &resolved_cfg, "--checkpoint", &s(&ck), "--out", &s(&ev)]);
+    let out = ok(&["eval", "--quiet", "--config", &resolved_cfg, "--checkpoint", &s(&ck), "--out", &s(&ev)]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("NDS"));
     for f in ["results_nusc.json", "metrics_summary.json", "metrics_details.json", "metrics.json"] {
         assert!(ev.join(f).is_file(), "{f} missing");
     }
     let a: Value = serde_json::from_str(&std::fs::read_to_string(ev.join("metrics.json")).unwrap()).unwrap();
-    assert_eq!(a["nds"], metrics["nds"], "eval-model reproduces the final evaluation");
+    assert_eq!(a["nds"], metrics["nds"], "eval --checkpoint reproduces the final evaluation");
 
     // a second `train` into the same folder without --resume is refused
     let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &format!("data.dataroot={}", s(&data)), "--out", &s(&run)]);

@@ -11,38 +11,79 @@ use bevcon_eval::{DetectionConfig, EvalOutcome, ResultsFileEval};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Arguments of `bevcon eval`.
+/// Arguments of `bevcon eval`. Two modes:
+/// - results file: `--results R --dataroot D --version V --split S --out DIR [--config devkit.json]`;
+/// - model: `--config RUN.yaml --checkpoint K [--split S] --out DIR [--set k=v ...]` (predict
+///   with the checkpoint's weights, then evaluate).
+///
+/// The mode is chosen by `--checkpoint`.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    /// The results JSON ({"meta": ..., "results": {sample_token: [box, ...]}}), ours or any
-    /// other tool's.
+    /// Results-file mode: the results JSON ({"meta": ..., "results": {sample_token: [box,
+    /// ...]}}), ours or any other tool's.
     #[arg(long)]
-    pub results: PathBuf,
-    /// The dataset root (holding VERSION/).
+    pub results: Option<PathBuf>,
+    /// Results-file mode: the dataset root (holding VERSION/).
     #[arg(long)]
-    pub dataroot: PathBuf,
-    /// The version folder name, e.g. v1.0-trainval, v1.0-mini.
+    pub dataroot: Option<PathBuf>,
+    /// Results-file mode: the version folder name, e.g. v1.0-trainval, v1.0-mini.
     #[arg(long, default_value = "v1.0-trainval")]
     pub version: String,
     /// The evaluated split: a predefined name (val, mini_val, ...) or a name in
-    /// DATAROOT/VERSION/splits.json.
-    #[arg(long, default_value = "val")]
-    pub split: String,
-    /// Output folder: metrics_summary.json, metrics_details.json, plots/.
+    /// DATAROOT/VERSION/splits.json. Default: `val` (results-file mode), the config's eval split
+    /// (model mode).
+    #[arg(long)]
+    pub split: Option<String>,
+    /// Output folder: metrics_summary.json, metrics_details.json, plots/ (model mode also
+    /// results_nusc.json and metrics.json).
     #[arg(long)]
     pub out: PathBuf,
-    /// A devkit-format evaluation config JSON (default: the built-in detection_cvpr_2019).
+    /// Results-file mode: a devkit-format evaluation config JSON (default: the built-in
+    /// detection_cvpr_2019). Model mode: the run config YAML (e.g. RUN/config.yaml).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Skip the PNG plots.
+    /// Model mode: the weights (a run folder, a checkpoint root, a step-* folder or a model
+    /// .safetensors).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Model mode: override a run-config value, KEY.PATH=VALUE (VALUE is YAML); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Model mode: no progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Results-file mode: skip the PNG plots.
     #[arg(long)]
     pub no_plots: bool,
 }
 
-/// Runs `bevcon eval`.
+/// Runs `bevcon eval` in the mode its arguments select.
 pub fn run(a: EvalArgs) -> Result<()> {
+    if let Some(checkpoint) = &a.checkpoint {
+        if a.results.is_some() || a.dataroot.is_some() {
+            bail!("bevcon eval: --checkpoint (model mode) takes the dataset from --config; drop --results/--dataroot");
+        }
+        let Some(config) = &a.config else {
+            bail!("bevcon eval: --checkpoint needs --config RUN.yaml (the run config the model was trained with)");
+        };
+        return crate::cmd_model_eval::run(crate::cmd_model_eval::ModelEvalArgs {
+            config: config.clone(),
+            set: a.set.clone(),
+            checkpoint: checkpoint.clone(),
+            split: a.split.clone(),
+            out: a.out.clone(),
+            quiet: a.quiet,
+        });
+    }
+    if !a.set.is_empty() {
+        bail!("bevcon eval: --set applies to the model mode (with --checkpoint) only");
+    }
+    let (Some(results), Some(dataroot)) = (&a.results, &a.dataroot) else {
+        bail!("bevcon eval: give --results R --dataroot D (results-file mode) or --config RUN.yaml --checkpoint K (model mode)");
+    };
+    let split = a.split.clone().unwrap_or_else(|| "val".to_string());
     let start = Instant::now();
-    let outcome = evaluate_results(&a.results, &a.dataroot, &a.version, &a.split, &a.out, a.config.as_deref(), !a.no_plots)?;
+    let outcome = evaluate_results(results, dataroot, &a.version, &split, &a.out, a.config.as_deref(), !a.no_plots)?;
     print!("{}", outcome_text(&outcome));
     println!("Total time (load + evaluate + write): {:.2}s", start.elapsed().as_secs_f64());
     println!("Saved metrics to {}", a.out.display());

@@ -2,8 +2,8 @@
 //! predict + evaluate, writing `DIR/results_nusc.json`, `DIR/metrics_summary.json`,
 //! `DIR/metrics_details.json`, `DIR/plots/` and `DIR/metrics.json` ({"split", "nds", "map"}).
 //!
-//! [`evaluate_model`] is the function `cmd/eval.rs` can call; until it does, the binary exposes
-//! it as `bevcon eval-model`.
+//! `cmd/eval.rs` selects this mode when `--checkpoint` is given; [`evaluate_model`] is the
+//! library-style entry.
 
 use anyhow::{Context, Result};
 use bevcon_eval::pipeline::outcome_text;
@@ -52,7 +52,7 @@ pub fn evaluate_model(cfg: &RunConfig, checkpoint: &Path, split: &str, out: &Pat
     Ok(outcome)
 }
 
-/// Runs `bevcon eval-model`.
+/// Runs the model mode of `bevcon eval`.
 pub fn run(a: ModelEvalArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set)?.config;
     let split = a.split.clone().unwrap_or_else(|| cfg.eval_split().to_string());
