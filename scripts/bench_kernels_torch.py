@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""PyTorch side of the issue-6 kernel benchmark (crates/bevcon-kernels/benches/reference_net.rs).
+"""PyTorch side of the issue-6 kernel benchmark (crates/bevcon-layers/benches/train_step.rs).
 
 Same nets, same step: the reference net (4 stages of conv3x3 s2 + BN + ReLU and a residual block
 of two conv3x3 + BN, channels 32/64/128/256, 1x1 head, MSE loss, AdamW, BN in training mode,

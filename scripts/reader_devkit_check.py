@@ -88,13 +88,19 @@ def main():
     ap.add_argument("--python", help="unused; accepted for symmetry with the other scripts")
     ap.add_argument("--dataroot")
     ap.add_argument("--version", default="v1.0-tiny")
+    ap.add_argument("--write-tiny", help="the built write_tiny example (cargo test builds it at "
+                    "target/debug/examples/write_tiny); default: cargo run it")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         dataroot = args.dataroot
         if dataroot is None:
             dataroot = os.path.join(tmp, "tiny")
-            subprocess.run(["cargo", "run", "-q", "-p", "bevcon-data", "--example", "write_tiny",
-                            "--", dataroot, args.version], check=True)
+            if args.write_tiny:
+                cmd = [args.write_tiny, dataroot, args.version]
+            else:
+                cmd = ["cargo", "run", "-q", "-p", "bevcon-data", "--example", "write_tiny", "--",
+                       dataroot, args.version]
+            subprocess.run(cmd, check=True)
         dump = os.path.join(tmp, "dump.json")
         subprocess.run([args.bevcon, "data", "dump-annotations", "--dataroot", dataroot,
                         "--version", args.version, "--out", dump], check=True)

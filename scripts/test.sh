@@ -36,7 +36,9 @@ TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
 
 # The reader against the devkit on a hand-made dataset (velocities, projections, 2D boxes).
-run "$PY" scripts/reader_devkit_check.py --bevcon "$BEVCON"
+# (`cargo test` built the example with the workspace's features; `cargo run -p` would rebuild
+# dependencies with other features.)
+run "$PY" scripts/reader_devkit_check.py --bevcon "$BEVCON" --write-tiny target/debug/examples/write_tiny
 
 # The synthetic world: the devkit loads it, agrees on velocities, projections, 2D boxes and
 # lidar counts, and evaluates ground-truth predictions to AP 1 on every present class.

@@ -7,6 +7,7 @@ use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::{DenseBev, SceneRepr, ViewOutput};
 use bevcon_layers::losses::{l1_loss, one_hot, sigmoid_focal_loss, FocalConfig, Reduction};
 use bevcon_layers::norm::LayerNorm;
+use bevcon_layers::ops::relu;
 use candle_core::{Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
@@ -45,8 +46,8 @@ impl ClsBranch {
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.ln1.forward(&self.fc0.forward(x)?)?.relu()?;
-        let x = self.ln4.forward(&self.fc3.forward(&x)?)?.relu()?;
+        let x = relu(&self.ln1.forward(&self.fc0.forward(x)?)?)?;
+        let x = relu(&self.ln4.forward(&self.fc3.forward(&x)?)?)?;
         self.fc6.forward(&x)
     }
 }
@@ -68,8 +69,8 @@ impl RegBranch {
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.fc0.forward(x)?.relu()?;
-        let x = self.fc2.forward(&x)?.relu()?;
+        let x = relu(&self.fc0.forward(x)?)?;
+        let x = relu(&self.fc2.forward(&x)?)?;
         self.fc4.forward(&x)
     }
 }

@@ -1,6 +1,7 @@
 //! Small building blocks: a Linear with the reference's initialisations, the mmcv FFN, mmcv's
 //! MultiheadAttention (torch `nn.MultiheadAttention` names), dropout and inverse sigmoid.
 
+use bevcon_layers::ops::relu;
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
@@ -107,7 +108,7 @@ impl Ffn {
     /// `x`: `[B, L, C]` -> `[B, L, C]` (residual included).
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         check_dims(x, "Ffn x", &[usize::MAX, usize::MAX, self.fc1.in_dim])?;
-        let h = dropout(&self.fc1.forward(x)?.relu()?, self.dropout, train)?;
+        let h = dropout(&relu(&self.fc1.forward(x)?)?, self.dropout, train)?;
         let y = dropout(&self.fc2.forward(&h)?, self.dropout, train)?;
         Ok((x + y)?)
     }

@@ -7,7 +7,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::error::{internal_err, param_err, shape_err, Result};
-use crate::util::{contiguous, dispatch_real, kernel_dtype, Real};
+use crate::util::{contiguous, dispatch_real, fused_path, Real};
 
 const CHUNK: usize = 32 * 1024;
 
@@ -78,7 +78,7 @@ impl CustomOp2 for ReluBackward {
 ///
 /// On CPU f32/f64 a CustomOp with a single-pass backward; elsewhere [`relu_composed`].
 pub fn relu(x: &Tensor) -> Result<Tensor> {
-    if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
+    if !fused_path(x) {
         return relu_composed(x);
     }
     Ok(x.apply_op1(ReluOp)?)
@@ -227,7 +227,7 @@ impl CustomOp1 for MaxPoolBackward {
 /// of each window. On CPU f32/f64 a CustomOp; elsewhere [`max_pool2d_composed`].
 pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
     pool_geom("max_pool2d", x.dims(), kernel, stride, padding)?;
-    if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
+    if !fused_path(x) {
         return max_pool2d_composed(x, kernel, stride, padding);
     }
     if x.dims().iter().product::<usize>() > u32::MAX as usize {

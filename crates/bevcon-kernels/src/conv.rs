@@ -6,7 +6,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::error::{param_err, shape_err, KernelError, Result};
-use crate::util::{check_like, contiguous, dispatch_real, inner_par, kernel_dtype, matmul, threads, Real};
+use crate::util::{check_like, contiguous, dispatch_real, inner_par, fused_path, matmul, threads, Real};
 
 /// Bytes of im2col buffer per tile (sized to stay in a core's L2 next to gemm's packing);
 /// `BEVCON_CONV_TILE_KB` overrides it (tuning knob, read once).
@@ -505,7 +505,7 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize,
     const OP: &str = "conv2d";
     let p = ConvParams { stride, padding, dilation, groups };
     let g = check_args(OP, x, weight, bias, p)?;
-    if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
+    if !fused_path(x) {
         return conv2d_composed(x, weight, bias, stride, padding, dilation, groups);
     }
     let y = x.apply_op2(weight, Conv2dOp(p))?;

@@ -26,6 +26,9 @@
 //! AVX-512 micro-kernels (runtime-detected). `BEVCON_KERNELS_PROFILE=1` enables per-op timers
 //! ([`profile_take`]).
 //!
+//! [`with_composed_ops`] makes the dispatching ops take the composed path on the calling thread
+//! (tests of whole networks on both paths; benchmarks).
+//!
 //! All fallible functions return [`Result`] with [`KernelError`], which converts into and from
 //! `candle_core::Error`.
 //!
@@ -60,3 +63,4 @@ pub use norm::{
 };
 pub use optim::{AdamW, AdamWParams};
 pub use profile::{profile_enabled, profile_take};
+pub use util::with_composed_ops;

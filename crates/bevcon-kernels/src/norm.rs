@@ -11,7 +11,7 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, Var};
 use rayon::prelude::*;
 
 use crate::error::{internal_err, param_err, shape_err, KernelError, Result};
-use crate::util::{check_like, contiguous, dispatch_real, kernel_dtype, Real};
+use crate::util::{check_like, contiguous, dispatch_real, fused_path, Real};
 
 /// Elements handled per rayon task at least (keeps tiny chunks from becoming tiny tasks).
 const MIN_TASK_ELEMS: usize = 16 * 1024;
@@ -485,7 +485,7 @@ impl BatchNormMode {
 fn bn_fused(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
     const OP: &str = "batch_norm";
     let (n, c, s) = check_bn(x, running, mode.training, residual)?;
-    if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
+    if !fused_path(x) {
         return bn_composed(x, weight, bias, running, mode, residual, relu);
     }
     let (w, b) = affine_or_identity(OP, x, weight, bias, c)?;
@@ -730,7 +730,7 @@ fn check_gn(x: &Tensor, groups: usize) -> Result<usize> {
 /// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
 pub fn group_norm(x: &Tensor, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let c = check_gn(x, groups)?;
-    if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
+    if !fused_path(x) {
         return group_norm_composed(x, groups, weight, bias, eps);
     }
     let (w, b) = affine_or_identity("group_norm", x, weight, bias, c)?;
@@ -884,7 +884,7 @@ fn check_ln(x: &Tensor) -> Result<usize> {
 /// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
 pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let d = check_ln(x)?;
-    if !(x.device().is_cpu() && kernel_dtype(x.dtype())) {
+    if !fused_path(x) {
         return layer_norm_composed(x, weight, bias, eps);
     }
     let (w, b) = affine_or_identity("layer_norm", x, weight, bias, d)?;

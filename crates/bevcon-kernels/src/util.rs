@@ -32,6 +32,34 @@ pub(crate) fn kernel_dtype(dt: DType) -> bool {
     matches!(dt, DType::F32 | DType::F64)
 }
 
+thread_local! {
+    /// Set by [`with_composed_ops`]: the dispatching functions take the composed path.
+    static FORCE_COMPOSED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether a dispatching op called on this thread runs its fused CPU kernel for `t`: CPU,
+/// f32/f64, and not inside [`with_composed_ops`].
+pub(crate) fn fused_path(t: &Tensor) -> bool {
+    t.device().is_cpu() && kernel_dtype(t.dtype()) && !FORCE_COMPOSED.with(|f| f.get())
+}
+
+/// Runs `f` with every dispatching op of this crate called on this thread taking its composed
+/// candle-op path (the path other devices take), also on the CPU. For tests that check a whole
+/// network agrees on both paths, and for benchmarks of the composed path. The decision is made
+/// when an op is called (on the calling thread), so backward passes of ops built inside `f` use
+/// the path they were built with. Nests; restores the previous setting when `f` returns or
+/// panics.
+pub fn with_composed_ops<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            FORCE_COMPOSED.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(FORCE_COMPOSED.with(|c| c.replace(true)));
+    f()
+}
+
 /// Number of worker threads (rayon's global pool, sized by `RAYON_NUM_THREADS`).
 pub(crate) fn threads() -> usize {
     rayon::current_num_threads().max(1)

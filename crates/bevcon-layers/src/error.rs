@@ -8,6 +8,9 @@ pub enum LayerError {
     /// An error raised by candle itself (device, dtype, shape arithmetic inside an op).
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+    /// An error raised by a `bevcon_kernels` op (bad argument, or candle inside the kernel).
+    #[error("kernel: {0}")]
+    Kernel(#[from] bevcon_kernels::KernelError),
     /// An input tensor does not have the shape a forward expects.
     #[error("{op}: expected {arg} of shape {expected}, got {got:?}")]
     Shape {

@@ -157,7 +157,7 @@ impl Fpn {
                     outs.push(Some(conv(used)?.forward(&src)?));
                     for i in used + 1..self.cfg.num_outs {
                         let prev = last_out(&outs)?;
-                        let prev = if self.cfg.relu_before_extra_convs { prev.relu()? } else { prev };
+                        let prev = if self.cfg.relu_before_extra_convs { crate::ops::relu(&prev)? } else { prev };
                         outs.push(Some(conv(i)?.forward(&prev)?));
                     }
                 }
@@ -254,13 +254,13 @@ impl FpnLss {
             return Err(shape_err("FpnLss", "feats[high]", format!("(B, C_high, {}/{s}, {}/{s})", ld[2], ld[3]), hd));
         }
         let x = Tensor::cat(&[lo, &up], 1)?;
-        let x = self.b1.forward_t(&self.c0.forward(&x)?, train)?.relu()?;
-        let mut x = self.b4.forward_t(&self.c3.forward(&x)?, train)?.relu()?;
+        let x = self.b1.forward_relu_t(&self.c0.forward(&x)?, None, train)?;
+        let mut x = self.b4.forward_relu_t(&self.c3.forward(&x)?, None, train)?;
         if let Some((c1, b2, c4)) = &self.up2 {
             let (_, _, h, w) = x.dims4()?;
             let e = self.cfg.extra_upsample;
             x = upsample_bilinear(&x, h * e, w * e, true)?;
-            x = b2.forward_t(&c1.forward(&x)?, train)?.relu()?;
+            x = b2.forward_relu_t(&c1.forward(&x)?, None, train)?;
             x = c4.forward(&x)?;
         }
         Ok(x)

@@ -1,6 +1,7 @@
 //! Normalisation layers: BatchNorm2d with PyTorch's running-statistics update, and a LayerNorm
-//! module built on the composed [`crate::ops::layer_norm`].
+//! module on [`crate::ops::layer_norm`]; both run `bevcon_kernels`' fused CPU kernels on the CPU.
 
+use bevcon_kernels::{BatchNormMode, RunningStats};
 use candle_core::{Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -99,38 +100,37 @@ impl BatchNorm2d {
 
     /// `x`: (N, C, H, W) -> (N, C, H, W). With `train` (and not `norm_eval`), normalises with the
     /// batch statistics (biased variance) and updates the running statistics with the unbiased
-    /// variance, exactly as PyTorch; otherwise uses the running statistics.
+    /// variance, exactly as PyTorch; otherwise uses the running statistics. On the CPU (f32/f64)
+    /// a fused kernel (one statistics pass, one normalisation pass, fused backward), elsewhere
+    /// composed candle ops (`bevcon_kernels::batch_norm`).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_impl(x, train, None, false)
+    }
+
+    /// `relu(bn(x) + residual)` (`residual`: the shape of `x`, or `None` for `relu(bn(x))`) as one
+    /// fused op on the CPU: one pass forward, one op backward, one activation kept instead of
+    /// three. `x`: (N, C, H, W) -> (N, C, H, W). Same statistics rules as [`Self::forward_t`].
+    pub fn forward_relu_t(&self, x: &Tensor, residual: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        if let Some(r) = residual {
+            if r.dims() != x.dims() {
+                return Err(shape_err("BatchNorm2d", "residual", format!("{:?} (the shape of x)", x.dims()), r.dims()));
+            }
+        }
+        self.forward_impl(x, train, residual, true)
+    }
+
+    fn forward_impl(&self, x: &Tensor, train: bool, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         let d = check_rank("BatchNorm2d", "x", x, 4, "(N, C, H, W)")?;
         if d[1] != self.channels {
             return Err(shape_err("BatchNorm2d", "x", format!("(N, {}, H, W)", self.channels), d));
         }
-        let c = self.channels;
         let (w, b) = if self.cfg.requires_grad { (self.weight.clone(), self.bias.clone()) } else { (self.weight.detach(), self.bias.detach()) };
-        if train && !self.cfg.norm_eval {
-            let n = d[0] * d[2] * d[3];
-            let mean = x.mean_keepdim(3)?.mean_keepdim(2)?.mean_keepdim(0)?; // (1, C, 1, 1)
-            let xc = x.broadcast_sub(&mean)?;
-            let var = xc.sqr()?.mean_keepdim(3)?.mean_keepdim(2)?.mean_keepdim(0)?;
-            let inv = (var.clone() + self.cfg.eps)?.sqrt()?.recip()?;
-            let scale = inv.broadcast_mul(&w.reshape((1, c, 1, 1))?)?;
-            let y = xc.broadcast_mul(&scale)?.broadcast_add(&b.reshape((1, c, 1, 1))?)?;
-            // Running statistics (no graph): unbiased variance, momentum m.
-            let m = self.cfg.momentum;
-            let bm = mean.detach().flatten_all()?.to_dtype(self.running_mean.dtype())?;
-            let unb = if n > 1 { n as f64 / (n as f64 - 1.0) } else { 1.0 };
-            let bv = (var.detach().flatten_all()? * unb)?.to_dtype(self.running_var.dtype())?;
-            let nm = ((self.running_mean.as_tensor().detach() * (1.0 - m))? + (bm * m)?)?;
-            let nv = ((self.running_var.as_tensor().detach() * (1.0 - m))? + (bv * m)?)?;
-            self.running_mean.set(&nm)?;
-            self.running_var.set(&nv)?;
-            Ok(y)
+        let mode = BatchNormMode { training: train && !self.cfg.norm_eval, momentum: self.cfg.momentum, eps: self.cfg.eps };
+        let running = Some(RunningStats { mean: &self.running_mean, var: &self.running_var });
+        if relu {
+            Ok(bevcon_kernels::batch_norm_relu(x, Some(&w), Some(&b), running, mode, residual)?)
         } else {
-            let rm = self.running_mean.as_tensor().detach().to_dtype(x.dtype())?;
-            let rv = self.running_var.as_tensor().detach().to_dtype(x.dtype())?;
-            let scale = (rv + self.cfg.eps)?.sqrt()?.recip()?.mul(&w)?;
-            let shift = b.sub(&rm.mul(&scale)?)?;
-            Ok(x.broadcast_mul(&scale.reshape((1, c, 1, 1))?)?.broadcast_add(&shift.reshape((1, c, 1, 1))?)?)
+            Ok(bevcon_kernels::batch_norm(x, Some(&w), Some(&b), running, mode.training, mode.momentum, mode.eps)?)
         }
     }
 }

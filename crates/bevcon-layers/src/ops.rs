@@ -5,18 +5,24 @@
 //!
 //! Everything here is composed from candle ops with a correct backward (arithmetic, reductions,
 //! `narrow`, `reshape`, `index_select`, `where_cond`, `conv2d` at exact sizes), so it runs on any
-//! device and in any float dtype.
+//! device and in any float dtype. Convolution, max pooling, layer norm and ReLU dispatch to
+//! `bevcon_kernels`: fused CPU kernels on the CPU (f32/f64), those kernels' composed-op twins
+//! elsewhere.
 
-use candle_core::{DType, Device, Tensor, D};
+use candle_core::{Device, Tensor, D};
 
 use crate::error::{check_rank, config_err, shape_err, Result};
 
-/// Layer normalisation over the last dimension, composed so that gradients reach the input, the
-/// weight and the bias (candle's fused `layer_norm` has no backward).
+/// Layer normalisation over the last dimension with gradients to the input, the weight and the
+/// bias (candle's fused `layer_norm` has no backward): `bevcon_kernels::layer_norm`, a fused
+/// per-row kernel on the CPU, composed candle ops elsewhere.
 ///
 /// `x`: (..., C); `weight`, `bias`: (C). Output: same shape as `x`.
 /// `y = (x - mean) / sqrt(var + eps) * weight + bias` with the biased variance, as PyTorch.
 pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
+    if x.rank() == 0 {
+        return Err(shape_err("layer_norm", "x", "(..., C)", x.dims()));
+    }
     let c = x.dim(D::Minus1)?;
     for (name, t) in [("weight", weight), ("bias", bias)] {
         if let Some(t) = t {
@@ -25,17 +31,7 @@ pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, ep
             }
         }
     }
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    let mut y = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
-    if let Some(w) = weight {
-        y = y.broadcast_mul(w)?;
-    }
-    if let Some(b) = bias {
-        y = y.broadcast_add(b)?;
-    }
-    Ok(y)
+    Ok(bevcon_kernels::layer_norm(x, weight, bias, eps)?)
 }
 
 /// Numerically stable softmax over dimension `dim`, with a real backward (candle's
@@ -155,104 +151,41 @@ pub fn upsample_bilinear(x: &Tensor, out_h: usize, out_w: usize, align_corners: 
     lerp_axis(&y, 3, out_w, align_corners)
 }
 
-/// Pads the last two dims of an NCHW tensor with a constant (left/right, top/bottom).
-fn pad_hw_const(x: &Tensor, top: usize, bottom: usize, left: usize, right: usize, value: f64) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let dev = x.device();
-    let dt = x.dtype();
-    let mut y = x.clone();
-    if left + right > 0 {
-        let mut parts = Vec::new();
-        if left > 0 {
-            parts.push(Tensor::full(value, (n, c, h, left), dev)?.to_dtype(dt)?);
-        }
-        parts.push(y.clone());
-        if right > 0 {
-            parts.push(Tensor::full(value, (n, c, h, right), dev)?.to_dtype(dt)?);
-        }
-        y = Tensor::cat(&parts, 3)?;
-    }
-    let w2 = w + left + right;
-    if top + bottom > 0 {
-        let mut parts = Vec::new();
-        if top > 0 {
-            parts.push(Tensor::full(value, (n, c, top, w2), dev)?.to_dtype(dt)?);
-        }
-        parts.push(y.clone());
-        if bottom > 0 {
-            parts.push(Tensor::full(value, (n, c, bottom, w2), dev)?.to_dtype(dt)?);
-        }
-        y = Tensor::cat(&parts, 2)?;
-    }
-    Ok(y)
-}
-
-/// Max pooling over k x k windows with stride `stride` and `padding` (padded with -inf, as
+/// Max pooling over k x k windows with stride `stride` and `padding` (padding never wins, as
 /// PyTorch), floor mode, equal to `F.max_pool2d(x, k, stride, padding)`, forward and
 /// backward: the gradient of each output goes to the first maximum of its window in row-major
 /// order (PyTorch's tie rule). candle's `max_pool2d` has a backward only for kernel == stride.
+/// On the CPU (f32/f64) this is `bevcon_kernels`' fused arg-max kernel; on other devices its
+/// composed-op path.
 ///
 /// `x`: (N, C, H, W). Output: (N, C, Ho, Wo), `Ho = (H + 2p - k) / s + 1`.
 pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
     let d = check_rank("max_pool2d", "x", x, 4, "(N, C, H, W)")?;
-    let (n, c, h, w) = (d[0], d[1], d[2], d[3]);
+    let (h, w) = (d[2], d[3]);
     if kernel == 0 || stride == 0 || 2 * padding > kernel {
         return Err(config_err("max_pool2d", format!("kernel {kernel}, stride {stride}, padding {padding}")));
     }
     if h + 2 * padding < kernel || w + 2 * padding < kernel {
         return Err(shape_err("max_pool2d", "x", format!("H, W >= {}", kernel - 2 * padding), d));
     }
-    let ho = (h + 2 * padding - kernel) / stride + 1;
-    let wo = (w + 2 * padding - kernel) / stride + 1;
-    let extra = kernel.div_ceil(stride);
-    // Padded size s * (Ho + extra) covers every window; rows past the input are -inf.
-    let hp = stride * (ho + extra);
-    let wp = stride * (wo + extra);
-    let xp = pad_hw_const(x, padding, hp.saturating_sub(h + padding), padding, wp.saturating_sub(w + padding), f64::NEG_INFINITY)?;
-    let xp = xp.narrow(2, 0, hp)?.narrow(3, 0, wp)?;
-    let xr = xp.reshape((n, c, ho + extra, stride, wo + extra, stride))?;
-    let mut wins = Vec::with_capacity(kernel * kernel);
-    for di in 0..kernel {
-        for dj in 0..kernel {
-            let v = xr
-                .narrow(2, di / stride, ho)?
-                .narrow(3, di % stride, 1)?
-                .narrow(4, dj / stride, wo)?
-                .narrow(5, dj % stride, 1)?
-                .reshape((n, c, ho, wo))?;
-            wins.push(v);
-        }
-    }
-    // Forward value: the max (no graph); then route through the first window equal to it.
-    let mut m = wins[0].detach();
-    for v in &wins[1..] {
-        m = m.maximum(&v.detach())?;
-    }
-    let zeros = m.zeros_like()?;
-    let mut taken = m.zeros_like()?.to_dtype(DType::U8)?;
-    let mut out: Option<Tensor> = None;
-    for v in &wins {
-        let eq = v.detach().eq(&m)?;
-        // hit = eq & !taken
-        let hit = eq.gt(&taken)?;
-        taken = taken.maximum(&hit)?;
-        let term = hit.where_cond(v, &zeros)?;
-        out = Some(match out {
-            None => term,
-            Some(o) => (o + term)?,
-        });
-    }
-    out.ok_or_else(|| config_err("max_pool2d", "empty kernel"))
+    Ok(bevcon_kernels::max_pool2d(x, kernel, stride, padding)?)
 }
 
-/// 2-D convolution whose backward works for every input size and stride: the input is padded
-/// explicitly and cropped to the rows/columns the kernel actually reaches, so candle's
-/// transposed-conv backward never needs an output padding (it gets it wrong when H and W have
-/// different parity).
+/// ReLU with PyTorch's gradient (1 where x > 0, else 0; candle's own `relu` passes the gradient
+/// at exactly 0). Any shape. On the CPU (f32/f64) a fused single-pass kernel
+/// (`bevcon_kernels::relu`), elsewhere composed.
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    Ok(bevcon_kernels::relu(x)?)
+}
+
+/// 2-D convolution (cross-correlation, zero padding) with a backward that works for every
+/// input size and stride (candle's own stride-2 backward is wrong when H and W differ in parity).
+/// On the CPU (f32/f64) it runs `bevcon_kernels::conv2d`: im2col + GEMM forward, GEMM weight
+/// gradient, GEMM + col2im input gradient; on other devices its composed-op path (explicit
+/// padding, cropped to what the kernel reaches, then candle's `conv2d`).
 ///
 /// `x`: (N, Cin, H, W); `weight`: (Cout, Cin / groups, kh, kw); `bias`: (Cout).
 /// Output: (N, Cout, Ho, Wo) with `Ho = (H + 2p - d (kh - 1) - 1) / s + 1`, as `F.conv2d`.
-/// kh must equal kw (candle's conv2d takes one padding/stride/dilation for both axes).
 pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize, groups: usize) -> Result<Tensor> {
     let d = check_rank("conv2d", "x", x, 4, "(N, Cin, H, W)")?;
     let wd = check_rank("conv2d", "weight", weight, 4, "(Cout, Cin/groups, kh, kw)")?;
@@ -261,38 +194,18 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize,
     if groups == 0 || d[1] != cin_g * groups || cout % groups != 0 {
         return Err(shape_err("conv2d", "x", format!("(N, {}, H, W) for groups {groups}", cin_g * groups), d));
     }
+    if stride == 0 || dilation == 0 || kh == 0 || kw == 0 {
+        return Err(config_err("conv2d", format!("kernel {kh}x{kw}, stride {stride}, dilation {dilation}")));
+    }
     let ext_h = dilation * (kh - 1) + 1;
     let ext_w = dilation * (kw - 1) + 1;
     if h + 2 * padding < ext_h || w + 2 * padding < ext_w {
         return Err(shape_err("conv2d", "x", format!("H + 2p >= {ext_h}, W + 2p >= {ext_w}"), d));
     }
-    if kh != kw {
-        return Err(config_err("conv2d", format!("non-square kernel {kh}x{kw} is not supported")));
-    }
-    let ho = (h + 2 * padding - ext_h) / stride + 1;
-    let wo = (w + 2 * padding - ext_w) / stride + 1;
-    let y = if kh == kw && (stride == 1 || ((h + 2 * padding - ext_h) % stride == 0 && (w + 2 * padding - ext_w) % stride == 0)) {
-        // Exact sizes: candle's conv2d and its backward are right.
-        x.conv2d(weight, padding, stride, dilation, groups)?
-    } else {
-        // Pad explicitly, then crop to what the kernel reaches: (Ho - 1) s + ext.
-        let hu = (ho - 1) * stride + ext_h;
-        let wu = (wo - 1) * stride + ext_w;
-        let xp = pad_hw_const(x, padding, padding, padding, padding, 0.0)?;
-        let xp = xp.narrow(2, 0, hu)?.narrow(3, 0, wu)?;
-        if kh == kw {
-            xp.conv2d(weight, 0, stride, dilation, groups)?
-        } else {
-            return Err(config_err("conv2d", format!("non-square kernel {kh}x{kw} is not supported")));
-        }
-    };
-    match bias {
-        None => Ok(y),
-        Some(b) => {
-            if b.dims() != [cout] {
-                return Err(shape_err("conv2d", "bias", format!("({cout})"), b.dims()));
-            }
-            Ok(y.broadcast_add(&b.reshape((1, cout, 1, 1))?)?)
+    if let Some(b) = bias {
+        if b.dims() != [cout] {
+            return Err(shape_err("conv2d", "bias", format!("({cout})"), b.dims()));
         }
     }
+    Ok(bevcon_kernels::conv2d(x, weight, bias, stride, padding, dilation, groups)?)
 }

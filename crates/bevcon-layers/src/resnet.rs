@@ -211,19 +211,19 @@ impl ResBlock {
         if d.len() != 4 || d[1] != cin {
             return Err(shape_err("ResBlock", "x", format!("(N, {cin}, H, W)"), d));
         }
-        let mut y = x.clone();
-        let last = self.convs.len() - 1;
-        for (i, (c, b)) in self.convs.iter().zip(self.bns.iter()).enumerate() {
-            y = b.forward_t(&c.forward(&y)?, train)?;
-            if i < last {
-                y = y.relu()?;
-            }
-        }
         let id = match &self.downsample {
             Some((c, b)) => b.forward_t(&c.forward(x)?, train)?,
             None => x.clone(),
         };
-        Ok((y + id)?.relu()?)
+        let mut y = x.clone();
+        let last = self.convs.len() - 1;
+        for (i, (c, b)) in self.convs.iter().zip(self.bns.iter()).enumerate() {
+            // relu(bn(conv(y))) inside the block, relu(bn(conv(y)) + identity) at its end: one
+            // fused op each on the CPU.
+            let residual = if i == last { Some(&id) } else { None };
+            y = b.forward_relu_t(&c.forward(&y)?, residual, train)?;
+        }
+        Ok(y)
     }
 
     /// Every BatchNorm of the block (for checkpointing / EMA of buffers).
@@ -308,7 +308,7 @@ impl ResNet {
         if d.len() != 4 || d[1] != self.cfg.in_channels {
             return Err(shape_err("ResNet", "x", format!("(N, {}, H, W)", self.cfg.in_channels), d));
         }
-        let mut y = self.bn1.forward_t(&self.conv1.forward(x)?, train)?.relu()?;
+        let mut y = self.bn1.forward_relu_t(&self.conv1.forward(x)?, None, train)?;
         y = crate::ops::max_pool2d(&y, 3, 2, 1)?;
         let mut outs = vec![None; 4];
         for (s, blocks) in self.stages.iter().enumerate() {
@@ -435,13 +435,12 @@ impl BevResNet {
         let mut outs = Vec::new();
         for (i, st) in self.stages.iter().enumerate() {
             for b in st {
-                let h = b.bn1.forward_t(&b.conv1.forward(&y)?, train)?.relu()?;
-                let h = b.bn2.forward_t(&b.conv2.forward(&h)?, train)?;
+                let h = b.bn1.forward_relu_t(&b.conv1.forward(&y)?, None, train)?;
                 let id = match &b.downsample {
                     Some(c) => c.forward(&y)?,
                     None => y.clone(),
                 };
-                y = (h + id)?.relu()?;
+                y = b.bn2.forward_relu_t(&b.conv2.forward(&h)?, Some(&id), train)?;
             }
             if self.cfg.out_indices.contains(&i) {
                 outs.push(y.clone());

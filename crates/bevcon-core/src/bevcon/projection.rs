@@ -45,7 +45,7 @@ impl ProjectionHead {
     /// `x`: `(M, C)` -> `(M, out)` (not normalised).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         expect_dims(x, "ProjectionHead input", &[usize::MAX, self.cfg.in_dim])?;
-        let h = self.fc1.forward(x)?.relu()?;
+        let h = bevcon_layers::ops::relu(&self.fc1.forward(x)?)?;
         Ok(self.fc2.forward(&h)?)
     }
 }

@@ -57,3 +57,24 @@ fn max_pool2d_gradient_matches_finite_differences_and_composed_path() -> R<()> {
     assert!(matches!(max_pool2d(&x.flatten_all()?, 3, 2, 1), Err(KernelError::Shape { .. })));
     Ok(())
 }
+
+#[test]
+fn with_composed_ops_makes_the_dispatching_op_take_the_composed_path_on_this_thread_only() -> R<()> {
+    // A window of equal values tells the paths apart: the fused kernel sends the gradient to the
+    // first maximum (PyTorch), the composed path's `maximum` backward shares it among the ties.
+    let x = Var::from_tensor(&Tensor::ones((1, 1, 2, 2), DType::F32, &candle_core::Device::Cpu)?)?;
+    let grad = |composed: bool| -> R<Vec<f32>> {
+        let f = || max_pool2d(x.as_tensor(), 2, 2, 0);
+        let y = if composed { bevcon_kernels::with_composed_ops(f)? } else { f()? };
+        let g = y.sum_all()?.backward()?;
+        Ok(g.get(x.as_tensor()).ok_or("no grad")?.flatten_all()?.to_vec1::<f32>()?)
+    };
+    assert_eq!(grad(false)?, vec![1.0, 0.0, 0.0, 0.0]);
+    let composed = grad(true)?;
+    assert_ne!(composed, vec![1.0, 0.0, 0.0, 0.0], "composed path taken inside with_composed_ops");
+    let direct = max_pool2d_composed(x.as_tensor(), 2, 2, 0)?.sum_all()?.backward()?;
+    assert_eq!(composed, direct.get(x.as_tensor()).ok_or("no grad")?.flatten_all()?.to_vec1::<f32>()?);
+    // The setting is restored after the closure.
+    assert_eq!(grad(false)?, vec![1.0, 0.0, 0.0, 0.0]);
+    Ok(())
+}

@@ -8,3 +8,4 @@ mod sampling;
 mod roi;
 mod losses;
 mod resnet;
+mod paths;

@@ -1,9 +1,10 @@
-//! Training-step benchmark: the issue-6 reference net and ResNet-50, built with this crate's
-//! kernels ("ours") and with candle's stock ops ("stock": `Tensor::conv2d`, composed BatchNorm,
-//! candle `relu`, composed max pool, `candle_nn::AdamW`), in one binary. Ours fuses
-//! BatchNorm + (residual add) + ReLU into one op and uses this crate's fused AdamW.
+//! Training-step benchmark (issue 6): the reference net and ResNet-50, built with this crate's
+//! layers ("ours": `Conv2d`, `BatchNorm2d::forward_relu_t`, `ResNet`, which run `bevcon_kernels`'
+//! fused CPU kernels by default, and `bevcon_kernels::AdamW`) and with candle's stock ops
+//! ("stock": `Tensor::conv2d`, composed BatchNorm, candle `relu`, composed max pool,
+//! `candle_nn::AdamW`), in one binary. The PyTorch side is `scripts/bench_kernels_torch.py`.
 //!
-//! `cargo bench -p bevcon-kernels --bench reference_net -- [--nets ref,resnet50] [--impls ours,stock]
+//! `cargo bench -p bevcon-layers --bench train_step -- [--nets ref,resnet50] [--impls ours,stock]
 //! [--steps N] [--warmup N]`
 //!
 //! Every (net, impl) runs in its own child process (so each peak RSS is its own); the parent
@@ -15,8 +16,11 @@ use std::process::Command;
 use std::time::Instant;
 
 use bevcon_kernels as k;
+use bevcon_layers::conv::{Conv2d, Conv2dConfig};
+use bevcon_layers::norm::{BatchNorm2d, BatchNormConfig};
+use bevcon_layers::resnet::{ResNet, ResNetConfig};
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
 type R<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 type StepFn = Box<dyn FnMut(&candle_core::backprop::GradStore) -> R<()>>;
@@ -27,8 +31,8 @@ enum Imp {
     Stock,
 }
 
+/// Parameters of the stock nets (plain `Var`s).
 struct Ctx {
-    imp: Imp,
     vars: Vec<Var>,
 }
 
@@ -60,11 +64,8 @@ struct Conv {
 }
 
 impl Conv {
-    fn fwd(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
-        Ok(match imp {
-            Imp::Ours => k::conv2d(x, self.w.as_tensor(), None, self.stride, self.pad, 1, 1)?,
-            Imp::Stock => x.conv2d(self.w.as_tensor(), self.pad, self.stride, 1, 1)?,
-        })
+    fn fwd(&self, x: &Tensor) -> R<Tensor> {
+        Ok(x.conv2d(self.w.as_tensor(), self.pad, self.stride, 1, 1)?)
     }
 }
 
@@ -76,45 +77,23 @@ struct Bn {
 }
 
 impl Bn {
-    fn fwd(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
+    fn fwd(&self, x: &Tensor) -> R<Tensor> {
         let run = Some(k::RunningStats { mean: &self.rm, var: &self.rv });
-        let (w, b) = (Some(self.w.as_tensor()), Some(self.b.as_tensor()));
-        Ok(match imp {
-            Imp::Ours => k::batch_norm(x, w, b, run, true, 0.1, 1e-5)?,
-            Imp::Stock => k::batch_norm_composed(x, w, b, run, true, 0.1, 1e-5)?,
-        })
+        Ok(k::batch_norm_composed(x, Some(self.w.as_tensor()), Some(self.b.as_tensor()), run, true, 0.1, 1e-5)?)
     }
-}
-
-impl Bn {
-    /// `relu(bn(x) [+ residual])`: one fused op for ours, three stock ops otherwise.
-    fn fwd_relu(&self, imp: Imp, x: &Tensor, residual: Option<&Tensor>) -> R<Tensor> {
-        match imp {
-            Imp::Ours => {
-                let run = Some(k::RunningStats { mean: &self.rm, var: &self.rv });
-                Ok(k::batch_norm_relu(x, Some(self.w.as_tensor()), Some(self.b.as_tensor()), run, k::BatchNormMode::TRAIN, residual)?)
-            }
-            Imp::Stock => {
-                let y = self.fwd(imp, x)?;
-                let y = match residual {
-                    Some(r) => (y + r)?,
-                    None => y,
-                };
-                relu(imp, &y)
-            }
-        }
+    /// `relu(bn(x) [+ residual])` as three stock ops.
+    fn fwd_relu(&self, x: &Tensor, residual: Option<&Tensor>) -> R<Tensor> {
+        let y = self.fwd(x)?;
+        let y = match residual {
+            Some(r) => (y + r)?,
+            None => y,
+        };
+        Ok(y.relu()?)
     }
-}
-
-fn relu(imp: Imp, x: &Tensor) -> R<Tensor> {
-    Ok(match imp {
-        Imp::Ours => k::relu(x)?,
-        Imp::Stock => x.relu()?,
-    })
 }
 
 trait Net {
-    fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor>;
+    fn forward(&self, x: &Tensor) -> R<Tensor>;
 }
 
 /// 4 stages of (conv3x3 s2 + BN + ReLU, residual block of two conv3x3 + BN), 32/64/128/256,
@@ -140,17 +119,59 @@ impl RefNet {
 }
 
 impl Net for RefNet {
-    fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
+    fn forward(&self, x: &Tensor) -> R<Tensor> {
         let mut h = x.clone();
         for (c0, b0, c1, b1, c2, b2) in &self.stages {
-            h = b0.fwd_relu(imp, &c0.fwd(imp, &h)?, None)?;
-            let r = b1.fwd_relu(imp, &c1.fwd(imp, &h)?, None)?;
-            h = b2.fwd_relu(imp, &c2.fwd(imp, &r)?, Some(&h))?;
+            h = b0.fwd_relu(&c0.fwd(&h)?, None)?;
+            let r = b1.fwd_relu(&c1.fwd(&h)?, None)?;
+            h = b2.fwd_relu(&c2.fwd(&r)?, Some(&h))?;
         }
-        Ok(match imp {
-            Imp::Ours => k::conv2d(&h, self.head.as_tensor(), Some(self.head_b.as_tensor()), 1, 0, 1, 1)?,
-            Imp::Stock => h.conv2d(self.head.as_tensor(), 0, 1, 1, 1)?.broadcast_add(&self.head_b.as_tensor().reshape((1, 16, 1, 1))?)?,
-        })
+        Ok(h.conv2d(self.head.as_tensor(), 0, 1, 1, 1)?.broadcast_add(&self.head_b.as_tensor().reshape((1, 16, 1, 1))?)?)
+    }
+}
+
+/// The reference net with this crate's layers (the same structure and initialisation scheme).
+struct RefNetOurs {
+    stages: Vec<[(Conv2d, BatchNorm2d); 3]>,
+    head: Conv2d,
+}
+
+impl RefNetOurs {
+    fn new(vb: VarBuilder) -> R<Self> {
+        let mut stages = Vec::new();
+        let mut cin = 3;
+        for (i, c) in [32, 64, 128, 256].into_iter().enumerate() {
+            let vs = vb.pp(format!("stage{i}"));
+            let cb = |j: usize, cin: usize, stride: usize| -> R<(Conv2d, BatchNorm2d)> {
+                Ok((Conv2d::new(Conv2dConfig::new(cin, c, 3, stride, 1).no_bias(), vs.pp(format!("conv{j}")))?, BatchNorm2d::new(c, BatchNormConfig::default(), vs.pp(format!("bn{j}")))?))
+            };
+            stages.push([cb(0, cin, 2)?, cb(1, c, 1)?, cb(2, c, 1)?]);
+            cin = c;
+        }
+        let head = Conv2d::new(Conv2dConfig::new(256, 16, 1, 1, 0), vb.pp("head"))?;
+        Ok(Self { stages, head })
+    }
+}
+
+impl Net for RefNetOurs {
+    fn forward(&self, x: &Tensor) -> R<Tensor> {
+        let mut h = x.clone();
+        for [(c0, b0), (c1, b1), (c2, b2)] in &self.stages {
+            h = b0.forward_relu_t(&c0.forward(&h)?, None, true)?;
+            let r = b1.forward_relu_t(&c1.forward(&h)?, None, true)?;
+            h = b2.forward_relu_t(&c2.forward(&r)?, Some(&h), true)?;
+        }
+        Ok(self.head.forward(&h)?)
+    }
+}
+
+/// torchvision's ResNet-50 trunk with this crate's `ResNet` (output layer4).
+struct ResNet50Ours(ResNet);
+
+impl Net for ResNet50Ours {
+    fn forward(&self, x: &Tensor) -> R<Tensor> {
+        let mut outs = self.0.forward_t(x, true)?;
+        outs.pop().ok_or_else(|| "ResNet returned no stage".into())
     }
 }
 
@@ -191,20 +212,17 @@ impl ResNet50 {
 }
 
 impl Net for ResNet50 {
-    fn forward(&self, imp: Imp, x: &Tensor) -> R<Tensor> {
-        let h = self.bn.fwd_relu(imp, &self.stem.fwd(imp, x)?, None)?;
-        let mut h = match imp {
-            Imp::Ours => k::max_pool2d(&h, 3, 2, 1)?,
-            Imp::Stock => k::max_pool2d_composed(&h, 3, 2, 1)?,
-        };
+    fn forward(&self, x: &Tensor) -> R<Tensor> {
+        let h = self.bn.fwd_relu(&self.stem.fwd(x)?, None)?;
+        let mut h = k::max_pool2d_composed(&h, 3, 2, 1)?;
         for b in &self.blocks {
-            let r = b.b1.fwd_relu(imp, &b.c1.fwd(imp, &h)?, None)?;
-            let r = b.b2.fwd_relu(imp, &b.c2.fwd(imp, &r)?, None)?;
+            let r = b.b1.fwd_relu(&b.c1.fwd(&h)?, None)?;
+            let r = b.b2.fwd_relu(&b.c2.fwd(&r)?, None)?;
             let skip = match &b.down {
-                Some((c, bn)) => bn.fwd(imp, &c.fwd(imp, &h)?)?,
+                Some((c, bn)) => bn.fwd(&c.fwd(&h)?)?,
                 None => h.clone(),
             };
-            h = b.b3.fwd_relu(imp, &b.c3.fwd(imp, &r)?, Some(&skip))?;
+            h = b.b3.fwd_relu(&b.c3.fwd(&r)?, Some(&skip))?;
         }
         Ok(h)
     }
@@ -247,24 +265,25 @@ fn ms(t: Instant) -> f64 {
 }
 
 fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
-    let mut ctx = Ctx { imp, vars: Vec::new() };
-    let (model, x, target): (Box<dyn Net>, Tensor, Option<Tensor>) = match net {
-        "ref" => {
-            let m = RefNet::new(&mut ctx)?;
-            let x = Tensor::randn(0f32, 1.0, (6, 3, 128, 352), &Device::Cpu)?;
-            let t = Tensor::randn(0f32, 1.0, (6, 16, 8, 22), &Device::Cpu)?;
-            (Box::new(m), x, Some(t))
-        }
-        "resnet50" => {
-            let m = ResNet50::new(&mut ctx)?;
-            (Box::new(m), Tensor::randn(0f32, 1.0, (6, 3, 256, 704), &Device::Cpu)?, None)
-        }
-        other => return Err(format!("unknown net {other}").into()),
+    let mut ctx = Ctx { vars: Vec::new() };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let model: Box<dyn Net> = match (net, imp) {
+        ("ref", Imp::Ours) => Box::new(RefNetOurs::new(vb)?),
+        ("ref", Imp::Stock) => Box::new(RefNet::new(&mut ctx)?),
+        ("resnet50", Imp::Ours) => Box::new(ResNet50Ours(ResNet::new(&ResNetConfig { out_indices: vec![3], ..ResNetConfig::with_depth(50) }, vb)?)),
+        ("resnet50", Imp::Stock) => Box::new(ResNet50::new(&mut ctx)?),
+        (other, _) => return Err(format!("unknown net {other}").into()),
     };
-    // Ours: this crate's fused AdamW; stock: candle_nn::AdamW (same update).
+    let (x, target) = match net {
+        "ref" => (Tensor::randn(0f32, 1.0, (6, 3, 128, 352), &Device::Cpu)?, Some(Tensor::randn(0f32, 1.0, (6, 16, 8, 22), &Device::Cpu)?)),
+        _ => (Tensor::randn(0f32, 1.0, (6, 3, 256, 704), &Device::Cpu)?, None),
+    };
+    // Ours: bevcon_kernels' fused AdamW over the VarMap (BN running statistics never get a
+    // gradient, so they are left alone); stock: candle_nn::AdamW (same update).
     let mut opt: StepFn = match imp {
         Imp::Ours => {
-            let mut o = k::AdamW::new(ctx.vars.clone(), k::AdamWParams { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
+            let mut o = k::AdamW::new(vm.all_vars(), k::AdamWParams { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
             Box::new(move |g| Ok(o.step(g)?))
         }
         Imp::Stock => {
@@ -280,7 +299,7 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
             let _ = k::profile_take();
         }
         let t0 = Instant::now();
-        let y = model.forward(ctx.imp, &x)?;
+        let y = model.forward(&x)?;
         let loss = match &target {
             Some(t) => (y - t)?.sqr()?.mean_all()?,
             None => y.sqr()?.mean_all()?,
