@@ -81,7 +81,7 @@ pub use clip::{clip_grad_norm, grad_norm, GradClipConfig};
 pub use error::{BoxError, Result, TrainError};
 pub use log::{read_jsonl, JsonlLogger, TrainRecord, ValRecord};
 pub use optim::{named_vars, AdamW, AdamWConfig, OptimizerState, ParamGroup, ParamGroupsConfig, ParamMoments};
-pub use plot::{plot_log, PlotConfig};
+pub use plot::{plot_log, plot_panels, Panel, PlotConfig};
 pub use progress::{CollectProgress, IndicatifProgress, NoProgress, Progress, RunInfo};
 pub use schedule::{LrSchedule, PolicyConfig, ScheduleConfig, WarmupConfig};
 pub use trainer::{DataSource, FnTask, LossTerms, StepContext, TrainConfig, TrainSummary, TrainTask, Trainer, ValidationConfig};

@@ -175,16 +175,40 @@ pub fn plot_log(log: &Path, out: &Path, cfg: &PlotConfig) -> Result<()> {
 /// Draws given loss and metric series into the PNG `out` (the metric panel only when
 /// `metrics` is non-empty).
 pub fn plot_series(losses: &Series, metrics: &Series, out: &Path, cfg: &PlotConfig) -> Result<()> {
+    let mut panels = vec![Panel { title: "training losses".into(), series: losses.clone(), log_scale: cfg.log_scale }];
+    if !metrics.is_empty() {
+        panels.push(Panel { title: "validation".into(), series: metrics.clone(), log_scale: false });
+    }
+    plot_panels(&panels, out, cfg)
+}
+
+/// One panel of [`plot_panels`]: a titled chart of named series against the step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Panel {
+    /// The chart's caption.
+    pub title: String,
+    /// One line per series.
+    pub series: Series,
+    /// Logarithmic y axis (non-positive values left out).
+    pub log_scale: bool,
+}
+
+/// Draws panels stacked vertically into the PNG `out` (`cfg.width` x `cfg.panel_height` each;
+/// `cfg.log_scale` is not used, each panel says its own). At least one panel is drawn: none
+/// gives one empty panel.
+pub fn plot_panels(panels: &[Panel], out: &Path, cfg: &PlotConfig) -> Result<()> {
     register_font();
     let err = |e: DynErr| TrainError::Plot { path: out.to_path_buf(), message: e.to_string() };
-    let panels = if metrics.is_empty() { 1 } else { 2 };
+    let n = panels.len().max(1);
     let draw = || -> Result<(), DynErr> {
-        let root = BitMapBackend::new(out, (cfg.width, cfg.panel_height * panels)).into_drawing_area();
+        let root = BitMapBackend::new(out, (cfg.width, cfg.panel_height * n as u32)).into_drawing_area();
         root.fill(&WHITE)?;
-        let areas = root.split_evenly((panels as usize, 1));
-        draw_panel(&areas[0], "training losses", losses, cfg.log_scale)?;
-        if panels == 2 {
-            draw_panel(&areas[1], "validation", metrics, false)?;
+        let areas = root.split_evenly((n, 1));
+        for (area, p) in areas.iter().zip(panels) {
+            draw_panel(area, &p.title, &p.series, p.log_scale)?;
+        }
+        if panels.is_empty() {
+            draw_panel(&areas[0], "training losses", &Series::new(), false)?;
         }
         root.present()?;
         Ok(())

@@ -56,6 +56,23 @@ fn loss_plot_draws_text_with_the_bundled_font_and_lines_in_colour() {
 }
 
 #[test]
+fn plot_panels_stacks_one_panel_per_entry() {
+    let dir = tempfile::tempdir().unwrap();
+    let line = |name: &str, k: f64| (name.to_string(), (1..=10).map(|i| (i as f64, k / i as f64)).collect::<Vec<_>>());
+    let panels = [
+        bevcon_train::Panel { title: "a".into(), series: vec![line("x", 1.0), line("y", 2.0)], log_scale: false },
+        bevcon_train::Panel { title: "b".into(), series: vec![line("z", 3.0)], log_scale: true },
+        bevcon_train::Panel { title: "c".into(), series: vec![], log_scale: false },
+    ];
+    let out = dir.path().join("panels.png");
+    bevcon_train::plot_panels(&panels, &out, &PlotConfig { width: 500, panel_height: 200, log_scale: false }).unwrap();
+    assert_eq!(png_size(&out), (500, 600));
+    let none = dir.path().join("none.png");
+    bevcon_train::plot_panels(&[], &none, &PlotConfig { width: 500, panel_height: 200, log_scale: false }).unwrap();
+    assert_eq!(png_size(&none), (500, 200));
+}
+
+#[test]
 fn a_truncated_last_log_line_is_ignored_but_corruption_elsewhere_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("x.jsonl");
