@@ -253,6 +253,24 @@ fn bevcon_off_is_exactly_the_baseline_detector() {
 }
 
 #[test]
+fn a_zero_lambda_builds_and_runs_only_the_other_branch() {
+    // The ablation rows "instance only" and "perspective only" (lambda_pers 0 / lambda_in 0).
+    for (cfg, ins, pers) in [(BevconConfig { lambda_pers: 0.0, ..on() }, true, false), (BevconConfig { lambda_in: 0.0, ..on() }, false, true)] {
+        let (det, vm) = mock_detector().unwrap();
+        let n0 = vm.all_vars().len();
+        let bc = build(&det, &vm, cfg.clone());
+        assert_eq!((bc.instance().is_some(), bc.perspective().is_some()), (ins, pers), "{cfg:?}");
+        assert!(bc.ema().is_some(), "either branch needs the EMA twin");
+        assert_eq!(vm.all_vars().len(), n0 + if ins { 4 } else { 8 }, "{cfg:?}: only the active branch's projection heads");
+        let v = Views::new();
+        let got = bc.losses(&det, &v.a(), &v.b()).unwrap();
+        let names: Vec<&str> = got.terms.terms.iter().map(|t| t.0.as_str()).chain(got.logs.iter().map(|l| l.0.as_str())).collect();
+        assert_eq!(names.iter().any(|n| n.starts_with("ins")), ins, "{names:?}");
+        assert_eq!(names.iter().any(|n| n.starts_with("pers")), pers, "{names:?}");
+    }
+}
+
+#[test]
 fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
     let (det, vm) = mock_detector().unwrap();
     let cfg = BevconConfig { lambda_in: 0.5, lambda_pers: 2.0, ..on() };
