@@ -299,24 +299,50 @@ pub struct Override {
     pub path: Vec<String>,
     /// The YAML value.
     pub value: Value,
-    /// The override as written.
+    /// The override as written (`key.path=value`).
     pub text: String,
+    /// Where it comes from, as errors name it: `--set`, or `set` (a variant of `bevcon ablate`).
+    pub origin: String,
+}
+
+/// The key path of an override; errors name `origin` and `text`.
+fn key_path(key: &str, origin: &str, text: &str) -> Result<Vec<String>> {
+    let path: Vec<String> = key.trim().split('.').map(|s| s.to_string()).collect();
+    if path.iter().any(|p| p.is_empty()) {
+        bail!("{origin} {text}: the key path `{key}` has an empty component");
+    }
+    Ok(path)
 }
 
 impl Override {
     /// Parses `a.b.c=VALUE` (VALUE is YAML).
     pub fn parse(text: &str) -> Result<Override> {
         let (key, val) = text.split_once('=').ok_or_else(|| anyhow!("--set {text}: expected KEY.PATH=VALUE"))?;
-        let path: Vec<String> = key.trim().split('.').map(|s| s.to_string()).collect();
-        if path.iter().any(|p| p.is_empty()) {
-            bail!("--set {text}: the key path `{key}` has an empty component");
-        }
+        let path = key_path(key, "--set", text)?;
         let value: Value = if val.trim().is_empty() {
             Value::Null
         } else {
             serde_norway::from_str(val).with_context(|| format!("--set {text}: the value `{val}` is not YAML"))?
         };
-        Ok(Override { path, value, text: text.to_string() })
+        Ok(Override { path, value, text: text.to_string(), origin: "--set".into() })
+    }
+
+    /// An override of `key` (a dotted path) by an already parsed YAML value; `origin` is what
+    /// errors call it.
+    pub fn from_value(key: &str, value: Value, origin: &str) -> Result<Override> {
+        // The value as flow YAML (JSON is flow YAML), plain strings unquoted.
+        let shown = match &value {
+            Value::String(s) => s.clone(),
+            v => serde_json::to_string(v).unwrap_or_else(|_| "?".into()),
+        };
+        let text = format!("{key}={shown}");
+        let path = key_path(key, origin, &text)?;
+        Ok(Override { path, value, text, origin: origin.to_string() })
+    }
+
+    /// The dotted key path.
+    pub fn key(&self) -> String {
+        self.path.join(".")
     }
 
     /// Sets the value in a YAML tree, creating the intermediate mappings that are missing.
@@ -330,10 +356,10 @@ impl Override {
                     *node = Value::Mapping(Mapping::new());
                     match node {
                         Value::Mapping(m) => m,
-                        _ => bail!("--set {}: internal error", self.text),
+                        _ => bail!("{} {}: internal error", self.origin, self.text),
                     }
                 }
-                _ => bail!("--set {}: `{}` is not a section (it holds a value), so `{}` cannot be set", self.text, here, self.path.join(".")),
+                _ => bail!("{} {}: `{}` is not a section (it holds a value), so `{}` cannot be set", self.origin, self.text, here, self.path.join(".")),
             };
             let k = Value::String(key.clone());
             if i + 1 == self.path.len() {
@@ -343,7 +369,7 @@ impl Override {
             if !map.contains_key(&k) {
                 map.insert(k.clone(), Value::Null);
             }
-            node = map.get_mut(&k).ok_or_else(|| anyhow!("--set {}: internal error", self.text))?;
+            node = map.get_mut(&k).ok_or_else(|| anyhow!("{} {}: internal error", self.origin, self.text))?;
         }
         Ok(())
     }
@@ -375,6 +401,13 @@ impl RunConfig {
     /// Reads `path`, applies the overrides (`--set` strings) and validates the result. Errors
     /// name the file and the key path (and the override, when one is at fault).
     pub fn load(path: &Path, overrides: &[String]) -> Result<LoadedConfig> {
+        let parsed: Vec<Override> = overrides.iter().map(|o| Override::parse(o)).collect::<Result<_>>()?;
+        Self::load_with(path, &parsed)
+    }
+
+    /// [`RunConfig::load`] with parsed overrides, applied in order (an error names the
+    /// override's origin and text).
+    pub fn load_with(path: &Path, overrides: &[Override]) -> Result<LoadedConfig> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
         let mut tree: Value = serde_norway::from_str(&text).with_context(|| format!("config {}: not valid YAML", path.display()))?;
         // The file alone first: its own errors carry its line numbers.
@@ -384,20 +417,19 @@ impl RunConfig {
             return Ok(LoadedConfig { config, path: path.to_path_buf() });
         }
         let base_ok = parse_tree(&tree).is_ok();
-        let parsed: Vec<Override> = overrides.iter().map(|o| Override::parse(o)).collect::<Result<_>>()?;
-        for o in &parsed {
+        for o in overrides {
             if base_ok {
                 // Attribute an error to the override that causes it.
                 let mut alone = tree.clone();
                 o.apply(&mut alone)?;
                 if let Err(e) = parse_tree(&alone) {
-                    bail!("config {}: --set {}: {e}", path.display(), o.text);
+                    bail!("config {}: {} {}: {e}", path.display(), o.origin, o.text);
                 }
             }
             o.apply(&mut tree)?;
         }
-        let config = parse_tree(&tree).map_err(|e| anyhow!("config {} (with --set overrides): {e}", path.display()))?;
-        config.validate().with_context(|| format!("config {} (with --set overrides)", path.display()))?;
+        let config = parse_tree(&tree).map_err(|e| anyhow!("config {} (with overrides): {e}", path.display()))?;
+        config.validate().with_context(|| format!("config {} (with overrides)", path.display()))?;
         Ok(LoadedConfig { config, path: path.to_path_buf() })
     }
 

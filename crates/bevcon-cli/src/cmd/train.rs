@@ -68,26 +68,62 @@ fn out_dir(a: &TrainArgs) -> PathBuf {
 
 /// Runs `bevcon train`.
 pub fn run(a: TrainArgs) -> Result<()> {
-    let LoadedConfig { config: cfg, path } = RunConfig::load(&a.config, &a.set)?;
+    let LoadedConfig { config, path } = RunConfig::load(&a.config, &a.set)?;
     let out = out_dir(&a);
+    let source = format!("{}{}", path.display(), if a.set.is_empty() { String::new() } else { format!(" + {}", a.set.join(" ")) });
+    train(&TrainJob { config, source, out, resume: a.resume.clone(), quiet: a.quiet, print_config: !a.quiet })?;
+    Ok(())
+}
+
+/// One training run, as `bevcon train` does it (also run in-process by `bevcon ablate`).
+pub struct TrainJob {
+    /// The resolved config (overrides applied, validated).
+    pub config: RunConfig,
+    /// Where the config came from (file + overrides), for the printed header.
+    pub source: String,
+    /// The output folder (layout: the module documentation).
+    pub out: PathBuf,
+    /// Continue from this run folder / checkpoint root / `step-*` folder.
+    pub resume: Option<PathBuf>,
+    /// No progress bar and no messages.
+    pub quiet: bool,
+    /// Print the resolved config first.
+    pub print_config: bool,
+}
+
+/// What a finished [`train`] reports.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    /// Optimizer steps completed in total (a resumed run's earlier steps included).
+    pub steps: u64,
+    /// `(NDS, mAP)` of the final evaluation (when `train.final_eval`).
+    pub final_metrics: Option<(f64, f64)>,
+}
+
+/// Trains (fresh, or resumed from `job.resume`) into `job.out`, then evaluates; writes every
+/// output of the module documentation. A fresh run into a folder that holds checkpoints is
+/// refused.
+pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
+    let TrainJob { config: cfg, source, out, resume, quiet, print_config } = job;
+    let quiet = *quiet;
     let ckpt_dir = out.join("checkpoints");
-    if a.resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
+    if resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
         bail!("{} already holds checkpoints: continue it with --resume {}, or choose another --out", out.display(), out.display());
     }
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let yaml = cfg.to_yaml()?;
-    if !a.quiet {
-        println!("# resolved config ({}{})\n{yaml}", path.display(), if a.set.is_empty() { String::new() } else { format!(" + {}", a.set.join(" ")) });
+    if *print_config {
+        println!("# resolved config ({source})\n{yaml}");
     }
     let cfg_path = out.join("config.yaml");
     std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
 
     let device = parse_device(&cfg.train.device)?;
-    let nusc = open_dataset(&cfg.data, a.quiet)?;
+    let nusc = open_dataset(&cfg.data, quiet)?;
     let model = build_train_model(&cfg, &device)?;
     let vars = named_vars(&model.varmap);
     if let Some(init) = &cfg.train.init_weights {
-        if a.resume.is_none() {
+        if resume.is_none() {
             let t = read_model_tensors(init, &device)?;
             load_vars(t, &vars, false, &format!("train.init_weights {}", init.display()))?;
             if let Some(ema) = model.bevcon.ema() {
@@ -95,10 +131,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
             }
         }
     }
-    if a.resume.is_none() {
+    if resume.is_none() {
         for p in &cfg.train.pretrained {
             let n = load_pretrained(&vars, p, &device)?;
-            if !a.quiet {
+            if !quiet {
                 eprintln!("loaded {n} pretrained tensors from {} into {}*", p.path.display(), p.model_prefix);
             }
         }
@@ -108,7 +144,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             }
         }
     }
-    if cfg.train.save_initial_weights && a.resume.is_none() {
+    if cfg.train.save_initial_weights && resume.is_none() {
         save_vars(&model.varmap, &out.join("initial_weights.safetensors"))?;
     }
 
@@ -136,10 +172,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
         .with_log_file(&log_path)
         .map_err(|e| anyhow!("{}: {e}", log_path.display()))?
         .with_config_text(yaml);
-    if let Some(r) = &a.resume {
+    if let Some(r) = resume {
         let dir = resolve_checkpoint(r)?;
         trainer.resume_from(&dir).map_err(|e| anyhow!("resuming from {}: {e}", dir.display()))?;
-        if !a.quiet {
+        if !quiet {
             let (epoch, step_in_epoch) = trainer.position();
             eprintln!("resumed from {} at step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
         }
@@ -147,7 +183,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let stop = cfg.train.max_steps.unwrap_or(u64::MAX);
     let mut bar;
     let mut none = NoProgress;
-    let progress: &mut dyn Progress = if a.quiet {
+    let progress: &mut dyn Progress = if quiet {
         &mut none
     } else {
         bar = IndicatifProgress::new();
@@ -166,9 +202,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let step = summary.steps;
     let last_ckpt = summary.last_checkpoint.clone();
     let detector_task = trainer.task();
+    let mut final_metrics = None;
     if cfg.train.final_eval {
         let split = cfg.eval_split().to_string();
-        let sub = predict_split(detector_task.detector.as_ref(), queue_length, &nusc, &cfg, &split, &device, !a.quiet)?;
+        let sub = predict_split(detector_task.detector.as_ref(), queue_length, &nusc, &cfg, &split, &device, !quiet)?;
         let results = out.join("results_nusc.json");
         let boxes = write_validated(&results, &sub)?;
         let outcome = evaluate_file(&nusc, &results, &split, &eval_cfg, &out.join("eval"), cfg.eval.plots)?;
@@ -182,10 +219,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let mut log = JsonlLogger::append(&log_path).map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
         log.write(&serde_json::json!({"kind": "val", "step": step, "metrics": {"nds": nds, "map": map}, "final": true}))
             .map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
+        final_metrics = Some((nds, map));
     }
     plot_log(&log_path, &plot, &PlotConfig::default()).map_err(|e| anyhow!("plotting {}: {e}", plot.display()))?;
     println!("trained {step} steps; last checkpoint {}; log {}; plot {}", last_ckpt.map_or("none".into(), |p| p.display().to_string()), log_path.display(), plot.display());
-    Ok(())
+    Ok(TrainOutcome { steps: step, final_metrics })
 }
 
 /// The error a failed run ends with; a non-finite loss names the step, the term and the last
