@@ -11,6 +11,8 @@ mod config;
 mod run;
 // The model commands live in src/cmd/ but are declared here (cmd/mod.rs belongs to the data
 // and evaluation commands' owners; the lead may move these lines there).
+#[path = "cmd/ablate.rs"]
+mod cmd_ablate;
 #[path = "cmd/model_eval.rs"]
 mod cmd_model_eval;
 #[path = "cmd/predict.rs"]
@@ -40,6 +42,8 @@ enum Command {
     Train(cmd_train::TrainArgs),
     /// Run a trained detector on a split and write a nuScenes results file.
     Predict(cmd_predict::PredictArgs),
+    /// Train every variant of a variants file for every seed, evaluate, and tabulate mean ± std.
+    Ablate(cmd_ablate::AblateArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -77,5 +81,6 @@ fn main() -> Result<()> {
         Command::Bench(BenchCommand::Loader(a)) => cmd::render::bench_loader(a),
         Command::Train(a) => cmd_train::run(a),
         Command::Predict(a) => cmd_predict::run(a),
+        Command::Ablate(a) => cmd_ablate::run(a),
     }
 }

@@ -1,81 +1,12 @@
 //! End-to-end tests of `bevcon train / predict / eval` through the binary, on a small
 //! synthetic dataset and the tiny BEVFormer of `configs/test/bevformer_e2e.yaml` (BEVCon on).
 
+mod common;
+
 use bevcon_eval::results::read_results;
+use common::*;
 use serde_json::Value;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-use std::sync::OnceLock;
-
-const BIN: &str = env!("CARGO_BIN_EXE_bevcon");
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn e2e_config() -> PathBuf {
-    repo_root().join("configs/test/bevformer_e2e.yaml")
-}
-
-/// One synthetic dataset for the tests that do not test synthesis itself (the config's
-/// `data.synth` parameters: 2 scenes x 6 samples, 128x64), kept in the target's temp folder
-/// across runs (same seed, same bytes); written to a temporary folder and renamed into place.
-fn shared_dataroot() -> &'static Path {
-    static ROOT: OnceLock<PathBuf> = OnceLock::new();
-    ROOT.get_or_init(|| {
-        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bevcon-cli-train-e2e-synth-2x6-128x64-seed3");
-        if root.join("v1.0-synth/sample.json").is_file() {
-            return root;
-        }
-        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap().keep();
-        let mut cfg = bevcon_synth::SynthConfig::new(dir.join("data"));
-        cfg.scenes = 2;
-        cfg.samples_per_scene = 6;
-        cfg.width = 128;
-        cfg.height = 64;
-        cfg.seed = 3;
-        cfg.val_fraction = 0.5;
-        cfg.jpeg_quality = 85;
-        bevcon_synth::generate(&cfg, &|_| {}).unwrap();
-        if std::fs::rename(dir.join("data"), &root).is_err() {
-            // another test process won the race: use its copy
-            assert!(root.join("v1.0-synth/sample.json").is_file());
-        }
-        let _ = std::fs::remove_dir_all(&dir);
-        root
-    })
-}
-
-fn bevcon(args: &[&str]) -> Output {
-    let out = Command::new(BIN).args(args).env("RUST_BACKTRACE", "0").output().unwrap();
-    eprintln!("$ bevcon {}\n--- stdout\n{}\n--- stderr\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-fn ok(args: &[&str]) -> Output {
-    let out = bevcon(args);
-    assert!(out.status.success(), "bevcon {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-fn failing(args: &[&str]) -> String {
-    let out = bevcon(args);
-    assert!(!out.status.success(), "bevcon {} should have failed", args.join(" "));
-    String::from_utf8_lossy(&out.stderr).to_string()
-}
-
-fn records(log: &Path, kind: &str) -> Vec<Value> {
-    std::fs::read_to_string(log)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<Value>(l).unwrap())
-        .filter(|v| v["kind"] == kind)
-        .collect()
-}
-
-fn s(p: &Path) -> String {
-    p.display().to_string()
-}
+use std::path::Path;
 
 #[test]
 fn train_with_bevcon_synthesises_data_trains_validates_and_writes_every_output() {
