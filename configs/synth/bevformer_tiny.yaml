@@ -97,12 +97,13 @@ train:
   epochs: 1                  # REDUCTION: 24 epochs x 28k samples -> 1 epoch x 320 samples (time budget)
   max_steps: null
   log_every: 1
-  optimizer:                 # AdamW 2e-4, weight decay 0.01, backbone lr x 0.1 (reference)
+  optimizer:                 # AdamW 2e-4, weight decay 0.01 (reference)
     lr: 2.0e-4
     weight_decay: 0.01
     groups:
       backbone_prefixes: [img_backbone.]
-      backbone_lr_mult: 0.1
+      backbone_lr_mult: 1.0  # CHANGE (not a size): the reference's 0.1 protects ImageNet weights; this
+                             #   backbone starts from scratch, so it learns at the full rate
       no_decay_patterns: [".bias", "bn", "norm", "ln"]   # no weight decay on norms and biases
   schedule:                  # cosine, min lr ratio 1e-3, linear warm-up (ratio 1/3)
     policy: {type: cosine, min_lr_ratio: 1.0e-3, by_epoch: false}

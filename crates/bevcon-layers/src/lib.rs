@@ -1,13 +1,16 @@
 //! Differentiable building blocks shared by the BEVCon core and the detector families.
 //!
-//! Every op is composed from candle ops whose backward is correct (see `shared/spec/candle.md`
-//! for the traps this crate avoids), so it runs on any candle device and any float dtype. Two hot
-//! ops (deformable attention, RoI Align) also have a fused CPU kernel that is used automatically on
-//! the CPU; their composed versions stay public and the tests check both agree.
+//! Every op has a path composed from candle ops whose backward is correct (see
+//! `shared/spec/candle.md` for the traps this crate avoids), so it runs on any candle device and
+//! any float dtype. On the CPU the hot ops run fused kernels automatically: deformable attention,
+//! RoI Align and grid sampling from [`cpu_kernels`]; convolution, BatchNorm (+ residual + ReLU),
+//! LayerNorm, ReLU and max pooling from `bevcon_kernels` (GEMM convolution, fused normalisation).
+//! The composed versions stay public and the tests check both paths agree, whole ResNet / FPN
+//! networks included (`bevcon_kernels::with_composed_ops`).
 //!
 //! | module | what |
 //! |---|---|
-//! | [`ops`] | layer norm, softmax / log-softmax, nearest / bilinear resize, k x k max pool, conv2d with a working stride-2 backward |
+//! | [`ops`] | layer norm, softmax / log-softmax, nearest / bilinear resize, k x k max pool, ReLU, conv2d with a working stride-2 backward |
 //! | [`sampling`] | `gather_bilinear` (bilinear gather from a flattened table), `grid_sample` |
 //! | [`deform_attn`] | `ms_deform_attn` (mmcv `multi_scale_deformable_attn_pytorch` semantics) |
 //! | [`roi_align`] | `roi_align` (torchvision), `roi_align_rotated` (mmcv), `RoiAlignConfig` |
