@@ -69,6 +69,7 @@
 pub mod checkpoint;
 pub mod clip;
 pub mod error;
+pub mod init;
 pub mod log;
 pub mod optim;
 pub mod plot;
@@ -79,6 +80,7 @@ pub mod trainer;
 pub use checkpoint::{Checkpoint, CheckpointConfig, CheckpointManager, TensorMap};
 pub use clip::{clip_grad_norm, grad_norm, GradClipConfig};
 pub use error::{BoxError, Result, TrainError};
+pub use init::{seeded_var_builder, SeededVarMap};
 pub use log::{read_jsonl, JsonlLogger, TrainRecord, ValRecord};
 pub use optim::{named_vars, AdamW, AdamWConfig, OptimizerState, ParamGroup, ParamGroupsConfig, ParamMoments};
 pub use plot::{plot_log, plot_panels, Panel, PlotConfig};
