@@ -4,9 +4,10 @@
 #   bevcon train --config configs/synth/bevformer_tiny.yaml --out runs/synth_bevformer_tiny
 #
 # The dataset (10 scenes x 40 samples, 400x225; synth_train 320 samples / synth_val 80) is
-# synthesised into data/synth on first use (~1 min). Schedule: 1 epoch of 320 steps (batch 1),
-# measured at 4-5 s per step on 2 busy cores with BEVCon and the 3-frame queue: ~25-28 min, then
-# the final evaluation on synth_val (~1.5 min). Raise train.epochs for longer runs.
+# synthesised into data/synth on first use (~1.3 min). Schedule: 1 epoch of 320 steps (batch 1),
+# measured at ~1.5 s per step on 2 quiet cores with BEVCon and the 3-frame queue (2.5 s under
+# load): 10.6 min in all with the final evaluation on synth_val (docs/results.md, which also has
+# the score: this schedule is too short to detect yet). Raise train.epochs for longer runs.
 #
 # Same structure as configs/bevformer_tiny.yaml (R50 bottlenecks, C5 only, one FPN level,
 # 3 encoder layers TSA -> LN -> SCA -> LN -> FFN -> LN, 6 decoder layers, temporal queue);
