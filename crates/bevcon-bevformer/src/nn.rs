@@ -67,10 +67,13 @@ impl Linear {
     }
 }
 
-/// Dropout with probability `p` in training mode, identity otherwise.
+/// Dropout with probability `p` in training mode, identity otherwise. The mask comes from
+/// [`bevcon_layers::dropout`]: seeded by (seed, step, call) inside a
+/// `bevcon_layers::dropout::seeded_dropout` scope (the CLI's training step opens one), candle's
+/// unseeded generator outside.
 pub fn dropout(x: &Tensor, p: f64, train: bool) -> Result<Tensor> {
     if train && p > 0.0 {
-        Ok(candle_nn::ops::dropout(x, p as f32)?)
+        Ok(bevcon_layers::dropout::dropout(x, p)?)
     } else {
         Ok(x.clone())
     }

@@ -16,6 +16,7 @@
 //! | [`roi_align`] | `roi_align` (torchvision), `roi_align_rotated` (mmcv), `RoiAlignConfig` |
 //! | [`losses`] | sigmoid focal, Gaussian focal, L1, smooth L1, `weight_reduce` (mmdet semantics) |
 //! | [`contrastive`] | BEVCon Eq. 1 loss and InfoNCE, frame / batch negatives |
+//! | [`dropout`] | dropout with masks from a ChaCha8 stream keyed by (seed, step, call) inside a `seeded_dropout` scope |
 //! | [`norm`] | `BatchNorm2d` (PyTorch running statistics as `Var` buffers), `LayerNorm` |
 //! | [`conv`] | `Conv2d` module |
 //! | [`dcn`] | `deform_conv2d`, `ModulatedDeformConv2d` (DCNv2, mmcv names) |
@@ -33,6 +34,7 @@ pub mod conv;
 pub mod cpu_kernels;
 pub mod dcn;
 pub mod deform_attn;
+pub mod dropout;
 pub mod error;
 pub mod fpn;
 pub mod losses;
