@@ -153,8 +153,9 @@ pub struct TrainSection {
     pub validation: ValidationConfig,
     /// Evaluate on the validation split when training ends. Default true.
     pub final_eval: bool,
-    /// When set, overrides `data.loader.seed` (shuffle and augmentation streams). Model
-    /// initialisation and dropout use candle's own (unseeded) generator.
+    /// When set, overrides `data.loader.seed` (shuffle and augmentation streams). It also keys
+    /// model initialisation (each variable from the ChaCha8 stream of (seed, its name)) and the
+    /// dropout masks ((seed, step, call)); unset, `data.loader.seed` does. Default null.
     pub seed: Option<u64>,
     /// `cpu` or `cuda:N` (needs the `cuda` feature). Default `cpu`.
     pub device: String,
@@ -468,6 +469,12 @@ impl RunConfig {
     /// The training pipeline: `pair` follows BEVCon.
     pub fn train_pipeline(&self) -> PipelineConfig {
         PipelineConfig { pair: self.bevcon.active(), ..self.data.pipeline.clone() }
+    }
+
+    /// The seed of model initialisation and dropout: `train.seed`, else `data.loader.seed`
+    /// (the training loader's seed).
+    pub fn model_seed(&self) -> u64 {
+        self.train.seed.unwrap_or(self.data.loader.seed)
     }
 
     /// The training loader: `train.seed` overrides the loader seed.

@@ -240,9 +240,10 @@ fn pretrained_backbone_weights_are_loaded_strictly_by_prefix() {
     ok(&args);
     let source = tmp.path().join("a/initial_weights.safetensors");
 
-    // the whole-model file, read under `img_backbone.`, initialises exactly the backbone
+    // the whole-model file, read under `img_backbone.`, initialises exactly the backbone (run b
+    // has another seed: the seeded initialisation would otherwise equal run a's everywhere)
     let pre = format!("train.pretrained=[{{path: {}, file_prefix: img_backbone.}}]", s(&source));
-    let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &pre, "--out", &b];
+    let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &pre, "--set", "train.seed=1", "--out", &b];
     args.extend(quick);
     ok(&args);
     let load = |p: &Path| candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
@@ -257,7 +258,7 @@ fn pretrained_backbone_weights_are_loaded_strictly_by_prefix() {
     }
     assert!(backbone > 50, "{backbone} backbone tensors");
     let neck = wa.keys().find(|k| k.starts_with("img_neck.") && k.ends_with("weight")).unwrap();
-    assert_ne!(values(&wa[neck]), values(&wb[neck]), "{neck} is outside the prefix and keeps its random init");
+    assert_ne!(values(&wa[neck]), values(&wb[neck]), "{neck} is outside the prefix and keeps its own (seed 1) init");
 
     // without the file prefix, the other tensors (bevcon.*, img_neck.*, ...) are unused: refused, naming them
     let pre = format!("train.pretrained=[{{path: {}}}]", s(&source));
@@ -291,4 +292,48 @@ fn video_inference_carries_the_bev_through_the_scene_and_equals_the_queue_for_tw
     assert_eq!(v.get(tokens[0]), q.get(tokens[0]));
     assert_eq!(v.get(tokens[1]), q.get(tokens[1]));
     assert!(tokens[2..].iter().any(|t| v.get(t) != q.get(t)), "video mode carried nothing beyond one frame");
+}
+
+#[test]
+fn seeded_runs_log_bit_identical_losses_and_another_seed_differs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    // 3 steps with dropout on (BEVCon on): initialisation and dropout masks both from the seed
+    let run = |name: &str, seed: u64| {
+        let out = tmp.path().join(name);
+        let (seed, out_s) = (format!("train.seed={seed}"), s(&out));
+        #[rustfmt::skip]
+        let args: Vec<&str> = vec![
+            "train", "--quiet", "--config", &cfg, "--set", &data, "--set", &seed,
+            "--set", "train.max_steps=3", "--set", "train.final_eval=false",
+            "--set", "train.validation.every_epoch=false", "--set", "train.validation.every_n_steps=0",
+            "--set", "train.checkpoint.every_n_steps=0", "--set", "train.checkpoint.at_end=false",
+            "--set", "train.save_initial_weights=true",
+            "--set", "model.bevformer.encoder.dropout=0.1", "--set", "model.bevformer.decoder.dropout=0.1",
+            "--out", &out_s,
+        ];
+        ok(&args);
+        let t = candle_core::safetensors::load(out.join("initial_weights.safetensors"), &candle_core::Device::Cpu).unwrap();
+        let weights: std::collections::BTreeMap<String, Vec<u32>> = t
+            .into_iter()
+            .map(|(k, v)| (k, v.flatten_all().unwrap().to_dtype(candle_core::DType::F32).unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+            .collect();
+        (records(&out.join("train.jsonl"), "train"), weights)
+    };
+    let (a, wa) = run("a", 5);
+    let (b, wb) = run("b", 5);
+    let (c, wc) = run("c", 6);
+    assert_eq!(a.len(), 3);
+    assert!(!wa.is_empty() && wa == wb, "same seed: the initial weights differ");
+    assert!(wa.keys().eq(wc.keys()) && wa != wc, "another seed: the same initial weights");
+    for (x, y) in a.iter().zip(&b) {
+        // serde_json writes the shortest round-tripping form: equal values are equal f64 bits
+        assert_eq!(x["loss"], y["loss"], "step {}: losses differ between two runs of seed 5", x["step"]);
+        assert_eq!(x["extra"], y["extra"], "step {}", x["step"]);
+        assert_eq!(x["grad_norm"], y["grad_norm"], "step {}", x["step"]);
+    }
+    for (x, z) in a.iter().zip(&c) {
+        assert_ne!(x["loss"]["total"], z["loss"]["total"], "step {}: seeds 5 and 6 give the same loss", x["step"]);
+    }
 }

@@ -163,7 +163,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         device: device.clone(),
         queue_length,
     };
-    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator) };
+    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator), seed: cfg.model_seed() };
     let log_path = out.join("train.jsonl");
     let mut trainer = Trainer::new(cfg.train.engine(), vars, task, data)
         .map_err(|e| anyhow!("train: {e}"))?

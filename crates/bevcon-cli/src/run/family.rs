@@ -1,5 +1,6 @@
-//! The family registry: `model.family` -> a built detector (on a fresh `VarMap`), its EMA twin
-//! when BEVCon is active, and the facts the glue needs (cameras, neck channels, input size).
+//! The family registry: `model.family` -> a built detector (on a fresh `VarMap`, initialised
+//! from the seeded streams of `bevcon_train::SeededVarMap`), its EMA twin when BEVCon is
+//! active, and the facts the glue needs (cameras, neck channels, input size).
 //!
 //! Each family crate is behind one Cargo feature of this crate (`bevformer`, ...; the default
 //! builds all). A config naming a family that is known but not built says which feature to
@@ -88,14 +89,15 @@ fn lookup(table: &[FamilyInfo], name: &str) -> Result<FamilyInfo> {
     }
 }
 
-/// Builds the detector fresh (random init + the family's own initialisation) on `dev`, and
-/// its EMA twin when `with_ema` and BEVCon is active.
+/// Builds the detector fresh on `dev` (every variable drawn from the ChaCha8 stream of
+/// (`seed`, its name), then the family's own initialisation), and its EMA twin when `with_ema`
+/// and BEVCon is active (a copy of the online weights).
 #[cfg_attr(not(feature = "bevformer"), allow(unreachable_code, unused_variables))]
-pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, dev: &Device) -> Result<FamilyModel> {
+pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
     let info = family_info(&model.family)?;
     let built: FamilyModel = match info.name {
         #[cfg(feature = "bevformer")]
-        "bevformer" => build_bevformer(model, bevcon, with_ema, dev)?,
+        "bevformer" => build_bevformer(model, bevcon, with_ema, seed, dev)?,
         other => bail!("model.family `{other}`: no builder (internal error)"),
     };
     let cams = bevcon_data::CAMERAS.len();
@@ -123,11 +125,13 @@ impl FamilyDetector for bevcon_bevformer::BevFormer {
 }
 
 #[cfg(feature = "bevformer")]
-fn build_bevformer(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, dev: &Device) -> Result<FamilyModel> {
+fn build_bevformer(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
     use bevcon_bevformer::{build_encoder, BevFormer};
     let cfg = model.bevformer.clone().ok_or_else(|| anyhow!("model.family is `bevformer` but the config has no `model.bevformer` section"))?;
     let varmap = VarMap::new();
-    let detector = BevFormer::fresh(&cfg, &varmap, dev).context("building the BEVFormer detector (model.bevformer)")?;
+    let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+    let detector = BevFormer::new(&cfg, vb).context("building the BEVFormer detector (model.bevformer)")?;
+    detector.init_weights(&varmap).context("initialising the BEVFormer detector (sampling offsets)")?;
     let ema = if with_ema && bevcon.active() {
         let c = cfg.clone();
         Some(

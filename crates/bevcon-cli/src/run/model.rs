@@ -4,9 +4,9 @@
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_core::bevcon::Bevcon;
 use bevcon_train::checkpoint::{latest_in, load_into_vars};
-use bevcon_train::{named_vars, TensorMap};
+use bevcon_train::{named_vars, seeded_var_builder, TensorMap};
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -44,17 +44,19 @@ pub struct TrainModel {
     pub queue_length: usize,
 }
 
-/// Builds detector + EMA twin + BEVCon (heads under `bevcon.`) before any optimizer exists.
+/// Builds detector + EMA twin + BEVCon (heads under `bevcon.`) before any optimizer exists;
+/// every variable is drawn from the stream of ([`RunConfig::model_seed`], its name).
 pub fn build_train_model(cfg: &RunConfig, dev: &Device) -> Result<TrainModel> {
-    let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, dev)?;
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, dev).pp(BEVCON_PREFIX);
+    let seed = cfg.model_seed();
+    let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, seed, dev)?;
+    let vb = seeded_var_builder(&varmap, seed, DType::F32, dev).pp(BEVCON_PREFIX);
     let bevcon = Bevcon::new(cfg.bevcon.clone(), detector.detector(), &image_channels, ema, vb).context("building BEVCon (bevcon section)")?;
     Ok(TrainModel { detector, bevcon, varmap, queue_length })
 }
 
-/// Builds the detector alone (inference).
+/// Builds the detector alone (inference; its weights are loaded afterwards).
 pub fn build_inference_model(cfg: &RunConfig, dev: &Device) -> Result<FamilyModel> {
-    family::build(&cfg.model, &cfg.bevcon, false, dev)
+    family::build(&cfg.model, &cfg.bevcon, false, cfg.model_seed(), dev)
 }
 
 /// The `step-*` folder a checkpoint argument names: a `step-*` folder itself, a checkpoint root

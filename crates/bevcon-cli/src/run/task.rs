@@ -1,7 +1,8 @@
 //! The engine's [`TrainTask`] for any family: BEVCon around the detector (exactly the
 //! detector's losses when BEVCon is off), the EMA update after each optimizer step, the EMA
 //! twin as the checkpoint's named set `ema`, and periodic validation (predict on the validation
-//! split + evaluation -> NDS / mAP).
+//! split + evaluation -> NDS / mAP). Each step's forwards run in a seeded dropout scope keyed
+//! by (`seed`, step), so dropout masks repeat exactly across runs and resumes.
 
 use anyhow::Context;
 use bevcon_core::bevcon::{Bevcon, PairView};
@@ -47,12 +48,16 @@ pub struct DetectorTask {
     pub bevcon: Bevcon,
     /// Periodic validation, if configured.
     pub validator: Option<Validator>,
+    /// The dropout seed ([`RunConfig::model_seed`]).
+    pub seed: u64,
 }
 
 impl TrainTask for DetectorTask {
     type Batch = DeviceBatch;
 
-    fn losses(&mut self, batch: &DeviceBatch, _ctx: &StepContext) -> Result<LossTerms, BoxError> {
+    fn losses(&mut self, batch: &DeviceBatch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+        // Every dropout call of this step's forwards (both views) draws from (seed, step, call).
+        let _dropout = bevcon_layers::dropout::seeded_dropout(self.seed, ctx.step);
         let a = batch.views.first().ok_or("a batch without views")?;
         // With BEVCon off the pipeline yields one view, and `Bevcon::losses` only uses view a.
         let b = batch.views.get(1).unwrap_or(a);
