@@ -19,7 +19,9 @@
 //! the folder is fsynced and renamed to `step-XXXXXXXXXX` (the commit point), the root is
 //! fsynced, then `latest` is replaced the same way (temp file, fsync, rename). A write killed at
 //! any point leaves the previous checkpoint and pointer intact; leftover `.tmp-*` entries are
-//! ignored by readers and removed by [`CheckpointManager::open`].
+//! ignored by readers and removed by [`CheckpointManager::open`]. Pruning renames an old
+//! checkpoint to `.tmp-prune-*` before deleting it, so a kill during the deletion never leaves a
+//! half-deleted `step-*` folder that still looks complete.
 
 use crate::error::{Result, TrainError};
 use crate::optim::{OptimizerState, ParamMoments};
@@ -44,6 +46,8 @@ const CONFIG: &str = "config.txt";
 const LATEST: &str = "latest";
 const TMP_PREFIX: &str = ".tmp-";
 const OLD_PREFIX: &str = ".tmp-old-";
+/// A pruned checkpoint being deleted (never restored by `open`).
+const PRUNE_PREFIX: &str = ".tmp-prune-";
 const STEP_PREFIX: &str = "step-";
 
 /// When checkpoints are written and how many are kept (the config of the trainer's policy).
@@ -466,9 +470,14 @@ impl CheckpointManager {
         }
         let all = self.list()?;
         let excess = all.len().saturating_sub(self.keep_last);
-        for (_, p) in all.into_iter().take(excess) {
+        for (step, p) in all.into_iter().take(excess) {
             if p != keep {
-                fs::remove_dir_all(&p).map_err(io(&p))?;
+                // Rename first (atomic), then delete: a write killed while deleting leaves a
+                // `.tmp-` leftover that `open` removes, never a half-deleted `step-*` folder that
+                // still looks complete.
+                let doomed = self.root.join(format!("{PRUNE_PREFIX}{}-{}", checkpoint_name(step), std::process::id()));
+                fs::rename(&p, &doomed).map_err(io(&p))?;
+                fs::remove_dir_all(&doomed).map_err(io(&doomed))?;
             }
         }
         Ok(())

@@ -298,3 +298,28 @@ fn process_killed_while_writing_leaves_a_consistent_latest_checkpoint() {
     }
     eprintln!("temp leftovers of killed writes seen: {leftovers_seen}");
 }
+
+#[test]
+fn pruning_never_leaves_a_half_deleted_checkpoint_that_looks_complete() {
+    // Regression (stop 10): pruning deleted `step-*` folders in place, so a kill during the
+    // deletion could leave `step-X/meta.json` without `model.safetensors`, listed as complete.
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 2).unwrap();
+    for step in 1..=4 {
+        mgr.save(&filled(step)).unwrap();
+    }
+    let steps: Vec<u64> = mgr.list().unwrap().into_iter().map(|(s, _)| s).collect();
+    assert_eq!(steps, vec![3, 4]);
+    assert!(fs::read_dir(dir.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().starts_with(".tmp-")));
+    // What a kill mid-prune leaves now: a renamed, partly deleted folder. Readers ignore it and
+    // `open` removes it instead of restoring it.
+    let doomed = dir.path().join(format!(".tmp-prune-{}-1", checkpoint_name(3)));
+    fs::rename(dir.path().join(checkpoint_name(3)), &doomed).unwrap();
+    fs::remove_file(doomed.join("model.safetensors")).unwrap();
+    let listed: Vec<u64> = bevcon_train::checkpoint::list_checkpoints(dir.path()).unwrap().into_iter().map(|(s, _)| s).collect();
+    assert_eq!(listed, vec![4]);
+    CheckpointManager::open(dir.path(), 2).unwrap();
+    assert!(!doomed.exists());
+    assert!(!dir.path().join(checkpoint_name(2)).exists() && !dir.path().join(checkpoint_name(3)).exists());
+    assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().step, 4);
+}
