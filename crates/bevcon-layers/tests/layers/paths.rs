@@ -29,17 +29,21 @@ fn build(rc: &ResNetConfig, fc: &FpnConfig) -> Net {
     let vm = VarMap::new();
     let resnet = ResNet::new(rc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("backbone")).unwrap();
     let fpn = Fpn::new(fc, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("neck")).unwrap();
-    // Deterministic weights; BN running variance kept positive.
-    let w: HashMap<String, Tensor> = shapes(rc, fc)
+    load_into_varmap(&vm, &det_weights(shapes(rc, fc)), "<det>", &[]).unwrap();
+    Net { vm, resnet, fpn }
+}
+
+/// Deterministic weights for `shapes`; BN running variances kept positive, the first two BN
+/// scales of each block shifted to around 1.
+fn det_weights(shapes: Vec<(String, Vec<usize>)>) -> HashMap<String, Tensor> {
+    shapes
         .into_iter()
         .map(|(k, d)| {
             let t = det_tensor(&k, &d);
             let t = if k.ends_with("running_var") { (t.abs().unwrap() + 0.5).unwrap() } else if k.ends_with("bn1.weight") || k.ends_with("bn2.weight") { (t + 1.0).unwrap() } else { t };
             (k, t)
         })
-        .collect();
-    load_into_varmap(&vm, &w, "<det>", &[]).unwrap();
-    Net { vm, resnet, fpn }
+        .collect()
 }
 
 /// Forward (training mode: batch statistics, running update) + backward of a weighted sum of
@@ -123,12 +127,7 @@ fn bev_encoder_resnet_agrees_on_both_paths() {
     let run = |composed: bool| {
         let vm = VarMap::new();
         let m = BevResNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-        let w: HashMap<String, Tensor> = expected_shapes(&Device::Cpu, |vb| BevResNet::new(&cfg, vb)).unwrap().into_iter().map(|(k, d)| {
-            let t = det_tensor(&k, &d);
-            let t = if k.ends_with("running_var") { (t.abs().unwrap() + 0.5).unwrap() } else { t };
-            (k, t)
-        }).collect();
-        load_into_varmap(&vm, &w, "<det>", &[]).unwrap();
+        load_into_varmap(&vm, &det_weights(expected_shapes(&Device::Cpu, |vb| BevResNet::new(&cfg, vb)).unwrap()), "<det>", &[]).unwrap();
         let x = candle_core::Var::from_tensor(&prand(&[2, 8, 25, 31], 13, -1.0, 1.0).to_dtype(DType::F32).unwrap()).unwrap();
         let f = || {
             let outs = m.forward_t(x.as_tensor(), true).unwrap();
