@@ -69,6 +69,38 @@ pub struct BevFormerConfig {
     /// Decoding.
     #[serde(default)]
     pub decode: DecodeConfig,
+    /// Auxiliary dense BEV centre-heatmap loss on the final BEV map (not in the reference;
+    /// default off).
+    #[serde(default)]
+    pub aux_heatmap: AuxHeatmapConfig,
+}
+
+/// The auxiliary BEV centre heatmap ([`crate::aux_heatmap`]): a per-cell MLP on the final BEV
+/// map predicts one CenterNet Gaussian heatmap per class, trained with the Gaussian focal loss.
+/// Not part of the reference BEVFormer (whose head is supervised only through the Hungarian-
+/// matched queries); it gives every BEV cell a target, which a backbone trained from scratch on
+/// a short schedule needs. Training only: decoding never reads it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AuxHeatmapConfig {
+    /// Whether the head and its loss exist. Default false (no parameters, no loss term).
+    #[serde(default)]
+    pub enabled: bool,
+    /// Weight of the loss term `aux.hm`. Default 1.0.
+    #[serde(default = "p1")]
+    pub weight: f64,
+    /// Smallest Gaussian radius, in BEV cells. Default 1.
+    #[serde(default = "d1")]
+    pub min_radius: usize,
+    /// CenterNet's `min_overlap` of the radius formula. Default 0.1 (CenterPoint).
+    #[serde(default = "p01")]
+    pub min_overlap: f64,
+}
+
+impl Default for AuxHeatmapConfig {
+    fn default() -> Self {
+        Self { enabled: false, weight: 1.0, min_radius: 1, min_overlap: 0.1 }
+    }
 }
 
 /// The BEV encoder.
@@ -161,6 +193,12 @@ pub struct DecodeConfig {
     pub score_threshold: Option<f64>,
 }
 
+fn d1() -> usize {
+    1
+}
+fn p1() -> f64 {
+    1.0
+}
 fn d3() -> usize {
     3
 }
@@ -292,6 +330,7 @@ impl Default for BevFormerConfig {
             num_classes: 10,
             loss: LossConfig::default(),
             decode: DecodeConfig::default(),
+            aux_heatmap: AuxHeatmapConfig::default(),
         }
     }
 }
@@ -389,6 +428,13 @@ impl BevFormerConfig {
         }
         if self.num_levels() == 0 || self.num_levels() > self.num_feature_levels {
             return Err(config_err("num_feature_levels", format!("{} must be >= the neck's {} outputs", self.num_feature_levels, self.num_levels())));
+        }
+        let ah = &self.aux_heatmap;
+        if !(ah.weight.is_finite() && ah.weight >= 0.0) {
+            return Err(config_err("aux_heatmap.weight", format!("{} must be finite and >= 0", ah.weight)));
+        }
+        if !(ah.min_overlap > 0.0 && ah.min_overlap < 1.0) {
+            return Err(config_err("aux_heatmap.min_overlap", format!("{} must lie in (0, 1)", ah.min_overlap)));
         }
         if self.img_neck.out_channels != c {
             return Err(config_err("img_neck.out_channels", format!("{} must equal embed_dims {c}", self.img_neck.out_channels)));

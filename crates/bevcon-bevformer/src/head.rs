@@ -12,6 +12,7 @@ use candle_core::{Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use crate::assign::HungarianAssigner;
+use crate::aux_heatmap::AuxHeatmapHead;
 use crate::attention::OffsetInit;
 use crate::box_code::{decode_box, encode_box};
 use crate::config::{BevFormerConfig, CODE_SIZE};
@@ -96,6 +97,7 @@ pub struct BevFormerHead {
     cls_branches: Vec<ClsBranch>,
     reg_branches: Vec<RegBranch>,
     assigner: HungarianAssigner,
+    aux_heatmap: Option<AuxHeatmapHead>,
 }
 
 impl BevFormerHead {
@@ -113,6 +115,7 @@ impl BevFormerHead {
             cls_branches: (0..nl).map(|i| ClsBranch::new(c, cfg.num_classes, vb.pp(format!("cls_branches.{i}")))).collect::<Result<_>>()?,
             reg_branches: (0..nl).map(|i| RegBranch::new(c, vb.pp(format!("reg_branches.{i}")))).collect::<Result<_>>()?,
             assigner: HungarianAssigner::from_config(&cfg.loss),
+            aux_heatmap: if cfg.aux_heatmap.enabled { Some(AuxHeatmapHead::new(&cfg.aux_heatmap, c, cfg.num_classes, vb.pp("aux_heatmap"))?) } else { None },
         })
     }
 
@@ -154,7 +157,8 @@ impl BevFormerHead {
     }
 
     /// Losses of given head outputs (see [`DetectionHead::losses`]): terms `d{l}.cls`,
-    /// `d{l}.bbox` for every decoder layer l.
+    /// `d{l}.bbox` for every decoder layer l (`DetectionHead::losses` adds `aux.hm` when
+    /// `aux_heatmap.enabled`).
     pub fn losses_of(&self, out: &HeadOutputs, targets: &[BoxTargets]) -> Result<LossTerms> {
         let ncls = self.cfg.num_classes;
         let q = self.cfg.num_query;
@@ -271,7 +275,11 @@ impl DetectionHead for BevFormerHead {
             return Err(bevcon_core::CoreError::Contract(format!("{} targets for a batch of {}", targets.len(), bev.dim(0)?)));
         }
         let out = timed("decoder", || self.forward(bev, train))?;
-        Ok(timed("loss", || self.losses_of(&out, targets))?)
+        let mut terms = timed("loss", || self.losses_of(&out, targets))?;
+        if let Some(aux) = &self.aux_heatmap {
+            terms.push("aux.hm", timed("loss.aux_heatmap", || aux.loss(bev, &d.grid, targets))?);
+        }
+        Ok(terms)
     }
 
     fn decode(&self, view: &ViewOutput) -> bevcon_core::Result<Vec<Vec<Detection>>> {

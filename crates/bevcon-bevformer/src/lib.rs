@@ -7,6 +7,7 @@
 //!   [`encoder`] (TSA -> LN -> SCA -> LN -> FFN -> LN), every layer's BEV returned;
 //! - [`head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
 //!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding ([`box_code`]);
+//! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
 //! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
 //! - [`profile`]: opt-in per-module forward timers.
@@ -16,6 +17,7 @@
 
 pub mod assign;
 pub mod attention;
+pub mod aux_heatmap;
 pub mod box_code;
 pub mod config;
 pub mod decoder;

@@ -129,3 +129,142 @@ fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
     assert_eq!(d[0][1].label, 7);
     assert!((d[0][1].bev_box[6] - -2.0).abs() < 1e-5);
 }
+
+// ---- the auxiliary BEV centre heatmap (model.bevformer.aux_heatmap) ----
+
+use bevcon_bevformer::aux_heatmap::{draw_heatmap, gaussian_radius, AuxHeatmapHead, HEATMAP_INIT_BIAS};
+use bevcon_bevformer::config::AuxHeatmapConfig;
+use bevcon_core::rig::BevGrid;
+use bevcon_core::targets::BoxTargets;
+
+fn grid8() -> BevGrid {
+    // 8 x 8 cells of 4 m over [-16, 16)
+    BevGrid { x_min: -16.0, x_max: 16.0, y_min: -16.0, y_max: 16.0, h: 8, w: 8 }
+}
+
+fn heat_cfg() -> AuxHeatmapConfig {
+    AuxHeatmapConfig { enabled: true, ..AuxHeatmapConfig::default() }
+}
+
+#[test]
+fn gaussian_radius_is_the_smallest_corner_case_root() {
+    // h 10, w 20, overlap 0.1: roots 22.83 / 43.42 / 6 (case 3: (-6 + sqrt(36 + 288)) / 2 = 6)
+    assert!((gaussian_radius(10.0, 20.0, 0.1) - 6.0).abs() < 1e-12);
+    // overlap 0.7: case 3 again, (-4.2 * 30 / 10 + sqrt(...)) -> 3.67793
+    assert!((gaussian_radius(10.0, 20.0, 0.7) - 3.6779253585061333).abs() < 1e-9);
+    // a car on 4 m cells (1.15 x 0.49 cells) is far below one cell
+    assert!((gaussian_radius(1.15, 0.49, 0.1) - 0.3153286972422995).abs() < 1e-9);
+}
+
+#[test]
+fn heatmap_puts_a_unit_peak_at_the_centre_cell_and_a_radius_one_gaussian_around_it() {
+    let g = grid8();
+    // centre (1, -3) m -> col (1 + 16) / 4 = 4.25 -> 4, row (-3 + 16) / 4 = 3.25 -> 3; class 2
+    let b = [[1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.3, 0.0, 0.0]];
+    let (hm, peaks) = draw_heatmap(&g, &b, &[2], 3, &heat_cfg());
+    assert_eq!(peaks, 1);
+    assert_eq!(hm.len(), 8 * 8 * 3);
+    let at = |r: usize, c: usize, k: usize| hm[(r * 8 + c) * 3 + k];
+    assert_eq!(at(3, 4, 2), 1.0);
+    // radius 1 -> sigma 0.5: exp(-1 / 0.5) = exp(-2) beside, exp(-4) diagonal, 0 beyond
+    let (side, diag) = ((-2.0f32).exp(), (-4.0f32).exp());
+    for (r, c) in [(2, 4), (4, 4), (3, 3), (3, 5)] {
+        assert!((at(r, c, 2) - side).abs() < 1e-6, "({r}, {c}) {}", at(r, c, 2));
+    }
+    for (r, c) in [(2, 3), (2, 5), (4, 3), (4, 5)] {
+        assert!((at(r, c, 2) - diag).abs() < 1e-6);
+    }
+    assert_eq!(at(1, 4, 2), 0.0);
+    assert_eq!(at(3, 6, 2), 0.0);
+    // other classes untouched
+    assert!(hm.iter().enumerate().filter(|(i, _)| i % 3 != 2).all(|(_, &v)| v == 0.0));
+}
+
+#[test]
+fn heatmap_takes_the_maximum_of_overlapping_gaussians_and_skips_boxes_outside_the_grid() {
+    let g = grid8();
+    let b = [
+        [1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0], // cell (3, 4)
+        [5.0, -3.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0],    // cell (3, 5)
+        [40.0, 0.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0],    // outside
+        [0.0, f32::NAN, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0], // not finite
+    ];
+    let (hm, peaks) = draw_heatmap(&g, &b, &[0, 0, 0, 0], 1, &heat_cfg());
+    assert_eq!(peaks, 2);
+    assert_eq!(hm[3 * 8 + 4], 1.0);
+    assert_eq!(hm[3 * 8 + 5], 1.0);
+    assert!((hm[2 * 8 + 4] - (-2.0f32).exp()).abs() < 1e-6);
+    assert_eq!(hm.iter().filter(|&&v| v == 1.0).count(), 2);
+    // a large box gets a larger radius: 20 m x 20 m on 4 m cells -> gaussian_radius(5, 5) = 2.16 -> 2
+    let big = [[0.0f32, 0.0, 0.5, 20.0, 20.0, 3.0, 0.0, 0.0, 0.0]];
+    let (hm, _) = draw_heatmap(&g, &big, &[0], 1, &heat_cfg());
+    let r = gaussian_radius(5.0, 5.0, 0.1).floor();
+    assert_eq!(r, 2.0);
+    let sigma = 5.0f32 / 6.0;
+    assert!((hm[4 * 8 + 6] - (-4.0 / (2.0 * sigma * sigma)).exp()).abs() < 1e-6); // two cells right of (4, 4)
+    assert_eq!(hm[4 * 8 + 7], 0.0);
+}
+
+#[test]
+fn heatmap_loss_equals_the_hand_computed_gaussian_focal_loss_at_the_initial_bias() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let head = AuxHeatmapHead::new(&AuxHeatmapConfig { weight: 0.5, ..heat_cfg() }, 4, 2, vb).unwrap();
+    // zero the last weight: every logit is the bias -2.19
+    {
+        let data = vm.data().lock().unwrap();
+        let w = &data["2.weight"];
+        w.set(&w.as_tensor().zeros_like().unwrap()).unwrap();
+        let b: Vec<f32> = data["2.bias"].as_tensor().to_vec1().unwrap();
+        assert!(b.iter().all(|&x| (x as f64 - HEATMAP_INIT_BIAS).abs() < 1e-6));
+    }
+    let g = grid8();
+    let bev = Tensor::ones((1, 4, 8, 8), DType::F32, &dev).unwrap();
+    let t = BoxTargets {
+        boxes: Tensor::new(&[[1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0]], &dev).unwrap(),
+        labels: vec![1],
+        velocity_valid: vec![true],
+        instance_ids: vec![7],
+    };
+    let loss: f32 = head.loss(&bev, &g, &[t]).unwrap().to_scalar().unwrap();
+    let p = 1.0 / (1.0 + (2.19f64).exp());
+    let pos = -(p + 1e-12).ln() * (1.0 - p).powi(2);
+    let neg_cell = |t: f64| -(1.0 - p + 1e-12).ln() * p * p * (1.0 - t).powi(4);
+    // class 1: the peak, 4 side cells exp(-2), 4 diagonal exp(-4), 55 zeros; class 0: 64 zeros
+    let neg = 4.0 * neg_cell((-2f64).exp()) + 4.0 * neg_cell((-4f64).exp()) + (55.0 + 64.0) * neg_cell(0.0);
+    let want = 0.5 * (pos + neg) / 1.0;
+    assert!((loss as f64 - want).abs() < 1e-5 * want, "{loss} vs {want}");
+}
+
+#[test]
+fn heatmap_head_exists_only_when_enabled_and_adds_the_aux_term() {
+    use bevcon_core::detector::Detector;
+    let dev = Device::Cpu;
+    let mut cfg = common::small_cfg();
+    let (m, vm) = common::seeded_model(&cfg, 1);
+    assert!(!vm.data().lock().unwrap().keys().any(|k| k.contains("aux_heatmap")));
+    let inp = common::frame_input(&cfg, 1, (64, 96), 2, &dev);
+    let t = vec![common::random_targets(5, 2, &dev)];
+    let names: Vec<String> = m.losses(&inp, &t).unwrap().terms.iter().map(|(n, _)| n.clone()).collect();
+    assert!(!names.iter().any(|n| n.starts_with("aux")));
+    cfg.aux_heatmap.enabled = true;
+    let (m, vm) = common::seeded_model(&cfg, 1);
+    let keys: Vec<String> = vm.data().lock().unwrap().keys().filter(|k| k.contains("aux_heatmap")).cloned().collect();
+    assert_eq!(keys.len(), 4, "{keys:?}");
+    let l = m.losses(&inp, &t).unwrap();
+    let aux = l.terms.iter().find(|(n, _)| n == "aux.hm").map(|(_, v)| v.clone()).expect("aux.hm term");
+    let v: f32 = aux.to_scalar().unwrap();
+    assert!(v.is_finite() && v > 0.0);
+    // the aux loss alone reaches the BEV queries (the encoder) and the image backbone
+    let g = aux.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    for k in ["pts_bbox_head.bev_embedding.weight", "img_neck.fpn_convs.0.conv.weight", "pts_bbox_head.aux_heatmap.0.weight"] {
+        let gs = g.get(data[k].as_tensor()).unwrap_or_else(|| panic!("no gradient to {k}"));
+        let s: f32 = gs.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert!(s > 0.0, "{k}");
+    }
+    assert!(cfg.validate().is_ok());
+    cfg.aux_heatmap.min_overlap = 1.0;
+    assert!(cfg.validate().unwrap_err().to_string().contains("aux_heatmap.min_overlap"));
+}

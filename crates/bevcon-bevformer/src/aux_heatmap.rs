@@ -1,0 +1,127 @@
+//! The auxiliary dense BEV centre heatmap (`model.bevformer.aux_heatmap`, default off; not in
+//! the reference): a per-cell MLP on the final BEV map predicts one heatmap per class, trained
+//! against CenterNet Gaussians drawn at the ground-truth centres with the Gaussian focal loss
+//! (CenterPoint's heatmap loss). It supervises every BEV cell, where the Hungarian-matched
+//! queries of the DETR head supervise only the cells their deformable attention samples.
+//! Training only: decoding never reads it.
+
+use bevcon_core::rig::BevGrid;
+use bevcon_core::targets::BoxTargets;
+use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, FocalConfig};
+use bevcon_layers::ops::relu;
+use candle_core::{DType, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::AuxHeatmapConfig;
+use crate::error::{check_dims, config_err, Result};
+use crate::nn::{Linear, LinearInit};
+
+/// CenterPoint's initial heatmap bias (`init_bias = -2.19`, prior ~0.1).
+pub const HEATMAP_INIT_BIAS: f64 = -2.19;
+
+/// CenterNet's Gaussian radius of a `height x width` box (any unit) such that a box whose
+/// corner is displaced by the radius keeps IoU >= `min_overlap` with it: the smallest root of
+/// the three corner cases.
+pub fn gaussian_radius(height: f64, width: f64, min_overlap: f64) -> f64 {
+    let root = |a: f64, b: f64, c: f64| (b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / 2.0;
+    let (h, w, m) = (height, width, min_overlap);
+    let r1 = root(1.0, h + w, w * h * (1.0 - m) / (1.0 + m));
+    let r2 = root(4.0, 2.0 * (h + w), (1.0 - m) * w * h);
+    let r3 = root(4.0 * m, -2.0 * m * (h + w), (m - 1.0) * w * h);
+    r1.min(r2).min(r3)
+}
+
+/// The target heatmaps of one sample, `[H * W, num_classes]` row-major (cell `row * W + col`,
+/// row = y, col = x, as the BEV map), and the number of peaks. Each box in the grid puts a
+/// Gaussian `exp(-(dc^2 + dr^2) / (2 sigma^2))`, `sigma = (2 r + 1) / 6`, around the cell that
+/// holds its centre, `r = max(min_radius, floor(gaussian_radius(l / dx, w / dy)))` cells; where
+/// Gaussians of a class overlap the larger value wins. Boxes with a centre outside the grid,
+/// non-finite values or a label `>= num_classes` are skipped.
+pub fn draw_heatmap(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_classes: usize, cfg: &AuxHeatmapConfig) -> (Vec<f32>, usize) {
+    let (h, w) = (grid.h, grid.w);
+    let mut hm = vec![0f32; h * w * num_classes];
+    let mut peaks = 0;
+    for (b, &lab) in boxes.iter().zip(labels) {
+        let k = lab as usize;
+        if k >= num_classes || b.iter().any(|v| !v.is_finite()) {
+            continue;
+        }
+        let (fc, fr) = grid.to_cell(b[0] as f64, b[1] as f64);
+        if !(fc >= 0.0 && fr >= 0.0 && fc < w as f64 && fr < h as f64) {
+            continue;
+        }
+        let (c0, r0) = (fc.floor() as i64, fr.floor() as i64);
+        let rad = gaussian_radius(b[4] as f64 / grid.dx(), b[3] as f64 / grid.dy(), cfg.min_overlap).floor().max(cfg.min_radius as f64) as i64;
+        let sigma = (2 * rad + 1) as f64 / 6.0;
+        for dr in -rad..=rad {
+            for dc in -rad..=rad {
+                let (r, c) = (r0 + dr, c0 + dc);
+                if r < 0 || c < 0 || r >= h as i64 || c >= w as i64 {
+                    continue;
+                }
+                let g = (-((dc * dc + dr * dr) as f64) / (2.0 * sigma * sigma)).exp() as f32;
+                let cell = &mut hm[(r as usize * w + c as usize) * num_classes + k];
+                *cell = cell.max(g);
+            }
+        }
+        peaks += 1;
+    }
+    (hm, peaks)
+}
+
+/// The heatmap head: `Linear(C, C) -> ReLU -> Linear(C, num_classes)` on every BEV cell, the
+/// last bias at [`HEATMAP_INIT_BIAS`]. Names `0`, `2` (under `pts_bbox_head.aux_heatmap.`).
+#[derive(Debug, Clone)]
+pub struct AuxHeatmapHead {
+    cfg: AuxHeatmapConfig,
+    fc0: Linear,
+    fc2: Linear,
+    num_classes: usize,
+    channels: usize,
+}
+
+impl AuxHeatmapHead {
+    /// Builds the head for `channels`-channel BEV maps.
+    pub fn new(cfg: &AuxHeatmapConfig, channels: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            cfg: cfg.clone(),
+            fc0: Linear::new(channels, channels, LinearInit::Torch, vb.pp("0"))?,
+            fc2: Linear::new(channels, num_classes, LinearInit::TorchConstBias(HEATMAP_INIT_BIAS), vb.pp("2"))?,
+            num_classes,
+            channels,
+        })
+    }
+
+    /// Heatmap logits. `bev`: `[B, C, H, W]` -> `[B, H * W, num_classes]`.
+    pub fn forward(&self, bev: &Tensor) -> Result<Tensor> {
+        let b = bev.dim(0)?;
+        check_dims(bev, "AuxHeatmapHead bev", &[b, self.channels, usize::MAX, usize::MAX])?;
+        let (_, c, h, w) = bev.dims4()?;
+        let x = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
+        self.fc2.forward(&relu(&self.fc0.forward(&x)?)?)
+    }
+
+    /// The loss `weight * GaussianFocal(clip_sigmoid(logits), heatmaps) / max(peaks, 1)` over
+    /// the batch. `bev`: `[B, C, H, W]` on `grid`; one [`BoxTargets`] per sample.
+    pub fn loss(&self, bev: &Tensor, grid: &BevGrid, targets: &[BoxTargets]) -> Result<Tensor> {
+        let b = bev.dim(0)?;
+        if targets.len() != b {
+            return Err(config_err("aux_heatmap", format!("{} targets for a batch of {b}", targets.len())));
+        }
+        check_dims(bev, "AuxHeatmapHead bev", &[b, self.channels, grid.h, grid.w])?;
+        let logits = self.forward(bev)?;
+        let mut all = Vec::with_capacity(b * grid.h * grid.w * self.num_classes);
+        let mut peaks = 0;
+        for t in targets {
+            t.check()?;
+            let rows: Vec<Vec<f32>> = t.boxes.to_dtype(DType::F32)?.to_vec2()?;
+            let boxes: Vec<[f32; 9]> = rows.iter().map(|r| std::array::from_fn(|i| r[i])).collect();
+            let (hm, p) = draw_heatmap(grid, &boxes, &t.labels, self.num_classes, &self.cfg);
+            all.extend(hm);
+            peaks += p;
+        }
+        let target = Tensor::from_vec(all, logits.dims(), logits.device())?.to_dtype(logits.dtype())?;
+        let focal = FocalConfig { loss_weight: self.cfg.weight, ..FocalConfig::gaussian_default() };
+        Ok(gaussian_focal_loss(&clip_sigmoid(&logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?)
+    }
+}
