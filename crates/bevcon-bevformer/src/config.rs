@@ -79,7 +79,7 @@ pub struct BevFormerConfig {
 /// map predicts one CenterNet Gaussian heatmap per class, trained with the Gaussian focal loss.
 /// Not part of the reference BEVFormer (whose head is supervised only through the Hungarian-
 /// matched queries); it gives every BEV cell a target, which a backbone trained from scratch on
-/// a short schedule needs. Training only: decoding never reads it.
+/// a short schedule needs. Training only unless `propose` (then decoding reads it too).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AuxHeatmapConfig {
@@ -95,11 +95,18 @@ pub struct AuxHeatmapConfig {
     /// CenterNet's `min_overlap` of the radius formula. Default 0.1 (CenterPoint).
     #[serde(default = "p01")]
     pub min_overlap: f64,
+    /// Heatmap-proposed queries (two-stage, as Deformable DETR's `as_two_stage`): the decoder's
+    /// initial reference points are the `num_query` BEV cells of highest heatmap score (max over
+    /// classes, detached) instead of the learned ones, and each query's content adds the final
+    /// BEV feature of its cell. Needs `enabled` and `num_query <= bev_h * bev_w`. Used in
+    /// training and decoding. Default false.
+    #[serde(default)]
+    pub propose: bool,
 }
 
 impl Default for AuxHeatmapConfig {
     fn default() -> Self {
-        Self { enabled: false, weight: 1.0, min_radius: 1, min_overlap: 0.1 }
+        Self { enabled: false, weight: 1.0, min_radius: 1, min_overlap: 0.1, propose: false }
     }
 }
 
@@ -435,6 +442,12 @@ impl BevFormerConfig {
         }
         if !(ah.min_overlap > 0.0 && ah.min_overlap < 1.0) {
             return Err(config_err("aux_heatmap.min_overlap", format!("{} must lie in (0, 1)", ah.min_overlap)));
+        }
+        if ah.propose && !ah.enabled {
+            return Err(config_err("aux_heatmap.propose", "needs aux_heatmap.enabled: true"));
+        }
+        if ah.propose && self.num_query > self.bev_h * self.bev_w {
+            return Err(config_err("aux_heatmap.propose", format!("num_query {} exceeds the {} BEV cells", self.num_query, self.bev_h * self.bev_w)));
         }
         if self.img_neck.out_channels != c {
             return Err(config_err("img_neck.out_channels", format!("{} must equal embed_dims {c}", self.img_neck.out_channels)));

@@ -136,6 +136,12 @@ impl BevFormerHead {
         let query_pos = self.query_embedding.narrow(1, 0, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
         let mut query = self.query_embedding.narrow(1, c, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
         let mut reference = candle_nn::ops::sigmoid(&self.reference_points.forward(&query_pos)?)?; // [B, Q, 3]
+        if let (Some(aux), true) = (&self.aux_heatmap, self.cfg.aux_heatmap.propose) {
+            let (cells, xy) = self.proposals(aux, bev)?;
+            let feats = value.reshape((b * h * w, c))?.index_select(&cells, 0)?.reshape((b, q, c))?;
+            query = (query + feats)?;
+            reference = Tensor::cat(&[&xy.to_dtype(reference.dtype())?, &reference.narrow(2, 2, 1)?], D::Minus1)?;
+        }
         let r = self.cfg.pc_range;
         let mut out = HeadOutputs { cls: Vec::new(), boxes: Vec::new() };
         for (l, layer) in self.layers.iter().enumerate() {
@@ -154,6 +160,34 @@ impl BevFormerHead {
             out.boxes.push(code);
         }
         Ok(out)
+    }
+
+    /// The heatmap proposals of `aux_heatmap.propose`: for every sample the `num_query` cells of
+    /// highest score (max over classes of the detached heatmap logits; ties to the lower cell
+    /// index), as rows of the flattened `[B * H * W, C]` BEV (`[B * Q]` u32) and their normalised
+    /// centres `[B, Q, 2]` (`((col + 0.5) / W, (row + 0.5) / H)`), best first.
+    pub fn proposals(&self, aux: &AuxHeatmapHead, bev: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
+        let (q, hw) = (self.cfg.num_query, h * w);
+        let b = bev.dim(0)?;
+        if q > hw {
+            return Err(config_err("aux_heatmap.propose", format!("num_query {q} exceeds the {hw} BEV cells")));
+        }
+        let score: Vec<f32> = aux.forward(&bev.detach())?.max(D::Minus1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let mut rows = Vec::with_capacity(b * q);
+        let mut xy = Vec::with_capacity(b * q * 2);
+        for s in 0..b {
+            let sc = &score[s * hw..(s + 1) * hw];
+            let mut idx: Vec<usize> = (0..hw).collect();
+            idx.sort_by(|&i, &j| sc[j].partial_cmp(&sc[i]).unwrap_or(std::cmp::Ordering::Equal).then(i.cmp(&j)));
+            for &cell in idx.iter().take(q) {
+                rows.push((s * hw + cell) as u32);
+                xy.push(((cell % w) as f32 + 0.5) / w as f32);
+                xy.push(((cell / w) as f32 + 0.5) / h as f32);
+            }
+        }
+        let dev = bev.device();
+        Ok((Tensor::from_vec(rows, b * q, dev)?, Tensor::from_vec(xy, (b, q, 2), dev)?))
     }
 
     /// Losses of given head outputs (see [`DetectionHead::losses`]): terms `d{l}.cls`,

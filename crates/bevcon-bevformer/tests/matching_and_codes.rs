@@ -268,3 +268,56 @@ fn heatmap_head_exists_only_when_enabled_and_adds_the_aux_term() {
     cfg.aux_heatmap.min_overlap = 1.0;
     assert!(cfg.validate().unwrap_err().to_string().contains("aux_heatmap.min_overlap"));
 }
+
+#[test]
+fn heatmap_proposals_are_the_best_cells_in_order_with_their_centres() {
+    use bevcon_core::detector::Detector;
+    let dev = Device::Cpu;
+    let mut cfg = common::small_cfg(); // 8 x 8 BEV, 32 channels, 24 queries
+    cfg.aux_heatmap = AuxHeatmapConfig { enabled: true, propose: true, ..AuxHeatmapConfig::default() };
+    let vm = VarMap::new();
+    let head = BevFormerHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("pts_bbox_head")).unwrap();
+    let aux = AuxHeatmapHead::new(&cfg.aux_heatmap, 32, cfg.num_classes, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("probe")).unwrap();
+    {
+        let data = vm.data().lock().unwrap();
+        let c = 32;
+        let eye: Vec<f32> = (0..c * c).map(|i| if i / c == i % c { 1.0 } else { 0.0 }).collect();
+        data["probe.0.weight"].set(&Tensor::from_vec(eye, (c, c), &dev).unwrap()).unwrap();
+        data["probe.0.bias"].set(&Tensor::zeros(c, DType::F32, &dev).unwrap()).unwrap();
+        // class 3 scores sum(relu(x)); every other class 0
+        let w: Vec<f32> = (0..cfg.num_classes * c).map(|i| if i / c == 3 { 1.0 } else { 0.0 }).collect();
+        data["probe.2.weight"].set(&Tensor::from_vec(w, (cfg.num_classes, c), &dev).unwrap()).unwrap();
+        data["probe.2.bias"].set(&Tensor::zeros(cfg.num_classes, DType::F32, &dev).unwrap()).unwrap();
+    }
+    // sample 0: cell (row 5, col 2) = 42 strongest, then cell 7; sample 1: all equal
+    let mut v = vec![0f32; 2 * 32 * 64];
+    for ch in 0..32 {
+        v[ch * 64 + 42] = 2.0;
+        v[ch * 64 + 7] = 1.0;
+    }
+    let bev = Tensor::from_vec(v, (2, 32, 8, 8), &dev).unwrap();
+    let (rows, xy) = head.proposals(&aux, &bev).unwrap();
+    let rows: Vec<u32> = rows.to_vec1().unwrap();
+    assert_eq!(rows.len(), 48);
+    assert_eq!(&rows[..4], &[42, 7, 0, 1]);
+    // sample 1: ties keep cell order, offset by 64 rows
+    assert_eq!(&rows[24..27], &[64, 65, 66]);
+    let xy: Vec<Vec<Vec<f32>>> = xy.to_vec3().unwrap();
+    assert_eq!(xy[0][0], vec![2.5 / 8.0, 5.5 / 8.0]);
+    assert_eq!(xy[0][1], vec![7.5 / 8.0, 0.5 / 8.0]);
+    // the whole model trains and decodes with proposals
+    let (m, _) = common::seeded_model(&cfg, 5);
+    let inp = common::frame_input(&cfg, 1, (64, 96), 2, &dev);
+    let t = vec![common::random_targets(5, 2, &dev)];
+    let total: f32 = m.losses(&inp, &t).unwrap().total().unwrap().to_scalar().unwrap();
+    assert!(total.is_finite());
+    let dets = m.predict(&inp).unwrap();
+    assert_eq!(dets.len(), 1);
+    assert!(!dets[0].is_empty());
+    // propose needs the head and enough cells
+    cfg.num_query = 65;
+    assert!(cfg.validate().unwrap_err().to_string().contains("num_query 65 exceeds the 64 BEV cells"));
+    cfg.num_query = 24;
+    cfg.aux_heatmap.enabled = false;
+    assert!(cfg.validate().unwrap_err().to_string().contains("aux_heatmap.propose"));
+}
