@@ -337,3 +337,25 @@ fn seeded_runs_log_bit_identical_losses_and_another_seed_differs() {
         assert_ne!(x["loss"]["total"], z["loss"]["total"], "step {}: seeds 5 and 6 give the same loss", x["step"]);
     }
 }
+
+#[test]
+fn a_changed_synth_spec_on_an_existing_dataset_is_an_error_not_the_old_data() {
+    // the shared dataset has 2 scenes x 6 samples and no recorded spec: counts decide
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "data.synth.scenes=3", "--set", "train.max_steps=1"]);
+    assert!(e.contains("data.synth asks for 3 scenes x 6 samples") && e.contains("holds 2 scenes and 12 samples"), "{e}");
+    assert!(e.contains("remove the folder"), "{e}");
+
+    // a dataset synthesised by a run records its spec: any other value (here the seed) fails
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("data");
+    let own = format!("data.dataroot={}", s(&root));
+    let run = tmp.path().join("run");
+    ok(&["train", "--quiet", "--config", &cfg, "--set", &own, "--set", "train.max_steps=1", "--set", "train.final_eval=false", "--out", &s(&run)]);
+    let stamp: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join(".bevcon-synth.json")).unwrap()).unwrap();
+    assert_eq!(stamp["scenes"], 2);
+    assert_eq!(stamp["seed"], 3);
+    let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &own, "--set", "data.synth.seed=4", "--set", "train.max_steps=1", "--out", &s(&tmp.path().join("run2"))]);
+    assert!(e.contains("differs from the spec that synthesised") && e.contains("seed: 4") && e.contains("seed: 3"), "{e}");
+}

@@ -17,7 +17,8 @@ use crate::config::{DataConfig, SynthSection};
 /// Opens `data.dataroot/data.version`. When it does not exist and `data.synth` is set, the
 /// dataset is synthesised first: into a temporary folder beside `dataroot`, renamed into place
 /// when complete (so an interrupted synthesis leaves nothing half-written). `dataroot` must then
-/// not exist yet (the sensor files live at its top level, next to the version folder).
+/// not exist yet (the sensor files live at its top level, next to the version folder). When it
+/// exists and `data.synth` is set, the spec must describe it ([`check_synth_spec`]).
 pub fn open_dataset(data: &DataConfig, quiet: bool) -> Result<Arc<NuScenes>> {
     let version_dir = data.dataroot.join(&data.version);
     if !version_dir.is_dir() {
@@ -31,7 +32,41 @@ pub fn open_dataset(data: &DataConfig, quiet: bool) -> Result<Arc<NuScenes>> {
     }
     let nusc = NuScenes::open(&data.dataroot, &data.version)
         .with_context(|| format!("opening dataset {} (data.dataroot / data.version)", version_dir.display()))?;
+    if let Some(s) = &data.synth {
+        check_synth_spec(&data.dataroot, s, &nusc)?;
+    }
     Ok(Arc::new(nusc))
+}
+
+/// The file beside the version folder that records the `data.synth` a dataset was synthesised
+/// from.
+pub const SYNTH_STAMP: &str = ".bevcon-synth.json";
+
+/// An existing dataset is used for a config with `data.synth` only when the spec describes it:
+/// the recorded spec ([`SYNTH_STAMP`], written by the synthesis of a run) must equal it; a
+/// dataset without the record (e.g. from `bevcon data synth`) must have its scene and sample
+/// counts. Otherwise a changed spec would silently train on the old data.
+fn check_synth_spec(dataroot: &Path, s: &SynthSection, nusc: &NuScenes) -> Result<()> {
+    let advice = "remove the folder to synthesise it again, or point data.dataroot at a new folder";
+    let stamp = dataroot.join(SYNTH_STAMP);
+    if stamp.is_file() {
+        let text = std::fs::read_to_string(&stamp).with_context(|| format!("reading {}", stamp.display()))?;
+        let made: SynthSection = serde_json::from_str(&text).with_context(|| format!("parsing {}", stamp.display()))?;
+        if &made != s {
+            bail!("data.synth {s:?} differs from the spec that synthesised {} ({made:?}, recorded in {SYNTH_STAMP}): {advice}", dataroot.display());
+        }
+        return Ok(());
+    }
+    let (scenes, samples) = (nusc.scenes.len(), nusc.samples.len());
+    if scenes != s.scenes || samples != s.scenes * s.samples_per_scene {
+        bail!(
+            "data.synth asks for {} scenes x {} samples but the existing dataset {} holds {scenes} scenes and {samples} samples: {advice}",
+            s.scenes,
+            s.samples_per_scene,
+            dataroot.display()
+        );
+    }
+    Ok(())
 }
 
 fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> Result<()> {
@@ -60,6 +95,8 @@ fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> 
         eprintln!("synthesising {} scenes x {} samples ({}x{}) into {} ...", s.scenes, s.samples_per_scene, s.width, s.height, dataroot.display());
     }
     let report = bevcon_synth::generate(&cfg, &|_| {}).with_context(|| format!("synthesising the dataset (data.synth) into {}", tmp.display()))?;
+    let stamp = tmp.join(SYNTH_STAMP);
+    std::fs::write(&stamp, serde_json::to_string_pretty(s)?).with_context(|| format!("writing {}", stamp.display()))?;
     if dataroot.exists() {
         std::fs::remove_dir(dataroot).with_context(|| format!("replacing the empty folder {}", dataroot.display()))?;
     }
