@@ -104,12 +104,17 @@ impl AuxHeatmapHead {
     /// The loss `weight * GaussianFocal(clip_sigmoid(logits), heatmaps) / max(peaks, 1)` over
     /// the batch. `bev`: `[B, C, H, W]` on `grid`; one [`BoxTargets`] per sample.
     pub fn loss(&self, bev: &Tensor, grid: &BevGrid, targets: &[BoxTargets]) -> Result<Tensor> {
-        let b = bev.dim(0)?;
+        check_dims(bev, "AuxHeatmapHead bev", &[bev.dim(0)?, self.channels, grid.h, grid.w])?;
+        self.loss_of(&self.forward(bev)?, grid, targets)
+    }
+
+    /// [`Self::loss`] from the head's logits `[B, H * W, num_classes]` on `grid`.
+    pub fn loss_of(&self, logits: &Tensor, grid: &BevGrid, targets: &[BoxTargets]) -> Result<Tensor> {
+        let b = logits.dim(0)?;
         if targets.len() != b {
             return Err(config_err("aux_heatmap", format!("{} targets for a batch of {b}", targets.len())));
         }
-        check_dims(bev, "AuxHeatmapHead bev", &[b, self.channels, grid.h, grid.w])?;
-        let logits = self.forward(bev)?;
+        check_dims(logits, "AuxHeatmapHead logits", &[b, grid.h * grid.w, self.num_classes])?;
         let mut all = Vec::with_capacity(b * grid.h * grid.w * self.num_classes);
         let mut peaks = 0;
         for t in targets {
@@ -122,6 +127,6 @@ impl AuxHeatmapHead {
         }
         let target = Tensor::from_vec(all, logits.dims(), logits.device())?.to_dtype(logits.dtype())?;
         let focal = FocalConfig { loss_weight: self.cfg.weight, ..FocalConfig::gaussian_default() };
-        Ok(gaussian_focal_loss(&clip_sigmoid(&logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?)
+        Ok(gaussian_focal_loss(&clip_sigmoid(logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?)
     }
 }

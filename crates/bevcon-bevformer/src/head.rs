@@ -127,6 +127,13 @@ impl BevFormerHead {
     /// Runs the decoder on a BEV map. `bev`: `[B, C, H, W]` (the final encoder layer).
     /// Returns per-layer logits `[B, Q, num_classes]` and box codes `[B, Q, 10]`.
     pub fn forward(&self, bev: &Tensor, train: bool) -> Result<HeadOutputs> {
+        self.forward_with_heatmap(bev, train, None)
+    }
+
+    /// [`Self::forward`] with the auxiliary heatmap logits `[B, H * W, num_classes]` of `bev`
+    /// when the caller already has them (the proposals of `aux_heatmap.propose` then reuse them
+    /// instead of running the heatmap head again).
+    fn forward_with_heatmap(&self, bev: &Tensor, train: bool, heatmap: Option<&Tensor>) -> Result<HeadOutputs> {
         let c = self.cfg.embed_dims;
         let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
         let b = bev.dim(0)?;
@@ -137,7 +144,10 @@ impl BevFormerHead {
         let mut query = self.query_embedding.narrow(1, c, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
         let mut reference = candle_nn::ops::sigmoid(&self.reference_points.forward(&query_pos)?)?; // [B, Q, 3]
         if let (Some(aux), true) = (&self.aux_heatmap, self.cfg.aux_heatmap.propose) {
-            let (cells, xy) = self.proposals(aux, bev)?;
+            let (cells, xy) = match heatmap {
+                Some(logits) => self.proposals_of(logits)?,
+                None => self.proposals(aux, bev)?,
+            };
             let feats = value.reshape((b * h * w, c))?.index_select(&cells, 0)?.reshape((b, q, c))?;
             query = (query + feats)?;
             reference = Tensor::cat(&[&xy.to_dtype(reference.dtype())?, &reference.narrow(2, 2, 1)?], D::Minus1)?;
@@ -167,13 +177,19 @@ impl BevFormerHead {
     /// index), as rows of the flattened `[B * H * W, C]` BEV (`[B * Q]` u32) and their normalised
     /// centres `[B, Q, 2]` (`((col + 0.5) / W, (row + 0.5) / H)`), best first.
     pub fn proposals(&self, aux: &AuxHeatmapHead, bev: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.proposals_of(&aux.forward(&bev.detach())?)
+    }
+
+    /// [`Self::proposals`] from given heatmap logits `[B, H * W, num_classes]` (read detached).
+    fn proposals_of(&self, logits: &Tensor) -> Result<(Tensor, Tensor)> {
         let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
         let (q, hw) = (self.cfg.num_query, h * w);
-        let b = bev.dim(0)?;
+        let b = logits.dim(0)?;
+        check_dims(logits, "heatmap logits", &[b, hw, self.cfg.num_classes])?;
         if q > hw {
             return Err(config_err("aux_heatmap.propose", format!("num_query {q} exceeds the {hw} BEV cells")));
         }
-        let score: Vec<f32> = aux.forward(&bev.detach())?.max(D::Minus1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let score: Vec<f32> = logits.detach().max(D::Minus1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
         let mut rows = Vec::with_capacity(b * q);
         let mut xy = Vec::with_capacity(b * q * 2);
         for s in 0..b {
@@ -186,7 +202,7 @@ impl BevFormerHead {
                 xy.push(((cell / w) as f32 + 0.5) / h as f32);
             }
         }
-        let dev = bev.device();
+        let dev = logits.device();
         Ok((Tensor::from_vec(rows, b * q, dev)?, Tensor::from_vec(xy, (b, q, 2), dev)?))
     }
 
@@ -308,10 +324,15 @@ impl DetectionHead for BevFormerHead {
         if targets.len() != bev.dim(0)? {
             return Err(bevcon_core::CoreError::Contract(format!("{} targets for a batch of {}", targets.len(), bev.dim(0)?)));
         }
-        let out = timed("decoder", || self.forward(bev, train))?;
+        // one heatmap forward serves the loss and the proposals
+        let heatmap = match &self.aux_heatmap {
+            Some(aux) => Some((aux, timed("loss.aux_heatmap", || aux.forward(bev))?)),
+            None => None,
+        };
+        let out = timed("decoder", || self.forward_with_heatmap(bev, train, heatmap.as_ref().map(|(_, l)| l)))?;
         let mut terms = timed("loss", || self.losses_of(&out, targets))?;
-        if let Some(aux) = &self.aux_heatmap {
-            terms.push("aux.hm", timed("loss.aux_heatmap", || aux.loss(bev, &d.grid, targets))?);
+        if let Some((aux, logits)) = &heatmap {
+            terms.push("aux.hm", timed("loss.aux_heatmap", || aux.loss_of(logits, &d.grid, targets))?);
         }
         Ok(terms)
     }
