@@ -343,12 +343,12 @@ fn a_changed_synth_spec_on_an_existing_dataset_is_an_error_not_the_old_data() {
     // the shared dataset has 2 scenes x 6 samples and no recorded spec: counts decide
     let cfg = s(&e2e_config());
     let data = format!("data.dataroot={}", s(shared_dataroot()));
-    let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "data.synth.scenes=3", "--set", "train.max_steps=1"]);
+    let tmp = tempfile::tempdir().unwrap();
+    let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "data.synth.scenes=3", "--set", "train.max_steps=1", "--out", &s(&tmp.path().join("run0"))]);
     assert!(e.contains("data.synth asks for 3 scenes x 6 samples") && e.contains("holds 2 scenes and 12 samples"), "{e}");
     assert!(e.contains("remove the folder"), "{e}");
 
     // a dataset synthesised by a run records its spec: any other value (here the seed) fails
-    let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("data");
     let own = format!("data.dataroot={}", s(&root));
     let run = tmp.path().join("run");
