@@ -38,6 +38,12 @@ pub fn gaussian_radius(height: f64, width: f64, min_overlap: f64) -> f64 {
 /// Gaussians of a class overlap the larger value wins. Boxes with a centre outside the grid,
 /// non-finite values or a label `>= num_classes` are skipped.
 pub fn draw_heatmap(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_classes: usize, cfg: &AuxHeatmapConfig) -> (Vec<f32>, usize) {
+    draw_gaussians(grid, boxes, labels, num_classes, cfg.min_radius, cfg.min_overlap)
+}
+
+/// [`draw_heatmap`] with the radius settings given directly (shared with the dense
+/// [`crate::center_head`]).
+pub fn draw_gaussians(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_classes: usize, min_radius: usize, min_overlap: f64) -> (Vec<f32>, usize) {
     let (h, w) = (grid.h, grid.w);
     let mut hm = vec![0f32; h * w * num_classes];
     let mut peaks = 0;
@@ -51,7 +57,7 @@ pub fn draw_heatmap(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_clas
             continue;
         }
         let (c0, r0) = (fc.floor() as i64, fr.floor() as i64);
-        let rad = gaussian_radius(b[4] as f64 / grid.dx(), b[3] as f64 / grid.dy(), cfg.min_overlap).floor().max(cfg.min_radius as f64) as i64;
+        let rad = gaussian_radius(b[4] as f64 / grid.dx(), b[3] as f64 / grid.dy(), min_overlap).floor().max(min_radius as f64) as i64;
         let sigma = (2 * rad + 1) as f64 / 6.0;
         for dr in -rad..=rad {
             for dc in -rad..=rad {

@@ -73,6 +73,76 @@ pub struct BevFormerConfig {
     /// default off).
     #[serde(default)]
     pub aux_heatmap: AuxHeatmapConfig,
+    /// The detection head on the final BEV map: `detr` (the reference's: object queries, DETR
+    /// decoder, Hungarian matching; `decoder`, `num_query`, `loss` apply) or `center` (a dense
+    /// CenterPoint head, as BEVDet's; `center_head` applies, with `loss.code_weights` and
+    /// `decode`). Default `detr`.
+    #[serde(default)]
+    pub head: HeadType,
+    /// Settings of the dense head (`head: center`; read only then).
+    #[serde(default)]
+    pub center_head: CenterHeadConfig,
+}
+
+/// Which head decodes the BEV map (`model.bevformer.head`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadType {
+    /// BEVFormer's DETR head ([`crate::head::BevFormerHead`]), the reference.
+    #[default]
+    Detr,
+    /// A dense CenterPoint head ([`crate::center_head::CenterHead`]): one heatmap per class and
+    /// per-cell box regression on the final BEV map. Not BEVFormer's reference head (BEVDet's
+    /// and CenterPoint's): it supervises every BEV cell and needs no matching, so it learns far
+    /// faster from scratch.
+    Center,
+}
+
+/// The dense CenterPoint head ([`crate::center_head`]): `shared_conv` (3x3 conv, BN, ReLU) and
+/// one branch per output (`reg` 2, `height` 1, `dim` 3, `rot` 2, `vel` 2, `heatmap`
+/// num_classes), each `num_convs - 1` x (3x3 conv, BN, ReLU) then a 3x3 conv; one task group
+/// for all classes. Defaults are CenterPoint's / BEVDet's nuScenes head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CenterHeadConfig {
+    /// Channels of the shared conv. Default 64 (`share_conv_channel`).
+    #[serde(default = "d64")]
+    pub share_conv_channels: usize,
+    /// Channels of every branch's hidden convs. Default 64 (`head_conv`).
+    #[serde(default = "d64")]
+    pub head_conv: usize,
+    /// Convs per branch, the last one the output conv (`num_heatmap_convs` and the common
+    /// heads' 2). Default 2.
+    #[serde(default = "d2")]
+    pub num_convs: usize,
+    /// Smallest Gaussian radius of the target heatmaps, in BEV cells. Default 2 (CenterPoint's
+    /// `min_radius`, for 0.8 m cells; BEV cells of several metres want 1).
+    #[serde(default = "d2")]
+    pub min_radius: usize,
+    /// CenterNet's `min_overlap` of the radius formula. Default 0.1 (`gaussian_overlap`).
+    #[serde(default = "p01")]
+    pub min_overlap: f64,
+    /// Weight of the heatmap term `center.hm` (Gaussian focal loss over the number of
+    /// objects). Default 1.0.
+    #[serde(default = "p1")]
+    pub hm_weight: f64,
+    /// Weight of the box term `center.bbox` (L1 at the objects' centre cells, weighted by
+    /// `loss.code_weights` on `[dx, dy, z, log w, log l, log h, sin, cos, vx, vy]`, over the
+    /// number of objects). Default 0.25.
+    #[serde(default = "p025")]
+    pub bbox_weight: f64,
+    /// Decoding keeps a cell of a class heatmap only where it is the maximum of its
+    /// `nms_kernel x nms_kernel` window (CenterNet's max-pool NMS; odd; 1 = keep every cell).
+    /// Default 3. Then `decode.score_threshold`, `decode.max_num` and
+    /// `decode.post_center_range` apply.
+    #[serde(default = "d3")]
+    pub nms_kernel: usize,
+}
+
+impl Default for CenterHeadConfig {
+    fn default() -> Self {
+        Self { share_conv_channels: 64, head_conv: 64, num_convs: 2, min_radius: 2, min_overlap: 0.1, hm_weight: 1.0, bbox_weight: 0.25, nms_kernel: 3 }
+    }
 }
 
 /// The auxiliary BEV centre heatmap ([`crate::aux_heatmap`]): a per-cell MLP on the final BEV
@@ -206,6 +276,12 @@ fn d1() -> usize {
 fn p1() -> f64 {
     1.0
 }
+fn d2() -> usize {
+    2
+}
+fn d64() -> usize {
+    64
+}
 fn d3() -> usize {
     3
 }
@@ -338,6 +414,8 @@ impl Default for BevFormerConfig {
             loss: LossConfig::default(),
             decode: DecodeConfig::default(),
             aux_heatmap: AuxHeatmapConfig::default(),
+            head: HeadType::Detr,
+            center_head: CenterHeadConfig::default(),
         }
     }
 }
@@ -448,6 +526,28 @@ impl BevFormerConfig {
         }
         if ah.propose && self.num_query > self.bev_h * self.bev_w {
             return Err(config_err("aux_heatmap.propose", format!("num_query {} exceeds the {} BEV cells", self.num_query, self.bev_h * self.bev_w)));
+        }
+        if self.head == HeadType::Center {
+            let ch = &self.center_head;
+            for (k, v) in [("center_head.share_conv_channels", ch.share_conv_channels), ("center_head.head_conv", ch.head_conv), ("center_head.num_convs", ch.num_convs)] {
+                if v == 0 {
+                    return Err(config_err(k, "must be positive"));
+                }
+            }
+            if ch.nms_kernel % 2 == 0 {
+                return Err(config_err("center_head.nms_kernel", format!("{} must be odd (1 = no NMS)", ch.nms_kernel)));
+            }
+            if !(ch.min_overlap > 0.0 && ch.min_overlap < 1.0) {
+                return Err(config_err("center_head.min_overlap", format!("{} must lie in (0, 1)", ch.min_overlap)));
+            }
+            for (k, v) in [("center_head.hm_weight", ch.hm_weight), ("center_head.bbox_weight", ch.bbox_weight)] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(config_err(k, format!("{v} must be finite and >= 0")));
+                }
+            }
+            if self.aux_heatmap.enabled {
+                return Err(config_err("aux_heatmap.enabled", "the auxiliary heatmap belongs to the DETR head; head: center has its own heatmap"));
+            }
         }
         if self.img_neck.out_channels != c {
             return Err(config_err("img_neck.out_channels", format!("{} must equal embed_dims {c}", self.img_neck.out_channels)));

@@ -8,6 +8,8 @@
 //! - [`head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
 //!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding ([`box_code`]);
 //! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
+//! - [`center_head`]: the optional dense CenterPoint head (`head: center`) instead of the DETR
+//!   head;
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
 //! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
 //! - [`profile`]: opt-in per-module forward timers.
@@ -19,6 +21,7 @@ pub mod assign;
 pub mod attention;
 pub mod aux_heatmap;
 pub mod box_code;
+pub mod center_head;
 pub mod config;
 pub mod decoder;
 pub mod encoder;
@@ -35,5 +38,6 @@ pub use config::BevFormerConfig;
 pub use error::{BevFormerError, Result};
 pub use head::BevFormerHead;
 pub use image::{build_encoder, BevFormerImageEncoder};
-pub use model::BevFormer;
+pub use center_head::CenterHead;
+pub use model::{BevFormer, BevHead};
 pub use view::BevFormerView;

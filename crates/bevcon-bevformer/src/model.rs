@@ -7,7 +7,8 @@ use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::OffsetInit;
-use crate::config::BevFormerConfig;
+use crate::center_head::CenterHead;
+use crate::config::{BevFormerConfig, HeadType};
 use crate::error::{check_dims, config_err, Result};
 use crate::head::{final_bev, BevFormerHead};
 use crate::image::{build_encoder, BevFormerImageEncoder};
@@ -19,7 +20,57 @@ pub struct BevFormer {
     cfg: BevFormerConfig,
     encoder: BevFormerImageEncoder,
     view: BevFormerView,
-    head: BevFormerHead,
+    head: BevHead,
+}
+
+/// The head of a [`BevFormer`], chosen by `model.bevformer.head`.
+#[derive(Debug, Clone)]
+pub enum BevHead {
+    /// The reference's DETR head.
+    Detr(BevFormerHead),
+    /// The dense CenterPoint head.
+    Center(CenterHead),
+}
+
+impl BevHead {
+    /// Builds the configured head from `vb` = the `pts_bbox_head` node.
+    pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(match cfg.head {
+            HeadType::Detr => Self::Detr(BevFormerHead::new(cfg, vb)?),
+            HeadType::Center => Self::Center(CenterHead::new(cfg, vb)?),
+        })
+    }
+
+    /// The offset biases to grid-initialise (the DETR decoder's; none for the dense head).
+    pub fn offset_inits(&self) -> Vec<OffsetInit> {
+        match self {
+            Self::Detr(h) => h.offset_inits(),
+            Self::Center(_) => Vec::new(),
+        }
+    }
+
+    /// Eval-mode detections of a final BEV map `bev`: `[B, C, H, W]`, one list per sample.
+    pub fn decode_bev(&self, bev: &Tensor) -> Result<Vec<Vec<bevcon_core::detector::Detection>>> {
+        match self {
+            Self::Detr(h) => h.decode_of(&h.forward(bev, false)?),
+            Self::Center(h) => h.decode_of(&h.forward(bev, false)?),
+        }
+    }
+}
+
+impl DetectionHead for BevHead {
+    fn losses(&self, view: &bevcon_core::view::ViewOutput, targets: &[bevcon_core::targets::BoxTargets], train: bool) -> bevcon_core::Result<bevcon_core::detector::LossTerms> {
+        match self {
+            Self::Detr(h) => h.losses(view, targets, train),
+            Self::Center(h) => h.losses(view, targets, train),
+        }
+    }
+    fn decode(&self, view: &bevcon_core::view::ViewOutput) -> bevcon_core::Result<Vec<Vec<bevcon_core::detector::Detection>>> {
+        match self {
+            Self::Detr(h) => h.decode(view),
+            Self::Center(h) => h.decode(view),
+        }
+    }
 }
 
 impl BevFormer {
@@ -31,7 +82,7 @@ impl BevFormer {
             cfg: cfg.clone(),
             encoder: build_encoder(cfg, vb.clone())?,
             view: BevFormerView::new(cfg, vb.pp("pts_bbox_head"))?,
-            head: BevFormerHead::new(cfg, vb.pp("pts_bbox_head"))?,
+            head: BevHead::new(cfg, vb.pp("pts_bbox_head"))?,
         })
     }
 
@@ -75,8 +126,15 @@ impl BevFormer {
         &self.view
     }
     /// The head.
-    pub fn bev_head(&self) -> &BevFormerHead {
+    pub fn bev_head(&self) -> &BevHead {
         &self.head
+    }
+    /// The DETR head, when `head: detr`.
+    pub fn detr_head(&self) -> Option<&BevFormerHead> {
+        match &self.head {
+            BevHead::Detr(h) => Some(h),
+            BevHead::Center(_) => None,
+        }
     }
 }
 
@@ -181,8 +239,7 @@ impl BevFormer {
         let feats = self.encoder.run(&frame.images, false)?;
         let view = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: prev, probes: None, train: false })?;
         let bev = final_bev(&view)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
-        let out = self.head.forward(&bev, false)?;
-        Ok((self.head.decode_of(&out)?, bev))
+        Ok((self.head.decode_bev(&bev)?, bev))
     }
 }
 

@@ -417,7 +417,7 @@ fn a_batch_of_two_equals_each_sample_alone_with_history() {
     let hist = History { prev: prev.clone(), prev_to_cur: p2c.clone() };
     let both = m.bev_view().forward(&ViewInput { features: &feats, rig: &rig, history: Some(&hist), probes: None, train: false }).unwrap();
     let SceneRepr::Dense(both) = both.repr else { panic!() };
-    let hb = m.bev_head().forward(both.layers.last().unwrap(), false).unwrap();
+    let hb = m.detr_head().unwrap().forward(both.layers.last().unwrap(), false).unwrap();
     for s in 0..2 {
         let f1 = bevcon_core::view::ImageFeatures { levels: feats.levels.iter().map(|l| l.narrow(0, s, 1).unwrap()).collect(), strides: feats.strides.clone() };
         let rs = bevcon_core::rig::CameraRig {
@@ -435,7 +435,7 @@ fn a_batch_of_two_equals_each_sample_alone_with_history() {
             let d = (a - b.narrow(0, s, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(d < 1e-4, "sample {s}: BEV differs by {d}");
         }
-        let ho = m.bev_head().forward(one.layers.last().unwrap(), false).unwrap();
+        let ho = m.detr_head().unwrap().forward(one.layers.last().unwrap(), false).unwrap();
         let d = (&ho.boxes[1] - hb.boxes[1].narrow(0, s, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(d < 1e-3, "sample {s}: boxes differ by {d}");
     }
