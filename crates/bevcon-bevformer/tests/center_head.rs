@@ -186,10 +186,13 @@ fn the_model_with_the_center_head_trains_end_to_end_and_has_no_decoder() {
 #[test]
 fn the_center_head_fits_a_box_and_decodes_it_at_its_place() {
     let cfg = center_cfg();
-    let vm = VarMap::new();
-    let h = head(&cfg, &vm);
     let dev = Device::Cpu;
     let bev = common::rand_tensor(&[1, 32, 8, 8], 11, &dev);
+    let seed = 5;
+    // seeded initial weights (candle's CPU RNG cannot be seeded): the test is deterministic
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_backend(Box::new(common::SeededBackend::new(vm.clone(), seed)), DType::F32, Device::Cpu);
+    let h = CenterHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
     let rows = [[5.3f32, -7.1, 0.4, 1.9, 4.6, 1.6, 0.7, 1.0, 0.5]];
     let t = vec![targets(&rows, &[1], &[true])];
     let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-2, weight_decay: 0.0, ..Default::default() }).unwrap();

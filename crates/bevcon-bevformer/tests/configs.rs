@@ -42,11 +42,18 @@ fn base_yaml_equals_the_reference_base_config() {
 }
 
 #[test]
-fn synth_yaml_keeps_the_tiny_structure_with_smaller_sizes() {
+fn synth_yaml_keeps_the_tiny_view_transform_with_smaller_sizes_and_the_dense_head() {
+    use bevcon_bevformer::config::HeadType;
     let c = load("synth/bevformer_tiny.yaml");
     let t = BevFormerConfig::tiny();
-    assert_eq!((c.encoder.num_layers, c.decoder.num_layers, c.num_levels(), c.img_backbone.depth), (t.encoder.num_layers, t.decoder.num_layers, t.num_levels(), 50));
-    assert!(c.embed_dims < t.embed_dims && c.bev_h < t.bev_h && c.num_query < t.num_query);
+    // the view transform of tiny: its encoder depth, BEV grid and range, one feature level, R50
+    assert_eq!((c.encoder.num_layers, c.num_levels(), c.img_backbone.depth), (t.encoder.num_layers, t.num_levels(), 50));
+    assert_eq!((c.bev_h, c.bev_w, c.pc_range), (t.bev_h, t.bev_w, t.pc_range));
+    assert!(c.embed_dims < t.embed_dims && c.img_backbone.base_channels < t.img_backbone.base_channels);
+    // the stated changes: the dense head, C2 features, no temporal queue
+    assert_eq!((c.head, t.head), (HeadType::Center, HeadType::Detr));
+    assert_eq!(c.feature_strides(), vec![4]);
+    assert_eq!(c.queue_length, 1);
 }
 
 #[test]

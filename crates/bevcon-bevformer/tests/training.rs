@@ -228,5 +228,5 @@ fn synth_config_file_runs_one_training_step_at_its_input_size() {
     let (loss, g) = step(&m, &cfg, (h, w), 8);
     assert!(loss.is_finite() && loss > 0.0);
     // trainable BN in the synth config: the backbone's BN weights learn too
-    check_groups(&vm, &g, &["img_backbone.bn1.weight", "img_backbone.layer1.0.conv1.weight", "pts_bbox_head.cls_branches.5."]);
+    check_groups(&vm, &g, &["img_backbone.bn1.weight", "img_backbone.layer1.0.conv1.weight", "pts_bbox_head.task_heads.0.heatmap.", "pts_bbox_head.shared_conv."]);
 }
