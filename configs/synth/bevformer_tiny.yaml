@@ -5,7 +5,9 @@
 #
 # The dataset (80 scenes x 6 samples, 400x225; synth_train 64 scenes / 384 samples, synth_val
 # 16 held-out scenes / 96 samples) is synthesised into data/synth80 on first use (~45 s).
-# Schedule: EPOCHS_PLACEHOLDER (batch 1); docs/results.md has the measured time and score.
+# Schedule: 3 epochs of 384 steps (batch 1), measured at ~1.2 s per step on 2 quiet cores with
+# BEVCon: 25.0 min in all with synthesis and the final evaluation on synth_val (docs/results.md,
+# which also has the score).
 #
 # BEVFormer-tiny's view transform (learned 50x50 BEV queries over +-51.2 m, 3 encoder layers
 # TSA -> LN -> SCA -> LN -> FFN -> LN, R50 bottleneck backbone + FPN) with sizes shrunk for the

@@ -24,7 +24,7 @@ use candle_nn::VarBuilder;
 use crate::aux_heatmap::{draw_gaussians, HEATMAP_INIT_BIAS};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::error::{check_dims, config_err, Result};
-use crate::head::final_bev;
+use crate::head::final_bev_map;
 use crate::profile::timed;
 
 /// The regression branches and their widths, in code order (sum = [`CODE_SIZE`]).
@@ -268,18 +268,13 @@ impl CenterHead {
 
 impl DetectionHead for CenterHead {
     fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> bevcon_core::Result<LossTerms> {
-        let d = final_bev(view)?;
-        let bev = d.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
-        if targets.len() != bev.dim(0)? {
-            return Err(bevcon_core::CoreError::Contract(format!("{} targets for a batch of {}", targets.len(), bev.dim(0)?)));
-        }
+        let bev = final_bev_map(view, Some(targets.len()))?;
         let out = timed("center_head", || self.forward(bev, train))?;
         Ok(timed("loss", || self.losses_of(&out, targets))?)
     }
 
     fn decode(&self, view: &ViewOutput) -> bevcon_core::Result<Vec<Vec<Detection>>> {
-        let d = final_bev(view)?;
-        let bev = d.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
+        let bev = final_bev_map(view, None)?;
         Ok(self.decode_of(&self.forward(bev, false)?)?)
     }
 }

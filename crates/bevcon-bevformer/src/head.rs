@@ -317,13 +317,22 @@ pub(crate) fn final_bev(view: &ViewOutput) -> Result<&DenseBev> {
     }
 }
 
+/// The final BEV map `[B, C, H, W]` of a view output; with `targets`, checks that there is one
+/// per sample.
+pub(crate) fn final_bev_map<'a>(view: &'a ViewOutput, targets: Option<usize>) -> bevcon_core::Result<&'a Tensor> {
+    let bev = final_bev(view)?.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
+    if let Some(n) = targets {
+        if n != bev.dim(0)? {
+            return Err(bevcon_core::CoreError::Contract(format!("{n} targets for a batch of {}", bev.dim(0)?)));
+        }
+    }
+    Ok(bev)
+}
+
 impl DetectionHead for BevFormerHead {
     fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> bevcon_core::Result<LossTerms> {
         let d = final_bev(view)?;
-        let bev = d.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
-        if targets.len() != bev.dim(0)? {
-            return Err(bevcon_core::CoreError::Contract(format!("{} targets for a batch of {}", targets.len(), bev.dim(0)?)));
-        }
+        let bev = final_bev_map(view, Some(targets.len()))?;
         // one heatmap forward serves the loss and the proposals
         let heatmap = match &self.aux_heatmap {
             Some(aux) => Some((aux, timed("loss.aux_heatmap", || aux.forward(bev))?)),
@@ -338,8 +347,7 @@ impl DetectionHead for BevFormerHead {
     }
 
     fn decode(&self, view: &ViewOutput) -> bevcon_core::Result<Vec<Vec<Detection>>> {
-        let d = final_bev(view)?;
-        let bev = d.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
+        let bev = final_bev_map(view, None)?;
         let out = self.forward(bev, false)?;
         Ok(self.decode_of(&out)?)
     }
