@@ -319,7 +319,7 @@ pub(crate) fn final_bev(view: &ViewOutput) -> Result<&DenseBev> {
 
 /// The final BEV map `[B, C, H, W]` of a view output; with `targets`, checks that there is one
 /// per sample.
-pub(crate) fn final_bev_map<'a>(view: &'a ViewOutput, targets: Option<usize>) -> bevcon_core::Result<&'a Tensor> {
+pub(crate) fn final_bev_map(view: &ViewOutput, targets: Option<usize>) -> bevcon_core::Result<&Tensor> {
     let bev = final_bev(view)?.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
     if let Some(n) = targets {
         if n != bev.dim(0)? {

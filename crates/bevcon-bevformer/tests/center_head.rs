@@ -118,8 +118,8 @@ fn center_decode_keeps_local_maxima_best_first_and_undoes_the_code() {
     let mut heat = vec![-10f32; 3 * 64];
     heat[2 * 64 + 28] = 2.0; // class 2, cell 28: the best peak
     heat[2 * 64 + 29] = 1.0; // its neighbour: suppressed by the 3x3 window
-    heat[0 * 64 + 29] = 0.5; // class 0 beside it: another class, kept
-    heat[1 * 64 + 63] = 1.5; // class 1, far corner: kept, second
+    heat[29] = 0.5; // class 0 (offset 0) beside it: another class, kept
+    heat[64 + 63] = 1.5; // class 1, far corner: kept, second
     let mut code = vec![0f32; 10 * 64];
     for (k, v) in [0.25f32, 0.75, 0.5, 0.0, 1.0, 0.5, 0.0, 1.0, 2.0, -1.0].iter().enumerate() {
         code[k * 64 + 28] = *v;
