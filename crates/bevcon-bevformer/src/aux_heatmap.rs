@@ -9,9 +9,10 @@ use bevcon_core::rig::BevGrid;
 use bevcon_core::targets::BoxTargets;
 use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, FocalConfig};
 use bevcon_layers::ops::relu;
-use candle_core::{DType, Tensor};
+use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
+use crate::box_code::target_rows;
 use crate::config::AuxHeatmapConfig;
 use crate::error::{check_dims, config_err, Result};
 use crate::nn::{Linear, LinearInit};
@@ -125,8 +126,7 @@ impl AuxHeatmapHead {
         let mut peaks = 0;
         for t in targets {
             t.check()?;
-            let rows: Vec<Vec<f32>> = t.boxes.to_dtype(DType::F32)?.to_vec2()?;
-            let boxes: Vec<[f32; 9]> = rows.iter().map(|r| std::array::from_fn(|i| r[i])).collect();
+            let boxes = target_rows(t)?;
             let (hm, p) = draw_heatmap(grid, &boxes, &t.labels, self.num_classes, &self.cfg);
             all.extend(hm);
             peaks += p;

@@ -7,7 +7,10 @@
 //! `gravity_center` to the loss), so decoding keeps the gravity centre. The reference's
 //! `get_bboxes` then subtracts `h / 2` to report the bottom centre: this crate does not.
 
+use bevcon_core::targets::BoxTargets;
+
 use crate::config::CODE_SIZE;
+use crate::error::Result;
 
 /// One target row `[cx, cy, cz, w, l, h, yaw, vx, vy]` (gravity centre) -> its code.
 /// Sizes are clamped to at least 1e-3 m before the log.
@@ -19,4 +22,10 @@ pub fn encode_box(b: &[f32; 9]) -> [f32; CODE_SIZE] {
 /// A code -> `[cx, cy, cz, w, l, h, yaw, vx, vy]` (gravity centre), `yaw = atan2(sin, cos)`.
 pub fn decode_box(c: &[f32; CODE_SIZE]) -> [f32; 9] {
     [c[0], c[1], c[4], c[2].exp(), c[3].exp(), c[5].exp(), c[6].atan2(c[7]), c[8], c[9]]
+}
+
+/// The target rows `[cx, cy, cz, w, l, h, yaw, vx, vy]` of one sample on the host (f32).
+pub fn target_rows(t: &BoxTargets) -> Result<Vec<[f32; 9]>> {
+    let rows: Vec<Vec<f32>> = t.boxes.to_dtype(candle_core::DType::F32)?.to_vec2()?;
+    Ok(rows.iter().map(|r| std::array::from_fn(|i| r[i])).collect())
 }

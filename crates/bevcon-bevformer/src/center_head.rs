@@ -22,6 +22,7 @@ use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::aux_heatmap::{draw_gaussians, HEATMAP_INIT_BIAS};
+use crate::box_code::{decode_box, encode_box, target_rows};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::error::{check_dims, config_err, Result};
 use crate::head::final_bev_map;
@@ -43,8 +44,9 @@ pub fn encode_center(grid: &BevGrid, b: &[f32; 9]) -> Option<(usize, [f32; CODE_
         return None;
     }
     let (col, row) = (fc.floor(), fr.floor());
-    let lg = |v: f32| v.max(1e-3).ln();
-    let code = [(fc - col) as f32, (fr - row) as f32, b[2], lg(b[3]), lg(b[4]), lg(b[5]), b[6].sin(), b[6].cos(), b[7], b[8]];
+    // BEVFormer's code [cx, cy, log w, log l, cz, log h, sin, cos, vx, vy], centre made relative
+    let c = encode_box(b);
+    let code = [(fc - col) as f32, (fr - row) as f32, c[4], c[2], c[3], c[5], c[6], c[7], c[8], c[9]];
     Some((row as usize * grid.w + col as usize, code))
 }
 
@@ -54,7 +56,7 @@ pub fn decode_center(grid: &BevGrid, cell: usize, c: &[f32; CODE_SIZE]) -> [f32;
     let (col, row) = ((cell % grid.w) as f64, (cell / grid.w) as f64);
     let x = grid.x_min + (col + c[0] as f64) * grid.dx();
     let y = grid.y_min + (row + c[1] as f64) * grid.dy();
-    [x as f32, y as f32, c[2], c[3].exp(), c[4].exp(), c[5].exp(), c[6].atan2(c[7]), c[8], c[9]]
+    decode_box(&[x as f32, y as f32, c[3], c[4], c[2], c[5], c[6], c[7], c[8], c[9]])
 }
 
 /// 3x3 conv (no bias) -> BN -> ReLU (mmcv `ConvModule`, names `conv`, `bn`).
@@ -178,7 +180,7 @@ impl CenterHead {
             if let Some(&l) = t.labels.iter().find(|&&l| l as usize >= ncls) {
                 return Err(config_err("targets.labels", format!("label {l} >= num_classes {ncls}")));
             }
-            let boxes: Vec<[f32; 9]> = t.boxes.to_dtype(DType::F32)?.to_vec2::<f32>()?.iter().map(|r| std::array::from_fn(|i| r[i])).collect();
+            let boxes = target_rows(t)?;
             let (hm, p) = draw_gaussians(&self.grid, &boxes, &t.labels, ncls, ch.min_radius, ch.min_overlap);
             heat.extend(hm);
             peaks += p;

@@ -14,7 +14,7 @@ use candle_nn::{Init, VarBuilder};
 use crate::assign::HungarianAssigner;
 use crate::aux_heatmap::AuxHeatmapHead;
 use crate::attention::OffsetInit;
-use crate::box_code::{decode_box, encode_box};
+use crate::box_code::{decode_box, encode_box, target_rows};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};
@@ -216,12 +216,7 @@ impl BevFormerHead {
         let mut gts = Vec::with_capacity(b);
         for t in targets {
             t.check()?;
-            let rows: Vec<Vec<f32>> = t.boxes.to_dtype(candle_core::DType::F32)?.to_vec2()?;
-            let mut codes = Vec::with_capacity(rows.len());
-            for r in &rows {
-                let a: [f32; 9] = [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]];
-                codes.push(encode_box(&a));
-            }
+            let codes: Vec<_> = target_rows(t)?.iter().map(encode_box).collect();
             if let Some(&l) = t.labels.iter().find(|&&l| l as usize >= ncls) {
                 return Err(config_err("targets.labels", format!("label {l} >= num_classes {ncls}")));
             }
