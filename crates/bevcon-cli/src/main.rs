@@ -13,6 +13,8 @@ mod run;
 // and evaluation commands' owners; the lead may move these lines there).
 #[path = "cmd/ablate.rs"]
 mod cmd_ablate;
+#[path = "cmd/grads.rs"]
+mod cmd_grads;
 #[path = "cmd/model_eval.rs"]
 mod cmd_model_eval;
 #[path = "cmd/predict.rs"]
@@ -44,6 +46,8 @@ enum Command {
     Predict(cmd_predict::PredictArgs),
     /// Train every variant of a variants file for every seed, evaluate, and tabulate mean ± std.
     Ablate(cmd_ablate::AblateArgs),
+    /// Compare the gradients of the detection and contrast losses per parameter group (norms, cosines).
+    Grads(cmd_grads::GradsArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -82,5 +86,6 @@ fn main() -> Result<()> {
         Command::Train(a) => cmd_train::run(a),
         Command::Predict(a) => cmd_predict::run(a),
         Command::Ablate(a) => cmd_ablate::run(a),
+        Command::Grads(a) => cmd_grads::run(a),
     }
 }

@@ -135,6 +135,10 @@ pub enum TrainError {
         source: BoxError,
     },
 
+    /// A gradient comparison ([`crate::gradstats`]) was given inconsistent input.
+    #[error("gradient probe: {0}")]
+    GradProbe(String),
+
     /// Plotting failed.
     #[error("plot {path}: {message}")]
     Plot {
@@ -148,12 +152,18 @@ pub enum TrainError {
 impl TrainError {
     /// An I/O error on `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        TrainError::Io { path: path.into(), source }
+        TrainError::Io {
+            path: path.into(),
+            source,
+        }
     }
 
     /// A config error on `key`.
     pub fn config(key: impl Into<String>, message: impl Into<String>) -> Self {
-        TrainError::Config { key: key.into(), message: message.into() }
+        TrainError::Config {
+            key: key.into(),
+            message: message.into(),
+        }
     }
 }
 
