@@ -739,3 +739,46 @@ fn a_changed_synth_spec_on_an_existing_dataset_is_an_error_not_the_old_data() {
         "{e}"
     );
 }
+
+/// Regression (noticed in an earlier stop): a run whose dataset or split was wrong left an output folder
+/// with a `config.yaml` behind; now everything that can fail on the data runs first.
+#[test]
+fn a_bad_split_is_named_and_leaves_no_run_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (cfg, out) = (s(&e2e_config()), tmp.path().join("run"));
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let e = failing(&[
+        "train",
+        "--quiet",
+        "--config",
+        &cfg,
+        "--set",
+        &data,
+        "--set",
+        "data.train_split=nosuch",
+        "--out",
+        &s(&out),
+    ]);
+    assert!(
+        e.contains("data.train_split") && e.contains("nosuch"),
+        "{e}"
+    );
+    assert!(!out.exists(), "{} was created", out.display());
+    let e = failing(&[
+        "train",
+        "--quiet",
+        "--config",
+        &cfg,
+        "--set",
+        &data,
+        "--set",
+        "data.val_split=nosuch_val",
+        "--out",
+        &s(&out),
+    ]);
+    assert!(
+        e.contains("evaluation split") && e.contains("nosuch_val"),
+        "{e}"
+    );
+    assert!(!out.exists(), "{} was created", out.display());
+}

@@ -38,6 +38,21 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
+/// The colour of the `i`-th series: the 8 base colours, then golden-ratio hues (so a panel with
+/// more than 8 series never repeats a colour).
+fn series_color(i: usize) -> RGBColor {
+    if let Some(c) = COLORS.get(i) {
+        return *c;
+    }
+    let hue = (0.13 + (i - COLORS.len()) as f64 * 0.618_033_988_75).fract();
+    let (r, g, b) = HSLColor(hue, 0.75, 0.42).rgb();
+    RGBColor(r, g, b)
+}
+
+/// Series with at most this many points also get a dot per point (a single validation point
+/// would otherwise draw nothing).
+const MARKER_MAX_POINTS: usize = 24;
+
 /// Plot options.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -146,8 +161,11 @@ fn short_number(y: f64) -> String {
 macro_rules! draw_lines {
     ($chart:expr, $series:expr, $filter:expr) => {{
         for (i, (name, pts)) in $series.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
+            let color = series_color(i);
             let pts: Vec<(f64, f64)> = pts.iter().copied().filter($filter).collect();
+            if pts.len() <= MARKER_MAX_POINTS {
+                $chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))?;
+            }
             $chart
                 .draw_series(LineSeries::new(pts, color.stroke_width(2)))?
                 .label(name.clone())
@@ -284,6 +302,46 @@ pub fn plot_panels(panels: &[Panel], out: &Path, cfg: &PlotConfig) -> Result<()>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn series_colours_do_not_repeat_beyond_the_base_palette() {
+        let cs: Vec<RGBColor> = (0..24).map(series_color).collect();
+        assert_eq!(cs[0], COLORS[0]);
+        assert_eq!(cs[7], COLORS[7]);
+        for i in 0..cs.len() {
+            for j in 0..i {
+                assert_ne!(cs[i], cs[j], "series {i} and {j}");
+            }
+        }
+    }
+
+    /// Regression: a validation panel with one point (the final evaluation only) was empty.
+    #[test]
+    fn a_single_point_series_is_drawn_as_a_dot() {
+        register_font();
+        let (w, h) = (300u32, 200u32);
+        // pixels of the first series colour in the left half (the legend is upper right; a
+        // single point sits at the lower-left corner of its own bounds)
+        let count = |series: &Series| {
+            let mut buf = vec![255u8; (w * h * 3) as usize];
+            {
+                let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+                draw_panel(&root, "validation", series, false).unwrap();
+                root.present().unwrap();
+            }
+            let c = COLORS[0];
+            buf.chunks(3)
+                .enumerate()
+                .filter(|(k, p)| {
+                    (*k as u32 % w) < w / 2 && p[0] == c.0 && p[1] == c.1 && p[2] == c.2
+                })
+                .count()
+        };
+        let one: Series = vec![("nds".to_string(), vec![(1152.0, 0.05)])];
+        assert!(count(&one) >= 20, "{} pixels", count(&one));
+        let two: Series = vec![("nds".to_string(), vec![(0.0, 0.0), (1152.0, 0.05)])];
+        assert!(count(&two) > count(&one), "a line and two dots");
+    }
 
     #[test]
     fn axis_labels_are_short() {

@@ -158,17 +158,26 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
             out.display()
         );
     }
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let yaml = cfg.to_yaml()?;
     if *print_config {
         println!("# resolved config ({source})\n{yaml}");
     }
-    let cfg_path = out.join("config.yaml");
-    std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
-
+    // Everything that can fail on the config or the dataset runs before the run folder exists.
     let device = parse_device(&cfg.train.device)?;
     let nusc = open_dataset(&cfg.data, quiet)?;
+    let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
+    let v = &cfg.train.validation;
+    if cfg.train.final_eval || v.every_n_steps > 0 || v.every_epoch {
+        split_indices(
+            &nusc,
+            cfg.eval_split(),
+            "the evaluation split (eval.split, else data.val_split)",
+        )?;
+    }
     let model = build_train_model(&cfg, &device)?;
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let cfg_path = out.join("config.yaml");
+    std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
     let vars = named_vars(&model.varmap);
     if let Some(init) = &cfg.train.init_weights {
         if resume.is_none() {
@@ -207,7 +216,6 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         save_vars(&model.varmap, &out.join("initial_weights.safetensors"))?;
     }
 
-    let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
     let train_loader = loader(
         &nusc,
         train_samples,
