@@ -94,7 +94,10 @@ impl BevFormer {
         })
     }
 
-    /// Builds a fresh model in `varmap` (created on `dev`, f32) and initialises it.
+    /// Builds a fresh model in `varmap` (created on `dev`, f32) and initialises it. candle's
+    /// default initialisers draw from the thread RNG, so two calls differ: for a reproducible
+    /// model build through [`BevFormer::new`] with a seeded `VarBuilder` (the CLI uses
+    /// `bevcon_train::seeded_var_builder`) and call [`BevFormer::init_weights`].
     pub fn fresh(cfg: &BevFormerConfig, varmap: &VarMap, dev: &Device) -> Result<Self> {
         let m = Self::new(
             cfg,
