@@ -35,28 +35,15 @@ fn ring_rig(n: usize, hw: (usize, usize), dev: &Device) -> candle_core::Result<C
         let (fw, rt) = ([yaw.cos(), yaw.sin(), 0.0], [yaw.sin(), -yaw.cos(), 0.0]);
         // camera at 1.5 m height looking along yaw: rows (u d, v d, d, 1)
         let rows = [
-            [
-                f * rt[0] + w / 2.0 * fw[0],
-                f * rt[1] + w / 2.0 * fw[1],
-                0.0,
-                0.0,
-            ],
+            [f * rt[0] + w / 2.0 * fw[0], f * rt[1] + w / 2.0 * fw[1], 0.0, 0.0],
             [h / 2.0 * fw[0], h / 2.0 * fw[1], -f, 1.5 * f],
             [fw[0], fw[1], 0.0, 0.0],
             [0.0, 0.0, 0.0, 1.0],
         ];
         m.extend(rows.iter().flatten().map(|&x| x as f32));
     }
-    let eye3: Vec<f32> = (0..n)
-        .flat_map(|_| [1f32, 0., 0., 0., 1., 0., 0., 0., 1.])
-        .collect();
-    let eye4: Vec<f32> = (0..n)
-        .flat_map(|_| {
-            [
-                1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
-            ]
-        })
-        .collect();
+    let eye3: Vec<f32> = (0..n).flat_map(|_| [1f32, 0., 0., 0., 1., 0., 0., 0., 1.]).collect();
+    let eye4: Vec<f32> = (0..n).flat_map(|_| [1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.]).collect();
     Ok(CameraRig {
         intrinsics: Tensor::from_vec(eye3.clone(), (1, n, 3, 3), dev)?,
         cam_to_bev: Tensor::from_vec(eye4.clone(), (1, n, 4, 4), dev)?,
@@ -69,10 +56,7 @@ fn ring_rig(n: usize, hw: (usize, usize), dev: &Device) -> candle_core::Result<C
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
-    let path = args
-        .get(1)
-        .map(String::as_str)
-        .unwrap_or("configs/synth/bevformer_tiny.yaml");
+    let path = args.get(1).map(String::as_str).unwrap_or("configs/synth/bevformer_tiny.yaml");
     let steps: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(3);
     let queue = args.get(3).is_some_and(|s| s == "queue");
     let file: File = serde_norway::from_str(&std::fs::read_to_string(path)?)?;
@@ -84,64 +68,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n = cfg.num_cams;
     let rig = ring_rig(n, (h, w), &dev)?;
     let frame = |seed: f64| -> Result<FrameInput, candle_core::Error> {
-        Ok(FrameInput {
-            images: (Tensor::randn(0f32, 1f32, (1, n, 3, h, w), &dev)? + seed)?,
-            rig: rig.clone(),
-        })
+        Ok(FrameInput { images: (Tensor::randn(0f32, 1f32, (1, n, 3, h, w), &dev)? + seed)?, rig: rig.clone() })
     };
     let mut previous = Vec::new();
     if queue {
         for k in 0..cfg.queue_length.saturating_sub(1) {
-            let t = Tensor::from_vec(
-                vec![
-                    1f32,
-                    0.,
-                    0.,
-                    -(k as f32 + 1.0),
-                    0.,
-                    1.,
-                    0.,
-                    0.,
-                    0.,
-                    0.,
-                    1.,
-                    0.,
-                    0.,
-                    0.,
-                    0.,
-                    1.,
-                ],
-                (1, 4, 4),
-                &dev,
-            )?;
+            let t = Tensor::from_vec(vec![1f32, 0., 0., -(k as f32 + 1.0), 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.], (1, 4, 4), &dev)?;
             previous.push((frame(0.0)?, t));
         }
     }
-    let input = DetectorInput {
-        current: frame(0.0)?,
-        previous,
-    };
-    let boxes: Vec<f32> = (0..10)
-        .flat_map(|i| {
-            [
-                i as f32 * 3.0 - 15.0,
-                5.0 - i as f32,
-                -0.5,
-                1.9,
-                4.5,
-                1.6,
-                0.1 * i as f32,
-                1.0,
-                0.0,
-            ]
-        })
-        .collect();
-    let targets = vec![BoxTargets {
-        boxes: Tensor::from_vec(boxes, (10, 9), &dev)?,
-        labels: (0..10).collect(),
-        velocity_valid: vec![true; 10],
-        instance_ids: (0..10).collect(),
-    }];
+    let input = DetectorInput { current: frame(0.0)?, previous };
+    let boxes: Vec<f32> = (0..10).flat_map(|i| [i as f32 * 3.0 - 15.0, 5.0 - i as f32, -0.5, 1.9, 4.5, 1.6, 0.1 * i as f32, 1.0, 0.0]).collect();
+    let targets = vec![BoxTargets { boxes: Tensor::from_vec(boxes, (10, 9), &dev)?, labels: (0..10).collect(), velocity_valid: vec![true; 10], instance_ids: (0..10).collect() }];
     let nparams: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
     println!("config {path}: input {w}x{h} x {n} cameras, BEV {}x{}, {} + {} layers, {} queries, {nparams} parameters, queue {}", cfg.bev_w, cfg.bev_h, cfg.encoder.num_layers, cfg.decoder.num_layers, cfg.num_query, if queue { cfg.queue_length } else { 1 });
     let mut fwd = Vec::new();
@@ -160,20 +98,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let t2 = Instant::now();
         // the same step with the image features detached: the backward of view + head alone
         let feats = model.image_encoder().run(&input.current.images, true)?;
-        let feats = bevcon_core::view::ImageFeatures {
-            levels: feats.levels.iter().map(|l| l.detach()).collect(),
-            strides: feats.strides,
-        };
+        let feats = bevcon_core::view::ImageFeatures { levels: feats.levels.iter().map(|l| l.detach()).collect(), strides: feats.strides };
         let hist = model.history(&input)?;
-        let view = model
-            .view_transform()
-            .forward(&bevcon_core::view::ViewInput {
-                features: &feats,
-                rig: &input.current.rig,
-                history: hist.as_ref(),
-                probes: None,
-                train: true,
-            })?;
+        let view = model.view_transform().forward(&bevcon_core::view::ViewInput { features: &feats, rig: &input.current.rig, history: hist.as_ref(), probes: None, train: true })?;
         let loss2 = model.head().losses(&view, &targets, true)?.total()?;
         let t3 = Instant::now();
         drop(loss2.backward()?);

@@ -24,25 +24,13 @@ pub const MATCH_DIMS: usize = 8;
 impl HungarianAssigner {
     /// From the loss config.
     pub fn from_config(c: &LossConfig) -> Self {
-        Self {
-            cls_weight: c.match_cls_weight,
-            reg_weight: c.match_reg_weight,
-            alpha: c.focal_alpha,
-            gamma: c.focal_gamma,
-        }
+        Self { cls_weight: c.match_cls_weight, reg_weight: c.match_reg_weight, alpha: c.focal_alpha, gamma: c.focal_gamma }
     }
 
     /// The `[Q, n]` cost matrix (row-major) of `Q` predictions against `n` targets.
     /// `cls_logits`: `Q * num_classes`; `codes`: `Q * 10` predicted codes; `gt_codes`: encoded
     /// targets; `gt_labels`: their classes. Non-finite costs become large finite values.
-    pub fn cost(
-        &self,
-        cls_logits: &[f32],
-        num_classes: usize,
-        codes: &[f32],
-        gt_labels: &[u32],
-        gt_codes: &[[f32; CODE_SIZE]],
-    ) -> Vec<f64> {
+    pub fn cost(&self, cls_logits: &[f32], num_classes: usize, codes: &[f32], gt_labels: &[u32], gt_codes: &[[f32; CODE_SIZE]]) -> Vec<f64> {
         let q = codes.len() / CODE_SIZE;
         let n = gt_labels.len();
         let eps = 1e-12;
@@ -66,14 +54,7 @@ impl HungarianAssigner {
     }
 
     /// Matched `(prediction, target)` pairs (one per target when `n <= Q`).
-    pub fn assign(
-        &self,
-        cls_logits: &[f32],
-        num_classes: usize,
-        codes: &[f32],
-        gt_labels: &[u32],
-        gt_codes: &[[f32; CODE_SIZE]],
-    ) -> Result<Vec<(usize, usize)>> {
+    pub fn assign(&self, cls_logits: &[f32], num_classes: usize, codes: &[f32], gt_labels: &[u32], gt_codes: &[[f32; CODE_SIZE]]) -> Result<Vec<(usize, usize)>> {
         let q = codes.len() / CODE_SIZE;
         let cost = self.cost(cls_logits, num_classes, codes, gt_labels, gt_codes);
         solve_min(&cost, q, gt_labels.len())
@@ -84,16 +65,12 @@ impl HungarianAssigner {
 /// `(row, col)`, sorted by row.
 pub fn solve_min(cost: &[f64], nr: usize, nc: usize) -> Result<Vec<(usize, usize)>> {
     if cost.len() != nr * nc {
-        return Err(BevFormerError::Assign(format!(
-            "cost has {} entries, want {nr} x {nc}",
-            cost.len()
-        )));
+        return Err(BevFormerError::Assign(format!("cost has {} entries, want {nr} x {nc}", cost.len())));
     }
     if nr == 0 || nc == 0 {
         return Ok(Vec::new());
     }
-    let (rows, cols) = lsap::solve(nr, nc, &cost.to_vec(), false)
-        .map_err(|e| BevFormerError::Assign(format!("{e:?} on a {nr} x {nc} matrix")))?;
+    let (rows, cols) = lsap::solve(nr, nc, &cost.to_vec(), false).map_err(|e| BevFormerError::Assign(format!("{e:?} on a {nr} x {nc} matrix")))?;
     let mut v: Vec<(usize, usize)> = rows.into_iter().zip(cols).collect();
     v.sort_unstable();
     Ok(v)

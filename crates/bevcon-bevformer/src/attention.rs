@@ -30,11 +30,7 @@ pub struct OffsetInit {
 
 impl OffsetInit {
     fn new(vb: &VarBuilder, num_heads: usize, num_points: usize) -> Self {
-        Self {
-            name: format!("{}.sampling_offsets.bias", vb.prefix()),
-            num_heads,
-            num_points,
-        }
+        Self { name: format!("{}.sampling_offsets.bias", vb.prefix()), num_heads, num_points }
     }
 
     /// The initial values of a bias of `len` = `num_heads * M * num_points * 2` entries laid
@@ -63,14 +59,8 @@ impl OffsetInit {
 /// `[L, 2]` tensor of `(w, h)` per level (the offset normaliser), shaped for broadcasting
 /// against `[.., heads, levels, points, 2]` locations.
 fn normalizer(shapes: &[(usize, usize)], like: &Tensor) -> Result<Tensor> {
-    let v: Vec<f32> = shapes
-        .iter()
-        .flat_map(|&(h, w)| [w as f32, h as f32])
-        .collect();
-    Ok(
-        Tensor::from_vec(v, (1, 1, 1, shapes.len(), 1, 2), like.device())?
-            .to_dtype(like.dtype())?,
-    )
+    let v: Vec<f32> = shapes.iter().flat_map(|&(h, w)| [w as f32, h as f32]).collect();
+    Ok(Tensor::from_vec(v, (1, 1, 1, shapes.len(), 1, 2), like.device())?.to_dtype(like.dtype())?)
 }
 
 /// The deformable attention inside SCA (`MSDeformableAttention3D`): offsets and weights from
@@ -91,26 +81,10 @@ pub struct MsDeformableAttention3D {
 
 impl MsDeformableAttention3D {
     /// Builds the attention.
-    pub fn new(
-        dims: usize,
-        num_heads: usize,
-        num_levels: usize,
-        num_points: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(dims: usize, num_heads: usize, num_levels: usize, num_points: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            sampling_offsets: Linear::new(
-                dims,
-                num_heads * num_levels * num_points * 2,
-                LinearInit::Zeros,
-                vb.pp("sampling_offsets"),
-            )?,
-            attention_weights: Linear::new(
-                dims,
-                num_heads * num_levels * num_points,
-                LinearInit::Zeros,
-                vb.pp("attention_weights"),
-            )?,
+            sampling_offsets: Linear::new(dims, num_heads * num_levels * num_points * 2, LinearInit::Zeros, vb.pp("sampling_offsets"))?,
+            attention_weights: Linear::new(dims, num_heads * num_levels * num_points, LinearInit::Zeros, vb.pp("attention_weights"))?,
             value_proj: Linear::new(dims, dims, LinearInit::Xavier, vb.pp("value_proj"))?,
             num_heads,
             num_levels,
@@ -125,13 +99,7 @@ impl MsDeformableAttention3D {
     /// - `refs`: `[BN, L, D, 2]` normalised image coordinates of the pillar points.
     ///
     /// Returns `[BN, L, C]`.
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        value: &Tensor,
-        refs: &Tensor,
-        shapes: &[(usize, usize)],
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, value: &Tensor, refs: &Tensor, shapes: &[(usize, usize)]) -> Result<Tensor> {
         let (bn, l, c) = query.dims3()?;
         check_dims(query, "MSDeformableAttention3D query", &[bn, l, self.dims])?;
         let k: usize = shapes.iter().map(|(h, w)| h * w).sum();
@@ -140,37 +108,17 @@ impl MsDeformableAttention3D {
         check_dims(refs, "MSDeformableAttention3D refs", &[bn, l, d, 2])?;
         let (nh, nl, np) = (self.num_heads, self.num_levels, self.num_points);
         if shapes.len() != nl || np % d != 0 {
-            return Err(crate::error::config_err(
-                "encoder.sca_points",
-                format!(
-                    "{np} points over {d} pillar heights and {} levels (want {nl})",
-                    shapes.len()
-                ),
-            ));
+            return Err(crate::error::config_err("encoder.sca_points", format!("{np} points over {d} pillar heights and {} levels (want {nl})", shapes.len())));
         }
-        let v = self
-            .value_proj
-            .forward(value)?
-            .reshape((bn, k, nh, c / nh))?;
-        let off = self
-            .sampling_offsets
-            .forward(query)?
-            .reshape((bn, l, nh, nl, np, 2))?;
+        let v = self.value_proj.forward(value)?.reshape((bn, k, nh, c / nh))?;
+        let off = self.sampling_offsets.forward(query)?.reshape((bn, l, nh, nl, np, 2))?;
         let off = off.broadcast_div(&normalizer(shapes, query)?)?;
         let off = off.reshape((bn * l, nh * nl, np / d, d, 2))?;
         let r = refs.reshape((bn * l, 1, 1, d, 2))?;
         let loc = off.broadcast_add(&r)?.reshape((bn, l, nh, nl, np, 2))?;
-        let aw = self
-            .attention_weights
-            .forward(query)?
-            .reshape((bn, l, nh, nl * np))?;
+        let aw = self.attention_weights.forward(query)?.reshape((bn, l, nh, nl * np))?;
         let aw = softmax_last(&aw)?.reshape((bn, l, nh, nl, np))?;
-        Ok(ms_deform_attn(
-            &v.contiguous()?,
-            shapes,
-            &loc.contiguous()?,
-            &aw.contiguous()?,
-        )?)
+        Ok(ms_deform_attn(&v.contiguous()?, shapes, &loc.contiguous()?, &aw.contiguous()?)?)
     }
 }
 
@@ -188,22 +136,9 @@ pub struct SpatialCrossAttention {
 
 impl SpatialCrossAttention {
     /// Builds SCA.
-    pub fn new(
-        dims: usize,
-        num_heads: usize,
-        num_levels: usize,
-        num_points: usize,
-        dropout: f64,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(dims: usize, num_heads: usize, num_levels: usize, num_points: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            deformable_attention: MsDeformableAttention3D::new(
-                dims,
-                num_heads,
-                num_levels,
-                num_points,
-                vb.pp("deformable_attention"),
-            )?,
+            deformable_attention: MsDeformableAttention3D::new(dims, num_heads, num_levels, num_points, vb.pp("deformable_attention"))?,
             output_proj: Linear::new(dims, dims, LinearInit::Xavier, vb.pp("output_proj"))?,
             dims,
             dropout,
@@ -221,14 +156,7 @@ impl SpatialCrossAttention {
     /// - `hits`: which queries each camera sees (for these B, N, Q).
     ///
     /// Returns `[B, Q, C]` (residual included).
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        value: &Tensor,
-        hits: &CameraHits,
-        shapes: &[(usize, usize)],
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, value: &Tensor, hits: &CameraHits, shapes: &[(usize, usize)], train: bool) -> Result<Tensor> {
         let slots = self.slots(query, value, hits, shapes)?;
         let out = self.output_proj.forward(&slots)?;
         Ok((dropout(&out, self.dropout, train)? + query)?)
@@ -237,19 +165,9 @@ impl SpatialCrossAttention {
     /// The aggregation before the output projection: for every BEV query the sum over the
     /// cameras that see it of the deformable attention's output, divided by their count (0 for
     /// queries no camera sees). Shapes as [`SpatialCrossAttention::forward`]; returns `[B, Q, C]`.
-    pub fn slots(
-        &self,
-        query: &Tensor,
-        value: &Tensor,
-        hits: &CameraHits,
-        shapes: &[(usize, usize)],
-    ) -> Result<Tensor> {
+    pub fn slots(&self, query: &Tensor, value: &Tensor, hits: &CameraHits, shapes: &[(usize, usize)]) -> Result<Tensor> {
         let (b, q, c) = query.dims3()?;
-        check_dims(
-            query,
-            "SpatialCrossAttention query",
-            &[hits.batch, hits.queries, self.dims],
-        )?;
+        check_dims(query, "SpatialCrossAttention query", &[hits.batch, hits.queries, self.dims])?;
         let k: usize = shapes.iter().map(|(h, w)| h * w).sum();
         check_dims(value, "SpatialCrossAttention value", &[b * hits.cams, k, c])?;
         let dev = query.device();
@@ -259,20 +177,10 @@ impl SpatialCrossAttention {
         let refs = Tensor::from_slice(&hits.refs, (bn, ml, d, 2), dev)?.to_dtype(query.dtype())?;
         let flat = query.reshape((b * q, c))?;
         let rebatch = flat.index_select(&gather, 0)?.reshape((bn, ml, c))?;
-        let out = timed("sca.deform_attn", || {
-            self.deformable_attention
-                .forward(&rebatch, value, &refs, shapes)
-        })?;
-        let slots = Tensor::zeros((b * q + 1, c), query.dtype(), dev)?.index_add(
-            &scatter,
-            &out.reshape((bn * ml, c))?,
-            0,
-        )?;
+        let out = timed("sca.deform_attn", || self.deformable_attention.forward(&rebatch, value, &refs, shapes))?;
+        let slots = Tensor::zeros((b * q + 1, c), query.dtype(), dev)?.index_add(&scatter, &out.reshape((bn * ml, c))?, 0)?;
         let count = Tensor::from_slice(&hits.count, (b * q, 1), dev)?.to_dtype(query.dtype())?;
-        Ok(slots
-            .narrow(0, 0, b * q)?
-            .broadcast_div(&count)?
-            .reshape((b, q, c))?)
+        Ok(slots.narrow(0, 0, b * q)?.broadcast_div(&count)?.reshape((b, q, c))?)
     }
 
     /// The inner deformable attention.
@@ -319,27 +227,11 @@ const NUM_BEV_QUEUE: usize = 2;
 
 impl TemporalSelfAttention {
     /// Builds TSA.
-    pub fn new(
-        dims: usize,
-        num_heads: usize,
-        num_points: usize,
-        dropout: f64,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(dims: usize, num_heads: usize, num_points: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
         let nq = NUM_BEV_QUEUE;
         Ok(Self {
-            sampling_offsets: Linear::new(
-                dims * nq,
-                nq * num_heads * num_points * 2,
-                LinearInit::Zeros,
-                vb.pp("sampling_offsets"),
-            )?,
-            attention_weights: Linear::new(
-                dims * nq,
-                nq * num_heads * num_points,
-                LinearInit::Zeros,
-                vb.pp("attention_weights"),
-            )?,
+            sampling_offsets: Linear::new(dims * nq, nq * num_heads * num_points * 2, LinearInit::Zeros, vb.pp("sampling_offsets"))?,
+            attention_weights: Linear::new(dims * nq, nq * num_heads * num_points, LinearInit::Zeros, vb.pp("attention_weights"))?,
             value_proj: Linear::new(dims, dims, LinearInit::Xavier, vb.pp("value_proj"))?,
             output_proj: Linear::new(dims, dims, LinearInit::Xavier, vb.pp("output_proj"))?,
             num_heads,
@@ -361,27 +253,11 @@ impl TemporalSelfAttention {
     ///   previous entry shifted by the ego motion.
     ///
     /// Returns `[B, Q, C]` (residual included).
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        query_pos: &Tensor,
-        value: TsaValue<'_>,
-        refs: &Tensor,
-        hw: (usize, usize),
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, query_pos: &Tensor, value: TsaValue<'_>, refs: &Tensor, hw: (usize, usize), train: bool) -> Result<Tensor> {
         let (b, q, c) = query.dims3()?;
-        check_dims(
-            query,
-            "TemporalSelfAttention query",
-            &[b, hw.0 * hw.1, self.dims],
-        )?;
+        check_dims(query, "TemporalSelfAttention query", &[b, hw.0 * hw.1, self.dims])?;
         check_dims(query_pos, "TemporalSelfAttention query_pos", &[b, q, c])?;
-        check_dims(
-            refs,
-            "TemporalSelfAttention refs",
-            &[b * NUM_BEV_QUEUE, q, 2],
-        )?;
+        check_dims(refs, "TemporalSelfAttention refs", &[b * NUM_BEV_QUEUE, q, 2])?;
         let (prev, cur) = match value {
             TsaValue::Current => (query.clone(), query.clone()),
             TsaValue::History { prev, bev_query } => {
@@ -393,38 +269,14 @@ impl TemporalSelfAttention {
         let (nh, np) = (self.num_heads, self.num_points);
         let value = Tensor::stack(&[&prev, &cur], 1)?.reshape((b * NUM_BEV_QUEUE, q, c))?;
         let qcat = Tensor::cat(&[&prev, &(query + query_pos)?], 2)?;
-        let v = self
-            .value_proj
-            .forward(&value)?
-            .reshape((b * NUM_BEV_QUEUE, q, nh, c / nh))?;
-        let off =
-            self.sampling_offsets
-                .forward(&qcat)?
-                .reshape((b, q, nh, NUM_BEV_QUEUE, np * 2))?;
-        let off = off
-            .permute((0, 3, 1, 2, 4))?
-            .reshape((b * NUM_BEV_QUEUE, q, nh, 1, np, 2))?;
+        let v = self.value_proj.forward(&value)?.reshape((b * NUM_BEV_QUEUE, q, nh, c / nh))?;
+        let off = self.sampling_offsets.forward(&qcat)?.reshape((b, q, nh, NUM_BEV_QUEUE, np * 2))?;
+        let off = off.permute((0, 3, 1, 2, 4))?.reshape((b * NUM_BEV_QUEUE, q, nh, 1, np, 2))?;
         let off = off.broadcast_div(&normalizer(&[hw], query)?)?;
         let loc = off.broadcast_add(&refs.reshape((b * NUM_BEV_QUEUE, q, 1, 1, 1, 2))?)?;
-        let aw = self
-            .attention_weights
-            .forward(&qcat)?
-            .reshape((b, q, nh, NUM_BEV_QUEUE, np))?;
-        let aw = softmax_last(&aw)?.permute((0, 3, 1, 2, 4))?.reshape((
-            b * NUM_BEV_QUEUE,
-            q,
-            nh,
-            1,
-            np,
-        ))?;
-        let out = timed("tsa.deform_attn", || {
-            Ok::<_, crate::BevFormerError>(ms_deform_attn(
-                &v.contiguous()?,
-                &[hw],
-                &loc.contiguous()?,
-                &aw.contiguous()?,
-            )?)
-        })?;
+        let aw = self.attention_weights.forward(&qcat)?.reshape((b, q, nh, NUM_BEV_QUEUE, np))?;
+        let aw = softmax_last(&aw)?.permute((0, 3, 1, 2, 4))?.reshape((b * NUM_BEV_QUEUE, q, nh, 1, np))?;
+        let out = timed("tsa.deform_attn", || Ok::<_, crate::BevFormerError>(ms_deform_attn(&v.contiguous()?, &[hw], &loc.contiguous()?, &aw.contiguous()?)?))?;
         let out = out.reshape((b, NUM_BEV_QUEUE, q, c))?.mean(1)?;
         let out = self.output_proj.forward(&out)?;
         Ok((dropout(&out, self.dropout, train)? + query)?)
@@ -448,26 +300,10 @@ pub struct CustomMsDeformableAttention {
 
 impl CustomMsDeformableAttention {
     /// Builds the attention.
-    pub fn new(
-        dims: usize,
-        num_heads: usize,
-        num_points: usize,
-        dropout: f64,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(dims: usize, num_heads: usize, num_points: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            sampling_offsets: Linear::new(
-                dims,
-                num_heads * num_points * 2,
-                LinearInit::Zeros,
-                vb.pp("sampling_offsets"),
-            )?,
-            attention_weights: Linear::new(
-                dims,
-                num_heads * num_points,
-                LinearInit::Zeros,
-                vb.pp("attention_weights"),
-            )?,
+            sampling_offsets: Linear::new(dims, num_heads * num_points * 2, LinearInit::Zeros, vb.pp("sampling_offsets"))?,
+            attention_weights: Linear::new(dims, num_heads * num_points, LinearInit::Zeros, vb.pp("attention_weights"))?,
             value_proj: Linear::new(dims, dims, LinearInit::Xavier, vb.pp("value_proj"))?,
             output_proj: Linear::new(dims, dims, LinearInit::Xavier, vb.pp("output_proj"))?,
             num_heads,
@@ -488,57 +324,20 @@ impl CustomMsDeformableAttention {
     /// - `ref_xy`: `[B, Q, 2]` normalised reference points.
     ///
     /// Returns `[B, Q, C]` (residual included).
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        query_pos: &Tensor,
-        value: &Tensor,
-        ref_xy: &Tensor,
-        hw: (usize, usize),
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, query_pos: &Tensor, value: &Tensor, ref_xy: &Tensor, hw: (usize, usize), train: bool) -> Result<Tensor> {
         let (b, q, c) = query.dims3()?;
-        check_dims(
-            query,
-            "CustomMSDeformableAttention query",
-            &[b, q, self.dims],
-        )?;
-        check_dims(
-            query_pos,
-            "CustomMSDeformableAttention query_pos",
-            &[b, q, c],
-        )?;
-        check_dims(
-            value,
-            "CustomMSDeformableAttention value",
-            &[b, hw.0 * hw.1, c],
-        )?;
+        check_dims(query, "CustomMSDeformableAttention query", &[b, q, self.dims])?;
+        check_dims(query_pos, "CustomMSDeformableAttention query_pos", &[b, q, c])?;
+        check_dims(value, "CustomMSDeformableAttention value", &[b, hw.0 * hw.1, c])?;
         check_dims(ref_xy, "CustomMSDeformableAttention ref_xy", &[b, q, 2])?;
         let (nh, np) = (self.num_heads, self.num_points);
         let qp = (query + query_pos)?;
-        let v = self
-            .value_proj
-            .forward(value)?
-            .reshape((b, hw.0 * hw.1, nh, c / nh))?;
-        let off = self
-            .sampling_offsets
-            .forward(&qp)?
-            .reshape((b, q, nh, 1, np, 2))?;
+        let v = self.value_proj.forward(value)?.reshape((b, hw.0 * hw.1, nh, c / nh))?;
+        let off = self.sampling_offsets.forward(&qp)?.reshape((b, q, nh, 1, np, 2))?;
         let off = off.broadcast_div(&normalizer(&[hw], query)?)?;
         let loc = off.broadcast_add(&ref_xy.reshape((b, q, 1, 1, 1, 2))?)?;
-        let aw = softmax_last(
-            &self
-                .attention_weights
-                .forward(&qp)?
-                .reshape((b, q, nh, np))?,
-        )?
-        .reshape((b, q, nh, 1, np))?;
-        let out = ms_deform_attn(
-            &v.contiguous()?,
-            &[hw],
-            &loc.contiguous()?,
-            &aw.contiguous()?,
-        )?;
+        let aw = softmax_last(&self.attention_weights.forward(&qp)?.reshape((b, q, nh, np))?)?.reshape((b, q, nh, 1, np))?;
+        let out = ms_deform_attn(&v.contiguous()?, &[hw], &loc.contiguous()?, &aw.contiguous()?)?;
         let out = self.output_proj.forward(&out)?;
         Ok((dropout(&out, self.dropout, train)? + query)?)
     }

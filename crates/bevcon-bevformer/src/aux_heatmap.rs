@@ -38,33 +38,13 @@ pub fn gaussian_radius(height: f64, width: f64, min_overlap: f64) -> f64 {
 /// holds its centre, `r = max(min_radius, floor(gaussian_radius(l / dx, w / dy)))` cells; where
 /// Gaussians of a class overlap the larger value wins. Boxes with a centre outside the grid,
 /// non-finite values or a label `>= num_classes` are skipped.
-pub fn draw_heatmap(
-    grid: &BevGrid,
-    boxes: &[[f32; 9]],
-    labels: &[u32],
-    num_classes: usize,
-    cfg: &AuxHeatmapConfig,
-) -> (Vec<f32>, usize) {
-    draw_gaussians(
-        grid,
-        boxes,
-        labels,
-        num_classes,
-        cfg.min_radius,
-        cfg.min_overlap,
-    )
+pub fn draw_heatmap(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_classes: usize, cfg: &AuxHeatmapConfig) -> (Vec<f32>, usize) {
+    draw_gaussians(grid, boxes, labels, num_classes, cfg.min_radius, cfg.min_overlap)
 }
 
 /// [`draw_heatmap`] with the radius settings given directly (shared with the dense
 /// [`crate::center_head`]).
-pub fn draw_gaussians(
-    grid: &BevGrid,
-    boxes: &[[f32; 9]],
-    labels: &[u32],
-    num_classes: usize,
-    min_radius: usize,
-    min_overlap: f64,
-) -> (Vec<f32>, usize) {
+pub fn draw_gaussians(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_classes: usize, min_radius: usize, min_overlap: f64) -> (Vec<f32>, usize) {
     let (h, w) = (grid.h, grid.w);
     let mut hm = vec![0f32; h * w * num_classes];
     let mut peaks = 0;
@@ -78,13 +58,7 @@ pub fn draw_gaussians(
             continue;
         }
         let (c0, r0) = (fc.floor() as i64, fr.floor() as i64);
-        let rad = gaussian_radius(
-            b[4] as f64 / grid.dx(),
-            b[3] as f64 / grid.dy(),
-            min_overlap,
-        )
-        .floor()
-        .max(min_radius as f64) as i64;
+        let rad = gaussian_radius(b[4] as f64 / grid.dx(), b[3] as f64 / grid.dy(), min_overlap).floor().max(min_radius as f64) as i64;
         let sigma = (2 * rad + 1) as f64 / 6.0;
         for dr in -rad..=rad {
             for dc in -rad..=rad {
@@ -115,21 +89,11 @@ pub struct AuxHeatmapHead {
 
 impl AuxHeatmapHead {
     /// Builds the head for `channels`-channel BEV maps.
-    pub fn new(
-        cfg: &AuxHeatmapConfig,
-        channels: usize,
-        num_classes: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(cfg: &AuxHeatmapConfig, channels: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             cfg: cfg.clone(),
             fc0: Linear::new(channels, channels, LinearInit::Torch, vb.pp("0"))?,
-            fc2: Linear::new(
-                channels,
-                num_classes,
-                LinearInit::TorchConstBias(HEATMAP_INIT_BIAS),
-                vb.pp("2"),
-            )?,
+            fc2: Linear::new(channels, num_classes, LinearInit::TorchConstBias(HEATMAP_INIT_BIAS), vb.pp("2"))?,
             num_classes,
             channels,
         })
@@ -138,11 +102,7 @@ impl AuxHeatmapHead {
     /// Heatmap logits. `bev`: `[B, C, H, W]` -> `[B, H * W, num_classes]`.
     pub fn forward(&self, bev: &Tensor) -> Result<Tensor> {
         let b = bev.dim(0)?;
-        check_dims(
-            bev,
-            "AuxHeatmapHead bev",
-            &[b, self.channels, usize::MAX, usize::MAX],
-        )?;
+        check_dims(bev, "AuxHeatmapHead bev", &[b, self.channels, usize::MAX, usize::MAX])?;
         let (_, c, h, w) = bev.dims4()?;
         let x = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
         self.fc2.forward(&relu(&self.fc0.forward(&x)?)?)
@@ -151,33 +111,17 @@ impl AuxHeatmapHead {
     /// The loss `weight * GaussianFocal(clip_sigmoid(logits), heatmaps) / max(peaks, 1)` over
     /// the batch. `bev`: `[B, C, H, W]` on `grid`; one [`BoxTargets`] per sample.
     pub fn loss(&self, bev: &Tensor, grid: &BevGrid, targets: &[BoxTargets]) -> Result<Tensor> {
-        check_dims(
-            bev,
-            "AuxHeatmapHead bev",
-            &[bev.dim(0)?, self.channels, grid.h, grid.w],
-        )?;
+        check_dims(bev, "AuxHeatmapHead bev", &[bev.dim(0)?, self.channels, grid.h, grid.w])?;
         self.loss_of(&self.forward(bev)?, grid, targets)
     }
 
     /// [`Self::loss`] from the head's logits `[B, H * W, num_classes]` on `grid`.
-    pub fn loss_of(
-        &self,
-        logits: &Tensor,
-        grid: &BevGrid,
-        targets: &[BoxTargets],
-    ) -> Result<Tensor> {
+    pub fn loss_of(&self, logits: &Tensor, grid: &BevGrid, targets: &[BoxTargets]) -> Result<Tensor> {
         let b = logits.dim(0)?;
         if targets.len() != b {
-            return Err(config_err(
-                "aux_heatmap",
-                format!("{} targets for a batch of {b}", targets.len()),
-            ));
+            return Err(config_err("aux_heatmap", format!("{} targets for a batch of {b}", targets.len())));
         }
-        check_dims(
-            logits,
-            "AuxHeatmapHead logits",
-            &[b, grid.h * grid.w, self.num_classes],
-        )?;
+        check_dims(logits, "AuxHeatmapHead logits", &[b, grid.h * grid.w, self.num_classes])?;
         let mut all = Vec::with_capacity(b * grid.h * grid.w * self.num_classes);
         let mut peaks = 0;
         for t in targets {
@@ -187,18 +131,8 @@ impl AuxHeatmapHead {
             all.extend(hm);
             peaks += p;
         }
-        let target =
-            Tensor::from_vec(all, logits.dims(), logits.device())?.to_dtype(logits.dtype())?;
-        let focal = FocalConfig {
-            loss_weight: self.cfg.weight,
-            ..FocalConfig::gaussian_default()
-        };
-        Ok(gaussian_focal_loss(
-            &clip_sigmoid(logits, 1e-4)?,
-            &target,
-            None,
-            &focal,
-            Some(peaks.max(1) as f64),
-        )?)
+        let target = Tensor::from_vec(all, logits.dims(), logits.device())?.to_dtype(logits.dtype())?;
+        let focal = FocalConfig { loss_weight: self.cfg.weight, ..FocalConfig::gaussian_default() };
+        Ok(gaussian_focal_loss(&clip_sigmoid(logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?)
     }
 }

@@ -16,33 +16,12 @@ use crate::error::Result;
 /// Sizes are clamped to at least 1e-3 m before the log.
 pub fn encode_box(b: &[f32; 9]) -> [f32; CODE_SIZE] {
     let lg = |v: f32| v.max(1e-3).ln();
-    [
-        b[0],
-        b[1],
-        lg(b[3]),
-        lg(b[4]),
-        b[2],
-        lg(b[5]),
-        b[6].sin(),
-        b[6].cos(),
-        b[7],
-        b[8],
-    ]
+    [b[0], b[1], lg(b[3]), lg(b[4]), b[2], lg(b[5]), b[6].sin(), b[6].cos(), b[7], b[8]]
 }
 
 /// A code -> `[cx, cy, cz, w, l, h, yaw, vx, vy]` (gravity centre), `yaw = atan2(sin, cos)`.
 pub fn decode_box(c: &[f32; CODE_SIZE]) -> [f32; 9] {
-    [
-        c[0],
-        c[1],
-        c[4],
-        c[2].exp(),
-        c[3].exp(),
-        c[5].exp(),
-        c[6].atan2(c[7]),
-        c[8],
-        c[9],
-    ]
+    [c[0], c[1], c[4], c[2].exp(), c[3].exp(), c[5].exp(), c[6].atan2(c[7]), c[8], c[9]]
 }
 
 /// The target rows `[cx, cy, cz, w, l, h, yaw, vx, vy]` of one sample on the host (f32).

@@ -29,13 +29,7 @@ use crate::head::final_bev_map;
 use crate::profile::timed;
 
 /// The regression branches and their widths, in code order (sum = [`CODE_SIZE`]).
-pub const BRANCHES: [(&str, usize); 5] = [
-    ("reg", 2),
-    ("height", 1),
-    ("dim", 3),
-    ("rot", 2),
-    ("vel", 2),
-];
+pub const BRANCHES: [(&str, usize); 5] = [("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2)];
 
 /// The centre cell (`row * W + col`) and code of one target row `[cx, cy, cz, w, l, h, yaw,
 /// vx, vy]` (gravity centre) on `grid`, or `None` when the centre lies outside the grid or a
@@ -52,18 +46,7 @@ pub fn encode_center(grid: &BevGrid, b: &[f32; 9]) -> Option<(usize, [f32; CODE_
     let (col, row) = (fc.floor(), fr.floor());
     // BEVFormer's code [cx, cy, log w, log l, cz, log h, sin, cos, vx, vy], centre made relative
     let c = encode_box(b);
-    let code = [
-        (fc - col) as f32,
-        (fr - row) as f32,
-        c[4],
-        c[2],
-        c[3],
-        c[5],
-        c[6],
-        c[7],
-        c[8],
-        c[9],
-    ];
+    let code = [(fc - col) as f32, (fr - row) as f32, c[4], c[2], c[3], c[5], c[6], c[7], c[8], c[9]];
     Some((row as usize * grid.w + col as usize, code))
 }
 
@@ -73,9 +56,7 @@ pub fn decode_center(grid: &BevGrid, cell: usize, c: &[f32; CODE_SIZE]) -> [f32;
     let (col, row) = ((cell % grid.w) as f64, (cell / grid.w) as f64);
     let x = grid.x_min + (col + c[0] as f64) * grid.dx();
     let y = grid.y_min + (row + c[1] as f64) * grid.dy();
-    decode_box(&[
-        x as f32, y as f32, c[3], c[4], c[2], c[5], c[6], c[7], c[8], c[9],
-    ])
+    decode_box(&[x as f32, y as f32, c[3], c[4], c[2], c[5], c[6], c[7], c[8], c[9]])
 }
 
 /// 3x3 conv (no bias) -> BN -> ReLU (mmcv `ConvModule`, names `conv`, `bn`).
@@ -87,18 +68,10 @@ struct ConvBnRelu {
 
 impl ConvBnRelu {
     fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            conv: Conv2d::new(
-                Conv2dConfig::new(cin, cout, 3, 1, 1).no_bias(),
-                vb.pp("conv"),
-            )?,
-            bn: BatchNorm2d::new(cout, BatchNormConfig::default(), vb.pp("bn"))?,
-        })
+        Ok(Self { conv: Conv2d::new(Conv2dConfig::new(cin, cout, 3, 1, 1).no_bias(), vb.pp("conv"))?, bn: BatchNorm2d::new(cout, BatchNormConfig::default(), vb.pp("bn"))? })
     }
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        Ok(self
-            .bn
-            .forward_relu_t(&self.conv.forward(x)?, None, train)?)
+        Ok(self.bn.forward_relu_t(&self.conv.forward(x)?, None, train)?)
     }
 }
 
@@ -110,14 +83,7 @@ struct Branch {
 }
 
 impl Branch {
-    fn new(
-        cin: usize,
-        head_conv: usize,
-        cout: usize,
-        num_convs: usize,
-        out_bias: Option<f64>,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    fn new(cin: usize, head_conv: usize, cout: usize, num_convs: usize, out_bias: Option<f64>, vb: VarBuilder) -> Result<Self> {
         let mut hidden = Vec::with_capacity(num_convs.saturating_sub(1));
         let mut c = cin;
         for i in 0..num_convs.saturating_sub(1) {
@@ -168,23 +134,13 @@ impl CenterHead {
         let ch = &cfg.center_head;
         let s = ch.share_conv_channels;
         let tvb = vb.pp("task_heads.0");
-        let branches = BRANCHES
-            .iter()
-            .map(|(name, n)| Branch::new(s, ch.head_conv, *n, ch.num_convs, None, tvb.pp(*name)))
-            .collect::<Result<_>>()?;
+        let branches = BRANCHES.iter().map(|(name, n)| Branch::new(s, ch.head_conv, *n, ch.num_convs, None, tvb.pp(*name))).collect::<Result<_>>()?;
         Ok(Self {
             cfg: cfg.clone(),
             grid: cfg.grid(),
             shared: ConvBnRelu::new(cfg.embed_dims, s, vb.pp("shared_conv"))?,
             branches,
-            heatmap: Branch::new(
-                s,
-                ch.head_conv,
-                cfg.num_classes,
-                ch.num_convs,
-                Some(HEATMAP_INIT_BIAS),
-                tvb.pp("heatmap"),
-            )?,
+            heatmap: Branch::new(s, ch.head_conv, cfg.num_classes, ch.num_convs, Some(HEATMAP_INIT_BIAS), tvb.pp("heatmap"))?,
         })
     }
 
@@ -197,21 +153,10 @@ impl CenterHead {
     /// and codes `[B, 10, H, W]`. `train` selects BatchNorm's batch statistics.
     pub fn forward(&self, bev: &Tensor, train: bool) -> Result<CenterOutputs> {
         let b = bev.dim(0)?;
-        check_dims(
-            bev,
-            "CenterHead bev",
-            &[b, self.cfg.embed_dims, self.grid.h, self.grid.w],
-        )?;
+        check_dims(bev, "CenterHead bev", &[b, self.cfg.embed_dims, self.grid.h, self.grid.w])?;
         let x = self.shared.forward(bev, train)?;
-        let parts = self
-            .branches
-            .iter()
-            .map(|br| br.forward(&x, train))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(CenterOutputs {
-            heatmap: self.heatmap.forward(&x, train)?,
-            boxes: Tensor::cat(&parts, 1)?,
-        })
+        let parts = self.branches.iter().map(|br| br.forward(&x, train)).collect::<Result<Vec<_>>>()?;
+        Ok(CenterOutputs { heatmap: self.heatmap.forward(&x, train)?, boxes: Tensor::cat(&parts, 1)? })
     }
 
     /// Losses of given outputs: `center.hm` = `hm_weight * GaussianFocal(clip_sigmoid(heatmap),
@@ -233,33 +178,17 @@ impl CenterHead {
         for (s, t) in targets.iter().enumerate() {
             t.check()?;
             if let Some(&l) = t.labels.iter().find(|&&l| l as usize >= ncls) {
-                return Err(config_err(
-                    "targets.labels",
-                    format!("label {l} >= num_classes {ncls}"),
-                ));
+                return Err(config_err("targets.labels", format!("label {l} >= num_classes {ncls}")));
             }
             let boxes = target_rows(t)?;
-            let (hm, p) = draw_gaussians(
-                &self.grid,
-                &boxes,
-                &t.labels,
-                ncls,
-                ch.min_radius,
-                ch.min_overlap,
-            );
+            let (hm, p) = draw_gaussians(&self.grid, &boxes, &t.labels, ncls, ch.min_radius, ch.min_overlap);
             heat.extend(hm);
             peaks += p;
             for (j, bx) in boxes.iter().enumerate() {
                 if let Some((cell, code)) = encode_center(&self.grid, bx) {
                     rows.push((s * hw + cell) as u32);
                     codes.extend(code);
-                    wts.extend((0..CODE_SIZE).map(|k| {
-                        if k < 8 || t.velocity_valid[j] {
-                            cw[k] as f32
-                        } else {
-                            0.0
-                        }
-                    }));
+                    wts.extend((0..CODE_SIZE).map(|k| if k < 8 || t.velocity_valid[j] { cw[k] as f32 } else { 0.0 }));
                 }
             }
         }
@@ -267,35 +196,16 @@ impl CenterHead {
         let dt = out.heatmap.dtype();
         let logits = out.heatmap.permute((0, 2, 3, 1))?.reshape((b, hw, ncls))?;
         let target = Tensor::from_vec(heat, (b, hw, ncls), dev)?.to_dtype(dt)?;
-        let focal = FocalConfig {
-            loss_weight: ch.hm_weight,
-            ..FocalConfig::gaussian_default()
-        };
-        let hm = gaussian_focal_loss(
-            &clip_sigmoid(&logits, 1e-4)?,
-            &target,
-            None,
-            &focal,
-            Some(peaks.max(1) as f64),
-        )?;
+        let focal = FocalConfig { loss_weight: ch.hm_weight, ..FocalConfig::gaussian_default() };
+        let hm = gaussian_focal_loss(&clip_sigmoid(&logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?;
         let n = rows.len();
         let bbox = if n == 0 {
             (out.boxes.sum_all()? * 0.0)?
         } else {
-            let pred = out
-                .boxes
-                .permute((0, 2, 3, 1))?
-                .reshape((b * hw, CODE_SIZE))?
-                .index_select(&Tensor::from_vec(rows, n, dev)?, 0)?;
+            let pred = out.boxes.permute((0, 2, 3, 1))?.reshape((b * hw, CODE_SIZE))?.index_select(&Tensor::from_vec(rows, n, dev)?, 0)?;
             let tgt = Tensor::from_vec(codes, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
             let wt = Tensor::from_vec(wts, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
-            (l1_loss(
-                &pred,
-                &tgt,
-                Some(&wt),
-                Reduction::Mean,
-                Some(n as f64 + 1e-4),
-            )? * ch.bbox_weight)?
+            (l1_loss(&pred, &tgt, Some(&wt), Reduction::Mean, Some(n as f64 + 1e-4))? * ch.bbox_weight)?
         };
         let mut terms = LossTerms::default();
         terms.push("center.hm", hm);
@@ -314,16 +224,8 @@ impl CenterHead {
         let b = out.heatmap.dim(0)?;
         check_dims(&out.heatmap, "decode heatmap", &[b, ncls, h, w])?;
         check_dims(&out.boxes, "decode boxes", &[b, CODE_SIZE, h, w])?;
-        let heat: Vec<f32> = candle_nn::ops::sigmoid(&out.heatmap.detach())?
-            .flatten_all()?
-            .to_dtype(DType::F32)?
-            .to_vec1()?;
-        let code: Vec<f32> = out
-            .boxes
-            .detach()
-            .flatten_all()?
-            .to_dtype(DType::F32)?
-            .to_vec1()?;
+        let heat: Vec<f32> = candle_nn::ops::sigmoid(&out.heatmap.detach())?.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        let code: Vec<f32> = out.boxes.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
         let k = self.cfg.center_head.nms_kernel as i64 / 2;
         let dc = &self.cfg.decode;
         let pr = dc.post_center_range;
@@ -342,11 +244,7 @@ impl CenterHead {
                         let peak = (-k..=k).all(|dr| {
                             (-k..=k).all(|dq| {
                                 let (rr, qq) = (r + dr, q + dq);
-                                rr < 0
-                                    || qq < 0
-                                    || rr >= h as i64
-                                    || qq >= w as i64
-                                    || m[(rr * w as i64 + qq) as usize] <= v
+                                rr < 0 || qq < 0 || rr >= h as i64 || qq >= w as i64 || m[(rr * w as i64 + qq) as usize] <= v
                             })
                         });
                         if peak {
@@ -355,22 +253,13 @@ impl CenterHead {
                     }
                 }
             }
-            cand.sort_by(|a, b| {
-                b.0.partial_cmp(&a.0)
-                    .unwrap_or(std::cmp::Ordering::Equal)
-                    .then((a.1, a.2).cmp(&(b.1, b.2)))
-            });
+            cand.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap_or(std::cmp::Ordering::Equal).then((a.1, a.2).cmp(&(b.1, b.2))));
             let mut dets = Vec::new();
             for &(score, c, cell) in cand.iter().take(dc.max_num) {
-                let cs: [f32; CODE_SIZE] =
-                    std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
+                let cs: [f32; CODE_SIZE] = std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
                 let bx = decode_center(&self.grid, cell, &cs);
                 if (0..3).all(|i| (bx[i] as f64) >= pr[i] && (bx[i] as f64) <= pr[i + 3]) {
-                    dets.push(Detection {
-                        bev_box: bx,
-                        label: c as u32,
-                        score,
-                    });
+                    dets.push(Detection { bev_box: bx, label: c as u32, score });
                 }
             }
             all.push(dets);
@@ -380,12 +269,7 @@ impl CenterHead {
 }
 
 impl DetectionHead for CenterHead {
-    fn losses(
-        &self,
-        view: &ViewOutput,
-        targets: &[BoxTargets],
-        train: bool,
-    ) -> bevcon_core::Result<LossTerms> {
+    fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> bevcon_core::Result<LossTerms> {
         let bev = final_bev_map(view, Some(targets.len()))?;
         let out = timed("center_head", || self.forward(bev, train))?;
         Ok(timed("loss", || self.losses_of(&out, targets))?)

@@ -141,16 +141,7 @@ pub struct CenterHeadConfig {
 
 impl Default for CenterHeadConfig {
     fn default() -> Self {
-        Self {
-            share_conv_channels: 64,
-            head_conv: 64,
-            num_convs: 2,
-            min_radius: 2,
-            min_overlap: 0.1,
-            hm_weight: 1.0,
-            bbox_weight: 0.25,
-            nms_kernel: 3,
-        }
+        Self { share_conv_channels: 64, head_conv: 64, num_convs: 2, min_radius: 2, min_overlap: 0.1, hm_weight: 1.0, bbox_weight: 0.25, nms_kernel: 3 }
     }
 }
 
@@ -185,13 +176,7 @@ pub struct AuxHeatmapConfig {
 
 impl Default for AuxHeatmapConfig {
     fn default() -> Self {
-        Self {
-            enabled: false,
-            weight: 1.0,
-            min_radius: 1,
-            min_overlap: 0.1,
-            propose: false,
-        }
+        Self { enabled: false, weight: 1.0, min_radius: 1, min_overlap: 0.1, propose: false }
     }
 }
 
@@ -377,26 +362,13 @@ pub fn tiny_neck() -> FpnConfig {
 
 impl Default for EncoderConfig {
     fn default() -> Self {
-        Self {
-            num_layers: 3,
-            num_heads: 8,
-            tsa_points: 4,
-            sca_points: 8,
-            ffn_dims: 512,
-            dropout: 0.1,
-        }
+        Self { num_layers: 3, num_heads: 8, tsa_points: 4, sca_points: 8, ffn_dims: 512, dropout: 0.1 }
     }
 }
 
 impl Default for DecoderConfig {
     fn default() -> Self {
-        Self {
-            num_layers: 6,
-            num_heads: 8,
-            num_points: 4,
-            ffn_dims: 512,
-            dropout: 0.1,
-        }
+        Self { num_layers: 6, num_heads: 8, num_points: 4, ffn_dims: 512, dropout: 0.1 }
     }
 }
 
@@ -416,11 +388,7 @@ impl Default for LossConfig {
 
 impl Default for DecodeConfig {
     fn default() -> Self {
-        Self {
-            max_num: 300,
-            post_center_range: default_post_range(),
-            score_threshold: None,
-        }
+        Self { max_num: 300, post_center_range: default_post_range(), score_threshold: None }
     }
 }
 
@@ -475,19 +443,12 @@ impl BevFormerConfig {
                 deform_groups: 1,
                 ..ResNetConfig::default()
             },
-            img_neck: FpnConfig {
-                in_channels: vec![512, 1024, 2048],
-                num_outs: 3,
-                ..tiny_neck()
-            },
+            img_neck: FpnConfig { in_channels: vec![512, 1024, 2048], num_outs: 3, ..tiny_neck() },
             bev_h: 200,
             bev_w: 200,
             queue_length: 4,
             input_hw: Some([928, 1600]),
-            encoder: EncoderConfig {
-                num_layers: 6,
-                ..EncoderConfig::default()
-            },
+            encoder: EncoderConfig { num_layers: 6, ..EncoderConfig::default() },
             ..Self::default()
         }
     }
@@ -503,28 +464,14 @@ impl BevFormerConfig {
     /// Strides of the neck's outputs relative to the network input.
     pub fn feature_strides(&self) -> Vec<usize> {
         let start = self.img_neck.start_level;
-        let first = self
-            .img_backbone
-            .out_indices
-            .get(start)
-            .copied()
-            .unwrap_or(3);
-        (0..self.num_levels())
-            .map(|l| 1usize << (first + 2 + l))
-            .collect()
+        let first = self.img_backbone.out_indices.get(start).copied().unwrap_or(3);
+        (0..self.num_levels()).map(|l| 1usize << (first + 2 + l)).collect()
     }
 
     /// The BEV grid the encoder's maps are laid on (row = y, col = x).
     pub fn grid(&self) -> BevGrid {
         let r = self.pc_range;
-        BevGrid {
-            x_min: r[0],
-            x_max: r[3],
-            y_min: r[1],
-            y_max: r[4],
-            h: self.bev_h,
-            w: self.bev_w,
-        }
+        BevGrid { x_min: r[0], x_max: r[3], y_min: r[1], y_max: r[4], h: self.bev_h, w: self.bev_w }
     }
 
     /// Checks the values against each other; names the offending key.
@@ -533,33 +480,18 @@ impl BevFormerConfig {
     pub fn validate(&self) -> Result<()> {
         let c = self.embed_dims;
         if c == 0 || c % 2 != 0 {
-            return Err(config_err(
-                "embed_dims",
-                format!("{c} must be positive and even (row/col positional halves)"),
-            ));
+            return Err(config_err("embed_dims", format!("{c} must be positive and even (row/col positional halves)")));
         }
         if self.encoder.num_heads == 0 || c % self.encoder.num_heads != 0 {
-            return Err(config_err(
-                "encoder.num_heads",
-                format!("{} must divide embed_dims {c}", self.encoder.num_heads),
-            ));
+            return Err(config_err("encoder.num_heads", format!("{} must divide embed_dims {c}", self.encoder.num_heads)));
         }
         if self.decoder.num_heads == 0 || c % self.decoder.num_heads != 0 {
-            return Err(config_err(
-                "decoder.num_heads",
-                format!("{} must divide embed_dims {c}", self.decoder.num_heads),
-            ));
+            return Err(config_err("decoder.num_heads", format!("{} must divide embed_dims {c}", self.decoder.num_heads)));
         }
-        if self.num_points_in_pillar == 0
-            || self.encoder.sca_points % self.num_points_in_pillar != 0
-            || self.encoder.sca_points == 0
-        {
+        if self.num_points_in_pillar == 0 || self.encoder.sca_points % self.num_points_in_pillar != 0 || self.encoder.sca_points == 0 {
             return Err(config_err(
                 "encoder.sca_points",
-                format!(
-                    "{} must be a positive multiple of num_points_in_pillar {}",
-                    self.encoder.sca_points, self.num_points_in_pillar
-                ),
+                format!("{} must be a positive multiple of num_points_in_pillar {}", self.encoder.sca_points, self.num_points_in_pillar),
             ));
         }
         for (k, v) in [
@@ -580,71 +512,35 @@ impl BevFormerConfig {
             }
         }
         if self.num_levels() == 0 || self.num_levels() > self.num_feature_levels {
-            return Err(config_err(
-                "num_feature_levels",
-                format!(
-                    "{} must be >= the neck's {} outputs",
-                    self.num_feature_levels,
-                    self.num_levels()
-                ),
-            ));
+            return Err(config_err("num_feature_levels", format!("{} must be >= the neck's {} outputs", self.num_feature_levels, self.num_levels())));
         }
         let ah = &self.aux_heatmap;
         if !(ah.weight.is_finite() && ah.weight >= 0.0) {
-            return Err(config_err(
-                "aux_heatmap.weight",
-                format!("{} must be finite and >= 0", ah.weight),
-            ));
+            return Err(config_err("aux_heatmap.weight", format!("{} must be finite and >= 0", ah.weight)));
         }
         if !(ah.min_overlap > 0.0 && ah.min_overlap < 1.0) {
-            return Err(config_err(
-                "aux_heatmap.min_overlap",
-                format!("{} must lie in (0, 1)", ah.min_overlap),
-            ));
+            return Err(config_err("aux_heatmap.min_overlap", format!("{} must lie in (0, 1)", ah.min_overlap)));
         }
         if ah.propose && !ah.enabled {
-            return Err(config_err(
-                "aux_heatmap.propose",
-                "needs aux_heatmap.enabled: true",
-            ));
+            return Err(config_err("aux_heatmap.propose", "needs aux_heatmap.enabled: true"));
         }
         if ah.propose && self.num_query > self.bev_h * self.bev_w {
-            return Err(config_err(
-                "aux_heatmap.propose",
-                format!(
-                    "num_query {} exceeds the {} BEV cells",
-                    self.num_query,
-                    self.bev_h * self.bev_w
-                ),
-            ));
+            return Err(config_err("aux_heatmap.propose", format!("num_query {} exceeds the {} BEV cells", self.num_query, self.bev_h * self.bev_w)));
         }
         if self.head == HeadType::Center {
             let ch = &self.center_head;
-            for (k, v) in [
-                ("center_head.share_conv_channels", ch.share_conv_channels),
-                ("center_head.head_conv", ch.head_conv),
-                ("center_head.num_convs", ch.num_convs),
-            ] {
+            for (k, v) in [("center_head.share_conv_channels", ch.share_conv_channels), ("center_head.head_conv", ch.head_conv), ("center_head.num_convs", ch.num_convs)] {
                 if v == 0 {
                     return Err(config_err(k, "must be positive"));
                 }
             }
             if ch.nms_kernel % 2 == 0 {
-                return Err(config_err(
-                    "center_head.nms_kernel",
-                    format!("{} must be odd (1 = no NMS)", ch.nms_kernel),
-                ));
+                return Err(config_err("center_head.nms_kernel", format!("{} must be odd (1 = no NMS)", ch.nms_kernel)));
             }
             if !(ch.min_overlap > 0.0 && ch.min_overlap < 1.0) {
-                return Err(config_err(
-                    "center_head.min_overlap",
-                    format!("{} must lie in (0, 1)", ch.min_overlap),
-                ));
+                return Err(config_err("center_head.min_overlap", format!("{} must lie in (0, 1)", ch.min_overlap)));
             }
-            for (k, v) in [
-                ("center_head.hm_weight", ch.hm_weight),
-                ("center_head.bbox_weight", ch.bbox_weight),
-            ] {
+            for (k, v) in [("center_head.hm_weight", ch.hm_weight), ("center_head.bbox_weight", ch.bbox_weight)] {
                 if !(v.is_finite() && v >= 0.0) {
                     return Err(config_err(k, format!("{v} must be finite and >= 0")));
                 }
@@ -654,38 +550,20 @@ impl BevFormerConfig {
             }
         }
         if self.img_neck.out_channels != c {
-            return Err(config_err(
-                "img_neck.out_channels",
-                format!("{} must equal embed_dims {c}", self.img_neck.out_channels),
-            ));
+            return Err(config_err("img_neck.out_channels", format!("{} must equal embed_dims {c}", self.img_neck.out_channels)));
         }
         let bb = self.img_backbone.out_channels()?;
         if bb != self.img_neck.in_channels {
-            return Err(config_err(
-                "img_neck.in_channels",
-                format!(
-                    "{:?} must equal the backbone's outputs {bb:?}",
-                    self.img_neck.in_channels
-                ),
-            ));
+            return Err(config_err("img_neck.in_channels", format!("{:?} must equal the backbone's outputs {bb:?}", self.img_neck.in_channels)));
         }
         if self.loss.code_weights.len() != CODE_SIZE {
-            return Err(config_err(
-                "loss.code_weights",
-                format!("{} values, want {CODE_SIZE}", self.loss.code_weights.len()),
-            ));
+            return Err(config_err("loss.code_weights", format!("{} values, want {CODE_SIZE}", self.loss.code_weights.len())));
         }
         let r = self.pc_range;
         if !(r[3] > r[0] && r[4] > r[1] && r[5] > r[2]) {
-            return Err(config_err(
-                "pc_range",
-                format!("{r:?} must have max > min on every axis"),
-            ));
+            return Err(config_err("pc_range", format!("{r:?} must have max > min on every axis")));
         }
-        for (k, p) in [
-            ("encoder.dropout", self.encoder.dropout),
-            ("decoder.dropout", self.decoder.dropout),
-        ] {
+        for (k, p) in [("encoder.dropout", self.encoder.dropout), ("decoder.dropout", self.decoder.dropout)] {
             if !(0.0..1.0).contains(&p) {
                 return Err(config_err(k, format!("{p} must be in [0, 1)")));
             }

@@ -29,13 +29,7 @@ impl DetrDecoderLayer {
         let ln = |i: usize| LayerNorm::new(c, 1e-5, vb.pp(format!("norms.{i}")));
         Ok(Self {
             self_attn: MultiheadAttention::new(c, d.num_heads, d.dropout, vb.pp("attentions.0"))?,
-            cross_attn: CustomMsDeformableAttention::new(
-                c,
-                d.num_heads,
-                d.num_points,
-                d.dropout,
-                vb.pp("attentions.1"),
-            )?,
+            cross_attn: CustomMsDeformableAttention::new(c, d.num_heads, d.num_points, d.dropout, vb.pp("attentions.1"))?,
             norms: [ln(0)?, ln(1)?, ln(2)?],
             ffn: Ffn::new(c, d.ffn_dims, d.dropout, vb.pp("ffns.0"))?,
             dims: c,
@@ -47,22 +41,12 @@ impl DetrDecoderLayer {
     /// - `ref_xy`: `[B, Q, 2]` normalised reference points.
     ///
     /// Returns `[B, Q, C]`.
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        query_pos: &Tensor,
-        bev: &Tensor,
-        ref_xy: &Tensor,
-        bev_hw: (usize, usize),
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, query_pos: &Tensor, bev: &Tensor, ref_xy: &Tensor, bev_hw: (usize, usize), train: bool) -> Result<Tensor> {
         let (b, q, _) = query.dims3()?;
         check_dims(query, "DetrDecoderLayer query", &[b, q, self.dims])?;
         let x = self.self_attn.forward(query, query_pos, train)?;
         let x = self.norms[0].forward(&x)?;
-        let x = self
-            .cross_attn
-            .forward(&x, query_pos, bev, ref_xy, bev_hw, train)?;
+        let x = self.cross_attn.forward(&x, query_pos, bev, ref_xy, bev_hw, train)?;
         let x = self.norms[1].forward(&x)?;
         let x = self.ffn.forward(&x, train)?;
         Ok(self.norms[2].forward(&x)?)

@@ -53,21 +53,8 @@ impl BevFormerLayer {
         let e = &cfg.encoder;
         let ln = |i: usize| LayerNorm::new(c, 1e-5, vb.pp(format!("norms.{i}")));
         Ok(Self {
-            tsa: TemporalSelfAttention::new(
-                c,
-                e.num_heads,
-                e.tsa_points,
-                e.dropout,
-                vb.pp("attentions.0"),
-            )?,
-            sca: SpatialCrossAttention::new(
-                c,
-                e.num_heads,
-                cfg.num_levels(),
-                e.sca_points,
-                e.dropout,
-                vb.pp("attentions.1"),
-            )?,
+            tsa: TemporalSelfAttention::new(c, e.num_heads, e.tsa_points, e.dropout, vb.pp("attentions.0"))?,
+            sca: SpatialCrossAttention::new(c, e.num_heads, cfg.num_levels(), e.sca_points, e.dropout, vb.pp("attentions.1"))?,
             norms: [ln(0)?, ln(1)?, ln(2)?],
             ffn: Ffn::new(c, e.ffn_dims, e.dropout, vb.pp("ffns.0"))?,
             dims: c,
@@ -77,33 +64,14 @@ impl BevFormerLayer {
     /// `query`: `[B, Q, C]` -> `[B, Q, C]`.
     pub fn forward(&self, query: &Tensor, inp: &EncoderInputs<'_>) -> Result<Tensor> {
         let (b, _, _) = query.dims3()?;
-        check_dims(
-            query,
-            "BevFormerLayer query",
-            &[b, inp.bev_hw.0 * inp.bev_hw.1, self.dims],
-        )?;
+        check_dims(query, "BevFormerLayer query", &[b, inp.bev_hw.0 * inp.bev_hw.1, self.dims])?;
         let value = match inp.prev {
-            Some(prev) => TsaValue::History {
-                prev,
-                bev_query: inp.bev_query,
-            },
+            Some(prev) => TsaValue::History { prev, bev_query: inp.bev_query },
             None => TsaValue::Current,
         };
-        let x = timed("encoder.tsa", || {
-            self.tsa.forward(
-                query,
-                inp.bev_pos,
-                value,
-                inp.tsa_refs,
-                inp.bev_hw,
-                inp.train,
-            )
-        })?;
+        let x = timed("encoder.tsa", || self.tsa.forward(query, inp.bev_pos, value, inp.tsa_refs, inp.bev_hw, inp.train))?;
         let x = self.norms[0].forward(&x)?;
-        let x = timed("encoder.sca", || {
-            self.sca
-                .forward(&x, inp.value, inp.hits, inp.shapes, inp.train)
-        })?;
+        let x = timed("encoder.sca", || self.sca.forward(&x, inp.value, inp.hits, inp.shapes, inp.train))?;
         let x = self.norms[1].forward(&x)?;
         let x = timed("encoder.ffn", || self.ffn.forward(&x, inp.train))?;
         Ok(self.norms[2].forward(&x)?)
@@ -126,9 +94,7 @@ pub struct BevFormerEncoder {
 impl BevFormerEncoder {
     /// Builds `cfg.encoder.num_layers` layers.
     pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
-        let layers = (0..cfg.encoder.num_layers)
-            .map(|i| BevFormerLayer::new(cfg, vb.pp(format!("layers.{i}"))))
-            .collect::<Result<Vec<_>>>()?;
+        let layers = (0..cfg.encoder.num_layers).map(|i| BevFormerLayer::new(cfg, vb.pp(format!("layers.{i}")))).collect::<Result<Vec<_>>>()?;
         Ok(Self { layers })
     }
 

@@ -50,8 +50,5 @@ pub(crate) fn check_dims(t: &candle_core::Tensor, what: &str, dims: &[usize]) ->
 
 /// Builds a [`BevFormerError::Config`].
 pub(crate) fn config_err(key: &str, message: impl Into<String>) -> BevFormerError {
-    BevFormerError::Config {
-        key: key.to_string(),
-        message: message.into(),
-    }
+    BevFormerError::Config { key: key.to_string(), message: message.into() }
 }

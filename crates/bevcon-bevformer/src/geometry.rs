@@ -14,10 +14,7 @@ pub fn ref_2d(h: usize, w: usize) -> Vec<[f32; 2]> {
     let mut v = Vec::with_capacity(h * w);
     for r in 0..h {
         for c in 0..w {
-            v.push([
-                ((c as f64 + 0.5) / w as f64) as f32,
-                ((r as f64 + 0.5) / h as f64) as f32,
-            ]);
+            v.push([((c as f64 + 0.5) / w as f64) as f32, ((r as f64 + 0.5) / h as f64) as f32]);
         }
     }
     v
@@ -31,11 +28,7 @@ pub fn pillar_points(grid: &BevGrid, z_range: (f64, f64), d: usize) -> Vec<Vec<[
     let zr = z1 - z0;
     let zs: Vec<f64> = (0..d)
         .map(|i| {
-            let t = if d > 1 {
-                0.5 + (zr - 1.0) * i as f64 / (d - 1) as f64
-            } else {
-                0.5
-            };
+            let t = if d > 1 { 0.5 + (zr - 1.0) * i as f64 / (d - 1) as f64 } else { 0.5 };
             z0 + zr * (t / zr)
         })
         .collect();
@@ -84,13 +77,7 @@ impl CameraHits {
     /// Projects every pillar point through `bev_to_img` (`[B * N * 16]` row-major 4x4 matrices,
     /// BEV frame -> `(u d, v d, d, 1)` network-input pixels), divides by `max(d, eps)` and by
     /// the padded image size `(h, w)`; a point is valid when `d > eps` and `0 < u, v < 1`.
-    pub fn compute(
-        bev_to_img: &[f32],
-        batch: usize,
-        cams: usize,
-        image_hw: (usize, usize),
-        points: &[Vec<[f64; 3]>],
-    ) -> Self {
+    pub fn compute(bev_to_img: &[f32], batch: usize, cams: usize, image_hw: (usize, usize), points: &[Vec<[f64; 3]>]) -> Self {
         let q = points.len();
         let d = points.first().map(|p| p.len()).unwrap_or(0);
         let (ih, iw) = (image_hw.0 as f64, image_hw.1 as f64);
@@ -115,13 +102,7 @@ impl CameraHits {
                         let ok = z > DEPTH_EPS && u > 0.0 && u < 1.0 && v > 0.0 && v < 1.0;
                         seen |= ok;
                         let o = ((((b * cams + n) * q + qi) * d) + zi) * 2;
-                        let cl = |t: f64| {
-                            if t.is_finite() {
-                                t.clamp(-1e4, 1e4) as f32
-                            } else {
-                                -1e4
-                            }
-                        };
+                        let cl = |t: f64| if t.is_finite() { t.clamp(-1e4, 1e4) as f32 } else { -1e4 };
                         uv[o] = cl(u);
                         uv[o + 1] = cl(v);
                     }
@@ -161,18 +142,7 @@ impl CameraHits {
         for c in count.iter_mut() {
             *c = c.max(1.0);
         }
-        Self {
-            batch,
-            cams,
-            queries: q,
-            depth: d,
-            max_len,
-            gather,
-            scatter,
-            refs,
-            count,
-            hits,
-        }
+        Self { batch, cams, queries: q, depth: d, max_len, gather, scatter, refs, count, hits }
     }
 }
 
@@ -198,22 +168,12 @@ impl TemporalAlign {
         let mut gather = vec![zero_row; batch * hw];
         let mut shift = vec![[0f32; 2]; batch];
         for b in 0..batch {
-            let m: Vec<f64> = prev_to_cur[b * 16..(b + 1) * 16]
-                .iter()
-                .map(|&x| x as f64)
-                .collect();
+            let m: Vec<f64> = prev_to_cur[b * 16..(b + 1) * 16].iter().map(|&x| x as f64).collect();
             let (a, bb, c, d) = (m[0], m[1], m[4], m[5]);
             let det = a * d - bb * c;
-            let inv = if det.abs() > 1e-12 {
-                [d / det, -bb / det, -c / det, a / det]
-            } else {
-                [1.0, 0.0, 0.0, 1.0]
-            };
+            let inv = if det.abs() > 1e-12 { [d / det, -bb / det, -c / det, a / det] } else { [1.0, 0.0, 0.0, 1.0] };
             let (tx, ty) = (m[3], m[7]);
-            shift[b] = [
-                (-tx / (grid.x_max - grid.x_min)) as f32,
-                (-ty / (grid.y_max - grid.y_min)) as f32,
-            ];
+            shift[b] = [(-tx / (grid.x_max - grid.x_min)) as f32, (-ty / (grid.y_max - grid.y_min)) as f32];
             for r in 0..h {
                 let y = grid.y_min + (r as f64 + 0.5) * grid.dy();
                 for col in 0..w {
@@ -225,8 +185,7 @@ impl TemporalAlign {
                     let ci = (fc - 0.5).round();
                     let ri = (fr - 0.5).round();
                     if ci >= 0.0 && ri >= 0.0 && (ci as usize) < w && (ri as usize) < h {
-                        gather[b * hw + r * w + col] =
-                            (b * hw + ri as usize * w + ci as usize) as u32;
+                        gather[b * hw + r * w + col] = (b * hw + ri as usize * w + ci as usize) as u32;
                     }
                 }
             }

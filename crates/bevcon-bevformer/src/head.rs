@@ -12,8 +12,8 @@ use candle_core::{Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use crate::assign::HungarianAssigner;
-use crate::attention::OffsetInit;
 use crate::aux_heatmap::AuxHeatmapHead;
+use crate::attention::OffsetInit;
 use crate::box_code::{decode_box, encode_box, target_rows};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
@@ -43,12 +43,7 @@ impl ClsBranch {
             ln1: LayerNorm::new(c, 1e-5, vb.pp("1"))?,
             fc3: Linear::new(c, c, LinearInit::Torch, vb.pp("3"))?,
             ln4: LayerNorm::new(c, 1e-5, vb.pp("4"))?,
-            fc6: Linear::new(
-                c,
-                ncls,
-                LinearInit::TorchConstBias(prior_bias(0.01)),
-                vb.pp("6"),
-            )?,
+            fc6: Linear::new(c, ncls, LinearInit::TorchConstBias(prior_bias(0.01)), vb.pp("6"))?,
         })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -114,35 +109,13 @@ impl BevFormerHead {
         let tvb = vb.pp("transformer");
         Ok(Self {
             cfg: cfg.clone(),
-            query_embedding: vb.pp("query_embedding").get_with_hints(
-                (cfg.num_query, 2 * c),
-                "weight",
-                Init::Randn {
-                    mean: 0.0,
-                    stdev: 1.0,
-                },
-            )?,
+            query_embedding: vb.pp("query_embedding").get_with_hints((cfg.num_query, 2 * c), "weight", Init::Randn { mean: 0.0, stdev: 1.0 })?,
             reference_points: Linear::new(c, 3, LinearInit::Xavier, tvb.pp("reference_points"))?,
-            layers: (0..nl)
-                .map(|i| DetrDecoderLayer::new(cfg, tvb.pp(format!("decoder.layers.{i}"))))
-                .collect::<Result<_>>()?,
-            cls_branches: (0..nl)
-                .map(|i| ClsBranch::new(c, cfg.num_classes, vb.pp(format!("cls_branches.{i}"))))
-                .collect::<Result<_>>()?,
-            reg_branches: (0..nl)
-                .map(|i| RegBranch::new(c, vb.pp(format!("reg_branches.{i}"))))
-                .collect::<Result<_>>()?,
+            layers: (0..nl).map(|i| DetrDecoderLayer::new(cfg, tvb.pp(format!("decoder.layers.{i}")))).collect::<Result<_>>()?,
+            cls_branches: (0..nl).map(|i| ClsBranch::new(c, cfg.num_classes, vb.pp(format!("cls_branches.{i}")))).collect::<Result<_>>()?,
+            reg_branches: (0..nl).map(|i| RegBranch::new(c, vb.pp(format!("reg_branches.{i}")))).collect::<Result<_>>()?,
             assigner: HungarianAssigner::from_config(&cfg.loss),
-            aux_heatmap: if cfg.aux_heatmap.enabled {
-                Some(AuxHeatmapHead::new(
-                    &cfg.aux_heatmap,
-                    c,
-                    cfg.num_classes,
-                    vb.pp("aux_heatmap"),
-                )?)
-            } else {
-                None
-            },
+            aux_heatmap: if cfg.aux_heatmap.enabled { Some(AuxHeatmapHead::new(&cfg.aux_heatmap, c, cfg.num_classes, vb.pp("aux_heatmap"))?) } else { None },
         })
     }
 
@@ -160,75 +133,38 @@ impl BevFormerHead {
     /// [`Self::forward`] with the auxiliary heatmap logits `[B, H * W, num_classes]` of `bev`
     /// when the caller already has them (the proposals of `aux_heatmap.propose` then reuse them
     /// instead of running the heatmap head again).
-    fn forward_with_heatmap(
-        &self,
-        bev: &Tensor,
-        train: bool,
-        heatmap: Option<&Tensor>,
-    ) -> Result<HeadOutputs> {
+    fn forward_with_heatmap(&self, bev: &Tensor, train: bool, heatmap: Option<&Tensor>) -> Result<HeadOutputs> {
         let c = self.cfg.embed_dims;
         let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
         let b = bev.dim(0)?;
         check_dims(bev, "BevFormerHead bev", &[b, c, h, w])?;
         let q = self.cfg.num_query;
         let value = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
-        let query_pos = self
-            .query_embedding
-            .narrow(1, 0, c)?
-            .unsqueeze(0)?
-            .broadcast_as((b, q, c))?
-            .contiguous()?;
-        let mut query = self
-            .query_embedding
-            .narrow(1, c, c)?
-            .unsqueeze(0)?
-            .broadcast_as((b, q, c))?
-            .contiguous()?;
+        let query_pos = self.query_embedding.narrow(1, 0, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
+        let mut query = self.query_embedding.narrow(1, c, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
         let mut reference = candle_nn::ops::sigmoid(&self.reference_points.forward(&query_pos)?)?; // [B, Q, 3]
         if let (Some(aux), true) = (&self.aux_heatmap, self.cfg.aux_heatmap.propose) {
             let (cells, xy) = match heatmap {
                 Some(logits) => self.proposals_of(logits)?,
                 None => self.proposals(aux, bev)?,
             };
-            let feats = value
-                .reshape((b * h * w, c))?
-                .index_select(&cells, 0)?
-                .reshape((b, q, c))?;
+            let feats = value.reshape((b * h * w, c))?.index_select(&cells, 0)?.reshape((b, q, c))?;
             query = (query + feats)?;
-            reference = Tensor::cat(
-                &[
-                    &xy.to_dtype(reference.dtype())?,
-                    &reference.narrow(2, 2, 1)?,
-                ],
-                D::Minus1,
-            )?;
+            reference = Tensor::cat(&[&xy.to_dtype(reference.dtype())?, &reference.narrow(2, 2, 1)?], D::Minus1)?;
         }
         let r = self.cfg.pc_range;
-        let mut out = HeadOutputs {
-            cls: Vec::new(),
-            boxes: Vec::new(),
-        };
+        let mut out = HeadOutputs { cls: Vec::new(), boxes: Vec::new() };
         for (l, layer) in self.layers.iter().enumerate() {
             let ref_xy = reference.narrow(2, 0, 2)?.contiguous()?;
-            query = timed("decoder.layer", || {
-                layer.forward(&query, &query_pos, &value, &ref_xy, (h, w), train)
-            })?;
-            let (cls, tmp) = timed("decoder.branches", || {
-                Ok::<_, crate::BevFormerError>((
-                    self.cls_branches[l].forward(&query)?,
-                    self.reg_branches[l].forward(&query)?,
-                ))
-            })?;
+            query = timed("decoder.layer", || layer.forward(&query, &query_pos, &value, &ref_xy, (h, w), train))?;
+            let (cls, tmp) = timed("decoder.branches", || Ok::<_, crate::BevFormerError>((self.cls_branches[l].forward(&query)?, self.reg_branches[l].forward(&query)?)))?;
             let inv = inverse_sigmoid(&reference)?;
             let xy = candle_nn::ops::sigmoid(&(tmp.narrow(2, 0, 2)? + inv.narrow(2, 0, 2)?)?)?;
             let z = candle_nn::ops::sigmoid(&(tmp.narrow(2, 4, 1)? + inv.narrow(2, 2, 1)?)?)?;
             let cx = xy.narrow(2, 0, 1)?.affine(r[3] - r[0], r[0])?;
             let cy = xy.narrow(2, 1, 1)?.affine(r[4] - r[1], r[1])?;
             let cz = z.affine(r[5] - r[2], r[2])?;
-            let code = Tensor::cat(
-                &[&cx, &cy, &tmp.narrow(2, 2, 2)?, &cz, &tmp.narrow(2, 5, 5)?],
-                D::Minus1,
-            )?;
+            let code = Tensor::cat(&[&cx, &cy, &tmp.narrow(2, 2, 2)?, &cz, &tmp.narrow(2, 5, 5)?], D::Minus1)?;
             reference = Tensor::cat(&[&xy, &z], D::Minus1)?.detach();
             out.cls.push(cls);
             out.boxes.push(code);
@@ -251,28 +187,15 @@ impl BevFormerHead {
         let b = logits.dim(0)?;
         check_dims(logits, "heatmap logits", &[b, hw, self.cfg.num_classes])?;
         if q > hw {
-            return Err(config_err(
-                "aux_heatmap.propose",
-                format!("num_query {q} exceeds the {hw} BEV cells"),
-            ));
+            return Err(config_err("aux_heatmap.propose", format!("num_query {q} exceeds the {hw} BEV cells")));
         }
-        let score: Vec<f32> = logits
-            .detach()
-            .max(D::Minus1)?
-            .flatten_all()?
-            .to_dtype(candle_core::DType::F32)?
-            .to_vec1()?;
+        let score: Vec<f32> = logits.detach().max(D::Minus1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
         let mut rows = Vec::with_capacity(b * q);
         let mut xy = Vec::with_capacity(b * q * 2);
         for s in 0..b {
             let sc = &score[s * hw..(s + 1) * hw];
             let mut idx: Vec<usize> = (0..hw).collect();
-            idx.sort_by(|&i, &j| {
-                sc[j]
-                    .partial_cmp(&sc[i])
-                    .unwrap_or(std::cmp::Ordering::Equal)
-                    .then(i.cmp(&j))
-            });
+            idx.sort_by(|&i, &j| sc[j].partial_cmp(&sc[i]).unwrap_or(std::cmp::Ordering::Equal).then(i.cmp(&j)));
             for &cell in idx.iter().take(q) {
                 rows.push((s * hw + cell) as u32);
                 xy.push(((cell % w) as f32 + 0.5) / w as f32);
@@ -280,10 +203,7 @@ impl BevFormerHead {
             }
         }
         let dev = logits.device();
-        Ok((
-            Tensor::from_vec(rows, b * q, dev)?,
-            Tensor::from_vec(xy, (b, q, 2), dev)?,
-        ))
+        Ok((Tensor::from_vec(rows, b * q, dev)?, Tensor::from_vec(xy, (b, q, 2), dev)?))
     }
 
     /// Losses of given head outputs (see [`DetectionHead::losses`]): terms `d{l}.cls`,
@@ -298,48 +218,26 @@ impl BevFormerHead {
             t.check()?;
             let codes: Vec<_> = target_rows(t)?.iter().map(encode_box).collect();
             if let Some(&l) = t.labels.iter().find(|&&l| l as usize >= ncls) {
-                return Err(config_err(
-                    "targets.labels",
-                    format!("label {l} >= num_classes {ncls}"),
-                ));
+                return Err(config_err("targets.labels", format!("label {l} >= num_classes {ncls}")));
             }
             gts.push((codes, t.labels.clone(), t.velocity_valid.clone()));
         }
         let num_pos: usize = gts.iter().map(|g| g.1.len()).sum();
         let avg = (num_pos as f64).max(1.0);
         let cw = &self.cfg.loss.code_weights;
-        let focal = FocalConfig {
-            alpha: self.cfg.loss.focal_alpha,
-            gamma: self.cfg.loss.focal_gamma,
-            reduction: Reduction::Mean,
-            loss_weight: self.cfg.loss.cls_weight,
-        };
+        let focal = FocalConfig { alpha: self.cfg.loss.focal_alpha, gamma: self.cfg.loss.focal_gamma, reduction: Reduction::Mean, loss_weight: self.cfg.loss.cls_weight };
         let mut terms = LossTerms::default();
         for (l, (cls, code)) in out.cls.iter().zip(&out.boxes).enumerate() {
             check_dims(cls, "HeadOutputs cls", &[b, q, ncls])?;
             check_dims(code, "HeadOutputs boxes", &[b, q, CODE_SIZE])?;
-            let cls_h: Vec<f32> = cls
-                .detach()
-                .flatten_all()?
-                .to_dtype(candle_core::DType::F32)?
-                .to_vec1()?;
-            let code_h: Vec<f32> = code
-                .detach()
-                .flatten_all()?
-                .to_dtype(candle_core::DType::F32)?
-                .to_vec1()?;
+            let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+            let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
             let mut labels = vec![ncls as u32; b * q];
             let mut tgt = vec![0f32; b * q * CODE_SIZE];
             let mut wts = vec![0f32; b * q * CODE_SIZE];
             for (s, (codes, gl, vv)) in gts.iter().enumerate() {
                 let pairs = timed("loss.match", || {
-                    self.assigner.assign(
-                        &cls_h[s * q * ncls..(s + 1) * q * ncls],
-                        ncls,
-                        &code_h[s * q * CODE_SIZE..(s + 1) * q * CODE_SIZE],
-                        gl,
-                        codes,
-                    )
+                    self.assigner.assign(&cls_h[s * q * ncls..(s + 1) * q * ncls], ncls, &code_h[s * q * CODE_SIZE..(s + 1) * q * CODE_SIZE], gl, codes)
                 })?;
                 for (qi, j) in pairs {
                     let row = s * q + qi;
@@ -354,22 +252,10 @@ impl BevFormerHead {
             let dev = cls.device();
             let dt = cls.dtype();
             let onehot = one_hot(&labels, ncls, dt, dev)?;
-            let loss_cls = sigmoid_focal_loss(
-                &cls.reshape((b * q, ncls))?,
-                &onehot,
-                None,
-                &focal,
-                Some(avg),
-            )?;
+            let loss_cls = sigmoid_focal_loss(&cls.reshape((b * q, ncls))?, &onehot, None, &focal, Some(avg))?;
             let tgt = Tensor::from_vec(tgt, (b * q, CODE_SIZE), dev)?.to_dtype(dt)?;
             let wts = Tensor::from_vec(wts, (b * q, CODE_SIZE), dev)?.to_dtype(dt)?;
-            let loss_bbox = (l1_loss(
-                &code.reshape((b * q, CODE_SIZE))?,
-                &tgt,
-                Some(&wts),
-                Reduction::Mean,
-                Some(avg),
-            )? * self.cfg.loss.bbox_weight)?;
+            let loss_bbox = (l1_loss(&code.reshape((b * q, CODE_SIZE))?, &tgt, Some(&wts), Reduction::Mean, Some(avg))? * self.cfg.loss.bbox_weight)?;
             terms.push(format!("d{l}.cls"), loss_cls);
             terms.push(format!("d{l}.bbox"), loss_bbox);
         }
@@ -380,38 +266,21 @@ impl BevFormerHead {
     pub fn decode_of(&self, out: &HeadOutputs) -> Result<Vec<Vec<Detection>>> {
         let (cls, code) = match (out.cls.last(), out.boxes.last()) {
             (Some(c), Some(b)) => (c, b),
-            _ => {
-                return Err(config_err(
-                    "decoder.num_layers",
-                    "no decoder output to decode",
-                ))
-            }
+            _ => return Err(config_err("decoder.num_layers", "no decoder output to decode")),
         };
         let ncls = self.cfg.num_classes;
         let q = self.cfg.num_query;
         let b = cls.dim(0)?;
         check_dims(cls, "decode cls", &[b, q, ncls])?;
         check_dims(code, "decode boxes", &[b, q, CODE_SIZE])?;
-        let cls_h: Vec<f32> = cls
-            .detach()
-            .flatten_all()?
-            .to_dtype(candle_core::DType::F32)?
-            .to_vec1()?;
-        let code_h: Vec<f32> = code
-            .detach()
-            .flatten_all()?
-            .to_dtype(candle_core::DType::F32)?
-            .to_vec1()?;
+        let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+        let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
         let pr = self.cfg.decode.post_center_range;
         let mut all = Vec::with_capacity(b);
         for s in 0..b {
             let logits = &cls_h[s * q * ncls..(s + 1) * q * ncls];
             let mut idx: Vec<usize> = (0..q * ncls).collect();
-            idx.sort_by(|&i, &j| {
-                logits[j]
-                    .partial_cmp(&logits[i])
-                    .unwrap_or(std::cmp::Ordering::Equal)
-            });
+            idx.sort_by(|&i, &j| logits[j].partial_cmp(&logits[i]).unwrap_or(std::cmp::Ordering::Equal));
             let mut dets = Vec::new();
             for &i in idx.iter().take(self.cfg.decode.max_num) {
                 let score = 1.0 / (1.0 + (-logits[i]).exp());
@@ -426,11 +295,7 @@ impl BevFormerHead {
                 let bx = decode_box(&c);
                 let inside = (0..3).all(|k| (bx[k] as f64) >= pr[k] && (bx[k] as f64) <= pr[k + 3]);
                 if inside {
-                    dets.push(Detection {
-                        bev_box: bx,
-                        label: (i % ncls) as u32,
-                        score,
-                    });
+                    dets.push(Detection { bev_box: bx, label: (i % ncls) as u32, score });
                 }
             }
             all.push(dets);
@@ -443,41 +308,24 @@ impl BevFormerHead {
 pub(crate) fn final_bev(view: &ViewOutput) -> Result<&DenseBev> {
     match &view.repr {
         SceneRepr::Dense(d) if !d.layers.is_empty() => Ok(d),
-        _ => Err(config_err(
-            "view",
-            "BEVFormer's head needs a dense BEV with at least one layer",
-        )),
+        _ => Err(config_err("view", "BEVFormer's head needs a dense BEV with at least one layer")),
     }
 }
 
 /// The final BEV map `[B, C, H, W]` of a view output; with `targets`, checks that there is one
 /// per sample.
-pub(crate) fn final_bev_map(
-    view: &ViewOutput,
-    targets: Option<usize>,
-) -> bevcon_core::Result<&Tensor> {
-    let bev = final_bev(view)?
-        .layers
-        .last()
-        .ok_or_else(|| config_err("view", "no BEV layer"))?;
+pub(crate) fn final_bev_map(view: &ViewOutput, targets: Option<usize>) -> bevcon_core::Result<&Tensor> {
+    let bev = final_bev(view)?.layers.last().ok_or_else(|| config_err("view", "no BEV layer"))?;
     if let Some(n) = targets {
         if n != bev.dim(0)? {
-            return Err(bevcon_core::CoreError::Contract(format!(
-                "{n} targets for a batch of {}",
-                bev.dim(0)?
-            )));
+            return Err(bevcon_core::CoreError::Contract(format!("{n} targets for a batch of {}", bev.dim(0)?)));
         }
     }
     Ok(bev)
 }
 
 impl DetectionHead for BevFormerHead {
-    fn losses(
-        &self,
-        view: &ViewOutput,
-        targets: &[BoxTargets],
-        train: bool,
-    ) -> bevcon_core::Result<LossTerms> {
+    fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> bevcon_core::Result<LossTerms> {
         let d = final_bev(view)?;
         let bev = final_bev_map(view, Some(targets.len()))?;
         // one heatmap forward serves the loss and the proposals
@@ -485,15 +333,10 @@ impl DetectionHead for BevFormerHead {
             Some(aux) => Some((aux, timed("loss.aux_heatmap", || aux.forward(bev))?)),
             None => None,
         };
-        let out = timed("decoder", || {
-            self.forward_with_heatmap(bev, train, heatmap.as_ref().map(|(_, l)| l))
-        })?;
+        let out = timed("decoder", || self.forward_with_heatmap(bev, train, heatmap.as_ref().map(|(_, l)| l)))?;
         let mut terms = timed("loss", || self.losses_of(&out, targets))?;
         if let Some((aux, logits)) = &heatmap {
-            terms.push(
-                "aux.hm",
-                timed("loss.aux_heatmap", || aux.loss_of(logits, &d.grid, targets))?,
-            );
+            terms.push("aux.hm", timed("loss.aux_heatmap", || aux.loss_of(logits, &d.grid, targets))?);
         }
         Ok(terms)
     }

@@ -42,17 +42,7 @@ impl BevFormerImageEncoder {
     /// largest stride keep the reference's sizes).
     pub fn run(&self, images: &Tensor, train: bool) -> Result<ImageFeatures> {
         let d = images.dims();
-        check_dims(
-            images,
-            "BevFormerImageEncoder images",
-            &[
-                usize::MAX,
-                usize::MAX,
-                self.in_channels,
-                usize::MAX,
-                usize::MAX,
-            ],
-        )?;
+        check_dims(images, "BevFormerImageEncoder images", &[usize::MAX, usize::MAX, self.in_channels, usize::MAX, usize::MAX])?;
         let (b, n, c, h, w) = (d[0], d[1], d[2], d[3], d[4]);
         let x = images.reshape((b * n, c, h, w))?;
         let feats = timed("image.backbone", || self.backbone.forward_t(&x, train))?;
@@ -64,10 +54,7 @@ impl BevFormerImageEncoder {
                 Ok(t.reshape((b, n, ch, fh, fw))?)
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(ImageFeatures {
-            levels,
-            strides: self.strides.clone(),
-        })
+        Ok(ImageFeatures { levels, strides: self.strides.clone() })
     }
 }
 

@@ -34,10 +34,10 @@ pub mod nn;
 pub mod profile;
 pub mod view;
 
-pub use center_head::CenterHead;
 pub use config::BevFormerConfig;
 pub use error::{BevFormerError, Result};
 pub use head::BevFormerHead;
 pub use image::{build_encoder, BevFormerImageEncoder};
+pub use center_head::CenterHead;
 pub use model::{BevFormer, BevHead};
 pub use view::BevFormerView;

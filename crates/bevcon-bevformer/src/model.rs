@@ -59,21 +59,13 @@ impl BevHead {
 }
 
 impl DetectionHead for BevHead {
-    fn losses(
-        &self,
-        view: &bevcon_core::view::ViewOutput,
-        targets: &[bevcon_core::targets::BoxTargets],
-        train: bool,
-    ) -> bevcon_core::Result<bevcon_core::detector::LossTerms> {
+    fn losses(&self, view: &bevcon_core::view::ViewOutput, targets: &[bevcon_core::targets::BoxTargets], train: bool) -> bevcon_core::Result<bevcon_core::detector::LossTerms> {
         match self {
             Self::Detr(h) => h.losses(view, targets, train),
             Self::Center(h) => h.losses(view, targets, train),
         }
     }
-    fn decode(
-        &self,
-        view: &bevcon_core::view::ViewOutput,
-    ) -> bevcon_core::Result<Vec<Vec<bevcon_core::detector::Detection>>> {
+    fn decode(&self, view: &bevcon_core::view::ViewOutput) -> bevcon_core::Result<Vec<Vec<bevcon_core::detector::Detection>>> {
         match self {
             Self::Detr(h) => h.decode(view),
             Self::Center(h) => h.decode(view),
@@ -99,10 +91,7 @@ impl BevFormer {
     /// model build through [`BevFormer::new`] with a seeded `VarBuilder` (the CLI uses
     /// `bevcon_train::seeded_var_builder`) and call [`BevFormer::init_weights`].
     pub fn fresh(cfg: &BevFormerConfig, varmap: &VarMap, dev: &Device) -> Result<Self> {
-        let m = Self::new(
-            cfg,
-            VarBuilder::from_varmap(varmap, candle_core::DType::F32, dev),
-        )?;
+        let m = Self::new(cfg, VarBuilder::from_varmap(varmap, candle_core::DType::F32, dev))?;
         m.init_weights(varmap)?;
         Ok(m)
     }
@@ -110,20 +99,11 @@ impl BevFormer {
     /// The reference's `init_weights` for what an `Init` hint cannot express: grid-initialised
     /// sampling-offset biases of every deformable attention (TSA, SCA, decoder).
     pub fn init_weights(&self, varmap: &VarMap) -> Result<()> {
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| config_err("varmap", "poisoned lock"))?;
+        let data = varmap.data().lock().map_err(|_| config_err("varmap", "poisoned lock"))?;
         for oi in self.offset_inits() {
-            let var = data.get(&oi.name).ok_or_else(|| {
-                config_err(
-                    "init_weights",
-                    format!("variable {} not in the varmap", oi.name),
-                )
-            })?;
+            let var = data.get(&oi.name).ok_or_else(|| config_err("init_weights", format!("variable {} not in the varmap", oi.name)))?;
             let n = var.elem_count();
-            let v =
-                Tensor::from_vec(oi.values(n), var.shape(), var.device())?.to_dtype(var.dtype())?;
+            let v = Tensor::from_vec(oi.values(n), var.shape(), var.device())?.to_dtype(var.dtype())?;
             var.set(&v)?;
         }
         Ok(())
@@ -218,23 +198,12 @@ pub fn relative_transform(a_to_cur: &Tensor, b_to_cur: &Tensor) -> Result<Tensor
     let bsz = a_to_cur.dim(0)?;
     check_dims(a_to_cur, "prev_to_cur", &[bsz, 4, 4])?;
     check_dims(b_to_cur, "prev_to_cur", &[bsz, 4, 4])?;
-    let a: Vec<f64> = a_to_cur
-        .to_dtype(candle_core::DType::F64)?
-        .flatten_all()?
-        .to_vec1()?;
-    let b: Vec<f64> = b_to_cur
-        .to_dtype(candle_core::DType::F64)?
-        .flatten_all()?
-        .to_vec1()?;
+    let a: Vec<f64> = a_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
+    let b: Vec<f64> = b_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
     let mut out = Vec::with_capacity(bsz * 16);
     for s in 0..bsz {
-        let inv = mat4_inv(&b[s * 16..(s + 1) * 16])
-            .ok_or_else(|| config_err("prev_to_cur", "singular transform"))?;
-        out.extend(
-            mat4_mul(&inv, &a[s * 16..(s + 1) * 16])
-                .iter()
-                .map(|&x| x as f32),
-        );
+        let inv = mat4_inv(&b[s * 16..(s + 1) * 16]).ok_or_else(|| config_err("prev_to_cur", "singular transform"))?;
+        out.extend(mat4_mul(&inv, &a[s * 16..(s + 1) * 16]).iter().map(|&x| x as f32));
     }
     Ok(Tensor::from_vec(out, (bsz, 4, 4), a_to_cur.device())?)
 }
@@ -253,24 +222,11 @@ impl BevFormer {
         for (frame, to_cur) in frames {
             let feats = self.encoder.run(&frame.images, false)?;
             let hist = match &last {
-                Some((bev, prev_to_cur)) => Some(History {
-                    prev: bev.clone(),
-                    prev_to_cur: relative_transform(prev_to_cur, to_cur)?,
-                }),
+                Some((bev, prev_to_cur)) => Some(History { prev: bev.clone(), prev_to_cur: relative_transform(prev_to_cur, to_cur)? }),
                 None => None,
             };
-            let out = self.view.run(&ViewInput {
-                features: &feats,
-                rig: &frame.rig,
-                history: hist.as_ref(),
-                probes: None,
-                train: false,
-            })?;
-            let bev = final_bev(&out)?
-                .layers
-                .last()
-                .ok_or_else(|| config_err("encoder.num_layers", "no layer"))?
-                .detach();
+            let out = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: hist.as_ref(), probes: None, train: false })?;
+            let bev = final_bev(&out)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
             last = Some((bev, to_cur.clone()));
         }
         Ok(last.map(|(prev, prev_to_cur)| History { prev, prev_to_cur }))
@@ -282,24 +238,10 @@ impl BevFormer {
     /// previous frame's final BEV (`History`, e.g. from the previous call of the same scene, with
     /// that frame's `prev_to_cur`), and returns the detections and this frame's final BEV
     /// (`[B, C, H, W]`, detached) to carry to the next frame. Eval mode.
-    pub fn predict_sequential(
-        &self,
-        frame: &bevcon_core::detector::FrameInput,
-        prev: Option<&History>,
-    ) -> Result<(Vec<Vec<bevcon_core::detector::Detection>>, Tensor)> {
+    pub fn predict_sequential(&self, frame: &bevcon_core::detector::FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<bevcon_core::detector::Detection>>, Tensor)> {
         let feats = self.encoder.run(&frame.images, false)?;
-        let view = self.view.run(&ViewInput {
-            features: &feats,
-            rig: &frame.rig,
-            history: prev,
-            probes: None,
-            train: false,
-        })?;
-        let bev = final_bev(&view)?
-            .layers
-            .last()
-            .ok_or_else(|| config_err("encoder.num_layers", "no layer"))?
-            .detach();
+        let view = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: prev, probes: None, train: false })?;
+        let bev = final_bev(&view)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
         Ok((self.head.decode_bev(&bev)?, bev))
     }
 }

@@ -49,28 +49,17 @@ impl Linear {
         };
         let weight = vb.get_with_hints((out_dim, in_dim), "weight", wi)?;
         let bias = vb.get_with_hints(out_dim, "bias", bi)?;
-        Ok(Self {
-            weight,
-            bias,
-            in_dim,
-            out_dim,
-        })
+        Ok(Self { weight, bias, in_dim, out_dim })
     }
 
     /// `x`: `[..., in]` -> `[..., out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         if dims.last() != Some(&self.in_dim) {
-            return Err(crate::error::config_err(
-                "Linear input",
-                format!("last dim of {dims:?} must be {}", self.in_dim),
-            ));
+            return Err(crate::error::config_err("Linear input", format!("last dim of {dims:?} must be {}", self.in_dim)));
         }
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let y = x
-            .reshape((rows, self.in_dim))?
-            .matmul(&self.weight.t()?)?
-            .broadcast_add(&self.bias)?;
+        let y = x.reshape((rows, self.in_dim))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
         let mut out = dims;
         let last = out.len() - 1;
         out[last] = self.out_dim;
@@ -113,12 +102,7 @@ impl Ffn {
     /// Builds the FFN (`dims` -> `hidden` -> `dims`).
     pub fn new(dims: usize, hidden: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            fc1: Linear::new(
-                dims,
-                hidden,
-                LinearInit::XavierTorchBias,
-                vb.pp("layers.0.0"),
-            )?,
+            fc1: Linear::new(dims, hidden, LinearInit::XavierTorchBias, vb.pp("layers.0.0"))?,
             fc2: Linear::new(hidden, dims, LinearInit::XavierTorchBias, vb.pp("layers.1"))?,
             dropout,
         })
@@ -151,21 +135,10 @@ impl MultiheadAttention {
     pub fn new(dims: usize, num_heads: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
         let a = vb.pp("attn");
         let xb = (6.0 / (4 * dims) as f64).sqrt();
-        let in_proj_weight = a.get_with_hints(
-            (3 * dims, dims),
-            "in_proj_weight",
-            Init::Uniform { lo: -xb, up: xb },
-        )?;
+        let in_proj_weight = a.get_with_hints((3 * dims, dims), "in_proj_weight", Init::Uniform { lo: -xb, up: xb })?;
         let in_proj_bias = a.get_with_hints(3 * dims, "in_proj_bias", Init::Const(0.0))?;
         let out_proj = Linear::new(dims, dims, LinearInit::Xavier, a.pp("out_proj"))?;
-        Ok(Self {
-            in_proj_weight,
-            in_proj_bias,
-            out_proj,
-            num_heads,
-            dims,
-            dropout,
-        })
+        Ok(Self { in_proj_weight, in_proj_bias, out_proj, num_heads, dims, dropout })
     }
 
     fn proj(&self, x: &Tensor, i: usize) -> Result<Tensor> {
@@ -173,38 +146,25 @@ impl MultiheadAttention {
         let w = self.in_proj_weight.narrow(0, i * c, c)?;
         let b = self.in_proj_bias.narrow(0, i * c, c)?;
         let (bs, l, _) = x.dims3()?;
-        Ok(x.reshape((bs * l, c))?
-            .matmul(&w.t()?)?
-            .broadcast_add(&b)?
-            .reshape((bs, l, c))?)
+        Ok(x.reshape((bs * l, c))?.matmul(&w.t()?)?.broadcast_add(&b)?.reshape((bs, l, c))?)
     }
 
     /// `query`, `query_pos`: `[B, L, C]` -> `[B, L, C]` (residual included).
     pub fn forward(&self, query: &Tensor, query_pos: &Tensor, train: bool) -> Result<Tensor> {
         let (bs, l, c) = query.dims3()?;
         check_dims(query, "MultiheadAttention query", &[bs, l, self.dims])?;
-        check_dims(
-            query_pos,
-            "MultiheadAttention query_pos",
-            &[bs, l, self.dims],
-        )?;
+        check_dims(query_pos, "MultiheadAttention query_pos", &[bs, l, self.dims])?;
         let nh = self.num_heads;
         let hd = c / nh;
         let qk_in = (query + query_pos)?;
-        let split = |t: Tensor| -> Result<Tensor> {
-            Ok(t.reshape((bs, l, nh, hd))?.transpose(1, 2)?.contiguous()?)
-        };
+        let split = |t: Tensor| -> Result<Tensor> { Ok(t.reshape((bs, l, nh, hd))?.transpose(1, 2)?.contiguous()?) };
         let q = split((self.proj(&qk_in, 0)? * (1.0 / (hd as f64).sqrt()))?)?;
         let k = split(self.proj(&qk_in, 1)?)?;
         let v = split(self.proj(query, 2)?)?;
         let scores = q.matmul(&k.transpose(2, 3)?.contiguous()?)?; // [B, nh, L, L]
         let attn = bevcon_layers::ops::softmax(&scores, 3)?;
         let attn = dropout(&attn, self.dropout, train)?;
-        let out = attn
-            .matmul(&v)?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((bs, l, c))?;
+        let out = attn.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((bs, l, c))?;
         let out = self.out_proj.forward(&out)?;
         Ok((query + dropout(&out, self.dropout, train)?)?)
     }

@@ -27,10 +27,7 @@ pub fn reset() {
 /// `(name, total seconds, calls)` per timer, sorted by name.
 pub fn report() -> Vec<(String, f64, usize)> {
     match TIMES.lock() {
-        Ok(t) => t
-            .iter()
-            .map(|(k, (d, n))| (k.to_string(), d.as_secs_f64(), *n))
-            .collect(),
+        Ok(t) => t.iter().map(|(k, (d, n))| (k.to_string(), d.as_secs_f64(), *n)).collect(),
         Err(_) => Vec::new(),
     }
 }

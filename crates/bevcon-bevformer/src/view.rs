@@ -39,37 +39,20 @@ impl BevFormerView {
         cfg.validate()?;
         let c = cfg.embed_dims;
         let (h, w) = (cfg.bev_h, cfg.bev_w);
-        let n01 = Init::Randn {
-            mean: 0.0,
-            stdev: 1.0,
-        };
+        let n01 = Init::Randn { mean: 0.0, stdev: 1.0 };
         let u01 = Init::Uniform { lo: 0.0, up: 1.0 };
         let tvb = vb.pp("transformer");
         let grid = cfg.grid();
         Ok(Self {
             cfg: cfg.clone(),
             grid,
-            bev_embedding: vb
-                .pp("bev_embedding")
-                .get_with_hints((h * w, c), "weight", n01)?,
-            row_embed: vb.pp("positional_encoding.row_embed").get_with_hints(
-                (h, c / 2),
-                "weight",
-                u01,
-            )?,
-            col_embed: vb.pp("positional_encoding.col_embed").get_with_hints(
-                (w, c / 2),
-                "weight",
-                u01,
-            )?,
+            bev_embedding: vb.pp("bev_embedding").get_with_hints((h * w, c), "weight", n01)?,
+            row_embed: vb.pp("positional_encoding.row_embed").get_with_hints((h, c / 2), "weight", u01)?,
+            col_embed: vb.pp("positional_encoding.col_embed").get_with_hints((w, c / 2), "weight", u01)?,
             level_embeds: tvb.get_with_hints((cfg.num_feature_levels, c), "level_embeds", n01)?,
             cams_embeds: tvb.get_with_hints((cfg.num_cams, c), "cams_embeds", n01)?,
             encoder: BevFormerEncoder::new(cfg, tvb.pp("encoder"))?,
-            pillars: pillar_points(
-                &grid,
-                (cfg.pc_range[2], cfg.pc_range[5]),
-                cfg.num_points_in_pillar,
-            ),
+            pillars: pillar_points(&grid, (cfg.pc_range[2], cfg.pc_range[5]), cfg.num_points_in_pillar),
             ref2d: ref_2d(h, w),
         })
     }
@@ -91,12 +74,8 @@ impl BevFormerView {
         let dev = self.row_embed.device();
         let cols: Vec<u32> = (0..h * w).map(|i| (i % w) as u32).collect();
         let rows: Vec<u32> = (0..h * w).map(|i| (i / w) as u32).collect();
-        let ce = self
-            .col_embed
-            .index_select(&Tensor::from_vec(cols, h * w, dev)?, 0)?;
-        let re = self
-            .row_embed
-            .index_select(&Tensor::from_vec(rows, h * w, dev)?, 0)?;
+        let ce = self.col_embed.index_select(&Tensor::from_vec(cols, h * w, dev)?, 0)?;
+        let re = self.row_embed.index_select(&Tensor::from_vec(rows, h * w, dev)?, 0)?;
         Ok(Tensor::cat(&[&ce, &re], 1)?)
     }
 
@@ -111,11 +90,7 @@ impl BevFormerView {
         for (l, x) in levels.iter().enumerate() {
             let (b, _, _, h, w) = x.dims5()?;
             let lvl = self.level_embeds.narrow(0, l, 1)?.reshape((1, 1, 1, c))?;
-            let f = x
-                .permute((0, 1, 3, 4, 2))?
-                .reshape((b, n, h * w, c))?
-                .broadcast_add(&cams)?
-                .broadcast_add(&lvl)?;
+            let f = x.permute((0, 1, 3, 4, 2))?.reshape((b, n, h * w, c))?.broadcast_add(&cams)?.broadcast_add(&lvl)?;
             parts.push(f.reshape((b * n, h * w, c))?);
             shapes.push((h, w));
         }
@@ -133,95 +108,41 @@ impl BevFormerView {
         let c = self.cfg.embed_dims;
         let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
         if (rb, rn) != (b, n) || n != self.cfg.num_cams {
-            return Err(config_err(
-                "num_cams",
-                format!(
-                    "features are [{b}, {n}, ..], rig [{rb}, {rn}, ..], config {} cameras",
-                    self.cfg.num_cams
-                ),
-            ));
+            return Err(config_err("num_cams", format!("features are [{b}, {n}, ..], rig [{rb}, {rn}, ..], config {} cameras", self.cfg.num_cams)));
         }
         if input.features.levels.len() != self.cfg.num_levels() {
-            return Err(config_err(
-                "img_neck.num_outs",
-                format!(
-                    "{} feature levels, the encoder attends to {}",
-                    input.features.levels.len(),
-                    self.cfg.num_levels()
-                ),
-            ));
+            return Err(config_err("img_neck.num_outs", format!("{} feature levels, the encoder attends to {}", input.features.levels.len(), self.cfg.num_levels())));
         }
         for (i, l) in input.features.levels.iter().enumerate() {
-            check_dims(
-                l,
-                &format!("BevFormerView features level {i}"),
-                &[b, n, c, usize::MAX, usize::MAX],
-            )?;
+            check_dims(l, &format!("BevFormerView features level {i}"), &[b, n, c, usize::MAX, usize::MAX])?;
         }
         if let Some([ih, iw]) = self.cfg.input_hw {
             if input.rig.image_hw != (ih, iw) {
-                return Err(config_err(
-                    "input_hw",
-                    format!("rig image_hw {:?}, config [{ih}, {iw}]", input.rig.image_hw),
-                ));
+                return Err(config_err("input_hw", format!("rig image_hw {:?}, config [{ih}, {iw}]", input.rig.image_hw)));
             }
         }
         let dev = input.features.levels[0].device().clone();
         let (value, shapes) = self.flatten_features(&input.features.levels)?;
         let hw = h * w;
-        let bev_query = self
-            .bev_embedding
-            .unsqueeze(0)?
-            .broadcast_as((b, hw, c))?
-            .contiguous()?;
-        let bev_pos = self
-            .bev_pos()?
-            .unsqueeze(0)?
-            .broadcast_as((b, hw, c))?
-            .contiguous()?;
-        let m: Vec<f32> = input
-            .rig
-            .bev_to_img
-            .to_dtype(candle_core::DType::F32)?
-            .flatten_all()?
-            .to_vec1()?;
-        let hits = timed("geometry.hits", || {
-            Ok::<_, crate::BevFormerError>(CameraHits::compute(
-                &m,
-                b,
-                n,
-                input.rig.image_hw,
-                &self.pillars,
-            ))
-        })?;
+        let bev_query = self.bev_embedding.unsqueeze(0)?.broadcast_as((b, hw, c))?.contiguous()?;
+        let bev_pos = self.bev_pos()?.unsqueeze(0)?.broadcast_as((b, hw, c))?.contiguous()?;
+        let m: Vec<f32> = input.rig.bev_to_img.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?;
+        let hits = timed("geometry.hits", || Ok::<_, crate::BevFormerError>(CameraHits::compute(&m, b, n, input.rig.image_hw, &self.pillars)))?;
         let mut refs = Vec::with_capacity(b * 2 * hw * 2);
         let prev = match input.history {
             Some(hist) => {
                 check_dims(&hist.prev, "History prev", &[b, c, h, w])?;
                 check_dims(&hist.prev_to_cur, "History prev_to_cur", &[b, 4, 4])?;
-                let t: Vec<f32> = hist
-                    .prev_to_cur
-                    .to_dtype(candle_core::DType::F32)?
-                    .flatten_all()?
-                    .to_vec1()?;
+                let t: Vec<f32> = hist.prev_to_cur.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?;
                 let al = TemporalAlign::compute(&t, b, &self.grid);
                 for s in al.shift.iter() {
                     refs.extend(self.ref2d.iter().flat_map(|r| [r[0] + s[0], r[1] + s[1]]));
                     refs.extend(self.ref2d.iter().flat_map(|r| [r[0], r[1]]));
                 }
-                let flat = hist
-                    .prev
-                    .detach()
-                    .permute((0, 2, 3, 1))?
-                    .reshape((b * hw, c))?;
+                let flat = hist.prev.detach().permute((0, 2, 3, 1))?.reshape((b * hw, c))?;
                 let table = Tensor::cat(&[&flat, &Tensor::zeros((1, c), flat.dtype(), &dev)?], 0)?;
                 let idx = Tensor::from_vec(al.gather, b * hw, &dev)?;
-                Some(
-                    table
-                        .index_select(&idx, 0)?
-                        .reshape((b, hw, c))?
-                        .to_dtype(bev_query.dtype())?,
-                )
+                Some(table.index_select(&idx, 0)?.reshape((b, hw, c))?.to_dtype(bev_query.dtype())?)
             }
             None => {
                 for _ in 0..2 * b {
@@ -245,19 +166,9 @@ impl BevFormerView {
         let outs = timed("encoder", || self.encoder.forward(&inp))?;
         let layers = outs
             .iter()
-            .map(|x| {
-                Ok(x.reshape((b, h, w, c))?
-                    .permute((0, 3, 1, 2))?
-                    .contiguous()?)
-            })
+            .map(|x| Ok(x.reshape((b, h, w, c))?.permute((0, 3, 1, 2))?.contiguous()?))
             .collect::<Result<Vec<_>>>()?;
-        Ok(ViewOutput {
-            repr: SceneRepr::Dense(DenseBev {
-                layers,
-                grid: self.grid,
-            }),
-            probe_features: None,
-        })
+        Ok(ViewOutput { repr: SceneRepr::Dense(DenseBev { layers, grid: self.grid }), probe_features: None })
     }
 }
 

@@ -13,14 +13,7 @@ use candle_nn::{Optimizer, VarBuilder, VarMap};
 
 /// 8 x 8 cells of 4 m over [-16, 16): the BEV grid of [`center_cfg`].
 fn grid8() -> BevGrid {
-    BevGrid {
-        x_min: -16.0,
-        x_max: 16.0,
-        y_min: -16.0,
-        y_max: 16.0,
-        h: 8,
-        w: 8,
-    }
+    BevGrid { x_min: -16.0, x_max: 16.0, y_min: -16.0, y_max: 16.0, h: 8, w: 8 }
 }
 
 /// The small test model with the dense head on [`grid8`], 3 classes, 8-channel branches.
@@ -29,21 +22,12 @@ fn center_cfg() -> BevFormerConfig {
     cfg.head = HeadType::Center;
     cfg.pc_range = [-16.0, -16.0, -5.0, 16.0, 16.0, 3.0];
     cfg.num_classes = 3;
-    cfg.center_head = CenterHeadConfig {
-        share_conv_channels: 8,
-        head_conv: 8,
-        min_radius: 1,
-        ..CenterHeadConfig::default()
-    };
+    cfg.center_head = CenterHeadConfig { share_conv_channels: 8, head_conv: 8, min_radius: 1, ..CenterHeadConfig::default() };
     cfg
 }
 
 fn head(cfg: &BevFormerConfig, vm: &VarMap) -> CenterHead {
-    CenterHead::new(
-        cfg,
-        VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("pts_bbox_head"),
-    )
-    .unwrap()
+    CenterHead::new(cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap()
 }
 
 fn targets(rows: &[[f32; 9]], labels: &[u32], vel: &[bool]) -> BoxTargets {
@@ -63,18 +47,7 @@ fn center_code_is_the_offset_in_the_centre_cell_and_decodes_back_to_the_box() {
     let b = [1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.3, 2.0, -1.0];
     let (cell, code) = encode_center(&g, &b).unwrap();
     assert_eq!(cell, 28);
-    let want = [
-        0.25f32,
-        0.25,
-        0.5,
-        1.9f32.ln(),
-        4.6f32.ln(),
-        1.7f32.ln(),
-        0.3f32.sin(),
-        0.3f32.cos(),
-        2.0,
-        -1.0,
-    ];
+    let want = [0.25f32, 0.25, 0.5, 1.9f32.ln(), 4.6f32.ln(), 1.7f32.ln(), 0.3f32.sin(), 0.3f32.cos(), 2.0, -1.0];
     for (k, (a, w)) in code.iter().zip(want).enumerate() {
         assert!((a - w).abs() < 1e-6, "code[{k}] {a} vs {w}");
     }
@@ -87,12 +60,7 @@ fn center_code_is_the_offset_in_the_centre_cell_and_decodes_back_to_the_box() {
     assert!(encode_center(&g, &[-20.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]).is_none());
     assert!(encode_center(&g, &[0.0, f32::NAN, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]).is_none());
     // the near edge belongs to cell 0
-    assert_eq!(
-        encode_center(&g, &[-16.0, -16.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-            .unwrap()
-            .0,
-        0
-    );
+    assert_eq!(encode_center(&g, &[-16.0, -16.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]).unwrap().0, 0);
 }
 
 #[test]
@@ -101,42 +69,24 @@ fn center_losses_equal_the_hand_computed_focal_and_l1_values() {
     let h = head(&cfg, &VarMap::new());
     let dev = Device::Cpu;
     // logits 0 everywhere (p = 1/2), codes 0.1 everywhere
-    let out = CenterOutputs {
-        heatmap: Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(),
-        boxes: Tensor::full(0.1f32, (1, 10, 8, 8), &dev).unwrap(),
-    };
+    let out = CenterOutputs { heatmap: Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(), boxes: Tensor::full(0.1f32, (1, 10, 8, 8), &dev).unwrap() };
     let rows = [
         [1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.3, 2.0, -1.0], // class 2, cell (3, 4), velocity known
-        [-11.0, 9.0, -0.5, 0.6, 0.8, 1.8, -1.0, 0.0, 0.0], // class 0, cell (6, 1), velocity unknown
-        [40.0, 0.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0],    // outside: neither term sees it
+        [-11.0, 9.0, -0.5, 0.6, 0.8, 1.8, -1.0, 0.0, 0.0],  // class 0, cell (6, 1), velocity unknown
+        [40.0, 0.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0],     // outside: neither term sees it
     ];
     let t = targets(&rows, &[2, 0, 1], &[true, false, true]);
     let l = h.losses_of(&out, &[t]).unwrap();
     let names: Vec<&str> = l.terms.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(names, ["center.hm", "center.bbox"]);
-    let get = |n: &str| -> f64 {
-        l.terms
-            .iter()
-            .find(|(k, _)| k == n)
-            .unwrap()
-            .1
-            .to_scalar::<f32>()
-            .unwrap() as f64
-    };
+    let get = |n: &str| -> f64 { l.terms.iter().find(|(k, _)| k == n).unwrap().1.to_scalar::<f32>().unwrap() as f64 };
     // focal: 2 peaks, each with 4 side cells exp(-2) and 4 diagonal exp(-4) in its class, all
     // inside the grid; every other cell of the 3 x 64 is 0
     let p = 0.5f64;
     let pos = -(p + 1e-12).ln() * (1.0 - p).powi(2);
     let neg = |t: f64| -(1.0 - p + 1e-12).ln() * p * p * (1.0 - t).powi(4);
-    let hm = (2.0 * pos
-        + 2.0 * (4.0 * neg((-2f64).exp()) + 4.0 * neg((-4f64).exp()))
-        + (192.0 - 18.0) * neg(0.0))
-        / 2.0;
-    assert!(
-        (get("center.hm") - hm).abs() < 1e-5 * hm,
-        "{} vs {hm}",
-        get("center.hm")
-    );
+    let hm = (2.0 * pos + 2.0 * (4.0 * neg((-2f64).exp()) + 4.0 * neg((-4f64).exp())) + (192.0 - 18.0) * neg(0.0)) / 2.0;
+    assert!((get("center.hm") - hm).abs() < 1e-5 * hm, "{} vs {hm}", get("center.hm"));
     // L1 against the codes, code_weights [1 x 8, 0.2, 0.2], velocity of box 2 weighted 0
     let cw = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2];
     let mut sum = 0.0;
@@ -149,11 +99,7 @@ fn center_losses_equal_the_hand_computed_focal_and_l1_values() {
         }
     }
     let bbox = 0.25 * sum / (2.0 + 1e-4);
-    assert!(
-        (get("center.bbox") - bbox).abs() < 1e-5 * bbox,
-        "{} vs {bbox}",
-        get("center.bbox")
-    );
+    assert!((get("center.bbox") - bbox).abs() < 1e-5 * bbox, "{} vs {bbox}", get("center.bbox"));
     // no object: the box term is 0 (not NaN) and the heatmap term only has negatives
     let none = h.losses_of(&out, &[targets(&[], &[], &[])]).unwrap();
     assert_eq!(none.terms[1].1.to_scalar::<f32>().unwrap(), 0.0);
@@ -161,11 +107,7 @@ fn center_losses_equal_the_hand_computed_focal_and_l1_values() {
     assert!((hm0 - 192.0 * neg(0.0)).abs() < 1e-5 * hm0);
     // a label beyond num_classes is an error naming it
     let bad = targets(&rows[..1], &[3], &[true]);
-    assert!(h
-        .losses_of(&out, &[bad])
-        .unwrap_err()
-        .to_string()
-        .contains("label 3 >= num_classes 3"));
+    assert!(h.losses_of(&out, &[bad]).unwrap_err().to_string().contains("label 3 >= num_classes 3"));
 }
 
 #[test]
@@ -179,16 +121,10 @@ fn center_decode_keeps_local_maxima_best_first_and_undoes_the_code() {
     heat[29] = 0.5; // class 0 (offset 0) beside it: another class, kept
     heat[64 + 63] = 1.5; // class 1, far corner: kept, second
     let mut code = vec![0f32; 10 * 64];
-    for (k, v) in [0.25f32, 0.75, 0.5, 0.0, 1.0, 0.5, 0.0, 1.0, 2.0, -1.0]
-        .iter()
-        .enumerate()
-    {
+    for (k, v) in [0.25f32, 0.75, 0.5, 0.0, 1.0, 0.5, 0.0, 1.0, 2.0, -1.0].iter().enumerate() {
         code[k * 64 + 28] = *v;
     }
-    let out = CenterOutputs {
-        heatmap: Tensor::from_vec(heat.clone(), (1, 3, 8, 8), &dev).unwrap(),
-        boxes: Tensor::from_vec(code.clone(), (1, 10, 8, 8), &dev).unwrap(),
-    };
+    let out = CenterOutputs { heatmap: Tensor::from_vec(heat.clone(), (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::from_vec(code.clone(), (1, 10, 8, 8), &dev).unwrap() };
     let h = head(&cfg, &VarMap::new());
     let d = &h.decode_of(&out).unwrap()[0];
     let got: Vec<(u32, f32)> = d.iter().map(|x| (x.label, x.score)).collect();
@@ -196,44 +132,22 @@ fn center_decode_keeps_local_maxima_best_first_and_undoes_the_code() {
     assert_eq!(got, vec![(2, sig(2.0)), (1, sig(1.5)), (0, sig(0.5))]);
     // cell 28 = (row 3, col 4): x = -16 + 4.25 * 4 = 1, y = -16 + 3.75 * 4 = -1
     let b = d[0].bev_box;
-    let want = [
-        1.0f32,
-        -1.0,
-        0.5,
-        1.0,
-        1f32.exp(),
-        0.5f32.exp(),
-        0.0,
-        2.0,
-        -1.0,
-    ];
+    let want = [1.0f32, -1.0, 0.5, 1.0, 1f32.exp(), 0.5f32.exp(), 0.0, 2.0, -1.0];
     for k in 0..9 {
-        assert!(
-            (b[k] - want[k]).abs() < 1e-5,
-            "box[{k}] {} vs {}",
-            b[k],
-            want[k]
-        );
+        assert!((b[k] - want[k]).abs() < 1e-5, "box[{k}] {} vs {}", b[k], want[k]);
     }
     // cell 63 with a zero code: the corner cell's corner (12, 12), unit size
     assert_eq!(&d[1].bev_box[..2], &[12.0, 12.0]);
     // without NMS the suppressed neighbour comes back (third, pushing class 0 out of max_num 3)
     cfg.center_head.nms_kernel = 1;
     let d1 = &head(&cfg, &VarMap::new()).decode_of(&out).unwrap()[0];
-    assert_eq!(
-        d1.iter().map(|x| (x.label, x.score)).collect::<Vec<_>>(),
-        vec![(2, sig(2.0)), (1, sig(1.5)), (2, sig(1.0))]
-    );
+    assert_eq!(d1.iter().map(|x| (x.label, x.score)).collect::<Vec<_>>(), vec![(2, sig(2.0)), (1, sig(1.5)), (2, sig(1.0))]);
     // a score threshold and the centre range filter
     cfg.center_head.nms_kernel = 3;
     cfg.decode.score_threshold = Some(0.7);
     cfg.decode.post_center_range = [-20.0, -20.0, -10.0, 10.0, 10.0, 10.0];
     let d2 = &head(&cfg, &VarMap::new()).decode_of(&out).unwrap()[0];
-    assert_eq!(
-        d2.len(),
-        1,
-        "class 1 at (12, 12) is outside the range, class 0 below the threshold"
-    );
+    assert_eq!(d2.len(), 1, "class 1 at (12, 12) is outside the range, class 0 below the threshold");
     assert_eq!(d2[0].label, 2);
 }
 
@@ -244,55 +158,22 @@ fn the_model_with_the_center_head_trains_end_to_end_and_has_no_decoder() {
     let cfg = center_cfg();
     let (m, vm) = common::seeded_model(&cfg, 3);
     let keys: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
-    assert!(
-        !keys.iter().any(|k| k.contains("transformer.decoder")
-            || k.contains("query_embedding")
-            || k.contains("cls_branches")),
-        "DETR parameters built"
-    );
-    for k in [
-        "pts_bbox_head.shared_conv.conv.weight",
-        "pts_bbox_head.shared_conv.bn.running_var",
-        "pts_bbox_head.task_heads.0.heatmap.0.conv.weight",
-        "pts_bbox_head.task_heads.0.heatmap.1.bias",
-        "pts_bbox_head.task_heads.0.vel.1.weight",
-    ] {
+    assert!(!keys.iter().any(|k| k.contains("transformer.decoder") || k.contains("query_embedding") || k.contains("cls_branches")), "DETR parameters built");
+    for k in ["pts_bbox_head.shared_conv.conv.weight", "pts_bbox_head.shared_conv.bn.running_var", "pts_bbox_head.task_heads.0.heatmap.0.conv.weight", "pts_bbox_head.task_heads.0.heatmap.1.bias", "pts_bbox_head.task_heads.0.vel.1.weight"] {
         assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
     }
-    let hb: Vec<f32> = vm.data().lock().unwrap()["pts_bbox_head.task_heads.0.heatmap.1.bias"]
-        .as_tensor()
-        .to_vec1()
-        .unwrap();
-    assert!(
-        hb.iter().all(|&b| (b + 2.19).abs() < 1e-6),
-        "heatmap prior bias {hb:?}"
-    );
+    let hb: Vec<f32> = vm.data().lock().unwrap()["pts_bbox_head.task_heads.0.heatmap.1.bias"].as_tensor().to_vec1().unwrap();
+    assert!(hb.iter().all(|&b| (b + 2.19).abs() < 1e-6), "heatmap prior bias {hb:?}");
     let inp = common::frame_input(&cfg, 1, (64, 96), 2, &dev);
-    let rows = [
-        [1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.3, 2.0, -1.0],
-        [-11.0, 9.0, -0.5, 0.6, 0.8, 1.8, -1.0, 0.0, 0.0],
-    ];
+    let rows = [[1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.3, 2.0, -1.0], [-11.0, 9.0, -0.5, 0.6, 0.8, 1.8, -1.0, 0.0, 0.0]];
     let t = vec![targets(&rows, &[2, 0], &[true, true])];
     let l = m.losses(&inp, &t).unwrap();
     let names: Vec<&str> = l.terms.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(names, ["center.hm", "center.bbox"]);
     let g = l.total().unwrap().backward().unwrap();
     let data = vm.data().lock().unwrap();
-    for k in [
-        "img_neck.fpn_convs.0.conv.weight",
-        "pts_bbox_head.bev_embedding.weight",
-        "pts_bbox_head.task_heads.0.reg.1.weight",
-        "pts_bbox_head.task_heads.0.heatmap.0.conv.weight",
-    ] {
-        let s: f32 = g
-            .get(data[k].as_tensor())
-            .unwrap_or_else(|| panic!("no gradient to {k}"))
-            .abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+    for k in ["img_neck.fpn_convs.0.conv.weight", "pts_bbox_head.bev_embedding.weight", "pts_bbox_head.task_heads.0.reg.1.weight", "pts_bbox_head.task_heads.0.heatmap.0.conv.weight"] {
+        let s: f32 = g.get(data[k].as_tensor()).unwrap_or_else(|| panic!("no gradient to {k}")).abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
         assert!(s > 0.0, "zero gradient to {k}");
     }
     drop(data);
@@ -310,23 +191,11 @@ fn the_center_head_fits_a_box_and_decodes_it_at_its_place() {
     let seed = 5;
     // seeded initial weights (candle's CPU RNG cannot be seeded): the test is deterministic
     let vm = VarMap::new();
-    let vb = VarBuilder::from_backend(
-        Box::new(common::SeededBackend::new(vm.clone(), seed)),
-        DType::F32,
-        Device::Cpu,
-    );
+    let vb = VarBuilder::from_backend(Box::new(common::SeededBackend::new(vm.clone(), seed)), DType::F32, Device::Cpu);
     let h = CenterHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
     let rows = [[5.3f32, -7.1, 0.4, 1.9, 4.6, 1.6, 0.7, 1.0, 0.5]];
     let t = vec![targets(&rows, &[1], &[true])];
-    let mut opt = candle_nn::AdamW::new(
-        vm.all_vars(),
-        candle_nn::ParamsAdamW {
-            lr: 1e-2,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-2, weight_decay: 0.0, ..Default::default() }).unwrap();
     for _ in 0..200 {
         let l = h.losses_of(&h.forward(&bev, true).unwrap(), &t).unwrap();
         opt.backward_step(&l.total().unwrap()).unwrap();
@@ -336,66 +205,27 @@ fn the_center_head_fits_a_box_and_decodes_it_at_its_place() {
     assert_eq!(top.label, 1);
     assert!(top.score > 0.5, "score {}", top.score);
     let b = top.bev_box;
-    assert!(
-        (b[0] - 5.3).abs() < 0.3 && (b[1] + 7.1).abs() < 0.3,
-        "centre {:?}",
-        &b[..2]
-    );
+    assert!((b[0] - 5.3).abs() < 0.3 && (b[1] + 7.1).abs() < 0.3, "centre {:?}", &b[..2]);
     assert!((b[4] - 4.6).abs() < 0.5, "length {}", b[4]);
-    assert!(
-        d[1..].iter().all(|x| x.score < 0.3),
-        "a second confident box: {:?}",
-        d.get(1)
-    );
+    assert!(d[1..].iter().all(|x| x.score < 0.3), "a second confident box: {:?}", d.get(1));
 }
 
 #[test]
 fn center_head_config_parses_and_names_bad_keys() {
-    let c: BevFormerConfig =
-        serde_norway::from_str("{head: center, center_head: {min_radius: 1, nms_kernel: 5}}")
-            .unwrap();
+    let c: BevFormerConfig = serde_norway::from_str("{head: center, center_head: {min_radius: 1, nms_kernel: 5}}").unwrap();
     assert_eq!(c.head, HeadType::Center);
-    assert_eq!(
-        c.center_head,
-        CenterHeadConfig {
-            min_radius: 1,
-            nms_kernel: 5,
-            ..CenterHeadConfig::default()
-        }
-    );
-    assert_eq!(
-        serde_norway::from_str::<BevFormerConfig>("{}")
-            .unwrap()
-            .head,
-        HeadType::Detr
-    );
-    assert!(
-        serde_norway::from_str::<BevFormerConfig>("{center_head: {radius: 1}}")
-            .unwrap_err()
-            .to_string()
-            .contains("radius")
-    );
+    assert_eq!(c.center_head, CenterHeadConfig { min_radius: 1, nms_kernel: 5, ..CenterHeadConfig::default() });
+    assert_eq!(serde_norway::from_str::<BevFormerConfig>("{}").unwrap().head, HeadType::Detr);
+    assert!(serde_norway::from_str::<BevFormerConfig>("{center_head: {radius: 1}}").unwrap_err().to_string().contains("radius"));
     assert!(serde_norway::from_str::<BevFormerConfig>("{head: dense}").is_err());
     let mut cfg = center_cfg();
     assert!(cfg.validate().is_ok());
     cfg.center_head.nms_kernel = 2;
-    assert!(cfg
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("center_head.nms_kernel"));
+    assert!(cfg.validate().unwrap_err().to_string().contains("center_head.nms_kernel"));
     cfg.center_head.nms_kernel = 3;
     cfg.center_head.num_convs = 0;
-    assert!(cfg
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("center_head.num_convs"));
+    assert!(cfg.validate().unwrap_err().to_string().contains("center_head.num_convs"));
     cfg.center_head.num_convs = 2;
     cfg.aux_heatmap.enabled = true;
-    assert!(cfg
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("aux_heatmap.enabled"));
+    assert!(cfg.validate().unwrap_err().to_string().contains("aux_heatmap.enabled"));
 }

@@ -27,16 +27,7 @@ fn load(rel: &str) -> BevFormerConfig {
 fn tiny_yaml_equals_the_reference_tiny_config() {
     let c = load("bevformer_tiny.yaml");
     assert_eq!(c, BevFormerConfig::tiny());
-    assert_eq!(
-        (
-            c.bev_h,
-            c.bev_w,
-            c.encoder.num_layers,
-            c.embed_dims,
-            c.num_query
-        ),
-        (50, 50, 3, 256, 900)
-    );
+    assert_eq!((c.bev_h, c.bev_w, c.encoder.num_layers, c.embed_dims, c.num_query), (50, 50, 3, 256, 900));
     assert_eq!(c.input_hw, Some([480, 800]));
     assert_eq!(c.img_backbone.depth, 50);
 }
@@ -45,10 +36,7 @@ fn tiny_yaml_equals_the_reference_tiny_config() {
 fn base_yaml_equals_the_reference_base_config() {
     let c = load("bevformer_base.yaml");
     assert_eq!(c, BevFormerConfig::base());
-    assert_eq!(
-        (c.bev_h, c.bev_w, c.encoder.num_layers, c.num_levels()),
-        (200, 200, 6, 3)
-    );
+    assert_eq!((c.bev_h, c.bev_w, c.encoder.num_layers, c.num_levels()), (200, 200, 6, 3));
     assert_eq!(c.img_backbone.stage_with_dcn, [false, false, true, true]);
     assert_eq!(c.feature_strides(), vec![8, 16, 32]);
 }
@@ -59,17 +47,9 @@ fn synth_yaml_keeps_the_tiny_view_transform_with_smaller_sizes_and_the_dense_hea
     let c = load("synth/bevformer_tiny.yaml");
     let t = BevFormerConfig::tiny();
     // the view transform of tiny: its encoder depth, BEV grid and range, one feature level, R50
-    assert_eq!(
-        (c.encoder.num_layers, c.num_levels(), c.img_backbone.depth),
-        (t.encoder.num_layers, t.num_levels(), 50)
-    );
-    assert_eq!(
-        (c.bev_h, c.bev_w, c.pc_range),
-        (t.bev_h, t.bev_w, t.pc_range)
-    );
-    assert!(
-        c.embed_dims < t.embed_dims && c.img_backbone.base_channels < t.img_backbone.base_channels
-    );
+    assert_eq!((c.encoder.num_layers, c.num_levels(), c.img_backbone.depth), (t.encoder.num_layers, t.num_levels(), 50));
+    assert_eq!((c.bev_h, c.bev_w, c.pc_range), (t.bev_h, t.bev_w, t.pc_range));
+    assert!(c.embed_dims < t.embed_dims && c.img_backbone.base_channels < t.img_backbone.base_channels);
     // the stated changes: the dense head, C2 features, no temporal queue
     assert_eq!((c.head, t.head), (HeadType::Center, HeadType::Detr));
     assert_eq!(c.feature_strides(), vec![4]);

@@ -14,14 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 /// Minimum total cost over all injective maps of the smaller side into the larger.
 fn brute_force(cost: &[f64], nr: usize, nc: usize) -> f64 {
-    fn rec(
-        cost: &[f64],
-        nr: usize,
-        nc: usize,
-        i: usize,
-        used: &mut Vec<bool>,
-        transpose: bool,
-    ) -> f64 {
+    fn rec(cost: &[f64], nr: usize, nc: usize, i: usize, used: &mut Vec<bool>, transpose: bool) -> f64 {
         let (a, b) = if transpose { (nc, nr) } else { (nr, nc) };
         if i == a {
             return 0.0;
@@ -30,11 +23,7 @@ fn brute_force(cost: &[f64], nr: usize, nc: usize) -> f64 {
         for j in 0..b {
             if !used[j] {
                 used[j] = true;
-                let c = if transpose {
-                    cost[j * nc + i]
-                } else {
-                    cost[i * nc + j]
-                };
+                let c = if transpose { cost[j * nc + i] } else { cost[i * nc + j] };
                 best = best.min(c + rec(cost, nr, nc, i + 1, used, transpose));
                 used[j] = false;
             }
@@ -52,15 +41,7 @@ fn hungarian_matches_the_brute_force_optimum_on_random_costs() {
     for trial in 0..60 {
         let nr = rng.random_range(1..7);
         let nc = rng.random_range(1..7);
-        let cost: Vec<f64> = (0..nr * nc)
-            .map(|_| {
-                if trial % 5 == 0 {
-                    rng.random_range(0..4) as f64
-                } else {
-                    rng.random_range(-2.0..5.0)
-                }
-            })
-            .collect();
+        let cost: Vec<f64> = (0..nr * nc).map(|_| if trial % 5 == 0 { rng.random_range(0..4) as f64 } else { rng.random_range(-2.0..5.0) }).collect();
         let pairs = solve_min(&cost, nr, nc).unwrap();
         assert_eq!(pairs.len(), nr.min(nc));
         let mut rows: Vec<usize> = pairs.iter().map(|p| p.0).collect();
@@ -72,20 +53,14 @@ fn hungarian_matches_the_brute_force_optimum_on_random_costs() {
         assert_eq!(cols.len(), pairs.len(), "cols used twice");
         let total: f64 = pairs.iter().map(|&(i, j)| cost[i * nc + j]).sum();
         let best = brute_force(&cost, nr, nc);
-        assert!(
-            (total - best).abs() < 1e-9,
-            "trial {trial}: {total} vs brute force {best} ({nr}x{nc})"
-        );
+        assert!((total - best).abs() < 1e-9, "trial {trial}: {total} vs brute force {best} ({nr}x{nc})");
     }
 }
 
 #[test]
 fn matching_cost_prefers_the_prediction_on_the_box_with_the_right_class() {
     let a = HungarianAssigner::from_config(&LossConfig::default());
-    let gt = [
-        encode_box(&[10.0, 5.0, 0.0, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0]),
-        encode_box(&[-20.0, 0.0, 0.0, 0.6, 0.6, 1.7, 0.0, 0.0, 0.0]),
-    ];
+    let gt = [encode_box(&[10.0, 5.0, 0.0, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0]), encode_box(&[-20.0, 0.0, 0.0, 0.6, 0.6, 1.7, 0.0, 0.0, 0.0])];
     // prediction 0 sits on gt 1 and says class 5; prediction 1 sits on gt 0 and says class 0;
     // prediction 2 is far away.
     let mut codes = Vec::new();
@@ -115,43 +90,19 @@ fn box_code_round_trip_gives_back_the_target_box() {
             rng.random_range(-10.0f32..10.0),
         ];
         let c = encode_box(&b);
-        assert_eq!(
-            [c[0], c[1], c[4]],
-            [b[0], b[1], b[2]],
-            "centre stays metric (gravity centre)"
-        );
+        assert_eq!([c[0], c[1], c[4]], [b[0], b[1], b[2]], "centre stays metric (gravity centre)");
         let d = decode_box(&c);
         for k in 0..9 {
-            assert!(
-                (d[k] - b[k]).abs() < 1e-4 * (1.0 + b[k].abs()),
-                "dim {k}: {} vs {}",
-                d[k],
-                b[k]
-            );
+            assert!((d[k] - b[k]).abs() < 1e-4 * (1.0 + b[k].abs()), "dim {k}: {} vs {}", d[k], b[k]);
         }
     }
 }
 
 #[test]
 fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
-    let cfg = BevFormerConfig {
-        num_query: 4,
-        decoder: bevcon_bevformer::config::DecoderConfig {
-            num_layers: 1,
-            ..Default::default()
-        },
-        decode: bevcon_bevformer::config::DecodeConfig {
-            max_num: 3,
-            ..Default::default()
-        },
-        ..BevFormerConfig::tiny()
-    };
+    let cfg = BevFormerConfig { num_query: 4, decoder: bevcon_bevformer::config::DecoderConfig { num_layers: 1, ..Default::default() }, decode: bevcon_bevformer::config::DecodeConfig { max_num: 3, ..Default::default() }, ..BevFormerConfig::tiny() };
     let vm = VarMap::new();
-    let head = BevFormerHead::new(
-        &cfg,
-        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("pts_bbox_head"),
-    )
-    .unwrap();
+    let head = BevFormerHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap();
     let boxes = [
         [1.0f32, 2.0, 0.5, 2.0, 4.0, 1.6, 0.7, 1.0, -1.0],
         [70.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0], // outside +-61.2 m
@@ -181,30 +132,18 @@ fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
 
 // ---- the auxiliary BEV centre heatmap (model.bevformer.aux_heatmap) ----
 
-use bevcon_bevformer::aux_heatmap::{
-    draw_heatmap, gaussian_radius, AuxHeatmapHead, HEATMAP_INIT_BIAS,
-};
+use bevcon_bevformer::aux_heatmap::{draw_heatmap, gaussian_radius, AuxHeatmapHead, HEATMAP_INIT_BIAS};
 use bevcon_bevformer::config::AuxHeatmapConfig;
 use bevcon_core::rig::BevGrid;
 use bevcon_core::targets::BoxTargets;
 
 fn grid8() -> BevGrid {
     // 8 x 8 cells of 4 m over [-16, 16)
-    BevGrid {
-        x_min: -16.0,
-        x_max: 16.0,
-        y_min: -16.0,
-        y_max: 16.0,
-        h: 8,
-        w: 8,
-    }
+    BevGrid { x_min: -16.0, x_max: 16.0, y_min: -16.0, y_max: 16.0, h: 8, w: 8 }
 }
 
 fn heat_cfg() -> AuxHeatmapConfig {
-    AuxHeatmapConfig {
-        enabled: true,
-        ..AuxHeatmapConfig::default()
-    }
+    AuxHeatmapConfig { enabled: true, ..AuxHeatmapConfig::default() }
 }
 
 #[test]
@@ -230,11 +169,7 @@ fn heatmap_puts_a_unit_peak_at_the_centre_cell_and_a_radius_one_gaussian_around_
     // radius 1 -> sigma 0.5: exp(-1 / 0.5) = exp(-2) beside, exp(-4) diagonal, 0 beyond
     let (side, diag) = ((-2.0f32).exp(), (-4.0f32).exp());
     for (r, c) in [(2, 4), (4, 4), (3, 3), (3, 5)] {
-        assert!(
-            (at(r, c, 2) - side).abs() < 1e-6,
-            "({r}, {c}) {}",
-            at(r, c, 2)
-        );
+        assert!((at(r, c, 2) - side).abs() < 1e-6, "({r}, {c}) {}", at(r, c, 2));
     }
     for (r, c) in [(2, 3), (2, 5), (4, 3), (4, 5)] {
         assert!((at(r, c, 2) - diag).abs() < 1e-6);
@@ -242,11 +177,7 @@ fn heatmap_puts_a_unit_peak_at_the_centre_cell_and_a_radius_one_gaussian_around_
     assert_eq!(at(1, 4, 2), 0.0);
     assert_eq!(at(3, 6, 2), 0.0);
     // other classes untouched
-    assert!(hm
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| i % 3 != 2)
-        .all(|(_, &v)| v == 0.0));
+    assert!(hm.iter().enumerate().filter(|(i, _)| i % 3 != 2).all(|(_, &v)| v == 0.0));
 }
 
 #[test]
@@ -279,25 +210,14 @@ fn heatmap_loss_equals_the_hand_computed_gaussian_focal_loss_at_the_initial_bias
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-    let head = AuxHeatmapHead::new(
-        &AuxHeatmapConfig {
-            weight: 0.5,
-            ..heat_cfg()
-        },
-        4,
-        2,
-        vb,
-    )
-    .unwrap();
+    let head = AuxHeatmapHead::new(&AuxHeatmapConfig { weight: 0.5, ..heat_cfg() }, 4, 2, vb).unwrap();
     // zero the last weight: every logit is the bias -2.19
     {
         let data = vm.data().lock().unwrap();
         let w = &data["2.weight"];
         w.set(&w.as_tensor().zeros_like().unwrap()).unwrap();
         let b: Vec<f32> = data["2.bias"].as_tensor().to_vec1().unwrap();
-        assert!(b
-            .iter()
-            .all(|&x| (x as f64 - HEATMAP_INIT_BIAS).abs() < 1e-6));
+        assert!(b.iter().all(|&x| (x as f64 - HEATMAP_INIT_BIAS).abs() < 1e-6));
     }
     let g = grid8();
     let bev = Tensor::ones((1, 4, 8, 8), DType::F32, &dev).unwrap();
@@ -312,9 +232,7 @@ fn heatmap_loss_equals_the_hand_computed_gaussian_focal_loss_at_the_initial_bias
     let pos = -(p + 1e-12).ln() * (1.0 - p).powi(2);
     let neg_cell = |t: f64| -(1.0 - p + 1e-12).ln() * p * p * (1.0 - t).powi(4);
     // class 1: the peak, 4 side cells exp(-2), 4 diagonal exp(-4), 55 zeros; class 0: 64 zeros
-    let neg = 4.0 * neg_cell((-2f64).exp())
-        + 4.0 * neg_cell((-4f64).exp())
-        + (55.0 + 64.0) * neg_cell(0.0);
+    let neg = 4.0 * neg_cell((-2f64).exp()) + 4.0 * neg_cell((-4f64).exp()) + (55.0 + 64.0) * neg_cell(0.0);
     let want = 0.5 * (pos + neg) / 1.0;
     assert!((loss as f64 - want).abs() < 1e-5 * want, "{loss} vs {want}");
 }
@@ -325,63 +243,30 @@ fn heatmap_head_exists_only_when_enabled_and_adds_the_aux_term() {
     let dev = Device::Cpu;
     let mut cfg = common::small_cfg();
     let (m, vm) = common::seeded_model(&cfg, 1);
-    assert!(!vm
-        .data()
-        .lock()
-        .unwrap()
-        .keys()
-        .any(|k| k.contains("aux_heatmap")));
+    assert!(!vm.data().lock().unwrap().keys().any(|k| k.contains("aux_heatmap")));
     let inp = common::frame_input(&cfg, 1, (64, 96), 2, &dev);
     let t = vec![common::random_targets(5, 2, &dev)];
-    let names: Vec<String> = m
-        .losses(&inp, &t)
-        .unwrap()
-        .terms
-        .iter()
-        .map(|(n, _)| n.clone())
-        .collect();
+    let names: Vec<String> = m.losses(&inp, &t).unwrap().terms.iter().map(|(n, _)| n.clone()).collect();
     assert!(!names.iter().any(|n| n.starts_with("aux")));
     cfg.aux_heatmap.enabled = true;
     let (m, vm) = common::seeded_model(&cfg, 1);
-    let keys: Vec<String> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .keys()
-        .filter(|k| k.contains("aux_heatmap"))
-        .cloned()
-        .collect();
+    let keys: Vec<String> = vm.data().lock().unwrap().keys().filter(|k| k.contains("aux_heatmap")).cloned().collect();
     assert_eq!(keys.len(), 4, "{keys:?}");
     let l = m.losses(&inp, &t).unwrap();
-    let aux = l
-        .terms
-        .iter()
-        .find(|(n, _)| n == "aux.hm")
-        .map(|(_, v)| v.clone())
-        .expect("aux.hm term");
+    let aux = l.terms.iter().find(|(n, _)| n == "aux.hm").map(|(_, v)| v.clone()).expect("aux.hm term");
     let v: f32 = aux.to_scalar().unwrap();
     assert!(v.is_finite() && v > 0.0);
     // the aux loss alone reaches the BEV queries (the encoder) and the image backbone
     let g = aux.backward().unwrap();
     let data = vm.data().lock().unwrap();
-    for k in [
-        "pts_bbox_head.bev_embedding.weight",
-        "img_neck.fpn_convs.0.conv.weight",
-        "pts_bbox_head.aux_heatmap.0.weight",
-    ] {
-        let gs = g
-            .get(data[k].as_tensor())
-            .unwrap_or_else(|| panic!("no gradient to {k}"));
+    for k in ["pts_bbox_head.bev_embedding.weight", "img_neck.fpn_convs.0.conv.weight", "pts_bbox_head.aux_heatmap.0.weight"] {
+        let gs = g.get(data[k].as_tensor()).unwrap_or_else(|| panic!("no gradient to {k}"));
         let s: f32 = gs.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
         assert!(s > 0.0, "{k}");
     }
     assert!(cfg.validate().is_ok());
     cfg.aux_heatmap.min_overlap = 1.0;
-    assert!(cfg
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("aux_heatmap.min_overlap"));
+    assert!(cfg.validate().unwrap_err().to_string().contains("aux_heatmap.min_overlap"));
 }
 
 #[test]
@@ -389,46 +274,20 @@ fn heatmap_proposals_are_the_best_cells_in_order_with_their_centres() {
     use bevcon_core::detector::Detector;
     let dev = Device::Cpu;
     let mut cfg = common::small_cfg(); // 8 x 8 BEV, 32 channels, 24 queries
-    cfg.aux_heatmap = AuxHeatmapConfig {
-        enabled: true,
-        propose: true,
-        ..AuxHeatmapConfig::default()
-    };
+    cfg.aux_heatmap = AuxHeatmapConfig { enabled: true, propose: true, ..AuxHeatmapConfig::default() };
     let vm = VarMap::new();
-    let head = BevFormerHead::new(
-        &cfg,
-        VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("pts_bbox_head"),
-    )
-    .unwrap();
-    let aux = AuxHeatmapHead::new(
-        &cfg.aux_heatmap,
-        32,
-        cfg.num_classes,
-        VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("probe"),
-    )
-    .unwrap();
+    let head = BevFormerHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("pts_bbox_head")).unwrap();
+    let aux = AuxHeatmapHead::new(&cfg.aux_heatmap, 32, cfg.num_classes, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("probe")).unwrap();
     {
         let data = vm.data().lock().unwrap();
         let c = 32;
-        let eye: Vec<f32> = (0..c * c)
-            .map(|i| if i / c == i % c { 1.0 } else { 0.0 })
-            .collect();
-        data["probe.0.weight"]
-            .set(&Tensor::from_vec(eye, (c, c), &dev).unwrap())
-            .unwrap();
-        data["probe.0.bias"]
-            .set(&Tensor::zeros(c, DType::F32, &dev).unwrap())
-            .unwrap();
+        let eye: Vec<f32> = (0..c * c).map(|i| if i / c == i % c { 1.0 } else { 0.0 }).collect();
+        data["probe.0.weight"].set(&Tensor::from_vec(eye, (c, c), &dev).unwrap()).unwrap();
+        data["probe.0.bias"].set(&Tensor::zeros(c, DType::F32, &dev).unwrap()).unwrap();
         // class 3 scores sum(relu(x)); every other class 0
-        let w: Vec<f32> = (0..cfg.num_classes * c)
-            .map(|i| if i / c == 3 { 1.0 } else { 0.0 })
-            .collect();
-        data["probe.2.weight"]
-            .set(&Tensor::from_vec(w, (cfg.num_classes, c), &dev).unwrap())
-            .unwrap();
-        data["probe.2.bias"]
-            .set(&Tensor::zeros(cfg.num_classes, DType::F32, &dev).unwrap())
-            .unwrap();
+        let w: Vec<f32> = (0..cfg.num_classes * c).map(|i| if i / c == 3 { 1.0 } else { 0.0 }).collect();
+        data["probe.2.weight"].set(&Tensor::from_vec(w, (cfg.num_classes, c), &dev).unwrap()).unwrap();
+        data["probe.2.bias"].set(&Tensor::zeros(cfg.num_classes, DType::F32, &dev).unwrap()).unwrap();
     }
     // sample 0: cell (row 5, col 2) = 42 strongest, then cell 7; sample 1: all equal
     let mut v = vec![0f32; 2 * 32 * 64];
@@ -450,29 +309,15 @@ fn heatmap_proposals_are_the_best_cells_in_order_with_their_centres() {
     let (m, _) = common::seeded_model(&cfg, 5);
     let inp = common::frame_input(&cfg, 1, (64, 96), 2, &dev);
     let t = vec![common::random_targets(5, 2, &dev)];
-    let total: f32 = m
-        .losses(&inp, &t)
-        .unwrap()
-        .total()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let total: f32 = m.losses(&inp, &t).unwrap().total().unwrap().to_scalar().unwrap();
     assert!(total.is_finite());
     let dets = m.predict(&inp).unwrap();
     assert_eq!(dets.len(), 1);
     assert!(!dets[0].is_empty());
     // propose needs the head and enough cells
     cfg.num_query = 65;
-    assert!(cfg
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("num_query 65 exceeds the 64 BEV cells"));
+    assert!(cfg.validate().unwrap_err().to_string().contains("num_query 65 exceeds the 64 BEV cells"));
     cfg.num_query = 24;
     cfg.aux_heatmap.enabled = false;
-    assert!(cfg
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("aux_heatmap.propose"));
+    assert!(cfg.validate().unwrap_err().to_string().contains("aux_heatmap.propose"));
 }

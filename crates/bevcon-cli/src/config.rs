@@ -10,9 +10,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_data::pipeline::{LoaderConfig, PipelineConfig};
-use bevcon_train::{
-    AdamWConfig, CheckpointConfig, GradClipConfig, ScheduleConfig, TrainConfig, ValidationConfig,
-};
+use bevcon_train::{AdamWConfig, CheckpointConfig, GradClipConfig, ScheduleConfig, TrainConfig, ValidationConfig};
 use serde::{Deserialize, Serialize};
 use serde_norway::{Mapping, Value};
 use std::path::{Path, PathBuf};
@@ -266,12 +264,7 @@ pub struct EvalSection {
 
 impl Default for EvalSection {
     fn default() -> Self {
-        EvalSection {
-            split: None,
-            config: "detection_cvpr_2019".into(),
-            plots: true,
-            temporal: TemporalInference::Video,
-        }
+        EvalSection { split: None, config: "detection_cvpr_2019".into(), plots: true, temporal: TemporalInference::Video }
     }
 }
 
@@ -325,22 +318,14 @@ fn key_path(key: &str, origin: &str, text: &str) -> Result<Vec<String>> {
 impl Override {
     /// Parses `a.b.c=VALUE` (VALUE is YAML).
     pub fn parse(text: &str) -> Result<Override> {
-        let (key, val) = text
-            .split_once('=')
-            .ok_or_else(|| anyhow!("--set {text}: expected KEY.PATH=VALUE"))?;
+        let (key, val) = text.split_once('=').ok_or_else(|| anyhow!("--set {text}: expected KEY.PATH=VALUE"))?;
         let path = key_path(key, "--set", text)?;
         let value: Value = if val.trim().is_empty() {
             Value::Null
         } else {
-            serde_norway::from_str(val)
-                .with_context(|| format!("--set {text}: the value `{val}` is not YAML"))?
+            serde_norway::from_str(val).with_context(|| format!("--set {text}: the value `{val}` is not YAML"))?
         };
-        Ok(Override {
-            path,
-            value,
-            text: text.to_string(),
-            origin: "--set".into(),
-        })
+        Ok(Override { path, value, text: text.to_string(), origin: "--set".into() })
     }
 
     /// An override of `key` (a dotted path) by an already parsed YAML value; `origin` is what
@@ -353,12 +338,7 @@ impl Override {
         };
         let text = format!("{key}={shown}");
         let path = key_path(key, origin, &text)?;
-        Ok(Override {
-            path,
-            value,
-            text,
-            origin: origin.to_string(),
-        })
+        Ok(Override { path, value, text, origin: origin.to_string() })
     }
 
     /// The dotted key path.
@@ -380,13 +360,7 @@ impl Override {
                         _ => bail!("{} {}: internal error", self.origin, self.text),
                     }
                 }
-                _ => bail!(
-                    "{} {}: `{}` is not a section (it holds a value), so `{}` cannot be set",
-                    self.origin,
-                    self.text,
-                    here,
-                    self.path.join(".")
-                ),
+                _ => bail!("{} {}: `{}` is not a section (it holds a value), so `{}` cannot be set", self.origin, self.text, here, self.path.join(".")),
             };
             let k = Value::String(key.clone());
             if i + 1 == self.path.len() {
@@ -396,9 +370,7 @@ impl Override {
             if !map.contains_key(&k) {
                 map.insert(k.clone(), Value::Null);
             }
-            node = map
-                .get_mut(&k)
-                .ok_or_else(|| anyhow!("{} {}: internal error", self.origin, self.text))?;
+            node = map.get_mut(&k).ok_or_else(|| anyhow!("{} {}: internal error", self.origin, self.text))?;
         }
         Ok(())
     }
@@ -430,31 +402,20 @@ impl RunConfig {
     /// Reads `path`, applies the overrides (`--set` strings) and validates the result. Errors
     /// name the file and the key path (and the override, when one is at fault).
     pub fn load(path: &Path, overrides: &[String]) -> Result<LoadedConfig> {
-        let parsed: Vec<Override> = overrides
-            .iter()
-            .map(|o| Override::parse(o))
-            .collect::<Result<_>>()?;
+        let parsed: Vec<Override> = overrides.iter().map(|o| Override::parse(o)).collect::<Result<_>>()?;
         Self::load_with(path, &parsed)
     }
 
     /// [`RunConfig::load`] with parsed overrides, applied in order (an error names the
     /// override's origin and text).
     pub fn load_with(path: &Path, overrides: &[Override]) -> Result<LoadedConfig> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config {}", path.display()))?;
-        let mut tree: Value = serde_norway::from_str(&text)
-            .with_context(|| format!("config {}: not valid YAML", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        let mut tree: Value = serde_norway::from_str(&text).with_context(|| format!("config {}: not valid YAML", path.display()))?;
         // The file alone first: its own errors carry its line numbers.
         if overrides.is_empty() {
-            let config: RunConfig = serde_norway::from_str(&text)
-                .map_err(|e| anyhow!("config {}: {e}", path.display()))?;
-            config
-                .validate()
-                .with_context(|| format!("config {}", path.display()))?;
-            return Ok(LoadedConfig {
-                config,
-                path: path.to_path_buf(),
-            });
+            let config: RunConfig = serde_norway::from_str(&text).map_err(|e| anyhow!("config {}: {e}", path.display()))?;
+            config.validate().with_context(|| format!("config {}", path.display()))?;
+            return Ok(LoadedConfig { config, path: path.to_path_buf() });
         }
         let base_ok = parse_tree(&tree).is_ok();
         for o in overrides {
@@ -468,15 +429,9 @@ impl RunConfig {
             }
             o.apply(&mut tree)?;
         }
-        let config = parse_tree(&tree)
-            .map_err(|e| anyhow!("config {} (with overrides): {e}", path.display()))?;
-        config
-            .validate()
-            .with_context(|| format!("config {} (with overrides)", path.display()))?;
-        Ok(LoadedConfig {
-            config,
-            path: path.to_path_buf(),
-        })
+        let config = parse_tree(&tree).map_err(|e| anyhow!("config {} (with overrides): {e}", path.display()))?;
+        config.validate().with_context(|| format!("config {} (with overrides)", path.display()))?;
+        Ok(LoadedConfig { config, path: path.to_path_buf() })
     }
 
     /// Checks what serde cannot: sizes, the engine's and BEVCon's own validation, the splits.
@@ -490,10 +445,7 @@ impl RunConfig {
         }
         self.data.pipeline.validate().context("data.pipeline")?;
         self.data.loader.validate().context("data.loader")?;
-        self.train
-            .engine()
-            .validate()
-            .map_err(|e| anyhow!("train: {e}"))?;
+        self.train.engine().validate().map_err(|e| anyhow!("train: {e}"))?;
         if self.train.max_steps == Some(0) {
             bail!("train.max_steps must be > 0 (or null)");
         }
@@ -516,10 +468,7 @@ impl RunConfig {
 
     /// The training pipeline: `pair` follows BEVCon.
     pub fn train_pipeline(&self) -> PipelineConfig {
-        PipelineConfig {
-            pair: self.bevcon.active(),
-            ..self.data.pipeline.clone()
-        }
+        PipelineConfig { pair: self.bevcon.active(), ..self.data.pipeline.clone() }
     }
 
     /// The seed of model initialisation and dropout: `train.seed`, else `data.loader.seed`
@@ -539,12 +488,7 @@ impl RunConfig {
 
     /// The inference loader: no shuffle, `test_batch_size`.
     pub fn test_loader(&self) -> LoaderConfig {
-        LoaderConfig {
-            batch_size: self.data.test_batch_size,
-            shuffle: false,
-            drop_last: false,
-            ..self.data.loader.clone()
-        }
+        LoaderConfig { batch_size: self.data.test_batch_size, shuffle: false, drop_last: false, ..self.data.loader.clone() }
     }
 }
 
@@ -563,8 +507,7 @@ mod tests {
             }
         }
         for f in &files {
-            let loaded =
-                RunConfig::load(f, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+            let loaded = RunConfig::load(f, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
             assert_eq!(loaded.config.model.family, "bevformer", "{}", f.display());
         }
         let main = RunConfig::load(&files[0], &[]).unwrap().config;
@@ -575,10 +518,7 @@ mod tests {
     fn override_creates_missing_sections_and_replaces_values() {
         let mut v: Value = serde_norway::from_str("a: {b: 1}\n").unwrap();
         Override::parse("a.b=2").unwrap().apply(&mut v).unwrap();
-        Override::parse("a.c.d=[1, 2]")
-            .unwrap()
-            .apply(&mut v)
-            .unwrap();
+        Override::parse("a.c.d=[1, 2]").unwrap().apply(&mut v).unwrap();
         let s = serde_norway::to_string(&v).unwrap();
         assert!(s.contains("b: 2"), "{s}");
         assert!(s.contains("d:\n    - 1"), "{s}");
@@ -587,11 +527,7 @@ mod tests {
     #[test]
     fn override_into_a_value_is_an_error_naming_it() {
         let mut v: Value = serde_norway::from_str("a: {b: 1}\n").unwrap();
-        let e = Override::parse("a.b.c=2")
-            .unwrap()
-            .apply(&mut v)
-            .unwrap_err()
-            .to_string();
+        let e = Override::parse("a.b.c=2").unwrap().apply(&mut v).unwrap_err().to_string();
         assert!(e.contains("a.b.c") && e.contains("`a.b`"), "{e}");
         assert!(Override::parse("a.b").is_err());
         assert!(Override::parse("a..b=1").is_err());

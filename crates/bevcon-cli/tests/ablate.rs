@@ -24,48 +24,23 @@ variants:
 fn ablate(variants: &Path, out: &Path, extra: &[&str]) -> String {
     let (cfg, v, o) = (s(&e2e_config()), s(variants), s(out));
     let data = format!("data.dataroot={}", s(shared_dataroot()));
-    let mut args = vec![
-        "ablate",
-        "--quiet",
-        "--config",
-        &cfg,
-        "--variants",
-        &v,
-        "--seeds",
-        "2",
-        "--out",
-        &o,
-        "--set",
-        &data,
-    ];
-    args.extend([
-        "--set",
-        "train.max_steps=4",
-        "--set",
-        "train.validation={every_n_steps: 2, every_epoch: false}",
-        "--set",
-        "train.checkpoint.every_n_steps=2",
-    ]);
+    let mut args = vec!["ablate", "--quiet", "--config", &cfg, "--variants", &v, "--seeds", "2", "--out", &o, "--set", &data];
+    args.extend(["--set", "train.max_steps=4", "--set", "train.validation={every_n_steps: 2, every_epoch: false}", "--set", "train.checkpoint.every_n_steps=2"]);
     args.extend(extra);
     String::from_utf8_lossy(&ok(&args).stdout).to_string()
 }
 
 fn runs_json(out: &Path) -> Vec<Value> {
-    let v: Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("runs.json")).unwrap()).unwrap();
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(out.join("runs.json")).unwrap()).unwrap();
     v["runs"].as_array().unwrap().clone()
 }
 
 fn run_of<'a>(runs: &'a [Value], variant: &str, seed: u64) -> &'a Value {
-    runs.iter()
-        .find(|r| r["variant"] == variant && r["seed"] == seed)
-        .unwrap_or_else(|| panic!("no run {variant} seed {seed}"))
+    runs.iter().find(|r| r["variant"] == variant && r["seed"] == seed).unwrap_or_else(|| panic!("no run {variant} seed {seed}"))
 }
 
 fn table_row<'a>(md: &'a str, variant: &str) -> &'a str {
-    md.lines()
-        .find(|l| l.starts_with(&format!("| {variant} |")))
-        .unwrap_or_else(|| panic!("no row {variant} in\n{md}"))
+    md.lines().find(|l| l.starts_with(&format!("| {variant} |"))).unwrap_or_else(|| panic!("no row {variant} in\n{md}"))
 }
 
 fn png_height(path: &Path) -> u32 {
@@ -75,10 +50,7 @@ fn png_height(path: &Path) -> u32 {
 }
 
 fn train_steps(log: &Path) -> Vec<u64> {
-    records(log, "train")
-        .iter()
-        .map(|r| r["step"].as_u64().unwrap())
-        .collect()
+    records(log, "train").iter().map(|r| r["step"].as_u64().unwrap()).collect()
 }
 
 #[test]
@@ -90,14 +62,8 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
 
     // 1. only the baseline: its two seeds train; the table shows the instance row as pending
     let stdout = ablate(&variants, &out, &["--only", "baseline"]);
-    assert!(
-        stdout.contains("[1/2] variant `baseline` (no contrast), seed 0: starting fresh"),
-        "{stdout}"
-    );
-    assert!(
-        stdout.contains("[2/2] variant `baseline` (no contrast), seed 1: starting fresh"),
-        "{stdout}"
-    );
+    assert!(stdout.contains("[1/2] variant `baseline` (no contrast), seed 0: starting fresh"), "{stdout}");
+    assert!(stdout.contains("[2/2] variant `baseline` (no contrast), seed 1: starting fresh"), "{stdout}");
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(table_row(&md, "baseline").contains("| 2/2 |"), "{md}");
     assert!(table_row(&md, "instance").contains("| 0/2 | – |"), "{md}");
@@ -110,26 +76,12 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
     // 2. the full ablation trains only the missing runs
     let stdout = ablate(&variants, &out, &[]);
     for (i, seed) in [(1, 0), (2, 1)] {
-        assert!(
-            stdout.contains(&format!(
-                "[{i}/4] variant `baseline` (no contrast), seed {seed}: skipped (done)"
-            )),
-            "{stdout}"
-        );
+        assert!(stdout.contains(&format!("[{i}/4] variant `baseline` (no contrast), seed {seed}: skipped (done)")), "{stdout}");
     }
     for (i, seed) in [(3, 0), (4, 1)] {
-        assert!(
-            stdout.contains(&format!(
-                "[{i}/4] variant `instance` (instance), seed {seed}: starting fresh"
-            )),
-            "{stdout}"
-        );
+        assert!(stdout.contains(&format!("[{i}/4] variant `instance` (instance), seed {seed}: starting fresh")), "{stdout}");
     }
-    assert_eq!(
-        std::fs::read_to_string(&base_log).unwrap(),
-        base_log_before,
-        "a finished run was trained again"
-    );
+    assert_eq!(std::fs::read_to_string(&base_log).unwrap(), base_log_before, "a finished run was trained again");
 
     // results.md: one row per variant, every metric as mean ± std over 2 seeds, the command
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
@@ -140,10 +92,7 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
         assert!(row.contains("| 2/2 |"), "{row}");
         assert_eq!(row.matches(" ± ").count(), 7, "{row}");
     }
-    assert!(
-        md.contains("bevcon ablate --quiet --config") && md.contains("--seeds 2"),
-        "{md}"
-    );
+    assert!(md.contains("bevcon ablate --quiet --config") && md.contains("--seeds 2"), "{md}");
     assert!(md.contains("after 4 steps"), "{md}");
 
     // runs.json: every run with its metrics, per-class AP, time, steps, final losses
@@ -159,44 +108,18 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
         assert_eq!(r["class_ap"].as_object().unwrap().len(), 10, "{r}");
         assert!(r["train_time_s"].as_f64().unwrap() > 0.0);
     }
-    assert_eq!(
-        run_of(&runs, "baseline", 0)["this_invocation"],
-        "skipped (done)"
-    );
+    assert_eq!(run_of(&runs, "baseline", 0)["this_invocation"], "skipped (done)");
     assert_eq!(run_of(&runs, "instance", 1)["this_invocation"], "trained");
     // lambda_pers 0 computes no perspective term; BEVCon off none at all
-    let terms = |r: &Value| {
-        r["final_loss"]
-            .as_object()
-            .unwrap()
-            .keys()
-            .cloned()
-            .collect::<Vec<_>>()
-    };
+    let terms = |r: &Value| r["final_loss"].as_object().unwrap().keys().cloned().collect::<Vec<_>>();
     let base = terms(run_of(&runs, "baseline", 1));
-    assert!(
-        base.iter().any(|k| k == "d0.cls")
-            && !base
-                .iter()
-                .any(|k| k.starts_with("ins") || k.starts_with("pers")),
-        "{base:?}"
-    );
+    assert!(base.iter().any(|k| k == "d0.cls") && !base.iter().any(|k| k.starts_with("ins") || k.starts_with("pers")), "{base:?}");
     let ins = terms(run_of(&runs, "instance", 0));
-    assert!(
-        ins.iter().any(|k| k == "ins.l0") && !ins.iter().any(|k| k.starts_with("pers")),
-        "{ins:?}"
-    );
+    assert!(ins.iter().any(|k| k == "ins.l0") && !ins.iter().any(|k| k.starts_with("pers")), "{ins:?}");
     // the seeds reach the run configs
     let cfg1 = std::fs::read_to_string(out.join("runs/instance/seed1/config.yaml")).unwrap();
-    assert!(
-        cfg1.contains("seed: 1") && !cfg1.contains("seed: 0"),
-        "{cfg1}"
-    );
-    assert!(
-        std::fs::read_to_string(out.join("runs/baseline/seed0/config.yaml"))
-            .unwrap()
-            .contains("enabled: false")
-    );
+    assert!(cfg1.contains("seed: 1") && !cfg1.contains("seed: 0"), "{cfg1}");
+    assert!(std::fs::read_to_string(out.join("runs/baseline/seed0/config.yaml")).unwrap().contains("enabled: false"));
     // curves: the total-loss panel, one panel per variant, validation NDS and mAP
     assert_eq!(png_height(&out.join("curves.png")), 5 * 400);
 
@@ -206,26 +129,12 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
     std::fs::remove_dir_all(run.join("checkpoints/step-0000000004")).unwrap();
     std::fs::write(run.join("checkpoints/latest"), "step-0000000002").unwrap();
     let stdout = ablate(&variants, &out, &[]);
-    assert!(
-        stdout.contains("[4/4] variant `instance` (instance), seed 1: resuming from"),
-        "{stdout}"
-    );
+    assert!(stdout.contains("[4/4] variant `instance` (instance), seed 1: resuming from"), "{stdout}");
     assert_eq!(stdout.matches("skipped (done)").count(), 3, "{stdout}");
-    assert_eq!(
-        train_steps(&run.join("train.jsonl")),
-        [1, 2, 3, 4, 3, 4],
-        "steps 3 and 4 trained again after the resume"
-    );
+    assert_eq!(train_steps(&run.join("train.jsonl")), [1, 2, 3, 4, 3, 4], "steps 3 and 4 trained again after the resume");
     let runs = runs_json(&out);
     let r = run_of(&runs, "instance", 1);
-    assert_eq!(
-        (
-            r["status"].as_str(),
-            r["this_invocation"].as_str(),
-            r["steps"].as_u64()
-        ),
-        (Some("done"), Some("resumed"), Some(4))
-    );
+    assert_eq!((r["status"].as_str(), r["this_invocation"].as_str(), r["steps"].as_u64()), (Some("done"), Some("resumed"), Some(4)));
 
     // 4. another schedule into the same folder would mix incomparable runs: refused
     let e = failing(&[
@@ -241,10 +150,7 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
         "--set",
         &format!("data.dataroot={}", s(shared_dataroot())),
     ]);
-    assert!(
-        e.contains("holds a run of another config") && e.contains("max_steps"),
-        "{e}"
-    );
+    assert!(e.contains("holds a run of another config") && e.contains("max_steps"), "{e}");
 }
 
 #[test]
@@ -255,71 +161,26 @@ fn bad_variants_are_rejected_before_any_training_naming_the_file_the_variant_and
     let cfg = s(&e2e_config());
     let text = format!("{VARIANTS}  - name: typo\n    set: {{bevcon.ins.pol: center}}\n  - name: negative\n    set: {{bevcon.lambda_in: -1.0}}\n");
     std::fs::write(&variants, text).unwrap();
-    let args = [
-        "ablate",
-        "--config",
-        &cfg,
-        "--variants",
-        &s(&variants),
-        "--seeds",
-        "1",
-        "--out",
-        &s(&out),
-    ];
+    let args = ["ablate", "--config", &cfg, "--variants", &s(&variants), "--seeds", "1", "--out", &s(&out)];
     let e = failing(&args);
-    assert!(
-        e.contains("bad_variants.yaml") && e.contains("2 of 4 variants are invalid"),
-        "{e}"
-    );
-    assert!(
-        e.contains("variant `typo`")
-            && e.contains("bevcon.ins.pol=center")
-            && e.contains("unknown field `pol`"),
-        "{e}"
-    );
-    assert!(
-        e.contains("variant `negative`") && e.contains("lambda_in"),
-        "{e}"
-    );
-    assert!(
-        !out.exists(),
-        "nothing may be written before every variant is valid"
-    );
+    assert!(e.contains("bad_variants.yaml") && e.contains("2 of 4 variants are invalid"), "{e}");
+    assert!(e.contains("variant `typo`") && e.contains("bevcon.ins.pol=center") && e.contains("unknown field `pol`"), "{e}");
+    assert!(e.contains("variant `negative`") && e.contains("lambda_in"), "{e}");
+    assert!(!out.exists(), "nothing may be written before every variant is valid");
 
     // an unknown key of the variants file itself, a seed key, an unknown --only, no seeds
     std::fs::write(&variants, "variants:\n  - name: a\n    sett: {}\n").unwrap();
     let e = failing(&args);
-    assert!(
-        e.contains("bad_variants.yaml") && e.contains("unknown field `sett`"),
-        "{e}"
-    );
-    std::fs::write(
-        &variants,
-        "variants:\n  - name: a\n    set: {train.seed: 3}\n",
-    )
-    .unwrap();
+    assert!(e.contains("bad_variants.yaml") && e.contains("unknown field `sett`"), "{e}");
+    std::fs::write(&variants, "variants:\n  - name: a\n    set: {train.seed: 3}\n").unwrap();
     let e = failing(&args);
-    assert!(
-        e.contains("variant `a`") && e.contains("train.seed") && e.contains("--seeds"),
-        "{e}"
-    );
+    assert!(e.contains("variant `a`") && e.contains("train.seed") && e.contains("--seeds"), "{e}");
     std::fs::write(&variants, VARIANTS).unwrap();
     let mut only = args.to_vec();
     only.extend(["--only", "instanse"]);
     let e = failing(&only);
-    assert!(
-        e.contains("--only") && e.contains("instanse") && e.contains("baseline, instance"),
-        "{e}"
-    );
-    let e = failing(&[
-        "ablate",
-        "--config",
-        &cfg,
-        "--variants",
-        &s(&variants),
-        "--out",
-        &s(&out),
-    ]);
+    assert!(e.contains("--only") && e.contains("instanse") && e.contains("baseline, instance"), "{e}");
+    let e = failing(&["ablate", "--config", &cfg, "--variants", &s(&variants), "--out", &s(&out)]);
     assert!(e.contains("--seeds N"), "{e}");
     assert!(!out.exists());
 }
@@ -328,39 +189,14 @@ fn bad_variants_are_rejected_before_any_training_naming_the_file_the_variant_and
 fn shipped_variant_sets_validate_against_the_synthetic_main_config() {
     let root = repo_root();
     let main = s(&root.join("configs/synth/bevformer_tiny.yaml"));
-    let mut files: Vec<_> = std::fs::read_dir(root.join("configs/ablations"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "yaml"))
-        .collect();
+    let mut files: Vec<_> = std::fs::read_dir(root.join("configs/ablations")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "yaml")).collect();
     files.sort();
-    let names: Vec<String> = files
-        .iter()
-        .map(|p| p.file_name().unwrap().to_string_lossy().to_string())
-        .collect();
-    assert!(
-        names.contains(&"table1.yaml".into()) && names.contains(&"table2.yaml".into()),
-        "{names:?}"
-    );
+    let names: Vec<String> = files.iter().map(|p| p.file_name().unwrap().to_string_lossy().to_string()).collect();
+    assert!(names.contains(&"table1.yaml".into()) && names.contains(&"table2.yaml".into()), "{names:?}");
     let tmp = tempfile::tempdir().unwrap();
     for f in &files {
         let out = tmp.path().join("abl");
-        let stdout = String::from_utf8_lossy(
-            &ok(&[
-                "ablate",
-                "--dry-run",
-                "--config",
-                &main,
-                "--variants",
-                &s(f),
-                "--seed-list",
-                "0,1,2",
-                "--out",
-                &s(&out),
-            ])
-            .stdout,
-        )
-        .to_string();
+        let stdout = String::from_utf8_lossy(&ok(&["ablate", "--dry-run", "--config", &main, "--variants", &s(f), "--seed-list", "0,1,2", "--out", &s(&out)]).stdout).to_string();
         assert!(stdout.contains("would be starting fresh"), "{stdout}");
         assert!(!out.exists(), "--dry-run writes nothing");
         if f.ends_with("table1.yaml") {
@@ -368,11 +204,7 @@ fn shipped_variant_sets_validate_against_the_synthetic_main_config() {
         }
         if f.ends_with("table2.yaml") {
             assert!(stdout.contains("[24/24] variant `all`"), "{stdout}");
-            assert!(
-                stdout.contains("bevcon.ins.pool=center")
-                    && stdout.contains("bevcon.pers.scale_aware=false"),
-                "{stdout}"
-            );
+            assert!(stdout.contains("bevcon.ins.pool=center") && stdout.contains("bevcon.pers.scale_aware=false"), "{stdout}");
         }
     }
 }

@@ -10,18 +10,7 @@ use std::path::Path;
 fn grads(out: &Path, extra: &[&str]) -> Value {
     let (cfg, o) = (s(&e2e_config()), s(out));
     let data = format!("data.dataroot={}", s(shared_dataroot()));
-    let mut args = vec![
-        "grads",
-        "--quiet",
-        "--config",
-        &cfg,
-        "--set",
-        &data,
-        "--samples",
-        "2",
-        "--out",
-        &o,
-    ];
+    let mut args = vec!["grads", "--quiet", "--config", &cfg, "--set", &data, "--samples", "2", "--out", &o];
     args.extend(extra);
     let stdout = String::from_utf8_lossy(&ok(&args).stdout).to_string();
     assert!(stdout.contains("| group | params |"), "{stdout}");
@@ -31,26 +20,16 @@ fn grads(out: &Path, extra: &[&str]) -> Value {
 /// (det, ins, pers) norms of the first group whose name starts with `prefix`.
 fn norms(report: &Value, prefix: &str) -> (f64, f64, f64) {
     let rows = report["report"]["rows"].as_array().unwrap();
-    let r = rows
-        .iter()
-        .find(|r| r["group"].as_str().unwrap().starts_with(prefix))
-        .unwrap_or_else(|| panic!("no group {prefix} in {rows:?}"));
+    let r = rows.iter().find(|r| r["group"].as_str().unwrap().starts_with(prefix)).unwrap_or_else(|| panic!("no group {prefix} in {rows:?}"));
     let n = r["norm"].as_array().unwrap();
-    (
-        n[0].as_f64().unwrap(),
-        n[1].as_f64().unwrap(),
-        n[2].as_f64().unwrap(),
-    )
+    (n[0].as_f64().unwrap(), n[1].as_f64().unwrap(), n[2].as_f64().unwrap())
 }
 
 #[test]
 fn each_branch_reaches_exactly_the_parameters_it_should() {
     let tmp = tempfile::tempdir().unwrap();
     let r = grads(&tmp.path().join("g.json"), &[]);
-    assert_eq!(
-        r["report"]["branches"],
-        serde_json::json!(["det", "ins", "pers"])
-    );
+    assert_eq!(r["report"]["branches"], serde_json::json!(["det", "ins", "pers"]));
     assert_eq!(r["samples"], 2);
     // the backbone and neck: all three branches (online view of both contrasts)
     for g in ["img_backbone.layer1", "img_neck.fpn_convs"] {
@@ -61,10 +40,7 @@ fn each_branch_reaches_exactly_the_parameters_it_should() {
     let (d, i, p) = norms(&r, "pts_bbox_head.transformer.encoder.layers.0");
     assert!(d > 0.0 && i > 0.0 && p == 0.0, "encoder: {d} {i} {p}");
     // the DETR decoder and branches: detection only
-    for g in [
-        "pts_bbox_head.transformer.decoder.layers.0",
-        "pts_bbox_head.cls_branches",
-    ] {
+    for g in ["pts_bbox_head.transformer.decoder.layers.0", "pts_bbox_head.cls_branches"] {
         let (d, i, p) = norms(&r, g);
         assert!(d > 0.0 && i == 0.0 && p == 0.0, "{g}: {d} {i} {p}");
     }
@@ -76,12 +52,7 @@ fn each_branch_reaches_exactly_the_parameters_it_should() {
     // cosines are cosines; the `all` row sums every group
     let rows = r["report"]["rows"].as_array().unwrap();
     for row in rows {
-        for c in row["cos"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .chain(row["mean_grad_cos"].as_array().unwrap())
-        {
+        for c in row["cos"].as_array().unwrap().iter().chain(row["mean_grad_cos"].as_array().unwrap()) {
             if let Some(c) = c.as_f64() {
                 assert!((-1.0..=1.0).contains(&c), "{row}");
             }
@@ -89,10 +60,7 @@ fn each_branch_reaches_exactly_the_parameters_it_should() {
     }
     let all = rows.last().unwrap();
     assert_eq!(all["group"], "all");
-    let params: u64 = rows[..rows.len() - 1]
-        .iter()
-        .map(|r| r["params"].as_u64().unwrap())
-        .sum();
+    let params: u64 = rows[..rows.len() - 1].iter().map(|r| r["params"].as_u64().unwrap()).sum();
     assert_eq!(all["params"].as_u64().unwrap(), params);
     for b in ["det", "ins", "pers"] {
         assert!(r["mean_loss"][b].as_f64().unwrap().is_finite(), "{b}");
@@ -100,28 +68,10 @@ fn each_branch_reaches_exactly_the_parameters_it_should() {
 
     // one branch per term: the instance contrast's layers and the perspective levels apart
     let t = grads(&tmp.path().join("t.json"), &["--per-term", "--depth", "1"]);
-    let names: Vec<&str> = t["report"]["branches"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|b| b.as_str().unwrap())
-        .collect();
-    assert!(
-        names.contains(&"ins.l0")
-            && names.contains(&"ins.l1")
-            && names.iter().any(|n| n.starts_with("pers.p")),
-        "{names:?}"
-    );
-    let groups: Vec<&str> = t["report"]["rows"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["group"].as_str().unwrap())
-        .collect();
-    assert!(
-        groups.contains(&"img_backbone") && groups.contains(&"bevcon"),
-        "{groups:?}"
-    );
+    let names: Vec<&str> = t["report"]["branches"].as_array().unwrap().iter().map(|b| b.as_str().unwrap()).collect();
+    assert!(names.contains(&"ins.l0") && names.contains(&"ins.l1") && names.iter().any(|n| n.starts_with("pers.p")), "{names:?}");
+    let groups: Vec<&str> = t["report"]["rows"].as_array().unwrap().iter().map(|r| r["group"].as_str().unwrap()).collect();
+    assert!(groups.contains(&"img_backbone") && groups.contains(&"bevcon"), "{groups:?}");
 }
 
 #[test]
@@ -162,14 +112,6 @@ fn weights_load_exactly_from_a_model_file_and_from_a_checkpoint() {
     // errors name the flag
     let e = failing(&["grads", "--config", &cfg, "--set", &data, "--samples", "0"]);
     assert!(e.contains("--samples"), "{e}");
-    let e = failing(&[
-        "grads",
-        "--config",
-        &cfg,
-        "--set",
-        &data,
-        "--checkpoint",
-        &s(&tmp.path().join("nothing")),
-    ]);
+    let e = failing(&["grads", "--config", &cfg, "--set", &data, "--checkpoint", &s(&tmp.path().join("nothing"))]);
     assert!(e.contains("nothing"), "{e}");
 }

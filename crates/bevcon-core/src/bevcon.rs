@@ -73,70 +73,26 @@ impl Bevcon {
     ///   required when `cfg.active()`, must be `None` otherwise;
     /// - `vb`: where the projection heads' variables go (the online map, e.g. `vb.pp("bevcon")`):
     ///   `ins.proj.*`, `pers.proj.*`. Nothing is created when BEVCon is off.
-    pub fn new(
-        cfg: BevconConfig,
-        detector: &dyn Detector,
-        image_channels: &[usize],
-        ema: Option<EmaTwin>,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(cfg: BevconConfig, detector: &dyn Detector, image_channels: &[usize], ema: Option<EmaTwin>, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         if !cfg.active() {
             if ema.is_some() {
-                return Err(CoreError::Config {
-                    key: "enabled".into(),
-                    message:
-                        "BEVCon is off (no module built) but an EMA twin was given: build none"
-                            .into(),
-                });
+                return Err(CoreError::Config { key: "enabled".into(), message: "BEVCon is off (no module built) but an EMA twin was given: build none".into() });
             }
-            return Ok(Self {
-                cfg,
-                ins: None,
-                pers: None,
-                ema: None,
-            });
+            return Ok(Self { cfg, ins: None, pers: None, ema: None });
         }
-        let ema = ema
-            .ok_or_else(|| CoreError::Contract("BEVCon is on but no EMA twin was given".into()))?;
+        let ema = ema.ok_or_else(|| CoreError::Contract("BEVCon is on but no EMA twin was given".into()))?;
         if (ema.momentum() - cfg.ema_momentum).abs() > 0.0 {
-            return Err(CoreError::Config {
-                key: "ema_momentum".into(),
-                message: format!(
-                    "the twin was built with m = {}, the config says {}",
-                    ema.momentum(),
-                    cfg.ema_momentum
-                ),
-            });
+            return Err(CoreError::Config { key: "ema_momentum".into(), message: format!("the twin was built with m = {}, the config says {}", ema.momentum(), cfg.ema_momentum) });
         }
         let vt = detector.view_transform();
         let ins = if cfg.builds_ins() {
-            Some(InstanceContrast::new(
-                &cfg.ins,
-                cfg.proj_dim,
-                vt.channels(),
-                vt.num_layers(),
-                vb.pp("ins"),
-            )?)
+            Some(InstanceContrast::new(&cfg.ins, cfg.proj_dim, vt.channels(), vt.num_layers(), vb.pp("ins"))?)
         } else {
             None
         };
-        let pers = if cfg.builds_pers() {
-            Some(PerspectiveContrast::new(
-                &cfg.pers,
-                cfg.proj_dim,
-                image_channels,
-                vb.pp("pers"),
-            )?)
-        } else {
-            None
-        };
-        Ok(Self {
-            cfg,
-            ins,
-            pers,
-            ema: Some(ema),
-        })
+        let pers = if cfg.builds_pers() { Some(PerspectiveContrast::new(&cfg.pers, cfg.proj_dim, image_channels, vb.pp("pers"))?) } else { None };
+        Ok(Self { cfg, ins, pers, ema: Some(ema) })
     }
 
     /// The configuration.
@@ -167,20 +123,10 @@ impl Bevcon {
     /// The training losses of a contrastive pair: view `a` is the online view (the detector's
     /// losses run on it), view `b` the EMA view. Shapes: see [`PairView`], [`DetectorInput`]
     /// (both views with the same B and N).
-    pub fn losses(
-        &self,
-        detector: &dyn Detector,
-        a: &PairView<'_>,
-        b: &PairView<'_>,
-    ) -> Result<BevconLosses> {
+    pub fn losses(&self, detector: &dyn Detector, a: &PairView<'_>, b: &PairView<'_>) -> Result<BevconLosses> {
         let ema = match (&self.ema, self.cfg.active()) {
             (Some(e), true) => e,
-            _ => {
-                return Ok(BevconLosses {
-                    terms: detector.losses(a.input, a.targets)?,
-                    logs: Vec::new(),
-                })
-            }
+            _ => return Ok(BevconLosses { terms: detector.losses(a.input, a.targets)?, logs: Vec::new() }),
         };
         let (ba, na) = a.input.current.rig.check()?;
         let (bb, nb) = b.input.current.rig.check()?;
@@ -194,8 +140,7 @@ impl Bevcon {
         let vt = detector.view_transform();
         let probes = self.ins.is_some() && vt.answers_probes();
         // Online branch: encoder + view transform + head.
-        let (feat_a, view_a) =
-            detector.lift(a.input, if probes { Some(a.targets) } else { None }, true)?;
+        let (feat_a, view_a) = detector.lift(a.input, if probes { Some(a.targets) } else { None }, true)?;
         let mut terms = detector.head().losses(&view_a, a.targets, true)?;
         let mut logs = Vec::new();
         // EMA branch: detached twin features through the shared view transform.
@@ -212,10 +157,7 @@ impl Bevcon {
             let l = ins.forward(&view_a, &view_b, a.targets, b.targets)?;
             let lam = self.cfg.lambda_in;
             for ll in &l.layers {
-                terms.push(
-                    format!("ins.l{}", ll.layer),
-                    (&ll.loss * (lam * ll.weight))?,
-                );
+                terms.push(format!("ins.l{}", ll.layer), (&ll.loss * (lam * ll.weight))?);
                 logs.push((format!("ins.raw.l{}", ll.layer), scalar(&ll.loss)?));
             }
             let raw = scalar(&l.total)?;
@@ -241,7 +183,5 @@ impl Bevcon {
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
-    Ok(t.detach()
-        .to_dtype(candle_core::DType::F64)?
-        .to_scalar::<f64>()?)
+    Ok(t.detach().to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?)
 }

@@ -39,9 +39,7 @@ impl LossTerms {
     /// The sum of all terms (a scalar). Errors when there is no term.
     pub fn total(&self) -> Result<Tensor> {
         let mut it = self.terms.iter();
-        let (_, first) = it
-            .next()
-            .ok_or_else(|| CoreError::Contract("LossTerms::total of no terms".into()))?;
+        let (_, first) = it.next().ok_or_else(|| CoreError::Contract("LossTerms::total of no terms".into()))?;
         let mut acc = first.clone();
         for (_, t) in it {
             acc = (acc + t)?;
@@ -106,12 +104,7 @@ pub trait Detector {
 
     /// Runs encoder and view transform on the current frame. Returns the features too (BEVCon's
     /// perspective contrast pools them).
-    fn lift(
-        &self,
-        input: &DetectorInput,
-        probes: Option<&[BoxTargets]>,
-        train: bool,
-    ) -> Result<(ImageFeatures, ViewOutput)> {
+    fn lift(&self, input: &DetectorInput, probes: Option<&[BoxTargets]>, train: bool) -> Result<(ImageFeatures, ViewOutput)> {
         let features = self.encoder().forward(&input.current.images, train)?;
         let history = self.history(input)?;
         let view = self.view_transform().forward(&ViewInput {

@@ -30,18 +30,12 @@ pub struct EmaTwin {
 
 impl std::fmt::Debug for EmaTwin {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("EmaTwin")
-            .field("variables", &self.names.len())
-            .field("momentum", &self.momentum)
-            .field("train_mode", &self.train_mode)
-            .finish()
+        f.debug_struct("EmaTwin").field("variables", &self.names.len()).field("momentum", &self.momentum).field("train_mode", &self.train_mode).finish()
     }
 }
 
 fn lock(m: &VarMap) -> Result<MutexGuard<'_, HashMap<String, Var>>> {
-    m.data()
-        .lock()
-        .map_err(|_| CoreError::Contract("a VarMap's lock is poisoned".into()))
+    m.data().lock().map_err(|_| CoreError::Contract("a VarMap's lock is poisoned".into()))
 }
 
 impl EmaTwin {
@@ -57,41 +51,22 @@ impl EmaTwin {
     /// - `train_mode`: the `train` flag of the twin's forwards (`ema_train_mode`).
     ///
     /// Errors when a twin variable has no online counterpart of the same shape and dtype.
-    pub fn new<E, F>(
-        online: &VarMap,
-        dtype: DType,
-        device: &Device,
-        momentum: f64,
-        train_mode: bool,
-        build: F,
-    ) -> Result<Self>
+    pub fn new<E, F>(online: &VarMap, dtype: DType, device: &Device, momentum: f64, train_mode: bool, build: F) -> Result<Self>
     where
         E: ImageEncoder + 'static,
         F: FnOnce(VarBuilder) -> Result<E>,
     {
         if !(0.0..=1.0).contains(&momentum) {
-            return Err(CoreError::Config {
-                key: "ema_momentum".into(),
-                message: format!("must be in [0, 1], got {momentum}"),
-            });
+            return Err(CoreError::Config { key: "ema_momentum".into(), message: format!("must be in [0, 1], got {momentum}") });
         }
         let ema = VarMap::new();
         let encoder = build(VarBuilder::from_varmap(&ema, dtype, device))?;
         let mut names: Vec<String> = lock(&ema)?.keys().cloned().collect();
         names.sort();
         if names.is_empty() {
-            return Err(CoreError::Contract(
-                "EmaTwin: the encoder constructor created no variable in the twin's VarMap".into(),
-            ));
+            return Err(CoreError::Contract("EmaTwin: the encoder constructor created no variable in the twin's VarMap".into()));
         }
-        let twin = Self {
-            online: online.clone(),
-            ema,
-            encoder: Box::new(encoder),
-            names,
-            momentum,
-            train_mode,
-        };
+        let twin = Self { online: online.clone(), ema, encoder: Box::new(encoder), names, momentum, train_mode };
         twin.copy_from_online()?;
         Ok(twin)
     }
@@ -111,14 +86,8 @@ impl EmaTwin {
         let online = lock(&self.online)?;
         let ema = lock(&self.ema)?;
         for name in &self.names {
-            let e = ema.get(name).ok_or_else(|| {
-                CoreError::Contract(format!("EmaTwin: `{name}` left the twin's map"))
-            })?;
-            let o = online.get(name).ok_or_else(|| {
-                CoreError::Contract(format!(
-                    "EmaTwin: twin variable `{name}` has no online counterpart"
-                ))
-            })?;
+            let e = ema.get(name).ok_or_else(|| CoreError::Contract(format!("EmaTwin: `{name}` left the twin's map")))?;
+            let o = online.get(name).ok_or_else(|| CoreError::Contract(format!("EmaTwin: twin variable `{name}` has no online counterpart")))?;
             if o.shape() != e.shape() || o.dtype() != e.dtype() {
                 return Err(CoreError::Shape {
                     what: format!("online variable `{name}`"),
@@ -127,11 +96,7 @@ impl EmaTwin {
                 });
             }
             let ov = o.as_tensor().detach();
-            let new = if m == 0.0 {
-                ov.copy()?
-            } else {
-                ((e.as_tensor().detach() * m)? + (ov * (1.0 - m))?)?
-            };
+            let new = if m == 0.0 { ov.copy()? } else { ((e.as_tensor().detach() * m)? + (ov * (1.0 - m))?)? };
             e.set(&new)?;
         }
         Ok(())
@@ -140,11 +105,7 @@ impl EmaTwin {
     /// Runs the twin on `images` (`[B, N, 3, H, W]`, detached first), returning detached
     /// features (levels `[B, N, C, H_l, W_l]`). Uses the configured train mode.
     pub fn forward(&self, images: &Tensor) -> Result<ImageFeatures> {
-        crate::error::expect_dims(
-            images,
-            "EmaTwin::forward images",
-            &[usize::MAX, usize::MAX, 3, usize::MAX, usize::MAX],
-        )?;
+        crate::error::expect_dims(images, "EmaTwin::forward images", &[usize::MAX, usize::MAX, 3, usize::MAX, usize::MAX])?;
         let mut f = self.encoder.forward(&images.detach(), self.train_mode)?;
         f.check()?;
         for l in f.levels.iter_mut() {
@@ -175,9 +136,7 @@ impl EmaTwin {
         let ema = lock(&self.ema)?;
         let mut out = HashMap::with_capacity(self.names.len());
         for name in &self.names {
-            let v = ema.get(name).ok_or_else(|| {
-                CoreError::Contract(format!("EmaTwin: `{name}` left the twin's map"))
-            })?;
+            let v = ema.get(name).ok_or_else(|| CoreError::Contract(format!("EmaTwin: `{name}` left the twin's map")))?;
             out.insert(name.clone(), v.as_tensor().detach().copy()?);
         }
         Ok(out)
@@ -188,39 +147,20 @@ impl EmaTwin {
     /// an error too.
     pub fn load_named(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         let ema = lock(&self.ema)?;
-        let mut missing: Vec<&str> = self
-            .names
-            .iter()
-            .filter(|n| !tensors.contains_key(*n))
-            .map(|n| n.as_str())
-            .collect();
-        let mut extra: Vec<&str> = tensors
-            .keys()
-            .filter(|k| !ema.contains_key(*k))
-            .map(|k| k.as_str())
-            .collect();
+        let mut missing: Vec<&str> = self.names.iter().filter(|n| !tensors.contains_key(*n)).map(|n| n.as_str()).collect();
+        let mut extra: Vec<&str> = tensors.keys().filter(|k| !ema.contains_key(*k)).map(|k| k.as_str()).collect();
         if !missing.is_empty() || !extra.is_empty() {
             missing.sort_unstable();
             extra.sort_unstable();
-            return Err(CoreError::Contract(format!(
-                "EmaTwin::load_named: missing {missing:?}, unexpected {extra:?}"
-            )));
+            return Err(CoreError::Contract(format!("EmaTwin::load_named: missing {missing:?}, unexpected {extra:?}")));
         }
         for name in &self.names {
             let (v, t) = match (ema.get(name), tensors.get(name)) {
                 (Some(v), Some(t)) => (v, t),
-                _ => {
-                    return Err(CoreError::Contract(format!(
-                        "EmaTwin::load_named: `{name}` vanished"
-                    )))
-                }
+                _ => return Err(CoreError::Contract(format!("EmaTwin::load_named: `{name}` vanished"))),
             };
             if t.dims() != v.dims() {
-                return Err(CoreError::Shape {
-                    what: format!("EMA checkpoint `{name}`"),
-                    expected: format!("{:?}", v.dims()),
-                    got: format!("{:?}", t.dims()),
-                });
+                return Err(CoreError::Shape { what: format!("EMA checkpoint `{name}`"), expected: format!("{:?}", v.dims()), got: format!("{:?}", t.dims()) });
             }
             v.set(&t.detach().to_dtype(v.dtype())?.to_device(v.device())?)?;
         }

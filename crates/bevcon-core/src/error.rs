@@ -39,31 +39,15 @@ pub type Result<T, E = CoreError> = std::result::Result<T, E>;
 /// Checks that `t` has exactly `dims` (use `usize::MAX` for "any") and names it otherwise.
 pub fn expect_dims(t: &candle_core::Tensor, what: &str, dims: &[usize]) -> Result<()> {
     let got = t.dims();
-    let ok = got.len() == dims.len()
-        && got
-            .iter()
-            .zip(dims)
-            .all(|(g, d)| *d == usize::MAX || g == d);
+    let ok = got.len() == dims.len() && got.iter().zip(dims).all(|(g, d)| *d == usize::MAX || g == d);
     if ok {
         Ok(())
     } else {
         let show = |d: &[usize]| {
-            let parts: Vec<String> = d
-                .iter()
-                .map(|x| {
-                    if *x == usize::MAX {
-                        "_".to_string()
-                    } else {
-                        x.to_string()
-                    }
-                })
-                .collect();
+            let parts: Vec<String> =
+                d.iter().map(|x| if *x == usize::MAX { "_".to_string() } else { x.to_string() }).collect();
             format!("[{}]", parts.join(", "))
         };
-        Err(CoreError::Shape {
-            what: what.to_string(),
-            expected: show(dims),
-            got: show(got),
-        })
+        Err(CoreError::Shape { what: what.to_string(), expected: show(dims), got: show(got) })
     }
 }

@@ -43,20 +43,9 @@ impl BevFootprint {
     /// From a `[cx, cy, cz, w, l, h, yaw, vx, vy]` row of [`BoxTargets::boxes`].
     pub fn from_row(sample: usize, row: &[f32]) -> Result<Self> {
         if row.len() < 7 {
-            return Err(CoreError::Shape {
-                what: "box row".into(),
-                expected: "[cx, cy, cz, w, l, h, yaw, ...]".into(),
-                got: format!("{} values", row.len()),
-            });
+            return Err(CoreError::Shape { what: "box row".into(), expected: "[cx, cy, cz, w, l, h, yaw, ...]".into(), got: format!("{} values", row.len()) });
         }
-        Ok(Self {
-            sample,
-            cx: row[0] as f64,
-            cy: row[1] as f64,
-            width: row[3] as f64,
-            length: row[4] as f64,
-            yaw: row[6] as f64,
-        })
+        Ok(Self { sample, cx: row[0] as f64, cy: row[1] as f64, width: row[3] as f64, length: row[4] as f64, yaw: row[6] as f64 })
     }
 
     /// The footprint of every box of every sample, `out[s][i]` for box i of sample s.
@@ -64,16 +53,8 @@ impl BevFootprint {
         let mut out = Vec::with_capacity(targets.len());
         for (s, t) in targets.iter().enumerate() {
             t.check()?;
-            let rows: Vec<Vec<f32>> = if t.is_empty() {
-                Vec::new()
-            } else {
-                t.boxes.detach().to_dtype(DType::F32)?.to_vec2()?
-            };
-            out.push(
-                rows.iter()
-                    .map(|r| BevFootprint::from_row(s, r))
-                    .collect::<Result<Vec<_>>>()?,
-            );
+            let rows: Vec<Vec<f32>> = if t.is_empty() { Vec::new() } else { t.boxes.detach().to_dtype(DType::F32)?.to_vec2()? };
+            out.push(rows.iter().map(|r| BevFootprint::from_row(s, r)).collect::<Result<Vec<_>>>()?);
         }
         Ok(out)
     }
@@ -83,19 +64,13 @@ impl BevFootprint {
     pub fn corners(&self) -> [(f64, f64); 4] {
         let (s, c) = self.yaw.sin_cos();
         let (hl, hw) = (self.length / 2.0, self.width / 2.0);
-        [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)]
-            .map(|(x, y)| (self.cx + c * x - s * y, self.cy + s * x + c * y))
+        [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)].map(|(x, y)| (self.cx + c * x - s * y, self.cy + s * x + c * y))
     }
 
     /// The axis-aligned rectangle enclosing the footprint, in continuous grid coordinates
     /// `[col1, row1, col2, row2]` (cell centres at `k + 0.5`, [`BevGrid::to_cell`]).
     pub fn enclosing_cells(&self, grid: &BevGrid) -> [f64; 4] {
-        let mut r = [
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        ];
+        let mut r = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
         for (x, y) in self.corners() {
             let (c, w) = grid.to_cell(x, y);
             r[0] = r[0].min(c);
@@ -117,36 +92,18 @@ impl BevFootprint {
 /// exactly; RoI Align runs with `aligned = true` and spatial scale 1 on those continuous cell
 /// coordinates (so cell k's centre is pixel k). `center` samples bilinearly at the box centre
 /// (zero outside the map). Differentiable in `map`.
-pub fn pool_bev(
-    map: &Tensor,
-    grid: &BevGrid,
-    boxes: &[BevFootprint],
-    cfg: &InstanceConfig,
-) -> Result<Tensor> {
-    expect_dims(
-        map,
-        "pool_bev map",
-        &[usize::MAX, usize::MAX, grid.h, grid.w],
-    )?;
+pub fn pool_bev(map: &Tensor, grid: &BevGrid, boxes: &[BevFootprint], cfg: &InstanceConfig) -> Result<Tensor> {
+    expect_dims(map, "pool_bev map", &[usize::MAX, usize::MAX, grid.h, grid.w])?;
     let (b, c) = (map.dim(0)?, map.dim(1)?);
     if let Some(bad) = boxes.iter().find(|x| x.sample >= b) {
-        return Err(CoreError::Contract(format!(
-            "pool_bev: box of sample {} but the map has batch {b}",
-            bad.sample
-        )));
+        return Err(CoreError::Contract(format!("pool_bev: box of sample {} but the map has batch {b}", bad.sample)));
     }
     let m = boxes.len();
     let (dev, dt) = (map.device(), map.dtype());
     if m == 0 {
         return Ok(Tensor::zeros((0, c), dt, dev)?);
     }
-    let roi_cfg = RoiAlignConfig {
-        output_size: (cfg.roi_size, cfg.roi_size),
-        spatial_scale: 1.0,
-        sampling_ratio: cfg.sampling_ratio,
-        aligned: true,
-        clockwise: false,
-    };
+    let roi_cfg = RoiAlignConfig { output_size: (cfg.roi_size, cfg.roi_size), spatial_scale: 1.0, sampling_ratio: cfg.sampling_ratio, aligned: true, clockwise: false };
     match cfg.pool {
         PoolKind::RoiAlign => {
             let mut rois = Vec::with_capacity(m * 5);
@@ -170,14 +127,7 @@ pub fn pool_bev(
             for bx in boxes {
                 let (col, row) = grid.to_cell(bx.cx, bx.cy);
                 // Box-frame x (the length, along the heading) is the RoI's w.
-                rois.extend_from_slice(&[
-                    bx.sample as f64,
-                    col,
-                    row,
-                    bx.length / dx,
-                    bx.width / dy,
-                    bx.yaw,
-                ]);
+                rois.extend_from_slice(&[bx.sample as f64, col, row, bx.length / dx, bx.width / dy, bx.yaw]);
             }
             let rois = Tensor::from_vec(rois, (m, 6), dev)?.to_dtype(dt)?;
             let pooled = roi_align_rotated(map, &rois, &roi_cfg)?;
@@ -194,32 +144,12 @@ pub fn pool_bev(
                 ys.push(row - 0.5);
                 base.push((bx.sample * h * w) as f64);
             }
-            let idx_dt = if b * h * w >= (1 << 24) {
-                DType::F64
-            } else {
-                dt
-            };
+            let idx_dt = if b * h * w >= (1 << 24) { DType::F64 } else { dt };
             let x = Tensor::from_vec(xs, m, dev)?.to_dtype(dt)?;
             let y = Tensor::from_vec(ys, m, dev)?.to_dtype(dt)?;
             let base = Tensor::from_vec(base, m, dev)?.to_dtype(idx_dt)?;
-            let table = map
-                .permute((0, 2, 3, 1))?
-                .contiguous()?
-                .reshape((b * h * w, c))?;
-            Ok(gather_bilinear(
-                &table,
-                &x,
-                &y,
-                &base,
-                MapGeom {
-                    h,
-                    w,
-                    row_stride: 1,
-                },
-                OutOfBounds::Zeros,
-                None,
-                DEFAULT_CHUNK,
-            )?)
+            let table = map.permute((0, 2, 3, 1))?.contiguous()?.reshape((b * h * w, c))?;
+            Ok(gather_bilinear(&table, &x, &y, &base, MapGeom { h, w, row_stride: 1 }, OutOfBounds::Zeros, None, DEFAULT_CHUNK)?)
         }
     }
 }
@@ -242,11 +172,7 @@ pub struct InstancePair {
 /// the batch sizes differ or an id repeats within one sample of one view.
 pub fn match_instances(online: &[BoxTargets], target: &[BoxTargets]) -> Result<Vec<InstancePair>> {
     if online.len() != target.len() {
-        return Err(CoreError::Contract(format!(
-            "match_instances: {} online samples but {} target samples",
-            online.len(),
-            target.len()
-        )));
+        return Err(CoreError::Contract(format!("match_instances: {} online samples but {} target samples", online.len(), target.len())));
     }
     let mut pairs = Vec::new();
     for (s, (a, b)) in online.iter().zip(target).enumerate() {
@@ -255,25 +181,16 @@ pub fn match_instances(online: &[BoxTargets], target: &[BoxTargets]) -> Result<V
         let mut by_id = std::collections::HashMap::with_capacity(b.len());
         for (j, id) in b.instance_ids.iter().enumerate() {
             if by_id.insert(*id, j).is_some() {
-                return Err(CoreError::Contract(format!(
-                    "match_instances: instance id {id} repeats in sample {s} of the target view"
-                )));
+                return Err(CoreError::Contract(format!("match_instances: instance id {id} repeats in sample {s} of the target view")));
             }
         }
         let mut seen = std::collections::HashSet::with_capacity(a.len());
         for (i, id) in a.instance_ids.iter().enumerate() {
             if !seen.insert(*id) {
-                return Err(CoreError::Contract(format!(
-                    "match_instances: instance id {id} repeats in sample {s} of the online view"
-                )));
+                return Err(CoreError::Contract(format!("match_instances: instance id {id} repeats in sample {s} of the online view")));
             }
             if let Some(&j) = by_id.get(id) {
-                pairs.push(InstancePair {
-                    sample: s,
-                    online: i,
-                    target: j,
-                    instance_id: *id,
-                });
+                pairs.push(InstancePair { sample: s, online: i, target: j, instance_id: *id });
             }
         }
     }
@@ -332,47 +249,23 @@ pub struct InstanceContrast {
 impl InstanceContrast {
     /// Builds the module for a representation of `n_layers` layers of `channels` channels
     /// (`ViewTransform::num_layers`, `ViewTransform::channels`), projecting to `proj_dim`.
-    pub fn new(
-        cfg: &InstanceConfig,
-        proj_dim: usize,
-        channels: usize,
-        n_layers: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(cfg: &InstanceConfig, proj_dim: usize, channels: usize, n_layers: usize, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         if n_layers == 0 || channels == 0 {
-            return Err(CoreError::Contract(format!(
-                "InstanceContrast: the representation has {n_layers} layers of {channels} channels"
-            )));
+            return Err(CoreError::Contract(format!("InstanceContrast: the representation has {n_layers} layers of {channels} channels")));
         }
         let (used, weights) = if cfg.multi_layer {
-            (
-                (0..n_layers).collect::<Vec<_>>(),
-                layer_weights(cfg.layer_weighting, cfg.epsilon, n_layers),
-            )
+            ((0..n_layers).collect::<Vec<_>>(), layer_weights(cfg.layer_weighting, cfg.epsilon, n_layers))
         } else {
             (vec![n_layers - 1], vec![1.0])
         };
-        let pc = ProjectionConfig {
-            in_dim: channels,
-            hidden: cfg.proj_hidden.unwrap_or(channels),
-            out_dim: proj_dim,
-        };
+        let pc = ProjectionConfig { in_dim: channels, hidden: cfg.proj_hidden.unwrap_or(channels), out_dim: proj_dim };
         let heads = if cfg.share_proj {
             vec![ProjectionHead::new(pc, vb.pp("proj"))?]
         } else {
-            used.iter()
-                .map(|l| ProjectionHead::new(pc, vb.pp(format!("proj.l{l}"))))
-                .collect::<Result<Vec<_>>>()?
+            used.iter().map(|l| ProjectionHead::new(pc, vb.pp(format!("proj.l{l}")))).collect::<Result<Vec<_>>>()?
         };
-        Ok(Self {
-            cfg: cfg.clone(),
-            channels,
-            n_layers,
-            used,
-            weights,
-            heads,
-        })
+        Ok(Self { cfg: cfg.clone(), channels, n_layers, used, weights, heads })
     }
 
     /// The configuration.
@@ -390,9 +283,7 @@ impl InstanceContrast {
     /// The projection head applied to the k-th contrasted layer.
     pub fn head(&self, k: usize) -> Result<&ProjectionHead> {
         let i = if self.cfg.share_proj { 0 } else { k };
-        self.heads
-            .get(i)
-            .ok_or_else(|| CoreError::Contract(format!("InstanceContrast: no head {k}")))
+        self.heads.get(i).ok_or_else(|| CoreError::Contract(format!("InstanceContrast: no head {k}")))
     }
 
     /// `L_in` of a batch.
@@ -404,20 +295,10 @@ impl InstanceContrast {
     ///
     /// Returns `L_in = sum_l w_l L_in^l` and the per-layer terms. With no object in both views
     /// (or no frame with 2), every term is a zero that still has a graph.
-    pub fn forward(
-        &self,
-        online: &ViewOutput,
-        target: &ViewOutput,
-        targets_online: &[BoxTargets],
-        targets_target: &[BoxTargets],
-    ) -> Result<InstanceLoss> {
+    pub fn forward(&self, online: &ViewOutput, target: &ViewOutput, targets_online: &[BoxTargets], targets_target: &[BoxTargets]) -> Result<InstanceLoss> {
         for (what, v) in [("online", online), ("target", target)] {
             if v.num_layers() != self.n_layers {
-                return Err(CoreError::Contract(format!(
-                    "InstanceContrast: the {what} representation has {} layers, expected {}",
-                    v.num_layers(),
-                    self.n_layers
-                )));
+                return Err(CoreError::Contract(format!("InstanceContrast: the {what} representation has {} layers, expected {}", v.num_layers(), self.n_layers)));
             }
         }
         let pairs = match_instances(targets_online, targets_target)?;
@@ -437,11 +318,7 @@ impl InstanceContrast {
             } else {
                 let fa = self.features(online, l, targets_online, &fp_a, &sel_a)?;
                 let fb = self.features(target, l, targets_target, &fp_b, &sel_b)?;
-                let fb = if self.cfg.target_grad {
-                    fb
-                } else {
-                    fb.detach()
-                };
+                let fb = if self.cfg.target_grad { fb } else { fb.detach() };
                 let head = self.head(k)?;
                 let za = l2_normalize(&head.forward(&fa)?, 1e-12)?;
                 let zb = l2_normalize(&head.forward(&fb)?, 1e-12)?;
@@ -452,38 +329,18 @@ impl InstanceContrast {
                 None => weighted,
                 Some(t) => (t + weighted)?,
             });
-            layers.push(LayerLoss {
-                layer: l,
-                weight: w,
-                loss,
-            });
+            layers.push(LayerLoss { layer: l, weight: w, loss });
         }
-        let total = total
-            .ok_or_else(|| CoreError::Contract("InstanceContrast: no contrasted layer".into()))?;
-        Ok(InstanceLoss {
-            total,
-            layers,
-            pairs: pairs.len(),
-        })
+        let total = total.ok_or_else(|| CoreError::Contract("InstanceContrast: no contrasted layer".into()))?;
+        Ok(InstanceLoss { total, layers, pairs: pairs.len() })
     }
 
     /// `[M, C]` features of the selected boxes (`(sample, row)` in pair order) at layer `l`.
-    fn features(
-        &self,
-        out: &ViewOutput,
-        l: usize,
-        targets: &[BoxTargets],
-        fps: &[Vec<BevFootprint>],
-        sel: &[(usize, usize)],
-    ) -> Result<Tensor> {
+    fn features(&self, out: &ViewOutput, l: usize, targets: &[BoxTargets], fps: &[Vec<BevFootprint>], sel: &[(usize, usize)]) -> Result<Tensor> {
         let f = match &out.repr {
             SceneRepr::Dense(DenseBev { layers, grid }) => {
                 let map = &layers[l];
-                expect_dims(
-                    map,
-                    &format!("DenseBev layer {l}"),
-                    &[targets.len(), self.channels, grid.h, grid.w],
-                )?;
+                expect_dims(map, &format!("DenseBev layer {l}"), &[targets.len(), self.channels, grid.h, grid.w])?;
                 let boxes: Vec<BevFootprint> = sel.iter().map(|&(s, i)| fps[s][i]).collect();
                 pool_bev(map, grid, &boxes, &self.cfg)?
             }
@@ -491,15 +348,9 @@ impl InstanceContrast {
                 let pf = out.probe_features.as_ref().ok_or_else(|| {
                     CoreError::Contract("InstanceContrast: a sparse representation without probe_features (the family must answer the probes)".into())
                 })?;
-                let per_sample = pf.get(l).ok_or_else(|| {
-                    CoreError::Contract(format!("probe_features has no layer {l}"))
-                })?;
+                let per_sample = pf.get(l).ok_or_else(|| CoreError::Contract(format!("probe_features has no layer {l}")))?;
                 if per_sample.len() != targets.len() {
-                    return Err(CoreError::Contract(format!(
-                        "probe_features layer {l}: {} samples, expected {}",
-                        per_sample.len(),
-                        targets.len()
-                    )));
+                    return Err(CoreError::Contract(format!("probe_features layer {l}: {} samples, expected {}", per_sample.len(), targets.len())));
                 }
                 let mut parts = Vec::new();
                 let mut start = 0;
@@ -510,11 +361,7 @@ impl InstanceContrast {
                         end += 1;
                     }
                     let t = &per_sample[s];
-                    expect_dims(
-                        t,
-                        &format!("probe_features[{l}][{s}]"),
-                        &[targets[s].len(), self.channels],
-                    )?;
+                    expect_dims(t, &format!("probe_features[{l}][{s}]"), &[targets[s].len(), self.channels])?;
                     let rows: Vec<u32> = sel[start..end].iter().map(|&(_, i)| i as u32).collect();
                     let idx = Tensor::from_vec(rows, end - start, t.device())?;
                     parts.push(t.index_select(&idx, 0)?);
@@ -533,6 +380,5 @@ fn layer_tensor(v: &ViewOutput, l: usize) -> Result<Tensor> {
         SceneRepr::Dense(d) => d.layers.get(l),
         SceneRepr::Sparse(s) => s.features.get(l),
     };
-    t.cloned()
-        .ok_or_else(|| CoreError::Contract(format!("representation has no layer {l}")))
+    t.cloned().ok_or_else(|| CoreError::Contract(format!("representation has no layer {l}")))
 }

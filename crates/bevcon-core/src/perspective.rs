@@ -43,14 +43,8 @@ pub struct RegionPair {
 pub fn match_regions(online: &[Box2d], target: &[Box2d]) -> Result<Vec<RegionPair>> {
     let mut by_key = HashMap::with_capacity(target.len());
     for b in target {
-        if by_key
-            .insert((b.sample, b.camera, b.instance_id), b.rect)
-            .is_some()
-        {
-            return Err(CoreError::Contract(format!(
-                "match_regions: (sample {}, camera {}, id {}) repeats in the target view",
-                b.sample, b.camera, b.instance_id
-            )));
+        if by_key.insert((b.sample, b.camera, b.instance_id), b.rect).is_some() {
+            return Err(CoreError::Contract(format!("match_regions: (sample {}, camera {}, id {}) repeats in the target view", b.sample, b.camera, b.instance_id)));
         }
     }
     let mut seen = HashSet::with_capacity(online.len());
@@ -58,19 +52,10 @@ pub fn match_regions(online: &[Box2d], target: &[Box2d]) -> Result<Vec<RegionPai
     for a in online {
         let key = (a.sample, a.camera, a.instance_id);
         if !seen.insert(key) {
-            return Err(CoreError::Contract(format!(
-                "match_regions: (sample {}, camera {}, id {}) repeats in the online view",
-                a.sample, a.camera, a.instance_id
-            )));
+            return Err(CoreError::Contract(format!("match_regions: (sample {}, camera {}, id {}) repeats in the online view", a.sample, a.camera, a.instance_id)));
         }
         if let Some(r) = by_key.get(&key) {
-            pairs.push(RegionPair {
-                sample: a.sample,
-                camera: a.camera,
-                instance_id: a.instance_id,
-                online: a.rect,
-                target: *r,
-            });
+            pairs.push(RegionPair { sample: a.sample, camera: a.camera, instance_id: a.instance_id, online: a.rect, target: *r });
         }
     }
     Ok(pairs)
@@ -82,12 +67,7 @@ pub fn shrink_rect(rect: [f32; 4], gamma: f64) -> [f32; 4] {
     let [x1, y1, x2, y2] = rect.map(|v| v as f64);
     let (cx, cy) = ((x1 + x2) / 2.0, (y1 + y2) / 2.0);
     let (hw, hh) = ((x2 - x1) * gamma / 2.0, (y2 - y1) * gamma / 2.0);
-    [
-        (cx - hw) as f32,
-        (cy - hh) as f32,
-        (cx + hw) as f32,
-        (cy + hh) as f32,
-    ]
+    [(cx - hw) as f32, (cy - hh) as f32, (cx + hw) as f32, (cy + hh) as f32]
 }
 
 /// RoI Align of 2D boxes on one neck level, averaged to one C-vector per box.
@@ -99,22 +79,10 @@ pub fn shrink_rect(rect: [f32; 4], gamma: f64) -> [f32; 4] {
 ///
 /// RoI Align with `aligned = true`, output `roi_size x roi_size`, `sampling_ratio`. Returns
 /// `[M, C]`. Differentiable in `level`.
-pub fn pool_regions(
-    level: &Tensor,
-    stride: usize,
-    regions: &[(usize, usize, [f32; 4])],
-    roi_size: usize,
-    sampling_ratio: i32,
-) -> Result<Tensor> {
+pub fn pool_regions(level: &Tensor, stride: usize, regions: &[(usize, usize, [f32; 4])], roi_size: usize, sampling_ratio: i32) -> Result<Tensor> {
     let (b, n, c, h, w) = match level.dims() {
         [b, n, c, h, w] => (*b, *n, *c, *h, *w),
-        d => {
-            return Err(CoreError::Shape {
-                what: "pool_regions level".into(),
-                expected: "[B, N, C, H, W]".into(),
-                got: format!("{d:?}"),
-            })
-        }
+        d => return Err(CoreError::Shape { what: "pool_regions level".into(), expected: "[B, N, C, H, W]".into(), got: format!("{d:?}") }),
     };
     if stride == 0 {
         return Err(CoreError::Contract("pool_regions: stride 0".into()));
@@ -128,23 +96,11 @@ pub fn pool_regions(
         if s >= b || cam >= n {
             return Err(CoreError::Contract(format!("pool_regions: box of sample {s}, camera {cam}, but the features have B = {b}, N = {n}")));
         }
-        rois.extend_from_slice(&[
-            (s * n + cam) as f64,
-            r[0] as f64,
-            r[1] as f64,
-            r[2] as f64,
-            r[3] as f64,
-        ]);
+        rois.extend_from_slice(&[(s * n + cam) as f64, r[0] as f64, r[1] as f64, r[2] as f64, r[3] as f64]);
     }
     let rois = Tensor::from_vec(rois, (m, 5), level.device())?.to_dtype(level.dtype())?;
     let flat = level.reshape((b * n, c, h, w))?;
-    let cfg = RoiAlignConfig {
-        output_size: (roi_size, roi_size),
-        spatial_scale: 1.0 / stride as f64,
-        sampling_ratio,
-        aligned: true,
-        clockwise: false,
-    };
+    let cfg = RoiAlignConfig { output_size: (roi_size, roi_size), spatial_scale: 1.0 / stride as f64, sampling_ratio, aligned: true, clockwise: false };
     Ok(roi_align(&flat, &rois, &cfg)?.mean(3)?.mean(2)?)
 }
 
@@ -174,72 +130,32 @@ pub struct PerspectiveContrast {
 impl PerspectiveContrast {
     /// Builds the module for a neck with `level_channels[j]` channels at level j, contrasting
     /// `pers.levels` (all by default), projecting to `proj_dim`.
-    pub fn new(
-        cfg: &PerspectiveConfig,
-        proj_dim: usize,
-        level_channels: &[usize],
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(cfg: &PerspectiveConfig, proj_dim: usize, level_channels: &[usize], vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         if level_channels.is_empty() {
-            return Err(CoreError::Contract(
-                "PerspectiveContrast: the neck has no level".into(),
-            ));
+            return Err(CoreError::Contract("PerspectiveContrast: the neck has no level".into()));
         }
-        let levels: Vec<usize> = cfg
-            .levels
-            .clone()
-            .unwrap_or_else(|| (0..level_channels.len()).collect());
+        let levels: Vec<usize> = cfg.levels.clone().unwrap_or_else(|| (0..level_channels.len()).collect());
         if let Some(bad) = levels.iter().find(|&&l| l >= level_channels.len()) {
-            return Err(CoreError::Config {
-                key: "pers.levels".into(),
-                message: format!(
-                    "level {bad} but the neck has {} levels",
-                    level_channels.len()
-                ),
-            });
+            return Err(CoreError::Config { key: "pers.levels".into(), message: format!("level {bad} but the neck has {} levels", level_channels.len()) });
         }
         let hidden = |c: usize| cfg.proj_hidden.unwrap_or(c);
         let heads = if cfg.share_proj {
             let c = level_channels[levels[0]];
             if levels.iter().any(|&l| level_channels[l] != c) {
-                return Err(CoreError::Config {
-                    key: "pers.share_proj".into(),
-                    message: format!(
-                        "a shared head needs equal channels, the levels have {level_channels:?}"
-                    ),
-                });
+                return Err(CoreError::Config { key: "pers.share_proj".into(), message: format!("a shared head needs equal channels, the levels have {level_channels:?}") });
             }
-            vec![ProjectionHead::new(
-                ProjectionConfig {
-                    in_dim: c,
-                    hidden: hidden(c),
-                    out_dim: proj_dim,
-                },
-                vb.pp("proj"),
-            )?]
+            vec![ProjectionHead::new(ProjectionConfig { in_dim: c, hidden: hidden(c), out_dim: proj_dim }, vb.pp("proj"))?]
         } else {
             levels
                 .iter()
                 .map(|&l| {
                     let c = level_channels[l];
-                    ProjectionHead::new(
-                        ProjectionConfig {
-                            in_dim: c,
-                            hidden: hidden(c),
-                            out_dim: proj_dim,
-                        },
-                        vb.pp(format!("proj.p{l}")),
-                    )
+                    ProjectionHead::new(ProjectionConfig { in_dim: c, hidden: hidden(c), out_dim: proj_dim }, vb.pp(format!("proj.p{l}")))
                 })
                 .collect::<Result<Vec<_>>>()?
         };
-        Ok(Self {
-            cfg: cfg.clone(),
-            level_channels: level_channels.to_vec(),
-            levels,
-            heads,
-        })
+        Ok(Self { cfg: cfg.clone(), level_channels: level_channels.to_vec(), levels, heads })
     }
 
     /// The configuration.
@@ -253,9 +169,7 @@ impl PerspectiveContrast {
     /// The projection head of the k-th contrasted level.
     pub fn head(&self, k: usize) -> Result<&ProjectionHead> {
         let i = if self.cfg.share_proj { 0 } else { k };
-        self.heads
-            .get(i)
-            .ok_or_else(|| CoreError::Contract(format!("PerspectiveContrast: no head {k}")))
+        self.heads.get(i).ok_or_else(|| CoreError::Contract(format!("PerspectiveContrast: no head {k}")))
     }
 
     /// `L_pers` of a batch.
@@ -266,30 +180,17 @@ impl PerspectiveContrast {
     ///
     /// Returns the mean over the contrasted levels and each level's loss; with no pair, zeros
     /// that still have a graph.
-    pub fn forward(
-        &self,
-        online: &ImageFeatures,
-        target: &ImageFeatures,
-        boxes_online: &[Box2d],
-        boxes_target: &[Box2d],
-    ) -> Result<PerspectiveLoss> {
+    pub fn forward(&self, online: &ImageFeatures, target: &ImageFeatures, boxes_online: &[Box2d], boxes_target: &[Box2d]) -> Result<PerspectiveLoss> {
         let (b, n) = online.check()?;
         let (bt, nt) = target.check()?;
-        if (b, n) != (bt, nt)
-            || online.levels.len() != target.levels.len()
-            || online.strides != target.strides
-        {
+        if (b, n) != (bt, nt) || online.levels.len() != target.levels.len() || online.strides != target.strides {
             return Err(CoreError::Contract(format!(
                 "PerspectiveContrast: online features (B {b}, N {n}, strides {:?}) and target features (B {bt}, N {nt}, strides {:?}) differ",
                 online.strides, target.strides
             )));
         }
         if online.levels.len() != self.level_channels.len() {
-            return Err(CoreError::Contract(format!(
-                "PerspectiveContrast: {} levels, built for {}",
-                online.levels.len(),
-                self.level_channels.len()
-            )));
+            return Err(CoreError::Contract(format!("PerspectiveContrast: {} levels, built for {}", online.levels.len(), self.level_channels.len())));
         }
         for (j, (a, t)) in online.levels.iter().zip(&target.levels).enumerate() {
             if a.dims() != t.dims() || a.dim(2)? != self.level_channels[j] {
@@ -302,14 +203,8 @@ impl PerspectiveContrast {
         }
         let pairs = match_regions(boxes_online, boxes_target)?;
         let scale = self.cfg.scale();
-        let reg_a: Vec<(usize, usize, [f32; 4])> = pairs
-            .iter()
-            .map(|p| (p.sample, p.camera, shrink_rect(p.online, scale)))
-            .collect();
-        let reg_b: Vec<(usize, usize, [f32; 4])> = pairs
-            .iter()
-            .map(|p| (p.sample, p.camera, shrink_rect(p.target, scale)))
-            .collect();
+        let reg_a: Vec<(usize, usize, [f32; 4])> = pairs.iter().map(|p| (p.sample, p.camera, shrink_rect(p.online, scale))).collect();
+        let reg_b: Vec<(usize, usize, [f32; 4])> = pairs.iter().map(|p| (p.sample, p.camera, shrink_rect(p.target, scale))).collect();
         let frame_ids: Vec<u32> = pairs.iter().map(|p| p.sample as u32).collect();
         let ccfg = self.cfg.contrastive();
         let mut levels = Vec::with_capacity(self.levels.len());
@@ -320,20 +215,8 @@ impl PerspectiveContrast {
                 graph_zero(&[pa, pb])?
             } else {
                 let stride = online.strides[j];
-                let fa = pool_regions(
-                    pa,
-                    stride,
-                    &reg_a,
-                    self.cfg.roi_size,
-                    self.cfg.sampling_ratio,
-                )?;
-                let fb = pool_regions(
-                    pb,
-                    stride,
-                    &reg_b,
-                    self.cfg.roi_size,
-                    self.cfg.sampling_ratio,
-                )?;
+                let fa = pool_regions(pa, stride, &reg_a, self.cfg.roi_size, self.cfg.sampling_ratio)?;
+                let fb = pool_regions(pb, stride, &reg_b, self.cfg.roi_size, self.cfg.sampling_ratio)?;
                 let head = self.head(k)?;
                 let za = l2_normalize(&head.forward(&fa)?, 1e-12)?;
                 let zb = l2_normalize(&head.forward(&fb)?, 1e-12)?;
@@ -345,14 +228,8 @@ impl PerspectiveContrast {
             });
             levels.push((j, loss));
         }
-        let sum = sum.ok_or_else(|| {
-            CoreError::Contract("PerspectiveContrast: no contrasted level".into())
-        })?;
+        let sum = sum.ok_or_else(|| CoreError::Contract("PerspectiveContrast: no contrasted level".into()))?;
         let total = (sum / self.levels.len() as f64)?;
-        Ok(PerspectiveLoss {
-            total,
-            levels,
-            pairs: pairs.len(),
-        })
+        Ok(PerspectiveLoss { total, levels, pairs: pairs.len() })
     }
 }

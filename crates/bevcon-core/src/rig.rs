@@ -33,11 +33,7 @@ impl CameraRig {
             [b, n, 4, 4] => (*b, *n),
             _ => (0, 0),
         };
-        expect_dims(
-            &self.bev_to_img,
-            "CameraRig::bev_to_img",
-            &[usize::MAX, usize::MAX, 4, 4],
-        )?;
+        expect_dims(&self.bev_to_img, "CameraRig::bev_to_img", &[usize::MAX, usize::MAX, 4, 4])?;
         expect_dims(&self.intrinsics, "CameraRig::intrinsics", &[b, n, 3, 3])?;
         expect_dims(&self.cam_to_bev, "CameraRig::cam_to_bev", &[b, n, 4, 4])?;
         expect_dims(&self.img_aug, "CameraRig::img_aug", &[b, n, 3, 3])?;

@@ -44,11 +44,7 @@ impl ImageFeatures {
             }
         };
         for (i, l) in self.levels.iter().enumerate() {
-            expect_dims(
-                l,
-                &format!("ImageFeatures level {i}"),
-                &[b, n, usize::MAX, usize::MAX, usize::MAX],
-            )?;
+            expect_dims(l, &format!("ImageFeatures level {i}"), &[b, n, usize::MAX, usize::MAX, usize::MAX])?;
         }
         Ok((b, n))
     }

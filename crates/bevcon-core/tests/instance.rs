@@ -4,9 +4,7 @@
 mod fixtures;
 
 use bevcon_core::bevcon::config::{InstanceConfig, LayerWeighting, PoolKind};
-use bevcon_core::instance::{
-    layer_weights, match_instances, pool_bev, BevFootprint, InstanceContrast,
-};
+use bevcon_core::instance::{layer_weights, match_instances, pool_bev, BevFootprint, InstanceContrast};
 use bevcon_core::rig::BevGrid;
 use bevcon_core::view::{DenseBev, SceneRepr, ViewOutput};
 use bevcon_layers::contrastive::{ContrastForm, Negatives};
@@ -15,33 +13,16 @@ use candle_nn::{VarBuilder, VarMap};
 use fixtures::{targets, uniform};
 
 fn fp(sample: usize, cx: f64, cy: f64, length: f64, width: f64, yaw: f64) -> BevFootprint {
-    BevFootprint {
-        sample,
-        cx,
-        cy,
-        length,
-        width,
-        yaw,
-    }
+    BevFootprint { sample, cx, cy, length, width, yaw }
 }
 
 fn cfg(pool: PoolKind) -> InstanceConfig {
-    InstanceConfig {
-        pool,
-        ..InstanceConfig::default()
-    }
+    InstanceConfig { pool, ..InstanceConfig::default() }
 }
 
 /// 8 x 8 cells, dx = 2 m, dy = 1 m (non-square on purpose).
 fn grid8() -> BevGrid {
-    BevGrid {
-        x_min: -8.0,
-        x_max: 8.0,
-        y_min: -4.0,
-        y_max: 4.0,
-        h: 8,
-        w: 8,
-    }
+    BevGrid { x_min: -8.0, x_max: 8.0, y_min: -4.0, y_max: 4.0, h: 8, w: 8 }
 }
 
 fn close(a: &[f32], b: &[f32], tol: f32) -> bool {
@@ -57,14 +38,8 @@ fn roi_align_pooling_of_a_cell_aligned_box_equals_the_mean_of_the_cells_inside()
     // Columns 2..6 (x in [-4, 4)), rows 1..5 (y in [-3, 1)): centre (0, -1), length 8 m along x
     // (yaw 0), width 4 m. With roi_size 2 and sampling_ratio 2 the samples are the 16 cell
     // centres, so the pooled value is their mean for any map.
-    let boxes = [
-        fp(1, 0.0, -1.0, 8.0, 4.0, 0.0),
-        fp(0, 0.0, -1.0, 4.0, 8.0, std::f64::consts::FRAC_PI_2),
-    ];
-    let got: Vec<Vec<f32>> = pool_bev(&map, &g, &boxes, &cfg(PoolKind::RoiAlign))
-        .unwrap()
-        .to_vec2()
-        .unwrap();
+    let boxes = [fp(1, 0.0, -1.0, 8.0, 4.0, 0.0), fp(0, 0.0, -1.0, 4.0, 8.0, std::f64::consts::FRAC_PI_2)];
+    let got: Vec<Vec<f32>> = pool_bev(&map, &g, &boxes, &cfg(PoolKind::RoiAlign)).unwrap().to_vec2().unwrap();
     for (k, s) in [(0usize, 1usize), (1, 0)] {
         let want: Vec<f32> = (0..c)
             .map(|ch| {
@@ -77,11 +52,7 @@ fn roi_align_pooling_of_a_cell_aligned_box_equals_the_mean_of_the_cells_inside()
                 acc / 16.0
             })
             .collect();
-        assert!(
-            close(&got[k], &want, 1e-5),
-            "box {k}: {:?} vs {want:?}",
-            got[k]
-        );
+        assert!(close(&got[k], &want, 1e-5), "box {k}: {:?} vs {want:?}", got[k]);
     }
 }
 
@@ -96,29 +67,14 @@ fn roi_align_pooling_of_a_constant_region_returns_the_constant() {
     }
     let map = Tensor::from_vec(vals, (1, 1, g.h, g.w), &Device::Cpu).unwrap();
     // A rotated box well inside the region (its enclosing rectangle too, with a margin).
-    let got: Vec<Vec<f32>> = pool_bev(
-        &map,
-        &g,
-        &[fp(0, -2.0, 0.5, 2.5, 1.0, 0.4)],
-        &cfg(PoolKind::RoiAlign),
-    )
-    .unwrap()
-    .to_vec2()
-    .unwrap();
+    let got: Vec<Vec<f32>> = pool_bev(&map, &g, &[fp(0, -2.0, 0.5, 2.5, 1.0, 0.4)], &cfg(PoolKind::RoiAlign)).unwrap().to_vec2().unwrap();
     assert!((got[0][0] - 5.0).abs() < 1e-6, "{got:?}");
 }
 
 #[test]
 fn metres_map_to_cells_as_bev_grid_says_row_y_col_x() {
     // 10 columns of 2 m over x in [-10, 10), 6 rows of 1 m over y in [-3, 3).
-    let g = BevGrid {
-        x_min: -10.0,
-        x_max: 10.0,
-        y_min: -3.0,
-        y_max: 3.0,
-        h: 6,
-        w: 10,
-    };
+    let g = BevGrid { x_min: -10.0, x_max: 10.0, y_min: -3.0, y_max: 3.0, h: 6, w: 10 };
     let c = 2;
     let mut vals = vec![0f32; c * g.h * g.w];
     // Paint the 3 x 3 block around (row 4, col 7) with (3, -2).
@@ -135,10 +91,7 @@ fn metres_map_to_cells_as_bev_grid_says_row_y_col_x() {
     let here = fp(0, 5.0, 1.5, 2.0, 1.0, 0.0);
     let transposed = fp(0, 1.5, 5.0, 2.0, 1.0, 0.0); // out of the grid's y range: reads nothing painted
     for pool in [PoolKind::RoiAlign, PoolKind::Center] {
-        let got: Vec<Vec<f32>> = pool_bev(&map, &g, &[here, transposed], &cfg(pool))
-            .unwrap()
-            .to_vec2()
-            .unwrap();
+        let got: Vec<Vec<f32>> = pool_bev(&map, &g, &[here, transposed], &cfg(pool)).unwrap().to_vec2().unwrap();
         assert!(close(&got[0], &[3.0, -2.0], 1e-6), "{pool:?}: {:?}", got[0]);
         assert!(close(&got[1], &[0.0, 0.0], 1e-6), "{pool:?}: {:?}", got[1]);
     }
@@ -151,87 +104,31 @@ fn center_pooling_equals_bilinear_sampling_at_the_box_centre() {
     let vals = uniform(3, c * g.h * g.w, -1.0, 1.0);
     let map = Tensor::from_vec(vals.clone(), (1, c, g.h, g.w), &Device::Cpu).unwrap();
     // x = 1.3 -> col 4.65 -> pixel 4.15; y = -0.7 -> row 3.3 -> pixel 2.8.
-    let got: Vec<Vec<f32>> = pool_bev(
-        &map,
-        &g,
-        &[fp(0, 1.3, -0.7, 3.0, 2.0, 0.9)],
-        &cfg(PoolKind::Center),
-    )
-    .unwrap()
-    .to_vec2()
-    .unwrap();
+    let got: Vec<Vec<f32>> = pool_bev(&map, &g, &[fp(0, 1.3, -0.7, 3.0, 2.0, 0.9)], &cfg(PoolKind::Center)).unwrap().to_vec2().unwrap();
     let (px, py) = (4.15f32, 2.8f32);
     let (x0, y0) = (px.floor() as usize, py.floor() as usize);
     let (fx, fy) = (px - x0 as f32, py - y0 as f32);
     for ch in 0..c {
         let v = |r: usize, col: usize| vals[(ch * g.h + r) * g.w + col];
-        let want = v(y0, x0) * (1.0 - fx) * (1.0 - fy)
-            + v(y0, x0 + 1) * fx * (1.0 - fy)
-            + v(y0 + 1, x0) * (1.0 - fx) * fy
-            + v(y0 + 1, x0 + 1) * fx * fy;
-        assert!(
-            (got[0][ch] - want).abs() < 1e-5,
-            "channel {ch}: {} vs {want}",
-            got[0][ch]
-        );
+        let want = v(y0, x0) * (1.0 - fx) * (1.0 - fy) + v(y0, x0 + 1) * fx * (1.0 - fy) + v(y0 + 1, x0) * (1.0 - fx) * fy + v(y0 + 1, x0 + 1) * fx * fy;
+        assert!((got[0][ch] - want).abs() < 1e-5, "channel {ch}: {} vs {want}", got[0][ch]);
     }
 }
 
 #[test]
 fn rotated_roi_align_at_quarter_turn_equals_the_enclosing_axis_aligned_pooling() {
-    let g = BevGrid {
-        x_min: -8.0,
-        x_max: 8.0,
-        y_min: -8.0,
-        y_max: 8.0,
-        h: 8,
-        w: 8,
-    };
+    let g = BevGrid { x_min: -8.0, x_max: 8.0, y_min: -8.0, y_max: 8.0, h: 8, w: 8 };
     let map = Tensor::from_vec(uniform(5, 3 * 64, -1.0, 1.0), (1, 3, 8, 8), &Device::Cpu).unwrap();
-    let rotated = pool_bev(
-        &map,
-        &g,
-        &[fp(0, 1.0, -2.0, 6.0, 3.0, std::f64::consts::FRAC_PI_2)],
-        &cfg(PoolKind::RotatedRoiAlign),
-    )
-    .unwrap();
-    let aligned = pool_bev(
-        &map,
-        &g,
-        &[fp(0, 1.0, -2.0, 3.0, 6.0, 0.0)],
-        &cfg(PoolKind::RoiAlign),
-    )
-    .unwrap();
-    let (r, a): (Vec<Vec<f32>>, Vec<Vec<f32>>) =
-        (rotated.to_vec2().unwrap(), aligned.to_vec2().unwrap());
+    let rotated = pool_bev(&map, &g, &[fp(0, 1.0, -2.0, 6.0, 3.0, std::f64::consts::FRAC_PI_2)], &cfg(PoolKind::RotatedRoiAlign)).unwrap();
+    let aligned = pool_bev(&map, &g, &[fp(0, 1.0, -2.0, 3.0, 6.0, 0.0)], &cfg(PoolKind::RoiAlign)).unwrap();
+    let (r, a): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (rotated.to_vec2().unwrap(), aligned.to_vec2().unwrap());
     assert!(close(&r[0], &a[0], 1e-5), "{r:?} vs {a:?}");
     // At a general angle it differs from the enclosing rectangle.
-    let r45 = pool_bev(
-        &map,
-        &g,
-        &[fp(0, 1.0, -2.0, 6.0, 1.0, 0.6)],
-        &cfg(PoolKind::RotatedRoiAlign),
-    )
-    .unwrap()
-    .to_vec2::<f32>()
-    .unwrap();
-    let a45 = pool_bev(
-        &map,
-        &g,
-        &[fp(0, 1.0, -2.0, 6.0, 1.0, 0.6)],
-        &cfg(PoolKind::RoiAlign),
-    )
-    .unwrap()
-    .to_vec2::<f32>()
-    .unwrap();
+    let r45 = pool_bev(&map, &g, &[fp(0, 1.0, -2.0, 6.0, 1.0, 0.6)], &cfg(PoolKind::RotatedRoiAlign)).unwrap().to_vec2::<f32>().unwrap();
+    let a45 = pool_bev(&map, &g, &[fp(0, 1.0, -2.0, 6.0, 1.0, 0.6)], &cfg(PoolKind::RoiAlign)).unwrap().to_vec2::<f32>().unwrap();
     assert!(!close(&r45[0], &a45[0], 1e-4));
     // Non-square cells are refused for the rotated pooling.
-    let err = pool_bev(
-        &Tensor::zeros((1, 3, 8, 8), DType::F32, &Device::Cpu).unwrap(),
-        &grid8(),
-        &[fp(0, 0.0, 0.0, 1.0, 1.0, 0.0)],
-        &cfg(PoolKind::RotatedRoiAlign),
-    );
+    let err = pool_bev(&Tensor::zeros((1, 3, 8, 8), DType::F32, &Device::Cpu).unwrap(), &grid8(), &[fp(0, 0.0, 0.0, 1.0, 1.0, 0.0)], &cfg(PoolKind::RotatedRoiAlign));
     assert!(matches!(err, Err(bevcon_core::CoreError::Config { .. })));
 }
 
@@ -239,76 +136,30 @@ fn rotated_roi_align_at_quarter_turn_equals_the_enclosing_axis_aligned_pooling()
 fn instances_are_matched_by_id_whatever_the_order_and_missing_ones_are_dropped() {
     let (a, b) = fixtures::pair_targets().unwrap();
     let p = match_instances(&a, &b).unwrap();
-    let got: Vec<(usize, usize, usize, u64)> = p
-        .iter()
-        .map(|p| (p.sample, p.online, p.target, p.instance_id))
-        .collect();
-    assert_eq!(
-        got,
-        vec![
-            (0, 0, 1, 1),
-            (0, 1, 2, 2),
-            (0, 2, 0, 3),
-            (1, 0, 2, 11),
-            (1, 1, 1, 12),
-            (1, 2, 0, 13)
-        ]
-    );
+    let got: Vec<(usize, usize, usize, u64)> = p.iter().map(|p| (p.sample, p.online, p.target, p.instance_id)).collect();
+    assert_eq!(got, vec![(0, 0, 1, 1), (0, 1, 2, 2), (0, 2, 0, 3), (1, 0, 2, 11), (1, 1, 1, 12), (1, 2, 0, 13)]);
     let dup = vec![targets(&[(1, 0.0, 0.0, 1.0, 1.0, 0.0), (1, 1.0, 1.0, 1.0, 1.0, 0.0)]).unwrap()];
     assert!(match_instances(&dup, &dup).is_err());
 }
 
 #[test]
-fn multi_layer_weights_with_three_layers_are_4_2_1_for_paper_1_2_4_for_inverse_and_ones_for_uniform(
-) {
-    assert_eq!(
-        layer_weights(LayerWeighting::Paper, 0.5, 3),
-        vec![4.0, 2.0, 1.0]
-    );
-    assert_eq!(
-        layer_weights(LayerWeighting::Inverse, 0.5, 3),
-        vec![1.0, 2.0, 4.0]
-    );
-    assert_eq!(
-        layer_weights(LayerWeighting::Uniform, 0.5, 3),
-        vec![1.0, 1.0, 1.0]
-    );
+fn multi_layer_weights_with_three_layers_are_4_2_1_for_paper_1_2_4_for_inverse_and_ones_for_uniform() {
+    assert_eq!(layer_weights(LayerWeighting::Paper, 0.5, 3), vec![4.0, 2.0, 1.0]);
+    assert_eq!(layer_weights(LayerWeighting::Inverse, 0.5, 3), vec![1.0, 2.0, 4.0]);
+    assert_eq!(layer_weights(LayerWeighting::Uniform, 0.5, 3), vec![1.0, 1.0, 1.0]);
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
     let m = InstanceContrast::new(&InstanceConfig::default(), 8, 4, 3, vb.pp("a")).unwrap();
-    assert_eq!(
-        (m.used_layers(), m.weights()),
-        (&[0usize, 1, 2][..], &[4.0, 2.0, 1.0][..])
-    );
-    let last = InstanceContrast::new(
-        &InstanceConfig {
-            multi_layer: false,
-            ..InstanceConfig::default()
-        },
-        8,
-        4,
-        3,
-        vb.pp("b"),
-    )
-    .unwrap();
-    assert_eq!(
-        (last.used_layers(), last.weights()),
-        (&[2usize][..], &[1.0][..])
-    );
+    assert_eq!((m.used_layers(), m.weights()), (&[0usize, 1, 2][..], &[4.0, 2.0, 1.0][..]));
+    let last = InstanceContrast::new(&InstanceConfig { multi_layer: false, ..InstanceConfig::default() }, 8, 4, 3, vb.pp("b")).unwrap();
+    assert_eq!((last.used_layers(), last.weights()), (&[2usize][..], &[1.0][..]));
 }
 
 // ---- the loss against hand-computed values ---------------------------------------------------
 
 /// Grid 4 x 4 with dx = 2, dy = 1 over [0, 8) x [0, 4); features painted at cells.
 fn hand_grid() -> BevGrid {
-    BevGrid {
-        x_min: 0.0,
-        x_max: 8.0,
-        y_min: 0.0,
-        y_max: 4.0,
-        h: 4,
-        w: 4,
-    }
+    BevGrid { x_min: 0.0, x_max: 8.0, y_min: 0.0, y_max: 4.0, h: 4, w: 4 }
 }
 
 /// The metric centre of cell (row, col) of `hand_grid`.
@@ -332,13 +183,7 @@ fn painted(cells: &[Vec<(usize, usize)>], feats: &[Vec<[f32; 3]>]) -> Var {
 }
 
 fn dense(map: &Var) -> ViewOutput {
-    ViewOutput {
-        repr: SceneRepr::Dense(DenseBev {
-            layers: vec![map.as_tensor().clone()],
-            grid: hand_grid(),
-        }),
-        probe_features: None,
-    }
+    ViewOutput { repr: SceneRepr::Dense(DenseBev { layers: vec![map.as_tensor().clone()], grid: hand_grid() }), probe_features: None }
 }
 
 /// An InstanceContrast on 1 layer, C = 3, with an identity projection head (features >= 0, so
@@ -350,12 +195,7 @@ fn identity_module(cfg: InstanceConfig) -> InstanceContrast {
     let eye = Tensor::eye(3, DType::F32, &Device::Cpu).unwrap();
     let zero = Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap();
     let mut vm = vm;
-    for (n, t) in [
-        ("ins.proj.fc1.weight", &eye),
-        ("ins.proj.fc2.weight", &eye),
-        ("ins.proj.fc1.bias", &zero),
-        ("ins.proj.fc2.bias", &zero),
-    ] {
+    for (n, t) in [("ins.proj.fc1.weight", &eye), ("ins.proj.fc2.weight", &eye), ("ins.proj.fc1.bias", &zero), ("ins.proj.fc2.bias", &zero)] {
         vm.set_one(n, t).unwrap();
     }
     m
@@ -378,9 +218,7 @@ fn hand_loss(fa: &[[f32; 3]], fb: &[[f32; 3]], groups: &[usize], tau: f64, infon
         let mut tot = 0.0;
         let mut cnt = 0;
         for i in 0..n {
-            let negs: Vec<usize> = (0..n)
-                .filter(|&j| j != i && groups[j] == groups[i])
-                .collect();
+            let negs: Vec<usize> = (0..n).filter(|&j| j != i && groups[j] == groups[i]).collect();
             if negs.is_empty() {
                 continue;
             }
@@ -405,12 +243,7 @@ const FB: [[f32; 3]; 3] = [[1.0, 1.0, 0.0], [0.0, 2.0, 1.0], [1.0, 0.0, 2.0]];
 
 /// One sample: ids 10, 20, 30 at cells in view a; in view b the order is 30, 99 (absent in a),
 /// 10, 20 and the positions differ.
-fn three_instance_views() -> (
-    Var,
-    Var,
-    Vec<bevcon_core::targets::BoxTargets>,
-    Vec<bevcon_core::targets::BoxTargets>,
-) {
+fn three_instance_views() -> (Var, Var, Vec<bevcon_core::targets::BoxTargets>, Vec<bevcon_core::targets::BoxTargets>) {
     let cells_a = vec![(0, 0), (1, 2), (3, 3)];
     let cells_b = vec![(2, 1), (0, 3), (1, 0), (3, 2)];
     let feats_b = vec![FB[2], [5.0, 5.0, 5.0], FB[0], FB[1]];
@@ -421,24 +254,14 @@ fn three_instance_views() -> (
         (id, x, y, 1.0, 1.0, 0.0)
     };
     let ta = vec![targets(&[bx(cells_a[0], 10), bx(cells_a[1], 20), bx(cells_a[2], 30)]).unwrap()];
-    let tb = vec![targets(&[
-        bx(cells_b[0], 30),
-        bx(cells_b[1], 99),
-        bx(cells_b[2], 10),
-        bx(cells_b[3], 20),
-    ])
-    .unwrap()];
+    let tb = vec![targets(&[bx(cells_b[0], 30), bx(cells_b[1], 99), bx(cells_b[2], 10), bx(cells_b[3], 20)]).unwrap()];
     (ma, mb, ta, tb)
 }
 
 #[test]
 fn paper_loss_of_three_instances_matches_the_hand_computation() {
     let (ma, mb, ta, tb) = three_instance_views();
-    let m = identity_module(InstanceConfig {
-        pool: PoolKind::Center,
-        tau: 0.2,
-        ..InstanceConfig::default()
-    });
+    let m = identity_module(InstanceConfig { pool: PoolKind::Center, tau: 0.2, ..InstanceConfig::default() });
     let out = m.forward(&dense(&ma), &dense(&mb), &ta, &tb).unwrap();
     assert_eq!(out.pairs, 3);
     let want = hand_loss(&FA, &FB, &[0, 0, 0], 0.2, false);
@@ -449,12 +272,7 @@ fn paper_loss_of_three_instances_matches_the_hand_computation() {
 #[test]
 fn infonce_loss_of_three_instances_matches_the_hand_computation() {
     let (ma, mb, ta, tb) = three_instance_views();
-    let m = identity_module(InstanceConfig {
-        pool: PoolKind::Center,
-        tau: 0.5,
-        loss: ContrastForm::Infonce,
-        ..InstanceConfig::default()
-    });
+    let m = identity_module(InstanceConfig { pool: PoolKind::Center, tau: 0.5, loss: ContrastForm::Infonce, ..InstanceConfig::default() });
     let out = m.forward(&dense(&ma), &dense(&mb), &ta, &tb).unwrap();
     let want = hand_loss(&FA, &FB, &[0, 0, 0], 0.5, true);
     let got = fixtures::scalar(&out.total);
@@ -472,19 +290,9 @@ fn frame_negatives_ignore_other_samples_and_batch_negatives_use_them() {
         let (x, y) = centre(r, c);
         (id, x, y, 1.0, 1.0, 0.0)
     };
-    let t = vec![
-        targets(&[bx(cells[0][0], 1), bx(cells[0][1], 2)]).unwrap(),
-        targets(&[bx(cells[1][0], 3)]).unwrap(),
-    ];
-    for (neg, groups) in [
-        (Negatives::Frame, [0usize, 0, 1]),
-        (Negatives::Batch, [0, 0, 0]),
-    ] {
-        let m = identity_module(InstanceConfig {
-            pool: PoolKind::Center,
-            negatives: neg,
-            ..InstanceConfig::default()
-        });
+    let t = vec![targets(&[bx(cells[0][0], 1), bx(cells[0][1], 2)]).unwrap(), targets(&[bx(cells[1][0], 3)]).unwrap()];
+    for (neg, groups) in [(Negatives::Frame, [0usize, 0, 1]), (Negatives::Batch, [0, 0, 0])] {
+        let m = identity_module(InstanceConfig { pool: PoolKind::Center, negatives: neg, ..InstanceConfig::default() });
         let got = fixtures::scalar(&m.forward(&dense(&ma), &dense(&mb), &t, &t).unwrap().total);
         let want = hand_loss(&FA, &FB, &groups, 0.2, false);
         assert!((got - want).abs() < 1e-5, "{neg:?}: {got} vs {want}");
@@ -493,10 +301,7 @@ fn frame_negatives_ignore_other_samples_and_batch_negatives_use_them() {
 
 #[test]
 fn frames_with_fewer_than_two_instances_give_a_zero_that_backpropagates() {
-    let m = identity_module(InstanceConfig {
-        pool: PoolKind::RoiAlign,
-        ..InstanceConfig::default()
-    });
+    let m = identity_module(InstanceConfig { pool: PoolKind::RoiAlign, ..InstanceConfig::default() });
     let cells = vec![vec![(1, 1)]];
     let ma = painted(&cells, &[vec![FA[0]]]);
     let mb = painted(&cells, &[vec![FB[0]]]);
@@ -504,27 +309,13 @@ fn frames_with_fewer_than_two_instances_give_a_zero_that_backpropagates() {
     let one = vec![targets(&[(7, x, y, 2.0, 1.0, 0.0)]).unwrap()];
     let none_a = vec![targets(&[]).unwrap()];
     let other = vec![targets(&[(8, x, y, 2.0, 1.0, 0.0)]).unwrap()];
-    for (name, ta, tb) in [
-        ("one instance", &one, &one),
-        ("no box", &none_a, &none_a),
-        ("no common id", &one, &other),
-    ] {
+    for (name, ta, tb) in [("one instance", &one, &one), ("no box", &none_a, &none_a), ("no common id", &one, &other)] {
         let out = m.forward(&dense(&ma), &dense(&mb), ta, tb).unwrap();
         let v = fixtures::scalar(&out.total);
         assert_eq!(v, 0.0, "{name}");
         let grads = out.total.backward().unwrap();
-        let g = grads
-            .get(ma.as_tensor())
-            .unwrap_or_else(|| panic!("{name}: the zero loss lost its graph"));
-        assert!(
-            g.flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-                .iter()
-                .all(|x| *x == 0.0),
-            "{name}"
-        );
+        let g = grads.get(ma.as_tensor()).unwrap_or_else(|| panic!("{name}: the zero loss lost its graph"));
+        assert!(g.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|x| *x == 0.0), "{name}");
     }
 }
 
@@ -533,71 +324,26 @@ fn layer_losses_are_weighted_and_summed_and_each_layer_is_pooled_from_its_own_ma
     let (ma, mb, ta, tb) = three_instance_views();
     // Three layers: the hand features, the same scaled by 2 (same loss: features are normalised),
     // and a map with the views swapped (a different loss).
-    let la = vec![
-        ma.as_tensor().clone(),
-        (ma.as_tensor() * 2.0).unwrap(),
-        mb.as_tensor().clone(),
-    ];
-    let lb = vec![
-        mb.as_tensor().clone(),
-        (mb.as_tensor() * 2.0).unwrap(),
-        ma.as_tensor().clone(),
-    ];
-    let va = ViewOutput {
-        repr: SceneRepr::Dense(DenseBev {
-            layers: la,
-            grid: hand_grid(),
-        }),
-        probe_features: None,
-    };
-    let vb_ = ViewOutput {
-        repr: SceneRepr::Dense(DenseBev {
-            layers: lb,
-            grid: hand_grid(),
-        }),
-        probe_features: None,
-    };
+    let la = vec![ma.as_tensor().clone(), (ma.as_tensor() * 2.0).unwrap(), mb.as_tensor().clone()];
+    let lb = vec![mb.as_tensor().clone(), (mb.as_tensor() * 2.0).unwrap(), ma.as_tensor().clone()];
+    let va = ViewOutput { repr: SceneRepr::Dense(DenseBev { layers: la, grid: hand_grid() }), probe_features: None };
+    let vb_ = ViewOutput { repr: SceneRepr::Dense(DenseBev { layers: lb, grid: hand_grid() }), probe_features: None };
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    let m = InstanceContrast::new(
-        &InstanceConfig {
-            pool: PoolKind::Center,
-            ..InstanceConfig::default()
-        },
-        3,
-        3,
-        3,
-        vb.pp("ins"),
-    )
-    .unwrap();
+    let m = InstanceContrast::new(&InstanceConfig { pool: PoolKind::Center, ..InstanceConfig::default() }, 3, 3, 3, vb.pp("ins")).unwrap();
     let mut vm = vm;
     let eye = Tensor::eye(3, DType::F32, &Device::Cpu).unwrap();
     let zero = Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap();
-    for (n, t) in [
-        ("ins.proj.fc1.weight", &eye),
-        ("ins.proj.fc2.weight", &eye),
-        ("ins.proj.fc1.bias", &zero),
-        ("ins.proj.fc2.bias", &zero),
-    ] {
+    for (n, t) in [("ins.proj.fc1.weight", &eye), ("ins.proj.fc2.weight", &eye), ("ins.proj.fc1.bias", &zero), ("ins.proj.fc2.bias", &zero)] {
         vm.set_one(n, t).unwrap();
     }
     let out = m.forward(&va, &vb_, &ta, &tb).unwrap();
     let l0 = hand_loss(&FA, &FB, &[0, 0, 0], 0.2, false);
     // Layer 2 pools view a's boxes from map b's cells: zeros there except where b painted, so
     // compare against the module's own value for that layer, but check layers 0 and 1 by hand.
-    let per: Vec<f64> = out
-        .layers
-        .iter()
-        .map(|l| fixtures::scalar(&l.loss))
-        .collect();
-    assert!(
-        (per[0] - l0).abs() < 1e-5 && (per[1] - l0).abs() < 1e-5,
-        "{per:?} vs {l0}"
-    );
-    assert!(
-        (per[2] - l0).abs() > 1e-3,
-        "layer 2 must be pooled from its own map: {per:?}"
-    );
+    let per: Vec<f64> = out.layers.iter().map(|l| fixtures::scalar(&l.loss)).collect();
+    assert!((per[0] - l0).abs() < 1e-5 && (per[1] - l0).abs() < 1e-5, "{per:?} vs {l0}");
+    assert!((per[2] - l0).abs() > 1e-3, "layer 2 must be pooled from its own map: {per:?}");
     let want = 4.0 * per[0] + 2.0 * per[1] + per[2];
     assert!((fixtures::scalar(&out.total) - want).abs() < 1e-5);
 }
@@ -610,10 +356,7 @@ fn sparse_families_contrast_their_probe_features_matched_by_id() {
     let pa = Tensor::new(&FA, &Device::Cpu).unwrap();
     let pb = Tensor::new(&[FB[2], [5.0, 5.0, 5.0], FB[0], FB[1]], &Device::Cpu).unwrap();
     let sparse = |p: &Tensor| ViewOutput {
-        repr: SceneRepr::Sparse(SparseInstances {
-            features: vec![Tensor::zeros((1, 4, 3), DType::F32, &Device::Cpu).unwrap()],
-            anchors: vec![Tensor::zeros((1, 4, 11), DType::F32, &Device::Cpu).unwrap()],
-        }),
+        repr: SceneRepr::Sparse(SparseInstances { features: vec![Tensor::zeros((1, 4, 3), DType::F32, &Device::Cpu).unwrap()], anchors: vec![Tensor::zeros((1, 4, 11), DType::F32, &Device::Cpu).unwrap()] }),
         probe_features: Some(vec![vec![p.clone()]]),
     };
     let m = identity_module(InstanceConfig::default());
@@ -623,8 +366,5 @@ fn sparse_families_contrast_their_probe_features_matched_by_id() {
     // Without probe features the contract is broken.
     let mut bare = sparse(&pa);
     bare.probe_features = None;
-    assert!(matches!(
-        m.forward(&bare, &sparse(&pb), &ta, &tb),
-        Err(bevcon_core::CoreError::Contract(_))
-    ));
+    assert!(matches!(m.forward(&bare, &sparse(&pb), &ta, &tb), Err(bevcon_core::CoreError::Contract(_))));
 }

@@ -27,65 +27,27 @@ impl Views {
     fn new() -> Self {
         let (ta, tb) = fixtures::pair_targets().unwrap();
         let (ba, bb) = fixtures::pair_boxes2d();
-        Self {
-            ia: fixtures::input(1).unwrap(),
-            ib: fixtures::input(2).unwrap(),
-            ta,
-            tb,
-            ba,
-            bb,
-        }
+        Self { ia: fixtures::input(1).unwrap(), ib: fixtures::input(2).unwrap(), ta, tb, ba, bb }
     }
     fn a(&self) -> PairView<'_> {
-        PairView {
-            input: &self.ia,
-            targets: &self.ta,
-            boxes2d: &self.ba,
-        }
+        PairView { input: &self.ia, targets: &self.ta, boxes2d: &self.ba }
     }
     fn b(&self) -> PairView<'_> {
-        PairView {
-            input: &self.ib,
-            targets: &self.tb,
-            boxes2d: &self.bb,
-        }
+        PairView { input: &self.ib, targets: &self.tb, boxes2d: &self.bb }
     }
 }
 
 fn on() -> BevconConfig {
-    BevconConfig {
-        enabled: true,
-        proj_dim: 8,
-        ..BevconConfig::default()
-    }
+    BevconConfig { enabled: true, proj_dim: 8, ..BevconConfig::default() }
 }
 
 fn twin(vm: &VarMap, cfg: &BevconConfig) -> EmaTwin {
-    EmaTwin::new(
-        vm,
-        DType::F32,
-        &Device::Cpu,
-        cfg.ema_momentum,
-        cfg.ema_train_mode,
-        |vb| MockEncoder::new(vb.pp("encoder")),
-    )
-    .unwrap()
+    EmaTwin::new(vm, DType::F32, &Device::Cpu, cfg.ema_momentum, cfg.ema_train_mode, |vb| MockEncoder::new(vb.pp("encoder"))).unwrap()
 }
 
 fn build(det: &MockDetector, vm: &VarMap, cfg: BevconConfig) -> Bevcon {
-    let ema = if cfg.active() {
-        Some(twin(vm, &cfg))
-    } else {
-        None
-    };
-    Bevcon::new(
-        cfg,
-        det,
-        &[fixtures::C_IMG, fixtures::C_IMG],
-        ema,
-        VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("bevcon"),
-    )
-    .unwrap()
+    let ema = if cfg.active() { Some(twin(vm, &cfg)) } else { None };
+    Bevcon::new(cfg, det, &[fixtures::C_IMG, fixtures::C_IMG], ema, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("bevcon")).unwrap()
 }
 
 /// The sum of the terms whose name starts with `prefix`.
@@ -101,12 +63,7 @@ fn part(l: &BevconLosses, prefix: &str) -> Tensor {
 
 /// The online variables by name.
 fn vars(vm: &VarMap) -> HashMap<String, Tensor> {
-    vm.data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect()
+    vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
 }
 
 /// Whether `g` has a non-zero gradient for variable `t`.
@@ -115,11 +72,7 @@ fn reaches(g: &GradStore, t: &Tensor) -> bool {
 }
 
 fn log(l: &BevconLosses, name: &str) -> f64 {
-    l.logs
-        .iter()
-        .find(|(n, _)| n == name)
-        .map(|x| x.1)
-        .unwrap_or_else(|| panic!("no log {name}"))
+    l.logs.iter().find(|(n, _)| n == name).map(|x| x.1).unwrap_or_else(|| panic!("no log {name}"))
 }
 
 #[test]
@@ -129,10 +82,7 @@ fn gradients_reach_exactly_the_parameter_groups_each_loss_should_reach() {
     let v = Views::new();
     let out = bc.losses(&det, &v.a(), &v.b()).unwrap();
     let names: Vec<&str> = out.terms.terms.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(
-        names,
-        vec!["mock.mse", "ins.l0", "ins.l1", "ins.l2", "pers.p0", "pers.p1"]
-    );
+    assert_eq!(names, vec!["mock.mse", "ins.l0", "ins.l1", "ins.l2", "pers.p0", "pers.p1"]);
     let g_all = out.terms.total().unwrap().backward().unwrap();
     let g_ins = part(&out, "ins.").backward().unwrap();
     let g_pers = part(&out, "pers.").backward().unwrap();
@@ -142,29 +92,18 @@ fn gradients_reach_exactly_the_parameter_groups_each_loss_should_reach() {
     assert!(!ema.names().is_empty());
     for var in ema.varmap().all_vars() {
         for g in [&g_all, &g_ins, &g_pers] {
-            assert!(
-                g.get(var.as_tensor()).is_none(),
-                "an EMA variable got a gradient"
-            );
+            assert!(g.get(var.as_tensor()).is_none(), "an EMA variable got a gradient");
         }
     }
     let on = vars(&vm);
     let t = |n: &str| on.get(n).unwrap_or_else(|| panic!("no variable {n}"));
     // Online backbone: from L_in (through the view transform on the online branch; the mock
     // lifts level 0 only) and from L_pers (both levels).
-    for n in [
-        "encoder.conv0.weight",
-        "encoder.conv0.bias",
-        "encoder.bn0.weight",
-        "encoder.bn0.bias",
-    ] {
+    for n in ["encoder.conv0.weight", "encoder.conv0.bias", "encoder.bn0.weight", "encoder.bn0.bias"] {
         assert!(reaches(&g_ins, t(n)), "L_in does not reach {n}");
         assert!(reaches(&g_pers, t(n)), "L_pers does not reach {n}");
     }
-    assert!(
-        reaches(&g_pers, t("encoder.conv1.weight")),
-        "L_pers does not reach the level-1 conv"
-    );
+    assert!(reaches(&g_pers, t("encoder.conv1.weight")), "L_pers does not reach the level-1 conv");
     // BatchNorm running statistics never get gradient.
     for n in ["encoder.bn0.running_mean", "encoder.bn0.running_var"] {
         assert!(g_all.get(t(n)).is_none(), "{n} got a gradient");
@@ -178,39 +117,24 @@ fn gradients_reach_exactly_the_parameter_groups_each_loss_should_reach() {
     // Head: L_det only.
     for n in ["head.out.weight", "head.out.bias"] {
         assert!(reaches(&g_det, t(n)));
-        assert!(
-            g_ins.get(t(n)).is_none() && g_pers.get(t(n)).is_none(),
-            "a contrast loss reached {n}"
-        );
+        assert!(g_ins.get(t(n)).is_none() && g_pers.get(t(n)).is_none(), "a contrast loss reached {n}");
     }
     // Projection heads: each from its own loss.
     let ins_heads: Vec<&String> = on.keys().filter(|k| k.starts_with("bevcon.ins.")).collect();
-    let pers_heads: Vec<&String> = on
-        .keys()
-        .filter(|k| k.starts_with("bevcon.pers."))
-        .collect();
+    let pers_heads: Vec<&String> = on.keys().filter(|k| k.starts_with("bevcon.pers.")).collect();
     assert_eq!((ins_heads.len(), pers_heads.len()), (4, 8));
     for n in ins_heads {
-        assert!(
-            g_ins.get(t(n)).is_some() && g_pers.get(t(n)).is_none(),
-            "{n}"
-        );
+        assert!(g_ins.get(t(n)).is_some() && g_pers.get(t(n)).is_none(), "{n}");
     }
     for n in pers_heads {
-        assert!(
-            g_pers.get(t(n)).is_some() && g_ins.get(t(n)).is_none(),
-            "{n}"
-        );
+        assert!(g_pers.get(t(n)).is_some() && g_ins.get(t(n)).is_none(), "{n}");
     }
 }
 
 #[test]
 fn the_view_transform_gets_gradient_from_both_branches_the_backbone_from_the_online_one_only() {
     let (det, vm) = mock_detector().unwrap();
-    let cfg = BevconConfig {
-        lambda_pers: 0.0,
-        ..on()
-    };
+    let cfg = BevconConfig { lambda_pers: 0.0, ..on() };
     let mut detached = cfg.clone();
     detached.ins.target_grad = false;
     // Both share the projection head (same names in the same map) and start from the same twin.
@@ -219,28 +143,19 @@ fn the_view_transform_gets_gradient_from_both_branches_the_backbone_from_the_onl
     let v = Views::new();
     let l1 = part(&both.losses(&det, &v.a(), &v.b()).unwrap(), "ins.");
     let l2 = part(&online_only.losses(&det, &v.a(), &v.b()).unwrap(), "ins.");
-    assert!(
-        (scalar(&l1) - scalar(&l2)).abs() < 1e-6,
-        "detaching must not change the value"
-    );
+    assert!((scalar(&l1) - scalar(&l2)).abs() < 1e-6, "detaching must not change the value");
     let (g1, g2) = (l1.backward().unwrap(), l2.backward().unwrap());
     let on = vars(&vm);
     for n in ["vt.lift.weight", "vt.mix1.weight", "vt.mix2.weight"] {
         let (a, b) = (g1.get(&on[n]).unwrap(), g2.get(&on[n]).unwrap());
         let diff = max_abs(&(a - b).unwrap());
-        assert!(
-            diff > 1e-3 * max_abs(a),
-            "{n}: the EMA branch adds no gradient to the view transform ({diff})"
-        );
+        assert!(diff > 1e-3 * max_abs(a), "{n}: the EMA branch adds no gradient to the view transform ({diff})");
     }
     // The backbone's gradient is the same with and without the target branch's gradient: the
     // EMA branch never reaches it.
     for n in ["encoder.conv0.weight", "encoder.bn0.weight"] {
         let (a, b) = (g1.get(&on[n]).unwrap(), g2.get(&on[n]).unwrap());
-        assert!(
-            max_abs(&(a - b).unwrap()) <= 1e-5 * max_abs(a).max(1e-12),
-            "{n}"
-        );
+        assert!(max_abs(&(a - b).unwrap()) <= 1e-5 * max_abs(a).max(1e-12), "{n}");
     }
 }
 
@@ -252,10 +167,7 @@ fn the_ema_twin_starts_as_a_copy_of_the_online_encoder_under_the_same_names() {
     let mut enc: Vec<&String> = on.keys().filter(|k| k.starts_with("encoder.")).collect();
     enc.sort();
     assert_eq!(ema.names().iter().collect::<Vec<_>>(), enc);
-    assert!(
-        ema.names().iter().any(|n| n == "encoder.bn0.running_mean")
-            && ema.names().iter().any(|n| n == "encoder.bn0.running_var")
-    );
+    assert!(ema.names().iter().any(|n| n == "encoder.bn0.running_mean") && ema.names().iter().any(|n| n == "encoder.bn0.running_var"));
     for (n, t) in ema.named_tensors().unwrap() {
         assert_eq!(max_abs(&(t - &on[&n]).unwrap()), 0.0, "{n}");
     }
@@ -264,10 +176,7 @@ fn the_ema_twin_starts_as_a_copy_of_the_online_encoder_under_the_same_names() {
 #[test]
 fn the_ema_update_applies_the_formula_to_every_variable_running_statistics_included() {
     let (det, vm) = mock_detector().unwrap();
-    let cfg = BevconConfig {
-        ema_momentum: 0.9,
-        ..on()
-    };
+    let cfg = BevconConfig { ema_momentum: 0.9, ..on() };
     let bc = build(&det, &vm, cfg);
     let v = Views::new();
     let out = bc.losses(&det, &v.a(), &v.b()).unwrap();
@@ -275,45 +184,25 @@ fn the_ema_update_applies_the_formula_to_every_variable_running_statistics_inclu
     opt.backward_step(&out.terms.total().unwrap()).unwrap();
     let ema = bc.ema().unwrap();
     let before = ema.named_tensors().unwrap();
-    let online: HashMap<String, Tensor> = vars(&vm)
-        .into_iter()
-        .map(|(k, t)| (k, t.copy().unwrap()))
-        .collect();
+    let online: HashMap<String, Tensor> = vars(&vm).into_iter().map(|(k, t)| (k, t.copy().unwrap())).collect();
     // Non-trivial: the step moved the weights and both forwards moved their running statistics
     // (on different images), so the twin and the online encoder differ before the update.
-    for n in [
-        "encoder.conv0.weight",
-        "encoder.bn0.weight",
-        "encoder.bn0.running_mean",
-        "encoder.bn0.running_var",
-    ] {
-        assert!(
-            max_abs(&(&before[n] - &online[n]).unwrap()) > 1e-6,
-            "{n} equal before the update"
-        );
+    for n in ["encoder.conv0.weight", "encoder.bn0.weight", "encoder.bn0.running_mean", "encoder.bn0.running_var"] {
+        assert!(max_abs(&(&before[n] - &online[n]).unwrap()) > 1e-6, "{n} equal before the update");
     }
     bc.after_step().unwrap();
     let after = ema.named_tensors().unwrap();
     assert_eq!(after.len(), ema.names().len());
     for (n, a) in &after {
         let want = ((&before[n] * 0.9).unwrap() + (&online[n] * 0.1).unwrap()).unwrap();
-        assert!(
-            max_abs(&(a - want).unwrap()) < 1e-6,
-            "{n} does not follow the EMA formula"
-        );
+        assert!(max_abs(&(a - want).unwrap()) < 1e-6, "{n} does not follow the EMA formula");
     }
 }
 
 #[test]
 fn the_ema_checkpoint_round_trips_and_rejects_missing_or_unknown_names() {
     let (_det, vm) = mock_detector().unwrap();
-    let ema = twin(
-        &vm,
-        &BevconConfig {
-            ema_momentum: 0.5,
-            ..on()
-        },
-    );
+    let ema = twin(&vm, &BevconConfig { ema_momentum: 0.5, ..on() });
     let saved = ema.named_tensors().unwrap();
     // Move the online weights, then the twin.
     for var in vm.all_vars() {
@@ -321,9 +210,7 @@ fn the_ema_checkpoint_round_trips_and_rejects_missing_or_unknown_names() {
     }
     ema.update().unwrap();
     let moved = ema.named_tensors().unwrap();
-    assert!(moved
-        .iter()
-        .all(|(n, t)| max_abs(&(t - &saved[n]).unwrap()) > 0.4));
+    assert!(moved.iter().all(|(n, t)| max_abs(&(t - &saved[n]).unwrap()) > 0.4));
     ema.load_named(&saved).unwrap();
     for (n, t) in ema.named_tensors().unwrap() {
         assert_eq!(max_abs(&(t - &saved[&n]).unwrap()), 0.0, "{n}");
@@ -332,33 +219,18 @@ fn the_ema_checkpoint_round_trips_and_rejects_missing_or_unknown_names() {
     missing.remove("encoder.bn0.running_var");
     assert!(ema.load_named(&missing).is_err());
     let mut extra = saved.clone();
-    extra.insert(
-        "encoder.nope".into(),
-        Tensor::zeros(1, DType::F32, &Device::Cpu).unwrap(),
-    );
+    extra.insert("encoder.nope".into(), Tensor::zeros(1, DType::F32, &Device::Cpu).unwrap());
     assert!(ema.load_named(&extra).is_err());
 }
 
 #[test]
 fn bevcon_off_is_exactly_the_baseline_detector() {
-    let off_cfgs = [
-        BevconConfig::default(),
-        BevconConfig {
-            enabled: true,
-            lambda_in: 0.0,
-            lambda_pers: 0.0,
-            ..BevconConfig::default()
-        },
-    ];
+    let off_cfgs = [BevconConfig::default(), BevconConfig { enabled: true, lambda_in: 0.0, lambda_pers: 0.0, ..BevconConfig::default() }];
     for cfg in off_cfgs {
         let (det, vm) = mock_detector().unwrap();
         let n0 = vm.all_vars().len();
         let bc = build(&det, &vm, cfg.clone());
-        assert_eq!(
-            vm.all_vars().len(),
-            n0,
-            "{cfg:?}: BEVCon off added variables"
-        );
+        assert_eq!(vm.all_vars().len(), n0, "{cfg:?}: BEVCon off added variables");
         assert!(bc.ema().is_none() && bc.instance().is_none() && bc.perspective().is_none());
         let v = Views::new();
         let got = bc.losses(&det, &v.a(), &v.b()).unwrap();
@@ -366,19 +238,10 @@ fn bevcon_off_is_exactly_the_baseline_detector() {
         let gn: Vec<&String> = got.terms.terms.iter().map(|t| &t.0).collect();
         let bn: Vec<&String> = base.terms.iter().map(|t| &t.0).collect();
         assert_eq!(gn, bn);
-        assert_eq!(
-            scalar(&got.terms.total().unwrap()).to_bits(),
-            scalar(&base.total().unwrap()).to_bits()
-        );
+        assert_eq!(scalar(&got.terms.total().unwrap()).to_bits(), scalar(&base.total().unwrap()).to_bits());
         assert!(got.logs.is_empty());
         // An EMA twin handed to an inactive BEVCon is refused (it would be extra parameters).
-        let r = Bevcon::new(
-            cfg,
-            &det,
-            &[4, 4],
-            Some(twin(&vm, &on())),
-            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-        );
+        let r = Bevcon::new(cfg, &det, &[4, 4], Some(twin(&vm, &on())), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu));
         assert!(r.is_err());
     }
     // On, it adds the projection heads and needs a twin.
@@ -386,85 +249,38 @@ fn bevcon_off_is_exactly_the_baseline_detector() {
     let n0 = vm.all_vars().len();
     let _bc = build(&det, &vm, on());
     assert_eq!(vm.all_vars().len(), n0 + 4 + 8);
-    assert!(Bevcon::new(
-        on(),
-        &det,
-        &[4, 4],
-        None,
-        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)
-    )
-    .is_err());
+    assert!(Bevcon::new(on(), &det, &[4, 4], None, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).is_err());
 }
 
 #[test]
 fn a_zero_lambda_builds_and_runs_only_the_other_branch() {
     // The ablation rows "instance only" and "perspective only" (lambda_pers 0 / lambda_in 0).
-    for (cfg, ins, pers) in [
-        (
-            BevconConfig {
-                lambda_pers: 0.0,
-                ..on()
-            },
-            true,
-            false,
-        ),
-        (
-            BevconConfig {
-                lambda_in: 0.0,
-                ..on()
-            },
-            false,
-            true,
-        ),
-    ] {
+    for (cfg, ins, pers) in [(BevconConfig { lambda_pers: 0.0, ..on() }, true, false), (BevconConfig { lambda_in: 0.0, ..on() }, false, true)] {
         let (det, vm) = mock_detector().unwrap();
         let n0 = vm.all_vars().len();
         let bc = build(&det, &vm, cfg.clone());
-        assert_eq!(
-            (bc.instance().is_some(), bc.perspective().is_some()),
-            (ins, pers),
-            "{cfg:?}"
-        );
+        assert_eq!((bc.instance().is_some(), bc.perspective().is_some()), (ins, pers), "{cfg:?}");
         assert!(bc.ema().is_some(), "either branch needs the EMA twin");
-        assert_eq!(
-            vm.all_vars().len(),
-            n0 + if ins { 4 } else { 8 },
-            "{cfg:?}: only the active branch's projection heads"
-        );
+        assert_eq!(vm.all_vars().len(), n0 + if ins { 4 } else { 8 }, "{cfg:?}: only the active branch's projection heads");
         let v = Views::new();
         let got = bc.losses(&det, &v.a(), &v.b()).unwrap();
-        let names: Vec<&str> = got
-            .terms
-            .terms
-            .iter()
-            .map(|t| t.0.as_str())
-            .chain(got.logs.iter().map(|l| l.0.as_str()))
-            .collect();
+        let names: Vec<&str> = got.terms.terms.iter().map(|t| t.0.as_str()).chain(got.logs.iter().map(|l| l.0.as_str())).collect();
         assert_eq!(names.iter().any(|n| n.starts_with("ins")), ins, "{names:?}");
-        assert_eq!(
-            names.iter().any(|n| n.starts_with("pers")),
-            pers,
-            "{names:?}"
-        );
+        assert_eq!(names.iter().any(|n| n.starts_with("pers")), pers, "{names:?}");
     }
 }
 
 #[test]
 fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
     let (det, vm) = mock_detector().unwrap();
-    let cfg = BevconConfig {
-        lambda_in: 0.5,
-        lambda_pers: 2.0,
-        ..on()
-    };
+    let cfg = BevconConfig { lambda_in: 0.5, lambda_pers: 2.0, ..on() };
     let bc = build(&det, &vm, cfg);
     let v = Views::new();
     let out = bc.losses(&det, &v.a(), &v.b()).unwrap();
     let (ins, pers) = (scalar(&part(&out, "ins.")), scalar(&part(&out, "pers.")));
     assert_eq!(log(&out, "ins.pairs"), 6.0);
     assert_eq!(log(&out, "pers.pairs"), 6.0);
-    let raw_in =
-        4.0 * log(&out, "ins.raw.l0") + 2.0 * log(&out, "ins.raw.l1") + log(&out, "ins.raw.l2");
+    let raw_in = 4.0 * log(&out, "ins.raw.l0") + 2.0 * log(&out, "ins.raw.l1") + log(&out, "ins.raw.l2");
     assert!((log(&out, "ins.raw") - raw_in).abs() < 1e-5);
     assert!((ins - 0.5 * raw_in).abs() < 1e-5 && (log(&out, "ins") - ins).abs() < 1e-5);
     let raw_pers = (log(&out, "pers.raw.p0") + log(&out, "pers.raw.p1")) / 2.0;
@@ -478,23 +294,9 @@ fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
 #[test]
 fn a_few_optimizer_steps_with_ema_updates_lower_the_contrast_losses() {
     let (det, vm) = mock_detector().unwrap();
-    let bc = build(
-        &det,
-        &vm,
-        BevconConfig {
-            ema_momentum: 0.9,
-            ..on()
-        },
-    );
+    let bc = build(&det, &vm, BevconConfig { ema_momentum: 0.9, ..on() });
     let v = Views::new();
-    let mut opt = candle_nn::AdamW::new(
-        vm.all_vars(),
-        candle_nn::ParamsAdamW {
-            lr: 0.01,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 0.01, ..Default::default() }).unwrap();
     let mut first = None;
     let mut last = 0.0;
     for _ in 0..30 {

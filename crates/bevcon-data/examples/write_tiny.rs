@@ -5,29 +5,19 @@
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let scale = args.iter().any(|a| a == "--trainval-scale");
-    let scenes = args
-        .iter()
-        .position(|a| a == "--scenes")
-        .and_then(|i| args.get(i + 1))
-        .map(|s| s.parse::<usize>())
-        .transpose()?;
+    let scenes = args.iter().position(|a| a == "--scenes").and_then(|i| args.get(i + 1)).map(|s| s.parse::<usize>()).transpose()?;
     let pos: Vec<&String> = args
         .iter()
         .enumerate()
         .filter(|(i, a)| !a.starts_with("--") && (*i == 0 || args[i - 1] != "--scenes"))
         .map(|(_, a)| a)
         .collect();
-    let dir = pos
-        .first()
-        .ok_or("usage: write_tiny DIR [VERSION] [--trainval-scale]")?;
+    let dir = pos.first().ok_or("usage: write_tiny DIR [VERSION] [--trainval-scale]")?;
     let version = pos.get(1).map(|s| s.as_str()).unwrap_or("v1.0-tiny");
     let mut world = if scale {
         bevcon_data::testkit::TinyWorld::trainval_scale()
     } else {
-        bevcon_data::testkit::TinyWorld {
-            sensor_files: true,
-            ..Default::default()
-        }
+        bevcon_data::testkit::TinyWorld { sensor_files: true, ..Default::default() }
     };
     if let Some(n) = scenes {
         world.scenes = n;

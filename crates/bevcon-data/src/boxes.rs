@@ -87,11 +87,9 @@ impl DetectionClass {
     /// The attributes the devkit allows for this class (empty for cones and barriers).
     pub fn attributes(self) -> &'static [&'static str] {
         match self {
-            DetectionClass::Pedestrian => &[
-                "pedestrian.moving",
-                "pedestrian.sitting_lying_down",
-                "pedestrian.standing",
-            ],
+            DetectionClass::Pedestrian => {
+                &["pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing"]
+            }
             DetectionClass::Motorcycle | DetectionClass::Bicycle => {
                 &["cycle.with_rider", "cycle.without_rider"]
             }
@@ -166,12 +164,7 @@ impl BevBox {
     /// A box given by its bottom centre (the mmdet3d convention of the references' outputs):
     /// the gravity centre is `h / 2` above it.
     pub fn from_bottom_center(bottom: DVec3, wlh: DVec3, yaw: f64, velocity: DVec2) -> BevBox {
-        BevBox {
-            center: bottom + DVec3::new(0.0, 0.0, wlh.z / 2.0),
-            wlh,
-            yaw,
-            velocity,
-        }
+        BevBox { center: bottom + DVec3::new(0.0, 0.0, wlh.z / 2.0), wlh, yaw, velocity }
     }
 
     /// The bottom centre (gravity centre minus `h / 2`).
@@ -221,22 +214,13 @@ mod tests {
 
     #[test]
     fn category_mapping_matches_devkit() {
-        assert_eq!(
-            DetectionClass::from_category("vehicle.bus.bendy"),
-            Some(DetectionClass::Bus)
-        );
+        assert_eq!(DetectionClass::from_category("vehicle.bus.bendy"), Some(DetectionClass::Bus));
         assert_eq!(
             DetectionClass::from_category("human.pedestrian.police_officer"),
             Some(DetectionClass::Pedestrian)
         );
-        assert_eq!(
-            DetectionClass::from_category("human.pedestrian.personal_mobility"),
-            None
-        );
-        assert_eq!(
-            DetectionClass::from_category("static_object.bicycle_rack"),
-            None
-        );
+        assert_eq!(DetectionClass::from_category("human.pedestrian.personal_mobility"), None);
+        assert_eq!(DetectionClass::from_category("static_object.bicycle_rack"), None);
         assert_eq!(DetectionClass::from_category("animal"), None);
         for c in DetectionClass::ALL {
             assert_eq!(DetectionClass::from_name(c.name()), Some(c));

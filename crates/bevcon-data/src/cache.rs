@@ -48,19 +48,14 @@ pub fn fingerprint(version_dir: &Path) -> Result<Fingerprint> {
         };
         files.push((t.to_string(), len, mtime));
     }
-    Ok(Fingerprint {
-        format: FORMAT,
-        files,
-    })
+    Ok(Fingerprint { format: FORMAT, files })
 }
 
 /// The default cache location: inside the version folder when it is writable, else in the
 /// system temp directory under a name derived from the folder's path.
 pub fn default_path(version_dir: &Path) -> PathBuf {
     let inside = version_dir.join(".bevcon-index.bin");
-    let writable = std::fs::metadata(version_dir)
-        .map(|m| !m.permissions().readonly())
-        .unwrap_or(false)
+    let writable = std::fs::metadata(version_dir).map(|m| !m.permissions().readonly()).unwrap_or(false)
         && probe_writable(version_dir);
     if writable {
         return inside;
@@ -96,27 +91,17 @@ pub fn load(path: &Path, fp: &Fingerprint) -> Option<NuScenes> {
 /// Writes the cache atomically. Failure to write is not fatal for opening a dataset (the
 /// index is simply rebuilt next time); it is returned for callers that care.
 pub fn try_store(path: &Path, fp: &Fingerprint, index: &NuScenes) -> Result<()> {
-    let err = |m: String| DataError::Cache {
-        path: path.to_path_buf(),
-        message: m,
-    };
-    let dir = path
-        .parent()
-        .ok_or_else(|| err("no parent folder".into()))?;
+    let err = |m: String| DataError::Cache { path: path.to_path_buf(), message: m };
+    let dir = path.parent().ok_or_else(|| err("no parent folder".into()))?;
     let tmp = dir.join(format!(
         ".{}.tmp-{}",
-        path.file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default(),
+        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         std::process::id()
     ));
     let result = (|| -> Result<()> {
         let f = std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
         let mut w = BufWriter::with_capacity(1 << 20, f);
-        let header = Header {
-            magic: MAGIC.to_string(),
-            fingerprint: fp.clone(),
-        };
+        let header = Header { magic: MAGIC.to_string(), fingerprint: fp.clone() };
         bincode::serialize_into(&mut w, &header).map_err(|e| err(e.to_string()))?;
         bincode::serialize_into(&mut w, index).map_err(|e| err(e.to_string()))?;
         let f = w.into_inner().map_err(|e| err(e.to_string()))?;

@@ -20,10 +20,7 @@ pub struct CheckOptions {
 
 impl Default for CheckOptions {
     fn default() -> Self {
-        CheckOptions {
-            sensor_files: true,
-            decode_images: false,
-        }
+        CheckOptions { sensor_files: true, decode_images: false }
     }
 }
 
@@ -51,11 +48,7 @@ pub fn check(dataroot: &Path, version: &str, opts: CheckOptions) -> Result<Check
         problems.append(&mut p);
     }
     // Map coverage: the devkit expects every log to be covered by some map record.
-    let covered: HashSet<_> = index
-        .maps
-        .iter()
-        .flat_map(|m| m.log_tokens.iter().copied())
-        .collect();
+    let covered: HashSet<_> = index.maps.iter().flat_map(|m| m.log_tokens.iter().copied()).collect();
     for log in &index.logs {
         if !covered.contains(&log.token) {
             problems.push(Problem {
@@ -65,12 +58,7 @@ pub fn check(dataroot: &Path, version: &str, opts: CheckOptions) -> Result<Check
             });
         }
     }
-    Ok(CheckReport {
-        samples: index.samples.len(),
-        annotations: index.annotations.len(),
-        files_checked,
-        problems,
-    })
+    Ok(CheckReport { samples: index.samples.len(), annotations: index.annotations.len(), files_checked, problems })
 }
 
 fn check_files(index: &NuScenes, decode: bool) -> (usize, Vec<Problem>) {
@@ -81,35 +69,19 @@ fn check_files(index: &NuScenes, decode: bool) -> (usize, Vec<Problem>) {
     }
     let mut items: Vec<Item> = Vec::new();
     for s in &index.samples {
-        items.push(Item {
-            token: s.lidar.token.to_string(),
-            file: &s.lidar.filename,
-            image: None,
-        });
+        items.push(Item { token: s.lidar.token.to_string(), file: &s.lidar.filename, image: None });
         for c in &s.cameras {
-            items.push(Item {
-                token: c.frame.token.to_string(),
-                file: &c.frame.filename,
-                image: Some((c.width, c.height)),
-            });
+            items.push(Item { token: c.frame.token.to_string(), file: &c.frame.filename, image: Some((c.width, c.height)) });
         }
     }
     for m in &index.maps {
-        items.push(Item {
-            token: m.token.to_string(),
-            file: &m.filename,
-            image: None,
-        });
+        items.push(Item { token: m.token.to_string(), file: &m.filename, image: None });
     }
     let problems: Vec<Problem> = items
         .par_iter()
         .filter_map(|it| {
             let path = index.path(it.file);
-            let problem = |message: String| Problem {
-                file: path.display().to_string(),
-                token: it.token.clone(),
-                message,
-            };
+            let problem = |message: String| Problem { file: path.display().to_string(), token: it.token.clone(), message };
             let meta = match std::fs::metadata(&path) {
                 Ok(m) => m,
                 Err(e) => return Some(problem(format!("missing sensor file ({e})"))),
@@ -122,25 +94,18 @@ fn check_files(index: &NuScenes, decode: bool) -> (usize, Vec<Problem>) {
                 match image_size(&bytes) {
                     None => return Some(problem("not a JPEG image (no SOF marker)".into())),
                     Some((iw, ih)) if (iw, ih) != (w, h) => {
-                        return Some(problem(format!(
-                            "image is {iw}x{ih} but sample_data says {w}x{h}"
-                        )))
+                        return Some(problem(format!("image is {iw}x{ih} but sample_data says {w}x{h}")))
                     }
                     _ => {}
                 }
                 if decode {
-                    let mut d = zune_jpeg::JpegDecoder::new(
-                        zune_jpeg::zune_core::bytestream::ZCursor::new(&bytes),
-                    );
+                    let mut d = zune_jpeg::JpegDecoder::new(zune_jpeg::zune_core::bytestream::ZCursor::new(&bytes));
                     if let Err(e) = d.decode() {
                         return Some(problem(format!("corrupt JPEG: {e:?}")));
                     }
                 }
             } else if it.file.ends_with(".pcd.bin") && meta.len() % 20 != 0 {
-                return Some(problem(format!(
-                    "point cloud of {} bytes is not a multiple of 5 x f32",
-                    meta.len()
-                )));
+                return Some(problem(format!("point cloud of {} bytes is not a multiple of 5 x f32", meta.len())));
             }
             None
         })

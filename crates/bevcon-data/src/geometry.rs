@@ -43,17 +43,11 @@ pub struct Pose {
 
 impl Pose {
     /// The identity transform.
-    pub const IDENTITY: Pose = Pose {
-        translation: DVec3::ZERO,
-        rotation: DQuat::IDENTITY,
-    };
+    pub const IDENTITY: Pose = Pose { translation: DVec3::ZERO, rotation: DQuat::IDENTITY };
 
     /// From a nuScenes record's `translation` and `rotation` ([w, x, y, z]).
     pub fn from_nuscenes(translation: [f64; 3], rotation_wxyz: [f64; 4]) -> Pose {
-        Pose {
-            translation: DVec3::from_array(translation),
-            rotation: quat_from_wxyz(rotation_wxyz),
-        }
+        Pose { translation: DVec3::from_array(translation), rotation: quat_from_wxyz(rotation_wxyz) }
     }
 
     /// The 4x4 homogeneous matrix.
@@ -64,10 +58,7 @@ impl Pose {
     /// The inverse transform (parent -> child).
     pub fn inverse(&self) -> Pose {
         let r = self.rotation.conjugate();
-        Pose {
-            translation: -(r * self.translation),
-            rotation: r,
-        }
+        Pose { translation: -(r * self.translation), rotation: r }
     }
 
     /// `self ∘ inner`: first `inner`, then `self`.
@@ -152,9 +143,7 @@ impl NuBox {
         let (i, j, k) = (px - p1, py - p1, pz - p1);
         let v = p - p1;
         let (iv, jv, kv) = (i.dot(v), j.dot(v), k.dot(v));
-        (0.0..=i.dot(i)).contains(&iv)
-            && (0.0..=j.dot(j)).contains(&jv)
-            && (0.0..=k.dot(k)).contains(&kv)
+        (0.0..=i.dot(i)).contains(&iv) && (0.0..=j.dot(j)).contains(&jv) && (0.0..=k.dot(k)).contains(&kv)
     }
 }
 
@@ -192,11 +181,8 @@ pub fn devkit_box_2d(
     height: f64,
     min_depth: f64,
 ) -> Option<Box2d> {
-    let pts: Vec<DVec2> = corners_cam
-        .iter()
-        .filter(|c| c.z > min_depth)
-        .map(|c| project(k, *c))
-        .collect();
+    let pts: Vec<DVec2> =
+        corners_cam.iter().filter(|c| c.z > min_depth).map(|c| project(k, *c)).collect();
     if pts.is_empty() {
         return None;
     }
@@ -205,12 +191,7 @@ pub fn devkit_box_2d(
     if clipped.is_empty() {
         return None;
     }
-    let mut b = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
+    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for p in &clipped {
         b[0] = b[0].min(p.x);
         b[1] = b[1].min(p.y);
@@ -253,8 +234,7 @@ pub fn convex_hull(points: &[DVec2]) -> Vec<DVec2> {
 /// Clips a convex polygon (or a segment / point) to `[0, w] x [0, h]` (Sutherland-Hodgman).
 fn clip_polygon_to_rect(poly: &[DVec2], w: f64, h: f64) -> Vec<DVec2> {
     // Each edge: inside test and intersection along the segment.
-    let edges: [(usize, f64, bool); 4] =
-        [(0, 0.0, true), (0, w, false), (1, 0.0, true), (1, h, false)];
+    let edges: [(usize, f64, bool); 4] = [(0, 0.0, true), (0, w, false), (1, 0.0, true), (1, h, false)];
     let mut out: Vec<DVec2> = poly.to_vec();
     let closed = poly.len() >= 3;
     for &(axis, bound, lower) in &edges {
@@ -263,11 +243,7 @@ fn clip_polygon_to_rect(poly: &[DVec2], w: f64, h: f64) -> Vec<DVec2> {
         }
         let inside = |p: &DVec2| {
             let c = if axis == 0 { p.x } else { p.y };
-            if lower {
-                c >= bound
-            } else {
-                c <= bound
-            }
+            if lower { c >= bound } else { c <= bound }
         };
         let cut = |a: DVec2, b: DVec2| {
             let (ca, cb) = if axis == 0 { (a.x, b.x) } else { (a.y, b.y) };
@@ -349,10 +325,7 @@ mod tests {
         assert_eq!(c[3], DVec3::new(2.0, 1.0, -0.5));
         assert_eq!(c[4], DVec3::new(-2.0, 1.0, 0.5));
         assert_eq!(c[6], DVec3::new(-2.0, -1.0, -0.5));
-        assert!(
-            b.contains(DVec3::new(2.0, 1.0, 0.5)),
-            "bounds are inclusive"
-        );
+        assert!(b.contains(DVec3::new(2.0, 1.0, 0.5)), "bounds are inclusive");
         assert!(!b.contains(DVec3::new(2.0001, 0.0, 0.0)));
     }
 
@@ -376,14 +349,8 @@ mod tests {
         assert!(bb[2] > 0.0 && bb[2] < 50.0);
         assert!(bb[1] > 30.0 && bb[3] < 70.0);
         // Entirely behind the camera: nothing.
-        let behind = NuBox {
-            center: DVec3::new(0.0, 0.0, -10.0),
-            ..b
-        };
-        assert_eq!(
-            devkit_box_2d(&behind.corners(), &k, 100.0, 100.0, 0.0),
-            None
-        );
+        let behind = NuBox { center: DVec3::new(0.0, 0.0, -10.0), ..b };
+        assert_eq!(devkit_box_2d(&behind.corners(), &k, 100.0, 100.0, 0.0), None);
         assert!(!box_in_image_any(&behind.corners(), &k, 100.0, 100.0));
     }
 

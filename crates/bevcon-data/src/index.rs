@@ -14,7 +14,7 @@
 
 use crate::boxes::{BevBox, DetectionClass};
 use crate::error::{DataError, Problem, Result};
-use crate::geometry::{box_in_image_any, devkit_box_2d, Box2d, NuBox, Pose};
+use crate::geometry::{devkit_box_2d, box_in_image_any, Box2d, NuBox, Pose};
 use crate::splits;
 use crate::token::{OptToken, Token};
 use glam::{DMat3, DMat4, DVec3};
@@ -164,22 +164,14 @@ impl CameraFrame {
     /// A global box in this camera's frame, moved as the devkit moves it: through the ego pose
     /// at the camera's own timestamp, then the calibration.
     pub fn global_box_in_camera(&self, global: &NuBox) -> NuBox {
-        global
-            .to_child_frame(&self.frame.ego_pose)
-            .to_child_frame(&self.frame.sensor_to_ego)
+        global.to_child_frame(&self.frame.ego_pose).to_child_frame(&self.frame.sensor_to_ego)
     }
 
     /// The devkit's 2D box of a global box in this image (see
     /// [`crate::geometry::devkit_box_2d`]; the canvas is this image's real size).
     pub fn box_2d(&self, global: &NuBox) -> Option<Box2d> {
         let c = self.global_box_in_camera(global).corners();
-        devkit_box_2d(
-            &c,
-            &self.intrinsic,
-            self.width as f64,
-            self.height as f64,
-            0.0,
-        )
+        devkit_box_2d(&c, &self.intrinsic, self.width as f64, self.height as f64, 0.0)
     }
 
     /// The devkit's "box in image" test, visibility ANY.
@@ -329,10 +321,7 @@ pub struct OpenOptions {
 
 impl Default for OpenOptions {
     fn default() -> Self {
-        OpenOptions {
-            use_cache: true,
-            cache_path: None,
-        }
+        OpenOptions { use_cache: true, cache_path: None }
     }
 }
 
@@ -345,11 +334,7 @@ impl NuScenes {
     }
 
     /// [`NuScenes::open`] with options.
-    pub fn open_with(
-        dataroot: impl AsRef<Path>,
-        version: &str,
-        opts: &OpenOptions,
-    ) -> Result<NuScenes> {
+    pub fn open_with(dataroot: impl AsRef<Path>, version: &str, opts: &OpenOptions) -> Result<NuScenes> {
         let dataroot = dataroot.as_ref().to_path_buf();
         let dir = dataroot.join(version);
         if !dir.is_dir() {
@@ -360,10 +345,7 @@ impl NuScenes {
         }
         if opts.use_cache {
             let fingerprint = crate::cache::fingerprint(&dir)?;
-            let cache_path = opts
-                .cache_path
-                .clone()
-                .unwrap_or_else(|| crate::cache::default_path(&dir));
+            let cache_path = opts.cache_path.clone().unwrap_or_else(|| crate::cache::default_path(&dir));
             if let Some(mut n) = crate::cache::load(&cache_path, &fingerprint) {
                 n.dataroot = dataroot;
                 n.rebuild_lookups();
@@ -382,10 +364,7 @@ impl NuScenes {
         if problems.is_empty() {
             Ok(index)
         } else {
-            Err(DataError::Invalid {
-                version: version.to_string(),
-                problems,
-            })
+            Err(DataError::Invalid { version: version.to_string(), problems })
         }
     }
 
@@ -430,18 +409,9 @@ impl NuScenes {
     }
 
     pub(crate) fn rebuild_lookups(&mut self) {
-        self.sample_by_token = self
-            .samples
-            .iter()
-            .enumerate()
-            .map(|(i, s)| (s.token, i))
-            .collect();
-        self.annotation_by_token = self
-            .annotations
-            .iter()
-            .enumerate()
-            .map(|(i, a)| (a.token, i))
-            .collect();
+        self.sample_by_token = self.samples.iter().enumerate().map(|(i, s)| (s.token, i)).collect();
+        self.annotation_by_token =
+            self.annotations.iter().enumerate().map(|(i, a)| (a.token, i)).collect();
     }
 }
 
@@ -450,10 +420,7 @@ impl NuScenes {
 
 /// Streams the records of a JSON array file to `f`, one at a time, with constant memory beyond
 /// one record. Returns the number of records.
-pub(crate) fn stream_table<T: DeserializeOwned>(
-    path: &Path,
-    mut f: impl FnMut(T),
-) -> Result<usize> {
+pub(crate) fn stream_table<T: DeserializeOwned>(path: &Path, mut f: impl FnMut(T)) -> Result<usize> {
     struct SeqVisitor<'a, T, F>(&'a mut F, PhantomData<T>);
     impl<'de, T: DeserializeOwned, F: FnMut(T)> Visitor<'de> for SeqVisitor<'_, T, F> {
         type Value = usize;
@@ -471,13 +438,8 @@ pub(crate) fn stream_table<T: DeserializeOwned>(
     }
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
     let mut de = serde_json::Deserializer::from_reader(BufReader::with_capacity(1 << 20, file));
-    let json_err = |e: serde_json::Error| DataError::Json {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    let n = de
-        .deserialize_seq(SeqVisitor(&mut f, PhantomData))
-        .map_err(json_err)?;
+    let json_err = |e: serde_json::Error| DataError::Json { path: path.to_path_buf(), message: e.to_string() };
+    let n = de.deserialize_seq(SeqVisitor(&mut f, PhantomData)).map_err(json_err)?;
     de.end().map_err(json_err)?;
     Ok(n)
 }
@@ -637,45 +599,27 @@ struct PendingFrame {
 /// radar), as `bevcon data check` does. Returns the index — with whatever could be assembled
 /// when there are problems (samples without a LIDAR_TOP key frame are left out) — and every
 /// problem found. Errors only for unreadable or malformed table files.
-pub(crate) fn build(
-    dataroot: &Path,
-    version: &str,
-    exhaustive: bool,
-) -> Result<(NuScenes, Vec<Problem>)> {
+pub(crate) fn build(dataroot: &Path, version: &str, exhaustive: bool) -> Result<(NuScenes, Vec<Problem>)> {
     let dir = dataroot.join(version);
     let table = |name: &'static str| -> Result<PathBuf> {
         let p = dir.join(format!("{name}.json"));
         if p.is_file() {
             Ok(p)
         } else {
-            Err(DataError::MissingTable {
-                path: p,
-                table: name,
-            })
+            Err(DataError::MissingTable { path: p, table: name })
         }
     };
-    let mut pr = Problems {
-        dir: dir.clone(),
-        list: Vec::new(),
-    };
+    let mut pr = Problems { dir: dir.clone(), list: Vec::new() };
 
     // category, attribute, visibility
     let mut categories = Vec::new();
     stream_table(&table("category")?, |r: RCategory| {
-        categories.push(Category {
-            token: r.token,
-            name: r.name,
-            description: r.description,
-        })
+        categories.push(Category { token: r.token, name: r.name, description: r.description })
     })?;
     let category_by = unique_index(&mut pr, "category", categories.iter().map(|c| c.token));
     let mut attributes = Vec::new();
     stream_table(&table("attribute")?, |r: RCategory| {
-        attributes.push(Attribute {
-            token: r.token,
-            name: r.name,
-            description: r.description,
-        })
+        attributes.push(Attribute { token: r.token, name: r.name, description: r.description })
     })?;
     let attribute_by = unique_index(&mut pr, "attribute", attributes.iter().map(|c| c.token));
     let mut visibilities = HashSet::new();
@@ -693,17 +637,11 @@ pub(crate) fn build(
         let channel = match sensors.get(&r.sensor_token) {
             Some((c, _)) => c.clone(),
             None => {
-                pr.add(
-                    "calibrated_sensor",
-                    r.token,
-                    format!("sensor_token {} does not exist", r.sensor_token),
-                );
+                pr.add("calibrated_sensor", r.token, format!("sensor_token {} does not exist", r.sensor_token));
                 return;
             }
         };
-        let k = if r.camera_intrinsic.len() == 3
-            && r.camera_intrinsic.iter().all(|row| row.len() == 3)
-        {
+        let k = if r.camera_intrinsic.len() == 3 && r.camera_intrinsic.iter().all(|row| row.len() == 3) {
             let m = &r.camera_intrinsic;
             // Row-major on disk; glam is column-major.
             Some(DMat3::from_cols(
@@ -714,10 +652,7 @@ pub(crate) fn build(
         } else {
             None
         };
-        calibs.insert(
-            r.token,
-            (Pose::from_nuscenes(r.translation, r.rotation), k, channel),
-        );
+        calibs.insert(r.token, (Pose::from_nuscenes(r.translation, r.rotation), k, channel));
     })?;
 
     // log, scene
@@ -742,11 +677,7 @@ pub(crate) fn build(
     let sample_by = unique_index(&mut pr, "sample", raw_samples.iter().map(|s| s.token));
     for s in &raw_samples {
         if !scene_by.contains_key(&s.scene_token) {
-            pr.add(
-                "sample",
-                s.token,
-                format!("scene_token {} does not exist", s.scene_token),
-            );
+            pr.add("sample", s.token, format!("scene_token {} does not exist", s.scene_token));
         }
         for (what, t) in [("prev", s.prev.0), ("next", s.next.0)] {
             if let Some(t) = t {
@@ -762,22 +693,11 @@ pub(crate) fn build(
     let mut other_ego_tokens: Vec<(Token, Token)> = Vec::new();
     stream_table(&table("sample_data")?, |r: RSampleData| {
         let Some((_, _, channel)) = calibs.get(&r.calibrated_sensor_token) else {
-            pr.add(
-                "sample_data",
-                r.token,
-                format!(
-                    "calibrated_sensor_token {} does not exist",
-                    r.calibrated_sensor_token
-                ),
-            );
+            pr.add("sample_data", r.token, format!("calibrated_sensor_token {} does not exist", r.calibrated_sensor_token));
             return;
         };
         if !sample_by.contains_key(&r.sample_token) {
-            pr.add(
-                "sample_data",
-                r.token,
-                format!("sample_token {} does not exist", r.sample_token),
-            );
+            pr.add("sample_data", r.token, format!("sample_token {} does not exist", r.sample_token));
             return;
         }
         let camera = CAMERAS.iter().position(|c| c == channel);
@@ -813,11 +733,7 @@ pub(crate) fn build(
     })?;
     for (sd, ego) in &other_ego_tokens {
         if !all_poses.contains(ego) {
-            pr.add(
-                "sample_data",
-                sd,
-                format!("ego_pose_token {ego} does not exist"),
-            );
+            pr.add("sample_data", sd, format!("ego_pose_token {ego} does not exist"));
         }
     }
     drop(all_poses);
@@ -827,19 +743,11 @@ pub(crate) fn build(
     let mut cams_of: Vec<Vec<CameraFrame>> = vec![Vec::new(); raw_samples.len()];
     for p in pending {
         let Some(&pose) = poses.get(&p.ego) else {
-            pr.add(
-                "sample_data",
-                p.token,
-                format!("ego_pose_token {} does not exist", p.ego),
-            );
+            pr.add("sample_data", p.token, format!("ego_pose_token {} does not exist", p.ego));
             continue;
         };
-        let Some((cs_pose, k, _)) = calibs.get(&p.cs) else {
-            continue;
-        };
-        let Some(&si) = sample_by.get(&p.sample_token) else {
-            continue;
-        };
+        let Some((cs_pose, k, _)) = calibs.get(&p.cs) else { continue };
+        let Some(&si) = sample_by.get(&p.sample_token) else { continue };
         let frame = SensorFrame {
             token: p.token,
             channel: p.channel,
@@ -853,41 +761,20 @@ pub(crate) fn build(
         match p.camera {
             None => {
                 if lidar_of[si].is_some() {
-                    pr.add(
-                        "sample_data",
-                        frame.token,
-                        format!("second LIDAR_TOP key frame of sample {}", p.sample_token),
-                    );
+                    pr.add("sample_data", frame.token, format!("second LIDAR_TOP key frame of sample {}", p.sample_token));
                 }
                 lidar_of[si] = Some(frame);
             }
             Some(cam) => {
                 let Some(k) = k else {
-                    pr.add(
-                        "calibrated_sensor",
-                        p.cs,
-                        format!("camera {} has no 3x3 camera_intrinsic", CAMERAS[cam]),
-                    );
+                    pr.add("calibrated_sensor", p.cs, format!("camera {} has no 3x3 camera_intrinsic", CAMERAS[cam]));
                     continue;
                 };
                 if cams_of[si].iter().any(|c| c.camera == cam) {
-                    pr.add(
-                        "sample_data",
-                        frame.token,
-                        format!(
-                            "second {} key frame of sample {}",
-                            CAMERAS[cam], p.sample_token
-                        ),
-                    );
+                    pr.add("sample_data", frame.token, format!("second {} key frame of sample {}", CAMERAS[cam], p.sample_token));
                     continue;
                 }
-                cams_of[si].push(CameraFrame {
-                    frame,
-                    camera: cam,
-                    width: p.width,
-                    height: p.height,
-                    intrinsic: *k,
-                });
+                cams_of[si].push(CameraFrame { frame, camera: cam, width: p.width, height: p.height, intrinsic: *k });
             }
         }
     }
@@ -899,11 +786,7 @@ pub(crate) fn build(
         let category = match category_by.get(&r.category_token) {
             Some(&c) => c,
             None => {
-                pr.add(
-                    "instance",
-                    r.token,
-                    format!("category_token {} does not exist", r.category_token),
-                );
+                pr.add("instance", r.token, format!("category_token {} does not exist", r.category_token));
                 usize::MAX
             }
         };
@@ -924,20 +807,12 @@ pub(crate) fn build(
     let mut dropped: HashSet<Token> = HashSet::new();
     stream_table(&table("sample_annotation")?, |r: RAnnotation| {
         let Some(&si) = sample_by.get(&r.sample_token) else {
-            pr.add(
-                "sample_annotation",
-                r.token,
-                format!("sample_token {} does not exist", r.sample_token),
-            );
+            pr.add("sample_annotation", r.token, format!("sample_token {} does not exist", r.sample_token));
             dropped.insert(r.token);
             return;
         };
         let Some(&ii) = instance_by.get(&r.instance_token) else {
-            pr.add(
-                "sample_annotation",
-                r.token,
-                format!("instance_token {} does not exist", r.instance_token),
-            );
+            pr.add("sample_annotation", r.token, format!("instance_token {} does not exist", r.instance_token));
             dropped.insert(r.token);
             return;
         };
@@ -950,22 +825,14 @@ pub(crate) fn build(
         for t in &r.attribute_tokens {
             match attribute_by.get(t) {
                 Some(&a) => attrs.push(a),
-                None => pr.add(
-                    "sample_annotation",
-                    r.token,
-                    format!("attribute token {t} does not exist"),
-                ),
+                None => pr.add("sample_annotation", r.token, format!("attribute token {t} does not exist")),
             }
         }
         let visibility = if r.visibility_token.is_empty() {
             None
         } else {
             if !visibilities.contains(&r.visibility_token) {
-                pr.add(
-                    "sample_annotation",
-                    r.token,
-                    format!("visibility_token '{}' does not exist", r.visibility_token),
-                );
+                pr.add("sample_annotation", r.token, format!("visibility_token '{}' does not exist", r.visibility_token));
             }
             r.visibility_token.parse::<u8>().ok()
         };
@@ -988,11 +855,7 @@ pub(crate) fn build(
             velocity: [f64::NAN; 3],
         });
     })?;
-    let ann_by = unique_index(
-        &mut pr,
-        "sample_annotation",
-        annotations.iter().map(|a| a.token),
-    );
+    let ann_by = unique_index(&mut pr, "sample_annotation", annotations.iter().map(|a| a.token));
 
     // Velocities (the devkit's box_velocity) and chain links.
     let ts: Vec<i64> = raw_samples.iter().map(|s| s.timestamp).collect();
@@ -1002,31 +865,19 @@ pub(crate) fn build(
             let t = t?;
             let j = ann_by.get(&t).copied();
             if j.is_none() && !dropped.contains(&t) {
-                pr.add(
-                    "sample_annotation",
-                    a.token,
-                    format!("{what} {t} does not exist"),
-                );
+                pr.add("sample_annotation", a.token, format!("{what} {t} does not exist"));
             }
             j
         };
         let prev = link(a.prev, "prev", &mut pr);
         let next = link(a.next, "next", &mut pr);
-        velocities.push(box_velocity(
-            a,
-            prev.map(|j| &annotations[j]),
-            next.map(|j| &annotations[j]),
-            &ts,
-        ));
+        velocities.push(box_velocity(a, prev.map(|j| &annotations[j]), next.map(|j| &annotations[j]), &ts));
     }
     for (a, v) in annotations.iter_mut().zip(velocities) {
         a.velocity = v;
     }
     for inst in &instances {
-        for (what, t) in [
-            ("first_annotation_token", inst.first_annotation),
-            ("last_annotation_token", inst.last_annotation),
-        ] {
+        for (what, t) in [("first_annotation_token", inst.first_annotation), ("last_annotation_token", inst.last_annotation)] {
             if !ann_by.contains_key(&t) && !dropped.contains(&t) {
                 pr.add("instance", inst.token, format!("{what} {t} does not exist"));
             }
@@ -1041,12 +892,7 @@ pub(crate) fn build(
                 pr.add("map", r.token, format!("log token {t} does not exist"));
             }
         }
-        maps.push(MapInfo {
-            token: r.token,
-            log_tokens: r.log_tokens,
-            category: r.category,
-            filename: r.filename,
-        });
+        maps.push(MapInfo { token: r.token, log_tokens: r.log_tokens, category: r.category, filename: r.filename });
     })?;
 
     // Scenes with their sample chains.
@@ -1055,11 +901,7 @@ pub(crate) fn build(
         let log = match log_by.get(&sc.log_token) {
             Some(&l) => l,
             None => {
-                pr.add(
-                    "scene",
-                    sc.token,
-                    format!("log_token {} does not exist", sc.log_token),
-                );
+                pr.add("scene", sc.token, format!("log_token {} does not exist", sc.log_token));
                 usize::MAX
             }
         };
@@ -1067,11 +909,7 @@ pub(crate) fn build(
         let mut cur = Some(sc.first_sample_token);
         while let Some(t) = cur {
             let Some(&si) = sample_by.get(&t) else {
-                pr.add(
-                    "scene",
-                    sc.token,
-                    format!("sample {t} of its chain does not exist"),
-                );
+                pr.add("scene", sc.token, format!("sample {t} of its chain does not exist"));
                 break;
             };
             if chain.len() > raw_samples.len() {
@@ -1079,69 +917,32 @@ pub(crate) fn build(
                 break;
             }
             if raw_samples[si].scene_token != sc.token {
-                pr.add(
-                    "sample",
-                    t,
-                    format!(
-                        "is in the chain of scene {} but names scene {}",
-                        sc.token, raw_samples[si].scene_token
-                    ),
-                );
+                pr.add("sample", t, format!("is in the chain of scene {} but names scene {}", sc.token, raw_samples[si].scene_token));
             }
             chain.push(si);
             cur = raw_samples[si].next.0;
         }
         if chain.last().map(|&i| raw_samples[i].token) != Some(sc.last_sample_token) {
-            pr.add(
-                "scene",
-                sc.token,
-                "last_sample_token is not the end of the chain from first_sample_token",
-            );
+            pr.add("scene", sc.token, "last_sample_token is not the end of the chain from first_sample_token");
         }
         if let Some(n) = sc.nbr_samples {
             if n as usize != chain.len() {
-                pr.add(
-                    "scene",
-                    sc.token,
-                    format!(
-                        "nbr_samples is {n} but its chain has {} samples",
-                        chain.len()
-                    ),
-                );
+                pr.add("scene", sc.token, format!("nbr_samples is {n} but its chain has {} samples", chain.len()));
             }
         }
-        scenes.push(Scene {
-            token: sc.token,
-            name: sc.name.clone(),
-            description: sc.description.clone(),
-            log,
-            samples: chain,
-        });
+        scenes.push(Scene { token: sc.token, name: sc.name.clone(), description: sc.description.clone(), log, samples: chain });
     }
 
     // Samples.
     let mut samples = Vec::with_capacity(raw_samples.len());
-    for ((s, lidar), (mut cams, anns)) in raw_samples
-        .iter()
-        .zip(lidar_of)
-        .zip(cams_of.into_iter().zip(anns_of))
-    {
+    for ((s, lidar), (mut cams, anns)) in raw_samples.iter().zip(lidar_of).zip(cams_of.into_iter().zip(anns_of)) {
         let Some(lidar) = lidar else {
             pr.add("sample", s.token, "has no LIDAR_TOP key frame (every sample needs one: it defines the ego pose for evaluation and the BEV frame)");
             continue;
         };
         if exhaustive && cams.len() < CAMERAS.len() {
-            let missing: Vec<&str> = CAMERAS
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| !cams.iter().any(|c| c.camera == *i))
-                .map(|(_, c)| *c)
-                .collect();
-            pr.add(
-                "sample",
-                s.token,
-                format!("has no key frame of {}", missing.join(", ")),
-            );
+            let missing: Vec<&str> = CAMERAS.iter().enumerate().filter(|(i, _)| !cams.iter().any(|c| c.camera == *i)).map(|(_, c)| *c).collect();
+            pr.add("sample", s.token, format!("has no key frame of {}", missing.join(", ")));
         }
         cams.sort_by_key(|c| c.camera);
         let Some(&scene) = scene_by.get(&s.scene_token) else {
@@ -1165,15 +966,8 @@ pub(crate) fn build(
     // Samples skipped above (no lidar, unknown scene) shift indices: remap annotations and
     // scene chains through the sample tokens, dropping what refers to a skipped sample.
     if samples.len() != raw_samples.len() {
-        let kept: HashMap<Token, usize> = samples
-            .iter()
-            .enumerate()
-            .map(|(i, s)| (s.token, i))
-            .collect();
-        let old_to_new: Vec<Option<usize>> = raw_samples
-            .iter()
-            .map(|s| kept.get(&s.token).copied())
-            .collect();
+        let kept: HashMap<Token, usize> = samples.iter().enumerate().map(|(i, s)| (s.token, i)).collect();
+        let old_to_new: Vec<Option<usize>> = raw_samples.iter().map(|s| kept.get(&s.token).copied()).collect();
         let mut remap = vec![None; annotations.len()];
         let mut kept_anns = Vec::with_capacity(annotations.len());
         for (i, mut a) in annotations.into_iter().enumerate() {
@@ -1213,11 +1007,7 @@ pub(crate) fn build(
 }
 
 /// Token -> position, reporting duplicates.
-fn unique_index(
-    pr: &mut Problems,
-    table: &str,
-    tokens: impl Iterator<Item = Token>,
-) -> HashMap<Token, usize> {
+fn unique_index(pr: &mut Problems, table: &str, tokens: impl Iterator<Item = Token>) -> HashMap<Token, usize> {
     let mut m = HashMap::new();
     for (i, t) in tokens.enumerate() {
         if m.insert(t, i).is_some() {
@@ -1231,12 +1021,7 @@ fn unique_index(
 /// translations over their *sample* timestamps; one-sided at the ends; NaN with no neighbour
 /// or when the gap exceeds 1.5 s (3.0 s for a centred difference). Computed with the devkit's
 /// exact float operations (`1e-6 * timestamp`, then the difference).
-fn box_velocity(
-    cur: &Annotation,
-    prev: Option<&Annotation>,
-    next: Option<&Annotation>,
-    sample_ts: &[i64],
-) -> [f64; 3] {
+fn box_velocity(cur: &Annotation, prev: Option<&Annotation>, next: Option<&Annotation>, sample_ts: &[i64]) -> [f64; 3] {
     if prev.is_none() && next.is_none() {
         return [f64::NAN; 3];
     }
@@ -1245,11 +1030,7 @@ fn box_velocity(
     let time_last = 1e-6 * sample_ts[last.sample] as f64;
     let time_first = 1e-6 * sample_ts[first.sample] as f64;
     let dt = time_last - time_first;
-    let max_dt = if prev.is_some() && next.is_some() {
-        3.0
-    } else {
-        1.5
-    };
+    let max_dt = if prev.is_some() && next.is_some() { 3.0 } else { 1.5 };
     if dt > max_dt {
         return [f64::NAN; 3];
     }

@@ -40,11 +40,12 @@ pub fn read_custom_splits(version_dir: &Path) -> Result<Option<BTreeMap<String, 
         return Ok(None);
     }
     let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
-    let map: BTreeMap<String, Vec<String>> =
-        serde_json::from_str(&text).map_err(|e| DataError::Json {
+    let map: BTreeMap<String, Vec<String>> = serde_json::from_str(&text).map_err(|e| {
+        DataError::Json {
             path: path.clone(),
             message: format!("expected {{\"split\": [\"scene-name\", ...]}}: {e}"),
-        })?;
+        }
+    })?;
     Ok(Some(map))
 }
 
@@ -112,9 +113,7 @@ mod tests {
     #[test]
     fn predefined_split_needs_matching_version() {
         let dir = tempfile::tempdir().unwrap();
-        let err = scene_names("val", "v1.0-mini", dir.path())
-            .unwrap_err()
-            .to_string();
+        let err = scene_names("val", "v1.0-mini", dir.path()).unwrap_err().to_string();
         assert!(err.contains("trainval"), "{err}");
         assert!(scene_names("mini_val", "v1.0-mini", dir.path()).is_ok());
     }
@@ -122,22 +121,11 @@ mod tests {
     #[test]
     fn custom_split_is_read_from_splits_json() {
         let dir = tempfile::tempdir().unwrap();
-        let err = scene_names("synth_val", "v1.0-synth", dir.path())
-            .unwrap_err()
-            .to_string();
+        let err = scene_names("synth_val", "v1.0-synth", dir.path()).unwrap_err().to_string();
         assert!(err.contains("splits.json"), "{err}");
-        std::fs::write(
-            dir.path().join("splits.json"),
-            r#"{"synth_val": ["scene-0002"]}"#,
-        )
-        .unwrap();
-        assert_eq!(
-            scene_names("synth_val", "v1.0-synth", dir.path()).unwrap(),
-            vec!["scene-0002"]
-        );
-        let err = scene_names("other", "v1.0-synth", dir.path())
-            .unwrap_err()
-            .to_string();
+        std::fs::write(dir.path().join("splits.json"), r#"{"synth_val": ["scene-0002"]}"#).unwrap();
+        assert_eq!(scene_names("synth_val", "v1.0-synth", dir.path()).unwrap(), vec!["scene-0002"]);
+        let err = scene_names("other", "v1.0-synth", dir.path()).unwrap_err().to_string();
         assert!(err.contains("synth_val"), "{err}");
     }
 }

@@ -50,10 +50,7 @@ pub struct ClassStats {
 impl Stats {
     /// Statistics of the given samples (indices into `nusc.samples`).
     pub fn of_samples(nusc: &NuScenes, samples: &[usize]) -> Stats {
-        let mut st = Stats {
-            samples: samples.len(),
-            ..Stats::default()
-        };
+        let mut st = Stats { samples: samples.len(), ..Stats::default() };
         let mut scenes = std::collections::HashSet::new();
         for &si in samples {
             let s = &nusc.samples[si];
@@ -62,24 +59,14 @@ impl Stats {
             for &ai in &s.annotations {
                 let a = &nusc.annotations[ai];
                 st.annotations += 1;
-                *st.per_category
-                    .entry(nusc.category_name(a).to_string())
-                    .or_default() += 1;
+                *st.per_category.entry(nusc.category_name(a).to_string()).or_default() += 1;
                 let Some(class) = a.detection else { continue };
                 let c = st.per_class.entry(class.name().to_string()).or_default();
                 c.count += 1;
-                let attr = a
-                    .attributes
-                    .first()
-                    .map(|&i| nusc.attributes[i].name.clone())
-                    .unwrap_or_default();
+                let attr = a.attributes.first().map(|&i| nusc.attributes[i].name.clone()).unwrap_or_default();
                 *c.attributes.entry(attr).or_default() += 1;
-                let d = ((a.translation[0] - ego.x).powi(2) + (a.translation[1] - ego.y).powi(2))
-                    .sqrt();
-                let bin = DISTANCE_BINS
-                    .iter()
-                    .position(|&e| d < e)
-                    .unwrap_or(DISTANCE_BINS.len() - 1);
+                let d = ((a.translation[0] - ego.x).powi(2) + (a.translation[1] - ego.y).powi(2)).sqrt();
+                let bin = DISTANCE_BINS.iter().position(|&e| d < e).unwrap_or(DISTANCE_BINS.len() - 1);
                 c.distance[bin] += 1;
                 if let Some(v) = a.visibility {
                     if (1..=4).contains(&v) {
@@ -131,13 +118,7 @@ impl fmt::Display for Stats {
         writeln!(
             f,
             "{:<22} {:>7} {:>6}  {:>29}  {:>23}  {:>6} {:>6}",
-            "class",
-            "boxes",
-            "share",
-            "distance <10/20/30/40/50/+ m",
-            "visibility 1/2/3/4 (%)",
-            "0 pts",
-            "moving"
+            "class", "boxes", "share", "distance <10/20/30/40/50/+ m", "visibility 1/2/3/4 (%)", "0 pts", "moving"
         )?;
         for class in DetectionClass::ALL {
             let Some(c) = self.per_class.get(class.name()) else {
@@ -145,17 +126,9 @@ impl fmt::Display for Stats {
                 continue;
             };
             let pct = |x: usize, of: usize| 100.0 * x as f64 / of.max(1) as f64;
-            let dist: Vec<String> = c
-                .distance
-                .iter()
-                .map(|&x| format!("{:.0}", pct(x, c.count)))
-                .collect();
+            let dist: Vec<String> = c.distance.iter().map(|&x| format!("{:.0}", pct(x, c.count))).collect();
             let vis_total: usize = c.visibility.iter().sum();
-            let vis: Vec<String> = c
-                .visibility
-                .iter()
-                .map(|&x| format!("{:.0}", pct(x, vis_total)))
-                .collect();
+            let vis: Vec<String> = c.visibility.iter().map(|&x| format!("{:.0}", pct(x, vis_total))).collect();
             writeln!(
                 f,
                 "{:<22} {:>7} {:>5.1}%  {:>29}  {:>23}  {:>5.1}% {:>5.1}%",

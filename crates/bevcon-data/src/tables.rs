@@ -218,26 +218,10 @@ pub struct MapRecord {
 /// The official visibility table (tokens "1".."4").
 pub fn visibility_table() -> Vec<VisibilityRecord> {
     let rows = [
-        (
-            "1",
-            "v0-40",
-            "visibility of whole object is between 0 and 40%",
-        ),
-        (
-            "2",
-            "v40-60",
-            "visibility of whole object is between 40 and 60%",
-        ),
-        (
-            "3",
-            "v60-80",
-            "visibility of whole object is between 60 and 80%",
-        ),
-        (
-            "4",
-            "v80-100",
-            "visibility of whole object is between 80 and 100%",
-        ),
+        ("1", "v0-40", "visibility of whole object is between 0 and 40%"),
+        ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
+        ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
+        ("4", "v80-100", "visibility of whole object is between 80 and 100%"),
     ];
     rows.iter()
         .map(|(t, l, d)| VisibilityRecord {
@@ -263,10 +247,7 @@ mod tests {
         };
         let s = serde_json::to_string(&r).unwrap();
         assert!(s.contains(r#""prev":"""#), "{s}");
-        assert!(
-            s.contains(r#""next":"00000000000000000000000000000002""#),
-            "{s}"
-        );
+        assert!(s.contains(r#""next":"00000000000000000000000000000002""#), "{s}");
         let back: SampleRecord = serde_json::from_str(&s).unwrap();
         assert_eq!(back, r);
     }

@@ -72,69 +72,13 @@ impl Default for TinyWorld {
             ego_speed: 5.0,
             image_size: (160, 90),
             objects: vec![
-                obj(
-                    "vehicle.car",
-                    "vehicle.moving",
-                    [15.0, 3.0, 0.9],
-                    [4.0, 0.0],
-                    [1.9, 4.5, 1.7],
-                    0.0,
-                    120,
-                ),
-                obj(
-                    "vehicle.car",
-                    "vehicle.parked",
-                    [8.0, -6.0, 0.9],
-                    [0.0, 0.0],
-                    [1.9, 4.4, 1.6],
-                    1.2,
-                    0,
-                ),
-                obj(
-                    "human.pedestrian.adult",
-                    "pedestrian.moving",
-                    [-6.0, 4.0, 0.9],
-                    [0.0, 1.2],
-                    [0.7, 0.7, 1.8],
-                    1.57,
-                    15,
-                ),
-                obj(
-                    "movable_object.barrier",
-                    "",
-                    [20.0, -4.0, 0.5],
-                    [0.0, 0.0],
-                    [2.5, 0.5, 1.0],
-                    0.3,
-                    8,
-                ),
-                obj(
-                    "vehicle.bicycle",
-                    "cycle.without_rider",
-                    [-10.0, -5.0, 0.6],
-                    [0.0, 0.0],
-                    [0.6, 1.7, 1.2],
-                    0.0,
-                    4,
-                ),
-                obj(
-                    "static_object.bicycle_rack",
-                    "",
-                    [-10.0, -5.0, 0.6],
-                    [0.0, 0.0],
-                    [2.0, 4.0, 1.5],
-                    0.0,
-                    30,
-                ),
-                obj(
-                    "animal",
-                    "",
-                    [30.0, 8.0, 0.3],
-                    [0.0, 0.0],
-                    [0.4, 0.8, 0.5],
-                    0.0,
-                    3,
-                ),
+                obj("vehicle.car", "vehicle.moving", [15.0, 3.0, 0.9], [4.0, 0.0], [1.9, 4.5, 1.7], 0.0, 120),
+                obj("vehicle.car", "vehicle.parked", [8.0, -6.0, 0.9], [0.0, 0.0], [1.9, 4.4, 1.6], 1.2, 0),
+                obj("human.pedestrian.adult", "pedestrian.moving", [-6.0, 4.0, 0.9], [0.0, 1.2], [0.7, 0.7, 1.8], 1.57, 15),
+                obj("movable_object.barrier", "", [20.0, -4.0, 0.5], [0.0, 0.0], [2.5, 0.5, 1.0], 0.3, 8),
+                obj("vehicle.bicycle", "cycle.without_rider", [-10.0, -5.0, 0.6], [0.0, 0.0], [0.6, 1.7, 1.2], 0.0, 4),
+                obj("static_object.bicycle_rack", "", [-10.0, -5.0, 0.6], [0.0, 0.0], [2.0, 4.0, 1.5], 0.0, 30),
+                obj("animal", "", [30.0, 8.0, 0.3], [0.0, 0.0], [0.4, 0.8, 0.5], 0.0, 3),
             ],
             sensor_files: false,
             sweeps: 0,
@@ -155,13 +99,7 @@ impl TinyWorld {
             o.start[1] += 1.5 * (i / base.len()) as f64;
             objects.push(o);
         }
-        TinyWorld {
-            scenes: 850,
-            samples_per_scene: 40,
-            objects,
-            sweeps: 9,
-            ..TinyWorld::default()
-        }
+        TinyWorld { scenes: 850, samples_per_scene: 40, objects, sweeps: 9, ..TinyWorld::default() }
     }
 }
 
@@ -224,10 +162,7 @@ impl TinyWorld {
 
         let mut categories = Vec::new();
         for (i, o) in self.objects.iter().enumerate() {
-            if !categories
-                .iter()
-                .any(|c: &CategoryRecord| c.name == o.category)
-            {
+            if !categories.iter().any(|c: &CategoryRecord| c.name == o.category) {
                 categories.push(CategoryRecord {
                     token: tok("category", o.category),
                     name: o.category.to_string(),
@@ -238,38 +173,22 @@ impl TinyWorld {
         }
         let attributes: Vec<AttributeRecord> = crate::boxes::ATTRIBUTE_NAMES
             .iter()
-            .map(|a| AttributeRecord {
-                token: tok("attribute", a),
-                name: a.to_string(),
-                description: String::new(),
-            })
+            .map(|a| AttributeRecord { token: tok("attribute", a), name: a.to_string(), description: String::new() })
             .collect();
         let mut sensors = Vec::new();
         let mut calibs = Vec::new();
         for (c, x, y, z, yaw, f) in RIG {
-            sensors.push(SensorRecord {
-                token: tok("sensor", c),
-                channel: c.into(),
-                modality: "camera".into(),
-            });
+            sensors.push(SensorRecord { token: tok("sensor", c), channel: c.into(), modality: "camera".into() });
             let fx = f * scale;
             calibs.push(CalibratedSensorRecord {
                 token: tok("calib", c),
                 sensor_token: tok("sensor", c),
                 translation: [x, y, z],
                 rotation: crate::geometry::quat_to_wxyz(camera_rotation(yaw)),
-                camera_intrinsic: vec![
-                    vec![fx, 0.0, w as f64 / 2.0],
-                    vec![0.0, fx, h as f64 / 2.0],
-                    vec![0.0, 0.0, 1.0],
-                ],
+                camera_intrinsic: vec![vec![fx, 0.0, w as f64 / 2.0], vec![0.0, fx, h as f64 / 2.0], vec![0.0, 0.0, 1.0]],
             });
         }
-        sensors.push(SensorRecord {
-            token: tok("sensor", LIDAR),
-            channel: LIDAR.into(),
-            modality: "lidar".into(),
-        });
+        sensors.push(SensorRecord { token: tok("sensor", LIDAR), channel: LIDAR.into(), modality: "lidar".into() });
         calibs.push(CalibratedSensorRecord {
             token: tok("calib", LIDAR),
             sensor_token: tok("sensor", LIDAR),
@@ -315,20 +234,11 @@ impl TinyWorld {
                 written.samples.push(stok(j));
                 for (ci, ch) in CAMERAS.iter().chain([LIDAR].iter()).enumerate() {
                     // Cameras fire a few ms after the lidar; their ego has moved on.
-                    let dt_us = if *ch == LIDAR {
-                        0
-                    } else {
-                        8_000 + 6_000 * ci as i64
-                    };
+                    let dt_us = if *ch == LIDAR { 0 } else { 8_000 + 6_000 * ci as i64 };
                     let ts = t + dt_us;
                     let ex = ego_x + self.ego_speed * dt_us as f64 * 1e-6;
                     let ptok = tok("ego", format!("{sc}/{j}/{ch}"));
-                    ego_poses.push(EgoPoseRecord {
-                        token: ptok,
-                        timestamp: ts,
-                        rotation: [1.0, 0.0, 0.0, 0.0],
-                        translation: [ex, origin[1], 0.0],
-                    });
+                    ego_poses.push(EgoPoseRecord { token: ptok, timestamp: ts, rotation: [1.0, 0.0, 0.0, 0.0], translation: [ex, origin[1], 0.0] });
                     let is_cam = *ch != LIDAR;
                     let filename = if is_cam {
                         format!("samples/{ch}/tiny__{ch}__{ts}.jpg")
@@ -343,12 +253,7 @@ impl TinyWorld {
                             let sts = ts + (q as i64 + 1) * 500_000 / (self.sweeps as i64 + 1);
                             let stok2 = tok("ego-sweep", format!("{sc}/{j}/{ch}/{q}"));
                             let sx = ego_x + self.ego_speed * (sts - t) as f64 * 1e-6;
-                            ego_poses.push(EgoPoseRecord {
-                                token: stok2,
-                                timestamp: sts,
-                                rotation: [1.0, 0.0, 0.0, 0.0],
-                                translation: [sx, origin[1], 0.0],
-                            });
+                            ego_poses.push(EgoPoseRecord { token: stok2, timestamp: sts, rotation: [1.0, 0.0, 0.0, 0.0], translation: [sx, origin[1], 0.0] });
                             sample_data.push(SampleDataRecord {
                                 token: sweep(j, q),
                                 sample_token: stok(j + 1),
@@ -361,28 +266,12 @@ impl TinyWorld {
                                 width: if is_cam { w } else { 0 },
                                 filename: format!("sweeps/{ch}/tiny__{ch}__{sts}.bin"),
                                 prev: Some(if q == 0 { sd(j) } else { sweep(j, q - 1) }),
-                                next: Some(if q + 1 == self.sweeps {
-                                    sd(j + 1)
-                                } else {
-                                    sweep(j, q + 1)
-                                }),
+                                next: Some(if q + 1 == self.sweeps { sd(j + 1) } else { sweep(j, q + 1) }),
                             });
                         }
                     }
-                    let key_prev = if j == 0 {
-                        None
-                    } else if self.sweeps > 0 {
-                        Some(sweep(j - 1, self.sweeps - 1))
-                    } else {
-                        Some(sd(j - 1))
-                    };
-                    let key_next = if j + 1 >= k {
-                        None
-                    } else if self.sweeps > 0 {
-                        Some(sweep(j, 0))
-                    } else {
-                        Some(sd(j + 1))
-                    };
+                    let key_prev = if j == 0 { None } else if self.sweeps > 0 { Some(sweep(j - 1, self.sweeps - 1)) } else { Some(sd(j - 1)) };
+                    let key_next = if j + 1 >= k { None } else if self.sweeps > 0 { Some(sweep(j, 0)) } else { Some(sd(j + 1)) };
                     sample_data.push(SampleDataRecord {
                         token: sd(j),
                         sample_token: stok(j),
@@ -425,11 +314,7 @@ impl TinyWorld {
                         sample_token: stok(j),
                         instance_token: itok,
                         visibility_token: "4".into(),
-                        attribute_tokens: if o.attribute.is_empty() {
-                            vec![]
-                        } else {
-                            vec![tok("attribute", o.attribute)]
-                        },
+                        attribute_tokens: if o.attribute.is_empty() { vec![] } else { vec![tok("attribute", o.attribute)] },
                         translation: [
                             origin[0] + o.start[0] + o.velocity[0] * tt,
                             origin[1] + o.start[1] + o.velocity[1] * tt,
@@ -474,8 +359,7 @@ impl TinyWorld {
         let map_path = maps_dir.join("tiny-map.png");
         std::fs::write(&map_path, b"").map_err(|e| DataError::io(&map_path, e))?;
         if self.sensor_files {
-            let keys: Vec<SampleDataRecord> =
-                sample_data.into_iter().filter(|s| s.is_key_frame).collect();
+            let keys: Vec<SampleDataRecord> = sample_data.into_iter().filter(|s| s.is_key_frame).collect();
             self.write_sensor_files(dataroot, &keys)?;
         }
         Ok(written)

@@ -61,8 +61,9 @@ impl<'de> serde::Deserialize<'de> for Token {
                 f.write_str("a 32-digit hex nuScenes token")
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Token, E> {
-                Token::parse(v)
-                    .ok_or_else(|| E::custom(format!("'{v}' is not a 32-digit hex nuScenes token")))
+                Token::parse(v).ok_or_else(|| {
+                    E::custom(format!("'{v}' is not a 32-digit hex nuScenes token"))
+                })
             }
             fn visit_u128<E: serde::de::Error>(self, v: u128) -> Result<Token, E> {
                 Ok(Token(v))
@@ -92,9 +93,9 @@ impl<'de> serde::Deserialize<'de> for OptToken {
                 if v.is_empty() {
                     return Ok(OptToken(None));
                 }
-                Token::parse(v)
-                    .map(|t| OptToken(Some(t)))
-                    .ok_or_else(|| E::custom(format!("'{v}' is not a 32-digit hex nuScenes token")))
+                Token::parse(v).map(|t| OptToken(Some(t))).ok_or_else(|| {
+                    E::custom(format!("'{v}' is not a 32-digit hex nuScenes token"))
+                })
             }
             fn visit_unit<E: serde::de::Error>(self) -> Result<OptToken, E> {
                 Ok(OptToken(None))

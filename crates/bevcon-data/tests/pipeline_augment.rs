@@ -27,15 +27,7 @@ fn test_image(w: u32, h: u32) -> RgbImage8 {
 /// `[3, H, W]`.
 fn warp_f32(src: &RgbImage8, m: &DMat3, size: [u32; 2]) -> Vec<f32> {
     let mut out = vec![0f32; 3 * size[0] as usize * size[1] as usize];
-    warp_normalized(
-        src,
-        m,
-        size,
-        &ColorAffine::IDENTITY,
-        &NormalizeConfig::identity(),
-        &mut out,
-    )
-    .unwrap();
+    warp_normalized(src, m, size, &ColorAffine::IDENTITY, &NormalizeConfig::identity(), &mut out).unwrap();
     out
 }
 
@@ -45,22 +37,8 @@ fn at(out: &[f32], size: [u32; 2], x: u32, y: u32) -> [f32; 3] {
     [out[i], out[plane + i], out[2 * plane + i]]
 }
 
-fn params(
-    src: [u32; 2],
-    resize: f64,
-    crop: [i64; 2],
-    fin: [u32; 2],
-    flip: bool,
-    rot: f64,
-) -> ImageAugParams {
-    ImageAugParams {
-        src_size: src,
-        resize,
-        crop,
-        final_size: fin,
-        flip,
-        rotate_deg: rot,
-    }
+fn params(src: [u32; 2], resize: f64, crop: [i64; 2], fin: [u32; 2], flip: bool, rot: f64) -> ImageAugParams {
+    ImageAugParams { src_size: src, resize, crop, final_size: fin, flip, rotate_deg: rot }
 }
 
 #[test]
@@ -78,11 +56,7 @@ fn resize_by_half_averages_two_by_two_blocks() {
                     .map(|(dx, dy)| src.get(2 * x + dx, 2 * y + dy)[c] as f32)
                     .sum::<f32>()
                     / 4.0;
-                assert!(
-                    (got[c] - want).abs() < 1e-3,
-                    "({x},{y}) c{c}: {} vs {want}",
-                    got[c]
-                );
+                assert!((got[c] - want).abs() < 1e-3, "({x},{y}) c{c}: {} vs {want}", got[c]);
             }
         }
     }
@@ -120,10 +94,7 @@ fn flip_mirrors_columns() {
         }
     }
     // Continuous coordinates: the left edge goes to the right edge.
-    assert_eq!(
-        apply_pixel(&p.matrix(), DVec2::new(0.0, 1.0)),
-        DVec2::new(7.0, 1.0)
-    );
+    assert_eq!(apply_pixel(&p.matrix(), DVec2::new(0.0, 1.0)), DVec2::new(7.0, 1.0));
 }
 
 #[test]
@@ -154,12 +125,7 @@ fn composed_matrix_equals_resize_then_crop_then_flip_then_rotate() {
         let d = u - DVec2::new(w / 2.0, h / 2.0);
         DVec2::new(c * d.x + s * d.y, -s * d.x + c * d.y) + DVec2::new(w / 2.0, h / 2.0)
     };
-    for u in [
-        DVec2::new(0.0, 0.0),
-        DVec2::new(123.4, 56.7),
-        DVec2::new(400.0, 225.0),
-        DVec2::new(-3.0, 300.0),
-    ] {
+    for u in [DVec2::new(0.0, 0.0), DVec2::new(123.4, 56.7), DVec2::new(400.0, 225.0), DVec2::new(-3.0, 300.0)] {
         let a = apply_pixel(&p.matrix(), u);
         let b = step_by_step(u);
         assert!((a - b).length() < 1e-9, "{u}: {a} vs {b}");
@@ -173,10 +139,7 @@ fn composed_matrix_equals_resize_then_crop_then_flip_then_rotate() {
 
 #[test]
 fn train_draws_stay_in_bevdet_ranges_and_test_mode_is_fixed() {
-    let cfg = ImageAugConfig {
-        final_size: [352, 128],
-        ..Default::default()
-    };
+    let cfg = ImageAugConfig { final_size: [352, 128], ..Default::default() };
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut flips = 0;
     for _ in 0..200 {
@@ -190,10 +153,7 @@ fn train_draws_stay_in_bevdet_ranges_and_test_mode_is_fixed() {
         assert!(p.rotate_deg.abs() <= 5.4);
         flips += p.flip as usize;
     }
-    assert!(
-        flips > 50 && flips < 150,
-        "flip probability 0.5: {flips}/200"
-    );
+    assert!(flips > 50 && flips < 150, "flip probability 0.5: {flips}/200");
     let t1 = draw_image_aug(&cfg, [400, 225], false, &mut rng);
     let t2 = draw_image_aug(&cfg, [400, 225], false, &mut ChaCha8Rng::seed_from_u64(99));
     assert_eq!(t1, t2);
@@ -212,10 +172,7 @@ fn bbox() -> BevBox {
 
 #[test]
 fn bev_flip_x_negates_y_yaw_and_vy() {
-    let a = BevAug {
-        flip_x: true,
-        ..BevAug::IDENTITY
-    };
+    let a = BevAug { flip_x: true, ..BevAug::IDENTITY };
     let b = a.apply_box(&bbox());
     assert_eq!(b.center, DVec3::new(10.0, -4.0, 0.8));
     assert!((b.yaw + 0.6).abs() < 1e-12);
@@ -225,10 +182,7 @@ fn bev_flip_x_negates_y_yaw_and_vy() {
 
 #[test]
 fn bev_flip_y_negates_x_and_mirrors_yaw() {
-    let a = BevAug {
-        flip_y: true,
-        ..BevAug::IDENTITY
-    };
+    let a = BevAug { flip_y: true, ..BevAug::IDENTITY };
     let b = a.apply_box(&bbox());
     assert_eq!(b.center, DVec3::new(-10.0, 4.0, 0.8));
     assert!((b.yaw - (std::f64::consts::PI - 0.6)).abs() < 1e-12);
@@ -237,21 +191,14 @@ fn bev_flip_y_negates_x_and_mirrors_yaw() {
 
 #[test]
 fn bev_rotation_and_scale_move_centre_yaw_velocity_and_size() {
-    let a = BevAug {
-        rotation: std::f64::consts::FRAC_PI_2,
-        scale: 1.05,
-        ..BevAug::IDENTITY
-    };
+    let a = BevAug { rotation: std::f64::consts::FRAC_PI_2, scale: 1.05, ..BevAug::IDENTITY };
     let b = a.apply_box(&bbox());
     assert!((b.center - DVec3::new(-4.0 * 1.05, 10.0 * 1.05, 0.8 * 1.05)).length() < 1e-12);
     assert!((b.yaw - (0.6 + std::f64::consts::FRAC_PI_2)).abs() < 1e-12);
     assert!((b.velocity - DVec2::new(1.05, 3.0 * 1.05)).length() < 1e-12);
     assert!((b.wlh - bbox().wlh * 1.05).length() < 1e-12);
     // NaN velocity stays NaN.
-    let nan = BevBox {
-        velocity: DVec2::NAN,
-        ..bbox()
-    };
+    let nan = BevBox { velocity: DVec2::NAN, ..bbox() };
     assert!(a.apply_box(&nan).velocity.x.is_nan());
 }
 
@@ -259,27 +206,17 @@ fn bev_rotation_and_scale_move_centre_yaw_velocity_and_size() {
 fn augmented_box_corners_are_the_augmented_corners() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for _ in 0..50 {
-        let a =
-            bevcon_data::pipeline::augment::draw_bev_aug(&BevAugConfig::default(), true, &mut rng);
+        let a = bevcon_data::pipeline::augment::draw_bev_aug(&BevAugConfig::default(), true, &mut rng);
         let b = bbox();
-        let mut want: Vec<DVec3> = b
-            .to_nubox()
-            .corners()
-            .iter()
-            .map(|c| a.apply_point(*c))
-            .collect();
+        let mut want: Vec<DVec3> = b.to_nubox().corners().iter().map(|c| a.apply_point(*c)).collect();
         let mut got: Vec<DVec3> = a.apply_box(&b).to_nubox().corners().to_vec();
-        let key =
-            |p: &DVec3| (p.x * 1e6).round() as i64 * 1_000_000_000 + (p.y * 1e3).round() as i64;
+        let key = |p: &DVec3| (p.x * 1e6).round() as i64 * 1_000_000_000 + (p.y * 1e3).round() as i64;
         want.sort_by_key(key);
         got.sort_by_key(key);
         for (g, w) in got.iter().zip(&want) {
             assert!((*g - *w).length() < 1e-9, "{a:?}: {g} vs {w}");
         }
-        assert!(
-            a.apply_box(&b).yaw > -std::f64::consts::PI
-                && a.apply_box(&b).yaw <= std::f64::consts::PI
-        );
+        assert!(a.apply_box(&b).yaw > -std::f64::consts::PI && a.apply_box(&b).yaw <= std::f64::consts::PI);
     }
 }
 
@@ -310,12 +247,7 @@ fn photometric_at_zero_strength_is_identity() {
 
 #[test]
 fn photometric_keeps_values_in_range_and_changes_colours() {
-    let strong = PhotometricConfig {
-        prob: 1.0,
-        brightness_delta: 100.0,
-        contrast_range: [0.2, 2.5],
-        ..Default::default()
-    };
+    let strong = PhotometricConfig { prob: 1.0, brightness_delta: 100.0, contrast_range: [0.2, 2.5], ..Default::default() };
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     let mut changed = 0;
     for _ in 0..100 {
@@ -330,23 +262,16 @@ fn photometric_keeps_values_in_range_and_changes_colours() {
     }
     assert!(changed > 100);
     // Hue rotation and saturation keep grey grey.
-    let g = ColorAffine::hue(33.0)
-        .then_after(&ColorAffine::saturation(1.4))
-        .apply([90.0, 90.0, 90.0]);
+    let g = ColorAffine::hue(33.0).then_after(&ColorAffine::saturation(1.4)).apply([90.0, 90.0, 90.0]);
     assert!(g.iter().all(|v| (v - 90.0).abs() < 1e-3), "{g:?}");
     // A +120 degree hue turn sends red to green.
     let r = ColorAffine::hue(120.0).apply([200.0, 0.0, 0.0]);
-    assert!(
-        (r[1] - 200.0).abs() < 1e-2 && r[0].abs() < 1e-2 && r[2].abs() < 1e-2,
-        "{r:?}"
-    );
+    assert!((r[1] - 200.0).abs() < 1e-2 && r[0].abs() < 1e-2 && r[2].abs() < 1e-2, "{r:?}");
 }
 
 #[test]
 fn unknown_config_key_is_an_error_naming_it() {
-    let e =
-        PipelineConfig::from_json(r#"{"image": {"final_size": [352, 128], "fliip_prob": 0.5}}"#)
-            .unwrap_err();
+    let e = PipelineConfig::from_json(r#"{"image": {"final_size": [352, 128], "fliip_prob": 0.5}}"#).unwrap_err();
     assert!(e.to_string().contains("fliip_prob"), "{e}");
     let e = LoaderConfig::from_json(r#"{"batch": 4}"#).unwrap_err();
     assert!(e.to_string().contains("batch"), "{e}");
@@ -366,11 +291,5 @@ fn defaults_are_bevdet_ranges() {
     assert_eq!(c.bev.rotate_deg, [-22.5, 22.5]);
     assert_eq!(c.bev.scale, [0.95, 1.05]);
     assert!(c.bev.shared && c.train && !c.pair);
-    assert_eq!(
-        c.boxes_2d,
-        Box2dConfig {
-            min_depth: 0.1,
-            min_area: 4.0
-        }
-    );
+    assert_eq!(c.boxes_2d, Box2dConfig { min_depth: 0.1, min_area: 4.0 });
 }

@@ -9,39 +9,19 @@ use std::collections::HashSet;
 use std::sync::Arc;
 
 fn world(dir: &std::path::Path) -> Arc<NuScenes> {
-    TinyWorld {
-        sensor_files: true,
-        image_size: (400, 225),
-        ..Default::default()
-    }
-    .write(dir, "v1.0-mini")
-    .unwrap();
+    TinyWorld { sensor_files: true, image_size: (400, 225), ..Default::default() }.write(dir, "v1.0-mini").unwrap();
     Arc::new(NuScenes::open(dir, "v1.0-mini").unwrap())
 }
 
 fn small(pair: bool) -> PipelineConfig {
-    let mut c = PipelineConfig {
-        pair,
-        ..Default::default()
-    };
+    let mut c = PipelineConfig { pair, ..Default::default() };
     c.image.final_size = [176, 64];
     c
 }
 
 fn loader(nusc: &Arc<NuScenes>, pipeline: PipelineConfig, threads: usize, seed: u64) -> Loader {
-    let cfg = LoaderConfig {
-        batch_size: 2,
-        threads,
-        seed,
-        ..Default::default()
-    };
-    Loader::new(
-        Arc::clone(nusc),
-        (0..nusc.samples.len()).collect(),
-        pipeline,
-        cfg,
-    )
-    .unwrap()
+    let cfg = LoaderConfig { batch_size: 2, threads, seed, ..Default::default() };
+    Loader::new(Arc::clone(nusc), (0..nusc.samples.len()).collect(), pipeline, cfg).unwrap()
 }
 
 /// The error of batch (0, 0), without printing a whole batch when there is none.
@@ -70,11 +50,7 @@ fn batches_have_documented_shapes_and_metadata() {
         // Four boxes per sample: five of detection classes (the rack and the animal are not),
         // less the parked car with no lidar or radar point (dropped by default).
         assert!(v.boxes.iter().all(|bs| bs.len() == 4));
-        assert!(v
-            .boxes
-            .iter()
-            .flatten()
-            .all(|b| b.num_lidar_pts + b.num_radar_pts > 0));
+        assert!(v.boxes.iter().flatten().all(|b| b.num_lidar_pts + b.num_radar_pts > 0));
         assert!(v.images.data.iter().all(|x| x.is_finite()));
     }
     for (m, &i) in b.samples.iter().zip(&l.epoch_order(0)[..2]) {
@@ -89,10 +65,7 @@ fn batches_have_documented_shapes_and_metadata() {
                 // The ego drives +x at 5 m/s; samples are 0.5 s apart: the previous BEV origin
                 // is 2.5 m behind.
                 let e = m.ego_motion.unwrap();
-                assert!(
-                    (e.translation - glam::DVec3::new(-2.5, 0.0, 0.0)).length() < 1e-9,
-                    "{e:?}"
-                );
+                assert!((e.translation - glam::DVec3::new(-2.5, 0.0, 0.0)).length() < 1e-9, "{e:?}");
                 assert_eq!(m.prev_timestamp, Some(s.timestamp - 500_000));
             }
         }
@@ -107,21 +80,12 @@ fn empty_boxes_are_kept_when_asked() {
     cfg.gt.drop_empty = false;
     let b = loader(&nusc, cfg, 1, 0).batch(0, 0).unwrap();
     assert!(b.views[0].boxes.iter().all(|bs| bs.len() == 5));
-    assert!(b.views[0]
-        .boxes
-        .iter()
-        .flatten()
-        .any(|b| b.num_lidar_pts == 0));
+    assert!(b.views[0].boxes.iter().flatten().any(|b| b.num_lidar_pts == 0));
     // Classes, attributes and instances come through.
     let first = &b.views[0].boxes[0];
-    assert!(first.iter().any(
-        |g| g.class == bevcon_data::boxes::DetectionClass::Pedestrian
-            && g.attribute.map(|a| bevcon_data::boxes::ATTRIBUTE_NAMES[a])
-                == Some("pedestrian.moving")
-    ));
-    assert!(first
-        .iter()
-        .any(|g| g.class == bevcon_data::boxes::DetectionClass::Barrier && g.attribute.is_none()));
+    assert!(first.iter().any(|g| g.class == bevcon_data::boxes::DetectionClass::Pedestrian
+        && g.attribute.map(|a| bevcon_data::boxes::ATTRIBUTE_NAMES[a]) == Some("pedestrian.moving")));
+    assert!(first.iter().any(|g| g.class == bevcon_data::boxes::DetectionClass::Barrier && g.attribute.is_none()));
     for g in first {
         assert_eq!(nusc.annotations[g.annotation].instance, g.instance);
     }
@@ -131,23 +95,11 @@ fn empty_boxes_are_kept_when_asked() {
 fn same_seed_gives_the_same_batches_whatever_the_thread_count() {
     let dir = tempfile::tempdir().unwrap();
     let nusc = world(dir.path());
-    let one: Vec<Batch> = loader(&nusc, small(true), 1, 9)
-        .epoch(3)
-        .collect::<Result<_, _>>()
-        .unwrap();
-    let two: Vec<Batch> = loader(&nusc, small(true), 2, 9)
-        .epoch(3)
-        .collect::<Result<_, _>>()
-        .unwrap();
-    let four: Vec<Batch> = loader(&nusc, small(true), 4, 9)
-        .epoch(3)
-        .collect::<Result<_, _>>()
-        .unwrap();
+    let one: Vec<Batch> = loader(&nusc, small(true), 1, 9).epoch(3).collect::<Result<_, _>>().unwrap();
+    let two: Vec<Batch> = loader(&nusc, small(true), 2, 9).epoch(3).collect::<Result<_, _>>().unwrap();
+    let four: Vec<Batch> = loader(&nusc, small(true), 4, 9).epoch(3).collect::<Result<_, _>>().unwrap();
     assert_eq!(one.len(), 3);
-    assert!(
-        one == two && two == four,
-        "batches differ between thread counts"
-    );
+    assert!(one == two && two == four, "batches differ between thread counts");
     // Another seed changes the augmentation.
     let other = loader(&nusc, small(true), 2, 10).batch(3, 0).unwrap();
     assert_ne!(other.views[0].rigs, one[0].views[0].rigs);
@@ -159,10 +111,7 @@ fn resuming_at_epoch_and_step_equals_continuing() {
     let nusc = world(dir.path());
     let l = loader(&nusc, small(false), 2, 5);
     let full: Vec<Batch> = l.epoch(1).collect::<Result<_, _>>().unwrap();
-    let resumed: Vec<Batch> = loader(&nusc, small(false), 2, 5)
-        .iter_from(1, 1)
-        .collect::<Result<_, _>>()
-        .unwrap();
+    let resumed: Vec<Batch> = loader(&nusc, small(false), 2, 5).iter_from(1, 1).collect::<Result<_, _>>().unwrap();
     assert_eq!(resumed.len(), 2);
     assert!(full[1..] == resumed[..]);
     assert_eq!(resumed[0].step, 1);
@@ -187,27 +136,16 @@ fn each_epoch_visits_every_sample_once_in_a_seeded_order() {
     for o in &orders {
         assert_eq!(o.iter().copied().collect::<HashSet<_>>().len(), n);
     }
-    assert!(
-        orders.windows(2).any(|w| w[0] != w[1]),
-        "shuffle never changed the order"
-    );
+    assert!(orders.windows(2).any(|w| w[0] != w[1]), "shuffle never changed the order");
     assert_eq!(orders[2], loader(&nusc, small(false), 2, 0).epoch_order(2));
     let batches: Vec<Batch> = l.epoch(2).collect::<Result<_, _>>().unwrap();
-    let seen: Vec<usize> = batches
-        .iter()
-        .flat_map(|b| b.samples.iter().map(|m| m.index))
-        .collect();
+    let seen: Vec<usize> = batches.iter().flat_map(|b| b.samples.iter().map(|m| m.index)).collect();
     assert_eq!(seen, orders[2]);
     let unshuffled = Loader::new(
         Arc::clone(&nusc),
         vec![4, 1, 3],
         small(false),
-        LoaderConfig {
-            shuffle: false,
-            batch_size: 2,
-            drop_last: true,
-            ..Default::default()
-        },
+        LoaderConfig { shuffle: false, batch_size: 2, drop_last: true, ..Default::default() },
     )
     .unwrap();
     assert_eq!(unshuffled.epoch_order(7), vec![4, 1, 3]);
@@ -240,15 +178,7 @@ fn test_mode_batches_are_normalised_deterministic_resizes() {
     let img = read_camera_image(&nusc.path(&cam.frame.filename), "t", None).unwrap();
     let mut want = vec![0f32; 3 * 64 * 176];
     let c = &v.rigs[0].cameras[4];
-    warp_normalized(
-        &img,
-        &c.img_aug,
-        c.image_size,
-        &ColorAffine::IDENTITY,
-        &NormalizeConfig::identity(),
-        &mut want,
-    )
-    .unwrap();
+    warp_normalized(&img, &c.img_aug, c.image_size, &ColorAffine::IDENTITY, &NormalizeConfig::identity(), &mut want).unwrap();
     let got = v.images.image(0, 4);
     let n = NormalizeConfig::default();
     for (k, (g, w)) in got.iter().zip(&want).enumerate() {
@@ -264,13 +194,7 @@ fn missing_image_names_the_file_and_sample_data_token() {
     let nusc = world(dir.path());
     let cam = &nusc.samples[2].cameras[3];
     std::fs::remove_file(nusc.path(&cam.frame.filename)).unwrap();
-    let l = Loader::new(
-        Arc::clone(&nusc),
-        vec![2],
-        small(false),
-        LoaderConfig::default(),
-    )
-    .unwrap();
+    let l = Loader::new(Arc::clone(&nusc), vec![2], small(false), LoaderConfig::default()).unwrap();
     let e = batch_error(&l);
     assert!(e.contains(&cam.frame.filename), "{e}");
     assert!(e.contains(&cam.frame.token.to_string()), "{e}");
@@ -288,20 +212,9 @@ fn corrupt_jpeg_is_a_clear_error() {
     let path = nusc.path(&cam.frame.filename);
     let bytes = std::fs::read(&path).unwrap();
     std::fs::write(&path, &bytes[..bytes.len() / 3]).unwrap();
-    let l = Loader::new(
-        Arc::clone(&nusc),
-        vec![0],
-        small(false),
-        LoaderConfig::default(),
-    )
-    .unwrap();
+    let l = Loader::new(Arc::clone(&nusc), vec![0], small(false), LoaderConfig::default()).unwrap();
     let e = batch_error(&l);
-    assert!(
-        e.contains("corrupt JPEG")
-            && e.contains(&cam.frame.filename)
-            && e.contains(&cam.frame.token.to_string()),
-        "{e}"
-    );
+    assert!(e.contains("corrupt JPEG") && e.contains(&cam.frame.filename) && e.contains(&cam.frame.token.to_string()), "{e}");
     std::fs::write(&path, b"not a jpeg at all").unwrap();
     let e = batch_error(&l);
     assert!(e.contains("corrupt JPEG"), "{e}");
@@ -311,25 +224,8 @@ fn corrupt_jpeg_is_a_clear_error() {
 fn bad_loader_arguments_are_rejected() {
     let dir = tempfile::tempdir().unwrap();
     let nusc = world(dir.path());
-    let e = Loader::new(
-        Arc::clone(&nusc),
-        vec![0, 99],
-        small(false),
-        LoaderConfig::default(),
-    )
-    .err()
-    .unwrap();
+    let e = Loader::new(Arc::clone(&nusc), vec![0, 99], small(false), LoaderConfig::default()).err().unwrap();
     assert!(e.to_string().contains("99"), "{e}");
-    let e = Loader::new(
-        Arc::clone(&nusc),
-        vec![0],
-        small(false),
-        LoaderConfig {
-            batch_size: 0,
-            ..Default::default()
-        },
-    )
-    .err()
-    .unwrap();
+    let e = Loader::new(Arc::clone(&nusc), vec![0], small(false), LoaderConfig { batch_size: 0, ..Default::default() }).err().unwrap();
     assert!(e.to_string().contains("batch_size"), "{e}");
 }

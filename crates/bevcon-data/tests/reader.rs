@@ -6,10 +6,7 @@ use bevcon_data::{DataError, NuScenes, OpenOptions, CAMERAS};
 use glam::DVec3;
 
 fn no_cache() -> OpenOptions {
-    OpenOptions {
-        use_cache: false,
-        cache_path: None,
-    }
+    OpenOptions { use_cache: false, cache_path: None }
 }
 
 #[test]
@@ -20,14 +17,8 @@ fn reads_every_table_in_table_order() {
     assert_eq!(n.samples.len(), 6);
     assert_eq!(n.scenes.len(), 2);
     assert_eq!(n.annotations.len(), 6 * 7);
-    assert_eq!(
-        n.samples.iter().map(|s| s.token).collect::<Vec<_>>(),
-        w.samples
-    );
-    assert_eq!(
-        n.annotations.iter().map(|a| a.token).collect::<Vec<_>>(),
-        w.annotations
-    );
+    assert_eq!(n.samples.iter().map(|s| s.token).collect::<Vec<_>>(), w.samples);
+    assert_eq!(n.annotations.iter().map(|a| a.token).collect::<Vec<_>>(), w.annotations);
     for s in &n.samples {
         assert_eq!(s.cameras.len(), 6);
         for (i, c) in s.cameras.iter().enumerate() {
@@ -49,11 +40,7 @@ fn reads_every_table_in_table_order() {
     assert_eq!(n.category_name(car), "vehicle.car");
     assert_eq!(car.detection, Some(DetectionClass::Car));
     assert_eq!(n.attributes[car.attributes[0]].name, "vehicle.moving");
-    let rack = n
-        .annotations
-        .iter()
-        .find(|a| n.category_name(a) == "static_object.bicycle_rack")
-        .unwrap();
+    let rack = n.annotations.iter().find(|a| n.category_name(a) == "static_object.bicycle_rack").unwrap();
     assert_eq!(rack.detection, None);
 }
 
@@ -68,26 +55,14 @@ fn velocity_follows_the_devkit_definition() {
         assert!((v[0] - 4.0).abs() < 1e-9 && v[1].abs() < 1e-9, "{v:?}");
     }
     // The pedestrian walks along +y at 1.2 m/s.
-    let ped = n
-        .annotations
-        .iter()
-        .find(|a| a.detection == Some(DetectionClass::Pedestrian))
-        .unwrap();
+    let ped = n.annotations.iter().find(|a| a.detection == Some(DetectionClass::Pedestrian)).unwrap();
     assert!((ped.velocity[1] - 1.2).abs() < 1e-9);
 
     // A one-sample scene has no neighbours: NaN.
     let dir1 = tempfile::tempdir().unwrap();
-    TinyWorld {
-        samples_per_scene: 1,
-        ..TinyWorld::default()
-    }
-    .write(dir1.path(), "v1.0-tiny")
-    .unwrap();
+    TinyWorld { samples_per_scene: 1, ..TinyWorld::default() }.write(dir1.path(), "v1.0-tiny").unwrap();
     let n1 = NuScenes::open_with(dir1.path(), "v1.0-tiny", &no_cache()).unwrap();
-    assert!(n1
-        .annotations
-        .iter()
-        .all(|a| a.velocity.iter().all(|v| v.is_nan())));
+    assert!(n1.annotations.iter().all(|a| a.velocity.iter().all(|v| v.is_nan())));
 }
 
 #[test]
@@ -97,8 +72,7 @@ fn gaps_over_the_limit_give_nan_velocity() {
     let dir = tempfile::tempdir().unwrap();
     TinyWorld::default().write(dir.path(), "v1.0-tiny").unwrap();
     let p = dir.path().join("v1.0-tiny/sample.json");
-    let mut rows: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
     // Scene 0: samples at 0, 1.6 s, 3.2 s -> ends one-sided 1.6 s > 1.5 (NaN), middle centred 3.2 s > 3.0 (NaN).
     for (j, r) in rows.iter_mut().take(3).enumerate() {
         let t = r["timestamp"].as_i64().unwrap();
@@ -116,17 +90,9 @@ fn gaps_over_the_limit_give_nan_velocity() {
 #[test]
 fn splits_come_from_splits_json_and_keep_table_order() {
     let dir = tempfile::tempdir().unwrap();
-    TinyWorld {
-        scenes: 3,
-        ..TinyWorld::default()
-    }
-    .write(dir.path(), "v1.0-tiny")
-    .unwrap();
+    TinyWorld { scenes: 3, ..TinyWorld::default() }.write(dir.path(), "v1.0-tiny").unwrap();
     let n = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap();
-    assert_eq!(
-        n.split_samples("tiny_train").unwrap(),
-        (0..6).collect::<Vec<_>>()
-    );
+    assert_eq!(n.split_samples("tiny_train").unwrap(), (0..6).collect::<Vec<_>>());
     assert_eq!(n.split_samples("tiny_val").unwrap(), vec![6, 7, 8]);
     let e = n.split_samples("val").unwrap_err().to_string();
     assert!(e.contains("trainval"), "{e}");
@@ -202,9 +168,7 @@ fn cache_is_used_and_invalidated_when_a_table_changes() {
     assert_eq!(b.dataroot, dir.path());
     // Change a table (size changes): the index is rebuilt and sees it.
     let p = dir.path().join("v1.0-tiny/scene.json");
-    let text = std::fs::read_to_string(&p)
-        .unwrap()
-        .replace("tiny scene 0", "tiny scene zero!");
+    let text = std::fs::read_to_string(&p).unwrap().replace("tiny scene 0", "tiny scene zero!");
     std::fs::write(&p, text).unwrap();
     let c = NuScenes::open(dir.path(), "v1.0-tiny").unwrap();
     assert_eq!(c.scenes[0].description, "tiny scene zero!");
@@ -219,29 +183,17 @@ fn dangling_tokens_are_reported_with_file_and_record() {
     let dir = tempfile::tempdir().unwrap();
     TinyWorld::default().write(dir.path(), "v1.0-tiny").unwrap();
     let p = dir.path().join("v1.0-tiny/sample_annotation.json");
-    let mut rows: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
     let bad = rows[4]["token"].as_str().unwrap().to_string();
     rows[4]["instance_token"] = serde_json::json!("ffffffffffffffffffffffffffffffff");
     let bad2 = rows[7]["token"].as_str().unwrap().to_string();
     rows[7]["attribute_tokens"] = serde_json::json!(["eeeeeeeeeeeeeeeeeeeeeeeeeeeeeeee"]);
     std::fs::write(&p, serde_json::to_string(&rows).unwrap()).unwrap();
     let err = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap_err();
-    let DataError::Invalid { problems, .. } = &err else {
-        panic!("{err}")
-    };
-    assert!(
-        problems.iter().any(|p| p.token == bad
-            && p.file.ends_with("sample_annotation.json")
-            && p.message.contains("ffffffffffffffffffffffffffffffff")),
-        "{problems:?}"
-    );
-    assert!(
-        problems
-            .iter()
-            .any(|p| p.token == bad2 && p.message.contains("attribute")),
-        "{problems:?}"
-    );
+    let DataError::Invalid { problems, .. } = &err else { panic!("{err}") };
+    assert!(problems.iter().any(|p| p.token == bad && p.file.ends_with("sample_annotation.json")
+        && p.message.contains("ffffffffffffffffffffffffffffffff")), "{problems:?}");
+    assert!(problems.iter().any(|p| p.token == bad2 && p.message.contains("attribute")), "{problems:?}");
     let msg = err.to_string();
     assert!(msg.contains("sample_annotation.json"), "{msg}");
 }
@@ -251,9 +203,7 @@ fn missing_table_and_bad_token_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     TinyWorld::default().write(dir.path(), "v1.0-tiny").unwrap();
     std::fs::remove_file(dir.path().join("v1.0-tiny/instance.json")).unwrap();
-    let e = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache())
-        .unwrap_err()
-        .to_string();
+    let e = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap_err().to_string();
     assert!(e.contains("instance.json"), "{e}");
 
     let dir = tempfile::tempdir().unwrap();
@@ -264,9 +214,7 @@ fn missing_table_and_bad_token_are_clear_errors() {
     let mut t = text.clone();
     t.replace_range(first..first + 3, "xyz");
     std::fs::write(&p, t).unwrap();
-    let e = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache())
-        .unwrap_err()
-        .to_string();
+    let e = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap_err().to_string();
     assert!(e.contains("sample.json") && e.contains("hex"), "{e}");
 }
 
@@ -275,53 +223,30 @@ fn a_sample_without_lidar_key_frame_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
     TinyWorld::default().write(dir.path(), "v1.0-tiny").unwrap();
     let p = dir.path().join("v1.0-tiny/sample_data.json");
-    let mut rows: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-    let i = rows
-        .iter()
-        .position(|r| r["filename"].as_str().unwrap().contains("LIDAR_TOP"))
-        .unwrap();
+    let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let i = rows.iter().position(|r| r["filename"].as_str().unwrap().contains("LIDAR_TOP")).unwrap();
     let sample = rows[i]["sample_token"].as_str().unwrap().to_string();
     rows[i]["is_key_frame"] = serde_json::json!(false);
     std::fs::write(&p, serde_json::to_string(&rows).unwrap()).unwrap();
     let e = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap_err();
-    let DataError::Invalid { problems, .. } = &e else {
-        panic!("{e}")
-    };
-    assert!(
-        problems
-            .iter()
-            .any(|p| p.token == sample && p.message.contains("LIDAR_TOP")),
-        "{problems:?}"
-    );
+    let DataError::Invalid { problems, .. } = &e else { panic!("{e}") };
+    assert!(problems.iter().any(|p| p.token == sample && p.message.contains("LIDAR_TOP")), "{problems:?}");
 }
 
 #[test]
 fn sweeps_are_read_past_and_validated_by_check() {
     let dir = tempfile::tempdir().unwrap();
-    TinyWorld {
-        sweeps: 3,
-        ..TinyWorld::default()
-    }
-    .write(dir.path(), "v1.0-tiny")
-    .unwrap();
+    TinyWorld { sweeps: 3, ..TinyWorld::default() }.write(dir.path(), "v1.0-tiny").unwrap();
     let n = NuScenes::open_with(dir.path(), "v1.0-tiny", &no_cache()).unwrap();
     assert_eq!(n.samples.len(), 6);
     assert!(n.samples.iter().all(|s| s.cameras.len() == 6));
-    let opts = bevcon_data::check::CheckOptions {
-        sensor_files: false,
-        decode_images: false,
-    };
+    let opts = bevcon_data::check::CheckOptions { sensor_files: false, decode_images: false };
     let r = bevcon_data::check::check(dir.path(), "v1.0-tiny", opts).unwrap();
     assert!(r.problems.is_empty(), "{:?}", r.problems);
     // A sweep pointing at a missing ego pose is found by check (not needed by the index).
     let p = dir.path().join("v1.0-tiny/sample_data.json");
-    let mut rows: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-    let i = rows
-        .iter()
-        .position(|r| r["is_key_frame"] == false)
-        .unwrap();
+    let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let i = rows.iter().position(|r| r["is_key_frame"] == false).unwrap();
     rows[i]["ego_pose_token"] = serde_json::json!("abababababababababababababababab");
     let sweep = rows[i]["token"].as_str().unwrap().to_string();
     std::fs::write(&p, serde_json::to_string(&rows).unwrap()).unwrap();

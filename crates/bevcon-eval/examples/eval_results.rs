@@ -26,15 +26,8 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     if args.peek().map(|s| s == "eval").unwrap_or(false) {
         args.next();
     }
-    let (mut results, mut dataroot, mut version, mut split, mut out, mut config, mut plots) = (
-        None,
-        None,
-        "v1.0-trainval".to_string(),
-        "val".to_string(),
-        None,
-        None,
-        true,
-    );
+    let (mut results, mut dataroot, mut version, mut split, mut out, mut config, mut plots) =
+        (None, None, "v1.0-trainval".to_string(), "val".to_string(), None, None, true);
     while let Some(a) = args.next() {
         let mut val = || args.next().ok_or_else(|| format!("{a} needs a value"));
         match a.as_str() {
@@ -57,19 +50,10 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let t = std::time::Instant::now();
     let nusc = bevcon_data::NuScenes::open(&dataroot, &version)?;
     println!("Dataset open: {:.3}s", t.elapsed().as_secs_f64());
-    let job = ResultsFileEval {
-        results: results.ok_or("--results is required")?,
-        split,
-        cfg,
-        out_dir: out.clone(),
-        plots,
-    };
+    let job = ResultsFileEval { results: results.ok_or("--results is required")?, split, cfg, out_dir: out.clone(), plots };
     let o = evaluate_results_file(&nusc, &job)?;
     print!("{}", outcome_text(&o));
-    println!(
-        "Total time (load + evaluate + write): {:.2}s",
-        start.elapsed().as_secs_f64()
-    );
+    println!("Total time (load + evaluate + write): {:.2}s", start.elapsed().as_secs_f64());
     println!("Saved metrics to {}", out.display());
     if let Some(w) = &o.warning {
         eprintln!("{w}");

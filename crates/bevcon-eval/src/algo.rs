@@ -7,9 +7,7 @@
 use crate::boxes::{DetectionBox, EvalBoxes};
 use crate::config::DetectionConfig;
 use crate::error::{EvalError, Result};
-use crate::metrics::{
-    recall_points, DetectionMetrics, MetricData, MetricDataList, TpMetric, NELEM,
-};
+use crate::metrics::{recall_points, DetectionMetrics, MetricData, MetricDataList, TpMetric, NELEM};
 use crate::npy;
 use bevcon_data::boxes::DetectionClass;
 use rayon::prelude::*;
@@ -50,19 +48,12 @@ fn index_class<'a>(
             .unwrap_or(std::cmp::Ordering::Equal)
             .then(b.0.cmp(&a.0))
     });
-    ClassIndex {
-        npos,
-        preds: preds.into_iter().map(|(_, b, g)| (b, g)).collect(),
-        gt: gt_lists,
-    }
+    ClassIndex { npos, preds: preds.into_iter().map(|(_, b, g)| (b, g)).collect(), gt: gt_lists }
 }
 
 /// Index of each prediction sample in the ground truth (`None`: no ground truth there).
 fn pred_to_gt_index(gt: &EvalBoxes, pred: &EvalBoxes) -> Vec<Option<usize>> {
-    pred.samples
-        .keys()
-        .map(|k| gt.samples.get_index_of(k.as_str()))
-        .collect()
+    pred.samples.keys().map(|k| gt.samples.get_index_of(k.as_str())).collect()
 }
 
 fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) -> MetricData {
@@ -109,11 +100,7 @@ fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) 
                 errs[4].push(if g.attribute_name.is_empty() {
                     f64::NAN
                 } else {
-                    1.0 - if g.attribute_name == p.attribute_name {
-                        1.0
-                    } else {
-                        0.0
-                    }
+                    1.0 - if g.attribute_name == p.attribute_name { 1.0 } else { 0.0 }
                 });
                 match_conf.push(p.detection_score);
             }
@@ -141,16 +128,7 @@ fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) 
         out
     };
     let [trans_err, scale_err, orient_err, vel_err, attr_err] = errs.each_ref().map(|e| curve(e));
-    MetricData {
-        recall: rec_pts,
-        precision,
-        confidence,
-        trans_err,
-        vel_err,
-        scale_err,
-        orient_err,
-        attr_err,
-    }
+    MetricData { recall: rec_pts, precision, confidence, trans_err, vel_err, scale_err, orient_err, attr_err }
 }
 
 /// The devkit's `accumulate`: matches the predictions of `class` to the ground truth at
@@ -158,12 +136,7 @@ fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) 
 /// ground-truth box of its class in its sample, first minimum wins, a match when the distance
 /// is `< dist_th`) and returns the 101-point curves. No ground truth of the class, or no
 /// match at all, gives [`MetricData::no_predictions`].
-pub fn accumulate(
-    gt: &EvalBoxes,
-    pred: &EvalBoxes,
-    class: DetectionClass,
-    dist_th: f64,
-) -> MetricData {
+pub fn accumulate(gt: &EvalBoxes, pred: &EvalBoxes, class: DetectionClass, dist_th: f64) -> MetricData {
     let map = pred_to_gt_index(gt, pred);
     accumulate_indexed(&index_class(gt, pred, &map, class), class, dist_th)
 }
@@ -215,11 +188,7 @@ pub fn calc_tp(md: &MetricData, min_recall: f64, metric: TpMetric) -> f64 {
 /// `gt` and `pred` are the filtered boxes (see [`crate::loaders::filter_eval_boxes`]);
 /// prediction samples missing from `gt` match nothing. `cfg` must satisfy
 /// [`DetectionConfig::validate`]. Classes and thresholds are evaluated in parallel.
-pub fn evaluate(
-    gt: &EvalBoxes,
-    pred: &EvalBoxes,
-    cfg: &DetectionConfig,
-) -> (DetectionMetrics, MetricDataList) {
+pub fn evaluate(gt: &EvalBoxes, pred: &EvalBoxes, cfg: &DetectionConfig) -> (DetectionMetrics, MetricDataList) {
     let start = std::time::Instant::now();
     let map = pred_to_gt_index(gt, pred);
     let classes: Vec<DetectionClass> = cfg.class_names().collect();
@@ -227,10 +196,7 @@ pub fn evaluate(
         .par_iter()
         .map(|&c| {
             let ci = index_class(gt, pred, &map, c);
-            cfg.dist_ths
-                .par_iter()
-                .map(|t| accumulate_indexed(&ci, c, t.get()))
-                .collect()
+            cfg.dist_ths.par_iter().map(|t| accumulate_indexed(&ci, c, t.get())).collect()
         })
         .collect();
     let (min_recall, min_precision) = (cfg.min_recall.get(), cfg.min_precision.get());
@@ -245,19 +211,9 @@ pub fn evaluate(
             .map(|(t, md)| (*t, calc_ap_unchecked(md, min_recall, min_precision)))
             .collect();
         label_aps.push((c, aps));
-        let tp_idx = cfg
-            .dist_ths
-            .iter()
-            .position(|t| t.get() == cfg.dist_th_tp.get())
-            .unwrap_or(0);
+        let tp_idx = cfg.dist_ths.iter().position(|t| t.get() == cfg.dist_th_tp.get()).unwrap_or(0);
         let md_tp = &mds[tp_idx];
-        let errs = TpMetric::ALL.map(|m| {
-            if m.undefined_for(c) {
-                f64::NAN
-            } else {
-                calc_tp(md_tp, min_recall, m)
-            }
-        });
+        let errs = TpMetric::ALL.map(|m| if m.undefined_for(c) { f64::NAN } else { calc_tp(md_tp, min_recall, m) });
         label_tp_errors.push((c, errs));
         for (t, md) in cfg.dist_ths.iter().zip(mds) {
             mdl.entries.push(((c, *t), md));

@@ -100,8 +100,7 @@ impl EvalBoxes {
         match self.samples.get_mut(sample_token) {
             Some(v) => v.extend(boxes),
             None => {
-                self.samples
-                    .insert(sample_token.to_string(), boxes.into_iter().collect());
+                self.samples.insert(sample_token.to_string(), boxes.into_iter().collect());
             }
         }
     }

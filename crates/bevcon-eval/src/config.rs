@@ -92,12 +92,7 @@ impl DetectionConfig {
         DetectionConfig {
             class_range: DetectionClass::ALL.iter().map(|&c| (c, range(c))).collect(),
             dist_fcn: CENTER_DISTANCE.to_string(),
-            dist_ths: vec![
-                Num::Float(0.5),
-                Num::Float(1.0),
-                Num::Float(2.0),
-                Num::Float(4.0),
-            ],
+            dist_ths: vec![Num::Float(0.5), Num::Float(1.0), Num::Float(2.0), Num::Float(4.0)],
             dist_th_tp: Num::Float(2.0),
             min_recall: Num::Float(0.1),
             min_precision: Num::Float(0.1),
@@ -111,16 +106,10 @@ impl DetectionConfig {
         let mut seen = [false; 10];
         for (c, r) in &self.class_range {
             if std::mem::replace(&mut seen[c.index()], true) {
-                return Err(EvalError::Config(format!(
-                    "class_range names {} twice",
-                    c.name()
-                )));
+                return Err(EvalError::Config(format!("class_range names {} twice", c.name())));
             }
             if r.get().is_nan() {
-                return Err(EvalError::Config(format!(
-                    "class_range.{} is NaN",
-                    c.name()
-                )));
+                return Err(EvalError::Config(format!("class_range.{} is NaN", c.name())));
             }
         }
         if let Some(i) = seen.iter().position(|s| !s) {
@@ -130,44 +119,28 @@ impl DetectionConfig {
             )));
         }
         if self.dist_fcn != CENTER_DISTANCE {
-            return Err(EvalError::Config(format!(
-                "unknown distance function {}",
-                self.dist_fcn
-            )));
+            return Err(EvalError::Config(format!("unknown distance function {}", self.dist_fcn)));
         }
         if self.dist_ths.is_empty() {
             return Err(EvalError::Config("dist_ths is empty".into()));
         }
         for (i, t) in self.dist_ths.iter().enumerate() {
             if self.dist_ths[..i].iter().any(|u| u.get() == t.get()) {
-                return Err(EvalError::Config(format!(
-                    "dist_ths holds {} twice",
-                    t.py_str()
-                )));
+                return Err(EvalError::Config(format!("dist_ths holds {} twice", t.py_str())));
             }
         }
-        if !self
-            .dist_ths
-            .iter()
-            .any(|t| t.get() == self.dist_th_tp.get())
-        {
+        if !self.dist_ths.iter().any(|t| t.get() == self.dist_th_tp.get()) {
             return Err(EvalError::Config("dist_th_tp must be in dist_ths".into()));
         }
         let (r, p) = (self.min_recall.get(), self.min_precision.get());
         if !(0.0..=1.0).contains(&r) {
-            return Err(EvalError::Config(format!(
-                "min_recall {r} is not in [0, 1]"
-            )));
+            return Err(EvalError::Config(format!("min_recall {r} is not in [0, 1]")));
         }
         if !(0.0..1.0).contains(&p) {
-            return Err(EvalError::Config(format!(
-                "min_precision {p} is not in [0, 1)"
-            )));
+            return Err(EvalError::Config(format!("min_precision {p} is not in [0, 1)")));
         }
         if self.max_boxes_per_sample.get().is_nan() || self.mean_ap_weight.get().is_nan() {
-            return Err(EvalError::Config(
-                "max_boxes_per_sample / mean_ap_weight is NaN".into(),
-            ));
+            return Err(EvalError::Config("max_boxes_per_sample / mean_ap_weight is NaN".into()));
         }
         Ok(())
     }
@@ -179,10 +152,7 @@ impl DetectionConfig {
 
     /// The range of a class (metres).
     pub fn range_of(&self, class: DetectionClass) -> f64 {
-        self.class_range
-            .iter()
-            .find(|(c, _)| *c == class)
-            .map_or(f64::NAN, |(_, r)| r.get())
+        self.class_range.iter().find(|(c, _)| *c == class).map_or(f64::NAN, |(_, r)| r.get())
     }
 
     /// Reads a devkit-format config JSON (like `detection_cvpr_2019.json`).
@@ -190,8 +160,7 @@ impl DetectionConfig {
         let v: serde_json::Value = crate::pyjson::from_py_slice(bytes)
             .map_err(|e| EvalError::Config(format!("invalid JSON: {e}")))?;
         let field = |name: &str| {
-            v.get(name)
-                .ok_or_else(|| EvalError::Config(format!("missing field {name}")))
+            v.get(name).ok_or_else(|| EvalError::Config(format!("missing field {name}")))
         };
         let ranges = field("class_range")?
             .as_object()
@@ -233,24 +202,15 @@ impl DetectionConfig {
             (
                 "class_range".into(),
                 PyJson::Dict(
-                    self.class_range
-                        .iter()
-                        .map(|(c, r)| (c.name().to_string(), r.to_py()))
-                        .collect(),
+                    self.class_range.iter().map(|(c, r)| (c.name().to_string(), r.to_py())).collect(),
                 ),
             ),
             ("dist_fcn".into(), PyJson::Str(self.dist_fcn.clone())),
-            (
-                "dist_ths".into(),
-                PyJson::List(self.dist_ths.iter().map(|t| t.to_py()).collect()),
-            ),
+            ("dist_ths".into(), PyJson::List(self.dist_ths.iter().map(|t| t.to_py()).collect())),
             ("dist_th_tp".into(), self.dist_th_tp.to_py()),
             ("min_recall".into(), self.min_recall.to_py()),
             ("min_precision".into(), self.min_precision.to_py()),
-            (
-                "max_boxes_per_sample".into(),
-                self.max_boxes_per_sample.to_py(),
-            ),
+            ("max_boxes_per_sample".into(), self.max_boxes_per_sample.to_py()),
             ("mean_ap_weight".into(), self.mean_ap_weight.to_py()),
         ])
     }

@@ -69,11 +69,7 @@ impl<'a> P<'a> {
     fn number(&mut self) -> Option<f64> {
         self.ws();
         let rest = &self.b[self.i..];
-        for (lit, v) in [
-            (&b"NaN"[..], f64::NAN),
-            (b"Infinity", f64::INFINITY),
-            (b"-Infinity", f64::NEG_INFINITY),
-        ] {
+        for (lit, v) in [(&b"NaN"[..], f64::NAN), (b"Infinity", f64::INFINITY), (b"-Infinity", f64::NEG_INFINITY)] {
             if rest.starts_with(lit) {
                 self.i += lit.len();
                 return Some(v);
@@ -228,8 +224,7 @@ impl<'a> P<'a> {
                     16
                 }
                 b"detection_name" => {
-                    b.detection_name =
-                        DetectionClass::from_name(std::str::from_utf8(self.string()?).ok()?)?;
+                    b.detection_name = DetectionClass::from_name(std::str::from_utf8(self.string()?).ok()?)?;
                     32
                 }
                 b"detection_score" => {

@@ -32,5 +32,5 @@ pub use algo::{accumulate, calc_ap, calc_tp, evaluate};
 pub use boxes::{DetectionBox, EvalBoxes};
 pub use config::DetectionConfig;
 pub use error::{EvalError, Result};
-pub use metrics::{DetectionMetrics, MetricData, MetricDataList, TpMetric};
 pub use pipeline::{evaluate_results_file, evaluate_submission, EvalOutcome, ResultsFileEval};
+pub use metrics::{DetectionMetrics, MetricData, MetricDataList, TpMetric};

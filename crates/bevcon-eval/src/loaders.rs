@@ -62,10 +62,7 @@ pub fn gt_box(a: &GtAnnotation<'_>) -> Result<Option<DetectionBox>> {
         _ => {
             return Err(EvalError::GroundTruth {
                 annotation: a.token.clone(),
-                message: format!(
-                    "{} attributes; a GT annotation must have at most one",
-                    a.attributes.len()
-                ),
+                message: format!("{} attributes; a GT annotation must have at most one", a.attributes.len()),
             })
         }
     };
@@ -101,16 +98,11 @@ pub fn is_bike_rack(category: &str) -> bool {
 /// box's sample (samples unknown to `samples` are left unchanged).
 pub fn add_center_dist(boxes: &mut EvalBoxes, samples: &SplitSamples) {
     for (token, list) in boxes.samples.iter_mut() {
-        let Some(info) = samples.get(token.as_str()) else {
-            continue;
-        };
+        let Some(info) = samples.get(token.as_str()) else { continue };
         let e = info.ego_translation;
         for b in list.iter_mut() {
-            b.ego_translation = [
-                b.translation[0] - e[0],
-                b.translation[1] - e[1],
-                b.translation[2] - e[2],
-            ];
+            b.ego_translation =
+                [b.translation[0] - e[0], b.translation[1] - e[1], b.translation[2] - e[2]];
         }
     }
 }
@@ -132,11 +124,7 @@ pub struct FilterCounts {
 /// (strict; a NaN distance is dropped); drop `num_pts == 0`; drop bicycles and motorcycles
 /// whose centre lies inside (bounds inclusive) one of the sample's bicycle racks. Call
 /// [`add_center_dist`] first.
-pub fn filter_eval_boxes(
-    boxes: &mut EvalBoxes,
-    samples: &SplitSamples,
-    cfg: &DetectionConfig,
-) -> FilterCounts {
+pub fn filter_eval_boxes(boxes: &mut EvalBoxes, samples: &SplitSamples, cfg: &DetectionConfig) -> FilterCounts {
     let mut ranges = [f64::NAN; 10];
     for (c, r) in &cfg.class_range {
         ranges[c.index()] = r.get();
@@ -151,13 +139,8 @@ pub fn filter_eval_boxes(
         if let Some(info) = samples.get(token.as_str()) {
             if !info.bike_racks.is_empty() {
                 list.retain(|b| {
-                    !matches!(
-                        b.detection_name,
-                        DetectionClass::Bicycle | DetectionClass::Motorcycle
-                    ) || !info
-                        .bike_racks
-                        .iter()
-                        .any(|r| r.contains(DVec3::from_array(b.translation)))
+                    !matches!(b.detection_name, DetectionClass::Bicycle | DetectionClass::Motorcycle)
+                        || !info.bike_racks.iter().any(|r| r.contains(DVec3::from_array(b.translation)))
                 });
             }
         }
@@ -201,10 +184,7 @@ pub fn load_gt(nusc: &bevcon_data::NuScenes, split: &str) -> Result<GroundTruth>
         let mut bike_racks = Vec::new();
         for &j in &s.annotations {
             let a = &nusc.annotations[j];
-            let category = nusc
-                .categories
-                .get(a.category)
-                .map_or("", |c| c.name.as_str());
+            let category = nusc.categories.get(a.category).map_or("", |c| c.name.as_str());
             if is_bike_rack(category) {
                 bike_racks.push(rack_box(a.translation, a.size, a.rotation));
                 continue;
@@ -230,19 +210,9 @@ pub fn load_gt(nusc: &bevcon_data::NuScenes, split: &str) -> Result<GroundTruth>
             }
         }
         boxes.samples.insert(token.clone(), list);
-        samples.insert(
-            token,
-            SampleInfo {
-                ego_translation: s.lidar.ego_pose.translation.to_array(),
-                bike_racks,
-            },
-        );
+        samples.insert(token, SampleInfo { ego_translation: s.lidar.ego_pose.translation.to_array(), bike_racks });
     }
-    Ok(GroundTruth {
-        boxes,
-        samples,
-        predefined: bevcon_data::splits::is_predefined(split),
-    })
+    Ok(GroundTruth { boxes, samples, predefined: bevcon_data::splits::is_predefined(split) })
 }
 
 #[cfg(test)]
@@ -265,41 +235,20 @@ mod tests {
 
     #[test]
     fn gt_box_maps_category_attribute_and_points() {
-        let b = gt_box(&ann("vehicle.bus.rigid", vec!["vehicle.moving"]))
-            .unwrap()
-            .unwrap();
+        let b = gt_box(&ann("vehicle.bus.rigid", vec!["vehicle.moving"])).unwrap().unwrap();
         assert_eq!(b.detection_name, DetectionClass::Bus);
         assert_eq!(b.attribute_name, "vehicle.moving");
         assert_eq!(b.num_pts, 5);
         assert!(b.velocity[1].is_nan());
-        assert_eq!(
-            gt_box(&ann("static_object.bicycle_rack", vec![])).unwrap(),
-            None
-        );
-        assert_eq!(
-            gt_box(&ann("movable_object.barrier", vec![]))
-                .unwrap()
-                .unwrap()
-                .attribute_name,
-            ""
-        );
-        let err = gt_box(&ann(
-            "vehicle.car",
-            vec!["vehicle.moving", "vehicle.parked"],
-        ))
-        .unwrap_err();
+        assert_eq!(gt_box(&ann("static_object.bicycle_rack", vec![])).unwrap(), None);
+        assert_eq!(gt_box(&ann("movable_object.barrier", vec![])).unwrap().unwrap().attribute_name, "");
+        let err = gt_box(&ann("vehicle.car", vec!["vehicle.moving", "vehicle.parked"])).unwrap_err();
         assert!(err.to_string().contains(&"a".repeat(32)));
     }
 
     fn sample(bike_racks: Vec<NuBox>) -> SplitSamples {
         let mut s = SplitSamples::new();
-        s.insert(
-            "s".into(),
-            SampleInfo {
-                ego_translation: [100.0, 200.0, 0.5],
-                bike_racks,
-            },
-        );
+        s.insert("s".into(), SampleInfo { ego_translation: [100.0, 200.0, 0.5], bike_racks });
         s
     }
 
@@ -308,54 +257,27 @@ mod tests {
         let cfg = DetectionConfig::cvpr_2019();
         let at = |c: DetectionClass, x: f64, y: f64, pts: i64| DetectionBox {
             num_pts: pts,
-            ..DetectionBox::new(
-                c,
-                [100.0 + x, 200.0 + y, 0.0],
-                [1.0; 3],
-                [1.0, 0.0, 0.0, 0.0],
-            )
+            ..DetectionBox::new(c, [100.0 + x, 200.0 + y, 0.0], [1.0; 3], [1.0, 0.0, 0.0, 0.0])
         };
         let mut boxes = EvalBoxes::new();
         boxes.add_boxes(
             "s",
             [
-                at(DetectionClass::Car, 49.999, 0.0, -1),     // kept
-                at(DetectionClass::Car, 50.0, 0.0, -1),       // exactly at range: dropped
-                at(DetectionClass::Barrier, 0.0, 30.0, 5),    // dropped (30 m)
-                at(DetectionClass::Pedestrian, 30.0, 0.0, 0), // zero points: dropped
-                at(DetectionClass::Bicycle, 5.0, 5.0, -1),    // in the rack: dropped
-                at(DetectionClass::Car, 5.0, 5.0, -1),        // in the rack but a car: kept
-                at(DetectionClass::Motorcycle, 9.0, 5.0, -1), // outside the rack: kept
+                at(DetectionClass::Car, 49.999, 0.0, -1),      // kept
+                at(DetectionClass::Car, 50.0, 0.0, -1),        // exactly at range: dropped
+                at(DetectionClass::Barrier, 0.0, 30.0, 5),     // dropped (30 m)
+                at(DetectionClass::Pedestrian, 30.0, 0.0, 0),  // zero points: dropped
+                at(DetectionClass::Bicycle, 5.0, 5.0, -1),     // in the rack: dropped
+                at(DetectionClass::Car, 5.0, 5.0, -1),         // in the rack but a car: kept
+                at(DetectionClass::Motorcycle, 9.0, 5.0, -1),  // outside the rack: kept
             ],
         );
-        let samples = sample(vec![rack_box(
-            [105.0, 205.0, 0.0],
-            [2.0, 2.0, 2.0],
-            [1.0, 0.0, 0.0, 0.0],
-        )]);
+        let samples = sample(vec![rack_box([105.0, 205.0, 0.0], [2.0, 2.0, 2.0], [1.0, 0.0, 0.0, 0.0])]);
         add_center_dist(&mut boxes, &samples);
-        assert_eq!(
-            boxes.get("s")[0].ego_translation,
-            [49.999 + 100.0 - 100.0, 0.0, -0.5]
-        );
+        assert_eq!(boxes.get("s")[0].ego_translation, [49.999 + 100.0 - 100.0, 0.0, -0.5]);
         let n = filter_eval_boxes(&mut boxes, &samples, &cfg);
-        assert_eq!(
-            n,
-            FilterCounts {
-                total: 7,
-                after_distance: 5,
-                after_points: 4,
-                after_bike_racks: 3
-            }
-        );
+        assert_eq!(n, FilterCounts { total: 7, after_distance: 5, after_points: 4, after_bike_racks: 3 });
         let kept: Vec<DetectionClass> = boxes.get("s").iter().map(|b| b.detection_name).collect();
-        assert_eq!(
-            kept,
-            vec![
-                DetectionClass::Car,
-                DetectionClass::Car,
-                DetectionClass::Motorcycle
-            ]
-        );
+        assert_eq!(kept, vec![DetectionClass::Car, DetectionClass::Car, DetectionClass::Motorcycle]);
     }
 }

@@ -27,13 +27,8 @@ pub enum TpMetric {
 
 impl TpMetric {
     /// All five, in the devkit's order.
-    pub const ALL: [TpMetric; 5] = [
-        TpMetric::TransErr,
-        TpMetric::ScaleErr,
-        TpMetric::OrientErr,
-        TpMetric::VelErr,
-        TpMetric::AttrErr,
-    ];
+    pub const ALL: [TpMetric; 5] =
+        [TpMetric::TransErr, TpMetric::ScaleErr, TpMetric::OrientErr, TpMetric::VelErr, TpMetric::AttrErr];
 
     /// The devkit's key, e.g. `trans_err`.
     pub fn name(self) -> &'static str {
@@ -62,10 +57,7 @@ impl TpMetric {
     pub fn undefined_for(self, class: DetectionClass) -> bool {
         match class {
             DetectionClass::TrafficCone => {
-                matches!(
-                    self,
-                    TpMetric::AttrErr | TpMetric::VelErr | TpMetric::OrientErr
-                )
+                matches!(self, TpMetric::AttrErr | TpMetric::VelErr | TpMetric::OrientErr)
             }
             DetectionClass::Barrier => matches!(self, TpMetric::AttrErr | TpMetric::VelErr),
             _ => false,
@@ -98,9 +90,7 @@ pub struct MetricData {
 
 /// `np.linspace(0, 1, 101)` (element `i` is `i * 0.01`, the last exactly 1).
 pub fn recall_points() -> Vec<f64> {
-    (0..NELEM)
-        .map(|i| if i == NELEM - 1 { 1.0 } else { i as f64 * 0.01 })
-        .collect()
+    (0..NELEM).map(|i| if i == NELEM - 1 { 1.0 } else { i as f64 * 0.01 }).collect()
 }
 
 impl MetricData {
@@ -160,10 +150,7 @@ pub struct MetricDataList {
 impl MetricDataList {
     /// The data of a class at a threshold.
     pub fn get(&self, class: DetectionClass, dist_th: f64) -> Option<&MetricData> {
-        self.entries
-            .iter()
-            .find(|((c, t), _)| *c == class && t.get() == dist_th)
-            .map(|(_, m)| m)
+        self.entries.iter().find(|((c, t), _)| *c == class && t.get() == dist_th).map(|(_, m)| m)
     }
 
     /// The devkit's `serialize()`: keys `"{class}:{threshold}"` (`car:0.5`).
@@ -205,46 +192,26 @@ impl DetectionMetrics {
     /// A TP error of a class.
     pub fn label_tp(&self, class: DetectionClass, m: TpMetric) -> f64 {
         let k = TpMetric::ALL.iter().position(|x| *x == m).unwrap_or(0);
-        self.label_tp_errors
-            .iter()
-            .find(|(c, _)| *c == class)
-            .map_or(f64::NAN, |(_, e)| e[k])
+        self.label_tp_errors.iter().find(|(c, _)| *c == class).map_or(f64::NAN, |(_, e)| e[k])
     }
 
     /// Mean AP over thresholds, per class (`np.mean`).
     pub fn mean_dist_aps(&self) -> Vec<(DetectionClass, f64)> {
         self.label_aps
             .iter()
-            .map(|(c, v)| {
-                (
-                    *c,
-                    npy::mean(&v.iter().map(|(_, ap)| *ap).collect::<Vec<_>>()),
-                )
-            })
+            .map(|(c, v)| (*c, npy::mean(&v.iter().map(|(_, ap)| *ap).collect::<Vec<_>>())))
             .collect()
     }
 
     /// mAP: the mean of [`DetectionMetrics::mean_dist_aps`].
     pub fn mean_ap(&self) -> f64 {
-        npy::mean(
-            &self
-                .mean_dist_aps()
-                .iter()
-                .map(|(_, a)| *a)
-                .collect::<Vec<_>>(),
-        )
+        npy::mean(&self.mean_dist_aps().iter().map(|(_, a)| *a).collect::<Vec<_>>())
     }
 
     /// Per TP metric: `np.nanmean` over classes.
     pub fn tp_errors(&self) -> [f64; 5] {
         std::array::from_fn(|k| {
-            npy::nanmean(
-                &self
-                    .label_tp_errors
-                    .iter()
-                    .map(|(_, e)| e[k])
-                    .collect::<Vec<_>>(),
-            )
+            npy::nanmean(&self.label_tp_errors.iter().map(|(_, e)| e[k]).collect::<Vec<_>>())
         })
     }
 
@@ -271,11 +238,7 @@ impl DetectionMetrics {
     pub fn to_py(&self, meta: &PyJson) -> PyJson {
         let tp_dict = |v: [f64; 5]| {
             PyJson::Dict(
-                TpMetric::ALL
-                    .iter()
-                    .zip(v)
-                    .map(|(m, x)| (m.name().to_string(), PyJson::Float(x)))
-                    .collect(),
+                TpMetric::ALL.iter().zip(v).map(|(m, x)| (m.name().to_string(), PyJson::Float(x))).collect(),
             )
         };
         PyJson::Dict(vec![
@@ -285,10 +248,7 @@ impl DetectionMetrics {
                     self.label_aps
                         .iter()
                         .map(|(c, v)| {
-                            let d = v
-                                .iter()
-                                .map(|(t, ap)| (t.py_str(), PyJson::Float(*ap)))
-                                .collect();
+                            let d = v.iter().map(|(t, ap)| (t.py_str(), PyJson::Float(*ap))).collect();
                             (c.name().to_string(), PyJson::Dict(d))
                         })
                         .collect(),
@@ -307,10 +267,7 @@ impl DetectionMetrics {
             (
                 "label_tp_errors".into(),
                 PyJson::Dict(
-                    self.label_tp_errors
-                        .iter()
-                        .map(|(c, e)| (c.name().to_string(), tp_dict(*e)))
-                        .collect(),
+                    self.label_tp_errors.iter().map(|(c, e)| (c.name().to_string(), tp_dict(*e))).collect(),
                 ),
             ),
             ("tp_errors".into(), tp_dict(self.tp_errors())),

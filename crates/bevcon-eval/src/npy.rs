@@ -11,13 +11,7 @@
 /// `fp[0]`), above `xp[-1]` → `right` (default `fp[-1]`); otherwise `j` = the last index with
 /// `xp[j] <= x`; `x == xp[j]` (or `j` the last index) gives `fp[j]`, else linear
 /// interpolation `slope * (x - xp[j]) + fp[j]` with numpy's NaN fallbacks. A NaN `x` gives NaN.
-pub fn interp(
-    x: &[f64],
-    xp: &[f64],
-    fp: &[f64],
-    left: Option<f64>,
-    right: Option<f64>,
-) -> Vec<f64> {
+pub fn interp(x: &[f64], xp: &[f64], fp: &[f64], left: Option<f64>, right: Option<f64>) -> Vec<f64> {
     let n = xp.len().min(fp.len());
     if n == 0 {
         return vec![f64::NAN; x.len()];
@@ -28,15 +22,7 @@ pub fn interp(
         let (xv0, fv0) = (xp[0], fp[0]);
         return x
             .iter()
-            .map(|&v| {
-                if v < xv0 {
-                    lval
-                } else if v > xv0 {
-                    rval
-                } else {
-                    fv0
-                }
-            })
+            .map(|&v| if v < xv0 { lval } else if v > xv0 { rval } else { fv0 })
             .collect();
     }
     x.iter()
@@ -113,10 +99,7 @@ pub fn mean(a: &[f64]) -> f64 {
 /// `np.nanmean`: NaNs replaced by 0, summed, divided by the count of non-NaN values (NaN when
 /// all are NaN).
 pub fn nanmean(a: &[f64]) -> f64 {
-    let cleaned: Vec<f64> = a
-        .iter()
-        .map(|&v| if v.is_nan() { 0.0 } else { v })
-        .collect();
+    let cleaned: Vec<f64> = a.iter().map(|&v| if v.is_nan() { 0.0 } else { v }).collect();
     let count = a.iter().filter(|v| !v.is_nan()).count();
     sum(&cleaned) / count as f64
 }
@@ -218,12 +201,7 @@ pub fn angle_diff(x: f64, y: f64, period: f64) -> f64 {
 
 /// The devkit's `yaw_diff(gt, pred, period)`: `|angle_diff(yaw_gt, yaw_pred, period)|`.
 pub fn yaw_diff(gt_rotation: &[f64; 4], pred_rotation: &[f64; 4], period: f64) -> f64 {
-    angle_diff(
-        quaternion_yaw(gt_rotation),
-        quaternion_yaw(pred_rotation),
-        period,
-    )
-    .abs()
+    angle_diff(quaternion_yaw(gt_rotation), quaternion_yaw(pred_rotation), period).abs()
 }
 
 /// Python's `round()` (half to even) of `100 * min_recall`, plus one: the first curve index
@@ -248,34 +226,19 @@ mod tests {
         let fp = [1.0, 2.0, 3.0, 4.0];
         let x = [-1.0, 0.0, 0.25, 0.5, 0.75, 1.0, 2.0];
         // np.interp(x, xp, fp) -> [1, 1, 1.5, 3, 3.5, 4, 4]
-        assert_eq!(
-            interp(&x, &xp, &fp, None, None),
-            vec![1.0, 1.0, 1.5, 3.0, 3.5, 4.0, 4.0]
-        );
+        assert_eq!(interp(&x, &xp, &fp, None, None), vec![1.0, 1.0, 1.5, 3.0, 3.5, 4.0, 4.0]);
         // right=0 only changes x > xp[-1].
-        assert_eq!(
-            interp(&[1.0, 1.5], &xp, &fp, None, Some(0.0)),
-            vec![4.0, 0.0]
-        );
+        assert_eq!(interp(&[1.0, 1.5], &xp, &fp, None, Some(0.0)), vec![4.0, 0.0]);
         // One-point xp.
-        assert_eq!(
-            interp(&[0.0, 1.0, 2.0], &[1.0], &[7.0], None, Some(0.0)),
-            vec![7.0, 7.0, 0.0]
-        );
+        assert_eq!(interp(&[0.0, 1.0, 2.0], &[1.0], &[7.0], None, Some(0.0)), vec![7.0, 7.0, 0.0]);
         // Duplicates at the start: x == xp[0] takes the last duplicate's value.
-        assert_eq!(
-            interp(&[0.0], &[0.0, 0.0, 1.0], &[5.0, 6.0, 7.0], None, None),
-            vec![6.0]
-        );
+        assert_eq!(interp(&[0.0], &[0.0, 0.0, 1.0], &[5.0, 6.0, 7.0], None, None), vec![6.0]);
     }
 
     #[test]
     fn cummean_follows_devkit_nan_rules() {
         assert_eq!(cummean(&[f64::NAN, f64::NAN]), vec![1.0, 1.0]);
-        assert_eq!(
-            cummean(&[f64::NAN, 2.0, f64::NAN, 4.0]),
-            vec![0.0, 2.0, 2.0, 3.0]
-        );
+        assert_eq!(cummean(&[f64::NAN, 2.0, f64::NAN, 4.0]), vec![0.0, 2.0, 2.0, 3.0]);
         assert_eq!(cummean(&[]), Vec::<f64>::new());
     }
 
@@ -307,10 +270,7 @@ mod tests {
         assert_eq!(quaternion_yaw(&[0.0, 0.0, 0.0, 0.0]), 0.0);
         let h = (0.5f64).sqrt();
         assert!((quaternion_yaw(&[h, 0.0, 0.0, h]) - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
-        assert!(
-            (quaternion_yaw(&[2.0 * h, 0.0, 0.0, 2.0 * h]) - std::f64::consts::FRAC_PI_2).abs()
-                < 1e-15
-        );
+        assert!((quaternion_yaw(&[2.0 * h, 0.0, 0.0, 2.0 * h]) - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
     }
 
     #[test]

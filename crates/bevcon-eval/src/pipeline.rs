@@ -34,11 +34,7 @@ pub struct EvalOutcome {
 
 /// Evaluates an in-memory submission against a split's ground truth (results selection,
 /// ego distances, filters, [`evaluate`]). Nothing is written.
-pub fn evaluate_submission(
-    sub: Submission,
-    gt: GroundTruth,
-    cfg: &DetectionConfig,
-) -> Result<EvalOutcome> {
+pub fn evaluate_submission(sub: Submission, gt: GroundTruth, cfg: &DetectionConfig) -> Result<EvalOutcome> {
     cfg.validate()?;
     let t = std::time::Instant::now();
     let tokens = gt.sample_tokens();
@@ -52,19 +48,8 @@ pub fn evaluate_submission(
     let t = std::time::Instant::now();
     let (metrics, details) = evaluate(&gt_boxes, &pred, cfg);
     let warning = convention_warning(&metrics);
-    let timings = vec![
-        ("filter", t_filter),
-        ("evaluate", t.elapsed().as_secs_f64()),
-    ];
-    Ok(EvalOutcome {
-        metrics,
-        details,
-        meta: sub.meta,
-        pred_counts,
-        gt_counts,
-        warning,
-        timings,
-    })
+    let timings = vec![("filter", t_filter), ("evaluate", t.elapsed().as_secs_f64())];
+    Ok(EvalOutcome { metrics, details, meta: sub.meta, pred_counts, gt_counts, warning, timings })
 }
 
 /// What [`evaluate_results_file`] reads and writes.
@@ -84,17 +69,10 @@ pub struct ResultsFileEval {
 
 /// Evaluates a results file on an opened dataset and writes `metrics_summary.json`,
 /// `metrics_details.json` and (if asked) `plots/*.png` into `out_dir`.
-pub fn evaluate_results_file(
-    nusc: &bevcon_data::NuScenes,
-    job: &ResultsFileEval,
-) -> Result<EvalOutcome> {
+pub fn evaluate_results_file(nusc: &bevcon_data::NuScenes, job: &ResultsFileEval) -> Result<EvalOutcome> {
     job.cfg.validate()?;
     let max_boxes = job.cfg.max_boxes_per_sample.get();
-    let max_boxes = if max_boxes >= 0.0 {
-        max_boxes as usize
-    } else {
-        0
-    };
+    let max_boxes = if max_boxes >= 0.0 { max_boxes as usize } else { 0 };
     let t = std::time::Instant::now();
     let sub = read_results(&job.results, max_boxes)?;
     let t_results = t.elapsed().as_secs_f64();
@@ -111,12 +89,7 @@ pub fn evaluate_results_file(
 }
 
 /// Writes an outcome's JSON files and (if `plots`) its PNG plots into `out_dir`.
-pub fn write_outputs(
-    out_dir: &Path,
-    o: &EvalOutcome,
-    cfg: &DetectionConfig,
-    plots: bool,
-) -> Result<()> {
+pub fn write_outputs(out_dir: &Path, o: &EvalOutcome, cfg: &DetectionConfig, plots: bool) -> Result<()> {
     write_metrics(out_dir, &o.metrics, &o.details, &o.meta)?;
     if plots {
         crate::plots::write_plots(&out_dir.join("plots"), &o.metrics, &o.details, cfg)?;
@@ -129,10 +102,7 @@ pub fn write_outputs(
 /// console table ([`crate::report::format_table`]).
 pub fn outcome_text(o: &EvalOutcome) -> String {
     let mut s = String::new();
-    for (what, n) in [
-        ("predictions", &o.pred_counts),
-        ("ground truth", &o.gt_counts),
-    ] {
+    for (what, n) in [("predictions", &o.pred_counts), ("ground truth", &o.gt_counts)] {
         s.push_str(&format!(
             "Filter {what} (total -> class range -> points -> bike racks): {} -> {} -> {} -> {}\n",
             n.total, n.after_distance, n.after_points, n.after_bike_racks
@@ -140,11 +110,7 @@ pub fn outcome_text(o: &EvalOutcome) -> String {
     }
     s.push_str(&crate::report::format_table(&o.metrics));
     if !o.timings.is_empty() {
-        let parts: Vec<String> = o
-            .timings
-            .iter()
-            .map(|(k, v)| format!("{k} {v:.3}s"))
-            .collect();
+        let parts: Vec<String> = o.timings.iter().map(|(k, v)| format!("{k} {v:.3}s")).collect();
         s.push_str(&format!("Phases: {}\n", parts.join(", ")));
     }
     s

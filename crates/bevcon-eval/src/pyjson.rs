@@ -45,11 +45,9 @@ impl PyJson {
             },
             V::String(s) => PyJson::Str(s.clone()),
             V::Array(a) => PyJson::List(a.iter().map(PyJson::from_serde).collect()),
-            V::Object(o) => PyJson::Dict(
-                o.iter()
-                    .map(|(k, v)| (k.clone(), PyJson::from_serde(v)))
-                    .collect(),
-            ),
+            V::Object(o) => {
+                PyJson::Dict(o.iter().map(|(k, v)| (k.clone(), PyJson::from_serde(v))).collect())
+            }
         }
     }
 
@@ -333,10 +331,7 @@ mod tests {
     #[test]
     fn dump_with_indent_matches_python_layout() {
         let v = PyJson::Dict(vec![
-            (
-                "a".into(),
-                PyJson::Dict(vec![("0.5".into(), PyJson::Float(f64::NAN))]),
-            ),
+            ("a".into(), PyJson::Dict(vec![("0.5".into(), PyJson::Float(f64::NAN))])),
             ("b".into(), PyJson::floats(&[1.0, 2.5])),
             ("c".into(), PyJson::List(vec![])),
             ("d".into(), PyJson::Dict(vec![])),

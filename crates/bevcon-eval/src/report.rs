@@ -9,16 +9,10 @@ use std::path::Path;
 
 /// Writes `metrics_summary.json` (summary + `meta`) and `metrics_details.json` (the curves)
 /// into `out_dir` (created if needed), as `json.dump(..., indent=2)` writes them.
-pub fn write_metrics(
-    out_dir: &Path,
-    metrics: &DetectionMetrics,
-    mdl: &MetricDataList,
-    meta: &PyJson,
-) -> Result<()> {
+pub fn write_metrics(out_dir: &Path, metrics: &DetectionMetrics, mdl: &MetricDataList, meta: &PyJson) -> Result<()> {
     std::fs::create_dir_all(out_dir).map_err(|e| EvalError::io(out_dir, e))?;
     let summary = out_dir.join("metrics_summary.json");
-    std::fs::write(&summary, metrics.to_py(meta).dump(Some(2)))
-        .map_err(|e| EvalError::io(&summary, e))?;
+    std::fs::write(&summary, metrics.to_py(meta).dump(Some(2))).map_err(|e| EvalError::io(&summary, e))?;
     let details = out_dir.join("metrics_details.json");
     std::fs::write(&details, mdl.to_py().dump(Some(2))).map_err(|e| EvalError::io(&details, e))?;
     Ok(())
@@ -29,11 +23,7 @@ fn py_f(x: f64, prec: usize) -> String {
     if x.is_nan() {
         "nan".into()
     } else if x.is_infinite() {
-        if x > 0.0 {
-            "inf".into()
-        } else {
-            "-inf".into()
-        }
+        if x > 0.0 { "inf".into() } else { "-inf".into() }
     } else {
         format!("{x:.prec$}")
     }
@@ -85,10 +75,7 @@ pub fn convention_warning(metrics: &DetectionMetrics) -> Option<String> {
     let map = metrics.mean_ap();
     let errs = metrics.tp_errors();
     let (mase, maoe) = (errs[1], errs[2]);
-    if map >= CONVENTION_MIN_MAP
-        && CONVENTION_MASE.contains(&mase)
-        && CONVENTION_MAOE.contains(&maoe)
-    {
+    if map >= CONVENTION_MIN_MAP && CONVENTION_MASE.contains(&mase) && CONVENTION_MAOE.contains(&maoe) {
         Some(format!(
             "warning: mAP is {map:.3} (objects are found) but mASE is {mase:.3} (near 0.7) and mAOE is {maoe:.3} \
              (near 1.5): the signature of boxes written with the wrong size order (nuScenes wants [w, l, h] with \
@@ -109,10 +96,7 @@ mod tests {
     fn metrics_with(ap: f64, errs: [f64; 5]) -> DetectionMetrics {
         let cfg = DetectionConfig::cvpr_2019();
         DetectionMetrics {
-            label_aps: DetectionClass::ALL
-                .iter()
-                .map(|&c| (c, cfg.dist_ths.iter().map(|t| (*t, ap)).collect()))
-                .collect(),
+            label_aps: DetectionClass::ALL.iter().map(|&c| (c, cfg.dist_ths.iter().map(|t| (*t, ap)).collect())).collect(),
             label_tp_errors: DetectionClass::ALL.iter().map(|&c| (c, errs)).collect(),
             cfg,
             eval_time: 1.25,
@@ -144,14 +128,8 @@ mod tests {
         let mut m = metrics_with(0.5, [0.25, 0.5, 0.75, 1.0, 0.125]);
         m.label_tp_errors[8].1 = [0.25, 0.5, f64::NAN, f64::NAN, f64::NAN];
         let t = format_table(&m);
-        assert!(
-            t.starts_with("mAP: 0.5000\nmATE: 0.2500\nmASE: 0.5000\n"),
-            "{t}"
-        );
+        assert!(t.starts_with("mAP: 0.5000\nmATE: 0.2500\nmASE: 0.5000\n"), "{t}");
         assert!(t.contains("Eval time: 1.2s\n"));
-        assert!(
-            t.contains("traffic_cone        \t0.500 \t0.250 \t0.500 \tnan   \tnan   \tnan   \n"),
-            "{t}"
-        );
+        assert!(t.contains("traffic_cone        \t0.500 \t0.250 \t0.500 \tnan   \tnan   \tnan   \n"), "{t}");
     }
 }

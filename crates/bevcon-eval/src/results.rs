@@ -61,10 +61,7 @@ pub fn read_results(path: &Path, max_boxes_per_sample: usize) -> Result<Submissi
 
 /// Parses and validates a results file's bytes (`path` only names it in errors).
 pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> Result<Submission> {
-    let json_err = |message: String| EvalError::Json {
-        path: path.to_path_buf(),
-        message,
-    };
+    let json_err = |message: String| EvalError::Json { path: path.to_path_buf(), message };
     // The scan runs on one thread and hands batches of samples to the others as it goes.
     let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<DetectionBox>>)>();
     let mut scanned: Option<Result<Top, String>> = None;
@@ -89,23 +86,18 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
         spawn(batch);
     });
     drop(tx);
-    let top = scanned
-        .unwrap_or_else(|| Err("scan did not run".into()))
-        .map_err(json_err)?;
-    let mut parsed: Vec<Option<Result<Vec<DetectionBox>>>> =
-        (0..top.entries.len()).map(|_| None).collect();
+    let top = scanned.unwrap_or_else(|| Err("scan did not run".into())).map_err(json_err)?;
+    let mut parsed: Vec<Option<Result<Vec<DetectionBox>>>> = (0..top.entries.len()).map(|_| None).collect();
     for (k, r) in rx {
         if let Some(slot) = parsed.get_mut(k) {
             *slot = Some(r);
         }
     }
-    let meta_span = top
-        .meta
-        .ok_or_else(|| EvalError::ResultsLayout("no field `meta`".into()))?;
+    let meta_span =
+        top.meta.ok_or_else(|| EvalError::ResultsLayout("no field `meta`".into()))?;
     let Some(generation) = top.results_generation else {
         return Err(EvalError::ResultsLayout(
-            "no field `results` (the result format changed: see the nuScenes detection docs)"
-                .into(),
+            "no field `results` (the result format changed: see the nuScenes detection docs)".into(),
         ));
     };
     let meta_bytes = &bytes[meta_span.0..meta_span.1];
@@ -128,26 +120,14 @@ pub fn parse_results(bytes: &[u8], max_boxes_per_sample: usize, path: &Path) -> 
     let mut results = EvalBoxes::new();
     results.samples.reserve(order.len());
     for (token, k) in order {
-        let boxes = parsed[k].take().unwrap_or_else(|| {
-            Err(EvalError::ResultsLayout(format!(
-                "sample {token} was not parsed"
-            )))
-        })?;
+        let boxes = parsed[k].take().unwrap_or_else(|| Err(EvalError::ResultsLayout(format!("sample {token} was not parsed"))))?;
         results.samples.insert(token.to_string(), boxes);
     }
-    Ok(Submission {
-        meta: PyJson::from_serde(&meta),
-        results,
-    })
+    Ok(Submission { meta: PyJson::from_serde(&meta), results })
 }
 
 /// Parses one sample's list: the fast parser first, the validating one for anything else.
-fn parse_entry(
-    token: &str,
-    bytes: &[u8],
-    span: Span,
-    max_boxes: usize,
-) -> Result<Vec<DetectionBox>> {
+fn parse_entry(token: &str, bytes: &[u8], span: Span, max_boxes: usize) -> Result<Vec<DetectionBox>> {
     let raw = &bytes[span.0..span.1];
     let boxes = match crate::fastparse::parse_sample(token, raw) {
         Some(b) => b,
@@ -160,10 +140,7 @@ fn parse_entry(
         return Err(EvalError::ResultsBox {
             sample: token.to_string(),
             box_index: None,
-            message: format!(
-                "{} boxes; at most {max_boxes} per sample are allowed",
-                boxes.len()
-            ),
+            message: format!("{} boxes; at most {max_boxes} per sample are allowed", boxes.len()),
         });
     }
     Ok(boxes)
@@ -232,30 +209,20 @@ pub fn results_to_string(sub: &Submission) -> String {
 /// must hold exactly the split's samples; their file order is kept. `predefined = false` (a
 /// custom split, `load_prediction_of_sample_tokens`): every split sample must be present;
 /// others are ignored; the order becomes the split's order.
-pub fn select_split(
-    results: EvalBoxes,
-    split_tokens: &[String],
-    predefined: bool,
-) -> Result<EvalBoxes> {
-    let missing = |t: &str| {
-        EvalError::SampleMismatch {
+pub fn select_split(results: EvalBoxes, split_tokens: &[String], predefined: bool) -> Result<EvalBoxes> {
+    let missing = |t: &str| EvalError::SampleMismatch {
         sample: t.to_string(),
         message: "a sample of the split has no entry in `results` (every sample must be present, possibly with [])".into(),
-    }
     };
     if predefined {
-        let split: std::collections::HashSet<&str> =
-            split_tokens.iter().map(|s| s.as_str()).collect();
+        let split: std::collections::HashSet<&str> = split_tokens.iter().map(|s| s.as_str()).collect();
         if let Some(t) = results.sample_tokens().find(|t| !split.contains(t)) {
             return Err(EvalError::SampleMismatch {
                 sample: t.to_string(),
                 message: "`results` holds a sample that is not in the split".into(),
             });
         }
-        if let Some(t) = split_tokens
-            .iter()
-            .find(|t| !results.samples.contains_key(t.as_str()))
-        {
+        if let Some(t) = split_tokens.iter().find(|t| !results.samples.contains_key(t.as_str())) {
             return Err(missing(t));
         }
         Ok(results)
@@ -507,12 +474,7 @@ fn strip_position(e: &serde_json::Error) -> String {
 fn parse_sample(token: &str, raw: &[u8]) -> Result<Vec<DetectionBox>> {
     let failed_at = Cell::new(None);
     let mut de = serde_json::Deserializer::from_slice(raw);
-    let res = SampleSeed {
-        key: token,
-        failed_at: &failed_at,
-    }
-    .deserialize(&mut de)
-    .and_then(|v| {
+    let res = SampleSeed { key: token, failed_at: &failed_at }.deserialize(&mut de).and_then(|v| {
         de.end()?;
         Ok(v)
     });
@@ -586,10 +548,7 @@ impl<'de> DeserializeSeed<'de> for BoxSeed<'_> {
 
 fn field_err<E: de::Error>(name: &str, e: impl fmt::Display) -> E {
     let s = e.to_string();
-    let s = s
-        .rsplit_once(" at line ")
-        .map_or(s.as_str(), |(m, _)| m)
-        .to_string();
+    let s = s.rsplit_once(" at line ").map_or(s.as_str(), |(m, _)| m).to_string();
     E::custom(format!("field `{name}`: {s}"))
 }
 
@@ -612,70 +571,31 @@ impl<'de> Visitor<'de> for BoxSeed<'_> {
         while let Some(k) = map.next_key::<Field>()? {
             match k {
                 Field::SampleToken => {
-                    map.next_value_seed(TokenCheck(self.key))
-                        .map_err(|e| field_err("sample_token", e))?;
+                    map.next_value_seed(TokenCheck(self.key)).map_err(|e| field_err("sample_token", e))?;
                     token = true;
                 }
                 Field::Translation => {
-                    translation = Some(
-                        map.next_value::<Floats<3>>()
-                            .map_err(|e| field_err("translation", e))?
-                            .0,
-                    )
+                    translation = Some(map.next_value::<Floats<3>>().map_err(|e| field_err("translation", e))?.0)
                 }
-                Field::Size => {
-                    size = Some(
-                        map.next_value::<Floats<3>>()
-                            .map_err(|e| field_err("size", e))?
-                            .0,
-                    )
-                }
+                Field::Size => size = Some(map.next_value::<Floats<3>>().map_err(|e| field_err("size", e))?.0),
                 Field::Rotation => {
-                    rotation = Some(
-                        map.next_value::<Floats<4>>()
-                            .map_err(|e| field_err("rotation", e))?
-                            .0,
-                    )
+                    rotation = Some(map.next_value::<Floats<4>>().map_err(|e| field_err("rotation", e))?.0)
                 }
                 Field::Velocity => {
-                    velocity = Some(
-                        map.next_value::<Floats<2>>()
-                            .map_err(|e| field_err("velocity", e))?
-                            .0,
-                    )
+                    velocity = Some(map.next_value::<Floats<2>>().map_err(|e| field_err("velocity", e))?.0)
                 }
                 Field::EgoTranslation => {
-                    ego = Some(
-                        map.next_value::<Floats<3>>()
-                            .map_err(|e| field_err("ego_translation", e))?
-                            .0,
-                    )
+                    ego = Some(map.next_value::<Floats<3>>().map_err(|e| field_err("ego_translation", e))?.0)
                 }
-                Field::NumPts => {
-                    num_pts = Some(
-                        map.next_value::<PyFloat>()
-                            .map_err(|e| field_err("num_pts", e))?
-                            .0,
-                    )
-                }
+                Field::NumPts => num_pts = Some(map.next_value::<PyFloat>().map_err(|e| field_err("num_pts", e))?.0),
                 Field::DetectionName => {
-                    name = Some(
-                        map.next_value_seed(ClassName)
-                            .map_err(|e| field_err("detection_name", e))?,
-                    )
+                    name = Some(map.next_value_seed(ClassName).map_err(|e| field_err("detection_name", e))?)
                 }
                 Field::DetectionScore => {
-                    score = Some(
-                        map.next_value::<PyFloat>()
-                            .map_err(|e| field_err("detection_score", e))?
-                            .0,
-                    )
+                    score = Some(map.next_value::<PyFloat>().map_err(|e| field_err("detection_score", e))?.0)
                 }
                 Field::AttributeName => {
-                    attr = Some(
-                        map.next_value_seed(AttrName)
-                            .map_err(|e| field_err("attribute_name", e))?,
-                    )
+                    attr = Some(map.next_value_seed(AttrName).map_err(|e| field_err("attribute_name", e))?)
                 }
                 Field::Other => {
                     map.next_value::<IgnoredAny>()?;
@@ -708,18 +628,12 @@ impl<'de> Visitor<'de> for BoxSeed<'_> {
             no_nan("ego_translation", e)?;
         }
         if size.iter().any(|&s| s <= 0.0) {
-            return Err(A::Error::custom(format!(
-                "field `size`: must be > 0, got {size:?}"
-            )));
+            return Err(A::Error::custom(format!("field `size`: must be > 0, got {size:?}")));
         }
         let num_pts = match num_pts {
             None => -1,
             Some(x) if x.is_finite() => x.trunc() as i64,
-            Some(x) => {
-                return Err(A::Error::custom(format!(
-                    "field `num_pts`: {x} is not an integer"
-                )))
-            }
+            Some(x) => return Err(A::Error::custom(format!("field `num_pts`: {x} is not an integer"))),
         };
         Ok(DetectionBox {
             translation,
@@ -754,9 +668,7 @@ impl Visitor<'_> for TokenCheck<'_> {
         if v == self.0 {
             Ok(())
         } else {
-            Err(E::custom(format!(
-                "`{v}` differs from the sample's key in `results`"
-            )))
+            Err(E::custom(format!("`{v}` differs from the sample's key in `results`")))
         }
     }
 }
@@ -776,8 +688,7 @@ impl Visitor<'_> for ClassName {
         f.write_str("a detection class name")
     }
     fn visit_str<E: de::Error>(self, v: &str) -> Result<DetectionClass, E> {
-        DetectionClass::from_name(v)
-            .ok_or_else(|| E::custom(format!("unknown detection_name `{v}`")))
+        DetectionClass::from_name(v).ok_or_else(|| E::custom(format!("unknown detection_name `{v}`")))
     }
 }
 
@@ -848,9 +759,7 @@ mod tests {
     }
 
     fn file(results: &str) -> String {
-        format!(
-            r#"{{"meta": {{"use_camera": true, "use_lidar": false}}, "results": {{{results}}}}}"#
-        )
+        format!(r#"{{"meta": {{"use_camera": true, "use_lidar": false}}, "results": {{{results}}}}}"#)
     }
 
     fn parse(text: &str) -> Result<Submission> {
@@ -869,26 +778,16 @@ mod tests {
         assert_eq!(b.translation, [1.0, 2.5, 3.0]);
         assert_eq!(b.num_pts, -1);
         assert_eq!(b.attribute_name, "vehicle.parked");
-        assert_eq!(
-            sub.meta.dump(None),
-            r#"{"use_camera":true,"use_lidar":false}"#
-        );
+        assert_eq!(sub.meta.dump(None), r#"{"use_camera":true,"use_lidar":false}"#);
     }
 
     #[test]
     fn results_round_trip_through_writer() {
-        let text = file(&format!(
-            r#""{T1}": [{}, {}]"#,
-            box_json(T1, ""),
-            box_json(T1, r#", "num_pts": 3.7"#)
-        ));
+        let text = file(&format!(r#""{T1}": [{}, {}]"#, box_json(T1, ""), box_json(T1, r#", "num_pts": 3.7"#)));
         let sub = parse(&text).unwrap();
         assert_eq!(sub.results.get(T1)[1].num_pts, 3);
         let again = parse(&results_to_string(&sub)).unwrap();
-        assert_eq!(
-            again.results.get(T1)[0].translation,
-            sub.results.get(T1)[0].translation
-        );
+        assert_eq!(again.results.get(T1)[0].translation, sub.results.get(T1)[0].translation);
         assert!(again.results.get(T1)[0].velocity[0].is_nan());
         assert_eq!(again.results.get(T1).len(), 2);
     }
@@ -898,58 +797,27 @@ mod tests {
         let bad = box_json(T1, "").replace(r#""attribute_name": "vehicle.parked""#, r#""x": 1"#);
         let err = parse(&file(&format!(r#""{T1}": [{}, {bad}]"#, box_json(T1, "")))).unwrap_err();
         let msg = err.to_string();
-        assert!(
-            msg.contains(T1) && msg.contains("box 1") && msg.contains("attribute_name"),
-            "{msg}"
-        );
+        assert!(msg.contains(T1) && msg.contains("box 1") && msg.contains("attribute_name"), "{msg}");
 
-        let bad =
-            box_json(T1, "").replace(r#""detection_score": 0.75"#, r#""detection_score": NaN"#);
-        let msg = parse(&file(&format!(r#""{T1}": [{bad}]"#)))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            msg.contains("detection_score") && msg.contains("NaN"),
-            "{msg}"
-        );
+        let bad = box_json(T1, "").replace(r#""detection_score": 0.75"#, r#""detection_score": NaN"#);
+        let msg = parse(&file(&format!(r#""{T1}": [{bad}]"#))).unwrap_err().to_string();
+        assert!(msg.contains("detection_score") && msg.contains("NaN"), "{msg}");
 
         let bad = box_json(T1, "").replace(r#""size": [1.9, 4.6, 1.7]"#, r#""size": [1.9, 4.6]"#);
-        let msg = parse(&file(&format!(r#""{T1}": [{bad}]"#)))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            msg.contains("size") && msg.contains("expected 3 numbers, got 2"),
-            "{msg}"
-        );
+        let msg = parse(&file(&format!(r#""{T1}": [{bad}]"#))).unwrap_err().to_string();
+        assert!(msg.contains("size") && msg.contains("expected 3 numbers, got 2"), "{msg}");
 
-        let bad = box_json(T1, "").replace(
-            r#""translation": [1, 2.5, 3]"#,
-            r#""translation": [NaN, 2.5, 3]"#,
-        );
-        assert!(parse(&file(&format!(r#""{T1}": [{bad}]"#)))
-            .unwrap_err()
-            .to_string()
-            .contains("translation"));
+        let bad = box_json(T1, "").replace(r#""translation": [1, 2.5, 3]"#, r#""translation": [NaN, 2.5, 3]"#);
+        assert!(parse(&file(&format!(r#""{T1}": [{bad}]"#))).unwrap_err().to_string().contains("translation"));
 
-        let msg = parse(&file(&format!(r#""{T1}": [{}]"#, box_json(T2, ""))))
-            .unwrap_err()
-            .to_string();
+        let msg = parse(&file(&format!(r#""{T1}": [{}]"#, box_json(T2, "")))).unwrap_err().to_string();
         assert!(msg.contains("sample_token"), "{msg}");
 
         let bad = box_json(T1, "").replace("\"car\"", "\"van\"");
-        assert!(parse(&file(&format!(r#""{T1}": [{bad}]"#)))
-            .unwrap_err()
-            .to_string()
-            .contains("detection_name"));
+        assert!(parse(&file(&format!(r#""{T1}": [{bad}]"#))).unwrap_err().to_string().contains("detection_name"));
 
-        assert!(matches!(
-            parse(r#"{"meta": {}}"#),
-            Err(EvalError::ResultsLayout(_))
-        ));
-        assert!(matches!(
-            parse(r#"{"results": {}}"#),
-            Err(EvalError::ResultsLayout(_))
-        ));
+        assert!(matches!(parse(r#"{"meta": {}}"#), Err(EvalError::ResultsLayout(_))));
+        assert!(matches!(parse(r#"{"results": {}}"#), Err(EvalError::ResultsLayout(_))));
         assert!(parse(r#"{"meta": {}, "results": []}"#).is_err());
     }
 
@@ -964,15 +832,9 @@ mod tests {
 
     #[test]
     fn repeated_sample_key_keeps_first_position_and_last_value() {
-        let text = file(&format!(
-            r#""{T1}": [], "{T2}": [], "{T1}": [{}]"#,
-            box_json(T1, "")
-        ));
+        let text = file(&format!(r#""{T1}": [], "{T2}": [], "{T1}": [{}]"#, box_json(T1, "")));
         let sub = parse(&text).unwrap();
-        assert_eq!(
-            sub.results.sample_tokens().collect::<Vec<_>>(),
-            vec![T1, T2]
-        );
+        assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), vec![T1, T2]);
         assert_eq!(sub.results.get(T1).len(), 1);
     }
 
@@ -986,30 +848,19 @@ mod tests {
         }
         // A file whose arrays span 8-byte words in every alignment.
         for pad in 0..9 {
-            let text = file(&format!(
-                r#""{T1}":{}[{}]"#,
-                " ".repeat(pad),
-                box_json(T1, "")
-            ));
+            let text = file(&format!(r#""{T1}":{}[{}]"#, " ".repeat(pad), box_json(T1, "")));
             assert_eq!(parse(&text).unwrap().results.get(T1).len(), 1);
         }
     }
 
     #[test]
     fn repeated_results_object_keeps_the_last_one() {
-        let text = format!(
-            r#"{{"results": {{"{T2}": []}}, "meta": {{}}, "results": {{"{T1}": [{}]}}}}"#,
-            box_json(T1, "")
-        );
+        let text = format!(r#"{{"results": {{"{T2}": []}}, "meta": {{}}, "results": {{"{T1}": [{}]}}}}"#, box_json(T1, ""));
         let sub = parse(&text).unwrap();
         assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), vec![T1]);
         // Many samples (several parse batches) come back in file order.
         let many: Vec<String> = (0..100).map(|i| format!("{i:032x}")).collect();
-        let body: Vec<String> = many
-            .iter()
-            .rev()
-            .map(|t| format!(r#""{t}": [{}]"#, box_json(t, "")))
-            .collect();
+        let body: Vec<String> = many.iter().rev().map(|t| format!(r#""{t}": [{}]"#, box_json(t, ""))).collect();
         let sub = parse(&file(&body.join(", "))).unwrap();
         let want: Vec<&str> = many.iter().rev().map(|s| s.as_str()).collect();
         assert_eq!(sub.results.sample_tokens().collect::<Vec<_>>(), want);
@@ -1029,14 +880,8 @@ mod tests {
         assert_eq!(c.sample_tokens().collect::<Vec<_>>(), vec![T1, T2]);
         // Extra samples: an error for predefined splits, ignored for custom ones.
         let one = vec![T1.to_string()];
-        assert!(matches!(
-            select_split(r.clone(), &one, true),
-            Err(EvalError::SampleMismatch { .. })
-        ));
-        assert_eq!(
-            select_split(r.clone(), &one, false).unwrap().samples.len(),
-            1
-        );
+        assert!(matches!(select_split(r.clone(), &one, true), Err(EvalError::SampleMismatch { .. })));
+        assert_eq!(select_split(r.clone(), &one, false).unwrap().samples.len(), 1);
         // Missing samples: an error for both.
         let three = vec![T1.to_string(), T2.to_string(), "a".repeat(32)];
         assert!(select_split(r.clone(), &three, true).is_err());

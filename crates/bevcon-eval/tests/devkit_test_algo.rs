@@ -42,51 +42,27 @@ fn eval_boxes(samples: &[(&str, Vec<Spec>)]) -> EvalBoxes {
     eb
 }
 
-fn metric_data(
-    gts: &[(&str, Vec<Spec>)],
-    preds: &[(&str, Vec<Spec>)],
-    class: DetectionClass,
-) -> MetricData {
+fn metric_data(gts: &[(&str, Vec<Spec>)], preds: &[(&str, Vec<Spec>)], class: DetectionClass) -> MetricData {
     accumulate(&eval_boxes(gts), &eval_boxes(preds), class, 2.0)
 }
 
 fn check_ap(gts: &[(&str, Vec<Spec>)], preds: &[(&str, Vec<Spec>)], target_ap: f64) {
     let md = metric_data(gts, preds, DetectionClass::Car);
     let ap = calc_ap(&md, 0.1, 0.1).unwrap();
-    assert!(
-        (ap - target_ap).abs() <= 0.01,
-        "Incorrect AP: {ap} vs {target_ap}"
-    );
+    assert!((ap - target_ap).abs() <= 0.01, "Incorrect AP: {ap} vs {target_ap}");
 }
 
 fn check_tp(gts: &[(&str, Vec<Spec>)], preds: &[(&str, Vec<Spec>)], target: f64, metric: TpMetric) {
     let md = metric_data(gts, preds, DetectionClass::Car);
     let err = calc_tp(&md, 0.1, metric);
-    assert!(
-        (err - target).abs() <= 0.01,
-        "Incorrect {} value: {err} vs {target}",
-        metric.name()
-    );
+    assert!((err - target).abs() <= 0.01, "Incorrect {} value: {err} vs {target}", metric.name());
 }
 
 // ---- TestAPSimple -------------------------------------------------------------------------
 
-const CAR1: Spec = Spec {
-    trans: [1.0, 1.0, 1.0],
-    score: 1.0,
-    ..D
-};
-const CAR2: Spec = Spec {
-    trans: [3.0, 3.0, 1.0],
-    score: 0.7,
-    ..D
-};
-const BICYCLE1: Spec = Spec {
-    trans: [5.0, 5.0, 1.0],
-    score: 1.0,
-    name: DetectionClass::Bicycle,
-    ..D
-};
+const CAR1: Spec = Spec { trans: [1.0, 1.0, 1.0], score: 1.0, ..D };
+const CAR2: Spec = Spec { trans: [3.0, 3.0, 1.0], score: 0.7, ..D };
+const BICYCLE1: Spec = Spec { trans: [5.0, 5.0, 1.0], score: 1.0, name: DetectionClass::Bicycle, ..D };
 
 #[test]
 fn test_ap_simple_test_no_data() {
@@ -101,26 +77,10 @@ fn test_ap_simple_test_no_data() {
 #[test]
 fn test_ap_simple_test_one_sample() {
     check_ap(&[("sample1", vec![CAR1])], &[("sample1", vec![CAR1])], 1.0);
-    check_ap(
-        &[("sample1", vec![CAR1, CAR2])],
-        &[("sample1", vec![CAR1])],
-        0.4 / 0.9,
-    );
-    check_ap(
-        &[("sample1", vec![CAR1])],
-        &[("sample1", vec![CAR1, CAR2])],
-        1.0,
-    );
-    check_ap(
-        &[("sample1", vec![CAR2])],
-        &[("sample1", vec![CAR1, CAR2])],
-        ((0.8 * 0.4) / 2.0) / (0.9 * 0.9),
-    );
-    check_ap(
-        &[("sample1", vec![CAR1])],
-        &[("sample1", vec![CAR1, BICYCLE1])],
-        1.0,
-    );
+    check_ap(&[("sample1", vec![CAR1, CAR2])], &[("sample1", vec![CAR1])], 0.4 / 0.9);
+    check_ap(&[("sample1", vec![CAR1])], &[("sample1", vec![CAR1, CAR2])], 1.0);
+    check_ap(&[("sample1", vec![CAR2])], &[("sample1", vec![CAR1, CAR2])], ((0.8 * 0.4) / 2.0) / (0.9 * 0.9));
+    check_ap(&[("sample1", vec![CAR1])], &[("sample1", vec![CAR1, BICYCLE1])], 1.0);
 }
 
 #[test]
@@ -146,165 +106,54 @@ fn test_ap_simple_test_two_samples() {
 
 #[test]
 fn test_tp_simple_test_no_positives() {
-    let car1 = Spec {
-        trans: [1.0, 1.0, 1.0],
-        score: 1.0,
-        ..D
-    };
-    let car2 = Spec {
-        trans: [3.0, 3.0, 1.0],
-        score: 1.0,
-        ..D
-    };
-    let bike1 = Spec {
-        trans: [1.0, 1.0, 1.0],
-        score: 1.0,
-        name: DetectionClass::Bicycle,
-        attr: "cycle.with_rider",
-        ..D
-    };
+    let car1 = Spec { trans: [1.0, 1.0, 1.0], score: 1.0, ..D };
+    let car2 = Spec { trans: [3.0, 3.0, 1.0], score: 1.0, ..D };
+    let bike1 =
+        Spec { trans: [1.0, 1.0, 1.0], score: 1.0, name: DetectionClass::Bicycle, attr: "cycle.with_rider", ..D };
     for m in TpMetric::ALL {
-        check_tp(
-            &[("sample1", vec![car1])],
-            &[("sample1", vec![car2])],
-            1.0,
-            m,
-        );
+        check_tp(&[("sample1", vec![car1])], &[("sample1", vec![car2])], 1.0, m);
     }
     for m in TpMetric::ALL {
-        check_tp(
-            &[("sample1", vec![car1])],
-            &[("sample1", vec![bike1])],
-            1.0,
-            m,
-        );
+        check_tp(&[("sample1", vec![car1])], &[("sample1", vec![bike1])], 1.0, m);
     }
 }
 
 #[test]
 fn test_tp_simple_test_perfect() {
-    let car1 = Spec {
-        trans: [1.0, 1.0, 1.0],
-        score: 1.0,
-        ..D
-    };
-    let car2 = Spec {
-        trans: [1.0, 1.0, 1.0],
-        score: 0.3,
-        ..D
-    };
+    let car1 = Spec { trans: [1.0, 1.0, 1.0], score: 1.0, ..D };
+    let car2 = Spec { trans: [1.0, 1.0, 1.0], score: 0.3, ..D };
     for m in TpMetric::ALL {
-        check_tp(
-            &[("sample1", vec![car1])],
-            &[("sample1", vec![car1])],
-            0.0,
-            m,
-        );
-        check_tp(
-            &[("sample1", vec![car1])],
-            &[("sample1", vec![car2])],
-            0.0,
-            m,
-        );
+        check_tp(&[("sample1", vec![car1])], &[("sample1", vec![car1])], 0.0, m);
+        check_tp(&[("sample1", vec![car1])], &[("sample1", vec![car2])], 0.0, m);
     }
 }
 
-const GT1: Spec = Spec {
-    trans: [1.0, 1.0, 1.0],
-    ..D
-};
-const GT2: Spec = Spec {
-    trans: [10.0, 10.0, 1.0],
-    size: [2.0, 2.0, 2.0],
-    ..D
-};
-const GT3: Spec = Spec {
-    trans: [20.0, 20.0, 1.0],
-    size: [2.0, 4.0, 2.0],
-    ..D
-};
-const PRED1: Spec = Spec {
-    trans: [1.0, 1.0, 1.0],
-    score: 1.0,
-    ..D
-};
-const PRED2: Spec = Spec {
-    trans: [11.0, 10.0, 1.0],
-    size: [2.0, 2.0, 2.0],
-    score: 0.9,
-    ..D
-};
-const PRED3: Spec = Spec {
-    trans: [100.0, 10.0, 1.0],
-    size: [2.0, 2.0, 2.0],
-    score: 0.8,
-    ..D
-};
+const GT1: Spec = Spec { trans: [1.0, 1.0, 1.0], ..D };
+const GT2: Spec = Spec { trans: [10.0, 10.0, 1.0], size: [2.0, 2.0, 2.0], ..D };
+const GT3: Spec = Spec { trans: [20.0, 20.0, 1.0], size: [2.0, 4.0, 2.0], ..D };
+const PRED1: Spec = Spec { trans: [1.0, 1.0, 1.0], score: 1.0, ..D };
+const PRED2: Spec = Spec { trans: [11.0, 10.0, 1.0], size: [2.0, 2.0, 2.0], score: 0.9, ..D };
+const PRED3: Spec = Spec { trans: [100.0, 10.0, 1.0], size: [2.0, 2.0, 2.0], score: 0.8, ..D };
 
 #[test]
 fn test_tp_simple_test_one_img() {
-    let pred4 = Spec {
-        trans: [20.0, 20.0, 1.0],
-        size: [2.0, 4.0, 2.0],
-        score: 0.7,
-        ..D
-    };
-    let pred5 = Spec {
-        trans: [21.0, 20.0, 1.0],
-        size: [2.0, 4.0, 2.0],
-        score: 0.7,
-        ..D
-    };
+    let pred4 = Spec { trans: [20.0, 20.0, 1.0], size: [2.0, 4.0, 2.0], score: 0.7, ..D };
+    let pred5 = Spec { trans: [21.0, 20.0, 1.0], size: [2.0, 4.0, 2.0], score: 0.7, ..D };
     let te = TpMetric::TransErr;
-    check_tp(
-        &[("sample1", vec![GT2])],
-        &[("sample1", vec![PRED2])],
-        1.0,
-        te,
-    );
+    check_tp(&[("sample1", vec![GT2])], &[("sample1", vec![PRED2])], 1.0, te);
     let target = ((0.0 + 0.0) / 2.0 + (0.0 + 0.5) / 2.0) / (2.0 * 0.9);
-    check_tp(
-        &[("sample1", vec![GT1, GT2])],
-        &[("sample1", vec![PRED1, PRED2])],
-        target,
-        te,
-    );
-    check_tp(
-        &[("sample1", vec![GT1, GT2])],
-        &[("sample1", vec![PRED1, PRED2, PRED3])],
-        target,
-        te,
-    );
+    check_tp(&[("sample1", vec![GT1, GT2])], &[("sample1", vec![PRED1, PRED2])], target, te);
+    check_tp(&[("sample1", vec![GT1, GT2])], &[("sample1", vec![PRED1, PRED2, PRED3])], target, te);
     let target = ((0.0 + 0.0) / 2.0 + (0.0 + 0.5) / 2.0 + (0.5 + 0.33) / 2.0) / (3.0 * 0.9);
-    check_tp(
-        &[("sample1", vec![GT1, GT2, GT3])],
-        &[("sample1", vec![PRED1, PRED2, pred4])],
-        target,
-        te,
-    );
-    check_tp(
-        &[("sample1", vec![GT2, GT3])],
-        &[("sample1", vec![PRED2, pred5])],
-        1.0,
-        te,
-    );
+    check_tp(&[("sample1", vec![GT1, GT2, GT3])], &[("sample1", vec![PRED1, PRED2, pred4])], target, te);
+    check_tp(&[("sample1", vec![GT2, GT3])], &[("sample1", vec![PRED2, pred5])], 1.0, te);
 }
 
 #[test]
 fn test_tp_simple_test_two_imgs() {
-    let pred4 = Spec {
-        trans: [21.0, 20.0, 1.0],
-        size: [2.0, 4.0, 2.0],
-        score: 0.7,
-        ..D
-    };
+    let pred4 = Spec { trans: [21.0, 20.0, 1.0], size: [2.0, 4.0, 2.0], score: 0.7, ..D };
     let te = TpMetric::TransErr;
-    check_tp(
-        &[("sample1", vec![GT2])],
-        &[("sample1", vec![PRED2])],
-        1.0,
-        te,
-    );
+    check_tp(&[("sample1", vec![GT2])], &[("sample1", vec![PRED2])], 1.0, te);
     let target = ((0.0 + 0.0) / 2.0 + (0.0 + 0.5) / 2.0) / (2.0 * 0.9);
     check_tp(
         &[("sample1", vec![GT1]), ("sample2", vec![GT2])],
@@ -313,16 +162,8 @@ fn test_tp_simple_test_two_imgs() {
         te,
     );
     check_tp(
-        &[
-            ("sample1", vec![GT1]),
-            ("sample2", vec![GT2]),
-            ("sample3", vec![]),
-        ],
-        &[
-            ("sample1", vec![PRED1]),
-            ("sample2", vec![PRED2, PRED3]),
-            ("sample3", vec![]),
-        ],
+        &[("sample1", vec![GT1]), ("sample2", vec![GT2]), ("sample3", vec![])],
+        &[("sample1", vec![PRED1]), ("sample2", vec![PRED2, PRED3]), ("sample3", vec![])],
         target,
         te,
     );
@@ -411,11 +252,7 @@ fn fixture_boxes(m: &indexmap::IndexMap<String, Vec<FixtureBox>>) -> EvalBoxes {
 /// scripts/eval_devkit_fixtures.py): NDS 0.08606662159639042, and every curve equal.
 #[test]
 fn test_algo_test_nd_score() {
-    let text = std::fs::read(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/devkit_test_nd_score.json"
-    ))
-    .unwrap();
+    let text = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/devkit_test_nd_score.json")).unwrap();
     let fx: Fixture = serde_json::from_slice(&text).unwrap();
     let cfg = DetectionConfig::cvpr_2019();
     let mut label_aps = Vec::new();
@@ -435,33 +272,15 @@ fn test_algo_test_nd_score() {
             ("attr_err", &md.attr_err),
         ] {
             for (i, (a, b)) in got.iter().zip(&want[key]).enumerate() {
-                assert!(
-                    (a - b).abs() <= 1e-12,
-                    "{name} {key}[{i}]: {a} vs devkit {b}"
-                );
+                assert!((a - b).abs() <= 1e-12, "{name} {key}[{i}]: {a} vs devkit {b}");
             }
         }
         let ap = calc_ap(&md, 0.1, 0.1).unwrap();
         label_aps.push((c, cfg.dist_ths.iter().map(|t| (*t, ap)).collect()));
-        let errs = TpMetric::ALL.map(|m| {
-            if m.undefined_for(c) {
-                f64::NAN
-            } else {
-                calc_tp(&md, 0.1, m)
-            }
-        });
+        let errs = TpMetric::ALL.map(|m| if m.undefined_for(c) { f64::NAN } else { calc_tp(&md, 0.1, m) });
         label_tp_errors.push((c, errs));
     }
-    let metrics = DetectionMetrics {
-        cfg,
-        label_aps,
-        label_tp_errors,
-        eval_time: 0.0,
-    };
+    let metrics = DetectionMetrics { cfg, label_aps, label_tp_errors, eval_time: 0.0 };
     assert_eq!(fx.nd_score, 0.08606662159639042);
-    assert!(
-        (metrics.nd_score() - 0.08606662159639042).abs() <= 1e-15,
-        "{}",
-        metrics.nd_score()
-    );
+    assert!((metrics.nd_score() - 0.08606662159639042).abs() <= 1e-15, "{}", metrics.nd_score());
 }

@@ -28,25 +28,11 @@ fn perfect_predictions_of_kept_boxes_score_ap_one_and_zero_errors() {
     for (token, boxes) in gt.boxes.samples.iter().rev() {
         pred.add_boxes(
             token,
-            boxes
-                .iter()
-                .filter(|b| b.num_pts != 0)
-                .map(|b| DetectionBox {
-                    detection_score: 0.9,
-                    num_pts: -1,
-                    ..*b
-                }),
+            boxes.iter().filter(|b| b.num_pts != 0).map(|b| DetectionBox { detection_score: 0.9, num_pts: -1, ..*b }),
         );
     }
     let results = dir.path().join("results.json");
-    write_results(
-        &results,
-        &Submission {
-            meta: camera_meta(),
-            results: pred,
-        },
-    )
-    .unwrap();
+    write_results(&results, &Submission { meta: camera_meta(), results: pred }).unwrap();
     let out = dir.path().join("out");
     let job = ResultsFileEval {
         results,
@@ -63,34 +49,21 @@ fn perfect_predictions_of_kept_boxes_score_ap_one_and_zero_errors() {
     assert!(o.gt_counts.after_points < o.gt_counts.after_distance);
     assert!(o.gt_counts.after_bike_racks < o.gt_counts.after_points);
     assert!(o.pred_counts.after_bike_racks < o.pred_counts.after_points);
-    for c in [
-        DetectionClass::Car,
-        DetectionClass::Pedestrian,
-        DetectionClass::Barrier,
-    ] {
+    for c in [DetectionClass::Car, DetectionClass::Pedestrian, DetectionClass::Barrier] {
         for t in [0.5, 1.0, 2.0, 4.0] {
             // (0.9 / 0.9 in floating point: 1.0000000000000004, as the devkit computes it.)
-            assert!(
-                (m.label_ap(c, t) - 1.0).abs() < 1e-12,
-                "{} at {t}",
-                c.name()
-            );
+            assert!((m.label_ap(c, t) - 1.0).abs() < 1e-12, "{} at {t}", c.name());
         }
         assert_eq!(m.label_tp(c, TpMetric::TransErr), 0.0);
         assert_eq!(m.label_tp(c, TpMetric::ScaleErr), 0.0);
         assert!(m.label_tp(c, TpMetric::OrientErr).abs() < 1e-12);
     }
     assert_eq!(m.label_ap(DetectionClass::Bicycle, 2.0), 0.0);
-    assert!(m
-        .label_tp(DetectionClass::Barrier, TpMetric::VelErr)
-        .is_nan());
+    assert!(m.label_tp(DetectionClass::Barrier, TpMetric::VelErr).is_nan());
     assert!((m.mean_ap() - 0.3).abs() < 1e-12);
     assert!(o.warning.is_none());
     let summary = std::fs::read_to_string(out.join("metrics_summary.json")).unwrap();
-    assert!(
-        summary.contains("\"barrier\": {\n      \"trans_err\": 0.0"),
-        "{summary}"
-    );
+    assert!(summary.contains("\"barrier\": {\n      \"trans_err\": 0.0"), "{summary}");
     assert!(summary.contains("NaN"));
     assert!(summary.contains("\"meta\": {\n    \"use_camera\": true"));
     let details = std::fs::read_to_string(out.join("metrics_details.json")).unwrap();
@@ -107,14 +80,7 @@ fn missing_split_sample_in_results_is_an_error_naming_it() {
     let first = gt.boxes.samples.keys().next().unwrap().clone();
     pred.add_boxes(&first, []);
     let results = dir.path().join("results.json");
-    write_results(
-        &results,
-        &Submission {
-            meta: camera_meta(),
-            results: pred,
-        },
-    )
-    .unwrap();
+    write_results(&results, &Submission { meta: camera_meta(), results: pred }).unwrap();
     let job = ResultsFileEval {
         results,
         split: "tiny_val".into(),

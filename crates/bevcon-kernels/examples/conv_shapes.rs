@@ -9,14 +9,7 @@ type R<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn main() -> R<()> {
     // (N, Cin, H, W, Cout, k, stride)
-    let shapes = [
-        (6, 32, 64, 176, 32, 3, 1),
-        (6, 32, 64, 176, 64, 3, 2),
-        (6, 64, 32, 88, 64, 3, 1),
-        (6, 128, 16, 44, 128, 3, 1),
-        (6, 256, 8, 22, 256, 3, 1),
-        (6, 256, 64, 176, 64, 1, 1),
-    ];
+    let shapes = [(6, 32, 64, 176, 32, 3, 1), (6, 32, 64, 176, 64, 3, 2), (6, 64, 32, 88, 64, 3, 1), (6, 128, 16, 44, 128, 3, 1), (6, 256, 8, 22, 256, 3, 1), (6, 256, 64, 176, 64, 1, 1)];
     let reps = 3;
     for (n, c, h, w, o, kk, s) in shapes {
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (n, c, h, w), &Device::Cpu)?)?;
@@ -27,20 +20,13 @@ fn main() -> R<()> {
             let g = y.sum_all()?.backward()?;
             drop(g);
         }
-        let (oh, ow) = (
-            (h + 2 * (kk / 2) - kk) / s + 1,
-            (w + 2 * (kk / 2) - kk) / s + 1,
-        );
+        let (oh, ow) = ((h + 2 * (kk / 2) - kk) / s + 1, (w + 2 * (kk / 2) - kk) / s + 1);
         let gflop = 2.0 * (n * o * oh * ow * c * kk * kk) as f64 / 1e9;
         print!("{n}x{c}x{h}x{w} -> {o} k{kk} s{s} ({gflop:.2} GFLOP each):");
         for (name, ms, _) in bevcon_kernels::profile_take() {
             if name.starts_with("bevcon-conv2d") {
                 let ms = ms / reps as f64;
-                print!(
-                    "  {}: {ms:.1} ms {:.0} GF/s",
-                    name.trim_start_matches("bevcon-conv2d"),
-                    gflop / ms * 1e3
-                );
+                print!("  {}: {ms:.1} ms {:.0} GF/s", name.trim_start_matches("bevcon-conv2d"), gflop / ms * 1e3);
             }
         }
         println!();

@@ -6,20 +6,13 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::error::{param_err, shape_err, KernelError, Result};
-use crate::util::{
-    check_like, contiguous, dispatch_real, fused_path, inner_par, matmul, threads, Real,
-};
+use crate::util::{check_like, contiguous, dispatch_real, inner_par, fused_path, matmul, threads, Real};
 
 /// Bytes of im2col buffer per tile (sized to stay in a core's L2 next to gemm's packing);
 /// `BEVCON_CONV_TILE_KB` overrides it (tuning knob, read once).
 fn tile_bytes() -> usize {
     static B: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *B.get_or_init(|| {
-        std::env::var("BEVCON_CONV_TILE_KB")
-            .ok()
-            .and_then(|v| v.parse::<usize>().ok())
-            .map_or(1 << 20, |kb| kb.max(16) * 1024)
-    })
+    *B.get_or_init(|| std::env::var("BEVCON_CONV_TILE_KB").ok().and_then(|v| v.parse::<usize>().ok()).map_or(1 << 20, |kb| kb.max(16) * 1024))
 }
 /// Minimum number of output columns per tile (keeps the GEMMs wide enough to be efficient).
 const MIN_TILE_COLS: usize = 512;
@@ -60,68 +53,28 @@ impl Geom {
         if wd.len() != 4 {
             return Err(shape_err(op, "weight", "(Cout, Cin / groups, kh, kw)", wd));
         }
-        let ConvParams {
-            stride: s,
-            padding: pad,
-            dilation: d,
-            groups: g,
-        } = p;
+        let ConvParams { stride: s, padding: pad, dilation: d, groups: g } = p;
         if s == 0 || d == 0 || g == 0 {
-            return Err(param_err(
-                op,
-                format!("stride {s}, dilation {d} and groups {g} must be positive"),
-            ));
+            return Err(param_err(op, format!("stride {s}, dilation {d} and groups {g} must be positive")));
         }
         let (n, c, h, w) = (xd[0], xd[1], xd[2], xd[3]);
         let (o, cg, kh, kw) = (wd[0], wd[1], wd[2], wd[3]);
         if kh == 0 || kw == 0 || cg == 0 || o == 0 {
-            return Err(shape_err(
-                op,
-                "weight",
-                "(Cout, Cin / groups, kh, kw), all positive",
-                wd,
-            ));
+            return Err(shape_err(op, "weight", "(Cout, Cin / groups, kh, kw), all positive", wd));
         }
         if c != cg * g {
-            return Err(shape_err(
-                op,
-                "x",
-                format!("(N, {} = weight dim 1 x groups {g}, H, W)", cg * g),
-                xd,
-            ));
+            return Err(shape_err(op, "x", format!("(N, {} = weight dim 1 x groups {g}, H, W)", cg * g), xd));
         }
         if o % g != 0 {
-            return Err(param_err(
-                op,
-                format!("groups {g} does not divide Cout {o}"),
-            ));
+            return Err(param_err(op, format!("groups {g} does not divide Cout {o}")));
         }
         let (eh, ew) = (d * (kh - 1) + 1, d * (kw - 1) + 1);
         if h + 2 * pad < eh || w + 2 * pad < ew {
-            return Err(shape_err(
-                op,
-                "x",
-                format!("(N, C, H, W) with H + 2p >= {eh} and W + 2p >= {ew}"),
-                xd,
-            ));
+            return Err(shape_err(op, "x", format!("(N, C, H, W) with H + 2p >= {eh} and W + 2p >= {ew}"), xd));
         }
         let oh = (h + 2 * pad - eh) / s + 1;
         let ow = (w + 2 * pad - ew) / s + 1;
-        Ok(Self {
-            n,
-            c,
-            h,
-            w,
-            o,
-            kh,
-            kw,
-            oh,
-            ow,
-            s,
-            p: pad,
-            d,
-            g,
-        })
+        Ok(Self { n, c, h, w, o, kh, kw, oh, ow, s, p: pad, d, g })
     }
     fn cg(&self) -> usize {
         self.c / self.g
@@ -161,11 +114,7 @@ impl Geom {
     fn ow_range(&self, kj: usize) -> (usize, usize, isize) {
         let off = (kj * self.d) as isize - self.p as isize;
         let s = self.s as isize;
-        let lo = if off >= 0 {
-            0
-        } else {
-            ((-off + s - 1) / s) as usize
-        };
+        let lo = if off >= 0 { 0 } else { ((-off + s - 1) / s) as usize };
         let last = self.w as isize - 1 - off;
         let hi = if last < 0 { 0 } else { (last / s + 1) as usize };
         let lo = lo.min(self.ow);
@@ -252,29 +201,11 @@ fn tiles(g: &Geom, elem: usize) -> impl Iterator<Item = (usize, usize)> {
 }
 
 /// Forward of one image: `x` (C, H, W), `wt` (O, Kg) -> `y` (O, OH OW).
-fn fwd_image<T: Real>(
-    g: &Geom,
-    x: &[T],
-    wt: &[T],
-    y: &mut [T],
-    cols: &mut [T],
-    par: Parallelism,
-) -> Result<()> {
+fn fwd_image<T: Real>(g: &Geom, x: &[T], wt: &[T], y: &mut [T], cols: &mut [T], par: Parallelism) -> Result<()> {
     let (og, kg, cg, ohw, hw) = (g.og(), g.kg(), g.cg(), g.ohw(), g.hw());
     if g.pointwise() {
         for grp in 0..g.g {
-            matmul(
-                og,
-                ohw,
-                kg,
-                &mut y[grp * og * ohw..],
-                ohw,
-                1,
-                false,
-                (&wt[grp * og * kg..], kg, 1),
-                (&x[grp * cg * hw..], ohw, 1),
-                par,
-            )?;
+            matmul(og, ohw, kg, &mut y[grp * og * ohw..], ohw, 1, false, (&wt[grp * og * kg..], kg, 1), (&x[grp * cg * hw..], ohw, 1), par)?;
         }
         return Ok(());
     }
@@ -282,47 +213,18 @@ fn fwd_image<T: Real>(
         im2col_tile(g, x, oh0, oh1, cols);
         let tw = (oh1 - oh0) * g.ow;
         for grp in 0..g.g {
-            matmul(
-                og,
-                tw,
-                kg,
-                &mut y[grp * og * ohw + oh0 * g.ow..],
-                ohw,
-                1,
-                false,
-                (&wt[grp * og * kg..], kg, 1),
-                (&cols[grp * kg * tw..], tw, 1),
-                par,
-            )?;
+            matmul(og, tw, kg, &mut y[grp * og * ohw + oh0 * g.ow..], ohw, 1, false, (&wt[grp * og * kg..], kg, 1), (&cols[grp * kg * tw..], tw, 1), par)?;
         }
     }
     Ok(())
 }
 
 /// Input gradient of one image: `dy` (O, OH OW), `wt` (O, Kg) -> `dx` (C, H, W).
-fn grad_input_image<T: Real>(
-    g: &Geom,
-    dy: &[T],
-    wt: &[T],
-    dx: &mut [T],
-    cols: &mut [T],
-    par: Parallelism,
-) -> Result<()> {
+fn grad_input_image<T: Real>(g: &Geom, dy: &[T], wt: &[T], dx: &mut [T], cols: &mut [T], par: Parallelism) -> Result<()> {
     let (og, kg, cg, ohw, hw) = (g.og(), g.kg(), g.cg(), g.ohw(), g.hw());
     if g.pointwise() {
         for grp in 0..g.g {
-            matmul(
-                cg,
-                ohw,
-                og,
-                &mut dx[grp * cg * hw..],
-                hw,
-                1,
-                false,
-                (&wt[grp * og * kg..], 1, kg),
-                (&dy[grp * og * ohw..], ohw, 1),
-                par,
-            )?;
+            matmul(cg, ohw, og, &mut dx[grp * cg * hw..], hw, 1, false, (&wt[grp * og * kg..], 1, kg), (&dy[grp * og * ohw..], ohw, 1), par)?;
         }
         return Ok(());
     }
@@ -330,18 +232,7 @@ fn grad_input_image<T: Real>(
     for (oh0, oh1) in tiles(g, std::mem::size_of::<T>()) {
         let tw = (oh1 - oh0) * g.ow;
         for grp in 0..g.g {
-            matmul(
-                kg,
-                tw,
-                og,
-                &mut cols[grp * kg * tw..],
-                tw,
-                1,
-                false,
-                (&wt[grp * og * kg..], 1, kg),
-                (&dy[grp * og * ohw + oh0 * g.ow..], ohw, 1),
-                par,
-            )?;
+            matmul(kg, tw, og, &mut cols[grp * kg * tw..], tw, 1, false, (&wt[grp * og * kg..], 1, kg), (&dy[grp * og * ohw + oh0 * g.ow..], ohw, 1), par)?;
         }
         col2im_tile(g, cols, oh0, oh1, dx);
     }
@@ -349,29 +240,11 @@ fn grad_input_image<T: Real>(
 }
 
 /// Weight gradient of one image, accumulated: `x` (C, H, W), `dy` (O, OH OW) -> `dw` (O, Kg) +=.
-fn grad_weight_image<T: Real>(
-    g: &Geom,
-    x: &[T],
-    dy: &[T],
-    dw: &mut [T],
-    cols: &mut [T],
-    par: Parallelism,
-) -> Result<()> {
+fn grad_weight_image<T: Real>(g: &Geom, x: &[T], dy: &[T], dw: &mut [T], cols: &mut [T], par: Parallelism) -> Result<()> {
     let (og, kg, cg, ohw, hw) = (g.og(), g.kg(), g.cg(), g.ohw(), g.hw());
     if g.pointwise() {
         for grp in 0..g.g {
-            matmul(
-                og,
-                kg,
-                ohw,
-                &mut dw[grp * og * kg..],
-                kg,
-                1,
-                true,
-                (&dy[grp * og * ohw..], ohw, 1),
-                (&x[grp * cg * hw..], 1, hw),
-                par,
-            )?;
+            matmul(og, kg, ohw, &mut dw[grp * og * kg..], kg, 1, true, (&dy[grp * og * ohw..], ohw, 1), (&x[grp * cg * hw..], 1, hw), par)?;
         }
         return Ok(());
     }
@@ -379,18 +252,7 @@ fn grad_weight_image<T: Real>(
         im2col_tile(g, x, oh0, oh1, cols);
         let tw = (oh1 - oh0) * g.ow;
         for grp in 0..g.g {
-            matmul(
-                og,
-                kg,
-                tw,
-                &mut dw[grp * og * kg..],
-                kg,
-                1,
-                true,
-                (&dy[grp * og * ohw + oh0 * g.ow..], ohw, 1),
-                (&cols[grp * kg * tw..], 1, tw),
-                par,
-            )?;
+            matmul(og, kg, tw, &mut dw[grp * og * kg..], kg, 1, true, (&dy[grp * og * ohw + oh0 * g.ow..], ohw, 1), (&cols[grp * kg * tw..], 1, tw), par)?;
         }
     }
     Ok(())
@@ -405,13 +267,7 @@ fn outer_parallel(n: usize) -> bool {
 
 /// Runs `f(image, out_chunk, cols)` for every image, where `out` holds `per_image` elements per
 /// image; parallel over image groups when [`outer_parallel`], each group with its own buffer.
-fn per_image<T: Real, F>(
-    n: usize,
-    per_image: usize,
-    cols_len: usize,
-    out: &mut [T],
-    f: F,
-) -> Result<()>
+fn per_image<T: Real, F>(n: usize, per_image: usize, cols_len: usize, out: &mut [T], f: F) -> Result<()>
 where
     F: Fn(usize, &mut [T], &mut [T], Parallelism) -> Result<()> + Sync,
 {
@@ -420,15 +276,13 @@ where
     }
     if outer_parallel(n) {
         let ipc = n.div_ceil(threads());
-        out.par_chunks_mut(per_image * ipc)
-            .enumerate()
-            .try_for_each(|(ci, chunk)| {
-                let mut cols = vec![T::zero(); cols_len];
-                for (k, o) in chunk.chunks_mut(per_image).enumerate() {
-                    f(ci * ipc + k, o, &mut cols, Parallelism::None)?;
-                }
-                Ok(())
-            })
+        out.par_chunks_mut(per_image * ipc).enumerate().try_for_each(|(ci, chunk)| {
+            let mut cols = vec![T::zero(); cols_len];
+            for (k, o) in chunk.chunks_mut(per_image).enumerate() {
+                f(ci * ipc + k, o, &mut cols, Parallelism::None)?;
+            }
+            Ok(())
+        })
     } else {
         let mut cols = vec![T::zero(); cols_len];
         let par = inner_par(false);
@@ -442,9 +296,7 @@ where
 fn conv_fwd<T: Real>(g: &Geom, x: &[T], wt: &[T]) -> Result<Vec<T>> {
     let mut y = vec![T::zero(); g.n * g.o * g.ohw()];
     let (xi, cl) = (g.c * g.hw(), g.cols_len(std::mem::size_of::<T>()));
-    per_image(g.n, g.o * g.ohw(), cl, &mut y, |i, yo, cols, par| {
-        fwd_image(g, &x[i * xi..(i + 1) * xi], wt, yo, cols, par)
-    })?;
+    per_image(g.n, g.o * g.ohw(), cl, &mut y, |i, yo, cols, par| fwd_image(g, &x[i * xi..(i + 1) * xi], wt, yo, cols, par))?;
     Ok(y)
 }
 
@@ -466,30 +318,14 @@ fn grad_input_as_forward<T: Real>(g: &Geom, wt: &[T]) -> Option<(Geom, Vec<T>)> 
                 for ki in 0..g.kh {
                     for kj in 0..g.kw {
                         let src = ((grp * og + o) * cg + c) * kk + ki * g.kw + kj;
-                        let dst = ((grp * cg + c) * og + o) * kk
-                            + (g.kh - 1 - ki) * g.kw
-                            + (g.kw - 1 - kj);
+                        let dst = ((grp * cg + c) * og + o) * kk + (g.kh - 1 - ki) * g.kw + (g.kw - 1 - kj);
                         wf[dst] = wt[src];
                     }
                 }
             }
         }
     }
-    let gf = Geom {
-        n: g.n,
-        c: g.o,
-        h: g.oh,
-        w: g.ow,
-        o: g.c,
-        kh: g.kh,
-        kw: g.kw,
-        oh: g.h,
-        ow: g.w,
-        s: 1,
-        p: ph - g.p,
-        d: g.d,
-        g: g.g,
-    };
+    let gf = Geom { n: g.n, c: g.o, h: g.oh, w: g.ow, o: g.c, kh: g.kh, kw: g.kw, oh: g.h, ow: g.w, s: 1, p: ph - g.p, d: g.d, g: g.g };
     Some((gf, wf))
 }
 
@@ -499,40 +335,24 @@ fn conv_grad_input<T: Real>(g: &Geom, dy: &[T], wt: &[T]) -> Result<Vec<T>> {
     }
     let mut dx = vec![T::zero(); g.n * g.c * g.hw()];
     let (yi, cl) = (g.o * g.ohw(), g.cols_len(std::mem::size_of::<T>()));
-    per_image(g.n, g.c * g.hw(), cl, &mut dx, |i, xo, cols, par| {
-        grad_input_image(g, &dy[i * yi..(i + 1) * yi], wt, xo, cols, par)
-    })?;
+    per_image(g.n, g.c * g.hw(), cl, &mut dx, |i, xo, cols, par| grad_input_image(g, &dy[i * yi..(i + 1) * yi], wt, xo, cols, par))?;
     Ok(dx)
 }
 
 fn conv_grad_weight<T: Real>(g: &Geom, x: &[T], dy: &[T]) -> Result<Vec<T>> {
     let wl = g.o * g.kg();
-    let (xi, yi, cl) = (
-        g.c * g.hw(),
-        g.o * g.ohw(),
-        g.cols_len(std::mem::size_of::<T>()),
-    );
+    let (xi, yi, cl) = (g.c * g.hw(), g.o * g.ohw(), g.cols_len(std::mem::size_of::<T>()));
     let run = |range: std::ops::Range<usize>, par: Parallelism| -> Result<Vec<T>> {
         let mut dw = vec![T::zero(); wl];
         let mut cols = vec![T::zero(); cl];
         for i in range {
-            grad_weight_image(
-                g,
-                &x[i * xi..(i + 1) * xi],
-                &dy[i * yi..(i + 1) * yi],
-                &mut dw,
-                &mut cols,
-                par,
-            )?;
+            grad_weight_image(g, &x[i * xi..(i + 1) * xi], &dy[i * yi..(i + 1) * yi], &mut dw, &mut cols, par)?;
         }
         Ok(dw)
     };
     if outer_parallel(g.n) {
         let parts = crate::util::split_ranges(g.n, threads());
-        let partial: Vec<Vec<T>> = parts
-            .into_par_iter()
-            .map(|r| run(r, Parallelism::None))
-            .collect::<Result<_>>()?;
+        let partial: Vec<Vec<T>> = parts.into_par_iter().map(|r| run(r, Parallelism::None)).collect::<Result<_>>()?;
         let mut it = partial.into_iter();
         let mut dw = it.next().unwrap_or_else(|| vec![T::zero(); wl]);
         for p in it {
@@ -564,37 +384,19 @@ fn storage_of<T: Real>(v: Vec<T>) -> CpuStorage {
     T::to_cpu_storage_owned(v)
 }
 
-fn fwd_typed<T: Real>(
-    g: &Geom,
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<CpuStorage> {
+fn fwd_typed<T: Real>(g: &Geom, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<CpuStorage> {
     let x = contiguous::<T>(s1, l1)?;
     let w = contiguous::<T>(s2, l2)?;
     Ok(storage_of(conv_fwd(g, &x, &w)?))
 }
 
-fn grad_input_typed<T: Real>(
-    g: &Geom,
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<CpuStorage> {
+fn grad_input_typed<T: Real>(g: &Geom, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<CpuStorage> {
     let dy = contiguous::<T>(s1, l1)?;
     let w = contiguous::<T>(s2, l2)?;
     Ok(storage_of(conv_grad_input(g, &dy, &w)?))
 }
 
-fn grad_weight_typed<T: Real>(
-    g: &Geom,
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<CpuStorage> {
+fn grad_weight_typed<T: Real>(g: &Geom, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<CpuStorage> {
     let x = contiguous::<T>(s1, l1)?;
     let dy = contiguous::<T>(s2, l2)?;
     Ok(storage_of(conv_grad_weight(g, &x, &dy)?))
@@ -602,12 +404,7 @@ fn grad_weight_typed<T: Real>(
 
 fn check_dy(op: &'static str, g: &Geom, dy: &[usize]) -> Result<()> {
     if dy != [g.n, g.o, g.oh, g.ow] {
-        return Err(shape_err(
-            op,
-            "grad",
-            format!("({}, {}, {}, {})", g.n, g.o, g.oh, g.ow),
-            dy,
-        ));
+        return Err(shape_err(op, "grad", format!("({}, {}, {}, {})", g.n, g.o, g.oh, g.ow), dy));
     }
     Ok(())
 }
@@ -617,51 +414,18 @@ impl CustomOp2 for Conv2dOp {
         "bevcon-conv2d"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let g = Geom::new(self.name(), l1.dims(), l2.dims(), self.0)?;
         let out = dispatch_real!(self.name(), s1, fwd_typed(&g, s1, l1, s2, l2))?;
         Ok((out, Shape::from((g.n, g.o, g.oh, g.ow))))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, _, h, wd) = x.dims4()?;
         let (o, _, kh, kw) = w.dims4()?;
-        let gx = if x.track_op() {
-            Some(grad.apply_op2_no_bwd(
-                w,
-                &Conv2dGradInput {
-                    p: self.0,
-                    n,
-                    hw: (h, wd),
-                },
-            )?)
-        } else {
-            None
-        };
-        let gw = if w.track_op() {
-            Some(x.apply_op2_no_bwd(
-                grad,
-                &Conv2dGradWeight {
-                    p: self.0,
-                    okk: (o, kh, kw),
-                },
-            )?)
-        } else {
-            None
-        };
+        let gx = if x.track_op() { Some(grad.apply_op2_no_bwd(w, &Conv2dGradInput { p: self.0, n, hw: (h, wd) })?) } else { None };
+        let gw = if w.track_op() { Some(x.apply_op2_no_bwd(grad, &Conv2dGradWeight { p: self.0, okk: (o, kh, kw) })?) } else { None };
         Ok((gx, gw))
     }
 }
@@ -671,19 +435,11 @@ impl CustomOp2 for Conv2dGradInput {
         "bevcon-conv2d-grad-input"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let wd = l2.dims();
         if wd.len() != 4 {
-            return Err(
-                shape_err(self.name(), "weight", "(Cout, Cin / groups, kh, kw)", wd).into(),
-            );
+            return Err(shape_err(self.name(), "weight", "(Cout, Cin / groups, kh, kw)", wd).into());
         }
         let xd = [self.n, wd[1] * self.p.groups, self.hw.0, self.hw.1];
         let g = Geom::new(self.name(), &xd, wd, self.p)?;
@@ -698,23 +454,11 @@ impl CustomOp2 for Conv2dGradWeight {
         "bevcon-conv2d-grad-weight"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let xd = l1.dims();
         if xd.len() != 4 || !xd[1].is_multiple_of(self.p.groups.max(1)) {
-            return Err(shape_err(
-                self.name(),
-                "x",
-                "(N, Cin, H, W) with groups dividing Cin",
-                xd,
-            )
-            .into());
+            return Err(shape_err(self.name(), "x", "(N, Cin, H, W) with groups dividing Cin", xd).into());
         }
         let (o, kh, kw) = self.okk;
         let wd = [o, xd[1] / self.p.groups, kh, kw];
@@ -727,13 +471,7 @@ impl CustomOp2 for Conv2dGradWeight {
 
 /// Checks the arguments shared by both paths; returns the geometry.
 #[allow(clippy::too_many_arguments)]
-fn check_args(
-    op: &'static str,
-    x: &Tensor,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-    p: ConvParams,
-) -> Result<Geom> {
+fn check_args(op: &'static str, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, p: ConvParams) -> Result<Geom> {
     if x.rank() != 4 {
         return Err(shape_err(op, "x", "(N, Cin, H, W)", x.dims()));
     }
@@ -763,22 +501,9 @@ fn add_bias(y: Tensor, bias: Option<&Tensor>, o: usize) -> Result<Tensor> {
 ///
 /// On CPU with f32/f64 this runs the GEMM kernels (forward and both gradients); elsewhere (or
 /// for other dtypes) [`conv2d_composed`]. Differentiable w.r.t. `x`, `weight` and `bias`.
-pub fn conv2d(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    dilation: usize,
-    groups: usize,
-) -> Result<Tensor> {
+pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize, groups: usize) -> Result<Tensor> {
     const OP: &str = "conv2d";
-    let p = ConvParams {
-        stride,
-        padding,
-        dilation,
-        groups,
-    };
+    let p = ConvParams { stride, padding, dilation, groups };
     let g = check_args(OP, x, weight, bias, p)?;
     if !fused_path(x) {
         return conv2d_composed(x, weight, bias, stride, padding, dilation, groups);
@@ -791,41 +516,17 @@ pub fn conv2d(
 /// run on every device: the input is zero-padded explicitly and cropped to the rows/columns
 /// the kernel reaches, then candle's `conv2d` runs unpadded, so its backward never needs an
 /// output padding (candle gets that wrong when H and W differ in parity).
-pub fn conv2d_composed(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    dilation: usize,
-    groups: usize,
-) -> Result<Tensor> {
+pub fn conv2d_composed(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize, groups: usize) -> Result<Tensor> {
     const OP: &str = "conv2d_composed";
-    let p = ConvParams {
-        stride,
-        padding,
-        dilation,
-        groups,
-    };
+    let p = ConvParams { stride, padding, dilation, groups };
     let g = check_args(OP, x, weight, bias, p)?;
     let hu = (g.oh - 1) * g.s + g.d * (g.kh - 1) + 1;
     let wu = (g.ow - 1) * g.s + g.d * (g.kw - 1) + 1;
-    let xp = if g.p > 0 {
-        x.pad_with_zeros(2, g.p, g.p)?.pad_with_zeros(3, g.p, g.p)?
-    } else {
-        x.clone()
-    };
-    let xp = if xp.dim(2)? != hu || xp.dim(3)? != wu {
-        xp.narrow(2, 0, hu)?.narrow(3, 0, wu)?
-    } else {
-        xp
-    };
+    let xp = if g.p > 0 { x.pad_with_zeros(2, g.p, g.p)?.pad_with_zeros(3, g.p, g.p)? } else { x.clone() };
+    let xp = if xp.dim(2)? != hu || xp.dim(3)? != wu { xp.narrow(2, 0, hu)?.narrow(3, 0, wu)? } else { xp };
     let y = xp.conv2d(weight, 0, g.s, g.d, g.g)?;
     if y.dims() != [g.n, g.o, g.oh, g.ow] {
-        return Err(KernelError::Internal {
-            op: OP,
-            reason: format!("candle conv2d returned {:?}", y.dims()),
-        });
+        return Err(KernelError::Internal { op: OP, reason: format!("candle conv2d returned {:?}", y.dims()) });
     }
     add_bias(y, bias, g.o)
 }

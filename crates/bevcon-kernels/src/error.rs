@@ -74,30 +74,14 @@ impl From<KernelError> for candle_core::Error {
 /// `Result` with [`KernelError`].
 pub type Result<T> = std::result::Result<T, KernelError>;
 
-pub(crate) fn shape_err(
-    op: &'static str,
-    arg: &'static str,
-    expected: impl Into<String>,
-    got: &[usize],
-) -> KernelError {
-    KernelError::Shape {
-        op,
-        arg,
-        expected: expected.into(),
-        got: got.to_vec(),
-    }
+pub(crate) fn shape_err(op: &'static str, arg: &'static str, expected: impl Into<String>, got: &[usize]) -> KernelError {
+    KernelError::Shape { op, arg, expected: expected.into(), got: got.to_vec() }
 }
 
 pub(crate) fn param_err(op: &'static str, reason: impl Into<String>) -> KernelError {
-    KernelError::Param {
-        op,
-        reason: reason.into(),
-    }
+    KernelError::Param { op, reason: reason.into() }
 }
 
 pub(crate) fn internal_err(op: &'static str, reason: impl Into<String>) -> KernelError {
-    KernelError::Internal {
-        op,
-        reason: reason.into(),
-    }
+    KernelError::Internal { op, reason: reason.into() }
 }

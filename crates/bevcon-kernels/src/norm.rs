@@ -110,13 +110,7 @@ fn ncs(op: &'static str, dims: &[usize]) -> Result<(usize, usize, usize)> {
     Ok((dims[0], dims[1], dims[2..].iter().product()))
 }
 
-fn check_vec(
-    op: &'static str,
-    arg: &'static str,
-    t: &Tensor,
-    x: &Tensor,
-    len: usize,
-) -> Result<()> {
+fn check_vec(op: &'static str, arg: &'static str, t: &Tensor, x: &Tensor, len: usize) -> Result<()> {
     check_like(op, arg, t, x)?;
     if t.dims() != [len] {
         return Err(shape_err(op, arg, format!("({len})"), t.dims()));
@@ -125,13 +119,7 @@ fn check_vec(
 }
 
 /// `weight` or ones, `bias` or zeros, both (len) on x's device and dtype.
-fn affine_or_identity(
-    op: &'static str,
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    len: usize,
-) -> Result<(Tensor, Tensor)> {
+fn affine_or_identity(op: &'static str, x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, len: usize) -> Result<(Tensor, Tensor)> {
     let w = match weight {
         Some(w) => {
             check_vec(op, "weight", w, x, len)?;
@@ -150,11 +138,7 @@ fn affine_or_identity(
 }
 
 /// Splits a packed backward result `[dx | dw | db]` into its three tensors.
-fn unpack(
-    packed: &Tensor,
-    x: &Tensor,
-    len: usize,
-) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+fn unpack(packed: &Tensor, x: &Tensor, len: usize) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
     let numel = x.elem_count();
     let dx = packed.narrow(0, 0, numel)?.reshape(x.shape())?;
     let dw = packed.narrow(0, numel, len)?;
@@ -234,22 +218,11 @@ fn bn_channel_stats<T: Real>(x: &[T], n: usize, c: usize, s: usize) -> BnStats {
             moments(k.to_f64(), s1, s2, n * s)
         })
         .collect();
-    BnStats {
-        mean: st.iter().map(|v| v.0).collect(),
-        var: st.iter().map(|v| v.1).collect(),
-    }
+    BnStats { mean: st.iter().map(|v| v.0).collect(), var: st.iter().map(|v| v.1).collect() }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn bn_fwd_typed<T: Real>(
-    op: &BatchNormOp,
-    xs: &CpuStorage,
-    xl: &Layout,
-    ws: &CpuStorage,
-    wl: &Layout,
-    rs: &CpuStorage,
-    rl: &Layout,
-) -> Result<CpuStorage> {
+fn bn_fwd_typed<T: Real>(op: &BatchNormOp, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, rs: &CpuStorage, rl: &Layout) -> Result<CpuStorage> {
     let (n, c, s) = ncs("batch_norm", xl.dims())?;
     let x = contiguous::<T>(xs, xl)?;
     let wb = contiguous::<T>(ws, wl)?;
@@ -258,12 +231,7 @@ fn bn_fwd_typed<T: Real>(
     }
     let res = if op.residual {
         if rl.dims() != xl.dims() {
-            return Err(shape_err(
-                "batch_norm",
-                "residual",
-                format!("{:?}", xl.dims()),
-                rl.dims(),
-            ));
+            return Err(shape_err("batch_norm", "residual", format!("{:?}", xl.dims()), rl.dims()));
         }
         Some(contiguous::<T>(rs, rl)?)
     } else {
@@ -276,45 +244,32 @@ fn bn_fwd_typed<T: Real>(
     let coef: Vec<(T, T)> = (0..c)
         .map(|ci| {
             let scale = wb[ci].to_f64() * inv_std(stats.var[ci], op.eps);
-            (
-                T::from_f64(scale),
-                T::from_f64(wb[c + ci].to_f64() - stats.mean[ci] * scale),
-            )
+            (T::from_f64(scale), T::from_f64(wb[c + ci].to_f64() - stats.mean[ci] * scale))
         })
         .collect();
     let mut y = vec![T::zero(); x.len()];
     if s > 0 {
         let relu = op.relu;
         let zero = T::zero();
-        y.par_chunks_mut(s)
-            .zip(x.par_chunks(s))
-            .with_min_len(MIN_TASK_ELEMS.div_ceil(s))
-            .enumerate()
-            .for_each(|(i, (yo, xi))| {
-                let (a, bb) = coef[i % c];
-                match (&res, relu) {
-                    (None, false) => affine_into(yo, xi, a, bb),
-                    (None, true) => {
-                        for (o, v) in yo.iter_mut().zip(xi) {
-                            let t = *v * a + bb;
-                            *o = if t > zero { t } else { zero };
-                        }
-                    }
-                    (Some(r), _) => {
-                        let ri = &r[i * s..(i + 1) * s];
-                        for ((o, v), rv) in yo.iter_mut().zip(xi).zip(ri) {
-                            let t = *v * a + bb + *rv;
-                            *o = if relu
-                                && t.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater)
-                            {
-                                zero
-                            } else {
-                                t
-                            };
-                        }
+        y.par_chunks_mut(s).zip(x.par_chunks(s)).with_min_len(MIN_TASK_ELEMS.div_ceil(s)).enumerate().for_each(|(i, (yo, xi))| {
+            let (a, bb) = coef[i % c];
+            match (&res, relu) {
+                (None, false) => affine_into(yo, xi, a, bb),
+                (None, true) => {
+                    for (o, v) in yo.iter_mut().zip(xi) {
+                        let t = *v * a + bb;
+                        *o = if t > zero { t } else { zero };
                     }
                 }
-            });
+                (Some(r), _) => {
+                    let ri = &r[i * s..(i + 1) * s];
+                    for ((o, v), rv) in yo.iter_mut().zip(xi).zip(ri) {
+                        let t = *v * a + bb + *rv;
+                        *o = if relu && t.partial_cmp(&zero) != Some(std::cmp::Ordering::Greater) { zero } else { t };
+                    }
+                }
+            }
+        });
     }
     if let BnMode::Train(slot) = &op.mode {
         // Set once per op instance (one forward); a second set cannot happen.
@@ -328,86 +283,38 @@ impl CustomOp3 for BatchNormOp {
         "bevcon-batch-norm"
     }
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        rs: &CpuStorage,
-        rl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, rs: &CpuStorage, rl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, bn_fwd_typed(self, xs, xl, ws, wl, rs, rl))?;
         Ok((out, xl.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        wb: &Tensor,
-        r: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, x: &Tensor, wb: &Tensor, r: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (stats, train) = match &self.mode {
-            BnMode::Train(slot) => (
-                slot.get()
-                    .cloned()
-                    .ok_or_else(|| internal_err("batch_norm", "backward before forward"))?,
-                true,
-            ),
+            BnMode::Train(slot) => (slot.get().cloned().ok_or_else(|| internal_err("batch_norm", "backward before forward"))?, true),
             BnMode::Eval(st) => (st.clone(), false),
         };
         let c = wb.elem_count() / 2;
         let weight = host_f64(&wb.narrow(0, 0, c)?)?;
-        let op = BatchNormBackward {
-            eps: self.eps,
-            stats,
-            train,
-            relu: self.relu,
-            residual: self.residual,
-            weight,
-        };
+        let op = BatchNormBackward { eps: self.eps, stats, train, relu: self.relu, residual: self.residual, weight };
         let packed = x.apply_op3_no_bwd(res, grad, &op)?;
         let numel = x.elem_count();
         let dx = packed.narrow(0, 0, numel)?.reshape(x.shape())?;
         let off = if self.residual { 2 * numel } else { numel };
-        let dr = if self.residual && r.track_op() {
-            Some(packed.narrow(0, numel, numel)?.reshape(x.shape())?)
-        } else {
-            None
-        };
+        let dr = if self.residual && r.track_op() { Some(packed.narrow(0, numel, numel)?.reshape(x.shape())?) } else { None };
         let dwb = packed.narrow(0, off, 2 * c)?;
         Ok((some_if(x.track_op(), dx), some_if(wb.track_op(), dwb), dr))
     }
 }
 
-fn bn_bwd_typed<T: Real>(
-    op: &BatchNormBackward,
-    xs: &CpuStorage,
-    xl: &Layout,
-    ys: &CpuStorage,
-    yl: &Layout,
-    gs: &CpuStorage,
-    gl: &Layout,
-) -> Result<CpuStorage> {
+fn bn_bwd_typed<T: Real>(op: &BatchNormBackward, xs: &CpuStorage, xl: &Layout, ys: &CpuStorage, yl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<CpuStorage> {
     let (n, c, s) = ncs("batch_norm_backward", xl.dims())?;
     if gl.dims() != xl.dims() || yl.dims() != xl.dims() {
-        return Err(shape_err(
-            "batch_norm_backward",
-            "grad",
-            format!("{:?}", xl.dims()),
-            gl.dims(),
-        ));
+        return Err(shape_err("batch_norm_backward", "grad", format!("{:?}", xl.dims()), gl.dims()));
     }
     let x = contiguous::<T>(xs, xl)?;
     let dy = contiguous::<T>(gs, gl)?;
-    let y = if op.relu {
-        Some(contiguous::<T>(ys, yl)?)
-    } else {
-        None
-    };
+    let y = if op.relu { Some(contiguous::<T>(ys, yl)?) } else { None };
     let numel = x.len();
     let st = &op.stats;
     let zero = T::zero();
@@ -416,11 +323,7 @@ fn bn_bwd_typed<T: Real>(
         buf.clear();
         match yv {
             None => buf.extend_from_slice(d),
-            Some(yv) => buf.extend(
-                d.iter()
-                    .zip(yv)
-                    .map(|(g, v)| if *v > zero { *g } else { zero }),
-            ),
+            Some(yv) => buf.extend(d.iter().zip(yv).map(|(g, v)| if *v > zero { *g } else { zero })),
         }
     };
     // Per channel: (sum g', sum g' (x - mean)).
@@ -454,11 +357,7 @@ fn bn_bwd_typed<T: Real>(
             if op.train {
                 let beta = sums[ci].0 / cnt;
                 let gamma = inv * inv * sums[ci].1 / cnt;
-                (
-                    T::from_f64(alpha),
-                    T::from_f64(-alpha * gamma),
-                    T::from_f64(alpha * (st.mean[ci] * gamma - beta)),
-                )
+                (T::from_f64(alpha), T::from_f64(-alpha * gamma), T::from_f64(alpha * (st.mean[ci] * gamma - beta)))
             } else {
                 (T::from_f64(alpha), T::zero(), T::zero())
             }
@@ -495,16 +394,9 @@ fn bn_bwd_typed<T: Real>(
         };
         let min = MIN_TASK_ELEMS.div_ceil(s);
         if op.residual {
-            dx.par_chunks_mut(s)
-                .zip(dres.par_chunks_mut(s))
-                .with_min_len(min)
-                .enumerate()
-                .for_each(|(i, (o, dr))| work(i, o, Some(dr)));
+            dx.par_chunks_mut(s).zip(dres.par_chunks_mut(s)).with_min_len(min).enumerate().for_each(|(i, (o, dr))| work(i, o, Some(dr)));
         } else {
-            dx.par_chunks_mut(s)
-                .with_min_len(min)
-                .enumerate()
-                .for_each(|(i, o)| work(i, o, None));
+            dx.par_chunks_mut(s).with_min_len(min).enumerate().for_each(|(i, o)| work(i, o, None));
         }
     }
     for ci in 0..c {
@@ -519,15 +411,7 @@ impl CustomOp3 for BatchNormBackward {
         "bevcon-batch-norm-backward"
     }
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ys: &CpuStorage,
-        yl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ys: &CpuStorage, yl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, bn_bwd_typed(self, xs, xl, ys, yl, gs, gl))?;
         let numel = xl.shape().elem_count();
@@ -538,40 +422,22 @@ impl CustomOp3 for BatchNormBackward {
 
 /// Values of a (C) tensor as f64 (any device / dtype).
 fn host_f64(t: &Tensor) -> Result<Vec<f64>> {
-    Ok(t.detach()
-        .to_dtype(DType::F64)?
-        .to_device(&candle_core::Device::Cpu)?
-        .to_vec1::<f64>()?)
+    Ok(t.detach().to_dtype(DType::F64)?.to_device(&candle_core::Device::Cpu)?.to_vec1::<f64>()?)
 }
 
 /// PyTorch's running update: `r = (1 - m) r + m batch`, with the unbiased batch variance.
-fn update_running(
-    running: RunningStats<'_>,
-    mean: &Tensor,
-    var_biased: &Tensor,
-    count: usize,
-    momentum: f64,
-) -> Result<()> {
+fn update_running(running: RunningStats<'_>, mean: &Tensor, var_biased: &Tensor, count: usize, momentum: f64) -> Result<()> {
     let unb = count as f64 / (count as f64 - 1.0);
     let rm = running.mean.as_tensor();
     let rv = running.var.as_tensor();
     let bm = mean.detach().to_dtype(rm.dtype())?;
     let bv = (var_biased.detach().to_dtype(rv.dtype())? * unb)?;
-    running
-        .mean
-        .set(&((rm.detach() * (1.0 - momentum))? + (bm * momentum)?)?)?;
-    running
-        .var
-        .set(&((rv.detach() * (1.0 - momentum))? + (bv * momentum)?)?)?;
+    running.mean.set(&((rm.detach() * (1.0 - momentum))? + (bm * momentum)?)?)?;
+    running.var.set(&((rv.detach() * (1.0 - momentum))? + (bv * momentum)?)?)?;
     Ok(())
 }
 
-fn check_bn(
-    x: &Tensor,
-    running: Option<RunningStats<'_>>,
-    training: bool,
-    residual: Option<&Tensor>,
-) -> Result<(usize, usize, usize)> {
+fn check_bn(x: &Tensor, running: Option<RunningStats<'_>>, training: bool, residual: Option<&Tensor>) -> Result<(usize, usize, usize)> {
     const OP: &str = "batch_norm";
     let (n, c, s) = ncs(OP, x.dims())?;
     if let Some(r) = running {
@@ -587,23 +453,12 @@ fn check_bn(
         return Err(param_err(OP, "evaluation mode needs running statistics"));
     }
     if training && n * s <= 1 {
-        return Err(param_err(
-            OP,
-            format!(
-                "training needs more than one value per channel, got input {:?}",
-                x.dims()
-            ),
-        ));
+        return Err(param_err(OP, format!("training needs more than one value per channel, got input {:?}", x.dims())));
     }
     if let Some(r) = residual {
         check_like(OP, "residual", r, x)?;
         if r.dims() != x.dims() {
-            return Err(shape_err(
-                OP,
-                "residual",
-                format!("{:?}", x.dims()),
-                r.dims(),
-            ));
+            return Err(shape_err(OP, "residual", format!("{:?}", x.dims()), r.dims()));
         }
     }
     Ok((n, c, s))
@@ -622,28 +477,12 @@ pub struct BatchNormMode {
 
 impl BatchNormMode {
     /// Training mode with PyTorch's defaults (momentum 0.1, eps 1e-5).
-    pub const TRAIN: Self = Self {
-        training: true,
-        momentum: 0.1,
-        eps: 1e-5,
-    };
+    pub const TRAIN: Self = Self { training: true, momentum: 0.1, eps: 1e-5 };
     /// Evaluation mode with PyTorch's default eps 1e-5.
-    pub const EVAL: Self = Self {
-        training: false,
-        momentum: 0.1,
-        eps: 1e-5,
-    };
+    pub const EVAL: Self = Self { training: false, momentum: 0.1, eps: 1e-5 };
 }
 
-fn bn_fused(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    running: Option<RunningStats<'_>>,
-    mode: BatchNormMode,
-    residual: Option<&Tensor>,
-    relu: bool,
-) -> Result<Tensor> {
+fn bn_fused(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
     const OP: &str = "batch_norm";
     let (n, c, s) = check_bn(x, running, mode.training, residual)?;
     if !fused_path(x) {
@@ -653,69 +492,29 @@ fn bn_fused(
     let wb = Tensor::cat(&[&w, &b], 0)?;
     let r = residual.unwrap_or(x);
     let has_res = residual.is_some();
-    let BatchNormMode {
-        training,
-        momentum,
-        eps,
-    } = mode;
+    let BatchNormMode { training, momentum, eps } = mode;
     if training {
         let slot = Arc::new(OnceLock::new());
-        let y = x.apply_op3(
-            &wb,
-            r,
-            BatchNormOp {
-                eps,
-                mode: BnMode::Train(slot.clone()),
-                relu,
-                residual: has_res,
-            },
-        )?;
+        let y = x.apply_op3(&wb, r, BatchNormOp { eps, mode: BnMode::Train(slot.clone()), relu, residual: has_res })?;
         if let Some(run) = running {
-            let st = slot
-                .get()
-                .ok_or_else(|| internal_err(OP, "forward published no statistics"))?;
+            let st = slot.get().ok_or_else(|| internal_err(OP, "forward published no statistics"))?;
             let mean = Tensor::from_slice(&st.mean, c, x.device())?;
             let var = Tensor::from_slice(&st.var, c, x.device())?;
             update_running(run, &mean, &var, n * s, momentum)?;
         }
         Ok(y)
     } else {
-        let run =
-            running.ok_or_else(|| param_err(OP, "evaluation mode needs running statistics"))?;
-        let stats = BnStats {
-            mean: host_f64(run.mean.as_tensor())?,
-            var: host_f64(run.var.as_tensor())?,
-        };
-        Ok(x.apply_op3(
-            &wb,
-            r,
-            BatchNormOp {
-                eps,
-                mode: BnMode::Eval(stats),
-                relu,
-                residual: has_res,
-            },
-        )?)
+        let run = running.ok_or_else(|| param_err(OP, "evaluation mode needs running statistics"))?;
+        let stats = BnStats { mean: host_f64(run.mean.as_tensor())?, var: host_f64(run.var.as_tensor())? };
+        Ok(x.apply_op3(&wb, r, BatchNormOp { eps, mode: BnMode::Eval(stats), relu, residual: has_res })?)
     }
 }
 
-fn bn_composed(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    running: Option<RunningStats<'_>>,
-    mode: BatchNormMode,
-    residual: Option<&Tensor>,
-    relu: bool,
-) -> Result<Tensor> {
+fn bn_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
     const OP: &str = "batch_norm_composed";
     let (n, c, s) = check_bn(x, running, mode.training, residual)?;
     let (w, b) = affine_or_identity(OP, x, weight, bias, c)?;
-    let BatchNormMode {
-        training,
-        momentum,
-        eps,
-    } = mode;
+    let BatchNormMode { training, momentum, eps } = mode;
     let x3 = x.reshape((n, c, s))?;
     let w3 = w.reshape((1, c, 1))?;
     let b3 = b.reshape((1, c, 1))?;
@@ -724,33 +523,15 @@ fn bn_composed(
         let xc = x3.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(2)?.mean_keepdim(0)?;
         let inv = (var.clone() + eps)?.sqrt()?.recip()?;
-        let y = xc
-            .broadcast_mul(&inv.broadcast_mul(&w3)?)?
-            .broadcast_add(&b3)?;
+        let y = xc.broadcast_mul(&inv.broadcast_mul(&w3)?)?.broadcast_add(&b3)?;
         if let Some(r) = running {
-            update_running(
-                r,
-                &mean.flatten_all()?,
-                &var.flatten_all()?,
-                n * s,
-                momentum,
-            )?;
+            update_running(r, &mean.flatten_all()?, &var.flatten_all()?, n * s, momentum)?;
         }
         y
     } else {
         let r = running.ok_or_else(|| param_err(OP, "evaluation mode needs running statistics"))?;
-        let rm = r
-            .mean
-            .as_tensor()
-            .detach()
-            .to_dtype(x.dtype())?
-            .reshape((1, c, 1))?;
-        let rv = r
-            .var
-            .as_tensor()
-            .detach()
-            .to_dtype(x.dtype())?
-            .reshape((1, c, 1))?;
+        let rm = r.mean.as_tensor().detach().to_dtype(x.dtype())?.reshape((1, c, 1))?;
+        let rv = r.var.as_tensor().detach().to_dtype(x.dtype())?.reshape((1, c, 1))?;
         let scale = (rv + eps)?.sqrt()?.recip()?.broadcast_mul(&w3)?;
         let shift = b3.broadcast_sub(&rm.broadcast_mul(&scale)?)?;
         x3.broadcast_mul(&scale)?.broadcast_add(&shift)?
@@ -774,79 +555,25 @@ fn bn_composed(
 /// is given, updates it in place as PyTorch: `r = (1 - momentum) r + momentum batch`, with the
 /// unbiased variance for `running.var`. Without `training`, normalises with `running` (required).
 /// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
-pub fn batch_norm(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    running: Option<RunningStats<'_>>,
-    training: bool,
-    momentum: f64,
-    eps: f64,
-) -> Result<Tensor> {
-    bn_fused(
-        x,
-        weight,
-        bias,
-        running,
-        BatchNormMode {
-            training,
-            momentum,
-            eps,
-        },
-        None,
-        false,
-    )
+pub fn batch_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, training: bool, momentum: f64, eps: f64) -> Result<Tensor> {
+    bn_fused(x, weight, bias, running, BatchNormMode { training, momentum, eps }, None, false)
 }
 
 /// The composed-op path of [`batch_norm`] (same arguments, shapes and semantics), built from
 /// candle ops that run on every device.
-pub fn batch_norm_composed(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    running: Option<RunningStats<'_>>,
-    training: bool,
-    momentum: f64,
-    eps: f64,
-) -> Result<Tensor> {
-    bn_composed(
-        x,
-        weight,
-        bias,
-        running,
-        BatchNormMode {
-            training,
-            momentum,
-            eps,
-        },
-        None,
-        false,
-    )
+pub fn batch_norm_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, training: bool, momentum: f64, eps: f64) -> Result<Tensor> {
+    bn_composed(x, weight, bias, running, BatchNormMode { training, momentum, eps }, None, false)
 }
 
 /// `relu(batch_norm(x) [+ residual])` in one op (one pass forward, one op backward; keeps one
 /// activation alive instead of three). Arguments as [`batch_norm`]; `residual`: the shape of
 /// `x` or `None`. Differentiable w.r.t. `x`, `weight`, `bias` and `residual`.
-pub fn batch_norm_relu(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    running: Option<RunningStats<'_>>,
-    mode: BatchNormMode,
-    residual: Option<&Tensor>,
-) -> Result<Tensor> {
+pub fn batch_norm_relu(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>) -> Result<Tensor> {
     bn_fused(x, weight, bias, running, mode, residual, true)
 }
 
 /// The composed-op path of [`batch_norm_relu`] (same arguments, shapes and semantics).
-pub fn batch_norm_relu_composed(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    running: Option<RunningStats<'_>>,
-    mode: BatchNormMode,
-    residual: Option<&Tensor>,
-) -> Result<Tensor> {
+pub fn batch_norm_relu_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, running: Option<RunningStats<'_>>, mode: BatchNormMode, residual: Option<&Tensor>) -> Result<Tensor> {
     bn_composed(x, weight, bias, running, mode, residual, true)
 }
 
@@ -875,15 +602,7 @@ fn block_stats<T: Real>(v: &[T], eps: f64) -> (f64, f64) {
     (m, inv_std(var, eps))
 }
 
-fn gn_fwd_typed<T: Real>(
-    op: &GroupNormOp,
-    xs: &CpuStorage,
-    xl: &Layout,
-    ws: &CpuStorage,
-    wl: &Layout,
-    bs: &CpuStorage,
-    bl: &Layout,
-) -> Result<CpuStorage> {
+fn gn_fwd_typed<T: Real>(op: &GroupNormOp, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<CpuStorage> {
     let (_, c, s) = ncs("group_norm", xl.dims())?;
     let x = contiguous::<T>(xs, xl)?;
     let w = contiguous::<T>(ws, wl)?;
@@ -892,45 +611,24 @@ fn gn_fwd_typed<T: Real>(
     let blk = cg * s;
     let mut y = vec![T::zero(); x.len()];
     if blk > 0 {
-        y.par_chunks_mut(blk)
-            .zip(x.par_chunks(blk))
-            .enumerate()
-            .for_each(|(bi, (yo, xi))| {
-                let (m, inv) = block_stats(xi, op.eps);
-                let g = bi % op.groups;
-                for k in 0..cg {
-                    let ci = g * cg + k;
-                    let scale = w[ci].to_f64() * inv;
-                    let shift = b[ci].to_f64() - m * scale;
-                    affine_into(
-                        &mut yo[k * s..(k + 1) * s],
-                        &xi[k * s..(k + 1) * s],
-                        T::from_f64(scale),
-                        T::from_f64(shift),
-                    );
-                }
-            });
+        y.par_chunks_mut(blk).zip(x.par_chunks(blk)).enumerate().for_each(|(bi, (yo, xi))| {
+            let (m, inv) = block_stats(xi, op.eps);
+            let g = bi % op.groups;
+            for k in 0..cg {
+                let ci = g * cg + k;
+                let scale = w[ci].to_f64() * inv;
+                let shift = b[ci].to_f64() - m * scale;
+                affine_into(&mut yo[k * s..(k + 1) * s], &xi[k * s..(k + 1) * s], T::from_f64(scale), T::from_f64(shift));
+            }
+        });
     }
     Ok(T::to_cpu_storage_owned(y))
 }
 
-fn gn_bwd_typed<T: Real>(
-    op: &GroupNormBackward,
-    xs: &CpuStorage,
-    xl: &Layout,
-    ws: &CpuStorage,
-    wl: &Layout,
-    gs: &CpuStorage,
-    gl: &Layout,
-) -> Result<CpuStorage> {
+fn gn_bwd_typed<T: Real>(op: &GroupNormBackward, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<CpuStorage> {
     let (_, c, s) = ncs("group_norm_backward", xl.dims())?;
     if gl.dims() != xl.dims() {
-        return Err(shape_err(
-            "group_norm_backward",
-            "grad",
-            format!("{:?}", xl.dims()),
-            gl.dims(),
-        ));
+        return Err(shape_err("group_norm_backward", "grad", format!("{:?}", xl.dims()), gl.dims()));
     }
     let x = contiguous::<T>(xs, xl)?;
     let w = contiguous::<T>(ws, wl)?;
@@ -951,9 +649,7 @@ fn gn_bwd_typed<T: Real>(
                 let (m, inv) = block_stats(xi, op.eps);
                 let g = bi % op.groups;
                 let mt = T::from_f64(m);
-                let sums: Vec<(f64, f64)> = (0..cg)
-                    .map(|k| sum_dy_dyxm(&di[k * s..(k + 1) * s], &xi[k * s..(k + 1) * s], mt))
-                    .collect();
+                let sums: Vec<(f64, f64)> = (0..cg).map(|k| sum_dy_dyxm(&di[k * s..(k + 1) * s], &xi[k * s..(k + 1) * s], mt)).collect();
                 let cnt = blk as f64;
                 let (mut a, mut b2) = (0f64, 0f64);
                 for (k, (s1, s2)) in sums.iter().enumerate() {
@@ -967,14 +663,7 @@ fn gn_bwd_typed<T: Real>(
                 let cc = T::from_f64(inv * (inv * b2 * m - a));
                 for k in 0..cg {
                     let ak = T::from_f64(inv * w[g * cg + k].to_f64());
-                    affine2_into(
-                        &mut o[k * s..(k + 1) * s],
-                        &di[k * s..(k + 1) * s],
-                        &xi[k * s..(k + 1) * s],
-                        ak,
-                        bcoef,
-                        cc,
-                    );
+                    affine2_into(&mut o[k * s..(k + 1) * s], &di[k * s..(k + 1) * s], &xi[k * s..(k + 1) * s], ak, bcoef, cc);
                 }
                 sums.iter().map(|(s1, s2)| (inv * s2, *s1)).collect()
             })
@@ -999,42 +688,16 @@ impl CustomOp3 for GroupNormOp {
         "bevcon-group-norm"
     }
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, gn_fwd_typed(self, xs, xl, ws, wl, bs, bl))?;
         Ok((out, xl.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let packed = x.apply_op3_no_bwd(
-            w,
-            grad,
-            &GroupNormBackward {
-                groups: self.groups,
-                eps: self.eps,
-            },
-        )?;
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let packed = x.apply_op3_no_bwd(w, grad, &GroupNormBackward { groups: self.groups, eps: self.eps })?;
         let (dx, dw, db) = unpack(&packed, x, w.elem_count())?;
-        Ok((
-            some_if(x.track_op(), dx),
-            some_if(w.track_op(), dw),
-            some_if(b.track_op(), db),
-        ))
+        Ok((some_if(x.track_op(), dx), some_if(w.track_op(), dw), some_if(b.track_op(), db)))
     }
 }
 
@@ -1043,15 +706,7 @@ impl CustomOp3 for GroupNormBackward {
         "bevcon-group-norm-backward"
     }
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, gn_bwd_typed(self, xs, xl, ws, wl, gs, gl))?;
         let len = xl.shape().elem_count() + 2 * wl.shape().elem_count();
@@ -1073,13 +728,7 @@ fn check_gn(x: &Tensor, groups: usize) -> Result<usize> {
 /// `x`: (N, C, *) -> (N, C, *); statistics over each of `groups` groups of C / groups channels
 /// (and all trailing dims) per sample, biased variance; `weight`, `bias`: (C) or `None`.
 /// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
-pub fn group_norm(
-    x: &Tensor,
-    groups: usize,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    eps: f64,
-) -> Result<Tensor> {
+pub fn group_norm(x: &Tensor, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let c = check_gn(x, groups)?;
     if !fused_path(x) {
         return group_norm_composed(x, groups, weight, bias, eps);
@@ -1089,13 +738,7 @@ pub fn group_norm(
 }
 
 /// The composed-op path of [`group_norm`] (same arguments, shapes and semantics).
-pub fn group_norm_composed(
-    x: &Tensor,
-    groups: usize,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    eps: f64,
-) -> Result<Tensor> {
+pub fn group_norm_composed(x: &Tensor, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let c = check_gn(x, groups)?;
     let (w, b) = affine_or_identity("group_norm_composed", x, weight, bias, c)?;
     let n = x.dim(0)?;
@@ -1103,12 +746,8 @@ pub fn group_norm_composed(
     let mean = xg.mean_keepdim(2)?;
     let xc = xg.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(2)?;
-    let xh = xc
-        .broadcast_div(&(var + eps)?.sqrt()?)?
-        .reshape((n, c, ()))?;
-    let y = xh
-        .broadcast_mul(&w.reshape((1, c, 1))?)?
-        .broadcast_add(&b.reshape((1, c, 1))?)?;
+    let xh = xc.broadcast_div(&(var + eps)?.sqrt()?)?.reshape((n, c, ()))?;
+    let y = xh.broadcast_mul(&w.reshape((1, c, 1))?)?.broadcast_add(&b.reshape((1, c, 1))?)?;
     Ok(y.reshape(x.shape())?)
 }
 
@@ -1128,58 +767,28 @@ fn rows_per_task(d: usize) -> usize {
     MIN_TASK_ELEMS.div_ceil(d.max(1))
 }
 
-fn ln_fwd_typed<T: Real>(
-    op: &LayerNormOp,
-    xs: &CpuStorage,
-    xl: &Layout,
-    ws: &CpuStorage,
-    wl: &Layout,
-    bs: &CpuStorage,
-    bl: &Layout,
-) -> Result<CpuStorage> {
-    let d = *xl
-        .dims()
-        .last()
-        .ok_or_else(|| shape_err("layer_norm", "x", "(..., D)", xl.dims()))?;
+fn ln_fwd_typed<T: Real>(op: &LayerNormOp, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<CpuStorage> {
+    let d = *xl.dims().last().ok_or_else(|| shape_err("layer_norm", "x", "(..., D)", xl.dims()))?;
     let x = contiguous::<T>(xs, xl)?;
     let w = contiguous::<T>(ws, wl)?;
     let b = contiguous::<T>(bs, bl)?;
     let mut y = vec![T::zero(); x.len()];
     if d > 0 {
-        y.par_chunks_mut(d)
-            .zip(x.par_chunks(d))
-            .with_min_len(rows_per_task(d))
-            .for_each(|(yo, xi)| {
-                let (m, inv) = block_stats(xi, op.eps);
-                let (mt, it) = (T::from_f64(m), T::from_f64(inv));
-                for ((o, v), (wv, bv)) in yo.iter_mut().zip(xi).zip(w.iter().zip(b.iter())) {
-                    *o = (*v - mt) * it * *wv + *bv;
-                }
-            });
+        y.par_chunks_mut(d).zip(x.par_chunks(d)).with_min_len(rows_per_task(d)).for_each(|(yo, xi)| {
+            let (m, inv) = block_stats(xi, op.eps);
+            let (mt, it) = (T::from_f64(m), T::from_f64(inv));
+            for ((o, v), (wv, bv)) in yo.iter_mut().zip(xi).zip(w.iter().zip(b.iter())) {
+                *o = (*v - mt) * it * *wv + *bv;
+            }
+        });
     }
     Ok(T::to_cpu_storage_owned(y))
 }
 
-fn ln_bwd_typed<T: Real>(
-    op: &LayerNormBackward,
-    xs: &CpuStorage,
-    xl: &Layout,
-    ws: &CpuStorage,
-    wl: &Layout,
-    gs: &CpuStorage,
-    gl: &Layout,
-) -> Result<CpuStorage> {
-    let d = *xl
-        .dims()
-        .last()
-        .ok_or_else(|| shape_err("layer_norm_backward", "x", "(..., D)", xl.dims()))?;
+fn ln_bwd_typed<T: Real>(op: &LayerNormBackward, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<CpuStorage> {
+    let d = *xl.dims().last().ok_or_else(|| shape_err("layer_norm_backward", "x", "(..., D)", xl.dims()))?;
     if gl.dims() != xl.dims() {
-        return Err(shape_err(
-            "layer_norm_backward",
-            "grad",
-            format!("{:?}", xl.dims()),
-            gl.dims(),
-        ));
+        return Err(shape_err("layer_norm_backward", "grad", format!("{:?}", xl.dims()), gl.dims()));
     }
     let x = contiguous::<T>(xs, xl)?;
     let w = contiguous::<T>(ws, wl)?;
@@ -1190,16 +799,10 @@ fn ln_bwd_typed<T: Real>(
     let mut dg = vec![0f64; d];
     let mut db = vec![0f64; d];
     if let Some(rows) = numel.checked_div(d) {
-        let chunk_rows = rows
-            .div_ceil(4 * crate::util::threads())
-            .max(rows_per_task(d))
-            .max(1);
+        let chunk_rows = rows.div_ceil(4 * crate::util::threads()).max(rows_per_task(d)).max(1);
         let parts: Vec<(Vec<f64>, Vec<f64>)> = dx
             .par_chunks_mut(chunk_rows * d)
-            .zip(
-                x.par_chunks(chunk_rows * d)
-                    .zip(dy.par_chunks(chunk_rows * d)),
-            )
+            .zip(x.par_chunks(chunk_rows * d).zip(dy.par_chunks(chunk_rows * d)))
             .map(|(o, (xi, di))| {
                 let mut pg = vec![0f64; d];
                 let mut pb = vec![0f64; d];
@@ -1245,35 +848,16 @@ impl CustomOp3 for LayerNormOp {
         "bevcon-layer-norm"
     }
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, ln_fwd_typed(self, xs, xl, ws, wl, bs, bl))?;
         Ok((out, xl.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let packed = x.apply_op3_no_bwd(w, grad, &LayerNormBackward { eps: self.eps })?;
         let (dx, dw, db) = unpack(&packed, x, w.elem_count())?;
-        Ok((
-            some_if(x.track_op(), dx),
-            some_if(w.track_op(), dw),
-            some_if(b.track_op(), db),
-        ))
+        Ok((some_if(x.track_op(), dx), some_if(w.track_op(), dw), some_if(b.track_op(), db)))
     }
 }
 
@@ -1282,15 +866,7 @@ impl CustomOp3 for LayerNormBackward {
         "bevcon-layer-norm-backward"
     }
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let _t = crate::profile::timer(self.name());
         let out = dispatch_real!(self.name(), xs, ln_bwd_typed(self, xs, xl, ws, wl, gs, gl))?;
         let len = xl.shape().elem_count() + 2 * wl.shape().elem_count();
@@ -1299,23 +875,14 @@ impl CustomOp3 for LayerNormBackward {
 }
 
 fn check_ln(x: &Tensor) -> Result<usize> {
-    x.dims()
-        .last()
-        .copied()
-        .filter(|d| *d > 0)
-        .ok_or_else(|| shape_err("layer_norm", "x", "(..., D) with D > 0", x.dims()))
+    x.dims().last().copied().filter(|d| *d > 0).ok_or_else(|| shape_err("layer_norm", "x", "(..., D) with D > 0", x.dims()))
 }
 
 /// LayerNorm over the last dimension with PyTorch's semantics (`F.layer_norm(x, (D,), ...)`).
 ///
 /// `x`: (..., D) -> (..., D); biased variance; `weight`, `bias`: (D) or `None`.
 /// Differentiable w.r.t. `x`, `weight` and `bias` (fused backward on CPU f32/f64).
-pub fn layer_norm(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    eps: f64,
-) -> Result<Tensor> {
+pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let d = check_ln(x)?;
     if !fused_path(x) {
         return layer_norm_composed(x, weight, bias, eps);
@@ -1326,12 +893,7 @@ pub fn layer_norm(
 
 /// The composed-op path of [`layer_norm`] (same arguments, shapes and semantics), with real
 /// gradients (unlike `candle_nn::ops::layer_norm`).
-pub fn layer_norm_composed(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    eps: f64,
-) -> Result<Tensor> {
+pub fn layer_norm_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let d = check_ln(x)?;
     let (w, b) = affine_or_identity("layer_norm_composed", x, weight, bias, d)?;
     let last = x.rank() - 1;

@@ -29,13 +29,7 @@ pub struct AdamWParams {
 
 impl Default for AdamWParams {
     fn default() -> Self {
-        Self {
-            lr: 1e-3,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.01,
-        }
+        Self { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
     }
 }
 
@@ -102,62 +96,31 @@ impl StorageMut for f64 {
     }
 }
 
-fn fused_typed<T: StorageMut>(
-    op: &FusedStep<'_, T>,
-    ts: &mut CpuStorage,
-    tl: &Layout,
-    gs: &CpuStorage,
-    gl: &Layout,
-) -> Result<()> {
+fn fused_typed<T: StorageMut>(op: &FusedStep<'_, T>, ts: &mut CpuStorage, tl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<()> {
     const OP: &str = "adamw";
-    let (a, b) = tl
-        .contiguous_offsets()
-        .ok_or_else(|| internal_err(OP, "parameter is not contiguous"))?;
+    let (a, b) = tl.contiguous_offsets().ok_or_else(|| internal_err(OP, "parameter is not contiguous"))?;
     if gl.dims() != tl.dims() {
         return Err(shape_err(OP, "grad", format!("{:?}", tl.dims()), gl.dims()));
     }
     let g = contiguous::<T>(gs, gl)?;
-    let theta = T::vec_mut(ts)
-        .ok_or_else(|| internal_err(OP, "parameter dtype"))?
-        .get_mut(a..b)
-        .ok_or_else(|| internal_err(OP, "parameter range"))?;
-    let mut m =
-        op.m.lock()
-            .map_err(|_| internal_err(OP, "moment lock poisoned"))?;
-    let mut v =
-        op.v.lock()
-            .map_err(|_| internal_err(OP, "moment lock poisoned"))?;
+    let theta = T::vec_mut(ts).ok_or_else(|| internal_err(OP, "parameter dtype"))?.get_mut(a..b).ok_or_else(|| internal_err(OP, "parameter range"))?;
+    let mut m = op.m.lock().map_err(|_| internal_err(OP, "moment lock poisoned"))?;
+    let mut v = op.v.lock().map_err(|_| internal_err(OP, "moment lock poisoned"))?;
     if m.len() != theta.len() || v.len() != theta.len() {
         return Err(internal_err(OP, "moment length"));
     }
     let c = op.c;
-    let (b1, b2, ob1, ob2) = (
-        T::from_f64(c.b1),
-        T::from_f64(c.b2),
-        T::from_f64(1.0 - c.b1),
-        T::from_f64(1.0 - c.b2),
-    );
-    let (sm, sv, eps, lr, decay) = (
-        T::from_f64(c.scale_m),
-        T::from_f64(c.scale_v),
-        T::from_f64(c.eps),
-        T::from_f64(c.lr),
-        T::from_f64(c.decay),
-    );
+    let (b1, b2, ob1, ob2) = (T::from_f64(c.b1), T::from_f64(c.b2), T::from_f64(1.0 - c.b1), T::from_f64(1.0 - c.b2));
+    let (sm, sv, eps, lr, decay) = (T::from_f64(c.scale_m), T::from_f64(c.scale_v), T::from_f64(c.eps), T::from_f64(c.lr), T::from_f64(c.decay));
     const CH: usize = 16 * 1024;
-    theta
-        .par_chunks_mut(CH)
-        .zip(m.par_chunks_mut(CH))
-        .zip(v.par_chunks_mut(CH))
-        .zip(g.par_chunks(CH))
-        .for_each(|(((th, mm), vv), gg)| {
-            for (((t, m1), v1), g1) in th.iter_mut().zip(mm.iter_mut()).zip(vv.iter_mut()).zip(gg) {
-                *m1 = *m1 * b1 + *g1 * ob1;
-                *v1 = *v1 * b2 + *g1 * *g1 * ob2;
-                let vh = (*v1 * sv).sqrt_();
-                *t = *t * decay - lr * (*m1 * sm) / (vh + eps);
-            }
-        });
+    theta.par_chunks_mut(CH).zip(m.par_chunks_mut(CH)).zip(v.par_chunks_mut(CH)).zip(g.par_chunks(CH)).for_each(|(((th, mm), vv), gg)| {
+        for (((t, m1), v1), g1) in th.iter_mut().zip(mm.iter_mut()).zip(vv.iter_mut()).zip(gg) {
+            *m1 = *m1 * b1 + *g1 * ob1;
+            *v1 = *v1 * b2 + *g1 * *g1 * ob2;
+            let vh = (*v1 * sv).sqrt_();
+            *t = *t * decay - lr * (*m1 * sm) / (vh + eps);
+        }
+    });
     Ok(())
 }
 
@@ -166,13 +129,7 @@ impl<T: StorageMut> InplaceOp2 for FusedStep<'_, T> {
         "bevcon-adamw"
     }
 
-    fn cpu_fwd(
-        &self,
-        ts: &mut CpuStorage,
-        tl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> candle_core::Result<()> {
+    fn cpu_fwd(&self, ts: &mut CpuStorage, tl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<()> {
         let _t = crate::profile::timer("bevcon-adamw");
         Ok(fused_typed(self, ts, tl, gs, gl)?)
     }
@@ -181,37 +138,21 @@ impl<T: StorageMut> InplaceOp2 for FusedStep<'_, T> {
 impl AdamW {
     /// Optimises `vars` (float ones; others are skipped) with `params`; moments start at zero.
     pub fn new(vars: Vec<Var>, params: AdamWParams) -> Result<Self> {
-        if !(params.lr >= 0.0
-            && (0.0..1.0).contains(&params.beta1)
-            && (0.0..1.0).contains(&params.beta2)
-            && params.eps >= 0.0)
-        {
-            return Err(param_err(
-                "adamw",
-                format!("invalid hyper-parameters {params:?}"),
-            ));
+        if !(params.lr >= 0.0 && (0.0..1.0).contains(&params.beta1) && (0.0..1.0).contains(&params.beta2) && params.eps >= 0.0) {
+            return Err(param_err("adamw", format!("invalid hyper-parameters {params:?}")));
         }
         let mut slots = Vec::new();
         for var in vars.into_iter().filter(|v| v.dtype().is_float()) {
             let n = var.elem_count();
-            let fused = var.device().is_cpu()
-                && kernel_dtype(var.dtype())
-                && var.as_tensor().is_contiguous();
+            let fused = var.device().is_cpu() && kernel_dtype(var.dtype()) && var.as_tensor().is_contiguous();
             let moments = match (fused, var.dtype()) {
                 (true, DType::F32) => Moments::F32(vec![0.0; n], vec![0.0; n]),
                 (true, DType::F64) => Moments::F64(vec![0.0; n], vec![0.0; n]),
-                _ => Moments::Device(
-                    Var::zeros(var.shape(), var.dtype(), var.device())?,
-                    Var::zeros(var.shape(), var.dtype(), var.device())?,
-                ),
+                _ => Moments::Device(Var::zeros(var.shape(), var.dtype(), var.device())?, Var::zeros(var.shape(), var.dtype(), var.device())?),
             };
             slots.push(Slot { var, moments });
         }
-        Ok(Self {
-            slots,
-            step_t: 0,
-            params,
-        })
+        Ok(Self { slots, step_t: 0, params })
     }
 
     /// The hyper-parameters.
@@ -236,20 +177,11 @@ impl AdamW {
 
     /// First and second moments of var `i` (shape of the var), for checkpoints.
     pub fn moments(&self, i: usize) -> Result<(Tensor, Tensor)> {
-        let s = self
-            .slots
-            .get(i)
-            .ok_or_else(|| param_err("adamw", format!("no var {i}")))?;
+        let s = self.slots.get(i).ok_or_else(|| param_err("adamw", format!("no var {i}")))?;
         let sh = s.var.shape();
         Ok(match &s.moments {
-            Moments::F32(m, v) => (
-                Tensor::from_slice(m, sh, s.var.device())?,
-                Tensor::from_slice(v, sh, s.var.device())?,
-            ),
-            Moments::F64(m, v) => (
-                Tensor::from_slice(m, sh, s.var.device())?,
-                Tensor::from_slice(v, sh, s.var.device())?,
-            ),
+            Moments::F32(m, v) => (Tensor::from_slice(m, sh, s.var.device())?, Tensor::from_slice(v, sh, s.var.device())?),
+            Moments::F64(m, v) => (Tensor::from_slice(m, sh, s.var.device())?, Tensor::from_slice(v, sh, s.var.device())?),
             Moments::Device(m, v) => (m.as_tensor().clone(), v.as_tensor().clone()),
         })
     }
@@ -258,23 +190,11 @@ impl AdamW {
     /// (`moments[i]` = (first, second), shapes of the vars).
     pub fn restore(&mut self, step_count: usize, moments: &[(Tensor, Tensor)]) -> Result<()> {
         if moments.len() != self.slots.len() {
-            return Err(param_err(
-                "adamw",
-                format!(
-                    "{} moment pairs for {} vars",
-                    moments.len(),
-                    self.slots.len()
-                ),
-            ));
+            return Err(param_err("adamw", format!("{} moment pairs for {} vars", moments.len(), self.slots.len())));
         }
         for (s, (m, v)) in self.slots.iter_mut().zip(moments) {
             if m.dims() != s.var.dims() || v.dims() != s.var.dims() {
-                return Err(shape_err(
-                    "adamw",
-                    "moment",
-                    format!("{:?}", s.var.dims()),
-                    m.dims(),
-                ));
+                return Err(shape_err("adamw", "moment", format!("{:?}", s.var.dims()), m.dims()));
             }
             match &mut s.moments {
                 Moments::F32(a, b) => {
@@ -302,36 +222,14 @@ impl AdamW {
         self.step_t += 1;
         let p = self.params;
         let t = self.step_t as i32;
-        let c = Coef {
-            lr: p.lr,
-            decay: 1.0 - p.lr * p.weight_decay,
-            b1: p.beta1,
-            b2: p.beta2,
-            scale_m: 1.0 / (1.0 - p.beta1.powi(t)),
-            scale_v: 1.0 / (1.0 - p.beta2.powi(t)),
-            eps: p.eps,
-        };
+        let c = Coef { lr: p.lr, decay: 1.0 - p.lr * p.weight_decay, b1: p.beta1, b2: p.beta2, scale_m: 1.0 / (1.0 - p.beta1.powi(t)), scale_v: 1.0 / (1.0 - p.beta2.powi(t)), eps: p.eps };
         for s in self.slots.iter_mut() {
             let theta = s.var.as_tensor();
             let Some(g) = grads.get(theta) else { continue };
             let g = g.to_dtype(theta.dtype())?;
             match &mut s.moments {
-                Moments::F32(m, v) => theta.inplace_op2(
-                    &g,
-                    &FusedStep {
-                        m: Mutex::new(&mut m[..]),
-                        v: Mutex::new(&mut v[..]),
-                        c,
-                    },
-                )?,
-                Moments::F64(m, v) => theta.inplace_op2(
-                    &g,
-                    &FusedStep {
-                        m: Mutex::new(&mut m[..]),
-                        v: Mutex::new(&mut v[..]),
-                        c,
-                    },
-                )?,
+                Moments::F32(m, v) => theta.inplace_op2(&g, &FusedStep { m: Mutex::new(&mut m[..]), v: Mutex::new(&mut v[..]), c })?,
+                Moments::F64(m, v) => theta.inplace_op2(&g, &FusedStep { m: Mutex::new(&mut m[..]), v: Mutex::new(&mut v[..]), c })?,
                 Moments::Device(m, v) => {
                     let next_m = ((m.as_tensor() * c.b1)? + (&g * (1.0 - c.b1))?)?;
                     let next_v = ((v.as_tensor() * c.b2)? + (g.sqr()? * (1.0 - c.b2))?)?;

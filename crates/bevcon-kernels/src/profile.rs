@@ -7,9 +7,7 @@ use std::time::Instant;
 
 fn enabled() -> bool {
     static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| {
-        std::env::var("BEVCON_KERNELS_PROFILE").is_ok_and(|v| v != "0" && !v.is_empty())
-    })
+    *ON.get_or_init(|| std::env::var("BEVCON_KERNELS_PROFILE").is_ok_and(|v| v != "0" && !v.is_empty()))
 }
 
 fn table() -> &'static Mutex<BTreeMap<&'static str, (f64, u64)>> {
@@ -25,10 +23,7 @@ pub(crate) struct Timer {
 
 /// Starts a timer for op `name`.
 pub(crate) fn timer(name: &'static str) -> Timer {
-    Timer {
-        name,
-        start: enabled().then(Instant::now),
-    }
+    Timer { name, start: enabled().then(Instant::now) }
 }
 
 impl Drop for Timer {
@@ -53,10 +48,7 @@ pub fn profile_enabled() -> bool {
 /// Empty when profiling is off.
 pub fn profile_take() -> Vec<(&'static str, f64, u64)> {
     match table().lock() {
-        Ok(mut m) => std::mem::take(&mut *m)
-            .into_iter()
-            .map(|(k, (ms, n))| (k, ms, n))
-            .collect(),
+        Ok(mut m) => std::mem::take(&mut *m).into_iter().map(|(k, (ms, n))| (k, ms, n)).collect(),
         Err(_) => Vec::new(),
     }
 }

@@ -80,10 +80,7 @@ pub(crate) fn inner_par(outer_parallel: bool) -> Parallelism {
 pub(crate) fn contiguous<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<Cow<'a, [T]>> {
     let data = T::cpu_storage_as_slice(s)?;
     match l.contiguous_offsets() {
-        Some((a, b)) => data
-            .get(a..b)
-            .map(Cow::Borrowed)
-            .ok_or_else(|| internal_err("layout", "contiguous range outside storage")),
+        Some((a, b)) => data.get(a..b).map(Cow::Borrowed).ok_or_else(|| internal_err("layout", "contiguous range outside storage")),
         None => gather(data, l.dims(), l.stride(), l.start_offset()).map(Cow::Owned),
     }
 }
@@ -96,11 +93,7 @@ fn gather<T: Copy>(data: &[T], dims: &[usize], stride: &[usize], offset: usize) 
         return Ok(out);
     }
     let rank = dims.len();
-    let get = |i: usize| {
-        data.get(i)
-            .copied()
-            .ok_or_else(|| internal_err("layout", "strided index outside storage"))
-    };
+    let get = |i: usize| data.get(i).copied().ok_or_else(|| internal_err("layout", "strided index outside storage"));
     if rank == 0 {
         out.push(get(offset)?);
         return Ok(out);
@@ -161,14 +154,8 @@ pub(crate) fn matmul<T: Real>(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    if extent(m, n, dst_rs, dst_cs) > dst.len()
-        || extent(m, k, lhs.1, lhs.2) > lhs.0.len()
-        || extent(k, n, rhs.1, rhs.2) > rhs.0.len()
-    {
-        return Err(internal_err(
-            "matmul",
-            format!("view out of bounds (m {m}, n {n}, k {k})"),
-        ));
+    if extent(m, n, dst_rs, dst_cs) > dst.len() || extent(m, k, lhs.1, lhs.2) > lhs.0.len() || extent(k, n, rhs.1, rhs.2) > rhs.0.len() {
+        return Err(internal_err("matmul", format!("view out of bounds (m {m}, n {n}, k {k})")));
     }
     if k == 0 {
         if !accumulate {
@@ -209,19 +196,9 @@ pub(crate) fn matmul<T: Real>(
 }
 
 /// Checks that `t` has `x`'s dtype and device.
-pub(crate) fn check_like(
-    op: &'static str,
-    arg: &'static str,
-    t: &Tensor,
-    x: &Tensor,
-) -> Result<()> {
+pub(crate) fn check_like(op: &'static str, arg: &'static str, t: &Tensor, x: &Tensor) -> Result<()> {
     if t.dtype() != x.dtype() {
-        return Err(KernelError::DType {
-            op,
-            arg,
-            expected: x.dtype(),
-            got: t.dtype(),
-        });
+        return Err(KernelError::DType { op, arg, expected: x.dtype(), got: t.dtype() });
     }
     if !t.device().same_device(x.device()) {
         return Err(KernelError::Device { op, arg });

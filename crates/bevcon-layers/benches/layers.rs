@@ -13,9 +13,7 @@ use bevcon_layers::sampling::grid_sample;
 use candle_core::{DType, Device, Tensor, Var};
 
 fn uniform(shape: &[usize], lo: f64, hi: f64) -> Tensor {
-    Tensor::rand(lo as f32, hi as f32, shape, &Device::Cpu)
-        .and_then(|t| t.to_dtype(DType::F32))
-        .unwrap_or_else(|e| panic!("rand: {e}"))
+    Tensor::rand(lo as f32, hi as f32, shape, &Device::Cpu).and_then(|t| t.to_dtype(DType::F32)).unwrap_or_else(|e| panic!("rand: {e}"))
 }
 
 /// Minimum over `iters` runs after one warm-up, in ms (the machine is shared: the minimum is
@@ -42,47 +40,19 @@ struct Msda {
 fn bench_msda(c: &Msda, iters: usize) {
     let (nh, hd) = (8, 32);
     let nk = c.hw.0 * c.hw.1;
-    let value = Var::from_tensor(&uniform(&[c.bs, nk, nh, hd], -1.0, 1.0))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let loc = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np, 2], -0.05, 1.05))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let attn = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np], 0.0, 1.0))
-        .unwrap_or_else(|e| panic!("{e}"));
+    let value = Var::from_tensor(&uniform(&[c.bs, nk, nh, hd], -1.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
+    let loc = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np, 2], -0.05, 1.05)).unwrap_or_else(|e| panic!("{e}"));
+    let attn = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np], 0.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
     let shapes = [c.hw];
     let g = uniform(&[c.bs, c.nq, nh * hd], -1.0, 1.0);
-    let fwd = time(
-        || {
-            let _ = ms_deform_attn(
-                value.as_tensor(),
-                &shapes,
-                loc.as_tensor(),
-                attn.as_tensor(),
-            )
-            .unwrap_or_else(|e| panic!("{e}"));
-        },
-        iters,
-    );
-    let both = time(
-        || {
-            let y = ms_deform_attn(
-                value.as_tensor(),
-                &shapes,
-                loc.as_tensor(),
-                attn.as_tensor(),
-            )
-            .unwrap_or_else(|e| panic!("{e}"));
-            let _ = y
-                .mul(&g)
-                .and_then(|t| t.sum_all())
-                .and_then(|l| l.backward())
-                .unwrap_or_else(|e| panic!("{e}"));
-        },
-        iters,
-    );
-    println!(
-        "msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms",
-        c.name
-    );
+    let fwd = time(|| {
+        let _ = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let both = time(|| {
+        let y = ms_deform_attn(value.as_tensor(), &shapes, loc.as_tensor(), attn.as_tensor()).unwrap_or_else(|e| panic!("{e}"));
+        let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    println!("msda {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
 }
 
 struct Roi {
@@ -106,142 +76,56 @@ fn bench_roi(c: &Roi, iters: usize) {
     for i in 0..c.rois {
         let (bw, bh) = (1.0 + next() * w as f64 / 3.0, 1.0 + next() * h as f64 / 3.0);
         let (x0, y0) = (next() * (w as f64 - bw), next() * (h as f64 - bh));
-        r.extend_from_slice(&[
-            (i % n) as f32,
-            x0 as f32,
-            y0 as f32,
-            (x0 + bw) as f32,
-            (y0 + bh) as f32,
-        ]);
+        r.extend_from_slice(&[(i % n) as f32, x0 as f32, y0 as f32, (x0 + bw) as f32, (y0 + bh) as f32]);
     }
     let rois = Tensor::from_vec(r, (c.rois, 5), &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
-    let cfg = RoiAlignConfig {
-        output_size: (c.out, c.out),
-        spatial_scale: 1.0,
-        sampling_ratio: 2,
-        aligned: true,
-        clockwise: false,
-    };
+    let cfg = RoiAlignConfig { output_size: (c.out, c.out), spatial_scale: 1.0, sampling_ratio: 2, aligned: true, clockwise: false };
     let g = uniform(&[c.rois, ch, c.out, c.out], -1.0, 1.0);
-    let fwd = time(
-        || {
-            let _ = roi_align(x.as_tensor(), &rois, &cfg).unwrap_or_else(|e| panic!("{e}"));
-        },
-        iters,
-    );
-    let both = time(
-        || {
-            let y = roi_align(x.as_tensor(), &rois, &cfg).unwrap_or_else(|e| panic!("{e}"));
-            let _ = y
-                .mul(&g)
-                .and_then(|t| t.sum_all())
-                .and_then(|l| l.backward())
-                .unwrap_or_else(|e| panic!("{e}"));
-        },
-        iters,
-    );
-    println!(
-        "roi  {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms",
-        c.name
-    );
+    let fwd = time(|| {
+        let _ = roi_align(x.as_tensor(), &rois, &cfg).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let both = time(|| {
+        let y = roi_align(x.as_tensor(), &rois, &cfg).unwrap_or_else(|e| panic!("{e}"));
+        let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    println!("roi  {:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms", c.name);
 }
 
 fn bench_grid_sample(name: &str, feat: [usize; 4], nq: usize, npnt: usize, iters: usize) {
     let x = Var::from_tensor(&uniform(&feat, -1.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
-    let grid = Var::from_tensor(&uniform(&[feat[0], nq, npnt, 2], -1.1, 1.1))
-        .unwrap_or_else(|e| panic!("{e}"));
+    let grid = Var::from_tensor(&uniform(&[feat[0], nq, npnt, 2], -1.1, 1.1)).unwrap_or_else(|e| panic!("{e}"));
     let g = uniform(&[feat[0], feat[1], nq, npnt], -1.0, 1.0);
-    let fwd = time(
-        || {
-            let _ = grid_sample(x.as_tensor(), grid.as_tensor(), false)
-                .unwrap_or_else(|e| panic!("{e}"));
-        },
-        iters,
-    );
-    let both = time(
-        || {
-            let y = grid_sample(x.as_tensor(), grid.as_tensor(), false)
-                .unwrap_or_else(|e| panic!("{e}"));
-            let _ = y
-                .mul(&g)
-                .and_then(|t| t.sum_all())
-                .and_then(|l| l.backward())
-                .unwrap_or_else(|e| panic!("{e}"));
-        },
-        iters,
-    );
+    let fwd = time(|| {
+        let _ = grid_sample(x.as_tensor(), grid.as_tensor(), false).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let both = time(|| {
+        let y = grid_sample(x.as_tensor(), grid.as_tensor(), false).unwrap_or_else(|e| panic!("{e}"));
+        let _ = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
     println!("gs   {name:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms");
 }
 
 fn main() {
-    let filter = std::env::args()
-        .skip(1)
-        .find(|a| !a.starts_with("--"))
-        .unwrap_or_default();
-    let iters: usize = std::env::var("BENCH_ITERS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(10);
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--")).unwrap_or_default();
+    let iters: usize = std::env::var("BENCH_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
     let msda = [
-        Msda {
-            name: "tsa_50x50_q2500_p4_bs2",
-            bs: 2,
-            hw: (50, 50),
-            nq: 2500,
-            np: 4,
-        },
-        Msda {
-            name: "sca_15x25_q1000_p8_cam6",
-            bs: 6,
-            hw: (15, 25),
-            nq: 1000,
-            np: 8,
-        },
-        Msda {
-            name: "dec_50x50_q900_p4",
-            bs: 1,
-            hw: (50, 50),
-            nq: 900,
-            np: 4,
-        },
-        Msda {
-            name: "synth_20x20_q400_p4",
-            bs: 1,
-            hw: (20, 20),
-            nq: 400,
-            np: 4,
-        },
+        Msda { name: "tsa_50x50_q2500_p4_bs2", bs: 2, hw: (50, 50), nq: 2500, np: 4 },
+        Msda { name: "sca_15x25_q1000_p8_cam6", bs: 6, hw: (15, 25), nq: 1000, np: 8 },
+        Msda { name: "dec_50x50_q900_p4", bs: 1, hw: (50, 50), nq: 900, np: 4 },
+        Msda { name: "synth_20x20_q400_p4", bs: 1, hw: (20, 20), nq: 400, np: 4 },
     ];
     for c in msda.iter().filter(|c| c.name.contains(&filter)) {
         bench_msda(c, iters);
     }
     let rois = [
-        Roi {
-            name: "bev_2x256x50x50_r60_2x2",
-            feat: [2, 256, 50, 50],
-            rois: 60,
-            out: 2,
-        },
-        Roi {
-            name: "img_6x256x15x25_r200_7x7",
-            feat: [6, 256, 15, 25],
-            rois: 200,
-            out: 7,
-        },
-        Roi {
-            name: "synth_1x64x32x32_r20_2x2",
-            feat: [1, 64, 32, 32],
-            rois: 20,
-            out: 2,
-        },
+        Roi { name: "bev_2x256x50x50_r60_2x2", feat: [2, 256, 50, 50], rois: 60, out: 2 },
+        Roi { name: "img_6x256x15x25_r200_7x7", feat: [6, 256, 15, 25], rois: 200, out: 7 },
+        Roi { name: "synth_1x64x32x32_r20_2x2", feat: [1, 64, 32, 32], rois: 20, out: 2 },
     ];
     for c in rois.iter().filter(|c| c.name.contains(&filter)) {
         bench_roi(c, iters);
     }
-    let gs: [(&str, [usize; 4], usize, usize); 2] = [
-        ("s4d_6x256x40x100_a900_k13", [6, 256, 40, 100], 900, 13),
-        ("synth_6x64x16x44_a100_k13", [6, 64, 16, 44], 100, 13),
-    ];
+    let gs: [(&str, [usize; 4], usize, usize); 2] = [("s4d_6x256x40x100_a900_k13", [6, 256, 40, 100], 900, 13), ("synth_6x64x16x44_a100_k13", [6, 64, 16, 44], 100, 13)];
     for (name, feat, nq, np) in gs.iter().filter(|c| c.0.contains(&filter)) {
         bench_grid_sample(name, *feat, *nq, *np, iters);
     }

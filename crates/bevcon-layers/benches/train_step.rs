@@ -44,11 +44,7 @@ impl Ctx {
     }
     fn conv(&mut self, cin: usize, cout: usize, ksz: usize, stride: usize) -> R<Conv> {
         let std = (2.0 / (cin * ksz * ksz) as f64).sqrt();
-        Ok(Conv {
-            w: self.param(&[cout, cin, ksz, ksz], std)?,
-            stride,
-            pad: ksz / 2,
-        })
+        Ok(Conv { w: self.param(&[cout, cin, ksz, ksz], std)?, stride, pad: ksz / 2 })
     }
     fn bn(&mut self, c: usize) -> R<Bn> {
         let w = Var::from_tensor(&Tensor::ones(c, DType::F32, &Device::Cpu)?)?;
@@ -82,19 +78,8 @@ struct Bn {
 
 impl Bn {
     fn fwd(&self, x: &Tensor) -> R<Tensor> {
-        let run = Some(k::RunningStats {
-            mean: &self.rm,
-            var: &self.rv,
-        });
-        Ok(k::batch_norm_composed(
-            x,
-            Some(self.w.as_tensor()),
-            Some(self.b.as_tensor()),
-            run,
-            true,
-            0.1,
-            1e-5,
-        )?)
+        let run = Some(k::RunningStats { mean: &self.rm, var: &self.rv });
+        Ok(k::batch_norm_composed(x, Some(self.w.as_tensor()), Some(self.b.as_tensor()), run, true, 0.1, 1e-5)?)
     }
     /// `relu(bn(x) [+ residual])` as three stock ops.
     fn fwd_relu(&self, x: &Tensor, residual: Option<&Tensor>) -> R<Tensor> {
@@ -124,23 +109,12 @@ impl RefNet {
         let mut stages = Vec::new();
         let mut cin = 3;
         for c in [32, 64, 128, 256] {
-            stages.push((
-                ctx.conv(cin, c, 3, 2)?,
-                ctx.bn(c)?,
-                ctx.conv(c, c, 3, 1)?,
-                ctx.bn(c)?,
-                ctx.conv(c, c, 3, 1)?,
-                ctx.bn(c)?,
-            ));
+            stages.push((ctx.conv(cin, c, 3, 2)?, ctx.bn(c)?, ctx.conv(c, c, 3, 1)?, ctx.bn(c)?, ctx.conv(c, c, 3, 1)?, ctx.bn(c)?));
             cin = c;
         }
         let head = ctx.param(&[16, 256, 1, 1], (1.0f64 / 256.0).sqrt())?;
         let head_b = ctx.param(&[16], 0.01)?;
-        Ok(Self {
-            stages,
-            head,
-            head_b,
-        })
+        Ok(Self { stages, head, head_b })
     }
 }
 
@@ -152,8 +126,7 @@ impl Net for RefNet {
             let r = b1.fwd_relu(&c1.fwd(&h)?, None)?;
             h = b2.fwd_relu(&c2.fwd(&r)?, Some(&h))?;
         }
-        Ok(h.conv2d(self.head.as_tensor(), 0, 1, 1, 1)?
-            .broadcast_add(&self.head_b.as_tensor().reshape((1, 16, 1, 1))?)?)
+        Ok(h.conv2d(self.head.as_tensor(), 0, 1, 1, 1)?.broadcast_add(&self.head_b.as_tensor().reshape((1, 16, 1, 1))?)?)
     }
 }
 
@@ -170,13 +143,7 @@ impl RefNetOurs {
         for (i, c) in [32, 64, 128, 256].into_iter().enumerate() {
             let vs = vb.pp(format!("stage{i}"));
             let cb = |j: usize, cin: usize, stride: usize| -> R<(Conv2d, BatchNorm2d)> {
-                Ok((
-                    Conv2d::new(
-                        Conv2dConfig::new(cin, c, 3, stride, 1).no_bias(),
-                        vs.pp(format!("conv{j}")),
-                    )?,
-                    BatchNorm2d::new(c, BatchNormConfig::default(), vs.pp(format!("bn{j}")))?,
-                ))
+                Ok((Conv2d::new(Conv2dConfig::new(cin, c, 3, stride, 1).no_bias(), vs.pp(format!("conv{j}")))?, BatchNorm2d::new(c, BatchNormConfig::default(), vs.pp(format!("bn{j}")))?))
             };
             stages.push([cb(0, cin, 2)?, cb(1, c, 1)?, cb(2, c, 1)?]);
             cin = c;
@@ -231,27 +198,12 @@ impl ResNet50 {
         let bn = ctx.bn(64)?;
         let mut blocks = Vec::new();
         let mut cin = 64;
-        for (i, (n, width)) in [(3usize, 64usize), (4, 128), (6, 256), (3, 512)]
-            .into_iter()
-            .enumerate()
-        {
+        for (i, (n, width)) in [(3usize, 64usize), (4, 128), (6, 256), (3, 512)].into_iter().enumerate() {
             for j in 0..n {
                 let stride = if i > 0 && j == 0 { 2 } else { 1 };
                 let cout = width * 4;
-                let down = if j == 0 {
-                    Some((ctx.conv(cin, cout, 1, stride)?, ctx.bn(cout)?))
-                } else {
-                    None
-                };
-                blocks.push(Bottleneck {
-                    c1: ctx.conv(cin, width, 1, 1)?,
-                    b1: ctx.bn(width)?,
-                    c2: ctx.conv(width, width, 3, stride)?,
-                    b2: ctx.bn(width)?,
-                    c3: ctx.conv(width, cout, 1, 1)?,
-                    b3: ctx.bn(cout)?,
-                    down,
-                });
+                let down = if j == 0 { Some((ctx.conv(cin, cout, 1, stride)?, ctx.bn(cout)?)) } else { None };
+                blocks.push(Bottleneck { c1: ctx.conv(cin, width, 1, 1)?, b1: ctx.bn(width)?, c2: ctx.conv(width, width, 3, stride)?, b2: ctx.bn(width)?, c3: ctx.conv(width, cout, 1, 1)?, b3: ctx.bn(cout)?, down });
                 cin = cout;
             }
         }
@@ -279,20 +231,11 @@ impl Net for ResNet50 {
 /// glibc malloc settings for the children (also used for the PyTorch side): keep freed blocks
 /// up to 32 MB in the heap instead of unmapping them, so each step's activations reuse pages
 /// rather than page-faulting fresh zeroed ones (measured: 129k -> 55k faults per 4 steps).
-const MALLOC_ENV: [(&str, &str); 3] = [
-    ("MALLOC_MMAP_THRESHOLD_", "33554432"),
-    ("MALLOC_TRIM_THRESHOLD_", "4294967296"),
-    ("MALLOC_TOP_PAD_", "67108864"),
-];
+const MALLOC_ENV: [(&str, &str); 3] = [("MALLOC_MMAP_THRESHOLD_", "33554432"), ("MALLOC_TRIM_THRESHOLD_", "4294967296"), ("MALLOC_TOP_PAD_", "67108864")];
 
 fn peak_rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .unwrap_or(f64::NAN)
+    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map(|kb| kb / 1024.0).unwrap_or(f64::NAN)
 }
 
 #[repr(C)]
@@ -308,10 +251,7 @@ extern "C" {
 /// CPU time of the whole process (all threads), ms: on a shared machine a load-robust measure of
 /// the work done (for one thread, what the wall time would be on an idle core).
 fn cpu_ms() -> f64 {
-    let mut t = Timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
+    let mut t = Timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: `t` is a valid, writable timespec; CLOCK_PROCESS_CPUTIME_ID (2) exists on Linux.
     let rc = unsafe { clock_gettime(2, &mut t) };
     if rc != 0 {
@@ -331,49 +271,23 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
     let model: Box<dyn Net> = match (net, imp) {
         ("ref", Imp::Ours) => Box::new(RefNetOurs::new(vb)?),
         ("ref", Imp::Stock) => Box::new(RefNet::new(&mut ctx)?),
-        ("resnet50", Imp::Ours) => Box::new(ResNet50Ours(ResNet::new(
-            &ResNetConfig {
-                out_indices: vec![3],
-                ..ResNetConfig::with_depth(50)
-            },
-            vb,
-        )?)),
+        ("resnet50", Imp::Ours) => Box::new(ResNet50Ours(ResNet::new(&ResNetConfig { out_indices: vec![3], ..ResNetConfig::with_depth(50) }, vb)?)),
         ("resnet50", Imp::Stock) => Box::new(ResNet50::new(&mut ctx)?),
         (other, _) => return Err(format!("unknown net {other}").into()),
     };
     let (x, target) = match net {
-        "ref" => (
-            Tensor::randn(0f32, 1.0, (6, 3, 128, 352), &Device::Cpu)?,
-            Some(Tensor::randn(0f32, 1.0, (6, 16, 8, 22), &Device::Cpu)?),
-        ),
-        _ => (
-            Tensor::randn(0f32, 1.0, (6, 3, 256, 704), &Device::Cpu)?,
-            None,
-        ),
+        "ref" => (Tensor::randn(0f32, 1.0, (6, 3, 128, 352), &Device::Cpu)?, Some(Tensor::randn(0f32, 1.0, (6, 16, 8, 22), &Device::Cpu)?)),
+        _ => (Tensor::randn(0f32, 1.0, (6, 3, 256, 704), &Device::Cpu)?, None),
     };
     // Ours: bevcon_kernels' fused AdamW over the VarMap (BN running statistics never get a
     // gradient, so they are left alone); stock: candle_nn::AdamW (same update).
     let mut opt: StepFn = match imp {
         Imp::Ours => {
-            let mut o = k::AdamW::new(
-                vm.all_vars(),
-                k::AdamWParams {
-                    lr: 1e-3,
-                    weight_decay: 0.01,
-                    ..Default::default()
-                },
-            )?;
+            let mut o = k::AdamW::new(vm.all_vars(), k::AdamWParams { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
             Box::new(move |g| Ok(o.step(g)?))
         }
         Imp::Stock => {
-            let mut o = AdamW::new(
-                ctx.vars.clone(),
-                ParamsAdamW {
-                    lr: 1e-3,
-                    weight_decay: 0.01,
-                    ..Default::default()
-                },
-            )?;
+            let mut o = AdamW::new(ctx.vars.clone(), ParamsAdamW { lr: 1e-3, weight_decay: 0.01, ..Default::default() })?;
             Box::new(move |g| Ok(o.step(g)?))
         }
     };
@@ -401,9 +315,7 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         drop(grads);
         let o = ms(t2);
         let tot = ms(t0);
-        eprintln!(
-            "  {net} {imp:?} step {step}: fwd {f:.1} bwd {b:.1} opt {o:.1} total {tot:.1} ms"
-        );
+        eprintln!("  {net} {imp:?} step {step}: fwd {f:.1} bwd {b:.1} opt {o:.1} total {tot:.1} ms");
         if step >= warmup {
             cpu += (cpu_ms() - c0) / steps as f64;
             for (a, v) in acc.iter_mut().zip([f, b, o, tot]) {
@@ -416,41 +328,18 @@ fn child(net: &str, imp: Imp, steps: usize, warmup: usize) -> R<()> {
         let ours: f64 = prof.iter().map(|p| p.1).sum::<f64>() / steps as f64;
         eprintln!("  per-op time per step (this crate's CPU kernels):");
         for (name, t, n) in &prof {
-            eprintln!(
-                "    {name:<32} {:>8.1} ms  ({} calls/step)",
-                t / steps as f64,
-                n / steps as u64
-            );
+            eprintln!("    {name:<32} {:>8.1} ms  ({} calls/step)", t / steps as f64, n / steps as u64);
         }
         eprintln!("    {:<32} {:>8.1} ms", "sum of kernels", ours);
-        eprintln!(
-            "    {:<32} {:>8.1} ms",
-            "rest (candle ops, backprop, optimizer)",
-            acc[3] - ours
-        );
+        eprintln!("    {:<32} {:>8.1} ms", "rest (candle ops, backprop, optimizer)", acc[3] - ours);
     }
-    println!(
-        "RESULT {net} {imp:?} {:.1} {:.1} {:.1} {:.1} {:.0} cpu_ms {cpu:.1}",
-        acc[0],
-        acc[1],
-        acc[2],
-        acc[3],
-        peak_rss_mb()
-    );
+    println!("RESULT {net} {imp:?} {:.1} {:.1} {:.1} {:.1} {:.0} cpu_ms {cpu:.1}", acc[0], acc[1], acc[2], acc[3], peak_rss_mb());
     Ok(())
 }
 
 fn main() -> R<()> {
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| a != "--bench")
-        .collect();
-    let get = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|i| args.get(i + 1))
-            .cloned()
-    };
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let get = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
     let steps: usize = get("--steps").map(|s| s.parse()).transpose()?.unwrap_or(3);
     let warmup: usize = get("--warmup").map(|s| s.parse()).transpose()?.unwrap_or(1);
     if let Some(spec) = get("--child") {
@@ -461,42 +350,20 @@ fn main() -> R<()> {
     let nets = get("--nets").unwrap_or_else(|| "ref,resnet50".into());
     let imps = get("--impls").unwrap_or_else(|| "ours,stock".into());
     let exe = std::env::current_exe()?;
-    println!(
-        "threads (RAYON_NUM_THREADS): {}",
-        rayon::current_num_threads()
-    );
+    println!("threads (RAYON_NUM_THREADS): {}", rayon::current_num_threads());
     let mut rows: BTreeMap<(String, String), String> = BTreeMap::new();
     for net in nets.split(',') {
         for imp in imps.split(',') {
-            let out = Command::new(&exe)
-                .envs(MALLOC_ENV.iter().copied())
-                .args([
-                    "--child",
-                    &format!("{net}:{imp}"),
-                    "--steps",
-                    &steps.to_string(),
-                    "--warmup",
-                    &warmup.to_string(),
-                ])
-                .stderr(std::process::Stdio::inherit())
-                .output()?;
+            let out = Command::new(&exe).envs(MALLOC_ENV.iter().copied()).args(["--child", &format!("{net}:{imp}"), "--steps", &steps.to_string(), "--warmup", &warmup.to_string()]).stderr(std::process::Stdio::inherit()).output()?;
             let text = String::from_utf8_lossy(&out.stdout);
-            let line = text
-                .lines()
-                .find(|l| l.starts_with("RESULT"))
-                .map(str::to_string)
-                .unwrap_or_else(|| format!("RESULT {net} {imp} failed (status {})", out.status));
+            let line = text.lines().find(|l| l.starts_with("RESULT")).map(str::to_string).unwrap_or_else(|| format!("RESULT {net} {imp} failed (status {})", out.status));
             println!("{line}");
             rows.insert((net.to_string(), imp.to_string()), line);
         }
     }
     println!("\n| net | impl | fwd ms | bwd ms | opt ms | total ms/step | peak RSS MB | CPU ms/step |\n|---|---|---|---|---|---|---|---|");
     for ((net, imp), line) in &rows {
-        let f: Vec<&str> = line
-            .split_whitespace()
-            .skip(3)
-            .filter(|w| *w != "cpu_ms")
-            .collect();
+        let f: Vec<&str> = line.split_whitespace().skip(3).filter(|w| *w != "cpu_ms").collect();
         println!("| {net} | {imp} | {} |", f.join(" | "));
     }
     Ok(())

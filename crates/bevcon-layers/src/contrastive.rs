@@ -50,21 +50,13 @@ fn default_tau() -> f64 {
 
 impl Default for ContrastiveConfig {
     fn default() -> Self {
-        Self {
-            tau: 0.2,
-            form: ContrastForm::Paper,
-            negatives: Negatives::Frame,
-        }
+        Self { tau: 0.2, form: ContrastForm::Paper, negatives: Negatives::Frame }
     }
 }
 
 /// Row-wise L2 normalisation `x / max(||x||, eps)` (as `F.normalize`), (n, d) -> (n, d).
 pub fn l2_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let n = x
-        .sqr()?
-        .sum_keepdim(candle_core::D::Minus1)?
-        .sqrt()?
-        .clamp(eps, f64::INFINITY)?;
+    let n = x.sqr()?.sum_keepdim(candle_core::D::Minus1)?.sqrt()?.clamp(eps, f64::INFINITY)?;
     Ok(x.broadcast_div(&n)?)
 }
 
@@ -83,30 +75,17 @@ fn lse_rows(x: &Tensor) -> Result<Tensor> {
 /// Returns a scalar: the mean of `l_i` over the rows that have at least one negative (with
 /// `frame` negatives: rows of frames with >= 2 instances). With no such row it returns a zero
 /// that still belongs to the graph of `f` (never NaN).
-pub fn contrastive_loss(
-    f: &Tensor,
-    f_t: &Tensor,
-    frame_ids: &[u32],
-    cfg: &ContrastiveConfig,
-) -> Result<Tensor> {
+pub fn contrastive_loss(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], cfg: &ContrastiveConfig) -> Result<Tensor> {
     const OP: &str = "contrastive_loss";
     if f.rank() != 2 || f_t.dims() != f.dims() {
         return Err(shape_err(OP, "f / f_t", "(n, d) both", f_t.dims()));
     }
     let n = f.dim(0)?;
     if frame_ids.len() != n {
-        return Err(shape_err(
-            OP,
-            "frame_ids",
-            format!("{n} ids"),
-            &[frame_ids.len()],
-        ));
+        return Err(shape_err(OP, "frame_ids", format!("{n} ids"), &[frame_ids.len()]));
     }
     if cfg.tau.is_nan() || cfg.tau <= 0.0 {
-        return Err(config_err(
-            "ContrastiveConfig",
-            format!("tau must be > 0, got {}", cfg.tau),
-        ));
+        return Err(config_err("ContrastiveConfig", format!("tau must be > 0, got {}", cfg.tau)));
     }
     // A zero that keeps the graph: `x * 0.0` (an affine with mul 0) is pruned from candle's
     // backward walk, so multiply by a zero tensor instead.
@@ -162,3 +141,4 @@ pub fn contrastive_loss(
         }
     }
 }
+

@@ -42,23 +42,8 @@ fn yes() -> bool {
 
 impl Conv2dConfig {
     /// A k x k conv with the given stride and padding, bias on, dilation and groups 1.
-    pub fn new(
-        in_channels: usize,
-        out_channels: usize,
-        kernel: usize,
-        stride: usize,
-        padding: usize,
-    ) -> Self {
-        Self {
-            in_channels,
-            out_channels,
-            kernel,
-            stride,
-            padding,
-            dilation: 1,
-            groups: 1,
-            bias: true,
-        }
+    pub fn new(in_channels: usize, out_channels: usize, kernel: usize, stride: usize, padding: usize) -> Self {
+        Self { in_channels, out_channels, kernel, stride, padding, dilation: 1, groups: 1, bias: true }
     }
     /// The same without bias.
     pub fn no_bias(mut self) -> Self {
@@ -80,35 +65,12 @@ pub struct Conv2d {
 impl Conv2d {
     /// Builds the conv from `vb` (Kaiming-normal weight and zero bias as initial values).
     pub fn new(cfg: Conv2dConfig, vb: VarBuilder) -> Result<Self> {
-        if cfg.groups == 0
-            || cfg.in_channels % cfg.groups != 0
-            || cfg.out_channels % cfg.groups != 0
-            || cfg.kernel == 0
-            || cfg.stride == 0
-        {
+        if cfg.groups == 0 || cfg.in_channels % cfg.groups != 0 || cfg.out_channels % cfg.groups != 0 || cfg.kernel == 0 || cfg.stride == 0 {
             return Err(config_err("Conv2dConfig", format!("{cfg:?}")));
         }
-        let weight = vb.get_with_hints(
-            (
-                cfg.out_channels,
-                cfg.in_channels / cfg.groups,
-                cfg.kernel,
-                cfg.kernel,
-            ),
-            "weight",
-            candle_nn::init::DEFAULT_KAIMING_NORMAL,
-        )?;
-        let bias = if cfg.bias {
-            Some(vb.get_with_hints(cfg.out_channels, "bias", Init::Const(0.0))?)
-        } else {
-            None
-        };
-        Ok(Self {
-            weight,
-            bias,
-            cfg,
-            frozen: false,
-        })
+        let weight = vb.get_with_hints((cfg.out_channels, cfg.in_channels / cfg.groups, cfg.kernel, cfg.kernel), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        let bias = if cfg.bias { Some(vb.get_with_hints(cfg.out_channels, "bias", Init::Const(0.0))?) } else { None };
+        Ok(Self { weight, bias, cfg, frozen: false })
     }
     /// Stops gradients to the weight and bias (frozen stages).
     pub fn set_frozen(&mut self, frozen: bool) {
@@ -126,26 +88,9 @@ impl Conv2d {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dims();
         if d.len() != 4 || d[1] != self.cfg.in_channels {
-            return Err(shape_err(
-                "Conv2d",
-                "x",
-                format!("(N, {}, H, W)", self.cfg.in_channels),
-                d,
-            ));
+            return Err(shape_err("Conv2d", "x", format!("(N, {}, H, W)", self.cfg.in_channels), d));
         }
-        let (w, b) = if self.frozen {
-            (self.weight.detach(), self.bias.as_ref().map(|b| b.detach()))
-        } else {
-            (self.weight.clone(), self.bias.clone())
-        };
-        crate::ops::conv2d(
-            x,
-            &w,
-            b.as_ref(),
-            self.cfg.stride,
-            self.cfg.padding,
-            self.cfg.dilation,
-            self.cfg.groups,
-        )
+        let (w, b) = if self.frozen { (self.weight.detach(), self.bias.as_ref().map(|b| b.detach())) } else { (self.weight.clone(), self.bias.clone()) };
+        crate::ops::conv2d(x, &w, b.as_ref(), self.cfg.stride, self.cfg.padding, self.cfg.dilation, self.cfg.groups)
     }
 }

@@ -22,11 +22,7 @@ fn corners<T: Float + WithDType>(x: T, y: T, h: usize, w: usize) -> [(Option<usi
     let gx = one - fx;
     let gy = one - fy;
     let inb = |cx: T, cy: T| -> Option<usize> {
-        if cx >= T::zero()
-            && cy >= T::zero()
-            && cx <= T::from_f64((w - 1) as f64)
-            && cy <= T::from_f64((h - 1) as f64)
-        {
+        if cx >= T::zero() && cy >= T::zero() && cx <= T::from_f64((w - 1) as f64) && cy <= T::from_f64((h - 1) as f64) {
             Some(cy.to_f64() as usize * w + cx.to_f64() as usize)
         } else {
             None
@@ -115,13 +111,7 @@ fn msda_fwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[
 
 /// Backward: gradients w.r.t. value, locations and weights, one task per (batch, head) (their
 /// value rows are disjoint, so no atomics).
-fn msda_bwd<T: WithDType + Float>(
-    d: &MsdaDims,
-    value: &[T],
-    loc: &[T],
-    attn: &[T],
-    gout: &[T],
-) -> (Vec<T>, Vec<T>, Vec<T>) {
+fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T], gout: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
     let (nh, hd, nl, np, nq, nk) = (d.nh, d.hd, d.nl(), d.np, d.nq, d.nk);
     let half = T::from_f64(0.5);
     // per (b, h): (grad value (nk x hd), grad loc (nq x nl x np x 2), grad attn (nq x nl x np))
@@ -187,10 +177,7 @@ fn msda_bwd<T: WithDType + Float>(
 }
 
 /// Runs `f` on the contiguous CPU data of `t` (copying only when `t` is strided).
-fn with_data<T: WithDType, R>(
-    t: &Tensor,
-    f: impl FnOnce(&[T]) -> candle_core::Result<R>,
-) -> candle_core::Result<R> {
+fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> candle_core::Result<R>) -> candle_core::Result<R> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     match &*st {
@@ -199,11 +186,7 @@ fn with_data<T: WithDType, R>(
     }
 }
 
-fn slice<'a, T: WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [T]> {
+fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
     let v = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
@@ -218,69 +201,22 @@ impl CustomOp3 for MsdaOp {
         "bevcon-msda"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = &self.0;
         let shape = Shape::from((d.bs, d.nq, d.nh * d.hd));
         match s1.dtype() {
-            DType::F32 => Ok((
-                CpuStorage::F32(msda_fwd::<f32>(
-                    d,
-                    slice(s1, l1, "value")?,
-                    slice(s2, l2, "loc")?,
-                    slice(s3, l3, "attn")?,
-                )),
-                shape,
-            )),
-            DType::F64 => Ok((
-                CpuStorage::F64(msda_fwd::<f64>(
-                    d,
-                    slice(s1, l1, "value")?,
-                    slice(s2, l2, "loc")?,
-                    slice(s3, l3, "attn")?,
-                )),
-                shape,
-            )),
+            DType::F32 => Ok((CpuStorage::F32(msda_fwd::<f32>(d, slice(s1, l1, "value")?, slice(s2, l2, "loc")?, slice(s3, l3, "attn")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(msda_fwd::<f64>(d, slice(s1, l1, "value")?, slice(s2, l2, "loc")?, slice(s3, l3, "attn")?)), shape)),
             dt => candle_core::bail!("msda cpu kernel: unsupported dtype {dt:?}"),
         }
     }
 
-    fn bwd(
-        &self,
-        value: &Tensor,
-        loc: &Tensor,
-        attn: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(&self, value: &Tensor, loc: &Tensor, attn: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = &self.0;
-        fn run<T: WithDType + Float>(
-            d: &MsdaDims,
-            v: &Tensor,
-            l: &Tensor,
-            a: &Tensor,
-            g: &Tensor,
-        ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-            let (a1, a2, a3) = with_data::<T, _>(v, |vv| {
-                with_data::<T, _>(l, |lv| {
-                    with_data::<T, _>(a, |av| {
-                        with_data::<T, _>(g, |gv| Ok(msda_bwd(d, vv, lv, av, gv)))
-                    })
-                })
-            })?;
+        fn run<T: WithDType + Float>(d: &MsdaDims, v: &Tensor, l: &Tensor, a: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+            let (a1, a2, a3) = with_data::<T, _>(v, |vv| with_data::<T, _>(l, |lv| with_data::<T, _>(a, |av| with_data::<T, _>(g, |gv| Ok(msda_bwd(d, vv, lv, av, gv))))))?;
             let dev = v.device();
-            Ok((
-                Some(Tensor::from_vec(a1, v.shape(), dev)?),
-                Some(Tensor::from_vec(a2, l.shape(), dev)?),
-                Some(Tensor::from_vec(a3, a.shape(), dev)?),
-            ))
+            Ok((Some(Tensor::from_vec(a1, v.shape(), dev)?), Some(Tensor::from_vec(a2, l.shape(), dev)?), Some(Tensor::from_vec(a3, a.shape(), dev)?)))
         }
         match value.dtype() {
             DType::F32 => run::<f32>(d, value, loc, attn, grad),
@@ -292,12 +228,7 @@ impl CustomOp3 for MsdaOp {
 
 /// Fused CPU deformable attention (same contract as [`crate::deform_attn::ms_deform_attn`];
 /// shapes must already be checked). f32 / f64 on the CPU device only.
-pub(crate) fn msda_cpu(
-    value: &Tensor,
-    spatial_shapes: &[(usize, usize)],
-    loc: &Tensor,
-    attn: &Tensor,
-) -> Result<Tensor> {
+pub(crate) fn msda_cpu(value: &Tensor, spatial_shapes: &[(usize, usize)], loc: &Tensor, attn: &Tensor) -> Result<Tensor> {
     let (bs, nk, nh, hd) = value.dims4()?;
     let ld = loc.dims();
     let mut starts = Vec::with_capacity(spatial_shapes.len());
@@ -306,22 +237,9 @@ pub(crate) fn msda_cpu(
         starts.push(s);
         s += h * w;
     }
-    let d = MsdaDims {
-        bs,
-        nk,
-        nh,
-        hd,
-        nq: ld[1],
-        np: ld[4],
-        shapes: spatial_shapes.to_vec(),
-        starts,
-    };
+    let d = MsdaDims { bs, nk, nh, hd, nq: ld[1], np: ld[4], shapes: spatial_shapes.to_vec(), starts };
     let dt = value.dtype();
-    Ok(value.contiguous()?.apply_op3(
-        &loc.to_dtype(dt)?.contiguous()?,
-        &attn.to_dtype(dt)?.contiguous()?,
-        MsdaOp(d),
-    )?)
+    Ok(value.contiguous()?.apply_op3(&loc.to_dtype(dt)?.contiguous()?, &attn.to_dtype(dt)?.contiguous()?, MsdaOp(d))?)
 }
 
 /// Host geometry of one RoI for the fused RoI Align kernel: sample (bin i, j; sample iy, ix) sits
@@ -380,16 +298,7 @@ fn roi_taps(g: &RoiGeom, ph: usize, pw: usize, h: usize, w: usize) -> Taps {
                     }
                     let (ly, lx) = (y - yl as f64, x - xl as f64);
                     let (hy, hx) = (1.0 - ly, 1.0 - lx);
-                    taps.push((
-                        i * pw + j,
-                        [yl * w + xl, yl * w + xh, yh * w + xl, yh * w + xh],
-                        [
-                            hy * hx / count,
-                            hy * lx / count,
-                            ly * hx / count,
-                            ly * lx / count,
-                        ],
-                    ));
+                    taps.push((i * pw + j, [yl * w + xl, yl * w + xh, yh * w + xl, yh * w + xh], [hy * hx / count, hy * lx / count, ly * hx / count, ly * lx / count]));
                 }
             }
         }
@@ -411,21 +320,19 @@ impl RoiOp {
         let bins = self.out.0 * self.out.1;
         let r = self.taps.len();
         let mut out = vec![T::zero(); c * r * bins];
-        out.par_chunks_mut(r * bins)
-            .enumerate()
-            .for_each(|(ch, o)| {
-                for (ri, taps) in self.taps.iter().enumerate() {
-                    let plane = &x[(self.batch[ri] * c + ch) * h * w..][..h * w];
-                    let ob = &mut o[ri * bins..(ri + 1) * bins];
-                    for (bin, idx, wt) in taps {
-                        let mut acc = T::zero();
-                        for k in 0..4 {
-                            acc += T::from_f64(wt[k]) * plane[idx[k]];
-                        }
-                        ob[*bin] += acc;
+        out.par_chunks_mut(r * bins).enumerate().for_each(|(ch, o)| {
+            for (ri, taps) in self.taps.iter().enumerate() {
+                let plane = &x[(self.batch[ri] * c + ch) * h * w..][..h * w];
+                let ob = &mut o[ri * bins..(ri + 1) * bins];
+                for (bin, idx, wt) in taps {
+                    let mut acc = T::zero();
+                    for k in 0..4 {
+                        acc += T::from_f64(wt[k]) * plane[idx[k]];
                     }
+                    ob[*bin] += acc;
                 }
-            });
+            }
+        });
         out
     }
 
@@ -434,20 +341,18 @@ impl RoiOp {
         let (n, c, h, w) = self.dims;
         let bins = self.out.0 * self.out.1;
         let mut gx = vec![T::zero(); c * n * h * w];
-        gx.par_chunks_mut(n * h * w)
-            .enumerate()
-            .for_each(|(ch, gc)| {
-                for (ri, taps) in self.taps.iter().enumerate() {
-                    let plane = &mut gc[self.batch[ri] * h * w..][..h * w];
-                    let gb = &g[(ri * c + ch) * bins..][..bins];
-                    for (bin, idx, wt) in taps {
-                        let gv = gb[*bin];
-                        for k in 0..4 {
-                            plane[idx[k]] += T::from_f64(wt[k]) * gv;
-                        }
+        gx.par_chunks_mut(n * h * w).enumerate().for_each(|(ch, gc)| {
+            for (ri, taps) in self.taps.iter().enumerate() {
+                let plane = &mut gc[self.batch[ri] * h * w..][..h * w];
+                let gb = &g[(ri * c + ch) * bins..][..bins];
+                for (bin, idx, wt) in taps {
+                    let gv = gb[*bin];
+                    for k in 0..4 {
+                        plane[idx[k]] += T::from_f64(wt[k]) * gv;
                     }
                 }
-            });
+            }
+        });
         gx
     }
 }
@@ -461,38 +366,19 @@ impl candle_core::CustomOp1 for RoiOp {
         let (_, c, _, _) = self.dims;
         let shape = Shape::from((c, self.taps.len(), self.out.0, self.out.1));
         match s.dtype() {
-            DType::F32 => Ok((
-                CpuStorage::F32(self.fwd::<f32>(slice(s, l, "input")?)),
-                shape,
-            )),
-            DType::F64 => Ok((
-                CpuStorage::F64(self.fwd::<f64>(slice(s, l, "input")?)),
-                shape,
-            )),
+            DType::F32 => Ok((CpuStorage::F32(self.fwd::<f32>(slice(s, l, "input")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(self.fwd::<f64>(slice(s, l, "input")?)), shape)),
             dt => candle_core::bail!("roi align cpu kernel: unsupported dtype {dt:?}"),
         }
     }
 
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let (n, c, h, w) = self.dims;
         // grad is (C, R, ph, pw) like the op output; the kernel reads (R, C, ph, pw).
         let g = grad.transpose(0, 1)?.flatten_all()?;
         let gx = match arg.dtype() {
-            DType::F32 => Tensor::from_vec(
-                self.bwd::<f32>(&g.to_vec1::<f32>()?),
-                (c, n, h, w),
-                arg.device(),
-            )?,
-            DType::F64 => Tensor::from_vec(
-                self.bwd::<f64>(&g.to_vec1::<f64>()?),
-                (c, n, h, w),
-                arg.device(),
-            )?,
+            DType::F32 => Tensor::from_vec(self.bwd::<f32>(&g.to_vec1::<f32>()?), (c, n, h, w), arg.device())?,
+            DType::F64 => Tensor::from_vec(self.bwd::<f64>(&g.to_vec1::<f64>()?), (c, n, h, w), arg.device())?,
             dt => candle_core::bail!("roi align cpu kernel: unsupported dtype {dt:?}"),
         };
         Ok(Some(gx.transpose(0, 1)?.contiguous()?))
@@ -501,23 +387,11 @@ impl candle_core::CustomOp1 for RoiOp {
 
 /// Fused CPU RoI Align (axis-aligned or rotated, by `geoms`): `input` (N, C, H, W) ->
 /// (R, C, ph, pw), gradient to `input` only (as torchvision / mmcv).
-pub(crate) fn roi_align_cpu(
-    input: &Tensor,
-    geoms: &[RoiGeom],
-    out: (usize, usize),
-) -> Result<Tensor> {
+pub(crate) fn roi_align_cpu(input: &Tensor, geoms: &[RoiGeom], out: (usize, usize)) -> Result<Tensor> {
     let dims = input.dims4()?;
-    let taps: Vec<Taps> = geoms
-        .par_iter()
-        .map(|g| roi_taps(g, out.0, out.1, dims.2, dims.3))
-        .collect();
+    let taps: Vec<Taps> = geoms.par_iter().map(|g| roi_taps(g, out.0, out.1, dims.2, dims.3)).collect();
     let batch = geoms.iter().map(|g| g.batch).collect();
-    let op = RoiOp {
-        taps,
-        batch,
-        dims,
-        out,
-    };
+    let op = RoiOp { taps, batch, dims, out };
     Ok(input.contiguous()?.apply_op1(op)?.transpose(0, 1)?)
 }
 
@@ -551,21 +425,11 @@ impl GridSampleOp {
         let (_, _, h, w) = self.dims;
         let (sx, sy) = self.scale();
         let (ox, oy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
-        let (sx, sy, ox, oy) = (
-            T::from_f64(sx),
-            T::from_f64(sy),
-            T::from_f64(ox),
-            T::from_f64(oy),
-        );
+        let (sx, sy, ox, oy) = (T::from_f64(sx), T::from_f64(sy), T::from_f64(ox), T::from_f64(oy));
         grid.par_chunks(2)
             .map(|g| {
                 let c = corners(g[0] * sx + ox, g[1] * sy + oy, h, w);
-                let mut t = GsTap {
-                    idx: [0; 4],
-                    w: [T::zero(); 4],
-                    dwx: [T::zero(); 4],
-                    dwy: [T::zero(); 4],
-                };
+                let mut t = GsTap { idx: [0; 4], w: [T::zero(); 4], dwx: [T::zero(); 4], dwy: [T::zero(); 4] };
                 for (k, (pix, wt, dx, dy)) in c.into_iter().enumerate() {
                     if let Some(pix) = pix {
                         t.idx[k] = pix;
@@ -589,10 +453,7 @@ impl GridSampleOp {
             let b = nc / c;
             let plane = &x[nc * h * w..(nc + 1) * h * w];
             for (oo, t) in o.iter_mut().zip(&taps[b * p..(b + 1) * p]) {
-                *oo = t.w[0] * plane[t.idx[0]]
-                    + t.w[1] * plane[t.idx[1]]
-                    + t.w[2] * plane[t.idx[2]]
-                    + t.w[3] * plane[t.idx[3]];
+                *oo = t.w[0] * plane[t.idx[0]] + t.w[1] * plane[t.idx[1]] + t.w[2] * plane[t.idx[2]] + t.w[3] * plane[t.idx[3]];
             }
         });
         out
@@ -613,11 +474,7 @@ impl GridSampleOp {
         // With fewer images than threads, tasks are (image, channel block) pairs whose grid
         // gradients are summed afterwards.
         let threads = rayon::current_num_threads().max(1);
-        let blocks = if n >= threads {
-            1
-        } else {
-            threads.div_ceil(n).min(c)
-        };
+        let blocks = if n >= threads { 1 } else { threads.div_ceil(n).min(c) };
         let cb = c.div_ceil(blocks);
         let parts: Vec<(usize, Vec<T>)> = gx
             .par_chunks_mut(cb * hw)
@@ -640,22 +497,9 @@ impl GridSampleOp {
                     for pi in 0..p {
                         let t = &ta[pi];
                         let gv = go[pi];
-                        let v = [
-                            plane[t.idx[0]],
-                            plane[t.idx[1]],
-                            plane[t.idx[2]],
-                            plane[t.idx[3]],
-                        ];
-                        ac[2 * pi] += gv
-                            * (t.dwx[0] * v[0]
-                                + t.dwx[1] * v[1]
-                                + t.dwx[2] * v[2]
-                                + t.dwx[3] * v[3]);
-                        ac[2 * pi + 1] += gv
-                            * (t.dwy[0] * v[0]
-                                + t.dwy[1] * v[1]
-                                + t.dwy[2] * v[2]
-                                + t.dwy[3] * v[3]);
+                        let v = [plane[t.idx[0]], plane[t.idx[1]], plane[t.idx[2]], plane[t.idx[3]]];
+                        ac[2 * pi] += gv * (t.dwx[0] * v[0] + t.dwx[1] * v[1] + t.dwx[2] * v[2] + t.dwx[3] * v[3]);
+                        ac[2 * pi + 1] += gv * (t.dwy[0] * v[0] + t.dwy[1] * v[1] + t.dwy[2] * v[2] + t.dwy[3] * v[3]);
                         for kk in 0..4 {
                             gp[t.idx[kk]] += t.w[kk] * gv;
                         }
@@ -682,50 +526,20 @@ impl candle_core::CustomOp2 for GridSampleOp {
         "bevcon-grid-sample"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (n, c, _, _) = self.dims;
         let shape = Shape::from((n, c, self.points));
         match s1.dtype() {
-            DType::F32 => Ok((
-                CpuStorage::F32(self.fwd::<f32>(slice(s1, l1, "input")?, slice(s2, l2, "grid")?)),
-                shape,
-            )),
-            DType::F64 => Ok((
-                CpuStorage::F64(self.fwd::<f64>(slice(s1, l1, "input")?, slice(s2, l2, "grid")?)),
-                shape,
-            )),
+            DType::F32 => Ok((CpuStorage::F32(self.fwd::<f32>(slice(s1, l1, "input")?, slice(s2, l2, "grid")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(self.fwd::<f64>(slice(s1, l1, "input")?, slice(s2, l2, "grid")?)), shape)),
             dt => candle_core::bail!("grid_sample cpu kernel: unsupported dtype {dt:?}"),
         }
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        grid: &Tensor,
-        _res: &Tensor,
-        g: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        fn run<T: WithDType + Float>(
-            op: &GridSampleOp,
-            x: &Tensor,
-            grid: &Tensor,
-            g: &Tensor,
-        ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-            let (a, b) = op.bwd::<T>(
-                &x.flatten_all()?.to_vec1()?,
-                &grid.flatten_all()?.to_vec1()?,
-                &g.flatten_all()?.to_vec1()?,
-            );
-            Ok((
-                Some(Tensor::from_vec(a, x.shape(), x.device())?),
-                Some(Tensor::from_vec(b, grid.shape(), grid.device())?),
-            ))
+    fn bwd(&self, x: &Tensor, grid: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        fn run<T: WithDType + Float>(op: &GridSampleOp, x: &Tensor, grid: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+            let (a, b) = op.bwd::<T>(&x.flatten_all()?.to_vec1()?, &grid.flatten_all()?.to_vec1()?, &g.flatten_all()?.to_vec1()?);
+            Ok((Some(Tensor::from_vec(a, x.shape(), x.device())?), Some(Tensor::from_vec(b, grid.shape(), grid.device())?)))
         }
         match x.dtype() {
             DType::F32 => run::<f32>(self, x, grid, g),
@@ -737,24 +551,10 @@ impl candle_core::CustomOp2 for GridSampleOp {
 
 /// Fused CPU `grid_sample` (bilinear, zero padding): `input` (N, C, H, W), `grid` (N, Ho, Wo, 2)
 /// -> (N, C, Ho, Wo); shapes already checked by the caller.
-pub(crate) fn grid_sample_cpu(
-    input: &Tensor,
-    grid: &Tensor,
-    align_corners: bool,
-) -> Result<Tensor> {
+pub(crate) fn grid_sample_cpu(input: &Tensor, grid: &Tensor, align_corners: bool) -> Result<Tensor> {
     let dims = input.dims4()?;
     let (n, ho, wo, _) = grid.dims4()?;
-    let op = GridSampleOp {
-        dims,
-        points: ho * wo,
-        align_corners,
-    };
-    let g = grid
-        .to_dtype(input.dtype())?
-        .reshape((n, ho * wo, 2))?
-        .contiguous()?;
-    Ok(input
-        .contiguous()?
-        .apply_op2(&g, op)?
-        .reshape((n, dims.1, ho, wo))?)
+    let op = GridSampleOp { dims, points: ho * wo, align_corners };
+    let g = grid.to_dtype(input.dtype())?.reshape((n, ho * wo, 2))?.contiguous()?;
+    Ok(input.contiguous()?.apply_op2(&g, op)?.reshape((n, dims.1, ho, wo))?)
 }

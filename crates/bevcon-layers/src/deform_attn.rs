@@ -20,37 +20,16 @@ use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 /// Output: (bs, num_queries, num_heads * head_dim). Differentiable in `value`, the locations and
 /// the weights. On the CPU (f32 / f64) this runs the fused kernel of [`crate::cpu_kernels`]; on
 /// other devices the composed [`ms_deform_attn_composed`] (the tests check both agree).
-pub fn ms_deform_attn(
-    value: &Tensor,
-    spatial_shapes: &[(usize, usize)],
-    sampling_locations: &Tensor,
-    attention_weights: &Tensor,
-) -> Result<Tensor> {
+pub fn ms_deform_attn(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor) -> Result<Tensor> {
     check(value, spatial_shapes, sampling_locations, attention_weights)?;
     if value.device().is_cpu() && matches!(value.dtype(), DType::F32 | DType::F64) {
-        return crate::cpu_kernels::msda_cpu(
-            value,
-            spatial_shapes,
-            sampling_locations,
-            attention_weights,
-        );
+        return crate::cpu_kernels::msda_cpu(value, spatial_shapes, sampling_locations, attention_weights);
     }
-    ms_deform_attn_composed(
-        value,
-        spatial_shapes,
-        sampling_locations,
-        attention_weights,
-        DEFAULT_CHUNK,
-    )
+    ms_deform_attn_composed(value, spatial_shapes, sampling_locations, attention_weights, DEFAULT_CHUNK)
 }
 
 /// Checks the shapes of a deformable-attention call; returns (bs, nk, nh, hd, nq, np).
-fn check(
-    value: &Tensor,
-    spatial_shapes: &[(usize, usize)],
-    sampling_locations: &Tensor,
-    attention_weights: &Tensor,
-) -> Result<(usize, usize, usize, usize, usize, usize)> {
+fn check(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor) -> Result<(usize, usize, usize, usize, usize, usize)> {
     const OP: &str = "ms_deform_attn";
     let vd = check_rank(OP, "value", value, 4, "(bs, num_keys, num_heads, head_dim)")?;
     let (bs, nk, nh, hd) = (vd[0], vd[1], vd[2], vd[3]);
@@ -59,61 +38,29 @@ fn check(
     }
     let keys: usize = spatial_shapes.iter().map(|(h, w)| h * w).sum();
     if keys != nk {
-        return Err(shape_err(
-            OP,
-            "value",
-            format!("({bs}, {keys} = sum h*w of spatial_shapes, heads, dim)"),
-            vd,
-        ));
+        return Err(shape_err(OP, "value", format!("({bs}, {keys} = sum h*w of spatial_shapes, heads, dim)"), vd));
     }
     let nl = spatial_shapes.len();
-    let ld = check_rank(
-        OP,
-        "sampling_locations",
-        sampling_locations,
-        6,
-        "(bs, num_queries, num_heads, num_levels, num_points, 2)",
-    )?;
+    let ld = check_rank(OP, "sampling_locations", sampling_locations, 6, "(bs, num_queries, num_heads, num_levels, num_points, 2)")?;
     if ld[0] != bs || ld[2] != nh || ld[3] != nl || ld[5] != 2 {
-        return Err(shape_err(
-            OP,
-            "sampling_locations",
-            format!("({bs}, num_queries, {nh}, {nl}, num_points, 2)"),
-            ld,
-        ));
+        return Err(shape_err(OP, "sampling_locations", format!("({bs}, num_queries, {nh}, {nl}, num_points, 2)"), ld));
     }
     let (nq, np) = (ld[1], ld[4]);
     let ad = attention_weights.dims();
     if ad != [bs, nq, nh, nl, np] {
-        return Err(shape_err(
-            OP,
-            "attention_weights",
-            format!("({bs}, {nq}, {nh}, {nl}, {np})"),
-            ad,
-        ));
+        return Err(shape_err(OP, "attention_weights", format!("({bs}, {nq}, {nh}, {nl}, {np})"), ad));
     }
     Ok((bs, nk, nh, hd, nq, np))
 }
 
 /// [`ms_deform_attn`] composed from candle ops (any device), gathering `chunk` points per step.
-pub fn ms_deform_attn_composed(
-    value: &Tensor,
-    spatial_shapes: &[(usize, usize)],
-    sampling_locations: &Tensor,
-    attention_weights: &Tensor,
-    chunk: usize,
-) -> Result<Tensor> {
+pub fn ms_deform_attn_composed(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor, chunk: usize) -> Result<Tensor> {
     const OP: &str = "ms_deform_attn";
-    let (bs, nk, nh, hd, nq, np) =
-        check(value, spatial_shapes, sampling_locations, attention_weights)?;
+    let (bs, nk, nh, hd, nq, np) = check(value, spatial_shapes, sampling_locations, attention_weights)?;
     let dev = value.device();
     let table = value.reshape((bs * nk * nh, hd))?;
     let rows = bs * nk * nh;
-    let idx_dt = if rows < (1 << 24) && value.dtype() == DType::F32 {
-        DType::F32
-    } else {
-        DType::F64
-    };
+    let idx_dt = if rows < (1 << 24) && value.dtype() == DType::F32 { DType::F32 } else { DType::F64 };
     let mut out: Option<Tensor> = None;
     let mut start = 0usize;
     for (l, &(h, w)) in spatial_shapes.iter().enumerate() {
@@ -126,24 +73,8 @@ pub fn ms_deform_attn_composed(
         let hh: Vec<f64> = (0..nh).map(|i| i as f64).collect();
         let bb = Tensor::from_vec(bb, (bs, 1, 1, 1), dev)?.to_dtype(idx_dt)?;
         let hh = Tensor::from_vec(hh, (1, 1, nh, 1), dev)?.to_dtype(idx_dt)?;
-        let base = bb
-            .broadcast_add(&hh)?
-            .broadcast_as((bs, nq, nh, np))?
-            .flatten_all()?;
-        let s = gather_bilinear(
-            &table,
-            &x,
-            &y,
-            &base,
-            MapGeom {
-                h,
-                w,
-                row_stride: nh,
-            },
-            OutOfBounds::Zeros,
-            Some(&aw),
-            chunk,
-        )?;
+        let base = bb.broadcast_add(&hh)?.broadcast_as((bs, nq, nh, np))?.flatten_all()?;
+        let s = gather_bilinear(&table, &x, &y, &base, MapGeom { h, w, row_stride: nh }, OutOfBounds::Zeros, Some(&aw), chunk)?;
         let s = s.reshape((bs, nq, nh, np, hd))?.sum(3)?;
         out = Some(match out {
             None => s,

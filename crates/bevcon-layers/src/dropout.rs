@@ -59,17 +59,8 @@ pub struct DropoutScope {
 /// Opens a seeded dropout scope for `(seed, step)` on the calling thread; its call counter
 /// starts at 0.
 pub fn seeded_dropout(seed: u64, step: u64) -> DropoutScope {
-    let prev = STREAM.with(|s| {
-        s.borrow_mut().replace(Stream {
-            seed,
-            step,
-            calls: 0,
-        })
-    });
-    DropoutScope {
-        prev,
-        _thread: PhantomData,
-    }
+    let prev = STREAM.with(|s| s.borrow_mut().replace(Stream { seed, step, calls: 0 }));
+    DropoutScope { prev, _thread: PhantomData }
 }
 
 impl Drop for DropoutScope {
@@ -99,10 +90,7 @@ pub fn mask_stream(seed: u64, step: u64, call: u64) -> ChaCha8Rng {
 /// mask from the thread's [`DropoutScope`] when one is open. `p = 0` returns `x`.
 pub fn dropout(x: &Tensor, p: f64) -> Result<Tensor> {
     if !(0.0..1.0).contains(&p) {
-        return Err(LayerError::Config {
-            what: "dropout",
-            reason: format!("probability must be in [0, 1), got {p}"),
-        });
+        return Err(LayerError::Config { what: "dropout", reason: format!("probability must be in [0, 1), got {p}") });
     }
     if p == 0.0 {
         return Ok(x.clone());
@@ -118,14 +106,9 @@ pub fn dropout(x: &Tensor, p: f64) -> Result<Tensor> {
         return Ok(candle_nn::ops::dropout(x, p as f32)?);
     };
     let mut rng = mask_stream(seed, step, call);
-    let uniform = rand::distr::Uniform::new(0f32, 1f32).map_err(|e| LayerError::Config {
-        what: "dropout",
-        reason: e.to_string(),
-    })?;
+    let uniform = rand::distr::Uniform::new(0f32, 1f32).map_err(|e| LayerError::Config { what: "dropout", reason: e.to_string() })?;
     let pf = p as f32;
-    let keep: Vec<u8> = (0..x.elem_count())
-        .map(|_| u8::from(rng.sample(uniform) >= pf))
-        .collect();
+    let keep: Vec<u8> = (0..x.elem_count()).map(|_| u8::from(rng.sample(uniform) >= pf)).collect();
     let mask = Tensor::from_vec(keep, x.shape(), x.device())?.to_dtype(x.dtype())?;
     let mask = (mask * (1.0 / (1.0 - p)))?;
     Ok(x.mul(&mask)?)
@@ -142,9 +125,7 @@ mod tests {
 
     fn run(seed: u64, step: u64, calls: usize, n: usize) -> Vec<Vec<f32>> {
         let _s = seeded_dropout(seed, step);
-        (0..calls)
-            .map(|_| dropout(&ones(n), 0.3).unwrap().to_vec1::<f32>().unwrap())
-            .collect()
+        (0..calls).map(|_| dropout(&ones(n), 0.3).unwrap().to_vec1::<f32>().unwrap()).collect()
     }
 
     #[test]
@@ -162,10 +143,7 @@ mod tests {
         let n = 100_000;
         let y = run(3, 0, 1, n).remove(0);
         let scale = (1.0 / (1.0 - 0.3f64)) as f32;
-        assert!(
-            y.iter().all(|&v| v == 0.0 || v == scale),
-            "kept values are scaled by 1 / (1 - p)"
-        );
+        assert!(y.iter().all(|&v| v == 0.0 || v == scale), "kept values are scaled by 1 / (1 - p)");
         let dropped = y.iter().filter(|&&v| v == 0.0).count() as f64 / n as f64;
         assert!((dropped - 0.3).abs() < 0.01, "dropped fraction {dropped}");
         let mut r = mask_stream(3, 0, 0);

@@ -58,28 +58,12 @@ pub enum LayerError {
 pub type Result<T> = std::result::Result<T, LayerError>;
 
 /// Builds a [`LayerError::Shape`] error.
-pub(crate) fn shape_err(
-    op: &'static str,
-    arg: &'static str,
-    expected: impl Into<String>,
-    got: &[usize],
-) -> LayerError {
-    LayerError::Shape {
-        op,
-        arg,
-        expected: expected.into(),
-        got: got.to_vec(),
-    }
+pub(crate) fn shape_err(op: &'static str, arg: &'static str, expected: impl Into<String>, got: &[usize]) -> LayerError {
+    LayerError::Shape { op, arg, expected: expected.into(), got: got.to_vec() }
 }
 
 /// Checks that `t` has rank `rank`; returns its dims.
-pub(crate) fn check_rank<'a>(
-    op: &'static str,
-    arg: &'static str,
-    t: &'a candle_core::Tensor,
-    rank: usize,
-    expected: &str,
-) -> Result<&'a [usize]> {
+pub(crate) fn check_rank<'a>(op: &'static str, arg: &'static str, t: &'a candle_core::Tensor, rank: usize, expected: &str) -> Result<&'a [usize]> {
     let d = t.dims();
     if d.len() != rank {
         return Err(shape_err(op, arg, expected, d));
@@ -89,8 +73,5 @@ pub(crate) fn check_rank<'a>(
 
 /// Builds a [`LayerError::Config`] error.
 pub(crate) fn config_err(what: &'static str, reason: impl Into<String>) -> LayerError {
-    LayerError::Config {
-        what,
-        reason: reason.into(),
-    }
+    LayerError::Config { what, reason: reason.into() }
 }

@@ -74,32 +74,14 @@ impl Fpn {
     /// Builds the FPN from `vb`.
     pub fn new(cfg: &FpnConfig, vb: VarBuilder) -> Result<Self> {
         let n = cfg.in_channels.len();
-        let end = if cfg.end_level < 0 {
-            n
-        } else {
-            cfg.end_level as usize
-        };
-        if end > n
-            || cfg.start_level >= end
-            || (cfg.out_ids.is_none() && cfg.num_outs < end - cfg.start_level)
-        {
-            return Err(config_err(
-                "FpnConfig",
-                format!(
-                    "start {} end {} num_outs {} for {n} inputs",
-                    cfg.start_level, cfg.end_level, cfg.num_outs
-                ),
-            ));
+        let end = if cfg.end_level < 0 { n } else { cfg.end_level as usize };
+        if end > n || cfg.start_level >= end || (cfg.out_ids.is_none() && cfg.num_outs < end - cfg.start_level) {
+            return Err(config_err("FpnConfig", format!("start {} end {} num_outs {} for {n} inputs", cfg.start_level, cfg.end_level, cfg.num_outs)));
         }
         let used = end - cfg.start_level;
         if let Some(ids) = &cfg.out_ids {
-            if ids.iter().any(|&i| i >= used)
-                || (cfg.num_outs > used && cfg.add_extra_convs != ExtraConvs::None)
-            {
-                return Err(config_err(
-                    "FpnConfig.out_ids",
-                    "out_ids must index used levels and exclude extra convs",
-                ));
+            if ids.iter().any(|&i| i >= used) || (cfg.num_outs > used && cfg.add_extra_convs != ExtraConvs::None) {
+                return Err(config_err("FpnConfig.out_ids", "out_ids must index used levels and exclude extra convs"));
             }
         }
         let oc = cfg.out_channels;
@@ -107,20 +89,11 @@ impl Fpn {
         let mut fpn_convs = Vec::new();
         let mut k = 0usize;
         for i in cfg.start_level..end {
-            laterals.push(Conv2d::new(
-                Conv2dConfig::new(cfg.in_channels[i], oc, 1, 1, 0),
-                vb.pp(format!("lateral_convs.{}.conv", i - cfg.start_level)),
-            )?);
-            let want = cfg
-                .out_ids
-                .as_ref()
-                .is_none_or(|ids| ids.contains(&(i - cfg.start_level)));
+            laterals.push(Conv2d::new(Conv2dConfig::new(cfg.in_channels[i], oc, 1, 1, 0), vb.pp(format!("lateral_convs.{}.conv", i - cfg.start_level)))?);
+            let want = cfg.out_ids.as_ref().is_none_or(|ids| ids.contains(&(i - cfg.start_level)));
             if want {
                 // CustomFPN numbers its output convs densely.
-                fpn_convs.push(Some(Conv2d::new(
-                    Conv2dConfig::new(oc, oc, 3, 1, 1),
-                    vb.pp(format!("fpn_convs.{k}.conv")),
-                )?));
+                fpn_convs.push(Some(Conv2d::new(Conv2dConfig::new(oc, oc, 3, 1, 1), vb.pp(format!("fpn_convs.{k}.conv")))?));
                 k += 1;
             } else {
                 fpn_convs.push(None);
@@ -128,45 +101,23 @@ impl Fpn {
         }
         if cfg.add_extra_convs != ExtraConvs::None {
             for j in 0..cfg.num_outs.saturating_sub(used) {
-                let cin = if j == 0 && cfg.add_extra_convs == ExtraConvs::OnInput {
-                    cfg.in_channels[end - 1]
-                } else {
-                    oc
-                };
-                fpn_convs.push(Some(Conv2d::new(
-                    Conv2dConfig::new(cin, oc, 3, 2, 1),
-                    vb.pp(format!("fpn_convs.{}.conv", used + j)),
-                )?));
+                let cin = if j == 0 && cfg.add_extra_convs == ExtraConvs::OnInput { cfg.in_channels[end - 1] } else { oc };
+                fpn_convs.push(Some(Conv2d::new(Conv2dConfig::new(cin, oc, 3, 2, 1), vb.pp(format!("fpn_convs.{}.conv", used + j)))?));
             }
         }
-        Ok(Self {
-            laterals,
-            fpn_convs,
-            cfg: cfg.clone(),
-            end,
-        })
+        Ok(Self { laterals, fpn_convs, cfg: cfg.clone(), end })
     }
 
     /// `inputs`: the backbone levels, `inputs[i]` (N, `in_channels[i]`, H_i, W_i) with strides
     /// increasing. Returns `num_outs` levels of (N, out_channels, H, W) (or only `out_ids`).
     pub fn forward(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
         if inputs.len() != self.cfg.in_channels.len() {
-            return Err(shape_err(
-                "Fpn",
-                "inputs",
-                format!("{} levels", self.cfg.in_channels.len()),
-                &[inputs.len()],
-            ));
+            return Err(shape_err("Fpn", "inputs", format!("{} levels", self.cfg.in_channels.len()), &[inputs.len()]));
         }
         for (i, t) in inputs.iter().enumerate() {
             let d = t.dims();
             if d.len() != 4 || d[1] != self.cfg.in_channels[i] {
-                return Err(shape_err(
-                    "Fpn",
-                    "inputs[i]",
-                    format!("(N, {}, H, W) at level {i}", self.cfg.in_channels[i]),
-                    d,
-                ));
+                return Err(shape_err("Fpn", "inputs[i]", format!("(N, {}, H, W) at level {i}", self.cfg.in_channels[i]), d));
             }
         }
         let s = self.cfg.start_level;
@@ -188,11 +139,7 @@ impl Fpn {
             });
         }
         if self.cfg.num_outs > used {
-            let last_out = |o: &Vec<Option<Tensor>>| -> Result<Tensor> {
-                o.last()
-                    .and_then(|t| t.clone())
-                    .ok_or_else(|| config_err("Fpn", "extra level needs the last output"))
-            };
+            let last_out = |o: &Vec<Option<Tensor>>| -> Result<Tensor> { o.last().and_then(|t| t.clone()).ok_or_else(|| config_err("Fpn", "extra level needs the last output")) };
             match self.cfg.add_extra_convs {
                 ExtraConvs::None => {
                     for _ in used..self.cfg.num_outs {
@@ -206,19 +153,11 @@ impl Fpn {
                         ExtraConvs::OnLateral => lat[used - 1].clone(),
                         _ => last_out(&outs)?,
                     };
-                    let conv = |i: usize| {
-                        self.fpn_convs[i]
-                            .as_ref()
-                            .ok_or_else(|| config_err("Fpn", "missing extra conv"))
-                    };
+                    let conv = |i: usize| self.fpn_convs[i].as_ref().ok_or_else(|| config_err("Fpn", "missing extra conv"));
                     outs.push(Some(conv(used)?.forward(&src)?));
                     for i in used + 1..self.cfg.num_outs {
                         let prev = last_out(&outs)?;
-                        let prev = if self.cfg.relu_before_extra_convs {
-                            crate::ops::relu(&prev)?
-                        } else {
-                            prev
-                        };
+                        let prev = if self.cfg.relu_before_extra_convs { crate::ops::relu(&prev)? } else { prev };
                         outs.push(Some(conv(i)?.forward(&prev)?));
                     }
                 }
@@ -279,39 +218,20 @@ impl FpnLss {
     pub fn new(cfg: &FpnLssConfig, vb: VarBuilder) -> Result<Self> {
         let f = if cfg.extra_upsample > 0 { 2 } else { 1 };
         let mid = cfg.out_channels * f;
-        let c0 = Conv2d::new(
-            Conv2dConfig::new(cfg.in_channels, mid, 3, 1, 1).no_bias(),
-            vb.pp("conv.0"),
-        )?;
+        let c0 = Conv2d::new(Conv2dConfig::new(cfg.in_channels, mid, 3, 1, 1).no_bias(), vb.pp("conv.0"))?;
         let b1 = BatchNorm2d::new(mid, cfg.norm, vb.pp("conv.1"))?;
-        let c3 = Conv2d::new(
-            Conv2dConfig::new(mid, mid, 3, 1, 1).no_bias(),
-            vb.pp("conv.3"),
-        )?;
+        let c3 = Conv2d::new(Conv2dConfig::new(mid, mid, 3, 1, 1).no_bias(), vb.pp("conv.3"))?;
         let b4 = BatchNorm2d::new(mid, cfg.norm, vb.pp("conv.4"))?;
         let up2 = if cfg.extra_upsample > 0 {
             Some((
-                Conv2d::new(
-                    Conv2dConfig::new(mid, cfg.out_channels, 3, 1, 1).no_bias(),
-                    vb.pp("up2.1"),
-                )?,
+                Conv2d::new(Conv2dConfig::new(mid, cfg.out_channels, 3, 1, 1).no_bias(), vb.pp("up2.1"))?,
                 BatchNorm2d::new(cfg.out_channels, cfg.norm, vb.pp("up2.2"))?,
-                Conv2d::new(
-                    Conv2dConfig::new(cfg.out_channels, cfg.out_channels, 1, 1, 0),
-                    vb.pp("up2.4"),
-                )?,
+                Conv2d::new(Conv2dConfig::new(cfg.out_channels, cfg.out_channels, 1, 1, 0), vb.pp("up2.4"))?,
             ))
         } else {
             None
         };
-        Ok(Self {
-            c0,
-            b1,
-            c3,
-            b4,
-            up2,
-            cfg: cfg.clone(),
-        })
+        Ok(Self { c0, b1, c3, b4, up2, cfg: cfg.clone() })
     }
 
     /// `feats`: the BEV encoder stages; `feats[low]` (B, C_low, H, W) and `feats[high]`
@@ -320,37 +240,18 @@ impl FpnLss {
     pub fn forward_t(&self, feats: &[Tensor], train: bool) -> Result<Tensor> {
         let (li, hi) = self.cfg.input_feature_index;
         if li >= feats.len() || hi >= feats.len() {
-            return Err(shape_err(
-                "FpnLss",
-                "feats",
-                format!("> {} levels", li.max(hi)),
-                &[feats.len()],
-            ));
+            return Err(shape_err("FpnLss", "feats", format!("> {} levels", li.max(hi)), &[feats.len()]));
         }
         let (lo, hg) = (&feats[li], &feats[hi]);
         let ld = lo.dims();
         let hd = hg.dims();
-        if ld.len() != 4 || hd.len() != 4 || ld[1] + hd[1] != self.cfg.in_channels || ld[0] != hd[0]
-        {
-            return Err(shape_err(
-                "FpnLss",
-                "feats[low]",
-                format!(
-                    "(B, C_low, H, W) with C_low + C_high = {}",
-                    self.cfg.in_channels
-                ),
-                ld,
-            ));
+        if ld.len() != 4 || hd.len() != 4 || ld[1] + hd[1] != self.cfg.in_channels || ld[0] != hd[0] {
+            return Err(shape_err("FpnLss", "feats[low]", format!("(B, C_low, H, W) with C_low + C_high = {}", self.cfg.in_channels), ld));
         }
         let s = self.cfg.scale_factor;
         let up = upsample_bilinear(hg, hd[2] * s, hd[3] * s, true)?;
         if up.dims()[2] != ld[2] || up.dims()[3] != ld[3] {
-            return Err(shape_err(
-                "FpnLss",
-                "feats[high]",
-                format!("(B, C_high, {}/{s}, {}/{s})", ld[2], ld[3]),
-                hd,
-            ));
+            return Err(shape_err("FpnLss", "feats[high]", format!("(B, C_high, {}/{s}, {}/{s})", ld[2], ld[3]), hd));
         }
         let x = Tensor::cat(&[lo, &up], 1)?;
         let x = self.b1.forward_relu_t(&self.c0.forward(&x)?, None, train)?;

@@ -22,12 +22,7 @@ pub enum Reduction {
 
 /// mmdet's `weight_reduce_loss`: multiply by `weight` (broadcast), then reduce; with
 /// `avg_factor` and `Mean`, `sum / (avg_factor + f32::EPSILON)`.
-pub fn weight_reduce(
-    loss: &Tensor,
-    weight: Option<&Tensor>,
-    reduction: Reduction,
-    avg_factor: Option<f64>,
-) -> Result<Tensor> {
+pub fn weight_reduce(loss: &Tensor, weight: Option<&Tensor>, reduction: Reduction, avg_factor: Option<f64>) -> Result<Tensor> {
     let loss = match weight {
         Some(w) => loss.broadcast_mul(w)?,
         None => loss.clone(),
@@ -37,10 +32,7 @@ pub fn weight_reduce(
         (Reduction::Mean, None) => Ok(loss.mean_all()?),
         (Reduction::Sum, None) => Ok(loss.sum_all()?),
         (Reduction::Mean, Some(a)) => Ok((loss.sum_all()? / (a + f32::EPSILON as f64))?),
-        (Reduction::Sum, Some(_)) => Err(config_err(
-            "weight_reduce",
-            "avg_factor can not be used with reduction=\"sum\"",
-        )),
+        (Reduction::Sum, Some(_)) => Err(config_err("weight_reduce", "avg_factor can not be used with reduction=\"sum\"")),
     }
 }
 
@@ -68,21 +60,11 @@ fn one() -> f64 {
 impl FocalConfig {
     /// mmdet `FocalLoss` defaults: alpha 0.25, gamma 2, mean, weight 1.
     pub fn sigmoid_default() -> Self {
-        Self {
-            alpha: 0.25,
-            gamma: 2.0,
-            reduction: Reduction::Mean,
-            loss_weight: 1.0,
-        }
+        Self { alpha: 0.25, gamma: 2.0, reduction: Reduction::Mean, loss_weight: 1.0 }
     }
     /// mmdet `GaussianFocalLoss` defaults: alpha 2, gamma 4, mean, weight 1.
     pub fn gaussian_default() -> Self {
-        Self {
-            alpha: 2.0,
-            gamma: 4.0,
-            reduction: Reduction::Mean,
-            loss_weight: 1.0,
-        }
+        Self { alpha: 2.0, gamma: 4.0, reduction: Reduction::Mean, loss_weight: 1.0 }
     }
 }
 
@@ -105,12 +87,7 @@ fn pow_nonneg(x: &Tensor, p: f64) -> Result<Tensor> {
 /// `max(x, 0) - x t + log(1 + exp(-|x|))`. Any shape.
 pub fn bce_with_logits(x: &Tensor, t: &Tensor) -> Result<Tensor> {
     if x.dims() != t.dims() {
-        return Err(shape_err(
-            "bce_with_logits",
-            "target",
-            format!("{:?}", x.dims()),
-            t.dims(),
-        ));
+        return Err(shape_err("bce_with_logits", "target", format!("{:?}", x.dims()), t.dims()));
     }
     let sp = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
     Ok(((x.relu()? - x.mul(t)?)? + sp)?)
@@ -121,50 +98,28 @@ pub fn bce_with_logits(x: &Tensor, t: &Tensor) -> Result<Tensor> {
 /// `pred`: logits (N, C); `target`: (N, C) in [0, 1] (one-hot rows, all-zero for background; see
 /// [`one_hot`]); `weight`: broadcastable to (N, C) (e.g. (N, 1) per sample). Output: scalar (or
 /// (N, C) with `Reduction::None`), times `cfg.loss_weight`.
-pub fn sigmoid_focal_loss(
-    pred: &Tensor,
-    target: &Tensor,
-    weight: Option<&Tensor>,
-    cfg: &FocalConfig,
-    avg_factor: Option<f64>,
-) -> Result<Tensor> {
+pub fn sigmoid_focal_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>, cfg: &FocalConfig, avg_factor: Option<f64>) -> Result<Tensor> {
     if pred.rank() != 2 || target.dims() != pred.dims() {
-        return Err(shape_err(
-            "sigmoid_focal_loss",
-            "pred/target",
-            "(N, C) both",
-            pred.dims(),
-        ));
+        return Err(shape_err("sigmoid_focal_loss", "pred/target", "(N, C) both", pred.dims()));
     }
     let p = candle_nn::ops::sigmoid(pred)?;
     let one_m_t = target.affine(-1.0, 1.0)?;
     let pt = p.affine(-1.0, 1.0)?.mul(target)?.add(&p.mul(&one_m_t)?)?;
-    let fw = target
-        .affine(cfg.alpha, 0.0)?
-        .add(&one_m_t.affine(1.0 - cfg.alpha, 0.0)?)?
-        .mul(&pow_nonneg(&pt, cfg.gamma)?)?;
+    let fw = target.affine(cfg.alpha, 0.0)?.add(&one_m_t.affine(1.0 - cfg.alpha, 0.0)?)?.mul(&pow_nonneg(&pt, cfg.gamma)?)?;
     let loss = bce_with_logits(pred, target)?.mul(&fw)?;
     Ok((weight_reduce(&loss, weight, cfg.reduction, avg_factor)? * cfg.loss_weight)?)
 }
 
 /// One-hot targets (N, num_classes) from labels in `0..=num_classes` (`num_classes` =
 /// background, an all-zero row), in `dtype`.
-pub fn one_hot(
-    labels: &[u32],
-    num_classes: usize,
-    dtype: candle_core::DType,
-    dev: &candle_core::Device,
-) -> Result<Tensor> {
+pub fn one_hot(labels: &[u32], num_classes: usize, dtype: candle_core::DType, dev: &candle_core::Device) -> Result<Tensor> {
     let mut v = vec![0f32; labels.len() * num_classes];
     for (i, &l) in labels.iter().enumerate() {
         let l = l as usize;
         if l < num_classes {
             v[i * num_classes + l] = 1.0;
         } else if l > num_classes {
-            return Err(config_err(
-                "one_hot",
-                format!("label {l} > num_classes {num_classes}"),
-            ));
+            return Err(config_err("one_hot", format!("label {l} > num_classes {num_classes}")));
         }
     }
     Ok(Tensor::from_vec(v, (labels.len(), num_classes), dev)?.to_dtype(dtype)?)
@@ -181,74 +136,32 @@ pub fn clip_sigmoid(x: &Tensor, eps: f64) -> Result<Tensor> {
 /// `pred`: probabilities in (0, 1) (any shape, e.g. [`clip_sigmoid`] of the heatmap logits);
 /// `target`: Gaussian heatmap of the same shape; `weight` broadcastable. With `Mean` and
 /// `avg_factor` = number of peaks this is CenterPoint's heatmap loss.
-pub fn gaussian_focal_loss(
-    pred: &Tensor,
-    target: &Tensor,
-    weight: Option<&Tensor>,
-    cfg: &FocalConfig,
-    avg_factor: Option<f64>,
-) -> Result<Tensor> {
+pub fn gaussian_focal_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>, cfg: &FocalConfig, avg_factor: Option<f64>) -> Result<Tensor> {
     if target.dims() != pred.dims() {
-        return Err(shape_err(
-            "gaussian_focal_loss",
-            "target",
-            format!("{:?}", pred.dims()),
-            target.dims(),
-        ));
+        return Err(shape_err("gaussian_focal_loss", "target", format!("{:?}", pred.dims()), target.dims()));
     }
     let eps = 1e-12;
     let pos_w = target.eq(1.0)?.to_dtype(pred.dtype())?;
     let neg_w = pow_nonneg(&target.affine(-1.0, 1.0)?.relu()?, cfg.gamma)?;
     let one_m_p = pred.affine(-1.0, 1.0)?;
-    let pos = (pred + eps)?
-        .log()?
-        .neg()?
-        .mul(&pow_nonneg(&one_m_p.relu()?, cfg.alpha)?)?
-        .mul(&pos_w)?;
-    let neg = (&one_m_p + eps)?
-        .log()?
-        .neg()?
-        .mul(&pow_nonneg(&pred.relu()?, cfg.alpha)?)?
-        .mul(&neg_w)?;
+    let pos = (pred + eps)?.log()?.neg()?.mul(&pow_nonneg(&one_m_p.relu()?, cfg.alpha)?)?.mul(&pos_w)?;
+    let neg = (&one_m_p + eps)?.log()?.neg()?.mul(&pow_nonneg(&pred.relu()?, cfg.alpha)?)?.mul(&neg_w)?;
     Ok((weight_reduce(&(pos + neg)?, weight, cfg.reduction, avg_factor)? * cfg.loss_weight)?)
 }
 
 /// Weighted L1 loss `|pred - target| * weight`, reduced as mmdet.
-pub fn l1_loss(
-    pred: &Tensor,
-    target: &Tensor,
-    weight: Option<&Tensor>,
-    reduction: Reduction,
-    avg_factor: Option<f64>,
-) -> Result<Tensor> {
+pub fn l1_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>, reduction: Reduction, avg_factor: Option<f64>) -> Result<Tensor> {
     if target.dims() != pred.dims() {
-        return Err(shape_err(
-            "l1_loss",
-            "target",
-            format!("{:?}", pred.dims()),
-            target.dims(),
-        ));
+        return Err(shape_err("l1_loss", "target", format!("{:?}", pred.dims()), target.dims()));
     }
     weight_reduce(&pred.sub(target)?.abs()?, weight, reduction, avg_factor)
 }
 
 /// Weighted smooth L1 (mmdet): `0.5 d^2 / beta` where `d < beta`, else `d - 0.5 beta`,
 /// `d = |pred - target|`; `beta <= 0` gives L1.
-pub fn smooth_l1_loss(
-    pred: &Tensor,
-    target: &Tensor,
-    beta: f64,
-    weight: Option<&Tensor>,
-    reduction: Reduction,
-    avg_factor: Option<f64>,
-) -> Result<Tensor> {
+pub fn smooth_l1_loss(pred: &Tensor, target: &Tensor, beta: f64, weight: Option<&Tensor>, reduction: Reduction, avg_factor: Option<f64>) -> Result<Tensor> {
     if target.dims() != pred.dims() {
-        return Err(shape_err(
-            "smooth_l1_loss",
-            "target",
-            format!("{:?}", pred.dims()),
-            target.dims(),
-        ));
+        return Err(shape_err("smooth_l1_loss", "target", format!("{:?}", pred.dims()), target.dims()));
     }
     let d = pred.sub(target)?.abs()?;
     if beta <= 0.0 {

@@ -41,23 +41,14 @@ fn default_true() -> bool {
 
 impl Default for BatchNormConfig {
     fn default() -> Self {
-        Self {
-            eps: 1e-5,
-            momentum: 0.1,
-            norm_eval: false,
-            requires_grad: true,
-        }
+        Self { eps: 1e-5, momentum: 0.1, norm_eval: false, requires_grad: true }
     }
 }
 
 impl BatchNormConfig {
     /// A frozen BatchNorm: running statistics, no gradient.
     pub fn frozen() -> Self {
-        Self {
-            norm_eval: true,
-            requires_grad: false,
-            ..Self::default()
-        }
+        Self { norm_eval: true, requires_grad: false, ..Self::default() }
     }
 }
 
@@ -86,14 +77,7 @@ impl BatchNorm2d {
         let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
         let rm = vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?;
         let rv = vb.get_with_hints(channels, "running_var", Init::Const(1.0))?;
-        Ok(Self {
-            weight,
-            bias,
-            running_mean: Var::from_tensor(&rm)?,
-            running_var: Var::from_tensor(&rv)?,
-            cfg,
-            channels,
-        })
+        Ok(Self { weight, bias, running_mean: Var::from_tensor(&rm)?, running_var: Var::from_tensor(&rv)?, cfg, channels })
     }
 
     /// Sets this layer frozen or not (running statistics and no gradient), as mmdet's
@@ -126,74 +110,27 @@ impl BatchNorm2d {
     /// `relu(bn(x) + residual)` (`residual`: the shape of `x`, or `None` for `relu(bn(x))`) as one
     /// fused op on the CPU: one pass forward, one op backward, one activation kept instead of
     /// three. `x`: (N, C, H, W) -> (N, C, H, W). Same statistics rules as [`Self::forward_t`].
-    pub fn forward_relu_t(
-        &self,
-        x: &Tensor,
-        residual: Option<&Tensor>,
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward_relu_t(&self, x: &Tensor, residual: Option<&Tensor>, train: bool) -> Result<Tensor> {
         if let Some(r) = residual {
             if r.dims() != x.dims() {
-                return Err(shape_err(
-                    "BatchNorm2d",
-                    "residual",
-                    format!("{:?} (the shape of x)", x.dims()),
-                    r.dims(),
-                ));
+                return Err(shape_err("BatchNorm2d", "residual", format!("{:?} (the shape of x)", x.dims()), r.dims()));
             }
         }
         self.forward_impl(x, train, residual, true)
     }
 
-    fn forward_impl(
-        &self,
-        x: &Tensor,
-        train: bool,
-        residual: Option<&Tensor>,
-        relu: bool,
-    ) -> Result<Tensor> {
+    fn forward_impl(&self, x: &Tensor, train: bool, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         let d = check_rank("BatchNorm2d", "x", x, 4, "(N, C, H, W)")?;
         if d[1] != self.channels {
-            return Err(shape_err(
-                "BatchNorm2d",
-                "x",
-                format!("(N, {}, H, W)", self.channels),
-                d,
-            ));
+            return Err(shape_err("BatchNorm2d", "x", format!("(N, {}, H, W)", self.channels), d));
         }
-        let (w, b) = if self.cfg.requires_grad {
-            (self.weight.clone(), self.bias.clone())
-        } else {
-            (self.weight.detach(), self.bias.detach())
-        };
-        let mode = BatchNormMode {
-            training: train && !self.cfg.norm_eval,
-            momentum: self.cfg.momentum,
-            eps: self.cfg.eps,
-        };
-        let running = Some(RunningStats {
-            mean: &self.running_mean,
-            var: &self.running_var,
-        });
+        let (w, b) = if self.cfg.requires_grad { (self.weight.clone(), self.bias.clone()) } else { (self.weight.detach(), self.bias.detach()) };
+        let mode = BatchNormMode { training: train && !self.cfg.norm_eval, momentum: self.cfg.momentum, eps: self.cfg.eps };
+        let running = Some(RunningStats { mean: &self.running_mean, var: &self.running_var });
         if relu {
-            Ok(bevcon_kernels::batch_norm_relu(
-                x,
-                Some(&w),
-                Some(&b),
-                running,
-                mode,
-                residual,
-            )?)
+            Ok(bevcon_kernels::batch_norm_relu(x, Some(&w), Some(&b), running, mode, residual)?)
         } else {
-            Ok(bevcon_kernels::batch_norm(
-                x,
-                Some(&w),
-                Some(&b),
-                running,
-                mode.training,
-                mode.momentum,
-                mode.eps,
-            )?)
+            Ok(bevcon_kernels::batch_norm(x, Some(&w), Some(&b), running, mode.training, mode.momentum, mode.eps)?)
         }
     }
 }
@@ -209,14 +146,11 @@ pub struct LayerNorm {
 impl LayerNorm {
     /// Builds a LayerNorm over `dim` features (eps 1e-5 as PyTorch's default).
     pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
-            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
-            eps,
-        })
+        Ok(Self { weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?, bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?, eps })
     }
     /// `x`: (..., dim) -> (..., dim).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         crate::ops::layer_norm(x, Some(&self.weight), Some(&self.bias), self.eps)
     }
 }
+

@@ -19,12 +19,7 @@ use crate::error::{check_rank, config_err, shape_err, Result};
 ///
 /// `x`: (..., C); `weight`, `bias`: (C). Output: same shape as `x`.
 /// `y = (x - mean) / sqrt(var + eps) * weight + bias` with the biased variance, as PyTorch.
-pub fn layer_norm(
-    x: &Tensor,
-    weight: Option<&Tensor>,
-    bias: Option<&Tensor>,
-    eps: f64,
-) -> Result<Tensor> {
+pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     if x.rank() == 0 {
         return Err(shape_err("layer_norm", "x", "(..., C)", x.dims()));
     }
@@ -55,12 +50,7 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
 /// Numerically stable log-softmax over `dim` (any shape; output has the shape of `x`).
 pub fn log_softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     if dim >= x.rank() {
-        return Err(shape_err(
-            "log_softmax",
-            "x",
-            format!("rank > {dim}"),
-            x.dims(),
-        ));
+        return Err(shape_err("log_softmax", "x", format!("rank > {dim}"), x.dims()));
     }
     let m = x.max_keepdim(dim)?.detach();
     let xs = x.broadcast_sub(&m)?;
@@ -72,9 +62,7 @@ pub fn log_softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
 /// mode mmdet's FPN uses): `min(floor(dst * in / out), in - 1)`, computed in f32 like ATen.
 pub fn nearest_indices(input: usize, output: usize) -> Vec<u32> {
     let scale = input as f32 / output as f32;
-    (0..output)
-        .map(|d| ((d as f32 * scale).floor() as usize).min(input - 1) as u32)
-        .collect()
+    (0..output).map(|d| ((d as f32 * scale).floor() as usize).min(input - 1) as u32).collect()
 }
 
 fn index_tensor(idx: &[u32], dev: &Device) -> Result<Tensor> {
@@ -94,13 +82,7 @@ pub fn upsample_nearest(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor
     }
     let ih = nearest_indices(h, out_h);
     let iw = nearest_indices(w, out_w);
-    let repeats = |idx: &[u32], n: usize, out: usize| {
-        out % n == 0
-            && idx
-                .iter()
-                .enumerate()
-                .all(|(d, &i)| i as usize == d / (out / n))
-    };
+    let repeats = |idx: &[u32], n: usize, out: usize| out % n == 0 && idx.iter().enumerate().all(|(d, &i)| i as usize == d / (out / n));
     if repeats(&ih, h, out_h) && repeats(&iw, w, out_w) {
         // Integer factors (and ATen's f32 index arithmetic agrees): broadcast, cheaper than a gather.
         let (sh, sw) = (out_h / h, out_w / w);
@@ -117,11 +99,7 @@ pub fn upsample_nearest(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor
 /// Linear interpolation taps of PyTorch's `bilinear` mode along one axis:
 /// (low index, high index, weight of the high index), for `align_corners` true or false
 /// (ATen's `area_pixel_compute_source_index` with the source clamped at 0).
-pub fn linear_taps(
-    input: usize,
-    output: usize,
-    align_corners: bool,
-) -> (Vec<u32>, Vec<u32>, Vec<f64>) {
+pub fn linear_taps(input: usize, output: usize, align_corners: bool) -> (Vec<u32>, Vec<u32>, Vec<f64>) {
     let mut lo = Vec::with_capacity(output);
     let mut hi = Vec::with_capacity(output);
     let mut wt = Vec::with_capacity(output);
@@ -164,12 +142,7 @@ fn lerp_axis(x: &Tensor, axis: usize, out: usize, align_corners: bool) -> Result
 /// with a backward (candle's `upsample_bilinear2d` has none).
 ///
 /// `x`: (N, C, H, W). Output: (N, C, out_h, out_w).
-pub fn upsample_bilinear(
-    x: &Tensor,
-    out_h: usize,
-    out_w: usize,
-    align_corners: bool,
-) -> Result<Tensor> {
+pub fn upsample_bilinear(x: &Tensor, out_h: usize, out_w: usize, align_corners: bool) -> Result<Tensor> {
     let d = check_rank("upsample_bilinear", "x", x, 4, "(N, C, H, W)")?;
     if out_h == 0 || out_w == 0 || d[2] == 0 || d[3] == 0 {
         return Err(config_err("upsample_bilinear", "sizes must be positive"));
@@ -190,18 +163,10 @@ pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> R
     let d = check_rank("max_pool2d", "x", x, 4, "(N, C, H, W)")?;
     let (h, w) = (d[2], d[3]);
     if kernel == 0 || stride == 0 || 2 * padding > kernel {
-        return Err(config_err(
-            "max_pool2d",
-            format!("kernel {kernel}, stride {stride}, padding {padding}"),
-        ));
+        return Err(config_err("max_pool2d", format!("kernel {kernel}, stride {stride}, padding {padding}")));
     }
     if h + 2 * padding < kernel || w + 2 * padding < kernel {
-        return Err(shape_err(
-            "max_pool2d",
-            "x",
-            format!("H, W >= {}", kernel - 2 * padding),
-            d,
-        ));
+        return Err(shape_err("max_pool2d", "x", format!("H, W >= {}", kernel - 2 * padding), d));
     }
     Ok(bevcon_kernels::max_pool2d(x, kernel, stride, padding)?)
 }
@@ -221,49 +186,26 @@ pub fn relu(x: &Tensor) -> Result<Tensor> {
 ///
 /// `x`: (N, Cin, H, W); `weight`: (Cout, Cin / groups, kh, kw); `bias`: (Cout).
 /// Output: (N, Cout, Ho, Wo) with `Ho = (H + 2p - d (kh - 1) - 1) / s + 1`, as `F.conv2d`.
-pub fn conv2d(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    dilation: usize,
-    groups: usize,
-) -> Result<Tensor> {
+pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize, groups: usize) -> Result<Tensor> {
     let d = check_rank("conv2d", "x", x, 4, "(N, Cin, H, W)")?;
     let wd = check_rank("conv2d", "weight", weight, 4, "(Cout, Cin/groups, kh, kw)")?;
     let (h, w) = (d[2], d[3]);
     let (cout, cin_g, kh, kw) = (wd[0], wd[1], wd[2], wd[3]);
     if groups == 0 || d[1] != cin_g * groups || cout % groups != 0 {
-        return Err(shape_err(
-            "conv2d",
-            "x",
-            format!("(N, {}, H, W) for groups {groups}", cin_g * groups),
-            d,
-        ));
+        return Err(shape_err("conv2d", "x", format!("(N, {}, H, W) for groups {groups}", cin_g * groups), d));
     }
     if stride == 0 || dilation == 0 || kh == 0 || kw == 0 {
-        return Err(config_err(
-            "conv2d",
-            format!("kernel {kh}x{kw}, stride {stride}, dilation {dilation}"),
-        ));
+        return Err(config_err("conv2d", format!("kernel {kh}x{kw}, stride {stride}, dilation {dilation}")));
     }
     let ext_h = dilation * (kh - 1) + 1;
     let ext_w = dilation * (kw - 1) + 1;
     if h + 2 * padding < ext_h || w + 2 * padding < ext_w {
-        return Err(shape_err(
-            "conv2d",
-            "x",
-            format!("H + 2p >= {ext_h}, W + 2p >= {ext_w}"),
-            d,
-        ));
+        return Err(shape_err("conv2d", "x", format!("H + 2p >= {ext_h}, W + 2p >= {ext_w}"), d));
     }
     if let Some(b) = bias {
         if b.dims() != [cout] {
             return Err(shape_err("conv2d", "bias", format!("({cout})"), b.dims()));
         }
     }
-    Ok(bevcon_kernels::conv2d(
-        x, weight, bias, stride, padding, dilation, groups,
-    )?)
+    Ok(bevcon_kernels::conv2d(x, weight, bias, stride, padding, dilation, groups)?)
 }

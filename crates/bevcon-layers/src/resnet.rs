@@ -97,10 +97,7 @@ impl Default for ResNetConfig {
 impl ResNetConfig {
     /// A config of the given depth with the other fields at their defaults.
     pub fn with_depth(depth: usize) -> Self {
-        Self {
-            depth,
-            ..Self::default()
-        }
+        Self { depth, ..Self::default() }
     }
     /// (bottleneck?, blocks per stage) of the depth.
     pub fn arch(&self) -> Result<(bool, [usize; 4])> {
@@ -110,21 +107,14 @@ impl ResNetConfig {
             50 => Ok((true, [3, 4, 6, 3])),
             101 => Ok((true, [3, 4, 23, 3])),
             152 => Ok((true, [3, 8, 36, 3])),
-            d => Err(config_err(
-                "ResNetConfig.depth",
-                format!("{d} (want 18, 34, 50, 101, 152)"),
-            )),
+            d => Err(config_err("ResNetConfig.depth", format!("{d} (want 18, 34, 50, 101, 152)"))),
         }
     }
     /// Output channels of each returned stage, in `out_indices` order.
     pub fn out_channels(&self) -> Result<Vec<usize>> {
         let (bott, _) = self.arch()?;
         let e = if bott { 4 } else { 1 };
-        Ok(self
-            .out_indices
-            .iter()
-            .map(|&i| self.base_channels * (1 << i) * e)
-            .collect())
+        Ok(self.out_indices.iter().map(|&i| self.base_channels * (1 << i) * e).collect())
     }
 }
 
@@ -160,36 +150,15 @@ pub struct ResBlock {
 
 impl ResBlock {
     #[allow(clippy::too_many_arguments)]
-    fn new(
-        inplanes: usize,
-        planes: usize,
-        stride: usize,
-        bottleneck: bool,
-        style: ResNetStyle,
-        dcn: Option<usize>,
-        norm: BatchNormConfig,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    fn new(inplanes: usize, planes: usize, stride: usize, bottleneck: bool, style: ResNetStyle, dcn: Option<usize>, norm: BatchNormConfig, vb: VarBuilder) -> Result<Self> {
         let e = if bottleneck { 4 } else { 1 };
         let conv3 = |cin: usize, cout: usize, s: usize, name: &str| -> Result<Conv3> {
             Ok(match dcn {
                 Some(dg) => Conv3::Deform(ModulatedDeformConv2d::new(
-                    DeformConvConfig {
-                        in_channels: cin,
-                        out_channels: cout,
-                        kernel: 3,
-                        stride: s,
-                        padding: 1,
-                        dilation: 1,
-                        deform_groups: dg,
-                        bias: false,
-                    },
+                    DeformConvConfig { in_channels: cin, out_channels: cout, kernel: 3, stride: s, padding: 1, dilation: 1, deform_groups: dg, bias: false },
                     vb.pp(name),
                 )?),
-                None => Conv3::Plain(Conv2d::new(
-                    Conv2dConfig::new(cin, cout, 3, s, 1).no_bias(),
-                    vb.pp(name),
-                )?),
+                None => Conv3::Plain(Conv2d::new(Conv2dConfig::new(cin, cout, 3, s, 1).no_bias(), vb.pp(name))?),
             })
         };
         let (convs, bns) = if bottleneck {
@@ -199,53 +168,24 @@ impl ResBlock {
             };
             (
                 vec![
-                    Conv3::Plain(Conv2d::new(
-                        Conv2dConfig::new(inplanes, planes, 1, s1, 0).no_bias(),
-                        vb.pp("conv1"),
-                    )?),
+                    Conv3::Plain(Conv2d::new(Conv2dConfig::new(inplanes, planes, 1, s1, 0).no_bias(), vb.pp("conv1"))?),
                     conv3(planes, planes, s2, "conv2")?,
-                    Conv3::Plain(Conv2d::new(
-                        Conv2dConfig::new(planes, planes * 4, 1, 1, 0).no_bias(),
-                        vb.pp("conv3"),
-                    )?),
+                    Conv3::Plain(Conv2d::new(Conv2dConfig::new(planes, planes * 4, 1, 1, 0).no_bias(), vb.pp("conv3"))?),
                 ],
-                vec![
-                    BatchNorm2d::new(planes, norm, vb.pp("bn1"))?,
-                    BatchNorm2d::new(planes, norm, vb.pp("bn2"))?,
-                    BatchNorm2d::new(planes * 4, norm, vb.pp("bn3"))?,
-                ],
+                vec![BatchNorm2d::new(planes, norm, vb.pp("bn1"))?, BatchNorm2d::new(planes, norm, vb.pp("bn2"))?, BatchNorm2d::new(planes * 4, norm, vb.pp("bn3"))?],
             )
         } else {
             (
-                vec![
-                    Conv3::Plain(Conv2d::new(
-                        Conv2dConfig::new(inplanes, planes, 3, stride, 1).no_bias(),
-                        vb.pp("conv1"),
-                    )?),
-                    conv3(planes, planes, 1, "conv2")?,
-                ],
-                vec![
-                    BatchNorm2d::new(planes, norm, vb.pp("bn1"))?,
-                    BatchNorm2d::new(planes, norm, vb.pp("bn2"))?,
-                ],
+                vec![Conv3::Plain(Conv2d::new(Conv2dConfig::new(inplanes, planes, 3, stride, 1).no_bias(), vb.pp("conv1"))?), conv3(planes, planes, 1, "conv2")?],
+                vec![BatchNorm2d::new(planes, norm, vb.pp("bn1"))?, BatchNorm2d::new(planes, norm, vb.pp("bn2"))?],
             )
         };
         let downsample = if stride != 1 || inplanes != planes * e {
-            Some((
-                Conv2d::new(
-                    Conv2dConfig::new(inplanes, planes * e, 1, stride, 0).no_bias(),
-                    vb.pp("downsample.0"),
-                )?,
-                BatchNorm2d::new(planes * e, norm, vb.pp("downsample.1"))?,
-            ))
+            Some((Conv2d::new(Conv2dConfig::new(inplanes, planes * e, 1, stride, 0).no_bias(), vb.pp("downsample.0"))?, BatchNorm2d::new(planes * e, norm, vb.pp("downsample.1"))?))
         } else {
             None
         };
-        Ok(Self {
-            convs,
-            bns,
-            downsample,
-        })
+        Ok(Self { convs, bns, downsample })
     }
 
     fn set_frozen(&mut self) {
@@ -313,28 +253,16 @@ impl ResNet {
     pub fn new(cfg: &ResNetConfig, vb: VarBuilder) -> Result<Self> {
         let (bott, blocks) = cfg.arch()?;
         if cfg.out_indices.is_empty() || cfg.out_indices.iter().any(|&i| i > 3) {
-            return Err(config_err(
-                "ResNetConfig.out_indices",
-                format!("{:?} (want a non-empty subset of 0..=3)", cfg.out_indices),
-            ));
+            return Err(config_err("ResNetConfig.out_indices", format!("{:?} (want a non-empty subset of 0..=3)", cfg.out_indices)));
         }
         if cfg.frozen_stages < -1 || cfg.frozen_stages > 4 {
-            return Err(config_err(
-                "ResNetConfig.frozen_stages",
-                format!("{} (want -1..=4)", cfg.frozen_stages),
-            ));
+            return Err(config_err("ResNetConfig.frozen_stages", format!("{} (want -1..=4)", cfg.frozen_stages)));
         }
         if !bott && cfg.stage_with_dcn.iter().any(|&d| d) {
-            return Err(config_err(
-                "ResNetConfig.stage_with_dcn",
-                "DCN is only supported in bottleneck blocks (depth 50/101/152), as in mmdet",
-            ));
+            return Err(config_err("ResNetConfig.stage_with_dcn", "DCN is only supported in bottleneck blocks (depth 50/101/152), as in mmdet"));
         }
         let b = cfg.base_channels;
-        let mut conv1 = Conv2d::new(
-            Conv2dConfig::new(cfg.in_channels, b, 7, 2, 3).no_bias(),
-            vb.pp("conv1"),
-        )?;
+        let mut conv1 = Conv2d::new(Conv2dConfig::new(cfg.in_channels, b, 7, 2, 3).no_bias(), vb.pp("conv1"))?;
         let mut bn1 = BatchNorm2d::new(b, cfg.norm, vb.pp("bn1"))?;
         if cfg.frozen_stages >= 0 {
             conv1.set_frozen(true);
@@ -350,24 +278,11 @@ impl ResNet {
             }
             let planes = b << s;
             let stride = if s == 0 { 1 } else { 2 };
-            let dcn = if cfg.stage_with_dcn[s] {
-                Some(cfg.deform_groups)
-            } else {
-                None
-            };
+            let dcn = if cfg.stage_with_dcn[s] { Some(cfg.deform_groups) } else { None };
             let svb = vb.pp(format!("layer{}", s + 1));
             let mut blocks_v = Vec::with_capacity(nb);
             for i in 0..nb {
-                let mut blk = ResBlock::new(
-                    inplanes,
-                    planes,
-                    if i == 0 { stride } else { 1 },
-                    bott,
-                    cfg.style,
-                    dcn,
-                    cfg.norm,
-                    svb.pp(i),
-                )?;
+                let mut blk = ResBlock::new(inplanes, planes, if i == 0 { stride } else { 1 }, bott, cfg.style, dcn, cfg.norm, svb.pp(i))?;
                 if (s as i32) < cfg.frozen_stages {
                     blk.set_frozen();
                 }
@@ -376,12 +291,7 @@ impl ResNet {
             }
             stages.push(blocks_v);
         }
-        Ok(Self {
-            conv1,
-            bn1,
-            stages,
-            cfg: cfg.clone(),
-        })
+        Ok(Self { conv1, bn1, stages, cfg: cfg.clone() })
     }
 
     /// The configuration.
@@ -396,16 +306,9 @@ impl ResNet {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let d = x.dims();
         if d.len() != 4 || d[1] != self.cfg.in_channels {
-            return Err(shape_err(
-                "ResNet",
-                "x",
-                format!("(N, {}, H, W)", self.cfg.in_channels),
-                d,
-            ));
+            return Err(shape_err("ResNet", "x", format!("(N, {}, H, W)", self.cfg.in_channels), d));
         }
-        let mut y = self
-            .bn1
-            .forward_relu_t(&self.conv1.forward(x)?, None, train)?;
+        let mut y = self.bn1.forward_relu_t(&self.conv1.forward(x)?, None, train)?;
         y = crate::ops::max_pool2d(&y, 3, 2, 1)?;
         let mut outs = vec![None; 4];
         for (s, blocks) in self.stages.iter().enumerate() {
@@ -496,11 +399,7 @@ impl BevResNet {
             Some(c) => c.clone(),
             None => (0..ns).map(|i| cfg.in_channels << (i + 1)).collect(),
         };
-        if chans.len() != ns
-            || cfg.strides.len() != ns
-            || cfg.num_layers.contains(&0)
-            || cfg.out_indices.iter().any(|&i| i >= ns)
-        {
+        if chans.len() != ns || cfg.strides.len() != ns || cfg.num_layers.contains(&0) || cfg.out_indices.iter().any(|&i| i >= ns) {
             return Err(config_err("BevResNetConfig", format!("{cfg:?}")));
         }
         let mut cur = cfg.in_channels;
@@ -510,27 +409,11 @@ impl BevResNet {
             let mut blocks = Vec::new();
             for j in 0..cfg.num_layers[i] {
                 let vbb = vb.pp(format!("layers.{i}.{j}"));
-                let (s, ds) = if j == 0 {
-                    (
-                        cfg.strides[i],
-                        Some(Conv2d::new(
-                            Conv2dConfig::new(cur, chans[i], 3, cfg.strides[i], 1),
-                            vbb.pp("downsample"),
-                        )?),
-                    )
-                } else {
-                    (1, None)
-                };
+                let (s, ds) = if j == 0 { (cfg.strides[i], Some(Conv2d::new(Conv2dConfig::new(cur, chans[i], 3, cfg.strides[i], 1), vbb.pp("downsample"))?)) } else { (1, None) };
                 blocks.push(BevBlock {
-                    conv1: Conv2d::new(
-                        Conv2dConfig::new(cur, chans[i], 3, s, 1).no_bias(),
-                        vbb.pp("conv1"),
-                    )?,
+                    conv1: Conv2d::new(Conv2dConfig::new(cur, chans[i], 3, s, 1).no_bias(), vbb.pp("conv1"))?,
                     bn1: BatchNorm2d::new(chans[i], cfg.norm, vbb.pp("bn1"))?,
-                    conv2: Conv2d::new(
-                        Conv2dConfig::new(chans[i], chans[i], 3, 1, 1).no_bias(),
-                        vbb.pp("conv2"),
-                    )?,
+                    conv2: Conv2d::new(Conv2dConfig::new(chans[i], chans[i], 3, 1, 1).no_bias(), vbb.pp("conv2"))?,
                     bn2: BatchNorm2d::new(chans[i], cfg.norm, vbb.pp("bn2"))?,
                     downsample: ds,
                 });
@@ -538,10 +421,7 @@ impl BevResNet {
             }
             stages.push(blocks);
         }
-        Ok(Self {
-            stages,
-            cfg: cfg.clone(),
-        })
+        Ok(Self { stages, cfg: cfg.clone() })
     }
 
     /// `x`: (B, in_channels, H, W). Returns the stages of `out_indices`; stage i is
@@ -549,12 +429,7 @@ impl BevResNet {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let d = x.dims();
         if d.len() != 4 || d[1] != self.cfg.in_channels {
-            return Err(shape_err(
-                "BevResNet",
-                "x",
-                format!("(B, {}, H, W)", self.cfg.in_channels),
-                d,
-            ));
+            return Err(shape_err("BevResNet", "x", format!("(B, {}, H, W)", self.cfg.in_channels), d));
         }
         let mut y = x.clone();
         let mut outs = Vec::new();
@@ -565,9 +440,7 @@ impl BevResNet {
                     Some(c) => c.forward(&y)?,
                     None => y.clone(),
                 };
-                y = b
-                    .bn2
-                    .forward_relu_t(&b.conv2.forward(&h)?, Some(&id), train)?;
+                y = b.bn2.forward_relu_t(&b.conv2.forward(&h)?, Some(&id), train)?;
             }
             if self.cfg.out_indices.contains(&i) {
                 outs.push(y.clone());

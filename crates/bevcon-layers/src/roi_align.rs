@@ -48,13 +48,7 @@ fn default_true() -> bool {
 
 impl Default for RoiAlignConfig {
     fn default() -> Self {
-        Self {
-            output_size: default_output(),
-            spatial_scale: 1.0,
-            sampling_ratio: 2,
-            aligned: true,
-            clockwise: false,
-        }
+        Self { output_size: default_output(), spatial_scale: 1.0, sampling_ratio: 2, aligned: true, clockwise: false }
     }
 }
 
@@ -75,22 +69,12 @@ pub fn roi_align_composed(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -
     roi_align_impl(input, rois, cfg, false)
 }
 
-fn roi_align_impl(
-    input: &Tensor,
-    rois: &Tensor,
-    cfg: &RoiAlignConfig,
-    fused: bool,
-) -> Result<Tensor> {
+fn roi_align_impl(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig, fused: bool) -> Result<Tensor> {
     const OP: &str = "roi_align";
     let d = check_rank(OP, "input", input, 4, "(N, C, H, W)")?;
     let rd = check_rank(OP, "rois", rois, 2, "(R, 5)")?;
     if rd[1] != 5 {
-        return Err(shape_err(
-            OP,
-            "rois",
-            "(R, 5) = [batch, x1, y1, x2, y2]",
-            rd,
-        ));
+        return Err(shape_err(OP, "rois", "(R, 5) = [batch, x1, y1, x2, y2]", rd));
     }
     let off = if cfg.aligned { 0.5 } else { 0.0 };
     let s = cfg.spatial_scale;
@@ -104,14 +88,7 @@ fn roi_align_impl(
         rw = rw.maximum(1.0)?;
         rh = rh.maximum(1.0)?;
     }
-    let geo = BoxGeom {
-        batch: rois.narrow(1, 0, 1)?,
-        start_x: x1,
-        start_y: y1,
-        rw,
-        rh,
-        rot: None,
-    };
+    let geo = BoxGeom { batch: rois.narrow(1, 0, 1)?, start_x: x1, start_y: y1, rw, rh, rot: None };
     pool(OP, input, d, &geo, cfg, fused)
 }
 
@@ -127,30 +104,16 @@ pub fn roi_align_rotated(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) ->
 
 /// [`roi_align_rotated`] always through the composed candle ops (any device; also
 /// differentiable in the box parameters).
-pub fn roi_align_rotated_composed(
-    input: &Tensor,
-    rois: &Tensor,
-    cfg: &RoiAlignConfig,
-) -> Result<Tensor> {
+pub fn roi_align_rotated_composed(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<Tensor> {
     roi_align_rotated_impl(input, rois, cfg, false)
 }
 
-fn roi_align_rotated_impl(
-    input: &Tensor,
-    rois: &Tensor,
-    cfg: &RoiAlignConfig,
-    fused: bool,
-) -> Result<Tensor> {
+fn roi_align_rotated_impl(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig, fused: bool) -> Result<Tensor> {
     const OP: &str = "roi_align_rotated";
     let d = check_rank(OP, "input", input, 4, "(N, C, H, W)")?;
     let rd = check_rank(OP, "rois", rois, 2, "(R, 6)")?;
     if rd[1] != 6 {
-        return Err(shape_err(
-            OP,
-            "rois",
-            "(R, 6) = [batch, cx, cy, w, h, angle]",
-            rd,
-        ));
+        return Err(shape_err(OP, "rois", "(R, 6) = [batch, cx, cy, w, h, angle]", rd));
     }
     let off = if cfg.aligned { 0.5 } else { 0.0 };
     let s = cfg.spatial_scale;
@@ -168,14 +131,7 @@ fn roi_align_rotated_impl(
     }
     let start_x = rw.affine(-0.5, 0.0)?;
     let start_y = rh.affine(-0.5, 0.0)?;
-    let geo = BoxGeom {
-        batch: rois.narrow(1, 0, 1)?,
-        start_x,
-        start_y,
-        rw,
-        rh,
-        rot: Some((cx, cy, th.cos()?, th.sin()?)),
-    };
+    let geo = BoxGeom { batch: rois.narrow(1, 0, 1)?, start_x, start_y, rw, rh, rot: Some((cx, cy, th.cos()?, th.sin()?)) };
     pool(OP, input, d, &geo, cfg, fused)
 }
 
@@ -201,14 +157,7 @@ fn col(t: &Tensor) -> Result<Vec<f64>> {
     Ok(t.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?)
 }
 
-fn pool(
-    op: &'static str,
-    input: &Tensor,
-    d: &[usize],
-    geo: &BoxGeom,
-    cfg: &RoiAlignConfig,
-    fused: bool,
-) -> Result<Tensor> {
+fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiAlignConfig, fused: bool) -> Result<Tensor> {
     let (n, c, h, w) = (d[0], d[1], d[2], d[3]);
     let (ph, pw) = cfg.output_size;
     if ph == 0 || pw == 0 {
@@ -224,62 +173,30 @@ fn pool(
     let grids: Vec<(usize, usize)> = if cfg.sampling_ratio > 0 {
         vec![(cfg.sampling_ratio as usize, cfg.sampling_ratio as usize); r]
     } else {
-        let rh: Vec<f64> = geo
-            .rh
-            .detach()
-            .to_dtype(DType::F64)?
-            .flatten_all()?
-            .to_vec1()?;
-        let rw: Vec<f64> = geo
-            .rw
-            .detach()
-            .to_dtype(DType::F64)?
-            .flatten_all()?
-            .to_vec1()?;
+        let rh: Vec<f64> = geo.rh.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+        let rw: Vec<f64> = geo.rw.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
         let f32 = dt != DType::F64;
         let cl = |v: f64, p: usize| -> usize {
-            let q = if f32 {
-                ((v as f32) / p as f32).ceil() as f64
-            } else {
-                (v / p as f64).ceil()
-            };
+            let q = if f32 { ((v as f32) / p as f32).ceil() as f64 } else { (v / p as f64).ceil() };
             if q > 0.0 {
                 q as usize
             } else {
                 0
             }
         };
-        rh.iter()
-            .zip(rw.iter())
-            .map(|(&a, &b)| (cl(a, ph), cl(b, pw)))
-            .collect()
+        rh.iter().zip(rw.iter()).map(|(&a, &b)| (cl(a, ph), cl(b, pw))).collect()
     };
-    let bidx: Vec<f64> = geo
-        .batch
-        .detach()
-        .to_dtype(DType::F64)?
-        .flatten_all()?
-        .to_vec1()?;
+    let bidx: Vec<f64> = geo.batch.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
     let mut bint = Vec::with_capacity(r);
     for &b in &bidx {
         let bi = b.round();
         if !(0.0..n as f64).contains(&bi) || (b - bi).abs() > 1e-3 {
-            return Err(shape_err(
-                op,
-                "rois",
-                format!("integral batch index in 0..{n} in column 0"),
-                &[b.max(0.0) as usize],
-            ));
+            return Err(shape_err(op, "rois", format!("integral batch index in 0..{n} in column 0"), &[b.max(0.0) as usize]));
         }
         bint.push(bi as usize);
     }
     if fused {
-        let (sx, sy, rw, rh) = (
-            col(&geo.start_x)?,
-            col(&geo.start_y)?,
-            col(&geo.rw)?,
-            col(&geo.rh)?,
-        );
+        let (sx, sy, rw, rh) = (col(&geo.start_x)?, col(&geo.start_y)?, col(&geo.rw)?, col(&geo.rh)?);
         let rot = match &geo.rot {
             Some((cx, cy, cs, sn)) => Some((col(cx)?, col(cy)?, col(cs)?, col(sn)?)),
             None => None,
@@ -298,10 +215,7 @@ fn pool(
             .collect();
         return crate::cpu_kernels::roi_align_cpu(input, &geoms, (ph, pw));
     }
-    let table = input
-        .permute((0, 2, 3, 1))?
-        .contiguous()?
-        .reshape((n * h * w, c))?;
+    let table = input.permute((0, 2, 3, 1))?.contiguous()?.reshape((n * h * w, c))?;
     let mut groups: Vec<((usize, usize), Vec<u32>)> = Vec::new();
     for (i, g) in grids.iter().enumerate() {
         match groups.iter_mut().find(|(k, _)| k == g) {
@@ -319,90 +233,37 @@ fn pool(
             continue;
         }
         let sel = Tensor::from_slice(ids, m, dev)?;
-        let pick = |t: &Tensor| -> Result<Tensor> {
-            Ok(if m == r {
-                t.clone()
-            } else {
-                t.contiguous()?.index_select(&sel, 0)?
-            })
-        };
+        let pick = |t: &Tensor| -> Result<Tensor> { Ok(if m == r { t.clone() } else { t.contiguous()?.index_select(&sel, 0)? }) };
         // Unit offsets of the samples inside the box, in bins: (p + (i + 0.5) / g).
-        let ux: Vec<f64> = (0..pw)
-            .flat_map(|p| (0..*gw).map(move |i| p as f64 + (i as f64 + 0.5) / *gw as f64))
-            .collect();
-        let uy: Vec<f64> = (0..ph)
-            .flat_map(|p| (0..*gh).map(move |i| p as f64 + (i as f64 + 0.5) / *gh as f64))
-            .collect();
+        let ux: Vec<f64> = (0..pw).flat_map(|p| (0..*gw).map(move |i| p as f64 + (i as f64 + 0.5) / *gw as f64)).collect();
+        let uy: Vec<f64> = (0..ph).flat_map(|p| (0..*gh).map(move |i| p as f64 + (i as f64 + 0.5) / *gh as f64)).collect();
         let (sx, sy) = (pw * gw, ph * gh);
         let ux = Tensor::from_vec(ux, (1, 1, sx), dev)?.to_dtype(dt)?;
         let uy = Tensor::from_vec(uy, (1, sy, 1), dev)?.to_dtype(dt)?;
         let bin_w = (pick(&geo.rw)? / pw as f64)?.unsqueeze(2)?; // (m,1,1)
         let bin_h = (pick(&geo.rh)? / ph as f64)?.unsqueeze(2)?;
-        let xx = pick(&geo.start_x)?
-            .unsqueeze(2)?
-            .broadcast_add(&ux.broadcast_mul(&bin_w)?)?; // (m,1,sx)
-        let yy = pick(&geo.start_y)?
-            .unsqueeze(2)?
-            .broadcast_add(&uy.broadcast_mul(&bin_h)?)?; // (m,sy,1)
+        let xx = pick(&geo.start_x)?.unsqueeze(2)?.broadcast_add(&ux.broadcast_mul(&bin_w)?)?; // (m,1,sx)
+        let yy = pick(&geo.start_y)?.unsqueeze(2)?.broadcast_add(&uy.broadcast_mul(&bin_h)?)?; // (m,sy,1)
         let shape = (m, sy, sx);
         let (x, y) = match &geo.rot {
-            None => (
-                xx.broadcast_as(shape)?.contiguous()?,
-                yy.broadcast_as(shape)?.contiguous()?,
-            ),
+            None => (xx.broadcast_as(shape)?.contiguous()?, yy.broadcast_as(shape)?.contiguous()?),
             Some((cx, cy, cs, sn)) => {
                 let (cx, cy) = (pick(cx)?.unsqueeze(2)?, pick(cy)?.unsqueeze(2)?);
                 let (cs, sn) = (pick(cs)?.unsqueeze(2)?, pick(sn)?.unsqueeze(2)?);
-                let x = xx
-                    .broadcast_mul(&cs)?
-                    .broadcast_sub(&yy.broadcast_mul(&sn)?)?
-                    .broadcast_add(&cx)?;
-                let y = yy
-                    .broadcast_mul(&cs)?
-                    .broadcast_add(&xx.broadcast_mul(&sn)?)?
-                    .broadcast_add(&cy)?;
-                (
-                    x.broadcast_as(shape)?.contiguous()?,
-                    y.broadcast_as(shape)?.contiguous()?,
-                )
+                let x = xx.broadcast_mul(&cs)?.broadcast_sub(&yy.broadcast_mul(&sn)?)?.broadcast_add(&cx)?;
+                let y = yy.broadcast_mul(&cs)?.broadcast_add(&xx.broadcast_mul(&sn)?)?.broadcast_add(&cy)?;
+                (x.broadcast_as(shape)?.contiguous()?, y.broadcast_as(shape)?.contiguous()?)
             }
         };
-        let base: Vec<f64> = ids
-            .iter()
-            .map(|&i| (bint[i as usize] * h * w) as f64)
-            .collect();
-        let bdt = if n * h * w >= (1 << 24) {
-            DType::F64
-        } else {
-            dt
-        };
-        let base = Tensor::from_vec(base, (m, 1, 1), dev)?
-            .to_dtype(bdt)?
-            .broadcast_as(shape)?
-            .flatten_all()?;
-        let v = gather_bilinear(
-            &table,
-            &x.flatten_all()?,
-            &y.flatten_all()?,
-            &base,
-            MapGeom {
-                h,
-                w,
-                row_stride: 1,
-            },
-            OutOfBounds::RoiClamp,
-            None,
-            DEFAULT_CHUNK,
-        )?;
+        let base: Vec<f64> = ids.iter().map(|&i| (bint[i as usize] * h * w) as f64).collect();
+        let bdt = if n * h * w >= (1 << 24) { DType::F64 } else { dt };
+        let base = Tensor::from_vec(base, (m, 1, 1), dev)?.to_dtype(bdt)?.broadcast_as(shape)?.flatten_all()?;
+        let v = gather_bilinear(&table, &x.flatten_all()?, &y.flatten_all()?, &base, MapGeom { h, w, row_stride: 1 }, OutOfBounds::RoiClamp, None, DEFAULT_CHUNK)?;
         // (m, ph, gh, pw, gw, C) -> mean over the samples of each bin.
         let v = v.reshape((m, ph, *gh, pw, *gw, c))?.sum(4)?.sum(2)?;
         outs.push((v / (gh * gw) as f64)?);
     }
-    let cat = if outs.len() == 1 {
-        outs.remove(0)
-    } else {
-        Tensor::cat(&outs, 0)?
-    };
+    let cat = if outs.len() == 1 { outs.remove(0) } else { Tensor::cat(&outs, 0)? };
     let cat = if groups.len() == 1 {
         cat
     } else {

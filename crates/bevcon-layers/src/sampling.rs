@@ -47,32 +47,13 @@ pub struct MapGeom {
 ///
 /// Output: (P, C). Gradients flow to `table`, `x`, `y` and `point_weight`.
 #[allow(clippy::too_many_arguments)]
-pub fn gather_bilinear(
-    table: &Tensor,
-    x: &Tensor,
-    y: &Tensor,
-    base: &Tensor,
-    geom: MapGeom,
-    mode: OutOfBounds,
-    point_weight: Option<&Tensor>,
-    chunk: usize,
-) -> Result<Tensor> {
+pub fn gather_bilinear(table: &Tensor, x: &Tensor, y: &Tensor, base: &Tensor, geom: MapGeom, mode: OutOfBounds, point_weight: Option<&Tensor>, chunk: usize) -> Result<Tensor> {
     let td = check_rank("gather_bilinear", "table", table, 2, "(T, C)")?;
     let p = x.dim(0)?;
-    for (name, t) in [
-        ("x", Some(x)),
-        ("y", Some(y)),
-        ("base", Some(base)),
-        ("point_weight", point_weight),
-    ] {
+    for (name, t) in [("x", Some(x)), ("y", Some(y)), ("base", Some(base)), ("point_weight", point_weight)] {
         if let Some(t) = t {
             if t.dims() != [p] {
-                return Err(shape_err(
-                    "gather_bilinear",
-                    name,
-                    format!("({p})"),
-                    t.dims(),
-                ));
+                return Err(shape_err("gather_bilinear", name, format!("({p})"), t.dims()));
             }
         }
     }
@@ -89,57 +70,27 @@ pub fn gather_bilinear(
             Some(t) => Some(t.narrow(0, s, l)?),
             None => None,
         };
-        outs.push(gather_chunk(
-            table,
-            td[0],
-            &x.narrow(0, s, l)?,
-            &y.narrow(0, s, l)?,
-            &base.narrow(0, s, l)?,
-            geom,
-            mode,
-            pw.as_ref(),
-        )?);
+        outs.push(gather_chunk(table, td[0], &x.narrow(0, s, l)?, &y.narrow(0, s, l)?, &base.narrow(0, s, l)?, geom, mode, pw.as_ref())?);
         s += l;
     }
     Ok(Tensor::cat(&outs, 0)?)
 }
 
 #[allow(clippy::too_many_arguments)]
-fn gather_chunk(
-    table: &Tensor,
-    rows: usize,
-    x: &Tensor,
-    y: &Tensor,
-    base: &Tensor,
-    geom: MapGeom,
-    mode: OutOfBounds,
-    point_weight: Option<&Tensor>,
-) -> Result<Tensor> {
+fn gather_chunk(table: &Tensor, rows: usize, x: &Tensor, y: &Tensor, base: &Tensor, geom: MapGeom, mode: OutOfBounds, point_weight: Option<&Tensor>) -> Result<Tensor> {
     let p = x.dim(0)?;
     let c = table.dim(1)?;
     let (hf, wf) = (geom.h as f64, geom.w as f64);
     // Index arithmetic in a float type that holds every row index exactly.
-    let idx_dt = if rows < (1 << 24) && x.dtype() == DType::F32 {
-        DType::F32
-    } else {
-        DType::F64
-    };
+    let idx_dt = if rows < (1 << 24) && x.dtype() == DType::F32 { DType::F32 } else { DType::F64 };
     let (x, y, pt_valid) = match mode {
         OutOfBounds::Zeros => (x.clone(), y.clone(), None),
         OutOfBounds::RoiClamp => {
             let xd = x.detach();
             let yd = y.detach();
-            let valid = xd
-                .ge(-1.0)?
-                .mul(&xd.le(wf)?)?
-                .mul(&yd.ge(-1.0)?)?
-                .mul(&yd.le(hf)?)?;
+            let valid = xd.ge(-1.0)?.mul(&xd.le(wf)?)?.mul(&yd.ge(-1.0)?)?.mul(&yd.le(hf)?)?;
             // Clamping gives zero gradient where it is active, as in torchvision.
-            (
-                x.clamp(0.0, wf - 1.0)?,
-                y.clamp(0.0, hf - 1.0)?,
-                Some(valid),
-            )
+            (x.clamp(0.0, wf - 1.0)?, y.clamp(0.0, hf - 1.0)?, Some(valid))
         }
     };
     let x0 = x.detach().floor()?;
@@ -150,21 +101,12 @@ fn gather_chunk(
     let gy = fy.affine(-1.0, 1.0)?;
     let x1 = (&x0 + 1.0)?;
     let y1 = (&y0 + 1.0)?;
-    let corners = [
-        (&x0, &y0, gx.mul(&gy)?),
-        (&x1, &y0, fx.mul(&gy)?),
-        (&x0, &y1, gx.mul(&fy)?),
-        (&x1, &y1, fx.mul(&fy)?),
-    ];
+    let corners = [(&x0, &y0, gx.mul(&gy)?), (&x1, &y0, fx.mul(&gy)?), (&x0, &y1, gx.mul(&fy)?), (&x1, &y1, fx.mul(&fy)?)];
     let mut idxs = Vec::with_capacity(4);
     let mut wts = Vec::with_capacity(4);
     let base_i = base.detach().to_dtype(idx_dt)?;
     for (cx, cy, wgt) in corners {
-        let inb = cx
-            .ge(0.0)?
-            .mul(&cx.le(wf - 1.0)?)?
-            .mul(&cy.ge(0.0)?)?
-            .mul(&cy.le(hf - 1.0)?)?;
+        let inb = cx.ge(0.0)?.mul(&cx.le(wf - 1.0)?)?.mul(&cy.ge(0.0)?)?.mul(&cy.le(hf - 1.0)?)?;
         let inb = match &pt_valid {
             Some(v) => inb.mul(v)?,
             None => inb,
@@ -176,11 +118,7 @@ fn gather_chunk(
         idxs.push(idx);
         wts.push(wgt.mul(&inb.to_dtype(x.dtype())?)?);
     }
-    let idx_ty = if rows <= u32::MAX as usize {
-        DType::U32
-    } else {
-        DType::I64
-    };
+    let idx_ty = if rows <= u32::MAX as usize { DType::U32 } else { DType::I64 };
     let idx = Tensor::cat(&idxs, 0)?.to_dtype(idx_ty)?;
     let mut w = Tensor::cat(&wts, 0)?;
     if let Some(pw) = point_weight {
@@ -209,12 +147,7 @@ fn check_grid_sample(input: &Tensor, grid: &Tensor) -> Result<()> {
     let d = check_rank("grid_sample", "input", input, 4, "(N, C, H, W)")?;
     let g = check_rank("grid_sample", "grid", grid, 4, "(N, Ho, Wo, 2)")?;
     if g[0] != d[0] || g[3] != 2 {
-        return Err(shape_err(
-            "grid_sample",
-            "grid",
-            format!("({}, Ho, Wo, 2)", d[0]),
-            g,
-        ));
+        return Err(shape_err("grid_sample", "grid", format!("({}, Ho, Wo, 2)", d[0]), g));
     }
     Ok(())
 }
@@ -224,10 +157,7 @@ pub fn grid_sample_composed(input: &Tensor, grid: &Tensor, align_corners: bool) 
     check_grid_sample(input, grid)?;
     let (n, c, h, w) = input.dims4()?;
     let (_, ho, wo, _) = grid.dims4()?;
-    let table = input
-        .permute((0, 2, 3, 1))?
-        .contiguous()?
-        .reshape((n * h * w, c))?;
+    let table = input.permute((0, 2, 3, 1))?.contiguous()?.reshape((n * h * w, c))?;
     let gx = grid.narrow(3, 0, 1)?.flatten_all()?;
     let gy = grid.narrow(3, 1, 1)?.flatten_all()?;
     let (x, y) = unnormalize(&gx, &gy, h, w, align_corners)?;
@@ -236,46 +166,17 @@ pub fn grid_sample_composed(input: &Tensor, grid: &Tensor, align_corners: bool) 
         .to_dtype(input.dtype())?
         .broadcast_as((n, ho * wo))?
         .flatten_all()?;
-    let base = if n * h * w >= (1 << 24) {
-        base.to_dtype(DType::F64)?
-    } else {
-        base
-    };
-    let out = gather_bilinear(
-        &table,
-        &x,
-        &y,
-        &base,
-        MapGeom {
-            h,
-            w,
-            row_stride: 1,
-        },
-        OutOfBounds::Zeros,
-        None,
-        DEFAULT_CHUNK,
-    )?;
+    let base = if n * h * w >= (1 << 24) { base.to_dtype(DType::F64)? } else { base };
+    let out = gather_bilinear(&table, &x, &y, &base, MapGeom { h, w, row_stride: 1 }, OutOfBounds::Zeros, None, DEFAULT_CHUNK)?;
     Ok(out.reshape((n, ho, wo, c))?.permute((0, 3, 1, 2))?)
 }
 
 /// Normalised [-1, 1] grid coordinates to pixel coordinates, as `grid_sample`.
-pub(crate) fn unnormalize(
-    gx: &Tensor,
-    gy: &Tensor,
-    h: usize,
-    w: usize,
-    align_corners: bool,
-) -> Result<(Tensor, Tensor)> {
+pub(crate) fn unnormalize(gx: &Tensor, gy: &Tensor, h: usize, w: usize, align_corners: bool) -> Result<(Tensor, Tensor)> {
     let (hf, wf) = (h as f64, w as f64);
     if align_corners {
-        Ok((
-            gx.affine((wf - 1.0) / 2.0, (wf - 1.0) / 2.0)?,
-            gy.affine((hf - 1.0) / 2.0, (hf - 1.0) / 2.0)?,
-        ))
+        Ok((gx.affine((wf - 1.0) / 2.0, (wf - 1.0) / 2.0)?, gy.affine((hf - 1.0) / 2.0, (hf - 1.0) / 2.0)?))
     } else {
-        Ok((
-            gx.affine(wf / 2.0, (wf - 1.0) / 2.0)?,
-            gy.affine(hf / 2.0, (hf - 1.0) / 2.0)?,
-        ))
+        Ok((gx.affine(wf / 2.0, (wf - 1.0) / 2.0)?, gy.affine(hf / 2.0, (hf - 1.0) / 2.0)?))
     }
 }

@@ -7,10 +7,7 @@ use std::time::Instant;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a: Vec<String> = std::env::args().collect();
     if a.len() < 6 {
-        return Err(
-            "usage: synth OUT SCENES SAMPLES WxH SEED [tables-only] [mosaic.png] [dump.json]"
-                .into(),
-        );
+        return Err("usage: synth OUT SCENES SAMPLES WxH SEED [tables-only] [mosaic.png] [dump.json]".into());
     }
     let mut cfg = SynthConfig::new(&a[1]);
     cfg.scenes = a[2].parse()?;
@@ -24,22 +21,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t0 = Instant::now();
     let r = generate(&cfg, &|_| {})?;
     let s = t0.elapsed().as_secs_f64();
-    println!(
-        "{} samples, {} images, {} annotations in {s:.2} s ({:.1} samples/s, {:.1} images/s)",
-        r.samples,
-        r.images,
-        r.annotations,
-        r.samples as f64 / s,
-        r.images as f64 / s
-    );
+    println!("{} samples, {} images, {} annotations in {s:.2} s ({:.1} samples/s, {:.1} images/s)", r.samples, r.images, r.annotations, r.samples as f64 / s, r.images as f64 / s);
     println!("{}", r.stats);
     if let Some(p) = a.iter().find(|s| s.ends_with(".png")) {
-        let scene = a
-            .iter()
-            .find_map(|s| s.strip_prefix("scene="))
-            .map(|s| s.parse())
-            .transpose()?
-            .unwrap_or(0);
+        let scene = a.iter().find_map(|s| s.strip_prefix("scene=")).map(|s| s.parse()).transpose()?.unwrap_or(0);
         bevcon_synth::generate::write_mosaic(&cfg, scene, 0, std::path::Path::new(p))?;
     }
     Ok(())

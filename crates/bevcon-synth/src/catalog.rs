@@ -35,26 +35,11 @@ pub const CATEGORIES: [(&str, &str); 23] = [
 /// The 8 nuScenes attributes (name, description).
 pub const ATTRIBUTES: [(&str, &str); 8] = [
     ("vehicle.moving", "Vehicle is moving."),
-    (
-        "vehicle.stopped",
-        "Vehicle, with a driver/rider in/on it, is currently stationary but has an intent to move.",
-    ),
-    (
-        "vehicle.parked",
-        "Vehicle is stationary (usually for longer duration) with no immediate intent to move.",
-    ),
-    (
-        "cycle.with_rider",
-        "There is a rider on the bicycle or motorcycle.",
-    ),
-    (
-        "cycle.without_rider",
-        "There is NO rider on the bicycle or motorcycle.",
-    ),
-    (
-        "pedestrian.sitting_lying_down",
-        "The human is sitting or lying down.",
-    ),
+    ("vehicle.stopped", "Vehicle, with a driver/rider in/on it, is currently stationary but has an intent to move."),
+    ("vehicle.parked", "Vehicle is stationary (usually for longer duration) with no immediate intent to move."),
+    ("cycle.with_rider", "There is a rider on the bicycle or motorcycle."),
+    ("cycle.without_rider", "There is NO rider on the bicycle or motorcycle."),
+    ("pedestrian.sitting_lying_down", "The human is sitting or lying down."),
     ("pedestrian.standing", "The human is standing."),
     ("pedestrian.moving", "The human is moving."),
 ];
@@ -132,10 +117,7 @@ impl Kind {
 
     /// Whether this is a pedestrian kind.
     pub fn is_pedestrian(self) -> bool {
-        matches!(
-            self,
-            Kind::Adult | Kind::Child | Kind::Worker | Kind::Police
-        )
+        matches!(self, Kind::Adult | Kind::Child | Kind::Worker | Kind::Police)
     }
 
     /// Whether this is a two-wheeler.
@@ -147,12 +129,7 @@ impl Kind {
     pub fn is_vehicle(self) -> bool {
         matches!(
             self,
-            Kind::Car
-                | Kind::Truck
-                | Kind::BusRigid
-                | Kind::BusBendy
-                | Kind::Trailer
-                | Kind::Construction
+            Kind::Car | Kind::Truck | Kind::BusRigid | Kind::BusBendy | Kind::Trailer | Kind::Construction
         )
     }
 

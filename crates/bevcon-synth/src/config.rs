@@ -72,16 +72,10 @@ impl SynthConfig {
             ));
         }
         if !(0.0..1.0).contains(&self.val_fraction) {
-            return bad(format!(
-                "val fraction must be in [0, 1), got {}",
-                self.val_fraction
-            ));
+            return bad(format!("val fraction must be in [0, 1), got {}", self.val_fraction));
         }
         if self.jpeg_quality == 0 || self.jpeg_quality > 100 {
-            return bad(format!(
-                "JPEG quality must be in 1..=100, got {}",
-                self.jpeg_quality
-            ));
+            return bad(format!("JPEG quality must be in 1..=100, got {}", self.jpeg_quality));
         }
         let v = &self.version;
         if v.is_empty() || v.contains('/') || v.contains('\\') || v == "." || v == ".." {
@@ -106,9 +100,8 @@ impl SynthConfig {
             return Vec::new();
         }
         let nv = ((n as f64 * self.val_fraction).round() as usize).clamp(1, n - 1);
-        let mut v: Vec<usize> = (0..nv)
-            .map(|j| (((j as f64 + 0.5) * n as f64 / nv as f64) as usize).min(n - 1))
-            .collect();
+        let mut v: Vec<usize> =
+            (0..nv).map(|j| (((j as f64 + 0.5) * n as f64 / nv as f64) as usize).min(n - 1)).collect();
         v.dedup();
         v
     }
@@ -123,41 +116,11 @@ mod tests {
         let ok = SynthConfig::new("/tmp/x");
         assert!(ok.validate().is_ok());
         let cases: [(&str, SynthConfig); 5] = [
-            (
-                "scenes",
-                SynthConfig {
-                    scenes: 0,
-                    ..ok.clone()
-                },
-            ),
-            (
-                "samples per scene",
-                SynthConfig {
-                    samples_per_scene: 0,
-                    ..ok.clone()
-                },
-            ),
-            (
-                "image size",
-                SynthConfig {
-                    width: 8,
-                    ..ok.clone()
-                },
-            ),
-            (
-                "val fraction",
-                SynthConfig {
-                    val_fraction: 1.0,
-                    ..ok.clone()
-                },
-            ),
-            (
-                "version",
-                SynthConfig {
-                    version: "a/b".into(),
-                    ..ok.clone()
-                },
-            ),
+            ("scenes", SynthConfig { scenes: 0, ..ok.clone() }),
+            ("samples per scene", SynthConfig { samples_per_scene: 0, ..ok.clone() }),
+            ("image size", SynthConfig { width: 8, ..ok.clone() }),
+            ("val fraction", SynthConfig { val_fraction: 1.0, ..ok.clone() }),
+            ("version", SynthConfig { version: "a/b".into(), ..ok.clone() }),
         ];
         for (what, c) in cases {
             let e = c.validate().unwrap_err().to_string();
@@ -185,9 +148,6 @@ mod tests {
         assert_eq!(v.len(), 150);
         assert!(v.windows(2).all(|w| w[1] > w[0]));
         c.scenes = 1;
-        assert!(
-            c.val_scene_indices().is_empty(),
-            "a single scene stays in train"
-        );
+        assert!(c.val_scene_indices().is_empty(), "a single scene stays in train");
     }
 }

@@ -77,20 +77,14 @@ pub fn scan(pose: &LidarPose, obstacles: &[Obstacle], seed: u64) -> Vec<[f32; 5]
         .map(|ob| {
             let (s, c) = ob.yaw.sin_cos();
             let rel = pose.origin - DVec3::new(ob.pos.x, ob.pos.y, 0.0);
-            (
-                DVec3::new(c * rel.x + s * rel.y, -s * rel.x + c * rel.y, rel.z),
-                s,
-                c,
-            )
+            (DVec3::new(c * rel.x + s * rel.y, -s * rel.x + c * rel.y, rel.z), s, c)
         })
         .collect();
     let mut pts = Vec::with_capacity(BEAMS * AZIMUTH_STEPS / 2);
-    let elev: Vec<(f64, f64)> = (0..BEAMS)
-        .map(|b| {
-            let e = beam_elevation(b);
-            (e.cos(), e.sin())
-        })
-        .collect();
+    let elev: Vec<(f64, f64)> = (0..BEAMS).map(|b| {
+        let e = beam_elevation(b);
+        (e.cos(), e.sin())
+    }).collect();
     for a in 0..AZIMUTH_STEPS {
         let az = a as f64 / AZIMUTH_STEPS as f64 * std::f64::consts::TAU;
         let (saz, caz) = az.sin_cos();
@@ -138,13 +132,7 @@ pub fn scan(pose: &LidarPose, obstacles: &[Obstacle], seed: u64) -> Vec<[f32; 5]
             let inten = (refl * (0.35 + 0.65 * normal_cos) * 255.0 * (1.0 - 0.3 * (r / MAX_RANGE))
                 + (unit(mix64(h ^ 0x7f4a_7c15)) as f64 - 0.5) * 6.0)
                 .clamp(0.0, 255.0);
-            pts.push([
-                p.x as f32,
-                p.y as f32,
-                p.z as f32,
-                inten.round() as f32,
-                b as f32,
-            ]);
+            pts.push([p.x as f32, p.y as f32, p.z as f32, inten.round() as f32, b as f32]);
         }
     }
     pts
@@ -193,15 +181,7 @@ fn slab(o: DVec3, d: DVec3, p: &Part) -> Option<(f64, usize)> {
 ///   fraction, rounded stochastically with `u` in [0, 1) (floor(x + u)), so that small far
 ///   boxes sometimes get no point; 0 beyond the 70 m range.
 #[allow(clippy::too_many_arguments)]
-pub fn estimate(
-    origin: DVec3,
-    center: DVec3,
-    wlh: DVec3,
-    yaw: f64,
-    blockers: &[(DVec3, DVec3, f64)],
-    self_index: usize,
-    u: f64,
-) -> (i64, f64) {
+pub fn estimate(origin: DVec3, center: DVec3, wlh: DVec3, yaw: f64, blockers: &[(DVec3, DVec3, f64)], self_index: usize, u: f64) -> (i64, f64) {
     let (s, c) = yaw.sin_cos();
     let hl = wlh.y / 2.0;
     let hw = wlh.x / 2.0;
@@ -253,12 +233,10 @@ pub fn estimate(
     let near = (dist - hl.max(hw) * 0.5).max(0.5);
     let bottom = (center.z - hh - origin.z).atan2(near);
     let top = (center.z + hh - origin.z).atan2(near);
-    let beams = (0..BEAMS)
-        .filter(|&b| {
-            let e = beam_elevation(b);
-            e >= bottom && e <= top
-        })
-        .count() as f64;
+    let beams = (0..BEAMS).filter(|&b| {
+        let e = beam_elevation(b);
+        e >= bottom && e <= top
+    }).count() as f64;
     // Apparent width: footprint extent perpendicular to the line of sight.
     let los = dxy / dist.max(1e-6);
     let perp = DVec2::new(-los.y, los.x);
@@ -277,58 +255,27 @@ mod tests {
 
     #[test]
     fn flat_ground_returns_lie_on_the_ground_at_beam_ranges() {
-        let pose = LidarPose {
-            origin: DVec3::new(0.0, 0.0, 1.84),
-            rot: DMat3::IDENTITY,
-        };
+        let pose = LidarPose { origin: DVec3::new(0.0, 0.0, 1.84), rot: DMat3::IDENTITY };
         let pts = scan(&pose, &[], 1);
         // 23 downward beams hit the ground within range (3 % dropout).
-        let down = (0..BEAMS)
-            .filter(|&b| beam_elevation(b) < 0.0 && 1.84 / (-beam_elevation(b)).tan() < MAX_RANGE)
-            .count();
+        let down = (0..BEAMS).filter(|&b| beam_elevation(b) < 0.0 && 1.84 / (-beam_elevation(b)).tan() < MAX_RANGE).count();
         let expect = down * AZIMUTH_STEPS;
-        assert!(
-            pts.len() as f64 > 0.95 * expect as f64 && pts.len() <= expect,
-            "{} points, {expect} rays",
-            pts.len()
-        );
+        assert!(pts.len() as f64 > 0.95 * expect as f64 && pts.len() <= expect, "{} points, {expect} rays", pts.len());
         for p in &pts {
-            assert!(
-                (p[2] as f64 + 1.84).abs() < 0.03,
-                "ground point at z {}",
-                p[2]
-            );
+            assert!((p[2] as f64 + 1.84).abs() < 0.03, "ground point at z {}", p[2]);
             assert!(p[4] < down as f32);
         }
     }
 
     #[test]
     fn a_box_in_front_shadows_the_ground_behind_it() {
-        let parts = [Part {
-            min: Vec3::new(-2.0, -1.0, 0.0),
-            max: Vec3::new(2.0, 1.0, 1.5),
-            reflect: 0.6,
-        }];
-        let ob = Obstacle {
-            pos: DVec2::new(10.0, 0.0),
-            yaw: 0.0,
-            parts: &parts,
-            radius: 2.3,
-        };
-        let pose = LidarPose {
-            origin: DVec3::new(0.0, 0.0, 1.84),
-            rot: DMat3::IDENTITY,
-        };
+        let parts = [Part { min: Vec3::new(-2.0, -1.0, 0.0), max: Vec3::new(2.0, 1.0, 1.5), reflect: 0.6 }];
+        let ob = Obstacle { pos: DVec2::new(10.0, 0.0), yaw: 0.0, parts: &parts, radius: 2.3 };
+        let pose = LidarPose { origin: DVec3::new(0.0, 0.0, 1.84), rot: DMat3::IDENTITY };
         let pts = scan(&pose, &[ob], 2);
-        let on_box = pts
-            .iter()
-            .filter(|p| (p[0] - 8.0).abs() < 0.05 && p[1].abs() <= 1.0)
-            .count();
+        let on_box = pts.iter().filter(|p| (p[0] - 8.0).abs() < 0.05 && p[1].abs() <= 1.0).count();
         assert!(on_box > 20, "{on_box} points on the box's near face");
-        let behind = pts
-            .iter()
-            .filter(|p| p[0] > 12.5 && p[0] < 20.0 && p[1].abs() < 0.5)
-            .count();
+        let behind = pts.iter().filter(|p| p[0] > 12.5 && p[0] < 20.0 && p[1].abs() < 0.5).count();
         assert_eq!(behind, 0, "ground behind the box is in its shadow");
     }
 
@@ -336,48 +283,13 @@ mod tests {
     fn estimate_is_zero_out_of_range_and_falls_with_occlusion() {
         let o = DVec3::new(0.0, 0.0, 1.84);
         let car = DVec3::new(1.95, 4.6, 1.73);
-        let (n_near, v_near) = estimate(
-            o,
-            DVec3::new(10.0, 0.0, 0.84),
-            car,
-            0.0,
-            &[],
-            usize::MAX,
-            0.0,
-        );
-        let (n_far, _) = estimate(
-            o,
-            DVec3::new(40.0, 0.0, 0.84),
-            car,
-            0.0,
-            &[],
-            usize::MAX,
-            0.0,
-        );
-        let (n_out, _) = estimate(
-            o,
-            DVec3::new(80.0, 0.0, 0.84),
-            car,
-            0.0,
-            &[],
-            usize::MAX,
-            0.0,
-        );
-        assert!(
-            n_near > n_far && n_far > 0 && n_out == 0,
-            "{n_near} {n_far} {n_out}"
-        );
+        let (n_near, v_near) = estimate(o, DVec3::new(10.0, 0.0, 0.84), car, 0.0, &[], usize::MAX, 0.0);
+        let (n_far, _) = estimate(o, DVec3::new(40.0, 0.0, 0.84), car, 0.0, &[], usize::MAX, 0.0);
+        let (n_out, _) = estimate(o, DVec3::new(80.0, 0.0, 0.84), car, 0.0, &[], usize::MAX, 0.0);
+        assert!(n_near > n_far && n_far > 0 && n_out == 0, "{n_near} {n_far} {n_out}");
         assert_eq!(v_near, 1.0);
         let wall = [(DVec3::new(5.0, 0.0, 0.0), DVec3::new(0.5, 5.0, 3.0), 0.0)];
-        let (n_hidden, v_hidden) = estimate(
-            o,
-            DVec3::new(10.0, 0.0, 0.84),
-            car,
-            0.0,
-            &wall,
-            usize::MAX,
-            0.0,
-        );
+        let (n_hidden, v_hidden) = estimate(o, DVec3::new(10.0, 0.0, 0.84), car, 0.0, &wall, usize::MAX, 0.0);
         assert_eq!((n_hidden, v_hidden), (0, 0.0));
     }
 }

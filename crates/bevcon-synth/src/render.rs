@@ -93,25 +93,10 @@ impl Frame {
 
     /// Draws triangles given in a mesh frame mapped to the world by (`m_rot`, `m_trans`).
     #[allow(clippy::too_many_arguments)]
-    pub fn draw(
-        &mut self,
-        view: &View,
-        light: &Lighting,
-        tris: &[Tri],
-        m_rot: Mat3,
-        m_trans: Vec3,
-        mat_base: u32,
-        id: u32,
-        mode: Mode,
-    ) {
+    pub fn draw(&mut self, view: &View, light: &Lighting, tris: &[Tri], m_rot: Mat3, m_trans: Vec3, mat_base: u32, id: u32, mode: Mode) {
         let rot = view.rot * m_rot;
         let trans = view.rot * m_trans + view.trans;
-        let sun = view.rot
-            * Vec3::new(
-                light.sun_dir.x as f32,
-                light.sun_dir.y as f32,
-                light.sun_dir.z as f32,
-            );
+        let sun = view.rot * Vec3::new(light.sun_dir.x as f32, light.sun_dir.y as f32, light.sun_dir.z as f32);
         for t in tris {
             let p = t.p.map(|v| rot * v + trans);
             if p[0].z < NEAR && p[1].z < NEAR && p[2].z < NEAR {
@@ -134,16 +119,7 @@ impl Frame {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn clip_and_raster(
-        &mut self,
-        view: &View,
-        p: [Vec3; 3],
-        uv: [[f32; 2]; 3],
-        mat: u32,
-        lam: f32,
-        id: u32,
-        mode: Mode,
-    ) {
+    fn clip_and_raster(&mut self, view: &View, p: [Vec3; 3], uv: [[f32; 2]; 3], mat: u32, lam: f32, id: u32, mode: Mode) {
         if p.iter().all(|v| v.z >= NEAR) {
             self.raster(view, p, uv, mat, lam, id, mode);
             return;
@@ -160,47 +136,21 @@ impl Frame {
             }
             if ina != inb {
                 let t = (NEAR - a.z) / (b.z - a.z);
-                poly.push((
-                    a + (b - a) * t,
-                    [ua[0] + (ub[0] - ua[0]) * t, ua[1] + (ub[1] - ua[1]) * t],
-                ));
+                poly.push((a + (b - a) * t, [ua[0] + (ub[0] - ua[0]) * t, ua[1] + (ub[1] - ua[1]) * t]));
             }
         }
         for i in 1..poly.len().saturating_sub(1) {
-            self.raster(
-                view,
-                [poly[0].0, poly[i].0, poly[i + 1].0],
-                [poly[0].1, poly[i].1, poly[i + 1].1],
-                mat,
-                lam,
-                id,
-                mode,
-            );
+            self.raster(view, [poly[0].0, poly[i].0, poly[i + 1].0], [poly[0].1, poly[i].1, poly[i + 1].1], mat, lam, id, mode);
         }
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn raster(
-        &mut self,
-        view: &View,
-        p: [Vec3; 3],
-        uv: [[f32; 2]; 3],
-        mat: u32,
-        lam: f32,
-        id: u32,
-        mode: Mode,
-    ) {
+    fn raster(&mut self, view: &View, p: [Vec3; 3], uv: [[f32; 2]; 3], mat: u32, lam: f32, id: u32, mode: Mode) {
         // Screen-space setup in f64: near-plane vertices project far outside the image, and
         // the edge functions' constant terms would lose precision in f32.
         let [fx, fy, cx, cy] = view.k.map(|v| v as f64);
-        let s: [[f64; 2]; 3] = p.map(|v| {
-            [
-                fx * v.x as f64 / v.z as f64 + cx,
-                fy * v.y as f64 / v.z as f64 + cy,
-            ]
-        });
-        let area =
-            (s[1][0] - s[0][0]) * (s[2][1] - s[0][1]) - (s[1][1] - s[0][1]) * (s[2][0] - s[0][0]);
+        let s: [[f64; 2]; 3] = p.map(|v| [fx * v.x as f64 / v.z as f64 + cx, fy * v.y as f64 / v.z as f64 + cy]);
+        let area = (s[1][0] - s[0][0]) * (s[2][1] - s[0][1]) - (s[1][1] - s[0][1]) * (s[2][0] - s[0][0]);
         if area.abs() < 1e-9 {
             return;
         }
@@ -253,10 +203,7 @@ impl Frame {
                             self.depth[i] = z;
                             self.ids[i] = 0;
                             self.mat[i] = mat;
-                            self.uv[i] = [
-                                (b0 * uz[0] + b1 * uz[1] + b2 * uz[2]) * z,
-                                (b0 * vz[0] + b1 * vz[1] + b2 * vz[2]) * z,
-                            ];
+                            self.uv[i] = [(b0 * uz[0] + b1 * uz[1] + b2 * uz[2]) * z, (b0 * vz[0] + b1 * vz[1] + b2 * vz[2]) * z];
                             self.light[i] = lam;
                         }
                         Mode::Shadow => {
@@ -269,10 +216,7 @@ impl Frame {
                                 self.depth[i] = z;
                                 self.ids[i] = id;
                                 self.mat[i] = mat;
-                                self.uv[i] = [
-                                    (b0 * uz[0] + b1 * uz[1] + b2 * uz[2]) * z,
-                                    (b0 * vz[0] + b1 * vz[1] + b2 * vz[2]) * z,
-                                ];
+                                self.uv[i] = [(b0 * uz[0] + b1 * uz[1] + b2 * uz[2]) * z, (b0 * vz[0] + b1 * vz[1] + b2 * vz[2]) * z];
                                 self.light[i] = lam;
                             }
                         }
@@ -289,9 +233,7 @@ impl Frame {
     pub fn shade(&self, view: &View, light: &Lighting, noise_salt: u32) -> Vec<u8> {
         let mut out = vec![0u8; self.width * self.height * 3];
         // Display gamma through a lookup table (linear 0..1 in 4096 steps).
-        let lut: Vec<u8> = (0..4096)
-            .map(|i| ((i as f32 / 4095.0).powf(1.0 / 1.25) * 255.0 + 0.5) as u8)
-            .collect();
+        let lut: Vec<u8> = (0..4096).map(|i| ((i as f32 / 4095.0).powf(1.0 / 1.25) * 255.0 + 0.5) as u8).collect();
         let [_, fy, _, cy] = view.k;
         // Camera up in the camera frame (for the sky gradient): the world z axis.
         let up = view.rot * Vec3::Z;
@@ -300,21 +242,11 @@ impl Frame {
                 let i = y * self.width + x;
                 let m = self.mat[i];
                 let mut c = if m == u32::MAX || !self.depth[i].is_finite() {
-                    let dir = Vec3::new(
-                        (x as f32 + 0.5 - view.k[2]) / view.k[0],
-                        (y as f32 + 0.5 - cy) / fy,
-                        1.0,
-                    )
-                    .normalize();
+                    let dir = Vec3::new((x as f32 + 0.5 - view.k[2]) / view.k[0], (y as f32 + 0.5 - cy) / fy, 1.0).normalize();
                     let el = dir.dot(up).clamp(-1.0, 1.0).max(0.0);
                     let t = el.sqrt();
-                    let cloud = value_noise(x as f32 * 0.02, y as f32 * 0.05, noise_salt ^ 0x55)
-                        * if light.night { 0.01 } else { 0.08 };
-                    std::array::from_fn(|k| {
-                        light.sky_horizon[k]
-                            + (light.sky_zenith[k] - light.sky_horizon[k]) * t
-                            + cloud
-                    })
+                    let cloud = value_noise(x as f32 * 0.02, y as f32 * 0.05, noise_salt ^ 0x55) * if light.night { 0.01 } else { 0.08 };
+                    std::array::from_fn(|k| light.sky_horizon[k] + (light.sky_zenith[k] - light.sky_horizon[k]) * t + cloud)
                 } else {
                     let mat = &self.mats[m as usize];
                     let uv = self.uv[i];
@@ -361,22 +293,11 @@ impl Frame {
 
 /// Whether a material is part of the ground (road, sidewalk, crossing, grass).
 fn is_ground(m: &Material) -> bool {
-    matches!(
-        m.pattern,
-        Pattern::Road { .. }
-            | Pattern::Asphalt
-            | Pattern::Sidewalk
-            | Pattern::Crosswalk
-            | Pattern::Grass
-    )
+    matches!(m.pattern, Pattern::Road { .. } | Pattern::Asphalt | Pattern::Sidewalk | Pattern::Crosswalk | Pattern::Grass)
 }
 
 fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [
-        a[0] + (b[0] - a[0]) * t,
-        a[1] + (b[1] - a[1]) * t,
-        a[2] + (b[2] - a[2]) * t,
-    ]
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
 }
 
 fn scale(a: [f32; 3], s: f32) -> [f32; 3] {
@@ -391,37 +312,19 @@ fn fract(x: f32) -> f32 {
 pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
     let salt = m.salt;
     match m.pattern {
-        Pattern::Solid => (
-            scale(m.c0, 0.94 + 0.12 * value_noise(u * 3.0, v * 3.0, salt)),
-            false,
-        ),
+        Pattern::Solid => (scale(m.c0, 0.94 + 0.12 * value_noise(u * 3.0, v * 3.0, salt)), false),
         Pattern::Paint => {
             let low = if v < 0.45 { 0.8 } else { 1.0 };
-            (
-                scale(
-                    m.c0,
-                    low * (0.96 + 0.06 * value_noise(u * 2.0, v * 2.0, salt)),
-                ),
-                false,
-            )
+            (scale(m.c0, low * (0.96 + 0.06 * value_noise(u * 2.0, v * 2.0, salt))), false)
         }
         Pattern::Glass => {
             let t = fract(v * 0.9).clamp(0.0, 1.0);
-            (
-                mix(m.c0, m.c1, 0.15 + 0.3 * t * value_noise(u * 0.7, v, salt)),
-                false,
-            )
+            (mix(m.c0, m.c1, 0.15 + 0.3 * t * value_noise(u * 0.7, v, salt)), false)
         }
         Pattern::Rubber => (m.c0, false),
         Pattern::Lamp => (m.c0, true),
         Pattern::Asphalt => (asphalt(u, v, salt), false),
-        Pattern::Road {
-            lanes,
-            lane_w,
-            bike_w,
-            parking_w,
-            yellow,
-        } => {
+        Pattern::Road { lanes, lane_w, bike_w, parking_w, yellow } => {
             let base = asphalt(u, v, salt);
             let d = v.abs();
             let lanes_w = lanes as f32 * lane_w;
@@ -460,16 +363,11 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
             let tile = value_noise(u.floor() * 7.0, v.floor() * 3.0, salt) * 0.06;
             let grout = fract(u) < 0.03 || fract(v) < 0.03;
             let curb = v < 0.22;
-            let c = if curb {
-                [0.72, 0.71, 0.68]
-            } else {
-                scale(m.c0, 0.95 + tile)
-            };
+            let c = if curb { [0.72, 0.71, 0.68] } else { scale(m.c0, 0.95 + tile) };
             (if grout && !curb { scale(c, 0.8) } else { c }, false)
         }
         Pattern::Grass => {
-            let n = value_noise(u * 0.4, v * 0.4, salt) * 0.6
-                + value_noise(u * 3.0, v * 3.0, salt ^ 9) * 0.4;
+            let n = value_noise(u * 0.4, v * 0.4, salt) * 0.6 + value_noise(u * 3.0, v * 3.0, salt ^ 9) * 0.4;
             (mix(m.c0, m.c1, n), false)
         }
         Pattern::Crosswalk => {
@@ -483,11 +381,7 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
             let fu = fract(u / bay);
             let fv = fract(v / storey);
             let ground_floor = v < storey;
-            let win = if ground_floor {
-                fu > 0.08 && fu < 0.92 && fv > 0.05 && fv < 0.75
-            } else {
-                fu > 0.22 && fu < 0.78 && fv > 0.3 && fv < 0.8
-            };
+            let win = if ground_floor { fu > 0.08 && fu < 0.92 && fv > 0.05 && fv < 0.75 } else { fu > 0.22 && fu < 0.78 && fv > 0.3 && fv < 0.8 };
             if win {
                 // One random shade per window (some curtains / lit rooms).
                 let cell = hash2((u / bay).floor() as i32, (v / storey).floor() as i32, salt);
@@ -497,22 +391,12 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
                 }
                 (scale(m.c1, 0.8 + 0.35 * cell + 0.08 * fv), false)
             } else {
-                (
-                    scale(m.c0, 0.92 + 0.1 * value_noise(u * 0.8, v * 0.8, salt)),
-                    false,
-                )
+                (scale(m.c0, 0.92 + 0.1 * value_noise(u * 0.8, v * 0.8, salt)), false)
             }
         }
         Pattern::Ribs => {
             let r = fract(u / 0.6) < 0.15;
-            (
-                if r {
-                    m.c1
-                } else {
-                    scale(m.c0, 0.95 + 0.08 * value_noise(u, v, salt))
-                },
-                false,
-            )
+            (if r { m.c1 } else { scale(m.c0, 0.95 + 0.08 * value_noise(u, v, salt)) }, false)
         }
         Pattern::ConeBands { h } => {
             let t = v / h.max(0.1);
@@ -532,10 +416,7 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
                 if fract(u / 1.4) < 0.08 {
                     (scale(m.c0, 0.8), false)
                 } else {
-                    (
-                        mix(m.c1, [0.5, 0.55, 0.6], 0.2 * value_noise(u * 0.5, v, salt)),
-                        false,
-                    )
+                    (mix(m.c1, [0.5, 0.55, 0.6], 0.2 * value_noise(u * 0.5, v, salt)), false)
                 }
             } else if v > hi + 0.05 || v < lo - 0.25 {
                 (m.c0, false)
@@ -544,8 +425,7 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
             }
         }
         Pattern::Foliage => {
-            let n = value_noise(u * 2.5, v * 2.5, salt) * 0.7
-                + value_noise(u * 7.0, v * 7.0, salt ^ 3) * 0.3;
+            let n = value_noise(u * 2.5, v * 2.5, salt) * 0.7 + value_noise(u * 7.0, v * 7.0, salt ^ 3) * 0.3;
             (mix(m.c1, m.c0, n), false)
         }
         Pattern::Vest => {
@@ -556,8 +436,7 @@ pub fn albedo(m: &Material, u: f32, v: f32) -> ([f32; 3], bool) {
 }
 
 fn asphalt(u: f32, v: f32, salt: u32) -> [f32; 3] {
-    let n =
-        value_noise(u * 0.15, v * 0.15, salt) * 0.5 + value_noise(u * 4.0, v * 4.0, salt ^ 1) * 0.5;
+    let n = value_noise(u * 0.15, v * 0.15, salt) * 0.5 + value_noise(u * 4.0, v * 4.0, salt ^ 1) * 0.5;
     let g = 0.27 + 0.07 * n;
     [g, g, g * 1.03]
 }
@@ -569,27 +448,11 @@ mod tests {
     use glam::DVec3;
 
     fn light() -> Lighting {
-        Lighting {
-            sun_dir: DVec3::Z,
-            sun: [0.5; 3],
-            ambient: [0.5; 3],
-            sky_horizon: [0.8; 3],
-            sky_zenith: [0.4; 3],
-            haze: [0.7; 3],
-            haze_dist: 300.0,
-            night: false,
-            rain: false,
-        }
+        Lighting { sun_dir: DVec3::Z, sun: [0.5; 3], ambient: [0.5; 3], sky_horizon: [0.8; 3], sky_zenith: [0.4; 3], haze: [0.7; 3], haze_dist: 300.0, night: false, rain: false }
     }
 
     fn view() -> View {
-        View {
-            rot: Mat3::IDENTITY,
-            trans: Vec3::ZERO,
-            k: [50.0, 50.0, 50.0, 50.0],
-            width: 100,
-            height: 100,
-        }
+        View { rot: Mat3::IDENTITY, trans: Vec3::ZERO, k: [50.0, 50.0, 50.0, 50.0], width: 100, height: 100 }
     }
 
     #[test]
@@ -597,43 +460,15 @@ mod tests {
         let mut m = Mesh::default();
         let red = m.mat(Material::solid([1.0, 0.0, 0.0]));
         // A 2 x 2 m square 10 m ahead covers 10 x 10 px at f = 50, centred.
-        m.cuboid(
-            Vec3::new(-1.0, -1.0, 10.0),
-            Vec3::new(1.0, 1.0, 10.2),
-            [red; 6],
-            0.5,
-        );
+        m.cuboid(Vec3::new(-1.0, -1.0, 10.0), Vec3::new(1.0, 1.0, 10.2), [red; 6], 0.5);
         let mut near = Mesh::default();
         let blue = near.mat(Material::solid([0.0, 0.0, 1.0]));
-        near.cuboid(
-            Vec3::new(0.01, -0.24, 5.0),
-            Vec3::new(0.51, 0.26, 5.1),
-            [blue; 6],
-            0.5,
-        );
+        near.cuboid(Vec3::new(0.01, -0.24, 5.0), Vec3::new(0.51, 0.26, 5.1), [blue; 6], 0.5);
         let mut f = Frame::new(100, 100, 2);
         let b = f.add_mats(&m.mats);
-        f.draw(
-            &view(),
-            &light(),
-            &m.tris,
-            Mat3::IDENTITY,
-            Vec3::ZERO,
-            b,
-            1,
-            Mode::Solid,
-        );
+        f.draw(&view(), &light(), &m.tris, Mat3::IDENTITY, Vec3::ZERO, b, 1, Mode::Solid);
         let b2 = f.add_mats(&near.mats);
-        f.draw(
-            &view(),
-            &light(),
-            &near.tris,
-            Mat3::IDENTITY,
-            Vec3::ZERO,
-            b2,
-            2,
-            Mode::Solid,
-        );
+        f.draw(&view(), &light(), &near.tris, Mat3::IDENTITY, Vec3::ZERO, b2, 2, Mode::Solid);
         let vis = f.visible_counts();
         assert_eq!(f.silhouette[1], 100, "10 x 10 px silhouette");
         assert_eq!(f.silhouette[2], 25, "5 x 5 px silhouette");
@@ -644,11 +479,7 @@ mod tests {
         assert_eq!(f.ids[10 * 100 + 10], 0);
         let rgb = f.shade(&view(), &light(), 0);
         let p = 3 * (50 * 100 + 47);
-        assert!(
-            rgb[p] > 100 && rgb[p] > 5 * rgb[p + 2] && rgb[p] > 5 * rgb[p + 1],
-            "far square is red: {:?}",
-            &rgb[p..p + 3]
-        );
+        assert!(rgb[p] > 100 && rgb[p] > 5 * rgb[p + 2] && rgb[p] > 5 * rgb[p + 1], "far square is red: {:?}", &rgb[p..p + 3]);
     }
 
     #[test]
@@ -656,24 +487,10 @@ mod tests {
         let mut m = Mesh::default();
         let g = m.mat(Material::solid([0.2, 0.6, 0.2]));
         // A ground plane 1.5 m below the camera (camera y is down), reaching behind it.
-        m.cuboid(
-            Vec3::new(-50.0, 1.5, -20.0),
-            Vec3::new(50.0, 1.5, 100.0),
-            [g; 6],
-            0.3,
-        );
+        m.cuboid(Vec3::new(-50.0, 1.5, -20.0), Vec3::new(50.0, 1.5, 100.0), [g; 6], 0.3);
         let mut f = Frame::new(100, 100, 0);
         let b = f.add_mats(&m.mats);
-        f.draw(
-            &view(),
-            &light(),
-            &m.tris,
-            Mat3::IDENTITY,
-            Vec3::ZERO,
-            b,
-            0,
-            Mode::Ground,
-        );
+        f.draw(&view(), &light(), &m.tris, Mat3::IDENTITY, Vec3::ZERO, b, 0, Mode::Ground);
         // Everything below the horizon row (cy = 50) is ground, nothing above.
         assert!(f.depth[99 * 100 + 50].is_finite() && f.depth[99 * 100 + 50] < 3.0);
         assert!(f.depth[60 * 100 + 3].is_finite());

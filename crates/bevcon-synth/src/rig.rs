@@ -7,14 +7,8 @@ use glam::{DMat3, DQuat, DVec3};
 use rand::Rng;
 
 /// The six camera channels in nuScenes' order.
-pub const CAMERAS: [&str; 6] = [
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-];
+pub const CAMERAS: [&str; 6] =
+    ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"];
 
 /// The lidar channel.
 pub const LIDAR: &str = "LIDAR_TOP";
@@ -38,54 +32,12 @@ pub struct CameraMount {
 
 /// The nominal rig (index order = [`CAMERAS`]).
 pub const MOUNTS: [CameraMount; 6] = [
-    CameraMount {
-        channel: "CAM_FRONT",
-        yaw_deg: 0.0,
-        translation: [1.70, 0.016, 1.51],
-        f: 1266.4,
-        c: [816.3, 491.5],
-        offset_us: -35_000,
-    },
-    CameraMount {
-        channel: "CAM_FRONT_RIGHT",
-        yaw_deg: -55.0,
-        translation: [1.55, -0.49, 1.50],
-        f: 1260.8,
-        c: [808.0, 495.3],
-        offset_us: -27_500,
-    },
-    CameraMount {
-        channel: "CAM_FRONT_LEFT",
-        yaw_deg: 55.0,
-        translation: [1.52, 0.49, 1.51],
-        f: 1272.6,
-        c: [826.6, 479.8],
-        offset_us: -43_000,
-    },
-    CameraMount {
-        channel: "CAM_BACK",
-        yaw_deg: 180.0,
-        translation: [0.03, 0.0035, 1.58],
-        f: 809.2,
-        c: [829.2, 481.8],
-        offset_us: -10_000,
-    },
-    CameraMount {
-        channel: "CAM_BACK_LEFT",
-        yaw_deg: 110.0,
-        translation: [1.04, 0.48, 1.59],
-        f: 1256.7,
-        c: [792.1, 492.8],
-        offset_us: -500,
-    },
-    CameraMount {
-        channel: "CAM_BACK_RIGHT",
-        yaw_deg: -110.0,
-        translation: [1.01, -0.48, 1.56],
-        f: 1259.5,
-        c: [807.3, 501.2],
-        offset_us: -20_000,
-    },
+    CameraMount { channel: "CAM_FRONT", yaw_deg: 0.0, translation: [1.70, 0.016, 1.51], f: 1266.4, c: [816.3, 491.5], offset_us: -35_000 },
+    CameraMount { channel: "CAM_FRONT_RIGHT", yaw_deg: -55.0, translation: [1.55, -0.49, 1.50], f: 1260.8, c: [808.0, 495.3], offset_us: -27_500 },
+    CameraMount { channel: "CAM_FRONT_LEFT", yaw_deg: 55.0, translation: [1.52, 0.49, 1.51], f: 1272.6, c: [826.6, 479.8], offset_us: -43_000 },
+    CameraMount { channel: "CAM_BACK", yaw_deg: 180.0, translation: [0.03, 0.0035, 1.58], f: 809.2, c: [829.2, 481.8], offset_us: -10_000 },
+    CameraMount { channel: "CAM_BACK_LEFT", yaw_deg: 110.0, translation: [1.04, 0.48, 1.59], f: 1256.7, c: [792.1, 492.8], offset_us: -500 },
+    CameraMount { channel: "CAM_BACK_RIGHT", yaw_deg: -110.0, translation: [1.01, -0.48, 1.56], f: 1259.5, c: [807.3, 501.2], offset_us: -20_000 },
 ];
 
 /// Lidar mounting in the ego frame (nuScenes: ~0.94 m forward, 1.84 m up, x axis to the right
@@ -162,10 +114,7 @@ impl Rig {
                 let offset_us = m.offset_us + (jitter(1.0) * 1000.0) as i64;
                 CalibratedCamera {
                     channel: m.channel,
-                    pose: Pose {
-                        translation: t,
-                        rotation: q.normalize(),
-                    },
+                    pose: Pose { translation: t, rotation: q.normalize() },
                     k,
                     width,
                     height,

@@ -48,17 +48,12 @@ pub struct Stats {
 impl Stats {
     /// Collects the statistics.
     pub fn from_annotations<'a>(anns: impl Iterator<Item = &'a AnnStat>, samples: usize) -> Stats {
-        let mut s = Stats {
-            samples,
-            ..Default::default()
-        };
+        let mut s = Stats { samples, ..Default::default() };
         let mut cls = [0usize; 10];
         let (mut det, mut zero, mut mov_n, mut mov) = (0usize, 0usize, 0usize, 0usize);
         for a in anns {
             s.annotations += 1;
-            *s.per_category
-                .entry(a.kind.category().to_string())
-                .or_default() += 1;
+            *s.per_category.entry(a.kind.category().to_string()).or_default() += 1;
             if let Some(at) = a.attribute {
                 *s.per_attribute.entry(at.to_string()).or_default() += 1;
             }
@@ -79,20 +74,9 @@ impl Stats {
                 }
             }
         }
-        s.per_class = DetectionClass::ALL
-            .iter()
-            .map(|c| (c.name().to_string(), cls[c.index()]))
-            .collect();
-        s.zero_lidar_fraction = if det > 0 {
-            zero as f64 / det as f64
-        } else {
-            0.0
-        };
-        s.moving_fraction = if mov_n > 0 {
-            mov as f64 / mov_n as f64
-        } else {
-            0.0
-        };
+        s.per_class = DetectionClass::ALL.iter().map(|c| (c.name().to_string(), cls[c.index()])).collect();
+        s.zero_lidar_fraction = if det > 0 { zero as f64 / det as f64 } else { 0.0 };
+        s.moving_fraction = if mov_n > 0 { mov as f64 / mov_n as f64 } else { 0.0 };
         s
     }
 }
@@ -100,13 +84,7 @@ impl Stats {
 impl fmt::Display for Stats {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let n = self.annotations.max(1) as f64;
-        writeln!(
-            f,
-            "samples {}  annotations {}  ({:.1} per sample)",
-            self.samples,
-            self.annotations,
-            self.annotations as f64 / self.samples.max(1) as f64
-        )?;
+        writeln!(f, "samples {}  annotations {}  ({:.1} per sample)", self.samples, self.annotations, self.annotations as f64 / self.samples.max(1) as f64)?;
         writeln!(f, "per detection class:")?;
         for (c, k) in &self.per_class {
             writeln!(f, "  {c:<22} {k:>8}  {:5.1}%", 100.0 * *k as f64 / n)?;
@@ -131,15 +109,7 @@ impl fmt::Display for Stats {
             write!(f, " {:4.1}%", 100.0 * k as f64 / n)?;
         }
         writeln!(f)?;
-        writeln!(
-            f,
-            "zero lidar points (detection classes): {:.1}%",
-            100.0 * self.zero_lidar_fraction
-        )?;
-        write!(
-            f,
-            "moving (> 0.5 m/s) among vehicles, cycles, pedestrians: {:.1}%",
-            100.0 * self.moving_fraction
-        )
+        writeln!(f, "zero lidar points (detection classes): {:.1}%", 100.0 * self.zero_lidar_fraction)?;
+        write!(f, "moving (> 0.5 m/s) among vehicles, cycles, pedestrians: {:.1}%", 100.0 * self.moving_fraction)
     }
 }

@@ -54,10 +54,7 @@ impl Route {
         }
         let last = self.segs[self.segs.len() - 1];
         let (p, h) = arc_point(&last, last.len);
-        (
-            p + DVec2::new(h.cos(), h.sin()) * (s - last.s0 - last.len),
-            h,
-        )
+        (p + DVec2::new(h.cos(), h.sin()) * (s - last.s0 - last.len), h)
     }
 
     /// The point at arc length `s` and lateral offset `d` (+ = left of the direction of `s`).
@@ -68,18 +65,12 @@ impl Route {
 
     /// Whether `s` lies on a straight segment at least `margin` from its ends.
     fn on_straight(&self, s: f64, margin: f64) -> bool {
-        self.segs
-            .iter()
-            .any(|g| g.k.abs() < 1e-9 && s >= g.s0 + margin && s <= g.s0 + g.len - margin)
+        self.segs.iter().any(|g| g.k.abs() < 1e-9 && s >= g.s0 + margin && s <= g.s0 + g.len - margin)
     }
 
     /// Curvature at `s`.
     pub fn curvature(&self, s: f64) -> f64 {
-        self.segs
-            .iter()
-            .find(|g| s >= g.s0 && s < g.s0 + g.len)
-            .map(|g| g.k)
-            .unwrap_or(0.0)
+        self.segs.iter().find(|g| s >= g.s0 && s < g.s0 + g.len).map(|g| g.k).unwrap_or(0.0)
     }
 }
 
@@ -88,11 +79,7 @@ fn arc_point(seg: &Seg, u: f64) -> (DVec2, f64) {
         return (seg.p0 + DVec2::new(seg.h0.cos(), seg.h0.sin()) * u, seg.h0);
     }
     let h = seg.h0 + seg.k * u;
-    let p = seg.p0
-        + DVec2::new(
-            (h.sin() - seg.h0.sin()) / seg.k,
-            -(h.cos() - seg.h0.cos()) / seg.k,
-        );
+    let p = seg.p0 + DVec2::new((h.sin() - seg.h0.sin()) / seg.k, -(h.cos() - seg.h0.cos()) / seg.k);
     (p, h)
 }
 
@@ -126,11 +113,7 @@ impl RoadSpec {
     }
     /// The side (+1 left, -1 right) of the lanes that drive along +s.
     pub fn forward_side(&self) -> f64 {
-        if self.left_hand {
-            1.0
-        } else {
-            -1.0
-        }
+        if self.left_hand { 1.0 } else { -1.0 }
     }
 }
 
@@ -257,19 +240,15 @@ impl Object {
     /// The attribute name at a given speed (None for kinds without attributes).
     pub fn attribute(&self, speed: f64) -> Option<&'static str> {
         match self.role {
-            Role::Traffic if self.kind.is_vehicle() => Some(if speed > 0.5 {
-                "vehicle.moving"
-            } else {
-                "vehicle.stopped"
-            }),
+            Role::Traffic if self.kind.is_vehicle() => {
+                Some(if speed > 0.5 { "vehicle.moving" } else { "vehicle.stopped" })
+            }
             Role::Parked if self.kind.is_vehicle() => Some("vehicle.parked"),
             Role::Ridden | Role::Traffic if self.kind.is_cycle() => Some("cycle.with_rider"),
             Role::Unridden | Role::Parked if self.kind.is_cycle() => Some("cycle.without_rider"),
-            Role::Walker if self.kind.is_pedestrian() => Some(if speed > 0.3 {
-                "pedestrian.moving"
-            } else {
-                "pedestrian.standing"
-            }),
+            Role::Walker if self.kind.is_pedestrian() => {
+                Some(if speed > 0.3 { "pedestrian.moving" } else { "pedestrian.standing" })
+            }
             Role::Sitting if self.kind.is_pedestrian() => Some("pedestrian.sitting_lying_down"),
             _ => None,
         }
@@ -400,11 +379,7 @@ fn pick<T: Copy>(rng: &mut ChaCha8Rng, items: &[(T, f64)]) -> T {
 
 fn jitter_color(rng: &mut ChaCha8Rng, c: [f32; 3], a: f32) -> [f32; 3] {
     let s: f32 = 1.0 + rng.random_range(-a..a);
-    [
-        (c[0] * s).clamp(0.0, 1.0),
-        (c[1] * s).clamp(0.0, 1.0),
-        (c[2] * s).clamp(0.0, 1.0),
-    ]
+    [(c[0] * s).clamp(0.0, 1.0), (c[1] * s).clamp(0.0, 1.0), (c[2] * s).clamp(0.0, 1.0)]
 }
 
 fn sample_size(rng: &mut ChaCha8Rng, kind: Kind) -> DVec3 {
@@ -444,98 +419,37 @@ const CLOTHES: [[f32; 3]; 10] = [
     [0.65, 0.3, 0.45],
 ];
 
-const SKIN: [[f32; 3]; 4] = [
-    [0.93, 0.76, 0.62],
-    [0.78, 0.57, 0.42],
-    [0.55, 0.38, 0.26],
-    [0.36, 0.24, 0.17],
-];
+const SKIN: [[f32; 3]; 4] = [[0.93, 0.76, 0.62], [0.78, 0.57, 0.42], [0.55, 0.38, 0.26], [0.36, 0.24, 0.17]];
 
 fn look(rng: &mut ChaCha8Rng, kind: Kind) -> Look {
     let salt: u32 = rng.random();
-    let cloth = |rng: &mut ChaCha8Rng| {
-        let __c = CLOTHES[rng.random_range(0..CLOTHES.len())];
-        jitter_color(rng, __c, 0.15)
-    };
+    let cloth = |rng: &mut ChaCha8Rng| { let __c = CLOTHES[rng.random_range(0..CLOTHES.len())]; jitter_color(rng, __c, 0.15) };
     let (c0, c1, c2, variant) = match kind {
         Kind::Car => {
-            let c = {
-                let __c = pick(rng, &CAR_COLORS);
-                jitter_color(rng, __c, 0.08)
-            };
+            let c = { let __c = pick(rng, &CAR_COLORS); jitter_color(rng, __c, 0.08) };
             let v = pick(rng, &[(0u32, 0.45), (1, 0.3), (2, 0.15), (3, 0.1)]);
             (c, [0.1, 0.1, 0.1], [0.0; 3], v)
         }
         Kind::Truck => {
-            let cab = {
-                let __c = pick(rng, &CAR_COLORS);
-                jitter_color(rng, __c, 0.1)
-            };
-            let boxc = {
-                let __c = pick(
-                    rng,
-                    &[
-                        ([0.9, 0.9, 0.88], 0.5),
-                        ([0.7, 0.15, 0.1], 0.15),
-                        ([0.2, 0.35, 0.6], 0.15),
-                        ([0.55, 0.55, 0.5], 0.2),
-                    ],
-                );
-                jitter_color(rng, __c, 0.08)
-            };
+            let cab = { let __c = pick(rng, &CAR_COLORS); jitter_color(rng, __c, 0.1) };
+            let boxc = { let __c = pick(rng, &[([0.9, 0.9, 0.88], 0.5), ([0.7, 0.15, 0.1], 0.15), ([0.2, 0.35, 0.6], 0.15), ([0.55, 0.55, 0.5], 0.2)]); jitter_color(rng, __c, 0.08) };
             let v = pick(rng, &[(0u32, 0.6), (1, 0.25), (2, 0.15)]);
             (cab, boxc, [0.0; 3], v)
         }
         Kind::BusRigid | Kind::BusBendy => {
-            let c = pick(
-                rng,
-                &[
-                    ([0.85, 0.2, 0.15], 0.3),
-                    ([0.2, 0.55, 0.3], 0.25),
-                    ([0.92, 0.92, 0.9], 0.25),
-                    ([0.2, 0.35, 0.7], 0.2),
-                ],
-            );
+            let c = pick(rng, &[([0.85, 0.2, 0.15], 0.3), ([0.2, 0.55, 0.3], 0.25), ([0.92, 0.92, 0.9], 0.25), ([0.2, 0.35, 0.7], 0.2)]);
             (jitter_color(rng, c, 0.06), [0.85, 0.85, 0.85], [0.0; 3], 0)
         }
         Kind::Trailer => {
-            let c = pick(
-                rng,
-                &[
-                    ([0.85, 0.85, 0.82], 0.4),
-                    ([0.6, 0.2, 0.12], 0.2),
-                    ([0.15, 0.3, 0.55], 0.2),
-                    ([0.4, 0.45, 0.4], 0.2),
-                ],
-            );
-            (
-                jitter_color(rng, c, 0.08),
-                [0.2, 0.2, 0.2],
-                [0.0; 3],
-                rng.random_range(0..2),
-            )
+            let c = pick(rng, &[([0.85, 0.85, 0.82], 0.4), ([0.6, 0.2, 0.12], 0.2), ([0.15, 0.3, 0.55], 0.2), ([0.4, 0.45, 0.4], 0.2)]);
+            (jitter_color(rng, c, 0.08), [0.2, 0.2, 0.2], [0.0; 3], rng.random_range(0..2))
         }
         Kind::Construction => {
-            let c = pick(
-                rng,
-                &[
-                    ([0.95, 0.72, 0.08], 0.6),
-                    ([0.95, 0.45, 0.05], 0.3),
-                    ([0.85, 0.85, 0.2], 0.1),
-                ],
-            );
-            (
-                jitter_color(rng, c, 0.06),
-                [0.15, 0.15, 0.15],
-                [0.0; 3],
-                rng.random_range(0..2),
-            )
+            let c = pick(rng, &[([0.95, 0.72, 0.08], 0.6), ([0.95, 0.45, 0.05], 0.3), ([0.85, 0.85, 0.2], 0.1)]);
+            (jitter_color(rng, c, 0.06), [0.15, 0.15, 0.15], [0.0; 3], rng.random_range(0..2))
         }
         Kind::Adult | Kind::Child | Kind::Police | Kind::Worker => {
-            let skin = {
-                let __c = SKIN[rng.random_range(0..SKIN.len())];
-                jitter_color(rng, __c, 0.05)
-            };
+            let skin = { let __c = SKIN[rng.random_range(0..SKIN.len())]; jitter_color(rng, __c, 0.05) };
             let (top, bottom) = match kind {
                 Kind::Worker => ([1.0, 0.55, 0.05], cloth(rng)),
                 Kind::Police => ([0.1, 0.15, 0.35], [0.08, 0.1, 0.2]),
@@ -544,113 +458,29 @@ fn look(rng: &mut ChaCha8Rng, kind: Kind) -> Look {
             (top, bottom, skin, rng.random_range(0..3))
         }
         Kind::Motorcycle => {
-            let c = {
-                let __c = pick(rng, &CAR_COLORS);
-                jitter_color(rng, __c, 0.1)
-            };
-            (
-                c,
-                cloth(rng),
-                {
-                    let __c = SKIN[rng.random_range(0..SKIN.len())];
-                    jitter_color(rng, __c, 0.05)
-                },
-                rng.random_range(0..2),
-            )
+            let c = { let __c = pick(rng, &CAR_COLORS); jitter_color(rng, __c, 0.1) };
+            (c, cloth(rng), { let __c = SKIN[rng.random_range(0..SKIN.len())]; jitter_color(rng, __c, 0.05) }, rng.random_range(0..2))
         }
         Kind::Bicycle => {
-            let c = {
-                let __c = pick(
-                    rng,
-                    &[
-                        ([0.1, 0.1, 0.1], 0.3),
-                        ([0.7, 0.1, 0.1], 0.2),
-                        ([0.1, 0.3, 0.7], 0.2),
-                        ([0.85, 0.85, 0.85], 0.15),
-                        ([0.2, 0.6, 0.3], 0.15),
-                    ],
-                );
-                jitter_color(rng, __c, 0.1)
-            };
-            (
-                c,
-                cloth(rng),
-                {
-                    let __c = SKIN[rng.random_range(0..SKIN.len())];
-                    jitter_color(rng, __c, 0.05)
-                },
-                rng.random_range(0..2),
-            )
+            let c = { let __c = pick(rng, &[([0.1, 0.1, 0.1], 0.3), ([0.7, 0.1, 0.1], 0.2), ([0.1, 0.3, 0.7], 0.2), ([0.85, 0.85, 0.85], 0.15), ([0.2, 0.6, 0.3], 0.15)]); jitter_color(rng, __c, 0.1) };
+            (c, cloth(rng), { let __c = SKIN[rng.random_range(0..SKIN.len())]; jitter_color(rng, __c, 0.05) }, rng.random_range(0..2))
         }
-        Kind::Cone => (
-            [1.0, 0.4, 0.05],
-            [0.95, 0.95, 0.95],
-            [0.1, 0.1, 0.1],
-            rng.random_range(0..2),
-        ),
+        Kind::Cone => ([1.0, 0.4, 0.05], [0.95, 0.95, 0.95], [0.1, 0.1, 0.1], rng.random_range(0..2)),
         Kind::Barrier => {
             let v = pick(rng, &[(0u32, 0.45), (1, 0.35), (2, 0.2)]);
             let c = match v {
                 0 => jitter_color(rng, [0.72, 0.71, 0.68], 0.06),
-                1 => pick(
-                    rng,
-                    &[
-                        ([0.9, 0.15, 0.1], 0.5),
-                        ([1.0, 0.5, 0.05], 0.3),
-                        ([0.95, 0.95, 0.95], 0.2),
-                    ],
-                ),
+                1 => pick(rng, &[([0.9, 0.15, 0.1], 0.5), ([1.0, 0.5, 0.05], 0.3), ([0.95, 0.95, 0.95], 0.2)]),
                 _ => [0.9, 0.1, 0.1],
             };
             (c, [0.95, 0.95, 0.95], [0.2, 0.2, 0.2], v)
         }
-        Kind::Animal => (
-            {
-                let __c = pick(
-                    rng,
-                    &[
-                        ([0.45, 0.3, 0.15], 0.5),
-                        ([0.1, 0.08, 0.06], 0.25),
-                        ([0.85, 0.75, 0.55], 0.25),
-                    ],
-                );
-                jitter_color(rng, __c, 0.1)
-            },
-            [0.2, 0.15, 0.1],
-            [0.0; 3],
-            0,
-        ),
-        Kind::Debris => (
-            jitter_color(rng, [0.42, 0.33, 0.22], 0.2),
-            [0.25, 0.3, 0.15],
-            [0.1, 0.1, 0.1],
-            rng.random_range(0..2),
-        ),
-        Kind::Pushable => (
-            {
-                let __c = pick(
-                    rng,
-                    &[
-                        ([0.1, 0.35, 0.15], 0.4),
-                        ([0.15, 0.15, 0.17], 0.3),
-                        ([0.15, 0.3, 0.6], 0.3),
-                    ],
-                );
-                jitter_color(rng, __c, 0.08)
-            },
-            [0.1, 0.1, 0.1],
-            [0.0; 3],
-            0,
-        ),
+        Kind::Animal => ({ let __c = pick(rng, &[([0.45, 0.3, 0.15], 0.5), ([0.1, 0.08, 0.06], 0.25), ([0.85, 0.75, 0.55], 0.25)]); jitter_color(rng, __c, 0.1) }, [0.2, 0.15, 0.1], [0.0; 3], 0),
+        Kind::Debris => (jitter_color(rng, [0.42, 0.33, 0.22], 0.2), [0.25, 0.3, 0.15], [0.1, 0.1, 0.1], rng.random_range(0..2)),
+        Kind::Pushable => ({ let __c = pick(rng, &[([0.1, 0.35, 0.15], 0.4), ([0.15, 0.15, 0.17], 0.3), ([0.15, 0.3, 0.6], 0.3)]); jitter_color(rng, __c, 0.08) }, [0.1, 0.1, 0.1], [0.0; 3], 0),
         Kind::BicycleRack => ([0.6, 0.62, 0.65], [0.3, 0.3, 0.3], [0.0; 3], 0),
     };
-    Look {
-        c0,
-        c1,
-        c2,
-        variant,
-        salt,
-    }
+    Look { c0, c1, c2, variant, salt }
 }
 
 /// A vehicle or two-wheeler in a simulated lane.
@@ -723,11 +553,7 @@ fn simulate_lane(lane: &mut Lane, t_start: f64, t_rec: f64, t_end: f64) -> Vec<V
             let mut target = me.v_des;
             if let Some(rear) = lead_rear {
                 let gap = rear - front - min_gap;
-                let vs = if gap > 0.0 {
-                    (lead_v * lead_v + 2.0 * dec * gap).sqrt()
-                } else {
-                    0.0
-                };
+                let vs = if gap > 0.0 { (lead_v * lead_v + 2.0 * dec * gap).sqrt() } else { 0.0 };
                 target = target.min(vs);
             }
             for (stop, reds) in &lane.stops {
@@ -741,11 +567,7 @@ fn simulate_lane(lane: &mut Lane, t_start: f64, t_rec: f64, t_end: f64) -> Vec<V
                 }
             }
             let v = me.v;
-            let nv = if target > v {
-                (v + acc * TRACK_DT).min(target)
-            } else {
-                (v - 8.0 * TRACK_DT).max(target)
-            };
+            let nv = if target > v { (v + acc * TRACK_DT).min(target) } else { (v - 8.0 * TRACK_DT).max(target) };
             let nv = nv.max(0.0);
             let m = &mut lane.vehs[i];
             m.sigma += 0.5 * (v + nv) * TRACK_DT;
@@ -764,13 +586,7 @@ struct Builder<'a> {
 impl Builder<'_> {
     fn add(&mut self, kind: Kind, size: DVec3, motion: Motion, role: Role) -> usize {
         let look = look(self.rng, kind);
-        self.objects.push(Object {
-            kind,
-            size,
-            look,
-            motion,
-            role,
-        });
+        self.objects.push(Object { kind, size, look, motion, role });
         self.objects.len() - 1
     }
     fn add_static(&mut self, kind: Kind, size: DVec3, pos: DVec2, yaw: f64, role: Role) -> usize {
@@ -831,13 +647,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     let s_hi = travel + 160.0;
     let mut segs = Vec::new();
     let h0: f64 = rng.random_range(-PI..PI);
-    let mut seg = Seg {
-        s0: s_lo,
-        len: -s_lo + rng.random_range(25.0..70.0),
-        p0: DVec2::ZERO,
-        h0,
-        k: 0.0,
-    };
+    let mut seg = Seg { s0: s_lo, len: -s_lo + rng.random_range(25.0..70.0), p0: DVec2::ZERO, h0, k: 0.0 };
     // Place the ego start (s = 0) at the scene origin.
     let start_shift = arc_point(&seg, -s_lo).0;
     seg.p0 -= start_shift;
@@ -851,26 +661,10 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         let next = if arc {
             let r: f64 = rng.random_range(45.0..180.0);
             let ang: f64 = rng.random_range(0.25..1.2);
-            let k = if rng.random_bool(0.5) {
-                1.0 / r
-            } else {
-                -1.0 / r
-            };
-            Seg {
-                s0,
-                len: ang * r,
-                p0: p,
-                h0: h,
-                k,
-            }
+            let k = if rng.random_bool(0.5) { 1.0 / r } else { -1.0 / r };
+            Seg { s0, len: ang * r, p0: p, h0: h, k }
         } else {
-            Seg {
-                s0,
-                len: rng.random_range(50.0..160.0),
-                p0: p,
-                h0: h,
-                k: 0.0,
-            }
+            Seg { s0, len: rng.random_range(50.0..160.0), p0: p, h0: h, k: 0.0 }
         };
         segs.push(next);
     }
@@ -881,11 +675,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     let mut s = rng.random_range(-40.0..60.0);
     if mode == 1 || mode == 2 {
         // The ego approaches (or waits at) a red light.
-        s = if mode == 2 {
-            rng.random_range(8.0..25.0)
-        } else {
-            v_ego * rng.random_range(2.0..5.0) + 20.0
-        };
+        s = if mode == 2 { rng.random_range(8.0..25.0) } else { v_ego * rng.random_range(2.0..5.0) + 20.0 };
     }
     while s < s_hi - 60.0 {
         let lanes_x = if rng.random_bool(0.6) { 1 } else { 2 };
@@ -899,12 +689,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             } else {
                 None
             };
-            intersections.push(Intersection {
-                s,
-                half_width: xhw,
-                lanes: lanes_x,
-                red,
-            });
+            intersections.push(Intersection { s, half_width: xhw, lanes: lanes_x, red });
             s += rng.random_range(90.0..200.0);
         } else {
             s += 15.0;
@@ -916,9 +701,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         crosswalks.push((x.s + x.half_width + 1.0, x.s + x.half_width + 4.0));
     }
     let in_junction = |s: f64, margin: f64| {
-        intersections
-            .iter()
-            .any(|x| (s - x.s).abs() < x.half_width + 4.5 + margin)
+        intersections.iter().any(|x| (s - x.s).abs() < x.half_width + 4.5 + margin)
     };
     // Works zones (side, start, length), chosen before the parked cars so these leave room.
     let n_works = pick(rng, &[(0usize, 0.25), (1, 0.5), (2, 0.25)]);
@@ -932,17 +715,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         }
         works.push((side, s0, len));
     }
-    let in_works = |side: f64, s: f64| {
-        works
-            .iter()
-            .any(|w| w.0 == side && s > w.1 - 4.0 && s < w.1 + w.2 + 4.0)
-    };
+    let in_works = |side: f64, s: f64| works.iter().any(|w| w.0 == side && s > w.1 - 4.0 && s < w.1 + w.2 + 4.0);
 
-    let mut b = Builder {
-        rng,
-        objects: Vec::new(),
-        props: Vec::new(),
-    };
+    let mut b = Builder { rng, objects: Vec::new(), props: Vec::new() };
     let t_sim0 = -12.0;
     let t_rec = -1.0;
 
@@ -956,34 +731,15 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let mut stops = Vec::new();
             for x in &intersections {
                 if let Some(r) = x.red {
-                    let sig = if forward {
-                        x.s - x.half_width - 4.5
-                    } else {
-                        -(x.s + x.half_width + 4.5)
-                    };
+                    let sig = if forward { x.s - x.half_width - 4.5 } else { -(x.s + x.half_width + 4.5) };
                     stops.push((sig, vec![r]));
                 }
             }
-            let mut lane = Lane {
-                geom: LaneGeom::Route { d, forward },
-                stops,
-                vehs: Vec::new(),
-            };
+            let mut lane = Lane { geom: LaneGeom::Route { d, forward }, stops, vehs: Vec::new() };
             let is_ego_lane = forward && li == ego_lane;
-            let lane_speed = if is_ego_lane {
-                v_ego
-            } else {
-                b.rng.random_range(5.0..13.0) * if mode == 3 { 0.5 } else { 1.0 }
-            };
+            let lane_speed = if is_ego_lane { v_ego } else { b.rng.random_range(5.0..13.0) * if mode == 3 { 0.5 } else { 1.0 } };
             if is_ego_lane {
-                lane.vehs.push(LaneVeh {
-                    obj: None,
-                    sigma: 0.0 - lane_speed * (t_rec - t_sim0) * 0.0,
-                    v: lane_speed,
-                    v_des: lane_speed,
-                    len: 4.9,
-                    tow: None,
-                });
+                lane.vehs.push(LaneVeh { obj: None, sigma: 0.0 - lane_speed * (t_rec - t_sim0) * 0.0, v: lane_speed, v_des: lane_speed, len: 4.9, tow: None });
             }
             // Vehicles spread over the lane from far behind to far ahead (in lane coordinates).
             let span = (s_lo + 20.0, s_hi - 20.0);
@@ -995,25 +751,13 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 if is_ego_lane && (sig - 0.0).abs() < 14.0 {
                     continue;
                 }
-                let kind = pick(
-                    b.rng,
-                    &[
-                        (Kind::Car, 0.755),
-                        (Kind::Truck, 0.14),
-                        (Kind::BusRigid, 0.022),
-                        (Kind::BusBendy, 0.008),
-                        (Kind::Motorcycle, 0.03),
-                        (Kind::Construction, 0.01),
-                        (Kind::Trailer, 0.035),
-                    ],
-                );
+                let kind = pick(b.rng, &[
+                    (Kind::Car, 0.755), (Kind::Truck, 0.14), (Kind::BusRigid, 0.022), (Kind::BusBendy, 0.008),
+                    (Kind::Motorcycle, 0.03), (Kind::Construction, 0.01), (Kind::Trailer, 0.035),
+                ]);
                 let v_des = (lane_speed * b.rng.random_range(0.85..1.1)).max(0.0);
                 let v_des = if is_ego_lane { lane_speed } else { v_des };
-                let (kind, tow) = if kind == Kind::Trailer {
-                    (Kind::Truck, true)
-                } else {
-                    (kind, false)
-                };
+                let (kind, tow) = if kind == Kind::Trailer { (Kind::Truck, true) } else { (kind, false) };
                 // Leave room behind for the towed section.
                 if tow {
                     sig += 14.0;
@@ -1027,11 +771,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 if kind == Kind::BusBendy {
                     size.y = 10.5;
                 }
-                let role = if kind == Kind::Motorcycle {
-                    Role::Ridden
-                } else {
-                    Role::Traffic
-                };
+                let role = if kind == Kind::Motorcycle { Role::Ridden } else { Role::Traffic };
                 let oi = b.add_static(kind, size, DVec2::ZERO, 0.0, role);
                 if kind == Kind::Truck && tow {
                     b.objects[oi].look.variant = 2; // semi-tractor
@@ -1039,16 +779,8 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 }
                 let len = b.objects[oi].size.y;
                 let tow_obj = if tow || kind == Kind::BusBendy {
-                    let tk = if kind == Kind::BusBendy {
-                        Kind::BusBendy
-                    } else {
-                        Kind::Trailer
-                    };
-                    let tsize = if tk == Kind::BusBendy {
-                        DVec3::new(size.x, 7.5, size.z)
-                    } else {
-                        sample_size(b.rng, Kind::Trailer)
-                    };
+                    let tk = if kind == Kind::BusBendy { Kind::BusBendy } else { Kind::Trailer };
+                    let tsize = if tk == Kind::BusBendy { DVec3::new(size.x, 7.5, size.z) } else { sample_size(b.rng, Kind::Trailer) };
                     let ti = b.add_static(tk, tsize, DVec2::ZERO, 0.0, Role::Traffic);
                     if tk == Kind::BusBendy {
                         b.objects[ti].look = b.objects[oi].look;
@@ -1058,14 +790,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 } else {
                     None
                 };
-                lane.vehs.push(LaneVeh {
-                    obj: Some(oi),
-                    sigma: sig,
-                    v: v_des,
-                    v_des,
-                    len,
-                    tow: tow_obj,
-                });
+                lane.vehs.push(LaneVeh { obj: Some(oi), sigma: sig, v: v_des, v_des, len, tow: tow_obj });
                 sig += len;
             }
             // Shift the initial positions back so the simulation warm-up ends where they were placed.
@@ -1091,41 +816,18 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 let lat = DVec2::new(-dd.y, dd.x) * side * off;
                 let p0 = c - dd * 150.0 + lat;
                 let stop = 150.0 - hw - 4.5;
-                let mut lane = Lane {
-                    geom: LaneGeom::Line { p0, dir: dd },
-                    stops: vec![(stop, cross_red.clone())],
-                    vehs: Vec::new(),
-                };
+                let mut lane = Lane { geom: LaneGeom::Line { p0, dir: dd }, stops: vec![(stop, cross_red.clone())], vehs: Vec::new() };
                 let speed = b.rng.random_range(6.0..12.0);
                 let mut sig = b.rng.random_range(0.0..30.0);
                 while sig < 290.0 {
-                    let kind = pick(
-                        b.rng,
-                        &[
-                            (Kind::Car, 0.85),
-                            (Kind::Truck, 0.08),
-                            (Kind::BusRigid, 0.04),
-                            (Kind::Motorcycle, 0.03),
-                        ],
-                    );
+                    let kind = pick(b.rng, &[(Kind::Car, 0.85), (Kind::Truck, 0.08), (Kind::BusRigid, 0.04), (Kind::Motorcycle, 0.03)]);
                     let mut size = sample_size(b.rng, kind);
                     if kind == Kind::Motorcycle {
                         size.z = b.rng.random_range(1.45..1.7);
                     }
-                    let role = if kind == Kind::Motorcycle {
-                        Role::Ridden
-                    } else {
-                        Role::Traffic
-                    };
+                    let role = if kind == Kind::Motorcycle { Role::Ridden } else { Role::Traffic };
                     let oi = b.add_static(kind, size, DVec2::ZERO, 0.0, role);
-                    lane.vehs.push(LaneVeh {
-                        obj: Some(oi),
-                        sigma: sig,
-                        v: speed,
-                        v_des: speed,
-                        len: size.y,
-                        tow: None,
-                    });
+                    lane.vehs.push(LaneVeh { obj: Some(oi), sigma: sig, v: speed, v_des: speed, len: size.y, tow: None });
                     sig += size.y + b.rng.random_range(8.0..40.0);
                 }
                 for v in &mut lane.vehs {
@@ -1169,38 +871,17 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let mut s = s_lo + 10.0;
             let occupancy = b.rng.random_range(0.25..0.6);
             while s < s_hi - 10.0 {
-                let kind = pick(
-                    b.rng,
-                    &[
-                        (Kind::Car, 0.8),
-                        (Kind::Truck, 0.13),
-                        (Kind::Trailer, 0.02),
-                        (Kind::Motorcycle, 0.03),
-                        (Kind::Construction, 0.01),
-                        (Kind::BusRigid, 0.01),
-                    ],
-                );
+                let kind = pick(b.rng, &[(Kind::Car, 0.8), (Kind::Truck, 0.13), (Kind::Trailer, 0.02), (Kind::Motorcycle, 0.03), (Kind::Construction, 0.01), (Kind::BusRigid, 0.01)]);
                 let size = sample_size(b.rng, kind);
-                let size = if kind == Kind::Motorcycle {
-                    DVec3::new(size.x, size.y, b.rng.random_range(1.1..1.3))
-                } else {
-                    size
-                };
+                let size = if kind == Kind::Motorcycle { DVec3::new(size.x, size.y, b.rng.random_range(1.1..1.3)) } else { size };
                 let len = size.y;
                 s += len / 2.0;
-                if !in_junction(s, len / 2.0 + 2.0)
-                    && !in_works(side, s)
-                    && b.rng.random_bool(occupancy)
-                {
+                if !in_junction(s, len / 2.0 + 2.0) && !in_works(side, s) && b.rng.random_bool(occupancy) {
                     let pos = route.point(s, d + b.rng.random_range(-0.15..0.15));
                     let (_, h) = route.pose(s);
                     let facing = if (side > 0.0) == left_hand { h } else { h + PI };
                     let yaw = facing + b.rng.random_range(-0.04..0.04);
-                    let size = if kind.is_vehicle() && size.x > road.parking_w + 0.6 {
-                        DVec3::new(road.parking_w + 0.4, size.y, size.z)
-                    } else {
-                        size
-                    };
+                    let size = if kind.is_vehicle() && size.x > road.parking_w + 0.6 { DVec3::new(road.parking_w + 0.4, size.y, size.z) } else { size };
                     b.add_static(kind, size, pos, yaw, Role::Parked);
                 }
                 s += len / 2.0 + b.rng.random_range(0.8..2.5);
@@ -1213,15 +894,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     let n_walkers = (travel / 100.0 * b.rng.random_range(6.0..17.0) + 6.0) as usize;
     for _ in 0..n_walkers {
         let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
-        let kind = pick(
-            b.rng,
-            &[
-                (Kind::Adult, 0.9),
-                (Kind::Child, 0.05),
-                (Kind::Police, 0.01),
-                (Kind::Worker, 0.04),
-            ],
-        );
+        let kind = pick(b.rng, &[(Kind::Adult, 0.9), (Kind::Child, 0.05), (Kind::Police, 0.01), (Kind::Worker, 0.04)]);
         let size = sample_size(b.rng, kind);
         let d = walk_d(side, b.rng.random_range(0.0..1.0));
         let s0: f64 = b.rng.random_range(s_lo + 60.0..s_hi - 60.0);
@@ -1233,24 +906,11 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 let s = if moving { s0 + v * t } else { s0 };
                 let (p, h) = route.pose(s);
                 let p = p + DVec2::new(-h.sin(), h.cos()) * d;
-                let yaw = if moving {
-                    if v > 0.0 {
-                        h
-                    } else {
-                        h + PI
-                    }
-                } else {
-                    h + side * PI / 2.0 + 0.4
-                };
+                let yaw = if moving { if v > 0.0 { h } else { h + PI } } else { h + side * PI / 2.0 + 0.4 };
                 [p.x, p.y, yaw, if moving { v.abs() } else { 0.0 }]
             })
             .collect();
-        b.add(
-            kind,
-            size,
-            Motion::Track(Track { t0: t_rec, states }),
-            Role::Walker,
-        );
+        b.add(kind, size, Motion::Track(Track { t0: t_rec, states }), Role::Walker);
     }
     // Groups standing at crosswalks, and crossers during the main road's red.
     for x in intersections.clone() {
@@ -1259,11 +919,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let n = b.rng.random_range(0..4);
             for j in 0..n {
                 let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
-                let kind = if b.rng.random_bool(0.93) {
-                    Kind::Adult
-                } else {
-                    Kind::Child
-                };
+                let kind = if b.rng.random_bool(0.93) { Kind::Adult } else { Kind::Child };
                 let size = sample_size(b.rng, kind);
                 let s_p = s_cw + b.rng.random_range(-1.2..1.2);
                 let v: f64 = b.rng.random_range(1.1..1.6);
@@ -1287,12 +943,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                         [p.x, p.y, yaw, if moving { v } else { 0.0 }]
                     })
                     .collect();
-                b.add(
-                    kind,
-                    size,
-                    Motion::Track(Track { t0: t_rec, states }),
-                    Role::Walker,
-                );
+                b.add(kind, size, Motion::Track(Track { t0: t_rec, states }), Role::Walker);
             }
         }
     }
@@ -1300,11 +951,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     for _ in 0..b.rng.random_range(0..3) {
         let side = if b.rng.random_bool(0.5) { 1.0 } else { -1.0 };
         let s: f64 = b.rng.random_range(s_lo + 80.0..s_hi - 80.0);
-        let size = DVec3::new(
-            b.rng.random_range(0.55..0.75),
-            b.rng.random_range(0.8..1.05),
-            b.rng.random_range(1.1..1.35),
-        );
+        let size = DVec3::new(b.rng.random_range(0.55..0.75), b.rng.random_range(0.8..1.05), b.rng.random_range(1.1..1.35));
         let (_, h) = route.pose(s);
         let pos = route.point(s, side * (hw + road.sidewalk_w - 0.6));
         b.add_static(Kind::Adult, size, pos, h - side * PI / 2.0, Role::Sitting);
@@ -1312,29 +959,11 @@ pub fn generate_scene(params: SceneParams) -> Scene {
     // Cyclists on the bike lane or the road edge, with riders.
     for _ in 0..b.rng.random_range(0..4) {
         let forward = b.rng.random_bool(0.5);
-        let d = road.lane_d(0, forward).signum()
-            * (road.lanes as f64 * road.lane_w
-                + if road.bike_w > 0.0 {
-                    road.bike_w / 2.0
-                } else {
-                    -0.7
-                });
-        let kind = if b.rng.random_bool(0.75) {
-            Kind::Bicycle
-        } else {
-            Kind::Motorcycle
-        };
+        let d = road.lane_d(0, forward).signum() * (road.lanes as f64 * road.lane_w + if road.bike_w > 0.0 { road.bike_w / 2.0 } else { -0.7 });
+        let kind = if b.rng.random_bool(0.75) { Kind::Bicycle } else { Kind::Motorcycle };
         let mut size = sample_size(b.rng, kind);
-        size.z = if kind == Kind::Bicycle {
-            b.rng.random_range(1.6..1.85)
-        } else {
-            b.rng.random_range(1.45..1.7)
-        };
-        let v: f64 = if kind == Kind::Bicycle {
-            b.rng.random_range(2.5..6.0)
-        } else {
-            b.rng.random_range(6.0..11.0)
-        };
+        size.z = if kind == Kind::Bicycle { b.rng.random_range(1.6..1.85) } else { b.rng.random_range(1.45..1.7) };
+        let v: f64 = if kind == Kind::Bicycle { b.rng.random_range(2.5..6.0) } else { b.rng.random_range(6.0..11.0) };
         let s0: f64 = b.rng.random_range(s_lo + 40.0..s_hi - 80.0);
         let states = (0..((t_end + 0.5 - t_rec) / TRACK_DT) as usize + 2)
             .map(|i| {
@@ -1345,12 +974,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 [p.x, p.y, if forward { h } else { h + PI }, v]
             })
             .collect();
-        b.add(
-            kind,
-            size,
-            Motion::Track(Track { t0: t_rec, states }),
-            Role::Ridden,
-        );
+        b.add(kind, size, Motion::Track(Track { t0: t_rec, states }), Role::Ridden);
     }
     // Bicycle racks with parked bicycles; parked motorcycles and bicycles on the sidewalk.
     let n_racks = pick(b.rng, &[(0usize, 0.6), (1, 0.32), (2, 0.08)]);
@@ -1368,13 +992,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         let yaw_bike = h + side * PI / 2.0;
         let pos = route.point(s, d);
         // Rack box: length across the sidewalk (along the bikes), width along the road.
-        b.add_static(
-            Kind::BicycleRack,
-            DVec3::new(rack_w, 2.0, 1.25),
-            pos,
-            yaw_bike,
-            Role::Plain,
-        );
+        b.add_static(Kind::BicycleRack, DVec3::new(rack_w, 2.0, 1.25), pos, yaw_bike, Role::Plain);
         for j in 0..nb {
             if b.rng.random_bool(0.2) {
                 continue;
@@ -1394,17 +1012,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         if in_junction(s, 3.0) {
             continue;
         }
-        let kind = if b.rng.random_bool(0.5) {
-            Kind::Motorcycle
-        } else {
-            Kind::Bicycle
-        };
+        let kind = if b.rng.random_bool(0.5) { Kind::Motorcycle } else { Kind::Bicycle };
         let mut size = sample_size(b.rng, kind);
-        size.z = if kind == Kind::Bicycle {
-            b.rng.random_range(1.0..1.15)
-        } else {
-            b.rng.random_range(1.1..1.3)
-        };
+        size.z = if kind == Kind::Bicycle { b.rng.random_range(1.0..1.15) } else { b.rng.random_range(1.1..1.3) };
         let (_, h) = route.pose(s);
         let pos = route.point(s, side * (hw + 0.9));
         b.add_static(kind, size, pos, h + side * 1.2, Role::Unridden);
@@ -1416,11 +1026,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         has_works = true;
         // The closure takes the parking strip when there is one, else the sidewalk edge.
         let on_road = road.parking_w > 0.0;
-        let d_edge = if on_road {
-            side * (hw - road.parking_w - 0.1)
-        } else {
-            side * (hw + 0.25)
-        };
+        let d_edge = if on_road { side * (hw - road.parking_w - 0.1) } else { side * (hw + 0.25) };
         let mut s = s0;
         while s < s0 + len {
             let pos = route.point(s, d_edge);
@@ -1444,11 +1050,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let sc = s0 + len / 2.0;
             let (_, h) = route.pose(sc);
             let size = sample_size(b.rng, Kind::Construction);
-            let d = if on_road {
-                side * (hw - road.parking_w / 2.0)
-            } else {
-                side * (hw + 1.4 + size.x / 2.0)
-            };
+            let d = if on_road { side * (hw - road.parking_w / 2.0) } else { side * (hw + 1.4 + size.x / 2.0) };
             let pos = route.point(sc, d);
             let jit: f64 = b.rng.random_range(-0.3..0.3);
             b.add_static(Kind::Construction, size, pos, h + jit, Role::Parked);
@@ -1472,13 +1074,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         while s < s0 + len {
             if !in_junction(s, 2.0) {
                 let (_, h) = route.pose(s);
-                b.add_static(
-                    Kind::Barrier,
-                    size,
-                    route.point(s, 0.0),
-                    h + PI / 2.0,
-                    Role::Plain,
-                );
+                b.add_static(Kind::Barrier, size, route.point(s, 0.0), h + PI / 2.0, Role::Plain);
             }
             s += size.x + 0.1;
         }
@@ -1494,13 +1090,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         while s < s0 + len {
             if !in_junction(s, 2.0) {
                 let (_, h) = route.pose(s);
-                b.add_static(
-                    Kind::Barrier,
-                    size,
-                    route.point(s, side * (hw + 0.4)),
-                    h + PI / 2.0,
-                    Role::Plain,
-                );
+                b.add_static(Kind::Barrier, size, route.point(s, side * (hw + 0.4)), h + PI / 2.0, Role::Plain);
             }
             s += size.x + 0.15;
         }
@@ -1545,12 +1135,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 [p.x, p.y, h, v]
             })
             .collect();
-        b.add(
-            Kind::Animal,
-            size,
-            Motion::Track(Track { t0: t_rec, states }),
-            Role::Plain,
-        );
+        b.add(Kind::Animal, size, Motion::Track(Track { t0: t_rec, states }), Role::Plain);
     }
 
     // --- Scenery: buildings, trees, lamps, traffic lights.
@@ -1562,25 +1147,13 @@ pub fn generate_scene(params: SceneParams) -> Scene {
             let l: f64 = b.rng.random_range(10.0..35.0);
             let depth: f64 = b.rng.random_range(10.0..22.0);
             let sc = s + l / 2.0;
-            let blocked = intersections
-                .iter()
-                .any(|x| (sc - x.s).abs() < x.half_width + 5.0 + l / 2.0);
+            let blocked = intersections.iter().any(|x| (sc - x.s).abs() < x.half_width + 5.0 + l / 2.0);
             if !blocked && b.rng.random_bool(0.85) {
                 let (_, h) = route.pose(sc);
                 let d = side * (hw + road.sidewalk_w + setback + depth / 2.0);
-                let height = if tall {
-                    b.rng.random_range(8.0..45.0)
-                } else {
-                    b.rng.random_range(5.0..22.0)
-                };
+                let height = if tall { b.rng.random_range(8.0..45.0) } else { b.rng.random_range(5.0..22.0) };
                 let lk = look_building(b.rng);
-                b.props.push(Prop {
-                    kind: PropKind::Building,
-                    pos: route.point(sc, d),
-                    yaw: h,
-                    size: DVec3::new(depth, l, height),
-                    look: lk,
-                });
+                b.props.push(Prop { kind: PropKind::Building, pos: route.point(sc, d), yaw: h, size: DVec3::new(depth, l, height), look: lk });
             }
             s += l + b.rng.random_range(0.0..6.0);
         }
@@ -1589,21 +1162,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         while s < s_hi {
             if !in_junction(s, 2.0) && b.rng.random_bool(0.7) {
                 let h = b.rng.random_range(4.0..9.0);
-                let lk = Look {
-                    c0: jitter_color(b.rng, [0.2, 0.38, 0.14], 0.2),
-                    c1: [0.3, 0.22, 0.14],
-                    c2: [0.0; 3],
-                    variant: 0,
-                    salt: b.rng.random(),
-                };
+                let lk = Look { c0: jitter_color(b.rng, [0.2, 0.38, 0.14], 0.2), c1: [0.3, 0.22, 0.14], c2: [0.0; 3], variant: 0, salt: b.rng.random() };
                 let r = b.rng.random_range(1.2..2.6);
-                b.props.push(Prop {
-                    kind: PropKind::Tree,
-                    pos: route.point(s, side * (hw + 0.8)),
-                    yaw: 0.0,
-                    size: DVec3::new(2.0 * r, 2.0 * r, h),
-                    look: lk,
-                });
+                b.props.push(Prop { kind: PropKind::Tree, pos: route.point(s, side * (hw + 0.8)), yaw: 0.0, size: DVec3::new(2.0 * r, 2.0 * r, h), look: lk });
             }
             s += tree_gap;
         }
@@ -1611,20 +1172,8 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         while s < s_hi {
             if !in_junction(s, 1.0) {
                 let (_, h) = route.pose(s);
-                let lk = Look {
-                    c0: [0.35, 0.36, 0.38],
-                    c1: [1.0, 0.95, 0.8],
-                    c2: [0.0; 3],
-                    variant: 0,
-                    salt: 0,
-                };
-                b.props.push(Prop {
-                    kind: PropKind::Lamp,
-                    pos: route.point(s, side * (hw + 0.35)),
-                    yaw: h + side * PI / 2.0 + PI,
-                    size: DVec3::new(0.22, 0.22, 8.0),
-                    look: lk,
-                });
+                let lk = Look { c0: [0.35, 0.36, 0.38], c1: [1.0, 0.95, 0.8], c2: [0.0; 3], variant: 0, salt: 0 };
+                b.props.push(Prop { kind: PropKind::Lamp, pos: route.point(s, side * (hw + 0.35)), yaw: h + side * PI / 2.0 + PI, size: DVec3::new(0.22, 0.22, 8.0), look: lk });
             }
             s += 30.0;
         }
@@ -1633,21 +1182,9 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         for (cs, side) in [(-1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (1.0, -1.0)] {
             let s = x.s + cs * (x.half_width + 4.8);
             let (_, h) = route.pose(s);
-            let lk = Look {
-                c0: [0.2, 0.2, 0.2],
-                c1: [0.1, 0.8, 0.2],
-                c2: [0.9, 0.1, 0.1],
-                variant: 0,
-                salt: 0,
-            };
+            let lk = Look { c0: [0.2, 0.2, 0.2], c1: [0.1, 0.8, 0.2], c2: [0.9, 0.1, 0.1], variant: 0, salt: 0 };
             let facing = if cs < 0.0 { h + PI } else { h };
-            b.props.push(Prop {
-                kind: PropKind::TrafficLight,
-                pos: route.point(s, side * (hw + 0.4)),
-                yaw: facing,
-                size: DVec3::new(0.3, 0.3, 5.5),
-                look: lk,
-            });
+            b.props.push(Prop { kind: PropKind::TrafficLight, pos: route.point(s, side * (hw + 0.4)), yaw: facing, size: DVec3::new(0.3, 0.3, 5.5), look: lk });
         }
         // Buildings along the crossing road, beyond the main road's building line.
         let (c, h) = route.pose(x.s);
@@ -1659,45 +1196,21 @@ pub fn generate_scene(params: SceneParams) -> Scene {
                 while u < 140.0 {
                     let l: f64 = b.rng.random_range(12.0..30.0);
                     let depth: f64 = b.rng.random_range(10.0..20.0);
-                    let height = if tall {
-                        b.rng.random_range(8.0..40.0)
-                    } else {
-                        b.rng.random_range(5.0..20.0)
-                    };
-                    let pos = c
-                        + dir * sgn * (u + l / 2.0)
-                        + along * side * (x.half_width + 3.5 + depth / 2.0);
+                    let height = if tall { b.rng.random_range(8.0..40.0) } else { b.rng.random_range(5.0..20.0) };
+                    let pos = c + dir * sgn * (u + l / 2.0) + along * side * (x.half_width + 3.5 + depth / 2.0);
                     let lk = look_building(b.rng);
-                    b.props.push(Prop {
-                        kind: PropKind::Building,
-                        pos,
-                        yaw: h + PI / 2.0,
-                        size: DVec3::new(depth, l, height),
-                        look: lk,
-                    });
+                    b.props.push(Prop { kind: PropKind::Building, pos, yaw: h + PI / 2.0, size: DVec3::new(depth, l, height), look: lk });
                     u += l + b.rng.random_range(0.0..5.0);
                 }
             }
         }
     }
 
-    let Builder {
-        objects,
-        props,
-        rng: brng,
-    } = b;
+    let Builder { objects, props, rng: brng } = b;
     let light = lighting(brng);
-    let ego = ego_track.unwrap_or_else(|| Track {
-        t0: t_rec,
-        states: vec![[0.0, 0.0, h0, 0.0]],
-    });
-    let origin = DVec2::new(
-        brng.random_range(300.0..2400.0),
-        brng.random_range(300.0..2400.0),
-    );
-    let t0_us = 1_531_000_000_000_000
-        + params.index as i64 * 1_800_000_000
-        + brng.random_range(0..600_000_000);
+    let ego = ego_track.unwrap_or_else(|| Track { t0: t_rec, states: vec![[0.0, 0.0, h0, 0.0]] });
+    let origin = DVec2::new(brng.random_range(300.0..2400.0), brng.random_range(300.0..2400.0));
+    let t0_us = 1_531_000_000_000_000 + params.index as i64 * 1_800_000_000 + brng.random_range(0..600_000_000);
     let mut desc = Vec::new();
     if light.night {
         desc.push("Night");
@@ -1711,11 +1224,7 @@ pub fn generate_scene(params: SceneParams) -> Scene {
         2 => desc.push("Wait at intersection"),
         _ => desc.push("Slow traffic"),
     }
-    if route
-        .segs
-        .iter()
-        .any(|g| g.k != 0.0 && g.s0 < travel && g.s0 + g.len > 0.0)
-    {
+    if route.segs.iter().any(|g| g.k != 0.0 && g.s0 < travel && g.s0 + g.len > 0.0) {
         desc.push("turn");
     }
     if !intersections.is_empty() {
@@ -1754,38 +1263,15 @@ pub fn generate_scene(params: SceneParams) -> Scene {
 }
 
 fn look_building(rng: &mut ChaCha8Rng) -> Look {
-    let wall = pick(
-        rng,
-        &[
-            ([0.78, 0.74, 0.68], 0.3),
-            ([0.62, 0.45, 0.36], 0.2),
-            ([0.85, 0.85, 0.82], 0.2),
-            ([0.5, 0.52, 0.55], 0.15),
-            ([0.7, 0.62, 0.45], 0.15),
-        ],
-    );
-    let glass = pick(
-        rng,
-        &[
-            ([0.2, 0.27, 0.35], 0.6),
-            ([0.35, 0.42, 0.5], 0.25),
-            ([0.15, 0.15, 0.18], 0.15),
-        ],
-    );
-    Look {
-        c0: jitter_color(rng, wall, 0.1),
-        c1: glass,
-        c2: [0.0; 3],
-        variant: rng.random_range(0..3),
-        salt: rng.random(),
-    }
+    let wall = pick(rng, &[
+        ([0.78, 0.74, 0.68], 0.3), ([0.62, 0.45, 0.36], 0.2), ([0.85, 0.85, 0.82], 0.2), ([0.5, 0.52, 0.55], 0.15), ([0.7, 0.62, 0.45], 0.15),
+    ]);
+    let glass = pick(rng, &[([0.2, 0.27, 0.35], 0.6), ([0.35, 0.42, 0.5], 0.25), ([0.15, 0.15, 0.18], 0.15)]);
+    Look { c0: jitter_color(rng, wall, 0.1), c1: glass, c2: [0.0; 3], variant: rng.random_range(0..3), salt: rng.random() }
 }
 
 fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
-    let weather = pick(
-        rng,
-        &[(0u32, 0.45), (1, 0.25), (2, 0.1), (3, 0.1), (4, 0.1)],
-    ); // sunny, overcast, dusk, night, rain
+    let weather = pick(rng, &[(0u32, 0.45), (1, 0.25), (2, 0.1), (3, 0.1), (4, 0.1)]); // sunny, overcast, dusk, night, rain
     let az: f64 = rng.random_range(-PI..PI);
     let el: f64 = match weather {
         2 => rng.random_range(0.08..0.25),
@@ -1794,58 +1280,13 @@ fn lighting(rng: &mut ChaCha8Rng) -> Lighting {
     let sun_dir = DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
     let e: f32 = rng.random_range(0.85..1.15);
     let (sun, ambient, hz, zn, haze, hd) = match weather {
-        0 => (
-            [0.75 * e, 0.72 * e, 0.66 * e],
-            [0.42, 0.45, 0.5],
-            [0.72, 0.8, 0.9],
-            [0.3, 0.5, 0.85],
-            [0.75, 0.8, 0.88],
-            260.0,
-        ),
-        1 => (
-            [0.25 * e, 0.25 * e, 0.26 * e],
-            [0.72, 0.73, 0.75],
-            [0.78, 0.79, 0.8],
-            [0.6, 0.62, 0.66],
-            [0.75, 0.76, 0.78],
-            170.0,
-        ),
-        3 => (
-            [0.05 * e, 0.05 * e, 0.06 * e],
-            [0.11 * e, 0.11 * e, 0.14 * e],
-            [0.07, 0.07, 0.11],
-            [0.01, 0.01, 0.03],
-            [0.05, 0.05, 0.07],
-            140.0,
-        ),
-        4 => (
-            [0.08 * e, 0.08 * e, 0.09 * e],
-            [0.5 * e, 0.51 * e, 0.55 * e],
-            [0.56, 0.58, 0.61],
-            [0.42, 0.44, 0.48],
-            [0.58, 0.6, 0.63],
-            95.0,
-        ),
-        _ => (
-            [0.7 * e, 0.45 * e, 0.25 * e],
-            [0.3, 0.3, 0.38],
-            [0.95, 0.62, 0.38],
-            [0.25, 0.3, 0.55],
-            [0.7, 0.55, 0.45],
-            200.0,
-        ),
+        0 => ([0.75 * e, 0.72 * e, 0.66 * e], [0.42, 0.45, 0.5], [0.72, 0.8, 0.9], [0.3, 0.5, 0.85], [0.75, 0.8, 0.88], 260.0),
+        1 => ([0.25 * e, 0.25 * e, 0.26 * e], [0.72, 0.73, 0.75], [0.78, 0.79, 0.8], [0.6, 0.62, 0.66], [0.75, 0.76, 0.78], 170.0),
+        3 => ([0.05 * e, 0.05 * e, 0.06 * e], [0.11 * e, 0.11 * e, 0.14 * e], [0.07, 0.07, 0.11], [0.01, 0.01, 0.03], [0.05, 0.05, 0.07], 140.0),
+        4 => ([0.08 * e, 0.08 * e, 0.09 * e], [0.5 * e, 0.51 * e, 0.55 * e], [0.56, 0.58, 0.61], [0.42, 0.44, 0.48], [0.58, 0.6, 0.63], 95.0),
+        _ => ([0.7 * e, 0.45 * e, 0.25 * e], [0.3, 0.3, 0.38], [0.95, 0.62, 0.38], [0.25, 0.3, 0.55], [0.7, 0.55, 0.45], 200.0),
     };
-    Lighting {
-        sun_dir,
-        sun,
-        ambient,
-        sky_horizon: hz,
-        sky_zenith: zn,
-        haze,
-        haze_dist: hd,
-        night: weather == 3,
-        rain: weather == 4,
-    }
+    Lighting { sun_dir, sun, ambient, sky_horizon: hz, sky_zenith: zn, haze, haze_dist: hd, night: weather == 3, rain: weather == 4 }
 }
 
 #[cfg(test)]
@@ -1855,11 +1296,7 @@ mod tests {
     #[test]
     fn route_is_continuous_across_segments() {
         for seed in 0..4 {
-            let sc = generate_scene(SceneParams {
-                seed,
-                index: 0,
-                samples: 10,
-            });
+            let sc = generate_scene(SceneParams { seed, index: 0, samples: 10 });
             let (lo, hi) = sc.s_range;
             let mut s = lo - 5.0;
             let mut prev = sc.route.pose(s);
@@ -1867,40 +1304,20 @@ mod tests {
                 s += 0.5;
                 let cur = sc.route.pose(s);
                 let step = (cur.0 - prev.0).length();
-                assert!(
-                    (step - 0.5).abs() < 1e-4,
-                    "seed {seed}: jump of {step} m at s = {s}"
-                );
+                assert!((step - 0.5).abs() < 1e-4, "seed {seed}: jump of {step} m at s = {s}");
                 prev = cur;
             }
-            assert!(
-                sc.route.pose(0.0).0.length() < 1e-9,
-                "the ego starts at the scene origin"
-            );
+            assert!(sc.route.pose(0.0).0.length() < 1e-9, "the ego starts at the scene origin");
         }
     }
 
     #[test]
     fn vehicles_in_a_lane_keep_their_distance() {
         for seed in 0..6 {
-            let sc = generate_scene(SceneParams {
-                seed,
-                index: 1,
-                samples: 20,
-            });
-            let traffic: Vec<&Object> = sc
-                .objects
-                .iter()
-                .filter(|o| o.role == Role::Traffic && o.kind.is_vehicle())
-                .collect();
+            let sc = generate_scene(SceneParams { seed, index: 1, samples: 20 });
+            let traffic: Vec<&Object> = sc.objects.iter().filter(|o| o.role == Role::Traffic && o.kind.is_vehicle()).collect();
             for &tau in &sc.sample_tau {
-                let st: Vec<(DVec2, f64, f64)> = traffic
-                    .iter()
-                    .map(|o| {
-                        let (p, y, _) = o.motion.at(tau);
-                        (p, y, o.size.y)
-                    })
-                    .collect();
+                let st: Vec<(DVec2, f64, f64)> = traffic.iter().map(|o| { let (p, y, _) = o.motion.at(tau); (p, y, o.size.y) }).collect();
                 for i in 0..st.len() {
                     for j in i + 1..st.len() {
                         let (pi, yi, li) = st[i];
@@ -1928,54 +1345,15 @@ mod tests {
 
     #[test]
     fn attributes_follow_speed_and_role() {
-        let o = |kind, role| Object {
-            kind,
-            size: DVec3::ONE,
-            look: Look {
-                c0: [0.0; 3],
-                c1: [0.0; 3],
-                c2: [0.0; 3],
-                variant: 0,
-                salt: 0,
-            },
-            motion: Motion::Static {
-                pos: DVec2::ZERO,
-                yaw: 0.0,
-            },
-            role,
-        };
-        assert_eq!(
-            o(Kind::Car, Role::Traffic).attribute(5.0),
-            Some("vehicle.moving")
-        );
-        assert_eq!(
-            o(Kind::Car, Role::Traffic).attribute(0.0),
-            Some("vehicle.stopped")
-        );
-        assert_eq!(
-            o(Kind::Truck, Role::Parked).attribute(0.0),
-            Some("vehicle.parked")
-        );
-        assert_eq!(
-            o(Kind::Bicycle, Role::Ridden).attribute(4.0),
-            Some("cycle.with_rider")
-        );
-        assert_eq!(
-            o(Kind::Motorcycle, Role::Unridden).attribute(0.0),
-            Some("cycle.without_rider")
-        );
-        assert_eq!(
-            o(Kind::Adult, Role::Walker).attribute(1.2),
-            Some("pedestrian.moving")
-        );
-        assert_eq!(
-            o(Kind::Child, Role::Walker).attribute(0.0),
-            Some("pedestrian.standing")
-        );
-        assert_eq!(
-            o(Kind::Adult, Role::Sitting).attribute(0.0),
-            Some("pedestrian.sitting_lying_down")
-        );
+        let o = |kind, role| Object { kind, size: DVec3::ONE, look: Look { c0: [0.0; 3], c1: [0.0; 3], c2: [0.0; 3], variant: 0, salt: 0 }, motion: Motion::Static { pos: DVec2::ZERO, yaw: 0.0 }, role };
+        assert_eq!(o(Kind::Car, Role::Traffic).attribute(5.0), Some("vehicle.moving"));
+        assert_eq!(o(Kind::Car, Role::Traffic).attribute(0.0), Some("vehicle.stopped"));
+        assert_eq!(o(Kind::Truck, Role::Parked).attribute(0.0), Some("vehicle.parked"));
+        assert_eq!(o(Kind::Bicycle, Role::Ridden).attribute(4.0), Some("cycle.with_rider"));
+        assert_eq!(o(Kind::Motorcycle, Role::Unridden).attribute(0.0), Some("cycle.without_rider"));
+        assert_eq!(o(Kind::Adult, Role::Walker).attribute(1.2), Some("pedestrian.moving"));
+        assert_eq!(o(Kind::Child, Role::Walker).attribute(0.0), Some("pedestrian.standing"));
+        assert_eq!(o(Kind::Adult, Role::Sitting).attribute(0.0), Some("pedestrian.sitting_lying_down"));
         assert_eq!(o(Kind::Cone, Role::Plain).attribute(0.0), None);
         assert_eq!(o(Kind::Barrier, Role::Plain).attribute(0.0), None);
         assert_eq!(o(Kind::Animal, Role::Plain).attribute(1.0), None);

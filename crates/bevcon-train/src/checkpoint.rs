@@ -65,11 +65,7 @@ pub struct CheckpointConfig {
 
 impl Default for CheckpointConfig {
     fn default() -> Self {
-        Self {
-            every_n_steps: 1000,
-            keep_last: 3,
-            at_end: true,
-        }
+        Self { every_n_steps: 1000, keep_last: 3, at_end: true }
     }
 }
 
@@ -131,9 +127,7 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
 fn sync_dir(path: &Path) -> Result<()> {
     #[cfg(unix)]
     {
-        File::open(path)
-            .and_then(|f| f.sync_all())
-            .map_err(io(path))?;
+        File::open(path).and_then(|f| f.sync_all()).map_err(io(path))?;
     }
     #[cfg(not(unix))]
     {
@@ -150,17 +144,11 @@ fn unhex(s: &str) -> Option<Vec<u8>> {
     if s.len() % 2 != 0 {
         return None;
     }
-    (0..s.len())
-        .step_by(2)
-        .map(|i| s.get(i..i + 2).and_then(|h| u8::from_str_radix(h, 16).ok()))
-        .collect()
+    (0..s.len()).step_by(2).map(|i| s.get(i..i + 2).and_then(|h| u8::from_str_radix(h, 16).ok())).collect()
 }
 
 fn valid_set_name(name: &str) -> bool {
-    !name.is_empty()
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
 
 /// Whether every element of `t` is finite (integer tensors always are).
@@ -169,19 +157,13 @@ pub fn tensor_is_finite(t: &Tensor) -> Result<bool> {
         return Ok(true);
     }
     // A sum in f64 of finite f32/f16/bf16 values cannot overflow; NaN and inf propagate.
-    Ok(t.to_dtype(DType::F64)?
-        .sum_all()?
-        .to_scalar::<f64>()?
-        .is_finite())
+    Ok(t.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>()?.is_finite())
 }
 
 fn check_finite(map: &TensorMap, set: &str) -> Result<()> {
     for (name, t) in map {
         if !tensor_is_finite(t)? {
-            return Err(TrainError::NonFiniteCheckpoint {
-                set: set.to_string(),
-                name: name.clone(),
-            });
+            return Err(TrainError::NonFiniteCheckpoint { set: set.to_string(), name: name.clone() });
         }
     }
     Ok(())
@@ -194,22 +176,15 @@ fn write_st(map: &TensorMap, path: &Path) -> Result<()> {
     for (name, t) in map {
         cpu.push((name.clone(), t.to_device(&Device::Cpu)?.contiguous()?));
     }
-    safetensors::serialize_to_file(cpu, None, path).map_err(|e| TrainError::Safetensors {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    File::open(path)
-        .and_then(|f| f.sync_all())
-        .map_err(io(path))
+    safetensors::serialize_to_file(cpu, None, path)
+        .map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })?;
+    File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
 fn load_st(path: &Path, device: &Device) -> Result<TensorMap> {
     let bytes = fs::read(path).map_err(io(path))?;
     let map: HashMap<String, Tensor> = candle_core::safetensors::load_buffer(&bytes, device)
-        .map_err(|e| TrainError::Safetensors {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        .map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })?;
     Ok(map.into_iter().collect())
 }
 
@@ -233,10 +208,7 @@ impl Checkpoint {
     fn write_to(&self, tmp: &Path) -> Result<()> {
         for set in self.extra.keys() {
             if !valid_set_name(set) {
-                return Err(TrainError::config(
-                    "checkpoint.extra",
-                    format!("set name `{set}` must be [A-Za-z0-9_-]+"),
-                ));
+                return Err(TrainError::config("checkpoint.extra", format!("set name `{set}` must be [A-Za-z0-9_-]+")));
             }
         }
         let mut moments = TensorMap::new();
@@ -250,30 +222,18 @@ impl Checkpoint {
         for (set, map) in &self.extra {
             check_finite(map, set)?;
         }
-        let extra_files: BTreeMap<String, String> = self
-            .extra
-            .keys()
-            .map(|set| (set.clone(), format!("extra.{set}.safetensors")))
-            .collect();
+        let extra_files: BTreeMap<String, String> = self.extra.keys().map(|set| (set.clone(), format!("extra.{set}.safetensors"))).collect();
         let meta = CheckpointMeta {
             format: FORMAT.to_string(),
             version: VERSION,
             step: self.step,
             epoch: self.epoch,
             step_in_epoch: self.step_in_epoch,
-            optimizer_steps: self
-                .optimizer
-                .params
-                .iter()
-                .map(|(k, v)| (k.clone(), v.step))
-                .collect(),
+            optimizer_steps: self.optimizer.params.iter().map(|(k, v)| (k.clone(), v.step)).collect(),
             extra_files: extra_files.clone(),
             rng: self.rng.iter().map(|(k, v)| (k.clone(), hex(v))).collect(),
         };
-        let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| TrainError::Json {
-            path: tmp.join(META),
-            source: e,
-        })?;
+        let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| TrainError::Json { path: tmp.join(META), source: e })?;
 
         fs::create_dir_all(tmp).map_err(io(tmp))?;
         write_st(&self.model, &tmp.join(MODEL))?;
@@ -297,31 +257,17 @@ impl Checkpoint {
         };
         let meta_path = dir.join(META);
         let meta_bytes = fs::read(&meta_path).map_err(io(&meta_path))?;
-        let meta: CheckpointMeta =
-            serde_json::from_slice(&meta_bytes).map_err(|e| TrainError::Json {
-                path: meta_path.clone(),
-                source: e,
-            })?;
-        let mismatch = |m: String| TrainError::CheckpointMismatch {
-            path: dir.clone(),
-            message: m,
-        };
+        let meta: CheckpointMeta = serde_json::from_slice(&meta_bytes).map_err(|e| TrainError::Json { path: meta_path.clone(), source: e })?;
+        let mismatch = |m: String| TrainError::CheckpointMismatch { path: dir.clone(), message: m };
         if meta.format != FORMAT || meta.version != VERSION {
-            return Err(mismatch(format!(
-                "format {} v{} (expected {FORMAT} v{VERSION})",
-                meta.format, meta.version
-            )));
+            return Err(mismatch(format!("format {} v{} (expected {FORMAT} v{VERSION})", meta.format, meta.version)));
         }
         let model = load_st(&dir.join(MODEL), device)?;
         let mut moments = load_st(&dir.join(OPTIM), device)?;
         let mut params = BTreeMap::new();
         for (name, step) in &meta.optimizer_steps {
-            let m = moments
-                .remove(&format!("m.{name}"))
-                .ok_or_else(|| mismatch(format!("no first moment for `{name}`")))?;
-            let v = moments
-                .remove(&format!("v.{name}"))
-                .ok_or_else(|| mismatch(format!("no second moment for `{name}`")))?;
+            let m = moments.remove(&format!("m.{name}")).ok_or_else(|| mismatch(format!("no first moment for `{name}`")))?;
+            let v = moments.remove(&format!("v.{name}")).ok_or_else(|| mismatch(format!("no second moment for `{name}`")))?;
             params.insert(name.clone(), ParamMoments { step: *step, m, v });
         }
         if let Some(k) = moments.keys().next() {
@@ -336,10 +282,7 @@ impl Checkpoint {
         }
         let mut rng = BTreeMap::new();
         for (k, h) in &meta.rng {
-            rng.insert(
-                k.clone(),
-                unhex(h).ok_or_else(|| mismatch(format!("rng `{k}` is not hex")))?,
-            );
+            rng.insert(k.clone(), unhex(h).ok_or_else(|| mismatch(format!("rng `{k}` is not hex")))?);
         }
         let cfg_path = dir.join(CONFIG);
         let config_text = fs::read_to_string(&cfg_path).map_err(io(&cfg_path))?;
@@ -362,16 +305,11 @@ impl Checkpoint {
 pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -> Result<()> {
     let mine: BTreeSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
     let theirs: BTreeSet<&str> = tensors.keys().map(|s| s.as_str()).collect();
-    let err = |m: String| TrainError::CheckpointMismatch {
-        path: PathBuf::from(what),
-        message: m,
-    };
+    let err = |m: String| TrainError::CheckpointMismatch { path: PathBuf::from(what), message: m };
     if mine != theirs {
         let missing: Vec<_> = mine.difference(&theirs).collect();
         let unexpected: Vec<_> = theirs.difference(&mine).collect();
-        return Err(err(format!(
-            "variables missing from the checkpoint {missing:?}, unexpected {unexpected:?}"
-        )));
+        return Err(err(format!("variables missing from the checkpoint {missing:?}, unexpected {unexpected:?}")));
     }
     // Check everything before changing anything.
     for (name, var) in vars {
@@ -396,9 +334,7 @@ pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -
 
 /// The current values of named variables as a [`TensorMap`] (detached copies of the handles).
 pub fn vars_to_map(vars: &[(String, Var)]) -> TensorMap {
-    vars.iter()
-        .map(|(n, v)| (n.clone(), v.as_detached_tensor()))
-        .collect()
+    vars.iter().map(|(n, v)| (n.clone(), v.as_detached_tensor())).collect()
 }
 
 /// The completed checkpoints in `root`, sorted by step.
@@ -412,9 +348,7 @@ pub fn list_checkpoints(root: &Path) -> Result<Vec<(u64, PathBuf)>> {
     for entry in rd {
         let entry = entry.map_err(io(root))?;
         let name = entry.file_name();
-        let Some(step) = name.to_str().and_then(parse_step) else {
-            continue;
-        };
+        let Some(step) = name.to_str().and_then(parse_step) else { continue };
         let p = entry.path();
         if p.join(META).is_file() {
             out.push((step, p));
@@ -458,11 +392,7 @@ impl CheckpointManager {
         let mut entries = Vec::new();
         for entry in fs::read_dir(&root).map_err(io(&root))? {
             let entry = entry.map_err(io(&root))?;
-            if let Some(name) = entry
-                .file_name()
-                .to_str()
-                .filter(|n| n.starts_with(TMP_PREFIX))
-            {
+            if let Some(name) = entry.file_name().to_str().filter(|n| n.starts_with(TMP_PREFIX)) {
                 entries.push((name.to_string(), entry.path()));
             }
         }
@@ -479,11 +409,7 @@ impl CheckpointManager {
                     continue;
                 }
             }
-            let r = if p.is_dir() {
-                fs::remove_dir_all(&p)
-            } else {
-                fs::remove_file(&p)
-            };
+            let r = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
             r.map_err(io(&p))?;
         }
         sync_dir(&root)?;
@@ -549,11 +475,7 @@ impl CheckpointManager {
                 // Rename first (atomic), then delete: a write killed while deleting leaves a
                 // `.tmp-` leftover that `open` removes, never a half-deleted `step-*` folder that
                 // still looks complete.
-                let doomed = self.root.join(format!(
-                    "{PRUNE_PREFIX}{}-{}",
-                    checkpoint_name(step),
-                    std::process::id()
-                ));
+                let doomed = self.root.join(format!("{PRUNE_PREFIX}{}-{}", checkpoint_name(step), std::process::id()));
                 fs::rename(&p, &doomed).map_err(io(&p))?;
                 fs::remove_dir_all(&doomed).map_err(io(&doomed))?;
             }
@@ -591,10 +513,7 @@ mod tests {
         assert!(tensor_is_finite(&Tensor::new(&[1f32, 2.0], &d).unwrap()).unwrap());
         assert!(!tensor_is_finite(&Tensor::new(&[1f32, f32::NAN], &d).unwrap()).unwrap());
         assert!(!tensor_is_finite(&Tensor::new(&[f32::NEG_INFINITY, 0.0], &d).unwrap()).unwrap());
-        assert!(
-            !tensor_is_finite(&Tensor::new(&[f32::INFINITY, f32::NEG_INFINITY], &d).unwrap())
-                .unwrap()
-        );
+        assert!(!tensor_is_finite(&Tensor::new(&[f32::INFINITY, f32::NEG_INFINITY], &d).unwrap()).unwrap());
         assert!(tensor_is_finite(&Tensor::new(&[u32::MAX], &d).unwrap()).unwrap());
         assert!(tensor_is_finite(&Tensor::new(&[f32::MAX, f32::MAX], &d).unwrap()).unwrap());
     }

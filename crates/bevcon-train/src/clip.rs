@@ -32,10 +32,7 @@ impl GradClipConfig {
     /// Checks the values.
     pub fn validate(&self) -> Result<()> {
         if !(self.max_norm.is_finite() && self.max_norm > 0.0) {
-            return Err(TrainError::config(
-                "grad_clip.max_norm",
-                "must be finite and > 0",
-            ));
+            return Err(TrainError::config("grad_clip.max_norm", "must be finite and > 0"));
         }
         Ok(())
     }
@@ -60,11 +57,7 @@ pub fn grad_norm<'a>(grads: &GradStore, vars: impl IntoIterator<Item = &'a Var>)
 /// Clips the gradients of `vars` in `grads` to a global L2 norm of `max_norm` and returns the
 /// norm before clipping. A non-finite norm is returned without touching the gradients (the
 /// trainer turns it into an error).
-pub fn clip_grad_norm<'a>(
-    grads: &mut GradStore,
-    vars: impl IntoIterator<Item = &'a Var> + Clone,
-    max_norm: f64,
-) -> Result<f64> {
+pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl IntoIterator<Item = &'a Var> + Clone, max_norm: f64) -> Result<f64> {
     let total = grad_norm(grads, vars.clone())?;
     if !total.is_finite() {
         return Ok(total);

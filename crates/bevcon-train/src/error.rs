@@ -152,18 +152,12 @@ pub enum TrainError {
 impl TrainError {
     /// An I/O error on `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        TrainError::Io {
-            path: path.into(),
-            source,
-        }
+        TrainError::Io { path: path.into(), source }
     }
 
     /// A config error on `key`.
     pub fn config(key: impl Into<String>, message: impl Into<String>) -> Self {
-        TrainError::Config {
-            key: key.into(),
-            message: message.into(),
-        }
+        TrainError::Config { key: key.into(), message: message.into() }
     }
 }
 

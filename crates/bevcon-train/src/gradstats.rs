@@ -18,24 +18,14 @@ use serde::Serialize;
 
 /// Back-propagates each branch loss on its own and returns, per branch, the gradient of every
 /// variable (`None`: the branch does not reach that variable). `branches`: `(name, scalar loss)`.
-pub fn branch_gradients(
-    branches: &[(String, Tensor)],
-    vars: &[(String, Var)],
-) -> Result<Vec<Vec<Option<Tensor>>>> {
+pub fn branch_gradients(branches: &[(String, Tensor)], vars: &[(String, Var)]) -> Result<Vec<Vec<Option<Tensor>>>> {
     let mut out = Vec::with_capacity(branches.len());
     for (name, loss) in branches {
         if loss.elem_count() != 1 {
-            return Err(TrainError::GradProbe(format!(
-                "branch `{name}`: the loss is not a scalar (shape {:?})",
-                loss.dims()
-            )));
+            return Err(TrainError::GradProbe(format!("branch `{name}`: the loss is not a scalar (shape {:?})", loss.dims())));
         }
         let grads = loss.backward()?;
-        out.push(
-            vars.iter()
-                .map(|(_, v)| grads.get(v.as_tensor()).cloned())
-                .collect(),
-        );
+        out.push(vars.iter().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect());
     }
     Ok(out)
 }
@@ -91,15 +81,11 @@ pub struct GradReport {
 }
 
 fn pairs_of(n: usize) -> Vec<(usize, usize)> {
-    (0..n)
-        .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
-        .collect()
+    (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect()
 }
 
 fn dot(a: &Tensor, b: &Tensor) -> Result<f64> {
-    Ok((a.to_dtype(DType::F64)? * b.to_dtype(DType::F64)?)?
-        .sum_all()?
-        .to_scalar::<f64>()?)
+    Ok((a.to_dtype(DType::F64)? * b.to_dtype(DType::F64)?)?.sum_all()?.to_scalar::<f64>()?)
 }
 
 fn cosine(ab: f64, aa: f64, bb: f64) -> Option<f64> {
@@ -110,11 +96,7 @@ impl GradComparison {
     /// `branches`: branch names; `vars`: the variables' names (in the order of
     /// [`branch_gradients`]' `vars`); `group_of(name)`: the group of a variable (`None`: not
     /// compared). Groups appear in the order first returned.
-    pub fn new(
-        branches: Vec<String>,
-        var_names: &[String],
-        group_of: impl Fn(&str) -> Option<String>,
-    ) -> Result<Self> {
+    pub fn new(branches: Vec<String>, var_names: &[String], group_of: impl Fn(&str) -> Option<String>) -> Result<Self> {
         if branches.is_empty() {
             return Err(TrainError::GradProbe("no branch to compare".into()));
         }
@@ -132,9 +114,7 @@ impl GradComparison {
             })
             .collect();
         if groups.is_empty() {
-            return Err(TrainError::GradProbe(
-                "no variable belongs to any group".into(),
-            ));
+            return Err(TrainError::GradProbe("no variable belongs to any group".into()));
         }
         let (nb, ng, nv) = (branches.len(), groups.len(), var_names.len());
         let np = pairs_of(nb).len();
@@ -235,30 +215,15 @@ impl GradComparison {
         }
         let rows = (0..=ng)
             .map(|g| GroupRow {
-                group: if g == ng {
-                    "all".to_string()
-                } else {
-                    self.groups[g].clone()
-                },
+                group: if g == ng { "all".to_string() } else { self.groups[g].clone() },
                 params: params[g],
                 norm: self.sample_norm[g].iter().map(|s| s / n).collect(),
                 mean_grad_norm: (0..nb).map(|a| dots[g][a][a].sqrt() / n).collect(),
-                cos: self.sample_cos[g]
-                    .iter()
-                    .map(|&(s, k)| (k > 0).then(|| s / k as f64))
-                    .collect(),
-                mean_grad_cos: pairs
-                    .iter()
-                    .map(|&(a, b)| cosine(dots[g][a][b], dots[g][a][a], dots[g][b][b]))
-                    .collect(),
+                cos: self.sample_cos[g].iter().map(|&(s, k)| (k > 0).then(|| s / k as f64)).collect(),
+                mean_grad_cos: pairs.iter().map(|&(a, b)| cosine(dots[g][a][b], dots[g][a][a], dots[g][b][b])).collect(),
             })
             .collect();
-        Ok(GradReport {
-            branches: self.branches.clone(),
-            pairs,
-            samples: self.samples,
-            rows,
-        })
+        Ok(GradReport { branches: self.branches.clone(), pairs, samples: self.samples, rows })
     }
 }
 
@@ -301,10 +266,7 @@ mod tests {
     }
 
     fn lin(v: &Var, c: &[f32]) -> Tensor {
-        (v.as_tensor() * Tensor::new(c, &Device::Cpu).unwrap())
-            .unwrap()
-            .sum_all()
-            .unwrap()
+        (v.as_tensor() * Tensor::new(c, &Device::Cpu).unwrap()).unwrap().sum_all().unwrap()
     }
 
     fn close(a: f64, b: f64) {
@@ -316,41 +278,21 @@ mod tests {
     #[test]
     fn norms_and_cosines_per_group_equal_the_hand_computed_values() {
         let (x, y, z) = (var(&[1.0, 2.0]), var(&[0.5, 0.5, 0.5]), var(&[3.0]));
-        let vars = vec![
-            ("enc.x".to_string(), x.clone()),
-            ("enc.y".to_string(), y.clone()),
-            ("head.z".to_string(), z.clone()),
-        ];
+        let vars = vec![("enc.x".to_string(), x.clone()), ("enc.y".to_string(), y.clone()), ("head.z".to_string(), z.clone())];
         let names: Vec<String> = vars.iter().map(|(n, _)| n.clone()).collect();
-        let mut cmp = GradComparison::new(vec!["det".into(), "con".into()], &names, |n| {
-            n.split('.').next().map(str::to_string)
-        })
-        .unwrap();
+        let mut cmp = GradComparison::new(vec!["det".into(), "con".into()], &names, |n| n.split('.').next().map(str::to_string)).unwrap();
         // sample 1: det = (1, 0 | 0, 2, 0 | 4), con = (0, 3 | 0, 2, 0 | -)  (con does not reach z)
         let s1 = [
-            (
-                "det".to_string(),
-                (lin(&x, &[1.0, 0.0]) + lin(&y, &[0.0, 2.0, 0.0]) + lin(&z, &[4.0])).unwrap(),
-            ),
-            (
-                "con".to_string(),
-                (lin(&x, &[0.0, 3.0]) + lin(&y, &[0.0, 2.0, 0.0])).unwrap(),
-            ),
+            ("det".to_string(), (lin(&x, &[1.0, 0.0]) + lin(&y, &[0.0, 2.0, 0.0]) + lin(&z, &[4.0])).unwrap()),
+            ("con".to_string(), (lin(&x, &[0.0, 3.0]) + lin(&y, &[0.0, 2.0, 0.0])).unwrap()),
         ];
         // sample 2: det = (1, 0 | 0, 0, 0 | 4), con = (0, -3 | 0, 2, 0 | -)
         let s2 = [
-            (
-                "det".to_string(),
-                (lin(&x, &[1.0, 0.0]) + lin(&y, &[0.0, 0.0, 0.0]) + lin(&z, &[4.0])).unwrap(),
-            ),
-            (
-                "con".to_string(),
-                (lin(&x, &[0.0, -3.0]) + lin(&y, &[0.0, 2.0, 0.0])).unwrap(),
-            ),
+            ("det".to_string(), (lin(&x, &[1.0, 0.0]) + lin(&y, &[0.0, 0.0, 0.0]) + lin(&z, &[4.0])).unwrap()),
+            ("con".to_string(), (lin(&x, &[0.0, -3.0]) + lin(&y, &[0.0, 2.0, 0.0])).unwrap()),
         ];
         for s in [&s1, &s2] {
-            cmp.add_sample(&branch_gradients(s, &vars).unwrap())
-                .unwrap();
+            cmp.add_sample(&branch_gradients(s, &vars).unwrap()).unwrap();
         }
         let r = cmp.report().unwrap();
         assert_eq!(r.pairs, vec![(0, 1)]);
@@ -363,10 +305,7 @@ mod tests {
         // enc, sample 2: det (1,0,0,0,0) 1, con (0,-3,0,2,0) 13^.5, dot 0
         close(enc.norm[0], (5f64.sqrt() + 1.0) / 2.0);
         close(enc.norm[1], 13f64.sqrt());
-        close(
-            enc.cos[0].unwrap(),
-            (4.0 / (5f64.sqrt() * 13f64.sqrt()) + 0.0) / 2.0,
-        );
+        close(enc.cos[0].unwrap(), (4.0 / (5f64.sqrt() * 13f64.sqrt()) + 0.0) / 2.0);
         // mean gradients: det (1,0,0,1,0), con (0,0,0,2,0): norms 2^.5 and 2, cosine 1/2^.5
         close(enc.mean_grad_norm[0], 2f64.sqrt());
         close(enc.mean_grad_norm[1], 2.0);
@@ -378,56 +317,30 @@ mod tests {
         assert_eq!(head.mean_grad_cos[0], None);
         // all, sample 1: det (1,0,0,2,0,4) 21^.5, con 13^.5, dot 4; sample 2: det 17^.5, dot 0
         close(all.norm[0], (21f64.sqrt() + 17f64.sqrt()) / 2.0);
-        close(
-            all.cos[0].unwrap(),
-            4.0 / (21f64.sqrt() * 13f64.sqrt()) / 2.0,
-        );
+        close(all.cos[0].unwrap(), 4.0 / (21f64.sqrt() * 13f64.sqrt()) / 2.0);
         // mean: det (1,0,0,1,0,4) 18^.5, con (0,0,0,2,0,0) 2, dot 2
         close(all.mean_grad_cos[0].unwrap(), 2.0 / (18f64.sqrt() * 2.0));
         let md = r.markdown();
-        assert!(
-            md.contains("| head | 1 | 4.000e0 | 0.000e0 | - / - |"),
-            "{md}"
-        );
+        assert!(md.contains("| head | 1 | 4.000e0 | 0.000e0 | - / - |"), "{md}");
     }
 
     #[test]
     fn ungrouped_variables_are_left_out_and_bad_input_is_named() {
         let (x, y) = (var(&[1.0]), var(&[1.0]));
-        let vars = vec![
-            ("a.x".to_string(), x.clone()),
-            ("b.y".to_string(), y.clone()),
-        ];
+        let vars = vec![("a.x".to_string(), x.clone()), ("b.y".to_string(), y.clone())];
         let names: Vec<String> = vars.iter().map(|(n, _)| n.clone()).collect();
-        let mut cmp = GradComparison::new(vec!["det".into()], &names, |n| {
-            n.starts_with("a.").then(|| "a".to_string())
-        })
-        .unwrap();
-        let loss = [(
-            "det".to_string(),
-            (lin(&x, &[2.0]) + lin(&y, &[5.0])).unwrap(),
-        )];
-        cmp.add_sample(&branch_gradients(&loss, &vars).unwrap())
-            .unwrap();
+        let mut cmp = GradComparison::new(vec!["det".into()], &names, |n| n.starts_with("a.").then(|| "a".to_string())).unwrap();
+        let loss = [("det".to_string(), (lin(&x, &[2.0]) + lin(&y, &[5.0])).unwrap())];
+        cmp.add_sample(&branch_gradients(&loss, &vars).unwrap()).unwrap();
         let r = cmp.report().unwrap();
         assert_eq!(r.rows.len(), 2);
         close(r.rows[1].norm[0], 2.0); // `all` = group a only
         assert!(r.pairs.is_empty());
         // not a scalar
-        let bad = [(
-            "det".to_string(),
-            Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap(),
-        )];
-        assert!(branch_gradients(&bad, &vars)
-            .unwrap_err()
-            .to_string()
-            .contains("branch `det`"));
+        let bad = [("det".to_string(), Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap())];
+        assert!(branch_gradients(&bad, &vars).unwrap_err().to_string().contains("branch `det`"));
         // wrong shape of the gradient table
-        assert!(cmp
-            .add_sample(&[])
-            .unwrap_err()
-            .to_string()
-            .contains("expected 1 branches x 2 variables"));
+        assert!(cmp.add_sample(&[]).unwrap_err().to_string().contains("expected 1 branches x 2 variables"));
         // nothing to compare
         assert!(GradComparison::new(vec!["det".into()], &names, |_| None).is_err());
         assert!(GradComparison::new(vec![], &names, |_| Some("g".into())).is_err());

@@ -62,19 +62,14 @@ pub struct SeededVarMap {
 
 impl std::fmt::Debug for SeededVarMap {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SeededVarMap")
-            .field("seed", &self.seed)
-            .finish_non_exhaustive()
+        f.debug_struct("SeededVarMap").field("seed", &self.seed).finish_non_exhaustive()
     }
 }
 
 impl SeededVarMap {
     /// Wraps `varmap` (shared, not copied: variables created through this store land in it).
     pub fn new(varmap: &VarMap, seed: u64) -> Self {
-        Self {
-            varmap: varmap.clone(),
-            seed,
-        }
+        Self { varmap: varmap.clone(), seed }
     }
 
     /// A `VarBuilder` at the root over this store (`VarBuilder::from_backend`).
@@ -94,12 +89,7 @@ impl SeededVarMap {
 }
 
 /// `SeededVarMap::new(varmap, seed).var_builder(dtype, dev)`.
-pub fn seeded_var_builder(
-    varmap: &VarMap,
-    seed: u64,
-    dtype: DType,
-    dev: &Device,
-) -> VarBuilder<'static> {
+pub fn seeded_var_builder(varmap: &VarMap, seed: u64, dtype: DType, dev: &Device) -> VarBuilder<'static> {
     SeededVarMap::new(varmap, seed).var_builder(dtype, dev)
 }
 
@@ -110,14 +100,7 @@ fn lock(m: &Mutex<HashMap<String, Var>>) -> MutexGuard<'_, HashMap<String, Var>>
 }
 
 impl SimpleBackend for SeededVarMap {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        h: Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         let mut data = lock(self.varmap.data());
         if let Some(var) = data.get(name) {
             if var.shape() != &s {
@@ -126,22 +109,14 @@ impl SimpleBackend for SeededVarMap {
             return Ok(var.as_tensor().clone());
         }
         let mut rng = name_stream(self.seed, name);
-        let var = init_var(h, &s, dtype, dev, &mut rng)
-            .map_err(|e| e.context(format!("initialising `{name}`")))?;
+        let var = init_var(h, &s, dtype, dev, &mut rng).map_err(|e| e.context(format!("initialising `{name}`")))?;
         let t = var.as_tensor().clone();
         data.insert(name.to_string(), var);
         Ok(t)
     }
 
-    fn get_unchecked(
-        &self,
-        name: &str,
-        _dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        candle_core::bail!(
-            "`get_unchecked` does not make sense for a seeded VarMap (`{name}`), use `get`."
-        )
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("`get_unchecked` does not make sense for a seeded VarMap (`{name}`), use `get`.")
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
@@ -151,9 +126,7 @@ impl SimpleBackend for SeededVarMap {
 
 /// 64-bit FNV-1a of `bytes` from the offset basis `basis`.
 fn fnv1a(bytes: &[u8], basis: u64) -> u64 {
-    bytes.iter().fold(basis, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    bytes.iter().fold(basis, |h, &b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 /// The ChaCha8 stream of variable `name` under `seed`: key = [`INIT_STREAM`], seed and two
@@ -169,48 +142,23 @@ pub fn name_stream(seed: u64, name: &str) -> ChaCha8Rng {
 }
 
 /// The standard deviation candle's `Init::Kaiming` uses for `shape`: `gain / sqrt(fan)`.
-pub fn kaiming_std(
-    fan: candle_nn::init::FanInOut,
-    non_linearity: candle_nn::init::NonLinearity,
-    shape: &Shape,
-) -> f64 {
+pub fn kaiming_std(fan: candle_nn::init::FanInOut, non_linearity: candle_nn::init::NonLinearity, shape: &Shape) -> f64 {
     non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt()
 }
 
 /// A new variable of `shape` following `init` (candle's definitions, see the module
 /// documentation), random values drawn from `rng` in row-major order.
-pub fn init_var<R: Rng>(
-    init: Init,
-    shape: &Shape,
-    dtype: DType,
-    dev: &Device,
-    rng: &mut R,
-) -> candle_core::Result<Var> {
+pub fn init_var<R: Rng>(init: Init, shape: &Shape, dtype: DType, dev: &Device, rng: &mut R) -> candle_core::Result<Var> {
     match init {
         Init::Const(_) => init.var(shape.clone(), dtype, dev),
-        Init::Randn { mean, stdev } => Var::from_tensor(&sample(
-            Dist::Normal { mean, std: stdev },
-            shape,
-            dtype,
-            dev,
-            rng,
-        )?),
-        Init::Uniform { lo, up } => {
-            Var::from_tensor(&sample(Dist::Uniform { lo, up }, shape, dtype, dev, rng)?)
-        }
-        Init::Kaiming {
-            dist,
-            fan,
-            non_linearity,
-        } => {
+        Init::Randn { mean, stdev } => Var::from_tensor(&sample(Dist::Normal { mean, std: stdev }, shape, dtype, dev, rng)?),
+        Init::Uniform { lo, up } => Var::from_tensor(&sample(Dist::Uniform { lo, up }, shape, dtype, dev, rng)?),
+        Init::Kaiming { dist, fan, non_linearity } => {
             let std = kaiming_std(fan, non_linearity, shape);
             let d = match dist {
                 NormalOrUniform::Uniform => {
                     let bound = 3f64.sqrt() * std;
-                    Dist::Uniform {
-                        lo: -bound,
-                        up: bound,
-                    }
+                    Dist::Uniform { lo: -bound, up: bound }
                 }
                 NormalOrUniform::Normal => Dist::Normal { mean: 0.0, std },
             };
@@ -231,41 +179,25 @@ where
     rand_distr::StandardNormal: rand::distr::Distribution<T>,
     R: Rng,
 {
-    let cast = |v: f64| {
-        <T as rand_distr::num_traits::NumCast>::from(v)
-            .ok_or_else(|| candle_core::Error::Msg(format!("{v} does not fit the dtype")))
-    };
+    let cast = |v: f64| <T as rand_distr::num_traits::NumCast>::from(v).ok_or_else(|| candle_core::Error::Msg(format!("{v} does not fit the dtype")));
     match d {
         Dist::Normal { mean, std } => {
-            let normal = rand_distr::Normal::new(cast(mean)?, cast(std)?)
-                .map_err(candle_core::Error::wrap)?;
+            let normal = rand_distr::Normal::new(cast(mean)?, cast(std)?).map_err(candle_core::Error::wrap)?;
             Ok((0..n).map(|_| rng.sample(normal)).collect())
         }
         Dist::Uniform { lo, up } => {
-            let uniform = rand::distr::Uniform::new(cast(lo)?, cast(up)?)
-                .map_err(candle_core::Error::wrap)?;
+            let uniform = rand::distr::Uniform::new(cast(lo)?, cast(up)?).map_err(candle_core::Error::wrap)?;
             Ok((0..n).map(|_| rng.sample(&uniform)).collect())
         }
     }
 }
 
-fn sample<R: Rng>(
-    d: Dist,
-    shape: &Shape,
-    dtype: DType,
-    dev: &Device,
-    rng: &mut R,
-) -> candle_core::Result<Tensor> {
+fn sample<R: Rng>(d: Dist, shape: &Shape, dtype: DType, dev: &Device, rng: &mut R) -> candle_core::Result<Tensor> {
     let n = shape.elem_count();
     match dtype {
         DType::F32 => Tensor::from_vec(draw::<f32, R>(d, n, rng)?, shape, dev),
         DType::F64 => Tensor::from_vec(draw::<f64, R>(d, n, rng)?, shape, dev),
-        DType::F16 | DType::BF16 => {
-            Tensor::from_vec(draw::<f64, R>(d, n, rng)?, shape, dev)?.to_dtype(dtype)
-        }
-        other => Err(candle_core::Error::UnsupportedDTypeForOp(
-            other,
-            "seeded random init",
-        )),
+        DType::F16 | DType::BF16 => Tensor::from_vec(draw::<f64, R>(d, n, rng)?, shape, dev)?.to_dtype(dtype),
+        other => Err(candle_core::Error::UnsupportedDTypeForOp(other, "seeded random init")),
     }
 }

@@ -84,16 +84,11 @@ pub use error::{BoxError, Result, TrainError};
 pub use gradstats::{branch_gradients, GradComparison, GradReport, GroupRow};
 pub use init::{seeded_var_builder, SeededVarMap};
 pub use log::{read_jsonl, JsonlLogger, TrainRecord, ValRecord};
-pub use optim::{
-    named_vars, AdamW, AdamWConfig, OptimizerState, ParamGroup, ParamGroupsConfig, ParamMoments,
-};
+pub use optim::{named_vars, AdamW, AdamWConfig, OptimizerState, ParamGroup, ParamGroupsConfig, ParamMoments};
 pub use plot::{plot_log, plot_panels, Panel, PlotConfig};
 pub use progress::{CollectProgress, IndicatifProgress, NoProgress, Progress, RunInfo};
 pub use schedule::{LrSchedule, PolicyConfig, ScheduleConfig, WarmupConfig};
-pub use trainer::{
-    DataSource, FnTask, LossTerms, StepContext, TrainConfig, TrainSummary, TrainTask, Trainer,
-    ValidationConfig,
-};
+pub use trainer::{DataSource, FnTask, LossTerms, StepContext, TrainConfig, TrainSummary, TrainTask, Trainer, ValidationConfig};
 
 /// The Rust examples of `docs/training.md`, compiled by `cargo test --doc`.
 #[cfg(doctest)]

@@ -121,15 +121,8 @@ impl JsonlLogger {
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
         }
-        let f = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(|e| TrainError::io(&path, e))?;
-        Ok(Self {
-            path,
-            out: BufWriter::new(f),
-        })
+        let f = OpenOptions::new().create(true).append(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
+        Ok(Self { path, out: BufWriter::new(f) })
     }
 
     /// The log file.
@@ -139,10 +132,7 @@ impl JsonlLogger {
 
     /// Writes one object as a line and flushes.
     pub fn write(&mut self, value: &Value) -> Result<()> {
-        let line = serde_json::to_string(value).map_err(|e| TrainError::Json {
-            path: self.path.clone(),
-            source: e,
-        })?;
+        let line = serde_json::to_string(value).map_err(|e| TrainError::Json { path: self.path.clone(), source: e })?;
         writeln!(self.out, "{line}").map_err(|e| TrainError::io(&self.path, e))?;
         self.out.flush().map_err(|e| TrainError::io(&self.path, e))
     }
@@ -152,10 +142,7 @@ impl JsonlLogger {
 /// killed run may leave, is ignored).
 pub fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
     let f = File::open(path).map_err(|e| TrainError::io(path, e))?;
-    let lines: Vec<String> = BufReader::new(f)
-        .lines()
-        .collect::<std::io::Result<_>>()
-        .map_err(|e| TrainError::io(path, e))?;
+    let lines: Vec<String> = BufReader::new(f).lines().collect::<std::io::Result<_>>().map_err(|e| TrainError::io(path, e))?;
     let n = lines.len();
     let mut out = Vec::new();
     for (i, line) in lines.iter().enumerate() {
@@ -165,12 +152,7 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
         match serde_json::from_str::<Value>(line) {
             Ok(v) => out.push(v),
             Err(_) if i + 1 == n => break,
-            Err(e) => {
-                return Err(TrainError::Json {
-                    path: path.to_path_buf(),
-                    source: e,
-                })
-            }
+            Err(e) => return Err(TrainError::Json { path: path.to_path_buf(), source: e }),
         }
     }
     Ok(out)

@@ -53,15 +53,9 @@ impl Default for ParamGroupsConfig {
         Self {
             backbone_prefixes: vec!["backbone.".to_string()],
             backbone_lr_mult: 0.1,
-            no_decay_patterns: [".bias", "bn", "norm", "ln"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+            no_decay_patterns: [".bias", "bn", "norm", "ln"].iter().map(|s| s.to_string()).collect(),
             frozen_prefixes: Vec::new(),
-            frozen_globs: ["*running_mean", "*running_var", "*num_batches_tracked"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+            frozen_globs: ["*running_mean", "*running_var", "*num_batches_tracked"].iter().map(|s| s.to_string()).collect(),
         }
     }
 }
@@ -81,24 +75,17 @@ impl ParamGroupsConfig {
 
     /// Whether `name` is frozen by these rules.
     pub fn is_frozen(&self, name: &str) -> bool {
-        self.frozen_prefixes
-            .iter()
-            .any(|p| name.starts_with(p.as_str()))
-            || self.frozen_globs.iter().any(|g| glob_match(g, name))
+        self.frozen_prefixes.iter().any(|p| name.starts_with(p.as_str())) || self.frozen_globs.iter().any(|g| glob_match(g, name))
     }
 
     /// Whether `name` is a backbone variable by these rules.
     pub fn is_backbone(&self, name: &str) -> bool {
-        self.backbone_prefixes
-            .iter()
-            .any(|p| name.starts_with(p.as_str()))
+        self.backbone_prefixes.iter().any(|p| name.starts_with(p.as_str()))
     }
 
     /// Whether `name` is exempt from weight decay by these rules.
     pub fn is_no_decay(&self, name: &str) -> bool {
-        self.no_decay_patterns
-            .iter()
-            .any(|p| name.contains(p.as_str()))
+        self.no_decay_patterns.iter().any(|p| name.contains(p.as_str()))
     }
 }
 
@@ -107,9 +94,7 @@ impl ParamGroupsConfig {
 pub fn glob_match(pattern: &str, name: &str) -> bool {
     let mut parts = pattern.split('*');
     let first = parts.next().unwrap_or("");
-    let Some(mut rest) = name.strip_prefix(first) else {
-        return false;
-    };
+    let Some(mut rest) = name.strip_prefix(first) else { return false };
     let parts: Vec<&str> = parts.collect();
     let Some((last, middle)) = parts.split_last() else {
         return rest.is_empty();
@@ -143,14 +128,7 @@ pub struct AdamWConfig {
 
 impl Default for AdamWConfig {
     fn default() -> Self {
-        Self {
-            lr: 2e-4,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.01,
-            groups: ParamGroupsConfig::default(),
-        }
+        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01, groups: ParamGroupsConfig::default() }
     }
 }
 
@@ -194,13 +172,7 @@ impl AdamWConfig {
         }
         let g = &self.groups;
         let specs = [
-            (
-                "backbone",
-                g.backbone_lr_mult,
-                self.weight_decay,
-                true,
-                false,
-            ),
+            ("backbone", g.backbone_lr_mult, self.weight_decay, true, false),
             ("backbone.no_decay", g.backbone_lr_mult, 0.0, true, true),
             ("default", 1.0, self.weight_decay, false, false),
             ("default.no_decay", 1.0, 0.0, false, true),
@@ -224,20 +196,10 @@ impl AdamWConfig {
                 });
             }
             if !params.is_empty() {
-                groups.push(ParamGroup {
-                    name: gname.to_string(),
-                    lr_mult,
-                    weight_decay: wd,
-                    params,
-                });
+                groups.push(ParamGroup { name: gname.to_string(), lr_mult, weight_decay: wd, params });
             }
         }
-        Ok(AdamW {
-            beta1: self.beta1,
-            beta2: self.beta2,
-            eps: self.eps,
-            groups,
-        })
+        Ok(AdamW { beta1: self.beta1, beta2: self.beta2, eps: self.eps, groups })
     }
 }
 
@@ -324,17 +286,12 @@ impl AdamW {
 
     /// Every optimised variable with its name, group by group.
     pub fn vars(&self) -> impl Iterator<Item = (&str, &Var)> {
-        self.groups
-            .iter()
-            .flat_map(|g| g.params.iter().map(|p| (p.name.as_str(), &p.var)))
+        self.groups.iter().flat_map(|g| g.params.iter().map(|p| (p.name.as_str(), &p.var)))
     }
 
     /// The learning rate of every group for a base learning rate `lr`.
     pub fn group_lrs(&self, lr: f64) -> Vec<(String, f64)> {
-        self.groups
-            .iter()
-            .map(|g| (g.name.clone(), lr * g.lr_mult))
-            .collect()
+        self.groups.iter().map(|g| (g.name.clone(), lr * g.lr_mult)).collect()
     }
 
     /// One optimizer step with base learning rate `lr` (each group uses `lr * lr_mult`).
@@ -344,9 +301,7 @@ impl AdamW {
             let glr = lr * group.lr_mult;
             let lr_lambda = glr * group.weight_decay;
             for p in group.params.iter_mut() {
-                let Some(g) = grads.get(p.var.as_tensor()) else {
-                    continue;
-                };
+                let Some(g) = grads.get(p.var.as_tensor()) else { continue };
                 p.step += 1;
                 let t = i32::try_from(p.step).unwrap_or(i32::MAX);
                 let scale_m = 1f64 / (1f64 - beta1.powi(t));
@@ -373,14 +328,7 @@ impl AdamW {
         let mut params = BTreeMap::new();
         for g in &self.groups {
             for p in &g.params {
-                params.insert(
-                    p.name.clone(),
-                    ParamMoments {
-                        step: p.step,
-                        m: p.m.clone(),
-                        v: p.v.clone(),
-                    },
-                );
+                params.insert(p.name.clone(), ParamMoments { step: p.step, m: p.m.clone(), v: p.v.clone() });
             }
         }
         OptimizerState { params }
@@ -395,17 +343,13 @@ impl AdamW {
         if mine != theirs {
             let missing: Vec<_> = mine.difference(&theirs).collect();
             let unexpected: Vec<_> = theirs.difference(&mine).collect();
-            return Err(TrainError::OptimizerState(format!(
-                "missing {missing:?}, unexpected {unexpected:?}"
-            )));
+            return Err(TrainError::OptimizerState(format!("missing {missing:?}, unexpected {unexpected:?}")));
         }
         // Check and convert everything before changing anything.
         let mut loaded = Vec::new();
         for g in &self.groups {
             for p in &g.params {
-                let Some(s) = state.params.get(&p.name) else {
-                    continue;
-                };
+                let Some(s) = state.params.get(&p.name) else { continue };
                 let shape = p.var.as_tensor().dims();
                 if s.m.dims() != shape || s.v.dims() != shape {
                     return Err(TrainError::OptimizerState(format!(
@@ -417,11 +361,7 @@ impl AdamW {
                     )));
                 }
                 let (dev, dt) = (p.var.device(), p.var.dtype());
-                loaded.push((
-                    s.m.to_device(dev)?.to_dtype(dt)?,
-                    s.v.to_device(dev)?.to_dtype(dt)?,
-                    s.step,
-                ));
+                loaded.push((s.m.to_device(dev)?.to_dtype(dt)?, s.v.to_device(dev)?.to_dtype(dt)?, s.step));
             }
         }
         let mut it = loaded.into_iter();
@@ -452,10 +392,7 @@ mod tests {
         assert!(glob_match("a*b*c", "abc"));
         assert!(glob_match("a*b*c", "aXbYbZc"));
         assert!(!glob_match("a*b*c", "acb"));
-        assert!(
-            !glob_match("ab*ba", "aba"),
-            "prefix and suffix must not overlap"
-        );
+        assert!(!glob_match("ab*ba", "aba"), "prefix and suffix must not overlap");
         assert!(glob_match("*.bias", "head.fc.bias"));
     }
 }

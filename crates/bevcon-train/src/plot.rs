@@ -19,11 +19,7 @@ static FONT: Once = Once::new();
 fn register_font() {
     FONT.call_once(|| {
         // A bundled font cannot fail to parse; if it did, text would be missing, not wrong.
-        let _ = plotters::style::register_font(
-            "sans-serif",
-            FontStyle::Normal,
-            dejavu::sans::regular(),
-        );
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
     });
 }
 
@@ -67,11 +63,7 @@ pub struct PlotConfig {
 
 impl Default for PlotConfig {
     fn default() -> Self {
-        Self {
-            width: 1000,
-            panel_height: 500,
-            log_scale: false,
-        }
+        Self { width: 1000, panel_height: 500, log_scale: false }
     }
 }
 
@@ -100,9 +92,7 @@ fn push_point(series: &mut Series, name: &str, x: f64, y: f64) {
 pub fn series_from_records(records: &[Value]) -> (Series, Series) {
     let (mut losses, mut metrics) = (Series::new(), Series::new());
     for r in records {
-        let Some(step) = r.get("step").and_then(Value::as_f64) else {
-            continue;
-        };
+        let Some(step) = r.get("step").and_then(Value::as_f64) else { continue };
         let (key, out) = match r.get("kind").and_then(Value::as_str) {
             Some("train") => ("loss", &mut losses),
             Some("val") => ("metrics", &mut metrics),
@@ -120,10 +110,7 @@ pub fn series_from_records(records: &[Value]) -> (Series, Series) {
 }
 
 fn bounds(series: &Series, positive_only: bool) -> Option<(f64, f64, f64, f64)> {
-    let pts = series
-        .iter()
-        .flat_map(|(_, p)| p.iter())
-        .filter(|(_, y)| !positive_only || *y > 0.0);
+    let pts = series.iter().flat_map(|(_, p)| p.iter()).filter(|(_, y)| !positive_only || *y > 0.0);
     let mut b: Option<(f64, f64, f64, f64)> = None;
     for &(x, y) in pts {
         b = Some(match b {
@@ -132,14 +119,7 @@ fn bounds(series: &Series, positive_only: bool) -> Option<(f64, f64, f64, f64)> 
         });
     }
     b.map(|(x0, x1, y0, y1)| {
-        let (x1, y1) = (
-            if x1 > x0 { x1 } else { x0 + 1.0 },
-            if y1 > y0 {
-                y1
-            } else {
-                y0 + y0.abs().max(1.0) * 0.1
-            },
-        );
+        let (x1, y1) = (if x1 > x0 { x1 } else { x0 + 1.0 }, if y1 > y0 { y1 } else { y0 + y0.abs().max(1.0) * 0.1 });
         (x0, x1, y0, y1)
     })
 }
@@ -169,24 +149,13 @@ macro_rules! draw_lines {
             $chart
                 .draw_series(LineSeries::new(pts, color.stroke_width(2)))?
                 .label(name.clone())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-                });
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
         }
-        $chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()?;
+        $chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
     }};
 }
 
-fn draw_panel<DB: DrawingBackend>(
-    area: &DrawingArea<DB, plotters::coord::Shift>,
-    title: &str,
-    series: &Series,
-    log_scale: bool,
-) -> Result<(), DynErr>
+fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, plotters::coord::Shift>, title: &str, series: &Series, log_scale: bool) -> Result<(), DynErr>
 where
     DB::ErrorType: 'static,
 {
@@ -195,41 +164,19 @@ where
         return Ok(());
     };
     let mut builder = ChartBuilder::on(area);
-    builder
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70);
+    builder.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(40).y_label_area_size(70);
     let xfmt = |x: &f64| format!("{x:.0}");
     if log_scale {
         // Whole decades, so that the axis always has labelled ticks.
-        let (y0, y1) = (
-            10f64.powf(y0.log10().floor()),
-            10f64.powf(y1.log10().ceil()),
-        );
+        let (y0, y1) = (10f64.powf(y0.log10().floor()), 10f64.powf(y1.log10().ceil()));
         let (y0, y1) = (y0 * 0.9, if y1 > y0 { y1 } else { y0 * 10.0 } * 1.1);
         let mut chart = builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("value (log)")
-            .x_label_formatter(&xfmt)
-            .y_labels(6)
-            .y_label_formatter(&|y: &f64| short_number(*y))
-            .draw()?;
+        chart.configure_mesh().x_desc("step").y_desc("value (log)").x_label_formatter(&xfmt).y_labels(6).y_label_formatter(&|y: &f64| short_number(*y)).draw()?;
         draw_lines!(chart, series, |&(_, y): &(f64, f64)| y > 0.0);
     } else {
         let pad = (y1 - y0) * 0.05;
-        let mut chart = builder.build_cartesian_2d::<RangedCoordf64, RangedCoordf64>(
-            (x0..x1).into(),
-            ((y0 - pad)..(y1 + pad)).into(),
-        )?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("value")
-            .x_label_formatter(&xfmt)
-            .draw()?;
+        let mut chart = builder.build_cartesian_2d::<RangedCoordf64, RangedCoordf64>((x0..x1).into(), ((y0 - pad)..(y1 + pad)).into())?;
+        chart.configure_mesh().x_desc("step").y_desc("value").x_label_formatter(&xfmt).draw()?;
         draw_lines!(chart, series, |_: &(f64, f64)| true);
     }
     Ok(())
@@ -246,17 +193,9 @@ pub fn plot_log(log: &Path, out: &Path, cfg: &PlotConfig) -> Result<()> {
 /// Draws given loss and metric series into the PNG `out` (the metric panel only when
 /// `metrics` is non-empty).
 pub fn plot_series(losses: &Series, metrics: &Series, out: &Path, cfg: &PlotConfig) -> Result<()> {
-    let mut panels = vec![Panel {
-        title: "training losses".into(),
-        series: losses.clone(),
-        log_scale: cfg.log_scale,
-    }];
+    let mut panels = vec![Panel { title: "training losses".into(), series: losses.clone(), log_scale: cfg.log_scale }];
     if !metrics.is_empty() {
-        panels.push(Panel {
-            title: "validation".into(),
-            series: metrics.clone(),
-            log_scale: false,
-        });
+        panels.push(Panel { title: "validation".into(), series: metrics.clone(), log_scale: false });
     }
     plot_panels(&panels, out, cfg)
 }
@@ -277,14 +216,10 @@ pub struct Panel {
 /// gives one empty panel.
 pub fn plot_panels(panels: &[Panel], out: &Path, cfg: &PlotConfig) -> Result<()> {
     register_font();
-    let err = |e: DynErr| TrainError::Plot {
-        path: out.to_path_buf(),
-        message: e.to_string(),
-    };
+    let err = |e: DynErr| TrainError::Plot { path: out.to_path_buf(), message: e.to_string() };
     let n = panels.len().max(1);
     let draw = || -> Result<(), DynErr> {
-        let root =
-            BitMapBackend::new(out, (cfg.width, cfg.panel_height * n as u32)).into_drawing_area();
+        let root = BitMapBackend::new(out, (cfg.width, cfg.panel_height * n as u32)).into_drawing_area();
         root.fill(&WHITE)?;
         let areas = root.split_evenly((n, 1));
         for (area, p) in areas.iter().zip(panels) {
@@ -330,12 +265,7 @@ mod tests {
                 root.present().unwrap();
             }
             let c = COLORS[0];
-            buf.chunks(3)
-                .enumerate()
-                .filter(|(k, p)| {
-                    (*k as u32 % w) < w / 2 && p[0] == c.0 && p[1] == c.1 && p[2] == c.2
-                })
-                .count()
+            buf.chunks(3).enumerate().filter(|(k, p)| (*k as u32 % w) < w / 2 && p[0] == c.0 && p[1] == c.1 && p[2] == c.2).count()
         };
         let one: Series = vec![("nds".to_string(), vec![(1152.0, 0.05)])];
         assert!(count(&one) >= 20, "{} pixels", count(&one));
@@ -366,21 +296,11 @@ mod tests {
 
     #[test]
     fn records_of_a_resumed_run_replace_the_interrupted_tail() {
-        let recs: Vec<Value> = [
-            (1, 1.0),
-            (2, 2.0),
-            (3, 3.0),
-            (2, 20.0),
-            (3, 30.0),
-            (4, 40.0),
-        ]
-        .iter()
-        .map(|(s, v)| serde_json::json!({"kind": "train", "step": s, "loss": {"total": v}}))
-        .collect();
+        let recs: Vec<Value> = [(1, 1.0), (2, 2.0), (3, 3.0), (2, 20.0), (3, 30.0), (4, 40.0)]
+            .iter()
+            .map(|(s, v)| serde_json::json!({"kind": "train", "step": s, "loss": {"total": v}}))
+            .collect();
         let (l, _) = series_from_records(&recs);
-        assert_eq!(
-            l[0].1,
-            vec![(1.0, 1.0), (2.0, 20.0), (3.0, 30.0), (4.0, 40.0)]
-        );
+        assert_eq!(l[0].1, vec![(1.0, 1.0), (2.0, 20.0), (3.0, 30.0), (4.0, 40.0)]);
     }
 }

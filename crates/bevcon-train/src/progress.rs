@@ -96,10 +96,7 @@ impl IndicatifProgress {
         for (k, v) in &r.loss {
             s.push_str(&format!(" {k} {v:.4}"));
         }
-        s.push_str(&format!(
-            " | gn {:.2} | {:.1} samples/s",
-            r.grad_norm, r.samples_per_s
-        ));
+        s.push_str(&format!(" | gn {:.2} | {:.1} samples/s", r.grad_norm, r.samples_per_s));
         s
     }
 }
@@ -115,21 +112,13 @@ impl Progress for IndicatifProgress {
         self.bar.set_message(Self::message(r));
     }
     fn validation(&mut self, r: &ValRecord) {
-        let m: Vec<String> = r
-            .metrics
-            .iter()
-            .map(|(k, v)| format!("{k} {v:.4}"))
-            .collect();
-        self.bar
-            .println(format!("validation @ step {}: {}", r.step, m.join(", ")));
+        let m: Vec<String> = r.metrics.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
+        self.bar.println(format!("validation @ step {}: {}", r.step, m.join(", ")));
     }
     fn checkpoint(&mut self, p: &Path) {
         self.bar.println(format!("checkpoint {}", p.display()));
     }
     fn finish(&mut self, s: &TrainSummary) {
-        self.bar.finish_with_message(format!(
-            "done: {} steps in {:.1} s",
-            s.steps_this_run, s.time_s
-        ));
+        self.bar.finish_with_message(format!("done: {} steps in {:.1} s", s.steps_this_run, s.time_s));
     }
 }

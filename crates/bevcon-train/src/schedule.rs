@@ -53,10 +53,7 @@ fn default_gamma() -> f64 {
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig::Cosine {
-            min_lr_ratio: default_min_lr_ratio(),
-            by_epoch: false,
-        }
+        PolicyConfig::Cosine { min_lr_ratio: default_min_lr_ratio(), by_epoch: false }
     }
 }
 
@@ -72,10 +69,7 @@ pub struct WarmupConfig {
 
 impl Default for WarmupConfig {
     fn default() -> Self {
-        Self {
-            iters: 500,
-            ratio: 1.0 / 3.0,
-        }
+        Self { iters: 500, ratio: 1.0 / 3.0 }
     }
 }
 
@@ -94,53 +88,29 @@ impl ScheduleConfig {
     /// Builds the schedule for a run of `max_epochs` epochs of `iters_per_epoch` iterations.
     pub fn build(&self, base_lr: f64, iters_per_epoch: u64, max_epochs: u64) -> Result<LrSchedule> {
         if iters_per_epoch == 0 {
-            return Err(TrainError::config(
-                "schedule",
-                "iters_per_epoch must be > 0",
-            ));
+            return Err(TrainError::config("schedule", "iters_per_epoch must be > 0"));
         }
         if max_epochs == 0 {
             return Err(TrainError::config("schedule", "max_epochs must be > 0"));
         }
-        if !(self.warmup.ratio.is_finite() && self.warmup.ratio >= 0.0 && self.warmup.ratio <= 1.0)
-        {
-            return Err(TrainError::config(
-                "schedule.warmup.ratio",
-                "must be in [0, 1]",
-            ));
+        if !(self.warmup.ratio.is_finite() && self.warmup.ratio >= 0.0 && self.warmup.ratio <= 1.0) {
+            return Err(TrainError::config("schedule.warmup.ratio", "must be in [0, 1]"));
         }
         match &self.policy {
-            PolicyConfig::Cosine { min_lr_ratio, .. }
-                if !(min_lr_ratio.is_finite() && *min_lr_ratio >= 0.0) =>
-            {
-                return Err(TrainError::config(
-                    "schedule.policy.min_lr_ratio",
-                    "must be finite and >= 0",
-                ));
+            PolicyConfig::Cosine { min_lr_ratio, .. } if !(min_lr_ratio.is_finite() && *min_lr_ratio >= 0.0) => {
+                return Err(TrainError::config("schedule.policy.min_lr_ratio", "must be finite and >= 0"));
             }
             PolicyConfig::Step { epochs, gamma } => {
                 if !(gamma.is_finite() && *gamma > 0.0) {
-                    return Err(TrainError::config(
-                        "schedule.policy.gamma",
-                        "must be finite and > 0",
-                    ));
+                    return Err(TrainError::config("schedule.policy.gamma", "must be finite and > 0"));
                 }
                 if epochs.windows(2).any(|w| w[0] >= w[1]) {
-                    return Err(TrainError::config(
-                        "schedule.policy.epochs",
-                        "must be strictly increasing",
-                    ));
+                    return Err(TrainError::config("schedule.policy.epochs", "must be strictly increasing"));
                 }
             }
             _ => {}
         }
-        Ok(LrSchedule {
-            base_lr,
-            iters_per_epoch,
-            max_epochs,
-            policy: self.policy.clone(),
-            warmup: self.warmup.clone(),
-        })
+        Ok(LrSchedule { base_lr, iters_per_epoch, max_epochs, policy: self.policy.clone(), warmup: self.warmup.clone() })
     }
 }
 
@@ -171,10 +141,7 @@ impl LrSchedule {
         let epoch = iter / self.iters_per_epoch;
         match &self.policy {
             PolicyConfig::Constant => base,
-            PolicyConfig::Cosine {
-                min_lr_ratio,
-                by_epoch,
-            } => {
+            PolicyConfig::Cosine { min_lr_ratio, by_epoch } => {
                 let target = base * min_lr_ratio;
                 let factor = if *by_epoch {
                     epoch as f64 / self.max_epochs as f64

@@ -10,9 +10,7 @@
 //! checked finite; `AdamW::step`; `task.after_step` (the EMA update); log; validation and
 //! checkpoint when due.
 
-use crate::checkpoint::{
-    load_into_vars, vars_to_map, Checkpoint, CheckpointConfig, CheckpointManager, TensorMap,
-};
+use crate::checkpoint::{load_into_vars, vars_to_map, Checkpoint, CheckpointConfig, CheckpointManager, TensorMap};
 use crate::clip::{clip_grad_norm, grad_norm, GradClipConfig};
 use crate::error::{BoxError, Result, TrainError};
 use crate::log::{JsonlLogger, TrainRecord, ValRecord};
@@ -37,10 +35,7 @@ pub struct ValidationConfig {
 
 impl Default for ValidationConfig {
     fn default() -> Self {
-        Self {
-            every_n_steps: 0,
-            every_epoch: true,
-        }
+        Self { every_n_steps: 0, every_epoch: true }
     }
 }
 
@@ -118,12 +113,7 @@ impl LossTerms {
     }
 
     /// Adds a weighted term (e.g. `lambda_in * L_in`); the log shows the unweighted value.
-    pub fn push_weighted(
-        &mut self,
-        name: impl Into<String>,
-        weight: f64,
-        loss: Tensor,
-    ) -> &mut Self {
+    pub fn push_weighted(&mut self, name: impl Into<String>, weight: f64, loss: Tensor) -> &mut Self {
         self.terms.push((name.into(), weight, loss));
         self
     }
@@ -180,11 +170,7 @@ impl LossTerms {
         };
         let mut total = if *w == 1.0 { t.clone() } else { (t * *w)? };
         for (_, w, t) in it {
-            total = if *w == 1.0 {
-                (total + t)?
-            } else {
-                (total + (t * *w)?)?
-            };
+            total = if *w == 1.0 { (total + t)? } else { (total + (t * *w)?)? };
         }
         Ok(total)
     }
@@ -192,10 +178,7 @@ impl LossTerms {
 
 impl From<Vec<(String, Tensor)>> for LossTerms {
     fn from(v: Vec<(String, Tensor)>) -> Self {
-        Self {
-            terms: v.into_iter().map(|(n, t)| (n, 1.0, t)).collect(),
-            logs: Vec::new(),
-        }
+        Self { terms: v.into_iter().map(|(n, t)| (n, 1.0, t)).collect(), logs: Vec::new() }
     }
 }
 
@@ -243,10 +226,7 @@ pub trait TrainTask {
     fn load_extra_state(&mut self, sets: &BTreeMap<String, TensorMap>) -> Result<(), BoxError> {
         match sets.keys().next() {
             None => Ok(()),
-            Some(k) => Err(format!(
-                "the task does not restore extra state, but the checkpoint has set `{k}`"
-            )
-            .into()),
+            Some(k) => Err(format!("the task does not restore extra state, but the checkpoint has set `{k}`").into()),
         }
     }
 
@@ -259,10 +239,7 @@ pub trait TrainTask {
     fn load_rng_state(&mut self, state: &BTreeMap<String, Vec<u8>>) -> Result<(), BoxError> {
         match state.keys().next() {
             None => Ok(()),
-            Some(k) => Err(format!(
-                "the task does not restore RNG state, but the checkpoint has `{k}`"
-            )
-            .into()),
+            Some(k) => Err(format!("the task does not restore RNG state, but the checkpoint has `{k}`").into()),
         }
     }
 }
@@ -279,10 +256,7 @@ where
 {
     /// Wraps `f(batch, ctx) -> LossTerms`.
     pub fn new(f: F) -> Self {
-        Self {
-            f,
-            _batch: std::marker::PhantomData,
-        }
+        Self { f, _batch: std::marker::PhantomData }
     }
 }
 
@@ -357,9 +331,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             return Err(TrainError::config("data", "the data source has no batches"));
         }
         let optimizer = config.optimizer.build(&vars)?;
-        let schedule = config
-            .schedule
-            .build(config.optimizer.lr, bpe, config.epochs)?;
+        let schedule = config.schedule.build(config.optimizer.lr, bpe, config.epochs)?;
         Ok(Self {
             config,
             config_text: String::new(),
@@ -381,10 +353,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// Writes checkpoints into `dir` (see [`crate::checkpoint`]); cleans leftovers of killed
     /// writes there.
     pub fn with_checkpoint_dir(mut self, dir: impl Into<PathBuf>) -> Result<Self> {
-        self.ckpt = Some(CheckpointManager::open(
-            dir,
-            self.config.checkpoint.keep_last,
-        )?);
+        self.ckpt = Some(CheckpointManager::open(dir, self.config.checkpoint.keep_last)?);
         Ok(self)
     }
 
@@ -405,40 +374,18 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// optimizer state are checked against each other before either changes; if the task's
     /// own restore then fails, build a new trainer.
     pub fn resume_from(&mut self, path: &Path) -> Result<()> {
-        let device = self
-            .vars
-            .first()
-            .map_or(Device::Cpu, |(_, v)| v.device().clone());
+        let device = self.vars.first().map_or(Device::Cpu, |(_, v)| v.device().clone());
         let ck = Checkpoint::load(path, &device)?;
         // A scratch optimizer validates the state before the model variables are overwritten.
-        self.config
-            .optimizer
-            .build(&self.vars)?
-            .load_state(&ck.optimizer)?;
+        self.config.optimizer.build(&self.vars)?.load_state(&ck.optimizer)?;
         load_into_vars(&ck.model, &self.vars, "model")?;
         self.optimizer.load_state(&ck.optimizer)?;
-        self.task
-            .load_extra_state(&ck.extra)
-            .map_err(|e| TrainError::User {
-                what: "load_extra_state",
-                step: ck.step,
-                source: e,
-            })?;
-        self.task
-            .load_rng_state(&ck.rng)
-            .map_err(|e| TrainError::User {
-                what: "load_rng_state",
-                step: ck.step,
-                source: e,
-            })?;
+        self.task.load_extra_state(&ck.extra).map_err(|e| TrainError::User { what: "load_extra_state", step: ck.step, source: e })?;
+        self.task.load_rng_state(&ck.rng).map_err(|e| TrainError::User { what: "load_rng_state", step: ck.step, source: e })?;
         self.step = ck.step;
         self.epoch = ck.epoch;
         self.step_in_epoch = ck.step_in_epoch;
-        let dir = if path.join("meta.json").is_file() {
-            Some(path.to_path_buf())
-        } else {
-            crate::checkpoint::latest_in(path)?
-        };
+        let dir = if path.join("meta.json").is_file() { Some(path.to_path_buf()) } else { crate::checkpoint::latest_in(path)? };
         self.last_checkpoint = dir;
         self.last_saved_step = Some(ck.step);
         Ok(())
@@ -447,13 +394,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// Resumes from the latest checkpoint of the checkpoint dir, if there is one; returns
     /// whether it did.
     pub fn resume_latest(&mut self) -> Result<bool> {
-        let Some(latest) = self
-            .ckpt
-            .as_ref()
-            .map(|c| c.latest())
-            .transpose()?
-            .flatten()
-        else {
+        let Some(latest) = self.ckpt.as_ref().map(|c| c.latest()).transpose()?.flatten() else {
             return Ok(false);
         };
         self.resume_from(&latest)?;
@@ -496,11 +437,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// The checkpoint of the current state.
     pub fn snapshot(&self) -> Result<Checkpoint> {
         let step = self.step;
-        let user = move |e| TrainError::User {
-            what: "state",
-            step,
-            source: e,
-        };
+        let user = move |e| TrainError::User { what: "state", step, source: e };
         Ok(Checkpoint {
             step: self.step,
             epoch: self.epoch,
@@ -516,9 +453,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// Writes a checkpoint now (requires a checkpoint dir; otherwise does nothing and returns
     /// `None`).
     pub fn save_checkpoint(&mut self) -> Result<Option<PathBuf>> {
-        let Some(mgr) = self.ckpt.clone() else {
-            return Ok(None);
-        };
+        let Some(mgr) = self.ckpt.clone() else { return Ok(None) };
         let path = mgr.save(&self.snapshot()?)?;
         self.last_checkpoint = Some(path.clone());
         self.last_saved_step = Some(self.step);
@@ -534,11 +469,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// Trains until `stop_step` optimizer steps are completed (capped at the end of training),
     /// then writes the end checkpoint if the policy says so. The schedule is always that of
     /// the full run, so stopping and resuming changes nothing.
-    pub fn run_until(
-        &mut self,
-        stop_step: u64,
-        progress: &mut dyn Progress,
-    ) -> Result<TrainSummary> {
+    pub fn run_until(&mut self, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let start = Instant::now();
         let result = self.run_inner(start, stop_step, progress);
         if let (Err(e), Some(log)) = (&result, self.log.as_mut()) {
@@ -554,21 +485,11 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         result
     }
 
-    fn run_inner(
-        &mut self,
-        start: Instant,
-        stop_step: u64,
-        progress: &mut dyn Progress,
-    ) -> Result<TrainSummary> {
+    fn run_inner(&mut self, start: Instant, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let stop = stop_step.min(self.schedule.max_iters());
         let bpe = self.data.batches_per_epoch();
         let first_step = self.step;
-        progress.start(&RunInfo {
-            start_step: self.step,
-            stop_step: stop,
-            total_steps: self.schedule.max_iters(),
-            batches_per_epoch: bpe,
-        });
+        progress.start(&RunInfo { start_step: self.step, stop_step: stop, total_steps: self.schedule.max_iters(), batches_per_epoch: bpe });
         let mut last = None;
         let mut need_seek = true;
         while self.step < stop {
@@ -580,41 +501,20 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 lr: self.schedule.lr(self.step),
                 total_steps: self.schedule.max_iters(),
             };
-            let data_err = |e| TrainError::User {
-                what: "data",
-                step: ctx.step,
-                source: e,
-            };
+            let data_err = |e| TrainError::User { what: "data", step: ctx.step, source: e };
             if need_seek || self.step_in_epoch == 0 {
-                self.data
-                    .seek(self.epoch, self.step_in_epoch)
-                    .map_err(data_err)?;
+                self.data.seek(self.epoch, self.step_in_epoch).map_err(data_err)?;
                 need_seek = false;
             }
-            let batch = self.data.next_batch().map_err(|e| TrainError::User {
-                what: "data",
-                step: ctx.step,
-                source: e,
-            })?;
+            let batch = self.data.next_batch().map_err(|e| TrainError::User { what: "data", step: ctx.step, source: e })?;
             let samples = self.data.batch_samples(&batch);
-            let terms = self
-                .task
-                .losses(&batch, &ctx)
-                .map_err(|e| TrainError::User {
-                    what: "loss",
-                    step: ctx.step,
-                    source: e,
-                })?;
+            let terms = self.task.losses(&batch, &ctx).map_err(|e| TrainError::User { what: "loss", step: ctx.step, source: e })?;
             drop(batch);
             let mut losses = self.check_terms(&terms, ctx.step)?;
             let total = terms.total()?;
             let extra = terms.logs().to_vec();
             drop(terms);
-            let total_value = total
-                .to_dtype(DType::F64)?
-                .flatten_all()?
-                .get(0)?
-                .to_scalar::<f64>()?;
+            let total_value = total.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
             if !total_value.is_finite() {
                 return Err(TrainError::NonFiniteLoss {
                     step: ctx.step,
@@ -632,11 +532,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 None => grad_norm(&grads, vars.iter().copied())?,
             };
             if !norm.is_finite() {
-                return Err(TrainError::NonFiniteGradNorm {
-                    step: ctx.step,
-                    value: norm,
-                    last_checkpoint: self.last_checkpoint.clone(),
-                });
+                return Err(TrainError::NonFiniteGradNorm { step: ctx.step, value: norm, last_checkpoint: self.last_checkpoint.clone() });
             }
             self.optimizer.step(&grads, ctx.lr)?;
             drop(grads);
@@ -647,11 +543,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 self.epoch += 1;
                 self.step_in_epoch = 0;
             }
-            self.task.after_step(&ctx).map_err(|e| TrainError::User {
-                what: "after_step",
-                step: ctx.step,
-                source: e,
-            })?;
+            self.task.after_step(&ctx).map_err(|e| TrainError::User { what: "after_step", step: ctx.step, source: e })?;
 
             let step_time_s = step_start.elapsed().as_secs_f64();
             let record = TrainRecord {
@@ -663,11 +555,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 extra,
                 grad_norm: norm,
                 samples,
-                samples_per_s: if step_time_s > 0.0 {
-                    samples as f64 / step_time_s
-                } else {
-                    0.0
-                },
+                samples_per_s: if step_time_s > 0.0 { samples as f64 / step_time_s } else { 0.0 },
                 step_time_s,
                 time_s: start.elapsed().as_secs_f64(),
             };
@@ -680,25 +568,13 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             last = Some(record);
 
             let v = &self.config.validation;
-            let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0)
-                || (v.every_epoch && epoch_done);
+            let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
             if val_due {
-                let vctx = StepContext {
-                    step: self.step,
-                    ..ctx.clone()
-                };
-                let metrics = self.task.validate(&vctx).map_err(|e| TrainError::User {
-                    what: "validation",
-                    step: ctx.step,
-                    source: e,
-                })?;
+                let vctx = StepContext { step: self.step, ..ctx.clone() };
+                let metrics =
+                    self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: ctx.step, source: e })?;
                 if let Some(metrics) = metrics {
-                    let rec = ValRecord {
-                        step: self.step,
-                        epoch: ctx.epoch,
-                        metrics,
-                        time_s: start.elapsed().as_secs_f64(),
-                    };
+                    let rec = ValRecord { step: self.step, epoch: ctx.epoch, metrics, time_s: start.elapsed().as_secs_f64() };
                     if let Some(log) = self.log.as_mut() {
                         log.write(&rec.to_json())?;
                     }
@@ -736,24 +612,11 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         let mut values = Vec::with_capacity(terms.len() + 1);
         for (name, _, t) in terms.terms() {
             if t.elem_count() != 1 {
-                return Err(TrainError::NonScalarLoss {
-                    step,
-                    term: name.clone(),
-                    shape: t.dims().to_vec(),
-                });
+                return Err(TrainError::NonScalarLoss { step, term: name.clone(), shape: t.dims().to_vec() });
             }
-            let value = t
-                .to_dtype(DType::F64)?
-                .flatten_all()?
-                .get(0)?
-                .to_scalar::<f64>()?;
+            let value = t.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
             if !value.is_finite() {
-                return Err(TrainError::NonFiniteLoss {
-                    step,
-                    term: name.clone(),
-                    value,
-                    last_checkpoint: self.last_checkpoint.clone(),
-                });
+                return Err(TrainError::NonFiniteLoss { step, term: name.clone(), value, last_checkpoint: self.last_checkpoint.clone() });
             }
             values.push((name.clone(), value));
         }

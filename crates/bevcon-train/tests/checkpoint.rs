@@ -11,27 +11,13 @@ fn t(v: &[f32]) -> Tensor {
 }
 
 fn bits(t: &Tensor) -> Vec<u32> {
-    t.flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()
 }
 
 fn sample(step: u64) -> Checkpoint {
-    let vars = vec![
-        (
-            "backbone.w".to_string(),
-            Var::from_tensor(&t(&[1.5, -0.25, 3.0e-7])).unwrap(),
-        ),
-        ("head.b".to_string(), Var::from_tensor(&t(&[0.1])).unwrap()),
-    ];
+    let vars = vec![("backbone.w".to_string(), Var::from_tensor(&t(&[1.5, -0.25, 3.0e-7])).unwrap()), ("head.b".to_string(), Var::from_tensor(&t(&[0.1])).unwrap())];
     let mut opt = AdamWConfig::default().build(&vars).unwrap();
-    let loss = (vars[0].1.as_tensor().sqr().unwrap().sum_all().unwrap()
-        + vars[1].1.as_tensor().sum_all().unwrap())
-    .unwrap();
+    let loss = (vars[0].1.as_tensor().sqr().unwrap().sum_all().unwrap() + vars[1].1.as_tensor().sum_all().unwrap()).unwrap();
     opt.step(&loss.backward().unwrap(), 1e-3).unwrap();
     let mut model = TensorMap::new();
     for (n, v) in &vars {
@@ -40,10 +26,7 @@ fn sample(step: u64) -> Checkpoint {
     let ema: TensorMap = BTreeMap::from([("backbone.w".to_string(), t(&[1.0, 2.0, 3.0]))]);
     let bn: TensorMap = BTreeMap::from([
         ("bn1.running_mean".to_string(), t(&[0.5])),
-        (
-            "bn1.running_var".to_string(),
-            Tensor::new(&[2.0f64], &Device::Cpu).unwrap(),
-        ),
+        ("bn1.running_var".to_string(), Tensor::new(&[2.0f64], &Device::Cpu).unwrap()),
     ]);
     Checkpoint {
         step,
@@ -52,44 +35,26 @@ fn sample(step: u64) -> Checkpoint {
         model,
         extra: BTreeMap::from([("ema".to_string(), ema), ("bn_stats".to_string(), bn)]),
         optimizer: opt.state(),
-        rng: BTreeMap::from([
-            ("data".to_string(), vec![0u8, 1, 255, 7]),
-            ("empty".to_string(), vec![]),
-        ]),
+        rng: BTreeMap::from([("data".to_string(), vec![0u8, 1, 255, 7]), ("empty".to_string(), vec![])]),
         config_text: "epochs: 24\nlr: 2e-4\n".to_string(),
     }
 }
 
 fn assert_same(a: &Checkpoint, b: &Checkpoint) {
-    assert_eq!(
-        (a.step, a.epoch, a.step_in_epoch),
-        (b.step, b.epoch, b.step_in_epoch)
-    );
-    assert_eq!(
-        a.model.keys().collect::<Vec<_>>(),
-        b.model.keys().collect::<Vec<_>>()
-    );
+    assert_eq!((a.step, a.epoch, a.step_in_epoch), (b.step, b.epoch, b.step_in_epoch));
+    assert_eq!(a.model.keys().collect::<Vec<_>>(), b.model.keys().collect::<Vec<_>>());
     for (k, v) in &a.model {
         assert_eq!(bits(v), bits(&b.model[k]), "{k}");
     }
-    assert_eq!(
-        a.extra.keys().collect::<Vec<_>>(),
-        b.extra.keys().collect::<Vec<_>>()
-    );
+    assert_eq!(a.extra.keys().collect::<Vec<_>>(), b.extra.keys().collect::<Vec<_>>());
     for (set, m) in &a.extra {
         for (k, v) in m {
             let w = &b.extra[set][k];
             assert_eq!(v.dtype(), w.dtype());
-            assert_eq!(
-                v.to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap(),
-                w.to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap()
-            );
+            assert_eq!(v.to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap(), w.to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap());
         }
     }
-    assert_eq!(
-        a.optimizer.params.keys().collect::<Vec<_>>(),
-        b.optimizer.params.keys().collect::<Vec<_>>()
-    );
+    assert_eq!(a.optimizer.params.keys().collect::<Vec<_>>(), b.optimizer.params.keys().collect::<Vec<_>>());
     for (k, p) in &a.optimizer.params {
         let q = &b.optimizer.params[k];
         assert_eq!(p.step, q.step);
@@ -107,26 +72,10 @@ fn checkpoint_round_trips_every_field_bit_for_bit() {
     let ck = sample(17);
     let path = mgr.save(&ck).unwrap();
     assert_eq!(path, dir.path().join("step-0000000017"));
-    let mut files: Vec<String> = fs::read_dir(&path)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .collect();
+    let mut files: Vec<String> = fs::read_dir(&path).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
     files.sort();
-    assert_eq!(
-        files,
-        [
-            "config.txt",
-            "extra.bn_stats.safetensors",
-            "extra.ema.safetensors",
-            "meta.json",
-            "model.safetensors",
-            "optimizer.safetensors"
-        ]
-    );
-    assert_eq!(
-        fs::read_to_string(dir.path().join("latest")).unwrap(),
-        "step-0000000017"
-    );
+    assert_eq!(files, ["config.txt", "extra.bn_stats.safetensors", "extra.ema.safetensors", "meta.json", "model.safetensors", "optimizer.safetensors"]);
+    assert_eq!(fs::read_to_string(dir.path().join("latest")).unwrap(), "step-0000000017");
     let back = Checkpoint::load(&path, &Device::Cpu).unwrap();
     assert_same(&ck, &back);
     // The root resolves to its latest.
@@ -136,22 +85,11 @@ fn checkpoint_round_trips_every_field_bit_for_bit() {
 #[test]
 fn meta_json_holds_position_step_counts_and_hex_rng() {
     let dir = tempfile::tempdir().unwrap();
-    let path = CheckpointManager::open(dir.path(), 0)
-        .unwrap()
-        .save(&sample(23))
-        .unwrap();
-    let meta: serde_json::Value =
-        serde_json::from_str(&fs::read_to_string(path.join("meta.json")).unwrap()).unwrap();
+    let path = CheckpointManager::open(dir.path(), 0).unwrap().save(&sample(23)).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(path.join("meta.json")).unwrap()).unwrap();
     assert_eq!(meta["format"], "bevcon-train-checkpoint");
     assert_eq!(meta["version"], 1);
-    assert_eq!(
-        (
-            meta["step"].as_u64(),
-            meta["epoch"].as_u64(),
-            meta["step_in_epoch"].as_u64()
-        ),
-        (Some(23), Some(2), Some(3))
-    );
+    assert_eq!((meta["step"].as_u64(), meta["epoch"].as_u64(), meta["step_in_epoch"].as_u64()), (Some(23), Some(2), Some(3)));
     assert_eq!(meta["optimizer_steps"]["backbone.w"], 1);
     assert_eq!(meta["rng"]["data"], "0001ff07");
     assert_eq!(meta["extra_files"]["ema"], "extra.ema.safetensors");
@@ -166,21 +104,14 @@ fn killed_write_leaves_previous_checkpoint_loadable_and_partial_temp_is_ignored_
     // Simulate a process killed in the middle of writing step 20: a temp folder with a
     // truncated tensor file and no meta, plus a half-written pointer temp file.
     let full = sample(20);
-    let tmp = dir
-        .path()
-        .join(format!(".tmp-{}-4242", checkpoint_name(20)));
+    let tmp = dir.path().join(format!(".tmp-{}-4242", checkpoint_name(20)));
     fs::create_dir(&tmp).unwrap();
-    let bytes =
-        safetensors::serialize(full.model.iter().map(|(k, v)| (k.clone(), v.clone())), None)
-            .unwrap();
+    let bytes = safetensors::serialize(full.model.iter().map(|(k, v)| (k.clone(), v.clone())), None).unwrap();
     fs::write(tmp.join("model.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
     fs::write(dir.path().join(".tmp-latest-4242"), "step-00000").unwrap();
 
     // Readers ignore the leftovers.
-    assert_eq!(
-        latest_in(dir.path()).unwrap(),
-        Some(dir.path().join("step-0000000010"))
-    );
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000010")));
     assert_same(&good, &Checkpoint::load(dir.path(), &Device::Cpu).unwrap());
     assert_eq!(mgr.list().unwrap().len(), 1);
 
@@ -199,27 +130,15 @@ fn dangling_or_missing_latest_pointer_falls_back_to_the_newest_complete_checkpoi
     mgr.save(&sample(5)).unwrap();
     mgr.save(&sample(9)).unwrap();
     fs::write(dir.path().join("latest"), "step-0000000099").unwrap();
-    assert_eq!(
-        latest_in(dir.path()).unwrap(),
-        Some(dir.path().join("step-0000000009"))
-    );
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000009")));
     fs::remove_file(dir.path().join("latest")).unwrap();
-    assert_eq!(
-        latest_in(dir.path()).unwrap(),
-        Some(dir.path().join("step-0000000009"))
-    );
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000009")));
     // A step folder without meta.json (not a completed checkpoint) is not a candidate.
     fs::create_dir(dir.path().join("step-0000000100")).unwrap();
-    assert_eq!(
-        latest_in(dir.path()).unwrap(),
-        Some(dir.path().join("step-0000000009"))
-    );
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000009")));
     let empty = tempfile::tempdir().unwrap();
     assert_eq!(latest_in(empty.path()).unwrap(), None);
-    assert!(matches!(
-        Checkpoint::load(empty.path(), &Device::Cpu),
-        Err(TrainError::NoCheckpoint(_))
-    ));
+    assert!(matches!(Checkpoint::load(empty.path(), &Device::Cpu), Err(TrainError::NoCheckpoint(_))));
 }
 
 #[test]
@@ -231,10 +150,7 @@ fn keep_last_k_prunes_the_oldest_checkpoints() {
     }
     let steps: Vec<u64> = mgr.list().unwrap().into_iter().map(|(s, _)| s).collect();
     assert_eq!(steps, vec![3, 4]);
-    assert_eq!(
-        mgr.latest().unwrap(),
-        Some(dir.path().join("step-0000000004"))
-    );
+    assert_eq!(mgr.latest().unwrap(), Some(dir.path().join("step-0000000004")));
 }
 
 #[test]
@@ -245,17 +161,8 @@ fn saving_the_same_step_again_replaces_it() {
     let mut ck = sample(4);
     ck.config_text = "second".into();
     mgr.save(&ck).unwrap();
-    assert_eq!(
-        Checkpoint::load(dir.path(), &Device::Cpu)
-            .unwrap()
-            .config_text,
-        "second"
-    );
-    assert_eq!(
-        fs::read_dir(dir.path()).unwrap().count(),
-        2,
-        "step folder and latest only"
-    );
+    assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().config_text, "second");
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2, "step folder and latest only");
 }
 
 #[test]
@@ -266,24 +173,12 @@ fn a_checkpoint_moved_aside_by_a_killed_re_save_is_restored_on_open() {
     let ck = sample(4);
     mgr.save(&ck).unwrap();
     // Killed between "move the old step-4 aside" and "rename the new one in".
-    fs::rename(
-        dir.path().join("step-0000000004"),
-        dir.path().join(".tmp-old-step-0000000004-777"),
-    )
-    .unwrap();
+    fs::rename(dir.path().join("step-0000000004"), dir.path().join(".tmp-old-step-0000000004-777")).unwrap();
     fs::create_dir(dir.path().join(".tmp-step-0000000004-777")).unwrap();
-    assert_eq!(
-        latest_in(dir.path()).unwrap(),
-        Some(dir.path().join("step-0000000003")),
-        "dangling pointer falls back"
-    );
+    assert_eq!(latest_in(dir.path()).unwrap(), Some(dir.path().join("step-0000000003")), "dangling pointer falls back");
     CheckpointManager::open(dir.path(), 0).unwrap();
     assert_same(&ck, &Checkpoint::load(dir.path(), &Device::Cpu).unwrap());
-    assert_eq!(
-        fs::read_dir(dir.path()).unwrap().count(),
-        3,
-        "step-3, step-4, latest"
-    );
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 3, "step-3, step-4, latest");
 }
 
 #[test]
@@ -294,29 +189,13 @@ fn non_finite_tensors_are_never_written() {
     let mut bad = sample(2);
     bad.model.insert("head.b".into(), t(&[f32::NAN]));
     let e = mgr.save(&bad).unwrap_err();
-    assert!(
-        matches!(&e, TrainError::NonFiniteCheckpoint { set, name } if set == "model" && name == "head.b"),
-        "{e}"
-    );
+    assert!(matches!(&e, TrainError::NonFiniteCheckpoint { set, name } if set == "model" && name == "head.b"), "{e}");
     let mut bad = sample(2);
-    bad.extra
-        .get_mut("ema")
-        .unwrap()
-        .insert("x".into(), t(&[f32::INFINITY]));
-    assert!(matches!(
-        mgr.save(&bad),
-        Err(TrainError::NonFiniteCheckpoint { .. })
-    ));
+    bad.extra.get_mut("ema").unwrap().insert("x".into(), t(&[f32::INFINITY]));
+    assert!(matches!(mgr.save(&bad), Err(TrainError::NonFiniteCheckpoint { .. })));
     assert_eq!(mgr.list().unwrap().len(), 1);
-    assert_eq!(
-        fs::read_dir(dir.path()).unwrap().count(),
-        2,
-        "no temp leftovers"
-    );
-    assert_eq!(
-        mgr.latest().unwrap(),
-        Some(dir.path().join("step-0000000001"))
-    );
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2, "no temp leftovers");
+    assert_eq!(mgr.latest().unwrap(), Some(dir.path().join("step-0000000001")));
 }
 
 #[test]
@@ -332,39 +211,18 @@ fn bad_extra_set_names_are_rejected() {
 fn loading_into_vars_checks_names_and_shapes() {
     let ck = sample(1);
     let good = vec![
-        (
-            "backbone.w".to_string(),
-            Var::zeros(3, DType::F32, &Device::Cpu).unwrap(),
-        ),
-        (
-            "head.b".to_string(),
-            Var::zeros(1, DType::F32, &Device::Cpu).unwrap(),
-        ),
+        ("backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap()),
+        ("head.b".to_string(), Var::zeros(1, DType::F32, &Device::Cpu).unwrap()),
     ];
     load_into_vars(&ck.model, &good, "model").unwrap();
     assert_eq!(bits(good[0].1.as_tensor()), bits(&ck.model["backbone.w"]));
-    let missing = vec![(
-        "backbone.w".to_string(),
-        Var::zeros(3, DType::F32, &Device::Cpu).unwrap(),
-    )];
-    assert!(matches!(
-        load_into_vars(&ck.model, &missing, "model"),
-        Err(TrainError::CheckpointMismatch { .. })
-    ));
+    let missing = vec![("backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap())];
+    assert!(matches!(load_into_vars(&ck.model, &missing, "model"), Err(TrainError::CheckpointMismatch { .. })));
     let shape = vec![
-        (
-            "backbone.w".to_string(),
-            Var::zeros(4, DType::F32, &Device::Cpu).unwrap(),
-        ),
-        (
-            "head.b".to_string(),
-            Var::zeros(1, DType::F32, &Device::Cpu).unwrap(),
-        ),
+        ("backbone.w".to_string(), Var::zeros(4, DType::F32, &Device::Cpu).unwrap()),
+        ("head.b".to_string(), Var::zeros(1, DType::F32, &Device::Cpu).unwrap()),
     ];
-    assert!(matches!(
-        load_into_vars(&ck.model, &shape, "model"),
-        Err(TrainError::CheckpointMismatch { .. })
-    ));
+    assert!(matches!(load_into_vars(&ck.model, &shape, "model"), Err(TrainError::CheckpointMismatch { .. })));
 }
 
 const CRASH_ROOT_ENV: &str = "BEVCON_TRAIN_CRASH_ROOT";
@@ -377,10 +235,7 @@ fn filled(step: u64) -> Checkpoint {
         epoch: step,
         step_in_epoch: 0,
         model: BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 20, &d).unwrap())]),
-        extra: BTreeMap::from([(
-            "ema".to_string(),
-            BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 18, &d).unwrap())]),
-        )]),
+        extra: BTreeMap::from([("ema".to_string(), BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 18, &d).unwrap())]))]),
         optimizer: Default::default(),
         rng: BTreeMap::from([("s".to_string(), step.to_le_bytes().to_vec())]),
         config_text: format!("step {step}"),
@@ -394,9 +249,7 @@ fn filled(step: u64) -> Checkpoint {
 #[ignore = "helper process, run by process_killed_while_writing_leaves_a_consistent_latest_checkpoint"]
 fn crash_child_writer() {
     // Without the parent's folder (e.g. `--include-ignored`) there is nothing to do.
-    let Ok(root) = std::env::var(CRASH_ROOT_ENV) else {
-        return;
-    };
+    let Ok(root) = std::env::var(CRASH_ROOT_ENV) else { return };
     let mgr = CheckpointManager::open(&root, 2).unwrap();
     for step in 1..100_000 {
         mgr.save(&filled(step)).unwrap();
@@ -410,12 +263,7 @@ fn process_killed_while_writing_leaves_a_consistent_latest_checkpoint() {
     for delay_ms in [5u64, 23, 41, 67] {
         let dir = tempfile::tempdir().unwrap();
         let mut child = std::process::Command::new(&exe)
-            .args([
-                "--exact",
-                "crash_child_writer",
-                "--ignored",
-                "--test-threads=1",
-            ])
+            .args(["--exact", "crash_child_writer", "--ignored", "--test-threads=1"])
             .env(CRASH_ROOT_ENV, dir.path())
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
@@ -423,39 +271,19 @@ fn process_killed_while_writing_leaves_a_consistent_latest_checkpoint() {
             .unwrap();
         let t0 = std::time::Instant::now();
         while !dir.path().join("latest").exists() {
-            assert!(
-                t0.elapsed().as_secs() < 30,
-                "child never wrote a checkpoint"
-            );
+            assert!(t0.elapsed().as_secs() < 30, "child never wrote a checkpoint");
             std::thread::sleep(std::time::Duration::from_millis(1));
         }
         std::thread::sleep(std::time::Duration::from_millis(delay_ms));
         child.kill().unwrap(); // SIGKILL: no destructor, no cleanup
         child.wait().unwrap();
 
-        leftovers_seen += fs::read_dir(dir.path())
-            .unwrap()
-            .filter(|e| {
-                e.as_ref()
-                    .unwrap()
-                    .file_name()
-                    .to_string_lossy()
-                    .starts_with(".tmp-")
-            })
-            .count();
+        leftovers_seen += fs::read_dir(dir.path()).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".tmp-")).count();
         // The latest checkpoint loads and is internally consistent (every value from one step).
         let ck = Checkpoint::load(dir.path(), &Device::Cpu).unwrap();
         let s = ck.step as f32;
-        assert!(ck.model["w"]
-            .to_vec1::<f32>()
-            .unwrap()
-            .iter()
-            .all(|&x| x == s));
-        assert!(ck.extra["ema"]["w"]
-            .to_vec1::<f32>()
-            .unwrap()
-            .iter()
-            .all(|&x| x == s));
+        assert!(ck.model["w"].to_vec1::<f32>().unwrap().iter().all(|&x| x == s));
+        assert!(ck.extra["ema"]["w"].to_vec1::<f32>().unwrap().iter().all(|&x| x == s));
         assert_eq!(ck.rng["s"], ck.step.to_le_bytes().to_vec());
         assert_eq!(ck.config_text, format!("step {}", ck.step));
         // Every completed checkpoint still there loads too.
@@ -464,23 +292,9 @@ fn process_killed_while_writing_leaves_a_consistent_latest_checkpoint() {
         }
         // Re-opening cleans the leftovers and saving continues.
         let mgr = CheckpointManager::open(dir.path(), 2).unwrap();
-        assert_eq!(
-            fs::read_dir(dir.path())
-                .unwrap()
-                .filter(|e| e
-                    .as_ref()
-                    .unwrap()
-                    .file_name()
-                    .to_string_lossy()
-                    .starts_with(".tmp-"))
-                .count(),
-            0
-        );
+        assert_eq!(fs::read_dir(dir.path()).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".tmp-")).count(), 0);
         mgr.save(&filled(ck.step + 1)).unwrap();
-        assert_eq!(
-            Checkpoint::load(dir.path(), &Device::Cpu).unwrap().step,
-            ck.step + 1
-        );
+        assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().step, ck.step + 1);
     }
     eprintln!("temp leftovers of killed writes seen: {leftovers_seen}");
 }
@@ -496,29 +310,16 @@ fn pruning_never_leaves_a_half_deleted_checkpoint_that_looks_complete() {
     }
     let steps: Vec<u64> = mgr.list().unwrap().into_iter().map(|(s, _)| s).collect();
     assert_eq!(steps, vec![3, 4]);
-    assert!(fs::read_dir(dir.path()).unwrap().all(|e| !e
-        .unwrap()
-        .file_name()
-        .to_string_lossy()
-        .starts_with(".tmp-")));
+    assert!(fs::read_dir(dir.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().starts_with(".tmp-")));
     // What a kill mid-prune leaves now: a renamed, partly deleted folder. Readers ignore it and
     // `open` removes it instead of restoring it.
-    let doomed = dir
-        .path()
-        .join(format!(".tmp-prune-{}-1", checkpoint_name(3)));
+    let doomed = dir.path().join(format!(".tmp-prune-{}-1", checkpoint_name(3)));
     fs::rename(dir.path().join(checkpoint_name(3)), &doomed).unwrap();
     fs::remove_file(doomed.join("model.safetensors")).unwrap();
-    let listed: Vec<u64> = bevcon_train::checkpoint::list_checkpoints(dir.path())
-        .unwrap()
-        .into_iter()
-        .map(|(s, _)| s)
-        .collect();
+    let listed: Vec<u64> = bevcon_train::checkpoint::list_checkpoints(dir.path()).unwrap().into_iter().map(|(s, _)| s).collect();
     assert_eq!(listed, vec![4]);
     CheckpointManager::open(dir.path(), 2).unwrap();
     assert!(!doomed.exists());
-    assert!(
-        !dir.path().join(checkpoint_name(2)).exists()
-            && !dir.path().join(checkpoint_name(3)).exists()
-    );
+    assert!(!dir.path().join(checkpoint_name(2)).exists() && !dir.path().join(checkpoint_name(3)).exists());
     assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().step, 4);
 }

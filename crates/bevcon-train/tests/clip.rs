@@ -8,9 +8,7 @@ fn setup() -> (Var, Var, candle_core::backprop::GradStore) {
     let a = Var::from_slice(&[1.0f64, 2.0], 2, &Device::Cpu).unwrap();
     let b = Var::from_slice(&[1.0f64], 1, &Device::Cpu).unwrap();
     let c = Tensor::new(&[3.0f64, 0.0], &Device::Cpu).unwrap();
-    let loss = ((a.as_tensor() * &c).unwrap().sum_all().unwrap()
-        + (b.as_tensor() * 4.0).unwrap().sum_all().unwrap())
-    .unwrap();
+    let loss = ((a.as_tensor() * &c).unwrap().sum_all().unwrap() + (b.as_tensor() * 4.0).unwrap().sum_all().unwrap()).unwrap();
     let grads = loss.backward().unwrap();
     (a, b, grads)
 }

@@ -17,33 +17,15 @@ use rand_chacha::ChaCha8Rng;
 pub fn small_cfg() -> BevFormerConfig {
     let tiny = BevFormerConfig::tiny();
     BevFormerConfig {
-        img_backbone: ResNetConfig {
-            base_channels: 8,
-            norm: BatchNormConfig::frozen(),
-            ..tiny.img_backbone.clone()
-        },
-        img_neck: FpnConfig {
-            in_channels: vec![256],
-            out_channels: 32,
-            ..tiny.img_neck.clone()
-        },
+        img_backbone: ResNetConfig { base_channels: 8, norm: BatchNormConfig::frozen(), ..tiny.img_backbone.clone() },
+        img_neck: FpnConfig { in_channels: vec![256], out_channels: 32, ..tiny.img_neck.clone() },
         embed_dims: 32,
         num_cams: 2,
         bev_h: 8,
         bev_w: 8,
         input_hw: None,
-        encoder: EncoderConfig {
-            num_layers: 2,
-            num_heads: 4,
-            ffn_dims: 64,
-            ..EncoderConfig::default()
-        },
-        decoder: DecoderConfig {
-            num_layers: 2,
-            num_heads: 4,
-            ffn_dims: 64,
-            ..DecoderConfig::default()
-        },
+        encoder: EncoderConfig { num_layers: 2, num_heads: 4, ffn_dims: 64, ..EncoderConfig::default() },
+        decoder: DecoderConfig { num_layers: 2, num_heads: 4, ffn_dims: 64, ..DecoderConfig::default() },
         num_query: 24,
         ..tiny
     }
@@ -84,18 +66,8 @@ pub fn ring_rig(b: usize, n: usize, hw: (usize, usize), dev: &Device) -> CameraR
             m.extend(mm.iter().flatten().map(|&x| x as f32));
         }
     }
-    let eye3: Vec<f32> = (0..b * n)
-        .flat_map(|_| [1f32, 0., 0., 0., 1., 0., 0., 0., 1.])
-        .collect();
-    let eye4 = |k: usize| -> Vec<f32> {
-        (0..k)
-            .flat_map(|_| {
-                [
-                    1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
-                ]
-            })
-            .collect()
-    };
+    let eye3: Vec<f32> = (0..b * n).flat_map(|_| [1f32, 0., 0., 0., 1., 0., 0., 0., 1.]).collect();
+    let eye4 = |k: usize| -> Vec<f32> { (0..k).flat_map(|_| [1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.]).collect() };
     CameraRig {
         intrinsics: Tensor::from_vec(eye3.clone(), (b, n, 3, 3), dev).unwrap(),
         cam_to_bev: Tensor::from_vec(eye4(b * n), (b, n, 4, 4), dev).unwrap(),
@@ -142,19 +114,10 @@ pub fn random_targets(n: usize, seed: u64, dev: &Device) -> BoxTargets {
 }
 
 /// A single-frame detector input of random images.
-pub fn frame_input(
-    cfg: &BevFormerConfig,
-    b: usize,
-    hw: (usize, usize),
-    seed: u64,
-    dev: &Device,
-) -> DetectorInput {
+pub fn frame_input(cfg: &BevFormerConfig, b: usize, hw: (usize, usize), seed: u64, dev: &Device) -> DetectorInput {
     let n = cfg.num_cams;
     DetectorInput {
-        current: FrameInput {
-            images: rand_tensor(&[b, n, 3, hw.0, hw.1], seed, dev),
-            rig: ring_rig(b, n, hw, dev),
-        },
+        current: FrameInput { images: rand_tensor(&[b, n, 3, hw.0, hw.1], seed, dev), rig: ring_rig(b, n, hw, dev) },
         previous: Vec::new(),
     }
 }
@@ -162,9 +125,7 @@ pub fn frame_input(
 /// `[b, 4, 4]` transform: rotation by `yaw` about z then translation `(tx, ty)`.
 pub fn se2(b: usize, yaw: f64, tx: f64, ty: f64, dev: &Device) -> Tensor {
     let (c, s) = (yaw.cos() as f32, yaw.sin() as f32);
-    let m = [
-        c, -s, 0., tx as f32, s, c, 0., ty as f32, 0., 0., 1., 0., 0., 0., 0., 1.,
-    ];
+    let m = [c, -s, 0., tx as f32, s, c, 0., ty as f32, 0., 0., 1., 0., 0., 0., 0., 1.];
     let v: Vec<f32> = (0..b).flat_map(|_| m).collect();
     Tensor::from_vec(v, (b, 4, 4), dev).unwrap()
 }
@@ -181,22 +142,12 @@ pub struct SeededBackend {
 impl SeededBackend {
     /// A backend filling `map` from `seed`.
     pub fn new(map: candle_nn::VarMap, seed: u64) -> Self {
-        Self {
-            map,
-            rng: std::sync::Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
-        }
+        Self { map, rng: std::sync::Mutex::new(ChaCha8Rng::seed_from_u64(seed)) }
     }
 }
 
 impl candle_nn::var_builder::SimpleBackend for SeededBackend {
-    fn get(
-        &self,
-        s: candle_core::Shape,
-        name: &str,
-        h: candle_nn::Init,
-        dtype: candle_core::DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get(&self, s: candle_core::Shape, name: &str, h: candle_nn::Init, dtype: candle_core::DType, dev: &Device) -> candle_core::Result<Tensor> {
         let mut data = self.map.data().lock().unwrap();
         if let Some(v) = data.get(name) {
             return Ok(v.as_tensor().clone());
@@ -210,22 +161,12 @@ impl candle_nn::var_builder::SimpleBackend for SeededBackend {
         };
         let v: Vec<f32> = match h {
             candle_nn::Init::Const(c) => vec![c as f32; n],
-            candle_nn::Init::Randn { mean, stdev } => (0..n)
-                .map(|_| (mean + stdev * normal(&mut rng)) as f32)
-                .collect(),
-            candle_nn::Init::Uniform { lo, up } => (0..n)
-                .map(|_| rng.random_range(lo..up.max(lo + 1e-12)) as f32)
-                .collect(),
-            candle_nn::Init::Kaiming {
-                dist,
-                fan,
-                non_linearity,
-            } => {
+            candle_nn::Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * normal(&mut rng)) as f32).collect(),
+            candle_nn::Init::Uniform { lo, up } => (0..n).map(|_| rng.random_range(lo..up.max(lo + 1e-12)) as f32).collect(),
+            candle_nn::Init::Kaiming { dist, fan, non_linearity } => {
                 let std = non_linearity.gain() / (fan.for_shape(&s) as f64).sqrt();
                 match dist {
-                    candle_nn::init::NormalOrUniform::Normal => {
-                        (0..n).map(|_| (std * normal(&mut rng)) as f32).collect()
-                    }
+                    candle_nn::init::NormalOrUniform::Normal => (0..n).map(|_| (std * normal(&mut rng)) as f32).collect(),
                     candle_nn::init::NormalOrUniform::Uniform => {
                         let b = 3f64.sqrt() * std;
                         (0..n).map(|_| rng.random_range(-b..b) as f32).collect()
@@ -240,12 +181,7 @@ impl candle_nn::var_builder::SimpleBackend for SeededBackend {
         Ok(out)
     }
 
-    fn get_unchecked(
-        &self,
-        name: &str,
-        _dtype: candle_core::DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get_unchecked(&self, name: &str, _dtype: candle_core::DType, _dev: &Device) -> candle_core::Result<Tensor> {
         candle_core::bail!("SeededBackend: no unchecked get of {name}")
     }
 
@@ -255,16 +191,9 @@ impl candle_nn::var_builder::SimpleBackend for SeededBackend {
 }
 
 /// A fresh, initialised model whose initial weights depend only on `seed`.
-pub fn seeded_model(
-    cfg: &BevFormerConfig,
-    seed: u64,
-) -> (bevcon_bevformer::BevFormer, candle_nn::VarMap) {
+pub fn seeded_model(cfg: &BevFormerConfig, seed: u64) -> (bevcon_bevformer::BevFormer, candle_nn::VarMap) {
     let map = candle_nn::VarMap::new();
-    let vb = candle_nn::VarBuilder::from_backend(
-        Box::new(SeededBackend::new(map.clone(), seed)),
-        candle_core::DType::F32,
-        Device::Cpu,
-    );
+    let vb = candle_nn::VarBuilder::from_backend(Box::new(SeededBackend::new(map.clone(), seed)), candle_core::DType::F32, Device::Cpu);
     let m = bevcon_bevformer::BevFormer::new(cfg, vb).unwrap();
     m.init_weights(&map).unwrap();
     (m, map)

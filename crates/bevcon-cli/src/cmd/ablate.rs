@@ -97,24 +97,11 @@ pub struct VariantSpec {
 const SEED_KEYS: [&str; 2] = ["train.seed", "data.loader.seed"];
 
 /// The table's metrics: key in `runs.json`, column header.
-const METRICS: [(&str, &str); 7] = [
-    ("nds", "NDS ↑"),
-    ("map", "mAP ↑"),
-    ("mate", "mATE ↓"),
-    ("mase", "mASE ↓"),
-    ("maoe", "mAOE ↓"),
-    ("mave", "mAVE ↓"),
-    ("maae", "mAAE ↓"),
-];
+const METRICS: [(&str, &str); 7] =
+    [("nds", "NDS ↑"), ("map", "mAP ↑"), ("mate", "mATE ↓"), ("mase", "mASE ↓"), ("maoe", "mAOE ↓"), ("mave", "mAVE ↓"), ("maae", "mAAE ↓")];
 
 /// The devkit's `tp_errors` keys of mATE .. mAAE.
-const TP_KEYS: [&str; 5] = [
-    "trans_err",
-    "scale_err",
-    "orient_err",
-    "vel_err",
-    "attr_err",
-];
+const TP_KEYS: [&str; 5] = ["trans_err", "scale_err", "orient_err", "vel_err", "attr_err"];
 
 /// A checked variant.
 struct Variant {
@@ -183,29 +170,19 @@ fn seeds_of(a: &AblateArgs) -> Result<Vec<u64>> {
 /// Reads and checks a variants file: at least one variant, names usable as folder names and
 /// unique, `set` keys strings.
 pub fn read_variants(path: &Path) -> Result<VariantsFile> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading variants file {}", path.display()))?;
-    let file: VariantsFile = serde_norway::from_str(&text)
-        .map_err(|e| anyhow!("variants file {}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading variants file {}", path.display()))?;
+    let file: VariantsFile = serde_norway::from_str(&text).map_err(|e| anyhow!("variants file {}: {e}", path.display()))?;
     if file.variants.is_empty() {
         bail!("variants file {}: `variants` is empty", path.display());
     }
     let mut seen = Vec::new();
     for v in &file.variants {
-        let ok = !v.name.is_empty()
-            && !v.name.starts_with('.')
-            && v.name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c));
+        let ok = !v.name.is_empty() && !v.name.starts_with('.') && v.name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c));
         if !ok {
             bail!("variants file {}: variant name `{}`: use letters, digits, `_`, `-` and `.` (not first)", path.display(), v.name);
         }
         if seen.contains(&v.name.as_str()) {
-            bail!(
-                "variants file {}: the variant name `{}` is used twice",
-                path.display(),
-                v.name
-            );
+            bail!("variants file {}: the variant name `{}` is used twice", path.display(), v.name);
         }
         seen.push(&v.name);
     }
@@ -216,11 +193,7 @@ pub fn read_variants(path: &Path) -> Result<VariantsFile> {
 fn reject_seed_key(o: &Override) -> Result<()> {
     let key = o.key();
     if SEED_KEYS.contains(&key.as_str()) {
-        bail!(
-            "{} {}: `{key}` is set per run from --seeds / --seed-list",
-            o.origin,
-            o.text
-        );
+        bail!("{} {}: `{key}` is set per run from --seeds / --seed-list", o.origin, o.text);
     }
     Ok(())
 }
@@ -243,10 +216,7 @@ fn variant_overrides(spec: &VariantSpec) -> Result<Vec<Override>> {
 
 /// The overrides that make a run of seed `seed`.
 fn seed_overrides(seed: u64) -> Result<Vec<Override>> {
-    SEED_KEYS
-        .iter()
-        .map(|k| Override::from_value(k, Value::from(seed), "--seeds"))
-        .collect()
+    SEED_KEYS.iter().map(|k| Override::from_value(k, Value::from(seed), "--seeds")).collect()
 }
 
 /// The first line where two texts differ (1-based), with both lines.
@@ -254,10 +224,7 @@ fn first_difference(a: &str, b: &str) -> String {
     let (la, lb): (Vec<&str>, Vec<&str>) = (a.lines().collect(), b.lines().collect());
     let n = la.len().max(lb.len());
     for i in 0..n {
-        let (x, y) = (
-            la.get(i).copied().unwrap_or("<end>"),
-            lb.get(i).copied().unwrap_or("<end>"),
-        );
+        let (x, y) = (la.get(i).copied().unwrap_or("<end>"), lb.get(i).copied().unwrap_or("<end>"));
         if x != y {
             return format!("line {}: `{}` there, `{}` now", i + 1, x.trim(), y.trim());
         }
@@ -272,24 +239,13 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
     let vpath = &a.variants;
     let file = read_variants(vpath)?;
     if let Some(only) = &a.only {
-        let unknown: Vec<&String> = only
-            .iter()
-            .filter(|n| !file.variants.iter().any(|v| &v.name == *n))
-            .collect();
+        let unknown: Vec<&String> = only.iter().filter(|n| !file.variants.iter().any(|v| &v.name == *n)).collect();
         if !unknown.is_empty() {
             let names: Vec<&str> = file.variants.iter().map(|v| v.name.as_str()).collect();
-            bail!(
-                "--only: no variant {unknown:?} in {} (its variants: {})",
-                vpath.display(),
-                names.join(", ")
-            );
+            bail!("--only: no variant {unknown:?} in {} (its variants: {})", vpath.display(), names.join(", "));
         }
     }
-    let global: Vec<Override> = a
-        .set
-        .iter()
-        .map(|s| Override::parse(s))
-        .collect::<Result<_>>()?;
+    let global: Vec<Override> = a.set.iter().map(|s| Override::parse(s)).collect::<Result<_>>()?;
     for o in &global {
         reject_seed_key(o)?;
     }
@@ -307,15 +263,10 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                 if !config.train.final_eval {
                     bail!("train.final_eval is false: an ablation needs the final evaluation of every run");
                 }
-                let dir = a
-                    .out
-                    .join("runs")
-                    .join(&spec.name)
-                    .join(format!("seed{seed}"));
+                let dir = a.out.join("runs").join(&spec.name).join(format!("seed{seed}"));
                 let saved = dir.join("config.yaml");
                 if saved.is_file() {
-                    let there = std::fs::read_to_string(&saved)
-                        .with_context(|| format!("reading {}", saved.display()))?;
+                    let there = std::fs::read_to_string(&saved).with_context(|| format!("reading {}", saved.display()))?;
                     let now = config.to_yaml()?;
                     if there != now {
                         bail!(
@@ -326,12 +277,7 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                         );
                     }
                 }
-                out.push(RunPlan {
-                    variant: vi,
-                    seed,
-                    dir,
-                    config,
-                });
+                out.push(RunPlan { variant: vi, seed, dir, config });
             }
             Ok(out)
         })();
@@ -343,46 +289,24 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
     if !problems.is_empty() {
         bail!("variants file {} (base config {}): {} of {} variants are invalid, nothing was trained:\n  {}", vpath.display(), a.config.display(), problems.len(), file.variants.len(), problems.join("\n  "));
     }
-    let selected = (0..runs.len())
-        .filter(|&i| {
-            a.only
-                .as_ref()
-                .is_none_or(|o| o.contains(&file.variants[runs[i].variant].name))
-        })
-        .collect();
+    let selected = (0..runs.len()).filter(|&i| a.only.as_ref().is_none_or(|o| o.contains(&file.variants[runs[i].variant].name))).collect();
     let variants = file
         .variants
         .iter()
         .map(|v| {
-            let overrides = variant_overrides(v)
-                .map(|o| o.into_iter().map(|o| o.text).collect())
-                .unwrap_or_default();
-            Variant {
-                name: v.name.clone(),
-                label: v.label.clone().unwrap_or_else(|| v.name.clone()),
-                overrides,
-            }
+            let overrides = variant_overrides(v).map(|o| o.into_iter().map(|o| o.text).collect()).unwrap_or_default();
+            Variant { name: v.name.clone(), label: v.label.clone().unwrap_or_else(|| v.name.clone()), overrides }
         })
         .collect();
-    let title = file
-        .title
-        .clone()
-        .unwrap_or_else(|| format!("Ablation {}", vpath.display()));
-    Ok(Plan {
-        title,
-        variants,
-        seeds,
-        runs,
-        selected,
-    })
+    let title = file.title.clone().unwrap_or_else(|| format!("Ablation {}", vpath.display()));
+    Ok(Plan { title, variants, seeds, runs, selected })
 }
 
 fn state(dir: &Path) -> Result<State> {
     if dir.join("metrics.json").is_file() && dir.join("eval/metrics_summary.json").is_file() {
         return Ok(State::Done);
     }
-    let ckpt = bevcon_train::checkpoint::latest_in(&dir.join("checkpoints"))
-        .map_err(|e| anyhow!("{}: {e}", dir.display()))?;
+    let ckpt = bevcon_train::checkpoint::latest_in(&dir.join("checkpoints")).map_err(|e| anyhow!("{}: {e}", dir.display()))?;
     Ok(ckpt.map_or(State::Fresh, State::Partial))
 }
 
@@ -400,16 +324,7 @@ pub fn run(a: AblateArgs) -> Result<()> {
         a.out.display()
     );
     for v in &plan.variants {
-        println!(
-            "  {} ({}): {}",
-            v.name,
-            v.label,
-            if v.overrides.is_empty() {
-                "the base config".into()
-            } else {
-                v.overrides.join(" ")
-            }
-        );
+        println!("  {} ({}): {}", v.name, v.label, if v.overrides.is_empty() { "the base config".into() } else { v.overrides.join(" ") });
     }
     if !a.set.is_empty() {
         println!("  every variant: --set {}", a.set.join(" --set "));
@@ -418,13 +333,7 @@ pub fn run(a: AblateArgs) -> Result<()> {
     for (i, &r) in plan.selected.iter().enumerate() {
         let run = &plan.runs[r];
         let v = &plan.variants[run.variant];
-        let head = format!(
-            "[{}/{n}] variant `{}` ({}), seed {}",
-            i + 1,
-            v.name,
-            v.label,
-            run.seed
-        );
+        let head = format!("[{}/{n}] variant `{}` ({}), seed {}", i + 1, v.name, v.label, run.seed);
         let resume = match state(&run.dir)? {
             State::Done => {
                 println!("{head}: skipped (done) {}", run.dir.display());
@@ -434,9 +343,7 @@ pub fn run(a: AblateArgs) -> Result<()> {
             State::Partial(c) => Some(c),
             State::Fresh => None,
         };
-        let what = resume.as_ref().map_or("starting fresh".to_string(), |c| {
-            format!("resuming from {}", c.display())
-        });
+        let what = resume.as_ref().map_or("starting fresh".to_string(), |c| format!("resuming from {}", c.display()));
         if a.dry_run {
             println!("{head}: would be {what} in {}", run.dir.display());
             continue;
@@ -445,18 +352,11 @@ pub fn run(a: AblateArgs) -> Result<()> {
         let log = run.dir.join("train.jsonl");
         if resume.is_none() && log.is_file() {
             // An attempt that wrote no checkpoint: nothing of it can be continued.
-            std::fs::remove_file(&log)
-                .with_context(|| format!("removing the stale log {}", log.display()))?;
+            std::fs::remove_file(&log).with_context(|| format!("removing the stale log {}", log.display()))?;
         }
         let job = TrainJob {
             config: run.config.clone(),
-            source: format!(
-                "{} + variant `{}` of {} + seed {}",
-                a.config.display(),
-                v.name,
-                a.variants.display(),
-                run.seed
-            ),
+            source: format!("{} + variant `{}` of {} + seed {}", a.config.display(), v.name, a.variants.display(), run.seed),
             out: run.dir.clone(),
             resume: resume.clone(),
             quiet: a.quiet,
@@ -464,9 +364,7 @@ pub fn run(a: AblateArgs) -> Result<()> {
         };
         let action = match train(&job) {
             Ok(o) => {
-                let m = o.final_metrics.map_or(String::new(), |(nds, map)| {
-                    format!(": NDS {nds:.4}, mAP {map:.4}")
-                });
+                let m = o.final_metrics.map_or(String::new(), |(nds, map)| format!(": NDS {nds:.4}, mAP {map:.4}"));
                 println!("{head}: done after {} steps{m}", o.steps);
                 if resume.is_some() {
                     Action::Resumed
@@ -486,22 +384,12 @@ pub fn run(a: AblateArgs) -> Result<()> {
         return Ok(());
     }
     write_reports(&plan, &a, &command, &actions)?;
-    println!(
-        "tables: {} {} {}",
-        a.out.join("results.md").display(),
-        a.out.join("runs.json").display(),
-        a.out.join("curves.png").display()
-    );
+    println!("tables: {} {} {}", a.out.join("results.md").display(), a.out.join("runs.json").display(), a.out.join("curves.png").display());
     let failed: Vec<String> = plan
         .selected
         .iter()
         .filter(|r| matches!(actions.get(r), Some(Action::Failed(_))))
-        .map(|&r| {
-            format!(
-                "{} seed {}",
-                plan.variants[plan.runs[r].variant].name, plan.runs[r].seed
-            )
-        })
+        .map(|&r| format!("{} seed {}", plan.variants[plan.runs[r].variant].name, plan.runs[r].seed))
         .collect();
     if !failed.is_empty() {
         bail!("{} of {n} runs failed ({}); the others are in the tables; run the same command again to retry them", failed.len(), failed.join(", "));
@@ -515,17 +403,11 @@ fn command_line() -> String {
     if let Some(first) = args.first_mut() {
         *first = "bevcon".into();
     }
-    args.iter()
-        .map(|s| shell_quote(s))
-        .collect::<Vec<_>>()
-        .join(" ")
+    args.iter().map(|s| shell_quote(s)).collect::<Vec<_>>().join(" ")
 }
 
 fn shell_quote(s: &str) -> String {
-    if !s.is_empty()
-        && s.chars()
-            .all(|c| c.is_ascii_alphanumeric() || "_-./=:,+@%".contains(c))
-    {
+    if !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || "_-./=:,+@%".contains(c)) {
         s.to_string()
     } else {
         format!("'{}'", s.replace('\'', "'\\''"))
@@ -552,27 +434,19 @@ struct RunResult {
 }
 
 fn number(v: &Json) -> Option<f64> {
-    serde_json::from_value::<PyFloat>(v.clone())
-        .ok()
-        .map(|p| p.0)
+    serde_json::from_value::<PyFloat>(v.clone()).ok().map(|p| p.0)
 }
 
 /// NDS, mAP, the five TP errors and the per-class APs of a `metrics_summary.json`.
 fn read_summary(path: &Path) -> Result<([f64; 7], Map<String, Json>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let s: Json = from_py_slice(&bytes).with_context(|| format!("parsing {}", path.display()))?;
-    let get = |v: Option<&Json>, what: &str| {
-        v.and_then(number)
-            .ok_or_else(|| anyhow!("{}: no number `{what}`", path.display()))
-    };
+    let get = |v: Option<&Json>, what: &str| v.and_then(number).ok_or_else(|| anyhow!("{}: no number `{what}`", path.display()));
     let mut m = [0.0; 7];
     m[0] = get(s.get("nd_score"), "nd_score")?;
     m[1] = get(s.get("mean_ap"), "mean_ap")?;
     for (i, k) in TP_KEYS.iter().enumerate() {
-        m[2 + i] = get(
-            s.get("tp_errors").and_then(|t| t.get(k)),
-            &format!("tp_errors.{k}"),
-        )?;
+        m[2 + i] = get(s.get("tp_errors").and_then(|t| t.get(k)), &format!("tp_errors.{k}"))?;
     }
     let mut aps = Map::new();
     if let Some(obj) = s.get("mean_dist_aps").and_then(Json::as_object) {
@@ -587,10 +461,7 @@ fn read_summary(path: &Path) -> Result<([f64; 7], Map<String, Json>)> {
 fn train_time(records: &[Json]) -> Option<f64> {
     let mut total = 0.0;
     let mut prev: Option<f64> = None;
-    for t in records
-        .iter()
-        .filter_map(|r| r.get("time_s").and_then(Json::as_f64))
-    {
+    for t in records.iter().filter_map(|r| r.get("time_s").and_then(Json::as_f64)) {
         if let Some(p) = prev.filter(|&p| t < p) {
             total += p;
         }
@@ -601,25 +472,12 @@ fn train_time(records: &[Json]) -> Option<f64> {
 
 fn read_result(dir: &Path) -> Result<RunResult> {
     let log = dir.join("train.jsonl");
-    let records = if log.is_file() {
-        read_jsonl(&log).map_err(|e| anyhow!("{}: {e}", log.display()))?
-    } else {
-        Vec::new()
-    };
+    let records = if log.is_file() { read_jsonl(&log).map_err(|e| anyhow!("{}: {e}", log.display()))? } else { Vec::new() };
     let (losses, val) = series_from_records(&records);
-    let last_train = records
-        .iter()
-        .rev()
-        .find(|r| r.get("kind").and_then(Json::as_str) == Some("train"));
+    let last_train = records.iter().rev().find(|r| r.get("kind").and_then(Json::as_str) == Some("train"));
     let mut r = RunResult {
-        status: if records.is_empty() {
-            "pending"
-        } else {
-            "partial"
-        },
-        steps: last_train
-            .and_then(|t| t.get("step"))
-            .and_then(Json::as_u64),
+        status: if records.is_empty() { "pending" } else { "partial" },
+        steps: last_train.and_then(|t| t.get("step")).and_then(Json::as_u64),
         split: None,
         metrics: None,
         class_ap: Map::new(),
@@ -630,10 +488,8 @@ fn read_result(dir: &Path) -> Result<RunResult> {
     };
     if let State::Done = state(dir)? {
         let mpath = dir.join("metrics.json");
-        let text = std::fs::read_to_string(&mpath)
-            .with_context(|| format!("reading {}", mpath.display()))?;
-        let m: Json =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", mpath.display()))?;
+        let text = std::fs::read_to_string(&mpath).with_context(|| format!("reading {}", mpath.display()))?;
+        let m: Json = serde_json::from_str(&text).with_context(|| format!("parsing {}", mpath.display()))?;
         let (metrics, aps) = read_summary(&dir.join("eval/metrics_summary.json"))?;
         r.status = "done";
         r.steps = m.get("step").and_then(Json::as_u64).or(r.steps);
@@ -672,10 +528,7 @@ fn distinct<T: PartialEq + std::fmt::Display>(items: impl Iterator<Item = T>) ->
             seen.push(x);
         }
     }
-    seen.iter()
-        .map(|x| x.to_string())
-        .collect::<Vec<_>>()
-        .join(", ")
+    seen.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", ")
 }
 
 /// The Markdown of `results.md`.
@@ -699,21 +552,8 @@ fn results_markdown(plan: &Plan, results: &[RunResult], a: &AblateArgs, command:
     md.push_str(&" ---: |".repeat(METRICS.len()));
     md.push('\n');
     for (vi, v) in plan.variants.iter().enumerate() {
-        let rows: Vec<&[f64; 7]> = plan
-            .runs
-            .iter()
-            .zip(results)
-            .filter(|(p, _)| p.variant == vi)
-            .filter_map(|(_, r)| r.metrics.as_ref())
-            .collect();
-        let _ = write!(
-            md,
-            "| {} | {} | {}/{} |",
-            md_cell(&v.name),
-            md_cell(&v.label),
-            rows.len(),
-            plan.seeds.len()
-        );
+        let rows: Vec<&[f64; 7]> = plan.runs.iter().zip(results).filter(|(p, _)| p.variant == vi).filter_map(|(_, r)| r.metrics.as_ref()).collect();
+        let _ = write!(md, "| {} | {} | {}/{} |", md_cell(&v.name), md_cell(&v.label), rows.len(), plan.seeds.len());
         for k in 0..METRICS.len() {
             let vals: Vec<f64> = rows.iter().map(|m| m[k]).collect();
             let _ = write!(md, " {} |", mean_std(&vals));
@@ -738,13 +578,7 @@ fn action_text(a: Option<&Action>) -> &'static str {
 }
 
 /// The JSON of `runs.json`.
-fn runs_json(
-    plan: &Plan,
-    results: &[RunResult],
-    a: &AblateArgs,
-    command: &str,
-    actions: &HashMap<usize, Action>,
-) -> Json {
+fn runs_json(plan: &Plan, results: &[RunResult], a: &AblateArgs, command: &str, actions: &HashMap<usize, Action>) -> Json {
     let runs: Vec<Json> = plan
         .runs
         .iter()
@@ -811,18 +645,7 @@ fn mean_series(runs: &[&Series]) -> Series {
             }
         }
     }
-    names
-        .into_iter()
-        .zip(acc)
-        .map(|(n, m)| {
-            (
-                n,
-                m.into_iter()
-                    .map(|(x, (s, c))| (x as f64, s / c as f64))
-                    .collect(),
-            )
-        })
-        .collect()
+    names.into_iter().zip(acc).map(|(n, m)| (n, m.into_iter().map(|(x, (s, c))| (x as f64, s / c as f64)).collect())).collect()
 }
 
 /// A centred moving average over `2 * (len / 50) + 1` points, about len / 25 (series shorter
@@ -836,10 +659,7 @@ fn smooth(pts: &[(f64, f64)]) -> Vec<(f64, f64)> {
         .map(|i| {
             let (lo, hi) = (i.saturating_sub(h), (i + h + 1).min(pts.len()));
             let w = &pts[lo..hi];
-            (
-                pts[i].0,
-                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
-            )
+            (pts[i].0, w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64)
         })
         .collect()
 }
@@ -851,13 +671,7 @@ fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
     let mut per_variant = Vec::new();
     let (mut nds, mut map) = (Series::new(), Series::new());
     for (vi, v) in plan.variants.iter().enumerate() {
-        let mine: Vec<&RunResult> = plan
-            .runs
-            .iter()
-            .zip(results)
-            .filter(|(p, r)| p.variant == vi && !r.losses.is_empty())
-            .map(|(_, r)| r)
-            .collect();
+        let mine: Vec<&RunResult> = plan.runs.iter().zip(results).filter(|(p, r)| p.variant == vi && !r.losses.is_empty()).map(|(_, r)| r).collect();
         if mine.is_empty() {
             continue;
         }
@@ -866,17 +680,8 @@ fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
         if let Some((_, p)) = losses.iter().find(|(n, _)| n == "total") {
             total.push((v.name.clone(), p.clone()));
         }
-        let title = format!(
-            "{} ({}): loss terms, mean over {} run(s), smoothed",
-            v.name,
-            v.label,
-            mine.len()
-        );
-        per_variant.push(Panel {
-            title,
-            series: losses,
-            log_scale: false,
-        });
+        let title = format!("{} ({}): loss terms, mean over {} run(s), smoothed", v.name, v.label, mine.len());
+        per_variant.push(Panel { title, series: losses, log_scale: false });
         let val = mean_series(&mine.iter().map(|r| &r.val).collect::<Vec<_>>());
         for (name, out) in [("nds", &mut nds), ("map", &mut map)] {
             if let Some((_, p)) = val.iter().find(|(n, _)| n == name) {
@@ -884,23 +689,11 @@ fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
             }
         }
     }
-    let mut panels = vec![Panel {
-        title: "total loss per variant (mean over seeds, smoothed)".into(),
-        series: total,
-        log_scale: false,
-    }];
+    let mut panels = vec![Panel { title: "total loss per variant (mean over seeds, smoothed)".into(), series: total, log_scale: false }];
     panels.extend(per_variant);
     if nds.iter().chain(&map).any(|(_, p)| p.len() >= 2) {
-        panels.push(Panel {
-            title: "validation NDS per variant (mean over seeds)".into(),
-            series: nds,
-            log_scale: false,
-        });
-        panels.push(Panel {
-            title: "validation mAP per variant (mean over seeds)".into(),
-            series: map,
-            log_scale: false,
-        });
+        panels.push(Panel { title: "validation NDS per variant (mean over seeds)".into(), series: nds, log_scale: false });
+        panels.push(Panel { title: "validation mAP per variant (mean over seeds)".into(), series: map, log_scale: false });
     }
     panels
 }
@@ -909,44 +702,22 @@ fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 /// Rewrites `results.md`, `runs.json` and `curves.png` from the run folders.
-fn write_reports(
-    plan: &Plan,
-    a: &AblateArgs,
-    command: &str,
-    actions: &HashMap<usize, Action>,
-) -> Result<()> {
+fn write_reports(plan: &Plan, a: &AblateArgs, command: &str, actions: &HashMap<usize, Action>) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let results: Vec<RunResult> = plan
-        .runs
-        .iter()
-        .map(|p| read_result(&p.dir))
-        .collect::<Result<_>>()?;
-    write_atomic(
-        &a.out.join("results.md"),
-        results_markdown(plan, &results, a, command).as_bytes(),
-    )?;
+    let results: Vec<RunResult> = plan.runs.iter().map(|p| read_result(&p.dir)).collect::<Result<_>>()?;
+    write_atomic(&a.out.join("results.md"), results_markdown(plan, &results, a, command).as_bytes())?;
     let runs = serde_json::to_string_pretty(&runs_json(plan, &results, a, command, actions))?;
     write_atomic(&a.out.join("runs.json"), runs.as_bytes())?;
     let png = a.out.join("curves.png");
     // The bitmap backend picks the format from the extension: the temporary file keeps `.png`.
     let tmp = a.out.join("curves.tmp.png");
-    plot_panels(
-        &curve_panels(plan, &results),
-        &tmp,
-        &PlotConfig {
-            width: 1000,
-            panel_height: 400,
-            log_scale: false,
-        },
-    )
-    .map_err(|e| anyhow!("plotting {}: {e}", png.display()))?;
-    std::fs::rename(&tmp, &png)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), png.display()))
+    plot_panels(&curve_panels(plan, &results), &tmp, &PlotConfig { width: 1000, panel_height: 400, log_scale: false })
+        .map_err(|e| anyhow!("plotting {}: {e}", png.display()))?;
+    std::fs::rename(&tmp, &png).with_context(|| format!("renaming {} to {}", tmp.display(), png.display()))
 }
 
 #[cfg(test)]
@@ -964,19 +735,10 @@ mod tests {
 
     #[test]
     fn series_are_averaged_per_step_over_the_runs_that_have_it() {
-        let a: Series = vec![
-            ("total".into(), vec![(1.0, 1.0), (2.0, 2.0)]),
-            ("x".into(), vec![(1.0, 5.0)]),
-        ];
+        let a: Series = vec![("total".into(), vec![(1.0, 1.0), (2.0, 2.0)]), ("x".into(), vec![(1.0, 5.0)])];
         let b: Series = vec![("total".into(), vec![(1.0, 3.0), (2.0, 4.0), (3.0, 6.0)])];
         let m = mean_series(&[&a, &b]);
-        assert_eq!(
-            m[0],
-            (
-                "total".to_string(),
-                vec![(1.0, 2.0), (2.0, 3.0), (3.0, 6.0)]
-            )
-        );
+        assert_eq!(m[0], ("total".to_string(), vec![(1.0, 2.0), (2.0, 3.0), (3.0, 6.0)]));
         assert_eq!(m[1], ("x".to_string(), vec![(1.0, 5.0)]));
     }
 
@@ -984,9 +746,7 @@ mod tests {
     fn smoothing_keeps_short_series_and_averages_long_ones() {
         let short: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, i as f64)).collect();
         assert_eq!(smooth(&short), short);
-        let long: Vec<(f64, f64)> = (0..100)
-            .map(|i| (i as f64, if i % 2 == 0 { 1.0 } else { 3.0 }))
-            .collect();
+        let long: Vec<(f64, f64)> = (0..100).map(|i| (i as f64, if i % 2 == 0 { 1.0 } else { 3.0 })).collect();
         let s = smooth(&long);
         assert_eq!(s.len(), 100);
         assert!((s[50].1 - 2.0).abs() < 0.5, "{:?}", s[50]);
@@ -1010,20 +770,14 @@ mod tests {
 
     #[test]
     fn variant_set_keys_become_overrides_and_seed_keys_are_refused() {
-        let spec: VariantSpec = serde_norway::from_str(
-            "name: a\nset: {bevcon.enabled: false, bevcon.ins: {pool: center}}\n",
-        )
-        .unwrap();
+        let spec: VariantSpec = serde_norway::from_str("name: a\nset: {bevcon.enabled: false, bevcon.ins: {pool: center}}\n").unwrap();
         let o = variant_overrides(&spec).unwrap();
         assert_eq!(o[0].text, "bevcon.enabled=false");
         assert_eq!(o[1].path, ["bevcon", "ins"]);
         assert_eq!(o[1].text, r#"bevcon.ins={"pool":"center"}"#);
         let spec: VariantSpec = serde_norway::from_str("name: a\nset: {train.seed: 3}\n").unwrap();
         let e = variant_overrides(&spec).unwrap_err().to_string();
-        assert!(
-            e.contains("set train.seed=3") && e.contains("--seeds"),
-            "{e}"
-        );
+        assert!(e.contains("set train.seed=3") && e.contains("--seeds"), "{e}");
         assert!(serde_norway::from_str::<VariantSpec>("name: a\nsett: {}\n").is_err());
     }
 }

@@ -23,10 +23,7 @@ impl DatasetArgs {
     pub fn validate(&self) -> Result<()> {
         let dir = self.dataroot.join(&self.version);
         if !dir.is_dir() {
-            bail!(
-                "{} is not a folder (is --dataroot/--version right?)",
-                dir.display()
-            );
+            bail!("{} is not a folder (is --dataroot/--version right?)", dir.display());
         }
         Ok(())
     }
@@ -92,18 +89,9 @@ pub struct BenchIndexArgs {
 pub fn check(a: CheckArgs) -> Result<()> {
     a.dataset.validate()?;
     let t = Instant::now();
-    let opts = CheckOptions {
-        sensor_files: !a.tables_only,
-        decode_images: a.decode,
-    };
-    let report =
-        check_dataset(&a.dataset.dataroot, &a.dataset.version, opts).with_context(|| {
-            format!(
-                "checking {}/{}",
-                a.dataset.dataroot.display(),
-                a.dataset.version
-            )
-        })?;
+    let opts = CheckOptions { sensor_files: !a.tables_only, decode_images: a.decode };
+    let report = check_dataset(&a.dataset.dataroot, &a.dataset.version, opts)
+        .with_context(|| format!("checking {}/{}", a.dataset.dataroot.display(), a.dataset.version))?;
     for p in &report.problems {
         println!("{p}");
     }
@@ -135,8 +123,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
     if a.rebuild {
         let cache = bevcon_data::cache::default_path(&a.dataset.dataroot.join(&a.dataset.version));
         if cache.exists() {
-            std::fs::remove_file(&cache)
-                .with_context(|| format!("removing {}", cache.display()))?;
+            std::fs::remove_file(&cache).with_context(|| format!("removing {}", cache.display()))?;
         }
     }
     let t = Instant::now();
@@ -155,10 +142,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
     match &a.split {
         Some(s) => sections.push((format!("split {s}"), Stats::of_split(&nusc, Some(s))?)),
         None => {
-            sections.push((
-                format!("{} (all samples)", nusc.version),
-                Stats::of_split(&nusc, None)?,
-            ));
+            sections.push((format!("{} (all samples)", nusc.version), Stats::of_split(&nusc, None)?));
             if let Some(custom) = bevcon_data::splits::read_custom_splits(&nusc.version_dir())? {
                 for name in custom.keys() {
                     sections.push((format!("split {name}"), Stats::of_split(&nusc, Some(name))?));
@@ -215,15 +199,10 @@ pub fn dump_annotations(a: DumpArgs) -> Result<()> {
         }));
     }
     let doc = serde_json::json!({ "annotations": out });
-    let f =
-        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let f = std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     serde_json::to_writer(std::io::BufWriter::new(f), &doc)
         .with_context(|| format!("writing {}", a.out.display()))?;
-    println!(
-        "wrote {} annotations to {}",
-        nusc.annotations.len(),
-        a.out.display()
-    );
+    println!("wrote {} annotations to {}", nusc.annotations.len(), a.out.display());
     Ok(())
 }
 
@@ -242,10 +221,7 @@ pub fn bench_index(a: BenchIndexArgs) -> Result<()> {
         }
         let out = cmd.output().context("running bevcon data info")?;
         if !out.status.success() {
-            bail!(
-                "bevcon data info failed: {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
+            bail!("bevcon data info failed: {}", String::from_utf8_lossy(&out.stderr));
         }
         let text = String::from_utf8_lossy(&out.stdout);
         serde_json::from_str(text.trim()).with_context(|| format!("parsing timing output {text:?}"))
@@ -254,11 +230,7 @@ pub fn bench_index(a: BenchIndexArgs) -> Result<()> {
     let cached = run(false)?;
     let mut table_bytes = 0u64;
     for t in bevcon_data::tables::TABLES {
-        let p = a
-            .dataset
-            .dataroot
-            .join(&a.dataset.version)
-            .join(format!("{t}.json"));
+        let p = a.dataset.dataroot.join(&a.dataset.version).join(format!("{t}.json"));
         table_bytes += std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
     }
     println!(
@@ -267,13 +239,7 @@ pub fn bench_index(a: BenchIndexArgs) -> Result<()> {
         build["samples"],
         build["annotations"]
     );
-    println!(
-        "build index (streaming, no cache): {} s, peak RSS {} MiB",
-        build["open_s"], build["peak_rss_mib"]
-    );
-    println!(
-        "open from cache:                   {} s, peak RSS {} MiB",
-        cached["open_s"], cached["peak_rss_mib"]
-    );
+    println!("build index (streaming, no cache): {} s, peak RSS {} MiB", build["open_s"], build["peak_rss_mib"]);
+    println!("open from cache:                   {} s, peak RSS {} MiB", cached["open_s"], cached["peak_rss_mib"]);
     Ok(())
 }

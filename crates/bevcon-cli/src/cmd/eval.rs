@@ -83,20 +83,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     let split = a.split.clone().unwrap_or_else(|| "val".to_string());
     let start = Instant::now();
-    let outcome = evaluate_results(
-        results,
-        dataroot,
-        &a.version,
-        &split,
-        &a.out,
-        a.config.as_deref(),
-        !a.no_plots,
-    )?;
+    let outcome = evaluate_results(results, dataroot, &a.version, &split, &a.out, a.config.as_deref(), !a.no_plots)?;
     print!("{}", outcome_text(&outcome));
-    println!(
-        "Total time (load + evaluate + write): {:.2}s",
-        start.elapsed().as_secs_f64()
-    );
+    println!("Total time (load + evaluate + write): {:.2}s", start.elapsed().as_secs_f64());
     println!("Saved metrics to {}", a.out.display());
     if let Some(w) = &outcome.warning {
         eprintln!("{w}");
@@ -118,8 +107,7 @@ pub fn evaluate_results(
 ) -> Result<EvalOutcome> {
     let cfg = match config {
         Some(p) => {
-            let bytes =
-                std::fs::read(p).with_context(|| format!("reading config {}", p.display()))?;
+            let bytes = std::fs::read(p).with_context(|| format!("reading config {}", p.display()))?;
             DetectionConfig::from_json(&bytes).with_context(|| format!("config {}", p.display()))?
         }
         None => DetectionConfig::cvpr_2019(),
@@ -129,10 +117,7 @@ pub fn evaluate_results(
     }
     let dir = dataroot.join(version);
     if !dir.is_dir() {
-        bail!(
-            "{} is not a folder (is --dataroot/--version right?)",
-            dir.display()
-        );
+        bail!("{} is not a folder (is --dataroot/--version right?)", dir.display());
     }
     let nusc = NuScenes::open(dataroot, version)
         .with_context(|| format!("opening {}/{}", dataroot.display(), version))?;

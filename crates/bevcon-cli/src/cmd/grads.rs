@@ -18,19 +18,14 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_train::checkpoint::Checkpoint;
-use bevcon_train::{
-    branch_gradients, named_vars, DataSource, GradComparison, StepContext, TrainTask,
-};
+use bevcon_train::{branch_gradients, named_vars, DataSource, GradComparison, StepContext, TrainTask};
 use candle_core::{Tensor, Var};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::config::RunConfig;
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
-use crate::run::model::{
-    build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint,
-    BEVCON_PREFIX,
-};
+use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, BEVCON_PREFIX};
 use crate::run::task::{DetectorTask, EMA_SET};
 use crate::run::temporal::PrevFrames;
 
@@ -92,38 +87,22 @@ pub fn group_of(name: &str, depth: usize) -> String {
 }
 
 /// Loads `path` into the task's variables (and EMA twin); returns (step, description).
-fn load_weights(
-    path: &Path,
-    vars: &[(String, Var)],
-    task: &DetectorTask,
-    dev: &candle_core::Device,
-) -> Result<(u64, String)> {
+fn load_weights(path: &Path, vars: &[(String, Var)], task: &DetectorTask, dev: &candle_core::Device) -> Result<(u64, String)> {
     let bev_prefix = format!("{BEVCON_PREFIX}.");
     let (step, model, extra) = if path.is_file() {
         (0, read_model_tensors(path, dev)?, BTreeMap::new())
     } else {
         let dir = resolve_checkpoint(path)?;
-        let c = Checkpoint::load(&dir, dev)
-            .map_err(|e| anyhow!("reading checkpoint {}: {e}", dir.display()))?;
+        let c = Checkpoint::load(&dir, dev).map_err(|e| anyhow!("reading checkpoint {}: {e}", dir.display()))?;
         (c.step, c.model, c.extra)
     };
     let what = format!("--checkpoint {}", path.display());
-    let (mine_b, mine_d): (Vec<_>, Vec<_>) = vars
-        .iter()
-        .cloned()
-        .partition(|(n, _)| n.starts_with(&bev_prefix));
-    let (theirs_b, theirs_d): (BTreeMap<_, _>, BTreeMap<_, _>) = model
-        .into_iter()
-        .partition(|(n, _)| n.starts_with(&bev_prefix));
+    let (mine_b, mine_d): (Vec<_>, Vec<_>) = vars.iter().cloned().partition(|(n, _)| n.starts_with(&bev_prefix));
+    let (theirs_b, theirs_d): (BTreeMap<_, _>, BTreeMap<_, _>) = model.into_iter().partition(|(n, _)| n.starts_with(&bev_prefix));
     load_vars(theirs_d, &mine_d, false, &what)?;
     let mut notes = Vec::new();
     match (mine_b.is_empty(), theirs_b.is_empty()) {
-        (false, false) => load_vars(
-            theirs_b,
-            &mine_b,
-            false,
-            &format!("{what} (BEVCon's projection heads)"),
-        )?,
+        (false, false) => load_vars(theirs_b, &mine_b, false, &format!("{what} (BEVCon's projection heads)"))?,
         (false, true) => notes.push("BEVCon's projection heads fresh (the checkpoint has none)"),
         (true, false) => notes.push("the checkpoint's projection heads unused (BEVCon off)"),
         (true, true) => {}
@@ -132,21 +111,15 @@ fn load_weights(
         match extra.get(EMA_SET) {
             Some(set) => {
                 let map = set.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-                ema.load_named(&map)
-                    .map_err(|e| anyhow!("{what}: loading the EMA twin: {e}"))?;
+                ema.load_named(&map).map_err(|e| anyhow!("{what}: loading the EMA twin: {e}"))?;
             }
             None => {
-                ema.copy_from_online()
-                    .map_err(|e| anyhow!("copying the EMA twin from the online encoder: {e}"))?;
+                ema.copy_from_online().map_err(|e| anyhow!("copying the EMA twin from the online encoder: {e}"))?;
                 notes.push("EMA twin copied from the online encoder (the checkpoint has none)");
             }
         }
     }
-    let desc = if notes.is_empty() {
-        format!("{} (step {step})", path.display())
-    } else {
-        format!("{} (step {step}; {})", path.display(), notes.join("; "))
-    };
+    let desc = if notes.is_empty() { format!("{} (step {step})", path.display()) } else { format!("{} (step {step}; {})", path.display(), notes.join("; ")) };
     Ok((step, desc))
 }
 
@@ -164,28 +137,13 @@ pub fn run(a: GradsArgs) -> Result<()> {
     let model = build_train_model(&cfg, &device)?;
     let vars = named_vars(&model.varmap);
     let queue_length = model.queue_length;
-    let task = DetectorTask {
-        detector: model.detector,
-        bevcon: model.bevcon,
-        validator: None,
-        seed: cfg.model_seed(),
-    };
+    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: None, seed: cfg.model_seed() };
     let (step0, source) = match &a.checkpoint {
         Some(k) => load_weights(k, &vars, &task, &device)?,
-        None => (
-            0,
-            format!(
-                "the seeded initialisation of {} (seed {})",
-                a.config.display(),
-                cfg.model_seed()
-            ),
-        ),
+        None => (0, format!("the seeded initialisation of {} (seed {})", a.config.display(), cfg.model_seed())),
     };
     let mut task = task;
-    let split = a
-        .split
-        .clone()
-        .unwrap_or_else(|| cfg.data.train_split.clone());
+    let split = a.split.clone().unwrap_or_else(|| cfg.data.train_split.clone());
     let samples = split_indices(&nusc, &split, "--split")?;
     let ld = loader(&nusc, samples, cfg.train_pipeline(), cfg.train_loader())?;
     let prev = PrevFrames::new(
@@ -207,19 +165,9 @@ pub fn run(a: GradsArgs) -> Result<()> {
         if i % bpe == 0 {
             data.seek(i / bpe, 0).map_err(|e| anyhow!("data: {e}"))?;
         }
-        let batch = data
-            .next_batch()
-            .map_err(|e| anyhow!("data, batch {i}: {e}"))?;
-        let ctx = StepContext {
-            step: step0 + i,
-            epoch: i / bpe,
-            step_in_epoch: i % bpe,
-            lr: 0.0,
-            total_steps: 0,
-        };
-        let terms = task
-            .losses(&batch, &ctx)
-            .map_err(|e| anyhow!("losses of batch {i}: {e}"))?;
+        let batch = data.next_batch().map_err(|e| anyhow!("data, batch {i}: {e}"))?;
+        let ctx = StepContext { step: step0 + i, epoch: i / bpe, step_in_epoch: i % bpe, lr: 0.0, total_steps: 0 };
+        let terms = task.losses(&batch, &ctx).map_err(|e| anyhow!("losses of batch {i}: {e}"))?;
         // Sum each branch's weighted terms.
         let mut branches: Vec<(String, Tensor)> = Vec::new();
         for (name, w, t) in terms.terms() {
@@ -240,12 +188,8 @@ pub fn run(a: GradsArgs) -> Result<()> {
         let c = match &mut cmp {
             Some(c) => c,
             None => cmp.insert(
-                GradComparison::new(
-                    branches.iter().map(|(b, _)| b.clone()).collect(),
-                    &names,
-                    |n| Some(group_of(n, a.depth)),
-                )
-                .context("grouping the parameters")?,
+                GradComparison::new(branches.iter().map(|(b, _)| b.clone()).collect(), &names, |n| Some(group_of(n, a.depth)))
+                    .context("grouping the parameters")?,
             ),
         };
         // The branches of the first batch fix the order; a batch without one gets no gradient for it.
@@ -278,18 +222,8 @@ pub fn run(a: GradsArgs) -> Result<()> {
     let report = cmp.report()?;
     let n = a.samples as f64;
     let mean_loss: BTreeMap<String, f64> = loss_sums.into_iter().map(|(k, v)| (k, v / n)).collect();
-    println!(
-        "# gradients per branch: {source}; {} batches of `{split}`",
-        a.samples
-    );
-    println!(
-        "mean losses: {}",
-        mean_loss
-            .iter()
-            .map(|(k, v)| format!("{k} {v:.4}"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+    println!("# gradients per branch: {source}; {} batches of `{split}`", a.samples);
+    println!("mean losses: {}", mean_loss.iter().map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(", "));
     println!("norms: mean per-sample L2 norm; cosines: mean per-sample / of the mean gradients\n");
     print!("{}", report.markdown());
     if let Some(out) = &a.out {
@@ -297,8 +231,7 @@ pub fn run(a: GradsArgs) -> Result<()> {
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        std::fs::write(out, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", out.display()))?;
+        std::fs::write(out, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", out.display()))?;
     }
     Ok(())
 }
@@ -319,25 +252,10 @@ mod tests {
 
     #[test]
     fn groups_are_name_prefixes_with_transformer_layers_whole() {
-        assert_eq!(
-            group_of("img_backbone.layer1.0.conv1.weight", 2),
-            "img_backbone.layer1"
-        );
-        assert_eq!(
-            group_of("img_backbone.conv1.weight", 2),
-            "img_backbone.conv1"
-        );
-        assert_eq!(
-            group_of(
-                "pts_bbox_head.transformer.encoder.layers.2.attentions.0.value_proj.weight",
-                2
-            ),
-            "pts_bbox_head.transformer.encoder.layers.2"
-        );
-        assert_eq!(
-            group_of("pts_bbox_head.bev_embedding.weight", 2),
-            "pts_bbox_head.bev_embedding"
-        );
+        assert_eq!(group_of("img_backbone.layer1.0.conv1.weight", 2), "img_backbone.layer1");
+        assert_eq!(group_of("img_backbone.conv1.weight", 2), "img_backbone.conv1");
+        assert_eq!(group_of("pts_bbox_head.transformer.encoder.layers.2.attentions.0.value_proj.weight", 2), "pts_bbox_head.transformer.encoder.layers.2");
+        assert_eq!(group_of("pts_bbox_head.bev_embedding.weight", 2), "pts_bbox_head.bev_embedding");
         assert_eq!(group_of("bevcon.ins.proj.fc1.weight", 1), "bevcon");
         assert_eq!(group_of("w", 3), "w");
         assert_eq!(group_of("a.layers.x.b", 1), "a");

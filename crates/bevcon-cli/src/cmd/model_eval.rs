@@ -40,46 +40,24 @@ pub struct ModelEvalArgs {
 }
 
 /// Predicts `split` with the checkpoint's weights, evaluates, and writes everything into `out`.
-pub fn evaluate_model(
-    cfg: &RunConfig,
-    checkpoint: &Path,
-    split: &str,
-    out: &Path,
-    quiet: bool,
-) -> Result<EvalOutcome> {
+pub fn evaluate_model(cfg: &RunConfig, checkpoint: &Path, split: &str, out: &Path, quiet: bool) -> Result<EvalOutcome> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let results = out.join("results_nusc.json");
     predict_to_file(cfg, checkpoint, split, &results, quiet)?;
     let nusc = open_dataset(&cfg.data, true)?;
-    let outcome = evaluate_file(
-        &nusc,
-        &results,
-        split,
-        &eval_config(&cfg.eval.config)?,
-        out,
-        cfg.eval.plots,
-    )?;
+    let outcome = evaluate_file(&nusc, &results, split, &eval_config(&cfg.eval.config)?, out, cfg.eval.plots)?;
     let metrics = serde_json::json!({"split": split, "checkpoint": checkpoint.display().to_string(), "nds": outcome.metrics.nd_score(), "map": outcome.metrics.mean_ap()});
     let mpath = out.join("metrics.json");
-    std::fs::write(&mpath, serde_json::to_string_pretty(&metrics)?)
-        .with_context(|| format!("writing {}", mpath.display()))?;
+    std::fs::write(&mpath, serde_json::to_string_pretty(&metrics)?).with_context(|| format!("writing {}", mpath.display()))?;
     Ok(outcome)
 }
 
 /// Runs the model mode of `bevcon eval`.
 pub fn run(a: ModelEvalArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set)?.config;
-    let split = a
-        .split
-        .clone()
-        .unwrap_or_else(|| cfg.eval_split().to_string());
+    let split = a.split.clone().unwrap_or_else(|| cfg.eval_split().to_string());
     let o = evaluate_model(&cfg, &a.checkpoint, &split, &a.out, a.quiet)?;
     print!("{}", outcome_text(&o));
-    println!(
-        "NDS {:.4}, mAP {:.4} on `{split}`; saved to {}",
-        o.metrics.nd_score(),
-        o.metrics.mean_ap(),
-        a.out.display()
-    );
+    println!("NDS {:.4}, mAP {:.4} on `{split}`; saved to {}", o.metrics.nd_score(), o.metrics.mean_ap(), a.out.display());
     Ok(())
 }

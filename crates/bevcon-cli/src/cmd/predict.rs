@@ -45,55 +45,23 @@ pub struct PredictOutcome {
 }
 
 /// Predicts `split` with the weights of `checkpoint` and writes the validated results file.
-pub fn predict_to_file(
-    cfg: &RunConfig,
-    checkpoint: &std::path::Path,
-    split: &str,
-    out: &std::path::Path,
-    quiet: bool,
-) -> Result<PredictOutcome> {
+pub fn predict_to_file(cfg: &RunConfig, checkpoint: &std::path::Path, split: &str, out: &std::path::Path, quiet: bool) -> Result<PredictOutcome> {
     let device = parse_device(&cfg.train.device)?;
     let nusc = open_dataset(&cfg.data, quiet)?;
     let model = build_inference_model(cfg, &device)?;
     let vars = bevcon_train::named_vars(&model.varmap);
     let tensors = read_model_tensors(checkpoint, &device)?;
-    load_vars(
-        tensors,
-        &vars,
-        true,
-        &format!("weights {}", checkpoint.display()),
-    )?;
-    let sub = predict_split(
-        model.detector.as_ref(),
-        model.queue_length,
-        &nusc,
-        cfg,
-        split,
-        &device,
-        !quiet,
-    )?;
+    load_vars(tensors, &vars, true, &format!("weights {}", checkpoint.display()))?;
+    let sub = predict_split(model.detector.as_ref(), model.queue_length, &nusc, cfg, split, &device, !quiet)?;
     let boxes = write_validated(out, &sub)?;
-    Ok(PredictOutcome {
-        split: split.to_string(),
-        samples: sub.results.samples.len(),
-        boxes,
-    })
+    Ok(PredictOutcome { split: split.to_string(), samples: sub.results.samples.len(), boxes })
 }
 
 /// Runs `bevcon predict`.
 pub fn run(a: PredictArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set)?.config;
-    let split = a
-        .split
-        .clone()
-        .unwrap_or_else(|| cfg.eval_split().to_string());
+    let split = a.split.clone().unwrap_or_else(|| cfg.eval_split().to_string());
     let o = predict_to_file(&cfg, &a.checkpoint, &split, &a.out, a.quiet)?;
-    println!(
-        "wrote {}: {} samples of split `{}`, {} boxes (validated)",
-        a.out.display(),
-        o.samples,
-        o.split,
-        o.boxes
-    );
+    println!("wrote {}: {} samples of split `{}`, {} boxes (validated)", a.out.display(), o.samples, o.split, o.boxes);
     Ok(())
 }

@@ -75,10 +75,8 @@ fn read_pipeline_config(path: &Option<PathBuf>) -> Result<PipelineConfig> {
     match path {
         None => Ok(PipelineConfig::default()),
         Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            PipelineConfig::from_json(&text)
-                .with_context(|| format!("pipeline config {}", p.display()))
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            PipelineConfig::from_json(&text).with_context(|| format!("pipeline config {}", p.display()))
         }
     }
 }
@@ -88,14 +86,8 @@ fn parse_size(s: &str) -> Result<[u32; 2]> {
     if parts.len() != 2 {
         bail!("--final-size must be WxH, e.g. 704x256, got '{s}'");
     }
-    let w: u32 = parts[0]
-        .trim()
-        .parse()
-        .with_context(|| format!("--final-size width '{}'", parts[0]))?;
-    let h: u32 = parts[1]
-        .trim()
-        .parse()
-        .with_context(|| format!("--final-size height '{}'", parts[1]))?;
+    let w: u32 = parts[0].trim().parse().with_context(|| format!("--final-size width '{}'", parts[0]))?;
+    let h: u32 = parts[1].trim().parse().with_context(|| format!("--final-size height '{}'", parts[1]))?;
     if w == 0 || h == 0 {
         bail!("--final-size must be positive, got {s}");
     }
@@ -104,50 +96,27 @@ fn parse_size(s: &str) -> Result<[u32; 2]> {
 
 /// Runs `bevcon data render`.
 pub fn render(a: RenderArgs) -> Result<()> {
-    let token = Token::parse(&a.sample)
-        .with_context(|| format!("--sample '{}' is not a 32-hex-digit token", a.sample))?;
+    let token = Token::parse(&a.sample).with_context(|| format!("--sample '{}' is not a 32-hex-digit token", a.sample))?;
     if a.view > 1 {
         bail!("--view must be 0 or 1, got {}", a.view);
     }
     let nusc = a.dataset.open()?;
-    let index = nusc.sample_index(token).with_context(|| {
-        format!(
-            "sample {token} is not in {}/{}",
-            a.dataset.dataroot.display(),
-            a.dataset.version
-        )
-    })?;
-    let opts = RenderOptions {
-        bev_range: a.bev_range,
-        lidar: !a.no_lidar,
-        ..Default::default()
-    };
+    let index = nusc
+        .sample_index(token)
+        .with_context(|| format!("sample {token} is not in {}/{}", a.dataset.dataroot.display(), a.dataset.version))?;
+    let opts = RenderOptions { bev_range: a.bev_range, lidar: !a.no_lidar, ..Default::default() };
     let img = if a.augment {
         let mut cfg = read_pipeline_config(&a.config)?;
         cfg.pair = a.view == 1 || cfg.pair;
-        let plan = plan_sample(
-            &nusc,
-            index,
-            &cfg,
-            AugKey {
-                seed: a.seed,
-                epoch: 0,
-                sample: index as u64,
-            },
-        )
-        .with_context(|| format!("augmenting sample {token}"))?;
+        let plan = plan_sample(&nusc, index, &cfg, AugKey { seed: a.seed, epoch: 0, sample: index as u64 })
+            .with_context(|| format!("augmenting sample {token}"))?;
         render_view_plan(&nusc, index, &plan.views[a.view], &opts)
     } else {
         render_sample(&nusc, index, &opts)
     }
     .with_context(|| format!("rendering sample {token}"))?;
     save_png(&img, &a.out)?;
-    println!(
-        "wrote {} ({}x{})",
-        a.out.display(),
-        img.width(),
-        img.height()
-    );
+    println!("wrote {} ({}x{})", a.out.display(), img.width(), img.height());
     Ok(())
 }
 
@@ -165,27 +134,16 @@ pub fn bench_loader(a: BenchLoaderArgs) -> Result<()> {
         None => {
             tmp = TempDir::new()?;
             let version = "v1.0-benchtiny".to_string();
-            write_textured_world(&tmp.0, &version, 4, 10, (400, 225))
-                .context("writing the benchmark TinyWorld")?;
+            write_textured_world(&tmp.0, &version, 4, 10, (400, 225)).context("writing the benchmark TinyWorld")?;
             (tmp.0.clone(), version)
         }
     };
     let nusc = Arc::new(
-        NuScenes::open(&dataroot, &version)
-            .with_context(|| format!("opening {}/{}", dataroot.display(), version))?,
+        NuScenes::open(&dataroot, &version).with_context(|| format!("opening {}/{}", dataroot.display(), version))?,
     );
     let indices: Vec<usize> = (0..nusc.samples.len()).collect();
-    let sizes: Vec<(u32, u32)> = nusc
-        .samples
-        .first()
-        .map(|s| s.cameras.iter().map(|c| (c.width, c.height)).collect())
-        .unwrap_or_default();
-    println!(
-        "load average before: {}",
-        std::fs::read_to_string("/proc/loadavg")
-            .unwrap_or_default()
-            .trim()
-    );
+    let sizes: Vec<(u32, u32)> = nusc.samples.first().map(|s| s.cameras.iter().map(|c| (c.width, c.height)).collect()).unwrap_or_default();
+    println!("load average before: {}", std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim());
     println!(
         "loader benchmark: {} samples of {}/{} ({} cameras, source {:?}), output {}x{}, pair: {}, batch {}",
         indices.len(),
@@ -203,24 +161,12 @@ pub fn bench_loader(a: BenchLoaderArgs) -> Result<()> {
         Some(_) => bail!("--threads must be positive"),
         None => vec![1, 2],
     };
-    let lcfg = LoaderConfig {
-        batch_size: a.batch_size,
-        ..Default::default()
-    };
+    let lcfg = LoaderConfig { batch_size: a.batch_size, ..Default::default() };
     for t in threads {
-        let r = time_loader(
-            Arc::clone(&nusc),
-            indices.clone(),
-            cfg.clone(),
-            lcfg.clone(),
-            t,
-            a.samples,
-        )
-        .with_context(|| format!("loading with {t} thread(s)"))?;
+        let r = time_loader(Arc::clone(&nusc), indices.clone(), cfg.clone(), lcfg.clone(), t, a.samples)
+            .with_context(|| format!("loading with {t} thread(s)"))?;
         let cpu = match (r.cpu_seconds, r.samples_per_cpu_second()) {
-            (Some(c), Some(per)) => {
-                format!("; process CPU {c:.2} s = {per:.1} samples per CPU-second")
-            }
+            (Some(c), Some(per)) => format!("; process CPU {c:.2} s = {per:.1} samples per CPU-second"),
             _ => String::new(),
         };
         println!(
@@ -239,14 +185,8 @@ struct TempDir(PathBuf);
 
 impl TempDir {
     fn new() -> Result<TempDir> {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
-        let p = std::env::temp_dir().join(format!(
-            "bevcon-bench-loader-{}-{nanos}",
-            std::process::id()
-        ));
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let p = std::env::temp_dir().join(format!("bevcon-bench-loader-{}-{nanos}", std::process::id()));
         std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
         Ok(TempDir(p))
     }

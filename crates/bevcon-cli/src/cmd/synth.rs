@@ -73,14 +73,8 @@ pub fn run(a: SynthArgs) -> Result<()> {
     cfg.dump_annotations = a.dump_annotations.clone();
     cfg.validate().context("bevcon data synth options")?;
     let total = (cfg.scenes * cfg.samples_per_scene) as u64;
-    let bar = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total)
-    };
-    if let Ok(style) = ProgressStyle::with_template(
-        "{elapsed_precise} [{bar:40}] {pos}/{len} samples ({per_sec}, eta {eta})",
-    ) {
+    let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
+    if let Ok(style) = ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} samples ({per_sec}, eta {eta})") {
         bar.set_style(style.progress_chars("=> "));
     }
     let t0 = Instant::now();
@@ -107,17 +101,10 @@ pub fn run(a: SynthArgs) -> Result<()> {
         // The data crate's statistics, read back from the written tables (no index cache is
         // written into the dataset), for the whole version and each split.
         let t1 = Instant::now();
-        let opts = OpenOptions {
-            use_cache: false,
-            cache_path: None,
-        };
+        let opts = OpenOptions { use_cache: false, cache_path: None };
         let nusc = NuScenes::open_with(&cfg.out, &cfg.version, &opts)
             .with_context(|| format!("reading back {}", report.version_dir.display()))?;
-        println!(
-            "\n== {} (all samples), read back in {:.1} s",
-            cfg.version,
-            t1.elapsed().as_secs_f64()
-        );
+        println!("\n== {} (all samples), read back in {:.1} s", cfg.version, t1.elapsed().as_secs_f64());
         println!("{}", Stats::of_split(&nusc, None)?);
         for split in ["synth_train", "synth_val"] {
             println!("== split {split}");

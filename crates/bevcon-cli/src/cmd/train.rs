@@ -17,18 +17,12 @@
 //! ```
 
 use anyhow::{anyhow, bail, Context, Result};
-use bevcon_train::{
-    named_vars, plot_log, IndicatifProgress, JsonlLogger, NoProgress, PlotConfig, Progress,
-    TrainError, Trainer,
-};
+use bevcon_train::{named_vars, plot_log, IndicatifProgress, JsonlLogger, NoProgress, PlotConfig, Progress, TrainError, Trainer};
 use std::path::{Path, PathBuf};
 
 use crate::config::{LoadedConfig, RunConfig};
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
-use crate::run::model::{
-    build_train_model, load_pretrained, load_vars, parse_device, read_model_tensors,
-    resolve_checkpoint, save_vars,
-};
+use crate::run::model::{build_train_model, load_pretrained, load_vars, parse_device, read_model_tensors, resolve_checkpoint, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
 use crate::run::temporal::PrevFrames;
@@ -63,23 +57,12 @@ fn out_dir(a: &TrainArgs) -> PathBuf {
             return r.clone();
         }
         // RUN/checkpoints/step-* or RUN/checkpoints -> RUN
-        let root = if r.join("meta.json").is_file() {
-            r.parent()
-        } else {
-            Some(r.as_path())
-        };
-        if let Some(run) = root
-            .filter(|p| p.file_name().is_some_and(|n| n == "checkpoints"))
-            .and_then(|p| p.parent())
-        {
+        let root = if r.join("meta.json").is_file() { r.parent() } else { Some(r.as_path()) };
+        if let Some(run) = root.filter(|p| p.file_name().is_some_and(|n| n == "checkpoints")).and_then(|p| p.parent()) {
             return run.to_path_buf();
         }
     }
-    let stem = a
-        .config
-        .file_stem()
-        .map(|s| s.to_string_lossy().to_string())
-        .unwrap_or_else(|| "run".into());
+    let stem = a.config.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "run".into());
     PathBuf::from("runs").join(stem)
 }
 
@@ -87,23 +70,8 @@ fn out_dir(a: &TrainArgs) -> PathBuf {
 pub fn run(a: TrainArgs) -> Result<()> {
     let LoadedConfig { config, path } = RunConfig::load(&a.config, &a.set)?;
     let out = out_dir(&a);
-    let source = format!(
-        "{}{}",
-        path.display(),
-        if a.set.is_empty() {
-            String::new()
-        } else {
-            format!(" + {}", a.set.join(" "))
-        }
-    );
-    train(&TrainJob {
-        config,
-        source,
-        out,
-        resume: a.resume.clone(),
-        quiet: a.quiet,
-        print_config: !a.quiet,
-    })?;
+    let source = format!("{}{}", path.display(), if a.set.is_empty() { String::new() } else { format!(" + {}", a.set.join(" ")) });
+    train(&TrainJob { config, source, out, resume: a.resume.clone(), quiet: a.quiet, print_config: !a.quiet })?;
     Ok(())
 }
 
@@ -136,27 +104,11 @@ pub struct TrainOutcome {
 /// output of the module documentation. A fresh run into a folder that holds checkpoints is
 /// refused.
 pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
-    let TrainJob {
-        config: cfg,
-        source,
-        out,
-        resume,
-        quiet,
-        print_config,
-    } = job;
+    let TrainJob { config: cfg, source, out, resume, quiet, print_config } = job;
     let quiet = *quiet;
     let ckpt_dir = out.join("checkpoints");
-    if resume.is_none()
-        && bevcon_train::checkpoint::latest_in(&ckpt_dir)
-            .ok()
-            .flatten()
-            .is_some()
-    {
-        bail!(
-            "{} already holds checkpoints: continue it with --resume {}, or choose another --out",
-            out.display(),
-            out.display()
-        );
+    if resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
+        bail!("{} already holds checkpoints: continue it with --resume {}, or choose another --out", out.display(), out.display());
     }
     let yaml = cfg.to_yaml()?;
     if *print_config {
@@ -168,11 +120,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
     let v = &cfg.train.validation;
     if cfg.train.final_eval || v.every_n_steps > 0 || v.every_epoch {
-        split_indices(
-            &nusc,
-            cfg.eval_split(),
-            "the evaluation split (eval.split, else data.val_split)",
-        )?;
+        split_indices(&nusc, cfg.eval_split(), "the evaluation split (eval.split, else data.val_split)")?;
     }
     let model = build_train_model(&cfg, &device)?;
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -182,15 +130,9 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     if let Some(init) = &cfg.train.init_weights {
         if resume.is_none() {
             let t = read_model_tensors(init, &device)?;
-            load_vars(
-                t,
-                &vars,
-                false,
-                &format!("train.init_weights {}", init.display()),
-            )?;
+            load_vars(t, &vars, false, &format!("train.init_weights {}", init.display()))?;
             if let Some(ema) = model.bevcon.ema() {
-                ema.copy_from_online()
-                    .map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
+                ema.copy_from_online().map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
             }
         }
     }
@@ -198,17 +140,12 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         for p in &cfg.train.pretrained {
             let n = load_pretrained(&vars, p, &device)?;
             if !quiet {
-                eprintln!(
-                    "loaded {n} pretrained tensors from {} into {}*",
-                    p.path.display(),
-                    p.model_prefix
-                );
+                eprintln!("loaded {n} pretrained tensors from {} into {}*", p.path.display(), p.model_prefix);
             }
         }
         if !cfg.train.pretrained.is_empty() {
             if let Some(ema) = model.bevcon.ema() {
-                ema.copy_from_online()
-                    .map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
+                ema.copy_from_online().map_err(|e| anyhow!("re-initialising the EMA twin: {e}"))?;
             }
         }
     }
@@ -216,21 +153,8 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         save_vars(&model.varmap, &out.join("initial_weights.safetensors"))?;
     }
 
-    let train_loader = loader(
-        &nusc,
-        train_samples,
-        cfg.train_pipeline(),
-        cfg.train_loader(),
-    )?;
-    let prev = PrevFrames::new(
-        nusc.clone(),
-        &cfg.data.pipeline,
-        model.queue_length,
-        cfg.data.temporal_sampling,
-        cfg.train_loader().seed,
-        cfg.data.pad_divisor,
-        device.clone(),
-    );
+    let train_loader = loader(&nusc, train_samples, cfg.train_pipeline(), cfg.train_loader())?;
+    let prev = PrevFrames::new(nusc.clone(), &cfg.data.pipeline, model.queue_length, cfg.data.temporal_sampling, cfg.train_loader().seed, cfg.data.pad_divisor, device.clone());
     let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, device.clone(), prev);
     let queue_length = model.queue_length;
     let eval_cfg = eval_config(&cfg.eval.config)?;
@@ -243,12 +167,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         device: device.clone(),
         queue_length,
     };
-    let task = DetectorTask {
-        detector: model.detector,
-        bevcon: model.bevcon,
-        validator: Some(validator),
-        seed: cfg.model_seed(),
-    };
+    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator), seed: cfg.model_seed() };
     let log_path = out.join("train.jsonl");
     let mut trainer = Trainer::new(cfg.train.engine(), vars, task, data)
         .map_err(|e| anyhow!("train: {e}"))?
@@ -259,16 +178,10 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         .with_config_text(yaml);
     if let Some(r) = resume {
         let dir = resolve_checkpoint(r)?;
-        trainer
-            .resume_from(&dir)
-            .map_err(|e| anyhow!("resuming from {}: {e}", dir.display()))?;
+        trainer.resume_from(&dir).map_err(|e| anyhow!("resuming from {}: {e}", dir.display()))?;
         if !quiet {
             let (epoch, step_in_epoch) = trainer.position();
-            eprintln!(
-                "resumed from {} at step {} (epoch {epoch}, batch {step_in_epoch})",
-                dir.display(),
-                trainer.step()
-            );
+            eprintln!("resumed from {} at step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
         }
     }
     let stop = cfg.train.max_steps.unwrap_or(u64::MAX);
@@ -296,51 +209,25 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     let mut final_metrics = None;
     if cfg.train.final_eval {
         let split = cfg.eval_split().to_string();
-        let sub = predict_split(
-            detector_task.detector.as_ref(),
-            queue_length,
-            &nusc,
-            &cfg,
-            &split,
-            &device,
-            !quiet,
-        )?;
+        let sub = predict_split(detector_task.detector.as_ref(), queue_length, &nusc, &cfg, &split, &device, !quiet)?;
         let results = out.join("results_nusc.json");
         let boxes = write_validated(&results, &sub)?;
-        let outcome = evaluate_file(
-            &nusc,
-            &results,
-            &split,
-            &eval_cfg,
-            &out.join("eval"),
-            cfg.eval.plots,
-        )?;
+        let outcome = evaluate_file(&nusc, &results, &split, &eval_cfg, &out.join("eval"), cfg.eval.plots)?;
         let (nds, map) = (outcome.metrics.nd_score(), outcome.metrics.mean_ap());
         println!("final evaluation on `{split}` at step {step}: NDS {nds:.4}, mAP {map:.4} ({boxes} boxes in {})", results.display());
         let metrics = serde_json::json!({"step": step, "split": split, "nds": nds, "map": map});
         let mpath = out.join("metrics.json");
-        std::fs::write(&mpath, serde_json::to_string_pretty(&metrics)?)
-            .with_context(|| format!("writing {}", mpath.display()))?;
+        std::fs::write(&mpath, serde_json::to_string_pretty(&metrics)?).with_context(|| format!("writing {}", mpath.display()))?;
         drop(trainer);
         // The final evaluation as a validation record, so the plot shows it.
-        let mut log =
-            JsonlLogger::append(&log_path).map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
+        let mut log = JsonlLogger::append(&log_path).map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
         log.write(&serde_json::json!({"kind": "val", "step": step, "metrics": {"nds": nds, "map": map}, "final": true}))
             .map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
         final_metrics = Some((nds, map));
     }
-    plot_log(&log_path, &plot, &PlotConfig::default())
-        .map_err(|e| anyhow!("plotting {}: {e}", plot.display()))?;
-    println!(
-        "trained {step} steps; last checkpoint {}; log {}; plot {}",
-        last_ckpt.map_or("none".into(), |p| p.display().to_string()),
-        log_path.display(),
-        plot.display()
-    );
-    Ok(TrainOutcome {
-        steps: step,
-        final_metrics,
-    })
+    plot_log(&log_path, &plot, &PlotConfig::default()).map_err(|e| anyhow!("plotting {}: {e}", plot.display()))?;
+    println!("trained {step} steps; last checkpoint {}; log {}; plot {}", last_ckpt.map_or("none".into(), |p| p.display().to_string()), log_path.display(), plot.display());
+    Ok(TrainOutcome { steps: step, final_metrics })
 }
 
 /// The error a failed run ends with; a non-finite loss names the step, the term and the last
@@ -351,23 +238,11 @@ fn stop_error(e: TrainError, ckpt_dir: &Path) -> anyhow::Error {
         None => format!("no checkpoint was written yet (in {})", ckpt_dir.display()),
     };
     match &e {
-        TrainError::NonFiniteLoss {
-            step,
-            term,
-            value,
-            last_checkpoint,
-        } => {
+        TrainError::NonFiniteLoss { step, term, value, last_checkpoint } => {
             anyhow!("training stopped: non-finite loss at step {step} (0-based), term `{term}` = {value}; {}", kept(last_checkpoint))
         }
-        TrainError::NonFiniteGradNorm {
-            step,
-            value,
-            last_checkpoint,
-        } => {
-            anyhow!(
-                "training stopped: non-finite gradient norm at step {step} (0-based) = {value}; {}",
-                kept(last_checkpoint)
-            )
+        TrainError::NonFiniteGradNorm { step, value, last_checkpoint } => {
+            anyhow!("training stopped: non-finite gradient norm at step {step} (0-based) = {value}; {}", kept(last_checkpoint))
         }
         _ => anyhow!("training failed: {e}"),
     }

@@ -51,24 +51,12 @@ pub fn pad_to(x: usize, d: usize) -> usize {
 pub fn images_to_tensor(images: &ImageBatch, pad: usize, dev: &Device) -> Result<Tensor> {
     let [b, n, c, h, w] = images.shape;
     if images.data.len() != b * n * c * h * w {
-        bail!(
-            "image batch: {} values for shape {:?}",
-            images.data.len(),
-            images.shape
-        );
+        bail!("image batch: {} values for shape {:?}", images.data.len(), images.shape);
     }
     let t = Tensor::from_slice(&images.data, (b, n, c, h, w), dev)?;
     let (hp, wp) = (pad_to(h, pad), pad_to(w, pad));
-    let t = if hp > h {
-        t.pad_with_zeros(3, 0, hp - h)?
-    } else {
-        t
-    };
-    let t = if wp > w {
-        t.pad_with_zeros(4, 0, wp - w)?
-    } else {
-        t
-    };
+    let t = if hp > h { t.pad_with_zeros(3, 0, hp - h)? } else { t };
+    let t = if wp > w { t.pad_with_zeros(4, 0, wp - w)? } else { t };
     Ok(t)
 }
 
@@ -76,21 +64,13 @@ pub fn images_to_tensor(images: &ImageBatch, pad: usize, dev: &Device) -> Result
 /// cam_to_bev `[B, N, 4, 4]`, img_aug `[B, N, 3, 3]`, bev_aug `[B, 4, 4]`, bev_to_img
 /// `[B, N, 4, 4]`; `image_hw` = the padded network input `(Hp, Wp)`. Padding at the bottom and
 /// right does not move any pixel, so the matrices are the pipeline's unchanged.
-pub fn rigs_to_tensors(
-    rigs: &[CameraRig],
-    image_hw: (usize, usize),
-    dev: &Device,
-) -> Result<RigTensors> {
+pub fn rigs_to_tensors(rigs: &[CameraRig], image_hw: (usize, usize), dev: &Device) -> Result<RigTensors> {
     let b = rigs.len();
     let n = rigs.first().map_or(0, |r| r.cameras.len());
     if b == 0 || n == 0 || rigs.iter().any(|r| r.cameras.len() != n) {
-        bail!(
-            "rigs: {b} samples with camera counts {:?}",
-            rigs.iter().map(|r| r.cameras.len()).collect::<Vec<_>>()
-        );
+        bail!("rigs: {b} samples with camera counts {:?}", rigs.iter().map(|r| r.cameras.len()).collect::<Vec<_>>());
     }
-    let (mut k, mut c2b, mut aug, mut b2i, mut bev) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut k, mut c2b, mut aug, mut b2i, mut bev) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for r in rigs {
         bev.extend(row_major4(&r.bev_aug_matrix));
         for cam in &r.cameras {
@@ -144,53 +124,26 @@ pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<Vie
     let images = images_to_tensor(&view.images, pad, dev)?;
     let (_, _, _, hp, wp) = images.dims5()?;
     let rig = rigs_to_tensors(&view.rigs, (hp, wp), dev)?;
-    let targets = view
-        .boxes
-        .iter()
-        .map(|b| boxes_to_targets(b, dev))
-        .collect::<Result<Vec<_>>>()?;
+    let targets = view.boxes.iter().map(|b| boxes_to_targets(b, dev)).collect::<Result<Vec<_>>>()?;
     let mut boxes2d = Vec::new();
     for (sample, per_cam) in view.boxes_2d.iter().enumerate() {
         for (camera, list) in per_cam.iter().enumerate() {
             for t in list {
                 let obj = view.boxes.get(sample).and_then(|bs| bs.get(t.object));
                 let Some(obj) = obj else {
-                    bail!(
-                        "2D box of sample {sample} camera {camera} names object {} of {}",
-                        t.object,
-                        view.boxes.get(sample).map_or(0, |b| b.len())
-                    );
+                    bail!("2D box of sample {sample} camera {camera} names object {} of {}", t.object, view.boxes.get(sample).map_or(0, |b| b.len()));
                 };
-                boxes2d.push(Box2d {
-                    sample,
-                    camera,
-                    instance_id: instance_id(obj),
-                    rect: t.rect.map(|x| x as f32),
-                });
+                boxes2d.push(Box2d { sample, camera, instance_id: instance_id(obj), rect: t.rect.map(|x| x as f32) });
             }
         }
     }
-    Ok(ViewTensors {
-        input: DetectorInput {
-            current: FrameInput { images, rig },
-            previous: Vec::new(),
-        },
-        targets,
-        boxes2d,
-    })
+    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig }, previous: Vec::new() }, targets, boxes2d })
 }
 
 /// A whole batch -> tensors.
 pub fn batch_to_device(batch: &Batch, pad: usize, dev: &Device) -> Result<DeviceBatch> {
-    let views = batch
-        .views
-        .iter()
-        .map(|v| view_to_tensors(v, pad, dev))
-        .collect::<Result<Vec<_>>>()?;
-    Ok(DeviceBatch {
-        views,
-        samples: batch.samples.clone(),
-    })
+    let views = batch.views.iter().map(|v| view_to_tensors(v, pad, dev)).collect::<Result<Vec<_>>>()?;
+    Ok(DeviceBatch { views, samples: batch.samples.clone() })
 }
 
 #[cfg(test)]
@@ -200,10 +153,7 @@ mod tests {
     #[test]
     fn padding_adds_zeros_at_bottom_and_right_only() {
         let data: Vec<f32> = (0..2 * 3 * 5 * 7).map(|i| i as f32 + 1.0).collect();
-        let ib = ImageBatch {
-            data,
-            shape: [1, 2, 3, 5, 7],
-        };
+        let ib = ImageBatch { data, shape: [1, 2, 3, 5, 7] };
         let t = images_to_tensor(&ib, 4, &Device::Cpu).unwrap();
         assert_eq!(t.dims(), &[1, 2, 3, 8, 8]);
         let flat: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
@@ -217,12 +167,7 @@ mod tests {
 
     #[test]
     fn glam_matrices_become_row_major() {
-        let m = DMat4::from_cols_array_2d(&[
-            [1., 2., 3., 4.],
-            [5., 6., 7., 8.],
-            [9., 10., 11., 12.],
-            [13., 14., 15., 16.],
-        ]);
+        let m = DMat4::from_cols_array_2d(&[[1., 2., 3., 4.], [5., 6., 7., 8.], [9., 10., 11., 12.], [13., 14., 15., 16.]]);
         // column 0 is (1, 2, 3, 4): the first row is (1, 5, 9, 13)
         assert_eq!(&row_major4(&m)[..4], &[1., 5., 9., 13.]);
         let t = DMat4::from_translation(glam::DVec3::new(7.0, 8.0, 9.0));

@@ -30,12 +30,8 @@ pub fn open_dataset(data: &DataConfig, quiet: bool) -> Result<Arc<NuScenes>> {
             ),
         }
     }
-    let nusc = NuScenes::open(&data.dataroot, &data.version).with_context(|| {
-        format!(
-            "opening dataset {} (data.dataroot / data.version)",
-            version_dir.display()
-        )
-    })?;
+    let nusc = NuScenes::open(&data.dataroot, &data.version)
+        .with_context(|| format!("opening dataset {} (data.dataroot / data.version)", version_dir.display()))?;
     if let Some(s) = &data.synth {
         check_synth_spec(&data.dataroot, s, &nusc)?;
     }
@@ -54,10 +50,8 @@ fn check_synth_spec(dataroot: &Path, s: &SynthSection, nusc: &NuScenes) -> Resul
     let advice = "remove the folder to synthesise it again, or point data.dataroot at a new folder";
     let stamp = dataroot.join(SYNTH_STAMP);
     if stamp.is_file() {
-        let text = std::fs::read_to_string(&stamp)
-            .with_context(|| format!("reading {}", stamp.display()))?;
-        let made: SynthSection =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", stamp.display()))?;
+        let text = std::fs::read_to_string(&stamp).with_context(|| format!("reading {}", stamp.display()))?;
+        let made: SynthSection = serde_json::from_str(&text).with_context(|| format!("parsing {}", stamp.display()))?;
         if &made != s {
             bail!("data.synth {s:?} differs from the spec that synthesised {} ({made:?}, recorded in {SYNTH_STAMP}): {advice}", dataroot.display());
         }
@@ -76,24 +70,16 @@ fn check_synth_spec(dataroot: &Path, s: &SynthSection, nusc: &NuScenes) -> Resul
 }
 
 fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> Result<()> {
-    if dataroot.exists()
-        && std::fs::read_dir(dataroot)
-            .map(|mut d| d.next().is_some())
-            .unwrap_or(true)
-    {
+    if dataroot.exists() && std::fs::read_dir(dataroot).map(|mut d| d.next().is_some()).unwrap_or(true) {
         bail!(
             "data.dataroot {} exists but has no {version}/: not synthesising into a non-empty folder (remove it, or fix data.dataroot / data.version)",
             dataroot.display()
         );
     }
-    let name = dataroot
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| "dataset".into());
+    let name = dataroot.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
     let tmp = dataroot.with_file_name(format!(".{name}.synth-tmp-{}", std::process::id()));
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)
-            .with_context(|| format!("removing stale {}", tmp.display()))?;
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
     }
     let mut cfg = SynthConfig::new(&tmp);
     cfg.version = version.to_string();
@@ -106,50 +92,29 @@ fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> 
     cfg.jpeg_quality = s.jpeg_quality;
     cfg.validate().context("data.synth")?;
     if !quiet {
-        eprintln!(
-            "synthesising {} scenes x {} samples ({}x{}) into {} ...",
-            s.scenes,
-            s.samples_per_scene,
-            s.width,
-            s.height,
-            dataroot.display()
-        );
+        eprintln!("synthesising {} scenes x {} samples ({}x{}) into {} ...", s.scenes, s.samples_per_scene, s.width, s.height, dataroot.display());
     }
-    let report = bevcon_synth::generate(&cfg, &|_| {}).with_context(|| {
-        format!(
-            "synthesising the dataset (data.synth) into {}",
-            tmp.display()
-        )
-    })?;
+    let report = bevcon_synth::generate(&cfg, &|_| {}).with_context(|| format!("synthesising the dataset (data.synth) into {}", tmp.display()))?;
     let stamp = tmp.join(SYNTH_STAMP);
-    std::fs::write(&stamp, serde_json::to_string_pretty(s)?)
-        .with_context(|| format!("writing {}", stamp.display()))?;
+    std::fs::write(&stamp, serde_json::to_string_pretty(s)?).with_context(|| format!("writing {}", stamp.display()))?;
     if dataroot.exists() {
-        std::fs::remove_dir(dataroot)
-            .with_context(|| format!("replacing the empty folder {}", dataroot.display()))?;
+        std::fs::remove_dir(dataroot).with_context(|| format!("replacing the empty folder {}", dataroot.display()))?;
     }
     if let Some(parent) = dataroot.parent() {
         if !parent.as_os_str().is_empty() {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("creating {}", parent.display()))?;
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
         }
     }
-    std::fs::rename(&tmp, dataroot)
-        .with_context(|| format!("moving {} to {}", tmp.display(), dataroot.display()))?;
+    std::fs::rename(&tmp, dataroot).with_context(|| format!("moving {} to {}", tmp.display(), dataroot.display()))?;
     if !quiet {
-        eprintln!(
-            "synthesised {} samples, {} annotations",
-            report.samples, report.annotations
-        );
+        eprintln!("synthesised {} samples, {} annotations", report.samples, report.annotations);
     }
     Ok(())
 }
 
 /// The sample indices of a split; an empty split is an error naming it.
 pub fn split_indices(nusc: &NuScenes, split: &str, what: &str) -> Result<Vec<usize>> {
-    let s = nusc
-        .split_samples(split)
-        .with_context(|| format!("{what}: split `{split}`"))?;
+    let s = nusc.split_samples(split).with_context(|| format!("{what}: split `{split}`"))?;
     if s.is_empty() {
         bail!("{what}: split `{split}` has no samples in this dataset");
     }
@@ -157,14 +122,8 @@ pub fn split_indices(nusc: &NuScenes, split: &str, what: &str) -> Result<Vec<usi
 }
 
 /// A loader over a split.
-pub fn loader(
-    nusc: &Arc<NuScenes>,
-    samples: Vec<usize>,
-    pipeline: PipelineConfig,
-    cfg: LoaderConfig,
-) -> Result<Loader> {
-    Loader::new(Arc::clone(nusc), samples, pipeline, cfg)
-        .context("building the loader (data.pipeline / data.loader)")
+pub fn loader(nusc: &Arc<NuScenes>, samples: Vec<usize>, pipeline: PipelineConfig, cfg: LoaderConfig) -> Result<Loader> {
+    Loader::new(Arc::clone(nusc), samples, pipeline, cfg).context("building the loader (data.pipeline / data.loader)")
 }
 
 /// The engine's data source: the training loader's batches, addressable by (epoch, step), as
@@ -181,13 +140,7 @@ impl LoaderSource {
     /// Wraps a loader; `pad` = `data.pad_divisor`; `prev` attaches previous frames (temporal
     /// families).
     pub fn new(loader: Loader, pad: usize, device: Device, prev: Option<PrevFrames>) -> Self {
-        LoaderSource {
-            loader,
-            iter: None,
-            pad,
-            device,
-            prev,
-        }
+        LoaderSource { loader, iter: None, pad, device, prev }
     }
 }
 
@@ -201,18 +154,13 @@ impl DataSource for LoaderSource {
     fn seek(&mut self, epoch: u64, step_in_epoch: u64) -> Result<(), BoxError> {
         // Drop the old prefetcher before starting the new one.
         self.iter = None;
-        self.iter = Some(
-            self.loader
-                .iter_from(epoch as usize, step_in_epoch as usize),
-        );
+        self.iter = Some(self.loader.iter_from(epoch as usize, step_in_epoch as usize));
         Ok(())
     }
 
     fn next_batch(&mut self) -> Result<DeviceBatch, BoxError> {
         let it = self.iter.as_mut().ok_or("next_batch before seek")?;
-        let batch = it
-            .next()
-            .ok_or("the loader ran out of batches inside an epoch")??;
+        let batch = it.next().ok_or("the loader ran out of batches inside an epoch")??;
         let mut db = batch_to_device(&batch, self.pad, &self.device)?;
         if let Some(p) = &self.prev {
             p.attach(&batch, &mut db)?;

@@ -11,10 +11,10 @@ use anyhow::{anyhow, Context};
 use anyhow::{bail, Result};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_core::detector::{Detection, Detector, FrameInput};
-use bevcon_core::ema::EmaTwin;
 use bevcon_core::view::History;
-use candle_core::Device;
 use candle_core::Tensor;
+use bevcon_core::ema::EmaTwin;
+use candle_core::Device;
 use candle_nn::VarMap;
 
 use crate::config::ModelConfig;
@@ -32,21 +32,13 @@ pub struct FamilyInfo {
 }
 
 /// Every family the CLI knows.
-pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo {
-    name: "bevformer",
-    feature: "bevformer",
-    built: cfg!(feature = "bevformer"),
-}];
+pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo { name: "bevformer", feature: "bevformer", built: cfg!(feature = "bevformer") }];
 
 /// Video-mode inference (the reference BEVFormer's `video_test_mode`): one frame given the
 /// previous frame's representation, returning this frame's to carry on.
 pub trait VideoPredict {
     /// Detections of `frame` (`[1, N, 3, H, W]` + rig) and its final representation.
-    fn predict_frame(
-        &self,
-        frame: &FrameInput,
-        prev: Option<&History>,
-    ) -> Result<(Vec<Vec<Detection>>, Tensor)>;
+    fn predict_frame(&self, frame: &FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<Detection>>, Tensor)>;
 }
 
 /// A family's detector as the CLI drives it.
@@ -101,13 +93,7 @@ fn lookup(table: &[FamilyInfo], name: &str) -> Result<FamilyInfo> {
 /// (`seed`, its name), then the family's own initialisation), and its EMA twin when `with_ema`
 /// and BEVCon is active (a copy of the online weights).
 #[cfg_attr(not(feature = "bevformer"), allow(unreachable_code, unused_variables))]
-pub fn build(
-    model: &ModelConfig,
-    bevcon: &BevconConfig,
-    with_ema: bool,
-    seed: u64,
-    dev: &Device,
-) -> Result<FamilyModel> {
+pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
     let info = family_info(&model.family)?;
     let built: FamilyModel = match info.name {
         #[cfg(feature = "bevformer")]
@@ -116,24 +102,15 @@ pub fn build(
     };
     let cams = bevcon_data::CAMERAS.len();
     if built.num_cams != cams {
-        bail!(
-            "model.{}.num_cams is {}, but the data pipeline yields the {cams} nuScenes cameras",
-            info.name,
-            built.num_cams
-        );
+        bail!("model.{}.num_cams is {}, but the data pipeline yields the {cams} nuScenes cameras", info.name, built.num_cams);
     }
     Ok(built)
 }
 
 #[cfg(feature = "bevformer")]
 impl VideoPredict for bevcon_bevformer::BevFormer {
-    fn predict_frame(
-        &self,
-        frame: &FrameInput,
-        prev: Option<&History>,
-    ) -> Result<(Vec<Vec<Detection>>, Tensor)> {
-        self.predict_sequential(frame, prev)
-            .context("BEVFormer video-mode inference")
+    fn predict_frame(&self, frame: &FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<Detection>>, Tensor)> {
+        self.predict_sequential(frame, prev).context("BEVFormer video-mode inference")
     }
 }
 
@@ -148,49 +125,26 @@ impl FamilyDetector for bevcon_bevformer::BevFormer {
 }
 
 #[cfg(feature = "bevformer")]
-fn build_bevformer(
-    model: &ModelConfig,
-    bevcon: &BevconConfig,
-    with_ema: bool,
-    seed: u64,
-    dev: &Device,
-) -> Result<FamilyModel> {
+fn build_bevformer(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
     use bevcon_bevformer::{build_encoder, BevFormer};
-    let cfg = model.bevformer.clone().ok_or_else(|| {
-        anyhow!("model.family is `bevformer` but the config has no `model.bevformer` section")
-    })?;
+    let cfg = model.bevformer.clone().ok_or_else(|| anyhow!("model.family is `bevformer` but the config has no `model.bevformer` section"))?;
     let varmap = VarMap::new();
     let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
-    let detector =
-        BevFormer::new(&cfg, vb).context("building the BEVFormer detector (model.bevformer)")?;
-    detector
-        .init_weights(&varmap)
-        .context("initialising the BEVFormer detector (sampling offsets)")?;
+    let detector = BevFormer::new(&cfg, vb).context("building the BEVFormer detector (model.bevformer)")?;
+    detector.init_weights(&varmap).context("initialising the BEVFormer detector (sampling offsets)")?;
     let ema = if with_ema && bevcon.active() {
         let c = cfg.clone();
         Some(
-            EmaTwin::new(
-                &varmap,
-                candle_core::DType::F32,
-                dev,
-                bevcon.ema_momentum,
-                bevcon.ema_train_mode,
-                move |vb| build_encoder(&c, vb).map_err(bevcon_core::CoreError::from),
-            )
+            EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
+            })
             .context("building the EMA twin of the BEVFormer image encoder")?,
         )
     } else {
         None
     };
     let image_channels = vec![cfg.img_neck.out_channels; cfg.num_levels()];
-    Ok(FamilyModel {
-        detector: Box::new(detector),
-        varmap,
-        ema,
-        image_channels,
-        num_cams: cfg.num_cams,
-        queue_length: cfg.queue_length,
-    })
+    Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.queue_length })
 }
 
 #[cfg(test)]
@@ -200,38 +154,18 @@ mod tests {
     #[test]
     fn unknown_family_lists_the_known_ones() {
         let e = family_info("fakefam").unwrap_err().to_string();
-        assert!(
-            e.contains("fakefam") && e.contains("bevformer (feature `bevformer`)"),
-            "{e}"
-        );
+        assert!(e.contains("fakefam") && e.contains("bevformer (feature `bevformer`)"), "{e}");
     }
 
     #[test]
     fn family_built_without_its_feature_names_the_feature_to_enable() {
-        let table = [
-            FamilyInfo {
-                name: "fakefam",
-                feature: "fake-feature",
-                built: false,
-            },
-            FamilyInfo {
-                name: "other",
-                feature: "other",
-                built: true,
-            },
-        ];
+        let table = [FamilyInfo { name: "fakefam", feature: "fake-feature", built: false }, FamilyInfo { name: "other", feature: "other", built: true }];
         let e = lookup(&table, "fakefam").unwrap_err().to_string();
-        assert!(
-            e.contains("model.family `fakefam`") && e.contains("--features fake-feature"),
-            "{e}"
-        );
+        assert!(e.contains("model.family `fakefam`") && e.contains("--features fake-feature"), "{e}");
         assert_eq!(lookup(&table, "other").unwrap().feature, "other");
         #[cfg(feature = "bevformer")]
         assert!(family_info("bevformer").is_ok());
         #[cfg(not(feature = "bevformer"))]
-        assert!(family_info("bevformer")
-            .unwrap_err()
-            .to_string()
-            .contains("--features bevformer"));
+        assert!(family_info("bevformer").unwrap_err().to_string().contains("--features bevformer"));
     }
 }

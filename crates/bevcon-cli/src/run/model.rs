@@ -21,10 +21,7 @@ pub fn parse_device(s: &str) -> Result<Device> {
     match s {
         "cpu" => Ok(Device::Cpu),
         _ if s == "cuda" || s.starts_with("cuda:") => {
-            let n: usize = s
-                .strip_prefix("cuda:")
-                .map_or(Ok(0), |n| n.parse())
-                .map_err(|_| anyhow!("train.device `{s}`: expected cuda:N"))?;
+            let n: usize = s.strip_prefix("cuda:").map_or(Ok(0), |n| n.parse()).map_err(|_| anyhow!("train.device `{s}`: expected cuda:N"))?;
             if !cfg!(feature = "cuda") {
                 bail!("train.device `{s}`: this binary was built without the `cuda` feature (cargo build -p bevcon-cli --features cuda)");
             }
@@ -51,29 +48,10 @@ pub struct TrainModel {
 /// every variable is drawn from the stream of ([`RunConfig::model_seed`], its name).
 pub fn build_train_model(cfg: &RunConfig, dev: &Device) -> Result<TrainModel> {
     let seed = cfg.model_seed();
-    let FamilyModel {
-        detector,
-        varmap,
-        ema,
-        image_channels,
-        queue_length,
-        ..
-    } = family::build(&cfg.model, &cfg.bevcon, true, seed, dev)?;
+    let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, seed, dev)?;
     let vb = seeded_var_builder(&varmap, seed, DType::F32, dev).pp(BEVCON_PREFIX);
-    let bevcon = Bevcon::new(
-        cfg.bevcon.clone(),
-        detector.detector(),
-        &image_channels,
-        ema,
-        vb,
-    )
-    .context("building BEVCon (bevcon section)")?;
-    Ok(TrainModel {
-        detector,
-        bevcon,
-        varmap,
-        queue_length,
-    })
+    let bevcon = Bevcon::new(cfg.bevcon.clone(), detector.detector(), &image_channels, ema, vb).context("building BEVCon (bevcon section)")?;
+    Ok(TrainModel { detector, bevcon, varmap, queue_length })
 }
 
 /// Builds the detector alone (inference; its weights are loaded afterwards).
@@ -87,91 +65,44 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
     if path.join("meta.json").is_file() {
         return Ok(path.to_path_buf());
     }
-    let root = if path.join("checkpoints").is_dir() {
-        path.join("checkpoints")
-    } else {
-        path.to_path_buf()
-    };
+    let root = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_path_buf() };
     latest_in(&root)
         .with_context(|| format!("reading checkpoints in {}", root.display()))?
-        .ok_or_else(|| {
-            anyhow!(
-                "no checkpoint in {} (expected a step-* folder, a checkpoint root or a run folder)",
-                path.display()
-            )
-        })
+        .ok_or_else(|| anyhow!("no checkpoint in {} (expected a step-* folder, a checkpoint root or a run folder)", path.display()))
 }
 
 /// Model tensors from a `*.safetensors` file or a checkpoint (its `model.safetensors`).
 pub fn read_model_tensors(path: &Path, dev: &Device) -> Result<TensorMap> {
-    let file = if path.is_file() {
-        path.to_path_buf()
-    } else {
-        resolve_checkpoint(path)?.join("model.safetensors")
-    };
-    let t: HashMap<String, Tensor> = candle_core::safetensors::load(&file, dev)
-        .with_context(|| format!("reading weights {}", file.display()))?;
+    let file = if path.is_file() { path.to_path_buf() } else { resolve_checkpoint(path)?.join("model.safetensors") };
+    let t: HashMap<String, Tensor> = candle_core::safetensors::load(&file, dev).with_context(|| format!("reading weights {}", file.display()))?;
     Ok(t.into_iter().collect())
 }
 
 /// Loads every variable of `vars` from `tensors` (names must match exactly, except that
 /// checkpoint entries under `bevcon.` are ignored when `ignore_bevcon`: inference needs no
 /// projection head).
-pub fn load_vars(
-    tensors: TensorMap,
-    vars: &[(String, Var)],
-    ignore_bevcon: bool,
-    what: &str,
-) -> Result<()> {
+pub fn load_vars(tensors: TensorMap, vars: &[(String, Var)], ignore_bevcon: bool, what: &str) -> Result<()> {
     let prefix = format!("{BEVCON_PREFIX}.");
-    let tensors: TensorMap = if ignore_bevcon {
-        tensors
-            .into_iter()
-            .filter(|(k, _)| !k.starts_with(&prefix))
-            .collect()
-    } else {
-        tensors
-    };
+    let tensors: TensorMap = if ignore_bevcon { tensors.into_iter().filter(|(k, _)| !k.starts_with(&prefix)).collect() } else { tensors };
     load_into_vars(&tensors, vars, what).map_err(|e| anyhow!("loading {what}: {e}"))
 }
 
 /// Saves the variables of a map as one safetensors file.
 pub fn save_vars(varmap: &VarMap, path: &Path) -> Result<()> {
-    let map: HashMap<String, Tensor> = named_vars(varmap)
-        .into_iter()
-        .map(|(k, v)| (k, v.as_tensor().clone()))
-        .collect();
-    candle_core::safetensors::save(&map, path)
-        .with_context(|| format!("writing {}", path.display()))
+    let map: HashMap<String, Tensor> = named_vars(varmap).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+    candle_core::safetensors::save(&map, path).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Loads a [`PretrainedInit`] into the model's variables; returns how many were set. Nothing is
 /// changed when a check fails; the error lists (up to 8 of) the missing, mismatched and unused
 /// names.
-pub fn load_pretrained(
-    vars: &[(String, Var)],
-    init: &PretrainedInit,
-    dev: &Device,
-) -> Result<usize> {
+pub fn load_pretrained(vars: &[(String, Var)], init: &PretrainedInit, dev: &Device) -> Result<usize> {
     let what = format!("train.pretrained {}", init.path.display());
-    let all = bevcon_layers::weights::read_weights(&init.path, dev)
-        .map_err(|e| anyhow!("{what}: {e}"))?;
-    let file: HashMap<String, Tensor> = all
-        .into_iter()
-        .filter_map(|(k, t)| {
-            k.strip_prefix(init.file_prefix.as_str())
-                .map(|k| (k.to_string(), t))
-        })
-        .collect();
-    let targets: Vec<(&str, &Var)> = vars
-        .iter()
-        .filter_map(|(n, v)| n.strip_prefix(init.model_prefix.as_str()).map(|k| (k, v)))
-        .collect();
+    let all = bevcon_layers::weights::read_weights(&init.path, dev).map_err(|e| anyhow!("{what}: {e}"))?;
+    let file: HashMap<String, Tensor> = all.into_iter().filter_map(|(k, t)| k.strip_prefix(init.file_prefix.as_str()).map(|k| (k.to_string(), t))).collect();
+    let targets: Vec<(&str, &Var)> = vars.iter().filter_map(|(n, v)| n.strip_prefix(init.model_prefix.as_str()).map(|k| (k, v))).collect();
     if targets.is_empty() {
-        bail!(
-            "{what}: the model has no variable under `{}` (model_prefix)",
-            init.model_prefix
-        );
+        bail!("{what}: the model has no variable under `{}` (model_prefix)", init.model_prefix);
     }
     let (mut missing, mut mismatched) = (Vec::new(), Vec::new());
     for (k, v) in &targets {
@@ -183,23 +114,12 @@ pub fn load_pretrained(
         }
     }
     let used: std::collections::HashSet<&str> = targets.iter().map(|(k, _)| *k).collect();
-    let mut unused: Vec<&String> = file
-        .keys()
-        .filter(|k| {
-            !used.contains(k.as_str()) && !init.ignore.iter().any(|p| k.starts_with(p.as_str()))
-        })
-        .collect();
+    let mut unused: Vec<&String> = file.keys().filter(|k| !used.contains(k.as_str()) && !init.ignore.iter().any(|p| k.starts_with(p.as_str()))).collect();
     if !(missing.is_empty() && mismatched.is_empty() && unused.is_empty()) {
         missing.sort();
         mismatched.sort();
         unused.sort();
-        let few = |v: Vec<String>| {
-            if v.len() > 8 {
-                format!("{:?} and {} more", &v[..8], v.len() - 8)
-            } else {
-                format!("{v:?}")
-            }
-        };
+        let few = |v: Vec<String>| if v.len() > 8 { format!("{:?} and {} more", &v[..8], v.len() - 8) } else { format!("{v:?}") };
         bail!(
             "{what} into `{}*`: missing {}, wrong shape {}, unused (not in `ignore`) {}",
             init.model_prefix,
@@ -211,8 +131,7 @@ pub fn load_pretrained(
     let mut n = 0;
     for (k, v) in &targets {
         if let Some(t) = file.get(*k) {
-            v.set(&t.to_dtype(v.dtype())?.to_device(v.device())?)
-                .with_context(|| format!("{what}: setting `{k}`"))?;
+            v.set(&t.to_dtype(v.dtype())?.to_device(v.device())?).with_context(|| format!("{what}: setting `{k}`"))?;
             n += 1;
         }
     }

@@ -74,23 +74,12 @@ pub fn unaugment(det: &Detection, bev_aug: &DMat4) -> BevBox {
     let heading = inv.transform_vector3(DVec3::new(yaw.cos(), yaw.sin(), 0.0));
     let vel = inv.transform_vector3(DVec3::new(vx, vy, 0.0));
     let scale = inv.determinant().abs().cbrt();
-    BevBox {
-        center,
-        wlh: DVec3::new(w, l, h) * scale,
-        yaw: heading.y.atan2(heading.x),
-        velocity: DVec2::new(vel.x, vel.y),
-    }
+    BevBox { center, wlh: DVec3::new(w, l, h) * scale, yaw: heading.y.atan2(heading.x), velocity: DVec2::new(vel.x, vel.y) }
 }
 
 /// One detection -> a submission box (global frame).
-pub fn to_detection_box(
-    det: &Detection,
-    bev_aug: &DMat4,
-    meta: &SampleMeta,
-) -> Result<DetectionBox> {
-    let class = *DetectionClass::ALL
-        .get(det.label as usize)
-        .ok_or_else(|| anyhow!("detection label {} is not a class index", det.label))?;
+pub fn to_detection_box(det: &Detection, bev_aug: &DMat4, meta: &SampleMeta) -> Result<DetectionBox> {
+    let class = *DetectionClass::ALL.get(det.label as usize).ok_or_else(|| anyhow!("detection label {} is not a class index", det.label))?;
     let bev = unaugment(det, bev_aug);
     let g = GlobalBox::from_nubox(&bev.to_global(&meta.bev_to_global));
     let mut b = DetectionBox::new(class, g.translation, g.size, g.rotation);
@@ -124,23 +113,11 @@ pub fn predict_split(
     device: &Device,
     show_progress: bool,
 ) -> Result<Submission> {
-    let video = if queue_length > 1 && cfg.eval.temporal == TemporalInference::Video {
-        model.video()
-    } else {
-        None
-    };
+    let video = if queue_length > 1 && cfg.eval.temporal == TemporalInference::Video { model.video() } else { None };
     let prev = if video.is_some() {
         None
     } else {
-        PrevFrames::new(
-            Arc::clone(nusc),
-            &cfg.data.pipeline,
-            queue_length,
-            TemporalSampling::Latest,
-            0,
-            cfg.data.pad_divisor,
-            device.clone(),
-        )
+        PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, TemporalSampling::Latest, 0, cfg.data.pad_divisor, device.clone())
     };
     let samples = split_indices(nusc, split, "predict")?;
     let n = samples.len();
@@ -150,14 +127,8 @@ pub fn predict_split(
     }
     let ld = loader(nusc, samples, cfg.data.pipeline.test_mode(), test_loader)?;
     let mut state: Option<VideoState> = None;
-    let bar = if show_progress {
-        ProgressBar::new(n as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    if let Ok(style) = ProgressStyle::with_template(
-        "predict {elapsed_precise} [{bar:30}] {pos}/{len} samples ({per_sec}, eta {eta})",
-    ) {
+    let bar = if show_progress { ProgressBar::new(n as u64) } else { ProgressBar::hidden() };
+    if let Ok(style) = ProgressStyle::with_template("predict {elapsed_precise} [{bar:30}] {pos}/{len} samples ({per_sec}, eta {eta})") {
         bar.set_style(style.progress_chars("=> "));
     }
     let mut results = EvalBoxes::new();
@@ -167,45 +138,22 @@ pub fn predict_split(
         if let Some(p) = &prev {
             p.attach(&batch, &mut db)?;
         }
-        let view = db
-            .views
-            .first()
-            .ok_or_else(|| anyhow!("a batch without views"))?;
+        let view = db.views.first().ok_or_else(|| anyhow!("a batch without views"))?;
         let dets = match video {
-            Some(v) => video_step(
-                v,
-                &view.input.current,
-                &db.samples,
-                &batch.views[0].rigs,
-                &mut state,
-                device,
-            )?,
-            None => model
-                .detector()
-                .predict(&view.input)
-                .context("model inference")?,
+            Some(v) => video_step(v, &view.input.current, &db.samples, &batch.views[0].rigs, &mut state, device)?,
+            None => model.detector().predict(&view.input).context("model inference")?,
         };
         if dets.len() != db.samples.len() {
-            bail!(
-                "the model returned {} samples' detections for a batch of {}",
-                dets.len(),
-                db.samples.len()
-            );
+            bail!("the model returned {} samples' detections for a batch of {}", dets.len(), db.samples.len());
         }
         for ((meta, sample_dets), rig) in db.samples.iter().zip(&dets).zip(&batch.views[0].rigs) {
-            let boxes = sample_dets
-                .iter()
-                .map(|d| to_detection_box(d, &rig.bev_aug_matrix, meta))
-                .collect::<Result<Vec<_>>>()?;
+            let boxes = sample_dets.iter().map(|d| to_detection_box(d, &rig.bev_aug_matrix, meta)).collect::<Result<Vec<_>>>()?;
             results.add_boxes(&meta.token.to_string(), boxes);
         }
         bar.inc(db.samples.len() as u64);
     }
     bar.finish_and_clear();
-    Ok(Submission {
-        meta: camera_meta(),
-        results,
-    })
+    Ok(Submission { meta: camera_meta(), results })
 }
 
 /// One sample of video-mode inference: the history is the carried state when it is this
@@ -222,36 +170,18 @@ fn video_step(
 ) -> Result<Vec<Vec<Detection>>> {
     let (meta, rig) = match (samples, rigs) {
         ([m], [r]) => (m, r),
-        _ => bail!(
-            "video-mode inference needs batches of one sample, got {}",
-            samples.len()
-        ),
+        _ => bail!("video-mode inference needs batches of one sample, got {}", samples.len()),
     };
     let history = match state.as_ref() {
         Some(s) if meta.prev_sample == Some(s.sample) => {
-            let t = rig.bev_aug_matrix
-                * meta.bev_to_global.matrix().inverse()
-                * s.bev_to_global.matrix()
-                * s.bev_aug.inverse();
-            let m = Tensor::from_vec(
-                t.transpose().to_cols_array().map(|x| x as f32).to_vec(),
-                (1, 4, 4),
-                device,
-            )?;
-            Some(History {
-                prev: s.repr.clone(),
-                prev_to_cur: m,
-            })
+            let t = rig.bev_aug_matrix * meta.bev_to_global.matrix().inverse() * s.bev_to_global.matrix() * s.bev_aug.inverse();
+            let m = Tensor::from_vec(t.transpose().to_cols_array().map(|x| x as f32).to_vec(), (1, 4, 4), device)?;
+            Some(History { prev: s.repr.clone(), prev_to_cur: m })
         }
         _ => None,
     };
     let (dets, repr) = v.predict_frame(frame, history.as_ref())?;
-    *state = Some(VideoState {
-        repr,
-        sample: meta.index,
-        bev_to_global: meta.bev_to_global,
-        bev_aug: rig.bev_aug_matrix,
-    });
+    *state = Some(VideoState { repr, sample: meta.index, bev_to_global: meta.bev_to_global, bev_aug: rig.bev_aug_matrix });
     Ok(dets)
 }
 
@@ -260,13 +190,11 @@ fn video_step(
 pub fn write_validated(path: &Path, sub: &Submission) -> Result<usize> {
     if let Some(parent) = path.parent() {
         if !parent.as_os_str().is_empty() {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("creating {}", parent.display()))?;
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
         }
     }
     write_results(path, sub).with_context(|| format!("writing results {}", path.display()))?;
-    let back = read_results(path, 500)
-        .with_context(|| format!("validating the written results {}", path.display()))?;
+    let back = read_results(path, 500).with_context(|| format!("validating the written results {}", path.display()))?;
     Ok(back.results.num_boxes())
 }
 
@@ -281,24 +209,10 @@ pub fn eval_config(name: &str) -> Result<DetectionConfig> {
 
 /// Evaluates a results file on `split`, writing `metrics_summary.json`, `metrics_details.json`
 /// (and `plots/` if `plots`) into `out`.
-pub fn evaluate_file(
-    nusc: &NuScenes,
-    results: &Path,
-    split: &str,
-    cfg: &DetectionConfig,
-    out: &Path,
-    plots: bool,
-) -> Result<EvalOutcome> {
+pub fn evaluate_file(nusc: &NuScenes, results: &Path, split: &str, cfg: &DetectionConfig, out: &Path, plots: bool) -> Result<EvalOutcome> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let job = ResultsFileEval {
-        results: results.to_path_buf(),
-        split: split.to_string(),
-        cfg: cfg.clone(),
-        out_dir: out.to_path_buf(),
-        plots,
-    };
-    bevcon_eval::evaluate_results_file(nusc, &job)
-        .with_context(|| format!("evaluating {} on split `{split}`", results.display()))
+    let job = ResultsFileEval { results: results.to_path_buf(), split: split.to_string(), cfg: cfg.clone(), out_dir: out.to_path_buf(), plots };
+    bevcon_eval::evaluate_results_file(nusc, &job).with_context(|| format!("evaluating {} on split `{split}`", results.display()))
 }
 
 #[cfg(test)]
@@ -326,31 +240,16 @@ mod tests {
 
     #[test]
     fn unaugment_inverts_rotation_scale_and_flip() {
-        let det = Detection {
-            bev_box: [10.0, 2.0, 0.5, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0],
-            label: 0,
-            score: 0.5,
-        };
+        let det = Detection { bev_box: [10.0, 2.0, 0.5, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0], label: 0, score: 0.5 };
         assert!((unaugment(&det, &DMat4::IDENTITY).yaw - 0.3).abs() < 1e-6);
         // augmentation: rotate by 0.4 rad, scale 1.1, mirror y -> -y
-        let aug = DMat4::from_scale(DVec3::new(1.0, -1.0, 1.0))
-            * DMat4::from_scale(DVec3::splat(1.1))
-            * DMat4::from_rotation_z(0.4);
-        let orig = BevBox {
-            center: DVec3::new(10.0, 2.0, 0.5),
-            wlh: DVec3::new(2.0, 4.0, 1.5),
-            yaw: 0.3,
-            velocity: DVec2::new(1.0, 0.0),
-        };
+        let aug = DMat4::from_scale(DVec3::new(1.0, -1.0, 1.0)) * DMat4::from_scale(DVec3::splat(1.1)) * DMat4::from_rotation_z(0.4);
+        let orig = BevBox { center: DVec3::new(10.0, 2.0, 0.5), wlh: DVec3::new(2.0, 4.0, 1.5), yaw: 0.3, velocity: DVec2::new(1.0, 0.0) };
         let c = aug.transform_point3(orig.center);
         let h = aug.transform_vector3(DVec3::new(0.3f64.cos(), 0.3f64.sin(), 0.0));
         let v = aug.transform_vector3(DVec3::new(1.0, 0.0, 0.0));
         let w = orig.wlh * 1.1;
-        let det = Detection {
-            bev_box: [c.x, c.y, c.z, w.x, w.y, w.z, h.y.atan2(h.x), v.x, v.y].map(|x| x as f32),
-            label: 0,
-            score: 0.5,
-        };
+        let det = Detection { bev_box: [c.x, c.y, c.z, w.x, w.y, w.z, h.y.atan2(h.x), v.x, v.y].map(|x| x as f32), label: 0, score: 0.5 };
         let back = unaugment(&det, &aug);
         assert!((back.center - orig.center).length() < 1e-4, "{back:?}");
         assert!((back.wlh - orig.wlh).length() < 1e-4);

@@ -15,8 +15,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use super::batch::DeviceBatch;
-use super::family::FamilyDetector;
 use super::predict::{evaluate_file, predict_split, write_validated};
+use super::family::FamilyDetector;
 use crate::config::RunConfig;
 
 /// The checkpoint set name of the EMA twin.
@@ -61,16 +61,8 @@ impl TrainTask for DetectorTask {
         let a = batch.views.first().ok_or("a batch without views")?;
         // With BEVCon off the pipeline yields one view, and `Bevcon::losses` only uses view a.
         let b = batch.views.get(1).unwrap_or(a);
-        let va = PairView {
-            input: &a.input,
-            targets: &a.targets,
-            boxes2d: &a.boxes2d,
-        };
-        let vb = PairView {
-            input: &b.input,
-            targets: &b.targets,
-            boxes2d: &b.boxes2d,
-        };
+        let va = PairView { input: &a.input, targets: &a.targets, boxes2d: &a.boxes2d };
+        let vb = PairView { input: &b.input, targets: &b.targets, boxes2d: &b.boxes2d };
         let out = self.bevcon.losses(self.detector.detector(), &va, &vb)?;
         Ok(LossTerms::from(out.terms.terms).with_logs(out.logs))
     }
@@ -80,50 +72,27 @@ impl TrainTask for DetectorTask {
     }
 
     fn validate(&mut self, ctx: &StepContext) -> Result<Option<Vec<(String, f64)>>, BoxError> {
-        let Some(v) = &self.validator else {
-            return Ok(None);
-        };
+        let Some(v) = &self.validator else { return Ok(None) };
         let dir = v.dir.join(format!("step-{:010}", ctx.step));
-        let sub = predict_split(
-            self.detector.as_ref(),
-            v.queue_length,
-            &v.nusc,
-            &v.config,
-            &v.split,
-            &v.device,
-            false,
-        )
-        .with_context(|| {
-            format!(
-                "validation at step {}: predicting split `{}`",
-                ctx.step, v.split
-            )
-        })?;
+        let sub = predict_split(self.detector.as_ref(), v.queue_length, &v.nusc, &v.config, &v.split, &v.device, false)
+            .with_context(|| format!("validation at step {}: predicting split `{}`", ctx.step, v.split))?;
         let results = dir.join("results_nusc.json");
         write_validated(&results, &sub)?;
         let outcome = evaluate_file(&v.nusc, &results, &v.split, &v.eval, &dir, false)?;
-        Ok(Some(vec![
-            ("nds".into(), outcome.metrics.nd_score()),
-            ("map".into(), outcome.metrics.mean_ap()),
-        ]))
+        Ok(Some(vec![("nds".into(), outcome.metrics.nd_score()), ("map".into(), outcome.metrics.mean_ap())]))
     }
 
     fn extra_state(&self) -> Result<BTreeMap<String, TensorMap>, BoxError> {
         let mut sets = BTreeMap::new();
         if let Some(ema) = self.bevcon.ema() {
-            sets.insert(
-                EMA_SET.to_string(),
-                ema.named_tensors()?.into_iter().collect(),
-            );
+            sets.insert(EMA_SET.to_string(), ema.named_tensors()?.into_iter().collect());
         }
         Ok(sets)
     }
 
     fn load_extra_state(&mut self, sets: &BTreeMap<String, TensorMap>) -> Result<(), BoxError> {
         if let Some(k) = sets.keys().find(|k| k.as_str() != EMA_SET) {
-            return Err(
-                format!("the checkpoint has an extra set `{k}` this run does not know").into(),
-            );
+            return Err(format!("the checkpoint has an extra set `{k}` this run does not know").into());
         }
         match (self.bevcon.ema(), sets.get(EMA_SET)) {
             (Some(ema), Some(set)) => {

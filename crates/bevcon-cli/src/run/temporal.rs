@@ -17,14 +17,14 @@
 //!   bev_to_global(previous)`.
 
 use anyhow::{bail, Context, Result};
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use bevcon_core::detector::FrameInput;
 use bevcon_data::pipeline::loader::build_batch;
 use bevcon_data::pipeline::{Batch, PipelineConfig};
 use bevcon_data::NuScenes;
 use candle_core::{Device, Tensor};
 use glam::DMat4;
-use rand::{RngCore, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
 
 use super::batch::{images_to_tensor, rigs_to_tensors, DeviceBatch};
@@ -60,14 +60,7 @@ impl PrevFrames {
         device: Device,
     ) -> Option<PrevFrames> {
         let random = (sampling == TemporalSampling::Reference).then_some(seed);
-        (queue_length > 1).then(|| PrevFrames {
-            nusc,
-            pipeline: pipeline.test_mode(),
-            count: queue_length - 1,
-            pad,
-            device,
-            random,
-        })
+        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device, random })
     }
 
     /// Up to `n` predecessors of sample `i` in its scene, newest first.
@@ -75,15 +68,7 @@ impl PrevFrames {
         let mut out = Vec::with_capacity(n);
         let mut cur = i;
         while out.len() < n {
-            let Some(p) = self
-                .nusc
-                .samples
-                .get(cur)
-                .and_then(|s| s.prev)
-                .and_then(|t| self.nusc.sample_index(t))
-            else {
-                break;
-            };
+            let Some(p) = self.nusc.samples.get(cur).and_then(|s| s.prev).and_then(|t| self.nusc.sample_index(t)) else { break };
             out.push(p);
             cur = p;
         }
@@ -113,30 +98,20 @@ impl PrevFrames {
 
     /// Attaches the previous frames of `batch`'s samples to every view of `db`.
     pub fn attach(&self, batch: &Batch, db: &mut DeviceBatch) -> Result<()> {
-        let chosen: Vec<Vec<usize>> = batch
-            .samples
-            .iter()
-            .map(|m| self.choose(m.index, batch.epoch))
-            .collect();
+        let chosen: Vec<Vec<usize>> = batch.samples.iter().map(|m| self.choose(m.index, batch.epoch)).collect();
         let depth = chosen.iter().map(|c| c.len()).min().unwrap_or(0);
         // levels[k] = the k-th chosen predecessor of every sample, newest first.
         let mut levels: Vec<Batch> = Vec::with_capacity(depth);
         for k in 0..depth {
             let idx: Vec<usize> = chosen.iter().map(|c| c[k]).collect();
-            levels.push(
-                build_batch(&self.nusc, &self.pipeline, &idx, 0, 0, 0)
-                    .context("loading previous frames")?,
-            );
+            levels.push(build_batch(&self.nusc, &self.pipeline, &idx, 0, 0, 0).context("loading previous frames")?);
         }
         if levels.is_empty() {
             return Ok(());
         }
         let mut frames = Vec::with_capacity(levels.len());
         for level in levels.iter().rev() {
-            let view = level
-                .views
-                .first()
-                .context("previous frame batch without a view")?;
+            let view = level.views.first().context("previous frame batch without a view")?;
             let images = images_to_tensor(&view.images, self.pad, &self.device)?;
             let (_, _, _, hp, wp) = images.dims5()?;
             let rig = rigs_to_tensors(&view.rigs, (hp, wp), &self.device)?;
@@ -150,10 +125,7 @@ impl PrevFrames {
                 for (s, (cur, prev)) in batch.samples.iter().zip(&level.samples).enumerate() {
                     let prev_rig = level.views[0].rigs.get(s).context("previous rig")?;
                     let cur_rig = cur_rigs.get(s).context("current rig")?;
-                    let t: DMat4 = cur_rig.bev_aug_matrix
-                        * cur.bev_to_global.matrix().inverse()
-                        * prev.bev_to_global.matrix()
-                        * prev_rig.bev_aug_matrix.inverse();
+                    let t: DMat4 = cur_rig.bev_aug_matrix * cur.bev_to_global.matrix().inverse() * prev.bev_to_global.matrix() * prev_rig.bev_aug_matrix.inverse();
                     m.extend(t.transpose().to_cols_array().map(|x| x as f32));
                 }
                 let b = batch.samples.len();
@@ -183,17 +155,9 @@ mod tests {
     /// pipeline at the images' own size.
     fn tiny() -> (tempfile::TempDir, Arc<NuScenes>, PipelineConfig) {
         let dir = tempfile::tempdir().unwrap();
-        TinyWorld {
-            sensor_files: true,
-            ..TinyWorld::default()
-        }
-        .write(dir.path(), "v1.0-tiny")
-        .unwrap();
+        TinyWorld { sensor_files: true, ..TinyWorld::default() }.write(dir.path(), "v1.0-tiny").unwrap();
         let nusc = Arc::new(NuScenes::open(dir.path(), "v1.0-tiny").unwrap());
-        let mut p = PipelineConfig {
-            pair: true,
-            ..PipelineConfig::default()
-        };
+        let mut p = PipelineConfig { pair: true, ..PipelineConfig::default() };
         p.image.final_size = [160, 90];
         (dir, nusc, p)
     }
@@ -202,29 +166,10 @@ mod tests {
     fn previous_frames_are_the_scene_predecessors_with_their_ego_motion() {
         let (_dir, nusc, pipeline) = tiny();
         // samples 0..3 are scene 0: sample 2 has two predecessors, sample 1 one
-        let loader = Loader::new(
-            nusc.clone(),
-            vec![2, 1],
-            pipeline.clone(),
-            LoaderConfig {
-                batch_size: 2,
-                shuffle: false,
-                ..LoaderConfig::default()
-            },
-        )
-        .unwrap();
+        let loader = Loader::new(nusc.clone(), vec![2, 1], pipeline.clone(), LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
         let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
-        let prev = PrevFrames::new(
-            nusc.clone(),
-            &pipeline,
-            3,
-            TemporalSampling::Latest,
-            0,
-            32,
-            Device::Cpu,
-        )
-        .unwrap();
+        let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         for (v, view) in db.views.iter().enumerate() {
             // the batch is limited by sample 1's single predecessor
@@ -239,36 +184,17 @@ mod tests {
                 let cur = &batch.samples[s];
                 let p = &nusc.samples[cur.prev_sample.unwrap()];
                 let raw = cur.bev_to_global.matrix().inverse() * p.bev_to_global().matrix();
-                let exp = (batch.views[v].rigs[s].bev_aug_matrix * raw)
-                    .transpose()
-                    .to_cols_array();
+                let exp = (batch.views[v].rigs[s].bev_aug_matrix * raw).transpose().to_cols_array();
                 for (a, b) in t.iter().zip(exp.iter()) {
                     assert!((f64::from(*a) - b).abs() < 1e-4, "{t:?} vs {exp:?}");
                 }
                 // un-augmented, the previous origin lies behind the ego (driving along +x)
-                let back = batch.views[v].rigs[s]
-                    .bev_aug_matrix
-                    .inverse()
-                    .transform_point3(glam::DVec3::new(
-                        f64::from(t[3]),
-                        f64::from(t[7]),
-                        f64::from(t[11]),
-                    ));
+                let back = batch.views[v].rigs[s].bev_aug_matrix.inverse().transform_point3(glam::DVec3::new(f64::from(t[3]), f64::from(t[7]), f64::from(t[11])));
                 assert!(back.x < -1.0 && back.y.abs() < 0.1, "{back:?}");
             }
         }
         // a batch whose samples all start their scene gets no previous frame
-        let loader = Loader::new(
-            nusc.clone(),
-            vec![0],
-            pipeline.clone(),
-            LoaderConfig {
-                batch_size: 1,
-                shuffle: false,
-                ..LoaderConfig::default()
-            },
-        )
-        .unwrap();
+        let loader = Loader::new(nusc.clone(), vec![0], pipeline.clone(), LoaderConfig { batch_size: 1, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
         let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
         prev.attach(&batch, &mut db).unwrap();
@@ -279,47 +205,16 @@ mod tests {
     fn reference_queue_drops_one_of_the_last_frames_at_random_and_repeatably() {
         let (_dir, nusc, pipeline) = tiny();
         // scene 0 = samples 0, 1, 2: sample 2's predecessors are 1 then 0
-        let latest = PrevFrames::new(
-            nusc.clone(),
-            &pipeline,
-            2,
-            TemporalSampling::Latest,
-            0,
-            32,
-            Device::Cpu,
-        )
-        .unwrap();
-        let reference = PrevFrames::new(
-            nusc.clone(),
-            &pipeline,
-            2,
-            TemporalSampling::Reference,
-            7,
-            32,
-            Device::Cpu,
-        )
-        .unwrap();
-        let other_seed = PrevFrames::new(
-            nusc.clone(),
-            &pipeline,
-            2,
-            TemporalSampling::Reference,
-            8,
-            32,
-            Device::Cpu,
-        )
-        .unwrap();
+        let latest = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
+        let reference = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 7, 32, Device::Cpu).unwrap();
+        let other_seed = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 8, 32, Device::Cpu).unwrap();
         assert_eq!(latest.predecessors(2, 5), vec![1, 0]);
         let mut seen = std::collections::BTreeSet::new();
         let mut differs = false;
         for epoch in 0..32 {
             assert_eq!(latest.choose(2, epoch), vec![1]);
             let c = reference.choose(2, epoch);
-            assert_eq!(
-                c,
-                reference.choose(2, epoch),
-                "the draw is a function of (seed, epoch, sample)"
-            );
+            assert_eq!(c, reference.choose(2, epoch), "the draw is a function of (seed, epoch, sample)");
             assert_eq!(c.len(), 1);
             differs |= c != other_seed.choose(2, epoch);
             seen.insert(c[0]);
@@ -328,57 +223,29 @@ mod tests {
         }
         assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![0, 1]);
         assert!(differs, "the seed changes the draws");
-        assert!(PrevFrames::new(
-            nusc,
-            &pipeline,
-            1,
-            TemporalSampling::Latest,
-            0,
-            32,
-            Device::Cpu
-        )
-        .is_none());
+        assert!(PrevFrames::new(nusc, &pipeline, 1, TemporalSampling::Latest, 0, 32, Device::Cpu).is_none());
     }
 
     #[test]
     fn pair_views_share_instance_ids_and_2d_boxes_name_their_objects() {
         let (_dir, nusc, pipeline) = tiny();
-        let loader = Loader::new(
-            nusc,
-            vec![1, 4],
-            pipeline,
-            LoaderConfig {
-                batch_size: 2,
-                shuffle: false,
-                ..LoaderConfig::default()
-            },
-        )
-        .unwrap();
+        let loader = Loader::new(nusc, vec![1, 4], pipeline, LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
         let db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
         assert_eq!(db.views.len(), 2);
         let (a, b) = (&db.views[0], &db.views[1]);
         for (s, (ta, tb)) in a.targets.iter().zip(&b.targets).enumerate() {
             assert!(!ta.is_empty());
-            assert_eq!(
-                ta.instance_ids, tb.instance_ids,
-                "sample {s}: same objects, same ids in both views"
-            );
+            assert_eq!(ta.instance_ids, tb.instance_ids, "sample {s}: same objects, same ids in both views");
             assert_eq!(ta.labels, tb.labels);
             // shared BEV augmentation: the same box rows in both views
-            let (ra, rb): (Vec<f32>, Vec<f32>) = (
-                ta.boxes.flatten_all().unwrap().to_vec1().unwrap(),
-                tb.boxes.flatten_all().unwrap().to_vec1().unwrap(),
-            );
+            let (ra, rb): (Vec<f32>, Vec<f32>) = (ta.boxes.flatten_all().unwrap().to_vec1().unwrap(), tb.boxes.flatten_all().unwrap().to_vec1().unwrap());
             assert_eq!(ra, rb);
             // rows are [cx, cy, cz, w, l, h, yaw, vx, vy] of the data crate's boxes
             let gt = &batch.views[0].boxes[s];
             for (k, g) in gt.iter().enumerate() {
                 let row = &ra[k * 9..(k + 1) * 9];
-                assert!(
-                    (f64::from(row[0]) - g.bev.center.x).abs() < 1e-4
-                        && (f64::from(row[4]) - g.bev.wlh.y).abs() < 1e-5
-                );
+                assert!((f64::from(row[0]) - g.bev.center.x).abs() < 1e-4 && (f64::from(row[4]) - g.bev.wlh.y).abs() < 1e-5);
                 assert_eq!(ta.velocity_valid[k], g.bev.velocity.x.is_finite());
                 assert_eq!(ta.instance_ids[k], g.instance as u64);
             }
@@ -389,33 +256,14 @@ mod tests {
             assert!(n > 0);
             for b2 in &dv.boxes2d {
                 assert!(dv.targets[b2.sample].instance_ids.contains(&b2.instance_id));
-                assert!(
-                    b2.rect[0] < b2.rect[2]
-                        && b2.rect[1] < b2.rect[3]
-                        && b2.rect[2] <= 160.0
-                        && b2.rect[3] <= 90.0
-                );
+                assert!(b2.rect[0] < b2.rect[2] && b2.rect[1] < b2.rect[3] && b2.rect[2] <= 160.0 && b2.rect[3] <= 90.0);
             }
             // rig tensors: row-major bev_to_image of camera 0 of sample 0; image_hw padded
             assert_eq!(dv.input.current.rig.image_hw, (96, 160));
-            let m: Vec<f32> = dv
-                .input
-                .current
-                .rig
-                .bev_to_img
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let exp = view.rigs[0].cameras[0]
-                .bev_to_image
-                .transpose()
-                .to_cols_array();
+            let m: Vec<f32> = dv.input.current.rig.bev_to_img.flatten_all().unwrap().to_vec1().unwrap();
+            let exp = view.rigs[0].cameras[0].bev_to_image.transpose().to_cols_array();
             for (x, y) in m[..16].iter().zip(exp.iter()) {
-                assert!(
-                    (f64::from(*x) - y).abs() <= 1e-6 * y.abs().max(1.0),
-                    "{x} vs {y}"
-                );
+                assert!((f64::from(*x) - y).abs() <= 1e-6 * y.abs().max(1.0), "{x} vs {y}");
             }
             dv.input.current.rig.check().unwrap();
         }

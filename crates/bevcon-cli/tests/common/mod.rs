@@ -23,14 +23,11 @@ pub fn e2e_config() -> PathBuf {
 pub fn shared_dataroot() -> &'static Path {
     static ROOT: OnceLock<PathBuf> = OnceLock::new();
     ROOT.get_or_init(|| {
-        let root = Path::new(env!("CARGO_TARGET_TMPDIR"))
-            .join("bevcon-cli-train-e2e-synth-2x6-128x64-seed3");
+        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bevcon-cli-train-e2e-synth-2x6-128x64-seed3");
         if root.join("v1.0-synth/sample.json").is_file() {
             return root;
         }
-        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR"))
-            .unwrap()
-            .keep();
+        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap().keep();
         let mut cfg = bevcon_synth::SynthConfig::new(dir.join("data"));
         cfg.scenes = 2;
         cfg.samples_per_scene = 6;
@@ -50,38 +47,20 @@ pub fn shared_dataroot() -> &'static Path {
 }
 
 pub fn bevcon(args: &[&str]) -> Output {
-    let out = Command::new(BIN)
-        .args(args)
-        .env("RUST_BACKTRACE", "0")
-        .output()
-        .unwrap();
-    eprintln!(
-        "$ bevcon {}\n--- stdout\n{}\n--- stderr\n{}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = Command::new(BIN).args(args).env("RUST_BACKTRACE", "0").output().unwrap();
+    eprintln!("$ bevcon {}\n--- stdout\n{}\n--- stderr\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     out
 }
 
 pub fn ok(args: &[&str]) -> Output {
     let out = bevcon(args);
-    assert!(
-        out.status.success(),
-        "bevcon {} failed: {}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "bevcon {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
     out
 }
 
 pub fn failing(args: &[&str]) -> String {
     let out = bevcon(args);
-    assert!(
-        !out.status.success(),
-        "bevcon {} should have failed",
-        args.join(" ")
-    );
+    assert!(!out.status.success(), "bevcon {} should have failed", args.join(" "));
     String::from_utf8_lossy(&out.stderr).to_string()
 }
 

@@ -93,31 +93,15 @@ impl Default for InstanceConfig {
 impl InstanceConfig {
     /// The contrastive-loss settings of the layers crate.
     pub fn contrastive(&self) -> ContrastiveConfig {
-        ContrastiveConfig {
-            tau: self.tau,
-            form: self.loss,
-            negatives: self.negatives,
-        }
+        ContrastiveConfig { tau: self.tau, form: self.loss, negatives: self.negatives }
     }
 
     /// Checks every key (prefix `ins.` in the messages).
     pub fn validate(&self) -> Result<()> {
         check(self.roi_size >= 1, "ins.roi_size", "must be >= 1")?;
-        check(
-            self.tau > 0.0 && self.tau.is_finite(),
-            "ins.tau",
-            "must be a finite value > 0",
-        )?;
-        check(
-            self.epsilon > 0.0 && self.epsilon.is_finite(),
-            "ins.epsilon",
-            "must be a finite value > 0",
-        )?;
-        check(
-            self.proj_hidden != Some(0),
-            "ins.proj_hidden",
-            "must be >= 1",
-        )?;
+        check(self.tau > 0.0 && self.tau.is_finite(), "ins.tau", "must be a finite value > 0")?;
+        check(self.epsilon > 0.0 && self.epsilon.is_finite(), "ins.epsilon", "must be a finite value > 0")?;
+        check(self.proj_hidden != Some(0), "ins.proj_hidden", "must be >= 1")?;
         Ok(())
     }
 }
@@ -170,11 +154,7 @@ impl Default for PerspectiveConfig {
 impl PerspectiveConfig {
     /// The contrastive-loss settings of the layers crate.
     pub fn contrastive(&self) -> ContrastiveConfig {
-        ContrastiveConfig {
-            tau: self.tau,
-            form: self.loss,
-            negatives: self.negatives,
-        }
+        ContrastiveConfig { tau: self.tau, form: self.loss, negatives: self.negatives }
     }
 
     /// The box scale actually applied: gamma when scale-aware, else 1.
@@ -188,28 +168,12 @@ impl PerspectiveConfig {
 
     /// Checks every key (prefix `pers.`).
     pub fn validate(&self) -> Result<()> {
-        check(
-            self.gamma > 0.0 && self.gamma <= 1.0,
-            "pers.gamma",
-            "must be in (0, 1]",
-        )?;
+        check(self.gamma > 0.0 && self.gamma <= 1.0, "pers.gamma", "must be in (0, 1]")?;
         check(self.roi_size >= 1, "pers.roi_size", "must be >= 1")?;
-        check(
-            self.tau > 0.0 && self.tau.is_finite(),
-            "pers.tau",
-            "must be a finite value > 0",
-        )?;
-        check(
-            self.proj_hidden != Some(0),
-            "pers.proj_hidden",
-            "must be >= 1",
-        )?;
+        check(self.tau > 0.0 && self.tau.is_finite(), "pers.tau", "must be a finite value > 0")?;
+        check(self.proj_hidden != Some(0), "pers.proj_hidden", "must be >= 1")?;
         if let Some(l) = &self.levels {
-            check(
-                !l.is_empty(),
-                "pers.levels",
-                "must name at least one level (or be null = all)",
-            )?;
+            check(!l.is_empty(), "pers.levels", "must name at least one level (or be null = all)")?;
             let mut s = l.clone();
             s.sort_unstable();
             s.dedup();
@@ -276,21 +240,9 @@ impl BevconConfig {
 
     /// Checks every key.
     pub fn validate(&self) -> Result<()> {
-        check(
-            self.lambda_in >= 0.0 && self.lambda_in.is_finite(),
-            "lambda_in",
-            "must be a finite value >= 0",
-        )?;
-        check(
-            self.lambda_pers >= 0.0 && self.lambda_pers.is_finite(),
-            "lambda_pers",
-            "must be a finite value >= 0",
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.ema_momentum),
-            "ema_momentum",
-            "must be in [0, 1]",
-        )?;
+        check(self.lambda_in >= 0.0 && self.lambda_in.is_finite(), "lambda_in", "must be a finite value >= 0")?;
+        check(self.lambda_pers >= 0.0 && self.lambda_pers.is_finite(), "lambda_pers", "must be a finite value >= 0")?;
+        check((0.0..=1.0).contains(&self.ema_momentum), "ema_momentum", "must be in [0, 1]")?;
         check(self.proj_dim >= 1, "proj_dim", "must be >= 1")?;
         self.ins.validate()?;
         self.pers.validate()
@@ -301,9 +253,6 @@ fn check(ok: bool, key: &str, message: &str) -> Result<()> {
     if ok {
         Ok(())
     } else {
-        Err(CoreError::Config {
-            key: key.to_string(),
-            message: message.to_string(),
-        })
+        Err(CoreError::Config { key: key.to_string(), message: message.to_string() })
     }
 }

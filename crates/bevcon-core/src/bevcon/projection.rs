@@ -30,10 +30,7 @@ impl ProjectionHead {
     /// Builds the head (candle's default Linear initialisation).
     pub fn new(cfg: ProjectionConfig, vb: VarBuilder) -> Result<Self> {
         if cfg.in_dim == 0 || cfg.hidden == 0 || cfg.out_dim == 0 {
-            return Err(CoreError::Config {
-                key: "proj".into(),
-                message: format!("projection sizes must be >= 1, got {cfg:?}"),
-            });
+            return Err(CoreError::Config { key: "proj".into(), message: format!("projection sizes must be >= 1, got {cfg:?}") });
         }
         let fc1 = candle_nn::linear(cfg.in_dim, cfg.hidden, vb.pp("fc1"))?;
         let fc2 = candle_nn::linear(cfg.hidden, cfg.out_dim, vb.pp("fc2"))?;
@@ -57,9 +54,7 @@ impl ProjectionHead {
 /// no contrastive pair still works and gives zero gradients, never NaN). Multiplies by a zero
 /// tensor: candle prunes `x * 0.0` (an affine) from the backward walk.
 pub(crate) fn graph_zero(ts: &[&Tensor]) -> Result<Tensor> {
-    let first = ts
-        .first()
-        .ok_or_else(|| CoreError::Contract("graph_zero of no tensor".into()))?;
+    let first = ts.first().ok_or_else(|| CoreError::Contract("graph_zero of no tensor".into()))?;
     let z = Tensor::zeros((), first.dtype(), first.device())?;
     let mut acc = first.sum_all()?.mul(&z)?;
     for t in &ts[1..] {

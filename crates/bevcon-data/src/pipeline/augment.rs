@@ -36,14 +36,7 @@ pub struct ImageAugParams {
 impl ImageAugParams {
     /// No augmentation: an image of `size` maps to itself.
     pub fn identity(size: [u32; 2]) -> Self {
-        ImageAugParams {
-            src_size: size,
-            resize: 1.0,
-            crop: [0, 0],
-            final_size: size,
-            flip: false,
-            rotate_deg: 0.0,
-        }
+        ImageAugParams { src_size: size, resize: 1.0, crop: [0, 0], final_size: size, flip: false, rotate_deg: 0.0 }
     }
 
     /// The 3x3 matrix original pixel -> augmented pixel: `rotate * flip * crop * resize`.
@@ -51,11 +44,7 @@ impl ImageAugParams {
         let [w, h] = [self.final_size[0] as f64, self.final_size[1] as f64];
         let resize = scale_matrix(self.resize);
         let crop = translation_matrix(-self.crop[0] as f64, -self.crop[1] as f64);
-        let flip = if self.flip {
-            hflip_matrix(w)
-        } else {
-            DMat3::IDENTITY
-        };
+        let flip = if self.flip { hflip_matrix(w) } else { DMat3::IDENTITY };
         let rot = rotation_matrix(self.rotate_deg, DVec2::new(w / 2.0, h / 2.0));
         rot * flip * crop * resize
     }
@@ -73,11 +62,7 @@ pub fn translation_matrix(tx: f64, ty: f64) -> DMat3 {
 
 /// Horizontal flip of an image `width` wide: `u' = width - u` (pixel `i` -> `width - 1 - i`).
 pub fn hflip_matrix(width: f64) -> DMat3 {
-    DMat3::from_cols(
-        DVec3::new(-1.0, 0.0, 0.0),
-        DVec3::Y,
-        DVec3::new(width, 0.0, 1.0),
-    )
+    DMat3::from_cols(DVec3::new(-1.0, 0.0, 0.0), DVec3::Y, DVec3::new(width, 0.0, 1.0))
 }
 
 /// Rotation by `deg` degrees counter-clockwise on screen (image y points down) about `centre`:
@@ -110,12 +95,7 @@ pub fn lift_pixel_matrix(m: &DMat3) -> DMat4 {
 /// `crop_x = floor(U(0, max(0, new_w - final_w)))`; flip with `flip_prob`; rotation
 /// `U(rotate_deg)`. Test mode: `resize = final_w / src_w + resize_test`, the mean of
 /// `crop_y_range`, a centred `crop_x`, no flip, no rotation.
-pub fn draw_image_aug(
-    cfg: &ImageAugConfig,
-    src_size: [u32; 2],
-    train: bool,
-    rng: &mut impl Rng,
-) -> ImageAugParams {
+pub fn draw_image_aug(cfg: &ImageAugConfig, src_size: [u32; 2], train: bool, rng: &mut impl Rng) -> ImageAugParams {
     let [fw, fh] = [cfg.final_size[0] as f64, cfg.final_size[1] as f64];
     let base = fw / src_size[0] as f64;
     if train {
@@ -168,12 +148,7 @@ pub struct BevAug {
 
 impl BevAug {
     /// No augmentation.
-    pub const IDENTITY: BevAug = BevAug {
-        rotation: 0.0,
-        scale: 1.0,
-        flip_x: false,
-        flip_y: false,
-    };
+    pub const IDENTITY: BevAug = BevAug { rotation: 0.0, scale: 1.0, flip_x: false, flip_y: false };
 
     /// The 2x2 xy part `F S R`.
     pub fn matrix_2d(&self) -> DMat2 {
@@ -227,12 +202,7 @@ pub fn draw_bev_aug(cfg: &BevAugConfig, train: bool, rng: &mut impl Rng) -> BevA
     let scale = uniform(rng, cfg.scale);
     let flip_x = rng.random_bool(cfg.flip_x_prob);
     let flip_y = rng.random_bool(cfg.flip_y_prob);
-    BevAug {
-        rotation,
-        scale,
-        flip_x,
-        flip_y,
-    }
+    BevAug { rotation, scale, flip_x, flip_y }
 }
 
 /// `U(lo, hi)`; `lo` when the range is empty.

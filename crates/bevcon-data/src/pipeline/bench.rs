@@ -14,20 +14,8 @@ use std::time::Instant;
 /// to `DATAROOT/VERSION` and re-encodes every camera JPEG with a textured image (gradient,
 /// stripes and pseudo-random noise, quality 90), so decoding costs what a photo of that size
 /// costs.
-pub fn write_textured_world(
-    dataroot: &Path,
-    version: &str,
-    scenes: usize,
-    samples_per_scene: usize,
-    size: (u32, u32),
-) -> PipelineResult<()> {
-    let world = TinyWorld {
-        scenes,
-        samples_per_scene,
-        sensor_files: true,
-        image_size: size,
-        ..Default::default()
-    };
+pub fn write_textured_world(dataroot: &Path, version: &str, scenes: usize, samples_per_scene: usize, size: (u32, u32)) -> PipelineResult<()> {
+    let world = TinyWorld { scenes, samples_per_scene, sensor_files: true, image_size: size, ..Default::default() };
     world.write(dataroot, version)?;
     let nusc = NuScenes::open(dataroot, version)?;
     for s in &nusc.samples {
@@ -42,23 +30,13 @@ pub fn write_textured_world(
                 let n = (state & 0x3f) as i32 - 32;
                 let stripes = if ((x / 7) + (y / 11)) % 2 == 0 { 40 } else { 0 };
                 let v = |base: i32| (base + n + stripes).clamp(0, 255) as u8;
-                image::Rgb([
-                    v((x * 255 / c.width.max(1)) as i32),
-                    v((y * 255 / c.height.max(1)) as i32),
-                    v(((x + y) % 256) as i32),
-                ])
+                image::Rgb([v((x * 255 / c.width.max(1)) as i32), v((y * 255 / c.height.max(1)) as i32), v(((x + y) % 256) as i32)])
             });
-            let file = std::fs::File::create(&path).map_err(|e| crate::error::DataError::Io {
-                path: path.clone(),
-                source: e,
-            })?;
+            let file = std::fs::File::create(&path).map_err(|e| crate::error::DataError::Io { path: path.clone(), source: e })?;
             let mut w = std::io::BufWriter::new(file);
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut w, 90)
                 .encode_image(&img)
-                .map_err(|e| PipelineError::Output {
-                    path: path.clone(),
-                    message: e.to_string(),
-                })?;
+                .map_err(|e| PipelineError::Output { path: path.clone(), message: e.to_string() })?;
         }
     }
     Ok(())
@@ -136,11 +114,5 @@ pub fn time_loader(
     }
     let seconds = start.elapsed().as_secs_f64();
     let cpu_seconds = cpu0.and_then(|a| process_cpu_seconds().map(|b| b - a));
-    Ok(LoaderBench {
-        threads,
-        samples: done,
-        seconds,
-        views,
-        cpu_seconds,
-    })
+    Ok(LoaderBench { threads, samples: done, seconds, views, cpu_seconds })
 }

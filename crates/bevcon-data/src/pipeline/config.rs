@@ -166,20 +166,14 @@ pub struct NormalizeConfig {
 
 impl Default for NormalizeConfig {
     fn default() -> Self {
-        NormalizeConfig {
-            mean: [123.675, 116.28, 103.53],
-            std: [58.395, 57.12, 57.375],
-        }
+        NormalizeConfig { mean: [123.675, 116.28, 103.53], std: [58.395, 57.12, 57.375] }
     }
 }
 
 impl NormalizeConfig {
     /// The identity (mean 0, std 1): batch values stay on the 0..255 scale.
     pub fn identity() -> Self {
-        NormalizeConfig {
-            mean: [0.0; 3],
-            std: [1.0; 3],
-        }
+        NormalizeConfig { mean: [0.0; 3], std: [1.0; 3] }
     }
 }
 
@@ -197,10 +191,7 @@ pub struct Box2dConfig {
 
 impl Default for Box2dConfig {
     fn default() -> Self {
-        Box2dConfig {
-            min_depth: 0.1,
-            min_area: 4.0,
-        }
+        Box2dConfig { min_depth: 0.1, min_area: 4.0 }
     }
 }
 
@@ -239,31 +230,20 @@ pub struct LoaderConfig {
 
 impl Default for LoaderConfig {
     fn default() -> Self {
-        LoaderConfig {
-            batch_size: 1,
-            shuffle: true,
-            drop_last: false,
-            seed: 0,
-            threads: 2,
-            prefetch: 2,
-        }
+        LoaderConfig { batch_size: 1, shuffle: true, drop_last: false, seed: 0, threads: 2, prefetch: 2 }
     }
 }
 
 fn check_range(what: &str, r: [f64; 2]) -> PipelineResult<()> {
     if !(r[0].is_finite() && r[1].is_finite() && r[0] <= r[1]) {
-        return Err(PipelineError::Config(format!(
-            "{what} must be a finite [low, high] with low <= high, got {r:?}"
-        )));
+        return Err(PipelineError::Config(format!("{what} must be a finite [low, high] with low <= high, got {r:?}")));
     }
     Ok(())
 }
 
 fn check_prob(what: &str, p: f64) -> PipelineResult<()> {
     if !(0.0..=1.0).contains(&p) {
-        return Err(PipelineError::Config(format!(
-            "{what} must be a probability in [0, 1], got {p}"
-        )));
+        return Err(PipelineError::Config(format!("{what} must be a probability in [0, 1], got {p}")));
     }
     Ok(())
 }
@@ -271,29 +251,21 @@ fn check_prob(what: &str, p: f64) -> PipelineResult<()> {
 impl PipelineConfig {
     /// Parses a JSON config (unknown keys are errors) and validates it.
     pub fn from_json(text: &str) -> PipelineResult<PipelineConfig> {
-        let c: PipelineConfig =
-            serde_json::from_str(text).map_err(|e| PipelineError::Config(e.to_string()))?;
+        let c: PipelineConfig = serde_json::from_str(text).map_err(|e| PipelineError::Config(e.to_string()))?;
         c.validate()?;
         Ok(c)
     }
 
     /// The test-mode config (deterministic resize + crop only) with these sizes.
     pub fn test_mode(&self) -> PipelineConfig {
-        PipelineConfig {
-            train: false,
-            pair: false,
-            ..self.clone()
-        }
+        PipelineConfig { train: false, pair: false, ..self.clone() }
     }
 
     /// Checks ranges, probabilities and sizes.
     pub fn validate(&self) -> PipelineResult<()> {
         let i = &self.image;
         if i.final_size[0] == 0 || i.final_size[1] == 0 {
-            return Err(PipelineError::Config(format!(
-                "image.final_size must be positive, got {:?}",
-                i.final_size
-            )));
+            return Err(PipelineError::Config(format!("image.final_size must be positive, got {:?}", i.final_size)));
         }
         check_range("image.resize_range", i.resize_range)?;
         check_range("image.crop_y_range", i.crop_y_range)?;
@@ -305,26 +277,18 @@ impl PipelineConfig {
         check_range("image.photometric.contrast_range", p.contrast_range)?;
         check_range("image.photometric.saturation_range", p.saturation_range)?;
         if !(p.brightness_delta >= 0.0 && p.hue_delta >= 0.0) {
-            return Err(PipelineError::Config(
-                "photometric brightness_delta and hue_delta must be >= 0".into(),
-            ));
+            return Err(PipelineError::Config("photometric brightness_delta and hue_delta must be >= 0".into()));
         }
         let b = &self.bev;
         check_range("bev.rotate_deg", b.rotate_deg)?;
         check_range("bev.scale", b.scale)?;
         if b.scale[0] <= 0.0 {
-            return Err(PipelineError::Config(format!(
-                "bev.scale must be positive, got {:?}",
-                b.scale
-            )));
+            return Err(PipelineError::Config(format!("bev.scale must be positive, got {:?}", b.scale)));
         }
         check_prob("bev.flip_x_prob", b.flip_x_prob)?;
         check_prob("bev.flip_y_prob", b.flip_y_prob)?;
         if self.normalize.std.iter().any(|s| s.is_nan() || *s <= 0.0) {
-            return Err(PipelineError::Config(format!(
-                "normalize.std must be positive, got {:?}",
-                self.normalize.std
-            )));
+            return Err(PipelineError::Config(format!("normalize.std must be positive, got {:?}", self.normalize.std)));
         }
         Ok(())
     }
@@ -333,8 +297,7 @@ impl PipelineConfig {
 impl LoaderConfig {
     /// Parses a JSON loader config (unknown keys are errors) and validates it.
     pub fn from_json(text: &str) -> PipelineResult<LoaderConfig> {
-        let c: LoaderConfig =
-            serde_json::from_str(text).map_err(|e| PipelineError::Config(e.to_string()))?;
+        let c: LoaderConfig = serde_json::from_str(text).map_err(|e| PipelineError::Config(e.to_string()))?;
         c.validate()?;
         Ok(c)
     }

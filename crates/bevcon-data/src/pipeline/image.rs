@@ -25,11 +25,7 @@ pub struct RgbImage8 {
 impl RgbImage8 {
     /// A black image.
     pub fn new(width: u32, height: u32) -> Self {
-        RgbImage8 {
-            width,
-            height,
-            data: vec![0; width as usize * height as usize * 3],
-        }
+        RgbImage8 { width, height, data: vec![0; width as usize * height as usize * 3] }
     }
 
     /// The pixel at `(x, y)`.
@@ -46,11 +42,7 @@ impl RgbImage8 {
 
     /// From an `image` crate RGB image.
     pub fn from_image(img: image::RgbImage) -> Self {
-        RgbImage8 {
-            width: img.width(),
-            height: img.height(),
-            data: img.into_raw(),
-        }
+        RgbImage8 { width: img.width(), height: img.height(), data: img.into_raw() }
     }
 
     /// Into an `image` crate RGB image.
@@ -75,53 +67,28 @@ pub struct PackedImage {
 impl PackedImage {
     /// Packs an 8-bit RGB image.
     pub fn new(src: &RgbImage8) -> Self {
-        let data = src
-            .data
-            .chunks_exact(3)
-            .map(|p| p[0] as u64 | (p[1] as u64) << LANE | (p[2] as u64) << (2 * LANE))
-            .collect();
-        PackedImage {
-            width: src.width,
-            height: src.height,
-            data,
-        }
+        let data = src.data.chunks_exact(3).map(|p| p[0] as u64 | (p[1] as u64) << LANE | (p[2] as u64) << (2 * LANE)).collect();
+        PackedImage { width: src.width, height: src.height, data }
     }
 }
 
 /// Decodes JPEG bytes to RGB (zune-jpeg). The error is the decoder's message.
 pub fn decode_jpeg(bytes: &[u8]) -> Result<RgbImage8, String> {
-    let opts = DecoderOptions::default()
-        .jpeg_set_out_colorspace(ColorSpace::RGB)
-        .set_strict_mode(true);
+    let opts = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB).set_strict_mode(true);
     let mut d = JpegDecoder::new_with_options(ZCursor::new(bytes), opts);
     let data = d.decode().map_err(|e| e.to_string())?;
     let info = d.info().ok_or_else(|| "no image header".to_string())?;
     let (w, h) = (info.width as u32, info.height as u32);
     if data.len() != w as usize * h as usize * 3 {
-        return Err(format!(
-            "decoded {} bytes for a {w}x{h} RGB image",
-            data.len()
-        ));
+        return Err(format!("decoded {} bytes for a {w}x{h} RGB image", data.len()));
     }
-    Ok(RgbImage8 {
-        width: w,
-        height: h,
-        data,
-    })
+    Ok(RgbImage8 { width: w, height: h, data })
 }
 
 /// Reads and decodes a camera image. Errors name the file and the sample_data `token`
 /// ([`DataError::SensorFile`]); `expect` (width, height from the tables) is checked when given.
-pub fn read_camera_image(
-    path: &Path,
-    token: &str,
-    expect: Option<(u32, u32)>,
-) -> Result<RgbImage8, DataError> {
-    let err = |message: String| DataError::SensorFile {
-        path: path.to_path_buf(),
-        token: token.to_string(),
-        message,
-    };
+pub fn read_camera_image(path: &Path, token: &str, expect: Option<(u32, u32)>) -> Result<RgbImage8, DataError> {
+    let err = |message: String| DataError::SensorFile { path: path.to_path_buf(), token: token.to_string(), message };
     let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read image: {e}")))?;
     let img = decode_jpeg(&bytes).map_err(|e| err(format!("corrupt JPEG: {e}")))?;
     if let Some((w, h)) = expect {
@@ -149,13 +116,7 @@ const LANE_MASK: u64 = (1 << LANE) - 1;
 /// the image's extent `[0, w) x [0, h)`; weights at 1/64 pixel). `put(index, rgb)` gets the
 /// row-major pixel index and the 0..255 value.
 #[inline]
-fn warp_core(
-    src: &PackedImage,
-    inv: &DMat3,
-    out_w: usize,
-    out_h: usize,
-    mut put: impl FnMut(usize, [f32; 3]),
-) {
+fn warp_core(src: &PackedImage, inv: &DMat3, out_w: usize, out_h: usize, mut put: impl FnMut(usize, [f32; 3])) {
     let (sw, sh) = (src.width as usize, src.height as usize);
     if sw == 0 || sh == 0 {
         for i in 0..out_w * out_h {
@@ -243,10 +204,7 @@ pub fn warp_packed_normalized(
     let (w, h) = (out_size[0] as usize, out_size[1] as usize);
     let plane = w * h;
     if out.len() != 3 * plane {
-        return Err(DataError::Argument(format!(
-            "warp output has {} values, expected 3 x {h} x {w}",
-            out.len()
-        )));
+        return Err(DataError::Argument(format!("warp output has {} values, expected 3 x {h} x {w}", out.len())));
     }
     let inv = invert_pixel_matrix(aug)?;
     let scale: [f32; 3] = std::array::from_fn(|c| 1.0 / norm.std[c]);
@@ -279,17 +237,11 @@ pub fn warp_rgb8(src: &RgbImage8, aug: &DMat3, out_size: [u32; 2]) -> Result<Rgb
     let mut out = RgbImage8::new(out_size[0], out_size[1]);
     let data = &mut out.data;
     let src = &PackedImage::new(src);
-    warp_core(
-        src,
-        &inv,
-        out_size[0] as usize,
-        out_size[1] as usize,
-        |i, v| {
-            for c in 0..3 {
-                data[i * 3 + c] = v[c].round().clamp(0.0, 255.0) as u8;
-            }
-        },
-    );
+    warp_core(src, &inv, out_size[0] as usize, out_size[1] as usize, |i, v| {
+        for c in 0..3 {
+            data[i * 3 + c] = v[c].round().clamp(0.0, 255.0) as u8;
+        }
+    });
     Ok(out)
 }
 
@@ -298,9 +250,7 @@ pub fn invert_pixel_matrix(aug: &DMat3) -> Result<DMat3, DataError> {
     let affine = aug.x_axis.z == 0.0 && aug.y_axis.z == 0.0 && aug.z_axis.z == 1.0;
     let det = aug.determinant();
     if !affine || !det.is_finite() || det.abs() <= 1e-12 {
-        return Err(DataError::Argument(format!(
-            "image-augmentation matrix is not an invertible affine map: {aug:?}"
-        )));
+        return Err(DataError::Argument(format!("image-augmentation matrix is not an invertible affine map: {aug:?}")));
     }
     Ok(aug.inverse())
 }

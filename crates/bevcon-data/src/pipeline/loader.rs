@@ -69,55 +69,32 @@ pub struct Batch {
 /// Decodes the six camera images of a sample in parallel (in the current rayon pool). Images
 /// are `[H, W, 3]` u8 in [`CAMERAS`] order.
 pub fn load_sample_images(nusc: &NuScenes, index: usize) -> PipelineResult<Vec<RgbImage8>> {
-    let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex {
-        index,
-        len: nusc.samples.len(),
-    })?;
+    let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex { index, len: nusc.samples.len() })?;
     if s.cameras.len() != CAMERAS.len() {
-        let missing = (0..CAMERAS.len())
-            .find(|&c| s.camera(c).is_none())
-            .unwrap_or(0);
-        return Err(PipelineError::MissingCamera {
-            sample: s.token.to_string(),
-            camera: CAMERAS[missing],
-        });
+        let missing = (0..CAMERAS.len()).find(|&c| s.camera(c).is_none()).unwrap_or(0);
+        return Err(PipelineError::MissingCamera { sample: s.token.to_string(), camera: CAMERAS[missing] });
     }
     s.cameras
         .par_iter()
         .map(|c| {
-            read_camera_image(
-                &nusc.path(&c.frame.filename),
-                &c.frame.token.to_string(),
-                Some((c.width, c.height)),
-            )
-            .map_err(PipelineError::from)
+            read_camera_image(&nusc.path(&c.frame.filename), &c.frame.token.to_string(), Some((c.width, c.height)))
+                .map_err(PipelineError::from)
         })
         .collect()
 }
 
 /// Warps a view's six (packed) images into `out`, shape `[N_cam, 3, H, W]` (in parallel over
 /// cameras).
-pub fn render_view(
-    view: &ViewPlan,
-    images: &[PackedImage],
-    norm: &NormalizeConfig,
-    out: &mut [f32],
-) -> PipelineResult<()> {
+pub fn render_view(view: &ViewPlan, images: &[PackedImage], norm: &NormalizeConfig, out: &mut [f32]) -> PipelineResult<()> {
     let n = view.rig.cameras.len();
     if images.len() != n || n == 0 || out.len() % n != 0 {
-        return Err(PipelineError::Config(format!(
-            "render_view: {} images for {n} cameras, output of {}",
-            images.len(),
-            out.len()
-        )));
+        return Err(PipelineError::Config(format!("render_view: {} images for {n} cameras, output of {}", images.len(), out.len())));
     }
     let per = out.len() / n;
     out.par_chunks_mut(per)
         .zip(view.rig.cameras.par_iter().zip(view.colors.par_iter()))
         .zip(images.par_iter())
-        .try_for_each(|((o, (cam, color)), img)| {
-            warp_packed_normalized(img, &cam.img_aug, cam.image_size, color, norm, o)
-        })
+        .try_for_each(|((o, (cam, color)), img)| warp_packed_normalized(img, &cam.img_aug, cam.image_size, color, norm, o))
         .map_err(PipelineError::from)
 }
 
@@ -148,11 +125,7 @@ pub fn build_batch_into(
     let plans: Vec<(SamplePlan, Vec<PackedImage>)> = samples
         .par_iter()
         .map(|&i| {
-            let key = AugKey {
-                seed,
-                epoch: epoch as u64,
-                sample: i as u64,
-            };
+            let key = AugKey { seed, epoch: epoch as u64, sample: i as u64 };
             let plan = plan_sample(nusc, i, cfg, key)?;
             let images = load_sample_images(nusc, i)?;
             Ok((plan, images.par_iter().map(PackedImage::new).collect()))
@@ -170,31 +143,15 @@ pub fn build_batch_into(
         }
         data.par_chunks_mut(per_sample.max(1))
             .zip(plans.par_iter())
-            .try_for_each(|(out, (plan, images))| {
-                render_view(&plan.views[v], images, &cfg.normalize, out)
-            })?;
+            .try_for_each(|(out, (plan, images))| render_view(&plan.views[v], images, &cfg.normalize, out))?;
         views.push(BatchView {
-            images: ImageBatch {
-                data,
-                shape: [b, ncam, 3, h as usize, w as usize],
-            },
+            images: ImageBatch { data, shape: [b, ncam, 3, h as usize, w as usize] },
             rigs: plans.iter().map(|(p, _)| p.views[v].rig.clone()).collect(),
-            boxes: plans
-                .iter()
-                .map(|(p, _)| p.views[v].boxes.clone())
-                .collect(),
-            boxes_2d: plans
-                .iter()
-                .map(|(p, _)| p.views[v].boxes_2d.clone())
-                .collect(),
+            boxes: plans.iter().map(|(p, _)| p.views[v].boxes.clone()).collect(),
+            boxes_2d: plans.iter().map(|(p, _)| p.views[v].boxes_2d.clone()).collect(),
         });
     }
-    Ok(Batch {
-        epoch,
-        step,
-        samples: plans.into_iter().map(|(p, _)| p.meta).collect(),
-        views,
-    })
+    Ok(Batch { epoch, step, samples: plans.into_iter().map(|(p, _)| p.meta).collect(), views })
 }
 
 struct Inner {
@@ -211,11 +168,7 @@ impl Inner {
     fn order(&self, epoch: usize) -> Vec<usize> {
         let mut order = self.samples.clone();
         if self.cfg.shuffle {
-            let key = AugKey {
-                seed: self.cfg.seed,
-                epoch: epoch as u64,
-                sample: u64::MAX,
-            };
+            let key = AugKey { seed: self.cfg.seed, epoch: epoch as u64, sample: u64::MAX };
             order.shuffle(&mut key.rng(Stream::Shuffle));
         }
         order
@@ -223,11 +176,7 @@ impl Inner {
 
     fn steps(&self) -> usize {
         let (n, b) = (self.samples.len(), self.cfg.batch_size);
-        if self.cfg.drop_last {
-            n / b
-        } else {
-            n.div_ceil(b)
-        }
+        if self.cfg.drop_last { n / b } else { n.div_ceil(b) }
     }
 
     fn batch(&self, order: &[usize], epoch: usize, step: usize) -> PipelineResult<Batch> {
@@ -235,30 +184,13 @@ impl Inner {
         let lo = step * b;
         let hi = (lo + b).min(order.len());
         if step >= self.steps() || lo >= hi {
-            return Err(PipelineError::Config(format!(
-                "step {step} is past the epoch's {} steps",
-                self.steps()
-            )));
+            return Err(PipelineError::Config(format!("step {step} is past the epoch's {} steps", self.steps())));
         }
         let alloc = |n: usize| -> Vec<f32> {
-            let reused = self.spare.lock().ok().and_then(|mut s| {
-                s.iter()
-                    .position(|v| v.len() == n)
-                    .map(|i| s.swap_remove(i))
-            });
+            let reused = self.spare.lock().ok().and_then(|mut s| s.iter().position(|v| v.len() == n).map(|i| s.swap_remove(i)));
             reused.unwrap_or_else(|| vec![0f32; n])
         };
-        self.pool.install(|| {
-            build_batch_into(
-                &self.nusc,
-                &self.pipeline,
-                &order[lo..hi],
-                self.cfg.seed,
-                epoch,
-                step,
-                &alloc,
-            )
-        })
+        self.pool.install(|| build_batch_into(&self.nusc, &self.pipeline, &order[lo..hi], self.cfg.seed, epoch, step, &alloc))
     }
 }
 
@@ -271,37 +203,18 @@ pub struct Loader {
 impl Loader {
     /// A loader over `samples` (indices into `nusc.samples`, e.g. from `split_samples`).
     /// Validates both configs and that every index exists.
-    pub fn new(
-        nusc: Arc<NuScenes>,
-        samples: Vec<usize>,
-        pipeline: PipelineConfig,
-        cfg: LoaderConfig,
-    ) -> PipelineResult<Loader> {
+    pub fn new(nusc: Arc<NuScenes>, samples: Vec<usize>, pipeline: PipelineConfig, cfg: LoaderConfig) -> PipelineResult<Loader> {
         pipeline.validate()?;
         cfg.validate()?;
         if let Some(&bad) = samples.iter().find(|&&i| i >= nusc.samples.len()) {
-            return Err(PipelineError::SampleIndex {
-                index: bad,
-                len: nusc.samples.len(),
-            });
+            return Err(PipelineError::SampleIndex { index: bad, len: nusc.samples.len() });
         }
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(cfg.threads)
             .thread_name(|i| format!("bevcon-loader-{i}"))
             .build()
-            .map_err(|e| {
-                PipelineError::Worker(format!("cannot start {} threads: {e}", cfg.threads))
-            })?;
-        Ok(Loader {
-            inner: Arc::new(Inner {
-                nusc,
-                samples,
-                pipeline,
-                cfg,
-                pool,
-                spare: Mutex::new(Vec::new()),
-            }),
-        })
+            .map_err(|e| PipelineError::Worker(format!("cannot start {} threads: {e}", cfg.threads)))?;
+        Ok(Loader { inner: Arc::new(Inner { nusc, samples, pipeline, cfg, pool, spare: Mutex::new(Vec::new()) }) })
     }
 
     /// Hands a consumed batch's image buffers back for reuse (saves allocating and
@@ -343,29 +256,19 @@ impl Loader {
     pub fn iter_from(&self, epoch: usize, step: usize) -> BatchIter {
         let inner = Arc::clone(&self.inner);
         let (tx, rx) = sync_channel(inner.cfg.prefetch.max(1) - 1);
-        let handle = std::thread::Builder::new()
-            .name("bevcon-prefetch".into())
-            .spawn(move || {
-                let order = inner.order(epoch);
-                for s in step..inner.steps() {
-                    let b = inner.batch(&order, epoch, s);
-                    let stop = b.is_err();
-                    if tx.send(b).is_err() || stop {
-                        break;
-                    }
+        let handle = std::thread::Builder::new().name("bevcon-prefetch".into()).spawn(move || {
+            let order = inner.order(epoch);
+            for s in step..inner.steps() {
+                let b = inner.batch(&order, epoch, s);
+                let stop = b.is_err();
+                if tx.send(b).is_err() || stop {
+                    break;
                 }
-            });
+            }
+        });
         match handle {
-            Ok(h) => BatchIter {
-                rx: Some(rx),
-                handle: Some(h),
-                spawn_error: None,
-            },
-            Err(e) => BatchIter {
-                rx: None,
-                handle: None,
-                spawn_error: Some(e.to_string()),
-            },
+            Ok(h) => BatchIter { rx: Some(rx), handle: Some(h), spawn_error: None },
+            Err(e) => BatchIter { rx: None, handle: None, spawn_error: Some(e.to_string()) },
         }
     }
 }
@@ -382,9 +285,7 @@ impl Iterator for BatchIter {
     type Item = PipelineResult<Batch>;
     fn next(&mut self) -> Option<Self::Item> {
         if let Some(e) = self.spawn_error.take() {
-            return Some(Err(PipelineError::Worker(format!(
-                "cannot start the prefetch thread: {e}"
-            ))));
+            return Some(Err(PipelineError::Worker(format!("cannot start the prefetch thread: {e}"))));
         }
         match self.rx.as_ref()?.recv() {
             Ok(b) => Some(b),
@@ -394,9 +295,7 @@ impl Iterator for BatchIter {
                 let h = self.handle.take()?;
                 match h.join() {
                     Ok(()) => None,
-                    Err(_) => Some(Err(PipelineError::Worker(
-                        "the prefetch thread panicked".into(),
-                    ))),
+                    Err(_) => Some(Err(PipelineError::Worker("the prefetch thread panicked".into()))),
                 }
             }
         }

@@ -28,16 +28,10 @@ pub mod render;
 pub mod rig;
 
 pub use augment::{AugKey, BevAug, ImageAugParams, Stream};
-pub use config::{
-    BevAugConfig, Box2dConfig, GtConfig, ImageAugConfig, LoaderConfig, NormalizeConfig,
-    PhotometricConfig, PipelineConfig,
-};
+pub use config::{BevAugConfig, Box2dConfig, GtConfig, ImageAugConfig, LoaderConfig, NormalizeConfig, PhotometricConfig, PipelineConfig};
 pub use error::{PipelineError, PipelineResult};
 pub use image::{PackedImage, RgbImage8};
 pub use loader::{Batch, BatchIter, BatchView, ImageBatch, Loader};
-pub use pair::{
-    box_2d, boxes_2d, plan_sample, select_gt_boxes, Box2dTarget, GtBox, SampleMeta, SamplePlan,
-    ViewPlan,
-};
+pub use pair::{box_2d, boxes_2d, plan_sample, select_gt_boxes, Box2dTarget, GtBox, SampleMeta, SamplePlan, ViewPlan};
 pub use photometric::ColorAffine;
 pub use rig::{CameraCalib, CameraRig};

@@ -104,18 +104,8 @@ pub struct SamplePlan {
 /// projected corners with depth > `cfg.min_depth`, clipped to `[0, W] x [0, H]`; `None` when no
 /// corner is in front, the rectangle misses the image, or its clipped area is under
 /// `cfg.min_area`.
-pub fn box_2d(
-    corners: &[DVec3; 8],
-    bev_to_image: &DMat4,
-    size: [u32; 2],
-    cfg: &Box2dConfig,
-) -> Option<[f64; 4]> {
-    let mut r = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
+pub fn box_2d(corners: &[DVec3; 8], bev_to_image: &DMat4, size: [u32; 2], cfg: &Box2dConfig) -> Option<[f64; 4]> {
+    let mut r = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     let mut any = false;
     for c in corners {
         let q = *bev_to_image * DVec4::new(c.x, c.y, c.z, 1.0);
@@ -129,12 +119,7 @@ pub fn box_2d(
         return None;
     }
     let (w, h) = (size[0] as f64, size[1] as f64);
-    let c = [
-        r[0].clamp(0.0, w),
-        r[1].clamp(0.0, h),
-        r[2].clamp(0.0, w),
-        r[3].clamp(0.0, h),
-    ];
+    let c = [r[0].clamp(0.0, w), r[1].clamp(0.0, h), r[2].clamp(0.0, w), r[3].clamp(0.0, h)];
     let area = (c[2] - c[0]).max(0.0) * (c[3] - c[1]).max(0.0);
     (area >= cfg.min_area).then_some(c)
 }
@@ -149,10 +134,7 @@ pub fn boxes_2d(rig: &CameraRig, boxes: &[BevBox], cfg: &Box2dConfig) -> Vec<Vec
             corners
                 .iter()
                 .enumerate()
-                .filter_map(|(i, c)| {
-                    box_2d(c, &cam.bev_to_image, cam.image_size, cfg)
-                        .map(|rect| Box2dTarget { object: i, rect })
-                })
+                .filter_map(|(i, c)| box_2d(c, &cam.bev_to_image, cam.image_size, cfg).map(|rect| Box2dTarget { object: i, rect }))
                 .collect()
         })
         .collect()
@@ -160,10 +142,7 @@ pub fn boxes_2d(rig: &CameraRig, boxes: &[BevBox], cfg: &Box2dConfig) -> Vec<Vec
 
 /// The metadata of sample `index`.
 pub fn sample_meta(nusc: &NuScenes, index: usize) -> PipelineResult<SampleMeta> {
-    let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex {
-        index,
-        len: nusc.samples.len(),
-    })?;
+    let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex { index, len: nusc.samples.len() })?;
     let scene = &nusc.scenes[s.scene];
     let prev_sample = s.prev.and_then(|t| nusc.sample_index(t));
     let prev = prev_sample.map(|i| &nusc.samples[i]);
@@ -186,11 +165,7 @@ pub fn sample_meta(nusc: &NuScenes, index: usize) -> PipelineResult<SampleMeta> 
 
 /// The ground-truth boxes (detection classes only, table order) of sample `index` in its
 /// un-augmented BEV frame, selected by `cfg` (see [`GtConfig`]).
-pub fn select_gt_boxes(
-    nusc: &NuScenes,
-    index: usize,
-    cfg: &GtConfig,
-) -> PipelineResult<Vec<GtBox>> {
+pub fn select_gt_boxes(nusc: &NuScenes, index: usize, cfg: &GtConfig) -> PipelineResult<Vec<GtBox>> {
     Ok(gt_boxes(nusc, index)?
         .into_iter()
         .filter(|b| !cfg.drop_empty || b.num_lidar_pts + b.num_radar_pts > 0)
@@ -200,20 +175,16 @@ pub fn select_gt_boxes(
 /// Every ground-truth box of a detection class (table order) of sample `index` in its
 /// un-augmented BEV frame, empty ones included.
 pub fn gt_boxes(nusc: &NuScenes, index: usize) -> PipelineResult<Vec<GtBox>> {
-    let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex {
-        index,
-        len: nusc.samples.len(),
-    })?;
+    let s = nusc.samples.get(index).ok_or(PipelineError::SampleIndex { index, len: nusc.samples.len() })?;
     Ok(s.annotations
         .iter()
         .filter_map(|&ai| {
             let a = &nusc.annotations[ai];
             let class = a.detection?;
-            let attribute = a.attributes.first().and_then(|&t| {
-                ATTRIBUTE_NAMES
-                    .iter()
-                    .position(|n| *n == nusc.attributes[t].name)
-            });
+            let attribute = a
+                .attributes
+                .first()
+                .and_then(|&t| ATTRIBUTE_NAMES.iter().position(|n| *n == nusc.attributes[t].name));
             Some(GtBox {
                 annotation: ai,
                 token: a.token,
@@ -233,20 +204,12 @@ pub fn gt_boxes(nusc: &NuScenes, index: usize) -> PipelineResult<Vec<GtBox>> {
 /// one per view) and each view's and camera's image augmentation from the streams of `key`,
 /// builds the rigs, moves the boxes into each view's BEV frame and computes their 2D boxes.
 /// Errors when a camera key frame is missing.
-pub fn plan_sample(
-    nusc: &NuScenes,
-    index: usize,
-    cfg: &PipelineConfig,
-    key: AugKey,
-) -> PipelineResult<SamplePlan> {
+pub fn plan_sample(nusc: &NuScenes, index: usize, cfg: &PipelineConfig, key: AugKey) -> PipelineResult<SamplePlan> {
     let meta = sample_meta(nusc, index)?;
     let s = &nusc.samples[index];
     for (c, name) in CAMERAS.iter().enumerate() {
         if s.camera(c).is_none() {
-            return Err(PipelineError::MissingCamera {
-                sample: s.token.to_string(),
-                camera: name,
-            });
+            return Err(PipelineError::MissingCamera { sample: s.token.to_string(), camera: name });
         }
     }
     let base = select_gt_boxes(nusc, index, &cfg.gt)?;
@@ -255,40 +218,20 @@ pub fn plan_sample(
     let mut views = Vec::with_capacity(n_views);
     for v in 0..n_views {
         let bev_stream = if cfg.bev.shared { 0 } else { v };
-        let bev_aug: BevAug =
-            draw_bev_aug(&cfg.bev, cfg.train, &mut key.rng(Stream::Bev(bev_stream)));
+        let bev_aug: BevAug = draw_bev_aug(&cfg.bev, cfg.train, &mut key.rng(Stream::Bev(bev_stream)));
         let mut cameras = Vec::with_capacity(CAMERAS.len());
         let mut colors = Vec::with_capacity(CAMERAS.len());
         for cam in &s.cameras {
             let mut rng = key.rng(Stream::Image(v, cam.camera));
             let params = draw_image_aug(&cfg.image, [cam.width, cam.height], cfg.train, &mut rng);
-            colors.push(draw_photometric(
-                &cfg.image.photometric,
-                cfg.train,
-                &mut rng,
-            ));
+            colors.push(draw_photometric(&cfg.image.photometric, cfg.train, &mut rng));
             cameras.push(CameraCalib::new(cam, &bev_to_global, &bev_aug, params));
         }
-        let rig = CameraRig {
-            cameras,
-            bev_aug,
-            bev_aug_matrix: bev_aug.matrix(),
-        };
-        let boxes: Vec<GtBox> = base
-            .iter()
-            .map(|b| GtBox {
-                bev: bev_aug.apply_box(&b.bev),
-                ..b.clone()
-            })
-            .collect();
+        let rig = CameraRig { cameras, bev_aug, bev_aug_matrix: bev_aug.matrix() };
+        let boxes: Vec<GtBox> = base.iter().map(|b| GtBox { bev: bev_aug.apply_box(&b.bev), ..b.clone() }).collect();
         let bev: Vec<BevBox> = boxes.iter().map(|b| b.bev).collect();
         let boxes_2d = boxes_2d(&rig, &bev, &cfg.boxes_2d);
-        views.push(ViewPlan {
-            rig,
-            colors,
-            boxes,
-            boxes_2d,
-        });
+        views.push(ViewPlan { rig, colors, boxes, boxes_2d });
     }
     Ok(SamplePlan { meta, views })
 }

@@ -25,10 +25,8 @@ const LUMA: [f32; 3] = [0.299, 0.587, 0.114];
 
 impl ColorAffine {
     /// The identity.
-    pub const IDENTITY: ColorAffine = ColorAffine {
-        m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-        b: [0.0; 3],
-    };
+    pub const IDENTITY: ColorAffine =
+        ColorAffine { m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], b: [0.0; 3] };
 
     /// `self` after `inner`: `self(inner(x))`.
     pub fn then_after(&self, inner: &ColorAffine) -> ColorAffine {
@@ -45,18 +43,12 @@ impl ColorAffine {
 
     /// Adds `delta` to every channel.
     pub fn brightness(delta: f32) -> ColorAffine {
-        ColorAffine {
-            b: [delta; 3],
-            ..Self::IDENTITY
-        }
+        ColorAffine { b: [delta; 3], ..Self::IDENTITY }
     }
 
     /// Multiplies every channel by `alpha` (mmdet's contrast).
     pub fn contrast(alpha: f32) -> ColorAffine {
-        ColorAffine {
-            m: [[alpha, 0.0, 0.0], [0.0, alpha, 0.0], [0.0, 0.0, alpha]],
-            b: [0.0; 3],
-        }
+        ColorAffine { m: [[alpha, 0.0, 0.0], [0.0, alpha, 0.0], [0.0, 0.0, alpha]], b: [0.0; 3] }
     }
 
     /// Blends with the luma: `L + alpha (rgb - L)`.
@@ -80,10 +72,7 @@ impl ColorAffine {
         let a = c + t / 3.0;
         let p = t / 3.0 - s * k;
         let q = t / 3.0 + s * k;
-        ColorAffine {
-            m: [[a, p, q], [q, a, p], [p, q, a]],
-            b: [0.0; 3],
-        }
+        ColorAffine { m: [[a, p, q], [q, a, p], [p, q, a]], b: [0.0; 3] }
     }
 
     /// Permutes channels: output channel `i` = input channel `perm[i]`.
@@ -99,8 +88,7 @@ impl ColorAffine {
     #[inline]
     pub fn apply(&self, rgb: [f32; 3]) -> [f32; 3] {
         std::array::from_fn(|i| {
-            (self.m[i][0] * rgb[0] + self.m[i][1] * rgb[1] + self.m[i][2] * rgb[2] + self.b[i])
-                .clamp(0.0, 255.0)
+            (self.m[i][0] * rgb[0] + self.m[i][1] * rgb[1] + self.m[i][2] * rgb[2] + self.b[i]).clamp(0.0, 255.0)
         })
     }
 

@@ -36,12 +36,7 @@ pub struct CameraCalib {
 
 impl CameraCalib {
     /// Builds the calibration of `frame` under `bev_aug` and the image augmentation `params`.
-    pub fn new(
-        frame: &CameraFrame,
-        bev_to_global: &Pose,
-        bev_aug: &BevAug,
-        params: ImageAugParams,
-    ) -> Self {
+    pub fn new(frame: &CameraFrame, bev_to_global: &Pose, bev_aug: &BevAug, params: ImageAugParams) -> Self {
         let raw = frame.camera_to_bev(bev_to_global);
         let camera_to_bev = bev_aug.matrix() * raw.matrix();
         let img_aug = params.matrix();
@@ -63,10 +58,7 @@ impl CameraCalib {
 
     /// BEVDet's `post_rot`: the 2x2 linear part of `img_aug`.
     pub fn post_rot(&self) -> DMat2 {
-        DMat2::from_cols(
-            self.img_aug.x_axis.truncate(),
-            self.img_aug.y_axis.truncate(),
-        )
+        DMat2::from_cols(self.img_aug.x_axis.truncate(), self.img_aug.y_axis.truncate())
     }
 
     /// BEVDet's `post_tran`: the translation of `img_aug` (augmented = post_rot * original +

@@ -31,10 +31,7 @@ pub fn rel_diff(a: &Tensor, b: &Tensor) -> R<f64> {
     }
     let (va, vb) = (vals(a)?, vals(b)?);
     let scale = vb.iter().fold(1.0f64, |m, v| m.max(v.abs()));
-    let d = va
-        .iter()
-        .zip(&vb)
-        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+    let d = va.iter().zip(&vb).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
     Ok(d / scale)
 }
 
@@ -47,35 +44,20 @@ pub fn assert_close(a: &Tensor, b: &Tensor, tol: f64, what: &str) -> R<()> {
 
 /// Central finite-difference check of the gradients of scalar `f(inputs)` (f64 inputs).
 /// Checks `samples` random entries of every input (all entries when fewer).
-pub fn fd_check(
-    f: &dyn Fn(&[Tensor]) -> R<Tensor>,
-    inputs: &[Tensor],
-    samples: usize,
-    tol: f64,
-    seed: u64,
-) -> R<()> {
-    let vars: Vec<Var> = inputs
-        .iter()
-        .map(Var::from_tensor)
-        .collect::<Result<_, _>>()?;
+pub fn fd_check(f: &dyn Fn(&[Tensor]) -> R<Tensor>, inputs: &[Tensor], samples: usize, tol: f64, seed: u64) -> R<()> {
+    let vars: Vec<Var> = inputs.iter().map(Var::from_tensor).collect::<Result<_, _>>()?;
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let loss = f(&ts)?;
     let grads = loss.backward()?;
     let mut r = rng(seed);
     let h = 1e-5;
     for (i, v) in vars.iter().enumerate() {
-        let g = grads
-            .get(v.as_tensor())
-            .ok_or(format!("input {i}: no gradient"))?;
+        let g = grads.get(v.as_tensor()).ok_or(format!("input {i}: no gradient"))?;
         assert_eq!(g.dims(), inputs[i].dims(), "input {i}: gradient shape");
         let gv = vals(g)?;
         let base = vals(&inputs[i])?;
         let n = base.len();
-        let idx: Vec<usize> = if n <= samples {
-            (0..n).collect()
-        } else {
-            (0..samples).map(|_| r.random_range(0..n)).collect()
-        };
+        let idx: Vec<usize> = if n <= samples { (0..n).collect() } else { (0..samples).map(|_| r.random_range(0..n)).collect() };
         for k in idx {
             let eval = |delta: f64| -> R<f64> {
                 let mut p = base.clone();
@@ -88,10 +70,7 @@ pub fn fd_check(
             let num = (eval(h)? - eval(-h)?) / (2.0 * h);
             let ana = gv[k];
             let err = (num - ana).abs() / num.abs().max(ana.abs()).max(1.0);
-            assert!(
-                err <= tol,
-                "input {i} entry {k}: analytic {ana} vs numeric {num} (rel err {err:e})"
-            );
+            assert!(err <= tol, "input {i} entry {k}: analytic {ana} vs numeric {num} (rel err {err:e})");
         }
     }
     Ok(())

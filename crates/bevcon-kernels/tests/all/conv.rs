@@ -6,19 +6,7 @@ use candle_core::{DType, Tensor, Var};
 use crate::common::*;
 
 /// (N, C, H, W, O, kh, kw, stride, padding, dilation, groups)
-type Case = (
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-    usize,
-);
+type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, usize, usize);
 
 /// Shapes the ResNets use plus odd ones: 1x1, 3x3, 7x7 stem, stride 1/2, dilation, groups,
 /// non-square kernels, H/W of different parity, a single image (GEMM-parallel path), padding
@@ -53,9 +41,7 @@ fn conv2d_gradients_match_finite_differences_f64() -> R<()> {
     for (i, c) in CASES.iter().enumerate() {
         let (x, w, b) = inputs(c, DType::F64, i as u64)?;
         let (s, p, d, g) = (c.7, c.8, c.9, c.10);
-        let f = move |t: &[Tensor]| -> R<Tensor> {
-            weighted_sum(&conv2d(&t[0], &t[1], Some(&t[2]), s, p, d, g)?, 99)
-        };
+        let f = move |t: &[Tensor]| -> R<Tensor> { weighted_sum(&conv2d(&t[0], &t[1], Some(&t[2]), s, p, d, g)?, 99) };
         fd_check(&f, &[x, w, b], 25, 1e-7, i as u64).map_err(|e| format!("case {c:?}: {e}"))?;
     }
     Ok(())
@@ -101,11 +87,7 @@ fn conv2d_composed_path_agrees_with_custom_op() -> R<()> {
     for (i, c) in CASES.iter().enumerate() {
         let (x, w, b) = inputs(c, DType::F32, 20 + i as u64)?;
         let (s, p, d, g) = (c.7, c.8, c.9, c.10);
-        let vars = [
-            Var::from_tensor(&x)?,
-            Var::from_tensor(&w)?,
-            Var::from_tensor(&b)?,
-        ];
+        let vars = [Var::from_tensor(&x)?, Var::from_tensor(&w)?, Var::from_tensor(&b)?];
         let t: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let ours = conv2d(&t[0], &t[1], Some(&t[2]), s, p, d, g)?;
         let comp = conv2d_composed(&t[0], &t[1], Some(&t[2]), s, p, d, g)?;
@@ -128,14 +110,10 @@ fn conv2d_stride2_backward_works_where_candle_stock_fails_for_mixed_parity() -> 
     let (x, w, _) = inputs(&(2, 3, 9, 8, 4, 3, 3, 2, 1, 1, 1), DType::F64, 5)?;
     let xv = Var::from_tensor(&x)?;
     let stock = xv.as_tensor().conv2d(&w, 1, 2, 1, 1)?;
-    assert!(
-        weighted_sum(&stock, 1)?.backward().is_err(),
-        "candle's stock backward now works here: this test's premise changed"
-    );
+    assert!(weighted_sum(&stock, 1)?.backward().is_err(), "candle's stock backward now works here: this test's premise changed");
     let ours = conv2d(xv.as_tensor(), &w, None, 2, 1, 1, 1)?;
     assert_close(&ours, &stock, 1e-12, "forward")?;
-    let f =
-        |t: &[Tensor]| -> R<Tensor> { weighted_sum(&conv2d(&t[0], &t[1], None, 2, 1, 1, 1)?, 1) };
+    let f = |t: &[Tensor]| -> R<Tensor> { weighted_sum(&conv2d(&t[0], &t[1], None, 2, 1, 1, 1)?, 1) };
     fd_check(&f, &[x, w], 40, 1e-7, 5)
 }
 
@@ -165,12 +143,7 @@ fn conv2d_weight_gradient_is_right_when_input_needs_no_gradient() -> R<()> {
     assert!(g.get(&x).is_none(), "a plain input gets no gradient");
     let stock = x.conv2d(wv.as_tensor(), 1, 2, 1, 1)?;
     let gs = weighted_sum(&stock, 2)?.backward()?;
-    assert_close(
-        g.get(wv.as_tensor()).ok_or("no grad")?,
-        gs.get(wv.as_tensor()).ok_or("no grad")?,
-        1e-12,
-        "grad weight",
-    )
+    assert_close(g.get(wv.as_tensor()).ok_or("no grad")?, gs.get(wv.as_tensor()).ok_or("no grad")?, 1e-12, "grad weight")
 }
 
 #[test]
@@ -178,42 +151,15 @@ fn conv2d_rejects_bad_shapes_and_parameters() -> R<()> {
     let (x, w, _) = inputs(&(2, 4, 8, 8, 4, 3, 3, 1, 1, 1, 1), DType::F32, 1)?;
     let is_shape = |e: KernelError| matches!(e, KernelError::Shape { .. });
     let is_param = |e: KernelError| matches!(e, KernelError::Param { .. });
-    assert!(is_shape(
-        conv2d(&x.flatten_from(2)?, &w, None, 1, 1, 1, 1)
-            .err()
-            .ok_or("rank 3 accepted")?
-    ));
-    assert!(is_shape(
-        conv2d(&x.narrow(1, 0, 3)?, &w, None, 1, 1, 1, 1)
-            .err()
-            .ok_or("channel mismatch accepted")?
-    ));
-    assert!(is_param(
-        conv2d(&x, &w, None, 0, 1, 1, 1)
-            .err()
-            .ok_or("stride 0 accepted")?
-    ));
-    assert!(is_param(
-        conv2d(&x, &w.narrow(1, 0, 2)?.narrow(0, 0, 3)?, None, 1, 1, 1, 2)
-            .err()
-            .ok_or("groups not dividing Cout accepted")?
-    ));
-    assert!(is_shape(
-        conv2d(&x.narrow(2, 0, 2)?, &w, None, 1, 0, 1, 1)
-            .err()
-            .ok_or("input smaller than kernel accepted")?
-    ));
+    assert!(is_shape(conv2d(&x.flatten_from(2)?, &w, None, 1, 1, 1, 1).err().ok_or("rank 3 accepted")?));
+    assert!(is_shape(conv2d(&x.narrow(1, 0, 3)?, &w, None, 1, 1, 1, 1).err().ok_or("channel mismatch accepted")?));
+    assert!(is_param(conv2d(&x, &w, None, 0, 1, 1, 1).err().ok_or("stride 0 accepted")?));
+    assert!(is_param(conv2d(&x, &w.narrow(1, 0, 2)?.narrow(0, 0, 3)?, None, 1, 1, 1, 2).err().ok_or("groups not dividing Cout accepted")?));
+    assert!(is_shape(conv2d(&x.narrow(2, 0, 2)?, &w, None, 1, 0, 1, 1).err().ok_or("input smaller than kernel accepted")?));
     let b = Tensor::zeros(5, DType::F32, x.device())?;
-    assert!(is_shape(
-        conv2d(&x, &w, Some(&b), 1, 1, 1, 1)
-            .err()
-            .ok_or("bad bias accepted")?
-    ));
+    assert!(is_shape(conv2d(&x, &w, Some(&b), 1, 1, 1, 1).err().ok_or("bad bias accepted")?));
     let w64 = w.to_dtype(DType::F64)?;
-    assert!(matches!(
-        conv2d(&x, &w64, None, 1, 1, 1, 1),
-        Err(KernelError::DType { .. })
-    ));
+    assert!(matches!(conv2d(&x, &w64, None, 1, 1, 1, 1), Err(KernelError::DType { .. })));
     Ok(())
 }
 
@@ -229,12 +175,7 @@ fn conv2d_multi_tile_images_agree_with_candle() -> R<()> {
     let go = weighted_sum(&ours, 4)?.backward()?;
     let gs = weighted_sum(&stock, 4)?.backward()?;
     for v in [&xv, &wv] {
-        assert_close(
-            go.get(v.as_tensor()).ok_or("no grad")?,
-            gs.get(v.as_tensor()).ok_or("no grad")?,
-            1e-4,
-            "grad",
-        )?;
+        assert_close(go.get(v.as_tensor()).ok_or("no grad")?, gs.get(v.as_tensor()).ok_or("no grad")?, 1e-4, "grad")?;
     }
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! Integration tests of bevcon-kernels (one binary: conv, norms, activations).
 
-mod act;
 mod common;
 mod conv;
 mod norm;
+mod act;
 mod optim;

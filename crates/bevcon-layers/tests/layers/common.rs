@@ -6,10 +6,7 @@ use std::path::PathBuf;
 use candle_core::{DType, Device, Tensor, Var};
 
 pub fn fixture_path(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests")
-        .join("fixtures")
-        .join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests").join("fixtures").join(name)
 }
 
 pub struct Fx(pub HashMap<String, Tensor>);
@@ -19,10 +16,7 @@ impl Fx {
         Fx(candle_core::safetensors::load(fixture_path(name), &Device::Cpu).unwrap())
     }
     pub fn t(&self, k: &str) -> Tensor {
-        self.0
-            .get(k)
-            .unwrap_or_else(|| panic!("fixture key {k} missing"))
-            .clone()
+        self.0.get(k).unwrap_or_else(|| panic!("fixture key {k} missing")).clone()
     }
     pub fn f64(&self, k: &str) -> Tensor {
         self.t(k).to_dtype(DType::F64).unwrap()
@@ -34,30 +28,13 @@ pub fn assert_close(a: &Tensor, b: &Tensor, atol: f64, rtol: f64, what: &str) {
     assert_eq!(a.dims(), b.dims(), "{what}: shapes differ");
     let a = a.to_dtype(DType::F64).unwrap().flatten_all().unwrap();
     let b = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap();
-    let diff = (&a - &b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap();
+    let diff = (&a - &b).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap();
     let scale = b.abs().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap();
-    assert!(
-        diff <= atol + rtol * scale,
-        "{what}: max abs diff {diff} > {atol} + {rtol} * {scale}"
-    );
+    assert!(diff <= atol + rtol * scale, "{what}: max abs diff {diff} > {atol} + {rtol} * {scale}");
 }
 
 pub fn scalar(t: &Tensor) -> f64 {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
+    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
 }
 
 /// Central finite differences of scalar `f` w.r.t. each input (f64), compared with autograd.
@@ -66,25 +43,12 @@ pub fn fd_check<F>(inputs: &[Tensor], checked: &[bool], f: F, eps: f64, tol: f64
 where
     F: Fn(&[Tensor]) -> Tensor,
 {
-    let vars: Vec<Var> = inputs
-        .iter()
-        .map(|t| Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap())
-        .collect();
+    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap()).collect();
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let loss = f(&ts);
     assert_eq!(loss.elem_count(), 1, "fd_check needs a scalar");
     let grads = loss.backward().unwrap();
-    let base: Vec<Vec<f64>> = inputs
-        .iter()
-        .map(|t| {
-            t.to_dtype(DType::F64)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap()
-        })
-        .collect();
+    let base: Vec<Vec<f64>> = inputs.iter().map(|t| t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap()).collect();
     for (k, v) in vars.iter().enumerate() {
         if !checked[k] {
             continue;
@@ -105,8 +69,7 @@ where
                             b[i] += delta;
                             Tensor::from_vec(b, inputs[j].dims(), &Device::Cpu).unwrap()
                         } else {
-                            Tensor::from_vec(base[j].clone(), inputs[j].dims(), &Device::Cpu)
-                                .unwrap()
+                            Tensor::from_vec(base[j].clone(), inputs[j].dims(), &Device::Cpu).unwrap()
                         }
                     })
                     .collect();
@@ -115,11 +78,7 @@ where
             let num = (eval(eps) - eval(-eps)) / (2.0 * eps);
             let err = (num - g[i]).abs() / (1.0 + num.abs());
             worst = worst.max(err);
-            assert!(
-                err <= tol,
-                "input {k} elem {i}: fd {num} vs autograd {} (rel err {err})",
-                g[i]
-            );
+            assert!(err <= tol, "input {k} elem {i}: fd {num} vs autograd {} (rel err {err})", g[i]);
         }
         let _ = worst;
     }
@@ -145,18 +104,12 @@ pub fn grads_of<F>(inputs: &[Tensor], gout: &Tensor, f: F) -> (Tensor, Vec<Optio
 where
     F: Fn(&[Tensor]) -> Tensor,
 {
-    let vars: Vec<Var> = inputs
-        .iter()
-        .map(|t| Var::from_tensor(t).unwrap())
-        .collect();
+    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let out = f(&ts);
     let l = out.mul(gout).unwrap().sum_all().unwrap();
     let g = l.backward().unwrap();
-    (
-        out,
-        vars.iter().map(|v| g.get(v.as_tensor()).cloned()).collect(),
-    )
+    (out, vars.iter().map(|v| g.get(v.as_tensor()).cloned()).collect())
 }
 
 /// Deterministic weights shared with scripts/layers_fixtures.py (`det_uniform` / `det_tensor`):

@@ -11,33 +11,13 @@ use bevcon_layers::roi_align::RoiAlignConfig;
 fn configs_fill_documented_defaults_from_minimal_json() {
     let r: ResNetConfig = serde_json::from_str("{}").unwrap();
     assert_eq!(r, ResNetConfig::default());
-    assert_eq!(
-        (r.depth, r.frozen_stages, r.out_indices.clone(), r.style),
-        (50, -1, vec![0, 1, 2, 3], ResNetStyle::Pytorch)
-    );
+    assert_eq!((r.depth, r.frozen_stages, r.out_indices.clone(), r.style), (50, -1, vec![0, 1, 2, 3], ResNetStyle::Pytorch));
     let b: BatchNormConfig = serde_json::from_str("{}").unwrap();
-    assert_eq!(
-        (b.eps, b.momentum, b.norm_eval, b.requires_grad),
-        (1e-5, 0.1, false, true)
-    );
-    let f: FpnConfig = serde_json::from_str(
-        r#"{"in_channels": [2048], "num_outs": 1, "add_extra_convs": "on_output"}"#,
-    )
-    .unwrap();
-    assert_eq!(
-        (
-            f.out_channels,
-            f.start_level,
-            f.end_level,
-            f.add_extra_convs
-        ),
-        (256, 0, -1, ExtraConvs::OnOutput)
-    );
+    assert_eq!((b.eps, b.momentum, b.norm_eval, b.requires_grad), (1e-5, 0.1, false, true));
+    let f: FpnConfig = serde_json::from_str(r#"{"in_channels": [2048], "num_outs": 1, "add_extra_convs": "on_output"}"#).unwrap();
+    assert_eq!((f.out_channels, f.start_level, f.end_level, f.add_extra_convs), (256, 0, -1, ExtraConvs::OnOutput));
     let c: ContrastiveConfig = serde_json::from_str("{}").unwrap();
-    assert_eq!(
-        (c.tau, c.form, c.negatives),
-        (0.2, ContrastForm::Paper, Negatives::Frame)
-    );
+    assert_eq!((c.tau, c.form, c.negatives), (0.2, ContrastForm::Paper, Negatives::Frame));
     let a: RoiAlignConfig = serde_json::from_str("{}").unwrap();
     assert_eq!(a, RoiAlignConfig::default());
     let fo: FocalConfig = serde_json::from_str(r#"{"alpha": 0.25, "gamma": 2.0}"#).unwrap();

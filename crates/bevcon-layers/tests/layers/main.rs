@@ -3,9 +3,9 @@
 
 mod common;
 mod configs;
-mod losses;
 mod ops;
-mod paths;
-mod resnet;
-mod roi;
 mod sampling;
+mod roi;
+mod losses;
+mod resnet;
+mod paths;

@@ -18,13 +18,8 @@ pub fn mlp_vars(seed: u64) -> Vec<(String, Var)> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut mk = |name: &str, shape: &[usize], scale: f32| {
         let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n)
-            .map(|_| (rng.random::<f32>() * 2.0 - 1.0) * scale)
-            .collect();
-        (
-            name.to_string(),
-            Var::from_vec(v, shape, &Device::Cpu).unwrap(),
-        )
+        let v: Vec<f32> = (0..n).map(|_| (rng.random::<f32>() * 2.0 - 1.0) * scale).collect();
+        (name.to_string(), Var::from_vec(v, shape, &Device::Cpu).unwrap())
     };
     vec![
         mk("backbone.fc1.weight", &[HIDDEN, IN], 0.5),
@@ -69,15 +64,7 @@ impl SynthData {
             ys.push(x[0] * 0.7 - x[1] * x[2] + 0.3 * x[3].sin());
             xs.push(x);
         }
-        Self {
-            xs,
-            ys,
-            batch: 8,
-            seed,
-            order: Vec::new(),
-            cursor: 0,
-            seeks: Vec::new(),
-        }
+        Self { xs, ys, batch: 8, seed, order: Vec::new(), cursor: 0, seeks: Vec::new() }
     }
 }
 
@@ -93,9 +80,7 @@ impl DataSource for SynthData {
     }
     fn seek(&mut self, epoch: u64, step: u64) -> Result<(), BoxError> {
         let mut order: Vec<usize> = (0..self.xs.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
-            self.seed ^ (epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
-        ));
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.seed ^ (epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15))));
         self.order = order;
         self.cursor = step as usize * self.batch;
         self.seeks.push((epoch, step));
@@ -106,10 +91,7 @@ impl DataSource for SynthData {
         self.cursor += self.batch;
         let x: Vec<f32> = idx.iter().flat_map(|&i| self.xs[i]).collect();
         let y: Vec<f32> = idx.iter().map(|&i| self.ys[i]).collect();
-        Ok(Batch {
-            x: Tensor::from_vec(x, (self.batch, IN), &Device::Cpu)?,
-            y: Tensor::from_vec(y, (self.batch, 1), &Device::Cpu)?,
-        })
+        Ok(Batch { x: Tensor::from_vec(x, (self.batch, IN), &Device::Cpu)?, y: Tensor::from_vec(y, (self.batch, 1), &Device::Cpu)? })
     }
     fn batch_samples(&self, b: &Batch) -> usize {
         b.x.dims()[0]
@@ -131,19 +113,8 @@ pub struct MlpTask {
 
 impl MlpTask {
     pub fn new(vars: Vec<(String, Var)>, rng_seed: u64) -> Self {
-        let ema = vars
-            .iter()
-            .map(|(n, v)| (n.clone(), v.as_detached_tensor().copy().unwrap()))
-            .collect();
-        Self {
-            vars,
-            rng: ChaCha8Rng::seed_from_u64(rng_seed),
-            ema,
-            after_steps: 0,
-            nan_at: None,
-            nan_term: "mse",
-            validations: 0,
-        }
+        let ema = vars.iter().map(|(n, v)| (n.clone(), v.as_detached_tensor().copy().unwrap())).collect();
+        Self { vars, rng: ChaCha8Rng::seed_from_u64(rng_seed), ema, after_steps: 0, nan_at: None, nan_term: "mse", validations: 0 }
     }
 }
 
@@ -151,16 +122,11 @@ impl TrainTask for MlpTask {
     type Batch = Batch;
     fn losses(&mut self, b: &Batch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
         let n = b.x.elem_count();
-        let noise: Vec<f32> = (0..n)
-            .map(|_| (self.rng.random::<f32>() - 0.5) * 0.1)
-            .collect();
+        let noise: Vec<f32> = (0..n).map(|_| (self.rng.random::<f32>() - 0.5) * 0.1).collect();
         let x = (&b.x + Tensor::from_vec(noise, b.x.dims(), &Device::Cpu)?)?;
         let pred = forward(&self.vars, &x)?;
         let mut mse = (pred - &b.y)?.sqr()?.mean_all()?;
-        let mut l2 = get(&self.vars, "head.fc2.weight")
-            .as_tensor()
-            .sqr()?
-            .sum_all()?;
+        let mut l2 = get(&self.vars, "head.fc2.weight").as_tensor().sqr()?.sum_all()?;
         if self.nan_at == Some(ctx.step) {
             let nan = Tensor::new(f32::NAN, &Device::Cpu)?;
             if self.nan_term == "mse" {
@@ -170,10 +136,7 @@ impl TrainTask for MlpTask {
             }
         }
         let l2_value = l2.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        Ok(LossTerms::new()
-            .with("mse", mse)
-            .with_weighted("l2", 0.01, l2)
-            .with_logs([("l2.weighted".to_string(), 0.01 * l2_value)]))
+        Ok(LossTerms::new().with("mse", mse).with_weighted("l2", 0.01, l2).with_logs([("l2.weighted".to_string(), 0.01 * l2_value)]))
     }
     fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {
         self.after_steps += 1;
@@ -186,16 +149,8 @@ impl TrainTask for MlpTask {
     }
     fn validate(&mut self, ctx: &StepContext) -> Result<Option<Vec<(String, f64)>>, BoxError> {
         self.validations += 1;
-        let w = get(&self.vars, "head.fc2.weight")
-            .as_tensor()
-            .sqr()?
-            .sum_all()?
-            .to_dtype(DType::F64)?
-            .to_scalar::<f64>()?;
-        Ok(Some(vec![
-            ("w2_norm_sq".into(), w),
-            ("step".into(), ctx.step as f64),
-        ]))
+        let w = get(&self.vars, "head.fc2.weight").as_tensor().sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        Ok(Some(vec![("w2_norm_sq".into(), w), ("step".into(), ctx.step as f64)]))
     }
     fn extra_state(&self) -> Result<BTreeMap<String, TensorMap>, BoxError> {
         Ok(BTreeMap::from([("ema".to_string(), self.ema.clone())]))
@@ -226,29 +181,9 @@ impl TrainTask for MlpTask {
 
 /// Bit patterns of every variable.
 pub fn var_bits(vars: &[(String, Var)]) -> Vec<(String, Vec<u32>)> {
-    vars.iter()
-        .map(|(n, v)| {
-            (
-                n.clone(),
-                v.as_tensor()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-                    .iter()
-                    .map(|f| f.to_bits())
-                    .collect(),
-            )
-        })
-        .collect()
+    vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|f| f.to_bits()).collect())).collect()
 }
 
 pub fn tensor_bits(t: &Tensor) -> Vec<u32> {
-    t.flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|f| f.to_bits())
-        .collect()
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|f| f.to_bits()).collect()
 }
