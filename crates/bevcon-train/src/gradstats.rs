@@ -12,6 +12,9 @@
 //! diagnosis); a zero norm means the branch does not reach the group. All sums are in f64, in the
 //! order the variables are given.
 
+// Branch x branch x group tables are indexed together; index loops read clearer than zips.
+#![allow(clippy::needless_range_loop)]
+
 use crate::error::{Result, TrainError};
 use candle_core::{DType, Tensor, Var};
 use serde::Serialize;

@@ -122,8 +122,8 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     if cfg.train.final_eval || v.every_n_steps > 0 || v.every_epoch {
         split_indices(&nusc, cfg.eval_split(), "the evaluation split (eval.split, else data.val_split)")?;
     }
-    let model = build_train_model(&cfg, &device)?;
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let model = build_train_model(cfg, &device)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let cfg_path = out.join("config.yaml");
     std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
     let vars = named_vars(&model.varmap);
@@ -209,7 +209,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     let mut final_metrics = None;
     if cfg.train.final_eval {
         let split = cfg.eval_split().to_string();
-        let sub = predict_split(detector_task.detector.as_ref(), queue_length, &nusc, &cfg, &split, &device, !quiet)?;
+        let sub = predict_split(detector_task.detector.as_ref(), queue_length, &nusc, cfg, &split, &device, !quiet)?;
         let results = out.join("results_nusc.json");
         let boxes = write_validated(&results, &sub)?;
         let outcome = evaluate_file(&nusc, &results, &split, &eval_cfg, &out.join("eval"), cfg.eval.plots)?;
