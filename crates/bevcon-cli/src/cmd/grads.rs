@@ -137,12 +137,11 @@ pub fn run(a: GradsArgs) -> Result<()> {
     let model = build_train_model(&cfg, &device)?;
     let vars = named_vars(&model.varmap);
     let queue_length = model.queue_length;
-    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: None, seed: cfg.model_seed() };
+    let mut task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: None, seed: cfg.model_seed() };
     let (step0, source) = match &a.checkpoint {
         Some(k) => load_weights(k, &vars, &task, &device)?,
         None => (0, format!("the seeded initialisation of {} (seed {})", a.config.display(), cfg.model_seed())),
     };
-    let mut task = task;
     let split = a.split.clone().unwrap_or_else(|| cfg.data.train_split.clone());
     let samples = split_indices(&nusc, &split, "--split")?;
     let ld = loader(&nusc, samples, cfg.train_pipeline(), cfg.train_loader())?;
