@@ -22,9 +22,16 @@ variants:
 /// `bevcon ablate` on the e2e config: 4 steps per run, validation at steps 2 and 4, checkpoints
 /// at 2 and 4.
 fn ablate(variants: &Path, out: &Path, extra: &[&str]) -> String {
+    ablate_seeds(variants, out, &["--seeds", "2"], extra)
+}
+
+/// [`ablate`] with other seed flags.
+fn ablate_seeds(variants: &Path, out: &Path, seeds: &[&str], extra: &[&str]) -> String {
     let (cfg, v, o) = (s(&e2e_config()), s(variants), s(out));
     let data = format!("data.dataroot={}", s(shared_dataroot()));
-    let mut args = vec!["ablate", "--quiet", "--config", &cfg, "--variants", &v, "--seeds", "2", "--out", &o, "--set", &data];
+    let mut args = vec!["ablate", "--quiet", "--config", &cfg, "--variants", &v];
+    args.extend(seeds);
+    args.extend(["--out", &o, "--set", &data]);
     args.extend(["--set", "train.max_steps=4", "--set", "train.validation={every_n_steps: 2, every_epoch: false}", "--set", "train.checkpoint.every_n_steps=2"]);
     args.extend(extra);
     String::from_utf8_lossy(&ok(&args).stdout).to_string()
@@ -136,6 +143,21 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
     let r = run_of(&runs, "instance", 1);
     assert_eq!((r["status"].as_str(), r["this_invocation"].as_str(), r["steps"].as_u64()), (Some("done"), Some("resumed"), Some(4)));
 
+    // 3b. one seed again: it is considered alone, but the tables keep every seed on disk
+    let stdout = ablate_seeds(&variants, &out, &["--seed-list", "1"], &[]);
+    assert!(stdout.contains("2 variants x 1 seeds; 2 runs to consider"), "{stdout}");
+    assert_eq!(stdout.matches("skipped (done)").count(), 2, "{stdout}");
+    let all: Value = serde_json::from_str(&std::fs::read_to_string(out.join("runs.json")).unwrap()).unwrap();
+    assert_eq!((all["seeds"].clone(), all["seeds_this_invocation"].clone()), (serde_json::json!([0, 1]), serde_json::json!([1])));
+    let runs = runs_json(&out);
+    assert_eq!(runs.len(), 4);
+    assert_eq!(run_of(&runs, "baseline", 0)["this_invocation"], "not run");
+    assert_eq!(run_of(&runs, "baseline", 1)["this_invocation"], "skipped (done)");
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    for v in ["baseline", "instance"] {
+        assert!(table_row(&md, v).contains("| 2/2 |") && table_row(&md, v).matches(" ± ").count() == 7, "{md}");
+    }
+
     // 4. another schedule into the same folder would mix incomparable runs: refused
     let e = failing(&[
         "ablate",
@@ -151,6 +173,12 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
         &format!("data.dataroot={}", s(shared_dataroot())),
     ]);
     assert!(e.contains("holds a run of another config") && e.contains("max_steps"), "{e}");
+
+    // 5. a new seed of another config: the old seeds' runs are not mixed into its tables
+    let stdout = ablate_seeds(&variants, &out, &["--seed-list", "2"], &["--set", "train.max_steps=3", "--dry-run"]);
+    assert!(stdout.contains("seeds [0, 1] under") && stdout.contains("hold runs of another config: left out of the tables"), "{stdout}");
+    assert!(stdout.contains("variant `baseline` (no contrast), seed 2: would be starting fresh"), "{stdout}");
+    assert!(!stdout.contains("seed 0:") && !stdout.contains("seed 1:"), "{stdout}");
 }
 
 #[test]

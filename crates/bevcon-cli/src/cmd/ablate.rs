@@ -19,7 +19,9 @@
 //! run with a checkpoint but no final metrics is resumed (`bevcon train --resume`); any other
 //! starts fresh (a log left by an attempt that wrote no checkpoint is removed first). A run
 //! folder whose `config.yaml` differs from the run's config now is an error (the results would
-//! not be comparable). The tables are rewritten after every run.
+//! not be comparable). The tables are rewritten after every run, and cover every seed with a run
+//! folder under `--out` as well as this invocation's (so `--seed-list 0`, then `--seed-list 1`
+//! tabulate both seeds); a seed whose folders hold another config is left out of them.
 
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_eval::pyjson::{from_py_slice, PyFloat};
@@ -123,11 +125,22 @@ struct RunPlan {
 struct Plan {
     title: String,
     variants: Vec<Variant>,
+    /// The seeds of this invocation (`--seeds` / `--seed-list`).
     seeds: Vec<u64>,
-    /// Every variant x seed, variant-major.
+    /// The seeds of the tables: this invocation's and every other seed with a run folder of
+    /// the same config under `--out` (sorted).
+    table_seeds: Vec<u64>,
+    /// Every variant x table seed, variant-major, seed-ascending.
     runs: Vec<RunPlan>,
-    /// Indices into `runs` to train (`--only`).
+    /// Indices into `runs` to train: this invocation's seeds (and `--only`).
     selected: Vec<usize>,
+}
+
+/// A variant x seed of the tables while planning: a run, or a run folder of another config left
+/// by an earlier invocation (its seed is then left out of the tables).
+enum Slot {
+    Run(RunPlan),
+    Foreign(u64),
 }
 
 /// Where a run folder stands.
@@ -249,13 +262,25 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
     for o in &global {
         reject_seed_key(o)?;
     }
+    // Seeds of earlier invocations into the same --out: tabulated with this one's when their
+    // run folders hold the config this invocation would give them (never trained here).
+    let mut table_seeds = seeds.clone();
+    for spec in &file.variants {
+        for seed in seeds_on_disk(&a.out.join("runs").join(&spec.name))? {
+            if !table_seeds.contains(&seed) {
+                table_seeds.push(seed);
+            }
+        }
+    }
+    table_seeds.sort_unstable();
     let mut problems = Vec::new();
+    let mut foreign: Vec<u64> = Vec::new();
     let mut runs = Vec::new();
     for (vi, spec) in file.variants.iter().enumerate() {
-        let checked = (|| -> Result<Vec<RunPlan>> {
+        let checked = (|| -> Result<Vec<Slot>> {
             let own = variant_overrides(spec)?;
             let mut out = Vec::new();
-            for &seed in &seeds {
+            for &seed in &table_seeds {
                 let mut all = own.clone();
                 all.extend(global.iter().cloned());
                 all.extend(seed_overrides(seed)?);
@@ -269,6 +294,11 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                     let there = std::fs::read_to_string(&saved).with_context(|| format!("reading {}", saved.display()))?;
                     let now = config.to_yaml()?;
                     if there != now {
+                        if !seeds.contains(&seed) {
+                            // another invocation's run of another config: not this table's
+                            out.push(Slot::Foreign(seed));
+                            continue;
+                        }
                         bail!(
                             "{} holds a run of another config (first difference: {}): ablate into another --out, or remove {} to train it again",
                             saved.display(),
@@ -277,19 +307,36 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                         );
                     }
                 }
-                out.push(RunPlan { variant: vi, seed, dir, config });
+                out.push(Slot::Run(RunPlan { variant: vi, seed, dir, config }));
             }
             Ok(out)
         })();
         match checked {
-            Ok(r) => runs.extend(r),
+            Ok(slots) => {
+                for slot in slots {
+                    match slot {
+                        Slot::Run(p) => runs.push(p),
+                        Slot::Foreign(seed) => foreign.push(seed),
+                    }
+                }
+            }
             Err(e) => problems.push(format!("variant `{}`: {e:#}", spec.name)),
         }
     }
     if !problems.is_empty() {
         bail!("variants file {} (base config {}): {} of {} variants are invalid, nothing was trained:\n  {}", vpath.display(), a.config.display(), problems.len(), file.variants.len(), problems.join("\n  "));
     }
-    let selected = (0..runs.len()).filter(|&i| a.only.as_ref().is_none_or(|o| o.contains(&file.variants[runs[i].variant].name))).collect();
+    // A seed another config's runs hold in any variant is left out of the tables entirely.
+    if !foreign.is_empty() {
+        foreign.sort_unstable();
+        foreign.dedup();
+        println!("seeds {foreign:?} under {} hold runs of another config: left out of the tables", a.out.display());
+        table_seeds.retain(|s| !foreign.contains(s));
+        runs.retain(|r| !foreign.contains(&r.seed));
+    }
+    let selected = (0..runs.len())
+        .filter(|&i| seeds.contains(&runs[i].seed) && a.only.as_ref().is_none_or(|o| o.contains(&file.variants[runs[i].variant].name)))
+        .collect();
     let variants = file
         .variants
         .iter()
@@ -299,7 +346,26 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
         })
         .collect();
     let title = file.title.clone().unwrap_or_else(|| format!("Ablation {}", vpath.display()));
-    Ok(Plan { title, variants, seeds, runs, selected })
+    Ok(Plan { title, variants, seeds, table_seeds, runs, selected })
+}
+
+/// The seeds `S` of the `seed<S>` folders in a variant's folder (none when it does not exist).
+fn seeds_on_disk(variant_dir: &Path) -> Result<Vec<u64>> {
+    let entries = match std::fs::read_dir(variant_dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("listing {}", variant_dir.display())),
+    };
+    let mut seeds = Vec::new();
+    for e in entries {
+        let e = e.with_context(|| format!("listing {}", variant_dir.display()))?;
+        let seed = e.file_name().to_str().and_then(|n| n.strip_prefix("seed")).and_then(|n| n.parse::<u64>().ok());
+        if let (Some(seed), true) = (seed, e.path().join("config.yaml").is_file()) {
+            seeds.push(seed);
+        }
+    }
+    seeds.sort_unstable();
+    Ok(seeds)
 }
 
 fn state(dir: &Path) -> Result<State> {
@@ -540,7 +606,7 @@ fn results_markdown(plan: &Plan, results: &[RunResult], a: &AblateArgs, command:
         "Base config `{}`, variants `{}`, seeds {:?}. Each cell is the mean ± sample standard deviation (n − 1) over the seeds done (one seed: its value), evaluated on `{}` after {} steps.\n",
         a.config.display(),
         a.variants.display(),
-        plan.seeds,
+        plan.table_seeds,
         if done.is_empty() { "-".into() } else { distinct(done.iter().filter_map(|r| r.split.as_deref())) },
         if done.is_empty() { "-".into() } else { distinct(done.iter().filter_map(|r| r.steps)) },
     );
@@ -553,7 +619,7 @@ fn results_markdown(plan: &Plan, results: &[RunResult], a: &AblateArgs, command:
     md.push('\n');
     for (vi, v) in plan.variants.iter().enumerate() {
         let rows: Vec<&[f64; 7]> = plan.runs.iter().zip(results).filter(|(p, _)| p.variant == vi).filter_map(|(_, r)| r.metrics.as_ref()).collect();
-        let _ = write!(md, "| {} | {} | {}/{} |", md_cell(&v.name), md_cell(&v.label), rows.len(), plan.seeds.len());
+        let _ = write!(md, "| {} | {} | {}/{} |", md_cell(&v.name), md_cell(&v.label), rows.len(), plan.table_seeds.len());
         for k in 0..METRICS.len() {
             let vals: Vec<f64> = rows.iter().map(|m| m[k]).collect();
             let _ = write!(md, " {} |", mean_std(&vals));
@@ -617,7 +683,8 @@ fn runs_json(plan: &Plan, results: &[RunResult], a: &AblateArgs, command: &str, 
         "title": plan.title,
         "config": a.config,
         "variants": a.variants,
-        "seeds": plan.seeds,
+        "seeds": plan.table_seeds,
+        "seeds_this_invocation": plan.seeds,
         "command": command,
         "runs": runs,
     })
