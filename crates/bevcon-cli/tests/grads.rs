@@ -64,6 +64,8 @@ fn each_branch_reaches_exactly_the_parameters_it_should() {
     assert_eq!(all["params"].as_u64().unwrap(), params);
     for b in ["det", "ins", "pers"] {
         assert!(r["mean_loss"][b].as_f64().unwrap().is_finite(), "{b}");
+        // every batch of the tiny data has instances: each mean is over all of them
+        assert_eq!(r["loss_batches"][b], r["samples"], "{b}");
     }
 
     // one branch per term: the instance contrast's layers and the perspective levels apart

@@ -158,7 +158,8 @@ pub fn run(a: GradsArgs) -> Result<()> {
     let bpe = data.batches_per_epoch().max(1);
     let names: Vec<String> = vars.iter().map(|(n, _)| n.clone()).collect();
     let mut cmp: Option<GradComparison> = None;
-    let mut loss_sums: BTreeMap<String, f64> = BTreeMap::new();
+    // Per branch: the sum of its loss over the batches that have it, and their count.
+    let mut loss_sums: BTreeMap<String, (f64, u64)> = BTreeMap::new();
     let bar = (!a.quiet).then(|| indicatif::ProgressBar::new(a.samples as u64));
     for i in 0..a.samples as u64 {
         if i % bpe == 0 {
@@ -182,7 +183,9 @@ pub fn run(a: GradsArgs) -> Result<()> {
             if !v.is_finite() {
                 bail!("batch {i}: branch `{b}` has a non-finite loss {v}");
             }
-            *loss_sums.entry(b.clone()).or_default() += v;
+            let e = loss_sums.entry(b.clone()).or_default();
+            e.0 += v;
+            e.1 += 1;
         }
         let c = match &mut cmp {
             Some(c) => c,
@@ -219,14 +222,15 @@ pub fn run(a: GradsArgs) -> Result<()> {
     }
     let cmp = cmp.ok_or_else(|| anyhow!("no batch was read"))?;
     let report = cmp.report()?;
-    let n = a.samples as f64;
-    let mean_loss: BTreeMap<String, f64> = loss_sums.into_iter().map(|(k, v)| (k, v / n)).collect();
+    // A branch's mean over the batches that have it (a batch without instances has no contrast term).
+    let mean_loss: BTreeMap<String, f64> = loss_sums.iter().map(|(k, &(v, c))| (k.clone(), v / c.max(1) as f64)).collect();
+    let loss_batches: BTreeMap<String, u64> = loss_sums.iter().map(|(k, &(_, c))| (k.clone(), c)).collect();
     println!("# gradients per branch: {source}; {} batches of `{split}`", a.samples);
     println!("mean losses: {}", mean_loss.iter().map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(", "));
     println!("norms: mean per-sample L2 norm; cosines: mean per-sample / of the mean gradients\n");
     print!("{}", report.markdown());
     if let Some(out) = &a.out {
-        let json = serde_json::json!({"weights": source, "step": step0, "split": split, "samples": a.samples, "mean_loss": mean_loss, "report": report});
+        let json = serde_json::json!({"weights": source, "step": step0, "split": split, "samples": a.samples, "mean_loss": mean_loss, "loss_batches": loss_batches, "report": report});
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
