@@ -41,7 +41,10 @@ model:
     num_feature_levels: 4
     bev_h: 50                # as the reference: 50x50 BEV queries, 2.048 m cells (25x25 scored 5x lower)
     bev_w: 50
-    pc_range: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
+    pc_range: [-51.2, -51.2, -1.0, 51.2, 51.2, 3.0]   # CHANGE (z only): the pillar heights. The reference's
+                             #   [-5, 3] is in the LiDAR frame (1.84 m above the ground); this BEV frame is the
+                             #   ego frame (z = 0 on the road), where [-5, 3] put two of the four pillar points
+                             #   2-4.5 m under the road. [-1, 3] puts them at -0.5, 0.5, 1.5, 2.5 m
     num_points_in_pillar: 4
     queue_length: 1          # CHANGE: no temporal queue (reference 3; the queue costs ~40 % step time)
     input_hw: [128, 224]     # REDUCTION: 400x225 images scaled 0.5 (as tiny scales 1600x900) to 200x113,
@@ -101,11 +104,12 @@ data:
   temporal_sampling: reference   # BEVFormer's queue (unused with queue_length 1)
   test_batch_size: 1
 train:
-  epochs: 3                  # REDUCTION: 24 epochs x 28k samples -> 3 epochs x 384 samples (time budget)
+  epochs: 4                  # REDUCTION: 24 epochs x 28k samples -> 4 epochs x 384 samples (time budget)
   max_steps: null
   log_every: 1
   optimizer:                 # AdamW, weight decay 0.01 (reference)
-    lr: 1.0e-3               # CHANGE: reference 2e-4 (batch 8, pretrained); from scratch at batch 1 1e-3 learnt fastest
+    lr: 2.0e-3               # CHANGE: reference 2e-4 (batch 8, pretrained); from scratch at batch 1 with the dense
+                             #   head 2e-3 beat 1e-3 (held-out mAP 0.0094 vs 0.0076, docs/results.md)
     weight_decay: 0.01
     groups:
       backbone_prefixes: [img_backbone.]
@@ -130,7 +134,11 @@ bevcon:
                              #   a ~1k-step schedule (0.999 keeps 0.999^1152 = 32 % of the random initial twin)
   ema_train_mode: true
   proj_dim: 128
-  ins: {pool: roi_align, tau: 0.2, layer_weighting: paper, epsilon: 0.5, multi_layer: true}   # tau 0.2 for ResNet-50
+  # CHANGE: target_grad false, the stop-gradient on the EMA view's BEV features B' (method.md lets the
+  # instance contrast's gradient reach the shared view transform through both B and B'). Through B' it
+  # braked detection (held-out mAP 0.0043 with, 0.0076 without, same seed; docs/results.md) and cost
+  # 0.3 s a step (the second view transform's backward)
+  ins: {pool: roi_align, tau: 0.2, layer_weighting: paper, epsilon: 0.5, multi_layer: true, target_grad: false}   # tau 0.2 for ResNet-50
   pers: {gamma: 0.6, scale_aware: true, tau: 0.2}
 eval:
   split: synth_val

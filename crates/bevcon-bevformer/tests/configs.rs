@@ -48,9 +48,13 @@ fn synth_yaml_keeps_the_tiny_view_transform_with_smaller_sizes_and_the_dense_hea
     let t = BevFormerConfig::tiny();
     // the view transform of tiny: its encoder depth, BEV grid and range, one feature level, R50
     assert_eq!((c.encoder.num_layers, c.num_levels(), c.img_backbone.depth), (t.encoder.num_layers, t.num_levels(), 50));
-    assert_eq!((c.bev_h, c.bev_w, c.pc_range), (t.bev_h, t.bev_w, t.pc_range));
+    let xy = |r: [f64; 6]| [r[0], r[1], r[3], r[4]];
+    assert_eq!((c.bev_h, c.bev_w, xy(c.pc_range)), (t.bev_h, t.bev_w, xy(t.pc_range)));
     assert!(c.embed_dims < t.embed_dims && c.img_backbone.base_channels < t.img_backbone.base_channels);
-    // the stated changes: the dense head, C2 features, no temporal queue
+    // the stated changes: the pillar heights (z range) in the ego frame, the dense head, C2
+    // features, no temporal queue
+    assert_eq!((t.pc_range[2], t.pc_range[5]), (-5.0, 3.0));
+    assert_eq!((c.pc_range[2], c.pc_range[5]), (-1.0, 3.0));
     assert_eq!((c.head, t.head), (HeadType::Center, HeadType::Detr));
     assert_eq!(c.feature_strides(), vec![4]);
     assert_eq!(c.queue_length, 1);
