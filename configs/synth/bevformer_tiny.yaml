@@ -5,15 +5,16 @@
 #
 # The dataset (80 scenes x 6 samples, 400x225; synth_train 64 scenes / 384 samples, synth_val
 # 16 held-out scenes / 96 samples) is synthesised into data/synth80 on first use (~45 s).
-# Schedule: 3 epochs of 384 steps (batch 1), measured at ~1.2 s per step on 2 quiet cores with
-# BEVCon: 25.0 min in all with synthesis and the final evaluation on synth_val (docs/results.md,
-# which also has the score).
+# Schedule: 4 epochs of 384 steps (batch 1), measured at 0.88 s per step (median) on 2 quiet
+# cores with BEVCon: 23.8 min in all with synthesis and the final evaluation on synth_val
+# (docs/results.md, which also has the score).
 #
 # BEVFormer-tiny's view transform (learned 50x50 BEV queries over +-51.2 m, 3 encoder layers
 # TSA -> LN -> SCA -> LN -> FFN -> LN, R50 bottleneck backbone + FPN) with sizes shrunk for the
-# CPU, and three CHANGES against the reference, each measured in docs/results.md (issue 8):
-# a dense CenterPoint head instead of the DETR decoder, stride-4 (C2) image features, and no
-# temporal queue. Every reduction and change is stated next to its key.
+# CPU, and CHANGES against the reference, each measured in docs/results.md (issue 8): a dense
+# CenterPoint head instead of the DETR decoder, stride-4 (C2) image features, no temporal
+# queue, pillar heights for the ego frame; and for BEVCon a stop-gradient on the EMA view's BEV
+# features. Every reduction and change is stated next to its key.
 model:
   family: bevformer
   bevformer:
