@@ -119,10 +119,22 @@ fn bounds(series: &Series, positive_only: bool) -> Option<(f64, f64, f64, f64)> 
         });
     }
     b.map(|(x0, x1, y0, y1)| {
-        let (x1, y1) = (if x1 > x0 { x1 } else { x0 + 1.0 }, if y1 > y0 { y1 } else { y0 + y0.abs().max(1.0) * 0.1 });
+        // Steps are whole numbers labelled as such: a range under MIN_X_SPAN steps (one
+        // validation point, a 4-step run) is widened about its centre, so the ticks stay
+        // distinct integers and a lone point sits mid-panel instead of on the edge.
+        let (x0, x1) = if x1 - x0 < MIN_X_SPAN {
+            let c = (x0 + x1) / 2.0;
+            (c - MIN_X_SPAN / 2.0, c + MIN_X_SPAN / 2.0)
+        } else {
+            (x0, x1)
+        };
+        let y1 = if y1 > y0 { y1 } else { y0 + y0.abs().max(1.0) * 0.1 };
         (x0, x1, y0, y1)
     })
 }
+
+/// The narrowest step range a panel shows.
+const MIN_X_SPAN: f64 = 10.0;
 
 type DynErr = Box<dyn std::error::Error>;
 
@@ -255,8 +267,8 @@ mod tests {
     fn a_single_point_series_is_drawn_as_a_dot() {
         register_font();
         let (w, h) = (300u32, 200u32);
-        // pixels of the first series colour in the left half (the legend is upper right; a
-        // single point sits at the lower-left corner of its own bounds)
+        // pixels of the first series colour in the lower half (the legend is upper right; a
+        // single point sits at the bottom of its own y bounds, mid-panel in x)
         let count = |series: &Series| {
             let mut buf = vec![255u8; (w * h * 3) as usize];
             {
@@ -265,12 +277,26 @@ mod tests {
                 root.present().unwrap();
             }
             let c = COLORS[0];
-            buf.chunks(3).enumerate().filter(|(k, p)| (*k as u32 % w) < w / 2 && p[0] == c.0 && p[1] == c.1 && p[2] == c.2).count()
+            buf.chunks(3).enumerate().filter(|(k, p)| (*k as u32 / w) >= h / 2 && p[0] == c.0 && p[1] == c.1 && p[2] == c.2).count()
         };
         let one: Series = vec![("nds".to_string(), vec![(1152.0, 0.05)])];
         assert!(count(&one) >= 20, "{} pixels", count(&one));
         let two: Series = vec![("nds".to_string(), vec![(0.0, 0.0), (1152.0, 0.05)])];
         assert!(count(&two) > count(&one), "a line and two dots");
+    }
+
+    #[test]
+    fn a_narrow_step_range_is_widened_about_its_centre() {
+        // one validation point at step 1536: centred in a 10-step range, not on the left edge
+        let one: Series = vec![("nds".into(), vec![(1536.0, 0.1)])];
+        let (x0, x1, y0, y1) = bounds(&one, false).unwrap();
+        assert_eq!((x0, x1), (1531.0, 1541.0));
+        assert!(y1 > y0 && y0 == 0.1);
+        // a 4-step run: 1..4 becomes -2.5..7.5; a long run keeps its own range
+        let short: Series = vec![("total".into(), vec![(1.0, 2.0), (4.0, 1.0)])];
+        assert_eq!(bounds(&short, false).map(|b| (b.0, b.1)), Some((-2.5, 7.5)));
+        let long: Series = vec![("total".into(), vec![(1.0, 2.0), (400.0, 1.0)])];
+        assert_eq!(bounds(&long, false).map(|b| (b.0, b.1)), Some((1.0, 400.0)));
     }
 
     #[test]
