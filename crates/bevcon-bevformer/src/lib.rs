@@ -10,6 +10,8 @@
 //! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
 //! - [`center_head`]: the optional dense CenterPoint head (`head: center`) instead of the DETR
 //!   head;
+//! - [`persp_head`]: the optional perspective head on the image features (projected-centre
+//!   heatmaps and depth per camera; off by default);
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
 //! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
 //! - [`profile`]: opt-in per-module forward timers.
@@ -31,6 +33,7 @@ pub mod head;
 pub mod image;
 pub mod model;
 pub mod nn;
+pub mod persp_head;
 pub mod profile;
 pub mod view;
 

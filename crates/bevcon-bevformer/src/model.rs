@@ -1,8 +1,9 @@
 //! The whole detector: image encoder + view transform + head, with the reference's temporal
 //! training (a queue of previous frames whose BEV is computed without gradient in eval mode).
 
-use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, ImageEncoder};
-use bevcon_core::view::{History, ViewInput, ViewTransform};
+use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
+use bevcon_core::targets::BoxTargets;
+use bevcon_core::view::{History, ImageFeatures, ViewInput, ViewTransform};
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
@@ -12,6 +13,7 @@ use crate::config::{BevFormerConfig, HeadType};
 use crate::error::{check_dims, config_err, Result};
 use crate::head::{final_bev, BevFormerHead};
 use crate::image::{build_encoder, BevFormerImageEncoder};
+use crate::persp_head::PerspectiveHead;
 use crate::view::BevFormerView;
 
 /// BEVFormer. Names from the root: `img_backbone.`, `img_neck.`, `pts_bbox_head.`.
@@ -21,6 +23,7 @@ pub struct BevFormer {
     encoder: BevFormerImageEncoder,
     view: BevFormerView,
     head: BevHead,
+    persp: Option<PerspectiveHead>,
 }
 
 /// The head of a [`BevFormer`], chosen by `model.bevformer.head`.
@@ -83,6 +86,11 @@ impl BevFormer {
             encoder: build_encoder(cfg, vb.clone())?,
             view: BevFormerView::new(cfg, vb.pp("pts_bbox_head"))?,
             head: BevHead::new(cfg, vb.pp("pts_bbox_head"))?,
+            persp: if cfg.aux_perspective.enabled {
+                Some(PerspectiveHead::new(&cfg.aux_perspective, cfg.embed_dims, cfg.num_classes, vb.pp("aux_perspective"))?)
+            } else {
+                None
+            },
         })
     }
 
@@ -131,6 +139,10 @@ impl BevFormer {
     /// The head.
     pub fn bev_head(&self) -> &BevHead {
         &self.head
+    }
+    /// The auxiliary perspective head, when `aux_perspective.enabled`.
+    pub fn perspective_head(&self) -> Option<&PerspectiveHead> {
+        self.persp.as_ref()
     }
     /// The DETR head, when `head: detr`.
     pub fn detr_head(&self) -> Option<&BevFormerHead> {
@@ -258,5 +270,11 @@ impl Detector for BevFormer {
     }
     fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
         Ok(self.compute_history(input)?)
+    }
+    fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
+        match &self.persp {
+            Some(p) => Ok(p.losses(features, &input.current.rig, targets, true)?),
+            None => Ok(LossTerms::default()),
+        }
     }
 }

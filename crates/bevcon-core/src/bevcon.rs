@@ -3,7 +3,7 @@
 //! `L = L_det + lambda_in L_in + lambda_pers L_pers` (paper §III-E). Per step:
 //!
 //! 1. online view `I`: the detector's own encoder and view transform ([`Detector::lift`]), the
-//!    head's losses on it (`L_det`);
+//!    head's losses on it and the detector's image losses (`L_det`);
 //! 2. EMA view `I'`: the [`EmaTwin`] (detached), then the **same** view-transform instance
 //!    (gradient from this branch reaches the view transform, never a backbone);
 //! 3. `L_in` ([`InstanceContrast`]) on the two representations, `L_pers`
@@ -142,6 +142,7 @@ impl Bevcon {
         // Online branch: encoder + view transform + head.
         let (feat_a, view_a) = detector.lift(a.input, if probes { Some(a.targets) } else { None }, true)?;
         let mut terms = detector.head().losses(&view_a, a.targets, true)?;
+        terms.terms.extend(detector.image_losses(&feat_a, a.input, a.targets)?.terms);
         let mut logs = Vec::new();
         // EMA branch: detached twin features through the shared view transform.
         let feat_b = ema.forward(&b.input.current.images)?;

@@ -117,10 +117,20 @@ pub trait Detector {
         Ok((features, view))
     }
 
-    /// Detection losses of a batch.
+    /// Auxiliary losses on the online view's image features (e.g. a perspective head), added
+    /// to the detection losses wherever they are computed ([`Detector::losses`], BEVCon's online
+    /// branch). The default has none.
+    fn image_losses(&self, _features: &ImageFeatures, _input: &DetectorInput, _targets: &[BoxTargets]) -> Result<LossTerms> {
+        Ok(LossTerms::default())
+    }
+
+    /// Detection losses of a batch: the head's on the view output, then
+    /// [`Detector::image_losses`].
     fn losses(&self, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
-        let (_, view) = self.lift(input, None, true)?;
-        self.head().losses(&view, targets, true)
+        let (features, view) = self.lift(input, None, true)?;
+        let mut terms = self.head().losses(&view, targets, true)?;
+        terms.terms.extend(self.image_losses(&features, input, targets)?.terms);
+        Ok(terms)
     }
 
     /// Inference: boxes per sample in the BEV frame.

@@ -253,6 +253,37 @@ fn bevcon_off_is_exactly_the_baseline_detector() {
 }
 
 #[test]
+fn a_detectors_image_loss_is_part_of_the_detection_loss_on_and_off_and_reaches_the_online_encoder_only() {
+    let v = Views::new();
+    for cfg in [BevconConfig::default(), on()] {
+        let (mut det, vm) = mock_detector().unwrap();
+        det.image_loss = true;
+        let bc = build(&det, &vm, cfg.clone());
+        let got = bc.losses(&det, &v.a(), &v.b()).unwrap();
+        let names: Vec<&str> = got.terms.terms.iter().map(|t| t.0.as_str()).collect();
+        assert_eq!(names.iter().filter(|n| **n == "mock.img").count(), 1, "{cfg:?}: {names:?}");
+        assert_eq!(names[..2], ["mock.mse", "mock.img"], "the image loss follows the head's terms");
+        // Its value is the online view's (features of view a), as the detector alone computes it.
+        let base = det.losses(&v.ia, &v.ta).unwrap();
+        assert_eq!(base.terms.iter().map(|t| t.0.as_str()).collect::<Vec<_>>(), ["mock.mse", "mock.img"]);
+        assert_eq!(scalar(&part(&got, "mock.img")).to_bits(), scalar(&base.terms[1].1).to_bits());
+        let g = part(&got, "mock.img").backward().unwrap();
+        let vs = vars(&vm);
+        assert!(vs.iter().any(|(k, t)| k.starts_with("encoder.") && reaches(&g, t)), "no gradient to the online encoder");
+        for (k, t) in &vs {
+            if !k.starts_with("encoder.") {
+                assert!(!reaches(&g, t), "{cfg:?}: the image loss reached {k}");
+            }
+        }
+        if let Some(ema) = bc.ema() {
+            for t in ema.varmap().all_vars() {
+                assert!(!reaches(&g, t.as_tensor()), "the image loss reached the EMA twin");
+            }
+        }
+    }
+}
+
+#[test]
 fn a_zero_lambda_builds_and_runs_only_the_other_branch() {
     // The ablation rows "instance only" and "perspective only" (lambda_pers 0 / lambda_in 0).
     for (cfg, ins, pers) in [(BevconConfig { lambda_pers: 0.0, ..on() }, true, false), (BevconConfig { lambda_in: 0.0, ..on() }, false, true)] {

@@ -1,0 +1,252 @@
+//! The auxiliary perspective head (`model.bevformer.aux_perspective`, default off; not in the
+//! reference BEVFormer): dense supervision of the image features themselves, as BEVFormer v2's
+//! perspective supervision and FCOS3D / CenterNet's monocular heads. On one neck level of every
+//! camera a small head predicts, per feature cell, one CenterNet heatmap per class of the
+//! **projected 3D centres** of the ground-truth boxes and the log depth of the centre. Training
+//! only: decoding never reads it, and the head is the only thing it adds.
+//!
+//! Targets come from the typed rig alone (`bev_to_img` of the augmented view and the boxes in
+//! the augmented BEV frame), so they follow every image and BEV augmentation:
+//!
+//! - a box counts in a camera when its gravity centre projects in front of the camera
+//!   (`depth > min_depth`) inside the network-input image;
+//! - its peak is the feature cell holding the projected centre (`floor(u / stride)`,
+//!   `floor(v / stride)`); its Gaussian radius is CenterNet's radius of the 2D extent of the
+//!   box's projected corners (those in front of the camera, clipped to the image), in feature
+//!   cells, at least `min_radius`; overlapping Gaussians of a class keep the larger value;
+//! - the depth target of a peak cell is `ln(depth)` of the nearest box peaking there.
+//!
+//! Losses: `aux.persp.hm` = `weight * GaussianFocal(clip_sigmoid(logits), heatmaps) /
+//! max(peaks, 1)` (CenterPoint's heatmap loss over all cameras of the batch) and
+//! `aux.persp.depth` = `depth_weight * mean |pred - ln depth|` over the peak cells (a graph-
+//! connected zero without peaks).
+
+use std::collections::HashMap;
+
+use bevcon_core::detector::LossTerms;
+use bevcon_core::rig::CameraRig;
+use bevcon_core::targets::BoxTargets;
+use bevcon_core::view::ImageFeatures;
+use bevcon_layers::conv::{Conv2d, Conv2dConfig};
+use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, FocalConfig};
+use bevcon_layers::norm::{BatchNorm2d, BatchNormConfig};
+use candle_core::{DType, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::aux_heatmap::{gaussian_radius, HEATMAP_INIT_BIAS};
+use crate::box_code::target_rows;
+use crate::config::AuxPerspectiveConfig;
+use crate::error::{check_dims, config_err, Result};
+
+/// Initial bias of the log-depth output: `ln 20 m`, the middle of the detection ranges.
+pub const DEPTH_INIT_BIAS: f64 = 2.995_732_273_553_991;
+
+/// The dense targets of a batch on one feature level.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PerspectiveTargets {
+    /// `[B * N, num_classes, H, W]` row-major Gaussian heatmaps (entry `sample * N + camera`).
+    pub heatmap: Vec<f32>,
+    /// Peak cells as flat indices into `[B * N, H, W]`, ascending, each with its `ln(depth)`.
+    pub depth: Vec<(usize, f32)>,
+    /// Drawn (box, camera) peaks (the focal loss's normaliser; >= `depth.len()`).
+    pub peaks: usize,
+}
+
+/// Geometry of the level the targets are drawn on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LevelGeometry {
+    /// Network-input `(height, width)`, pixels.
+    pub image_hw: (usize, usize),
+    /// Feature `(height, width)`.
+    pub feat_hw: (usize, usize),
+    /// Pixels per feature cell.
+    pub stride: usize,
+}
+
+/// The 8 corners of a box row `[cx, cy, cz, w, l, h, yaw, ..]` (length `l` along the heading).
+fn corners(b: &[f32; 9]) -> [[f64; 3]; 8] {
+    let [cx, cy, cz, w, l, h, yaw] = [b[0], b[1], b[2], b[3], b[4], b[5], b[6]].map(|v| v as f64);
+    let (s, c) = yaw.sin_cos();
+    let mut out = [[0f64; 3]; 8];
+    for (i, o) in out.iter_mut().enumerate() {
+        let dx = if i & 1 == 0 { l / 2.0 } else { -l / 2.0 };
+        let dy = if i & 2 == 0 { w / 2.0 } else { -w / 2.0 };
+        let dz = if i & 4 == 0 { h / 2.0 } else { -h / 2.0 };
+        *o = [cx + c * dx - s * dy, cy + s * dx + c * dy, cz + dz];
+    }
+    out
+}
+
+/// `m` (row-major 4x4, BEV -> `(u d, v d, d, 1)`) applied to `p`: `(u, v, d)`.
+fn project(m: &[f64; 16], p: [f64; 3]) -> (f64, f64, f64) {
+    let r = |i: usize| m[i * 4] * p[0] + m[i * 4 + 1] * p[1] + m[i * 4 + 2] * p[2] + m[i * 4 + 3];
+    let d = r(2);
+    (r(0) / d, r(1) / d, d)
+}
+
+/// Draws the targets of a batch: `boxes[s]` / `labels[s]` the rows of sample `s`,
+/// `bev_to_img[s * N + n]` its camera `n`'s projection (row-major). See the module docs.
+pub fn perspective_targets(
+    boxes: &[Vec<[f32; 9]>],
+    labels: &[Vec<u32>],
+    bev_to_img: &[[f64; 16]],
+    num_cams: usize,
+    level: LevelGeometry,
+    num_classes: usize,
+    cfg: &AuxPerspectiveConfig,
+) -> PerspectiveTargets {
+    let (fh, fw) = level.feat_hw;
+    let (ih, iw) = (level.image_hw.0 as f64, level.image_hw.1 as f64);
+    let st = level.stride as f64;
+    let mut heatmap = vec![0f32; boxes.len() * num_cams * num_classes * fh * fw];
+    let mut nearest: HashMap<usize, f64> = HashMap::new();
+    let mut peaks = 0;
+    for (s, (rows, labs)) in boxes.iter().zip(labels).enumerate() {
+        for (b, &lab) in rows.iter().zip(labs) {
+            let k = lab as usize;
+            if k >= num_classes || b.iter().any(|v| !v.is_finite()) {
+                continue;
+            }
+            let cs = corners(b);
+            for cam in 0..num_cams {
+                let Some(m) = bev_to_img.get(s * num_cams + cam) else { continue };
+                let (u, v, d) = project(m, [b[0] as f64, b[1] as f64, b[2] as f64]);
+                if !(d > cfg.min_depth && u >= 0.0 && v >= 0.0 && u < iw && v < ih) {
+                    continue;
+                }
+                let (mut x1, mut y1, mut x2, mut y2) = (u, v, u, v);
+                for p in cs {
+                    let (cu, cv, cd) = project(m, p);
+                    if cd > cfg.min_depth {
+                        x1 = x1.min(cu.max(0.0));
+                        y1 = y1.min(cv.max(0.0));
+                        x2 = x2.max(cu.min(iw));
+                        y2 = y2.max(cv.min(ih));
+                    }
+                }
+                let (c0, r0) = (((u / st).floor() as usize).min(fw - 1), ((v / st).floor() as usize).min(fh - 1));
+                let rad = gaussian_radius((y2 - y1) / st, (x2 - x1) / st, cfg.min_overlap).floor().max(cfg.min_radius as f64) as i64;
+                let sigma = (2 * rad + 1) as f64 / 6.0;
+                let plane = ((s * num_cams + cam) * num_classes + k) * fh * fw;
+                for dr in -rad..=rad {
+                    for dc in -rad..=rad {
+                        let (r, c) = (r0 as i64 + dr, c0 as i64 + dc);
+                        if r < 0 || c < 0 || r >= fh as i64 || c >= fw as i64 {
+                            continue;
+                        }
+                        let g = (-((dc * dc + dr * dr) as f64) / (2.0 * sigma * sigma)).exp() as f32;
+                        let cell = &mut heatmap[plane + r as usize * fw + c as usize];
+                        *cell = cell.max(g);
+                    }
+                }
+                let flat = (s * num_cams + cam) * fh * fw + r0 * fw + c0;
+                let e = nearest.entry(flat).or_insert(d);
+                *e = e.min(d);
+                peaks += 1;
+            }
+        }
+    }
+    let mut depth: Vec<(usize, f32)> = nearest.into_iter().map(|(i, d)| (i, d.ln() as f32)).collect();
+    depth.sort_by_key(|&(i, _)| i);
+    PerspectiveTargets { heatmap, depth, peaks }
+}
+
+/// The dense outputs of [`PerspectiveHead::forward`], entry `sample * N + camera`.
+#[derive(Debug, Clone)]
+pub struct PerspectiveOutputs {
+    /// `[B * N, num_classes, H, W]` heatmap logits.
+    pub heatmap: Tensor,
+    /// `[B * N, 1, H, W]` predicted `ln(depth / 1 m)` of a centre in the cell.
+    pub log_depth: Tensor,
+}
+
+/// The head: `3x3 conv (no bias) -> BN -> ReLU`, then two 1x1 convs: `num_classes` heatmap
+/// logits (bias [`HEATMAP_INIT_BIAS`]) and one log depth (bias [`DEPTH_INIT_BIAS`]). Names
+/// `shared.conv`, `shared.bn`, `hm`, `depth` (under `aux_perspective.`).
+#[derive(Debug, Clone)]
+pub struct PerspectiveHead {
+    cfg: AuxPerspectiveConfig,
+    conv: Conv2d,
+    bn: BatchNorm2d,
+    hm: Conv2d,
+    depth: Conv2d,
+    channels: usize,
+    num_classes: usize,
+}
+
+impl PerspectiveHead {
+    /// Builds the head for `channels`-channel image features.
+    pub fn new(cfg: &AuxPerspectiveConfig, channels: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
+        let sh = vb.pp("shared");
+        let conv = Conv2d::new(Conv2dConfig::new(channels, cfg.head_conv, 3, 1, 1).no_bias(), sh.pp("conv"))?;
+        let bn = BatchNorm2d::new(cfg.head_conv, BatchNormConfig::default(), sh.pp("bn"))?;
+        let out_conv = |name: &str, cout: usize, bias: f64| -> Result<Conv2d> {
+            let ovb = vb.pp(name);
+            // created first so that the conv finds it: an initial value only (a checkpoint wins)
+            ovb.get_with_hints(cout, "bias", candle_nn::Init::Const(bias))?;
+            Ok(Conv2d::new(Conv2dConfig::new(cfg.head_conv, cout, 1, 1, 0), ovb)?)
+        };
+        let hm = out_conv("hm", num_classes, HEATMAP_INIT_BIAS)?;
+        let depth = out_conv("depth", 1, DEPTH_INIT_BIAS)?;
+        Ok(Self { cfg: cfg.clone(), conv, bn, hm, depth, channels, num_classes })
+    }
+
+    /// The outputs of one level. `level`: `[B, N, C, H, W]`.
+    pub fn forward(&self, level: &Tensor, train: bool) -> Result<PerspectiveOutputs> {
+        let d = level.dims();
+        if d.len() != 5 {
+            return Err(config_err("aux_perspective", format!("the level is {d:?}, want [B, N, C, H, W]")));
+        }
+        check_dims(level, "PerspectiveHead level", &[d[0], d[1], self.channels, d[3], d[4]])?;
+        let x = level.reshape((d[0] * d[1], d[2], d[3], d[4]))?;
+        let x = self.bn.forward_relu_t(&self.conv.forward(&x)?, None, train)?;
+        Ok(PerspectiveOutputs { heatmap: self.hm.forward(&x)?, log_depth: self.depth.forward(&x)? })
+    }
+
+    /// The loss terms `aux.persp.hm` and `aux.persp.depth` of a batch: `features` of the
+    /// online view, its `rig` and one [`BoxTargets`] per sample.
+    pub fn losses(&self, features: &ImageFeatures, rig: &CameraRig, targets: &[BoxTargets], train: bool) -> Result<LossTerms> {
+        let (b, n) = features.check()?;
+        let li = self.cfg.level;
+        let level =
+            features.levels.get(li).ok_or_else(|| config_err("aux_perspective.level", format!("{li} but the neck has {} levels", features.levels.len())))?;
+        let stride = features.strides[li];
+        if targets.len() != b {
+            return Err(config_err("aux_perspective", format!("{} targets for a batch of {b}", targets.len())));
+        }
+        check_dims(&rig.bev_to_img, "CameraRig::bev_to_img", &[b, n, 4, 4])?;
+        let (fh, fw) = (level.dim(3)?, level.dim(4)?);
+        let out = self.forward(level, train)?;
+        let mats: Vec<f64> = rig.bev_to_img.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+        let mats: Vec<[f64; 16]> = mats.chunks_exact(16).map(|c| std::array::from_fn(|i| c[i])).collect();
+        let mut rows = Vec::with_capacity(b);
+        let mut labels = Vec::with_capacity(b);
+        for t in targets {
+            t.check()?;
+            rows.push(target_rows(t)?);
+            labels.push(t.labels.clone());
+        }
+        let geo = LevelGeometry { image_hw: rig.image_hw, feat_hw: (fh, fw), stride };
+        let tg = perspective_targets(&rows, &labels, &mats, n, geo, self.num_classes, &self.cfg);
+        let dev = out.heatmap.device();
+        let dtype = out.heatmap.dtype();
+        let target = Tensor::from_vec(tg.heatmap, out.heatmap.dims(), dev)?.to_dtype(dtype)?;
+        let focal = FocalConfig { loss_weight: self.cfg.weight, ..FocalConfig::gaussian_default() };
+        let hm = gaussian_focal_loss(&clip_sigmoid(&out.heatmap, 1e-4)?, &target, None, &focal, Some(tg.peaks.max(1) as f64))?;
+        let depth_pred = out.log_depth.flatten_all()?;
+        let depth = if tg.depth.is_empty() {
+            (depth_pred.sum_all()? * 0.0)?
+        } else {
+            let idx: Vec<u32> = tg.depth.iter().map(|&(i, _)| i as u32).collect();
+            let want: Vec<f32> = tg.depth.iter().map(|&(_, d)| d).collect();
+            let m = idx.len();
+            let pred = depth_pred.index_select(&Tensor::from_vec(idx, m, dev)?, 0)?;
+            let want = Tensor::from_vec(want, m, dev)?.to_dtype(dtype)?;
+            ((pred - want)?.abs()?.mean_all()? * self.cfg.depth_weight)?
+        };
+        let mut terms = LossTerms::default();
+        terms.push("aux.persp.hm", hm);
+        terms.push("aux.persp.depth", depth);
+        Ok(terms)
+    }
+}
