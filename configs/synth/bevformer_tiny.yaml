@@ -5,16 +5,16 @@
 #
 # The dataset (80 scenes x 6 samples, 400x225; synth_train 64 scenes / 384 samples, synth_val
 # 16 held-out scenes / 96 samples) is synthesised into data/synth80 on first use (~45 s).
-# Schedule: 4 epochs of 384 steps (batch 1), measured at 0.88 s per step (median) on 2 quiet
-# cores with BEVCon: 23.8 min in all with synthesis and the final evaluation on synth_val
+# Schedule: 4 epochs of 384 steps (batch 1), measured at 1.00 s per step (median) on 2 quiet
+# cores with BEVCon: 26.5 min in all with synthesis and the final evaluation on synth_val
 # (docs/results.md, which also has the score).
 #
 # BEVFormer-tiny's view transform (learned 50x50 BEV queries over +-51.2 m, 3 encoder layers
 # TSA -> LN -> SCA -> LN -> FFN -> LN, R50 bottleneck backbone + FPN) with sizes shrunk for the
 # CPU, and CHANGES against the reference, each measured in docs/results.md (issue 8): a dense
 # CenterPoint head instead of the DETR decoder, stride-4 (C2) image features, no temporal
-# queue, pillar heights for the ego frame; and for BEVCon a stop-gradient on the EMA view's BEV
-# features. Every reduction and change is stated next to its key.
+# queue, pillar heights for the ego frame, a perspective head on the image features; and for
+# BEVCon a stop-gradient on the EMA view's BEV features. Every reduction and change is stated next to its key.
 model:
   family: bevformer
   bevformer:
@@ -71,6 +71,11 @@ model:
       bbox_weight: 0.25
       nms_kernel: 3
     num_classes: 10
+    # CHANGE: perspective supervision of the image features (not in the reference; BEVFormer v2's in CenterNet
+    #   form): per camera, heatmaps of the boxes' projected centres and their log depth on the C2 features, from
+    #   the rig; training only. Held-out mAP higher in all four seed x val-set pairs (0.0121 -> 0.0159 and
+    #   0.0077 -> 0.0115 on synth_val, seeds 0 / 1; docs/results.md); 5-14 % of the step
+    aux_perspective: {enabled: true}
     loss:
       code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]   # CenterPoint's
     decode:

@@ -58,6 +58,9 @@ fn synth_yaml_keeps_the_tiny_view_transform_with_smaller_sizes_and_the_dense_hea
     assert_eq!((c.head, t.head), (HeadType::Center, HeadType::Detr));
     assert_eq!(c.feature_strides(), vec![4]);
     assert_eq!(c.queue_length, 1);
+    // and the perspective head on the image features (off in the reference configs)
+    assert!(c.aux_perspective.enabled && !t.aux_perspective.enabled);
+    assert!(!load("bevformer_tiny.yaml").aux_perspective.enabled);
 }
 
 #[test]
