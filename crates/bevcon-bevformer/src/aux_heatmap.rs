@@ -59,21 +59,30 @@ pub fn draw_gaussians(grid: &BevGrid, boxes: &[[f32; 9]], labels: &[u32], num_cl
         }
         let (c0, r0) = (fc.floor() as i64, fr.floor() as i64);
         let rad = gaussian_radius(b[4] as f64 / grid.dx(), b[3] as f64 / grid.dy(), min_overlap).floor().max(min_radius as f64) as i64;
-        let sigma = (2 * rad + 1) as f64 / 6.0;
-        for dr in -rad..=rad {
-            for dc in -rad..=rad {
-                let (r, c) = (r0 + dr, c0 + dc);
-                if r < 0 || c < 0 || r >= h as i64 || c >= w as i64 {
-                    continue;
-                }
-                let g = (-((dc * dc + dr * dr) as f64) / (2.0 * sigma * sigma)).exp() as f32;
-                let cell = &mut hm[(r as usize * w + c as usize) * num_classes + k];
-                *cell = cell.max(g);
-            }
-        }
+        splat_gaussian(&mut hm[k..], num_classes, (h, w), (r0, c0), rad);
         peaks += 1;
     }
     (hm, peaks)
+}
+
+/// Draws CenterNet's Gaussian `exp(-(dc^2 + dr^2) / (2 sigma^2))`, `sigma = (2 rad + 1) / 6`, over
+/// the cells within `rad` of `(row, col)` of an `h x w` map whose cell `(r, c)` is
+/// `plane[(r * w + c) * step]` (`step` 1 for a plane of its own, `num_classes` for one class of
+/// interleaved maps); where it overlaps a value already there the larger one wins. Cells outside
+/// the map are skipped.
+pub fn splat_gaussian(plane: &mut [f32], step: usize, (h, w): (usize, usize), (r0, c0): (i64, i64), rad: i64) {
+    let sigma = (2 * rad + 1) as f64 / 6.0;
+    for dr in -rad..=rad {
+        for dc in -rad..=rad {
+            let (r, c) = (r0 + dr, c0 + dc);
+            if r < 0 || c < 0 || r >= h as i64 || c >= w as i64 {
+                continue;
+            }
+            let g = (-((dc * dc + dr * dr) as f64) / (2.0 * sigma * sigma)).exp() as f32;
+            let cell = &mut plane[(r as usize * w + c as usize) * step];
+            *cell = cell.max(g);
+        }
+    }
 }
 
 /// The heatmap head: `Linear(C, C) -> ReLU -> Linear(C, num_classes)` on every BEV cell, the

@@ -33,7 +33,7 @@ use bevcon_layers::norm::{BatchNorm2d, BatchNormConfig};
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::aux_heatmap::{gaussian_radius, HEATMAP_INIT_BIAS};
+use crate::aux_heatmap::{gaussian_radius, splat_gaussian, HEATMAP_INIT_BIAS};
 use crate::box_code::target_rows;
 use crate::config::AuxPerspectiveConfig;
 use crate::error::{check_dims, config_err, Result};
@@ -126,19 +126,8 @@ pub fn perspective_targets(
                 }
                 let (c0, r0) = (((u / st).floor() as usize).min(fw - 1), ((v / st).floor() as usize).min(fh - 1));
                 let rad = gaussian_radius((y2 - y1) / st, (x2 - x1) / st, cfg.min_overlap).floor().max(cfg.min_radius as f64) as i64;
-                let sigma = (2 * rad + 1) as f64 / 6.0;
                 let plane = ((s * num_cams + cam) * num_classes + k) * fh * fw;
-                for dr in -rad..=rad {
-                    for dc in -rad..=rad {
-                        let (r, c) = (r0 as i64 + dr, c0 as i64 + dc);
-                        if r < 0 || c < 0 || r >= fh as i64 || c >= fw as i64 {
-                            continue;
-                        }
-                        let g = (-((dc * dc + dr * dr) as f64) / (2.0 * sigma * sigma)).exp() as f32;
-                        let cell = &mut heatmap[plane + r as usize * fw + c as usize];
-                        *cell = cell.max(g);
-                    }
-                }
+                splat_gaussian(&mut heatmap[plane..plane + fh * fw], 1, (fh, fw), (r0 as i64, c0 as i64), rad);
                 let flat = (s * num_cams + cam) * fh * fw + r0 * fw + c0;
                 let e = nearest.entry(flat).or_insert(d);
                 *e = e.min(d);
