@@ -73,8 +73,8 @@ model:
     num_classes: 10
     # CHANGE: perspective supervision of the image features (not in the reference; BEVFormer v2's in CenterNet
     #   form): per camera, heatmaps of the boxes' projected centres and their log depth on the C2 features, from
-    #   the rig; training only. Held-out mAP higher in all four seed x val-set pairs (0.0121 -> 0.0159 and
-    #   0.0077 -> 0.0115 on synth_val, seeds 0 / 1; docs/results.md); 5-14 % of the step
+    #   the rig; training only. Held-out mAP higher in all six seed x val-set pairs (synth_val, seeds 0 / 1 / 2:
+    #   0.0121 -> 0.0159, 0.0077 -> 0.0115, 0.0110 -> 0.0153; docs/results.md); 5-14 % of the step
     aux_perspective: {enabled: true}
     loss:
       code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]   # CenterPoint's
