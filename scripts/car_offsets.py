@@ -8,10 +8,11 @@ of DATAROOT (v1.0-synth), in the ego frame at the LIDAR_TOP key frame: mean / me
     .venv-devkit/bin/python scripts/car_offsets.py RUN DATAROOT
 """
 import json
-import math
 import sys
 
 import numpy as np
+from pyquaternion import Quaternion
+
 if len(sys.argv) != 3:
     sys.exit("usage: car_offsets.py RUN DATAROOT")
 run, root = sys.argv[1], sys.argv[2]
@@ -22,15 +23,10 @@ inst = {i['token']: i for i in json.load(open(f'{V}/instance.json'))}
 cat = {c['token']: c['name'] for c in json.load(open(f'{V}/category.json'))}
 sd = json.load(open(f'{V}/sample_data.json'))
 ep = {e['token']: e for e in json.load(open(f'{V}/ego_pose.json'))}
-cs = {c['token']: c for c in json.load(open(f'{V}/calibrated_sensor.json'))}
-sensor = {s['token']: s for s in json.load(open(f'{V}/sensor.json'))}
 pose = {}
 for s in sd:
     if s['is_key_frame'] and 'LIDAR' in s['filename']:
         pose[s['sample_token']] = ep[s['ego_pose_token']]
-def R(q):
-    w,x,y,z = q
-    return np.array([[1-2*(y*y+z*z),2*(x*y-z*w),2*(x*z+y*w)],[2*(x*y+z*w),1-2*(x*x+z*z),2*(y*z-x*w)],[2*(x*z-y*w),2*(y*z+x*w),1-2*(x*x+y*y)]])
 gt = {}
 for a in ann:
     c = cat[inst[a['instance_token']]['category_token']]
@@ -39,7 +35,7 @@ for a in ann:
 errs = []; dist = []
 for tok, dets in res.items():
     if tok not in gt: continue
-    p = pose[tok]; Rm = R(p['rotation']); t0 = np.array(p['translation'])
+    p = pose[tok]; Rm = Quaternion(p['rotation']).rotation_matrix; t0 = np.array(p['translation'])
     g = [Rm.T @ (x - t0) for x in gt[tok]]
     dets = sorted([d for d in dets if d['detection_name']=='car'], key=lambda d: -d['detection_score'])[:30]
     for d in dets:

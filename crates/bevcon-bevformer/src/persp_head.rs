@@ -24,6 +24,7 @@
 use std::collections::HashMap;
 
 use bevcon_core::detector::LossTerms;
+use bevcon_core::instance::BevFootprint;
 use bevcon_core::rig::CameraRig;
 use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::ImageFeatures;
@@ -63,18 +64,15 @@ pub struct LevelGeometry {
     pub stride: usize,
 }
 
-/// The 8 corners of a box row `[cx, cy, cz, w, l, h, yaw, ..]` (length `l` along the heading).
+/// The 8 corners of a box row `[cx, cy, cz, w, l, h, yaw, ..]`: the footprint's 4
+/// ([`BevFootprint::corners`]) at the bottom and the top face.
 fn corners(b: &[f32; 9]) -> [[f64; 3]; 8] {
-    let [cx, cy, cz, w, l, h, yaw] = [b[0], b[1], b[2], b[3], b[4], b[5], b[6]].map(|v| v as f64);
-    let (s, c) = yaw.sin_cos();
-    let mut out = [[0f64; 3]; 8];
-    for (i, o) in out.iter_mut().enumerate() {
-        let dx = if i & 1 == 0 { l / 2.0 } else { -l / 2.0 };
-        let dy = if i & 2 == 0 { w / 2.0 } else { -w / 2.0 };
-        let dz = if i & 4 == 0 { h / 2.0 } else { -h / 2.0 };
-        *o = [cx + c * dx - s * dy, cy + s * dx + c * dy, cz + dz];
-    }
-    out
+    let foot = BevFootprint { sample: 0, cx: b[0] as f64, cy: b[1] as f64, width: b[3] as f64, length: b[4] as f64, yaw: b[6] as f64 }.corners();
+    let (cz, hh) = (b[2] as f64, b[5] as f64 / 2.0);
+    std::array::from_fn(|i| {
+        let (x, y) = foot[i % 4];
+        [x, y, if i < 4 { cz - hh } else { cz + hh }]
+    })
 }
 
 /// `m` (row-major 4x4, BEV -> `(u d, v d, d, 1)`) applied to `p`: `(u, v, d)`.
