@@ -141,6 +141,15 @@ pub struct TrainSection {
     pub max_steps: Option<u64>,
     /// Log (JSONL and progress bar) every this many steps. Default 1.
     pub log_every: u64,
+    /// Loader batches per optimizer step, each its own forward + backward (BatchNorm statistics
+    /// per micro-batch, running statistics from the first), the step's gradient their mean: a
+    /// step sees `micro_batches x data.loader.batch_size` samples, and an epoch is
+    /// `floor(batches / micro_batches)` steps. Default 1.
+    pub micro_batches: usize,
+    /// Threads running a step's micro-batches at once (each in a rayon pool of `cores /
+    /// workers` threads); changes the speed, not the result. Capped at `micro_batches`.
+    /// Default 1.
+    pub workers: usize,
     /// AdamW and its parameter groups (BEVFormer: `groups.backbone_prefixes: [img_backbone.]`).
     pub optimizer: AdamWConfig,
     /// Learning-rate schedule (cosine with linear warm-up by default).
@@ -206,6 +215,8 @@ impl Default for TrainSection {
             epochs: t.epochs,
             max_steps: None,
             log_every: t.log_every,
+            micro_batches: t.micro_batches,
+            workers: t.workers,
             optimizer: t.optimizer,
             schedule: t.schedule,
             grad_clip: t.grad_clip,
@@ -232,6 +243,8 @@ impl TrainSection {
             checkpoint: self.checkpoint.clone(),
             log_every: self.log_every,
             validation: self.validation.clone(),
+            micro_batches: self.micro_batches,
+            workers: self.workers,
         }
     }
 }

@@ -9,7 +9,7 @@ use candle_core::Tensor;
 
 /// Backbone + neck: images -> multi-level features. BEVCon builds it twice (online and EMA
 /// twin) from two variable sets with identical names.
-pub trait ImageEncoder {
+pub trait ImageEncoder: Send + Sync {
     /// `images`: `[B, N, 3, H, W]` normalised network input. Returns features with levels
     /// `[B, N, C, H_l, W_l]`.
     fn forward(&self, images: &Tensor, train: bool) -> Result<ImageFeatures>;

@@ -59,7 +59,7 @@ pub use conv::{conv2d, conv2d_composed};
 pub use error::{KernelError, Result};
 pub use norm::{
     batch_norm, batch_norm_composed, batch_norm_relu, batch_norm_relu_composed, group_norm, group_norm_composed, layer_norm, layer_norm_composed, BatchNormMode,
-    RunningStats,
+    RunningStats, without_running_updates,
 };
 pub use optim::{AdamW, AdamWParams};
 pub use profile::{profile_enabled, profile_take};

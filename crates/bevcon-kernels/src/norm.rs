@@ -425,8 +425,33 @@ fn host_f64(t: &Tensor) -> Result<Vec<f64>> {
     Ok(t.detach().to_dtype(DType::F64)?.to_device(&candle_core::Device::Cpu)?.to_vec1::<f64>()?)
 }
 
-/// PyTorch's running update: `r = (1 - m) r + m batch`, with the unbiased batch variance.
+thread_local! {
+    /// Set by [`without_running_updates`].
+    static RUNNING_FROZEN: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with the running-statistics update of every training-mode batch norm called on this
+/// thread skipped (the batch statistics still normalise, and gradients are unchanged): for a
+/// data-parallel step's second and later micro-batches, so that the running statistics follow
+/// micro-batch 0 alone (as DDP keeps rank 0's buffers) and do not depend on which thread ran
+/// first. Nests; restores the previous setting when `f` returns or panics.
+pub fn without_running_updates<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            RUNNING_FROZEN.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(RUNNING_FROZEN.with(|c| c.replace(true)));
+    f()
+}
+
+/// PyTorch's running update: `r = (1 - m) r + m batch`, with the unbiased batch variance
+/// (nothing inside [`without_running_updates`]).
 fn update_running(running: RunningStats<'_>, mean: &Tensor, var_biased: &Tensor, count: usize, momentum: f64) -> Result<()> {
+    if RUNNING_FROZEN.with(|c| c.get()) {
+        return Ok(());
+    }
     let unb = count as f64 / (count as f64 - 1.0);
     let rm = running.mean.as_tensor();
     let rv = running.var.as_tensor();

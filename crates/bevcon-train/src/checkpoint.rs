@@ -76,8 +76,11 @@ pub struct Checkpoint {
     pub step: u64,
     /// Epoch of the next batch (0-based).
     pub epoch: u64,
-    /// Index of the next batch within `epoch`.
+    /// Index of the next step within `epoch`.
     pub step_in_epoch: u64,
+    /// Data batches per step of the run that wrote it (`TrainConfig::micro_batches`); the data
+    /// position is `step_in_epoch * micro_batches` batches into the epoch.
+    pub micro_batches: u64,
     /// Model variables by name.
     pub model: TensorMap,
     /// Extra named variable sets (EMA twin, BatchNorm running statistics, ...). Set names are
@@ -103,14 +106,21 @@ pub struct CheckpointMeta {
     pub step: u64,
     /// Epoch of the next batch.
     pub epoch: u64,
-    /// Index of the next batch within `epoch`.
+    /// Index of the next step within `epoch`.
     pub step_in_epoch: u64,
+    /// Data batches per step (absent in checkpoints written before it existed: 1).
+    #[serde(default = "one")]
+    pub micro_batches: u64,
     /// Per-variable optimizer step counts.
     pub optimizer_steps: BTreeMap<String, u64>,
     /// Extra set name -> file name.
     pub extra_files: BTreeMap<String, String>,
     /// RNG states, hex-encoded.
     pub rng: BTreeMap<String, String>,
+}
+
+fn one() -> u64 {
+    1
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -229,6 +239,7 @@ impl Checkpoint {
             step: self.step,
             epoch: self.epoch,
             step_in_epoch: self.step_in_epoch,
+            micro_batches: self.micro_batches,
             optimizer_steps: self.optimizer.params.iter().map(|(k, v)| (k.clone(), v.step)).collect(),
             extra_files: extra_files.clone(),
             rng: self.rng.iter().map(|(k, v)| (k.clone(), hex(v))).collect(),
@@ -290,6 +301,7 @@ impl Checkpoint {
             step: meta.step,
             epoch: meta.epoch,
             step_in_epoch: meta.step_in_epoch,
+            micro_batches: meta.micro_batches,
             model,
             extra,
             optimizer: OptimizerState { params },

@@ -30,7 +30,7 @@
 //! struct Model { w: Tensor }
 //! impl TrainTask for Model {
 //!     type Batch = (Tensor, Tensor);
-//!     fn losses(&mut self, (x, y): &Self::Batch, _ctx: &StepContext) -> Result<LossTerms, BoxError> {
+//!     fn losses(&self, (x, y): &Self::Batch, _ctx: &StepContext) -> Result<LossTerms, BoxError> {
 //!         let det = (x.matmul(&self.w)? - y)?.sqr()?.mean_all()?;
 //!         let reg = self.w.sqr()?.sum_all()?;
 //!         Ok(LossTerms::new().with("det", det).with_weighted("reg", 1e-3, reg))

@@ -17,6 +17,7 @@ use crate::log::{JsonlLogger, TrainRecord, ValRecord};
 use crate::optim::{AdamW, AdamWConfig};
 use crate::progress::{Progress, RunInfo};
 use crate::schedule::{LrSchedule, ScheduleConfig};
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -59,6 +60,16 @@ pub struct TrainConfig {
     pub log_every: u64,
     /// Validation policy.
     pub validation: ValidationConfig,
+    /// Data batches per optimizer step (gradient accumulation / data parallelism): each is a
+    /// forward + backward of its own (BatchNorm statistics per micro-batch, as DDP without
+    /// SyncBN), the step's gradient is their mean and its logged terms their means. An epoch is
+    /// `floor(batches / micro_batches)` steps. Default `1`.
+    pub micro_batches: usize,
+    /// Threads that run a step's micro-batches at once, each in its own rayon pool of
+    /// `max(1, cores / workers)` threads (`cores` = the global pool's size); `1` runs them one
+    /// after another. The result does not depend on it: gradients are summed in micro-batch
+    /// order. Capped at `micro_batches`. Default `1`.
+    pub workers: usize,
 }
 
 impl Default for TrainConfig {
@@ -71,6 +82,8 @@ impl Default for TrainConfig {
             checkpoint: CheckpointConfig::default(),
             log_every: 1,
             validation: ValidationConfig::default(),
+            micro_batches: 1,
+            workers: 1,
         }
     }
 }
@@ -83,6 +96,12 @@ impl TrainConfig {
         }
         if self.log_every == 0 {
             return Err(TrainError::config("log_every", "must be > 0"));
+        }
+        if self.micro_batches == 0 {
+            return Err(TrainError::config("micro_batches", "must be > 0"));
+        }
+        if self.workers == 0 {
+            return Err(TrainError::config("workers", "must be > 0"));
         }
         self.optimizer.validate()?;
         if let Some(c) = &self.grad_clip {
@@ -193,18 +212,24 @@ pub struct StepContext {
     pub step_in_epoch: u64,
     /// Base learning rate of this step (groups multiply it).
     pub lr: f64,
-    /// Steps of the whole training (`epochs` x batches per epoch), e.g. for momentum ramps.
+    /// Steps of the whole training (`epochs` x steps per epoch), e.g. for momentum ramps.
     pub total_steps: u64,
+    /// 0-based index of the micro-batch within the step ([`TrainConfig::micro_batches`]); `0`
+    /// when a step is one batch.
+    pub micro_batch: usize,
 }
 
 /// The model side of training: loss terms for a batch, and optional hooks. Everything but
-/// [`TrainTask::losses`] has a default.
-pub trait TrainTask {
+/// [`TrainTask::losses`] has a default. `Sync`, because a step's micro-batches may run on
+/// several threads at once ([`TrainConfig::workers`]).
+pub trait TrainTask: Sync {
     /// The batch type.
-    type Batch;
+    type Batch: Send;
 
     /// Forward pass: the named loss terms of `batch` (their weighted sum is back-propagated).
-    fn losses(&mut self, batch: &Self::Batch, ctx: &StepContext) -> Result<LossTerms, BoxError>;
+    /// Called once per micro-batch (`ctx.micro_batch`), possibly on several threads at once,
+    /// so it takes `&self`; state that changes per step belongs in [`TrainTask::after_step`].
+    fn losses(&self, batch: &Self::Batch, ctx: &StepContext) -> Result<LossTerms, BoxError>;
 
     /// Called after every optimizer step (the EMA twin update goes here).
     fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {
@@ -252,7 +277,7 @@ pub struct FnTask<B, F> {
 
 impl<B, F> FnTask<B, F>
 where
-    F: FnMut(&B, &StepContext) -> Result<LossTerms, BoxError>,
+    F: Fn(&B, &StepContext) -> Result<LossTerms, BoxError> + Sync,
 {
     /// Wraps `f(batch, ctx) -> LossTerms`.
     pub fn new(f: F) -> Self {
@@ -260,12 +285,12 @@ where
     }
 }
 
-impl<B, F> TrainTask for FnTask<B, F>
+impl<B: Send, F> TrainTask for FnTask<B, F>
 where
-    F: FnMut(&B, &StepContext) -> Result<LossTerms, BoxError>,
+    F: Fn(&B, &StepContext) -> Result<LossTerms, BoxError> + Sync,
 {
     type Batch = B;
-    fn losses(&mut self, batch: &B, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+    fn losses(&self, batch: &B, ctx: &StepContext) -> Result<LossTerms, BoxError> {
         (self.f)(batch, ctx)
     }
 }
@@ -318,6 +343,16 @@ pub struct Trainer<T: TrainTask, D: DataSource<Batch = T::Batch>> {
     step_in_epoch: u64,
     last_checkpoint: Option<PathBuf>,
     last_saved_step: Option<u64>,
+    /// One rayon pool per worker thread (empty when a step's micro-batches run one by one).
+    pools: Vec<rayon::ThreadPool>,
+}
+
+/// What one micro-batch's forward + backward gives.
+struct MicroOut {
+    /// Every term's value, `total` first.
+    losses: Vec<(String, f64)>,
+    extra: Vec<(String, f64)>,
+    grads: GradStore,
 }
 
 impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
@@ -326,12 +361,31 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// only through [`Trainer::with_checkpoint_dir`] and [`Trainer::with_log_file`].
     pub fn new(config: TrainConfig, vars: Vec<(String, Var)>, task: T, data: D) -> Result<Self> {
         config.validate()?;
-        let bpe = data.batches_per_epoch();
-        if bpe == 0 {
+        let batches = data.batches_per_epoch();
+        if batches == 0 {
             return Err(TrainError::config("data", "the data source has no batches"));
         }
+        let micro = config.micro_batches as u64;
+        if batches < micro {
+            return Err(TrainError::config("micro_batches", format!("{micro} batches a step, but the data source has only {batches} batches an epoch")));
+        }
         let optimizer = config.optimizer.build(&vars)?;
-        let schedule = config.schedule.build(config.optimizer.lr, bpe, config.epochs)?;
+        let schedule = config.schedule.build(config.optimizer.lr, batches / micro, config.epochs)?;
+        let workers = config.workers.min(config.micro_batches);
+        let pools = if workers > 1 {
+            let threads = (rayon::current_num_threads() / workers).max(1);
+            (0..workers)
+                .map(|w| {
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .thread_name(move |i| format!("bevcon-worker-{w}-{i}"))
+                        .build()
+                        .map_err(|e| TrainError::config("workers", format!("building the thread pool of worker {w}: {e}")))
+                })
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
         Ok(Self {
             config,
             config_text: String::new(),
@@ -347,6 +401,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             step_in_epoch: 0,
             last_checkpoint: None,
             last_saved_step: None,
+            pools,
         })
     }
 
@@ -376,6 +431,17 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     pub fn resume_from(&mut self, path: &Path) -> Result<()> {
         let device = self.vars.first().map_or(Device::Cpu, |(_, v)| v.device().clone());
         let ck = Checkpoint::load(path, &device)?;
+        if ck.micro_batches != self.config.micro_batches as u64 {
+            return Err(TrainError::config(
+                "micro_batches",
+                format!(
+                    "the checkpoint {} was written with {} micro-batches a step, this run has {} (its data position would not match)",
+                    path.display(),
+                    ck.micro_batches,
+                    self.config.micro_batches
+                ),
+            ));
+        }
         // A scratch optimizer validates the state before the model variables are overwritten.
         self.config.optimizer.build(&self.vars)?.load_state(&ck.optimizer)?;
         load_into_vars(&ck.model, &self.vars, "model")?;
@@ -442,6 +508,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             step: self.step,
             epoch: self.epoch,
             step_in_epoch: self.step_in_epoch,
+            micro_batches: self.config.micro_batches as u64,
             model: vars_to_map(&self.vars),
             extra: self.task.extra_state().map_err(user)?,
             optimizer: self.optimizer.state(),
@@ -487,7 +554,8 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
 
     fn run_inner(&mut self, start: Instant, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let stop = stop_step.min(self.schedule.max_iters());
-        let bpe = self.data.batches_per_epoch();
+        let micro = self.config.micro_batches;
+        let bpe = self.data.batches_per_epoch() / micro as u64;
         let first_step = self.step;
         progress.start(&RunInfo { start_step: self.step, stop_step: stop, total_steps: self.schedule.max_iters(), batches_per_epoch: bpe });
         let mut last = None;
@@ -500,32 +568,20 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 step_in_epoch: self.step_in_epoch,
                 lr: self.schedule.lr(self.step),
                 total_steps: self.schedule.max_iters(),
+                micro_batch: 0,
             };
             let data_err = |e| TrainError::User { what: "data", step: ctx.step, source: e };
             if need_seek || self.step_in_epoch == 0 {
-                self.data.seek(self.epoch, self.step_in_epoch).map_err(data_err)?;
+                self.data.seek(self.epoch, self.step_in_epoch * micro as u64).map_err(data_err)?;
                 need_seek = false;
             }
-            let batch = self.data.next_batch().map_err(|e| TrainError::User { what: "data", step: ctx.step, source: e })?;
-            let samples = self.data.batch_samples(&batch);
-            let terms = self.task.losses(&batch, &ctx).map_err(|e| TrainError::User { what: "loss", step: ctx.step, source: e })?;
-            drop(batch);
-            let mut losses = self.check_terms(&terms, ctx.step)?;
-            let total = terms.total()?;
-            let extra = terms.logs().to_vec();
-            drop(terms);
-            let total_value = total.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
-            if !total_value.is_finite() {
-                return Err(TrainError::NonFiniteLoss {
-                    step: ctx.step,
-                    term: "total".into(),
-                    value: total_value,
-                    last_checkpoint: self.last_checkpoint.clone(),
-                });
+            let mut batches = Vec::with_capacity(micro);
+            for _ in 0..micro {
+                batches.push(self.data.next_batch().map_err(data_err)?);
             }
-            losses.insert(0, ("total".to_string(), total_value));
-            let mut grads = total.backward()?;
-            drop(total);
+            let samples = batches.iter().map(|b| self.data.batch_samples(b)).sum();
+            let outs = self.micro_steps(batches, &ctx)?;
+            let (losses, extra, mut grads) = self.combine(outs)?;
             let vars: Vec<&Var> = self.optimizer.vars().map(|(_, v)| v).collect();
             let norm = match &self.config.grad_clip {
                 Some(c) => clip_grad_norm(&mut grads, vars.iter().copied(), c.max_norm)?,
@@ -571,8 +627,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
             if val_due {
                 let vctx = StepContext { step: self.step, ..ctx.clone() };
-                let metrics =
-                    self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: ctx.step, source: e })?;
+                let metrics = self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: ctx.step, source: e })?;
                 if let Some(metrics) = metrics {
                     let rec = ValRecord { step: self.step, epoch: ctx.epoch, metrics, time_s: start.elapsed().as_secs_f64() };
                     if let Some(log) = self.log.as_mut() {
@@ -604,22 +659,150 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         Ok(summary)
     }
 
-    /// Values of every term; errors on an empty set, a non-scalar or a non-finite value.
-    fn check_terms(&self, terms: &LossTerms, step: u64) -> Result<Vec<(String, f64)>> {
-        if terms.is_empty() {
-            return Err(TrainError::NoLossTerms { step });
+    /// Forward + backward of every micro-batch of a step, in micro-batch order: one after
+    /// another, or on the worker pools at once (worker `w` takes micro-batches `w`, `w + W`,
+    /// ...). The first failing micro-batch's error is returned.
+    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext) -> Result<Vec<MicroOut>> {
+        let last_ck = self.last_checkpoint.as_deref();
+        let task = &self.task;
+        let one = move |k: usize, b: &T::Batch| micro_step(task, b, &StepContext { micro_batch: k, ..ctx.clone() }, last_ck);
+        if self.pools.is_empty() {
+            return batches.iter().enumerate().map(|(k, b)| one(k, b)).collect();
         }
-        let mut values = Vec::with_capacity(terms.len() + 1);
-        for (name, _, t) in terms.terms() {
-            if t.elem_count() != 1 {
-                return Err(TrainError::NonScalarLoss { step, term: name.clone(), shape: t.dims().to_vec() });
-            }
-            let value = t.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
-            if !value.is_finite() {
-                return Err(TrainError::NonFiniteLoss { step, term: name.clone(), value, last_checkpoint: self.last_checkpoint.clone() });
-            }
-            values.push((name.clone(), value));
+        let w = self.pools.len();
+        // candle's CPU matmul sizes its parallelism from RAYON_NUM_THREADS at every call (not
+        // from the pool it runs in): while the workers run, it is the workers' pool size.
+        let _threads = EnvOverride::set("RAYON_NUM_THREADS", self.pools[0].current_num_threads().to_string());
+        let mut per_worker: Vec<Vec<(usize, T::Batch)>> = (0..w).map(|_| Vec::new()).collect();
+        for (k, b) in batches.into_iter().enumerate() {
+            per_worker[k % w].push((k, b));
         }
-        Ok(values)
+        let mut results: Vec<Option<Result<MicroOut>>> = Vec::new();
+        results.resize_with(per_worker.iter().map(Vec::len).sum(), || None);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = per_worker
+                .into_iter()
+                .zip(&self.pools)
+                .map(|(work, pool)| scope.spawn(move || pool.install(move || work.into_iter().map(|(k, b)| (k, one(k, &b))).collect::<Vec<_>>())))
+                .collect();
+            for h in handles {
+                match h.join() {
+                    Ok(done) => done.into_iter().for_each(|(k, r)| results[k] = Some(r)),
+                    Err(panic) => std::panic::resume_unwind(panic),
+                }
+            }
+        });
+        results.into_iter().map(|r| r.unwrap_or_else(|| Err(TrainError::NoLossTerms { step: ctx.step }))).collect()
     }
+
+    /// The step's loss values (each term's mean over the micro-batches, in first-seen order),
+    /// log values (likewise) and gradient (the mean of the micro-batches' gradients of the
+    /// trained variables, summed in micro-batch order).
+    fn combine(&self, outs: Vec<MicroOut>) -> Result<(Vec<(String, f64)>, Vec<(String, f64)>, GradStore)> {
+        let n = outs.len();
+        let mut outs = outs.into_iter();
+        let Some(first) = outs.next() else { return Err(TrainError::config("micro_batches", "must be > 0")) };
+        if n == 1 {
+            return Ok((first.losses, first.extra, first.grads));
+        }
+        let mean = |sets: Vec<&[(String, f64)]>| {
+            let mut acc: Vec<(String, f64, usize)> = Vec::new();
+            for set in sets {
+                for (name, v) in set {
+                    match acc.iter_mut().find(|(a, _, _)| a == name) {
+                        Some((_, s, c)) => {
+                            *s += v;
+                            *c += 1;
+                        }
+                        None => acc.push((name.clone(), *v, 1)),
+                    }
+                }
+            }
+            acc.into_iter().map(|(name, s, c)| (name, s / c as f64)).collect::<Vec<_>>()
+        };
+        let rest: Vec<MicroOut> = outs.collect();
+        let losses = mean(std::iter::once(first.losses.as_slice()).chain(rest.iter().map(|o| o.losses.as_slice())).collect());
+        let extra = mean(std::iter::once(first.extra.as_slice()).chain(rest.iter().map(|o| o.extra.as_slice())).collect());
+        let mut grads = first.grads;
+        let scale = 1.0 / n as f64;
+        for (_, var) in self.optimizer.vars() {
+            let mut sum = grads.get(var.as_tensor()).cloned();
+            for o in &rest {
+                if let Some(g) = o.grads.get(var.as_tensor()) {
+                    sum = Some(match sum {
+                        Some(s) => (s + g)?,
+                        None => g.clone(),
+                    });
+                }
+            }
+            if let Some(s) = sum {
+                grads.insert(var.as_tensor(), (s * scale)?);
+            }
+        }
+        Ok((losses, extra, grads))
+    }
+}
+
+/// Sets an environment variable until dropped, then restores its previous value (or its
+/// absence).
+struct EnvOverride {
+    key: &'static str,
+    previous: Option<std::ffi::OsString>,
+}
+
+impl EnvOverride {
+    fn set(key: &'static str, value: String) -> Self {
+        let previous = std::env::var_os(key);
+        std::env::set_var(key, value);
+        Self { key, previous }
+    }
+}
+
+impl Drop for EnvOverride {
+    fn drop(&mut self) {
+        match &self.previous {
+            Some(v) => std::env::set_var(self.key, v),
+            None => std::env::remove_var(self.key),
+        }
+    }
+}
+
+/// One micro-batch: its terms checked, the total's value and the backward pass.
+fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_checkpoint: Option<&Path>) -> Result<MicroOut> {
+    let terms = task.losses(batch, ctx).map_err(|e| TrainError::User { what: "loss", step: ctx.step, source: e })?;
+    let mut losses = check_terms(&terms, ctx.step, last_checkpoint)?;
+    let total = terms.total()?;
+    let extra = terms.logs().to_vec();
+    drop(terms);
+    let total_value = total.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
+    if !total_value.is_finite() {
+        return Err(TrainError::NonFiniteLoss {
+            step: ctx.step,
+            term: "total".into(),
+            value: total_value,
+            last_checkpoint: last_checkpoint.map(Path::to_path_buf),
+        });
+    }
+    losses.insert(0, ("total".to_string(), total_value));
+    let grads = total.backward()?;
+    Ok(MicroOut { losses, extra, grads })
+}
+
+/// Values of every term; errors on an empty set, a non-scalar or a non-finite value.
+fn check_terms(terms: &LossTerms, step: u64, last_checkpoint: Option<&Path>) -> Result<Vec<(String, f64)>> {
+    if terms.is_empty() {
+        return Err(TrainError::NoLossTerms { step });
+    }
+    let mut values = Vec::with_capacity(terms.len() + 1);
+    for (name, _, t) in terms.terms() {
+        if t.elem_count() != 1 {
+            return Err(TrainError::NonScalarLoss { step, term: name.clone(), shape: t.dims().to_vec() });
+        }
+        let value = t.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
+        if !value.is_finite() {
+            return Err(TrainError::NonFiniteLoss { step, term: name.clone(), value, last_checkpoint: last_checkpoint.map(Path::to_path_buf) });
+        }
+        values.push((name.clone(), value));
+    }
+    Ok(values)
 }

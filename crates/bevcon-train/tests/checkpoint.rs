@@ -32,6 +32,7 @@ fn sample(step: u64) -> Checkpoint {
         step,
         epoch: step / 10,
         step_in_epoch: step % 10,
+        micro_batches: 2,
         model,
         extra: BTreeMap::from([("ema".to_string(), ema), ("bn_stats".to_string(), bn)]),
         optimizer: opt.state(),
@@ -41,7 +42,7 @@ fn sample(step: u64) -> Checkpoint {
 }
 
 fn assert_same(a: &Checkpoint, b: &Checkpoint) {
-    assert_eq!((a.step, a.epoch, a.step_in_epoch), (b.step, b.epoch, b.step_in_epoch));
+    assert_eq!((a.step, a.epoch, a.step_in_epoch, a.micro_batches), (b.step, b.epoch, b.step_in_epoch, b.micro_batches));
     assert_eq!(a.model.keys().collect::<Vec<_>>(), b.model.keys().collect::<Vec<_>>());
     for (k, v) in &a.model {
         assert_eq!(bits(v), bits(&b.model[k]), "{k}");
@@ -234,6 +235,7 @@ fn filled(step: u64) -> Checkpoint {
         step,
         epoch: step,
         step_in_epoch: 0,
+        micro_batches: 1,
         model: BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 20, &d).unwrap())]),
         extra: BTreeMap::from([("ema".to_string(), BTreeMap::from([("w".to_string(), Tensor::full(v, 1 << 18, &d).unwrap())]))]),
         optimizer: Default::default(),

@@ -19,6 +19,8 @@ fn config() -> TrainConfig {
         checkpoint: CheckpointConfig { every_n_steps: 4, keep_last: 2, at_end: true },
         log_every: 1,
         validation: ValidationConfig { every_n_steps: 0, every_epoch: true },
+        micro_batches: 1,
+        workers: 1,
     }
 }
 

@@ -137,7 +137,7 @@ pub fn run(a: GradsArgs) -> Result<()> {
     let model = build_train_model(&cfg, &device)?;
     let vars = named_vars(&model.varmap);
     let queue_length = model.queue_length;
-    let mut task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: None, seed: cfg.model_seed() };
+    let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: None, seed: cfg.model_seed() };
     let (step0, source) = match &a.checkpoint {
         Some(k) => load_weights(k, &vars, &task, &device)?,
         None => (0, format!("the seeded initialisation of {} (seed {})", a.config.display(), cfg.model_seed())),
@@ -166,7 +166,7 @@ pub fn run(a: GradsArgs) -> Result<()> {
             data.seek(i / bpe, 0).map_err(|e| anyhow!("data: {e}"))?;
         }
         let batch = data.next_batch().map_err(|e| anyhow!("data, batch {i}: {e}"))?;
-        let ctx = StepContext { step: step0 + i, epoch: i / bpe, step_in_epoch: i % bpe, lr: 0.0, total_steps: 0 };
+        let ctx = StepContext { step: step0 + i, epoch: i / bpe, step_in_epoch: i % bpe, lr: 0.0, total_steps: 0, micro_batch: 0 };
         let terms = task.losses(&batch, &ctx).map_err(|e| anyhow!("losses of batch {i}: {e}"))?;
         // Sum each branch's weighted terms.
         let mut branches: Vec<(String, Tensor)> = Vec::new();

@@ -42,7 +42,7 @@ pub trait VideoPredict {
 }
 
 /// A family's detector as the CLI drives it.
-pub trait FamilyDetector {
+pub trait FamilyDetector: Send + Sync {
     /// The core detector interface (training, BEVCon, batch inference).
     fn detector(&self) -> &dyn Detector;
     /// Video-mode inference, for temporal families that have it.

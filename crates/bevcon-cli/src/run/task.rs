@@ -55,16 +55,13 @@ pub struct DetectorTask {
 impl TrainTask for DetectorTask {
     type Batch = DeviceBatch;
 
-    fn losses(&mut self, batch: &DeviceBatch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
-        // Every dropout call of this step's forwards (both views) draws from (seed, step, call).
-        let _dropout = bevcon_layers::dropout::seeded_dropout(self.seed, ctx.step);
-        let a = batch.views.first().ok_or("a batch without views")?;
-        // With BEVCon off the pipeline yields one view, and `Bevcon::losses` only uses view a.
-        let b = batch.views.get(1).unwrap_or(a);
-        let va = PairView { input: &a.input, targets: &a.targets, boxes2d: &a.boxes2d };
-        let vb = PairView { input: &b.input, targets: &b.targets, boxes2d: &b.boxes2d };
-        let out = self.bevcon.losses(self.detector.detector(), &va, &vb)?;
-        Ok(LossTerms::from(out.terms.terms).with_logs(out.logs))
+    fn losses(&self, batch: &DeviceBatch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+        if ctx.micro_batch == 0 {
+            return self.micro_losses(batch, ctx);
+        }
+        // A later micro-batch of the step: the BatchNorm running statistics follow micro-batch 0
+        // alone, whichever thread finishes first.
+        bevcon_kernels::without_running_updates(|| self.micro_losses(batch, ctx))
     }
 
     fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {
@@ -103,5 +100,26 @@ impl TrainTask for DetectorTask {
             (None, Some(_)) => Err("the checkpoint has an EMA twin (set `ema`) but BEVCon is off in this config".into()),
             (None, None) => Ok(()),
         }
+    }
+}
+
+impl DetectorTask {
+    /// The terms of one micro-batch. Every dropout call of its forwards (both views) draws from
+    /// (dropout seed, step, call), where the dropout seed is `seed` for micro-batch 0 (so one
+    /// micro-batch a step is exactly the run without them) and a distinct mix of `seed` and
+    /// the index for the others.
+    fn micro_losses(&self, batch: &DeviceBatch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+        let seed = match ctx.micro_batch {
+            0 => self.seed,
+            k => self.seed ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        };
+        let _dropout = bevcon_layers::dropout::seeded_dropout(seed, ctx.step);
+        let a = batch.views.first().ok_or("a batch without views")?;
+        // With BEVCon off the pipeline yields one view, and `Bevcon::losses` only uses view a.
+        let b = batch.views.get(1).unwrap_or(a);
+        let va = PairView { input: &a.input, targets: &a.targets, boxes2d: &a.boxes2d };
+        let vb = PairView { input: &b.input, targets: &b.targets, boxes2d: &b.boxes2d };
+        let out = self.bevcon.losses(self.detector.detector(), &va, &vb)?;
+        Ok(LossTerms::from(out.terms.terms).with_logs(out.logs))
     }
 }

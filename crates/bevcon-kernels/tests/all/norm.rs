@@ -1,7 +1,7 @@
 //! BatchNorm / GroupNorm / LayerNorm: finite differences, composed-path agreement, PyTorch's
 //! running-statistics update.
 
-use bevcon_kernels::{batch_norm, batch_norm_composed, batch_norm_relu, batch_norm_relu_composed, BatchNormMode, group_norm, group_norm_composed, layer_norm, layer_norm_composed, KernelError, RunningStats};
+use bevcon_kernels::{batch_norm, batch_norm_composed, batch_norm_relu, batch_norm_relu_composed, BatchNormMode, group_norm, group_norm_composed, layer_norm, layer_norm_composed, with_composed_ops, without_running_updates, KernelError, RunningStats};
 use candle_core::{DType, Device, Tensor, Var};
 
 use crate::common::*;
@@ -108,6 +108,38 @@ fn batch_norm_updates_running_stats_exactly_as_pytorch() -> R<()> {
         for ci in 0..c {
             assert!((gm[ci] - exp_m[ci]).abs() < 1e-12, "step {step} running mean {} vs {}", gm[ci], exp_m[ci]);
             assert!((gv[ci] - exp_v[ci]).abs() < 1e-12, "step {step} running var {} vs {}", gv[ci], exp_v[ci]);
+        }
+    }
+    Ok(())
+}
+
+/// Inside `without_running_updates` (a data-parallel step's later micro-batches) a training
+/// batch norm, fused or composed, with or without the ReLU, leaves the running statistics as
+/// they are and gives the same output and gradient; outside, it updates them again.
+#[test]
+fn batch_norm_without_running_updates_keeps_the_statistics_and_the_result() -> R<()> {
+    let x = Var::from_tensor(&rand_t(&mut rng(3), &[2, 3, 4, 5], DType::F32)?)?;
+    for composed in [false, true] {
+        for relu in [false, true] {
+            let run = |frozen: bool| -> R<(Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>)> {
+                let (rm, rv) = stats_vars(3, 4)?;
+                let stats = RunningStats { mean: &rm, var: &rv };
+                let mode = BatchNormMode { training: true, momentum: 0.1, eps: 1e-5 };
+                let fwd = || if relu { batch_norm_relu(&x, None, None, Some(stats), mode, None) } else { batch_norm(&x, None, None, Some(stats), true, 0.1, 1e-5) };
+                let fwd = || if composed { with_composed_ops(fwd) } else { fwd() };
+                let y = if frozen { without_running_updates(fwd) } else { fwd() }?;
+                let g = y.sqr()?.sum_all()?.backward()?;
+                let gx = g.get(x.as_tensor()).ok_or("no gradient")?;
+                Ok((vals(&y)?, vals(gx)?, vals(rm.as_tensor())?, vals(rv.as_tensor())?))
+            };
+            let (rm0, rv0) = stats_vars(3, 4)?;
+            let (before_m, before_v) = (vals(rm0.as_tensor())?, vals(rv0.as_tensor())?);
+            let (y_f, g_f, m_f, v_f) = run(true)?;
+            let (y_u, g_u, m_u, v_u) = run(false)?;
+            let what = format!("composed {composed}, relu {relu}");
+            assert_eq!((&m_f, &v_f), (&before_m, &before_v), "{what}: frozen statistics changed");
+            assert!(m_u != before_m && v_u != before_v, "{what}: the update outside the scope is gone");
+            assert_eq!((y_f, g_f), (y_u, g_u), "{what}: output or gradient changed");
         }
     }
     Ok(())

@@ -1,6 +1,7 @@
 //! A small deterministic model for the engine tests: a two-layer MLP regression on seeded
-//! synthetic data with a seeded per-epoch data order, input noise from a checkpointed RNG, and
-//! an EMA twin saved as an extra set.
+//! synthetic data with a seeded per-epoch data order, input noise from a checkpointed RNG
+//! (reseeded after every step, one stream per micro-batch), and an EMA twin saved as an extra
+//! set.
 #![allow(dead_code)]
 
 use bevcon_train::{BoxError, DataSource, LossTerms, StepContext, TensorMap, TrainTask};
@@ -120,9 +121,13 @@ impl MlpTask {
 
 impl TrainTask for MlpTask {
     type Batch = Batch;
-    fn losses(&mut self, b: &Batch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+    fn losses(&self, b: &Batch, ctx: &StepContext) -> Result<LossTerms, BoxError> {
+        // Input noise from the step's RNG state (advanced in `after_step`), one stream per
+        // micro-batch.
+        let mut rng = self.rng.clone();
+        rng.set_stream(ctx.micro_batch as u64);
         let n = b.x.elem_count();
-        let noise: Vec<f32> = (0..n).map(|_| (self.rng.random::<f32>() - 0.5) * 0.1).collect();
+        let noise: Vec<f32> = (0..n).map(|_| (rng.random::<f32>() - 0.5) * 0.1).collect();
         let x = (&b.x + Tensor::from_vec(noise, b.x.dims(), &Device::Cpu)?)?;
         let pred = forward(&self.vars, &x)?;
         let mut mse = (pred - &b.y)?.sqr()?.mean_all()?;
@@ -140,6 +145,7 @@ impl TrainTask for MlpTask {
     }
     fn after_step(&mut self, _ctx: &StepContext) -> Result<(), BoxError> {
         self.after_steps += 1;
+        self.rng = ChaCha8Rng::seed_from_u64(self.rng.random());
         for (n, v) in &self.vars {
             let e = self.ema.get(n).ok_or("missing ema")?;
             let next = ((e * 0.9)? + (v.as_tensor() * 0.1)?)?;
