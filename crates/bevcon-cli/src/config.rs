@@ -147,8 +147,8 @@ pub struct TrainSection {
     /// `floor(batches / micro_batches)` steps. Default 1.
     pub micro_batches: usize,
     /// Threads running a step's micro-batches at once (each in a rayon pool of `cores /
-    /// workers` threads); changes the speed, not the result. Capped at `micro_batches`.
-    /// Default 1.
+    /// workers` threads): the speed, not the result (the run equals one worker's at
+    /// `RAYON_NUM_THREADS = cores / workers`, bit for bit). Capped at `micro_batches`. Default 1.
     pub workers: usize,
     /// AdamW and its parameter groups (BEVFormer: `groups.backbone_prefixes: [img_backbone.]`).
     pub optimizer: AdamWConfig,

@@ -374,3 +374,59 @@ fn a_bad_split_is_named_and_leaves_no_run_folder() {
     assert!(e.contains("evaluation split") && e.contains("nosuch_val"), "{e}");
     assert!(!out.exists(), "{} was created", out.display());
 }
+
+/// Every tensor of a checkpoint file as f32 bits, by name.
+fn tensor_bits(path: &Path) -> std::collections::BTreeMap<String, Vec<u32>> {
+    candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_dtype(candle_core::DType::F32).unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+        .collect()
+}
+
+#[test]
+fn two_workers_train_the_detector_bit_for_bit_as_one_at_the_same_threads_and_batch_norm_keeps_the_first_micro_batchs_statistics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    // BEVCon on (EMA twin), dropout on: 3 steps of 2 micro-batches, or 1 step of 1 or 2. Each
+    // worker of 2 on 2 threads runs its ops at one thread: the serial runs get one thread too
+    // (reductions split by thread count, so another count changes the last bits).
+    let run = |name: &str, micro: usize, workers: usize, steps: u64, threads: &str| {
+        let out = tmp.path().join(name);
+        let (m, w, st, out_s) = (format!("train.micro_batches={micro}"), format!("train.workers={workers}"), format!("train.max_steps={steps}"), s(&out));
+        #[rustfmt::skip]
+        let args: Vec<&str> = vec![
+            "train", "--quiet", "--config", &cfg, "--set", &data, "--set", &m, "--set", &w, "--set", &st,
+            "--set", "train.final_eval=false", "--set", "train.validation.every_epoch=false",
+            "--set", "train.checkpoint.every_n_steps=0", "--set", "train.checkpoint.at_end=true",
+            "--set", "model.bevformer.encoder.dropout=0.1", "--set", "model.bevformer.decoder.dropout=0.1",
+            "--out", &out_s,
+        ];
+        ok_with_env(&args, &[("RAYON_NUM_THREADS", threads)]);
+        let ck = out.join(format!("checkpoints/step-{steps:010}"));
+        (records(&out.join("train.jsonl"), "train"), tensor_bits(&ck.join("model.safetensors")), tensor_bits(&ck.join("extra.ema.safetensors")))
+    };
+    let (serial, model_s, ema_s) = run("serial", 2, 1, 3, "1");
+    let (parallel, model_p, ema_p) = run("parallel", 2, 2, 3, "2");
+    assert_eq!(serial.len(), 3);
+    for (x, y) in serial.iter().zip(&parallel) {
+        assert_eq!(x["samples"], 2, "two micro-batches of one sample");
+        assert_eq!(x["loss"], y["loss"], "step {}: losses differ between one and two workers", x["step"]);
+        assert_eq!(x["extra"], y["extra"], "step {}", x["step"]);
+        assert_eq!(x["grad_norm"], y["grad_norm"], "step {}", x["step"]);
+    }
+    assert!(!model_s.is_empty() && model_s == model_p, "the trained weights (BatchNorm statistics included) differ");
+    assert!(!ema_s.is_empty() && ema_s == ema_p, "the EMA twins differ");
+
+    // After one step the running statistics are those of micro-batch 0 alone: the same sample
+    // (batch 0 of epoch 0), the same dropout masks and weights as a step of one batch.
+    let (_, one, _) = run("one", 1, 1, 1, "1");
+    let (_, two, _) = run("two", 2, 2, 1, "2");
+    let stats: Vec<&String> = one.keys().filter(|k| k.contains("running_")).collect();
+    assert!(stats.len() > 10, "BatchNorm statistics in the checkpoint: {}", stats.len());
+    for k in &stats {
+        assert_eq!(one[*k], two[*k], "{k}: micro-batch 1 changed the running statistics");
+    }
+    assert_ne!(one, two, "the second micro-batch's gradient changed nothing");
+}

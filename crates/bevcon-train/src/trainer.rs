@@ -67,8 +67,9 @@ pub struct TrainConfig {
     pub micro_batches: usize,
     /// Threads that run a step's micro-batches at once, each in its own rayon pool of
     /// `max(1, cores / workers)` threads (`cores` = the global pool's size); `1` runs them one
-    /// after another. The result does not depend on it: gradients are summed in micro-batch
-    /// order. Capped at `micro_batches`. Default `1`.
+    /// after another. Gradients are summed in micro-batch order, so W workers give exactly the
+    /// run of one worker at the pools' thread count (reductions split work by thread count, so
+    /// another count changes the last bits). Capped at `micro_batches`. Default `1`.
     pub workers: usize,
 }
 

@@ -1,6 +1,6 @@
 //! Micro-batches (several data batches per optimizer step) and workers (those micro-batches on
-//! several threads at once): the step is the mean of its batches, the number of workers changes
-//! nothing in the result, and resume stays exact.
+//! several threads at once): the step is the mean of its batches, two workers give the serial
+//! run's bits (this model's ops do not split by thread count), and resume stays exact.
 
 mod common;
 
@@ -43,7 +43,7 @@ fn bits(p: &CollectProgress) -> Vec<(Vec<(String, u64)>, u64, Vec<(String, u64)>
 }
 
 #[test]
-fn workers_change_the_speed_not_the_result_bit_for_bit() {
+fn two_workers_give_the_serial_micro_batches_bit_for_bit() {
     let mut serial = trainer(config(2, 1));
     let mut ps = CollectProgress::default();
     serial.run(&mut ps).unwrap();

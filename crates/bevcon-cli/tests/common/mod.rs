@@ -47,13 +47,24 @@ pub fn shared_dataroot() -> &'static Path {
 }
 
 pub fn bevcon(args: &[&str]) -> Output {
-    let out = Command::new(BIN).args(args).env("RUST_BACKTRACE", "0").output().unwrap();
-    eprintln!("$ bevcon {}\n--- stdout\n{}\n--- stderr\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    bevcon_with_env(args, &[])
+}
+
+/// The binary with extra environment variables (e.g. `RAYON_NUM_THREADS`).
+pub fn bevcon_with_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let out = Command::new(BIN).args(args).env("RUST_BACKTRACE", "0").envs(env.iter().copied()).output().unwrap();
+    let env_s: String = env.iter().map(|(k, v)| format!("{k}={v} ")).collect();
+    eprintln!("$ {env_s}bevcon {}\n--- stdout\n{}\n--- stderr\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     out
 }
 
 pub fn ok(args: &[&str]) -> Output {
-    let out = bevcon(args);
+    ok_with_env(args, &[])
+}
+
+/// [`ok`] with extra environment variables.
+pub fn ok_with_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let out = bevcon_with_env(args, env);
     assert!(out.status.success(), "bevcon {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
     out
 }
