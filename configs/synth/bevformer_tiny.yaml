@@ -5,9 +5,10 @@
 #
 # The dataset (80 scenes x 6 samples, 400x225; synth_train 64 scenes / 384 samples, synth_val
 # 16 held-out scenes / 96 samples) is synthesised into data/synth80 on first use (~45 s).
-# Schedule: 4 epochs of 384 steps (batch 1), measured at 1.00 s per step (median) on 2 quiet
-# cores with BEVCon: 26.5 min in all with synthesis and the final evaluation on synth_val
-# (docs/results.md, which also has the score).
+# Schedule: 6 epochs of 192 steps, each step two samples on two worker threads (data parallel,
+# the mean gradient), measured at 1.26 s per step (median) on 2 quiet cores with BEVCon:
+# 24.6 min in all with synthesis and the final evaluation on synth_val (docs/results.md, which
+# also has the score).
 #
 # BEVFormer-tiny's view transform (learned 50x50 BEV queries over +-51.2 m, 3 encoder layers
 # TSA -> LN -> SCA -> LN -> FFN -> LN, R50 bottleneck backbone + FPN) with sizes shrunk for the
@@ -110,9 +111,14 @@ data:
   temporal_sampling: reference   # BEVFormer's queue (unused with queue_length 1)
   test_batch_size: 1
 train:
-  epochs: 4                  # REDUCTION: 24 epochs x 28k samples -> 4 epochs x 384 samples (time budget)
+  epochs: 6                  # REDUCTION: 24 epochs x 28k samples -> 6 epochs x 384 samples (time budget)
   max_steps: null
   log_every: 1
+  micro_batches: 2           # REDUCTION: batch 8 (8 GPUs x 1) -> 2 (two micro-batches of 1, mean gradient)
+  workers: 2                 # CHANGE (not in the reference, a speed choice): the two micro-batches on two
+                             #   threads, 1.5x the samples per second of one (1.26 s a step of 2 against
+                             #   1.00 s a step of 1): 2304 samples in 24 min instead of 1536 in 26; held-out
+                             #   mAP up with seeds 0 and 1 on both val sets (docs/results.md, seventh session)
   optimizer:                 # AdamW, weight decay 0.01 (reference)
     lr: 2.0e-3               # CHANGE: reference 2e-4 (batch 8, pretrained); from scratch at batch 1 with the dense
                              #   head 2e-3 beat 1e-3 (held-out mAP 0.0094 vs 0.0076, docs/results.md)
