@@ -348,8 +348,8 @@ pub struct Trainer<T: TrainTask, D: DataSource<Batch = T::Batch>> {
     pools: Vec<rayon::ThreadPool>,
 }
 
-/// What one micro-batch's forward + backward gives.
-struct MicroOut {
+/// What a forward + backward gives: one micro-batch's, or a step's mean of them.
+struct PassOut {
     /// Every term's value, `total` first.
     losses: Vec<(String, f64)>,
     extra: Vec<(String, f64)>,
@@ -581,8 +581,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 batches.push(self.data.next_batch().map_err(data_err)?);
             }
             let samples = batches.iter().map(|b| self.data.batch_samples(b)).sum();
-            let outs = self.micro_steps(batches, &ctx)?;
-            let (losses, extra, mut grads) = self.combine(outs)?;
+            let PassOut { losses, extra, mut grads } = self.micro_steps(batches, &ctx)?;
             let vars: Vec<&Var> = self.optimizer.vars().map(|(_, v)| v).collect();
             let norm = match &self.config.grad_clip {
                 Some(c) => clip_grad_norm(&mut grads, vars.iter().copied(), c.max_norm)?,
@@ -660,15 +659,22 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         Ok(summary)
     }
 
-    /// Forward + backward of every micro-batch of a step, in micro-batch order: one after
-    /// another, or on the worker pools at once (worker `w` takes micro-batches `w`, `w + W`,
-    /// ...). The first failing micro-batch's error is returned.
-    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext) -> Result<Vec<MicroOut>> {
+    /// Forward + backward of every micro-batch of a step, one after another or on the worker
+    /// pools at once (worker `w` takes micro-batches `w`, `w + W`, ...), summed in micro-batch
+    /// order into the step's loss values, log values and gradient (see [`StepSum`]). The first
+    /// failing micro-batch's error is returned.
+    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext) -> Result<PassOut> {
         let last_ck = self.last_checkpoint.as_deref();
         let task = &self.task;
         let one = move |k: usize, b: &T::Batch| micro_step(task, b, &StepContext { micro_batch: k, ..ctx.clone() }, last_ck);
+        let mut sum = StepSum::default();
         if self.pools.is_empty() {
-            return batches.iter().enumerate().map(|(k, b)| one(k, b)).collect();
+            // One after another: each micro-batch's gradient store is folded in and dropped
+            // before the next forward.
+            for (k, b) in batches.iter().enumerate() {
+                sum.add(one(k, b)?, &self.optimizer)?;
+            }
+            return sum.finish(&self.optimizer);
         }
         let w = self.pools.len();
         // candle's CPU matmul sizes its parallelism from RAYON_NUM_THREADS at every call (not
@@ -678,69 +684,76 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         for (k, b) in batches.into_iter().enumerate() {
             per_worker[k % w].push((k, b));
         }
-        let mut results: Vec<Option<Result<MicroOut>>> = Vec::new();
-        results.resize_with(per_worker.iter().map(Vec::len).sum(), || None);
-        std::thread::scope(|scope| {
+        let mut done: Vec<(usize, Result<PassOut>)> = std::thread::scope(|scope| {
             let handles: Vec<_> = per_worker
                 .into_iter()
                 .zip(&self.pools)
                 .map(|(work, pool)| scope.spawn(move || pool.install(move || work.into_iter().map(|(k, b)| (k, one(k, &b))).collect::<Vec<_>>())))
                 .collect();
-            for h in handles {
-                match h.join() {
-                    Ok(done) => done.into_iter().for_each(|(k, r)| results[k] = Some(r)),
-                    Err(panic) => std::panic::resume_unwind(panic),
+            handles.into_iter().flat_map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))).collect()
+        });
+        done.sort_by_key(|(k, _)| *k);
+        for (_, out) in done {
+            sum.add(out?, &self.optimizer)?;
+        }
+        sum.finish(&self.optimizer)
+    }
+}
+
+/// A step's micro-batches summed in the order they are added: each term's and log value's mean
+/// over the micro-batches that have it (first-seen order), and the mean of their gradients of
+/// the optimised variables (`((g0 + g1) + g2) / 3`), in the first micro-batch's gradient store.
+#[derive(Default)]
+struct StepSum {
+    n: usize,
+    losses: Vec<(String, f64, usize)>,
+    extra: Vec<(String, f64, usize)>,
+    grads: Option<GradStore>,
+}
+
+impl StepSum {
+    fn add(&mut self, out: PassOut, optimizer: &AdamW) -> Result<()> {
+        self.n += 1;
+        for (acc, values) in [(&mut self.losses, out.losses), (&mut self.extra, out.extra)] {
+            for (name, v) in values {
+                match acc.iter_mut().find(|(a, _, _)| *a == name) {
+                    Some((_, s, c)) => {
+                        *s += v;
+                        *c += 1;
+                    }
+                    None => acc.push((name, v, 1)),
                 }
             }
-        });
-        results.into_iter().map(|r| r.unwrap_or_else(|| Err(TrainError::NoLossTerms { step: ctx.step }))).collect()
+        }
+        let Some(base) = self.grads.as_mut() else {
+            self.grads = Some(out.grads);
+            return Ok(());
+        };
+        for (_, var) in optimizer.vars() {
+            if let Some(g) = out.grads.get(var.as_tensor()) {
+                let sum = match base.get(var.as_tensor()) {
+                    Some(s) => (s + g)?,
+                    None => g.clone(),
+                };
+                base.insert(var.as_tensor(), sum);
+            }
+        }
+        Ok(())
     }
 
-    /// The step's loss values (each term's mean over the micro-batches, in first-seen order),
-    /// log values (likewise) and gradient (the mean of the micro-batches' gradients of the
-    /// trained variables, summed in micro-batch order).
-    fn combine(&self, outs: Vec<MicroOut>) -> Result<(Vec<(String, f64)>, Vec<(String, f64)>, GradStore)> {
-        let n = outs.len();
-        let mut outs = outs.into_iter();
-        let Some(first) = outs.next() else { return Err(TrainError::config("micro_batches", "must be > 0")) };
-        if n == 1 {
-            return Ok((first.losses, first.extra, first.grads));
-        }
-        let mean = |sets: Vec<&[(String, f64)]>| {
-            let mut acc: Vec<(String, f64, usize)> = Vec::new();
-            for set in sets {
-                for (name, v) in set {
-                    match acc.iter_mut().find(|(a, _, _)| a == name) {
-                        Some((_, s, c)) => {
-                            *s += v;
-                            *c += 1;
-                        }
-                        None => acc.push((name.clone(), *v, 1)),
-                    }
+    fn finish(self, optimizer: &AdamW) -> Result<PassOut> {
+        let mean = |acc: Vec<(String, f64, usize)>| acc.into_iter().map(|(name, s, c)| (name, s / c as f64)).collect();
+        let Some(mut grads) = self.grads else { return Err(TrainError::config("micro_batches", "must be > 0")) };
+        if self.n > 1 {
+            let scale = 1.0 / self.n as f64;
+            for (_, var) in optimizer.vars() {
+                if let Some(g) = grads.get(var.as_tensor()) {
+                    let mean = (g * scale)?;
+                    grads.insert(var.as_tensor(), mean);
                 }
             }
-            acc.into_iter().map(|(name, s, c)| (name, s / c as f64)).collect::<Vec<_>>()
-        };
-        let rest: Vec<MicroOut> = outs.collect();
-        let losses = mean(std::iter::once(first.losses.as_slice()).chain(rest.iter().map(|o| o.losses.as_slice())).collect());
-        let extra = mean(std::iter::once(first.extra.as_slice()).chain(rest.iter().map(|o| o.extra.as_slice())).collect());
-        let mut grads = first.grads;
-        let scale = 1.0 / n as f64;
-        for (_, var) in self.optimizer.vars() {
-            let mut sum = grads.get(var.as_tensor()).cloned();
-            for o in &rest {
-                if let Some(g) = o.grads.get(var.as_tensor()) {
-                    sum = Some(match sum {
-                        Some(s) => (s + g)?,
-                        None => g.clone(),
-                    });
-                }
-            }
-            if let Some(s) = sum {
-                grads.insert(var.as_tensor(), (s * scale)?);
-            }
         }
-        Ok((losses, extra, grads))
+        Ok(PassOut { losses: mean(self.losses), extra: mean(self.extra), grads })
     }
 }
 
@@ -769,7 +782,7 @@ impl Drop for EnvOverride {
 }
 
 /// One micro-batch: its terms checked, the total's value and the backward pass.
-fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_checkpoint: Option<&Path>) -> Result<MicroOut> {
+fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_checkpoint: Option<&Path>) -> Result<PassOut> {
     let terms = task.losses(batch, ctx).map_err(|e| TrainError::User { what: "loss", step: ctx.step, source: e })?;
     let mut losses = check_terms(&terms, ctx.step, last_checkpoint)?;
     let total = terms.total()?;
@@ -786,7 +799,7 @@ fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_
     }
     losses.insert(0, ("total".to_string(), total_value));
     let grads = total.backward()?;
-    Ok(MicroOut { losses, extra, grads })
+    Ok(PassOut { losses, extra, grads })
 }
 
 /// Values of every term; errors on an empty set, a non-scalar or a non-finite value.

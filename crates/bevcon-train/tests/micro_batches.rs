@@ -134,6 +134,24 @@ fn resume_with_parallel_micro_batches_reproduces_the_uninterrupted_run() {
 }
 
 #[test]
+fn a_non_finite_micro_batch_stops_the_parallel_step_naming_the_step_and_term_before_the_update() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = trainer(config(2, 2)).with_checkpoint_dir(dir.path()).unwrap();
+    t.task_mut().nan_at = Some(5);
+    t.task_mut().nan_term = "l2";
+    let err = t.run(&mut CollectProgress::default()).unwrap_err();
+    match &err {
+        TrainError::NonFiniteLoss { step, term, last_checkpoint, .. } => {
+            assert_eq!((*step, term.as_str()), (5, "l2"));
+            assert_eq!(last_checkpoint.as_deref(), Some(dir.path().join("step-0000000004").as_path()));
+        }
+        other => panic!("unexpected {other}"),
+    }
+    assert_eq!(t.step(), 5);
+    assert!(t.vars().iter().all(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|x| x.is_finite())));
+}
+
+#[test]
 fn micro_batch_settings_are_validated_and_parsed() {
     for (cfg, key) in [(config(0, 1), "micro_batches"), (config(1, 0), "workers")] {
         let vars = mlp_vars(1);
