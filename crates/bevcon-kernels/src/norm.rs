@@ -436,14 +436,7 @@ thread_local! {
 /// micro-batch 0 alone (as DDP keeps rank 0's buffers) and do not depend on which thread ran
 /// first. Nests; restores the previous setting when `f` returns or panics.
 pub fn without_running_updates<R>(f: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            RUNNING_FROZEN.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(RUNNING_FROZEN.with(|c| c.replace(true)));
-    f()
+    crate::util::with_thread_flag(&RUNNING_FROZEN, f)
 }
 
 /// PyTorch's running update: `r = (1 - m) r + m batch`, with the unbiased batch variance

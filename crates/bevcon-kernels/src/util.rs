@@ -50,13 +50,19 @@ pub(crate) fn fused_path(t: &Tensor) -> bool {
 /// the path they were built with. Nests; restores the previous setting when `f` returns or
 /// panics.
 pub fn with_composed_ops<R>(f: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
+    with_thread_flag(&FORCE_COMPOSED, f)
+}
+
+/// Runs `f` with the thread-local `flag` set, restoring its previous value when `f` returns or
+/// panics (so scopes nest).
+pub(crate) fn with_thread_flag<R>(flag: &'static std::thread::LocalKey<std::cell::Cell<bool>>, f: impl FnOnce() -> R) -> R {
+    struct Restore(&'static std::thread::LocalKey<std::cell::Cell<bool>>, bool);
     impl Drop for Restore {
         fn drop(&mut self) {
-            FORCE_COMPOSED.with(|c| c.set(self.0));
+            self.0.with(|c| c.set(self.1));
         }
     }
-    let _restore = Restore(FORCE_COMPOSED.with(|c| c.replace(true)));
+    let _restore = Restore(flag, flag.with(|c| c.replace(true)));
     f()
 }
 
