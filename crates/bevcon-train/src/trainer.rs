@@ -303,7 +303,8 @@ pub trait DataSource {
     /// Batches per epoch.
     fn batches_per_epoch(&self) -> u64;
     /// Positions the source: the next [`DataSource::next_batch`] returns batch `step_in_epoch`
-    /// of `epoch`. Called at the start of every epoch and when a run (or resume) starts.
+    /// of `epoch` (a batch index: the step's index times [`TrainConfig::micro_batches`]). Called
+    /// at the start of every epoch and when a run (or resume) starts.
     fn seek(&mut self, epoch: u64, step_in_epoch: u64) -> Result<(), BoxError>;
     /// The next batch.
     fn next_batch(&mut self) -> Result<Self::Batch, BoxError>;
