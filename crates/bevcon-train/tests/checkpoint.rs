@@ -84,6 +84,19 @@ fn checkpoint_round_trips_every_field_bit_for_bit() {
 }
 
 #[test]
+fn a_checkpoint_written_before_micro_batches_existed_loads_as_one_batch_a_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = CheckpointManager::open(dir.path(), 0).unwrap().save(&sample(5)).unwrap();
+    let meta_path = path.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(&meta_path).unwrap()).unwrap();
+    assert_eq!(meta["micro_batches"], 2);
+    meta.as_object_mut().unwrap().remove("micro_batches");
+    fs::write(&meta_path, serde_json::to_string_pretty(&meta).unwrap()).unwrap();
+    let back = Checkpoint::load(&path, &Device::Cpu).unwrap();
+    assert_eq!((back.step, back.micro_batches), (5, 1));
+}
+
+#[test]
 fn meta_json_holds_position_step_counts_and_hex_rng() {
     let dir = tempfile::tempdir().unwrap();
     let path = CheckpointManager::open(dir.path(), 0).unwrap().save(&sample(23)).unwrap();
