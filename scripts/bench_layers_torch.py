@@ -30,8 +30,8 @@ def timeit(f):
     return best
 
 
-def bench_msda(name, bs, hw, nq, npnt):
-    nh, hd = 8, 32
+def bench_msda(name, bs, hw, nq, npnt, hd=32):
+    nh = 8
     nk = hw[0] * hw[1]
     value = torch.rand(bs, nk, nh, hd).mul(2).sub(1).requires_grad_()
     loc = torch.rand(bs, nq, nh, 1, npnt, 2).mul(1.1).sub(0.05).requires_grad_()
@@ -95,6 +95,9 @@ if __name__ == "__main__":
     bench_msda("sca_15x25_q1000_p8_cam6", 6, (15, 25), 1000, 8)
     bench_msda("dec_50x50_q900_p4", 1, (50, 50), 900, 4)
     bench_msda("synth_20x20_q400_p4", 1, (20, 20), 400, 4)
+    # the main job's shapes (configs/synth/bevformer_tiny.yaml: 64 channels, 8 heads, C2 of 224x128)
+    bench_msda("main_tsa_50x50_q2500_p4_hd8", 2, (50, 50), 2500, 4, hd=8)
+    bench_msda("main_sca_32x56_q800_p8_hd8", 6, (32, 56), 800, 8, hd=8)
     bench_roi("bev_2x256x50x50_r60_2x2", (2, 256, 50, 50), 60, 2)
     bench_roi("img_6x256x15x25_r200_7x7", (6, 256, 15, 25), 200, 7)
     bench_roi("synth_1x64x32x32_r20_2x2", (1, 64, 32, 32), 20, 2)

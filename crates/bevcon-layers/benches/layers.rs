@@ -35,10 +35,12 @@ struct Msda {
     hw: (usize, usize),
     nq: usize,
     np: usize,
+    /// Channels per head (BEVFormer-tiny: 256 / 8 = 32; the synthetic main job: 64 / 8 = 8).
+    hd: usize,
 }
 
 fn bench_msda(c: &Msda, iters: usize) {
-    let (nh, hd) = (8, 32);
+    let (nh, hd) = (8, c.hd);
     let nk = c.hw.0 * c.hw.1;
     let value = Var::from_tensor(&uniform(&[c.bs, nk, nh, hd], -1.0, 1.0)).unwrap_or_else(|e| panic!("{e}"));
     let loc = Var::from_tensor(&uniform(&[c.bs, c.nq, nh, 1, c.np, 2], -0.05, 1.05)).unwrap_or_else(|e| panic!("{e}"));
@@ -109,10 +111,13 @@ fn main() {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with("--")).unwrap_or_default();
     let iters: usize = std::env::var("BENCH_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
     let msda = [
-        Msda { name: "tsa_50x50_q2500_p4_bs2", bs: 2, hw: (50, 50), nq: 2500, np: 4 },
-        Msda { name: "sca_15x25_q1000_p8_cam6", bs: 6, hw: (15, 25), nq: 1000, np: 8 },
-        Msda { name: "dec_50x50_q900_p4", bs: 1, hw: (50, 50), nq: 900, np: 4 },
-        Msda { name: "synth_20x20_q400_p4", bs: 1, hw: (20, 20), nq: 400, np: 4 },
+        Msda { name: "tsa_50x50_q2500_p4_bs2", bs: 2, hw: (50, 50), nq: 2500, np: 4, hd: 32 },
+        Msda { name: "sca_15x25_q1000_p8_cam6", bs: 6, hw: (15, 25), nq: 1000, np: 8, hd: 32 },
+        Msda { name: "dec_50x50_q900_p4", bs: 1, hw: (50, 50), nq: 900, np: 4, hd: 32 },
+        Msda { name: "synth_20x20_q400_p4", bs: 1, hw: (20, 20), nq: 400, np: 4, hd: 32 },
+        // the main job's shapes (configs/synth/bevformer_tiny.yaml: 64 channels, 8 heads, C2 of 224x128)
+        Msda { name: "main_tsa_50x50_q2500_p4_hd8", bs: 2, hw: (50, 50), nq: 2500, np: 4, hd: 8 },
+        Msda { name: "main_sca_32x56_q800_p8_hd8", bs: 6, hw: (32, 56), nq: 800, np: 8, hd: 8 },
     ];
     for c in msda.iter().filter(|c| c.name.contains(&filter)) {
         bench_msda(c, iters);

@@ -11,36 +11,46 @@ use crate::error::Result;
 
 /// Bilinear corner geometry of one sampling point (zero padding): for each of the 4 corners
 /// (x0,y0), (x0+1,y0), (x0,y0+1), (x0+1,y0+1): pixel index (or None when outside), weight, and
-/// d weight / d x, d weight / d y.
-#[inline]
+/// d weight / d x, d weight / d y. A point with no corner inside (or a NaN coordinate) gets four
+/// Nones without further work; the bounds are integer compares on the floored coordinates.
+#[inline(always)]
 fn corners<T: Float + WithDType>(x: T, y: T, h: usize, w: usize) -> [(Option<usize>, T, T, T); 4] {
+    let z = T::zero();
+    // some corner is inside iff -1 <= x < w and -1 <= y < h (false for NaN)
+    if !(x >= -T::one() && y >= -T::one() && x < T::from_f64(w as f64) && y < T::from_f64(h as f64)) {
+        return [(None, z, z, z); 4];
+    }
     let one = T::one();
-    let x0 = x.floor();
-    let y0 = y.floor();
+    // floor by truncation (exact: |x|, |y| are below the map size here; no libm call)
+    let floor_i = |v: T| {
+        let t = v.to_f64() as i64;
+        if T::from_f64(t as f64) > v {
+            t - 1
+        } else {
+            t
+        }
+    };
+    let (ix, iy) = (floor_i(x), floor_i(y));
+    let x0 = T::from_f64(ix as f64);
+    let y0 = T::from_f64(iy as f64);
     let fx = x - x0;
     let fy = y - y0;
     let gx = one - fx;
     let gy = one - fy;
-    let inb = |cx: T, cy: T| -> Option<usize> {
-        if cx >= T::zero() && cy >= T::zero() && cx <= T::from_f64((w - 1) as f64) && cy <= T::from_f64((h - 1) as f64) {
-            Some(cy.to_f64() as usize * w + cx.to_f64() as usize)
-        } else {
-            None
-        }
-    };
-    let x1 = x0 + one;
-    let y1 = y0 + one;
+    let (w_i, h_i) = (w as i64, h as i64);
+    let (x0in, x1in, y0in, y1in) = (ix >= 0, ix + 1 < w_i, iy >= 0, iy + 1 < h_i);
+    let at = |inside: bool, cx: i64, cy: i64| if inside { Some(cy as usize * w + cx as usize) } else { None };
     [
-        (inb(x0, y0), gx * gy, -gy, -gx),
-        (inb(x1, y0), fx * gy, gy, -fx),
-        (inb(x0, y1), gx * fy, -fy, gx),
-        (inb(x1, y1), fx * fy, fy, fx),
+        (at(x0in && y0in, ix, iy), gx * gy, -gy, -gx),
+        (at(x1in && y0in, ix + 1, iy), fx * gy, gy, -fx),
+        (at(x0in && y1in, ix, iy + 1), gx * fy, -fy, gx),
+        (at(x1in && y1in, ix + 1, iy + 1), fx * fy, fy, fx),
     ]
 }
 
 /// Dot product with 8 independent accumulators (lets the compiler vectorise the reduction,
 /// which a single running sum serialises).
-#[inline]
+#[inline(always)]
 fn dot<T: WithDType + Float>(a: &[T], b: &[T]) -> T {
     let mut acc = [T::zero(); 8];
     let ca = a.chunks_exact(8);
@@ -78,47 +88,103 @@ impl MsdaDims {
 }
 
 /// Forward: out[b, q, h, :] = sum_{l, p} a * bilinear(value[b, start_l + ., h, :], loc).
+/// Dispatches on the head width so the common ones (8, 16, 32, 64) run with a constant inner
+/// length (unrolled, vectorised); every width computes the same sums in the same order.
 fn msda_fwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
-    let (nh, hd, nl, np) = (d.nh, d.hd, d.nl(), d.np);
-    let mut out = vec![T::zero(); d.bs * d.nq * nh * hd];
+    match d.hd {
+        8 => msda_fwd_hd::<T, 8>(d, value, loc, attn),
+        16 => msda_fwd_hd::<T, 16>(d, value, loc, attn),
+        32 => msda_fwd_hd::<T, 32>(d, value, loc, attn),
+        64 => msda_fwd_hd::<T, 64>(d, value, loc, attn),
+        _ => msda_fwd_hd::<T, 0>(d, value, loc, attn),
+    }
+}
+
+/// The rows of one (batch, head) of `value` (bs, nk, nh, hd), gathered into a contiguous
+/// (nk, hd) block: the sampling then reads a few kilobytes instead of striding over all heads.
+fn head_block<T: WithDType>(d: &MsdaDims, value: &[T], b: usize, h: usize, hd: usize) -> Vec<T> {
+    let mut v = Vec::with_capacity(d.nk * hd);
+    for k in 0..d.nk {
+        let row = ((b * d.nk + k) * d.nh + h) * hd;
+        v.extend_from_slice(&value[row..row + hd]);
+    }
+    v
+}
+
+/// [`msda_fwd`] with the head width `HD` known at compile time (`HD = 0`: `d.hd` at run time).
+/// One task per (batch, head) on that head's gathered value block; each output row sums its
+/// taps in (level, point, corner) order.
+fn msda_fwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
+    let hd = if HD == 0 { d.hd } else { HD };
+    let (nh, nl, np, nq) = (d.nh, d.nl(), d.np, d.nq);
     let half = T::from_f64(0.5);
-    out.par_chunks_mut(nh * hd).enumerate().for_each(|(bq, o)| {
-        let b = bq / d.nq;
-        for h in 0..nh {
-            let oh = &mut o[h * hd..(h + 1) * hd];
-            for l in 0..nl {
-                let (hl, wl) = d.shapes[l];
-                for p in 0..np {
-                    let i = ((bq * nh + h) * nl + l) * np + p;
-                    let a = attn[i];
-                    let x = loc[2 * i] * T::from_f64(wl as f64) - half;
-                    let y = loc[2 * i + 1] * T::from_f64(hl as f64) - half;
-                    for (pix, wt, _, _) in corners(x, y, hl, wl) {
-                        if let Some(pix) = pix {
-                            let row = ((b * d.nk + d.starts[l] + pix) * nh + h) * hd;
-                            let c = a * wt;
-                            for (oo, vv) in oh.iter_mut().zip(&value[row..row + hd]) {
-                                *oo += c * *vv;
+    let scales: Vec<(T, T)> = d.shapes.iter().map(|&(hl, wl)| (T::from_f64(wl as f64), T::from_f64(hl as f64))).collect();
+    // per (b, h): out rows (nq x hd)
+    let parts: Vec<Vec<T>> = (0..d.bs * nh)
+        .into_par_iter()
+        .map(|bh| {
+            let (b, h) = (bh / nh, bh % nh);
+            let v = head_block(d, value, b, h, hd);
+            let mut o = vec![T::zero(); nq * hd];
+            for (q, oh) in o.chunks_exact_mut(hd).enumerate() {
+                for l in 0..nl {
+                    let (hl, wl) = d.shapes[l];
+                    let (wf, hf) = scales[l];
+                    for p in 0..np {
+                        let i = (((b * nq + q) * nh + h) * nl + l) * np + p;
+                        let a = attn[i];
+                        let x = loc[2 * i] * wf - half;
+                        let y = loc[2 * i + 1] * hf - half;
+                        for (pix, wt, _, _) in corners(x, y, hl, wl) {
+                            if let Some(pix) = pix {
+                                let row = (d.starts[l] + pix) * hd;
+                                let c = a * wt;
+                                for (oo, vv) in oh.iter_mut().zip(&v[row..row + hd]) {
+                                    *oo += c * *vv;
+                                }
                             }
                         }
                     }
                 }
             }
+            o
+        })
+        .collect();
+    let mut out = vec![T::zero(); d.bs * nq * nh * hd];
+    for (bh, o) in parts.into_iter().enumerate() {
+        let (b, h) = (bh / nh, bh % nh);
+        for q in 0..nq {
+            let dst = ((b * nq + q) * nh + h) * hd;
+            out[dst..dst + hd].copy_from_slice(&o[q * hd..(q + 1) * hd]);
         }
-    });
+    }
     out
 }
 
 /// Backward: gradients w.r.t. value, locations and weights, one task per (batch, head) (their
-/// value rows are disjoint, so no atomics).
+/// value rows are disjoint, so no atomics). Head-width dispatch as [`msda_fwd`].
 fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T], gout: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
-    let (nh, hd, nl, np, nq, nk) = (d.nh, d.hd, d.nl(), d.np, d.nq, d.nk);
+    match d.hd {
+        8 => msda_bwd_hd::<T, 8>(d, value, loc, attn, gout),
+        16 => msda_bwd_hd::<T, 16>(d, value, loc, attn, gout),
+        32 => msda_bwd_hd::<T, 32>(d, value, loc, attn, gout),
+        64 => msda_bwd_hd::<T, 64>(d, value, loc, attn, gout),
+        _ => msda_bwd_hd::<T, 0>(d, value, loc, attn, gout),
+    }
+}
+
+/// [`msda_bwd`] with the head width `HD` known at compile time (`HD = 0`: `d.hd` at run time).
+fn msda_bwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T], gout: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let hd = if HD == 0 { d.hd } else { HD };
+    let (nh, nl, np, nq, nk) = (d.nh, d.nl(), d.np, d.nq, d.nk);
     let half = T::from_f64(0.5);
+    let scales: Vec<(T, T)> = d.shapes.iter().map(|&(hl, wl)| (T::from_f64(wl as f64), T::from_f64(hl as f64))).collect();
     // per (b, h): (grad value (nk x hd), grad loc (nq x nl x np x 2), grad attn (nq x nl x np))
     let parts: Vec<(Vec<T>, Vec<T>, Vec<T>)> = (0..d.bs * nh)
         .into_par_iter()
         .map(|bh| {
             let (b, h) = (bh / nh, bh % nh);
+            let v = head_block(d, value, b, h, hd);
             let mut gv = vec![T::zero(); nk * hd];
             let mut gl = vec![T::zero(); nq * nl * np * 2];
             let mut ga = vec![T::zero(); nq * nl * np];
@@ -126,7 +192,7 @@ fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[
                 let go = &gout[((b * nq + q) * nh + h) * hd..][..hd];
                 for l in 0..nl {
                     let (hl, wl) = d.shapes[l];
-                    let (wf, hf) = (T::from_f64(wl as f64), T::from_f64(hl as f64));
+                    let (wf, hf) = scales[l];
                     for p in 0..np {
                         let i = (((b * nq + q) * nh + h) * nl + l) * np + p;
                         let j = (q * nl + l) * np + p;
@@ -137,8 +203,7 @@ fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[
                         for (pix, wt, dwx, dwy) in corners(x, y, hl, wl) {
                             if let Some(pix) = pix {
                                 let key = d.starts[l] + pix;
-                                let row = ((b * nk + key) * nh + h) * hd;
-                                let dot = dot(&value[row..row + hd], go);
+                                let dot = dot(&v[key * hd..(key + 1) * hd], go);
                                 s_dot += wt * dot;
                                 dx += dwx * dot;
                                 dy += dwy * dot;

@@ -84,21 +84,56 @@ fn deformable_attention_matches_formula_transcription_fused_and_composed() {
 }
 
 #[test]
-fn deformable_attention_fused_cpu_kernel_agrees_with_composed_path() {
+fn deformable_attention_fused_cpu_kernel_agrees_with_composed_path_at_every_head_width() {
+    // 5: the run-time width; 8, 16, 32, 64: the compile-time widths the kernel dispatches to
     let shapes = [(5usize, 7usize), (3, 4), (1, 2)];
     let nk = 35 + 12 + 2;
-    let ins = [
-        prand(&[2, nk, 3, 5], 35, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
-        prand(&[2, 11, 3, 3, 4, 2], 36, -0.3, 1.3).to_dtype(candle_core::DType::F32).unwrap(),
-        prand(&[2, 11, 3, 3, 4], 37, 0.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
-    ];
-    let go = prand(&[2, 11, 15], 38, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
-    let (a, ga) = grads_of(&ins, &go, |v| msda_fused(v, &shapes));
-    let (b, gb) = grads_of(&ins, &go, |v| msda_composed(v, &shapes, 100));
-    assert_close(&a, &b, 1e-6, 1e-6, "fused vs composed y");
-    for i in 0..3 {
-        assert_close(ga[i].as_ref().unwrap(), gb[i].as_ref().unwrap(), 1e-5, 1e-5, &format!("fused vs composed grad {i}"));
+    for hd in [5usize, 8, 16, 32, 64] {
+        let ins = [
+            prand(&[2, nk, 3, hd], 35, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
+            prand(&[2, 11, 3, 3, 4, 2], 36, -0.3, 1.3).to_dtype(candle_core::DType::F32).unwrap(),
+            prand(&[2, 11, 3, 3, 4], 37, 0.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
+        ];
+        let go = prand(&[2, 11, 3 * hd], 38, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+        let (a, ga) = grads_of(&ins, &go, |v| msda_fused(v, &shapes));
+        let (b, gb) = grads_of(&ins, &go, |v| msda_composed(v, &shapes, 100));
+        assert_close(&a, &b, 1e-6, 1e-6, &format!("hd {hd}: fused vs composed y"));
+        for i in 0..3 {
+            assert_close(ga[i].as_ref().unwrap(), gb[i].as_ref().unwrap(), 1e-5, 1e-5, &format!("hd {hd}: fused vs composed grad {i}"));
+        }
     }
+}
+
+#[test]
+fn deformable_attention_sampling_points_on_and_beyond_the_map_border_match_the_composed_path() {
+    // locations exactly on the corner-validity borders (x = -1, x = w - 1, x = w in pixels), far
+    // outside, and NaN-free; hd 8 takes the compile-time width
+    let (h, w) = (3usize, 4usize);
+    let px: [(f64, f64); 8] = [(-1.0, 0.5), (-1.0001, 1.0), (3.0, 2.0), (3.9999, -0.9999), (4.0, 1.0), (1.5, 3.0), (-7.0, 9.0), (0.0, 0.0)];
+    let mut loc = Vec::new();
+    for (x, y) in px {
+        // pixel = loc * size - 0.5
+        loc.push((x + 0.5) / w as f64);
+        loc.push((y + 0.5) / h as f64);
+    }
+    let hd = 8;
+    let ins = [
+        prand(&[1, h * w, 1, hd], 41, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
+        Tensor::from_vec(loc, (1, 2, 1, 1, 4, 2), &Device::Cpu).unwrap().to_dtype(candle_core::DType::F32).unwrap(),
+        prand(&[1, 2, 1, 1, 4], 42, 0.0, 1.0).to_dtype(candle_core::DType::F32).unwrap(),
+    ];
+    let go = prand(&[1, 2, hd], 43, -1.0, 1.0).to_dtype(candle_core::DType::F32).unwrap();
+    let (a, ga) = grads_of(&ins, &go, |v| msda_fused(v, &[(h, w)]));
+    let (b, gb) = grads_of(&ins, &go, |v| msda_composed(v, &[(h, w)], 100));
+    assert_close(&a, &b, 1e-6, 1e-6, "border y");
+    for i in 0..3 {
+        assert_close(ga[i].as_ref().unwrap(), gb[i].as_ref().unwrap(), 1e-5, 1e-5, &format!("border grad {i}"));
+    }
+    // a point with no corner inside contributes nothing: all-outside queries give zero
+    let far = Tensor::from_vec(vec![-3.0f32, 0.5, 2.0, 0.5, 0.5, -2.0, 0.5, 5.0, -3.0, 0.5, 2.0, 0.5, 0.5, -2.0, 0.5, 5.0], (1, 2, 1, 1, 4, 2), &Device::Cpu)
+        .unwrap();
+    let y = ms_deform_attn(&ins[0], &[(h, w)], &far, &ins[2]).unwrap();
+    assert_eq!(y.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
 }
 
 #[test]
@@ -111,6 +146,10 @@ fn deformable_attention_gradients_equal_finite_differences() {
     let ins = [value, loc, attn];
     fd_check(&ins, &[true, true, true], |t| msda_fused(t, &shapes).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
     fd_check(&ins, &[true, true, true], |t| msda_composed(t, &shapes, 5).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
+    // f64 at a compile-time head width (8)
+    let ins = [prand(&[1, 12, 2, 8], 44, -1.0, 1.0), prand(&[1, 3, 2, 2, 2, 2], 45, -0.2, 1.2), prand(&[1, 3, 2, 2, 2], 46, 0.0, 1.0)];
+    let go = prand(&[1, 3, 16], 47, -1.0, 1.0);
+    fd_check(&ins, &[true, true, true], |t| msda_fused(t, &shapes).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 100);
 }
 
 #[test]
