@@ -71,6 +71,12 @@ model:
       hm_weight: 1.0
       bbox_weight: 0.25
       nms_kernel: 3
+      # CHANGE (decoding only): no max-pool NMS for traffic cones and barriers (window 1; the others 3).
+      #   A 3x3 window of 2 m cells suppressed the neighbours in a row of barriers (2-3 m apart):
+      #   barrier AP 0.025 -> 0.130, cone 0.015 -> 0.020 on the shipped checkpoint; mAP higher with
+      #   all three seeds on both held-out sets (docs/results.md, eighth session). Order: car, truck,
+      #   bus, trailer, construction_vehicle, pedestrian, motorcycle, bicycle, traffic_cone, barrier
+      nms_kernel_per_class: [3, 3, 3, 3, 3, 3, 3, 3, 1, 1]
     num_classes: 10
     # CHANGE: perspective supervision of the image features (not in the reference; BEVFormer v2's in CenterNet
     #   form): per camera, heatmaps of the boxes' projected centres and their log depth on the C2 features, from
@@ -80,7 +86,9 @@ model:
     loss:
       code_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]   # CenterPoint's
     decode:
-      max_num: 300
+      max_num: 500           # CHANGE: 300 -> 500 (the devkit's limit per sample), with at most 50 boxes of a
+      max_per_class: 50      #   class, so that the many cone and barrier candidates do not take the rare
+                             #   classes' slots (whose low-score boxes carry NDS's error terms)
       post_center_range: [-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]
 data:
   dataroot: data/synth80

@@ -214,8 +214,10 @@ impl CenterHead {
     }
 
     /// Decodes given outputs: per class, the cells whose heatmap score is the maximum of their
-    /// `nms_kernel` window (ties kept, as CenterNet's `hmax == heat`), best first over classes
-    /// and cells, at most `decode.max_num`, at least `decode.score_threshold`, centre inside
+    /// max-pool window (`nms_kernel`, or the class's `nms_kernel_per_class`; ties kept, as
+    /// CenterNet's `hmax == heat`), best first over classes and cells, then (with
+    /// `circle_nms_radius`) without boxes within their class's radius of a better kept box of
+    /// the class, at most `decode.max_per_class` boxes of a class and `decode.max_num` in all, at least `decode.score_threshold`, centre inside
     /// `decode.post_center_range`.
     pub fn decode_of(&self, out: &CenterOutputs) -> Result<Vec<Vec<Detection>>> {
         let ncls = self.cfg.num_classes;
@@ -226,7 +228,7 @@ impl CenterHead {
         check_dims(&out.boxes, "decode boxes", &[b, CODE_SIZE, h, w])?;
         let heat: Vec<f32> = candle_nn::ops::sigmoid(&out.heatmap.detach())?.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
         let code: Vec<f32> = out.boxes.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-        let k = self.cfg.center_head.nms_kernel as i64 / 2;
+        let ch = &self.cfg.center_head;
         let dc = &self.cfg.decode;
         let pr = dc.post_center_range;
         let mut all = Vec::with_capacity(b);
@@ -234,6 +236,7 @@ impl CenterHead {
             let hs = &heat[s * ncls * hw..(s + 1) * ncls * hw];
             let mut cand: Vec<(f32, usize, usize)> = Vec::new();
             for c in 0..ncls {
+                let k = ch.nms_kernel_of(c) as i64 / 2;
                 let m = &hs[c * hw..(c + 1) * hw];
                 for r in 0..h as i64 {
                     for q in 0..w as i64 {
@@ -255,9 +258,27 @@ impl CenterHead {
             }
             cand.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap_or(std::cmp::Ordering::Equal).then((a.1, a.2).cmp(&(b.1, b.2))));
             let mut dets = Vec::new();
-            for &(score, c, cell) in cand.iter().take(dc.max_num) {
+            // kept centres per class, for the circle NMS
+            let mut kept: Vec<Vec<(f32, f32)>> = vec![Vec::new(); ncls];
+            let mut per_class = vec![0usize; ncls];
+            let mut taken = 0;
+            for &(score, c, cell) in &cand {
+                if taken == dc.max_num {
+                    break;
+                }
                 let cs: [f32; CODE_SIZE] = std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
                 let bx = decode_center(&self.grid, cell, &cs);
+                if dc.max_per_class.is_some_and(|m| per_class[c] >= m) {
+                    continue;
+                }
+                if let Some(r) = ch.circle_nms_radius.as_ref().map(|r| r[c] as f32).filter(|r| *r > 0.0) {
+                    if kept[c].iter().any(|&(x, y)| (bx[0] - x).powi(2) + (bx[1] - y).powi(2) <= r * r) {
+                        continue;
+                    }
+                    kept[c].push((bx[0], bx[1]));
+                }
+                per_class[c] += 1;
+                taken += 1;
                 if (0..3).all(|i| (bx[i] as f64) >= pr[i] && (bx[i] as f64) <= pr[i + 3]) {
                     dets.push(Detection { bev_box: bx, label: c as u32, score });
                 }

@@ -141,11 +141,44 @@ pub struct CenterHeadConfig {
     /// `decode.post_center_range` apply.
     #[serde(default = "d3")]
     pub nms_kernel: usize,
+    /// Optional max-pool window per class (`num_classes` odd entries, the devkit's class order:
+    /// car, truck, bus, trailer, construction_vehicle, pedestrian, motorcycle, bicycle,
+    /// traffic_cone, barrier), replacing `nms_kernel` class by class: a window of several
+    /// metres suppresses neighbouring small objects (a row of barriers, a group of pedestrians)
+    /// as well as duplicates. Default none (`nms_kernel` for every class).
+    #[serde(default)]
+    pub nms_kernel_per_class: Option<Vec<usize>>,
+    /// Optional circle NMS per class (`num_classes` radii in metres, class order as above; 0 =
+    /// none for that class), after the max-pool: best first, a box whose BEV centre lies within
+    /// its class's radius of an already kept box of the same class is dropped (CenterPoint's
+    /// `circle_nms`; mmdet3d's per-task `min_radius` thresholds are squared distances, so its
+    /// nuScenes radii are sqrt([4, 12, 10, 1, 0.85, 0.175]) m per task). Suppressed boxes do
+    /// not count towards `decode.max_num`. Default none.
+    #[serde(default)]
+    pub circle_nms_radius: Option<Vec<f64>>,
 }
 
 impl Default for CenterHeadConfig {
     fn default() -> Self {
-        Self { share_conv_channels: 64, head_conv: 64, num_convs: 2, min_radius: 2, min_overlap: 0.1, hm_weight: 1.0, bbox_weight: 0.25, nms_kernel: 3 }
+        Self {
+            share_conv_channels: 64,
+            head_conv: 64,
+            num_convs: 2,
+            min_radius: 2,
+            min_overlap: 0.1,
+            hm_weight: 1.0,
+            bbox_weight: 0.25,
+            nms_kernel: 3,
+            nms_kernel_per_class: None,
+            circle_nms_radius: None,
+        }
+    }
+}
+
+impl CenterHeadConfig {
+    /// The max-pool window of class `c` (`nms_kernel_per_class` or `nms_kernel`).
+    pub fn nms_kernel_of(&self, c: usize) -> usize {
+        self.nms_kernel_per_class.as_ref().and_then(|k| k.get(c).copied()).unwrap_or(self.nms_kernel)
     }
 }
 
@@ -318,6 +351,12 @@ pub struct DecodeConfig {
     /// Optional score threshold. Default none (the reference has none).
     #[serde(default)]
     pub score_threshold: Option<f64>,
+    /// Optional cap on the boxes of one class per sample: best first, a box of a class that has
+    /// its `max_per_class` already is skipped and does not count towards `max_num`, so a class
+    /// with many candidates (no NMS for small objects) cannot take every slot. Default none (the
+    /// reference has none).
+    #[serde(default)]
+    pub max_per_class: Option<usize>,
 }
 
 fn d1() -> usize {
@@ -438,7 +477,7 @@ impl Default for LossConfig {
 
 impl Default for DecodeConfig {
     fn default() -> Self {
-        Self { max_num: 300, post_center_range: default_post_range(), score_threshold: None }
+        Self { max_num: 300, post_center_range: default_post_range(), score_threshold: None, max_per_class: None }
     }
 }
 
@@ -557,6 +596,7 @@ impl BevFormerConfig {
             ("num_cams", self.num_cams),
             ("queue_length", self.queue_length),
             ("decode.max_num", self.decode.max_num),
+            ("decode.max_per_class", self.decode.max_per_class.unwrap_or(1)),
         ] {
             if v == 0 {
                 return Err(config_err(k, "must be positive"));
@@ -607,6 +647,22 @@ impl BevFormerConfig {
             }
             if ch.nms_kernel % 2 == 0 {
                 return Err(config_err("center_head.nms_kernel", format!("{} must be odd (1 = no NMS)", ch.nms_kernel)));
+            }
+            if let Some(ks) = &ch.nms_kernel_per_class {
+                if ks.len() != self.num_classes {
+                    return Err(config_err("center_head.nms_kernel_per_class", format!("{} entries for num_classes {}", ks.len(), self.num_classes)));
+                }
+                if let Some((c, k)) = ks.iter().enumerate().find(|(_, k)| *k % 2 == 0) {
+                    return Err(config_err("center_head.nms_kernel_per_class", format!("class {c}: {k} must be odd (1 = no NMS)")));
+                }
+            }
+            if let Some(rs) = &ch.circle_nms_radius {
+                if rs.len() != self.num_classes {
+                    return Err(config_err("center_head.circle_nms_radius", format!("{} entries for num_classes {}", rs.len(), self.num_classes)));
+                }
+                if let Some((c, r)) = rs.iter().enumerate().find(|(_, r)| !(r.is_finite() && **r >= 0.0)) {
+                    return Err(config_err("center_head.circle_nms_radius", format!("class {c}: {r} must be finite and >= 0 metres")));
+                }
             }
             if !(ch.min_overlap > 0.0 && ch.min_overlap < 1.0) {
                 return Err(config_err("center_head.min_overlap", format!("{} must lie in (0, 1)", ch.min_overlap)));

@@ -282,7 +282,17 @@ impl BevFormerHead {
             let mut idx: Vec<usize> = (0..q * ncls).collect();
             idx.sort_by(|&i, &j| logits[j].partial_cmp(&logits[i]).unwrap_or(std::cmp::Ordering::Equal));
             let mut dets = Vec::new();
-            for &i in idx.iter().take(self.cfg.decode.max_num) {
+            let mut per_class = vec![0usize; ncls];
+            let mut taken = 0;
+            for &i in &idx {
+                if taken == self.cfg.decode.max_num {
+                    break;
+                }
+                if self.cfg.decode.max_per_class.is_some_and(|m| per_class[i % ncls] >= m) {
+                    continue;
+                }
+                per_class[i % ncls] += 1;
+                taken += 1;
                 let score = 1.0 / (1.0 + (-logits[i]).exp());
                 if let Some(th) = self.cfg.decode.score_threshold {
                     if (score as f64) < th {

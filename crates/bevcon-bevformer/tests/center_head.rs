@@ -151,6 +151,83 @@ fn center_decode_keeps_local_maxima_best_first_and_undoes_the_code() {
     assert_eq!(d2[0].label, 2);
 }
 
+/// Decoded (label, score) pairs of one sample.
+fn labels_scores(cfg: &BevFormerConfig, out: &CenterOutputs) -> Vec<(u32, f32)> {
+    head(cfg, &VarMap::new()).decode_of(out).unwrap()[0].iter().map(|x| (x.label, x.score)).collect()
+}
+
+#[test]
+fn per_class_nms_windows_keep_neighbouring_small_objects_and_still_suppress_the_others() {
+    let mut cfg = center_cfg();
+    cfg.decode.max_num = 10;
+    cfg.decode.score_threshold = Some(0.1); // not the flat background's ties
+    let dev = Device::Cpu;
+    let mut heat = vec![-10f32; 3 * 64];
+    heat[2 * 64 + 28] = 2.0; // class 2 (a "barrier"), cell 28, and its neighbour: two objects
+    heat[2 * 64 + 29] = 1.0;
+    heat[10] = 1.5; // class 0 (a "car") and its neighbour: one object
+    heat[11] = 0.5;
+    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::zeros((1, 10, 8, 8), DType::F32, &dev).unwrap() };
+    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
+    assert_eq!(labels_scores(&cfg, &out), vec![(2, sig(2.0)), (0, sig(1.5))]);
+    cfg.center_head.nms_kernel_per_class = Some(vec![3, 3, 1]);
+    assert_eq!(labels_scores(&cfg, &out), vec![(2, sig(2.0)), (0, sig(1.5)), (2, sig(1.0))]);
+    // the per-class list replaces nms_kernel for every class
+    cfg.center_head.nms_kernel = 1;
+    assert_eq!(labels_scores(&cfg, &out), vec![(2, sig(2.0)), (0, sig(1.5)), (2, sig(1.0))]);
+    cfg.center_head.nms_kernel_per_class = None;
+    assert_eq!(labels_scores(&cfg, &out), vec![(2, sig(2.0)), (0, sig(1.5)), (2, sig(1.0)), (0, sig(0.5))]);
+}
+
+#[test]
+fn circle_nms_drops_boxes_near_a_better_box_of_their_class_and_they_take_no_slot() {
+    let mut cfg = center_cfg();
+    cfg.center_head.nms_kernel = 1;
+    cfg.decode.max_num = 3;
+    let dev = Device::Cpu;
+    let mut heat = vec![-10f32; 3 * 64];
+    // class 1: cells 28 and 29 (4 m apart at zero offsets), cell 30 another 4 m on
+    heat[64 + 28] = 2.0;
+    heat[64 + 29] = 1.0;
+    heat[64 + 30] = 0.8;
+    heat[29] = 0.5; // class 0 at cell 29: another class, never suppressed by class 1
+    let mut code = vec![0f32; 10 * 64];
+    code[29] = -0.75; // cell 29's x offset: its centre 1 m from cell 28's (offset 0 at cell 28)
+    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::from_vec(code, (1, 10, 8, 8), &dev).unwrap() };
+    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
+    assert_eq!(labels_scores(&cfg, &out), vec![(1, sig(2.0)), (1, sig(1.0)), (1, sig(0.8))]);
+    // radius 1.5 m for class 1: cell 29 (1 m away) goes, cell 30 (5 m from 28, 4 m from the
+    // dropped 29) stays, and the freed slot takes class 0 (whose own radius 0 means none)
+    cfg.center_head.circle_nms_radius = Some(vec![0.0, 1.5, 0.0]);
+    assert_eq!(labels_scores(&cfg, &out), vec![(1, sig(2.0)), (1, sig(0.8)), (0, sig(0.5))]);
+    // on the radius: dropped (distance <= radius, as CenterPoint's circle_nms)
+    cfg.center_head.circle_nms_radius = Some(vec![0.0, 1.0, 0.0]);
+    assert_eq!(labels_scores(&cfg, &out), vec![(1, sig(2.0)), (1, sig(0.8)), (0, sig(0.5))]);
+    cfg.center_head.circle_nms_radius = Some(vec![0.0, 0.99, 0.0]);
+    assert_eq!(labels_scores(&cfg, &out), vec![(1, sig(2.0)), (1, sig(1.0)), (1, sig(0.8))]);
+}
+
+#[test]
+fn max_per_class_keeps_one_class_from_taking_every_slot() {
+    let mut cfg = center_cfg();
+    cfg.center_head.nms_kernel = 1;
+    cfg.decode.max_num = 4;
+    let dev = Device::Cpu;
+    let mut heat = vec![-10f32; 3 * 64];
+    for (k, cell) in [3usize, 17, 40, 52, 60].iter().enumerate() {
+        heat[2 * 64 + cell] = 3.0 - k as f32 * 0.1; // five class-2 boxes above everything else
+    }
+    heat[5] = 0.5; // class 0
+    heat[64 + 9] = 0.2; // class 1
+    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::zeros((1, 10, 8, 8), DType::F32, &dev).unwrap() };
+    let labels = |cfg: &BevFormerConfig| labels_scores(cfg, &out).iter().map(|x| x.0).collect::<Vec<_>>();
+    assert_eq!(labels(&cfg), vec![2, 2, 2, 2]);
+    cfg.decode.max_per_class = Some(2);
+    assert_eq!(labels(&cfg), vec![2, 2, 0, 1]);
+    cfg.decode.max_per_class = Some(3);
+    assert_eq!(labels(&cfg), vec![2, 2, 2, 0]);
+}
+
 #[test]
 fn the_model_with_the_center_head_trains_end_to_end_and_has_no_decoder() {
     use bevcon_core::detector::Detector;
@@ -223,6 +300,27 @@ fn center_head_config_parses_and_names_bad_keys() {
     cfg.center_head.nms_kernel = 2;
     assert!(cfg.validate().unwrap_err().to_string().contains("center_head.nms_kernel"));
     cfg.center_head.nms_kernel = 3;
+    for (ks, rs, key) in [
+        (Some(vec![3, 1]), None, "center_head.nms_kernel_per_class"),
+        (Some(vec![3, 1, 2]), None, "class 2: 2 must be odd"),
+        (None, Some(vec![1.0, 0.5]), "center_head.circle_nms_radius"),
+        (None, Some(vec![1.0, -0.5, 0.0]), "class 1: -0.5 must be finite"),
+        (None, Some(vec![1.0, f64::NAN, 0.0]), "center_head.circle_nms_radius"),
+    ] {
+        cfg.center_head.nms_kernel_per_class = ks;
+        cfg.center_head.circle_nms_radius = rs;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains(key), "{e}");
+    }
+    cfg.center_head.nms_kernel_per_class = Some(vec![3, 3, 1]);
+    cfg.center_head.circle_nms_radius = Some(vec![2.0, 0.0, 1.0]);
+    assert!(cfg.validate().is_ok());
+    cfg.decode.max_per_class = Some(0);
+    assert!(cfg.validate().unwrap_err().to_string().contains("decode.max_per_class"));
+    cfg.decode.max_per_class = Some(50);
+    assert!(cfg.validate().is_ok());
+    let c: BevFormerConfig = serde_norway::from_str("{center_head: {nms_kernel_per_class: [3, 1], circle_nms_radius: [2.0, 0.5]}, decode: {max_per_class: 7}}").unwrap();
+    assert_eq!((c.center_head.nms_kernel_per_class, c.center_head.circle_nms_radius, c.decode.max_per_class), (Some(vec![3, 1]), Some(vec![2.0, 0.5]), Some(7)));
     cfg.center_head.num_convs = 0;
     assert!(cfg.validate().unwrap_err().to_string().contains("center_head.num_convs"));
     cfg.center_head.num_convs = 2;

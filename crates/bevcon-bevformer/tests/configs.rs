@@ -61,6 +61,11 @@ fn synth_yaml_keeps_the_tiny_view_transform_with_smaller_sizes_and_the_dense_hea
     // and the perspective head on the image features (off in the reference configs)
     assert!(c.aux_perspective.enabled && !t.aux_perspective.enabled);
     assert!(!load("bevformer_tiny.yaml").aux_perspective.enabled);
+    // the decoding of the eighth session: no max-pool NMS for cones and barriers (classes 8, 9),
+    // 500 boxes, at most 50 of a class
+    assert_eq!(c.center_head.nms_kernel_per_class, Some(vec![3, 3, 3, 3, 3, 3, 3, 3, 1, 1]));
+    assert_eq!((c.decode.max_num, c.decode.max_per_class), (500, Some(50)));
+    assert!(c.validate().is_ok());
 }
 
 #[test]

@@ -99,6 +99,28 @@ fn box_code_round_trip_gives_back_the_target_box() {
 }
 
 #[test]
+fn detr_decode_with_max_per_class_skips_a_full_class_without_using_a_slot() {
+    let mut cfg = BevFormerConfig { num_query: 4, decoder: bevcon_bevformer::config::DecoderConfig { num_layers: 1, ..Default::default() }, decode: bevcon_bevformer::config::DecodeConfig { max_num: 3, ..Default::default() }, ..BevFormerConfig::tiny() };
+    let code: Vec<f32> = (0..4).flat_map(|_| encode_box(&[0.0f32, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0])).collect();
+    let mut logits = vec![-9f32; 40];
+    logits[3] = 4.0; // queries 0, 1, 2: class 3, best first; query 3: class 5
+    logits[13] = 3.0;
+    logits[23] = 2.0;
+    logits[35] = 1.0;
+    let out = HeadOutputs {
+        cls: vec![Tensor::from_vec(logits, (1, 4, 10), &Device::Cpu).unwrap()],
+        boxes: vec![Tensor::from_vec(code, (1, 4, 10), &Device::Cpu).unwrap()],
+    };
+    let labels = |cfg: &BevFormerConfig| {
+        let head = BevFormerHead::new(cfg, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap();
+        head.decode_of(&out).unwrap()[0].iter().map(|d| d.label).collect::<Vec<_>>()
+    };
+    assert_eq!(labels(&cfg), vec![3, 3, 3]);
+    cfg.decode.max_per_class = Some(2);
+    assert_eq!(labels(&cfg), vec![3, 3, 5]);
+}
+
+#[test]
 fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
     let cfg = BevFormerConfig { num_query: 4, decoder: bevcon_bevformer::config::DecoderConfig { num_layers: 1, ..Default::default() }, decode: bevcon_bevformer::config::DecodeConfig { max_num: 3, ..Default::default() }, ..BevFormerConfig::tiny() };
     let vm = VarMap::new();
