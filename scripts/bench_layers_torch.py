@@ -15,8 +15,10 @@ from torchvision.ops import roi_align
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from layers_fixtures import msda_reference  # noqa: E402
 
-torch.set_num_threads(2)
+torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "2")))  # as RAYON_NUM_THREADS on the Rust side
 ITERS = int(os.environ.get("BENCH_ITERS", "10"))
+# optional argument: a filter substring on the case name (as the Rust harness)
+FILTER = next((a for a in sys.argv[1:] if not a.startswith("--")), "")
 
 
 def timeit(f):
@@ -31,6 +33,8 @@ def timeit(f):
 
 
 def bench_msda(name, bs, hw, nq, npnt, hd=32):
+    if FILTER not in name:
+        return
     nh = 8
     nk = hw[0] * hw[1]
     value = torch.rand(bs, nk, nh, hd).mul(2).sub(1).requires_grad_()
@@ -50,6 +54,8 @@ def bench_msda(name, bs, hw, nq, npnt, hd=32):
 
 
 def bench_roi(name, feat, nrois, out):
+    if FILTER not in name:
+        return
     n, c, h, w = feat
     x = torch.rand(*feat).mul(2).sub(1).requires_grad_()
     gen = torch.Generator().manual_seed(0)
@@ -75,6 +81,8 @@ def bench_roi(name, feat, nrois, out):
 
 
 def bench_grid_sample(name, feat, nq, npnt):
+    if FILTER not in name:
+        return
     x = torch.rand(*feat).mul(2).sub(1).requires_grad_()
     grid = torch.rand(feat[0], nq, npnt, 2).mul(2.2).sub(1.1).requires_grad_()
     g = torch.rand(feat[0], feat[1], nq, npnt)
