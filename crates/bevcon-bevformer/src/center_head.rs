@@ -217,8 +217,8 @@ impl CenterHead {
     /// max-pool window (`nms_kernel`, or the class's `nms_kernel_per_class`; ties kept, as
     /// CenterNet's `hmax == heat`), best first over classes and cells, then (with
     /// `circle_nms_radius`) without boxes within their class's radius of a better kept box of
-    /// the class, at most `decode.max_per_class` boxes of a class and `decode.max_num` in all, at least `decode.score_threshold`, centre inside
-    /// `decode.post_center_range`.
+    /// the class, at most `decode.max_per_class` boxes of a class and `decode.max_num` in all,
+    /// at least `decode.score_threshold`, centre inside `decode.post_center_range`.
     pub fn decode_of(&self, out: &CenterOutputs) -> Result<Vec<Vec<Detection>>> {
         let ncls = self.cfg.num_classes;
         let (h, w) = (self.grid.h, self.grid.w);
@@ -266,12 +266,12 @@ impl CenterHead {
                 if taken == dc.max_num {
                     break;
                 }
-                let cs: [f32; CODE_SIZE] = std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
-                let bx = decode_center(&self.grid, cell, &cs);
                 if dc.max_per_class.is_some_and(|m| per_class[c] >= m) {
                     continue;
                 }
-                if let Some(r) = ch.circle_nms_radius.as_ref().map(|r| r[c] as f32).filter(|r| *r > 0.0) {
+                let cs: [f32; CODE_SIZE] = std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
+                let bx = decode_center(&self.grid, cell, &cs);
+                if let Some(r) = ch.circle_nms_radius.as_ref().and_then(|r| r.get(c)).map(|r| *r as f32).filter(|r| *r > 0.0) {
                     if kept[c].iter().any(|&(x, y)| (bx[0] - x).powi(2) + (bx[1] - y).powi(2) <= r * r) {
                         continue;
                     }
