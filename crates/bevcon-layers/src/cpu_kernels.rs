@@ -85,19 +85,46 @@ impl MsdaDims {
     fn nl(&self) -> usize {
         self.shapes.len()
     }
+
+    /// Per level, (width, height) as `T`: the factors from normalised locations to pixels.
+    fn scales<T: WithDType>(&self) -> Vec<(T, T)> {
+        self.shapes.iter().map(|&(hl, wl)| (T::from_f64(wl as f64), T::from_f64(hl as f64))).collect()
+    }
+}
+
+/// Calls `$f::<$t, HD>($args)` with the head width `$hd` as a compile-time constant for the
+/// common widths (8, 16, 32, 64) and `HD = 0` (the width read at run time) for any other.
+macro_rules! by_head_width {
+    ($hd:expr, $f:ident, $t:ty, ($($a:expr),*)) => {
+        match $hd {
+            8 => $f::<$t, 8>($($a),*),
+            16 => $f::<$t, 16>($($a),*),
+            32 => $f::<$t, 32>($($a),*),
+            64 => $f::<$t, 64>($($a),*),
+            _ => $f::<$t, 0>($($a),*),
+        }
+    };
+}
+
+/// Index of row `k` of (batch `b`, head `h`) in a (bs, n, nh, width) layout, in elements.
+fn head_row(b: usize, k: usize, h: usize, n: usize, nh: usize, width: usize) -> usize {
+    ((b * n + k) * nh + h) * width
+}
+
+/// Writes a (batch, head)'s contiguous (n, width) block back into a (bs, n, nh, width) tensor
+/// (the inverse of [`head_block`]).
+fn put_head_block<T: Copy>(dst: &mut [T], block: &[T], b: usize, h: usize, n: usize, nh: usize, width: usize) {
+    for (k, row) in block.chunks_exact(width).enumerate().take(n) {
+        let at = head_row(b, k, h, n, nh, width);
+        dst[at..at + width].copy_from_slice(row);
+    }
 }
 
 /// Forward: out[b, q, h, :] = sum_{l, p} a * bilinear(value[b, start_l + ., h, :], loc).
 /// Dispatches on the head width so the common ones (8, 16, 32, 64) run with a constant inner
 /// length (unrolled, vectorised); every width computes the same sums in the same order.
 fn msda_fwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T]) -> Vec<T> {
-    match d.hd {
-        8 => msda_fwd_hd::<T, 8>(d, value, loc, attn),
-        16 => msda_fwd_hd::<T, 16>(d, value, loc, attn),
-        32 => msda_fwd_hd::<T, 32>(d, value, loc, attn),
-        64 => msda_fwd_hd::<T, 64>(d, value, loc, attn),
-        _ => msda_fwd_hd::<T, 0>(d, value, loc, attn),
-    }
+    by_head_width!(d.hd, msda_fwd_hd, T, (d, value, loc, attn))
 }
 
 /// The rows of one (batch, head) of `value` (bs, nk, nh, hd), gathered into a contiguous
@@ -105,7 +132,7 @@ fn msda_fwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[
 fn head_block<T: WithDType>(d: &MsdaDims, value: &[T], b: usize, h: usize, hd: usize) -> Vec<T> {
     let mut v = Vec::with_capacity(d.nk * hd);
     for k in 0..d.nk {
-        let row = ((b * d.nk + k) * d.nh + h) * hd;
+        let row = head_row(b, k, h, d.nk, d.nh, hd);
         v.extend_from_slice(&value[row..row + hd]);
     }
     v
@@ -118,7 +145,7 @@ fn msda_fwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T],
     let hd = if HD == 0 { d.hd } else { HD };
     let (nh, nl, np, nq) = (d.nh, d.nl(), d.np, d.nq);
     let half = T::from_f64(0.5);
-    let scales: Vec<(T, T)> = d.shapes.iter().map(|&(hl, wl)| (T::from_f64(wl as f64), T::from_f64(hl as f64))).collect();
+    let scales = d.scales::<T>();
     // per (b, h): out rows (nq x hd)
     let parts: Vec<Vec<T>> = (0..d.bs * nh)
         .into_par_iter()
@@ -151,12 +178,8 @@ fn msda_fwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T],
         })
         .collect();
     let mut out = vec![T::zero(); d.bs * nq * nh * hd];
-    for (bh, o) in parts.into_iter().enumerate() {
-        let (b, h) = (bh / nh, bh % nh);
-        for q in 0..nq {
-            let dst = ((b * nq + q) * nh + h) * hd;
-            out[dst..dst + hd].copy_from_slice(&o[q * hd..(q + 1) * hd]);
-        }
+    for (bh, o) in parts.iter().enumerate() {
+        put_head_block(&mut out, o, bh / nh, bh % nh, nq, nh, hd);
     }
     out
 }
@@ -164,13 +187,7 @@ fn msda_fwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T],
 /// Backward: gradients w.r.t. value, locations and weights, one task per (batch, head) (their
 /// value rows are disjoint, so no atomics). Head-width dispatch as [`msda_fwd`].
 fn msda_bwd<T: WithDType + Float>(d: &MsdaDims, value: &[T], loc: &[T], attn: &[T], gout: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
-    match d.hd {
-        8 => msda_bwd_hd::<T, 8>(d, value, loc, attn, gout),
-        16 => msda_bwd_hd::<T, 16>(d, value, loc, attn, gout),
-        32 => msda_bwd_hd::<T, 32>(d, value, loc, attn, gout),
-        64 => msda_bwd_hd::<T, 64>(d, value, loc, attn, gout),
-        _ => msda_bwd_hd::<T, 0>(d, value, loc, attn, gout),
-    }
+    by_head_width!(d.hd, msda_bwd_hd, T, (d, value, loc, attn, gout))
 }
 
 /// [`msda_bwd`] with the head width `HD` known at compile time (`HD = 0`: `d.hd` at run time).
@@ -178,7 +195,7 @@ fn msda_bwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T],
     let hd = if HD == 0 { d.hd } else { HD };
     let (nh, nl, np, nq, nk) = (d.nh, d.nl(), d.np, d.nq, d.nk);
     let half = T::from_f64(0.5);
-    let scales: Vec<(T, T)> = d.shapes.iter().map(|&(hl, wl)| (T::from_f64(wl as f64), T::from_f64(hl as f64))).collect();
+    let scales = d.scales::<T>();
     // per (b, h): (grad value (nk x hd), grad loc (nq x nl x np x 2), grad attn (nq x nl x np))
     let parts: Vec<(Vec<T>, Vec<T>, Vec<T>)> = (0..d.bs * nh)
         .into_par_iter()
@@ -226,17 +243,11 @@ fn msda_bwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T],
     let mut gloc = vec![T::zero(); d.bs * nq * nh * nl * np * 2];
     let mut gattn = vec![T::zero(); d.bs * nq * nh * nl * np];
     let lp = nl * np;
-    for (bh, (gv, gl, ga)) in parts.into_iter().enumerate() {
+    for (bh, (gv, gl, ga)) in parts.iter().enumerate() {
         let (b, h) = (bh / nh, bh % nh);
-        for k in 0..nk {
-            let dst = ((b * nk + k) * nh + h) * hd;
-            gvalue[dst..dst + hd].copy_from_slice(&gv[k * hd..(k + 1) * hd]);
-        }
-        for q in 0..nq {
-            let dst = ((b * nq + q) * nh + h) * lp;
-            gattn[dst..dst + lp].copy_from_slice(&ga[q * lp..(q + 1) * lp]);
-            gloc[2 * dst..2 * (dst + lp)].copy_from_slice(&gl[2 * q * lp..2 * (q + 1) * lp]);
-        }
+        put_head_block(&mut gvalue, gv, b, h, nk, nh, hd);
+        put_head_block(&mut gattn, ga, b, h, nq, nh, lp);
+        put_head_block(&mut gloc, gl, b, h, nq, nh, 2 * lp);
     }
     (gvalue, gloc, gattn)
 }
