@@ -5,7 +5,10 @@
 //! Trained as CenterPoint: Gaussian focal loss against CenterNet Gaussians at the objects'
 //! centre cells, L1 on the codes read at those cells; decoded by max-pool NMS on the heatmaps and
 //! top-k. Every BEV cell gets a target and nothing is matched, which is what makes a detector
-//! trained from scratch on a short schedule learn (BEVDet's head is this one).
+//! trained from scratch on a short schedule learn (BEVDet's head is this one). With
+//! `center_head.upsample` = u > 1 the outputs, targets and decoding live on a u times finer grid
+//! ([`crate::config::CenterHeadConfig::output_grid`]): each output conv predicts u^2 times its
+//! channels on the BEV map, rearranged by [`pixel_shuffle`].
 //!
 //! Names under `pts_bbox_head.` (mmdet3d's `CenterHead` with one task): `shared_conv.{conv,bn}`,
 //! `task_heads.0.{reg,height,dim,rot,vel,heatmap}.{i}.{conv,bn}` for the hidden convs and
@@ -57,6 +60,21 @@ pub fn decode_center(grid: &BevGrid, cell: usize, c: &[f32; CODE_SIZE]) -> [f32;
     let x = grid.x_min + (col + c[0] as f64) * grid.dx();
     let y = grid.y_min + (row + c[1] as f64) * grid.dy();
     decode_box(&[x as f32, y as f32, c[3], c[4], c[2], c[5], c[6], c[7], c[8], c[9]])
+}
+
+/// PyTorch's `PixelShuffle(u)`: `[B, C * u * u, H, W]` -> `[B, C, H * u, W * u]`, input channel
+/// `c * u * u + i * u + j` going to output cell `(h * u + i, w * u + j)` of channel `c`. Only
+/// reshapes and a permute (their backward is exact).
+pub fn pixel_shuffle(x: &Tensor, u: usize) -> Result<Tensor> {
+    let (b, cuu, h, w) = x.dims4()?;
+    if u == 0 || cuu % (u * u) != 0 {
+        return Err(config_err("center_head.upsample", format!("{u} does not divide the {cuu} channels into u^2 groups")));
+    }
+    if u == 1 {
+        return Ok(x.clone());
+    }
+    let c = cuu / (u * u);
+    Ok(x.reshape((b, c, u, u, h, w))?.permute((0, 1, 4, 2, 5, 3))?.reshape((b, c, h * u, w * u))?)
 }
 
 /// 3x3 conv (no bias) -> BN -> ReLU (mmcv `ConvModule`, names `conv`, `bn`).
@@ -111,9 +129,10 @@ impl Branch {
 /// The head's dense outputs.
 #[derive(Debug, Clone)]
 pub struct CenterOutputs {
-    /// `[B, num_classes, H, W]` heatmap logits.
+    /// `[B, num_classes, H, W]` heatmap logits (`H, W` = the output grid's, the BEV map's times
+    /// `center_head.upsample`).
     pub heatmap: Tensor,
-    /// `[B, 10, H, W]` per-cell codes (see [`encode_center`]).
+    /// `[B, 10, H, W]` per-cell codes of the output grid (see [`encode_center`]).
     pub boxes: Tensor,
 }
 
@@ -121,7 +140,10 @@ pub struct CenterOutputs {
 #[derive(Debug, Clone)]
 pub struct CenterHead {
     cfg: BevFormerConfig,
+    /// The output grid (`center_head.output_grid` of the BEV grid).
     grid: BevGrid,
+    /// The BEV map's `(H, W)`.
+    bev_hw: (usize, usize),
     shared: ConvBnRelu,
     branches: Vec<Branch>,
     heatmap: Branch,
@@ -133,30 +155,35 @@ impl CenterHead {
         cfg.validate()?;
         let ch = &cfg.center_head;
         let s = ch.share_conv_channels;
+        let uu = ch.upsample * ch.upsample;
         let tvb = vb.pp("task_heads.0");
-        let branches = BRANCHES.iter().map(|(name, n)| Branch::new(s, ch.head_conv, *n, ch.num_convs, None, tvb.pp(*name))).collect::<Result<_>>()?;
+        let branches = BRANCHES.iter().map(|(name, n)| Branch::new(s, ch.head_conv, n * uu, ch.num_convs, None, tvb.pp(*name))).collect::<Result<_>>()?;
+        let bev = cfg.grid();
         Ok(Self {
             cfg: cfg.clone(),
-            grid: cfg.grid(),
+            grid: ch.output_grid(bev),
+            bev_hw: (bev.h, bev.w),
             shared: ConvBnRelu::new(cfg.embed_dims, s, vb.pp("shared_conv"))?,
             branches,
-            heatmap: Branch::new(s, ch.head_conv, cfg.num_classes, ch.num_convs, Some(HEATMAP_INIT_BIAS), tvb.pp("heatmap"))?,
+            heatmap: Branch::new(s, ch.head_conv, cfg.num_classes * uu, ch.num_convs, Some(HEATMAP_INIT_BIAS), tvb.pp("heatmap"))?,
         })
     }
 
-    /// The BEV grid the head decodes on.
+    /// The grid the head predicts and decodes on (the BEV grid times `center_head.upsample`).
     pub fn grid(&self) -> BevGrid {
         self.grid
     }
 
-    /// `bev`: `[B, C, H, W]` (the final encoder layer) -> heatmap logits `[B, num_classes, H, W]`
-    /// and codes `[B, 10, H, W]`. `train` selects BatchNorm's batch statistics.
+    /// `bev`: `[B, C, H, W]` (the final encoder layer, `bev_h x bev_w`) -> heatmap logits
+    /// `[B, num_classes, uH, uW]` and codes `[B, 10, uH, uW]` (u = `center_head.upsample`).
+    /// `train` selects BatchNorm's batch statistics.
     pub fn forward(&self, bev: &Tensor, train: bool) -> Result<CenterOutputs> {
         let b = bev.dim(0)?;
-        check_dims(bev, "CenterHead bev", &[b, self.cfg.embed_dims, self.grid.h, self.grid.w])?;
+        check_dims(bev, "CenterHead bev", &[b, self.cfg.embed_dims, self.bev_hw.0, self.bev_hw.1])?;
+        let u = self.cfg.center_head.upsample;
         let x = self.shared.forward(bev, train)?;
-        let parts = self.branches.iter().map(|br| br.forward(&x, train)).collect::<Result<Vec<_>>>()?;
-        Ok(CenterOutputs { heatmap: self.heatmap.forward(&x, train)?, boxes: Tensor::cat(&parts, 1)? })
+        let parts = self.branches.iter().map(|br| pixel_shuffle(&br.forward(&x, train)?, u)).collect::<Result<Vec<_>>>()?;
+        Ok(CenterOutputs { heatmap: pixel_shuffle(&self.heatmap.forward(&x, train)?, u)?, boxes: Tensor::cat(&parts, 1)? })
     }
 
     /// Losses of given outputs: `center.hm` = `hm_weight * GaussianFocal(clip_sigmoid(heatmap),

@@ -156,6 +156,15 @@ pub struct CenterHeadConfig {
     /// not count towards `decode.max_num`. Default none.
     #[serde(default)]
     pub circle_nms_radius: Option<Vec<f64>>,
+    /// The head's output grid is `upsample` times finer than the BEV map along each axis
+    /// (`bev_h * upsample` x `bev_w * upsample` cells over the same `pc_range`): every branch's
+    /// output conv predicts `upsample^2` times its channels on the BEV map, rearranged into the
+    /// finer grid (sub-pixel convolution, PyTorch's `PixelShuffle`), so the hidden convs keep the
+    /// BEV map's size and only the output convs grow. Targets, `min_radius`, the NMS windows and
+    /// the decoded cells are on the finer grid. Not in CenterPoint (whose head runs at the BEV
+    /// map's size). Default 1 (the head at the BEV map's size).
+    #[serde(default = "d1")]
+    pub upsample: usize,
 }
 
 impl Default for CenterHeadConfig {
@@ -171,6 +180,7 @@ impl Default for CenterHeadConfig {
             nms_kernel: 3,
             nms_kernel_per_class: None,
             circle_nms_radius: None,
+            upsample: 1,
         }
     }
 }
@@ -179,6 +189,12 @@ impl CenterHeadConfig {
     /// The max-pool window of class `c` (`nms_kernel_per_class` or `nms_kernel`).
     pub fn nms_kernel_of(&self, c: usize) -> usize {
         self.nms_kernel_per_class.as_ref().and_then(|k| k.get(c).copied()).unwrap_or(self.nms_kernel)
+    }
+
+    /// The grid the head predicts and decodes on: `bev` with `upsample` times the rows and
+    /// columns over the same extent.
+    pub fn output_grid(&self, bev: BevGrid) -> BevGrid {
+        BevGrid { h: bev.h * self.upsample, w: bev.w * self.upsample, ..bev }
     }
 }
 
@@ -640,7 +656,12 @@ impl BevFormerConfig {
         }
         if self.head == HeadType::Center {
             let ch = &self.center_head;
-            for (k, v) in [("center_head.share_conv_channels", ch.share_conv_channels), ("center_head.head_conv", ch.head_conv), ("center_head.num_convs", ch.num_convs)] {
+            for (k, v) in [
+                ("center_head.share_conv_channels", ch.share_conv_channels),
+                ("center_head.head_conv", ch.head_conv),
+                ("center_head.num_convs", ch.num_convs),
+                ("center_head.upsample", ch.upsample),
+            ] {
                 if v == 0 {
                     return Err(config_err(k, "must be positive"));
                 }

@@ -3,7 +3,7 @@
 
 mod common;
 
-use bevcon_bevformer::center_head::{decode_center, encode_center, CenterHead, CenterOutputs};
+use bevcon_bevformer::center_head::{decode_center, encode_center, pixel_shuffle, CenterHead, CenterOutputs};
 use bevcon_bevformer::config::{CenterHeadConfig, HeadType};
 use bevcon_bevformer::BevFormerConfig;
 use bevcon_core::rig::BevGrid;
@@ -288,6 +288,67 @@ fn the_center_head_fits_a_box_and_decodes_it_at_its_place() {
 }
 
 #[test]
+fn pixel_shuffle_sends_channel_c_u_u_plus_i_u_plus_j_to_sub_cell_i_j_as_pytorch() {
+    let dev = Device::Cpu;
+    // [1, 2 * 4, 2, 3] with value = 1000 * channel + 10 * row + col
+    let (c, u, h, w) = (2usize, 2usize, 2usize, 3usize);
+    let v: Vec<f32> = (0..c * u * u).flat_map(|ch| (0..h * w).map(move |p| (1000 * ch + 10 * (p / w) + p % w) as f32)).collect();
+    let x = Tensor::from_vec(v, (1, c * u * u, h, w), &dev).unwrap();
+    let y = pixel_shuffle(&x, u).unwrap();
+    assert_eq!(y.dims(), &[1, c, h * u, w * u]);
+    let y: Vec<Vec<Vec<f32>>> = y.squeeze(0).unwrap().to_vec3().unwrap();
+    for ch in 0..c {
+        for r in 0..h * u {
+            for q in 0..w * u {
+                let (i, j) = (r % u, q % u);
+                let want = (1000 * (ch * u * u + i * u + j) + 10 * (r / u) + q / u) as f32;
+                assert_eq!(y[ch][r][q], want, "out ({ch}, {r}, {q})");
+            }
+        }
+    }
+    assert_eq!(pixel_shuffle(&x, 1).unwrap().dims(), x.dims());
+    assert!(pixel_shuffle(&x, 3).unwrap_err().to_string().contains("center_head.upsample"));
+}
+
+#[test]
+fn the_upsampled_center_head_predicts_on_the_finer_grid_and_fits_a_box_there() {
+    let mut cfg = center_cfg();
+    cfg.center_head.upsample = 2;
+    let dev = Device::Cpu;
+    let bev = common::rand_tensor(&[1, 32, 8, 8], 11, &dev);
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_backend(Box::new(common::SeededBackend::new(vm.clone(), 5)), DType::F32, Device::Cpu);
+    let h = CenterHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    assert_eq!(h.grid(), BevGrid { h: 16, w: 16, ..grid8() });
+    let out = h.forward(&bev, true).unwrap();
+    assert_eq!(out.heatmap.dims(), &[1, 3, 16, 16]);
+    assert_eq!(out.boxes.dims(), &[1, 10, 16, 16]);
+    // the output convs carry u^2 times the channels, the hidden ones are unchanged
+    let data = vm.data().lock().unwrap();
+    assert_eq!(data["pts_bbox_head.task_heads.0.heatmap.1.weight"].as_tensor().dims(), &[12, 8, 3, 3]);
+    assert_eq!(data["pts_bbox_head.task_heads.0.reg.1.weight"].as_tensor().dims(), &[8, 8, 3, 3]);
+    assert_eq!(data["pts_bbox_head.task_heads.0.reg.0.conv.weight"].as_tensor().dims(), &[8, 8, 3, 3]);
+    drop(data);
+    // the BEV map keeps its size: a map of the output grid's size is refused
+    assert!(h.forward(&common::rand_tensor(&[1, 32, 16, 16], 1, &dev), false).is_err());
+    // two boxes 2.5 m apart share one 4 m BEV cell but not a 2 m output cell: both are decoded
+    let rows = [[5.3f32, -7.1, 0.4, 1.9, 4.6, 1.6, 0.7, 1.0, 0.5], [6.5, -5.0, 0.4, 0.6, 0.6, 1.7, 0.0, 0.0, 0.0]];
+    let t = vec![targets(&rows, &[1, 2], &[true, true])];
+    let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-2, weight_decay: 0.0, ..Default::default() }).unwrap();
+    for _ in 0..300 {
+        let l = h.losses_of(&h.forward(&bev, true).unwrap(), &t).unwrap();
+        opt.backward_step(&l.total().unwrap()).unwrap();
+    }
+    let d = &h.decode_of(&h.forward(&bev, false).unwrap()).unwrap()[0];
+    for (row, label) in rows.iter().zip([1u32, 2]) {
+        let hit = d.iter().find(|x| x.label == label).unwrap_or_else(|| panic!("class {label} not decoded"));
+        assert!(hit.score > 0.5, "class {label} score {}", hit.score);
+        assert!((hit.bev_box[0] - row[0]).abs() < 0.3 && (hit.bev_box[1] - row[1]).abs() < 0.3, "class {label} centre {:?}", &hit.bev_box[..2]);
+    }
+    assert!(d.iter().filter(|x| x.score > 0.3).count() == 2, "other confident boxes: {:?}", &d[..3]);
+}
+
+#[test]
 fn center_head_config_parses_and_names_bad_keys() {
     let c: BevFormerConfig = serde_norway::from_str("{head: center, center_head: {min_radius: 1, nms_kernel: 5}}").unwrap();
     assert_eq!(c.head, HeadType::Center);
@@ -300,6 +361,9 @@ fn center_head_config_parses_and_names_bad_keys() {
     cfg.center_head.nms_kernel = 2;
     assert!(cfg.validate().unwrap_err().to_string().contains("center_head.nms_kernel"));
     cfg.center_head.nms_kernel = 3;
+    cfg.center_head.upsample = 0;
+    assert!(cfg.validate().unwrap_err().to_string().contains("center_head.upsample"));
+    cfg.center_head.upsample = 1;
     for (ks, rs, key) in [
         (Some(vec![3, 1]), None, "center_head.nms_kernel_per_class"),
         (Some(vec![3, 1, 2]), None, "class 2: 2 must be odd"),
