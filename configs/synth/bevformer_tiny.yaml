@@ -6,9 +6,9 @@
 # The dataset (80 scenes x 6 samples, 400x225; synth_train 64 scenes / 384 samples, synth_val
 # 16 held-out scenes / 96 samples) is synthesised into data/synth80 on first use (~45 s).
 # Schedule: 6 epochs of 192 steps, each step two samples on two worker threads (data parallel,
-# the mean gradient), measured at 1.26 s per step (median) on 2 quiet cores with BEVCon:
-# 24.6 min in all with synthesis and the final evaluation on synth_val (docs/results.md, which
-# also has the score).
+# the mean gradient), measured at 0.905 s per step (median) on 2 quiet cores with BEVCon:
+# 18.7 min in all with synthesis and the final evaluation on synth_val (ninth session;
+# docs/results.md, which also has the score).
 #
 # BEVFormer-tiny's view transform (learned 50x50 BEV queries over +-51.2 m, 3 encoder layers
 # TSA -> LN -> SCA -> LN -> FFN -> LN, R50 bottleneck backbone + FPN) with sizes shrunk for the
