@@ -5,9 +5,9 @@
 #
 # The dataset (80 scenes x 6 samples, 400x225; synth_train 64 scenes / 384 samples, synth_val
 # 16 held-out scenes / 96 samples) is synthesised into data/synth80 on first use (~45 s).
-# Schedule: 6 epochs of 192 steps, each step two samples on two worker threads (data parallel,
-# the mean gradient), measured at 0.905 s per step (median) on 2 quiet cores with BEVCon:
-# 18.7 min in all with synthesis and the final evaluation on synth_val (ninth session;
+# Schedule: 5 epochs of 192 steps, each step two samples on two worker threads (data parallel,
+# the mean gradient), measured at 1.385 s per step (median) on 2 quiet cores with BEVCon:
+# 23.5 min in all with the final evaluation on synth_val, the dataset already synthesised (ninth session;
 # docs/results.md, which also has the score).
 #
 # BEVFormer-tiny's view transform (learned 50x50 BEV queries over +-51.2 m, 3 encoder layers
@@ -22,7 +22,7 @@ model:
     img_backbone:
       depth: 50
       base_channels: 16      # REDUCTION: ResNet-50 widths / 4
-      out_indices: [0]       # CHANGE: C2 (stride 4, 64 ch; 56x32 per camera) instead of C5 (stride 32):
+      out_indices: [0]       # CHANGE: C2 (stride 4, 64 ch; 80x48 per camera) instead of C5 (stride 32):
                              #   on 200x112 images C5 is 7x4 cells and every object beyond ~10 m falls in
                              #   the one or two rows at the horizon (C4 mAP 0.0004, C3 0.0016, C2 0.0028,
                              #   docs/results.md); stages 2-4 are then not built
@@ -49,8 +49,11 @@ model:
                              #   2-4.5 m under the road. [-1, 3] puts them at -0.5, 0.5, 1.5, 2.5 m
     num_points_in_pillar: 4
     queue_length: 1          # CHANGE: no temporal queue (reference 3; the queue costs ~40 % step time)
-    input_hw: [128, 224]     # REDUCTION: 400x225 images scaled 0.5 (as tiny scales 1600x900) to 200x113,
-                             #   padded (divisor 32) to 224x128 (reference 800x480)
+    input_hw: [192, 320]     # REDUCTION: 400x225 images scaled 0.75 to 300x169, padded (divisor 32) to
+                             #   320x192 (reference 800x480). CHANGE from 0.5 (as tiny scales 1600x900;
+                             #   224x128): the BEV cell's sub-cell depth is what the detector did not
+                             #   resolve; held-out mAP 0.0290 -> 0.0460 (synth_val), 0.0285 -> 0.0371 (W1)
+                             #   at 5 instead of 6 epochs (docs/results.md, ninth session)
     encoder:
       num_layers: 3
       num_heads: 8
@@ -95,13 +98,13 @@ data:
   version: v1.0-synth
   train_split: synth_train
   val_split: synth_val
-  pad_divisor: 32            # mmdet3d PadMultiViewImage(size_divisor=32): 200x112 -> 224x128 = model.bevformer.input_hw
+  pad_divisor: 32            # mmdet3d PadMultiViewImage(size_divisor=32): 300x169 -> 320x192 = model.bevformer.input_hw
   synth: {scenes: 80, samples_per_scene: 6, width: 400, height: 225, seed: 0, val_fraction: 0.2, jpeg_quality: 90}
   pipeline:
     train: true
     # pair: set automatically from bevcon (two views when BEVCon is active)
     image:
-      final_size: [200, 112] # 400x225 scaled 0.5 (as tiny scales 1600x900); padded to 224x128
+      final_size: [300, 169] # 400x225 scaled 0.75 (see model.bevformer.input_hw); padded to 320x192
       # BEVCon's pair needs independent image augmentation per view (paper §IV-B: random
       # resize, crop, flip, small rotation, photometric); BEVDet's ranges. The BEVFormer
       # reference alone uses no geometric image augmentation (resize_range [0, 0],
@@ -119,7 +122,8 @@ data:
   temporal_sampling: reference   # BEVFormer's queue (unused with queue_length 1)
   test_batch_size: 1
 train:
-  epochs: 6                  # REDUCTION: 24 epochs x 28k samples -> 6 epochs x 384 samples (time budget)
+  epochs: 5                  # REDUCTION: 24 epochs x 28k samples -> 5 epochs x 384 samples (time budget: 6 at
+                             #   the 0.75 image scale took 27.8 min)
   max_steps: null
   log_every: 1
   micro_batches: 2           # REDUCTION: batch 8 (8 GPUs x 1) -> 2 (two micro-batches of 1, mean gradient)

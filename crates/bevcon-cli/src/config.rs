@@ -526,8 +526,8 @@ mod tests {
         let main = RunConfig::load(&files[0], &[]).unwrap().config;
         assert!(main.bevcon.enabled, "the main job trains with BEVCon");
         // data parallel over the two cores: two micro-batches of one sample a step, one per
-        // worker, six epochs of 192 steps
-        assert_eq!((main.train.micro_batches, main.train.workers, main.data.loader.batch_size, main.train.epochs), (2, 2, 1, 6));
+        // worker, five epochs of 192 steps
+        assert_eq!((main.train.micro_batches, main.train.workers, main.data.loader.batch_size, main.train.epochs), (2, 2, 1, 5));
     }
 
     #[test]
