@@ -142,8 +142,6 @@ pub struct CenterHead {
     cfg: BevFormerConfig,
     /// The output grid (`center_head.output_grid` of the BEV grid).
     grid: BevGrid,
-    /// The BEV map's `(H, W)`.
-    bev_hw: (usize, usize),
     shared: ConvBnRelu,
     branches: Vec<Branch>,
     heatmap: Branch,
@@ -158,11 +156,9 @@ impl CenterHead {
         let uu = ch.upsample * ch.upsample;
         let tvb = vb.pp("task_heads.0");
         let branches = BRANCHES.iter().map(|(name, n)| Branch::new(s, ch.head_conv, n * uu, ch.num_convs, None, tvb.pp(*name))).collect::<Result<_>>()?;
-        let bev = cfg.grid();
         Ok(Self {
             cfg: cfg.clone(),
-            grid: ch.output_grid(bev),
-            bev_hw: (bev.h, bev.w),
+            grid: ch.output_grid(cfg.grid()),
             shared: ConvBnRelu::new(cfg.embed_dims, s, vb.pp("shared_conv"))?,
             branches,
             heatmap: Branch::new(s, ch.head_conv, cfg.num_classes * uu, ch.num_convs, Some(HEATMAP_INIT_BIAS), tvb.pp("heatmap"))?,
@@ -179,7 +175,7 @@ impl CenterHead {
     /// `train` selects BatchNorm's batch statistics.
     pub fn forward(&self, bev: &Tensor, train: bool) -> Result<CenterOutputs> {
         let b = bev.dim(0)?;
-        check_dims(bev, "CenterHead bev", &[b, self.cfg.embed_dims, self.bev_hw.0, self.bev_hw.1])?;
+        check_dims(bev, "CenterHead bev", &[b, self.cfg.embed_dims, self.cfg.bev_h, self.cfg.bev_w])?;
         let u = self.cfg.center_head.upsample;
         let x = self.shared.forward(bev, train)?;
         let parts = self.branches.iter().map(|br| pixel_shuffle(&br.forward(&x, train)?, u)).collect::<Result<Vec<_>>>()?;
