@@ -186,6 +186,7 @@ impl CenterHead {
     /// Gaussians) / max(objects, 1)` and `center.bbox` = `bbox_weight * sum |code - target| *
     /// code_weight / (objects + 1e-4)` over the objects' centre cells (velocity weights 0 where
     /// the target's velocity is unknown). Objects = the targets whose centre lies in the grid.
+    /// With `size_prior` the size targets are relative to the target class's prior.
     pub fn losses_of(&self, out: &CenterOutputs, targets: &[BoxTargets]) -> Result<LossTerms> {
         let ncls = self.cfg.num_classes;
         let (h, w) = (self.grid.h, self.grid.w);
@@ -208,7 +209,11 @@ impl CenterHead {
             heat.extend(hm);
             peaks += p;
             for (j, bx) in boxes.iter().enumerate() {
-                if let Some((cell, code)) = encode_center(&self.grid, bx) {
+                if let Some((cell, mut code)) = encode_center(&self.grid, bx) {
+                    let prior = ch.log_size_prior(t.labels[j] as usize);
+                    for (k, p) in prior.iter().enumerate() {
+                        code[3 + k] -= p;
+                    }
                     rows.push((s * hw + cell) as u32);
                     codes.extend(code);
                     wts.extend((0..CODE_SIZE).map(|k| if k < 8 || t.velocity_valid[j] { cw[k] as f32 } else { 0.0 }));
@@ -241,7 +246,8 @@ impl CenterHead {
     /// CenterNet's `hmax == heat`), best first over classes and cells, then (with
     /// `circle_nms_radius`) without boxes within their class's radius of a better kept box of
     /// the class, at most `decode.max_per_class` boxes of a class and `decode.max_num` in all,
-    /// at least `decode.score_threshold`, centre inside `decode.post_center_range`.
+    /// at least `decode.score_threshold`, centre inside `decode.post_center_range`. With
+    /// `size_prior` the predicted sizes are relative to the decoded class's prior.
     pub fn decode_of(&self, out: &CenterOutputs) -> Result<Vec<Vec<Detection>>> {
         let ncls = self.cfg.num_classes;
         let (h, w) = (self.grid.h, self.grid.w);
@@ -292,7 +298,9 @@ impl CenterHead {
                 if dc.max_per_class.is_some_and(|m| per_class[c] >= m) {
                     continue;
                 }
-                let cs: [f32; CODE_SIZE] = std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
+                let prior = ch.log_size_prior(c);
+                let cs: [f32; CODE_SIZE] =
+                    std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell] + if (3..6).contains(&i) { prior[i - 3] } else { 0.0 });
                 let bx = decode_center(&self.grid, cell, &cs);
                 if let Some(r) = ch.circle_nms_radius.as_ref().and_then(|r| r.get(c)).map(|r| *r as f32).filter(|r| *r > 0.0) {
                     if kept[c].iter().any(|&(x, y)| (bx[0] - x).powi(2) + (bx[1] - y).powi(2) <= r * r) {

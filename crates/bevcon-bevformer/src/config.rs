@@ -165,6 +165,16 @@ pub struct CenterHeadConfig {
     /// map's size). Default 1 (the head at the BEV map's size).
     #[serde(default = "d1")]
     pub upsample: usize,
+    /// Optional size prior per class (`num_classes` entries `[w, l, h]` in metres, class order
+    /// as above): the size code becomes `log(w / w_c), log(l / l_c), log(h / h_c)` for the
+    /// target's class c, and decoding multiplies the predicted sizes by the decoded class's
+    /// prior (the class-specific reference sizes of SMOKE / FCOS3D's base dimensions), so that
+    /// the one regression branch shared by all classes predicts a residual near 0 instead of ten
+    /// classes' sizes, from 0.4 m cones to 12 m buses. Not in CenterPoint (whose nuScenes head
+    /// has a separate regression branch per group of similar classes). Default none (the log
+    /// sizes themselves).
+    #[serde(default)]
+    pub size_prior: Option<Vec<[f64; 3]>>,
 }
 
 impl Default for CenterHeadConfig {
@@ -181,6 +191,7 @@ impl Default for CenterHeadConfig {
             nms_kernel_per_class: None,
             circle_nms_radius: None,
             upsample: 1,
+            size_prior: None,
         }
     }
 }
@@ -189,6 +200,12 @@ impl CenterHeadConfig {
     /// The max-pool window of class `c` (`nms_kernel_per_class` or `nms_kernel`).
     pub fn nms_kernel_of(&self, c: usize) -> usize {
         self.nms_kernel_per_class.as_ref().and_then(|k| k.get(c).copied()).unwrap_or(self.nms_kernel)
+    }
+
+    /// The log size prior `[log w_c, log l_c, log h_c]` of class `c` (zeros without
+    /// `size_prior`).
+    pub fn log_size_prior(&self, c: usize) -> [f32; 3] {
+        self.size_prior.as_ref().and_then(|p| p.get(c)).map_or([0.0; 3], |s| s.map(|v| v.ln() as f32))
     }
 
     /// The grid the head predicts and decodes on: `bev` with `upsample` times the rows and
@@ -683,6 +700,14 @@ impl BevFormerConfig {
                 }
                 if let Some((c, r)) = rs.iter().enumerate().find(|(_, r)| !(r.is_finite() && **r >= 0.0)) {
                     return Err(config_err("center_head.circle_nms_radius", format!("class {c}: {r} must be finite and >= 0 metres")));
+                }
+            }
+            if let Some(ps) = &ch.size_prior {
+                if ps.len() != self.num_classes {
+                    return Err(config_err("center_head.size_prior", format!("{} entries for num_classes {}", ps.len(), self.num_classes)));
+                }
+                if let Some((c, p)) = ps.iter().enumerate().find(|(_, p)| !p.iter().all(|v| v.is_finite() && *v > 0.0)) {
+                    return Err(config_err("center_head.size_prior", format!("class {c}: {p:?} must be three finite positive sizes [w, l, h] in metres")));
                 }
             }
             if !(ch.min_overlap > 0.0 && ch.min_overlap < 1.0) {

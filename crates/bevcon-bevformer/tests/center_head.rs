@@ -151,6 +151,58 @@ fn center_decode_keeps_local_maxima_best_first_and_undoes_the_code() {
     assert_eq!(d2[0].label, 2);
 }
 
+#[test]
+fn a_size_prior_makes_the_size_code_relative_to_the_class_and_decodes_back() {
+    let mut cfg = center_cfg();
+    let prior = [[1.9, 4.6, 1.7], [0.4, 0.4, 1.0], [2.5, 0.5, 1.0]];
+    cfg.center_head.size_prior = Some(prior.to_vec());
+    cfg.decode.score_threshold = Some(0.5);
+    assert!(cfg.validate().is_ok());
+    let h = head(&cfg, &VarMap::new());
+    let dev = Device::Cpu;
+    // codes 0 everywhere but the branches' targets: a class-1 cone of its prior's size and a
+    // class-0 car twice its prior's length
+    let rows = [[1.0f32, -3.0, 0.5, 0.4, 0.4, 1.0, 0.0, 0.0, 0.0], [-11.0, 9.0, -0.5, 1.9, 9.2, 1.7, 0.0, 0.0, 0.0]];
+    let t = targets(&rows, &[1, 0], &[true, true]);
+    let mut code = vec![0f32; 10 * 64];
+    for (r, cell) in rows.iter().zip([28usize, 49]) {
+        let (c, _) = encode_center(&grid8(), r).unwrap();
+        assert_eq!(c, cell);
+        let (fc, fr) = grid8().to_cell(r[0] as f64, r[1] as f64);
+        code[cell] = (fc - fc.floor()) as f32;
+        code[64 + cell] = (fr - fr.floor()) as f32;
+        code[2 * 64 + cell] = r[2];
+        code[7 * 64 + cell] = 1.0; // cos 0
+    }
+    code[4 * 64 + 49] = 2f32.ln(); // the car's log(l / l_c)
+    let boxes = Tensor::from_vec(code.clone(), (1, 10, 8, 8), &dev).unwrap();
+    let out = CenterOutputs { heatmap: Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(), boxes };
+    let bbox = |h: &CenterHead| h.losses_of(&out, &[t.clone()]).unwrap().terms[1].1.to_scalar::<f32>().unwrap();
+    assert!(bbox(&h) < 1e-6, "the exact residual codes cost nothing: {}", bbox(&h));
+    // without the prior the same outputs miss by |log size| (summed over the two boxes' 6 sizes)
+    let plain = head(&center_cfg(), &VarMap::new());
+    let miss: f32 = [0.4f32, 0.4, 1.0, 1.9, 4.6, 1.7].iter().map(|v| v.ln().abs()).sum();
+    assert!((bbox(&plain) - 0.25 * miss / (2.0 + 1e-4)).abs() < 1e-5, "{} vs {}", bbox(&plain), 0.25 * miss / 2.0);
+    // decoding multiplies by the decoded class's prior
+    let mut heat = vec![-10f32; 3 * 64];
+    heat[64 + 28] = 2.0;
+    heat[49] = 1.0;
+    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: out.boxes };
+    let d = &h.decode_of(&out).unwrap()[0];
+    assert_eq!(d.iter().map(|x| x.label).collect::<Vec<_>>(), [1, 0]);
+    for (det, r) in d.iter().zip(&rows) {
+        for k in 0..6 {
+            assert!((det.bev_box[k] - r[k]).abs() < 1e-5, "class {} box[{k}] {} vs {}", det.label, det.bev_box[k], r[k]);
+        }
+    }
+    // bad priors name the key
+    for (p, want) in [(vec![[1.0, 1.0, 1.0]], "center_head.size_prior"), (vec![[1.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 1.0]], "class 1")] {
+        cfg.center_head.size_prior = Some(p);
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains(want), "{e}");
+    }
+}
+
 /// Decoded (label, score) pairs of one sample.
 fn labels_scores(cfg: &BevFormerConfig, out: &CenterOutputs) -> Vec<(u32, f32)> {
     head(cfg, &VarMap::new()).decode_of(out).unwrap()[0].iter().map(|x| (x.label, x.score)).collect()
