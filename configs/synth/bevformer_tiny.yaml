@@ -52,8 +52,9 @@ model:
     input_hw: [192, 320]     # REDUCTION: 400x225 images scaled 0.75 to 300x169, padded (divisor 32) to
                              #   320x192 (reference 800x480). CHANGE from 0.5 (as tiny scales 1600x900;
                              #   224x128): the BEV cell's sub-cell depth is what the detector did not
-                             #   resolve; held-out mAP 0.0290 -> 0.0460 (synth_val), 0.0285 -> 0.0371 (W1)
-                             #   at 5 instead of 6 epochs (docs/results.md, ninth session)
+                             #   resolve; held-out mAP, mean of seeds 0 / 1 / 2, 0.0284 -> 0.0363 (synth_val),
+                             #   0.0291 -> 0.0321 (W1) at 5 instead of 6 epochs (docs/results.md, ninth and
+                             #   tenth sessions)
     encoder:
       num_layers: 3
       num_heads: 8
