@@ -23,6 +23,8 @@ import json
 import math
 import sys
 
+from nusc_tables import key_frame_poses, load_table, yaw_of
+
 # The devkit's category -> detection-class mapping (nuscenes.eval.detection.utils.category_to_detection_name).
 DETECTION_NAME = {
     "movable_object.barrier": "barrier",
@@ -66,16 +68,10 @@ def rot(q):
     ]
 
 
-def yaw_of(q):
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 class Tables:
     def __init__(self, root, version):
         self.vdir = f"{root}/{version}"
-        ego = {e["token"]: e for e in self.load("ego_pose")}
-        self.pose = {sd["sample_token"]: ego[sd["ego_pose_token"]] for sd in self.load("sample_data") if sd["is_key_frame"] and "LIDAR_TOP" in sd["filename"]}
+        self.pose = key_frame_poses(self.vdir)
         scene_name = {s["token"]: s["name"] for s in self.load("scene")}
         self.scene_of = {s["token"]: scene_name[s["scene_token"]] for s in self.load("sample")}
         splits = self.load("splits")
@@ -84,12 +80,7 @@ class Tables:
         self.splits = splits
 
     def load(self, name):
-        path = f"{self.vdir}/{name}.json"
-        try:
-            with open(path) as f:
-                return json.load(f)
-        except (OSError, ValueError) as e:
-            sys.exit(f"{path}: {e}")
+        return load_table(self.vdir, name)
 
     def samples(self, split):
         if split not in self.splits:

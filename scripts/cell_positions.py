@@ -18,10 +18,7 @@ import json
 import math
 import sys
 
-
-def yaw_of(q):
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+from nusc_tables import key_frame_poses, load_table, yaw_of
 
 
 def main():
@@ -40,15 +37,9 @@ def main():
     vdir = f"{a.dataroot}/{a.version}"
 
     def table(name):
-        path = f"{vdir}/{name}.json"
-        try:
-            with open(path) as f:
-                return json.load(f)
-        except (OSError, ValueError) as e:
-            sys.exit(f"{path}: {e}")
+        return load_table(vdir, name)
 
-    ego = {e["token"]: e for e in table("ego_pose")}
-    pose = {sd["sample_token"]: ego[sd["ego_pose_token"]] for sd in table("sample_data") if sd["is_key_frame"] and "LIDAR_TOP" in sd["filename"]}
+    pose = key_frame_poses(vdir)
     results_path = f"{a.run}/results_nusc.json"
     try:
         with open(results_path) as f:

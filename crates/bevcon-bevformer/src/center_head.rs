@@ -34,6 +34,17 @@ use crate::profile::timed;
 /// The regression branches and their widths, in code order (sum = [`CODE_SIZE`]).
 pub const BRANCHES: [(&str, usize); 5] = [("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2)];
 
+/// Where `[log w, log l, log h]` sit in the code of [`encode_center`].
+const SIZE_CODE: std::ops::Range<usize> = 3..6;
+
+/// Adds `sign` times the log size prior `[log w_c, log l_c, log h_c]` to the size entries of a
+/// code (-1: absolute -> relative to the class, the targets; +1: back, the decoding).
+fn shift_sizes(code: &mut [f32; CODE_SIZE], log_prior: [f32; 3], sign: f32) {
+    for (v, p) in code[SIZE_CODE].iter_mut().zip(log_prior) {
+        *v += sign * p;
+    }
+}
+
 /// The centre cell (`row * W + col`) and code of one target row `[cx, cy, cz, w, l, h, yaw,
 /// vx, vy]` (gravity centre) on `grid`, or `None` when the centre lies outside the grid or a
 /// value is not finite. Code: `[cx_cell - col, cy_cell - row, cz, log w, log l, log h, sin yaw,
@@ -210,10 +221,7 @@ impl CenterHead {
             peaks += p;
             for (j, bx) in boxes.iter().enumerate() {
                 if let Some((cell, mut code)) = encode_center(&self.grid, bx) {
-                    let prior = ch.log_size_prior(t.labels[j] as usize);
-                    for (k, p) in prior.iter().enumerate() {
-                        code[3 + k] -= p;
-                    }
+                    shift_sizes(&mut code, ch.log_size_prior(t.labels[j] as usize), -1.0);
                     rows.push((s * hw + cell) as u32);
                     codes.extend(code);
                     wts.extend((0..CODE_SIZE).map(|k| if k < 8 || t.velocity_valid[j] { cw[k] as f32 } else { 0.0 }));
@@ -298,9 +306,8 @@ impl CenterHead {
                 if dc.max_per_class.is_some_and(|m| per_class[c] >= m) {
                     continue;
                 }
-                let prior = ch.log_size_prior(c);
-                let cs: [f32; CODE_SIZE] =
-                    std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell] + if (3..6).contains(&i) { prior[i - 3] } else { 0.0 });
+                let mut cs: [f32; CODE_SIZE] = std::array::from_fn(|i| code[(s * CODE_SIZE + i) * hw + cell]);
+                shift_sizes(&mut cs, ch.log_size_prior(c), 1.0);
                 let bx = decode_center(&self.grid, cell, &cs);
                 if let Some(r) = ch.circle_nms_radius.as_ref().and_then(|r| r.get(c)).map(|r| *r as f32).filter(|r| *r > 0.0) {
                     if kept[c].iter().any(|&(x, y)| (bx[0] - x).powi(2) + (bx[1] - y).powi(2) <= r * r) {
