@@ -18,7 +18,7 @@ pub mod projection;
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-pub use config::{BevconConfig, InstanceConfig, LayerWeighting, PerspectiveConfig, PoolKind};
+pub use config::{BevconConfig, InGridRule, InstanceConfig, LayerWeighting, NearRule, PerspectiveConfig, PoolKind, ShrinkCenter};
 
 use crate::detector::{Detector, DetectorInput, LossTerms};
 use crate::ema::EmaTwin;
@@ -49,8 +49,9 @@ pub struct BevconLosses {
     /// level (absent when the module is off).
     pub terms: LossTerms,
     /// Detached scalars for logging only (never summed): `ins` (= lambda_in * L_in), `ins.raw`
-    /// (L_in), `ins.raw.l{layer}` (L_in^l), `ins.pairs`; `pers` (= lambda_pers * L_pers),
-    /// `pers.raw`, `pers.raw.p{level}`, `pers.pairs`.
+    /// (L_in), `ins.raw.l{layer}` (L_in^l), `ins.pairs`, `ins.out_of_grid`, `ins.near`; `pers`
+    /// (= lambda_pers * L_pers), `pers.raw`, `pers.raw.p{level}`, `pers.pairs`, `pers.dropped`,
+    /// `pers.masked`.
     pub logs: Vec<(String, f64)>,
 }
 
@@ -165,6 +166,8 @@ impl Bevcon {
             logs.push(("ins".into(), lam * raw));
             logs.push(("ins.raw".into(), raw));
             logs.push(("ins.pairs".into(), l.pairs as f64));
+            logs.push(("ins.out_of_grid".into(), l.out_of_grid as f64));
+            logs.push(("ins.near".into(), l.near as f64));
         }
         if let Some(pers) = &self.pers {
             let l = pers.forward(&feat_a, &feat_b, a.boxes2d, b.boxes2d)?;
@@ -178,6 +181,8 @@ impl Bevcon {
             logs.push(("pers".into(), lam * raw));
             logs.push(("pers.raw".into(), raw));
             logs.push(("pers.pairs".into(), l.pairs as f64));
+            logs.push(("pers.dropped".into(), l.dropped as f64));
+            logs.push(("pers.masked".into(), l.masked as f64));
         }
         Ok(BevconLosses { terms, logs })
     }

@@ -8,14 +8,18 @@
 //! through a projection head, L2-normalised, and contrasted with
 //! [`bevcon_layers::contrastive::contrastive_loss`] (frame ids = the sample index).
 //! `L_in = sum_l w_l L_in^l` with [`layer_weights`].
+//!
+//! Which objects take part (dense maps): those whose pooled region lies in both views' grids
+//! (`ins.in_grid`); two objects of one frame closer than one BEV cell (`ins.near_distance`) are
+//! not pushed apart (`ins.near`: masked as negatives, or merged into one).
 
-use bevcon_layers::contrastive::{contrastive_loss, l2_normalize};
+use bevcon_layers::contrastive::{contrastive_loss_masked, l2_normalize, NotNegatives};
 use bevcon_layers::roi_align::{roi_align, roi_align_rotated, RoiAlignConfig};
 use bevcon_layers::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::bevcon::config::{InstanceConfig, LayerWeighting, PoolKind};
+use crate::bevcon::config::{InGridRule, InstanceConfig, LayerWeighting, NearRule, PoolKind};
 use crate::bevcon::projection::{graph_zero, ProjectionConfig, ProjectionHead};
 use crate::error::{expect_dims, CoreError, Result};
 use crate::rig::BevGrid;
@@ -79,6 +83,24 @@ impl BevFootprint {
             r[3] = r[3].max(w);
         }
         r
+    }
+
+    /// Whether the box passes `rule` on `grid` when pooled with `pool`: `region` asks for the
+    /// whole pooled region (the enclosing rectangle for `roi_align`, the footprint for
+    /// `rotated_roi_align`, whose corners then lie in the grid too, the centre for `center`)
+    /// inside the grid's `[0, w] x [0, h]` cells; `center` for the centre only; `any` passes
+    /// everything.
+    pub fn in_grid(&self, grid: &BevGrid, pool: PoolKind, rule: InGridRule) -> bool {
+        let inside = |c: f64, r: f64| (0.0..=grid.w as f64).contains(&c) && (0.0..=grid.h as f64).contains(&r);
+        let (col, row) = grid.to_cell(self.cx, self.cy);
+        match (rule, pool) {
+            (InGridRule::Any, _) => true,
+            (InGridRule::Center, _) | (InGridRule::Region, PoolKind::Center) => inside(col, row),
+            (InGridRule::Region, PoolKind::RoiAlign | PoolKind::RotatedRoiAlign) => {
+                let r = self.enclosing_cells(grid);
+                inside(r[0], r[1]) && inside(r[2], r[3])
+            }
+        }
     }
 }
 
@@ -228,8 +250,14 @@ pub struct InstanceLoss {
     pub total: Tensor,
     /// The contrasted layers, in layer order.
     pub layers: Vec<LayerLoss>,
-    /// Number of objects present in both views (over the batch).
+    /// Number of objects contrasted (present in both views, in the grid, after merging).
     pub pairs: usize,
+    /// Objects present in both views but left out because their pooled region is not in the
+    /// grid of a view (`ins.in_grid`).
+    pub out_of_grid: usize,
+    /// Near objects (`ins.near`): with `mask`, the ordered pairs that are not each other's
+    /// negatives; with `merge`, the objects merged into a near neighbour; with `keep`, 0.
+    pub near: usize,
 }
 
 /// The Instance Feature Contrast module: projection head(s) and the loss.
@@ -301,10 +329,73 @@ impl InstanceContrast {
                 return Err(CoreError::Contract(format!("InstanceContrast: the {what} representation has {} layers, expected {}", v.num_layers(), self.n_layers)));
             }
         }
-        let pairs = match_instances(targets_online, targets_target)?;
-        let frame_ids: Vec<u32> = pairs.iter().map(|p| p.sample as u32).collect();
+        let matched = match_instances(targets_online, targets_target)?;
         let fp_a = BevFootprint::of_targets(targets_online)?;
         let fp_b = BevFootprint::of_targets(targets_target)?;
+        // Boxes whose pooled region is outside a view's grid are not seen by that view.
+        let (grid_a, grid_b) = (dense_grid(online), dense_grid(target));
+        let pool = self.cfg.pool;
+        let rule = self.cfg.in_grid;
+        let seen = |fp: &BevFootprint, g: Option<BevGrid>| g.is_none_or(|g| fp.in_grid(&g, pool, rule));
+        let mut pairs: Vec<InstancePair> =
+            matched.iter().copied().filter(|p| seen(&fp_a[p.sample][p.online], grid_a) && seen(&fp_b[p.sample][p.target], grid_b)).collect();
+        let out_of_grid = matched.len() - pairs.len();
+        // Near objects of one frame (centres in the online view closer than the distance).
+        let near_d = self.cfg.near_distance.or(grid_a.map(|g| g.dx().max(g.dy())));
+        let near_of = |pairs: &[InstancePair]| -> Vec<(usize, usize)> {
+            let Some(d) = near_d else { return Vec::new() };
+            let mut out = Vec::new();
+            for i in 0..pairs.len() {
+                for j in i + 1..pairs.len() {
+                    let (p, q) = (&pairs[i], &pairs[j]);
+                    if p.sample != q.sample {
+                        continue;
+                    }
+                    let (a, b) = (&fp_a[p.sample][p.online], &fp_a[q.sample][q.online]);
+                    if (a.cx - b.cx).hypot(a.cy - b.cy) < d {
+                        out.push((i, j));
+                    }
+                }
+            }
+            out
+        };
+        let mut not_negatives = None;
+        let near = match self.cfg.near {
+            NearRule::Keep => 0,
+            NearRule::Mask => {
+                let close = near_of(&pairs);
+                let mut m = NotNegatives::none(pairs.len());
+                for &(i, j) in &close {
+                    m.exclude(i, j);
+                }
+                let n = m.count();
+                not_negatives = Some(m);
+                n
+            }
+            NearRule::Merge => {
+                let close = near_of(&pairs);
+                // Union-find over near links; each component keeps its first pair.
+                let mut parent: Vec<usize> = (0..pairs.len()).collect();
+                fn root(parent: &mut [usize], mut i: usize) -> usize {
+                    while parent[i] != i {
+                        parent[i] = parent[parent[i]];
+                        i = parent[i];
+                    }
+                    i
+                }
+                for &(i, j) in &close {
+                    let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+                    if ri != rj {
+                        parent[ri.max(rj)] = ri.min(rj);
+                    }
+                }
+                let before = pairs.len();
+                let keep: Vec<bool> = (0..before).map(|i| root(&mut parent, i) == i).collect();
+                pairs = pairs.iter().zip(&keep).filter(|(_, &k)| k).map(|(p, _)| *p).collect();
+                before - pairs.len()
+            }
+        };
+        let frame_ids: Vec<u32> = pairs.iter().map(|p| p.sample as u32).collect();
         let sel_a: Vec<(usize, usize)> = pairs.iter().map(|p| (p.sample, p.online)).collect();
         let sel_b: Vec<(usize, usize)> = pairs.iter().map(|p| (p.sample, p.target)).collect();
         let ccfg = self.cfg.contrastive();
@@ -322,7 +413,7 @@ impl InstanceContrast {
                 let head = self.head(k)?;
                 let za = l2_normalize(&head.forward(&fa)?, 1e-12)?;
                 let zb = l2_normalize(&head.forward(&fb)?, 1e-12)?;
-                contrastive_loss(&za, &zb, &frame_ids, &ccfg)?
+                contrastive_loss_masked(&za, &zb, &frame_ids, not_negatives.as_ref(), &ccfg)?
             };
             let weighted = (&loss * w)?;
             total = Some(match total {
@@ -332,7 +423,7 @@ impl InstanceContrast {
             layers.push(LayerLoss { layer: l, weight: w, loss });
         }
         let total = total.ok_or_else(|| CoreError::Contract("InstanceContrast: no contrasted layer".into()))?;
-        Ok(InstanceLoss { total, layers, pairs: pairs.len() })
+        Ok(InstanceLoss { total, layers, pairs: pairs.len(), out_of_grid, near })
     }
 
     /// `[M, C]` features of the selected boxes (`(sample, row)` in pair order) at layer `l`.
@@ -371,6 +462,14 @@ impl InstanceContrast {
             }
         };
         Ok(f)
+    }
+}
+
+/// The grid of a dense representation (`None` for a sparse one).
+fn dense_grid(v: &ViewOutput) -> Option<BevGrid> {
+    match &v.repr {
+        SceneRepr::Dense(d) => Some(d.grid),
+        SceneRepr::Sparse(_) => None,
     }
 }
 

@@ -5,18 +5,21 @@
 //! feature pooled by RoI Align from every contrasted neck level ([`pool_regions`]), projected,
 //! L2-normalised and contrasted with the layers crate's contrastive loss (frame ids = sample
 //! index, so `frame` negatives are the other objects of every camera of the same sample).
-//! `L_pers = mean_j L_pers^j`. The online side comes from the online features `P`, the target
+//! `L_pers = mean_j L_pers^j`. Regions are shrunk about the projected (unclipped) box's centre
+//! and clipped to the image (`pers.shrink_about`), a pair whose visible fractions differ by more
+//! than `pers.max_visibility_gap` between the views is dropped, and the same object seen by two
+//! cameras is not its own negative (`pers.mask_same_object`). The online side comes from the online features `P`, the target
 //! side from the EMA features `P'` (detached by the EMA twin): gradient reaches the online
 //! backbone only. The projection head is applied to both sides.
 
 use std::collections::{HashMap, HashSet};
 
-use bevcon_layers::contrastive::{contrastive_loss, l2_normalize};
+use bevcon_layers::contrastive::{contrastive_loss_masked, l2_normalize, NotNegatives};
 use bevcon_layers::roi_align::{roi_align, RoiAlignConfig};
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-use crate::bevcon::config::PerspectiveConfig;
+use crate::bevcon::config::{PerspectiveConfig, ShrinkCenter};
 use crate::bevcon::projection::{graph_zero, ProjectionConfig, ProjectionHead};
 use crate::error::{CoreError, Result};
 use crate::targets::Box2d;
@@ -35,6 +38,19 @@ pub struct RegionPair {
     pub online: [f32; 4],
     /// The target view's box.
     pub target: [f32; 4],
+    /// The online view's projected box before clipping ([`Box2d::full`]).
+    pub online_full: [f32; 4],
+    /// The target view's projected box before clipping.
+    pub target_full: [f32; 4],
+}
+
+impl RegionPair {
+    /// The visible fractions (online, target) of the object's projected box
+    /// ([`Box2d::visible_fraction`]).
+    pub fn visible_fractions(&self) -> (f64, f64) {
+        let v = |rect, full| Box2d { sample: self.sample, camera: self.camera, instance_id: self.instance_id, rect, full }.visible_fraction();
+        (v(self.online, self.online_full), v(self.target, self.target_full))
+    }
 }
 
 /// Matches the 2D boxes of the two views on (sample, camera, instance id); boxes present in
@@ -43,7 +59,7 @@ pub struct RegionPair {
 pub fn match_regions(online: &[Box2d], target: &[Box2d]) -> Result<Vec<RegionPair>> {
     let mut by_key = HashMap::with_capacity(target.len());
     for b in target {
-        if by_key.insert((b.sample, b.camera, b.instance_id), b.rect).is_some() {
+        if by_key.insert((b.sample, b.camera, b.instance_id), (b.rect, b.full)).is_some() {
             return Err(CoreError::Contract(format!("match_regions: (sample {}, camera {}, id {}) repeats in the target view", b.sample, b.camera, b.instance_id)));
         }
     }
@@ -54,8 +70,8 @@ pub fn match_regions(online: &[Box2d], target: &[Box2d]) -> Result<Vec<RegionPai
         if !seen.insert(key) {
             return Err(CoreError::Contract(format!("match_regions: (sample {}, camera {}, id {}) repeats in the online view", a.sample, a.camera, a.instance_id)));
         }
-        if let Some(r) = by_key.get(&key) {
-            pairs.push(RegionPair { sample: a.sample, camera: a.camera, instance_id: a.instance_id, online: a.rect, target: *r });
+        if let Some(&(rect, full)) = by_key.get(&key) {
+            pairs.push(RegionPair { sample: a.sample, camera: a.camera, instance_id: a.instance_id, online: a.rect, target: rect, online_full: a.full, target_full: full });
         }
     }
     Ok(pairs)
@@ -68,6 +84,22 @@ pub fn shrink_rect(rect: [f32; 4], gamma: f64) -> [f32; 4] {
     let (cx, cy) = ((x1 + x2) / 2.0, (y1 + y2) / 2.0);
     let (hw, hh) = ((x2 - x1) * gamma / 2.0, (y2 - y1) * gamma / 2.0);
     [(cx - hw) as f32, (cy - hh) as f32, (cx + hw) as f32, (cy + hh) as f32]
+}
+
+/// The region pooled for one 2D box: `rect` (clipped to the image) and `full` (the projected
+/// box before clipping) shrunk by `scale` about the centre `about` says, inside the image.
+/// `None` when nothing of the shrunk box is in the image (`projected` only).
+pub fn pooled_region(rect: [f32; 4], full: [f32; 4], scale: f64, about: ShrinkCenter) -> Option<[f32; 4]> {
+    match about {
+        ShrinkCenter::Clipped => Some(shrink_rect(rect, scale)),
+        ShrinkCenter::Projected => {
+            let s = shrink_rect(full, scale);
+            // `rect` = `full` clipped to the image, and the shrunk box lies inside `full`, so
+            // clipping it to `rect` clips it to the image.
+            let r = [s[0].max(rect[0]), s[1].max(rect[1]), s[2].min(rect[2]), s[3].min(rect[3])];
+            (r[2] > r[0] && r[3] > r[1]).then_some(r)
+        }
+    }
 }
 
 /// RoI Align of 2D boxes on one neck level, averaged to one C-vector per box.
@@ -111,8 +143,14 @@ pub struct PerspectiveLoss {
     pub total: Tensor,
     /// `(level index, L_pers^j)` for every contrasted level.
     pub levels: Vec<(usize, Tensor)>,
-    /// Number of (sample, camera, object) triples in both views.
+    /// Number of (sample, camera, object) triples contrasted.
     pub pairs: usize,
+    /// Triples in both views left out: the visible fractions differ by more than
+    /// `pers.max_visibility_gap`, or the shrunk region is outside the image in a view.
+    pub dropped: usize,
+    /// Ordered pairs of contrasted triples that are the same object (two cameras) and so not
+    /// negatives of each other (`pers.mask_same_object`).
+    pub masked: usize,
 }
 
 /// The Perspective Regional Contrast module.
@@ -201,11 +239,31 @@ impl PerspectiveContrast {
                 });
             }
         }
-        let pairs = match_regions(boxes_online, boxes_target)?;
+        let matched = match_regions(boxes_online, boxes_target)?;
         let scale = self.cfg.scale();
-        let reg_a: Vec<(usize, usize, [f32; 4])> = pairs.iter().map(|p| (p.sample, p.camera, shrink_rect(p.online, scale))).collect();
-        let reg_b: Vec<(usize, usize, [f32; 4])> = pairs.iter().map(|p| (p.sample, p.camera, shrink_rect(p.target, scale))).collect();
+        let about = self.cfg.shrink_about;
+        let mut pairs = Vec::with_capacity(matched.len());
+        let (mut reg_a, mut reg_b) = (Vec::with_capacity(matched.len()), Vec::with_capacity(matched.len()));
+        for p in &matched {
+            let (va, vb) = p.visible_fractions();
+            if (va - vb).abs() > self.cfg.max_visibility_gap {
+                continue;
+            }
+            let (Some(ra), Some(rb)) = (pooled_region(p.online, p.online_full, scale, about), pooled_region(p.target, p.target_full, scale, about)) else {
+                continue;
+            };
+            reg_a.push((p.sample, p.camera, ra));
+            reg_b.push((p.sample, p.camera, rb));
+            pairs.push(*p);
+        }
+        let dropped = matched.len() - pairs.len();
         let frame_ids: Vec<u32> = pairs.iter().map(|p| p.sample as u32).collect();
+        let not_negatives = self.cfg.mask_same_object.then(|| {
+            // The same id in another sample of the batch (`batch` negatives) is the same object too.
+            let objects: Vec<u64> = pairs.iter().map(|p| p.instance_id).collect();
+            NotNegatives::same_group(&objects)
+        });
+        let masked = not_negatives.as_ref().map_or(0, |m| m.count());
         let ccfg = self.cfg.contrastive();
         let mut levels = Vec::with_capacity(self.levels.len());
         let mut sum: Option<Tensor> = None;
@@ -220,7 +278,7 @@ impl PerspectiveContrast {
                 let head = self.head(k)?;
                 let za = l2_normalize(&head.forward(&fa)?, 1e-12)?;
                 let zb = l2_normalize(&head.forward(&fb)?, 1e-12)?;
-                contrastive_loss(&za, &zb, &frame_ids, &ccfg)?
+                contrastive_loss_masked(&za, &zb, &frame_ids, not_negatives.as_ref(), &ccfg)?
             };
             sum = Some(match sum {
                 None => loss.clone(),
@@ -230,6 +288,6 @@ impl PerspectiveContrast {
         }
         let sum = sum.ok_or_else(|| CoreError::Contract("PerspectiveContrast: no contrasted level".into()))?;
         let total = (sum / self.levels.len() as f64)?;
-        Ok(PerspectiveLoss { total, levels, pairs: pairs.len() })
+        Ok(PerspectiveLoss { total, levels, pairs: pairs.len(), dropped, masked })
     }
 }

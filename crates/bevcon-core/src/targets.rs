@@ -50,6 +50,23 @@ pub struct Box2d {
     pub camera: usize,
     /// The object's instance id (as in [`BoxTargets::instance_ids`]).
     pub instance_id: u64,
-    /// `[x1, y1, x2, y2]`, pixels.
+    /// `[x1, y1, x2, y2]`, pixels: the projected box clipped to the image.
     pub rect: [f32; 4],
+    /// `[x1, y1, x2, y2]`, pixels: the projected box before clipping (the bounding rectangle of
+    /// the corners in front of the camera; equal to `rect` when the object is wholly in view).
+    pub full: [f32; 4],
+}
+
+impl Box2d {
+    /// The fraction of the projected box inside the image: area of `rect` / area of `full`
+    /// (1 when `full` has no area).
+    pub fn visible_fraction(&self) -> f64 {
+        let area = |r: &[f32; 4]| ((r[2] - r[0]).max(0.0) as f64) * ((r[3] - r[1]).max(0.0) as f64);
+        let full = area(&self.full);
+        if full > 0.0 {
+            (area(&self.rect) / full).clamp(0.0, 1.0)
+        } else {
+            1.0
+        }
+    }
 }

@@ -368,3 +368,106 @@ fn sparse_families_contrast_their_probe_features_matched_by_id() {
     bare.probe_features = None;
     assert!(matches!(m.forward(&bare, &sparse(&pb), &ta, &tb), Err(bevcon_core::CoreError::Contract(_))));
 }
+
+// ---- issue 22: the sampling defects ----------------------------------------------------------
+
+/// `hand_loss` (paper form, one frame) with some pairs of rows not negatives of each other.
+fn hand_loss_masked(fa: &[[f32; 3]], fb: &[[f32; 3]], tau: f64, excluded: &[(usize, usize)]) -> f64 {
+    let n = fa.len();
+    let za: Vec<[f64; 3]> = fa.iter().map(norm).collect();
+    let zb: Vec<[f64; 3]> = fb.iter().map(norm).collect();
+    let s = |i: usize, j: usize| (0..3).map(|k| za[i][k] * zb[j][k]).sum::<f64>() / tau;
+    let ex = |i: usize, j: usize| excluded.contains(&(i, j)) || excluded.contains(&(j, i));
+    let (mut tot, mut cnt) = (0.0, 0);
+    for i in 0..n {
+        let negs: Vec<usize> = (0..n).filter(|&j| j != i && !ex(i, j)).collect();
+        if negs.is_empty() {
+            continue;
+        }
+        tot += -s(i, i) + negs.iter().map(|&j| s(i, j).exp()).sum::<f64>().ln();
+        cnt += 1;
+    }
+    tot / cnt as f64
+}
+
+#[test]
+fn boxes_whose_pooled_region_is_outside_the_grid_are_not_contrasted_issue_22() {
+    use bevcon_core::bevcon::config::InGridRule;
+    let g = hand_grid(); // [0, 8) x [0, 4), cells 2 m x 1 m
+    // The footprint test: inside, straddling the edge (centre inside), beyond the grid.
+    let inside = fp(0, 3.0, 1.5, 1.0, 1.0, 0.0);
+    let straddle = fp(0, 7.5, 1.5, 2.0, 1.0, 0.0); // x in [6.5, 8.5]
+    let beyond = fp(0, 9.0, 1.5, 1.0, 1.0, 0.0);
+    for (b, region, center) in [(inside, true, true), (straddle, false, true), (beyond, false, false)] {
+        assert_eq!(b.in_grid(&g, PoolKind::RoiAlign, InGridRule::Region), region, "{b:?}");
+        assert_eq!(b.in_grid(&g, PoolKind::RoiAlign, InGridRule::Center), center, "{b:?}");
+        assert!(b.in_grid(&g, PoolKind::RoiAlign, InGridRule::Any));
+        // centre pooling's region is its centre point
+        assert_eq!(b.in_grid(&g, PoolKind::Center, InGridRule::Region), center, "{b:?}");
+    }
+    // The three hand instances plus id 40 beyond the grid in both views (it pools zeros there).
+    let (ma, mb, mut ta, mut tb) = three_instance_views();
+    let add = |t: &bevcon_core::targets::BoxTargets, extra: (u64, f32, f32, f32, f32, f32)| {
+        let rows: Vec<Vec<f32>> = t.boxes.to_vec2().unwrap();
+        let mut list: Vec<(u64, f32, f32, f32, f32, f32)> = rows.iter().zip(&t.instance_ids).map(|(r, &id)| (id, r[0], r[1], r[3], r[4], r[6])).collect();
+        list.push(extra);
+        targets(&list).unwrap()
+    };
+    ta[0] = add(&ta[0], (40, 9.5, 2.0, 1.0, 1.0, 0.0));
+    tb[0] = add(&tb[0], (40, 9.0, 3.0, 1.0, 1.0, 0.0));
+    let m = identity_module(InstanceConfig { pool: PoolKind::Center, ..InstanceConfig::default() });
+    let out = m.forward(&dense(&ma), &dense(&mb), &ta, &tb).unwrap();
+    assert_eq!((out.pairs, out.out_of_grid), (3, 1));
+    let want = hand_loss(&FA, &FB, &[0, 0, 0], 0.2, false);
+    assert!((fixtures::scalar(&out.total) - want).abs() < 1e-5, "{} vs {want}", fixtures::scalar(&out.total));
+    // The defect, kept as `in_grid: any`: the unseen object is contrasted with a zero feature.
+    let old = identity_module(InstanceConfig { pool: PoolKind::Center, in_grid: InGridRule::Any, ..InstanceConfig::default() });
+    let out_old = old.forward(&dense(&ma), &dense(&mb), &ta, &tb).unwrap();
+    assert_eq!((out_old.pairs, out_old.out_of_grid), (4, 0));
+    assert!((fixtures::scalar(&out_old.total) - want).abs() > 1e-4);
+    // Out in one view only is out.
+    let mut tb_in = tb.clone();
+    tb_in[0] = add(&three_instance_views().3[0], (40, 3.0, 2.5, 1.0, 1.0, 0.0));
+    assert_eq!(m.forward(&dense(&ma), &dense(&mb), &ta, &tb_in).unwrap().out_of_grid, 1);
+}
+
+#[test]
+fn objects_closer_than_one_cell_are_masked_or_merged_not_pushed_apart_issue_22() {
+    use bevcon_core::bevcon::config::NearRule;
+    // Ids 10, 20, 30: 10 at cell (0, 0), 20 at cell (1, 0), 1 m away (a cell is 2 m x 1 m, so
+    // "one cell" is 2 m), 30 far.
+    let cells = vec![(0, 0), (1, 0), (3, 3)];
+    let ma = painted(std::slice::from_ref(&cells), &[FA.to_vec()]);
+    let mb = painted(std::slice::from_ref(&cells), &[FB.to_vec()]);
+    let bx = |(r, c): (usize, usize), id: u64| {
+        let (x, y) = centre(r, c);
+        (id, x, y, 1.0, 1.0, 0.0)
+    };
+    let t = vec![targets(&[bx(cells[0], 10), bx(cells[1], 20), bx(cells[2], 30)]).unwrap()];
+    let run = |near: NearRule, d: Option<f64>| {
+        let m = identity_module(InstanceConfig { pool: PoolKind::Center, near, near_distance: d, ..InstanceConfig::default() });
+        let out = m.forward(&dense(&ma), &dense(&mb), &t, &t).unwrap();
+        (fixtures::scalar(&out.total), out.pairs, out.near)
+    };
+    // mask: rows 0 and 1 are not each other's negatives
+    let (l, pairs, near) = run(NearRule::Mask, None);
+    assert_eq!((pairs, near), (3, 2));
+    let want = hand_loss_masked(&FA, &FB, 0.2, &[(0, 1)]);
+    assert!((l - want).abs() < 1e-5, "{l} vs {want}");
+    // keep: the old behaviour, every other object is a negative
+    let (l_keep, _, near_keep) = run(NearRule::Keep, None);
+    assert_eq!(near_keep, 0);
+    assert!((l_keep - hand_loss(&FA, &FB, &[0, 0, 0], 0.2, false)).abs() < 1e-5);
+    assert!((l_keep - want).abs() > 1e-4);
+    // merge: 20 joins 10, two objects remain
+    let (l_merge, pairs, merged) = run(NearRule::Merge, None);
+    assert_eq!((pairs, merged), (2, 1));
+    let want_merge = hand_loss(&[FA[0], FA[2]], &[FB[0], FB[2]], &[0, 0], 0.2, false);
+    assert!((l_merge - want_merge).abs() < 1e-5, "{l_merge} vs {want_merge}");
+    // an explicit distance under 1 m makes nothing near
+    let (l_small, _, near_small) = run(NearRule::Mask, Some(0.5));
+    assert_eq!(near_small, 0);
+    assert!((l_small - l_keep).abs() < 1e-9);
+    let bad = InstanceConfig { near_distance: Some(-1.0), ..InstanceConfig::default() };
+    assert!(matches!(bad.validate(), Err(bevcon_core::CoreError::Config { key, .. }) if key == "ins.near_distance"));
+}

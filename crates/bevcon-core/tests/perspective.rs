@@ -132,3 +132,116 @@ fn no_common_region_gives_a_zero_that_backpropagates_to_the_online_features() {
     let gv = g.get(v.as_tensor()).expect("the zero keeps the graph");
     assert_eq!(fixtures::max_abs(gv), 0.0);
 }
+
+// ---- issue 22: the sampling defects ----------------------------------------------------------
+
+fn b2f(sample: usize, camera: usize, id: u64, rect: [f32; 4], full: [f32; 4]) -> bevcon_core::targets::Box2d {
+    bevcon_core::targets::Box2d { sample, camera, instance_id: id, rect, full }
+}
+
+#[test]
+fn a_truncated_region_is_shrunk_about_the_projected_centre_then_clipped_issue_22() {
+    use bevcon_core::bevcon::config::ShrinkCenter;
+    use bevcon_core::perspective::pooled_region;
+    // The object spans x in [-40, 40] but the image starts at 0: the visible box is [0, 40].
+    let (rect, full) = ([0.0, 10.0, 40.0, 30.0], [-40.0, 10.0, 40.0, 30.0]);
+    // Projected: shrink [-40, 40] about 0 by 0.6 -> [-24, 24], clipped -> [0, 24].
+    assert_eq!(pooled_region(rect, full, 0.6, ShrinkCenter::Projected), Some([0.0, 14.0, 24.0, 26.0]));
+    // Clipped (the defect): shrink [0, 40] about 20 -> [8, 32], a part of the object the
+    // projected region does not cover.
+    assert_eq!(pooled_region(rect, full, 0.6, ShrinkCenter::Clipped), Some([8.0, 14.0, 32.0, 26.0]));
+    // An object wholly in view pools the same region either way.
+    let inside = [4.0, 4.0, 14.0, 12.0];
+    assert_eq!(pooled_region(inside, inside, 0.6, ShrinkCenter::Projected), Some(shrink_rect(inside, 0.6)));
+    // A shrunk core that lies outside the image leaves nothing to pool.
+    assert_eq!(pooled_region([0.0, 0.0, 5.0, 10.0], [-100.0, 0.0, 5.0, 10.0], 0.6, ShrinkCenter::Projected), None);
+
+    // In the module: view a sees the object whole, view b cut in half at the left edge. The
+    // pooled regions follow the projected box in both views.
+    let (fa, fb) = (features(21), features(22));
+    let m = module(&PerspectiveConfig { max_visibility_gap: 1.0, ..PerspectiveConfig::default() }, "pers");
+    let a = vec![b2(0, 0, 1, [2.0, 2.0, 10.0, 10.0]), b2(0, 0, 2, [8.0, 6.0, 14.0, 14.0])];
+    let b = vec![b2f(0, 0, 1, [0.0, 2.0, 4.0, 10.0], [-4.0, 2.0, 4.0, 10.0]), b2(0, 0, 2, [8.0, 6.0, 14.0, 14.0])];
+    let out = m.forward(&fa, &fb, &a, &b).unwrap();
+    assert_eq!((out.pairs, out.dropped), (2, 0));
+    let want = |m: &PerspectiveContrast, rb0: [f32; 4]| {
+        let ra = [(0, 0, shrink_rect(a[0].rect, 0.6)), (0, 0, shrink_rect(a[1].rect, 0.6))];
+        let rb = [(0, 0, rb0), (0, 0, shrink_rect(b[1].rect, 0.6))];
+        let mut tot = 0.0;
+        for (k, lvl) in [0usize, 1].into_iter().enumerate() {
+            let s = fa.strides[lvl];
+            let head = m.head(k).unwrap();
+            let za = l2_normalize(&head.forward(&pool_regions(&fa.levels[lvl], s, &ra, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
+            let zb = l2_normalize(&head.forward(&pool_regions(&fb.levels[lvl], s, &rb, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
+            tot += scalar(&contrastive_loss(&za, &zb, &[0, 0], &m.config().contrastive()).unwrap());
+        }
+        tot / 2.0
+    };
+    let projected = want(&m, [0.0, 3.6, 2.4, 8.4]);
+    assert!((scalar(&out.total) - projected).abs() < 1e-5, "{} vs {projected}", scalar(&out.total));
+    let clipped = want(&m, shrink_rect([0.0, 2.0, 4.0, 10.0], 0.6));
+    assert!((projected - clipped).abs() > 1e-4, "the two rules must pool different regions");
+    // The old rule, kept as `shrink_about: clipped`, pools the clipped box's shrunk centre.
+    let old = module(&PerspectiveConfig { max_visibility_gap: 1.0, shrink_about: ShrinkCenter::Clipped, ..PerspectiveConfig::default() }, "pers");
+    let out_old = old.forward(&fa, &fb, &a, &b).unwrap();
+    let want_old = want(&old, shrink_rect([0.0, 2.0, 4.0, 10.0], 0.6));
+    assert!((scalar(&out_old.total) - want_old).abs() < 1e-5);
+}
+
+#[test]
+fn pairs_whose_visible_fractions_differ_too_much_are_dropped_issue_22() {
+    let (fa, fb) = (features(23), features(24));
+    // Object 1: whole in view a, a quarter visible in view b (gap 0.75); object 2: whole in
+    // both; object 3: half visible in both (gap 0).
+    let a = vec![b2(0, 0, 1, [2.0, 2.0, 10.0, 10.0]), b2(0, 0, 2, [8.0, 6.0, 14.0, 14.0]), b2f(0, 1, 3, [0.0, 0.0, 4.0, 8.0], [-4.0, 0.0, 4.0, 8.0])];
+    let b = vec![
+        b2f(0, 0, 1, [0.0, 2.0, 2.0, 10.0], [-6.0, 2.0, 2.0, 10.0]),
+        b2(0, 0, 2, [8.0, 6.0, 14.0, 14.0]),
+        b2f(0, 1, 3, [12.0, 0.0, 16.0, 8.0], [12.0, 0.0, 20.0, 8.0]),
+    ];
+    let pairs = match_regions(&a, &b).unwrap();
+    let (va, vb) = pairs[0].visible_fractions();
+    assert!((va - 1.0).abs() < 1e-9 && (vb - 0.25).abs() < 1e-9, "{va} {vb}");
+    for (gap, kept, dropped) in [(0.5, 2, 1), (1.0, 3, 0), (0.0, 2, 1)] {
+        let m = module(&PerspectiveConfig { max_visibility_gap: gap, ..PerspectiveConfig::default() }, "pers");
+        let out = m.forward(&fa, &fb, &a, &b).unwrap();
+        assert_eq!((out.pairs, out.dropped), (kept, dropped), "gap {gap}");
+    }
+    let bad = PerspectiveConfig { max_visibility_gap: 1.5, ..PerspectiveConfig::default() };
+    assert!(matches!(bad.validate(), Err(bevcon_core::CoreError::Config { key, .. }) if key == "pers.max_visibility_gap"));
+}
+
+#[test]
+fn the_same_object_in_two_cameras_is_not_its_own_negative_issue_22() {
+    use bevcon_layers::contrastive::{contrastive_loss_masked, NotNegatives};
+    let (fa, fb) = (features(25), features(26));
+    // Object 1 is seen by cameras 0 and 1 of sample 0 in both views; object 2 by camera 0.
+    let a = vec![b2(0, 0, 1, [0.0, 2.0, 6.0, 10.0]), b2(0, 1, 1, [10.0, 2.0, 16.0, 10.0]), b2(0, 0, 2, [8.0, 6.0, 14.0, 14.0])];
+    let b = vec![b2(0, 0, 1, [1.0, 2.0, 7.0, 10.0]), b2(0, 1, 1, [9.0, 2.0, 15.0, 10.0]), b2(0, 0, 2, [7.0, 6.0, 13.0, 14.0])];
+    let by_hand = |m: &PerspectiveContrast, mask: bool| {
+        let ra: Vec<_> = a.iter().map(|x| (x.sample, x.camera, shrink_rect(x.rect, 0.6))).collect();
+        let rb: Vec<_> = b.iter().map(|x| (x.sample, x.camera, shrink_rect(x.rect, 0.6))).collect();
+        let nn = NotNegatives::same_group(&[1u64, 1, 2]);
+        let mut tot = 0.0;
+        for (k, lvl) in [0usize, 1].into_iter().enumerate() {
+            let s = fa.strides[lvl];
+            let head = m.head(k).unwrap();
+            let za = l2_normalize(&head.forward(&pool_regions(&fa.levels[lvl], s, &ra, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
+            let zb = l2_normalize(&head.forward(&pool_regions(&fb.levels[lvl], s, &rb, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
+            tot += scalar(&contrastive_loss_masked(&za, &zb, &[0, 0, 0], mask.then_some(&nn), &m.config().contrastive()).unwrap());
+        }
+        tot / 2.0
+    };
+    let m = module(&PerspectiveConfig::default(), "pers");
+    let out = m.forward(&fa, &fb, &a, &b).unwrap();
+    assert_eq!((out.pairs, out.masked), (3, 2));
+    let masked = by_hand(&m, true);
+    assert!((scalar(&out.total) - masked).abs() < 1e-5, "{} vs {masked}", scalar(&out.total));
+    // The defect: without the mask the object's other camera is one of its negatives.
+    let unmasked = by_hand(&m, false);
+    assert!((masked - unmasked).abs() > 1e-4);
+    let m_old = module(&PerspectiveConfig { mask_same_object: false, ..PerspectiveConfig::default() }, "pers");
+    let out_old = m_old.forward(&fa, &fb, &a, &b).unwrap();
+    assert_eq!(out_old.masked, 0);
+    assert!((scalar(&out_old.total) - by_hand(&m_old, false)).abs() < 1e-5);
+}

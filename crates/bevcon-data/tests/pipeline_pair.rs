@@ -232,6 +232,17 @@ fn box_2d_clips_to_the_image_and_drops_tiny_or_hidden_boxes() {
     // Only the corners in front count: a box reaching behind the camera.
     let r = box_2d(&cube(DVec3::new(0.0, 0.0, 0.5), 1.0), &m, [100, 100], &cfg).unwrap();
     assert_eq!(r, [0.0, 0.0, 100.0, 100.0]);
+    // Issue 22: the rectangle before clipping comes with the clipped one, so a truncated box can
+    // be shrunk about its projected centre. Straddling the left border, the cube spans
+    // x in [-6, -4] at depths 9..11: u from 50 - 600 / 9 to 50 - 400 / 11.
+    let (clipped, full) = box_2d_full(&cube(DVec3::new(-5.0, 0.0, 10.0), 1.0), &m, [100, 100], &cfg).unwrap();
+    assert_eq!(clipped[0], 0.0);
+    assert!((full[0] - (50.0 - 600.0 / 9.0)).abs() < 1e-9, "{full:?}");
+    assert!((full[2] - (50.0 - 400.0 / 11.0)).abs() < 1e-9 && full[2] == clipped[2], "{full:?}");
+    assert_eq!(&full[1..], &clipped[1..]);
+    // Wholly in view: the two are equal.
+    let (c, f) = box_2d_full(&cube(DVec3::new(0.0, 0.0, 10.0), 1.0), &m, [100, 100], &cfg).unwrap();
+    assert_eq!(c, f);
 }
 
 #[test]

@@ -76,6 +76,66 @@ fn lse_rows(x: &Tensor) -> Result<Tensor> {
 /// `frame` negatives: rows of frames with >= 2 instances). With no such row it returns a zero
 /// that still belongs to the graph of `f` (never NaN).
 pub fn contrastive_loss(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], cfg: &ContrastiveConfig) -> Result<Tensor> {
+    contrastive_loss_masked(f, f_t, frame_ids, None, cfg)
+}
+
+/// Pairs of rows that are not negatives of each other although the negatives rule would make
+/// them so: false negatives such as the same object seen by two cameras, or two objects so close
+/// that their pooled features are nearly the same samples. Symmetric by construction.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NotNegatives {
+    n: usize,
+    mask: Vec<bool>,
+}
+
+impl NotNegatives {
+    /// No exclusion among `n` rows.
+    pub fn none(n: usize) -> Self {
+        Self { n, mask: vec![false; n * n] }
+    }
+    /// Rows sharing a group id are never negatives of each other (e.g. the object id of a
+    /// (camera, object) instance).
+    pub fn same_group<T: PartialEq>(groups: &[T]) -> Self {
+        let n = groups.len();
+        let mut m = Self::none(n);
+        for i in 0..n {
+            for j in 0..n {
+                if i != j && groups[i] == groups[j] {
+                    m.mask[i * n + j] = true;
+                }
+            }
+        }
+        m
+    }
+    /// Excludes the pair (i, j) and (j, i).
+    pub fn exclude(&mut self, i: usize, j: usize) {
+        if i < self.n && j < self.n && i != j {
+            self.mask[i * self.n + j] = true;
+            self.mask[j * self.n + i] = true;
+        }
+    }
+    /// Whether (i, j) is excluded.
+    pub fn excluded(&self, i: usize, j: usize) -> bool {
+        i < self.n && j < self.n && self.mask[i * self.n + j]
+    }
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+    /// Whether there is no row.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+    /// Number of excluded ordered pairs.
+    pub fn count(&self) -> usize {
+        self.mask.iter().filter(|&&m| m).count()
+    }
+}
+
+/// [`contrastive_loss`] with false negatives removed: a row `j` with `not_negatives.excluded(i,
+/// j)` is not in row `i`'s denominator. A row left without negatives contributes nothing, as in
+/// [`contrastive_loss`]. `None` is [`contrastive_loss`] exactly.
+pub fn contrastive_loss_masked(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], not_negatives: Option<&NotNegatives>, cfg: &ContrastiveConfig) -> Result<Tensor> {
     const OP: &str = "contrastive_loss";
     if f.rank() != 2 || f_t.dims() != f.dims() {
         return Err(shape_err(OP, "f / f_t", "(n, d) both", f_t.dims()));
@@ -83,6 +143,11 @@ pub fn contrastive_loss(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], cfg: &Contr
     let n = f.dim(0)?;
     if frame_ids.len() != n {
         return Err(shape_err(OP, "frame_ids", format!("{n} ids"), &[frame_ids.len()]));
+    }
+    if let Some(m) = not_negatives {
+        if m.len() != n {
+            return Err(shape_err(OP, "not_negatives", format!("{n} rows"), &[m.len()]));
+        }
     }
     if cfg.tau.is_nan() || cfg.tau <= 0.0 {
         return Err(config_err("ContrastiveConfig", format!("tau must be > 0, got {}", cfg.tau)));
@@ -102,7 +167,8 @@ pub fn contrastive_loss(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], cfg: &Contr
     for i in 0..n {
         let mut any = false;
         for j in 0..n {
-            if j != i && (cfg.negatives == Negatives::Batch || frame_ids[i] == frame_ids[j]) {
+            let excluded = not_negatives.is_some_and(|m| m.excluded(i, j));
+            if j != i && !excluded && (cfg.negatives == Negatives::Batch || frame_ids[i] == frame_ids[j]) {
                 neg[i * n + j] = 1;
                 any = true;
             }

@@ -10,7 +10,10 @@
 //! ```text
 //! DIR/runs/<variant>/seed<S>/   one `bevcon train --out` folder per run (config.yaml,
 //!                               train.jsonl, checkpoints/, eval/, metrics.json, loss.png, ...)
-//! DIR/results.md                the table: NDS, mAP, mATE, mASE, mAOE, mAVE, mAAE as mean ± std
+//! DIR/results.md                the table: NDS, mAP, mATE, mASE, mAOE, mAVE, mAAE as mean ± std;
+//!                               per variant against the baseline (`--baseline`, default the
+//!                               first), each seed's ΔmAP / ΔNDS and the mean with a 95 % paired-t
+//!                               interval, on the main held-out split and on the `--fresh-set` one
 //! DIR/runs.json                 every run: variant, seed, status, metrics, per-class AP, ...
 //! DIR/curves.png                loss curves per variant (mean over seeds, smoothed), validation
 //! ```
@@ -68,6 +71,14 @@ pub struct AblateArgs {
     /// No progress bars (the per-run lines are still printed).
     #[arg(long)]
     pub quiet: bool,
+    /// The variant every other is compared with, seed by seed (default: the first variant).
+    #[arg(long, value_name = "NAME")]
+    pub baseline: Option<String>,
+    /// A second held-out set: every done run's checkpoint is also evaluated with its config
+    /// plus these overrides (KEY.PATH=VALUE, repeatable; e.g. `data.dataroot=W2` and the
+    /// `data.synth.*` keys of a freshly generated world), into `runs/<variant>/seed<S>/eval_fresh/`.
+    #[arg(long = "fresh-set", value_name = "KEY=VALUE")]
+    pub fresh_set: Vec<String>,
 }
 
 /// A variants file.
@@ -119,6 +130,8 @@ struct RunPlan {
     seed: u64,
     dir: PathBuf,
     config: RunConfig,
+    /// The config of the second held-out evaluation (`--fresh-set`), when asked.
+    fresh: Option<RunConfig>,
 }
 
 /// Everything `ablate` runs, validated.
@@ -134,6 +147,10 @@ struct Plan {
     runs: Vec<RunPlan>,
     /// Indices into `runs` to train: this invocation's seeds (and `--only`).
     selected: Vec<usize>,
+    /// The variant the paired differences are taken against.
+    baseline: usize,
+    /// `--fresh-set`, as given.
+    fresh_set: Vec<String>,
 }
 
 /// A variant x seed of the tables while planning: a run, or a run folder of another config left
@@ -262,6 +279,17 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
     for o in &global {
         reject_seed_key(o)?;
     }
+    let fresh: Vec<Override> = a.fresh_set.iter().map(|s| Override::parse(s).with_context(|| format!("--fresh-set {s}"))).collect::<Result<_>>()?;
+    for o in &fresh {
+        reject_seed_key(o)?;
+    }
+    let baseline = match &a.baseline {
+        None => 0,
+        Some(name) => file.variants.iter().position(|v| &v.name == name).ok_or_else(|| {
+            let names: Vec<&str> = file.variants.iter().map(|v| v.name.as_str()).collect();
+            anyhow!("--baseline: no variant `{name}` in {} (its variants: {})", vpath.display(), names.join(", "))
+        })?,
+    };
     // Seeds of earlier invocations into the same --out: tabulated with this one's when their
     // run folders hold the config this invocation would give them (never trained here).
     let mut table_seeds = seeds.clone();
@@ -285,6 +313,13 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                 all.extend(global.iter().cloned());
                 all.extend(seed_overrides(seed)?);
                 let config = RunConfig::load_with(&a.config, &all)?.config;
+                let fresh_config = if fresh.is_empty() {
+                    None
+                } else {
+                    let mut with = all.clone();
+                    with.extend(fresh.iter().cloned());
+                    Some(RunConfig::load_with(&a.config, &with).context("with --fresh-set")?.config)
+                };
                 if !config.train.final_eval {
                     bail!("train.final_eval is false: an ablation needs the final evaluation of every run");
                 }
@@ -307,7 +342,7 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                         );
                     }
                 }
-                out.push(Slot::Run(RunPlan { variant: vi, seed, dir, config }));
+                out.push(Slot::Run(RunPlan { variant: vi, seed, dir, config, fresh: fresh_config }));
             }
             Ok(out)
         })();
@@ -346,7 +381,7 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
         })
         .collect();
     let title = file.title.clone().unwrap_or_else(|| format!("Ablation {}", vpath.display()));
-    Ok(Plan { title, variants, seeds, table_seeds, runs, selected })
+    Ok(Plan { title, variants, seeds, table_seeds, runs, selected, baseline, fresh_set: a.fresh_set.clone() })
 }
 
 /// The seeds `S` of the `seed<S>` folders in a variant's folder (none when it does not exist).
@@ -403,6 +438,14 @@ pub fn run(a: AblateArgs) -> Result<()> {
         let resume = match state(&run.dir)? {
             State::Done => {
                 println!("{head}: skipped (done) {}", run.dir.display());
+                if !a.dry_run {
+                    if let Err(e) = evaluate_fresh(run, &head, a.quiet) {
+                        eprintln!("{head}: the --fresh-set evaluation failed: {e:#}");
+                        actions.insert(r, Action::Failed(format!("--fresh-set evaluation: {e:#}")));
+                        write_reports(&plan, &a, &command, &actions)?;
+                        continue;
+                    }
+                }
                 actions.insert(r, Action::Skipped);
                 continue;
             }
@@ -432,10 +475,13 @@ pub fn run(a: AblateArgs) -> Result<()> {
             Ok(o) => {
                 let m = o.final_metrics.map_or(String::new(), |(nds, map)| format!(": NDS {nds:.4}, mAP {map:.4}"));
                 println!("{head}: done after {} steps{m}", o.steps);
-                if resume.is_some() {
-                    Action::Resumed
-                } else {
-                    Action::Trained
+                match evaluate_fresh(run, &head, a.quiet) {
+                    Err(e) => {
+                        eprintln!("{head}: the --fresh-set evaluation failed: {e:#}");
+                        Action::Failed(format!("--fresh-set evaluation: {e:#}"))
+                    }
+                    Ok(()) if resume.is_some() => Action::Resumed,
+                    Ok(()) => Action::Trained,
                 }
             }
             Err(e) => {
@@ -460,6 +506,23 @@ pub fn run(a: AblateArgs) -> Result<()> {
     if !failed.is_empty() {
         bail!("{} of {n} runs failed ({}); the others are in the tables; run the same command again to retry them", failed.len(), failed.join(", "));
     }
+    Ok(())
+}
+
+/// The folder of a run's second held-out evaluation (`--fresh-set`).
+const FRESH_DIR: &str = "eval_fresh";
+
+/// Evaluates a done run's final checkpoint with its `--fresh-set` config into
+/// `DIR/eval_fresh/`, unless that evaluation is there already (or none was asked).
+fn evaluate_fresh(run: &RunPlan, head: &str, quiet: bool) -> Result<()> {
+    let Some(cfg) = &run.fresh else { return Ok(()) };
+    let out = run.dir.join(FRESH_DIR);
+    if out.join("metrics_summary.json").is_file() {
+        return Ok(());
+    }
+    let split = cfg.eval_split().to_string();
+    let o = crate::cmd_model_eval::evaluate_model(cfg, &run.dir, &split, &out, quiet)?;
+    println!("{head}: --fresh-set `{split}` of {}: NDS {:.4}, mAP {:.4}", cfg.data.dataroot.display(), o.metrics.nd_score(), o.metrics.mean_ap());
     Ok(())
 }
 
@@ -491,6 +554,8 @@ struct RunResult {
     split: Option<String>,
     /// The [`METRICS`] values, when done.
     metrics: Option<[f64; 7]>,
+    /// The [`METRICS`] values on the `--fresh-set` held-out set, when evaluated.
+    fresh_metrics: Option<[f64; 7]>,
     /// Per-class AP (mean over the distance thresholds), devkit order.
     class_ap: Map<String, Json>,
     train_time_s: Option<f64>,
@@ -546,6 +611,7 @@ fn read_result(dir: &Path) -> Result<RunResult> {
         steps: last_train.and_then(|t| t.get("step")).and_then(Json::as_u64),
         split: None,
         metrics: None,
+        fresh_metrics: None,
         class_ap: Map::new(),
         train_time_s: train_time(&records),
         final_loss: last_train.and_then(|t| t.get("loss")).cloned(),
@@ -562,6 +628,10 @@ fn read_result(dir: &Path) -> Result<RunResult> {
         r.split = m.get("split").and_then(Json::as_str).map(String::from);
         r.metrics = Some(metrics);
         r.class_ap = aps;
+        let fresh = dir.join(FRESH_DIR).join("metrics_summary.json");
+        if fresh.is_file() {
+            r.fresh_metrics = Some(read_summary(&fresh)?.0);
+        }
     }
     Ok(r)
 }
@@ -580,6 +650,106 @@ pub fn mean_std(values: &[f64]) -> String {
             format!("{mean:.4} ± {:.4}", var.sqrt())
         }
     }
+}
+
+/// The 0.975 quantile of Student's t with `df` degrees of freedom (df 1..30 tabulated, the
+/// normal's 1.96 beyond); `None` for df 0.
+pub fn t975(df: usize) -> Option<f64> {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069,
+        2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => None,
+        d if d <= 30 => Some(T[d - 1]),
+        _ => Some(1.96),
+    }
+}
+
+/// A paired comparison over seeds: the mean of the per-seed differences and the half-width of
+/// its 95 % paired-t interval (`mean ± t_{0.975, n-1} * sd / sqrt(n)`; `None` with one seed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairedDiff {
+    /// Seeds paired.
+    pub n: usize,
+    /// Mean difference (variant - baseline).
+    pub mean: f64,
+    /// Half-width of the 95 % interval.
+    pub half_width: Option<f64>,
+}
+
+/// [`PairedDiff`] of per-seed differences; `None` with none.
+pub fn paired_diff(diffs: &[f64]) -> Option<PairedDiff> {
+    let n = diffs.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = diffs.iter().sum::<f64>() / n as f64;
+    let half_width = t975(n - 1).map(|t| {
+        let var = diffs.iter().map(|d| (d - mean) * (d - mean)).sum::<f64>() / (n - 1) as f64;
+        t * (var / n as f64).sqrt()
+    });
+    Some(PairedDiff { n, mean, half_width })
+}
+
+fn paired_text(p: Option<PairedDiff>) -> String {
+    match p {
+        None => "–".into(),
+        Some(PairedDiff { mean, half_width: None, .. }) => format!("{mean:+.4} (1 seed)"),
+        Some(PairedDiff { mean, half_width: Some(h), .. }) => format!("{mean:+.4} [{:+.4}, {:+.4}]", mean - h, mean + h),
+    }
+}
+
+/// The seed-by-seed differences of variant `vi` against the baseline for metric `k` (index into
+/// [`METRICS`]) on the main (`fresh` false) or the `--fresh-set` held-out set: `(seed, diff)`
+/// for the seeds where both runs are done.
+fn seed_diffs(plan: &Plan, results: &[RunResult], vi: usize, k: usize, fresh: bool) -> Vec<(u64, f64)> {
+    let get = |v: usize, seed: u64| {
+        plan.runs.iter().zip(results).find(|(p, _)| p.variant == v && p.seed == seed).and_then(|(_, r)| if fresh { r.fresh_metrics } else { r.metrics }).map(|m| m[k])
+    };
+    plan.table_seeds.iter().filter_map(|&s| Some((s, get(vi, s)? - get(plan.baseline, s)?))).collect()
+}
+
+/// The paired section of `results.md`: per variant against the baseline, each seed's difference
+/// in mAP and NDS and the mean difference with its 95 % paired-t interval, per held-out set.
+fn paired_markdown(plan: &Plan, results: &[RunResult]) -> String {
+    let base = &plan.variants[plan.baseline];
+    let mut md = format!(
+        "\n## Paired against `{}`\n\nFor each seed the variant and `{}` share the initialisation of every shared parameter and the data order (the seed sets both); a cell is the variant's value minus the baseline's at the same seed, and **mean** is the mean difference with its 95 % paired-t interval `[lo, hi]` (t with n − 1 degrees of freedom over the seeds where both are done).\n",
+        base.name, base.name
+    );
+    let sets: Vec<(bool, String)> = std::iter::once((false, "main held-out split".to_string()))
+        .chain((!plan.fresh_set.is_empty()).then(|| (true, format!("`--fresh-set {}`", plan.fresh_set.join(" ")))))
+        .collect();
+    for (fresh, label) in sets {
+        let _ = write!(md, "\n### {label}\n\n| variant | metric |");
+        for s in &plan.table_seeds {
+            let _ = write!(md, " seed {s} |");
+        }
+        md.push_str(" mean [95 % CI] |\n| --- | --- |");
+        md.push_str(&" ---: |".repeat(plan.table_seeds.len() + 1));
+        md.push('\n');
+        for (vi, v) in plan.variants.iter().enumerate() {
+            if vi == plan.baseline {
+                continue;
+            }
+            for (k, name) in [(1usize, "ΔmAP"), (0, "ΔNDS")] {
+                let d = seed_diffs(plan, results, vi, k, fresh);
+                let _ = write!(md, "| {} | {name} |", md_cell(&v.name));
+                for s in &plan.table_seeds {
+                    match d.iter().find(|(x, _)| x == s) {
+                        Some((_, x)) => {
+                            let _ = write!(md, " {x:+.4} |");
+                        }
+                        None => md.push_str(" – |"),
+                    }
+                }
+                let vals: Vec<f64> = d.iter().map(|(_, x)| *x).collect();
+                let _ = writeln!(md, " {} |", paired_text(paired_diff(&vals)));
+            }
+        }
+    }
+    md
 }
 
 fn md_cell(s: &str) -> String {
@@ -626,6 +796,18 @@ fn results_markdown(plan: &Plan, results: &[RunResult], a: &AblateArgs, command:
         }
         md.push('\n');
     }
+    if !plan.fresh_set.is_empty() {
+        let _ = write!(md, "\nOn the `--fresh-set {}` held-out set:\n\n| variant | seeds | NDS ↑ | mAP ↑ |\n| --- | ---: | ---: | ---: |\n", plan.fresh_set.join(" "));
+        for (vi, v) in plan.variants.iter().enumerate() {
+            let rows: Vec<&[f64; 7]> = plan.runs.iter().zip(results).filter(|(p, _)| p.variant == vi).filter_map(|(_, r)| r.fresh_metrics.as_ref()).collect();
+            let nds: Vec<f64> = rows.iter().map(|m| m[0]).collect();
+            let map: Vec<f64> = rows.iter().map(|m| m[1]).collect();
+            let _ = writeln!(md, "| {} | {}/{} | {} | {} |", md_cell(&v.name), rows.len(), plan.table_seeds.len(), mean_std(&nds), mean_std(&map));
+        }
+    }
+    if plan.variants.len() > 1 {
+        md.push_str(&paired_markdown(plan, results));
+    }
     let _ = write!(
         md,
         "\nEvery run: `runs.json`; loss and validation curves: `curves.png`; run folders: `runs/<variant>/seed<S>/`.\n\nCommand:\n\n```sh\n{command}\n```\n"
@@ -669,6 +851,13 @@ fn runs_json(plan: &Plan, results: &[RunResult], a: &AblateArgs, command: &str, 
                 "steps": r.steps,
                 "split": r.split,
                 "metrics": metrics,
+                "fresh_metrics": r.fresh_metrics.map(|m| {
+                    let mut o = Map::new();
+                    for (k, (key, _)) in METRICS.iter().enumerate() {
+                        o.insert(key.to_string(), json!(m[k]));
+                    }
+                    Json::Object(o)
+                }),
                 "class_ap": r.class_ap,
                 "train_time_s": r.train_time_s,
                 "final_loss": r.final_loss,
@@ -686,8 +875,43 @@ fn runs_json(plan: &Plan, results: &[RunResult], a: &AblateArgs, command: &str, 
         "seeds": plan.table_seeds,
         "seeds_this_invocation": plan.seeds,
         "command": command,
+        "baseline": plan.variants[plan.baseline].name,
+        "fresh_set": plan.fresh_set,
+        "paired": paired_json(plan, results),
         "runs": runs,
     })
+}
+
+/// The paired differences of `runs.json`: per variant (not the baseline), per set (`main`,
+/// `fresh`), per metric (`map`, `nds`): the per-seed differences, the mean and the interval.
+fn paired_json(plan: &Plan, results: &[RunResult]) -> Json {
+    let mut out = Map::new();
+    for (vi, v) in plan.variants.iter().enumerate() {
+        if vi == plan.baseline {
+            continue;
+        }
+        let mut sets = Map::new();
+        for (fresh, set) in [(false, "main"), (true, "fresh")] {
+            let mut metrics = Map::new();
+            for (k, name) in [(1usize, "map"), (0, "nds")] {
+                let d = seed_diffs(plan, results, vi, k, fresh);
+                let vals: Vec<f64> = d.iter().map(|(_, x)| *x).collect();
+                let p = paired_diff(&vals);
+                metrics.insert(
+                    name.into(),
+                    json!({
+                        "per_seed": d.iter().map(|(s, x)| json!({"seed": s, "diff": x})).collect::<Vec<_>>(),
+                        "mean": p.map(|p| p.mean),
+                        "ci95": p.and_then(|p| p.half_width.map(|h| [p.mean - h, p.mean + h])),
+                        "method": "paired t over seeds (n - 1 degrees of freedom)",
+                    }),
+                );
+            }
+            sets.insert(set.into(), Json::Object(metrics));
+        }
+        out.insert(v.name.clone(), Json::Object(sets));
+    }
+    Json::Object(out)
 }
 
 /// The mean of several runs' series, name by name (first-seen order), step by step (over the
@@ -798,6 +1022,22 @@ mod tests {
         // mean 0.2, sample std sqrt(((0.1)^2 + 0 + (0.1)^2) / 2) = 0.1
         assert_eq!(mean_std(&[0.1, 0.2, 0.3]), "0.2000 ± 0.1000");
         assert_eq!(mean_std(&[0.5, 0.5]), "0.5000 ± 0.0000");
+    }
+
+    #[test]
+    fn paired_differences_get_a_student_t_interval() {
+        assert_eq!(paired_diff(&[]), None);
+        let one = paired_diff(&[0.01]).unwrap();
+        assert_eq!((one.n, one.mean, one.half_width), (1, 0.01, None));
+        // diffs 0.01, 0.02, 0.03: mean 0.02, sd 0.01, t(2) = 4.303: half width 4.303 * 0.01 / sqrt 3
+        let p = paired_diff(&[0.01, 0.02, 0.03]).unwrap();
+        assert!((p.mean - 0.02).abs() < 1e-12);
+        assert!((p.half_width.unwrap() - 4.303 * 0.01 / 3f64.sqrt()).abs() < 1e-12);
+        assert_eq!(t975(1), Some(12.706));
+        assert_eq!(t975(30), Some(2.042));
+        assert_eq!(t975(100), Some(1.96));
+        assert_eq!(t975(0), None);
+        assert_eq!(paired_text(Some(p)), "+0.0200 [-0.0048, +0.0448]");
     }
 
     #[test]

@@ -133,7 +133,7 @@ pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<Vie
                 let Some(obj) = obj else {
                     bail!("2D box of sample {sample} camera {camera} names object {} of {}", t.object, view.boxes.get(sample).map_or(0, |b| b.len()));
                 };
-                boxes2d.push(Box2d { sample, camera, instance_id: instance_id(obj), rect: t.rect.map(|x| x as f32) });
+                boxes2d.push(Box2d { sample, camera, instance_id: instance_id(obj), rect: t.rect.map(|x| x as f32), full: t.full.map(|x| x as f32) });
             }
         }
     }

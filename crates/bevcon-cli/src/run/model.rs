@@ -137,3 +137,44 @@ pub fn load_pretrained(vars: &[(String, Var)], init: &PretrainedInit, dev: &Devi
     }
     Ok(n)
 }
+
+#[cfg(all(test, feature = "bevformer"))]
+mod tests {
+    use super::*;
+
+    fn e2e(set: &[&str]) -> RunConfig {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/test/bevformer_e2e.yaml");
+        let set: Vec<String> = set.iter().map(|s| s.to_string()).collect();
+        RunConfig::load(&path, &set).unwrap().config
+    }
+
+    fn names(map: &VarMap) -> Vec<String> {
+        let mut n: Vec<String> = named_vars(map).into_iter().map(|(k, _)| k).collect();
+        n.sort();
+        n
+    }
+
+    /// Issue 22: BEVCon adds nothing at inference. A BEVCon config builds, for prediction, exactly
+    /// the baseline's detector: no EMA twin, no projection head, the same variables.
+    #[test]
+    fn inference_on_a_bevcon_config_builds_no_bevcon_module_issue_22() {
+        let on = e2e(&[]);
+        assert!(on.bevcon.active(), "the e2e config trains with BEVCon");
+        let off = e2e(&["bevcon.enabled=false"]);
+        let m_on = build_inference_model(&on, &Device::Cpu).unwrap();
+        let m_off = build_inference_model(&off, &Device::Cpu).unwrap();
+        assert!(m_on.ema.is_none(), "inference built an EMA twin");
+        let (n_on, n_off) = (names(&m_on.varmap), names(&m_off.varmap));
+        assert_eq!(n_on, n_off);
+        assert!(!n_on.iter().any(|n| n.starts_with(&format!("{BEVCON_PREFIX}."))));
+        // Training the same config does build them (so the check above can fail).
+        let t = build_train_model(&on, &Device::Cpu).unwrap();
+        assert!(t.bevcon.ema().is_some() && t.bevcon.instance().is_some() && t.bevcon.perspective().is_some());
+        let n_train = names(&t.varmap);
+        assert!(n_train.iter().any(|n| n.starts_with(&format!("{BEVCON_PREFIX}."))));
+        // A BEVCon checkpoint's model tensors load into the inference model, heads ignored.
+        let tensors: TensorMap = named_vars(&t.varmap).into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+        load_vars(tensors.clone(), &named_vars(&m_on.varmap), true, "a BEVCon checkpoint").unwrap();
+        assert!(load_vars(tensors, &named_vars(&m_on.varmap), false, "a BEVCon checkpoint").is_err());
+    }
+}

@@ -38,6 +38,52 @@ pub enum LayerWeighting {
     Uniform,
 }
 
+/// Which boxes the instance contrast pools from a dense BEV map (`ins.in_grid`): boxes beyond
+/// the grid pool zeros (all alike) or clamped edge cells, in both views, and would be contrasted
+/// as if they were seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum InGridRule {
+    /// The whole pooled region (the RoI Align rectangle, the rotated footprint, or the centre
+    /// point for `center` pooling) lies inside the grid, in both views. The default.
+    #[default]
+    Region,
+    /// The box centre lies inside the grid in both views (the region may be cut at the edge).
+    Center,
+    /// Every box, wherever it is (the behaviour before the rule existed; ablation only).
+    Any,
+}
+
+/// What the instance contrast does with two objects of one frame closer than
+/// `ins.near_distance` (`ins.near`): on a BEV grid they pool nearly the same samples, so
+/// pushing them apart fights the positive pull.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum NearRule {
+    /// Neither is a negative of the other; both stay anchors. The default.
+    #[default]
+    Mask,
+    /// Near objects (connected through near neighbours) are one instance: the first in pair
+    /// order is kept, the others dropped.
+    Merge,
+    /// Near objects are negatives like any other (the behaviour before the rule existed).
+    Keep,
+}
+
+/// About which centre a 2D region is shrunk by gamma (`pers.shrink_about`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ShrinkCenter {
+    /// The projected box (all corners in front, before clipping to the image) is shrunk about
+    /// its own centre, then clipped: the region covers the same part of the object in both
+    /// views however each view crops it. The default.
+    #[default]
+    Projected,
+    /// The box clipped to the image is shrunk about the clipped centre (the behaviour before
+    /// the rule existed): a truncated object's region slides towards its visible part.
+    Clipped,
+}
+
 /// Instance Feature Contrast (`ins.*`, paper §III-C).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -69,6 +115,15 @@ pub struct InstanceConfig {
     /// transform (default true: "gradients flow through both branches"); false puts a
     /// stop-gradient on them (ablation).
     pub target_grad: bool,
+    /// Which boxes are pooled from a dense BEV map. Default `region` (the pooled region inside
+    /// the grid in both views). Sparse families answer probes themselves and are not filtered.
+    pub in_grid: InGridRule,
+    /// Objects of one frame closer than `near_distance`: `mask` (default), `merge` or `keep`.
+    pub near: NearRule,
+    /// The distance (metres, between box centres in the online view) under which two objects
+    /// are near; `None` = one BEV cell (the larger cell side) on dense maps, and no near pairs
+    /// on sparse representations. Default `None`.
+    pub near_distance: Option<f64>,
 }
 
 impl Default for InstanceConfig {
@@ -86,6 +141,9 @@ impl Default for InstanceConfig {
             epsilon: 0.5,
             multi_layer: true,
             target_grad: true,
+            in_grid: InGridRule::Region,
+            near: NearRule::Mask,
+            near_distance: None,
         }
     }
 }
@@ -102,6 +160,9 @@ impl InstanceConfig {
         check(self.tau > 0.0 && self.tau.is_finite(), "ins.tau", "must be a finite value > 0")?;
         check(self.epsilon > 0.0 && self.epsilon.is_finite(), "ins.epsilon", "must be a finite value > 0")?;
         check(self.proj_hidden != Some(0), "ins.proj_hidden", "must be >= 1")?;
+        if let Some(d) = self.near_distance {
+            check(d >= 0.0 && d.is_finite(), "ins.near_distance", "must be a finite value >= 0 (or null = one BEV cell)")?;
+        }
         Ok(())
     }
 }
@@ -132,6 +193,15 @@ pub struct PerspectiveConfig {
     pub negatives: Negatives,
     /// Temperature. Default 0.2.
     pub tau: f64,
+    /// About which centre a region is shrunk: `projected` (default) or `clipped`.
+    pub shrink_about: ShrinkCenter,
+    /// A region pair is dropped when the visible fractions of the object's projected box in
+    /// the two views (area inside the image / area of the whole projected box) differ by more
+    /// than this. Default 0.5; 1 keeps every pair.
+    pub max_visibility_gap: f64,
+    /// The same object seen by two cameras of one sample is not its own negative (default
+    /// true); false keeps it as a negative (the behaviour before the rule existed).
+    pub mask_same_object: bool,
 }
 
 impl Default for PerspectiveConfig {
@@ -147,6 +217,9 @@ impl Default for PerspectiveConfig {
             loss: ContrastForm::Paper,
             negatives: Negatives::Frame,
             tau: 0.2,
+            shrink_about: ShrinkCenter::Projected,
+            max_visibility_gap: 0.5,
+            mask_same_object: true,
         }
     }
 }
@@ -172,6 +245,7 @@ impl PerspectiveConfig {
         check(self.roi_size >= 1, "pers.roi_size", "must be >= 1")?;
         check(self.tau > 0.0 && self.tau.is_finite(), "pers.tau", "must be a finite value > 0")?;
         check(self.proj_hidden != Some(0), "pers.proj_hidden", "must be >= 1")?;
+        check((0.0..=1.0).contains(&self.max_visibility_gap), "pers.max_visibility_gap", "must be in [0, 1] (1 keeps every pair)")?;
         if let Some(l) = &self.levels {
             check(!l.is_empty(), "pers.levels", "must name at least one level (or be null = all)")?;
             let mut s = l.clone();

@@ -32,6 +32,6 @@ pub use config::{BevAugConfig, Box2dConfig, GtConfig, ImageAugConfig, LoaderConf
 pub use error::{PipelineError, PipelineResult};
 pub use image::{PackedImage, RgbImage8};
 pub use loader::{Batch, BatchIter, BatchView, ImageBatch, Loader};
-pub use pair::{box_2d, boxes_2d, plan_sample, select_gt_boxes, Box2dTarget, GtBox, SampleMeta, SamplePlan, ViewPlan};
+pub use pair::{box_2d, box_2d_full, boxes_2d, plan_sample, select_gt_boxes, Box2dTarget, GtBox, SampleMeta, SamplePlan, ViewPlan};
 pub use photometric::ColorAffine;
 pub use rig::{CameraCalib, CameraRig};

@@ -42,8 +42,11 @@ pub struct GtBox {
 pub struct Box2dTarget {
     /// Index into the view's boxes.
     pub object: usize,
-    /// `[xmin, ymin, xmax, ymax]`, pixels of the augmented image.
+    /// `[xmin, ymin, xmax, ymax]`, pixels of the augmented image (clipped to it).
     pub rect: [f64; 4],
+    /// The projected box before clipping: the bounding rectangle of the corners in front of
+    /// the camera (equal to `rect` when the object is wholly in the image).
+    pub full: [f64; 4],
 }
 
 /// Sample metadata (identical for both views).
@@ -105,6 +108,11 @@ pub struct SamplePlan {
 /// corner is in front, the rectangle misses the image, or its clipped area is under
 /// `cfg.min_area`.
 pub fn box_2d(corners: &[DVec3; 8], bev_to_image: &DMat4, size: [u32; 2], cfg: &Box2dConfig) -> Option<[f64; 4]> {
+    box_2d_full(corners, bev_to_image, size, cfg).map(|(clipped, _)| clipped)
+}
+
+/// [`box_2d`] and the rectangle before clipping: `(clipped, full)`.
+pub fn box_2d_full(corners: &[DVec3; 8], bev_to_image: &DMat4, size: [u32; 2], cfg: &Box2dConfig) -> Option<([f64; 4], [f64; 4])> {
     let mut r = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     let mut any = false;
     for c in corners {
@@ -121,7 +129,7 @@ pub fn box_2d(corners: &[DVec3; 8], bev_to_image: &DMat4, size: [u32; 2], cfg: &
     let (w, h) = (size[0] as f64, size[1] as f64);
     let c = [r[0].clamp(0.0, w), r[1].clamp(0.0, h), r[2].clamp(0.0, w), r[3].clamp(0.0, h)];
     let area = (c[2] - c[0]).max(0.0) * (c[3] - c[1]).max(0.0);
-    (area >= cfg.min_area).then_some(c)
+    (area >= cfg.min_area).then_some((c, r))
 }
 
 /// The 2D boxes of `boxes` (in the rig's augmented BEV frame) in every camera of `rig`:
@@ -134,7 +142,7 @@ pub fn boxes_2d(rig: &CameraRig, boxes: &[BevBox], cfg: &Box2dConfig) -> Vec<Vec
             corners
                 .iter()
                 .enumerate()
-                .filter_map(|(i, c)| box_2d(c, &cam.bev_to_image, cam.image_size, cfg).map(|rect| Box2dTarget { object: i, rect }))
+                .filter_map(|(i, c)| box_2d_full(c, &cam.bev_to_image, cam.image_size, cfg).map(|(rect, full)| Box2dTarget { object: i, rect, full }))
                 .collect()
         })
         .collect()

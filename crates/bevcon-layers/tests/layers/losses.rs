@@ -1,6 +1,6 @@
 //! Losses: parity with the mmdet formulas, finite differences, and the contrastive loss.
 
-use bevcon_layers::contrastive::{contrastive_loss, ContrastForm, ContrastiveConfig, Negatives};
+use bevcon_layers::contrastive::{contrastive_loss, contrastive_loss_masked, ContrastForm, ContrastiveConfig, Negatives, NotNegatives};
 use bevcon_layers::losses::*;
 use candle_core::{DType, Device, Tensor, Var};
 
@@ -141,5 +141,61 @@ fn contrastive_is_stable_at_small_temperature_and_equals_finite_differences() {
             let norm = |t: &Tensor| bevcon_layers::contrastive::l2_normalize(t, 1e-12).unwrap();
             fd_check(&[a, b], &[true, true], |v| contrastive_loss(&norm(&v[0]), &norm(&v[1]), &fr, &cfg).unwrap(), 1e-6, 1e-6, 100);
         }
+    }
+}
+
+/// Eq. 1 by hand in f64: row i's loss over the negatives j (same frame, j != i, not excluded).
+fn paper_by_hand(f: &[Vec<f64>], ft: &[Vec<f64>], fr: &[u32], tau: f64, excluded: &dyn Fn(usize, usize) -> bool) -> f64 {
+    let n = f.len();
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / tau;
+    let mut sum = 0.0;
+    let mut rows = 0;
+    for i in 0..n {
+        let negs: Vec<usize> = (0..n).filter(|&j| j != i && fr[i] == fr[j] && !excluded(i, j)).collect();
+        if negs.is_empty() {
+            continue;
+        }
+        let denom: f64 = negs.iter().map(|&j| dot(&f[i], &ft[j]).exp()).sum();
+        sum += -(dot(&f[i], &ft[i]).exp() / denom).ln();
+        rows += 1;
+    }
+    sum / rows as f64
+}
+
+#[test]
+fn masked_contrastive_drops_false_negatives_from_the_denominator() {
+    let norm = |t: &Tensor| bevcon_layers::contrastive::l2_normalize(t, 1e-12).unwrap();
+    let f = norm(&prand(&[5, 3], 71, -1.0, 1.0));
+    let ft = norm(&prand(&[5, 3], 72, -1.0, 1.0));
+    let fr = [0u32, 0, 0, 1, 1];
+    // rows 0 and 2 are the same object (two cameras): not each other's negative
+    let groups = [10u64, 11, 10, 12, 13];
+    let mask = NotNegatives::same_group(&groups);
+    assert_eq!(mask.count(), 2);
+    assert!(mask.excluded(0, 2) && mask.excluded(2, 0) && !mask.excluded(0, 1));
+    let cfg = ContrastiveConfig { tau: 0.3, form: ContrastForm::Paper, negatives: Negatives::Frame };
+    let (fv, ftv) = (f.to_vec2::<f64>().unwrap(), ft.to_vec2::<f64>().unwrap());
+    let got = scalar(&contrastive_loss_masked(&f, &ft, &fr, Some(&mask), &cfg).unwrap());
+    let want = paper_by_hand(&fv, &ftv, &fr, 0.3, &|i, j| groups[i] == groups[j]);
+    assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+    // without the mask the loss differs (the defect: a copy of the object is a negative)
+    let plain = scalar(&contrastive_loss(&f, &ft, &fr, &cfg).unwrap());
+    assert!((plain - paper_by_hand(&fv, &ftv, &fr, 0.3, &|_, _| false)).abs() < 1e-12);
+    assert!((plain - got).abs() > 1e-6, "the mask must change the loss");
+    // None and an empty mask are the unmasked loss exactly
+    assert_eq!(scalar(&contrastive_loss_masked(&f, &ft, &fr, None, &cfg).unwrap()), plain);
+    assert_eq!(scalar(&contrastive_loss_masked(&f, &ft, &fr, Some(&NotNegatives::none(5)), &cfg).unwrap()), plain);
+    // a frame whose only negative is masked contributes nothing: frame 1 with its pair masked
+    let mut m2 = NotNegatives::none(5);
+    m2.exclude(3, 4);
+    let got2 = scalar(&contrastive_loss_masked(&f, &ft, &fr, Some(&m2), &cfg).unwrap());
+    let want2 = paper_by_hand(&fv, &ftv, &fr, 0.3, &|i, j| (i.min(j), i.max(j)) == (3, 4));
+    assert!((got2 - want2).abs() < 1e-12, "{got2} vs {want2}");
+    // a wrong-size mask is an error
+    assert!(contrastive_loss_masked(&f, &ft, &fr, Some(&NotNegatives::none(4)), &cfg).is_err());
+    // finite differences through the mask, both forms
+    for form in [ContrastForm::Paper, ContrastForm::Infonce] {
+        let cfg = ContrastiveConfig { tau: 0.3, form, negatives: Negatives::Frame };
+        fd_check(&[f.clone(), ft.clone()], &[true, true], |v| contrastive_loss_masked(&v[0], &v[1], &fr, Some(&mask), &cfg).unwrap(), 1e-6, 1e-6, 100);
     }
 }

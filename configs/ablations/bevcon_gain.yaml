@@ -1,0 +1,22 @@
+# BEVCon's gain at a shipped config and its full schedule (issue 22): the baseline detector
+# against the same config with BEVCon, paired by seed (the seed sets the initialisation of every
+# shared parameter and the data order; view a of BEVCon's pair is the baseline's view).
+#
+#   bevcon ablate --config configs/synth/bevformer_tiny.yaml --variants configs/ablations/bevcon_gain.yaml \
+#       --seed-list 0,1,2 --out runs/gain_bevformer \
+#       --fresh-set data.dataroot=data/w2 --fresh-set data.synth.scenes=64 \
+#       --fresh-set data.synth.seed=2 --fresh-set data.synth.val_fraction=0.5
+#
+# (data/w2 is the fresh world of docs/results.md: `bevcon data synth --out data/w2 --scenes 64
+# --samples-per-scene 6 --seed 2 --val-fraction 0.5`, generated once and only evaluated.)
+# results.md then has, per seed, BEVCon minus baseline in mAP and NDS on both held-out sets and
+# the mean difference with its 95 % paired-t interval.
+title: "BEVCon's gain at the shipped config (paired seeds)"
+variants:
+  - name: baseline
+    label: "no contrast"
+    set: {bevcon.enabled: false}
+  # The base config's own BEVCon block, as shipped.
+  - name: bevcon
+    label: "BEVCon (the config's settings)"
+    set: {bevcon.enabled: true}
