@@ -10,6 +10,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{config_err, Result};
 
+pub use bevcon_heads::center::CenterHeadConfig;
+pub use bevcon_heads::decode::DecodeConfig;
+use bevcon_heads::center::CenterHeadSpec;
+
 /// The whole model: backbone, neck, BEV encoder, decoder, loss and decoding.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -95,124 +99,11 @@ pub enum HeadType {
     /// BEVFormer's DETR head ([`crate::head::BevFormerHead`]), the reference.
     #[default]
     Detr,
-    /// A dense CenterPoint head ([`crate::center_head::CenterHead`]): one heatmap per class and
+    /// A dense CenterPoint head (`bevcon_heads::CenterHead`): one heatmap per class and
     /// per-cell box regression on the final BEV map. Not BEVFormer's reference head (BEVDet's
     /// and CenterPoint's): it supervises every BEV cell and needs no matching, so it learns far
     /// faster from scratch.
     Center,
-}
-
-/// The dense CenterPoint head ([`crate::center_head`]): `shared_conv` (3x3 conv, BN, ReLU) and
-/// one branch per output (`reg` 2, `height` 1, `dim` 3, `rot` 2, `vel` 2, `heatmap`
-/// num_classes), each `num_convs - 1` x (3x3 conv, BN, ReLU) then a 3x3 conv; one task group
-/// for all classes. Defaults are CenterPoint's / BEVDet's nuScenes head.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CenterHeadConfig {
-    /// Channels of the shared conv. Default 64 (`share_conv_channel`).
-    #[serde(default = "d64")]
-    pub share_conv_channels: usize,
-    /// Channels of every branch's hidden convs. Default 64 (`head_conv`).
-    #[serde(default = "d64")]
-    pub head_conv: usize,
-    /// Convs per branch, the last one the output conv (`num_heatmap_convs` and the common
-    /// heads' 2). Default 2.
-    #[serde(default = "d2")]
-    pub num_convs: usize,
-    /// Smallest Gaussian radius of the target heatmaps, in BEV cells. Default 2 (CenterPoint's
-    /// `min_radius`, for 0.8 m cells; BEV cells of several metres want 1).
-    #[serde(default = "d2")]
-    pub min_radius: usize,
-    /// CenterNet's `min_overlap` of the radius formula. Default 0.1 (`gaussian_overlap`).
-    #[serde(default = "p01")]
-    pub min_overlap: f64,
-    /// Weight of the heatmap term `center.hm` (Gaussian focal loss over the number of
-    /// objects). Default 1.0.
-    #[serde(default = "p1")]
-    pub hm_weight: f64,
-    /// Weight of the box term `center.bbox` (L1 at the objects' centre cells, weighted by
-    /// `loss.code_weights` on `[dx, dy, z, log w, log l, log h, sin, cos, vx, vy]`, over the
-    /// number of objects). Default 0.25.
-    #[serde(default = "p025")]
-    pub bbox_weight: f64,
-    /// Decoding keeps a cell of a class heatmap only where it is the maximum of its
-    /// `nms_kernel x nms_kernel` window (CenterNet's max-pool NMS; odd; 1 = keep every cell).
-    /// Default 3. Then `decode.score_threshold`, `decode.max_num` and
-    /// `decode.post_center_range` apply.
-    #[serde(default = "d3")]
-    pub nms_kernel: usize,
-    /// Optional max-pool window per class (`num_classes` odd entries, the devkit's class order:
-    /// car, truck, bus, trailer, construction_vehicle, pedestrian, motorcycle, bicycle,
-    /// traffic_cone, barrier), replacing `nms_kernel` class by class: a window of several
-    /// metres suppresses neighbouring small objects (a row of barriers, a group of pedestrians)
-    /// as well as duplicates. Default none (`nms_kernel` for every class).
-    #[serde(default)]
-    pub nms_kernel_per_class: Option<Vec<usize>>,
-    /// Optional circle NMS per class (`num_classes` radii in metres, class order as above; 0 =
-    /// none for that class), after the max-pool: best first, a box whose BEV centre lies within
-    /// its class's radius of an already kept box of the same class is dropped (CenterPoint's
-    /// `circle_nms`; mmdet3d's per-task `min_radius` thresholds are squared distances, so its
-    /// nuScenes radii are sqrt([4, 12, 10, 1, 0.85, 0.175]) m per task). Suppressed boxes do
-    /// not count towards `decode.max_num`. Default none.
-    #[serde(default)]
-    pub circle_nms_radius: Option<Vec<f64>>,
-    /// The head's output grid is `upsample` times finer than the BEV map along each axis
-    /// (`bev_h * upsample` x `bev_w * upsample` cells over the same `pc_range`): every branch's
-    /// output conv predicts `upsample^2` times its channels on the BEV map, rearranged into the
-    /// finer grid (sub-pixel convolution, PyTorch's `PixelShuffle`), so the hidden convs keep the
-    /// BEV map's size and only the output convs grow. Targets, `min_radius`, the NMS windows and
-    /// the decoded cells are on the finer grid. Not in CenterPoint (whose head runs at the BEV
-    /// map's size). Default 1 (the head at the BEV map's size).
-    #[serde(default = "d1")]
-    pub upsample: usize,
-    /// Optional size prior per class (`num_classes` entries `[w, l, h]` in metres, class order
-    /// as above): the size code becomes `log(w / w_c), log(l / l_c), log(h / h_c)` for the
-    /// target's class c, and decoding multiplies the predicted sizes by the decoded class's
-    /// prior (the class-specific reference sizes of SMOKE / FCOS3D's base dimensions), so that
-    /// the one regression branch shared by all classes predicts a residual near 0 instead of ten
-    /// classes' sizes, from 0.4 m cones to 12 m buses. Not in CenterPoint (whose nuScenes head
-    /// has a separate regression branch per group of similar classes). Default none (the log
-    /// sizes themselves).
-    #[serde(default)]
-    pub size_prior: Option<Vec<[f64; 3]>>,
-}
-
-impl Default for CenterHeadConfig {
-    fn default() -> Self {
-        Self {
-            share_conv_channels: 64,
-            head_conv: 64,
-            num_convs: 2,
-            min_radius: 2,
-            min_overlap: 0.1,
-            hm_weight: 1.0,
-            bbox_weight: 0.25,
-            nms_kernel: 3,
-            nms_kernel_per_class: None,
-            circle_nms_radius: None,
-            upsample: 1,
-            size_prior: None,
-        }
-    }
-}
-
-impl CenterHeadConfig {
-    /// The max-pool window of class `c` (`nms_kernel_per_class` or `nms_kernel`).
-    pub fn nms_kernel_of(&self, c: usize) -> usize {
-        self.nms_kernel_per_class.as_ref().and_then(|k| k.get(c).copied()).unwrap_or(self.nms_kernel)
-    }
-
-    /// The log size prior `[log w_c, log l_c, log h_c]` of class `c` (zeros without
-    /// `size_prior`).
-    pub fn log_size_prior(&self, c: usize) -> [f32; 3] {
-        self.size_prior.as_ref().and_then(|p| p.get(c)).map_or([0.0; 3], |s| s.map(|v| v.ln() as f32))
-    }
-
-    /// The grid the head predicts and decodes on: `bev` with `upsample` times the rows and
-    /// columns over the same extent.
-    pub fn output_grid(&self, bev: BevGrid) -> BevGrid {
-        BevGrid { h: bev.h * self.upsample, w: bev.w * self.upsample, ..bev }
-    }
 }
 
 /// The auxiliary BEV centre heatmap ([`crate::aux_heatmap`]): a per-cell MLP on the final BEV
@@ -370,36 +261,11 @@ pub struct LossConfig {
     pub match_reg_weight: f64,
 }
 
-/// Decoding of the last decoder layer.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DecodeConfig {
-    /// Top-k over `num_query x num_classes` scores. Default 300.
-    #[serde(default = "d300")]
-    pub max_num: usize,
-    /// Keep boxes whose gravity centre lies in `[x_min, y_min, z_min, x_max, y_max, z_max]`.
-    /// Default `[-61.2, -61.2, -10, 61.2, 61.2, 10]`.
-    #[serde(default = "default_post_range")]
-    pub post_center_range: [f64; 6],
-    /// Optional score threshold. Default none (the reference has none).
-    #[serde(default)]
-    pub score_threshold: Option<f64>,
-    /// Optional cap on the boxes of one class per sample: best first, a box of a class that has
-    /// its `max_per_class` already is skipped and does not count towards `max_num`, so a class
-    /// with many candidates (no NMS for small objects) cannot take every slot. Default none (the
-    /// reference has none).
-    #[serde(default)]
-    pub max_per_class: Option<usize>,
-}
-
 fn d1() -> usize {
     1
 }
 fn p1() -> f64 {
     1.0
-}
-fn d2() -> usize {
-    2
 }
 fn d64() -> usize {
     64
@@ -425,9 +291,6 @@ fn d50() -> usize {
 fn d256() -> usize {
     256
 }
-fn d300() -> usize {
-    300
-}
 fn d512() -> usize {
     512
 }
@@ -445,9 +308,6 @@ fn p2() -> f64 {
 }
 fn default_pc_range() -> [f64; 6] {
     [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
-}
-fn default_post_range() -> [f64; 6] {
-    [-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]
 }
 fn default_input_hw() -> Option<[usize; 2]> {
     Some([480, 800])
@@ -508,12 +368,6 @@ impl Default for LossConfig {
     }
 }
 
-impl Default for DecodeConfig {
-    fn default() -> Self {
-        Self { max_num: 300, post_center_range: default_post_range(), score_threshold: None, max_per_class: None }
-    }
-}
-
 impl Default for BevFormerConfig {
     /// BEVFormer-tiny.
     fn default() -> Self {
@@ -544,7 +398,7 @@ impl Default for BevFormerConfig {
 }
 
 /// The box-code size `[cx, cy, w, l, cz, h, sin, cos, vx, vy]`.
-pub const CODE_SIZE: usize = 10;
+pub use bevcon_heads::box_code::CODE_SIZE;
 
 impl BevFormerConfig {
     /// BEVFormer-tiny (the defaults).
@@ -595,6 +449,19 @@ impl BevFormerConfig {
     pub fn grid(&self) -> BevGrid {
         let r = self.pc_range;
         BevGrid { x_min: r[0], x_max: r[3], y_min: r[1], y_max: r[4], h: self.bev_h, w: self.bev_w }
+    }
+
+    /// The dense head's build spec (`head: center`): the `center_head` section, the BEV map's
+    /// channels and grid, the classes, `loss.code_weights` and `decode`.
+    pub fn center_spec(&self) -> CenterHeadSpec {
+        CenterHeadSpec {
+            cfg: self.center_head.clone(),
+            in_channels: self.embed_dims,
+            grid: self.grid(),
+            num_classes: self.num_classes,
+            code_weights: self.loss.code_weights.clone(),
+            decode: self.decode.clone(),
+        }
     }
 
     /// Checks the values against each other; names the offending key.
@@ -672,52 +539,7 @@ impl BevFormerConfig {
             }
         }
         if self.head == HeadType::Center {
-            let ch = &self.center_head;
-            for (k, v) in [
-                ("center_head.share_conv_channels", ch.share_conv_channels),
-                ("center_head.head_conv", ch.head_conv),
-                ("center_head.num_convs", ch.num_convs),
-                ("center_head.upsample", ch.upsample),
-            ] {
-                if v == 0 {
-                    return Err(config_err(k, "must be positive"));
-                }
-            }
-            if ch.nms_kernel % 2 == 0 {
-                return Err(config_err("center_head.nms_kernel", format!("{} must be odd (1 = no NMS)", ch.nms_kernel)));
-            }
-            if let Some(ks) = &ch.nms_kernel_per_class {
-                if ks.len() != self.num_classes {
-                    return Err(config_err("center_head.nms_kernel_per_class", format!("{} entries for num_classes {}", ks.len(), self.num_classes)));
-                }
-                if let Some((c, k)) = ks.iter().enumerate().find(|(_, k)| *k % 2 == 0) {
-                    return Err(config_err("center_head.nms_kernel_per_class", format!("class {c}: {k} must be odd (1 = no NMS)")));
-                }
-            }
-            if let Some(rs) = &ch.circle_nms_radius {
-                if rs.len() != self.num_classes {
-                    return Err(config_err("center_head.circle_nms_radius", format!("{} entries for num_classes {}", rs.len(), self.num_classes)));
-                }
-                if let Some((c, r)) = rs.iter().enumerate().find(|(_, r)| !(r.is_finite() && **r >= 0.0)) {
-                    return Err(config_err("center_head.circle_nms_radius", format!("class {c}: {r} must be finite and >= 0 metres")));
-                }
-            }
-            if let Some(ps) = &ch.size_prior {
-                if ps.len() != self.num_classes {
-                    return Err(config_err("center_head.size_prior", format!("{} entries for num_classes {}", ps.len(), self.num_classes)));
-                }
-                if let Some((c, p)) = ps.iter().enumerate().find(|(_, p)| !p.iter().all(|v| v.is_finite() && *v > 0.0)) {
-                    return Err(config_err("center_head.size_prior", format!("class {c}: {p:?} must be three finite positive sizes [w, l, h] in metres")));
-                }
-            }
-            if !(ch.min_overlap > 0.0 && ch.min_overlap < 1.0) {
-                return Err(config_err("center_head.min_overlap", format!("{} must lie in (0, 1)", ch.min_overlap)));
-            }
-            for (k, v) in [("center_head.hm_weight", ch.hm_weight), ("center_head.bbox_weight", ch.bbox_weight)] {
-                if !(v.is_finite() && v >= 0.0) {
-                    return Err(config_err(k, format!("{v} must be finite and >= 0")));
-                }
-            }
+            self.center_spec().validate()?;
             if self.aux_heatmap.enabled {
                 return Err(config_err("aux_heatmap.enabled", "the auxiliary heatmap belongs to the DETR head; head: center has its own heatmap"));
             }

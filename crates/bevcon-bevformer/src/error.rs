@@ -28,6 +28,18 @@ pub enum BevFormerError {
     Assign(String),
 }
 
+impl From<bevcon_heads::HeadsError> for BevFormerError {
+    fn from(e: bevcon_heads::HeadsError) -> Self {
+        use bevcon_heads::HeadsError as H;
+        match e {
+            H::Candle(c) => Self::Candle(c),
+            H::Layer(l) => Self::Layer(l),
+            H::Core(c) => Self::Core(c),
+            H::Config { key, message } => Self::Config { key, message },
+        }
+    }
+}
+
 impl From<BevFormerError> for CoreError {
     fn from(e: BevFormerError) -> Self {
         match e {

@@ -14,7 +14,7 @@ use candle_nn::{Init, VarBuilder};
 use crate::assign::HungarianAssigner;
 use crate::aux_heatmap::AuxHeatmapHead;
 use crate::attention::OffsetInit;
-use crate::box_code::{decode_box, encode_box, target_rows};
+use bevcon_heads::box_code::{decode_box, encode_box, target_rows};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};

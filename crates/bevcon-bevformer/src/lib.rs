@@ -6,10 +6,11 @@
 //! - [`view`]: learned BEV queries, positional/camera/level embeddings and the encoder of
 //!   [`encoder`] (TSA -> LN -> SCA -> LN -> FFN -> LN), every layer's BEV returned;
 //! - [`head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
-//!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding ([`box_code`]);
+//!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding (the box code of
+//!   `bevcon_heads::box_code`);
 //! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
-//! - [`center_head`]: the optional dense CenterPoint head (`head: center`) instead of the DETR
-//!   head;
+//! - the optional dense CenterPoint head (`head: center`) instead of the DETR head is
+//!   `bevcon_heads::CenterHead`, built from `center_head` ([`BevFormerConfig::center_spec`]);
 //! - [`persp_head`]: the optional perspective head on the image features (projected-centre
 //!   heatmaps and depth per camera; off by default);
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
@@ -22,8 +23,6 @@
 pub mod assign;
 pub mod attention;
 pub mod aux_heatmap;
-pub mod box_code;
-pub mod center_head;
 pub mod config;
 pub mod decoder;
 pub mod encoder;
@@ -41,6 +40,5 @@ pub use config::BevFormerConfig;
 pub use error::{BevFormerError, Result};
 pub use head::BevFormerHead;
 pub use image::{build_encoder, BevFormerImageEncoder};
-pub use center_head::CenterHead;
 pub use model::{BevFormer, BevHead};
 pub use view::BevFormerView;

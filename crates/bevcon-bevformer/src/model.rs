@@ -8,7 +8,8 @@ use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::OffsetInit;
-use crate::center_head::CenterHead;
+use bevcon_heads::CenterHead;
+use crate::profile::timed;
 use crate::config::{BevFormerConfig, HeadType};
 use crate::error::{check_dims, config_err, Result};
 use crate::head::{final_bev, BevFormerHead};
@@ -40,7 +41,7 @@ impl BevHead {
     pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
         Ok(match cfg.head {
             HeadType::Detr => Self::Detr(BevFormerHead::new(cfg, vb)?),
-            HeadType::Center => Self::Center(CenterHead::new(cfg, vb)?),
+            HeadType::Center => Self::Center(CenterHead::new(&cfg.center_spec(), vb)?),
         })
     }
 
@@ -56,7 +57,7 @@ impl BevHead {
     pub fn decode_bev(&self, bev: &Tensor) -> Result<Vec<Vec<bevcon_core::detector::Detection>>> {
         match self {
             Self::Detr(h) => h.decode_of(&h.forward(bev, false)?),
-            Self::Center(h) => h.decode_of(&h.forward(bev, false)?),
+            Self::Center(h) => Ok(h.decode_of(&h.forward(bev, false)?)?),
         }
     }
 }
@@ -65,13 +66,17 @@ impl DetectionHead for BevHead {
     fn losses(&self, view: &bevcon_core::view::ViewOutput, targets: &[bevcon_core::targets::BoxTargets], train: bool) -> bevcon_core::Result<bevcon_core::detector::LossTerms> {
         match self {
             Self::Detr(h) => h.losses(view, targets, train),
-            Self::Center(h) => h.losses(view, targets, train),
+            Self::Center(h) => {
+                let bev = crate::head::final_bev_map(view, Some(targets.len()))?;
+                let out = timed("center_head", || h.forward(bev, train))?;
+                Ok(timed("loss", || h.losses_of(&out, targets))?)
+            }
         }
     }
     fn decode(&self, view: &bevcon_core::view::ViewOutput) -> bevcon_core::Result<Vec<Vec<bevcon_core::detector::Detection>>> {
         match self {
             Self::Detr(h) => h.decode(view),
-            Self::Center(h) => h.decode(view),
+            Self::Center(h) => bevcon_core::detector::DetectionHead::decode(h, view),
         }
     }
 }
@@ -234,14 +239,14 @@ impl BevFormer {
         for (frame, to_cur) in frames {
             let feats = self.encoder.run(&frame.images, false)?;
             let hist = match &last {
-                Some((bev, prev_to_cur)) => Some(History { prev: bev.clone(), prev_to_cur: relative_transform(prev_to_cur, to_cur)? }),
+                Some((bev, prev_to_cur)) => Some(History::new(bev.clone(), relative_transform(prev_to_cur, to_cur)?)),
                 None => None,
             };
             let out = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: hist.as_ref(), probes: None, train: false })?;
             let bev = final_bev(&out)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
             last = Some((bev, to_cur.clone()));
         }
-        Ok(last.map(|(prev, prev_to_cur)| History { prev, prev_to_cur }))
+        Ok(last.map(|(prev, prev_to_cur)| History::new(prev, prev_to_cur)))
     }
 }
 

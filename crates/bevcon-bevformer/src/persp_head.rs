@@ -28,14 +28,13 @@ use bevcon_core::instance::BevFootprint;
 use bevcon_core::rig::CameraRig;
 use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::ImageFeatures;
-use bevcon_layers::conv::{Conv2d, Conv2dConfig};
+use bevcon_layers::conv::{Conv2d, Conv2dConfig, ConvBnRelu};
 use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, FocalConfig};
-use bevcon_layers::norm::{BatchNorm2d, BatchNormConfig};
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::aux_heatmap::{gaussian_radius, splat_gaussian, HEATMAP_INIT_BIAS};
-use crate::box_code::target_rows;
+use bevcon_heads::box_code::target_rows;
+use bevcon_heads::gaussian::{gaussian_radius, splat_gaussian, HEATMAP_INIT_BIAS};
 use crate::config::AuxPerspectiveConfig;
 use crate::error::{check_dims, config_err, Result};
 
@@ -153,8 +152,7 @@ pub struct PerspectiveOutputs {
 #[derive(Debug, Clone)]
 pub struct PerspectiveHead {
     cfg: AuxPerspectiveConfig,
-    conv: Conv2d,
-    bn: BatchNorm2d,
+    shared: ConvBnRelu,
     hm: Conv2d,
     depth: Conv2d,
     channels: usize,
@@ -164,9 +162,7 @@ pub struct PerspectiveHead {
 impl PerspectiveHead {
     /// Builds the head for `channels`-channel image features.
     pub fn new(cfg: &AuxPerspectiveConfig, channels: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
-        let sh = vb.pp("shared");
-        let conv = Conv2d::new(Conv2dConfig::new(channels, cfg.head_conv, 3, 1, 1).no_bias(), sh.pp("conv"))?;
-        let bn = BatchNorm2d::new(cfg.head_conv, BatchNormConfig::default(), sh.pp("bn"))?;
+        let shared = ConvBnRelu::new(channels, cfg.head_conv, vb.pp("shared"))?;
         let out_conv = |name: &str, cout: usize, bias: f64| -> Result<Conv2d> {
             let ovb = vb.pp(name);
             // created first so that the conv finds it: an initial value only (a checkpoint wins)
@@ -175,7 +171,7 @@ impl PerspectiveHead {
         };
         let hm = out_conv("hm", num_classes, HEATMAP_INIT_BIAS)?;
         let depth = out_conv("depth", 1, DEPTH_INIT_BIAS)?;
-        Ok(Self { cfg: cfg.clone(), conv, bn, hm, depth, channels, num_classes })
+        Ok(Self { cfg: cfg.clone(), shared, hm, depth, channels, num_classes })
     }
 
     /// The outputs of one level. `level`: `[B, N, C, H, W]`.
@@ -186,7 +182,7 @@ impl PerspectiveHead {
         }
         check_dims(level, "PerspectiveHead level", &[d[0], d[1], self.channels, d[3], d[4]])?;
         let x = level.reshape((d[0] * d[1], d[2], d[3], d[4]))?;
-        let x = self.bn.forward_relu_t(&self.conv.forward(&x)?, None, train)?;
+        let x = self.shared.forward(&x, train)?;
         Ok(PerspectiveOutputs { heatmap: self.hm.forward(&x)?, log_depth: self.depth.forward(&x)? })
     }
 

@@ -1,10 +1,10 @@
 //! The BEVFormer view transform: learned BEV queries with learned row/column positional
 //! encoding, camera and level embeddings on the image features, and the encoder
 //! ([`crate::encoder::BevFormerEncoder`]); every layer's BEV is returned as a
-//! [`DenseBev`] on the config's [`BevGrid`] (`[B, C, H, W]`, row = y, col = x).
+//! [`bevcon_core::view::DenseBev`] on the config's [`BevGrid`] (`[B, C, H, W]`, row = y, col = x).
 
 use bevcon_core::rig::BevGrid;
-use bevcon_core::view::{DenseBev, SceneRepr, ViewInput, ViewOutput, ViewTransform};
+use bevcon_core::view::{ViewInput, ViewOutput, ViewTransform};
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
@@ -168,7 +168,7 @@ impl BevFormerView {
             .iter()
             .map(|x| Ok(x.reshape((b, h, w, c))?.permute((0, 3, 1, 2))?.contiguous()?))
             .collect::<Result<Vec<_>>>()?;
-        Ok(ViewOutput { repr: SceneRepr::Dense(DenseBev { layers, grid: self.grid }), probe_features: None })
+        Ok(ViewOutput::dense(layers, self.grid))
     }
 }
 

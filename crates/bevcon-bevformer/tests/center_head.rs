@@ -1,9 +1,9 @@
-//! The dense CenterPoint head (`head: center`): its box code, its losses against hand-computed
+//! The dense CenterPoint head (`bevcon_heads::CenterHead`) in BEVFormer (`head: center`): its box code, its losses against hand-computed
 //! values, its max-pool-NMS decoding, the whole model with it, fitting a box, and its config.
 
 mod common;
 
-use bevcon_bevformer::center_head::{decode_center, encode_center, pixel_shuffle, CenterHead, CenterOutputs};
+use bevcon_heads::center::{decode_center, encode_center, pixel_shuffle, CenterHead, CenterOutputs, TaskOutputs};
 use bevcon_bevformer::config::{CenterHeadConfig, HeadType};
 use bevcon_bevformer::BevFormerConfig;
 use bevcon_core::rig::BevGrid;
@@ -27,7 +27,12 @@ fn center_cfg() -> BevFormerConfig {
 }
 
 fn head(cfg: &BevFormerConfig, vm: &VarMap) -> CenterHead {
-    CenterHead::new(cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap()
+    CenterHead::new(&cfg.center_spec(), VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap()
+}
+
+/// The outputs of a head with one task group.
+fn one(heatmap: Tensor, boxes: Tensor) -> CenterOutputs {
+    CenterOutputs { tasks: vec![TaskOutputs { heatmap, boxes }] }
 }
 
 fn targets(rows: &[[f32; 9]], labels: &[u32], vel: &[bool]) -> BoxTargets {
@@ -69,7 +74,7 @@ fn center_losses_equal_the_hand_computed_focal_and_l1_values() {
     let h = head(&cfg, &VarMap::new());
     let dev = Device::Cpu;
     // logits 0 everywhere (p = 1/2), codes 0.1 everywhere
-    let out = CenterOutputs { heatmap: Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(), boxes: Tensor::full(0.1f32, (1, 10, 8, 8), &dev).unwrap() };
+    let out = one(Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(), Tensor::full(0.1f32, (1, 10, 8, 8), &dev).unwrap());
     let rows = [
         [1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.3, 2.0, -1.0], // class 2, cell (3, 4), velocity known
         [-11.0, 9.0, -0.5, 0.6, 0.8, 1.8, -1.0, 0.0, 0.0],  // class 0, cell (6, 1), velocity unknown
@@ -124,7 +129,7 @@ fn center_decode_keeps_local_maxima_best_first_and_undoes_the_code() {
     for (k, v) in [0.25f32, 0.75, 0.5, 0.0, 1.0, 0.5, 0.0, 1.0, 2.0, -1.0].iter().enumerate() {
         code[k * 64 + 28] = *v;
     }
-    let out = CenterOutputs { heatmap: Tensor::from_vec(heat.clone(), (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::from_vec(code.clone(), (1, 10, 8, 8), &dev).unwrap() };
+    let out = one(Tensor::from_vec(heat.clone(), (1, 3, 8, 8), &dev).unwrap(), Tensor::from_vec(code.clone(), (1, 10, 8, 8), &dev).unwrap());
     let h = head(&cfg, &VarMap::new());
     let d = &h.decode_of(&out).unwrap()[0];
     let got: Vec<(u32, f32)> = d.iter().map(|x| (x.label, x.score)).collect();
@@ -176,7 +181,7 @@ fn a_size_prior_makes_the_size_code_relative_to_the_class_and_decodes_back() {
     }
     code[4 * 64 + 49] = 2f32.ln(); // the car's log(l / l_c)
     let boxes = Tensor::from_vec(code.clone(), (1, 10, 8, 8), &dev).unwrap();
-    let out = CenterOutputs { heatmap: Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(), boxes };
+    let out = one(Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap(), boxes);
     let bbox = |h: &CenterHead| h.losses_of(&out, &[t.clone()]).unwrap().terms[1].1.to_scalar::<f32>().unwrap();
     assert!(bbox(&h) < 1e-6, "the exact residual codes cost nothing: {}", bbox(&h));
     // without the prior the same outputs miss by |log size| (summed over the two boxes' 6 sizes)
@@ -187,7 +192,7 @@ fn a_size_prior_makes_the_size_code_relative_to_the_class_and_decodes_back() {
     let mut heat = vec![-10f32; 3 * 64];
     heat[64 + 28] = 2.0;
     heat[49] = 1.0;
-    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: out.boxes };
+    let out = one(Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), out.tasks[0].boxes.clone());
     let d = &h.decode_of(&out).unwrap()[0];
     assert_eq!(d.iter().map(|x| x.label).collect::<Vec<_>>(), [1, 0]);
     for (det, r) in d.iter().zip(&rows) {
@@ -219,7 +224,7 @@ fn per_class_nms_windows_keep_neighbouring_small_objects_and_still_suppress_the_
     heat[2 * 64 + 29] = 1.0;
     heat[10] = 1.5; // class 0 (a "car") and its neighbour: one object
     heat[11] = 0.5;
-    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::zeros((1, 10, 8, 8), DType::F32, &dev).unwrap() };
+    let out = one(Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), Tensor::zeros((1, 10, 8, 8), DType::F32, &dev).unwrap());
     let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
     assert_eq!(labels_scores(&cfg, &out), vec![(2, sig(2.0)), (0, sig(1.5))]);
     cfg.center_head.nms_kernel_per_class = Some(vec![3, 3, 1]);
@@ -245,7 +250,7 @@ fn circle_nms_drops_boxes_near_a_better_box_of_their_class_and_they_take_no_slot
     heat[29] = 0.5; // class 0 at cell 29: another class, never suppressed by class 1
     let mut code = vec![0f32; 10 * 64];
     code[29] = -0.75; // cell 29's x offset: its centre 1 m from cell 28's (offset 0 at cell 28)
-    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::from_vec(code, (1, 10, 8, 8), &dev).unwrap() };
+    let out = one(Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), Tensor::from_vec(code, (1, 10, 8, 8), &dev).unwrap());
     let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
     assert_eq!(labels_scores(&cfg, &out), vec![(1, sig(2.0)), (1, sig(1.0)), (1, sig(0.8))]);
     // radius 1.5 m for class 1: cell 29 (1 m away) goes, cell 30 (5 m from 28, 4 m from the
@@ -271,7 +276,7 @@ fn max_per_class_keeps_one_class_from_taking_every_slot() {
     }
     heat[5] = 0.5; // class 0
     heat[64 + 9] = 0.2; // class 1
-    let out = CenterOutputs { heatmap: Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), boxes: Tensor::zeros((1, 10, 8, 8), DType::F32, &dev).unwrap() };
+    let out = one(Tensor::from_vec(heat, (1, 3, 8, 8), &dev).unwrap(), Tensor::zeros((1, 10, 8, 8), DType::F32, &dev).unwrap());
     let labels = |cfg: &BevFormerConfig| labels_scores(cfg, &out).iter().map(|x| x.0).collect::<Vec<_>>();
     assert_eq!(labels(&cfg), vec![2, 2, 2, 2]);
     cfg.decode.max_per_class = Some(2);
@@ -321,7 +326,7 @@ fn the_center_head_fits_a_box_and_decodes_it_at_its_place() {
     // seeded initial weights (candle's CPU RNG cannot be seeded): the test is deterministic
     let vm = VarMap::new();
     let vb = VarBuilder::from_backend(Box::new(common::SeededBackend::new(vm.clone(), seed)), DType::F32, Device::Cpu);
-    let h = CenterHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    let h = CenterHead::new(&cfg.center_spec(), vb.pp("pts_bbox_head")).unwrap();
     let rows = [[5.3f32, -7.1, 0.4, 1.9, 4.6, 1.6, 0.7, 1.0, 0.5]];
     let t = vec![targets(&rows, &[1], &[true])];
     let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-2, weight_decay: 0.0, ..Default::default() }).unwrap();
@@ -370,11 +375,11 @@ fn the_upsampled_center_head_predicts_on_the_finer_grid_and_fits_a_box_there() {
     let bev = common::rand_tensor(&[1, 32, 8, 8], 11, &dev);
     let vm = VarMap::new();
     let vb = VarBuilder::from_backend(Box::new(common::SeededBackend::new(vm.clone(), 5)), DType::F32, Device::Cpu);
-    let h = CenterHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    let h = CenterHead::new(&cfg.center_spec(), vb.pp("pts_bbox_head")).unwrap();
     assert_eq!(h.grid(), BevGrid { h: 16, w: 16, ..grid8() });
     let out = h.forward(&bev, true).unwrap();
-    assert_eq!(out.heatmap.dims(), &[1, 3, 16, 16]);
-    assert_eq!(out.boxes.dims(), &[1, 10, 16, 16]);
+    assert_eq!(out.tasks[0].heatmap.dims(), &[1, 3, 16, 16]);
+    assert_eq!(out.tasks[0].boxes.dims(), &[1, 10, 16, 16]);
     // the output convs carry u^2 times the channels, the hidden ones are unchanged
     let data = vm.data().lock().unwrap();
     assert_eq!(data["pts_bbox_head.task_heads.0.heatmap.1.weight"].as_tensor().dims(), &[12, 8, 3, 3]);

@@ -3,7 +3,7 @@
 mod common;
 
 use bevcon_bevformer::assign::{solve_min, HungarianAssigner};
-use bevcon_bevformer::box_code::{decode_box, encode_box};
+use bevcon_heads::box_code::{decode_box, encode_box};
 use bevcon_bevformer::config::LossConfig;
 use bevcon_bevformer::head::HeadOutputs;
 use bevcon_bevformer::{BevFormerConfig, BevFormerHead};
@@ -154,7 +154,8 @@ fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
 
 // ---- the auxiliary BEV centre heatmap (model.bevformer.aux_heatmap) ----
 
-use bevcon_bevformer::aux_heatmap::{draw_heatmap, gaussian_radius, AuxHeatmapHead, HEATMAP_INIT_BIAS};
+use bevcon_bevformer::aux_heatmap::{draw_heatmap, AuxHeatmapHead};
+use bevcon_heads::gaussian::{gaussian_radius, HEATMAP_INIT_BIAS};
 use bevcon_bevformer::config::AuxHeatmapConfig;
 use bevcon_core::rig::BevGrid;
 use bevcon_core::targets::BoxTargets;

@@ -212,7 +212,7 @@ fn view_transform_returns_every_encoder_layer_on_the_grid_and_the_head_predicts_
         assert!(all_finite(l));
     }
     let prev = d.layers[1].clone();
-    let hist = History { prev, prev_to_cur: se2(2, 0.1, 1.0, -0.5, &dev) };
+    let hist = History::new(prev, se2(2, 0.1, 1.0, -0.5, &dev));
     let out2 = view.forward(&ViewInput { features: &feats, rig: &inp.current.rig, history: Some(&hist), probes: None, train: false }).unwrap();
     assert_eq!(out2.num_layers(), 2);
     let ho = head.forward(&d.layers[1], false).unwrap();
@@ -414,7 +414,7 @@ fn a_batch_of_two_equals_each_sample_alone_with_history() {
     let prev = rand_tensor(&[2, cfg.embed_dims, 8, 8], 31, &dev);
     let p2c = Tensor::cat(&[&se2(1, 0.1, -3.0, 1.0, &dev), &se2(1, -0.2, 5.0, 0.0, &dev)], 0).unwrap();
     let feats = bevcon_core::detector::ImageEncoder::forward(m.image_encoder(), &images, false).unwrap();
-    let hist = History { prev: prev.clone(), prev_to_cur: p2c.clone() };
+    let hist = History::new(prev.clone(), p2c.clone());
     let both = m.bev_view().forward(&ViewInput { features: &feats, rig: &rig, history: Some(&hist), probes: None, train: false }).unwrap();
     let SceneRepr::Dense(both) = both.repr else { panic!() };
     let hb = m.detr_head().unwrap().forward(both.layers.last().unwrap(), false).unwrap();
@@ -428,7 +428,7 @@ fn a_batch_of_two_equals_each_sample_alone_with_history() {
             bev_to_img: rig.bev_to_img.narrow(0, s, 1).unwrap(),
             image_hw: hw,
         };
-        let h1 = History { prev: prev.narrow(0, s, 1).unwrap(), prev_to_cur: p2c.narrow(0, s, 1).unwrap() };
+        let h1 = History::new(prev.narrow(0, s, 1).unwrap(), p2c.narrow(0, s, 1).unwrap());
         let one = m.bev_view().forward(&ViewInput { features: &f1, rig: &rs, history: Some(&h1), probes: None, train: false }).unwrap();
         let SceneRepr::Dense(one) = one.repr else { panic!() };
         for (a, b) in one.layers.iter().zip(&both.layers) {

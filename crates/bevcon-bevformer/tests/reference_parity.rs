@@ -124,7 +124,7 @@ fn matching_and_losses_match_the_reference() {
         let cls: Vec<f32> = out.cls[l].flatten_all().unwrap().to_vec1().unwrap();
         let code: Vec<f32> = out.boxes[l].flatten_all().unwrap().to_vec1().unwrap();
         let gt: Vec<Vec<f32>> = targets.boxes.to_vec2().unwrap();
-        let gtc: Vec<[f32; 10]> = gt.iter().map(|r| bevcon_bevformer::box_code::encode_box(&[r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]])).collect();
+        let gtc: Vec<[f32; 10]> = gt.iter().map(|r| bevcon_heads::box_code::encode_box(&[r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]])).collect();
         let pairs = a.assign(&cls, 10, &code, &targets.labels, &gtc).unwrap();
         let want: Vec<f32> = t[&format!("out.match.d{l}")].to_vec1().unwrap();
         for (j, w) in want.iter().enumerate() {

@@ -75,7 +75,7 @@ fn sequential_prediction_carries_the_bev_like_the_queue() {
     // frame by frame: the previous frame without history, then the current one with its BEV
     let (_, bev0) = m.predict_sequential(&prev_frame, None).unwrap();
     assert_eq!(bev0.dims(), &[1, cfg.embed_dims, cfg.bev_h, cfg.bev_w]);
-    let h = bevcon_core::view::History { prev: bev0, prev_to_cur: p2c.clone() };
+    let h = bevcon_core::view::History::new(bev0, p2c.clone());
     let (seq, _) = m.predict_sequential(&cur.current, Some(&h)).unwrap();
     // the same through the queue (Detector::predict with one previous frame)
     let mut q = cur.clone();

@@ -80,8 +80,11 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
     let base_log = out.join("runs/baseline/seed0/train.jsonl");
     let base_log_before = std::fs::read_to_string(&base_log).unwrap();
 
-    // 2. the full ablation trains only the missing runs
-    let stdout = ablate(&variants, &out, &[]);
+    // 2. the full ablation trains only the missing runs; every done run is also evaluated on a
+    //    second held-out world (`--fresh-set`, synthesised on first use)
+    let fresh_root = tmp.path().join("fresh");
+    let fresh_data = format!("data.dataroot={}", s(&fresh_root));
+    let stdout = ablate(&variants, &out, &["--fresh-set", &fresh_data, "--fresh-set", "data.synth.seed=9"]);
     for (i, seed) in [(1, 0), (2, 1)] {
         assert!(stdout.contains(&format!("[{i}/4] variant `baseline` (no contrast), seed {seed}: skipped (done)")), "{stdout}");
     }
@@ -101,6 +104,38 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
     }
     assert!(md.contains("bevcon ablate --quiet --config") && md.contains("--seeds 2"), "{md}");
     assert!(md.contains("after 4 steps"), "{md}");
+    // issue 22: the paired differences against the baseline, on both held-out sets
+    assert!(stdout.contains("--fresh-set `synth_val`"), "{stdout}");
+    assert!(md.contains("## Paired against `baseline`") && md.contains("### main held-out split") && md.contains("### `--fresh-set"), "{md}");
+    let paired_rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| instance | ΔmAP |") || l.starts_with("| instance | ΔNDS |")).collect();
+    assert_eq!(paired_rows.len(), 4, "{md}");
+    for row in &paired_rows {
+        // two seeds, then the mean with its interval
+        assert_eq!(row.matches(" | ").count(), 4, "{row}");
+        assert!(row.contains(" [") && row.contains(", "), "{row}");
+    }
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("runs.json")).unwrap()).unwrap();
+    assert_eq!(report["baseline"], "baseline");
+    for (set, key) in [("main", "metrics"), ("fresh", "fresh_metrics")] {
+        let p = &report["paired"]["instance"][set]["map"];
+        let per = p["per_seed"].as_array().unwrap();
+        assert_eq!(per.len(), 2, "{p}");
+        let runs = report["runs"].as_array().unwrap();
+        for d in per {
+            let seed = d["seed"].as_u64().unwrap();
+            let m = |v: &str| run_of(runs, v, seed)[key]["map"].as_f64().unwrap();
+            assert!((d["diff"].as_f64().unwrap() - (m("instance") - m("baseline"))).abs() < 1e-12, "{d}");
+        }
+        let mean = (per[0]["diff"].as_f64().unwrap() + per[1]["diff"].as_f64().unwrap()) / 2.0;
+        assert!((p["mean"].as_f64().unwrap() - mean).abs() < 1e-12);
+        let ci = p["ci95"].as_array().unwrap();
+        assert!(ci[0].as_f64().unwrap() <= mean && mean <= ci[1].as_f64().unwrap(), "{p}");
+    }
+    for v in ["baseline", "instance"] {
+        for seed in [0, 1] {
+            assert!(out.join(format!("runs/{v}/seed{seed}/eval_fresh/metrics_summary.json")).is_file(), "{v} {seed}");
+        }
+    }
 
     // runs.json: every run with its metrics, per-class AP, time, steps, final losses
     let runs = runs_json(&out);

@@ -142,8 +142,7 @@ impl Bevcon {
         let probes = self.ins.is_some() && vt.answers_probes();
         // Online branch: encoder + view transform + head.
         let (feat_a, view_a) = detector.lift(a.input, if probes { Some(a.targets) } else { None }, true)?;
-        let mut terms = detector.head().losses(&view_a, a.targets, true)?;
-        terms.terms.extend(detector.image_losses(&feat_a, a.input, a.targets)?.terms);
+        let mut terms = detector.detection_losses(&feat_a, &view_a, a.input, a.targets)?;
         let mut logs = Vec::new();
         // EMA branch: detached twin features through the shared view transform.
         let feat_b = ema.forward(&b.input.current.images)?;

@@ -124,13 +124,22 @@ pub trait Detector {
         Ok(LossTerms::default())
     }
 
-    /// Detection losses of a batch: the head's on the view output, then
-    /// [`Detector::image_losses`].
+    /// The detection loss `L_det` of a lifted online view, assembled in this one place (used by
+    /// [`Detector::losses`] and by BEVCon's online branch): the head's terms on the view
+    /// output, then the view transform's own ([`ViewTransform::losses`]), then
+    /// [`Detector::image_losses`] on the features.
+    fn detection_losses(&self, features: &ImageFeatures, view: &ViewOutput, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
+        let mut terms = self.head().losses(view, targets, true)?;
+        terms.terms.extend(self.view_transform().losses(view, input, targets)?.terms);
+        terms.terms.extend(self.image_losses(features, input, targets)?.terms);
+        Ok(terms)
+    }
+
+    /// Detection losses of a batch: [`Detector::lift`] in training mode, then
+    /// [`Detector::detection_losses`].
     fn losses(&self, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
         let (features, view) = self.lift(input, None, true)?;
-        let mut terms = self.head().losses(&view, targets, true)?;
-        terms.terms.extend(self.image_losses(&features, input, targets)?.terms);
-        Ok(terms)
+        self.detection_losses(&features, &view, input, targets)
     }
 
     /// Inference: boxes per sample in the BEV frame.

@@ -50,15 +50,36 @@ impl ImageFeatures {
     }
 }
 
-/// The previous frames' scene for temporal models.
+/// The previous frames' scene for temporal models, computed without gradient.
 #[derive(Debug, Clone)]
 pub struct History {
-    /// The previous frame's representation (for BEVFormer: its final BEV, `[B, C, H, W]`),
-    /// computed without gradient.
+    /// The previous frame's main representation (BEVFormer's final BEV and BEVDet4D's BEV map,
+    /// `[B, C, H, W]`; a sparse family's instance features).
     pub prev: Tensor,
     /// `[B, 4, 4]` previous BEV frame -> current BEV frame (the ego motion, with both frames'
     /// BEV augmentation folded in).
     pub prev_to_cur: Tensor,
+    /// Further named tensors a family carries from frame to frame (e.g. a Sparse4D instance
+    /// bank's `anchors`, `scores`, `timestamps`); empty for a family with one.
+    pub extra: Vec<(String, Tensor)>,
+}
+
+impl History {
+    /// A history of one representation.
+    pub fn new(prev: Tensor, prev_to_cur: Tensor) -> Self {
+        Self { prev, prev_to_cur, extra: Vec::new() }
+    }
+    /// Adds (or replaces) a named tensor.
+    pub fn with(mut self, name: impl Into<String>, t: Tensor) -> Self {
+        let name = name.into();
+        self.extra.retain(|(n, _)| *n != name);
+        self.extra.push((name, t));
+        self
+    }
+    /// The named tensor, if carried.
+    pub fn get(&self, name: &str) -> Option<&Tensor> {
+        self.extra.iter().find(|(n, _)| n == name).map(|(_, t)| t)
+    }
 }
 
 /// Everything a view transform reads.
@@ -71,7 +92,13 @@ pub struct ViewInput<'a> {
     /// The previous frame's representation, for temporal models.
     pub history: Option<&'a History>,
     /// Boxes whose per-layer features are wanted (one entry per sample), for families that
-    /// answer probes by injecting queries (sparse families). Dense families ignore it.
+    /// answer probes by injecting queries (sparse families). Dense families ignore it. A
+    /// sparse family adds one query anchored at each probe box and runs it through its decoder
+    /// with the learned queries, under three rules: the probe queries are **not** in
+    /// [`SparseInstances`] (only the learned queries are), so they take no part in matching,
+    /// in the detection loss or in decoding; the learned queries never attend to them (a
+    /// probe may attend to the learned queries), so the learned queries' outputs are the same
+    /// with and without probes; their per-layer features are [`ViewOutput::probe_features`].
     pub probes: Option<&'a [BoxTargets]>,
     /// Training mode (dropout, BatchNorm statistics).
     pub train: bool,
@@ -112,9 +139,22 @@ pub struct ViewOutput {
     /// Features of the probe boxes, for families that answer probes themselves: per layer, per
     /// sample, `[n_i, C]` (n_i = number of probe boxes of sample i). `None` for dense families.
     pub probe_features: Option<Vec<Vec<Tensor>>>,
+    /// Intermediate tensors the view transform's own losses read ([`ViewTransform::losses`]),
+    /// e.g. a depth distribution; empty for most families.
+    pub aux: Vec<(String, Tensor)>,
 }
 
 impl ViewOutput {
+    /// A dense output with no probe features and no intermediates.
+    pub fn dense(layers: Vec<Tensor>, grid: BevGrid) -> Self {
+        Self { repr: SceneRepr::Dense(DenseBev { layers, grid }), probe_features: None, aux: Vec::new() }
+    }
+
+    /// The named intermediate, if the view transform kept it.
+    pub fn aux(&self, name: &str) -> Option<&Tensor> {
+        self.aux.iter().find(|(n, _)| n == name).map(|(_, t)| t)
+    }
+
     /// Number of layers of the representation.
     pub fn num_layers(&self) -> usize {
         match &self.repr {
@@ -142,5 +182,13 @@ pub trait ViewTransform {
     /// letting the core pool them from dense maps.
     fn answers_probes(&self) -> bool {
         false
+    }
+
+    /// The view transform's own training losses on an output of the online view (e.g.
+    /// Sparse4D's depth re-weighting loss, BEVDet's optional depth supervision), already
+    /// weighted; part of the detection loss ([`crate::detector::Detector::detection_losses`]).
+    /// The default has none.
+    fn losses(&self, _output: &ViewOutput, _input: &crate::detector::DetectorInput, _targets: &[BoxTargets]) -> Result<crate::detector::LossTerms> {
+        Ok(crate::detector::LossTerms::default())
     }
 }

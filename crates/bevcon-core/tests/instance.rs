@@ -6,7 +6,7 @@ mod fixtures;
 use bevcon_core::bevcon::config::{InstanceConfig, LayerWeighting, PoolKind};
 use bevcon_core::instance::{layer_weights, match_instances, pool_bev, BevFootprint, InstanceContrast};
 use bevcon_core::rig::BevGrid;
-use bevcon_core::view::{DenseBev, SceneRepr, ViewOutput};
+use bevcon_core::view::{SceneRepr, ViewOutput};
 use bevcon_layers::contrastive::{ContrastForm, Negatives};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -183,7 +183,7 @@ fn painted(cells: &[Vec<(usize, usize)>], feats: &[Vec<[f32; 3]>]) -> Var {
 }
 
 fn dense(map: &Var) -> ViewOutput {
-    ViewOutput { repr: SceneRepr::Dense(DenseBev { layers: vec![map.as_tensor().clone()], grid: hand_grid() }), probe_features: None }
+    ViewOutput::dense(vec![map.as_tensor().clone()], hand_grid())
 }
 
 /// An InstanceContrast on 1 layer, C = 3, with an identity projection head (features >= 0, so
@@ -326,8 +326,8 @@ fn layer_losses_are_weighted_and_summed_and_each_layer_is_pooled_from_its_own_ma
     // and a map with the views swapped (a different loss).
     let la = vec![ma.as_tensor().clone(), (ma.as_tensor() * 2.0).unwrap(), mb.as_tensor().clone()];
     let lb = vec![mb.as_tensor().clone(), (mb.as_tensor() * 2.0).unwrap(), ma.as_tensor().clone()];
-    let va = ViewOutput { repr: SceneRepr::Dense(DenseBev { layers: la, grid: hand_grid() }), probe_features: None };
-    let vb_ = ViewOutput { repr: SceneRepr::Dense(DenseBev { layers: lb, grid: hand_grid() }), probe_features: None };
+    let va = ViewOutput::dense(la, hand_grid());
+    let vb_ = ViewOutput::dense(lb, hand_grid());
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
     let m = InstanceContrast::new(&InstanceConfig { pool: PoolKind::Center, ..InstanceConfig::default() }, 3, 3, 3, vb.pp("ins")).unwrap();
@@ -358,6 +358,7 @@ fn sparse_families_contrast_their_probe_features_matched_by_id() {
     let sparse = |p: &Tensor| ViewOutput {
         repr: SceneRepr::Sparse(SparseInstances { features: vec![Tensor::zeros((1, 4, 3), DType::F32, &Device::Cpu).unwrap()], anchors: vec![Tensor::zeros((1, 4, 11), DType::F32, &Device::Cpu).unwrap()] }),
         probe_features: Some(vec![vec![p.clone()]]),
+        aux: Vec::new(),
     };
     let m = identity_module(InstanceConfig::default());
     let out = m.forward(&sparse(&pa), &sparse(&pb), &ta, &tb).unwrap();

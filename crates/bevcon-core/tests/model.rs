@@ -12,7 +12,7 @@ use bevcon_core::targets::{Box2d, BoxTargets};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
-use fixtures::{max_abs, mock_detector, scalar, MockDetector, MockEncoder};
+use fixtures::{max_abs, mock_detector, mock_sparse_detector, scalar, MockDetector, MockEncoder, MockSparseDetector};
 
 struct Views {
     ia: DetectorInput,
@@ -342,4 +342,93 @@ fn a_few_optimizer_steps_with_ema_updates_lower_the_contrast_losses() {
     let first = first.unwrap();
     eprintln!("contrast losses {first} -> {last}");
     assert!(last < first - 0.1, "contrast losses {first} -> {last}");
+}
+
+// ---- issue 21: a sparse family through BEVCon, and the view transform's own losses -----------
+
+fn build_sparse(det: &MockSparseDetector, vm: &VarMap, cfg: BevconConfig) -> Bevcon {
+    let ema = if cfg.active() { Some(twin(vm, &cfg)) } else { None };
+    Bevcon::new(cfg, det, &[fixtures::C_IMG, fixtures::C_IMG], ema, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("bevcon")).unwrap()
+}
+
+#[test]
+fn a_sparse_family_runs_through_bevcon_with_probes_that_leave_the_detection_loss_untouched() {
+    let (det, vm) = mock_sparse_detector().unwrap();
+    let bc = build_sparse(&det, &vm, on());
+    let v = Views::new();
+    let out = bc.losses(&det, &v.a(), &v.b()).unwrap();
+    let names: Vec<&str> = out.terms.terms.iter().map(|t| t.0.as_str()).collect();
+    // the head's term, the view transform's own term, then the contrast of every decoder layer
+    assert_eq!(names[..2], ["mock.sparse", "mock.vt"], "{names:?}");
+    for l in 0..fixtures::SPARSE_LAYERS {
+        assert!(names.contains(&format!("ins.l{l}").as_str()), "{names:?}");
+    }
+    assert_eq!(log(&out, "ins.pairs"), 6.0);
+    // probes are not in the learned queries' loss: L_det with probes (BEVCon's online branch)
+    // equals the detector's own, without probes, bit for bit
+    let base = det.losses(&v.ia, &v.ta).unwrap();
+    assert_eq!(base.terms.iter().map(|t| t.0.as_str()).collect::<Vec<_>>(), ["mock.sparse", "mock.vt"]);
+    for (k, (n, t)) in base.terms.iter().enumerate() {
+        assert_eq!(scalar(&out.terms.terms[k].1).to_bits(), scalar(t).to_bits(), "{n}");
+    }
+    // the learned queries' features do not depend on the probes
+    let lift = |probes: Option<&[BoxTargets]>| {
+        let (_, vo) = det.lift(&v.ia, probes, true).unwrap();
+        match vo.repr {
+            bevcon_core::view::SceneRepr::Sparse(s) => s.features,
+            _ => unreachable!(),
+        }
+    };
+    let (with, without) = (lift(Some(&v.ta)), lift(None));
+    for (a, b) in with.iter().zip(&without) {
+        assert_eq!(max_abs(&(a - b).unwrap()), 0.0, "the learned queries saw the probes");
+    }
+    // the instance contrast reaches the probe path of the view transform (both branches), never
+    // the head or the twin
+    let g = part(&out, "ins.").backward().unwrap();
+    let vs = vars(&vm);
+    for k in ["vt.probe.weight", "vt.layers.0.weight", "vt.img.weight"] {
+        assert!(reaches(&g, &vs[k]), "no contrast gradient to {k}");
+    }
+    assert!(!reaches(&g, &vs["head.w"]), "the contrast reached the head");
+    for t in bc.ema().unwrap().varmap().all_vars() {
+        assert!(!reaches(&g, t.as_tensor()), "the contrast reached the EMA twin");
+    }
+}
+
+#[test]
+fn the_view_transforms_own_losses_are_part_of_the_detection_loss_on_and_off() {
+    let (det, vm) = mock_sparse_detector().unwrap();
+    let v = Views::new();
+    for cfg in [BevconConfig::default(), BevconConfig { lambda_in: 0.0, ..on() }] {
+        let bc = build_sparse(&det, &vm, cfg.clone());
+        let got = bc.losses(&det, &v.a(), &v.b()).unwrap();
+        let names: Vec<&str> = got.terms.terms.iter().map(|t| t.0.as_str()).collect();
+        assert_eq!(names.iter().filter(|n| **n == "mock.vt").count(), 1, "{cfg:?}: {names:?}");
+        // the term reaches the view transform (and through it the online encoder) only
+        let g = part(&got, "mock.vt").backward().unwrap();
+        let vs = vars(&vm);
+        assert!(reaches(&g, &vs["vt.img.weight"]));
+        assert!(!reaches(&g, &vs["head.w"]));
+    }
+    // the same assembly serves Detector::losses
+    let (features, view) = det.lift(&v.ia, None, true).unwrap();
+    let direct = det.detection_losses(&features, &view, &v.ia, &v.ta).unwrap();
+    let via = det.losses(&v.ia, &v.ta).unwrap();
+    assert_eq!(direct.terms.len(), via.terms.len());
+    for ((n, a), (_, b)) in direct.terms.iter().zip(&via.terms) {
+        assert_eq!(scalar(a).to_bits(), scalar(b).to_bits(), "{n}");
+    }
+}
+
+#[test]
+fn a_history_carries_named_tensors_besides_the_main_representation() {
+    use bevcon_core::view::History;
+    let z = |n: usize| Tensor::zeros((1, n), DType::F32, &Device::Cpu).unwrap();
+    let h = History::new(z(3), z(16)).with("anchors", z(11)).with("scores", z(1)).with("anchors", z(7));
+    assert_eq!(h.prev.dims(), &[1, 3]);
+    assert_eq!(h.get("anchors").unwrap().dims(), &[1, 7], "a name set twice keeps the last");
+    assert_eq!(h.get("scores").unwrap().dims(), &[1, 1]);
+    assert!(h.get("features").is_none());
+    assert_eq!(h.extra.len(), 2);
 }

@@ -94,3 +94,26 @@ impl Conv2d {
         crate::ops::conv2d(x, &w, b.as_ref(), self.cfg.stride, self.cfg.padding, self.cfg.dilation, self.cfg.groups)
     }
 }
+
+/// mmcv's `ConvModule` with a 3x3 conv: conv (no bias, padding 1) -> BatchNorm -> ReLU, names
+/// `conv.weight`, `bn.{weight, bias, running_mean, running_var}`. The BN and the ReLU run fused
+/// (`BatchNorm2d::forward_relu_t`).
+#[derive(Debug, Clone)]
+pub struct ConvBnRelu {
+    conv: Conv2d,
+    bn: crate::norm::BatchNorm2d,
+}
+
+impl ConvBnRelu {
+    /// A 3x3, stride-1 block `cin -> cout` from `vb` (BN with its default configuration).
+    pub fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            conv: Conv2d::new(Conv2dConfig::new(cin, cout, 3, 1, 1).no_bias(), vb.pp("conv"))?,
+            bn: crate::norm::BatchNorm2d::new(cout, crate::norm::BatchNormConfig::default(), vb.pp("bn"))?,
+        })
+    }
+    /// `x`: `(N, cin, H, W)` -> `(N, cout, H, W)`; `train` selects BN's batch statistics.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.bn.forward_relu_t(&self.conv.forward(x)?, None, train)
+    }
+}

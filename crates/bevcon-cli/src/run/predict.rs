@@ -176,7 +176,7 @@ fn video_step(
         Some(s) if meta.prev_sample == Some(s.sample) => {
             let t = rig.bev_aug_matrix * meta.bev_to_global.matrix().inverse() * s.bev_to_global.matrix() * s.bev_aug.inverse();
             let m = Tensor::from_vec(t.transpose().to_cols_array().map(|x| x as f32).to_vec(), (1, 4, 4), device)?;
-            Some(History { prev: s.repr.clone(), prev_to_cur: m })
+            Some(History::new(s.repr.clone(), m))
         }
         _ => None,
     };

@@ -17,32 +17,45 @@ pub fn e2e_config() -> PathBuf {
     repo_root().join("configs/test/bevformer_e2e.yaml")
 }
 
+/// A synthetic dataset kept in the target's temp folder across test runs under `name`
+/// (same seed, same bytes): `setup` sets the synthesis parameters, `finish` may add files
+/// before the folder is renamed into place (so a half-written dataset is never used).
+pub fn cached_synth(name: &str, setup: impl FnOnce(&mut bevcon_synth::SynthConfig), finish: impl FnOnce(&Path)) -> PathBuf {
+    let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    if root.join("v1.0-synth/sample.json").is_file() {
+        return root;
+    }
+    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap().keep();
+    let mut cfg = bevcon_synth::SynthConfig::new(dir.join("data"));
+    setup(&mut cfg);
+    bevcon_synth::generate(&cfg, &|_| {}).unwrap();
+    finish(&dir.join("data"));
+    if std::fs::rename(dir.join("data"), &root).is_err() {
+        // another test process won the race: use its copy
+        assert!(root.join("v1.0-synth/sample.json").is_file());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    root
+}
+
 /// One synthetic dataset for the tests that do not test synthesis itself (the config's
-/// `data.synth` parameters: 2 scenes x 6 samples, 128x64), kept in the target's temp folder
-/// across runs (same seed, same bytes); written to a temporary folder and renamed into place.
+/// `data.synth` parameters: 2 scenes x 6 samples, 128x64), kept across test runs.
 pub fn shared_dataroot() -> &'static Path {
     static ROOT: OnceLock<PathBuf> = OnceLock::new();
     ROOT.get_or_init(|| {
-        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bevcon-cli-train-e2e-synth-2x6-128x64-seed3");
-        if root.join("v1.0-synth/sample.json").is_file() {
-            return root;
-        }
-        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap().keep();
-        let mut cfg = bevcon_synth::SynthConfig::new(dir.join("data"));
-        cfg.scenes = 2;
-        cfg.samples_per_scene = 6;
-        cfg.width = 128;
-        cfg.height = 64;
-        cfg.seed = 3;
-        cfg.val_fraction = 0.5;
-        cfg.jpeg_quality = 85;
-        bevcon_synth::generate(&cfg, &|_| {}).unwrap();
-        if std::fs::rename(dir.join("data"), &root).is_err() {
-            // another test process won the race: use its copy
-            assert!(root.join("v1.0-synth/sample.json").is_file());
-        }
-        let _ = std::fs::remove_dir_all(&dir);
-        root
+        cached_synth(
+            "bevcon-cli-train-e2e-synth-2x6-128x64-seed3",
+            |cfg| {
+                cfg.scenes = 2;
+                cfg.samples_per_scene = 6;
+                cfg.width = 128;
+                cfg.height = 64;
+                cfg.seed = 3;
+                cfg.val_fraction = 0.5;
+                cfg.jpeg_quality = 85;
+            },
+            |_| {},
+        )
     })
 }
 

@@ -1,4 +1,5 @@
-//! The box code of BEVFormer (`normalize_bbox` / `denormalize_bbox` of the reference):
+//! The box code of BEVFormer and Sparse4D's heads (`normalize_bbox` / `denormalize_bbox` of the
+//! references):
 //! `[cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy]` with metric centres (the head
 //! scales its sigmoid centres to `pc_range`).
 //!
@@ -9,8 +10,10 @@
 
 use bevcon_core::targets::BoxTargets;
 
-use crate::config::CODE_SIZE;
 use crate::error::Result;
+
+/// Values of the box code.
+pub const CODE_SIZE: usize = 10;
 
 /// One target row `[cx, cy, cz, w, l, h, yaw, vx, vy]` (gravity centre) -> its code.
 /// Sizes are clamped to at least 1e-3 m before the log.

@@ -1,0 +1,28 @@
+//! # bevcon-heads
+//!
+//! The detection layer every family shares, below the families and above the layers:
+//!
+//! - [`box_code`]: the 10-value box code `[cx, cy, log w, log l, cz, log h, sin, cos, vx, vy]`
+//!   and the host-side target rows;
+//! - [`gaussian`]: CenterNet's Gaussian radius and heatmap drawing;
+//! - [`decode`]: the decoding settings ([`decode::DecodeConfig`]) and rotated BEV IoU / NMS;
+//! - [`center`]: the dense CenterPoint head ([`center::CenterHead`]) with task groups, its own
+//!   config section ([`center::CenterHeadConfig`]) and build spec ([`center::CenterHeadSpec`]).
+//!
+//! Invariants: it knows no family and no file format; a head is built from its own config and
+//! the facts the family gives it (input channels, BEV grid, classes, code weights, decoding),
+//! never from a family's config; detections hold the gravity centre, like the targets.
+
+pub mod box_code;
+pub mod center;
+pub mod decode;
+pub mod error;
+pub mod gaussian;
+
+pub use center::{CenterHead, CenterHeadConfig, CenterHeadSpec};
+pub use decode::DecodeConfig;
+pub use error::{HeadsError, Result};
+
+/// The detection classes in label order (`Detection::label`, `BoxTargets::labels`): the
+/// devkit's order, as `bevcon_data::boxes::DetectionClass::ALL` (the CLI checks they agree).
+pub const CLASS_NAMES: [&str; 10] = ["car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle", "bicycle", "traffic_cone", "barrier"];
