@@ -35,21 +35,42 @@ pub struct RunConfig {
 }
 
 /// `model:`: `family` names the detector family; the family's section (e.g. `bevformer:`)
-/// holds its config. Sections of families that are not built into this binary are kept as raw
-/// YAML (so the error can say which Cargo feature to enable).
+/// holds its config. Sections are kept as YAML here and handed to the family's registry entry
+/// ([`crate::run::family::FAMILIES`]), which parses and validates its own and fills in its
+/// defaults ([`ModelConfig::resolve`]); a section of another family is an error naming it, and
+/// a family not built into this binary names the Cargo feature to enable.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// The family: `bevformer`.
+    /// The family (`bevformer`, ...).
     pub family: String,
-    /// The `model.bevformer` section (`bevcon_bevformer::BevFormerConfig`).
-    #[cfg(feature = "bevformer")]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub bevformer: Option<bevcon_bevformer::BevFormerConfig>,
-    /// The `model.bevformer` section, unparsed (the `bevformer` feature is off).
-    #[cfg(not(feature = "bevformer"))]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub bevformer: Option<Value>,
+    /// Every other key of `model:`: the family's section under its name.
+    #[serde(flatten)]
+    pub sections: std::collections::BTreeMap<String, Value>,
+}
+
+impl ModelConfig {
+    /// The section of `model.family`, when present.
+    pub fn section(&self) -> Option<&Value> {
+        self.sections.get(&self.family)
+    }
+
+    /// Checks the family (known and built), that the only section is the family's own, and
+    /// replaces that section by its checked form with every default filled in.
+    pub fn resolve(&mut self) -> Result<()> {
+        let info = crate::run::family::family_info(&self.family)?;
+        if let Some(other) = self.sections.keys().find(|k| **k != self.family) {
+            let known: Vec<&str> = crate::run::family::FAMILIES.iter().map(|f| f.name).collect();
+            if known.contains(&other.as_str()) {
+                bail!("model.{other}: a section for the family `{other}`, but model.family is `{}` (remove it or set model.family)", self.family);
+            }
+            bail!("model.{other}: unknown key (model has `family` and the family's section; known families: {})", known.join(", "));
+        }
+        let section = self.sections.get(&self.family).ok_or_else(|| anyhow!("model.family is `{}` but the config has no `model.{}` section", self.family, self.family))?;
+        let hooks = info.hooks.ok_or_else(|| anyhow!("model.family `{}`: not built into this binary", self.family))?;
+        let checked = (hooks.check)(section).with_context(|| format!("model.{}", self.family))?;
+        self.sections.insert(self.family.clone(), checked);
+        Ok(())
+    }
 }
 
 /// `data:`: where the dataset is, which splits, and the loader.
@@ -402,13 +423,15 @@ pub struct LoadedConfig {
 /// (of the re-serialised tree, not of the file) are cut from the message.
 fn parse_tree(tree: &Value) -> std::result::Result<RunConfig, String> {
     let text = serde_norway::to_string(tree).map_err(|e| e.to_string())?;
-    serde_norway::from_str(&text).map_err(|e| {
+    let mut config: RunConfig = serde_norway::from_str(&text).map_err(|e| {
         let m = e.to_string();
         match m.rfind(" at line ") {
             Some(i) => m[..i].to_string(),
             None => m,
         }
-    })
+    })?;
+    config.model.resolve().map_err(|e| format!("{e:#}"))?;
+    Ok(config)
 }
 
 impl RunConfig {
@@ -426,7 +449,8 @@ impl RunConfig {
         let mut tree: Value = serde_norway::from_str(&text).with_context(|| format!("config {}: not valid YAML", path.display()))?;
         // The file alone first: its own errors carry its line numbers.
         if overrides.is_empty() {
-            let config: RunConfig = serde_norway::from_str(&text).map_err(|e| anyhow!("config {}: {e}", path.display()))?;
+            let mut config: RunConfig = serde_norway::from_str(&text).map_err(|e| anyhow!("config {}: {e}", path.display()))?;
+            config.model.resolve().with_context(|| format!("config {}", path.display()))?;
             config.validate().with_context(|| format!("config {}", path.display()))?;
             return Ok(LoadedConfig { config, path: path.to_path_buf() });
         }
@@ -450,6 +474,9 @@ impl RunConfig {
     /// Checks what serde cannot: sizes, the engine's and BEVCon's own validation, the splits.
     pub fn validate(&self) -> Result<()> {
         crate::run::family::family_info(&self.model.family)?;
+        if self.model.section().is_none() {
+            bail!("model.family is `{}` but the config has no `model.{}` section", self.model.family, self.model.family);
+        }
         if self.data.pad_divisor == 0 {
             bail!("data.pad_divisor must be >= 1");
         }
@@ -521,13 +548,36 @@ mod tests {
         }
         for f in &files {
             let loaded = RunConfig::load(f, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
-            assert_eq!(loaded.config.model.family, "bevformer", "{}", f.display());
+            let family = &loaded.config.model.family;
+            assert!(crate::run::family::family_info(family).is_ok(), "{}: family {family}", f.display());
+            assert!(loaded.config.model.section().is_some(), "{}: its family's section", f.display());
         }
         let main = RunConfig::load(&files[0], &[]).unwrap().config;
         assert!(main.bevcon.enabled, "the main job trains with BEVCon");
         // data parallel over the two cores: two micro-batches of one sample a step, one per
         // worker, five epochs of 192 steps
         assert_eq!((main.train.micro_batches, main.train.workers, main.data.loader.batch_size, main.train.epochs), (2, 2, 1, 5));
+    }
+
+    #[cfg(feature = "bevformer")]
+    #[test]
+    fn the_family_section_is_checked_with_the_run_config_and_other_sections_are_refused_issue_21() {
+        let main = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synth/bevformer_tiny.yaml");
+        // another (known) family's section, an unknown key, a bad value the family itself checks
+        let set = |s: &str| RunConfig::load(&main, &[s.to_string()]).map(|_| ()).unwrap_err();
+        let e = format!("{:#}", set("model.bevdet={a: 1}"));
+        assert!(e.contains("model.bevdet"), "{e}");
+        let e = format!("{:#}", set("model.famliy=bevformer"));
+        assert!(e.contains("model.famliy") && e.contains("known families"), "{e}");
+        // BevFormerConfig::validate: embed_dims must be even (serde alone accepts 63)
+        let e = format!("{:#}", set("model.bevformer.embed_dims=63"));
+        assert!(e.contains("model.bevformer") && e.contains("embed_dims"), "{e}");
+        let e = format!("{:#}", set("model.bevformer.bev_hh=3"));
+        assert!(e.contains("model.bevformer") && e.contains("bev_hh"), "{e}");
+        // the checked section has every default filled in (a key the file does not set)
+        let c = RunConfig::load(&main, &[]).unwrap().config;
+        let sec = c.model.section().unwrap();
+        assert!(sec.get("decoder").is_some() && sec.get("num_query").is_some(), "{sec:?}");
     }
 
     #[test]

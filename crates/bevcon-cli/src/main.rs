@@ -9,18 +9,6 @@ use clap::{Parser, Subcommand};
 mod cmd;
 mod config;
 mod run;
-// The model commands live in src/cmd/ but are declared here (cmd/mod.rs belongs to the data
-// and evaluation commands' owners; the lead may move these lines there).
-#[path = "cmd/ablate.rs"]
-mod cmd_ablate;
-#[path = "cmd/grads.rs"]
-mod cmd_grads;
-#[path = "cmd/model_eval.rs"]
-mod cmd_model_eval;
-#[path = "cmd/predict.rs"]
-mod cmd_predict;
-#[path = "cmd/train.rs"]
-mod cmd_train;
 
 /// Camera-only BEV 3D detection on nuScenes, with BEVCon contrastive learning.
 #[derive(Parser, Debug)]
@@ -41,13 +29,13 @@ enum Command {
     #[command(subcommand)]
     Bench(BenchCommand),
     /// Train a detector (with BEVCon when bevcon.enabled) from a run config, then evaluate it.
-    Train(cmd_train::TrainArgs),
+    Train(cmd::train::TrainArgs),
     /// Run a trained detector on a split and write a nuScenes results file.
-    Predict(cmd_predict::PredictArgs),
+    Predict(cmd::predict::PredictArgs),
     /// Train every variant of a variants file for every seed, evaluate, and tabulate mean ± std.
-    Ablate(cmd_ablate::AblateArgs),
+    Ablate(cmd::ablate::AblateArgs),
     /// Compare the gradients of the detection and contrast losses per parameter group (norms, cosines).
-    Grads(cmd_grads::GradsArgs),
+    Grads(cmd::grads::GradsArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -83,9 +71,9 @@ fn main() -> Result<()> {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Bench(BenchCommand::Index(a)) => cmd::data::bench_index(a),
         Command::Bench(BenchCommand::Loader(a)) => cmd::render::bench_loader(a),
-        Command::Train(a) => cmd_train::run(a),
-        Command::Predict(a) => cmd_predict::run(a),
-        Command::Ablate(a) => cmd_ablate::run(a),
-        Command::Grads(a) => cmd_grads::run(a),
+        Command::Train(a) => cmd::train::run(a),
+        Command::Predict(a) => cmd::predict::run(a),
+        Command::Ablate(a) => cmd::ablate::run(a),
+        Command::Grads(a) => cmd::grads::run(a),
     }
 }

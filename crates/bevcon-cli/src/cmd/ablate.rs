@@ -37,7 +37,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::cmd_train::{train, TrainJob};
+use crate::cmd::train::{train, TrainJob};
 use crate::config::{Override, RunConfig};
 
 /// Arguments of `bevcon ablate`.
@@ -521,7 +521,7 @@ fn evaluate_fresh(run: &RunPlan, head: &str, quiet: bool) -> Result<()> {
         return Ok(());
     }
     let split = cfg.eval_split().to_string();
-    let o = crate::cmd_model_eval::evaluate_model(cfg, &run.dir, &split, &out, quiet)?;
+    let o = crate::cmd::model_eval::evaluate_model(cfg, &run.dir, &split, &out, quiet)?;
     println!("{head}: --fresh-set `{split}` of {}: NDS {:.4}, mAP {:.4}", cfg.data.dataroot.display(), o.metrics.nd_score(), o.metrics.mean_ap());
     Ok(())
 }

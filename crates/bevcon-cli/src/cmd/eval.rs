@@ -66,7 +66,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         let Some(config) = &a.config else {
             bail!("bevcon eval: --checkpoint needs --config RUN.yaml (the run config the model was trained with)");
         };
-        return crate::cmd_model_eval::run(crate::cmd_model_eval::ModelEvalArgs {
+        return crate::cmd::model_eval::run(crate::cmd::model_eval::ModelEvalArgs {
             config: config.clone(),
             set: a.set.clone(),
             checkpoint: checkpoint.clone(),

@@ -10,7 +10,7 @@ use bevcon_eval::pipeline::outcome_text;
 use bevcon_eval::EvalOutcome;
 use std::path::{Path, PathBuf};
 
-use crate::cmd_predict::predict_to_file;
+use crate::cmd::predict::predict_to_file;
 use crate::config::RunConfig;
 use crate::run::data::open_dataset;
 use crate::run::predict::{eval_config, evaluate_file};

@@ -2,37 +2,64 @@
 //! from the seeded streams of `bevcon_train::SeededVarMap`), its EMA twin when BEVCon is
 //! active, and the facts the glue needs (cameras, neck channels, input size).
 //!
-//! Each family crate is behind one Cargo feature of this crate (`bevformer`, ...; the default
-//! builds all). A config naming a family that is known but not built says which feature to
-//! enable; an unknown name lists the known ones.
+//! The registry is data: [`FAMILIES`] has one [`FamilyInfo`] per family (its `model.family`
+//! name, the Cargo feature of this crate that builds it, and, when built, its [`FamilyHooks`]:
+//! check = parse + validate + fill the defaults of its `model.<name>` section, build = the
+//! detector from the checked section). Adding a family is its crate, one feature line in
+//! `crates/bevcon-cli/Cargo.toml`, one entry here with its hooks module, and its configs.
+//! A config naming a family that is known but not built says which feature to enable; an
+//! unknown name lists the known ones.
 
+use anyhow::{bail, Result};
 #[cfg(feature = "bevformer")]
 use anyhow::{anyhow, Context};
-use anyhow::{bail, Result};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_core::detector::{Detection, Detector, FrameInput};
-use bevcon_core::view::History;
-use candle_core::Tensor;
 use bevcon_core::ema::EmaTwin;
-use candle_core::Device;
+use bevcon_core::view::History;
+use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
+use serde_norway::Value;
 
 use crate::config::ModelConfig;
 
-/// A known family: its `model.family` name, the Cargo feature that builds it, whether this
-/// binary has it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What the CLI calls of a built family.
+#[derive(Debug, Clone, Copy)]
+pub struct FamilyHooks {
+    /// Parses the family's `model.<name>` section, validates it, and returns it with every
+    /// default filled in (what `RUN/config.yaml` records).
+    pub check: fn(&Value) -> Result<Value>,
+    /// Builds the detector from the checked section: (section, BEVCon config, with the EMA
+    /// twin, seed, device).
+    pub build: fn(&Value, &BevconConfig, bool, u64, &Device) -> Result<FamilyModel>,
+}
+
+/// A known family: its `model.family` name, the Cargo feature that builds it, and its hooks
+/// when this binary has it.
+#[derive(Debug, Clone, Copy)]
 pub struct FamilyInfo {
-    /// The `model.family` value.
+    /// The `model.family` value (and the name of its section).
     pub name: &'static str,
     /// The Cargo feature of `bevcon-cli` that builds it.
     pub feature: &'static str,
+    /// Its hooks, `None` when it is not built into this binary.
+    pub hooks: Option<FamilyHooks>,
+}
+
+impl FamilyInfo {
     /// Whether it is built into this binary.
-    pub built: bool,
+    pub fn built(&self) -> bool {
+        self.hooks.is_some()
+    }
 }
 
 /// Every family the CLI knows.
-pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo { name: "bevformer", feature: "bevformer", built: cfg!(feature = "bevformer") }];
+pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo { name: "bevformer", feature: "bevformer", hooks: BEVFORMER }];
+
+#[cfg(feature = "bevformer")]
+const BEVFORMER: Option<FamilyHooks> = Some(FamilyHooks { check: bevformer_family::check, build: bevformer_family::build });
+#[cfg(not(feature = "bevformer"))]
+const BEVFORMER: Option<FamilyHooks> = None;
 
 /// Video-mode inference (the reference BEVFormer's `video_test_mode`): one frame given the
 /// previous frame's representation, returning this frame's to carry on.
@@ -75,7 +102,7 @@ pub fn family_info(name: &str) -> Result<FamilyInfo> {
 /// [`family_info`] over a given table.
 fn lookup(table: &[FamilyInfo], name: &str) -> Result<FamilyInfo> {
     match table.iter().find(|f| f.name == name) {
-        Some(f) if f.built => Ok(*f),
+        Some(f) if f.built() => Ok(*f),
         Some(f) => bail!(
             "model.family `{}`: this bevcon binary was built without that family; rebuild with `--features {}` (e.g. `cargo build -p bevcon-cli --features {}`)",
             f.name,
@@ -92,14 +119,11 @@ fn lookup(table: &[FamilyInfo], name: &str) -> Result<FamilyInfo> {
 /// Builds the detector fresh on `dev` (every variable drawn from the ChaCha8 stream of
 /// (`seed`, its name), then the family's own initialisation), and its EMA twin when `with_ema`
 /// and BEVCon is active (a copy of the online weights).
-#[cfg_attr(not(feature = "bevformer"), allow(unreachable_code, unused_variables))]
 pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
     let info = family_info(&model.family)?;
-    let built: FamilyModel = match info.name {
-        #[cfg(feature = "bevformer")]
-        "bevformer" => build_bevformer(model, bevcon, with_ema, seed, dev)?,
-        other => bail!("model.family `{other}`: no builder (internal error)"),
-    };
+    let Some(hooks) = info.hooks else { bail!("model.family `{}`: not built into this binary", info.name) };
+    let Some(section) = model.section() else { bail!("model.family is `{}` but the config has no `model.{}` section", info.name, info.name) };
+    let built = (hooks.build)(section, bevcon, with_ema, seed, dev)?;
     let cams = bevcon_data::CAMERAS.len();
     if built.num_cams != cams {
         bail!("model.{}.num_cams is {}, but the data pipeline yields the {cams} nuScenes cameras", info.name, built.num_cams);
@@ -124,27 +148,42 @@ impl FamilyDetector for bevcon_bevformer::BevFormer {
     }
 }
 
+/// The BEVFormer family's hooks.
 #[cfg(feature = "bevformer")]
-fn build_bevformer(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
-    use bevcon_bevformer::{build_encoder, BevFormer};
-    let cfg = model.bevformer.clone().ok_or_else(|| anyhow!("model.family is `bevformer` but the config has no `model.bevformer` section"))?;
-    let varmap = VarMap::new();
-    let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
-    let detector = BevFormer::new(&cfg, vb).context("building the BEVFormer detector (model.bevformer)")?;
-    detector.init_weights(&varmap).context("initialising the BEVFormer detector (sampling offsets)")?;
-    let ema = if with_ema && bevcon.active() {
-        let c = cfg.clone();
-        Some(
-            EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
-                build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
-            })
-            .context("building the EMA twin of the BEVFormer image encoder")?,
-        )
-    } else {
-        None
-    };
-    let image_channels = vec![cfg.img_neck.out_channels; cfg.num_levels()];
-    Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.queue_length })
+mod bevformer_family {
+    use super::*;
+    use bevcon_bevformer::{build_encoder, BevFormer, BevFormerConfig};
+
+    fn parse(section: &Value) -> Result<BevFormerConfig> {
+        serde_norway::from_value(section.clone()).map_err(|e| anyhow!("{e}"))
+    }
+
+    pub fn check(section: &Value) -> Result<Value> {
+        let cfg = parse(section)?;
+        cfg.validate()?;
+        serde_norway::to_value(&cfg).context("serialising the checked section")
+    }
+
+    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+        let cfg = parse(section)?;
+        let varmap = VarMap::new();
+        let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+        let detector = BevFormer::new(&cfg, vb).context("building the BEVFormer detector (model.bevformer)")?;
+        detector.init_weights(&varmap).context("initialising the BEVFormer detector (sampling offsets)")?;
+        let ema = if with_ema && bevcon.active() {
+            let c = cfg.clone();
+            Some(
+                EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                    build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
+                })
+                .context("building the EMA twin of the BEVFormer image encoder")?,
+            )
+        } else {
+            None
+        };
+        let image_channels = vec![cfg.img_neck.out_channels; cfg.num_levels()];
+        Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.queue_length })
+    }
 }
 
 #[cfg(test)]
@@ -159,7 +198,14 @@ mod tests {
 
     #[test]
     fn family_built_without_its_feature_names_the_feature_to_enable() {
-        let table = [FamilyInfo { name: "fakefam", feature: "fake-feature", built: false }, FamilyInfo { name: "other", feature: "other", built: true }];
+        fn check(_: &Value) -> Result<Value> {
+            Ok(Value::Null)
+        }
+        fn build(_: &Value, _: &BevconConfig, _: bool, _: u64, _: &Device) -> Result<FamilyModel> {
+            bail!("not in this test")
+        }
+        let hooks = FamilyHooks { check, build };
+        let table = [FamilyInfo { name: "fakefam", feature: "fake-feature", hooks: None }, FamilyInfo { name: "other", feature: "other", hooks: Some(hooks) }];
         let e = lookup(&table, "fakefam").unwrap_err().to_string();
         assert!(e.contains("model.family `fakefam`") && e.contains("--features fake-feature"), "{e}");
         assert_eq!(lookup(&table, "other").unwrap().feature, "other");
