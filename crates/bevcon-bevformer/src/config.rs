@@ -96,7 +96,7 @@ pub struct BevFormerConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum HeadType {
-    /// BEVFormer's DETR head ([`crate::head::BevFormerHead`]), the reference.
+    /// BEVFormer's DETR head ([`crate::detr_head::DetrHead`]), the reference.
     #[default]
     Detr,
     /// A dense CenterPoint head (`bevcon_heads::CenterHead`): one heatmap per class and
@@ -141,7 +141,7 @@ impl Default for AuxHeatmapConfig {
     }
 }
 
-/// The auxiliary perspective head ([`crate::persp_head`]): on one neck level of every camera,
+/// The auxiliary perspective head ([`crate::aux_perspective`]): on one neck level of every camera,
 /// one CenterNet heatmap per class of the ground-truth boxes' projected 3D centres and the log
 /// depth of each centre, trained with the Gaussian focal loss and L1. Not part of the reference
 /// BEVFormer (BEVFormer v2 adds such perspective supervision): it gives the image features a

@@ -5,13 +5,13 @@
 //! - [`image`]: ResNet + FPN image encoder ([`build_encoder`]);
 //! - [`view`]: learned BEV queries, positional/camera/level embeddings and the encoder of
 //!   [`encoder`] (TSA -> LN -> SCA -> LN -> FFN -> LN), every layer's BEV returned;
-//! - [`head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
+//! - [`detr_head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
 //!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding (the box code of
 //!   `bevcon_heads::box_code`);
 //! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
 //! - the optional dense CenterPoint head (`head: center`) instead of the DETR head is
 //!   `bevcon_heads::CenterHead`, built from `center_head` ([`BevFormerConfig::center_spec`]);
-//! - [`persp_head`]: the optional perspective head on the image features (projected-centre
+//! - [`aux_perspective`]: the optional perspective head on the image features (projected-centre
 //!   heatmaps and depth per camera; off by default);
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
 //! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
@@ -23,22 +23,22 @@
 pub mod assign;
 pub mod attention;
 pub mod aux_heatmap;
+pub mod aux_perspective;
 pub mod config;
 pub mod decoder;
+pub mod detr_head;
 pub mod encoder;
 pub mod error;
 pub mod geometry;
-pub mod head;
 pub mod image;
 pub mod model;
 pub mod nn;
-pub mod persp_head;
 pub mod profile;
 pub mod view;
 
 pub use config::BevFormerConfig;
 pub use error::{BevFormerError, Result};
-pub use head::BevFormerHead;
+pub use detr_head::DetrHead;
 pub use image::{build_encoder, BevFormerImageEncoder};
 pub use model::{BevFormer, BevHead};
 pub use view::BevFormerView;

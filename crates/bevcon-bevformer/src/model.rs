@@ -12,9 +12,9 @@ use bevcon_heads::CenterHead;
 use crate::profile::timed;
 use crate::config::{BevFormerConfig, HeadType};
 use crate::error::{check_dims, config_err, Result};
-use crate::head::{final_bev, BevFormerHead};
+use crate::detr_head::{final_bev, DetrHead};
 use crate::image::{build_encoder, BevFormerImageEncoder};
-use crate::persp_head::PerspectiveHead;
+use crate::aux_perspective::AuxPerspectiveHead;
 use crate::view::BevFormerView;
 
 /// BEVFormer. Names from the root: `img_backbone.`, `img_neck.`, `pts_bbox_head.`.
@@ -24,14 +24,14 @@ pub struct BevFormer {
     encoder: BevFormerImageEncoder,
     view: BevFormerView,
     head: BevHead,
-    persp: Option<PerspectiveHead>,
+    persp: Option<AuxPerspectiveHead>,
 }
 
 /// The head of a [`BevFormer`], chosen by `model.bevformer.head`.
 #[derive(Debug, Clone)]
 pub enum BevHead {
     /// The reference's DETR head.
-    Detr(BevFormerHead),
+    Detr(DetrHead),
     /// The dense CenterPoint head.
     Center(CenterHead),
 }
@@ -40,7 +40,7 @@ impl BevHead {
     /// Builds the configured head from `vb` = the `pts_bbox_head` node.
     pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
         Ok(match cfg.head {
-            HeadType::Detr => Self::Detr(BevFormerHead::new(cfg, vb)?),
+            HeadType::Detr => Self::Detr(DetrHead::new(cfg, vb)?),
             HeadType::Center => Self::Center(CenterHead::new(&cfg.center_spec(), vb)?),
         })
     }
@@ -67,7 +67,7 @@ impl DetectionHead for BevHead {
         match self {
             Self::Detr(h) => h.losses(view, targets, train),
             Self::Center(h) => {
-                let bev = crate::head::final_bev_map(view, Some(targets.len()))?;
+                let bev = crate::detr_head::final_bev_map(view, Some(targets.len()))?;
                 let out = timed("center_head", || h.forward(bev, train))?;
                 Ok(timed("loss", || h.losses_of(&out, targets))?)
             }
@@ -92,7 +92,7 @@ impl BevFormer {
             view: BevFormerView::new(cfg, vb.pp("pts_bbox_head"))?,
             head: BevHead::new(cfg, vb.pp("pts_bbox_head"))?,
             persp: if cfg.aux_perspective.enabled {
-                Some(PerspectiveHead::new(&cfg.aux_perspective, cfg.embed_dims, cfg.num_classes, vb.pp("aux_perspective"))?)
+                Some(AuxPerspectiveHead::new(&cfg.aux_perspective, cfg.embed_dims, cfg.num_classes, vb.pp("aux_perspective"))?)
             } else {
                 None
             },
@@ -146,11 +146,11 @@ impl BevFormer {
         &self.head
     }
     /// The auxiliary perspective head, when `aux_perspective.enabled`.
-    pub fn perspective_head(&self) -> Option<&PerspectiveHead> {
+    pub fn perspective_head(&self) -> Option<&AuxPerspectiveHead> {
         self.persp.as_ref()
     }
     /// The DETR head, when `head: detr`.
-    pub fn detr_head(&self) -> Option<&BevFormerHead> {
+    pub fn detr_head(&self) -> Option<&DetrHead> {
         match &self.head {
             BevHead::Detr(h) => Some(h),
             BevHead::Center(_) => None,

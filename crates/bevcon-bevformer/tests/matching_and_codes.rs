@@ -5,8 +5,8 @@ mod common;
 use bevcon_bevformer::assign::{solve_min, HungarianAssigner};
 use bevcon_heads::box_code::{decode_box, encode_box};
 use bevcon_bevformer::config::LossConfig;
-use bevcon_bevformer::head::HeadOutputs;
-use bevcon_bevformer::{BevFormerConfig, BevFormerHead};
+use bevcon_bevformer::detr_head::HeadOutputs;
+use bevcon_bevformer::{BevFormerConfig, DetrHead};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
@@ -112,7 +112,7 @@ fn detr_decode_with_max_per_class_skips_a_full_class_without_using_a_slot() {
         boxes: vec![Tensor::from_vec(code, (1, 4, 10), &Device::Cpu).unwrap()],
     };
     let labels = |cfg: &BevFormerConfig| {
-        let head = BevFormerHead::new(cfg, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap();
+        let head = DetrHead::new(cfg, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap();
         head.decode_of(&out).unwrap()[0].iter().map(|d| d.label).collect::<Vec<_>>()
     };
     assert_eq!(labels(&cfg), vec![3, 3, 3]);
@@ -124,7 +124,7 @@ fn detr_decode_with_max_per_class_skips_a_full_class_without_using_a_slot() {
 fn decode_takes_the_top_scores_undoes_the_code_and_filters_the_centre_range() {
     let cfg = BevFormerConfig { num_query: 4, decoder: bevcon_bevformer::config::DecoderConfig { num_layers: 1, ..Default::default() }, decode: bevcon_bevformer::config::DecodeConfig { max_num: 3, ..Default::default() }, ..BevFormerConfig::tiny() };
     let vm = VarMap::new();
-    let head = BevFormerHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap();
+    let head = DetrHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("pts_bbox_head")).unwrap();
     let boxes = [
         [1.0f32, 2.0, 0.5, 2.0, 4.0, 1.6, 0.7, 1.0, -1.0],
         [70.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0], // outside +-61.2 m
@@ -299,7 +299,7 @@ fn heatmap_proposals_are_the_best_cells_in_order_with_their_centres() {
     let mut cfg = common::small_cfg(); // 8 x 8 BEV, 32 channels, 24 queries
     cfg.aux_heatmap = AuxHeatmapConfig { enabled: true, propose: true, ..AuxHeatmapConfig::default() };
     let vm = VarMap::new();
-    let head = BevFormerHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("pts_bbox_head")).unwrap();
+    let head = DetrHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("pts_bbox_head")).unwrap();
     let aux = AuxHeatmapHead::new(&cfg.aux_heatmap, 32, cfg.num_classes, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("probe")).unwrap();
     {
         let data = vm.data().lock().unwrap();

@@ -7,7 +7,7 @@ use bevcon_bevformer::decoder::DetrDecoderLayer;
 use bevcon_bevformer::encoder::{BevFormerLayer, EncoderInputs};
 use bevcon_bevformer::geometry::{pillar_points, ref_2d, CameraHits, TemporalAlign};
 use bevcon_bevformer::nn::MultiheadAttention;
-use bevcon_bevformer::{build_encoder, BevFormer, BevFormerHead, BevFormerView};
+use bevcon_bevformer::{build_encoder, BevFormer, DetrHead, BevFormerView};
 use bevcon_core::detector::{DetectionHead, Detector};
 use bevcon_core::view::{History, SceneRepr, ViewInput, ViewTransform};
 use candle_core::{DType, Device, Tensor};
@@ -197,7 +197,7 @@ fn view_transform_returns_every_encoder_layer_on_the_grid_and_the_head_predicts_
     let dev = Device::Cpu;
     let enc = build_encoder(&cfg, vb(&vm)).unwrap();
     let view = BevFormerView::new(&cfg, vb(&vm).pp("pts_bbox_head")).unwrap();
-    let head = BevFormerHead::new(&cfg, vb(&vm).pp("pts_bbox_head")).unwrap();
+    let head = DetrHead::new(&cfg, vb(&vm).pp("pts_bbox_head")).unwrap();
     let inp = frame_input(&cfg, 2, (64, 96), 18, &dev);
     let feats = bevcon_core::detector::ImageEncoder::forward(&enc, &inp.current.images, false).unwrap();
     assert_eq!(feats.levels.len(), 1);

@@ -97,7 +97,7 @@ fn head_with_iterative_box_refinement_matches_the_reference() {
     let t = fixture();
     let cfg = BevFormerConfig { num_query: 10, decoder: DecoderConfig { num_layers: 2, ..cfg().decoder }, ..cfg() };
     let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
-    let head = bevcon_bevformer::BevFormerHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    let head = bevcon_bevformer::DetrHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
     let out = head.forward(&t["in.hbev"], false).unwrap();
     for l in 0..2 {
         let dc = max_diff(&out.cls[l], &t[&format!("out.head_cls.{l}")]);
@@ -111,8 +111,8 @@ fn matching_and_losses_match_the_reference() {
     let t = fixture();
     let cfg = BevFormerConfig { num_query: 10, decoder: DecoderConfig { num_layers: 2, ..cfg().decoder }, ..cfg() };
     let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
-    let head = bevcon_bevformer::BevFormerHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
-    let out = bevcon_bevformer::head::HeadOutputs {
+    let head = bevcon_bevformer::DetrHead::new(&cfg, vb.pp("pts_bbox_head")).unwrap();
+    let out = bevcon_bevformer::detr_head::HeadOutputs {
         cls: (0..2).map(|l| t[&format!("out.head_cls.{l}")].clone()).collect(),
         boxes: (0..2).map(|l| t[&format!("out.head_box.{l}")].clone()).collect(),
     };

@@ -89,7 +89,7 @@ pub struct HeadOutputs {
 /// half query_pos, second half query, as the reference's split), `transformer.reference_points`,
 /// `transformer.decoder.layers.{i}`, `cls_branches.{i}`, `reg_branches.{i}`.
 #[derive(Debug, Clone)]
-pub struct BevFormerHead {
+pub struct DetrHead {
     cfg: BevFormerConfig,
     query_embedding: Tensor,
     reference_points: Linear,
@@ -100,7 +100,7 @@ pub struct BevFormerHead {
     aux_heatmap: Option<AuxHeatmapHead>,
 }
 
-impl BevFormerHead {
+impl DetrHead {
     /// Builds the head from `vb` = the `pts_bbox_head` node.
     pub fn new(cfg: &BevFormerConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
@@ -137,7 +137,7 @@ impl BevFormerHead {
         let c = self.cfg.embed_dims;
         let (h, w) = (self.cfg.bev_h, self.cfg.bev_w);
         let b = bev.dim(0)?;
-        check_dims(bev, "BevFormerHead bev", &[b, c, h, w])?;
+        check_dims(bev, "DetrHead bev", &[b, c, h, w])?;
         let q = self.cfg.num_query;
         let value = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
         let query_pos = self.query_embedding.narrow(1, 0, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
@@ -334,7 +334,7 @@ pub(crate) fn final_bev_map(view: &ViewOutput, targets: Option<usize>) -> bevcon
     Ok(bev)
 }
 
-impl DetectionHead for BevFormerHead {
+impl DetectionHead for DetrHead {
     fn losses(&self, view: &ViewOutput, targets: &[BoxTargets], train: bool) -> bevcon_core::Result<LossTerms> {
         let d = final_bev(view)?;
         let bev = final_bev_map(view, Some(targets.len()))?;

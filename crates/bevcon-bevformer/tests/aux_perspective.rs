@@ -4,7 +4,7 @@
 mod common;
 
 use bevcon_bevformer::config::{AuxPerspectiveConfig, CenterHeadConfig, HeadType};
-use bevcon_bevformer::persp_head::{perspective_targets, LevelGeometry, PerspectiveHead};
+use bevcon_bevformer::aux_perspective::{perspective_targets, LevelGeometry, AuxPerspectiveHead};
 use bevcon_bevformer::BevFormerConfig;
 use bevcon_core::detector::Detector;
 use bevcon_core::targets::BoxTargets;
@@ -166,7 +166,7 @@ fn the_perspective_head_fits_a_centre_and_its_depth() {
     let vm = VarMap::new();
     let vb = VarBuilder::from_backend(Box::new(common::SeededBackend::new(vm.clone(), 4)), DType::F32, dev.clone());
     let c = AuxPerspectiveConfig { enabled: true, head_conv: 8, ..AuxPerspectiveConfig::default() };
-    let head = PerspectiveHead::new(&c, 8, 3, vb.pp("aux_perspective")).unwrap();
+    let head = AuxPerspectiveHead::new(&c, 8, 3, vb.pp("aux_perspective")).unwrap();
     let feats = ImageFeatures { levels: vec![common::rand_tensor(&[1, 2, 8, 16, 24], 9, &dev)], strides: vec![4] };
     let rig = common::ring_rig(1, 2, HW, &dev);
     let t = vec![targets(&[CAR], &[1])];

@@ -137,9 +137,9 @@ pub fn perspective_targets(
     PerspectiveTargets { heatmap, depth, peaks }
 }
 
-/// The dense outputs of [`PerspectiveHead::forward`], entry `sample * N + camera`.
+/// The dense outputs of [`AuxPerspectiveHead::forward`], entry `sample * N + camera`.
 #[derive(Debug, Clone)]
-pub struct PerspectiveOutputs {
+pub struct AuxPerspectiveOutputs {
     /// `[B * N, num_classes, H, W]` heatmap logits.
     pub heatmap: Tensor,
     /// `[B * N, 1, H, W]` predicted `ln(depth / 1 m)` of a centre in the cell.
@@ -150,7 +150,7 @@ pub struct PerspectiveOutputs {
 /// logits (bias [`HEATMAP_INIT_BIAS`]) and one log depth (bias [`DEPTH_INIT_BIAS`]). Names
 /// `shared.conv`, `shared.bn`, `hm`, `depth` (under `aux_perspective.`).
 #[derive(Debug, Clone)]
-pub struct PerspectiveHead {
+pub struct AuxPerspectiveHead {
     cfg: AuxPerspectiveConfig,
     shared: ConvBnRelu,
     hm: Conv2d,
@@ -159,7 +159,7 @@ pub struct PerspectiveHead {
     num_classes: usize,
 }
 
-impl PerspectiveHead {
+impl AuxPerspectiveHead {
     /// Builds the head for `channels`-channel image features.
     pub fn new(cfg: &AuxPerspectiveConfig, channels: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
         let shared = ConvBnRelu::new(channels, cfg.head_conv, vb.pp("shared"))?;
@@ -175,15 +175,15 @@ impl PerspectiveHead {
     }
 
     /// The outputs of one level. `level`: `[B, N, C, H, W]`.
-    pub fn forward(&self, level: &Tensor, train: bool) -> Result<PerspectiveOutputs> {
+    pub fn forward(&self, level: &Tensor, train: bool) -> Result<AuxPerspectiveOutputs> {
         let d = level.dims();
         if d.len() != 5 {
             return Err(config_err("aux_perspective", format!("the level is {d:?}, want [B, N, C, H, W]")));
         }
-        check_dims(level, "PerspectiveHead level", &[d[0], d[1], self.channels, d[3], d[4]])?;
+        check_dims(level, "AuxPerspectiveHead level", &[d[0], d[1], self.channels, d[3], d[4]])?;
         let x = level.reshape((d[0] * d[1], d[2], d[3], d[4]))?;
         let x = self.shared.forward(&x, train)?;
-        Ok(PerspectiveOutputs { heatmap: self.hm.forward(&x)?, log_depth: self.depth.forward(&x)? })
+        Ok(AuxPerspectiveOutputs { heatmap: self.hm.forward(&x)?, log_depth: self.depth.forward(&x)? })
     }
 
     /// The loss terms `aux.persp.hm` and `aux.persp.depth` of a batch: `features` of the
