@@ -12,7 +12,7 @@ use candle_nn::VarBuilder;
 
 use crate::error::{check_dims, Result};
 use crate::geometry::CameraHits;
-use crate::nn::{dropout, softmax_last, Linear, LinearInit};
+use bevcon_layers::nn::{dropout, softmax_last, Linear, LinearInit};
 use crate::profile::timed;
 
 /// A sampling-offset bias to grid-initialise (the reference's `init_weights`): head `h`

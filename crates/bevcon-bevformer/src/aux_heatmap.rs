@@ -16,7 +16,7 @@ use bevcon_heads::box_code::target_rows;
 use bevcon_heads::gaussian::{draw_gaussians, HEATMAP_INIT_BIAS};
 use crate::config::AuxHeatmapConfig;
 use crate::error::{check_dims, config_err, Result};
-use crate::nn::{Linear, LinearInit};
+use bevcon_layers::nn::{Linear, LinearInit};
 
 /// The target heatmaps of one sample, `[H * W, num_classes]` row-major (cell `row * W + col`,
 /// row = y, col = x, as the BEV map), and the number of peaks. Each box in the grid puts a
@@ -57,7 +57,7 @@ impl AuxHeatmapHead {
         check_dims(bev, "AuxHeatmapHead bev", &[b, self.channels, usize::MAX, usize::MAX])?;
         let (_, c, h, w) = bev.dims4()?;
         let x = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
-        self.fc2.forward(&relu(&self.fc0.forward(&x)?)?)
+        Ok(self.fc2.forward(&relu(&self.fc0.forward(&x)?)?)?)
     }
 
     /// The loss `weight * GaussianFocal(clip_sigmoid(logits), heatmaps) / max(peaks, 1)` over

@@ -261,6 +261,13 @@ pub struct LossConfig {
     pub match_reg_weight: f64,
 }
 
+impl LossConfig {
+    /// The Hungarian assigner of these matching costs.
+    pub fn assigner(&self) -> bevcon_heads::assign::HungarianAssigner {
+        bevcon_heads::assign::HungarianAssigner { cls_weight: self.match_cls_weight, reg_weight: self.match_reg_weight, alpha: self.focal_alpha, gamma: self.focal_gamma }
+    }
+}
+
 fn d1() -> usize {
     1
 }

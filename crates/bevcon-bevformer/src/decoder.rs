@@ -8,7 +8,7 @@ use candle_nn::VarBuilder;
 use crate::attention::{CustomMsDeformableAttention, OffsetInit};
 use crate::config::BevFormerConfig;
 use crate::error::{check_dims, Result};
-use crate::nn::{Ffn, MultiheadAttention};
+use bevcon_layers::nn::{Ffn, MultiheadAttention};
 
 /// One decoder layer. Names `attentions.0` (MHA), `attentions.1` (deformable attention),
 /// `norms.{0,1,2}`, `ffns.0`.

@@ -11,14 +11,14 @@ use bevcon_layers::ops::relu;
 use candle_core::{Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
-use crate::assign::HungarianAssigner;
+use bevcon_heads::assign::HungarianAssigner;
 use crate::aux_heatmap::AuxHeatmapHead;
 use crate::attention::OffsetInit;
 use bevcon_heads::box_code::{decode_box, encode_box, target_rows};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};
-use crate::nn::{inverse_sigmoid, Linear, LinearInit};
+use bevcon_layers::nn::{inverse_sigmoid, Linear, LinearInit};
 use crate::profile::timed;
 
 /// `-log((1 - p) / p)` for p = 0.01: the classifier's initial bias.
@@ -49,7 +49,7 @@ impl ClsBranch {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = relu(&self.ln1.forward(&self.fc0.forward(x)?)?)?;
         let x = relu(&self.ln4.forward(&self.fc3.forward(&x)?)?)?;
-        self.fc6.forward(&x)
+        Ok(self.fc6.forward(&x)?)
     }
 }
 
@@ -72,7 +72,7 @@ impl RegBranch {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = relu(&self.fc0.forward(x)?)?;
         let x = relu(&self.fc2.forward(&x)?)?;
-        self.fc4.forward(&x)
+        Ok(self.fc4.forward(&x)?)
     }
 }
 
@@ -114,7 +114,7 @@ impl DetrHead {
             layers: (0..nl).map(|i| DetrDecoderLayer::new(cfg, tvb.pp(format!("decoder.layers.{i}")))).collect::<Result<_>>()?,
             cls_branches: (0..nl).map(|i| ClsBranch::new(c, cfg.num_classes, vb.pp(format!("cls_branches.{i}")))).collect::<Result<_>>()?,
             reg_branches: (0..nl).map(|i| RegBranch::new(c, vb.pp(format!("reg_branches.{i}")))).collect::<Result<_>>()?,
-            assigner: HungarianAssigner::from_config(&cfg.loss),
+            assigner: cfg.loss.assigner(),
             aux_heatmap: if cfg.aux_heatmap.enabled { Some(AuxHeatmapHead::new(&cfg.aux_heatmap, c, cfg.num_classes, vb.pp("aux_heatmap"))?) } else { None },
         })
     }

@@ -9,7 +9,7 @@ use crate::attention::{OffsetInit, SpatialCrossAttention, TemporalSelfAttention,
 use crate::config::BevFormerConfig;
 use crate::error::{check_dims, Result};
 use crate::geometry::CameraHits;
-use crate::nn::Ffn;
+use bevcon_layers::nn::Ffn;
 use crate::profile::timed;
 
 /// One encoder layer. Names `attentions.0` (TSA), `attentions.1` (SCA), `norms.{0,1,2}`,

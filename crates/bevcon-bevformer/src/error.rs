@@ -36,6 +36,7 @@ impl From<bevcon_heads::HeadsError> for BevFormerError {
             H::Layer(l) => Self::Layer(l),
             H::Core(c) => Self::Core(c),
             H::Config { key, message } => Self::Config { key, message },
+            H::Assign(m) => Self::Assign(m),
         }
     }
 }

@@ -6,7 +6,7 @@
 //! - [`view`]: learned BEV queries, positional/camera/level embeddings and the encoder of
 //!   [`encoder`] (TSA -> LN -> SCA -> LN -> FFN -> LN), every layer's BEV returned;
 //! - [`detr_head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
-//!   Hungarian-matched ([`assign`]) focal + L1 losses and NMS-free decoding (the box code of
+//!   Hungarian-matched (`bevcon_heads::assign`) focal + L1 losses and NMS-free decoding (the box code of
 //!   `bevcon_heads::box_code`);
 //! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
 //! - the optional dense CenterPoint head (`head: center`) instead of the DETR head is
@@ -20,7 +20,6 @@
 //! Parameter names follow the reference checkpoint (`img_backbone.`, `img_neck.`,
 //! `pts_bbox_head.transformer.encoder.layers.0.attentions.0.sampling_offsets.weight`, ...).
 
-pub mod assign;
 pub mod attention;
 pub mod aux_heatmap;
 pub mod aux_perspective;
@@ -32,7 +31,6 @@ pub mod error;
 pub mod geometry;
 pub mod image;
 pub mod model;
-pub mod nn;
 pub mod profile;
 pub mod view;
 

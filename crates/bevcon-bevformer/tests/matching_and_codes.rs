@@ -2,7 +2,7 @@
 
 mod common;
 
-use bevcon_bevformer::assign::{solve_min, HungarianAssigner};
+use bevcon_heads::assign::solve_min;
 use bevcon_heads::box_code::{decode_box, encode_box};
 use bevcon_bevformer::config::LossConfig;
 use bevcon_bevformer::detr_head::HeadOutputs;
@@ -59,7 +59,7 @@ fn hungarian_matches_the_brute_force_optimum_on_random_costs() {
 
 #[test]
 fn matching_cost_prefers_the_prediction_on_the_box_with_the_right_class() {
-    let a = HungarianAssigner::from_config(&LossConfig::default());
+    let a = LossConfig::default().assigner();
     let gt = [encode_box(&[10.0, 5.0, 0.0, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0]), encode_box(&[-20.0, 0.0, 0.0, 0.6, 0.6, 1.7, 0.0, 0.0, 0.0])];
     // prediction 0 sits on gt 1 and says class 5; prediction 1 sits on gt 0 and says class 0;
     // prediction 2 is far away.

@@ -6,7 +6,7 @@ use bevcon_bevformer::attention::{CustomMsDeformableAttention, MsDeformableAtten
 use bevcon_bevformer::decoder::DetrDecoderLayer;
 use bevcon_bevformer::encoder::{BevFormerLayer, EncoderInputs};
 use bevcon_bevformer::geometry::{pillar_points, ref_2d, CameraHits, TemporalAlign};
-use bevcon_bevformer::nn::MultiheadAttention;
+use bevcon_layers::nn::MultiheadAttention;
 use bevcon_bevformer::{build_encoder, BevFormer, DetrHead, BevFormerView};
 use bevcon_core::detector::{DetectionHead, Detector};
 use bevcon_core::view::{History, SceneRepr, ViewInput, ViewTransform};

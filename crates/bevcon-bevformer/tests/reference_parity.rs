@@ -119,7 +119,7 @@ fn matching_and_losses_match_the_reference() {
     let labels: Vec<u32> = t["in.gt_labels"].to_vec1::<f32>().unwrap().iter().map(|&x| x as u32).collect();
     let targets = bevcon_core::targets::BoxTargets { boxes: t["in.gt_boxes"].clone(), labels, velocity_valid: vec![true; 3], instance_ids: vec![0, 1, 2] };
     // the matching itself
-    let a = bevcon_bevformer::assign::HungarianAssigner::from_config(&cfg.loss);
+    let a = bevcon_heads::assign::HungarianAssigner { cls_weight: cfg.loss.match_cls_weight, reg_weight: cfg.loss.match_reg_weight, alpha: cfg.loss.focal_alpha, gamma: cfg.loss.focal_gamma };
     for l in 0..2 {
         let cls: Vec<f32> = out.cls[l].flatten_all().unwrap().to_vec1().unwrap();
         let code: Vec<f32> = out.boxes[l].flatten_all().unwrap().to_vec1().unwrap();

@@ -15,6 +15,9 @@ pub enum HeadsError {
     /// A contract or shape error of the core (also every shape check of this crate).
     #[error(transparent)]
     Core(#[from] CoreError),
+    /// The Hungarian matcher failed (infeasible or invalid cost matrix).
+    #[error("hungarian matching: {0}")]
+    Assign(String),
     /// A bad configuration value, naming the key (relative to the head's section, e.g.
     /// `center_head.task_groups`).
     #[error("head config key `{key}`: {message}")]
@@ -33,6 +36,7 @@ impl From<HeadsError> for CoreError {
             HeadsError::Layer(l) => CoreError::Layer(l),
             HeadsError::Core(c) => c,
             HeadsError::Config { key, message } => CoreError::Config { key, message },
+            HeadsError::Assign(m) => CoreError::Contract(format!("hungarian matching: {m}")),
         }
     }
 }

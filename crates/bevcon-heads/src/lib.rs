@@ -2,6 +2,7 @@
 //!
 //! The detection layer every family shares, below the families and above the layers:
 //!
+//! - [`assign`]: the Hungarian assigner of set-prediction heads (focal + L1 costs, `lsap`);
 //! - [`box_code`]: the 10-value box code `[cx, cy, log w, log l, cz, log h, sin, cos, vx, vy]`
 //!   and the host-side target rows;
 //! - [`gaussian`]: CenterNet's Gaussian radius and heatmap drawing;
@@ -13,6 +14,7 @@
 //! the facts the family gives it (input channels, BEV grid, classes, code weights, decoding),
 //! never from a family's config; detections hold the gravity centre, like the targets.
 
+pub mod assign;
 pub mod box_code;
 pub mod center;
 pub mod decode;

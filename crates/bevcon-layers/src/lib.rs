@@ -38,6 +38,7 @@ pub mod dropout;
 pub mod error;
 pub mod fpn;
 pub mod losses;
+pub mod nn;
 pub mod norm;
 pub mod ops;
 pub mod resnet;

@@ -1,11 +1,21 @@
-//! Small building blocks: a Linear with the reference's initialisations, the mmcv FFN, mmcv's
+//! Transformer building blocks shared by the families: a Linear with the reference's initialisations, the mmcv FFN, mmcv's
 //! MultiheadAttention (torch `nn.MultiheadAttention` names), dropout and inverse sigmoid.
 
-use bevcon_layers::ops::relu;
+use crate::ops::relu;
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
-use crate::error::{check_dims, Result};
+use crate::error::{config_err, shape_err, Result};
+
+/// Checks that `t` has exactly `dims` (`usize::MAX` = any).
+fn check_dims(t: &Tensor, what: &'static str, dims: &[usize]) -> Result<()> {
+    let d = t.dims();
+    if d.len() != dims.len() || d.iter().zip(dims).any(|(a, b)| *b != usize::MAX && a != b) {
+        let want: Vec<String> = dims.iter().map(|v| if *v == usize::MAX { "_".to_string() } else { v.to_string() }).collect();
+        return Err(shape_err(what, "input", format!("[{}]", want.join(", ")), d));
+    }
+    Ok(())
+}
 
 /// How a [`Linear`] is initialised when it is created fresh (a weight file overrides it).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -18,7 +28,7 @@ pub enum LinearInit {
     /// re-initialises every >1-D parameter of the transformer with Xavier).
     XavierTorchBias,
     /// Zero weight and bias (sampling offsets and attention weights; the offset bias is then
-    /// grid-initialised by [`crate::BevFormer::init_weights`]).
+    /// grid-initialised by the model, e.g. BEVFormer's `init_weights`).
     Zeros,
     /// PyTorch-default weight, constant bias (the classifier's prior-0.01 bias).
     TorchConstBias(f64),
@@ -56,7 +66,7 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         if dims.last() != Some(&self.in_dim) {
-            return Err(crate::error::config_err("Linear input", format!("last dim of {dims:?} must be {}", self.in_dim)));
+            return Err(config_err("Linear input", format!("last dim of {dims:?} must be {}", self.in_dim)));
         }
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let y = x.reshape((rows, self.in_dim))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
@@ -68,12 +78,12 @@ impl Linear {
 }
 
 /// Dropout with probability `p` in training mode, identity otherwise. The mask comes from
-/// [`bevcon_layers::dropout`]: seeded by (seed, step, call) inside a
-/// `bevcon_layers::dropout::seeded_dropout` scope (the CLI's training step opens one), candle's
+/// [`crate::dropout`]: seeded by (seed, step, call) inside a
+/// `crate::dropout::seeded_dropout` scope (the CLI's training step opens one), candle's
 /// unseeded generator outside.
 pub fn dropout(x: &Tensor, p: f64, train: bool) -> Result<Tensor> {
     if train && p > 0.0 {
-        Ok(bevcon_layers::dropout::dropout(x, p)?)
+        Ok(crate::dropout::dropout(x, p)?)
     } else {
         Ok(x.clone())
     }
@@ -162,7 +172,7 @@ impl MultiheadAttention {
         let k = split(self.proj(&qk_in, 1)?)?;
         let v = split(self.proj(query, 2)?)?;
         let scores = q.matmul(&k.transpose(2, 3)?.contiguous()?)?; // [B, nh, L, L]
-        let attn = bevcon_layers::ops::softmax(&scores, 3)?;
+        let attn = crate::ops::softmax(&scores, 3)?;
         let attn = dropout(&attn, self.dropout, train)?;
         let out = attn.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((bs, l, c))?;
         let out = self.out_proj.forward(&out)?;
@@ -171,7 +181,7 @@ impl MultiheadAttention {
 }
 
 /// Softmax over the last dimension with a real backward.
-pub(crate) fn softmax_last(x: &Tensor) -> Result<Tensor> {
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     let d = x.rank() - 1;
-    Ok(bevcon_layers::ops::softmax(x, d)?)
+    Ok(crate::ops::softmax(x, d)?)
 }

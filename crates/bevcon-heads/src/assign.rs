@@ -1,9 +1,10 @@
-//! Hungarian matching of predictions to ground truth (the reference's `HungarianAssigner3D`):
+//! Hungarian matching of set predictions to ground truth (the references' `HungarianAssigner3D`,
+//! BEVFormer's and Sparse4D's):
 //! cost = `cls_weight * focal cost + reg_weight * L1` over the first 8 code dims, solved with
 //! `lsap` on f64 costs, on the host, from detached values.
 
-use crate::config::{LossConfig, CODE_SIZE};
-use crate::error::{BevFormerError, Result};
+use crate::box_code::CODE_SIZE;
+use crate::error::{HeadsError, Result};
 
 /// The matching costs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,11 +23,6 @@ pub struct HungarianAssigner {
 pub const MATCH_DIMS: usize = 8;
 
 impl HungarianAssigner {
-    /// From the loss config.
-    pub fn from_config(c: &LossConfig) -> Self {
-        Self { cls_weight: c.match_cls_weight, reg_weight: c.match_reg_weight, alpha: c.focal_alpha, gamma: c.focal_gamma }
-    }
-
     /// The `[Q, n]` cost matrix (row-major) of `Q` predictions against `n` targets.
     /// `cls_logits`: `Q * num_classes`; `codes`: `Q * 10` predicted codes; `gt_codes`: encoded
     /// targets; `gt_labels`: their classes. Non-finite costs become large finite values.
@@ -65,12 +61,12 @@ impl HungarianAssigner {
 /// `(row, col)`, sorted by row.
 pub fn solve_min(cost: &[f64], nr: usize, nc: usize) -> Result<Vec<(usize, usize)>> {
     if cost.len() != nr * nc {
-        return Err(BevFormerError::Assign(format!("cost has {} entries, want {nr} x {nc}", cost.len())));
+        return Err(HeadsError::Assign(format!("cost has {} entries, want {nr} x {nc}", cost.len())));
     }
     if nr == 0 || nc == 0 {
         return Ok(Vec::new());
     }
-    let (rows, cols) = lsap::solve(nr, nc, &cost.to_vec(), false).map_err(|e| BevFormerError::Assign(format!("{e:?} on a {nr} x {nc} matrix")))?;
+    let (rows, cols) = lsap::solve(nr, nc, &cost.to_vec(), false).map_err(|e| HeadsError::Assign(format!("{e:?} on a {nr} x {nc} matrix")))?;
     let mut v: Vec<(usize, usize)> = rows.into_iter().zip(cols).collect();
     v.sort_unstable();
     Ok(v)
