@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{config_err, Result};
 
+pub use bevcon_heads::aux_perspective::AuxPerspectiveConfig;
 pub use bevcon_heads::center::CenterHeadConfig;
 pub use bevcon_heads::decode::DecodeConfig;
 use bevcon_heads::center::CenterHeadSpec;
@@ -141,52 +142,6 @@ impl Default for AuxHeatmapConfig {
     }
 }
 
-/// The auxiliary perspective head ([`crate::aux_perspective`]): on one neck level of every camera,
-/// one CenterNet heatmap per class of the ground-truth boxes' projected 3D centres and the log
-/// depth of each centre, trained with the Gaussian focal loss and L1. Not part of the reference
-/// BEVFormer (BEVFormer v2 adds such perspective supervision): it gives the image features a
-/// direct, dense target, where otherwise their only gradient comes back through the view
-/// transform's sampling. Training only.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AuxPerspectiveConfig {
-    /// Whether the head and its losses exist. Default false (no parameters, no loss term).
-    #[serde(default)]
-    pub enabled: bool,
-    /// Weight of the heatmap term `aux.persp.hm`. Default 1.0.
-    #[serde(default = "p1")]
-    pub weight: f64,
-    /// Weight of the log-depth term `aux.persp.depth`. Default 1.0.
-    #[serde(default = "p1")]
-    pub depth_weight: f64,
-    /// The neck level it supervises (index into the neck's outputs, finest first). Default 0.
-    #[serde(default)]
-    pub level: usize,
-    /// Channels of the head's hidden 3x3 conv. Default 64.
-    #[serde(default = "d64")]
-    pub head_conv: usize,
-    /// Smallest Gaussian radius, in feature cells. Default 1.
-    #[serde(default = "d1")]
-    pub min_radius: usize,
-    /// CenterNet's `min_overlap` of the radius formula. Default 0.1.
-    #[serde(default = "p01")]
-    pub min_overlap: f64,
-    /// A box's centre must lie at least this far in front of a camera (metres) to count there.
-    /// Default 0.5.
-    #[serde(default = "p05")]
-    pub min_depth: f64,
-}
-
-fn p05() -> f64 {
-    0.5
-}
-
-impl Default for AuxPerspectiveConfig {
-    fn default() -> Self {
-        Self { enabled: false, weight: 1.0, depth_weight: 1.0, level: 0, head_conv: 64, min_radius: 1, min_overlap: 0.1, min_depth: 0.5 }
-    }
-}
-
 /// The BEV encoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -273,9 +228,6 @@ fn d1() -> usize {
 }
 fn p1() -> f64 {
     1.0
-}
-fn d64() -> usize {
-    64
 }
 fn d3() -> usize {
     3
@@ -525,26 +477,7 @@ impl BevFormerConfig {
         if ah.propose && self.num_query > self.bev_h * self.bev_w {
             return Err(config_err("aux_heatmap.propose", format!("num_query {} exceeds the {} BEV cells", self.num_query, self.bev_h * self.bev_w)));
         }
-        let ap = &self.aux_perspective;
-        for (k, v) in [("aux_perspective.weight", ap.weight), ("aux_perspective.depth_weight", ap.depth_weight)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(config_err(k, format!("{v} must be finite and >= 0")));
-            }
-        }
-        if ap.enabled {
-            if !(ap.min_overlap > 0.0 && ap.min_overlap < 1.0) {
-                return Err(config_err("aux_perspective.min_overlap", format!("{} must lie in (0, 1)", ap.min_overlap)));
-            }
-            if !(ap.min_depth.is_finite() && ap.min_depth > 0.0) {
-                return Err(config_err("aux_perspective.min_depth", format!("{} must be finite and > 0", ap.min_depth)));
-            }
-            if ap.head_conv == 0 {
-                return Err(config_err("aux_perspective.head_conv", "must be positive"));
-            }
-            if ap.level >= self.num_levels() {
-                return Err(config_err("aux_perspective.level", format!("{} but the neck has {} outputs", ap.level, self.num_levels())));
-            }
-        }
+        self.aux_perspective.validate(self.num_levels())?;
         if self.head == HeadType::Center {
             self.center_spec().validate()?;
             if self.aux_heatmap.enabled {

@@ -11,8 +11,8 @@
 //! - [`aux_heatmap`]: the optional dense BEV centre-heatmap loss (off by default);
 //! - the optional dense CenterPoint head (`head: center`) instead of the DETR head is
 //!   `bevcon_heads::CenterHead`, built from `center_head` ([`BevFormerConfig::center_spec`]);
-//! - [`aux_perspective`]: the optional perspective head on the image features (projected-centre
-//!   heatmaps and depth per camera; off by default);
+//! - the optional perspective head on the image features (projected-centre heatmaps and depth
+//!   per camera; off by default) is `bevcon_heads::aux_perspective`;
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
 //! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
 //! - [`profile`]: opt-in per-module forward timers.
@@ -22,7 +22,6 @@
 
 pub mod attention;
 pub mod aux_heatmap;
-pub mod aux_perspective;
 pub mod config;
 pub mod decoder;
 pub mod detr_head;

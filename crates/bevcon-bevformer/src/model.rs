@@ -14,7 +14,7 @@ use crate::config::{BevFormerConfig, HeadType};
 use crate::error::{check_dims, config_err, Result};
 use crate::detr_head::{final_bev, DetrHead};
 use crate::image::{build_encoder, BevFormerImageEncoder};
-use crate::aux_perspective::AuxPerspectiveHead;
+use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use crate::view::BevFormerView;
 
 /// BEVFormer. Names from the root: `img_backbone.`, `img_neck.`, `pts_bbox_head.`.

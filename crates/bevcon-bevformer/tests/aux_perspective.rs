@@ -4,7 +4,7 @@
 mod common;
 
 use bevcon_bevformer::config::{AuxPerspectiveConfig, CenterHeadConfig, HeadType};
-use bevcon_bevformer::aux_perspective::{perspective_targets, LevelGeometry, AuxPerspectiveHead};
+use bevcon_heads::aux_perspective::{perspective_targets, LevelGeometry, AuxPerspectiveHead};
 use bevcon_bevformer::BevFormerConfig;
 use bevcon_core::detector::Detector;
 use bevcon_core::targets::BoxTargets;

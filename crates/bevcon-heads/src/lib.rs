@@ -3,6 +3,8 @@
 //! The detection layer every family shares, below the families and above the layers:
 //!
 //! - [`assign`]: the Hungarian assigner of set-prediction heads (focal + L1 costs, `lsap`);
+//! - [`aux_perspective`]: the supervised perspective head on image features (projected-centre
+//!   heatmaps and log depth per camera from the rig; not the core's perspective contrast);
 //! - [`box_code`]: the 10-value box code `[cx, cy, log w, log l, cz, log h, sin, cos, vx, vy]`
 //!   and the host-side target rows;
 //! - [`gaussian`]: CenterNet's Gaussian radius and heatmap drawing;
@@ -15,6 +17,7 @@
 //! never from a family's config; detections hold the gravity centre, like the targets.
 
 pub mod assign;
+pub mod aux_perspective;
 pub mod box_code;
 pub mod center;
 pub mod decode;

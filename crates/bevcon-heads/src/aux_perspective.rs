@@ -1,5 +1,5 @@
-//! The auxiliary perspective head (`model.bevformer.aux_perspective`, default off; not in the
-//! reference BEVFormer): dense supervision of the image features themselves, as BEVFormer v2's
+//! The auxiliary perspective head (a family's `aux_perspective` section, e.g.
+//! `model.bevformer.aux_perspective`; default off; not in the reference BEVFormer or BEVDet): dense supervision of the image features themselves, as BEVFormer v2's
 //! perspective supervision and FCOS3D / CenterNet's monocular heads. On one neck level of every
 //! camera a small head predicts, per feature cell, one CenterNet heatmap per class of the
 //! **projected 3D centres** of the ground-truth boxes and the log depth of the centre. Training
@@ -33,10 +33,97 @@ use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, FocalConfig};
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
-use bevcon_heads::box_code::target_rows;
-use bevcon_heads::gaussian::{gaussian_radius, splat_gaussian, HEATMAP_INIT_BIAS};
-use crate::config::AuxPerspectiveConfig;
+use crate::box_code::target_rows;
+use crate::gaussian::{gaussian_radius, splat_gaussian, HEATMAP_INIT_BIAS};
+use serde::{Deserialize, Serialize};
+
 use crate::error::{check_dims, config_err, Result};
+
+/// The auxiliary perspective head ([`AuxPerspectiveHead`]): on one neck level of every camera,
+/// one CenterNet heatmap per class of the ground-truth boxes' projected 3D centres and the log
+/// depth of each centre, trained with the Gaussian focal loss and L1. Not part of the reference
+/// BEVFormer or BEVDet (BEVFormer v2 adds such perspective supervision): it gives the image features a
+/// direct, dense target, where otherwise their only gradient comes back through the view
+/// transform's sampling. Training only.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AuxPerspectiveConfig {
+    /// Whether the head and its losses exist. Default false (no parameters, no loss term).
+    #[serde(default)]
+    pub enabled: bool,
+    /// Weight of the heatmap term `aux.persp.hm`. Default 1.0.
+    #[serde(default = "p1")]
+    pub weight: f64,
+    /// Weight of the log-depth term `aux.persp.depth`. Default 1.0.
+    #[serde(default = "p1")]
+    pub depth_weight: f64,
+    /// The neck level it supervises (index into the neck's outputs, finest first). Default 0.
+    #[serde(default)]
+    pub level: usize,
+    /// Channels of the head's hidden 3x3 conv. Default 64.
+    #[serde(default = "d64")]
+    pub head_conv: usize,
+    /// Smallest Gaussian radius, in feature cells. Default 1.
+    #[serde(default = "d1")]
+    pub min_radius: usize,
+    /// CenterNet's `min_overlap` of the radius formula. Default 0.1.
+    #[serde(default = "p01")]
+    pub min_overlap: f64,
+    /// A box's centre must lie at least this far in front of a camera (metres) to count there.
+    /// Default 0.5.
+    #[serde(default = "p05")]
+    pub min_depth: f64,
+}
+
+fn p05() -> f64 {
+    0.5
+}
+
+impl Default for AuxPerspectiveConfig {
+    fn default() -> Self {
+        Self { enabled: false, weight: 1.0, depth_weight: 1.0, level: 0, head_conv: 64, min_radius: 1, min_overlap: 0.1, min_depth: 0.5 }
+    }
+}
+
+fn d64() -> usize {
+    64
+}
+fn d1() -> usize {
+    1
+}
+fn p01() -> f64 {
+    0.1
+}
+fn p1() -> f64 {
+    1.0
+}
+
+impl AuxPerspectiveConfig {
+    /// Checks the values for a neck of `num_levels` outputs (keys `aux_perspective.*`).
+    pub fn validate(&self, num_levels: usize) -> Result<()> {
+        for (k, v) in [("aux_perspective.weight", self.weight), ("aux_perspective.depth_weight", self.depth_weight)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(config_err(k, format!("{v} must be finite and >= 0")));
+            }
+        }
+        if self.enabled {
+            if !(self.min_overlap > 0.0 && self.min_overlap < 1.0) {
+                return Err(config_err("aux_perspective.min_overlap", format!("{} must lie in (0, 1)", self.min_overlap)));
+            }
+            if !(self.min_depth.is_finite() && self.min_depth > 0.0) {
+                return Err(config_err("aux_perspective.min_depth", format!("{} must be finite and > 0", self.min_depth)));
+            }
+            if self.head_conv == 0 {
+                return Err(config_err("aux_perspective.head_conv", "must be positive"));
+            }
+            if self.level >= num_levels {
+                return Err(config_err("aux_perspective.level", format!("{} but the neck has {num_levels} outputs", self.level)));
+            }
+        }
+        Ok(())
+    }
+}
+
 
 /// Initial bias of the log-depth output: `ln 20 m`, the middle of the detection ranges.
 pub const DEPTH_INIT_BIAS: f64 = 2.995_732_273_553_991;
