@@ -26,6 +26,11 @@ fi
 echo "== building bevcon for the devkit checks"
 cargo build -p bevcon-cli
 BEVCON=target/debug/bevcon
+# The family features (issue 21): the binary with BEVFormer alone (the default's features, so
+# no rebuild), and with no family at all (the registry's unbuilt paths; a check, no codegen).
+echo "== building bevcon with each family feature set"
+cargo build -p bevcon-cli --no-default-features --features bevformer
+cargo check -p bevcon-cli --no-default-features
 
 status=0
 run() {

@@ -2,7 +2,8 @@
 //!
 //! The BEVFormer family (`shared/spec/families.md`, "BEVFormer") on bevcon-core's traits:
 //!
-//! - [`image`]: ResNet + FPN image encoder ([`build_encoder`]);
+//! - [`image`]: the shared ResNet + FPN image encoder (`bevcon_heads::encoder`) from the config
+//!   ([`build_encoder`]);
 //! - [`view`]: learned BEV queries, positional/camera/level embeddings and the encoder of
 //!   [`encoder`] (TSA -> LN -> SCA -> LN -> FFN -> LN), every layer's BEV returned;
 //! - [`detr_head`]: DETR decoder ([`decoder`]) with iterative box refinement, per-layer branches,
@@ -36,6 +37,6 @@ pub mod view;
 pub use config::BevFormerConfig;
 pub use error::{BevFormerError, Result};
 pub use detr_head::DetrHead;
-pub use image::{build_encoder, BevFormerImageEncoder};
+pub use image::build_encoder;
 pub use model::{BevFormer, BevHead};
 pub use view::BevFormerView;

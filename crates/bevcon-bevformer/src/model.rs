@@ -11,9 +11,10 @@ use crate::attention::OffsetInit;
 use bevcon_heads::CenterHead;
 use crate::profile::timed;
 use crate::config::{BevFormerConfig, HeadType};
-use crate::error::{check_dims, config_err, Result};
+use crate::error::{config_err, Result};
 use crate::detr_head::{final_bev, DetrHead};
-use crate::image::{build_encoder, BevFormerImageEncoder};
+use crate::image::build_encoder;
+use bevcon_heads::encoder::ResNetFpnEncoder;
 use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use crate::view::BevFormerView;
 
@@ -21,7 +22,7 @@ use crate::view::BevFormerView;
 #[derive(Debug, Clone)]
 pub struct BevFormer {
     cfg: BevFormerConfig,
-    encoder: BevFormerImageEncoder,
+    encoder: ResNetFpnEncoder,
     view: BevFormerView,
     head: BevHead,
     persp: Option<AuxPerspectiveHead>,
@@ -134,7 +135,7 @@ impl BevFormer {
         &self.cfg
     }
     /// The image encoder.
-    pub fn image_encoder(&self) -> &BevFormerImageEncoder {
+    pub fn image_encoder(&self) -> &ResNetFpnEncoder {
         &self.encoder
     }
     /// The view transform.
@@ -158,73 +159,6 @@ impl BevFormer {
     }
 }
 
-/// Row-major 4x4 product `a * b`.
-fn mat4_mul(a: &[f64], b: &[f64]) -> [f64; 16] {
-    let mut r = [0f64; 16];
-    for i in 0..4 {
-        for j in 0..4 {
-            r[i * 4 + j] = (0..4).map(|k| a[i * 4 + k] * b[k * 4 + j]).sum();
-        }
-    }
-    r
-}
-
-/// Row-major 4x4 inverse (Gauss-Jordan with partial pivoting); `None` when singular.
-fn mat4_inv(m: &[f64]) -> Option<[f64; 16]> {
-    let mut a = [[0f64; 8]; 4];
-    for i in 0..4 {
-        for j in 0..4 {
-            a[i][j] = m[i * 4 + j];
-        }
-        a[i][4 + i] = 1.0;
-    }
-    for col in 0..4 {
-        let piv = (col..4).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
-        if a[piv][col].abs() < 1e-12 {
-            return None;
-        }
-        a.swap(col, piv);
-        let p = a[col][col];
-        for v in a[col].iter_mut() {
-            *v /= p;
-        }
-        for r in 0..4 {
-            if r != col {
-                let f = a[r][col];
-                if f != 0.0 {
-                    let src = a[col];
-                    for (v, s) in a[r].iter_mut().zip(src.iter()) {
-                        *v -= f * s;
-                    }
-                }
-            }
-        }
-    }
-    let mut r = [0f64; 16];
-    for i in 0..4 {
-        for j in 0..4 {
-            r[i * 4 + j] = a[i][4 + j];
-        }
-    }
-    Some(r)
-}
-
-/// `[B, 4, 4]` transforms from frame a to frame b given both to the current frame:
-/// `inv(b_to_cur) * a_to_cur`.
-pub fn relative_transform(a_to_cur: &Tensor, b_to_cur: &Tensor) -> Result<Tensor> {
-    let bsz = a_to_cur.dim(0)?;
-    check_dims(a_to_cur, "prev_to_cur", &[bsz, 4, 4])?;
-    check_dims(b_to_cur, "prev_to_cur", &[bsz, 4, 4])?;
-    let a: Vec<f64> = a_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
-    let b: Vec<f64> = b_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
-    let mut out = Vec::with_capacity(bsz * 16);
-    for s in 0..bsz {
-        let inv = mat4_inv(&b[s * 16..(s + 1) * 16]).ok_or_else(|| config_err("prev_to_cur", "singular transform"))?;
-        out.extend(mat4_mul(&inv, &a[s * 16..(s + 1) * 16]).iter().map(|&x| x as f32));
-    }
-    Ok(Tensor::from_vec(out, (bsz, 4, 4), a_to_cur.device())?)
-}
-
 impl BevFormer {
     /// The previous frames' BEV (see [`Detector::history`]): the last `queue_length - 1`
     /// previous frames, oldest first, each lifted in eval mode with the previous one as its
@@ -239,7 +173,7 @@ impl BevFormer {
         for (frame, to_cur) in frames {
             let feats = self.encoder.run(&frame.images, false)?;
             let hist = match &last {
-                Some((bev, prev_to_cur)) => Some(History::new(bev.clone(), relative_transform(prev_to_cur, to_cur)?)),
+                Some((bev, prev_to_cur)) => Some(History::new(bev.clone(), bevcon_core::rig::relative_transform(prev_to_cur, to_cur)?)),
                 None => None,
             };
             let out = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: hist.as_ref(), probes: None, train: false })?;

@@ -3,7 +3,7 @@
 
 mod common;
 
-use bevcon_bevformer::model::relative_transform;
+use bevcon_core::rig::relative_transform;
 use bevcon_bevformer::{BevFormer, BevFormerConfig};
 use bevcon_core::detector::{Detector, FrameInput};
 use candle_core::Device;

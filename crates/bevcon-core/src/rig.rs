@@ -75,3 +75,70 @@ impl BevGrid {
         ((x - self.x_min) / self.dx(), (y - self.y_min) / self.dy())
     }
 }
+
+/// Row-major 4x4 product `a * b`.
+pub fn mat4_mul(a: &[f64], b: &[f64]) -> [f64; 16] {
+    let mut r = [0f64; 16];
+    for i in 0..4 {
+        for j in 0..4 {
+            r[i * 4 + j] = (0..4).map(|k| a[i * 4 + k] * b[k * 4 + j]).sum();
+        }
+    }
+    r
+}
+
+/// Row-major 4x4 inverse (Gauss-Jordan with partial pivoting); `None` when singular.
+pub fn mat4_inv(m: &[f64]) -> Option<[f64; 16]> {
+    let mut a = [[0f64; 8]; 4];
+    for i in 0..4 {
+        for j in 0..4 {
+            a[i][j] = m[i * 4 + j];
+        }
+        a[i][4 + i] = 1.0;
+    }
+    for col in 0..4 {
+        let piv = (col..4).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
+        if a[piv][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, piv);
+        let p = a[col][col];
+        for v in a[col].iter_mut() {
+            *v /= p;
+        }
+        for r in 0..4 {
+            if r != col {
+                let f = a[r][col];
+                if f != 0.0 {
+                    let src = a[col];
+                    for (v, s) in a[r].iter_mut().zip(src.iter()) {
+                        *v -= f * s;
+                    }
+                }
+            }
+        }
+    }
+    let mut r = [0f64; 16];
+    for i in 0..4 {
+        for j in 0..4 {
+            r[i * 4 + j] = a[i][4 + j];
+        }
+    }
+    Some(r)
+}
+
+/// `[B, 4, 4]` transforms from frame a to frame b given both to the current frame:
+/// `inv(b_to_cur) * a_to_cur`.
+pub fn relative_transform(a_to_cur: &Tensor, b_to_cur: &Tensor) -> Result<Tensor> {
+    let bsz = a_to_cur.dim(0)?;
+    expect_dims(a_to_cur, "relative_transform a_to_cur", &[bsz, 4, 4])?;
+    expect_dims(b_to_cur, "relative_transform b_to_cur", &[bsz, 4, 4])?;
+    let a: Vec<f64> = a_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
+    let b: Vec<f64> = b_to_cur.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
+    let mut out = Vec::with_capacity(bsz * 16);
+    for s in 0..bsz {
+        let inv = mat4_inv(&b[s * 16..(s + 1) * 16]).ok_or_else(|| crate::CoreError::Contract(format!("relative_transform: the transform of sample {s} is singular")))?;
+        out.extend(mat4_mul(&inv, &a[s * 16..(s + 1) * 16]).iter().map(|&x| x as f32));
+    }
+    Ok(Tensor::from_vec(out, (bsz, 4, 4), a_to_cur.device())?)
+}

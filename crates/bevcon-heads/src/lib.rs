@@ -7,6 +7,8 @@
 //!   heatmaps and log depth per camera from the rig; not the core's perspective contrast);
 //! - [`box_code`]: the 10-value box code `[cx, cy, log w, log l, cz, log h, sin, cos, vx, vy]`
 //!   and the host-side target rows;
+//! - [`encoder`]: the ResNet + FPN image encoder (`img_backbone.`, `img_neck.`) as a core
+//!   `ImageEncoder`;
 //! - [`gaussian`]: CenterNet's Gaussian radius and heatmap drawing;
 //! - [`decode`]: the decoding settings ([`decode::DecodeConfig`]) and rotated BEV IoU / NMS;
 //! - [`center`]: the dense CenterPoint head ([`center::CenterHead`]) with task groups, its own
@@ -21,6 +23,7 @@ pub mod aux_perspective;
 pub mod box_code;
 pub mod center;
 pub mod decode;
+pub mod encoder;
 pub mod error;
 pub mod gaussian;
 
