@@ -15,6 +15,7 @@ use bevcon_heads::assign::HungarianAssigner;
 use crate::aux_heatmap::AuxHeatmapHead;
 use crate::attention::OffsetInit;
 use bevcon_heads::box_code::{decode_box, encode_box, target_rows};
+use bevcon_heads::decode::{Admit, Caps};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};
@@ -275,24 +276,19 @@ impl DetrHead {
         check_dims(code, "decode boxes", &[b, q, CODE_SIZE])?;
         let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
         let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-        let pr = self.cfg.decode.post_center_range;
         let mut all = Vec::with_capacity(b);
         for s in 0..b {
             let logits = &cls_h[s * q * ncls..(s + 1) * q * ncls];
             let mut idx: Vec<usize> = (0..q * ncls).collect();
             idx.sort_by(|&i, &j| logits[j].partial_cmp(&logits[i]).unwrap_or(std::cmp::Ordering::Equal));
             let mut dets = Vec::new();
-            let mut per_class = vec![0usize; ncls];
-            let mut taken = 0;
+            let mut caps = Caps::new(&self.cfg.decode, ncls);
             for &i in &idx {
-                if taken == self.cfg.decode.max_num {
-                    break;
+                match caps.admit(i % ncls) {
+                    Admit::Stop => break,
+                    Admit::Skip => continue,
+                    Admit::Take => {}
                 }
-                if self.cfg.decode.max_per_class.is_some_and(|m| per_class[i % ncls] >= m) {
-                    continue;
-                }
-                per_class[i % ncls] += 1;
-                taken += 1;
                 let score = 1.0 / (1.0 + (-logits[i]).exp());
                 if let Some(th) = self.cfg.decode.score_threshold {
                     if (score as f64) < th {
@@ -303,8 +299,7 @@ impl DetrHead {
                 let mut c = [0f32; CODE_SIZE];
                 c.copy_from_slice(&code_h[(s * q + qi) * CODE_SIZE..(s * q + qi + 1) * CODE_SIZE]);
                 let bx = decode_box(&c);
-                let inside = (0..3).all(|k| (bx[k] as f64) >= pr[k] && (bx[k] as f64) <= pr[k + 3]);
-                if inside {
+                if self.cfg.decode.in_range(&bx) {
                     dets.push(Detection { bev_box: bx, label: (i % ncls) as u32, score });
                 }
             }

@@ -22,7 +22,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::box_code::{decode_box, encode_box, target_rows, CODE_SIZE};
-use crate::decode::{nms_bev, BevRect, DecodeConfig, RotatedNmsConfig};
+use crate::decode::{nms_bev, Admit, BevRect, Caps, DecodeConfig, RotatedNmsConfig};
 use crate::error::{check_dims, config_err, Result};
 use crate::gaussian::{draw_gaussians, HEATMAP_INIT_BIAS};
 use crate::CLASS_NAMES;
@@ -579,7 +579,6 @@ impl CenterHead {
         }
         let ch = &self.spec.cfg;
         let dc = &self.spec.decode;
-        let pr = dc.post_center_range;
         // the task of every class, and its channel there
         let mut where_of = vec![(0usize, 0usize); ncls];
         for (ti, task) in self.tasks.iter().enumerate() {
@@ -627,14 +626,14 @@ impl CenterHead {
             let mut dets = Vec::new();
             // kept centres per class, for the circle NMS
             let mut kept: Vec<Vec<(f32, f32)>> = vec![Vec::new(); ncls];
-            let mut per_class = vec![0usize; ncls];
-            let mut taken = 0;
+            let mut caps = Caps::new(dc, ncls);
             for &(score, c, cell) in &cand {
-                if taken == dc.max_num {
-                    break;
-                }
-                if dc.max_per_class.is_some_and(|m| per_class[c] >= m) {
-                    continue;
+                // the circle NMS runs before the budget counts the box (suppressed boxes take
+                // no slot): check first, take after
+                match caps.check(c) {
+                    Admit::Stop => break,
+                    Admit::Skip => continue,
+                    Admit::Take => {}
                 }
                 let bx = decode_at(s, c, cell);
                 if let Some(r) = ch.circle_radius_of(c) {
@@ -643,9 +642,8 @@ impl CenterHead {
                     }
                     kept[c].push((bx[0], bx[1]));
                 }
-                per_class[c] += 1;
-                taken += 1;
-                if (0..3).all(|i| (bx[i] as f64) >= pr[i] && (bx[i] as f64) <= pr[i + 3]) {
+                caps.take(c);
+                if dc.in_range(&bx) {
                     dets.push(Detection { bev_box: bx, label: c as u32, score });
                 }
             }

@@ -62,6 +62,68 @@ impl DecodeConfig {
     }
 }
 
+/// What [`Caps::admit`] says of the next candidate, best first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Admit {
+    /// `max_num` boxes are taken: stop.
+    Stop,
+    /// Its class has `max_per_class` boxes: skip it (it takes no slot).
+    Skip,
+    /// Take it (it is counted).
+    Take,
+}
+
+/// The per-sample box budget of [`DecodeConfig`] (`max_num`, `max_per_class`), shared by every
+/// head's decoding.
+#[derive(Debug, Clone)]
+pub struct Caps {
+    max_num: usize,
+    max_per_class: Option<usize>,
+    per_class: Vec<usize>,
+    taken: usize,
+}
+
+impl Caps {
+    /// An empty budget for `num_classes` classes.
+    pub fn new(cfg: &DecodeConfig, num_classes: usize) -> Self {
+        Self { max_num: cfg.max_num, max_per_class: cfg.max_per_class, per_class: vec![0; num_classes], taken: 0 }
+    }
+    /// Whether the next candidate (of `class`) could take a slot, without counting it.
+    pub fn check(&self, class: usize) -> Admit {
+        if self.taken == self.max_num {
+            return Admit::Stop;
+        }
+        if self.max_per_class.is_some_and(|m| self.per_class.get(class).is_some_and(|&n| n >= m)) {
+            return Admit::Skip;
+        }
+        Admit::Take
+    }
+    /// Counts a box of `class`.
+    pub fn take(&mut self, class: usize) {
+        if let Some(n) = self.per_class.get_mut(class) {
+            *n += 1;
+        }
+        self.taken += 1;
+    }
+    /// [`Caps::check`], counting the candidate when it is [`Admit::Take`].
+    pub fn admit(&mut self, class: usize) -> Admit {
+        let a = self.check(class);
+        if a == Admit::Take {
+            self.take(class);
+        }
+        a
+    }
+}
+
+impl DecodeConfig {
+    /// Whether a box `[cx, cy, cz, ...]`'s centre lies inside `post_center_range` (bounds
+    /// included).
+    pub fn in_range(&self, b: &[f32; 9]) -> bool {
+        let pr = self.post_center_range;
+        (0..3).all(|i| (b[i] as f64) >= pr[i] && (b[i] as f64) <= pr[i + 3])
+    }
+}
+
 /// Rotated BEV NMS within each task group (BEVDet's `nms_type: rotate`): best first, a box
 /// whose BEV footprint overlaps a kept box of the same task with IoU above `iou_threshold` is
 /// dropped. Runs after the heatmap peaks are found and before the per-class cap, `max_num` and
