@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use bevcon_bevformer::{profile, BevFormer, BevFormerConfig};
 use bevcon_core::detector::{Detector, DetectorInput, FrameInput};
-use bevcon_core::rig::CameraRig;
+use bevcon_core::rig::RigTensors;
 use bevcon_core::targets::BoxTargets;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
@@ -26,7 +26,7 @@ struct File {
     model: Model,
 }
 
-fn ring_rig(n: usize, hw: (usize, usize), dev: &Device) -> candle_core::Result<CameraRig> {
+fn ring_rig(n: usize, hw: (usize, usize), dev: &Device) -> candle_core::Result<RigTensors> {
     let (h, w) = (hw.0 as f64, hw.1 as f64);
     let f = w / 2.0 / (35f64.to_radians()).tan();
     let mut m = Vec::new();
@@ -44,7 +44,7 @@ fn ring_rig(n: usize, hw: (usize, usize), dev: &Device) -> candle_core::Result<C
     }
     let eye3: Vec<f32> = (0..n).flat_map(|_| [1f32, 0., 0., 0., 1., 0., 0., 0., 1.]).collect();
     let eye4: Vec<f32> = (0..n).flat_map(|_| [1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.]).collect();
-    Ok(CameraRig {
+    Ok(RigTensors {
         intrinsics: Tensor::from_vec(eye3.clone(), (1, n, 3, 3), dev)?,
         cam_to_bev: Tensor::from_vec(eye4.clone(), (1, n, 4, 4), dev)?,
         img_aug: Tensor::from_vec(eye3, (1, n, 3, 3), dev)?,

@@ -420,7 +420,7 @@ fn a_batch_of_two_equals_each_sample_alone_with_history() {
     let hb = m.detr_head().unwrap().forward(both.layers.last().unwrap(), false).unwrap();
     for s in 0..2 {
         let f1 = bevcon_core::view::ImageFeatures { levels: feats.levels.iter().map(|l| l.narrow(0, s, 1).unwrap()).collect(), strides: feats.strides.clone() };
-        let rs = bevcon_core::rig::CameraRig {
+        let rs = bevcon_core::rig::RigTensors {
             intrinsics: rig.intrinsics.narrow(0, s, 1).unwrap(),
             cam_to_bev: rig.cam_to_bev.narrow(0, s, 1).unwrap(),
             img_aug: rig.img_aug.narrow(0, s, 1).unwrap(),

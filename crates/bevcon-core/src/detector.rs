@@ -2,7 +2,7 @@
 //! [`Detector`] trait: losses for training, boxes for inference.
 
 use crate::error::{CoreError, Result};
-use crate::rig::CameraRig;
+use crate::rig::RigTensors;
 use crate::targets::BoxTargets;
 use crate::view::{History, ImageFeatures, ViewInput, ViewOutput, ViewTransform};
 use candle_core::Tensor;
@@ -74,7 +74,7 @@ pub struct FrameInput {
     /// `[B, N, 3, H, W]`.
     pub images: Tensor,
     /// The rig of these images.
-    pub rig: CameraRig,
+    pub rig: RigTensors,
 }
 
 /// A detector's input: the current frame and, for temporal models, previous frames.

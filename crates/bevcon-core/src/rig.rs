@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 /// column vectors. The BEV frame is the (augmented) ego frame at the sample's LIDAR_TOP key
 /// frame: x forward, y left, z up.
 #[derive(Debug, Clone)]
-pub struct CameraRig {
+pub struct RigTensors {
     /// `[B, N, 3, 3]` intrinsics of the original images.
     pub intrinsics: Tensor,
     /// `[B, N, 4, 4]` camera -> augmented BEV frame (sensor -> ego at the key frame, with the
@@ -25,7 +25,7 @@ pub struct CameraRig {
     pub image_hw: (usize, usize),
 }
 
-impl CameraRig {
+impl RigTensors {
     /// Checks the shapes against each other. Returns `(B, N)`.
     pub fn check(&self) -> Result<(usize, usize)> {
         let d = self.bev_to_img.dims();
@@ -33,11 +33,11 @@ impl CameraRig {
             [b, n, 4, 4] => (*b, *n),
             _ => (0, 0),
         };
-        expect_dims(&self.bev_to_img, "CameraRig::bev_to_img", &[usize::MAX, usize::MAX, 4, 4])?;
-        expect_dims(&self.intrinsics, "CameraRig::intrinsics", &[b, n, 3, 3])?;
-        expect_dims(&self.cam_to_bev, "CameraRig::cam_to_bev", &[b, n, 4, 4])?;
-        expect_dims(&self.img_aug, "CameraRig::img_aug", &[b, n, 3, 3])?;
-        expect_dims(&self.bev_aug, "CameraRig::bev_aug", &[b, 4, 4])?;
+        expect_dims(&self.bev_to_img, "RigTensors::bev_to_img", &[usize::MAX, usize::MAX, 4, 4])?;
+        expect_dims(&self.intrinsics, "RigTensors::intrinsics", &[b, n, 3, 3])?;
+        expect_dims(&self.cam_to_bev, "RigTensors::cam_to_bev", &[b, n, 4, 4])?;
+        expect_dims(&self.img_aug, "RigTensors::img_aug", &[b, n, 3, 3])?;
+        expect_dims(&self.bev_aug, "RigTensors::bev_aug", &[b, 4, 4])?;
         Ok((b, n))
     }
 }

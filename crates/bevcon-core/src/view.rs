@@ -9,7 +9,7 @@
 //! loss) and returning its feature after every layer.
 
 use crate::error::{expect_dims, CoreError, Result};
-use crate::rig::{BevGrid, CameraRig};
+use crate::rig::{BevGrid, RigTensors};
 use crate::targets::BoxTargets;
 use candle_core::Tensor;
 
@@ -88,7 +88,7 @@ pub struct ViewInput<'a> {
     /// The neck's features.
     pub features: &'a ImageFeatures,
     /// The camera rig of the same view.
-    pub rig: &'a CameraRig,
+    pub rig: &'a RigTensors,
     /// The previous frame's representation, for temporal models.
     pub history: Option<&'a History>,
     /// Boxes whose per-layer features are wanted (one entry per sample), for families that
@@ -168,7 +168,7 @@ impl ViewOutput {
 /// shared by BEVCon's two branches (the online and the EMA image features go through the same
 /// instance, so gradients from both reach it).
 pub trait ViewTransform {
-    /// Lifts the features of one view. Shapes: see [`ImageFeatures`], [`CameraRig`],
+    /// Lifts the features of one view. Shapes: see [`ImageFeatures`], [`RigTensors`],
     /// [`ViewOutput`].
     fn forward(&self, input: &ViewInput<'_>) -> Result<ViewOutput>;
 

@@ -25,7 +25,7 @@ use std::collections::HashMap;
 
 use bevcon_core::detector::LossTerms;
 use bevcon_core::instance::BevFootprint;
-use bevcon_core::rig::CameraRig;
+use bevcon_core::rig::RigTensors;
 use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::ImageFeatures;
 use bevcon_layers::conv::{Conv2d, Conv2dConfig, ConvBnRelu};
@@ -275,7 +275,7 @@ impl AuxPerspectiveHead {
 
     /// The loss terms `aux.persp.hm` and `aux.persp.depth` of a batch: `features` of the
     /// online view, its `rig` and one [`BoxTargets`] per sample.
-    pub fn losses(&self, features: &ImageFeatures, rig: &CameraRig, targets: &[BoxTargets], train: bool) -> Result<LossTerms> {
+    pub fn losses(&self, features: &ImageFeatures, rig: &RigTensors, targets: &[BoxTargets], train: bool) -> Result<LossTerms> {
         let (b, n) = features.check()?;
         let li = self.cfg.level;
         let level =
@@ -284,7 +284,7 @@ impl AuxPerspectiveHead {
         if targets.len() != b {
             return Err(config_err("aux_perspective", format!("{} targets for a batch of {b}", targets.len())));
         }
-        check_dims(&rig.bev_to_img, "CameraRig::bev_to_img", &[b, n, 4, 4])?;
+        check_dims(&rig.bev_to_img, "RigTensors::bev_to_img", &[b, n, 4, 4])?;
         let (fh, fw) = (level.dim(3)?, level.dim(4)?);
         let out = self.forward(level, train)?;
         let mats: Vec<f64> = rig.bev_to_img.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;

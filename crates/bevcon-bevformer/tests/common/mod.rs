@@ -3,7 +3,7 @@
 
 use bevcon_bevformer::config::{BevFormerConfig, DecoderConfig, EncoderConfig};
 use bevcon_core::detector::{DetectorInput, FrameInput};
-use bevcon_core::rig::CameraRig;
+use bevcon_core::rig::RigTensors;
 use bevcon_core::targets::BoxTargets;
 use bevcon_layers::fpn::FpnConfig;
 use bevcon_layers::norm::BatchNormConfig;
@@ -57,7 +57,7 @@ pub fn bev_to_img(yaw: f64, fov: f64, hw: (usize, usize)) -> M4 {
 }
 
 /// A rig of `n` cameras evenly spaced in yaw (camera 0 looks along +x), fov 70 degrees.
-pub fn ring_rig(b: usize, n: usize, hw: (usize, usize), dev: &Device) -> CameraRig {
+pub fn ring_rig(b: usize, n: usize, hw: (usize, usize), dev: &Device) -> RigTensors {
     let mut m = Vec::new();
     for _ in 0..b {
         for i in 0..n {
@@ -68,7 +68,7 @@ pub fn ring_rig(b: usize, n: usize, hw: (usize, usize), dev: &Device) -> CameraR
     }
     let eye3: Vec<f32> = (0..b * n).flat_map(|_| [1f32, 0., 0., 0., 1., 0., 0., 0., 1.]).collect();
     let eye4 = |k: usize| -> Vec<f32> { (0..k).flat_map(|_| [1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.]).collect() };
-    CameraRig {
+    RigTensors {
         intrinsics: Tensor::from_vec(eye3.clone(), (b, n, 3, 3), dev).unwrap(),
         cam_to_bev: Tensor::from_vec(eye4(b * n), (b, n, 4, 4), dev).unwrap(),
         img_aug: Tensor::from_vec(eye3, (b, n, 3, 3), dev).unwrap(),

@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use bevcon_core::detector::{DetectorInput, FrameInput};
-use bevcon_core::rig::CameraRig as RigTensors;
+use bevcon_core::rig::RigTensors;
 use bevcon_core::targets::{Box2d, BoxTargets};
 use bevcon_data::pipeline::{Batch, BatchView, CameraRig, GtBox, ImageBatch, SampleMeta};
 use candle_core::{Device, Tensor};
