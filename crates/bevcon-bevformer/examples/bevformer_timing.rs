@@ -9,7 +9,8 @@
 
 use std::time::Instant;
 
-use bevcon_bevformer::{profile, BevFormer, BevFormerConfig};
+use bevcon_bevformer::{BevFormer, BevFormerConfig};
+use bevcon_kernels::profile;
 use bevcon_core::detector::{Detector, DetectorInput, FrameInput};
 use bevcon_core::rig::RigTensors;
 use bevcon_core::targets::BoxTargets;

@@ -13,7 +13,7 @@ use candle_nn::VarBuilder;
 use crate::error::{check_dims, Result};
 use crate::geometry::CameraHits;
 use bevcon_layers::nn::{dropout, softmax_last, Linear, LinearInit};
-use crate::profile::timed;
+use bevcon_kernels::profile::timed;
 
 /// A sampling-offset bias to grid-initialise (the reference's `init_weights`): head `h`
 /// points along angle `2 pi h / num_heads` (scaled so the larger coordinate is 1), point `p`

@@ -20,7 +20,7 @@ use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};
 use bevcon_layers::nn::{inverse_sigmoid, Linear, LinearInit};
-use crate::profile::timed;
+use bevcon_kernels::profile::timed;
 
 /// `-log((1 - p) / p)` for p = 0.01: the classifier's initial bias.
 pub fn prior_bias(p: f64) -> f64 {

@@ -10,7 +10,7 @@ use crate::config::BevFormerConfig;
 use crate::error::{check_dims, Result};
 use crate::geometry::CameraHits;
 use bevcon_layers::nn::Ffn;
-use crate::profile::timed;
+use bevcon_kernels::profile::timed;
 
 /// One encoder layer. Names `attentions.0` (TSA), `attentions.1` (SCA), `norms.{0,1,2}`,
 /// `ffns.0`.

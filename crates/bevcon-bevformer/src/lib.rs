@@ -16,7 +16,7 @@
 //!   per camera; off by default) is `bevcon_heads::aux_perspective`;
 //! - [`model`]: the [`BevFormer`] detector with the temporal queue (`Detector::history`);
 //! - [`config`]: [`BevFormerConfig`], the `model.bevformer` YAML section;
-//! - [`profile`]: opt-in per-module forward timers.
+//! - per-module forward timers: the workspace's one profiler, `bevcon_kernels::profile`.
 //!
 //! Parameter names follow the reference checkpoint (`img_backbone.`, `img_neck.`,
 //! `pts_bbox_head.transformer.encoder.layers.0.attentions.0.sampling_offsets.weight`, ...).
@@ -31,7 +31,6 @@ pub mod error;
 pub mod geometry;
 pub mod image;
 pub mod model;
-pub mod profile;
 pub mod view;
 
 pub use config::BevFormerConfig;

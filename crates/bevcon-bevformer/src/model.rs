@@ -9,7 +9,7 @@ use candle_nn::{VarBuilder, VarMap};
 
 use crate::attention::OffsetInit;
 use bevcon_heads::CenterHead;
-use crate::profile::timed;
+use bevcon_kernels::profile::timed;
 use crate::config::{BevFormerConfig, HeadType};
 use crate::error::{config_err, Result};
 use crate::detr_head::{final_bev, DetrHead};

@@ -13,7 +13,7 @@ use crate::config::BevFormerConfig;
 use crate::encoder::{BevFormerEncoder, EncoderInputs};
 use crate::error::{check_dims, config_err, Result};
 use crate::geometry::{pillar_points, ref_2d, CameraHits, TemporalAlign};
-use crate::profile::timed;
+use bevcon_kernels::profile::timed;
 
 /// The view transform. Names (under `pts_bbox_head.`): `bev_embedding.weight` (H*W, C),
 /// `positional_encoding.{row_embed,col_embed}.weight` (H, C/2), (W, C/2),

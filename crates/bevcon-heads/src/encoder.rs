@@ -3,6 +3,7 @@
 
 use bevcon_core::detector::ImageEncoder;
 use bevcon_core::view::ImageFeatures;
+use bevcon_kernels::profile::timed;
 use bevcon_layers::fpn::{Fpn, FpnConfig};
 use bevcon_layers::resnet::{ResNet, ResNetConfig};
 use candle_core::Tensor;
@@ -40,8 +41,8 @@ impl ResNetFpnEncoder {
         check_dims(images, "ResNetFpnEncoder images", &[usize::MAX, usize::MAX, self.in_channels, usize::MAX, usize::MAX])?;
         let (b, n, c, h, w) = (d[0], d[1], d[2], d[3], d[4]);
         let x = images.reshape((b * n, c, h, w))?;
-        let feats = self.backbone.forward_t(&x, train)?;
-        let outs = self.neck.forward(&feats)?;
+        let feats = timed("image.backbone", || self.backbone.forward_t(&x, train))?;
+        let outs = timed("image.neck", || self.neck.forward(&feats))?;
         if outs.len() != self.strides.len() {
             return Err(config_err("img_neck", format!("{} outputs but {} strides", outs.len(), self.strides.len())));
         }

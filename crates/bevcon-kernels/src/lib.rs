@@ -23,8 +23,8 @@
 //! Threads: rayon's global pool (`RAYON_NUM_THREADS`); convolutions run images in parallel with
 //! single-threaded GEMMs when the batch has at least as many images as threads, else one image
 //! at a time with `gemm`'s own rayon parallelism. The `avx512` feature turns on `gemm`'s
-//! AVX-512 micro-kernels (runtime-detected). `BEVCON_KERNELS_PROFILE=1` enables per-op timers
-//! ([`profile_take`]).
+//! AVX-512 micro-kernels (runtime-detected). `BEVCON_PROFILE=1` (or `BEVCON_KERNELS_PROFILE=1`) enables the one
+//! profiler's timers ([`profile`]: per-op here, per-module in the models; [`profile_take`]).
 //!
 //! [`with_composed_ops`] makes the dispatching ops take the composed path on the calling thread
 //! (tests of whole networks on both paths; benchmarks).
@@ -51,7 +51,7 @@ mod conv;
 pub mod error;
 mod norm;
 mod optim;
-mod profile;
+pub mod profile;
 mod util;
 
 pub use act::{max_pool2d, max_pool2d_composed, relu, relu_composed};
