@@ -5,7 +5,6 @@
 use bevcon_core::detector::{Detection, DetectionHead, LossTerms};
 use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::{DenseBev, SceneRepr, ViewOutput};
-use bevcon_layers::losses::{l1_loss, one_hot, sigmoid_focal_loss, FocalConfig, Reduction};
 use bevcon_layers::norm::LayerNorm;
 use bevcon_layers::ops::relu;
 use candle_core::{Tensor, D};
@@ -14,8 +13,8 @@ use candle_nn::{Init, VarBuilder};
 use bevcon_heads::assign::HungarianAssigner;
 use crate::aux_heatmap::AuxHeatmapHead;
 use crate::attention::OffsetInit;
-use bevcon_heads::box_code::{decode_box, encode_box, target_rows};
-use bevcon_heads::decode::{Admit, Caps};
+
+use bevcon_heads::set::{set_decode, set_losses, SetLossConfig, SetTargets};
 use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};
@@ -211,52 +210,15 @@ impl DetrHead {
     /// `d{l}.bbox` for every decoder layer l (`DetectionHead::losses` adds `aux.hm` when
     /// `aux_heatmap.enabled`).
     pub fn losses_of(&self, out: &HeadOutputs, targets: &[BoxTargets]) -> Result<LossTerms> {
-        let ncls = self.cfg.num_classes;
-        let q = self.cfg.num_query;
-        let b = targets.len();
-        let mut gts = Vec::with_capacity(b);
-        for t in targets {
-            t.check()?;
-            let codes: Vec<_> = target_rows(t)?.iter().map(encode_box).collect();
-            if let Some(&l) = t.labels.iter().find(|&&l| l as usize >= ncls) {
-                return Err(config_err("targets.labels", format!("label {l} >= num_classes {ncls}")));
-            }
-            gts.push((codes, t.labels.clone(), t.velocity_valid.clone()));
-        }
-        let num_pos: usize = gts.iter().map(|g| g.1.len()).sum();
-        let avg = (num_pos as f64).max(1.0);
-        let cw = &self.cfg.loss.code_weights;
-        let focal = FocalConfig { alpha: self.cfg.loss.focal_alpha, gamma: self.cfg.loss.focal_gamma, reduction: Reduction::Mean, loss_weight: self.cfg.loss.cls_weight };
+        let (ncls, q, b) = (self.cfg.num_classes, self.cfg.num_query, targets.len());
+        let gts = SetTargets::of_batch(targets, ncls)?;
+        let l = &self.cfg.loss;
+        let cfg = SetLossConfig { cls_weight: l.cls_weight, bbox_weight: l.bbox_weight, focal_alpha: l.focal_alpha, focal_gamma: l.focal_gamma, code_weights: l.code_weights.clone() };
         let mut terms = LossTerms::default();
         for (l, (cls, code)) in out.cls.iter().zip(&out.boxes).enumerate() {
             check_dims(cls, "HeadOutputs cls", &[b, q, ncls])?;
             check_dims(code, "HeadOutputs boxes", &[b, q, CODE_SIZE])?;
-            let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-            let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-            let mut labels = vec![ncls as u32; b * q];
-            let mut tgt = vec![0f32; b * q * CODE_SIZE];
-            let mut wts = vec![0f32; b * q * CODE_SIZE];
-            for (s, (codes, gl, vv)) in gts.iter().enumerate() {
-                let pairs = timed("loss.match", || {
-                    self.assigner.assign(&cls_h[s * q * ncls..(s + 1) * q * ncls], ncls, &code_h[s * q * CODE_SIZE..(s + 1) * q * CODE_SIZE], gl, codes)
-                })?;
-                for (qi, j) in pairs {
-                    let row = s * q + qi;
-                    labels[row] = gl[j];
-                    for k in 0..CODE_SIZE {
-                        tgt[row * CODE_SIZE + k] = codes[j][k];
-                        let known = k < 8 || vv[j];
-                        wts[row * CODE_SIZE + k] = if known { cw[k] as f32 } else { 0.0 };
-                    }
-                }
-            }
-            let dev = cls.device();
-            let dt = cls.dtype();
-            let onehot = one_hot(&labels, ncls, dt, dev)?;
-            let loss_cls = sigmoid_focal_loss(&cls.reshape((b * q, ncls))?, &onehot, None, &focal, Some(avg))?;
-            let tgt = Tensor::from_vec(tgt, (b * q, CODE_SIZE), dev)?.to_dtype(dt)?;
-            let wts = Tensor::from_vec(wts, (b * q, CODE_SIZE), dev)?.to_dtype(dt)?;
-            let loss_bbox = (l1_loss(&code.reshape((b * q, CODE_SIZE))?, &tgt, Some(&wts), Reduction::Mean, Some(avg))? * self.cfg.loss.bbox_weight)?;
+            let (loss_cls, loss_bbox) = set_losses(cls, code, &gts, &self.assigner, &cfg)?;
             terms.push(format!("d{l}.cls"), loss_cls);
             terms.push(format!("d{l}.bbox"), loss_bbox);
         }
@@ -269,43 +231,11 @@ impl DetrHead {
             (Some(c), Some(b)) => (c, b),
             _ => return Err(config_err("decoder.num_layers", "no decoder output to decode")),
         };
-        let ncls = self.cfg.num_classes;
-        let q = self.cfg.num_query;
+        let (ncls, q) = (self.cfg.num_classes, self.cfg.num_query);
         let b = cls.dim(0)?;
         check_dims(cls, "decode cls", &[b, q, ncls])?;
         check_dims(code, "decode boxes", &[b, q, CODE_SIZE])?;
-        let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-        let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-        let mut all = Vec::with_capacity(b);
-        for s in 0..b {
-            let logits = &cls_h[s * q * ncls..(s + 1) * q * ncls];
-            let mut idx: Vec<usize> = (0..q * ncls).collect();
-            idx.sort_by(|&i, &j| logits[j].partial_cmp(&logits[i]).unwrap_or(std::cmp::Ordering::Equal));
-            let mut dets = Vec::new();
-            let mut caps = Caps::new(&self.cfg.decode, ncls);
-            for &i in &idx {
-                match caps.admit(i % ncls) {
-                    Admit::Stop => break,
-                    Admit::Skip => continue,
-                    Admit::Take => {}
-                }
-                let score = 1.0 / (1.0 + (-logits[i]).exp());
-                if let Some(th) = self.cfg.decode.score_threshold {
-                    if (score as f64) < th {
-                        continue;
-                    }
-                }
-                let qi = i / ncls;
-                let mut c = [0f32; CODE_SIZE];
-                c.copy_from_slice(&code_h[(s * q + qi) * CODE_SIZE..(s * q + qi + 1) * CODE_SIZE]);
-                let bx = decode_box(&c);
-                if self.cfg.decode.in_range(&bx) {
-                    dets.push(Detection { bev_box: bx, label: (i % ncls) as u32, score });
-                }
-            }
-            all.push(dets);
-        }
-        Ok(all)
+        Ok(set_decode(cls, code, &self.cfg.decode)?)
     }
 }
 

@@ -11,6 +11,8 @@
 //!   `ImageEncoder`;
 //! - [`gaussian`]: CenterNet's Gaussian radius and heatmap drawing;
 //! - [`decode`]: the decoding settings ([`decode::DecodeConfig`]) and rotated BEV IoU / NMS;
+//! - [`set`]: set prediction (per-layer Hungarian-matched focal + L1 losses, NMS-free top-k
+//!   decoding) for DETR-style heads;
 //! - [`center`]: the dense CenterPoint head ([`center::CenterHead`]) with task groups, its own
 //!   config section ([`center::CenterHeadConfig`]) and build spec ([`center::CenterHeadSpec`]).
 //!
@@ -26,6 +28,7 @@ pub mod decode;
 pub mod encoder;
 pub mod error;
 pub mod gaussian;
+pub mod set;
 
 pub use center::{CenterHead, CenterHeadConfig, CenterHeadSpec};
 pub use decode::DecodeConfig;
