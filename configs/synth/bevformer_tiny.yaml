@@ -152,6 +152,10 @@ train:
   seed: 0
   device: cpu
 bevcon:
+  # ON because this job exists to train and measure BEVCon; measured, it does NOT help here yet:
+  # paired seed 0 (docs/results.md, eleventh session), held-out mAP 0.0391 with, 0.0589 without
+  # (synth_val), 0.0380 / 0.0628 on the fresh world W2; `--set bevcon.enabled=false` trains the
+  # better detector. The default follows the measurement once the paired seeds have an interval.
   enabled: true
   lambda_in: 1.0
   lambda_pers: 1.0
