@@ -135,6 +135,21 @@ fn no_common_region_gives_a_zero_that_backpropagates_to_the_online_features() {
 
 // ---- issue 22: the sampling defects ----------------------------------------------------------
 
+/// The mean over the two levels of the contrast of given regions, computed from the public
+/// building blocks with `m`'s heads (frame ids all 0; `mask` drops those false negatives).
+fn two_level_loss(m: &PerspectiveContrast, fa: &ImageFeatures, fb: &ImageFeatures, ra: &[(usize, usize, [f32; 4])], rb: &[(usize, usize, [f32; 4])], mask: Option<&bevcon_layers::contrastive::NotNegatives>) -> f64 {
+    let frames = vec![0u32; ra.len()];
+    let mut tot = 0.0;
+    for (k, lvl) in [0usize, 1].into_iter().enumerate() {
+        let s = fa.strides[lvl];
+        let head = m.head(k).unwrap();
+        let za = l2_normalize(&head.forward(&pool_regions(&fa.levels[lvl], s, ra, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
+        let zb = l2_normalize(&head.forward(&pool_regions(&fb.levels[lvl], s, rb, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
+        tot += scalar(&bevcon_layers::contrastive::contrastive_loss_masked(&za, &zb, &frames, mask, &m.config().contrastive()).unwrap());
+    }
+    tot / 2.0
+}
+
 fn b2f(sample: usize, camera: usize, id: u64, rect: [f32; 4], full: [f32; 4]) -> bevcon_core::targets::Box2d {
     bevcon_core::targets::Box2d { sample, camera, instance_id: id, rect, full }
 }
@@ -167,15 +182,7 @@ fn a_truncated_region_is_shrunk_about_the_projected_centre_then_clipped_issue_22
     let want = |m: &PerspectiveContrast, rb0: [f32; 4]| {
         let ra = [(0, 0, shrink_rect(a[0].rect, 0.6)), (0, 0, shrink_rect(a[1].rect, 0.6))];
         let rb = [(0, 0, rb0), (0, 0, shrink_rect(b[1].rect, 0.6))];
-        let mut tot = 0.0;
-        for (k, lvl) in [0usize, 1].into_iter().enumerate() {
-            let s = fa.strides[lvl];
-            let head = m.head(k).unwrap();
-            let za = l2_normalize(&head.forward(&pool_regions(&fa.levels[lvl], s, &ra, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
-            let zb = l2_normalize(&head.forward(&pool_regions(&fb.levels[lvl], s, &rb, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
-            tot += scalar(&contrastive_loss(&za, &zb, &[0, 0], &m.config().contrastive()).unwrap());
-        }
-        tot / 2.0
+        two_level_loss(m, &fa, &fb, &ra, &rb, None)
     };
     let projected = want(&m, [0.0, 3.6, 2.4, 8.4]);
     assert!((scalar(&out.total) - projected).abs() < 1e-5, "{} vs {projected}", scalar(&out.total));
@@ -213,7 +220,7 @@ fn pairs_whose_visible_fractions_differ_too_much_are_dropped_issue_22() {
 
 #[test]
 fn the_same_object_in_two_cameras_is_not_its_own_negative_issue_22() {
-    use bevcon_layers::contrastive::{contrastive_loss_masked, NotNegatives};
+    use bevcon_layers::contrastive::NotNegatives;
     let (fa, fb) = (features(25), features(26));
     // Object 1 is seen by cameras 0 and 1 of sample 0 in both views; object 2 by camera 0.
     let a = vec![b2(0, 0, 1, [0.0, 2.0, 6.0, 10.0]), b2(0, 1, 1, [10.0, 2.0, 16.0, 10.0]), b2(0, 0, 2, [8.0, 6.0, 14.0, 14.0])];
@@ -222,15 +229,7 @@ fn the_same_object_in_two_cameras_is_not_its_own_negative_issue_22() {
         let ra: Vec<_> = a.iter().map(|x| (x.sample, x.camera, shrink_rect(x.rect, 0.6))).collect();
         let rb: Vec<_> = b.iter().map(|x| (x.sample, x.camera, shrink_rect(x.rect, 0.6))).collect();
         let nn = NotNegatives::same_group(&[1u64, 1, 2]);
-        let mut tot = 0.0;
-        for (k, lvl) in [0usize, 1].into_iter().enumerate() {
-            let s = fa.strides[lvl];
-            let head = m.head(k).unwrap();
-            let za = l2_normalize(&head.forward(&pool_regions(&fa.levels[lvl], s, &ra, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
-            let zb = l2_normalize(&head.forward(&pool_regions(&fb.levels[lvl], s, &rb, 2, 2).unwrap()).unwrap(), 1e-12).unwrap();
-            tot += scalar(&contrastive_loss_masked(&za, &zb, &[0, 0, 0], mask.then_some(&nn), &m.config().contrastive()).unwrap());
-        }
-        tot / 2.0
+        two_level_loss(m, &fa, &fb, &ra, &rb, mask.then_some(&nn))
     };
     let m = module(&PerspectiveConfig::default(), "pers");
     let out = m.forward(&fa, &fb, &a, &b).unwrap();
