@@ -153,9 +153,10 @@ train:
   device: cpu
 bevcon:
   # ON because this job exists to train and measure BEVCon; measured, it does NOT help here yet:
-  # paired seed 0 (docs/results.md, eleventh session), held-out mAP 0.0391 with, 0.0589 without
-  # (synth_val), 0.0380 / 0.0628 on the fresh world W2; `--set bevcon.enabled=false` trains the
-  # better detector. The default follows the measurement once the paired seeds have an interval.
+  # paired seeds 0 and 1 (docs/results.md, eleventh session), held-out mAP BEVCon - baseline
+  # -0.020 [-0.028, -0.013] (synth_val) and -0.026 [-0.041, -0.011] (the fresh world W2), 95 %
+  # paired-t; `--set bevcon.enabled=false` trains the better detector. The default follows the
+  # measurement after the third seed pair (issue 22's rule).
   enabled: true
   lambda_in: 1.0
   lambda_pers: 1.0
