@@ -454,8 +454,6 @@ impl BevFormerConfig {
             ("num_classes", self.num_classes),
             ("num_cams", self.num_cams),
             ("queue_length", self.queue_length),
-            ("decode.max_num", self.decode.max_num),
-            ("decode.max_per_class", self.decode.max_per_class.unwrap_or(1)),
         ] {
             if v == 0 {
                 return Err(config_err(k, "must be positive"));
@@ -477,6 +475,7 @@ impl BevFormerConfig {
         if ah.propose && self.num_query > self.bev_h * self.bev_w {
             return Err(config_err("aux_heatmap.propose", format!("num_query {} exceeds the {} BEV cells", self.num_query, self.bev_h * self.bev_w)));
         }
+        self.decode.validate("decode")?;
         self.aux_perspective.validate(self.num_levels())?;
         if self.head == HeadType::Center {
             self.center_spec().validate()?;

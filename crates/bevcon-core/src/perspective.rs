@@ -22,7 +22,7 @@ use candle_nn::VarBuilder;
 use crate::bevcon::config::{PerspectiveConfig, ShrinkCenter};
 use crate::bevcon::projection::{graph_zero, ProjectionConfig, ProjectionHead};
 use crate::error::{CoreError, Result};
-use crate::targets::Box2d;
+use crate::targets::{visible_fraction, Box2d};
 use crate::view::ImageFeatures;
 
 /// One (sample, camera, object) with a 2D box in both views.
@@ -46,10 +46,9 @@ pub struct RegionPair {
 
 impl RegionPair {
     /// The visible fractions (online, target) of the object's projected box
-    /// ([`Box2d::visible_fraction`]).
+    /// ([`crate::targets::visible_fraction`]).
     pub fn visible_fractions(&self) -> (f64, f64) {
-        let v = |rect, full| Box2d { sample: self.sample, camera: self.camera, instance_id: self.instance_id, rect, full }.visible_fraction();
-        (v(self.online, self.online_full), v(self.target, self.target_full))
+        (visible_fraction(&self.online, &self.online_full), visible_fraction(&self.target, &self.target_full))
     }
 }
 

@@ -58,15 +58,20 @@ pub struct Box2d {
 }
 
 impl Box2d {
-    /// The fraction of the projected box inside the image: area of `rect` / area of `full`
-    /// (1 when `full` has no area).
+    /// The fraction of the projected box inside the image ([`visible_fraction`]).
     pub fn visible_fraction(&self) -> f64 {
-        let area = |r: &[f32; 4]| ((r[2] - r[0]).max(0.0) as f64) * ((r[3] - r[1]).max(0.0) as f64);
-        let full = area(&self.full);
-        if full > 0.0 {
-            (area(&self.rect) / full).clamp(0.0, 1.0)
-        } else {
-            1.0
-        }
+        visible_fraction(&self.rect, &self.full)
+    }
+}
+
+/// The fraction of a projected box `full` inside the image: area of `rect` (the box clipped
+/// to the image) / area of `full` (1 when `full` has no area).
+pub fn visible_fraction(rect: &[f32; 4], full: &[f32; 4]) -> f64 {
+    let area = |r: &[f32; 4]| ((r[2] - r[0]).max(0.0) as f64) * ((r[3] - r[1]).max(0.0) as f64);
+    let f = area(full);
+    if f > 0.0 {
+        (area(rect) / f).clamp(0.0, 1.0)
+    } else {
+        1.0
     }
 }
