@@ -69,7 +69,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n = cfg.num_cams;
     let rig = ring_rig(n, (h, w), &dev)?;
     let frame = |seed: f64| -> Result<FrameInput, candle_core::Error> {
-        Ok(FrameInput { images: (Tensor::randn(0f32, 1f32, (1, n, 3, h, w), &dev)? + seed)?, rig: rig.clone() })
+        Ok(FrameInput::new((Tensor::randn(0f32, 1f32, (1, n, 3, h, w), &dev)? + seed)?, rig.clone()))
     };
     let mut previous = Vec::new();
     if queue {

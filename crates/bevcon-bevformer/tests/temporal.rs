@@ -13,7 +13,7 @@ use common::*;
 fn with_previous(cfg: &BevFormerConfig, dev: &Device) -> bevcon_core::detector::DetectorInput {
     let mut inp = frame_input(cfg, 1, (64, 96), 1, dev);
     for (k, seed) in [(2.0, 2u64), (1.0, 3)] {
-        inp.previous.push((FrameInput { images: rand_tensor(&[1, cfg.num_cams, 3, 64, 96], seed, dev), rig: ring_rig(1, cfg.num_cams, (64, 96), dev) }, se2(1, 0.05 * k, -2.0 * k, 0.3 * k, dev)));
+        inp.previous.push((FrameInput::new(rand_tensor(&[1, cfg.num_cams, 3, 64, 96], seed, dev), ring_rig(1, cfg.num_cams, (64, 96), dev)), se2(1, 0.05 * k, -2.0 * k, 0.3 * k, dev)));
     }
     inp
 }
@@ -69,7 +69,7 @@ fn sequential_prediction_carries_the_bev_like_the_queue() {
     let cfg = BevFormerConfig { queue_length: 2, ..small_cfg() };
     let vm = VarMap::new();
     let m = BevFormer::fresh(&cfg, &vm, &dev).unwrap();
-    let prev_frame = FrameInput { images: rand_tensor(&[1, cfg.num_cams, 3, 64, 96], 8, &dev), rig: ring_rig(1, cfg.num_cams, (64, 96), &dev) };
+    let prev_frame = FrameInput::new(rand_tensor(&[1, cfg.num_cams, 3, 64, 96], 8, &dev), ring_rig(1, cfg.num_cams, (64, 96), &dev));
     let cur = frame_input(&cfg, 1, (64, 96), 9, &dev);
     let p2c = se2(1, 0.1, -1.5, 0.2, &dev);
     // frame by frame: the previous frame without history, then the current one with its BEV

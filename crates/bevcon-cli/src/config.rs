@@ -71,6 +71,16 @@ impl ModelConfig {
         self.sections.insert(self.family.clone(), checked);
         Ok(())
     }
+
+    /// What the family's section needs from the data pipeline (e.g. lidar depth for depth
+    /// supervision); nothing when the family is not built or the section is missing.
+    pub fn needs(&self) -> crate::run::family::FamilyNeeds {
+        let hooks = crate::run::family::family_info(&self.family).ok().and_then(|f| f.hooks);
+        match (hooks, self.section()) {
+            (Some(h), Some(sec)) => (h.needs)(sec),
+            _ => crate::run::family::FamilyNeeds::default(),
+        }
+    }
 }
 
 /// `data:`: where the dataset is, which splits, and the loader.
@@ -454,19 +464,28 @@ impl RunConfig {
             config.validate().with_context(|| format!("config {}", path.display()))?;
             return Ok(LoadedConfig { config, path: path.to_path_buf() });
         }
-        let base_ok = parse_tree(&tree).is_ok();
+        let base = tree.clone();
         for o in overrides {
-            if base_ok {
-                // Attribute an error to the override that causes it.
-                let mut alone = tree.clone();
-                o.apply(&mut alone)?;
-                if let Err(e) = parse_tree(&alone) {
-                    bail!("config {}: {} {}: {e}", path.display(), o.origin, o.text);
-                }
-            }
             o.apply(&mut tree)?;
         }
-        let config = parse_tree(&tree).map_err(|e| anyhow!("config {} (with overrides): {e}", path.display()))?;
+        let config = match parse_tree(&tree) {
+            Ok(c) => c,
+            Err(e) => {
+                // Attribute the error to the override that causes it on its own, when the file
+                // alone is fine (overrides that only work together, e.g. two keys a family checks
+                // against each other, are accepted above).
+                if parse_tree(&base).is_ok() {
+                    for o in overrides {
+                        let mut alone = base.clone();
+                        o.apply(&mut alone)?;
+                        if let Err(e) = parse_tree(&alone) {
+                            bail!("config {}: {} {}: {e}", path.display(), o.origin, o.text);
+                        }
+                    }
+                }
+                bail!("config {} (with overrides): {e}", path.display())
+            }
+        };
         config.validate().with_context(|| format!("config {} (with overrides)", path.display()))?;
         Ok(LoadedConfig { config, path: path.to_path_buf() })
     }
@@ -506,9 +525,11 @@ impl RunConfig {
         self.eval.split.as_deref().unwrap_or(&self.data.val_split)
     }
 
-    /// The training pipeline: `pair` follows BEVCon.
+    /// The training pipeline: `pair` follows BEVCon; `lidar_depth` is on when the data section
+    /// or the model (depth supervision) asks for it.
     pub fn train_pipeline(&self) -> PipelineConfig {
-        PipelineConfig { pair: self.bevcon.active(), ..self.data.pipeline.clone() }
+        let lidar_depth = self.data.pipeline.lidar_depth || self.model.needs().lidar_depth;
+        PipelineConfig { pair: self.bevcon.active(), lidar_depth, ..self.data.pipeline.clone() }
     }
 
     /// The seed of model initialisation and dropout: `train.seed`, else `data.loader.seed`
@@ -539,7 +560,7 @@ mod tests {
     #[test]
     fn every_shipped_run_config_loads_and_validates() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        let mut files = vec![root.join("synth/bevformer_tiny.yaml")];
+        let mut files = vec![root.join("synth/bevformer_tiny.yaml"), root.join("synth/bevdet_tiny.yaml"), root.join("bevdet_r50.yaml"), root.join("bevdet4d_r50.yaml")];
         for e in std::fs::read_dir(root.join("test")).unwrap() {
             let p = e.unwrap().path();
             if p.extension().is_some_and(|x| x == "yaml") {
@@ -578,6 +599,19 @@ mod tests {
         let c = RunConfig::load(&main, &[]).unwrap().config;
         let sec = c.model.section().unwrap();
         assert!(sec.get("decoder").is_some() && sec.get("num_query").is_some(), "{sec:?}");
+    }
+
+    /// Two overrides that are only valid together (a family checks the keys against each
+    /// other) are accepted; either alone is refused naming itself.
+    #[cfg(feature = "bevdet")]
+    #[test]
+    fn overrides_valid_only_together_are_accepted_and_one_alone_is_named() {
+        let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/test/bevdet_e2e.yaml");
+        let both = ["model.bevdet.num_adj=1".to_string(), "model.bevdet.img_bev_encoder_backbone.in_channels=16".to_string()];
+        let c = RunConfig::load(&cfg, &both).unwrap().config;
+        assert_eq!(c.model.section().unwrap().get("num_adj").and_then(|v| v.as_u64()), Some(1));
+        let e = format!("{:#}", RunConfig::load(&cfg, &both[..1]).map(|_| ()).unwrap_err());
+        assert!(e.contains("--set model.bevdet.num_adj=1") && e.contains("img_bev_encoder_backbone.in_channels"), "{e}");
     }
 
     #[test]

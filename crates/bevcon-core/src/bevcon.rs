@@ -88,7 +88,7 @@ impl Bevcon {
         }
         let vt = detector.view_transform();
         let ins = if cfg.builds_ins() {
-            Some(InstanceContrast::new(&cfg.ins, cfg.proj_dim, vt.channels(), vt.num_layers(), vb.pp("ins"))?)
+            Some(InstanceContrast::new(&cfg.ins, cfg.proj_dim, &vt.layer_channels(), vb.pp("ins"))?)
         } else {
             None
         };

@@ -75,6 +75,17 @@ pub struct FrameInput {
     pub images: Tensor,
     /// The rig of these images.
     pub rig: RigTensors,
+    /// Optional lidar depth for depth supervision: `[B, N, P, 3]` rows `[u, v, depth]` (network-
+    /// input pixels, metres) of the key frame's lidar points seen by each camera, padded with
+    /// rows of depth 0 (not points); `None` when the data carries none.
+    pub depth_points: Option<Tensor>,
+}
+
+impl FrameInput {
+    /// A frame of images and their rig, without lidar depth.
+    pub fn new(images: Tensor, rig: RigTensors) -> Self {
+        Self { images, rig, depth_points: None }
+    }
 }
 
 /// A detector's input: the current frame and, for temporal models, previous frames.

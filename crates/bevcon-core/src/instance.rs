@@ -24,7 +24,7 @@ use crate::bevcon::projection::{graph_zero, ProjectionConfig, ProjectionHead};
 use crate::error::{expect_dims, CoreError, Result};
 use crate::rig::BevGrid;
 use crate::targets::BoxTargets;
-use crate::view::{DenseBev, SceneRepr, ViewOutput};
+use crate::view::{SceneRepr, ViewOutput};
 
 /// The BEV footprint of one box: the part of a [`BoxTargets`] row that pooling reads.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -267,7 +267,8 @@ pub struct InstanceLoss {
 #[derive(Debug, Clone)]
 pub struct InstanceContrast {
     cfg: InstanceConfig,
-    channels: usize,
+    /// Channels of each layer.
+    channels: Vec<usize>,
     n_layers: usize,
     used: Vec<usize>,
     weights: Vec<f64>,
@@ -275,25 +276,33 @@ pub struct InstanceContrast {
 }
 
 impl InstanceContrast {
-    /// Builds the module for a representation of `n_layers` layers of `channels` channels
-    /// (`ViewTransform::num_layers`, `ViewTransform::channels`), projecting to `proj_dim`.
-    pub fn new(cfg: &InstanceConfig, proj_dim: usize, channels: usize, n_layers: usize, vb: VarBuilder) -> Result<Self> {
+    /// Builds the module for a representation whose layer l has `channels[l]` channels
+    /// (`ViewTransform::layer_channels`), projecting to `proj_dim`. A shared projection head
+    /// (`ins.share_proj`) needs the contrasted layers to have the same channels.
+    pub fn new(cfg: &InstanceConfig, proj_dim: usize, channels: &[usize], vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
-        if n_layers == 0 || channels == 0 {
-            return Err(CoreError::Contract(format!("InstanceContrast: the representation has {n_layers} layers of {channels} channels")));
+        let n_layers = channels.len();
+        if n_layers == 0 || channels.contains(&0) {
+            return Err(CoreError::Contract(format!("InstanceContrast: the representation has {n_layers} layers of {channels:?} channels")));
         }
         let (used, weights) = if cfg.multi_layer {
             ((0..n_layers).collect::<Vec<_>>(), layer_weights(cfg.layer_weighting, cfg.epsilon, n_layers))
         } else {
             (vec![n_layers - 1], vec![1.0])
         };
-        let pc = ProjectionConfig { in_dim: channels, hidden: cfg.proj_hidden.unwrap_or(channels), out_dim: proj_dim };
+        let pc = |l: usize| ProjectionConfig { in_dim: channels[l], hidden: cfg.proj_hidden.unwrap_or(channels[l]), out_dim: proj_dim };
         let heads = if cfg.share_proj {
-            vec![ProjectionHead::new(pc, vb.pp("proj"))?]
+            if used.iter().any(|&l| channels[l] != channels[used[0]]) {
+                return Err(CoreError::Config {
+                    key: "ins.share_proj".into(),
+                    message: format!("one projection head for layers of {:?} channels: the contrasted layers' channels must agree", used.iter().map(|&l| channels[l]).collect::<Vec<_>>()),
+                });
+            }
+            vec![ProjectionHead::new(pc(used[0]), vb.pp("proj"))?]
         } else {
-            used.iter().map(|l| ProjectionHead::new(pc, vb.pp(format!("proj.l{l}")))).collect::<Result<Vec<_>>>()?
+            used.iter().map(|&l| ProjectionHead::new(pc(l), vb.pp(format!("proj.l{l}")))).collect::<Result<Vec<_>>>()?
         };
-        Ok(Self { cfg: cfg.clone(), channels, n_layers, used, weights, heads })
+        Ok(Self { cfg: cfg.clone(), channels: channels.to_vec(), n_layers, used, weights, heads })
     }
 
     /// The configuration.
@@ -429,11 +438,15 @@ impl InstanceContrast {
     /// `[M, C]` features of the selected boxes (`(sample, row)` in pair order) at layer `l`.
     fn features(&self, out: &ViewOutput, l: usize, targets: &[BoxTargets], fps: &[Vec<BevFootprint>], sel: &[(usize, usize)]) -> Result<Tensor> {
         let f = match &out.repr {
-            SceneRepr::Dense(DenseBev { layers, grid }) => {
-                let map = &layers[l];
-                expect_dims(map, &format!("DenseBev layer {l}"), &[targets.len(), self.channels, grid.h, grid.w])?;
+            SceneRepr::Dense(d) => {
+                let map = &d.layers[l];
+                let grid = d.layer_grid(l)?;
+                expect_dims(map, &format!("DenseBev layer {l}"), &[targets.len(), self.channels[l], usize::MAX, usize::MAX])?;
+                if l + 1 == d.layers.len() && (grid.h, grid.w) != (d.grid.h, d.grid.w) {
+                    return Err(CoreError::Contract(format!("DenseBev: the last layer is {}x{}, its grid {}x{}", grid.h, grid.w, d.grid.h, d.grid.w)));
+                }
                 let boxes: Vec<BevFootprint> = sel.iter().map(|&(s, i)| fps[s][i]).collect();
-                pool_bev(map, grid, &boxes, &self.cfg)?
+                pool_bev(map, &grid, &boxes, &self.cfg)?
             }
             SceneRepr::Sparse(_) => {
                 let pf = out.probe_features.as_ref().ok_or_else(|| {
@@ -452,7 +465,7 @@ impl InstanceContrast {
                         end += 1;
                     }
                     let t = &per_sample[s];
-                    expect_dims(t, &format!("probe_features[{l}][{s}]"), &[targets[s].len(), self.channels])?;
+                    expect_dims(t, &format!("probe_features[{l}][{s}]"), &[targets[s].len(), self.channels[l]])?;
                     let rows: Vec<u32> = sel[start..end].iter().map(|&(_, i)| i as u32).collect();
                     let idx = Tensor::from_vec(rows, end - start, t.device())?;
                     parts.push(t.index_select(&idx, 0)?);

@@ -107,10 +107,25 @@ pub struct ViewInput<'a> {
 /// A dense BEV representation: one map per encoder layer.
 #[derive(Debug, Clone)]
 pub struct DenseBev {
-    /// One map per layer, each `[B, C, H, W]` on [`DenseBev::grid`]; the last is the final BEV.
+    /// One map per layer, each `[B, C_l, H_l, W_l]` over the extent of [`DenseBev::grid`]; the
+    /// last is the final BEV, on `grid` itself. Earlier layers may be coarser (a BEV encoder's
+    /// stages: `H_l x W_l` cells over the same extent) and have other channels
+    /// ([`ViewTransform::layer_channels`]); most families have `C_l = C` and the grid's size.
     pub layers: Vec<Tensor>,
-    /// The grid the maps are laid on.
+    /// The grid of the final map (every layer covers its extent).
     pub grid: BevGrid,
+}
+
+impl DenseBev {
+    /// The grid of layer `l`: `grid`'s extent with that map's rows and columns.
+    pub fn layer_grid(&self, l: usize) -> Result<BevGrid> {
+        let map = self.layers.get(l).ok_or_else(|| CoreError::Contract(format!("DenseBev has no layer {l}")))?;
+        let d = map.dims();
+        if d.len() != 4 {
+            return Err(CoreError::Shape { what: format!("DenseBev layer {l}"), expected: "[B, C, H, W]".into(), got: format!("{d:?}") });
+        }
+        Ok(BevGrid { h: d[2], w: d[3], ..self.grid })
+    }
 }
 
 /// A sparse representation: instance features and anchors per decoder layer.
@@ -172,11 +187,17 @@ pub trait ViewTransform {
     /// [`ViewOutput`].
     fn forward(&self, input: &ViewInput<'_>) -> Result<ViewOutput>;
 
-    /// Channels of the representation (`C` of every layer).
+    /// Channels of the representation (`C` of every layer; of the last where they differ).
     fn channels(&self) -> usize;
 
     /// Layers of the representation (BEV encoder layers or decoder layers).
     fn num_layers(&self) -> usize;
+
+    /// Channels of each layer, in layer order. The default: [`ViewTransform::channels`] for
+    /// every layer.
+    fn layer_channels(&self) -> Vec<usize> {
+        vec![self.channels(); self.num_layers()]
+    }
 
     /// Whether the family answers probes itself ([`ViewOutput::probe_features`]) rather than
     /// letting the core pool them from dense maps.

@@ -149,10 +149,48 @@ fn multi_layer_weights_with_three_layers_are_4_2_1_for_paper_1_2_4_for_inverse_a
     assert_eq!(layer_weights(LayerWeighting::Uniform, 0.5, 3), vec![1.0, 1.0, 1.0]);
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    let m = InstanceContrast::new(&InstanceConfig::default(), 8, 4, 3, vb.pp("a")).unwrap();
+    let m = InstanceContrast::new(&InstanceConfig::default(), 8, &[4; 3], vb.pp("a")).unwrap();
     assert_eq!((m.used_layers(), m.weights()), (&[0usize, 1, 2][..], &[4.0, 2.0, 1.0][..]));
-    let last = InstanceContrast::new(&InstanceConfig { multi_layer: false, ..InstanceConfig::default() }, 8, 4, 3, vb.pp("b")).unwrap();
+    let last = InstanceContrast::new(&InstanceConfig { multi_layer: false, ..InstanceConfig::default() }, 8, &[4; 3], vb.pp("b")).unwrap();
     assert_eq!((last.used_layers(), last.weights()), (&[2usize][..], &[1.0][..]));
+}
+
+/// Issue 23: a dense representation whose layers differ in channels and resolution (a BEV
+/// encoder's stages over the grid's extent) gets one projection head per layer of that layer's
+/// width, and each layer is pooled on its own cells; one shared head over such layers is refused.
+#[test]
+fn layers_of_other_channels_and_resolution_are_pooled_on_their_own_cells() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let cfg = InstanceConfig { layer_weighting: LayerWeighting::Uniform, share_proj: false, ..InstanceConfig::default() };
+    let m = InstanceContrast::new(&cfg, 4, &[5, 3], vb.pp("ins")).unwrap();
+    let data = vm.data().lock().unwrap();
+    assert_eq!(data["ins.proj.l0.fc1.weight"].dims(), &[5, 5]);
+    assert_eq!(data["ins.proj.l1.fc1.weight"].dims(), &[3, 3]);
+    drop(data);
+    let shared = InstanceContrast::new(&InstanceConfig { share_proj: true, ..cfg.clone() }, 4, &[5, 3], vb.pp("shared"));
+    assert!(shared.unwrap_err().to_string().contains("ins.share_proj"));
+    // layer 0: 5 channels on 2 x 2 cells; layer 1: 3 channels on the 4 x 4 grid
+    let rnd = |shape: &[usize], seed: u64| Tensor::from_vec(uniform(seed, shape.iter().product(), 0.0, 1.0), shape, &dev).unwrap();
+    let coarse = rnd(&[2, 5, 2, 2], 1);
+    let fine = rnd(&[2, 3, 4, 4], 2);
+    let grid = hand_grid();
+    let view = |a: &Tensor, b: &Tensor| ViewOutput::dense(vec![a.clone(), b.clone()], grid);
+    let t = vec![targets(&[(1, 1.0, 0.5, 1.0, 1.0, 0.0), (2, 7.0, 3.5, 1.0, 1.0, 0.0)]).unwrap(), targets(&[(3, 3.0, 1.5, 1.0, 1.0, 0.0), (4, 5.0, 2.5, 1.0, 1.0, 0.0)]).unwrap()];
+    let out = m.forward(&view(&coarse, &fine), &view(&coarse, &fine), &t, &t).unwrap();
+    assert_eq!(out.layers.len(), 2);
+    assert!(out.layers.iter().all(|l| fixtures::scalar(&l.loss).is_finite()));
+    // the coarse layer's pooling is pool_bev on the 2 x 2 grid of the same extent
+    let g2 = BevGrid { h: 2, w: 2, ..grid };
+    let fps = BevFootprint::of_targets(&t).unwrap();
+    let a = pool_bev(&coarse, &g2, &[fps[0][0]], &cfg).unwrap();
+    let b = pool_bev(&coarse, &g2, &[fps[0][1]], &cfg).unwrap();
+    assert_ne!(a.to_vec2::<f32>().unwrap(), b.to_vec2::<f32>().unwrap(), "two boxes in different coarse cells");
+    // a layer whose channels differ from the declared ones is refused, naming the layer
+    let wrong = rnd(&[2, 4, 2, 2], 3);
+    let e = m.forward(&view(&wrong, &fine), &view(&wrong, &fine), &t, &t).unwrap_err().to_string();
+    assert!(e.contains("DenseBev layer 0"), "{e}");
 }
 
 // ---- the loss against hand-computed values ---------------------------------------------------
@@ -191,7 +229,7 @@ fn dense(map: &Var) -> ViewOutput {
 fn identity_module(cfg: InstanceConfig) -> InstanceContrast {
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    let m = InstanceContrast::new(&cfg, 3, 3, 1, vb.pp("ins")).unwrap();
+    let m = InstanceContrast::new(&cfg, 3, &[3], vb.pp("ins")).unwrap();
     let eye = Tensor::eye(3, DType::F32, &Device::Cpu).unwrap();
     let zero = Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap();
     let mut vm = vm;
@@ -330,7 +368,7 @@ fn layer_losses_are_weighted_and_summed_and_each_layer_is_pooled_from_its_own_ma
     let vb_ = ViewOutput::dense(lb, hand_grid());
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    let m = InstanceContrast::new(&InstanceConfig { pool: PoolKind::Center, ..InstanceConfig::default() }, 3, 3, 3, vb.pp("ins")).unwrap();
+    let m = InstanceContrast::new(&InstanceConfig { pool: PoolKind::Center, ..InstanceConfig::default() }, 3, &[3; 3], vb.pp("ins")).unwrap();
     let mut vm = vm;
     let eye = Tensor::eye(3, DType::F32, &Device::Cpu).unwrap();
     let zero = Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap();

@@ -1,7 +1,9 @@
 //! Timing of the sampling ops at BEVFormer-tiny shapes (and a small synthetic shape), forward and
-//! forward + backward. Run: `RAYON_NUM_THREADS=2 cargo bench -p bevcon-layers --bench layers`.
+//! forward + backward, and of BEVDet's LSS voxel pooling. Run:
+//! `RAYON_NUM_THREADS=2 cargo bench --workspace --bench layers`.
 //! The PyTorch side is `scripts/bench_layers_torch.py` (same shapes; the values are uniform
-//! random, the timings do not depend on them). Each number is the minimum of `BENCH_ITERS`
+//! random, the timings do not depend on them) and `scripts/bench_voxel_pool_torch.py` (the same
+//! frustum and inputs as `bench_voxel`). Each number is the minimum of `BENCH_ITERS`
 //! (default 10) runs after a warm-up.
 //! Optional argument: a filter substring on the case name.
 
@@ -10,6 +12,7 @@ use std::time::Instant;
 use bevcon_layers::deform_attn::ms_deform_attn;
 use bevcon_layers::roi_align::{roi_align, RoiAlignConfig};
 use bevcon_layers::sampling::grid_sample;
+use bevcon_layers::voxel_pool::{voxel_pool, voxel_pool_composed, VoxelGrid, VoxelPoolPlan};
 use candle_core::{DType, Device, Tensor, Var};
 
 fn uniform(shape: &[usize], lo: f64, hi: f64) -> Tensor {
@@ -107,6 +110,84 @@ fn bench_grid_sample(name: &str, feat: [usize; 4], nq: usize, npnt: usize, iters
     println!("gs   {name:<28} fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms");
 }
 
+/// The frustum of BEVDet-r50 (input 256x704, stride 16: 44 x 16 feature cells, depths 1..59 m)
+/// for six cameras at yaws 0, +-55, +-110, 180 degrees, 1.5 m above the ego origin, pinhole with
+/// focal 0.55 * 704 and the principal point at the image centre: [1, 6, 59, 16, 44, 3] (x, y,
+/// z) in the ego frame (x forward, y left, z up), f64. `scripts/bench_voxel_pool_torch.py`
+/// computes the same points with the same operations in the same order.
+fn bevdet_frustum() -> Vec<f64> {
+    let (iw, ih) = (704.0f64, 256.0f64);
+    let f = 0.55 * iw;
+    let (cx, cy) = (iw / 2.0, ih / 2.0);
+    let mut v = Vec::with_capacity(6 * 59 * 16 * 44 * 3);
+    for yaw_deg in [0.0f64, 55.0, -55.0, 110.0, -110.0, 180.0] {
+        let yaw = yaw_deg.to_radians();
+        let (c, s) = (yaw.cos(), yaw.sin());
+        for di in 1..60 {
+            let d = di as f64;
+            for vi in 0..16 {
+                let pv = 255.0 * vi as f64 / 15.0;
+                for ui in 0..44 {
+                    let pu = 703.0 * ui as f64 / 43.0;
+                    // camera frame (x right, y down, z forward) -> ego (forward, left, up)
+                    let xc = (pu - cx) * d / f;
+                    let yc = (pv - cy) * d / f;
+                    let (fwd, left, up) = (d, -xc, -yc);
+                    v.extend_from_slice(&[c * fwd - s * left, s * fwd + c * left, up + 1.5]);
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Deterministic inputs shared with the PyTorch script: `frac(i * a)` (scaled to [lo, hi)), f32.
+fn det_values(n: usize, a: f64, lo: f64, hi: f64) -> Vec<f32> {
+    (0..n).map(|i| (((i as f64 * a) % 1.0) * (hi - lo) + lo) as f32).collect()
+}
+
+/// BEVDet-r50's view-transform splat: 6 cameras x 59 depth bins x 16 x 44, 64 context channels,
+/// 128 x 128 x 1 grid of 0.8 m over [-51.2, 51.2] (z [-5, 3]). Plan construction, forward,
+/// forward + backward (sum(out * g)) on the fused kernel, then the composed path.
+fn bench_voxel(iters: usize) {
+    let name = "voxel_bevdet_6x59x16x44_c64_128";
+    let (b, n, d, h, w, c) = (1usize, 6usize, 59usize, 16usize, 44usize, 64usize);
+    let pts = Tensor::from_vec(bevdet_frustum(), (b, n, d, h, w, 3), &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    let grid = VoxelGrid::from_bounds([-51.2, 51.2, 0.8], [-51.2, 51.2, 0.8], [-5.0, 3.0, 8.0]).unwrap_or_else(|e| panic!("{e}"));
+    let plan_ms = time(|| {
+        let _ = VoxelPoolPlan::new(&pts, &grid).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    let plan = VoxelPoolPlan::new(&pts, &grid).unwrap_or_else(|e| panic!("{e}"));
+    let np = b * n * d * h * w;
+    let t = |v: Vec<f32>, shape: &[usize]| Tensor::from_vec(v, shape, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    let depth = Var::from_tensor(&t(det_values(np, 0.6180339887498949, 0.0, 1.0), &[b, n, d, h, w])).unwrap_or_else(|e| panic!("{e}"));
+    let ctx = Var::from_tensor(&t(det_values(b * n * h * w * c, 0.7548776662466927, -1.0, 1.0), &[b, n, h, w, c])).unwrap_or_else(|e| panic!("{e}"));
+    let (_, co, ny, nx) = plan.out_shape(c);
+    let g = t(det_values(b * co * ny * nx, 0.5698402909980532, -1.0, 1.0), &[b, co, ny, nx]);
+    // what the graph costs without the op: sum(y * g) and its backward to a leaf of the output's
+    // shape (candle's elementwise ops and gradient accumulation)
+    let leaf = Var::from_tensor(&g.affine(0.5, 0.0).unwrap_or_else(|e| panic!("{e}"))).unwrap_or_else(|e| panic!("{e}"));
+    let loss_only = time(|| {
+        let _ = leaf.as_tensor().mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+    }, iters);
+    println!("voxel {name:<28} loss only (sum(y * g) + backward to y): {loss_only:9.2} ms");
+    for composed in [false, true] {
+        let run = || if composed { voxel_pool_composed(depth.as_tensor(), ctx.as_tensor(), &plan) } else { voxel_pool(depth.as_tensor(), ctx.as_tensor(), &plan) }.unwrap_or_else(|e| panic!("{e}"));
+        let fwd = time(|| {
+            let _ = run();
+        }, iters);
+        let both = time(|| {
+            let _ = run().mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+        }, iters);
+        let y = run();
+        let grads = y.mul(&g).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+        let sum = |t: Option<&Tensor>| t.and_then(|t| t.to_dtype(DType::F64).and_then(|t| t.sum_all()).and_then(|t| t.to_scalar::<f64>()).ok()).unwrap_or(f64::NAN);
+        let path = if composed { "composed" } else { "fused" };
+        println!("voxel {name:<28} {path:<8} plan {plan_ms:7.2} ms   fwd {fwd:9.2} ms   fwd+bwd {both:9.2} ms   kept {} of {np}", plan.num_kept());
+        println!("voxel {name:<28} {path:<8} checksums: out {:.6e}  grad depth {:.6e}  grad context {:.6e}", sum(Some(&y)), sum(grads.get(depth.as_tensor())), sum(grads.get(ctx.as_tensor())));
+    }
+}
+
 fn main() {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with("--")).unwrap_or_default();
     let iters: usize = std::env::var("BENCH_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
@@ -133,5 +214,8 @@ fn main() {
     let gs: [(&str, [usize; 4], usize, usize); 2] = [("s4d_6x256x40x100_a900_k13", [6, 256, 40, 100], 900, 13), ("synth_6x64x16x44_a100_k13", [6, 64, 16, 44], 100, 13)];
     for (name, feat, nq, np) in gs.iter().filter(|c| c.0.contains(&filter)) {
         bench_grid_sample(name, *feat, *nq, *np, iters);
+    }
+    if "voxel_bevdet_6x59x16x44_c64_128".contains(&filter) {
+        bench_voxel(iters);
     }
 }

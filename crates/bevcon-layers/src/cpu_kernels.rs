@@ -253,7 +253,7 @@ fn msda_bwd_hd<T: WithDType + Float, const HD: usize>(d: &MsdaDims, value: &[T],
 }
 
 /// Runs `f` on the contiguous CPU data of `t` (copying only when `t` is strided).
-fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> candle_core::Result<R>) -> candle_core::Result<R> {
+pub(crate) fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> candle_core::Result<R>) -> candle_core::Result<R> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     match &*st {
@@ -262,11 +262,11 @@ fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> candle_core::R
     }
 }
 
-fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
+pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
     let v = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("msda cpu kernel: {what} must be contiguous"),
+        None => candle_core::bail!("cpu kernel: {what} must be contiguous"),
     }
 }
 

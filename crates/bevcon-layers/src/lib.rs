@@ -3,8 +3,9 @@
 //! Every op has a path composed from candle ops whose backward is correct (see
 //! `shared/spec/candle.md` for the traps this crate avoids), so it runs on any candle device and
 //! any float dtype. On the CPU the hot ops run fused kernels automatically: deformable attention,
-//! RoI Align and grid sampling from [`cpu_kernels`]; convolution, BatchNorm (+ residual + ReLU),
-//! LayerNorm, ReLU and max pooling from `bevcon_kernels` (GEMM convolution, fused normalisation).
+//! RoI Align and grid sampling from [`cpu_kernels`], LSS voxel pooling in [`voxel_pool`];
+//! convolution, BatchNorm (+ residual + ReLU), LayerNorm, ReLU and max pooling from
+//! `bevcon_kernels` (GEMM convolution, fused normalisation).
 //! The composed versions stay public and the tests check both paths agree, whole ResNet / FPN
 //! networks included (`bevcon_kernels::with_composed_ops`).
 //!
@@ -24,6 +25,7 @@
 //! | [`fpn`] | `Fpn` (mmdet FPN, BEVDet CustomFPN via `out_ids`), `FpnLss` (BEVDet BEV neck) |
 //! | [`weights`] | `.safetensors` / `.pth` reading, strict key checks, loading into a `VarMap` |
 //! | [`cpu_kernels`] | the fused CPU kernels behind `ms_deform_attn` and `roi_align` |
+//! | [`voxel_pool`] | LSS voxel pooling (BEVPool v2): `VoxelGrid`, `VoxelPoolPlan` (ranks from the frustum), `voxel_pool` (fused CPU kernel), `voxel_pool_composed` |
 //! | [`error`] | `LayerError`, `Result` |
 // `usize::is_multiple_of` needs Rust 1.87; the workspace supports 1.85.
 #![allow(clippy::manual_is_multiple_of)]
@@ -44,6 +46,7 @@ pub mod ops;
 pub mod resnet;
 pub mod roi_align;
 pub mod sampling;
+pub mod voxel_pool;
 pub mod weights;
 
 pub use error::{LayerError, Result};

@@ -391,3 +391,61 @@ fn visibility_levels_are_spread_and_mostly_unoccluded() {
     assert!(h[3] as f64 > 0.3 * n as f64, "visibility histogram {h:?}");
     assert!(h[0] > 0, "some boxes are mostly occluded: {h:?}");
 }
+
+/// Issue 23 (depth supervision): with `lidar_depth` the batch carries, per view and camera, the
+/// key frame's lidar points in that view's augmented image: each `[u, v, d]` lifted back through
+/// the camera and the view's BEV augmentation is one of the sample's lidar points, every point in
+/// front of a camera and inside its image is there, and the two views of a pair (different image
+/// augmentations, a shared BEV augmentation) place the same points at different pixels.
+#[test]
+fn lidar_depth_points_are_the_lidar_points_seen_by_each_augmented_camera() {
+    use bevcon_data::pipeline::loader::build_batch;
+    use bevcon_data::pipeline::render::lidar_in_bev;
+    use bevcon_data::pipeline::PipelineConfig;
+    use bevcon_data::NuScenes;
+    use glam::DVec4;
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny(d.path(), 5);
+    generate(&cfg, &|_| {}).unwrap();
+    let nusc = NuScenes::open(d.path(), "v1.0-synth").unwrap();
+    let mut p = PipelineConfig { pair: true, lidar_depth: true, ..PipelineConfig::default() };
+    p.image.final_size = [128, 64];
+    p.bev.enabled = true;
+    let batch = build_batch(&nusc, &p, &[1], 3, 0, 0).unwrap();
+    let raw = lidar_in_bev(&nusc, &nusc.samples[1].lidar).unwrap();
+    assert!(raw.len() > 10_000);
+    let off = build_batch(&nusc, &PipelineConfig { lidar_depth: false, ..p.clone() }, &[1], 3, 0, 0).unwrap();
+    assert!(off.views[0].lidar_depth.is_empty());
+    let mut per_view = Vec::new();
+    for view in &batch.views {
+        let rig = &view.rigs[0];
+        let pts = &view.lidar_depth[0];
+        assert_eq!(pts.len(), rig.cameras.len());
+        let mut total = 0;
+        for (cam, seen) in rig.cameras.iter().zip(pts) {
+            let back = cam.bev_to_image.inverse();
+            let unaug = rig.bev_aug_matrix.inverse();
+            for q in seen.iter().step_by(7) {
+                let (u, v, dd) = (q[0] as f64, q[1] as f64, q[2] as f64);
+                assert!(u >= 0.0 && v >= 0.0 && u < cam.image_size[0] as f64 && v < cam.image_size[1] as f64 && dd > 0.0, "{q:?}");
+                let a = back * DVec4::new(u * dd, v * dd, dd, 1.0);
+                let r = unaug.transform_point3(a.truncate());
+                let nearest = raw.iter().map(|p| p.distance(r)).fold(f64::INFINITY, f64::min);
+                assert!(nearest < 2e-3 * (1.0 + dd), "point {q:?} lifts to {r:?}, {nearest} m from the nearest lidar point");
+            }
+            // every raw point in front of this camera and inside its image is carried
+            let expect = raw
+                .iter()
+                .filter(|p| {
+                    let (pix, dd) = cam.project(rig.bev_aug_matrix.transform_point3(**p));
+                    dd > 1e-3 && pix.x >= 0.0 && pix.y >= 0.0 && pix.x < cam.image_size[0] as f64 && pix.y < cam.image_size[1] as f64
+                })
+                .count();
+            assert_eq!(seen.len(), expect);
+            total += seen.len();
+        }
+        assert!(total > 1000, "{total} points in the six cameras");
+        per_view.push(pts.clone());
+    }
+    assert_ne!(per_view[0], per_view[1], "the two views' image augmentations differ");
+}

@@ -117,7 +117,7 @@ pub fn random_targets(n: usize, seed: u64, dev: &Device) -> BoxTargets {
 pub fn frame_input(cfg: &BevFormerConfig, b: usize, hw: (usize, usize), seed: u64, dev: &Device) -> DetectorInput {
     let n = cfg.num_cams;
     DetectorInput {
-        current: FrameInput { images: rand_tensor(&[b, n, 3, hw.0, hw.1], seed, dev), rig: ring_rig(b, n, hw, dev) },
+        current: FrameInput::new(rand_tensor(&[b, n, 3, hw.0, hw.1], seed, dev), ring_rig(b, n, hw, dev)),
         previous: Vec::new(),
     }
 }

@@ -137,7 +137,31 @@ pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<Vie
             }
         }
     }
-    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig }, previous: Vec::new() }, targets, boxes2d })
+    let depth_points = lidar_depth_to_tensor(&view.lidar_depth, dev)?;
+    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig, depth_points }, previous: Vec::new() }, targets, boxes2d })
+}
+
+/// The view's lidar depth points `[B][N][k]` -> `[B, N, P, 3]` (P = the most points of a
+/// camera, at least 1; shorter lists padded with rows of depth 0); `None` when the view has none.
+pub fn lidar_depth_to_tensor(points: &[Vec<Vec<[f32; 3]>>], dev: &Device) -> Result<Option<Tensor>> {
+    if points.is_empty() {
+        return Ok(None);
+    }
+    let n = points[0].len();
+    if points.iter().any(|p| p.len() != n) {
+        bail!("lidar depth: camera counts {:?} differ between samples", points.iter().map(|p| p.len()).collect::<Vec<_>>());
+    }
+    let most = points.iter().flatten().map(|c| c.len()).max().unwrap_or(0).max(1);
+    let mut v = vec![0f32; points.len() * n * most * 3];
+    for (b, cams) in points.iter().enumerate() {
+        for (c, pts) in cams.iter().enumerate() {
+            let o = (b * n + c) * most * 3;
+            for (i, p) in pts.iter().enumerate() {
+                v[o + i * 3..o + i * 3 + 3].copy_from_slice(p);
+            }
+        }
+    }
+    Ok(Some(Tensor::from_vec(v, (points.len(), n, most, 3), dev)?))
 }
 
 /// A whole batch -> tensors.

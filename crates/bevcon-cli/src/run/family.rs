@@ -11,7 +11,7 @@
 //! unknown name lists the known ones.
 
 use anyhow::{bail, Result};
-#[cfg(feature = "bevformer")]
+#[cfg(any(feature = "bevformer", feature = "bevdet"))]
 use anyhow::{anyhow, Context};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_core::detector::{Detection, Detector, FrameInput};
@@ -32,6 +32,21 @@ pub struct FamilyHooks {
     /// Builds the detector from the checked section: (section, BEVCon config, with the EMA
     /// twin, seed, device).
     pub build: fn(&Value, &BevconConfig, bool, u64, &Device) -> Result<FamilyModel>,
+    /// What the (checked) section needs from the data pipeline for training.
+    pub needs: fn(&Value) -> FamilyNeeds,
+}
+
+/// What a family's config needs from the training data beyond images, rigs and boxes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FamilyNeeds {
+    /// Lidar points per camera (`data.pipeline.lidar_depth`), for depth supervision.
+    pub lidar_depth: bool,
+}
+
+/// A family that needs nothing beyond images, rigs and boxes.
+#[allow(dead_code)] // unused in a binary built without such a family
+fn needs_nothing(_: &Value) -> FamilyNeeds {
+    FamilyNeeds::default()
 }
 
 /// A known family: its `model.family` name, the Cargo feature that builds it, and its hooks
@@ -54,12 +69,19 @@ impl FamilyInfo {
 }
 
 /// Every family the CLI knows.
-pub const FAMILIES: &[FamilyInfo] = &[FamilyInfo { name: "bevformer", feature: "bevformer", hooks: BEVFORMER }];
+pub const FAMILIES: &[FamilyInfo] = &[
+    FamilyInfo { name: "bevformer", feature: "bevformer", hooks: BEVFORMER },
+    FamilyInfo { name: "bevdet", feature: "bevdet", hooks: BEVDET },
+];
 
 #[cfg(feature = "bevformer")]
-const BEVFORMER: Option<FamilyHooks> = Some(FamilyHooks { check: bevformer_family::check, build: bevformer_family::build });
+const BEVFORMER: Option<FamilyHooks> = Some(FamilyHooks { check: bevformer_family::check, build: bevformer_family::build, needs: needs_nothing });
 #[cfg(not(feature = "bevformer"))]
 const BEVFORMER: Option<FamilyHooks> = None;
+#[cfg(feature = "bevdet")]
+const BEVDET: Option<FamilyHooks> = Some(FamilyHooks { check: bevdet_family::check, build: bevdet_family::build, needs: bevdet_family::needs });
+#[cfg(not(feature = "bevdet"))]
+const BEVDET: Option<FamilyHooks> = None;
 
 /// Video-mode inference (the reference BEVFormer's `video_test_mode`): one frame given the
 /// previous frame's representation, returning this frame's to carry on.
@@ -186,6 +208,55 @@ mod bevformer_family {
     }
 }
 
+#[cfg(feature = "bevdet")]
+impl FamilyDetector for bevcon_bevdet::BevDet {
+    fn detector(&self) -> &dyn Detector {
+        self
+    }
+}
+
+/// The BEVDet family's hooks (BEVDet and BEVDet4D: `num_adj`).
+#[cfg(feature = "bevdet")]
+mod bevdet_family {
+    use super::*;
+    use bevcon_bevdet::{build_encoder, BevDet, BevDetConfig};
+
+    fn parse(section: &Value) -> Result<BevDetConfig> {
+        serde_norway::from_value(section.clone()).map_err(|e| anyhow!("{e}"))
+    }
+
+    pub fn check(section: &Value) -> Result<Value> {
+        let cfg = parse(section)?;
+        cfg.validate()?;
+        serde_norway::to_value(&cfg).context("serialising the checked section")
+    }
+
+    /// Depth supervision reads the batch's lidar depth.
+    pub fn needs(section: &Value) -> FamilyNeeds {
+        FamilyNeeds { lidar_depth: parse(section).is_ok_and(|c| c.depth_supervision.enabled) }
+    }
+
+    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+        let cfg = parse(section)?;
+        let varmap = VarMap::new();
+        let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+        let detector = BevDet::new(&cfg, vb).context("building the BEVDet detector (model.bevdet)")?;
+        let ema = if with_ema && bevcon.active() {
+            let c = cfg.clone();
+            Some(
+                EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                    build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
+                })
+                .context("building the EMA twin of the BEVDet image encoder")?,
+            )
+        } else {
+            None
+        };
+        let image_channels = vec![cfg.img_neck.out_channels; cfg.feature_strides().len()];
+        Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.queue_length() })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -204,7 +275,7 @@ mod tests {
         fn build(_: &Value, _: &BevconConfig, _: bool, _: u64, _: &Device) -> Result<FamilyModel> {
             bail!("not in this test")
         }
-        let hooks = FamilyHooks { check, build };
+        let hooks = FamilyHooks { check, build, needs: needs_nothing };
         let table = [FamilyInfo { name: "fakefam", feature: "fake-feature", hooks: None }, FamilyInfo { name: "other", feature: "other", hooks: Some(hooks) }];
         let e = lookup(&table, "fakefam").unwrap_err().to_string();
         assert!(e.contains("model.family `fakefam`") && e.contains("--features fake-feature"), "{e}");

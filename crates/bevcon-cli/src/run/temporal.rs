@@ -115,7 +115,7 @@ impl PrevFrames {
             let images = images_to_tensor(&view.images, self.pad, &self.device)?;
             let (_, _, _, hp, wp) = images.dims5()?;
             let rig = rigs_to_tensors(&view.rigs, (hp, wp), &self.device)?;
-            frames.push((FrameInput { images, rig }, level));
+            frames.push((FrameInput::new(images, rig), level));
         }
         for (v, view) in db.views.iter_mut().enumerate() {
             let cur_rigs = &batch.views.get(v).context("view index")?.rigs;

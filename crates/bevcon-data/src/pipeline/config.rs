@@ -25,6 +25,10 @@ pub struct PipelineConfig {
     pub boxes_2d: Box2dConfig,
     /// Which ground-truth boxes a sample carries.
     pub gt: GtConfig,
+    /// Carry, per view and camera, the key frame's LIDAR_TOP points projected into the
+    /// augmented image (`BatchView::lidar_depth`), for depth supervision. One lidar file read
+    /// per sample. Default `false`.
+    pub lidar_depth: bool,
 }
 
 impl Default for PipelineConfig {
@@ -37,6 +41,7 @@ impl Default for PipelineConfig {
             normalize: NormalizeConfig::default(),
             boxes_2d: Box2dConfig::default(),
             gt: GtConfig::default(),
+            lidar_depth: false,
         }
     }
 }

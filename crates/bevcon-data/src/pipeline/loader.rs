@@ -51,6 +51,9 @@ pub struct BatchView {
     pub boxes: Vec<Vec<GtBox>>,
     /// 2D boxes, `[B][N_cam][k]`, in this view's augmented pixels.
     pub boxes_2d: Vec<Vec<Vec<Box2dTarget>>>,
+    /// With `PipelineConfig::lidar_depth`: `[B][N_cam][k]` lidar points `[u, v, depth]` in this
+    /// view's augmented pixels ([`super::depth::lidar_depth_points`]); empty otherwise.
+    pub lidar_depth: Vec<Vec<Vec<[f32; 3]>>>,
 }
 
 /// A batch.
@@ -122,13 +125,19 @@ pub fn build_batch_into(
     step: usize,
     alloc: &(dyn Fn(usize) -> Vec<f32> + Sync),
 ) -> PipelineResult<Batch> {
-    let plans: Vec<(SamplePlan, Vec<PackedImage>)> = samples
+    let plans: Vec<(SamplePlan, Vec<PackedImage>, Vec<glam::DVec3>)> = samples
         .par_iter()
         .map(|&i| {
             let key = AugKey { seed, epoch: epoch as u64, sample: i as u64 };
             let plan = plan_sample(nusc, i, cfg, key)?;
             let images = load_sample_images(nusc, i)?;
-            Ok((plan, images.par_iter().map(PackedImage::new).collect()))
+            let lidar = if cfg.lidar_depth {
+                let s = nusc.samples.get(i).ok_or(PipelineError::SampleIndex { index: i, len: nusc.samples.len() })?;
+                super::render::lidar_in_bev(nusc, &s.lidar)?
+            } else {
+                Vec::new()
+            };
+            Ok((plan, images.par_iter().map(PackedImage::new).collect(), lidar))
         })
         .collect::<PipelineResult<_>>()?;
     let [w, h] = cfg.image.final_size;
@@ -143,15 +152,16 @@ pub fn build_batch_into(
         }
         data.par_chunks_mut(per_sample.max(1))
             .zip(plans.par_iter())
-            .try_for_each(|(out, (plan, images))| render_view(&plan.views[v], images, &cfg.normalize, out))?;
+            .try_for_each(|(out, (plan, images, _))| render_view(&plan.views[v], images, &cfg.normalize, out))?;
         views.push(BatchView {
             images: ImageBatch { data, shape: [b, ncam, 3, h as usize, w as usize] },
-            rigs: plans.iter().map(|(p, _)| p.views[v].rig.clone()).collect(),
-            boxes: plans.iter().map(|(p, _)| p.views[v].boxes.clone()).collect(),
-            boxes_2d: plans.iter().map(|(p, _)| p.views[v].boxes_2d.clone()).collect(),
+            rigs: plans.iter().map(|(p, _, _)| p.views[v].rig.clone()).collect(),
+            boxes: plans.iter().map(|(p, _, _)| p.views[v].boxes.clone()).collect(),
+            boxes_2d: plans.iter().map(|(p, _, _)| p.views[v].boxes_2d.clone()).collect(),
+            lidar_depth: if cfg.lidar_depth { plans.iter().map(|(p, _, l)| super::depth::lidar_depth_points(l, &p.views[v].rig)).collect() } else { Vec::new() },
         });
     }
-    Ok(Batch { epoch, step, samples: plans.into_iter().map(|(p, _)| p.meta).collect(), views })
+    Ok(Batch { epoch, step, samples: plans.into_iter().map(|(p, _, _)| p.meta).collect(), views })
 }
 
 struct Inner {

@@ -19,6 +19,7 @@
 pub mod augment;
 pub mod bench;
 pub mod config;
+pub mod depth;
 pub mod error;
 pub mod image;
 pub mod loader;

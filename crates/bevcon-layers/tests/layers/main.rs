@@ -9,3 +9,4 @@ mod roi;
 mod losses;
 mod resnet;
 mod paths;
+mod voxel_pool;
