@@ -20,3 +20,10 @@ variants:
   - name: bevcon
     label: "BEVCon (the config's settings)"
     set: {bevcon.enabled: true}
+  # Hypothesis probe (issue 22): the paper's Eq. 1 read literally (the positive not in the
+  # denominator) is unbounded below, so late in training its gradient does not vanish and
+  # outweighs detection (the weighted instance terms end near -5 against +4 of detection).
+  # InfoNCE (NT-Xent, bounded below by 0) for both contrasts, everything else as shipped.
+  - name: infonce
+    label: "BEVCon, InfoNCE loss form"
+    set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce}
