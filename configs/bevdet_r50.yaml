@@ -75,6 +75,9 @@ train:
   optimizer:
     lr: 2.0e-4               # the reference's total batch is 64 (8 GPUs x 8)
     weight_decay: 0.01
+    # one group: mmcv's AdamW without a paramwise_cfg (the same rate for the backbone, weight
+    # decay on every parameter, norms and biases included)
+    groups: {backbone_prefixes: [], backbone_lr_mult: 1.0, no_decay_patterns: []}
   schedule:
     policy: {type: step, epochs: [16, 22], gamma: 0.1}
     warmup: {iters: 500, ratio: 0.001}

@@ -94,3 +94,44 @@ fn bevdet4d_with_bevcon_and_depth_supervision_trains_with_the_previous_frame_and
     ok(&["predict", "--quiet", "--config", &s(&run.join("config.yaml")), "--checkpoint", &s(&run), "--out", &s(&res)]);
     assert_eq!(read_results(&res, 500).unwrap().results.samples.len(), 6);
 }
+
+/// Issue 25: the BEVDet reference configs are complete run configs: each trains one step on a
+/// nuScenes-format dataset with only the dataset and the input size overridden (the full-size
+/// model: R50, 512-channel neck, 59 bins x 64 channels, 128x128 BEV, six task groups).
+#[test]
+fn bevdet_reference_configs_train_one_step_on_a_nuscenes_format_dataset_issue_25() {
+    for cfg in ["configs/bevdet_r50.yaml", "configs/bevdet4d_r50.yaml"] {
+        let tmp = tempfile::tempdir().unwrap();
+        let run = tmp.path().join("run");
+        let cfg = s(&repo_root().join(cfg));
+        let data = format!("data.dataroot={}", s(shared_dataroot()));
+        let sets = [
+            data.as_str(),
+            "data.version=v1.0-synth",
+            "data.train_split=synth_train",
+            "data.val_split=synth_val",
+            "data.loader.batch_size=1",
+            "data.loader.threads=2",
+            "data.pipeline.image.final_size=[192, 64]",
+            "model.bevdet.input_hw=[64, 192]",
+            "train.max_steps=1",
+            "train.final_eval=false",
+            "train.validation.every_epoch=false",
+        ];
+        let mut args = vec!["train", "--quiet", "--config", &cfg];
+        let out = s(&run);
+        args.extend(["--out", &out]);
+        for x in &sets {
+            args.extend(["--set", x]);
+        }
+        ok(&args);
+        let train = records(&run.join("train.jsonl"), "train");
+        assert_eq!(train.len(), 1, "{cfg}");
+        let r = &train[0];
+        assert!(r["loss"]["center.hm.t5"].as_f64().is_some_and(f64::is_finite), "{cfg}: {r}");
+        // BEVCon is on, as the reference configs say
+        assert!(r["loss"]["ins.l0"].as_f64().is_some() && r["loss"]["pers.p0"].as_f64().is_some(), "{cfg}: {r}");
+        // one parameter group (and its no-decay twin is empty): mmcv's AdamW without paramwise_cfg
+        assert_eq!(r["lr"].as_object().unwrap().len(), 1, "{cfg}: {}", r["lr"]);
+    }
+}
