@@ -25,6 +25,9 @@ enum Command {
     Data(DataCommand),
     /// Evaluate a nuScenes detection results file (detection_cvpr_2019), like the devkit.
     Eval(cmd::eval::EvalArgs),
+    /// Draw a results file's predictions beside the ground truth (six cameras + BEV), marking
+    /// true positives, false positives and misses.
+    Render(cmd::render::PredRenderArgs),
     /// Benchmarks of bevcon's own pipeline pieces.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -69,6 +72,7 @@ fn main() -> Result<()> {
         Command::Data(DataCommand::Render(a)) => cmd::render::render(a),
         Command::Data(DataCommand::DumpAnnotations(a)) => cmd::data::dump_annotations(a),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::Render(a) => cmd::render::render_predictions(a),
         Command::Bench(BenchCommand::Index(a)) => cmd::data::bench_index(a),
         Command::Bench(BenchCommand::Loader(a)) => cmd::render::bench_loader(a),
         Command::Train(a) => cmd::train::run(a),

@@ -81,3 +81,60 @@ fn a_missing_version_folder_is_named() {
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("v9") && e.contains("is not a folder"), "{e}");
 }
+
+/// `bevcon data check` (with `--decode` or not) on `dir`: (exit code, stdout).
+fn check(dir: &std::path::Path, extra: &[&str]) -> (Option<i32>, String) {
+    let out = bevcon().args(["data", "check", "--version", "v1.0-tiny"]).args(extra).arg("--dataroot").arg(dir).output().unwrap();
+    (out.status.code(), String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// Issue 26: `data check --decode` passed JPEGs cut to 60 % and to 700 bytes ("0 problem(s)")
+/// because it decoded leniently while the loader decodes strictly. The default check finds
+/// them from the missing end-of-image marker, `--decode` with the loader's decoder.
+#[test]
+fn truncated_jpegs_are_found_by_the_default_check_and_by_the_loaders_decoder_issue_26() {
+    let dir = tempfile::tempdir().unwrap();
+    TinyWorld { sensor_files: true, ..TinyWorld::default() }.write(dir.path(), "v1.0-tiny").unwrap();
+    for extra in [&[][..], &["--decode"][..]] {
+        let (code, text) = check(dir.path(), extra);
+        assert_eq!(code, Some(0), "{text}");
+        assert!(text.contains("0 problem(s)"), "{text}");
+    }
+    let n = bevcon_data::NuScenes::open(dir.path(), "v1.0-tiny").unwrap();
+    let (a, b) = (&n.samples[1].cameras[2].frame, &n.samples[4].cameras[0].frame);
+    let (pa, pb) = (dir.path().join(&a.filename), dir.path().join(&b.filename));
+    let bytes = std::fs::read(&pa).unwrap();
+    assert!(bytes.len() > 1200, "{} bytes", bytes.len());
+    std::fs::write(&pa, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let bytes = std::fs::read(&pb).unwrap();
+    std::fs::write(&pb, &bytes[..700]).unwrap();
+    for (extra, why) in [(&[][..], "does not end with the end-of-image marker FF D9"), (&["--decode"][..], "corrupt JPEG (the loader's decoder")] {
+        let (code, text) = check(dir.path(), extra);
+        assert_eq!(code, Some(1), "{extra:?}: {text}");
+        assert!(text.contains("2 problem(s)"), "{extra:?}: {text}");
+        for (path, token) in [(&pa, a.token), (&pb, b.token)] {
+            let line = text.lines().find(|l| l.contains(&path.display().to_string())).unwrap_or_else(|| panic!("{extra:?}: {} not reported: {text}", path.display()));
+            assert!(line.contains(&token.to_string()) && line.contains(why), "{extra:?}: {line}");
+        }
+    }
+    // the loader fails on the same file the check names
+    let e = bevcon_data::pipeline::image::read_camera_image(&pa, &a.token.to_string(), None).unwrap_err().to_string();
+    assert!(e.contains("corrupt JPEG"), "{e}");
+}
+
+/// Issue 26: `data check` did not check that `splits.json` names existing scenes (the split
+/// then silently has fewer samples).
+#[test]
+fn a_split_naming_a_scene_the_dataset_lacks_is_a_problem_issue_26() {
+    let dir = tempfile::tempdir().unwrap();
+    TinyWorld::default().write(dir.path(), "v1.0-tiny").unwrap();
+    let splits = dir.path().join("v1.0-tiny/splits.json");
+    let (code, text) = check(dir.path(), &["--tables-only"]);
+    assert_eq!(code, Some(0), "{text}");
+    std::fs::write(&splits, r#"{"tiny_train": ["scene-0001", "scene-0042", "scene-0043"], "tiny_val": ["scene-0002"]}"#).unwrap();
+    let (code, text) = check(dir.path(), &["--tables-only"]);
+    assert_eq!(code, Some(1), "{text}");
+    assert!(text.contains("1 problem(s)"), "{text}");
+    let line = text.lines().find(|l| l.contains(&splits.display().to_string())).unwrap_or_else(|| panic!("{text}"));
+    assert!(line.contains("split `tiny_train` names 2 scene(s) that scene.json does not have: scene-0042, scene-0043"), "{line}");
+}

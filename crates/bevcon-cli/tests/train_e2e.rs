@@ -176,7 +176,9 @@ fn absurd_learning_rate_stops_naming_the_step_and_term_and_keeps_the_last_good_c
         "--out",
         &s(&run),
     ]);
-    assert!(e.contains("non-finite loss at step 7 (0-based), term `"), "{e}");
+    // 7 steps logged, the 8th failed: every error message counts steps from 1, as train.jsonl
+    // does (issue 26; it said "step 7 (0-based)")
+    assert!(e.contains("non-finite loss at step 8 of the run (1 = the first, as in train.jsonl), term `"), "{e}");
     assert!(e.contains("step-0000000006 is kept"), "{e}");
     assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap().trim(), "step-0000000006");
     assert!(run.join("checkpoints/step-0000000006/model.safetensors").is_file());
@@ -188,7 +190,7 @@ fn absurd_learning_rate_stops_naming_the_step_and_term_and_keeps_the_last_good_c
     // with the same lr)
     let kept = run.join("checkpoints/step-0000000006");
     let e2 = failing(&["train", "--quiet", "--config", &s(&run.join("config.yaml")), "--resume", &s(&kept)]);
-    assert!(e2.contains("non-finite loss at step 7"), "{e2}");
+    assert!(e2.contains("non-finite loss at step 8 of the run"), "{e2}");
     assert_eq!(records(&run.join("train.jsonl"), "error").len(), 2, "the resumed run logs into the same folder");
 }
 

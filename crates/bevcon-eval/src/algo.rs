@@ -41,14 +41,92 @@ fn index_class<'a>(
             preds.push((preds.len(), b, pred_to_gt[si]));
         }
     }
-    // Descending (score, index): equal scores (including 0.0 == -0.0) go to the later index.
+    sort_for_matching(&mut preds);
+    ClassIndex { npos, preds: preds.into_iter().map(|(_, b, g)| (b, g)).collect(), gt: gt_lists }
+}
+
+/// The devkit's matching order: descending (score, index); equal scores (including 0.0 ==
+/// -0.0) go to the later index.
+fn sort_for_matching<T>(preds: &mut [(usize, &DetectionBox, T)]) {
     preds.sort_unstable_by(|a, b| {
         b.1.detection_score
             .partial_cmp(&a.1.detection_score)
             .unwrap_or(std::cmp::Ordering::Equal)
             .then(b.0.cmp(&a.0))
     });
-    ClassIndex { npos, preds: preds.into_iter().map(|(_, b, g)| (b, g)).collect(), gt: gt_lists }
+}
+
+/// The devkit's greedy matching of one class: `preds` (prediction, index of its sample in
+/// `gt`) in matching order; each takes the nearest untaken ground-truth box of its sample
+/// (first minimum wins) when the centre distance is `< dist_th`. Returns, per prediction, the
+/// (sample, box) it took.
+fn greedy_match<'a>(
+    preds: impl Iterator<Item = (&'a DetectionBox, Option<usize>)>,
+    gt: &[Vec<&DetectionBox>],
+    dist_th: f64,
+) -> Vec<Option<(usize, usize)>> {
+    let mut taken: Vec<Vec<bool>> = gt.iter().map(|v| vec![false; v.len()]).collect();
+    preds
+        .map(|(p, gs)| {
+            let mut min_dist = f64::INFINITY;
+            let mut best: Option<(usize, usize)> = None;
+            if let Some(gs) = gs {
+                for (k, g) in gt[gs].iter().enumerate() {
+                    if !taken[gs][k] {
+                        let d = npy::center_distance(&g.translation, &p.translation);
+                        if d < min_dist {
+                            min_dist = d;
+                            best = Some((gs, k));
+                        }
+                    }
+                }
+            }
+            match best {
+                Some((gs, k)) if min_dist < dist_th => {
+                    taken[gs][k] = true;
+                    Some((gs, k))
+                }
+                _ => None,
+            }
+        })
+        .collect()
+}
+
+/// The matching of one sample's boxes, every class ([`match_sample`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SampleMatches {
+    /// Per prediction: the index of the ground-truth box it matched (a true positive), or
+    /// `None` (a false positive).
+    pub pred: Vec<Option<usize>>,
+    /// Per ground-truth box: the index of the prediction that matched it, or `None` (a miss).
+    pub gt: Vec<Option<usize>>,
+}
+
+/// The matching of [`accumulate`] on one sample, for every class at once: per class, the
+/// predictions in the devkit's order (descending score, ties to the later box) each take the
+/// nearest untaken ground-truth box of their class when the centre distance is `< dist_th`.
+/// A sample's matches do not depend on other samples, so these are exactly the evaluation's
+/// true and false positives (given the same, already filtered, boxes).
+pub fn match_sample(gt: &[DetectionBox], pred: &[DetectionBox], dist_th: f64) -> SampleMatches {
+    let mut out = SampleMatches { pred: vec![None; pred.len()], gt: vec![None; gt.len()] };
+    for class in DetectionClass::ALL {
+        let gi: Vec<usize> = (0..gt.len()).filter(|&k| gt[k].detection_name == class).collect();
+        let mut preds: Vec<(usize, &DetectionBox, ())> =
+            pred.iter().enumerate().filter(|(_, b)| b.detection_name == class).map(|(k, b)| (k, b, ())).collect();
+        if preds.is_empty() {
+            continue;
+        }
+        sort_for_matching(&mut preds);
+        let gt_lists = vec![gi.iter().map(|&k| &gt[k]).collect::<Vec<_>>()];
+        let matches = greedy_match(preds.iter().map(|&(_, b, ())| (b, Some(0))), &gt_lists, dist_th);
+        for (&(pk, _, ()), m) in preds.iter().zip(matches) {
+            if let Some((_, k)) = m {
+                out.pred[pk] = Some(gi[k]);
+                out.gt[gi[k]] = Some(pk);
+            }
+        }
+    }
+    out
 }
 
 /// Index of each prediction sample in the ground truth (`None`: no ground truth there).
@@ -60,7 +138,6 @@ fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) 
     if ci.npos == 0 {
         return MetricData::no_predictions();
     }
-    let mut taken: Vec<Vec<bool>> = ci.gt.iter().map(|v| vec![false; v.len()]).collect();
     let n = ci.preds.len();
     let mut tp = Vec::with_capacity(n);
     let mut fp = Vec::with_capacity(n);
@@ -73,23 +150,10 @@ fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) 
         2.0 * std::f64::consts::PI
     };
     let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
-    for &(p, gs) in &ci.preds {
-        let mut min_dist = f64::INFINITY;
-        let mut best: Option<(usize, usize)> = None;
-        if let Some(gs) = gs {
-            for (k, g) in ci.gt[gs].iter().enumerate() {
-                if !taken[gs][k] {
-                    let d = npy::center_distance(&g.translation, &p.translation);
-                    if d < min_dist {
-                        min_dist = d;
-                        best = Some((gs, k));
-                    }
-                }
-            }
-        }
-        match best {
-            Some((gs, k)) if min_dist < dist_th => {
-                taken[gs][k] = true;
+    let matches = greedy_match(ci.preds.iter().copied(), &ci.gt, dist_th);
+    for (&(p, _), m) in ci.preds.iter().zip(matches) {
+        match m {
+            Some((gs, k)) => {
                 ctp += 1.0;
                 let g = ci.gt[gs][k];
                 // TP_METRICS order: trans, scale, orient, vel, attr.
@@ -104,7 +168,7 @@ fn accumulate_indexed(ci: &ClassIndex<'_>, class: DetectionClass, dist_th: f64) 
                 });
                 match_conf.push(p.detection_score);
             }
-            _ => cfp += 1.0,
+            None => cfp += 1.0,
         }
         tp.push(ctp);
         fp.push(cfp);

@@ -145,6 +145,16 @@ impl DetectionConfig {
         Ok(())
     }
 
+    /// `max_boxes_per_sample` as a count (a negative value allows none).
+    pub fn max_boxes(&self) -> usize {
+        let max = self.max_boxes_per_sample.get();
+        if max >= 0.0 {
+            max as usize
+        } else {
+            0
+        }
+    }
+
     /// The classes in config order (the order of every per-class output).
     pub fn class_names(&self) -> impl Iterator<Item = DetectionClass> + '_ {
         self.class_range.iter().map(|(c, _)| *c)

@@ -8,6 +8,7 @@
 //! - [`results`]: the submission JSON (validating reader, writer, split selection);
 //! - [`loaders`]: ground truth of a split, ego distances, the devkit's box filters;
 //! - [`algo`]: the pure algorithm, [`algo::evaluate`] over [`boxes::EvalBoxes`];
+//! - [`inspect`]: per-box outcomes of one sample (true / false positive, miss, filtered), for drawing;
 //! - [`metrics`]: curves and summary, serialised as the devkit's JSON files;
 //! - [`report`]: `metrics_summary.json`, `metrics_details.json`, the console table and the
 //!   box-convention warning; [`plots`]: PNG curves;
@@ -19,6 +20,7 @@ pub mod boxes;
 pub mod config;
 pub mod error;
 mod fastparse;
+pub mod inspect;
 pub mod loaders;
 pub mod metrics;
 pub mod npy;
@@ -28,7 +30,7 @@ pub mod pyjson;
 pub mod report;
 pub mod results;
 
-pub use algo::{accumulate, calc_ap, calc_tp, evaluate};
+pub use algo::{accumulate, calc_ap, calc_tp, evaluate, match_sample, SampleMatches};
 pub use boxes::{DetectionBox, EvalBoxes};
 pub use config::DetectionConfig;
 pub use error::{EvalError, Result};

@@ -98,12 +98,17 @@ pub fn is_bike_rack(category: &str) -> bool {
 /// box's sample (samples unknown to `samples` are left unchanged).
 pub fn add_center_dist(boxes: &mut EvalBoxes, samples: &SplitSamples) {
     for (token, list) in boxes.samples.iter_mut() {
-        let Some(info) = samples.get(token.as_str()) else { continue };
-        let e = info.ego_translation;
-        for b in list.iter_mut() {
-            b.ego_translation =
-                [b.translation[0] - e[0], b.translation[1] - e[1], b.translation[2] - e[2]];
+        if let Some(info) = samples.get(token.as_str()) {
+            set_ego_translation(list, info);
         }
+    }
+}
+
+/// [`add_center_dist`] for one sample's boxes.
+pub fn set_ego_translation(list: &mut [DetectionBox], info: &SampleInfo) {
+    let e = info.ego_translation;
+    for b in list.iter_mut() {
+        b.ego_translation = [b.translation[0] - e[0], b.translation[1] - e[1], b.translation[2] - e[2]];
     }
 }
 
@@ -120,31 +125,63 @@ pub struct FilterCounts {
     pub after_bike_racks: usize,
 }
 
-/// The devkit's `filter_eval_boxes`, per sample in this order: keep `ego_dist < class range`
-/// (strict; a NaN distance is dropped); drop `num_pts == 0`; drop bicycles and motorcycles
-/// whose centre lies inside (bounds inclusive) one of the sample's bicycle racks. Call
-/// [`add_center_dist`] first.
-pub fn filter_eval_boxes(boxes: &mut EvalBoxes, samples: &SplitSamples, cfg: &DetectionConfig) -> FilterCounts {
+/// Where a box leaves the filters of [`filter_eval_boxes`] (in the order they apply), or
+/// [`FilterStage::Kept`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FilterStage {
+    /// `ego_dist` is not below the class range (a NaN distance included).
+    OutOfRange,
+    /// `num_pts == 0`.
+    NoPoints,
+    /// A bicycle or motorcycle whose centre lies in one of the sample's bicycle racks.
+    BikeRack,
+    /// Evaluated.
+    Kept,
+}
+
+/// The class ranges of a config, indexed by [`DetectionClass::index`].
+pub fn class_ranges(cfg: &DetectionConfig) -> [f64; 10] {
     let mut ranges = [f64::NAN; 10];
     for (c, r) in &cfg.class_range {
         ranges[c.index()] = r.get();
     }
+    ranges
+}
+
+/// The stage at which the filters drop box `b` of a sample (`info`: its sample, when known;
+/// `ranges`: [`class_ranges`]). Needs `ego_translation` set ([`add_center_dist`]).
+pub fn filter_stage(b: &DetectionBox, info: Option<&SampleInfo>, ranges: &[f64; 10]) -> FilterStage {
+    if !(b.ego_dist() < ranges[b.detection_name.index()]) {
+        return FilterStage::OutOfRange;
+    }
+    if b.num_pts == 0 {
+        return FilterStage::NoPoints;
+    }
+    let racked = matches!(b.detection_name, DetectionClass::Bicycle | DetectionClass::Motorcycle)
+        && info.is_some_and(|i| i.bike_racks.iter().any(|r| r.contains(DVec3::from_array(b.translation))));
+    if racked {
+        FilterStage::BikeRack
+    } else {
+        FilterStage::Kept
+    }
+}
+
+/// The devkit's `filter_eval_boxes`, per sample in this order: keep `ego_dist < class range`
+/// (strict; a NaN distance is dropped); drop `num_pts == 0`; drop bicycles and motorcycles
+/// whose centre lies inside (bounds inclusive) one of the sample's bicycle racks
+/// ([`filter_stage`]). Call [`add_center_dist`] first.
+pub fn filter_eval_boxes(boxes: &mut EvalBoxes, samples: &SplitSamples, cfg: &DetectionConfig) -> FilterCounts {
+    let ranges = class_ranges(cfg);
     let mut n = FilterCounts::default();
     for (token, list) in boxes.samples.iter_mut() {
+        let info = samples.get(token.as_str());
+        let stages: Vec<FilterStage> = list.iter().map(|b| filter_stage(b, info, &ranges)).collect();
         n.total += list.len();
-        list.retain(|b| b.ego_dist() < ranges[b.detection_name.index()]);
-        n.after_distance += list.len();
-        list.retain(|b| b.num_pts != 0);
-        n.after_points += list.len();
-        if let Some(info) = samples.get(token.as_str()) {
-            if !info.bike_racks.is_empty() {
-                list.retain(|b| {
-                    !matches!(b.detection_name, DetectionClass::Bicycle | DetectionClass::Motorcycle)
-                        || !info.bike_racks.iter().any(|r| r.contains(DVec3::from_array(b.translation)))
-                });
-            }
-        }
-        n.after_bike_racks += list.len();
+        n.after_distance += stages.iter().filter(|&&s| s > FilterStage::OutOfRange).count();
+        n.after_points += stages.iter().filter(|&&s| s > FilterStage::NoPoints).count();
+        n.after_bike_racks += stages.iter().filter(|&&s| s == FilterStage::Kept).count();
+        let mut keep = stages.iter().map(|&s| s == FilterStage::Kept);
+        list.retain(|_| keep.next().unwrap_or(false));
     }
     n
 }
@@ -175,9 +212,16 @@ impl GroundTruth {
 /// position go into [`SampleInfo`].
 pub fn load_gt(nusc: &bevcon_data::NuScenes, split: &str) -> Result<GroundTruth> {
     let idx = nusc.split_samples(split)?;
+    load_gt_of_samples(nusc, &idx, bevcon_data::splits::is_predefined(split))
+}
+
+/// [`load_gt`] of given samples (valid indices into `nusc.samples`, e.g. from
+/// `NuScenes::sample_index`, in the given order); `predefined` is recorded in
+/// [`GroundTruth::predefined`].
+pub fn load_gt_of_samples(nusc: &bevcon_data::NuScenes, idx: &[usize], predefined: bool) -> Result<GroundTruth> {
     let mut boxes = EvalBoxes::new();
     let mut samples = SplitSamples::with_capacity(idx.len());
-    for i in idx {
+    for &i in idx {
         let s = &nusc.samples[i];
         let token = s.token.to_string();
         let mut list = Vec::with_capacity(s.annotations.len());
@@ -212,7 +256,7 @@ pub fn load_gt(nusc: &bevcon_data::NuScenes, split: &str) -> Result<GroundTruth>
         boxes.samples.insert(token.clone(), list);
         samples.insert(token, SampleInfo { ego_translation: s.lidar.ego_pose.translation.to_array(), bike_racks });
     }
-    Ok(GroundTruth { boxes, samples, predefined: bevcon_data::splits::is_predefined(split) })
+    Ok(GroundTruth { boxes, samples, predefined })
 }
 
 #[cfg(test)]

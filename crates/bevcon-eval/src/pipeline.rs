@@ -27,6 +27,9 @@ pub struct EvalOutcome {
     pub gt_counts: FilterCounts,
     /// The box-convention warning, if it applies ([`convention_warning`]).
     pub warning: Option<String>,
+    /// Samples of the results that are not in the evaluated split (of a custom split, which
+    /// the devkit drops without a word; a predefined split refuses them).
+    pub outside_split: usize,
     /// Wall time of each phase (seconds), in order: `results` (read + validate), `ground
     /// truth`, `filter`, `evaluate`, `write` (the phases a caller ran).
     pub timings: Vec<(&'static str, f64)>,
@@ -38,6 +41,8 @@ pub fn evaluate_submission(sub: Submission, gt: GroundTruth, cfg: &DetectionConf
     cfg.validate()?;
     let t = std::time::Instant::now();
     let tokens = gt.sample_tokens();
+    let split: std::collections::HashSet<&str> = tokens.iter().map(String::as_str).collect();
+    let outside_split = sub.results.sample_tokens().filter(|t| !split.contains(t)).count();
     let mut pred = select_split(sub.results, &tokens, gt.predefined)?;
     let mut gt_boxes = gt.boxes;
     add_center_dist(&mut pred, &gt.samples);
@@ -49,7 +54,7 @@ pub fn evaluate_submission(sub: Submission, gt: GroundTruth, cfg: &DetectionConf
     let (metrics, details) = evaluate(&gt_boxes, &pred, cfg);
     let warning = convention_warning(&metrics);
     let timings = vec![("filter", t_filter), ("evaluate", t.elapsed().as_secs_f64())];
-    Ok(EvalOutcome { metrics, details, meta: sub.meta, pred_counts, gt_counts, warning, timings })
+    Ok(EvalOutcome { metrics, details, meta: sub.meta, pred_counts, gt_counts, warning, outside_split, timings })
 }
 
 /// What [`evaluate_results_file`] reads and writes.
@@ -71,10 +76,8 @@ pub struct ResultsFileEval {
 /// `metrics_details.json` and (if asked) `plots/*.png` into `out_dir`.
 pub fn evaluate_results_file(nusc: &bevcon_data::NuScenes, job: &ResultsFileEval) -> Result<EvalOutcome> {
     job.cfg.validate()?;
-    let max_boxes = job.cfg.max_boxes_per_sample.get();
-    let max_boxes = if max_boxes >= 0.0 { max_boxes as usize } else { 0 };
     let t = std::time::Instant::now();
-    let sub = read_results(&job.results, max_boxes)?;
+    let sub = read_results(&job.results, job.cfg.max_boxes())?;
     let t_results = t.elapsed().as_secs_f64();
     let t = std::time::Instant::now();
     let gt = load_gt(nusc, &job.split)?;

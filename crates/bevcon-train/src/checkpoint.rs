@@ -7,7 +7,8 @@
 //! <root>/
 //!   latest                      text: the folder name of the newest checkpoint ("step-0000000200")
 //!   step-0000000100/
-//!     meta.json                 step, epoch, position, optimizer step counts, RNG state, file list
+//!     meta.json                 step, epoch, position, optimizer step counts, RNG state, file list,
+//!                               length and CRC-32 of every other file
 //!     model.safetensors         model variables by name
 //!     optimizer.safetensors     "m.<name>" / "v.<name>" AdamW moments
 //!     extra.<set>.safetensors   one file per extra set ("ema", "bn_stats", ...)
@@ -22,6 +23,13 @@
 //! ignored by readers and removed by [`CheckpointManager::open`]. Pruning renames an old
 //! checkpoint to `.tmp-prune-*` before deleting it, so a kill during the deletion never leaves a
 //! half-deleted `step-*` folder that still looks complete.
+//!
+//! Integrity: `meta.json` records the length and CRC-32 of every other file of the checkpoint
+//! (`files`); [`Checkpoint::load`] and [`load_model`] verify each file they read against it, so
+//! a file cut short or overwritten in place (same size) is a [`TrainError::DamagedCheckpoint`]
+//! naming the file. [`load_newest_intact`] passes over damaged checkpoints to the newest one that
+//! reads back, saying which it skipped and why; [`intact_checkpoints`] lists those that verify.
+//! Checkpoints written before the checksums existed load unverified.
 
 use crate::error::{Result, TrainError};
 use crate::optim::{OptimizerState, ParamMoments};
@@ -29,7 +37,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs::{self, File};
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 /// Named tensors.
@@ -117,6 +125,58 @@ pub struct CheckpointMeta {
     pub extra_files: BTreeMap<String, String>,
     /// RNG states, hex-encoded.
     pub rng: BTreeMap<String, String>,
+    /// File name -> length and checksum of every other file of the checkpoint (absent in
+    /// checkpoints written before it existed: those load unverified).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub files: BTreeMap<String, FileCheck>,
+}
+
+/// A file's length and CRC-32 (IEEE, as zlib's `crc32`, 8 hex digits) as `meta.json` records
+/// them.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileCheck {
+    /// Length in bytes.
+    pub bytes: u64,
+    /// CRC-32 of the whole file.
+    pub crc32: String,
+}
+
+impl FileCheck {
+    /// The check of `bytes`.
+    pub fn of(bytes: &[u8]) -> Self {
+        FileCheck { bytes: bytes.len() as u64, crc32: format!("{:08x}", crc32fast::hash(bytes)) }
+    }
+
+    /// The check of a file, streamed (one buffer in memory, not the file).
+    pub fn of_file(path: &Path) -> Result<Self> {
+        let mut f = File::open(path).map_err(io(path))?;
+        let mut hasher = crc32fast::Hasher::new();
+        let mut buf = vec![0u8; 1 << 20];
+        let mut bytes = 0u64;
+        loop {
+            let n = f.read(&mut buf).map_err(io(path))?;
+            if n == 0 {
+                break;
+            }
+            hasher.update(&buf[..n]);
+            bytes += n as u64;
+        }
+        Ok(FileCheck { bytes, crc32: format!("{:08x}", hasher.finalize()) })
+    }
+
+    /// `Ok` when `actual` (the file `path` as read) matches this record.
+    fn verify(&self, actual: &FileCheck, path: &Path) -> Result<()> {
+        let damaged = |message: String| Err(TrainError::DamagedCheckpoint { path: path.to_path_buf(), message });
+        if actual.bytes != self.bytes {
+            let how = if actual.bytes < self.bytes { "cut short" } else { "grown" };
+            return damaged(format!("{} bytes, but meta.json records {} ({how} after it was written)", actual.bytes, self.bytes));
+        }
+        if actual.crc32 != self.crc32 {
+            return damaged(format!("CRC-32 {}, but meta.json records {} (its bytes changed after it was written)", actual.crc32, self.crc32));
+        }
+        Ok(())
+    }
 }
 
 fn one() -> u64 {
@@ -191,8 +251,17 @@ fn write_st(map: &TensorMap, path: &Path) -> Result<()> {
     File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
-fn load_st(path: &Path, device: &Device) -> Result<TensorMap> {
+/// Reads a checkpoint file, verified against its record in `meta.json` when there is one.
+fn read_checked(path: &Path, check: Option<&FileCheck>) -> Result<Vec<u8>> {
     let bytes = fs::read(path).map_err(io(path))?;
+    if let Some(c) = check {
+        c.verify(&FileCheck::of(&bytes), path)?;
+    }
+    Ok(bytes)
+}
+
+fn load_st(path: &Path, device: &Device, check: Option<&FileCheck>) -> Result<TensorMap> {
+    let bytes = read_checked(path, check)?;
     let map: HashMap<String, Tensor> = candle_core::safetensors::load_buffer(&bytes, device)
         .map_err(|e| TrainError::Safetensors { path: path.to_path_buf(), message: e.to_string() })?;
     Ok(map.into_iter().collect())
@@ -233,6 +302,23 @@ impl Checkpoint {
             check_finite(map, set)?;
         }
         let extra_files: BTreeMap<String, String> = self.extra.keys().map(|set| (set.clone(), format!("extra.{set}.safetensors"))).collect();
+        fs::create_dir_all(tmp).map_err(io(tmp))?;
+        let mut files = BTreeMap::new();
+        // Each file is checked as read back from the disk, so the record is of what was written.
+        let mut written = |name: &str| -> Result<()> {
+            files.insert(name.to_string(), FileCheck::of_file(&tmp.join(name))?);
+            Ok(())
+        };
+        write_st(&self.model, &tmp.join(MODEL))?;
+        written(MODEL)?;
+        write_st(&moments, &tmp.join(OPTIM))?;
+        written(OPTIM)?;
+        for (set, map) in &self.extra {
+            write_st(map, &tmp.join(&extra_files[set]))?;
+            written(&extra_files[set])?;
+        }
+        write_synced(&tmp.join(CONFIG), self.config_text.as_bytes())?;
+        written(CONFIG)?;
         let meta = CheckpointMeta {
             format: FORMAT.to_string(),
             version: VERSION,
@@ -243,16 +329,9 @@ impl Checkpoint {
             optimizer_steps: self.optimizer.params.iter().map(|(k, v)| (k.clone(), v.step)).collect(),
             extra_files: extra_files.clone(),
             rng: self.rng.iter().map(|(k, v)| (k.clone(), hex(v))).collect(),
+            files,
         };
         let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| TrainError::Json { path: tmp.join(META), source: e })?;
-
-        fs::create_dir_all(tmp).map_err(io(tmp))?;
-        write_st(&self.model, &tmp.join(MODEL))?;
-        write_st(&moments, &tmp.join(OPTIM))?;
-        for (set, map) in &self.extra {
-            write_st(map, &tmp.join(&extra_files[set]))?;
-        }
-        write_synced(&tmp.join(CONFIG), self.config_text.as_bytes())?;
         write_synced(&tmp.join(META), &meta_json)?;
         sync_dir(tmp)?;
         Ok(())
@@ -266,15 +345,11 @@ impl Checkpoint {
         } else {
             latest_in(path)?.ok_or_else(|| TrainError::NoCheckpoint(path.to_path_buf()))?
         };
-        let meta_path = dir.join(META);
-        let meta_bytes = fs::read(&meta_path).map_err(io(&meta_path))?;
-        let meta: CheckpointMeta = serde_json::from_slice(&meta_bytes).map_err(|e| TrainError::Json { path: meta_path.clone(), source: e })?;
+        let meta = read_meta(&dir)?;
         let mismatch = |m: String| TrainError::CheckpointMismatch { path: dir.clone(), message: m };
-        if meta.format != FORMAT || meta.version != VERSION {
-            return Err(mismatch(format!("format {} v{} (expected {FORMAT} v{VERSION})", meta.format, meta.version)));
-        }
-        let model = load_st(&dir.join(MODEL), device)?;
-        let mut moments = load_st(&dir.join(OPTIM), device)?;
+        let load = |name: &str| load_st(&dir.join(name), device, meta.files.get(name));
+        let model = load(MODEL)?;
+        let mut moments = load(OPTIM)?;
         let mut params = BTreeMap::new();
         for (name, step) in &meta.optimizer_steps {
             let m = moments.remove(&format!("m.{name}")).ok_or_else(|| mismatch(format!("no first moment for `{name}`")))?;
@@ -289,14 +364,15 @@ impl Checkpoint {
             if !valid_set_name(set) || *file != format!("extra.{set}.safetensors") {
                 return Err(mismatch(format!("bad extra set entry `{set}` -> `{file}`")));
             }
-            extra.insert(set.clone(), load_st(&dir.join(file), device)?);
+            extra.insert(set.clone(), load(file)?);
         }
         let mut rng = BTreeMap::new();
         for (k, h) in &meta.rng {
             rng.insert(k.clone(), unhex(h).ok_or_else(|| mismatch(format!("rng `{k}` is not hex")))?);
         }
         let cfg_path = dir.join(CONFIG);
-        let config_text = fs::read_to_string(&cfg_path).map_err(io(&cfg_path))?;
+        let config_text = String::from_utf8(read_checked(&cfg_path, meta.files.get(CONFIG))?)
+            .map_err(|e| TrainError::DamagedCheckpoint { path: cfg_path.clone(), message: format!("not UTF-8 text: {e}") })?;
         Ok(Checkpoint {
             step: meta.step,
             epoch: meta.epoch,
@@ -311,6 +387,93 @@ impl Checkpoint {
     }
 }
 
+/// Reads and checks a checkpoint folder's `meta.json` (format and version).
+fn read_meta(dir: &Path) -> Result<CheckpointMeta> {
+    let meta_path = dir.join(META);
+    let meta_bytes = fs::read(&meta_path).map_err(io(&meta_path))?;
+    let meta: CheckpointMeta = serde_json::from_slice(&meta_bytes).map_err(|e| TrainError::Json { path: meta_path.clone(), source: e })?;
+    if meta.format != FORMAT || meta.version != VERSION {
+        return Err(TrainError::CheckpointMismatch {
+            path: dir.to_path_buf(),
+            message: format!("format {} v{} (expected {FORMAT} v{VERSION})", meta.format, meta.version),
+        });
+    }
+    Ok(meta)
+}
+
+/// The model variables of a checkpoint folder alone (inference), verified against `meta.json`.
+pub fn load_model(dir: &Path, device: &Device) -> Result<TensorMap> {
+    let meta = read_meta(dir)?;
+    load_st(&dir.join(MODEL), device, meta.files.get(MODEL))
+}
+
+/// Verifies every file of a checkpoint folder against `meta.json` without parsing tensors;
+/// returns whether there were checksums to verify (`false`: a checkpoint written before them,
+/// whose files were only found to exist).
+pub fn verify(dir: &Path) -> Result<bool> {
+    let meta = read_meta(dir)?;
+    let mut names: BTreeSet<String> = [MODEL, OPTIM, CONFIG].iter().map(|s| s.to_string()).collect();
+    names.extend(meta.extra_files.values().cloned());
+    names.extend(meta.files.keys().cloned());
+    for name in &names {
+        let path = dir.join(name);
+        if !path.is_file() {
+            return Err(TrainError::DamagedCheckpoint { path, message: "missing".into() });
+        }
+        if let Some(c) = meta.files.get(name) {
+            c.verify(&FileCheck::of_file(&path)?, &path)?;
+        }
+    }
+    Ok(!meta.files.is_empty())
+}
+
+/// A checkpoint [`load_newest_intact`] passed over, and why.
+#[derive(Debug)]
+pub struct Skipped {
+    /// Its step (optimizer steps completed).
+    pub step: u64,
+    /// Its folder.
+    pub dir: PathBuf,
+    /// Why it was not used (a damaged or missing file, unreadable metadata).
+    pub error: TrainError,
+}
+
+/// Loads the newest checkpoint of `root` that reads back intact: the one `latest` names (else
+/// the highest step), then, while one fails to load, the next older one. Returns it, its
+/// folder and the ones passed over, newest first (a `latest` naming a missing folder is one of
+/// them). Errors with [`TrainError::NoCheckpoint`] when `root` holds none, and with
+/// [`TrainError::NoIntactCheckpoint`] when none loads.
+pub fn load_newest_intact(root: &Path, device: &Device) -> Result<(Checkpoint, PathBuf, Vec<Skipped>)> {
+    let mut all = list_checkpoints(root)?;
+    let mut skipped = Vec::new();
+    if let Ok(text) = fs::read_to_string(root.join(LATEST)) {
+        if let Some(step) = parse_step(text.trim()) {
+            let dir = root.join(text.trim());
+            if !all.iter().any(|(s, _)| *s == step) {
+                skipped.push(Skipped { step, dir: dir.clone(), error: TrainError::NoCheckpoint(dir) });
+            }
+            // Checkpoints newer than the pointer belong to an abandoned line of the run.
+            all.retain(|(s, _)| *s <= step);
+        }
+    }
+    if all.is_empty() && skipped.is_empty() {
+        return Err(TrainError::NoCheckpoint(root.to_path_buf()));
+    }
+    for (step, dir) in all.into_iter().rev() {
+        match Checkpoint::load(&dir, device) {
+            Ok(ck) => return Ok((ck, dir, skipped)),
+            Err(error) => skipped.push(Skipped { step, dir, error }),
+        }
+    }
+    let details = skipped.iter().map(|s| format!("{}: {}", s.dir.display(), s.error)).collect::<Vec<_>>().join("; ");
+    Err(TrainError::NoIntactCheckpoint { root: root.to_path_buf(), details })
+}
+
+/// The completed checkpoints of `root` whose files verify ([`verify`]), sorted by step.
+pub fn intact_checkpoints(root: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    Ok(list_checkpoints(root)?.into_iter().filter(|(_, dir)| verify(dir).is_ok()).collect())
+}
+
 /// Copies `tensors` into `vars`: the names must match exactly (no missing, no unexpected) and
 /// shapes and dtypes must agree; on a mismatch nothing is changed. `what` names the set in
 /// errors.
@@ -321,7 +484,13 @@ pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -
     if mine != theirs {
         let missing: Vec<_> = mine.difference(&theirs).collect();
         let unexpected: Vec<_> = theirs.difference(&mine).collect();
-        return Err(err(format!("variables missing from the checkpoint {missing:?}, unexpected {unexpected:?}")));
+        return Err(err(format!(
+            "{} variables missing from the checkpoint {}, {} unexpected {}",
+            missing.len(),
+            few(&missing),
+            unexpected.len(),
+            few(&unexpected)
+        )));
     }
     // Check everything before changing anything.
     for (name, var) in vars {
@@ -342,6 +511,17 @@ pub fn load_into_vars(tensors: &TensorMap, vars: &[(String, Var)], what: &str) -
         }
     }
     Ok(())
+}
+
+/// Up to 8 names, then how many more.
+fn few(names: &[&&str]) -> String {
+    const SHOWN: usize = 8;
+    let list = format!("{:?}", &names[..names.len().min(SHOWN)]);
+    if names.len() > SHOWN {
+        format!("{list} and {} more", names.len() - SHOWN)
+    } else {
+        list
+    }
 }
 
 /// The current values of named variables as a [`TensorMap`] (detached copies of the handles).

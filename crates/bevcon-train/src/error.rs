@@ -56,9 +56,10 @@ pub enum TrainError {
 
     /// A loss term (or the total) was NaN or infinite: training stopped before the optimizer
     /// step, so the weights and the last checkpoint are untouched.
-    #[error("non-finite loss at step {step}: term `{term}` = {value} (last good checkpoint: {last_checkpoint:?})")]
+    #[error("non-finite loss at step {step} of the run (1 = the first): term `{term}` = {value} (last good checkpoint: {last_checkpoint:?})")]
     NonFiniteLoss {
-        /// The global step (0-based index of the step that failed).
+        /// The step that failed, counted from 1 as `step` in the log ([`crate::log`]): the
+        /// steps completed before it + 1.
         step: u64,
         /// The loss term's name (`total` for the sum).
         term: String,
@@ -69,9 +70,9 @@ pub enum TrainError {
     },
 
     /// The global gradient norm was NaN or infinite: training stopped before the optimizer step.
-    #[error("non-finite gradient norm at step {step}: {value} (last good checkpoint: {last_checkpoint:?})")]
+    #[error("non-finite gradient norm at step {step} of the run (1 = the first): {value} (last good checkpoint: {last_checkpoint:?})")]
     NonFiniteGradNorm {
-        /// The global step (0-based index of the step that failed).
+        /// The step that failed, counted from 1 (as in the log).
         step: u64,
         /// The norm.
         value: f64,
@@ -80,16 +81,16 @@ pub enum TrainError {
     },
 
     /// A loss closure returned no terms.
-    #[error("the loss function returned no loss terms at step {step}")]
+    #[error("the loss function returned no loss terms at step {step} of the run (1 = the first)")]
     NoLossTerms {
-        /// The global step.
+        /// The step, counted from 1 (as in the log); `0` outside a step.
         step: u64,
     },
 
     /// A loss term is not a scalar.
-    #[error("loss term `{term}` is not a scalar (shape {shape:?}) at step {step}")]
+    #[error("loss term `{term}` is not a scalar (shape {shape:?}) at step {step} of the run (1 = the first)")]
     NonScalarLoss {
-        /// The global step.
+        /// The step, counted from 1 (as in the log).
         step: u64,
         /// The term.
         term: String,
@@ -115,6 +116,25 @@ pub enum TrainError {
         message: String,
     },
 
+    /// A checkpoint file does not match the length or CRC-32 that `meta.json` records for it
+    /// (cut short, or its bytes overwritten, after it was written), or is missing.
+    #[error("damaged checkpoint file {path}: {message}")]
+    DamagedCheckpoint {
+        /// The file.
+        path: PathBuf,
+        /// What does not match.
+        message: String,
+    },
+
+    /// Every checkpoint of a checkpoint root failed to load.
+    #[error("no intact checkpoint in {root}: {details}")]
+    NoIntactCheckpoint {
+        /// The checkpoint root.
+        root: PathBuf,
+        /// Each checkpoint and why it failed.
+        details: String,
+    },
+
     /// No checkpoint was found where one was expected.
     #[error("no checkpoint found in {0}")]
     NoCheckpoint(PathBuf),
@@ -124,11 +144,13 @@ pub enum TrainError {
     OptimizerState(String),
 
     /// User code (loss function, hook, data source, validation) failed.
-    #[error("{what} failed at step {step}: {source}")]
+    #[error("{what} failed at step {step} of the run (1 = the first): {source}")]
     User {
-        /// Which callback failed (`loss`, `after_step`, `data`, `validation`, `state`).
+        /// Which callback failed (`loss`, `after_step`, `data`, `validation`, `state`,
+        /// `load_extra_state`, `load_rng_state`).
         what: &'static str,
-        /// The global step.
+        /// The step, counted from 1 (as in the log): the step being run, or, for validation,
+        /// checkpoint state and a restore, the last step completed.
         step: u64,
         /// The callback's error.
         #[source]

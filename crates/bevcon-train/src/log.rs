@@ -11,8 +11,9 @@
 //!
 //! Validation records (`"kind": "val"`): `{"kind":"val","step":..,"epoch":..,"metrics":{..},"time_s":..}`.
 //! When training stops on an error, one last record says why:
-//! `{"kind":"error","step":..,"epoch":..,"message":"non-finite loss at step 9: term `mse` = NaN ...","time_s":..}`
-//! (`step` = steps completed).
+//! `{"kind":"error","step":9,"epoch":..,"message":"non-finite loss at step 10 of the run (1 = the first): term `mse` = NaN ...","time_s":..}`
+//! (`step` = steps completed; the message names the step that failed, the next one, counted
+//! from 1 as every error message counts steps).
 //! `step` counts completed optimizer steps (the first record has `step` 1), `epoch` is the
 //! 0-based epoch of the step's batch, `time_s` the wall time since the run (or resume) started.
 //! Key order inside `lr`, `loss` and `metrics` is the order the engine received them (`total`

@@ -427,18 +427,31 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     }
 
     /// Restores model variables, optimizer state, extra sets, RNG state and position from a
-    /// checkpoint folder or a checkpoint root (its latest). The model variables and the
-    /// optimizer state are checked against each other before either changes; if the task's
-    /// own restore then fails, build a new trainer.
+    /// checkpoint folder or a checkpoint root (its latest), verified against its checksums
+    /// ([`Checkpoint::load`]); see [`Trainer::restore`].
     pub fn resume_from(&mut self, path: &Path) -> Result<()> {
         let device = self.vars.first().map_or(Device::Cpu, |(_, v)| v.device().clone());
-        let ck = Checkpoint::load(path, &device)?;
+        let dir = if path.join("meta.json").is_file() {
+            path.to_path_buf()
+        } else {
+            crate::checkpoint::latest_in(path)?.ok_or_else(|| TrainError::NoCheckpoint(path.to_path_buf()))?
+        };
+        let ck = Checkpoint::load(&dir, &device)?;
+        self.restore(ck, &dir)
+    }
+
+    /// Restores model variables, optimizer state, extra sets, RNG state and position from a
+    /// loaded checkpoint (read from the folder `dir`, e.g. by
+    /// [`crate::checkpoint::load_newest_intact`]). The model variables and the optimizer state
+    /// are checked against each other before either changes; if the task's own restore then
+    /// fails, build a new trainer.
+    pub fn restore(&mut self, ck: Checkpoint, dir: &Path) -> Result<()> {
         if ck.micro_batches != self.config.micro_batches as u64 {
             return Err(TrainError::config(
                 "micro_batches",
                 format!(
                     "the checkpoint {} was written with {} micro-batches a step, this run has {} (its data position would not match)",
-                    path.display(),
+                    dir.display(),
                     ck.micro_batches,
                     self.config.micro_batches
                 ),
@@ -453,8 +466,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         self.step = ck.step;
         self.epoch = ck.epoch;
         self.step_in_epoch = ck.step_in_epoch;
-        let dir = if path.join("meta.json").is_file() { Some(path.to_path_buf()) } else { crate::checkpoint::latest_in(path)? };
-        self.last_checkpoint = dir;
+        self.last_checkpoint = Some(dir.to_path_buf());
         self.last_saved_step = Some(ck.step);
         Ok(())
     }
@@ -572,7 +584,9 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 total_steps: self.schedule.max_iters(),
                 micro_batch: 0,
             };
-            let data_err = |e| TrainError::User { what: "data", step: ctx.step, source: e };
+            // Errors count steps from 1, as the log does.
+            let number = ctx.step + 1;
+            let data_err = |e| TrainError::User { what: "data", step: number, source: e };
             if need_seek || self.step_in_epoch == 0 {
                 self.data.seek(self.epoch, self.step_in_epoch * micro as u64).map_err(data_err)?;
                 need_seek = false;
@@ -589,7 +603,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 None => grad_norm(&grads, vars.iter().copied())?,
             };
             if !norm.is_finite() {
-                return Err(TrainError::NonFiniteGradNorm { step: ctx.step, value: norm, last_checkpoint: self.last_checkpoint.clone() });
+                return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() });
             }
             self.optimizer.step(&grads, ctx.lr)?;
             drop(grads);
@@ -600,7 +614,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 self.epoch += 1;
                 self.step_in_epoch = 0;
             }
-            self.task.after_step(&ctx).map_err(|e| TrainError::User { what: "after_step", step: ctx.step, source: e })?;
+            self.task.after_step(&ctx).map_err(|e| TrainError::User { what: "after_step", step: number, source: e })?;
 
             let step_time_s = step_start.elapsed().as_secs_f64();
             let record = TrainRecord {
@@ -628,7 +642,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
             if val_due {
                 let vctx = StepContext { step: self.step, ..ctx.clone() };
-                let metrics = self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: ctx.step, source: e })?;
+                let metrics = self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: number, source: e })?;
                 if let Some(metrics) = metrics {
                     let rec = ValRecord { step: self.step, epoch: ctx.epoch, metrics, time_s: start.elapsed().as_secs_f64() };
                     if let Some(log) = self.log.as_mut() {
@@ -784,15 +798,17 @@ impl Drop for EnvOverride {
 
 /// One micro-batch: its terms checked, the total's value and the backward pass.
 fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_checkpoint: Option<&Path>) -> Result<PassOut> {
-    let terms = task.losses(batch, ctx).map_err(|e| TrainError::User { what: "loss", step: ctx.step, source: e })?;
-    let mut losses = check_terms(&terms, ctx.step, last_checkpoint)?;
+    // Errors count steps from 1, as the log does.
+    let number = ctx.step + 1;
+    let terms = task.losses(batch, ctx).map_err(|e| TrainError::User { what: "loss", step: number, source: e })?;
+    let mut losses = check_terms(&terms, number, last_checkpoint)?;
     let total = terms.total()?;
     let extra = terms.logs().to_vec();
     drop(terms);
     let total_value = total.to_dtype(DType::F64)?.flatten_all()?.get(0)?.to_scalar::<f64>()?;
     if !total_value.is_finite() {
         return Err(TrainError::NonFiniteLoss {
-            step: ctx.step,
+            step: number,
             term: "total".into(),
             value: total_value,
             last_checkpoint: last_checkpoint.map(Path::to_path_buf),
@@ -803,7 +819,8 @@ fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_
     Ok(PassOut { losses, extra, grads })
 }
 
-/// Values of every term; errors on an empty set, a non-scalar or a non-finite value.
+/// Values of every term; errors (naming step `step`, counted from 1) on an empty set, a
+/// non-scalar or a non-finite value.
 fn check_terms(terms: &LossTerms, step: u64, last_checkpoint: Option<&Path>) -> Result<Vec<(String, f64)>> {
     if terms.is_empty() {
         return Err(TrainError::NoLossTerms { step });

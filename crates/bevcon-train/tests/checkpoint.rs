@@ -87,13 +87,19 @@ fn checkpoint_round_trips_every_field_bit_for_bit() {
 fn a_checkpoint_written_before_micro_batches_existed_loads_as_one_batch_a_step() {
     let dir = tempfile::tempdir().unwrap();
     let path = CheckpointManager::open(dir.path(), 0).unwrap().save(&sample(5)).unwrap();
-    let meta_path = path.join("meta.json");
-    let mut meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(&meta_path).unwrap()).unwrap();
-    assert_eq!(meta["micro_batches"], 2);
-    meta.as_object_mut().unwrap().remove("micro_batches");
-    fs::write(&meta_path, serde_json::to_string_pretty(&meta).unwrap()).unwrap();
+    assert_eq!(remove_from_meta(&path, "micro_batches"), 2);
     let back = Checkpoint::load(&path, &Device::Cpu).unwrap();
     assert_eq!((back.step, back.micro_batches), (5, 1));
+}
+
+/// Removes `key` from a checkpoint's meta.json (as a checkpoint written before it existed);
+/// returns its value.
+fn remove_from_meta(ck: &std::path::Path, key: &str) -> serde_json::Value {
+    let meta_path = ck.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(&meta_path).unwrap()).unwrap();
+    let value = meta.as_object_mut().unwrap().remove(key).unwrap();
+    fs::write(&meta_path, serde_json::to_string_pretty(&meta).unwrap()).unwrap();
+    value
 }
 
 #[test]
@@ -337,4 +343,125 @@ fn pruning_never_leaves_a_half_deleted_checkpoint_that_looks_complete() {
     assert!(!doomed.exists());
     assert!(!dir.path().join(checkpoint_name(2)).exists() && !dir.path().join(checkpoint_name(3)).exists());
     assert_eq!(Checkpoint::load(dir.path(), &Device::Cpu).unwrap().step, 4);
+}
+
+/// Damages `file` of a checkpoint folder: cut to `keep` of its bytes, or (None) one byte in
+/// the middle overwritten, the length unchanged.
+fn damage(file: &std::path::Path, keep: Option<f64>) {
+    let mut bytes = fs::read(file).unwrap();
+    match keep {
+        Some(f) => bytes.truncate((bytes.len() as f64 * f) as usize),
+        None => {
+            let i = bytes.len() / 2;
+            bytes[i] ^= 0x5a;
+        }
+    }
+    fs::write(file, bytes).unwrap();
+}
+
+/// Issue 26: a truncated latest checkpoint stopped a resume with a safetensors message; a
+/// same-size overwrite loaded silently. `meta.json` records each file's length and CRC-32,
+/// verified on load, naming the file.
+#[test]
+fn checksums_in_meta_json_catch_a_truncated_or_overwritten_file_issue_26() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    let path = mgr.save(&sample(9)).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(path.join("meta.json")).unwrap()).unwrap();
+    for f in ["model.safetensors", "optimizer.safetensors", "extra.ema.safetensors", "extra.bn_stats.safetensors", "config.txt"] {
+        let bytes = fs::read(path.join(f)).unwrap();
+        assert_eq!(meta["files"][f]["bytes"], bytes.len() as u64, "{f}");
+        assert_eq!(meta["files"][f]["crc32"], format!("{:08x}", crc32(&bytes)), "{f}");
+    }
+    assert_eq!(bevcon_train::checkpoint::verify(&path).unwrap(), true);
+    for (file, keep, why) in [
+        ("model.safetensors", Some(0.6), "cut short"),
+        ("optimizer.safetensors", None, "its bytes changed"),
+        ("extra.ema.safetensors", None, "its bytes changed"),
+        ("config.txt", Some(0.5), "cut short"),
+    ] {
+        let p = mgr.save(&sample(10)).unwrap();
+        let target = p.join(file);
+        damage(&target, keep);
+        for e in [Checkpoint::load(&p, &Device::Cpu).unwrap_err(), bevcon_train::checkpoint::verify(&p).unwrap_err()] {
+            match &e {
+                TrainError::DamagedCheckpoint { path, message } => {
+                    assert_eq!(path, &target);
+                    assert!(message.contains(why), "{file}: {message}");
+                }
+                other => panic!("{file}: {other}"),
+            }
+        }
+        // inference reads the model file alone: verified too, and only it
+        let model = bevcon_train::checkpoint::load_model(&p, &Device::Cpu);
+        assert_eq!(model.is_err(), file == "model.safetensors", "{file}");
+    }
+}
+
+/// CRC-32 (IEEE), bit by bit: the reference the recorded checksums are compared with.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut c = !0u32;
+    for &b in bytes {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 { (c >> 1) ^ 0xEDB8_8320 } else { c >> 1 };
+        }
+    }
+    !c
+}
+
+/// Issue 26: checkpoints written before the checksums load unverified.
+#[test]
+fn a_checkpoint_without_checksums_still_loads_issue_26() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = CheckpointManager::open(dir.path(), 0).unwrap().save(&sample(5)).unwrap();
+    assert!(remove_from_meta(&path, "files")["model.safetensors"]["crc32"].is_string());
+    assert_same(&Checkpoint::load(&path, &Device::Cpu).unwrap(), &sample(5));
+    assert_eq!(bevcon_train::checkpoint::verify(&path).unwrap(), false, "nothing to verify");
+}
+
+/// Issue 26: a damaged latest checkpoint makes the newest intact one the one to resume, and
+/// the damaged ones are reported with their step and why.
+#[test]
+fn the_newest_intact_checkpoint_is_found_past_damaged_ones_issue_26() {
+    use bevcon_train::checkpoint::{intact_checkpoints, load_newest_intact};
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::open(dir.path(), 0).unwrap();
+    for step in [10, 20, 30] {
+        mgr.save(&sample(step)).unwrap();
+    }
+    let root = dir.path();
+    damage(&root.join("step-0000000030/model.safetensors"), Some(0.6));
+    damage(&root.join("step-0000000020/optimizer.safetensors"), None);
+    let (ck, found, skipped) = load_newest_intact(root, &Device::Cpu).unwrap();
+    assert_eq!((ck.step, found), (10, root.join("step-0000000010")));
+    assert_same(&ck, &sample(10));
+    let seen: Vec<(u64, String)> = skipped.iter().map(|s| (s.step, s.error.to_string())).collect();
+    assert_eq!(seen.len(), 2, "{seen:?}");
+    assert_eq!(seen[0].0, 30);
+    assert!(seen[0].1.contains("step-0000000030/model.safetensors") && seen[0].1.contains("cut short"), "{seen:?}");
+    assert_eq!(seen[1].0, 20);
+    assert!(seen[1].1.contains("step-0000000020/optimizer.safetensors") && seen[1].1.contains("bytes changed"), "{seen:?}");
+    assert_eq!(intact_checkpoints(root).unwrap(), vec![(10, root.join("step-0000000010"))]);
+    // a `latest` naming a missing folder is reported too, not passed over silently
+    fs::write(root.join("latest"), "step-0000000040").unwrap();
+    let (ck, _, skipped) = load_newest_intact(root, &Device::Cpu).unwrap();
+    assert_eq!((ck.step, skipped.len(), skipped[0].step), (10, 3, 40));
+    // none intact: an error naming each
+    damage(&root.join("step-0000000010/config.txt"), Some(0.5));
+    let e = load_newest_intact(root, &Device::Cpu).unwrap_err();
+    assert!(matches!(e, TrainError::NoIntactCheckpoint { .. }), "{e}");
+    assert!(e.to_string().contains("step-0000000010/config.txt"), "{e}");
+}
+
+/// Issue 26: a mismatch lists at most 8 names of each kind (an optimizer file given as model
+/// weights listed every variable, 50 KB of them).
+#[test]
+fn a_name_mismatch_lists_a_few_names_and_counts_the_rest_issue_26() {
+    let vars: Vec<(String, Var)> = (0..30).map(|i| (format!("layer{i:02}.w"), Var::zeros(1, DType::F32, &Device::Cpu).unwrap())).collect();
+    let theirs: TensorMap = (0..20).map(|i| (format!("m.layer{i:02}.w"), t(&[0.0]))).collect();
+    let e = load_into_vars(&theirs, &vars, "model").unwrap_err().to_string();
+    assert!(e.contains("30 variables missing from the checkpoint [\"layer00.w\""), "{e}");
+    assert!(e.contains("and 22 more, 20 unexpected [\"m.layer00.w\"") && e.contains("and 12 more"), "{e}");
+    assert!(!e.contains("layer08.w"), "{e}");
 }

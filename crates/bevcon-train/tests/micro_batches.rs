@@ -142,7 +142,8 @@ fn a_non_finite_micro_batch_stops_the_parallel_step_naming_the_step_and_term_bef
     let err = t.run(&mut CollectProgress::default()).unwrap_err();
     match &err {
         TrainError::NonFiniteLoss { step, term, last_checkpoint, .. } => {
-            assert_eq!((*step, term.as_str()), (5, "l2"));
+            // the 6th step (index 5), counted from 1 as in the log (issue 26)
+            assert_eq!((*step, term.as_str()), (6, "l2"));
             assert_eq!(last_checkpoint.as_deref(), Some(dir.path().join("step-0000000004").as_path()));
         }
         other => panic!("unexpected {other}"),

@@ -118,14 +118,16 @@ fn nan_loss_stops_with_typed_error_naming_step_and_term_and_keeps_last_good_chec
         let err = t.run(&mut NoProgress).unwrap_err();
         match &err {
             TrainError::NonFiniteLoss { step, term: got, value, last_checkpoint } => {
-                assert_eq!(*step, 9);
+                // The 10th step (index 9) failed: errors count steps from 1, as the log does
+                // (issue 26).
+                assert_eq!(*step, 10);
                 assert_eq!(got, term);
                 assert!(value.is_nan());
                 assert_eq!(last_checkpoint.as_deref(), Some(dir.path().join("ck").join("step-0000000008").as_path()));
             }
             other => panic!("unexpected {other}"),
         }
-        assert!(err.to_string().contains("step 9") && err.to_string().contains(term));
+        assert!(err.to_string().contains("at step 10 of the run (1 = the first)") && err.to_string().contains(term), "{err}");
         let recs = read_jsonl(&log).unwrap();
         let last = recs.last().unwrap();
         assert_eq!((last["kind"].as_str(), last["step"].as_u64()), (Some("error"), Some(9)));
@@ -162,7 +164,8 @@ fn non_finite_gradient_norm_stops_training() {
     });
     let mut t = Trainer::new(config(), vars, task, SynthData::new(1)).unwrap();
     let err = t.run(&mut NoProgress).unwrap_err();
-    assert!(matches!(err, TrainError::NonFiniteGradNorm { step: 0, .. }), "{err}");
+    // the first step, counted from 1 as in the log (issue 26)
+    assert!(matches!(err, TrainError::NonFiniteGradNorm { step: 1, .. }), "{err}");
 }
 
 #[test]
@@ -282,11 +285,11 @@ fn empty_or_non_scalar_loss_terms_are_typed_errors() {
     let vars = mlp_vars(1);
     let task = FnTask::new(|_b: &Batch, _c: &StepContext| Ok(LossTerms::new()));
     let mut t = Trainer::new(config(), vars.clone(), task, SynthData::new(7)).unwrap();
-    assert!(matches!(t.run(&mut NoProgress), Err(TrainError::NoLossTerms { step: 0 })));
+    assert!(matches!(t.run(&mut NoProgress), Err(TrainError::NoLossTerms { step: 1 })));
     let v2 = vars.clone();
     let task = FnTask::new(move |b: &Batch, _c: &StepContext| Ok(LossTerms::new().with("per_sample", (forward(&v2, &b.x)? - &b.y)?)));
     let mut t = Trainer::new(config(), vars, task, SynthData::new(7)).unwrap();
-    assert!(matches!(t.run(&mut NoProgress), Err(TrainError::NonScalarLoss { step: 0, .. })));
+    assert!(matches!(t.run(&mut NoProgress), Err(TrainError::NonScalarLoss { step: 1, .. })));
 }
 
 const RESUME_DIR_ENV: &str = "BEVCON_TRAIN_RESUME_DIR";

@@ -939,22 +939,6 @@ fn mean_series(runs: &[&Series]) -> Series {
     names.into_iter().zip(acc).map(|(n, m)| (n, m.into_iter().map(|(x, (s, c))| (x as f64, s / c as f64)).collect())).collect()
 }
 
-/// A centred moving average over `2 * (len / 50) + 1` points, about len / 25 (series shorter
-/// than 50 points are left as they are).
-fn smooth(pts: &[(f64, f64)]) -> Vec<(f64, f64)> {
-    let h = pts.len() / 50;
-    if h == 0 {
-        return pts.to_vec();
-    }
-    (0..pts.len())
-        .map(|i| {
-            let (lo, hi) = (i.saturating_sub(h), (i + h + 1).min(pts.len()));
-            let w = &pts[lo..hi];
-            (pts[i].0, w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64)
-        })
-        .collect()
-}
-
 /// The panels of `curves.png`: the total loss of every variant; every variant's terms; the
 /// validation NDS and mAP when some variant validated more than once.
 fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
@@ -966,13 +950,13 @@ fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
         if mine.is_empty() {
             continue;
         }
+        // raw means, drawn faint under their running mean (`Panel::losses`)
         let losses = mean_series(&mine.iter().map(|r| &r.losses).collect::<Vec<_>>());
-        let losses: Series = losses.into_iter().map(|(n, p)| (n, smooth(&p))).collect();
         if let Some((_, p)) = losses.iter().find(|(n, _)| n == "total") {
             total.push((v.name.clone(), p.clone()));
         }
         let title = format!("{} ({}): loss terms, mean over {} run(s), smoothed", v.name, v.label, mine.len());
-        per_variant.push(Panel { title, series: losses, log_scale: false });
+        per_variant.push(Panel::losses(title, losses));
         let val = mean_series(&mine.iter().map(|r| &r.val).collect::<Vec<_>>());
         for (name, out) in [("nds", &mut nds), ("map", &mut map)] {
             if let Some((_, p)) = val.iter().find(|(n, _)| n == name) {
@@ -980,11 +964,11 @@ fn curve_panels(plan: &Plan, results: &[RunResult]) -> Vec<Panel> {
             }
         }
     }
-    let mut panels = vec![Panel { title: "total loss per variant (mean over seeds, smoothed)".into(), series: total, log_scale: false }];
+    let mut panels = vec![Panel::losses("total loss per variant (mean over seeds, smoothed)", total)];
     panels.extend(per_variant);
     if nds.iter().chain(&map).any(|(_, p)| p.len() >= 2) {
-        panels.push(Panel { title: "validation NDS per variant (mean over seeds)".into(), series: nds, log_scale: false });
-        panels.push(Panel { title: "validation mAP per variant (mean over seeds)".into(), series: map, log_scale: false });
+        panels.push(Panel::metrics("validation NDS per variant (mean over seeds)", nds));
+        panels.push(Panel::metrics("validation mAP per variant (mean over seeds)", map));
     }
     panels
 }
@@ -1047,16 +1031,6 @@ mod tests {
         let m = mean_series(&[&a, &b]);
         assert_eq!(m[0], ("total".to_string(), vec![(1.0, 2.0), (2.0, 3.0), (3.0, 6.0)]));
         assert_eq!(m[1], ("x".to_string(), vec![(1.0, 5.0)]));
-    }
-
-    #[test]
-    fn smoothing_keeps_short_series_and_averages_long_ones() {
-        let short: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, i as f64)).collect();
-        assert_eq!(smooth(&short), short);
-        let long: Vec<(f64, f64)> = (0..100).map(|i| (i as f64, if i % 2 == 0 { 1.0 } else { 3.0 })).collect();
-        let s = smooth(&long);
-        assert_eq!(s.len(), 100);
-        assert!((s[50].1 - 2.0).abs() < 0.5, "{:?}", s[50]);
     }
 
     #[test]

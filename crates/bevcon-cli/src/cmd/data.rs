@@ -44,7 +44,9 @@ pub struct CheckArgs {
     /// Check the tables only, not the sensor files.
     #[arg(long)]
     pub tables_only: bool,
-    /// Fully decode every image (finds truncated JPEGs; slower).
+    /// Also decode every image with the loader's strict decoder (reads every byte; slower).
+    /// The default check already finds truncated JPEGs (no end-of-image marker) from the
+    /// last bytes of each file.
     #[arg(long)]
     pub decode: bool,
 }

@@ -55,6 +55,11 @@ pub struct EvalArgs {
     /// Results-file mode: skip the PNG plots.
     #[arg(long)]
     pub no_plots: bool,
+    /// Also draw K samples, spread evenly over the evaluated results, with their predictions
+    /// beside the ground truth into OUT/renders/ (score >= 0.3; true / false positives and
+    /// misses at 2 m; as `bevcon render --samples K`). Default 0: none.
+    #[arg(long, default_value_t = 0)]
+    pub renders: usize,
 }
 
 /// Runs `bevcon eval` in the mode its arguments select.
@@ -73,6 +78,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
             split: a.split.clone(),
             out: a.out.clone(),
             quiet: a.quiet,
+            renders: a.renders,
         });
     }
     if !a.set.is_empty() {
@@ -90,7 +96,47 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let Some(w) = &outcome.warning {
         eprintln!("{w}");
     }
+    if outcome.outside_split > 0 {
+        eprintln!(
+            "warning: {} sample(s) of {} are not in split `{split}` and were not evaluated (is --split right?)",
+            outcome.outside_split,
+            results.display()
+        );
+    }
+    if a.renders > 0 {
+        let cfg = detection_config(a.config.as_deref())?;
+        let nusc = NuScenes::open(dataroot, &a.version).with_context(|| format!("opening {}/{}", dataroot.display(), a.version))?;
+        write_renders(&nusc, results, &cfg, a.renders, &a.out)?;
+    }
     Ok(())
+}
+
+/// `eval --renders K`: K samples of the results drawn into `out/renders/` (see
+/// [`crate::run::render::write_gallery`]); prints one line per file.
+pub fn write_renders(nusc: &NuScenes, results: &Path, cfg: &DetectionConfig, k: usize, out: &Path) -> Result<()> {
+    let boxes = read_results_for(results, cfg)?;
+    let judge = crate::run::render::RenderJudge::new(cfg.clone());
+    for (p, r) in crate::run::render::write_gallery(nusc, &boxes, k, &out.join("renders"), &judge)? {
+        println!("{}", crate::run::render::describe(&p, &r));
+    }
+    Ok(())
+}
+
+/// The evaluation config: a devkit-format JSON file, or detection_cvpr_2019 (`None`).
+pub fn detection_config(path: Option<&Path>) -> Result<DetectionConfig> {
+    match path {
+        Some(p) => {
+            let bytes = std::fs::read(p).with_context(|| format!("reading config {}", p.display()))?;
+            DetectionConfig::from_json(&bytes).with_context(|| format!("config {}", p.display()))
+        }
+        None => Ok(DetectionConfig::cvpr_2019()),
+    }
+}
+
+/// Reads and validates a results file with the config's box limit per sample.
+pub fn read_results_for(path: &Path, cfg: &DetectionConfig) -> Result<bevcon_eval::EvalBoxes> {
+    let sub = bevcon_eval::results::read_results(path, cfg.max_boxes()).with_context(|| format!("reading results {}", path.display()))?;
+    Ok(sub.results)
 }
 
 /// The results-file mode: opens `dataroot/version`, evaluates `results` on `split` with the
@@ -105,13 +151,7 @@ pub fn evaluate_results(
     config: Option<&Path>,
     plots: bool,
 ) -> Result<EvalOutcome> {
-    let cfg = match config {
-        Some(p) => {
-            let bytes = std::fs::read(p).with_context(|| format!("reading config {}", p.display()))?;
-            DetectionConfig::from_json(&bytes).with_context(|| format!("config {}", p.display()))?
-        }
-        None => DetectionConfig::cvpr_2019(),
-    };
+    let cfg = detection_config(config)?;
     if !results.is_file() {
         bail!("results file {} does not exist", results.display());
     }

@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::RunConfig;
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
-use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, BEVCON_PREFIX};
+use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, unusable_checkpoint, BEVCON_PREFIX};
 use crate::run::task::{DetectorTask, EMA_SET};
 use crate::run::temporal::PrevFrames;
 
@@ -93,7 +93,7 @@ fn load_weights(path: &Path, vars: &[(String, Var)], task: &DetectorTask, dev: &
         (0, read_model_tensors(path, dev)?, BTreeMap::new())
     } else {
         let dir = resolve_checkpoint(path)?;
-        let c = Checkpoint::load(&dir, dev).map_err(|e| anyhow!("reading checkpoint {}: {e}", dir.display()))?;
+        let c = Checkpoint::load(&dir, dev).map_err(|e| unusable_checkpoint(&dir, e))?;
         (c.step, c.model, c.extra)
     };
     let what = format!("--checkpoint {}", path.display());

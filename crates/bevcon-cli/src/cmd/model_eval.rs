@@ -1,6 +1,7 @@
 //! The model mode of `bevcon eval`: `--config C --checkpoint K [--split S] --out DIR` =
 //! predict + evaluate, writing `DIR/results_nusc.json`, `DIR/metrics_summary.json`,
-//! `DIR/metrics_details.json`, `DIR/plots/` and `DIR/metrics.json` ({"split", "nds", "map"}).
+//! `DIR/metrics_details.json`, `DIR/plots/` and `DIR/metrics.json` ({"split", "nds", "map"}),
+//! and with `--renders K` K samples drawn with their predictions in `DIR/renders/`.
 //!
 //! `cmd/eval.rs` selects this mode when `--checkpoint` is given; [`evaluate_model`] is the
 //! library-style entry.
@@ -37,6 +38,9 @@ pub struct ModelEvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Samples drawn with their predictions into OUT/renders/ (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub renders: usize,
 }
 
 /// Predicts `split` with the checkpoint's weights, evaluates, and writes everything into `out`.
@@ -57,6 +61,10 @@ pub fn run(a: ModelEvalArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set)?.config;
     let split = a.split.clone().unwrap_or_else(|| cfg.eval_split().to_string());
     let o = evaluate_model(&cfg, &a.checkpoint, &split, &a.out, a.quiet)?;
+    if a.renders > 0 {
+        let nusc = open_dataset(&cfg.data, true)?;
+        crate::cmd::eval::write_renders(&nusc, &a.out.join("results_nusc.json"), &eval_config(&cfg.eval.config)?, a.renders, &a.out)?;
+    }
     print!("{}", outcome_text(&o));
     println!("NDS {:.4}, mAP {:.4} on `{split}`; saved to {}", o.metrics.nd_score(), o.metrics.mean_ap(), a.out.display());
     Ok(())

@@ -1,4 +1,5 @@
-//! `bevcon data render` and `bevcon bench loader` (owned by the loader/render work).
+//! `bevcon data render` (the dataset's boxes), `bevcon render` (a results file's predictions
+//! beside the ground truth) and `bevcon bench loader`.
 
 use super::data::DatasetArgs;
 use anyhow::{bail, Context, Result};
@@ -6,6 +7,7 @@ use bevcon_data::pipeline::bench::{time_loader, write_textured_world};
 use bevcon_data::pipeline::render::{render_sample, render_view_plan, save_png, RenderOptions};
 use bevcon_data::pipeline::{plan_sample, AugKey, LoaderConfig, PipelineConfig};
 use bevcon_data::{NuScenes, Token};
+use crate::run::render::{describe, render_results_sample, write_gallery, RenderJudge, DEFAULT_MATCH_DISTANCE, DEFAULT_SCORE_THRESHOLD};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -33,12 +35,122 @@ pub struct RenderArgs {
     /// Which view of the contrastive pair to render with `--augment` (0 or 1).
     #[arg(long, default_value_t = 0)]
     pub view: usize,
+    #[command(flatten)]
+    pub picture: PictureArgs,
+}
+
+/// The picture's flags of `bevcon data render` and `bevcon render`.
+#[derive(clap::Args, Debug)]
+pub struct PictureArgs {
     /// Half-width of the BEV panel in metres.
     #[arg(long, default_value_t = 50.0)]
     pub bev_range: f64,
     /// Leave out the lidar points.
     #[arg(long)]
     pub no_lidar: bool,
+    /// Scale of the camera tiles: 0.5 halves the picture (e.g. for nuScenes' 1600x900 images;
+    /// not with `data render --augment`, whose views have their own size).
+    #[arg(long, default_value_t = 1.0)]
+    pub scale: f64,
+}
+
+impl PictureArgs {
+    /// Checks `--bev-range` and `--scale`, and makes the rendering options.
+    pub fn options(&self) -> Result<RenderOptions> {
+        if !(self.bev_range.is_finite() && self.bev_range > 0.0) {
+            bail!("--bev-range must be positive (metres), got {}", self.bev_range);
+        }
+        if !(self.scale.is_finite() && self.scale > 0.0 && self.scale <= 4.0) {
+            bail!("--scale must be in (0, 4], got {}", self.scale);
+        }
+        Ok(RenderOptions { bev_range: self.bev_range, lidar: !self.no_lidar, scale: self.scale, ..Default::default() })
+    }
+}
+
+/// Arguments of `bevcon render`: `--results R --dataroot D --version V` and either `--sample
+/// TOKEN --out x.png` or `--samples K --out DIR`.
+#[derive(clap::Args, Debug)]
+pub struct PredRenderArgs {
+    /// The results JSON ({"meta": ..., "results": {sample_token: [box, ...]}}).
+    #[arg(long)]
+    pub results: PathBuf,
+    #[command(flatten)]
+    pub dataset: DatasetArgs,
+    /// One sample (32 hex digits): `--out` is the PNG file.
+    #[arg(long)]
+    pub sample: Option<String>,
+    /// A gallery of K samples spread evenly over the results' samples: `--out` is a folder
+    /// (NN_TOKEN.png).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// Output PNG file (`--sample`) or folder (`--samples`).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Draw the predictions with at least this score (lower ones match nothing).
+    #[arg(long, default_value_t = DEFAULT_SCORE_THRESHOLD)]
+    pub score_threshold: f64,
+    /// Matching distance (centre distance in the ground plane), metres.
+    #[arg(long, default_value_t = DEFAULT_MATCH_DISTANCE)]
+    pub match_distance: f64,
+    /// A devkit-format evaluation config JSON (its class ranges decide which boxes are
+    /// evaluated; default: detection_cvpr_2019).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub picture: PictureArgs,
+}
+
+/// Runs `bevcon render`.
+pub fn render_predictions(a: PredRenderArgs) -> Result<()> {
+    let target = match (&a.sample, a.samples) {
+        (Some(t), None) => Some(Token::parse(t).with_context(|| format!("--sample '{t}' is not a 32-hex-digit token"))?),
+        (None, Some(0)) => bail!("--samples must be positive"),
+        (None, Some(_)) => None,
+        _ => bail!("bevcon render: give --sample TOKEN (one PNG) or --samples K (a gallery folder), not both"),
+    };
+    if !(a.score_threshold.is_finite()) {
+        bail!("--score-threshold must be a number, got {}", a.score_threshold);
+    }
+    if !(a.match_distance.is_finite() && a.match_distance > 0.0) {
+        bail!("--match-distance must be positive (metres), got {}", a.match_distance);
+    }
+    let opts = a.picture.options()?;
+    let cfg = crate::cmd::eval::detection_config(a.config.as_deref())?;
+    if !a.results.is_file() {
+        bail!("results file {} does not exist", a.results.display());
+    }
+    let nusc = a.dataset.open()?;
+    let results = crate::cmd::eval::read_results_for(&a.results, &cfg)?;
+    let judge = RenderJudge {
+        cfg,
+        score_threshold: a.score_threshold,
+        match_distance: a.match_distance,
+        opts,
+    };
+    match target {
+        Some(token) => {
+            let index = nusc
+                .sample_index(token)
+                .with_context(|| format!("sample {token} is not in {}/{}", a.dataset.dataroot.display(), a.dataset.version))?;
+            if !results.samples.contains_key(&token.to_string()) {
+                bail!("sample {token} has no entry in {} (a results file lists every sample it predicted)", a.results.display());
+            }
+            let r = render_results_sample(&nusc, &results, index, &judge)?;
+            save_png(&r.image, &a.out)?;
+            println!("{}", describe(&a.out, &r));
+        }
+        None => {
+            let k = a.samples.unwrap_or(0);
+            let written = write_gallery(&nusc, &results, k, &a.out, &judge)?;
+            for (p, r) in &written {
+                println!("{}", describe(p, r));
+            }
+            if written.len() < k {
+                println!("(the results have {} samples in this dataset, fewer than --samples {k})", written.len());
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Arguments of `bevcon bench loader`.
@@ -100,11 +212,14 @@ pub fn render(a: RenderArgs) -> Result<()> {
     if a.view > 1 {
         bail!("--view must be 0 or 1, got {}", a.view);
     }
+    if a.augment && a.picture.scale != 1.0 {
+        bail!("--scale draws the raw sample smaller; an --augment view has the size of its pipeline config");
+    }
+    let opts = a.picture.options()?;
     let nusc = a.dataset.open()?;
     let index = nusc
         .sample_index(token)
         .with_context(|| format!("sample {token} is not in {}/{}", a.dataset.dataroot.display(), a.dataset.version))?;
-    let opts = RenderOptions { bev_range: a.bev_range, lidar: !a.no_lidar, ..Default::default() };
     let img = if a.augment {
         let mut cfg = read_pipeline_config(&a.config)?;
         cfg.pair = a.view == 1 || cfg.pair;

@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::{LoadedConfig, RunConfig};
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
-use crate::run::model::{build_train_model, load_pretrained, load_vars, parse_device, read_model_tensors, resolve_checkpoint, save_vars};
+use crate::run::model::{build_train_model, load_pretrained, load_resume_checkpoint, load_vars, parse_device, read_model_tensors, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
 use crate::run::temporal::PrevFrames;
@@ -101,14 +101,24 @@ pub struct TrainOutcome {
 }
 
 /// Trains (fresh, or resumed from `job.resume`) into `job.out`, then evaluates; writes every
-/// output of the module documentation. A fresh run into a folder that holds checkpoints is
-/// refused.
+/// output of the module documentation. A fresh run into a folder that holds checkpoints, or the
+/// log of an earlier run, is refused. A resume changes nothing in the run folder until the
+/// checkpoint is accepted; it starts from the newest intact checkpoint (see
+/// [`load_resume_checkpoint`]).
 pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     let TrainJob { config: cfg, source, out, resume, quiet, print_config } = job;
     let quiet = *quiet;
     let ckpt_dir = out.join("checkpoints");
+    let log_path = out.join("train.jsonl");
     if resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
         bail!("{} already holds checkpoints: continue it with --resume {}, or choose another --out", out.display(), out.display());
+    }
+    if resume.is_none() && log_path.is_file() {
+        bail!(
+            "{} holds the log of an earlier run but no checkpoint to continue from: remove it to train afresh into {}, or choose another --out",
+            log_path.display(),
+            out.display()
+        );
     }
     let yaml = cfg.to_yaml()?;
     if *print_config {
@@ -124,8 +134,6 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     }
     let model = build_train_model(cfg, &device)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let cfg_path = out.join("config.yaml");
-    std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
     let vars = named_vars(&model.varmap);
     if let Some(init) = &cfg.train.init_weights {
         if resume.is_none() {
@@ -168,22 +176,26 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         queue_length,
     };
     let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator), seed: cfg.model_seed() };
-    let log_path = out.join("train.jsonl");
-    let mut trainer = Trainer::new(cfg.train.engine(), vars, task, data)
-        .map_err(|e| anyhow!("train: {e}"))?
+    let mut trainer = Trainer::new(cfg.train.engine(), vars, task, data).map_err(|e| anyhow!("train: {e}"))?;
+    if let Some(r) = resume {
+        let (ck, dir) = load_resume_checkpoint(r, &device)?;
+        trainer.restore(ck, &dir).map_err(|e| {
+            anyhow!("resuming from {}: {e} (a resume builds the model of the checkpoint's config, {}; nothing in the run folder was changed)", dir.display(), dir.join("config.txt").display())
+        })?;
+        if !quiet {
+            let (epoch, step_in_epoch) = trainer.position();
+            eprintln!("resumed from {} after step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
+        }
+    }
+    // The run folder changes from here on only: a refused resume leaves it as it was.
+    let cfg_path = out.join("config.yaml");
+    std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
+    let mut trainer = trainer
         .with_checkpoint_dir(&ckpt_dir)
         .map_err(|e| anyhow!("{}: {e}", ckpt_dir.display()))?
         .with_log_file(&log_path)
         .map_err(|e| anyhow!("{}: {e}", log_path.display()))?
         .with_config_text(yaml);
-    if let Some(r) = resume {
-        let dir = resolve_checkpoint(r)?;
-        trainer.resume_from(&dir).map_err(|e| anyhow!("resuming from {}: {e}", dir.display()))?;
-        if !quiet {
-            let (epoch, step_in_epoch) = trainer.position();
-            eprintln!("resumed from {} at step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
-        }
-    }
     let stop = cfg.train.max_steps.unwrap_or(u64::MAX);
     let mut bar;
     let mut none = NoProgress;
@@ -239,10 +251,10 @@ fn stop_error(e: TrainError, ckpt_dir: &Path) -> anyhow::Error {
     };
     match &e {
         TrainError::NonFiniteLoss { step, term, value, last_checkpoint } => {
-            anyhow!("training stopped: non-finite loss at step {step} (0-based), term `{term}` = {value}; {}", kept(last_checkpoint))
+            anyhow!("training stopped: non-finite loss at step {step} of the run (1 = the first, as in train.jsonl), term `{term}` = {value}; {}", kept(last_checkpoint))
         }
         TrainError::NonFiniteGradNorm { step, value, last_checkpoint } => {
-            anyhow!("training stopped: non-finite gradient norm at step {step} (0-based) = {value}; {}", kept(last_checkpoint))
+            anyhow!("training stopped: non-finite gradient norm at step {step} of the run (1 = the first, as in train.jsonl) = {value}; {}", kept(last_checkpoint))
         }
         _ => anyhow!("training failed: {e}"),
     }

@@ -77,7 +77,8 @@ fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> 
         );
     }
     let name = dataroot.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
-    let tmp = dataroot.with_file_name(format!(".{name}.synth-tmp-{}", std::process::id()));
+    remove_stale_synth_tmps(dataroot, &name, quiet)?;
+    let tmp = dataroot.with_file_name(format!("{}{}", synth_tmp_prefix(&name), std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
     }
@@ -110,6 +111,42 @@ fn synthesise(dataroot: &Path, version: &str, s: &SynthSection, quiet: bool) -> 
         eprintln!("synthesised {} samples, {} annotations", report.samples, report.annotations);
     }
     Ok(())
+}
+
+/// The name of a synthesis' temporary folder beside the dataroot `name`, less the writer's PID.
+fn synth_tmp_prefix(name: &str) -> String {
+    format!(".{name}.synth-tmp-")
+}
+
+/// Removes the temporary folders that killed syntheses of `dataroot` left beside it
+/// (`.NAME.synth-tmp-PID` whose process is gone; one whose process is alive may be another
+/// synthesis at work and is left alone, as is every folder where liveness cannot be told).
+fn remove_stale_synth_tmps(dataroot: &Path, name: &str, quiet: bool) -> Result<()> {
+    let parent = match dataroot.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let Ok(entries) = std::fs::read_dir(parent) else { return Ok(()) };
+    let prefix = synth_tmp_prefix(name);
+    for entry in entries.flatten() {
+        let file_name = entry.file_name();
+        let Some(pid) = file_name.to_str().and_then(|n| n.strip_prefix(&prefix)).and_then(|p| p.parse::<u32>().ok()) else { continue };
+        if pid == std::process::id() || process_alive(pid) != Some(false) {
+            continue;
+        }
+        let path = entry.path();
+        std::fs::remove_dir_all(&path).with_context(|| format!("removing {}, left by a killed synthesis (process {pid})", path.display()))?;
+        if !quiet {
+            eprintln!("removed {}, left by a killed synthesis (process {pid} is gone)", path.display());
+        }
+    }
+    Ok(())
+}
+
+/// Whether process `pid` is running; `None` where this cannot be told (no `/proc`).
+fn process_alive(pid: u32) -> Option<bool> {
+    let proc = Path::new("/proc");
+    proc.join("self").exists().then(|| proc.join(pid.to_string()).exists())
 }
 
 /// The sample indices of a split; an empty split is an error naming it.

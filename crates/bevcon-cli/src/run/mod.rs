@@ -6,6 +6,7 @@
 //! - [`task`]: the engine's training task (BEVCon, EMA, checkpoint sets, validation);
 //! - [`temporal`]: previous frames for temporal families (BEVFormer's queue);
 //! - [`predict`]: inference -> nuScenes results file -> evaluation;
+//! - [`render`]: a results file's predictions drawn beside the ground truth (TP / FP / misses);
 //! - [`model`]: everything a command builds from a config (device, model, BEVCon, weights).
 
 pub mod batch;
@@ -13,5 +14,6 @@ pub mod data;
 pub mod family;
 pub mod model;
 pub mod predict;
+pub mod render;
 pub mod task;
 pub mod temporal;

@@ -3,7 +3,8 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_core::bevcon::Bevcon;
-use bevcon_train::checkpoint::{latest_in, load_into_vars};
+use bevcon_train::checkpoint::{intact_checkpoints, latest_in, load_into_vars, load_model, load_newest_intact, Checkpoint};
+use bevcon_train::TrainError;
 use bevcon_train::{named_vars, seeded_var_builder, TensorMap};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
@@ -71,11 +72,100 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
         .ok_or_else(|| anyhow!("no checkpoint in {} (expected a step-* folder, a checkpoint root or a run folder)", path.display()))
 }
 
-/// Model tensors from a `*.safetensors` file or a checkpoint (its `model.safetensors`).
+/// Model tensors from a `*.safetensors` file or a checkpoint (its `model.safetensors`, verified
+/// against the checkpoint's checksums; a damaged one is an error naming the file and the
+/// intact checkpoints beside it).
 pub fn read_model_tensors(path: &Path, dev: &Device) -> Result<TensorMap> {
-    let file = if path.is_file() { path.to_path_buf() } else { resolve_checkpoint(path)?.join("model.safetensors") };
-    let t: HashMap<String, Tensor> = candle_core::safetensors::load(&file, dev).with_context(|| format!("reading weights {}", file.display()))?;
-    Ok(t.into_iter().collect())
+    if path.is_file() {
+        return read_weights_file(path, dev);
+    }
+    let dir = resolve_checkpoint(path)?;
+    load_model(&dir, dev).map_err(|e| unusable_checkpoint(&dir, e))
+}
+
+/// What a weights argument must name.
+const EXPECTED_WEIGHTS: &str = "expected model weights: a model .safetensors file, a step-* folder, a checkpoint root or a run folder";
+
+/// Model tensors from a weights file. A file that holds something else (a run config, a
+/// checkpoint's `meta.json` or optimizer moments, no safetensors at all) is an error saying
+/// what it is and what was expected.
+fn read_weights_file(path: &Path, dev: &Device) -> Result<TensorMap> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading weights {}", path.display()))?;
+    let tensors = match candle_core::safetensors::load_buffer(&bytes, dev) {
+        Ok(t) => t,
+        Err(e) => match describe_text(&bytes) {
+            Some(what) => bail!("{} is {what}, not a safetensors weights file; {EXPECTED_WEIGHTS}", path.display()),
+            None => bail!("{} ({} bytes) is not a safetensors weights file ({e}); {EXPECTED_WEIGHTS}", path.display(), bytes.len()),
+        },
+    };
+    if !tensors.is_empty() && tensors.keys().all(|k| k.starts_with("m.") || k.starts_with("v.")) {
+        bail!(
+            "{} holds {} optimizer moments (m.* / v.*, a checkpoint's optimizer.safetensors), not model weights; {EXPECTED_WEIGHTS} (its checkpoint's model.safetensors is {})",
+            path.display(),
+            tensors.len(),
+            path.with_file_name("model.safetensors").display()
+        );
+    }
+    Ok(tensors.into_iter().collect())
+}
+
+/// What a text file holds, in words; `None` for a binary file.
+fn describe_text(bytes: &[u8]) -> Option<String> {
+    let text = std::str::from_utf8(bytes).ok()?;
+    let doc = serde_norway::from_str::<serde_norway::Value>(text).ok();
+    let key = |k: &str| doc.as_ref().and_then(|d| d.get(k));
+    Some(if key("format").and_then(|f| f.as_str()) == Some(bevcon_train::checkpoint::FORMAT) {
+        "a checkpoint's meta.json (give its folder)".into()
+    } else if key("model").is_some() && key("train").is_some() {
+        "a run config (YAML: it belongs in --config)".into()
+    } else if doc.as_ref().is_some_and(|d| d.is_mapping()) {
+        "a YAML / JSON document".into()
+    } else {
+        format!("a text file of {} bytes", bytes.len())
+    })
+}
+
+/// The error of a checkpoint folder that cannot be used: why (naming the damaged file) and the
+/// intact checkpoints beside it.
+pub fn unusable_checkpoint(dir: &Path, e: TrainError) -> anyhow::Error {
+    let root = dir.parent().unwrap_or(dir);
+    let intact: Vec<String> = intact_checkpoints(root)
+        .unwrap_or_default()
+        .into_iter()
+        .rev()
+        .filter(|(_, p)| p != dir)
+        .map(|(step, p)| format!("{} (step {step})", p.display()))
+        .collect();
+    let alternatives = if intact.is_empty() {
+        format!("no intact checkpoint beside it in {}", root.display())
+    } else {
+        format!("intact checkpoints: {} (give one of them instead)", intact.join(", "))
+    };
+    anyhow!("checkpoint {} cannot be used: {e}; {alternatives}", dir.display())
+}
+
+/// The checkpoint a `--resume` argument names, loaded with its folder: a `step-*` folder itself
+/// (a damaged one is refused, naming the intact ones), or the newest intact checkpoint of a
+/// checkpoint root or a run folder; the damaged ones it passes over are named on stderr, each
+/// with its step and why.
+pub fn load_resume_checkpoint(path: &Path, dev: &Device) -> Result<(Checkpoint, PathBuf)> {
+    if path.join("meta.json").is_file() {
+        let ck = Checkpoint::load(path, dev).map_err(|e| unusable_checkpoint(path, e))?;
+        return Ok((ck, path.to_path_buf()));
+    }
+    let root = if path.join("checkpoints").is_dir() { path.join("checkpoints") } else { path.to_path_buf() };
+    let (ck, dir, skipped) = match load_newest_intact(&root, dev) {
+        Ok(found) => found,
+        Err(TrainError::NoCheckpoint(_)) => bail!("no checkpoint in {} (expected a step-* folder, a checkpoint root or a run folder)", path.display()),
+        Err(e) => return Err(anyhow!("resuming from {}: {e}", path.display())),
+    };
+    for s in &skipped {
+        eprintln!("warning: not resuming from {} (step {}): {}", s.dir.display(), s.step, s.error);
+    }
+    if !skipped.is_empty() {
+        eprintln!("resuming from the newest intact checkpoint instead: {} (step {})", dir.display(), ck.step);
+    }
+    Ok((ck, dir))
 }
 
 /// Loads every variable of `vars` from `tensors` (names must match exactly, except that

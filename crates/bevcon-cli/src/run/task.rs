@@ -72,7 +72,7 @@ impl TrainTask for DetectorTask {
         let Some(v) = &self.validator else { return Ok(None) };
         let dir = v.dir.join(format!("step-{:010}", ctx.step));
         let sub = predict_split(self.detector.as_ref(), v.queue_length, &v.nusc, &v.config, &v.split, &v.device, false)
-            .with_context(|| format!("validation at step {}: predicting split `{}`", ctx.step, v.split))?;
+            .with_context(|| format!("validation after step {} of the run (1 = the first): predicting split `{}`", ctx.step, v.split))?;
         let results = dir.join("results_nusc.json");
         write_validated(&results, &sub)?;
         let outcome = evaluate_file(&v.nusc, &results, &v.split, &v.eval, &dir, false)?;

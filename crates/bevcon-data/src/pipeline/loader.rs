@@ -194,7 +194,7 @@ impl Inner {
         let lo = step * b;
         let hi = (lo + b).min(order.len());
         if step >= self.steps() || lo >= hi {
-            return Err(PipelineError::Config(format!("step {step} is past the epoch's {} steps", self.steps())));
+            return Err(PipelineError::Config(format!("batch {step} (counted from 0 within epoch {epoch}) is past the epoch's {} batches", self.steps())));
         }
         let alloc = |n: usize| -> Vec<f32> {
             let reused = self.spare.lock().ok().and_then(|mut s| s.iter().position(|v| v.len() == n).map(|i| s.swap_remove(i)));
