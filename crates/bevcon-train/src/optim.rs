@@ -29,8 +29,9 @@ use std::collections::{BTreeMap, BTreeSet};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ParamGroupsConfig {
-    /// Variables whose name starts with one of these prefixes form the backbone groups.
-    /// Default `["backbone."]`.
+    /// Variables whose name starts with one of these prefixes form the backbone groups; a prefix
+    /// that matches no variable is an error. Default `["img_backbone."]` (every family's image
+    /// backbone).
     pub backbone_prefixes: Vec<String>,
     /// Learning-rate multiplier of the backbone groups. Default `0.1` (BEVFormer, Sparse4D).
     pub backbone_lr_mult: f64,
@@ -39,28 +40,54 @@ pub struct ParamGroupsConfig {
     /// to reproduce them exactly.
     pub no_decay_patterns: Vec<String>,
     /// Variables whose name starts with one of these prefixes are frozen: excluded from the
-    /// optimizer (and from gradient clipping). Default `[]`.
+    /// optimizer (and from gradient clipping); a prefix that matches no variable is an error.
+    /// Default `[]`.
     pub frozen_prefixes: Vec<String>,
     /// Variables whose whole name matches one of these globs (`*` = any run of characters,
-    /// e.g. `"backbone.*.bn*"` for frozen backbone BatchNorm) are frozen too. Default
-    /// `["*running_mean", "*running_var", "*num_batches_tracked"]`: BatchNorm buffers live in
-    /// the `VarMap` (so they are checkpointed with the model) but are not parameters.
+    /// e.g. `"backbone.*.bn*"` for frozen backbone BatchNorm) are frozen too; a glob that
+    /// matches no variable is an error, except the default buffer globs (a model may have no
+    /// BatchNorm). Default `["*running_mean", "*running_var", "*num_batches_tracked"]`:
+    /// BatchNorm buffers live in the `VarMap` (so they are checkpointed with the model) but are
+    /// not parameters.
     pub frozen_globs: Vec<String>,
 }
 
 impl Default for ParamGroupsConfig {
     fn default() -> Self {
         Self {
-            backbone_prefixes: vec!["backbone.".to_string()],
+            backbone_prefixes: vec!["img_backbone.".to_string()],
             backbone_lr_mult: 0.1,
             no_decay_patterns: [".bias", "bn", "norm", "ln"].iter().map(|s| s.to_string()).collect(),
             frozen_prefixes: Vec::new(),
-            frozen_globs: ["*running_mean", "*running_var", "*num_batches_tracked"].iter().map(|s| s.to_string()).collect(),
+            frozen_globs: BUFFER_GLOBS.iter().map(|s| s.to_string()).collect(),
         }
     }
 }
 
+/// The default frozen globs (BatchNorm buffers), which may match nothing.
+const BUFFER_GLOBS: [&str; 3] = ["*running_mean", "*running_var", "*num_batches_tracked"];
+
 impl ParamGroupsConfig {
+    /// Checks that every backbone prefix, frozen prefix and (non-default) frozen glob names at
+    /// least one of `names`; the error names the rule and shows how the names begin.
+    pub fn check_rules_match(&self, names: &[&str]) -> Result<()> {
+        let heads = || {
+            let mut h: Vec<&str> = names.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
+            h.sort_unstable();
+            h.dedup();
+            h.iter().map(|x| format!("{x}.")).collect::<Vec<_>>().join(", ")
+        };
+        for (key, rules) in [("optimizer.groups.backbone_prefixes", &self.backbone_prefixes), ("optimizer.groups.frozen_prefixes", &self.frozen_prefixes)] {
+            if let Some(p) = rules.iter().find(|p| !names.iter().any(|n| n.starts_with(p.as_str()))) {
+                return Err(TrainError::config(key, format!("`{p}` matches no parameter (the model's names begin with {})", heads())));
+            }
+        }
+        if let Some(g) = self.frozen_globs.iter().find(|g| !BUFFER_GLOBS.contains(&g.as_str()) && !names.iter().any(|n| glob_match(g, n))) {
+            return Err(TrainError::config("optimizer.groups.frozen_globs", format!("`{g}` matches no parameter (the model's names begin with {})", heads())));
+        }
+        Ok(())
+    }
+
     /// A single group: no backbone multiplier, weight decay on everything, nothing frozen (not
     /// even BatchNorm buffers).
     pub fn single_group() -> Self {
@@ -171,6 +198,7 @@ impl AdamWConfig {
             }
         }
         let g = &self.groups;
+        g.check_rules_match(&vars.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>())?;
         let specs = [
             ("backbone", g.backbone_lr_mult, self.weight_decay, true, false),
             ("backbone.no_decay", g.backbone_lr_mult, 0.0, true, true),

@@ -15,7 +15,7 @@ fn bits(t: &Tensor) -> Vec<u32> {
 }
 
 fn sample(step: u64) -> Checkpoint {
-    let vars = vec![("backbone.w".to_string(), Var::from_tensor(&t(&[1.5, -0.25, 3.0e-7])).unwrap()), ("head.b".to_string(), Var::from_tensor(&t(&[0.1])).unwrap())];
+    let vars = vec![("img_backbone.w".to_string(), Var::from_tensor(&t(&[1.5, -0.25, 3.0e-7])).unwrap()), ("head.b".to_string(), Var::from_tensor(&t(&[0.1])).unwrap())];
     let mut opt = AdamWConfig::default().build(&vars).unwrap();
     let loss = (vars[0].1.as_tensor().sqr().unwrap().sum_all().unwrap() + vars[1].1.as_tensor().sum_all().unwrap()).unwrap();
     opt.step(&loss.backward().unwrap(), 1e-3).unwrap();
@@ -23,7 +23,7 @@ fn sample(step: u64) -> Checkpoint {
     for (n, v) in &vars {
         model.insert(n.clone(), v.as_detached_tensor());
     }
-    let ema: TensorMap = BTreeMap::from([("backbone.w".to_string(), t(&[1.0, 2.0, 3.0]))]);
+    let ema: TensorMap = BTreeMap::from([("img_backbone.w".to_string(), t(&[1.0, 2.0, 3.0]))]);
     let bn: TensorMap = BTreeMap::from([
         ("bn1.running_mean".to_string(), t(&[0.5])),
         ("bn1.running_var".to_string(), Tensor::new(&[2.0f64], &Device::Cpu).unwrap()),
@@ -110,7 +110,7 @@ fn meta_json_holds_position_step_counts_and_hex_rng() {
     assert_eq!(meta["format"], "bevcon-train-checkpoint");
     assert_eq!(meta["version"], 1);
     assert_eq!((meta["step"].as_u64(), meta["epoch"].as_u64(), meta["step_in_epoch"].as_u64()), (Some(23), Some(2), Some(3)));
-    assert_eq!(meta["optimizer_steps"]["backbone.w"], 1);
+    assert_eq!(meta["optimizer_steps"]["img_backbone.w"], 1);
     assert_eq!(meta["rng"]["data"], "0001ff07");
     assert_eq!(meta["extra_files"]["ema"], "extra.ema.safetensors");
 }
@@ -231,15 +231,15 @@ fn bad_extra_set_names_are_rejected() {
 fn loading_into_vars_checks_names_and_shapes() {
     let ck = sample(1);
     let good = vec![
-        ("backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap()),
+        ("img_backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap()),
         ("head.b".to_string(), Var::zeros(1, DType::F32, &Device::Cpu).unwrap()),
     ];
     load_into_vars(&ck.model, &good, "model").unwrap();
-    assert_eq!(bits(good[0].1.as_tensor()), bits(&ck.model["backbone.w"]));
-    let missing = vec![("backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap())];
+    assert_eq!(bits(good[0].1.as_tensor()), bits(&ck.model["img_backbone.w"]));
+    let missing = vec![("img_backbone.w".to_string(), Var::zeros(3, DType::F32, &Device::Cpu).unwrap())];
     assert!(matches!(load_into_vars(&ck.model, &missing, "model"), Err(TrainError::CheckpointMismatch { .. })));
     let shape = vec![
-        ("backbone.w".to_string(), Var::zeros(4, DType::F32, &Device::Cpu).unwrap()),
+        ("img_backbone.w".to_string(), Var::zeros(4, DType::F32, &Device::Cpu).unwrap()),
         ("head.b".to_string(), Var::zeros(1, DType::F32, &Device::Cpu).unwrap()),
     ];
     assert!(matches!(load_into_vars(&ck.model, &shape, "model"), Err(TrainError::CheckpointMismatch { .. })));

@@ -93,12 +93,12 @@ fn groups_split_backbone_no_decay_and_frozen_by_name_rules() {
         "neck.bn.running_var",
     ]);
     let cfg = AdamWConfig {
-        groups: ParamGroupsConfig { frozen_prefixes: vec!["backbone.stem.".into()], ..Default::default() },
+        groups: ParamGroupsConfig { backbone_prefixes: vec!["backbone.".into()], frozen_prefixes: vec!["backbone.stem.".into()], ..Default::default() },
         ..Default::default()
     };
     let opt = cfg.build(&vars).unwrap();
     let globbed = AdamWConfig {
-        groups: ParamGroupsConfig { frozen_globs: vec!["backbone.*.bn.*".into(), "*running_var".into()], ..Default::default() },
+        groups: ParamGroupsConfig { backbone_prefixes: vec!["backbone.".into()], frozen_globs: vec!["backbone.*.bn.*".into(), "*running_var".into()], ..Default::default() },
         ..Default::default()
     };
     let names: Vec<String> = globbed.build(&vars).unwrap().vars().map(|(n, _)| n.to_string()).collect();
@@ -126,7 +126,7 @@ fn group_lr_multiplier_and_no_decay_change_the_update_and_frozen_vars_do_not_mov
     let cfg = AdamWConfig {
         lr: 0.1,
         weight_decay: 0.5,
-        groups: ParamGroupsConfig { frozen_prefixes: vec!["frozen.".into()], ..Default::default() },
+        groups: ParamGroupsConfig { backbone_prefixes: vec!["backbone.".into()], frozen_prefixes: vec!["frozen.".into()], ..Default::default() },
         ..Default::default()
     };
     let mut opt = cfg.build(&vars).unwrap();
@@ -155,7 +155,7 @@ fn variables_without_gradient_are_skipped_and_keep_their_step_count() {
 
 #[test]
 fn exported_state_resumes_bit_for_bit_in_a_new_optimizer() {
-    let cfg = AdamWConfig { lr: 0.05, ..Default::default() };
+    let cfg = AdamWConfig { lr: 0.05, groups: ParamGroupsConfig { backbone_prefixes: Vec::new(), ..Default::default() }, ..Default::default() };
     let run = |split: Option<usize>| -> Vec<u64> {
         let w = Var::from_slice(&[0.3f32, -1.2, 2.0], 3, &Device::Cpu).unwrap();
         let vars = vec![("head.w".to_string(), w.clone())];
@@ -182,7 +182,7 @@ fn exported_state_resumes_bit_for_bit_in_a_new_optimizer() {
 
 #[test]
 fn loading_state_with_wrong_names_or_shapes_is_a_typed_error() {
-    let cfg = AdamWConfig::default();
+    let cfg = AdamWConfig { groups: ParamGroupsConfig::single_group(), ..Default::default() };
     let a = cfg.build(&[("x".to_string(), var64(&[1.0, 2.0]))]).unwrap();
     let mut b = cfg.build(&[("y".to_string(), var64(&[1.0, 2.0]))]).unwrap();
     assert!(matches!(b.load_state(&a.state()), Err(TrainError::OptimizerState(_))));
@@ -230,4 +230,23 @@ fn eps_is_added_outside_the_square_root() {
     let grads = (w.as_tensor() * 1e-8).unwrap().sum_all().unwrap().backward().unwrap();
     opt.step(&grads, 1.0).unwrap();
     assert!((vals(&w)[0] + 0.5).abs() < 1e-9, "{}", vals(&w)[0]);
+}
+
+/// Issue 25: a backbone prefix, frozen prefix or frozen glob that matches no parameter is an
+/// error naming the key and the rule (a silent miss trained the backbone at 10x the reference's
+/// rate); the default prefix is the families' `img_backbone.`, and the default BatchNorm-buffer
+/// globs may match nothing.
+#[test]
+fn a_group_rule_that_matches_no_parameter_is_an_error_naming_it_issue_25() {
+    let vars = named(&["img_backbone.conv1.weight", "img_neck.fpn.weight", "pts_bbox_head.cls.bias"]);
+    let opt = AdamWConfig::default().build(&vars).unwrap();
+    let g: Vec<&str> = opt.groups().iter().map(|g| g.name()).collect();
+    assert_eq!(g, vec!["backbone", "default", "default.no_decay"]);
+    let bad = |groups: ParamGroupsConfig| AdamWConfig { groups, ..Default::default() }.build(&vars).unwrap_err().to_string();
+    let e = bad(ParamGroupsConfig { backbone_prefixes: vec!["backbone.".into()], ..Default::default() });
+    assert!(e.contains("optimizer.groups.backbone_prefixes") && e.contains("`backbone.`") && e.contains("img_backbone., img_neck., pts_bbox_head."), "{e}");
+    let e = bad(ParamGroupsConfig { frozen_prefixes: vec!["img_backbone.layer9.".into()], ..Default::default() });
+    assert!(e.contains("optimizer.groups.frozen_prefixes") && e.contains("layer9"), "{e}");
+    let e = bad(ParamGroupsConfig { frozen_globs: vec!["*.bn*.weight".into()], ..Default::default() });
+    assert!(e.contains("optimizer.groups.frozen_globs") && e.contains("*.bn*.weight"), "{e}");
 }

@@ -23,8 +23,8 @@ pub fn mlp_vars(seed: u64) -> Vec<(String, Var)> {
         (name.to_string(), Var::from_vec(v, shape, &Device::Cpu).unwrap())
     };
     vec![
-        mk("backbone.fc1.weight", &[HIDDEN, IN], 0.5),
-        mk("backbone.fc1.bias", &[HIDDEN], 0.1),
+        mk("img_backbone.fc1.weight", &[HIDDEN, IN], 0.5),
+        mk("img_backbone.fc1.bias", &[HIDDEN], 0.1),
         mk("head.fc2.weight", &[1, HIDDEN], 0.5),
         mk("head.fc2.bias", &[1], 0.1),
     ]
@@ -36,8 +36,8 @@ pub fn get<'a>(vars: &'a [(String, Var)], name: &str) -> &'a Var {
 
 /// Forward of the MLP on x (N, IN) -> (N, 1).
 pub fn forward(vars: &[(String, Var)], x: &Tensor) -> candle_core::Result<Tensor> {
-    let w1 = get(vars, "backbone.fc1.weight").as_tensor();
-    let b1 = get(vars, "backbone.fc1.bias").as_tensor();
+    let w1 = get(vars, "img_backbone.fc1.weight").as_tensor();
+    let b1 = get(vars, "img_backbone.fc1.bias").as_tensor();
     let w2 = get(vars, "head.fc2.weight").as_tensor();
     let b2 = get(vars, "head.fc2.bias").as_tensor();
     let h = x.matmul(&w1.t()?)?.broadcast_add(b1)?.relu()?;
