@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{config_err, Result};
 
+pub use bevcon_heads::aux_perspective::AuxPerspectiveConfig;
 pub use bevcon_heads::box_code::CODE_SIZE;
 pub use bevcon_heads::center::CenterHeadConfig;
 pub use bevcon_heads::decode::DecodeConfig;
@@ -86,6 +87,11 @@ pub struct BevDetConfig {
     /// `lss`.
     #[serde(default)]
     pub contrast_layers: ContrastLayers,
+    /// Auxiliary perspective supervision of the image features (projected-centre heatmaps and
+    /// depth per camera from the rig, `bevcon_heads::aux_perspective`; the BEVFormer synthetic
+    /// job's; not in the reference). Default off.
+    #[serde(default)]
+    pub aux_perspective: AuxPerspectiveConfig,
     /// Depth supervision from lidar (BEVDepth's; off in the reference BEVDet configs, beyond
     /// the paper). Needs the batch's lidar depth, which the CLI then asks the data pipeline for.
     #[serde(default)]
@@ -294,6 +300,7 @@ impl Default for BevDetConfig {
             code_weights: default_code_weights(),
             decode: bevdet_decode(),
             contrast_layers: ContrastLayers::Lss,
+            aux_perspective: AuxPerspectiveConfig::default(),
             depth_supervision: DepthSupervisionConfig::default(),
         }
     }
@@ -460,6 +467,7 @@ impl BevDetConfig {
         if !(w.is_finite() && w >= 0.0) {
             return Err(config_err("depth_supervision.weight", format!("{w} must be finite and >= 0")));
         }
+        self.aux_perspective.validate(strides.len())?;
         self.center_spec().validate()?;
         Ok(())
     }

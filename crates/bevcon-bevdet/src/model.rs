@@ -8,7 +8,8 @@
 
 use bevcon_core::detector::{Detection, DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
-use bevcon_core::view::{History, SceneRepr, ViewOutput, ViewTransform};
+use bevcon_core::view::{History, ImageFeatures, SceneRepr, ViewOutput, ViewTransform};
+use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use bevcon_heads::encoder::ResNetFpnEncoder;
 use bevcon_heads::CenterHead;
 use bevcon_kernels::profile::timed;
@@ -107,6 +108,7 @@ pub struct BevDet {
     encoder: ResNetFpnEncoder,
     view: LssView,
     head: BevDetHead,
+    persp: Option<AuxPerspectiveHead>,
 }
 
 impl BevDet {
@@ -118,7 +120,12 @@ impl BevDet {
         if cfg.contrast_layers == ContrastLayers::LssAndBevEncoder {
             view = view.with_bev_encoder(BevEncoder::new(cfg, vb.clone())?);
         }
-        Ok(Self { cfg: cfg.clone(), encoder: build_encoder(cfg, vb.clone())?, view, head: BevDetHead::new(cfg, vb)? })
+        let persp = if cfg.aux_perspective.enabled {
+            Some(AuxPerspectiveHead::new(&cfg.aux_perspective, cfg.img_neck.out_channels, cfg.num_classes, vb.pp("aux_perspective"))?)
+        } else {
+            None
+        };
+        Ok(Self { cfg: cfg.clone(), encoder: build_encoder(cfg, vb.clone())?, view, head: BevDetHead::new(cfg, vb)?, persp })
     }
 
     /// Builds a fresh model in `varmap` (created on `dev`, f32). For a reproducible model build
@@ -184,5 +191,11 @@ impl Detector for BevDet {
     }
     fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
         Ok(self.compute_history(input)?)
+    }
+    fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
+        match &self.persp {
+            Some(p) => Ok(p.losses(features, &input.current.rig, targets, true)?),
+            None => Ok(LossTerms::default()),
+        }
     }
 }

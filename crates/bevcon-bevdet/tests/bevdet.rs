@@ -562,3 +562,26 @@ fn bev_encoder_stages_as_contrast_layers_change_nothing_but_the_layers() {
     assert!(diff == 0.0 && scale > 0.0, "{diff} of {scale}");
     assert_eq!(a.predict(&inp).unwrap(), b.predict(&inp).unwrap());
 }
+
+/// The optional perspective head (the BEVFormer synthetic job's, shared in bevcon-heads) adds its
+/// terms to BEVDet's detection loss and its parameters under `aux_perspective.`; off, nothing.
+#[test]
+fn the_perspective_head_adds_its_terms_only_when_enabled() {
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    let names = |cfg: &BevDetConfig| {
+        let vm = VarMap::new();
+        let m = BevDet::fresh(cfg, &vm, &dev).unwrap();
+        let inp = input(cfg, 1, (64, 128), 2, &dev);
+        let terms: Vec<String> = m.losses(&inp, &[random_targets(10, 4, &dev)]).unwrap().terms.into_iter().map(|(n, _)| n).collect();
+        let vars: Vec<String> = vm.data().lock().unwrap().keys().filter(|k| k.starts_with("aux_perspective.")).cloned().collect();
+        (terms, vars)
+    };
+    let (off, off_vars) = names(&cfg);
+    assert!(!off.iter().any(|n| n.starts_with("aux.")) && off_vars.is_empty(), "{off:?}");
+    cfg.aux_perspective.enabled = true;
+    let (on, on_vars) = names(&cfg);
+    assert!(on.contains(&"aux.persp.hm".to_string()) && on.contains(&"aux.persp.depth".to_string()), "{on:?}");
+    assert!(!on_vars.is_empty());
+    assert_eq!(on.len(), off.len() + 2);
+}
