@@ -1,5 +1,5 @@
-# BEVFormer-tiny + BEVCon on the synthetic nuScenes world, sized for a 2-core CPU machine:
-# the main job of README.md.
+# BEVFormer-tiny on the synthetic nuScenes world, sized for a 2-core CPU machine: the main job of
+# README.md (BEVCon off by measurement, see `bevcon:`; `--set bevcon.enabled=true` trains with it).
 #
 #   bevcon train --config configs/synth/bevformer_tiny.yaml --out runs/synth_bevformer_tiny
 #
@@ -152,12 +152,12 @@ train:
   seed: 0
   device: cpu
 bevcon:
-  # ON because this job exists to train and measure BEVCon; measured, it does NOT help here yet:
-  # paired seeds 0 and 1 (docs/results.md, eleventh session), held-out mAP BEVCon - baseline
-  # -0.020 [-0.028, -0.013] (synth_val) and -0.026 [-0.041, -0.011] (the fresh world W2), 95 %
-  # paired-t; `--set bevcon.enabled=false` trains the better detector. The default follows the
-  # measurement after the third seed pair (issue 22's rule).
-  enabled: true
+  # OFF, by measurement (issue 22's rule: the default follows three paired seeds): with BEVCon
+  # (`--set bevcon.enabled=true`, the settings below) held-out mAP is lower at every seed, BEVCon -
+  # baseline over seeds 0 / 1 / 2 -0.018 [-0.028, -0.008] on synth_val and -0.023 [-0.036, -0.010]
+  # on the fresh world W2 (95 % paired-t; NDS -0.011 / -0.015, intervals spanning 0), and a step
+  # costs more (docs/results.md, twelfth session). The settings below are BEVCon's as measured.
+  enabled: false
   lambda_in: 1.0
   lambda_pers: 1.0
   ema_momentum: 0.99         # CHANGE from bevcon's default 0.999 (not in the paper): a ~100-step time constant for

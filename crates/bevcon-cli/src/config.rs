@@ -574,7 +574,10 @@ mod tests {
             assert!(loaded.config.model.section().is_some(), "{}: its family's section", f.display());
         }
         let main = RunConfig::load(&files[0], &[]).unwrap().config;
-        assert!(main.bevcon.enabled, "the main job trains with BEVCon");
+        // issue 22: BEVCon lowered the main job's held-out mAP at three paired seeds; the main
+        // job trains without it (its settings stay in the file for `--set bevcon.enabled=true`)
+        assert!(!main.bevcon.enabled, "the main job trains without BEVCon, by measurement");
+        assert_eq!((main.bevcon.lambda_in, main.bevcon.lambda_pers), (1.0, 1.0));
         // data parallel over the two cores: two micro-batches of one sample a step, one per
         // worker, five epochs of 192 steps
         assert_eq!((main.train.micro_batches, main.train.workers, main.data.loader.batch_size, main.train.epochs), (2, 2, 1, 5));

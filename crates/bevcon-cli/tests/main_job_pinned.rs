@@ -1,5 +1,7 @@
-//! The shipped main job pinned: the losses of its first 20 training steps and the predictions of
-//! the step-20 checkpoint on one held-out scene, against a fixture written by this test
+//! The shipped main job pinned, with BEVCon on (`--set bevcon.enabled=true`: the main job trains
+//! without it since issue 22's third seed pair, and the pin keeps covering the contrast): the
+//! losses of its first 20 training steps and the predictions of the step-20 checkpoint on one
+//! held-out scene, against a fixture written by this test
 //! (`BEVCON_WRITE_PINNED=1 cargo test -p bevcon-cli --test main_job_pinned`; with
 //! `BEVCON_PINNED_BIN=PATH` another build's binary writes it, e.g. the commit before a refactor).
 //!
@@ -96,7 +98,8 @@ fn measure() -> Value {
     let cfg = s(&repo_root().join("configs/synth/bevformer_tiny.yaml"));
     let data = format!("data.dataroot={}", s(main_dataroot()));
     let steps = format!("train.max_steps={STEPS}");
-    run_ok(&["train", "--quiet", "--config", &cfg, "--out", &s(&run), "--set", &data, "--set", &steps, "--set", "train.final_eval=false"]);
+    // with BEVCon on (the main job's `--set bevcon.enabled=true`), so the pin covers the contrast
+    run_ok(&["train", "--quiet", "--config", &cfg, "--out", &s(&run), "--set", &data, "--set", &steps, "--set", "train.final_eval=false", "--set", "bevcon.enabled=true"]);
     let losses: Vec<Value> = records(&run.join("train.jsonl"), "train").into_iter().map(|r| json!({"step": r["step"], "loss": r["loss"]})).collect();
     let results = tmp.path().join("results.json");
     let run_cfg = s(&run.join("config.yaml"));
