@@ -8,7 +8,10 @@
 # main job's. BEVDet's structure (ResNet-50 C4 + C5, CustomFPN at stride 16, LSS with 59 depth
 # bins and voxel pooling, CustomResNet [2, 2, 2] + FPN-LSS BEV encoder, CenterPoint head with
 # six task groups, rotated scale-NMS) with sizes shrunk for the CPU; every reduction and change
-# is stated next to its key. Time and score: docs/results.md.
+# is stated next to its key. Time and score: docs/results.md. MEASURED: at this config the
+# detector does not yet learn to detect in its budget (held-out mAP 0.0014 without BEVCon, seed 0,
+# twelfth session); the probes of configs/ablations/bevdet_learn.yaml and bevdet_features.yaml
+# look for what makes it learn, and BEVCon's effect is not measured until it does.
 model:
   family: bevdet
   bevdet:
