@@ -13,11 +13,15 @@ use candle_nn::{VarBuilder, VarMap};
 use crate::error::{LayerError, Result};
 
 /// Keys ending with one of these are PyTorch bookkeeping this crate never needs; they are
-/// neither required nor reported as unexpected.
-pub const ALWAYS_IGNORED_SUFFIXES: &[&str] = &["num_batches_tracked"];
+/// neither required nor reported as unexpected: BatchNorm's `num_batches_tracked` counters and
+/// the non-learned `code_weights` buffer of mmdet3d's detection heads (bevcon keeps code weights
+/// in the config).
+pub const ALWAYS_IGNORED_SUFFIXES: &[&str] = &["num_batches_tracked", "code_weights"];
 
 /// Reads every tensor of a `.safetensors` file or a PyTorch pickle (`.pth`, `.pt`, `.bin`,
-/// `torch.save(state_dict)` zip format) onto `dev`, keeping the stored dtypes.
+/// `torch.save(state_dict)` zip format; also mmcv / mmdet3d checkpoints, whose tensors sit under
+/// `state_dict` beside `meta`, and checkpoints with a `model` entry) onto `dev`, keeping the
+/// stored dtypes.
 pub fn read_weights(path: impl AsRef<Path>, dev: &Device) -> Result<HashMap<String, Tensor>> {
     let path = path.as_ref();
     let ps = path.display().to_string();
@@ -26,7 +30,17 @@ pub fn read_weights(path: impl AsRef<Path>, dev: &Device) -> Result<HashMap<Stri
     match ext.as_str() {
         "safetensors" => candle_core::safetensors::load(path, dev).map_err(err),
         "pth" | "pt" | "bin" | "ckpt" => {
-            let v = candle_core::pickle::read_all(path).map_err(err)?;
+            // a plain state dict, else mmcv's {"meta", "state_dict"} layout, else {"model"}
+            let mut v = candle_core::pickle::read_all(path).map_err(err)?;
+            for key in ["state_dict", "model"] {
+                if !v.is_empty() {
+                    break;
+                }
+                v = candle_core::pickle::read_all_with_key(path, Some(key)).unwrap_or_default();
+            }
+            if v.is_empty() {
+                return Err(LayerError::WeightFile { path: ps, reason: "no tensors: neither a state dict nor a checkpoint with `state_dict` or `model`".into() });
+            }
             let mut m = HashMap::with_capacity(v.len());
             for (k, t) in v {
                 m.insert(k, t.to_device(dev).map_err(err)?);

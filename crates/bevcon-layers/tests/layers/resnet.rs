@@ -384,3 +384,32 @@ fn dcn_fused_sampling_agrees_with_composed_sampling() {
         assert_close(ga[i].as_ref().unwrap(), gb[i].as_ref().unwrap(), 1e-4, 1e-5, &format!("dcn grad {i}"));
     }
 }
+
+/// Issue 25: an mmcv / mmdet3d checkpoint (`{"meta", "state_dict"}`, written by
+/// scripts/mmdet_checkpoint_fixture.py with torch) is read as its state dict, and loading it
+/// ignores BatchNorm's `num_batches_tracked` and the head's non-learned `code_weights` by rule,
+/// while a missing key is still named.
+#[test]
+fn an_mmdet3d_checkpoint_loads_its_state_dict_ignoring_counters_and_code_weights_issue_25() {
+    let path = format!("{}/tests/fixtures/mmdet_layout.pth", env!("CARGO_MANIFEST_DIR"));
+    let w = read_weights(&path, &Device::Cpu).unwrap();
+    let mut keys: Vec<&str> = w.keys().map(String::as_str).collect();
+    keys.sort();
+    assert_eq!(keys.len(), 7, "{keys:?}");
+    assert!(keys.contains(&"img_backbone.bn1.num_batches_tracked") && keys.contains(&"pts_bbox_head.code_weights"));
+    let conv: Vec<f32> = w["img_backbone.conv1.weight"].flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(conv, vec![0.0, 0.5, 1.0, 1.5, 2.0, 2.5]);
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    vb.get((2, 3, 1, 1), "img_backbone.conv1.weight").unwrap();
+    for n in ["weight", "bias", "running_mean", "running_var"] {
+        vb.get(2, &format!("img_backbone.bn1.{n}")).unwrap();
+    }
+    load_into_varmap(&vm, &w, &path, &[]).unwrap();
+    let rv: Vec<f32> = vm.data().lock().unwrap()["img_backbone.bn1.running_var"].as_tensor().to_vec1().unwrap();
+    assert_eq!(rv, vec![1.5, 2.5]);
+    // a key the file lacks is named
+    vb.get(2, "img_neck.missing.bias").unwrap();
+    let e = load_into_varmap(&vm, &w, &path, &[]).unwrap_err().to_string();
+    assert!(e.contains("img_neck.missing.bias"), "{e}");
+}
