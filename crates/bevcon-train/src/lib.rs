@@ -46,7 +46,8 @@
 //!     let ys = xs.sum_keepdim(1)?;
 //!
 //!     let config: TrainConfig = serde_json::from_str(
-//!         r#"{"epochs": 3, "optimizer": {"lr": 0.05}, "schedule": {"warmup": {"iters": 2}},
+//!         // one parameter group: this model has no `img_backbone.` (a prefix matching nothing is an error)
+//!         r#"{"epochs": 3, "optimizer": {"lr": 0.05, "groups": {"backbone_prefixes": []}}, "schedule": {"warmup": {"iters": 2}},
 //!             "checkpoint": {"every_n_steps": 4, "keep_last": 2}}"#,
 //!     )?;
 //!     let run = tempfile::tempdir()?;
