@@ -8,9 +8,10 @@
 
 use bevcon_core::detector::{Detection, DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
-use bevcon_core::view::{History, ImageFeatures, SceneRepr, ViewOutput, ViewTransform};
+use bevcon_core::view::{History, ImageFeatures, ViewOutput, ViewTransform};
 use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use bevcon_heads::encoder::ResNetFpnEncoder;
+use bevcon_heads::center::final_dense_map;
 use bevcon_heads::CenterHead;
 use bevcon_kernels::profile::timed;
 use candle_core::{Device, Tensor};
@@ -59,10 +60,7 @@ impl BevDetHead {
     /// The BEV encoder's input of a view output: the current lifted map, then (BEVDet4D) the
     /// adjacent maps, concatenated on channels.
     pub fn encoder_input(&self, view: &ViewOutput) -> Result<Tensor> {
-        let cur = match &view.repr {
-            SceneRepr::Dense(d) => d.layers.last().ok_or_else(|| config_err("img_view_transformer", "the view output has no layer"))?,
-            SceneRepr::Sparse(_) => return Err(config_err("img_view_transformer", "BEVDet's head needs a dense BEV map")),
-        };
+        let cur = final_dense_map(view, None)?;
         if self.num_adj == 0 {
             return Ok(cur.clone());
         }
@@ -75,10 +73,7 @@ impl BevDetHead {
     pub fn bev_features(&self, view: &ViewOutput, train: bool) -> Result<Tensor> {
         match &self.encoder {
             Some(e) => e.forward(&self.encoder_input(view)?, train),
-            None => match &view.repr {
-                SceneRepr::Dense(d) => d.layers.last().cloned().ok_or_else(|| config_err("contrast_layers", "the view output has no layer")),
-                SceneRepr::Sparse(_) => Err(config_err("img_view_transformer", "BEVDet's head needs a dense BEV map")),
-            },
+            None => Ok(final_dense_map(view, None)?.clone()),
         }
     }
 }
@@ -193,9 +188,6 @@ impl Detector for BevDet {
         Ok(self.compute_history(input)?)
     }
     fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
-        match &self.persp {
-            Some(p) => Ok(p.losses(features, &input.current.rig, targets, true)?),
-            None => Ok(LossTerms::default()),
-        }
+        Ok(AuxPerspectiveHead::image_losses_of(self.persp.as_ref(), features, input, targets)?)
     }
 }

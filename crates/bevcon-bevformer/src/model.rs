@@ -211,9 +211,6 @@ impl Detector for BevFormer {
         Ok(self.compute_history(input)?)
     }
     fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
-        match &self.persp {
-            Some(p) => Ok(p.losses(features, &input.current.rig, targets, true)?),
-            None => Ok(LossTerms::default()),
-        }
+        Ok(AuxPerspectiveHead::image_losses_of(self.persp.as_ref(), features, input, targets)?)
     }
 }

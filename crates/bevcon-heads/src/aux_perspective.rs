@@ -247,6 +247,15 @@ pub struct AuxPerspectiveHead {
 }
 
 impl AuxPerspectiveHead {
+    /// A detector's `image_losses` with an optional head: its terms on the online features of
+    /// the current frame (training), none without a head.
+    pub fn image_losses_of(head: Option<&Self>, features: &ImageFeatures, input: &bevcon_core::detector::DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
+        match head {
+            Some(p) => p.losses(features, &input.current.rig, targets, true),
+            None => Ok(LossTerms::default()),
+        }
+    }
+
     /// Builds the head for `channels`-channel image features.
     pub fn new(cfg: &AuxPerspectiveConfig, channels: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
         let shared = ConvBnRelu::new(channels, cfg.head_conv, vb.pp("shared"))?;
