@@ -213,7 +213,7 @@ impl DetrHead {
         let (ncls, q, b) = (self.cfg.num_classes, self.cfg.num_query, targets.len());
         let gts = SetTargets::of_batch(targets, ncls)?;
         let l = &self.cfg.loss;
-        let cfg = SetLossConfig { cls_weight: l.cls_weight, bbox_weight: l.bbox_weight, focal_alpha: l.focal_alpha, focal_gamma: l.focal_gamma, code_weights: l.code_weights.clone() };
+        let cfg = SetLossConfig::detr(l.cls_weight, l.bbox_weight, l.focal_alpha, l.focal_gamma, l.code_weights.clone());
         let mut terms = LossTerms::default();
         for (l, (cls, code)) in out.cls.iter().zip(&out.boxes).enumerate() {
             check_dims(cls, "HeadOutputs cls", &[b, q, ncls])?;

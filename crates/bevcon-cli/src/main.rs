@@ -53,6 +53,8 @@ enum DataCommand {
     Render(cmd::render::RenderArgs),
     /// Dump every annotation's velocity and per-camera projection as JSON (for devkit checks).
     DumpAnnotations(cmd::data::DumpArgs),
+    /// k-means anchors of a split's boxes for the Sparse4D family, as a [K, 11] float32 .npy file.
+    Anchors(cmd::data::AnchorsArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -71,6 +73,7 @@ fn main() -> Result<()> {
         Command::Data(DataCommand::Info(a)) => cmd::data::info(a),
         Command::Data(DataCommand::Render(a)) => cmd::render::render(a),
         Command::Data(DataCommand::DumpAnnotations(a)) => cmd::data::dump_annotations(a),
+        Command::Data(DataCommand::Anchors(a)) => cmd::data::anchors(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Render(a) => cmd::render::render_predictions(a),
         Command::Bench(BenchCommand::Index(a)) => cmd::data::bench_index(a),

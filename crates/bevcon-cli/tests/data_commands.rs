@@ -138,3 +138,59 @@ fn a_split_naming_a_scene_the_dataset_lacks_is_a_problem_issue_26() {
     let line = text.lines().find(|l| l.contains(&splits.display().to_string())).unwrap_or_else(|| panic!("{text}"));
     assert!(line.contains("split `tiny_train` names 2 scene(s) that scene.json does not have: scene-0042, scene-0043"), "{line}");
 }
+
+/// `bevcon data anchors` on the tiny world: a [K, 11] float32 file whose anchor centres lie
+/// within the range filter, the same bytes for the same seed, and k > boxes refused.
+#[test]
+fn anchors_writes_k_means_anchors_within_the_range_filter() {
+    use bevcon_data::anchors::{read_anchors, training_boxes, BoxSelection};
+    let dir = tempfile::tempdir().unwrap();
+    TinyWorld::default().write(dir.path(), "v1.0-tiny").unwrap();
+    let run = |out: &std::path::Path, num: &str| {
+        bevcon()
+            .args(["data", "anchors", "--quiet", "--version", "v1.0-tiny", "--split", "tiny_train", "--num", num, "--seed", "3", "--max-range", "15", "--dataroot"])
+            .arg(dir.path())
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let f = dir.path().join("anchors.npy");
+    let out = run(&f, "3");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+
+    let nusc = bevcon_data::NuScenes::open(dir.path(), "v1.0-tiny").unwrap();
+    let all = training_boxes(&nusc, "tiny_train", &BoxSelection { max_range: None, drop_empty: false }).unwrap();
+    let kept = training_boxes(&nusc, "tiny_train", &BoxSelection { max_range: Some(15.0), drop_empty: false }).unwrap();
+    assert!(kept.len() >= 3 && kept.len() < all.len(), "{} of {}", kept.len(), all.len());
+    assert!(text.contains(&format!("boxes: {} of {} detection-class boxes of split tiny_train (within 15 m)", kept.len(), all.len())), "{text}");
+    assert!(text.contains("clusters: 3 ") && text.contains("mean distance of a box to its anchor centre: "), "{text}");
+
+    // the file: NumPy v1.0 header, shape (3, 11), float32
+    let bytes = std::fs::read(&f).unwrap();
+    assert_eq!(&bytes[..8], b"\x93NUMPY\x01\x00");
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = std::str::from_utf8(&bytes[10..10 + header_len]).unwrap();
+    assert!(header.contains("'descr': '<f4'") && header.contains("'shape': (3, 11)"), "{header}");
+    assert_eq!(bytes.len(), 10 + header_len + 3 * 11 * 4);
+    let anchors = read_anchors(&f).unwrap();
+    assert_eq!(anchors.len(), 3);
+    for a in &anchors {
+        assert!(a[0].hypot(a[1]) <= 15.0 + 1e-4, "anchor centre outside the range filter: {a:?}");
+        assert_eq!(&a[6..], &[0.0, 1.0, 0.0, 0.0, 0.0], "{a:?}");
+        assert!(a[3..6].iter().all(|v| v.is_finite()), "{a:?}");
+    }
+    // the same seed: the same bytes
+    let g = dir.path().join("again.npy");
+    assert!(run(&g, "3").status.success());
+    assert_eq!(std::fs::read(&g).unwrap(), bytes);
+
+    // more anchors than boxes: refused, nothing written
+    let h = dir.path().join("too_many.npy");
+    let out = run(&h, "1000");
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(e.contains(&format!("1000 clusters asked for but only {} boxes", kept.len())), "{e}");
+    assert!(!h.exists());
+}

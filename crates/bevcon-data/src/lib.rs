@@ -14,6 +14,7 @@
 //! This crate touches the file system (tables, sensor files, the index cache); it knows
 //! nothing of models or tensors.
 
+pub mod anchors;
 pub mod boxes;
 pub mod cache;
 pub mod check;

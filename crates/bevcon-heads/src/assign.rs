@@ -27,6 +27,15 @@ impl HungarianAssigner {
     /// `cls_logits`: `Q * num_classes`; `codes`: `Q * 10` predicted codes; `gt_codes`: encoded
     /// targets; `gt_labels`: their classes. Non-finite costs become large finite values.
     pub fn cost(&self, cls_logits: &[f32], num_classes: usize, codes: &[f32], gt_labels: &[u32], gt_codes: &[[f32; CODE_SIZE]]) -> Vec<f64> {
+        let first8: [f32; CODE_SIZE] = std::array::from_fn(|k| if k < MATCH_DIMS { 1.0 } else { 0.0 });
+        self.cost_weighted(cls_logits, num_classes, codes, gt_labels, gt_codes, &vec![first8; gt_labels.len()])
+    }
+
+    /// The `[Q, n]` cost matrix with a weighted L1 over all 10 code values (Sparse4D's
+    /// `SparseBox3DTarget`): `reg_weight * sum_k |code_k - gt_k| * gt_weights[j][k]`, the focal
+    /// cost as [`Self::cost`]. `gt_weights`: one row of per-value weights per target (the loss's
+    /// code weights with unknown velocities and class-wise overrides folded in).
+    pub fn cost_weighted(&self, cls_logits: &[f32], num_classes: usize, codes: &[f32], gt_labels: &[u32], gt_codes: &[[f32; CODE_SIZE]], gt_weights: &[[f32; CODE_SIZE]]) -> Vec<f64> {
         let q = codes.len() / CODE_SIZE;
         let n = gt_labels.len();
         let eps = 1e-12;
@@ -39,14 +48,24 @@ impl HungarianAssigner {
                 let neg = -(1.0 - p + eps).ln() * (1.0 - self.alpha) * p.powf(self.gamma);
                 let pos = -(p + eps).ln() * self.alpha * (1.0 - p).powf(self.gamma);
                 let mut l1 = 0.0;
-                for k in 0..MATCH_DIMS {
-                    l1 += (codes[i * CODE_SIZE + k] as f64 - gt_codes[j][k] as f64).abs();
+                for k in 0..CODE_SIZE {
+                    l1 += (codes[i * CODE_SIZE + k] as f64 - gt_codes[j][k] as f64).abs() * gt_weights[j][k] as f64;
                 }
                 let c = self.cls_weight * (pos - neg) + self.reg_weight * l1;
                 cost[i * n + j] = if c.is_finite() { c } else { 1e8 };
             }
         }
         cost
+    }
+
+    /// [`Self::assign`] with the weighted cost of [`Self::cost_weighted`].
+    pub fn assign_weighted(&self, cls_logits: &[f32], num_classes: usize, codes: &[f32], gt_labels: &[u32], gt_codes: &[[f32; CODE_SIZE]], gt_weights: &[[f32; CODE_SIZE]]) -> Result<Vec<(usize, usize)>> {
+        if gt_weights.len() != gt_labels.len() {
+            return Err(HeadsError::Assign(format!("{} weight rows for {} targets", gt_weights.len(), gt_labels.len())));
+        }
+        let q = codes.len() / CODE_SIZE;
+        let cost = self.cost_weighted(cls_logits, num_classes, codes, gt_labels, gt_codes, gt_weights);
+        solve_min(&cost, q, gt_labels.len())
     }
 
     /// Matched `(prediction, target)` pairs (one per target when `n <= Q`).

@@ -26,6 +26,30 @@ pub struct SetLossConfig {
     pub focal_gamma: f64,
     /// Per-value weights of the box code (10).
     pub code_weights: Vec<f64>,
+    /// Per-class replacements of `code_weights` (class index, 10 weights): Sparse4D's
+    /// `cls_wise_reg_weights` (traffic cones: no yaw). Default none.
+    pub class_code_weights: Vec<(u32, Vec<f64>)>,
+    /// The L1 term only on matched queries whose best class score (sigmoid) exceeds this
+    /// (Sparse4D's `cls_threshold_to_reg`, 0.05); the normaliser stays the number of boxes.
+    /// Default none (every matched query).
+    pub reg_score_threshold: Option<f64>,
+    /// Matching cost: `false` = the L1 over the first 8 code values, unweighted (BEVFormer's
+    /// `HungarianAssigner3D`); `true` = the L1 over all 10 weighted by each target's loss
+    /// weights (Sparse4D's `SparseBox3DTarget`). Default false.
+    pub weighted_match: bool,
+}
+
+impl SetLossConfig {
+    /// BEVFormer's settings: no class-wise weights, no score threshold, unweighted matching.
+    pub fn detr(cls_weight: f64, bbox_weight: f64, focal_alpha: f64, focal_gamma: f64, code_weights: Vec<f64>) -> Self {
+        Self { cls_weight, bbox_weight, focal_alpha, focal_gamma, code_weights, class_code_weights: Vec::new(), reg_score_threshold: None, weighted_match: false }
+    }
+
+    /// The code weights of a target of class `label` whose velocity is (not) known.
+    pub fn target_weights(&self, label: u32, velocity_valid: bool) -> [f32; CODE_SIZE] {
+        let base = self.class_code_weights.iter().find(|(c, _)| *c == label).map(|(_, w)| w).unwrap_or(&self.code_weights);
+        std::array::from_fn(|k| if k < 8 || velocity_valid { base[k] as f32 } else { 0.0 })
+    }
 }
 
 /// One sample's ground truth as set targets: encoded boxes, labels, velocity flags.
@@ -67,9 +91,11 @@ pub fn set_losses(cls: &Tensor, code: &Tensor, gts: &[SetTargets], assigner: &Hu
     if cfg.code_weights.len() != CODE_SIZE {
         return Err(config_err("code_weights", format!("{} values, want {CODE_SIZE}", cfg.code_weights.len())));
     }
+    if let Some((c, w)) = cfg.class_code_weights.iter().find(|(_, w)| w.len() != CODE_SIZE) {
+        return Err(config_err("class_code_weights", format!("class {c}: {} values, want {CODE_SIZE}", w.len())));
+    }
     let num_pos: usize = gts.iter().map(|g| g.labels.len()).sum();
     let avg = (num_pos as f64).max(1.0);
-    let cw = &cfg.code_weights;
     let focal = FocalConfig { alpha: cfg.focal_alpha, gamma: cfg.focal_gamma, reduction: Reduction::Mean, loss_weight: cfg.cls_weight };
     let cls_h: Vec<f32> = cls.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
     let code_h: Vec<f32> = code.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
@@ -77,16 +103,25 @@ pub fn set_losses(cls: &Tensor, code: &Tensor, gts: &[SetTargets], assigner: &Hu
     let mut tgt = vec![0f32; b * q * CODE_SIZE];
     let mut wts = vec![0f32; b * q * CODE_SIZE];
     for (s, g) in gts.iter().enumerate() {
+        let gw: Vec<[f32; CODE_SIZE]> = g.labels.iter().zip(&g.velocity_valid).map(|(&l, &v)| cfg.target_weights(l, v)).collect();
+        let (cls_s, code_s) = (&cls_h[s * q * ncls..(s + 1) * q * ncls], &code_h[s * q * CODE_SIZE..(s + 1) * q * CODE_SIZE]);
         let pairs = timed("loss.match", || {
-            assigner.assign(&cls_h[s * q * ncls..(s + 1) * q * ncls], ncls, &code_h[s * q * CODE_SIZE..(s + 1) * q * CODE_SIZE], &g.labels, &g.codes)
+            if cfg.weighted_match {
+                assigner.assign_weighted(cls_s, ncls, code_s, &g.labels, &g.codes, &gw)
+            } else {
+                assigner.assign(cls_s, ncls, code_s, &g.labels, &g.codes)
+            }
         })?;
         for (qi, j) in pairs {
             let row = s * q + qi;
             labels[row] = g.labels[j];
+            let reg = cfg.reg_score_threshold.is_none_or(|th| {
+                let best = cls_s[qi * ncls..(qi + 1) * ncls].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                1.0 / (1.0 + (-(best as f64)).exp()) > th
+            });
             for k in 0..CODE_SIZE {
                 tgt[row * CODE_SIZE + k] = g.codes[j][k];
-                let known = k < 8 || g.velocity_valid[j];
-                wts[row * CODE_SIZE + k] = if known { cw[k] as f32 } else { 0.0 };
+                wts[row * CODE_SIZE + k] = if reg { gw[j][k] } else { 0.0 };
             }
         }
     }

@@ -1,14 +1,15 @@
 //! Timing of the sampling ops at BEVFormer-tiny shapes (and a small synthetic shape), forward and
-//! forward + backward, and of BEVDet's LSS voxel pooling. Run:
-//! `RAYON_NUM_THREADS=2 cargo bench --workspace --bench layers`.
-//! The PyTorch side is `scripts/bench_layers_torch.py` (same shapes; the values are uniform
-//! random, the timings do not depend on them) and `scripts/bench_voxel_pool_torch.py` (the same
-//! frustum and inputs as `bench_voxel`). Each number is the minimum of `BENCH_ITERS`
-//! (default 10) runs after a warm-up.
+//! forward + backward, of BEVDet's LSS voxel pooling and of Sparse4D's deformable aggregation.
+//! Run: `RAYON_NUM_THREADS=2 cargo bench --workspace --bench layers`.
+//! The PyTorch side is `scripts/bench_layers_torch.py` (same shapes, `deform_agg` included; the
+//! values are uniform random, the timings do not depend on them) and
+//! `scripts/bench_voxel_pool_torch.py` (the same frustum and inputs as `bench_voxel`). Each number
+//! is the minimum of `BENCH_ITERS` (default 10) runs after a warm-up.
 //! Optional argument: a filter substring on the case name.
 
 use std::time::Instant;
 
+use bevcon_layers::deform_agg::{deformable_aggregation, deformable_aggregation_composed, AggregationMaps};
 use bevcon_layers::deform_attn::ms_deform_attn;
 use bevcon_layers::roi_align::{roi_align, RoiAlignConfig};
 use bevcon_layers::sampling::grid_sample;
@@ -188,6 +189,56 @@ fn bench_voxel(iters: usize) {
     }
 }
 
+/// Sparse4D's deformable aggregation at the reference shapes: B = 1, 900 anchors x 13 keypoints,
+/// 6 cameras, 4 levels of 256 channels at strides 8..64 of a 640x1600 input (80x200 .. 10x25),
+/// 8 groups; points uniform in [-0.05, 1.05] in every camera (more in-image samples than real
+/// projections give, as the PyTorch side). Times: the table build (`AggregationMaps::new`), the
+/// aggregation on a built table, both, and both + backward of `sum(y * g)` to the levels, points
+/// and weights; then the composed path (fewer runs: it is the path of other devices).
+fn bench_deform_agg(iters: usize) {
+    let name = "deform_agg_s4d_6cam_4lvl_a900_k13";
+    let (b, n, c, g, k) = (1usize, 6usize, 256usize, 8usize, 900 * 13);
+    let shapes = [(80usize, 200usize), (40, 100), (20, 50), (10, 25)];
+    let var = |t: Tensor| Var::from_tensor(&t).unwrap_or_else(|e| panic!("{e}"));
+    let levels: Vec<Var> = shapes.iter().map(|&(h, w)| var(uniform(&[b, n, c, h, w], -1.0, 1.0))).collect();
+    let lt: Vec<Tensor> = levels.iter().map(|v| v.as_tensor().clone()).collect();
+    let points = var(uniform(&[b, k, n, 2], -0.05, 1.05));
+    let weights = var(uniform(&[b, k, n, shapes.len(), g], 0.0, 1.0));
+    let gy = uniform(&[b, k, c], -1.0, 1.0);
+    let maps_of = || AggregationMaps::new(&lt).unwrap_or_else(|e| panic!("{e}"));
+    let maps_ms = time(|| {
+        let _ = maps_of();
+    }, iters);
+    let maps = maps_of();
+    if std::env::var("AGG_DEBUG").is_ok() {
+        let flat: Vec<Tensor> = lt.iter().map(|t| t.flatten_all().unwrap()).collect();
+        let cat_ms = time(|| { let _ = Tensor::cat(&flat, 0).unwrap(); }, iters);
+        let one = AggregationMaps::new(&lt[..1]).unwrap();
+        let l0_ms = time(|| { let _ = AggregationMaps::new(&lt[..1]).unwrap(); }, iters);
+        let cp_ms = time(|| { let _ = lt[0].affine(1.0, 0.0).unwrap(); }, iters);
+        let _ = one;
+        println!("debug: cat {cat_ms:.2} ms, level0 transpose {l0_ms:.2} ms, level0 affine {cp_ms:.2} ms");
+        let y = deformable_aggregation(&maps, points.as_tensor(), weights.as_tensor()).unwrap();
+        let bwd_ms = time(|| { let _ = y.mul(&gy).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap(); }, iters);
+        println!("debug: backward only (maps built) {bwd_ms:.2} ms");
+    }
+    for composed in [false, true] {
+        let it = if composed { iters.min(2) } else { iters };
+        let run = |m: &AggregationMaps| if composed { deformable_aggregation_composed(m, points.as_tensor(), weights.as_tensor()) } else { deformable_aggregation(m, points.as_tensor(), weights.as_tensor()) }.unwrap_or_else(|e| panic!("{e}"));
+        let op = time(|| {
+            let _ = run(&maps);
+        }, it);
+        let fwd = time(|| {
+            let _ = run(&maps_of());
+        }, it);
+        let both = time(|| {
+            let _ = run(&maps_of()).mul(&gy).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap_or_else(|e| panic!("{e}"));
+        }, it);
+        let path = if composed { "composed" } else { "fused" };
+        println!("agg  {name:<28} {path:<8} maps {maps_ms:7.2} ms   op {op:9.2} ms   fwd (maps + op) {fwd:9.2} ms   fwd+bwd {both:9.2} ms");
+    }
+}
+
 fn main() {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with("--")).unwrap_or_default();
     let iters: usize = std::env::var("BENCH_ITERS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
@@ -217,5 +268,8 @@ fn main() {
     }
     if "voxel_bevdet_6x59x16x44_c64_128".contains(&filter) {
         bench_voxel(iters);
+    }
+    if "deform_agg_s4d_6cam_4lvl_a900_k13".contains(&filter) {
+        bench_deform_agg(iters);
     }
 }

@@ -634,3 +634,281 @@ pub(crate) fn grid_sample_cpu(input: &Tensor, grid: &Tensor, align_corners: bool
     let g = grid.to_dtype(input.dtype())?.reshape((n, ho * wo, 2))?.contiguous()?;
     Ok(input.contiguous()?.apply_op2(&g, op)?.reshape((n, dims.1, ho, wo))?)
 }
+
+// ------------------------------------------------------------------------------------------
+// Sparse4D deformable feature aggregation (`crate::deform_agg`)
+
+/// Shapes of one deformable-aggregation call. The table is `[T, C]`, level-major: pixel `pix` of
+/// level `l`, camera `n`, batch `b` is row `offsets[l] + (b * n_cams + n) * h_l * w_l + pix`.
+#[derive(Debug, Clone)]
+pub(crate) struct AggDims {
+    pub b: usize,
+    pub n: usize,
+    pub c: usize,
+    pub k: usize,
+    pub g: usize,
+    pub shapes: Vec<(usize, usize)>,
+    pub offsets: Vec<usize>,
+}
+
+impl AggDims {
+    fn nl(&self) -> usize {
+        self.shapes.len()
+    }
+}
+
+/// Forward: `out[b, k, :] = sum_{n, l, corner} w_corner * weights[b, k, n, l, g] * row`, one task
+/// per output row; every row sums its taps in (camera, level, corner) order.
+fn deform_agg_fwd<T: WithDType + Float>(d: &AggDims, table: &[T], pts: &[T], wts: &[T]) -> Vec<T> {
+    let (c, g, n, nl) = (d.c, d.g, d.n, d.nl());
+    let cg = c / g;
+    let half = T::from_f64(0.5);
+    let scales: Vec<(T, T)> = d.shapes.iter().map(|&(h, w)| (T::from_f64(w as f64), T::from_f64(h as f64))).collect();
+    let mut out = vec![T::zero(); d.b * d.k * c];
+    out.par_chunks_mut(c).with_min_len(16).enumerate().for_each(|(bk, o)| {
+        let b = bk / d.k;
+        for ni in 0..n {
+            let pi = bk * n + ni;
+            let (px, py) = (pts[2 * pi], pts[2 * pi + 1]);
+            for li in 0..nl {
+                let (hl, wl) = d.shapes[li];
+                let (wf, hf) = scales[li];
+                let base = d.offsets[li] + (b * n + ni) * hl * wl;
+                let a = &wts[(pi * nl + li) * g..][..g];
+                for (pix, wt, _, _) in corners(px * wf - half, py * hf - half, hl, wl) {
+                    if let Some(pix) = pix {
+                        let row = &table[(base + pix) * c..][..c];
+                        for ((og, rg), &ag) in o.chunks_exact_mut(cg).zip(row.chunks_exact(cg)).zip(a) {
+                            let coef = wt * ag;
+                            for (oo, vv) in og.iter_mut().zip(rg) {
+                                *oo += coef * *vv;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    });
+    out
+}
+
+/// Backward: (grad table, grad points, grad weights) of `sum(out * gout)`. One task per
+/// (level, batch, camera): its table rows are disjoint from every other task's, so the table
+/// gradient needs no atomics; it walks the keypoints in order, reading `gout` sequentially. The
+/// points gradient of each level is kept apart and summed over the levels in order afterwards.
+/// No `[B, K, N, L, C]` intermediate.
+fn deform_agg_bwd<T: WithDType + Float>(d: &AggDims, table: &[T], pts: &[T], wts: &[T], gout: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (c, g, n, nl, k, bn) = (d.c, d.g, d.n, d.nl(), d.k, d.b * d.n);
+    let cg = c / g;
+    let half = T::from_f64(0.5);
+    let mut gtab = vec![T::zero(); table.len()];
+    // the table gradient cut into the tasks' regions, in memory order (level-major)
+    let mut regions: Vec<(usize, usize, &mut [T])> = Vec::with_capacity(nl * bn);
+    let mut rest: &mut [T] = &mut gtab;
+    for (li, &(hl, wl)) in d.shapes.iter().enumerate() {
+        for bni in 0..bn {
+            let (head, tail) = rest.split_at_mut(hl * wl * c);
+            regions.push((li, bni, head));
+            rest = tail;
+        }
+    }
+    // per task: grad weights (K x G) and this level's grad points (K x 2)
+    let parts: Vec<(Vec<T>, Vec<T>)> = regions
+        .into_par_iter()
+        .map(|(li, bni, gr)| {
+            let (b, ni) = (bni / n, bni % n);
+            let (hl, wl) = d.shapes[li];
+            let (wf, hf) = (T::from_f64(wl as f64), T::from_f64(hl as f64));
+            let tab = &table[(d.offsets[li] + bni * hl * wl) * c..][..hl * wl * c];
+            let mut gw = vec![T::zero(); k * g];
+            let mut gp = vec![T::zero(); k * 2];
+            for ki in 0..k {
+                let pi = (b * k + ki) * n + ni;
+                let cs = corners(pts[2 * pi] * wf - half, pts[2 * pi + 1] * hf - half, hl, wl);
+                if cs.iter().all(|t| t.0.is_none()) {
+                    continue;
+                }
+                let go = &gout[(b * k + ki) * c..][..c];
+                let a = &wts[(pi * nl + li) * g..][..g];
+                let gwk = &mut gw[ki * g..][..g];
+                let (mut dx, mut dy) = (T::zero(), T::zero());
+                for (pix, wt, dwx, dwy) in cs {
+                    if let Some(pix) = pix {
+                        let row = &tab[pix * c..][..c];
+                        let grow = &mut gr[pix * c..][..c];
+                        // sum_g a_g <row_g, gout_g>: the derivative of the output along this corner's value
+                        let mut s = T::zero();
+                        for (gi, ((rg, gg), og)) in row.chunks_exact(cg).zip(grow.chunks_exact_mut(cg)).zip(go.chunks_exact(cg)).enumerate() {
+                            let dv = dot(rg, og);
+                            gwk[gi] += wt * dv;
+                            s += a[gi] * dv;
+                            let coef = wt * a[gi];
+                            for (gx, o) in gg.iter_mut().zip(og) {
+                                *gx += coef * *o;
+                            }
+                        }
+                        dx += dwx * s;
+                        dy += dwy * s;
+                    }
+                }
+                gp[2 * ki] = dx * wf;
+                gp[2 * ki + 1] = dy * hf;
+            }
+            (gw, gp)
+        })
+        .collect();
+    let mut gpts = vec![T::zero(); d.b * k * n * 2];
+    let mut gwts = vec![T::zero(); d.b * k * n * nl * g];
+    // parts are ordered (level, batch, camera); add the levels in order
+    for (t, (gw, gp)) in parts.iter().enumerate() {
+        let (li, bni) = (t / bn, t % bn);
+        let (b, ni) = (bni / n, bni % n);
+        for ki in 0..k {
+            let pi = (b * k + ki) * n + ni;
+            gwts[(pi * nl + li) * g..][..g].copy_from_slice(&gw[ki * g..][..g]);
+            gpts[2 * pi] += gp[2 * ki];
+            gpts[2 * pi + 1] += gp[2 * ki + 1];
+        }
+    }
+    (gtab, gpts, gwts)
+}
+
+struct DeformAggOp(AggDims);
+
+impl CustomOp3 for DeformAggOp {
+    fn name(&self) -> &'static str {
+        "bevcon-deform-agg"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = &self.0;
+        let shape = Shape::from((d.b, d.k, d.c));
+        match s1.dtype() {
+            DType::F32 => Ok((CpuStorage::F32(deform_agg_fwd::<f32>(d, slice(s1, l1, "table")?, slice(s2, l2, "points")?, slice(s3, l3, "weights")?)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(deform_agg_fwd::<f64>(d, slice(s1, l1, "table")?, slice(s2, l2, "points")?, slice(s3, l3, "weights")?)), shape)),
+            dt => candle_core::bail!("deformable aggregation cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd(&self, table: &Tensor, pts: &Tensor, wts: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        fn run<T: WithDType + Float>(d: &AggDims, t: &Tensor, p: &Tensor, w: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+            let (a1, a2, a3) = with_data::<T, _>(t, |tv| with_data::<T, _>(p, |pv| with_data::<T, _>(w, |wv| with_data::<T, _>(g, |gv| Ok(deform_agg_bwd(d, tv, pv, wv, gv))))))?;
+            let dev = t.device();
+            Ok((Some(Tensor::from_vec(a1, t.shape(), dev)?), Some(Tensor::from_vec(a2, p.shape(), dev)?), Some(Tensor::from_vec(a3, w.shape(), dev)?)))
+        }
+        match table.dtype() {
+            DType::F32 => run::<f32>(&self.0, table, pts, wts, grad),
+            DType::F64 => run::<f64>(&self.0, table, pts, wts, grad),
+            dt => candle_core::bail!("deformable aggregation cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+}
+
+/// Fused CPU deformable aggregation: `table` `[T, C]` (layout of [`AggDims`]), `points`
+/// `[B, K, N, 2]`, `weights` `[B, K, N, L, G]`, all of the table's dtype (f32 / f64) ->
+/// `[B, K, C]`. Shapes already checked by the caller.
+pub(crate) fn deform_agg_cpu(table: &Tensor, dims: AggDims, points: &Tensor, weights: &Tensor) -> Result<Tensor> {
+    Ok(table.contiguous()?.apply_op3(&points.contiguous()?, &weights.contiguous()?, DeformAggOp(dims))?)
+}
+
+/// Pixels (or channels) per task block of the layout transposes: 16 f32 values are one cache line.
+const TRANSPOSE_BLOCK: usize = 16;
+
+/// `(planes, c, hw)` -> `(planes, hw, c)`, in blocks of [`TRANSPOSE_BLOCK`] pixels (the block's
+/// writes stay in L1, its reads are whole cache lines).
+fn to_channels_last<T: WithDType>(src: &[T], c: usize, hw: usize) -> Vec<T> {
+    let mut dst = vec![T::zero(); src.len()];
+    if c == 0 || hw == 0 {
+        return dst;
+    }
+    dst.par_chunks_mut(hw * c).zip(src.par_chunks(c * hw)).for_each(|(dp, sp)| {
+        dp.par_chunks_mut(TRANSPOSE_BLOCK * c).enumerate().for_each(|(bi, d)| {
+            let p0 = bi * TRANSPOSE_BLOCK;
+            let np = d.len() / c;
+            for ch in 0..c {
+                for (j, v) in sp[ch * hw + p0..][..np].iter().enumerate() {
+                    d[j * c + ch] = *v;
+                }
+            }
+        });
+    });
+    dst
+}
+
+/// `(planes, hw, c)` -> `(planes, c, hw)` (the inverse of [`to_channels_last`]), in blocks of
+/// [`TRANSPOSE_BLOCK`] channels.
+fn to_channels_first<T: WithDType>(src: &[T], c: usize, hw: usize) -> Vec<T> {
+    let mut dst = vec![T::zero(); src.len()];
+    if c == 0 || hw == 0 {
+        return dst;
+    }
+    dst.par_chunks_mut(c * hw).zip(src.par_chunks(hw * c)).for_each(|(dp, sp)| {
+        dp.par_chunks_mut(TRANSPOSE_BLOCK * hw).enumerate().for_each(|(bi, d)| {
+            let c0 = bi * TRANSPOSE_BLOCK;
+            let nc = d.len() / hw;
+            for pix in 0..hw {
+                for (j, v) in sp[pix * c + c0..][..nc].iter().enumerate() {
+                    d[j * hw + pix] = *v;
+                }
+            }
+        });
+    });
+    dst
+}
+
+/// `[B, N, C, H, W]` -> `[B * N * H * W, C]` (forward), its backward the inverse transpose.
+struct ChannelsLastOp {
+    dims: (usize, usize, usize, usize, usize),
+}
+
+/// `[B * N * H * W, C]` -> `[B, N, C, H, W]` (the backward of [`ChannelsLastOp`]; its own backward is
+/// that op, so second derivatives work too).
+struct ChannelsFirstOp {
+    dims: (usize, usize, usize, usize, usize),
+}
+
+impl candle_core::CustomOp1 for ChannelsLastOp {
+    fn name(&self) -> &'static str {
+        "bevcon-channels-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, n, c, h, w) = self.dims;
+        let shape = Shape::from((b * n * h * w, c));
+        match s.dtype() {
+            DType::F32 => Ok((CpuStorage::F32(to_channels_last::<f32>(slice(s, l, "level")?, c, h * w)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(to_channels_last::<f64>(slice(s, l, "level")?, c, h * w)), shape)),
+            dt => candle_core::bail!("channels-last cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(ChannelsFirstOp { dims: self.dims })?))
+    }
+}
+
+impl candle_core::CustomOp1 for ChannelsFirstOp {
+    fn name(&self) -> &'static str {
+        "bevcon-channels-first"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, n, c, h, w) = self.dims;
+        let shape = Shape::from((b, n, c, h, w));
+        match s.dtype() {
+            DType::F32 => Ok((CpuStorage::F32(to_channels_first::<f32>(slice(s, l, "table")?, c, h * w)), shape)),
+            DType::F64 => Ok((CpuStorage::F64(to_channels_first::<f64>(slice(s, l, "table")?, c, h * w)), shape)),
+            dt => candle_core::bail!("channels-first cpu kernel: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(ChannelsLastOp { dims: self.dims })?))
+    }
+}
+
+/// Fused CPU `[B, N, C, H, W]` -> `[B * N * H * W, C]` (f32 / f64), differentiable.
+pub(crate) fn channels_last_cpu(level: &Tensor) -> Result<Tensor> {
+    let dims = level.dims5()?;
+    Ok(level.contiguous()?.apply_op1(ChannelsLastOp { dims })?)
+}

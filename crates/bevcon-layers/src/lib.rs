@@ -35,6 +35,7 @@ pub mod contrastive;
 pub mod conv;
 pub mod cpu_kernels;
 pub mod dcn;
+pub mod deform_agg;
 pub mod deform_attn;
 pub mod dropout;
 pub mod error;

@@ -62,6 +62,11 @@ impl Linear {
         Ok(Self { weight, bias, in_dim, out_dim })
     }
 
+    /// The weight `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
     /// `x`: `[..., in]` -> `[..., out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
@@ -111,11 +116,13 @@ pub struct Ffn {
 impl Ffn {
     /// Builds the FFN (`dims` -> `hidden` -> `dims`).
     pub fn new(dims: usize, hidden: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc1: Linear::new(dims, hidden, LinearInit::XavierTorchBias, vb.pp("layers.0.0"))?,
-            fc2: Linear::new(hidden, dims, LinearInit::XavierTorchBias, vb.pp("layers.1"))?,
-            dropout,
-        })
+        Self::with_init(dims, hidden, dropout, LinearInit::XavierTorchBias, vb)
+    }
+
+    /// [`Ffn::new`] with both linears initialised by `init` (e.g. [`LinearInit::Torch`] for an
+    /// FFN outside a transformer's re-initialised layers).
+    pub fn with_init(dims: usize, hidden: usize, dropout: f64, init: LinearInit, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { fc1: Linear::new(dims, hidden, init, vb.pp("layers.0.0"))?, fc2: Linear::new(hidden, dims, init, vb.pp("layers.1"))?, dropout })
     }
 
     /// `x`: `[B, L, C]` -> `[B, L, C]` (residual included).
@@ -157,6 +164,31 @@ impl MultiheadAttention {
         let b = self.in_proj_bias.narrow(0, i * c, c)?;
         let (bs, l, _) = x.dims3()?;
         Ok(x.reshape((bs * l, c))?.matmul(&w.t()?)?.broadcast_add(&b)?.reshape((bs, l, c))?)
+    }
+
+    /// Attention of `query` to other keys (mmcv's call with `key` and `key_pos`; the value is
+    /// the key without its position): `q = query + query_pos`, `k = key + key_pos`, `v = key`.
+    /// `query`, `query_pos`: `[B, Lq, C]`; `key`, `key_pos`: `[B, Lk, C]` -> `[B, Lq, C]`
+    /// (residual on `query` included).
+    pub fn forward_kv(&self, query: &Tensor, query_pos: &Tensor, key: &Tensor, key_pos: &Tensor, train: bool) -> Result<Tensor> {
+        let (bs, lq, c) = query.dims3()?;
+        check_dims(query, "MultiheadAttention query", &[bs, lq, self.dims])?;
+        check_dims(query_pos, "MultiheadAttention query_pos", &[bs, lq, self.dims])?;
+        let lk = key.dim(1)?;
+        check_dims(key, "MultiheadAttention key", &[bs, lk, self.dims])?;
+        check_dims(key_pos, "MultiheadAttention key_pos", &[bs, lk, self.dims])?;
+        let nh = self.num_heads;
+        let hd = c / nh;
+        let split = |t: Tensor, l: usize| -> Result<Tensor> { Ok(t.reshape((bs, l, nh, hd))?.transpose(1, 2)?.contiguous()?) };
+        let q = split((self.proj(&(query + query_pos)?, 0)? * (1.0 / (hd as f64).sqrt()))?, lq)?;
+        let k = split(self.proj(&(key + key_pos)?, 1)?, lk)?;
+        let v = split(self.proj(key, 2)?, lk)?;
+        let scores = q.matmul(&k.transpose(2, 3)?.contiguous()?)?; // [B, nh, Lq, Lk]
+        let attn = crate::ops::softmax(&scores, 3)?;
+        let attn = dropout(&attn, self.dropout, train)?;
+        let out = attn.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((bs, lq, c))?;
+        let out = self.out_proj.forward(&out)?;
+        Ok((query + dropout(&out, self.dropout, train)?)?)
     }
 
     /// `query`, `query_pos`: `[B, L, C]` -> `[B, L, C]` (residual included).

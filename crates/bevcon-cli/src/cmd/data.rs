@@ -1,4 +1,4 @@
-//! `bevcon data check | info | dump-annotations` and `bevcon bench index`.
+//! `bevcon data check | info | dump-annotations | anchors` and `bevcon bench index`.
 
 use anyhow::{bail, Context, Result};
 use bevcon_data::check::{check as check_dataset, CheckOptions};
@@ -85,6 +85,111 @@ pub struct DumpArgs {
 pub struct BenchIndexArgs {
     #[command(flatten)]
     pub dataset: DatasetArgs,
+}
+
+/// Arguments of `bevcon data anchors`.
+#[derive(clap::Args, Debug)]
+pub struct AnchorsArgs {
+    #[command(flatten)]
+    pub dataset: DatasetArgs,
+    /// The split whose ground-truth boxes are clustered (predefined or from splits.json; the
+    /// synthetic world's is synth_train).
+    #[arg(long, default_value = "train")]
+    pub split: String,
+    /// Number of anchors (k-means clusters).
+    #[arg(long, default_value_t = 900)]
+    pub num: usize,
+    /// Seed of the k-means++ seeding: the same seed and boxes give the same file.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Keep boxes whose centre is at most this far from the ego in the BEV plane (metres;
+    /// `inf` keeps all).
+    #[arg(long, default_value_t = bevcon_data::anchors::DEFAULT_MAX_RANGE)]
+    pub max_range: f64,
+    /// Maximum number of Lloyd iterations.
+    #[arg(long, default_value_t = bevcon_data::anchors::DEFAULT_ITERS)]
+    pub iters: usize,
+    /// Drop boxes without lidar and radar points, as the training targets do (the reference's
+    /// anchor generator keeps them).
+    #[arg(long)]
+    pub drop_empty: bool,
+    /// Output `.npy` file: float32, shape [num, 11].
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Do not show a progress spinner.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl AnchorsArgs {
+    /// Validates the flags (before the dataset is opened).
+    pub fn validate(&self) -> Result<()> {
+        self.dataset.validate()?;
+        if self.num == 0 {
+            bail!("--num must be at least 1");
+        }
+        if self.max_range.is_nan() || self.max_range <= 0.0 {
+            bail!("--max-range must be positive metres (or inf), not {}", self.max_range);
+        }
+        if self.iters == 0 {
+            bail!("--iters must be at least 1");
+        }
+        let parent = self.out.parent().filter(|p| !p.as_os_str().is_empty());
+        if let Some(p) = parent {
+            if !p.is_dir() {
+                bail!("--out {}: the folder {} does not exist", self.out.display(), p.display());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs `bevcon data anchors`: k-means anchors of a split's boxes for the Sparse4D family,
+/// written as a `[num, 11]` float32 `.npy` file (`bevcon_data::anchors`).
+pub fn anchors(a: AnchorsArgs) -> Result<()> {
+    use bevcon_data::anchors::{
+        anchors_from_centres, box_centres, kmeans, mean_nearest_distance, training_boxes, write_anchors, BoxSelection,
+    };
+    a.validate()?;
+    let t = Instant::now();
+    let nusc = a.dataset.open()?;
+    let sel = BoxSelection {
+        max_range: a.max_range.is_finite().then_some(a.max_range),
+        drop_empty: a.drop_empty,
+    };
+    let all = training_boxes(&nusc, &a.split, &BoxSelection { max_range: None, ..sel })
+        .with_context(|| format!("collecting the boxes of split {}", a.split))?;
+    let boxes = training_boxes(&nusc, &a.split, &sel).with_context(|| format!("collecting the boxes of split {}", a.split))?;
+    let bar = if a.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new_spinner() };
+    bar.set_message(format!("k-means: {} boxes, {} clusters", boxes.len(), a.num));
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    let points = box_centres(&boxes);
+    let km = kmeans(&points, a.num, a.seed, a.iters);
+    bar.finish_and_clear();
+    let km = km.with_context(|| {
+        format!(
+            "split {} of {}/{}: {} detection-class boxes, {} within {} m",
+            a.split,
+            a.dataset.dataroot.display(),
+            a.dataset.version,
+            all.len(),
+            boxes.len(),
+            a.max_range
+        )
+    })?;
+    let anchors = anchors_from_centres(&km.centres, &boxes);
+    write_anchors(&a.out, &anchors)?;
+    let mean_d = mean_nearest_distance(&points, &km.centres);
+    let range = if a.max_range.is_finite() { format!("within {} m", a.max_range) } else { "no range filter".into() };
+    let empty = if a.drop_empty { ", boxes without points dropped" } else { "" };
+    println!("boxes: {} of {} detection-class boxes of split {} ({range}{empty})", boxes.len(), all.len(), a.split);
+    let how = if km.converged { "converged after" } else { "stopped at the limit of" };
+    println!("clusters: {} (k-means, seed {}, {how} {} iterations)", km.centres.len(), a.seed, km.iterations);
+    println!("mean distance of a box to its anchor centre: {mean_d:.3} m");
+    let size = |i: usize| anchors.first().map(|r| r[i].exp()).unwrap_or(f32::NAN);
+    println!("anchor size (mean w, l, h): {:.3} x {:.3} x {:.3} m, yaw 0, velocity 0", size(3), size(4), size(5));
+    println!("wrote {} ({} x 11 float32) in {:.1} s", a.out.display(), anchors.len(), t.elapsed().as_secs_f64());
+    Ok(())
 }
 
 /// Runs `bevcon data check`: prints every problem; exit status 1 if there is any.

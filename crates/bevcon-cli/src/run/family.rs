@@ -11,7 +11,7 @@
 //! unknown name lists the known ones.
 
 use anyhow::{bail, Result};
-#[cfg(any(feature = "bevformer", feature = "bevdet"))]
+#[cfg(any(feature = "bevformer", feature = "bevdet", feature = "sparse4d"))]
 use anyhow::{anyhow, Context};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_core::detector::{Detection, Detector, FrameInput};
@@ -72,6 +72,7 @@ impl FamilyInfo {
 pub const FAMILIES: &[FamilyInfo] = &[
     FamilyInfo { name: "bevformer", feature: "bevformer", hooks: BEVFORMER },
     FamilyInfo { name: "bevdet", feature: "bevdet", hooks: BEVDET },
+    FamilyInfo { name: "sparse4d", feature: "sparse4d", hooks: SPARSE4D },
 ];
 
 #[cfg(feature = "bevformer")]
@@ -82,6 +83,10 @@ const BEVFORMER: Option<FamilyHooks> = None;
 const BEVDET: Option<FamilyHooks> = Some(FamilyHooks { check: bevdet_family::check, build: bevdet_family::build, needs: bevdet_family::needs });
 #[cfg(not(feature = "bevdet"))]
 const BEVDET: Option<FamilyHooks> = None;
+#[cfg(feature = "sparse4d")]
+const SPARSE4D: Option<FamilyHooks> = Some(FamilyHooks { check: sparse4d_family::check, build: sparse4d_family::build, needs: needs_nothing });
+#[cfg(not(feature = "sparse4d"))]
+const SPARSE4D: Option<FamilyHooks> = None;
 
 /// Video-mode inference (the reference BEVFormer's `video_test_mode`): one frame given the
 /// previous frame's representation, returning this frame's to carry on.
@@ -254,6 +259,63 @@ mod bevdet_family {
         };
         let image_channels = vec![cfg.img_neck.out_channels; cfg.feature_strides().len()];
         Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.queue_length() })
+    }
+}
+
+#[cfg(feature = "sparse4d")]
+impl FamilyDetector for bevcon_sparse4d::Sparse4d {
+    fn detector(&self) -> &dyn Detector {
+        self
+    }
+}
+
+/// The Sparse4D family's hooks (v1, single frame). The initial anchors come from the `.npy`
+/// file `model.sparse4d.anchors` names (`bevcon data anchors`), read here; without it they
+/// start on the fallback grid.
+#[cfg(feature = "sparse4d")]
+mod sparse4d_family {
+    use super::*;
+    use bevcon_sparse4d::{build_encoder, Sparse4d, Sparse4dConfig};
+
+    fn parse(section: &Value) -> Result<Sparse4dConfig> {
+        serde_norway::from_value(section.clone()).map_err(|e| anyhow!("{e}"))
+    }
+
+    pub fn check(section: &Value) -> Result<Value> {
+        let cfg = parse(section)?;
+        cfg.validate()?;
+        if let Some(p) = &cfg.anchors {
+            let path = std::path::Path::new(p);
+            if !path.is_file() {
+                bail!("model.sparse4d.anchors: `{p}` is not a file (write it with `bevcon data anchors --dataroot DIR --version V --split TRAIN --out {p}`)");
+            }
+        }
+        serde_norway::to_value(&cfg).context("serialising the checked section")
+    }
+
+    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+        let cfg = parse(section)?;
+        let anchors = match &cfg.anchors {
+            Some(p) => Some(bevcon_data::anchors::read_anchors(std::path::Path::new(p)).with_context(|| format!("reading the initial anchors (model.sparse4d.anchors = {p})"))?),
+            None => None,
+        };
+        let varmap = VarMap::new();
+        let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+        let detector = Sparse4d::new(&cfg, vb).context("building the Sparse4D detector (model.sparse4d)")?;
+        detector.init_anchors(&varmap, anchors.as_deref()).context("initialising the Sparse4D anchors (model.sparse4d.anchors)")?;
+        let ema = if with_ema && bevcon.active() {
+            let c = cfg.clone();
+            Some(
+                EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                    build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
+                })
+                .context("building the EMA twin of the Sparse4D image encoder")?,
+            )
+        } else {
+            None
+        };
+        let image_channels = vec![cfg.img_neck.out_channels; cfg.num_levels()];
+        Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: 1 })
     }
 }
 

@@ -10,3 +10,4 @@ mod losses;
 mod resnet;
 mod paths;
 mod voxel_pool;
+mod deform_agg;

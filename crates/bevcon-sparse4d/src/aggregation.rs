@@ -1,0 +1,224 @@
+//! Deformable feature aggregation (`DeformableFeatureAggregation`) and the depth re-weighting
+//! module (`DepthReweightModule`) with its loss.
+//!
+//! Per anchor: 13 keypoints (7 fixed, 6 learned from the instance feature), projected into
+//! every camera, bilinearly sampled on every level ([`bevcon_layers::deform_agg`]), weighted by
+//! a softmax over (camera, level, point) per group, re-weighted by the depth confidence at the
+//! anchor's range, summed over the keypoints, projected, added to the instance feature.
+
+use bevcon_core::rig::RigTensors;
+use bevcon_kernels::profile::timed;
+use bevcon_layers::deform_agg::{deformable_aggregation, AggregationMaps};
+use bevcon_layers::nn::{dropout, Ffn, Linear, LinearInit};
+use bevcon_layers::ops::{relu, softmax};
+use candle_core::{Tensor, D};
+use candle_nn::VarBuilder;
+
+use crate::anchor::{fixed_scale, keypoints, project_points};
+use crate::config::{DepthModuleConfig, Sparse4dConfig, ANCHOR_SIZE};
+use crate::error::{check_dims, config_err, Result};
+
+/// The depth re-weighting module (`head.depth_module`): `depth_fc` = `ffn_layers` residual FFNs
+/// (`depth_fc.{i}.layers.*`, PyTorch-default linears, no dropout) and a Linear to the bins
+/// (`depth_fc.{ffn_layers}`).
+#[derive(Debug, Clone)]
+pub struct DepthReweight {
+    ffns: Vec<Ffn>,
+    fc: Linear,
+    depths: Vec<f64>,
+    cfg: DepthModuleConfig,
+    dims: usize,
+}
+
+impl DepthReweight {
+    /// Builds it from `vb` = `head.depth_module`.
+    pub fn new(cfg: &DepthModuleConfig, dims: usize, vb: VarBuilder) -> Result<Self> {
+        let depths = cfg.depths();
+        if depths.len() < 2 {
+            return Err(config_err("depth_module", format!("{} depth bins; at least 2", depths.len())));
+        }
+        let d = vb.pp("depth_fc");
+        let ffns = (0..cfg.ffn_layers).map(|i| Ffn::with_init(dims, dims, 0.0, LinearInit::Torch, d.pp(i.to_string()))).collect::<std::result::Result<Vec<_>, _>>()?;
+        let fc = Linear::new(dims, depths.len(), LinearInit::Torch, d.pp(cfg.ffn_layers.to_string()))?;
+        Ok(Self { ffns, fc, depths, cfg: cfg.clone(), dims })
+    }
+
+    /// The bin depths.
+    pub fn depths(&self) -> &[f64] {
+        &self.depths
+    }
+
+    /// The confidence `[B, A, P, 1]` of features `[B, A, P, C]` at the range of `centre_xy`
+    /// `[B, A, 2]`: the softmax over the bins, weighted by the linear interpolation weights of
+    /// the range between its two nearest bins (range clamped into the bins), divided by the sum
+    /// of the squared interpolation weights (the reference's normalisation).
+    pub fn confidence(&self, features: &Tensor, centre_xy: &Tensor) -> Result<Tensor> {
+        let (b, a, p, c) = features.dims4()?;
+        check_dims(features, "DepthReweight features", &[b, a, p, self.dims])?;
+        check_dims(centre_xy, "DepthReweight centre", &[b, a, 2])?;
+        let _ = c;
+        let mut x = features.clone();
+        for f in &self.ffns {
+            x = f.forward(&x.reshape((b * a, p, self.dims))?, false)?.reshape((b, a, p, self.dims))?;
+        }
+        let prob = softmax(&self.fc.forward(&x)?, 3)?; // [B, A, P, nb]
+        let nb = self.depths.len();
+        let max_d = self.depths[nb - 1];
+        let range = centre_xy.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(self.cfg.min_depth + 1e-5, max_d - 1e-5)?; // [B, A, 1]
+        let bins: Vec<f32> = self.depths.iter().map(|&d| d as f32).collect();
+        let bins = Tensor::from_vec(bins, (1, 1, nb), features.device())?.to_dtype(features.dtype())?;
+        let w = relu(&(range.broadcast_sub(&bins)?.abs()? * (-1.0 / self.cfg.interval))?.affine(1.0, 1.0)?)?; // [B, A, nb]
+        let scale = w.sqr()?.sum_keepdim(D::Minus1)?; // [B, A, 1]
+        let w = w.broadcast_div(&scale)?.unsqueeze(2)?; // [B, A, 1, nb]
+        Ok(prob.broadcast_mul(&w)?.sum_keepdim(D::Minus1)?)
+    }
+}
+
+/// One decoder layer's deformable feature aggregation (`head.layers.{7 i + 2}`): names
+/// `kps_generator.learnable_fc`, `weights_fc`, `output_proj`.
+#[derive(Debug, Clone)]
+pub struct FeatureAggregation {
+    learnable_fc: Option<Linear>,
+    weights_fc: Linear,
+    output_proj: Linear,
+    fix_scale: Vec<[f64; 3]>,
+    num_learnable: usize,
+    num_groups: usize,
+    num_cams: usize,
+    num_levels: usize,
+    proj_drop: f64,
+    dims: usize,
+}
+
+impl FeatureAggregation {
+    /// Builds it from `vb` = `head.layers.{7 i + 2}`. Initialisation as the reference:
+    /// `weights_fc` zeros (uniform weights at the start), `output_proj` and `learnable_fc`
+    /// Xavier-uniform with zero bias.
+    pub fn new(cfg: &Sparse4dConfig, vb: VarBuilder) -> Result<Self> {
+        let c = cfg.embed_dims;
+        let np = cfg.num_pts();
+        let learnable_fc = if cfg.num_learnable_pts > 0 { Some(Linear::new(c, cfg.num_learnable_pts * 3, LinearInit::Xavier, vb.pp("kps_generator.learnable_fc"))?) } else { None };
+        Ok(Self {
+            learnable_fc,
+            weights_fc: Linear::new(c, cfg.num_groups * cfg.num_cams * cfg.num_levels() * np, LinearInit::Zeros, vb.pp("weights_fc"))?,
+            output_proj: Linear::new(c, c, LinearInit::Xavier, vb.pp("output_proj"))?,
+            fix_scale: cfg.fix_scale.clone(),
+            num_learnable: cfg.num_learnable_pts,
+            num_groups: cfg.num_groups,
+            num_cams: cfg.num_cams,
+            num_levels: cfg.num_levels(),
+            proj_drop: cfg.proj_drop,
+            dims: c,
+        })
+    }
+
+    /// Keypoints per anchor.
+    pub fn num_pts(&self) -> usize {
+        self.fix_scale.len() + self.num_learnable
+    }
+
+    /// The keypoints `[B, A, P, 3]` of anchors `[B, A, 11]` with instance features `[B, A, C]`.
+    pub fn keypoints(&self, anchor: &Tensor, feature: &Tensor) -> Result<Tensor> {
+        let (b, a, _) = anchor.dims3()?;
+        let mut scale = fixed_scale(&self.fix_scale, b, a, anchor.dtype(), anchor.device())?;
+        if let Some(fc) = &self.learnable_fc {
+            let learned = candle_nn::ops::sigmoid(&fc.forward(feature)?)?.affine(1.0, -0.5)?.reshape((b, a, self.num_learnable, 3))?;
+            scale = Tensor::cat(&[&scale, &learned], 2)?;
+        }
+        keypoints(anchor, &scale)
+    }
+
+    /// `feature` `[B, A, C]` (also the residual), `anchor` `[B, A, 11]`, `anchor_embed`
+    /// `[B, A, C]`, the maps and rig of the batch -> `[B, A, C]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(&self, feature: &Tensor, anchor: &Tensor, anchor_embed: &Tensor, maps: &AggregationMaps, rig: &RigTensors, depth: Option<&DepthReweight>, train: bool) -> Result<Tensor> {
+        let (b, a, c) = feature.dims3()?;
+        check_dims(feature, "FeatureAggregation feature", &[b, a, self.dims])?;
+        check_dims(anchor, "FeatureAggregation anchor", &[b, a, ANCHOR_SIZE])?;
+        check_dims(anchor_embed, "FeatureAggregation anchor_embed", &[b, a, self.dims])?;
+        let (n, l, g, p) = (self.num_cams, self.num_levels, self.num_groups, self.num_pts());
+        if maps.cams() != n || maps.levels() != l || maps.batch() != b || maps.channels() != c {
+            return Err(config_err(
+                "num_cams",
+                format!("the maps have B {}, {} cameras, {} levels, {} channels; the layer wants B {b}, {n}, {l}, {c}", maps.batch(), maps.cams(), maps.levels(), maps.channels()),
+            ));
+        }
+        let kp = self.keypoints(anchor, feature)?; // [B, A, P, 3]
+        let logits = self.weights_fc.forward(&(feature + anchor_embed)?)?.reshape((b, a, n * l * p, g))?;
+        let weights = softmax(&logits, 2)?.reshape((b, a, n, l, p, g))?.permute((0, 1, 4, 2, 3, 5))?.reshape((b, a * p, n, l, g))?;
+        let points = project_points(&kp.reshape((b, a * p, 3))?, rig)?; // [B, A P, N, 2]
+        let sampled = timed("sparse4d.aggregation", || deformable_aggregation(maps, &points, &weights))?.reshape((b, a, p, c))?;
+        let sampled = match depth {
+            Some(d) => sampled.broadcast_mul(&d.confidence(&sampled, &anchor.narrow(D::Minus1, 0, 2)?)?)?,
+            None => sampled,
+        };
+        let out = self.output_proj.forward(&sampled.sum(2)?)?;
+        Ok((dropout(&out, self.proj_drop, train)? + feature)?)
+    }
+}
+
+/// The depth loss of the ground-truth boxes of a batch (see [`DepthModuleConfig`]): `gt`
+/// anchors per sample (`[1, n_s, 11]`), the fixed keypoint scales, the maps and rig. Returns
+/// `sum_s sum_boxes sum_points -log(conf) / max(total boxes, 1) / P_fixed` (confidences
+/// clamped to at least 1e-12), a scalar with a graph. The features are the mean over cameras
+/// and levels of the bilinear samples (cameras that do not see a point contribute zeros, as the
+/// reference's `.mean(2).mean(2)`), one aggregation call for the batch with the samples padded
+/// to the same number of boxes (padding rows get zero weight).
+pub fn depth_loss(depth: &DepthReweight, fix_scale: &[[f64; 3]], gt: &[Tensor], maps: &AggregationMaps, rig: &RigTensors) -> Result<Tensor> {
+    let (n, l, c, b) = (maps.cams(), maps.levels(), maps.channels(), maps.batch());
+    let p = fix_scale.len();
+    if gt.len() != b {
+        return Err(config_err("depth_module", format!("{} samples of targets for a batch of {b}", gt.len())));
+    }
+    let counts: Vec<usize> = gt.iter().map(|t| t.dim(1)).collect::<std::result::Result<_, _>>()?;
+    let total: usize = counts.iter().sum();
+    let m_max = counts.iter().copied().max().unwrap_or(0);
+    if total == 0 {
+        return Ok((depth.fc.weight().sum_all()? * 0.0)?);
+    }
+    let like = gt.iter().find(|t| t.dim(1).is_ok_and(|m| m > 0)).ok_or_else(|| config_err("depth_module", "no boxes"))?;
+    let (dt, dev) = (like.dtype(), like.device().clone());
+    let mut anchors = Vec::with_capacity(b);
+    let mut wts = Vec::with_capacity(b);
+    for (t, &m) in gt.iter().zip(&counts) {
+        check_dims(t, "depth_loss gt", &[1, m, ANCHOR_SIZE])?;
+        let pad = m_max - m;
+        let mut parts = vec![t.clone()];
+        if pad > 0 {
+            // padding anchors: centre 0, unit size, yaw 0 (their weights are zero)
+            let mut row = vec![0f32; ANCHOR_SIZE];
+            row[7] = 1.0;
+            let rows: Vec<f32> = (0..pad).flat_map(|_| row.iter().copied()).collect();
+            parts.push(Tensor::from_vec(rows, (1, pad, ANCHOR_SIZE), &dev)?.to_dtype(dt)?);
+        }
+        anchors.push(Tensor::cat(&parts, 1)?);
+        let mut w: Vec<f32> = Vec::with_capacity(m_max * p);
+        for i in 0..m_max {
+            for _ in 0..p {
+                w.push(if i < m { 1.0 / (n * l) as f32 } else { 0.0 });
+            }
+        }
+        wts.push(Tensor::from_vec(w, (1, m_max * p, 1, 1, 1), &dev)?.to_dtype(dt)?.broadcast_as((1, m_max * p, n, l, 1))?.contiguous()?);
+    }
+    let anchors = Tensor::cat(&anchors, 0)?; // [B, M, 11]
+    let weights = Tensor::cat(&wts, 0)?; // [B, M P, N, L, 1]
+    let kp = keypoints(&anchors, &fixed_scale(fix_scale, b, m_max, dt, &dev)?)?.reshape((b, m_max * p, 3))?;
+    let points = project_points(&kp, rig)?;
+    let feat = deformable_aggregation(maps, &points, &weights)?.reshape((b, m_max, p, c))?;
+    let mut acc: Option<Tensor> = None;
+    for (s, &m) in counts.iter().enumerate() {
+        if m == 0 {
+            continue;
+        }
+        let f = feat.narrow(0, s, 1)?.narrow(1, 0, m)?;
+        let conf = depth.confidence(&f, &gt[s].narrow(2, 0, 2)?)?.clamp(1e-12, f64::INFINITY)?;
+        let term = conf.log()?.sum_all()?.neg()?;
+        acc = Some(match acc {
+            None => term,
+            Some(a) => (a + term)?,
+        });
+    }
+    let acc = acc.ok_or_else(|| config_err("depth_module", "no boxes"))?;
+    Ok((acc * (1.0 / total as f64 / p as f64))?)
+}
+

@@ -1,0 +1,174 @@
+//! The Sparse4D "view transform": the instance bank (learned anchors and instance features),
+//! the anchor encoder and the decoder, from image features to sparse instances per decoder
+//! layer; and BEVCon's box probes (one query per ground-truth box, anchored at it).
+
+use bevcon_core::error::Result as CoreResult;
+use bevcon_core::targets::BoxTargets;
+use bevcon_core::view::{SceneRepr, SparseInstances, ViewInput, ViewOutput, ViewTransform};
+use bevcon_kernels::profile::timed;
+use bevcon_layers::deform_agg::AggregationMaps;
+use candle_core::{Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+use crate::aggregation::DepthReweight;
+use crate::anchor::{anchors_of_targets, AnchorEncoder};
+use crate::config::{Sparse4dConfig, ANCHOR_SIZE};
+use crate::decoder::{DecoderLayer, ProbeState};
+use crate::error::{check_dims, config_err, Result};
+
+/// Anchors, instance features and decoder. Names under `head.`: `instance_bank.anchor`
+/// `[A, 11]`, `instance_bank.instance_feature` `[A, C]` (zeros), `anchor_encoder.*`,
+/// `layers.{7 i + k}.*` (but the classification branches), `depth_module.*`.
+#[derive(Debug, Clone)]
+pub struct Sparse4dView {
+    cfg: Sparse4dConfig,
+    anchor: Tensor,
+    instance_feature: Tensor,
+    encoder: AnchorEncoder,
+    layers: Vec<DecoderLayer>,
+    depth: Option<DepthReweight>,
+}
+
+impl Sparse4dView {
+    /// Builds it from `vb` = the `head` node. The anchors start at zero: the model's
+    /// `init_anchors` sets them (from the k-means file or the fallback grid).
+    pub fn new(cfg: &Sparse4dConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let c = cfg.embed_dims;
+        let bank = vb.pp("instance_bank");
+        Ok(Self {
+            cfg: cfg.clone(),
+            anchor: bank.get_with_hints((cfg.num_anchor, ANCHOR_SIZE), "anchor", Init::Const(0.0))?,
+            instance_feature: bank.get_with_hints((cfg.num_anchor, c), "instance_feature", Init::Const(0.0))?,
+            encoder: AnchorEncoder::new(c, vb.pp("anchor_encoder"))?,
+            layers: (0..cfg.num_decoder).map(|i| DecoderLayer::new(cfg, i, vb.pp("layers"))).collect::<Result<_>>()?,
+            depth: if cfg.depth_module.enabled { Some(DepthReweight::new(&cfg.depth_module, c, vb.pp("depth_module"))?) } else { None },
+        })
+    }
+
+    /// The depth re-weighting module, when enabled.
+    pub fn depth_module(&self) -> Option<&DepthReweight> {
+        self.depth.as_ref()
+    }
+
+    /// The anchor encoder.
+    pub fn anchor_encoder(&self) -> &AnchorEncoder {
+        &self.encoder
+    }
+
+    /// The anchors variable `[A, 11]`.
+    pub fn anchor_var(&self) -> &Tensor {
+        &self.anchor
+    }
+
+    /// Runs the decoder (see [`ViewTransform::forward`]).
+    pub fn run(&self, input: &ViewInput<'_>) -> Result<ViewOutput> {
+        let (b, n) = input.features.check()?;
+        let (rb, rn) = input.rig.check()?;
+        if (b, n) != (rb, rn) {
+            return Err(config_err("num_cams", format!("features of B {b}, N {n} but a rig of B {rb}, N {rn}")));
+        }
+        if n != self.cfg.num_cams {
+            return Err(config_err("num_cams", format!("{n} cameras in the batch, the config says {}", self.cfg.num_cams)));
+        }
+        if input.features.levels.len() != self.cfg.num_levels() {
+            return Err(config_err("img_neck.num_outs", format!("{} feature levels, the aggregation samples {}", input.features.levels.len(), self.cfg.num_levels())));
+        }
+        if let Some([h, w]) = self.cfg.input_hw {
+            if input.rig.image_hw != (h, w) {
+                return Err(config_err("input_hw", format!("[{h}, {w}] but the batch's network input is {:?}", input.rig.image_hw)));
+            }
+        }
+        let c = self.cfg.embed_dims;
+        let a = self.cfg.num_anchor;
+        let maps = timed("sparse4d.maps", || AggregationMaps::new(&input.features.levels))?;
+        let mut anchor = self.anchor.unsqueeze(0)?.broadcast_as((b, a, ANCHOR_SIZE))?.contiguous()?;
+        let init = if self.cfg.instance_feature_grad { self.instance_feature.clone() } else { self.instance_feature.detach() };
+        let mut feature = init.unsqueeze(0)?.broadcast_as((b, a, c))?.contiguous()?;
+        let mut embed = self.encoder.forward(&anchor)?;
+        let mut probes = match input.probes {
+            Some(p) => Some(self.probe_state(p, &anchor)?),
+            None => None,
+        };
+        let mut features = Vec::with_capacity(self.layers.len());
+        let mut anchors = Vec::with_capacity(self.layers.len());
+        let mut probe_features: Vec<Vec<Tensor>> = Vec::new();
+        for (i, layer) in self.layers.iter().enumerate() {
+            if let Some((state, counts)) = probes.as_mut() {
+                let out = timed("sparse4d.probes", || layer.forward_probes(state, &feature, &embed, &maps, input.rig, self.depth.as_ref()))?;
+                probe_features.push(counts.iter().enumerate().map(|(s, &m)| Ok(out.narrow(0, s, 1)?.narrow(1, 0, m)?.squeeze(0)?)).collect::<Result<_>>()?);
+                state.feature = out;
+            }
+            let (x, refined) = timed("sparse4d.layer", || layer.forward(&feature, &anchor, &embed, &maps, input.rig, self.depth.as_ref(), input.train))?;
+            feature = x;
+            anchor = refined;
+            if i + 1 < self.layers.len() {
+                embed = self.encoder.forward(&anchor)?;
+            }
+            features.push(feature.clone());
+            anchors.push(anchor.clone());
+        }
+        Ok(ViewOutput { repr: SceneRepr::Sparse(SparseInstances { features, anchors }), probe_features: probes.map(|_| probe_features), aux: Vec::new() })
+    }
+
+    /// The probes' initial state: anchors of every sample's boxes padded to the most boxes of a
+    /// sample (padding anchors at the origin with unit size), zero features (as the instance
+    /// bank's), their embedding; and the count of each sample.
+    fn probe_state(&self, probes: &[BoxTargets], like: &Tensor) -> Result<(ProbeState, Vec<usize>)> {
+        let b = like.dim(0)?;
+        if probes.len() != b {
+            return Err(config_err("probes", format!("{} probe sets for a batch of {b}", probes.len())));
+        }
+        let counts: Vec<usize> = probes.iter().map(|p| p.len()).collect();
+        let m = counts.iter().copied().max().unwrap_or(0).max(1);
+        let mut rows = Vec::with_capacity(b);
+        for p in probes {
+            let t = anchors_of_targets(p, like)?;
+            let pad = m - p.len();
+            let mut parts = vec![t];
+            if pad > 0 {
+                let mut row = vec![0f32; ANCHOR_SIZE];
+                row[7] = 1.0;
+                let v: Vec<f32> = (0..pad).flat_map(|_| row.iter().copied()).collect();
+                parts.push(Tensor::from_vec(v, (1, pad, ANCHOR_SIZE), like.device())?.to_dtype(like.dtype())?);
+            }
+            rows.push(Tensor::cat(&parts, 1)?);
+        }
+        let anchor = Tensor::cat(&rows, 0)?;
+        check_dims(&anchor, "probe anchors", &[b, m, ANCHOR_SIZE])?;
+        let embed = self.encoder.forward(&anchor)?;
+        let feature = Tensor::zeros((b, m, self.cfg.embed_dims), like.dtype(), like.device())?;
+        Ok((ProbeState { feature, anchor, embed }, counts))
+    }
+}
+
+impl ViewTransform for Sparse4dView {
+    /// Shapes: features `num_levels` levels `[B, N, C, H_l, W_l]`; output: per decoder layer
+    /// `[B, A, C]` features and `[B, A, 11]` refined anchors; with probes, their features per
+    /// layer and sample `[n_s, C]`.
+    fn forward(&self, input: &ViewInput<'_>) -> CoreResult<ViewOutput> {
+        Ok(self.run(input)?)
+    }
+    fn channels(&self) -> usize {
+        self.cfg.embed_dims
+    }
+    fn num_layers(&self) -> usize {
+        self.cfg.num_decoder
+    }
+    fn answers_probes(&self) -> bool {
+        true
+    }
+}
+
+/// The sparse instances of a view output.
+pub fn sparse(view: &ViewOutput) -> Result<&SparseInstances> {
+    match &view.repr {
+        SceneRepr::Sparse(s) if !s.features.is_empty() && s.features.len() == s.anchors.len() => Ok(s),
+        _ => Err(config_err("view", "Sparse4D's head needs sparse instances with at least one decoder layer")),
+    }
+}
+
+/// `[B, A, 2]` centres of anchors `[B, A, 11]`.
+pub fn centre_xy(anchor: &Tensor) -> Result<Tensor> {
+    Ok(anchor.narrow(D::Minus1, 0, 2)?)
+}

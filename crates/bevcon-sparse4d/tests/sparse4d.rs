@@ -1,0 +1,397 @@
+//! The Sparse4D family: parameter names of the r101 config, keypoints and the depth
+//! confidence by hand, probes that leave the learned queries bit-identical, gradients to every
+//! trainable variable, the full-size structure forward + backward at test size, config errors.
+
+use std::collections::BTreeMap;
+
+use bevcon_core::detector::{Detector, DetectorInput, FrameInput};
+use bevcon_core::rig::RigTensors;
+use bevcon_core::targets::BoxTargets;
+use bevcon_core::view::SceneRepr;
+use bevcon_layers::dropout::seeded_dropout;
+use bevcon_layers::fpn::FpnConfig;
+use bevcon_layers::norm::BatchNormConfig;
+use bevcon_layers::resnet::ResNetConfig;
+use bevcon_sparse4d::aggregation::DepthReweight;
+use bevcon_sparse4d::anchor::{anchor_to_code, keypoints};
+use bevcon_sparse4d::config::{DepthModuleConfig, Sparse4dConfig};
+use bevcon_sparse4d::Sparse4d;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// BEV frame -> image of a pinhole camera at height 1.5 m looking along `yaw`, fov 70 deg.
+fn bev_to_img(yaw: f64, hw: (usize, usize)) -> [[f64; 4]; 4] {
+    let (h, w) = (hw.0 as f64, hw.1 as f64);
+    let f = w / 2.0 / (35f64.to_radians()).tan();
+    let (fwd, right, down) = ([yaw.cos(), yaw.sin(), 0.0], [yaw.sin(), -yaw.cos(), 0.0], [0.0, 0.0, -1.0]);
+    let c = [0.0, 0.0, 1.5];
+    let row = |a: [f64; 3]| [a[0], a[1], a[2], -(a[0] * c[0] + a[1] * c[1] + a[2] * c[2])];
+    let (r, d, z) = (row(right), row(down), row(fwd));
+    let mut m = [[0.0; 4]; 4];
+    for k in 0..4 {
+        m[0][k] = f * r[k] + w / 2.0 * z[k];
+        m[1][k] = f * d[k] + h / 2.0 * z[k];
+        m[2][k] = z[k];
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+/// `n` cameras evenly spaced in yaw (only `bev_to_img` and `image_hw` matter to Sparse4D).
+fn ring_rig(b: usize, n: usize, hw: (usize, usize), dev: &Device) -> RigTensors {
+    let m: Vec<f32> = (0..b * n).flat_map(|i| bev_to_img((i % n) as f64 * std::f64::consts::TAU / n as f64, hw).into_iter().flatten().map(|x| x as f32)).collect();
+    let eye = |k: usize, d: usize| -> Tensor { Tensor::eye(d, DType::F32, dev).unwrap().unsqueeze(0).unwrap().broadcast_as((k, d, d)).unwrap().contiguous().unwrap() };
+    RigTensors {
+        intrinsics: eye(b * n, 3).reshape((b, n, 3, 3)).unwrap(),
+        cam_to_bev: eye(b * n, 4).reshape((b, n, 4, 4)).unwrap(),
+        img_aug: eye(b * n, 3).reshape((b, n, 3, 3)).unwrap(),
+        bev_aug: eye(b, 4),
+        bev_to_img: Tensor::from_vec(m, (b, n, 4, 4), dev).unwrap(),
+        image_hw: hw,
+    }
+}
+
+fn rand_tensor(shape: &[usize], seed: u64, dev: &Device) -> Tensor {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<f32> = (0..shape.iter().product::<usize>()).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    Tensor::from_vec(v, shape, dev).unwrap()
+}
+
+/// `n` boxes within 25 m, labels cycling through the classes.
+fn targets(n: usize, seed: u64, dev: &Device) -> BoxTargets {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut rows = Vec::new();
+    for _ in 0..n {
+        rows.extend([
+            rng.random_range(-25.0f32..25.0),
+            rng.random_range(-25.0f32..25.0),
+            rng.random_range(-1.5f32..0.5),
+            rng.random_range(0.5f32..3.0),
+            rng.random_range(0.5f32..6.0),
+            rng.random_range(0.8f32..3.0),
+            rng.random_range(-3.1f32..3.1),
+            rng.random_range(-5.0f32..5.0),
+            rng.random_range(-5.0f32..5.0),
+        ]);
+    }
+    BoxTargets {
+        boxes: Tensor::from_vec(rows, (n, 9), dev).unwrap(),
+        labels: (0..n as u32).map(|i| i % 10).collect(),
+        velocity_valid: (0..n).map(|i| i != 0).collect(),
+        instance_ids: (0..n as u64).collect(),
+    }
+}
+
+/// The r101 structure with every size cut: R101/8 bottlenecks (no DCN), FPN 32, 2 cameras,
+/// 40 anchors, 2 decoder layers, 4 groups.
+fn small_cfg() -> Sparse4dConfig {
+    let r = Sparse4dConfig::r101();
+    Sparse4dConfig {
+        img_backbone: ResNetConfig { depth: 50, base_channels: 8, frozen_stages: -1, norm: BatchNormConfig::default(), stage_with_dcn: [false; 4], ..r.img_backbone.clone() },
+        img_neck: FpnConfig { in_channels: vec![32, 64, 128, 256], out_channels: 32, ..r.img_neck.clone() },
+        num_cams: 2,
+        input_hw: None,
+        embed_dims: 32,
+        num_anchor: 40,
+        num_decoder: 2,
+        num_groups: 4,
+        ffn_channels: 64,
+        ..r
+    }
+}
+
+fn input(cfg: &Sparse4dConfig, b: usize, hw: (usize, usize), seed: u64, dev: &Device) -> DetectorInput {
+    DetectorInput { current: FrameInput::new(rand_tensor(&[b, cfg.num_cams, 3, hw.0, hw.1], seed, dev), ring_rig(b, cfg.num_cams, hw, dev)), previous: Vec::new() }
+}
+
+/// The head's variables of the reference Sparse4D v1 R101 config (from its module structure:
+/// `InstanceBank`, `SparseBox3DEncoder`, the operation order `gnn, norm, deformable, norm, ffn,
+/// norm, refine` x 6, `DepthReweightModule`), with their shapes.
+fn reference_head_keys() -> BTreeMap<String, Vec<usize>> {
+    let mut k = BTreeMap::new();
+    let mut add = |n: String, s: &[usize]| {
+        k.insert(format!("head.{n}"), s.to_vec());
+    };
+    add("instance_bank.anchor".into(), &[900, 11]);
+    add("instance_bank.instance_feature".into(), &[900, 256]);
+    for (fc, inp) in [("pos_fc", 3), ("size_fc", 3), ("yaw_fc", 2), ("vel_fc", 3), ("output_fc", 256)] {
+        add(format!("anchor_encoder.{fc}.0.weight"), &[256, inp]);
+        add(format!("anchor_encoder.{fc}.0.bias"), &[256]);
+        add(format!("anchor_encoder.{fc}.3.weight"), &[256, 256]);
+        add(format!("anchor_encoder.{fc}.3.bias"), &[256]);
+        for ln in [2, 5] {
+            add(format!("anchor_encoder.{fc}.{ln}.weight"), &[256]);
+            add(format!("anchor_encoder.{fc}.{ln}.bias"), &[256]);
+        }
+    }
+    for i in 0..6 {
+        let l = |j: usize| format!("layers.{}", 7 * i + j);
+        add(format!("{}.attn.in_proj_weight", l(0)), &[768, 256]);
+        add(format!("{}.attn.in_proj_bias", l(0)), &[768]);
+        add(format!("{}.attn.out_proj.weight", l(0)), &[256, 256]);
+        add(format!("{}.attn.out_proj.bias", l(0)), &[256]);
+        for j in [1, 3, 5] {
+            add(format!("{}.weight", l(j)), &[256]);
+            add(format!("{}.bias", l(j)), &[256]);
+        }
+        add(format!("{}.kps_generator.learnable_fc.weight", l(2)), &[18, 256]);
+        add(format!("{}.kps_generator.learnable_fc.bias", l(2)), &[18]);
+        add(format!("{}.weights_fc.weight", l(2)), &[8 * 6 * 4 * 13, 256]);
+        add(format!("{}.weights_fc.bias", l(2)), &[8 * 6 * 4 * 13]);
+        add(format!("{}.output_proj.weight", l(2)), &[256, 256]);
+        add(format!("{}.output_proj.bias", l(2)), &[256]);
+        add(format!("{}.layers.0.0.weight", l(4)), &[512, 256]);
+        add(format!("{}.layers.0.0.bias", l(4)), &[512]);
+        add(format!("{}.layers.1.weight", l(4)), &[256, 512]);
+        add(format!("{}.layers.1.bias", l(4)), &[256]);
+        for j in [0, 2, 5, 7] {
+            add(format!("{}.layers.{j}.weight", l(6)), &[256, 256]);
+            add(format!("{}.layers.{j}.bias", l(6)), &[256]);
+        }
+        for j in [4, 9] {
+            add(format!("{}.layers.{j}.weight", l(6)), &[256]);
+            add(format!("{}.layers.{j}.bias", l(6)), &[256]);
+        }
+        add(format!("{}.layers.10.weight", l(6)), &[11, 256]);
+        add(format!("{}.layers.10.bias", l(6)), &[11]);
+        add(format!("{}.layers.11.scale", l(6)), &[11]);
+        for j in [0, 3] {
+            add(format!("{}.cls_layers.{j}.weight", l(6)), &[256, 256]);
+            add(format!("{}.cls_layers.{j}.bias", l(6)), &[256]);
+        }
+        for j in [2, 5] {
+            add(format!("{}.cls_layers.{j}.weight", l(6)), &[256]);
+            add(format!("{}.cls_layers.{j}.bias", l(6)), &[256]);
+        }
+        add(format!("{}.cls_layers.6.weight", l(6)), &[10, 256]);
+        add(format!("{}.cls_layers.6.bias", l(6)), &[10]);
+    }
+    for f in 0..2 {
+        add(format!("depth_module.depth_fc.{f}.layers.0.0.weight"), &[256, 256]);
+        add(format!("depth_module.depth_fc.{f}.layers.0.0.bias"), &[256]);
+        add(format!("depth_module.depth_fc.{f}.layers.1.weight"), &[256, 256]);
+        add(format!("depth_module.depth_fc.{f}.layers.1.bias"), &[256]);
+    }
+    add("depth_module.depth_fc.2.weight".into(), &[12, 256]);
+    add("depth_module.depth_fc.2.bias".into(), &[12]);
+    k
+}
+
+/// Issue 24: a user's Sparse4D v1 checkpoint loads by name: the head's variables of the r101
+/// config are the reference's keys with their shapes, and the backbone has the DCNv2 offsets
+/// of stages 3-4 (`conv2.conv_offset`) and none in stages 1-2.
+#[test]
+fn r101_parameter_names_are_the_public_sparse4d_checkpoint_keys() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let _m = Sparse4d::new(&Sparse4dConfig::r101(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let data = vm.data().lock().unwrap();
+    let head: BTreeMap<String, Vec<usize>> = data.iter().filter(|(n, _)| n.starts_with("head.")).map(|(n, v)| (n.clone(), v.dims().to_vec())).collect();
+    let want = reference_head_keys();
+    let missing: Vec<_> = want.keys().filter(|k| !head.contains_key(*k)).collect();
+    let extra: Vec<_> = head.keys().filter(|k| !want.contains_key(*k)).collect();
+    assert!(missing.is_empty() && extra.is_empty(), "missing {missing:?}\nextra {extra:?}");
+    for (k, s) in &want {
+        assert_eq!(&head[k], s, "{k}");
+    }
+    assert!(data.contains_key("img_backbone.layer3.0.conv2.conv_offset.weight"), "DCN in stage 3");
+    assert!(data.contains_key("img_backbone.layer4.2.conv2.conv_offset.weight"), "DCN in stage 4");
+    assert!(!data.contains_key("img_backbone.layer2.0.conv2.conv_offset.weight"), "no DCN in stage 2");
+    assert!(data.contains_key("img_backbone.layer3.22.conv3.weight"), "ResNet-101: 23 blocks in stage 3");
+    for k in ["img_neck.lateral_convs.0.conv.weight", "img_neck.lateral_convs.2.conv.weight", "img_neck.fpn_convs.3.conv.weight"] {
+        assert!(data.contains_key(k), "{k}");
+    }
+    assert_eq!(data["img_neck.lateral_convs.0.conv.weight"].dims(), &[256, 512, 1, 1], "the FPN starts at C3");
+}
+
+/// The keypoints of an anchor: fractions of `[l, w, h]` in the box frame, rotated by the yaw
+/// (devkit convention: the heading axis carries the length), moved to the centre.
+#[test]
+fn keypoints_are_scaled_by_length_width_height_rotated_and_centred() {
+    let dev = Device::Cpu;
+    let yaw = std::f32::consts::FRAC_PI_2;
+    let (w, l, h) = (2.0f32, 4.0f32, 1.5f32);
+    let anchor = Tensor::from_vec(vec![10.0f32, -3.0, -1.0, w.ln(), l.ln(), h.ln(), yaw.sin(), yaw.cos(), 0.0, 0.0, 0.0], (1, 1, 11), &dev).unwrap();
+    let scale = Tensor::from_vec(vec![0.45f32, 0.0, 0.0, 0.0, 0.45, 0.0, 0.0, 0.0, -0.45, 0.2, -0.3, 0.1], (1, 1, 4, 3), &dev).unwrap();
+    let kp: Vec<Vec<f32>> = keypoints(&anchor, &scale).unwrap().squeeze(0).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+    // heading along +y: the length axis maps to +y, the width axis to -x
+    let want = [[10.0, -3.0 + 0.45 * l, -1.0], [10.0 - 0.45 * w, -3.0, -1.0], [10.0, -3.0, -1.0 - 0.45 * h], [10.0 + 0.3 * w, -3.0 + 0.2 * l, -1.0 + 0.1 * h]];
+    for (g, e) in kp.iter().zip(want) {
+        for k in 0..3 {
+            assert!((g[k] - e[k]).abs() < 1e-5, "{g:?} vs {e:?}");
+        }
+    }
+    // the code order of the shared heads: [x, y, log w, log l, z, log h, sin, cos, vx, vy]
+    let code: Vec<f32> = anchor_to_code(&anchor).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(code, vec![10.0, -3.0, w.ln(), l.ln(), -1.0, h.ln(), yaw.sin(), yaw.cos(), 0.0, 0.0]);
+}
+
+/// The depth confidence at the anchor's range: the softmax over the 12 bins (1, 6, .., 56 m)
+/// interpolated between the two nearest bins and divided by the sum of the squared weights.
+#[test]
+fn depth_confidence_interpolates_the_two_nearest_bins() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let cfg = DepthModuleConfig { ffn_layers: 0, ..DepthModuleConfig::default() };
+    let d = DepthReweight::new(&cfg, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    assert_eq!(d.depths(), &[1.0, 6.0, 11.0, 16.0, 21.0, 26.0, 31.0, 36.0, 41.0, 46.0, 51.0, 56.0]);
+    let feat = rand_tensor(&[1, 2, 3, 4], 3, &dev);
+    // ranges 14 m (between 11 and 16: weights 0.4, 0.6) and 80 m (clamped to the last bin)
+    let xy = Tensor::from_vec(vec![14.0f32 * 0.6, 14.0 * 0.8, 80.0, 0.0], (1, 2, 2), &dev).unwrap();
+    let conf: Vec<f32> = d.confidence(&feat, &xy).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    // by hand: logits = feat W^T + b of the bin classifier
+    let data = vm.data().lock().unwrap();
+    let w: Vec<Vec<f32>> = data["depth_fc.0.weight"].as_tensor().to_vec2().unwrap();
+    let bias: Vec<f32> = data["depth_fc.0.bias"].as_tensor().to_vec1().unwrap();
+    let f: Vec<f32> = feat.flatten_all().unwrap().to_vec1().unwrap();
+    for a in 0..2 {
+        for p in 0..3 {
+            let x = &f[(a * 3 + p) * 4..(a * 3 + p + 1) * 4];
+            let logits: Vec<f64> = (0..12).map(|k| (0..4).map(|c| (w[k][c] * x[c]) as f64).sum::<f64>() + bias[k] as f64).collect();
+            let mx = logits.iter().cloned().fold(f64::MIN, f64::max);
+            let z: f64 = logits.iter().map(|v| (v - mx).exp()).sum();
+            let prob: Vec<f64> = logits.iter().map(|v| (v - mx).exp() / z).collect();
+            let want = if a == 0 { (0.4 * prob[2] + 0.6 * prob[3]) / (0.16 + 0.36) } else { prob[11] * (1.0 - 1e-5 / 5.0) / (1.0 - 1e-5 / 5.0f64).powi(2) };
+            assert!((conf[a * 3 + p] as f64 - want).abs() < 1e-5, "anchor {a} point {p}: {} vs {want}", conf[a * 3 + p]);
+        }
+    }
+}
+
+/// Issue 24: adding BEVCon's probes leaves the learned queries' outputs bit-identical (in
+/// training mode, with the step's seeded dropout), the probes are not in the sparse instances,
+/// and each probe has a feature per layer.
+#[test]
+fn probes_leave_the_learned_queries_bit_identical() {
+    let dev = Device::Cpu;
+    let cfg = small_cfg();
+    let vm = VarMap::new();
+    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    let inp = input(&cfg, 2, (64, 96), 4, &dev);
+    let probes = vec![targets(3, 1, &dev), targets(5, 2, &dev)];
+    let run = |p: Option<&[BoxTargets]>| {
+        let _scope = seeded_dropout(7, 3);
+        m.lift(&inp, p, true).unwrap().1
+    };
+    let plain = run(None);
+    let with = run(Some(&probes));
+    let (SceneRepr::Sparse(a), SceneRepr::Sparse(b)) = (&plain.repr, &with.repr) else { panic!("sparse") };
+    assert_eq!(a.features.len(), 2);
+    for l in 0..2 {
+        assert_eq!(b.features[l].dims(), &[2, 40, 32], "only the learned queries");
+        let fa: Vec<f32> = a.features[l].flatten_all().unwrap().to_vec1().unwrap();
+        let fb: Vec<f32> = b.features[l].flatten_all().unwrap().to_vec1().unwrap();
+        assert!(fa.iter().zip(&fb).all(|(x, y)| x.to_bits() == y.to_bits()), "layer {l} features differ");
+        let aa: Vec<f32> = a.anchors[l].flatten_all().unwrap().to_vec1().unwrap();
+        let ab: Vec<f32> = b.anchors[l].flatten_all().unwrap().to_vec1().unwrap();
+        assert!(aa.iter().zip(&ab).all(|(x, y)| x.to_bits() == y.to_bits()), "layer {l} anchors differ");
+    }
+    assert!(plain.probe_features.is_none());
+    let pf = with.probe_features.as_ref().unwrap();
+    assert_eq!(pf.len(), 2);
+    assert_eq!(pf[1][0].dims(), &[3, 32]);
+    assert_eq!(pf[1][1].dims(), &[5, 32]);
+    // a probe's feature depends on its box: the first probe of sample 1 alone gives the same
+    let alone = vec![targets(3, 1, &dev), BoxTargets { boxes: probes[1].boxes.narrow(0, 0, 1).unwrap(), labels: vec![0], velocity_valid: vec![false], instance_ids: vec![0] }];
+    let one = run(Some(&alone));
+    let x: Vec<f32> = one.probe_features.as_ref().unwrap()[1][1].flatten_all().unwrap().to_vec1().unwrap();
+    let y: Vec<f32> = pf[1][1].narrow(0, 0, 1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    for (p, q) in x.iter().zip(&y) {
+        assert!((p - q).abs() < 1e-5, "{p} vs {q}");
+    }
+    assert!(m.view_transform().answers_probes());
+}
+
+/// Every trainable variable gets a gradient from the detection loss (the anchors, the learned
+/// keypoints, the aggregation weights, the depth module through its loss and the re-weighting,
+/// the classifiers, the backbone), the frozen initial instance features none; decoding gives at
+/// most 300 boxes per sample.
+///
+/// Two facts of the reference shape the test: at initialisation no matched query's score
+/// exceeds `cls_threshold_to_reg` (prior 0.01 < 0.05), so the regression loss is off (the
+/// threshold is lifted here), and the zero biases of a fresh model make some inputs zero (set
+/// to small values here, as after a step). One weight never learns by construction, in the
+/// reference too: the first self-attention reads the zero initial instance features, so its
+/// values are one bias row and its query / key / value projections get no gradient.
+#[test]
+fn every_trainable_variable_gets_a_gradient_and_decoding_runs() {
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    cfg.loss.cls_threshold_to_reg = None;
+    let vm = VarMap::new();
+    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    {
+        let data = vm.data().lock().unwrap();
+        for (i, (name, var)) in data.iter().enumerate() {
+            if (name.ends_with(".bias") || name.ends_with("in_proj_bias")) && !name.contains("img_") && !name.contains("cls_layers.6") {
+                var.set(&(rand_tensor(var.dims(), 100 + i as u64, &dev) * 0.1).unwrap()).unwrap();
+            }
+        }
+    }
+    let inp = input(&cfg, 2, (64, 96), 1, &dev);
+    let t = vec![targets(7, 1, &dev), targets(11, 2, &dev)];
+    let terms = m.losses(&inp, &t).unwrap();
+    let names: Vec<&str> = terms.terms.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, vec!["d0.cls", "d0.bbox", "d1.cls", "d1.bbox", "depth"]);
+    let total = terms.total().unwrap();
+    assert!(total.to_scalar::<f32>().unwrap().is_finite());
+    let grads = total.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let mut without = Vec::new();
+    for (name, var) in data.iter() {
+        if name.ends_with("running_mean") || name.ends_with("running_var") || name == "head.instance_bank.instance_feature" || name == "head.layers.0.attn.in_proj_weight" {
+            continue;
+        }
+        let nz = grads.get(var.as_tensor()).is_some_and(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        if !nz {
+            without.push(name.clone());
+        }
+    }
+    assert!(without.is_empty(), "no gradient for {without:?}");
+    assert!(grads.get(data["head.instance_bank.instance_feature"].as_tensor()).is_none(), "the initial instance features are frozen (reference)");
+    drop(data);
+    let dets = m.predict(&inp).unwrap();
+    assert_eq!(dets.len(), 2);
+    assert!(dets.iter().all(|d| d.len() == 300), "top-300 without a threshold");
+}
+
+/// The full-size r101 structure (ResNet-101 with DCNv2, 4 FPN levels of 256, 900 anchors x 13
+/// keypoints, 6 cameras, 6 decoder layers) runs forward and backward; only the images are
+/// small (6 cameras of 64 x 128) and the batch is one sample.
+#[test]
+fn full_size_r101_forward_and_backward_run_at_test_size() {
+    let dev = Device::Cpu;
+    let cfg = Sparse4dConfig { input_hw: Some([64, 128]), ..Sparse4dConfig::r101() };
+    let vm = VarMap::new();
+    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    let inp = input(&cfg, 1, (64, 128), 5, &dev);
+    let (feats, view) = m.lift(&inp, None, true).unwrap();
+    assert_eq!(feats.levels.iter().map(|l| l.dims().to_vec()).collect::<Vec<_>>(), vec![vec![1, 6, 256, 8, 16], vec![1, 6, 256, 4, 8], vec![1, 6, 256, 2, 4], vec![1, 6, 256, 1, 2]]);
+    let terms = m.detection_losses(&feats, &view, &inp, &[targets(5, 3, &dev)]).unwrap();
+    let grads = terms.total().unwrap().backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    for k in ["img_backbone.layer4.0.conv2.conv_offset.weight", "img_neck.fpn_convs.3.conv.weight", "head.instance_bank.anchor", "head.layers.37.weights_fc.weight", "head.layers.41.cls_layers.6.bias", "head.depth_module.depth_fc.2.weight"] {
+        let g = grads.get(data[k].as_tensor()).unwrap_or_else(|| panic!("no gradient for {k}"));
+        assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "{k}");
+    }
+    assert!(grads.get(data["img_backbone.layer1.0.conv1.weight"].as_tensor()).is_none(), "stage 1 is frozen");
+}
+
+/// Config errors name their key.
+#[test]
+fn config_errors_name_the_key() {
+    let bad = |f: &dyn Fn(&mut Sparse4dConfig)| {
+        let mut c = Sparse4dConfig::r101();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    };
+    assert!(bad(&|c| c.num_groups = 7).contains("num_groups"));
+    assert!(bad(&|c| c.img_neck.out_channels = 128).contains("img_neck.out_channels"));
+    assert!(bad(&|c| c.loss.reg_weights = vec![1.0; 3]).contains("loss.reg_weights"));
+    assert!(bad(&|c| c.loss.class_reg_weights = vec![("cone".into(), vec![1.0; 10])]).contains("`cone` is not a detection class"));
+    assert!(bad(&|c| c.depth_module.max_depth = 3.0).contains("depth_module"));
+    assert!(bad(&|c| c.anchors = Some(" ".into())).contains("anchors"));
+    let e = serde_norway::from_str::<Sparse4dConfig>("num_anchors: 900").unwrap_err().to_string();
+    assert!(e.contains("num_anchors"), "{e}");
+}
