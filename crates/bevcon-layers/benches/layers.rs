@@ -223,6 +223,7 @@ fn bench_deform_agg(iters: usize) {
         println!("debug: backward only (maps built) {bwd_ms:.2} ms");
     }
     for composed in [false, true] {
+        if composed && std::env::var("AGG_DEBUG").is_ok() { continue; }
         let it = if composed { iters.min(2) } else { iters };
         let run = |m: &AggregationMaps| if composed { deformable_aggregation_composed(m, points.as_tensor(), weights.as_tensor()) } else { deformable_aggregation(m, points.as_tensor(), weights.as_tensor()) }.unwrap_or_else(|e| panic!("{e}"));
         let op = time(|| {
