@@ -44,6 +44,7 @@ model:
     num_learnable_pts: 6
     depth_module: {enabled: true, min_depth: 1.0, max_depth: 56.0, interval: 5.0, ffn_layers: 2, loss_weight: 1.0}
     time_interval: 0.5
+    target_range: 55.0       # CircleObjectRangeFilter: targets within 55 m
     num_classes: 10
     loss: {cls_weight: 2.0, reg_weight: 0.25, focal_alpha: 0.25, focal_gamma: 2.0, cls_threshold_to_reg: 0.05}
     decode: {max_num: 300}

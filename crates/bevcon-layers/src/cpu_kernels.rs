@@ -814,12 +814,11 @@ pub(crate) fn deform_agg_cpu(table: &Tensor, dims: AggDims, points: &Tensor, wei
 /// Pixels (or channels) per task block of the layout transposes: 16 f32 values are one cache line.
 const TRANSPOSE_BLOCK: usize = 16;
 
-/// `(planes, c, hw)` -> `(planes, hw, c)`, in blocks of [`TRANSPOSE_BLOCK`] pixels (the block's
-/// writes stay in L1, its reads are whole cache lines).
-fn to_channels_last<T: WithDType>(src: &[T], c: usize, hw: usize) -> Vec<T> {
-    let mut dst = vec![T::zero(); src.len()];
+/// `src` `(planes, c, hw)` -> `dst` `(planes, hw, c)`, in blocks of [`TRANSPOSE_BLOCK`] pixels
+/// (a block's writes stay in L1, its reads are whole cache lines).
+fn channels_last_into<T: WithDType>(src: &[T], dst: &mut [T], c: usize, hw: usize) {
     if c == 0 || hw == 0 {
-        return dst;
+        return;
     }
     dst.par_chunks_mut(hw * c).zip(src.par_chunks(c * hw)).for_each(|(dp, sp)| {
         dp.par_chunks_mut(TRANSPOSE_BLOCK * c).enumerate().for_each(|(bi, d)| {
@@ -832,15 +831,13 @@ fn to_channels_last<T: WithDType>(src: &[T], c: usize, hw: usize) -> Vec<T> {
             }
         });
     });
-    dst
 }
 
-/// `(planes, hw, c)` -> `(planes, c, hw)` (the inverse of [`to_channels_last`]), in blocks of
-/// [`TRANSPOSE_BLOCK`] channels.
-fn to_channels_first<T: WithDType>(src: &[T], c: usize, hw: usize) -> Vec<T> {
-    let mut dst = vec![T::zero(); src.len()];
+/// `src` `(planes, hw, c)` -> `dst` `(planes, c, hw)` (the inverse of [`channels_last_into`]),
+/// in blocks of [`TRANSPOSE_BLOCK`] channels.
+fn channels_first_into<T: WithDType>(src: &[T], dst: &mut [T], c: usize, hw: usize) {
     if c == 0 || hw == 0 {
-        return dst;
+        return;
     }
     dst.par_chunks_mut(c * hw).zip(src.par_chunks(hw * c)).for_each(|(dp, sp)| {
         dp.par_chunks_mut(TRANSPOSE_BLOCK * hw).enumerate().for_each(|(bi, d)| {
@@ -853,62 +850,162 @@ fn to_channels_first<T: WithDType>(src: &[T], c: usize, hw: usize) -> Vec<T> {
             }
         });
     });
-    dst
 }
 
-/// `[B, N, C, H, W]` -> `[B * N * H * W, C]` (forward), its backward the inverse transpose.
-struct ChannelsLastOp {
-    dims: (usize, usize, usize, usize, usize),
+/// Builds the aggregation table `[T, C]` (layout of [`AggDims`]) from the levels in one op, so
+/// the graph holds no per-level copies: up to three arguments, argument `j` holding the levels
+/// `args[j]` (each flattened `[B, N, C, H, W]`, consecutive). Backward: the inverse transposes.
+struct AggTableOp {
+    b: usize,
+    n: usize,
+    c: usize,
+    shapes: Vec<(usize, usize)>,
+    args: Vec<std::ops::Range<usize>>,
 }
 
-/// `[B * N * H * W, C]` -> `[B, N, C, H, W]` (the backward of [`ChannelsLastOp`]; its own backward is
-/// that op, so second derivatives work too).
-struct ChannelsFirstOp {
-    dims: (usize, usize, usize, usize, usize),
-}
-
-impl candle_core::CustomOp1 for ChannelsLastOp {
-    fn name(&self) -> &'static str {
-        "bevcon-channels-last"
+impl AggTableOp {
+    fn level_len(&self, l: usize) -> usize {
+        let (h, w) = self.shapes[l];
+        self.b * self.n * self.c * h * w
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (b, n, c, h, w) = self.dims;
-        let shape = Shape::from((b * n * h * w, c));
-        match s.dtype() {
-            DType::F32 => Ok((CpuStorage::F32(to_channels_last::<f32>(slice(s, l, "level")?, c, h * w)), shape)),
-            DType::F64 => Ok((CpuStorage::F64(to_channels_last::<f64>(slice(s, l, "level")?, c, h * w)), shape)),
-            dt => candle_core::bail!("channels-last cpu kernel: unsupported dtype {dt:?}"),
+    fn fwd<T: WithDType>(&self, srcs: &[&[T]]) -> Vec<T> {
+        let total: usize = (0..self.shapes.len()).map(|l| self.level_len(l)).sum();
+        let mut table = vec![T::zero(); total];
+        let mut rest: &mut [T] = &mut table;
+        for (src, range) in srcs.iter().zip(&self.args) {
+            let mut at = 0;
+            for l in range.clone() {
+                let len = self.level_len(l);
+                let (dst, tail) = rest.split_at_mut(len);
+                let (h, w) = self.shapes[l];
+                channels_last_into(&src[at..at + len], dst, self.c, h * w);
+                rest = tail;
+                at += len;
+            }
+        }
+        table
+    }
+
+    fn bwd<T: WithDType>(&self, g: &[T]) -> Vec<Vec<T>> {
+        let mut at = 0;
+        self.args
+            .iter()
+            .map(|range| {
+                let len: usize = range.clone().map(|l| self.level_len(l)).sum();
+                let mut out = vec![T::zero(); len];
+                let mut o = 0;
+                for l in range.clone() {
+                    let ll = self.level_len(l);
+                    let (h, w) = self.shapes[l];
+                    channels_first_into(&g[at..at + ll], &mut out[o..o + ll], self.c, h * w);
+                    at += ll;
+                    o += ll;
+                }
+                out
+            })
+            .collect()
+    }
+
+    fn shape(&self) -> Shape {
+        let rows: usize = self.shapes.iter().map(|&(h, w)| self.b * self.n * h * w).sum();
+        Shape::from((rows, self.c))
+    }
+
+    fn run_fwd(&self, ss: &[(&CpuStorage, &Layout)]) -> candle_core::Result<(CpuStorage, Shape)> {
+        match ss[0].0.dtype() {
+            DType::F32 => {
+                let v = ss.iter().map(|(s, l)| slice::<f32>(s, l, "level")).collect::<candle_core::Result<Vec<_>>>()?;
+                Ok((CpuStorage::F32(self.fwd(&v)), self.shape()))
+            }
+            DType::F64 => {
+                let v = ss.iter().map(|(s, l)| slice::<f64>(s, l, "level")).collect::<candle_core::Result<Vec<_>>>()?;
+                Ok((CpuStorage::F64(self.fwd(&v)), self.shape()))
+            }
+            dt => candle_core::bail!("aggregation table cpu kernel: unsupported dtype {dt:?}"),
         }
     }
 
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(ChannelsFirstOp { dims: self.dims })?))
+    /// The gradient of each argument (shaped like `args`).
+    fn run_bwd(&self, args: &[&Tensor], grad: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+        fn go<T: WithDType>(op: &AggTableOp, args: &[&Tensor], grad: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+            let parts = with_data::<T, _>(grad, |g| Ok(op.bwd(g)))?;
+            parts.into_iter().zip(args).map(|(p, a)| Tensor::from_vec(p, a.shape(), a.device())).collect()
+        }
+        match grad.dtype() {
+            DType::F32 => go::<f32>(self, args, grad),
+            DType::F64 => go::<f64>(self, args, grad),
+            dt => candle_core::bail!("aggregation table cpu kernel: unsupported dtype {dt:?}"),
+        }
     }
 }
 
-impl candle_core::CustomOp1 for ChannelsFirstOp {
+impl candle_core::CustomOp1 for AggTableOp {
     fn name(&self) -> &'static str {
-        "bevcon-channels-first"
+        "bevcon-agg-table"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (b, n, c, h, w) = self.dims;
-        let shape = Shape::from((b, n, c, h, w));
-        match s.dtype() {
-            DType::F32 => Ok((CpuStorage::F32(to_channels_first::<f32>(slice(s, l, "table")?, c, h * w)), shape)),
-            DType::F64 => Ok((CpuStorage::F64(to_channels_first::<f64>(slice(s, l, "table")?, c, h * w)), shape)),
-            dt => candle_core::bail!("channels-first cpu kernel: unsupported dtype {dt:?}"),
-        }
+        self.run_fwd(&[(s, l)])
     }
 
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(ChannelsLastOp { dims: self.dims })?))
+    fn bwd(&self, a: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(self.run_bwd(&[a], grad)?.pop())
     }
 }
 
-/// Fused CPU `[B, N, C, H, W]` -> `[B * N * H * W, C]` (f32 / f64), differentiable.
-pub(crate) fn channels_last_cpu(level: &Tensor) -> Result<Tensor> {
-    let dims = level.dims5()?;
-    Ok(level.contiguous()?.apply_op1(ChannelsLastOp { dims })?)
+impl candle_core::CustomOp2 for AggTableOp {
+    fn name(&self) -> &'static str {
+        "bevcon-agg-table"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.run_fwd(&[(s1, l1), (s2, l2)])
+    }
+
+    fn bwd(&self, a1: &Tensor, a2: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let mut g = self.run_bwd(&[a1, a2], grad)?.into_iter();
+        Ok((g.next(), g.next()))
+    }
+}
+
+impl CustomOp3 for AggTableOp {
+    fn name(&self) -> &'static str {
+        "bevcon-agg-table"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.run_fwd(&[(s1, l1), (s2, l2), (s3, l3)])
+    }
+
+    fn bwd(&self, a1: &Tensor, a2: &Tensor, a3: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let mut g = self.run_bwd(&[a1, a2, a3], grad)?.into_iter();
+        Ok((g.next(), g.next(), g.next()))
+    }
+}
+
+/// Fused CPU aggregation table (f32 / f64, differentiable): `levels` each `[B, N, C, H_l, W_l]`
+/// (checked by the caller) -> `[sum_l B * N * H_l * W_l, C]`, level-major, channel-last. One op
+/// for all levels: the two finest are arguments of their own, the coarser ones (small) are
+/// concatenated into the third.
+pub(crate) fn agg_table_cpu(levels: &[Tensor]) -> Result<Tensor> {
+    let (b, n, c, _, _) = levels[0].dims5()?;
+    let shapes = levels.iter().map(|t| t.dims5().map(|d| (d.3, d.4))).collect::<candle_core::Result<Vec<_>>>()?;
+    let nl = levels.len();
+    let args: Vec<std::ops::Range<usize>> = match nl {
+        1 => vec![0..1],
+        2 => vec![0..1, 1..2],
+        _ => vec![0..1, 1..2, 2..nl],
+    };
+    let op = AggTableOp { b, n, c, shapes, args };
+    let a0 = levels[0].contiguous()?;
+    Ok(match nl {
+        1 => a0.apply_op1(op)?,
+        2 => a0.apply_op2(&levels[1].contiguous()?, op)?,
+        3 => a0.apply_op3(&levels[1].contiguous()?, &levels[2].contiguous()?, op)?,
+        _ => {
+            let rest = levels[2..].iter().map(|t| t.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?;
+            a0.apply_op3(&levels[1].contiguous()?, &Tensor::cat(&rest, 0)?, op)?
+        }
+    })
 }

@@ -19,7 +19,7 @@
 
 use candle_core::{DType, Tensor};
 
-use crate::cpu_kernels::{channels_last_cpu, deform_agg_cpu, AggDims};
+use crate::cpu_kernels::{agg_table_cpu, deform_agg_cpu, AggDims};
 use crate::error::{check_rank, config_err, shape_err, Result};
 use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds};
 
@@ -42,8 +42,8 @@ pub struct AggregationMaps {
 
 impl AggregationMaps {
     /// Flattens `levels` (each `[B, N, C, H_l, W_l]`, same B, N, C, dtype and device; at least
-    /// one) into the table. On the CPU (f32 / f64) with a fused transpose (forward and backward);
-    /// elsewhere `permute` + `contiguous`.
+    /// one) into the table. On the CPU (f32 / f64) with one fused transposing op (forward and
+    /// backward; the graph keeps no per-level copies); elsewhere `permute` + `contiguous` + `cat`.
     pub fn new(levels: &[Tensor]) -> Result<Self> {
         const OP: &str = "AggregationMaps::new";
         let Some(first) = levels.first() else {
@@ -54,7 +54,6 @@ impl AggregationMaps {
         let (dtype, dev) = (first.dtype(), first.device().clone());
         let mut shapes = Vec::with_capacity(levels.len());
         let mut offsets = Vec::with_capacity(levels.len());
-        let mut tables = Vec::with_capacity(levels.len());
         let mut rows = 0usize;
         for (i, lv) in levels.iter().enumerate() {
             let d = check_rank(OP, "levels", lv, 5, "(B, N, C, H, W)")?;
@@ -64,18 +63,23 @@ impl AggregationMaps {
             if lv.dtype() != dtype || !lv.device().same_device(&dev) {
                 return Err(config_err("AggregationMaps", format!("level {i} is {:?} on {:?}, level 0 {dtype:?} on {dev:?}", lv.dtype(), lv.device())));
             }
-            let (h, w) = (d[3], d[4]);
-            shapes.push((h, w));
+            shapes.push((d[3], d[4]));
             offsets.push(rows);
-            rows += b * n * h * w;
-            let t = if dev.is_cpu() && matches!(dtype, DType::F32 | DType::F64) {
-                channels_last_cpu(lv)?
-            } else {
-                lv.permute((0, 1, 3, 4, 2))?.contiguous()?.reshape((b * n * h * w, c))?
-            };
-            tables.push(t);
+            rows += b * n * d[3] * d[4];
         }
-        let table = if tables.len() == 1 { tables.remove(0) } else { Tensor::cat(&tables, 0)? };
+        let table = if dev.is_cpu() && matches!(dtype, DType::F32 | DType::F64) {
+            agg_table_cpu(levels)?
+        } else {
+            let mut tables = Vec::with_capacity(levels.len());
+            for (lv, &(h, w)) in levels.iter().zip(&shapes) {
+                tables.push(lv.permute((0, 1, 3, 4, 2))?.contiguous()?.reshape((b * n * h * w, c))?);
+            }
+            if tables.len() == 1 {
+                tables.remove(0)
+            } else {
+                Tensor::cat(&tables, 0)?
+            }
+        };
         Ok(AggregationMaps { table, shapes, offsets, b, n, c })
     }
 

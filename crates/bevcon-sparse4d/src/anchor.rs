@@ -174,3 +174,25 @@ pub fn grid_anchors(n: usize, range: [f64; 4]) -> Vec<[f32; ANCHOR_SIZE]> {
         })
         .collect()
 }
+
+/// The boxes of `t` whose centre lies within `range` metres of the ego in xy (all of them when
+/// `range` is `None`), in their order.
+pub fn within_range(t: &BoxTargets, range: Option<f64>) -> Result<BoxTargets> {
+    t.check()?;
+    let Some(r) = range else { return Ok(t.clone()) };
+    if t.is_empty() {
+        return Ok(t.clone());
+    }
+    let rows: Vec<Vec<f32>> = t.boxes.to_dtype(DType::F32)?.to_vec2()?;
+    let keep: Vec<usize> = rows.iter().enumerate().filter(|(_, b)| (b[0] as f64).hypot(b[1] as f64) <= r).map(|(i, _)| i).collect();
+    if keep.len() == t.len() {
+        return Ok(t.clone());
+    }
+    let idx = Tensor::from_vec(keep.iter().map(|&i| i as u32).collect::<Vec<_>>(), keep.len(), t.boxes.device())?;
+    Ok(BoxTargets {
+        boxes: if keep.is_empty() { Tensor::zeros((0, 9), t.boxes.dtype(), t.boxes.device())? } else { t.boxes.index_select(&idx, 0)? },
+        labels: keep.iter().map(|&i| t.labels[i]).collect(),
+        velocity_valid: keep.iter().map(|&i| t.velocity_valid[i]).collect(),
+        instance_ids: keep.iter().map(|&i| t.instance_ids[i]).collect(),
+    })
+}

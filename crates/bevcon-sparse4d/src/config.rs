@@ -99,6 +99,11 @@ pub struct Sparse4dConfig {
     /// Classes (nuScenes detection classes, bevcon's order). Default 10.
     #[serde(default = "d10")]
     pub num_classes: usize,
+    /// Only ground-truth boxes whose centre lies within this distance of the ego (xy, metres)
+    /// are detection targets and depth-loss boxes (the reference's `CircleObjectRangeFilter`
+    /// of 55 m in its training pipeline); `None` keeps every box. Default 55.
+    #[serde(default = "default_target_range")]
+    pub target_range: Option<f64>,
     /// Matching and losses.
     #[serde(default)]
     pub loss: Sparse4dLossConfig,
@@ -300,6 +305,9 @@ fn default_class_reg_weights() -> Vec<(String, Vec<f64>)> {
 fn default_reg_threshold() -> Option<f64> {
     Some(0.05)
 }
+fn default_target_range() -> Option<f64> {
+    Some(55.0)
+}
 fn default_fix_scale() -> Vec<[f64; 3]> {
     vec![[0.0, 0.0, 0.0], [0.45, 0.0, 0.0], [-0.45, 0.0, 0.0], [0.0, 0.45, 0.0], [0.0, -0.45, 0.0], [0.0, 0.0, 0.45], [0.0, 0.0, -0.45]]
 }
@@ -360,6 +368,7 @@ impl Default for Sparse4dConfig {
             depth_module: DepthModuleConfig::default(),
             time_interval: 0.5,
             num_classes: 10,
+            target_range: default_target_range(),
             loss: Sparse4dLossConfig::default(),
             decode: default_decode(),
         }
@@ -450,6 +459,11 @@ impl Sparse4dConfig {
             }
             if !(d.loss_weight.is_finite() && d.loss_weight >= 0.0) {
                 return Err(config_err("depth_module.loss_weight", format!("{} must be finite and >= 0", d.loss_weight)));
+            }
+        }
+        if let Some(r) = self.target_range {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(config_err("target_range", format!("{r} must be positive (or null: every box)")));
             }
         }
         let l = &self.loss;

@@ -11,7 +11,7 @@ use bevcon_kernels::profile::timed;
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-use crate::anchor::anchor_to_code;
+use crate::anchor::{anchor_to_code, within_range};
 use crate::config::Sparse4dConfig;
 use crate::decoder::ClsBranch;
 use crate::error::{check_dims, config_err, Result};
@@ -63,10 +63,12 @@ impl Sparse4dHead {
         Ok(out)
     }
 
-    /// Losses of given outputs: `d{l}.cls`, `d{l}.bbox` per decoder layer.
+    /// Losses of given outputs: `d{l}.cls`, `d{l}.bbox` per decoder layer, against the
+    /// targets within `target_range`.
     pub fn losses_of(&self, out: &HeadOutputs, targets: &[BoxTargets]) -> Result<LossTerms> {
         let (ncls, q, b) = (self.cfg.num_classes, self.cfg.num_anchor, targets.len());
-        let gts = SetTargets::of_batch(targets, ncls)?;
+        let targets: Vec<BoxTargets> = targets.iter().map(|t| within_range(t, self.cfg.target_range)).collect::<Result<_>>()?;
+        let gts = SetTargets::of_batch(&targets, ncls)?;
         let mut terms = LossTerms::default();
         for (l, (cls, code)) in out.cls.iter().zip(&out.boxes).enumerate() {
             check_dims(cls, "HeadOutputs cls", &[b, q, ncls])?;

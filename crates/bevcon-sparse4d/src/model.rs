@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::aggregation::depth_loss;
-use crate::anchor::{anchors_of_targets, grid_anchors};
+use crate::anchor::{anchors_of_targets, grid_anchors, within_range};
 use crate::config::{Sparse4dConfig, ANCHOR_SIZE};
 use crate::error::{config_err, Result};
 use crate::head::Sparse4dHead;
@@ -87,12 +87,12 @@ impl Sparse4d {
         &self.head
     }
 
-    /// The depth module's loss (`depth`) of the online image features at the ground-truth
-    /// boxes' fixed keypoints; `None` when the module is off.
+    /// The depth module's loss (`depth`) of the online image features at the fixed keypoints
+    /// of the ground-truth boxes within `target_range`; `None` when the module is off.
     pub fn depth_loss_of(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> Result<Option<Tensor>> {
         let Some(depth) = self.view.depth_module() else { return Ok(None) };
         let like = features.levels.first().ok_or_else(|| config_err("img_neck.num_outs", "no feature level"))?;
-        let gt: Vec<Tensor> = targets.iter().map(|t| anchors_of_targets(t, like)).collect::<Result<_>>()?;
+        let gt: Vec<Tensor> = targets.iter().map(|t| anchors_of_targets(&within_range(t, self.cfg.target_range)?, like)).collect::<Result<_>>()?;
         let maps = AggregationMaps::new(&features.levels)?;
         let loss = depth_loss(depth, &self.cfg.fix_scale, &gt, &maps, &input.current.rig)?;
         Ok(Some((loss * self.cfg.depth_module.loss_weight)?))

@@ -378,6 +378,29 @@ fn full_size_r101_forward_and_backward_run_at_test_size() {
     assert!(grads.get(data["img_backbone.layer1.0.conv1.weight"].as_tensor()).is_none(), "stage 1 is frozen");
 }
 
+/// The reference trains on the boxes within 55 m (`CircleObjectRangeFilter`): boxes beyond
+/// `target_range` are neither matched nor in the depth loss, so adding one changes no loss.
+#[test]
+fn boxes_beyond_the_target_range_are_not_targets() {
+    let dev = Device::Cpu;
+    let cfg = small_cfg();
+    let vm = VarMap::new();
+    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    let inp = input(&cfg, 1, (64, 96), 1, &dev);
+    let near = targets(4, 5, &dev);
+    let mut rows: Vec<f32> = near.boxes.flatten_all().unwrap().to_vec1().unwrap();
+    rows.extend([50.0, 30.0, -0.5, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0]); // 58.3 m away
+    let far = BoxTargets { boxes: Tensor::from_vec(rows, (5, 9), &dev).unwrap(), labels: vec![0, 1, 2, 3, 4], velocity_valid: vec![true; 5], instance_ids: (0..5).collect() };
+    let loss = |t: &BoxTargets| -> Vec<f32> {
+        let _scope = seeded_dropout(1, 1);
+        m.losses(&inp, std::slice::from_ref(t)).unwrap().terms.iter().map(|(_, v)| v.to_scalar::<f32>().unwrap()).collect()
+    };
+    assert_eq!(loss(&near), loss(&far));
+    let all = bevcon_sparse4d::anchor::within_range(&far, None).unwrap();
+    assert_eq!(all.len(), 5);
+    assert_eq!(bevcon_sparse4d::anchor::within_range(&far, Some(55.0)).unwrap().instance_ids, vec![0, 1, 2, 3]);
+}
+
 /// Config errors name their key.
 #[test]
 fn config_errors_name_the_key() {

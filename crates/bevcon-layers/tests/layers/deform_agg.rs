@@ -70,17 +70,20 @@ fn random_case(b: usize, k: usize, n: usize, c: usize, g: usize, shapes: &[(usiz
 
 #[test]
 fn deform_agg_fused_and_composed_agree_values_and_gradients_incl_border_and_outside() {
-    let shapes = [(5usize, 7usize), (3, 4), (1, 2)];
-    // G = 1, 4 and G = C (one channel per group); C = 12 is not a power of two
-    for (b, k, n, c, g) in [(2usize, 9usize, 3usize, 12usize, 4usize), (1, 17, 2, 8, 1), (2, 5, 6, 6, 6)] {
-        let ins: Vec<Tensor> = random_case(b, k, n, c, g, &shapes, 50 + c as u64).into_iter().map(f32t).collect();
+    // G = 1, 4 and G = C (one channel per group); C = 12 is not a power of two; 1 to 5 levels
+    // (the fused table op takes 1, 2, 3 levels as arguments and concatenates the rest)
+    let three: &[(usize, usize)] = &[(5, 7), (3, 4), (1, 2)];
+    let five: &[(usize, usize)] = &[(4, 6), (3, 3), (2, 3), (1, 2), (1, 1)];
+    for (b, k, n, c, g, shapes) in [(2usize, 9usize, 3usize, 12usize, 4usize, three), (1, 17, 2, 8, 1, three), (2, 5, 6, 6, 6, three), (2, 7, 2, 4, 2, five), (1, 6, 3, 4, 4, &five[..4]), (1, 6, 2, 4, 2, &five[1..2]), (1, 6, 2, 4, 2, &five[..2])] {
+        let ins: Vec<Tensor> = random_case(b, k, n, c, g, shapes, 50 + c as u64).into_iter().map(f32t).collect();
         let go = f32t(prand(&[b, k, c], 60, -1.0, 1.0));
         let (a, ga) = grads_of(&ins, &go, |v| agg(Path::Fused, v));
         for path in [Path::Composed, Path::Chunked(4)] {
             let (o, go2) = grads_of(&ins, &go, |v| agg(path, v));
-            assert_close(&a, &o, 1e-5, 1e-6, &format!("b{b} k{k} n{n} c{c} g{g}: y"));
+            let l = shapes.len();
+            assert_close(&a, &o, 1e-5, 1e-6, &format!("b{b} k{k} n{n} c{c} g{g} l{l}: y"));
             for i in 0..ins.len() {
-                assert_close(ga[i].as_ref().unwrap(), go2[i].as_ref().unwrap(), 1e-5, 1e-5, &format!("b{b} k{k} n{n} c{c} g{g}: grad of input {i}"));
+                assert_close(ga[i].as_ref().unwrap(), go2[i].as_ref().unwrap(), 1e-5, 1e-5, &format!("b{b} k{k} n{n} c{c} g{g} l{l}: grad of input {i}"));
             }
         }
     }
@@ -118,6 +121,16 @@ fn deform_agg_gradients_equal_finite_differences_fused_and_composed() {
     let all = [true; 4];
     for path in [Path::Fused, Path::Composed] {
         fd_check(&ins, &all, |t| agg(path, t).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 200);
+    }
+    // four levels (the fused table op's concatenated third argument), one camera
+    let shapes = [(3usize, 4usize), (2, 3), (2, 2), (1, 2)];
+    let (b, k, n) = (1usize, 4usize, 1usize);
+    let mut ins: Vec<Tensor> = shapes.iter().enumerate().map(|(i, &(h, w))| prand(&[b, n, c, h, w], 86 + i as u64, -1.0, 1.0)).collect();
+    ins.push(prand(&[b, k, n, 2], 90, -0.2, 1.2));
+    ins.push(prand(&[b, k, n, shapes.len(), g], 91, 0.0, 1.0));
+    let go = prand(&[b, k, c], 92, -1.0, 1.0);
+    for path in [Path::Fused, Path::Composed] {
+        fd_check(&ins, &[true; 6], |t| agg(path, t).mul(&go).unwrap().sum_all().unwrap(), 1e-7, 1e-6, 200);
     }
 }
 
