@@ -37,6 +37,8 @@ model:
     pc_range: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]   # 0.512 m cells
     num_points_in_pillar: 4
     queue_length: 4
+    use_can_bus: true        # the reference's can_bus_mlp on 18 ego-motion values (docs/bevformer.md)
+    can_bus_norm: true
     input_hw: [928, 1600]
     encoder:
       num_layers: 6

@@ -32,6 +32,8 @@ model:
     pc_range: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]   # 2.048 m cells
     num_points_in_pillar: 4  # linspace(0.5, 7.5, 4) / 8 of the z range
     queue_length: 3          # 1 switches temporal training off
+    use_can_bus: true        # the reference's can_bus_mlp on 18 ego-motion values (docs/bevformer.md)
+    can_bus_norm: true
     input_hw: [480, 800]     # padded network input (height, width)
     encoder:
       num_layers: 3

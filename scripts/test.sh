@@ -26,12 +26,13 @@ fi
 echo "== building bevcon for the devkit checks"
 cargo build -p bevcon-cli
 BEVCON=target/debug/bevcon
-# The family features (issues 21, 23): the binary with BEVFormer alone and with BEVDet alone
-# (only bevcon-cli itself recompiles), and with no family at all (the registry's unbuilt paths;
-# a check, no codegen).
+# The family features (issues 21, 23, 24): the binary with BEVFormer alone, BEVDet alone and
+# Sparse4D alone (only bevcon-cli itself recompiles), and with no family at all (the registry's
+# unbuilt paths; a check, no codegen).
 echo "== building bevcon with each family feature set"
 cargo build -p bevcon-cli --no-default-features --features bevformer
 cargo build -p bevcon-cli --no-default-features --features bevdet
+cargo build -p bevcon-cli --no-default-features --features sparse4d
 cargo check -p bevcon-cli --no-default-features
 
 status=0
