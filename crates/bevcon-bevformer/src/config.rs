@@ -91,6 +91,21 @@ pub struct BevFormerConfig {
     /// Settings of the dense head (`head: center`; read only then).
     #[serde(default)]
     pub center_head: CenterHeadConfig,
+    /// The reference's CAN-bus input: `pts_bbox_head.transformer.can_bus_mlp` (`Linear(18, C/2)`,
+    /// ReLU, `Linear(C/2, C)`, ReLU, and `LayerNorm(C)` under `.norm` when `can_bus_norm`)
+    /// maps each sample's 18 ego-motion values (`FrameInput::can_bus`) to a vector added to
+    /// every BEV query. The reference configs set it (the reference model always has it);
+    /// default false: no parameters, no input needed.
+    #[serde(default)]
+    pub use_can_bus: bool,
+    /// The LayerNorm at the end of the CAN-bus MLP (the reference's `can_bus_norm`, default
+    /// true). Read only with `use_can_bus`.
+    #[serde(default = "default_true")]
+    pub can_bus_norm: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// Which head decodes the BEV map (`model.bevformer.head`).
@@ -352,6 +367,8 @@ impl Default for BevFormerConfig {
             aux_perspective: AuxPerspectiveConfig::default(),
             head: HeadType::Detr,
             center_head: CenterHeadConfig::default(),
+            use_can_bus: false,
+            can_bus_norm: true,
         }
     }
 }
@@ -360,9 +377,15 @@ impl Default for BevFormerConfig {
 pub use bevcon_heads::box_code::CODE_SIZE;
 
 impl BevFormerConfig {
-    /// BEVFormer-tiny (the defaults).
+    /// BEVFormer-tiny (the defaults; without the CAN-bus input, see [`Self::with_can_bus`]).
     pub fn tiny() -> Self {
         Self::default()
+    }
+
+    /// The same model with the reference's CAN-bus MLP (`use_can_bus: true`, `can_bus_norm:
+    /// true`), as the reference configs `configs/bevformer_{tiny,base}.yaml` build it.
+    pub fn with_can_bus(self) -> Self {
+        Self { use_can_bus: true, can_bus_norm: true, ..self }
     }
 
     /// BEVFormer-base: R101-DCN (caffe style), FPN on C3-C5 (3 levels, families.md), 200x200 BEV,

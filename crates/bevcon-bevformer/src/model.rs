@@ -1,9 +1,9 @@
 //! The whole detector: image encoder + view transform + head, with the reference's temporal
 //! training (a queue of previous frames whose BEV is computed without gradient in eval mode).
 
-use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
+use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, FrameInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
-use bevcon_core::view::{History, ImageFeatures, ViewInput, ViewTransform};
+use bevcon_core::view::{History, ImageFeatures, ViewInput, ViewOutput, ViewTransform};
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
@@ -176,7 +176,7 @@ impl BevFormer {
                 Some((bev, prev_to_cur)) => Some(History::new(bev.clone(), bevcon_core::rig::relative_transform(prev_to_cur, to_cur)?)),
                 None => None,
             };
-            let out = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: hist.as_ref(), probes: None, train: false })?;
+            let out = self.view.run_with(&ViewInput { features: &feats, rig: &frame.rig, history: hist.as_ref(), probes: None, train: false }, frame.can_bus.as_ref())?;
             let bev = final_bev(&out)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
             last = Some((bev, to_cur.clone()));
         }
@@ -191,7 +191,7 @@ impl BevFormer {
     /// (`[B, C, H, W]`, detached) to carry to the next frame. Eval mode.
     pub fn predict_sequential(&self, frame: &bevcon_core::detector::FrameInput, prev: Option<&History>) -> Result<(Vec<Vec<bevcon_core::detector::Detection>>, Tensor)> {
         let feats = self.encoder.run(&frame.images, false)?;
-        let view = self.view.run(&ViewInput { features: &feats, rig: &frame.rig, history: prev, probes: None, train: false })?;
+        let view = self.view.run_with(&ViewInput { features: &feats, rig: &frame.rig, history: prev, probes: None, train: false }, frame.can_bus.as_ref())?;
         let bev = final_bev(&view)?.layers.last().ok_or_else(|| config_err("encoder.num_layers", "no layer"))?.detach();
         Ok((self.head.decode_bev(&bev)?, bev))
     }
@@ -209,6 +209,9 @@ impl Detector for BevFormer {
     }
     fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
         Ok(self.compute_history(input)?)
+    }
+    fn lift_features(&self, features: &ImageFeatures, frame: &FrameInput, history: Option<&History>, probes: Option<&[BoxTargets]>, train: bool) -> bevcon_core::Result<ViewOutput> {
+        Ok(self.view.run_with(&ViewInput { features, rig: &frame.rig, history, probes, train }, frame.can_bus.as_ref())?)
     }
     fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
         Ok(AuxPerspectiveHead::image_losses_of(self.persp.as_ref(), features, input, targets)?)

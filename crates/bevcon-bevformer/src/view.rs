@@ -14,11 +14,49 @@ use crate::encoder::{BevFormerEncoder, EncoderInputs};
 use crate::error::{check_dims, config_err, Result};
 use crate::geometry::{pillar_points, ref_2d, CameraHits, TemporalAlign};
 use bevcon_kernels::profile::timed;
+use bevcon_layers::nn::{Linear, LinearInit};
+use bevcon_layers::norm::LayerNorm;
+use bevcon_layers::ops::relu;
+
+/// Values of the CAN-bus vector (`FrameInput::can_bus` is `[B, CAN_BUS_LEN]`).
+pub const CAN_BUS_LEN: usize = 18;
+
+/// The reference's `can_bus_mlp` (under `pts_bbox_head.transformer.can_bus_mlp`): `0` =
+/// `Linear(18, C/2)`, ReLU, `2` = `Linear(C/2, C)`, ReLU, then `norm` = `LayerNorm(C)` when
+/// `can_bus_norm`. Initialisation as the reference's `init_weights`: Xavier-uniform weights
+/// (every >1-D parameter of the transformer), PyTorch-default biases, LayerNorm 1 / 0.
+#[derive(Debug, Clone)]
+pub struct CanBusMlp {
+    fc0: Linear,
+    fc2: Linear,
+    norm: Option<LayerNorm>,
+}
+
+impl CanBusMlp {
+    /// Builds the MLP from `vb` = the `can_bus_mlp` node.
+    pub fn new(c: usize, with_norm: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc0: Linear::new(CAN_BUS_LEN, c / 2, LinearInit::XavierTorchBias, vb.pp("0"))?,
+            fc2: Linear::new(c / 2, c, LinearInit::XavierTorchBias, vb.pp("2"))?,
+            norm: if with_norm { Some(LayerNorm::new(c, 1e-5, vb.pp("norm"))?) } else { None },
+        })
+    }
+
+    /// `[B, 18]` -> `[B, C]`.
+    pub fn forward(&self, can_bus: &Tensor) -> Result<Tensor> {
+        let x = relu(&self.fc2.forward(&relu(&self.fc0.forward(can_bus)?)?)?)?;
+        Ok(match &self.norm {
+            Some(n) => n.forward(&x)?,
+            None => x,
+        })
+    }
+}
 
 /// The view transform. Names (under `pts_bbox_head.`): `bev_embedding.weight` (H*W, C),
 /// `positional_encoding.{row_embed,col_embed}.weight` (H, C/2), (W, C/2),
 /// `transformer.level_embeds` (num_feature_levels, C), `transformer.cams_embeds` (N, C),
-/// `transformer.encoder.layers.{i}`. (The reference's optional CAN-bus MLP is not built.)
+/// `transformer.encoder.layers.{i}`, and with `use_can_bus` `transformer.can_bus_mlp.{0,2}`
+/// (+ `.norm`), see [`CanBusMlp`].
 #[derive(Debug, Clone)]
 pub struct BevFormerView {
     cfg: BevFormerConfig,
@@ -29,6 +67,7 @@ pub struct BevFormerView {
     level_embeds: Tensor,
     cams_embeds: Tensor,
     encoder: BevFormerEncoder,
+    can_bus_mlp: Option<CanBusMlp>,
     pillars: Vec<Vec<[f64; 3]>>,
     ref2d: Vec<[f32; 2]>,
 }
@@ -52,6 +91,7 @@ impl BevFormerView {
             level_embeds: tvb.get_with_hints((cfg.num_feature_levels, c), "level_embeds", n01)?,
             cams_embeds: tvb.get_with_hints((cfg.num_cams, c), "cams_embeds", n01)?,
             encoder: BevFormerEncoder::new(cfg, tvb.pp("encoder"))?,
+            can_bus_mlp: if cfg.use_can_bus { Some(CanBusMlp::new(c, cfg.can_bus_norm, tvb.pp("can_bus_mlp"))?) } else { None },
             pillars: pillar_points(&grid, (cfg.pc_range[2], cfg.pc_range[5]), cfg.num_points_in_pillar),
             ref2d: ref_2d(h, w),
         })
@@ -97,12 +137,40 @@ impl BevFormerView {
         Ok((Tensor::cat(&parts, 1)?, shapes))
     }
 
+    /// The CAN-bus MLP, when `use_can_bus`.
+    pub fn can_bus_mlp(&self) -> Option<&CanBusMlp> {
+        self.can_bus_mlp.as_ref()
+    }
+
+    /// The `[B, H * W, C]` BEV queries of a batch: `bev_embedding` for every sample, plus the
+    /// CAN-bus MLP's output of that sample's `can_bus` row with `use_can_bus` (the reference's
+    /// `bev_queries + can_bus_mlp(can_bus)`, here per sample; the reference takes sample 0's
+    /// for the whole batch). With `use_can_bus` a missing `can_bus` is an error.
+    pub fn bev_queries(&self, b: usize, can_bus: Option<&Tensor>) -> Result<Tensor> {
+        let (hw, c) = (self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims);
+        let q = self.bev_embedding.unsqueeze(0)?.broadcast_as((b, hw, c))?;
+        match (&self.can_bus_mlp, can_bus) {
+            (None, _) => Ok(q.contiguous()?),
+            (Some(mlp), Some(cb)) => {
+                check_dims(cb, "FrameInput::can_bus", &[b, CAN_BUS_LEN])?;
+                let e = mlp.forward(&cb.to_dtype(q.dtype())?)?;
+                Ok(q.broadcast_add(&e.unsqueeze(1)?)?.contiguous()?)
+            }
+            (Some(_), None) => Err(config_err("use_can_bus", "the model has the CAN-bus MLP but the frame carries no CAN-bus values (FrameInput::can_bus)")),
+        }
+    }
+
+    /// Runs the view transform without CAN-bus values (see [`BevFormerView::run_with`]).
+    pub fn run(&self, input: &ViewInput<'_>) -> Result<ViewOutput> {
+        self.run_with(input, None)
+    }
+
     /// Runs the view transform (see [`ViewTransform::forward`]).
     /// Inputs: features with `num_levels` levels `[B, N, C, h, w]` (N = `num_cams`, C =
     /// `embed_dims`), the rig (`bev_to_img [B, N, 4, 4]`), an optional history (`prev
-    /// [B, C, H, W]`, `prev_to_cur [B, 4, 4]`). Output: one `[B, C, H, W]` map per encoder
-    /// layer.
-    pub fn run(&self, input: &ViewInput<'_>) -> Result<ViewOutput> {
+    /// [B, C, H, W]`, `prev_to_cur [B, 4, 4]`), and with `use_can_bus` the frame's CAN-bus
+    /// values `[B, 18]`. Output: one `[B, C, H, W]` map per encoder layer.
+    pub fn run_with(&self, input: &ViewInput<'_>, can_bus: Option<&Tensor>) -> Result<ViewOutput> {
         let (b, n) = input.features.check()?;
         let (rb, rn) = input.rig.check()?;
         let c = self.cfg.embed_dims;
@@ -124,7 +192,7 @@ impl BevFormerView {
         let dev = input.features.levels[0].device().clone();
         let (value, shapes) = self.flatten_features(&input.features.levels)?;
         let hw = h * w;
-        let bev_query = self.bev_embedding.unsqueeze(0)?.broadcast_as((b, hw, c))?.contiguous()?;
+        let bev_query = self.bev_queries(b, can_bus)?;
         let bev_pos = self.bev_pos()?.unsqueeze(0)?.broadcast_as((b, hw, c))?.contiguous()?;
         let m: Vec<f32> = input.rig.bev_to_img.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?;
         let hits = timed("geometry.hits", || Ok::<_, crate::BevFormerError>(CameraHits::compute(&m, b, n, input.rig.image_hw, &self.pillars)))?;

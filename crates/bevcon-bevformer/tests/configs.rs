@@ -26,7 +26,7 @@ fn load(rel: &str) -> BevFormerConfig {
 #[test]
 fn tiny_yaml_equals_the_reference_tiny_config() {
     let c = load("bevformer_tiny.yaml");
-    assert_eq!(c, BevFormerConfig::tiny());
+    assert_eq!(c, BevFormerConfig::tiny().with_can_bus());
     assert_eq!((c.bev_h, c.bev_w, c.encoder.num_layers, c.embed_dims, c.num_query), (50, 50, 3, 256, 900));
     assert_eq!(c.input_hw, Some([480, 800]));
     assert_eq!(c.img_backbone.depth, 50);
@@ -35,7 +35,7 @@ fn tiny_yaml_equals_the_reference_tiny_config() {
 #[test]
 fn base_yaml_equals_the_reference_base_config() {
     let c = load("bevformer_base.yaml");
-    assert_eq!(c, BevFormerConfig::base());
+    assert_eq!(c, BevFormerConfig::base().with_can_bus());
     assert_eq!((c.bev_h, c.bev_w, c.encoder.num_layers, c.num_levels()), (200, 200, 6, 3));
     assert_eq!(c.img_backbone.stage_with_dcn, [false, false, true, true]);
     assert_eq!(c.feature_strides(), vec![8, 16, 32]);

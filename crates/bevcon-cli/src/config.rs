@@ -10,7 +10,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use bevcon_core::bevcon::BevconConfig;
 use bevcon_data::pipeline::{LoaderConfig, PipelineConfig};
-use bevcon_train::{AdamWConfig, CheckpointConfig, GradClipConfig, ScheduleConfig, TrainConfig, ValidationConfig};
+use bevcon_train::{AdamWConfig, CheckpointConfig, GradClipConfig, LossScaleConfig, Precision, ScheduleConfig, TrainConfig, ValidationConfig};
 use serde::{Deserialize, Serialize};
 use serde_norway::{Mapping, Value};
 use std::path::{Path, PathBuf};
@@ -199,6 +199,13 @@ pub struct TrainSection {
     pub seed: Option<u64>,
     /// `cpu` or `cuda:N` (needs the `cuda` feature). Default `cpu`.
     pub device: String,
+    /// `f32`, `bf16` or `f16`: the forward and backward's precision, with f32 master weights
+    /// and (f16) dynamic loss scaling (`bevcon_train::precision`). Only `f32` on the CPU.
+    /// Default `f32`.
+    pub precision: Precision,
+    /// f16's dynamic loss scale (init 65536, x2 every 2000 finite steps, x0.5 and the step
+    /// skipped on overflow). Default those.
+    pub loss_scale: LossScaleConfig,
     /// Start from these weights (a `model.safetensors`, a checkpoint folder or a `*.safetensors`
     /// of model variables; names must match exactly) instead of the random initialisation.
     pub init_weights: Option<PathBuf>,
@@ -256,6 +263,8 @@ impl Default for TrainSection {
             final_eval: true,
             seed: None,
             device: "cpu".into(),
+            precision: t.precision,
+            loss_scale: t.loss_scale,
             init_weights: None,
             save_initial_weights: false,
             pretrained: Vec::new(),
@@ -276,6 +285,8 @@ impl TrainSection {
             validation: self.validation.clone(),
             micro_batches: self.micro_batches,
             workers: self.workers,
+            precision: self.precision,
+            loss_scale: self.loss_scale.clone(),
         }
     }
 }

@@ -267,7 +267,7 @@ fn pretrained_backbone_weights_are_loaded_strictly_by_prefix() {
     let mut args = vec!["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &pre, "--out", &c];
     args.extend(quick);
     let e = failing(&args);
-    assert!(e.contains("train.pretrained") && e.contains("unused (not in `ignore`) [\"bevcon.ins.proj.fc1.bias\"") && e.contains("more"), "{e}");
+    assert!(e.contains("train.pretrained") && e.contains("  unused: ") && e.contains("bevcon.ins.proj.fc1.bias, "), "{e}");
 }
 
 #[test]

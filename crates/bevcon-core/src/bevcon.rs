@@ -26,7 +26,6 @@ use crate::error::{CoreError, Result};
 use crate::instance::InstanceContrast;
 use crate::perspective::PerspectiveContrast;
 use crate::targets::{Box2d, BoxTargets};
-use crate::view::ViewInput;
 
 /// One view of a contrastive pair: the detector input, its 3D targets (in this view's augmented
 /// BEV frame, with instance ids shared across the two views) and its 2D boxes.
@@ -148,13 +147,7 @@ impl Bevcon {
         let feat_b = ema.forward(&b.input.current.images)?;
         if let Some(ins) = &self.ins {
             let history_b = detector.history(b.input)?;
-            let view_b = vt.forward(&ViewInput {
-                features: &feat_b,
-                rig: &b.input.current.rig,
-                history: history_b.as_ref(),
-                probes: if probes { Some(b.targets) } else { None },
-                train: true,
-            })?;
+            let view_b = detector.lift_features(&feat_b, &b.input.current, history_b.as_ref(), if probes { Some(b.targets) } else { None }, true)?;
             let l = ins.forward(&view_a, &view_b, a.targets, b.targets)?;
             let lam = self.cfg.lambda_in;
             for ll in &l.layers {

@@ -79,12 +79,19 @@ pub struct FrameInput {
     /// input pixels, metres) of the key frame's lidar points seen by each camera, padded with
     /// rows of depth 0 (not points); `None` when the data carries none.
     pub depth_points: Option<Tensor>,
+    /// Optional ego-motion signals per sample, `[B, 18]` f32: BEVFormer's CAN-bus vector
+    /// (`[0..3]` translation delta to the previous frame of the queue, `[3..7]` ego rotation
+    /// quaternion `w, x, y, z`, `[7..16]` CAN-bus acceleration, rotation rate and velocity,
+    /// `[16]` ego yaw in radians, `[17]` its delta to the previous frame in degrees; the data
+    /// side fills it, docs/bevformer.md). `None` when the data carries none; families that do
+    /// not read it ignore it.
+    pub can_bus: Option<Tensor>,
 }
 
 impl FrameInput {
-    /// A frame of images and their rig, without lidar depth.
+    /// A frame of images and their rig, without lidar depth or CAN bus.
     pub fn new(images: Tensor, rig: RigTensors) -> Self {
-        Self { images, rig, depth_points: None }
+        Self { images, rig, depth_points: None, can_bus: None }
     }
 }
 
@@ -118,14 +125,16 @@ pub trait Detector {
     fn lift(&self, input: &DetectorInput, probes: Option<&[BoxTargets]>, train: bool) -> Result<(ImageFeatures, ViewOutput)> {
         let features = self.encoder().forward(&input.current.images, train)?;
         let history = self.history(input)?;
-        let view = self.view_transform().forward(&ViewInput {
-            features: &features,
-            rig: &input.current.rig,
-            history: history.as_ref(),
-            probes,
-            train,
-        })?;
+        let view = self.lift_features(&features, &input.current, history.as_ref(), probes, train)?;
         Ok((features, view))
+    }
+
+    /// The view transform on given image features of `frame` (the online features in
+    /// [`Detector::lift`], the EMA twin's in BEVCon's second branch). The default builds the
+    /// [`ViewInput`] from the frame's rig; a family that reads further per-frame inputs (e.g.
+    /// BEVFormer's [`FrameInput::can_bus`]) overrides it, so both branches see them.
+    fn lift_features(&self, features: &ImageFeatures, frame: &FrameInput, history: Option<&History>, probes: Option<&[BoxTargets]>, train: bool) -> Result<ViewOutput> {
+        self.view_transform().forward(&ViewInput { features, rig: &frame.rig, history, probes, train })
     }
 
     /// Auxiliary losses on the online view's image features (e.g. a perspective head), added

@@ -17,6 +17,7 @@
 pub mod anchors;
 pub mod boxes;
 pub mod cache;
+pub mod can_bus;
 pub mod check;
 pub mod error;
 pub mod geometry;

@@ -210,20 +210,7 @@ fn bench_deform_agg(iters: usize) {
         let _ = maps_of();
     }, iters);
     let maps = maps_of();
-    if std::env::var("AGG_DEBUG").is_ok() {
-        let flat: Vec<Tensor> = lt.iter().map(|t| t.flatten_all().unwrap()).collect();
-        let cat_ms = time(|| { let _ = Tensor::cat(&flat, 0).unwrap(); }, iters);
-        let one = AggregationMaps::new(&lt[..1]).unwrap();
-        let l0_ms = time(|| { let _ = AggregationMaps::new(&lt[..1]).unwrap(); }, iters);
-        let cp_ms = time(|| { let _ = lt[0].affine(1.0, 0.0).unwrap(); }, iters);
-        let _ = one;
-        println!("debug: cat {cat_ms:.2} ms, level0 transpose {l0_ms:.2} ms, level0 affine {cp_ms:.2} ms");
-        let y = deformable_aggregation(&maps, points.as_tensor(), weights.as_tensor()).unwrap();
-        let bwd_ms = time(|| { let _ = y.mul(&gy).and_then(|t| t.sum_all()).and_then(|l| l.backward()).unwrap(); }, iters);
-        println!("debug: backward only (maps built) {bwd_ms:.2} ms");
-    }
     for composed in [false, true] {
-        if composed && std::env::var("AGG_DEBUG").is_ok() { continue; }
         let it = if composed { iters.min(2) } else { iters };
         let run = |m: &AggregationMaps| if composed { deformable_aggregation_composed(m, points.as_tensor(), weights.as_tensor()) } else { deformable_aggregation(m, points.as_tensor(), weights.as_tensor()) }.unwrap_or_else(|e| panic!("{e}"));
         let op = time(|| {

@@ -992,11 +992,8 @@ pub(crate) fn agg_table_cpu(levels: &[Tensor]) -> Result<Tensor> {
     let (b, n, c, _, _) = levels[0].dims5()?;
     let shapes = levels.iter().map(|t| t.dims5().map(|d| (d.3, d.4))).collect::<candle_core::Result<Vec<_>>>()?;
     let nl = levels.len();
-    let args: Vec<std::ops::Range<usize>> = match nl {
-        1 => vec![0..1],
-        2 => vec![0..1, 1..2],
-        _ => vec![0..1, 1..2, 2..nl],
-    };
+    // levels 0 and 1 alone, the rest together
+    let args: Vec<std::ops::Range<usize>> = (0..nl.min(3)).map(|j| if j == 2 { 2..nl } else { j..j + 1 }).collect();
     let op = AggTableOp { b, n, c, shapes, args };
     let a0 = levels[0].contiguous()?;
     Ok(match nl {

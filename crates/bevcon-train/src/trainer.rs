@@ -15,6 +15,7 @@ use crate::clip::{clip_grad_norm, grad_norm, GradClipConfig};
 use crate::error::{BoxError, Result, TrainError};
 use crate::log::{JsonlLogger, TrainRecord, ValRecord};
 use crate::optim::{AdamW, AdamWConfig};
+use crate::precision::{DynamicLossScale, LossScaleConfig, MasterWeights, Precision, ScaleDecision, LOSS_SCALE_STATE_KEY};
 use crate::progress::{Progress, RunInfo};
 use crate::schedule::{LrSchedule, ScheduleConfig};
 use candle_core::backprop::GradStore;
@@ -71,6 +72,12 @@ pub struct TrainConfig {
     /// run of one worker at the pools' thread count (reductions split work by thread count, so
     /// another count changes the last bits). Capped at `micro_batches`. Default `1`.
     pub workers: usize,
+    /// Compute precision: `f32`, `bf16` or `f16` (see [`crate::precision`]): with a half
+    /// precision, the model's variables in that dtype get f32 master copies that the optimizer
+    /// steps and checkpoints store. Default `f32` (exactly the engine without it).
+    pub precision: Precision,
+    /// Dynamic loss scaling, used when `precision` is `f16`. Default [`LossScaleConfig`]'s.
+    pub loss_scale: LossScaleConfig,
 }
 
 impl Default for TrainConfig {
@@ -85,6 +92,8 @@ impl Default for TrainConfig {
             validation: ValidationConfig::default(),
             micro_batches: 1,
             workers: 1,
+            precision: Precision::F32,
+            loss_scale: LossScaleConfig::default(),
         }
     }
 }
@@ -105,6 +114,9 @@ impl TrainConfig {
             return Err(TrainError::config("workers", "must be > 0"));
         }
         self.optimizer.validate()?;
+        if self.precision.loss_scaling() {
+            self.loss_scale.validate()?;
+        }
         if let Some(c) = &self.grad_clip {
             c.validate()?;
         }
@@ -347,6 +359,10 @@ pub struct Trainer<T: TrainTask, D: DataSource<Batch = T::Batch>> {
     last_saved_step: Option<u64>,
     /// One rayon pool per worker thread (empty when a step's micro-batches run one by one).
     pools: Vec<rayon::ThreadPool>,
+    /// f32 masters of the low-precision variables (`None` in f32); `vars` are then the masters.
+    master: Option<MasterWeights>,
+    /// The f16 loss scale.
+    scaler: Option<DynamicLossScale>,
 }
 
 /// What a forward + backward gives: one micro-batch's, or a step's mean of them.
@@ -371,6 +387,14 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         if batches < micro {
             return Err(TrainError::config("micro_batches", format!("{micro} batches a step, but the data source has only {batches} batches an epoch")));
         }
+        let (master, vars) = match config.precision {
+            Precision::F32 => (None, vars),
+            p => {
+                let (m, masters) = MasterWeights::new(&vars, p.compute_dtype())?;
+                (Some(m), masters)
+            }
+        };
+        let scaler = if config.precision.loss_scaling() { Some(DynamicLossScale::new(config.loss_scale.clone())?) } else { None };
         let optimizer = config.optimizer.build(&vars)?;
         let schedule = config.schedule.build(config.optimizer.lr, batches / micro, config.epochs)?;
         let workers = config.workers.min(config.micro_batches);
@@ -404,6 +428,8 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             last_checkpoint: None,
             last_saved_step: None,
             pools,
+            master,
+            scaler,
         })
     }
 
@@ -459,10 +485,18 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         }
         // A scratch optimizer validates the state before the model variables are overwritten.
         self.config.optimizer.build(&self.vars)?.load_state(&ck.optimizer)?;
+        let mut rng = ck.rng;
+        let scale_state = rng.remove(LOSS_SCALE_STATE_KEY);
+        if let (Some(scaler), Some(b)) = (self.scaler.as_mut(), scale_state.as_ref()) {
+            scaler.load_state_bytes(b)?;
+        }
         load_into_vars(&ck.model, &self.vars, "model")?;
+        if let Some(m) = &self.master {
+            m.sync_to_working()?;
+        }
         self.optimizer.load_state(&ck.optimizer)?;
         self.task.load_extra_state(&ck.extra).map_err(|e| TrainError::User { what: "load_extra_state", step: ck.step, source: e })?;
-        self.task.load_rng_state(&ck.rng).map_err(|e| TrainError::User { what: "load_rng_state", step: ck.step, source: e })?;
+        self.task.load_rng_state(&rng).map_err(|e| TrainError::User { what: "load_rng_state", step: ck.step, source: e })?;
         self.step = ck.step;
         self.epoch = ck.epoch;
         self.step_in_epoch = ck.step_in_epoch;
@@ -505,9 +539,13 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     pub fn task_mut(&mut self) -> &mut T {
         &mut self.task
     }
-    /// The model's named variables.
+    /// The model's named variables (with a half precision: their f32 masters).
     pub fn vars(&self) -> &[(String, Var)] {
         &self.vars
+    }
+    /// The f16 loss scaler (`None` unless `precision: f16`).
+    pub fn loss_scale(&self) -> Option<&DynamicLossScale> {
+        self.scaler.as_ref()
     }
     /// The last checkpoint written or resumed from.
     pub fn last_checkpoint(&self) -> Option<&Path> {
@@ -518,6 +556,10 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     pub fn snapshot(&self) -> Result<Checkpoint> {
         let step = self.step;
         let user = move |e| TrainError::User { what: "state", step, source: e };
+        let mut rng = self.task.rng_state().map_err(user)?;
+        if let Some(s) = &self.scaler {
+            rng.insert(LOSS_SCALE_STATE_KEY.to_string(), s.state_bytes());
+        }
         Ok(Checkpoint {
             step: self.step,
             epoch: self.epoch,
@@ -526,7 +568,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             model: vars_to_map(&self.vars),
             extra: self.task.extra_state().map_err(user)?,
             optimizer: self.optimizer.state(),
-            rng: self.task.rng_state().map_err(user)?,
+            rng,
             config_text: self.config_text.clone(),
         })
     }
@@ -596,16 +638,39 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
                 batches.push(self.data.next_batch().map_err(data_err)?);
             }
             let samples = batches.iter().map(|b| self.data.batch_samples(b)).sum();
-            let PassOut { losses, extra, mut grads } = self.micro_steps(batches, &ctx)?;
+            let scale = self.scaler.as_ref().map(|s| s.scale());
+            let PassOut { losses, mut extra, mut grads } = self.micro_steps(batches, &ctx, scale)?;
             let vars: Vec<&Var> = self.optimizer.vars().map(|(_, v)| v).collect();
             let norm = match &self.config.grad_clip {
                 Some(c) => clip_grad_norm(&mut grads, vars.iter().copied(), c.max_norm)?,
                 None => grad_norm(&grads, vars.iter().copied())?,
             };
-            if !norm.is_finite() {
+            let apply = match self.scaler.as_mut() {
+                None => norm.is_finite(),
+                Some(s) => {
+                    let decision = s.update(norm.is_finite());
+                    extra.push(("loss_scale".to_string(), scale.unwrap_or(1.0)));
+                    extra.push(("skipped_step".to_string(), if decision == ScaleDecision::Apply { 0.0 } else { 1.0 }));
+                    match decision {
+                        ScaleDecision::Apply => true,
+                        ScaleDecision::Skip => false,
+                        ScaleDecision::Diverged => {
+                            return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() })
+                        }
+                    }
+                }
+            };
+            if !apply && self.scaler.is_none() {
                 return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() });
             }
-            self.optimizer.step(&grads, ctx.lr)?;
+            // A skipped f16 step (overflow) leaves the weights and the optimizer as they were;
+            // the step still counts (schedule, data position, after_step), as in PyTorch's AMP.
+            if apply {
+                self.optimizer.step(&grads, ctx.lr)?;
+                if let Some(m) = &self.master {
+                    m.sync_to_working()?;
+                }
+            }
             drop(grads);
             self.step += 1;
             self.step_in_epoch += 1;
@@ -678,11 +743,18 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// pools at once (worker `w` takes micro-batches `w`, `w + W`, ...), summed in micro-batch
     /// order into the step's loss values, log values and gradient (see [`StepSum`]). The first
     /// failing micro-batch's error is returned.
-    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext) -> Result<PassOut> {
+    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext, scale: Option<f64>) -> Result<PassOut> {
         let last_ck = self.last_checkpoint.as_deref();
         let task = &self.task;
-        let one = move |k: usize, b: &T::Batch| micro_step(task, b, &StepContext { micro_batch: k, ..ctx.clone() }, last_ck);
-        let mut sum = StepSum::default();
+        let master = self.master.as_ref();
+        let one = move |k: usize, b: &T::Batch| -> Result<PassOut> {
+            let mut out = micro_step(task, b, &StepContext { micro_batch: k, ..ctx.clone() }, last_ck, scale)?;
+            if let Some(m) = master {
+                m.to_master_grads(&mut out.grads)?;
+            }
+            Ok(out)
+        };
+        let mut sum = StepSum { unscale: scale.map_or(1.0, |s| 1.0 / s), ..StepSum::default() };
         if self.pools.is_empty() {
             // One after another: each micro-batch's gradient store is folded in and dropped
             // before the next forward.
@@ -721,6 +793,8 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
 #[derive(Default)]
 struct StepSum {
     n: usize,
+    /// `1 / loss_scale`, folded into the mean's multiplication (`0` = unset: 1).
+    unscale: f64,
     losses: Vec<(String, f64, usize)>,
     extra: Vec<(String, f64, usize)>,
     grads: Option<GradStore>,
@@ -759,8 +833,9 @@ impl StepSum {
     fn finish(self, optimizer: &AdamW) -> Result<PassOut> {
         let mean = |acc: Vec<(String, f64, usize)>| acc.into_iter().map(|(name, s, c)| (name, s / c as f64)).collect();
         let Some(mut grads) = self.grads else { return Err(TrainError::config("micro_batches", "must be > 0")) };
-        if self.n > 1 {
-            let scale = 1.0 / self.n as f64;
+        let unscale = if self.unscale == 0.0 { 1.0 } else { self.unscale };
+        if self.n > 1 || unscale != 1.0 {
+            let scale = unscale / self.n as f64;
             for (_, var) in optimizer.vars() {
                 if let Some(g) = grads.get(var.as_tensor()) {
                     let mean = (g * scale)?;
@@ -797,7 +872,8 @@ impl Drop for EnvOverride {
 }
 
 /// One micro-batch: its terms checked, the total's value and the backward pass.
-fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_checkpoint: Option<&Path>) -> Result<PassOut> {
+/// With a loss scale, the backward pass is of `total * scale` (its value is logged unscaled).
+fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_checkpoint: Option<&Path>, scale: Option<f64>) -> Result<PassOut> {
     // Errors count steps from 1, as the log does.
     let number = ctx.step + 1;
     let terms = task.losses(batch, ctx).map_err(|e| TrainError::User { what: "loss", step: number, source: e })?;
@@ -815,7 +891,10 @@ fn micro_step<T: TrainTask>(task: &T, batch: &T::Batch, ctx: &StepContext, last_
         });
     }
     losses.insert(0, ("total".to_string(), total_value));
-    let grads = total.backward()?;
+    let grads = match scale {
+        None => total.backward()?,
+        Some(s) => (total * s)?.backward()?,
+    };
     Ok(PassOut { losses, extra, grads })
 }
 

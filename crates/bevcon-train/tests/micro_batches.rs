@@ -23,6 +23,7 @@ fn config(micro_batches: usize, workers: usize) -> TrainConfig {
         validation: ValidationConfig { every_n_steps: 0, every_epoch: false },
         micro_batches,
         workers,
+        ..TrainConfig::default()
     }
 }
 

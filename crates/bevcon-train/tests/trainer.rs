@@ -21,6 +21,7 @@ fn config() -> TrainConfig {
         validation: ValidationConfig { every_n_steps: 0, every_epoch: true },
         micro_batches: 1,
         workers: 1,
+        ..TrainConfig::default()
     }
 }
 

@@ -25,7 +25,8 @@ pub struct ModelEvalArgs {
     /// Override a config value: KEY.PATH=VALUE (VALUE is YAML), repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Weights: a run folder, a checkpoint root, a step-* folder or a model .safetensors.
+    /// Weights: a run folder, a checkpoint root, a step-* folder, a model .safetensors, or a
+    /// PyTorch / mmdet3d checkpoint (.pth) with the model's names.
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// The split (default: eval.split, else data.val_split).

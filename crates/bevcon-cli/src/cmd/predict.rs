@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use crate::config::RunConfig;
 use crate::run::data::open_dataset;
-use crate::run::model::{build_inference_model, load_vars, parse_device, read_model_tensors};
+use crate::run::model::{build_inference_model, is_torch_checkpoint, load_torch_checkpoint, load_vars, parse_device, read_model_tensors};
 use crate::run::predict::{predict_split, write_validated};
 
 /// Arguments of `bevcon predict`.
@@ -19,7 +19,8 @@ pub struct PredictArgs {
     /// Override a config value: KEY.PATH=VALUE (VALUE is YAML), repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Weights: a run folder, a checkpoint root, a step-* folder or a model .safetensors.
+    /// Weights: a run folder, a checkpoint root, a step-* folder, a model .safetensors, or a
+    /// PyTorch / mmdet3d checkpoint (.pth) with the model's names.
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// The split (default: eval.split, else data.val_split).
@@ -50,8 +51,14 @@ pub fn predict_to_file(cfg: &RunConfig, checkpoint: &std::path::Path, split: &st
     let nusc = open_dataset(&cfg.data, quiet)?;
     let model = build_inference_model(cfg, &device)?;
     let vars = bevcon_train::named_vars(&model.varmap);
-    let tensors = read_model_tensors(checkpoint, &device)?;
-    load_vars(tensors, &vars, true, &format!("weights {}", checkpoint.display()))?;
+    if is_torch_checkpoint(checkpoint) {
+        // a PyTorch / mmdet3d checkpoint: the rules of train.pretrained, with the report
+        let report = load_torch_checkpoint(checkpoint, &vars, &device)?;
+        println!("weights {} (PyTorch checkpoint):\n{}", checkpoint.display(), report.text().trim_end());
+    } else {
+        let tensors = read_model_tensors(checkpoint, &device)?;
+        load_vars(tensors, &vars, true, &format!("weights {}", checkpoint.display()))?;
+    }
     let sub = predict_split(model.detector.as_ref(), model.queue_length, &nusc, cfg, split, &device, !quiet)?;
     let boxes = write_validated(out, &sub)?;
     Ok(PredictOutcome { split: split.to_string(), samples: sub.results.samples.len(), boxes })

@@ -10,6 +10,8 @@ use bevcon_data::pipeline::{Batch, BatchView, CameraRig, GtBox, ImageBatch, Samp
 use candle_core::{Device, Tensor};
 use glam::{DMat3, DMat4};
 
+use bevcon_data::can_bus::{can_bus_values, relative_to, CanBusExpansion, CAN_BUS_LEN};
+
 /// One view of a batch as tensors.
 #[derive(Debug, Clone)]
 pub struct ViewTensors {
@@ -138,7 +140,7 @@ pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<Vie
         }
     }
     let depth_points = lidar_depth_to_tensor(&view.lidar_depth, dev)?;
-    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig, depth_points }, previous: Vec::new() }, targets, boxes2d })
+    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig, depth_points, can_bus: None }, previous: Vec::new() }, targets, boxes2d })
 }
 
 /// The view's lidar depth points `[B][N][k]` -> `[B, N, P, 3]` (P = the most points of a
@@ -164,10 +166,39 @@ pub fn lidar_depth_to_tensor(points: &[Vec<Vec<[f32; 3]>>], dev: &Device) -> Res
     Ok(Some(Tensor::from_vec(v, (points.len(), n, most, 3), dev)?))
 }
 
-/// A whole batch -> tensors.
-pub fn batch_to_device(batch: &Batch, pad: usize, dev: &Device) -> Result<DeviceBatch> {
-    let views = batch.views.iter().map(|v| view_to_tensors(v, pad, dev)).collect::<Result<Vec<_>>>()?;
+/// A whole batch -> tensors. Every view's frame carries the samples' CAN-bus vectors
+/// ([`FrameInput::can_bus`], `[B, 18]`) as a frame without a previous one (translation and
+/// angle delta 0); [`super::temporal::PrevFrames::attach`] makes them relative to the queue.
+pub fn batch_to_device(batch: &Batch, pad: usize, dev: &Device, can: Option<&CanBusExpansion>) -> Result<DeviceBatch> {
+    let mut views = batch.views.iter().map(|v| view_to_tensors(v, pad, dev)).collect::<Result<Vec<_>>>()?;
+    let abs = samples_can_bus(&batch.samples, can)?;
+    let rel: Vec<[f64; CAN_BUS_LEN]> = abs.iter().map(|a| relative_to(a, None)).collect();
+    let t = can_bus_tensor(&rel, dev)?;
+    for v in &mut views {
+        v.input.current.can_bus = Some(t.clone());
+    }
     Ok(DeviceBatch { views, samples: batch.samples.clone() })
+}
+
+/// The absolute CAN-bus vector of a sample (`bevcon_data::can_bus`): its LIDAR_TOP ego pose,
+/// and the CAN bus expansion's message values when `can` has the sample's scene.
+pub fn sample_can_bus(meta: &SampleMeta, can: Option<&CanBusExpansion>) -> Result<[f64; CAN_BUS_LEN]> {
+    let poses = match can {
+        Some(c) => c.poses(&meta.scene_name).context("reading the CAN bus expansion")?,
+        None => None,
+    };
+    Ok(can_bus_values(&meta.bev_to_global, meta.timestamp, poses.as_deref().map(|v| v.as_slice())))
+}
+
+/// [`sample_can_bus`] of every sample.
+pub fn samples_can_bus(samples: &[SampleMeta], can: Option<&CanBusExpansion>) -> Result<Vec<[f64; CAN_BUS_LEN]>> {
+    samples.iter().map(|m| sample_can_bus(m, can)).collect()
+}
+
+/// `[B, 18]` f32 of per-sample vectors.
+pub fn can_bus_tensor(values: &[[f64; CAN_BUS_LEN]], dev: &Device) -> Result<Tensor> {
+    let flat: Vec<f32> = values.iter().flatten().map(|&x| x as f32).collect();
+    Ok(Tensor::from_vec(flat, (values.len(), CAN_BUS_LEN), dev)?)
 }
 
 #[cfg(test)]

@@ -171,13 +171,15 @@ pub struct LoaderSource {
     pad: usize,
     device: Device,
     prev: Option<PrevFrames>,
+    can: Option<bevcon_data::can_bus::CanBusExpansion>,
 }
 
 impl LoaderSource {
     /// Wraps a loader; `pad` = `data.pad_divisor`; `prev` attaches previous frames (temporal
     /// families).
     pub fn new(loader: Loader, pad: usize, device: Device, prev: Option<PrevFrames>) -> Self {
-        LoaderSource { loader, iter: None, pad, device, prev }
+        let can = bevcon_data::can_bus::CanBusExpansion::open(&loader.nusc().dataroot);
+        LoaderSource { loader, iter: None, pad, device, prev, can }
     }
 }
 
@@ -198,7 +200,7 @@ impl DataSource for LoaderSource {
     fn next_batch(&mut self) -> Result<DeviceBatch, BoxError> {
         let it = self.iter.as_mut().ok_or("next_batch before seek")?;
         let batch = it.next().ok_or("the loader ran out of batches inside an epoch")??;
-        let mut db = batch_to_device(&batch, self.pad, &self.device)?;
+        let mut db = batch_to_device(&batch, self.pad, &self.device, self.can.as_ref())?;
         if let Some(p) = &self.prev {
             p.attach(&batch, &mut db)?;
         }

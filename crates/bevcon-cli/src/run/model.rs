@@ -32,6 +32,21 @@ pub fn parse_device(s: &str) -> Result<Device> {
     }
 }
 
+/// `train.precision` on `dev`: `f32` anywhere; `bf16` / `f16` only on CUDA (the error names
+/// the key). The engine's half-precision path (f32 masters, loss scaling) is
+/// `bevcon_train::precision`; what the detectors still lack for it is said here.
+pub fn check_precision(cfg: &RunConfig, dev: &Device) -> Result<()> {
+    let p = cfg.train.precision;
+    p.check_device(dev, "train.precision").map_err(|e| anyhow!("{e}"))?;
+    if p != bevcon_train::Precision::F32 {
+        bail!(
+            "train.precision `{}`: the engine supports it (f32 master weights, loss scaling), but the detector families still build their variables and batches in f32 (run/family.rs, run/batch.rs): use `f32` until they take the compute dtype (docs/usage.md, \"Training on one GPU and on several\")",
+            p.as_str()
+        );
+    }
+    Ok(())
+}
+
 /// A model for training: the detector, BEVCon (with the EMA twin when active) and the map of
 /// every optimised variable (detector + BEVCon heads; not the twin's).
 pub struct TrainModel {
@@ -48,6 +63,7 @@ pub struct TrainModel {
 /// Builds detector + EMA twin + BEVCon (heads under `bevcon.`) before any optimizer exists;
 /// every variable is drawn from the stream of ([`RunConfig::model_seed`], its name).
 pub fn build_train_model(cfg: &RunConfig, dev: &Device) -> Result<TrainModel> {
+    check_precision(cfg, dev)?;
     let seed = cfg.model_seed();
     let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, seed, dev)?;
     let vb = seeded_var_builder(&varmap, seed, DType::F32, dev).pp(BEVCON_PREFIX);
@@ -183,9 +199,112 @@ pub fn save_vars(varmap: &VarMap, path: &Path) -> Result<()> {
     candle_core::safetensors::save(&map, path).with_context(|| format!("writing {}", path.display()))
 }
 
+/// How a state dict's keys met the model's variables (the one rule set of `train.pretrained`
+/// and of `.pth` weights given to `predict` / `eval --checkpoint`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct KeyReport {
+    /// Model variables set from the file.
+    pub loaded: usize,
+    /// File keys left unused by rule: PyTorch bookkeeping that is no model variable
+    /// (`bevcon_layers::weights::ALWAYS_IGNORED_SUFFIXES`: BatchNorm's `num_batches_tracked`,
+    /// mmdet3d heads' `code_weights`), and keys under an `ignore` prefix.
+    pub ignored: Vec<String>,
+    /// Other file keys no model variable takes (an error).
+    pub unused: Vec<String>,
+    /// Model variables the file lacks that the rules allow (non-learned buffers with an ignored
+    /// suffix; they keep their values).
+    pub missing_allowed: Vec<String>,
+    /// Model variables the file lacks (an error).
+    pub missing: Vec<String>,
+    /// Shape mismatches, `name: file [..], model [..]` (an error).
+    pub mismatched: Vec<String>,
+}
+
+impl KeyReport {
+    /// No unused key, no missing variable, no mismatch.
+    pub fn ok(&self) -> bool {
+        self.unused.is_empty() && self.missing.is_empty() && self.mismatched.is_empty()
+    }
+
+    /// One line per group, every name listed (an empty group says `none`).
+    pub fn text(&self) -> String {
+        let list = |v: &[String]| if v.is_empty() { "none".to_string() } else { format!("{} ({})", v.len(), v.join(", ")) };
+        let mut by_rule: std::collections::BTreeMap<&str, usize> = std::collections::BTreeMap::new();
+        for k in &self.ignored {
+            let suffix = bevcon_layers::weights::ALWAYS_IGNORED_SUFFIXES.iter().find(|s| k.ends_with(*s)).copied().unwrap_or("an `ignore` prefix");
+            *by_rule.entry(suffix).or_default() += 1;
+        }
+        let rules: Vec<String> = by_rule.iter().map(|(s, n)| format!("{n} x {s}")).collect();
+        format!(
+            "  loaded: {} model variables\n  ignored by rule: {}{}\n  unused: {}\n  missing (allowed: non-learned buffers): {}\n  missing: {}\n  wrong shape: {}\n",
+            self.loaded,
+            self.ignored.len(),
+            if rules.is_empty() { String::new() } else { format!(" ({})", rules.join(", ")) },
+            list(&self.unused),
+            list(&self.missing_allowed),
+            list(&self.missing),
+            list(&self.mismatched)
+        )
+    }
+}
+
+/// Matches `file` (keys already stripped of any file prefix) against `targets` (model names
+/// already stripped of any model prefix) by the rules of [`KeyReport`], and sets the targets
+/// when the report is [`KeyReport::ok`]; nothing is changed otherwise.
+pub fn load_by_rules(file: &HashMap<String, Tensor>, targets: &[(&str, &Var)], ignore_prefixes: &[String], what: &str) -> Result<KeyReport> {
+    let rule = |k: &str| bevcon_layers::weights::ALWAYS_IGNORED_SUFFIXES.iter().any(|s| k.ends_with(s));
+    let mut r = KeyReport::default();
+    for (k, v) in targets {
+        match file.get(*k) {
+            Some(t) if t.dims() == v.dims() => {}
+            Some(t) => r.mismatched.push(format!("{k}: file {:?}, model {:?}", t.dims(), v.dims())),
+            None if rule(k) => r.missing_allowed.push(k.to_string()),
+            None => r.missing.push(k.to_string()),
+        }
+    }
+    let used: std::collections::HashSet<&str> = targets.iter().map(|(k, _)| *k).collect();
+    for k in file.keys().filter(|k| !used.contains(k.as_str())) {
+        if rule(k) || ignore_prefixes.iter().any(|p| k.starts_with(p.as_str())) {
+            r.ignored.push(k.clone());
+        } else {
+            r.unused.push(k.clone());
+        }
+    }
+    for v in [&mut r.ignored, &mut r.unused, &mut r.missing_allowed, &mut r.missing, &mut r.mismatched] {
+        v.sort();
+    }
+    if !r.ok() {
+        bail!("{what}: the keys do not match the model:\n{}", r.text());
+    }
+    for (k, v) in targets {
+        if let Some(t) = file.get(*k) {
+            v.set(&t.to_dtype(v.dtype())?.to_device(v.device())?).with_context(|| format!("{what}: setting `{k}`"))?;
+            r.loaded += 1;
+        }
+    }
+    Ok(r)
+}
+
+/// Whether a weights path is a PyTorch checkpoint (`.pth`, `.pt`, `.bin`, `.ckpt`) rather than
+/// a safetensors file or a checkpoint folder.
+pub fn is_torch_checkpoint(path: &Path) -> bool {
+    path.is_file() && matches!(path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(), Some("pth" | "pt" | "bin" | "ckpt"))
+}
+
+/// Loads a PyTorch checkpoint (a plain state dict, mmcv / mmdet3d's `{"meta", "state_dict"}`
+/// layout, or `{"model"}`; `bevcon_layers::weights::read_weights`) into every variable of
+/// `vars` by the rules of [`KeyReport`] (the ones of `train.pretrained`), and returns the
+/// report.
+pub fn load_torch_checkpoint(path: &Path, vars: &[(String, Var)], dev: &Device) -> Result<KeyReport> {
+    let what = format!("weights {}", path.display());
+    let file = bevcon_layers::weights::read_weights(path, dev).map_err(|e| anyhow!("{what}: {e}"))?;
+    let targets: Vec<(&str, &Var)> = vars.iter().map(|(n, v)| (n.as_str(), v)).collect();
+    load_by_rules(&file, &targets, &[], &what)
+}
+
 /// Loads a [`PretrainedInit`] into the model's variables; returns how many were set. Nothing is
-/// changed when a check fails; the error lists (up to 8 of) the missing, mismatched and unused
-/// names.
+/// changed when a check fails; the error lists every missing, mismatched and unused name
+/// ([`load_by_rules`]: counters and `code_weights` are ignored by rule).
 pub fn load_pretrained(vars: &[(String, Var)], init: &PretrainedInit, dev: &Device) -> Result<usize> {
     let what = format!("train.pretrained {}", init.path.display());
     let all = bevcon_layers::weights::read_weights(&init.path, dev).map_err(|e| anyhow!("{what}: {e}"))?;
@@ -194,38 +313,8 @@ pub fn load_pretrained(vars: &[(String, Var)], init: &PretrainedInit, dev: &Devi
     if targets.is_empty() {
         bail!("{what}: the model has no variable under `{}` (model_prefix)", init.model_prefix);
     }
-    let (mut missing, mut mismatched) = (Vec::new(), Vec::new());
-    for (k, v) in &targets {
-        match file.get(*k) {
-            Some(t) if t.dims() == v.dims() => {}
-            Some(t) => mismatched.push(format!("{k}: file {:?}, model {:?}", t.dims(), v.dims())),
-            None if k.ends_with("num_batches_tracked") => {}
-            None => missing.push(k.to_string()),
-        }
-    }
-    let used: std::collections::HashSet<&str> = targets.iter().map(|(k, _)| *k).collect();
-    let mut unused: Vec<&String> = file.keys().filter(|k| !used.contains(k.as_str()) && !init.ignore.iter().any(|p| k.starts_with(p.as_str()))).collect();
-    if !(missing.is_empty() && mismatched.is_empty() && unused.is_empty()) {
-        missing.sort();
-        mismatched.sort();
-        unused.sort();
-        let few = |v: Vec<String>| if v.len() > 8 { format!("{:?} and {} more", &v[..8], v.len() - 8) } else { format!("{v:?}") };
-        bail!(
-            "{what} into `{}*`: missing {}, wrong shape {}, unused (not in `ignore`) {}",
-            init.model_prefix,
-            few(missing),
-            few(mismatched),
-            few(unused.into_iter().cloned().collect())
-        );
-    }
-    let mut n = 0;
-    for (k, v) in &targets {
-        if let Some(t) = file.get(*k) {
-            v.set(&t.to_dtype(v.dtype())?.to_device(v.device())?).with_context(|| format!("{what}: setting `{k}`"))?;
-            n += 1;
-        }
-    }
-    Ok(n)
+    let r = load_by_rules(&file, &targets, &init.ignore, &format!("{what} into `{}*`", init.model_prefix))?;
+    Ok(r.loaded)
 }
 
 #[cfg(all(test, feature = "bevformer"))]

@@ -94,6 +94,7 @@ pub fn to_detection_box(det: &Detection, bev_aug: &DMat4, meta: &SampleMeta) -> 
 struct VideoState {
     repr: Tensor,
     sample: usize,
+    can_bus: [f64; 18],
     bev_to_global: Pose,
     bev_aug: DMat4,
 }
@@ -127,6 +128,7 @@ pub fn predict_split(
     }
     let ld = loader(nusc, samples, cfg.data.pipeline.test_mode(), test_loader)?;
     let mut state: Option<VideoState> = None;
+    let can = bevcon_data::can_bus::CanBusExpansion::open(&nusc.dataroot);
     let bar = if show_progress { ProgressBar::new(n as u64) } else { ProgressBar::hidden() };
     if let Ok(style) = ProgressStyle::with_template("predict {elapsed_precise} [{bar:30}] {pos}/{len} samples ({per_sec}, eta {eta})") {
         bar.set_style(style.progress_chars("=> "));
@@ -134,13 +136,13 @@ pub fn predict_split(
     let mut results = EvalBoxes::new();
     for batch in ld.epoch(0) {
         let batch = batch.with_context(|| format!("loading split `{split}`"))?;
-        let mut db = batch_to_device(&batch, cfg.data.pad_divisor, device)?;
+        let mut db = batch_to_device(&batch, cfg.data.pad_divisor, device, can.as_ref())?;
         if let Some(p) = &prev {
             p.attach(&batch, &mut db)?;
         }
         let view = db.views.first().ok_or_else(|| anyhow!("a batch without views"))?;
         let dets = match video {
-            Some(v) => video_step(v, &view.input.current, &db.samples, &batch.views[0].rigs, &mut state, device)?,
+            Some(v) => video_step(v, &view.input.current, &db.samples, &batch.views[0].rigs, &mut state, can.as_ref(), device)?,
             None => model.detector().predict(&view.input).context("model inference")?,
         };
         if dets.len() != db.samples.len() {
@@ -166,6 +168,7 @@ fn video_step(
     samples: &[SampleMeta],
     rigs: &[bevcon_data::pipeline::CameraRig],
     state: &mut Option<VideoState>,
+    can: Option<&bevcon_data::can_bus::CanBusExpansion>,
     device: &Device,
 ) -> Result<Vec<Vec<Detection>>> {
     let (meta, rig) = match (samples, rigs) {
@@ -180,8 +183,14 @@ fn video_step(
         }
         _ => None,
     };
-    let (dets, repr) = v.predict_frame(frame, history.as_ref())?;
-    *state = Some(VideoState { repr, sample: meta.index, bev_to_global: meta.bev_to_global, bev_aug: rig.bev_aug_matrix });
+    // the CAN-bus vector relative to the carried frame (the reference's forward_test), else as
+    // a first frame
+    let abs = super::batch::sample_can_bus(meta, can)?;
+    let prev_can = state.as_ref().filter(|_| history.is_some()).map(|s| s.can_bus);
+    let mut frame = frame.clone();
+    frame.can_bus = Some(super::batch::can_bus_tensor(&[bevcon_data::can_bus::relative_to(&abs, prev_can.as_ref())], device)?);
+    let (dets, repr) = v.predict_frame(&frame, history.as_ref())?;
+    *state = Some(VideoState { repr, sample: meta.index, can_bus: abs, bev_to_global: meta.bev_to_global, bev_aug: rig.bev_aug_matrix });
     Ok(dets)
 }
 

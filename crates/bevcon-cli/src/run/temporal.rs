@@ -27,7 +27,8 @@ use candle_core::{Device, Tensor};
 use glam::DMat4;
 use std::sync::Arc;
 
-use super::batch::{images_to_tensor, rigs_to_tensors, DeviceBatch};
+use super::batch::{can_bus_tensor, images_to_tensor, rigs_to_tensors, samples_can_bus, DeviceBatch};
+use bevcon_data::can_bus::{relative_to, CanBusExpansion};
 use crate::config::TemporalSampling;
 
 /// Loads and attaches previous frames.
@@ -39,6 +40,8 @@ pub struct PrevFrames {
     device: Device,
     /// `Some(seed)`: the reference's random queue (training); `None`: the latest frames.
     random: Option<u64>,
+    /// The CAN bus expansion of the dataroot, when present.
+    can: Option<Arc<CanBusExpansion>>,
 }
 
 /// The first 8 bytes of the ChaCha key of the queue draw (so it shares no stream with the
@@ -60,7 +63,8 @@ impl PrevFrames {
         device: Device,
     ) -> Option<PrevFrames> {
         let random = (sampling == TemporalSampling::Reference).then_some(seed);
-        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device, random })
+        let can = CanBusExpansion::open(&nusc.dataroot).map(Arc::new);
+        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device, random, can })
     }
 
     /// Up to `n` predecessors of sample `i` in its scene, newest first.
@@ -109,14 +113,24 @@ impl PrevFrames {
         if levels.is_empty() {
             return Ok(());
         }
+        // CAN-bus vectors by the reference's queue rule: the oldest frame has no predecessor,
+        // every later frame (the current one last) is relative to the one before it.
+        let can = self.can.as_deref();
+        let mut before: Option<Vec<[f64; 18]>> = None;
         let mut frames = Vec::with_capacity(levels.len());
         for level in levels.iter().rev() {
             let view = level.views.first().context("previous frame batch without a view")?;
             let images = images_to_tensor(&view.images, self.pad, &self.device)?;
             let (_, _, _, hp, wp) = images.dims5()?;
             let rig = rigs_to_tensors(&view.rigs, (hp, wp), &self.device)?;
-            frames.push((FrameInput::new(images, rig), level));
+            let abs = samples_can_bus(&level.samples, can)?;
+            let mut frame = FrameInput::new(images, rig);
+            frame.can_bus = Some(can_bus_tensor(&relative_vectors(&abs, before.as_deref()), &self.device)?);
+            before = Some(abs);
+            frames.push((frame, level));
         }
+        let cur_abs = samples_can_bus(&batch.samples, can)?;
+        let cur_can = can_bus_tensor(&relative_vectors(&cur_abs, before.as_deref()), &self.device)?;
         for (v, view) in db.views.iter_mut().enumerate() {
             let cur_rigs = &batch.views.get(v).context("view index")?.rigs;
             let mut previous = Vec::with_capacity(frames.len());
@@ -139,9 +153,15 @@ impl PrevFrames {
                 );
             }
             view.input.previous = previous;
+            view.input.current.can_bus = Some(cur_can.clone());
         }
         Ok(())
     }
+}
+
+/// Per-sample [`relative_to`] against the previous frame's vectors (none: the first frame).
+fn relative_vectors(abs: &[[f64; 18]], prev: Option<&[[f64; 18]]>) -> Vec<[f64; 18]> {
+    abs.iter().enumerate().map(|(i, a)| relative_to(a, prev.and_then(|p| p.get(i)))).collect()
 }
 
 #[cfg(test)]
@@ -168,7 +188,7 @@ mod tests {
         // samples 0..3 are scene 0: sample 2 has two predecessors, sample 1 one
         let loader = Loader::new(nusc.clone(), vec![2, 1], pipeline.clone(), LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
-        let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
+        let mut db = batch_to_device(&batch, 32, &Device::Cpu, None).unwrap();
         let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         for (v, view) in db.views.iter().enumerate() {
@@ -193,10 +213,30 @@ mod tests {
                 assert!(back.x < -1.0 && back.y.abs() < 0.1, "{back:?}");
             }
         }
+        // CAN bus (issue 25): the previous frame is the queue's first (translation and angle
+        // delta 0), the current one is relative to it, by hand from the two ego poses
+        // (TinyWorld drives along +x at 5 m/s, 2 Hz, no CAN bus expansion: 7..16 are 0)
+        for view in &db.views {
+            let cur: Vec<Vec<f32>> = view.input.current.can_bus.as_ref().unwrap().to_vec2().unwrap();
+            let prev: Vec<Vec<f32>> = view.input.previous[0].0.can_bus.as_ref().unwrap().to_vec2().unwrap();
+            for s in 0..2 {
+                let (c, p) = (&batch.samples[s].bev_to_global, &nusc.samples[batch.samples[s].prev_sample.unwrap()].bev_to_global());
+                let d = c.translation - p.translation;
+                assert!((f64::from(cur[s][0]) - d.x).abs() < 1e-3 && (d.x - 2.5).abs() < 1e-6, "{:?}", cur[s]);
+                assert!(cur[s][1].abs() < 1e-3 && cur[s][2].abs() < 1e-3 && cur[s][17].abs() < 1e-4);
+                let q = bevcon_data::geometry::quat_to_wxyz(c.rotation);
+                for k in 0..4 {
+                    assert!((f64::from(cur[s][3 + k]) - q[k]).abs() < 1e-6);
+                }
+                assert!(cur[s][7..16].iter().all(|&x| x == 0.0));
+                assert!(prev[s][0..3].iter().all(|&x| x == 0.0) && prev[s][17] == 0.0);
+                assert_eq!(prev[s][16], cur[s][16], "same heading, same yaw in radians");
+            }
+        }
         // a batch whose samples all start their scene gets no previous frame
         let loader = Loader::new(nusc.clone(), vec![0], pipeline.clone(), LoaderConfig { batch_size: 1, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
-        let mut db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
+        let mut db = batch_to_device(&batch, 32, &Device::Cpu, None).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         assert!(db.views[0].input.previous.is_empty());
     }
@@ -231,7 +271,7 @@ mod tests {
         let (_dir, nusc, pipeline) = tiny();
         let loader = Loader::new(nusc, vec![1, 4], pipeline, LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
-        let db = batch_to_device(&batch, 32, &Device::Cpu).unwrap();
+        let db = batch_to_device(&batch, 32, &Device::Cpu, None).unwrap();
         assert_eq!(db.views.len(), 2);
         let (a, b) = (&db.views[0], &db.views[1]);
         for (s, (ta, tb)) in a.targets.iter().zip(&b.targets).enumerate() {

@@ -227,6 +227,11 @@ impl Loader {
         Ok(Loader { inner: Arc::new(Inner { nusc, samples, pipeline, cfg, pool, spare: Mutex::new(Vec::new()) }) })
     }
 
+    /// The dataset the loader reads.
+    pub fn nusc(&self) -> &Arc<NuScenes> {
+        &self.inner.nusc
+    }
+
     /// Hands a consumed batch's image buffers back for reuse (saves allocating and
     /// page-faulting ~13 MB per view and sample at 704x256). Optional; at most a few buffers
     /// are kept.
