@@ -109,3 +109,30 @@ fn sparse4d_reference_config_trains_one_step_on_a_nuscenes_format_dataset_issue_
     let lr = r["lr"].as_object().unwrap();
     assert!((lr["backbone"].as_f64().unwrap() / lr["default"].as_f64().unwrap() - 0.1).abs() < 1e-9, "{lr:?}");
 }
+
+/// The multi-frame version (`num_frames: 2`, the reference's H = 2 with the linear fusion):
+/// the CLI attaches the previous key frame with its timestamp, training reads it (BEVCon on),
+/// and prediction gives each sample its previous frame.
+#[test]
+fn multi_frame_sparse4d_trains_with_the_previous_frame_and_predicts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let cfg = s(&repo_root().join("configs/test/sparse4d_e2e.yaml"));
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let sets = ["--set", &data, "--set", "model.sparse4d.num_frames=2", "--set", "data.temporal_sampling=latest", "--set", "train.epochs=1"];
+    let out = s(&run);
+    let mut args = vec!["train", "--quiet", "--config", &cfg, "--out", &out];
+    args.extend(sets.iter().copied());
+    let stdout = String::from_utf8_lossy(&ok(&args).stdout).to_string();
+    assert!(stdout.contains("final evaluation on `synth_val` at step 6: NDS"), "{stdout}");
+    let train = records(&run.join("train.jsonl"), "train");
+    assert!(train.iter().all(|r| ["total", "d1.cls", "depth", "ins.l1", "pers.p0"].iter().all(|k| r["loss"][k].as_f64().is_some_and(f64::is_finite))), "{train:?}");
+    let resolved = std::fs::read_to_string(run.join("config.yaml")).unwrap();
+    assert!(resolved.contains("num_frames: 2"), "{resolved}");
+    let model = std::fs::read(run.join("checkpoints/step-0000000006/model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&model).unwrap();
+    assert!(st.tensor("head.layers.2.temp_module.fusion_layer.weight").is_ok());
+    let res = tmp.path().join("pred.json");
+    ok(&["predict", "--quiet", "--config", &s(&run.join("config.yaml")), "--checkpoint", &s(&run), "--out", &s(&res)]);
+    assert_eq!(read_results(&res, 500).unwrap().results.samples.len(), 6);
+}

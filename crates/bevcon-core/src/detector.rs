@@ -86,12 +86,16 @@ pub struct FrameInput {
     /// side fills it, docs/bevformer.md). `None` when the data carries none; families that do
     /// not read it ignore it.
     pub can_bus: Option<Tensor>,
+    /// Optional `[B]` f64 timestamps of the samples' key frames, seconds (the data's
+    /// microseconds / 1e6), for families that compensate motion over time (Sparse4D's
+    /// multi-frame keypoints); `None` when the data carries none.
+    pub timestamp: Option<Tensor>,
 }
 
 impl FrameInput {
-    /// A frame of images and their rig, without lidar depth or CAN bus.
+    /// A frame of images and their rig, without lidar depth, CAN bus or timestamps.
     pub fn new(images: Tensor, rig: RigTensors) -> Self {
-        Self { images, rig, depth_points: None, can_bus: None }
+        Self { images, rig, depth_points: None, can_bus: None, timestamp: None }
     }
 }
 

@@ -11,10 +11,10 @@ use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::{deformable_aggregation, AggregationMaps};
 use bevcon_layers::nn::{dropout, Ffn, Linear, LinearInit};
 use bevcon_layers::ops::{relu, softmax};
-use candle_core::{Tensor, D};
+use candle_core::{DType, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::anchor::{fixed_scale, keypoints, project_points};
+use crate::anchor::{fixed_scale, keypoints, project_points, AnchorEncoder};
 use crate::config::{DepthModuleConfig, Sparse4dConfig, ANCHOR_SIZE};
 use crate::error::{check_dims, config_err, Result};
 
@@ -79,6 +79,9 @@ impl DepthReweight {
 #[derive(Debug, Clone)]
 pub struct FeatureAggregation {
     learnable_fc: Option<Linear>,
+    fusion: Option<Linear>,
+    fusion_cfg: crate::config::TemporalFusionConfig,
+    temporal_embed: bool,
     weights_fc: Linear,
     output_proj: Linear,
     fix_scale: Vec<[f64; 3]>,
@@ -98,8 +101,12 @@ impl FeatureAggregation {
         let c = cfg.embed_dims;
         let np = cfg.num_pts();
         let learnable_fc = if cfg.num_learnable_pts > 0 { Some(Linear::new(c, cfg.num_learnable_pts * 3, LinearInit::Xavier, vb.pp("kps_generator.learnable_fc"))?) } else { None };
+        let fusion = if cfg.has_fusion_layer() { Some(Linear::new(2 * c, c, LinearInit::Xavier, vb.pp("temp_module.fusion_layer"))?) } else { None };
         Ok(Self {
             learnable_fc,
+            fusion,
+            fusion_cfg: cfg.temporal_fusion.clone(),
+            temporal_embed: cfg.use_temporal_anchor_embed,
             weights_fc: Linear::new(c, cfg.num_groups * cfg.num_cams * cfg.num_levels() * np, LinearInit::Zeros, vb.pp("weights_fc"))?,
             output_proj: Linear::new(c, c, LinearInit::Xavier, vb.pp("output_proj"))?,
             fix_scale: cfg.fix_scale.clone(),
@@ -129,32 +136,121 @@ impl FeatureAggregation {
     }
 
     /// `feature` `[B, A, C]` (also the residual), `anchor` `[B, A, 11]`, `anchor_embed`
-    /// `[B, A, C]`, the maps and rig of the batch -> `[B, A, C]`.
+    /// `[B, A, C]`, the maps and rig of the batch -> `[B, A, C]` (single frame; a model with the
+    /// fusion layer fuses the frame with zeros, as the reference without a feature queue).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(&self, feature: &Tensor, anchor: &Tensor, anchor_embed: &Tensor, maps: &AggregationMaps, rig: &RigTensors, depth: Option<&DepthReweight>, train: bool) -> Result<Tensor> {
+        self.forward_frames(feature, anchor, anchor_embed, maps, rig, &[], None, depth, train)
+    }
+
+    /// [`Self::forward`] over the current frame and `prev` previous frames (oldest first): each
+    /// frame's keypoints are the current ones moved back by the anchor's velocity times the
+    /// frame's age, seen through that frame's cameras ([`PrevFrame::rig`]); its weights read the
+    /// anchor projected into that frame (embedded by `encoder` when `use_temporal_anchor_embed`),
+    /// its depth re-weighting that anchor's range; the frames' keypoint features are fused
+    /// oldest first ([`crate::config::TemporalFusionConfig`]), then summed over keypoints.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_frames(&self, feature: &Tensor, anchor: &Tensor, anchor_embed: &Tensor, maps: &AggregationMaps, rig: &RigTensors, prev: &[PrevFrame], encoder: Option<&AnchorEncoder>, depth: Option<&DepthReweight>, train: bool) -> Result<Tensor> {
         let (b, a, c) = feature.dims3()?;
         check_dims(feature, "FeatureAggregation feature", &[b, a, self.dims])?;
         check_dims(anchor, "FeatureAggregation anchor", &[b, a, ANCHOR_SIZE])?;
         check_dims(anchor_embed, "FeatureAggregation anchor_embed", &[b, a, self.dims])?;
         let (n, l, g, p) = (self.num_cams, self.num_levels, self.num_groups, self.num_pts());
-        if maps.cams() != n || maps.levels() != l || maps.batch() != b || maps.channels() != c {
-            return Err(config_err(
-                "num_cams",
-                format!("the maps have B {}, {} cameras, {} levels, {} channels; the layer wants B {b}, {n}, {l}, {c}", maps.batch(), maps.cams(), maps.levels(), maps.channels()),
-            ));
+        for m in std::iter::once(maps).chain(prev.iter().map(|f| &f.maps)) {
+            if m.cams() != n || m.levels() != l || m.batch() != b || m.channels() != c {
+                return Err(config_err(
+                    "num_cams",
+                    format!("the maps have B {}, {} cameras, {} levels, {} channels; the layer wants B {b}, {n}, {l}, {c}", m.batch(), m.cams(), m.levels(), m.channels()),
+                ));
+            }
         }
         let kp = self.keypoints(anchor, feature)?; // [B, A, P, 3]
-        let logits = self.weights_fc.forward(&(feature + anchor_embed)?)?.reshape((b, a, n * l * p, g))?;
-        let weights = softmax(&logits, 2)?.reshape((b, a, n, l, p, g))?.permute((0, 1, 4, 2, 3, 5))?.reshape((b, a * p, n, l, g))?;
-        let points = project_points(&kp.reshape((b, a * p, 3))?, rig)?; // [B, A P, N, 2]
-        let sampled = timed("sparse4d.aggregation", || deformable_aggregation(maps, &points, &weights))?.reshape((b, a, p, c))?;
-        let sampled = match depth {
-            Some(d) => sampled.broadcast_mul(&d.confidence(&sampled, &anchor.narrow(D::Minus1, 0, 2)?)?)?,
-            None => sampled,
+        let frame_features = |maps: &AggregationMaps, rig: &RigTensors, kp: &Tensor, anchor: &Tensor, embed: &Tensor| -> Result<Tensor> {
+            let logits = self.weights_fc.forward(&(feature + embed)?)?.reshape((b, a, n * l * p, g))?;
+            let weights = softmax(&logits, 2)?.reshape((b, a, n, l, p, g))?.permute((0, 1, 4, 2, 3, 5))?.reshape((b, a * p, n, l, g))?;
+            let points = project_points(&kp.reshape((b, a * p, 3))?, rig)?; // [B, A P, N, 2]
+            let sampled = timed("sparse4d.aggregation", || deformable_aggregation(maps, &points, &weights))?.reshape((b, a, p, c))?;
+            Ok(match depth {
+                Some(d) => sampled.broadcast_mul(&d.confidence(&sampled, &anchor.narrow(D::Minus1, 0, 2)?)?)?,
+                None => sampled,
+            })
         };
+        let mut fused: Option<Tensor> = if self.fusion.is_some() && prev.is_empty() { Some(Tensor::zeros((b, a, p, c), feature.dtype(), feature.device())?) } else { None };
+        let mut join = |next: Tensor, age: Option<&Tensor>| -> Result<()> {
+            fused = Some(match (fused.take(), &self.fusion) {
+                (None, _) => next,
+                (Some(f), None) => (f + next)?,
+                (Some(f), Some(fc)) => {
+                    let next = match age {
+                        // alpha^|beta dt| per sample
+                        Some(dt) => {
+                            let w = (dt.to_dtype(next.dtype())?.abs()? * (self.fusion_cfg.beta * self.fusion_cfg.alpha.ln()))?.exp()?;
+                            next.broadcast_mul(&w.reshape((b, 1, 1, 1))?)?
+                        }
+                        None => next,
+                    };
+                    fc.forward(&Tensor::cat(&[&f, &next], D::Minus1)?)?
+                }
+            });
+            Ok(())
+        };
+        for (i, f) in prev.iter().enumerate() {
+            let ta = project_anchor(anchor, &f.cur_to_prev, &f.dt)?;
+            let te = match (self.temporal_embed, encoder) {
+                (true, Some(e)) => e.forward(&ta)?,
+                _ => anchor_embed.clone(),
+            };
+            let dt = f.dt.to_dtype(kp.dtype())?.reshape((b, 1, 1, 1))?;
+            let vel = anchor.narrow(D::Minus1, 8, 3)?.unsqueeze(2)?; // [B, A, 1, 3]
+            let kp_f = kp.broadcast_sub(&vel.broadcast_mul(&dt)?)?;
+            let next = frame_features(&f.maps, &f.rig, &kp_f, &ta, &te)?;
+            // the age of the newer frame joining: this frame's for i > 0 (the reference's
+            // interval list, oldest first); the oldest frame starts the fusion
+            join(next, if i == 0 { None } else { Some(&f.dt) })?;
+        }
+        let cur = frame_features(maps, rig, &kp, anchor, anchor_embed)?;
+        let zero = Tensor::zeros(b, DType::F64, feature.device())?;
+        join(cur, Some(&zero))?;
+        let sampled = fused.ok_or_else(|| config_err("num_frames", "no frame aggregated"))?;
         let out = self.output_proj.forward(&sampled.sum(2)?)?;
         Ok((dropout(&out, self.proj_drop, train)? + feature)?)
     }
+}
+
+/// A previous frame as the aggregation reads it (built from the model's `History`).
+#[derive(Debug, Clone)]
+pub struct PrevFrame {
+    /// Its image features (no gradient).
+    pub maps: AggregationMaps,
+    /// A rig whose `bev_to_img` maps points of the **current** BEV frame into this frame's
+    /// images (its own `bev_to_img` times `cur_to_prev`), `image_hw` its network input.
+    pub rig: RigTensors,
+    /// `[B, 4, 4]` current BEV frame -> this frame's BEV frame.
+    pub cur_to_prev: Tensor,
+    /// `[B]` f64 seconds from this frame to the current one.
+    pub dt: Tensor,
+}
+
+/// The reference's `anchor_projection` of anchors `[B, A, 11]` into an earlier frame: the centre
+/// moved back by the velocity times `dt` (`[B]` seconds), then `cur_to_prev` (`[B, 4, 4]`); the
+/// heading (cos, sin) and the velocity rotated; sizes kept.
+pub fn project_anchor(anchor: &Tensor, cur_to_prev: &Tensor, dt: &Tensor) -> Result<Tensor> {
+    let (b, a, _) = anchor.dims3()?;
+    check_dims(anchor, "project_anchor anchor", &[b, a, ANCHOR_SIZE])?;
+    check_dims(cur_to_prev, "project_anchor cur_to_prev", &[b, 4, 4])?;
+    check_dims(dt, "project_anchor dt", &[b])?;
+    let m = cur_to_prev.to_dtype(anchor.dtype())?;
+    let rt = m.narrow(1, 0, 3)?.narrow(2, 0, 3)?.transpose(1, 2)?.contiguous()?; // [B, 3, 3] = R^T
+    let t = m.narrow(1, 0, 3)?.narrow(2, 3, 1)?.squeeze(2)?.unsqueeze(1)?; // [B, 1, 3]
+    let dt = dt.to_dtype(anchor.dtype())?.reshape((b, 1, 1))?;
+    let vel = anchor.narrow(D::Minus1, 8, 3)?;
+    let centre = anchor.narrow(D::Minus1, 0, 3)?.broadcast_sub(&vel.broadcast_mul(&dt)?)?;
+    let centre = centre.matmul(&rt)?.broadcast_add(&t)?;
+    let (sin, cos) = (anchor.narrow(D::Minus1, 6, 1)?, anchor.narrow(D::Minus1, 7, 1)?);
+    let zero = sin.zeros_like()?;
+    let dir = Tensor::cat(&[&cos, &sin, &zero], D::Minus1)?.matmul(&rt)?; // rotated (cos, sin)
+    let vel = vel.matmul(&rt)?;
+    Ok(Tensor::cat(&[&centre, &anchor.narrow(D::Minus1, 3, 3)?, &dir.narrow(D::Minus1, 1, 1)?, &dir.narrow(D::Minus1, 0, 1)?, &vel], D::Minus1)?)
 }
 
 /// The depth loss of the ground-truth boxes of a batch (see [`DepthModuleConfig`]): `gt`

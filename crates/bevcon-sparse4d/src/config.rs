@@ -63,6 +63,20 @@ pub struct Sparse4dConfig {
     /// detached, so they stay zero.
     #[serde(default)]
     pub instance_feature_grad: bool,
+    /// Frames read per sample (the reference's `H`): the current key frame and `num_frames - 1`
+    /// previous ones, whose image features (computed without gradient, eval mode) every
+    /// aggregation also samples at the keypoints moved back by the anchor's velocity and the ego
+    /// motion. 1 = single frame (`sparse4d_r101_H1`, the default); 4 = `sparse4d_r101_H4`.
+    #[serde(default = "d1")]
+    pub num_frames: usize,
+    /// How a previous frame's aggregated features join (`num_frames > 1`).
+    #[serde(default)]
+    pub temporal_fusion: TemporalFusionConfig,
+    /// Whether each frame's aggregation weights read the anchor's embedding projected into that
+    /// frame (the reference's `use_temporal_anchor_embed`, default true) rather than the current
+    /// one.
+    #[serde(default = "yes")]
+    pub use_temporal_anchor_embed: bool,
     /// Decoder layers, each gnn -> norm -> deformable -> norm -> ffn -> norm -> refine. Default 6.
     #[serde(default = "d6")]
     pub num_decoder: usize,
@@ -111,6 +125,42 @@ pub struct Sparse4dConfig {
     /// no score threshold, centre range +-1000 m (the reference has none).
     #[serde(default = "default_decode")]
     pub decode: DecodeConfig,
+}
+
+/// The fusion of a frame's aggregated keypoint features with those of the frames before it
+/// (oldest first, the current frame last): `linear` = the reference's `LinearFusionModule`
+/// (`Linear(2 C, C)` of `[older; alpha^|beta dt| x newer]`, `dt` the newer frame's age in seconds,
+/// names `head.layers.{7 i + 2}.temp_module.fusion_layer.*`; with it a model given no previous
+/// frame fuses the current frame with zeros, as the reference); `sum` adds them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TemporalFusionConfig {
+    /// `linear` (default, `sparse4d_r101_H4`) or `sum`.
+    #[serde(default)]
+    pub kind: FusionKind,
+    /// Decay base. Default 0.9.
+    #[serde(default = "p09")]
+    pub alpha: f64,
+    /// Decay rate per second. Default 10.
+    #[serde(default = "p10")]
+    pub beta: f64,
+}
+
+impl Default for TemporalFusionConfig {
+    fn default() -> Self {
+        Self { kind: FusionKind::Linear, alpha: 0.9, beta: 10.0 }
+    }
+}
+
+/// See [`TemporalFusionConfig`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FusionKind {
+    /// `LinearFusionModule`.
+    #[default]
+    Linear,
+    /// A plain sum.
+    Sum,
 }
 
 /// The depth re-weighting module: an FFN stack on each keypoint's aggregated feature gives a
@@ -248,6 +298,15 @@ impl Sparse4dLossConfig {
 fn yes() -> bool {
     true
 }
+fn d1() -> usize {
+    1
+}
+fn p09() -> f64 {
+    0.9
+}
+fn p10() -> f64 {
+    10.0
+}
 fn d2() -> usize {
     2
 }
@@ -357,6 +416,9 @@ impl Default for Sparse4dConfig {
             anchors: None,
             anchor_grid_range: default_grid_range(),
             instance_feature_grad: false,
+            num_frames: 1,
+            temporal_fusion: TemporalFusionConfig::default(),
+            use_temporal_anchor_embed: true,
             num_decoder: 6,
             num_groups: 8,
             attn_dropout: 0.1,
@@ -379,6 +441,11 @@ impl Sparse4dConfig {
     /// Sparse4D v1 R101-DCN (the defaults).
     pub fn r101() -> Self {
         Self::default()
+    }
+
+    /// Whether the aggregation fuses frames with the `LinearFusionModule` (and so has its layer).
+    pub fn has_fusion_layer(&self) -> bool {
+        self.num_frames > 1 && self.temporal_fusion.kind == FusionKind::Linear
     }
 
     /// Keypoints per anchor (fixed + learned).
@@ -404,6 +471,7 @@ impl Sparse4dConfig {
             ("embed_dims", self.embed_dims),
             ("num_anchor", self.num_anchor),
             ("num_decoder", self.num_decoder),
+            ("num_frames", self.num_frames),
             ("num_groups", self.num_groups),
             ("ffn_channels", self.ffn_channels),
             ("num_cams", self.num_cams),
@@ -423,6 +491,10 @@ impl Sparse4dConfig {
             if !(0.0..1.0).contains(&p) {
                 return Err(config_err(k, format!("{p} must be in [0, 1)")));
             }
+        }
+        let f = &self.temporal_fusion;
+        if !(f.alpha.is_finite() && f.alpha > 0.0 && f.beta.is_finite()) {
+            return Err(config_err("temporal_fusion", format!("alpha {} must be positive and beta {} finite", f.alpha, f.beta)));
         }
         if !(self.time_interval.is_finite() && self.time_interval > 0.0) {
             return Err(config_err("time_interval", format!("{} must be positive", self.time_interval)));

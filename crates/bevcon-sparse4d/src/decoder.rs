@@ -11,7 +11,8 @@ use bevcon_layers::ops::relu;
 use candle_core::{Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
-use crate::aggregation::{DepthReweight, FeatureAggregation};
+use crate::aggregation::{DepthReweight, FeatureAggregation, PrevFrame};
+use crate::anchor::AnchorEncoder;
 use crate::config::{Sparse4dConfig, ANCHOR_SIZE};
 use crate::error::{check_dims, Result};
 
@@ -118,6 +119,21 @@ pub struct DecoderLayer {
     refine: Refinement,
 }
 
+/// What every layer samples: the current frame's maps and rig, the previous frames (oldest
+/// first; empty for a single frame), and the anchor encoder (for the anchors projected into the
+/// previous frames).
+#[derive(Debug, Clone, Copy)]
+pub struct Frames<'a> {
+    /// The current frame's maps.
+    pub maps: &'a AggregationMaps,
+    /// The current frame's rig.
+    pub rig: &'a RigTensors,
+    /// The previous frames.
+    pub prev: &'a [PrevFrame],
+    /// The anchor encoder.
+    pub encoder: &'a AnchorEncoder,
+}
+
 /// The probes' side of a layer (see [`DecoderLayer::forward_probes`]).
 #[derive(Debug, Clone)]
 pub struct ProbeState {
@@ -147,10 +163,10 @@ impl DecoderLayer {
     /// The learned queries: `feature`, `anchor_embed` `[B, A, C]`, `anchor` `[B, A, 11]` ->
     /// (the layer's output feature `[B, A, C]`, its refined anchor `[B, A, 11]`).
     #[allow(clippy::too_many_arguments)]
-    pub fn forward(&self, feature: &Tensor, anchor: &Tensor, anchor_embed: &Tensor, maps: &AggregationMaps, rig: &RigTensors, depth: Option<&DepthReweight>, train: bool) -> Result<(Tensor, Tensor)> {
+    pub fn forward(&self, feature: &Tensor, anchor: &Tensor, anchor_embed: &Tensor, frames: &Frames<'_>, depth: Option<&DepthReweight>, train: bool) -> Result<(Tensor, Tensor)> {
         let x = timed("sparse4d.gnn", || self.gnn.forward(feature, anchor_embed, train))?;
         let x = self.norms[0].forward(&x)?;
-        let x = self.aggregation.forward(&x, anchor, anchor_embed, maps, rig, depth, train)?;
+        let x = self.aggregation.forward_frames(&x, anchor, anchor_embed, frames.maps, frames.rig, frames.prev, Some(frames.encoder), depth, train)?;
         let x = self.norms[1].forward(&x)?;
         let x = self.ffn.forward(&x, train)?;
         let x = self.norms[2].forward(&x)?;
@@ -165,10 +181,10 @@ impl DecoderLayer {
     /// reads no other probe, so a probe's feature depends on its box and the image alone), then
     /// the aggregation on the probes' own anchors, the FFN and the norms. The probes' anchors
     /// are not refined. Returns the probes' output feature `[B, n, C]`.
-    pub fn forward_probes(&self, probes: &ProbeState, learned: &Tensor, learned_embed: &Tensor, maps: &AggregationMaps, rig: &RigTensors, depth: Option<&DepthReweight>) -> Result<Tensor> {
+    pub fn forward_probes(&self, probes: &ProbeState, learned: &Tensor, learned_embed: &Tensor, frames: &Frames<'_>, depth: Option<&DepthReweight>) -> Result<Tensor> {
         let x = self.gnn.forward_kv(&probes.feature, &probes.embed, learned, learned_embed, false)?;
         let x = self.norms[0].forward(&x)?;
-        let x = self.aggregation.forward(&x, &probes.anchor, &probes.embed, maps, rig, depth, false)?;
+        let x = self.aggregation.forward_frames(&x, &probes.anchor, &probes.embed, frames.maps, frames.rig, frames.prev, Some(frames.encoder), depth, false)?;
         let x = self.norms[1].forward(&x)?;
         let x = self.ffn.forward(&x, false)?;
         Ok(self.norms[2].forward(&x)?)

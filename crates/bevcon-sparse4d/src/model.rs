@@ -3,11 +3,13 @@
 
 use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
-use bevcon_core::view::{ImageFeatures, ViewTransform};
+use bevcon_core::rig::mat4_inv;
+use bevcon_core::view::{History, ImageFeatures, ViewTransform};
+use crate::view::history_key;
 use bevcon_heads::encoder::ResNetFpnEncoder;
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::AggregationMaps;
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::aggregation::depth_loss;
@@ -99,7 +101,56 @@ impl Sparse4d {
     }
 }
 
+impl Sparse4d {
+    /// The previous frames of a multi-frame model (`num_frames > 1`; see
+    /// [`crate::view::history_key`]): the last `num_frames - 1` of `input.previous`, oldest
+    /// first, through the image encoder in eval mode, detached, with the transform from the
+    /// current BEV frame into each frame's images and each frame's age (from the frames'
+    /// timestamps, which a multi-frame model needs). `None` for a single-frame model or without
+    /// previous frames.
+    pub fn compute_history(&self, input: &DetectorInput) -> Result<Option<History>> {
+        if self.cfg.num_frames <= 1 || input.previous.is_empty() {
+            return Ok(None);
+        }
+        let keep = (self.cfg.num_frames - 1).min(input.previous.len());
+        let frames = &input.previous[input.previous.len() - keep..];
+        let cur_ts = input.current.timestamp.as_ref().ok_or_else(|| config_err("num_frames", "a multi-frame model needs the frames' timestamps (FrameInput::timestamp)"))?;
+        let mut h: Option<History> = None;
+        for (t, (frame, to_cur)) in frames.iter().enumerate() {
+            let feats = self.encoder.run(&frame.images, false)?;
+            let b = to_cur.dim(0)?;
+            let m: Vec<f64> = to_cur.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+            let mut inv = Vec::with_capacity(b * 16);
+            for s in 0..b {
+                let i = mat4_inv(&m[s * 16..(s + 1) * 16]).ok_or_else(|| config_err("num_frames", format!("the transform of previous frame {t}, sample {s}, is singular")))?;
+                inv.extend(i.iter().map(|&x| x as f32));
+            }
+            let cur_to_prev = Tensor::from_vec(inv, (b, 4, 4), to_cur.device())?;
+            let n = frame.rig.bev_to_img.dim(1)?;
+            let b2i = frame.rig.bev_to_img.matmul(&cur_to_prev.unsqueeze(1)?.broadcast_as((b, n, 4, 4))?.contiguous()?)?;
+            let ts = frame.timestamp.as_ref().ok_or_else(|| config_err("num_frames", format!("previous frame {t} has no timestamps")))?;
+            let dt = (cur_ts.to_dtype(DType::F64)? - ts.to_dtype(DType::F64)?)?;
+            let mut hist = match h.take() {
+                Some(x) => x,
+                None => History::new(feats.levels[0].detach(), to_cur.clone()),
+            };
+            for (l, level) in feats.levels.iter().enumerate() {
+                hist = hist.with(history_key(t, &format!("level{l}")), level.detach());
+            }
+            hist = hist.with(history_key(t, "bev_to_img"), b2i).with(history_key(t, "cur_to_prev"), cur_to_prev).with(history_key(t, "dt"), dt);
+            // the most recent frame is the main representation
+            hist.prev = feats.levels[0].detach();
+            hist.prev_to_cur = to_cur.clone();
+            h = Some(hist);
+        }
+        Ok(h)
+    }
+}
+
 impl Detector for Sparse4d {
+    fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
+        Ok(self.compute_history(input)?)
+    }
     fn encoder(&self) -> &dyn ImageEncoder {
         &self.encoder
     }

@@ -13,7 +13,10 @@ use candle_nn::{Init, VarBuilder};
 use crate::aggregation::DepthReweight;
 use crate::anchor::{anchors_of_targets, AnchorEncoder};
 use crate::config::{Sparse4dConfig, ANCHOR_SIZE};
-use crate::decoder::{DecoderLayer, ProbeState};
+use crate::decoder::{DecoderLayer, Frames, ProbeState};
+use crate::aggregation::PrevFrame;
+use bevcon_core::rig::RigTensors;
+use bevcon_core::view::History;
 use crate::error::{check_dims, config_err, Result};
 
 /// Anchors, instance features and decoder. Names under `head.`: `instance_bank.anchor`
@@ -82,6 +85,11 @@ impl Sparse4dView {
         let c = self.cfg.embed_dims;
         let a = self.cfg.num_anchor;
         let maps = timed("sparse4d.maps", || AggregationMaps::new(&input.features.levels))?;
+        let prev = match input.history {
+            Some(h) if self.cfg.num_frames > 1 => prev_frames(h, input.rig)?,
+            _ => Vec::new(),
+        };
+        let frames = Frames { maps: &maps, rig: input.rig, prev: &prev, encoder: &self.encoder };
         let mut anchor = self.anchor.unsqueeze(0)?.broadcast_as((b, a, ANCHOR_SIZE))?.contiguous()?;
         let init = if self.cfg.instance_feature_grad { self.instance_feature.clone() } else { self.instance_feature.detach() };
         let mut feature = init.unsqueeze(0)?.broadcast_as((b, a, c))?.contiguous()?;
@@ -95,11 +103,11 @@ impl Sparse4dView {
         let mut probe_features: Vec<Vec<Tensor>> = Vec::new();
         for (i, layer) in self.layers.iter().enumerate() {
             if let Some((state, counts)) = probes.as_mut() {
-                let out = timed("sparse4d.probes", || layer.forward_probes(state, &feature, &embed, &maps, input.rig, self.depth.as_ref()))?;
+                let out = timed("sparse4d.probes", || layer.forward_probes(state, &feature, &embed, &frames, self.depth.as_ref()))?;
                 probe_features.push(counts.iter().enumerate().map(|(s, &m)| Ok(out.narrow(0, s, 1)?.narrow(1, 0, m)?.squeeze(0)?)).collect::<Result<_>>()?);
                 state.feature = out;
             }
-            let (x, refined) = timed("sparse4d.layer", || layer.forward(&feature, &anchor, &embed, &maps, input.rig, self.depth.as_ref(), input.train))?;
+            let (x, refined) = timed("sparse4d.layer", || layer.forward(&feature, &anchor, &embed, &frames, self.depth.as_ref(), input.train))?;
             feature = x;
             anchor = refined;
             if i + 1 < self.layers.len() {
@@ -158,6 +166,31 @@ impl ViewTransform for Sparse4dView {
     fn answers_probes(&self) -> bool {
         true
     }
+}
+
+/// Names of a previous frame's tensors in the model's [`History`] (frame `t`, 0 = oldest):
+/// `s4d.{t}.level{l}` image features `[B, N, C, H_l, W_l]`, `s4d.{t}.bev_to_img` `[B, N, 4, 4]`
+/// (current BEV frame -> that frame's images), `s4d.{t}.cur_to_prev` `[B, 4, 4]`, `s4d.{t}.dt`
+/// `[B]` seconds.
+pub fn history_key(t: usize, what: &str) -> String {
+    format!("s4d.{t}.{what}")
+}
+
+/// The previous frames carried in a history (see [`history_key`]), oldest first.
+pub fn prev_frames(h: &History, rig: &RigTensors) -> Result<Vec<PrevFrame>> {
+    let mut out = Vec::new();
+    let mut t = 0;
+    while let Some(b2i) = h.get(&history_key(t, "bev_to_img")) {
+        let mut levels = Vec::new();
+        while let Some(l) = h.get(&history_key(t, &format!("level{}", levels.len()))) {
+            levels.push(l.clone());
+        }
+        let need = |what: &str| h.get(&history_key(t, what)).cloned().ok_or_else(|| config_err("num_frames", format!("the history's frame {t} has no `{what}`")));
+        let frame_rig = RigTensors { bev_to_img: b2i.clone(), ..rig.clone() };
+        out.push(PrevFrame { maps: AggregationMaps::new(&levels)?, rig: frame_rig, cur_to_prev: need("cur_to_prev")?, dt: need("dt")? });
+        t += 1;
+    }
+    Ok(out)
 }
 
 /// The sparse instances of a view output.

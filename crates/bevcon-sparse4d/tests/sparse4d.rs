@@ -401,6 +401,103 @@ fn boxes_beyond_the_target_range_are_not_targets() {
     assert_eq!(bevcon_sparse4d::anchor::within_range(&far, Some(55.0)).unwrap().instance_ids, vec![0, 1, 2, 3]);
 }
 
+/// The reference's `anchor_projection`: the centre moved back by velocity x dt, then the
+/// current-to-previous transform; heading and velocity rotated; sizes kept.
+#[test]
+fn anchors_project_into_an_earlier_frame_by_velocity_and_ego_motion() {
+    let dev = Device::Cpu;
+    let yaw = 0.3f32;
+    let anchor = Tensor::from_vec(vec![10.0f32, 2.0, -1.0, 0.5, 1.2, 0.4, yaw.sin(), yaw.cos(), 4.0, -2.0, 0.0], (1, 1, 11), &dev).unwrap();
+    // current -> previous: rotation by +90 degrees about z, then translation (1, -3, 0)
+    let m = Tensor::from_vec(vec![0.0f32, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, -3.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], (1, 4, 4), &dev).unwrap();
+    let dt = Tensor::from_vec(vec![0.5f64], 1, &dev).unwrap();
+    let p: Vec<f32> = bevcon_sparse4d::aggregation::project_anchor(&anchor, &m, &dt).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    // centre (10 - 2, 2 + 1, -1) = (8, 3, -1) -> R (8, 3) = (-3, 8), + (1, -3) = (-2, 5)
+    let yaw2 = yaw + std::f32::consts::FRAC_PI_2;
+    let want = [-2.0, 5.0, -1.0, 0.5, 1.2, 0.4, yaw2.sin(), yaw2.cos(), 2.0, 4.0, 0.0];
+    for (g, w) in p.iter().zip(want) {
+        assert!((g - w).abs() < 1e-5, "{p:?} vs {want:?}");
+    }
+}
+
+/// With `sum` fusion, a previous frame identical to the current one (same features, same
+/// cameras, no motion, age 0) doubles the aggregated keypoint features: the output's update
+/// (the output projection has zero bias at initialisation) is twice the single frame's.
+#[test]
+fn a_previous_frame_adds_its_keypoint_features_to_the_aggregation() {
+    use bevcon_layers::deform_agg::AggregationMaps;
+    use bevcon_sparse4d::aggregation::{FeatureAggregation, PrevFrame};
+    use bevcon_sparse4d::config::{FusionKind, TemporalFusionConfig};
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    cfg.num_frames = 2;
+    cfg.temporal_fusion = TemporalFusionConfig { kind: FusionKind::Sum, ..TemporalFusionConfig::default() };
+    let vm = VarMap::new();
+    let agg = FeatureAggregation::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("layers.2")).unwrap();
+    // non-uniform aggregation weights
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        if name.contains("weights_fc") {
+            var.set(&(rand_tensor(var.dims(), 9, &dev) * 0.2).unwrap()).unwrap();
+        }
+    }
+    let levels: Vec<Tensor> = [(8usize, 12usize), (4, 6), (2, 3), (1, 2)].iter().enumerate().map(|(i, &(h, w))| rand_tensor(&[1, 2, 32, h, w], 20 + i as u64, &dev)).collect();
+    let maps = AggregationMaps::new(&levels).unwrap();
+    let rig = ring_rig(1, 2, (64, 96), &dev);
+    let t = targets(6, 4, &dev);
+    let anchor = bevcon_sparse4d::anchor::anchors_of_targets(&t, &levels[0]).unwrap();
+    let feature = rand_tensor(&[1, 6, 32], 5, &dev);
+    let embed = rand_tensor(&[1, 6, 32], 6, &dev);
+    let eye = Tensor::eye(4, DType::F32, &dev).unwrap().unsqueeze(0).unwrap();
+    let prev = vec![PrevFrame { maps: maps.clone(), rig: rig.clone(), cur_to_prev: eye, dt: Tensor::zeros(1, DType::F64, &dev).unwrap() }];
+    let one = agg.forward_frames(&feature, &anchor, &embed, &maps, &rig, &[], None, None, false).unwrap();
+    let two = agg.forward_frames(&feature, &anchor, &embed, &maps, &rig, &prev, None, None, false).unwrap();
+    let d1: Vec<f32> = (one - &feature).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let d2: Vec<f32> = (two - &feature).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert!(d1.iter().any(|v| v.abs() > 1e-3), "the single frame aggregates something");
+    for (a, b) in d1.iter().zip(&d2) {
+        assert!((2.0 * a - b).abs() < 1e-4, "{b} vs 2 x {a}");
+    }
+}
+
+/// A multi-frame model (`num_frames: 2`, the reference's linear fusion) reads the previous
+/// frame's features through its history: the fusion layer exists under the reference's name
+/// and learns, the detections differ from the single-frame history-less forward, and a frame
+/// without timestamps is refused naming the key.
+#[test]
+fn multi_frame_model_fuses_the_previous_frame_and_needs_timestamps() {
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    cfg.num_frames = 2;
+    let vm = VarMap::new();
+    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    assert!(vm.data().lock().unwrap().contains_key("head.layers.2.temp_module.fusion_layer.weight"));
+    let mut inp = input(&cfg, 1, (64, 96), 1, &dev);
+    let mut prev = input(&cfg, 1, (64, 96), 2, &dev).current;
+    prev.timestamp = Some(Tensor::from_vec(vec![100.0f64], 1, &dev).unwrap());
+    inp.current.timestamp = Some(Tensor::from_vec(vec![100.5f64], 1, &dev).unwrap());
+    let shift = Tensor::from_vec(vec![1.0f32, 0., 0., 2.0, 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.], (1, 4, 4), &dev).unwrap();
+    inp.previous = vec![(prev.clone(), shift)];
+    let h = m.compute_history(&inp).unwrap().unwrap();
+    let dt: Vec<f64> = h.get("s4d.0.dt").unwrap().to_vec1().unwrap();
+    assert!((dt[0] - 0.5).abs() < 1e-9);
+    let c2p: Vec<f32> = h.get("s4d.0.cur_to_prev").unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert!((c2p[3] + 2.0).abs() < 1e-6, "the inverse of the previous-to-current transform");
+    let t = vec![targets(5, 3, &dev)];
+    let terms = m.losses(&inp, &t).unwrap();
+    let grads = terms.total().unwrap().backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let g = grads.get(data["head.layers.2.temp_module.fusion_layer.weight"].as_tensor()).unwrap();
+    assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    drop(data);
+    let with = m.predict(&inp).unwrap();
+    let alone = m.predict(&DetectorInput { current: inp.current.clone(), previous: Vec::new() }).unwrap();
+    assert_ne!(with[0][0].bev_box, alone[0][0].bev_box, "the previous frame changes the detections");
+    let mut no_ts = inp.clone();
+    no_ts.current.timestamp = None;
+    let e = m.losses(&no_ts, &t).unwrap_err().to_string();
+    assert!(e.contains("num_frames") && e.contains("timestamp"), "{e}");
+}
+
 /// Config errors name their key.
 #[test]
 fn config_errors_name_the_key() {

@@ -140,7 +140,7 @@ pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<Vie
         }
     }
     let depth_points = lidar_depth_to_tensor(&view.lidar_depth, dev)?;
-    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig, depth_points, can_bus: None }, previous: Vec::new() }, targets, boxes2d })
+    Ok(ViewTensors { input: DetectorInput { current: FrameInput { images, rig, depth_points, can_bus: None, timestamp: None }, previous: Vec::new() }, targets, boxes2d })
 }
 
 /// The view's lidar depth points `[B][N][k]` -> `[B, N, P, 3]` (P = the most points of a
@@ -174,10 +174,18 @@ pub fn batch_to_device(batch: &Batch, pad: usize, dev: &Device, can: Option<&Can
     let abs = samples_can_bus(&batch.samples, can)?;
     let rel: Vec<[f64; CAN_BUS_LEN]> = abs.iter().map(|a| relative_to(a, None)).collect();
     let t = can_bus_tensor(&rel, dev)?;
+    let ts = timestamps_tensor(&batch.samples, dev)?;
     for v in &mut views {
         v.input.current.can_bus = Some(t.clone());
+        v.input.current.timestamp = Some(ts.clone());
     }
     Ok(DeviceBatch { views, samples: batch.samples.clone() })
+}
+
+/// The samples' key-frame timestamps as a `[B]` f64 tensor of seconds ([`FrameInput::timestamp`]).
+pub fn timestamps_tensor(samples: &[SampleMeta], dev: &Device) -> Result<Tensor> {
+    let v: Vec<f64> = samples.iter().map(|m| m.timestamp as f64 * 1e-6).collect();
+    Ok(Tensor::from_vec(v, samples.len(), dev)?)
 }
 
 /// The absolute CAN-bus vector of a sample (`bevcon_data::can_bus`): its LIDAR_TOP ego pose,

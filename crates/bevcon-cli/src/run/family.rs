@@ -315,7 +315,7 @@ mod sparse4d_family {
             None
         };
         let image_channels = vec![cfg.img_neck.out_channels; cfg.num_levels()];
-        Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: 1 })
+        Ok(FamilyModel { detector: Box::new(detector), varmap, ema, image_channels, num_cams: cfg.num_cams, queue_length: cfg.num_frames })
     }
 }
 

@@ -27,7 +27,7 @@ use candle_core::{Device, Tensor};
 use glam::DMat4;
 use std::sync::Arc;
 
-use super::batch::{can_bus_tensor, images_to_tensor, rigs_to_tensors, samples_can_bus, DeviceBatch};
+use super::batch::{can_bus_tensor, images_to_tensor, rigs_to_tensors, samples_can_bus, timestamps_tensor, DeviceBatch};
 use bevcon_data::can_bus::{relative_to, CanBusExpansion};
 use crate::config::TemporalSampling;
 
@@ -126,6 +126,7 @@ impl PrevFrames {
             let abs = samples_can_bus(&level.samples, can)?;
             let mut frame = FrameInput::new(images, rig);
             frame.can_bus = Some(can_bus_tensor(&relative_vectors(&abs, before.as_deref()), &self.device)?);
+            frame.timestamp = Some(timestamps_tensor(&level.samples, &self.device)?);
             before = Some(abs);
             frames.push((frame, level));
         }
