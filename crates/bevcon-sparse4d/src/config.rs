@@ -5,6 +5,7 @@
 //! as docs/sparse4d.md says key by key).
 
 use bevcon_heads::decode::DecodeConfig;
+pub use bevcon_heads::aux_perspective::AuxPerspectiveConfig;
 use bevcon_heads::set::SetLossConfig;
 use bevcon_heads::CLASS_NAMES;
 use bevcon_layers::fpn::{ExtraConvs, FpnConfig};
@@ -121,6 +122,11 @@ pub struct Sparse4dConfig {
     /// Matching and losses.
     #[serde(default)]
     pub loss: Sparse4dLossConfig,
+    /// Auxiliary perspective supervision of one FPN level (projected-centre heatmaps and depth
+    /// per camera from the rig, `bevcon_heads::aux_perspective`, the BEVFormer synthetic job's;
+    /// not in the reference). Default off.
+    #[serde(default)]
+    pub aux_perspective: AuxPerspectiveConfig,
     /// Decoding of the last layer: top-`max_num` (query, class) scores, no NMS. Default 300,
     /// no score threshold, centre range +-1000 m (the reference has none).
     #[serde(default = "default_decode")]
@@ -432,6 +438,7 @@ impl Default for Sparse4dConfig {
             num_classes: 10,
             target_range: default_target_range(),
             loss: Sparse4dLossConfig::default(),
+            aux_perspective: AuxPerspectiveConfig::default(),
             decode: default_decode(),
         }
     }
@@ -545,6 +552,7 @@ impl Sparse4dConfig {
             }
         }
         l.set_loss()?;
+        self.aux_perspective.validate(self.num_levels())?;
         Ok(())
     }
 }

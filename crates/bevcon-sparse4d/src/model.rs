@@ -6,6 +6,7 @@ use bevcon_core::targets::BoxTargets;
 use bevcon_core::rig::mat4_inv;
 use bevcon_core::view::{History, ImageFeatures, ViewTransform};
 use crate::view::history_key;
+use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use bevcon_heads::encoder::ResNetFpnEncoder;
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::AggregationMaps;
@@ -34,6 +35,7 @@ pub struct Sparse4d {
     encoder: ResNetFpnEncoder,
     view: Sparse4dView,
     head: Sparse4dHead,
+    persp: Option<AuxPerspectiveHead>,
 }
 
 impl Sparse4d {
@@ -41,7 +43,8 @@ impl Sparse4d {
     /// [`Sparse4d::init_anchors`] afterwards.
     pub fn new(cfg: &Sparse4dConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
-        Ok(Self { cfg: cfg.clone(), encoder: build_encoder(cfg, vb.clone())?, view: Sparse4dView::new(cfg, vb.pp("head"))?, head: Sparse4dHead::new(cfg, vb.pp("head"))? })
+        let persp = if cfg.aux_perspective.enabled { Some(AuxPerspectiveHead::new(&cfg.aux_perspective, cfg.embed_dims, cfg.num_classes, vb.pp("aux_perspective"))?) } else { None };
+        Ok(Self { cfg: cfg.clone(), encoder: build_encoder(cfg, vb.clone())?, view: Sparse4dView::new(cfg, vb.pp("head"))?, head: Sparse4dHead::new(cfg, vb.pp("head"))?, persp })
     }
 
     /// Builds a fresh model in `varmap` (on `dev`, f32) with the given initial anchors (or the
@@ -165,6 +168,7 @@ impl Detector for Sparse4d {
         if let Some(l) = timed("loss.depth", || self.depth_loss_of(features, input, targets))? {
             terms.push("depth", l);
         }
+        terms.terms.extend(AuxPerspectiveHead::image_losses_of(self.persp.as_ref(), features, input, targets)?.terms);
         Ok(terms)
     }
 }

@@ -498,6 +498,27 @@ fn multi_frame_model_fuses_the_previous_frame_and_needs_timestamps() {
     assert!(e.contains("num_frames") && e.contains("timestamp"), "{e}");
 }
 
+/// The optional perspective head (not the reference) adds its two terms, on the level it
+/// names, only when enabled.
+#[test]
+fn the_perspective_head_adds_its_terms_only_when_enabled() {
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    let inp = input(&cfg, 1, (64, 96), 1, &dev);
+    let t = vec![targets(5, 3, &dev)];
+    let names = |cfg: &Sparse4dConfig| -> Vec<String> {
+        let vm = VarMap::new();
+        let m = Sparse4d::fresh(cfg, &vm, &dev, None).unwrap();
+        m.losses(&inp, &t).unwrap().terms.into_iter().map(|(n, _)| n).collect()
+    };
+    assert!(!names(&cfg).iter().any(|n| n.starts_with("aux.")));
+    cfg.aux_perspective.enabled = true;
+    let n = names(&cfg);
+    assert!(n.contains(&"aux.persp.hm".to_string()) && n.contains(&"aux.persp.depth".to_string()), "{n:?}");
+    cfg.aux_perspective.level = 4;
+    assert!(cfg.validate().unwrap_err().to_string().contains("aux_perspective.level"));
+}
+
 /// Config errors name their key.
 #[test]
 fn config_errors_name_the_key() {
