@@ -162,4 +162,10 @@ OUT_DIR_NAME="$PROFILE"; [[ "$PROFILE" == dev ]] && OUT_DIR_NAME=debug
 BIN="$TARGET_DIR/$OUT_DIR_NAME/bevcon"
 log "built $BIN"
 log "needs at run time: $(readelf -d "$BIN" 2>/dev/null | grep -oE 'lib(cuda|cublas|cublasLt|curand|nvrtc|cudart|nccl)[^]]*' | tr '\n' ' ')"
+# The carried form (a GPU machine's working tree is limited to 64 MiB): stripped (~75 MB) and
+# xz-compressed (~9 MB); scripts/gpu_check.sh --bin takes the .xz as it is.
+if command -v strip >/dev/null && command -v xz >/dev/null; then
+    strip -o "$TARGET_DIR/bevcon-cuda" "$BIN" && xz -T0 -f "$TARGET_DIR/bevcon-cuda"
+    log "carry: $TARGET_DIR/bevcon-cuda.xz ($(stat -c %s "$TARGET_DIR/bevcon-cuda.xz") bytes)"
+fi
 log "done in $(( $(date +%s) - T0 ))s"

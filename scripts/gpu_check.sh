@@ -3,7 +3,7 @@
 # `bevcon` binary built elsewhere with `--features cuda` (scripts/cuda_build.sh) and this
 # repository's configs/.
 #
-#   bash scripts/gpu_check.sh --bin target/cuda/release/bevcon [--out DIR] [--device cuda:0]
+#   bash scripts/gpu_check.sh --bin target/cuda/bevcon-cuda.xz [--out DIR] [--device cuda:0]
 #        [--steps 20] [--timing-steps 4] [--timing-configs "configs/a.yaml configs/b.yaml"]
 #        [--synth-size 1600x900] [--loss-rtol 2e-2] [--first-step-rtol 1e-3]
 #   bash scripts/gpu_check.sh --cpu-only [--bin target/debug/bevcon] ...   (what CI's test runs)
@@ -68,6 +68,12 @@ if [[ -z "$BIN" ]]; then
     for b in "$ROOT_DIR/target/cuda/release/bevcon" "$ROOT_DIR/target/release/bevcon" "$ROOT_DIR/target/debug/bevcon"; do
         [[ -x "$b" ]] && { BIN="$b"; break; }
     done
+fi
+if [[ "$BIN" == *.xz && -f "$BIN" ]]; then
+    # cuda_build.sh's carried form: stripped and xz-compressed.
+    mkdir -p "${TMPDIR:-/tmp}/bevcon-gpu-check"
+    xz -dc "$BIN" > "${TMPDIR:-/tmp}/bevcon-gpu-check/bevcon" && chmod +x "${TMPDIR:-/tmp}/bevcon-gpu-check/bevcon"
+    BIN="${TMPDIR:-/tmp}/bevcon-gpu-check/bevcon"
 fi
 [[ -n "$BIN" && -x "$BIN" ]] || { echo "gpu_check.sh: no bevcon binary (give --bin)" >&2; exit 2; }
 command -v python3 >/dev/null || { echo "gpu_check.sh: python3 is needed for the report" >&2; exit 2; }

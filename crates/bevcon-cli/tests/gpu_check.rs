@@ -40,3 +40,23 @@ fn gpu_check_cpu_half_trains_compares_times_and_reports() {
     // No GPU in CPU mode: GPU memory is null, not a made-up number.
     assert!(timing[0]["gpu_mem_peak_mib"].is_null());
 }
+
+#[test]
+fn half_precision_on_the_cpu_is_refused_naming_the_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(&tmp.path().join("data")));
+    for p in ["bf16", "f16"] {
+        let o = Command::new(BIN)
+            .args(["train", "--quiet", "--config", &cfg, "--set", &data, "--set", &format!("train.precision={p}"), "--out", &s(&tmp.path().join(p))])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success());
+        assert!(err.contains("train.precision") && err.contains(p) && err.contains("cuda"), "{err}");
+    }
+    // An unknown precision is a config error too.
+    let o = Command::new(BIN).args(["train", "--quiet", "--config", &cfg, "--set", "train.precision=fp8"]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("precision"), "{}", String::from_utf8_lossy(&o.stderr));
+}
