@@ -13,7 +13,10 @@
 # attention -> LN -> deformable aggregation over 13 keypoints x 6 cameras x 4 levels with depth
 # re-weighting -> LN -> FFN -> LN -> refinement; Hungarian-matched focal + L1 per layer; top-300
 # decoding) with sizes shrunk for the CPU; every reduction and change is stated next to its key.
-# Time and score: docs/results.md.
+# Time and score: docs/results.md. MEASURED: 0.93 s per step (quiet), ~15 min of training; at
+# this budget the detector does not learn to detect held-out scenes (mAP 0.0010 without BEVCon,
+# seed 0; it fits one scene: mAP 0.20 trained and scored on it), so BEVCon's effect on it is not
+# measured yet; BEVCon stays on as the paper trains it.
 model:
   family: sparse4d
   sparse4d:
