@@ -14,7 +14,7 @@ use bevcon_layers::ops::{relu, softmax};
 use candle_core::{DType, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::anchor::{fixed_scale, keypoints, project_points, AnchorEncoder};
+use crate::anchor::{fixed_scale, keypoints, pad_anchors, project_points, AnchorEncoder};
 use crate::config::{DepthModuleConfig, Sparse4dConfig, ANCHOR_SIZE};
 use crate::error::{check_dims, config_err, Result};
 
@@ -53,10 +53,9 @@ impl DepthReweight {
     /// the range between its two nearest bins (range clamped into the bins), divided by the sum
     /// of the squared interpolation weights (the reference's normalisation).
     pub fn confidence(&self, features: &Tensor, centre_xy: &Tensor) -> Result<Tensor> {
-        let (b, a, p, c) = features.dims4()?;
+        let (b, a, p, _) = features.dims4()?;
         check_dims(features, "DepthReweight features", &[b, a, p, self.dims])?;
         check_dims(centre_xy, "DepthReweight centre", &[b, a, 2])?;
-        let _ = c;
         let mut x = features.clone();
         for f in &self.ffns {
             x = f.forward(&x.reshape((b * a, p, self.dims))?, false)?.reshape((b, a, p, self.dims))?;
@@ -278,16 +277,7 @@ pub fn depth_loss(depth: &DepthReweight, fix_scale: &[[f64; 3]], gt: &[Tensor], 
     let mut wts = Vec::with_capacity(b);
     for (t, &m) in gt.iter().zip(&counts) {
         check_dims(t, "depth_loss gt", &[1, m, ANCHOR_SIZE])?;
-        let pad = m_max - m;
-        let mut parts = vec![t.clone()];
-        if pad > 0 {
-            // padding anchors: centre 0, unit size, yaw 0 (their weights are zero)
-            let mut row = vec![0f32; ANCHOR_SIZE];
-            row[7] = 1.0;
-            let rows: Vec<f32> = (0..pad).flat_map(|_| row.iter().copied()).collect();
-            parts.push(Tensor::from_vec(rows, (1, pad, ANCHOR_SIZE), &dev)?.to_dtype(dt)?);
-        }
-        anchors.push(Tensor::cat(&parts, 1)?);
+        anchors.push(pad_anchors(t, m_max)?);
         let mut w: Vec<f32> = Vec::with_capacity(m_max * p);
         for i in 0..m_max {
             for _ in 0..p {

@@ -196,3 +196,19 @@ pub fn within_range(t: &BoxTargets, range: Option<f64>) -> Result<BoxTargets> {
         instance_ids: keep.iter().map(|&i| t.instance_ids[i]).collect(),
     })
 }
+
+/// `anchor` `[1, m, 11]` padded to `[1, m_max, 11]` with neutral rows (centre 0, unit size,
+/// yaw 0, no velocity): the filler of batches whose samples have different box counts (its rows
+/// are dropped or weighted zero by the caller).
+pub fn pad_anchors(anchor: &Tensor, m_max: usize) -> Result<Tensor> {
+    let m = anchor.dim(1)?;
+    check_dims(anchor, "pad_anchors anchor", &[1, m, ANCHOR_SIZE])?;
+    if m >= m_max {
+        return Ok(anchor.clone());
+    }
+    let mut row = [0f32; ANCHOR_SIZE];
+    row[7] = 1.0;
+    let v: Vec<f32> = (0..m_max - m).flat_map(|_| row).collect();
+    let pad = Tensor::from_vec(v, (1, m_max - m, ANCHOR_SIZE), anchor.device())?.to_dtype(anchor.dtype())?;
+    Ok(Tensor::cat(&[anchor, &pad], 1)?)
+}

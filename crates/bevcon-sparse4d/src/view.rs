@@ -7,11 +7,11 @@ use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::{SceneRepr, SparseInstances, ViewInput, ViewOutput, ViewTransform};
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::AggregationMaps;
-use candle_core::{Tensor, D};
+use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
 use crate::aggregation::DepthReweight;
-use crate::anchor::{anchors_of_targets, AnchorEncoder};
+use crate::anchor::{anchors_of_targets, pad_anchors, AnchorEncoder};
 use crate::config::{Sparse4dConfig, ANCHOR_SIZE};
 use crate::decoder::{DecoderLayer, Frames, ProbeState};
 use crate::aggregation::PrevFrame;
@@ -131,16 +131,7 @@ impl Sparse4dView {
         let m = counts.iter().copied().max().unwrap_or(0).max(1);
         let mut rows = Vec::with_capacity(b);
         for p in probes {
-            let t = anchors_of_targets(p, like)?;
-            let pad = m - p.len();
-            let mut parts = vec![t];
-            if pad > 0 {
-                let mut row = vec![0f32; ANCHOR_SIZE];
-                row[7] = 1.0;
-                let v: Vec<f32> = (0..pad).flat_map(|_| row.iter().copied()).collect();
-                parts.push(Tensor::from_vec(v, (1, pad, ANCHOR_SIZE), like.device())?.to_dtype(like.dtype())?);
-            }
-            rows.push(Tensor::cat(&parts, 1)?);
+            rows.push(pad_anchors(&anchors_of_targets(p, like)?, m)?);
         }
         let anchor = Tensor::cat(&rows, 0)?;
         check_dims(&anchor, "probe anchors", &[b, m, ANCHOR_SIZE])?;
@@ -199,9 +190,4 @@ pub fn sparse(view: &ViewOutput) -> Result<&SparseInstances> {
         SceneRepr::Sparse(s) if !s.features.is_empty() && s.features.len() == s.anchors.len() => Ok(s),
         _ => Err(config_err("view", "Sparse4D's head needs sparse instances with at least one decoder layer")),
     }
-}
-
-/// `[B, A, 2]` centres of anchors `[B, A, 11]`.
-pub fn centre_xy(anchor: &Tensor) -> Result<Tensor> {
-    Ok(anchor.narrow(D::Minus1, 0, 2)?)
 }

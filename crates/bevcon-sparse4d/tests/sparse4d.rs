@@ -395,7 +395,11 @@ fn boxes_beyond_the_target_range_are_not_targets() {
         let _scope = seeded_dropout(1, 1);
         m.losses(&inp, std::slice::from_ref(t)).unwrap().terms.iter().map(|(_, v)| v.to_scalar::<f32>().unwrap()).collect()
     };
-    assert_eq!(loss(&near), loss(&far));
+    // equal up to the last bits: run beside other tests, candle's parallel reductions may split
+    // the work differently between the two calls (seen once as a one-ulp difference)
+    for (a, b) in loss(&near).iter().zip(loss(&far)) {
+        assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{a} vs {b}");
+    }
     let all = bevcon_sparse4d::anchor::within_range(&far, None).unwrap();
     assert_eq!(all.len(), 5);
     assert_eq!(bevcon_sparse4d::anchor::within_range(&far, Some(55.0)).unwrap().instance_ids, vec![0, 1, 2, 3]);
