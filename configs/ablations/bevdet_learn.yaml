@@ -6,6 +6,12 @@
 #   depth      the depth distribution needs a signal of its own (BEVDepth): lidar depth supervision
 #   aux_persp  the image features need direct supervision, as the BEVFormer job did (its perspective
 #              head raised held-out mAP in all six seed x val-set pairs, docs/results.md)
+#   hm_all     (fourteenth session) the six task groups' heatmap losses each divided by the group's
+#              own objects (CenterPoint's rule) give the rare groups' negatives, at one sample per
+#              micro-batch with 0-1 buses or trucks, as much weight as all the cars: the first
+#              steps' heatmap terms are 120-146 for trucks and barriers against 4 for cars, and the
+#              scores never rise above 0.19. Dividing every group by the objects of all groups
+#              (the single-group head of the BEVFormer job, which learns) lets the head detect.
 #
 #   bevcon ablate --config configs/synth/bevdet_tiny.yaml --variants configs/ablations/bevdet_learn.yaml \
 #       --seed-list 0 --out runs/learn_bevdet --fresh-set ... (the four W2 keys)
@@ -17,3 +23,6 @@ variants:
   - name: aux_persp
     label: "perspective head on the image features, no contrast"
     set: {bevcon.enabled: false, model.bevdet.aux_perspective.enabled: true}
+  - name: hm_all
+    label: "heatmap losses over all groups' objects, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.center_head.hm_normalizer: all_tasks}

@@ -4,7 +4,7 @@
 //! BEVDet implementation's `bevdet-r50` config, as docs/bevdet.md says key by key).
 
 use bevcon_core::rig::BevGrid;
-use bevcon_heads::center::{CenterHeadSpec, NUSCENES_TASK_GROUPS};
+use bevcon_heads::center::{CenterHeadSpec, HmNormalizer, NUSCENES_TASK_GROUPS};
 use bevcon_heads::decode::RotatedNmsConfig;
 use bevcon_layers::fpn::{ExtraConvs, FpnConfig, FpnLssConfig};
 use bevcon_layers::norm::BatchNormConfig;
@@ -274,6 +274,7 @@ pub fn bevdet_center_head() -> CenterHeadConfig {
         upsample: 1,
         size_prior: None,
         task_groups: Some(NUSCENES_TASK_GROUPS.iter().map(|g| g.iter().map(|s| s.to_string()).collect()).collect()),
+        hm_normalizer: HmNormalizer::PerTask,
     }
 }
 

@@ -418,6 +418,30 @@ fn every_trainable_variable_gets_a_gradient_and_decoding_runs() {
     assert_eq!(dets.len(), 2);
 }
 
+/// CenterPoint's initialisation: every heatmap output bias starts at the prior -2.19, so at
+/// initialisation, in training mode (batch statistics), every task group's scores average about
+/// sigmoid(-2.19) = 0.1 on random images (the spread of the output conv around it).
+#[test]
+fn initial_heatmap_scores_sit_near_the_prior_in_every_task_group() {
+    use bevcon_core::detector::Detector;
+    let dev = Device::Cpu;
+    let cfg = small_cfg();
+    let vm = VarMap::new();
+    let m = BevDet::fresh(&cfg, &vm, &dev).unwrap();
+    let inp = input(&cfg, 1, (64, 128), 3, &dev);
+    let (_, view) = m.lift(&inp, None, true).unwrap();
+    let bev = m.bev_head().bev_features(&view, true).unwrap();
+    let out = m.bev_head().center().forward(&bev, true).unwrap();
+    assert_eq!(out.tasks.len(), 6);
+    for (t, to) in out.tasks.iter().enumerate() {
+        let p = candle_nn::ops::sigmoid(&to.heatmap).unwrap();
+        let mean = p.mean_all().unwrap().to_scalar::<f32>().unwrap();
+        let max = p.flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        eprintln!("task {t}: mean score {mean:.4}, max {max:.4}");
+        assert!((0.05..0.2).contains(&mean), "task {t}: mean initial score {mean}");
+    }
+}
+
 /// The full-size r50 channels (512-channel neck, 59 bins x 64 context, 128x128 BEV of 0.8 m,
 /// 640 -> 512 -> 256 BEV neck, six task groups) run forward and backward; only the images are
 /// small (6 cameras of 64 x 176) and the batch is one sample.

@@ -193,6 +193,16 @@ fn ablation_trains_every_variant_and_seed_tabulates_and_resumes_where_it_stopped
         assert!(table_row(&md, v).contains("| 2/2 |") && table_row(&md, v).matches(" ± ").count() == 7, "{md}");
     }
 
+    // 3c. a run written by an earlier build, before a key existed (here `train.precision`,
+    // added later with its default f32): the same config, still done (fourteenth session:
+    // every run folder of earlier sessions was refused after each new key)
+    let saved = out.join("runs/baseline/seed1/config.yaml");
+    let text = std::fs::read_to_string(&saved).unwrap();
+    assert!(text.contains("  precision: f32\n"), "{text}");
+    std::fs::write(&saved, text.replace("  precision: f32\n", "")).unwrap();
+    let stdout = ablate_seeds(&variants, &out, &["--seed-list", "1"], &[]);
+    assert_eq!(stdout.matches("skipped (done)").count(), 2, "{stdout}");
+
     // 4. another schedule into the same folder would mix incomparable runs: refused
     let e = failing(&[
         "ablate",

@@ -106,6 +106,31 @@ pub struct CenterHeadConfig {
     /// terms `center.hm`, `center.bbox`). BEVDet's six: [`NUSCENES_TASK_GROUPS`].
     #[serde(default)]
     pub task_groups: Option<Vec<Vec<String>>>,
+    /// What each task group's heatmap loss is divided by: `per_task` (CenterPoint's and
+    /// BEVDet's: the group's own number of objects, at least 1) or `all_tasks` (the number of
+    /// objects of every group together, at least 1, as one group of all classes has). With few
+    /// samples per step a rare group's objects are often 0 or 1, so under `per_task` its
+    /// negatives (every cell of the map) weigh up to as much as every object of a common group
+    /// together. Not written into a saved config at its default. Default `per_task`.
+    #[serde(default, skip_serializing_if = "HmNormalizer::is_per_task")]
+    pub hm_normalizer: HmNormalizer,
+}
+
+/// The divisor of a task group's heatmap loss (`center_head.hm_normalizer`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HmNormalizer {
+    /// The group's own number of objects (at least 1): CenterPoint, BEVDet.
+    #[default]
+    PerTask,
+    /// The number of objects of all groups together (at least 1).
+    AllTasks,
+}
+
+impl HmNormalizer {
+    fn is_per_task(&self) -> bool {
+        *self == HmNormalizer::PerTask
+    }
 }
 
 fn d1() -> usize {
@@ -147,6 +172,7 @@ impl Default for CenterHeadConfig {
             upsample: 1,
             size_prior: None,
             task_groups: None,
+            hm_normalizer: HmNormalizer::PerTask,
         }
     }
 }
@@ -479,7 +505,7 @@ impl CenterHead {
     }
 
     /// Losses of given outputs, per task group t: `center.hm[.t{t}]` = `hm_weight *
-    /// GaussianFocal(clip_sigmoid(heatmap), Gaussians) / max(objects_t, 1)` and
+    /// GaussianFocal(clip_sigmoid(heatmap), Gaussians) / max(objects_t, 1)` (objects of every group with `hm_normalizer: all_tasks`) and
     /// `center.bbox[.t{t}]` = `bbox_weight * sum |code - target| * code_weight / (objects_t +
     /// 1e-4)` over the group's objects' centre cells (velocity weights 0 where the target's
     /// velocity is unknown). Objects = the targets of the group's classes whose centre lies in
@@ -502,8 +528,16 @@ impl CenterHead {
             }
             rows_of.push(target_rows(t)?);
         }
-        let mut terms = LossTerms::default();
-        for (ti, (task, to)) in self.tasks.iter().zip(&out.tasks).enumerate() {
+        // targets of every group first: `all_tasks` divides by the objects of all groups
+        struct TaskTargets {
+            heat: Vec<f32>,
+            peaks: usize,
+            rows: Vec<u32>,
+            codes: Vec<f32>,
+            wts: Vec<f32>,
+        }
+        let mut per_task = Vec::with_capacity(self.tasks.len());
+        for (task, to) in self.tasks.iter().zip(&out.tasks) {
             let nt = task.classes.len();
             check_dims(&to.heatmap, "CenterOutputs heatmap", &[b, nt, h, w])?;
             check_dims(&to.boxes, "CenterOutputs boxes", &[b, CODE_SIZE, h, w])?;
@@ -512,38 +546,46 @@ impl CenterHead {
             for (k, &c) in task.classes.iter().enumerate() {
                 local[c] = Some(k as u32);
             }
-            let mut heat = Vec::with_capacity(b * hw * nt);
-            let (mut rows, mut codes, mut wts) = (Vec::new(), Vec::new(), Vec::new());
-            let mut peaks = 0;
+            let mut tt = TaskTargets { heat: Vec::with_capacity(b * hw * nt), peaks: 0, rows: Vec::new(), codes: Vec::new(), wts: Vec::new() };
             for (s, t) in targets.iter().enumerate() {
                 let mine: Vec<usize> = (0..t.len()).filter(|&j| local[t.labels[j] as usize].is_some()).collect();
                 let boxes: Vec<[f32; 9]> = mine.iter().map(|&j| rows_of[s][j]).collect();
                 let labels: Vec<u32> = mine.iter().filter_map(|&j| local[t.labels[j] as usize]).collect();
                 let (hm, p) = draw_gaussians(&self.grid, &boxes, &labels, nt, ch.min_radius, ch.min_overlap);
-                heat.extend(hm);
-                peaks += p;
+                tt.heat.extend(hm);
+                tt.peaks += p;
                 for (bx, &j) in boxes.iter().zip(&mine) {
                     if let Some((cell, mut code)) = encode_center(&self.grid, bx) {
                         shift_sizes(&mut code, ch.log_size_prior(t.labels[j] as usize), -1.0);
-                        rows.push((s * hw + cell) as u32);
-                        codes.extend(code);
-                        wts.extend((0..CODE_SIZE).map(|k| if k < 8 || t.velocity_valid[j] { cw[k] as f32 } else { 0.0 }));
+                        tt.rows.push((s * hw + cell) as u32);
+                        tt.codes.extend(code);
+                        tt.wts.extend((0..CODE_SIZE).map(|k| if k < 8 || t.velocity_valid[j] { cw[k] as f32 } else { 0.0 }));
                     }
                 }
             }
+            per_task.push(tt);
+        }
+        let all_peaks: usize = per_task.iter().map(|t| t.peaks).sum();
+        let mut terms = LossTerms::default();
+        for (ti, ((task, to), tt)) in self.tasks.iter().zip(&out.tasks).zip(per_task).enumerate() {
+            let nt = task.classes.len();
             let dev = to.heatmap.device();
             let dt = to.heatmap.dtype();
             let logits = to.heatmap.permute((0, 2, 3, 1))?.reshape((b, hw, nt))?;
-            let target = Tensor::from_vec(heat, (b, hw, nt), dev)?.to_dtype(dt)?;
+            let target = Tensor::from_vec(tt.heat, (b, hw, nt), dev)?.to_dtype(dt)?;
             let focal = FocalConfig { loss_weight: ch.hm_weight, ..FocalConfig::gaussian_default() };
-            let hm = gaussian_focal_loss(&clip_sigmoid(&logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?;
-            let n = rows.len();
+            let divisor = match ch.hm_normalizer {
+                HmNormalizer::PerTask => tt.peaks,
+                HmNormalizer::AllTasks => all_peaks,
+            };
+            let hm = gaussian_focal_loss(&clip_sigmoid(&logits, 1e-4)?, &target, None, &focal, Some(divisor.max(1) as f64))?;
+            let n = tt.rows.len();
             let bbox = if n == 0 {
                 (to.boxes.sum_all()? * 0.0)?
             } else {
-                let pred = to.boxes.permute((0, 2, 3, 1))?.reshape((b * hw, CODE_SIZE))?.index_select(&Tensor::from_vec(rows, n, dev)?, 0)?;
-                let tgt = Tensor::from_vec(codes, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
-                let wt = Tensor::from_vec(wts, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
+                let pred = to.boxes.permute((0, 2, 3, 1))?.reshape((b * hw, CODE_SIZE))?.index_select(&Tensor::from_vec(tt.rows, n, dev)?, 0)?;
+                let tgt = Tensor::from_vec(tt.codes, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
+                let wt = Tensor::from_vec(tt.wts, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
                 (l1_loss(&pred, &tgt, Some(&wt), Reduction::Mean, Some(n as f64 + 1e-4))? * ch.bbox_weight)?
             };
             terms.push(self.term("hm", ti), hm);

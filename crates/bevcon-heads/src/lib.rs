@@ -30,7 +30,7 @@ pub mod error;
 pub mod gaussian;
 pub mod set;
 
-pub use center::{CenterHead, CenterHeadConfig, CenterHeadSpec};
+pub use center::{CenterHead, CenterHeadConfig, CenterHeadSpec, HmNormalizer};
 pub use decode::DecodeConfig;
 pub use error::{HeadsError, Result};
 

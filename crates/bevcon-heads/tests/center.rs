@@ -115,6 +115,37 @@ fn each_task_group_has_its_own_loss_normalised_by_its_own_objects() {
 }
 
 #[test]
+fn all_tasks_normaliser_divides_every_groups_heatmap_loss_by_all_objects() {
+    // Groups [car] and [truck, bus]: one car, two buses. Under `per_task` the car group's
+    // heatmap loss is over 1 object and the bus group's over 2; under `all_tasks` both are over
+    // 3, so each term is the per-task one times (its objects / 3); the box terms do not change.
+    // A saved config leaves the key out at its default and reads both spellings.
+    use bevcon_heads::HmNormalizer;
+    let dev = Device::Cpu;
+    let zeros = |c: usize| Tensor::zeros((1, c, 8, 8), DType::F32, &dev).unwrap();
+    let out = || CenterOutputs { tasks: vec![TaskOutputs { heatmap: zeros(1), boxes: zeros(10) }, TaskOutputs { heatmap: zeros(2), boxes: zeros(10) }] };
+    let rows = [[1.0f32, -3.0, 0.5, 1.9, 4.6, 1.7, 0.0, 0.0, 0.0], [-11.0, 9.0, 0.5, 2.5, 10.0, 3.0, 0.0, 0.0, 0.0], [9.0, 9.0, 0.5, 2.5, 10.0, 3.0, 0.0, 0.0, 0.0]];
+    let t = targets(&rows, &[0, 2, 2]);
+    let losses = |norm: HmNormalizer| {
+        let cfg = CenterHeadConfig { task_groups: groups(&[&["car"], &["truck", "bus"]]), hm_normalizer: norm, ..small() };
+        let l = build(&spec(cfg, 3), &VarMap::new()).losses_of(&out(), &[t.clone()]).unwrap();
+        l.terms.iter().map(|(n, v)| (n.clone(), v.to_scalar::<f32>().unwrap())).collect::<Vec<_>>()
+    };
+    let per = losses(HmNormalizer::PerTask);
+    let all = losses(HmNormalizer::AllTasks);
+    let get = |l: &[(String, f32)], n: &str| l.iter().find(|(k, _)| k == n).unwrap().1;
+    assert!(get(&per, "center.hm.t0") > 1.0, "{per:?}");
+    assert!((get(&all, "center.hm.t0") - get(&per, "center.hm.t0") / 3.0).abs() < 1e-5, "{per:?} {all:?}");
+    assert!((get(&all, "center.hm.t1") - get(&per, "center.hm.t1") * 2.0 / 3.0).abs() < 1e-5, "{per:?} {all:?}");
+    assert_eq!(get(&all, "center.bbox.t1"), get(&per, "center.bbox.t1"));
+    let yaml = serde_norway::to_string(&small()).unwrap();
+    assert!(!yaml.contains("hm_normalizer"), "{yaml}");
+    let read: CenterHeadConfig = serde_norway::from_str("{hm_normalizer: all_tasks}").unwrap();
+    assert_eq!(read.hm_normalizer, HmNormalizer::AllTasks);
+    assert!(serde_norway::from_str::<CenterHeadConfig>("{hm_normalizer: per_group}").is_err());
+}
+
+#[test]
 fn decoding_across_task_groups_maps_each_channel_back_to_its_class() {
     let cfg = CenterHeadConfig { task_groups: groups(&[&["bus"], &["car", "truck"]]), nms_kernel: 1, ..small() };
     let mut s = spec(cfg, 3);

@@ -249,6 +249,13 @@ fn seed_overrides(seed: u64) -> Result<Vec<Override>> {
     SEED_KEYS.iter().map(|k| Override::from_value(k, Value::from(seed), "--seeds")).collect()
 }
 
+/// Whether a run folder's saved `config.yaml`, written by an earlier build, is the config `now`
+/// once read by this build: keys added since then take their defaults (a new key's default
+/// keeps the behaviour the run had), every key the file does write must keep its value.
+fn same_config_with_later_defaults(saved: &Path, now: &str) -> bool {
+    RunConfig::load_with(saved, &[]).ok().and_then(|c| c.config.to_yaml().ok()).is_some_and(|y| y == now)
+}
+
 /// The first line where two texts differ (1-based), with both lines.
 fn first_difference(a: &str, b: &str) -> String {
     let (la, lb): (Vec<&str>, Vec<&str>) = (a.lines().collect(), b.lines().collect());
@@ -328,7 +335,7 @@ fn plan(a: &AblateArgs) -> Result<Plan> {
                 if saved.is_file() {
                     let there = std::fs::read_to_string(&saved).with_context(|| format!("reading {}", saved.display()))?;
                     let now = config.to_yaml()?;
-                    if there != now {
+                    if there != now && !same_config_with_later_defaults(&saved, &now) {
                         if !seeds.contains(&seed) {
                             // another invocation's run of another config: not this table's
                             out.push(Slot::Foreign(seed));
