@@ -27,3 +27,12 @@ variants:
   - name: infonce
     label: "BEVCon, InfoNCE loss form"
     set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce}
+  # Hypothesis probe (fourteenth session): Table I at the shipped schedule puts the whole loss of
+  # mAP on the instance contrast (instance only: synth_val mAP 0.0372 against 0.0589 without
+  # contrast; both 0.0391, seed 0). InfoNCE alone halved the harm; the rest would come from the
+  # contrast on the encoder's early layers (the paper's layer weights 4 / 2 / 1 put the most
+  # weight on layer 0, the features every later layer builds on). Bounded, and on the last
+  # encoder layer only (Table II's `Ins + Align` rule), BEVCon should not cost mAP.
+  - name: infonce_last
+    label: "BEVCon, InfoNCE, instance contrast on the last layer only"
+    set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce, bevcon.ins.multi_layer: false}

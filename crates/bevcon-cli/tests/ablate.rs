@@ -267,12 +267,29 @@ fn shipped_variant_sets_validate_against_the_synthetic_main_config() {
     let names: Vec<String> = files.iter().map(|p| p.file_name().unwrap().to_string_lossy().to_string()).collect();
     assert!(names.contains(&"table1.yaml".into()) && names.contains(&"table2.yaml".into()), "{names:?}");
     let tmp = tempfile::tempdir().unwrap();
-    // a family's own variant sets (`bevdet_*.yaml`) validate against its synthetic job
+    // a family's own variant sets (`bevdet_*.yaml`, `sparse4d_*.yaml`) validate against its
+    // synthetic job
     let bevdet = s(&root.join("configs/synth/bevdet_tiny.yaml"));
+    let sparse4d = s(&root.join("configs/synth/sparse4d_tiny.yaml"));
     for f in &files {
         let out = tmp.path().join("abl");
-        let base = if f.file_name().unwrap().to_string_lossy().starts_with("bevdet_") { &bevdet } else { &main };
-        let stdout = String::from_utf8_lossy(&ok(&["ablate", "--dry-run", "--config", base, "--variants", &s(f), "--seed-list", "0,1,2", "--out", &s(&out)]).stdout).to_string();
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        let base = if name.starts_with("bevdet_") {
+            &bevdet
+        } else if name.starts_with("sparse4d_") {
+            &sparse4d
+        } else {
+            &main
+        };
+        let mut args = vec!["ablate", "--dry-run", "--config", base, "--variants", f.to_str().unwrap(), "--seed-list", "0,1,2"];
+        if name.starts_with("sparse4d_") {
+            // the k-means anchors file is made by `bevcon data anchors` on the user's data; the
+            // grid fallback validates the same variants
+            args.extend(["--set", "model.sparse4d.anchors=null"]);
+        }
+        let out_s = s(&out);
+        args.extend(["--out", &out_s]);
+        let stdout = String::from_utf8_lossy(&ok(&args).stdout).to_string();
         assert!(stdout.contains("would be starting fresh"), "{stdout}");
         assert!(!out.exists(), "--dry-run writes nothing");
         if f.ends_with("table1.yaml") {

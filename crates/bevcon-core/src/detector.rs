@@ -153,10 +153,7 @@ pub trait Detector {
     /// output, then the view transform's own ([`ViewTransform::losses`]), then
     /// [`Detector::image_losses`] on the features.
     fn detection_losses(&self, features: &ImageFeatures, view: &ViewOutput, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
-        let mut terms = self.head().losses(view, targets, true)?;
-        terms.terms.extend(self.view_transform().losses(view, input, targets)?.terms);
-        terms.terms.extend(self.image_losses(features, input, targets)?.terms);
-        Ok(terms)
+        standard_detection_losses(self, features, view, input, targets)
     }
 
     /// Detection losses of a batch: [`Detector::lift`] in training mode, then
@@ -171,4 +168,14 @@ pub trait Detector {
         let (_, view) = self.lift(input, None, false)?;
         self.head().decode(&view)
     }
+}
+
+/// The default [`Detector::detection_losses`]: the head's terms on the view output, then the
+/// view transform's own ([`ViewTransform::losses`]), then [`Detector::image_losses`]. A family
+/// that adds terms of its own (Sparse4D's denoising queries) calls this first.
+pub fn standard_detection_losses<D: Detector + ?Sized>(det: &D, features: &ImageFeatures, view: &ViewOutput, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
+    let mut terms = det.head().losses(view, targets, true)?;
+    terms.terms.extend(det.view_transform().losses(view, input, targets)?.terms);
+    terms.terms.extend(det.image_losses(features, input, targets)?.terms);
+    Ok(terms)
 }

@@ -11,6 +11,12 @@
 //! Outside any scope `dropout` is candle's (unseeded) dropout. The scope is a guard: dropping it
 //! restores the previous state of the thread (scopes nest).
 //!
+//! The same scope also seeds [`uniform`], the numbers a training step draws for anything else
+//! (Sparse4D's denoising queries): each call inside the scope reads the ChaCha8 stream keyed by
+//! ([`NOISE_STREAM`], seed, step, draw index), the draw index counting the scope's `uniform`
+//! calls from 0 on a counter of its own, so drawing noise never moves the dropout masks (and
+//! dropout never moves the noise). Outside a scope `uniform` draws from the thread's generator.
+//!
 //! ```
 //! use bevcon_layers::dropout::{dropout, seeded_dropout};
 //! use candle_core::{Device, Tensor};
@@ -36,11 +42,17 @@ use crate::error::{LayerError, Result};
 /// The stream tag of dropout masks (first 8 bytes of the ChaCha key).
 pub const DROPOUT_STREAM: u64 = 0x6265_7663_6472_6f70; // "bevcdrop"
 
+/// The stream tag of [`uniform`]'s numbers (first 8 bytes of the ChaCha key).
+pub const NOISE_STREAM: u64 = 0x6265_7663_6e6f_6973; // "bevcnois"
+
 #[derive(Debug, Clone, Copy)]
 struct Stream {
     seed: u64,
     step: u64,
+    /// Dropout calls so far.
     calls: u64,
+    /// `uniform` calls so far.
+    draws: u64,
 }
 
 thread_local! {
@@ -59,7 +71,7 @@ pub struct DropoutScope {
 /// Opens a seeded dropout scope for `(seed, step)` on the calling thread; its call counter
 /// starts at 0.
 pub fn seeded_dropout(seed: u64, step: u64) -> DropoutScope {
-    let prev = STREAM.with(|s| s.borrow_mut().replace(Stream { seed, step, calls: 0 }));
+    let prev = STREAM.with(|s| s.borrow_mut().replace(Stream { seed, step, calls: 0, draws: 0 }));
     DropoutScope { prev, _thread: PhantomData }
 }
 
@@ -77,12 +89,53 @@ pub fn current_scope() -> Option<(u64, u64, u64)> {
 
 /// The ChaCha8 stream of one dropout call.
 pub fn mask_stream(seed: u64, step: u64, call: u64) -> ChaCha8Rng {
+    keyed_stream(DROPOUT_STREAM, seed, step, call)
+}
+
+/// The ChaCha8 stream of one [`uniform`] call (`draw` = its index among the scope's `uniform`
+/// calls).
+pub fn noise_stream(seed: u64, step: u64, draw: u64) -> ChaCha8Rng {
+    keyed_stream(NOISE_STREAM, seed, step, draw)
+}
+
+fn keyed_stream(tag: u64, seed: u64, step: u64, index: u64) -> ChaCha8Rng {
     let mut key = [0u8; 32];
-    key[0..8].copy_from_slice(&DROPOUT_STREAM.to_le_bytes());
+    key[0..8].copy_from_slice(&tag.to_le_bytes());
     key[8..16].copy_from_slice(&seed.to_le_bytes());
     key[16..24].copy_from_slice(&step.to_le_bytes());
-    key[24..32].copy_from_slice(&call.to_le_bytes());
+    key[24..32].copy_from_slice(&index.to_le_bytes());
     ChaCha8Rng::from_seed(key)
+}
+
+/// `n` numbers uniform in `[low, high)` (`low < high`, both finite): inside a [`DropoutScope`]
+/// from [`noise_stream`]`(seed, step, draw)` (see the module documentation; a function of the
+/// seed, the step and the order of the scope's `uniform` calls, independent of its dropout
+/// calls), outside one from the thread's generator. `n = 0` draws nothing and counts no call.
+pub fn uniform(n: usize, low: f32, high: f32) -> Result<Vec<f32>> {
+    if !(low.is_finite() && high.is_finite() && low < high) {
+        return Err(LayerError::Config { what: "uniform", reason: format!("want finite low < high, got [{low}, {high})") });
+    }
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let dist = rand::distr::Uniform::new(low, high).map_err(|e| LayerError::Config { what: "uniform", reason: e.to_string() })?;
+    let draw = STREAM.with(|s| {
+        s.borrow_mut().as_mut().map(|st| {
+            let c = (st.seed, st.step, st.draws);
+            st.draws += 1;
+            c
+        })
+    });
+    Ok(match draw {
+        Some((seed, step, d)) => {
+            let mut rng = noise_stream(seed, step, d);
+            (0..n).map(|_| rng.sample(dist)).collect()
+        }
+        None => {
+            let mut rng = rand::rng();
+            (0..n).map(|_| rng.sample(dist)).collect()
+        }
+    })
 }
 
 /// Training-mode dropout with probability `p` in `[0, 1)`: candle's definition (an element is
@@ -172,6 +225,32 @@ mod tests {
         // outside a scope: candle's dropout, same distribution
         let y = dropout(&ones(1000), 0.5).unwrap().to_vec1::<f32>().unwrap();
         assert!(y.iter().all(|&v| v == 0.0 || v == 2.0));
+    }
+
+    #[test]
+    fn uniform_is_seeded_by_the_scope_and_leaves_the_dropout_masks_alone() {
+        let draw = |seed: u64, step: u64| -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+            let _s = seeded_dropout(seed, step);
+            let a = uniform(64, -1.0, 1.0).unwrap();
+            let b = uniform(64, -1.0, 1.0).unwrap();
+            (a, b, dropout(&ones(64), 0.3).unwrap().to_vec1::<f32>().unwrap())
+        };
+        let (a, b, mask) = draw(4, 2);
+        assert_eq!((a.clone(), b.clone()), (draw(4, 2).0, draw(4, 2).1), "same (seed, step), same numbers");
+        assert_ne!(a, b, "each call draws its own numbers");
+        assert_ne!(a, draw(4, 3).0, "the step changes the numbers");
+        assert_ne!(a, draw(5, 2).0, "the seed changes the numbers");
+        assert!(a.iter().chain(&b).all(|v| (-1.0..1.0).contains(v)));
+        assert_eq!(mask, run(4, 2, 1, 64)[0], "drawing noise does not move the dropout masks");
+        let mut r = noise_stream(4, 2, 0);
+        let u = rand::distr::Uniform::new(-1f32, 1f32).unwrap();
+        assert!(a.iter().all(|&v| v == r.sample(u)), "the first call reads noise_stream(seed, step, 0)");
+        // outside a scope: the thread's generator, same range; bad ranges are errors
+        assert_eq!(current_scope(), None);
+        assert!(uniform(100, 2.0, 3.0).unwrap().iter().all(|v| (2.0..3.0).contains(v)));
+        assert!(uniform(4, 1.0, 1.0).is_err());
+        assert!(uniform(4, 0.0, f32::NAN).is_err());
+        assert!(uniform(0, 0.0, 1.0).unwrap().is_empty());
     }
 
     #[test]

@@ -131,6 +131,85 @@ pub struct Sparse4dConfig {
     /// no score threshold, centre range +-1000 m (the reference has none).
     #[serde(default = "default_decode")]
     pub decode: DecodeConfig,
+    /// Denoising queries in training (**not Sparse4D v1**: Sparse4D v3's instance denoising,
+    /// DN-DETR's idea; single frame here). Default off; a config with this section at its
+    /// default serialises without the key (saved run configs compare as before).
+    #[serde(default, skip_serializing_if = "DenoisingConfig::is_default")]
+    pub denoising: DenoisingConfig,
+}
+
+/// Denoising queries (**not in Sparse4D v1**: the instance denoising of Sparse4D v3 after
+/// DN-DETR / DINO, here for a single frame, `num_frames: 1`): in training only, every
+/// ground-truth box within `target_range` gets `groups` noisy copies as extra queries, which run
+/// through every decoder layer beside the learned queries (the learned queries never read them;
+/// a denoising query reads the learned queries' input to the layer and no other denoising
+/// query) with their anchors refined as the learned queries' are. Their targets are known
+/// without matching: a positive copy is its box (focal loss on its class and L1 on its refined
+/// anchor), a negative copy background (focal only). Terms `dn{l}.cls`, `dn{l}.bbox` per
+/// decoder layer; inference builds and runs nothing of it.
+///
+/// Noise, per copy, `u` uniform in `[-1, 1]` per value, drawn from the training step's seeded
+/// stream (`bevcon_layers::dropout::uniform`): the centre moves by `center_noise x u` times the
+/// box's length along its heading, its width across it and its height in z (so a positive's
+/// centre stays inside its box for `center_noise <= 0.5`); the log sizes by `size_noise x u`;
+/// the yaw by `yaw_noise_deg x u` degrees; velocity 0 (as the instance bank's anchors start,
+/// so the velocity is regressed, not read off the anchor). A negative moves its centre by
+/// `center_noise x (1 + |u|)` per axis (signed), i.e. between one and two `center_noise` box
+/// sizes on each axis (outside the box for `center_noise >= 0.5`), with the same size and yaw
+/// noise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DenoisingConfig {
+    /// Whether the denoising queries exist. Default false.
+    #[serde(default)]
+    pub enabled: bool,
+    /// Noisy copies of every box. Default 5.
+    #[serde(default = "d5")]
+    pub groups: usize,
+    /// Centre noise as a fraction of the box's size per axis (length, width, height). Default 0.5.
+    #[serde(default = "p05")]
+    pub center_noise: f64,
+    /// Noise of the log sizes (`log w`, `log l`, `log h`, each). Default 0.2.
+    #[serde(default = "p02")]
+    pub size_noise: f64,
+    /// Yaw noise, degrees. Default 20.
+    #[serde(default = "p20")]
+    pub yaw_noise_deg: f64,
+    /// One negative (background) copy per positive. Default true.
+    #[serde(default = "yes")]
+    pub negatives: bool,
+    /// Multiplier of both terms (on top of `loss.cls_weight` / `loss.reg_weight`). Default 1.0.
+    #[serde(default = "p1")]
+    pub weight: f64,
+}
+
+impl Default for DenoisingConfig {
+    fn default() -> Self {
+        Self { enabled: false, groups: 5, center_noise: 0.5, size_noise: 0.2, yaw_noise_deg: 20.0, negatives: true, weight: 1.0 }
+    }
+}
+
+impl DenoisingConfig {
+    /// Whether every value is the default (then the section is not serialised).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// Checks the values; names the offending key (`denoising.*`).
+    pub fn validate(&self) -> Result<()> {
+        if self.groups == 0 {
+            return Err(config_err("denoising.groups", "must be >= 1"));
+        }
+        for (k, v) in [("denoising.center_noise", self.center_noise), ("denoising.size_noise", self.size_noise), ("denoising.yaw_noise_deg", self.yaw_noise_deg), ("denoising.weight", self.weight)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(config_err(k, format!("{v} must be finite and >= 0")));
+            }
+        }
+        if self.negatives && self.center_noise <= 0.0 {
+            return Err(config_err("denoising.negatives", "negatives need denoising.center_noise > 0 (with 0 a negative would sit on its box)"));
+        }
+        Ok(())
+    }
 }
 
 /// The fusion of a frame's aggregated keypoint features with those of the frames before it
@@ -316,6 +395,15 @@ fn p10() -> f64 {
 fn d2() -> usize {
     2
 }
+fn d5() -> usize {
+    5
+}
+fn p02() -> f64 {
+    0.2
+}
+fn p20() -> f64 {
+    20.0
+}
 fn d6() -> usize {
     6
 }
@@ -440,6 +528,7 @@ impl Default for Sparse4dConfig {
             loss: Sparse4dLossConfig::default(),
             aux_perspective: AuxPerspectiveConfig::default(),
             decode: default_decode(),
+            denoising: DenoisingConfig::default(),
         }
     }
 }
@@ -553,6 +642,10 @@ impl Sparse4dConfig {
         }
         l.set_loss()?;
         self.aux_perspective.validate(self.num_levels())?;
+        self.denoising.validate()?;
+        if self.denoising.enabled && self.num_frames > 1 {
+            return Err(config_err("denoising.enabled", format!("denoising queries are single-frame here: they need num_frames 1, the config has num_frames {}", self.num_frames)));
+        }
         Ok(())
     }
 }

@@ -134,13 +134,15 @@ pub struct Frames<'a> {
     pub encoder: &'a AnchorEncoder,
 }
 
-/// The probes' side of a layer (see [`DecoderLayer::forward_probes`]).
+/// The probes' side of a layer (see [`DecoderLayer::forward_probes`]), also the denoising
+/// queries' ([`DecoderLayer::forward_denoising`]).
 #[derive(Debug, Clone)]
 pub struct ProbeState {
     /// `[B, n, C]` probe features (`n` = the most probes of a sample; the other samples'
     /// rows past their own count are padding).
     pub feature: Tensor,
-    /// `[B, n, 11]` probe anchors (the ground-truth boxes; fixed).
+    /// `[B, n, 11]` probe anchors (the ground-truth boxes; fixed for probes, refined layer by
+    /// layer for denoising queries).
     pub anchor: Tensor,
     /// `[B, n, C]` their embedding.
     pub embed: Tensor,
@@ -182,11 +184,26 @@ impl DecoderLayer {
     /// the aggregation on the probes' own anchors, the FFN and the norms. The probes' anchors
     /// are not refined. Returns the probes' output feature `[B, n, C]`.
     pub fn forward_probes(&self, probes: &ProbeState, learned: &Tensor, learned_embed: &Tensor, frames: &Frames<'_>, depth: Option<&DepthReweight>) -> Result<Tensor> {
+        let (b, n, c) = probes.feature.dims3()?;
+        check_dims(&probes.anchor, "probe anchors", &[b, n, ANCHOR_SIZE])?;
+        check_dims(&probes.embed, "probe embedding", &[b, n, c])?;
         let x = self.gnn.forward_kv(&probes.feature, &probes.embed, learned, learned_embed, false)?;
         let x = self.norms[0].forward(&x)?;
         let x = self.aggregation.forward_frames(&x, &probes.anchor, &probes.embed, frames.maps, frames.rig, frames.prev, Some(frames.encoder), depth, false)?;
         let x = self.norms[1].forward(&x)?;
         let x = self.ffn.forward(&x, false)?;
         Ok(self.norms[2].forward(&x)?)
+    }
+
+    /// Denoising queries (`queries`: features, anchors and their embedding `[B, Q, C]`,
+    /// `[B, Q, 11]`, `[B, Q, C]`) through the layer as [`DecoderLayer::forward_probes`] runs
+    /// probes (attention to the learned queries' input `learned`, `learned_embed` `[B, A, C]`
+    /// only, no dropout, aggregation on their own anchors, FFN, norms), and then, unlike probes,
+    /// the layer's refinement of their anchors. Returns (their output feature `[B, Q, C]`, their
+    /// refined anchor `[B, Q, 11]`).
+    pub fn forward_denoising(&self, queries: &ProbeState, learned: &Tensor, learned_embed: &Tensor, frames: &Frames<'_>, depth: Option<&DepthReweight>) -> Result<(Tensor, Tensor)> {
+        let x = self.forward_probes(queries, learned, learned_embed, frames, depth)?;
+        let refined = self.refine.forward(&x, &queries.anchor, &queries.embed)?;
+        Ok((x, refined))
     }
 }

@@ -7,12 +7,15 @@ use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::ViewOutput;
 use bevcon_heads::assign::HungarianAssigner;
 use bevcon_heads::set::{set_decode, set_losses, SetLossConfig, SetTargets};
+use bevcon_core::view::SparseInstances;
 use bevcon_kernels::profile::timed;
+use bevcon_layers::losses::{l1_loss, one_hot, sigmoid_focal_loss, FocalConfig, Reduction};
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
 use crate::anchor::{anchor_to_code, within_range};
-use crate::config::Sparse4dConfig;
+use crate::config::{Sparse4dConfig, ANCHOR_SIZE, CODE_SIZE};
+use crate::denoising::DnQueries;
 use crate::decoder::ClsBranch;
 use crate::error::{check_dims, config_err, Result};
 use crate::view::sparse;
@@ -75,6 +78,53 @@ impl Sparse4dHead {
             let (loss_cls, loss_bbox) = set_losses(cls, code, &gts, &self.assigner, &self.loss)?;
             terms.push(format!("d{l}.cls"), loss_cls);
             terms.push(format!("d{l}.bbox"), loss_bbox);
+        }
+        Ok(terms)
+    }
+
+    /// The shared set-loss settings (weights in the heads' box code order).
+    pub fn set_loss_config(&self) -> &SetLossConfig {
+        &self.loss
+    }
+
+    /// The denoising terms (see [`crate::denoising`]; not Sparse4D v1): per decoder layer `l`,
+    /// `dn{l}.cls` = the sigmoid focal loss (`loss.focal_alpha`, `loss.focal_gamma`, times
+    /// `loss.cls_weight`) of layer `l`'s classification branch on the denoising queries'
+    /// features `dn.features[l]` `[B, Q, C]` (positives: their box's class; negatives:
+    /// background; padding: weight 0), and `dn{l}.bbox` = the weighted L1 (the per-target code
+    /// weights of `queries`, times `loss.reg_weight`) of the positives' refined anchors
+    /// `dn.anchors[l]` `[B, Q, 11]` in the heads' box code against their boxes' codes; both
+    /// divided by the number of positives (at least 1) and times `weight`. No matching and no
+    /// `cls_threshold_to_reg` (the query's box is known); `loss.class_reg_weights` and unknown
+    /// velocities apply as for matched queries.
+    pub fn denoising_losses(&self, dn: &SparseInstances, queries: &DnQueries, weight: f64) -> Result<LossTerms> {
+        let (b, q, _) = queries.anchor.dims3()?;
+        let ncls = self.cfg.num_classes;
+        if dn.features.len() != self.cls.len() || dn.anchors.len() != self.cls.len() {
+            return Err(config_err("num_decoder", format!("{} / {} denoising layer outputs, {} classification branches", dn.features.len(), dn.anchors.len(), self.cls.len())));
+        }
+        let rows = b * q;
+        if queries.labels.len() != rows || queries.cls_weights.len() != rows || queries.codes.len() != rows * CODE_SIZE || queries.code_weights.len() != rows * CODE_SIZE {
+            return Err(config_err("denoising", format!("targets of {} / {} / {} / {} values for {rows} queries", queries.labels.len(), queries.cls_weights.len(), queries.codes.len(), queries.code_weights.len())));
+        }
+        let (dev, dt) = (queries.anchor.device(), queries.anchor.dtype());
+        let avg = (queries.num_pos as f64).max(1.0);
+        let l = &self.loss;
+        let focal = FocalConfig { alpha: l.focal_alpha, gamma: l.focal_gamma, reduction: Reduction::Mean, loss_weight: l.cls_weight * weight };
+        let onehot = one_hot(&queries.labels, ncls, dt, dev)?;
+        let cls_w = Tensor::from_vec(queries.cls_weights.clone(), (rows, 1), dev)?.to_dtype(dt)?;
+        let tgt = Tensor::from_vec(queries.codes.clone(), (rows, CODE_SIZE), dev)?.to_dtype(dt)?;
+        let wts = Tensor::from_vec(queries.code_weights.clone(), (rows, CODE_SIZE), dev)?.to_dtype(dt)?;
+        let mut terms = LossTerms::default();
+        for (i, (f, a)) in dn.features.iter().zip(&dn.anchors).enumerate() {
+            check_dims(f, "denoising features", &[b, q, self.cfg.embed_dims])?;
+            check_dims(a, "denoising anchors", &[b, q, ANCHOR_SIZE])?;
+            let cls = self.cls[i].forward(f)?.reshape((rows, ncls))?;
+            let loss_cls = sigmoid_focal_loss(&cls, &onehot, Some(&cls_w), &focal, Some(avg))?;
+            let code = anchor_to_code(a)?.reshape((rows, CODE_SIZE))?;
+            let loss_bbox = (l1_loss(&code, &tgt, Some(&wts), Reduction::Mean, Some(avg))? * (l.bbox_weight * weight))?;
+            terms.push(format!("dn{i}.cls"), loss_cls);
+            terms.push(format!("dn{i}.bbox"), loss_bbox);
         }
         Ok(terms)
     }

@@ -14,6 +14,8 @@
 //! - [`view`]: the instance bank and the decoder as the core's `ViewTransform` (sparse
 //!   instances per layer), answering BEVCon's box probes;
 //! - [`head`]: per-layer Hungarian matching, focal + L1 losses, top-k decoding;
+//! - [`denoising`]: the optional denoising queries of training (not Sparse4D v1: v3's instance
+//!   denoising, single frame; off by default);
 //! - [`model`]: the [`Sparse4d`] detector; [`config`]: [`Sparse4dConfig`], the `model.sparse4d`
 //!   YAML section.
 //!
@@ -26,6 +28,7 @@ pub mod aggregation;
 pub mod anchor;
 pub mod config;
 pub mod decoder;
+pub mod denoising;
 pub mod error;
 pub mod head;
 pub mod model;

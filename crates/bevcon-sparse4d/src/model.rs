@@ -1,10 +1,10 @@
 //! The whole detector: image encoder + decoder ([`Sparse4dView`]) + set-prediction head, the
 //! depth module's loss on the online image features, and the anchors' initialisation.
 
-use bevcon_core::detector::{DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
+use bevcon_core::detector::{standard_detection_losses, DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
 use bevcon_core::rig::mat4_inv;
-use bevcon_core::view::{History, ImageFeatures, ViewTransform};
+use bevcon_core::view::{History, ImageFeatures, ViewOutput, ViewTransform};
 use crate::view::history_key;
 use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use bevcon_heads::encoder::ResNetFpnEncoder;
@@ -18,7 +18,8 @@ use crate::anchor::{anchors_of_targets, grid_anchors, within_range};
 use crate::config::{Sparse4dConfig, ANCHOR_SIZE};
 use crate::error::{config_err, Result};
 use crate::head::Sparse4dHead;
-use crate::view::Sparse4dView;
+use crate::view::{sparse, Sparse4dView};
+use crate::denoising::build_queries;
 
 /// Builds the image encoder from the model's root `vb` (`img_backbone.`, `img_neck.`), so BEVCon
 /// can build an EMA twin from another variable set with identical names.
@@ -105,6 +106,37 @@ impl Sparse4d {
 }
 
 impl Sparse4d {
+    /// The denoising terms `dn{l}.cls`, `dn{l}.bbox` of every decoder layer (see
+    /// [`crate::denoising`]; not Sparse4D v1): the queries of the targets within
+    /// `target_range`, noise from the current seeded scope, through the decoder beside the
+    /// learned queries of `view` (their per-layer outputs) on the online image `features` and
+    /// the current frame's rig. Empty when `denoising.enabled` is false; zeros (the names kept,
+    /// so every step logs the same terms) when the batch has no box.
+    pub fn denoising_losses_of(&self, features: &ImageFeatures, view: &ViewOutput, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
+        let d = &self.cfg.denoising;
+        let mut terms = LossTerms::default();
+        if !d.enabled {
+            return Ok(terms);
+        }
+        let like = features.levels.first().ok_or_else(|| config_err("img_neck.num_outs", "no feature level"))?;
+        let learned = sparse(view)?;
+        let (b, _) = input.current.rig.check()?;
+        if targets.len() != b {
+            return Err(config_err("denoising", format!("{} samples of targets for a batch of {b}", targets.len())));
+        }
+        let kept: Vec<BoxTargets> = targets.iter().map(|t| within_range(t, self.cfg.target_range)).collect::<Result<_>>()?;
+        let Some(queries) = build_queries(d, self.cfg.num_classes, self.head.set_loss_config(), &kept, like)? else {
+            for l in 0..self.cfg.num_decoder {
+                for what in ["cls", "bbox"] {
+                    terms.push(format!("dn{l}.{what}"), Tensor::zeros((), like.dtype(), like.device())?);
+                }
+            }
+            return Ok(terms);
+        };
+        let dn = timed("sparse4d.denoising", || self.view.denoise(learned, &queries.anchor, features, &input.current.rig))?;
+        self.head.denoising_losses(&dn, &queries, d.weight)
+    }
+
     /// The previous frames of a multi-frame model (`num_frames > 1`; see
     /// [`crate::view::history_key`]): the last `num_frames - 1` of `input.previous`, oldest
     /// first, through the image encoder in eval mode, detached, with the transform from the
@@ -162,6 +194,15 @@ impl Detector for Sparse4d {
     }
     fn head(&self) -> &dyn DetectionHead {
         &self.head
+    }
+    /// The core's default assembly (head, view transform, image losses), then the denoising
+    /// terms when `denoising.enabled` ([`Sparse4d::denoising_losses_of`]). Only training
+    /// computes detection losses (`Detector::losses`, BEVCon's online branch); `predict` and
+    /// BEVCon's EMA branch never run the denoising queries.
+    fn detection_losses(&self, features: &ImageFeatures, view: &ViewOutput, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
+        let mut terms = standard_detection_losses(self, features, view, input, targets)?;
+        terms.terms.extend(self.denoising_losses_of(features, view, input, targets)?.terms);
+        Ok(terms)
     }
     fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
         let mut terms = LossTerms::default();

@@ -4,7 +4,7 @@
 
 use bevcon_core::error::Result as CoreResult;
 use bevcon_core::targets::BoxTargets;
-use bevcon_core::view::{SceneRepr, SparseInstances, ViewInput, ViewOutput, ViewTransform};
+use bevcon_core::view::{ImageFeatures, SceneRepr, SparseInstances, ViewInput, ViewOutput, ViewTransform};
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::AggregationMaps;
 use candle_core::Tensor;
@@ -90,9 +90,8 @@ impl Sparse4dView {
             _ => Vec::new(),
         };
         let frames = Frames { maps: &maps, rig: input.rig, prev: &prev, encoder: &self.encoder };
-        let mut anchor = self.anchor.unsqueeze(0)?.broadcast_as((b, a, ANCHOR_SIZE))?.contiguous()?;
-        let init = if self.cfg.instance_feature_grad { self.instance_feature.clone() } else { self.instance_feature.detach() };
-        let mut feature = init.unsqueeze(0)?.broadcast_as((b, a, c))?.contiguous()?;
+        let (mut feature, mut anchor) = self.initial_queries(b)?;
+        check_dims(&feature, "initial instance features", &[b, a, c])?;
         let mut embed = self.encoder.forward(&anchor)?;
         let mut probes = match input.probes {
             Some(p) => Some(self.probe_state(p, &anchor)?),
@@ -117,6 +116,58 @@ impl Sparse4dView {
             anchors.push(anchor.clone());
         }
         Ok(ViewOutput { repr: SceneRepr::Sparse(SparseInstances { features, anchors }), probe_features: probes.map(|_| probe_features), aux: Vec::new() })
+    }
+
+    /// The learned queries' input to the first layer: the instance features (detached unless
+    /// `instance_feature_grad`) `[B, A, C]` and the anchors variable `[B, A, 11]`, broadcast
+    /// over the batch.
+    fn initial_queries(&self, b: usize) -> Result<(Tensor, Tensor)> {
+        let (a, c) = (self.cfg.num_anchor, self.cfg.embed_dims);
+        let anchor = self.anchor.unsqueeze(0)?.broadcast_as((b, a, ANCHOR_SIZE))?.contiguous()?;
+        let init = if self.cfg.instance_feature_grad { self.instance_feature.clone() } else { self.instance_feature.detach() };
+        let feature = init.unsqueeze(0)?.broadcast_as((b, a, c))?.contiguous()?;
+        Ok((feature, anchor))
+    }
+
+    /// The denoising queries' pass (training only; see [`crate::denoising`]): queries of
+    /// initial anchors `anchor` `[B, Q, 11]` and zero initial features (as the probes', and as
+    /// the default instance bank's) through every decoder layer with
+    /// [`DecoderLayer::forward_denoising`], reading the learned queries' input to each layer
+    /// (layer 0: the instance features and the anchors variable; layer `i`: layer `i - 1`'s
+    /// output in `learned`, its embedding recomputed), sampling the current frame's
+    /// `features` (levels `[B, N, C, H_l, W_l]`, single frame) through `rig`. The refined
+    /// anchor and the new feature of a layer feed the next. Returns per layer the queries'
+    /// features `[B, Q, C]` and refined anchors `[B, Q, 11]`.
+    pub fn denoise(&self, learned: &SparseInstances, anchor: &Tensor, features: &ImageFeatures, rig: &RigTensors) -> Result<SparseInstances> {
+        let (b, q, _) = anchor.dims3()?;
+        check_dims(anchor, "denoising anchors", &[b, q, ANCHOR_SIZE])?;
+        let (c, a, nl) = (self.cfg.embed_dims, self.cfg.num_anchor, self.layers.len());
+        if learned.features.len() != nl || learned.anchors.len() != nl {
+            return Err(config_err("num_decoder", format!("{} / {} learned layer outputs for {nl} decoder layers", learned.features.len(), learned.anchors.len())));
+        }
+        for (f, an) in learned.features.iter().zip(&learned.anchors) {
+            check_dims(f, "learned features", &[b, a, c])?;
+            check_dims(an, "learned anchors", &[b, a, ANCHOR_SIZE])?;
+        }
+        if self.cfg.num_frames > 1 {
+            return Err(config_err("denoising.enabled", "denoising queries are single-frame: they need num_frames 1"));
+        }
+        let maps = AggregationMaps::new(&features.levels)?;
+        let frames = Frames { maps: &maps, rig, prev: &[], encoder: &self.encoder };
+        let (init_f, init_a) = self.initial_queries(b)?;
+        let mut state = ProbeState { feature: Tensor::zeros((b, q, c), anchor.dtype(), anchor.device())?, embed: self.encoder.forward(anchor)?, anchor: anchor.clone() };
+        let mut out = SparseInstances { features: Vec::with_capacity(nl), anchors: Vec::with_capacity(nl) };
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (lf, la) = if i == 0 { (&init_f, &init_a) } else { (&learned.features[i - 1], &learned.anchors[i - 1]) };
+            let le = self.encoder.forward(la)?;
+            let (x, refined) = layer.forward_denoising(&state, lf, &le, &frames, self.depth.as_ref())?;
+            out.features.push(x.clone());
+            out.anchors.push(refined.clone());
+            if i + 1 < nl {
+                state = ProbeState { feature: x, embed: self.encoder.forward(&refined)?, anchor: refined };
+            }
+        }
+        Ok(out)
     }
 
     /// The probes' initial state: anchors of every sample's boxes padded to the most boxes of a

@@ -14,7 +14,7 @@ use bevcon_layers::norm::BatchNormConfig;
 use bevcon_layers::resnet::ResNetConfig;
 use bevcon_sparse4d::aggregation::DepthReweight;
 use bevcon_sparse4d::anchor::{anchor_to_code, keypoints};
-use bevcon_sparse4d::config::{DepthModuleConfig, Sparse4dConfig};
+use bevcon_sparse4d::config::{DenoisingConfig, DepthModuleConfig, Sparse4dConfig};
 use bevcon_sparse4d::Sparse4d;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -539,4 +539,273 @@ fn config_errors_name_the_key() {
     assert!(bad(&|c| c.anchors = Some(" ".into())).contains("anchors"));
     let e = serde_norway::from_str::<Sparse4dConfig>("num_anchors: 900").unwrap_err().to_string();
     assert!(e.contains("num_anchors"), "{e}");
+}
+
+/// The small config with denoising queries on (2 groups, negatives on, the default noise).
+fn dn_cfg() -> Sparse4dConfig {
+    let mut cfg = small_cfg();
+    cfg.denoising = DenoisingConfig { enabled: true, groups: 2, ..DenoisingConfig::default() };
+    cfg
+}
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all().unwrap().to_dtype(DType::F32).unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
+}
+
+/// Denoising queries (not Sparse4D v1) leave the learned queries bit-identical: the same
+/// variables with denoising on and off give the same learned outputs (training mode, the step's
+/// seeded dropout) and the same `d{l}.*` and `depth` terms; the denoising adds `dn{l}.cls` and
+/// `dn{l}.bbox` for every layer, finite and positive, and no variable.
+#[test]
+fn denoising_leaves_the_learned_queries_and_their_terms_bit_identical() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let off = Sparse4d::fresh(&small_cfg(), &vm, &dev, None).unwrap();
+    let n_vars = vm.all_vars().len();
+    let on = Sparse4d::new(&dn_cfg(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    assert_eq!(vm.all_vars().len(), n_vars, "denoising adds no variable");
+    let inp = input(&small_cfg(), 2, (64, 96), 4, &dev);
+    let t = vec![targets(7, 1, &dev), targets(11, 2, &dev)];
+    let lifted = |m: &Sparse4d| {
+        let _scope = seeded_dropout(7, 3);
+        let (f, v) = m.lift(&inp, None, true).unwrap();
+        let terms = m.detection_losses(&f, &v, &inp, &t).unwrap();
+        (v, terms)
+    };
+    let (va, ta) = lifted(&off);
+    let (vb, tb) = lifted(&on);
+    let (SceneRepr::Sparse(a), SceneRepr::Sparse(b)) = (&va.repr, &vb.repr) else { panic!("sparse") };
+    for l in 0..2 {
+        assert_eq!(b.features[l].dims(), &[2, 40, 32], "only the learned queries");
+        assert_eq!(bits(&a.features[l]), bits(&b.features[l]), "layer {l} features differ");
+        assert_eq!(bits(&a.anchors[l]), bits(&b.anchors[l]), "layer {l} anchors differ");
+    }
+    let names: Vec<&str> = tb.terms.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, vec!["d0.cls", "d0.bbox", "d1.cls", "d1.bbox", "depth", "dn0.cls", "dn0.bbox", "dn1.cls", "dn1.bbox"]);
+    assert_eq!(ta.terms.len(), 5);
+    for ((na, xa), (nb, xb)) in ta.terms.iter().zip(&tb.terms) {
+        assert_eq!(na, nb);
+        assert_eq!(bits(xa), bits(xb), "{na} differs with denoising on");
+    }
+    for (n, v) in &tb.terms[5..] {
+        let v = v.to_scalar::<f32>().unwrap();
+        assert!(v.is_finite() && v > 0.0, "{n} = {v}");
+    }
+    // the plain training entry point adds them too; a batch without boxes gives zeros
+    let _scope = seeded_dropout(7, 4);
+    assert_eq!(on.losses(&inp, &t).unwrap().terms.len(), 9);
+    let none = vec![targets(0, 1, &dev), targets(0, 2, &dev)];
+    let z = on.losses(&inp, &none).unwrap();
+    let dn: Vec<f32> = z.terms.iter().filter(|(n, _)| n.starts_with("dn")).map(|(_, v)| v.to_scalar::<f32>().unwrap()).collect();
+    assert_eq!(dn, vec![0.0; 4]);
+}
+
+/// The denoising terms' gradient reaches every decoder layer (self-attention, aggregation,
+/// FFN, norms, refinement), the anchor encoder, the image features and every classification
+/// branch; inference builds nothing of it (predictions with denoising on and off are equal).
+#[test]
+fn denoising_loss_reaches_the_decoder_and_the_classifiers_and_leaves_predictions_alone() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let off = Sparse4d::fresh(&small_cfg(), &vm, &dev, None).unwrap();
+    let on = Sparse4d::new(&dn_cfg(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    {
+        // small biases, as after a step (zero biases of a fresh model zero some inputs)
+        let data = vm.data().lock().unwrap();
+        for (i, (name, var)) in data.iter().enumerate() {
+            if (name.ends_with(".bias") || name.ends_with("in_proj_bias")) && !name.contains("img_") && !name.contains("cls_layers.6") {
+                var.set(&(rand_tensor(var.dims(), 100 + i as u64, &dev) * 0.1).unwrap()).unwrap();
+            }
+        }
+    }
+    let inp = input(&small_cfg(), 2, (64, 96), 1, &dev);
+    let t = vec![targets(7, 1, &dev), targets(11, 2, &dev)];
+    let terms = {
+        let _scope = seeded_dropout(2, 5);
+        on.losses(&inp, &t).unwrap()
+    };
+    let mut dn = None::<Tensor>;
+    for (n, v) in &terms.terms {
+        if n.starts_with("dn") {
+            dn = Some(match dn {
+                Some(acc) => (acc + v).unwrap(),
+                None => v.clone(),
+            });
+        }
+    }
+    let grads = dn.unwrap().backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let mut keys = vec!["head.anchor_encoder.pos_fc.0.weight".to_string(), "img_neck.fpn_convs.0.conv.weight".to_string()];
+    for i in 0..2 {
+        let k = |j: usize, rest: &str| format!("head.layers.{}.{rest}", 7 * i + j);
+        keys.extend([
+            k(0, "attn.in_proj_weight"),
+            k(0, "attn.out_proj.weight"),
+            k(1, "weight"),
+            k(2, "weights_fc.weight"),
+            k(2, "kps_generator.learnable_fc.weight"),
+            k(2, "output_proj.weight"),
+            k(4, "layers.0.0.weight"),
+            k(5, "weight"),
+            k(6, "layers.10.weight"),
+            k(6, "layers.11.scale"),
+            k(6, "cls_layers.0.weight"),
+            k(6, "cls_layers.6.weight"),
+            k(6, "cls_layers.6.bias"),
+        ]);
+    }
+    let without: Vec<&String> = keys.iter().filter(|k| !grads.get(data[k.as_str()].as_tensor()).is_some_and(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0)).collect();
+    assert!(without.is_empty(), "no denoising gradient for {without:?}");
+    assert!(grads.get(data["head.instance_bank.instance_feature"].as_tensor()).is_none(), "frozen initial instance features");
+    drop(data);
+    let (pa, pb) = (off.predict(&inp).unwrap(), on.predict(&inp).unwrap());
+    assert_eq!(pa, pb, "inference is the same with denoising on");
+}
+
+/// Without noise (and negatives off) every positive query starts exactly at its box's anchor
+/// (`anchors_of_targets`, velocity 0), the layout is group-major with padding rows of weight 0;
+/// with the default noise the queries stay within their documented bounds, are a function of
+/// the seeded (seed, step) scope and change with the step.
+#[test]
+fn denoising_queries_start_at_the_boxes_and_follow_the_seeded_stream() {
+    use bevcon_sparse4d::anchor::anchors_of_targets;
+    use bevcon_sparse4d::denoising::build_queries;
+    let dev = Device::Cpu;
+    let cfg = small_cfg();
+    let loss = cfg.loss.set_loss().unwrap();
+    let like = Tensor::zeros(1, DType::F32, &dev).unwrap();
+    let t = vec![targets(3, 1, &dev), targets(5, 2, &dev)];
+    let exact = DenoisingConfig { enabled: true, groups: 2, center_noise: 0.0, size_noise: 0.0, yaw_noise_deg: 0.0, negatives: false, weight: 1.0 };
+    let q = build_queries(&exact, 10, &loss, &t, &like).unwrap().unwrap();
+    assert_eq!((q.per_sample, q.boxes_per_sample, q.num_pos), (10, 5, 16));
+    assert_eq!(q.anchor.dims(), &[2, 10, 11]);
+    let got: Vec<Vec<Vec<f32>>> = q.anchor.to_vec3().unwrap();
+    for (s, ts) in t.iter().enumerate() {
+        let want: Vec<Vec<f32>> = anchors_of_targets(ts, &like).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+        for g in 0..2 {
+            for j in 0..5 {
+                let row = &got[s][g * 5 + j];
+                let r = s * 10 + g * 5 + j;
+                if j < ts.len() {
+                    assert_eq!(row[..8], want[j][..8], "sample {s} group {g} box {j}");
+                    assert_eq!(row[8..], [0.0; 3], "velocity 0");
+                    assert_eq!((q.labels[r], q.cls_weights[r]), (ts.labels[j], 1.0));
+                    assert!(q.code_weights[r * 10..r * 10 + 8].iter().all(|&w| w > 0.0 || ts.labels[j] == 9));
+                } else {
+                    assert_eq!(row, &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "padding");
+                    assert_eq!((q.labels[r], q.cls_weights[r]), (10, 0.0));
+                    assert!(q.code_weights[r * 10..(r + 1) * 10].iter().all(|&w| w == 0.0));
+                }
+            }
+        }
+    }
+    // noise from the seeded stream: bounds per axis in the box frame, same scope same queries
+    let noisy = DenoisingConfig { groups: 3, ..exact.clone() };
+    let noisy = DenoisingConfig { center_noise: 0.5, size_noise: 0.2, yaw_noise_deg: 20.0, negatives: true, ..noisy };
+    let draw = |step: u64| {
+        let _scope = seeded_dropout(11, step);
+        build_queries(&noisy, 10, &loss, &t, &like).unwrap().unwrap()
+    };
+    let (a, b, c) = (draw(1), draw(1), draw(2));
+    assert_eq!(bits(&a.anchor), bits(&b.anchor), "same (seed, step), same queries");
+    assert_ne!(bits(&a.anchor), bits(&c.anchor), "another step, other noise");
+    assert_eq!((a.per_sample, a.num_pos), (30, 24));
+    let got: Vec<Vec<Vec<f32>>> = a.anchor.to_vec3().unwrap();
+    for (s, ts) in t.iter().enumerate() {
+        let want: Vec<Vec<f32>> = anchors_of_targets(ts, &like).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+        for g in 0..3 {
+            for k in 0..2 {
+                for (j, w) in want.iter().enumerate() {
+                    let row = &got[s][(g * 2 + k) * 5 + j];
+                    let (dx, dy) = (row[0] - w[0], row[1] - w[1]);
+                    let along = (dx * w[7] + dy * w[6]) / w[4].exp();
+                    let across = (-dx * w[6] + dy * w[7]) / w[3].exp();
+                    let up = (row[2] - w[2]) / w[5].exp();
+                    for v in [along, across, up] {
+                        let m = v.abs();
+                        if k == 0 {
+                            assert!(m <= 0.5 + 1e-4, "positive offset {v}");
+                        } else {
+                            assert!((0.5 - 1e-4..=1.0 + 1e-4).contains(&m), "negative offset {v}");
+                        }
+                    }
+                    for v in 3..6 {
+                        assert!((row[v] - w[v]).abs() <= 0.2 + 1e-5);
+                    }
+                    let dyaw = (row[6] * w[7] - row[7] * w[6]).atan2(row[7] * w[7] + row[6] * w[6]);
+                    assert!(dyaw.abs() <= 20f32.to_radians() + 1e-4, "yaw noise {dyaw}");
+                    let r = s * 30 + (g * 2 + k) * 5 + j;
+                    assert_eq!(a.labels[r], if k == 0 { ts.labels[j] } else { 10 }, "negatives are background");
+                    assert!(k == 0 || a.code_weights[r * 10..(r + 1) * 10].iter().all(|&w| w == 0.0), "no box loss on negatives");
+                }
+            }
+        }
+    }
+}
+
+/// The `denoising` section: errors name the key, unknown keys are refused, multi-frame is
+/// refused naming both keys, and a config at the default serialises without the section.
+#[test]
+fn denoising_config_errors_name_the_key_and_the_default_is_not_serialised() {
+    let bad = |f: &dyn Fn(&mut DenoisingConfig)| {
+        let mut c = Sparse4dConfig::r101();
+        c.denoising.enabled = true;
+        f(&mut c.denoising);
+        c.validate().unwrap_err().to_string()
+    };
+    assert!(bad(&|d| d.groups = 0).contains("denoising.groups"));
+    assert!(bad(&|d| d.center_noise = -0.1).contains("denoising.center_noise"));
+    assert!(bad(&|d| d.size_noise = f64::NAN).contains("denoising.size_noise"));
+    assert!(bad(&|d| d.yaw_noise_deg = f64::INFINITY).contains("denoising.yaw_noise_deg"));
+    assert!(bad(&|d| d.weight = -1.0).contains("denoising.weight"));
+    assert!(bad(&|d| d.center_noise = 0.0).contains("denoising.negatives"));
+    let mut c = Sparse4dConfig::r101();
+    c.denoising.enabled = true;
+    c.num_frames = 2;
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("denoising.enabled") && e.contains("num_frames"), "{e}");
+    let e = serde_norway::from_str::<Sparse4dConfig>("denoising: {group: 5}").unwrap_err().to_string();
+    assert!(e.contains("group"), "{e}");
+    let text = serde_norway::to_string(&Sparse4dConfig::r101()).unwrap();
+    assert!(!text.contains("denoising"), "the default is not serialised");
+    let mut on = Sparse4dConfig::r101();
+    on.denoising.enabled = true;
+    let text = serde_norway::to_string(&on).unwrap();
+    assert!(text.contains("denoising"));
+    assert_eq!(serde_norway::from_str::<Sparse4dConfig>(&text).unwrap(), on, "round trip");
+    let parsed: Sparse4dConfig = serde_norway::from_str("denoising: {enabled: true, groups: 3}").unwrap();
+    assert_eq!(parsed.denoising, DenoisingConfig { enabled: true, groups: 3, ..DenoisingConfig::default() });
+    parsed.validate().unwrap();
+}
+
+/// BEVCon's online branch assembles `L_det` through `Detector::detection_losses`, so the
+/// denoising terms join it (and equal the plain training step's in the same seeded scope: the
+/// probes and the EMA branch do not move the noise), beside the instance contrast.
+#[test]
+fn denoising_terms_join_bevcons_online_branch() {
+    use bevcon_core::bevcon::{Bevcon, BevconConfig, PairView};
+    use bevcon_core::ema::EmaTwin;
+    let dev = Device::Cpu;
+    let cfg = dn_cfg();
+    let vm = VarMap::new();
+    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    let bc = BevconConfig { enabled: true, lambda_pers: 0.0, ..BevconConfig::default() };
+    let c = cfg.clone();
+    let ema = EmaTwin::new(&vm, DType::F32, &dev, bc.ema_momentum, bc.ema_train_mode, move |vb| bevcon_sparse4d::build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)).unwrap();
+    let bevcon = Bevcon::new(bc, &m, &[32; 4], Some(ema), VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("bevcon")).unwrap();
+    let inp = input(&cfg, 1, (64, 96), 3, &dev);
+    let t = vec![targets(6, 4, &dev)];
+    let view = PairView { input: &inp, targets: &t, boxes2d: &[] };
+    let with = {
+        let _scope = seeded_dropout(5, 9);
+        bevcon.losses(&m, &view, &view).unwrap().terms
+    };
+    let plain = {
+        let _scope = seeded_dropout(5, 9);
+        m.losses(&inp, &t).unwrap()
+    };
+    let dn = |terms: &bevcon_core::detector::LossTerms| -> Vec<(String, Vec<u32>)> { terms.terms.iter().filter(|(n, _)| n.starts_with("dn")).map(|(n, v)| (n.clone(), bits(v))).collect() };
+    assert_eq!(dn(&with).len(), 4);
+    assert_eq!(dn(&with), dn(&plain));
+    assert!(with.terms.iter().any(|(n, _)| n.starts_with("ins.")), "the instance contrast ran");
 }
