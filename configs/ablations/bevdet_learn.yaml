@@ -12,6 +12,7 @@
 #              steps' heatmap terms are 120-146 for trucks and barriers against 4 for cars, and the
 #              scores never rise above 0.19. Dividing every group by the objects of all groups
 #              (the single-group head of the BEVFormer job, which learns) lets the head detect.
+#              Measured (seed 0): refuted, synth_val mAP 0.0016 / W2 0.0007 (docs/results.md).
 #
 #   bevcon ablate --config configs/synth/bevdet_tiny.yaml --variants configs/ablations/bevdet_learn.yaml \
 #       --seed-list 0 --out runs/learn_bevdet --fresh-set ... (the four W2 keys)
