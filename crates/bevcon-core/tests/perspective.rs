@@ -73,10 +73,14 @@ fn by_hand(m: &PerspectiveContrast, k: usize, level: usize, fa: &ImageFeatures, 
     scalar(&contrastive_loss(&za, &zb, &ids, &m.config().contrastive()).unwrap())
 }
 
+/// The module with seeded weights (the same for every call: tests compare two modules' losses
+/// on the same features).
 fn module(cfg: &PerspectiveConfig, prefix: &str) -> PerspectiveContrast {
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    PerspectiveContrast::new(cfg, 16, &[4, 4], vb.pp(prefix)).unwrap()
+    let m = PerspectiveContrast::new(cfg, 16, &[4, 4], vb.pp(prefix)).unwrap();
+    fixtures::seed_varmap(&vm, 5);
+    m
 }
 
 #[test]
