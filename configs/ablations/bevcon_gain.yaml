@@ -33,6 +33,7 @@ variants:
   # contrast on the encoder's early layers (the paper's layer weights 4 / 2 / 1 put the most
   # weight on layer 0, the features every later layer builds on). Bounded, and on the last
   # encoder layer only (Table II's `Ins + Align` rule), BEVCon should not cost mAP.
+  # Measured (seed 0): not confirmed, ΔmAP -0.0129 / -0.0089 (synth_val / W2), docs/results.md.
   - name: infonce_last
     label: "BEVCon, InfoNCE, instance contrast on the last layer only"
     set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce, bevcon.ins.multi_layer: false}
