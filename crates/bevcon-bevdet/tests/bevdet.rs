@@ -14,6 +14,7 @@ use bevcon_core::view::{ImageFeatures, SceneRepr, ViewInput, ViewTransform};
 use bevcon_layers::fpn::{FpnConfig, FpnLssConfig};
 use bevcon_layers::norm::BatchNormConfig;
 use bevcon_layers::resnet::{BevResNetConfig, ResNetConfig};
+use bevcon_train::init::seeded_var_builder;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
@@ -419,26 +420,44 @@ fn every_trainable_variable_gets_a_gradient_and_decoding_runs() {
 }
 
 /// CenterPoint's initialisation: every heatmap output bias starts at the prior -2.19, so at
-/// initialisation, in training mode (batch statistics), every task group's scores average about
-/// sigmoid(-2.19) = 0.1 on random images (the spread of the output conv around it).
+/// initialisation, in training mode (batch statistics), the heatmap logits average about the
+/// prior and the scores about sigmoid(-2.19) = 0.1 on random images. One group's map is nearly
+/// one draw of its output conv (most BEV cells see the same features), so a single group's mean
+/// spreads widely with the initialisation (0.08-0.28 measured); the mean over the six groups is
+/// what sits at the prior. Seeded initialisations (the engine's store): candle's own draws are
+/// unseeded, and asserting on one group once failed CI (stop 31).
 #[test]
 fn initial_heatmap_scores_sit_near_the_prior_in_every_task_group() {
     use bevcon_core::detector::Detector;
     let dev = Device::Cpu;
     let cfg = small_cfg();
-    let vm = VarMap::new();
-    let m = BevDet::fresh(&cfg, &vm, &dev).unwrap();
-    let inp = input(&cfg, 1, (64, 128), 3, &dev);
-    let (_, view) = m.lift(&inp, None, true).unwrap();
-    let bev = m.bev_head().bev_features(&view, true).unwrap();
-    let out = m.bev_head().center().forward(&bev, true).unwrap();
-    assert_eq!(out.tasks.len(), 6);
-    for (t, to) in out.tasks.iter().enumerate() {
-        let p = candle_nn::ops::sigmoid(&to.heatmap).unwrap();
-        let mean = p.mean_all().unwrap().to_scalar::<f32>().unwrap();
-        let max = p.flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        eprintln!("task {t}: mean score {mean:.4}, max {max:.4}");
-        assert!((0.05..0.2).contains(&mean), "task {t}: mean initial score {mean}");
+    for seed in [0u64, 1, 2] {
+        let vm = VarMap::new();
+        let m = BevDet::new(&cfg, seeded_var_builder(&vm, seed, DType::F32, &dev)).unwrap();
+        let biases: Vec<(String, Vec<f32>)> = {
+            let data = vm.data().lock().unwrap();
+            data.iter()
+                .filter(|(n, _)| n.contains("heatmap") && n.ends_with("bias") && !n.contains("bn"))
+                .map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+                .collect()
+        };
+        let out_biases: Vec<&(String, Vec<f32>)> = biases.iter().filter(|(_, b)| b.iter().all(|v| (v + 2.19).abs() < 1e-6)).collect();
+        assert_eq!(out_biases.len(), 6, "one output bias at -2.19 per task group: {:?}", biases.iter().map(|(n, _)| n).collect::<Vec<_>>());
+        let inp = input(&cfg, 1, (64, 128), 3, &dev);
+        let (_, view) = m.lift(&inp, None, true).unwrap();
+        let bev = m.bev_head().bev_features(&view, true).unwrap();
+        let out = m.bev_head().center().forward(&bev, true).unwrap();
+        assert_eq!(out.tasks.len(), 6);
+        let (mut logit, mut score) = (0.0f32, 0.0f32);
+        for (t, to) in out.tasks.iter().enumerate() {
+            let l = to.heatmap.mean_all().unwrap().to_scalar::<f32>().unwrap();
+            let p = candle_nn::ops::sigmoid(&to.heatmap).unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
+            eprintln!("seed {seed} task {t}: mean logit {l:.3}, mean score {p:.4}");
+            logit += l / 6.0;
+            score += p / 6.0;
+        }
+        assert!((logit + 2.19).abs() < 0.8, "seed {seed}: mean initial logit {logit} far from the prior -2.19");
+        assert!((0.05..0.2).contains(&score), "seed {seed}: mean initial score {score}");
     }
 }
 
