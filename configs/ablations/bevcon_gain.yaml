@@ -37,3 +37,11 @@ variants:
   - name: infonce_last
     label: "BEVCon, InfoNCE, instance contrast on the last layer only"
     set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce, bevcon.ins.multi_layer: false}
+  # Hypothesis probe (fifteenth session): with InfoNCE the contrast's term is bounded, yet at
+  # lambda_in 1 its gradient still competes with detection on the shared view transform (the
+  # training heatmap loss rises with the instance contrast: 1.193 -> 1.275, Table I at seed 0).
+  # At a quarter of the weight the instance contrast still shapes the BEV features but no longer
+  # outweighs the detection terms: BEVCon should not cost mAP.
+  - name: infonce_quarter
+    label: "BEVCon, InfoNCE, lambda_in 0.25"
+    set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce, bevcon.lambda_in: 0.25}

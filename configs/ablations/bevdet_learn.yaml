@@ -27,3 +27,16 @@ variants:
   - name: hm_all
     label: "heatmap losses over all groups' objects, no contrast"
     set: {bevcon.enabled: false, model.bevdet.center_head.hm_normalizer: all_tasks}
+  # Hypothesis probe (fifteenth session): the budget binds. BEVDet-tiny's step (0.78 s) is 60 % of
+  # the BEVFormer job's, so twice the schedule (10 epochs, 1920 steps) still trains within the
+  # 30 minutes of issue 23's done-when; the BEVFormer job's own search found the schedule binding.
+  - name: long
+    label: "10 epochs (1920 steps), no contrast"
+    set: {bevcon.enabled: false, train.epochs: 10}
+  # Hypothesis probe (fifteenth session): each single change helped a part without moving the BEV
+  # heatmap (depth supervision lowered the depth loss, the perspective head the image heatmap,
+  # stride 4 gives 16x the cells); together the lifted map gets features that localise objects
+  # AND a depth that puts them in the right cell.
+  - name: together
+    label: "stride 4 + lidar depth supervision + perspective head, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4, model.bevdet.depth_supervision.enabled: true, model.bevdet.aux_perspective.enabled: true}
