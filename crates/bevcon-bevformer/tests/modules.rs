@@ -10,6 +10,7 @@ use bevcon_layers::nn::MultiheadAttention;
 use bevcon_bevformer::{build_encoder, BevFormer, DetrHead, BevFormerView};
 use bevcon_core::detector::{DetectionHead, Detector};
 use bevcon_core::view::{History, SceneRepr, ViewInput, ViewTransform};
+use bevcon_train::init::seeded_var_builder;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use common::*;
@@ -190,14 +191,17 @@ fn decoder_layer_and_multihead_attention_keep_query_shape() {
     assert!(all_finite(&o));
 }
 
+/// Seeded initial weights (the engine's store): the top initial score is a draw of the
+/// classifier around its prior, and candle's own draws are unseeded.
 #[test]
 fn view_transform_returns_every_encoder_layer_on_the_grid_and_the_head_predicts_every_decoder_layer() {
     let cfg = small_cfg();
     let vm = VarMap::new();
     let dev = Device::Cpu;
-    let enc = build_encoder(&cfg, vb(&vm)).unwrap();
-    let view = BevFormerView::new(&cfg, vb(&vm).pp("pts_bbox_head")).unwrap();
-    let head = DetrHead::new(&cfg, vb(&vm).pp("pts_bbox_head")).unwrap();
+    let svb = seeded_var_builder(&vm, 0, DType::F32, &dev);
+    let enc = build_encoder(&cfg, svb.clone()).unwrap();
+    let view = BevFormerView::new(&cfg, svb.pp("pts_bbox_head")).unwrap();
+    let head = DetrHead::new(&cfg, svb.pp("pts_bbox_head")).unwrap();
     let inp = frame_input(&cfg, 2, (64, 96), 18, &dev);
     let feats = bevcon_core::detector::ImageEncoder::forward(&enc, &inp.current.images, false).unwrap();
     assert_eq!(feats.levels.len(), 1);

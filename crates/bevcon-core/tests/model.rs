@@ -9,6 +9,7 @@ use bevcon_core::bevcon::{Bevcon, BevconConfig, BevconLosses, PairView};
 use bevcon_core::detector::{Detector, DetectorInput, LossTerms};
 use bevcon_core::ema::EmaTwin;
 use bevcon_core::targets::{Box2d, BoxTargets};
+use bevcon_train::init::seeded_var_builder;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -46,8 +47,18 @@ fn twin(vm: &VarMap, cfg: &BevconConfig) -> EmaTwin {
 }
 
 fn build(det: &MockDetector, vm: &VarMap, cfg: BevconConfig) -> Bevcon {
+    build_in(det, vm, cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu))
+}
+
+/// [`build`] with the projection heads drawn from the engine's seeded store (with
+/// `fixtures::mock_detector_seeded`, the whole model's initial values are a function of `seed`).
+fn build_seeded(det: &MockDetector, vm: &VarMap, cfg: BevconConfig, seed: u64) -> Bevcon {
+    build_in(det, vm, cfg, seeded_var_builder(vm, seed, DType::F32, &Device::Cpu))
+}
+
+fn build_in(det: &MockDetector, vm: &VarMap, cfg: BevconConfig, vb: VarBuilder) -> Bevcon {
     let ema = if cfg.active() { Some(twin(vm, &cfg)) } else { None };
-    Bevcon::new(cfg, det, &[fixtures::C_IMG, fixtures::C_IMG], ema, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu).pp("bevcon")).unwrap()
+    Bevcon::new(cfg, det, &[fixtures::C_IMG, fixtures::C_IMG], ema, vb.pp("bevcon")).unwrap()
 }
 
 /// The sum of the terms whose name starts with `prefix`.
@@ -131,15 +142,19 @@ fn gradients_reach_exactly_the_parameter_groups_each_loss_should_reach() {
     }
 }
 
+/// Seeded initial weights (the engine's store): the target branch's share of the view
+/// transform's gradient depends on the initialisation (0.10 to 0.99 of it over 30 of candle's
+/// unseeded draws; nothing keeps a bad draw above the 1e-3 bound).
 #[test]
 fn the_view_transform_gets_gradient_from_both_branches_the_backbone_from_the_online_one_only() {
-    let (det, vm) = mock_detector().unwrap();
+    let seed = 0;
+    let (det, vm) = fixtures::mock_detector_seeded(seed).unwrap();
     let cfg = BevconConfig { lambda_pers: 0.0, ..on() };
     let mut detached = cfg.clone();
     detached.ins.target_grad = false;
     // Both share the projection head (same names in the same map) and start from the same twin.
-    let both = build(&det, &vm, cfg);
-    let online_only = build(&det, &vm, detached);
+    let both = build_seeded(&det, &vm, cfg, seed);
+    let online_only = build_seeded(&det, &vm, detached, seed);
     let v = Views::new();
     let l1 = part(&both.losses(&det, &v.a(), &v.b()).unwrap(), "ins.");
     let l2 = part(&online_only.losses(&det, &v.a(), &v.b()).unwrap(), "ins.");
@@ -301,11 +316,15 @@ fn a_zero_lambda_builds_and_runs_only_the_other_branch() {
     }
 }
 
+/// Seeded initial weights (the engine's store): the tolerances are absolute, and the size of
+/// the terms (the mock head's squared error above all) depends on the initialisation; with
+/// candle's unseeded draws the f32 total of a large draw missed 1e-5 (9 of 3000 draws).
 #[test]
 fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
-    let (det, vm) = mock_detector().unwrap();
+    let seed = 0;
+    let (det, vm) = fixtures::mock_detector_seeded(seed).unwrap();
     let cfg = BevconConfig { lambda_in: 0.5, lambda_pers: 2.0, ..on() };
-    let bc = build(&det, &vm, cfg);
+    let bc = build_seeded(&det, &vm, cfg, seed);
     let v = Views::new();
     let out = bc.losses(&det, &v.a(), &v.b()).unwrap();
     let (ins, pers) = (scalar(&part(&out, "ins.")), scalar(&part(&out, "pers.")));
@@ -322,10 +341,13 @@ fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
     assert!(raw_in.is_finite() && raw_pers.is_finite() && raw_in != 0.0 && raw_pers != 0.0);
 }
 
+/// Seeded initial weights (the engine's store): with candle's unseeded draws how far 30 steps
+/// lower the contrast losses depends on the draw.
 #[test]
 fn a_few_optimizer_steps_with_ema_updates_lower_the_contrast_losses() {
-    let (det, vm) = mock_detector().unwrap();
-    let bc = build(&det, &vm, BevconConfig { ema_momentum: 0.9, ..on() });
+    let seed = 0;
+    let (det, vm) = fixtures::mock_detector_seeded(seed).unwrap();
+    let bc = build_seeded(&det, &vm, BevconConfig { ema_momentum: 0.9, ..on() }, seed);
     let v = Views::new();
     let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 0.01, ..Default::default() }).unwrap();
     let mut first = None;
