@@ -40,3 +40,13 @@ variants:
   - name: together
     label: "stride 4 + lidar depth supervision + perspective head, no contrast"
     set: {bevcon.enabled: false, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4, model.bevdet.depth_supervision.enabled: true, model.bevdet.aux_perspective.enabled: true}
+  # Hypothesis probe (fifteenth session): BEVDet's sum pooling gives a cell a magnitude that
+  # follows its frustum-point count (with the untrained uniform depth, a cell at 5 m holds tens of
+  # times the mass of one at 40 m), so the BEV encoder's BatchNorm statistics are the near cells'
+  # and far objects (most of them: area grows with range) reach the head as faint signals;
+  # BEVFormer's spatial cross-attention, which learns here, averages over its hits. Dividing each
+  # cell by its point count (`img_view_transformer.pool: mean`, not in the reference) removes the
+  # range dependence while the depth still decides what each cell receives.
+  - name: mean_pool
+    label: "voxel pooling by the mean over a cell's frustum points, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_view_transformer.pool: mean}

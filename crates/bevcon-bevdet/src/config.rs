@@ -186,11 +186,39 @@ pub struct ViewTransformerConfig {
     /// Frustum pixel placement. Default `linspace` (BEVDet).
     #[serde(default)]
     pub frustum: FrustumPixels,
+    /// How the frustum points of a BEV cell combine. Default `sum` (BEVDet's voxel pooling). Not
+    /// written into a saved config at its default.
+    #[serde(default, skip_serializing_if = "VoxelPoolMode::is_sum")]
+    pub pool: VoxelPoolMode,
 }
 
 impl Default for ViewTransformerConfig {
     fn default() -> Self {
-        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace }
+        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum }
+    }
+}
+
+/// How the depth-weighted context of the frustum points in one BEV cell combines
+/// (`img_view_transformer.pool`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VoxelPoolMode {
+    /// BEVDet's: the sum over the cell's points. A cell's magnitude then follows the number of
+    /// frustum points it holds, which falls with the distance from the camera (a cell at 5 m holds
+    /// tens of times the points of one at 40 m). The default.
+    #[default]
+    Sum,
+    /// Not in the reference: the sum divided by the number of frustum points the cell holds (a
+    /// count fixed by the geometry, not by the depth distribution, so the depth still decides how
+    /// much of a pixel's context a cell gets), which makes a cell's magnitude independent of its
+    /// distance, as BEVFormer's spatial cross-attention averages over its hits.
+    Mean,
+}
+
+impl VoxelPoolMode {
+    /// Whether this is the default `sum` (serde's skip test).
+    pub fn is_sum(&self) -> bool {
+        matches!(self, Self::Sum)
     }
 }
 

@@ -15,7 +15,7 @@ use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::bev_encoder::BevEncoder;
-use crate::config::{BevDetConfig, DepthSupervisionConfig, FrustumPixels};
+use crate::config::{BevDetConfig, DepthSupervisionConfig, FrustumPixels, VoxelPoolMode};
 use bevcon_core::detector::{DetectorInput, LossTerms};
 use bevcon_core::targets::BoxTargets;
 use crate::error::{check_dims, config_err, Result};
@@ -37,6 +37,7 @@ pub struct LssView {
     in_channels: usize,
     num_adj: usize,
     frustum: FrustumPixels,
+    pool: VoxelPoolMode,
     stride: usize,
     input_hw: Option<[usize; 2]>,
     depth_bins: [f64; 3],
@@ -64,6 +65,7 @@ impl LssView {
             in_channels,
             num_adj: cfg.num_adj,
             frustum: vt.frustum,
+            pool: vt.pool,
             stride: vt.downsample,
             input_hw: cfg.input_hw,
             depth_bins: cfg.grid.depth,
@@ -164,7 +166,9 @@ impl LssView {
     }
 
     /// Lifts one frame: `feats` `[B, N, C_in, fH, fW]` (the neck's one level) and its rig ->
-    /// the BEV map `[B, C * nz, H, W]` and the depth distribution `[B, N, D, fH, fW]`.
+    /// the BEV map `[B, C * nz, H, W]` (each cell the sum of its frustum points' depth-weighted
+    /// context, or with `pool: mean` that sum over the cell's point count) and the depth
+    /// distribution `[B, N, D, fH, fW]`.
     /// `to_cur`: see [`Self::geometry`].
     pub fn lift(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
         let (b, n) = rig.check()?;
@@ -184,6 +188,15 @@ impl LssView {
             Ok(VoxelPoolPlan::new(&pts, &self.voxel)?)
         })?;
         let bev = timed("lss.voxel_pool", || voxel_pool(&depth.contiguous()?, &context, &plan))?;
+        let bev = match self.pool {
+            VoxelPoolMode::Sum => bev,
+            VoxelPoolMode::Mean => {
+                // channel z * C + c; the count of a cell is shared by its C channels
+                let g = plan.grid();
+                let counts = plan.point_counts(bev.device())?.to_dtype(bev.dtype())?.maximum(1.0)?.unsqueeze(2)?;
+                bev.reshape((b, g.nz, self.channels, g.ny, g.nx))?.broadcast_div(&counts)?.reshape((b, g.nz * self.channels, g.ny, g.nx))?
+            }
+        };
         Ok((bev, depth))
     }
 }

@@ -337,6 +337,51 @@ fn lifting_puts_each_feature_at_its_depth_in_the_right_cell() {
     assert!((m[0][7][8] - 16.0).abs() < 1e-3 && (m[0][8][8] - 16.0).abs() < 1e-3, "{} {}", m[0][7][8], m[0][8][8]);
 }
 
+/// `img_view_transformer.pool: mean` divides each cell's sum by its frustum-point count: with a
+/// uniform depth distribution and a constant context every non-empty cell holds context / D,
+/// whatever its distance from the camera, where the sum (BEVDet's) grows with the cell's point
+/// count (near cells hold many more points than far ones).
+#[test]
+fn mean_pooling_makes_a_cells_value_independent_of_its_point_count() {
+    use bevcon_bevdet::config::VoxelPoolMode;
+    let dev = Device::Cpu;
+    let hw = (64, 128);
+    let nd = 15;
+    let c = 8;
+    let mut maps = Vec::new();
+    for pool in [VoxelPoolMode::Sum, VoxelPoolMode::Mean] {
+        let mut cfg = small_cfg();
+        cfg.num_cams = 1;
+        cfg.img_view_transformer.pool = pool;
+        let vm = VarMap::new();
+        let view = LssView::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("img_view_transformer")).unwrap();
+        let rig = ring_rig(1, 1, hw, hw, EYE3, eye4(), &dev);
+        // depth logits all 0 (uniform over the 15 bins), context channel 0 = 2
+        let mut bias = vec![0f32; nd + c];
+        bias[nd] = 2.0;
+        {
+            let data = vm.data().lock().unwrap();
+            data["img_view_transformer.depth_net.weight"].set(&Tensor::zeros((nd + c, 32, 1, 1), DType::F32, &dev).unwrap()).unwrap();
+            data["img_view_transformer.depth_net.bias"].set(&Tensor::from_vec(bias, nd + c, &dev).unwrap()).unwrap();
+        }
+        let feats = Tensor::zeros((1, 1, 32, 4, 8), DType::F32, &dev).unwrap();
+        let (bev, _) = view.lift(&feats, &rig, None).unwrap();
+        assert_eq!(bev.dims(), &[1, 8, 16, 16]);
+        maps.push(bev.squeeze(0).unwrap().get(0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    }
+    let (sum, mean) = (&maps[0], &maps[1]);
+    let nonempty: Vec<usize> = (0..sum.len()).filter(|&i| sum[i] > 0.0).collect();
+    assert!(nonempty.len() >= 5, "{} non-empty cells", nonempty.len());
+    // the sum follows the count: its non-empty cells differ by more than 4x
+    let (lo, hi) = nonempty.iter().fold((f32::MAX, 0f32), |(lo, hi), &i| (lo.min(sum[i]), hi.max(sum[i])));
+    assert!(hi > 4.0 * lo, "sum pooling: cells from {lo} to {hi}");
+    // the mean is context / D = 2 / 15 in every non-empty cell, 0 elsewhere
+    for (i, (&m, &s)) in mean.iter().zip(sum).enumerate() {
+        let want = if s > 0.0 { 2.0 / nd as f32 } else { 0.0 };
+        assert!((m - want).abs() < 1e-5, "cell {i}: mean {m}, want {want} (sum {s})");
+    }
+}
+
 /// BEVDet4D: an adjacent frame seen from an ego 12.8 m (two cells) behind is lifted straight
 /// onto the current grid: its map equals the current frame's map shifted by two columns.
 #[test]

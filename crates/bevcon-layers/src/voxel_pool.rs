@@ -29,7 +29,7 @@
 use std::sync::Arc;
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor, WithDType};
 use num_traits::Float;
 use rayon::prelude::*;
 
@@ -214,6 +214,18 @@ impl VoxelPoolPlan {
     pub fn out_shape(&self, c: usize) -> (usize, usize, usize, usize) {
         let g = &self.0.grid;
         (self.0.dims.0, c * g.nz, g.ny, g.nx)
+    }
+
+    /// The number of kept frustum points in each output cell, `[B, nz, ny, nx]` f32 on `dev`
+    /// (0 for an empty cell): the geometry's own density, independent of the depth distribution.
+    pub fn point_counts(&self, dev: &Device) -> Result<Tensor> {
+        let p = &self.0;
+        let mut counts = vec![0f32; p.total_cells()];
+        for (&start, &len) in p.interval_starts.iter().zip(&p.interval_lengths) {
+            counts[p.ranks_bev[start as usize] as usize] = len as f32;
+        }
+        let g = &p.grid;
+        Ok(Tensor::from_vec(counts, (p.dims.0, g.nz, g.ny, g.nx), dev)?)
     }
 
     /// Depth index (into the flattened `[B, N, D, H, W]`) of each kept point, in cell order.

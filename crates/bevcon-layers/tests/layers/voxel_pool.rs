@@ -211,6 +211,15 @@ fn voxel_pool_plan_floors_negative_coordinates_and_excludes_upper_bounds() {
         at += l;
     }
     assert_eq!(at as usize, plan.num_kept());
+    // point counts per output cell [B, nz, ny, nx]: the kept points of each cell, by hand
+    let counts = plan.point_counts(&Device::Cpu).unwrap();
+    assert_eq!(counts.dims(), &[2, 1, 8, 8]);
+    let mut want_counts = vec![0f32; 128];
+    for w in &want {
+        want_counts[w.0 as usize] += 1.0;
+    }
+    assert!(want_counts.iter().any(|&c| c >= 2.0), "a cell holding two points: {want_counts:?}");
+    assert_eq!(counts.flatten_all().unwrap().to_vec1::<f32>().unwrap(), want_counts);
     // row grouping: a permutation of the kept points, each under its context row
     let offs = plan.feat_offsets();
     assert_eq!(offs.len(), 2 * 5 + 1);
