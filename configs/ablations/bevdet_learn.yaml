@@ -50,3 +50,12 @@ variants:
   - name: mean_pool
     label: "voxel pooling by the mean over a cell's frustum points, no contrast"
     set: {bevcon.enabled: false, model.bevdet.img_view_transformer.pool: mean}
+  # Hypothesis probe (fifteenth session): the z range [-5, 3] is the reference's in the LiDAR
+  # frame (1.84 m above the road); in this BEV frame (the ego frame, z = 0 on the road) it keeps
+  # frustum points down to 5 m under the road, so a road pixel's context lands along its ray far
+  # beyond where the ray meets the ground, on every far cell behind it. [-1, 3] (the BEVFormer
+  # job's pillar range) drops what lies more than 1 m under the road: a geometric prior that a
+  # pixel's features belong near the ground it sees, for free.
+  - name: z_ego
+    label: "voxel z range [-1, 3] m (the ego frame's road at 0), no contrast"
+    set: {bevcon.enabled: false, model.bevdet.grid.z: [-1.0, 3.0, 4.0]}
