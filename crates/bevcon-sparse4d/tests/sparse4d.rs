@@ -380,26 +380,37 @@ fn full_size_r101_forward_and_backward_run_at_test_size() {
 
 /// The reference trains on the boxes within 55 m (`CircleObjectRangeFilter`): boxes beyond
 /// `target_range` are neither matched nor in the depth loss, so adding one changes no loss.
+/// One forward serves both target sets (two forwards may differ in the last bits beside other
+/// tests), so the terms must be equal exactly.
 #[test]
 fn boxes_beyond_the_target_range_are_not_targets() {
     let dev = Device::Cpu;
     let cfg = small_cfg();
     let vm = VarMap::new();
-    let m = Sparse4d::fresh(&cfg, &vm, &dev, None).unwrap();
+    let m = Sparse4d::new(&cfg, bevcon_train::init::seeded_var_builder(&vm, 0, DType::F32, &dev)).unwrap();
     let inp = input(&cfg, 1, (64, 96), 1, &dev);
     let near = targets(4, 5, &dev);
     let mut rows: Vec<f32> = near.boxes.flatten_all().unwrap().to_vec1().unwrap();
     rows.extend([50.0, 30.0, -0.5, 2.0, 4.0, 1.5, 0.3, 1.0, 0.0]); // 58.3 m away
-    let far = BoxTargets { boxes: Tensor::from_vec(rows, (5, 9), &dev).unwrap(), labels: vec![0, 1, 2, 3, 4], velocity_valid: vec![true; 5], instance_ids: (0..5).collect() };
-    let loss = |t: &BoxTargets| -> Vec<f32> {
-        let _scope = seeded_dropout(1, 1);
-        m.losses(&inp, std::slice::from_ref(t)).unwrap().terms.iter().map(|(_, v)| v.to_scalar::<f32>().unwrap()).collect()
+    // the near boxes exactly as they are (labels, velocity flags, ids) plus the far one: an
+    // earlier version set every velocity valid, which changed box 0's matching cost, so the test
+    // failed whenever that flipped an assignment (CI of stop 31)
+    let far = BoxTargets {
+        boxes: Tensor::from_vec(rows, (5, 9), &dev).unwrap(),
+        labels: near.labels.iter().copied().chain([4]).collect(),
+        velocity_valid: near.velocity_valid.iter().copied().chain([true]).collect(),
+        instance_ids: near.instance_ids.iter().copied().chain([4]).collect(),
     };
-    // equal up to the last bits: run beside other tests, candle's parallel reductions may split
-    // the work differently between the two calls (seen once as a one-ulp difference)
-    for (a, b) in loss(&near).iter().zip(loss(&far)) {
-        assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{a} vs {b}");
-    }
+    let (features, view) = {
+        let _scope = seeded_dropout(1, 1);
+        m.lift(&inp, None, true).unwrap()
+    };
+    let loss = |t: &BoxTargets| -> Vec<(String, f32)> {
+        m.detection_losses(&features, &view, &inp, std::slice::from_ref(t)).unwrap().terms.iter().map(|(n, v)| (n.clone(), v.to_scalar::<f32>().unwrap())).collect()
+    };
+    let (a, b) = (loss(&near), loss(&far));
+    assert!(a.len() == 5 && a.iter().any(|(n, _)| n == "depth"), "{a:?}");
+    assert_eq!(a, b, "the far box changed a term");
     let all = bevcon_sparse4d::anchor::within_range(&far, None).unwrap();
     assert_eq!(all.len(), 5);
     assert_eq!(bevcon_sparse4d::anchor::within_range(&far, Some(55.0)).unwrap().instance_ids, vec![0, 1, 2, 3]);
