@@ -3,7 +3,9 @@
 //! perspective supervision and FCOS3D / CenterNet's monocular heads. On one neck level of every
 //! camera a small head predicts, per feature cell, one CenterNet heatmap per class of the
 //! **projected 3D centres** of the ground-truth boxes and the log depth of the centre. Training
-//! only: decoding never reads it, and the head is the only thing it adds.
+//! only (decoding never reads it, and the head is the only thing it adds), except where a family
+//! reads its outputs (Sparse4D's `image_queries`: the heatmap peaks lifted by the predicted depth
+//! become initial queries, in inference too).
 //!
 //! Targets come from the typed rig alone (`bev_to_img` of the augmented view and the boxes in
 //! the augmented BEV frame), so they follow every image and BEV augmentation:
@@ -44,7 +46,8 @@ use crate::error::{check_dims, config_err, Result};
 /// depth of each centre, trained with the Gaussian focal loss and L1. Not part of the reference
 /// BEVFormer or BEVDet (BEVFormer v2 adds such perspective supervision): it gives the image features a
 /// direct, dense target, where otherwise their only gradient comes back through the view
-/// transform's sampling. Training only.
+/// transform's sampling. Training only (but for Sparse4D's `image_queries`, which read its
+/// outputs in every forward).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AuxPerspectiveConfig {
@@ -282,20 +285,46 @@ impl AuxPerspectiveHead {
         Ok(AuxPerspectiveOutputs { heatmap: self.hm.forward(&x)?, log_depth: self.depth.forward(&x)? })
     }
 
-    /// The loss terms `aux.persp.hm` and `aux.persp.depth` of a batch: `features` of the
-    /// online view, its `rig` and one [`BoxTargets`] per sample.
-    pub fn losses(&self, features: &ImageFeatures, rig: &RigTensors, targets: &[BoxTargets], train: bool) -> Result<LossTerms> {
-        let (b, n) = features.check()?;
+    /// The configuration.
+    pub fn config(&self) -> &AuxPerspectiveConfig {
+        &self.cfg
+    }
+
+    /// The level this head reads (`level` of the config) from `features`: the tensor
+    /// `[B, N, C, H, W]` and its stride in network-input pixels.
+    pub fn level_of<'a>(&self, features: &'a ImageFeatures) -> Result<(&'a Tensor, usize)> {
+        features.check()?;
         let li = self.cfg.level;
         let level =
             features.levels.get(li).ok_or_else(|| config_err("aux_perspective.level", format!("{li} but the neck has {} levels", features.levels.len())))?;
-        let stride = features.strides[li];
+        Ok((level, features.strides[li]))
+    }
+
+    /// The loss terms `aux.persp.hm` and `aux.persp.depth` of a batch: `features` of the
+    /// online view, its `rig` and one [`BoxTargets`] per sample. The head's forward on the
+    /// level of [`AuxPerspectiveHead::level_of`], then [`AuxPerspectiveHead::losses_of_outputs`].
+    pub fn losses(&self, features: &ImageFeatures, rig: &RigTensors, targets: &[BoxTargets], train: bool) -> Result<LossTerms> {
+        let (level, _) = self.level_of(features)?;
+        let out = self.forward(level, train)?;
+        self.losses_of_outputs(&out, features, rig, targets)
+    }
+
+    /// The loss terms of outputs `out` already computed by [`AuxPerspectiveHead::forward`] on
+    /// this head's level of `features` (a family that also reads the outputs elsewhere, e.g.
+    /// Sparse4D's image-guided queries, runs the forward once): `out.heatmap`
+    /// `[B * N, num_classes, H, W]`, `out.log_depth` `[B * N, 1, H, W]`, with `(B, N)` of
+    /// `features` and `H, W` of its level; `rig.bev_to_img` `[B, N, 4, 4]`; one target per
+    /// sample.
+    pub fn losses_of_outputs(&self, out: &AuxPerspectiveOutputs, features: &ImageFeatures, rig: &RigTensors, targets: &[BoxTargets]) -> Result<LossTerms> {
+        let (b, n) = features.check()?;
+        let (level, stride) = self.level_of(features)?;
         if targets.len() != b {
             return Err(config_err("aux_perspective", format!("{} targets for a batch of {b}", targets.len())));
         }
         check_dims(&rig.bev_to_img, "RigTensors::bev_to_img", &[b, n, 4, 4])?;
         let (fh, fw) = (level.dim(3)?, level.dim(4)?);
-        let out = self.forward(level, train)?;
+        check_dims(&out.heatmap, "AuxPerspectiveOutputs heatmap", &[b * n, self.num_classes, fh, fw])?;
+        check_dims(&out.log_depth, "AuxPerspectiveOutputs log_depth", &[b * n, 1, fh, fw])?;
         let mats: Vec<f64> = rig.bev_to_img.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
         let mats: Vec<[f64; 16]> = mats.chunks_exact(16).map(|c| std::array::from_fn(|i| c[i])).collect();
         let mut rows = Vec::with_capacity(b);

@@ -136,6 +136,116 @@ pub struct Sparse4dConfig {
     /// default serialises without the key (saved run configs compare as before).
     #[serde(default, skip_serializing_if = "DenoisingConfig::is_default")]
     pub denoising: DenoisingConfig,
+    /// Image-guided queries (**not Sparse4D v1**: the idea of Far3D / MV2D, 2D detections
+    /// lifted by their depth become 3D queries): the perspective head's heatmap peaks of the
+    /// current frame, lifted by its predicted depth, replace the last `num` of the instance
+    /// bank's anchors in every forward. Needs `aux_perspective.enabled`. Default off; a config
+    /// with this section at its default serialises without the key (saved run configs compare
+    /// as before).
+    #[serde(default, skip_serializing_if = "ImageQueriesConfig::is_default")]
+    pub image_queries: ImageQueriesConfig,
+}
+
+/// Image-guided queries (**not in Sparse4D v1**; Far3D's and MV2D's idea: 2D detections lifted
+/// by their depth become 3D queries; see `crate::image_queries`). In every forward (training and
+/// inference alike), from the perspective head's outputs (`aux_perspective`, which must be
+/// enabled) of the current frame, detached: the heatmap's sigmoid, max over classes, per camera;
+/// `nms_kernel x nms_kernel` max-pool peaks (a cell is a peak when it equals the maximum of its
+/// window, CenterPoint's test); the `num` best peaks over all cameras of each sample that score
+/// at least `min_score`. Each peak's cell centre (network-input pixels, the level's stride) at
+/// the predicted depth `exp(log depth)` is unprojected through the inverse of the camera's
+/// `bev_to_img` into the BEV frame; the anchor is that centre, the peak class's size from
+/// `class_sizes`, yaw 0 and velocity 0, with a zero instance feature. These anchors **replace**
+/// the last `num` of the `num_anchor` learned anchors, best peak first (slot `num_anchor - num`
+/// holds the best); a slot without a peak (fewer peaks than `num` pass `min_score`) keeps its
+/// learned anchor and instance feature. So the decoder, matching, decoding, BEVCon's probes and
+/// the denoising queries see `num_anchor` queries as without them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageQueriesConfig {
+    /// Whether the image-guided queries exist. Default false.
+    #[serde(default)]
+    pub enabled: bool,
+    /// Queries per sample `K` (the last `K` of `num_anchor` slots; at most `num_anchor`).
+    /// Default 100.
+    #[serde(default = "d100")]
+    pub num: usize,
+    /// Window of the max-pool peak test, cells (odd). Default 3.
+    #[serde(default = "d3")]
+    pub nms_kernel: usize,
+    /// Peaks scoring below this (sigmoid of the heatmap) are not used; their slots keep the
+    /// learned anchors. In `[0, 1)`. Default 0.0 (every peak counts: the `num` best always fill
+    /// the slots when the maps have that many peaks).
+    #[serde(default)]
+    pub min_score: f64,
+    /// The size `[w, l, h]` (metres) given to a query of each class, in the classes' order (one
+    /// row per class). Default the class means of the synthetic world's `synth_train` split
+    /// (`scripts/blind_baseline.py`; nuScenes-like): car `[1.95, 4.6, 1.73]`, truck
+    /// `[2.5, 6.78, 2.8]`, bus `[2.95, 10.87, 3.5]`, trailer `[2.9, 12.07, 3.93]`,
+    /// construction vehicle `[2.8, 6.37, 3.2]`, pedestrian `[0.67, 0.74, 1.73]`, motorcycle
+    /// `[0.77, 2.09, 1.42]`, bicycle `[0.59, 1.69, 1.25]`, traffic cone `[0.41, 0.42, 1.08]`,
+    /// barrier `[2.49, 0.51, 0.98]`. (The k-means anchors carry one mean size for every anchor,
+    /// no class.)
+    #[serde(default = "default_class_sizes")]
+    pub class_sizes: Vec<[f64; 3]>,
+}
+
+impl Default for ImageQueriesConfig {
+    fn default() -> Self {
+        Self { enabled: false, num: 100, nms_kernel: 3, min_score: 0.0, class_sizes: default_class_sizes() }
+    }
+}
+
+/// See [`ImageQueriesConfig::class_sizes`].
+pub fn default_class_sizes() -> Vec<[f64; 3]> {
+    vec![
+        [1.95, 4.6, 1.73],
+        [2.5, 6.78, 2.8],
+        [2.95, 10.87, 3.5],
+        [2.9, 12.07, 3.93],
+        [2.8, 6.37, 3.2],
+        [0.67, 0.74, 1.73],
+        [0.77, 2.09, 1.42],
+        [0.59, 1.69, 1.25],
+        [0.41, 0.42, 1.08],
+        [2.49, 0.51, 0.98],
+    ]
+}
+
+impl ImageQueriesConfig {
+    /// Whether every value is the default (then the section is not serialised).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// Checks the values against the model's (`num_anchor`, `num_classes`, whether
+    /// `aux_perspective` is enabled); names the offending key (`image_queries.*`). Checked only
+    /// when enabled.
+    #[allow(clippy::manual_is_multiple_of)]
+    pub fn validate(&self, num_anchor: usize, num_classes: usize, perspective: bool) -> Result<()> {
+        if !self.enabled {
+            return Ok(());
+        }
+        if !perspective {
+            return Err(config_err("image_queries.enabled", "image-guided queries read the perspective head's heatmap and depth: they need aux_perspective.enabled: true"));
+        }
+        if self.num == 0 || self.num > num_anchor {
+            return Err(config_err("image_queries.num", format!("{} must be in 1..=num_anchor ({num_anchor}): the queries replace the last image_queries.num anchors", self.num)));
+        }
+        if self.nms_kernel == 0 || self.nms_kernel % 2 == 0 {
+            return Err(config_err("image_queries.nms_kernel", format!("{} must be odd and positive", self.nms_kernel)));
+        }
+        if !(0.0..1.0).contains(&self.min_score) {
+            return Err(config_err("image_queries.min_score", format!("{} must be in [0, 1)", self.min_score)));
+        }
+        if self.class_sizes.len() != num_classes {
+            return Err(config_err("image_queries.class_sizes", format!("{} rows for num_classes {num_classes}", self.class_sizes.len())));
+        }
+        if let Some((c, s)) = self.class_sizes.iter().enumerate().find(|(_, s)| !s.iter().all(|v| v.is_finite() && *v > 0.0)) {
+            return Err(config_err("image_queries.class_sizes", format!("class {c}: {s:?} must be three finite positive sizes [w, l, h] in metres")));
+        }
+        Ok(())
+    }
 }
 
 /// Denoising queries (**not in Sparse4D v1**: the instance denoising of Sparse4D v3 after
@@ -395,8 +505,14 @@ fn p10() -> f64 {
 fn d2() -> usize {
     2
 }
+fn d3() -> usize {
+    3
+}
 fn d5() -> usize {
     5
+}
+fn d100() -> usize {
+    100
 }
 fn p02() -> f64 {
     0.2
@@ -529,6 +645,7 @@ impl Default for Sparse4dConfig {
             aux_perspective: AuxPerspectiveConfig::default(),
             decode: default_decode(),
             denoising: DenoisingConfig::default(),
+            image_queries: ImageQueriesConfig::default(),
         }
     }
 }
@@ -646,6 +763,7 @@ impl Sparse4dConfig {
         if self.denoising.enabled && self.num_frames > 1 {
             return Err(config_err("denoising.enabled", format!("denoising queries are single-frame here: they need num_frames 1, the config has num_frames {}", self.num_frames)));
         }
+        self.image_queries.validate(self.num_anchor, self.num_classes, self.aux_perspective.enabled)?;
         Ok(())
     }
 }

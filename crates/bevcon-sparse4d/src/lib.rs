@@ -16,6 +16,9 @@
 //! - [`head`]: per-layer Hungarian matching, focal + L1 losses, top-k decoding;
 //! - [`denoising`]: the optional denoising queries of training (not Sparse4D v1: v3's instance
 //!   denoising, single frame; off by default);
+//! - [`image_queries`]: the optional image-guided queries (not Sparse4D v1: Far3D / MV2D's
+//!   idea; the perspective head's heatmap peaks lifted by its depth replace the last anchors;
+//!   off by default);
 //! - [`model`]: the [`Sparse4d`] detector; [`config`]: [`Sparse4dConfig`], the `model.sparse4d`
 //!   YAML section.
 //!
@@ -31,6 +34,7 @@ pub mod decoder;
 pub mod denoising;
 pub mod error;
 pub mod head;
+pub mod image_queries;
 pub mod model;
 pub mod view;
 

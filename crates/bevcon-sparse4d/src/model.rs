@@ -1,12 +1,13 @@
 //! The whole detector: image encoder + decoder ([`Sparse4dView`]) + set-prediction head, the
 //! depth module's loss on the online image features, and the anchors' initialisation.
 
-use bevcon_core::detector::{standard_detection_losses, DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
+use bevcon_core::detector::{standard_detection_losses, DetectionHead, Detector, DetectorInput, FrameInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
 use bevcon_core::rig::mat4_inv;
-use bevcon_core::view::{History, ImageFeatures, ViewOutput, ViewTransform};
+use bevcon_core::rig::RigTensors;
+use bevcon_core::view::{History, ImageFeatures, ViewInput, ViewOutput, ViewTransform};
 use crate::view::history_key;
-use bevcon_heads::aux_perspective::AuxPerspectiveHead;
+use bevcon_heads::aux_perspective::{AuxPerspectiveHead, AuxPerspectiveOutputs};
 use bevcon_heads::encoder::ResNetFpnEncoder;
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::AggregationMaps;
@@ -20,6 +21,15 @@ use crate::error::{config_err, Result};
 use crate::head::Sparse4dHead;
 use crate::view::{sparse, Sparse4dView};
 use crate::denoising::build_queries;
+use crate::image_queries::{build_image_queries, ImageQueries};
+
+/// Name in [`ViewOutput::aux`] of the perspective head's heatmap logits
+/// `[B * N, classes, H, W]` of the lift's forward (kept when image-guided queries are on, so
+/// that the head's loss reuses that forward).
+pub const AUX_PERSP_HEATMAP: &str = "s4d.persp.heatmap";
+/// Name in [`ViewOutput::aux`] of the perspective head's log depth `[B * N, 1, H, W]` (see
+/// [`AUX_PERSP_HEATMAP`]).
+pub const AUX_PERSP_LOG_DEPTH: &str = "s4d.persp.log_depth";
 
 /// Builds the image encoder from the model's root `vb` (`img_backbone.`, `img_neck.`), so BEVCon
 /// can build an EMA twin from another variable set with identical names.
@@ -119,7 +129,7 @@ impl Sparse4d {
             return Ok(terms);
         }
         let like = features.levels.first().ok_or_else(|| config_err("img_neck.num_outs", "no feature level"))?;
-        let learned = sparse(view)?;
+        sparse(view)?;
         let (b, _) = input.current.rig.check()?;
         if targets.len() != b {
             return Err(config_err("denoising", format!("{} samples of targets for a batch of {b}", targets.len())));
@@ -133,7 +143,7 @@ impl Sparse4d {
             }
             return Ok(terms);
         };
-        let dn = timed("sparse4d.denoising", || self.view.denoise(learned, &queries.anchor, features, &input.current.rig))?;
+        let dn = timed("sparse4d.denoising", || self.view.denoise(view, &queries.anchor, features, &input.current.rig))?;
         self.head.denoising_losses(&dn, &queries, d.weight)
     }
 
@@ -182,6 +192,60 @@ impl Sparse4d {
     }
 }
 
+impl Sparse4d {
+    /// The image-guided queries of a lift (see [`crate::image_queries`]; not Sparse4D v1):
+    /// `None` when `image_queries.enabled` is false; otherwise the perspective head's forward
+    /// on its level of `features` (levels `[B, N, C, H_l, W_l]`) in mode `train` (its outputs,
+    /// with gradient, for its loss) and the queries built from them, detached, through
+    /// `rig.bev_to_img` `[B, N, 4, 4]` (anchors `[B, image_queries.num, 11]`).
+    pub fn image_queries_of(&self, features: &ImageFeatures, rig: &RigTensors, train: bool) -> Result<Option<(AuxPerspectiveOutputs, ImageQueries)>> {
+        let iq = &self.cfg.image_queries;
+        if !iq.enabled {
+            return Ok(None);
+        }
+        let persp = self.persp.as_ref().ok_or_else(|| config_err("image_queries.enabled", "image-guided queries need aux_perspective.enabled: true"))?;
+        let (b, n) = features.check()?;
+        let (rb, rn) = rig.check()?;
+        if (b, n) != (rb, rn) {
+            return Err(config_err("num_cams", format!("features of B {b}, N {n} but a rig of B {rb}, N {rn}")));
+        }
+        let (level, stride) = persp.level_of(features)?;
+        let out = timed("sparse4d.image_queries", || persp.forward(level, train))?;
+        let queries = build_image_queries(iq, &out, b, n, stride, rig, persp.config().min_depth)?;
+        Ok(Some((out, queries)))
+    }
+
+    /// [`Detector::lift_features`]: the decoder on `features` of `frame`, with the image-guided
+    /// queries of these features when enabled (their perspective outputs then kept in the
+    /// output's `aux`, [`AUX_PERSP_HEATMAP`], [`AUX_PERSP_LOG_DEPTH`]). BEVCon's EMA branch
+    /// lifts through here too, so its queries come from the twin's features (the head runs on
+    /// them in the branch's mode; its outputs there feed no loss).
+    pub fn lift_with_image_queries(&self, features: &ImageFeatures, frame: &FrameInput, history: Option<&History>, probes: Option<&[BoxTargets]>, train: bool) -> Result<ViewOutput> {
+        let input = ViewInput { features, rig: &frame.rig, history, probes, train };
+        let Some((persp, queries)) = self.image_queries_of(features, &frame.rig, train)? else { return self.view.run(&input) };
+        let mut out = self.view.run_with(&input, Some(&queries))?;
+        out.aux.push((AUX_PERSP_HEATMAP.to_string(), persp.heatmap));
+        out.aux.push((AUX_PERSP_LOG_DEPTH.to_string(), persp.log_depth));
+        Ok(out)
+    }
+
+    /// The image losses (`depth`, then the perspective head's `aux.persp.*`): the perspective
+    /// head's terms of the outputs `persp` of the lift's forward when given (image-guided
+    /// queries), else of a fresh forward in training mode.
+    fn image_losses_with(&self, features: &ImageFeatures, persp: Option<&AuxPerspectiveOutputs>, input: &DetectorInput, targets: &[BoxTargets]) -> Result<LossTerms> {
+        let mut terms = LossTerms::default();
+        if let Some(l) = timed("loss.depth", || self.depth_loss_of(features, input, targets))? {
+            terms.push("depth", l);
+        }
+        let persp_terms = match (self.persp.as_ref(), persp) {
+            (Some(head), Some(out)) => head.losses_of_outputs(out, features, &input.current.rig, targets)?,
+            (head, _) => AuxPerspectiveHead::image_losses_of(head, features, input, targets)?,
+        };
+        terms.terms.extend(persp_terms.terms);
+        Ok(terms)
+    }
+}
+
 impl Detector for Sparse4d {
     fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
         Ok(self.compute_history(input)?)
@@ -195,21 +259,31 @@ impl Detector for Sparse4d {
     fn head(&self) -> &dyn DetectionHead {
         &self.head
     }
+    /// [`Sparse4d::lift_with_image_queries`] (the default lift without image-guided queries).
+    fn lift_features(&self, features: &ImageFeatures, frame: &FrameInput, history: Option<&History>, probes: Option<&[BoxTargets]>, train: bool) -> bevcon_core::Result<ViewOutput> {
+        Ok(self.lift_with_image_queries(features, frame, history, probes, train)?)
+    }
     /// The core's default assembly (head, view transform, image losses), then the denoising
-    /// terms when `denoising.enabled` ([`Sparse4d::denoising_losses_of`]). Only training
-    /// computes detection losses (`Detector::losses`, BEVCon's online branch); `predict` and
-    /// BEVCon's EMA branch never run the denoising queries.
+    /// terms when `denoising.enabled` ([`Sparse4d::denoising_losses_of`]). With image-guided
+    /// queries the same terms in the same order, but the perspective head's loss reads the
+    /// outputs of the lift's forward kept in `view.aux` (one forward for the queries and the
+    /// loss). Only training computes detection losses (`Detector::losses`, BEVCon's online
+    /// branch); `predict` and BEVCon's EMA branch never run the denoising queries.
     fn detection_losses(&self, features: &ImageFeatures, view: &ViewOutput, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
-        let mut terms = standard_detection_losses(self, features, view, input, targets)?;
+        let mut terms = match (view.aux(AUX_PERSP_HEATMAP), view.aux(AUX_PERSP_LOG_DEPTH)) {
+            (Some(h), Some(d)) => {
+                let persp = AuxPerspectiveOutputs { heatmap: h.clone(), log_depth: d.clone() };
+                let mut t = DetectionHead::losses(&self.head, view, targets, true)?;
+                t.terms.extend(ViewTransform::losses(&self.view, view, input, targets)?.terms);
+                t.terms.extend(self.image_losses_with(features, Some(&persp), input, targets)?.terms);
+                t
+            }
+            _ => standard_detection_losses(self, features, view, input, targets)?,
+        };
         terms.terms.extend(self.denoising_losses_of(features, view, input, targets)?.terms);
         Ok(terms)
     }
     fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
-        let mut terms = LossTerms::default();
-        if let Some(l) = timed("loss.depth", || self.depth_loss_of(features, input, targets))? {
-            terms.push("depth", l);
-        }
-        terms.terms.extend(AuxPerspectiveHead::image_losses_of(self.persp.as_ref(), features, input, targets)?.terms);
-        Ok(terms)
+        Ok(self.image_losses_with(features, None, input, targets)?)
     }
 }

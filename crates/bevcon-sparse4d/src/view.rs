@@ -18,6 +18,14 @@ use crate::aggregation::PrevFrame;
 use bevcon_core::rig::RigTensors;
 use bevcon_core::view::History;
 use crate::error::{check_dims, config_err, Result};
+use crate::image_queries::ImageQueries;
+
+/// Name in [`ViewOutput::aux`] of the learned queries' initial anchors `[B, A, 11]` when
+/// image-guided queries replaced some of them (the denoising queries read the same input).
+pub const AUX_INITIAL_ANCHOR: &str = "s4d.initial_anchor";
+/// Name in [`ViewOutput::aux`] of the learned queries' initial features `[B, A, C]` (see
+/// [`AUX_INITIAL_ANCHOR`]).
+pub const AUX_INITIAL_FEATURE: &str = "s4d.initial_feature";
 
 /// Anchors, instance features and decoder. Names under `head.`: `instance_bank.anchor`
 /// `[A, 11]`, `instance_bank.instance_feature` `[A, C]` (zeros), `anchor_encoder.*`,
@@ -64,8 +72,18 @@ impl Sparse4dView {
         &self.anchor
     }
 
-    /// Runs the decoder (see [`ViewTransform::forward`]).
+    /// Runs the decoder (see [`ViewTransform::forward`]) without image-guided queries.
     pub fn run(&self, input: &ViewInput<'_>) -> Result<ViewOutput> {
+        self.run_with(input, None)
+    }
+
+    /// Runs the decoder with optional image-guided queries `image` (see
+    /// [`crate::image_queries`]; anchors `[B, K, 11]`, `K <= A`): they replace the last `K` of
+    /// the `A` initial anchors (and their instance features by zeros) where a sample has a peak
+    /// ([`Sparse4dView::initial_queries`]); the initial queries are then kept in the output's
+    /// `aux` ([`AUX_INITIAL_ANCHOR`], [`AUX_INITIAL_FEATURE`]). Shapes as
+    /// [`ViewTransform::forward`].
+    pub fn run_with(&self, input: &ViewInput<'_>, image: Option<&ImageQueries>) -> Result<ViewOutput> {
         let (b, n) = input.features.check()?;
         let (rb, rn) = input.rig.check()?;
         if (b, n) != (rb, rn) {
@@ -90,8 +108,13 @@ impl Sparse4dView {
             _ => Vec::new(),
         };
         let frames = Frames { maps: &maps, rig: input.rig, prev: &prev, encoder: &self.encoder };
-        let (mut feature, mut anchor) = self.initial_queries(b)?;
+        let (mut feature, mut anchor) = self.initial_queries(b, image)?;
         check_dims(&feature, "initial instance features", &[b, a, c])?;
+        let mut aux = Vec::new();
+        if image.is_some() {
+            aux.push((AUX_INITIAL_ANCHOR.to_string(), anchor.clone()));
+            aux.push((AUX_INITIAL_FEATURE.to_string(), feature.clone()));
+        }
         let mut embed = self.encoder.forward(&anchor)?;
         let mut probes = match input.probes {
             Some(p) => Some(self.probe_state(p, &anchor)?),
@@ -115,17 +138,40 @@ impl Sparse4dView {
             features.push(feature.clone());
             anchors.push(anchor.clone());
         }
-        Ok(ViewOutput { repr: SceneRepr::Sparse(SparseInstances { features, anchors }), probe_features: probes.map(|_| probe_features), aux: Vec::new() })
+        Ok(ViewOutput { repr: SceneRepr::Sparse(SparseInstances { features, anchors }), probe_features: probes.map(|_| probe_features), aux })
     }
 
     /// The learned queries' input to the first layer: the instance features (detached unless
     /// `instance_feature_grad`) `[B, A, C]` and the anchors variable `[B, A, 11]`, broadcast
-    /// over the batch.
-    fn initial_queries(&self, b: usize) -> Result<(Tensor, Tensor)> {
+    /// over the batch. With image-guided queries `image` (anchors `[B, K, 11]`, `K <= A`, and
+    /// per sample a count `n_s <= K`): slot `A - K + j` of sample `s` holds `image.anchor[s, j]`
+    /// and a zero feature for `j < n_s` (no gradient reaches the anchors variable's row there),
+    /// the learned row otherwise.
+    pub fn initial_queries(&self, b: usize, image: Option<&ImageQueries>) -> Result<(Tensor, Tensor)> {
         let (a, c) = (self.cfg.num_anchor, self.cfg.embed_dims);
         let anchor = self.anchor.unsqueeze(0)?.broadcast_as((b, a, ANCHOR_SIZE))?.contiguous()?;
         let init = if self.cfg.instance_feature_grad { self.instance_feature.clone() } else { self.instance_feature.detach() };
         let feature = init.unsqueeze(0)?.broadcast_as((b, a, c))?.contiguous()?;
+        let Some(q) = image else { return Ok((feature, anchor)) };
+        let k = q.anchor.dim(1)?;
+        check_dims(&q.anchor, "image query anchors", &[b, k, ANCHOR_SIZE])?;
+        if k == 0 || k > a {
+            return Err(config_err("image_queries.num", format!("{k} image queries for {a} anchors")));
+        }
+        if q.counts.len() != b || q.counts.iter().any(|&n| n > k) {
+            return Err(config_err("image_queries", format!("counts {:?} for a batch of {b} with {k} queries", q.counts)));
+        }
+        let mask: Vec<u8> = q.counts.iter().flat_map(|&n| (0..k).map(move |j| u8::from(j < n))).collect();
+        let mask = Tensor::from_vec(mask, (b, k, 1), anchor.device())?;
+        let (ta, tf) = (anchor.narrow(1, a - k, k)?, feature.narrow(1, a - k, k)?);
+        let qa = q.anchor.to_dtype(anchor.dtype())?.to_device(anchor.device())?;
+        let new_a = mask.broadcast_as((b, k, ANCHOR_SIZE))?.contiguous()?.where_cond(&qa, &ta)?;
+        let new_f = mask.broadcast_as((b, k, c))?.contiguous()?.where_cond(&tf.zeros_like()?, &tf)?;
+        if k == a {
+            return Ok((new_f, new_a));
+        }
+        let anchor = Tensor::cat(&[&anchor.narrow(1, 0, a - k)?, &new_a], 1)?;
+        let feature = Tensor::cat(&[&feature.narrow(1, 0, a - k)?, &new_f], 1)?;
         Ok((feature, anchor))
     }
 
@@ -133,12 +179,15 @@ impl Sparse4dView {
     /// initial anchors `anchor` `[B, Q, 11]` and zero initial features (as the probes', and as
     /// the default instance bank's) through every decoder layer with
     /// [`DecoderLayer::forward_denoising`], reading the learned queries' input to each layer
-    /// (layer 0: the instance features and the anchors variable; layer `i`: layer `i - 1`'s
-    /// output in `learned`, its embedding recomputed), sampling the current frame's
-    /// `features` (levels `[B, N, C, H_l, W_l]`, single frame) through `rig`. The refined
+    /// (layer 0: the instance features and the anchors variable, or the initial queries the
+    /// view kept in `view.aux` when image-guided queries replaced some; layer `i`: layer
+    /// `i - 1`'s output in the sparse instances of `view`, its embedding recomputed), sampling
+    /// the current frame's `features` (levels `[B, N, C, H_l, W_l]`, single frame) through
+    /// `rig`. The refined
     /// anchor and the new feature of a layer feed the next. Returns per layer the queries'
     /// features `[B, Q, C]` and refined anchors `[B, Q, 11]`.
-    pub fn denoise(&self, learned: &SparseInstances, anchor: &Tensor, features: &ImageFeatures, rig: &RigTensors) -> Result<SparseInstances> {
+    pub fn denoise(&self, view: &ViewOutput, anchor: &Tensor, features: &ImageFeatures, rig: &RigTensors) -> Result<SparseInstances> {
+        let learned = sparse(view)?;
         let (b, q, _) = anchor.dims3()?;
         check_dims(anchor, "denoising anchors", &[b, q, ANCHOR_SIZE])?;
         let (c, a, nl) = (self.cfg.embed_dims, self.cfg.num_anchor, self.layers.len());
@@ -154,7 +203,12 @@ impl Sparse4dView {
         }
         let maps = AggregationMaps::new(&features.levels)?;
         let frames = Frames { maps: &maps, rig, prev: &[], encoder: &self.encoder };
-        let (init_f, init_a) = self.initial_queries(b)?;
+        let (init_f, init_a) = match (view.aux(AUX_INITIAL_FEATURE), view.aux(AUX_INITIAL_ANCHOR)) {
+            (Some(f), Some(an)) => (f.clone(), an.clone()),
+            _ => self.initial_queries(b, None)?,
+        };
+        check_dims(&init_f, "initial instance features", &[b, a, c])?;
+        check_dims(&init_a, "initial anchors", &[b, a, ANCHOR_SIZE])?;
         let mut state = ProbeState { feature: Tensor::zeros((b, q, c), anchor.dtype(), anchor.device())?, embed: self.encoder.forward(anchor)?, anchor: anchor.clone() };
         let mut out = SparseInstances { features: Vec::with_capacity(nl), anchors: Vec::with_capacity(nl) };
         for (i, layer) in self.layers.iter().enumerate() {
@@ -195,7 +249,8 @@ impl Sparse4dView {
 impl ViewTransform for Sparse4dView {
     /// Shapes: features `num_levels` levels `[B, N, C, H_l, W_l]`; output: per decoder layer
     /// `[B, A, C]` features and `[B, A, 11]` refined anchors; with probes, their features per
-    /// layer and sample `[n_s, C]`.
+    /// layer and sample `[n_s, C]`. Without image-guided queries: the detector's
+    /// `lift_features` adds them (`Sparse4d::lift_with_image_queries`).
     fn forward(&self, input: &ViewInput<'_>) -> CoreResult<ViewOutput> {
         Ok(self.run(input)?)
     }

@@ -1,6 +1,7 @@
 //! The Sparse4D family: parameter names of the r101 config, keypoints and the depth
 //! confidence by hand, probes that leave the learned queries bit-identical, gradients to every
-//! trainable variable, the full-size structure forward + backward at test size, config errors.
+//! trainable variable, the full-size structure forward + backward at test size, config errors;
+//! the optional denoising queries and image-guided queries (not Sparse4D v1).
 
 use std::collections::BTreeMap;
 
@@ -14,7 +15,7 @@ use bevcon_layers::norm::BatchNormConfig;
 use bevcon_layers::resnet::ResNetConfig;
 use bevcon_sparse4d::aggregation::DepthReweight;
 use bevcon_sparse4d::anchor::{anchor_to_code, keypoints};
-use bevcon_sparse4d::config::{DenoisingConfig, DepthModuleConfig, Sparse4dConfig};
+use bevcon_sparse4d::config::{DenoisingConfig, DepthModuleConfig, ImageQueriesConfig, Sparse4dConfig};
 use bevcon_sparse4d::Sparse4d;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -819,4 +820,360 @@ fn denoising_terms_join_bevcons_online_branch() {
     assert_eq!(dn(&with).len(), 4);
     assert_eq!(dn(&with), dn(&plain));
     assert!(with.terms.iter().any(|(n, _)| n.starts_with("ins.")), "the instance contrast ran");
+}
+
+/// The small config with the perspective head and `num` image-guided queries on.
+fn iq_cfg(num: usize, min_score: f64) -> Sparse4dConfig {
+    let mut cfg = small_cfg();
+    cfg.aux_perspective.enabled = true;
+    cfg.image_queries = ImageQueriesConfig { enabled: true, num, min_score, ..ImageQueriesConfig::default() };
+    cfg
+}
+
+/// A seeded model (`bevcon_train::init::seeded_var_builder`) with the grid anchors.
+fn seeded(cfg: &Sparse4dConfig, vm: &VarMap, seed: u64) -> Sparse4d {
+    let dev = Device::Cpu;
+    let m = Sparse4d::new(cfg, bevcon_train::init::seeded_var_builder(vm, seed, DType::F32, &dev)).unwrap();
+    m.init_anchors(vm, None).unwrap();
+    m
+}
+
+fn set_var(vm: &VarMap, name: &str, t: Tensor) {
+    let data = vm.data().lock().unwrap();
+    let var = data.get(name).unwrap_or_else(|| panic!("no variable {name}"));
+    var.set(&t.reshape(var.dims()).unwrap()).unwrap();
+}
+
+/// `m` (row-major rows of `bev_to_img`) applied to `p`: `(u, v, d)`.
+fn project(m: &[[f64; 4]; 4], p: [f64; 3]) -> (f64, f64, f64) {
+    let r = |i: usize| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3];
+    (r(0) / r(2), r(1) / r(2), r(2))
+}
+
+/// Image-guided queries (not Sparse4D v1): with the perspective head forced (its conv passes a
+/// feature cell through, its heatmap is -8 everywhere but `+4` for class 5 on the one hot cell,
+/// its log depth `ln 17` everywhere) and features zero but one cell per sample (sample 0: camera
+/// 1, cell (5, 7); sample 1: camera 0, cell (2, 3)), each sample gets exactly one query (the
+/// others score below `min_score`): the point that projects through its camera's `bev_to_img`
+/// back to the cell centre `((col + 0.5) 8, (row + 0.5) 8)` at depth 17 m (to 1e-3), the class's
+/// size, yaw 0, velocity 0. It takes slot `A - K` of the initial queries with a zero feature;
+/// the other slots keep the learned anchors. The peak test by hand: ties are all peaks, a
+/// higher neighbour in the window removes a cell.
+#[test]
+fn image_queries_lift_a_forced_peak_to_the_point_that_projects_to_its_pixel_at_its_depth() {
+    use bevcon_core::view::ImageFeatures;
+    use bevcon_sparse4d::image_queries::window_peaks;
+    use bevcon_sparse4d::view::{AUX_INITIAL_ANCHOR, AUX_INITIAL_FEATURE};
+    let dev = Device::Cpu;
+    let cfg = iq_cfg(4, 0.1);
+    let vm = VarMap::new();
+    let m = seeded(&cfg, &vm, 0);
+    let (c, hc, ncls) = (cfg.embed_dims, cfg.aux_perspective.head_conv, cfg.num_classes);
+    let mut w = vec![0f32; hc * c * 9];
+    for o in 0..hc {
+        for i in 0..c {
+            w[(o * c + i) * 9 + 4] = 1.0 / c as f32; // the centre tap
+        }
+    }
+    set_var(&vm, "aux_perspective.shared.conv.weight", Tensor::from_vec(w, (hc, c, 3, 3), &dev).unwrap());
+    for (k, v) in [("weight", 1.0f32), ("bias", 0.0), ("running_mean", 0.0), ("running_var", 1.0)] {
+        set_var(&vm, &format!("aux_perspective.shared.bn.{k}"), Tensor::full(v, hc, &dev).unwrap());
+    }
+    let mut hw = vec![0f32; ncls * hc];
+    for j in 0..hc {
+        hw[5 * hc + j] = 12.0 / hc as f32;
+    }
+    set_var(&vm, "aux_perspective.hm.weight", Tensor::from_vec(hw, (ncls, hc, 1, 1), &dev).unwrap());
+    set_var(&vm, "aux_perspective.hm.bias", Tensor::full(-8f32, ncls, &dev).unwrap());
+    set_var(&vm, "aux_perspective.depth.weight", Tensor::zeros((1, hc, 1, 1), DType::F32, &dev).unwrap());
+    set_var(&vm, "aux_perspective.depth.bias", Tensor::full(17f32.ln(), 1, &dev).unwrap());
+    let img = (64, 96);
+    let strides = cfg.feature_strides();
+    assert_eq!(strides, vec![8, 16, 32, 64]);
+    let hot = [(1usize, 5usize, 7usize), (0, 2, 3)]; // per sample: camera, row, column
+    let levels: Vec<Tensor> = strides
+        .iter()
+        .enumerate()
+        .map(|(l, s)| {
+            let (h, wd) = (img.0 / s, img.1 / s);
+            let mut v = vec![0f32; 2 * 2 * c * h * wd];
+            if l == 0 {
+                for (smp, &(cam, r, col)) in hot.iter().enumerate() {
+                    for ch in 0..c {
+                        v[(((smp * 2 + cam) * c + ch) * h + r) * wd + col] = 1.0;
+                    }
+                }
+            }
+            Tensor::from_vec(v, (2, 2, c, h, wd), &dev).unwrap()
+        })
+        .collect();
+    let feats = ImageFeatures { levels, strides };
+    let rig = ring_rig(2, 2, img, &dev);
+    let (out, q) = m.image_queries_of(&feats, &rig, false).unwrap().unwrap();
+    let hm: Vec<f32> = out.heatmap.flatten_all().unwrap().to_vec1().unwrap();
+    let (fh, fw) = (8, 12);
+    assert!((hm[((ncls + 5) * fh + 5) * fw + 7] - 4.0).abs() < 1e-3, "the forced peak logit");
+    assert_eq!(q.anchor.dims(), &[2, 4, 11]);
+    assert_eq!(q.counts, vec![1, 1], "one peak passes min_score per sample");
+    let rows: Vec<Vec<Vec<f32>>> = q.anchor.to_vec3().unwrap();
+    let size = cfg.image_queries.class_sizes[5];
+    for (smp, &(cam, r, col)) in hot.iter().enumerate() {
+        let p = q.peaks[smp][0];
+        assert_eq!((p.camera, p.row, p.col, p.class), (cam, r, col, 5));
+        assert!((p.score - 1.0 / (1.0 + (-4f32).exp())).abs() < 1e-4);
+        assert!((p.depth - 17.0).abs() < 1e-4);
+        let a = &rows[smp][0];
+        let yaw = cam as f64 * std::f64::consts::TAU / 2.0;
+        let (u, v, d) = project(&bev_to_img(yaw, img), [a[0] as f64, a[1] as f64, a[2] as f64]);
+        let want = ((col as f64 + 0.5) * 8.0, (r as f64 + 0.5) * 8.0);
+        assert_eq!(p.pixel, [want.0, want.1]);
+        assert!((u - want.0).abs() < 1e-3 && (v - want.1).abs() < 1e-3 && (d - 17.0).abs() < 1e-3, "sample {smp}: ({u}, {v}, {d}) for {want:?} at 17 m");
+        for (k, s) in size.iter().enumerate() {
+            assert!((a[3 + k] - s.ln() as f32).abs() < 1e-6, "log size {k}");
+        }
+        assert_eq!(a[6..], [0.0, 1.0, 0.0, 0.0, 0.0], "yaw 0, velocity 0");
+        for j in 1..4 {
+            assert_eq!(rows[smp][j], vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "filler row");
+        }
+    }
+    // slot A - K holds the query, the other slots the learned anchors; its feature is zero
+    let (a, k) = (cfg.num_anchor, 4);
+    let learned: Vec<Vec<f32>> = m.decoder().anchor_var().to_vec2().unwrap();
+    let (f0, a0) = m.decoder().initial_queries(2, Some(&q)).unwrap();
+    assert_eq!(a0.dims(), &[2, a, 11]);
+    let init: Vec<Vec<Vec<f32>>> = a0.to_vec3().unwrap();
+    for smp in 0..2 {
+        for (i, row) in init[smp].iter().enumerate() {
+            if i == a - k {
+                assert_eq!(row, &rows[smp][0]);
+            } else {
+                assert_eq!(row, &learned[i], "slot {i} keeps its learned anchor");
+            }
+        }
+    }
+    assert_eq!(f0.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    // the lift keeps the initial queries and the perspective outputs for the denoising and the loss
+    let frame = FrameInput::new(Tensor::zeros((2, 2, 3, 64, 96), DType::F32, &dev).unwrap(), rig.clone());
+    let view = m.lift_features(&feats, &frame, None, None, false).unwrap();
+    assert_eq!(bits(view.aux(AUX_INITIAL_ANCHOR).unwrap()), bits(&a0));
+    assert_eq!(view.aux(AUX_INITIAL_FEATURE).unwrap().dims(), &[2, a, c]);
+    assert_eq!(bits(view.aux(bevcon_sparse4d::model::AUX_PERSP_HEATMAP).unwrap()), bits(&out.heatmap));
+    // the peak test: equal neighbours are both peaks, a larger one in the window removes a cell,
+    // the window is clipped at the borders, a non-finite cell is never a peak (nor higher)
+    let sc = [1.0f32, 1.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0, f32::NAN];
+    assert_eq!(window_peaks(&sc, 3, 4, 3).unwrap(), vec![0, 1, 3, 8, 10]);
+    assert_eq!(window_peaks(&sc, 3, 4, 1).unwrap(), (0..11).collect::<Vec<_>>());
+    assert!(window_peaks(&sc, 3, 4, 2).unwrap_err().to_string().contains("image_queries.nms_kernel"));
+}
+
+/// With `image_queries.enabled: false` (other values set) every loss term and every prediction
+/// is bit-identical to a model of the same seed without the section, with the perspective head
+/// on (its loss path is shared with the image-guided queries), and the section is written only
+/// when not at its default.
+#[test]
+fn image_queries_off_leave_losses_and_predictions_bit_identical() {
+    let dev = Device::Cpu;
+    let mut plain = small_cfg();
+    plain.aux_perspective.enabled = true;
+    let off = Sparse4dConfig { image_queries: ImageQueriesConfig { enabled: false, num: 7, nms_kernel: 5, min_score: 0.3, ..ImageQueriesConfig::default() }, ..plain.clone() };
+    off.validate().unwrap();
+    let (va, vb) = (VarMap::new(), VarMap::new());
+    let (ma, mb) = (seeded(&plain, &va, 3), seeded(&off, &vb, 3));
+    let inp = input(&plain, 2, (64, 96), 4, &dev);
+    let t = vec![targets(7, 1, &dev), targets(11, 2, &dev)];
+    let run = |m: &Sparse4d| {
+        let _scope = seeded_dropout(7, 3);
+        let terms = m.losses(&inp, &t).unwrap();
+        terms.terms.iter().map(|(n, v)| (n.clone(), bits(v))).collect::<Vec<_>>()
+    };
+    let (la, lb) = (run(&ma), run(&mb));
+    assert_eq!(la.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), vec!["d0.cls", "d0.bbox", "d1.cls", "d1.bbox", "depth", "aux.persp.hm", "aux.persp.depth"]);
+    assert_eq!(la, lb);
+    let (pa, pb) = (ma.predict(&inp).unwrap(), mb.predict(&inp).unwrap());
+    let flat = |p: &Vec<Vec<bevcon_core::detector::Detection>>| -> Vec<u32> { p.iter().flatten().flat_map(|d| d.bev_box.iter().chain([&d.score]).map(|v| v.to_bits()).chain([d.label])).collect() };
+    assert_eq!(flat(&pa), flat(&pb));
+    let (_, view) = ma.lift(&inp, None, true).unwrap();
+    assert!(view.aux.is_empty(), "nothing kept without image queries");
+    assert!(!serde_norway::to_string(&plain).unwrap().contains("image_queries"), "the default is not serialised");
+    let text = serde_norway::to_string(&off).unwrap();
+    assert!(text.contains("image_queries"));
+    assert_eq!(serde_norway::from_str::<Sparse4dConfig>(&text).unwrap(), off, "round trip");
+}
+
+/// Image-guided queries on: the terms are finite, every trainable variable gets a gradient (the
+/// exceptions of `every_trainable_variable_gets_a_gradient_and_decoding_runs`), decoding gives
+/// top-300, and no gradient reaches the perspective head through the queries: its gradient from
+/// the total loss equals the one from its own two terms alone. The lift's initial queries hold
+/// the queries of the lift's own perspective forward in the last slots.
+#[test]
+fn image_queries_train_every_variable_and_the_perspective_head_only_through_its_loss() {
+    use bevcon_heads::aux_perspective::AuxPerspectiveOutputs;
+    use bevcon_sparse4d::image_queries::build_image_queries;
+    use bevcon_sparse4d::model::{AUX_PERSP_HEATMAP, AUX_PERSP_LOG_DEPTH};
+    use bevcon_sparse4d::view::AUX_INITIAL_ANCHOR;
+    let dev = Device::Cpu;
+    let mut cfg = iq_cfg(8, 0.0);
+    cfg.loss.cls_threshold_to_reg = None;
+    let vm = VarMap::new();
+    let m = seeded(&cfg, &vm, 1);
+    {
+        let data = vm.data().lock().unwrap();
+        for (i, (name, var)) in data.iter().enumerate() {
+            if (name.ends_with(".bias") || name.ends_with("in_proj_bias")) && !name.contains("img_") && !name.contains("cls_layers.6") && !name.starts_with("aux_perspective") {
+                var.set(&(rand_tensor(var.dims(), 100 + i as u64, &dev) * 0.1).unwrap()).unwrap();
+            }
+        }
+    }
+    let inp = input(&cfg, 2, (64, 96), 1, &dev);
+    let t = vec![targets(7, 1, &dev), targets(11, 2, &dev)];
+    let (feats, view) = {
+        let _scope = seeded_dropout(3, 1);
+        m.lift(&inp, None, true).unwrap()
+    };
+    // the lift's initial queries are those of its own perspective forward (kept in `aux`)
+    let out = AuxPerspectiveOutputs { heatmap: view.aux(AUX_PERSP_HEATMAP).unwrap().clone(), log_depth: view.aux(AUX_PERSP_LOG_DEPTH).unwrap().clone() };
+    assert_eq!(out.heatmap.dims(), &[4, 10, 8, 12]);
+    let q = build_image_queries(&cfg.image_queries, &out, 2, 2, 8, &inp.current.rig, cfg.aux_perspective.min_depth).unwrap();
+    assert_eq!(q.counts, vec![8, 8], "min_score 0: the 8 best peaks fill the slots");
+    assert!(q.peaks.iter().all(|p| p.windows(2).all(|w| w[0].score >= w[1].score)), "best first");
+    let init: Vec<Vec<Vec<f32>>> = view.aux(AUX_INITIAL_ANCHOR).unwrap().to_vec3().unwrap();
+    let rows: Vec<Vec<Vec<f32>>> = q.anchor.to_vec3().unwrap();
+    for s in 0..2 {
+        assert_eq!(init[s][32..], rows[s][..], "sample {s}: the last 8 slots hold the queries");
+    }
+    let terms = m.detection_losses(&feats, &view, &inp, &t).unwrap();
+    let names: Vec<&str> = terms.terms.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, vec!["d0.cls", "d0.bbox", "d1.cls", "d1.bbox", "depth", "aux.persp.hm", "aux.persp.depth"]);
+    for (n, v) in &terms.terms {
+        assert!(v.to_scalar::<f32>().unwrap().is_finite(), "{n}");
+    }
+    // the loss of the lift's forward equals a fresh training-mode forward's (batch statistics)
+    let fresh = m.image_losses(&feats, &inp, &t).unwrap();
+    assert_eq!(fresh.terms.iter().map(|(n, v)| (n.clone(), bits(v))).collect::<Vec<_>>(), terms.terms[4..].iter().map(|(n, v)| (n.clone(), bits(v))).collect::<Vec<_>>());
+    let total = terms.total().unwrap();
+    let grads = total.backward().unwrap();
+    let persp = (&terms.terms[5].1 + &terms.terms[6].1).unwrap();
+    let own = persp.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let mut without = Vec::new();
+    for (name, var) in data.iter() {
+        if name.ends_with("running_mean") || name.ends_with("running_var") || name == "head.instance_bank.instance_feature" || name == "head.layers.0.attn.in_proj_weight" {
+            continue;
+        }
+        let nz = grads.get(var.as_tensor()).is_some_and(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        if !nz {
+            without.push(name.clone());
+        }
+        if name.starts_with("aux_perspective.") {
+            let (g, o) = (grads.get(var.as_tensor()).unwrap(), own.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient from its loss")));
+            let diff = (g - o).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let scale = o.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-6 * scale.max(1e-12), "{name}: the total's gradient differs from its own loss's by {diff} (scale {scale})");
+        }
+    }
+    assert!(without.is_empty(), "no gradient for {without:?}");
+    // the replaced rows of the anchors variable get none (the queries stand in for them)
+    let ga: Vec<Vec<f32>> = grads.get(data["head.instance_bank.anchor"].as_tensor()).unwrap().to_vec2().unwrap();
+    assert!(ga[32..].iter().all(|r| r.iter().all(|&v| v == 0.0)), "replaced rows get no gradient");
+    assert!(ga[..32].iter().any(|r| r.iter().any(|&v| v != 0.0)));
+    drop(data);
+    let dets = m.predict(&inp).unwrap();
+    assert_eq!(dets.len(), 2);
+    assert!(dets.iter().all(|d| d.len() == 300), "top-300 without a threshold");
+}
+
+/// Image-guided queries with the rest of the detector: BEVCon's probes still leave the learned
+/// queries bit-identical, the denoising queries read the same initial queries (their terms
+/// finite), BEVCon's online and EMA branches run (instance contrast terms finite), and a
+/// multi-frame model takes them too.
+#[test]
+fn image_queries_work_with_probes_denoising_bevcon_and_multi_frame() {
+    use bevcon_core::bevcon::{Bevcon, BevconConfig, PairView};
+    use bevcon_core::ema::EmaTwin;
+    let dev = Device::Cpu;
+    let mut cfg = iq_cfg(8, 0.0);
+    cfg.denoising = DenoisingConfig { enabled: true, groups: 2, ..DenoisingConfig::default() };
+    let vm = VarMap::new();
+    let m = seeded(&cfg, &vm, 2);
+    let inp = input(&cfg, 2, (64, 96), 4, &dev);
+    let t = vec![targets(3, 1, &dev), targets(5, 2, &dev)];
+    let run = |p: Option<&[BoxTargets]>| {
+        let _scope = seeded_dropout(7, 3);
+        m.lift(&inp, p, true).unwrap().1
+    };
+    let (plain, with) = (run(None), run(Some(&t)));
+    let (SceneRepr::Sparse(a), SceneRepr::Sparse(b)) = (&plain.repr, &with.repr) else { panic!("sparse") };
+    for l in 0..2 {
+        assert_eq!(bits(&a.features[l]), bits(&b.features[l]), "layer {l} features differ with probes");
+        assert_eq!(bits(&a.anchors[l]), bits(&b.anchors[l]), "layer {l} anchors differ with probes");
+    }
+    assert_eq!(with.probe_features.as_ref().unwrap()[1][1].dims(), &[5, 32]);
+    let terms = {
+        let _scope = seeded_dropout(7, 4);
+        m.losses(&inp, &t).unwrap()
+    };
+    let names: Vec<&str> = terms.terms.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, vec!["d0.cls", "d0.bbox", "d1.cls", "d1.bbox", "depth", "aux.persp.hm", "aux.persp.depth", "dn0.cls", "dn0.bbox", "dn1.cls", "dn1.bbox"]);
+    assert!(terms.terms.iter().all(|(_, v)| v.to_scalar::<f32>().unwrap().is_finite()));
+    let bc = BevconConfig { enabled: true, lambda_pers: 0.0, ..BevconConfig::default() };
+    let c = cfg.clone();
+    let ema = EmaTwin::new(&vm, DType::F32, &dev, bc.ema_momentum, bc.ema_train_mode, move |vb| bevcon_sparse4d::build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)).unwrap();
+    let bevcon = Bevcon::new(bc, &m, &[32; 4], Some(ema), VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("bevcon")).unwrap();
+    let view = PairView { input: &inp, targets: &t, boxes2d: &[] };
+    let out = {
+        let _scope = seeded_dropout(5, 9);
+        bevcon.losses(&m, &view, &view).unwrap().terms
+    };
+    assert!(out.terms.iter().any(|(n, _)| n.starts_with("ins.")), "the instance contrast ran");
+    assert!(out.terms.iter().any(|(n, _)| n.starts_with("dn")) && out.terms.iter().any(|(n, _)| n == "aux.persp.hm"));
+    for (n, v) in &out.terms {
+        assert!(v.to_scalar::<f32>().unwrap().is_finite(), "{n}");
+    }
+    out.total().unwrap().backward().unwrap();
+    // multi-frame: the queries come from the current frame
+    let mut mf = iq_cfg(8, 0.0);
+    mf.num_frames = 2;
+    mf.validate().unwrap();
+    let vm2 = VarMap::new();
+    let m2 = seeded(&mf, &vm2, 2);
+    let mut inp2 = input(&mf, 1, (64, 96), 1, &dev);
+    let mut prev = input(&mf, 1, (64, 96), 2, &dev).current;
+    prev.timestamp = Some(Tensor::from_vec(vec![100.0f64], 1, &dev).unwrap());
+    inp2.current.timestamp = Some(Tensor::from_vec(vec![100.5f64], 1, &dev).unwrap());
+    inp2.previous = vec![(prev, Tensor::eye(4, DType::F32, &dev).unwrap().unsqueeze(0).unwrap())];
+    let terms = m2.losses(&inp2, &[targets(5, 3, &dev)]).unwrap();
+    assert!(terms.total().unwrap().to_scalar::<f32>().unwrap().is_finite());
+    assert_eq!(m2.predict(&inp2).unwrap()[0].len(), 300);
+}
+
+/// The `image_queries` section: errors name the key (the perspective head it needs, the count,
+/// the window, the score, the class sizes), unknown keys are refused, and the defaults parse.
+#[test]
+fn image_queries_config_errors_name_the_key() {
+    let bad = |f: &dyn Fn(&mut Sparse4dConfig)| {
+        let mut c = Sparse4dConfig::r101();
+        c.aux_perspective.enabled = true;
+        c.image_queries.enabled = true;
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    };
+    let e = bad(&|c| c.aux_perspective.enabled = false);
+    assert!(e.contains("image_queries.enabled") && e.contains("aux_perspective.enabled"), "{e}");
+    assert!(bad(&|c| c.image_queries.num = 0).contains("image_queries.num"));
+    assert!(bad(&|c| c.image_queries.num = 901).contains("image_queries.num"));
+    assert!(bad(&|c| c.image_queries.nms_kernel = 4).contains("image_queries.nms_kernel"));
+    assert!(bad(&|c| c.image_queries.min_score = 1.0).contains("image_queries.min_score"));
+    assert!(bad(&|c| c.image_queries.class_sizes.truncate(9)).contains("image_queries.class_sizes"));
+    assert!(bad(&|c| c.image_queries.class_sizes[3][1] = -1.0).contains("image_queries.class_sizes"));
+    // off, nothing is checked (a small model keeps the default num 100 > num_anchor)
+    let mut off = Sparse4dConfig { num_anchor: 40, ..Sparse4dConfig::r101() };
+    off.validate().unwrap();
+    off.image_queries.enabled = true;
+    assert!(off.validate().unwrap_err().to_string().contains("image_queries.enabled"));
+    let e = serde_norway::from_str::<Sparse4dConfig>("image_queries: {nums: 5}").unwrap_err().to_string();
+    assert!(e.contains("nums"), "{e}");
+    let parsed: Sparse4dConfig = serde_norway::from_str("aux_perspective: {enabled: true}\nimage_queries: {enabled: true, num: 50}").unwrap();
+    assert_eq!(parsed.image_queries, ImageQueriesConfig { enabled: true, num: 50, ..ImageQueriesConfig::default() });
+    assert_eq!((parsed.image_queries.nms_kernel, parsed.image_queries.min_score, parsed.image_queries.class_sizes.len()), (3, 0.0, 10));
+    parsed.validate().unwrap();
 }
