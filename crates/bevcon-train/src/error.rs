@@ -161,6 +161,25 @@ pub enum TrainError {
     #[error("gradient probe: {0}")]
     GradProbe(String),
 
+    /// A collective operation of data parallelism failed ([`crate::distributed`]): a reducer
+    /// error (NCCL, a rank that left, a timeout) or ranks that disagree.
+    #[error("data parallelism: {0}")]
+    Distributed(String),
+
+    /// Another rank failed in the same step (its own error is in its own log / output); this
+    /// rank stopped with it, before the optimizer step when `what` is its data, forward and
+    /// backward.
+    #[error("rank(s) {ranks:?} failed in the {what} of step {step} of the run (1 = the first); this rank stopped too")]
+    PeerFailed {
+        /// The part of the step: `data, forward and backward`, `update, log, validation and
+        /// checkpoint` (optimizer, hooks, log, validation, checkpoint) or `final checkpoint`.
+        what: &'static str,
+        /// The step, counted from 1 (as in the log).
+        step: u64,
+        /// The ranks that failed.
+        ranks: Vec<usize>,
+    },
+
     /// Plotting failed.
     #[error("plot {path}: {message}")]
     Plot {

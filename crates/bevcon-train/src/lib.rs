@@ -69,6 +69,7 @@
 
 pub mod checkpoint;
 pub mod clip;
+pub mod distributed;
 pub mod error;
 pub mod gradstats;
 pub mod init;
@@ -82,6 +83,7 @@ pub mod trainer;
 
 pub use checkpoint::{Checkpoint, CheckpointConfig, CheckpointManager, TensorMap};
 pub use clip::{clip_grad_norm, grad_norm, GradClipConfig};
+pub use distributed::{DistEnv, GradReducer, LocalReducer, SingleRank};
 pub use error::{BoxError, Result, TrainError};
 pub use gradstats::{branch_gradients, GradComparison, GradReport, GroupRow};
 pub use init::{seeded_var_builder, SeededVarMap};
@@ -91,7 +93,7 @@ pub use plot::{plot_log, plot_panels, Panel, PlotConfig};
 pub use precision::{DynamicLossScale, LossScaleConfig, MasterWeights, Precision, ScaleDecision};
 pub use progress::{CollectProgress, IndicatifProgress, NoProgress, Progress, RunInfo};
 pub use schedule::{LrSchedule, PolicyConfig, ScheduleConfig, WarmupConfig};
-pub use trainer::{DataSource, FnTask, LossTerms, StepContext, TrainConfig, TrainSummary, TrainTask, Trainer, ValidationConfig};
+pub use trainer::{DataSource, FnTask, LossTerms, StepContext, TrainConfig, TrainSummary, TrainTask, Trainer, ValidationConfig, WORLD_SIZE_STATE_KEY};
 
 /// The Rust examples of `docs/training.md`, compiled by `cargo test --doc`.
 #[cfg(doctest)]

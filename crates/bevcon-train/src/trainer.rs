@@ -9,9 +9,15 @@
 //! changes); `backward`; global-norm clip (or just the norm) over the optimised variables,
 //! checked finite; `AdamW::step`; `task.after_step` (the EMA update); log; validation and
 //! checkpoint when due.
+//!
+//! Data parallelism over processes or threads ([`crate::distributed`]): a trainer built with
+//! [`Trainer::new_distributed`] and a [`GradReducer`] of `W` ranks takes its shard of each
+//! step's `W * micro_batches` batches, and the step's gradient and logged values are reduced
+//! over the ranks between the micro-batches and clipping; [`Trainer::new`] is one rank.
 
 use crate::checkpoint::{load_into_vars, vars_to_map, Checkpoint, CheckpointConfig, CheckpointManager, TensorMap};
 use crate::clip::{clip_grad_norm, grad_norm, GradClipConfig};
+use crate::distributed::{all_gather_f64, decode_names, encode_names, GradReducer, SingleRank};
 use crate::error::{BoxError, Result, TrainError};
 use crate::log::{JsonlLogger, TrainRecord, ValRecord};
 use crate::optim::{AdamW, AdamWConfig};
@@ -228,7 +234,9 @@ pub struct StepContext {
     /// Steps of the whole training (`epochs` x steps per epoch), e.g. for momentum ramps.
     pub total_steps: u64,
     /// 0-based index of the micro-batch within the step ([`TrainConfig::micro_batches`]); `0`
-    /// when a step is one batch.
+    /// when a step is one batch. With `W` ranks ([`Trainer::new_distributed`]) the index over
+    /// all ranks: rank `r`'s `k`-th micro-batch is `k * W + r` (so only rank 0's first is `0`:
+    /// the micro-batch that keeps BatchNorm running statistics).
     pub micro_batch: usize,
 }
 
@@ -318,6 +326,19 @@ pub trait DataSource {
     /// of `epoch` (a batch index: the step's index times [`TrainConfig::micro_batches`]). Called
     /// at the start of every epoch and when a run (or resume) starts.
     fn seek(&mut self, epoch: u64, step_in_epoch: u64) -> Result<(), BoxError>;
+    /// Positions the source for a strided walk (a rank's shard, [`crate::distributed`]): the
+    /// next [`DataSource::next_batch`] calls return batches `first`, `first + stride`,
+    /// `first + 2 * stride`, ... of `epoch`. Returns `false` when the source cannot (the
+    /// default for `stride > 1`): the trainer then calls [`DataSource::seek`] before every
+    /// batch. The default for `stride == 1` is [`DataSource::seek`]. Only a trainer of several
+    /// ranks calls it.
+    fn seek_strided(&mut self, epoch: u64, first: u64, stride: u64) -> Result<bool, BoxError> {
+        if stride == 1 {
+            self.seek(epoch, first)?;
+            return Ok(true);
+        }
+        Ok(false)
+    }
     /// The next batch.
     fn next_batch(&mut self) -> Result<Self::Batch, BoxError>;
     /// Number of samples in a batch (for samples/s). Default 1.
@@ -363,7 +384,25 @@ pub struct Trainer<T: TrainTask, D: DataSource<Batch = T::Batch>> {
     master: Option<MasterWeights>,
     /// The f16 loss scale.
     scaler: Option<DynamicLossScale>,
+    /// The ranks' collectives ([`SingleRank`] for one process).
+    reducer: Box<dyn GradReducer>,
+    /// A rank other than 0: the checkpoint root it reads (rank 0 alone opens and writes it).
+    ckpt_root: Option<PathBuf>,
+    /// With several ranks: the floating variables the optimizer does not step (BatchNorm
+    /// running statistics, frozen parameters), sorted by name, made rank 0's after every step.
+    buffers: Vec<(String, Var)>,
 }
+
+/// Where the data source is: seek before the next batch, and whether a rank's strided walk is
+/// the source's own.
+struct Cursor {
+    need_seek: bool,
+    strided: bool,
+}
+
+/// Name of the world size in a checkpoint's `rng` map (the engine's own, written only by runs of
+/// several ranks; tasks never see it).
+pub const WORLD_SIZE_STATE_KEY: &str = "bevcon_train.world_size";
 
 /// What a forward + backward gives: one micro-batch's, or a step's mean of them.
 struct PassOut {
@@ -378,15 +417,37 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// the optimizer config decides which are trained). The engine touches the file system
     /// only through [`Trainer::with_checkpoint_dir`] and [`Trainer::with_log_file`].
     pub fn new(config: TrainConfig, vars: Vec<(String, Var)>, task: T, data: D) -> Result<Self> {
+        Self::new_distributed(config, vars, task, data, SingleRank)
+    }
+
+    /// A trainer at step 0 of rank `reducer.rank()` of `reducer.world_size()` = `W` (see
+    /// [`crate::distributed`]): every rank is built with the same config, variables (same
+    /// values: seeded initialisation needs no broadcast), task and data source; each step it
+    /// takes its shard of the step's `W * micro_batches` batches and the gradient is their mean
+    /// over all ranks. An epoch is `floor(batches / (W * micro_batches))` steps. Only rank 0
+    /// writes checkpoints and the log and validates. With [`SingleRank`] this is
+    /// [`Trainer::new`].
+    pub fn new_distributed(config: TrainConfig, vars: Vec<(String, Var)>, task: T, data: D, reducer: impl GradReducer + 'static) -> Result<Self> {
         config.validate()?;
+        let (world, rank) = (reducer.world_size(), reducer.rank());
+        if world == 0 || rank >= world {
+            return Err(TrainError::config("world_size", format!("rank {rank} of {world} ranks")));
+        }
         let batches = data.batches_per_epoch();
         if batches == 0 {
             return Err(TrainError::config("data", "the data source has no batches"));
         }
         let micro = config.micro_batches as u64;
-        if batches < micro {
+        if world == 1 && batches < micro {
             return Err(TrainError::config("micro_batches", format!("{micro} batches a step, but the data source has only {batches} batches an epoch")));
         }
+        if batches < micro * world as u64 {
+            return Err(TrainError::config(
+                "micro_batches",
+                format!("{micro} batches a step on each of {world} ranks, but the data source has only {batches} batches an epoch"),
+            ));
+        }
+        let micro = micro * world as u64;
         let (master, vars) = match config.precision {
             Precision::F32 => (None, vars),
             p => {
@@ -396,6 +457,14 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         };
         let scaler = if config.precision.loss_scaling() { Some(DynamicLossScale::new(config.loss_scale.clone())?) } else { None };
         let optimizer = config.optimizer.build(&vars)?;
+        let buffers = if world > 1 {
+            let trained: std::collections::HashSet<_> = optimizer.vars().map(|(_, v)| v.as_tensor().id()).collect();
+            let mut b: Vec<(String, Var)> = vars.iter().filter(|(_, v)| v.dtype().is_float() && !trained.contains(&v.as_tensor().id())).cloned().collect();
+            b.sort_by(|x, y| x.0.cmp(&y.0));
+            b
+        } else {
+            Vec::new()
+        };
         let schedule = config.schedule.build(config.optimizer.lr, batches / micro, config.epochs)?;
         let workers = config.workers.min(config.micro_batches);
         let pools = if workers > 1 {
@@ -430,20 +499,55 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             pools,
             master,
             scaler,
+            reducer: Box::new(reducer),
+            ckpt_root: None,
+            buffers,
         })
     }
 
+    /// This trainer's rank and the number of ranks (`(0, 1)` for [`Trainer::new`]).
+    pub fn rank(&self) -> (usize, usize) {
+        (self.reducer.rank(), self.reducer.world_size())
+    }
+
+    /// The ranks' collectives (e.g. for the caller's own agreement before a run starts: every
+    /// rank must make the same calls).
+    pub fn reducer(&self) -> &dyn GradReducer {
+        self.reducer.as_ref()
+    }
+
     /// Writes checkpoints into `dir` (see [`crate::checkpoint`]); cleans leftovers of killed
-    /// writes there.
+    /// writes there. On a rank other than 0 the folder is only read (resume) and named (the
+    /// checkpoints rank 0 writes), never created, cleaned or written.
     pub fn with_checkpoint_dir(mut self, dir: impl Into<PathBuf>) -> Result<Self> {
-        self.ckpt = Some(CheckpointManager::open(dir, self.config.checkpoint.keep_last)?);
+        self.set_checkpoint_dir(dir)?;
         Ok(self)
     }
 
-    /// Appends the JSONL log to `path`.
+    /// [`Trainer::with_checkpoint_dir`] in place (the trainer is kept when it fails).
+    pub fn set_checkpoint_dir(&mut self, dir: impl Into<PathBuf>) -> Result<()> {
+        if self.reducer.rank() != 0 {
+            self.ckpt_root = Some(dir.into());
+            return Ok(());
+        }
+        self.ckpt = Some(CheckpointManager::open(dir, self.config.checkpoint.keep_last)?);
+        Ok(())
+    }
+
+    /// Appends the JSONL log to `path` (rank 0 only: on another rank nothing is opened or
+    /// written).
     pub fn with_log_file(mut self, path: impl Into<PathBuf>) -> Result<Self> {
-        self.log = Some(JsonlLogger::append(path)?);
+        self.set_log_file(path)?;
         Ok(self)
+    }
+
+    /// [`Trainer::with_log_file`] in place (the trainer is kept when it fails).
+    pub fn set_log_file(&mut self, path: impl Into<PathBuf>) -> Result<()> {
+        if self.reducer.rank() != 0 {
+            return Ok(());
+        }
+        self.log = Some(JsonlLogger::append(path)?);
+        Ok(())
     }
 
     /// The resolved config text stored in every checkpoint.
@@ -471,8 +575,32 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// [`crate::checkpoint::load_newest_intact`]). The model variables and the optimizer state
     /// are checked against each other before either changes; if the task's own restore then
     /// fails, build a new trainer.
+    ///
+    /// A checkpoint of `W'` ranks x `m'` micro-batches a step resumes a run of `W` ranks x `m`
+    /// when `W' * m' == W * m` (the same batches a step, so the same data position); the
+    /// world size is recorded only by runs of several ranks.
     pub fn restore(&mut self, ck: Checkpoint, dir: &Path) -> Result<()> {
-        if ck.micro_batches != self.config.micro_batches as u64 {
+        let world = self.reducer.world_size() as u64;
+        let ck_world = match ck.rng.get(WORLD_SIZE_STATE_KEY) {
+            None => 1,
+            Some(b) => u64::from_le_bytes(b.as_slice().try_into().map_err(|_| TrainError::CheckpointMismatch {
+                path: dir.to_path_buf(),
+                message: format!("`{WORLD_SIZE_STATE_KEY}` is {} bytes, not 8", b.len()),
+            })?),
+        };
+        if ck_world != world {
+            let micro = self.config.micro_batches as u64;
+            if ck_world * ck.micro_batches != world * micro {
+                return Err(TrainError::config(
+                    "micro_batches",
+                    format!(
+                        "the checkpoint {} was written by {ck_world} rank(s) x {} micro-batches a step, this run has {world} x {micro} (its data position would not match)",
+                        dir.display(),
+                        ck.micro_batches,
+                    ),
+                ));
+            }
+        } else if ck.micro_batches != self.config.micro_batches as u64 {
             return Err(TrainError::config(
                 "micro_batches",
                 format!(
@@ -486,6 +614,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         // A scratch optimizer validates the state before the model variables are overwritten.
         self.config.optimizer.build(&self.vars)?.load_state(&ck.optimizer)?;
         let mut rng = ck.rng;
+        rng.remove(WORLD_SIZE_STATE_KEY);
         let scale_state = rng.remove(LOSS_SCALE_STATE_KEY);
         if let (Some(scaler), Some(b)) = (self.scaler.as_mut(), scale_state.as_ref()) {
             scaler.load_state_bytes(b)?;
@@ -508,7 +637,12 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     /// Resumes from the latest checkpoint of the checkpoint dir, if there is one; returns
     /// whether it did.
     pub fn resume_latest(&mut self) -> Result<bool> {
-        let Some(latest) = self.ckpt.as_ref().map(|c| c.latest()).transpose()?.flatten() else {
+        let latest = match (&self.ckpt, &self.ckpt_root) {
+            (Some(c), _) => c.latest()?,
+            (None, Some(root)) => crate::checkpoint::latest_in(root)?,
+            (None, None) => None,
+        };
+        let Some(latest) = latest else {
             return Ok(false);
         };
         self.resume_from(&latest)?;
@@ -539,6 +673,10 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     pub fn task_mut(&mut self) -> &mut T {
         &mut self.task
     }
+    /// The data source.
+    pub fn data(&self) -> &D {
+        &self.data
+    }
     /// The model's named variables (with a half precision: their f32 masters).
     pub fn vars(&self) -> &[(String, Var)] {
         &self.vars
@@ -560,6 +698,10 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         if let Some(s) = &self.scaler {
             rng.insert(LOSS_SCALE_STATE_KEY.to_string(), s.state_bytes());
         }
+        let world = self.reducer.world_size();
+        if world > 1 {
+            rng.insert(WORLD_SIZE_STATE_KEY.to_string(), (world as u64).to_le_bytes().to_vec());
+        }
         Ok(Checkpoint {
             step: self.step,
             epoch: self.epoch,
@@ -574,8 +716,16 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     }
 
     /// Writes a checkpoint now (requires a checkpoint dir; otherwise does nothing and returns
-    /// `None`).
+    /// `None`). On a rank other than 0 nothing is written: it returns the folder rank 0 writes
+    /// for this step (the run loop agrees over the ranks after every step, so they leave a
+    /// checkpoint step together).
     pub fn save_checkpoint(&mut self) -> Result<Option<PathBuf>> {
+        if let Some(root) = &self.ckpt_root {
+            let path = root.join(crate::checkpoint::checkpoint_name(self.step));
+            self.last_checkpoint = Some(path.clone());
+            self.last_saved_step = Some(self.step);
+            return Ok(Some(path));
+        }
         let Some(mgr) = self.ckpt.clone() else { return Ok(None) };
         let path = mgr.save(&self.snapshot()?)?;
         self.last_checkpoint = Some(path.clone());
@@ -611,11 +761,12 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
     fn run_inner(&mut self, start: Instant, stop_step: u64, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let stop = stop_step.min(self.schedule.max_iters());
         let micro = self.config.micro_batches;
-        let bpe = self.data.batches_per_epoch() / micro as u64;
+        let world = self.reducer.world_size();
+        let bpe = self.data.batches_per_epoch() / (micro * world) as u64;
         let first_step = self.step;
         progress.start(&RunInfo { start_step: self.step, stop_step: stop, total_steps: self.schedule.max_iters(), batches_per_epoch: bpe });
         let mut last = None;
-        let mut need_seek = true;
+        let mut cursor = Cursor { need_seek: true, strided: false };
         while self.step < stop {
             let step_start = Instant::now();
             let ctx = StepContext {
@@ -628,103 +779,17 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             };
             // Errors count steps from 1, as the log does.
             let number = ctx.step + 1;
-            let data_err = |e| TrainError::User { what: "data", step: number, source: e };
-            if need_seek || self.step_in_epoch == 0 {
-                self.data.seek(self.epoch, self.step_in_epoch * micro as u64).map_err(data_err)?;
-                need_seek = false;
-            }
-            let mut batches = Vec::with_capacity(micro);
-            for _ in 0..micro {
-                batches.push(self.data.next_batch().map_err(data_err)?);
-            }
-            let samples = batches.iter().map(|b| self.data.batch_samples(b)).sum();
             let scale = self.scaler.as_ref().map(|s| s.scale());
-            let PassOut { losses, mut extra, mut grads } = self.micro_steps(batches, &ctx, scale)?;
-            let vars: Vec<&Var> = self.optimizer.vars().map(|(_, v)| v).collect();
-            let norm = match &self.config.grad_clip {
-                Some(c) => clip_grad_norm(&mut grads, vars.iter().copied(), c.max_norm)?,
-                None => grad_norm(&grads, vars.iter().copied())?,
-            };
-            let apply = match self.scaler.as_mut() {
-                None => norm.is_finite(),
-                Some(s) => {
-                    let decision = s.update(norm.is_finite());
-                    extra.push(("loss_scale".to_string(), scale.unwrap_or(1.0)));
-                    extra.push(("skipped_step".to_string(), if decision == ScaleDecision::Apply { 0.0 } else { 1.0 }));
-                    match decision {
-                        ScaleDecision::Apply => true,
-                        ScaleDecision::Skip => false,
-                        ScaleDecision::Diverged => {
-                            return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() })
-                        }
-                    }
-                }
-            };
-            if !apply && self.scaler.is_none() {
-                return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() });
-            }
-            // A skipped f16 step (overflow) leaves the weights and the optimizer as they were;
-            // the step still counts (schedule, data position, after_step), as in PyTorch's AMP.
-            if apply {
-                self.optimizer.step(&grads, ctx.lr)?;
-                if let Some(m) = &self.master {
-                    m.sync_to_working()?;
-                }
-            }
-            drop(grads);
-            self.step += 1;
-            self.step_in_epoch += 1;
-            let epoch_done = self.step_in_epoch == bpe;
-            if epoch_done {
-                self.epoch += 1;
-                self.step_in_epoch = 0;
-            }
-            self.task.after_step(&ctx).map_err(|e| TrainError::User { what: "after_step", step: number, source: e })?;
-
-            let step_time_s = step_start.elapsed().as_secs_f64();
-            let record = TrainRecord {
-                step: self.step,
-                epoch: ctx.epoch,
-                step_in_epoch: ctx.step_in_epoch,
-                lr: self.optimizer.group_lrs(ctx.lr),
-                loss: losses,
-                extra,
-                grad_norm: norm,
-                samples,
-                samples_per_s: if step_time_s > 0.0 { samples as f64 / step_time_s } else { 0.0 },
-                step_time_s,
-                time_s: start.elapsed().as_secs_f64(),
-            };
-            if self.step % self.config.log_every == 0 || self.step == stop {
-                if let Some(log) = self.log.as_mut() {
-                    log.write(&record.to_json())?;
-                }
-                progress.step(&record);
-            }
-            last = Some(record);
-
-            let v = &self.config.validation;
-            let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
-            if val_due {
-                let vctx = StepContext { step: self.step, ..ctx.clone() };
-                let metrics = self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: number, source: e })?;
-                if let Some(metrics) = metrics {
-                    let rec = ValRecord { step: self.step, epoch: ctx.epoch, metrics, time_s: start.elapsed().as_secs_f64() };
-                    if let Some(log) = self.log.as_mut() {
-                        log.write(&rec.to_json())?;
-                    }
-                    progress.validation(&rec);
-                }
-            }
-            let c = &self.config.checkpoint;
-            if c.every_n_steps > 0 && self.step % c.every_n_steps == 0 {
-                if let Some(p) = self.save_checkpoint()? {
-                    progress.checkpoint(&p);
-                }
-            }
+            let local = self.forward_backward(&ctx, &mut cursor, scale);
+            let (sum, samples) = self.agree("data, forward and backward", number, local)?;
+            let (out, samples) =
+                if world == 1 { (sum.finish(&self.optimizer)?, samples) } else { sum.finish_reduced(&self.optimizer, self.reducer.as_ref(), samples)? };
+            let record = self.end_step(&ctx, out, samples, scale, bpe, stop, (start, step_start), progress);
+            last = Some(self.agree("update, log, validation and checkpoint", number, record)?);
         }
         if self.config.checkpoint.at_end && self.last_saved_step != Some(self.step) {
-            if let Some(p) = self.save_checkpoint()? {
+            let saved = self.save_checkpoint();
+            if let Some(p) = self.agree("final checkpoint", self.step, saved)? {
                 progress.checkpoint(&p);
             }
         }
@@ -739,16 +804,227 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         Ok(summary)
     }
 
+    /// With several ranks, makes every rank's `buffers` rank 0's: an all-reduce sum to
+    /// which the other ranks contribute `-0.0` (the exact additive identity), f32 variables in
+    /// one bucket, the other floating dtypes through f64 on the host.
+    fn sync_buffers(&self) -> Result<()> {
+        if self.buffers.is_empty() {
+            return Ok(());
+        }
+        let root = self.reducer.rank() == 0;
+        type Named<'a> = Vec<&'a (String, Var)>;
+        let (f32s, others): (Named, Named) = self.buffers.iter().partition(|(_, v)| v.dtype() == DType::F32);
+        if let Some((_, first)) = f32s.first() {
+            let parts = f32s
+                .iter()
+                .map(|(_, v)| if root { v.as_tensor().flatten_all() } else { Tensor::full(-0.0f32, v.elem_count(), v.device()) })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let bucket = Tensor::cat(&parts, 0)?.to_device(first.device())?;
+            drop(parts);
+            let summed = self.reducer.all_reduce_sum(&bucket)?;
+            let mut offset = 0;
+            for (_, v) in &f32s {
+                let n = v.elem_count();
+                v.set(&summed.narrow(0, offset, n)?.reshape(v.shape())?)?;
+                offset += n;
+            }
+        }
+        if !others.is_empty() {
+            let mut values = Vec::new();
+            for (_, v) in &others {
+                if root {
+                    values.extend(v.as_tensor().flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?);
+                } else {
+                    values.extend(std::iter::repeat_n(-0.0f64, v.elem_count()));
+                }
+            }
+            self.reducer.all_reduce_sum_f64(&mut values)?;
+            let mut offset = 0;
+            for (_, v) in &others {
+                let n = v.elem_count();
+                let t = Tensor::from_slice(&values[offset..offset + n], v.shape(), v.device())?.to_dtype(v.dtype())?;
+                v.set(&t)?;
+                offset += n;
+            }
+        }
+        Ok(())
+    }
+
+    /// With several ranks, every rank learns whether any failed `what` of step `step` (one
+    /// flag per rank summed): a failed rank returns its own error, the others
+    /// [`TrainError::PeerFailed`]. One rank: `result` as it is.
+    fn agree<R>(&self, what: &'static str, step: u64, result: Result<R>) -> Result<R> {
+        let (world, rank) = (self.reducer.world_size(), self.reducer.rank());
+        if world == 1 {
+            return result;
+        }
+        let mut failed = vec![0.0; world];
+        if result.is_err() {
+            failed[rank] = 1.0;
+        }
+        if let Err(e) = self.reducer.all_reduce_sum_f64(&mut failed) {
+            return Err(result.err().unwrap_or(e));
+        }
+        let ranks: Vec<usize> = failed.iter().enumerate().filter(|(_, f)| **f > 0.0).map(|(r, _)| r).collect();
+        match result {
+            Ok(_) if !ranks.is_empty() => Err(TrainError::PeerFailed { what, step, ranks }),
+            r => r,
+        }
+    }
+
+    /// The step's data (this rank's micro-batches) and their forward + backward passes, summed;
+    /// and the samples they hold.
+    fn forward_backward(&mut self, ctx: &StepContext, cursor: &mut Cursor, scale: Option<f64>) -> Result<(StepSum, usize)> {
+        let micro = self.config.micro_batches;
+        let (world, rank) = (self.reducer.world_size(), self.reducer.rank());
+        let number = ctx.step + 1;
+        let data_err = |e| TrainError::User { what: "data", step: number, source: e };
+        let mut batches = Vec::with_capacity(micro);
+        if world == 1 {
+            if cursor.need_seek || self.step_in_epoch == 0 {
+                self.data.seek(self.epoch, self.step_in_epoch * micro as u64).map_err(data_err)?;
+                cursor.need_seek = false;
+            }
+            for _ in 0..micro {
+                batches.push(self.data.next_batch().map_err(data_err)?);
+            }
+        } else {
+            // Rank r's shard: batches r, r + W, ... of the step's W * micro.
+            let first = self.step_in_epoch * (micro * world) as u64 + rank as u64;
+            if cursor.need_seek || self.step_in_epoch == 0 {
+                cursor.strided = self.data.seek_strided(self.epoch, first, world as u64).map_err(data_err)?;
+                cursor.need_seek = false;
+            }
+            for k in 0..micro {
+                if !cursor.strided {
+                    self.data.seek(self.epoch, first + (k * world) as u64).map_err(data_err)?;
+                }
+                batches.push(self.data.next_batch().map_err(data_err)?);
+            }
+        }
+        let samples = batches.iter().map(|b| self.data.batch_samples(b)).sum();
+        let sum = self.micro_steps(batches, ctx, scale)?;
+        Ok((sum, samples))
+    }
+
+    /// The rest of a step from its (reduced) gradient: clipping, the optimizer step (or an f16
+    /// skip), the position, `after_step`, the record (logged), validation and checkpoint when
+    /// due.
+    #[allow(clippy::too_many_arguments)]
+    fn end_step(
+        &mut self,
+        ctx: &StepContext,
+        out: PassOut,
+        samples: usize,
+        scale: Option<f64>,
+        bpe: u64,
+        stop: u64,
+        (start, step_start): (Instant, Instant),
+        progress: &mut dyn Progress,
+    ) -> Result<TrainRecord> {
+        let number = ctx.step + 1;
+        let PassOut { losses, mut extra, mut grads } = out;
+        let vars: Vec<&Var> = self.optimizer.vars().map(|(_, v)| v).collect();
+        let norm = match &self.config.grad_clip {
+            Some(c) => clip_grad_norm(&mut grads, vars.iter().copied(), c.max_norm)?,
+            None => grad_norm(&grads, vars.iter().copied())?,
+        };
+        let apply = match self.scaler.as_mut() {
+            None => norm.is_finite(),
+            Some(s) => {
+                let decision = s.update(norm.is_finite());
+                extra.push(("loss_scale".to_string(), scale.unwrap_or(1.0)));
+                extra.push(("skipped_step".to_string(), if decision == ScaleDecision::Apply { 0.0 } else { 1.0 }));
+                match decision {
+                    ScaleDecision::Apply => true,
+                    ScaleDecision::Skip => false,
+                    ScaleDecision::Diverged => {
+                        return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() })
+                    }
+                }
+            }
+        };
+        if !apply && self.scaler.is_none() {
+            return Err(TrainError::NonFiniteGradNorm { step: number, value: norm, last_checkpoint: self.last_checkpoint.clone() });
+        }
+        // A skipped f16 step (overflow) leaves the weights and the optimizer as they were;
+        // the step still counts (schedule, data position, after_step), as in PyTorch's AMP.
+        if apply {
+            self.optimizer.step(&grads, ctx.lr)?;
+            if let Some(m) = &self.master {
+                m.sync_to_working()?;
+            }
+        }
+        drop(grads);
+        // The other ranks' BatchNorm running statistics were never updated (their micro-batches
+        // are not micro-batch 0): rank 0's, before the EMA update reads them.
+        self.sync_buffers()?;
+        self.step += 1;
+        self.step_in_epoch += 1;
+        let epoch_done = self.step_in_epoch == bpe;
+        if epoch_done {
+            self.epoch += 1;
+            self.step_in_epoch = 0;
+        }
+        self.task.after_step(ctx).map_err(|e| TrainError::User { what: "after_step", step: number, source: e })?;
+
+        let step_time_s = step_start.elapsed().as_secs_f64();
+        let record = TrainRecord {
+            step: self.step,
+            epoch: ctx.epoch,
+            step_in_epoch: ctx.step_in_epoch,
+            lr: self.optimizer.group_lrs(ctx.lr),
+            loss: losses,
+            extra,
+            grad_norm: norm,
+            samples,
+            samples_per_s: if step_time_s > 0.0 { samples as f64 / step_time_s } else { 0.0 },
+            step_time_s,
+            time_s: start.elapsed().as_secs_f64(),
+        };
+        if self.step % self.config.log_every == 0 || self.step == stop {
+            if let Some(log) = self.log.as_mut() {
+                log.write(&record.to_json())?;
+            }
+            progress.step(&record);
+        }
+
+        let v = &self.config.validation;
+        let val_due = (v.every_n_steps > 0 && self.step % v.every_n_steps == 0) || (v.every_epoch && epoch_done);
+        // Validation is rank 0's (its weights are every rank's).
+        if val_due && self.reducer.rank() == 0 {
+            let vctx = StepContext { step: self.step, ..ctx.clone() };
+            let metrics = self.task.validate(&vctx).map_err(|e| TrainError::User { what: "validation", step: number, source: e })?;
+            if let Some(metrics) = metrics {
+                let rec = ValRecord { step: self.step, epoch: ctx.epoch, metrics, time_s: start.elapsed().as_secs_f64() };
+                if let Some(log) = self.log.as_mut() {
+                    log.write(&rec.to_json())?;
+                }
+                progress.validation(&rec);
+            }
+        }
+        let c = &self.config.checkpoint;
+        if c.every_n_steps > 0 && self.step % c.every_n_steps == 0 {
+            if let Some(p) = self.save_checkpoint()? {
+                progress.checkpoint(&p);
+            }
+        }
+        Ok(record)
+    }
+
     /// Forward + backward of every micro-batch of a step, one after another or on the worker
     /// pools at once (worker `w` takes micro-batches `w`, `w + W`, ...), summed in micro-batch
     /// order into the step's loss values, log values and gradient (see [`StepSum`]). The first
     /// failing micro-batch's error is returned.
-    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext, scale: Option<f64>) -> Result<PassOut> {
+    fn micro_steps(&self, batches: Vec<T::Batch>, ctx: &StepContext, scale: Option<f64>) -> Result<StepSum> {
         let last_ck = self.last_checkpoint.as_deref();
         let task = &self.task;
         let master = self.master.as_ref();
+        let (world, rank) = (self.reducer.world_size(), self.reducer.rank());
         let one = move |k: usize, b: &T::Batch| -> Result<PassOut> {
-            let mut out = micro_step(task, b, &StepContext { micro_batch: k, ..ctx.clone() }, last_ck, scale)?;
+            // The index over all ranks (k on one rank).
+            let micro_batch = k * world + rank;
+            let mut out = micro_step(task, b, &StepContext { micro_batch, ..ctx.clone() }, last_ck, scale)?;
             if let Some(m) = master {
                 m.to_master_grads(&mut out.grads)?;
             }
@@ -761,7 +1037,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
             for (k, b) in batches.iter().enumerate() {
                 sum.add(one(k, b)?, &self.optimizer)?;
             }
-            return sum.finish(&self.optimizer);
+            return Ok(sum);
         }
         let w = self.pools.len();
         // candle's CPU matmul sizes its parallelism from RAYON_NUM_THREADS at every call (not
@@ -783,7 +1059,7 @@ impl<T: TrainTask, D: DataSource<Batch = T::Batch>> Trainer<T, D> {
         for (_, out) in done {
             sum.add(out?, &self.optimizer)?;
         }
-        sum.finish(&self.optimizer)
+        Ok(sum)
     }
 }
 
@@ -844,6 +1120,94 @@ impl StepSum {
             }
         }
         Ok(PassOut { losses: mean(self.losses), extra: mean(self.extra), grads })
+    }
+
+    /// [`StepSum::finish`] over the ranks of `reducer` (see [`crate::distributed`]): the names
+    /// gathered (rank 0's first-seen order, then the other ranks' new ones), every term's and
+    /// log value's sum and count summed over the ranks, the gradient sums of the optimised
+    /// variables summed in one f32 bucket (variables sorted by name; `-0.0` where a rank has no
+    /// gradient, then one presence flag per variable), each then multiplied by
+    /// `1 / (loss_scale * micro-batches of all ranks)`. Also sums `samples`.
+    fn finish_reduced(self, optimizer: &AdamW, reducer: &dyn GradReducer, samples: usize) -> Result<(PassOut, usize)> {
+        let Some(mut grads) = self.grads else { return Err(TrainError::config("micro_batches", "must be > 0")) };
+        let unscale = if self.unscale == 0.0 { 1.0 } else { self.unscale };
+        // 1. The union of the names.
+        fn names(acc: &[(String, f64, usize)]) -> Vec<&str> {
+            acc.iter().map(|(n, _, _)| n.as_str()).collect()
+        }
+        let local = encode_names(&[names(&self.losses), names(&self.extra)]);
+        let (mut loss_names, mut extra_names): (Vec<String>, Vec<String>) = (Vec::new(), Vec::new());
+        for theirs in all_gather_f64(reducer, &local)? {
+            let mut lists = decode_names(&theirs, 2)?.into_iter();
+            for (union, list) in [(&mut loss_names, lists.next()), (&mut extra_names, lists.next())] {
+                for n in list.unwrap_or_default() {
+                    if !union.contains(&n) {
+                        union.push(n);
+                    }
+                }
+            }
+        }
+        // 2. Sums and counts of each name, the samples and the micro-batches.
+        let (nl, ne) = (loss_names.len(), extra_names.len());
+        let mut v = vec![0.0; 2 * (nl + ne) + 2];
+        for (acc, union, offset) in [(&self.losses, &loss_names, 0), (&self.extra, &extra_names, 2 * nl)] {
+            for (name, s, c) in acc {
+                let i = union
+                    .iter()
+                    .position(|u| u == name)
+                    .ok_or_else(|| TrainError::Distributed(format!("the value `{name}` is missing from the gathered names")))?;
+                v[offset + 2 * i] = *s;
+                v[offset + 2 * i + 1] = *c as f64;
+            }
+        }
+        v[2 * (nl + ne)] = samples as f64;
+        v[2 * (nl + ne) + 1] = self.n as f64;
+        reducer.all_reduce_sum_f64(&mut v)?;
+        let mean =
+            |union: Vec<String>, offset: usize| union.into_iter().enumerate().map(|(i, n)| (n, v[offset + 2 * i] / v[offset + 2 * i + 1])).collect::<Vec<_>>();
+        let losses = mean(loss_names, 0);
+        let extra = mean(extra_names, 2 * nl);
+        let samples = v[2 * (nl + ne)] as usize;
+        let micro_batches = v[2 * (nl + ne) + 1];
+        // 3. The gradient bucket.
+        let mut named: Vec<(&str, &Var)> = optimizer.vars().collect();
+        named.sort_by(|a, b| a.0.cmp(b.0));
+        if let Some((_, first)) = named.first() {
+            let device = first.device().clone();
+            let mut parts = Vec::with_capacity(named.len() + 1);
+            let mut flags = Vec::with_capacity(named.len());
+            for (_, var) in &named {
+                match grads.get(var.as_tensor()) {
+                    Some(g) => {
+                        parts.push(g.to_dtype(DType::F32)?.flatten_all()?);
+                        flags.push(1f32);
+                    }
+                    None => {
+                        parts.push(Tensor::full(-0.0f32, var.elem_count(), var.device())?);
+                        flags.push(0f32);
+                    }
+                }
+            }
+            parts.push(Tensor::new(flags.as_slice(), &device)?);
+            let bucket = Tensor::cat(&parts, 0)?;
+            drop(parts);
+            let summed = reducer.all_reduce_sum(&bucket)?;
+            drop(bucket);
+            let total: usize = named.iter().map(|(_, v)| v.elem_count()).sum();
+            let present = summed.narrow(0, total, named.len())?.to_vec1::<f32>()?;
+            let scale = unscale / micro_batches;
+            let mut offset = 0;
+            for ((_, var), present) in named.iter().zip(present) {
+                let n = var.elem_count();
+                if present > 0.0 {
+                    let dtype = grads.get(var.as_tensor()).map_or(var.dtype(), |g| g.dtype());
+                    let g = summed.narrow(0, offset, n)?.reshape(var.shape())?.to_dtype(dtype)?;
+                    grads.insert(var.as_tensor(), (g * scale)?);
+                }
+                offset += n;
+            }
+        }
+        Ok((PassOut { losses, extra, grads }, samples))
     }
 }
 

@@ -22,6 +22,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::{LoadedConfig, RunConfig};
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
+use crate::run::distributed::{agree, join, launcher_ranks, rank_device, SetupGuard};
 use crate::run::model::{build_train_model, load_pretrained, load_resume_checkpoint, load_vars, parse_device, read_model_tensors, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
@@ -105,12 +106,33 @@ pub struct TrainOutcome {
 /// log of an earlier run, is refused. A resume changes nothing in the run folder until the
 /// checkpoint is accepted; it starts from the newest intact checkpoint (see
 /// [`load_resume_checkpoint`]).
+///
+/// Under a launcher that starts several ranks (`WORLD_SIZE` / `SLURM_NTASKS` > 1; feature
+/// `nccl`) this is one rank of a data-parallel run (`crate::run::distributed`): the ranks join
+/// their NCCL communicator first (through `OUT/nccl_id`, so `OUT` exists from then on), each on
+/// `cuda:LOCAL_RANK`; rank 0 alone checks and writes the run folder and prints; a rank's failed
+/// setup stops every rank.
 pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     let TrainJob { config: cfg, source, out, resume, quiet, print_config } = job;
-    let quiet = *quiet;
+    let dist = launcher_ranks()?;
+    let rank0 = dist.as_ref().is_none_or(|d| d.rank == 0);
+    let quiet = *quiet || !rank0;
     let ckpt_dir = out.join("checkpoints");
     let log_path = out.join("train.jsonl");
-    if resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
+    // Ranks join before anything can be refused, so that a refusal reaches every rank.
+    let mut dist_device = None;
+    let guard = match &dist {
+        None => SetupGuard::new(None),
+        Some(d) => {
+            let device = parse_device(&rank_device(d, &cfg.train.device)?)?;
+            let reducer = join(d, &device, out)?;
+            dist_device = Some(device);
+            SetupGuard::new(Some(reducer))
+        }
+    };
+    if !rank0 {
+        // Rank 0's checks below.
+    } else if resume.is_none() && bevcon_train::checkpoint::latest_in(&ckpt_dir).ok().flatten().is_some() {
         bail!("{} already holds checkpoints: continue it with --resume {}, or choose another --out", out.display(), out.display());
     }
     if resume.is_none() && log_path.is_file() {
@@ -121,11 +143,14 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         );
     }
     let yaml = cfg.to_yaml()?;
-    if *print_config {
+    if *print_config && rank0 {
         println!("# resolved config ({source})\n{yaml}");
     }
     // Everything that can fail on the config or the dataset runs before the run folder exists.
-    let device = parse_device(&cfg.train.device)?;
+    let device = match dist_device {
+        Some(d) => d,
+        None => parse_device(&cfg.train.device)?,
+    };
     let nusc = open_dataset(&cfg.data, quiet)?;
     let train_samples = split_indices(&nusc, &cfg.data.train_split, "data.train_split")?;
     let v = &cfg.train.validation;
@@ -157,7 +182,7 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
             }
         }
     }
-    if cfg.train.save_initial_weights && resume.is_none() {
+    if cfg.train.save_initial_weights && resume.is_none() && rank0 {
         save_vars(&model.varmap, &out.join("initial_weights.safetensors"))?;
     }
 
@@ -176,26 +201,19 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         queue_length,
     };
     let task = DetectorTask { detector: model.detector, bevcon: model.bevcon, validator: Some(validator), seed: cfg.model_seed() };
-    let mut trainer = Trainer::new(cfg.train.engine(), vars, task, data).map_err(|e| anyhow!("train: {e}"))?;
-    if let Some(r) = resume {
-        let (ck, dir) = load_resume_checkpoint(r, &device)?;
-        trainer.restore(ck, &dir).map_err(|e| {
-            anyhow!("resuming from {}: {e} (a resume builds the model of the checkpoint's config, {}; nothing in the run folder was changed)", dir.display(), dir.join("config.txt").display())
-        })?;
-        if !quiet {
-            let (epoch, step_in_epoch) = trainer.position();
-            eprintln!("resumed from {} after step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
-        }
+    let distributed = dist.is_some();
+    let mut trainer = match guard.ready()? {
+        None => Trainer::new(cfg.train.engine(), vars, task, data),
+        Some(reducer) => Trainer::new_distributed(cfg.train.engine(), vars, task, data, reducer),
     }
-    // The run folder changes from here on only: a refused resume leaves it as it was.
-    let cfg_path = out.join("config.yaml");
-    std::fs::write(&cfg_path, &yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
-    let mut trainer = trainer
-        .with_checkpoint_dir(&ckpt_dir)
-        .map_err(|e| anyhow!("{}: {e}", ckpt_dir.display()))?
-        .with_log_file(&log_path)
-        .map_err(|e| anyhow!("{}: {e}", log_path.display()))?
-        .with_config_text(yaml);
+    .map_err(|e| anyhow!("train: {e}"))?;
+    let opened = open_run(&mut trainer, resume.as_deref(), &device, quiet, rank0, out, &yaml);
+    if distributed {
+        agree(trainer.reducer(), "resuming or opening the run folder", opened)?;
+    } else {
+        opened?;
+    }
+    let mut trainer = trainer.with_config_text(yaml);
     let stop = cfg.train.max_steps.unwrap_or(u64::MAX);
     let mut bar;
     let mut none = NoProgress;
@@ -211,11 +229,17 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
         Ok(s) => s,
         Err(e) => {
             // Keep what the run produced: the plot of the log up to the failure.
-            let _ = plot_log(&log_path, &plot, &PlotConfig::default());
+            if rank0 {
+                let _ = plot_log(&log_path, &plot, &PlotConfig::default());
+            }
             return Err(stop_error(e, &ckpt_dir));
         }
     };
     let step = summary.steps;
+    if !rank0 {
+        // Evaluation, the plot and the summary are rank 0's.
+        return Ok(TrainOutcome { steps: step, final_metrics: None });
+    }
     let last_ckpt = summary.last_checkpoint.clone();
     let detector_task = trainer.task();
     let mut final_metrics = None;
@@ -240,6 +264,35 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     plot_log(&log_path, &plot, &PlotConfig::default()).map_err(|e| anyhow!("plotting {}: {e}", plot.display()))?;
     println!("trained {step} steps; last checkpoint {}; log {}; plot {}", last_ckpt.map_or("none".into(), |p| p.display().to_string()), log_path.display(), plot.display());
     Ok(TrainOutcome { steps: step, final_metrics })
+}
+
+/// Restores `resume` (when given) into `trainer`, then (rank 0) writes `OUT/config.yaml` and
+/// opens the checkpoint root and the log: the run folder changes only once the resume is
+/// accepted.
+fn open_run<T, D>(trainer: &mut Trainer<T, D>, resume: Option<&Path>, device: &candle_core::Device, quiet: bool, rank0: bool, out: &Path, yaml: &str) -> Result<()>
+where
+    T: bevcon_train::TrainTask,
+    D: bevcon_train::DataSource<Batch = T::Batch>,
+{
+    if let Some(r) = resume {
+        let (ck, dir) = load_resume_checkpoint(r, device)?;
+        trainer.restore(ck, &dir).map_err(|e| {
+            anyhow!("resuming from {}: {e} (a resume builds the model of the checkpoint's config, {}; nothing in the run folder was changed)", dir.display(), dir.join("config.txt").display())
+        })?;
+        if !quiet {
+            let (epoch, step_in_epoch) = trainer.position();
+            eprintln!("resumed from {} after step {} (epoch {epoch}, batch {step_in_epoch})", dir.display(), trainer.step());
+        }
+    }
+    // The run folder changes from here on only: a refused resume leaves it as it was.
+    let (ckpt_dir, log_path) = (out.join("checkpoints"), out.join("train.jsonl"));
+    if rank0 {
+        let cfg_path = out.join("config.yaml");
+        std::fs::write(&cfg_path, yaml).with_context(|| format!("writing {}", cfg_path.display()))?;
+    }
+    trainer.set_checkpoint_dir(&ckpt_dir).map_err(|e| anyhow!("{}: {e}", ckpt_dir.display()))?;
+    trainer.set_log_file(&log_path).map_err(|e| anyhow!("{}: {e}", log_path.display()))?;
+    Ok(())
 }
 
 /// The error a failed run ends with; a non-finite loss names the step, the term and the last

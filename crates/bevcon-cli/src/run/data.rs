@@ -2,7 +2,7 @@
 //! the engine's [`DataSource`] over the training loader.
 
 use anyhow::{bail, Context, Result};
-use bevcon_data::pipeline::{BatchIter, Loader, LoaderConfig, PipelineConfig};
+use bevcon_data::pipeline::{Batch, BatchIter, Loader, LoaderConfig, PipelineConfig, PipelineResult};
 use bevcon_data::NuScenes;
 use bevcon_synth::SynthConfig;
 use bevcon_train::{BoxError, DataSource};
@@ -164,14 +164,64 @@ pub fn loader(nusc: &Arc<NuScenes>, samples: Vec<usize>, pipeline: PipelineConfi
 }
 
 /// The engine's data source: the training loader's batches, addressable by (epoch, step), as
-/// tensors on the model's device.
+/// tensors on the model's device; a rank of a data-parallel run walks its stride of them
+/// ([`DataSource::seek_strided`]), prefetched one batch ahead.
 pub struct LoaderSource {
     loader: Loader,
-    iter: Option<BatchIter>,
+    iter: Option<Batches>,
     pad: usize,
     device: Device,
     prev: Option<PrevFrames>,
     can: Option<bevcon_data::can_bus::CanBusExpansion>,
+}
+
+/// The batches being prefetched: the loader's own iterator, or a rank's stride of them.
+enum Batches {
+    All(BatchIter),
+    Strided(StridedIter),
+}
+
+impl Batches {
+    fn next(&mut self) -> Option<PipelineResult<Batch>> {
+        match self {
+            Batches::All(it) => it.next(),
+            Batches::Strided(it) => it.rx.as_ref()?.recv().ok(),
+        }
+    }
+}
+
+/// Batches `first`, `first + stride`, ... of an epoch, built one ahead on a thread by
+/// [`Loader::batch`] (the same batches as the loader's iterator at those indices). Dropping it
+/// stops the thread after its current batch.
+struct StridedIter {
+    rx: Option<std::sync::mpsc::Receiver<PipelineResult<Batch>>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl StridedIter {
+    fn new(loader: &Loader, epoch: usize, first: usize, stride: usize) -> std::io::Result<Self> {
+        let loader = loader.clone();
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let handle = std::thread::Builder::new().name("bevcon-prefetch-rank".into()).spawn(move || {
+            for s in (first..loader.steps_per_epoch()).step_by(stride.max(1)) {
+                let b = loader.batch(epoch, s);
+                let stop = b.is_err();
+                if tx.send(b).is_err() || stop {
+                    break;
+                }
+            }
+        })?;
+        Ok(StridedIter { rx: Some(rx), handle: Some(handle) })
+    }
+}
+
+impl Drop for StridedIter {
+    fn drop(&mut self) {
+        self.rx = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
 }
 
 impl LoaderSource {
@@ -193,8 +243,20 @@ impl DataSource for LoaderSource {
     fn seek(&mut self, epoch: u64, step_in_epoch: u64) -> Result<(), BoxError> {
         // Drop the old prefetcher before starting the new one.
         self.iter = None;
-        self.iter = Some(self.loader.iter_from(epoch as usize, step_in_epoch as usize));
+        self.iter = Some(Batches::All(self.loader.iter_from(epoch as usize, step_in_epoch as usize)));
         Ok(())
+    }
+
+    fn seek_strided(&mut self, epoch: u64, first: u64, stride: u64) -> Result<bool, BoxError> {
+        if stride == 1 {
+            self.seek(epoch, first)?;
+            return Ok(true);
+        }
+        self.iter = None;
+        let it =
+            StridedIter::new(&self.loader, epoch as usize, first as usize, stride as usize).map_err(|e| format!("cannot start the prefetch thread: {e}"))?;
+        self.iter = Some(Batches::Strided(it));
+        Ok(true)
     }
 
     fn next_batch(&mut self) -> Result<DeviceBatch, BoxError> {

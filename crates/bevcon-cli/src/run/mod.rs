@@ -3,6 +3,7 @@
 //! - [`batch`]: bevcon-data batches -> bevcon-core tensors on the model's device;
 //! - [`family`]: `model.family` -> a built detector (+ EMA twin), one Cargo feature per family;
 //! - [`data`]: opening or synthesising the dataset, loaders, the engine's data source;
+//! - [`distributed`]: `bevcon train` as one rank of a multi-GPU run (launcher environment, NCCL);
 //! - [`task`]: the engine's training task (BEVCon, EMA, checkpoint sets, validation);
 //! - [`temporal`]: previous frames for temporal families (BEVFormer's queue);
 //! - [`predict`]: inference -> nuScenes results file -> evaluation;
@@ -11,6 +12,7 @@
 
 pub mod batch;
 pub mod data;
+pub mod distributed;
 pub mod family;
 pub mod model;
 pub mod predict;
