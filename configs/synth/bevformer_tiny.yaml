@@ -157,6 +157,11 @@ bevcon:
   # baseline over seeds 0 / 1 / 2 -0.018 [-0.028, -0.008] on synth_val and -0.023 [-0.036, -0.010]
   # on the fresh world W2 (95 % paired-t; NDS -0.011 / -0.015, intervals spanning 0), and a step
   # costs more (docs/results.md, twelfth session). The settings below are BEVCon's as measured.
+  # MENDED FORM (fifteenth session, three paired seeds): InfoNCE for both contrasts and lambda_in 0.25
+  # (`--set bevcon.ins.loss=infonce --set bevcon.pers.loss=infonce --set bevcon.lambda_in=0.25` with
+  # enabled) no longer costs mAP: +0.0006 [-0.0076, +0.0088] synth_val, +0.0002 W2, +0.0011
+  # [+0.0001, +0.0021] on the fresh W3, NDS unchanged; neutral, so the job stays off. The values
+  # below stay those of the earlier paired runs (their run folders compare against this file).
   enabled: false
   lambda_in: 1.0
   lambda_pers: 1.0
