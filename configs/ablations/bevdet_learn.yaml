@@ -59,3 +59,19 @@ variants:
   - name: z_ego
     label: "voxel z range [-1, 3] m (the ego frame's road at 0), no contrast"
     set: {bevcon.enabled: false, model.bevdet.grid.z: [-1.0, 3.0, 4.0]}
+  # Hypothesis probe (sixteenth session): the depth net is a 1x1 conv on translation-equivariant
+  # features, so it cannot know which ray a feature cell sits on, and with it not the depth the
+  # geometry gives every road pixel (on this world's flat road a pixel's row fixes it); its
+  # depth BCE under lidar supervision only fell from 13.5 to 10.7 (uniform 15.2), and BEVFormer,
+  # which learns here, gets the geometry for free from its pillar sampling. Feeding the depth net
+  # the depth where each cell's ray meets the road (`depth_input: features_and_ground_depth`, a
+  # Gaussian bump over the bins, computed from the rig) lets a linear layer place the road and
+  # object bottoms at their depth, so the lifted map can localise.
+  - name: ground_depth
+    label: "depth net reads the ray's ground depth, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_input: features_and_ground_depth}
+  # The same with lidar depth supervision (BEVDepth's BCE): the geometry input gives the depth
+  # net what it needs to fit the lidar depth, which alone it could not.
+  - name: ground_depth_sup
+    label: "ground-depth input + lidar depth supervision, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_input: features_and_ground_depth, model.bevdet.depth_supervision.enabled: true}

@@ -190,11 +190,48 @@ pub struct ViewTransformerConfig {
     /// written into a saved config at its default.
     #[serde(default, skip_serializing_if = "VoxelPoolMode::is_sum")]
     pub pool: VoxelPoolMode,
+    /// What the depth net reads. Default `features` (BEVDet's 1x1 conv on the image features
+    /// alone). Not written into a saved config at its default.
+    #[serde(default, skip_serializing_if = "DepthNetInput::is_features")]
+    pub depth_input: DepthNetInput,
+    /// Height of the road in the BEV frame, metres, for `depth_input: features_and_ground_depth`.
+    /// Default 0 (the ego frame: nuScenes' ego origin lies on the ground; in the LiDAR frame it
+    /// would be about -1.84). Not written into a saved config at its default.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ground_z: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for ViewTransformerConfig {
     fn default() -> Self {
-        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum }
+        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum, depth_input: DepthNetInput::Features, ground_z: 0.0 }
+    }
+}
+
+/// What the LSS depth net reads (`img_view_transformer.depth_input`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthNetInput {
+    /// BEVDet's: the image features only. A 1x1 conv on translation-equivariant features does
+    /// not know where in the image (which ray) a feature cell sits, so it cannot read the depth
+    /// that the camera geometry gives every pixel of the road. The default.
+    #[default]
+    Features,
+    /// Not in the reference (in the spirit of BEVDepth's camera-aware depth net, which feeds the
+    /// camera parameters to its depth net): the features concatenated with D + 1 channels computed
+    /// from the rig per feature cell: the depth at which the cell's ray meets the road
+    /// (`ground_z`), as a Gaussian bump over the D depth bins (sigma = one bin), and a flag that
+    /// the ray meets the road within the depth range. No learned parameters; no gradient.
+    FeaturesAndGroundDepth,
+}
+
+impl DepthNetInput {
+    /// Whether this is the default `features` (serde's skip test).
+    pub fn is_features(&self) -> bool {
+        matches!(self, Self::Features)
     }
 }
 
@@ -437,6 +474,9 @@ impl BevDetConfig {
             if v == 0 {
                 return Err(config_err(k, "must be positive"));
             }
+        }
+        if !vt.ground_z.is_finite() {
+            return Err(config_err("img_view_transformer.ground_z", format!("{} must be finite", vt.ground_z)));
         }
         let bb = self.img_backbone.out_channels()?;
         if bb != self.img_neck.in_channels {

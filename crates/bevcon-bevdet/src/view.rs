@@ -15,7 +15,7 @@ use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::bev_encoder::BevEncoder;
-use crate::config::{BevDetConfig, DepthSupervisionConfig, FrustumPixels, VoxelPoolMode};
+use crate::config::{BevDetConfig, DepthNetInput, DepthSupervisionConfig, FrustumPixels, VoxelPoolMode};
 use bevcon_core::detector::{DetectorInput, LossTerms};
 use bevcon_core::targets::BoxTargets;
 use crate::error::{check_dims, config_err, Result};
@@ -38,6 +38,8 @@ pub struct LssView {
     num_adj: usize,
     frustum: FrustumPixels,
     pool: VoxelPoolMode,
+    depth_input: DepthNetInput,
+    ground_z: f64,
     stride: usize,
     input_hw: Option<[usize; 2]>,
     depth_bins: [f64; 3],
@@ -48,14 +50,19 @@ pub struct LssView {
 
 impl LssView {
     /// Builds the view transform from `vb` = the `img_view_transformer` node (`depth_net.weight`,
-    /// `depth_net.bias`: a 1x1 conv `in -> D + C`, depth logits first).
+    /// `depth_net.bias`: a 1x1 conv `in -> D + C`, depth logits first; `in` = the neck's channels,
+    /// plus D + 1 with `depth_input: features_and_ground_depth`).
     pub fn new(cfg: &BevDetConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let depths = cfg.depths();
         let vt = &cfg.img_view_transformer;
         let voxel = cfg.voxel_grid().ok_or_else(|| config_err("grid", "invalid voxel grid"))?;
         let in_channels = cfg.img_neck.out_channels;
-        let depth_net = Conv2d::new(Conv2dConfig::new(in_channels, depths.len() + vt.out_channels, 1, 1, 0), vb.pp("depth_net"))?;
+        let geo = match vt.depth_input {
+            DepthNetInput::Features => 0,
+            DepthNetInput::FeaturesAndGroundDepth => depths.len() + 1,
+        };
+        let depth_net = Conv2d::new(Conv2dConfig::new(in_channels + geo, depths.len() + vt.out_channels, 1, 1, 0), vb.pp("depth_net"))?;
         Ok(Self {
             depth_net,
             depths,
@@ -66,6 +73,8 @@ impl LssView {
             num_adj: cfg.num_adj,
             frustum: vt.frustum,
             pool: vt.pool,
+            depth_input: vt.depth_input,
+            ground_z: vt.ground_z,
             stride: vt.downsample,
             input_hw: cfg.input_hw,
             depth_bins: cfg.grid.depth,
@@ -165,6 +174,56 @@ impl LssView {
         Ok(Tensor::from_vec(out, (b, n, nd, fh, fw, 3), rig.intrinsics.device())?)
     }
 
+    /// The ground-depth channels of `depth_input: features_and_ground_depth`: `[B * N, D + 1, fH, fW]`
+    /// (f32, on the rig's device). Per feature cell (the frustum's pixel (u, v)), the ray
+    /// `cam_to_bev * (d * K^-1 * A^-1 (u, v, 1))` meets the plane `z = ground_z` at
+    /// `d_g = (ground_z - z_cam) / s` (`s` the ray's z per metre of depth); where `d_g > 0`,
+    /// channel k is `exp(-((depth_k - d_g) / step)^2 / 2)` and channel D is 1 when `d_g` lies
+    /// within the last bin plus one step; everywhere else (the ray above the horizon or parallel
+    /// to the road) all D + 1 are 0.
+    pub fn ground_depth_channels(&self, rig: &RigTensors, fh: usize, fw: usize) -> Result<Tensor> {
+        let (b, n) = rig.check()?;
+        let f64v = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?) };
+        let k = f64v(&rig.intrinsics)?;
+        let a = f64v(&rig.img_aug)?;
+        let c2b = f64v(&rig.cam_to_bev)?;
+        let (hp, wp) = rig.image_hw;
+        let us = self.pixels(fw, wp);
+        let vs = self.pixels(fh, hp);
+        let nd = self.depths.len();
+        let step = self.depth_bins[2];
+        let last = self.depths.last().copied().unwrap_or(0.0);
+        let plane = fh * fw;
+        let mut out = vec![0f32; b * n * (nd + 1) * plane];
+        for bn in 0..b * n {
+            let (o3, o4) = (bn * 9, bn * 16);
+            let kinv = inv3(&k[o3..o3 + 9]).ok_or_else(|| config_err("rig.intrinsics", format!("singular intrinsics of sample {}, camera {}", bn / n, bn % n)))?;
+            let ainv = inv3(&a[o3..o3 + 9]).ok_or_else(|| config_err("rig.img_aug", format!("singular image augmentation of sample {}, camera {}", bn / n, bn % n)))?;
+            let m = mul3(&kinv, &ainv);
+            let t = &c2b[o4..o4 + 16];
+            let block = &mut out[bn * (nd + 1) * plane..(bn + 1) * (nd + 1) * plane];
+            for (i, &v) in vs.iter().enumerate() {
+                for (j, &u) in us.iter().enumerate() {
+                    let ray = [m[0] * u + m[1] * v + m[2], m[3] * u + m[4] * v + m[5], m[6] * u + m[7] * v + m[8]];
+                    let s = t[8] * ray[0] + t[9] * ray[1] + t[10] * ray[2];
+                    let dg = (self.ground_z - t[11]) / s;
+                    if !(dg.is_finite() && dg > 0.0) {
+                        continue;
+                    }
+                    let cell = i * fw + j;
+                    for (kk, &dk) in self.depths.iter().enumerate() {
+                        let z = (dk - dg) / step;
+                        block[kk * plane + cell] = (-0.5 * z * z).exp() as f32;
+                    }
+                    if dg <= last + step {
+                        block[nd * plane + cell] = 1.0;
+                    }
+                }
+            }
+        }
+        Ok(Tensor::from_vec(out, (b * n, nd + 1, fh, fw), rig.intrinsics.device())?)
+    }
+
     /// Lifts one frame: `feats` `[B, N, C_in, fH, fW]` (the neck's one level) and its rig ->
     /// the BEV map `[B, C * nz, H, W]` (each cell the sum of its frustum points' depth-weighted
     /// context, or with `pool: mean` that sum over the cell's point count) and the depth
@@ -180,7 +239,17 @@ impl LssView {
         }
         let (fh, fw) = (feats.dim(3)?, feats.dim(4)?);
         let nd = self.depths.len();
-        let x = timed("lss.depth_net", || -> Result<Tensor> { Ok(self.depth_net.forward(&feats.reshape((b * n, self.in_channels, fh, fw))?)?) })?;
+        let x = timed("lss.depth_net", || -> Result<Tensor> {
+            let f = feats.reshape((b * n, self.in_channels, fh, fw))?;
+            let f = match self.depth_input {
+                DepthNetInput::Features => f,
+                DepthNetInput::FeaturesAndGroundDepth => {
+                    let g = self.ground_depth_channels(rig, fh, fw)?.to_dtype(f.dtype())?;
+                    Tensor::cat(&[&f, &g], 1)?
+                }
+            };
+            Ok(self.depth_net.forward(&f)?)
+        })?;
         let depth = softmax(&x.narrow(1, 0, nd)?, 1)?.reshape((b, n, nd, fh, fw))?;
         let context = x.narrow(1, nd, self.channels)?.reshape((b, n, self.channels, fh, fw))?.permute((0, 1, 3, 4, 2))?.contiguous()?;
         let plan = timed("lss.plan", || -> Result<VoxelPoolPlan> {

@@ -382,6 +382,69 @@ fn mean_pooling_makes_a_cells_value_independent_of_its_point_count() {
     }
 }
 
+/// `depth_input: features_and_ground_depth`: each feature cell's channels peak at the depth
+/// where its ray meets the road, by hand for a camera 1.5 m above the road looking level (a
+/// pixel row `v` below the principal point meets it at `1.5 f / (v - c_y)`); rows at or above
+/// the horizon get no channel; a BEV augmentation (yaw and scale) leaves them unchanged; and the
+/// depth net reads D + 1 more input channels.
+#[test]
+fn ground_depth_channels_peak_where_each_ray_meets_the_road() {
+    use bevcon_bevdet::config::DepthNetInput;
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    cfg.num_cams = 1;
+    cfg.grid.depth = [1.0, 60.0, 1.0];
+    cfg.img_view_transformer.depth_input = DepthNetInput::FeaturesAndGroundDepth;
+    let vm = VarMap::new();
+    let view = LssView::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("img_view_transformer")).unwrap();
+    let nd = 59;
+    let w = vm.data().lock().unwrap()["img_view_transformer.depth_net.weight"].as_tensor().dims().to_vec();
+    assert_eq!(w, vec![nd + 8, 32 + nd + 1, 1, 1]);
+    let (h, wd) = (64usize, 128usize);
+    let (fh, fw) = (16, 32);
+    let rig = ring_rig(1, 1, (h, wd), (h, wd), EYE3, eye4(), &dev);
+    let g = view.ground_depth_channels(&rig, fh, fw).unwrap();
+    assert_eq!(g.dims(), &[1, nd + 1, fh, fw]);
+    let g: Vec<Vec<Vec<f32>>> = g.squeeze(0).unwrap().to_vec3().unwrap();
+    let f = wd as f64 / 2.0 / (35f64.to_radians()).tan();
+    let cy = h as f64 / 2.0;
+    let mut checked = 0;
+    for i in 0..fh {
+        // linspace frustum rows
+        let v = i as f64 * (h as f64 - 1.0) / (fh as f64 - 1.0);
+        for j in [0, fw / 2, fw - 1] {
+            if v <= cy {
+                assert!((0..=nd).all(|k| g[k][i][j] == 0.0), "row {i} (v {v}) is at or above the horizon");
+                continue;
+            }
+            let dg = 1.5 * f / (v - cy);
+            for k in 0..nd {
+                let want = (-0.5 * (1.0 + k as f64 - dg).powi(2)).exp() as f32;
+                assert!((g[k][i][j] - want).abs() < 1e-5, "row {i} bin {k}: {} against {want} (d_g {dg})", g[k][i][j]);
+            }
+            let flag = if dg <= 60.0 { 1.0 } else { 0.0 };
+            assert_eq!(g[nd][i][j], flag, "row {i}: d_g {dg}");
+            checked += 1;
+        }
+    }
+    assert!(checked >= 20, "{checked} cells below the horizon");
+    // a rotated and scaled BEV frame: the road is still z = 0 and the ray meets it at the same depth
+    let (c, sn, sc) = (0.3f64.cos(), 0.3f64.sin(), 1.05);
+    let mut bda = eye4();
+    bda[0] = [sc * c, -sc * sn, 0.0, 0.0];
+    bda[1] = [sc * sn, sc * c, 0.0, 0.0];
+    bda[2][2] = sc;
+    let rig_aug = ring_rig(1, 1, (h, wd), (h, wd), EYE3, bda, &dev);
+    let ga = view.ground_depth_channels(&rig_aug, fh, fw).unwrap();
+    let base = view.ground_depth_channels(&rig, fh, fw).unwrap();
+    let diff = (ga - base).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff < 1e-4, "{diff}");
+    // and the lifting runs with them
+    let feats = rand_tensor(&[1, 1, 32, fh, fw], 3, &dev);
+    let (bev, _) = view.lift(&feats, &rig, None).unwrap();
+    assert_eq!(bev.dims(), &[1, 8, 16, 16]);
+}
+
 /// BEVDet4D: an adjacent frame seen from an ego 12.8 m (two cells) behind is lifted straight
 /// onto the current grid: its map equals the current frame's map shifted by two columns.
 #[test]
@@ -429,8 +492,19 @@ fn bevdet4d_adjacent_map_is_aligned_to_the_current_frame_by_the_ego_motion() {
 /// each (candle drops some silently, shared/spec/candle.md), and decoding runs.
 #[test]
 fn every_trainable_variable_gets_a_gradient_and_decoding_runs() {
+    every_variable_gets_a_gradient(small_cfg());
+}
+
+/// The same with the depth net reading the ground-depth channels.
+#[test]
+fn every_trainable_variable_gets_a_gradient_with_ground_depth_input() {
+    let mut cfg = small_cfg();
+    cfg.img_view_transformer.depth_input = bevcon_bevdet::config::DepthNetInput::FeaturesAndGroundDepth;
+    every_variable_gets_a_gradient(cfg);
+}
+
+fn every_variable_gets_a_gradient(cfg: BevDetConfig) {
     let dev = Device::Cpu;
-    let cfg = small_cfg();
     let vm = VarMap::new();
     let m = BevDet::fresh(&cfg, &vm, &dev).unwrap();
     let inp = input(&cfg, 2, (64, 128), 1, &dev);

@@ -59,7 +59,7 @@ fn cfg() -> BevDetConfig {
         num_cams: 2,
         input_hw: Some([64, 96]),
         grid: GridConfig { x: [-51.2, 51.2, 6.4], y: [-51.2, 51.2, 6.4], z: [-5.0, 3.0, 8.0], depth: [1.0, 41.0, 5.0] },
-        img_view_transformer: ViewTransformerConfig { out_channels: 8, downsample: 16, frustum: FrustumPixels::Linspace, pool: Default::default() },
+        img_view_transformer: ViewTransformerConfig { out_channels: 8, downsample: 16, frustum: FrustumPixels::Linspace, ..ViewTransformerConfig::default() },
         img_bev_encoder_backbone: BevResNetConfig { in_channels: 8, num_layers: vec![1, 1, 1], num_channels: Some(vec![16, 16, 16]), ..r.img_bev_encoder_backbone.clone() },
         img_bev_encoder_neck: FpnLssConfig { in_channels: 32, out_channels: 16, ..r.img_bev_encoder_neck.clone() },
         center_head: bevcon_bevdet::config::CenterHeadConfig { share_conv_channels: 8, head_conv: 8, ..r.center_head.clone() },
