@@ -1,5 +1,10 @@
-//! `bevcon train --config C [--set k=v ...] [--resume DIR] [--out DIR]`: trains a detector
-//! (with BEVCon when `bevcon.enabled`) through bevcon-train, then evaluates it.
+//! `bevcon train --config C [--set k=v ...] [--resume DIR] [--out DIR] [--gpus N]`: trains a
+//! detector (with BEVCon when `bevcon.enabled`) through bevcon-train, then evaluates it.
+//!
+//! `--gpus N` (`crate::run::launch`): `1` trains here on `cuda:0`; `N > 1` (feature `nccl`)
+//! starts this command `N` times without the flag, one rank per GPU `cuda:i`, and waits for
+//! them (the first that fails stops the others); without the flag, a launcher's rank variables
+//! make this process one rank (`crate::run::distributed`).
 //!
 //! Output folder (`--out`, default `runs/<config file stem>`; with `--resume` and no `--out`,
 //! the resumed run folder: `RUN`, `RUN/checkpoints` and `RUN/checkpoints/step-*` all give `RUN`):
@@ -23,6 +28,7 @@ use std::path::{Path, PathBuf};
 use crate::config::{LoadedConfig, RunConfig};
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
 use crate::run::distributed::{agree, join, launcher_ranks, rank_device, SetupGuard};
+use crate::run::launch::{spawn_ranks, validate_gpus, Gpus, DEVICE_KEY};
 use crate::run::model::{build_train_model, load_pretrained, load_resume_checkpoint, load_vars, parse_device, read_model_tensors, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
@@ -46,6 +52,11 @@ pub struct TrainArgs {
     /// No progress bar (records still go to OUT/train.jsonl).
     #[arg(long)]
     pub quiet: bool,
+    /// Train on N GPUs of this node: 1 trains here on cuda:0; N > 1 (a build with the `nccl`
+    /// feature) starts this command N times, one rank per GPU cuda:0 .. cuda:N-1, and waits for
+    /// them. Not under a launcher that sets RANK / WORLD_SIZE (or srun's SLURM_NTASKS > 1).
+    #[arg(long, value_name = "N")]
+    pub gpus: Option<usize>,
 }
 
 /// The output folder of a run.
@@ -67,8 +78,24 @@ fn out_dir(a: &TrainArgs) -> PathBuf {
     PathBuf::from("runs").join(stem)
 }
 
+/// Tests only: `--gpus N > 1` in a build without `nccl`, so that a CPU test runs the ranks'
+/// command lines (each rank then stops on its CUDA device, before NCCL).
+const GPUS_WITHOUT_NCCL_ENV: &str = "BEVCON_TEST_GPUS_WITHOUT_NCCL";
+
 /// Runs `bevcon train`.
-pub fn run(a: TrainArgs) -> Result<()> {
+pub fn run(mut a: TrainArgs) -> Result<()> {
+    let nccl = cfg!(feature = "nccl") || std::env::var_os(GPUS_WITHOUT_NCCL_ENV).is_some();
+    match validate_gpus(a.gpus, |k| std::env::var(k).ok(), nccl)? {
+        Gpus::Unset => {}
+        Gpus::One => a.set.extend(Gpus::One.device_override()),
+        Gpus::Spawn(n) => {
+            // The config's own errors once, here, rather than once per rank.
+            let mut sets = a.set.clone();
+            sets.push(format!("{DEVICE_KEY}=cuda:0"));
+            RunConfig::load(&a.config, &sets)?;
+            return spawn_ranks(n, &out_dir(&a).join("nccl_id"), a.quiet);
+        }
+    }
     let LoadedConfig { config, path } = RunConfig::load(&a.config, &a.set)?;
     let out = out_dir(&a);
     let source = format!("{}{}", path.display(), if a.set.is_empty() { String::new() } else { format!(" + {}", a.set.join(" ")) });
