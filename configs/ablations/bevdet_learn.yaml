@@ -75,3 +75,11 @@ variants:
   - name: ground_depth_sup
     label: "ground-depth input + lidar depth supervision, no contrast"
     set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_input: features_and_ground_depth, model.bevdet.depth_supervision.enabled: true}
+  # Diagnostic (sixteenth session), not a candidate model: BEVDepth's ablation with ground-truth
+  # depth. Every feature cell with a lidar target lifts with the one-hot of its lidar depth bin,
+  # in training and at evaluation. If BEVDet-tiny then learns to detect across scenes, the
+  # depth distribution is what it lacks and the rest of the pipeline (pooling, BEV encoder,
+  # head, decoding) carries objects; if it still does not, the fault lies downstream of depth.
+  - name: depth_oracle
+    label: "DIAGNOSTIC: lidar depth as the depth distribution (train and eval), no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_oracle: true, data.pipeline.lidar_depth: true}

@@ -199,6 +199,15 @@ pub struct ViewTransformerConfig {
     /// would be about -1.84). Not written into a saved config at its default.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub ground_z: f64,
+    /// A diagnostic, not a model (BEVDepth's ablation with ground-truth depth): every feature
+    /// cell that has a lidar depth target (`depth_supervision`'s rule: the nearest lidar point in
+    /// the cell, binned) lifts with the one-hot of that bin instead of its predicted distribution,
+    /// in training and at inference; cells without a target keep the prediction. It bounds what a
+    /// perfect depth would give the lifting. Needs the batch's lidar depth at training and
+    /// inference (`data.pipeline.lidar_depth: true`). Default false; not written into a saved
+    /// config at its default.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub depth_oracle: bool,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -207,7 +216,7 @@ fn is_zero(x: &f64) -> bool {
 
 impl Default for ViewTransformerConfig {
     fn default() -> Self {
-        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum, depth_input: DepthNetInput::Features, ground_z: 0.0 }
+        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum, depth_input: DepthNetInput::Features, ground_z: 0.0, depth_oracle: false }
     }
 }
 

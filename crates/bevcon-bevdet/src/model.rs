@@ -6,9 +6,9 @@
 //! head side ([`BevDetHead`]), which reads the current map and, for BEVDet4D, the adjacent
 //! frames' aligned maps from the view output.
 
-use bevcon_core::detector::{Detection, DetectionHead, Detector, DetectorInput, ImageEncoder, LossTerms};
+use bevcon_core::detector::{Detection, DetectionHead, Detector, DetectorInput, FrameInput, ImageEncoder, LossTerms};
 use bevcon_core::targets::BoxTargets;
-use bevcon_core::view::{History, ImageFeatures, ViewOutput, ViewTransform};
+use bevcon_core::view::{History, ImageFeatures, ViewInput, ViewOutput, ViewTransform};
 use bevcon_heads::aux_perspective::AuxPerspectiveHead;
 use bevcon_heads::encoder::ResNetFpnEncoder;
 use bevcon_heads::center::final_dense_map;
@@ -186,6 +186,11 @@ impl Detector for BevDet {
     }
     fn history(&self, input: &DetectorInput) -> bevcon_core::Result<Option<History>> {
         Ok(self.compute_history(input)?)
+    }
+    /// The default's view input, with the frame's lidar depth for
+    /// `img_view_transformer.depth_oracle` (both BEVCon branches see it).
+    fn lift_features(&self, features: &ImageFeatures, frame: &FrameInput, history: Option<&History>, probes: Option<&[BoxTargets]>, train: bool) -> bevcon_core::Result<ViewOutput> {
+        self.view.forward_with_depth(&ViewInput { features, rig: &frame.rig, history, probes, train }, frame.depth_points.as_ref())
     }
     fn image_losses(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> bevcon_core::Result<LossTerms> {
         Ok(AuxPerspectiveHead::image_losses_of(self.persp.as_ref(), features, input, targets)?)

@@ -40,6 +40,7 @@ pub struct LssView {
     pool: VoxelPoolMode,
     depth_input: DepthNetInput,
     ground_z: f64,
+    depth_oracle: bool,
     stride: usize,
     input_hw: Option<[usize; 2]>,
     depth_bins: [f64; 3],
@@ -75,6 +76,7 @@ impl LssView {
             pool: vt.pool,
             depth_input: vt.depth_input,
             ground_z: vt.ground_z,
+            depth_oracle: vt.depth_oracle,
             stride: vt.downsample,
             input_hw: cfg.input_hw,
             depth_bins: cfg.grid.depth,
@@ -230,6 +232,14 @@ impl LssView {
     /// distribution `[B, N, D, fH, fW]`.
     /// `to_cur`: see [`Self::geometry`].
     pub fn lift(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
+        self.lift_with_depth(feats, rig, to_cur, None)
+    }
+
+    /// [`Self::lift`], with `lidar` (`[B, N, P, 3]` rows `[u, v, d]`, as
+    /// [`Self::depth_targets`] reads them) replacing the depth distribution of every feature cell
+    /// that has a lidar target by the one-hot of its bin (`img_view_transformer.depth_oracle`); the
+    /// returned distribution is the one lifted.
+    pub fn lift_with_depth(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>, lidar: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
         let (b, n) = rig.check()?;
         check_dims(feats, "LssView features", &[b, n, self.in_channels, usize::MAX, usize::MAX])?;
         if let Some([h, w]) = self.input_hw {
@@ -251,6 +261,10 @@ impl LssView {
             Ok(self.depth_net.forward(&f)?)
         })?;
         let depth = softmax(&x.narrow(1, 0, nd)?, 1)?.reshape((b, n, nd, fh, fw))?;
+        let depth = match lidar {
+            Some(pts) => self.oracle_depth(&depth, pts, rig.image_hw)?,
+            None => depth,
+        };
         let context = x.narrow(1, nd, self.channels)?.reshape((b, n, self.channels, fh, fw))?.permute((0, 1, 3, 4, 2))?.contiguous()?;
         let plan = timed("lss.plan", || -> Result<VoxelPoolPlan> {
             let pts = self.geometry(rig, fh, fw, to_cur)?;
@@ -309,6 +323,44 @@ impl LssView {
             }
         }
         Ok((cells, bins))
+    }
+
+    /// The depth distribution `[B, N, D, fH, fW]` with every cell that has a lidar target (see
+    /// [`Self::depth_targets`]) replaced by the one-hot of its bin; the other cells unchanged
+    /// (and their gradient kept).
+    pub fn oracle_depth(&self, depth: &Tensor, pts: &Tensor, image_hw: (usize, usize)) -> Result<Tensor> {
+        let (b, n, nd, fh, fw) = depth.dims5()?;
+        check_dims(pts, "LssView::oracle_depth lidar points", &[b, n, usize::MAX, 3])?;
+        let stride = (image_hw.0 as f64 / fh as f64, image_hw.1 as f64 / fw as f64);
+        let (cells, bins) = self.depth_targets(pts, fh, fw, stride)?;
+        let total = b * n * fh * fw;
+        let mut keep = vec![1f32; total];
+        let mut onehot = vec![0f32; total * nd];
+        for (&c, &k) in cells.iter().zip(&bins) {
+            keep[c as usize] = 0.0;
+            onehot[c as usize * nd + k] = 1.0;
+        }
+        let dev = depth.device();
+        let keep = Tensor::from_vec(keep, (total, 1), dev)?.to_dtype(depth.dtype())?;
+        let onehot = Tensor::from_vec(onehot, (total, nd), dev)?.to_dtype(depth.dtype())?;
+        let flat = depth.permute((0, 1, 3, 4, 2))?.reshape((total, nd))?;
+        let out = (flat.broadcast_mul(&keep)? + onehot)?;
+        Ok(out.reshape((b, n, fh, fw, nd))?.permute((0, 1, 4, 2, 3))?.contiguous()?)
+    }
+
+    /// Runs the view transform with the frame's lidar depth points for
+    /// `img_view_transformer.depth_oracle` (ignored when it is off; an error naming the key when it
+    /// is on and the batch has none).
+    pub fn forward_with_depth(&self, input: &ViewInput<'_>, lidar: Option<&Tensor>) -> bevcon_core::Result<ViewOutput> {
+        let lidar = if self.depth_oracle {
+            Some(lidar.ok_or_else(|| bevcon_core::CoreError::Config {
+                key: "model.bevdet.img_view_transformer.depth_oracle".into(),
+                message: "needs the batch's lidar depth at training and inference (data.pipeline.lidar_depth: true)".into(),
+            })?)
+        } else {
+            None
+        };
+        self.forward_impl(input, lidar)
     }
 
     /// The depth-supervision loss (see `DepthSupervisionConfig`) of a depth distribution
@@ -371,16 +423,11 @@ fn mul3(a: &[f64; 9], b: &[f64; 9]) -> [f64; 9] {
     o
 }
 
-impl ViewTransform for LssView {
-    /// The current frame's lifted map `[B, C * nz, H, W]` as the one layer (with
-    /// `contrast_layers: lss_and_bev_encoder` followed by the BEV encoder's stages and its
-    /// output); `aux` holds the depth distribution ([`AUX_DEPTH`]) and, with `num_adj > 0`, the
-    /// adjacent frames' maps ([`AUX_ADJACENT`]: the history's, or the current map detached where
-    /// there is none).
-    fn forward(&self, input: &ViewInput<'_>) -> bevcon_core::Result<ViewOutput> {
+impl LssView {
+    fn forward_impl(&self, input: &ViewInput<'_>, lidar: Option<&Tensor>) -> bevcon_core::Result<ViewOutput> {
         input.features.check()?;
         let feats = input.features.levels.first().ok_or_else(|| bevcon_core::CoreError::Contract("LssView: no feature level".into()))?;
-        let (bev, depth) = self.lift(feats, input.rig, None)?;
+        let (bev, depth) = self.lift_with_depth(feats, input.rig, None, lidar)?;
         let adj = if self.num_adj > 0 {
             Some(match input.history {
                 Some(h) => {
@@ -412,7 +459,17 @@ impl ViewTransform for LssView {
         }
         Ok(out)
     }
+}
 
+impl ViewTransform for LssView {
+    /// The current frame's lifted map `[B, C * nz, H, W]` as the one layer (with
+    /// `contrast_layers: lss_and_bev_encoder` followed by the BEV encoder's stages and its
+    /// output); `aux` holds the depth distribution ([`AUX_DEPTH`]) and, with `num_adj > 0`, the
+    /// adjacent frames' maps ([`AUX_ADJACENT`]: the history's, or the current map detached where
+    /// there is none).
+    fn forward(&self, input: &ViewInput<'_>) -> bevcon_core::Result<ViewOutput> {
+        self.forward_with_depth(input, None)
+    }
     fn channels(&self) -> usize {
         match &self.bev_encoder {
             Some(e) => e.out_channels(),

@@ -445,6 +445,54 @@ fn ground_depth_channels_peak_where_each_ray_meets_the_road() {
     assert_eq!(bev.dims(), &[1, 8, 16, 16]);
 }
 
+/// `depth_oracle`: a feature cell with a lidar target lifts with the one-hot of its bin (the
+/// nearest point of the cell), the others keep the predicted distribution and its gradient; the
+/// oracle without lidar points is an error naming the key.
+#[test]
+fn depth_oracle_replaces_the_distribution_of_cells_with_lidar_by_their_bin() {
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    cfg.num_cams = 1;
+    cfg.img_view_transformer.depth_oracle = true;
+    let vm = VarMap::new();
+    let view = LssView::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("img_view_transformer")).unwrap();
+    let nd = 15; // bins 1, 5, ..., 57 m
+    let (fh, fw) = (4, 8);
+    let hw = (64, 128); // 16-pixel cells
+    let depth = candle_core::Var::from_tensor(&candle_nn::ops::softmax(&rand_tensor(&[1, 1, nd, fh, fw], 5, &dev), 2).unwrap()).unwrap();
+    // cell (1, 2) has two points, 12 m and 7 m: the nearer wins (bin 1: [5, 9) m); cell (3, 7)
+    // one at 58.5 m (bin 14); a point behind the camera is ignored
+    let pts = Tensor::from_vec(vec![40.0f32, 20.0, 12.0, 47.0, 31.0, 7.0, 120.0, 60.0, 58.5, 10.0, 10.0, -3.0], (1, 1, 4, 3), &dev).unwrap();
+    let out = view.oracle_depth(depth.as_tensor(), &pts, hw).unwrap();
+    assert_eq!(out.dims(), &[1, 1, nd, fh, fw]);
+    let o: Vec<Vec<Vec<f32>>> = out.squeeze(0).unwrap().squeeze(0).unwrap().to_vec3().unwrap();
+    let d: Vec<Vec<Vec<f32>>> = depth.as_tensor().squeeze(0).unwrap().squeeze(0).unwrap().to_vec3().unwrap();
+    for i in 0..fh {
+        for j in 0..fw {
+            for k in 0..nd {
+                let want = match (i, j) {
+                    (1, 2) => f32::from(k == 1),
+                    (3, 7) => f32::from(k == 14),
+                    _ => d[k][i][j],
+                };
+                assert_eq!(o[k][i][j], want, "cell ({i}, {j}) bin {k}");
+            }
+        }
+    }
+    // the gradient reaches the kept cells only
+    let g = out.sum_all().unwrap().backward().unwrap();
+    let g: Vec<Vec<Vec<f32>>> = g.get(depth.as_tensor()).unwrap().squeeze(0).unwrap().squeeze(0).unwrap().to_vec3().unwrap();
+    assert_eq!(g[0][1][2], 0.0);
+    assert_eq!(g[14][3][7], 0.0);
+    assert_eq!(g[3][0][0], 1.0);
+    // without the batch's lidar points the oracle is an error naming its key
+    let rig = ring_rig(1, 1, hw, hw, EYE3, eye4(), &dev);
+    let feats = ImageFeatures { levels: vec![rand_tensor(&[1, 1, 32, fh, fw], 3, &dev)], strides: vec![16] };
+    let err = view.forward_with_depth(&ViewInput { features: &feats, rig: &rig, history: None, probes: None, train: false }, None).unwrap_err().to_string();
+    assert!(err.contains("depth_oracle") && err.contains("lidar_depth"), "{err}");
+    assert!(view.forward_with_depth(&ViewInput { features: &feats, rig: &rig, history: None, probes: None, train: false }, Some(&pts)).is_ok());
+}
+
 /// BEVDet4D: an adjacent frame seen from an ego 12.8 m (two cells) behind is lifted straight
 /// onto the current grid: its map equals the current frame's map shifted by two columns.
 #[test]

@@ -236,9 +236,9 @@ mod bevdet_family {
         serde_norway::to_value(&cfg).context("serialising the checked section")
     }
 
-    /// Depth supervision reads the batch's lidar depth.
+    /// Depth supervision and the depth oracle read the batch's lidar depth.
     pub fn needs(section: &Value) -> FamilyNeeds {
-        FamilyNeeds { lidar_depth: parse(section).is_ok_and(|c| c.depth_supervision.enabled) }
+        FamilyNeeds { lidar_depth: parse(section).is_ok_and(|c| c.depth_supervision.enabled || c.img_view_transformer.depth_oracle) }
     }
 
     pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
