@@ -83,3 +83,11 @@ variants:
   - name: depth_oracle
     label: "DIAGNOSTIC: lidar depth as the depth distribution (train and eval), no contrast"
     set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_oracle: true, data.pipeline.lidar_depth: true}
+  # Diagnostic (sixteenth session): the oracle at stride 4 (C2 + C3 into the CustomFPN, 80 x 44
+  # cells per camera, the `together` probe's features; BEVFormer-tiny, which learns here, reads
+  # stride-4 C2 features, and its own stride search found stride 16 did not learn). With the
+  # oracle at stride 16 not learning either, this separates the image features' stride / depth of
+  # the encoder from the rest of the pipeline.
+  - name: depth_oracle_stride4
+    label: "DIAGNOSTIC: lidar depth as the depth distribution, stride-4 features, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_oracle: true, data.pipeline.lidar_depth: true, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4}

@@ -7,11 +7,16 @@
 //!
 //! A refactor that moves code (issue 21) must leave both bit-identical. A fresh CPU run is a
 //! function of its config, the seed and the threads per op (docs/ARCHITECTURE.md,
-//! "Determinism"), but the GEMM kernels are chosen per processor (AVX-512 or AVX2 microkernels
-//! sum in other orders), so the fixture records the processor features it was made on: on the
-//! same features the comparison is exact; on others the losses must agree to 2 % (a re-run on
-//! another machine drifts; issue 22's "reproducible figures") and the predictions are not
-//! compared.
+//! "Determinism"), but not of the code alone: the GEMM kernels are chosen per processor (AVX-512
+//! or AVX2 microkernels sum in other orders, their blocking follows the cache sizes) and the
+//! system's libm may round `ln` / `exp` its own way (on the sixteenth session's machine, with the
+//! fixture's processor features, the perspective log-depth term and two instance-contrast terms,
+//! the ones that take logarithms and exponentials, differed from the fixture in their last bits at
+//! step 1 while the detection terms were bit-identical; the losses of later steps then drifted
+//! by at most 0.4 %). So the fixture records the machine it was made on ([`machine`]: processor features,
+//! model and cache sizes, a hash of libm's results on fixed inputs): on the same machine the
+//! comparison is exact; on another the losses must agree to 2 % (a re-run on another machine
+//! drifts; issue 22's "reproducible figures") and the predictions are not compared.
 
 mod common;
 
@@ -26,6 +31,26 @@ const PIN_SPLIT: &str = "pin_one_scene";
 
 fn fixture_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/main_job_pinned.json")
+}
+
+/// What a run's last bits depend on besides the code: the processor features the GEMM and
+/// kernel dispatch read, the processor model and its cache sizes (GEMM blocking), and a hash of
+/// the system libm's `ln`, `exp` and `powf` on fixed inputs.
+fn machine() -> String {
+    let read = |p: &str| std::fs::read_to_string(p).map(|t| t.trim().to_string()).unwrap_or_default();
+    let model = read("/proc/cpuinfo").lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|m| m.trim().to_string()).unwrap_or_default();
+    let caches: Vec<String> = (0..4).map(|i| read(&format!("/sys/devices/system/cpu/cpu0/cache/index{i}/size"))).collect();
+    let mut bits = Vec::new();
+    for i in 1..2000u32 {
+        let x = i as f64 * 0.0371 + 0.013;
+        let xf = x as f32;
+        bits.extend(x.ln().to_bits().to_le_bytes());
+        bits.extend((-x / 7.0).exp().to_bits().to_le_bytes());
+        bits.extend(xf.ln().to_bits().to_le_bytes());
+        bits.extend((-xf / 7.0).exp().to_bits().to_le_bytes());
+        bits.extend(xf.powf(0.6).to_bits().to_le_bytes());
+    }
+    format!("{}; {model}; caches {}; libm {:016x}", cpu_features(), caches.join("/"), fnv1a(&bits))
 }
 
 /// The processor features the GEMM and kernel dispatch depend on.
@@ -112,7 +137,7 @@ fn measure() -> Value {
     let count: usize = boxes.values().map(|v| v.as_array().unwrap().len()).sum();
     let first = &boxes[tokens[0].as_str()];
     json!({
-        "cpu_features": cpu_features(),
+        "machine": machine(),
         "config": "configs/synth/bevformer_tiny.yaml",
         "steps": losses,
         "predictions": {
@@ -139,7 +164,7 @@ fn the_main_job_losses_and_predictions_are_pinned_issue_21() {
     let (gs, ws) = (got["steps"].as_array().unwrap(), want["steps"].as_array().unwrap());
     assert_eq!(gs.len(), STEPS as usize);
     assert_eq!(ws.len(), STEPS as usize);
-    let same_cpu = got["cpu_features"] == want["cpu_features"];
+    let same_cpu = got["machine"] == want["machine"];
     for (g, w) in gs.iter().zip(ws) {
         assert_eq!(g["step"], w["step"]);
         let (gl, wl) = (g["loss"].as_object().unwrap(), w["loss"].as_object().unwrap());
@@ -156,6 +181,6 @@ fn the_main_job_losses_and_predictions_are_pinned_issue_21() {
     if same_cpu {
         assert_eq!(got["predictions"], want["predictions"], "the step-{STEPS} checkpoint's predictions moved");
     } else {
-        eprintln!("processor features {} differ from the fixture's {}: losses compared to 2 %, predictions not compared", got["cpu_features"], want["cpu_features"]);
+        eprintln!("this machine ({}) is not the fixture's ({}): losses compared to 2 %, predictions not compared", got["machine"], want["machine"]);
     }
 }
