@@ -11,7 +11,9 @@
 # is stated next to its key. Time and score: docs/results.md. MEASURED: at this config the
 # detector does not yet learn to detect in its budget (held-out mAP 0.0014 without BEVCon, seed 0,
 # twelfth session); the probes of configs/ablations/bevdet_learn.yaml and bevdet_features.yaml
-# look for what makes it learn, and BEVCon's effect is not measured until it does.
+# look for what makes it learn, and BEVCon's effect is not measured until it does. Even with the
+# lidar depth as its depth distribution (the diagnostic `depth_oracle`, sixteenth session) it
+# scores mAP 0.0032: what stops it is not the depth.
 model:
   family: bevdet
   bevdet:
