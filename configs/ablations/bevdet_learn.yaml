@@ -91,3 +91,11 @@ variants:
   - name: depth_oracle_stride4
     label: "DIAGNOSTIC: lidar depth as the depth distribution, stride-4 features, no contrast"
     set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_oracle: true, data.pipeline.lidar_depth: true, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4}
+  # Hypothesis probe (sixteenth session): with the oracle, stride-4 features learn where stride 16
+  # did not (the oracle at stride 4 is the first BEVDet run whose car heatmap loss fell well
+  # below 1.8), so what the predicted-depth stride-4 run (`bevdet_features.yaml`'s
+  # `stride4_depth`, mAP 0.0001) lacked is the depth; the ground-depth input lowered the depth
+  # BCE by a fifth at stride 16. One change against `stride4_depth`: + the ground-depth input.
+  - name: stride4_depth_ground
+    label: "stride 4 + lidar depth supervision + ground-depth input, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4, model.bevdet.depth_supervision.enabled: true, model.bevdet.img_view_transformer.depth_input: features_and_ground_depth}
