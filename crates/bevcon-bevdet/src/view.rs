@@ -129,17 +129,14 @@ impl LssView {
     /// (`[B, 4, 4]`, an adjacent frame's BEV frame -> the current one) when given.
     pub fn geometry(&self, rig: &RigTensors, fh: usize, fw: usize, to_cur: Option<&Tensor>) -> Result<Tensor> {
         let (b, n) = rig.check()?;
-        let f64v = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?) };
-        let k = f64v(&rig.intrinsics)?;
-        let a = f64v(&rig.img_aug)?;
-        let c2b = f64v(&rig.cam_to_bev)?;
         let cur = match to_cur {
             Some(t) => {
                 check_dims(t, "LssView::geometry to_cur", &[b, 4, 4])?;
-                Some(f64v(t)?)
+                Some(host_f64(t)?)
             }
             None => None,
         };
+        let rays = camera_rays(rig)?;
         let (hp, wp) = rig.image_hw;
         let us = self.pixels(fw, wp);
         let vs = self.pixels(fh, hp);
@@ -147,18 +144,10 @@ impl LssView {
         let mut out = Vec::with_capacity(b * n * nd * fh * fw * 3);
         for bi in 0..b {
             for ci in 0..n {
-                let o3 = (bi * n + ci) * 9;
-                let o4 = (bi * n + ci) * 16;
-                let kinv = inv3(&k[o3..o3 + 9]).ok_or_else(|| config_err("rig.intrinsics", format!("singular intrinsics of sample {bi}, camera {ci}")))?;
-                let ainv = inv3(&a[o3..o3 + 9]).ok_or_else(|| config_err("rig.img_aug", format!("singular image augmentation of sample {bi}, camera {ci}")))?;
-                let m = mul3(&kinv, &ainv);
+                let CameraRay { m, cam_to_bev } = rays[bi * n + ci];
                 let t = match &cur {
-                    Some(c) => bevcon_core::rig::mat4_mul(&c[bi * 16..bi * 16 + 16], &c2b[o4..o4 + 16]),
-                    None => {
-                        let mut t = [0f64; 16];
-                        t.copy_from_slice(&c2b[o4..o4 + 16]);
-                        t
-                    }
+                    Some(c) => bevcon_core::rig::mat4_mul(&c[bi * 16..bi * 16 + 16], &cam_to_bev),
+                    None => cam_to_bev,
                 };
                 for &d in &self.depths {
                     for &v in &vs {
@@ -185,10 +174,7 @@ impl LssView {
     /// to the road) all D + 1 are 0.
     pub fn ground_depth_channels(&self, rig: &RigTensors, fh: usize, fw: usize) -> Result<Tensor> {
         let (b, n) = rig.check()?;
-        let f64v = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?) };
-        let k = f64v(&rig.intrinsics)?;
-        let a = f64v(&rig.img_aug)?;
-        let c2b = f64v(&rig.cam_to_bev)?;
+        let rays = camera_rays(rig)?;
         let (hp, wp) = rig.image_hw;
         let us = self.pixels(fw, wp);
         let vs = self.pixels(fh, hp);
@@ -197,12 +183,8 @@ impl LssView {
         let last = self.depths.last().copied().unwrap_or(0.0);
         let plane = fh * fw;
         let mut out = vec![0f32; b * n * (nd + 1) * plane];
-        for bn in 0..b * n {
-            let (o3, o4) = (bn * 9, bn * 16);
-            let kinv = inv3(&k[o3..o3 + 9]).ok_or_else(|| config_err("rig.intrinsics", format!("singular intrinsics of sample {}, camera {}", bn / n, bn % n)))?;
-            let ainv = inv3(&a[o3..o3 + 9]).ok_or_else(|| config_err("rig.img_aug", format!("singular image augmentation of sample {}, camera {}", bn / n, bn % n)))?;
-            let m = mul3(&kinv, &ainv);
-            let t = &c2b[o4..o4 + 16];
+        for (bn, ray) in rays.iter().enumerate() {
+            let (m, t) = (&ray.m, &ray.cam_to_bev);
             let block = &mut out[bn * (nd + 1) * plane..(bn + 1) * (nd + 1) * plane];
             for (i, &v) in vs.iter().enumerate() {
                 for (j, &u) in us.iter().enumerate() {
@@ -325,14 +307,18 @@ impl LssView {
         Ok((cells, bins))
     }
 
+    /// [`Self::depth_targets`] for features of `fh x fw` cells on a network input of `image_hw`.
+    fn depth_targets_on(&self, pts: &Tensor, fh: usize, fw: usize, image_hw: (usize, usize)) -> Result<(Vec<u32>, Vec<usize>)> {
+        self.depth_targets(pts, fh, fw, (image_hw.0 as f64 / fh as f64, image_hw.1 as f64 / fw as f64))
+    }
+
     /// The depth distribution `[B, N, D, fH, fW]` with every cell that has a lidar target (see
     /// [`Self::depth_targets`]) replaced by the one-hot of its bin; the other cells unchanged
     /// (and their gradient kept).
     pub fn oracle_depth(&self, depth: &Tensor, pts: &Tensor, image_hw: (usize, usize)) -> Result<Tensor> {
         let (b, n, nd, fh, fw) = depth.dims5()?;
         check_dims(pts, "LssView::oracle_depth lidar points", &[b, n, usize::MAX, 3])?;
-        let stride = (image_hw.0 as f64 / fh as f64, image_hw.1 as f64 / fw as f64);
-        let (cells, bins) = self.depth_targets(pts, fh, fw, stride)?;
+        let (cells, bins) = self.depth_targets_on(pts, fh, fw, image_hw)?;
         let total = b * n * fh * fw;
         let mut keep = vec![1f32; total];
         let mut onehot = vec![0f32; total * nd];
@@ -369,8 +355,7 @@ impl LssView {
         let (b, n, nd, fh, fw) = depth.dims5()?;
         check_dims(depth, "LssView::depth_loss depth", &[b, n, self.depths.len(), fh, fw])?;
         check_dims(pts, "LssView::depth_loss lidar points", &[b, n, usize::MAX, 3])?;
-        let stride = (image_hw.0 as f64 / fh as f64, image_hw.1 as f64 / fw as f64);
-        let (cells, bins) = self.depth_targets(pts, fh, fw, stride)?;
+        let (cells, bins) = self.depth_targets_on(pts, fh, fw, image_hw)?;
         if cells.is_empty() {
             return Ok((depth.sum_all()? * 0.0)?);
         }
@@ -390,6 +375,38 @@ impl LssView {
         let bce = (pos + neg)?.sum_all()?.neg()?;
         Ok(((bce / f as f64)? * self.depth_sup.weight)?)
     }
+}
+
+/// One camera of a rig on the host: `m = K^-1 * A^-1` (network-input pixel -> camera ray at
+/// depth 1) and its camera -> BEV-frame matrix, both row-major.
+#[derive(Debug, Clone, Copy)]
+struct CameraRay {
+    m: [f64; 9],
+    cam_to_bev: [f64; 16],
+}
+
+/// A tensor's values as f64 on the host.
+fn host_f64(t: &Tensor) -> Result<Vec<f64>> {
+    Ok(t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+}
+
+/// The [`CameraRay`] of every (sample, camera) of `rig`, sample-major; an error naming the rig
+/// field when an intrinsics or image-augmentation matrix is singular.
+fn camera_rays(rig: &RigTensors) -> Result<Vec<CameraRay>> {
+    let (_, n) = rig.check()?;
+    let k = host_f64(&rig.intrinsics)?;
+    let a = host_f64(&rig.img_aug)?;
+    let c2b = host_f64(&rig.cam_to_bev)?;
+    (0..k.len() / 9)
+        .map(|bn| {
+            let (o3, o4) = (bn * 9, bn * 16);
+            let kinv = inv3(&k[o3..o3 + 9]).ok_or_else(|| config_err("rig.intrinsics", format!("singular intrinsics of sample {}, camera {}", bn / n, bn % n)))?;
+            let ainv = inv3(&a[o3..o3 + 9]).ok_or_else(|| config_err("rig.img_aug", format!("singular image augmentation of sample {}, camera {}", bn / n, bn % n)))?;
+            let mut cam_to_bev = [0f64; 16];
+            cam_to_bev.copy_from_slice(&c2b[o4..o4 + 16]);
+            Ok(CameraRay { m: mul3(&kinv, &ainv), cam_to_bev })
+        })
+        .collect()
 }
 
 /// Row-major 3x3 inverse; `None` when singular.
