@@ -99,3 +99,26 @@ variants:
   - name: stride4_depth_ground
     label: "stride 4 + lidar depth supervision + ground-depth input, no contrast"
     set: {bevcon.enabled: false, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4, model.bevdet.depth_supervision.enabled: true, model.bevdet.img_view_transformer.depth_input: features_and_ground_depth}
+  # Hypothesis probe (seventeenth session): the predicted depth at stride 4 stays far from the
+  # lidar's (depth BCE 9.8 with supervision and the ground-depth input, the oracle's car heatmap
+  # loss 1.60 against 1.80) because a 1x1 conv sees one feature cell: an object's depth is
+  # written in its extent, its bottom edge's row and its surroundings, not in one cell of C2 / C3
+  # features. BEVDepth's depth net has residual 3x3 blocks before its output (new key
+  # `img_view_transformer.depth_tower`: reduce 3x3 + 3 basic blocks + 1x1, 32 channels, its
+  # logits added to the 1x1 net's; receptive field +14 cells = 56 px). One change against
+  # `stride4_depth_ground`: + the tower. Expected: depth BCE well below 9.8 and mAP above the
+  # noise floor (towards the stride-4 oracle's 0.0044).
+  - name: stride4_depth_tower
+    label: "stride 4 + lidar depth supervision + ground-depth input + depth tower, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4, model.bevdet.depth_supervision.enabled: true, model.bevdet.img_view_transformer.depth_input: features_and_ground_depth, model.bevdet.img_view_transformer.depth_tower: {blocks: 3, channels: 32}}
+  # Diagnostic probe (seventeenth session): even with the oracle's depth at stride 4 BEVDet-tiny
+  # scores a tenth of the BEVFormer job (mAP 0.0044 against 0.0498). One structural difference
+  # downstream of the lifting: the BEV encoder's first stage has stride 2, so on this config's
+  # 1.6 m grid (the reference's is 0.8 m) the finest BEV features the head sees are 3.2 m cells
+  # upsampled (a car is 1.9 m wide), where BEVFormer-tiny's head reads its 2.048 m grid as it is
+  # and the reference's stage 0 lies at 1.6 m. Stage strides [1, 2, 2] with no extra upsample
+  # keep the encoder's finest stage at 1.6 m (the reference's 1.6 m). One change against
+  # `depth_oracle_stride4`.
+  - name: depth_oracle_stride4_bev_full_res
+    label: "DIAGNOSTIC: stride-4 oracle, BEV encoder stage 0 at the grid's resolution, no contrast"
+    set: {bevcon.enabled: false, model.bevdet.img_view_transformer.depth_oracle: true, data.pipeline.lidar_depth: true, model.bevdet.img_backbone.out_indices: [0, 1], model.bevdet.img_neck.in_channels: [64, 128], model.bevdet.img_view_transformer.downsample: 4, model.bevdet.img_bev_encoder_backbone.strides: [1, 2, 2], model.bevdet.img_bev_encoder_neck.extra_upsample: 1}

@@ -208,6 +208,36 @@ pub struct ViewTransformerConfig {
     /// config at its default.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub depth_oracle: bool,
+    /// A residual tower that gives the depth logits a receptive field (BEVDepth's `depth_conv`
+    /// idea; not in BEVDet): its D logits are added to the 1x1 depth net's. Default off (0
+    /// blocks); not written into a saved config at its default.
+    #[serde(default, skip_serializing_if = "DepthTowerConfig::is_off")]
+    pub depth_tower: DepthTowerConfig,
+}
+
+/// `img_view_transformer.depth_tower`: `reduce` (3x3 conv + BN + ReLU, the depth net's input ->
+/// `channels`), `blocks` residual 3x3 basic blocks (`layers.{i}`), `out` (1x1 conv -> D logits,
+/// with bias), on the same input as the 1x1 depth net (the features, and with
+/// `depth_input: features_and_ground_depth` the ground-depth channels). Its logits are added to
+/// the 1x1 net's depth logits before the softmax; the context channels stay the 1x1 net's.
+/// Each 3x3 conv widens the receptive field by 2 cells: BEVDepth's depth net has 3 basic blocks
+/// (+ ASPP and a deformable conv) where BEVDet has a 1x1 conv, which sees one feature cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthTowerConfig {
+    /// Residual basic blocks after `reduce`. Default 0: no tower (BEVDet's 1x1 depth net alone).
+    #[serde(default)]
+    pub blocks: usize,
+    /// The tower's width. Default 0: the neck's output channels.
+    #[serde(default)]
+    pub channels: usize,
+}
+
+impl DepthTowerConfig {
+    /// No tower (serde's skip test).
+    pub fn is_off(&self) -> bool {
+        self.blocks == 0
+    }
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -216,7 +246,7 @@ fn is_zero(x: &f64) -> bool {
 
 impl Default for ViewTransformerConfig {
     fn default() -> Self {
-        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum, depth_input: DepthNetInput::Features, ground_z: 0.0, depth_oracle: false }
+        Self { out_channels: 64, downsample: 16, frustum: FrustumPixels::Linspace, pool: VoxelPoolMode::Sum, depth_input: DepthNetInput::Features, ground_z: 0.0, depth_oracle: false, depth_tower: DepthTowerConfig::default() }
     }
 }
 

@@ -159,7 +159,7 @@ impl BevDet {
         for (frame, to_cur) in input.previous.iter().rev().take(self.cfg.num_adj) {
             let feats = self.encoder.run(&frame.images, false)?;
             let level = feats.levels.first().ok_or_else(|| config_err("img_neck", "no feature level"))?;
-            let (bev, _) = self.view.lift(level, &frame.rig, Some(to_cur))?;
+            let (bev, _) = self.view.lift(level, &frame.rig, Some(to_cur), false)?;
             maps.push(bev.detach());
         }
         while maps.len() < self.cfg.num_adj {

@@ -8,7 +8,9 @@
 use bevcon_core::rig::{BevGrid, RigTensors};
 use bevcon_core::view::{ViewInput, ViewOutput, ViewTransform};
 use bevcon_kernels::profile::timed;
-use bevcon_layers::conv::{Conv2d, Conv2dConfig};
+use bevcon_layers::conv::{Conv2d, Conv2dConfig, ConvBnRelu};
+use bevcon_layers::norm::BatchNormConfig;
+use bevcon_layers::resnet::ResBlock;
 use bevcon_layers::ops::softmax;
 use bevcon_layers::voxel_pool::{voxel_pool, VoxelGrid, VoxelPoolPlan};
 use candle_core::{DType, Tensor};
@@ -30,6 +32,8 @@ pub const AUX_ADJACENT: &str = "bevdet.adjacent";
 #[derive(Debug, Clone)]
 pub struct LssView {
     depth_net: Conv2d,
+    /// `depth_tower` (blocks > 0): logits added to the depth net's.
+    depth_tower: Option<DepthTower>,
     depths: Vec<f64>,
     voxel: VoxelGrid,
     grid: BevGrid,
@@ -64,8 +68,15 @@ impl LssView {
             DepthNetInput::FeaturesAndGroundDepth => depths.len() + 1,
         };
         let depth_net = Conv2d::new(Conv2dConfig::new(in_channels + geo, depths.len() + vt.out_channels, 1, 1, 0), vb.pp("depth_net"))?;
+        let depth_tower = if vt.depth_tower.is_off() {
+            None
+        } else {
+            let width = if vt.depth_tower.channels == 0 { in_channels } else { vt.depth_tower.channels };
+            Some(DepthTower::new(in_channels + geo, width, vt.depth_tower.blocks, depths.len(), vb.pp("depth_tower"))?)
+        };
         Ok(Self {
             depth_net,
+            depth_tower,
             depths,
             voxel,
             grid: cfg.bev_grid(),
@@ -212,16 +223,17 @@ impl LssView {
     /// the BEV map `[B, C * nz, H, W]` (each cell the sum of its frustum points' depth-weighted
     /// context, or with `pool: mean` that sum over the cell's point count) and the depth
     /// distribution `[B, N, D, fH, fW]`.
-    /// `to_cur`: see [`Self::geometry`].
-    pub fn lift(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
-        self.lift_with_depth(feats, rig, to_cur, None)
+    /// `to_cur`: see [`Self::geometry`]. `train` selects the depth tower's BatchNorm batch
+    /// statistics (no effect without a tower).
+    pub fn lift(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>, train: bool) -> Result<(Tensor, Tensor)> {
+        self.lift_with_depth(feats, rig, to_cur, None, train)
     }
 
     /// [`Self::lift`], with `lidar` (`[B, N, P, 3]` rows `[u, v, d]`, as
     /// [`Self::depth_targets`] reads them) replacing the depth distribution of every feature cell
     /// that has a lidar target by the one-hot of its bin (`img_view_transformer.depth_oracle`); the
     /// returned distribution is the one lifted.
-    pub fn lift_with_depth(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>, lidar: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
+    pub fn lift_with_depth(&self, feats: &Tensor, rig: &RigTensors, to_cur: Option<&Tensor>, lidar: Option<&Tensor>, train: bool) -> Result<(Tensor, Tensor)> {
         let (b, n) = rig.check()?;
         check_dims(feats, "LssView features", &[b, n, self.in_channels, usize::MAX, usize::MAX])?;
         if let Some([h, w]) = self.input_hw {
@@ -240,7 +252,14 @@ impl LssView {
                     Tensor::cat(&[&f, &g], 1)?
                 }
             };
-            Ok(self.depth_net.forward(&f)?)
+            let x = self.depth_net.forward(&f)?;
+            match &self.depth_tower {
+                None => Ok(x),
+                Some(t) => {
+                    let d = (x.narrow(1, 0, nd)? + t.forward(&f, train)?)?;
+                    Ok(Tensor::cat(&[&d, &x.narrow(1, nd, self.channels)?], 1)?)
+                }
+            }
         })?;
         let depth = softmax(&x.narrow(1, 0, nd)?, 1)?.reshape((b, n, nd, fh, fw))?;
         let depth = match lidar {
@@ -377,6 +396,30 @@ impl LssView {
     }
 }
 
+/// The depth tower (`img_view_transformer.depth_tower`): `reduce` -> `layers.{i}` -> `out`.
+#[derive(Debug, Clone)]
+struct DepthTower {
+    reduce: ConvBnRelu,
+    layers: Vec<ResBlock>,
+    out: Conv2d,
+}
+
+impl DepthTower {
+    fn new(cin: usize, width: usize, blocks: usize, nd: usize, vb: VarBuilder) -> Result<Self> {
+        let layers = (0..blocks).map(|i| ResBlock::basic(width, BatchNormConfig::default(), vb.pp(format!("layers.{i}")))).collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok(Self { reduce: ConvBnRelu::new(cin, width, vb.pp("reduce"))?, layers, out: Conv2d::new(Conv2dConfig::new(width, nd, 1, 1, 0), vb.pp("out"))? })
+    }
+
+    /// `x`: `[B * N, cin, fH, fW]` (the depth net's input) -> depth logits `[B * N, D, fH, fW]`.
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut y = self.reduce.forward(x, train)?;
+        for l in &self.layers {
+            y = l.forward_t(&y, train)?;
+        }
+        Ok(self.out.forward(&y)?)
+    }
+}
+
 /// One camera of a rig on the host: `m = K^-1 * A^-1` (network-input pixel -> camera ray at
 /// depth 1) and its camera -> BEV-frame matrix, both row-major.
 #[derive(Debug, Clone, Copy)]
@@ -444,7 +487,7 @@ impl LssView {
     fn forward_impl(&self, input: &ViewInput<'_>, lidar: Option<&Tensor>) -> bevcon_core::Result<ViewOutput> {
         input.features.check()?;
         let feats = input.features.levels.first().ok_or_else(|| bevcon_core::CoreError::Contract("LssView: no feature level".into()))?;
-        let (bev, depth) = self.lift_with_depth(feats, input.rig, None, lidar)?;
+        let (bev, depth) = self.lift_with_depth(feats, input.rig, None, lidar, input.train)?;
         let adj = if self.num_adj > 0 {
             Some(match input.history {
                 Some(h) => {

@@ -320,7 +320,7 @@ fn lifting_puts_each_feature_at_its_depth_in_the_right_cell() {
         data["img_view_transformer.depth_net.bias"].set(&Tensor::from_vec(bias, nd + c, &dev).unwrap()).unwrap();
     }
     let feats = Tensor::zeros((1, 1, 32, 4, 8), DType::F32, &dev).unwrap();
-    let (bev, depth) = view.lift(&feats, &rig, None).unwrap();
+    let (bev, depth) = view.lift(&feats, &rig, None, false).unwrap();
     assert_eq!(bev.dims(), &[1, 8, 16, 16]);
     assert_eq!(depth.dims(), &[1, 1, nd, 4, 8]);
     let m: Vec<Vec<Vec<f32>>> = bev.squeeze(0).unwrap().to_vec3().unwrap();
@@ -365,7 +365,7 @@ fn mean_pooling_makes_a_cells_value_independent_of_its_point_count() {
             data["img_view_transformer.depth_net.bias"].set(&Tensor::from_vec(bias, nd + c, &dev).unwrap()).unwrap();
         }
         let feats = Tensor::zeros((1, 1, 32, 4, 8), DType::F32, &dev).unwrap();
-        let (bev, _) = view.lift(&feats, &rig, None).unwrap();
+        let (bev, _) = view.lift(&feats, &rig, None, false).unwrap();
         assert_eq!(bev.dims(), &[1, 8, 16, 16]);
         maps.push(bev.squeeze(0).unwrap().get(0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
     }
@@ -441,7 +441,7 @@ fn ground_depth_channels_peak_where_each_ray_meets_the_road() {
     assert!(diff < 1e-4, "{diff}");
     // and the lifting runs with them
     let feats = rand_tensor(&[1, 1, 32, fh, fw], 3, &dev);
-    let (bev, _) = view.lift(&feats, &rig, None).unwrap();
+    let (bev, _) = view.lift(&feats, &rig, None, false).unwrap();
     assert_eq!(bev.dims(), &[1, 8, 16, 16]);
 }
 
@@ -549,6 +549,63 @@ fn every_trainable_variable_gets_a_gradient_with_ground_depth_input() {
     let mut cfg = small_cfg();
     cfg.img_view_transformer.depth_input = bevcon_bevdet::config::DepthNetInput::FeaturesAndGroundDepth;
     every_variable_gets_a_gradient(cfg);
+}
+
+/// The same with a depth tower (`img_view_transformer.depth_tower`): its reduce conv, every
+/// basic block and its output conv get gradients, through the depth distribution alone.
+#[test]
+fn every_trainable_variable_gets_a_gradient_with_a_depth_tower() {
+    let mut cfg = small_cfg();
+    cfg.img_view_transformer.depth_tower = bevcon_bevdet::config::DepthTowerConfig { blocks: 2, channels: 16 };
+    every_variable_gets_a_gradient(cfg);
+}
+
+/// The depth tower's logits are added to the 1x1 depth net's before the softmax, and only to
+/// the depth: with the 1x1 net's depth logits flat (weight 0, bias 0) and the tower's output
+/// bias one-hot at bin 3 (its weight 0), every cell's distribution peaks at bin 3 and equals
+/// softmax(tower bias); the context (the 1x1 net's bias) lifts unchanged. Parameter names: the
+/// tower lives under `img_view_transformer.depth_tower.{reduce, layers.i, out}`.
+#[test]
+fn depth_tower_logits_add_to_the_depth_nets_before_the_softmax() {
+    let dev = Device::Cpu;
+    let mut cfg = small_cfg();
+    cfg.num_cams = 1;
+    cfg.img_view_transformer.depth_tower = bevcon_bevdet::config::DepthTowerConfig { blocks: 1, channels: 8 };
+    let vm = VarMap::new();
+    let view = LssView::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("img_view_transformer")).unwrap();
+    let nd = 15;
+    let c = 8;
+    {
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().filter(|k| k.contains("depth_tower")).collect();
+        names.sort();
+        assert!(names.iter().any(|k| k.as_str() == "img_view_transformer.depth_tower.reduce.conv.weight"), "{names:?}");
+        assert!(names.iter().any(|k| k.as_str() == "img_view_transformer.depth_tower.layers.0.conv2.weight"), "{names:?}");
+        assert!(names.iter().any(|k| k.as_str() == "img_view_transformer.depth_tower.out.bias"), "{names:?}");
+        let mut bias = vec![0f32; nd + c];
+        bias[nd] = 1.0;
+        data["img_view_transformer.depth_net.weight"].set(&Tensor::zeros((nd + c, 32, 1, 1), DType::F32, &dev).unwrap()).unwrap();
+        data["img_view_transformer.depth_net.bias"].set(&Tensor::from_vec(bias, nd + c, &dev).unwrap()).unwrap();
+        let mut tb = vec![0f32; nd];
+        tb[3] = 5.0;
+        data["img_view_transformer.depth_tower.out.weight"].set(&Tensor::zeros((nd, 8, 1, 1), DType::F32, &dev).unwrap()).unwrap();
+        data["img_view_transformer.depth_tower.out.bias"].set(&Tensor::from_vec(tb, nd, &dev).unwrap()).unwrap();
+    }
+    let rig = ring_rig(1, 1, (64, 128), (64, 128), EYE3, eye4(), &dev);
+    let feats = rand_tensor(&[1, 1, 32, 4, 8], 3, &dev);
+    let (bev, depth) = view.lift(&feats, &rig, None, true).unwrap();
+    let p3 = 5f64.exp() / (5f64.exp() + 14.0);
+    let d: Vec<f32> = depth.flatten_all().unwrap().to_vec1().unwrap();
+    for (i, &v) in d.iter().enumerate() {
+        let bin = (i / 32) % nd;
+        let want = if bin == 3 { p3 } else { 1.0 / (5f64.exp() + 14.0) };
+        assert!((v as f64 - want).abs() < 1e-6, "cell {i} bin {bin}: {v} vs {want}");
+    }
+    // the context: channel 0 = 1 everywhere, so the lifted mass of channel 0 is the kept points'
+    // depth mass and the other channels are 0
+    let m: Vec<Vec<Vec<f32>>> = bev.squeeze(0).unwrap().to_vec3().unwrap();
+    assert!(m[0].iter().flatten().sum::<f32>() > 1.0);
+    assert!(m[1..].iter().all(|ch| ch.iter().flatten().all(|&v| v == 0.0)));
 }
 
 fn every_variable_gets_a_gradient(cfg: BevDetConfig) {

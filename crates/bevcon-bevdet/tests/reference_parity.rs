@@ -192,7 +192,7 @@ fn frustum_geometry_matches_reference_under_image_and_bev_augmentation() {
 fn lss_lift_depth_distribution_and_bev_map_match_reference() {
     let s = setup();
     let rig = rig(&s.fx);
-    let (bev, depth) = s.view.lift(t(&s.fx, "input.feats"), &rig, None).unwrap();
+    let (bev, depth) = s.view.lift(t(&s.fx, "input.feats"), &rig, None, false).unwrap();
     assert_close(&depth, t(&s.fx, "output.depth"), "depth distribution [B, N, D, fH, fW]");
     assert_close(&bev, t(&s.fx, "output.bev"), "lifted BEV map [B, C, 16, 16]");
     // negative control: the same weights with the feature-cell-centre frustum
@@ -201,7 +201,7 @@ fn lss_lift_depth_distribution_and_bev_map_match_reference() {
     let vm = VarMap::new();
     let v2 = LssView::new(&c2, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("img_view_transformer")).unwrap();
     load_into_varmap(&vm, &s.fx, "lss", &["input.", "output.", "grad.", "g.", "img_bev", "pts_bbox"]).unwrap();
-    let (bev2, _) = v2.lift(t(&s.fx, "input.feats"), &rig, None).unwrap();
+    let (bev2, _) = v2.lift(t(&s.fx, "input.feats"), &rig, None, false).unwrap();
     let (d, sc) = diff(&bev2, t(&s.fx, "output.bev"), "centres");
     assert!(d > 1e-2 * sc, "the centres frustum should not match the reference: {d} vs {sc}");
 }
@@ -213,7 +213,7 @@ fn lss_lift_gradients_to_features_and_depth_net_match_reference() {
     let s = setup();
     let rig = rig(&s.fx);
     let feats = Var::from_tensor(t(&s.fx, "input.feats")).unwrap();
-    let (bev, _) = s.view.lift(feats.as_tensor(), &rig, None).unwrap();
+    let (bev, _) = s.view.lift(feats.as_tensor(), &rig, None, false).unwrap();
     let grads = (bev * t(&s.fx, "g.bev")).unwrap().sum_all().unwrap().backward().unwrap();
     assert_close(grads.get(feats.as_tensor()).expect("no gradient for the features"), t(&s.fx, "grad.lift.feats"), "d/d features");
     for p in ["img_view_transformer.depth_net.weight", "img_view_transformer.depth_net.bias"] {

@@ -188,6 +188,12 @@ impl ResBlock {
         Ok(Self { convs, bns, downsample })
     }
 
+    /// A stride-1 basic block `planes -> planes` (torchvision's `BasicBlock`: `conv1`, `bn1`,
+    /// `conv2`, `bn2`, no downsample), plain 3x3 convolutions.
+    pub fn basic(planes: usize, norm: BatchNormConfig, vb: VarBuilder) -> Result<Self> {
+        Self::new(planes, planes, 1, false, ResNetStyle::Pytorch, None, norm, vb)
+    }
+
     fn set_frozen(&mut self) {
         for c in &mut self.convs {
             c.set_frozen(true);
