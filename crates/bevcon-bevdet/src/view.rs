@@ -370,7 +370,10 @@ impl LssView {
 
     /// The depth-supervision loss (see `DepthSupervisionConfig`) of a depth distribution
     /// `[B, N, D, fH, fW]` against lidar points `[B, N, P, 3]` on a network input of `image_hw`.
+    /// In f32 whatever the distribution's dtype (a half-precision one is cast first: bf16 rounds
+    /// `1 - 1e-7` to 1).
     pub fn depth_loss(&self, depth: &Tensor, pts: &Tensor, image_hw: (usize, usize)) -> Result<Tensor> {
+        let depth = &bevcon_layers::ops::widen(depth)?;
         let (b, n, nd, fh, fw) = depth.dims5()?;
         check_dims(depth, "LssView::depth_loss depth", &[b, n, self.depths.len(), fh, fw])?;
         check_dims(pts, "LssView::depth_loss lidar points", &[b, n, usize::MAX, 3])?;

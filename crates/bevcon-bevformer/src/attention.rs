@@ -7,6 +7,7 @@
 use std::f64::consts::PI;
 
 use bevcon_layers::deform_attn::ms_deform_attn;
+use bevcon_layers::sampling::{coord_dtype, to_coords};
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
@@ -56,11 +57,15 @@ impl OffsetInit {
     }
 }
 
-/// `[L, 2]` tensor of `(w, h)` per level (the offset normaliser), shaped for broadcasting
-/// against `[.., heads, levels, points, 2]` locations.
-fn normalizer(shapes: &[(usize, usize)], like: &Tensor) -> Result<Tensor> {
+/// Sampling offsets (`[.., heads, levels, points, 2]`, any dtype) divided by the offset
+/// normaliser `(w, h)` of each level, in f32 (f64 for f64 offsets) whatever the model's dtype:
+/// sampling locations are geometry (`bevcon_layers::sampling`'s module doc), so the offsets
+/// leave a bf16 / f16 network here and are added to f32 reference points.
+fn normalized_offsets(off: &Tensor, shapes: &[(usize, usize)]) -> Result<Tensor> {
+    let off = to_coords(off)?;
     let v: Vec<f32> = shapes.iter().flat_map(|&(h, w)| [w as f32, h as f32]).collect();
-    Ok(Tensor::from_vec(v, (1, 1, 1, shapes.len(), 1, 2), like.device())?.to_dtype(like.dtype())?)
+    let norm = Tensor::from_vec(v, (1, 1, 1, shapes.len(), 1, 2), off.device())?.to_dtype(off.dtype())?;
+    Ok(off.broadcast_div(&norm)?)
 }
 
 /// The deformable attention inside SCA (`MSDeformableAttention3D`): offsets and weights from
@@ -96,7 +101,8 @@ impl MsDeformableAttention3D {
 
     /// - `query`: `[BN, L, C]` (rebatched queries of each (sample, camera));
     /// - `value`: `[BN, K, C]` image features, `K = sum h * w` over `shapes`;
-    /// - `refs`: `[BN, L, D, 2]` normalised image coordinates of the pillar points.
+    /// - `refs`: `[BN, L, D, 2]` normalised image coordinates of the pillar points (f32, the
+    ///   locations' dtype whatever the query's).
     ///
     /// Returns `[BN, L, C]`.
     pub fn forward(&self, query: &Tensor, value: &Tensor, refs: &Tensor, shapes: &[(usize, usize)]) -> Result<Tensor> {
@@ -112,9 +118,9 @@ impl MsDeformableAttention3D {
         }
         let v = self.value_proj.forward(value)?.reshape((bn, k, nh, c / nh))?;
         let off = self.sampling_offsets.forward(query)?.reshape((bn, l, nh, nl, np, 2))?;
-        let off = off.broadcast_div(&normalizer(shapes, query)?)?;
+        let off = normalized_offsets(&off, shapes)?;
         let off = off.reshape((bn * l, nh * nl, np / d, d, 2))?;
-        let r = refs.reshape((bn * l, 1, 1, d, 2))?;
+        let r = to_coords(refs)?.reshape((bn * l, 1, 1, d, 2))?;
         let loc = off.broadcast_add(&r)?.reshape((bn, l, nh, nl, np, 2))?;
         let aw = self.attention_weights.forward(query)?.reshape((bn, l, nh, nl * np))?;
         let aw = softmax_last(&aw)?.reshape((bn, l, nh, nl, np))?;
@@ -174,7 +180,7 @@ impl SpatialCrossAttention {
         let (bn, ml, d) = (b * hits.cams, hits.max_len, hits.depth);
         let gather = Tensor::from_slice(&hits.gather, bn * ml, dev)?;
         let scatter = Tensor::from_slice(&hits.scatter, bn * ml, dev)?;
-        let refs = Tensor::from_slice(&hits.refs, (bn, ml, d, 2), dev)?.to_dtype(query.dtype())?;
+        let refs = Tensor::from_slice(&hits.refs, (bn, ml, d, 2), dev)?.to_dtype(coord_dtype(query.dtype()))?;
         let flat = query.reshape((b * q, c))?;
         let rebatch = flat.index_select(&gather, 0)?.reshape((bn, ml, c))?;
         let out = timed("sca.deform_attn", || self.deformable_attention.forward(&rebatch, value, &refs, shapes))?;
@@ -250,7 +256,7 @@ impl TemporalSelfAttention {
     /// - `query`, `query_pos`: `[B, Q, C]`, `Q = h * w` (the BEV);
     /// - `value`: see [`TsaValue`];
     /// - `refs`: `[B * 2, Q, 2]` normalised reference points into (previous, current) — the
-    ///   previous entry shifted by the ego motion.
+    ///   previous entry shifted by the ego motion (f32 whatever the query's dtype).
     ///
     /// Returns `[B, Q, C]` (residual included).
     pub fn forward(&self, query: &Tensor, query_pos: &Tensor, value: TsaValue<'_>, refs: &Tensor, hw: (usize, usize), train: bool) -> Result<Tensor> {
@@ -272,8 +278,8 @@ impl TemporalSelfAttention {
         let v = self.value_proj.forward(&value)?.reshape((b * NUM_BEV_QUEUE, q, nh, c / nh))?;
         let off = self.sampling_offsets.forward(&qcat)?.reshape((b, q, nh, NUM_BEV_QUEUE, np * 2))?;
         let off = off.permute((0, 3, 1, 2, 4))?.reshape((b * NUM_BEV_QUEUE, q, nh, 1, np, 2))?;
-        let off = off.broadcast_div(&normalizer(&[hw], query)?)?;
-        let loc = off.broadcast_add(&refs.reshape((b * NUM_BEV_QUEUE, q, 1, 1, 1, 2))?)?;
+        let off = normalized_offsets(&off, &[hw])?;
+        let loc = off.broadcast_add(&to_coords(refs)?.reshape((b * NUM_BEV_QUEUE, q, 1, 1, 1, 2))?)?;
         let aw = self.attention_weights.forward(&qcat)?.reshape((b, q, nh, NUM_BEV_QUEUE, np))?;
         let aw = softmax_last(&aw)?.permute((0, 3, 1, 2, 4))?.reshape((b * NUM_BEV_QUEUE, q, nh, 1, np))?;
         let out = timed("tsa.deform_attn", || Ok::<_, crate::BevFormerError>(ms_deform_attn(&v.contiguous()?, &[hw], &loc.contiguous()?, &aw.contiguous()?)?))?;
@@ -321,7 +327,7 @@ impl CustomMsDeformableAttention {
 
     /// - `query`, `query_pos`: `[B, Q, C]` object queries;
     /// - `value`: `[B, h * w, C]` the BEV;
-    /// - `ref_xy`: `[B, Q, 2]` normalised reference points.
+    /// - `ref_xy`: `[B, Q, 2]` normalised reference points (f32 whatever the query's dtype).
     ///
     /// Returns `[B, Q, C]` (residual included).
     pub fn forward(&self, query: &Tensor, query_pos: &Tensor, value: &Tensor, ref_xy: &Tensor, hw: (usize, usize), train: bool) -> Result<Tensor> {
@@ -334,8 +340,8 @@ impl CustomMsDeformableAttention {
         let qp = (query + query_pos)?;
         let v = self.value_proj.forward(value)?.reshape((b, hw.0 * hw.1, nh, c / nh))?;
         let off = self.sampling_offsets.forward(&qp)?.reshape((b, q, nh, 1, np, 2))?;
-        let off = off.broadcast_div(&normalizer(&[hw], query)?)?;
-        let loc = off.broadcast_add(&ref_xy.reshape((b, q, 1, 1, 1, 2))?)?;
+        let off = normalized_offsets(&off, &[hw])?;
+        let loc = off.broadcast_add(&to_coords(ref_xy)?.reshape((b, q, 1, 1, 1, 2))?)?;
         let aw = softmax_last(&self.attention_weights.forward(&qp)?.reshape((b, q, nh, np))?)?.reshape((b, q, nh, 1, np))?;
         let out = ms_deform_attn(&v.contiguous()?, &[hw], &loc.contiguous()?, &aw.contiguous()?)?;
         let out = self.output_proj.forward(&out)?;

@@ -83,6 +83,8 @@ impl AuxHeatmapHead {
             all.extend(hm);
             peaks += p;
         }
+        // In f32 whatever the logits' dtype (the targets are built in f32).
+        let logits = &bevcon_layers::ops::widen(logits)?;
         let target = Tensor::from_vec(all, logits.dims(), logits.device())?.to_dtype(logits.dtype())?;
         let focal = FocalConfig { loss_weight: self.cfg.weight, ..FocalConfig::gaussian_default() };
         Ok(gaussian_focal_loss(&clip_sigmoid(logits, 1e-4)?, &target, None, &focal, Some(peaks.max(1) as f64))?)

@@ -19,6 +19,7 @@ use crate::config::{BevFormerConfig, CODE_SIZE};
 use crate::decoder::DetrDecoderLayer;
 use crate::error::{check_dims, config_err, Result};
 use bevcon_layers::nn::{inverse_sigmoid, Linear, LinearInit};
+use bevcon_layers::sampling::to_coords;
 use bevcon_kernels::profile::timed;
 
 /// `-log((1 - p) / p)` for p = 0.01: the classifier's initial bias.
@@ -81,7 +82,8 @@ impl RegBranch {
 pub struct HeadOutputs {
     /// `[B, Q, num_classes]` logits per decoder layer.
     pub cls: Vec<Tensor>,
-    /// `[B, Q, 10]` box codes per decoder layer (metric centres, log sizes, sin/cos, velocity).
+    /// `[B, Q, 10]` box codes per decoder layer (metric centres, log sizes, sin/cos, velocity);
+    /// f32 whatever the model's dtype (the refinement runs in f32).
     pub boxes: Vec<Tensor>,
 }
 
@@ -142,7 +144,10 @@ impl DetrHead {
         let value = bev.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?;
         let query_pos = self.query_embedding.narrow(1, 0, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
         let mut query = self.query_embedding.narrow(1, c, c)?.unsqueeze(0)?.broadcast_as((b, q, c))?.contiguous()?;
-        let mut reference = candle_nn::ops::sigmoid(&self.reference_points.forward(&query_pos)?)?; // [B, Q, 3]
+        // The reference points and the iterative refinement are geometry: f32 whatever the
+        // model's dtype (the regression branch's output leaves a bf16 / f16 network here, and
+        // the box codes are f32).
+        let mut reference = candle_nn::ops::sigmoid(&to_coords(&self.reference_points.forward(&query_pos)?)?)?; // [B, Q, 3]
         if let (Some(aux), true) = (&self.aux_heatmap, self.cfg.aux_heatmap.propose) {
             let (cells, xy) = match heatmap {
                 Some(logits) => self.proposals_of(logits)?,
@@ -158,6 +163,7 @@ impl DetrHead {
             let ref_xy = reference.narrow(2, 0, 2)?.contiguous()?;
             query = timed("decoder.layer", || layer.forward(&query, &query_pos, &value, &ref_xy, (h, w), train))?;
             let (cls, tmp) = timed("decoder.branches", || Ok::<_, crate::BevFormerError>((self.cls_branches[l].forward(&query)?, self.reg_branches[l].forward(&query)?)))?;
+            let tmp = to_coords(&tmp)?;
             let inv = inverse_sigmoid(&reference)?;
             let xy = candle_nn::ops::sigmoid(&(tmp.narrow(2, 0, 2)? + inv.narrow(2, 0, 2)?)?)?;
             let z = candle_nn::ops::sigmoid(&(tmp.narrow(2, 4, 1)? + inv.narrow(2, 2, 1)?)?)?;

@@ -219,7 +219,8 @@ impl BevFormerView {
                 None
             }
         };
-        let tsa_refs = Tensor::from_vec(refs, (b * 2, hw, 2), &dev)?.to_dtype(bev_query.dtype())?;
+        // Reference points are geometry: f32 whatever the model's dtype (f64 models: f64).
+        let tsa_refs = Tensor::from_vec(refs, (b * 2, hw, 2), &dev)?.to_dtype(bevcon_layers::sampling::coord_dtype(bev_query.dtype()))?;
         let inp = EncoderInputs {
             bev_query: &bev_query,
             bev_pos: &bev_pos,

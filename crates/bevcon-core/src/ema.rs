@@ -7,6 +7,13 @@
 //! `BatchNorm2d` keeps its running statistics (`running_mean`, `running_var`) as variables of the
 //! map it was built from, so they are covered like parameters (a test pins this). The twin runs
 //! on detached inputs and detaches its outputs: it never receives gradient.
+//!
+//! **Half precision.** Built in f16 / bf16 (mixed-precision training), the twin keeps an f32
+//! copy of each of its half-precision variables: the average is taken in f32 on that copy (the
+//! online side read from the working variable, i.e. the f32 master rounded) and cast into the
+//! variable the twin's forward reads. In bf16 itself `(1 - m) online` at m = 0.999 falls below
+//! `m ema`'s last mantissa bit and the twin would never move. Checkpoints get the f32 copies.
+//! (BatchNorm statistics are f32 in every precision: they are averaged directly.)
 
 use std::collections::HashMap;
 use std::sync::MutexGuard;
@@ -24,6 +31,8 @@ pub struct EmaTwin {
     ema: VarMap,
     encoder: Box<dyn ImageEncoder>,
     names: Vec<String>,
+    /// The f32 average of each half-precision twin variable (by name); none for f32 / f64 ones.
+    shadow: HashMap<String, Var>,
     momentum: f64,
     train_mode: bool,
 }
@@ -66,7 +75,13 @@ impl EmaTwin {
         if names.is_empty() {
             return Err(CoreError::Contract("EmaTwin: the encoder constructor created no variable in the twin's VarMap".into()));
         }
-        let twin = Self { online: online.clone(), ema, encoder: Box::new(encoder), names, momentum, train_mode };
+        let mut shadow = HashMap::new();
+        for (name, v) in lock(&ema)?.iter() {
+            if matches!(v.dtype(), DType::F16 | DType::BF16) {
+                shadow.insert(name.clone(), Var::zeros(v.shape(), DType::F32, v.device())?);
+            }
+        }
+        let twin = Self { online: online.clone(), ema, encoder: Box::new(encoder), names, shadow, momentum, train_mode };
         twin.copy_from_online()?;
         Ok(twin)
     }
@@ -95,9 +110,16 @@ impl EmaTwin {
                     got: format!("{:?} {:?}", o.dims(), o.dtype()),
                 });
             }
-            let ov = o.as_tensor().detach();
-            let new = if m == 0.0 { ov.copy()? } else { ((e.as_tensor().detach() * m)? + (ov * (1.0 - m))?)? };
-            e.set(&new)?;
+            // A half-precision variable is averaged in f32 on its shadow, then cast into it.
+            let (acc, ov) = match self.shadow.get(name) {
+                Some(sh) => (sh, o.as_tensor().detach().to_dtype(DType::F32)?),
+                None => (e, o.as_tensor().detach()),
+            };
+            let new = if m == 0.0 { ov.copy()? } else { ((acc.as_tensor().detach() * m)? + (ov * (1.0 - m))?)? };
+            acc.set(&new)?;
+            if self.shadow.contains_key(name) {
+                e.set(&new.to_dtype(e.dtype())?)?;
+            }
         }
         Ok(())
     }
@@ -131,20 +153,22 @@ impl EmaTwin {
         self.momentum
     }
 
-    /// The twin's variables as `name -> tensor` (detached copies), for checkpoints.
+    /// The twin's variables as `name -> tensor` (detached copies), for checkpoints; a
+    /// half-precision variable's f32 average (see the module doc), so checkpoints hold f32.
     pub fn named_tensors(&self) -> Result<HashMap<String, Tensor>> {
         let ema = lock(&self.ema)?;
         let mut out = HashMap::with_capacity(self.names.len());
         for name in &self.names {
             let v = ema.get(name).ok_or_else(|| CoreError::Contract(format!("EmaTwin: `{name}` left the twin's map")))?;
+            let v = self.shadow.get(name).unwrap_or(v);
             out.insert(name.clone(), v.as_tensor().detach().copy()?);
         }
         Ok(out)
     }
 
     /// Loads a checkpoint written from [`Self::named_tensors`]: every twin variable must be
-    /// present with its shape (converted to the variable's dtype and device); extra names are
-    /// an error too.
+    /// present with its shape (converted to the variable's dtype and device; a half-precision
+    /// variable's f32 average set from it too); extra names are an error too.
     pub fn load_named(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         let ema = lock(&self.ema)?;
         let mut missing: Vec<&str> = self.names.iter().filter(|n| !tensors.contains_key(*n)).map(|n| n.as_str()).collect();
@@ -162,7 +186,11 @@ impl EmaTwin {
             if t.dims() != v.dims() {
                 return Err(CoreError::Shape { what: format!("EMA checkpoint `{name}`"), expected: format!("{:?}", v.dims()), got: format!("{:?}", t.dims()) });
             }
-            v.set(&t.detach().to_dtype(v.dtype())?.to_device(v.device())?)?;
+            let t = t.detach().to_device(v.device())?;
+            if let Some(sh) = self.shadow.get(name) {
+                sh.set(&t.to_dtype(DType::F32)?)?;
+            }
+            v.set(&t.to_dtype(v.dtype())?)?;
         }
         Ok(())
     }

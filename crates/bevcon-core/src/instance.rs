@@ -15,7 +15,7 @@
 
 use bevcon_layers::contrastive::{contrastive_loss_masked, l2_normalize, NotNegatives};
 use bevcon_layers::roi_align::{roi_align, roi_align_rotated, RoiAlignConfig};
-use bevcon_layers::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
+use bevcon_layers::sampling::{coord_dtype, gather_bilinear, index_dtype, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
@@ -133,7 +133,8 @@ pub fn pool_bev(map: &Tensor, grid: &BevGrid, boxes: &[BevFootprint], cfg: &Inst
                 let r = bx.enclosing_cells(grid);
                 rois.extend_from_slice(&[bx.sample as f64, r[0], r[1], r[2], r[3]]);
             }
-            let rois = Tensor::from_vec(rois, (m, 5), dev)?.to_dtype(dt)?;
+            // Box geometry in f32 (f64) whatever the map's dtype.
+            let rois = Tensor::from_vec(rois, (m, 5), dev)?.to_dtype(coord_dtype(dt))?;
             let pooled = roi_align(map, &rois, &roi_cfg)?; // (M, C, s, s)
             Ok(pooled.mean(3)?.mean(2)?)
         }
@@ -151,7 +152,7 @@ pub fn pool_bev(map: &Tensor, grid: &BevGrid, boxes: &[BevFootprint], cfg: &Inst
                 // Box-frame x (the length, along the heading) is the RoI's w.
                 rois.extend_from_slice(&[bx.sample as f64, col, row, bx.length / dx, bx.width / dy, bx.yaw]);
             }
-            let rois = Tensor::from_vec(rois, (m, 6), dev)?.to_dtype(dt)?;
+            let rois = Tensor::from_vec(rois, (m, 6), dev)?.to_dtype(coord_dtype(dt))?;
             let pooled = roi_align_rotated(map, &rois, &roi_cfg)?;
             Ok(pooled.mean(3)?.mean(2)?)
         }
@@ -166,10 +167,10 @@ pub fn pool_bev(map: &Tensor, grid: &BevGrid, boxes: &[BevFootprint], cfg: &Inst
                 ys.push(row - 0.5);
                 base.push((bx.sample * h * w) as f64);
             }
-            let idx_dt = if b * h * w >= (1 << 24) { DType::F64 } else { dt };
-            let x = Tensor::from_vec(xs, m, dev)?.to_dtype(dt)?;
-            let y = Tensor::from_vec(ys, m, dev)?.to_dtype(dt)?;
-            let base = Tensor::from_vec(base, m, dev)?.to_dtype(idx_dt)?;
+            let cd = coord_dtype(dt);
+            let x = Tensor::from_vec(xs, m, dev)?.to_dtype(cd)?;
+            let y = Tensor::from_vec(ys, m, dev)?.to_dtype(cd)?;
+            let base = Tensor::from_vec(base, m, dev)?.to_dtype(index_dtype(b * h * w, cd))?;
             let table = map.permute((0, 2, 3, 1))?.contiguous()?.reshape((b * h * w, c))?;
             Ok(gather_bilinear(&table, &x, &y, &base, MapGeom { h, w, row_stride: 1 }, OutOfBounds::Zeros, None, DEFAULT_CHUNK)?)
         }

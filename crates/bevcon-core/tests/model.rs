@@ -454,3 +454,42 @@ fn a_history_carries_named_tensors_besides_the_main_representation() {
     assert!(h.get("features").is_none());
     assert_eq!(h.extra.len(), 2);
 }
+
+/// Issue 27: a twin built in bf16 (mixed-precision training) averages in f32. At m = 0.999 an
+/// online move of 0.5 adds 5e-4 a step, under half a bf16 ulp of weights near 1: averaged in
+/// bf16 the twin would never move. Its checkpoint tensors are the f32 averages; BatchNorm
+/// statistics are f32 in both maps.
+#[test]
+fn a_bf16_ema_twin_averages_in_f32_issue_27() {
+    let vm = VarMap::new();
+    let _online = MockEncoder::new(candle_nn::VarBuilder::from_varmap(&vm, DType::BF16, &Device::Cpu).pp("encoder")).unwrap();
+    let ema = EmaTwin::new(&vm, DType::BF16, &Device::Cpu, 0.999, true, |vb| MockEncoder::new(vb.pp("encoder"))).unwrap();
+    let start = ema.named_tensors().unwrap();
+    assert_eq!(start["encoder.bn0.weight"].dtype(), DType::F32, "checkpoints hold f32");
+    assert_eq!(start["encoder.bn0.running_var"].dtype(), DType::F32);
+    assert_eq!(vm.data().lock().unwrap()["encoder.bn0.weight"].dtype(), DType::BF16);
+    assert_eq!(vm.data().lock().unwrap()["encoder.bn0.running_mean"].dtype(), DType::F32, "BatchNorm statistics stay f32");
+    // bn0.weight starts at 1 (bf16 ulp 2^-7); move every online variable by 0.5.
+    for var in vm.all_vars() {
+        var.set(&(var.as_tensor() + 0.5).unwrap()).unwrap();
+    }
+    for _ in 0..10 {
+        ema.update().unwrap();
+    }
+    let after = ema.named_tensors().unwrap();
+    let moved = 0.5 * (1.0 - 0.999f64.powi(10));
+    for n in ["encoder.bn0.weight", "encoder.conv0.weight", "encoder.bn0.running_mean"] {
+        let d = (&after[n] - &start[n]).unwrap();
+        let (lo, hi) = (d.min_all().unwrap(), d.max_all().unwrap());
+        let (lo, hi) = (lo.to_scalar::<f32>().unwrap() as f64, hi.to_scalar::<f32>().unwrap() as f64);
+        // f32 accumulation of the rounded online values: within bf16 rounding of 0.5 + w
+        assert!((lo - moved).abs() < 0.1 * moved && (hi - moved).abs() < 0.1 * moved, "{n}: moved by [{lo}, {hi}], want {moved}");
+    }
+    // The twin's forward reads the average, cast to bf16.
+    let w = ema.varmap().data().lock().unwrap()["encoder.bn0.weight"].as_tensor().to_dtype(DType::F32).unwrap();
+    let want = after["encoder.bn0.weight"].to_dtype(DType::BF16).unwrap().to_dtype(DType::F32).unwrap();
+    assert_eq!(max_abs(&(w - want).unwrap()), 0.0);
+    // The f32 averages round-trip through a checkpoint.
+    ema.load_named(&start).unwrap();
+    assert_eq!(max_abs(&(&ema.named_tensors().unwrap()["encoder.bn0.weight"] - &start["encoder.bn0.weight"]).unwrap()), 0.0);
+}

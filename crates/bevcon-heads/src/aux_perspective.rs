@@ -32,6 +32,7 @@ use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::ImageFeatures;
 use bevcon_layers::conv::{Conv2d, Conv2dConfig, ConvBnRelu};
 use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, FocalConfig};
+use bevcon_layers::ops::widen;
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 
@@ -336,12 +337,14 @@ impl AuxPerspectiveHead {
         }
         let geo = LevelGeometry { image_hw: rig.image_hw, feat_hw: (fh, fw), stride };
         let tg = perspective_targets(&rows, &labels, &mats, n, geo, self.num_classes, &self.cfg);
-        let dev = out.heatmap.device();
-        let dtype = out.heatmap.dtype();
-        let target = Tensor::from_vec(tg.heatmap, out.heatmap.dims(), dev)?.to_dtype(dtype)?;
+        // In f32 whatever the outputs' dtype (the targets are built in f32).
+        let (heatmap, log_depth) = (widen(&out.heatmap)?, widen(&out.log_depth)?);
+        let dev = heatmap.device();
+        let dtype = heatmap.dtype();
+        let target = Tensor::from_vec(tg.heatmap, heatmap.dims(), dev)?.to_dtype(dtype)?;
         let focal = FocalConfig { loss_weight: self.cfg.weight, ..FocalConfig::gaussian_default() };
-        let hm = gaussian_focal_loss(&clip_sigmoid(&out.heatmap, 1e-4)?, &target, None, &focal, Some(tg.peaks.max(1) as f64))?;
-        let depth_pred = out.log_depth.flatten_all()?;
+        let hm = gaussian_focal_loss(&clip_sigmoid(&heatmap, 1e-4)?, &target, None, &focal, Some(tg.peaks.max(1) as f64))?;
+        let depth_pred = log_depth.flatten_all()?;
         let depth = if tg.depth.is_empty() {
             (depth_pred.sum_all()? * 0.0)?
         } else {

@@ -17,6 +17,7 @@ use bevcon_core::rig::BevGrid;
 use bevcon_core::targets::BoxTargets;
 use bevcon_layers::conv::{Conv2d, Conv2dConfig, ConvBnRelu};
 use bevcon_layers::losses::{clip_sigmoid, gaussian_focal_loss, l1_loss, FocalConfig, Reduction};
+use bevcon_layers::ops::widen;
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -569,9 +570,12 @@ impl CenterHead {
         let mut terms = LossTerms::default();
         for (ti, ((task, to), tt)) in self.tasks.iter().zip(&out.tasks).zip(per_task).enumerate() {
             let nt = task.classes.len();
-            let dev = to.heatmap.device();
-            let dt = to.heatmap.dtype();
-            let logits = to.heatmap.permute((0, 2, 3, 1))?.reshape((b, hw, nt))?;
+            // In f32 whatever the outputs' dtype (half-precision outputs cast here; the targets
+            // are built in f32).
+            let (heatmap, boxes) = (widen(&to.heatmap)?, widen(&to.boxes)?);
+            let dev = heatmap.device();
+            let dt = heatmap.dtype();
+            let logits = heatmap.permute((0, 2, 3, 1))?.reshape((b, hw, nt))?;
             let target = Tensor::from_vec(tt.heat, (b, hw, nt), dev)?.to_dtype(dt)?;
             let focal = FocalConfig { loss_weight: ch.hm_weight, ..FocalConfig::gaussian_default() };
             let divisor = match ch.hm_normalizer {
@@ -581,9 +585,9 @@ impl CenterHead {
             let hm = gaussian_focal_loss(&clip_sigmoid(&logits, 1e-4)?, &target, None, &focal, Some(divisor.max(1) as f64))?;
             let n = tt.rows.len();
             let bbox = if n == 0 {
-                (to.boxes.sum_all()? * 0.0)?
+                (boxes.sum_all()? * 0.0)?
             } else {
-                let pred = to.boxes.permute((0, 2, 3, 1))?.reshape((b * hw, CODE_SIZE))?.index_select(&Tensor::from_vec(tt.rows, n, dev)?, 0)?;
+                let pred = boxes.permute((0, 2, 3, 1))?.reshape((b * hw, CODE_SIZE))?.index_select(&Tensor::from_vec(tt.rows, n, dev)?, 0)?;
                 let tgt = Tensor::from_vec(tt.codes, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
                 let wt = Tensor::from_vec(tt.wts, (n, CODE_SIZE), dev)?.to_dtype(dt)?;
                 (l1_loss(&pred, &tgt, Some(&wt), Reduction::Mean, Some(n as f64 + 1e-4))? * ch.bbox_weight)?

@@ -6,6 +6,7 @@ use bevcon_core::detector::Detection;
 use bevcon_core::targets::BoxTargets;
 use bevcon_kernels::profile::timed;
 use bevcon_layers::losses::{l1_loss, one_hot, sigmoid_focal_loss, FocalConfig, Reduction};
+use bevcon_layers::ops::widen;
 use candle_core::Tensor;
 
 use crate::assign::HungarianAssigner;
@@ -82,8 +83,11 @@ impl SetTargets {
 /// The matched losses of one decoder layer: `cls` `[B, Q, C]` logits and `code` `[B, Q, 10]`
 /// against `gts` (one per sample), queries matched by `assigner` (unmatched queries: the
 /// background class, code weight 0). Returns `(cls_weight * focal / avg, bbox_weight * L1 /
-/// avg)`, `avg` = the number of ground-truth boxes of the batch (at least 1).
+/// avg)`, `avg` = the number of ground-truth boxes of the batch (at least 1). In f32 whatever the
+/// predictions' dtype (half-precision predictions are cast at the top; the targets are built
+/// in f32).
 pub fn set_losses(cls: &Tensor, code: &Tensor, gts: &[SetTargets], assigner: &HungarianAssigner, cfg: &SetLossConfig) -> Result<(Tensor, Tensor)> {
+    let (cls, code) = (&widen(cls)?, &widen(code)?);
     let b = gts.len();
     let (q, ncls) = (cls.dim(1)?, cls.dim(2)?);
     check_dims(cls, "set_losses cls", &[b, q, ncls])?;

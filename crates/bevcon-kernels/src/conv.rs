@@ -1,7 +1,7 @@
 //! 2-D convolution: im2col (tiled, cache-sized) + `gemm` forward, GEMM + col2im input gradient,
 //! GEMM weight gradient, as candle `CustomOp2`s on CPU; a composed candle-op path elsewhere.
 
-use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -516,10 +516,19 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize,
 /// run on every device: the input is zero-padded explicitly and cropped to the rows/columns
 /// the kernel reaches, then candle's `conv2d` runs unpadded, so its backward never needs an
 /// output padding (candle gets that wrong when H and W differ in parity).
+///
+/// bf16 on the CPU is widened to f32 (through [`conv2d`]) and the result narrowed back:
+/// candle 0.11.1's CPU `conv2d` (im2col + gemm) has no bf16 kernel, as its CPU matmul has none
+/// and widens too. CUDA runs bf16 natively.
 pub fn conv2d_composed(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize, dilation: usize, groups: usize) -> Result<Tensor> {
     const OP: &str = "conv2d_composed";
     let p = ConvParams { stride, padding, dilation, groups };
     let g = check_args(OP, x, weight, bias, p)?;
+    if x.device().is_cpu() && x.dtype() == DType::BF16 {
+        let up = |t: &Tensor| t.to_dtype(DType::F32);
+        let b = bias.map(up).transpose()?;
+        return Ok(conv2d(&up(x)?, &up(weight)?, b.as_ref(), stride, padding, dilation, groups)?.to_dtype(DType::BF16)?);
+    }
     let hu = (g.oh - 1) * g.s + g.d * (g.kh - 1) + 1;
     let wu = (g.ow - 1) * g.s + g.d * (g.kw - 1) + 1;
     let xp = if g.p > 0 { x.pad_with_zeros(2, g.p, g.p)?.pad_with_zeros(3, g.p, g.p)? } else { x.clone() };

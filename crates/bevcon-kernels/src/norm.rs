@@ -532,6 +532,9 @@ fn bn_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, runni
     const OP: &str = "batch_norm_composed";
     let (n, c, s) = check_bn(x, running, mode.training, residual)?;
     let (w, b) = affine_or_identity(OP, x, weight, bias, c)?;
+    if matches!(x.dtype(), DType::F16 | DType::BF16) {
+        return bn_composed_half(x, (&w, &b), running, mode, residual, relu, (n, c, s));
+    }
     let BatchNormMode { training, momentum, eps } = mode;
     let x3 = x.reshape((n, c, s))?;
     let w3 = w.reshape((1, c, 1))?;
@@ -555,6 +558,11 @@ fn bn_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, runni
         x3.broadcast_mul(&scale)?.broadcast_add(&shift)?
     };
     let y = y.reshape(x.shape())?;
+    residual_relu(y, residual, relu)
+}
+
+/// The composed BatchNorms' epilogue: `y (+ residual)`, then the ReLU when `relu`.
+fn residual_relu(y: Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
     let y = match residual {
         Some(r) => (y + r)?,
         None => y,
@@ -564,6 +572,67 @@ fn bn_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, runni
     } else {
         Ok(y)
     }
+}
+
+/// A half-precision (f16 / bf16) `x`: `f` on `x`, `weight` and `bias` cast to f32, its result
+/// cast back to `x`'s dtype (`Some`); `None` for any other dtype (the caller computes in it).
+/// Layer and group norms take their statistics over one row or group: in f32, as PyTorch's
+/// autocast runs them.
+fn half_in_f32(
+    x: &Tensor,
+    weight: Option<&Tensor>,
+    bias: Option<&Tensor>,
+    f: impl FnOnce(&Tensor, Option<&Tensor>, Option<&Tensor>) -> Result<Tensor>,
+) -> Result<Option<Tensor>> {
+    let dt = x.dtype();
+    if !matches!(dt, DType::F16 | DType::BF16) {
+        return Ok(None);
+    }
+    let up = |t: Option<&Tensor>| t.map(|t| t.to_dtype(DType::F32)).transpose();
+    let (w, b) = (up(weight)?, up(bias)?);
+    Ok(Some(f(&x.to_dtype(DType::F32)?, w.as_ref(), b.as_ref())?.to_dtype(dt)?))
+}
+
+/// [`bn_composed`] of a half-precision `x` (f16 / bf16): the statistics (batch mean and biased
+/// variance, or the running ones) and the per-channel scale and shift in f32, the normalisation
+/// `x * scale + shift` (and the residual, the ReLU) in `x`'s dtype. Summing thousands of values
+/// per channel in half precision loses the mean's low bits; cuDNN and PyTorch's autocast keep
+/// BatchNorm's statistics in f32 too. Gradients reach `x` through both the normalisation and the
+/// f32 statistics, as in the f32 path.
+fn bn_composed_half(
+    x: &Tensor,
+    wb: (&Tensor, &Tensor),
+    running: Option<RunningStats<'_>>,
+    mode: BatchNormMode,
+    residual: Option<&Tensor>,
+    relu: bool,
+    ncs: (usize, usize, usize),
+) -> Result<Tensor> {
+    const OP: &str = "batch_norm_composed";
+    let (n, c, s) = ncs;
+    let dt = x.dtype();
+    let BatchNormMode { training, momentum, eps } = mode;
+    let x3 = x.reshape((n, c, s))?;
+    let w3 = wb.0.to_dtype(DType::F32)?.reshape((1, c, 1))?;
+    let b3 = wb.1.to_dtype(DType::F32)?.reshape((1, c, 1))?;
+    let (mean, var) = if training {
+        let x32 = x3.to_dtype(DType::F32)?;
+        let mean = x32.mean_keepdim(2)?.mean_keepdim(0)?;
+        let var = x32.broadcast_sub(&mean)?.sqr()?.mean_keepdim(2)?.mean_keepdim(0)?;
+        if let Some(r) = running {
+            update_running(r, &mean.flatten_all()?, &var.flatten_all()?, n * s, momentum)?;
+        }
+        (mean, var)
+    } else {
+        let r = running.ok_or_else(|| param_err(OP, "evaluation mode needs running statistics"))?;
+        let rm = r.mean.as_tensor().detach().to_dtype(DType::F32)?.reshape((1, c, 1))?;
+        let rv = r.var.as_tensor().detach().to_dtype(DType::F32)?.reshape((1, c, 1))?;
+        (rm, rv)
+    };
+    let scale = (var + eps)?.sqrt()?.recip()?.broadcast_mul(&w3)?;
+    let shift = b3.broadcast_sub(&mean.broadcast_mul(&scale)?)?;
+    let y = x3.broadcast_mul(&scale.to_dtype(dt)?)?.broadcast_add(&shift.to_dtype(dt)?)?.reshape(x.shape())?;
+    residual_relu(y, residual, relu)
 }
 
 /// BatchNorm over channel dim 1 with PyTorch's semantics (`F.batch_norm`).
@@ -758,6 +827,9 @@ pub fn group_norm(x: &Tensor, groups: usize, weight: Option<&Tensor>, bias: Opti
 /// The composed-op path of [`group_norm`] (same arguments, shapes and semantics).
 pub fn group_norm_composed(x: &Tensor, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let c = check_gn(x, groups)?;
+    if let Some(y) = half_in_f32(x, weight, bias, |x, w, b| group_norm_composed(x, groups, w, b, eps))? {
+        return Ok(y);
+    }
     let (w, b) = affine_or_identity("group_norm_composed", x, weight, bias, c)?;
     let n = x.dim(0)?;
     let xg = x.reshape((n, groups, ()))?;
@@ -913,6 +985,9 @@ pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, ep
 /// gradients (unlike `candle_nn::ops::layer_norm`).
 pub fn layer_norm_composed(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let d = check_ln(x)?;
+    if let Some(y) = half_in_f32(x, weight, bias, |x, w, b| layer_norm_composed(x, w, b, eps))? {
+        return Ok(y);
+    }
     let (w, b) = affine_or_identity("layer_norm_composed", x, weight, bias, d)?;
     let last = x.rank() - 1;
     let mean = x.mean_keepdim(last)?;

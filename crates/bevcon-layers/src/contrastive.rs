@@ -54,8 +54,11 @@ impl Default for ContrastiveConfig {
     }
 }
 
-/// Row-wise L2 normalisation `x / max(||x||, eps)` (as `F.normalize`), (n, d) -> (n, d).
+/// Row-wise L2 normalisation `x / max(||x||, eps)` (as `F.normalize`), (n, d) -> (n, d); in f32
+/// for a half-precision `x` (it feeds the contrastive losses, which are f32: see
+/// [`contrastive_loss_masked`]).
 pub fn l2_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let x = &crate::ops::widen(x)?;
     let n = x.sqr()?.sum_keepdim(candle_core::D::Minus1)?.sqrt()?.clamp(eps, f64::INFINITY)?;
     Ok(x.broadcast_div(&n)?)
 }
@@ -134,7 +137,8 @@ impl NotNegatives {
 
 /// [`contrastive_loss`] with false negatives removed: a row `j` with `not_negatives.excluded(i,
 /// j)` is not in row `i`'s denominator. A row left without negatives contributes nothing, as in
-/// [`contrastive_loss`]. `None` is [`contrastive_loss`] exactly.
+/// [`contrastive_loss`]. `None` is [`contrastive_loss`] exactly. Half-precision features are
+/// cast to f32 first; the loss is f32 (f64 for f64 features).
 pub fn contrastive_loss_masked(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], not_negatives: Option<&NotNegatives>, cfg: &ContrastiveConfig) -> Result<Tensor> {
     const OP: &str = "contrastive_loss";
     if f.rank() != 2 || f_t.dims() != f.dims() {
@@ -152,6 +156,9 @@ pub fn contrastive_loss_masked(f: &Tensor, f_t: &Tensor, frame_ids: &[u32], not_
     if cfg.tau.is_nan() || cfg.tau <= 0.0 {
         return Err(config_err("ContrastiveConfig", format!("tau must be > 0, got {}", cfg.tau)));
     }
+    // In f32 for half-precision features: similarities / tau and the log-sum-exp lose too much
+    // in f16 / bf16 (crate::losses' module doc).
+    let (f, f_t) = (&crate::ops::widen(f)?, &crate::ops::widen(f_t)?);
     // A zero that keeps the graph: `x * 0.0` (an affine with mul 0) is pruned from candle's
     // backward walk, so multiply by a zero tensor instead.
     let zero = || -> Result<Tensor> {

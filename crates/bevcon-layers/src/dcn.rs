@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::conv::{Conv2d, Conv2dConfig};
 use crate::error::{check_rank, config_err, shape_err, Result};
-use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
+use crate::sampling::{coord_dtype, gather_bilinear, index_dtype, to_coords, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 
 /// DCNv2 configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -108,12 +108,14 @@ fn deform_conv2d_impl(x: &Tensor, offset: &Tensor, mask: &Tensor, weight: &Tenso
             }
         }
     }
-    let by = Tensor::from_vec(by, (1, kk, ho, wo), dev)?.to_dtype(dt)?;
-    let bx = Tensor::from_vec(bx, (1, kk, ho, wo), dev)?.to_dtype(dt)?;
-    let off = offset.reshape((n, dg, kk, 2, ho, wo))?;
+    // Sampling positions in f32 (f64) whatever x's dtype (crate::sampling's module doc).
+    let cdt = coord_dtype(dt);
+    let by = Tensor::from_vec(by, (1, kk, ho, wo), dev)?.to_dtype(cdt)?;
+    let bx = Tensor::from_vec(bx, (1, kk, ho, wo), dev)?.to_dtype(cdt)?;
+    let off = to_coords(offset)?.reshape((n, dg, kk, 2, ho, wo))?;
     let cg = c / dg;
     let rows = n * h * w;
-    let idx_dt = if rows < (1 << 24) && dt == DType::F32 { dt } else { DType::F64 };
+    let idx_dt = index_dtype(rows, cdt);
     let base: Vec<f64> = (0..n).map(|b| (b * h * w) as f64).collect();
     let base = Tensor::from_vec(base, (n, 1, 1, 1), dev)?.to_dtype(idx_dt)?.broadcast_as((n, kk, ho, wo))?.flatten_all()?;
     if fused {

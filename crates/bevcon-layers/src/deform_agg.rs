@@ -21,7 +21,7 @@ use candle_core::{DType, Tensor};
 
 use crate::cpu_kernels::{agg_table_cpu, deform_agg_cpu, AggDims};
 use crate::error::{check_rank, config_err, shape_err, Result};
-use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds};
+use crate::sampling::{gather_bilinear, index_dtype, to_coords, MapGeom, OutOfBounds};
 
 /// The image feature maps of a batch, flattened once per forward into one table so the six
 /// decoder layers sample the same table: built from the neck levels, each `[B, N, C, H_l, W_l]`
@@ -143,8 +143,10 @@ fn check(op: &'static str, maps: &AggregationMaps, points: &Tensor, weights: &Te
 /// g(c) = c / (C / G), with `torch.nn.functional.grid_sample(..., mode="bilinear", padding_mode="zeros",
 /// align_corners=False)` semantics on grid = 2 * points - 1 (pixel x = px * W_l - 0.5).
 /// Differentiable in the maps, the points and the weights. CPU f32/f64: a fused kernel; other
-/// devices: [`deformable_aggregation_composed`]. `points` and `weights` are converted to the
-/// maps' dtype. The fused results do not depend on the number of threads.
+/// devices (and half precision on the CPU): [`deformable_aggregation_composed`]. The fused
+/// kernel converts `points` and `weights` to the maps' dtype (f32 / f64); the composed path
+/// keeps the points in f32 (f64) for a half-precision table and converts the weights to the
+/// table's dtype. The fused results do not depend on the number of threads.
 pub fn deformable_aggregation(maps: &AggregationMaps, points: &Tensor, weights: &Tensor) -> Result<Tensor> {
     let (k, g) = check("deformable_aggregation", maps, points, weights)?;
     let dt = maps.table.dtype();
@@ -170,9 +172,10 @@ pub fn deformable_aggregation_composed(maps: &AggregationMaps, points: &Tensor, 
 /// (results do not depend on it beyond rounding; the tests use it to exercise the chunking).
 pub fn deformable_aggregation_composed_chunked(maps: &AggregationMaps, points: &Tensor, weights: &Tensor, chunk_k: usize) -> Result<Tensor> {
     let (k, g) = check("deformable_aggregation_composed", maps, points, weights)?;
-    let dt = maps.table.dtype();
-    let points = points.to_dtype(dt)?;
-    let weights = weights.to_dtype(dt)?;
+    // The points stay in f32 (f64) whatever the maps' dtype (crate::sampling's module doc); the
+    // group weights take the maps' dtype.
+    let points = to_coords(points)?;
+    let weights = weights.to_dtype(maps.table.dtype())?;
     let chunk_k = chunk_k.max(1);
     if k <= chunk_k {
         return composed_block(maps, &points, &weights, g);
@@ -194,7 +197,7 @@ fn composed_block(maps: &AggregationMaps, points: &Tensor, weights: &Tensor, g: 
     let dev = maps.table.device();
     let rows = maps.table.dim(0)?;
     // row arithmetic in a float type that holds every row index exactly
-    let idx_dt = if rows < (1 << 24) && maps.table.dtype() == DType::F32 { DType::F32 } else { DType::F64 };
+    let idx_dt = index_dtype(rows, points.dtype());
     let px = points.narrow(3, 0, 1)?.flatten_all()?;
     let py = points.narrow(3, 1, 1)?.flatten_all()?;
     // camera block (b * N + n) of each point (b, k, n)

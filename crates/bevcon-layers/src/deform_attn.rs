@@ -6,7 +6,7 @@
 use candle_core::{DType, Tensor};
 
 use crate::error::{check_rank, shape_err, Result};
-use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
+use crate::sampling::{gather_bilinear, index_dtype, to_coords, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 
 /// Multi-scale deformable attention core (no projections).
 ///
@@ -17,9 +17,11 @@ use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 ///   normalised to [0, 1] (outside reads zeros).
 /// - `attention_weights`: (bs, num_queries, num_heads, num_levels, num_points).
 ///
-/// Output: (bs, num_queries, num_heads * head_dim). Differentiable in `value`, the locations and
-/// the weights. On the CPU (f32 / f64) this runs the fused kernel of [`crate::cpu_kernels`]; on
-/// other devices the composed [`ms_deform_attn_composed`] (the tests check both agree).
+/// Output: (bs, num_queries, num_heads * head_dim), in `value`'s dtype. Differentiable in
+/// `value`, the locations and the weights. On the CPU (f32 / f64) this runs the fused kernel of
+/// [`crate::cpu_kernels`]; on other devices, and for half precision on the CPU, the composed
+/// [`ms_deform_attn_composed`] (the tests check both agree), which takes the locations in f32
+/// whatever their dtype and the value's (pass f32 locations: see `crate::sampling`).
 pub fn ms_deform_attn(value: &Tensor, spatial_shapes: &[(usize, usize)], sampling_locations: &Tensor, attention_weights: &Tensor) -> Result<Tensor> {
     check(value, spatial_shapes, sampling_locations, attention_weights)?;
     if value.device().is_cpu() && matches!(value.dtype(), DType::F32 | DType::F64) {
@@ -60,11 +62,13 @@ pub fn ms_deform_attn_composed(value: &Tensor, spatial_shapes: &[(usize, usize)]
     let dev = value.device();
     let table = value.reshape((bs * nk * nh, hd))?;
     let rows = bs * nk * nh;
-    let idx_dt = if rows < (1 << 24) && value.dtype() == DType::F32 { DType::F32 } else { DType::F64 };
+    // Pixel coordinates in f32 (f64) whatever the value's dtype (crate::sampling's module doc).
+    let locations = to_coords(sampling_locations)?;
+    let idx_dt = index_dtype(rows, locations.dtype());
     let mut out: Option<Tensor> = None;
     let mut start = 0usize;
     for (l, &(h, w)) in spatial_shapes.iter().enumerate() {
-        let loc = sampling_locations.narrow(3, l, 1)?; // (bs, nq, nh, 1, np, 2)
+        let loc = locations.narrow(3, l, 1)?; // (bs, nq, nh, 1, np, 2)
         let x = loc.narrow(5, 0, 1)?.flatten_all()?.affine(w as f64, -0.5)?;
         let y = loc.narrow(5, 1, 1)?.flatten_all()?.affine(h as f64, -0.5)?;
         let aw = attention_weights.narrow(3, l, 1)?.flatten_all()?;

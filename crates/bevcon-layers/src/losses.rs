@@ -1,11 +1,19 @@
 //! Detection losses with mmdet semantics: sigmoid focal loss, Gaussian focal loss (CenterNet),
 //! L1 and smooth L1, with element weights and `reduction` / `avg_factor` as mmdet's
 //! `weight_reduce_loss`.
+//!
+//! **In f32 for half-precision inputs.** Every loss here (and [`clip_sigmoid`], the heatmap
+//! losses' input) casts its predictions, targets and weights to f32 at its top when they are
+//! f16 / bf16 ([`crate::ops::widen`]; f32 and f64 are kept) and returns an f32 loss: logs, exps
+//! and focal powers lose too much in half precision (bf16 rounds `1 - 1e-4` to 1, so a clipped
+//! sigmoid's `log(1 - p)` becomes `log(1e-12)`). Gradients flow back through the casts into the
+//! half-precision network.
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{config_err, shape_err, Result};
+use crate::ops::widen;
 
 /// How an element-wise loss is reduced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -23,9 +31,10 @@ pub enum Reduction {
 /// mmdet's `weight_reduce_loss`: multiply by `weight` (broadcast), then reduce; with
 /// `avg_factor` and `Mean`, `sum / (avg_factor + f32::EPSILON)`.
 pub fn weight_reduce(loss: &Tensor, weight: Option<&Tensor>, reduction: Reduction, avg_factor: Option<f64>) -> Result<Tensor> {
+    let loss = widen(loss)?;
     let loss = match weight {
-        Some(w) => loss.broadcast_mul(w)?,
-        None => loss.clone(),
+        Some(w) => loss.broadcast_mul(&w.to_dtype(loss.dtype())?)?,
+        None => loss,
     };
     match (reduction, avg_factor) {
         (Reduction::None, _) => Ok(loss),
@@ -89,6 +98,8 @@ pub fn bce_with_logits(x: &Tensor, t: &Tensor) -> Result<Tensor> {
     if x.dims() != t.dims() {
         return Err(shape_err("bce_with_logits", "target", format!("{:?}", x.dims()), t.dims()));
     }
+    let x = &widen(x)?;
+    let t = &t.to_dtype(x.dtype())?;
     let sp = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
     Ok(((x.relu()? - x.mul(t)?)? + sp)?)
 }
@@ -102,6 +113,8 @@ pub fn sigmoid_focal_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor
     if pred.rank() != 2 || target.dims() != pred.dims() {
         return Err(shape_err("sigmoid_focal_loss", "pred/target", "(N, C) both", pred.dims()));
     }
+    let pred = &widen(pred)?;
+    let target = &target.to_dtype(pred.dtype())?;
     let p = candle_nn::ops::sigmoid(pred)?;
     let one_m_t = target.affine(-1.0, 1.0)?;
     let pt = p.affine(-1.0, 1.0)?.mul(target)?.add(&p.mul(&one_m_t)?)?;
@@ -125,9 +138,10 @@ pub fn one_hot(labels: &[u32], num_classes: usize, dtype: candle_core::DType, de
     Ok(Tensor::from_vec(v, (labels.len(), num_classes), dev)?.to_dtype(dtype)?)
 }
 
-/// `clamp(sigmoid(x), eps, 1 - eps)` (CenterPoint's `clip_sigmoid`, eps 1e-4 there).
+/// `clamp(sigmoid(x), eps, 1 - eps)` (CenterPoint's `clip_sigmoid`, eps 1e-4 there), in f32
+/// for a half-precision `x` (the module doc).
 pub fn clip_sigmoid(x: &Tensor, eps: f64) -> Result<Tensor> {
-    Ok(candle_nn::ops::sigmoid(x)?.clamp(eps, 1.0 - eps)?)
+    Ok(candle_nn::ops::sigmoid(&widen(x)?)?.clamp(eps, 1.0 - eps)?)
 }
 
 /// Gaussian focal loss (mmdet `gaussian_focal_loss`, CenterNet):
@@ -140,6 +154,8 @@ pub fn gaussian_focal_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tenso
     if target.dims() != pred.dims() {
         return Err(shape_err("gaussian_focal_loss", "target", format!("{:?}", pred.dims()), target.dims()));
     }
+    let pred = &widen(pred)?;
+    let target = &target.to_dtype(pred.dtype())?;
     let eps = 1e-12;
     let pos_w = target.eq(1.0)?.to_dtype(pred.dtype())?;
     let neg_w = pow_nonneg(&target.affine(-1.0, 1.0)?.relu()?, cfg.gamma)?;
@@ -154,7 +170,8 @@ pub fn l1_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>, reductio
     if target.dims() != pred.dims() {
         return Err(shape_err("l1_loss", "target", format!("{:?}", pred.dims()), target.dims()));
     }
-    weight_reduce(&pred.sub(target)?.abs()?, weight, reduction, avg_factor)
+    let pred = widen(pred)?;
+    weight_reduce(&pred.sub(&target.to_dtype(pred.dtype())?)?.abs()?, weight, reduction, avg_factor)
 }
 
 /// Weighted smooth L1 (mmdet): `0.5 d^2 / beta` where `d < beta`, else `d - 0.5 beta`,
@@ -163,7 +180,8 @@ pub fn smooth_l1_loss(pred: &Tensor, target: &Tensor, beta: f64, weight: Option<
     if target.dims() != pred.dims() {
         return Err(shape_err("smooth_l1_loss", "target", format!("{:?}", pred.dims()), target.dims()));
     }
-    let d = pred.sub(target)?.abs()?;
+    let pred = widen(pred)?;
+    let d = pred.sub(&target.to_dtype(pred.dtype())?)?.abs()?;
     if beta <= 0.0 {
         return weight_reduce(&d, weight, reduction, avg_factor);
     }

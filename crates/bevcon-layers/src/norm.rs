@@ -59,6 +59,15 @@ impl BatchNormConfig {
 /// `VarMap` (so `VarMap::save` checkpoints them and an EMA twin can copy them like parameters);
 /// training-mode forwards update them in place (`Var::set`). They never get gradients, so an
 /// optimiser given all vars of the map leaves them alone.
+///
+/// **The running statistics are f32 in a half-precision model** (built from a bf16 / f16
+/// `VarBuilder`, whose weight and bias are in that dtype; f32 and f64 builders keep their
+/// dtype): the forward casts them to the input's dtype and writes its updates back in f32. A half-precision statistic would be wrong twice: the update
+/// `(1 - m) r + m batch` loses `m batch` below `r`'s 8 (bf16) or 11 (f16) mantissa bits, and
+/// mixed-precision training (`bevcon_train::precision::MasterWeights`) gives every variable
+/// in the compute dtype an f32 master that is cast back over it after each optimizer step, so
+/// the forward's updates would be overwritten by the stale master; an f32 variable is its own
+/// master.
 #[derive(Debug, Clone)]
 pub struct BatchNorm2d {
     weight: Tensor,
@@ -75,8 +84,10 @@ impl BatchNorm2d {
     pub fn new(channels: usize, cfg: BatchNormConfig, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
         let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
-        let rm = vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?;
-        let rv = vb.get_with_hints(channels, "running_var", Init::Const(1.0))?;
+        // The statistics are f32 in a half-precision model (see the type's doc), f64 in an f64 one.
+        let stats = crate::ops::at_least_f32(vb.dtype());
+        let rm = vb.get_with_hints_dtype(channels, "running_mean", Init::Const(0.0), stats)?;
+        let rv = vb.get_with_hints_dtype(channels, "running_var", Init::Const(1.0), stats)?;
         Ok(Self { weight, bias, running_mean: Var::from_tensor(&rm)?, running_var: Var::from_tensor(&rv)?, cfg, channels })
     }
 
@@ -154,3 +165,54 @@ impl LayerNorm {
     }
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    /// Issue 27: a BatchNorm built from a bf16 VarBuilder has bf16 weight and bias and f32
+    /// running statistics (in the VarMap: checkpoints and the EMA twin see f32), which a
+    /// training-mode forward updates in f32 (a first update of 0.1 x mean 1 is 0.1, which bf16
+    /// holds as 0.10010; a second gives 0.19, bf16's 0.19043); the output keeps the input's
+    /// dtype.
+    #[test]
+    fn a_batch_norm_built_in_bf16_keeps_f32_running_statistics_that_update_issue_27() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let bn = BatchNorm2d::new(2, BatchNormConfig::default(), VarBuilder::from_varmap(&vm, DType::BF16, &dev).pp("bn")).unwrap();
+        assert_eq!(bn.weight.dtype(), DType::BF16);
+        assert_eq!(bn.running_mean().dtype(), DType::F32);
+        assert_eq!(bn.running_var().dtype(), DType::F32);
+        {
+            let data = vm.data().lock().unwrap();
+            assert_eq!(data["bn.running_mean"].dtype(), DType::F32);
+            assert_eq!(data["bn.running_mean"].as_tensor().id(), bn.running_mean().as_tensor().id(), "the VarMap holds the layer's statistics");
+            assert_eq!(data["bn.weight"].dtype(), DType::BF16);
+        }
+        // inputs exact in bf16: channel 0 is 1 +- 1/8 (mean 1, biased var 1/64), channel 1 is
+        // -3 +- 1/2 (mean -3, biased var 1/4)
+        let c0 = [1.125f32, 0.875, 1.125, 0.875];
+        let c1 = [-2.5f32, -3.5, -2.5, -3.5];
+        let v: Vec<f32> = c0.iter().chain(&c1).copied().collect();
+        let x = Tensor::from_vec(v, (1, 2, 2, 2), &dev).unwrap().to_dtype(DType::BF16).unwrap();
+        let y = bn.forward_t(&x, true).unwrap();
+        assert_eq!(y.dtype(), DType::BF16);
+        let y: Vec<f32> = y.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!((y[0] - 1.0).abs() < 1e-2 && (y[1] + 1.0).abs() < 1e-2, "normalised: {y:?}");
+        let host = |v: &Var| v.as_tensor().to_vec1::<f32>().unwrap();
+        // PyTorch's update with the unbiased variance (n = 4): var_u = 4/3 var
+        let (m, r) = (host(bn.running_mean()), host(bn.running_var()));
+        assert!((m[0] - 0.1).abs() < 1e-7 && (m[1] + 0.3).abs() < 1e-7, "running mean {m:?}");
+        let (v0, v1) = (0.9 + 0.1 * (4.0 / 3.0) / 64.0, 0.9 + 0.1 * (4.0 / 3.0) * 0.25);
+        assert!((r[0] - v0).abs() < 1e-6 && (r[1] - v1).abs() < 1e-6, "running var {r:?}, want [{v0}, {v1}]");
+        // a second step: 0.9 * 0.1 + 0.1 * 1 = 0.19 in f32
+        bn.forward_t(&x, true).unwrap();
+        let m = host(bn.running_mean());
+        assert!((m[0] - 0.19).abs() < 1e-7, "running mean {m:?}");
+        // evaluation mode reads them (cast to the input's dtype)
+        let e = bn.forward_t(&x, false).unwrap();
+        assert_eq!(e.dtype(), DType::BF16);
+    }
+}

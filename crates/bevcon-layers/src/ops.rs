@@ -9,7 +9,7 @@
 //! `bevcon_kernels`: fused CPU kernels on the CPU (f32/f64), those kernels' composed-op twins
 //! elsewhere.
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 
 use crate::error::{check_rank, config_err, shape_err, Result};
 
@@ -34,11 +34,44 @@ pub fn layer_norm(x: &Tensor, weight: Option<&Tensor>, bias: Option<&Tensor>, ep
     Ok(bevcon_kernels::layer_norm(x, weight, bias, eps)?)
 }
 
+/// `dt` widened to at least f32: f16 / bf16 -> f32, anything else unchanged. The dtype of what
+/// mixed precision keeps out of half precision: sampling coordinates, losses, normalisation
+/// statistics.
+pub fn at_least_f32(dt: DType) -> DType {
+    if matches!(dt, DType::F16 | DType::BF16) {
+        DType::F32
+    } else {
+        dt
+    }
+}
+
+/// `t` in [`at_least_f32`] of its dtype (a differentiable cast of a half-precision tensor; any
+/// other tensor unchanged).
+pub fn widen(t: &Tensor) -> Result<Tensor> {
+    let dt = at_least_f32(t.dtype());
+    Ok(if dt == t.dtype() { t.clone() } else { t.to_dtype(dt)? })
+}
+
+/// A half-precision (f16 / bf16) `x`: `f` of `x` in f32, cast back to `x`'s dtype (`Some`);
+/// `None` for other dtypes. For the exponentials and sums of softmaxes, which PyTorch's autocast
+/// runs in f32 too.
+fn half_in_f32(x: &Tensor, f: impl FnOnce(&Tensor) -> Result<Tensor>) -> Result<Option<Tensor>> {
+    let dt = x.dtype();
+    if at_least_f32(dt) == dt {
+        return Ok(None);
+    }
+    Ok(Some(f(&widen(x)?)?.to_dtype(dt)?))
+}
+
 /// Numerically stable softmax over dimension `dim`, with a real backward (candle's
-/// `softmax_last_dim` has none). Any shape; output has the shape of `x`.
+/// `softmax_last_dim` has none). Any shape; output has the shape and dtype of `x` (a half
+/// precision `x` is exponentiated and summed in f32).
 pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     if dim >= x.rank() {
         return Err(shape_err("softmax", "x", format!("rank > {dim}"), x.dims()));
+    }
+    if let Some(y) = half_in_f32(x, |x| softmax(x, dim))? {
+        return Ok(y);
     }
     // The max is a constant shift: detaching it does not change the value or the gradient.
     let m = x.max_keepdim(dim)?.detach();
@@ -47,10 +80,14 @@ pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     Ok(e.broadcast_div(&s)?)
 }
 
-/// Numerically stable log-softmax over `dim` (any shape; output has the shape of `x`).
+/// Numerically stable log-softmax over `dim` (any shape; output has the shape and dtype of
+/// `x`, computed in f32 for a half-precision `x`).
 pub fn log_softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     if dim >= x.rank() {
         return Err(shape_err("log_softmax", "x", format!("rank > {dim}"), x.dims()));
+    }
+    if let Some(y) = half_in_f32(x, |x| log_softmax(x, dim))? {
+        return Ok(y);
     }
     let m = x.max_keepdim(dim)?.detach();
     let xs = x.broadcast_sub(&m)?;

@@ -9,7 +9,7 @@ use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{check_rank, config_err, shape_err, Result};
-use crate::sampling::{gather_bilinear, MapGeom, OutOfBounds, DEFAULT_CHUNK};
+use crate::sampling::{coord_dtype, gather_bilinear, index_dtype, to_coords, MapGeom, OutOfBounds, DEFAULT_CHUNK};
 
 /// RoI Align parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -233,13 +233,19 @@ fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiA
             continue;
         }
         let sel = Tensor::from_slice(ids, m, dev)?;
-        let pick = |t: &Tensor| -> Result<Tensor> { Ok(if m == r { t.clone() } else { t.contiguous()?.index_select(&sel, 0)? }) };
+        // The sample positions in f32 (f64) whatever the features' dtype (crate::sampling's
+        // module doc).
+        let pick = |t: &Tensor| -> Result<Tensor> {
+            let t = to_coords(t)?;
+            Ok(if m == r { t } else { t.contiguous()?.index_select(&sel, 0)? })
+        };
+        let gdt = coord_dtype(geo.start_x.dtype());
         // Unit offsets of the samples inside the box, in bins: (p + (i + 0.5) / g).
         let ux: Vec<f64> = (0..pw).flat_map(|p| (0..*gw).map(move |i| p as f64 + (i as f64 + 0.5) / *gw as f64)).collect();
         let uy: Vec<f64> = (0..ph).flat_map(|p| (0..*gh).map(move |i| p as f64 + (i as f64 + 0.5) / *gh as f64)).collect();
         let (sx, sy) = (pw * gw, ph * gh);
-        let ux = Tensor::from_vec(ux, (1, 1, sx), dev)?.to_dtype(dt)?;
-        let uy = Tensor::from_vec(uy, (1, sy, 1), dev)?.to_dtype(dt)?;
+        let ux = Tensor::from_vec(ux, (1, 1, sx), dev)?.to_dtype(gdt)?;
+        let uy = Tensor::from_vec(uy, (1, sy, 1), dev)?.to_dtype(gdt)?;
         let bin_w = (pick(&geo.rw)? / pw as f64)?.unsqueeze(2)?; // (m,1,1)
         let bin_h = (pick(&geo.rh)? / ph as f64)?.unsqueeze(2)?;
         let xx = pick(&geo.start_x)?.unsqueeze(2)?.broadcast_add(&ux.broadcast_mul(&bin_w)?)?; // (m,1,sx)
@@ -256,8 +262,7 @@ fn pool(op: &'static str, input: &Tensor, d: &[usize], geo: &BoxGeom, cfg: &RoiA
             }
         };
         let base: Vec<f64> = ids.iter().map(|&i| (bint[i as usize] * h * w) as f64).collect();
-        let bdt = if n * h * w >= (1 << 24) { DType::F64 } else { dt };
-        let base = Tensor::from_vec(base, (m, 1, 1), dev)?.to_dtype(bdt)?.broadcast_as(shape)?.flatten_all()?;
+        let base = Tensor::from_vec(base, (m, 1, 1), dev)?.to_dtype(index_dtype(n * h * w, gdt))?.broadcast_as(shape)?.flatten_all()?;
         let v = gather_bilinear(&table, &x.flatten_all()?, &y.flatten_all()?, &base, MapGeom { h, w, row_stride: 1 }, OutOfBounds::RoiClamp, None, DEFAULT_CHUNK)?;
         // (m, ph, gh, pw, gw, C) -> mean over the samples of each bin.
         let v = v.reshape((m, ph, *gh, pw, *gw, c))?.sum(4)?.sum(2)?;

@@ -398,7 +398,8 @@ const COMPOSED_CHUNK_ELEMS: usize = 1 << 22;
 /// context rows gathered with `index_select`, multiplied, `index_add`ed into a
 /// `[B * nz * ny * nx, C]` table (in chunks of points), then reshaped / permuted to
 /// `[B, nz * C, ny, nx]` (channel `z * C + c`). Same shapes as [`voxel_pool`]. With no kept
-/// point the result is zeros that carry no gradient.
+/// point the result is zeros that carry no gradient. Half-precision (f16 / bf16) inputs are
+/// summed in an f32 table and the result cast back to their dtype.
 pub fn voxel_pool_composed(depth: &Tensor, context: &Tensor, plan: &VoxelPoolPlan) -> Result<Tensor> {
     let c = check("voxel_pool_composed", depth, context, plan)?;
     let p = &plan.0;
@@ -407,7 +408,11 @@ pub fn voxel_pool_composed(depth: &Tensor, context: &Tensor, plan: &VoxelPoolPla
     let b = p.dims.0;
     let dflat = depth.flatten_all()?;
     let ctable = context.reshape((p.rows(), c))?;
-    let mut table = Tensor::zeros((p.total_cells(), c), depth.dtype(), dev)?;
+    // A cell sums up to thousands of points: half-precision inputs accumulate in f32 (the
+    // products are formed in the inputs' dtype, the output is cast back to it).
+    let dt = depth.dtype();
+    let acc = if matches!(dt, DType::F16 | DType::BF16) { DType::F32 } else { dt };
+    let mut table = Tensor::zeros((p.total_cells(), c), acc, dev)?;
     let k = plan.num_kept();
     let step = (COMPOSED_CHUNK_ELEMS / c.max(1)).max(1);
     let mut s = 0;
@@ -417,11 +422,11 @@ pub fn voxel_pool_composed(depth: &Tensor, context: &Tensor, plan: &VoxelPoolPla
         let rf = Tensor::from_slice(&p.ranks_feat[s..e], e - s, dev)?;
         let rb = Tensor::from_slice(&p.ranks_bev[s..e], e - s, dev)?;
         let dv = dflat.index_select(&rd, 0)?.unsqueeze(1)?;
-        let src = ctable.index_select(&rf, 0)?.broadcast_mul(&dv)?;
+        let src = ctable.index_select(&rf, 0)?.broadcast_mul(&dv)?.to_dtype(acc)?;
         table = table.index_add(&rb, &src, 0)?;
         s = e;
     }
-    Ok(table.reshape((b, g.nz, g.ny, g.nx, c))?.permute((0, 1, 4, 2, 3))?.reshape((b, g.nz * c, g.ny, g.nx))?)
+    Ok(table.to_dtype(dt)?.reshape((b, g.nz, g.ny, g.nx, c))?.permute((0, 1, 4, 2, 3))?.reshape((b, g.nz * c, g.ny, g.nx))?)
 }
 
 // ---------------------------------------------------------------------------------------------

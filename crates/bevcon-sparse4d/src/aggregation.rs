@@ -10,7 +10,7 @@ use bevcon_core::rig::RigTensors;
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::{deformable_aggregation, AggregationMaps};
 use bevcon_layers::nn::{dropout, Ffn, Linear, LinearInit};
-use bevcon_layers::ops::{relu, softmax};
+use bevcon_layers::ops::{relu, softmax, widen};
 use candle_core::{DType, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -51,7 +51,10 @@ impl DepthReweight {
     /// The confidence `[B, A, P, 1]` of features `[B, A, P, C]` at the range of `centre_xy`
     /// `[B, A, 2]`: the softmax over the bins, weighted by the linear interpolation weights of
     /// the range between its two nearest bins (range clamped into the bins), divided by the sum
-    /// of the squared interpolation weights (the reference's normalisation).
+    /// of the squared interpolation weights (the reference's normalisation). In f32 for
+    /// half-precision features (the softmax's output and the interpolation are widened; the
+    /// depth loss takes its log): the result's dtype is `bevcon_layers::ops::at_least_f32` of
+    /// the features'.
     pub fn confidence(&self, features: &Tensor, centre_xy: &Tensor) -> Result<Tensor> {
         let (b, a, p, _) = features.dims4()?;
         check_dims(features, "DepthReweight features", &[b, a, p, self.dims])?;
@@ -60,12 +63,14 @@ impl DepthReweight {
         for f in &self.ffns {
             x = f.forward(&x.reshape((b * a, p, self.dims))?, false)?.reshape((b, a, p, self.dims))?;
         }
-        let prob = softmax(&self.fc.forward(&x)?, 3)?; // [B, A, P, nb]
+        // the logits are widened before the softmax: the depth loss's gradient 1 / conf then
+        // meets the softmax's Jacobian in f32 (in f16 it would overflow where conf is small)
+        let prob = softmax(&widen(&self.fc.forward(&x)?)?, 3)?; // [B, A, P, nb]
         let nb = self.depths.len();
         let max_d = self.depths[nb - 1];
-        let range = centre_xy.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(self.cfg.min_depth + 1e-5, max_d - 1e-5)?; // [B, A, 1]
+        let range = centre_xy.to_dtype(prob.dtype())?.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(self.cfg.min_depth + 1e-5, max_d - 1e-5)?; // [B, A, 1]
         let bins: Vec<f32> = self.depths.iter().map(|&d| d as f32).collect();
-        let bins = Tensor::from_vec(bins, (1, 1, nb), features.device())?.to_dtype(features.dtype())?;
+        let bins = Tensor::from_vec(bins, (1, 1, nb), features.device())?.to_dtype(prob.dtype())?;
         let w = relu(&(range.broadcast_sub(&bins)?.abs()? * (-1.0 / self.cfg.interval))?.affine(1.0, 1.0)?)?; // [B, A, nb]
         let scale = w.sqr()?.sum_keepdim(D::Minus1)?; // [B, A, 1]
         let w = w.broadcast_div(&scale)?.unsqueeze(2)?; // [B, A, 1, nb]
@@ -128,7 +133,8 @@ impl FeatureAggregation {
         let (b, a, _) = anchor.dims3()?;
         let mut scale = fixed_scale(&self.fix_scale, b, a, anchor.dtype(), anchor.device())?;
         if let Some(fc) = &self.learnable_fc {
-            let learned = candle_nn::ops::sigmoid(&fc.forward(feature)?)?.affine(1.0, -0.5)?.reshape((b, a, self.num_learnable, 3))?;
+            // the learned offsets leave the network in the anchor's dtype (f32 geometry)
+            let learned = candle_nn::ops::sigmoid(&fc.forward(feature)?.to_dtype(anchor.dtype())?)?.affine(1.0, -0.5)?.reshape((b, a, self.num_learnable, 3))?;
             scale = Tensor::cat(&[&scale, &learned], 2)?;
         }
         keypoints(anchor, &scale)
@@ -170,7 +176,7 @@ impl FeatureAggregation {
             let points = project_points(&kp.reshape((b, a * p, 3))?, rig)?; // [B, A P, N, 2]
             let sampled = timed("sparse4d.aggregation", || deformable_aggregation(maps, &points, &weights))?.reshape((b, a, p, c))?;
             Ok(match depth {
-                Some(d) => sampled.broadcast_mul(&d.confidence(&sampled, &anchor.narrow(D::Minus1, 0, 2)?)?)?,
+                Some(d) => sampled.broadcast_mul(&d.confidence(&sampled, &anchor.narrow(D::Minus1, 0, 2)?)?.to_dtype(sampled.dtype())?)?,
                 None => sampled,
             })
         };
@@ -269,7 +275,7 @@ pub fn depth_loss(depth: &DepthReweight, fix_scale: &[[f64; 3]], gt: &[Tensor], 
     let total: usize = counts.iter().sum();
     let m_max = counts.iter().copied().max().unwrap_or(0);
     if total == 0 {
-        return Ok((depth.fc.weight().sum_all()? * 0.0)?);
+        return Ok((widen(&depth.fc.weight().sum_all()?)? * 0.0)?);
     }
     let like = gt.iter().find(|t| t.dim(1).is_ok_and(|m| m > 0)).ok_or_else(|| config_err("depth_module", "no boxes"))?;
     let (dt, dev) = (like.dtype(), like.device().clone());

@@ -72,10 +72,12 @@ impl AnchorEncoder {
         })
     }
 
-    /// `anchor`: `[B, A, 11]` -> `[B, A, C]`.
+    /// `anchor`: `[B, A, 11]` (any float dtype: f32 geometry in a bf16 / f16 model) -> `[B, A, C]`
+    /// in the encoder's dtype (the anchor is cast to it here, where it enters the network).
     pub fn forward(&self, anchor: &Tensor) -> Result<Tensor> {
         let (b, a, _) = anchor.dims3()?;
         check_dims(anchor, "AnchorEncoder anchor", &[b, a, ANCHOR_SIZE])?;
+        let anchor = &anchor.to_dtype(self.pos_fc.fc0.weight().dtype())?;
         let part = |s: usize, n: usize| anchor.narrow(D::Minus1, s, n);
         let x = (self.pos_fc.forward(&part(0, 3)?)? + self.size_fc.forward(&part(3, 3)?)?)?;
         let x = (x + self.yaw_fc.forward(&part(6, 2)?)?)?;

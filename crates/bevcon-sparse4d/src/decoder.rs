@@ -53,7 +53,8 @@ impl Refinement {
 
     /// The refined anchor `[B, A, 11]` of `feature`, `anchor_embed` `[B, A, C]` and `anchor`
     /// `[B, A, 11]`: centre and log size residual on the anchor, sin / cos direct, velocity =
-    /// output / `time_interval` + the anchor's velocity.
+    /// output / `time_interval` + the anchor's velocity; in the anchor's dtype (f32 in a
+    /// bf16 / f16 model).
     pub fn forward(&self, feature: &Tensor, anchor: &Tensor, anchor_embed: &Tensor) -> Result<Tensor> {
         let (b, a, _) = feature.dims3()?;
         check_dims(feature, "Refinement feature", &[b, a, self.dims])?;
@@ -65,7 +66,9 @@ impl Refinement {
         x = relu(&self.fcs[2].forward(&x)?)?;
         x = relu(&self.fcs[3].forward(&x)?)?;
         x = self.lns[1].forward(&x)?;
-        let out = self.out.forward(&x)?.broadcast_mul(&self.scale)?;
+        // The residual leaves a bf16 / f16 network here: the refined anchor is geometry, in the
+        // anchor's dtype (f32).
+        let out = self.out.forward(&x)?.broadcast_mul(&self.scale)?.to_dtype(anchor.dtype())?;
         let pos_size = (out.narrow(D::Minus1, 0, 6)? + anchor.narrow(D::Minus1, 0, 6)?)?;
         let yaw = out.narrow(D::Minus1, 6, 2)?;
         let vel = ((out.narrow(D::Minus1, 8, 3)? * (1.0 / self.time_interval))? + anchor.narrow(D::Minus1, 8, 3)?)?;

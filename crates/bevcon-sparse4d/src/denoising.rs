@@ -35,7 +35,7 @@ pub const NOISE_PER_QUERY: usize = 7;
 /// the module documentation, `B x Q` rows).
 #[derive(Debug, Clone)]
 pub struct DnQueries {
-    /// `[B, Q, 11]` initial anchors (on the device and dtype of the image features).
+    /// `[B, Q, 11]` initial anchors (on the device and dtype of `like`: the anchors variable's).
     pub anchor: Tensor,
     /// Queries per sample, `Q`.
     pub per_sample: usize,

@@ -107,7 +107,8 @@ impl Sparse4dHead {
         if queries.labels.len() != rows || queries.cls_weights.len() != rows || queries.codes.len() != rows * CODE_SIZE || queries.code_weights.len() != rows * CODE_SIZE {
             return Err(config_err("denoising", format!("targets of {} / {} / {} / {} values for {rows} queries", queries.labels.len(), queries.cls_weights.len(), queries.codes.len(), queries.code_weights.len())));
         }
-        let (dev, dt) = (queries.anchor.device(), queries.anchor.dtype());
+        // Targets and weights in f32 whatever the model's dtype (the losses widen their inputs).
+        let (dev, dt) = (queries.anchor.device(), bevcon_layers::ops::at_least_f32(queries.anchor.dtype()));
         let avg = (queries.num_pos as f64).max(1.0);
         let l = &self.loss;
         let focal = FocalConfig { alpha: l.focal_alpha, gamma: l.focal_gamma, reduction: Reduction::Mean, loss_weight: l.cls_weight * weight };

@@ -173,6 +173,7 @@ pub fn build_image_queries(cfg: &ImageQueriesConfig, out: &AuxPerspectiveOutputs
         counts.push(ps.len());
         peaks.push(ps);
     }
-    let anchor = Tensor::from_vec(rows, (b, k, ANCHOR_SIZE), dev)?.to_dtype(dtype)?;
+    // anchors are geometry: f32 whatever the heatmap's dtype
+    let anchor = Tensor::from_vec(rows, (b, k, ANCHOR_SIZE), dev)?.to_dtype(bevcon_layers::sampling::coord_dtype(dtype))?;
     Ok(ImageQueries { anchor, counts, peaks })
 }

@@ -107,7 +107,8 @@ impl Sparse4d {
     /// of the ground-truth boxes within `target_range`; `None` when the module is off.
     pub fn depth_loss_of(&self, features: &ImageFeatures, input: &DetectorInput, targets: &[BoxTargets]) -> Result<Option<Tensor>> {
         let Some(depth) = self.view.depth_module() else { return Ok(None) };
-        let like = features.levels.first().ok_or_else(|| config_err("img_neck.num_outs", "no feature level"))?;
+        // the boxes' anchors are geometry: in the anchors variable's dtype (f32 in a bf16 model)
+        let like = self.view.anchor_var();
         let gt: Vec<Tensor> = targets.iter().map(|t| anchors_of_targets(&within_range(t, self.cfg.target_range)?, like)).collect::<Result<_>>()?;
         let maps = AggregationMaps::new(&features.levels)?;
         let loss = depth_loss(depth, &self.cfg.fix_scale, &gt, &maps, &input.current.rig)?;
@@ -128,7 +129,8 @@ impl Sparse4d {
         if !d.enabled {
             return Ok(terms);
         }
-        let like = features.levels.first().ok_or_else(|| config_err("img_neck.num_outs", "no feature level"))?;
+        // the queries' anchors and the targets are geometry / f32: the anchors variable's dtype
+        let like = self.view.anchor_var();
         sparse(view)?;
         let (b, _) = input.current.rig.check()?;
         if targets.len() != b {

@@ -7,6 +7,7 @@ use bevcon_core::targets::BoxTargets;
 use bevcon_core::view::{ImageFeatures, SceneRepr, SparseInstances, ViewInput, ViewOutput, ViewTransform};
 use bevcon_kernels::profile::timed;
 use bevcon_layers::deform_agg::AggregationMaps;
+use bevcon_layers::sampling::coord_dtype;
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
@@ -43,13 +44,18 @@ pub struct Sparse4dView {
 impl Sparse4dView {
     /// Builds it from `vb` = the `head` node. The anchors start at zero: the model's
     /// `init_anchors` sets them (from the k-means file or the fallback grid).
+    ///
+    /// Mixed precision: the anchors variable is geometry (metres) and stays f32 in a bf16 / f16
+    /// model (`bevcon_layers::sampling::coord_dtype` of the builder's dtype; bf16 would hold a
+    /// centre near 50 m to 0.25 m), so are the anchors the decoder refines, the keypoints and
+    /// their projections; the instance features and every layer run in the builder's dtype.
     pub fn new(cfg: &Sparse4dConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         let c = cfg.embed_dims;
         let bank = vb.pp("instance_bank");
         Ok(Self {
             cfg: cfg.clone(),
-            anchor: bank.get_with_hints((cfg.num_anchor, ANCHOR_SIZE), "anchor", Init::Const(0.0))?,
+            anchor: bank.get_with_hints_dtype((cfg.num_anchor, ANCHOR_SIZE), "anchor", Init::Const(0.0), coord_dtype(vb.dtype()))?,
             instance_feature: bank.get_with_hints((cfg.num_anchor, c), "instance_feature", Init::Const(0.0))?,
             encoder: AnchorEncoder::new(c, vb.pp("anchor_encoder"))?,
             layers: (0..cfg.num_decoder).map(|i| DecoderLayer::new(cfg, i, vb.pp("layers"))).collect::<Result<_>>()?,
@@ -209,7 +215,7 @@ impl Sparse4dView {
         };
         check_dims(&init_f, "initial instance features", &[b, a, c])?;
         check_dims(&init_a, "initial anchors", &[b, a, ANCHOR_SIZE])?;
-        let mut state = ProbeState { feature: Tensor::zeros((b, q, c), anchor.dtype(), anchor.device())?, embed: self.encoder.forward(anchor)?, anchor: anchor.clone() };
+        let mut state = ProbeState { feature: Tensor::zeros((b, q, c), self.instance_feature.dtype(), anchor.device())?, embed: self.encoder.forward(anchor)?, anchor: anchor.clone() };
         let mut out = SparseInstances { features: Vec::with_capacity(nl), anchors: Vec::with_capacity(nl) };
         for (i, layer) in self.layers.iter().enumerate() {
             let (lf, la) = if i == 0 { (&init_f, &init_a) } else { (&learned.features[i - 1], &learned.anchors[i - 1]) };
@@ -241,7 +247,7 @@ impl Sparse4dView {
         let anchor = Tensor::cat(&rows, 0)?;
         check_dims(&anchor, "probe anchors", &[b, m, ANCHOR_SIZE])?;
         let embed = self.encoder.forward(&anchor)?;
-        let feature = Tensor::zeros((b, m, self.cfg.embed_dims), like.dtype(), like.device())?;
+        let feature = Tensor::zeros((b, m, self.cfg.embed_dims), self.instance_feature.dtype(), like.device())?;
         Ok((ProbeState { feature, anchor, embed }, counts))
     }
 }

@@ -18,8 +18,9 @@
 //!   [`NonLinearity::gain`](candle_nn::init::NonLinearity::gain); `Normal(0, std)` or
 //!   `Uniform(-sqrt(3) std, sqrt(3) std)`.
 //!
-//! F32 samples in f32 and F64 in f64, as candle's CPU backend; other float dtypes sample in f64
-//! and convert. A variable already in the map is returned as it is (its shape must match), like
+//! F32 samples in f32 and F64 in f64, as candle's CPU backend; F16 and BF16 sample in f32 and
+//! convert, so a half-precision model starts from the f32 model's weights of the same seed,
+//! rounded (mixed-precision runs are then comparable to the f32 run, step 1 included). A variable already in the map is returned as it is (its shape must match), like
 //! `VarMap::get`, so weights loaded before or after the build are kept. The `VarMap` stays the
 //! single owner of the variables: checkpoints, the optimizer and an EMA twin read it as before.
 //!
@@ -197,7 +198,7 @@ fn sample<R: Rng>(d: Dist, shape: &Shape, dtype: DType, dev: &Device, rng: &mut 
     match dtype {
         DType::F32 => Tensor::from_vec(draw::<f32, R>(d, n, rng)?, shape, dev),
         DType::F64 => Tensor::from_vec(draw::<f64, R>(d, n, rng)?, shape, dev),
-        DType::F16 | DType::BF16 => Tensor::from_vec(draw::<f64, R>(d, n, rng)?, shape, dev)?.to_dtype(dtype),
+        DType::F16 | DType::BF16 => Tensor::from_vec(draw::<f32, R>(d, n, rng)?, shape, dev)?.to_dtype(dtype),
         other => Err(candle_core::Error::UnsupportedDTypeForOp(other, "seeded random init")),
     }
 }

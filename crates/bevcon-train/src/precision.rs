@@ -13,7 +13,8 @@
 //! (as PyTorch's autocast does); f16 needs it.
 //!
 //! The engine itself runs on any device (the tests run f16 on the CPU, slowly); the CLI accepts
-//! `bf16` / `f16` only on CUDA ([`Precision::check_device`]).
+//! `bf16` / `f16` only on CUDA ([`Precision::check_device`]; its tests lift that on the CPU with
+//! the test-only `BEVCON_TEST_HALF_ON_CPU`).
 
 use crate::error::{Result, TrainError};
 use candle_core::backprop::GradStore;
@@ -222,6 +223,12 @@ impl DynamicLossScale {
 }
 
 /// f32 master copies of a model's low-precision variables.
+///
+/// A variable that the forward updates itself rather than the optimizer (BatchNorm running
+/// statistics) must not be in the compute dtype: it would get a master too, which never sees
+/// the forward's updates, and [`MasterWeights::sync_to_working`] would overwrite them with it
+/// after every step (and checkpoints, which store the masters, would keep its initial value).
+/// The layers crate builds such variables in f32, their own masters.
 #[derive(Debug)]
 pub struct MasterWeights {
     compute: DType,

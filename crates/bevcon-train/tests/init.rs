@@ -123,8 +123,29 @@ fn randn_and_uniform_follow_candles_definitions() {
         let (lo, hi) = check(Init::Uniform { lo: -1.0, up: 3.0 }, &n, dtype, 1.0, 4.0 / 12f64.sqrt(), 0.01);
         assert!(lo >= -1.0 && hi < 3.0 && lo < -0.99 && hi > 2.99, "{dtype:?}: [{lo}, {hi}]");
     }
-    // half precision: sampled in f64 and converted
+    // half precision: sampled in f32 and converted
     check(Init::Randn { mean: 0.0, stdev: 1.0 }, &[50_000], DType::BF16, 0.0, 1.0, 0.03);
+}
+
+/// A half-precision model of a seed starts from the f32 model's weights of that seed, rounded
+/// (what makes a bf16 / f16 run comparable to the f32 run from its first step).
+#[test]
+fn half_precision_draws_are_the_f32_draws_rounded() {
+    let inits = [Init::Randn { mean: 0.1, stdev: 0.7 }, Init::Uniform { lo: -0.3, up: 0.9 }, Init::Kaiming { dist: NormalOrUniform::Uniform, fan: FanInOut::FanIn, non_linearity: NonLinearity::ReLU }];
+    for init in inits {
+        let draw = |dt: DType| {
+            let vm = VarMap::new();
+            let t = SeededVarMap::new(&vm, 5).var_builder(dt, &Device::Cpu).get_with_hints((16, 8), "layer.weight", init).unwrap();
+            assert_eq!(t.dtype(), dt);
+            t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let f32s = draw(DType::F32);
+        assert!(f32s.iter().any(|v| *v != 0.0));
+        for dt in [DType::BF16, DType::F16] {
+            let rounded: Vec<f32> = Tensor::new(f32s.as_slice(), &Device::Cpu).unwrap().to_dtype(dt).unwrap().to_dtype(DType::F32).unwrap().to_vec1().unwrap();
+            assert_eq!(draw(dt), rounded, "{init:?} {dt:?}");
+        }
+    }
 }
 
 #[test]

@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::RunConfig;
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
-use crate::run::model::{build_train_model, load_vars, parse_device, read_model_tensors, resolve_checkpoint, unusable_checkpoint, BEVCON_PREFIX};
+use crate::run::model::{build_train_model, load_vars, model_dtype, parse_device, read_model_tensors, resolve_checkpoint, unusable_checkpoint, BEVCON_PREFIX};
 use crate::run::task::{DetectorTask, EMA_SET};
 use crate::run::temporal::PrevFrames;
 
@@ -145,6 +145,7 @@ pub fn run(a: GradsArgs) -> Result<()> {
     let split = a.split.clone().unwrap_or_else(|| cfg.data.train_split.clone());
     let samples = split_indices(&nusc, &split, "--split")?;
     let ld = loader(&nusc, samples, cfg.train_pipeline(), cfg.train_loader())?;
+    let dtype = model_dtype(&cfg, &device);
     let prev = PrevFrames::new(
         nusc.clone(),
         &cfg.data.pipeline,
@@ -152,9 +153,10 @@ pub fn run(a: GradsArgs) -> Result<()> {
         cfg.data.temporal_sampling,
         cfg.train_loader().seed,
         cfg.data.pad_divisor,
+        dtype,
         device.clone(),
     );
-    let mut data = LoaderSource::new(ld, cfg.data.pad_divisor, device.clone(), prev);
+    let mut data = LoaderSource::new(ld, cfg.data.pad_divisor, dtype, device.clone(), prev);
     let bpe = data.batches_per_epoch().max(1);
     let names: Vec<String> = vars.iter().map(|(n, _)| n.clone()).collect();
     let mut cmp: Option<GradComparison> = None;

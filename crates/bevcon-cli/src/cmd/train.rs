@@ -29,7 +29,7 @@ use crate::config::{LoadedConfig, RunConfig};
 use crate::run::data::{loader, open_dataset, split_indices, LoaderSource};
 use crate::run::distributed::{agree, join, launcher_ranks, rank_device, SetupGuard};
 use crate::run::launch::{spawn_ranks, validate_gpus, Gpus, DEVICE_KEY};
-use crate::run::model::{build_train_model, load_pretrained, load_resume_checkpoint, load_vars, parse_device, read_model_tensors, save_vars};
+use crate::run::model::{build_train_model, load_pretrained, load_resume_checkpoint, load_vars, model_dtype, parse_device, read_model_tensors, save_vars};
 use crate::run::predict::{eval_config, evaluate_file, predict_split, write_validated};
 use crate::run::task::{DetectorTask, Validator};
 use crate::run::temporal::PrevFrames;
@@ -214,8 +214,9 @@ pub fn train(job: &TrainJob) -> Result<TrainOutcome> {
     }
 
     let train_loader = loader(&nusc, train_samples, cfg.train_pipeline(), cfg.train_loader())?;
-    let prev = PrevFrames::new(nusc.clone(), &cfg.data.pipeline, model.queue_length, cfg.data.temporal_sampling, cfg.train_loader().seed, cfg.data.pad_divisor, device.clone());
-    let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, device.clone(), prev);
+    let dtype = model_dtype(cfg, &device);
+    let prev = PrevFrames::new(nusc.clone(), &cfg.data.pipeline, model.queue_length, cfg.data.temporal_sampling, cfg.train_loader().seed, cfg.data.pad_divisor, dtype, device.clone());
+    let data = LoaderSource::new(train_loader, cfg.data.pad_divisor, dtype, device.clone(), prev);
     let queue_length = model.queue_length;
     let eval_cfg = eval_config(&cfg.eval.config)?;
     let validator = Validator {

@@ -1,13 +1,21 @@
 //! Batch glue: bevcon-data's [`Batch`] (flat f32 images, rigs in f64, boxes as structs) ->
-//! bevcon-core's tensors on the model's device (f32): [`DetectorInput`], [`BoxTargets`] per
+//! bevcon-core's tensors on the model's device: [`DetectorInput`], [`BoxTargets`] per
 //! sample, [`Box2d`] per (sample, camera, object), one [`ViewTensors`] per view.
+//!
+//! Dtypes (mixed precision, `train.precision`): the images, the only batch tensor that enters
+//! the network as an activation, are cast to the model's compute dtype here; everything else
+//! stays f32 (f64 for timestamps) because it is geometry or a target: the rig matrices (the
+//! families compute reference points and sampling coordinates from them in f32), the lidar
+//! depth points (depth-loss targets), the ground-truth boxes (targets, RoI geometry), the
+//! CAN-bus vector (its ego-motion part is geometry; BEVFormer's CAN-bus MLP casts it at its
+//! input).
 
 use anyhow::{bail, Context, Result};
 use bevcon_core::detector::{DetectorInput, FrameInput};
 use bevcon_core::rig::RigTensors;
 use bevcon_core::targets::{Box2d, BoxTargets};
 use bevcon_data::pipeline::{Batch, BatchView, CameraRig, GtBox, ImageBatch, SampleMeta};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use glam::{DMat3, DMat4};
 
 use bevcon_data::can_bus::{can_bus_values, relative_to, CanBusExpansion, CAN_BUS_LEN};
@@ -48,14 +56,14 @@ pub fn pad_to(x: usize, d: usize) -> usize {
     x.div_ceil(d.max(1)) * d.max(1)
 }
 
-/// `[B, N, 3, H, W]` data -> tensor `[B, N, 3, Hp, Wp]`, zeros added at the bottom and right
-/// (`Hp`, `Wp` = H, W rounded up to `pad`).
-pub fn images_to_tensor(images: &ImageBatch, pad: usize, dev: &Device) -> Result<Tensor> {
+/// `[B, N, 3, H, W]` data -> tensor `[B, N, 3, Hp, Wp]` in `dtype` (the model's compute dtype),
+/// zeros added at the bottom and right (`Hp`, `Wp` = H, W rounded up to `pad`).
+pub fn images_to_tensor(images: &ImageBatch, pad: usize, dtype: DType, dev: &Device) -> Result<Tensor> {
     let [b, n, c, h, w] = images.shape;
     if images.data.len() != b * n * c * h * w {
         bail!("image batch: {} values for shape {:?}", images.data.len(), images.shape);
     }
-    let t = Tensor::from_slice(&images.data, (b, n, c, h, w), dev)?;
+    let t = Tensor::from_slice(&images.data, (b, n, c, h, w), dev)?.to_dtype(dtype)?;
     let (hp, wp) = (pad_to(h, pad), pad_to(w, pad));
     let t = if hp > h { t.pad_with_zeros(3, 0, hp - h)? } else { t };
     let t = if wp > w { t.pad_with_zeros(4, 0, wp - w)? } else { t };
@@ -121,9 +129,9 @@ pub fn boxes_to_targets(boxes: &[GtBox], dev: &Device) -> Result<BoxTargets> {
     Ok(t)
 }
 
-/// One view -> tensors (see [`ViewTensors`]).
-pub fn view_to_tensors(view: &BatchView, pad: usize, dev: &Device) -> Result<ViewTensors> {
-    let images = images_to_tensor(&view.images, pad, dev)?;
+/// One view -> tensors (see [`ViewTensors`]; images in `dtype`).
+pub fn view_to_tensors(view: &BatchView, pad: usize, dtype: DType, dev: &Device) -> Result<ViewTensors> {
+    let images = images_to_tensor(&view.images, pad, dtype, dev)?;
     let (_, _, _, hp, wp) = images.dims5()?;
     let rig = rigs_to_tensors(&view.rigs, (hp, wp), dev)?;
     let targets = view.boxes.iter().map(|b| boxes_to_targets(b, dev)).collect::<Result<Vec<_>>>()?;
@@ -169,8 +177,9 @@ pub fn lidar_depth_to_tensor(points: &[Vec<Vec<[f32; 3]>>], dev: &Device) -> Res
 /// A whole batch -> tensors. Every view's frame carries the samples' CAN-bus vectors
 /// ([`FrameInput::can_bus`], `[B, 18]`) as a frame without a previous one (translation and
 /// angle delta 0); [`super::temporal::PrevFrames::attach`] makes them relative to the queue.
-pub fn batch_to_device(batch: &Batch, pad: usize, dev: &Device, can: Option<&CanBusExpansion>) -> Result<DeviceBatch> {
-    let mut views = batch.views.iter().map(|v| view_to_tensors(v, pad, dev)).collect::<Result<Vec<_>>>()?;
+/// Images in `dtype` (the model's: `run::model::model_dtype`), the rest f32 / f64 (module doc).
+pub fn batch_to_device(batch: &Batch, pad: usize, dtype: DType, dev: &Device, can: Option<&CanBusExpansion>) -> Result<DeviceBatch> {
+    let mut views = batch.views.iter().map(|v| view_to_tensors(v, pad, dtype, dev)).collect::<Result<Vec<_>>>()?;
     let abs = samples_can_bus(&batch.samples, can)?;
     let rel: Vec<[f64; CAN_BUS_LEN]> = abs.iter().map(|a| relative_to(a, None)).collect();
     let t = can_bus_tensor(&rel, dev)?;
@@ -217,7 +226,7 @@ mod tests {
     fn padding_adds_zeros_at_bottom_and_right_only() {
         let data: Vec<f32> = (0..2 * 3 * 5 * 7).map(|i| i as f32 + 1.0).collect();
         let ib = ImageBatch { data, shape: [1, 2, 3, 5, 7] };
-        let t = images_to_tensor(&ib, 4, &Device::Cpu).unwrap();
+        let t = images_to_tensor(&ib, 4, DType::F32, &Device::Cpu).unwrap();
         assert_eq!(t.dims(), &[1, 2, 3, 8, 8]);
         let flat: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
         // pixel (0, 0) of camera 0 channel 0 is the first value; row 5.. and column 7 are zero

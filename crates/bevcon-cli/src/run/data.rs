@@ -6,7 +6,7 @@ use bevcon_data::pipeline::{Batch, BatchIter, Loader, LoaderConfig, PipelineConf
 use bevcon_data::NuScenes;
 use bevcon_synth::SynthConfig;
 use bevcon_train::{BoxError, DataSource};
-use candle_core::Device;
+use candle_core::{DType, Device};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -170,6 +170,7 @@ pub struct LoaderSource {
     loader: Loader,
     iter: Option<Batches>,
     pad: usize,
+    dtype: DType,
     device: Device,
     prev: Option<PrevFrames>,
     can: Option<bevcon_data::can_bus::CanBusExpansion>,
@@ -225,11 +226,11 @@ impl Drop for StridedIter {
 }
 
 impl LoaderSource {
-    /// Wraps a loader; `pad` = `data.pad_divisor`; `prev` attaches previous frames (temporal
-    /// families).
-    pub fn new(loader: Loader, pad: usize, device: Device, prev: Option<PrevFrames>) -> Self {
+    /// Wraps a loader; `pad` = `data.pad_divisor`; `dtype` = the model's compute dtype (the
+    /// images'); `prev` attaches previous frames (temporal families).
+    pub fn new(loader: Loader, pad: usize, dtype: DType, device: Device, prev: Option<PrevFrames>) -> Self {
         let can = bevcon_data::can_bus::CanBusExpansion::open(&loader.nusc().dataroot);
-        LoaderSource { loader, iter: None, pad, device, prev, can }
+        LoaderSource { loader, iter: None, pad, dtype, device, prev, can }
     }
 }
 
@@ -262,7 +263,7 @@ impl DataSource for LoaderSource {
     fn next_batch(&mut self) -> Result<DeviceBatch, BoxError> {
         let it = self.iter.as_mut().ok_or("next_batch before seek")?;
         let batch = it.next().ok_or("the loader ran out of batches inside an epoch")??;
-        let mut db = batch_to_device(&batch, self.pad, &self.device, self.can.as_ref())?;
+        let mut db = batch_to_device(&batch, self.pad, self.dtype, &self.device, self.can.as_ref())?;
         if let Some(p) = &self.prev {
             p.attach(&batch, &mut db)?;
         }

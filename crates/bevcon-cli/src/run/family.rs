@@ -17,7 +17,7 @@ use bevcon_core::bevcon::BevconConfig;
 use bevcon_core::detector::{Detection, Detector, FrameInput};
 use bevcon_core::ema::EmaTwin;
 use bevcon_core::view::History;
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde_norway::Value;
 
@@ -30,8 +30,8 @@ pub struct FamilyHooks {
     /// default filled in (what `RUN/config.yaml` records).
     pub check: fn(&Value) -> Result<Value>,
     /// Builds the detector from the checked section: (section, BEVCon config, with the EMA
-    /// twin, seed, device).
-    pub build: fn(&Value, &BevconConfig, bool, u64, &Device) -> Result<FamilyModel>,
+    /// twin, seed, the dtype of its variables and activations, device).
+    pub build: fn(&Value, &BevconConfig, bool, u64, DType, &Device) -> Result<FamilyModel>,
     /// What the (checked) section needs from the data pipeline for training.
     pub needs: fn(&Value) -> FamilyNeeds,
 }
@@ -143,14 +143,15 @@ fn lookup(table: &[FamilyInfo], name: &str) -> Result<FamilyInfo> {
     }
 }
 
-/// Builds the detector fresh on `dev` (every variable drawn from the ChaCha8 stream of
-/// (`seed`, its name), then the family's own initialisation), and its EMA twin when `with_ema`
-/// and BEVCon is active (a copy of the online weights).
-pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+/// Builds the detector fresh on `dev` in `dtype` (every variable drawn from the ChaCha8 stream
+/// of (`seed`, its name), then the family's own initialisation; BatchNorm statistics f32 in a
+/// half-precision model), and its EMA twin when `with_ema` and BEVCon is active (a copy of the online
+/// weights, in the same dtype).
+pub fn build(model: &ModelConfig, bevcon: &BevconConfig, with_ema: bool, seed: u64, dtype: DType, dev: &Device) -> Result<FamilyModel> {
     let info = family_info(&model.family)?;
     let Some(hooks) = info.hooks else { bail!("model.family `{}`: not built into this binary", info.name) };
     let Some(section) = model.section() else { bail!("model.family is `{}` but the config has no `model.{}` section", info.name, info.name) };
-    let built = (hooks.build)(section, bevcon, with_ema, seed, dev)?;
+    let built = (hooks.build)(section, bevcon, with_ema, seed, dtype, dev)?;
     let cams = bevcon_data::CAMERAS.len();
     if built.num_cams != cams {
         bail!("model.{}.num_cams is {}, but the data pipeline yields the {cams} nuScenes cameras", info.name, built.num_cams);
@@ -191,16 +192,16 @@ mod bevformer_family {
         serde_norway::to_value(&cfg).context("serialising the checked section")
     }
 
-    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dtype: DType, dev: &Device) -> Result<FamilyModel> {
         let cfg = parse(section)?;
         let varmap = VarMap::new();
-        let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+        let vb = bevcon_train::seeded_var_builder(&varmap, seed, dtype, dev);
         let detector = BevFormer::new(&cfg, vb).context("building the BEVFormer detector (model.bevformer)")?;
         detector.init_weights(&varmap).context("initialising the BEVFormer detector (sampling offsets)")?;
         let ema = if with_ema && bevcon.active() {
             let c = cfg.clone();
             Some(
-                EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                EmaTwin::new(&varmap, dtype, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
                     build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
                 })
                 .context("building the EMA twin of the BEVFormer image encoder")?,
@@ -241,15 +242,15 @@ mod bevdet_family {
         FamilyNeeds { lidar_depth: parse(section).is_ok_and(|c| c.depth_supervision.enabled || c.img_view_transformer.depth_oracle) }
     }
 
-    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dtype: DType, dev: &Device) -> Result<FamilyModel> {
         let cfg = parse(section)?;
         let varmap = VarMap::new();
-        let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+        let vb = bevcon_train::seeded_var_builder(&varmap, seed, dtype, dev);
         let detector = BevDet::new(&cfg, vb).context("building the BEVDet detector (model.bevdet)")?;
         let ema = if with_ema && bevcon.active() {
             let c = cfg.clone();
             Some(
-                EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                EmaTwin::new(&varmap, dtype, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
                     build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
                 })
                 .context("building the EMA twin of the BEVDet image encoder")?,
@@ -293,20 +294,20 @@ mod sparse4d_family {
         serde_norway::to_value(&cfg).context("serialising the checked section")
     }
 
-    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dev: &Device) -> Result<FamilyModel> {
+    pub fn build(section: &Value, bevcon: &BevconConfig, with_ema: bool, seed: u64, dtype: DType, dev: &Device) -> Result<FamilyModel> {
         let cfg = parse(section)?;
         let anchors = match &cfg.anchors {
             Some(p) => Some(bevcon_data::anchors::read_anchors(std::path::Path::new(p)).with_context(|| format!("reading the initial anchors (model.sparse4d.anchors = {p})"))?),
             None => None,
         };
         let varmap = VarMap::new();
-        let vb = bevcon_train::seeded_var_builder(&varmap, seed, candle_core::DType::F32, dev);
+        let vb = bevcon_train::seeded_var_builder(&varmap, seed, dtype, dev);
         let detector = Sparse4d::new(&cfg, vb).context("building the Sparse4D detector (model.sparse4d)")?;
         detector.init_anchors(&varmap, anchors.as_deref()).context("initialising the Sparse4D anchors (model.sparse4d.anchors)")?;
         let ema = if with_ema && bevcon.active() {
             let c = cfg.clone();
             Some(
-                EmaTwin::new(&varmap, candle_core::DType::F32, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
+                EmaTwin::new(&varmap, dtype, dev, bevcon.ema_momentum, bevcon.ema_train_mode, move |vb| {
                     build_encoder(&c, vb).map_err(bevcon_core::CoreError::from)
                 })
                 .context("building the EMA twin of the Sparse4D image encoder")?,
@@ -334,7 +335,7 @@ mod tests {
         fn check(_: &Value) -> Result<Value> {
             Ok(Value::Null)
         }
-        fn build(_: &Value, _: &BevconConfig, _: bool, _: u64, _: &Device) -> Result<FamilyModel> {
+        fn build(_: &Value, _: &BevconConfig, _: bool, _: u64, _: DType, _: &Device) -> Result<FamilyModel> {
             bail!("not in this test")
         }
         let hooks = FamilyHooks { check, build, needs: needs_nothing };

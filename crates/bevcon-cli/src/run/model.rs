@@ -32,19 +32,40 @@ pub fn parse_device(s: &str) -> Result<Device> {
     }
 }
 
+/// Tests only: lets the CLI train and predict in `train.precision: bf16 | f16` on the CPU (candle's
+/// CPU backend runs half precision, slowly), so the CPU tests exercise the mixed-precision path
+/// of the detector families end to end (crates/bevcon-cli/tests/precision_families.rs). Users
+/// get [`bevcon_train::Precision::check_device`]'s error instead.
+pub const HALF_ON_CPU_ENV: &str = "BEVCON_TEST_HALF_ON_CPU";
+
+/// Whether [`HALF_ON_CPU_ENV`] is set (to anything but `0` or the empty string).
+fn half_on_cpu() -> bool {
+    std::env::var_os(HALF_ON_CPU_ENV).is_some_and(|v| !v.is_empty() && v != "0")
+}
+
 /// `train.precision` on `dev`: `f32` anywhere; `bf16` / `f16` only on CUDA (the error names
-/// the key). The engine's half-precision path (f32 masters, loss scaling) is
-/// `bevcon_train::precision`; what the detectors still lack for it is said here.
+/// the key), or on the CPU under the test-only [`HALF_ON_CPU_ENV`]. The engine's half-precision
+/// path (f32 masters, loss scaling) is `bevcon_train::precision`; the families build in
+/// [`model_dtype`].
 pub fn check_precision(cfg: &RunConfig, dev: &Device) -> Result<()> {
     let p = cfg.train.precision;
-    p.check_device(dev, "train.precision").map_err(|e| anyhow!("{e}"))?;
-    if p != bevcon_train::Precision::F32 {
-        bail!(
-            "train.precision `{}`: the engine supports it (f32 master weights, loss scaling), but the detector families still build their variables and batches in f32 (run/family.rs, run/batch.rs): use `f32` until they take the compute dtype (docs/usage.md, \"Training on one GPU and on several\")",
-            p.as_str()
-        );
+    if dev.is_cpu() && half_on_cpu() {
+        return Ok(());
     }
-    Ok(())
+    p.check_device(dev, "train.precision").map_err(|e| anyhow!("{e}"))
+}
+
+/// The dtype a model of `cfg` is built in on `dev` (its variables, except BatchNorm statistics,
+/// which are f32 in every precision, and its activations; the batch's images are cast to it):
+/// `train.precision`'s compute dtype where that precision runs ([`check_precision`]: CUDA, or
+/// the CPU under [`HALF_ON_CPU_ENV`]), else f32. Training refuses the precision where it does
+/// not run; inference (`predict`, `eval --checkpoint`) builds a model trained in bf16 / f16 in
+/// f32 on the CPU, and in its precision on CUDA, loading the f32 checkpoint by casting.
+pub fn model_dtype(cfg: &RunConfig, dev: &Device) -> DType {
+    match check_precision(cfg, dev) {
+        Ok(()) => cfg.train.precision.compute_dtype(),
+        Err(_) => DType::F32,
+    }
 }
 
 /// A model for training: the detector, BEVCon (with the EMA twin when active) and the map of
@@ -65,15 +86,17 @@ pub struct TrainModel {
 pub fn build_train_model(cfg: &RunConfig, dev: &Device) -> Result<TrainModel> {
     check_precision(cfg, dev)?;
     let seed = cfg.model_seed();
-    let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, seed, dev)?;
-    let vb = seeded_var_builder(&varmap, seed, DType::F32, dev).pp(BEVCON_PREFIX);
+    let dtype = model_dtype(cfg, dev);
+    let FamilyModel { detector, varmap, ema, image_channels, queue_length, .. } = family::build(&cfg.model, &cfg.bevcon, true, seed, dtype, dev)?;
+    let vb = seeded_var_builder(&varmap, seed, dtype, dev).pp(BEVCON_PREFIX);
     let bevcon = Bevcon::new(cfg.bevcon.clone(), detector.detector(), &image_channels, ema, vb).context("building BEVCon (bevcon section)")?;
     Ok(TrainModel { detector, bevcon, varmap, queue_length })
 }
 
-/// Builds the detector alone (inference; its weights are loaded afterwards).
+/// Builds the detector alone (inference, in [`model_dtype`]; its weights are loaded afterwards,
+/// cast by [`load_vars`]).
 pub fn build_inference_model(cfg: &RunConfig, dev: &Device) -> Result<FamilyModel> {
-    family::build(&cfg.model, &cfg.bevcon, false, cfg.model_seed(), dev)
+    family::build(&cfg.model, &cfg.bevcon, false, cfg.model_seed(), model_dtype(cfg, dev), dev)
 }
 
 /// The `step-*` folder a checkpoint argument names: a `step-*` folder itself, a checkpoint root
@@ -186,11 +209,23 @@ pub fn load_resume_checkpoint(path: &Path, dev: &Device) -> Result<(Checkpoint, 
 
 /// Loads every variable of `vars` from `tensors` (names must match exactly, except that
 /// checkpoint entries under `bevcon.` are ignored when `ignore_bevcon`: inference needs no
-/// projection head).
+/// projection head). A floating tensor is cast to its variable's floating dtype (checkpoints
+/// hold f32; a model built in bf16 / f16 takes their casts).
 pub fn load_vars(tensors: TensorMap, vars: &[(String, Var)], ignore_bevcon: bool, what: &str) -> Result<()> {
     let prefix = format!("{BEVCON_PREFIX}.");
-    let tensors: TensorMap = if ignore_bevcon { tensors.into_iter().filter(|(k, _)| !k.starts_with(&prefix)).collect() } else { tensors };
-    load_into_vars(&tensors, vars, what).map_err(|e| anyhow!("loading {what}: {e}"))
+    let dtypes: HashMap<&str, DType> = vars.iter().map(|(n, v)| (n.as_str(), v.dtype())).collect();
+    let mut cast = TensorMap::new();
+    for (k, t) in tensors {
+        if ignore_bevcon && k.starts_with(&prefix) {
+            continue;
+        }
+        let t = match dtypes.get(k.as_str()) {
+            Some(&dt) if dt != t.dtype() && dt.is_float() && t.dtype().is_float() => t.to_dtype(dt)?,
+            _ => t,
+        };
+        cast.insert(k, t);
+    }
+    load_into_vars(&cast, vars, what).map_err(|e| anyhow!("loading {what}: {e}"))
 }
 
 /// Saves the variables of a map as one safetensors file.

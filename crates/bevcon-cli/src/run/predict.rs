@@ -115,10 +115,12 @@ pub fn predict_split(
     show_progress: bool,
 ) -> Result<Submission> {
     let video = if queue_length > 1 && cfg.eval.temporal == TemporalInference::Video { model.video() } else { None };
+    // The dtype the model was built in (training's validation and inference alike).
+    let dtype = super::model::model_dtype(cfg, device);
     let prev = if video.is_some() {
         None
     } else {
-        PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, TemporalSampling::Latest, 0, cfg.data.pad_divisor, device.clone())
+        PrevFrames::new(Arc::clone(nusc), &cfg.data.pipeline, queue_length, TemporalSampling::Latest, 0, cfg.data.pad_divisor, dtype, device.clone())
     };
     let samples = split_indices(nusc, split, "predict")?;
     let n = samples.len();
@@ -136,7 +138,7 @@ pub fn predict_split(
     let mut results = EvalBoxes::new();
     for batch in ld.epoch(0) {
         let batch = batch.with_context(|| format!("loading split `{split}`"))?;
-        let mut db = batch_to_device(&batch, cfg.data.pad_divisor, device, can.as_ref())?;
+        let mut db = batch_to_device(&batch, cfg.data.pad_divisor, dtype, device, can.as_ref())?;
         if let Some(p) = &prev {
             p.attach(&batch, &mut db)?;
         }

@@ -23,7 +23,7 @@ use bevcon_core::detector::FrameInput;
 use bevcon_data::pipeline::loader::build_batch;
 use bevcon_data::pipeline::{Batch, PipelineConfig};
 use bevcon_data::NuScenes;
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use glam::DMat4;
 use std::sync::Arc;
 
@@ -37,6 +37,8 @@ pub struct PrevFrames {
     pipeline: PipelineConfig,
     count: usize,
     pad: usize,
+    /// The model's compute dtype (the images').
+    dtype: DType,
     device: Device,
     /// `Some(seed)`: the reference's random queue (training); `None`: the latest frames.
     random: Option<u64>,
@@ -60,11 +62,12 @@ impl PrevFrames {
         sampling: TemporalSampling,
         seed: u64,
         pad: usize,
+        dtype: DType,
         device: Device,
     ) -> Option<PrevFrames> {
         let random = (sampling == TemporalSampling::Reference).then_some(seed);
         let can = CanBusExpansion::open(&nusc.dataroot).map(Arc::new);
-        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, device, random, can })
+        (queue_length > 1).then(|| PrevFrames { nusc, pipeline: pipeline.test_mode(), count: queue_length - 1, pad, dtype, device, random, can })
     }
 
     /// Up to `n` predecessors of sample `i` in its scene, newest first.
@@ -120,7 +123,7 @@ impl PrevFrames {
         let mut frames = Vec::with_capacity(levels.len());
         for level in levels.iter().rev() {
             let view = level.views.first().context("previous frame batch without a view")?;
-            let images = images_to_tensor(&view.images, self.pad, &self.device)?;
+            let images = images_to_tensor(&view.images, self.pad, self.dtype, &self.device)?;
             let (_, _, _, hp, wp) = images.dims5()?;
             let rig = rigs_to_tensors(&view.rigs, (hp, wp), &self.device)?;
             let abs = samples_can_bus(&level.samples, can)?;
@@ -189,8 +192,8 @@ mod tests {
         // samples 0..3 are scene 0: sample 2 has two predecessors, sample 1 one
         let loader = Loader::new(nusc.clone(), vec![2, 1], pipeline.clone(), LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
-        let mut db = batch_to_device(&batch, 32, &Device::Cpu, None).unwrap();
-        let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
+        let mut db = batch_to_device(&batch, 32, DType::F32, &Device::Cpu, None).unwrap();
+        let prev = PrevFrames::new(nusc.clone(), &pipeline, 3, TemporalSampling::Latest, 0, 32, DType::F32, Device::Cpu).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         for (v, view) in db.views.iter().enumerate() {
             // the batch is limited by sample 1's single predecessor
@@ -237,7 +240,7 @@ mod tests {
         // a batch whose samples all start their scene gets no previous frame
         let loader = Loader::new(nusc.clone(), vec![0], pipeline.clone(), LoaderConfig { batch_size: 1, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
-        let mut db = batch_to_device(&batch, 32, &Device::Cpu, None).unwrap();
+        let mut db = batch_to_device(&batch, 32, DType::F32, &Device::Cpu, None).unwrap();
         prev.attach(&batch, &mut db).unwrap();
         assert!(db.views[0].input.previous.is_empty());
     }
@@ -246,9 +249,9 @@ mod tests {
     fn reference_queue_drops_one_of_the_last_frames_at_random_and_repeatably() {
         let (_dir, nusc, pipeline) = tiny();
         // scene 0 = samples 0, 1, 2: sample 2's predecessors are 1 then 0
-        let latest = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Latest, 0, 32, Device::Cpu).unwrap();
-        let reference = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 7, 32, Device::Cpu).unwrap();
-        let other_seed = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 8, 32, Device::Cpu).unwrap();
+        let latest = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Latest, 0, 32, DType::F32, Device::Cpu).unwrap();
+        let reference = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 7, 32, DType::F32, Device::Cpu).unwrap();
+        let other_seed = PrevFrames::new(nusc.clone(), &pipeline, 2, TemporalSampling::Reference, 8, 32, DType::F32, Device::Cpu).unwrap();
         assert_eq!(latest.predecessors(2, 5), vec![1, 0]);
         let mut seen = std::collections::BTreeSet::new();
         let mut differs = false;
@@ -264,7 +267,7 @@ mod tests {
         }
         assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![0, 1]);
         assert!(differs, "the seed changes the draws");
-        assert!(PrevFrames::new(nusc, &pipeline, 1, TemporalSampling::Latest, 0, 32, Device::Cpu).is_none());
+        assert!(PrevFrames::new(nusc, &pipeline, 1, TemporalSampling::Latest, 0, 32, DType::F32, Device::Cpu).is_none());
     }
 
     #[test]
@@ -272,7 +275,7 @@ mod tests {
         let (_dir, nusc, pipeline) = tiny();
         let loader = Loader::new(nusc, vec![1, 4], pipeline, LoaderConfig { batch_size: 2, shuffle: false, ..LoaderConfig::default() }).unwrap();
         let batch = loader.batch(0, 0).unwrap();
-        let db = batch_to_device(&batch, 32, &Device::Cpu, None).unwrap();
+        let db = batch_to_device(&batch, 32, DType::F32, &Device::Cpu, None).unwrap();
         assert_eq!(db.views.len(), 2);
         let (a, b) = (&db.views[0], &db.views[1]);
         for (s, (ta, tb)) in a.targets.iter().zip(&b.targets).enumerate() {
