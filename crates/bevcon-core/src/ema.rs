@@ -111,13 +111,14 @@ impl EmaTwin {
                 });
             }
             // A half-precision variable is averaged in f32 on its shadow, then cast into it.
-            let (acc, ov) = match self.shadow.get(name) {
+            let shadow = self.shadow.get(name);
+            let (acc, ov) = match shadow {
                 Some(sh) => (sh, o.as_tensor().detach().to_dtype(DType::F32)?),
                 None => (e, o.as_tensor().detach()),
             };
             let new = if m == 0.0 { ov.copy()? } else { ((acc.as_tensor().detach() * m)? + (ov * (1.0 - m))?)? };
             acc.set(&new)?;
-            if self.shadow.contains_key(name) {
+            if shadow.is_some() {
                 e.set(&new.to_dtype(e.dtype())?)?;
             }
         }
