@@ -13,10 +13,11 @@
 # attention -> LN -> deformable aggregation over 13 keypoints x 6 cameras x 4 levels with depth
 # re-weighting -> LN -> FFN -> LN -> refinement; Hungarian-matched focal + L1 per layer; top-300
 # decoding) with sizes shrunk for the CPU; every reduction and change is stated next to its key.
-# Time and score: docs/results.md. MEASURED: 0.93 s per step (quiet), ~15 min of training; at
-# this budget the detector does not learn to detect held-out scenes (mAP 0.0010 without BEVCon,
-# seed 0; it fits one scene: mAP 0.20 trained and scored on it), so BEVCon's effect on it is not
-# measured yet; BEVCon stays on as the paper trains it.
+# Time and score: docs/results.md. MEASURED (eighteenth session, this project's 2-core machine):
+# 1.36 s per step, 23.4 min for training and the synth_val evaluation (29.8 min with BEVCon,
+# 1.84 s per step). At this budget the detector does not learn to detect held-out scenes (mAP
+# 0.0007 without BEVCon over three seeds; it fits one scene: mAP 0.20 trained and scored on it).
+# BEVCon is off by measurement (the bevcon block below says why).
 model:
   family: sparse4d
   sparse4d:
@@ -102,7 +103,13 @@ train:
   seed: 0
   device: cpu
 bevcon:
-  enabled: true
+  # OFF by measurement (issue 22's rule: the default follows the paired seeds; docs/results.md,
+  # eighteenth session): over three paired seeds BEVCon left held-out mAP where it was (synth_val
+  # -0.0001 [-0.0019, +0.0016], W2 -0.0001 [-0.0012, +0.0009]) and lowered NDS at every seed
+  # (-0.0099 [-0.0129, -0.0069], -0.0132 [-0.0170, -0.0093]), on a detector at the noise floor,
+  # at 1.35x the step time. `--set bevcon.enabled=true` trains with the settings below (the
+  # paper's: six probe layers weighted 32 down to 1).
+  enabled: false
   lambda_in: 1.0
   lambda_pers: 1.0
   ema_momentum: 0.99         # the main job's

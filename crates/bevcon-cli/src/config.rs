@@ -594,6 +594,21 @@ mod tests {
         assert_eq!((main.train.micro_batches, main.train.workers, main.data.loader.batch_size, main.train.epochs), (2, 2, 1, 5));
     }
 
+    #[test]
+    fn the_sparse4d_synthetic_job_trains_without_bevcon_by_measurement_issue_22() {
+        // three paired seeds (eighteenth session): BEVCon left held-out mAP unchanged and lowered
+        // NDS at every seed on both held-out sets; the settings stay for `--set bevcon.enabled=true`.
+        // The k-means anchors file is the user's to write (`bevcon data anchors`); the grid
+        // fallback loads the same config.
+        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synth/sparse4d_tiny.yaml");
+        let cfg = RunConfig::load(&f, &["model.sparse4d.anchors=null".to_string()]).unwrap().config;
+        assert_eq!(cfg.model.family, "sparse4d");
+        assert!(!cfg.bevcon.enabled, "the Sparse4D synthetic job trains without BEVCon, by measurement");
+        assert_eq!((cfg.bevcon.lambda_in, cfg.bevcon.lambda_pers), (1.0, 1.0));
+        let on = RunConfig::load(&f, &["model.sparse4d.anchors=null".to_string(), "bevcon.enabled=true".to_string()]).unwrap().config;
+        assert!(on.bevcon.enabled);
+    }
+
     #[cfg(feature = "bevformer")]
     #[test]
     fn the_family_section_is_checked_with_the_run_config_and_other_sections_are_refused_issue_21() {
