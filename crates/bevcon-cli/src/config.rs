@@ -601,12 +601,15 @@ mod tests {
         // The k-means anchors file is the user's to write (`bevcon data anchors`); the grid
         // fallback loads the same config.
         let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synth/sparse4d_tiny.yaml");
-        let cfg = RunConfig::load(&f, &["model.sparse4d.anchors=null".to_string()]).unwrap().config;
+        let load = |extra: &[&str]| {
+            let sets: Vec<String> = ["model.sparse4d.anchors=null"].iter().chain(extra).map(|s| s.to_string()).collect();
+            RunConfig::load(&f, &sets).unwrap().config
+        };
+        let cfg = load(&[]);
         assert_eq!(cfg.model.family, "sparse4d");
         assert!(!cfg.bevcon.enabled, "the Sparse4D synthetic job trains without BEVCon, by measurement");
         assert_eq!((cfg.bevcon.lambda_in, cfg.bevcon.lambda_pers), (1.0, 1.0));
-        let on = RunConfig::load(&f, &["model.sparse4d.anchors=null".to_string(), "bevcon.enabled=true".to_string()]).unwrap().config;
-        assert!(on.bevcon.enabled);
+        assert!(load(&["bevcon.enabled=true"]).bevcon.enabled);
     }
 
     #[cfg(feature = "bevformer")]
