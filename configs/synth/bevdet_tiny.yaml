@@ -8,12 +8,14 @@
 # main job's. BEVDet's structure (ResNet-50 C4 + C5, CustomFPN at stride 16, LSS with 59 depth
 # bins and voxel pooling, CustomResNet [2, 2, 2] + FPN-LSS BEV encoder, CenterPoint head with
 # six task groups, rotated scale-NMS) with sizes shrunk for the CPU; every reduction and change
-# is stated next to its key. Time and score: docs/results.md. MEASURED: at this config the
-# detector does not yet learn to detect in its budget (held-out mAP 0.0014 without BEVCon, seed 0,
-# twelfth session); the probes of configs/ablations/bevdet_learn.yaml and bevdet_features.yaml
-# look for what makes it learn, and BEVCon's effect is not measured until it does. Even with the
-# lidar depth as its depth distribution (the diagnostic `depth_oracle`, sixteenth session) it
-# scores mAP 0.0032: what stops it is not the depth.
+# is stated next to its key. Time and score: docs/results.md. MEASURED (nineteenth session, this
+# project's 2-core machine): 15-18 min for training and the synth_val evaluation without BEVCon
+# (0.89-1.04 s per step), 18-21 min with it. At this budget the detector does not learn to detect
+# held-out scenes (mAP 0.0003 without BEVCon over three seeds, the image-blind detector's 0.0041);
+# the probes of configs/ablations/bevdet_learn.yaml and bevdet_features.yaml look for what makes
+# it learn. Even with the lidar depth as its depth distribution (the diagnostic `depth_oracle`,
+# sixteenth session) it scores mAP 0.0032: what stops it is not the depth alone. BEVCon is off by
+# measurement (the bevcon block below says why).
 model:
   family: bevdet
   bevdet:
@@ -104,7 +106,13 @@ train:
   seed: 0
   device: cpu
 bevcon:
-  enabled: true
+  # OFF by measurement (issue 22's rule: the default follows the paired seeds; docs/results.md,
+  # nineteenth session): over three paired seeds BEVCon left held-out mAP where it was (synth_val
+  # +0.0001 [-0.0002, +0.0004], W2 +0.0001 [-0.0001, +0.0003]) and lowered NDS at every seed
+  # (-0.0071 [-0.0149, +0.0007], W2 -0.0306 [-0.0488, -0.0125]: the matched boxes' size and
+  # orientation errors), on a detector at the noise floor, at 1.20x the step time.
+  # `--set bevcon.enabled=true` trains with the settings below (the paper's).
+  enabled: false
   lambda_in: 1.0
   lambda_pers: 1.0
   ema_momentum: 0.99         # the main job's (a ~100-step time constant for a ~1k-step schedule)

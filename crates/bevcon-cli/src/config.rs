@@ -594,22 +594,37 @@ mod tests {
         assert_eq!((main.train.micro_batches, main.train.workers, main.data.loader.batch_size, main.train.epochs), (2, 2, 1, 5));
     }
 
-    #[test]
-    fn the_sparse4d_synthetic_job_trains_without_bevcon_by_measurement_issue_22() {
-        // three paired seeds (eighteenth session): BEVCon left held-out mAP unchanged and lowered
-        // NDS at every seed on both held-out sets; the settings stay for `--set bevcon.enabled=true`.
-        // The k-means anchors file is the user's to write (`bevcon data anchors`); the grid
-        // fallback loads the same config.
-        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synth/sparse4d_tiny.yaml");
+    /// Asserts that the synthetic job `configs/synth/<job>.yaml` (loaded with `base` overrides)
+    /// is of `family`, trains without BEVCon as shipped, keeps the paper's loss weights for
+    /// `--set bevcon.enabled=true`, and that the override turns it on.
+    fn assert_trains_without_bevcon_by_measurement(job: &str, family: &str, base: &[&str]) {
+        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../configs/synth/{job}.yaml"));
         let load = |extra: &[&str]| {
-            let sets: Vec<String> = ["model.sparse4d.anchors=null"].iter().chain(extra).map(|s| s.to_string()).collect();
+            let sets: Vec<String> = base.iter().chain(extra).map(|s| s.to_string()).collect();
             RunConfig::load(&f, &sets).unwrap().config
         };
         let cfg = load(&[]);
-        assert_eq!(cfg.model.family, "sparse4d");
-        assert!(!cfg.bevcon.enabled, "the Sparse4D synthetic job trains without BEVCon, by measurement");
+        assert_eq!(cfg.model.family, family);
+        assert!(!cfg.bevcon.enabled, "the {family} synthetic job trains without BEVCon, by measurement");
         assert_eq!((cfg.bevcon.lambda_in, cfg.bevcon.lambda_pers), (1.0, 1.0));
         assert!(load(&["bevcon.enabled=true"]).bevcon.enabled);
+    }
+
+    #[cfg(feature = "sparse4d")]
+    #[test]
+    fn the_sparse4d_synthetic_job_trains_without_bevcon_by_measurement_issue_22() {
+        // three paired seeds (eighteenth session): BEVCon left held-out mAP unchanged and lowered
+        // NDS at every seed on both held-out sets. The k-means anchors file is the user's to
+        // write (`bevcon data anchors`); the grid fallback loads the same config.
+        assert_trains_without_bevcon_by_measurement("sparse4d_tiny", "sparse4d", &["model.sparse4d.anchors=null"]);
+    }
+
+    #[cfg(feature = "bevdet")]
+    #[test]
+    fn the_bevdet_synthetic_job_trains_without_bevcon_by_measurement_issue_22() {
+        // three paired seeds (nineteenth session): BEVCon left held-out mAP unchanged at the noise
+        // floor and lowered NDS at every seed on both held-out sets.
+        assert_trains_without_bevcon_by_measurement("bevdet_tiny", "bevdet", &[]);
     }
 
     #[cfg(feature = "bevformer")]
