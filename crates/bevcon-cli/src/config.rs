@@ -597,6 +597,7 @@ mod tests {
     /// Asserts that the synthetic job `configs/synth/<job>.yaml` (loaded with `base` overrides)
     /// is of `family`, trains without BEVCon as shipped, keeps the paper's loss weights for
     /// `--set bevcon.enabled=true`, and that the override turns it on.
+    #[cfg(any(feature = "bevdet", feature = "sparse4d"))]
     fn assert_trains_without_bevcon_by_measurement(job: &str, family: &str, base: &[&str]) {
         let f = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../configs/synth/{job}.yaml"));
         let load = |extra: &[&str]| {
