@@ -8,9 +8,9 @@
 # main job's. BEVDet's structure (ResNet-50 C4 + C5, CustomFPN at stride 16, LSS with 59 depth
 # bins and voxel pooling, CustomResNet [2, 2, 2] + FPN-LSS BEV encoder, CenterPoint head with
 # six task groups, rotated scale-NMS) with sizes shrunk for the CPU; every reduction and change
-# is stated next to its key. Time and score: docs/results.md. MEASURED (nineteenth session, this
-# project's 2-core machine): 15-18 min for training and the synth_val evaluation without BEVCon
-# (0.89-1.04 s per step), 18-21 min with it. At this budget the detector does not learn to detect
+# is stated next to its key. Time and score: docs/results.md. MEASURED (eighteenth session, this
+# project's 2-core machine, quiet): 15.0 min for training and the synth_val evaluation without
+# BEVCon (0.89 s per step), 18.1 min with it (1.06 s). At this budget the detector does not learn to detect
 # held-out scenes (mAP 0.0003 without BEVCon over three seeds, the image-blind detector's 0.0041);
 # the probes of configs/ablations/bevdet_learn.yaml and bevdet_features.yaml look for what makes
 # it learn. Even with the lidar depth as its depth distribution (the diagnostic `depth_oracle`,
