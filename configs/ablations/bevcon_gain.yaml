@@ -45,3 +45,18 @@ variants:
   - name: infonce_quarter
     label: "BEVCon, InfoNCE, lambda_in 0.25"
     set: {bevcon.enabled: true, bevcon.ins.loss: infonce, bevcon.pers.loss: infonce, bevcon.lambda_in: 0.25}
+  # Hypothesis probes (twentieth session; not yet measured): the contrast helps early and harms
+  # late. Table II at the one-epoch schedule (192 steps) gives every contrast row a positive mean
+  # ΔmAP (the full framework +0.0012 [+0.0001, +0.0023] on synth_val, +0.0008 [+0.0003, +0.0012]
+  # on W2, three paired seeds), while at the shipped 960 steps BEVCon costs a third of mAP
+  # (-0.0181 [-0.0281, -0.0082]). Weighted out after the first epoch (a step to 0 at a fifth of
+  # the schedule: the one-epoch runs' contrast, then four epochs of detection alone), BEVCon
+  # should keep its early effect and lose the late harm: ΔmAP >= 0. The cosine decay to 0 over the
+  # whole schedule is the smooth form of the same hypothesis. The contrast is still computed after
+  # the step (its time is paid; `bevcon.weight` in train.jsonl's `extra` logs the factor).
+  - name: early_only
+    label: "BEVCon, weighted out after the first fifth of training"
+    set: {bevcon.enabled: true, bevcon.weight_schedule: {kind: step, until: 0.2, end_factor: 0.0}}
+  - name: cosine
+    label: "BEVCon, weights decayed to 0 along a cosine"
+    set: {bevcon.enabled: true, bevcon.weight_schedule: {kind: cosine, end_factor: 0.0}}

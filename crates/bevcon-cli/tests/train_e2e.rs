@@ -341,6 +341,44 @@ fn seeded_runs_log_bit_identical_losses_and_another_seed_differs() {
 }
 
 #[test]
+fn the_contrast_weight_schedule_follows_the_progress_of_the_whole_schedule() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = s(&e2e_config());
+    let data = format!("data.dataroot={}", s(shared_dataroot()));
+    let out = tmp.path().join("sched");
+    let out_s = s(&out);
+    // 2 epochs of 6 samples = 12 steps in the schedule; the run stops after 8. A step schedule
+    // to 0 at half the schedule: steps 1-6 (progress 0/12 .. 5/12) weight 1, steps 7-8 weight 0.
+    #[rustfmt::skip]
+    let args: Vec<&str> = vec![
+        "train", "--quiet", "--config", &cfg, "--set", &data, "--set", "train.epochs=2", "--set", "train.max_steps=8",
+        "--set", "train.final_eval=false", "--set", "train.validation.every_epoch=false",
+        "--set", "train.validation.every_n_steps=0", "--set", "train.checkpoint.every_n_steps=0",
+        "--set", "train.checkpoint.at_end=false",
+        "--set", "bevcon.weight_schedule={kind: step, until: 0.5, end_factor: 0.0}",
+        "--out", &out_s,
+    ];
+    ok(&args);
+    let train = records(&out.join("train.jsonl"), "train");
+    assert_eq!(train.len(), 8);
+    for r in &train {
+        let step = r["step"].as_u64().unwrap();
+        let want = if step <= 6 { 1.0 } else { 0.0 };
+        assert_eq!(r["extra"]["bevcon.weight"].as_f64(), Some(want), "step {step}: {}", r["extra"]);
+        let (ins, raw) = (r["loss"]["ins.l0"].as_f64().unwrap(), r["extra"]["ins.raw.l0"].as_f64().unwrap());
+        assert!(raw.is_finite() && raw != 0.0, "step {step}: the contrast is still computed: {raw}");
+        if step <= 6 {
+            assert!(ins != 0.0, "step {step}: weighted in");
+        } else {
+            assert_eq!(ins, 0.0, "step {step}: weighted out");
+        }
+    }
+    // A bad schedule is a config error naming the key.
+    let e = failing(&["train", "--quiet", "--config", &cfg, "--set", &data, "--set", "bevcon.weight_schedule.until=0", "--out", &s(&tmp.path().join("bad"))]);
+    assert!(e.contains("weight_schedule.until"), "{e}");
+}
+
+#[test]
 fn a_changed_synth_spec_on_an_existing_dataset_is_an_error_not_the_old_data() {
     // the shared dataset has 2 scenes x 6 samples and no recorded spec: counts decide
     let cfg = s(&e2e_config());

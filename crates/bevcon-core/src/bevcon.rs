@@ -1,6 +1,7 @@
 //! The joint model: a detector + BEVCon's two contrast modules + the EMA twin encoder.
 //!
-//! `L = L_det + lambda_in L_in + lambda_pers L_pers` (paper §III-E). Per step:
+//! `L = L_det + lambda_in L_in + lambda_pers L_pers` (paper §III-E; both weights times the factor
+//! of `weight_schedule` at the step's training progress, 1 throughout by default). Per step:
 //!
 //! 1. online view `I`: the detector's own encoder and view transform ([`Detector::lift`]), the
 //!    head's losses on it and the detector's image losses (`L_det`);
@@ -18,7 +19,7 @@ pub mod projection;
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-pub use config::{BevconConfig, InGridRule, InstanceConfig, LayerWeighting, NearRule, PerspectiveConfig, PoolKind, ShrinkCenter};
+pub use config::{BevconConfig, InGridRule, InstanceConfig, LayerWeighting, NearRule, PerspectiveConfig, PoolKind, ScheduleKind, ShrinkCenter, WeightSchedule};
 
 use crate::detector::{Detector, DetectorInput, LossTerms};
 use crate::ema::EmaTwin;
@@ -43,13 +44,14 @@ pub struct PairView<'a> {
 #[derive(Debug, Clone)]
 pub struct BevconLosses {
     /// The terms to optimise; their sum ([`LossTerms::total`]) is `L`. The detector's own terms
-    /// (unchanged names), then `ins.l{layer}` = `lambda_in * w_l * L_in^l` for every contrasted
-    /// layer, then `pers.p{level}` = `lambda_pers * L_pers^j / n_levels` for every contrasted
-    /// level (absent when the module is off).
+    /// (unchanged names), then `ins.l{layer}` = `f lambda_in * w_l * L_in^l` for every
+    /// contrasted layer, then `pers.p{level}` = `f lambda_pers * L_pers^j / n_levels` for every
+    /// contrasted level (absent when the module is off; f is the schedule's factor).
     pub terms: LossTerms,
-    /// Detached scalars for logging only (never summed): `ins` (= lambda_in * L_in), `ins.raw`
+    /// Detached scalars for logging only (never summed): `bevcon.weight` (the schedule's factor
+    /// f, which multiplies both lambdas below), `ins` (= f lambda_in * L_in), `ins.raw`
     /// (L_in), `ins.raw.l{layer}` (L_in^l), `ins.pairs`, `ins.out_of_grid`, `ins.near`; `pers`
-    /// (= lambda_pers * L_pers), `pers.raw`, `pers.raw.p{level}`, `pers.pairs`, `pers.dropped`,
+    /// (= f lambda_pers * L_pers), `pers.raw`, `pers.raw.p{level}`, `pers.pairs`, `pers.dropped`,
     /// `pers.masked`.
     pub logs: Vec<(String, f64)>,
 }
@@ -120,10 +122,17 @@ impl Bevcon {
         }
     }
 
-    /// The training losses of a contrastive pair: view `a` is the online view (the detector's
-    /// losses run on it), view `b` the EMA view. Shapes: see [`PairView`], [`DetectorInput`]
-    /// (both views with the same B and N).
+    /// The training losses of a contrastive pair at the start of training (progress 0: the
+    /// weights `lambda_in`, `lambda_pers` themselves); see [`Bevcon::losses_at`].
     pub fn losses(&self, detector: &dyn Detector, a: &PairView<'_>, b: &PairView<'_>) -> Result<BevconLosses> {
+        self.losses_at(detector, a, b, 0.0)
+    }
+
+    /// The training losses of a contrastive pair at training progress `progress` (= step /
+    /// total steps, in [0, 1]; it sets the weights through `weight_schedule`): view `a` is the
+    /// online view (the detector's losses run on it), view `b` the EMA view. Shapes: see
+    /// [`PairView`], [`DetectorInput`] (both views with the same B and N).
+    pub fn losses_at(&self, detector: &dyn Detector, a: &PairView<'_>, b: &PairView<'_>, progress: f64) -> Result<BevconLosses> {
         let ema = match (&self.ema, self.cfg.active()) {
             (Some(e), true) => e,
             _ => return Ok(BevconLosses { terms: detector.losses(a.input, a.targets)?, logs: Vec::new() }),
@@ -137,19 +146,20 @@ impl Bevcon {
                 b.targets.len()
             )));
         }
+        let factor = self.cfg.weight_schedule.factor(progress);
         let vt = detector.view_transform();
         let probes = self.ins.is_some() && vt.answers_probes();
         // Online branch: encoder + view transform + head.
         let (feat_a, view_a) = detector.lift(a.input, if probes { Some(a.targets) } else { None }, true)?;
         let mut terms = detector.detection_losses(&feat_a, &view_a, a.input, a.targets)?;
-        let mut logs = Vec::new();
+        let mut logs = vec![("bevcon.weight".to_string(), factor)];
         // EMA branch: detached twin features through the shared view transform.
         let feat_b = ema.forward(&b.input.current.images)?;
         if let Some(ins) = &self.ins {
             let history_b = detector.history(b.input)?;
             let view_b = detector.lift_features(&feat_b, &b.input.current, history_b.as_ref(), if probes { Some(b.targets) } else { None }, true)?;
             let l = ins.forward(&view_a, &view_b, a.targets, b.targets)?;
-            let lam = self.cfg.lambda_in;
+            let lam = self.cfg.lambda_in * factor;
             for ll in &l.layers {
                 terms.push(format!("ins.l{}", ll.layer), (&ll.loss * (lam * ll.weight))?);
                 logs.push((format!("ins.raw.l{}", ll.layer), scalar(&ll.loss)?));
@@ -163,7 +173,7 @@ impl Bevcon {
         }
         if let Some(pers) = &self.pers {
             let l = pers.forward(&feat_a, &feat_b, a.boxes2d, b.boxes2d)?;
-            let lam = self.cfg.lambda_pers;
+            let lam = self.cfg.lambda_pers * factor;
             let nl = l.levels.len() as f64;
             for (j, t) in &l.levels {
                 terms.push(format!("pers.p{j}"), (t * (lam / nl))?);

@@ -1,6 +1,6 @@
 //! BEVCon's configuration: defaults of method.md, strict parsing, validation.
 
-use bevcon_core::bevcon::config::{BevconConfig, LayerWeighting, PoolKind};
+use bevcon_core::bevcon::config::{BevconConfig, LayerWeighting, PoolKind, ScheduleKind, WeightSchedule};
 use bevcon_layers::contrastive::{ContrastForm, Negatives};
 
 #[test]
@@ -37,7 +37,7 @@ fn a_partial_config_fills_defaults_and_names_parse_in_snake_case() {
 
 #[test]
 fn unknown_keys_are_rejected_at_every_level() {
-    for bad in [r#"{"lambda": 1}"#, r#"{"ins": {"gamma": 0.6}}"#, r#"{"pers": {"tau_": 0.1}}"#, r#"{"ins": {"pool": "max"}}"#] {
+    for bad in [r#"{"weight_schedule": {"kind": "exp"}}"#, r#"{"weight_schedule": {"end": 0}}"#, r#"{"lambda": 1}"#, r#"{"ins": {"gamma": 0.6}}"#, r#"{"pers": {"tau_": 0.1}}"#, r#"{"ins": {"pool": "max"}}"#] {
         assert!(serde_json::from_str::<BevconConfig>(bad).is_err(), "{bad}");
     }
 }
@@ -62,6 +62,12 @@ fn invalid_values_are_config_errors_naming_the_key() {
     let mut c = BevconConfig::default();
     c.ins.epsilon = 0.0;
     cases.push((c, "ins.epsilon"));
+    let mut c = BevconConfig::default();
+    c.weight_schedule.until = 0.0;
+    cases.push((c, "weight_schedule.until"));
+    let mut c = BevconConfig::default();
+    c.weight_schedule.end_factor = 1.5;
+    cases.push((c, "weight_schedule.end_factor"));
     for (c, key) in cases {
         match c.validate() {
             Err(bevcon_core::CoreError::Config { key: k, .. }) => assert_eq!(k, key),
@@ -71,4 +77,25 @@ fn invalid_values_are_config_errors_naming_the_key() {
     // Both lambdas 0 = BEVCon off even when enabled.
     let c = BevconConfig { enabled: true, lambda_in: 0.0, lambda_pers: 0.0, ..BevconConfig::default() };
     assert!(!c.active());
+}
+
+#[test]
+fn the_weight_schedule_is_constant_by_default_and_each_shape_has_its_values() {
+    let c = BevconConfig::default();
+    assert_eq!(c.weight_schedule, WeightSchedule { kind: ScheduleKind::Constant, end_factor: 0.0, until: 1.0 });
+    for p in [0.0, 0.3, 1.0] {
+        assert_eq!(c.weight_schedule.factor(p), 1.0);
+    }
+    let s: WeightSchedule = serde_json::from_str(r#"{"kind": "cosine", "end_factor": 0.1}"#).unwrap();
+    assert_eq!((s.kind, s.end_factor, s.until), (ScheduleKind::Cosine, 0.1, 1.0));
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    // Cosine from 1 to 0.1 over the whole run: half-way 0.55, a quarter 0.1 + 0.9 (1 + cos(pi/4)) / 2.
+    assert!(close(s.factor(0.0), 1.0) && close(s.factor(0.5), 0.55) && close(s.factor(1.0), 0.1));
+    assert!(close(s.factor(0.25), 0.1 + 0.9 * 0.5 * (1.0 + std::f64::consts::FRAC_1_SQRT_2)));
+    // Progress outside [0, 1] is clamped.
+    assert!(close(s.factor(-1.0), 1.0) && close(s.factor(2.0), 0.1));
+    let lin = WeightSchedule { kind: ScheduleKind::Linear, end_factor: 0.0, until: 0.8 };
+    assert!(close(lin.factor(0.2), 0.75) && close(lin.factor(0.4), 0.5) && close(lin.factor(0.8), 0.0) && close(lin.factor(0.95), 0.0));
+    let step = WeightSchedule { kind: ScheduleKind::Step, end_factor: 0.25, until: 0.5 };
+    assert!(close(step.factor(0.0), 1.0) && close(step.factor(0.4999), 1.0) && close(step.factor(0.5), 0.25) && close(step.factor(1.0), 0.25));
 }

@@ -5,7 +5,7 @@ mod fixtures;
 
 use std::collections::HashMap;
 
-use bevcon_core::bevcon::{Bevcon, BevconConfig, BevconLosses, PairView};
+use bevcon_core::bevcon::{Bevcon, BevconConfig, BevconLosses, PairView, ScheduleKind, WeightSchedule};
 use bevcon_core::detector::{Detector, DetectorInput, LossTerms};
 use bevcon_core::ema::EmaTwin;
 use bevcon_core::targets::{Box2d, BoxTargets};
@@ -339,6 +339,30 @@ fn the_terms_are_the_detector_loss_plus_lambda_weighted_contrast_terms() {
     assert!((scalar(&out.terms.total().unwrap()) - (det_term + ins + pers)).abs() < 1e-5);
     // (Eq. 1 without the positive in the denominator can be negative: only non-zero, finite.)
     assert!(raw_in.is_finite() && raw_pers.is_finite() && raw_in != 0.0 && raw_pers != 0.0);
+}
+
+#[test]
+fn the_weight_schedule_scales_both_contrast_terms_and_leaves_the_detection_terms_alone() {
+    let seed = 0;
+    let (det, vm) = fixtures::mock_detector_seeded(seed).unwrap();
+    let mut cfg = BevconConfig { lambda_in: 0.5, lambda_pers: 2.0, ..on() };
+    cfg.weight_schedule = WeightSchedule { kind: ScheduleKind::Linear, end_factor: 0.2, until: 0.5 };
+    let bc = build_seeded(&det, &vm, cfg, seed);
+    let v = Views::new();
+    let at = |p: f64| bc.losses_at(&det, &v.a(), &v.b(), p).unwrap();
+    let (start, mid, end, after) = (at(0.0), at(0.25), at(0.5), at(0.9));
+    // Progress 0 is `losses` exactly (the weights themselves).
+    let plain = bc.losses(&det, &v.a(), &v.b()).unwrap();
+    assert_eq!(scalar(&plain.terms.total().unwrap()), scalar(&start.terms.total().unwrap()));
+    for (out, f) in [(&start, 1.0), (&mid, 0.6), (&end, 0.2), (&after, 0.2)] {
+        assert!((log(out, "bevcon.weight") - f).abs() < 1e-12, "factor {f}");
+        // The raw losses do not depend on the schedule; the weighted terms are f times them.
+        assert!((log(out, "ins.raw") - log(&start, "ins.raw")).abs() < 1e-5);
+        assert!((scalar(&part(out, "ins.")) - f * 0.5 * log(&start, "ins.raw")).abs() < 1e-5, "ins at {f}");
+        assert!((scalar(&part(out, "pers.")) - f * 2.0 * log(&start, "pers.raw")).abs() < 1e-5, "pers at {f}");
+        assert!((log(out, "ins") - scalar(&part(out, "ins."))).abs() < 1e-5);
+        assert_eq!(scalar(&part(out, "mock.")), scalar(&part(&start, "mock.")));
+    }
 }
 
 /// Seeded initial weights (the engine's store): with candle's unseeded draws how far 30 steps

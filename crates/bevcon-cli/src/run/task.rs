@@ -119,7 +119,8 @@ impl DetectorTask {
         let b = batch.views.get(1).unwrap_or(a);
         let va = PairView { input: &a.input, targets: &a.targets, boxes2d: &a.boxes2d };
         let vb = PairView { input: &b.input, targets: &b.targets, boxes2d: &b.boxes2d };
-        let out = self.bevcon.losses(self.detector.detector(), &va, &vb)?;
+        let progress = ctx.step as f64 / ctx.total_steps.max(1) as f64;
+        let out = self.bevcon.losses_at(self.detector.detector(), &va, &vb, progress)?;
         Ok(LossTerms::from(out.terms.terms).with_logs(out.logs))
     }
 }

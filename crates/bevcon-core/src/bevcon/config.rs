@@ -257,6 +257,71 @@ impl PerspectiveConfig {
     }
 }
 
+/// The shape of the contrast weights' schedule (`weight_schedule.kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ScheduleKind {
+    /// The factor is 1 at every step (the paper: `L = L_det + lambda_in L_in + lambda_pers
+    /// L_pers` throughout). The default.
+    #[default]
+    Constant,
+    /// From 1 at the first step to `end_factor` at `until`, linearly.
+    Linear,
+    /// From 1 at the first step to `end_factor` at `until`, along half a cosine.
+    Cosine,
+    /// 1 before `until`, `end_factor` from `until` on.
+    Step,
+}
+
+/// How both contrast weights change over training (`weight_schedule`; beyond the paper): at
+/// training progress `p = step / total_steps` the terms are weighted `f(p) * lambda_in` and
+/// `f(p) * lambda_pers`. The contrast is computed at every step whatever `f(p)` (a factor 0
+/// weights it out; it still costs its time and the EMA twin still follows the online encoder).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WeightSchedule {
+    /// The shape. Default `constant` (then the other keys are unused).
+    pub kind: ScheduleKind,
+    /// The factor reached at `until` and kept after it; in [0, 1]. Default 0.
+    pub end_factor: f64,
+    /// The training progress (fraction of all steps) at which `end_factor` is reached; in
+    /// (0, 1]. Default 1 (the last step).
+    pub until: f64,
+}
+
+impl Default for WeightSchedule {
+    fn default() -> Self {
+        Self { kind: ScheduleKind::Constant, end_factor: 0.0, until: 1.0 }
+    }
+}
+
+impl WeightSchedule {
+    /// The factor `f(p)` at training progress `p` (clamped to [0, 1]).
+    pub fn factor(&self, progress: f64) -> f64 {
+        let p = if progress.is_nan() { 0.0 } else { progress.clamp(0.0, 1.0) };
+        let q = (p / self.until).min(1.0);
+        let e = self.end_factor;
+        match self.kind {
+            ScheduleKind::Constant => 1.0,
+            ScheduleKind::Linear => 1.0 + (e - 1.0) * q,
+            ScheduleKind::Cosine => e + (1.0 - e) * 0.5 * (1.0 + (std::f64::consts::PI * q).cos()),
+            ScheduleKind::Step => {
+                if p < self.until {
+                    1.0
+                } else {
+                    e
+                }
+            }
+        }
+    }
+
+    /// Checks every key (prefix `weight_schedule.`).
+    pub fn validate(&self) -> Result<()> {
+        check((0.0..=1.0).contains(&self.end_factor), "weight_schedule.end_factor", "must be in [0, 1]")?;
+        check(self.until > 0.0 && self.until <= 1.0, "weight_schedule.until", "must be in (0, 1] (a fraction of the training steps)")
+    }
+}
+
 /// The whole BEVCon block of a training config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -281,6 +346,8 @@ pub struct BevconConfig {
     pub ins: InstanceConfig,
     /// Perspective Regional Contrast.
     pub pers: PerspectiveConfig,
+    /// How both weights change over training. Default constant (the paper).
+    pub weight_schedule: WeightSchedule,
 }
 
 impl Default for BevconConfig {
@@ -294,6 +361,7 @@ impl Default for BevconConfig {
             proj_dim: 128,
             ins: InstanceConfig::default(),
             pers: PerspectiveConfig::default(),
+            weight_schedule: WeightSchedule::default(),
         }
     }
 }
@@ -319,7 +387,8 @@ impl BevconConfig {
         check((0.0..=1.0).contains(&self.ema_momentum), "ema_momentum", "must be in [0, 1]")?;
         check(self.proj_dim >= 1, "proj_dim", "must be >= 1")?;
         self.ins.validate()?;
-        self.pers.validate()
+        self.pers.validate()?;
+        self.weight_schedule.validate()
     }
 }
 
