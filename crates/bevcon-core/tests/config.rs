@@ -50,24 +50,21 @@ fn invalid_values_are_config_errors_naming_the_key() {
         (BevconConfig { proj_dim: 0, ..BevconConfig::default() }, "proj_dim"),
     ];
     let mut cases = cases;
-    let mut c = BevconConfig::default();
-    c.ins.tau = 0.0;
-    cases.push((c, "ins.tau"));
-    let mut c = BevconConfig::default();
-    c.pers.gamma = 0.0;
-    cases.push((c, "pers.gamma"));
-    let mut c = BevconConfig::default();
-    c.pers.levels = Some(vec![1, 1]);
-    cases.push((c, "pers.levels"));
-    let mut c = BevconConfig::default();
-    c.ins.epsilon = 0.0;
-    cases.push((c, "ins.epsilon"));
-    let mut c = BevconConfig::default();
-    c.weight_schedule.until = 0.0;
-    cases.push((c, "weight_schedule.until"));
-    let mut c = BevconConfig::default();
-    c.weight_schedule.end_factor = 1.5;
-    cases.push((c, "weight_schedule.end_factor"));
+    // One key changed from the defaults, and the key its error must name.
+    type Edit = fn(&mut BevconConfig);
+    let edits: [(Edit, &str); 6] = [
+        (|c| c.ins.tau = 0.0, "ins.tau"),
+        (|c| c.pers.gamma = 0.0, "pers.gamma"),
+        (|c| c.pers.levels = Some(vec![1, 1]), "pers.levels"),
+        (|c| c.ins.epsilon = 0.0, "ins.epsilon"),
+        (|c| c.weight_schedule.until = 0.0, "weight_schedule.until"),
+        (|c| c.weight_schedule.end_factor = 1.5, "weight_schedule.end_factor"),
+    ];
+    for (edit, key) in edits {
+        let mut c = BevconConfig::default();
+        edit(&mut c);
+        cases.push((c, key));
+    }
     for (c, key) in cases {
         match c.validate() {
             Err(bevcon_core::CoreError::Config { key: k, .. }) => assert_eq!(k, key),
